@@ -1,0 +1,66 @@
+"""The ``paramlearn`` command line: bring the system up, send goals, run benchmarks.
+
+Sub-commands are implemented in their own modules, imported only when used:
+
+- ``up``, ``goal``, ``query``, ``save``, ``load``, ``summary``, ``demo`` — :mod:`.commands`
+- ``bench paper`` — :mod:`.bench_paper`; ``bench ros`` — :mod:`.bench_ros`;
+  ``bench compare`` — :mod:`.bench_compare`; ``bench goals`` — :mod:`.bench_goals`
+"""
+
+import argparse
+import importlib
+import os
+import sys
+
+COMMANDS = {
+    'up': ('commands', 'Start knowledge_store, simulator and learner; Ctrl-C stops them.'),
+    'goal': ('commands', 'Send a goal point; with --wait print the final status as JSON.'),
+    'query': ('commands', "Ask the knowledge store for a goal's first theta."),
+    'save': ('commands', 'Write a snapshot of the knowledge store to its file.'),
+    'load': ('commands', 'Reload the knowledge store from its file.'),
+    'summary': ('commands', 'Print what the knowledge store holds.'),
+    'demo': ('commands', "Run the whole system on the paper's example."),
+}
+BENCHES = {
+    'paper': ('bench_paper', "The paper's example with the paper's methods and ours."),
+    'ros': ('bench_ros', 'Trial round trip and knowledge-store query latency over ROS.'),
+    'compare': ('bench_compare', 'Baselines side by side: local pseudoinverse, paper, ours.'),
+    'goals': ('bench_goals', 'Goals from a CSV file through the full ROS system.'),
+}
+
+
+def _module(name):
+    return importlib.import_module(f'{__package__}.{name}')
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog='paramlearn', description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest='command', required=True)
+    for name, (module, help_text) in COMMANDS.items():
+        sub = commands.add_parser(name, help=help_text, description=help_text)
+        getattr(_module(module), f'add_{name}_arguments')(sub)
+        sub.set_defaults(handler=(module, f'run_{name}'))
+    bench = commands.add_parser('bench', help='Benchmarks that measure and write JSON.')
+    benches = bench.add_subparsers(dest='bench', required=True)
+    for name, (module, help_text) in BENCHES.items():
+        sub = benches.add_parser(name, help=help_text, description=help_text)
+        _module(module).add_arguments(sub)
+        sub.set_defaults(handler=(module, 'run'))
+    return parser
+
+
+def main(argv=None):
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    args = build_parser().parse_args(argv)
+    module, function = args.handler
+    try:
+        return getattr(_module(module), function)(args) or 0
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, FileNotFoundError, RuntimeError) as error:
+        print(f'paramlearn: error: {error}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())

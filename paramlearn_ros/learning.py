@@ -1,0 +1,460 @@
+"""Learning by repeated trials (Lunde & Balchen 1989, §4) and our global method.
+
+Every algorithm here drives a *trial executor*: a callable ``theta -> TrialResult`` that
+runs one motion and reports what was measured. :class:`ModelExecutor` executes on the
+double-integrator model; the simulator node is the other executor. Computing on the model
+is free; only executions count as trials.
+
+- :func:`find_feasible` — the positional algorithm: the paper's gradient method
+  (eqns 24-25), the pseudoinverse operator (eqn 23) or a damped (Levenberg-Marquardt) one.
+- :func:`optimize_projection` — the paper's gradient projection with restoration (eqns 26-27).
+- :func:`learn_optimal` — ours: the min-acceleration problem reduced to the final joint vector
+  (DESIGN.md §1) solved globally on the model by multi-start SQP, executed, and corrected from
+  the measured final joint state until the measured endpoint meets the goal.
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .problem import PointToPoint, make_criterion
+
+
+@dataclass
+class TrialResult:
+    """What one executed trial reports: endpoint [m], final joints [rad] and rates [rad/s]."""
+
+    theta: np.ndarray
+    endpoint: np.ndarray
+    q_final: np.ndarray
+    qd_final: np.ndarray
+    record: object = None  # optional executed trajectory (simulation.TrialRecord)
+
+
+class ModelExecutor:
+    """Executes a trial on the double-integrator model ``qdd = u`` in closed form (eqn 18)."""
+
+    def __init__(self, problem):
+        self.problem = problem
+        self.count = 0
+
+    def __call__(self, theta):
+        self.count += 1
+        p = self.problem
+        q_final = p.final_joints(theta)
+        qd_final = p.qd0 + np.kron(np.eye(p.structure.n_joints),
+                                   p.structure.integral(p.structure.T)) @ theta
+        return TrialResult(np.asarray(theta, float).copy(), p.robot.fk(q_final), q_final,
+                           qd_final)
+
+
+@dataclass
+class TrialEntry:
+    """One line of a learning curve."""
+
+    trial: int
+    phase: str  # 'learning' or 'optimizing'
+    endpoint_error: float
+    cost: float
+    theta: np.ndarray
+    endpoint: np.ndarray
+
+    @property
+    def J_f(self):
+        return self.endpoint_error ** 2
+
+
+@dataclass
+class LearningResult:
+    """The outcome of learning one task."""
+
+    theta: np.ndarray
+    converged: bool
+    history: list = field(default_factory=list)
+    model_iterations: int = 0
+    compute_s: float = 0.0
+    reason: str = ''
+    last: TrialResult = None
+
+    @property
+    def trials(self):
+        return len(self.history)
+
+    @property
+    def endpoint_error(self):
+        return self.history[-1].endpoint_error if self.history else float('nan')
+
+    @property
+    def cost(self):
+        return self.history[-1].cost if self.history else float('nan')
+
+    def trials_in(self, phase):
+        return sum(1 for h in self.history if h.phase == phase)
+
+
+class TrialBudgetExceeded(RuntimeError):
+    """Raised inside a learning loop when no trial is left."""
+
+
+class _Session:
+    """Bookkeeping shared by the algorithms: executes, logs, times the model work."""
+
+    def __init__(self, problem, criterion, execute, max_trials, on_trial, result=None):
+        self.problem = problem
+        self.criterion = criterion
+        self.execute = execute
+        self.max_trials = max_trials
+        self.on_trial = on_trial
+        self.result = result or LearningResult(theta=None, converged=False)
+        self._model_since = time.perf_counter()
+
+    def trial(self, theta, phase):
+        if self.result.trials >= self.max_trials:
+            raise TrialBudgetExceeded(f'no convergence within {self.max_trials} trials')
+        self.result.compute_s += time.perf_counter() - self._model_since
+        measured = self.execute(theta)
+        self._model_since = time.perf_counter()
+        error = float(np.linalg.norm(measured.endpoint - self.problem.goal))
+        entry = TrialEntry(self.result.trials + 1, phase, error, self.criterion.value(theta),
+                           np.asarray(theta, float).copy(), measured.endpoint.copy())
+        self.result.history.append(entry)
+        self.result.theta = entry.theta
+        self.result.last = measured
+        if self.on_trial is not None:
+            self.on_trial(entry)
+        return measured
+
+    def finish(self, converged, reason=''):
+        self.result.compute_s += time.perf_counter() - self._model_since
+        self.result.converged = converged
+        self.result.reason = reason
+        return self.result
+
+
+# ----------------------------------------------------------------- feasibility
+FEASIBLE_METHODS = ('gradient', 'pinv', 'damped')
+
+
+def _feasible_step(method, H, dp, damping):
+    if method == 'gradient':
+        g = H.T @ dp  # eqn (24), the constant factor 2 absorbed in alpha
+        Hg = H @ g
+        alpha = float(g @ g) / max(float(Hg @ Hg), 1e-300)  # inverse 2nd derivative along g
+        step = -alpha * g  # eqn (25)
+        norm = np.linalg.norm(step)
+        return step if norm < 1.0 else step / norm * (1.0 - 1e-9)  # |d theta| < 1
+    if method == 'pinv':
+        return -np.linalg.pinv(H) @ dp  # eqn (21) with L = -H^+ (eqn 23)
+    return -H.T @ np.linalg.solve(H @ H.T + damping * np.eye(len(dp)), dp)
+
+
+def find_feasible(problem, criterion, execute, theta, method='gradient', tolerance=1e-4,
+                  max_trials=200, on_trial=None, damping=1e-3, session=None):
+    """Repeat trials ``theta <- theta + L dp`` until J_f = |dp|^2 < ``tolerance`` (§4.1).
+
+    The operator uses the model Jacobian at the *measured* final joints.
+    """
+    if method not in FEASIBLE_METHODS:
+        raise ValueError(f'feasibility method must be one of {FEASIBLE_METHODS}')
+    session = session or _Session(problem, criterion, execute, max_trials, on_trial)
+    theta = problem.structure.check_theta(theta).copy()
+    try:
+        measured = session.trial(theta, 'learning')
+        best_error = np.inf
+        while True:
+            dp = measured.endpoint - problem.goal
+            if float(dp @ dp) < tolerance:
+                return session.finish(True)
+            if method == 'damped':
+                error = float(np.linalg.norm(dp))
+                damping = damping / 3 if error < best_error else damping * 10
+                best_error = min(best_error, error)
+            H = problem.sensitivity(measured.q_final)
+            theta = theta + _feasible_step(method, H, dp, damping)
+            measured = session.trial(theta, 'learning')
+    except TrialBudgetExceeded as error:
+        return session.finish(False, str(error))
+
+
+# ------------------------------------------------------- gradient projection
+def optimize_projection(problem, criterion, execute, theta, tolerance=1e-4,
+                        max_steps=100, max_trials=400, max_deviation=0.01, on_trial=None,
+                        restore_method='gradient', relative_decrease=1e-4):
+    """The paper's constrained optimization (§4.2) from a feasible ``theta``.
+
+    Each step slides along the null space of H (eqn 26) by a line search on the model that
+    reduces J_c while the predicted endpoint deviation stays below ``max_deviation`` [m];
+    the step is executed and, if the measured J_f exceeds ``tolerance``, restored with the
+    positional algorithm (eqns 24-25), every restoration step a trial.
+    """
+    session = _Session(problem, criterion, execute, max_trials, on_trial)
+    theta = problem.structure.check_theta(theta).copy()
+    try:
+        measured = session.trial(theta, 'optimizing')
+        for _ in range(max_steps):
+            H = problem.sensitivity(measured.q_final)
+            gradient = criterion.gradient(theta)
+            direction = -(gradient - np.linalg.pinv(H) @ (H @ gradient))  # eqn (26)
+            slope = float(gradient @ direction)
+            if -slope < 1e-12 * max(1.0, float(gradient @ gradient)):
+                break
+            curvature = float(direction @ criterion.quadratic_weight(theta) @ direction)
+            beta = -slope / max(curvature, 1e-300)
+            cost = criterion.value(theta)
+            session.result.model_iterations += 1
+            while beta > 1e-12:
+                trial_theta = theta + beta * direction
+                deviation = np.linalg.norm(problem.endpoint(trial_theta) - problem.goal)
+                if deviation <= max_deviation and criterion.value(trial_theta) < cost:
+                    break
+                beta *= 0.5
+            else:
+                break
+            theta = trial_theta
+            measured = session.trial(theta, 'optimizing')
+            while float(np.sum((measured.endpoint - problem.goal) ** 2)) >= tolerance:
+                dp = measured.endpoint - problem.goal
+                theta = theta + _feasible_step(restore_method, problem.sensitivity(
+                    measured.q_final), dp, 1e-3)
+                measured = session.trial(theta, 'optimizing')
+            if cost - criterion.value(theta) < relative_decrease * cost:
+                break
+        converged = float(np.sum((measured.endpoint - problem.goal) ** 2)) < tolerance
+        return session.finish(converged, '' if converged else 'endpoint not restored')
+    except TrialBudgetExceeded as error:
+        return session.finish(False, str(error))
+
+
+# ----------------------------------------------------------------- ours
+@dataclass(frozen=True)
+class LinearEndpoint:
+    """The joint-space trial map q_T = offset + gain theta; nominally eqn (18)."""
+
+    offset: np.ndarray
+    gain: np.ndarray
+
+    @classmethod
+    def nominal(cls, problem):
+        return cls(problem.drift, problem.structure.endpoint_matrix)
+
+    def __call__(self, theta):
+        return self.offset + self.gain @ theta
+
+    def corrected(self, theta, q_measured, previous=None):
+        """The map updated by a measured trial: a secant (Broyden) update of the gain from
+        the previous (theta, q) pair, then the offset through the measurement."""
+        gain = self.gain
+        if previous is not None:
+            step = theta - previous[0]
+            if float(step @ step) > 1e-18:
+                change = q_measured - previous[1]
+                gain = gain + np.outer(change - gain @ step, step) / float(step @ step)
+        return LinearEndpoint(q_measured - gain @ theta, gain)
+
+
+class ReducedProblem:
+    """min 1/2 (q - c)^T W (q - c) s.t. h(q) = p*: the task reduced to q_T (DESIGN.md §1).
+
+    For the quadratic criterion ``1/2 theta^T S theta`` and ``q_T = c + B theta``, the best
+    theta reaching a given q_T is ``S^-1 B^T W (q_T - c)`` with ``W = (B S^-1 B^T)^-1``.
+    """
+
+    def __init__(self, problem, endpoint_map, weight):
+        self.problem = problem
+        self.map = endpoint_map
+        s_inv_bt = np.linalg.solve(weight, endpoint_map.gain.T)
+        self.W = np.linalg.inv(endpoint_map.gain @ s_inv_bt)
+        self.W = 0.5 * (self.W + self.W.T)
+        self._to_theta = s_inv_bt @ self.W
+        self.iterations = 0
+
+    def theta(self, q_final):
+        return self._to_theta @ (q_final - self.map.offset)
+
+    def cost(self, q_final):
+        dq = q_final - self.map.offset
+        return 0.5 * float(dq @ self.W @ dq)
+
+    def solve_from(self, q_start):
+        """Local SQP from ``q_start``; returns (q_T, cost) or None when infeasible."""
+        robot, goal = self.problem.robot, self.problem.goal
+        c, W = self.map.offset, self.W
+
+        def objective(q):
+            dq = q - c
+            return 0.5 * float(dq @ W @ dq), W @ dq
+
+        result = minimize(
+            objective, np.clip(q_start, robot.lower, robot.upper), jac=True, method='SLSQP',
+            bounds=list(zip(robot.lower, robot.upper)),
+            constraints=[{'type': 'eq', 'fun': lambda q: robot.fk(q) - goal,
+                          'jac': robot.jacobian}],
+            options={'ftol': 1e-14, 'maxiter': 200})
+        self.iterations += int(result.nit)
+        if np.linalg.norm(robot.fk(result.x) - goal) > 1e-9:
+            return None
+        return result.x, self.cost(result.x)
+
+    def solve(self, q_starts):
+        """Best local solution over the starts: (q_T, cost) or None."""
+        best = None
+        for q_start in q_starts:
+            found = self.solve_from(q_start)
+            if found is not None and (best is None or found[1] < best[1] - 1e-12):
+                best = found
+        return best
+
+
+def random_final_joints(problem, count, seed=0, spread=np.pi):
+    """``count`` final joint vectors around the zero-effort q_T, within the limits."""
+    rng = np.random.default_rng(seed)
+    robot = problem.robot
+    centre = problem.drift
+    samples = centre + rng.uniform(-spread, spread, size=(count, robot.nq))
+    return np.clip(samples, robot.lower, robot.upper)
+
+
+def _polish(problem, criterion, endpoint_map, theta, path_samples):
+    """Solve in theta-space with the exact criterion and the joint limits on the whole path."""
+    s, robot = problem.structure, problem.robot
+    t = np.linspace(0.0, s.T, path_samples)
+    _, path_gain = s.state_map(t)
+    path_offset = np.repeat(problem.q0[None, :], len(t), 0) + t[:, None] * problem.qd0
+    path_offset = path_offset.reshape(-1) + np.tile(endpoint_map.offset - problem.drift, len(t))
+    lower, upper = np.tile(robot.lower, len(t)), np.tile(robot.upper, len(t))
+    path_gain = path_gain.reshape(len(t), s.n_joints, s.dim).reshape(-1, s.dim)
+    constraints = [
+        {'type': 'eq', 'fun': lambda th: robot.fk(endpoint_map(th)) - problem.goal,
+         'jac': lambda th: robot.jacobian(endpoint_map(th)) @ endpoint_map.gain},
+        {'type': 'ineq', 'fun': lambda th: np.concatenate(
+            [upper - path_offset - path_gain @ th, path_offset + path_gain @ th - lower]),
+         'jac': lambda th: np.vstack([-path_gain, path_gain])},
+    ]
+    result = minimize(lambda th: (criterion.value(th), criterion.gradient(th)), theta,
+                      jac=True, method='SLSQP', constraints=constraints,
+                      options={'ftol': 1e-12, 'maxiter': 300})
+    return result.x, int(result.nit)
+
+
+def plan_optimal(problem, criterion, endpoint_map, seeds, path_samples=41):
+    """The model optimum for ``endpoint_map``: (theta, model iterations) or (None, its).
+
+    Multi-start SQP on the reduced problem from the final joints of every seed; then, when
+    the criterion is not quadratic or a joint limit is crossed on the way, a polish in
+    theta-space with the exact criterion and limits over the whole path.
+    """
+    theta = None
+    iterations = 0
+    weight = criterion.quadratic_weight(np.zeros(problem.structure.dim))
+    for _ in range(1 if criterion.quadratic else 3):  # fixed point on Q = mean diag M(q)
+        reduced = ReducedProblem(problem, endpoint_map, weight)
+        best = reduced.solve(seeds)
+        iterations += reduced.iterations
+        if best is None:
+            return None, iterations
+        theta = reduced.theta(best[0])
+        seeds = [best[0]]
+        weight = criterion.quadratic_weight(theta)
+    if not criterion.quadratic or _path_violation(problem, endpoint_map, theta) > 0:
+        theta, extra = _polish(problem, criterion, endpoint_map, theta, path_samples)
+        iterations += extra
+    return theta, iterations
+
+
+def _path_violation(problem, endpoint_map, theta, samples=101):
+    gain_change = endpoint_map.gain - problem.structure.endpoint_matrix
+    shift = endpoint_map.offset - problem.drift + gain_change @ theta
+    t = np.linspace(0.0, problem.structure.T, samples)
+    q = problem.structure.position(theta, t, problem.q0, problem.qd0) + np.outer(t, shift)
+    return float(max(np.max(q - problem.robot.upper), np.max(problem.robot.lower - q), 0.0))
+
+
+def learn_optimal(problem, criterion, execute, theta_start=None, knowledge=(),
+                  random_starts=32, tolerance=1e-4, max_trials=20, on_trial=None, seed=0):
+    """Ours: plan the global optimum on the model, execute, correct from measurements.
+
+    ``theta_start`` and ``knowledge`` (thetas of learned neighbours) seed the search; with
+    ``random_starts`` more seeds around the zero-effort posture (use 0 when warm). After
+    each trial the joint-space map is corrected through the measured final joints (offset,
+    and a secant update of the gain), and the plan repeated locally from the last solution.
+    """
+    session = _Session(problem, criterion, execute, max_trials, on_trial)
+    endpoint_map = LinearEndpoint.nominal(problem)
+    seeds = [endpoint_map(problem.structure.check_theta(th)) for th in
+             ([] if theta_start is None else [theta_start]) + list(knowledge)]
+    if random_starts:
+        seeds += list(random_final_joints(problem, random_starts, seed))
+    if not seeds:
+        raise ValueError('no seed: give theta_start, knowledge or random_starts > 0')
+    previous = None
+    try:
+        while True:
+            theta, iterations = plan_optimal(problem, criterion, endpoint_map, seeds)
+            session.result.model_iterations += iterations
+            if theta is None:
+                return session.finish(False, 'the goal is not reachable on the model')
+            measured = session.trial(theta, 'learning' if previous is None else 'optimizing')
+            if session.result.history[-1].endpoint_error < tolerance:
+                return session.finish(True)
+            endpoint_map = endpoint_map.corrected(theta, measured.q_final, previous)
+            previous = (theta, measured.q_final)
+            seeds = [measured.q_final]
+    except TrialBudgetExceeded as error:
+        return session.finish(False, str(error))
+
+
+# ------------------------------------------------- curve fitting by feedback
+def feedback_theta(problem, gain=25.0, damping=10.0, null_damping=2.0, dt=1e-3):
+    """First theta by curve fitting a feedback controller's u(t) (§3.2.2, eqns 14-15).
+
+    A resolved-acceleration controller tracks a min-jerk straight line to the goal in task
+    space on the model ``qdd = u``; its recorded u(t) is projected on the structure.
+    """
+    s, robot = problem.structure, problem.robot
+    steps = int(round(s.T / dt))
+    t = np.linspace(0.0, s.T, steps + 1)
+    q, qd = problem.q0.copy(), problem.qd0.copy()
+    start = robot.fk(q)
+    u_log = np.empty((steps + 1, robot.nq))
+    for k, tk in enumerate(t):
+        r = tk / s.T
+        shape = np.array([10 * r ** 3 - 15 * r ** 4 + 6 * r ** 5,
+                          (30 * r ** 2 - 60 * r ** 3 + 30 * r ** 4) / s.T,
+                          (60 * r - 180 * r ** 2 + 120 * r ** 3) / s.T ** 2])
+        p_ref, v_ref, a_ref = (start + shape[i] * (problem.goal - start) for i in range(3))
+        J = robot.jacobian(q)
+        eps = 1e-6
+        jdot_qd = (robot.jacobian(q + eps * qd) - J) @ qd / eps
+        command = a_ref + damping * (v_ref - J @ qd) + gain * (p_ref - robot.fk(q)) - jdot_qd
+        J_pinv = np.linalg.pinv(J)
+        u = J_pinv @ command - null_damping * (np.eye(robot.nq) - J_pinv @ J) @ qd
+        u_log[k] = u
+        q = q + dt * qd + 0.5 * dt ** 2 * u
+        qd = qd + dt * u
+    weights = np.full(steps + 1, dt)
+    weights[[0, -1]] = dt / 2
+    return s.fit(t, u_log, weights)
+
+
+# ------------------------------------------------------ structure identification
+def identify_structure(robot, q0, qd0, goals, candidates, weights, random_starts=16):
+    """Evaluate candidate structures on sample goals (§3.3); best first.
+
+    Returns a list of dicts with ``structure``, ``mean_cost``, ``trials`` and ``parameters``,
+    sorted by mean cost, then by the number of parameters.
+    """
+    rows = []
+    for structure in candidates:
+        problem = PointToPoint(robot, structure, q0, qd0, goals[0])
+        costs, trials = [], []
+        for goal in goals:
+            task = problem.with_goal(goal)
+            result = learn_optimal(task, make_criterion(task, weights), ModelExecutor(task),
+                                   random_starts=random_starts)
+            costs.append(result.cost if result.converged else np.inf)
+            trials.append(result.trials)
+        rows.append({'structure': structure, 'mean_cost': float(np.mean(costs)),
+                     'trials': float(np.mean(trials)), 'parameters': structure.dim})
+    return sorted(rows, key=lambda r: (r['mean_cost'], r['parameters']))

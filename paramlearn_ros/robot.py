@@ -1,0 +1,175 @@
+"""Robot model: kinematics and dynamics from a URDF through Pinocchio.
+
+A :class:`RobotModel` wraps an immutable Pinocchio model with the tip frame and the task
+axes of a point-to-point task, and owns one ``pinocchio.Data`` (so one model per thread).
+Joint vectors are in the model's joint order, given by :attr:`RobotModel.joint_names`;
+convert named values with :meth:`RobotModel.vector`.
+"""
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+AXES = {'x': 0, 'y': 1, 'z': 2}
+
+
+def _load_urdf(urdf, mesh_dir=None):
+    path = Path(urdf)
+    if not path.is_file():
+        raise ValueError(f'URDF file not found: {path}')
+    try:
+        return pin.buildModelFromUrdf(str(path))
+    except (RuntimeError, ValueError) as error:
+        raise ValueError(f'cannot parse URDF {path}: {error}') from error
+
+
+class RobotModel:
+    """A fixed-base arm with revolute or prismatic joints, a tip frame and task axes."""
+
+    def __init__(self, model, tip_frame, task_axes=('x', 'y'), name=None):
+        if model.nq != model.nv:
+            raise ValueError('only joints with nq == nv (revolute, prismatic) are supported; '
+                             'lock or replace continuous and free joints')
+        if not model.existFrame(tip_frame):
+            raise ValueError(f'tip frame {tip_frame!r} is not in the model')
+        axes = tuple(task_axes)
+        if not axes or len(set(axes)) != len(axes) or not set(axes) <= set(AXES):
+            raise ValueError(f'task axes must be distinct names among x, y, z; got {task_axes!r}')
+        self.model = model
+        self.data = model.createData()
+        self.name = name or model.name
+        self.tip_frame = tip_frame
+        self.task_axes = axes
+        self._frame_id = model.getFrameId(tip_frame)
+        self._rows = [AXES[a] for a in axes]
+        self.joint_names = tuple(model.names[1:])
+        self.lower = np.array(model.lowerPositionLimit, dtype=float)
+        self.upper = np.array(model.upperPositionLimit, dtype=float)
+        self.effort_limit = np.array(model.effortLimit, dtype=float)
+        self.velocity_limit = np.array(model.velocityLimit, dtype=float)
+        self.viscous_friction = np.zeros(model.nv)
+
+    @classmethod
+    def from_urdf(cls, urdf, tip_frame, task_axes=('x', 'y'), locked_joints=(),
+                  locked_positions=None, name=None):
+        """Load ``urdf``; joints in ``locked_joints`` are fixed (at ``locked_positions`` or 0)."""
+        model = _load_urdf(urdf)
+        if locked_joints:
+            missing = [j for j in locked_joints if not model.existJointName(j)]
+            if missing:
+                raise ValueError(f'joints to lock are not in the URDF: {missing}')
+            reference = pin.neutral(model)
+            for joint, value in zip(locked_joints, locked_positions or [0.0] * len(locked_joints)):
+                jid = model.getJointId(joint)
+                reference[model.joints[jid].idx_q] = value
+            model = pin.buildReducedModel(model, [model.getJointId(j) for j in locked_joints],
+                                          reference)
+        return cls(model, tip_frame, task_axes, name=name or Path(urdf).stem)
+
+    # ------------------------------------------------------------------ naming
+    @property
+    def nq(self):
+        return self.model.nq
+
+    @property
+    def task_dim(self):
+        return len(self.task_axes)
+
+    def vector(self, named):
+        """Joint vector in model order from a {joint_name: value} mapping (all joints)."""
+        missing = [j for j in self.joint_names if j not in named]
+        if missing:
+            raise ValueError(f'missing values for joints {missing}')
+        return np.array([float(named[j]) for j in self.joint_names])
+
+    def check_q(self, q):
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.nq,) or not np.all(np.isfinite(q)):
+            raise ValueError(f'joint vector must be {self.nq} finite values, got {q!r}')
+        return q
+
+    # -------------------------------------------------------------- kinematics
+    def tip_position(self, q):
+        """Full 3-D tip position [m] in the base frame."""
+        q = self.check_q(q)
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self.data.oMf[self._frame_id].translation.copy()
+
+    def fk(self, q):
+        """Task position p = h(q) [m] along the task axes (eqn 3)."""
+        return self.tip_position(q)[self._rows]
+
+    def jacobian(self, q):
+        """Task Jacobian J(q) = dh/dq (m x n) [m/rad] (eqn 4)."""
+        q = self.check_q(q)
+        jac = pin.computeFrameJacobian(self.model, self.data, q, self._frame_id,
+                                       pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        return jac[:3][self._rows].copy()
+
+    def within_limits(self, q, margin=0.0):
+        q = np.asarray(q, dtype=float)
+        return bool(np.all(q >= self.lower + margin) and np.all(q <= self.upper - margin))
+
+    # ---------------------------------------------------------------- dynamics
+    def inertia(self, q):
+        """Joint-space inertia M(q) (n x n) [kg m^2]."""
+        mass = pin.crba(self.model, self.data, self.check_q(q))
+        return np.triu(mass) + np.triu(mass, 1).T
+
+    def inertia_diagonal(self, q):
+        """diag M(q) [kg m^2] — the 'energy' weights of §4.2.1."""
+        return np.diag(self.inertia(q)).copy()
+
+    def inverse_dynamics(self, q, qd, qdd):
+        """tau = M(q) qdd + n(q, qd) + friction [N m] (eqn 2 with the paper's sign of n)."""
+        tau = pin.rnea(self.model, self.data, q, qd, qdd)
+        return tau + self.viscous_friction * qd
+
+    def forward_dynamics(self, q, qd, tau):
+        """qdd [rad/s^2] for joint torques tau, with viscous friction."""
+        return pin.aba(self.model, self.data, q, qd, tau - self.viscous_friction * qd)
+
+    def regressor(self, q, qd, qdd):
+        """Joint-torque regressor Y (n x 10 n_bodies): tau = Y pi, pi the inertial parameters."""
+        return pin.computeJointTorqueRegressor(self.model, self.data, q, qd, qdd)
+
+    def inertial_parameters(self):
+        """The dynamic parameters pi (10 per body) in Pinocchio's order."""
+        return np.concatenate([self.model.inertias[j].toDynamicParameters()
+                               for j in range(1, self.model.njoints)])
+
+    # ------------------------------------------------------------ variations
+    def perturbed(self, mass_scale=1.0, tip_payload=0.0, viscous_friction=0.0):
+        """A copy whose links are ``mass_scale`` heavier (inertias scaled alike), with a point
+        ``tip_payload`` [kg] at the tip frame and viscous friction [N m s/rad] on every joint.
+        """
+        if not (mass_scale > 0 and tip_payload >= 0 and viscous_friction >= 0):
+            raise ValueError('mass_scale must be > 0, tip_payload and viscous_friction >= 0')
+        model = copy.deepcopy(self.model)
+        for j in range(1, model.njoints):
+            inertia = model.inertias[j]
+            model.inertias[j] = pin.Inertia(inertia.mass * mass_scale, inertia.lever,
+                                            inertia.inertia * mass_scale)
+        if tip_payload > 0:
+            frame = model.frames[self._frame_id]
+            joint = frame.parentJoint
+            model.inertias[joint] = model.inertias[joint] + pin.Inertia(
+                tip_payload, frame.placement.translation, np.zeros((3, 3)))
+        robot = RobotModel(model, self.tip_frame, self.task_axes, name=self.name)
+        robot.viscous_friction = np.full(model.nv, float(viscous_friction))
+        return robot
+
+    def with_inertial_parameters(self, parameters, viscous_friction=None):
+        """A copy with the inertial parameters ``pi`` (10 per body) and optional friction."""
+        parameters = np.asarray(parameters, dtype=float)
+        if parameters.shape != (10 * (self.model.njoints - 1),):
+            raise ValueError('need 10 inertial parameters per body')
+        model = copy.deepcopy(self.model)
+        for j in range(1, model.njoints):
+            model.inertias[j] = pin.Inertia.FromDynamicParameters(parameters[10 * (j - 1):10 * j])
+        robot = RobotModel(model, self.tip_frame, self.task_axes, name=self.name)
+        robot.viscous_friction = (self.viscous_friction.copy() if viscous_friction is None
+                                  else np.asarray(viscous_friction, dtype=float))
+        return robot
