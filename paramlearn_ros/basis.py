@@ -9,11 +9,10 @@ Pure numpy: no ROS here.
 """
 
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 from numpy.polynomial import chebyshev, laguerre, legendre
-from numpy.polynomial import polynomial as power
 
 FAMILIES = (
     'monomial', 'legendre', 'chebyshev', 'laguerre', 'fourier', 'blockpulse', 'minjerk',
@@ -21,11 +20,18 @@ FAMILIES = (
 # Laguerre functions l_j(x) = exp(-x/2) L_j(x) are mapped onto [0, T] by x = LAGUERRE_SPAN t/T.
 LAGUERRE_SPAN = 4.0
 _QUADRATURE_EXTRA_NODES = 24
+_SERIES = {'legendre': legendre.Legendre, 'chebyshev': chebyshev.Chebyshev}
+_SERIES_VALUES = {'legendre': legendre.legval, 'chebyshev': chebyshev.chebval}
+
+
+@lru_cache(maxsize=64)
+def _leggauss(nodes):
+    return legendre.leggauss(nodes)
 
 
 def _gauss_legendre(a, b, nodes):
     """Gauss-Legendre nodes and weights on [a, b]."""
-    x, w = legendre.leggauss(nodes)
+    x, w = _leggauss(nodes)
     half = 0.5 * (b - a)
     return a + half * (x + 1.0), half * w
 
@@ -80,28 +86,27 @@ class Structure:
     # --------------------------------------------------------- basis functions
     @cached_property
     def _power_coefficients(self):
-        """Polynomial families: coefficients in s = t/T, shape (size, degree + 1)."""
+        """Monomial and min-jerk: coefficients in s = t/T, shape (size, degree + 1)."""
         k = self.size
         if self.family == 'monomial':  # f_j = t^j = T^j s^j
             return np.diag(self.T ** np.arange(k))
         if self.family == 'minjerk':  # f_j = d^2/dt^2 s^(j+2) = (j+2)(j+1) s^j / T^2
             j = np.arange(k)
             return np.diag((j + 2) * (j + 1) / self.T ** 2)
-        kinds = {'legendre': legendre.leg2poly, 'chebyshev': chebyshev.cheb2poly}
-        if self.family not in kinds:
-            return None
-        coefficients = np.zeros((k, k))
-        # f_j(s) = P_j(2s - 1): compose the power series with the affine map.
-        affine = np.array([-1.0, 2.0])
-        for j in range(k):
-            unit = np.zeros(j + 1)
-            unit[-1] = 1.0
-            in_x = kinds[self.family](unit)
-            in_s = np.zeros(1)
-            for p, c in enumerate(in_x):
-                in_s = power.polyadd(in_s, c * power.polypow(affine, p))
-            coefficients[j, :len(in_s)] = in_s
-        return coefficients
+        return None
+
+    @cached_property
+    def _series_coefficients(self):
+        """Legendre / Chebyshev P_j(2t/T - 1) and its integrals from t = 0 in the family's own
+        series (stable at any degree, unlike a power series): order -> (size, terms) array."""
+        kind = _SERIES[self.family]
+        return {order: np.array([kind.basis(j, domain=[0.0, self.T]).integ(order, lbnd=0.0)
+                                 .coef.tolist() + [0.0] * (self.size - 1 - j)
+                                 for j in range(self.size)]) for order in range(3)}
+
+    def _orthogonal_series(self, t, order):
+        evaluate = _SERIES_VALUES[self.family]  # the series in x = 2t/T - 1
+        return evaluate(2.0 * t / self.T - 1.0, self._series_coefficients[order].T).T
 
     def _check_times(self, t):
         t = np.atleast_1d(np.asarray(t, dtype=float))
@@ -117,6 +122,8 @@ class Structure:
         coefficients = self._power_coefficients
         if coefficients is not None:
             return np.vander(s, k, increasing=True) @ coefficients.T
+        if self.family in _SERIES:
+            return self._orthogonal_series(t, order=0)
         if self.family == 'laguerre':
             x = LAGUERRE_SPAN * s
             return np.stack([np.exp(-x / 2) * laguerre.lagval(x, np.eye(k)[j])
@@ -142,6 +149,8 @@ class Structure:
             divisor = (p + 1.0) if order == 1 else (p + 1.0) * (p + 2.0)
             powers = np.vander(s, coefficients.shape[1] + order, increasing=True)[:, order:]
             return self.T ** order * powers @ (coefficients / divisor).T
+        if self.family in _SERIES:
+            return self._orthogonal_series(t, order)
         if self.family == 'fourier':
             return self._fourier(s, order)
         if self.family == 'blockpulse':
@@ -168,11 +177,11 @@ class Structure:
     def _blockpulse(self, t, order):
         """Closed forms for the unit pulses on [j h, (j + 1) h), h = T / size."""
         h = self.T / self.size
-        start = h * np.arange(self.size)
-        inside = t[:, None] - start[None, :]
-        if order == 0:
-            last = np.isclose(t, self.T)[:, None] & (np.arange(self.size) == self.size - 1)
-            return (((inside >= 0) & (inside < h)) | last).astype(float)
+        if order == 0:  # one pulse per time, right-continuous up to round-off
+            index = np.floor(np.round(t / h, 9))
+            index[np.isclose(t, self.T)] = self.size - 1
+            return (index[:, None] == np.arange(self.size)).astype(float)
+        inside = t[:, None] - h * np.arange(self.size)[None, :]
         clipped = np.clip(inside, 0.0, h)
         if order == 1:
             return clipped
@@ -190,9 +199,12 @@ class Structure:
 
     # --------------------------------------------------------------- quadrature
     def breakpoints(self):
-        """Points in [0, T] where the basis is not smooth (panel edges)."""
+        """Quadrature panel edges in [0, T]: where the basis is not smooth, and for Fourier
+        one panel per period of the highest harmonic (so the rule stays exact at any size)."""
         if self.family == 'blockpulse':
             return np.linspace(0.0, self.T, self.size + 1)
+        if self.family == 'fourier':
+            return np.linspace(0.0, self.T, max(1, self.size // 2) + 1)
         return np.array([0.0, self.T])
 
     def quadrature(self, extra_breakpoints=(), nodes_per_panel=None):

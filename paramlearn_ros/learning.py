@@ -423,7 +423,8 @@ def feedback_theta(problem, gain=25.0, damping=10.0, null_damping=2.0, dt=1e-3):
         shape = np.array([10 * r ** 3 - 15 * r ** 4 + 6 * r ** 5,
                           (30 * r ** 2 - 60 * r ** 3 + 30 * r ** 4) / s.T,
                           (60 * r - 180 * r ** 2 + 120 * r ** 3) / s.T ** 2])
-        p_ref, v_ref, a_ref = (start + shape[i] * (problem.goal - start) for i in range(3))
+        p_ref = start + shape[0] * (problem.goal - start)
+        v_ref, a_ref = shape[1:, None] * (problem.goal - start)
         J = robot.jacobian(q)
         eps = 1e-6
         jdot_qd = (robot.jacobian(q + eps * qd) - J) @ qd / eps
