@@ -33,25 +33,30 @@ def _module(name):
     return importlib.import_module(f'{__package__}.{name}')
 
 
-def build_parser():
+def build_parser(argv=()):
+    """The parser; only the chosen sub-command's module is imported for its arguments."""
+    words = [w for w in argv if not w.startswith('-')]
     parser = argparse.ArgumentParser(prog='paramlearn', description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest='command', required=True)
     for name, (module, help_text) in COMMANDS.items():
         sub = commands.add_parser(name, help=help_text, description=help_text)
-        getattr(_module(module), f'add_{name}_arguments')(sub)
+        if words[:1] == [name]:
+            getattr(_module(module), f'add_{name}_arguments')(sub)
         sub.set_defaults(handler=(module, f'run_{name}'))
     bench = commands.add_parser('bench', help='Benchmarks that measure and write JSON.')
     benches = bench.add_subparsers(dest='bench', required=True)
     for name, (module, help_text) in BENCHES.items():
         sub = benches.add_parser(name, help=help_text, description=help_text)
-        _module(module).add_arguments(sub)
+        if words[:2] == ['bench', name]:
+            _module(module).add_arguments(sub)
         sub.set_defaults(handler=(module, 'run'))
     return parser
 
 
 def main(argv=None):
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(argv).parse_args(argv)
     module, function = args.handler
     try:
         return getattr(_module(module), function)(args) or 0

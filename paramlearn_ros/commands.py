@@ -1,0 +1,417 @@
+"""``paramlearn`` commands that run or talk to the ROS system (up, goal, query, save, …).
+
+:class:`System` starts the three nodes as child processes; :class:`Client` is a node of its
+own (private context) that sends goals and waits for their final status, queries the store
+and calls its services. Every wait has a timeout.
+"""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from .ros_common import (StampSequence, diagnostic_values, point_message, read_named,
+                         stamp_id)
+from .setup_config import config_path
+
+NODES = ('knowledge_store', 'simulator', 'learner')
+FINAL_STATES = ('converged', 'failed', 'rejected')
+TEXT_KEYS = ('goal_id', 'state', 'reason')
+
+
+def parse_value(text):
+    """A status value back to a number or list where it is one."""
+    try:
+        return json.loads(text.replace('nan', 'NaN'))
+    except ValueError:
+        return text
+
+
+# ------------------------------------------------------------------ processes
+def scenario_parameters(name):
+    """Simulator parameters of a named true-robot scenario (config/scenarios.yaml)."""
+    if not name:
+        return {}
+    with open(config_path('scenarios.yaml')) as stream:
+        scenarios = yaml.safe_load(stream) or {}
+    if name not in scenarios:
+        raise ValueError(f'unknown scenario {name!r}; known: {sorted(scenarios)}')
+    return dict(scenarios[name])
+
+
+class System:
+    """The three nodes as child processes with one params file and an overlay.
+
+    ``overrides`` maps node name to {parameter: value}; they are written to an overlay
+    params file passed after the configuration, so they take precedence.
+    """
+
+    def __init__(self, config, overrides=None, namespace='', log_dir=None):
+        self.config = str(config_path(config))
+        self.overrides = overrides or {}
+        self.namespace = namespace
+        self.log_dir = Path(log_dir) if log_dir else None
+        self.processes = {}
+        self._overlay = None
+
+    def _write_overlay(self):
+        document = {node: {'ros__parameters': values}
+                    for node, values in self.overrides.items() if values}
+        handle, path = tempfile.mkstemp(prefix='paramlearn-overlay-', suffix='.yaml')
+        with os.fdopen(handle, 'w') as stream:
+            yaml.safe_dump(document or {'/**': {'ros__parameters': {}}}, stream)
+        return path
+
+    def command(self, node):
+        arguments = [sys.executable, '-m', f'{__package__}.{node}_node', '--ros-args',
+                     '--params-file', self.config, '--params-file', self._overlay]
+        if self.namespace:
+            arguments += ['-r', f'__ns:={self.namespace}']
+        return arguments
+
+    def start(self, nodes=NODES):
+        if self._overlay is None:
+            self._overlay = self._write_overlay()
+        environment = dict(os.environ)
+        environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+        for node in nodes:
+            output = None
+            if self.log_dir is not None:
+                self.log_dir.mkdir(parents=True, exist_ok=True)
+                output = open(self.log_dir / f'{node}.log', 'ab')
+            self.processes[node] = subprocess.Popen(
+                self.command(node), env=environment, stdout=output,
+                stderr=subprocess.STDOUT if output else None)
+        return self
+
+    def stop(self, nodes=None, timeout=10.0):
+        """SIGINT, then SIGTERM and SIGKILL after ``timeout`` [s]."""
+        chosen = [n for n in (nodes or list(self.processes)) if n in self.processes]
+        for node in chosen:
+            if self.processes[node].poll() is None:
+                self.processes[node].send_signal(signal.SIGINT)
+        for node in chosen:
+            process = self.processes.pop(node)
+            try:
+                process.wait(timeout)
+            except subprocess.TimeoutExpired:
+                process.terminate()
+                try:
+                    process.wait(2.0)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait()
+        if not self.processes and self._overlay:
+            os.remove(self._overlay)
+            self._overlay = None
+
+    def kill(self, node):
+        """SIGKILL one node (crash tests)."""
+        process = self.processes.pop(node)
+        process.kill()
+        process.wait()
+
+    def exited(self):
+        return {n: p.returncode for n, p in self.processes.items() if p.poll() is not None}
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+# ------------------------------------------------------------------ client
+class Client:
+    """A private-context node that talks to the system."""
+
+    def __init__(self, namespace='', name='paramlearn_client'):
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(name, namespace=namespace or None, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.ids = StampSequence(self.node.get_clock())
+        self.statuses = []
+        self.estimates = {}
+        self.goal_pub = self.node.create_publisher(PointStamped, 'goal', 10)
+        self.query_pub = self.node.create_publisher(PointStamped, 'knowledge_store/query', 10)
+        self.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status, 50)
+        self.node.create_subscription(JointState, 'knowledge_store/estimate',
+                                      self._on_estimate, 10)
+
+    def _on_status(self, message):
+        values = {k: v if k in TEXT_KEYS else parse_value(v)
+                  for k, v in diagnostic_values(message).items()}
+        self.statuses.append(values)
+
+    def _on_estimate(self, message):
+        self.estimates[stamp_id(message.header.stamp)] = message
+
+    def spin_until(self, predicate, timeout):
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            self.executor.spin_once(timeout_sec=min(0.05, remaining))
+        return True
+
+    def wait_for_system(self, timeout=30.0,
+                        topics=('goal', 'feedforward', 'knowledge_store/query')):
+        """Wait until the learner, simulator and store have subscribed to their inputs."""
+        ready = self.spin_until(
+            lambda: all(self.node.count_subscribers(self._resolve(t)) > 0 for t in topics),
+            timeout)
+        if not ready:
+            raise RuntimeError(f'the system did not come up within {timeout:g} s')
+
+    def _resolve(self, topic):
+        return self.node.resolve_topic_name(topic)
+
+    def send_goal(self, goal, frame_id='', wait=True, timeout=120.0, on_status=None):
+        """Publish a goal; with ``wait`` return its final status (dict), else its id."""
+        if not self.spin_until(lambda: self.goal_pub.get_subscription_count() > 0, timeout):
+            raise RuntimeError('no learner is subscribed to goal')
+        stamp = self.ids.next()
+        goal_id = stamp_id(stamp)
+        self.goal_pub.publish(point_message([float(v) for v in goal], frame_id, stamp))
+        if not wait:
+            return goal_id
+        final = {}
+
+        def finished():
+            while self.statuses:
+                status = self.statuses.pop(0)
+                if status.get('goal_id') != goal_id:
+                    continue
+                if on_status is not None:
+                    on_status(status)
+                if status.get('state') in FINAL_STATES:
+                    final.update(status)
+            return bool(final)
+        if not self.spin_until(finished, timeout):
+            raise RuntimeError(f'goal {goal_id}: no final status within {timeout:g} s')
+        return final
+
+    def query(self, goal, timeout=5.0):
+        """The store's estimate for ``goal`` as a dict; None when it has no knowledge."""
+        if not self.spin_until(lambda: self.query_pub.get_subscription_count() > 0, timeout):
+            raise RuntimeError('no knowledge store is running')
+        stamp = self.ids.next()
+        key = stamp_id(stamp)
+        self.query_pub.publish(point_message([float(v) for v in goal], '', stamp))
+        if not self.spin_until(lambda: key in self.estimates, timeout):
+            raise RuntimeError(f'the knowledge store did not answer within {timeout:g} s')
+        message = self.estimates.pop(key)
+        values = read_named(message)
+        if not values:
+            return None
+        theta = {k: v for k, v in values.items()
+                 if not k.startswith(('neighbour/', 'residual'))}
+        neighbours = {int(k.split('/')[1]): v for k, v in values.items()
+                      if k.startswith('neighbour/') and k.count('/') == 1}
+        return {'weighting': message.header.frame_id, 'theta': theta,
+                'neighbours': [{'task_id': i, 'distance': d} for i, d in neighbours.items()],
+                'residual': values.get('residual', 0.0)}
+
+    def call(self, service, timeout=10.0):
+        """Call a std_srvs/Trigger service; returns (success, message)."""
+        client = self.node.create_client(Trigger, service)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                raise RuntimeError(f'service {service} is not available')
+            future = client.call_async(Trigger.Request())
+            if not self.spin_until(future.done, timeout):
+                raise RuntimeError(f'service {service} did not answer within {timeout:g} s')
+            response = future.result()
+            return response.success, response.message
+        finally:
+            self.node.destroy_client(client)
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# ------------------------------------------------------------- sub-commands
+def _namespace(parser):
+    parser.add_argument('--namespace', default='', help='ROS namespace of the system.')
+
+
+def _goal_point(parser):
+    parser.add_argument('coordinates', nargs='+', type=float, metavar='X',
+                        help='goal coordinates along the task axes [m]')
+
+
+def add_up_arguments(parser):
+    parser.add_argument('--config', default='planar4.yaml', help='params file (config/*.yaml)')
+    parser.add_argument('--database', help='SQLite file of the knowledge store')
+    parser.add_argument('--scenario', help='true-robot scenario of config/scenarios.yaml')
+    parser.add_argument('--log-dir', help='write node output to files here')
+    _namespace(parser)
+
+
+def _overrides(args):
+    overrides = {'simulator': scenario_parameters(getattr(args, 'scenario', None))}
+    if getattr(args, 'database', None):
+        overrides['knowledge_store'] = {'database': str(Path(args.database).resolve())}
+    return overrides
+
+
+def run_up(args):
+    system = System(args.config, _overrides(args), args.namespace, args.log_dir).start()
+    print(f'paramlearn: started {", ".join(NODES)} with {system.config}; Ctrl-C stops them',
+          flush=True)
+    try:
+        while not system.exited():
+            time.sleep(0.2)
+        print(f'paramlearn: a node exited: {system.exited()}', file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print('paramlearn: stopping', flush=True)
+        return 0
+    finally:
+        system.stop()
+
+
+def add_goal_arguments(parser):
+    _goal_point(parser)
+    parser.add_argument('--frame', default='', help="goal frame_id (empty: the base frame)")
+    parser.add_argument('--wait', action='store_true', help='wait for the final status')
+    parser.add_argument('--timeout', type=float, default=120.0, help='wait at most [s]')
+    _namespace(parser)
+
+
+def run_goal(args):
+    with Client(args.namespace) as client:
+        result = client.send_goal(args.coordinates, args.frame, args.wait, args.timeout)
+    print(json.dumps(result if args.wait else {'goal_id': result}, indent=2))
+    return 0 if not args.wait or result.get('state') == 'converged' else 1
+
+
+def add_query_arguments(parser):
+    _goal_point(parser)
+    parser.add_argument('--timeout', type=float, default=5.0)
+    _namespace(parser)
+
+
+def run_query(args):
+    with Client(args.namespace) as client:
+        found = client.query(args.coordinates, args.timeout)
+    print(json.dumps(found if found is not None else {'knowledge': None}, indent=2))
+    return 0
+
+
+def _service_command(service):
+    def add(parser):
+        parser.add_argument('--timeout', type=float, default=10.0)
+        _namespace(parser)
+
+    def run(args):
+        with Client(args.namespace) as client:
+            success, message = client.call(f'knowledge_store/{service}', args.timeout)
+        print(message)
+        return 0 if success else 1
+    return add, run
+
+
+add_save_arguments, run_save = _service_command('save')
+add_load_arguments, run_load = _service_command('load')
+add_summary_arguments, run_summary = _service_command('summary')
+
+
+# ------------------------------------------------------------------ demo
+PAPER_GOALS = ([2.0, 1.5], [2.0, 1.0], [1.5, 1.2], [1.0, 1.5], [1.5, 1.8])
+NEW_GOAL = [1.7, 1.6]
+
+
+def add_demo_arguments(parser):
+    parser.add_argument('--config', default='planar4.yaml')
+    parser.add_argument('--out', default='out/demo', help='database, JSON and plots go here')
+    parser.add_argument('--timeout', type=float, default=60.0, help='per goal [s]')
+
+
+def run_demo(args):
+    started = time.perf_counter()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    database = out / 'knowledge.db'
+    for stale in out.glob('knowledge.db*'):
+        stale.unlink()
+    overrides = {'knowledge_store': {'database': str(database.resolve())}}
+    print(f'[{time.perf_counter() - started:5.1f} s] starting the system ({args.config})',
+          flush=True)
+    results = []
+    with System(args.config, overrides, log_dir=out / 'logs'), Client() as client:
+        client.wait_for_system()
+        print(f'[{time.perf_counter() - started:5.1f} s] system up', flush=True)
+        for goal in list(PAPER_GOALS) + [NEW_GOAL]:
+            def progress(status, goal=goal):
+                print(f'    {goal}: {status["state"]:<10} trial {status["trials"]:>2}  '
+                      f'error {status["endpoint_error"]:.2e} m  J_c {status["cost"]:.4f}',
+                      flush=True)
+            status = client.send_goal(goal, timeout=args.timeout, on_status=progress)
+            results.append(status)
+        success, message = client.call('knowledge_store/save')
+        print(f'[{time.perf_counter() - started:5.1f} s] {message}', flush=True)
+    _print_demo_table(results)
+    (out / 'demo.json').write_text(json.dumps({'goals': results}, indent=2))
+    figures = _demo_figures(results, args.config, out)
+    elapsed = time.perf_counter() - started
+    print(f'wrote {out / "demo.json"} and {", ".join(str(f) for f in figures)}')
+    print(f'demo finished in {elapsed:.1f} s')
+    return 0 if all(r.get('state') == 'converged' for r in results) else 1
+
+
+def _demo_figures(results, config, out):
+    """Fig. 3 (final configurations) and u(t) of the learned motions, from the model."""
+    from .plots import plot_accelerations, plot_configurations  # matplotlib when needed
+    from .setup_config import build_setup, node_parameters
+    setup = build_setup(node_parameters(config, 'learner'))
+    learned = [r for r in results if r.get('state') == 'converged']
+    if not learned:
+        return []
+    t = np.linspace(0.0, setup.structure.T, int(round(setup.structure.T / 1e-3)) + 1)
+    panels, series = [], []
+    for status in learned:
+        problem = setup.problem(status['goal'])
+        theta = np.asarray(status['theta'], dtype=float)
+        label = f'{status["goal"]}: J_c {status["cost"]:.3f}'
+        panels.append((label, status['goal'], [('learned', problem.final_joints(theta))]))
+        series.append((str(status['goal']), setup.structure.acceleration(theta, t)))
+    return [plot_configurations(setup.robot, setup.q0, panels, out / 'configurations.png'),
+            plot_accelerations(t, series, setup.robot.joint_names, out / 'accelerations.png',
+                               'learned feedforward u(t)')]
+
+
+def _print_demo_table(results):
+    print('\nTable 2 (learned over ROS): goal, trials, J_c, endpoint error, knowledge used')
+    print(f'{"goal":<14}{"state":<11}{"trials":>6}{"J_c":>10}{"error [m]":>12}  knowledge')
+    for status in results:
+        cost = status.get('cost', math.nan)
+        print(f'{str(status["goal"]):<14}{status["state"]:<11}{status.get("trials", 0):>6}'
+              f'{cost:>10.4f}{status.get("endpoint_error", math.nan):>12.2e}  '
+              f'{status.get("knowledge", [])}')

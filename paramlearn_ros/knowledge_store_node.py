@@ -1,0 +1,138 @@
+"""knowledge_store: learned tasks in SQLite, and first thetas for new goals (§3.2).
+
+Topics (relative): ``knowledge_store/query`` (PointStamped goal in; stamp = request id) ->
+``knowledge_store/estimate`` (JointState named vector; empty when there is no knowledge);
+``learned`` (JointState named vector of a learned task) -> ``knowledge_store/stored``
+(DiagnosticArray acknowledgement: committed, or the reason it was refused).
+Services: ``knowledge_store/save``, ``knowledge_store/load``, ``knowledge_store/summary``
+(std_srvs/Trigger).
+"""
+
+import json
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from .knowledge import WEIGHTINGS, KnowledgeError, KnowledgeStore, LearnedTask
+from .ros_common import (declare, run_node, declare_task_setup, diagnostic, named_vector, pick,
+                         read_named, stamp_id, task_point, theta_labels)
+
+
+class KnowledgeStoreNode(Node):
+    """Serves the knowledge of one robot and structure class from a shared database."""
+
+    def __init__(self, **kwargs):
+        super().__init__('knowledge_store', **kwargs)
+        self.setup = declare_task_setup(self)
+        self.database = declare(self, 'database', ':memory:',
+                                "SQLite file of learned tasks (':memory:' keeps none).")
+        self.snapshot = declare(self, 'snapshot', '',
+                                'File that save/load use; empty: the database file itself.')
+        self.weighting = declare(self, 'weighting', 'idw',
+                                 'Estimate: idw (alpha = 1/d^2, eqn 12), mean or nearest.')
+        self.neighbours = declare(self, 'neighbours', 8,
+                                  'Nearest learned tasks used by an estimate (0: all).')
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(f'weighting must be one of {WEIGHTINGS}, got {self.weighting!r}')
+        if self.neighbours < 0:
+            raise ValueError('neighbours must be >= 0')
+        self.store = KnowledgeStore(self.database)  # raises KnowledgeError, never overwrites
+        s = self.setup
+        self._labels = theta_labels(s.robot.joint_names, s.structure.size)
+        self._goal_labels = [f'goal/{a}' for a in s.robot.task_axes]
+        self.estimate_pub = self.create_publisher(JointState, 'knowledge_store/estimate', 10)
+        self.stored_pub = self.create_publisher(DiagnosticArray, 'knowledge_store/stored', 10)
+        self.create_subscription(PointStamped, 'knowledge_store/query', self.on_query, 10)
+        self.create_subscription(JointState, 'learned', self.on_learned, 10)
+        self.create_service(Trigger, 'knowledge_store/save', self.on_save)
+        self.create_service(Trigger, 'knowledge_store/load', self.on_load)
+        self.create_service(Trigger, 'knowledge_store/summary', self.on_summary)
+        self.get_logger().info(
+            f'{self.store.count()} learned tasks in {self.database}; serving '
+            f'{s.robot_name} with {s.structure.key}')
+
+    def on_query(self, message):
+        s = self.setup
+        try:
+            goal = task_point(message, s.robot.task_axes)
+            found = self.store.query(s.robot_name, s.structure, s.q0, s.qd0, goal,
+                                     self.weighting, self.neighbours)
+        except ValueError as error:
+            self.get_logger().error(f'query {stamp_id(message.header.stamp)}: {error}')
+            found = None
+        if found is None:
+            self.estimate_pub.publish(named_vector([], [], message.header.stamp, 'none'))
+            return
+        names = self._labels + [f'neighbour/{i}' for i in found.task_ids] + ['residual']
+        values = list(found.theta) + list(found.distances) + [found.residual]
+        for task_id, theta in zip(found.task_ids, found.thetas):
+            names += [f'neighbour/{task_id}/{label}' for label in self._labels]
+            values += list(theta)
+        self.estimate_pub.publish(named_vector(names, values, message.header.stamp,
+                                               self.weighting))
+
+    def on_learned(self, message):
+        s = self.setup
+        task_id = stamp_id(message.header.stamp)
+        try:
+            values = read_named(message)
+            task = LearnedTask(s.robot_name, s.structure, s.q0, s.qd0,
+                               pick(values, self._goal_labels), pick(values, self._labels),
+                               float(values.get('cost', float('nan'))),
+                               int(values.get('trials', 0)), float(values.get('compute_s', 0)))
+            stored = self.store.add(task)
+        except (ValueError, KnowledgeError) as error:
+            self.get_logger().error(f'learned task {task_id} refused: {error}')
+            self.stored_pub.publish(diagnostic('knowledge_store', 'error', 'refused',
+                                               {'request': task_id, 'reason': str(error)},
+                                               message.header.stamp))
+            return
+        self.stored_pub.publish(diagnostic(
+            'knowledge_store', 'ok', 'stored',
+            {'request': task_id, 'task_id': stored, 'tasks': self.store.count()},
+            message.header.stamp))
+
+    def _snapshot_path(self):
+        path = self.snapshot or self.database
+        if path == ':memory:':
+            raise KnowledgeError("the database is ':memory:' and no snapshot file is set")
+        return path
+
+    def on_save(self, request, response):
+        try:
+            path = self._snapshot_path()
+            count = self.store.save(path)
+            response.success, response.message = True, f'saved {count} tasks to {path}'
+        except (KnowledgeError, OSError) as error:
+            response.success, response.message = False, f'save failed: {error}'
+        self.get_logger().info(response.message)
+        return response
+
+    def on_load(self, request, response):
+        try:
+            path = self._snapshot_path()
+            count = self.store.load(path)
+            response.success, response.message = True, f'loaded {count} tasks from {path}'
+        except (KnowledgeError, OSError) as error:
+            response.success, response.message = False, f'load failed: {error}'
+        self.get_logger().info(response.message)
+        return response
+
+    def on_summary(self, request, response):
+        response.success = True
+        response.message = json.dumps({'database': self.database,
+                                       'tasks': self.store.count(),
+                                       'index_bytes': self.store.index_bytes(),
+                                       'groups': self.store.summary()})
+        return response
+
+
+def main(args=None):
+    run_node(KnowledgeStoreNode, args)
+
+
+if __name__ == '__main__':
+    main()

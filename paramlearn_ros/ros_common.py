@@ -1,0 +1,246 @@
+"""What the three nodes share: task parameters and message conversions at the boundary.
+
+Message layouts (README "Interfaces" documents them for users):
+
+- *Named vector* (sensor_msgs/JointState): ``name[i]`` labels ``position[i]``. Used for the
+  knowledge store's estimate and for learned tasks: theta entries are ``<joint>/<k>`` (the
+  k-th basis coefficient of that joint), goal entries ``goal/<axis>``, neighbours
+  ``neighbour/<task id>`` (value: distance [m]), scalars ``cost``, ``trials``, ``compute_s``.
+- Ids: the ``header.stamp`` of a request is its correlation id; :func:`stamp_id` prints it.
+"""
+
+import sys
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from .knowledge import KnowledgeError
+from .setup_config import TASK_PARAMETERS, build_setup
+from .simulation import Reference, TrialRecord
+
+AXIS_FIELDS = ('x', 'y', 'z')
+
+
+def declare(node, name, default, description):
+    """Declare a typed parameter with a description and return its value."""
+    return node.declare_parameter(
+        name, default, ParameterDescriptor(description=description)).value
+
+
+def declare_task_setup(node):
+    """Declare the shared task parameters and build the :class:`TaskSetup` (fail fast)."""
+    values = {name: declare(node, name, default, description)
+              for name, (default, description) in TASK_PARAMETERS.items()}
+    return build_setup(values)
+
+
+# ------------------------------------------------------------------ ids
+class StampSequence:
+    """Unique, increasing stamps from a node's clock: the correlation ids of requests."""
+
+    def __init__(self, clock):
+        self._clock = clock
+        self._last = 0
+
+    def next(self):
+        now = max(self._clock.now().nanoseconds, self._last + 1)
+        self._last = now
+        return Time(sec=now // 1_000_000_000, nanosec=now % 1_000_000_000)
+
+
+def stamp_id(stamp):
+    return f'{stamp.sec}.{stamp.nanosec:09d}'
+
+
+def stamp_key(stamp):
+    return (int(stamp.sec), int(stamp.nanosec))
+
+
+# ---------------------------------------------------------------- points
+def point_message(position, frame_id, stamp):
+    """PointStamped from a task or 3-D position [m]; missing axes are 0."""
+    message = PointStamped()
+    message.header.frame_id = frame_id
+    message.header.stamp = stamp
+    values = list(map(float, position)) + [0.0] * (3 - len(position))
+    message.point.x, message.point.y, message.point.z = values[:3]
+    return message
+
+
+def task_point(message, axes):
+    """The task coordinates of a PointStamped along ``axes`` [m]."""
+    return np.array([getattr(message.point, a) for a in axes], dtype=float)
+
+
+# ----------------------------------------------------------- named vectors
+def theta_labels(joint_names, size):
+    return [f'{joint}/{k}' for joint in joint_names for k in range(size)]
+
+
+def named_vector(names, values, stamp, frame_id=''):
+    message = JointState()
+    message.header.stamp = stamp
+    message.header.frame_id = frame_id
+    message.name = list(names)
+    message.position = [float(v) for v in values]
+    return message
+
+
+def read_named(message):
+    """{name: value} of a named vector; ValueError if malformed."""
+    if len(message.name) != len(message.position):
+        raise ValueError('named vector has different numbers of names and values')
+    values = dict(zip(message.name, message.position))
+    if len(values) != len(message.name):
+        raise ValueError('named vector repeats a name')
+    return values
+
+
+def pick(values, labels):
+    """Values for ``labels`` from a {name: value} mapping, in that order."""
+    missing = [label for label in labels if label not in values]
+    if missing:
+        raise ValueError(f'missing entries {missing[:4]}{"…" if len(missing) > 4 else ""}')
+    vector = np.array([values[label] for label in labels], dtype=float)
+    if not np.all(np.isfinite(vector)):
+        raise ValueError('entries must be finite')
+    return vector
+
+
+# ---------------------------------------------------------- trajectories
+def _duration(seconds):
+    nanoseconds = int(round(seconds * 1e9))
+    return nanoseconds // 1_000_000_000, nanoseconds % 1_000_000_000
+
+
+def trajectory_message(joint_names, t, q, qd, qdd, stamp, frame_id='', effort=None):
+    """JointTrajectory with positions, velocities, accelerations (and efforts) per knot."""
+    message = JointTrajectory()
+    message.header.stamp = stamp
+    message.header.frame_id = frame_id
+    message.joint_names = list(joint_names)
+    points = []
+    for k in range(len(t)):
+        point = JointTrajectoryPoint()
+        point.positions = q[k].tolist()
+        point.velocities = qd[k].tolist()
+        point.accelerations = qdd[k].tolist()
+        if effort is not None:
+            point.effort = effort[k].tolist()
+        point.time_from_start.sec, point.time_from_start.nanosec = _duration(t[k])
+        points.append(point)
+    message.points = points
+    return message
+
+
+def reference_from_message(message, joint_names):
+    """A validated :class:`Reference` in ``joint_names`` order; ValueError if malformed."""
+    names = list(message.joint_names)
+    if len(set(names)) != len(names):
+        raise ValueError('joint_names repeats a joint')
+    if sorted(names) != sorted(joint_names):
+        raise ValueError(f'joint_names {names} do not match the robot joints {list(joint_names)}')
+    if len(message.points) < 2:
+        raise ValueError('a feedforward needs at least two points')
+    order = [names.index(j) for j in joint_names]
+    n = len(names)
+    fields = {'positions': [], 'velocities': [], 'accelerations': []}
+    times = []
+    for index, point in enumerate(message.points):
+        for field, rows in fields.items():
+            values = getattr(point, field)
+            if len(values) != n:
+                raise ValueError(f'point {index} has {len(values)} {field}, expected {n}')
+            rows.append(np.asarray(values, dtype=float)[order])
+        times.append(point.time_from_start.sec + 1e-9 * point.time_from_start.nanosec)
+    return Reference(np.array(times), np.array(fields['positions']),
+                     np.array(fields['velocities']), np.array(fields['accelerations']))
+
+
+def joint_state_message(joint_names, q, qd, effort, stamp):
+    message = JointState()
+    message.header.stamp = stamp
+    message.name = list(joint_names)
+    message.position = [float(v) for v in q]
+    message.velocity = [float(v) for v in qd]
+    message.effort = [float(v) for v in effort]
+    return message
+
+
+def joint_state_vectors(message, joint_names):
+    """(q, qd) in ``joint_names`` order from a JointState, looked up by name."""
+    index = {name: i for i, name in enumerate(message.name)}
+    missing = [j for j in joint_names if j not in index]
+    if missing or len(message.velocity) != len(message.name):
+        raise ValueError(f'joint state lacks joints {missing} or velocities')
+    q = np.array([message.position[index[j]] for j in joint_names])
+    qd = np.array([message.velocity[index[j]] for j in joint_names])
+    return q, qd
+
+
+def record_from_message(message, joint_names):
+    """Measured trial record (t, q, qd, qdd, tau) from a JointTrajectory with efforts."""
+    names = list(message.joint_names)
+    order = [names.index(j) for j in joint_names]
+    t = np.array([p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec
+                  for p in message.points])
+    rows = {f: np.array([np.asarray(getattr(p, f))[order] for p in message.points])
+            for f in ('positions', 'velocities', 'accelerations', 'effort')}
+    return TrialRecord(t, rows['positions'], rows['velocities'], rows['accelerations'],
+                       rows['effort'])
+
+
+# ------------------------------------------------------------ diagnostics
+LEVELS = {'ok': DiagnosticStatus.OK, 'warn': DiagnosticStatus.WARN,
+          'error': DiagnosticStatus.ERROR}
+
+
+def diagnostic(name, level, message, values, stamp, hardware_id=''):
+    """A DiagnosticArray holding one status with ``values`` as key/value strings."""
+    status = DiagnosticStatus(level=LEVELS[level], name=name, message=message,
+                              hardware_id=hardware_id)
+    status.values = [KeyValue(key=str(k), value=_text(v)) for k, v in values.items()]
+    array = DiagnosticArray()
+    array.header.stamp = stamp
+    array.status = [status]
+    return array
+
+
+def _text(value):
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return '[' + ', '.join(_text(v) for v in value) + ']'
+    if isinstance(value, (float, np.floating)):
+        return f'{float(value):.10g}'
+    return str(value)
+
+
+def diagnostic_values(array):
+    """{key: value} of the first status of a DiagnosticArray."""
+    if not array.status:
+        return {}
+    return {kv.key: kv.value for kv in array.status[0].values}
+
+
+def run_node(node_class, args=None):
+    """The Jazzy main(): spin ``node_class()``; a bad configuration exits with status 1."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = node_class()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, KnowledgeError, FileNotFoundError) as error:
+        print(f'{node_class.__name__}: {error}', file=sys.stderr)
+        sys.exit(1)
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()

@@ -1,0 +1,128 @@
+"""simulator: computed-torque trials on a Pinocchio model of the (possibly different) robot.
+
+Subscribes ``feedforward`` (JointTrajectory: one trial, ``header.stamp`` the trial id, the
+first point the initial state). Publishes, stamped with the trial id: ``trial_record``
+(JointTrajectory of the measured q, qd, qdd and applied torques), ``trial_state``
+(JointState at T) and ``endpoint`` (PointStamped tip position in the base frame), then
+``simulator/status`` (DiagnosticArray: ok, limit warnings, or the reason a trial was
+rejected). With ``real_time`` the motion is replayed on ``joint_states`` at its own pace.
+"""
+
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+from .ros_common import (declare, run_node, declare_task_setup, diagnostic, joint_state_message,
+                         point_message, reference_from_message, stamp_id, trajectory_message)
+from .simulation import simulate
+
+
+class SimulatorNode(Node):
+    """Runs every received feedforward as one trial and reports what it measured."""
+
+    def __init__(self, **kwargs):
+        super().__init__('simulator', **kwargs)
+        self.setup = declare_task_setup(self)
+        self.step = declare(self, 'step', 0.001, 'Integration and control step [s].')
+        self.kp = declare(self, 'kp', 0.0, 'PD feedback stiffness on the reference [1/s^2].')
+        self.kd = declare(self, 'kd', 0.0, 'PD feedback damping on the reference [1/s].')
+        mass_scale = declare(self, 'mass_scale', 1.0,
+                             'True robot: link masses and inertias times this factor.')
+        payload = declare(self, 'tip_payload', 0.0, 'True robot: point mass at the tip [kg].')
+        friction = declare(self, 'viscous_friction', 0.0,
+                           'True robot: viscous friction on every joint [N m s/rad].')
+        self.record_period = declare(self, 'record_period', 0.01,
+                                     'Sampling period of trial_record [s].')
+        self.check_limits = declare(self, 'check_limits', True,
+                                    'Saturate torques at the effort limits and report limits.')
+        self.real_time = declare(self, 'real_time', False,
+                                 'Replay each trial on joint_states at real-time pace.')
+        self.joint_states_rate = declare(self, 'joint_states_rate', 50.0,
+                                         'Rate of joint_states in real-time replay [Hz].')
+        if not (0 < self.step <= 0.1 and self.record_period >= self.step):
+            raise ValueError('need 0 < step <= 0.1 s and record_period >= step')
+        if self.kp < 0 or self.kd < 0 or self.joint_states_rate <= 0:
+            raise ValueError('kp, kd must be >= 0 and joint_states_rate > 0')
+        self.controller = self.setup.robot
+        self.plant = self.controller.perturbed(mass_scale, payload, friction)
+        self.names = self.controller.joint_names
+        self.record_pub = self.create_publisher(JointTrajectory, 'trial_record', 10)
+        self.state_pub = self.create_publisher(JointState, 'trial_state', 10)
+        self.endpoint_pub = self.create_publisher(PointStamped, 'endpoint', 10)
+        self.status_pub = self.create_publisher(DiagnosticArray, 'simulator/status', 10)
+        self.joint_states_pub = self.create_publisher(JointState, 'joint_states', 10)
+        self.create_subscription(JointTrajectory, 'feedforward', self.on_feedforward, 10)
+        self.trials = 0
+        differs = (mass_scale, payload, friction) != (1.0, 0.0, 0.0)
+        self.get_logger().info(
+            f'simulating {self.setup.robot_name} at {self.step * 1e3:g} ms'
+            + (f'; true robot: masses x{mass_scale:g}, payload {payload:g} kg, '
+               f'friction {friction:g} N m s/rad' if differs else '; true robot = model'))
+
+    def on_feedforward(self, message):
+        trial = stamp_id(message.header.stamp)
+        try:
+            reference = reference_from_message(message, self.names)
+            if reference.t[0] != 0.0:
+                raise ValueError('the first point must be at time_from_start 0')
+            if not self.controller.within_limits(reference.q[0]):
+                raise ValueError('the initial state is outside the joint limits')
+        except ValueError as error:
+            self.get_logger().error(f'trial {trial} rejected: {error}')
+            self._status('error', 'rejected', trial, message, reason=str(error))
+            return
+        started = time.perf_counter()
+        result = simulate(self.controller, self.plant, reference, reference.q[0],
+                          reference.qd[0], self.step, self.kp, self.kd,
+                          record_every=max(1, int(round(self.record_period / self.step))),
+                          check_limits=self.check_limits)
+        elapsed = time.perf_counter() - started
+        self.trials += 1
+        stamp, record = message.header.stamp, result.record
+        self.record_pub.publish(trajectory_message(
+            self.names, record.t, record.q, record.qd, record.qdd, stamp,
+            self.setup.base_frame, effort=record.tau))
+        self.state_pub.publish(joint_state_message(self.names, result.q_final, result.qd_final,
+                                                   record.tau[-1], stamp))
+        self.endpoint_pub.publish(point_message(self.plant.tip_position(result.q_final),
+                                                self.setup.base_frame, stamp))
+        level = 'warn' if result.limit_violations else 'ok'
+        self._status(level, 'limits exceeded' if result.limit_violations else 'executed',
+                     trial, message, reason='; '.join(result.limit_violations),
+                     sim_s=elapsed, real_time_factor=reference.duration / max(elapsed, 1e-9))
+        if result.limit_violations:
+            self.get_logger().warning(f'trial {trial}: ' + '; '.join(result.limit_violations))
+        if self.real_time:
+            self._replay(record)
+        else:
+            self.joint_states_pub.publish(joint_state_message(
+                self.names, result.q_final, result.qd_final, record.tau[-1],
+                self.get_clock().now().to_msg()))
+
+    def _replay(self, record):
+        period = 1.0 / self.joint_states_rate
+        start = time.monotonic()
+        for t in np.arange(0.0, record.t[-1] + 1e-9, period):
+            k = min(int(np.searchsorted(record.t, t)), len(record.t) - 1)
+            time.sleep(max(0.0, start + t - time.monotonic()))
+            self.joint_states_pub.publish(joint_state_message(
+                self.names, record.q[k], record.qd[k], record.tau[k],
+                self.get_clock().now().to_msg()))
+
+    def _status(self, level, text, trial, message, **values):
+        self.status_pub.publish(diagnostic('simulator', level, text,
+                                           {'trial_id': trial, **values},
+                                           message.header.stamp, self.setup.robot_name))
+
+
+def main(args=None):
+    run_node(SimulatorNode, args)
+
+
+if __name__ == '__main__':
+    main()
