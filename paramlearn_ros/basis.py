@@ -262,9 +262,15 @@ class Structure:
                 + self.double_integral(t) @ self.coefficients(theta).T)
 
     def state_map(self, t):
-        """Matrices (A, B) with q(t) = q0 + t qd0 + B theta and qd(t) = qd0 + A theta."""
+        """Matrices (A, B) with q(t) = q0 + t qd0 + B theta and qd(t) = qd0 + A theta.
+
+        For several times the rows are time-major: row ``k n + i`` is joint i at t_k.
+        """
         identity = np.eye(self.n_joints)
-        return (np.kron(identity, self.integral(t)), np.kron(identity, self.double_integral(t)))
+
+        def stacked(values):  # (len(t), size) -> (len(t) n, d)
+            return np.einsum('ij,km->kijm', identity, values).reshape(-1, self.dim)
+        return stacked(self.integral(t)), stacked(self.double_integral(t))
 
     @cached_property
     def endpoint_matrix(self):

@@ -155,10 +155,12 @@ def test_endpoint_and_state_maps(family):
     theta, q0, qd0 = rng.normal(size=s.dim), rng.normal(size=2), rng.normal(size=2)
     np.testing.assert_allclose(q0 + T * qd0 + s.endpoint_matrix @ theta,
                                s.position(theta, T, q0, qd0)[0], atol=1e-12)
-    A, B = s.state_map(0.77)
-    np.testing.assert_allclose(qd0 + A @ theta, s.velocity(theta, 0.77, qd0)[0], atol=1e-12)
-    np.testing.assert_allclose(q0 + 0.77 * qd0 + B @ theta,
-                               s.position(theta, 0.77, q0, qd0)[0], atol=1e-12)
+    t = np.array([0.77, 0.1, 1.5])
+    A, B = s.state_map(t)  # time-major rows
+    np.testing.assert_allclose(qd0 + (A @ theta).reshape(3, 2), s.velocity(theta, t, qd0),
+                               atol=1e-12)
+    np.testing.assert_allclose(q0 + t[:, None] * qd0 + (B @ theta).reshape(3, 2),
+                               s.position(theta, t, q0, qd0), atol=1e-12)
     # joint i of q_T only sees its own block: B = I kron [int_0^T (T - tau) f_j]
     moments = [quad(lambda tau, j=j: (T - tau) * reference_basis(family, j, tau, T, s.size),
                     0.0, T, s) for j in range(s.size)]
