@@ -103,7 +103,8 @@ def run_paper_method(setup, goal, theta0, max_deviation):
     if feasible.converged:
         results.append(optimize_projection(problem, criterion, executor, feasible.theta,
                                            tolerance=PAPER_TOLERANCE,
-                                           max_deviation=max_deviation))
+                                           max_deviation=max_deviation,
+                                           measured=feasible.last))
     return _task_entry(setup, problem, criterion, 'paper', results, executor, trials_feasible,
                        sum(r.model_iterations for r in results),
                        sum(r.compute_s for r in results))

@@ -257,6 +257,7 @@ class LearnerNode(Node):
         optimized = optimize_projection(problem, criterion, execute, feasible.theta,
                                         self.tolerance ** 2,
                                         max_trials=self.max_trials - feasible.trials,
+                                        measured=feasible.last,
                                         on_trial=lambda e: on_trial(_renumber(e, feasible)))
         optimized.history = feasible.history + optimized.history
         optimized.compute_s += feasible.compute_s

@@ -180,19 +180,23 @@ def find_feasible(problem, criterion, execute, theta, method='gradient', toleran
 
 # ------------------------------------------------------- gradient projection
 def optimize_projection(problem, criterion, execute, theta, tolerance=1e-4,
-                        max_steps=100, max_trials=400, max_deviation=0.01, on_trial=None,
-                        restore_method='gradient', relative_decrease=1e-4):
+                        max_steps=100, max_trials=400, max_deviation=0.05, on_trial=None,
+                        restore_method='gradient', relative_decrease=1e-4, measured=None):
     """The paper's constrained optimization (§4.2) from a feasible ``theta``.
 
     Each step slides along the null space of H (eqn 26) by a line search on the model that
     reduces J_c while the predicted endpoint deviation stays below ``max_deviation`` [m];
     the step is executed and, if the measured J_f exceeds ``tolerance``, restored with the
-    positional algorithm (eqns 24-25), every restoration step a trial.
+    positional algorithm (eqns 24-25), every restoration step a trial. ``measured`` is the
+    trial already executed at ``theta`` (e.g. the last of :func:`find_feasible`), if any.
+    The default ``max_deviation`` reproduces the paper's 11 steps on its example.
     """
     session = _Session(problem, criterion, execute, max_trials, on_trial)
     theta = problem.structure.check_theta(theta).copy()
     try:
-        measured = session.trial(theta, 'optimizing')
+        if measured is None:
+            measured = session.trial(theta, 'optimizing')
+        session.result.theta, session.result.last = theta, measured
         for _ in range(max_steps):
             H = problem.sensitivity(measured.q_final)
             gradient = criterion.gradient(theta)
