@@ -6,7 +6,7 @@
     urdf: planar4.urdf
     tip_frame: tip
     base_frame: base_link
-    task_axes: ['x', 'y']
+    task_axes: ['x', 'y']  # quoted: rcl's YAML reads a bare y as a boolean
     joint_names: [joint1, joint2, joint3, joint4]
     q0: [1.413716694115407, -2.827433388230814, 2.827433388230814, -2.827433388230814]
     qd0: [0.0, 0.0, 0.0, 0.0]
