@@ -448,7 +448,8 @@ def identify_structure(robot, q0, qd0, goals, candidates, weights, random_starts
     """Evaluate candidate structures on sample goals (§3.3); best first.
 
     Returns a list of dicts with ``structure``, ``mean_cost``, ``trials`` and ``parameters``,
-    sorted by mean cost, then by the number of parameters.
+    sorted by mean cost (to 6 significant digits, so that equal spans tie), then by the number
+    of parameters.
     """
     rows = []
     for structure in candidates:
@@ -462,4 +463,4 @@ def identify_structure(robot, q0, qd0, goals, candidates, weights, random_starts
             trials.append(result.trials)
         rows.append({'structure': structure, 'mean_cost': float(np.mean(costs)),
                      'trials': float(np.mean(trials)), 'parameters': structure.dim})
-    return sorted(rows, key=lambda r: (r['mean_cost'], r['parameters']))
+    return sorted(rows, key=lambda r: (float(f"{r['mean_cost']:.6g}"), r['parameters']))
