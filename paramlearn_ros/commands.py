@@ -368,7 +368,14 @@ def run_demo(args):
     with System(args.config, overrides, log_dir=out / 'logs'), Client() as client:
         client.wait_for_system()
         print(f'[{time.perf_counter() - started:5.1f} s] system up', flush=True)
+        interpolation = None
         for goal in list(PAPER_GOALS) + [NEW_GOAL]:
+            if goal is NEW_GOAL:
+                interpolation = _interpolation(client, args.config, goal)
+                print(f'    {goal}: the store\'s weighted estimate reaches '
+                      f'{interpolation["endpoint"]} before any trial '
+                      f'(error {interpolation["error"]:.3f} m)', flush=True)
+
             def progress(status, goal=goal):
                 print(f'    {goal}: {status["state"]:<10} trial {status["trials"]:>2}  '
                       f'error {status["endpoint_error"]:.2e} m  J_c {status["cost"]:.4f}',
@@ -378,12 +385,29 @@ def run_demo(args):
         success, message = client.call('knowledge_store/save')
         print(f'[{time.perf_counter() - started:5.1f} s] {message}', flush=True)
     _print_demo_table(results)
-    (out / 'demo.json').write_text(json.dumps({'goals': results}, indent=2))
+    (out / 'demo.json').write_text(json.dumps({'goals': results,
+                                               'interpolation': interpolation}, indent=2))
     figures = _demo_figures(results, args.config, out)
     elapsed = time.perf_counter() - started
     print(f'wrote {out / "demo.json"} and {", ".join(str(f) for f in figures)}')
     print(f'demo finished in {elapsed:.1f} s')
     return 0 if all(r.get('state') == 'converged' for r in results) else 1
+
+
+def _interpolation(client, config, goal):
+    """Where the store's estimate for ``goal`` takes the arm on the model (§3.2.1)."""
+    from .ros_common import theta_labels
+    from .setup_config import build_setup, node_parameters
+    setup = build_setup(node_parameters(config, 'learner'))
+    found = client.query(goal)
+    if found is None:
+        return None
+    labels = theta_labels(setup.robot.joint_names, setup.structure.size)
+    theta = np.array([found['theta'][label] for label in labels])
+    endpoint = setup.problem(goal).endpoint(theta)
+    return {'goal': goal, 'weighting': found['weighting'], 'neighbours': found['neighbours'],
+            'endpoint': [round(float(v), 4) for v in endpoint],
+            'error': float(np.linalg.norm(endpoint - goal))}
 
 
 def _demo_figures(results, config, out):
