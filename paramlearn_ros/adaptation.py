@@ -1,0 +1,386 @@
+"""Learning a robot that differs from its model: identify, predict, plan (issue 4).
+
+The controller applies computed torque with its own (nominal) model; the robot it drives
+differs (heavier links, a payload, friction). Every trial records the measured motion and
+the applied torques, and the joint-torque regressor makes the torques linear in the
+inertial parameters, ``tau = Y(q, qd, qdd) pi + diag(qd) b`` (``b`` viscous friction). So:
+
+1. trial 1 is the model optimum (:func:`~paramlearn_ros.learning.plan_optimal` on eqn 18);
+2. the plant is identified from all trials by least squares regularised towards the nominal
+   parameters (:class:`Identification`);
+3. the closed loop — the nominal controller on the identified plant, simulated — predicts
+   ``q_T(theta)``; anchored at the *measured* final joints of the last trial it is
+   linearised by finite differences and the reduced problem
+   (:class:`~paramlearn_ros.learning.ReducedProblem`) solved on it, repeatedly, until the
+   plan is a fixed point (model iterations, no trials);
+4. the plan is executed, and 2-4 repeat until the measured endpoint meets the goal.
+
+:func:`true_optimum` is the yardstick: the least ``J_c`` that reaches the goal on the true
+closed loop, computed offline with the true plant. :func:`scenario_report` measures both.
+Pure numpy, scipy and Pinocchio: no ROS here.
+"""
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+import yaml
+from scipy.optimize import minimize
+
+from .learning import (LinearEndpoint, TrialBudgetExceeded, TrialResult,
+                       _Session, find_feasible, plan_optimal, random_final_joints)
+from .robot import RobotModel
+from .setup_config import config_path, node_parameters
+from .simulation import reference_from_theta, simulate
+
+SCENARIO_KEYS = ('mass_scale', 'tip_payload', 'viscous_friction')
+
+
+# ------------------------------------------------------------ the closed loop
+@dataclass(frozen=True, eq=False)
+class ControllerSettings:
+    """What is known of the simulator's controller: its model and how it runs a trial.
+
+    ``dt`` is the integration step [s], ``kp`` [1/s^2] and ``kd`` [1/s] the PD gains on the
+    reference, ``period`` [s] the knot spacing of the feedforward trajectory.
+    """
+
+    controller: RobotModel
+    dt: float = 1e-3
+    kp: float = 0.0
+    kd: float = 0.0
+    period: float = 0.01
+
+    def __post_init__(self):
+        if not isinstance(self.controller, RobotModel):
+            raise ValueError('controller must be a RobotModel')
+        for name in ('dt', 'period'):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f'{name} must be positive, got {value!r}')
+        if not (np.isfinite(self.kp) and np.isfinite(self.kd) and self.kp >= 0 and self.kd >= 0):
+            raise ValueError('kp and kd must be finite and non-negative')
+
+    @classmethod
+    def from_config(cls, controller, params_file):
+        """Settings from a params file: the simulator's step and gains, the learner's period."""
+        simulator = node_parameters(params_file, 'simulator')
+        learner = node_parameters(params_file, 'learner')
+        return cls(controller, float(simulator.get('step', 1e-3)),
+                   float(simulator.get('kp', 0.0)), float(simulator.get('kd', 0.0)),
+                   float(learner.get('feedforward_period', 0.01)))
+
+    def run(self, problem, plant, theta, dt=None):
+        """One simulated trial of ``theta`` on ``plant`` (a SimulationResult)."""
+        if plant.nq != self.controller.nq or problem.robot.nq != plant.nq:
+            raise ValueError('controller, plant and problem must have the same joints')
+        reference = reference_from_theta(problem, theta, self.period)
+        return simulate(self.controller, plant, reference, problem.q0, problem.qd0,
+                        dt or self.dt, self.kp, self.kd)
+
+
+class SimulatedTrials:
+    """A trial executor on a simulated plant; reports the recorded trajectory too."""
+
+    def __init__(self, problem, settings, plant):
+        self.problem, self.settings, self.plant = problem, settings, plant
+        self.count = 0
+
+    def __call__(self, theta):
+        self.count += 1
+        run = self.settings.run(self.problem, self.plant, theta)
+        return TrialResult(np.asarray(theta, float).copy(), run.endpoint, run.q_final,
+                           run.qd_final, run.record)
+
+
+def _reference_samples(problem, settings, theta, t):
+    """q_ref, qd_ref and the held feedforward at the step times ``t`` for ``theta``."""
+    q_ref, qd_ref = reference_from_theta(problem, theta, settings.period).sample(t)
+    return q_ref, qd_ref, np.diff(qd_ref, axis=0) / np.diff(t)[:, None]
+
+
+def closed_loop_sensitivity(problem, settings, plant, theta):
+    """q_T(theta) [rad] of the simulated closed loop and its exact d q_T / d theta (n x d).
+
+    A tangent-linear pass along the simulated run: the step map of simulation.simulate
+    (torque held over a step, ``q += h qd + h^2/2 qdd``, ``qd += h qdd``) differentiated with
+    Pinocchio's RNEA derivatives (the controller's ``tau = M^ u + n^``) and ABA derivatives
+    (the plant's ``qdd``); saturated torques do not vary. The reference is affine in theta.
+    """
+    theta = problem.structure.check_theta(theta)
+    run = settings.run(problem, plant, theta)
+    t, q, qd, tau = run.record.t, run.record.q, run.record.qd, run.record.tau
+    q_ref, qd_ref, feedforward = _reference_samples(problem, settings, theta, t)
+    zero = _reference_samples(problem, settings, np.zeros_like(theta), t)
+    units = [_reference_samples(problem, settings, e, t) for e in np.eye(len(theta))]
+    d_q_ref, d_qd_ref, d_feedforward = (
+        np.stack([unit[i] - zero[i] for unit in units], axis=-1) for i in range(3))
+    controller = settings.controller
+    effort = np.where(plant.effort_limit > 0, plant.effort_limit, np.inf)
+    n = plant.nq
+    dq, dqd = np.zeros((n, len(theta))), np.zeros((n, len(theta)))
+    for k in range(len(t) - 1):
+        h = t[k + 1] - t[k]
+        u = feedforward[k] + settings.kp * (q_ref[k] - q[k]) + settings.kd * (qd_ref[k] - qd[k])
+        du = (d_feedforward[k] + settings.kp * (d_q_ref[k] - dq)
+              + settings.kd * (d_qd_ref[k] - dqd))
+        tau_q, tau_v, mass = pin.computeRNEADerivatives(controller.model, controller.data,
+                                                        q[k], qd[k], u)
+        dtau = tau_q @ dq + (tau_v + np.diag(controller.viscous_friction)) @ dqd + mass @ du
+        dtau[np.abs(tau[k]) >= effort] = 0.0  # held at the effort limit
+        qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(
+            plant.model, plant.data, q[k], qd[k], tau[k] - plant.viscous_friction * qd[k])
+        dqdd = (qdd_q @ dq + (qdd_v - inverse_mass * plant.viscous_friction) @ dqd
+                + inverse_mass @ dtau)
+        dq = dq + h * dqd + 0.5 * h * h * dqdd
+        dqd = dqd + h * dqdd
+    return run.q_final, dq
+
+
+# ------------------------------------------------------------ identification
+class Identification:
+    """Least-squares plant identification from trial records.
+
+    Unknowns are the inertial parameters (10 per body, Pinocchio's order) and one viscous
+    friction coefficient per joint [N m s/rad]. Many are not identifiable from any motion
+    (or not from the motions seen so far); a ridge towards the nominal values keeps them
+    there: ``min |A x - tau|^2 + sum_j w_j (x_j - x_nom_j)^2`` with
+    ``w_j = regularisation * (|A_j|^2 + mean_k |A_k|^2)``.
+    """
+
+    def __init__(self, nominal, regularisation=1e-10):
+        if not regularisation > 0:
+            raise ValueError('regularisation must be positive')
+        self.nominal = nominal
+        self.regularisation = float(regularisation)
+        self.x_nominal = np.concatenate([nominal.inertial_parameters(),
+                                         nominal.viscous_friction])
+        size = len(self.x_nominal)
+        self._normal = np.zeros((size, size))
+        self._moment = np.zeros(size)
+        self.samples = 0
+
+    def rows(self, q, qd, qdd):
+        """The regressor rows [Y(q, qd, qdd), diag(qd)] of one sample (n x (10 n_b + n))."""
+        return np.hstack([self.nominal.regressor(q, qd, qdd), np.diag(qd)])
+
+    def add(self, record):
+        """Add a simulation.TrialRecord; its last row (the final state, with the previous
+        step's torque held) is left out."""
+        count = len(record.t) - 1
+        if count < 1:
+            raise ValueError('a record needs at least two rows')
+        for k in range(count):
+            A = self.rows(record.q[k], record.qd[k], record.qdd[k])
+            self._normal += A.T @ A
+            self._moment += A.T @ record.tau[k]
+        self.samples += count
+
+    def estimate(self):
+        """(inertial parameters, viscous friction) of the regularised least squares."""
+        if self.samples == 0:
+            raise ValueError('no data: add a trial record first')
+        column_energy = np.diag(self._normal)
+        weight = self.regularisation * (column_energy + np.mean(column_energy))
+        x = np.linalg.solve(self._normal + np.diag(weight),
+                            self._moment + weight * self.x_nominal)
+        split = len(x) - self.nominal.nq
+        return x[:split], x[split:]
+
+    def model(self):
+        """The identified plant as a RobotModel."""
+        inertial, friction = self.estimate()
+        return self.nominal.with_inertial_parameters(inertial, friction)
+
+
+# ------------------------------------------------------------------- planning
+def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured=None,
+                     endpoint_tolerance=1e-6, cost_tolerance=1e-8, max_iterations=20):
+    """The optimum of ``criterion`` reaching the goal on the predicted closed loop.
+
+    The prediction of q_T(theta) is the controller on ``plant`` simulated, shifted through
+    ``measured`` (the final joints [rad] measured for the given ``theta``, if any). Each
+    iteration linearises it at the current theta (:func:`closed_loop_sensitivity`) and
+    solves the reduced problem on the linear map, seeded by ``seeds`` the first time and by
+    the last solution after; its fixed point is a KKT point of the nonlinear problem. Stops
+    when the prediction at the current theta meets the goal to ``endpoint_tolerance`` [m]
+    and the last step changed the cost by less than ``cost_tolerance`` relative.
+    Returns (theta or None when the goal is unreachable, model iterations).
+    """
+    theta = problem.structure.check_theta(theta).copy()
+    bias, previous_cost, iterations = None, np.inf, 0
+    for _ in range(max_iterations):
+        q_final, gain = closed_loop_sensitivity(problem, settings, plant, theta)
+        if bias is None:
+            bias = np.zeros_like(q_final) if measured is None else measured - q_final
+        predicted = q_final + bias
+        cost = criterion.value(theta)
+        error = np.linalg.norm(problem.robot.fk(predicted) - problem.goal)
+        if error < endpoint_tolerance and abs(previous_cost - cost) <= cost_tolerance * cost:
+            break
+        endpoint_map = LinearEndpoint(predicted - gain @ theta, gain)
+        planned, count = plan_optimal(problem, criterion, endpoint_map, seeds)
+        iterations += count + 1
+        if planned is None:
+            return None, iterations
+        theta, previous_cost, seeds = planned, cost, [endpoint_map(planned)]
+    return theta, iterations
+
+
+def learn_adaptive(problem, criterion, execute, settings, theta_start=None, knowledge=(),
+                   random_starts=32, tolerance=1e-4, max_trials=20, on_trial=None, seed=0,
+                   regularisation=1e-10):
+    """Learn the task on a robot that differs from the controller's model (module doc).
+
+    ``execute`` should report the executed trajectory (TrialResult.record, a TrialRecord);
+    without it only the measured final joints correct the nominal plant's prediction.
+    Converged when the measured endpoint error [m] is below ``tolerance``.
+    """
+    if settings.controller.nq != problem.robot.nq:
+        raise ValueError('the controller model does not match the problem robot')
+    session = _Session(problem, criterion, execute, max_trials, on_trial)
+    nominal_map = LinearEndpoint.nominal(problem)
+    seeds = [nominal_map(problem.structure.check_theta(th)) for th in
+             ([] if theta_start is None else [theta_start]) + list(knowledge)]
+    if random_starts:
+        seeds += list(random_final_joints(problem, random_starts, seed))
+    if not seeds:
+        raise ValueError('no seed: give theta_start, knowledge or random_starts > 0')
+    identification = Identification(settings.controller, regularisation)
+    plant = settings.controller
+    theta, iterations = plan_optimal(problem, criterion, nominal_map, seeds)  # eqn (18)
+    session.result.model_iterations += iterations
+    if theta is None:
+        return session.finish(False, 'the goal is not reachable on the model')
+    try:
+        measured = session.trial(theta, 'learning')
+        while session.result.history[-1].endpoint_error >= tolerance:
+            if measured.record is not None:
+                identification.add(measured.record)
+                plant = identification.model()
+            theta, iterations = plan_closed_loop(
+                problem, criterion, settings, plant, theta, seeds, measured.q_final,
+                endpoint_tolerance=0.01 * tolerance)
+            session.result.model_iterations += iterations
+            if theta is None:
+                return session.finish(False, 'the goal is not reachable on the identified '
+                                             'model')
+            seeds = [measured.q_final]
+            measured = session.trial(theta, 'optimizing')
+        return session.finish(True)
+    except TrialBudgetExceeded as error:
+        return session.finish(False, str(error))
+
+
+# ------------------------------------------------------------------ yardstick
+def _distinct_model_optima(problem, criterion, seeds, count):
+    """Up to ``count`` distinct model optima (theta), cheapest first, one per seed's basin."""
+    nominal_map = LinearEndpoint.nominal(problem)
+    found = []
+    for q_start in seeds:
+        theta, _ = plan_optimal(problem, criterion, nominal_map, [q_start])
+        if theta is not None and all(np.linalg.norm(theta - other) > 1e-4 * (
+                1 + np.linalg.norm(theta)) for other in found):
+            found.append(theta)
+    return sorted(found, key=criterion.value)[:count]
+
+
+def true_optimum(problem, criterion, settings, plant, theta_start=None, starts=4,
+                 random_starts=32, seed=0):
+    """min J_c(theta) s.t. h(q_T(theta)) = goal on the *true* closed loop, offline.
+
+    SLSQP in theta with the endpoint Jacobian ``J(q_T) d q_T / d theta`` by finite
+    differences through the simulation of the controller on ``plant``, started from
+    ``theta_start`` and from the ``starts`` cheapest distinct optima of the model.
+    Returns (theta, cost) of the best start reaching the goal to 1e-8 m, or (None, inf).
+    """
+    robot, goal = problem.robot, problem.goal
+    seeds = list(random_final_joints(problem, random_starts, seed)) if random_starts else []
+    candidates = _distinct_model_optima(problem, criterion, seeds, starts) if seeds else []
+    if theta_start is not None:
+        candidates.insert(0, problem.structure.check_theta(theta_start))
+    if not candidates:
+        raise ValueError('no start: give theta_start or random_starts > 0')
+    cache = {}
+
+    def linearised(theta):
+        key = theta.tobytes()
+        if key not in cache:
+            cache.clear()
+            q_final, gain = closed_loop_sensitivity(problem, settings, plant, theta)
+            cache[key] = (robot.fk(q_final) - goal, robot.jacobian(q_final) @ gain)
+        return cache[key]
+
+    best, best_cost = None, np.inf
+    for start in candidates:
+        result = minimize(lambda th: (criterion.value(th), criterion.gradient(th)), start,
+                          jac=True, method='SLSQP',
+                          constraints=[{'type': 'eq', 'fun': lambda th: linearised(th)[0],
+                                        'jac': lambda th: linearised(th)[1]}],
+                          options={'ftol': 1e-12, 'maxiter': 200})
+        error = np.linalg.norm(settings.run(problem, plant, result.x).endpoint - goal)
+        cost = criterion.value(result.x)
+        if error < 1e-8 and cost < best_cost:
+            best, best_cost = result.x, cost
+    return best, best_cost
+
+
+# ------------------------------------------------------------------ scenarios
+def load_scenarios(path='scenarios.yaml'):
+    """{name: {mass_scale, tip_payload, viscous_friction}} from a scenarios file."""
+    with open(config_path(path)) as stream:
+        document = yaml.safe_load(stream) or {}
+    scenarios = {}
+    for name, values in document.items():
+        unknown = set(values) - set(SCENARIO_KEYS)
+        if unknown:
+            raise ValueError(f'scenario {name!r}: unknown keys {sorted(unknown)}')
+        scenarios[name] = {key: float(values.get(key, default))
+                           for key, default in zip(SCENARIO_KEYS, (1.0, 0.0, 0.0))}
+    return scenarios
+
+
+def scenario_report(setup, settings, goals, scenarios, tolerance=1e-4, max_trials=30,
+                    random_starts=32, baseline_tolerance=1e-6, with_optimum=True):
+    """Measure learning under plant mismatch; one dict per (scenario, goal).
+
+    ``scenarios`` maps names to RobotModel.perturbed arguments (see :func:`load_scenarios`).
+    Each dict holds the adaptive learner's ``trials``, ``cost``, ``endpoint_error`` [m],
+    ``compute_s``, ``model_iterations``, ``converged``; the model optimum's
+    ``nominal_cost``; plain learning's (pinv feasibility from the model optimum until
+    J_f < ``baseline_tolerance``) ``baseline_trials`` and ``baseline_cost``; and with
+    ``with_optimum`` the yardstick ``true_cost`` (:func:`true_optimum`), its ``true_s``
+    and ``cost_gap`` = cost / true_cost - 1.
+    """
+    rows = []
+    for name, perturbation in scenarios.items():
+        plant = settings.controller.perturbed(**perturbation)
+        for goal in goals:
+            problem = setup.problem(goal)
+            criterion = setup.criterion(problem)
+            result = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings,
+                                                                        plant),
+                                    settings, random_starts=random_starts,
+                                    tolerance=tolerance, max_trials=max_trials)
+            nominal = result.history[0].theta if result.history else None
+            row = {'scenario': name, 'goal': [float(g) for g in problem.goal],
+                   'trials': result.trials, 'cost': result.cost,
+                   'endpoint_error': result.endpoint_error, 'compute_s': result.compute_s,
+                   'model_iterations': result.model_iterations,
+                   'converged': result.converged,
+                   'nominal_cost': criterion.value(nominal) if nominal is not None else None}
+            if nominal is not None:
+                plain = find_feasible(problem, criterion, SimulatedTrials(problem, settings,
+                                                                          plant),
+                                      nominal, 'pinv', baseline_tolerance, max_trials)
+                row.update(baseline_trials=plain.trials, baseline_cost=plain.cost,
+                           baseline_converged=plain.converged)
+            if with_optimum:
+                started = time.perf_counter()
+                _, true_cost = true_optimum(problem, criterion, settings, plant,
+                                            result.theta, random_starts=random_starts)
+                row.update(true_cost=true_cost, true_s=time.perf_counter() - started,
+                           cost_gap=result.cost / true_cost - 1.0)
+            rows.append(row)
+    return rows
