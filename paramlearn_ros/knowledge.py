@@ -167,7 +167,11 @@ class KnowledgeStore:
         self.path = str(path)
         self._connection = self._open(self.path)
         self._groups = {}
-        self._reload_index()
+        try:
+            self._reload_index()
+        except KnowledgeError:
+            self._connection.close()
+            raise
 
     # ------------------------------------------------------------- files
     @staticmethod
@@ -186,7 +190,10 @@ class KnowledgeStore:
                     connection.close()
                     raise KnowledgeError(f'{path} has schema version {version}, '
                                          f'expected {SCHEMA_VERSION}')
-                connection.execute('PRAGMA quick_check').fetchone()
+                check = connection.execute('PRAGMA quick_check').fetchone()[0]
+                if check != 'ok':
+                    connection.close()
+                    raise KnowledgeError(f'{path} is corrupt: {check[:200]}')
             else:
                 connection.execute(f'PRAGMA application_id = {APPLICATION_ID}')
                 connection.execute(f'PRAGMA user_version = {SCHEMA_VERSION}')
@@ -195,7 +202,7 @@ class KnowledgeStore:
             connection.execute('PRAGMA synchronous = FULL')
             connection.executescript(_SCHEMA)
             return connection
-        except sqlite3.DatabaseError as error:
+        except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
             raise KnowledgeError(f'{path} is not a usable SQLite database: {error}') from error
 
     def close(self):
@@ -203,11 +210,19 @@ class KnowledgeStore:
 
     def _reload_index(self):
         self._groups = {}
-        rows = self._connection.execute(
-            'SELECT id, robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, created '
-            'FROM tasks ORDER BY id').fetchall()
-        for row in rows:
-            self._index(self._row_to_task(row))
+        for task in self._read_tasks(self._connection):
+            self._index(task)
+
+    @classmethod
+    def _read_tasks(cls, connection):
+        """Every stored task, validated; KnowledgeError when the file cannot be read."""
+        try:
+            rows = connection.execute(
+                'SELECT id, robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, '
+                'created FROM tasks ORDER BY id').fetchall()
+        except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
+            raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
+        return [cls._row_to_task(row) for row in rows]
 
     @staticmethod
     def _row_to_task(row):
@@ -302,16 +317,15 @@ class KnowledgeStore:
             raise KnowledgeError(f'no knowledge database at {path}')
         source = KnowledgeStore._open(str(path))
         try:
-            rows = source.execute('SELECT robot, class_key, structure, q0, qd0, goal, theta, '
-                                  'cost, trials, compute_s, created FROM tasks ORDER BY id'
-                                  ).fetchall()
+            tasks = self._read_tasks(source)  # all validated before anything is replaced
         finally:
             source.close()
         with self._transaction():
             self._connection.execute('DELETE FROM tasks')
             self._connection.executemany(
                 'INSERT INTO tasks (robot, class_key, structure, q0, qd0, goal, theta, cost, '
-                'trials, compute_s, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)', rows)
+                'trials, compute_s, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)',
+                [self._task_row(task) for task in tasks])
         self._reload_index()
         return self.count()
 

@@ -1,0 +1,291 @@
+"""Knowledge transfer (§3.2): the IDW estimate against a naive loop, and the SQLite store."""
+
+import sqlite3
+
+import numpy as np
+import pytest
+
+from core_fixtures import TABLE2_GOALS, paper_setup
+from paramlearn_ros.basis import Structure, transform
+from paramlearn_ros.knowledge import (
+    KnowledgeError, KnowledgeStore, LearnedTask, distance, estimate)
+from paramlearn_ros.learning import ModelExecutor, learn_optimal
+
+RNG = np.random.default_rng(41)
+GOALS = RNG.uniform(0.5, 2.0, size=(7, 2))
+THETAS = RNG.normal(size=(7, 12))
+NEW_GOAL = np.array([1.3, 1.1])
+MONOMIAL3 = Structure('monomial', 3, 1.0, 4)
+Q0 = np.array([0.45, -0.9, 0.9, -0.9]) * np.pi
+QD0 = np.zeros(4)
+
+
+def naive_idw(goal, goals, thetas):
+    """eqns (11)-(13) written out: a_i = 1 / |y*_N - y*_i|^2, theta = sum a_i theta_i / sum a_i."""
+    numerator, denominator = np.zeros(thetas.shape[1]), 0.0
+    for goal_i, theta_i in zip(goals, thetas):
+        d = np.sqrt(sum((a - b) ** 2 for a, b in zip(goal, goal_i)))
+        numerator += theta_i / d ** 2
+        denominator += 1 / d ** 2
+    return numerator / denominator
+
+
+def make_task(goal, theta, robot='planar4', structure=MONOMIAL3, q0=Q0, cost=1.0):
+    return LearnedTask(robot, structure, q0, QD0, goal, theta, cost, trials=1, compute_s=0.01)
+
+
+# --------------------------------------------------------------------- estimate
+def test_idw_matches_the_naive_formula():
+    theta, used, d = estimate(NEW_GOAL, GOALS, THETAS)
+    np.testing.assert_allclose(theta, naive_idw(NEW_GOAL, GOALS, THETAS), rtol=1e-13)
+    assert sorted(used) == list(range(7))
+    np.testing.assert_allclose(d, np.linalg.norm(GOALS[used] - NEW_GOAL, axis=1))
+    assert np.all(np.diff(d) >= 0)
+
+
+def test_idw_is_invariant_to_the_order_of_the_tasks():
+    order = RNG.permutation(7)
+    np.testing.assert_allclose(estimate(NEW_GOAL, GOALS[order], THETAS[order])[0],
+                               estimate(NEW_GOAL, GOALS, THETAS)[0], rtol=1e-13)
+
+
+def test_idw_is_a_convex_combination_pulled_to_the_nearest():
+    theta = estimate(NEW_GOAL, GOALS, THETAS)[0]
+    assert np.all(theta <= THETAS.max(0) + 1e-12) and np.all(theta >= THETAS.min(0) - 1e-12)
+    near = GOALS[3] + 1e-4
+    np.testing.assert_allclose(estimate(near, GOALS, THETAS)[0], THETAS[3], atol=1e-5)
+
+
+def test_exact_hit_returns_the_learned_theta():
+    theta, used, d = estimate(GOALS[4], GOALS, THETAS)
+    np.testing.assert_array_equal(theta, THETAS[4])
+    assert list(used) == [4] and list(d) == [0.0]
+    twice = np.vstack([GOALS, GOALS[4]])
+    theta, used, _ = estimate(GOALS[4], twice, np.vstack([THETAS, THETAS[0]]))
+    np.testing.assert_allclose(theta, (THETAS[4] + THETAS[0]) / 2)
+    assert sorted(used) == [4, 7]
+
+
+def test_unweighted_is_the_mean_and_nearest_is_the_nearest():
+    np.testing.assert_allclose(estimate(NEW_GOAL, GOALS, THETAS, 'mean')[0], THETAS.mean(0),
+                               rtol=1e-13)
+    nearest = np.argmin(np.linalg.norm(GOALS - NEW_GOAL, axis=1))
+    theta, used, _ = estimate(NEW_GOAL, GOALS, THETAS, 'nearest')
+    np.testing.assert_array_equal(theta, THETAS[nearest])
+    assert list(used) == [nearest]
+
+
+def test_k_nearest_uses_only_the_k_closest():
+    order = np.argsort(np.linalg.norm(GOALS - NEW_GOAL, axis=1))
+    theta, used, _ = estimate(NEW_GOAL, GOALS, THETAS, neighbours=3)
+    assert list(used) == list(order[:3])
+    np.testing.assert_allclose(theta, naive_idw(NEW_GOAL, GOALS[order[:3]],
+                                                THETAS[order[:3]]), rtol=1e-13)
+    np.testing.assert_allclose(estimate(NEW_GOAL, GOALS, THETAS, 'mean', neighbours=2)[0],
+                               THETAS[order[:2]].mean(0), rtol=1e-13)
+    # more neighbours than tasks: all of them
+    np.testing.assert_allclose(estimate(NEW_GOAL, GOALS, THETAS, neighbours=50)[0],
+                               naive_idw(NEW_GOAL, GOALS, THETAS), rtol=1e-13)
+
+
+@pytest.mark.parametrize('arguments', [
+    (NEW_GOAL, GOALS, THETAS, 'gaussian'), (NEW_GOAL, GOALS, THETAS[:5]),
+    (np.array([1.0, 1.0, 1.0]), GOALS, THETAS), (NEW_GOAL, np.zeros((0, 2)), np.zeros((0, 12))),
+])
+def test_estimate_rejects_bad_inputs(arguments):
+    with pytest.raises(ValueError):
+        estimate(*arguments)
+
+
+def test_task_distance_is_the_theta_norm():
+    assert distance(THETAS[0], THETAS[1]) == pytest.approx(
+        np.sqrt(np.sum((THETAS[0] - THETAS[1]) ** 2)))
+
+
+def test_interpolating_the_table2_optima_for_a_new_goal():
+    # §5: weighted estimate for [1.7, 1.6] lands within 0.06 (paper 0.05), unweighted worse
+    setup = paper_setup()
+    thetas = []
+    for goal in TABLE2_GOALS:
+        problem = setup.problem(goal)
+        thetas.append(learn_optimal(problem, setup.criterion(problem), ModelExecutor(problem),
+                                    random_starts=8).theta)
+    new = setup.problem((1.7, 1.6))
+    errors = {w: np.linalg.norm(new.endpoint(estimate(new.goal, TABLE2_GOALS, thetas, w)[0])
+                                - new.goal) for w in ('idw', 'mean')}
+    assert errors['idw'] <= 0.06
+    assert errors['mean'] > 2 * errors['idw']
+
+
+# ------------------------------------------------------------------- the store
+def filled_store(path=':memory:'):
+    store = KnowledgeStore(path)
+    for goal, theta in zip(GOALS, THETAS):
+        store.add(make_task(goal, theta))
+    return store
+
+
+def test_store_query_is_the_estimate_of_its_tasks():
+    store = filled_store()
+    answer = store.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL, neighbours=0)
+    np.testing.assert_allclose(answer.theta, naive_idw(NEW_GOAL, GOALS, THETAS), rtol=1e-12)
+    assert sorted(answer.task_ids) == sorted(t.task_id for t in store.tasks())
+    assert answer.residual == 0.0
+    nearest = store.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL, weighting='nearest')
+    assert len(nearest.task_ids) == 1
+    np.testing.assert_allclose(nearest.theta, estimate(NEW_GOAL, GOALS, THETAS, 'nearest')[0])
+
+
+def test_store_keeps_robots_and_task_classes_apart():
+    store = filled_store()
+    store.add(make_task(NEW_GOAL, np.full(12, 100.0), robot='other'))
+    store.add(make_task(NEW_GOAL, np.full(12, 200.0), q0=Q0 + 0.1))
+    store.add(make_task(NEW_GOAL, np.full(12, 300.0), structure=Structure('monomial', 3, 2.0,
+                                                                          4)))
+    answer = store.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL, neighbours=0)
+    assert len(answer.task_ids) == 7
+    np.testing.assert_allclose(answer.theta, naive_idw(NEW_GOAL, GOALS, THETAS), rtol=1e-12)
+    other = store.query('other', MONOMIAL3, Q0, QD0, NEW_GOAL + 0.1)
+    np.testing.assert_array_equal(other.theta, np.full(12, 100.0))
+    assert store.query('nobody', MONOMIAL3, Q0, QD0, NEW_GOAL) is None
+    assert store.count() == 10
+    assert len(store.tasks(robot='other')) == 1
+    summary = {(r['robot'], r['tasks']) for r in store.summary()}
+    assert ('other', 1) in summary
+
+
+def test_query_on_a_nested_structure_applies_P_AB():
+    store = filled_store()
+    for target in (Structure('monomial', 4, 1.0, 4), Structure('legendre', 3, 1.0, 4)):
+        answer = store.query('planar4', target, Q0, QD0, NEW_GOAL, neighbours=0)
+        P, _ = transform(MONOMIAL3, target)
+        np.testing.assert_allclose(answer.theta, P @ naive_idw(NEW_GOAL, GOALS, THETAS),
+                                   atol=1e-10)
+        assert answer.residual < 1e-9
+        # the same motion on the new structure
+        t = np.linspace(0, 1, 9)
+        np.testing.assert_allclose(target.acceleration(answer.theta, t),
+                                   MONOMIAL3.acceleration(naive_idw(NEW_GOAL, GOALS, THETAS),
+                                                          t), atol=1e-9)
+    coarse = store.query('planar4', Structure('monomial', 2, 1.0, 4), Q0, QD0, NEW_GOAL)
+    assert coarse.residual > 1e-3  # not nested: least squares, reported
+
+
+def test_store_file_survives_reopening(tmp_path):
+    path = tmp_path / 'knowledge.db'
+    store = filled_store(path)
+    originals = store.tasks()
+    store.close()  # every add was committed: nothing to save
+    reopened = KnowledgeStore(path)
+    assert reopened.count() == 7
+    for before, after in zip(originals, reopened.tasks()):
+        assert before.as_dict() == after.as_dict()
+    np.testing.assert_allclose(
+        reopened.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL, neighbours=0).theta,
+        naive_idw(NEW_GOAL, GOALS, THETAS), rtol=1e-12)
+    reopened.close()
+
+
+def contents(store):
+    return [{k: v for k, v in t.as_dict().items() if k != 'id'} for t in store.tasks()]
+
+
+def test_save_and_load_round_trip(tmp_path):
+    store = filled_store()
+    snapshot = tmp_path / 'sub' / 'snapshot.db'
+    assert store.save(snapshot) == 7
+    other = KnowledgeStore()
+    other.add(make_task(NEW_GOAL, np.zeros(12), robot='gone'))
+    assert other.load(snapshot) == 7
+    assert contents(other) == contents(store)  # ids are the loading store's own
+    assert other.query('gone', MONOMIAL3, Q0, QD0, NEW_GOAL) is None
+    from_file = KnowledgeStore(snapshot)
+    assert [t.as_dict() for t in from_file.tasks()] == [t.as_dict() for t in store.tasks()]
+    from_file.close()
+    with pytest.raises(KnowledgeError):
+        other.load(tmp_path / 'missing.db')
+
+
+def foreign_files(tmp_path):
+    text = tmp_path / 'notes.db'
+    text.write_bytes(b'these are my notes, not a database\n' * 200)
+    foreign = tmp_path / 'foreign.db'
+    connection = sqlite3.connect(foreign)
+    connection.execute('CREATE TABLE accounts (name TEXT, balance REAL)')
+    connection.execute("INSERT INTO accounts VALUES ('ada', 12.5)")
+    connection.commit()
+    connection.close()
+    ours_newer = tmp_path / 'newer.db'
+    KnowledgeStore(ours_newer).close()
+    connection = sqlite3.connect(ours_newer)
+    connection.execute('PRAGMA user_version = 99')
+    connection.close()
+    corrupt = tmp_path / 'corrupt.db'
+    store = filled_store(corrupt)
+    store.close()
+    data = bytearray(corrupt.read_bytes())
+    data[100:len(data)] = b'\xa5' * (len(data) - 100)  # keep the header, wreck the pages
+    corrupt.write_bytes(bytes(data))
+    return [text, foreign, ours_newer, corrupt]
+
+
+def test_foreign_or_corrupt_files_are_refused_and_left_alone(tmp_path):
+    store = filled_store()
+    for path in foreign_files(tmp_path):
+        before = path.read_bytes()
+        with pytest.raises(KnowledgeError):
+            KnowledgeStore(path)
+        with pytest.raises(KnowledgeError):
+            store.load(path)
+        with pytest.raises(KnowledgeError):
+            store.save(path)
+        assert path.read_bytes() == before, path.name
+        assert store.count() == 7
+
+
+def test_damage_anywhere_is_refused_or_harmless(tmp_path):
+    path = tmp_path / 'damaged.db'
+    store = filled_store(path)
+    expected = contents(store)
+    store.close()
+    original = path.read_bytes()
+    target = KnowledgeStore()
+    refused = 0
+    for offset in range(100, len(original) - 8, 397):
+        damaged = bytearray(original)
+        damaged[offset:offset + 8] = b'\xff' * 8
+        path.write_bytes(bytes(damaged))
+        try:
+            opened = KnowledgeStore(path)
+        except KnowledgeError:
+            refused += 1
+            assert path.read_bytes() == damaged
+            with pytest.raises(KnowledgeError):
+                target.load(path)
+            assert target.count() == 0
+            continue
+        assert contents(opened) == expected  # the damage hit unused space
+        opened.close()
+    assert refused > 0
+
+
+def test_learned_task_validation():
+    with pytest.raises(ValueError):
+        make_task(NEW_GOAL, np.zeros(11))
+    with pytest.raises(ValueError):
+        make_task([np.nan, 1.0], np.zeros(12))
+    with pytest.raises(ValueError):
+        make_task(NEW_GOAL, np.zeros(12), q0=Q0[:3])
+    with pytest.raises(ValueError):
+        make_task(NEW_GOAL, np.zeros(12), cost=np.inf)
+
+
+def test_add_many_is_one_batch():
+    store = KnowledgeStore()
+    tasks = [make_task(g, t) for g, t in zip(GOALS, THETAS)]
+    store.add_many(tasks)
+    assert store.count() == 7 and all(t.task_id is not None for t in tasks)
+    np.testing.assert_allclose(store.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL,
+                                           neighbours=0).theta,
+                               naive_idw(NEW_GOAL, GOALS, THETAS), rtol=1e-12)
+    assert store.index_bytes() > 0
