@@ -70,7 +70,8 @@ class System:
         self._overlay = None
 
     def _write_overlay(self):
-        document = {node: {'ros__parameters': values}
+        # '/**/<node>': a bare node name would not match the node inside a namespace
+        document = {f'/**/{node}': {'ros__parameters': values}
                     for node, values in self.overrides.items() if values}
         handle, path = tempfile.mkstemp(prefix='paramlearn-overlay-', suffix='.yaml')
         with os.fdopen(handle, 'w') as stream:

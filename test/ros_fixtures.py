@@ -1,0 +1,55 @@
+"""Shared helpers of the ROS tests: a domain per test module, loopback only, and listeners.
+
+Every module that runs ROS picks its own ``offset``, so modules never hear each other even
+when several test runs share the machine (the domain also depends on the process id).
+"""
+
+import contextlib
+import os
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+
+from paramlearn_ros.ros_common import diagnostic_values, stamp_id
+
+MODULE_DOMAINS = 4  # ROS test modules: offsets 0 .. 3
+
+
+def domain_id(offset):
+    """ROS_DOMAIN_ID of this test process for module ``offset`` (1 .. 180)."""
+    if not 0 <= offset < MODULE_DOMAINS:
+        raise ValueError(f'offset must be in [0, {MODULE_DOMAINS})')
+    return 1 + (os.getpid() % 45) * MODULE_DOMAINS + offset
+
+
+@contextlib.contextmanager
+def ros_environment(offset):
+    """Set ROS_DOMAIN_ID and loopback-only discovery for this process and its children."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv('ROS_DOMAIN_ID', str(domain_id(offset)))
+        patch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+        yield domain_id(offset)
+
+
+class ByStamp:
+    """Messages of one topic on a client node, keyed by their header stamp (the id)."""
+
+    def __init__(self, node, message_type, topic, depth=50):
+        self.messages = {}
+        node.create_subscription(message_type, topic, self._on_message, depth)
+
+    def _on_message(self, message):
+        self.messages[stamp_id(message.header.stamp)] = message
+
+
+class SimulatorStatus(ByStamp):
+    """simulator/status by trial id: (message text, {key: value})."""
+
+    def __init__(self, node):
+        super().__init__(node, DiagnosticArray, 'simulator/status')
+
+    def get(self, trial_id):
+        message = self.messages.get(trial_id)
+        if message is None:
+            return None
+        return message.status[0].message, diagnostic_values(message)
