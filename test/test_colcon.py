@@ -1,0 +1,75 @@
+"""``colcon build`` in a scratch workspace gives the ``ros2 run`` layout of the package."""
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ros_fixtures import domain_id
+
+SOURCE = Path(__file__).resolve().parent.parent
+COLCON = Path(sys.executable).parent / 'colcon'
+PACKAGE_FILES = ('setup.py', 'setup.cfg', 'package.xml', 'README.md', 'resource',
+                 'paramlearn_ros', 'config')
+EXECUTABLES = ('learner', 'knowledge_store', 'simulator', 'paramlearn')
+
+
+@pytest.fixture(scope='module')
+def workspace(tmp_path_factory):
+    """A workspace with a copy of the package source, built with colcon."""
+    root = tmp_path_factory.mktemp('colcon_ws')
+    package = root / 'src' / 'paramlearn_ros'
+    package.mkdir(parents=True)
+    for name in PACKAGE_FILES:
+        source = SOURCE / name
+        if source.is_dir():
+            shutil.copytree(source, package / name,
+                            ignore=shutil.ignore_patterns('__pycache__', '*.pyc'))
+        else:
+            shutil.copy2(source, package / name)
+    environment = dict(os.environ, PATH=f'{COLCON.parent}{os.pathsep}{os.environ["PATH"]}')
+    result = subprocess.run([str(COLCON), 'build', '--base-paths', 'src'], cwd=root,
+                            env=environment, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return root
+
+
+def test_build_puts_the_executables_in_lib_paramlearn_ros(workspace):
+    lib = workspace / 'install' / 'paramlearn_ros' / 'lib' / 'paramlearn_ros'
+    for name in EXECUTABLES:
+        path = lib / name
+        assert path.is_file(), f'{name} missing from {lib}'
+        assert os.access(path, os.X_OK)
+
+
+def test_build_installs_the_configuration_and_the_ament_index(workspace):
+    share = workspace / 'install' / 'paramlearn_ros' / 'share'
+    assert (share / 'ament_index' / 'resource_index' / 'packages' / 'paramlearn_ros').is_file()
+    assert (share / 'paramlearn_ros' / 'package.xml').is_file()
+    assert (share / 'paramlearn_ros' / 'config' / 'planar4.yaml').is_file()
+    assert (share / 'paramlearn_ros' / 'config' / 'urdf' / 'planar4.urdf').is_file()
+
+
+def test_installed_executable_runs_the_installed_package(workspace, tmp_path):
+    """``knowledge_store`` from the install tree starts, and refuses a foreign file."""
+    install = workspace / 'install' / 'paramlearn_ros'
+    site = next((install / 'lib').glob('python*/site-packages'))
+    foreign = tmp_path / 'foreign.db'
+    foreign.write_bytes(b'not a database\n' * 64)
+    environment = dict(os.environ, PYTHONPATH=str(site),
+                       AMENT_PREFIX_PATH=str(install),
+                       ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+                       ROS_DOMAIN_ID=str(domain_id(3)))
+    options = {'env': environment, 'cwd': tmp_path, 'capture_output': True, 'text': True,
+               'timeout': 60}
+    probe = subprocess.run([sys.executable, '-c', 'import paramlearn_ros; '
+                            'print(paramlearn_ros.__file__)'], **options)
+    assert probe.stdout.startswith(str(site))
+    result = subprocess.run([str(install / 'lib' / 'paramlearn_ros' / 'knowledge_store'),
+                             '--ros-args', '-p', f'database:={foreign}'], **options)
+    assert result.returncode == 1
+    assert 'not a usable SQLite database' in result.stderr
+    assert foreign.read_bytes() == b'not a database\n' * 64
