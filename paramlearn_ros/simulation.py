@@ -103,31 +103,36 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     times[-1] = reference.duration
     q_ref, qd_ref = reference.sample(times)
     feedforward = np.diff(qd_ref, axis=0) / np.diff(times)[:, None]
-    q, qd = plant.check_q(q0).copy(), np.asarray(qd0, dtype=float).copy()
-    kept = list(range(0, steps, record_every)) + [steps]
-    log_q, log_qd = np.empty((len(kept), n)), np.empty((len(kept), n))
-    log_qdd, log_tau = np.zeros((len(kept), n)), np.zeros((len(kept), n))
+    # Every step's state is kept (a few kB) so that the loop does only the dynamics; the
+    # limit checks and the decimated record are taken from the arrays afterwards.
+    q_all, qd_all = np.empty((steps + 1, n)), np.empty((steps + 1, n))
+    qdd_all, tau_all, demand = (np.empty((steps, n)) for _ in range(3))
+    q_all[0], qd_all[0] = plant.check_q(q0), np.asarray(qd0, dtype=float)
     effort = np.where(plant.effort_limit > 0, plant.effort_limit, np.inf)
-    saturated = np.zeros(n, dtype=bool)
-    outside = np.zeros(n, dtype=bool)
-    row = 0
+    saturate = check_limits and bool(np.any(np.isfinite(effort)))
+    feedback = kp != 0.0 or kd != 0.0
+    h_all = np.diff(times)
     for k in range(steps):
-        h = times[k + 1] - times[k]
-        u = feedforward[k] + kp * (q_ref[k] - q) + kd * (qd_ref[k] - qd)
-        tau = controller.inverse_dynamics(q, qd, u)  # tau = M^ u + n^ (eqn 16)
-        if check_limits:
-            saturated |= np.abs(tau) > effort
-            tau = np.clip(tau, -effort, effort)
+        h, q, qd = h_all[k], q_all[k], qd_all[k]
+        u = feedforward[k]
+        if feedback:
+            u = u + kp * (q_ref[k] - q) + kd * (qd_ref[k] - qd)
+        demand[k] = controller.inverse_dynamics(q, qd, u)  # tau = M^ u + n^ (eqn 16)
+        tau = np.minimum(np.maximum(demand[k], -effort), effort) if saturate else demand[k]
         qdd = plant.forward_dynamics(q, qd, tau)  # the true robot (eqn 2)
-        if row < len(kept) and kept[row] == k:
-            log_q[row], log_qd[row], log_qdd[row], log_tau[row] = q, qd, qdd, tau
-            row += 1
-        q = q + h * qd + 0.5 * h * h * qdd
-        qd = qd + h * qdd
-        if check_limits:
-            outside |= (q < plant.lower) | (q > plant.upper)
-    log_q[-1], log_qd[-1] = q, qd
-    log_qdd[-1], log_tau[-1] = log_qdd[-2], log_tau[-2]
+        qdd_all[k], tau_all[k] = qdd, tau
+        q_all[k + 1] = q + h * qd + 0.5 * h * h * qdd
+        qd_all[k + 1] = qd + h * qdd
+    q, qd = q_all[-1], qd_all[-1]
+    saturated = outside = np.zeros(n, dtype=bool)
+    if check_limits:
+        saturated = np.any(np.abs(demand) > effort, axis=0)
+        outside = np.any((q_all[1:] < plant.lower) | (q_all[1:] > plant.upper), axis=0)
+    kept = np.arange(0, steps, record_every)
+    log_qdd, log_tau = qdd_all[kept], tau_all[kept]  # the last row repeats the one before
+    log_qdd, log_tau = np.vstack([log_qdd, log_qdd[-1:]]), np.vstack([log_tau, log_tau[-1:]])
+    kept = np.append(kept, steps)
+    log_q, log_qd = q_all[kept], qd_all[kept]
     violations = [f'{plant.joint_names[j]}: effort limit {effort[j]:g} N m exceeded'
                   for j in np.flatnonzero(saturated)]
     violations += [f'{plant.joint_names[j]}: position left '

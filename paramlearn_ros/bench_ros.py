@@ -1,0 +1,388 @@
+"""``paramlearn bench ros``: latencies of the ROS system, against the issue's targets.
+
+Parts (``--parts``, all by default):
+
+- ``round_trip`` — the trial round trip learner -> simulator -> learner: a client builds the
+  feedforward of a theta as the learner does (knots every ``feedforward_period``), publishes
+  it and waits for ``endpoint``, ``trial_state`` and ``trial_record``; also the simulator's
+  real-time factor from ``simulator/status`` (``sim_s``).
+- ``goals`` — goals through the whole system (learner, store, simulator; optionally a
+  mismatched ``--scenario`` so that goals need several trials): per trial the time from the
+  learner's feedforward to its status for that trial, per goal the wall time.
+- ``demo`` — ``paramlearn demo`` as a subprocess, start-up included.
+- ``query`` — interpolation queries against a store of ``--store-size`` synthetic tasks
+  (bulk-filled with :meth:`KnowledgeStore.add_many`), and the store's memory (RSS of the
+  process, and the index size it reports).
+
+Times in ms unless named ``_s``.
+"""
+
+import json
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+from .commands import PAPER_GOALS, Client, System, scenario_parameters
+from .knowledge import KnowledgeStore, LearnedTask
+from .learning import LinearEndpoint, ReducedProblem, random_final_joints
+from .ros_common import diagnostic_values, stamp_id, trajectory_message
+from .setup_config import build_setup, node_parameters
+from .simulation import reference_from_theta
+
+PARTS = ('round_trip', 'goals', 'demo', 'query')
+TARGETS = {'round_trip_median_ms': 30.0, 'real_time_factor_median': 50.0, 'demo_s': 60.0,
+           'query_median_ms': 10.0}  # issue 3
+REPLY_TIMEOUT = 10.0  # [s]
+
+
+def add_arguments(parser):
+    parser.add_argument('--json', required=True, help='write the report here')
+    parser.add_argument('--config', default='planar4.yaml', help='params file (config/*.yaml)')
+    parser.add_argument('--parts', default=','.join(PARTS),
+                        help=f'comma-separated subset of {", ".join(PARTS)}')
+    parser.add_argument('--trials', type=int, default=50, help='round trips measured')
+    parser.add_argument('--scenario', default='mild',
+                        help="true-robot scenario of the goals part ('' for the model)")
+    parser.add_argument('--store-size', type=int, default=100_000,
+                        help='synthetic tasks in the store of the query part')
+    parser.add_argument('--queries', type=int, default=200, help='queries measured')
+    parser.add_argument('--work-dir', help='database, demo output and logs (default: temp)')
+
+
+def statistics(values):
+    """median, p90, mean, min, max and count of a list of numbers."""
+    values = np.asarray(values, dtype=float)
+    if values.size == 0:
+        return {'count': 0}
+    return {'median': float(np.median(values)), 'p90': float(np.percentile(values, 90)),
+            'mean': float(values.mean()), 'min': float(values.min()),
+            'max': float(values.max()), 'count': int(values.size)}
+
+
+class Arrivals:
+    """Messages of several topics on a client, keyed by header stamp, with arrival times."""
+
+    def __init__(self, node, topics):
+        self.messages = {kind: {} for kind in topics}
+        self.times = {kind: {} for kind in topics}
+        for kind, (message_type, topic) in topics.items():
+            node.create_subscription(message_type, topic, self._receiver(kind), 50)
+
+    def _receiver(self, kind):
+        def receive(message):
+            key = stamp_id(message.header.stamp)
+            self.times[kind][key] = time.perf_counter()
+            self.messages[kind][key] = message
+        return receive
+
+    def have(self, key, kinds):
+        return all(key in self.messages[kind] for kind in kinds)
+
+    def forget(self, key):
+        for kind in self.messages:
+            self.messages[kind].pop(key, None)
+            self.times[kind].pop(key, None)
+
+
+# ---------------------------------------------------------------- round trip
+REPLIES = ('endpoint', 'state', 'record')
+
+
+def _trial_topics():
+    return {'endpoint': (PointStamped, 'endpoint'), 'state': (JointState, 'trial_state'),
+            'record': (JointTrajectory, 'trial_record'),
+            'status': (DiagnosticArray, 'simulator/status')}
+
+
+def round_trip(config, trials, log_dir, warm_up=3):
+    """Trial round trips against a simulator node, as the learner runs them."""
+    learner = node_parameters(config, 'learner')
+    setup = build_setup(learner)
+    period = float(learner.get('feedforward_period', 0.01))
+    theta0 = np.asarray(learner.get('initial_theta', np.zeros(setup.structure.dim)), float)
+    problem = setup.problem(setup.robot.fk(setup.q0))  # the goal plays no part in a trial
+    rng = np.random.default_rng(0)
+    system = System(config, log_dir=log_dir).start(['simulator'])
+    rows = []
+    try:
+        with Client(name='bench_round_trip') as client:
+            arrivals = Arrivals(client.node, _trial_topics())
+            publisher = client.node.create_publisher(JointTrajectory, 'feedforward', 10)
+            client.wait_for_system(topics=('feedforward',))
+            for index in range(warm_up + trials):
+                theta = theta0 + 0.1 * rng.standard_normal(theta0.shape)
+                started = time.perf_counter()
+                reference = reference_from_theta(problem, theta, period)
+                stamp = client.ids.next()
+                message = trajectory_message(setup.robot.joint_names, reference.t,
+                                             reference.q, reference.qd, reference.qdd, stamp)
+                publisher.publish(message)
+                published = time.perf_counter()
+                key = stamp_id(stamp)
+                if not client.spin_until(lambda: arrivals.have(key, REPLIES + ('status',)),
+                                         REPLY_TIMEOUT):
+                    raise RuntimeError(f'trial {key}: no reply within {REPLY_TIMEOUT:g} s')
+                replied = max(arrivals.times[kind][key] for kind in REPLIES)
+                status = diagnostic_values(arrivals.messages['status'][key])
+                if index >= warm_up:
+                    rows.append({'round_trip_ms': 1e3 * (replied - started),
+                                 'build_ms': 1e3 * (published - started),
+                                 'sim_s': float(status['sim_s']),
+                                 'knots': len(message.points),
+                                 'record_points': len(arrivals.messages['record'][key].points)})
+                arrivals.forget(key)
+    finally:
+        system.stop()
+    duration = setup.structure.T
+    factors = [duration / r['sim_s'] for r in rows]
+    return {'T_s': duration, 'step_s': float(node_parameters(config, 'simulator')
+                                             .get('step', 0.001)),
+            'feedforward_period_s': period, 'knots': rows[0]['knots'],
+            'record_points': rows[0]['record_points'],
+            'round_trip_ms': statistics([r['round_trip_ms'] for r in rows]),
+            'build_ms': statistics([r['build_ms'] for r in rows]),
+            'simulate_ms': statistics([1e3 * r['sim_s'] for r in rows]),
+            'transport_ms': statistics([r['round_trip_ms'] - r['build_ms'] - 1e3 * r['sim_s']
+                                        for r in rows]),
+            'real_time_factor': statistics(factors)}
+
+
+# --------------------------------------------------------------------- goals
+def goals_end_to_end(config, scenario, goals, log_dir, timeout=120.0, settle=2.0):
+    """The given goals through learner, store and simulator; per-trial and per-goal times."""
+    overrides = {'simulator': scenario_parameters(scenario),
+                 'knowledge_store': {'database': ':memory:'}}
+    system = System(config, overrides, log_dir=log_dir).start()
+    results = []
+    try:
+        with Client(name='bench_goals_end_to_end') as client:
+            arrivals = Arrivals(client.node, {'feedforward': (JointTrajectory, 'feedforward')})
+            client.wait_for_system()
+            client.spin_until(lambda: False, settle)  # discovery between the nodes
+            for goal in goals:
+                results.append(_timed_goal(client, arrivals, goal, timeout))
+    finally:
+        system.stop()
+    latencies = [x for r in results for x in r.pop('trial_ms')]
+    return {'scenario': scenario or 'model', 'goals': results,
+            'trial_ms': statistics(latencies),
+            'overhead_per_trial_ms': statistics(
+                [1e3 * (r['wall_s'] - r['compute_s']) / r['trials'] for r in results
+                 if r['trials']])}
+
+
+def _timed_goal(client, arrivals, goal, timeout):
+    before = set(arrivals.messages['feedforward'])
+    trial_statuses = []
+
+    def on_status(status):
+        if status['state'] in ('learning', 'optimizing'):
+            trial_statuses.append(time.perf_counter())
+    started = time.perf_counter()
+    status = client.send_goal(goal, timeout=timeout, on_status=on_status)
+    wall = time.perf_counter() - started
+    sent = [arrivals.times['feedforward'][k] for k in arrivals.messages['feedforward']
+            if k not in before]
+    trial_ms = ([1e3 * (s - f) for f, s in zip(sent, trial_statuses)]
+                if len(sent) == len(trial_statuses) else [])
+    for key in list(arrivals.messages['feedforward']):
+        arrivals.forget(key)
+    return {'goal': list(goal), 'state': status['state'], 'trials': status.get('trials', 0),
+            'model_iterations': status.get('model_iterations'),
+            'compute_s': float(status.get('compute_s', 0.0)), 'wall_s': wall,
+            'cost': status.get('cost'), 'trial_ms': trial_ms}
+
+
+# ---------------------------------------------------------------------- demo
+def demo_wall_time(work_dir, timeout=300.0):
+    """``paramlearn demo`` in a subprocess, start-up included [s]."""
+    out = Path(work_dir) / 'demo'
+    started = time.perf_counter()
+    result = subprocess.run([sys.executable, '-m', f'{__package__}.cli', 'demo', '--out',
+                             str(out)], capture_output=True, text=True, timeout=timeout)
+    wall = time.perf_counter() - started
+    reported = re.search(r'demo finished in ([0-9.]+) s', result.stdout)
+    goals = []
+    if (out / 'demo.json').is_file():
+        goals = [{'goal': g['goal'], 'state': g['state'], 'trials': g.get('trials'),
+                  'cost': g.get('cost')}
+                 for g in json.loads((out / 'demo.json').read_text())['goals']]
+    return {'wall_s': wall, 'returncode': result.returncode,
+            'reported_s': float(reported.group(1)) if reported else None, 'goals': goals,
+            'stderr_tail': result.stderr[-2000:] if result.returncode else ''}
+
+
+# --------------------------------------------------------------------- query
+def synthetic_tasks(setup, count, seed=0):
+    """``count`` plausible learned tasks: random final postures within the joint limits,
+    their tip positions as goals, and for each the least-cost theta reaching that posture
+    (the weighted minimum-norm solution of :class:`ReducedProblem`). ``trials`` is 0: they
+    were computed, not learned."""
+    problem = setup.problem(setup.robot.fk(setup.q0))
+    criterion = setup.criterion(problem)
+    reduced = ReducedProblem(problem, LinearEndpoint.nominal(problem),
+                             criterion.quadratic_weight(np.zeros(setup.structure.dim)))
+    tasks = []
+    for q_final in random_final_joints(problem, count, seed):
+        theta = reduced.theta(q_final)
+        tasks.append(LearnedTask(setup.robot_name, setup.structure, setup.q0, setup.qd0,
+                                 setup.robot.fk(q_final), theta, criterion.value(theta), 0))
+    return tasks
+
+
+def _memory_kb(pid):
+    """VmRSS and VmHWM [kB] of a process from /proc/<pid>/status."""
+    fields = {}
+    with open(f'/proc/{pid}/status') as stream:
+        for line in stream:
+            key, _, value = line.partition(':')
+            if key in ('VmRSS', 'VmHWM'):
+                fields[key] = int(value.split()[0])
+    return fields
+
+
+def query_latency(config, store_size, queries, work_dir, log_dir, seed=1):
+    """Query round trips against a knowledge_store node holding ``store_size`` tasks."""
+    setup = build_setup(node_parameters(config, 'knowledge_store'))
+    database = Path(work_dir) / f'store_{store_size}.db'
+    for stale in database.parent.glob(database.name + '*'):
+        stale.unlink()
+    started = time.perf_counter()
+    tasks = synthetic_tasks(setup, store_size, seed)
+    generate_s = time.perf_counter() - started
+    store = KnowledgeStore(database)
+    started = time.perf_counter()
+    store.add_many(tasks)
+    fill_s = time.perf_counter() - started
+    store.close()
+    goals = np.array([t.goal for t in tasks])
+    rng = np.random.default_rng(seed)
+    asked = goals[rng.integers(0, len(goals), queries)] + 0.01 * rng.standard_normal(
+        (queries, goals.shape[1]))
+    del tasks
+    system = System(config, {'knowledge_store': {'database': str(database)}},
+                    log_dir=log_dir)
+    started = time.perf_counter()
+    system.start(['knowledge_store'])
+    latencies = []
+    try:
+        with Client(name='bench_query') as client:
+            client.wait_for_system(timeout=120.0, topics=('knowledge_store/query',))
+            ready_s = time.perf_counter() - started
+            success, message = client.call('knowledge_store/summary', timeout=30.0)
+            summary = json.loads(message)
+            _first_answer(client, asked[0])
+            for goal in asked:
+                started = time.perf_counter()
+                found = client.query(goal, timeout=REPLY_TIMEOUT)
+                latencies.append(1e3 * (time.perf_counter() - started))
+                if found is None:
+                    raise RuntimeError('the store answered no knowledge')
+            memory = _memory_kb(system.processes['knowledge_store'].pid)
+    finally:
+        system.stop()
+    return {'tasks': summary['tasks'], 'index_bytes': summary['index_bytes'],
+            'database_bytes': database.stat().st_size, 'rss_kB': memory.get('VmRSS'),
+            'peak_rss_kB': memory.get('VmHWM'), 'generate_s': generate_s, 'fill_s': fill_s,
+            'start_to_ready_s': ready_s, 'query_ms': statistics(latencies)}
+
+
+def _first_answer(client, goal, timeout=30.0):
+    """Query until the store answers: its replies reach us once discovery is complete."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return client.query(goal, timeout=2.0)
+        except RuntimeError:
+            if time.monotonic() > deadline:
+                raise
+
+
+# ----------------------------------------------------------------------- run
+def _targets(report):
+    checks = {}
+    if 'round_trip' in report:
+        checks['round_trip_median_ms'] = report['round_trip']['round_trip_ms']['median']
+        checks['real_time_factor_median'] = report['round_trip']['real_time_factor']['median']
+    if 'demo' in report:
+        checks['demo_s'] = report['demo']['wall_s']
+    if 'query' in report:
+        checks['query_median_ms'] = report['query']['query_ms']['median']
+    return {name: {'measured': value, 'target': TARGETS[name],
+                   'met': bool(value >= TARGETS[name] if name.startswith('real_time')
+                               else value <= TARGETS[name])}
+            for name, value in checks.items()}
+
+
+def run(args):
+    parts = [p for p in args.parts.split(',') if p]
+    unknown = sorted(set(parts) - set(PARTS))
+    if unknown:
+        raise ValueError(f'unknown parts {unknown}; choose from {PARTS}')
+    if args.trials < 1 or args.queries < 1 or args.store_size < 1:
+        raise ValueError('--trials, --queries and --store-size must be >= 1')
+    with tempfile.TemporaryDirectory(prefix='paramlearn-bench-ros-') as temporary:
+        work = Path(args.work_dir or temporary)
+        work.mkdir(parents=True, exist_ok=True)
+        logs = work / 'logs'
+        report = {'config': args.config}
+        if 'round_trip' in parts:
+            _progress('trial round trips')
+            report['round_trip'] = round_trip(args.config, args.trials, logs / 'round_trip')
+        if 'goals' in parts:
+            _progress(f'goals end to end ({args.scenario or "model"})')
+            report['goals'] = goals_end_to_end(args.config, args.scenario, PAPER_GOALS,
+                                               logs / 'goals')
+        if 'demo' in parts:
+            _progress('paramlearn demo')
+            report['demo'] = demo_wall_time(work)
+        if 'query' in parts:
+            _progress(f'queries against {args.store_size} tasks')
+            report['query'] = query_latency(args.config, args.store_size, args.queries, work,
+                                            logs / 'query')
+    report['targets'] = _targets(report)
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2))
+    _print_summary(report)
+    return 0
+
+
+def _progress(text):
+    print(f'bench ros: {text}', flush=True)
+
+
+def _print_summary(report):
+    if 'round_trip' in report:
+        r = report['round_trip']
+        print(f'trial round trip: median {r["round_trip_ms"]["median"]:.1f} ms, '
+              f'p90 {r["round_trip_ms"]["p90"]:.1f} ms (build {r["build_ms"]["median"]:.1f}, '
+              f'simulate {r["simulate_ms"]["median"]:.1f}, transport '
+              f'{r["transport_ms"]["median"]:.1f}); simulator '
+              f'{r["real_time_factor"]["median"]:.0f}x real time '
+              f'(min {r["real_time_factor"]["min"]:.0f}x)')
+    if 'goals' in report:
+        g = report['goals']
+        print(f'goals ({g["scenario"]}): trial through the learner median '
+              f'{g["trial_ms"].get("median", float("nan")):.1f} ms; trials '
+              f'{[x["trials"] for x in g["goals"]]}')
+    if 'demo' in report:
+        print(f'paramlearn demo: {report["demo"]["wall_s"]:.1f} s '
+              f'(exit {report["demo"]["returncode"]})')
+    if 'query' in report:
+        q = report['query']
+        print(f'query against {q["tasks"]} tasks: median {q["query_ms"]["median"]:.2f} ms, '
+              f'p90 {q["query_ms"]["p90"]:.2f} ms; store RSS {q["rss_kB"] / 1024:.0f} MiB, '
+              f'index {q["index_bytes"] / 2 ** 20:.1f} MiB, ready in '
+              f'{q["start_to_ready_s"]:.1f} s')
+    for name, check in report['targets'].items():
+        print(f'  {name}: {check["measured"]:.3g} (target {check["target"]:g}) '
+              f'{"met" if check["met"] else "MISSED"}')
