@@ -101,7 +101,7 @@ def _reference_samples(problem, settings, theta, t):
 
 
 def closed_loop_sensitivity(problem, settings, plant, theta):
-    """q_T(theta) [rad] of the simulated closed loop and its exact d q_T / d theta (n x d).
+    """The simulated closed loop (a SimulationResult) and its exact d q_T / d theta (n x d).
 
     A tangent-linear pass along the simulated run: the step map of simulation.simulate
     (torque held over a step, ``q += h qd + h^2/2 qdd``, ``qd += h qdd``) differentiated with
@@ -135,7 +135,15 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
                 + inverse_mass @ dtau)
         dq = dq + h * dqd + 0.5 * h * h * dqdd
         dqd = dqd + h * dqdd
-    return run.q_final, dq
+    return run, dq
+
+
+def path_excursion(problem, record, bias=None):
+    """Largest excursion [rad] of a recorded path beyond the joint limits (0 inside); a
+    final-joint ``bias`` [rad] is blended in linearly in time, as the prediction shifts q_T."""
+    q = record.q if bias is None else record.q + np.outer(record.t / problem.structure.T, bias)
+    robot = problem.robot
+    return float(max(np.max(q - robot.upper), np.max(robot.lower - q), 0.0))
 
 
 # ------------------------------------------------------------ identification
@@ -196,7 +204,7 @@ class Identification:
 
 # ------------------------------------------------------------------- planning
 def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured=None,
-                     endpoint_tolerance=1e-6, cost_tolerance=1e-8, max_iterations=20):
+                     endpoint_tolerance=1e-6, cost_tolerance=1e-6, max_iterations=20):
     """The optimum of ``criterion`` reaching the goal on the predicted closed loop.
 
     The prediction of q_T(theta) is the controller on ``plant`` simulated, shifted through
@@ -205,37 +213,48 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     solves the reduced problem on the linear map, seeded by ``seeds`` the first time and by
     the last solution after; its fixed point is a KKT point of the nonlinear problem. Stops
     when the prediction at the current theta meets the goal to ``endpoint_tolerance`` [m]
-    and the last step changed the cost by less than ``cost_tolerance`` relative.
-    Returns (theta or None when the goal is unreachable, model iterations).
+    and the last step changed the cost by less than ``cost_tolerance`` relative, or after
+    ``max_iterations`` plans. Returns (theta, model iterations, '') or, when there is no
+    plan or the predicted path of the last one leaves the joint limits, (None, its, reason).
     """
     theta = problem.structure.check_theta(theta).copy()
     bias, previous_cost, iterations = None, np.inf, 0
-    for _ in range(max_iterations):
-        q_final, gain = closed_loop_sensitivity(problem, settings, plant, theta)
+    for count in range(max_iterations + 1):
+        run, gain = closed_loop_sensitivity(problem, settings, plant, theta)
         if bias is None:
-            bias = np.zeros_like(q_final) if measured is None else measured - q_final
-        predicted = q_final + bias
+            bias = np.zeros_like(run.q_final) if measured is None else measured - run.q_final
+        predicted = run.q_final + bias
         cost = criterion.value(theta)
         error = np.linalg.norm(problem.robot.fk(predicted) - problem.goal)
-        if error < endpoint_tolerance and abs(previous_cost - cost) <= cost_tolerance * cost:
+        if count == max_iterations or (error < endpoint_tolerance
+                                       and abs(previous_cost - cost) <= cost_tolerance * cost):
             break
         endpoint_map = LinearEndpoint(predicted - gain @ theta, gain)
-        planned, count = plan_optimal(problem, criterion, endpoint_map, seeds)
-        iterations += count + 1
+        planned, planning = plan_optimal(problem, criterion, endpoint_map, seeds)
+        iterations += planning + 1
         if planned is None:
-            return None, iterations
+            return None, iterations, 'the goal is not reachable on the identified model'
         theta, previous_cost, seeds = planned, cost, [endpoint_map(planned)]
-    return theta, iterations
+    excursion = path_excursion(problem, run.record, bias)
+    if excursion > 0:
+        return None, iterations, (f'the predicted path leaves the joint limits by '
+                                  f'{excursion:.3g} rad')
+    return theta, iterations, ''
 
 
 def learn_adaptive(problem, criterion, execute, settings, theta_start=None, knowledge=(),
                    random_starts=32, tolerance=1e-4, max_trials=20, on_trial=None, seed=0,
-                   regularisation=1e-10):
+                   regularisation=1e-10, start_learned=False, identification=None):
     """Learn the task on a robot that differs from the controller's model (module doc).
 
     ``execute`` should report the executed trajectory (TrialResult.record, a TrialRecord);
     without it only the measured final joints correct the nominal plant's prediction.
-    Converged when the measured endpoint error [m] is below ``tolerance``.
+    Converged when the measured endpoint error [m] is below ``tolerance``. With
+    ``start_learned`` (``theta_start`` was learned for this very goal) the first trial runs
+    ``theta_start`` as it is instead of the nominal plan. ``identification`` (an
+    :class:`Identification` of the controller's model) carries the trials of earlier tasks
+    on the same robot and is extended with this task's; when it holds data, the first trial
+    is planned on the identified plant already.
     """
     if settings.controller.nq != problem.robot.nq:
         raise ValueError('the controller model does not match the problem robot')
@@ -247,25 +266,36 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
         seeds += list(random_final_joints(problem, random_starts, seed))
     if not seeds:
         raise ValueError('no seed: give theta_start, knowledge or random_starts > 0')
-    identification = Identification(settings.controller, regularisation)
-    plant = settings.controller
-    theta, iterations = plan_optimal(problem, criterion, nominal_map, seeds)  # eqn (18)
-    session.result.model_iterations += iterations
-    if theta is None:
-        return session.finish(False, 'the goal is not reachable on the model')
+    if identification is None:
+        identification = Identification(settings.controller, regularisation)
+    elif identification.nominal.nq != problem.robot.nq:
+        raise ValueError('the identification is of another robot')
+    plant = identification.model() if identification.samples else settings.controller
+    if start_learned and theta_start is not None:
+        theta = problem.structure.check_theta(theta_start)
+    else:
+        theta, iterations = plan_optimal(problem, criterion, nominal_map, seeds)  # eqn (18)
+        session.result.model_iterations += iterations
+        reason = 'the goal is not reachable on the model'
+        if theta is not None and identification.samples:
+            theta, iterations, reason = plan_closed_loop(
+                problem, criterion, settings, plant, theta, seeds,
+                endpoint_tolerance=0.01 * tolerance)
+            session.result.model_iterations += iterations
+        if theta is None:
+            return session.finish(False, reason)
     try:
         measured = session.trial(theta, 'learning')
         while session.result.history[-1].endpoint_error >= tolerance:
             if measured.record is not None:
                 identification.add(measured.record)
                 plant = identification.model()
-            theta, iterations = plan_closed_loop(
+            theta, iterations, reason = plan_closed_loop(
                 problem, criterion, settings, plant, theta, seeds, measured.q_final,
                 endpoint_tolerance=0.01 * tolerance)
             session.result.model_iterations += iterations
-            if theta is None:
-                return session.finish(False, 'the goal is not reachable on the identified '
-                                             'model')
+            if theta is None:  # never execute what the prediction says misses or leaves limits
+                return session.finish(False, reason)
             seeds = [measured.q_final]
             measured = session.trial(theta, 'optimizing')
         return session.finish(True)
@@ -308,8 +338,8 @@ def true_optimum(problem, criterion, settings, plant, theta_start=None, starts=4
         key = theta.tobytes()
         if key not in cache:
             cache.clear()
-            q_final, gain = closed_loop_sensitivity(problem, settings, plant, theta)
-            cache[key] = (robot.fk(q_final) - goal, robot.jacobian(q_final) @ gain)
+            run, gain = closed_loop_sensitivity(problem, settings, plant, theta)
+            cache[key] = (robot.fk(run.q_final) - goal, robot.jacobian(run.q_final) @ gain)
         return cache[key]
 
     best, best_cost = None, np.inf
