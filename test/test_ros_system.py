@@ -1,9 +1,10 @@
 """The ROS system end to end: the three nodes as child processes, driven as a user would.
 
 Two systems share this module's ROS domain: the default one (file database, the paper's
-example) and, under the namespace ``/paced``, one with a real-time simulator, a queue of
-one goal and a short trial timeout for the overflow and crash tests. Every wait has a
-timeout; the store and the simulator are killed with SIGKILL where a crash is the point.
+example) and, under the namespace ``/paced``, one whose simulator is the ``mild`` scenario
+paced to real time, with a queue of one goal and a short trial timeout, for the mismatch,
+overflow and crash tests. Every wait has a timeout; the store and the simulator are killed
+with SIGKILL where a crash is the point.
 """
 
 import hashlib
@@ -19,7 +20,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
-from paramlearn_ros.commands import Client, System
+from paramlearn_ros.commands import Client, System, scenario_parameters
 from paramlearn_ros.knowledge import KnowledgeStore, LearnedTask
 from paramlearn_ros.ros_common import stamp_id, task_point, trajectory_message
 from paramlearn_ros.simulation import reference_from_theta
@@ -30,6 +31,7 @@ TOLERANCE = 1e-4  # endpoint_tolerance of the learner in config/planar4.yaml [m]
 GOAL_TIMEOUT = 60.0
 PACED = '/paced'
 PACED_TRIAL_TIMEOUT = 2.0  # [s], longer than one real-time replay (T = 1 s)
+PACED_GOAL = [2.0, 1.5]
 QUERY_TIMEOUT = 2.0  # [s] the learner waits for the store's answer and acknowledgement
 
 
@@ -158,26 +160,17 @@ def learned():
 @pytest.fixture(scope='module')
 def paced(domain, files):
     overrides = {'knowledge_store': {'database': ':memory:'},
-                 'simulator': {'real_time': True},
+                 'simulator': {**scenario_parameters('mild'), 'real_time': True},
                  'learner': {'queue_size': 1, 'trial_timeout': PACED_TRIAL_TIMEOUT}}
     system = System(CONFIG, overrides, namespace=PACED, log_dir=files / 'paced_logs').start()
     probe = Probe(PACED)
     try:
         probe.client.wait_for_system()
-        _warm_up(probe)
+        _until_linked(probe, PACED_GOAL, [])
         yield system, probe
     finally:
         probe.close()
         system.stop()
-
-
-def _warm_up(probe, attempts=3):
-    """One goal through a fresh system, repeated while discovery is still going on."""
-    for _ in range(attempts):
-        status, _ = probe.goal([2.0, 1.5], timeout=30.0)
-        if status['state'] == 'converged':
-            return
-    raise RuntimeError(f'the system does not converge a goal: {status}')
 
 
 # ------------------------------------------------------------ learning goals
@@ -356,7 +349,15 @@ def test_corrupt_or_foreign_database_stops_the_store_and_is_left_unchanged(domai
     assert sorted(p.name for p in tmp_path.iterdir()) == ['knowledge.db', 'logs']
 
 
-# ------------------------------------------------------- queue and crashes
+# ------------------------------------------- a robot unlike its model, crashes
+def test_second_visit_on_a_robot_unlike_the_model_needs_one_trial(paced):
+    _, probe = paced
+    status, trial_ids = probe.goal(PACED_GOAL)  # learned on this robot by the fixture
+    assert status['state'] == 'converged' and len(status['knowledge']) >= 1
+    assert status['trials'] == len(trial_ids) == 1
+    assert status['endpoint_error'] < TOLERANCE
+
+
 def test_queue_overflow_is_rejected_never_dropped(paced):
     _, probe = paced
     client = probe.client
