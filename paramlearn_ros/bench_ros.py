@@ -74,8 +74,13 @@ class Arrivals:
     def __init__(self, node, topics):
         self.messages = {kind: {} for kind in topics}
         self.times = {kind: {} for kind in topics}
-        for kind, (message_type, topic) in topics.items():
-            node.create_subscription(message_type, topic, self._receiver(kind), 50)
+        self.subscriptions = [node.create_subscription(message_type, topic,
+                                                       self._receiver(kind), 50)
+                              for kind, (message_type, topic) in topics.items()]
+
+    def heard(self):
+        """Every topic has a matched publisher (discovery is complete for our side)."""
+        return all(s.get_publisher_count() > 0 for s in self.subscriptions)
 
     def _receiver(self, kind):
         def receive(message):
@@ -117,7 +122,9 @@ def round_trip(config, trials, log_dir, warm_up=3):
         with Client(name='bench_round_trip') as client:
             arrivals = Arrivals(client.node, _trial_topics())
             publisher = client.node.create_publisher(JointTrajectory, 'feedforward', 10)
-            client.wait_for_system(topics=('feedforward',))
+            if not client.spin_until(
+                    lambda: publisher.get_subscription_count() > 0 and arrivals.heard(), 60.0):
+                raise RuntimeError('the simulator did not come up within 60 s')
             for index in range(warm_up + trials):
                 theta = theta0 + 0.1 * rng.standard_normal(theta0.shape)
                 started = time.perf_counter()

@@ -1,0 +1,82 @@
+"""``paramlearn bench ros`` on a small scale: the report's structure and its consistency.
+
+The figures themselves are the benchmark's business; here the synthetic store is checked
+against the closed-form endpoint of the monomial structure, and the report against itself.
+"""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from core_fixtures import paper_setup, planar_fk
+from paramlearn_ros import bench_ros
+from ros_fixtures import ros_environment
+
+STORE_SIZE = 300
+
+
+def test_synthetic_tasks_reach_their_goals_on_the_model():
+    setup = paper_setup()
+    T, n = setup.structure.T, setup.robot.nq
+    tasks = bench_ros.synthetic_tasks(setup, 20, seed=4)
+    for task in tasks:
+        theta = task.theta.reshape(n, setup.structure.size)
+        # q_T = q0 + int int (th0 + th1 t + th2 t^2) = q0 + th0 T^2/2 + th1 T^3/6 + th2 T^4/12
+        q_final = setup.q0 + theta @ np.array([T ** 2 / 2, T ** 3 / 6, T ** 4 / 12])
+        np.testing.assert_allclose(planar_fk(q_final), task.goal, atol=1e-9)
+        assert task.trials == 0 and task.cost >= 0  # the first: the zero-effort posture
+    assert len({tuple(t.goal) for t in tasks}) == len(tasks)
+
+
+def test_statistics_against_numpy():
+    values = [3.0, 1.0, 2.0, 10.0]
+    stats = bench_ros.statistics(values)
+    assert stats == {'median': 2.5, 'p90': pytest.approx(np.percentile(values, 90)),
+                     'mean': 4.0, 'min': 1.0, 'max': 10.0, 'count': 4}
+    assert bench_ros.statistics([]) == {'count': 0}
+
+
+@pytest.fixture(scope='module')
+def report(tmp_path_factory):
+    directory = tmp_path_factory.mktemp('bench_ros')
+    parser = argparse.ArgumentParser()
+    bench_ros.add_arguments(parser)
+    args = parser.parse_args(['--json', str(directory / 'ros.json'), '--parts',
+                              'round_trip,query', '--trials', '5', '--store-size',
+                              str(STORE_SIZE), '--queries', '10', '--work-dir',
+                              str(directory / 'work')])
+    with ros_environment(4):
+        assert bench_ros.run(args) == 0
+    return json.loads((directory / 'ros.json').read_text())
+
+
+def test_round_trip_report_is_consistent(report):
+    trip = report['round_trip']
+    assert trip['round_trip_ms']['count'] == 5
+    assert trip['knots'] == 101 and trip['record_points'] == 101  # 10 ms knots and record
+    assert trip['round_trip_ms']['p90'] >= trip['round_trip_ms']['median'] > 0
+    # every part of a round trip is inside it
+    assert trip['round_trip_ms']['min'] >= trip['simulate_ms']['min'] > 0
+    assert trip['real_time_factor']['max'] == pytest.approx(
+        1e3 * trip['T_s'] / trip['simulate_ms']['min'])
+
+
+def test_query_report_counts_the_store_and_its_index(report):
+    query = report['query']
+    assert query['tasks'] == STORE_SIZE
+    # the index: goals (2), thetas (12) and ids, float64 / int64, per task
+    assert query['index_bytes'] == STORE_SIZE * 8 * (2 + paper_setup().structure.dim + 1)
+    assert query['rss_kB'] > query['index_bytes'] / 1024
+    assert query['query_ms']['count'] == 10
+
+
+def test_targets_name_what_was_measured(report):
+    targets = report['targets']
+    assert set(targets) == {'round_trip_median_ms', 'real_time_factor_median',
+                            'query_median_ms'}
+    for check in targets.values():
+        assert check['met'] == (check['measured'] >= check['target']
+                                if check is targets['real_time_factor_median']
+                                else check['measured'] <= check['target'])
