@@ -28,8 +28,9 @@ import pinocchio as pin
 import yaml
 from scipy.optimize import minimize
 
-from .learning import (LinearEndpoint, TrialBudgetExceeded, TrialResult,
-                       _Session, find_feasible, plan_optimal, random_final_joints)
+from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, TrialResult,
+                       _Session, find_feasible, learn_optimal, plan_optimal,
+                       random_final_joints)
 from .robot import RobotModel
 from .setup_config import config_path, node_parameters
 from .simulation import reference_from_theta, simulate
@@ -71,25 +72,32 @@ class ControllerSettings:
                    float(simulator.get('kp', 0.0)), float(simulator.get('kd', 0.0)),
                    float(learner.get('feedforward_period', 0.01)))
 
-    def run(self, problem, plant, theta, dt=None):
+    def run(self, problem, plant, theta, record_every=1):
         """One simulated trial of ``theta`` on ``plant`` (a SimulationResult)."""
         if plant.nq != self.controller.nq or problem.robot.nq != plant.nq:
             raise ValueError('controller, plant and problem must have the same joints')
         reference = reference_from_theta(problem, theta, self.period)
         return simulate(self.controller, plant, reference, problem.q0, problem.qd0,
-                        dt or self.dt, self.kp, self.kd)
+                        self.dt, self.kp, self.kd, record_every)
 
 
 class SimulatedTrials:
-    """A trial executor on a simulated plant; reports the recorded trajectory too."""
+    """A trial executor on a simulated plant, like the simulator node: reports the
+    trajectory recorded every ``record_every`` steps, and keeps each trial's reported
+    limit violations in :attr:`violations`."""
 
-    def __init__(self, problem, settings, plant):
+    def __init__(self, problem, settings, plant, record_every=1):
         self.problem, self.settings, self.plant = problem, settings, plant
-        self.count = 0
+        self.record_every = record_every
+        self.violations = []
+
+    @property
+    def count(self):
+        return len(self.violations)
 
     def __call__(self, theta):
-        self.count += 1
-        run = self.settings.run(self.problem, self.plant, theta)
+        run = self.settings.run(self.problem, self.plant, theta, self.record_every)
+        self.violations.append(run.limit_violations)
         return TrialResult(np.asarray(theta, float).copy(), run.endpoint, run.q_final,
                            run.qd_final, run.record)
 
@@ -247,11 +255,11 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                    regularisation=1e-10, start_learned=False, identification=None):
     """Learn the task on a robot that differs from the controller's model (module doc).
 
-    ``execute`` should report the executed trajectory (TrialResult.record, a TrialRecord);
-    without it only the measured final joints correct the nominal plant's prediction.
-    Converged when the measured endpoint error [m] is below ``tolerance``. With
-    ``start_learned`` (``theta_start`` was learned for this very goal) the first trial runs
-    ``theta_start`` as it is instead of the nominal plan. ``identification`` (an
+    ``execute`` must report the executed trajectory (TrialResult.record, a TrialRecord,
+    possibly decimated): learning stops unconverged after a trial without one. Converged
+    when the measured endpoint error [m] is below ``tolerance``. With ``start_learned``
+    (``theta_start`` was learned for this very goal) the first trial runs ``theta_start`` as
+    it is instead of the nominal plan. ``identification`` (an
     :class:`Identification` of the controller's model) carries the trials of earlier tasks
     on the same robot and is extended with this task's; when it holds data, the first trial
     is planned on the identified plant already.
@@ -287,9 +295,11 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     try:
         measured = session.trial(theta, 'learning')
         while session.result.history[-1].endpoint_error >= tolerance:
-            if measured.record is not None:
-                identification.add(measured.record)
-                plant = identification.model()
+            if measured.record is None:
+                return session.finish(False, 'the trial reported no trajectory record to '
+                                             'identify the plant from')
+            identification.add(measured.record)
+            plant = identification.model()
             theta, iterations, reason = plan_closed_loop(
                 problem, criterion, settings, plant, theta, seeds, measured.q_final,
                 endpoint_tolerance=0.01 * tolerance)
@@ -372,45 +382,60 @@ def load_scenarios(path='scenarios.yaml'):
 
 
 def scenario_report(setup, settings, goals, scenarios, tolerance=1e-4, max_trials=30,
-                    random_starts=32, baseline_tolerance=1e-6, with_optimum=True):
+                    random_starts=32, baseline_tolerance=1e-6, with_optimum=True,
+                    record_every=1, share_identification=False):
     """Measure learning under plant mismatch; one dict per (scenario, goal).
 
-    ``scenarios`` maps names to RobotModel.perturbed arguments (see :func:`load_scenarios`).
-    Each dict holds the adaptive learner's ``trials``, ``cost``, ``endpoint_error`` [m],
-    ``compute_s``, ``model_iterations``, ``converged``; the model optimum's
-    ``nominal_cost``; plain learning's (pinv feasibility from the model optimum until
-    J_f < ``baseline_tolerance``) ``baseline_trials`` and ``baseline_cost``; and with
-    ``with_optimum`` the yardstick ``true_cost`` (:func:`true_optimum`), its ``true_s``
-    and ``cost_gap`` = cost / true_cost - 1.
+    ``scenarios`` maps names to RobotModel.perturbed arguments (see :func:`load_scenarios`);
+    trials run on :class:`SimulatedTrials` recording every ``record_every`` steps. Each dict
+    holds the adaptive learner's ``trials``, ``cost``, ``endpoint_error`` [m] (measured),
+    ``compute_s``, ``model_iterations``, ``converged``, ``reason`` and
+    ``limit_violations`` (trials whose execution left a joint or effort limit); the model
+    optimum's ``nominal_cost``; plain learning's (pinv feasibility from the model optimum
+    until J_f < ``baseline_tolerance``) ``baseline_trials``, ``baseline_cost``,
+    ``baseline_converged``; with ``with_optimum`` the yardstick ``true_cost``
+    (:func:`true_optimum`, None when not found), its ``true_s`` [s], the excursion of its
+    path beyond the joint limits ``true_path_excursion`` [rad] and ``cost_gap`` =
+    cost / true_cost - 1. With ``share_identification`` the goals of a scenario are learned
+    in turn with one :class:`Identification`, so later goals start from what earlier ones
+    taught.
     """
     rows = []
     for name, perturbation in scenarios.items():
         plant = settings.controller.perturbed(**perturbation)
+        shared = Identification(settings.controller) if share_identification else None
         for goal in goals:
             problem = setup.problem(goal)
             criterion = setup.criterion(problem)
-            result = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings,
-                                                                        plant),
-                                    settings, random_starts=random_starts,
-                                    tolerance=tolerance, max_trials=max_trials)
-            nominal = result.history[0].theta if result.history else None
+            execute = SimulatedTrials(problem, settings, plant, record_every)
+            result = learn_adaptive(problem, criterion, execute, settings,
+                                    random_starts=random_starts, tolerance=tolerance,
+                                    max_trials=max_trials, identification=shared)
             row = {'scenario': name, 'goal': [float(g) for g in problem.goal],
                    'trials': result.trials, 'cost': result.cost,
                    'endpoint_error': result.endpoint_error, 'compute_s': result.compute_s,
                    'model_iterations': result.model_iterations,
-                   'converged': result.converged,
-                   'nominal_cost': criterion.value(nominal) if nominal is not None else None}
-            if nominal is not None:
-                plain = find_feasible(problem, criterion, SimulatedTrials(problem, settings,
-                                                                          plant),
-                                      nominal, 'pinv', baseline_tolerance, max_trials)
+                   'converged': result.converged, 'reason': result.reason,
+                   'limit_violations': sum(1 for found in execute.violations if found)}
+            nominal = learn_optimal(problem, criterion, ModelExecutor(problem),
+                                    random_starts=random_starts)
+            row['nominal_cost'] = nominal.cost if nominal.converged else None
+            if nominal.converged:
+                plain = find_feasible(problem, criterion,
+                                      SimulatedTrials(problem, settings, plant, record_every),
+                                      nominal.theta, 'pinv', baseline_tolerance, max_trials)
                 row.update(baseline_trials=plain.trials, baseline_cost=plain.cost,
                            baseline_converged=plain.converged)
             if with_optimum:
                 started = time.perf_counter()
-                _, true_cost = true_optimum(problem, criterion, settings, plant,
-                                            result.theta, random_starts=random_starts)
-                row.update(true_cost=true_cost, true_s=time.perf_counter() - started,
-                           cost_gap=result.cost / true_cost - 1.0)
+                theta, true_cost = true_optimum(problem, criterion, settings, plant,
+                                                result.theta, random_starts=random_starts)
+                found = theta is not None
+                row.update(
+                    true_cost=true_cost if found else None,
+                    true_s=time.perf_counter() - started,
+                    true_path_excursion=path_excursion(
+                        problem, settings.run(problem, plant, theta).record) if found else None,
+                    cost_gap=result.cost / true_cost - 1.0 if found else None)
             rows.append(row)
     return rows
