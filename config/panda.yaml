@@ -19,6 +19,11 @@
     final_time: 1.5
     cost_weighting: inertia
     cost_weights: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    # The simulator's controller: both the simulator and the learner (whose adaptive
+    # method predicts trials with it) read these.
+    step: 0.001
+    kp: 0.0
+    kd: 0.0
 
 knowledge_store:
   ros__parameters:
@@ -43,9 +48,6 @@ learner:
 
 simulator:
   ros__parameters:
-    step: 0.001
-    kp: 0.0
-    kd: 0.0
     mass_scale: 1.0
     tip_payload: 0.0
     viscous_friction: 0.0

@@ -15,6 +15,11 @@
     final_time: 1.0
     cost_weighting: constant
     cost_weights: [4.0, 3.0, 2.0, 1.0]
+    # The simulator's controller: both the simulator and the learner (whose adaptive
+    # method predicts trials with it) read these.
+    step: 0.001
+    kp: 0.0
+    kd: 0.0
 
 knowledge_store:
   ros__parameters:
@@ -38,9 +43,6 @@ learner:
 
 simulator:
   ros__parameters:
-    step: 0.001
-    kp: 0.0
-    kd: 0.0
     mass_scale: 1.0
     tip_payload: 0.0
     viscous_friction: 0.0

@@ -18,8 +18,10 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
+from .adaptation import ControllerSettings, learn_adaptive
+from .knowledge import EXACT_HIT
 from .learning import (FEASIBLE_METHODS, TrialResult, feedback_theta, find_feasible,
-                       learn_optimal, optimize_projection)
+                       optimize_projection)
 from .ros_common import (StampSequence, declare, declare_task_setup, diagnostic,
                          diagnostic_values, joint_state_vectors, named_vector, point_message,
                          pick, read_named, record_from_message, run_node, stamp_id, stamp_key,
@@ -104,6 +106,10 @@ class LearnerNode(Node):
         queue_size = declare(self, 'queue_size', 16, 'Goals waiting beyond this are rejected.')
         self.period = declare(self, 'feedforward_period', 0.01,
                               'Knot spacing of the published feedforward [s].')
+        self.controller = ControllerSettings(
+            s.robot, declare(self, 'step', 0.001, "The simulator's control step [s]."),
+            declare(self, 'kp', 0.0, "The simulator's PD stiffness [1/s^2]."),
+            declare(self, 'kd', 0.0, "The simulator's PD damping [1/s]."), self.period)
         self._check_parameters(queue_size)
         self._labels = theta_labels(s.robot.joint_names, s.structure.size)
         self._goal_labels = [f'goal/{a}' for a in s.robot.task_axes]
@@ -116,13 +122,16 @@ class LearnerNode(Node):
         self.learned_pub = self.create_publisher(JointState, 'learned', 10)
         self.status_pub = self.create_publisher(DiagnosticArray, 'learner/status', 10)
         self.create_subscription(PointStamped, 'goal', self.on_goal, 10)
-        self.create_subscription(PointStamped, 'endpoint', self._reply('endpoint'), 10)
-        self.create_subscription(JointState, 'trial_state', self._reply('state'), 10)
-        self.create_subscription(JointTrajectory, 'trial_record', self._reply('record'), 10)
+        self._trial_replies = [  # a trial is sent once all of these hear the simulator
+            self.create_subscription(PointStamped, 'endpoint', self._reply('endpoint'), 10),
+            self.create_subscription(JointState, 'trial_state', self._reply('state'), 10),
+            self.create_subscription(JointTrajectory, 'trial_record', self._reply('record'),
+                                     10)]
         self.create_subscription(DiagnosticArray, 'simulator/status', self.on_simulator, 10)
-        self.create_subscription(JointState, 'knowledge_store/estimate',
-                                 self._reply('estimate'), 10)
-        self.create_subscription(DiagnosticArray, 'knowledge_store/stored', self.on_stored, 10)
+        self._estimate_sub = self.create_subscription(JointState, 'knowledge_store/estimate',
+                                                      self._reply('estimate'), 10)
+        self._stored_sub = self.create_subscription(DiagnosticArray, 'knowledge_store/stored',
+                                                    self.on_stored, 10)
         self._worker = threading.Thread(target=self._work, name='learner', daemon=True)
         self._running = True
         self._worker.start()
@@ -243,12 +252,13 @@ class LearnerNode(Node):
     def _run_method(self, problem, criterion, execute, estimate, on_trial):
         warm = estimate is not None
         if self.method == 'ours':
-            return learn_optimal(
-                problem, criterion, execute,
+            return learn_adaptive(
+                problem, criterion, execute, self.controller,
                 theta_start=estimate['theta'] if warm else self._cold_theta(problem),
                 knowledge=estimate['neighbours'] if warm else (),
                 random_starts=self.warm_random_starts if warm else self.random_starts,
-                tolerance=self.tolerance, max_trials=self.max_trials, on_trial=on_trial)
+                tolerance=self.tolerance, max_trials=self.max_trials, on_trial=on_trial,
+                start_learned=warm and estimate['learned'])
         theta = estimate['theta'] if warm else self._cold_theta(problem)
         feasible = find_feasible(problem, criterion, execute, theta, self.feasible_method,
                                  self.tolerance ** 2, self.max_trials, on_trial)
@@ -270,11 +280,12 @@ class LearnerNode(Node):
         return self.initial_theta
 
     def _query(self, goal):
-        """The store's estimate: {'theta', 'neighbours', 'ids'}; None without knowledge."""
+        """The store's estimate: {'theta', 'neighbours', 'ids', 'learned'} (learned: this very
+        goal is stored); None without knowledge."""
         stamp = self.ids.next()
         key = stamp_key(stamp)
         self.replies.expect(key, ['estimate'])
-        if not _wait_for_subscriber(self.query_pub, self.query_timeout):
+        if not _wait_for_subscriber(self.query_pub, self.query_timeout, [self._estimate_sub]):
             self.replies.wait(key, 0.0)
             self.get_logger().warning('no knowledge store is running; cold start')
             return None
@@ -292,10 +303,12 @@ class LearnerNode(Node):
                    if name.startswith('neighbour/') and name.count('/') == 1]
             neighbours = [pick(values, [f'neighbour/{i}/{label}' for label in self._labels])
                           for i in ids]
+            distances = pick(values, [f'neighbour/{i}' for i in ids])
         except ValueError as error:
             self.get_logger().error(f'malformed estimate ignored: {error}')
             return None
-        return {'theta': theta, 'ids': ids, 'neighbours': neighbours}
+        return {'theta': theta, 'ids': ids, 'neighbours': neighbours,
+                'learned': bool(ids) and float(distances.min()) <= EXACT_HIT}
 
     def _trial_executor(self, problem):
         names = self.setup.robot.joint_names
@@ -305,7 +318,8 @@ class LearnerNode(Node):
             stamp = self.ids.next()
             key = stamp_key(stamp)
             self.replies.expect(key, ['endpoint', 'state', 'record'])
-            if not _wait_for_subscriber(self.feedforward_pub, self.trial_timeout):
+            if not _wait_for_subscriber(self.feedforward_pub, self.trial_timeout,
+                                        self._trial_replies):
                 self.replies.wait(key, 0.0)
                 raise TrialFailure(f'no simulator is subscribed to feedforward '
                                    f'after {self.trial_timeout:g} s')
@@ -332,6 +346,10 @@ class LearnerNode(Node):
         names = self._labels + self._goal_labels + ['cost', 'trials', 'compute_s']
         values = list(result.theta) + list(goal) + [result.cost, result.trials,
                                                     result.compute_s]
+        if not _wait_for_subscriber(self.learned_pub, self.query_timeout, [self._stored_sub]):
+            self.replies.wait(key, 0.0)
+            self.get_logger().warning('no knowledge store to send the learned task to')
+            return False
         self.learned_pub.publish(named_vector(names, values, stamp, self.setup.base_frame))
         got = self.replies.wait(key, self.query_timeout)
         if got is None:
@@ -356,9 +374,12 @@ class LearnerNode(Node):
         return super().destroy_node()
 
 
-def _wait_for_subscriber(publisher, timeout):
+def _wait_for_subscriber(publisher, timeout, replies=()):
+    """Until ``publisher`` reaches a subscriber and each subscription of the ``replies``
+    hears a publisher (right after a start, discovery can match one way first)."""
     deadline = time.monotonic() + timeout
-    while publisher.get_subscription_count() == 0:
+    while publisher.get_subscription_count() == 0 or any(
+            subscription.get_publisher_count() == 0 for subscription in replies):
         if time.monotonic() > deadline:
             return False
         time.sleep(0.01)
