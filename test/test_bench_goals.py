@@ -26,7 +26,7 @@ def _run(tmp_path, csv_text, config='planar4.yaml'):
     bench_goals.add_arguments(parser)
     args = parser.parse_args(['--config', config, '--goals', str(goals), '--json',
                               str(tmp_path / 'goals.json'), '--log-dir',
-                              str(tmp_path / 'logs')])
+                              str(tmp_path / 'logs'), '--settle', '0'])
     return bench_goals.run(args), tmp_path / 'goals.json'
 
 
