@@ -18,6 +18,7 @@ Times in ms unless named ``_s``.
 """
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -341,7 +342,8 @@ def run(args):
         work = Path(args.work_dir or temporary)
         work.mkdir(parents=True, exist_ok=True)
         logs = work / 'logs'
-        report = {'config': args.config}
+        report = {'config': args.config, 'cpus': os.cpu_count(),
+                  'load_average_before': os.getloadavg()}  # shared machines: read with these
         if 'round_trip' in parts:
             _progress('trial round trips')
             report['round_trip'] = round_trip(args.config, args.trials, logs / 'round_trip')
@@ -356,6 +358,7 @@ def run(args):
             _progress(f'queries against {args.store_size} tasks')
             report['query'] = query_latency(args.config, args.store_size, args.queries, work,
                                             logs / 'query')
+    report['load_average_after'] = os.getloadavg()
     report['targets'] = _targets(report)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2))
@@ -390,6 +393,8 @@ def _print_summary(report):
               f'p90 {q["query_ms"]["p90"]:.2f} ms; store RSS {q["rss_kB"] / 1024:.0f} MiB, '
               f'index {q["index_bytes"] / 2 ** 20:.1f} MiB, ready in '
               f'{q["start_to_ready_s"]:.1f} s')
+    print(f'load average (1, 5, 15 min) before {report["load_average_before"]}, after '
+          f'{report["load_average_after"]} on {report["cpus"]} CPUs')
     for name, check in report['targets'].items():
         print(f'  {name}: {check["measured"]:.3g} (target {check["target"]:g}) '
               f'{"met" if check["met"] else "MISSED"}')
