@@ -133,8 +133,8 @@ def round_trip(config, trials, log_dir, warm_up=3):
                 stamp = client.ids.next()
                 message = trajectory_message(setup.robot.joint_names, reference.t,
                                              reference.q, reference.qd, reference.qdd, stamp)
+                built = time.perf_counter()
                 publisher.publish(message)
-                published = time.perf_counter()
                 key = stamp_id(stamp)
                 if not client.spin_until(lambda: arrivals.have(key, REPLIES + ('status',)),
                                          REPLY_TIMEOUT):
@@ -143,7 +143,7 @@ def round_trip(config, trials, log_dir, warm_up=3):
                 status = diagnostic_values(arrivals.messages['status'][key])
                 if index >= warm_up:
                     rows.append({'round_trip_ms': 1e3 * (replied - started),
-                                 'build_ms': 1e3 * (published - started),
+                                 'build_ms': 1e3 * (built - started),
                                  'sim_s': float(status['sim_s']),
                                  'knots': len(message.points),
                                  'record_points': len(arrivals.messages['record'][key].points)})
