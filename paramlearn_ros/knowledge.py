@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from scipy.spatial import cKDTree
+
 from .basis import Structure, transform
 
 WEIGHTINGS = ('idw', 'mean', 'nearest')
@@ -139,6 +141,12 @@ class _Group:
         self._thetas.append(task.theta)
         self._cache = None
 
+    def extend(self, ids, goals, thetas):
+        self.ids.extend(ids)
+        self._goals.extend(goals)
+        self._thetas.extend(thetas)
+        self._cache = None
+
     def arrays(self):
         if self._cache is None:
             self._cache = (np.array(self._goals), np.array(self._thetas), np.array(self.ids))
@@ -209,9 +217,35 @@ class KnowledgeStore:
         self._connection.close()
 
     def _reload_index(self):
+        """Index every stored task, parsing the rows of one class and structure in bulk."""
         self._groups = {}
-        for task in self._read_tasks(self._connection):
-            self._index(task)
+        self._query_cache = {}
+        try:
+            rows = self._connection.execute(
+                'SELECT id, robot, structure, q0, qd0, goal, theta FROM tasks ORDER BY id'
+            ).fetchall()
+        except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
+            raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
+        batches = {}
+        for row in rows:
+            batches.setdefault(row[1:5], []).append(row)
+        for (robot, structure_text, q0_text, qd0_text), batch in batches.items():
+            try:
+                structure = Structure.from_dict(json.loads(structure_text))
+                q0, qd0 = np.array(json.loads(q0_text)), np.array(json.loads(qd0_text))
+                goals = np.array(json.loads('[' + ','.join(r[5] for r in batch) + ']'), float)
+                thetas = np.array(json.loads('[' + ','.join(r[6] for r in batch) + ']'), float)
+                valid = (q0.shape == qd0.shape == (structure.n_joints,) and goals.ndim == 2
+                         and thetas.shape == (len(batch), structure.dim)
+                         and np.all(np.isfinite(goals)) and np.all(np.isfinite(thetas)))
+            except (ValueError, KeyError, TypeError):
+                valid = False
+            if not valid:
+                self._read_tasks(self._connection)  # names the malformed task
+                raise KnowledgeError(f'stored tasks of {robot} are malformed')
+            key = (task_class(robot, structure, q0, qd0), structure)
+            self._groups.setdefault(key, _Group(structure)).extend([r[0] for r in batch],
+                                                                   goals, thetas)
 
     @classmethod
     def _read_tasks(cls, connection):
@@ -235,6 +269,7 @@ class KnowledgeStore:
             raise KnowledgeError(f'stored task {task_id} is malformed: {error}') from error
 
     def _index(self, task):
+        self._query_cache.clear()
         key = (task.class_key, task.structure)
         group = self._groups.get(key)
         if group is None:
@@ -364,19 +399,39 @@ class KnowledgeStore:
     def query(self, robot, structure, q0, qd0, goal, weighting='idw', neighbours=8):
         """Estimate theta on ``structure`` for ``goal``; None when nothing is transferable.
 
-        Learned tasks of the same class on other structures are transformed with P_AB.
+        Learned tasks of the same class on other structures are transformed with P_AB. The
+        k nearest are found with a k-d tree over the class's goals, built once per change.
         """
         key = task_class(robot, structure, np.asarray(q0, float), np.asarray(qd0, float))
+        goal = np.asarray(goal, dtype=float)
+        candidates = self._candidates(key, structure, len(goal))
+        if candidates is None:
+            return None
+        goals, thetas, ids, residuals, tree = candidates
+        if 0 < neighbours < len(ids) and weighting != 'nearest':
+            _, subset = tree.query(goal, k=neighbours)
+            subset = np.atleast_1d(subset)
+        elif weighting == 'nearest':
+            subset = np.atleast_1d(tree.query(goal, k=1)[1])
+        else:
+            subset = np.arange(len(ids))
+        theta, used, d = estimate(goal, goals[subset], thetas[subset], weighting)
+        used = subset[used]
+        return Estimate(theta, ids[used].tolist(), goals[used], d, thetas[used],
+                        float(residuals[used].max()))
+
+    def _candidates(self, key, structure, task_dim):
+        """Goals, thetas on ``structure``, ids, P_AB residuals and a k-d tree of one class."""
+        cached = self._query_cache.get((key, structure, task_dim))
+        if cached is not None:
+            return cached
         goals, thetas, ids, residuals = [], [], [], []
         for (class_key, stored), group in self._groups.items():
-            if class_key != key:
-                continue
             group_goals, group_thetas, group_ids = group.arrays()
-            if group_goals.shape[1] != len(goal):
+            if class_key != key or group_goals.shape[1] != task_dim:
                 continue
-            if stored == structure:
-                residual = 0.0
-            else:
+            residual = 0.0
+            if stored != structure:
                 P, residual = transform(stored, structure)
                 group_thetas = group_thetas @ P.T
             goals.append(group_goals)
@@ -385,8 +440,8 @@ class KnowledgeStore:
             residuals.append(np.full(len(group_ids), residual))
         if not goals:
             return None
-        goals, thetas = np.concatenate(goals), np.concatenate(thetas)
-        ids, residuals = np.concatenate(ids), np.concatenate(residuals)
-        theta, used, d = estimate(goal, goals, thetas, weighting, neighbours)
-        return Estimate(theta, ids[used].tolist(), goals[used], d, thetas[used],
-                        float(residuals[used].max()))
+        goals = np.concatenate(goals)
+        cached = (goals, np.concatenate(thetas), np.concatenate(ids),
+                  np.concatenate(residuals), cKDTree(goals))
+        self._query_cache[(key, structure, task_dim)] = cached
+        return cached
