@@ -3,6 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+export OPENBLAS_NUM_THREADS ?= 1
 export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import os, random; random.seed(os.getpid()); print(random.randint(1, 200))')
 
 .PHONY: demo test lint bench clean

@@ -23,13 +23,13 @@
     kp: 0.0
     kd: 0.0
 
-knowledge_store:
+/**/knowledge_store:
   ros__parameters:
     database: paramlearn_ur5.db
     weighting: idw
     neighbours: 8
 
-learner:
+/**/learner:
   ros__parameters:
     method: ours
     feasible_method: gradient
@@ -44,7 +44,7 @@ learner:
     queue_size: 16
     feedforward_period: 0.01
 
-simulator:
+/**/simulator:
   ros__parameters:
     mass_scale: 1.0
     tip_payload: 0.0

@@ -260,6 +260,7 @@ class LearnerNode(Node):
                 tolerance=self.tolerance, max_trials=self.max_trials, on_trial=on_trial,
                 start_learned=warm and estimate['learned'])
         theta = estimate['theta'] if warm else self._cold_theta(problem)
+        execute = _inside_limits(problem, execute)
         feasible = find_feasible(problem, criterion, execute, theta, self.feasible_method,
                                  self.tolerance ** 2, self.max_trials, on_trial)
         if not feasible.converged:
@@ -372,6 +373,17 @@ class LearnerNode(Node):
         if self._worker.is_alive():
             self._worker.join(timeout=2.0)
         return super().destroy_node()
+
+
+def _inside_limits(problem, execute):
+    """``execute`` that refuses a theta whose model path leaves the joint limits."""
+    def guarded(theta):
+        violation = problem.path_violation(theta)
+        if violation > 0:
+            raise TrialFailure(f'the next trial would leave the joint limits by '
+                               f'{violation:.3g} rad on the model; not sent')
+        return execute(theta)
+    return guarded
 
 
 def _wait_for_subscriber(publisher, timeout, replies=()):

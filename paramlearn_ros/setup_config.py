@@ -75,7 +75,7 @@ def node_parameters(params_file, node):
     with open(config_path(params_file)) as stream:
         document = yaml.safe_load(stream) or {}
     merged = {}
-    for section in ('/**', node, '/' + node):
+    for section in ('/**', node, '/' + node, '/**/' + node):
         merged.update((document.get(section) or {}).get('ros__parameters', {}))
     return merged
 
