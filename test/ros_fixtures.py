@@ -12,14 +12,14 @@ from diagnostic_msgs.msg import DiagnosticArray
 
 from paramlearn_ros.ros_common import diagnostic_values, stamp_id
 
-MODULE_DOMAINS = 5  # ROS test modules: offsets 0 .. 4
+MODULE_DOMAINS = 6  # ROS test modules: offsets 0 .. 5
 
 
 def domain_id(offset):
-    """ROS_DOMAIN_ID of this test process for module ``offset`` (1 .. 225)."""
+    """ROS_DOMAIN_ID of this test process for module ``offset`` (1 .. 222)."""
     if not 0 <= offset < MODULE_DOMAINS:
         raise ValueError(f'offset must be in [0, {MODULE_DOMAINS})')
-    return 1 + (os.getpid() % 45) * MODULE_DOMAINS + offset
+    return 1 + (os.getpid() % 37) * MODULE_DOMAINS + offset
 
 
 @contextlib.contextmanager
