@@ -13,6 +13,7 @@ Pure numpy and Pinocchio: no ROS here.
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 
 
 @dataclass(frozen=True)
@@ -112,14 +113,24 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     saturate = check_limits and bool(np.any(np.isfinite(effort)))
     feedback = kp != 0.0 or kd != 0.0
     h_all = np.diff(times)
+    # The hot loop calls Pinocchio directly: RobotModel.inverse_dynamics/forward_dynamics
+    # inlined, friction included only where a model has any.
+    rnea, aba = pin.rnea, pin.aba
+    c_model, c_data, c_friction = controller.model, controller.data, controller.viscous_friction
+    p_model, p_data, p_friction = plant.model, plant.data, plant.viscous_friction
+    c_rubs, p_rubs = bool(np.any(c_friction)), bool(np.any(p_friction))
     for k in range(steps):
         h, q, qd = h_all[k], q_all[k], qd_all[k]
         u = feedforward[k]
         if feedback:
             u = u + kp * (q_ref[k] - q) + kd * (qd_ref[k] - qd)
-        demand[k] = controller.inverse_dynamics(q, qd, u)  # tau = M^ u + n^ (eqn 16)
-        tau = np.minimum(np.maximum(demand[k], -effort), effort) if saturate else demand[k]
-        qdd = plant.forward_dynamics(q, qd, tau)  # the true robot (eqn 2)
+        tau = rnea(c_model, c_data, q, qd, u)  # tau = M^ u + n^ (eqn 16)
+        if c_rubs:
+            tau = tau + c_friction * qd
+        demand[k] = tau
+        if saturate:
+            tau = np.minimum(np.maximum(tau, -effort), effort)
+        qdd = aba(p_model, p_data, q, qd, tau - p_friction * qd if p_rubs else tau)  # eqn (2)
         qdd_all[k], tau_all[k] = qdd, tau
         q_all[k + 1] = q + h * qd + 0.5 * h * h * qdd
         qd_all[k + 1] = qd + h * qdd
