@@ -10,10 +10,14 @@ inertial parameters, ``tau = Y(q, qd, qdd) pi + diag(qd) b`` (``b`` viscous fric
    parameters (:class:`Identification`);
 3. the closed loop — the nominal controller on the identified plant, simulated — predicts
    ``q_T(theta)``; anchored at the *measured* final joints of the last trial it is
-   linearised by finite differences and the reduced problem
+   linearised exactly (a tangent-linear pass along the simulation) and the reduced problem
    (:class:`~paramlearn_ros.learning.ReducedProblem`) solved on it, repeatedly, until the
    plan is a fixed point (model iterations, no trials);
-4. the plan is executed, and 2-4 repeat until the measured endpoint meets the goal.
+4. the plan is executed unless its predicted path leaves the joint limits, and 2-4 repeat
+   until the measured endpoint meets the goal.
+
+An :class:`Identification` may be kept across the tasks of one robot: later tasks are then
+planned on the identified plant from their first trial.
 
 :func:`true_optimum` is the yardstick: the least ``J_c`` that reaches the goal on the true
 closed loop, computed offline with the true plant. :func:`scenario_report` measures both.
@@ -223,7 +227,8 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     when the prediction at the current theta meets the goal to ``endpoint_tolerance`` [m]
     and the last step changed the cost by less than ``cost_tolerance`` relative, or after
     ``max_iterations`` plans. Returns (theta, model iterations, '') or, when there is no
-    plan or the predicted path of the last one leaves the joint limits, (None, its, reason).
+    plan, or the last one is predicted to miss the goal (no fixed point found) or to leave
+    the joint limits, (None, its, reason).
     """
     theta = problem.structure.check_theta(theta).copy()
     bias, previous_cost, iterations = None, np.inf, 0
@@ -243,6 +248,10 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
         if planned is None:
             return None, iterations, 'the goal is not reachable on the identified model'
         theta, previous_cost, seeds = planned, cost, [endpoint_map(planned)]
+    if error >= endpoint_tolerance:
+        return None, iterations, (f'no plan found on the identified closed loop in '
+                                  f'{max_iterations} iterations (predicted endpoint error '
+                                  f'{error:.3g} m)')
     excursion = path_excursion(problem, run.record, bias)
     if excursion > 0:
         return None, iterations, (f'the predicted path leaves the joint limits by '
@@ -330,14 +339,16 @@ def true_optimum(problem, criterion, settings, plant, theta_start=None, starts=4
                  random_starts=32, seed=0):
     """min J_c(theta) s.t. h(q_T(theta)) = goal on the *true* closed loop, offline.
 
-    SLSQP in theta with the endpoint Jacobian ``J(q_T) d q_T / d theta`` by finite
-    differences through the simulation of the controller on ``plant``, started from
-    ``theta_start`` and from the ``starts`` cheapest distinct optima of the model.
+    SLSQP in theta with the endpoint Jacobian ``J(q_T) d q_T / d theta`` of the simulated
+    controller on ``plant`` (:func:`closed_loop_sensitivity`), started from ``theta_start``
+    and from the ``starts`` cheapest distinct optima of the model among ``random_starts``
+    seeds. Joint limits are not imposed (check the path with :func:`path_excursion`).
     Returns (theta, cost) of the best start reaching the goal to 1e-8 m, or (None, inf).
     """
     robot, goal = problem.robot, problem.goal
     seeds = list(random_final_joints(problem, random_starts, seed)) if random_starts else []
-    candidates = _distinct_model_optima(problem, criterion, seeds, starts) if seeds else []
+    candidates = (_distinct_model_optima(problem, criterion, seeds, starts)
+                  if seeds and starts else [])
     if theta_start is not None:
         candidates.insert(0, problem.structure.check_theta(theta_start))
     if not candidates:
