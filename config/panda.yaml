@@ -20,10 +20,11 @@
     cost_weighting: inertia
     cost_weights: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
     # The simulator's controller: both the simulator and the learner (whose adaptive
-    # method predicts trials with it) read these.
+    # method predicts trials with it) read these. PD feedback on the reference: without
+    # it an arm whose gravity the model underestimates (scenario mild) falls away.
     step: 0.001
-    kp: 0.0
-    kd: 0.0
+    kp: 100.0
+    kd: 20.0
 
 /**/knowledge_store:
   ros__parameters:
