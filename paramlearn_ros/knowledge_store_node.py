@@ -102,22 +102,20 @@ class KnowledgeStoreNode(Node):
         return path
 
     def on_save(self, request, response):
-        try:
-            path = self._snapshot_path()
-            count = self.store.save(path)
-            response.success, response.message = True, f'saved {count} tasks to {path}'
-        except (KnowledgeError, OSError) as error:
-            response.success, response.message = False, f'save failed: {error}'
-        self.get_logger().info(response.message)
-        return response
+        return self._snapshot(response, self.store.save, 'saved {count} tasks to {path}')
 
     def on_load(self, request, response):
+        return self._snapshot(response, self.store.load, 'loaded {count} tasks from {path}')
+
+    def _snapshot(self, response, operation, done):
+        """Run save or load on the snapshot file and answer the Trigger with the outcome."""
         try:
             path = self._snapshot_path()
-            count = self.store.load(path)
-            response.success, response.message = True, f'loaded {count} tasks from {path}'
+            count = operation(path)
+            response.success, response.message = True, done.format(count=count, path=path)
         except (KnowledgeError, OSError) as error:
-            response.success, response.message = False, f'load failed: {error}'
+            response.success = False
+            response.message = f'{operation.__name__} failed: {error}'
         self.get_logger().info(response.message)
         return response
 

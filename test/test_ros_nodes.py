@@ -222,7 +222,9 @@ def test_simulator_rejects_a_trial_not_starting_at_zero_and_keeps_serving(ros):
     assert text == 'rejected' and 'time_from_start 0' in values['reason']
     assert late not in probe.endpoints.messages
     trial = probe.publish(probe.feedforward_pub, _feedforward()[1])
-    assert wait_for(lambda: trial in probe.endpoints.messages)
+    # the status follows the endpoint on another topic: wait for both
+    assert wait_for(lambda: trial in probe.endpoints.messages
+                    and probe.simulator.get(trial) is not None)
     assert probe.simulator.get(trial)[0] == 'executed'
 
 

@@ -395,6 +395,7 @@ def test_simulator_killed_mid_goal_fails_then_the_next_goal_converges(paced):
     _wait_for_simulator(probe)
     status, trial_ids = probe.goal([1.3, 1.7])
     assert status['state'] == 'converged' and status['endpoint_error'] < TOLERANCE
+    assert probe.spin_until(lambda: all(probe.simulator.get(i) for i in trial_ids), 5.0)
     assert all(probe.simulator.get(i)[0] == 'executed' for i in trial_ids)
 
 
