@@ -431,17 +431,26 @@ def section_memory(options):
 
 
 def section_mismatch(options):
-    """Learning a robot that differs from its model (:func:`.adaptation.scenario_report`)."""
+    """Learning a robot that differs from its model (:func:`.adaptation.scenario_report`):
+    planar4's Table 2 goals and a Panda goal, under each scenario, against plain learning
+    and the true-robot optimum. Trials record every 10 ms, as the simulator node does."""
     from .adaptation import ControllerSettings, load_scenarios, scenario_report
-    setup, _ = load(PLANAR)
     scenarios = load_scenarios()
-    chosen = ('mild',) if options['quick'] else ('mild', 'severe')
-    settings = ControllerSettings.from_config(setup.robot, PLANAR)
-    rows = scenario_report(setup, settings, [TABLE2_GOALS[0]],
-                           {name: scenarios[name] for name in chosen},
-                           random_starts=options['random_starts'],
-                           with_optimum=not options['quick'])
-    return {'rows': rows, 'robot': setup.robot_name}
+    chosen = {name: scenarios[name] for name in (('mild',) if options['quick']
+                                                 else ('mild', 'severe'))}
+    rows = []
+    cases = [(PLANAR, TABLE2_GOALS[:1] if options['quick'] else TABLE2_GOALS)]
+    if not options['quick'] and load(SPATIAL[0]) is not None:
+        panda = load(SPATIAL[0])[0]
+        cases.append((SPATIAL[0], [panda.robot.fk(panda.q0) + np.array(SPATIAL_OFFSETS[0])]))
+    for config, goals in cases:
+        setup, _ = load(config)
+        settings = ControllerSettings.from_config(setup.robot, config)
+        for row in scenario_report(setup, settings, goals, chosen,
+                                   random_starts=options['random_starts'],
+                                   with_optimum=not options['quick'], record_every=10):
+            rows.append({'robot': setup.robot_name, **row})
+    return {'rows': rows}
 
 
 # ------------------------------------------------------------------ plots
@@ -666,6 +675,15 @@ def format_summary(report):
                          f"{row['mean_model_iterations']:8.1f} "
                          f"{row['estimate_only']['mean_model_iterations']:8.1f} "
                          f"{row['mean_estimate_error']:.4f} {row['median_estimate_error']:.4f}")
+    if 'mismatch' in sections:
+        lines.append('Mismatched robot (trials ours / plain learning; cost ours / true optimum):')
+        for row in sections['mismatch']['rows']:
+            true_cost = row.get('true_cost')
+            lines.append(
+                f"  {row['scenario']:<7} {_goal_label(row):<30} "
+                f"{row['trials']:3d} / {row['baseline_trials']:3d}   {row['cost']:.4f} / "
+                + ('-' if true_cost is None else f'{true_cost:.4f}')
+                + f"   error {row['endpoint_error']:.1e} m, {row['compute_s']:.1f} s")
     return '\n'.join(lines)
 
 
