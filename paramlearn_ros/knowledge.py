@@ -404,6 +404,8 @@ class KnowledgeStore:
         """
         key = task_class(robot, structure, np.asarray(q0, float), np.asarray(qd0, float))
         goal = np.asarray(goal, dtype=float)
+        if goal.ndim != 1 or not np.all(np.isfinite(goal)):
+            raise ValueError(f'goal must be a finite vector, got {goal.tolist()}')
         candidates = self._candidates(key, structure, len(goal))
         if candidates is None:
             return None
