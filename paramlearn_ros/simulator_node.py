@@ -77,10 +77,18 @@ class SimulatorNode(Node):
             self._status('error', 'rejected', trial, message, reason=str(error))
             return
         started = time.perf_counter()
-        result = simulate(self.controller, self.plant, reference, reference.q[0],
-                          reference.qd[0], self.step, self.kp, self.kd,
-                          record_every=max(1, int(round(self.record_period / self.step))),
-                          check_limits=self.check_limits)
+        try:
+            with np.errstate(over='raise', invalid='raise'):
+                result = simulate(self.controller, self.plant, reference, reference.q[0],
+                                  reference.qd[0], self.step, self.kp, self.kd,
+                                  record_every=max(1, int(round(self.record_period
+                                                                / self.step))),
+                                  check_limits=self.check_limits)
+        except (ValueError, FloatingPointError, RuntimeError) as error:
+            self.get_logger().error(f'trial {trial} rejected: the motion diverged ({error})')
+            self._status('error', 'rejected', trial, message,
+                         reason=f'the motion diverged: {error}')
+            return
         elapsed = time.perf_counter() - started
         self.trials += 1
         stamp, record = message.header.stamp, result.record

@@ -228,6 +228,26 @@ def test_simulator_rejects_a_trial_not_starting_at_zero_and_keeps_serving(ros):
     assert probe.simulator.get(trial)[0] == 'executed'
 
 
+def test_simulator_rejects_a_diverging_motion_and_keeps_serving(ros):
+    probe, simulator = ros['probe'], ros['simulator']
+    _, message = _feedforward()
+    for point in message.points[len(message.points) // 2:]:
+        point.velocities = [1e150] * len(point.velocities)  # finite, but explodes
+    simulator.check_limits = False  # no torque saturation to tame it
+    try:
+        trial = probe.publish(probe.feedforward_pub, message)
+        assert wait_for(lambda: probe.simulator.get(trial) is not None)
+    finally:
+        simulator.check_limits = True
+    text, values = probe.simulator.get(trial)
+    assert text == 'rejected' and 'diverged' in values['reason']
+    assert trial not in probe.endpoints.messages
+    trial = probe.publish(probe.feedforward_pub, _feedforward()[1])
+    assert wait_for(lambda: trial in probe.endpoints.messages
+                    and probe.simulator.get(trial) is not None)
+    assert probe.simulator.get(trial)[0] == 'executed'
+
+
 # ------------------------------------------------------------------ learner
 def test_learner_learns_a_goal_with_the_store_and_simulator_in_process(ros):
     probe = ros['probe']
