@@ -32,7 +32,7 @@ from matplotlib.figure import Figure
 
 from .baselines import INVERSES, TIMINGS, resolved_rate
 from .basis import Structure
-from .bench_paper import NEW_GOAL, PAPER_TOLERANCE, TABLE2_GOALS
+from .paper_example import NEW_GOAL, PAPER_TOLERANCE, TABLE2_GOALS
 from .knowledge import KnowledgeStore, LearnedTask, estimate
 from .learning import (ModelExecutor, feedback_theta, find_feasible, identify_structure,
                        learn_optimal, optimize_projection)

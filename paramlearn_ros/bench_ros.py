@@ -32,7 +32,8 @@ from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from .commands import PAPER_GOALS, Client, System, scenario_parameters
+from .commands import Client, System, scenario_parameters
+from .paper_example import TABLE2_GOALS
 from .knowledge import KnowledgeStore, LearnedTask
 from .learning import LinearEndpoint, ReducedProblem, random_final_joints
 from .ros_common import diagnostic_values, stamp_id, trajectory_message
@@ -349,7 +350,7 @@ def run(args):
             report['round_trip'] = round_trip(args.config, args.trials, logs / 'round_trip')
         if 'goals' in parts:
             _progress(f'goals end to end ({args.scenario or "model"})')
-            report['goals'] = goals_end_to_end(args.config, args.scenario, PAPER_GOALS,
+            report['goals'] = goals_end_to_end(args.config, args.scenario, TABLE2_GOALS,
                                                logs / 'goals')
         if 'demo' in parts:
             _progress('paramlearn demo')

@@ -27,6 +27,7 @@ from std_srvs.srv import Trigger
 
 from .ros_common import (StampSequence, diagnostic_values, point_message, read_named,
                          stamp_id)
+from .paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
 from .setup_config import config_path
 
 NODES = ('knowledge_store', 'simulator', 'learner')
@@ -345,8 +346,6 @@ add_summary_arguments, run_summary = _service_command('summary')
 
 
 # ------------------------------------------------------------------ demo
-PAPER_GOALS = ([2.0, 1.5], [2.0, 1.0], [1.5, 1.2], [1.0, 1.5], [1.5, 1.8])
-NEW_GOAL = [1.7, 1.6]
 
 
 def add_demo_arguments(parser):
@@ -370,7 +369,7 @@ def run_demo(args):
         client.wait_for_system()
         print(f'[{time.perf_counter() - started:5.1f} s] system up', flush=True)
         interpolation = None
-        for goal in list(PAPER_GOALS) + [NEW_GOAL]:
+        for goal in TABLE2_GOALS + (NEW_GOAL,):
             if goal is NEW_GOAL:
                 interpolation = _interpolation(client, args.config, goal)
                 print(f'    {goal}: the store\'s weighted estimate reaches '
@@ -433,10 +432,12 @@ def _demo_figures(results, config, out):
 
 
 def _print_demo_table(results):
-    print('\nTable 2 (learned over ROS): goal, trials, J_c, endpoint error, knowledge used')
-    print(f'{"goal":<14}{"state":<11}{"trials":>6}{"J_c":>10}{"error [m]":>12}  knowledge')
+    print('\nTable 2, learned over ROS (paper: J_c published by Lunde & Balchen 1989)')
+    print(f'{"goal":<14}{"state":<11}{"trials":>6}{"J_c":>10}{"paper":>8}{"error [m]":>12}'
+          '  knowledge used (task ids)')
     for status in results:
-        cost = status.get('cost', math.nan)
+        paper = PUBLISHED['paper_cost'].get(tuple(status['goal']))
         print(f'{str(status["goal"]):<14}{status["state"]:<11}{status.get("trials", 0):>6}'
-              f'{cost:>10.4f}{status.get("endpoint_error", math.nan):>12.2e}  '
-              f'{status.get("knowledge", [])}')
+              f'{status.get("cost", math.nan):>10.4f}'
+              f'{"-" if paper is None else f"{paper:.2f}":>8}'
+              f'{status.get("endpoint_error", math.nan):>12.2e}  {status.get("knowledge", [])}')
