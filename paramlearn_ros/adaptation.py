@@ -33,7 +33,7 @@ import yaml
 from scipy.optimize import minimize
 
 from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, TrialResult,
-                       _Session, find_feasible, learn_optimal, plan_optimal,
+                       _Session, find_feasible, learn_optimal, plan_optimal, plan_seeds,
                        random_final_joints)
 from .robot import RobotModel
 from .setup_config import config_path, node_parameters
@@ -277,12 +277,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
         raise ValueError('the controller model does not match the problem robot')
     session = _Session(problem, criterion, execute, max_trials, on_trial)
     nominal_map = LinearEndpoint.nominal(problem)
-    seeds = [nominal_map(problem.structure.check_theta(th)) for th in
-             ([] if theta_start is None else [theta_start]) + list(knowledge)]
-    if random_starts:
-        seeds += list(random_final_joints(problem, random_starts, seed))
-    if not seeds:
-        raise ValueError('no seed: give theta_start, knowledge or random_starts > 0')
+    seeds = plan_seeds(problem, theta_start, knowledge, random_starts, seed)
     if identification is None:
         identification = Identification(settings.controller, regularisation)
     elif identification.nominal.nq != problem.robot.nq:

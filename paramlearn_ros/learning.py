@@ -527,6 +527,19 @@ def plan_optimal(problem, criterion, endpoint_map, seeds, path_samples=41):
     return theta, iterations
 
 
+def plan_seeds(problem, theta_start=None, knowledge=(), random_starts=0, seed=0):
+    """Final joint vectors [rad] that seed the plan: those of ``theta_start`` and of the
+    ``knowledge`` thetas on the model (eqn 18), then ``random_starts`` random ones."""
+    endpoint_map = LinearEndpoint.nominal(problem)
+    thetas = ([] if theta_start is None else [theta_start]) + list(knowledge)
+    seeds = [endpoint_map(problem.structure.check_theta(th)) for th in thetas]
+    if random_starts:
+        seeds += list(random_final_joints(problem, random_starts, seed))
+    if not seeds:
+        raise ValueError('no seed: give theta_start, knowledge or random_starts > 0')
+    return seeds
+
+
 def learn_optimal(problem, criterion, execute, theta_start=None, knowledge=(),
                   random_starts=32, tolerance=1e-4, max_trials=20, on_trial=None, seed=0,
                   path_samples=41):
@@ -541,12 +554,7 @@ def learn_optimal(problem, criterion, execute, theta_start=None, knowledge=(),
     """
     session = _Session(problem, criterion, execute, max_trials, on_trial)
     endpoint_map = LinearEndpoint.nominal(problem)
-    seeds = [endpoint_map(problem.structure.check_theta(th)) for th in
-             ([] if theta_start is None else [theta_start]) + list(knowledge)]
-    if random_starts:
-        seeds += list(random_final_joints(problem, random_starts, seed))
-    if not seeds:
-        raise ValueError('no seed: give theta_start, knowledge or random_starts > 0')
+    seeds = plan_seeds(problem, theta_start, knowledge, random_starts, seed)
     previous = None
     try:
         while True:
