@@ -10,6 +10,8 @@ Services: ``knowledge_store/save``, ``knowledge_store/load``, ``knowledge_store/
 
 import json
 
+import numpy as np
+
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from rclpy.node import Node
@@ -17,8 +19,9 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from .knowledge import WEIGHTINGS, KnowledgeError, KnowledgeStore, LearnedTask
-from .ros_common import (declare, run_node, declare_task_setup, diagnostic, named_vector, pick,
-                         read_named, stamp_id, task_point, theta_labels)
+from .ros_common import (class_entries, declare, declare_task_setup, diagnostic,
+                         named_vector, pick, read_named, run_node, stamp_id, task_point,
+                         theta_labels)
 
 
 class KnowledgeStoreNode(Node):
@@ -83,6 +86,10 @@ class KnowledgeStoreNode(Node):
                                pick(values, self._goal_labels), pick(values, self._labels),
                                float(values.get('cost', float('nan'))),
                                int(values.get('trials', 0)), float(values.get('compute_s', 0)))
+            class_names, class_values = class_entries(s)
+            if not np.allclose(pick(values, class_names), class_values, rtol=0, atol=1e-9):
+                raise ValueError(f'learned for another initial state or T than this store '
+                                 f'serves ({s.robot_name}, {s.structure.key})')
             stored = self.store.add(task)
         except (ValueError, KnowledgeError) as error:
             self.get_logger().error(f'learned task {task_id} refused: {error}')

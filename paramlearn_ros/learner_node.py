@@ -22,7 +22,7 @@ from .adaptation import ControllerSettings, learn_adaptive
 from .knowledge import EXACT_HIT
 from .learning import (FEASIBLE_METHODS, TrialResult, feedback_theta, find_feasible,
                        optimize_projection)
-from .ros_common import (StampSequence, declare, declare_task_setup, diagnostic,
+from .ros_common import (StampSequence, class_entries, declare, declare_task_setup, diagnostic,
                          diagnostic_values, joint_state_vectors, named_vector, point_message,
                          pick, read_named, record_from_message, run_node, stamp_id, stamp_key,
                          task_point, theta_labels, trajectory_message)
@@ -344,9 +344,10 @@ class LearnerNode(Node):
         stamp = self.ids.next()
         key = stamp_key(stamp)
         self.replies.expect(key, ['stored'])
-        names = self._labels + self._goal_labels + ['cost', 'trials', 'compute_s']
-        values = list(result.theta) + list(goal) + [result.cost, result.trials,
-                                                    result.compute_s]
+        class_names, class_values = class_entries(self.setup)
+        names = self._labels + self._goal_labels + ['cost', 'trials', 'compute_s'] + class_names
+        values = (list(result.theta) + list(goal) + [result.cost, result.trials,
+                                                     result.compute_s] + class_values)
         if not _wait_for_subscriber(self.learned_pub, self.query_timeout, [self._stored_sub]):
             self.replies.wait(key, 0.0)
             self.get_logger().warning('no knowledge store to send the learned task to')

@@ -84,6 +84,14 @@ def theta_labels(joint_names, size):
     return [f'{joint}/{k}' for joint in joint_names for k in range(size)]
 
 
+def class_entries(setup):
+    """Named entries of a task class (initial state and T) that a learned task carries, so
+    that a store configured for another class refuses it: (names, values)."""
+    joints = setup.robot.joint_names
+    names = [f'q0/{j}' for j in joints] + [f'qd0/{j}' for j in joints] + ['final_time']
+    return names, list(setup.q0) + list(setup.qd0) + [setup.structure.T]
+
+
 def named_vector(names, values, stamp, frame_id=''):
     message = JointState()
     message.header.stamp = stamp

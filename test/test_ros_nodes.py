@@ -27,7 +27,8 @@ from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
 from paramlearn_ros.commands import parse_value
 from paramlearn_ros.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.learner_node import LearnerNode
-from paramlearn_ros.ros_common import (StampSequence, diagnostic_values, named_vector,
+from paramlearn_ros.ros_common import (StampSequence, class_entries, diagnostic_values,
+                                       named_vector,
                                        point_message, read_named, stamp_id, task_point,
                                        theta_labels, trajectory_message)
 from paramlearn_ros.simulation import reference_from_theta
@@ -117,8 +118,10 @@ def ros(tmp_path_factory):
 def _learned_message(goal, theta, cost=1.0, trials=2):
     setup = paper_setup()
     labels = theta_labels(setup.robot.joint_names, setup.structure.size)
-    names = labels + ['goal/x', 'goal/y', 'cost', 'trials', 'compute_s']
-    return named_vector(names, list(theta) + list(goal) + [cost, trials, 0.1], Time())
+    class_names, class_values = class_entries(setup)
+    names = labels + ['goal/x', 'goal/y', 'cost', 'trials', 'compute_s'] + class_names
+    return named_vector(names, list(theta) + list(goal) + [cost, trials, 0.1] + class_values,
+                        Time())
 
 
 def _stored(probe, request):
@@ -174,6 +177,10 @@ def test_malformed_learned_task_is_refused_and_not_stored(ros):
     text, values = _stored(probe, probe.publish(probe.learned_pub,
                                                 _learned_message([1.2, 1.2], nan_theta)))
     assert text == 'refused' and 'finite' in values['reason']
+    other_start = _learned_message([1.2, 1.2], np.zeros(paper_setup().structure.dim))
+    other_start.position[other_start.name.index('q0/joint2')] += 0.1  # another task class
+    text, values = _stored(probe, probe.publish(probe.learned_pub, other_start))
+    assert text == 'refused' and 'another initial state' in values['reason']
     summary = json.loads(probe.trigger('knowledge_store/summary').message)
     assert summary['tasks'] == before and summary['index_bytes'] > 0
     assert summary['groups'][0]['robot'] == 'planar4'
