@@ -243,7 +243,7 @@ def synthetic_tasks(setup, count, seed=0):
     tasks = []
     for q_final in random_final_joints(problem, count, seed):
         theta = reduced.theta(q_final)
-        tasks.append(LearnedTask(setup.robot_name, setup.structure, setup.q0, setup.qd0,
+        tasks.append(LearnedTask(setup.knowledge_key, setup.structure, setup.q0, setup.qd0,
                                  setup.robot.fk(q_final), theta, criterion.value(theta), 0))
     return tasks
 

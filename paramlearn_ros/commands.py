@@ -402,7 +402,7 @@ def _interpolation(client, config, goal):
     found = client.query(goal)
     if found is None:
         return None
-    labels = theta_labels(setup.robot.joint_names, setup.structure.size)
+    labels = theta_labels(setup.robot.joint_names, setup.structure)
     theta = np.array([found['theta'][label] for label in labels])
     endpoint = setup.problem(goal).endpoint(theta)
     return {'goal': goal, 'weighting': found['weighting'], 'neighbours': found['neighbours'],

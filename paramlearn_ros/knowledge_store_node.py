@@ -21,7 +21,7 @@ from std_srvs.srv import Trigger
 from .knowledge import WEIGHTINGS, KnowledgeError, KnowledgeStore, LearnedTask
 from .ros_common import (class_entries, declare, declare_task_setup, diagnostic,
                          named_vector, pick, read_named, run_node, stamp_id, task_point,
-                         theta_labels)
+                         theta_from_named, theta_labels)
 
 
 class KnowledgeStoreNode(Node):
@@ -44,7 +44,7 @@ class KnowledgeStoreNode(Node):
             raise ValueError('neighbours must be >= 0')
         self.store = KnowledgeStore(self.database)  # raises KnowledgeError, never overwrites
         s = self.setup
-        self._labels = theta_labels(s.robot.joint_names, s.structure.size)
+        self._labels = theta_labels(s.robot.joint_names, s.structure)
         self._goal_labels = [f'goal/{a}' for a in s.robot.task_axes]
         self.estimate_pub = self.create_publisher(JointState, 'knowledge_store/estimate', 10)
         self.stored_pub = self.create_publisher(DiagnosticArray, 'knowledge_store/stored', 10)
@@ -55,13 +55,13 @@ class KnowledgeStoreNode(Node):
         self.create_service(Trigger, 'knowledge_store/summary', self.on_summary)
         self.get_logger().info(
             f'{self.store.count()} learned tasks in {self.database}; serving '
-            f'{s.robot_name} with {s.structure.key}')
+            f'{s.knowledge_key} with {s.structure.key}')
 
     def on_query(self, message):
         s = self.setup
         try:
             goal = task_point(message, s.robot.task_axes)
-            found = self.store.query(s.robot_name, s.structure, s.q0, s.qd0, goal,
+            found = self.store.query(s.knowledge_key, s.structure, s.q0, s.qd0, goal,
                                      self.weighting, self.neighbours)
         except ValueError as error:
             self.get_logger().error(f'query {stamp_id(message.header.stamp)}: {error}')
@@ -78,20 +78,10 @@ class KnowledgeStoreNode(Node):
                                                self.weighting))
 
     def on_learned(self, message):
-        s = self.setup
         task_id = stamp_id(message.header.stamp)
         try:
-            values = read_named(message)
-            task = LearnedTask(s.robot_name, s.structure, s.q0, s.qd0,
-                               pick(values, self._goal_labels), pick(values, self._labels),
-                               float(values.get('cost', float('nan'))),
-                               int(values.get('trials', 0)), float(values.get('compute_s', 0)))
-            class_names, class_values = class_entries(s)
-            if not np.allclose(pick(values, class_names), class_values, rtol=0, atol=1e-9):
-                raise ValueError(f'learned for another initial state or T than this store '
-                                 f'serves ({s.robot_name}, {s.structure.key})')
-            stored = self.store.add(task)
-        except (ValueError, KnowledgeError) as error:
+            stored = self.store.add(self._learned_task(message))
+        except (ValueError, OverflowError, KnowledgeError) as error:
             self.get_logger().error(f'learned task {task_id} refused: {error}')
             self.stored_pub.publish(diagnostic('knowledge_store', 'error', 'refused',
                                                {'request': task_id, 'reason': str(error)},
@@ -101,6 +91,26 @@ class KnowledgeStoreNode(Node):
             'knowledge_store', 'ok', 'stored',
             {'request': task_id, 'task_id': stored, 'tasks': self.store.count()},
             message.header.stamp))
+
+    def _learned_task(self, message):
+        """The LearnedTask of a ``learned`` named vector, on the structure it names;
+        ValueError when it is malformed or of another robot or task class."""
+        s = self.setup
+        if message.header.frame_id != s.knowledge_key:
+            raise ValueError(f'learned for {message.header.frame_id!r}, this store serves '
+                             f'{s.knowledge_key!r}')
+        values = read_named(message)
+        structure, theta = theta_from_named(values, s.robot.joint_names, s.structure.T)
+        class_names, class_values = class_entries(s)
+        if not np.allclose(pick(values, class_names), class_values, rtol=0, atol=1e-9):
+            raise ValueError(f'learned for another initial state or T than this store '
+                             f'serves ({s.knowledge_key}, T = {s.structure.T:g} s)')
+        cost, trials, compute_s = pick(values, ['cost', 'trials', 'compute_s'])
+        if trials != int(trials) or not 0 <= trials < 2 ** 31 or compute_s < 0:
+            raise ValueError('trials must be a non-negative integer and compute_s >= 0')
+        return LearnedTask(s.knowledge_key, structure, s.q0, s.qd0,
+                           pick(values, self._goal_labels), theta, cost, int(trials),
+                           compute_s)
 
     def _snapshot_path(self):
         path = self.snapshot or self.database

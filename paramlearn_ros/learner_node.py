@@ -111,7 +111,7 @@ class LearnerNode(Node):
             declare(self, 'kp', 0.0, "The simulator's PD stiffness [1/s^2]."),
             declare(self, 'kd', 0.0, "The simulator's PD damping [1/s]."), self.period)
         self._check_parameters(queue_size)
-        self._labels = theta_labels(s.robot.joint_names, s.structure.size)
+        self._labels = theta_labels(s.robot.joint_names, s.structure)
         self._goal_labels = [f'goal/{a}' for a in s.robot.task_axes]
         self._centre, self._reach = self._workspace()
         self.ids = StampSequence(self.get_clock())
@@ -352,12 +352,13 @@ class LearnerNode(Node):
             self.replies.wait(key, 0.0)
             self.get_logger().warning('no knowledge store to send the learned task to')
             return False
-        self.learned_pub.publish(named_vector(names, values, stamp, self.setup.base_frame))
+        self.learned_pub.publish(named_vector(names, values, stamp, self.setup.knowledge_key))
         got = self.replies.wait(key, self.query_timeout)
         if got is None:
             self.get_logger().warning('knowledge store did not acknowledge the learned task')
             return False
-        return got['stored'].status[0].message == 'stored'
+        acknowledgement = got['stored'].status
+        return bool(acknowledgement) and acknowledgement[0].message == 'stored'
 
     def _status(self, goal_id, goal, state, **values):
         level = {'rejected': 'warn', 'failed': 'error'}.get(state, 'ok')

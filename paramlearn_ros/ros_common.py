@@ -23,6 +23,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from .knowledge import KnowledgeError
 from .setup_config import TASK_PARAMETERS, build_setup
+from .basis import Structure
 from .simulation import Reference, TrialRecord
 
 AXIS_FIELDS = ('x', 'y', 'z')
@@ -80,8 +81,32 @@ def task_point(message, axes):
 
 
 # ----------------------------------------------------------- named vectors
-def theta_labels(joint_names, size):
-    return [f'{joint}/{k}' for joint in joint_names for k in range(size)]
+def theta_labels(joint_names, structure):
+    """Names of theta's entries: ``<joint>/<family>/<k>``, the k-th basis coefficient."""
+    return [f'{joint}/{structure.family}/{k}' for joint in joint_names
+            for k in range(structure.size)]
+
+
+def theta_from_named(values, joint_names, T):
+    """(Structure, theta) of the ``<joint>/<family>/<k>`` entries of a named vector.
+
+    The family and size are read from the names; ValueError unless every joint has the
+    same contiguous coefficients 0 .. size-1 of one family.
+    """
+    joints = set(joint_names)
+    entries = [name.split('/') for name in values]
+    entries = [e for e in entries if len(e) == 3 and e[0] in joints]
+    families = {family for _, family, _ in entries}
+    if len(families) != 1:
+        raise ValueError(f'theta entries must name one basis family, found {sorted(families)}')
+    family = families.pop()
+    size = len(entries) // len(joint_names)
+    structure = Structure(family, max(size, 1), T, len(joint_names))
+    labels = theta_labels(joint_names, structure)
+    if size < 1 or len(entries) != len(labels):
+        raise ValueError(f'theta entries must give {family} coefficients 0 .. k-1 for every '
+                         'joint')
+    return structure, pick(values, labels)
 
 
 def class_entries(setup):
@@ -196,11 +221,17 @@ def joint_state_vectors(message, joint_names):
 def record_from_message(message, joint_names):
     """Measured trial record (t, q, qd, qdd, tau) from a JointTrajectory with efforts."""
     names = list(message.joint_names)
+    if sorted(names) != sorted(joint_names) or not message.points:
+        raise ValueError('trial record has other joints or no points')
     order = [names.index(j) for j in joint_names]
     t = np.array([p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec
                   for p in message.points])
+    fields = ('positions', 'velocities', 'accelerations', 'effort')
+    if any(len(getattr(p, f)) != len(names) for p in message.points for f in fields):
+        raise ValueError('trial record points need positions, velocities, accelerations '
+                         'and efforts for every joint')
     rows = {f: np.array([np.asarray(getattr(p, f))[order] for p in message.points])
-            for f in ('positions', 'velocities', 'accelerations', 'effort')}
+            for f in fields}
     return TrialRecord(t, rows['positions'], rows['velocities'], rows['accelerations'],
                        rows['effort'])
 

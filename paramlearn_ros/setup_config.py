@@ -115,6 +115,12 @@ class TaskSetup:
     weights: object  # 'inertia' or the diagonal of Q
     base_frame: str
 
+    @property
+    def knowledge_key(self):
+        """Identity under which knowledge is stored: the robot, its tip frame and task axes
+        (tasks with another tip or other axes are other tasks)."""
+        return f'{self.robot_name}|{self.robot.tip_frame}|{",".join(self.robot.task_axes)}'
+
     def problem(self, goal):
         return PointToPoint(self.robot, self.structure, self.q0, self.qd0, goal)
 
@@ -127,7 +133,7 @@ def build_setup(values):
     v = {name: default for name, (default, _) in TASK_PARAMETERS.items()}
     v.update(values)
     locked = [j for j in v['locked_joints'] if j]
-    positions = list(v['locked_positions'])[:len(locked)] if locked else None
+    positions = list(v['locked_positions']) if locked else None
     if locked and len(positions) != len(locked):
         raise ValueError('locked_positions must give one value per locked joint')
     robot = RobotModel.from_urdf(resolve_urdf(str(v['urdf'])), str(v['tip_frame']),
@@ -144,6 +150,13 @@ def build_setup(values):
     qd0 = robot.vector(dict(zip(names, v['qd0'])))
     if not robot.within_limits(q0):
         raise ValueError('q0 is outside the joint limits')
+    base_frame = str(v['base_frame'])
+    if not robot.model.existFrame(base_frame):
+        raise ValueError(f'base_frame {base_frame!r} is not a frame of the model')
+    robot.fk(q0)
+    if not robot.data.oMf[robot.model.getFrameId(base_frame)].isIdentity(1e-9):
+        raise ValueError(f'base_frame {base_frame!r} is not the model root: goals and '
+                         'endpoints are positions in the root frame')
     structure = Structure(str(v['structure_family']), int(v['structure_size']),
                           float(v['final_time']), robot.nq)
     if v['cost_weighting'] == 'inertia':
@@ -157,5 +170,4 @@ def build_setup(values):
     else:
         raise ValueError(f"cost_weighting must be 'constant' or 'inertia', "
                          f"got {v['cost_weighting']!r}")
-    return TaskSetup(str(v['robot_name']), robot, structure, q0, qd0, weights,
-                     str(v['base_frame']))
+    return TaskSetup(str(v['robot_name']), robot, structure, q0, qd0, weights, base_frame)

@@ -24,6 +24,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
+from paramlearn_ros.basis import Structure
 from paramlearn_ros.commands import parse_value
 from paramlearn_ros.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.learner_node import LearnerNode
@@ -117,11 +118,11 @@ def ros(tmp_path_factory):
 
 def _learned_message(goal, theta, cost=1.0, trials=2):
     setup = paper_setup()
-    labels = theta_labels(setup.robot.joint_names, setup.structure.size)
+    labels = theta_labels(setup.robot.joint_names, setup.structure)
     class_names, class_values = class_entries(setup)
     names = labels + ['goal/x', 'goal/y', 'cost', 'trials', 'compute_s'] + class_names
     return named_vector(names, list(theta) + list(goal) + [cost, trials, 0.1] + class_values,
-                        Time())
+                        Time(), setup.knowledge_key)
 
 
 def _stored(probe, request):
@@ -157,7 +158,7 @@ def test_learned_tasks_are_committed_and_estimated_by_inverse_distance(ros):
     np.testing.assert_allclose([json.loads(t) for _, t in rows], thetas)
     new_goal = np.array([1.7, 1.6])
     values = read_named(_estimate(probe, new_goal))
-    labels = theta_labels(paper_setup().robot.joint_names, paper_setup().structure.size)
+    labels = theta_labels(paper_setup().robot.joint_names, paper_setup().structure)
     d = np.linalg.norm(goals - new_goal, axis=1)
     expected = sum(theta / di ** 2 for theta, di in zip(thetas, d)) / sum(1 / d ** 2)
     np.testing.assert_allclose([values[k] for k in labels], expected, rtol=1e-12)
@@ -172,7 +173,7 @@ def test_malformed_learned_task_is_refused_and_not_stored(ros):
     message = _learned_message([1.2, 1.2], np.zeros(paper_setup().structure.dim))
     message.name = message.name[1:] + ['extra']  # the first theta entry is missing
     text, values = _stored(probe, probe.publish(probe.learned_pub, message))
-    assert text == 'refused' and 'missing' in values['reason']
+    assert text == 'refused' and 'coefficients 0 .. k-1' in values['reason']
     nan_theta = np.full(paper_setup().structure.dim, np.nan)
     text, values = _stored(probe, probe.publish(probe.learned_pub,
                                                 _learned_message([1.2, 1.2], nan_theta)))
@@ -181,9 +182,18 @@ def test_malformed_learned_task_is_refused_and_not_stored(ros):
     other_start.position[other_start.name.index('q0/joint2')] += 0.1  # another task class
     text, values = _stored(probe, probe.publish(probe.learned_pub, other_start))
     assert text == 'refused' and 'another initial state' in values['reason']
+    for name, value in (('trials', np.inf), ('trials', 2.5), ('trials', 1e300)):
+        bad = _learned_message([1.2, 1.2], np.zeros(paper_setup().structure.dim))
+        bad.position[bad.name.index(name)] = value
+        text, values = _stored(probe, probe.publish(probe.learned_pub, bad))
+        assert text == 'refused', (name, value)
+    foreign = _learned_message([1.2, 1.2], np.zeros(paper_setup().structure.dim))
+    foreign.header.frame_id = 'planar4|tip|x,z'  # the same arm, another task
+    text, values = _stored(probe, probe.publish(probe.learned_pub, foreign))
+    assert text == 'refused' and 'this store serves' in values['reason']
     summary = json.loads(probe.trigger('knowledge_store/summary').message)
     assert summary['tasks'] == before and summary['index_bytes'] > 0
-    assert summary['groups'][0]['robot'] == 'planar4'
+    assert summary['groups'][0]['robot'] == paper_setup().knowledge_key
 
 
 # ---------------------------------------------------------------- simulator
@@ -280,3 +290,30 @@ def test_learner_learns_a_goal_with_the_store_and_simulator_in_process(ros):
     finally:
         ros['executor'].remove_node(learner)
         learner.destroy_node()
+
+
+def test_a_task_learned_on_another_structure_is_stored_on_it_and_transferred(ros):
+    """A learned task names its basis (``<joint>/<family>/<k>``): one learned on monomial
+    size 2 is kept on that structure and answered on the store's size 3 by P_AB (§3.2):
+    the same u(t), so the t^2 coefficients are 0."""
+    probe = ros['probe']
+    setup = paper_setup()
+    smaller = Structure('monomial', 2, setup.structure.T, setup.robot.nq)
+    theta = np.arange(1.0, smaller.dim + 1)
+    goal = [0.5, 2.5]
+    class_names, class_values = class_entries(setup)
+    names = (theta_labels(setup.robot.joint_names, smaller) + ['goal/x', 'goal/y', 'cost',
+                                                               'trials', 'compute_s']
+             + class_names)
+    message = named_vector(names, list(theta) + goal + [1.0, 1, 0.1] + class_values, Time(),
+                           setup.knowledge_key)
+    text, values = _stored(probe, probe.publish(probe.learned_pub, message))
+    assert text == 'stored', values
+    with sqlite3.connect(f'file:{ros["database"]}?mode=ro', uri=True) as connection:
+        structure, = connection.execute('SELECT structure FROM tasks ORDER BY id DESC LIMIT 1'
+                                        ).fetchone()
+    assert json.loads(structure)['size'] == 2
+    estimate = read_named(_estimate(probe, goal))
+    padded = np.column_stack([theta.reshape(setup.robot.nq, 2), np.zeros(setup.robot.nq)])
+    labels = theta_labels(setup.robot.joint_names, setup.structure)
+    np.testing.assert_allclose([estimate[k] for k in labels], padded.ravel(), atol=1e-9)

@@ -220,7 +220,8 @@ def test_store_killed_with_sigkill_keeps_every_acknowledged_task(system, probe, 
 def _theta_labels(dim):
     setup = paper_setup()
     size = dim // setup.robot.nq
-    return [f'{joint}/{k}' for joint in setup.robot.joint_names for k in range(size)]
+    return [f'{joint}/{setup.structure.family}/{k}' for joint in setup.robot.joint_names
+            for k in range(size)]
 
 
 def test_new_goal_near_learned_ones_needs_fewer_model_iterations_than_cold(system, probe,
@@ -303,7 +304,7 @@ def test_save_writes_a_snapshot_and_load_replaces_the_contents(probe, learned, f
     saved.close()
     snapshot.unlink()
     other = KnowledgeStore(snapshot)
-    other.add(LearnedTask(setup.robot_name, setup.structure, setup.q0, setup.qd0,
+    other.add(LearnedTask(setup.knowledge_key, setup.structure, setup.q0, setup.qd0,
                           [0.5, 2.5], theta, 1.0, 3))
     other.close()
     success, message = probe.client.call('knowledge_store/load')
