@@ -44,10 +44,12 @@ class SimulatorNode(Node):
                                  'Replay each trial on joint_states at real-time pace.')
         self.joint_states_rate = declare(self, 'joint_states_rate', 50.0,
                                          'Rate of joint_states in real-time replay [Hz].')
+        self.max_duration = declare(self, 'max_duration', 60.0,
+                                    'Longer feedforwards are rejected [s].')
         if not (0 < self.step <= 0.1 and self.record_period >= self.step):
             raise ValueError('need 0 < step <= 0.1 s and record_period >= step')
-        if self.kp < 0 or self.kd < 0 or self.joint_states_rate <= 0:
-            raise ValueError('kp, kd must be >= 0 and joint_states_rate > 0')
+        if self.kp < 0 or self.kd < 0 or self.joint_states_rate <= 0 or self.max_duration <= 0:
+            raise ValueError('kp, kd must be >= 0; joint_states_rate and max_duration > 0')
         self.controller = self.setup.robot
         self.plant = self.controller.perturbed(mass_scale, payload, friction)
         self.names = self.controller.joint_names
@@ -70,6 +72,9 @@ class SimulatorNode(Node):
             reference = reference_from_message(message, self.names)
             if reference.t[0] != 0.0:
                 raise ValueError('the first point must be at time_from_start 0')
+            if reference.duration > self.max_duration:
+                raise ValueError(f'the feedforward lasts {reference.duration:g} s, more than '
+                                 f'max_duration {self.max_duration:g} s')
             if not self.controller.within_limits(reference.q[0]):
                 raise ValueError('the initial state is outside the joint limits')
         except ValueError as error:

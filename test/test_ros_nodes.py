@@ -245,6 +245,16 @@ def test_simulator_rejects_a_trial_not_starting_at_zero_and_keeps_serving(ros):
     assert probe.simulator.get(trial)[0] == 'executed'
 
 
+def test_simulator_rejects_a_feedforward_longer_than_max_duration(ros):
+    probe = ros['probe']
+    _, message = _feedforward()
+    message.points[-1].time_from_start.sec = 100_000  # 1e8 steps: never simulated
+    trial = probe.publish(probe.feedforward_pub, message)
+    assert wait_for(lambda: probe.simulator.get(trial) is not None)
+    text, values = probe.simulator.get(trial)
+    assert text == 'rejected' and 'max_duration' in values['reason']
+
+
 def test_simulator_rejects_a_diverging_motion_and_keeps_serving(ros):
     probe, simulator = ros['probe'], ros['simulator']
     _, message = _feedforward()
