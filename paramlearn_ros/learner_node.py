@@ -42,6 +42,13 @@ class Replies:
     def __init__(self):
         self._lock = threading.Condition()
         self._waiting = {}
+        self.cancelled = False
+
+    def cancel(self):
+        """End every wait now (shutdown): they return None."""
+        with self._lock:
+            self.cancelled = True
+            self._lock.notify_all()
 
     def expect(self, key, kinds):
         with self._lock:
@@ -61,7 +68,7 @@ class Replies:
         with self._lock:
             slot = self._waiting[key]
             try:
-                while True:
+                while not self.cancelled:
                     got = slot['got']
                     if slot['kinds'] <= set(got) or any(k in got for k in stop_kinds):
                         return dict(got)
@@ -69,6 +76,7 @@ class Replies:
                     if remaining <= 0:
                         return None
                     self._lock.wait(remaining)
+                return None
             finally:
                 del self._waiting[key]
 
@@ -223,20 +231,26 @@ class LearnerNode(Node):
         criterion = s.criterion(problem)
         estimate = self._query(goal)
 
+        seen = []
+
         def on_trial(entry):
-            self._status(goal_id, goal, entry.phase, trials=entry.trial,
+            seen.append(entry)
+            self._status(goal_id, goal, entry.phase, trials=len(seen),
                          endpoint_error=entry.endpoint_error, cost=entry.cost,
                          theta=entry.theta)
 
         execute = self._trial_executor(problem)
+        used = {'knowledge': [] if estimate is None else estimate['ids']}
         try:
             result = self._run_method(problem, criterion, execute, estimate, on_trial)
         except TrialFailure as error:
             self.get_logger().error(f'goal {goal_id} failed: {error}')
-            self._status(goal_id, goal, 'failed', reason=str(error))
+            last = {'endpoint_error': seen[-1].endpoint_error, 'cost': seen[-1].cost,
+                    'theta': seen[-1].theta} if seen else {}
+            self._status(goal_id, goal, 'failed', trials=len(seen), reason=str(error),
+                         wall_s=time.perf_counter() - started, **used, **last)
             return
-        knowledge = {'knowledge': [] if estimate is None else estimate['ids'],
-                     'model_iterations': result.model_iterations,
+        knowledge = {**used, 'model_iterations': result.model_iterations,
                      'compute_s': result.compute_s, 'wall_s': time.perf_counter() - started}
         if not result.converged:
             state = 'rejected' if 'not reachable' in result.reason else 'failed'
@@ -247,7 +261,7 @@ class LearnerNode(Node):
         stored = self._store(goal, result)
         self._status(goal_id, goal, 'converged', trials=result.trials,
                      endpoint_error=result.endpoint_error, cost=result.cost, theta=result.theta,
-                     stored=stored, **knowledge)
+                     stored=stored, reason=result.reason, **knowledge)
 
     def _run_method(self, problem, criterion, execute, estimate, on_trial):
         warm = estimate is not None
@@ -269,10 +283,14 @@ class LearnerNode(Node):
                                         self.tolerance ** 2,
                                         max_trials=self.max_trials - feasible.trials,
                                         measured=feasible.last,
-                                        on_trial=lambda e: on_trial(_renumber(e, feasible)))
+                                        on_trial=on_trial)
         optimized.history = feasible.history + optimized.history
         optimized.compute_s += feasible.compute_s
         optimized.model_iterations += feasible.model_iterations
+        if not optimized.converged:  # keep what was learned rather than fail the goal
+            optimized.keep_cheapest_within(self.tolerance, f'gradient projection stopped '
+                                           f'({optimized.reason}); the cheapest trial within '
+                                           f'tolerance is kept')
         return optimized
 
     def _cold_theta(self, problem):
@@ -286,7 +304,8 @@ class LearnerNode(Node):
         stamp = self.ids.next()
         key = stamp_key(stamp)
         self.replies.expect(key, ['estimate'])
-        if not _wait_for_subscriber(self.query_pub, self.query_timeout, [self._estimate_sub]):
+        if not self._wait_for_subscriber(self.query_pub, self.query_timeout,
+                                         [self._estimate_sub]):
             self.replies.wait(key, 0.0)
             self.get_logger().warning('no knowledge store is running; cold start')
             return None
@@ -319,14 +338,16 @@ class LearnerNode(Node):
             stamp = self.ids.next()
             key = stamp_key(stamp)
             self.replies.expect(key, ['endpoint', 'state', 'record'])
-            if not _wait_for_subscriber(self.feedforward_pub, self.trial_timeout,
-                                        self._trial_replies):
+            if not self._wait_for_subscriber(self.feedforward_pub, self.trial_timeout,
+                                             self._trial_replies):
                 self.replies.wait(key, 0.0)
                 raise TrialFailure(f'no simulator is subscribed to feedforward '
                                    f'after {self.trial_timeout:g} s')
             self.feedforward_pub.publish(trajectory_message(
                 names, reference.t, reference.q, reference.qd, reference.qdd, stamp))
             got = self.replies.wait(key, self.trial_timeout, stop_kinds=['rejected'])
+            if self.replies.cancelled:
+                raise TrialFailure('the learner is shutting down')
             if got is None:
                 raise TrialFailure(f'the simulator did not answer trial {stamp_id(stamp)} '
                                    f'within {self.trial_timeout:g} s')
@@ -348,7 +369,8 @@ class LearnerNode(Node):
         names = self._labels + self._goal_labels + ['cost', 'trials', 'compute_s'] + class_names
         values = (list(result.theta) + list(goal) + [result.cost, result.trials,
                                                      result.compute_s] + class_values)
-        if not _wait_for_subscriber(self.learned_pub, self.query_timeout, [self._stored_sub]):
+        if not self._wait_for_subscriber(self.learned_pub, self.query_timeout,
+                                         [self._stored_sub]):
             self.replies.wait(key, 0.0)
             self.get_logger().warning('no knowledge store to send the learned task to')
             return False
@@ -370,10 +392,24 @@ class LearnerNode(Node):
                                            self.get_clock().now().to_msg(),
                                            self.setup.robot_name))
 
+    def _wait_for_subscriber(self, publisher, timeout, replies=()):
+        """Until ``publisher`` reaches a subscriber and each subscription of the ``replies``
+        hears a publisher (right after a start, discovery can match one way first); False
+        on timeout or shutdown."""
+        deadline = time.monotonic() + timeout
+        while publisher.get_subscription_count() == 0 or any(
+                subscription.get_publisher_count() == 0 for subscription in replies):
+            if time.monotonic() > deadline or self.replies.cancelled:
+                return False
+            time.sleep(0.01)
+        return True
+
     def destroy_node(self):
+        """Stop the worker first: waits end at once, the goal in hand ends ``failed``."""
         self._running = False
+        self.replies.cancel()
         if self._worker.is_alive():
-            self._worker.join(timeout=2.0)
+            self._worker.join(timeout=self.trial_timeout + 5.0)
         return super().destroy_node()
 
 
@@ -386,23 +422,6 @@ def _inside_limits(problem, execute):
                                f'{violation:.3g} rad on the model; not sent')
         return execute(theta)
     return guarded
-
-
-def _wait_for_subscriber(publisher, timeout, replies=()):
-    """Until ``publisher`` reaches a subscriber and each subscription of the ``replies``
-    hears a publisher (right after a start, discovery can match one way first)."""
-    deadline = time.monotonic() + timeout
-    while publisher.get_subscription_count() == 0 or any(
-            subscription.get_publisher_count() == 0 for subscription in replies):
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
-
-
-def _renumber(entry, before):
-    entry.trial += before.trials
-    return entry
 
 
 def main(args=None):

@@ -77,18 +77,35 @@ class LearningResult:
     compute_s: float = 0.0
     reason: str = ''
     last: TrialResult = None
+    chosen: TrialEntry = None  # the trial whose theta is the result; default: the last
 
     @property
     def trials(self):
         return len(self.history)
 
     @property
+    def result_entry(self):
+        return self.chosen or (self.history[-1] if self.history else None)
+
+    @property
     def endpoint_error(self):
-        return self.history[-1].endpoint_error if self.history else float('nan')
+        entry = self.result_entry
+        return entry.endpoint_error if entry else float('nan')
 
     @property
     def cost(self):
-        return self.history[-1].cost if self.history else float('nan')
+        entry = self.result_entry
+        return entry.cost if entry else float('nan')
+
+    def keep_cheapest_within(self, tolerance, reason):
+        """Make the cheapest executed trial with endpoint error below ``tolerance`` [m] the
+        result (converged, with ``reason``); False when there is none."""
+        within = [entry for entry in self.history if entry.endpoint_error < tolerance]
+        if not within:
+            return False
+        self.chosen = min(within, key=lambda entry: entry.cost)
+        self.theta, self.converged, self.reason = self.chosen.theta, True, reason
+        return True
 
     def trials_in(self, phase):
         return sum(1 for h in self.history if h.phase == phase)

@@ -267,3 +267,23 @@ def test_identify_structure_ranks_by_cost_then_size():
                                     rel=1e-3)
     assert rows[3]['mean_cost'] > 1.01 * tied[0]
     assert all(r['trials'] == 1 and r['parameters'] == r['structure'].dim for r in rows)
+
+
+def test_a_run_out_of_trials_keeps_its_cheapest_trial_within_tolerance():
+    """The paper's projection held to a tight tolerance runs out of trials; the cheapest
+    executed trial that met a looser tolerance is then the result."""
+    setup = paper_setup()
+    problem = setup.problem([2.0, 1.5])
+    criterion = setup.criterion(problem)
+    executor = ModelExecutor(problem)
+    feasible = find_feasible(problem, criterion, executor, THETA0, 'gradient', 1e-4)
+    run = optimize_projection(problem, criterion, executor, feasible.theta, 1e-12,
+                              max_trials=15, measured=feasible.last)
+    assert not run.converged
+    assert not run.keep_cheapest_within(1e-9, 'none is that close')
+    assert run.keep_cheapest_within(0.01, 'kept')
+    within = [e for e in run.history if e.endpoint_error < 0.01]
+    assert run.converged and run.reason == 'kept'
+    assert run.cost == min(e.cost for e in within) < criterion.value(feasible.theta)
+    np.testing.assert_array_equal(run.theta, run.chosen.theta)
+    assert run.endpoint_error == run.chosen.endpoint_error < 0.01

@@ -327,3 +327,27 @@ def test_a_task_learned_on_another_structure_is_stored_on_it_and_transferred(ros
     padded = np.column_stack([theta.reshape(setup.robot.nq, 2), np.zeros(setup.robot.nq)])
     labels = theta_labels(setup.robot.joint_names, setup.structure)
     np.testing.assert_allclose([estimate[k] for k in labels], padded.ravel(), atol=1e-9)
+
+
+def test_learner_shutdown_ends_the_goal_in_hand_promptly(ros):
+    """A learner waiting for a simulator that never comes stops at once when destroyed, and
+    the goal in hand ends 'failed' rather than with a dead thread."""
+    probe, executor = ros['probe'], ros['executor']
+    learner = LearnerNode(context=ros['context'], namespace='lonely', parameter_overrides=[
+        Parameter('trial_timeout', value=60.0), Parameter('query_timeout', value=0.2),
+        Parameter('cold_start', value='initial_theta'), Parameter('random_starts', value=2),
+        Parameter('initial_theta', value=[float(v) for v in THETA0])])
+    statuses = []
+    probe.node.create_subscription(DiagnosticArray, '/lonely/learner/status',
+                                   lambda m: statuses.append(diagnostic_values(m)), 10)
+    goal_pub = probe.node.create_publisher(PointStamped, '/lonely/goal', 10)
+    executor.add_node(learner)
+    assert wait_for(lambda: goal_pub.get_subscription_count() > 0)
+    goal_pub.publish(point_message([2.0, 1.5], '', Time()))
+    assert wait_for(lambda: learner.replies._waiting)  # planned; waiting for a simulator
+    started = time.monotonic()
+    executor.remove_node(learner)
+    learner.destroy_node()
+    assert time.monotonic() - started < 5.0
+    assert not learner._worker.is_alive()
+    assert wait_for(lambda: any(s.get('state') == 'failed' for s in statuses))
