@@ -48,8 +48,8 @@ def scenario_parameters(name):
     """Simulator parameters of a named true-robot scenario (config/scenarios.yaml)."""
     if not name:
         return {}
-    with open(config_path('scenarios.yaml')) as stream:
-        scenarios = yaml.safe_load(stream) or {}
+    from .adaptation import load_scenarios  # validates the keys and makes floats
+    scenarios = load_scenarios()
     if name not in scenarios:
         raise ValueError(f'unknown scenario {name!r}; known: {sorted(scenarios)}')
     return dict(scenarios[name])
@@ -91,15 +91,21 @@ class System:
             self._overlay = self._write_overlay()
         environment = dict(os.environ)
         environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-        for node in nodes:
-            output = None
-            if self.log_dir is not None:
-                self.log_dir.mkdir(parents=True, exist_ok=True)
-                output = open(self.log_dir / f'{node}.log', 'ab')
-            self.processes[node] = subprocess.Popen(
-                self.command(node), env=environment, stdout=output,
-                stderr=subprocess.STDOUT if output else None)
+        try:
+            for node in nodes:
+                self.processes[node] = self._spawn(node, environment)
+        except OSError:
+            self.stop()  # no orphans when a later node cannot start
+            raise
         return self
+
+    def _spawn(self, node, environment):
+        if self.log_dir is None:
+            return subprocess.Popen(self.command(node), env=environment)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        with open(self.log_dir / f'{node}.log', 'ab') as output:  # the child keeps its copy
+            return subprocess.Popen(self.command(node), env=environment, stdout=output,
+                                    stderr=subprocess.STDOUT)
 
     def stop(self, nodes=None, timeout=10.0):
         """SIGINT, then SIGTERM and SIGKILL after ``timeout`` [s]."""

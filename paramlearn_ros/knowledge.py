@@ -320,9 +320,15 @@ class KnowledgeStore:
         return _Transaction()
 
     def save(self, path):
-        """Write a consistent snapshot to ``path`` atomically (temp file + rename)."""
+        """Write a consistent snapshot to ``path`` atomically (temp file + rename); the live
+        database file itself is checkpointed (its WAL folded in) instead."""
         target = Path(path)
-        if target.exists() and str(target.resolve()) != self._resolved_path():
+        if target.exists() and str(target.resolve()) == self._resolved_path():
+            busy, _, _ = self._connection.execute('PRAGMA wal_checkpoint(TRUNCATE)').fetchone()
+            if busy:
+                raise KnowledgeError(f'{path}: checkpoint blocked by another connection')
+            return self.count()
+        if target.exists():
             KnowledgeStore._open(str(target)).close()  # refuse to replace a foreign file
         target.parent.mkdir(parents=True, exist_ok=True)
         handle, temporary = tempfile.mkstemp(dir=target.parent, prefix='.' + target.name)
@@ -335,8 +341,6 @@ class KnowledgeStore:
             snapshot.close()
             with open(temporary, 'rb') as stream:
                 os.fsync(stream.fileno())
-            if str(target.resolve()) == self._resolved_path():
-                return self.count()  # the live file is already the committed state
             os.replace(temporary, target)
         finally:
             if os.path.exists(temporary):

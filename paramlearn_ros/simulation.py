@@ -5,7 +5,8 @@ The controller holds a model of the robot (``controller``) and applies
 feedback on the reference; the plant (``plant``, the "true" robot) may differ. Integration
 is at a fixed step with the torque held over each step (a digital controller): the
 feedforward over a step is the reference's mean acceleration ``(v(t+h) - v(t)) / h``, so a
-matched model reproduces the double integrator exactly at the step instants.
+matched model reproduces the reference velocity exactly at the step instants and the
+position to O(h^2) per step (about 2e-7 rad after a 1 s trial at 1 ms).
 
 Pure numpy and Pinocchio: no ROS here.
 """

@@ -1,5 +1,6 @@
 """Knowledge transfer (§3.2): the IDW estimate against a naive loop, and the SQLite store."""
 
+import shutil
 import sqlite3
 
 import numpy as np
@@ -289,3 +290,21 @@ def test_add_many_is_one_batch():
                                            neighbours=0).theta,
                                naive_idw(NEW_GOAL, GOALS, THETAS), rtol=1e-12)
     assert store.index_bytes() > 0
+
+
+def test_save_to_the_live_file_checkpoints_it(tmp_path):
+    """After save() on its own file, the database file alone (without its WAL) holds every
+    task: copying just that file is a complete snapshot."""
+    setup = paper_setup()
+    path = tmp_path / 'live.db'
+    store = KnowledgeStore(path)
+    for k, goal in enumerate(TABLE2_GOALS):
+        store.add(LearnedTask('planar4', setup.structure, setup.q0, setup.qd0, goal,
+                              np.full(setup.structure.dim, float(k)), 1.0, 1))
+    assert store.save(path) == len(TABLE2_GOALS)
+    copy = tmp_path / 'copy.db'
+    shutil.copyfile(path, copy)  # the main file only
+    reopened = KnowledgeStore(copy)
+    assert reopened.count() == len(TABLE2_GOALS)
+    reopened.close()
+    store.close()
