@@ -21,7 +21,8 @@ from trajectory_msgs.msg import JointTrajectory
 from .adaptation import ControllerSettings, learn_adaptive
 from .knowledge import EXACT_HIT
 from .learning import (FEASIBLE_METHODS, TrialResult, feedback_theta, find_feasible,
-                       optimize_projection)
+                       optimize_projection, predicted_path_violation)
+from .robot import AXES
 from .ros_common import (StampSequence, class_entries, declare, declare_task_setup, diagnostic,
                          diagnostic_values, joint_state_vectors, named_vector, point_message,
                          pick, read_named, record_from_message, run_node, stamp_id, stamp_key,
@@ -171,7 +172,8 @@ class LearnerNode(Node):
         upper = np.minimum(robot.upper, np.pi)
         points = np.array([robot.fk(q) for q in rng.uniform(lower, upper, (samples, robot.nq))])
         robot.fk(self.setup.q0)
-        origin = robot.data.oMi[1].translation[[list('xyz').index(a) for a in robot.task_axes]]
+        first = robot.model.getJointId(robot.joint_names[0])
+        origin = robot.data.oMi[first].translation[[AXES[a] for a in robot.task_axes]]
         return origin, 1.02 * float(np.max(np.linalg.norm(points - origin, axis=1)))
 
     # ---------------------------------------------------------- callbacks
@@ -416,7 +418,7 @@ class LearnerNode(Node):
 def _inside_limits(problem, execute):
     """``execute`` that refuses a theta whose model path leaves the joint limits."""
     def guarded(theta):
-        violation = problem.path_violation(theta)
+        violation = predicted_path_violation(problem, theta)
         if violation > 0:
             raise TrialFailure(f'the next trial would leave the joint limits by '
                                f'{violation:.3g} rad on the model; not sent')

@@ -486,6 +486,12 @@ def _path_violation(problem, endpoint_map, theta, samples=101):
     return float(max(np.max(q_max - robot.upper), np.max(robot.lower - q_min), 0.0))
 
 
+def predicted_path_violation(problem, theta, endpoint_map=None):
+    """Largest excursion [rad] beyond the joint limits of theta's path on the model
+    (eqn 18, exact extrema over [0, T]); 0 when the whole path is inside."""
+    return _path_violation(problem, endpoint_map or LinearEndpoint.nominal(problem), theta)
+
+
 def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4):
     """:func:`plan_optimal` with the reason when there is no plan: (theta, its, reason)."""
     robot = problem.robot

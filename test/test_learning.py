@@ -7,7 +7,7 @@ from core_fixtures import REFERENCE_COSTS, TABLE2_GOALS, THETA0, paper_setup
 from paramlearn_ros.basis import Structure
 from paramlearn_ros.learning import (
     LinearEndpoint, ModelExecutor, ReducedProblem, TrialResult, feedback_theta, find_feasible,
-    identify_structure, learn_optimal, optimize_projection)
+    identify_structure, learn_optimal, optimize_projection, predicted_path_violation)
 from paramlearn_ros.problem import PointToPoint, make_criterion
 
 GOAL = np.array([2.0, 1.5])
@@ -287,3 +287,18 @@ def test_a_run_out_of_trials_keeps_its_cheapest_trial_within_tolerance():
     assert run.cost == min(e.cost for e in within) < criterion.value(feasible.theta)
     np.testing.assert_array_equal(run.theta, run.chosen.theta)
     assert run.endpoint_error == run.chosen.endpoint_error < 0.01
+
+
+def test_predicted_path_violation_finds_an_interior_peak():
+    """u_1 = 50 - 300 t^2 gives q_1 = q0 + 25 t^2 - 25 t^4, back at q0 at T = 1 but peaking
+    at t = 1/sqrt(2) (between samples) at q0 + 6.25, beyond the upper limit: the excursion
+    equals the closed form, and a dense sampling agrees."""
+    setup = paper_setup()
+    problem = setup.problem([2.0, 1.5])
+    theta = np.zeros(setup.structure.dim)
+    theta[0:3] = [50.0, 0.0, -300.0]
+    peak = problem.q0[0] + 6.25 - problem.robot.upper[0]
+    assert peak > 0
+    assert predicted_path_violation(problem, theta) == pytest.approx(peak, rel=1e-9)
+    assert problem.path_violation(theta, samples=20001) == pytest.approx(peak, rel=1e-6)
+    assert predicted_path_violation(problem, THETA0) == 0.0
