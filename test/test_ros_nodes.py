@@ -205,6 +205,14 @@ def _feedforward(theta=THETA0, goal=(2.0, 1.5)):
     return reference, message
 
 
+def _assert_serves_a_valid_trial(probe):
+    trial = probe.publish(probe.feedforward_pub, _feedforward()[1])
+    # the status follows the endpoint on another topic: wait for both
+    assert wait_for(lambda: trial in probe.endpoints.messages
+                    and probe.simulator.get(trial) is not None)
+    assert probe.simulator.get(trial)[0] == 'executed'
+
+
 def test_simulator_executes_a_trial_and_reports_what_it_measured(ros):
     probe = ros['probe']
     reference, message = _feedforward()
@@ -238,11 +246,7 @@ def test_simulator_rejects_a_trial_not_starting_at_zero_and_keeps_serving(ros):
     text, values = probe.simulator.get(late)
     assert text == 'rejected' and 'time_from_start 0' in values['reason']
     assert late not in probe.endpoints.messages
-    trial = probe.publish(probe.feedforward_pub, _feedforward()[1])
-    # the status follows the endpoint on another topic: wait for both
-    assert wait_for(lambda: trial in probe.endpoints.messages
-                    and probe.simulator.get(trial) is not None)
-    assert probe.simulator.get(trial)[0] == 'executed'
+    _assert_serves_a_valid_trial(probe)
 
 
 def test_simulator_rejects_a_feedforward_longer_than_max_duration(ros):
@@ -269,10 +273,7 @@ def test_simulator_rejects_a_diverging_motion_and_keeps_serving(ros):
     text, values = probe.simulator.get(trial)
     assert text == 'rejected' and 'diverged' in values['reason']
     assert trial not in probe.endpoints.messages
-    trial = probe.publish(probe.feedforward_pub, _feedforward()[1])
-    assert wait_for(lambda: trial in probe.endpoints.messages
-                    and probe.simulator.get(trial) is not None)
-    assert probe.simulator.get(trial)[0] == 'executed'
+    _assert_serves_a_valid_trial(probe)
 
 
 # ------------------------------------------------------------------ learner
