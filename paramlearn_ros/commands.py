@@ -25,8 +25,8 @@ from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from .ros_common import (StampSequence, diagnostic_values, point_message, read_named,
-                         stamp_id)
+from .ros_common import (StampSequence, diagnostic_values, neighbour_distances,
+                         point_message, read_named, stamp_id)
 from .paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
 from .setup_config import config_path
 
@@ -232,8 +232,7 @@ class Client:
             return None
         theta = {k: v for k, v in values.items()
                  if not k.startswith(('neighbour/', 'residual'))}
-        neighbours = {int(k.split('/')[1]): v for k, v in values.items()
-                      if k.startswith('neighbour/') and k.count('/') == 1}
+        neighbours = neighbour_distances(values)
         return {'weighting': message.header.frame_id, 'theta': theta,
                 'neighbours': [{'task_id': i, 'distance': d} for i, d in neighbours.items()],
                 'residual': values.get('residual', 0.0)}

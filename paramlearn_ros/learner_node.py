@@ -24,9 +24,10 @@ from .learning import (FEASIBLE_METHODS, TrialResult, feedback_theta, find_feasi
                        optimize_projection, predicted_path_violation)
 from .robot import AXES
 from .ros_common import (StampSequence, class_entries, declare, declare_task_setup, diagnostic,
-                         diagnostic_values, joint_state_vectors, named_vector, point_message,
-                         pick, read_named, record_from_message, run_node, stamp_id, stamp_key,
-                         task_point, theta_labels, trajectory_message)
+                         diagnostic_values, joint_state_vectors, named_vector,
+                         neighbour_distances, pick, point_message, read_named,
+                         record_from_message, run_node, stamp_id, stamp_key, task_point,
+                         theta_labels, trajectory_message)
 from .simulation import reference_from_theta
 
 METHODS = ('ours', 'paper')
@@ -321,16 +322,15 @@ class LearnerNode(Node):
             if not values:
                 return None
             theta = pick(values, self._labels)
-            ids = [int(name.split('/')[1]) for name in values
-                   if name.startswith('neighbour/') and name.count('/') == 1]
+            distances = neighbour_distances(values)
+            ids = list(distances)
             neighbours = [pick(values, [f'neighbour/{i}/{label}' for label in self._labels])
                           for i in ids]
-            distances = pick(values, [f'neighbour/{i}' for i in ids])
         except ValueError as error:
             self.get_logger().error(f'malformed estimate ignored: {error}')
             return None
         return {'theta': theta, 'ids': ids, 'neighbours': neighbours,
-                'learned': bool(ids) and float(distances.min()) <= EXACT_HIT}
+                'learned': bool(ids) and min(distances.values()) <= EXACT_HIT}
 
     def _trial_executor(self, problem):
         names = self.setup.robot.joint_names

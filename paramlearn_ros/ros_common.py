@@ -136,6 +136,12 @@ def read_named(message):
     return values
 
 
+def neighbour_distances(values):
+    """{task id: distance [m]} of the ``neighbour/<task id>`` entries of an estimate."""
+    return {int(name.split('/')[1]): value for name, value in values.items()
+            if name.startswith('neighbour/') and name.count('/') == 1}
+
+
 def pick(values, labels):
     """Values for ``labels`` from a {name: value} mapping, in that order."""
     missing = [label for label in labels if label not in values]

@@ -205,6 +205,16 @@ def _feedforward(theta=THETA0, goal=(2.0, 1.5)):
     return reference, message
 
 
+def _rejection(probe, message):
+    """Publish a feedforward the simulator must reject; its reason. No endpoint follows."""
+    trial = probe.publish(probe.feedforward_pub, message)
+    assert wait_for(lambda: probe.simulator.get(trial) is not None)
+    text, values = probe.simulator.get(trial)
+    assert text == 'rejected', values
+    assert trial not in probe.endpoints.messages
+    return values['reason']
+
+
 def _assert_serves_a_valid_trial(probe):
     trial = probe.publish(probe.feedforward_pub, _feedforward()[1])
     # the status follows the endpoint on another topic: wait for both
@@ -241,11 +251,7 @@ def test_simulator_rejects_a_trial_not_starting_at_zero_and_keeps_serving(ros):
     _, message = _feedforward()
     for point in message.points:
         point.time_from_start.nanosec += 5_000_000
-    late = probe.publish(probe.feedforward_pub, message)
-    assert wait_for(lambda: probe.simulator.get(late) is not None)
-    text, values = probe.simulator.get(late)
-    assert text == 'rejected' and 'time_from_start 0' in values['reason']
-    assert late not in probe.endpoints.messages
+    assert 'time_from_start 0' in _rejection(probe, message)
     _assert_serves_a_valid_trial(probe)
 
 
@@ -253,10 +259,7 @@ def test_simulator_rejects_a_feedforward_longer_than_max_duration(ros):
     probe = ros['probe']
     _, message = _feedforward()
     message.points[-1].time_from_start.sec = 100_000  # 1e8 steps: never simulated
-    trial = probe.publish(probe.feedforward_pub, message)
-    assert wait_for(lambda: probe.simulator.get(trial) is not None)
-    text, values = probe.simulator.get(trial)
-    assert text == 'rejected' and 'max_duration' in values['reason']
+    assert 'max_duration' in _rejection(probe, message)
 
 
 def test_simulator_rejects_a_diverging_motion_and_keeps_serving(ros):
@@ -266,13 +269,9 @@ def test_simulator_rejects_a_diverging_motion_and_keeps_serving(ros):
         point.velocities = [1e150] * len(point.velocities)  # finite, but explodes
     simulator.check_limits = False  # no torque saturation to tame it
     try:
-        trial = probe.publish(probe.feedforward_pub, message)
-        assert wait_for(lambda: probe.simulator.get(trial) is not None)
+        assert 'diverged' in _rejection(probe, message)
     finally:
         simulator.check_limits = True
-    text, values = probe.simulator.get(trial)
-    assert text == 'rejected' and 'diverged' in values['reason']
-    assert trial not in probe.endpoints.messages
     _assert_serves_a_valid_trial(probe)
 
 
