@@ -83,7 +83,7 @@ def run_scenario(config, scenario, goals, joint_names, axes, timeout, settle, lo
     try:
         with Client(name='bench_goals') as client:
             arrivals = Arrivals(client.node, _record_topics())
-            client.wait_for_system()
+            client.wait_for_system(arrivals)
             client.spin_until(lambda: False, settle)
             for index, goal in goals:
                 entry = _run_goal(client, arrivals, goal, joint_names, axes, timeout)

@@ -36,7 +36,8 @@ from .commands import Client, System, scenario_parameters
 from .paper_example import TABLE2_GOALS
 from .knowledge import KnowledgeStore, LearnedTask
 from .learning import LinearEndpoint, ReducedProblem, random_final_joints
-from .ros_common import diagnostic_values, stamp_id, trajectory_message
+from .ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_values, stamp_id,
+                         trajectory_message)
 from .setup_config import build_setup, node_parameters
 from .simulation import reference_from_theta
 
@@ -71,14 +72,20 @@ def statistics(values):
 
 
 class Arrivals:
-    """Messages of several topics on a client, keyed by header stamp, with arrival times."""
+    """Messages of several topics on a client, keyed by header stamp, with arrival times.
+
+    ``topics`` maps a kind to (message type, topic); the simulator's reply topics are
+    subscribed with its :data:`TRIAL_REPLY_QOS`, so a reply published before our side of
+    the match completed still arrives.
+    """
 
     def __init__(self, node, topics):
         self.messages = {kind: {} for kind in topics}
         self.times = {kind: {} for kind in topics}
-        self.subscriptions = [node.create_subscription(message_type, topic,
-                                                       self._receiver(kind), 50)
-                              for kind, (message_type, topic) in topics.items()]
+        self.subscriptions = [
+            node.create_subscription(message_type, topic, self._receiver(kind),
+                                     TRIAL_REPLY_QOS if topic in TRIAL_REPLY_TOPICS else 50)
+            for kind, (message_type, topic) in topics.items()]
 
     def heard(self):
         """Every topic has a matched publisher (discovery is complete for our side)."""
@@ -175,7 +182,7 @@ def goals_end_to_end(config, scenario, goals, log_dir, timeout=120.0, settle=2.0
     try:
         with Client(name='bench_goals_end_to_end') as client:
             arrivals = Arrivals(client.node, {'feedforward': (JointTrajectory, 'feedforward')})
-            client.wait_for_system()
+            client.wait_for_system(arrivals)
             client.spin_until(lambda: False, settle)  # discovery between the nodes
             for goal in goals:
                 results.append(_timed_goal(client, arrivals, goal, timeout))

@@ -180,12 +180,13 @@ class Client:
             self.executor.spin_once(timeout_sec=min(0.05, remaining))
         return True
 
-    def wait_for_system(self, timeout=30.0,
+    def wait_for_system(self, arrivals=None, timeout=30.0,
                         topics=('goal', 'feedforward', 'knowledge_store/query')):
-        """Wait until the learner, simulator and store have subscribed to their inputs."""
+        """Wait until the learner, simulator and store have subscribed to their inputs, and
+        every subscription of ``arrivals`` (a bench's own) has matched its publisher."""
         ready = self.spin_until(
-            lambda: all(self.node.count_subscribers(self._resolve(t)) > 0 for t in topics),
-            timeout)
+            lambda: (all(self.node.count_subscribers(self._resolve(t)) > 0 for t in topics)
+                     and (arrivals is None or arrivals.heard())), timeout)
         if not ready:
             raise RuntimeError(f'the system did not come up within {timeout:g} s')
 

@@ -18,6 +18,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -27,6 +28,14 @@ from .basis import Structure
 from .simulation import Reference, TrialRecord
 
 AXIS_FIELDS = ('x', 'y', 'z')
+
+# The simulator's per-trial replies (trial_record, trial_state, endpoint, simulator/status):
+# reliable and kept for subscribers that match late, so a watcher whose subscription is
+# matched after a trial was published still receives it. Volatile subscribers (the learner)
+# are compatible.
+TRIAL_REPLY_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+TRIAL_REPLY_TOPICS = ('trial_record', 'trial_state', 'endpoint', 'simulator/status')
 
 
 def declare(node, name, default, description):

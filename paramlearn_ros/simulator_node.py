@@ -17,8 +17,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from .ros_common import (declare, run_node, declare_task_setup, diagnostic, joint_state_message,
-                         point_message, reference_from_message, stamp_id, trajectory_message)
+from .ros_common import (TRIAL_REPLY_QOS, declare, declare_task_setup, diagnostic,
+                         joint_state_message, point_message, reference_from_message, run_node,
+                         stamp_id, trajectory_message)
 from .simulation import simulate
 
 
@@ -53,10 +54,12 @@ class SimulatorNode(Node):
         self.controller = self.setup.robot
         self.plant = self.controller.perturbed(mass_scale, payload, friction)
         self.names = self.controller.joint_names
-        self.record_pub = self.create_publisher(JointTrajectory, 'trial_record', 10)
-        self.state_pub = self.create_publisher(JointState, 'trial_state', 10)
-        self.endpoint_pub = self.create_publisher(PointStamped, 'endpoint', 10)
-        self.status_pub = self.create_publisher(DiagnosticArray, 'simulator/status', 10)
+        self.record_pub = self.create_publisher(JointTrajectory, 'trial_record',
+                                                TRIAL_REPLY_QOS)
+        self.state_pub = self.create_publisher(JointState, 'trial_state', TRIAL_REPLY_QOS)
+        self.endpoint_pub = self.create_publisher(PointStamped, 'endpoint', TRIAL_REPLY_QOS)
+        self.status_pub = self.create_publisher(DiagnosticArray, 'simulator/status',
+                                                TRIAL_REPLY_QOS)
         self.joint_states_pub = self.create_publisher(JointState, 'joint_states', 10)
         self.create_subscription(JointTrajectory, 'feedforward', self.on_feedforward, 10)
         self.trials = 0
