@@ -15,11 +15,21 @@ from paramlearn_ros.ros_common import diagnostic_values, stamp_id
 MODULE_DOMAINS = 6  # ROS test modules: offsets 0 .. 5
 
 
+SLOTS = 37  # test runs side by side: slot 0 .. 36, from PARAMLEARN_TEST_SLOT or the pid
+
+
 def domain_id(offset):
-    """ROS_DOMAIN_ID of this test process for module ``offset`` (1 .. 222)."""
+    """ROS_DOMAIN_ID of this test process for module ``offset`` (1 .. 222).
+
+    Runs that must not meet (several clones tested at once) set ``PARAMLEARN_TEST_SLOT``
+    to distinct values in 0 .. 36; otherwise the slot is the process id modulo 37.
+    """
     if not 0 <= offset < MODULE_DOMAINS:
         raise ValueError(f'offset must be in [0, {MODULE_DOMAINS})')
-    return 1 + (os.getpid() % 37) * MODULE_DOMAINS + offset
+    slot = int(os.environ.get('PARAMLEARN_TEST_SLOT', os.getpid() % SLOTS))
+    if not 0 <= slot < SLOTS:
+        raise ValueError(f'PARAMLEARN_TEST_SLOT must be in [0, {SLOTS})')
+    return 1 + slot * MODULE_DOMAINS + offset
 
 
 @contextlib.contextmanager
