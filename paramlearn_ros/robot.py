@@ -13,6 +13,7 @@ import numpy as np
 import pinocchio as pin
 
 AXES = {'x': 0, 'y': 1, 'z': 2}
+COULOMB_VELOCITY = 0.01  # [rad/s] smoothing of Coulomb friction, c tanh(qd / COULOMB_VELOCITY)
 
 
 def _load_urdf(urdf, mesh_dir=None):
@@ -50,6 +51,7 @@ class RobotModel:
         self.effort_limit = np.array(model.effortLimit, dtype=float)
         self.velocity_limit = np.array(model.velocityLimit, dtype=float)
         self.viscous_friction = np.zeros(model.nv)
+        self.coulomb_friction = np.zeros(model.nv)
 
     @classmethod
     def from_urdf(cls, urdf, tip_frame, task_axes=('x', 'y'), locked_joints=(),
@@ -122,14 +124,21 @@ class RobotModel:
         """diag M(q) [kg m^2] — the 'energy' weights of §4.2.1."""
         return np.diag(self.inertia(q)).copy()
 
+    def friction_torque(self, qd):
+        """Joint friction [N m] at velocities qd [rad/s]: viscous b qd plus Coulomb
+        c tanh(qd / COULOMB_VELOCITY)."""
+        qd = np.asarray(qd, dtype=float)
+        return (self.viscous_friction * qd
+                + self.coulomb_friction * np.tanh(qd / COULOMB_VELOCITY))
+
     def inverse_dynamics(self, q, qd, qdd):
         """tau = M(q) qdd + n(q, qd) + friction [N m] (eqn 2 with the paper's sign of n)."""
         tau = pin.rnea(self.model, self.data, q, qd, qdd)
-        return tau + self.viscous_friction * qd
+        return tau + self.friction_torque(qd)
 
     def forward_dynamics(self, q, qd, tau):
-        """qdd [rad/s^2] for joint torques tau, with viscous friction."""
-        return pin.aba(self.model, self.data, q, qd, tau - self.viscous_friction * qd)
+        """qdd [rad/s^2] for joint torques tau [N m], with viscous and Coulomb friction."""
+        return pin.aba(self.model, self.data, q, qd, tau - self.friction_torque(qd))
 
     def regressor(self, q, qd, qdd):
         """Joint-torque regressor Y (n x 10 n_bodies): tau = Y pi, pi the inertial parameters."""
@@ -141,12 +150,41 @@ class RobotModel:
                                for j in range(1, self.model.njoints)])
 
     # ------------------------------------------------------------ variations
-    def perturbed(self, mass_scale=1.0, tip_payload=0.0, viscous_friction=0.0):
+    def _friction_vector(self, name, value):
+        """``value`` (a scalar or one per joint) as a finite joint vector."""
+        vector = np.array(np.broadcast_to(value, (self.nq,)) if np.ndim(value) == 0
+                          else value, dtype=float)
+        if vector.shape != (self.nq,) or not np.all(np.isfinite(vector)):
+            raise ValueError(f'{name} must be finite, a scalar or {self.nq} values; '
+                             f'got {value!r}')
+        return vector
+
+    def with_friction(self, viscous_friction=None, coulomb_friction=None):
+        """A copy with viscous [N m s/rad] and Coulomb [N m] friction (scalars or one per
+        joint); None keeps this model's."""
+        return self._copy(self.model, viscous_friction, coulomb_friction)
+
+    def _copy(self, model, viscous_friction, coulomb_friction):
+        """This robot on the Pinocchio ``model`` with the given friction (None keeps)."""
+        robot = RobotModel(model, self.tip_frame, self.task_axes, name=self.name)
+        robot.viscous_friction = (self.viscous_friction.copy() if viscous_friction is None
+                                  else self._friction_vector('viscous_friction',
+                                                             viscous_friction))
+        robot.coulomb_friction = (self.coulomb_friction.copy() if coulomb_friction is None
+                                  else self._friction_vector('coulomb_friction',
+                                                             coulomb_friction))
+        return robot
+
+    def perturbed(self, mass_scale=1.0, tip_payload=0.0, viscous_friction=0.0,
+                  coulomb_friction=0.0):
         """A copy whose links are ``mass_scale`` heavier (inertias scaled alike), with a point
-        ``tip_payload`` [kg] at the tip frame and viscous friction [N m s/rad] on every joint.
+        ``tip_payload`` [kg] at the tip frame, viscous friction [N m s/rad] and Coulomb
+        friction [N m] (scalars or one per joint).
         """
-        if not (mass_scale > 0 and tip_payload >= 0 and viscous_friction >= 0):
-            raise ValueError('mass_scale must be > 0, tip_payload and viscous_friction >= 0')
+        if not (mass_scale > 0 and tip_payload >= 0
+                and np.all(np.asarray(viscous_friction, dtype=float) >= 0)
+                and np.all(np.asarray(coulomb_friction, dtype=float) >= 0)):
+            raise ValueError('mass_scale must be > 0, tip_payload and friction >= 0')
         model = copy.deepcopy(self.model)
         for j in range(1, model.njoints):
             inertia = model.inertias[j]
@@ -157,19 +195,16 @@ class RobotModel:
             joint = frame.parentJoint
             model.inertias[joint] = model.inertias[joint] + pin.Inertia(
                 tip_payload, frame.placement.translation, np.zeros((3, 3)))
-        robot = RobotModel(model, self.tip_frame, self.task_axes, name=self.name)
-        robot.viscous_friction = np.full(model.nv, float(viscous_friction))
-        return robot
+        return self._copy(model, viscous_friction, coulomb_friction)
 
-    def with_inertial_parameters(self, parameters, viscous_friction=None):
-        """A copy with the inertial parameters ``pi`` (10 per body) and optional friction."""
+    def with_inertial_parameters(self, parameters, viscous_friction=None,
+                                 coulomb_friction=None):
+        """A copy with the inertial parameters ``pi`` (10 per body) and optional friction
+        (viscous [N m s/rad], Coulomb [N m]; None keeps this model's)."""
         parameters = np.asarray(parameters, dtype=float)
         if parameters.shape != (10 * (self.model.njoints - 1),):
             raise ValueError('need 10 inertial parameters per body')
         model = copy.deepcopy(self.model)
         for j in range(1, model.njoints):
             model.inertias[j] = pin.Inertia.FromDynamicParameters(parameters[10 * (j - 1):10 * j])
-        robot = RobotModel(model, self.tip_frame, self.task_axes, name=self.name)
-        robot.viscous_friction = (self.viscous_friction.copy() if viscous_friction is None
-                                  else np.asarray(viscous_friction, dtype=float))
-        return robot
+        return self._copy(model, viscous_friction, coulomb_friction)

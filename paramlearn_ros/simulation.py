@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from .robot import COULOMB_VELOCITY
+
 
 @dataclass(frozen=True)
 class Reference:
@@ -116,10 +118,12 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     h_all = np.diff(times)
     # The hot loop calls Pinocchio directly: RobotModel.inverse_dynamics/forward_dynamics
     # inlined, friction included only where a model has any.
-    rnea, aba = pin.rnea, pin.aba
+    rnea, aba, tanh = pin.rnea, pin.aba, np.tanh
     c_model, c_data, c_friction = controller.model, controller.data, controller.viscous_friction
     p_model, p_data, p_friction = plant.model, plant.data, plant.viscous_friction
+    c_coulomb, p_coulomb = controller.coulomb_friction, plant.coulomb_friction
     c_rubs, p_rubs = bool(np.any(c_friction)), bool(np.any(p_friction))
+    c_sticks, p_sticks = bool(np.any(c_coulomb)), bool(np.any(p_coulomb))
     for k in range(steps):
         h, q, qd = h_all[k], q_all[k], qd_all[k]
         u = feedforward[k]
@@ -128,10 +132,15 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         tau = rnea(c_model, c_data, q, qd, u)  # tau = M^ u + n^ (eqn 16)
         if c_rubs:
             tau = tau + c_friction * qd
+        if c_sticks:
+            tau = tau + c_coulomb * tanh(qd / COULOMB_VELOCITY)
         demand[k] = tau
         if saturate:
             tau = np.minimum(np.maximum(tau, -effort), effort)
-        qdd = aba(p_model, p_data, q, qd, tau - p_friction * qd if p_rubs else tau)  # eqn (2)
+        drive = tau - p_friction * qd if p_rubs else tau
+        if p_sticks:
+            drive = drive - p_coulomb * tanh(qd / COULOMB_VELOCITY)
+        qdd = aba(p_model, p_data, q, qd, drive)  # eqn (2)
         qdd_all[k], tau_all[k] = qdd, tau
         q_all[k + 1] = q + h * qd + 0.5 * h * h * qdd
         qd_all[k + 1] = qd + h * qdd

@@ -116,8 +116,31 @@ def test_perturbed_copies_are_heavier_and_leave_the_original(robot):
     np.testing.assert_array_equal(robot.viscous_friction, 0.0)
 
 
+def test_coulomb_friction_is_a_smoothed_sign_carried_by_copies(robot):
+    rubbing = robot.perturbed(coulomb_friction=[0.5, 1.0, 1.5, 2.0])
+    q, qd = POSTURES[0], np.array([1.0, -1.0, 0.005, 0.0])
+    expected = np.array([0.5, -1.0, 1.5 * np.tanh(0.5), 0.0])  # c tanh(qd / 0.01)
+    np.testing.assert_allclose(rubbing.inverse_dynamics(q, qd, np.zeros(4))
+                               - robot.inverse_dynamics(q, qd, np.zeros(4)), expected,
+                               atol=1e-12)
+    qdd = RNG.normal(size=4)
+    np.testing.assert_allclose(
+        rubbing.forward_dynamics(q, qd, rubbing.inverse_dynamics(q, qd, qdd)), qdd, atol=1e-10)
+    copy = rubbing.with_inertial_parameters(rubbing.inertial_parameters(), viscous_friction=0.2)
+    np.testing.assert_array_equal(copy.coulomb_friction, [0.5, 1.0, 1.5, 2.0])
+    np.testing.assert_array_equal(copy.viscous_friction, 0.2)
+    np.testing.assert_array_equal(
+        rubbing.with_inertial_parameters(rubbing.inertial_parameters(),
+                                         coulomb_friction=0.0).coulomb_friction, 0.0)
+    np.testing.assert_array_equal(robot.coulomb_friction, 0.0)
+    with pytest.raises(ValueError):
+        robot.with_friction(coulomb_friction=[1.0, 2.0])
+
+
 @pytest.mark.parametrize('arguments', [
-    {'mass_scale': 0.0}, {'tip_payload': -0.1}, {'viscous_friction': -1.0}])
+    {'mass_scale': 0.0}, {'tip_payload': -0.1}, {'viscous_friction': -1.0},
+    {'coulomb_friction': -0.5}, {'coulomb_friction': float('nan')},
+    {'coulomb_friction': [0.1, 0.2]}])
 def test_perturbed_rejects_nonphysical_values(robot, arguments):
     with pytest.raises(ValueError):
         robot.perturbed(**arguments)

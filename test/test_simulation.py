@@ -115,6 +115,15 @@ def test_unmodelled_friction_slows_the_arm():
                   < np.abs(problem.final_joints(THETA0) - problem.q0))
 
 
+def test_coulomb_friction_misleads_the_arm_unless_the_controller_knows_it():
+    rubbing = paper_setup().robot.perturbed(coulomb_friction=0.5)
+    problem, result = paper_trial(rubbing)
+    assert np.linalg.norm(result.q_final - problem.final_joints(THETA0)) > 0.1
+    reference = reference_from_theta(problem, THETA0, 0.01)
+    known = simulate(rubbing, rubbing, reference, problem.q0, problem.qd0)
+    np.testing.assert_allclose(known.q_final, problem.final_joints(THETA0), atol=1e-5)
+
+
 def test_effort_limits_saturate_and_are_reported():
     weak = plant_copy()
     weak.effort_limit = np.full(4, 2.0)
