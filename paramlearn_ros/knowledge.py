@@ -5,6 +5,9 @@
   nearest neighbour, optionally over the k nearest only.
 - :class:`KnowledgeStore` — learned tasks in an SQLite file, each committed in its own
   transaction when added, with an in-memory index per task class for fast queries.
+- :class:`TaskChecks` / :func:`check_task` — what a store verifies of a task before it
+  keeps it: structure size, plausible values, theta reaching its goal on the model, and the
+  cost J_c of theta recomputed.
 
 Pure Python, numpy and sqlite3: no ROS here.
 """
@@ -22,6 +25,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .basis import Structure, transform
+from .problem import PointToPoint, make_criterion
 
 WEIGHTINGS = ('idw', 'mean', 'nearest')
 APPLICATION_ID = 0x504C524E  # 'PLRN': marks our database files
@@ -115,6 +119,68 @@ def task_class(robot, structure, q0, qd0):
     return f'{robot}|T={structure.T:.9g}|n={structure.n_joints}|{state}'
 
 
+@dataclass(frozen=True)
+class TaskChecks:
+    """Bounds a learned task must meet before a store keeps it (see :func:`check_task`).
+
+    ``max_structure_size`` basis functions per joint; ``goal_radius`` [m]: how far theta's
+    endpoint on the model may lie from the goal (the true robot differs from the model);
+    ``cost_tolerance``: relative disagreement allowed between the stated J_c and J_c of
+    theta recomputed; ``max_theta``: bound on every |theta_i| [rad/s^2 per basis unit];
+    ``max_trials``: trials a task may claim.
+    """
+
+    max_structure_size: int = 16
+    goal_radius: float = 0.25
+    cost_tolerance: float = 1e-3
+    max_theta: float = 1e4
+    max_trials: int = 1_000_000
+
+    def __post_init__(self):
+        if not (self.max_structure_size >= 1 and self.goal_radius > 0
+                and self.cost_tolerance > 0 and self.max_theta > 0 and self.max_trials >= 1):
+            raise ValueError('task checks need max_structure_size >= 1, max_trials >= 1 and '
+                             'positive goal_radius, cost_tolerance and max_theta')
+
+
+def check_task(task, robot, weights, checks=TaskChecks()):
+    """Refuse ``task`` (ValueError with the reason) unless it is plausible on ``robot``.
+
+    Checks, cheapest first: the structure is at most ``checks.max_structure_size`` per joint;
+    goal and theta finite, |theta_i| <= ``max_theta``, cost >= 0, 0 <= trials <=
+    ``max_trials``; theta's endpoint on the model ``h(q_T(theta))`` (eqn 18) lies within
+    ``goal_radius`` [m] of the goal; the stated cost equals ``J_c(theta)`` (eqn 30, or the
+    inertia weighting ``weights``) to ``cost_tolerance`` relative.
+    """
+    if task.structure.size > checks.max_structure_size:
+        raise ValueError(f'structure {task.structure.key} has {task.structure.size} basis '
+                         f'functions per joint, more than max_structure_size '
+                         f'{checks.max_structure_size}')
+    if task.structure.n_joints != robot.nq or len(task.goal) != len(robot.task_axes):
+        raise ValueError(f'task has {task.structure.n_joints} joints and a {len(task.goal)}-D '
+                         f'goal; the robot has {robot.nq} joints and {len(robot.task_axes)} '
+                         'task axes')
+    biggest = float(np.max(np.abs(task.theta)))
+    if biggest > checks.max_theta:
+        raise ValueError(f'|theta| reaches {biggest:.3g}, beyond max_theta {checks.max_theta:g}')
+    if not (np.isfinite(task.cost) and task.cost >= 0):
+        raise ValueError(f'cost {task.cost!r} is not a finite non-negative J_c')
+    if not 0 <= task.trials <= checks.max_trials:
+        raise ValueError(f'{task.trials} trials is outside [0, {checks.max_trials}]')
+    problem = PointToPoint(robot, task.structure, task.q0, task.qd0, task.goal)
+    with np.errstate(all='ignore'):
+        reached = problem.endpoint(task.theta)
+        miss = float(np.linalg.norm(reached - task.goal))
+    if not miss <= checks.goal_radius:  # also catches a non-finite miss
+        raise ValueError(f'theta reaches {np.round(reached, 4).tolist()} on the model, '
+                         f'{miss:.3g} m from its goal {task.goal.tolist()} (goal_radius '
+                         f'{checks.goal_radius:g} m)')
+    cost = make_criterion(problem, weights).value(task.theta)
+    if abs(cost - task.cost) > checks.cost_tolerance * cost + 1e-9:
+        raise ValueError(f'stated cost {task.cost:.6g} disagrees with J_c of theta '
+                         f'{cost:.6g} (cost_tolerance {checks.cost_tolerance:g})')
+
+
 @dataclass
 class Estimate:
     """The answer to a query: theta for the asked structure, and the knowledge used."""
@@ -175,6 +241,7 @@ class KnowledgeStore:
         self.path = str(path)
         self._connection = self._open(self.path)
         self._groups = {}
+        self._transforms = {}  # (stored, asked structure) -> (P_AB, residual), kept
         try:
             self._reload_index()
         except KnowledgeError:
@@ -269,7 +336,9 @@ class KnowledgeStore:
             raise KnowledgeError(f'stored task {task_id} is malformed: {error}') from error
 
     def _index(self, task):
-        self._query_cache.clear()
+        """Add ``task`` to its group; only the query caches of its own class are dropped."""
+        for stale in [k for k in self._query_cache if k[0] == task.class_key]:
+            del self._query_cache[stale]
         key = (task.class_key, task.structure)
         group = self._groups.get(key)
         if group is None:
@@ -438,7 +507,7 @@ class KnowledgeStore:
                 continue
             residual = 0.0
             if stored != structure:
-                P, residual = transform(stored, structure)
+                P, residual = self._transform(stored, structure)
                 group_thetas = group_thetas @ P.T
             goals.append(group_goals)
             thetas.append(group_thetas)
@@ -451,3 +520,10 @@ class KnowledgeStore:
                   np.concatenate(residuals), cKDTree(goals))
         self._query_cache[(key, structure, task_dim)] = cached
         return cached
+
+    def _transform(self, stored, structure):
+        """P_AB from ``stored`` to ``structure`` and its residual, computed once per pair."""
+        pair = (stored, structure)
+        if pair not in self._transforms:
+            self._transforms[pair] = transform(stored, structure)
+        return self._transforms[pair]

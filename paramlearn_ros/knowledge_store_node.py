@@ -18,7 +18,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from .knowledge import WEIGHTINGS, KnowledgeError, KnowledgeStore, LearnedTask
+from .knowledge import (WEIGHTINGS, KnowledgeError, KnowledgeStore, LearnedTask, TaskChecks,
+                        check_task)
 from .ros_common import (class_entries, declare, declare_task_setup, diagnostic,
                          named_vector, pick, read_named, run_node, stamp_id, task_point,
                          theta_from_named, theta_labels)
@@ -38,6 +39,15 @@ class KnowledgeStoreNode(Node):
                                  'Estimate: idw (alpha = 1/d^2, eqn 12), mean or nearest.')
         self.neighbours = declare(self, 'neighbours', 8,
                                   'Nearest learned tasks used by an estimate (0: all).')
+        self.checks = TaskChecks(
+            declare(self, 'max_structure_size', 16,
+                    'Tasks on structures with more basis functions per joint are refused.'),
+            declare(self, 'goal_radius', 0.25,
+                    "Refused when theta's endpoint on the model is farther from its goal [m]."),
+            declare(self, 'cost_tolerance', 1e-3,
+                    'Refused when the stated cost differs from J_c(theta) by more (relative).'),
+            declare(self, 'max_theta', 1e4, 'Refused when any |theta_i| is larger.'),
+            declare(self, 'max_task_trials', 1_000_000, 'Refused when a task claims more trials.'))
         if self.weighting not in WEIGHTINGS:
             raise ValueError(f'weighting must be one of {WEIGHTINGS}, got {self.weighting!r}')
         if self.neighbours < 0:
@@ -80,7 +90,7 @@ class KnowledgeStoreNode(Node):
     def on_learned(self, message):
         task_id = stamp_id(message.header.stamp)
         try:
-            stored = self.store.add(self._learned_task(message))
+            stored = self._keep(self._learned_task(message))
         except (ValueError, OverflowError, KnowledgeError) as error:
             self.get_logger().error(f'learned task {task_id} refused: {error}')
             self.stored_pub.publish(diagnostic('knowledge_store', 'error', 'refused',
@@ -91,6 +101,12 @@ class KnowledgeStoreNode(Node):
             'knowledge_store', 'ok', 'stored',
             {'request': task_id, 'task_id': stored, 'tasks': self.store.count()},
             message.header.stamp))
+
+    def _keep(self, task):
+        """Check ``task`` (:func:`check_task`: ValueError with the reason) and store it;
+        every entry path of learned tasks goes through here. Returns the task id."""
+        check_task(task, self.setup.robot, self.setup.weights, self.checks)
+        return self.store.add(task)
 
     def _learned_task(self, message):
         """The LearnedTask of a ``learned`` named vector, on the structure it names;
@@ -105,6 +121,10 @@ class KnowledgeStoreNode(Node):
         if not np.allclose(pick(values, class_names), class_values, rtol=0, atol=1e-9):
             raise ValueError(f'learned for another initial state or T than this store '
                              f'serves ({s.knowledge_key}, T = {s.structure.T:g} s)')
+        expected = len(theta) + len(self._goal_labels) + 3 + len(class_names)
+        if len(values) != expected:
+            raise ValueError(f'learned task has {len(values)} entries, expected {expected} '
+                             '(theta, goal, cost, trials, compute_s and the task class)')
         cost, trials, compute_s = pick(values, ['cost', 'trials', 'compute_s'])
         if trials != int(trials) or not 0 <= trials < 2 ** 31 or compute_s < 0:
             raise ValueError('trials must be a non-negative integer and compute_s >= 0')

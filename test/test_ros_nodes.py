@@ -96,7 +96,10 @@ def ros(tmp_path_factory):
         nodes = {
             'store': KnowledgeStoreNode(context=context, parameter_overrides=[
                 Parameter('database', value=str(database)),
-                Parameter('neighbours', value=0)]),
+                Parameter('neighbours', value=0),
+                # synthetic tasks (random theta, unit cost): the plausibility checks are
+                # test_task_checks' and test_ros_trust's subject, loosened here
+                Parameter('goal_radius', value=1e3), Parameter('cost_tolerance', value=1e9)]),
             'simulator': SimulatorNode(context=context, parameter_overrides=[
                 Parameter('record_period', value=RECORD_PERIOD)]),
         }
