@@ -6,16 +6,36 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export OPENBLAS_NUM_THREADS ?= 1
 export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import os, random; random.seed(os.getpid()); print(random.randint(1, 200))')
 
-.PHONY: demo test lint bench clean
+INTERFACES := paramlearn_interfaces
+INTERFACE_FILES := $(INTERFACES)/package.xml $(INTERFACES)/CMakeLists.txt \
+	$(wildcard $(INTERFACES)/srv/*.srv $(INTERFACES)/action/*.action)
+PREFIX := $(abspath $(VENV))
+
+.PHONY: demo test lint bench clean interfaces
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 
-$(VENV)/.installed: $(BIN)/python requirements.txt requirements-test.txt setup.py setup.cfg
-	$(BIN)/pip install --quiet -r requirements.txt -r requirements-test.txt
+$(VENV)/.installed: $(BIN)/python requirements.txt requirements-test.txt requirements-build.txt \
+		setup.py setup.cfg $(INTERFACE_FILES)
+	$(BIN)/pip install --quiet -r requirements.txt -r requirements-test.txt \
+		-r requirements-build.txt
+	$(MAKE) interfaces
 	$(BIN)/pip install --quiet -e '.[robots]'
 	touch $@
+
+# paramlearn_interfaces (ament_cmake, rosidl) built from the PyPI wheels and installed into
+# the venv, which is the ROS prefix: nothing to source at run time.
+interfaces:
+	rm -rf build/$(INTERFACES) && mkdir -p build
+	PATH=$(PREFIX)/bin:$$PATH AMENT_PREFIX_PATH=$(PREFIX) cmake -S $(INTERFACES) \
+		-B build/$(INTERFACES) -DCMAKE_INSTALL_PREFIX=$(PREFIX) -DCMAKE_PREFIX_PATH=$(PREFIX) \
+		-DPython3_EXECUTABLE=$(PREFIX)/bin/python -DBUILD_TESTING=OFF \
+		> build/$(INTERFACES).log 2>&1 || { cat build/$(INTERFACES).log; false; }
+	PATH=$(PREFIX)/bin:$$PATH AMENT_PREFIX_PATH=$(PREFIX) cmake --build build/$(INTERFACES) \
+		-j 2 >> build/$(INTERFACES).log 2>&1 || { cat build/$(INTERFACES).log; false; }
+	cmake --install build/$(INTERFACES) >> build/$(INTERFACES).log
 
 demo: $(VENV)/.installed
 	$(BIN)/paramlearn demo --out out/demo
