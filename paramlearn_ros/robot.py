@@ -52,6 +52,7 @@ class RobotModel:
         self.velocity_limit = np.array(model.velocityLimit, dtype=float)
         self.viscous_friction = np.zeros(model.nv)
         self.coulomb_friction = np.zeros(model.nv)
+        self.urdf, self.locked_joints = None, {}  # the source of from_urdf, for other engines
 
     @classmethod
     def from_urdf(cls, urdf, tip_frame, task_axes=('x', 'y'), locked_joints=(),
@@ -68,7 +69,11 @@ class RobotModel:
                 reference[model.joints[jid].idx_q] = value
             model = pin.buildReducedModel(model, [model.getJointId(j) for j in locked_joints],
                                           reference)
-        return cls(model, tip_frame, task_axes, name=name or Path(urdf).stem)
+        robot = cls(model, tip_frame, task_axes, name=name or Path(urdf).stem)
+        robot.urdf = str(urdf)
+        robot.locked_joints = dict(zip(locked_joints,
+                                       locked_positions or [0.0] * len(locked_joints)))
+        return robot
 
     # ------------------------------------------------------------------ naming
     @property
@@ -150,8 +155,8 @@ class RobotModel:
                                for j in range(1, self.model.njoints)])
 
     # ------------------------------------------------------------ variations
-    def _friction_vector(self, name, value):
-        """``value`` (a scalar or one per joint) as a finite joint vector."""
+    def _joint_vector(self, name, value):
+        """``value`` (a scalar or one per joint) as a finite joint vector (a copy)."""
         vector = np.array(np.broadcast_to(value, (self.nq,)) if np.ndim(value) == 0
                           else value, dtype=float)
         if vector.shape != (self.nq,) or not np.all(np.isfinite(vector)):
@@ -167,12 +172,11 @@ class RobotModel:
     def _copy(self, model, viscous_friction, coulomb_friction):
         """This robot on the Pinocchio ``model`` with the given friction (None keeps)."""
         robot = RobotModel(model, self.tip_frame, self.task_axes, name=self.name)
+        robot.urdf, robot.locked_joints = self.urdf, dict(self.locked_joints)
         robot.viscous_friction = (self.viscous_friction.copy() if viscous_friction is None
-                                  else self._friction_vector('viscous_friction',
-                                                             viscous_friction))
+                                  else self._joint_vector('viscous_friction', viscous_friction))
         robot.coulomb_friction = (self.coulomb_friction.copy() if coulomb_friction is None
-                                  else self._friction_vector('coulomb_friction',
-                                                             coulomb_friction))
+                                  else self._joint_vector('coulomb_friction', coulomb_friction))
         return robot
 
     def perturbed(self, mass_scale=1.0, tip_payload=0.0, viscous_friction=0.0,
@@ -196,6 +200,33 @@ class RobotModel:
             model.inertias[joint] = model.inertias[joint] + pin.Inertia(
                 tip_payload, frame.placement.translation, np.zeros((3, 3)))
         return self._copy(model, viscous_friction, coulomb_friction)
+
+    def with_link_scale(self, scale):
+        """A copy whose links are ``scale`` times longer (a scalar or one per joint, the link
+        moved by that joint): the placements of the joints and frames it carries and its
+        centre of mass scaled, its mass kept and its rotational inertia times scale^2 (a
+        body scaled alike in every direction). The base's placement of the first joint is
+        kept.
+        """
+        scale = self._joint_vector('link_scale', scale)
+        if np.any(scale <= 0):
+            raise ValueError(f'link_scale must be > 0, got {scale!r}')
+        model = copy.deepcopy(self.model)
+        for j in range(2, model.njoints):
+            parent = model.parents[j]
+            placement = model.jointPlacements[j]
+            model.jointPlacements[j] = pin.SE3(placement.rotation,
+                                               scale[parent - 1] * placement.translation)
+        for frame in model.frames:
+            if frame.parentJoint > 0:
+                frame.placement = pin.SE3(frame.placement.rotation,
+                                          scale[frame.parentJoint - 1]
+                                          * frame.placement.translation)
+        for j in range(1, model.njoints):
+            inertia, factor = model.inertias[j], scale[j - 1]
+            model.inertias[j] = pin.Inertia(inertia.mass, factor * inertia.lever,
+                                            factor ** 2 * inertia.inertia)
+        return self._copy(model, None, None)
 
     def with_inertial_parameters(self, parameters, viscous_friction=None,
                                  coulomb_friction=None):

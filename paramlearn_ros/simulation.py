@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from .robot import COULOMB_VELOCITY
+from .robot import AXES, COULOMB_VELOCITY
 
 
 @dataclass(frozen=True)
@@ -81,27 +81,87 @@ class TrialRecord:
 
 @dataclass
 class SimulationResult:
+    """A trial: what the controller measured (``q_final``, ``qd_final``, ``endpoint`` on the
+    task axes, ``tip`` in 3-D, ``record``) and the ground truth (``true_*``, the limit
+    violations). Without :class:`Effects` the measured values are the true ones."""
+
     q_final: np.ndarray
     qd_final: np.ndarray
     endpoint: np.ndarray
     record: TrialRecord
     limit_violations: list  # human-readable, empty when none
+    tip: np.ndarray
+    true_q_final: np.ndarray
+    true_qd_final: np.ndarray
+    true_endpoint: np.ndarray
+    true_tip: np.ndarray
+
+
+@dataclass(frozen=True)
+class Effects:
+    """What makes a trial like one on a real robot (all off by default).
+
+    ``torque_lag`` [s]: the applied torque follows the command through a first-order lag,
+    discretised per step, ``tau_a <- a tau_a + (1 - a) tau_c``, ``a = exp(-h / lag)``,
+    starting from the model's holding torque ``n^(q0, qd0)``; ``torque_delay`` [s]: the
+    command reaches the joints that much later (rounded to whole steps; the holding torque
+    before). ``encoder_noise`` [rad]: sigma of the measured positions; the controller then
+    estimates the velocity by backward differences of the encoder, ``qd_m[k] = (q_m[k] -
+    q_m[k-1]) / h`` (``qd_m[0] = qd0``), and the record's acceleration is ``(qd_m[k+1] -
+    qd_m[k]) / h`` (the central second difference). Without encoder noise the state is
+    measured exactly. ``torque_noise``: relative sigma of the recorded torque, a noisy
+    reading of the command (the joints get the exact command). ``endpoint_noise`` [m]:
+    sigma per axis of the measured tip. The noise is drawn from ``noise_seed`` and
+    ``trial_index`` (deterministic).
+    """
+
+    torque_lag: float = 0.0
+    torque_delay: float = 0.0
+    encoder_noise: float = 0.0
+    torque_noise: float = 0.0
+    endpoint_noise: float = 0.0
+    noise_seed: int = 0
+    trial_index: int = 0
+
+    def __post_init__(self):
+        for name in ('torque_lag', 'torque_delay', 'encoder_noise', 'torque_noise',
+                     'endpoint_noise'):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f'{name} must be finite and >= 0, got {value!r}')
+        if self.noise_seed < 0 or self.trial_index < 0:
+            raise ValueError('noise_seed and trial_index must be >= 0')
+
+    def noise(self, steps, n):
+        """(encoder [rad], relative torque, endpoint [m]) noise of a trial of ``steps``,
+        each None when its sigma is 0; the three streams are independent."""
+        sigmas = (self.encoder_noise, self.torque_noise, self.endpoint_noise)
+        if not any(sigmas):
+            return None, None, None
+        streams = np.random.SeedSequence((int(self.noise_seed), int(self.trial_index))).spawn(3)
+        return tuple(sigma * np.random.default_rng(stream).standard_normal(shape) if sigma
+                     else None for sigma, stream, shape in
+                     zip(sigmas, streams, ((steps + 1, n), (steps, n), 3)))
 
 
 def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
-             record_every=1, check_limits=True):
+             record_every=1, check_limits=True, effects=None):
     """Run one trial; returns a :class:`SimulationResult`.
 
-    ``controller`` and ``plant`` are :class:`~paramlearn_ros.robot.RobotModel` of the same
-    joints; ``kp`` [1/s^2] and ``kd`` [1/s] are PD gains on the reference. Torques beyond
-    the plant's effort limits are saturated and reported, like joint positions outside
-    the limits.
+    ``controller`` is a :class:`~paramlearn_ros.robot.RobotModel`; ``plant`` is one of the
+    same joints, or any plant with ``step(q, qd, tau, h) -> (q, qd, qdd)`` and the
+    RobotModel's limits, ``joint_names``, ``check_q``, ``fk`` and ``tip_position`` (the
+    MuJoCo engine). ``kp`` [1/s^2] and ``kd`` [1/s] are PD gains on the reference, acting on
+    the measured state like the computed torque. Torques beyond the plant's effort limits
+    are saturated and reported, like joint positions outside the limits. ``effects``
+    (:class:`Effects`) adds actuator dynamics and sensor noise.
     """
     if not (dt > 0 and np.isfinite(dt)):
         raise ValueError('dt must be positive')
     n = plant.nq
     if reference.q.shape[1] != n or controller.nq != n:
         raise ValueError(f'reference and models must have {n} joints')
+    effects = effects or Effects()
     steps = max(1, int(round((reference.duration - reference.t[0]) / dt)))
     times = reference.t[0] + dt * np.arange(steps + 1)
     times[-1] = reference.duration
@@ -116,51 +176,90 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     saturate = check_limits and bool(np.any(np.isfinite(effort)))
     feedback = kp != 0.0 or kd != 0.0
     h_all = np.diff(times)
+    encoder_noise, torque_noise, endpoint_noise = effects.noise(steps, n)
+    noisy = effects.encoder_noise > 0
+    if noisy:
+        q_meas, qd_meas = np.empty_like(q_all), np.empty_like(qd_all)
+        qd_meas[0] = qd_all[0]
+    delay = int(round(effects.torque_delay / dt))
+    lag = np.exp(-h_all / effects.torque_lag) if effects.torque_lag > 0 else None
+    actuated = delay > 0 or lag is not None
+    if actuated:
+        held = controller.inverse_dynamics(q_all[0], qd_all[0], np.zeros(n))
+        commands, applied = [held] * delay, held
+    stepper = getattr(plant, 'step', None)
     # The hot loop calls Pinocchio directly: RobotModel.inverse_dynamics/forward_dynamics
     # inlined, friction included only where a model has any.
     rnea, aba, tanh = pin.rnea, pin.aba, np.tanh
     c_model, c_data, c_friction = controller.model, controller.data, controller.viscous_friction
-    p_model, p_data, p_friction = plant.model, plant.data, plant.viscous_friction
-    c_coulomb, p_coulomb = controller.coulomb_friction, plant.coulomb_friction
-    c_rubs, p_rubs = bool(np.any(c_friction)), bool(np.any(p_friction))
-    c_sticks, p_sticks = bool(np.any(c_coulomb)), bool(np.any(p_coulomb))
+    c_coulomb = controller.coulomb_friction
+    c_rubs, c_sticks = bool(np.any(c_friction)), bool(np.any(c_coulomb))
+    if stepper is None:
+        p_model, p_data, p_friction = plant.model, plant.data, plant.viscous_friction
+        p_coulomb = plant.coulomb_friction
+        p_rubs, p_sticks = bool(np.any(p_friction)), bool(np.any(p_coulomb))
     for k in range(steps):
         h, q, qd = h_all[k], q_all[k], qd_all[k]
+        if noisy:
+            q_k = q_meas[k] = q + encoder_noise[k]
+            qd_k = qd_meas[k] = (q_k - q_meas[k - 1]) / h_all[k - 1] if k else qd
+        else:
+            q_k, qd_k = q, qd
         u = feedforward[k]
         if feedback:
-            u = u + kp * (q_ref[k] - q) + kd * (qd_ref[k] - qd)
-        tau = rnea(c_model, c_data, q, qd, u)  # tau = M^ u + n^ (eqn 16)
+            u = u + kp * (q_ref[k] - q_k) + kd * (qd_ref[k] - qd_k)
+        tau = rnea(c_model, c_data, q_k, qd_k, u)  # tau = M^ u + n^ (eqn 16)
         if c_rubs:
-            tau = tau + c_friction * qd
+            tau = tau + c_friction * qd_k
         if c_sticks:
-            tau = tau + c_coulomb * tanh(qd / COULOMB_VELOCITY)
+            tau = tau + c_coulomb * tanh(qd_k / COULOMB_VELOCITY)
         demand[k] = tau
         if saturate:
             tau = np.minimum(np.maximum(tau, -effort), effort)
+        tau_all[k] = tau
+        if actuated:
+            commands.append(tau)
+            tau = commands.pop(0)
+            if lag is not None:
+                tau = applied = lag[k] * applied + (1.0 - lag[k]) * tau
+        if stepper is not None:
+            q_all[k + 1], qd_all[k + 1], qdd_all[k] = stepper(q, qd, tau, h)
+            continue
         drive = tau - p_friction * qd if p_rubs else tau
         if p_sticks:
             drive = drive - p_coulomb * tanh(qd / COULOMB_VELOCITY)
         qdd = aba(p_model, p_data, q, qd, drive)  # eqn (2)
-        qdd_all[k], tau_all[k] = qdd, tau
+        qdd_all[k] = qdd
         q_all[k + 1] = q + h * qd + 0.5 * h * h * qdd
         qd_all[k + 1] = qd + h * qdd
-    q, qd = q_all[-1], qd_all[-1]
+    if noisy:
+        q_meas[steps] = q_all[steps] + encoder_noise[steps]
+        qd_meas[steps] = (q_meas[steps] - q_meas[steps - 1]) / h_all[-1]
+        qdd_meas = np.diff(qd_meas, axis=0) / h_all[:, None]
+    else:
+        q_meas, qd_meas, qdd_meas = q_all, qd_all, qdd_all
+    tau_meas = tau_all * (1.0 + torque_noise) if effects.torque_noise > 0 else tau_all
     saturated = outside = np.zeros(n, dtype=bool)
     if check_limits:
         saturated = np.any(np.abs(demand) > effort, axis=0)
         outside = np.any((q_all[1:] < plant.lower) | (q_all[1:] > plant.upper), axis=0)
     kept = np.arange(0, steps, record_every)
-    log_qdd, log_tau = qdd_all[kept], tau_all[kept]  # the last row repeats the one before
+    log_qdd, log_tau = qdd_meas[kept], tau_meas[kept]  # the last row repeats the one before
     log_qdd, log_tau = np.vstack([log_qdd, log_qdd[-1:]]), np.vstack([log_tau, log_tau[-1:]])
     kept = np.append(kept, steps)
-    log_q, log_qd = q_all[kept], qd_all[kept]
+    log_q, log_qd = q_meas[kept], qd_meas[kept]
     violations = [f'{plant.joint_names[j]}: effort limit {effort[j]:g} N m exceeded'
                   for j in np.flatnonzero(saturated)]
     violations += [f'{plant.joint_names[j]}: position left '
                    f'[{plant.lower[j]:g}, {plant.upper[j]:g}] rad'
                    for j in np.flatnonzero(outside)]
     record = TrialRecord(times[kept], log_q, log_qd, log_qdd, log_tau)
-    return SimulationResult(q, qd, plant.fk(q), record, violations)
+    q, qd = q_all[-1], qd_all[-1]
+    true_tip = plant.tip_position(q)
+    tip = true_tip + endpoint_noise if effects.endpoint_noise > 0 else true_tip
+    rows = [AXES[axis] for axis in controller.task_axes]
+    return SimulationResult(q_meas[-1], qd_meas[-1], tip[rows], record, violations, tip, q,
+                            qd, true_tip[rows], true_tip)
 
 
 def reference_from_theta(problem, theta, period):
