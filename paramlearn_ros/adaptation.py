@@ -29,7 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-import yaml
 from scipy.optimize import minimize
 
 from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, TrialResult,
@@ -37,10 +36,9 @@ from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, Trial
                        random_final_joints)
 from .identification import Identification
 from .robot import RobotModel
-from .setup_config import config_path, node_parameters
-from .simulation import reference_from_theta, simulate
-
-SCENARIO_KEYS = ('mass_scale', 'tip_payload', 'viscous_friction')
+from .setup_config import node_parameters
+from .simulation import reference_from_theta
+from .true_robot import TrueRobot
 
 
 # ------------------------------------------------------------ the closed loop
@@ -77,32 +75,43 @@ class ControllerSettings:
                    float(simulator.get('kp', 0.0)), float(simulator.get('kd', 0.0)),
                    float(learner.get('feedforward_period', 0.01)))
 
-    def run(self, problem, plant, theta, record_every=1):
-        """One simulated trial of ``theta`` on ``plant`` (a SimulationResult)."""
-        if plant.nq != self.controller.nq or problem.robot.nq != plant.nq:
+    def run(self, problem, plant, theta, record_every=1, trial_index=0):
+        """One simulated trial of ``theta`` (a SimulationResult) on ``plant``: a RobotModel
+        (exact signals, as the learning code predicts) or a
+        :class:`~paramlearn_ros.true_robot.TrueRobot` (its engine, actuators and sensors;
+        the noise of trial ``trial_index``)."""
+        true_robot = plant if isinstance(plant, TrueRobot) else TrueRobot(plant)
+        if true_robot.plant.nq != self.controller.nq or problem.robot.nq != self.controller.nq:
             raise ValueError('controller, plant and problem must have the same joints')
         reference = reference_from_theta(problem, theta, self.period)
-        return simulate(self.controller, plant, reference, problem.q0, problem.qd0,
-                        self.dt, self.kp, self.kd, record_every)
+        return true_robot.run(self.controller, reference, problem.q0, problem.qd0, self.dt,
+                              self.kp, self.kd, record_every, trial_index=trial_index)
 
 
 class SimulatedTrials:
-    """A trial executor on a simulated plant, like the simulator node: reports the
-    trajectory recorded every ``record_every`` steps, and keeps each trial's reported
-    limit violations in :attr:`violations`."""
+    """A trial executor on a simulated true robot (a TrueRobot, or a RobotModel run
+    exactly), like the simulator node: reports what was measured (the trajectory recorded
+    every ``record_every`` steps) and keeps the ground truth of each trial in
+    :attr:`true_endpoints` [m], :attr:`true_final_joints` [rad] and :attr:`violations`
+    (the limit violations). Trial k draws the noise of ``trial_index`` k."""
 
-    def __init__(self, problem, settings, plant, record_every=1):
-        self.problem, self.settings, self.plant = problem, settings, plant
+    def __init__(self, problem, settings, true_robot, record_every=1):
+        self.problem, self.settings = problem, settings
+        self.true_robot = (true_robot if isinstance(true_robot, TrueRobot)
+                           else TrueRobot(true_robot))
         self.record_every = record_every
-        self.violations = []
+        self.violations, self.true_endpoints, self.true_final_joints = [], [], []
 
     @property
     def count(self):
         return len(self.violations)
 
     def __call__(self, theta):
-        run = self.settings.run(self.problem, self.plant, theta, self.record_every)
+        run = self.settings.run(self.problem, self.true_robot, theta, self.record_every,
+                                trial_index=self.count)
         self.violations.append(run.limit_violations)
+        self.true_endpoints.append(run.true_endpoint)
+        self.true_final_joints.append(run.true_q_final)
         return TrialResult(np.asarray(theta, float).copy(), run.endpoint, run.q_final,
                            run.qd_final, run.record)
 
@@ -318,26 +327,13 @@ def true_optimum(problem, criterion, settings, plant, theta_start=None, starts=4
 
 
 # ------------------------------------------------------------------ scenarios
-def load_scenarios(path='scenarios.yaml'):
-    """{name: {mass_scale, tip_payload, viscous_friction}} from a scenarios file."""
-    with open(config_path(path)) as stream:
-        document = yaml.safe_load(stream) or {}
-    scenarios = {}
-    for name, values in document.items():
-        unknown = set(values) - set(SCENARIO_KEYS)
-        if unknown:
-            raise ValueError(f'scenario {name!r}: unknown keys {sorted(unknown)}')
-        scenarios[name] = {key: float(values.get(key, default))
-                           for key, default in zip(SCENARIO_KEYS, (1.0, 0.0, 0.0))}
-    return scenarios
-
-
 def scenario_report(setup, settings, goals, scenarios, tolerance=1e-4, max_trials=30,
                     random_starts=32, baseline_tolerance=1e-6, with_optimum=True,
                     record_every=1, share_identification=False):
     """Measure learning under plant mismatch; one dict per (scenario, goal).
 
-    ``scenarios`` maps names to RobotModel.perturbed arguments (see :func:`load_scenarios`);
+    ``scenarios`` maps names to RobotModel.perturbed arguments (see
+    :func:`~paramlearn_ros.true_robot.load_scenarios`);
     trials run on :class:`SimulatedTrials` recording every ``record_every`` steps. Each dict
     holds the adaptive learner's ``trials``, ``cost``, ``endpoint_error`` [m] (measured),
     ``compute_s``, ``model_iterations``, ``converged``, ``reason`` and

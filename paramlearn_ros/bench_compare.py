@@ -434,7 +434,8 @@ def section_mismatch(options):
     """Learning a robot that differs from its model (:func:`.adaptation.scenario_report`):
     planar4's Table 2 goals and a Panda goal, under each scenario, against plain learning
     and the true-robot optimum. Trials record every 10 ms, as the simulator node does."""
-    from .adaptation import ControllerSettings, load_scenarios, scenario_report
+    from .adaptation import ControllerSettings, scenario_report
+    from .true_robot import load_scenarios
     scenarios = load_scenarios()
     chosen = {name: scenarios[name] for name in (('mild',) if options['quick']
                                                  else ('mild', 'severe'))}

@@ -48,7 +48,7 @@ def scenario_parameters(name):
     """Simulator parameters of a named true-robot scenario (config/scenarios.yaml)."""
     if not name:
         return {}
-    from .adaptation import load_scenarios  # validates the keys and makes floats
+    from .true_robot import load_scenarios  # validates the keys and values
     scenarios = load_scenarios()
     if name not in scenarios:
         raise ValueError(f'unknown scenario {name!r}; known: {sorted(scenarios)}')

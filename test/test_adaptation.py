@@ -8,10 +8,11 @@ import pytest
 from core_fixtures import THETA0, paper_setup
 from paramlearn_ros.adaptation import (
     ControllerSettings, SimulatedTrials, closed_loop_sensitivity, learn_adaptive,
-    load_scenarios, path_excursion, scenario_report, true_optimum)
+    path_excursion, scenario_report, true_optimum)
 from paramlearn_ros.identification import Identification
 from paramlearn_ros.learning import ModelExecutor, find_feasible, learn_optimal
 from paramlearn_ros.simulation import reference_from_theta, simulate
+from paramlearn_ros.true_robot import load_scenarios
 
 GOAL = (2.0, 1.5)
 
