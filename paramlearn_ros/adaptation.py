@@ -32,10 +32,11 @@ import pinocchio as pin
 from scipy.optimize import minimize
 
 from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, TrialResult,
-                       _Session, find_feasible, learn_optimal, plan_optimal, plan_seeds,
+                       _plan, _Session, continue_plain, estimated_error, find_feasible,
+                       learn_optimal, plain_step, plan_optimal, plan_seeds,
                        random_final_joints)
 from .identification import Identification
-from .robot import RobotModel
+from .robot import COULOMB_VELOCITY, RobotModel
 from .setup_config import node_parameters
 from .simulation import reference_from_theta
 from .true_robot import TrueRobot
@@ -122,6 +123,12 @@ def _reference_samples(problem, settings, theta, t):
     return q_ref, qd_ref, np.diff(qd_ref, axis=0) / np.diff(t)[:, None]
 
 
+def _friction_slope(robot, qd):
+    """d friction / d qd [N m s/rad] per joint: viscous b + Coulomb c/v sech^2(qd/v)."""
+    return (robot.viscous_friction + robot.coulomb_friction / COULOMB_VELOCITY
+            / np.cosh(qd / COULOMB_VELOCITY) ** 2)
+
+
 def closed_loop_sensitivity(problem, settings, plant, theta):
     """The simulated closed loop (a SimulationResult) and its exact d q_T / d theta (n x d).
 
@@ -149,11 +156,12 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
               + settings.kd * (d_qd_ref[k] - dqd))
         tau_q, tau_v, mass = pin.computeRNEADerivatives(controller.model, controller.data,
                                                         q[k], qd[k], u)
-        dtau = tau_q @ dq + (tau_v + np.diag(controller.viscous_friction)) @ dqd + mass @ du
+        dtau = (tau_q @ dq + (tau_v + np.diag(_friction_slope(controller, qd[k]))) @ dqd
+                + mass @ du)
         dtau[np.abs(tau[k]) >= effort] = 0.0  # held at the effort limit
         qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(
-            plant.model, plant.data, q[k], qd[k], tau[k] - plant.viscous_friction * qd[k])
-        dqdd = (qdd_q @ dq + (qdd_v - inverse_mass * plant.viscous_friction) @ dqd
+            plant.model, plant.data, q[k], qd[k], tau[k] - plant.friction_torque(qd[k]))
+        dqdd = (qdd_q @ dq + (qdd_v - inverse_mass * _friction_slope(plant, qd[k])) @ dqd
                 + inverse_mass @ dtau)
         dq = dq + h * dqd + 0.5 * h * h * dqdd
         dqd = dqd + h * dqdd
@@ -213,62 +221,283 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     return theta, iterations, ''
 
 
+# Failures of model computations (a garbage identified plant, a diverging prediction, an
+# infeasible plan): caught, reported and replaced by a safer predictor, never raised.
+NUMERICAL_ERRORS = (ArithmeticError, ValueError, np.linalg.LinAlgError)
+
+
+def _nominal_prediction(problem, theta):
+    """The endpoint [m] eqn (18) predicts for ``theta`` on the nominal model."""
+    return problem.endpoint(theta)
+
+
+class RobotMemory:
+    """What the trials taught about one true robot, kept across its goals.
+
+    The :class:`~paramlearn_ros.identification.Identification` of its plant from every
+    trial record; the identified plant, kept as the predictor only while its validation on
+    the ``keep_trials`` most recent trials accepts it (``validated_model``: it predicts them
+    better than the nominal model); and per learned goal the aim offset [m] (where the
+    predictor had to aim so that the robot reached it) and the learned theta.
+    """
+
+    def __init__(self, settings, identification=None, keep_trials=4):
+        self.settings = settings
+        self.identification = identification or Identification(settings.controller)
+        self.plant = None  # the validated identified plant; None: the nominal model
+        self.trials = []  # recent (problem, TrialResult) pairs, for validation
+        self.keep_trials = keep_trials
+        self.learned = []  # (goal, reached endpoint, aim offset [m], theta) per learned goal
+        self.note = ''  # why the identified plant is not used, if it is not
+
+    def predict(self, problem, theta):
+        """The endpoint [m] the predictor expects of ``theta``: eqn (18) on the nominal
+        model, or the nominal controller driving the identified plant, simulated."""
+        if self.plant is None:
+            return _nominal_prediction(problem, theta)
+        endpoint = problem.robot.fk(self.settings.run(problem, self.plant, theta).q_final)
+        if not np.all(np.isfinite(endpoint)):
+            raise ValueError('the identified closed loop diverges')
+        return endpoint
+
+    def reject_plant(self, reason):
+        """Stop using the identified plant (back to the nominal model), saying why."""
+        self.plant, self.note = None, f'identified plant not used: {reason}'
+
+    def observe(self, problem, measured):
+        """Add a trial (a TrialResult with its record): identify the plant from every record
+        and keep it only if validated on the recent trials."""
+        if measured.record is None:
+            return self.reject_plant('the trial reported no trajectory record')
+        self.trials = (self.trials + [(problem, measured)])[-self.keep_trials:]
+        try:
+            self.identification.add(measured.record)
+            check = self.identification.validated_model(self.settings, self.trials)
+        except NUMERICAL_ERRORS as error:
+            return self.reject_plant(f'identification failed ({error})')
+        if check.plant is None:
+            return self.reject_plant(check.reason)
+        self.plant, self.note = check.plant, ''
+
+    def remember(self, goal, reached, offset, theta):
+        """Keep a learned goal [m]: the endpoint reached [m], its aim offset [m], theta."""
+        self.learned.append(tuple(np.asarray(value, float).copy()
+                                  for value in (goal, reached, offset, theta)))
+
+    def learned_theta(self, goal, tolerance=1e-9):
+        """The theta learned for ``goal`` (within ``tolerance`` [m]), or None."""
+        for learned, _, _, theta in reversed(self.learned):
+            if np.linalg.norm(learned - goal) <= tolerance:
+                return theta
+        return None
+
+    def offset(self, goal, neighbours=8):
+        """The aim offset [m] for ``goal``, interpolated from the learned goals nearest to
+        it: a weighted affine fit (weights 1/d^2, as eqn 13) once there are enough of them
+        to span the task space, their weighted mean (eqns 11-13) before; zero without any."""
+        goal = np.asarray(goal, dtype=float)
+        if not self.learned:
+            return np.zeros_like(goal)
+        points = np.array([reached for _, reached, _, _ in self.learned])
+        offsets = np.array([offset for _, _, offset, _ in self.learned])
+        distance = np.linalg.norm(points - goal, axis=1)
+        nearest = np.argsort(distance)[:neighbours]
+        if distance[nearest[0]] < 1e-12:
+            return offsets[nearest[0]]
+        weight = 1.0 / distance[nearest] ** 2  # eqn (13)
+        if len(nearest) <= len(goal):
+            return weight @ offsets[nearest] / np.sum(weight)  # eqn (12)
+        design = np.hstack([np.ones((len(nearest), 1)), points[nearest] - goal])
+        root = np.sqrt(weight)[:, None]
+        fit = np.linalg.lstsq(root * design, root * offsets[nearest], rcond=1e-8)[0]
+        return fit[0]
+
+
+class _AimLearning:
+    """The aim -> measured endpoint map F(a) of one goal, learned from its trials.
+
+    ``a`` is where the predictor expects the tip; the residual ``p_measured - a`` is what it
+    does not know. Near a trial, F(a) ~ F(a_k) + B (a - a_k) with B updated by the secant
+    (Broyden) rule from the initial I ("remove the residual"), skipping steps below the
+    noise level ``noise_step`` [m]; the next aim solves F(a) = p*. With sensor noise, the
+    residuals of trials aimed within ``noise_step`` of each other are averaged.
+    """
+
+    def __init__(self, goal, noise, noise_step):
+        self.goal, self.noise, self.noise_step = goal, noise, noise_step
+        self.B = np.eye(len(goal))
+        self.trials = []  # (theta, measured endpoint [m])
+        self.previous = None  # (aim [m], estimated endpoint [m]) of the last trial
+
+    def update(self, memory, problem, theta, endpoint):
+        """Add a trial; returns (aim a_k [m], estimated endpoint [m], trials averaged)."""
+        self.trials.append((theta, endpoint))
+        aim = memory.predict(problem, theta)
+        residuals = [endpoint - aim]
+        if self.noise > 0:  # average the residuals of trials aimed here, within the noise
+            for th, measured in reversed(self.trials[:-1]):
+                earlier = memory.predict(problem, th)
+                if np.linalg.norm(earlier - aim) >= self.noise_step:
+                    break
+                residuals.append(measured - earlier)
+        estimate = aim + np.mean(residuals, axis=0)
+        if self.previous is not None:
+            previous_aim = memory.predict(problem, self.previous[0])
+            step = aim - previous_aim
+            if float(step @ step) > max(self.noise_step, 1e-12) ** 2:  # secant (Broyden)
+                change = estimate - self.previous[1]
+                B = self.B + np.outer(change - self.B @ step, step) / float(step @ step)
+                self.B = B if np.linalg.cond(B) < 1e3 else np.eye(len(step))
+        self.previous = (theta, estimate)
+        return aim, estimate, len(residuals)
+
+    def next_aim(self, aim, estimate):
+        """The aim [m] that the secant model says reaches the goal."""
+        return aim - np.linalg.solve(self.B, estimate - self.goal)
+
+
+def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance):
+    """The J_c optimum whose predicted endpoint is ``aim`` [m]: (theta, iterations, reason);
+    theta None with the reason when the predictor has no plan."""
+    aimed = problem.with_goal(aim)
+    if memory.plant is None:
+        return _plan(aimed, criterion, LinearEndpoint.nominal(problem), seeds, 41)
+    return plan_closed_loop(aimed, criterion, memory.settings, memory.plant, theta, seeds,
+                            endpoint_tolerance=0.01 * tolerance)
+
+
 def learn_adaptive(problem, criterion, execute, settings, theta_start=None, knowledge=(),
                    random_starts=32, tolerance=1e-4, max_trials=20, on_trial=None, seed=0,
-                   regularisation=1e-10, start_learned=False, identification=None):
+                   start_learned=False, memory=None, endpoint_noise=0.0):
     """Learn the task on a robot that differs from the controller's model (module doc).
 
-    ``execute`` must report the executed trajectory (TrialResult.record, a TrialRecord,
-    possibly decimated): learning stops unconverged after a trial without one. Converged
-    when the measured endpoint error [m] is below ``tolerance``. With ``start_learned``
-    (``theta_start`` was learned for this very goal) the first trial runs ``theta_start`` as
-    it is instead of the nominal plan. ``identification`` (an
-    :class:`Identification` of the controller's model) carries the trials of earlier tasks
-    on the same robot and is extended with this task's; when it holds data, the first trial
-    is planned on the identified plant already.
+    Trial 1 is the J_c optimum on the best predictor (the validated identified plant of
+    ``memory``, else the nominal model), aimed off the goal by the offset learned near it;
+    a goal learned before runs its theta (so does ``theta_start`` with ``start_learned``).
+    After each trial the measured endpoint drives the correction (:class:`_AimLearning`);
+    convergence is judged on the true error estimated against the endpoint sensor's
+    ``endpoint_noise`` [m, sigma per axis] (:func:`~.learning.estimated_error`). When the
+    error stops decreasing (over two trials, or a step made it worse beyond the noise) or
+    the predictor has no plan, plain endpoint learning continues from the best trial
+    (:func:`~.learning.continue_plain`). Every model failure is a reason, never raised.
+    ``memory`` (a :class:`RobotMemory` of this robot) carries what earlier goals taught and
+    is extended with this one.
     """
     if settings.controller.nq != problem.robot.nq:
         raise ValueError('the controller model does not match the problem robot')
+    if not (np.isfinite(endpoint_noise) and endpoint_noise >= 0):
+        raise ValueError(f'endpoint_noise must be >= 0 [m], got {endpoint_noise!r}')
+    if memory is None:
+        memory = RobotMemory(settings)
+    elif memory.settings.controller.nq != problem.robot.nq:
+        raise ValueError('the memory is of another robot')
     session = _Session(problem, criterion, execute, max_trials, on_trial)
-    nominal_map = LinearEndpoint.nominal(problem)
     seeds = plan_seeds(problem, theta_start, knowledge, random_starts, seed)
-    if identification is None:
-        identification = Identification(settings.controller, regularisation)
-    elif identification.nominal.nq != problem.robot.nq:
-        raise ValueError('the identification is of another robot')
-    plant = identification.model() if identification.samples else settings.controller
+    goal, notes = problem.goal, []
+    learned = memory.learned_theta(goal)
     if start_learned and theta_start is not None:
         theta = problem.structure.check_theta(theta_start)
+    elif learned is not None:
+        theta = learned
     else:
-        theta, iterations = plan_optimal(problem, criterion, nominal_map, seeds)  # eqn (18)
+        theta, iterations, reason = _plan(problem, criterion, LinearEndpoint.nominal(problem),
+                                          seeds, 41)  # eqn (18)
         session.result.model_iterations += iterations
-        reason = 'the goal is not reachable on the model'
-        if theta is not None and identification.samples:
-            theta, iterations, reason = plan_closed_loop(
-                problem, criterion, settings, plant, theta, seeds,
-                endpoint_tolerance=0.01 * tolerance)
-            session.result.model_iterations += iterations
         if theta is None:
             return session.finish(False, reason)
+        theta = _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session,
+                             notes)
+    noise_step = 4.0 * endpoint_noise * np.sqrt(len(goal))
+    aims = _AimLearning(goal, endpoint_noise, noise_step)
+    errors, best = [], None
     try:
         measured = session.trial(theta, 'learning')
-        while session.result.history[-1].endpoint_error >= tolerance:
-            if measured.record is None:
-                return session.finish(False, 'the trial reported no trajectory record to '
-                                             'identify the plant from')
-            identification.add(measured.record)
-            plant = identification.model()
-            theta, iterations, reason = plan_closed_loop(
-                problem, criterion, settings, plant, theta, seeds, measured.q_final,
-                endpoint_tolerance=0.01 * tolerance)
-            session.result.model_iterations += iterations
-            if theta is None:  # never execute what the prediction says misses or leaves limits
-                return session.finish(False, reason)
-            seeds = [measured.q_final]
+        while True:
+            memory.observe(problem, measured)
+            try:
+                aim, estimate, count = aims.update(memory, problem, theta, measured.endpoint)
+            except NUMERICAL_ERRORS as error:
+                memory.reject_plant(f'its prediction failed ({error})')
+                aim, estimate, count = aims.update(memory, problem, theta, measured.endpoint)
+            error = estimated_error(estimate - goal, endpoint_noise, count)
+            errors.append(error)
+            if best is None or error < best[0]:
+                best = (error, theta, measured)
+            if error < tolerance:
+                memory.remember(goal, estimate, aim - estimate, theta)
+                return session.finish(True, _notes(notes, memory))
+            stalled = _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
+            planned, reason = None, stalled
+            if not stalled:
+                try:
+                    planned, iterations, reason = _plan_for_aim(
+                        problem, criterion, memory, aims.next_aim(aim, estimate), theta,
+                        [measured.q_final] + seeds, tolerance)
+                    session.result.model_iterations += iterations
+                except NUMERICAL_ERRORS as error:
+                    planned, reason = None, f'the plan failed ({error})'
+            if planned is None:
+                notes.append(f'plain endpoint learning from trial {errors.index(best[0]) + 1} '
+                             f'after trial {len(errors)}: {reason}')
+                theta = plain_step(problem, best[1], best[2])
+                result = continue_plain(session, theta, session.trial(theta, 'learning'),
+                                        tolerance, endpoint_noise, _notes(notes, memory))
+                if result.converged:
+                    _remember_plain(memory, problem, result)
+                return result
+            theta = planned
             measured = session.trial(theta, 'optimizing')
-        return session.finish(True)
     except TrialBudgetExceeded as error:
-        return session.finish(False, str(error))
+        return session.finish(False, _notes(notes, memory, str(error)))
+
+
+def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, notes):
+    """The first trial's theta: the nominal optimum ``theta`` re-planned on the memory's
+    predictor and aim offset when it has either; ``theta`` itself when that fails."""
+    aim = problem.goal + memory.offset(problem.goal)
+    if memory.plant is None and not np.any(aim != problem.goal):
+        return theta
+    try:
+        planned, iterations, reason = _plan_for_aim(problem, criterion, memory, aim, theta,
+                                                    seeds, tolerance)
+        session.result.model_iterations += iterations
+    except NUMERICAL_ERRORS as error:
+        planned, reason = None, str(error)
+    if planned is None:
+        notes.append(f'trial 1 is the nominal optimum: {reason}')
+        return theta
+    return planned
+
+
+STALL_RATIO = 0.5  # learning stalls when two trials reduce the error by less than this
+
+
+def _stalled(errors, margin):
+    """Why the estimated errors [m] show a stall ('' when they do not): the last step made
+    it worse by more than ``margin`` [m], or the last two did not reduce it to
+    STALL_RATIO of what it was (beyond ``margin``)."""
+    if len(errors) >= 2 and errors[-1] > errors[-2] + margin:
+        return f'the step made the error worse ({errors[-2]:.3g} -> {errors[-1]:.3g} m)'
+    if len(errors) >= 3 and errors[-1] > STALL_RATIO * errors[-3] + margin:
+        return (f'the error did not decrease over two trials ({errors[-3]:.3g} -> '
+                f'{errors[-1]:.3g} m)')
+    return ''
+
+
+def _remember_plain(memory, problem, result):
+    """Keep a goal that plain learning converged on, if the predictor can say its aim."""
+    try:
+        aim = memory.predict(problem, result.theta)
+    except NUMERICAL_ERRORS as error:
+        memory.reject_plant(f'its prediction failed ({error})')
+        aim = memory.predict(problem, result.theta)
+    memory.remember(problem.goal, result.last.endpoint, aim - result.last.endpoint,
+                    result.theta)
+
+
+def _notes(notes, memory, *more):
+    """The reason of a result: what happened, and why the identified plant is not used."""
+    return '; '.join(filter(None, notes + [memory.note, *more]))
 
 
 # ------------------------------------------------------------------ yardstick
@@ -350,14 +579,14 @@ def scenario_report(setup, settings, goals, scenarios, tolerance=1e-4, max_trial
     rows = []
     for name, perturbation in scenarios.items():
         plant = settings.controller.perturbed(**perturbation)
-        shared = Identification(settings.controller) if share_identification else None
+        shared = RobotMemory(settings) if share_identification else None
         for goal in goals:
             problem = setup.problem(goal)
             criterion = setup.criterion(problem)
             execute = SimulatedTrials(problem, settings, plant, record_every)
             result = learn_adaptive(problem, criterion, execute, settings,
                                     random_starts=random_starts, tolerance=tolerance,
-                                    max_trials=max_trials, identification=shared)
+                                    max_trials=max_trials, memory=shared)
             row = {'scenario': name, 'goal': [float(g) for g in problem.goal],
                    'trials': result.trials, 'cost': result.cost,
                    'endpoint_error': result.endpoint_error, 'compute_s': result.compute_s,

@@ -195,6 +195,60 @@ def find_feasible(problem, criterion, execute, theta, method='gradient', toleran
         return session.finish(False, str(error))
 
 
+def estimated_error(mean_deviation, noise=0.0, count=1):
+    """The true endpoint error [m] estimated from the mean of ``count`` measured deviations
+    p - p* [m] whose sensor has ``noise`` [m, sigma per axis]: E|mean|^2 = e^2 + m sigma^2 /
+    count, so e ~ sqrt(max(|mean|^2 - m sigma^2 / count, 0))."""
+    mean_deviation = np.asarray(mean_deviation, dtype=float)
+    floor = len(mean_deviation) * noise ** 2 / max(count, 1)
+    return float(np.sqrt(max(float(mean_deviation @ mean_deviation) - floor, 0.0)))
+
+
+def plain_step(problem, theta, measured):
+    """One step of plain endpoint learning: theta - H^+ (p_measured - p*), with the model's
+    H at the measured final joints (eqns 21, 23)."""
+    deviation = measured.endpoint - problem.goal
+    return theta + _feasible_step('pinv', problem.sensitivity(measured.q_final), deviation, 0.0)
+
+
+def learn_plain(problem, criterion, execute, theta_start=None, knowledge=(), random_starts=32,
+                tolerance=1e-4, max_trials=20, on_trial=None, seed=0, endpoint_noise=0.0,
+                session=None):
+    """Plain endpoint learning from the model optimum: the baseline everyone can run.
+
+    Trial 1 is the optimum on the model (:func:`plan_optimal`, eqn 18; ``theta_start`` and
+    ``knowledge`` seed it), then ``theta <- theta - H^+ (p_measured - p*)`` (eqn 23) until
+    the true error estimated against the sensor's ``endpoint_noise`` [m, sigma per axis]
+    (:func:`estimated_error` of the last measurement) is below ``tolerance`` [m].
+    """
+    session = session or _Session(problem, criterion, execute, max_trials, on_trial)
+    seeds = plan_seeds(problem, theta_start, knowledge, random_starts, seed)
+    theta, iterations, reason = _plan(problem, criterion, LinearEndpoint.nominal(problem),
+                                      seeds, 41)
+    session.result.model_iterations += iterations
+    if theta is None:
+        return session.finish(False, reason)
+    try:
+        measured = session.trial(theta, 'learning')
+    except TrialBudgetExceeded as error:
+        return session.finish(False, str(error))
+    return continue_plain(session, theta, measured, tolerance, endpoint_noise)
+
+
+def continue_plain(session, theta, measured, tolerance, endpoint_noise=0.0, reason=''):
+    """Plain endpoint learning (:func:`plain_step`) from the executed ``theta`` and its
+    ``measured`` trial until the estimated true error is below ``tolerance`` [m]; the
+    session's result, with ``reason`` when converged."""
+    problem = session.problem
+    try:
+        while estimated_error(measured.endpoint - problem.goal, endpoint_noise) >= tolerance:
+            theta = plain_step(problem, theta, measured)
+            measured = session.trial(theta, 'learning')
+        return session.finish(True, reason)
+    except TrialBudgetExceeded as error:
+        return session.finish(False, '; '.join(filter(None, [reason, str(error)])))
+
+
 # ------------------------------------------------------- gradient projection
 def optimize_projection(problem, criterion, execute, theta, tolerance=1e-4,
                         max_steps=100, max_trials=400, max_deviation=0.05, on_trial=None,
@@ -571,17 +625,19 @@ def learn_optimal(problem, criterion, execute, theta_start=None, knowledge=(),
     ``theta_start`` and ``knowledge`` (thetas of learned neighbours) seed the search; with
     ``random_starts`` more seeds around the zero-effort posture (use 0 when warm). After
     each trial the joint-space map is corrected through the measured final joints (offset,
-    and a secant update of the gain), and the plan repeated locally from the last solution.
+    and a secant update of the gain), and the goal of the next plan shifted by the
+    kinematic residual ``p_measured - h(q_measured)`` (what the joints cannot explain, e.g.
+    a link-length error), and the plan repeated locally from the last solution.
     No trial is executed whose predicted path leaves the joint limits anywhere on [0, T]
     (:func:`plan_optimal`): learning stops unconverged with the reason instead.
     """
     session = _Session(problem, criterion, execute, max_trials, on_trial)
     endpoint_map = LinearEndpoint.nominal(problem)
     seeds = plan_seeds(problem, theta_start, knowledge, random_starts, seed)
-    previous = None
+    previous, aimed = None, problem
     try:
         while True:
-            theta, iterations, reason = _plan(problem, criterion, endpoint_map, seeds,
+            theta, iterations, reason = _plan(aimed, criterion, endpoint_map, seeds,
                                               path_samples)
             session.result.model_iterations += iterations
             if theta is None:  # never execute what the model says misses or leaves limits
@@ -590,6 +646,8 @@ def learn_optimal(problem, criterion, execute, theta_start=None, knowledge=(),
             if session.result.history[-1].endpoint_error < tolerance:
                 return session.finish(True)
             endpoint_map = endpoint_map.corrected(theta, measured.q_final, previous)
+            residual = measured.endpoint - problem.robot.fk(measured.q_final)
+            aimed = problem.with_goal(problem.goal - residual)
             previous = (theta, measured.q_final)
             seeds = [measured.q_final]
     except TrialBudgetExceeded as error:

@@ -7,10 +7,11 @@ import pytest
 
 from core_fixtures import THETA0, paper_setup
 from paramlearn_ros.adaptation import (
-    ControllerSettings, SimulatedTrials, closed_loop_sensitivity, learn_adaptive,
-    path_excursion, scenario_report, true_optimum)
-from paramlearn_ros.identification import Identification
-from paramlearn_ros.learning import ModelExecutor, find_feasible, learn_optimal
+    ControllerSettings, RobotMemory, SimulatedTrials, _stalled, closed_loop_sensitivity,
+    learn_adaptive, path_excursion, scenario_report, true_optimum)
+from paramlearn_ros.identification import Identification, Validation
+from paramlearn_ros.learning import (ModelExecutor, estimated_error, learn_optimal, learn_plain,
+                                     plain_step)
 from paramlearn_ros.simulation import reference_from_theta, simulate
 from paramlearn_ros.true_robot import load_scenarios
 
@@ -131,12 +132,12 @@ def test_learn_adaptive_beats_plain_learning_under_mild(mild):
     problem, criterion, settings, plant, nominal = mild
     result = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings, plant),
                             settings)
-    plain = find_feasible(problem, criterion, SimulatedTrials(problem, settings, plant),
-                          nominal, 'pinv', tolerance=1e-6, max_trials=30)
+    plain = learn_plain(problem, criterion, SimulatedTrials(problem, settings, plant),
+                        max_trials=30)
     assert result.converged and plain.converged
-    assert measured_error(problem, settings, plant, result.theta) < 1e-3
-    assert result.trials <= 4
-    assert result.trials < plain.trials
+    assert measured_error(problem, settings, plant, result.theta) < 1e-4
+    assert result.trials <= 2 < plain.trials
+    assert np.allclose(plain.history[0].theta, nominal, atol=1e-6)  # from the model optimum
     assert result.compute_s > 0 and result.model_iterations > 0
     theta, cost = true_optimum(problem, criterion, settings, plant, nominal, starts=0,
                                random_starts=0)
@@ -146,27 +147,149 @@ def test_learn_adaptive_beats_plain_learning_under_mild(mild):
     assert plain.cost > 1.02 * cost  # plain learning does not find the optimum
 
 
-def test_shared_identification_learns_the_next_goal_in_one_trial(mild):
+def test_memory_carries_the_robot_to_new_and_revisited_goals(mild):
     problem, criterion, settings, plant, _ = mild
-    identification = Identification(settings.controller)
+    memory = RobotMemory(settings)
     first = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings, plant),
-                           settings, identification=identification)
+                           settings, memory=memory)
     other = problem.with_goal((1.5, 1.2))
-    second = learn_adaptive(other, paper_setup().criterion(other),
-                            SimulatedTrials(other, settings, plant), settings,
-                            identification=identification)
-    assert first.converged and second.converged
-    assert first.trials > 1 and second.trials == 1
-    assert measured_error(other, settings, plant, second.theta) < 1e-3
+    second = learn_adaptive(other, criterion, SimulatedTrials(other, settings, plant),
+                            settings, memory=memory, random_starts=8)
+    again = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings, plant),
+                           settings, memory=memory, random_starts=8)
+    assert first.converged and second.converged and again.converged
+    assert first.trials > 1 and second.trials == 1 and again.trials == 1
+    assert memory.plant is not None and len(memory.learned) == 3
+    assert measured_error(other, settings, plant, second.theta) < 1e-4
+    assert np.array_equal(again.theta, first.theta)
 
 
-def test_a_trial_without_record_stops_learning(mild):
+def test_offsets_interpolate_an_affine_field_exactly(mild):
+    settings = mild[2]
+    memory = RobotMemory(settings)
+    field = np.array([[0.02, -0.01], [0.005, 0.03]])
+    points = [(2.0, 1.5), (2.0, 1.0), (1.5, 1.2), (1.0, 1.5), (1.5, 1.8)]
+    for point in points[:2]:
+        memory.remember(point, point, field @ point, np.zeros(12))
+    idw = memory.offset((1.7, 1.6))  # two points: the weighted mean (eqns 11-13)
+    weights = 1 / np.sum((np.array(points[:2]) - (1.7, 1.6)) ** 2, axis=1)
+    assert np.allclose(idw, weights @ (np.array(points[:2]) @ field.T) / weights.sum())
+    for point in points[2:]:
+        memory.remember(point, point, field @ point, np.zeros(12))
+    assert np.allclose(memory.offset((1.7, 1.6)), field @ (1.7, 1.6), atol=1e-12)
+    assert np.allclose(memory.offset((1.5, 1.2)), field @ (1.5, 1.2))
+
+
+class Glitch:
+    """Executes on ``plant`` but reports trial ``glitch`` off by ``offset`` [m] (a sensor
+    glitch, or a robot pushed): the error grows after a good step."""
+
+    def __init__(self, execute, glitch, offset):
+        self.execute, self.glitch, self.offset, self.count = execute, glitch, offset, 0
+
+    def __call__(self, theta):
+        self.count += 1
+        measured = self.execute(theta)
+        if self.count == self.glitch:
+            measured = dataclasses.replace(measured, endpoint=measured.endpoint + self.offset)
+        return measured
+
+
+def test_a_step_that_made_it_worse_falls_back_to_plain_learning(mild):
+    problem, criterion, settings, _, _ = mild
+    robot = settings.controller  # the true robot is the model: trial 2 would converge
+    execute = Glitch(SimulatedTrials(problem, settings, robot.perturbed(mass_scale=1.05)), 2,
+                     np.array([0.3, 0.0]))
+    result = learn_adaptive(problem, criterion, execute, settings, max_trials=20)
+    assert result.converged and 'plain endpoint learning from trial 1' in result.reason
+    first = result.history[0]
+    best = SimulatedTrials(problem, settings, robot.perturbed(mass_scale=1.05))(first.theta)
+    assert np.allclose(result.history[2].theta, plain_step(problem, first.theta, best))
+
+
+def test_stall_rules():
+    assert _stalled([1e-2, 2e-2], 0.0).startswith('the step made the error worse')
+    assert _stalled([1e-2, 2e-2], 0.02) == ''  # within the noise margin
+    assert _stalled([1e-2, 5e-3, 1e-2], 0.0).startswith('the step made')
+    assert 'did not decrease over two trials' in _stalled([1e-2, 9e-3, 8e-3], 0.0)
+    assert _stalled([1e-2, 9e-3, 8e-3], 4e-3) == ''
+    assert _stalled([1e-2, 5e-3, 1e-3], 0.0) == ''
+
+
+class GarbageIdentification(Identification):
+    """An identification whose validation lets a garbage plant through (negative masses)."""
+
+    def validated_model(self, settings, trials):
+        garbage = settings.controller.with_inertial_parameters(
+            -10.0 * settings.controller.inertial_parameters())
+        return Validation(garbage, '', 0.0, 1.0)
+
+
+def test_a_garbage_identification_never_crashes(mild):
+    problem, criterion, settings, plant, _ = mild
+    memory = RobotMemory(settings, GarbageIdentification(settings.controller))
+    result = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings, plant),
+                            settings, memory=memory, max_trials=30)
+    assert result.converged, result.reason
+    assert measured_error(problem, settings, plant, result.theta) < 1e-4
+
+
+class KinematicError:
+    """A true robot unlike its model: Coulomb friction in the plant, every link 2 % longer
+    (for the planar arm with its base at the origin: the tip at 1.02 h(q)) and an endpoint
+    sensor with noise ``sigma`` [m] per axis. Keeps the true endpoints."""
+
+    def __init__(self, problem, settings, sigma, seed=4):
+        self.execute = SimulatedTrials(problem, settings,
+                                       settings.controller.perturbed(coulomb_friction=0.5))
+        self.sigma, self.rng, self.true_endpoints = sigma, np.random.default_rng(seed), []
+
+    def __call__(self, theta):
+        measured = self.execute(theta)
+        self.true_endpoints.append(1.02 * measured.endpoint)
+        noisy = self.true_endpoints[-1] + self.rng.normal(0.0, self.sigma, 2)
+        return dataclasses.replace(measured, endpoint=noisy)
+
+
+@pytest.mark.parametrize('sigma, bound', [(0.0, 1e-4), (1e-4, 3e-4)])
+def test_ours_converges_with_coulomb_link_scale_and_noise(mild, sigma, bound):
+    problem, criterion, settings, _, _ = mild
+    execute = KinematicError(problem, settings, sigma)
+    result = learn_adaptive(problem, criterion, execute, settings, endpoint_noise=sigma,
+                            max_trials=30)
+    assert result.converged, result.reason
+    assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < bound
+    assert result.trials <= (3 if sigma == 0 else 8)
+
+
+def test_plain_learning_converges_on_the_kinematic_error(mild):
+    problem, criterion, settings, _, _ = mild
+    execute = KinematicError(problem, settings, 0.0)
+    result = learn_plain(problem, criterion, execute, max_trials=30)
+    assert result.converged and result.trials > 1
+    assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
+    for before, after in zip(result.history, result.history[1:]):  # eqn (23) on each trial
+        trial = execute.execute(before.theta)
+        trial = dataclasses.replace(trial, endpoint=before.endpoint)
+        assert np.allclose(after.theta, plain_step(problem, before.theta, trial))
+
+
+def test_estimated_error_removes_the_noise_floor():
+    assert estimated_error([3e-4, 4e-4]) == pytest.approx(5e-4)
+    assert estimated_error([3e-4, 4e-4], 1e-4) == pytest.approx(np.sqrt(25e-8 - 2e-8))
+    assert estimated_error([3e-4, 4e-4], 1e-4, 4) == pytest.approx(np.sqrt(25e-8 - 0.5e-8))
+    assert estimated_error([1e-4, 0.0], 1e-4) == 0.0
+
+
+def test_a_trial_without_record_is_learned_on_the_nominal_model(mild):
     problem, criterion, settings, plant, _ = mild
     execute = SimulatedTrials(problem, settings, plant)
     result = learn_adaptive(problem, criterion,
                             lambda theta: dataclasses.replace(execute(theta), record=None),
-                            settings)
-    assert not result.converged and result.trials == 1 and 'record' in result.reason
+                            settings, max_trials=30)
+    assert result.converged and 'no trajectory record' in result.reason
+    with pytest.raises(ValueError):
+        learn_adaptive(problem, criterion, execute, settings, endpoint_noise=-1.0)
 
 
 def test_path_excursion_against_direct_maximum(mild):
