@@ -69,16 +69,17 @@ def planar_jacobian(q, lengths=1.0):
     return jac
 
 
-def planar_rod_inertia(q, masses, izz, com):
+def planar_rod_inertia(q, masses, izz, com, lengths=1.0):
     """M(q) of planar links from the kinetic energy of each link (point COM + spin).
 
-    Link k has mass m_k at distance com_k along it, and inertia izz_k about its COM.
+    Link k has length l_k, mass m_k at distance com_k along it, and inertia izz_k about
+    its COM.
     """
     phi = np.cumsum(q)
     n = len(q)
     inertia = np.zeros((n, n))
     for k in range(n):
-        arms = np.where(np.arange(n) < k, 1.0, 0.0)
+        arms = np.where(np.arange(n) < k, lengths, 0.0)
         arms[k] = com[k]
         jac_com = np.zeros((2, n))
         for j in range(k + 1):
