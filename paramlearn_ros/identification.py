@@ -1,61 +1,428 @@
-"""Plant identification from trial records (issue 4; issue 7 makes it physical).
+"""Physically consistent plant identification from trial records, and its validation.
 
-Pure numpy and Pinocchio: no ROS here.
+The joint torques are linear in the dynamic parameters (issue 4),
+``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(tanh(qd / COULOMB_VELOCITY)) c``, with ``pi``
+the 10 inertial parameters per body (Pinocchio's order), ``b`` viscous [N m s/rad] and ``c``
+Coulomb [N m] friction. What is estimated, and how (issue 7, item 2):
+
+- **Physical by construction.** Each body's pseudo-inertia ``J = [[Sigma, h], [h^T, m]]``
+  (``Sigma = tr(I)/2 1 - I``, ``h = m c``; ``J`` positive definite iff the body is a real
+  mass distribution: m > 0, inertia PD and satisfying the triangle inequalities) is
+  ``J = L0 E E^T L0^T``, ``L0`` the Cholesky factor of the nominal body's ``J0`` and ``E``
+  lower triangular with diagonal ``exp(theta)``: a log-Cholesky parameterization (Rucker &
+  Wensing 2022) relative to the nominal, 10 free numbers per body, 0 at the nominal.
+  Friction is bounded ``b, c >= 0``. Masses are positive, link inertias PD, and so M(q) is PD
+  along every path.
+- **Regularized by what the data supports.** A Gaussian prior: ``theta ~ N(0, s^2)``
+  (``s = prior_scale``, relative change) and friction ``~ N(nominal, (s tau_rms)^2)`` in
+  torque units. The data term weighs each joint by ``1 / sigma_j^2``, its residual variance
+  re-estimated from the fit (a few empirical-Bayes rounds): where the data is informative it
+  rules, where it is silent (or the model cannot explain it) the nominal stays.
+- **Signals as a controller has them.** Every record is regressed twice: as recorded, and
+  filtered (:func:`filtered_signals`: q smoothed and differentiated by a zero-phase cubic
+  Savitzky-Golay filter over ``smoothing`` [s], tau filtered alike so that both sides of
+  the dynamics see the same filter, half a window dropped at each end; the record's own
+  qd and qdd unused). The estimate uses the treatment whose linear regression fits better
+  relative to its torque: an exact simulation fits as recorded; encoder noise through
+  finite differences (qdd noise ~ sigma / dt^2) only once filtered.
+- **Never raises on bad data** except ``ValueError`` for a malformed record; a numerical
+  failure yields the nominal model with a reason (:attr:`Estimate.reason`).
+
+**Validation before use** (for the learner):
+``check = identification.validated_model(settings, trials)`` with ``trials`` a sequence of
+``(problem, trial)`` pairs (a PointToPoint problem and the TrialResult measured for its
+``trial.theta``, with ``trial.record``). The identified plant and the nominal model are
+each run in the closed loop (``settings.run(problem, plant, trial.theta)``: the nominal
+controller driving the plant), and their joint paths compared with the measured ones.
+``check.plant`` is the identified RobotModel if its RMS path error [rad] is below the
+nominal model's, else None; ``check.reason`` says why not; ``check.identified_error`` and
+``check.nominal_error`` [rad] are the figures. :func:`validate` does the same for any plant.
+
+Pure numpy, scipy and Pinocchio: no ROS here.
 """
 
+from dataclasses import dataclass
+
 import numpy as np
+from scipy.optimize import least_squares
+from scipy.signal import savgol_coeffs, savgol_filter
+
+from .robot import COULOMB_VELOCITY, RobotModel
+
+_BODY = 10  # inertial parameters per body
+_LOWER = np.tril_indices(4, -1)  # strictly lower entries of E, after the 4 log-diagonals
+
+
+# ------------------------------------------------------------ pseudo-inertia
+def pseudo_inertia(parameters):
+    """The 4 x 4 pseudo-inertia J [kg, kg m, kg m^2] of one body's 10 inertial parameters
+    ``[m, mc_x, mc_y, mc_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]`` (I about the body frame's
+    origin, Pinocchio's order)."""
+    m, hx, hy, hz, ixx, ixy, iyy, ixz, iyz, izz = np.asarray(parameters, dtype=float)
+    inertia = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+    J = np.empty((4, 4))
+    J[:3, :3] = 0.5 * np.trace(inertia) * np.eye(3) - inertia
+    J[:3, 3] = J[3, :3] = hx, hy, hz
+    J[3, 3] = m
+    return J
+
+
+def inertial_from_pseudo(J):
+    """The 10 inertial parameters of a pseudo-inertia (the inverse of :func:`pseudo_inertia`);
+    also maps a pseudo-inertia's derivative to the parameters' (the map is linear)."""
+    sigma = J[:3, :3]
+    inertia = np.trace(sigma) * np.eye(3) - sigma
+    return np.array([J[3, 3], J[0, 3], J[1, 3], J[2, 3], inertia[0, 0], inertia[0, 1],
+                     inertia[1, 1], inertia[0, 2], inertia[1, 2], inertia[2, 2]])
+
+
+def is_physical(parameters, tolerance=0.0):
+    """True when every body's pseudo-inertia is positive definite (smallest eigenvalue above
+    ``tolerance`` times its largest)."""
+    parameters = np.asarray(parameters, dtype=float)
+    if parameters.ndim != 1 or len(parameters) % _BODY:
+        raise ValueError('need 10 inertial parameters per body')
+    for body in parameters.reshape(-1, _BODY):
+        eigenvalues = np.linalg.eigvalsh(pseudo_inertia(body))
+        if not eigenvalues[0] > tolerance * eigenvalues[-1]:
+            return False
+    return True
+
+
+def _nominal_factor(parameters):
+    """Lower Cholesky factor of a body's pseudo-inertia, eigenvalues floored at 1e-9 of the
+    largest (a nominal body may be degenerate: a point mass or a zero-mass link)."""
+    eigenvalues, vectors = np.linalg.eigh(pseudo_inertia(parameters))
+    floor = max(1e-9 * eigenvalues[-1], 1e-12)
+    return np.linalg.cholesky((vectors * np.maximum(eigenvalues, floor)) @ vectors.T)
+
+
+def _body_parameters(factor, theta):
+    """Inertial parameters (10) of ``J = L0 E E^T L0^T`` and their 10 x 10 derivative."""
+    E = np.diag(np.exp(theta[:4]))
+    E[_LOWER] = theta[4:]
+    C = factor @ E
+    parameters = inertial_from_pseudo(C @ C.T)
+    gradient = np.empty((_BODY, _BODY))
+    for k in range(_BODY):
+        dE = np.zeros((4, 4))
+        if k < 4:
+            dE[k, k] = E[k, k]
+        else:
+            dE[_LOWER[0][k - 4], _LOWER[1][k - 4]] = 1.0
+        dC = factor @ dE
+        gradient[:, k] = inertial_from_pseudo(dC @ C.T + C @ dC.T)
+    return parameters, gradient
+
+
+# ------------------------------------------------------------ signals
+def _uniform(t, values):
+    """``values`` (rows at times ``t``) linearly resampled on a uniform grid of as many rows."""
+    grid = np.linspace(t[0], t[-1], len(t))
+    if np.allclose(np.diff(t), grid[1] - grid[0], rtol=1e-6, atol=0.0):
+        return grid, values
+    return grid, np.column_stack([np.interp(grid, t, column) for column in values.T])
+
+
+def _window_samples(t, window):
+    """Odd number of samples in ``window`` [s] (at least 5), or None when the record is too
+    short to drop half a window at each end and keep one."""
+    step = (t[-1] - t[0]) / (len(t) - 1)
+    samples = max(5, int(round(window / step)) | 1)
+    return samples if len(t) >= 2 * samples else None
+
+
+def raw_signals(record):
+    """(t [s], q [rad], qd [rad/s], qdd [rad/s^2], tau [N m]) of a simulation.TrialRecord as
+    recorded, checked; the last row (the final state with the previous torque) left out."""
+    t = np.asarray(record.t, dtype=float)
+    arrays = [np.asarray(getattr(record, name), dtype=float)
+              for name in ('q', 'qd', 'qdd', 'tau')]
+    if t.ndim != 1 or len(t) < 2 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise ValueError('a record needs at least two rows at strictly increasing times')
+    width = arrays[0].shape[1] if arrays[0].ndim == 2 else -1
+    if any(a.shape != (len(t), width) for a in arrays):
+        raise ValueError('record q, qd, qdd and tau must have one row per time')
+    if not all(np.all(np.isfinite(a)) for a in arrays):
+        raise ValueError('a record must be finite')
+    return (t[:-1], *(a[:-1] for a in arrays))
+
+
+def filtered_signals(record, smoothing=0.15):
+    """(q, qd, qdd, tau, gain) of a record as a controller would estimate them: q smoothed
+    and differentiated by a zero-phase cubic Savitzky-Golay filter over ``smoothing`` [s]
+    (after linear resampling on a uniform grid if need be), tau filtered alike (both sides
+    of the dynamics see the same filter), half a window dropped at each end; ``gain`` is
+    the smoother's white-noise variance gain (sum of its squared coefficients). A record
+    too short for the window is returned as recorded, with gain 1."""
+    t, q, qd, qdd, tau = raw_signals(record)
+    samples = _window_samples(t, smoothing) if len(t) > 1 else None
+    if samples is None:
+        return q, qd, qdd, tau, 1.0
+    grid, q = _uniform(t, q)
+    _, tau = _uniform(t, tau)
+    step = grid[1] - grid[0]
+    kept = slice(samples // 2, len(grid) - samples // 2)
+    q_s, qd_s, qdd_s = (savgol_filter(q, samples, 3, deriv=d, delta=step, axis=0)[kept]
+                        for d in range(3))
+    gain = float(np.sum(savgol_coeffs(samples, 3) ** 2))
+    return q_s, qd_s, qdd_s, savgol_filter(tau, samples, 3, axis=0)[kept], gain
+
+
+# ------------------------------------------------------------ estimation
+@dataclass(frozen=True)
+class Estimate:
+    """An identification: inertial parameters (10 per body), viscous [N m s/rad] and Coulomb
+    [N m] friction per joint, the residual torque sigma per joint [N m], the signal
+    treatment used (``'raw'`` or ``'filtered'``), and ``reason`` (empty when the estimate
+    is usable; otherwise the values are the nominal ones)."""
+
+    inertial: np.ndarray
+    viscous: np.ndarray
+    coulomb: np.ndarray
+    sigma: np.ndarray
+    signals: str
+    reason: str = ''
+
+
+class _Normals:
+    """Per-joint normal equations of the torque regression: sums of a a^T, a tau_j, tau_j^2
+    over samples (a the joint's regressor row), and of qd_j^2; ``independent`` counts the
+    samples as independent ones (a filter of noise gain g = sum c^2 correlates its output
+    over about 1 / g samples)."""
+
+    def __init__(self, joints, width):
+        self.normal = np.zeros((joints, width, width))
+        self.moment = np.zeros((joints, width))
+        self.energy = np.zeros(joints)
+        self.qd_energy = np.zeros(joints)
+        self.samples = 0
+        self.independent = 0.0
+
+    def add(self, rows, tau, qd, noise_gain=1.0):
+        """Add regressor rows (K, n, p) with their torques (K, n) and velocities (K, n),
+        filtered with the given noise gain (1 unfiltered)."""
+        self.normal += np.einsum('kjp,kjr->jpr', rows, rows)
+        self.moment += np.einsum('kjp,kj->jp', rows, tau)
+        self.energy += np.sum(tau ** 2, axis=0)
+        self.qd_energy += np.sum(qd ** 2, axis=0)
+        self.samples += len(tau)
+        self.independent += len(tau) * noise_gain
+
+    def residual_variance(self, x):
+        """Per-joint mean squared residual torque [N^2 m^2] of the parameters x."""
+        rss = (np.einsum('p,jpr,r->j', x, self.normal, x) - 2 * self.moment @ x
+               + self.energy)
+        return np.maximum(rss, 0.0) / self.samples
+
+    def relative_misfit(self):
+        """RMS residual of the (barely regularized) linear least squares, relative to the
+        RMS torque: how well these signals fit the regressor at all."""
+        normal, moment = self.normal.sum(axis=0), self.moment.sum(axis=0)
+        ridge = 1e-10 * (np.diag(normal) + np.mean(np.diag(normal)))
+        x = np.linalg.solve(normal + np.diag(ridge), moment)
+        return float(np.sqrt(np.sum(self.residual_variance(x))
+                             / max(np.sum(self.energy) / self.samples, 1e-300)))
 
 
 class Identification:
-    """Least-squares plant identification from trial records.
+    """Accumulates trial records of one robot and identifies its plant (module doc).
 
-    Unknowns are the inertial parameters (10 per body, Pinocchio's order) and one viscous
-    friction coefficient per joint [N m s/rad]. Many are not identifiable from any motion
-    (or not from the motions seen so far); a ridge towards the nominal values keeps them
-    there: ``min |A x - tau|^2 + sum_j w_j (x_j - x_nom_j)^2`` with
-    ``w_j = regularisation * (|A_j|^2 + mean_k |A_k|^2)``.
+    ``prior_scale`` is the prior's standard deviation of the relative log-Cholesky
+    coordinates and of friction in units of the joint's RMS torque (and RMS velocity);
+    ``smoothing`` [s] is the filter window of :func:`filtered_signals`. Every record is
+    regressed both as recorded and filtered; the estimate uses the treatment whose
+    regression fits better (an exact simulation: raw; encoder noise: filtered). Data are
+    kept as per-joint normal equations: memory does not grow with the records.
     """
 
-    def __init__(self, nominal, regularisation=1e-10):
-        if not regularisation > 0:
-            raise ValueError('regularisation must be positive')
+    def __init__(self, nominal, prior_scale=1.0, smoothing=0.15):
+        if not isinstance(nominal, RobotModel):
+            raise ValueError('nominal must be a RobotModel')
+        for name, value in (('prior_scale', prior_scale), ('smoothing', smoothing)):
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f'{name} must be positive, got {value!r}')
         self.nominal = nominal
-        self.regularisation = float(regularisation)
-        self.x_nominal = np.concatenate([nominal.inertial_parameters(),
-                                         nominal.viscous_friction])
-        size = len(self.x_nominal)
-        self._normal = np.zeros((size, size))
-        self._moment = np.zeros(size)
-        self.samples = 0
+        self.prior_scale, self.smoothing = float(prior_scale), float(smoothing)
+        parameters = nominal.inertial_parameters()
+        self._factors = [_nominal_factor(body) for body in parameters.reshape(-1, _BODY)]
+        self._friction_nominal = np.concatenate([np.maximum(nominal.viscous_friction, 0.0),
+                                                 np.maximum(nominal.coulomb_friction, 0.0)])
+        width = len(parameters) + 2 * nominal.nq
+        self._data = {'raw': _Normals(nominal.nq, width),
+                      'filtered': _Normals(nominal.nq, width)}
+        self._cached = None
+
+    @property
+    def samples(self):
+        """Samples added so far (of the raw records)."""
+        return self._data['raw'].samples
 
     def rows(self, q, qd, qdd):
-        """The regressor rows [Y(q, qd, qdd), diag(qd)] of one sample (n x (10 n_b + n))."""
-        return np.hstack([self.nominal.regressor(q, qd, qdd), np.diag(qd)])
+        """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh(qd / COULOMB_VELOCITY))]
+        of one sample (n x (10 n_b + 2 n))."""
+        return np.hstack([self.nominal.regressor(q, qd, qdd), np.diag(qd),
+                          np.diag(np.tanh(qd / COULOMB_VELOCITY))])
 
     def add(self, record):
-        """Add a simulation.TrialRecord; its last row (the final state, with the previous
-        step's torque held) is left out."""
-        count = len(record.t) - 1
-        if count < 1:
-            raise ValueError('a record needs at least two rows')
-        for k in range(count):
-            A = self.rows(record.q[k], record.qd[k], record.qdd[k])
-            self._normal += A.T @ A
-            self._moment += A.T @ record.tau[k]
-        self.samples += count
+        """Add a simulation.TrialRecord of this robot (module doc)."""
+        _, q, qd, qdd, tau = raw_signals(record)
+        if q.shape[1] != self.nominal.nq:
+            raise ValueError(f'the record has {q.shape[1]} joints, the robot '
+                             f'{self.nominal.nq}')
+        treated = {'raw': (q, qd, qdd, tau, 1.0),
+                   'filtered': filtered_signals(record, self.smoothing)}
+        for name, (q, qd, qdd, tau, gain) in treated.items():
+            rows = np.stack([self.rows(*sample) for sample in zip(q, qd, qdd)])
+            self._data[name].add(rows, tau, qd, gain)
+        self._cached = None
 
     def estimate(self):
-        """(inertial parameters, viscous friction) of the regularised least squares."""
+        """The :class:`Estimate` from all records added so far (cached until the next add)."""
         if self.samples == 0:
             raise ValueError('no data: add a trial record first')
-        column_energy = np.diag(self._normal)
-        weight = self.regularisation * (column_energy + np.mean(column_energy))
-        x = np.linalg.solve(self._normal + np.diag(weight),
-                            self._moment + weight * self.x_nominal)
-        split = len(x) - self.nominal.nq
-        return x[:split], x[split:]
+        if self._cached is None:
+            self._cached = self._estimate()
+        return self._cached
+
+    def _unpack(self, z):
+        """(x = [pi, b, c], dx/dz) of the free coordinates z = [theta per body, b, c]."""
+        split = _BODY * len(self._factors)
+        jacobian = np.eye(len(z))
+        parts = []
+        for i, factor in enumerate(self._factors):
+            block = slice(_BODY * i, _BODY * (i + 1))
+            parameters, jacobian[block, block] = _body_parameters(factor, z[block])
+            parts.append(parameters)
+        return np.concatenate(parts + [z[split:]]), jacobian
+
+    def _solve(self, data, weights, z_start, friction_scale):
+        """The MAP coordinates z for fixed joint weights 1 / sigma_j^2."""
+        normal = np.einsum('j,jpr->pr', weights, data.normal)
+        moment = weights @ data.moment
+        scale = np.sqrt(np.diag(normal))
+        scale[scale == 0] = 1.0
+        eigenvalues, vectors = np.linalg.eigh(normal / np.outer(scale, scale))
+        keep = eigenvalues > 1e-14 * max(eigenvalues[-1], 0.0)
+        root = np.sqrt(eigenvalues[keep])
+        R = (vectors[:, keep] * root).T * scale  # R^T R = normal on the kept subspace
+        r0 = (vectors[:, keep].T @ (moment / scale)) / root
+        split = _BODY * len(self._factors)
+        prior_weight = np.concatenate([np.full(split, 1.0 / self.prior_scale),
+                                       1.0 / (self.prior_scale * friction_scale)])
+        prior_centre = np.concatenate([np.zeros(split), self._friction_nominal])
+
+        def residual(z):
+            return np.concatenate([R @ self._unpack(z)[0] - r0,
+                                   prior_weight * (z - prior_centre)])
+
+        def jacobian(z):
+            return np.vstack([R @ self._unpack(z)[1], np.diag(prior_weight)])
+
+        lower = np.concatenate([np.full(split, -np.inf), np.zeros(len(z_start) - split)])
+        return least_squares(residual, z_start, jac=jacobian, method='trf',
+                             bounds=(lower, np.inf), x_scale=1.0, xtol=1e-10, ftol=1e-10,
+                             gtol=1e-10, max_nfev=100).x
+
+    def _nominal_estimate(self, signals, reason):
+        n = self.nominal.nq
+        return Estimate(self.nominal.inertial_parameters(), self._friction_nominal[:n],
+                        self._friction_nominal[n:], np.full(n, np.nan), signals, reason)
+
+    def _estimate(self, rounds=4):
+        """Empirical Bayes: MAP for the joint weights, weights from the MAP's residuals."""
+        n, signals = self.nominal.nq, 'raw'
+        try:
+            misfit = {name: data.relative_misfit() for name, data in self._data.items()}
+            signals = min(misfit, key=misfit.get)
+            data = self._data[signals]
+            tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
+            qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
+            friction_scale = np.concatenate([tau_rms / qd_rms, tau_rms])
+            floor = (1e-4 * tau_rms) ** 2  # sigma is never taken below 1e-4 of the torque
+            z = np.concatenate([np.zeros(_BODY * len(self._factors)), self._friction_nominal])
+            variance = data.residual_variance(self._unpack(z)[0])
+            independence = data.independent / data.samples
+            for _ in range(rounds):
+                z = self._solve(data, independence / (variance + floor), z, friction_scale)
+                x = self._unpack(z)[0]
+                previous, variance = variance, data.residual_variance(x)
+                if np.allclose(variance + floor, previous + floor, rtol=0.1):
+                    break
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
+            return self._nominal_estimate(signals, f'identification failed: {error}')
+        split = len(x) - 2 * n
+        if not (np.all(np.isfinite(x)) and is_physical(x[:split])):
+            return self._nominal_estimate(signals, 'identification failed: no physical '
+                                                   'estimate found')
+        return Estimate(x[:split], x[split:split + n], x[split + n:],
+                        np.sqrt(variance + floor), signals)
 
     def model(self):
-        """The identified plant as a RobotModel."""
-        inertial, friction = self.estimate()
-        return self.nominal.with_inertial_parameters(inertial, friction)
+        """The identified plant as a RobotModel (the nominal one when identification fails)."""
+        estimate = self.estimate()
+        return self.nominal.with_inertial_parameters(estimate.inertial, estimate.viscous,
+                                                     estimate.coulomb)
+
+    def validated_model(self, settings, trials):
+        """:func:`validate` of the identified plant on ``trials`` ((problem, TrialResult)
+        pairs); a failed estimate gives ``plant=None`` with its reason."""
+        estimate = self.estimate()
+        if estimate.reason:
+            return Validation(None, estimate.reason, np.nan, np.nan)
+        return validate(settings, self.model(), trials)
+
+
+# ------------------------------------------------------------ validation
+@dataclass(frozen=True)
+class Validation:
+    """The outcome of :func:`validate`: ``plant`` (None when rejected), ``reason``, and the
+    RMS joint path errors [rad] of the identified and the nominal closed loop."""
+
+    plant: object
+    reason: str
+    identified_error: float
+    nominal_error: float
+
+
+def _path_error(settings, problem, plant, trial):
+    """Squared joint errors [rad^2] of the closed loop on ``plant`` against the measured
+    path of ``trial``, summed, and their count."""
+    record = trial.record
+    run = settings.run(problem, plant, trial.theta)
+    predicted = np.column_stack([np.interp(record.t, run.record.t, column)
+                                 for column in run.record.q.T])
+    error = predicted - np.asarray(record.q, dtype=float)
+    return float(np.sum(error ** 2)), error.size
+
+
+def validate(settings, plant, trials):
+    """Accept ``plant`` only if it predicts the measured ``trials`` better than the nominal.
+
+    ``trials`` are (problem, TrialResult) pairs, each with its ``record``; both plants are
+    driven by the nominal controller (``settings.run``) with the trial's theta, and the
+    RMS over all recorded joint positions [rad] compared. Returns a :class:`Validation`.
+    """
+    trials = list(trials)
+    if not trials:
+        raise ValueError('validation needs at least one trial')
+    for problem, trial in trials:
+        if getattr(trial, 'record', None) is None or problem.robot.nq != plant.nq:
+            raise ValueError('every trial needs a record of the same robot')
+    totals = {}
+    for name, model in (('nominal', settings.controller), ('identified', plant)):
+        try:
+            with np.errstate(over='raise', invalid='raise', divide='raise'):
+                parts = [_path_error(settings, problem, model, trial)
+                         for problem, trial in trials]
+            total = np.sqrt(sum(s for s, _ in parts) / sum(c for _, c in parts))
+        except (FloatingPointError, ValueError, np.linalg.LinAlgError) as error:
+            return Validation(None, f'the {name} closed loop fails on the recorded trials: '
+                                    f'{error}', np.nan, totals.get('nominal', np.nan))
+        totals[name] = float(total)
+    identified, nominal = totals['identified'], totals['nominal']
+    if not identified < nominal:
+        return Validation(None, f'the identified plant predicts the recorded trials no better '
+                                f'than the nominal model (RMS joint error {identified:.3g} '
+                                f'rad against {nominal:.3g} rad)', identified, nominal)
+    return Validation(plant, '', identified, nominal)
