@@ -7,6 +7,7 @@ optimizes, and sends the learned task on ``learned``. ``learner/status`` (Diagno
 reports every trial and every finished goal: ``converged``, ``failed`` or ``rejected``.
 """
 
+import itertools
 import queue
 import threading
 import time
@@ -14,14 +15,15 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
+from rclpy._rclpy_pybind11 import InvalidHandle, RCLError
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from .adaptation import ControllerSettings, RobotMemory, learn_adaptive
+from .adaptation import ControllerSettings, learn_adaptive
 from .knowledge import EXACT_HIT
 from .learning import (FEASIBLE_METHODS, TrialResult, feedback_theta, find_feasible,
-                       learn_plain, optimize_projection, predicted_path_violation)
+                       optimize_projection, predicted_path_violation)
 from .robot import AXES
 from .ros_common import (StampSequence, class_entries, declare, declare_task_setup, diagnostic,
                          diagnostic_values, joint_state_vectors, named_vector,
@@ -29,8 +31,11 @@ from .ros_common import (StampSequence, class_entries, declare, declare_task_set
                          record_from_message, run_node, stamp_id, stamp_key, task_point,
                          theta_labels, trajectory_message)
 from .simulation import reference_from_theta
+from .trial_auth import REPLY_KINDS, digest, trial_key, verified
 
-METHODS = ('ours', 'plain', 'paper')
+METHODS = ('ours', 'paper')
+MAX_CANDIDATES = 64  # replies kept per kind and trial; more are dropped
+SHUTDOWN_JOIN_S = 3.0  # a stopping node waits this long for its worker [s]
 COLD_STARTS = ('feedback', 'initial_theta')
 
 
@@ -52,16 +57,25 @@ class Replies:
             self.cancelled = True
             self._lock.notify_all()
 
-    def expect(self, key, kinds):
+    def expect(self, key, kinds, check=None):
+        """Await ``kinds`` for ``key``. With ``check``, every delivery is kept (a list per
+        kind, at most MAX_CANDIDATES) and the wait ends when ``check(lists)`` returns
+        something other than None, which is then its result."""
         with self._lock:
-            self._waiting[key] = {'kinds': set(kinds), 'got': {}}
+            self._waiting[key] = {'kinds': set(kinds), 'got': {}, 'check': check}
 
     def deliver(self, key, kind, value):
         with self._lock:
             slot = self._waiting.get(key)
-            if slot is not None:
+            if slot is None:
+                return
+            if slot['check'] is None:
                 slot['got'][kind] = value
-                self._lock.notify_all()
+            else:
+                kept = slot['got'].setdefault(kind, [])
+                if len(kept) < MAX_CANDIDATES:
+                    kept.append(value)
+            self._lock.notify_all()
 
     def wait(self, key, timeout, stop_kinds=()):
         """The replies for ``key`` once all kinds arrived (or one of ``stop_kinds``);
@@ -72,7 +86,11 @@ class Replies:
             try:
                 while not self.cancelled:
                     got = slot['got']
-                    if slot['kinds'] <= set(got) or any(k in got for k in stop_kinds):
+                    if slot['check'] is not None:
+                        result = slot['check'](got)
+                        if result is not None:
+                            return result
+                    elif slot['kinds'] <= set(got) or any(k in got for k in stop_kinds):
                         return dict(got)
                     remaining = deadline - time.monotonic()
                     if remaining <= 0:
@@ -81,6 +99,101 @@ class Replies:
                 return None
             finally:
                 del self._waiting[key]
+
+
+class TrialCheck:
+    """Picks a trial's replies among everything that arrived for its id (a ``check`` of
+    :meth:`Replies.expect`): with the system's key, only those a correctly signed
+    ``simulator/status`` vouches for (:mod:`.trial_auth`); and only a set that agrees with
+    itself: the record ends in the reported final state, and the endpoint lies within
+    ``tolerance`` [m] of the model's FK of the reported final joints (the true robot may
+    differ from the model by a few % of its reach). Whatever is not taken is ignored with a
+    warning. Returns None (keep waiting), {'rejected': reason} or the parsed replies."""
+
+    def __init__(self, trial_id, key, robot, tolerance, logger):
+        self.trial_id, self.key, self.robot = trial_id, key, robot
+        self.tolerance, self.logger = tolerance, logger
+        self.seen = set()  # ids of statuses and reply sets already judged
+        self.digests = {}  # id of a reply -> its digest
+        self.doubts = []  # why candidates were ignored, for a timeout's reason
+
+    def __call__(self, got):
+        for status in got.get('status', []):
+            if id(status) in self.seen:
+                continue
+            self.seen.add(id(status))
+            result = self._from_status(status, got)
+            if result is not None:
+                return result
+        if self.key is None:
+            for replies in itertools.product(*(got.get(k, []) for k in REPLY_KINDS)):
+                result = self._consistent(replies)
+                if result is not None:
+                    return result
+        return None
+
+    def _from_status(self, status, got):
+        """The trial's outcome if ``status`` is one the simulator signed, else None."""
+        text = status.status[0].message if status.status else ''
+        values = diagnostic_values(status)
+        if self.key is None:
+            return {'rejected': values.get('reason', 'rejected')} if text == 'rejected' else None
+        digests = verified(self.key, self.trial_id, text, values)
+        if digests is None:
+            self._ignore(f'a simulator/status {text!r} without a valid signature')
+            return None
+        if text == 'rejected':
+            return {'rejected': values.get('reason', 'rejected by the simulator')}
+        if len(digests) != len(REPLY_KINDS):
+            self._ignore('a signed simulator/status that names no replies')
+            return None
+        chosen = []
+        for kind, wanted in zip(REPLY_KINDS, digests):
+            match = [m for m in got.get(kind, []) if self._digest(m) == wanted]
+            if not match:
+                self.seen.discard(id(status))  # its replies may still be on their way
+                return None
+            chosen.append(match[0])
+        extra = sum(len(got.get(k, [])) for k in REPLY_KINDS) - len(REPLY_KINDS)
+        if extra:
+            self._ignore(f'{extra} replies the simulator did not sign')
+        return self._consistent(chosen)
+
+    def _digest(self, message):
+        if id(message) not in self.digests:
+            self.digests[id(message)] = digest(message)
+        return self.digests[id(message)]
+
+    def _consistent(self, replies):
+        """Parsed replies (record, state, endpoint) if they agree with each other."""
+        judged = tuple(id(message) for message in replies)
+        if judged in self.seen:
+            return None
+        self.seen.add(judged)
+        record, state, endpoint = replies
+        names = self.robot.joint_names
+        try:
+            q_final, qd_final = joint_state_vectors(state, names)
+            parsed = record_from_message(record, names)
+            point = np.array([getattr(endpoint.point, a) for a in self.robot.task_axes])
+        except ValueError as error:
+            self._ignore(f'malformed replies ({error})')
+            return None
+        model_tip = self.robot.fk(q_final)
+        miss = float(np.linalg.norm(model_tip - point))
+        if not (np.allclose(parsed.q[-1], q_final, rtol=0, atol=1e-9)
+                and np.allclose(parsed.qd[-1], qd_final, rtol=0, atol=1e-9)):
+            self._ignore('a trial_record that does not end in the reported trial_state')
+        elif not miss <= self.tolerance:
+            self._ignore(f'an endpoint {miss:.3g} m from the model FK of the reported final '
+                         f'joints (reply_tolerance {self.tolerance:.3g} m)')
+        else:
+            return {'endpoint': point, 'q': q_final, 'qd': qd_final, 'record': parsed}
+        return None
+
+    def _ignore(self, what):
+        self.doubts.append(what)
+        self.logger.warning(f'trial {self.trial_id}: ignored {what}')
 
 
 class LearnerNode(Node):
@@ -92,18 +205,13 @@ class LearnerNode(Node):
         s = self.setup
         d = s.structure.dim
         self.method = declare(self, 'method', 'ours',
-                              "'ours' (global plan, measured corrections), 'plain' "
-                              '(endpoint learning from the model optimum) or '
-                              "'paper' (gradient feasibility, then gradient projection).")
+                              "'ours' (global plan, measured corrections) or 'paper' "
+                              '(gradient feasibility, then gradient projection).')
         self.feasible_method = declare(self, 'feasible_method', 'gradient',
                                        f'Positional algorithm of the paper method: '
                                        f'{", ".join(FEASIBLE_METHODS)}.')
         self.tolerance = declare(self, 'endpoint_tolerance', 1e-4,
                                  'Converged when the measured endpoint error is below [m].')
-        self.endpoint_noise = declare(
-            self, 'endpoint_noise', 0.0,
-            "Sigma per axis of the endpoint sensor [m]: 'ours' and 'plain' judge the "
-            'endpoint error against it (README: endpoint_tolerance and sensor noise).')
         self.max_trials = declare(self, 'max_trials', 30, 'Trials allowed per goal.')
         self.trial_timeout = declare(self, 'trial_timeout', 5.0,
                                      'Wait for the simulator per trial [s].')
@@ -125,7 +233,11 @@ class LearnerNode(Node):
             s.robot, declare(self, 'step', 0.001, "The simulator's control step [s]."),
             declare(self, 'kp', 0.0, "The simulator's PD stiffness [1/s^2]."),
             declare(self, 'kd', 0.0, "The simulator's PD damping [1/s]."), self.period)
-        self.memory = RobotMemory(self.controller)  # what the robot taught 'ours', all goals
+        self.reply_tolerance = declare(
+            self, 'reply_tolerance', 0.05,
+            "A trial's endpoint may differ from the model FK of its reported final joints "
+            'by this fraction of the reach (the true robot differs from the model).')
+        self.key = trial_key()  # replies count only when the simulator signed them
         self._check_parameters(queue_size)
         self._labels = theta_labels(s.robot.joint_names, s.structure)
         self._goal_labels = [f'goal/{a}' for a in s.robot.task_axes]
@@ -143,7 +255,8 @@ class LearnerNode(Node):
             self.create_subscription(JointState, 'trial_state', self._reply('state'), 10),
             self.create_subscription(JointTrajectory, 'trial_record', self._reply('record'),
                                      10)]
-        self.create_subscription(DiagnosticArray, 'simulator/status', self.on_simulator, 10)
+        self._simulator_sub = self.create_subscription(DiagnosticArray, 'simulator/status',
+                                                       self.on_simulator, 10)
         self._estimate_sub = self.create_subscription(JointState, 'knowledge_store/estimate',
                                                       self._reply('estimate'), 10)
         self._stored_sub = self.create_subscription(DiagnosticArray, 'knowledge_store/stored',
@@ -153,6 +266,9 @@ class LearnerNode(Node):
         self._worker.start()
         self.get_logger().info(f'learning {s.robot_name} goals with {self.method}; '
                                f'{s.structure.key}, reach {self._reach:.3f} m')
+        if self.key is None:
+            self.get_logger().warning('PARAMLEARN_TRIAL_KEY is not set: trial replies are '
+                                      'checked for consistency only, not for their sender')
 
     def _check_parameters(self, queue_size):
         if self.method not in METHODS:
@@ -167,11 +283,10 @@ class LearnerNode(Node):
         positive = {'endpoint_tolerance': self.tolerance, 'max_trials': self.max_trials,
                     'trial_timeout': self.trial_timeout, 'query_timeout': self.query_timeout,
                     'queue_size': queue_size, 'feedforward_period': self.period}
+        positive['reply_tolerance'] = self.reply_tolerance
         bad = [name for name, value in positive.items() if not value > 0]
         if bad or self.random_starts < 0 or self.warm_random_starts < 0:
             raise ValueError(f'parameters must be positive: {bad or "random starts"}')
-        if not (np.isfinite(self.endpoint_noise) and self.endpoint_noise >= 0):
-            raise ValueError(f'endpoint_noise must be >= 0 [m], got {self.endpoint_noise!r}')
 
     def _workspace(self, samples=4000):
         """Centre (first joint axis) and sampled reach [m] of the tip in task coordinates."""
@@ -192,10 +307,7 @@ class LearnerNode(Node):
         return deliver
 
     def on_simulator(self, message):
-        values = diagnostic_values(message)
-        if message.status and message.status[0].message == 'rejected':
-            self.replies.deliver(stamp_key(message.header.stamp), 'rejected',
-                                 values.get('reason', 'rejected by the simulator'))
+        self.replies.deliver(stamp_key(message.header.stamp), 'status', message)
 
     def on_stored(self, message):
         self.replies.deliver(stamp_key(message.header.stamp), 'stored', message)
@@ -283,17 +395,9 @@ class LearnerNode(Node):
                 knowledge=estimate['neighbours'] if warm else (),
                 random_starts=self.warm_random_starts if warm else self.random_starts,
                 tolerance=self.tolerance, max_trials=self.max_trials, on_trial=on_trial,
-                start_learned=warm and estimate['learned'], memory=self.memory,
-                endpoint_noise=self.endpoint_noise)
-        execute = _inside_limits(problem, execute)
-        if self.method == 'plain':
-            return learn_plain(
-                problem, criterion, execute, theta_start=estimate['theta'] if warm else None,
-                knowledge=estimate['neighbours'] if warm else (),
-                random_starts=self.warm_random_starts if warm else self.random_starts,
-                tolerance=self.tolerance, max_trials=self.max_trials, on_trial=on_trial,
-                endpoint_noise=self.endpoint_noise)
+                start_learned=warm and estimate['learned'])
         theta = estimate['theta'] if warm else self._cold_theta(problem)
+        execute = _inside_limits(problem, execute)
         feasible = find_feasible(problem, criterion, execute, theta, self.feasible_method,
                                  self.tolerance ** 2, self.max_trials, on_trial)
         if not feasible.converged:
@@ -355,27 +459,28 @@ class LearnerNode(Node):
             reference = reference_from_theta(problem, theta, self.period)
             stamp = self.ids.next()
             key = stamp_key(stamp)
-            self.replies.expect(key, ['endpoint', 'state', 'record'])
+            check = TrialCheck(stamp_id(stamp), self.key, self.setup.robot,
+                               self.reply_tolerance * self._reach, self.get_logger())
+            self.replies.expect(key, REPLY_KINDS + ('status',), check)
             if not self._wait_for_subscriber(self.feedforward_pub, self.trial_timeout,
-                                             self._trial_replies):
+                                             self._trial_replies, self._simulator_on_graph):
                 self.replies.wait(key, 0.0)
-                raise TrialFailure(f'no simulator is subscribed to feedforward '
+                raise TrialFailure(f'no simulator node is subscribed to feedforward '
                                    f'after {self.trial_timeout:g} s')
             self.feedforward_pub.publish(trajectory_message(
                 names, reference.t, reference.q, reference.qd, reference.qdd, stamp))
-            got = self.replies.wait(key, self.trial_timeout, stop_kinds=['rejected'])
+            got = self.replies.wait(key, self.trial_timeout)
             if self.replies.cancelled:
                 raise TrialFailure('the learner is shutting down')
             if got is None:
+                doubts = f' (ignored: {"; ".join(check.doubts[:3])})' if check.doubts else ''
                 raise TrialFailure(f'the simulator did not answer trial {stamp_id(stamp)} '
-                                   f'within {self.trial_timeout:g} s')
+                                   f'within {self.trial_timeout:g} s{doubts}')
             if 'rejected' in got:
                 raise TrialFailure(f'the simulator rejected trial {stamp_id(stamp)}: '
                                    f'{got["rejected"]}')
-            q_final, qd_final = joint_state_vectors(got['state'], names)
-            return TrialResult(np.asarray(theta, float), task_point(got['endpoint'],
-                                                                    self.setup.robot.task_axes),
-                               q_final, qd_final, record_from_message(got['record'], names))
+            return TrialResult(np.asarray(theta, float), got['endpoint'], got['q'], got['qd'],
+                               got['record'])
         return execute
 
     def _store(self, goal, result):
@@ -406,16 +511,31 @@ class LearnerNode(Node):
                   'endpoint_error': float('nan'), 'cost': float('nan'), 'theta': [],
                   'reason': ''}
         fields.update(values)
-        self.status_pub.publish(diagnostic('learner', level, state, fields,
-                                           self.get_clock().now().to_msg(),
-                                           self.setup.robot_name))
+        try:
+            self.status_pub.publish(diagnostic('learner', level, state, fields,
+                                               self.get_clock().now().to_msg(),
+                                               self.setup.robot_name))
+        except (RCLError, InvalidHandle) as error:  # the context went down under the worker
+            if self._running:
+                self.get_logger().error(f'status of goal {goal_id} not sent: {error}')
 
-    def _wait_for_subscriber(self, publisher, timeout, replies=()):
+    def _simulator_on_graph(self):
+        """The graph shows the node ``simulator`` of this namespace subscribed to
+        ``feedforward`` and publishing ``simulator/status`` (not merely some node)."""
+        namespace = self.get_namespace()
+
+        def ours(endpoints):
+            return any(e.node_name == 'simulator' and e.node_namespace == namespace
+                       for e in endpoints)
+        return (ours(self.get_subscriptions_info_by_topic(self.feedforward_pub.topic_name))
+                and ours(self.get_publishers_info_by_topic(self._simulator_sub.topic_name)))
+
+    def _wait_for_subscriber(self, publisher, timeout, replies=(), ready=lambda: True):
         """Until ``publisher`` reaches a subscriber and each subscription of the ``replies``
         hears a publisher (right after a start, discovery can match one way first); False
         on timeout or shutdown."""
         deadline = time.monotonic() + timeout
-        while publisher.get_subscription_count() == 0 or any(
+        while publisher.get_subscription_count() == 0 or not ready() or any(
                 subscription.get_publisher_count() == 0 for subscription in replies):
             if time.monotonic() > deadline or self.replies.cancelled:
                 return False
@@ -426,8 +546,8 @@ class LearnerNode(Node):
         """Stop the worker first: waits end at once, the goal in hand ends ``failed``."""
         self._running = False
         self.replies.cancel()
-        if self._worker.is_alive():
-            self._worker.join(timeout=self.trial_timeout + 5.0)
+        if self._worker.is_alive():  # a plan in progress is not interrupted: bounded wait
+            self._worker.join(timeout=SHUTDOWN_JOIN_S)
         return super().destroy_node()
 
 

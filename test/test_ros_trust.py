@@ -1,0 +1,170 @@
+"""Trust over ROS, in process: forged and inconsistent trial replies.
+
+A *forger* node on the same domain reads every ``feedforward`` and answers it at once, before
+the simulator (which first simulates): a goal must still converge on the simulator's replies.
+Two systems: ``/signed`` (learner and simulator share a ``PARAMLEARN_TRIAL_KEY``: replies count
+only when the simulator's signed status names them) and ``/plain`` (no key: replies count when
+they agree with each other).
+"""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+from core_fixtures import paper_setup
+from paramlearn_ros.learner_node import LearnerNode
+from paramlearn_ros.ros_common import (diagnostic, diagnostic_values, joint_state_message,
+                                       point_message, stamp_id, trajectory_message)
+from paramlearn_ros.simulator_node import SimulatorNode
+from paramlearn_ros.trial_auth import KEY_VARIABLE, new_key
+from ros_fixtures import domain_id, ros_environment
+
+TIMEOUT = 10.0
+GOAL_TIMEOUT = 60.0
+TOLERANCE = 1e-4  # the learner's endpoint_tolerance [m]
+OFFSET = 3  # this module's ROS domain offset
+
+
+def wait_for(predicate, timeout=TIMEOUT):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
+class Forger:
+    """Answers every feedforward in ``namespace`` at once with replies of its own choosing."""
+
+    def __init__(self, context, namespace):
+        self.node = rclpy.create_node('forger', namespace=namespace, context=context)
+        self.kinds = set()
+        self.offset = np.zeros(2)  # added to the goal in the forged endpoint [m]
+        self.goal = np.zeros(2)
+        self.forged = 0
+        node = self.node
+        self.publishers = {
+            'endpoint': node.create_publisher(PointStamped, 'endpoint', 10),
+            'trial_state': node.create_publisher(JointState, 'trial_state', 10),
+            'trial_record': node.create_publisher(JointTrajectory, 'trial_record', 10),
+            'simulator/status': node.create_publisher(DiagnosticArray, 'simulator/status', 10)}
+        node.create_subscription(JointTrajectory, 'feedforward', self._on_feedforward, 10)
+
+    def _on_feedforward(self, message):
+        stamp, names = message.header.stamp, paper_setup().robot.joint_names
+        zeros = np.zeros((2, len(names)))
+        replies = {
+            'endpoint': point_message(self.goal + self.offset, 'base_link', stamp),
+            'trial_state': joint_state_message(names, zeros[0], zeros[0], zeros[0], stamp),
+            'trial_record': trajectory_message(names, [0.0, 1.0], zeros, zeros, zeros, stamp,
+                                               'base_link', effort=zeros),
+            'simulator/status': diagnostic('simulator', 'error', 'rejected',
+                                           {'trial_id': stamp_id(stamp), 'reason': 'forged'},
+                                           stamp)}
+        for kind in sorted(self.kinds):
+            self.publishers[kind].publish(replies[kind])
+            self.forged += 1
+
+
+class Watcher:
+    """learner/status of one namespace, and goals sent there."""
+
+    def __init__(self, node, namespace):
+        self.statuses = []
+        self.goal_pub = node.create_publisher(PointStamped, f'{namespace}/goal', 10)
+        node.create_subscription(DiagnosticArray, f'{namespace}/learner/status',
+                                 lambda m: self.statuses.append(diagnostic_values(m)), 50)
+
+    def goal(self, goal, stamp):
+        assert wait_for(lambda: self.goal_pub.get_subscription_count() > 0)
+        self.goal_pub.publish(point_message(goal, '', stamp))
+        goal_id = stamp_id(stamp)
+
+        def final():
+            return next((s for s in list(self.statuses) if s['goal_id'] == goal_id
+                         and s['state'] in ('converged', 'failed', 'rejected')), None)
+        assert wait_for(lambda: final() is not None, GOAL_TIMEOUT), f'goal {goal_id}: no status'
+        return final()
+
+
+def _system(context, namespace):
+    learner = LearnerNode(context=context, namespace=namespace, parameter_overrides=[
+        Parameter('random_starts', value=4), Parameter('query_timeout', value=0.2),
+        Parameter('trial_timeout', value=3.0)])
+    return [SimulatorNode(context=context, namespace=namespace), learner]
+
+
+@pytest.fixture(scope='module')
+def ros():
+    with ros_environment(OFFSET), pytest.MonkeyPatch.context() as patch:
+        context = Context()
+        rclpy.init(context=context, domain_id=domain_id(OFFSET))
+        patch.setenv(KEY_VARIABLE, new_key())
+        signed = _system(context, '/signed')
+        patch.delenv(KEY_VARIABLE)
+        plain = _system(context, '/plain')
+        forgers = {ns: Forger(context, ns) for ns in ('/signed', '/plain')}
+        probe = rclpy.create_node('probe', context=context)
+        nodes = [*signed, *plain, probe, *(f.node for f in forgers.values())]
+        executor = MultiThreadedExecutor(num_threads=4, context=context)
+        for node in nodes:
+            executor.add_node(node)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+        try:
+            yield {'probe': probe, 'forgers': forgers, 'clock': probe.get_clock()}
+        finally:
+            executor.shutdown()
+            spinner.join(timeout=5.0)
+            for node in nodes:
+                node.destroy_node()
+            rclpy.try_shutdown(context=context)
+
+
+def _learn(ros, namespace, goal):
+    watcher = Watcher(ros['probe'], namespace)
+    return watcher.goal(goal, ros['clock'].now().to_msg())
+
+
+@pytest.mark.parametrize('kinds', [
+    ('endpoint', 'trial_state', 'trial_record', 'simulator/status'),
+    ('endpoint', 'trial_state', 'trial_record'),
+    ('simulator/status',)])
+def test_replies_forged_by_another_node_are_ignored_and_the_goal_converges(ros, kinds):
+    forger = ros['forgers']['/signed']
+    goal = np.array([1.8, 1.4])
+    forger.kinds, forger.goal, forger.offset, forger.forged = set(kinds), goal, 0.0, 0
+    try:
+        status = _learn(ros, '/signed', goal.tolist())
+    finally:
+        forger.kinds = set()
+    assert forger.forged >= len(kinds)  # the forgeries were sent, first
+    assert status['state'] == 'converged', status
+    error = float(status['endpoint_error'])
+    assert 0.0 < error < TOLERANCE  # the simulator's endpoint, not the forged exact goal
+
+
+def test_a_reply_set_that_disagrees_with_itself_is_ignored(ros):
+    """Without a key: the forged endpoint (a metre off) disagrees with every final state."""
+    forger = ros['forgers']['/plain']
+    goal = np.array([1.6, 1.5])
+    forger.kinds = {'endpoint', 'trial_state', 'trial_record'}
+    forger.goal, forger.offset, forger.forged = goal, np.array([1.0, 0.0]), 0
+    try:
+        status = _learn(ros, '/plain', goal.tolist())
+    finally:
+        forger.kinds = set()
+    assert forger.forged >= 3
+    assert status['state'] == 'converged', status
+    assert 0.0 < float(status['endpoint_error']) < TOLERANCE
