@@ -5,12 +5,13 @@ find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(geometry_msgs REQUIRED)
 find_package(action_msgs REQUIRED)
+find_package(builtin_interfaces REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   srv/QueryKnowledge.srv
   srv/StoreTask.srv
   action/LearnGoal.action
-  DEPENDENCIES geometry_msgs action_msgs
+  DEPENDENCIES builtin_interfaces geometry_msgs action_msgs
 )
 
 # The PyPI wheels export imported targets (e.g. geometry_msgs::*__rosidl_generator_py) whose

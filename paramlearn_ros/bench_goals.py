@@ -18,7 +18,8 @@ from geometry_msgs.msg import PointStamped
 from trajectory_msgs.msg import JointTrajectory
 
 from .bench_ros import Arrivals, statistics
-from .commands import Client, System, scenario_parameters
+from .client import LearnerClient
+from .commands import System, scenario_parameters
 from .ros_common import record_from_message, task_point
 from .setup_config import TASK_PARAMETERS, node_parameters
 
@@ -81,7 +82,7 @@ def run_scenario(config, scenario, goals, joint_names, axes, timeout, settle, lo
                     log_dir=Path(log_dir) / (scenario or 'config') if log_dir else None)
     system.start()
     try:
-        with Client(name='bench_goals') as client:
+        with LearnerClient(name='bench_goals') as client:
             arrivals = Arrivals(client.node, _record_topics())
             client.wait_for_system(arrivals)
             client.spin_until(lambda: False, settle)

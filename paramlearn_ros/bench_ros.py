@@ -32,7 +32,8 @@ from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from .commands import Client, System, scenario_parameters
+from .client import LearnerClient
+from .commands import System, scenario_parameters
 from .paper_example import TABLE2_GOALS
 from .knowledge import KnowledgeStore, LearnedTask
 from .learning import LinearEndpoint, ReducedProblem, random_final_joints
@@ -128,7 +129,7 @@ def round_trip(config, trials, log_dir, warm_up=3):
     system = System(config, log_dir=log_dir).start(['simulator'])
     rows = []
     try:
-        with Client(name='bench_round_trip') as client:
+        with LearnerClient(name='bench_round_trip') as client:
             arrivals = Arrivals(client.node, _trial_topics())
             publisher = client.node.create_publisher(JointTrajectory, 'feedforward', 10)
             if not client.spin_until(
@@ -180,7 +181,7 @@ def goals_end_to_end(config, scenario, goals, log_dir, timeout=120.0, settle=2.0
     system = System(config, overrides, log_dir=log_dir).start()
     results = []
     try:
-        with Client(name='bench_goals_end_to_end') as client:
+        with LearnerClient(name='bench_goals_end_to_end') as client:
             arrivals = Arrivals(client.node, {'feedforward': (JointTrajectory, 'feedforward')})
             client.wait_for_system(arrivals)
             client.spin_until(lambda: False, settle)  # discovery between the nodes
@@ -291,7 +292,7 @@ def query_latency(config, store_size, queries, work_dir, log_dir, seed=1):
     system.start(['knowledge_store'])
     latencies = []
     try:
-        with Client(name='bench_query') as client:
+        with LearnerClient(name='bench_query') as client:
             client.wait_for_system(timeout=120.0, topics=('knowledge_store/query',))
             ready_s = time.perf_counter() - started
             success, message = client.call('knowledge_store/summary', timeout=30.0)

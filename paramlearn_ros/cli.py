@@ -2,7 +2,8 @@
 
 Sub-commands are implemented in their own modules, imported only when used:
 
-- ``up``, ``goal``, ``query``, ``save``, ``load``, ``summary``, ``demo`` — :mod:`.commands`
+- ``up``, ``demo`` — :mod:`.commands`; ``goal``, ``query``, ``save``, ``load``, ``summary`` —
+  :mod:`.client`
 - ``bench paper`` — :mod:`.bench_paper`; ``bench ros`` — :mod:`.bench_ros`;
   ``bench compare`` — :mod:`.bench_compare`; ``bench goals`` — :mod:`.bench_goals`
 """
@@ -14,11 +15,11 @@ import sys
 
 COMMANDS = {
     'up': ('commands', 'Start knowledge_store, simulator and learner; Ctrl-C stops them.'),
-    'goal': ('commands', 'Send a goal point; with --wait print the final status as JSON.'),
-    'query': ('commands', "Ask the knowledge store for a goal's first theta."),
-    'save': ('commands', 'Write a snapshot of the knowledge store to its file.'),
-    'load': ('commands', 'Reload the knowledge store from its file.'),
-    'summary': ('commands', 'Print what the knowledge store holds.'),
+    'goal': ('client', 'Send a goal (learn_goal action); --wait prints trials and result.'),
+    'query': ('client', "Ask the knowledge store for a goal's first theta."),
+    'save': ('client', 'Write a snapshot of the knowledge store to its file.'),
+    'load': ('client', 'Reload the knowledge store from its file.'),
+    'summary': ('client', 'Print what the knowledge store holds.'),
     'demo': ('commands', "Run the whole system on the paper's example."),
 }
 BENCHES = {

@@ -1,8 +1,7 @@
-"""``paramlearn`` commands that run or talk to the ROS system (up, goal, query, save, …).
+"""``paramlearn up`` and ``paramlearn demo``: the ROS system as child processes.
 
-:class:`System` starts the three nodes as child processes; :class:`Client` is a node of its
-own (private context) that sends goals and waits for their final status, queries the store
-and calls its services. Every wait has a timeout.
+:class:`System` starts the three nodes as child processes; the demo drives them with
+:class:`~.client.LearnerClient` (which also serves goal, query, save, load and summary).
 """
 
 import json
@@ -16,31 +15,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-import rclpy
 import yaml
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PointStamped
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from sensor_msgs.msg import JointState
-from std_srvs.srv import Trigger
 
-from .ros_common import (StampSequence, diagnostic_values, neighbour_distances,
-                         point_message, read_named, stamp_id)
+from .client import LearnerClient
 from .paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
 from .setup_config import config_path
 
 NODES = ('knowledge_store', 'simulator', 'learner')
-FINAL_STATES = ('converged', 'failed', 'rejected')
-TEXT_KEYS = ('goal_id', 'state', 'reason')
-
-
-def parse_value(text):
-    """A status value back to a number or list where it is one."""
-    try:
-        return json.loads(text.replace('nan', 'NaN'))
-    except ValueError:
-        return text
 
 
 # ------------------------------------------------------------------ processes
@@ -144,134 +125,9 @@ class System:
         self.stop()
 
 
-# ------------------------------------------------------------------ client
-class Client:
-    """A private-context node that talks to the system."""
-
-    def __init__(self, namespace='', name='paramlearn_client'):
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.node = rclpy.create_node(name, namespace=namespace or None, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.ids = StampSequence(self.node.get_clock())
-        self.statuses = []
-        self.estimates = {}
-        self.goal_pub = self.node.create_publisher(PointStamped, 'goal', 10)
-        self.query_pub = self.node.create_publisher(PointStamped, 'knowledge_store/query', 10)
-        self.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status, 50)
-        self.node.create_subscription(JointState, 'knowledge_store/estimate',
-                                      self._on_estimate, 10)
-
-    def _on_status(self, message):
-        values = {k: v if k in TEXT_KEYS else parse_value(v)
-                  for k, v in diagnostic_values(message).items()}
-        self.statuses.append(values)
-
-    def _on_estimate(self, message):
-        self.estimates[stamp_id(message.header.stamp)] = message
-
-    def spin_until(self, predicate, timeout):
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return False
-            self.executor.spin_once(timeout_sec=min(0.05, remaining))
-        return True
-
-    def wait_for_system(self, arrivals=None, timeout=30.0,
-                        topics=('goal', 'feedforward', 'knowledge_store/query')):
-        """Wait until the learner, simulator and store have subscribed to their inputs, and
-        every subscription of ``arrivals`` (a bench's own) has matched its publisher."""
-        ready = self.spin_until(
-            lambda: (all(self.node.count_subscribers(self._resolve(t)) > 0 for t in topics)
-                     and (arrivals is None or arrivals.heard())), timeout)
-        if not ready:
-            raise RuntimeError(f'the system did not come up within {timeout:g} s')
-
-    def _resolve(self, topic):
-        return self.node.resolve_topic_name(topic)
-
-    def send_goal(self, goal, frame_id='', wait=True, timeout=120.0, on_status=None):
-        """Publish a goal; with ``wait`` return its final status (dict), else its id."""
-        if not self.spin_until(lambda: self.goal_pub.get_subscription_count() > 0, timeout):
-            raise RuntimeError('no learner is subscribed to goal')
-        stamp = self.ids.next()
-        goal_id = stamp_id(stamp)
-        self.goal_pub.publish(point_message([float(v) for v in goal], frame_id, stamp))
-        if not wait:
-            return goal_id
-        final = {}
-
-        def finished():
-            while self.statuses:
-                status = self.statuses.pop(0)
-                if status.get('goal_id') != goal_id:
-                    continue
-                if on_status is not None:
-                    on_status(status)
-                if status.get('state') in FINAL_STATES:
-                    final.update(status)
-            return bool(final)
-        if not self.spin_until(finished, timeout):
-            raise RuntimeError(f'goal {goal_id}: no final status within {timeout:g} s')
-        return final
-
-    def query(self, goal, timeout=5.0):
-        """The store's estimate for ``goal`` as a dict; None when it has no knowledge."""
-        if not self.spin_until(lambda: self.query_pub.get_subscription_count() > 0, timeout):
-            raise RuntimeError('no knowledge store is running')
-        stamp = self.ids.next()
-        key = stamp_id(stamp)
-        self.query_pub.publish(point_message([float(v) for v in goal], '', stamp))
-        if not self.spin_until(lambda: key in self.estimates, timeout):
-            raise RuntimeError(f'the knowledge store did not answer within {timeout:g} s')
-        message = self.estimates.pop(key)
-        values = read_named(message)
-        if not values:
-            return None
-        theta = {k: v for k, v in values.items()
-                 if not k.startswith(('neighbour/', 'residual'))}
-        neighbours = neighbour_distances(values)
-        return {'weighting': message.header.frame_id, 'theta': theta,
-                'neighbours': [{'task_id': i, 'distance': d} for i, d in neighbours.items()],
-                'residual': values.get('residual', 0.0)}
-
-    def call(self, service, timeout=10.0):
-        """Call a std_srvs/Trigger service; returns (success, message)."""
-        client = self.node.create_client(Trigger, service)
-        try:
-            if not client.wait_for_service(timeout_sec=timeout):
-                raise RuntimeError(f'service {service} is not available')
-            future = client.call_async(Trigger.Request())
-            if not self.spin_until(future.done, timeout):
-                raise RuntimeError(f'service {service} did not answer within {timeout:g} s')
-            response = future.result()
-            return response.success, response.message
-        finally:
-            self.node.destroy_client(client)
-
-    def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
 # ------------------------------------------------------------- sub-commands
 def _namespace(parser):
     parser.add_argument('--namespace', default='', help='ROS namespace of the system.')
-
-
-def _goal_point(parser):
-    parser.add_argument('coordinates', nargs='+', type=float, metavar='X',
-                        help='goal coordinates along the task axes [m]')
 
 
 def add_up_arguments(parser):
@@ -305,52 +161,6 @@ def run_up(args):
         system.stop()
 
 
-def add_goal_arguments(parser):
-    _goal_point(parser)
-    parser.add_argument('--frame', default='', help="goal frame_id (empty: the base frame)")
-    parser.add_argument('--wait', action='store_true', help='wait for the final status')
-    parser.add_argument('--timeout', type=float, default=120.0, help='wait at most [s]')
-    _namespace(parser)
-
-
-def run_goal(args):
-    with Client(args.namespace) as client:
-        result = client.send_goal(args.coordinates, args.frame, args.wait, args.timeout)
-    print(json.dumps(result if args.wait else {'goal_id': result}, indent=2))
-    return 0 if not args.wait or result.get('state') == 'converged' else 1
-
-
-def add_query_arguments(parser):
-    _goal_point(parser)
-    parser.add_argument('--timeout', type=float, default=5.0)
-    _namespace(parser)
-
-
-def run_query(args):
-    with Client(args.namespace) as client:
-        found = client.query(args.coordinates, args.timeout)
-    print(json.dumps(found if found is not None else {'knowledge': None}, indent=2))
-    return 0
-
-
-def _service_command(service):
-    def add(parser):
-        parser.add_argument('--timeout', type=float, default=10.0)
-        _namespace(parser)
-
-    def run(args):
-        with Client(args.namespace) as client:
-            success, message = client.call(f'knowledge_store/{service}', args.timeout)
-        print(message)
-        return 0 if success else 1
-    return add, run
-
-
-add_save_arguments, run_save = _service_command('save')
-add_load_arguments, run_load = _service_command('load')
-add_summary_arguments, run_summary = _service_command('summary')
-
-
 # ------------------------------------------------------------------ demo
 
 
@@ -371,7 +181,7 @@ def run_demo(args):
     print(f'[{time.perf_counter() - started:5.1f} s] starting the system ({args.config})',
           flush=True)
     results = []
-    with System(args.config, overrides, log_dir=out / 'logs'), Client() as client:
+    with System(args.config, overrides, log_dir=out / 'logs'), LearnerClient() as client:
         client.wait_for_system()
         print(f'[{time.perf_counter() - started:5.1f} s] system up', flush=True)
         interpolation = None

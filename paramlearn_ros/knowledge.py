@@ -441,8 +441,10 @@ class KnowledgeStore:
         return None if self.path == ':memory:' else str(Path(self.path).resolve())
 
     # ------------------------------------------------------------- reads
-    def count(self):
-        return sum(len(g.ids) for g in self._groups.values())
+    def count(self, robot=None):
+        """Stored tasks, of ``robot`` (a knowledge key) only when given."""
+        return sum(len(g.ids) for (class_key, _), g in self._groups.items()
+                   if robot is None or class_key.startswith(f'{robot}|T='))
 
     def tasks(self, robot=None, limit=None):
         query = ('SELECT id, robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, '
@@ -456,12 +458,13 @@ class KnowledgeStore:
             query += f' LIMIT {int(limit)}'
         return [self._row_to_task(row) for row in self._connection.execute(query, arguments)]
 
-    def summary(self):
-        """Counts per robot and structure, for people."""
+    def summary(self, robot=None):
+        """Counts per robot and structure (of ``robot`` only when given), for people."""
+        where, arguments = ('WHERE robot = ? ', (robot,)) if robot is not None else ('', ())
         rows = self._connection.execute(
             "SELECT robot, json_extract(structure, '$.family'), json_extract(structure, "
-            "'$.size'), COUNT(*), AVG(cost), AVG(trials) FROM tasks GROUP BY robot, structure"
-        ).fetchall()
+            f"'$.size'), COUNT(*), AVG(cost), AVG(trials) FROM tasks {where}"
+            'GROUP BY robot, structure', arguments).fetchall()
         return [{'robot': r[0], 'family': r[1], 'size': r[2], 'tasks': r[3],
                  'mean_cost': r[4], 'mean_trials': r[5]} for r in rows]
 

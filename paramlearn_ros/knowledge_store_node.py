@@ -1,27 +1,23 @@
 """knowledge_store: learned tasks in SQLite, and first thetas for new goals (§3.2).
 
-Topics (relative): ``knowledge_store/query`` (PointStamped goal in; stamp = request id) ->
-``knowledge_store/estimate`` (JointState named vector; empty when there is no knowledge);
-``learned`` (JointState named vector of a learned task) -> ``knowledge_store/stored``
-(DiagnosticArray acknowledgement: committed, or the reason it was refused).
-Services: ``knowledge_store/save``, ``knowledge_store/load``, ``knowledge_store/summary``
-(std_srvs/Trigger).
+Services (relative names): ``knowledge_store/query`` (paramlearn_interfaces/QueryKnowledge:
+goal point -> first theta by the weighting of eqns 11-13, the neighbours used and the P_AB
+residual; not ``known`` without knowledge), ``knowledge_store/store`` (StoreTask: a learned
+task -> stored with its id, or refused with the reason), ``knowledge_store/save``, ``load``
+and ``summary`` (std_srvs/Trigger). Counts and summaries are of this store's knowledge key.
 """
 
 import json
+import time
 
 import numpy as np
-
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PointStamped
+from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from .knowledge import (WEIGHTINGS, KnowledgeError, KnowledgeStore, LearnedTask, TaskChecks,
                         check_task)
-from .ros_common import (class_entries, declare, declare_task_setup, diagnostic,
-                         named_vector, pick, read_named, run_node, stamp_id, task_point,
+from .ros_common import (declare, declare_task_setup, goal_coordinates, run_node,
                          theta_from_named, theta_labels)
 
 
@@ -55,52 +51,54 @@ class KnowledgeStoreNode(Node):
         self.store = KnowledgeStore(self.database)  # raises KnowledgeError, never overwrites
         s = self.setup
         self._labels = theta_labels(s.robot.joint_names, s.structure)
-        self._goal_labels = [f'goal/{a}' for a in s.robot.task_axes]
-        self.estimate_pub = self.create_publisher(JointState, 'knowledge_store/estimate', 10)
-        self.stored_pub = self.create_publisher(DiagnosticArray, 'knowledge_store/stored', 10)
-        self.create_subscription(PointStamped, 'knowledge_store/query', self.on_query, 10)
-        self.create_subscription(JointState, 'learned', self.on_learned, 10)
+        self.create_service(QueryKnowledge, 'knowledge_store/query', self.on_query)
+        self.create_service(StoreTask, 'knowledge_store/store', self.on_store)
         self.create_service(Trigger, 'knowledge_store/save', self.on_save)
         self.create_service(Trigger, 'knowledge_store/load', self.on_load)
         self.create_service(Trigger, 'knowledge_store/summary', self.on_summary)
         self.get_logger().info(
-            f'{self.store.count()} learned tasks in {self.database}; serving '
+            f'{self._count()} learned tasks of {s.knowledge_key} in {self.database}; serving '
             f'{s.knowledge_key} with {s.structure.key}')
 
-    def on_query(self, message):
+    def on_query(self, request, response):
         s = self.setup
         try:
-            goal = task_point(message, s.robot.task_axes)
+            goal = np.array(goal_coordinates(request.goal, s.robot.task_axes, s.base_frame))
             found = self.store.query(s.knowledge_key, s.structure, s.q0, s.qd0, goal,
                                      self.weighting, self.neighbours)
         except ValueError as error:
-            self.get_logger().error(f'query {stamp_id(message.header.stamp)}: {error}')
-            found = None
+            self.get_logger().error(f'query refused: {error}')
+            response.reason = str(error)
+            return response
+        response.success = True
+        response.weighting = self.weighting
         if found is None:
-            self.estimate_pub.publish(named_vector([], [], message.header.stamp, 'none'))
-            return
-        names = self._labels + [f'neighbour/{i}' for i in found.task_ids] + ['residual']
-        values = list(found.theta) + list(found.distances) + [found.residual]
-        for task_id, theta in zip(found.task_ids, found.thetas):
-            names += [f'neighbour/{task_id}/{label}' for label in self._labels]
-            values += list(theta)
-        self.estimate_pub.publish(named_vector(names, values, message.header.stamp,
-                                               self.weighting))
+            return response
+        response.known = True
+        response.theta_names = self._labels
+        response.theta = found.theta.tolist()
+        response.family, response.size = s.structure.family, s.structure.size
+        response.final_time = float(s.structure.T)
+        response.neighbour_ids = [int(i) for i in found.task_ids]
+        response.neighbour_distances = np.asarray(found.distances, float).tolist()
+        response.neighbour_thetas = np.asarray(found.thetas, float).ravel().tolist()
+        response.residual = float(found.residual)
+        return response
 
-    def on_learned(self, message):
-        task_id = stamp_id(message.header.stamp)
+    def on_store(self, request, response):
         try:
-            stored = self._keep(self._learned_task(message))
+            deadline = request.deadline.sec + 1e-9 * request.deadline.nanosec
+            if deadline and time.time() > deadline:
+                raise ValueError('the request arrived after its deadline; not stored')
+            response.task_id = self._keep(self._learned_task(request))
         except (ValueError, OverflowError, KnowledgeError) as error:
-            self.get_logger().error(f'learned task {task_id} refused: {error}')
-            self.stored_pub.publish(diagnostic('knowledge_store', 'error', 'refused',
-                                               {'request': task_id, 'reason': str(error)},
-                                               message.header.stamp))
-            return
-        self.stored_pub.publish(diagnostic(
-            'knowledge_store', 'ok', 'stored',
-            {'request': task_id, 'task_id': stored, 'tasks': self.store.count()},
-            message.header.stamp))
+            self.get_logger().error(f'learned task refused: {error}')
+            response.reason = str(error)
+            return response
+        response.stored = True
+        self.get_logger().info(f'stored task {response.task_id} ({self._count()} tasks of '
+                               f'{self.setup.knowledge_key})')
+        return response
 
     def _keep(self, task):
         """Check ``task`` (:func:`check_task`: ValueError with the reason) and store it;
@@ -108,29 +106,34 @@ class KnowledgeStoreNode(Node):
         check_task(task, self.setup.robot, self.setup.weights, self.checks)
         return self.store.add(task)
 
-    def _learned_task(self, message):
-        """The LearnedTask of a ``learned`` named vector, on the structure it names;
+    def _learned_task(self, request):
+        """The LearnedTask of a StoreTask request, on the structure its theta names;
         ValueError when it is malformed or of another robot or task class."""
         s = self.setup
-        if message.header.frame_id != s.knowledge_key:
-            raise ValueError(f'learned for {message.header.frame_id!r}, this store serves '
+        if request.knowledge_key != s.knowledge_key:
+            raise ValueError(f'learned for {request.knowledge_key!r}, this store serves '
                              f'{s.knowledge_key!r}')
-        values = read_named(message)
-        structure, theta = theta_from_named(values, s.robot.joint_names, s.structure.T)
-        class_names, class_values = class_entries(s)
-        if not np.allclose(pick(values, class_names), class_values, rtol=0, atol=1e-9):
+        if len(request.theta_names) != len(request.theta):
+            raise ValueError(f'{len(request.theta_names)} theta names for '
+                             f'{len(request.theta)} values')
+        values = dict(zip(request.theta_names, request.theta))
+        if len(values) != len(request.theta):
+            raise ValueError('theta_names repeats a name')
+        structure, theta = theta_from_named(values, s.robot.joint_names, request.final_time)
+        if len(request.goal) != len(s.robot.task_axes):
+            raise ValueError(f'goal has {len(request.goal)} coordinates, the task axes are '
+                             f'{"".join(s.robot.task_axes)}')
+        state = (len(request.q0) == len(s.q0) == len(request.qd0)
+                 and np.allclose(request.q0, s.q0, rtol=0, atol=1e-9)
+                 and np.allclose(request.qd0, s.qd0, rtol=0, atol=1e-9)
+                 and abs(request.final_time - s.structure.T) <= 1e-9)
+        if not state:
             raise ValueError(f'learned for another initial state or T than this store '
                              f'serves ({s.knowledge_key}, T = {s.structure.T:g} s)')
-        expected = len(theta) + len(self._goal_labels) + 3 + len(class_names)
-        if len(values) != expected:
-            raise ValueError(f'learned task has {len(values)} entries, expected {expected} '
-                             '(theta, goal, cost, trials, compute_s and the task class)')
-        cost, trials, compute_s = pick(values, ['cost', 'trials', 'compute_s'])
-        if trials != int(trials) or not 0 <= trials < 2 ** 31 or compute_s < 0:
-            raise ValueError('trials must be a non-negative integer and compute_s >= 0')
-        return LearnedTask(s.knowledge_key, structure, s.q0, s.qd0,
-                           pick(values, self._goal_labels), theta, cost, int(trials),
-                           compute_s)
+        if not (np.isfinite(request.compute_s) and request.compute_s >= 0):
+            raise ValueError('compute_s must be finite and >= 0')
+        return LearnedTask(s.knowledge_key, structure, s.q0, s.qd0, np.array(request.goal),
+                           theta, request.cost, int(request.trials), request.compute_s)
 
     def _snapshot_path(self):
         path = self.snapshot or self.database
@@ -139,17 +142,21 @@ class KnowledgeStoreNode(Node):
         return path
 
     def on_save(self, request, response):
-        return self._snapshot(response, self.store.save, 'saved {count} tasks to {path}')
+        return self._snapshot(response, self.store.save,
+                              'saved {total} tasks to {path} ({count} of {key})')
 
     def on_load(self, request, response):
-        return self._snapshot(response, self.store.load, 'loaded {count} tasks from {path}')
+        return self._snapshot(response, self.store.load,
+                              'loaded {count} tasks of {key} from {path} ({total} in the file)')
 
     def _snapshot(self, response, operation, done):
         """Run save or load on the snapshot file and answer the Trigger with the outcome."""
         try:
             path = self._snapshot_path()
-            count = operation(path)
-            response.success, response.message = True, done.format(count=count, path=path)
+            total = operation(path)
+            response.success = True
+            response.message = done.format(count=self._count(), key=self.setup.knowledge_key,
+                                           path=path, total=total)
         except (KnowledgeError, OSError) as error:
             response.success = False
             response.message = f'{operation.__name__} failed: {error}'
@@ -159,10 +166,16 @@ class KnowledgeStoreNode(Node):
     def on_summary(self, request, response):
         response.success = True
         response.message = json.dumps({'database': self.database,
-                                       'tasks': self.store.count(),
+                                       'knowledge_key': self.setup.knowledge_key,
+                                       'tasks': self._count(),
+                                       'tasks_in_database': self.store.count(),
                                        'index_bytes': self.store.index_bytes(),
-                                       'groups': self.store.summary()})
+                                       'groups': self.store.summary(self.setup.knowledge_key)})
         return response
+
+    def _count(self):
+        """Tasks of this store's knowledge key (the database may hold other robots')."""
+        return self.store.count(self.setup.knowledge_key)
 
 
 def main(args=None):

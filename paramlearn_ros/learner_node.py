@@ -1,21 +1,29 @@
 """learner: learns the feedforward for every goal by trials on the simulator (§4).
 
-Subscribes ``goal`` (PointStamped in the base frame). Per goal: asks the knowledge store for
-a first theta (``knowledge_store/query`` -> ``knowledge_store/estimate``), runs trials
-(``feedforward`` -> ``endpoint``, ``trial_state``, ``trial_record``, ``simulator/status``),
-optimizes, and sends the learned task on ``learned``. ``learner/status`` (DiagnosticArray)
-reports every trial and every finished goal: ``converged``, ``failed`` or ``rejected``.
+Goals come on the ``goal`` topic (PointStamped in the base frame, its stamp the goal id) and
+on the ``learn_goal`` action (paramlearn_interfaces/LearnGoal: feedback every trial, cancel
+after the trial in flight); both feed one queue. Per goal: asks the knowledge store for a
+first theta (``knowledge_store/query`` service), runs trials (``feedforward`` -> ``endpoint``,
+``trial_state``, ``trial_record``, ``simulator/status``), optimizes, and stores the learned
+task by the ``knowledge_store/store`` service. ``learner/status`` (DiagnosticArray) reports
+every trial and, exactly once per goal, its final state: ``converged``, ``failed``,
+``canceled`` or ``rejected`` (with the reason).
 """
 
+import collections
 import itertools
 import queue
 import threading
 import time
 
 import numpy as np
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from rclpy._rclpy_pybind11 import InvalidHandle, RCLError
+from paramlearn_interfaces.action import LearnGoal
+from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
@@ -25,11 +33,11 @@ from .knowledge import EXACT_HIT
 from .learning import (FEASIBLE_METHODS, TrialResult, feedback_theta, find_feasible,
                        optimize_projection, predicted_path_violation)
 from .robot import AXES
-from .ros_common import (StampSequence, class_entries, declare, declare_task_setup, diagnostic,
-                         diagnostic_values, joint_state_vectors, named_vector,
-                         neighbour_distances, pick, point_message, read_named,
+from .ros_common import (StampSequence, declare, declare_task_setup, diagnostic,
+                         diagnostic_values, joint_state_vectors, point_message,
                          record_from_message, run_node, stamp_id, stamp_key, task_point,
                          theta_labels, trajectory_message)
+from .ros_messages import GOAL_QOS, STATUS_QOS, goal_coordinates
 from .simulation import reference_from_theta
 from .trial_auth import REPLY_KINDS, digest, trial_key, verified
 
@@ -37,10 +45,26 @@ METHODS = ('ours', 'paper')
 MAX_CANDIDATES = 64  # replies kept per kind and trial; more are dropped
 SHUTDOWN_JOIN_S = 3.0  # a stopping node waits this long for its worker [s]
 COLD_STARTS = ('feedback', 'initial_theta')
+REMEMBERED_IDS = 100_000  # goal ids kept to refuse duplicates
+STORE_GRACE_S = 0.5  # a store reply is awaited this long past the request's deadline [s]
 
 
 class TrialFailure(RuntimeError):
     """A trial that did not come back: timeout, or rejected by the simulator."""
+
+
+class GoalCanceled(TrialFailure):
+    """The goal's cancel was accepted: no further trial is sent."""
+
+
+class Goal:
+    """A goal of the queue: its id, task point [m] and, from the action, its goal handle."""
+
+    def __init__(self, goal_id, handle=None):
+        self.goal_id, self.handle = goal_id, handle
+        self.point = None
+        self.cancel_requested = False
+        self.result = None  # LearnGoal.Result, once final
 
 
 class Replies:
@@ -240,16 +264,23 @@ class LearnerNode(Node):
         self.key = trial_key()  # replies count only when the simulator signed them
         self._check_parameters(queue_size)
         self._labels = theta_labels(s.robot.joint_names, s.structure)
-        self._goal_labels = [f'goal/{a}' for a in s.robot.task_axes]
         self._centre, self._reach = self._workspace()
         self.ids = StampSequence(self.get_clock())
         self.replies = Replies()
         self.goals = queue.Queue(maxsize=queue_size)
+        self._goal_lock = threading.Lock()
+        self._goal_ids = set()
+        self._goal_order = collections.deque()  # the REMEMBERED_IDS most recent ids
+        self._actions = {}  # uuid bytes -> Goal of the learn_goal action, until its result
         self.feedforward_pub = self.create_publisher(JointTrajectory, 'feedforward', 10)
-        self.query_pub = self.create_publisher(PointStamped, 'knowledge_store/query', 10)
-        self.learned_pub = self.create_publisher(JointState, 'learned', 10)
-        self.status_pub = self.create_publisher(DiagnosticArray, 'learner/status', 10)
-        self.create_subscription(PointStamped, 'goal', self.on_goal, 10)
+        self.status_pub = self.create_publisher(DiagnosticArray, 'learner/status', STATUS_QOS)
+        self.create_subscription(PointStamped, 'goal', self.on_goal, GOAL_QOS)
+        self.query_client = self.create_client(QueryKnowledge, 'knowledge_store/query')
+        self.store_client = self.create_client(StoreTask, 'knowledge_store/store')
+        self.action_server = ActionServer(
+            self, LearnGoal, 'learn_goal', execute_callback=self._action_result,
+            goal_callback=self._on_action_request, cancel_callback=self._on_action_cancel,
+            handle_accepted_callback=self.on_action_goal)
         self._trial_replies = [  # a trial is sent once all of these hear the simulator
             self.create_subscription(PointStamped, 'endpoint', self._reply('endpoint'), 10),
             self.create_subscription(JointState, 'trial_state', self._reply('state'), 10),
@@ -257,10 +288,6 @@ class LearnerNode(Node):
                                      10)]
         self._simulator_sub = self.create_subscription(DiagnosticArray, 'simulator/status',
                                                        self.on_simulator, 10)
-        self._estimate_sub = self.create_subscription(JointState, 'knowledge_store/estimate',
-                                                      self._reply('estimate'), 10)
-        self._stored_sub = self.create_subscription(DiagnosticArray, 'knowledge_store/stored',
-                                                    self.on_stored, 10)
         self._worker = threading.Thread(target=self._work, name='learner', daemon=True)
         self._running = True
         self._worker.start()
@@ -309,45 +336,97 @@ class LearnerNode(Node):
     def on_simulator(self, message):
         self.replies.deliver(stamp_key(message.header.stamp), 'status', message)
 
-    def on_stored(self, message):
-        self.replies.deliver(stamp_key(message.header.stamp), 'stored', message)
-
     def on_goal(self, message):
-        goal_id = stamp_id(message.header.stamp)
-        s = self.setup
-        goal = task_point(message, s.robot.task_axes)
+        """A goal from the topic: its stamp is its id (not 0, not seen before)."""
+        item = Goal(stamp_id(message.header.stamp))
         reason = None
-        if not np.all(np.isfinite([message.point.x, message.point.y, message.point.z])):
-            reason = 'goal is not finite'
-        elif message.header.frame_id not in ('', s.base_frame):
-            reason = (f'goal frame {message.header.frame_id!r} is not the base frame '
-                      f'{s.base_frame!r}')
-        elif np.linalg.norm(goal - self._centre) > self._reach:
-            reason = (f'goal {goal.tolist()} is outside the reachable workspace '
-                      f'(reach {self._reach:.3f} m)')
+        if stamp_key(message.header.stamp) == (0, 0):
+            reason = 'a goal needs a non-zero header.stamp: it is the goal id'
+        elif not self._remember(item.goal_id):
+            reason = f'duplicate goal id {item.goal_id}'
+        self._admit(item, message, reason)
+
+    def _on_action_request(self, request):
+        return GoalResponse.ACCEPT if self._running else GoalResponse.REJECT
+
+    def on_action_goal(self, handle):
+        """An accepted learn_goal goal: queued like a topic goal (its id: the goal's UUID)."""
+        uuid = bytes(handle.goal_id.uuid)
+        item = Goal(uuid.hex(), handle)
+        with self._goal_lock:
+            self._actions[uuid] = item
+        self._admit(item, handle.request.goal)
+
+    def _on_action_cancel(self, handle):
+        item = self._actions.get(bytes(handle.goal_id.uuid))
+        if item is None or item.result is not None:
+            return CancelResponse.REJECT
+        item.cancel_requested = True
+        return CancelResponse.ACCEPT
+
+    def _action_result(self, handle):
+        """The result of a finished action goal (run by the executor after :meth:`_final`)."""
+        with self._goal_lock:
+            item = self._actions.pop(bytes(handle.goal_id.uuid))
+        if item.result.state == 'converged':
+            handle.succeed()
+        elif item.result.state == 'canceled' and handle.is_cancel_requested:
+            handle.canceled()
+        else:
+            handle.abort()
+        return item.result
+
+    def _remember(self, goal_id):
+        """False if ``goal_id`` was seen among the last REMEMBERED_IDS goal ids."""
+        with self._goal_lock:
+            if goal_id in self._goal_ids:
+                return False
+            self._goal_ids.add(goal_id)
+            self._goal_order.append(goal_id)
+            if len(self._goal_order) > REMEMBERED_IDS:
+                self._goal_ids.discard(self._goal_order.popleft())
+            return True
+
+    def _admit(self, item, message, reason=None):
+        """Queue ``item`` unless ``reason`` or its point ``message`` is refused: a goal off
+        the task axes, outside the workspace, or beyond a full queue is rejected."""
+        s = self.setup
+        item.point = task_point(message, s.robot.task_axes)
         if reason is None:
             try:
-                self.goals.put_nowait((goal_id, goal))
+                item.point = np.array(goal_coordinates(message, s.robot.task_axes,
+                                                       s.base_frame))
+                if np.linalg.norm(item.point - self._centre) > self._reach:
+                    reason = (f'goal {item.point.tolist()} is outside the reachable '
+                              f'workspace (reach {self._reach:.3f} m)')
+            except ValueError as error:
+                reason = str(error)
+        if reason is None:
+            try:
+                self.goals.put_nowait(item)
                 return
             except queue.Full:
                 reason = f'goal queue is full ({self.goals.maxsize} waiting)'
-        self.get_logger().warning(f'goal {goal_id} rejected: {reason}')
-        self._status(goal_id, goal, 'rejected', reason=reason)
+        self.get_logger().warning(f'goal {item.goal_id} rejected: {reason}')
+        self._final(item, 'rejected', reason=reason)
 
-    # ---------------------------------------------------------- the work
     def _work(self):
         while self._running:
             try:
-                goal_id, goal = self.goals.get(timeout=0.2)
+                item = self.goals.get(timeout=0.2)
             except queue.Empty:
                 continue
+            if item.cancel_requested:
+                self._final(item, 'canceled', reason='canceled before its first trial')
+                continue
             try:
-                self._learn(goal_id, goal)
+                self._learn(item)
             except Exception as error:  # a goal must never take the learner down
-                self.get_logger().error(f'goal {goal_id} failed: {error!r}')
-                self._status(goal_id, goal, 'failed', reason=f'internal error: {error}')
+                self.get_logger().error(f'goal {item.goal_id} failed: {error!r}')
+                self._final(item, 'failed', reason=f'internal error: {error}')
 
-    def _learn(self, goal_id, goal):
+    def _learn(self, item):
+        goal_id, goal = item.goal_id, item.point
         s = self.setup
         started = time.perf_counter()
         problem = s.problem(goal)
@@ -361,30 +440,35 @@ class LearnerNode(Node):
             self._status(goal_id, goal, entry.phase, trials=len(seen),
                          endpoint_error=entry.endpoint_error, cost=entry.cost,
                          theta=entry.theta)
+            if item.handle is not None:
+                item.handle.publish_feedback(LearnGoal.Feedback(
+                    trial=len(seen), phase=entry.phase,
+                    endpoint_error=float(entry.endpoint_error), cost=float(entry.cost)))
 
-        execute = self._trial_executor(problem)
+        execute = _unless_canceled(item, self._trial_executor(problem))
         used = {'knowledge': [] if estimate is None else estimate['ids']}
         try:
             result = self._run_method(problem, criterion, execute, estimate, on_trial)
         except TrialFailure as error:
-            self.get_logger().error(f'goal {goal_id} failed: {error}')
+            state = 'canceled' if isinstance(error, GoalCanceled) else 'failed'
+            self.get_logger().error(f'goal {goal_id} {state}: {error}')
             last = {'endpoint_error': seen[-1].endpoint_error, 'cost': seen[-1].cost,
                     'theta': seen[-1].theta} if seen else {}
-            self._status(goal_id, goal, 'failed', trials=len(seen), reason=str(error),
-                         wall_s=time.perf_counter() - started, **used, **last)
+            self._final(item, state, trials=len(seen), reason=str(error),
+                        wall_s=time.perf_counter() - started, **used, **last)
             return
         knowledge = {**used, 'model_iterations': result.model_iterations,
                      'compute_s': result.compute_s, 'wall_s': time.perf_counter() - started}
         if not result.converged:
             state = 'rejected' if 'not reachable' in result.reason else 'failed'
-            self._status(goal_id, goal, state, trials=result.trials, reason=result.reason,
-                         endpoint_error=result.endpoint_error, cost=result.cost,
-                         theta=result.theta, **knowledge)
+            self._final(item, state, trials=result.trials, reason=result.reason,
+                        endpoint_error=result.endpoint_error, cost=result.cost,
+                        theta=result.theta, **knowledge)
             return
         stored = self._store(goal, result)
-        self._status(goal_id, goal, 'converged', trials=result.trials,
-                     endpoint_error=result.endpoint_error, cost=result.cost, theta=result.theta,
-                     stored=stored, reason=result.reason, **knowledge)
+        self._final(item, 'converged', trials=result.trials,
+                    endpoint_error=result.endpoint_error, cost=result.cost, theta=result.theta,
+                    stored=stored, reason=result.reason, **knowledge)
 
     def _run_method(self, problem, criterion, execute, estimate, on_trial):
         warm = estimate is not None
@@ -424,33 +508,49 @@ class LearnerNode(Node):
     def _query(self, goal):
         """The store's estimate: {'theta', 'neighbours', 'ids', 'learned'} (learned: this very
         goal is stored); None without knowledge."""
-        stamp = self.ids.next()
-        key = stamp_key(stamp)
-        self.replies.expect(key, ['estimate'])
-        if not self._wait_for_subscriber(self.query_pub, self.query_timeout,
-                                         [self._estimate_sub]):
-            self.replies.wait(key, 0.0)
-            self.get_logger().warning('no knowledge store is running; cold start')
-            return None
-        self.query_pub.publish(point_message(goal, self.setup.base_frame, stamp))
-        got = self.replies.wait(key, self.query_timeout)
-        if got is None:
-            self.get_logger().warning('knowledge store did not answer; cold start')
+        request = QueryKnowledge.Request()
+        request.goal = point_message(goal, self.setup.base_frame, self.ids.next())
+        answer = self._call(self.query_client, request, self.query_timeout, 'cold start')
+        if answer is None or not answer.known:
+            if answer is not None and not answer.success:
+                self.get_logger().error(f'the store refused the query: {answer.reason}')
             return None
         try:
-            values = read_named(got['estimate'])
-            if not values:
-                return None
-            theta = pick(values, self._labels)
-            distances = neighbour_distances(values)
-            ids = list(distances)
-            neighbours = [pick(values, [f'neighbour/{i}/{label}' for label in self._labels])
-                          for i in ids]
+            if list(answer.theta_names) != self._labels:
+                raise ValueError(f'theta names {list(answer.theta_names)[:2]}... are not '
+                                 f'those of {self.setup.structure.key}')
+            theta = np.array(answer.theta)
+            ids = [int(i) for i in answer.neighbour_ids]
+            distances = np.array(answer.neighbour_distances)
+            neighbours = np.array(answer.neighbour_thetas).reshape(len(ids), len(theta))
+            if len(distances) != len(ids) or not all(
+                    np.all(np.isfinite(v)) for v in (theta, distances, neighbours)):
+                raise ValueError('neighbours and distances differ in number or are not finite')
         except ValueError as error:
             self.get_logger().error(f'malformed estimate ignored: {error}')
             return None
-        return {'theta': theta, 'ids': ids, 'neighbours': neighbours,
-                'learned': bool(ids) and min(distances.values()) <= EXACT_HIT}
+        return {'theta': theta, 'ids': ids, 'neighbours': list(neighbours),
+                'learned': bool(ids) and float(distances.min()) <= EXACT_HIT}
+
+    def _call(self, client, request, timeout, fallback):
+        """The reply of ``client`` to ``request``; None (logged with ``fallback``, what
+        happens instead) when no reply came within ``timeout`` [s] or the node stops."""
+        deadline = time.monotonic() + timeout
+        while not client.service_is_ready():
+            if time.monotonic() > deadline or self.replies.cancelled:
+                self.get_logger().warning(f'no knowledge store serves {client.srv_name}; '
+                                          f'{fallback}')
+                return None
+            time.sleep(0.01)
+        future = client.call_async(request)
+        while not future.done():
+            if time.monotonic() > deadline or self.replies.cancelled:
+                client.remove_pending_request(future)
+                self.get_logger().warning(f'{client.srv_name} did not answer within '
+                                          f'{timeout:g} s; {fallback}')
+                return None
+            time.sleep(0.001)
+        return future.result()
 
     def _trial_executor(self, problem):
         names = self.setup.robot.joint_names
@@ -484,26 +584,44 @@ class LearnerNode(Node):
         return execute
 
     def _store(self, goal, result):
-        """Send the learned task; True once the store acknowledged it."""
-        stamp = self.ids.next()
-        key = stamp_key(stamp)
-        self.replies.expect(key, ['stored'])
-        class_names, class_values = class_entries(self.setup)
-        names = self._labels + self._goal_labels + ['cost', 'trials', 'compute_s'] + class_names
-        values = (list(result.theta) + list(goal) + [result.cost, result.trials,
-                                                     result.compute_s] + class_values)
-        if not self._wait_for_subscriber(self.learned_pub, self.query_timeout,
-                                         [self._stored_sub]):
-            self.replies.wait(key, 0.0)
-            self.get_logger().warning('no knowledge store to send the learned task to')
+        """Store the learned task by the StoreTask service; True once it is committed.
+
+        The request's deadline is ``query_timeout`` from now: a store that takes it later
+        (paused, overloaded) refuses it, so False here means the task is not stored."""
+        s = self.setup
+        request = StoreTask.Request(
+            knowledge_key=s.knowledge_key, theta_names=self._labels,
+            theta=[float(v) for v in result.theta], goal=[float(v) for v in goal],
+            q0=[float(v) for v in s.q0], qd0=[float(v) for v in s.qd0],
+            final_time=float(s.structure.T), cost=float(result.cost),
+            trials=int(result.trials), compute_s=float(result.compute_s))
+        deadline = time.time_ns() + int(self.query_timeout * 1e9)
+        request.deadline = Time(sec=deadline // 1_000_000_000, nanosec=deadline % 1_000_000_000)
+        answer = self._call(self.store_client, request, self.query_timeout + STORE_GRACE_S,
+                            'the learned task is not stored')
+        if answer is None:
             return False
-        self.learned_pub.publish(named_vector(names, values, stamp, self.setup.knowledge_key))
-        got = self.replies.wait(key, self.query_timeout)
-        if got is None:
-            self.get_logger().warning('knowledge store did not acknowledge the learned task')
-            return False
-        acknowledgement = got['stored'].status
-        return bool(acknowledgement) and acknowledgement[0].message == 'stored'
+        if not answer.stored:
+            self.get_logger().warning(f'the store refused the learned task: {answer.reason}')
+        return bool(answer.stored)
+
+    def _final(self, item, state, **values):
+        """The one final status of a goal; an action goal also gets its result."""
+        with self._goal_lock:
+            if item.result is not None:
+                return
+            item.result = LearnGoal.Result()
+        fields = self._status(item.goal_id, item.point, state, **values)
+        result = item.result
+        result.goal_id, result.state, result.reason = item.goal_id, state, fields['reason']
+        result.trials = int(fields['trials'])
+        result.theta = [float(v) for v in fields['theta']]
+        result.theta_names = self._labels if len(result.theta) == len(self._labels) else []
+        result.cost, result.endpoint_error = fields['cost'], fields['endpoint_error']
+        result.knowledge = [int(i) for i in fields.get('knowledge', [])]
+        result.stored = bool(fields.get('stored', False))
+        if item.handle is not None:
+            item.handle.execute(self._action_result)  # the executor then answers the client
 
     def _status(self, goal_id, goal, state, **values):
         level = {'rejected': 'warn', 'failed': 'error'}.get(state, 'ok')
@@ -518,6 +636,7 @@ class LearnerNode(Node):
         except (RCLError, InvalidHandle) as error:  # the context went down under the worker
             if self._running:
                 self.get_logger().error(f'status of goal {goal_id} not sent: {error}')
+        return fields
 
     def _simulator_on_graph(self):
         """The graph shows the node ``simulator`` of this namespace subscribed to
@@ -548,7 +667,23 @@ class LearnerNode(Node):
         self.replies.cancel()
         if self._worker.is_alive():  # a plan in progress is not interrupted: bounded wait
             self._worker.join(timeout=SHUTDOWN_JOIN_S)
+        while True:  # goals still queued get their final status too
+            try:
+                item = self.goals.get_nowait()
+            except queue.Empty:
+                break
+            self._final(item, 'failed', reason='the learner shut down before this goal')
+        self.action_server.destroy()
         return super().destroy_node()
+
+
+def _unless_canceled(item, execute):
+    """``execute`` that sends no trial once the goal's cancel was accepted."""
+    def unless(theta):
+        if item.cancel_requested:
+            raise GoalCanceled('canceled; the trial in flight was the last')
+        return execute(theta)
+    return unless
 
 
 def _inside_limits(problem, execute):

@@ -13,9 +13,7 @@ import sys
 
 import numpy as np
 import rclpy
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -23,11 +21,12 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from .knowledge import KnowledgeError
+from .ros_messages import (  # noqa: F401 (re-exported: the nodes' conversions in one place)
+    AXIS_FIELDS, StampSequence, diagnostic_values, goal_coordinates, point_message, stamp_id,
+    stamp_key)
 from .setup_config import TASK_PARAMETERS, build_setup
 from .basis import Structure
 from .simulation import Reference, TrialRecord
-
-AXIS_FIELDS = ('x', 'y', 'z')
 
 # The simulator's per-trial replies (trial_record, trial_state, endpoint, simulator/status):
 # reliable and kept for subscribers that match late, so a watcher whose subscription is
@@ -51,39 +50,7 @@ def declare_task_setup(node):
     return build_setup(values)
 
 
-# ------------------------------------------------------------------ ids
-class StampSequence:
-    """Unique, increasing stamps from a node's clock: the correlation ids of requests."""
-
-    def __init__(self, clock):
-        self._clock = clock
-        self._last = 0
-
-    def next(self):
-        now = max(self._clock.now().nanoseconds, self._last + 1)
-        self._last = now
-        return Time(sec=now // 1_000_000_000, nanosec=now % 1_000_000_000)
-
-
-def stamp_id(stamp):
-    return f'{stamp.sec}.{stamp.nanosec:09d}'
-
-
-def stamp_key(stamp):
-    return (int(stamp.sec), int(stamp.nanosec))
-
-
 # ---------------------------------------------------------------- points
-def point_message(position, frame_id, stamp):
-    """PointStamped from a task or 3-D position [m]; missing axes are 0."""
-    message = PointStamped()
-    message.header.frame_id = frame_id
-    message.header.stamp = stamp
-    values = list(map(float, position)) + [0.0] * (3 - len(position))
-    message.point.x, message.point.y, message.point.z = values[:3]
-    return message
-
-
 def task_point(message, axes):
     """The task coordinates of a PointStamped along ``axes`` [m]."""
     return np.array([getattr(message.point, a) for a in axes], dtype=float)
@@ -275,20 +242,16 @@ def _text(value):
     return str(value)
 
 
-def diagnostic_values(array):
-    """{key: value} of the first status of a DiagnosticArray."""
-    if not array.status:
-        return {}
-    return {kv.key: kv.value for kv in array.status[0].values}
-
-
 def run_node(node_class, args=None):
-    """The Jazzy main(): spin ``node_class()``; a bad configuration exits with status 1."""
+    """The Jazzy main(): spin ``node_class()``; a bad configuration exits with status 1.
+    The node dies with its parent and stops on SIGHUP as on SIGINT and SIGTERM."""
+    from .supervision import die_with_parent, spin  # supervision imports this module
+    die_with_parent()
     rclpy.init(args=args)
     node = None
     try:
         node = node_class()
-        rclpy.spin(node)
+        spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, KnowledgeError, FileNotFoundError) as error:

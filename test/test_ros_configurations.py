@@ -4,7 +4,8 @@ and the paper's own method on planar4."""
 import numpy as np
 import pytest
 
-from paramlearn_ros.commands import Client, System
+from paramlearn_ros.client import LearnerClient
+from paramlearn_ros.commands import System
 from paramlearn_ros.learning import ModelExecutor, find_feasible, optimize_projection
 from paramlearn_ros.setup_config import build_setup, node_parameters
 
@@ -19,7 +20,7 @@ def test_spatial_goal_converges_inside_the_limits(config, tmp_path):
     goal = setup.robot.fk(setup.q0) + np.array(GOAL_OFFSETS[config])
     overrides = {'knowledge_store': {'database': ':memory:'}}
     with ros_environment(5):
-        with System(config, overrides, log_dir=tmp_path), Client() as client:
+        with System(config, overrides, log_dir=tmp_path), LearnerClient() as client:
             simulator = SimulatorStatus(client.node)
             client.wait_for_system(timeout=60.0)
             status = client.send_goal(goal, timeout=120.0)
@@ -51,7 +52,7 @@ def test_paper_method_over_ros_reproduces_the_offline_learning_curve(tmp_path):
                  'learner': {'method': 'paper', 'cold_start': 'initial_theta',
                              'endpoint_tolerance': 0.01, 'max_trials': 300}}
     with ros_environment(5):
-        with System('planar4.yaml', overrides, log_dir=tmp_path), Client() as client:
+        with System('planar4.yaml', overrides, log_dir=tmp_path), LearnerClient() as client:
             client.wait_for_system(timeout=60.0)
             status = client.send_goal(goal, timeout=120.0)
     assert status['state'] == 'converged', status['reason']

@@ -20,7 +20,8 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
-from paramlearn_ros.commands import Client, System, scenario_parameters
+from paramlearn_ros.client import LearnerClient
+from paramlearn_ros.commands import System, scenario_parameters
 from paramlearn_ros.knowledge import KnowledgeStore, LearnedTask
 from paramlearn_ros.ros_common import stamp_id, task_point, trajectory_message
 from paramlearn_ros.simulation import reference_from_theta
@@ -39,7 +40,7 @@ class Probe:
     """A client that also watches feedforward, endpoint and simulator/status."""
 
     def __init__(self, namespace=''):
-        self.client = Client(namespace, name='test_probe')
+        self.client = LearnerClient(namespace, name='test_probe')
         node = self.client.node
         self.feedforwards = ByStamp(node, JointTrajectory, 'feedforward')
         self.endpoints = ByStamp(node, PointStamped, 'endpoint')

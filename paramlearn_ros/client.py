@@ -1,0 +1,311 @@
+"""LearnerClient: the learner and the knowledge store as a library, and the client commands.
+
+In the manner of nav2_simple_commander's ``BasicNavigator``::
+
+    with LearnerClient(namespace='/arm1') as learner:
+        learner.learn([1.7, 1.6])            # the learn_goal action; True once accepted
+        while not learner.is_done():         # spins the client for up to 0.1 s
+            print(learner.feedback())        # the last trial: trial, phase, error, cost
+        print(learner.result()['state'])     # converged, failed, canceled or rejected
+        print(learner.query([1.7, 1.6]))     # the store's first theta (None: nothing known)
+
+The client is a node in a private context; every wait has a timeout. Nothing here imports
+Pinocchio, SciPy or matplotlib, so ``paramlearn goal | query | save | load | summary`` start
+fast.
+"""
+
+import json
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from paramlearn_interfaces.action import LearnGoal
+from paramlearn_interfaces.srv import QueryKnowledge
+from rclpy.action import ActionClient
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from std_srvs.srv import Trigger
+
+from .ros_messages import (FINAL_STATES, GOAL_QOS, STATUS_QOS, StampSequence, point_message,
+                           stamp_id, status_fields)
+
+SPIN_STEP = 0.05  # [s]
+
+
+class LearnerClient:
+    """Goals (action or topic), knowledge queries and the store's Trigger services."""
+
+    def __init__(self, namespace='', name='paramlearn_client'):
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(name, namespace=namespace or None, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.ids = StampSequence(self.node.get_clock())
+        self.statuses = []
+        self.goal_pub = self.node.create_publisher(PointStamped, 'goal', GOAL_QOS)
+        self.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status,
+                                      STATUS_QOS)
+        self.action = ActionClient(self.node, LearnGoal, 'learn_goal')
+        self.query_client = self.node.create_client(QueryKnowledge, 'knowledge_store/query')
+        self._handle = self._result_future = self._feedback = self._result = None
+
+    def _on_status(self, message):
+        self.statuses.append(status_fields(message))
+
+    def spin_until(self, predicate, timeout):
+        """Spin until ``predicate()``; False after ``timeout`` [s]."""
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            self.executor.spin_once(timeout_sec=min(SPIN_STEP, remaining))
+        return True
+
+    def wait_for_system(self, arrivals=None, timeout=30.0, topics=('goal', 'feedforward')):
+        """Wait until the learner and simulator subscribe to ``topics``, the store's query
+        service and the learn_goal action are up, and every subscription of ``arrivals``
+        (a bench's own) has matched its publisher."""
+        def ready():
+            return (all(self.node.count_subscribers(self.node.resolve_topic_name(t)) > 0
+                        for t in topics)
+                    and self.query_client.service_is_ready() and self.action.server_is_ready()
+                    and (arrivals is None or arrivals.heard()))
+        if not self.spin_until(ready, timeout):
+            raise RuntimeError(f'the system did not come up within {timeout:g} s')
+
+    # ------------------------------------------------------------ the action
+    def learn(self, goal, frame_id='', timeout=10.0):
+        """Send ``goal`` [m] (task coordinates) on ``learn_goal``; True once the learner took
+        it. Then poll :meth:`is_done`, :meth:`feedback`, :meth:`result`, or :meth:`cancel`."""
+        if not self.action.wait_for_server(timeout_sec=timeout):
+            raise RuntimeError('the learn_goal action server is not available')
+        request = LearnGoal.Goal()
+        request.goal = point_message([float(v) for v in goal], frame_id, self.ids.next())
+        self._feedback = self._result = self._result_future = None
+        sent = self.action.send_goal_async(request, feedback_callback=self._on_feedback)
+        if not self.spin_until(sent.done, timeout):
+            raise RuntimeError(f'the learner did not answer the goal within {timeout:g} s')
+        self._handle = sent.result()
+        if not self._handle.accepted:
+            self._result = {'state': 'rejected', 'reason': 'the action server refused it'}
+            return False
+        self._result_future = self._handle.get_result_async()
+        return True
+
+    @property
+    def goal_id(self):
+        """The id of the last action goal in ``learner/status`` (its UUID in hex)."""
+        return None if self._handle is None else bytes(self._handle.goal_id.uuid).hex()
+
+    def _on_feedback(self, message):
+        f = message.feedback
+        self._feedback = {'trial': f.trial, 'phase': f.phase,
+                          'endpoint_error': f.endpoint_error, 'cost': f.cost}
+
+    def is_done(self, spin=0.1):
+        """True once the last goal has its result (spins the client up to ``spin`` [s])."""
+        if self._result is None and self._result_future is not None:
+            self.spin_until(self._result_future.done, spin)
+            if self._result_future.done():
+                self._result = _result_dict(self._result_future.result().result)
+        return self._result is not None or self._result_future is None
+
+    def feedback(self):
+        """The last trial's feedback (trial, phase, endpoint_error [m], cost), or None."""
+        return self._feedback
+
+    def result(self):
+        """The last goal's result (dict: state, reason, trials, theta, cost, ...), or None."""
+        return self._result
+
+    def wait(self, timeout=120.0):
+        """The last goal's result, waiting up to ``timeout`` [s]."""
+        deadline = time.monotonic() + timeout
+        while not self.is_done():
+            if time.monotonic() > deadline:
+                raise RuntimeError(f'goal {self.goal_id}: no result within {timeout:g} s')
+        return self._result
+
+    def cancel(self, timeout=5.0):
+        """Ask the learner to end the last goal after the trial in flight; True if it will."""
+        if self._handle is None or self._result is not None:
+            return False
+        future = self._handle.cancel_goal_async()
+        if not self.spin_until(future.done, timeout):
+            raise RuntimeError(f'the learner did not answer the cancel within {timeout:g} s')
+        return bool(future.result().goals_canceling)
+
+    # ------------------------------------------------------------ the topic
+    def send_goal(self, goal, frame_id='', wait=True, timeout=120.0, on_status=None):
+        """Publish a goal on ``goal``; with ``wait`` return its final ``learner/status``
+        (dict; ``on_status`` sees every status of it), else its id."""
+        if not self.spin_until(lambda: self.goal_pub.get_subscription_count() > 0, timeout):
+            raise RuntimeError('no learner is subscribed to goal')
+        stamp = self.ids.next()
+        goal_id = stamp_id(stamp)
+        self.goal_pub.publish(point_message([float(v) for v in goal], frame_id, stamp))
+        if not wait:
+            return goal_id
+        final = {}
+
+        def finished():
+            while self.statuses:
+                status = self.statuses.pop(0)
+                if status.get('goal_id') != goal_id:
+                    continue
+                if on_status is not None:
+                    on_status(status)
+                if status.get('state') in FINAL_STATES:
+                    final.update(status)
+            return bool(final)
+        if not self.spin_until(finished, timeout):
+            raise RuntimeError(f'goal {goal_id}: no final status within {timeout:g} s')
+        return final
+
+    # ------------------------------------------------------------ the store
+    def query(self, goal, frame_id='', timeout=5.0):
+        """The store's first theta for ``goal`` [m] (dict), None when nothing is known;
+        RuntimeError when the store refuses the request or does not answer."""
+        request = QueryKnowledge.Request()
+        request.goal = point_message([float(v) for v in goal], frame_id, self.ids.next())
+        answer = self._call(self.query_client, request, timeout)
+        if not answer.success:
+            raise RuntimeError(f'query refused: {answer.reason}')
+        if not answer.known:
+            return None
+        width = len(answer.theta)
+        return {'weighting': answer.weighting,
+                'theta': dict(zip(answer.theta_names, answer.theta)),
+                'structure': {'family': answer.family, 'size': answer.size,
+                              'final_time': answer.final_time},
+                'neighbours': [{'task_id': task_id, 'distance': distance,
+                                'theta': list(answer.neighbour_thetas[k * width:
+                                                                      (k + 1) * width])}
+                               for k, (task_id, distance) in enumerate(
+                                   zip(answer.neighbour_ids, answer.neighbour_distances))],
+                'residual': answer.residual}
+
+    def call(self, service, timeout=10.0):
+        """Call a std_srvs/Trigger service; returns (success, message)."""
+        client = self.node.create_client(Trigger, service)
+        try:
+            answer = self._call(client, Trigger.Request(), timeout)
+            return answer.success, answer.message
+        finally:
+            self.node.destroy_client(client)
+
+    def save(self, timeout=10.0):
+        """Snapshot the store (knowledge_store/save): (success, message)."""
+        return self.call('knowledge_store/save', timeout)
+
+    def load(self, timeout=10.0):
+        """Reload the store from its file (knowledge_store/load): (success, message)."""
+        return self.call('knowledge_store/load', timeout)
+
+    def summary(self, timeout=10.0):
+        """What the store holds for its knowledge key (dict)."""
+        success, message = self.call('knowledge_store/summary', timeout)
+        if not success:
+            raise RuntimeError(f'summary failed: {message}')
+        return json.loads(message)
+
+    def _call(self, client, request, timeout):
+        if not self.spin_until(client.service_is_ready, timeout):
+            raise RuntimeError(f'service {client.srv_name} is not available')
+        future = client.call_async(request)
+        if not self.spin_until(future.done, timeout):
+            client.remove_pending_request(future)
+            raise RuntimeError(f'service {client.srv_name} did not answer within {timeout:g} s')
+        return future.result()
+
+    def close(self):
+        self.executor.shutdown()
+        self.action.destroy()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _result_dict(result):
+    return {'goal_id': result.goal_id, 'state': result.state, 'reason': result.reason,
+            'trials': result.trials, 'theta': list(result.theta),
+            'theta_names': list(result.theta_names), 'cost': result.cost,
+            'endpoint_error': result.endpoint_error, 'knowledge': list(result.knowledge),
+            'stored': result.stored}
+
+
+# ------------------------------------------------------------- sub-commands
+def _namespace(parser):
+    parser.add_argument('--namespace', default='', help='ROS namespace of the system.')
+
+
+def _goal_point(parser):
+    parser.add_argument('coordinates', nargs='+', type=float, metavar='X',
+                        help='goal coordinates along the task axes [m]')
+    parser.add_argument('--frame', default='', help='goal frame_id (empty: the base frame)')
+
+
+def add_goal_arguments(parser):
+    _goal_point(parser)
+    parser.add_argument('--wait', action='store_true',
+                        help='print each trial and then the result as JSON')
+    parser.add_argument('--timeout', type=float, default=120.0, help='wait at most [s]')
+    _namespace(parser)
+
+
+def run_goal(args):
+    with LearnerClient(args.namespace) as client:
+        accepted = client.learn(args.coordinates, args.frame)
+        if not (accepted and args.wait):
+            print(json.dumps({'goal_id': client.goal_id, 'accepted': accepted}))
+            return 0 if accepted else 1
+        deadline, last = time.monotonic() + args.timeout, None
+        while not client.is_done():
+            if client.feedback() != last:
+                last = client.feedback()
+                print(json.dumps(last))
+            if time.monotonic() > deadline:
+                client.cancel()
+                raise RuntimeError(f'no result within {args.timeout:g} s; goal canceled')
+        result = client.result()
+    print(json.dumps(result, indent=2))
+    return 0 if result['state'] == 'converged' else 1
+
+
+def add_query_arguments(parser):
+    _goal_point(parser)
+    parser.add_argument('--timeout', type=float, default=5.0)
+    _namespace(parser)
+
+
+def run_query(args):
+    with LearnerClient(args.namespace) as client:
+        found = client.query(args.coordinates, args.frame, args.timeout)
+    print(json.dumps(found if found is not None else {'knowledge': None}, indent=2))
+    return 0
+
+
+def _service_command(service):
+    def add(parser):
+        parser.add_argument('--timeout', type=float, default=10.0)
+        _namespace(parser)
+
+    def run(args):
+        with LearnerClient(args.namespace) as client:
+            success, message = client.call(f'knowledge_store/{service}', args.timeout)
+        print(message)
+        return 0 if success else 1
+    return add, run
+
+
+add_save_arguments, run_save = _service_command('save')
+add_load_arguments, run_load = _service_command('load')
+add_summary_arguments, run_summary = _service_command('summary')

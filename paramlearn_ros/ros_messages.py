@@ -1,0 +1,89 @@
+"""Message helpers that need neither Pinocchio nor the numerical core: ids, points, status
+values and the QoS of the goal and status topics (the client imports only these)."""
+
+import json
+import math
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PointStamped
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+AXIS_FIELDS = ('x', 'y', 'z')
+
+# ``goal`` and ``learner/status``: reliable, and a history of 1000 on both ends, so a burst of
+# 1000 goals (or of their 1000 final statuses) is neither overwritten in the writer's history
+# before it is acknowledged nor in the reader's before its callback takes it.
+GOAL_QOS = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE)
+STATUS_QOS = GOAL_QOS
+
+FINAL_STATES = ('converged', 'failed', 'canceled', 'rejected')
+TEXT_KEYS = ('goal_id', 'state', 'reason')
+
+
+class StampSequence:
+    """Unique, increasing stamps from a node's clock: the correlation ids of requests."""
+
+    def __init__(self, clock):
+        self._clock = clock
+        self._last = 0
+
+    def next(self):
+        now = max(self._clock.now().nanoseconds, self._last + 1)
+        self._last = now
+        return Time(sec=now // 1_000_000_000, nanosec=now % 1_000_000_000)
+
+
+def stamp_id(stamp):
+    return f'{stamp.sec}.{stamp.nanosec:09d}'
+
+
+def stamp_key(stamp):
+    return (int(stamp.sec), int(stamp.nanosec))
+
+
+def point_message(position, frame_id, stamp):
+    """PointStamped from a task or 3-D position [m]; missing axes are 0."""
+    message = PointStamped()
+    message.header.frame_id = frame_id
+    message.header.stamp = stamp
+    values = list(map(float, position)) + [0.0] * (3 - len(position))
+    message.point.x, message.point.y, message.point.z = values[:3]
+    return message
+
+
+def goal_coordinates(message, axes, base_frame):
+    """The task coordinates [m] of a goal PointStamped along ``axes``; ValueError unless they
+    are finite, the frame is empty or ``base_frame``, and every other coordinate is 0."""
+    values = {a: getattr(message.point, a) for a in AXIS_FIELDS}
+    if not all(math.isfinite(v) for v in values.values()):
+        raise ValueError('goal is not finite')
+    if message.header.frame_id not in ('', base_frame):
+        raise ValueError(f'goal frame {message.header.frame_id!r} is not the base frame '
+                         f'{base_frame!r}')
+    off_axis = {a: v for a, v in values.items() if a not in axes and v != 0.0}
+    if off_axis:
+        raise ValueError(f'goal coordinates {off_axis} are off the task axes '
+                         f'{"".join(axes)} and must be 0')
+    return [values[a] for a in axes]
+
+
+def diagnostic_values(array):
+    """{key: value} of the first status of a DiagnosticArray."""
+    if not array.status:
+        return {}
+    return {kv.key: kv.value for kv in array.status[0].values}
+
+
+def parse_value(text):
+    """A status value back to a number or list where it is one."""
+    try:
+        return json.loads(text.replace('nan', 'NaN'))
+    except ValueError:
+        return text
+
+
+def status_fields(array):
+    """The values of a ``learner/status`` message, numbers and lists parsed."""
+    return {k: v if k in TEXT_KEYS else parse_value(v)
+            for k, v in diagnostic_values(array).items()}
