@@ -1,9 +1,12 @@
-"""simulator: computed-torque trials on a Pinocchio model of the (possibly different) robot.
+"""simulator: computed-torque trials on the true robot (true_robot.TrueRobot: a Pinocchio
+or MuJoCo model of the possibly different robot, its actuators and sensors).
 
 Subscribes ``feedforward`` (JointTrajectory: one trial, ``header.stamp`` the trial id, the
-first point the initial state). Publishes, stamped with the trial id: ``trial_record``
-(JointTrajectory of the measured q, qd, qdd and applied torques), ``trial_state``
-(JointState at T) and ``endpoint`` (PointStamped tip position in the base frame), then
+first point the initial state). Publishes, stamped with the trial id, what the controller
+measured: ``trial_record`` (JointTrajectory of the measured q, qd, qdd and recorded
+torques), ``trial_state`` (JointState at T) and ``endpoint`` (PointStamped tip position in
+the base frame); the ground truth ``simulator/ground_truth`` (PointStamped true tip at T,
+for benchmarks and tests: no learner reads it); then
 ``simulator/status`` (DiagnosticArray: ok, limit warnings, or the reason a trial was
 rejected). With ``real_time`` the motion is replayed on ``joint_states`` at its own pace.
 """
@@ -13,6 +16,7 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
@@ -20,8 +24,7 @@ from trajectory_msgs.msg import JointTrajectory
 from .ros_common import (TRIAL_REPLY_QOS, declare, declare_task_setup, diagnostic,
                          joint_state_message, point_message, reference_from_message, run_node,
                          stamp_id, trajectory_message)
-from .simulation import simulate
-from .trial_auth import signed_values, trial_key
+from .true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot
 
 
 class SimulatorNode(Node):
@@ -33,11 +36,9 @@ class SimulatorNode(Node):
         self.step = declare(self, 'step', 0.001, 'Integration and control step [s].')
         self.kp = declare(self, 'kp', 0.0, 'PD feedback stiffness on the reference [1/s^2].')
         self.kd = declare(self, 'kd', 0.0, 'PD feedback damping on the reference [1/s].')
-        mass_scale = declare(self, 'mass_scale', 1.0,
-                             'True robot: link masses and inertias times this factor.')
-        payload = declare(self, 'tip_payload', 0.0, 'True robot: point mass at the tip [kg].')
-        friction = declare(self, 'viscous_friction', 0.0,
-                           'True robot: viscous friction on every joint [N m s/rad].')
+        scenario = {name: self.declare_parameter(name, default, ParameterDescriptor(
+            description=SCENARIO_HELP[name], dynamic_typing=kind.endswith('vector'))).value
+            for name, (default, kind) in SCENARIO_SPEC.items()}
         self.record_period = declare(self, 'record_period', 0.01,
                                      'Sampling period of trial_record [s].')
         self.check_limits = declare(self, 'check_limits', True,
@@ -52,9 +53,8 @@ class SimulatorNode(Node):
             raise ValueError('need 0 < step <= 0.1 s and record_period >= step')
         if self.kp < 0 or self.kd < 0 or self.joint_states_rate <= 0 or self.max_duration <= 0:
             raise ValueError('kp, kd must be >= 0; joint_states_rate and max_duration > 0')
-        self.key = trial_key()  # signs every trial's status (trial_auth)
         self.controller = self.setup.robot
-        self.plant = self.controller.perturbed(mass_scale, payload, friction)
+        self.true_robot = TrueRobot.from_scenario(self.controller, scenario)
         self.names = self.controller.joint_names
         self.record_pub = self.create_publisher(JointTrajectory, 'trial_record',
                                                 TRIAL_REPLY_QOS)
@@ -62,14 +62,13 @@ class SimulatorNode(Node):
         self.endpoint_pub = self.create_publisher(PointStamped, 'endpoint', TRIAL_REPLY_QOS)
         self.status_pub = self.create_publisher(DiagnosticArray, 'simulator/status',
                                                 TRIAL_REPLY_QOS)
+        self.truth_pub = self.create_publisher(PointStamped, 'simulator/ground_truth',
+                                               TRIAL_REPLY_QOS)
         self.joint_states_pub = self.create_publisher(JointState, 'joint_states', 10)
         self.create_subscription(JointTrajectory, 'feedforward', self.on_feedforward, 10)
         self.trials = 0
-        differs = (mass_scale, payload, friction) != (1.0, 0.0, 0.0)
-        self.get_logger().info(
-            f'simulating {self.setup.robot_name} at {self.step * 1e3:g} ms'
-            + (f'; true robot: masses x{mass_scale:g}, payload {payload:g} kg, '
-               f'friction {friction:g} N m s/rad' if differs else '; true robot = model'))
+        self.get_logger().info(f'simulating {self.setup.robot_name} at {self.step * 1e3:g} ms;'
+                               f' true robot: {self.true_robot.describe()}')
 
     def on_feedforward(self, message):
         trial = stamp_id(message.header.stamp)
@@ -89,11 +88,10 @@ class SimulatorNode(Node):
         started = time.perf_counter()
         try:
             with np.errstate(over='raise', invalid='raise'):
-                result = simulate(self.controller, self.plant, reference, reference.q[0],
-                                  reference.qd[0], self.step, self.kp, self.kd,
-                                  record_every=max(1, int(round(self.record_period
-                                                                / self.step))),
-                                  check_limits=self.check_limits)
+                result = self.true_robot.run(
+                    self.controller, reference, reference.q[0], reference.qd[0], self.step,
+                    self.kp, self.kd, max(1, int(round(self.record_period / self.step))),
+                    self.check_limits, trial_index=self.trials)
         except (ValueError, FloatingPointError, RuntimeError) as error:
             self.get_logger().error(f'trial {trial} rejected: the motion diverged ({error})')
             self._status('error', 'rejected', trial, message,
@@ -102,18 +100,17 @@ class SimulatorNode(Node):
         elapsed = time.perf_counter() - started
         self.trials += 1
         stamp, record = message.header.stamp, result.record
-        replies = (trajectory_message(self.names, record.t, record.q, record.qd, record.qdd,
-                                      stamp, self.setup.base_frame, effort=record.tau),
-                   joint_state_message(self.names, result.q_final, result.qd_final,
-                                       record.tau[-1], stamp),
-                   point_message(self.plant.tip_position(result.q_final),
-                                 self.setup.base_frame, stamp))
-        for publisher, reply in zip((self.record_pub, self.state_pub, self.endpoint_pub),
-                                    replies):
-            publisher.publish(reply)
+        self.record_pub.publish(trajectory_message(
+            self.names, record.t, record.q, record.qd, record.qdd, stamp,
+            self.setup.base_frame, effort=record.tau))
+        self.state_pub.publish(joint_state_message(self.names, result.q_final, result.qd_final,
+                                                   record.tau[-1], stamp))
+        self.endpoint_pub.publish(point_message(result.tip,
+                                                self.setup.base_frame, stamp))
+        self.truth_pub.publish(point_message(result.true_tip, self.setup.base_frame, stamp))
         level = 'warn' if result.limit_violations else 'ok'
         self._status(level, 'limits exceeded' if result.limit_violations else 'executed',
-                     trial, message, replies, reason='; '.join(result.limit_violations),
+                     trial, message, reason='; '.join(result.limit_violations),
                      sim_s=elapsed, real_time_factor=reference.duration / max(elapsed, 1e-9))
         if result.limit_violations:
             self.get_logger().warning(f'trial {trial}: ' + '; '.join(result.limit_violations))
@@ -134,11 +131,9 @@ class SimulatorNode(Node):
                 self.names, record.q[k], record.qd[k], record.tau[k],
                 self.get_clock().now().to_msg()))
 
-    def _status(self, level, text, trial, message, replies=(), **values):
-        """simulator/status of a trial, signed with the replies' digests when keyed."""
-        signed = signed_values(self.key, trial, text, values.get('reason', ''), replies)
+    def _status(self, level, text, trial, message, **values):
         self.status_pub.publish(diagnostic('simulator', level, text,
-                                           {'trial_id': trial, **values, **signed},
+                                           {'trial_id': trial, **values},
                                            message.header.stamp, self.setup.robot_name))
 
 

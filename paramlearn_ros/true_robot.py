@@ -50,6 +50,26 @@ SCENARIO_SPEC = {
     'frictionloss': (0.0, 'vector'),
 }
 SCENARIO_KEYS = tuple(SCENARIO_SPEC)
+SCENARIO_HELP = {
+    'mass_scale': 'True robot: link masses and inertias times this factor.',
+    'tip_payload': 'True robot: point mass at the tip frame [kg].',
+    'viscous_friction': 'True robot: viscous friction [N m s/rad], a scalar or per joint.',
+    'coulomb_friction': 'True robot: Coulomb friction c tanh(qd / 0.01) [N m], a scalar or '
+                        'per joint.',
+    'link_scale': 'True robot: link lengths times this (joint placements, tip, centres of '
+                  'mass; inertias times its square), a scalar or per joint.',
+    'torque_lag': 'True robot: first-order actuator lag [s].',
+    'torque_delay': 'True robot: actuator delay [s], rounded to whole steps.',
+    'encoder_noise': 'Sensors: sigma of the encoder positions [rad]; velocities are then '
+                     'backward differences of the encoder.',
+    'endpoint_noise': 'Sensors: sigma of the measured endpoint per axis [m].',
+    'torque_noise': 'Sensors: relative sigma of the recorded torques.',
+    'noise_seed': 'Sensors: the noise of trial k is drawn from (noise_seed, k).',
+    'engine': "True robot's physics: 'pinocchio' or 'mujoco' (the URDF in MuJoCo).",
+    'damping': 'MuJoCo joint damping [N m s/rad], a scalar or per joint (engine mujoco).',
+    'armature': 'MuJoCo joint armature [kg m^2], a scalar or per joint (engine mujoco).',
+    'frictionloss': 'MuJoCo joint friction loss [N m], a scalar or per joint (engine mujoco).',
+}
 ENGINES = ('pinocchio', 'mujoco')
 MUJOCO_KEYS = ('damping', 'armature', 'frictionloss')
 EFFECT_KEYS = ('torque_lag', 'torque_delay', 'encoder_noise', 'torque_noise',

@@ -12,17 +12,17 @@ from diagnostic_msgs.msg import DiagnosticArray
 
 from paramlearn_ros.ros_common import diagnostic_values, stamp_id
 
-MODULE_DOMAINS = 6  # ROS test modules: offsets 0 .. 5
+MODULE_DOMAINS = 7  # ROS test modules: offsets 0 .. 6
 
 
-SLOTS = 37  # test runs side by side: slot 0 .. 36, from PARAMLEARN_TEST_SLOT or the pid
+SLOTS = 33  # test runs side by side: slot 0 .. 32, from PARAMLEARN_TEST_SLOT or the pid
 
 
 def domain_id(offset):
-    """ROS_DOMAIN_ID of this test process for module ``offset`` (1 .. 222).
+    """ROS_DOMAIN_ID of this test process for module ``offset`` (1 .. 231).
 
     Runs that must not meet (several clones tested at once) set ``PARAMLEARN_TEST_SLOT``
-    to distinct values in 0 .. 36; otherwise the slot is the process id modulo 37.
+    to distinct values in 0 .. 32; otherwise the slot is the process id modulo 37.
     """
     if not 0 <= offset < MODULE_DOMAINS:
         raise ValueError(f'offset must be in [0, {MODULE_DOMAINS})')
