@@ -28,10 +28,10 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from .adaptation import ControllerSettings, learn_adaptive
+from .adaptation import ControllerSettings, RobotMemory, learn_adaptive
 from .knowledge import EXACT_HIT
 from .learning import (FEASIBLE_METHODS, TrialResult, feedback_theta, find_feasible,
-                       optimize_projection, predicted_path_violation)
+                       learn_plain, optimize_projection, predicted_path_violation)
 from .robot import AXES
 from .ros_common import (StampSequence, declare, declare_task_setup, diagnostic,
                          diagnostic_values, joint_state_vectors, point_message,
@@ -41,7 +41,7 @@ from .ros_messages import GOAL_QOS, STATUS_QOS, goal_coordinates
 from .simulation import reference_from_theta
 from .trial_auth import REPLY_KINDS, digest, trial_key, verified
 
-METHODS = ('ours', 'paper')
+METHODS = ('ours', 'plain', 'paper')
 MAX_CANDIDATES = 64  # replies kept per kind and trial; more are dropped
 SHUTDOWN_JOIN_S = 3.0  # a stopping node waits this long for its worker [s]
 COLD_STARTS = ('feedback', 'initial_theta')
@@ -229,13 +229,18 @@ class LearnerNode(Node):
         s = self.setup
         d = s.structure.dim
         self.method = declare(self, 'method', 'ours',
-                              "'ours' (global plan, measured corrections) or 'paper' "
-                              '(gradient feasibility, then gradient projection).')
+                              "'ours' (global plan, measured corrections), 'plain' "
+                              '(endpoint learning from the model optimum) or '
+                              "'paper' (gradient feasibility, then gradient projection).")
         self.feasible_method = declare(self, 'feasible_method', 'gradient',
                                        f'Positional algorithm of the paper method: '
                                        f'{", ".join(FEASIBLE_METHODS)}.')
         self.tolerance = declare(self, 'endpoint_tolerance', 1e-4,
                                  'Converged when the measured endpoint error is below [m].')
+        self.endpoint_noise = declare(
+            self, 'endpoint_noise', 0.0,
+            "Sigma per axis of the endpoint sensor [m]: 'ours' and 'plain' judge the "
+            'endpoint error against it (README: endpoint_tolerance and sensor noise).')
         self.max_trials = declare(self, 'max_trials', 30, 'Trials allowed per goal.')
         self.trial_timeout = declare(self, 'trial_timeout', 5.0,
                                      'Wait for the simulator per trial [s].')
@@ -257,6 +262,7 @@ class LearnerNode(Node):
             s.robot, declare(self, 'step', 0.001, "The simulator's control step [s]."),
             declare(self, 'kp', 0.0, "The simulator's PD stiffness [1/s^2]."),
             declare(self, 'kd', 0.0, "The simulator's PD damping [1/s]."), self.period)
+        self.memory = RobotMemory(self.controller)  # what the robot taught 'ours', all goals
         self.reply_tolerance = declare(
             self, 'reply_tolerance', 0.05,
             "A trial's endpoint may differ from the model FK of its reported final joints "
@@ -314,6 +320,8 @@ class LearnerNode(Node):
         bad = [name for name, value in positive.items() if not value > 0]
         if bad or self.random_starts < 0 or self.warm_random_starts < 0:
             raise ValueError(f'parameters must be positive: {bad or "random starts"}')
+        if not (np.isfinite(self.endpoint_noise) and self.endpoint_noise >= 0):
+            raise ValueError(f'endpoint_noise must be >= 0 [m], got {self.endpoint_noise!r}')
 
     def _workspace(self, samples=4000):
         """Centre (first joint axis) and sampled reach [m] of the tip in task coordinates."""
@@ -479,9 +487,17 @@ class LearnerNode(Node):
                 knowledge=estimate['neighbours'] if warm else (),
                 random_starts=self.warm_random_starts if warm else self.random_starts,
                 tolerance=self.tolerance, max_trials=self.max_trials, on_trial=on_trial,
-                start_learned=warm and estimate['learned'])
-        theta = estimate['theta'] if warm else self._cold_theta(problem)
+                start_learned=warm and estimate['learned'], memory=self.memory,
+                endpoint_noise=self.endpoint_noise)
         execute = _inside_limits(problem, execute)
+        if self.method == 'plain':
+            return learn_plain(
+                problem, criterion, execute, theta_start=estimate['theta'] if warm else None,
+                knowledge=estimate['neighbours'] if warm else (),
+                random_starts=self.warm_random_starts if warm else self.random_starts,
+                tolerance=self.tolerance, max_trials=self.max_trials, on_trial=on_trial,
+                endpoint_noise=self.endpoint_noise)
+        theta = estimate['theta'] if warm else self._cold_theta(problem)
         feasible = find_feasible(problem, criterion, execute, theta, self.feasible_method,
                                  self.tolerance ** 2, self.max_trials, on_trial)
         if not feasible.converged:
