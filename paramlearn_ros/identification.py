@@ -332,6 +332,10 @@ class Identification:
     def _estimate(self, rounds=4):
         """Empirical Bayes: MAP for the joint weights, weights from the MAP's residuals."""
         n, signals = self.nominal.nq, 'raw'
+        if not all(np.all(np.isfinite(array)) for data in self._data.values()
+                   for array in (data.normal, data.moment, data.energy)):
+            return self._nominal_estimate(signals, 'identification failed: the regression '
+                                                   'sums overflow (records out of range)')
         try:
             misfit = {name: data.relative_misfit() for name, data in self._data.items()}
             signals = min(misfit, key=misfit.get)
@@ -339,7 +343,7 @@ class Identification:
             tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
             qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
             friction_scale = np.concatenate([tau_rms / qd_rms, tau_rms])
-            floor = (1e-4 * tau_rms) ** 2  # sigma is never taken below 1e-4 of the torque
+            floor = (1e-6 * tau_rms) ** 2  # sigma is never taken below 1e-6 of the torque
             z = np.concatenate([np.zeros(_BODY * len(self._factors)), self._friction_nominal])
             variance = data.residual_variance(self._unpack(z)[0])
             independence = data.independent / data.samples

@@ -79,55 +79,6 @@ def test_closed_loop_sensitivity_matches_central_differences(scenarios):
     assert np.max(np.abs(gain - reference)) < 1e-7 * np.max(np.abs(reference))
 
 
-def test_identification_rows_reproduce_the_plant_torques(scenarios):
-    robot = paper_setup().robot
-    plant = robot.perturbed(**scenarios['severe'])
-    identification = Identification(robot)
-    truth = np.concatenate([plant.inertial_parameters(), plant.viscous_friction])
-    rng = np.random.default_rng(3)
-    for _ in range(5):
-        q, qd, qdd = rng.normal(size=(3, robot.nq))
-        rows = identification.rows(q, qd, qdd)
-        assert np.allclose(rows @ truth, plant.inverse_dynamics(q, qd, qdd), atol=1e-10)
-
-
-@pytest.mark.parametrize('record_every', [1, 10])
-def test_identified_plant_predicts_held_out_torques(mild, record_every):
-    problem, _, settings, plant, nominal = mild
-    identification = Identification(settings.controller)
-    identification.add(SimulatedTrials(problem, settings, plant, record_every)(nominal).record)
-    identified = identification.model()
-    held_out = settings.run(problem, plant, 1.5 * nominal + 0.3 * THETA0).record
-    samples = zip(held_out.q[:-1], held_out.qd[:-1], held_out.qdd[:-1])
-    truth = np.array([plant.inverse_dynamics(q, qd, qdd) for q, qd, qdd in samples])
-    scale = np.max(np.abs(truth))
-
-    def relative_error(model):
-        predicted = np.array([model.inverse_dynamics(q, qd, qdd) for q, qd, qdd in
-                              zip(held_out.q[:-1], held_out.qd[:-1], held_out.qdd[:-1])])
-        return np.max(np.abs(predicted - truth)) / scale
-
-    assert relative_error(settings.controller) > 0.05  # the mismatch is visible
-    assert relative_error(identified) < 1e-5
-    assert np.allclose(identified.viscous_friction, 0.05, atol=1e-4)
-
-
-def test_unexcited_parameters_stay_nominal(mild):
-    """The planar arm never excites the inertias about x and y: regularised, not dropped."""
-    problem, _, settings, plant, nominal = mild
-    identification = Identification(settings.controller)
-    record = settings.run(problem, plant, nominal).record
-    identification.add(record)
-    inertial, _ = identification.estimate()
-    excitation = sum(np.abs(identification.rows(q, qd, qdd)).sum(axis=0)
-                     for q, qd, qdd in zip(record.q[:-1], record.qd[:-1], record.qdd[:-1]))
-    untouched = np.flatnonzero(excitation[:len(inertial)] == 0.0)
-    nominal_parameters = settings.controller.inertial_parameters()
-    assert np.any(nominal_parameters[untouched] != 0.0)  # e.g. ixx: not pulled to zero
-    assert np.allclose(inertial[untouched], nominal_parameters[untouched], atol=1e-12)
-    assert not np.allclose(inertial, nominal_parameters, atol=1e-3)  # the rest moved
-
-
 def test_learn_adaptive_beats_plain_learning_under_mild(mild):
     problem, criterion, settings, plant, nominal = mild
     result = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings, plant),

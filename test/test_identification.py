@@ -1,0 +1,284 @@
+"""Physically consistent identification (issue 7, item 2): exact and noisy records of
+perturbed planar4 and Panda arms, Coulomb friction, and validation before use."""
+
+import dataclasses
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from scipy.signal import savgol_filter
+
+from core_fixtures import THETA0, paper_setup
+from paramlearn_ros.adaptation import ControllerSettings, SimulatedTrials
+from paramlearn_ros.identification import (
+    Identification, filtered_signals, inertial_from_pseudo, is_physical, pseudo_inertia,
+    validate)
+from paramlearn_ros.learning import ModelExecutor, learn_optimal
+from paramlearn_ros.setup_config import build_setup, node_parameters, resolve_urdf
+from paramlearn_ros.simulation import TrialRecord
+from paramlearn_ros.true_robot import TrueRobot
+
+NOISE = {'encoder_noise': 1e-4, 'torque_noise': 0.01}  # the issue's noisy robot
+MILD = {'mass_scale': 1.1, 'tip_payload': 0.2, 'viscous_friction': 0.05}
+
+
+@dataclasses.dataclass(frozen=True)
+class Arm:
+    """A task on an arm: its problem, controller settings, model optimum and a second,
+    different theta (two trials excite more than one)."""
+
+    problem: object
+    settings: ControllerSettings
+    thetas: tuple
+
+    @property
+    def robot(self):
+        return self.settings.controller
+
+    def trials(self, true_robot, thetas=None):
+        """(problem, TrialResult) pairs of ``thetas`` (default: both) on ``true_robot``."""
+        execute = SimulatedTrials(self.problem, self.settings, true_robot)
+        return [(self.problem, execute(theta)) for theta in thetas or self.thetas]
+
+
+def _arm(setup, goal, kp, kd, other=None):
+    problem = setup.problem(goal)
+    optimum = learn_optimal(problem, setup.criterion(problem), ModelExecutor(problem)).theta
+    other = np.ones_like(optimum) if other is None else other
+    return Arm(problem, ControllerSettings(setup.robot, kp=kp, kd=kd),
+               (optimum, 0.8 * optimum + 0.2 * other))
+
+
+@pytest.fixture(scope='module')
+def planar():
+    return _arm(paper_setup(), (2.0, 1.5), 0.0, 0.0, THETA0)
+
+
+@pytest.fixture(scope='module')
+def panda():
+    values = node_parameters('panda.yaml', 'learner')
+    try:
+        resolve_urdf(values['urdf'])
+    except ValueError:
+        pytest.skip("example-robot-data is not installed (pip install '.[robots]')")
+    setup = build_setup(values)
+    start = setup.problem(np.zeros(3))
+    goal = setup.robot.fk(start.q0) + np.array([0.1, 0.2, -0.1])
+    return _arm(setup, goal, float(values['kp']), float(values['kd']))
+
+
+def identified(arm, true_robot, **options):
+    identification = Identification(arm.robot, **options)
+    trials = arm.trials(true_robot)
+    for _, trial in trials:
+        identification.add(trial.record)
+    return identification, trials
+
+
+def torque_error(model, plant, record):
+    """Per-joint RMS error of model's inverse dynamics against plant's along a record,
+    relative to the plant's RMS torque."""
+    samples = list(zip(record.q[:-1], record.qd[:-1], record.qdd[:-1]))
+    truth = np.array([plant.inverse_dynamics(*sample) for sample in samples])
+    predicted = np.array([model.inverse_dynamics(*sample) for sample in samples])
+    return np.sqrt(np.mean((predicted - truth) ** 2, axis=0) / np.mean(truth ** 2, axis=0))
+
+
+def held_out_theta(arm):
+    return 1.2 * arm.thetas[0] - 0.1 * arm.thetas[1]
+
+
+def endpoint_prediction_errors(arm, true_robot, model):
+    """|predicted - true| endpoint [m] of a held-out theta, by ``model`` and the nominal."""
+    theta = held_out_theta(arm)
+    truth = arm.settings.run(arm.problem, true_robot, theta).true_endpoint
+    return [np.linalg.norm(arm.settings.run(arm.problem, plant, theta).endpoint - truth)
+            for plant in (model, arm.robot)]
+
+
+def assert_physical(model, record):
+    parameters = model.inertial_parameters()
+    assert is_physical(parameters)
+    assert np.all(parameters[::10] > 0)  # masses
+    assert np.all(model.viscous_friction >= 0) and np.all(model.coulomb_friction >= 0)
+    for q in record.q[::50]:
+        assert np.linalg.eigvalsh(model.inertia(q))[0] > 0
+
+
+# ------------------------------------------------------------ pseudo-inertia
+def test_pseudo_inertia_is_the_second_moment_of_the_mass():
+    """J = sum m_i [r r^T, r; r^T, 1] over point masses, against Pinocchio's parameters of
+    the same points (inertia about the frame origin, Pinocchio's order)."""
+    rng = np.random.default_rng(1)
+    points, masses = rng.normal(size=(6, 3)), rng.uniform(0.1, 1.0, 6)
+    inertia = sum((pin.Inertia(m, p, np.zeros((3, 3))) for m, p in zip(masses, points)),
+                  pin.Inertia.Zero())
+    homogeneous = np.hstack([points, np.ones((6, 1))])
+    reference = (homogeneous.T * masses) @ homogeneous
+    parameters = inertia.toDynamicParameters()
+    assert np.allclose(pseudo_inertia(parameters), reference, atol=1e-12)
+    assert np.allclose(inertial_from_pseudo(reference), parameters, atol=1e-12)
+
+
+def test_physical_means_a_real_mass_distribution():
+    rod = paper_setup().robot.inertial_parameters()
+    assert is_physical(rod)
+    negative_mass = rod.copy()
+    negative_mass[0] = -1.0
+    triangle = rod.copy()
+    triangle[4] = triangle[6] + triangle[9] + 0.01  # Ixx > Iyy + Izz: no body has it
+    assert np.all(np.linalg.eigvalsh(pseudo_inertia(triangle[:10])) > -1)  # not far off
+    assert not is_physical(negative_mass) and not is_physical(triangle)
+    with pytest.raises(ValueError):
+        is_physical(rod[:7])
+
+
+# ------------------------------------------------------------ regressor and signals
+def test_rows_reproduce_the_plant_torques_with_coulomb_friction():
+    robot = paper_setup().robot
+    plant = robot.perturbed(1.2, 0.5, [0.1, 0.2, 0.3, 0.4], [0.5, 1.0, 0.0, 2.0])
+    identification = Identification(robot)
+    truth = np.concatenate([plant.inertial_parameters(), plant.viscous_friction,
+                            plant.coulomb_friction])
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q, qd, qdd = rng.normal(size=(3, robot.nq)) * [[1], [0.02], [1]]
+        assert np.allclose(identification.rows(q, qd, qdd) @ truth,
+                           plant.inverse_dynamics(q, qd, qdd), atol=1e-10)
+
+
+def test_filter_differentiates_a_cubic_exactly_and_reports_its_noise_gain():
+    t = np.arange(0.0, 1.0005, 1e-3)
+    a = np.array([[0.3, -1.0], [2.0, 0.5], [-1.5, 1.0], [0.7, -0.4]])  # q = sum a_k t^k
+    powers = np.vander(t, 4, increasing=True)
+    q, qd = powers @ a, powers[:, :3] @ (a[1:] * [[1], [2], [3]])
+    qdd = powers[:, :2] @ (a[2:] * [[2], [6]])
+    tau = np.sin(3 * t)[:, None] * [1.0, 2.0]
+    q_s, qd_s, qdd_s, tau_s, gain = filtered_signals(
+        TrialRecord(t, q, np.zeros_like(q), np.zeros_like(q), tau), smoothing=0.05)
+    kept = slice(25, len(t) - 1 - 25)  # half of the 51-sample window off each end
+    assert np.allclose(q_s, q[kept], atol=1e-10) and np.allclose(qd_s, qd[kept], atol=1e-8)
+    assert np.allclose(qdd_s, qdd[kept], atol=1e-6)
+    assert np.allclose(tau_s, savgol_filter(tau[:-1], 51, 3, axis=0)[kept], atol=1e-12)
+    noise = np.random.default_rng(0).normal(size=20000)
+    assert gain == pytest.approx(np.var(savgol_filter(noise, 51, 3)), rel=0.05)
+
+
+@pytest.mark.parametrize('record', [
+    TrialRecord(np.array([0.0, 1.0, 0.5]), *np.zeros((4, 3, 4))),
+    TrialRecord(np.arange(3.0), *np.zeros((3, 3, 4)), np.zeros((3, 3))),
+    TrialRecord(np.arange(3.0), *np.zeros((3, 3, 4)), np.full((3, 4), np.nan)),
+    TrialRecord(np.arange(1.0), *np.zeros((4, 1, 4))),
+    TrialRecord(np.arange(3.0), *np.zeros((4, 3, 3)))])
+def test_malformed_records_are_a_value_error(record):
+    identification = Identification(paper_setup().robot)
+    with pytest.raises(ValueError):
+        identification.add(record)
+    with pytest.raises(ValueError, match='no data'):
+        identification.estimate()
+
+
+def test_settings_are_checked():
+    robot = paper_setup().robot
+    for options in ({'prior_scale': 0.0}, {'smoothing': -0.1}, {'prior_scale': np.nan}):
+        with pytest.raises(ValueError):
+            Identification(robot, **options)
+    with pytest.raises(ValueError):
+        Identification('planar4')
+
+
+# ------------------------------------------------------------ exact records
+@pytest.mark.parametrize('record_every', [1, 10])
+def test_exact_records_of_planar4_recover_the_plant(planar, record_every):
+    plant = planar.robot.perturbed(**MILD, coulomb_friction=[0.5, 1.0, 0.2, 2.0])
+    identification = Identification(planar.robot)
+    execute = SimulatedTrials(planar.problem, planar.settings, plant, record_every)
+    for theta in planar.thetas:
+        identification.add(execute(theta).record)
+    estimate, model = identification.estimate(), identification.model()
+    assert estimate.signals == 'raw' and not estimate.reason
+    assert np.allclose(estimate.viscous, 0.05, rtol=1e-3)
+    assert np.allclose(estimate.coulomb, [0.5, 1.0, 0.2, 2.0], rtol=1e-4)
+    held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
+    assert np.max(torque_error(planar.robot, plant, held_out)) > 0.05  # mismatch visible
+    assert np.max(torque_error(model, plant, held_out)) < 1e-6
+    for q in held_out.q[::100]:
+        assert np.allclose(model.inertia(q), plant.inertia(q), rtol=1e-6, atol=1e-9)
+
+
+def test_exact_records_of_panda_recover_the_plant(panda):
+    # Coulomb friction on the wrist joints (inertia < 0.1 kg m^2) would make the 1 ms
+    # explicit integration chatter (c / COULOMB_VELOCITY * dt / M > 2): shoulder and elbow.
+    coulomb = [0.5, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0]
+    plant = panda.robot.perturbed(**MILD, coulomb_friction=coulomb)
+    identification, _ = identified(panda, plant)
+    estimate = identification.estimate()
+    assert estimate.signals == 'raw' and not estimate.reason
+    assert np.allclose(estimate.viscous, 0.05, atol=1e-5)
+    assert np.allclose(estimate.coulomb, coulomb, atol=1e-5)
+    held_out = panda.settings.run(panda.problem, plant, held_out_theta(panda)).record
+    assert np.max(torque_error(panda.robot, plant, held_out)) > 0.05
+    assert np.max(torque_error(identification.model(), plant, held_out)) < 1e-5
+
+
+# ------------------------------------------------------------ noisy records
+@pytest.mark.parametrize('scenario', [
+    dict(MILD, **NOISE), dict(MILD, coulomb_friction=0.5, **NOISE)])
+def test_noisy_planar4_identification_is_physical_and_predicts_better(planar, scenario):
+    true_robot = TrueRobot.from_scenario(planar.robot, scenario)
+    identification, trials = identified(planar, true_robot)
+    estimate, model = identification.estimate(), identification.model()
+    assert estimate.signals == 'filtered' and not estimate.reason
+    assert_physical(model, trials[0][1].record)
+    identified_error, nominal_error = endpoint_prediction_errors(planar, true_robot, model)
+    assert identified_error < 0.2 * nominal_error
+    check = identification.validated_model(planar.settings, trials)
+    assert check.plant is model or check.plant is not None
+    assert check.identified_error < check.nominal_error
+    if scenario.get('coulomb_friction'):
+        assert np.allclose(estimate.coulomb, 0.5, atol=0.15)
+
+
+def test_noisy_panda_identification_is_physical_and_predicts_better(panda):
+    true_robot = TrueRobot.from_scenario(panda.robot, dict(MILD, **NOISE))
+    identification, trials = identified(panda, true_robot)
+    estimate, model = identification.estimate(), identification.model()
+    assert estimate.signals == 'filtered' and not estimate.reason
+    assert_physical(model, trials[0][1].record)
+    identified_error, nominal_error = endpoint_prediction_errors(panda, true_robot, model)
+    assert identified_error < 0.2 * nominal_error
+    assert identification.validated_model(panda.settings, trials).plant is not None
+
+
+# ------------------------------------------------------------ validation
+def test_validation_rejects_what_the_data_does_not_support(planar):
+    """Records of a heavy robot identify a heavy plant: the trials of a robot that is the
+    nominal one refute it, and the plant is not used; the heavy robot's trials accept it."""
+    heavy = planar.robot.perturbed(mass_scale=1.3, viscous_friction=0.3)
+    identification, heavy_trials = identified(planar, heavy)
+    accepted = identification.validated_model(planar.settings, heavy_trials)
+    assert accepted.plant is not None and accepted.reason == ''
+    assert accepted.identified_error < 1e-3 * accepted.nominal_error
+    rejected = identification.validated_model(planar.settings, planar.trials(planar.robot))
+    assert rejected.plant is None and 'no better than the nominal' in rejected.reason
+    assert rejected.identified_error > rejected.nominal_error
+    with pytest.raises(ValueError):
+        validate(planar.settings, planar.robot, [])
+    with pytest.raises(ValueError, match='record'):
+        validate(planar.settings, planar.robot,
+                 [(planar.problem, dataclasses.replace(heavy_trials[0][1], record=None))])
+
+
+def test_numerical_failure_gives_the_nominal_model_with_a_reason(planar):
+    trial = planar.trials(planar.robot, planar.thetas[:1])[0][1]
+    record = trial.record
+    huge = TrialRecord(record.t, record.q, record.qd, record.qdd, 1e300 * record.tau)
+    identification = Identification(planar.robot)
+    with np.errstate(all='ignore'):
+        identification.add(huge)
+        estimate = identification.estimate()
+    assert 'identification failed' in estimate.reason
+    assert np.array_equal(identification.model().inertial_parameters(),
+                          planar.robot.inertial_parameters())
+    check = identification.validated_model(planar.settings, [(planar.problem, trial)])
+    assert check.plant is None and check.reason == estimate.reason
