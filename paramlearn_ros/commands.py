@@ -20,6 +20,8 @@ import yaml
 from .client import LearnerClient
 from .paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
 from .setup_config import config_path
+from .supervision import PARENT_VARIABLE, Backoff, GoalWatch
+from .trial_auth import KEY_VARIABLE, new_key
 
 NODES = ('knowledge_store', 'simulator', 'learner')
 
@@ -40,7 +42,9 @@ class System:
     """The three nodes as child processes with one params file and an overlay.
 
     ``overrides`` maps node name to {parameter: value}; they are written to an overlay
-    params file passed after the configuration, so they take precedence.
+    params file passed after the configuration, so they take precedence. The children share
+    the system's trial key (``PARAMLEARN_TRIAL_KEY``: the one in the environment, else a new
+    one) and die with the thread that started them (``PR_SET_PDEATHSIG``).
     """
 
     def __init__(self, config, overrides=None, namespace='', log_dir=None):
@@ -49,6 +53,8 @@ class System:
         self.namespace = namespace
         self.log_dir = Path(log_dir) if log_dir else None
         self.processes = {}
+        self.started = {}  # node -> time.monotonic() of its last start
+        self.key = os.environ.get(KEY_VARIABLE) or new_key()
         self._overlay = None
 
     def _write_overlay(self):
@@ -72,9 +78,11 @@ class System:
             self._overlay = self._write_overlay()
         environment = dict(os.environ)
         environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+        environment.update({KEY_VARIABLE: self.key, PARENT_VARIABLE: str(os.getpid())})
         try:
             for node in nodes:
                 self.processes[node] = self._spawn(node, environment)
+                self.started[node] = time.monotonic()
         except OSError:
             self.stop()  # no orphans when a later node cannot start
             raise
@@ -118,6 +126,36 @@ class System:
     def exited(self):
         return {n: p.returncode for n, p in self.processes.items() if p.poll() is not None}
 
+    def supervise(self, stop_requested, log, watch=None, backoff=None):
+        """Until ``stop_requested()``: restart every node that exits, after a delay of its
+        :class:`Backoff` (logged with ``log``). When the learner died, ``watch`` (a
+        :class:`GoalWatch`) ends the goals it held ``failed``."""
+        backoffs = {node: Backoff(**(backoff or {})) for node in self.processes}
+        restarts = {}  # node -> monotonic time of its restart
+        while not stop_requested():
+            if watch is not None:
+                watch.spin(0.1)
+            else:
+                time.sleep(0.1)
+            now = time.monotonic()
+            for node, code in self.exited().items():
+                if node in restarts:
+                    continue
+                ran = now - self.started[node]
+                delay = backoffs.setdefault(node, Backoff(**(backoff or {}))).after_exit(ran)
+                restarts[node] = now + delay
+                log(f'{node} exited with {code} after {ran:.1f} s; restarting in {delay:g} s')
+                if node == 'learner' and watch is not None:
+                    for goal_id in watch.fail_all(f'the learner exited ({code}) during the '
+                                                  'goal; it is being restarted'):
+                        log(f'goal {goal_id} failed: the learner exited')
+            for node, when in list(restarts.items()):
+                if now >= when and not stop_requested():
+                    del restarts[node]
+                    self.processes.pop(node)
+                    self.start([node])
+                    log(f'{node} restarted (pid {self.processes[node].pid})')
+
     def __enter__(self):
         return self.start()
 
@@ -145,20 +183,33 @@ def _overrides(args):
     return overrides
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
 def run_up(args):
-    system = System(args.config, _overrides(args), args.namespace, args.log_dir).start()
-    print(f'paramlearn: started {", ".join(NODES)} with {system.config}; Ctrl-C stops them',
-          flush=True)
+    """Start the nodes and supervise them until SIGINT, SIGTERM or SIGHUP, which stop them
+    (within 5 s: SIGINT, then SIGTERM, then SIGKILL)."""
+    stopping = []
+    previous = {number: signal.signal(number, lambda n, f: stopping.append(n))
+                for number in STOP_SIGNALS}
+    system = System(args.config, _overrides(args), args.namespace, args.log_dir)
+    watch = None
     try:
-        while not system.exited():
-            time.sleep(0.2)
-        print(f'paramlearn: a node exited: {system.exited()}', file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print('paramlearn: stopping', flush=True)
+        system.start()
+        pids = ', '.join(f'{n} (pid {p.pid})' for n, p in system.processes.items())
+        print(f'paramlearn: started {pids} with {system.config}; Ctrl-C stops them',
+              flush=True)
+        watch = GoalWatch(args.namespace)
+        system.supervise(lambda: bool(stopping),
+                         lambda text: print(f'paramlearn: {text}', flush=True), watch)
+        print(f'paramlearn: {signal.Signals(stopping[0]).name}: stopping', flush=True)
         return 0
     finally:
-        system.stop()
+        system.stop(timeout=3.0)
+        if watch is not None:
+            watch.close()
+        for number, handler in previous.items():
+            signal.signal(number, handler)
 
 
 # ------------------------------------------------------------------ demo

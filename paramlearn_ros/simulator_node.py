@@ -25,6 +25,7 @@ from .ros_common import (TRIAL_REPLY_QOS, declare, declare_task_setup, diagnosti
                          joint_state_message, point_message, reference_from_message, run_node,
                          stamp_id, trajectory_message)
 from .true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot
+from .trial_auth import signed_values, trial_key
 
 
 class SimulatorNode(Node):
@@ -53,6 +54,7 @@ class SimulatorNode(Node):
             raise ValueError('need 0 < step <= 0.1 s and record_period >= step')
         if self.kp < 0 or self.kd < 0 or self.joint_states_rate <= 0 or self.max_duration <= 0:
             raise ValueError('kp, kd must be >= 0; joint_states_rate and max_duration > 0')
+        self.key = trial_key()  # signs every trial's status (trial_auth)
         self.controller = self.setup.robot
         self.true_robot = TrueRobot.from_scenario(self.controller, scenario)
         self.names = self.controller.joint_names
@@ -100,17 +102,19 @@ class SimulatorNode(Node):
         elapsed = time.perf_counter() - started
         self.trials += 1
         stamp, record = message.header.stamp, result.record
-        self.record_pub.publish(trajectory_message(
-            self.names, record.t, record.q, record.qd, record.qdd, stamp,
-            self.setup.base_frame, effort=record.tau))
-        self.state_pub.publish(joint_state_message(self.names, result.q_final, result.qd_final,
-                                                   record.tau[-1], stamp))
-        self.endpoint_pub.publish(point_message(result.tip,
-                                                self.setup.base_frame, stamp))
+        replies = (trajectory_message(self.names, record.t, record.q, record.qd, record.qdd,
+                                      stamp, self.setup.base_frame, effort=record.tau),
+                   joint_state_message(self.names, result.q_final, result.qd_final,
+                                       record.tau[-1], stamp),
+                   point_message(result.tip,
+                                 self.setup.base_frame, stamp))
+        for publisher, reply in zip((self.record_pub, self.state_pub, self.endpoint_pub),
+                                    replies):
+            publisher.publish(reply)
         self.truth_pub.publish(point_message(result.true_tip, self.setup.base_frame, stamp))
         level = 'warn' if result.limit_violations else 'ok'
         self._status(level, 'limits exceeded' if result.limit_violations else 'executed',
-                     trial, message, reason='; '.join(result.limit_violations),
+                     trial, message, replies, reason='; '.join(result.limit_violations),
                      sim_s=elapsed, real_time_factor=reference.duration / max(elapsed, 1e-9))
         if result.limit_violations:
             self.get_logger().warning(f'trial {trial}: ' + '; '.join(result.limit_violations))
@@ -131,9 +135,11 @@ class SimulatorNode(Node):
                 self.names, record.q[k], record.qd[k], record.tau[k],
                 self.get_clock().now().to_msg()))
 
-    def _status(self, level, text, trial, message, **values):
+    def _status(self, level, text, trial, message, replies=(), **values):
+        """simulator/status of a trial, signed with the replies' digests when keyed."""
+        signed = signed_values(self.key, trial, text, values.get('reason', ''), replies)
         self.status_pub.publish(diagnostic('simulator', level, text,
-                                           {'trial_id': trial, **values},
+                                           {'trial_id': trial, **values, **signed},
                                            message.header.stamp, self.setup.robot_name))
 
 

@@ -1,0 +1,122 @@
+"""Supervision of the node processes: they die with their parent, stop on SIGHUP as on
+SIGINT/SIGTERM, and ``paramlearn up`` restarts a node that died (with backoff) and fails the
+goals a dead learner held.
+"""
+
+import ctypes
+import os
+import signal
+import sys
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+
+from .ros_common import diagnostic, diagnostic_values, stamp_id
+from .ros_messages import FINAL_STATES, GOAL_QOS, STATUS_QOS
+
+PARENT_VARIABLE = 'PARAMLEARN_SUPERVISOR_PID'  # set by System for its children
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent():
+    """Ask Linux to send this process SIGTERM when its parent exits (harmless elsewhere);
+    exit now if the supervisor that started it is already gone."""
+    if not sys.platform.startswith('linux'):
+        return
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    parent = os.environ.get(PARENT_VARIABLE)
+    if parent and os.getppid() != int(parent):
+        sys.exit(f'{sys.argv[0]}: the supervisor {parent} is gone')
+
+
+def _hang_up(number, frame):
+    raise KeyboardInterrupt  # SIGHUP ends the node like SIGINT
+
+
+def spin(node, period=0.25):
+    """Spin ``node`` until shutdown, returning to Python every ``period`` [s] so that the
+    SIGHUP handler runs; rclpy handles SIGINT and SIGTERM itself."""
+    signal.signal(signal.SIGHUP, _hang_up)
+    executor = rclpy.get_global_executor()
+    executor.add_node(node)
+    try:
+        while executor.context.ok():
+            executor.spin_once(timeout_sec=period)
+    finally:
+        executor.remove_node(node)
+
+
+class Backoff:
+    """Restart delays of one node [s]: ``first``, doubling up to ``longest``; back to
+    ``first`` once the node has run ``stable`` seconds."""
+
+    def __init__(self, first=0.5, longest=8.0, stable=30.0):
+        self.first, self.longest, self.stable = first, longest, stable
+        self.delay = first
+
+    def after_exit(self, ran_s):
+        """The delay before the next start of a node that ran ``ran_s`` [s]."""
+        if ran_s >= self.stable:
+            self.delay = self.first
+        delay, self.delay = self.delay, min(2 * self.delay, self.longest)
+        return delay
+
+
+class GoalWatch:
+    """Goals sent to the learner that have no final status yet (a private-context node on
+    ``goal`` and ``learner/status``); :meth:`fail_all` ends them ``failed`` with a reason
+    when the learner died, since nobody else will."""
+
+    def __init__(self, namespace=''):
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node('paramlearn_up', namespace=namespace or None,
+                                      context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.open = {}  # goal id -> goal (list)
+        self.status_pub = self.node.create_publisher(DiagnosticArray, 'learner/status',
+                                                     STATUS_QOS)
+        self.node.create_subscription(PointStamped, 'goal', self._on_goal, GOAL_QOS)
+        self.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status,
+                                      STATUS_QOS)
+
+    def _on_goal(self, message):
+        point = message.point
+        self.open[stamp_id(message.header.stamp)] = [point.x, point.y, point.z]
+
+    def _on_status(self, message):
+        values = diagnostic_values(message)
+        goal_id = values.get('goal_id')
+        if values.get('state') in FINAL_STATES:
+            self.open.pop(goal_id, None)
+        elif goal_id and goal_id not in self.open:
+            self.open[goal_id] = values.get('goal', '')
+
+    def spin(self, seconds):
+        deadline = time.monotonic() + seconds
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return
+            self.executor.spin_once(timeout_sec=remaining)
+
+    def fail_all(self, reason):
+        """Publish ``failed`` with ``reason`` for every open goal; returns their ids."""
+        ended = list(self.open)
+        for goal_id in ended:
+            self.status_pub.publish(diagnostic(
+                'learner', 'error', 'failed',
+                {'goal_id': goal_id, 'goal': self.open.pop(goal_id), 'state': 'failed',
+                 'trials': 0, 'endpoint_error': float('nan'), 'cost': float('nan'),
+                 'theta': [], 'reason': reason}, self.node.get_clock().now().to_msg()))
+        return ended
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
