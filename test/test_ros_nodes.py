@@ -5,6 +5,7 @@ are checked against closed forms (planar forward kinematics, the IDW formula by 
 the SQLite file read directly.
 """
 
+import contextlib
 import json
 import sqlite3
 import threading
@@ -13,9 +14,13 @@ import time
 import numpy as np
 import pytest
 import rclpy
+from action_msgs.msg import GoalStatus
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
+from paramlearn_interfaces.action import LearnGoal
+from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
+from rclpy.action import ActionClient
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
@@ -25,13 +30,11 @@ from trajectory_msgs.msg import JointTrajectory
 
 from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
 from paramlearn_ros.basis import Structure
-from paramlearn_ros.commands import parse_value
 from paramlearn_ros.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.learner_node import LearnerNode
-from paramlearn_ros.ros_common import (StampSequence, class_entries, diagnostic_values,
-                                       named_vector,
-                                       point_message, read_named, stamp_id, task_point,
-                                       theta_labels, trajectory_message)
+from paramlearn_ros.ros_common import (StampSequence, diagnostic_values, point_message,
+                                       stamp_id, task_point, theta_labels, trajectory_message)
+from paramlearn_ros.ros_messages import FINAL_STATES, GOAL_QOS, STATUS_QOS, parse_value
 from paramlearn_ros.simulation import reference_from_theta
 from paramlearn_ros.simulator_node import SimulatorNode
 from ros_fixtures import ByStamp, SimulatorStatus, domain_id, ros_environment
@@ -56,19 +59,18 @@ class Probe:
         self.node = rclpy.create_node('probe', context=context)
         node = self.node
         self.ids = StampSequence(node.get_clock())
-        self.query_pub = node.create_publisher(PointStamped, 'knowledge_store/query', 10)
-        self.learned_pub = node.create_publisher(JointState, 'learned', 10)
+        self.query_client = node.create_client(QueryKnowledge, 'knowledge_store/query')
+        self.store_client = node.create_client(StoreTask, 'knowledge_store/store')
         self.feedforward_pub = node.create_publisher(JointTrajectory, 'feedforward', 10)
-        self.goal_pub = node.create_publisher(PointStamped, 'goal', 10)
-        self.estimates = ByStamp(node, JointState, 'knowledge_store/estimate')
-        self.stored = ByStamp(node, DiagnosticArray, 'knowledge_store/stored')
+        self.goal_pub = node.create_publisher(PointStamped, 'goal', GOAL_QOS)
         self.endpoints = ByStamp(node, PointStamped, 'endpoint')
         self.states = ByStamp(node, JointState, 'trial_state')
         self.records = ByStamp(node, JointTrajectory, 'trial_record')
         self.simulator = SimulatorStatus(node)
         self.statuses = []
         node.create_subscription(DiagnosticArray, 'learner/status',
-                                 lambda m: self.statuses.append(diagnostic_values(m)), 50)
+                                 lambda m: self.statuses.append(diagnostic_values(m)),
+                                 STATUS_QOS)
 
     def publish(self, publisher, message):
         """Stamp ``message`` with a fresh id, publish it and return the id."""
@@ -78,11 +80,21 @@ class Probe:
 
     def trigger(self, service):
         client = self.node.create_client(Trigger, service)
+        try:
+            return self.call(client, Trigger.Request())
+        finally:
+            self.node.destroy_client(client)
+
+    def call(self, client, request):
         assert client.wait_for_service(timeout_sec=TIMEOUT)
-        future = client.call_async(Trigger.Request())
+        future = client.call_async(request)
         assert wait_for(future.done)
-        self.node.destroy_client(client)
         return future.result()
+
+    def final(self, goal_id):
+        """The final status of ``goal_id`` (values parsed), None before it came."""
+        return next(({k: parse_value(v) for k, v in s.items()} for s in list(self.statuses)
+                     if s['goal_id'] == goal_id and s['state'] in FINAL_STATES), None)
 
 
 @pytest.fixture(scope='module')
@@ -119,31 +131,35 @@ def ros(tmp_path_factory):
             rclpy.try_shutdown(context=context)
 
 
-def _learned_message(goal, theta, cost=1.0, trials=2):
+def _task(goal, theta, cost=1.0, trials=2, structure=None):
+    """A StoreTask request of the paper's task class."""
     setup = paper_setup()
-    labels = theta_labels(setup.robot.joint_names, setup.structure)
-    class_names, class_values = class_entries(setup)
-    names = labels + ['goal/x', 'goal/y', 'cost', 'trials', 'compute_s'] + class_names
-    return named_vector(names, list(theta) + list(goal) + [cost, trials, 0.1] + class_values,
-                        Time(), setup.knowledge_key)
+    return StoreTask.Request(
+        knowledge_key=setup.knowledge_key,
+        theta_names=theta_labels(setup.robot.joint_names, structure or setup.structure),
+        theta=[float(v) for v in theta], goal=[float(v) for v in goal],
+        q0=list(setup.q0), qd0=list(setup.qd0), final_time=setup.structure.T, cost=cost,
+        trials=trials, compute_s=0.1)
 
 
 def _stored(probe, request):
-    assert wait_for(lambda: request in probe.stored.messages)
-    message = probe.stored.messages[request]
-    return message.status[0].message, diagnostic_values(message)
+    return probe.call(probe.store_client, request)
 
 
-def _estimate(probe, goal):
-    request = probe.publish(probe.query_pub, point_message(goal, '', Time()))
-    assert wait_for(lambda: request in probe.estimates.messages)
-    return probe.estimates.messages[request]
+def _estimate(probe, goal, frame_id=''):
+    request = QueryKnowledge.Request(goal=point_message(goal, frame_id, probe.ids.next()))
+    return probe.call(probe.query_client, request)
+
+
+def _count(probe):
+    return json.loads(probe.trigger('knowledge_store/summary').message)['tasks']
 
 
 # ------------------------------------------------------------ knowledge store
 def test_empty_store_answers_no_knowledge(ros):
-    message = _estimate(ros['probe'], [1.7, 1.6])
-    assert message.header.frame_id == 'none' and read_named(message) == {}
+    answer = _estimate(ros['probe'], [1.7, 1.6])
+    assert answer.success and not answer.known
+    assert list(answer.theta) == [] and list(answer.neighbour_ids) == []
 
 
 def test_learned_tasks_are_committed_and_estimated_by_inverse_distance(ros):
@@ -151,52 +167,67 @@ def test_learned_tasks_are_committed_and_estimated_by_inverse_distance(ros):
     rng = np.random.default_rng(3)
     goals = np.array([[2.0, 1.5], [1.5, 1.2], [1.0, 1.5]])
     thetas = rng.normal(size=(3, paper_setup().structure.dim))
+    ids = []
     for goal, theta in zip(goals, thetas):
-        text, values = _stored(probe, probe.publish(probe.learned_pub,
-                                                    _learned_message(goal, theta)))
-        assert text == 'stored', values
+        answer = _stored(probe, _task(goal, theta))
+        assert answer.stored and answer.reason == '', answer.reason
+        ids.append(answer.task_id)
     with sqlite3.connect(f'file:{ros["database"]}?mode=ro', uri=True) as connection:
-        rows = connection.execute('SELECT goal, theta FROM tasks ORDER BY id').fetchall()
-    np.testing.assert_allclose([json.loads(g) for g, _ in rows], goals)
-    np.testing.assert_allclose([json.loads(t) for _, t in rows], thetas)
+        rows = connection.execute('SELECT id, goal, theta FROM tasks ORDER BY id').fetchall()
+    assert [r[0] for r in rows] == ids
+    np.testing.assert_allclose([json.loads(g) for _, g, _ in rows], goals)
+    np.testing.assert_allclose([json.loads(t) for _, _, t in rows], thetas)
     new_goal = np.array([1.7, 1.6])
-    values = read_named(_estimate(probe, new_goal))
-    labels = theta_labels(paper_setup().robot.joint_names, paper_setup().structure)
+    answer = _estimate(probe, new_goal)
+    setup = paper_setup()
+    assert answer.known and list(answer.theta_names) == theta_labels(setup.robot.joint_names,
+                                                                     setup.structure)
+    assert (answer.family, answer.size, answer.weighting) == ('monomial', 3, 'idw')
     d = np.linalg.norm(goals - new_goal, axis=1)
     expected = sum(theta / di ** 2 for theta, di in zip(thetas, d)) / sum(1 / d ** 2)
-    np.testing.assert_allclose([values[k] for k in labels], expected, rtol=1e-12)
-    distances = sorted(v for k, v in values.items()
-                       if k.startswith('neighbour/') and k.count('/') == 1)
-    np.testing.assert_allclose(distances, np.sort(d), rtol=1e-12)
+    np.testing.assert_allclose(answer.theta, expected, rtol=1e-12)
+    order = np.argsort(d)
+    assert list(answer.neighbour_ids) == [ids[k] for k in order]
+    np.testing.assert_allclose(answer.neighbour_distances, d[order], rtol=1e-12)
+    np.testing.assert_allclose(np.reshape(answer.neighbour_thetas, (3, -1)), thetas[order])
+    assert answer.residual == 0.0
 
 
 def test_malformed_learned_task_is_refused_and_not_stored(ros):
     probe = ros['probe']
-    before = json.loads(probe.trigger('knowledge_store/summary').message)['tasks']
-    message = _learned_message([1.2, 1.2], np.zeros(paper_setup().structure.dim))
-    message.name = message.name[1:] + ['extra']  # the first theta entry is missing
-    text, values = _stored(probe, probe.publish(probe.learned_pub, message))
-    assert text == 'refused' and 'coefficients 0 .. k-1' in values['reason']
-    nan_theta = np.full(paper_setup().structure.dim, np.nan)
-    text, values = _stored(probe, probe.publish(probe.learned_pub,
-                                                _learned_message([1.2, 1.2], nan_theta)))
-    assert text == 'refused' and 'finite' in values['reason']
-    other_start = _learned_message([1.2, 1.2], np.zeros(paper_setup().structure.dim))
-    other_start.position[other_start.name.index('q0/joint2')] += 0.1  # another task class
-    text, values = _stored(probe, probe.publish(probe.learned_pub, other_start))
-    assert text == 'refused' and 'another initial state' in values['reason']
-    for name, value in (('trials', np.inf), ('trials', 2.5), ('trials', 1e300)):
-        bad = _learned_message([1.2, 1.2], np.zeros(paper_setup().structure.dim))
-        bad.position[bad.name.index(name)] = value
-        text, values = _stored(probe, probe.publish(probe.learned_pub, bad))
-        assert text == 'refused', (name, value)
-    foreign = _learned_message([1.2, 1.2], np.zeros(paper_setup().structure.dim))
-    foreign.header.frame_id = 'planar4|tip|x,z'  # the same arm, another task
-    text, values = _stored(probe, probe.publish(probe.learned_pub, foreign))
-    assert text == 'refused' and 'this store serves' in values['reason']
+    before = _count(probe)
+    zeros = np.zeros(paper_setup().structure.dim)
+    missing = _task([1.2, 1.2], zeros)
+    missing.theta_names = missing.theta_names[1:] + ['extra']  # the first entry is missing
+    refusals = {'coefficients 0 .. k-1': missing,
+                'finite': _task([1.2, 1.2], np.full(len(zeros), np.nan))}
+    other_start = _task([1.2, 1.2], zeros)
+    other_start.q0[1] += 0.1  # another task class
+    refusals['another initial state'] = other_start
+    foreign = _task([1.2, 1.2], zeros)
+    foreign.knowledge_key = 'planar4|tip|x,z'  # the same arm, another task
+    refusals['this store serves'] = foreign
+    short = _task([1.2, 1.2], zeros)
+    short.theta = short.theta[:-1]
+    refusals['theta names for'] = short
+    refusals['cost must be finite'] = _task([1.2, 1.2], zeros, cost=float('nan'))
+    late = _task([1.2, 1.2], zeros)
+    late.deadline = Time(sec=int(time.time()) - 1)
+    refusals['after its deadline'] = late
+    for reason, request in refusals.items():
+        answer = _stored(probe, request)
+        assert not answer.stored and reason in answer.reason, (reason, answer.reason)
     summary = json.loads(probe.trigger('knowledge_store/summary').message)
     assert summary['tasks'] == before and summary['index_bytes'] > 0
     assert summary['groups'][0]['robot'] == paper_setup().knowledge_key
+
+
+@pytest.mark.parametrize('goal, frame, reason', [
+    ([float('nan'), 1.0], '', 'not finite'), ([1.0, 1.0, 0.5], '', 'off the task axes'),
+    ([1.0, 1.0], 'elsewhere', 'not the base frame')])
+def test_malformed_query_is_refused_with_a_reason(ros, goal, frame, reason):
+    answer = _estimate(ros['probe'], goal, frame)
+    assert not answer.success and not answer.known and reason in answer.reason
 
 
 # ---------------------------------------------------------------- simulator
@@ -289,11 +320,8 @@ def test_learner_learns_a_goal_with_the_store_and_simulator_in_process(ros):
         goal = [1.6, 1.4]
         goal_id = probe.publish(probe.goal_pub, point_message(goal, '', Time()))
 
-        def final():
-            return next((s for s in list(probe.statuses) if s['goal_id'] == goal_id
-                         and s['state'] in ('converged', 'failed', 'rejected')), None)
-        assert wait_for(lambda: final() is not None, 60.0)
-        status = {k: parse_value(v) for k, v in final().items()}
+        assert wait_for(lambda: probe.final(goal_id) is not None, 60.0)
+        status = probe.final(goal_id)
         assert status['state'] == 'converged', status
         assert len(status['knowledge']) == 3  # the three tasks stored above
         assert status['endpoint_error'] < 1e-4 and status['stored'] == 'True'
@@ -314,22 +342,15 @@ def test_a_task_learned_on_another_structure_is_stored_on_it_and_transferred(ros
     smaller = Structure('monomial', 2, setup.structure.T, setup.robot.nq)
     theta = np.arange(1.0, smaller.dim + 1)
     goal = [0.5, 2.5]
-    class_names, class_values = class_entries(setup)
-    names = (theta_labels(setup.robot.joint_names, smaller) + ['goal/x', 'goal/y', 'cost',
-                                                               'trials', 'compute_s']
-             + class_names)
-    message = named_vector(names, list(theta) + goal + [1.0, 1, 0.1] + class_values, Time(),
-                           setup.knowledge_key)
-    text, values = _stored(probe, probe.publish(probe.learned_pub, message))
-    assert text == 'stored', values
+    answer = _stored(probe, _task(goal, theta, structure=smaller))
+    assert answer.stored, answer.reason
     with sqlite3.connect(f'file:{ros["database"]}?mode=ro', uri=True) as connection:
         structure, = connection.execute('SELECT structure FROM tasks ORDER BY id DESC LIMIT 1'
                                         ).fetchone()
     assert json.loads(structure)['size'] == 2
-    estimate = read_named(_estimate(probe, goal))
+    estimate = _estimate(probe, goal)
     padded = np.column_stack([theta.reshape(setup.robot.nq, 2), np.zeros(setup.robot.nq)])
-    labels = theta_labels(setup.robot.joint_names, setup.structure)
-    np.testing.assert_allclose([estimate[k] for k in labels], padded.ravel(), atol=1e-9)
+    np.testing.assert_allclose(estimate.theta, padded.ravel(), atol=1e-9)
 
 
 def test_learner_shutdown_ends_the_goal_in_hand_promptly(ros):
@@ -346,7 +367,7 @@ def test_learner_shutdown_ends_the_goal_in_hand_promptly(ros):
     goal_pub = probe.node.create_publisher(PointStamped, '/lonely/goal', 10)
     executor.add_node(learner)
     assert wait_for(lambda: goal_pub.get_subscription_count() > 0)
-    goal_pub.publish(point_message([2.0, 1.5], '', Time()))
+    goal_pub.publish(point_message([2.0, 1.5], '', probe.ids.next()))
     assert wait_for(lambda: learner.replies._waiting)  # planned; waiting for a simulator
     started = time.monotonic()
     executor.remove_node(learner)
@@ -354,3 +375,135 @@ def test_learner_shutdown_ends_the_goal_in_hand_promptly(ros):
     assert time.monotonic() - started < 5.0
     assert not learner._worker.is_alive()
     assert wait_for(lambda: any(s.get('state') == 'failed' for s in statuses))
+
+
+# ------------------------------------------------ goals: the action and the queue
+@contextlib.contextmanager
+def _learner(ros, **parameters):
+    """A learner on the in-process store and simulator, with ``parameters``."""
+    learner = LearnerNode(context=ros['context'], parameter_overrides=[
+        Parameter(name, value=value) for name, value in parameters.items()])
+    ros['executor'].add_node(learner)
+    try:
+        assert wait_for(lambda: ros['probe'].goal_pub.get_subscription_count() > 0)
+        yield learner
+    finally:
+        ros['executor'].remove_node(learner)
+        learner.destroy_node()
+
+
+def _send_action_goal(client, goal, feedback=None):
+    """The goal handle of ``goal`` sent on learn_goal (``feedback`` collects feedback)."""
+    assert client.wait_for_server(timeout_sec=TIMEOUT)
+    request = LearnGoal.Goal(goal=point_message(goal, '', Time()))
+    future = client.send_goal_async(
+        request, feedback_callback=None if feedback is None else
+        (lambda message: feedback.append(message.feedback)))
+    assert wait_for(future.done)
+    return future.result()
+
+
+def _action_result(handle, timeout=60.0):
+    future = handle.get_result_async()
+    assert wait_for(future.done, timeout)
+    return future.result()
+
+
+def test_action_goal_gets_feedback_every_trial_and_its_result(ros):
+    probe = ros['probe']
+    client = ActionClient(probe.node, LearnGoal, 'learn_goal')
+    feedback = []
+    try:
+        with _learner(ros, random_starts=8):
+            handle = _send_action_goal(client, [1.4, 1.6], feedback)
+            assert handle.accepted
+            answer = _action_result(handle)
+    finally:
+        client.destroy()
+    result = answer.result
+    assert answer.status == GoalStatus.STATUS_SUCCEEDED
+    assert result.state == 'converged' and result.endpoint_error < 1e-4 and result.stored
+    assert result.goal_id == bytes(handle.goal_id.uuid).hex()
+    assert [f.trial for f in feedback] == list(range(1, result.trials + 1))
+    assert feedback[-1].endpoint_error == pytest.approx(result.endpoint_error)
+    setup = paper_setup()
+    assert list(result.theta_names) == theta_labels(setup.robot.joint_names, setup.structure)
+    problem = setup.problem([1.4, 1.6])
+    assert result.cost == pytest.approx(setup.criterion(problem).value(np.array(result.theta)))
+    assert len(result.knowledge) > 0  # the tasks stored by the tests above
+    final = probe.final(result.goal_id)
+    assert final['state'] == 'converged' and final['trials'] == result.trials
+
+
+def test_cancel_ends_the_goal_after_the_trial_in_flight(ros):
+    """The paper's method from theta0 needs 19 trials for [2.0, 1.5]; a cancel at the first
+    feedback ends the goal 'canceled' after at most one more trial."""
+    probe = ros['probe']
+    client = ActionClient(probe.node, LearnGoal, 'learn_goal')
+    feedback = []
+    try:
+        with _learner(ros, method='paper', cold_start='initial_theta',
+                      initial_theta=[float(v) for v in THETA0], query_timeout=0.2):
+            store = ros['store']
+            ros['executor'].remove_node(store)  # no knowledge: the paper's cold start
+            try:
+                handle = _send_action_goal(client, [2.0, 1.5], feedback)
+                assert handle.accepted and wait_for(lambda: feedback)
+                cancel = handle.cancel_goal_async()
+                assert wait_for(cancel.done) and cancel.result().goals_canceling
+                answer = _action_result(handle)
+            finally:
+                ros['executor'].add_node(store)
+    finally:
+        client.destroy()
+    assert answer.status == GoalStatus.STATUS_CANCELED
+    assert answer.result.state == 'canceled' and 'canceled' in answer.result.reason
+    assert 1 <= answer.result.trials <= len(feedback) <= 2
+    assert probe.final(answer.result.goal_id)['state'] == 'canceled'
+
+
+def test_rejected_goals_get_a_reason(ros):
+    """Off-axis coordinates (action and topic), a zero stamp and a duplicate id."""
+    probe = ros['probe']
+    client = ActionClient(probe.node, LearnGoal, 'learn_goal')
+    try:
+        with _learner(ros):
+            handle = _send_action_goal(client, [1.4, 1.6, 0.5])
+            answer = _action_result(handle)
+            stamp = probe.ids.next()
+            probe.goal_pub.publish(point_message([1.4, 1.6, 0.5], '', probe.ids.next()))
+            probe.goal_pub.publish(point_message([2.0, 1.5], '', Time()))
+            probe.goal_pub.publish(point_message([2.0, 1.5], '', stamp))
+            probe.goal_pub.publish(point_message([1.0, 1.5], '', stamp))
+            assert wait_for(lambda: sum(s['state'] in FINAL_STATES and s['goal_id']
+                                        in (stamp_id(stamp), '0.000000000')
+                                        for s in list(probe.statuses)) == 3, 30.0)
+    finally:
+        client.destroy()
+    assert answer.result.state == 'rejected' and 'off the task axes' in answer.result.reason
+    finals = [s for s in probe.statuses if s['state'] in FINAL_STATES]
+    reasons = {s['reason'] for s in finals if s['state'] == 'rejected'}
+    assert any("{'z': 0.5} are off the task axes" in r for r in reasons)
+    assert any('non-zero header.stamp' in r for r in reasons)
+    first, duplicate = sorted((s for s in finals if s['goal_id'] == stamp_id(stamp)),
+                              key=lambda s: s['state'])
+    assert first['state'] == 'converged' and json.loads(first['goal']) == [2.0, 1.5]
+    assert duplicate['state'] == 'rejected' and json.loads(duplicate['goal']) == [1.0, 1.5]
+    assert duplicate['reason'] == f'duplicate goal id {stamp_id(stamp)}'
+
+
+def test_a_burst_beyond_the_queue_gets_one_final_status_per_goal(ros):
+    """200 goals at once on the topic, a queue of 2: each gets exactly one final status,
+    the surplus 'rejected' because the queue is full, the rest learned (stored goals)."""
+    probe = ros['probe']
+    with _learner(ros, queue_size=2):
+        ids = [probe.publish(probe.goal_pub, point_message([2.0, 1.5], '', Time()))
+               for _ in range(200)]
+        assert wait_for(lambda: all(probe.final(i) is not None for i in ids), 60.0)
+    finals = [s for s in list(probe.statuses) if s['goal_id'] in set(ids)
+              and s['state'] in FINAL_STATES]
+    assert sorted(s['goal_id'] for s in finals) == sorted(ids)
+    states = [s['state'] for s in finals]
+    assert states.count('converged') >= 2 and states.count('rejected') > 100
+    assert all('goal queue is full (2 waiting)' == s['reason'] for s in finals
+               if s['state'] == 'rejected')
