@@ -1,11 +1,14 @@
 """``paramlearn bench goals``: goals from a CSV file through the full ROS system.
 
 One goal a row: columns named after the task axes of the configuration (``x, y`` or
-``x, y, z``) and an optional ``scenario`` (config/scenarios.yaml; empty: the simulator of
-the configuration). Goals of one scenario run, in file order, on one system started with
-that scenario's simulator parameters and an empty in-memory store, so later goals may use
-what earlier ones taught. The simulator records every 1 ms; the last trial of each goal is
-kept: the executed trajectory (``t``, ``q``, ``qdd``) and the measured endpoint.
+``x, y, z``) and an optional ``scenario`` (an entry of ``--scenarios``, by default
+config/scenarios.yaml; empty: the simulator of the configuration). Goals of one scenario
+run, in file order, on one system started with that scenario's simulator parameters (and
+``--method`` for the learner) and an empty in-memory store, so later goals may use what
+earlier ones taught. The simulator records every 1 ms; the last trial of each goal is
+kept: the executed trajectory (``t``, ``q``, ``qdd``), the measured endpoint and, from
+``simulator/ground_truth``, the true one (``true_endpoint_error``); ``history`` has per
+trial the measured and true endpoint errors [m] and the cost the learner reported.
 """
 
 import csv
@@ -19,9 +22,10 @@ from trajectory_msgs.msg import JointTrajectory
 
 from .bench_ros import Arrivals, statistics
 from .client import LearnerClient
-from .commands import System, scenario_parameters
+from .commands import System
 from .ros_common import record_from_message, task_point
 from .setup_config import TASK_PARAMETERS, node_parameters
+from .true_robot import load_scenarios
 
 RECORD_PERIOD = 1e-3  # [s] of the executed trajectories in the report
 AXES = ('x', 'y', 'z')
@@ -30,6 +34,9 @@ AXES = ('x', 'y', 'z')
 def add_arguments(parser):
     parser.add_argument('--config', default='planar4.yaml', help='params file (config/*.yaml)')
     parser.add_argument('--goals', required=True, help='CSV: x,y[,z][,scenario] per row')
+    parser.add_argument('--scenarios', default='scenarios.yaml',
+                        help='YAML of named true robots, the format of config/scenarios.yaml')
+    parser.add_argument('--method', help="the learner's method (default: the config's)")
     parser.add_argument('--json', required=True, help='write the report here')
     parser.add_argument('--timeout', type=float, default=120.0, help='per goal [s]')
     parser.add_argument('--settle', type=float, default=2.0,
@@ -70,16 +77,26 @@ def read_goals(path, axes):
 def _record_topics():
     return {'feedforward': (JointTrajectory, 'feedforward'),
             'record': (JointTrajectory, 'trial_record'),
-            'endpoint': (PointStamped, 'endpoint')}
+            'endpoint': (PointStamped, 'endpoint'),
+            'truth': (PointStamped, 'simulator/ground_truth')}
 
 
-def run_scenario(config, scenario, goals, joint_names, axes, timeout, settle, log_dir):
-    """Goals [(index, goal)] on one system with ``scenario``'s simulator; entries per goal."""
-    overrides = {'simulator': {**scenario_parameters(scenario), 'record_period': RECORD_PERIOD},
+def system_overrides(scenario, method=None):
+    """Parameter overrides of the nodes for a scenario's values and a learner method."""
+    overrides = {'simulator': {**scenario, 'record_period': RECORD_PERIOD},
                  'knowledge_store': {'database': ':memory:'}}
+    if method:
+        overrides['learner'] = {'method': method}
+    return overrides
+
+
+def run_scenario(config, name, scenario, goals, joint_names, axes, timeout, settle, log_dir,
+                 method=None):
+    """Goals [(index, goal)] on one system with the simulator of ``scenario`` (its values,
+    named ``name``); entries per goal."""
     entries = []
-    system = System(config, overrides,
-                    log_dir=Path(log_dir) / (scenario or 'config') if log_dir else None)
+    system = System(config, system_overrides(scenario, method),
+                    log_dir=Path(log_dir) / (name or 'config') if log_dir else None)
     system.start()
     try:
         with LearnerClient(name='bench_goals') as client:
@@ -88,9 +105,10 @@ def run_scenario(config, scenario, goals, joint_names, axes, timeout, settle, lo
             client.spin_until(lambda: False, settle)
             for index, goal in goals:
                 entry = _run_goal(client, arrivals, goal, joint_names, axes, timeout)
-                entries.append({'index': index, 'scenario': scenario, **entry})
-                print(f'  {scenario or "config"} {goal}: {entry["state"]}, '
-                      f'{entry["trials"]} trials, error {entry["endpoint_error"]:.2e} m, '
+                entries.append({'index': index, 'scenario': name, **entry})
+                print(f'  {name or "config"} {goal}: {entry["state"]}, '
+                      f'{entry["trials"]} trials, error {entry["endpoint_error"]:.2e} m '
+                      f'(true {entry["true_endpoint_error"]:.2e} m), '
                       f'J_c {entry["cost"]:.4f}', flush=True)
     finally:
         system.stop()
@@ -99,28 +117,44 @@ def run_scenario(config, scenario, goals, joint_names, axes, timeout, settle, lo
 
 def _run_goal(client, arrivals, goal, joint_names, axes, timeout):
     before = set(arrivals.messages['feedforward'])
+    costs = {}
+
+    def on_status(status):
+        if status.get('state') in ('learning', 'optimizing'):
+            costs[status.get('trials')] = status.get('cost', float('nan'))
     started = time.perf_counter()
-    status = client.send_goal(goal, timeout=timeout)
+    status = client.send_goal(goal, timeout=timeout, on_status=on_status)
     wall = time.perf_counter() - started
-    trial_ids = [k for k in arrivals.messages['feedforward'] if k not in before]
+    trial_ids = sorted(k for k in arrivals.messages['feedforward'] if k not in before)
     last = trial_ids[-1] if trial_ids else None
-    # the simulator's replies reach us on their own path: wait for the last trial's
-    if last is not None and not client.spin_until(
-            lambda: arrivals.have(last, ('record', 'endpoint')), 10.0):
-        raise RuntimeError(f'goal {goal}: no record of its last trial {last}')
+    # the simulator's replies reach us on their own path: wait for every trial's
+    if trial_ids and not client.spin_until(
+            lambda: all(arrivals.have(k, ('endpoint', 'truth')) for k in trial_ids)
+            and arrivals.have(last, ('record',)), 10.0):
+        raise RuntimeError(f'goal {goal}: no record or endpoints of its trials {trial_ids}')
+    goal_point = np.asarray(goal)
+
+    def error(kind, key):
+        return float(np.linalg.norm(task_point(arrivals.messages[kind][key], axes)
+                                    - goal_point))
+    history = [{'trial': k + 1, 'endpoint_error': error('endpoint', key),
+                'true_endpoint_error': error('truth', key),
+                'cost': costs.get(k + 1, float('nan'))} for k, key in enumerate(trial_ids)]
     entry = {'goal': goal, 'state': status['state'], 'reason': status.get('reason', ''),
              'trials': status.get('trials', 0), 'feedforwards': len(trial_ids),
              'model_iterations': status.get('model_iterations', 0),
              'compute_s': status.get('compute_s', 0.0), 'wall_s': wall,
              'cost': status.get('cost', float('nan')), 'theta': status.get('theta', []),
              'knowledge': status.get('knowledge', []), 'stored': status.get('stored'),
-             'endpoint_error': float('nan'), 'endpoint': [], 'joint_names': list(joint_names),
-             't': [], 'q': [], 'qdd': []}
+             'endpoint_error': float('nan'), 'true_endpoint_error': float('nan'),
+             'endpoint': [], 'true_endpoint': [], 'joint_names': list(joint_names),
+             't': [], 'q': [], 'qdd': [], 'history': history}
     if last is not None:
-        endpoint = task_point(arrivals.messages['endpoint'][last], axes)
         record = record_from_message(arrivals.messages['record'][last], joint_names)
-        entry.update(endpoint=endpoint.tolist(),
-                     endpoint_error=float(np.linalg.norm(endpoint - np.asarray(goal))),
+        entry.update(endpoint=task_point(arrivals.messages['endpoint'][last], axes).tolist(),
+                     true_endpoint=task_point(arrivals.messages['truth'][last], axes).tolist(),
+                     endpoint_error=history[-1]['endpoint_error'],
+                     true_endpoint_error=history[-1]['true_endpoint_error'],
                      t=record.t.tolist(), q=record.q.tolist(), qdd=record.qdd.tolist())
     for key in trial_ids:
         arrivals.forget(key)
@@ -138,7 +172,8 @@ def summarize(entries):
             'compute_s': statistics([e['compute_s'] for e in entries]),
             'wall_s': statistics([e['wall_s'] for e in entries]),
             'cost': statistics([e['cost'] for e in converged]),
-            'endpoint_error': statistics([e['endpoint_error'] for e in converged])}
+            'endpoint_error': statistics([e['endpoint_error'] for e in converged]),
+            'true_endpoint_error': statistics([e['true_endpoint_error'] for e in converged])}
 
 
 def run(args):
@@ -147,16 +182,22 @@ def run(args):
     joint_names = list(parameters.get('joint_names', TASK_PARAMETERS['joint_names'][0]))
     rows = read_goals(args.goals, axes)
     scenarios = list(dict.fromkeys(scenario for _, _, scenario in rows))
-    for scenario in scenarios:
-        scenario_parameters(scenario)  # unknown names fail before anything starts
+    known = load_scenarios(args.scenarios)  # bad files and unknown names fail before start
+    unknown = [s for s in scenarios if s and s not in known]
+    if unknown:
+        raise ValueError(f'unknown scenario {unknown} in {args.goals}; {args.scenarios} has '
+                         f'{sorted(known)}')
     entries = []
     for scenario in scenarios:
         print(f'bench goals: scenario {scenario or "(config)"}', flush=True)
         chosen = [(index, goal) for index, goal, s in rows if s == scenario]
-        entries += run_scenario(args.config, scenario, chosen, joint_names, axes,
-                                args.timeout, args.settle, args.log_dir)
+        entries += run_scenario(args.config, scenario, known.get(scenario, {}), chosen,
+                                joint_names, axes, args.timeout, args.settle, args.log_dir,
+                                args.method)
     entries.sort(key=lambda e: e['index'])
     report = {'config': args.config, 'goals_file': str(args.goals),
+              'scenarios_file': str(args.scenarios),
+              'method': args.method or parameters.get('method', 'ours'),
               'record_period_s': RECORD_PERIOD, 'goals': entries,
               'summary': {'all': summarize(entries),
                           'scenarios': {s or 'config': summarize(

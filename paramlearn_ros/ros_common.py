@@ -28,13 +28,15 @@ from .setup_config import TASK_PARAMETERS, build_setup
 from .basis import Structure
 from .simulation import Reference, TrialRecord
 
-# The simulator's per-trial replies (trial_record, trial_state, endpoint, simulator/status):
+# The simulator's per-trial replies (trial_record, trial_state, endpoint, simulator/status,
+# simulator/ground_truth):
 # reliable and kept for subscribers that match late, so a watcher whose subscription is
 # matched after a trial was published still receives it. Volatile subscribers (the learner)
 # are compatible.
 TRIAL_REPLY_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-TRIAL_REPLY_TOPICS = ('trial_record', 'trial_state', 'endpoint', 'simulator/status')
+TRIAL_REPLY_TOPICS = ('trial_record', 'trial_state', 'endpoint', 'simulator/status',
+                      'simulator/ground_truth')
 
 
 def declare(node, name, default, description):

@@ -1,4 +1,5 @@
-"""``paramlearn bench goals`` on two planar4 goals (one on the model, one under ``mild``).
+"""``paramlearn bench goals`` on three planar4 goals (one on the model, one under ``mild``,
+one on the model with a noisy endpoint sensor), scenarios from a ``--scenarios`` file.
 
 The executed trajectories are checked against closed forms: the planar forward
 kinematics of the recorded final joints, and on the model the monomial feedforward
@@ -16,17 +17,25 @@ from paramlearn_ros import bench_goals
 from ros_fixtures import ros_environment
 
 TOLERANCE = 1e-4  # endpoint_tolerance of config/planar4.yaml [m]
-GOALS_CSV = 'x,y,scenario\n2.0,1.5,\n1.7,1.6,mild\n'
+GOALS_CSV = 'x,y,scenario\n2.0,1.5,\n1.7,1.6,mild\n1.5,1.2,sensed\n'
+SENSOR_SIGMA = 2e-5  # [m] endpoint noise per axis of the scenario 'sensed'
+SCENARIOS_YAML = f"""
+mild: {{mass_scale: 1.1, tip_payload: 0.2, viscous_friction: 0.05}}
+sensed: {{endpoint_noise: {SENSOR_SIGMA:.1e}, noise_seed: 5}}
+"""
 
 
-def _run(tmp_path, csv_text, config='planar4.yaml'):
+def _run(tmp_path, csv_text, config='planar4.yaml', scenarios=SCENARIOS_YAML, method='ours'):
     goals = tmp_path / 'goals.csv'
     goals.write_text(csv_text)
+    scenarios_file = tmp_path / 'scenarios.yaml'
+    scenarios_file.write_text(scenarios)
     parser = argparse.ArgumentParser()
     bench_goals.add_arguments(parser)
     args = parser.parse_args(['--config', config, '--goals', str(goals), '--json',
                               str(tmp_path / 'goals.json'), '--log-dir',
-                              str(tmp_path / 'logs'), '--settle', '0'])
+                              str(tmp_path / 'logs'), '--settle', '0',
+                              '--scenarios', str(scenarios_file), '--method', method])
     return bench_goals.run(args), tmp_path / 'goals.json'
 
 
@@ -38,6 +47,11 @@ def report(tmp_path_factory):
     return json.loads(path.read_text())
 
 
+def _exactly_sensed(report):
+    """The entries whose sensors are exact (every scenario but 'sensed')."""
+    return [entry for entry in report['goals'] if entry['scenario'] != 'sensed']
+
+
 def _monomial_feedforward(theta, t, joints, size):
     """u(t) per joint from theta ordered joint by joint (DESIGN.md §1, eqn 6)."""
     coefficients = np.asarray(theta).reshape(joints, size)
@@ -45,11 +59,13 @@ def _monomial_feedforward(theta, t, joints, size):
 
 
 def test_every_goal_in_file_order_with_the_required_fields(report):
-    assert [g['goal'] for g in report['goals']] == [[2.0, 1.5], [1.7, 1.6]]
-    assert [g['scenario'] for g in report['goals']] == ['', 'mild']
+    assert [g['goal'] for g in report['goals']] == [[2.0, 1.5], [1.7, 1.6], [1.5, 1.2]]
+    assert [g['scenario'] for g in report['goals']] == ['', 'mild', 'sensed']
+    assert report['method'] == 'ours' and report['scenarios_file'].endswith('scenarios.yaml')
     for entry in report['goals']:
         for key in ('goal', 'state', 'trials', 'model_iterations', 'compute_s', 'cost',
-                    'endpoint_error', 'theta', 't', 'q', 'qdd', 'joint_names'):
+                    'endpoint_error', 'true_endpoint_error', 'history', 'theta', 't', 'q',
+                    'qdd', 'joint_names'):
             assert key in entry, key
         assert entry['state'] == 'converged'
         assert entry['trials'] == entry['feedforwards'] >= 1
@@ -58,7 +74,7 @@ def test_every_goal_in_file_order_with_the_required_fields(report):
 
 
 def test_the_measured_endpoint_is_the_tip_of_the_recorded_final_joints(report):
-    for entry in report['goals']:
+    for entry in _exactly_sensed(report):
         q = np.array(entry['q'])
         np.testing.assert_allclose(planar_fk(q[-1]), entry['endpoint'], atol=1e-9)
         error = np.linalg.norm(np.array(entry['endpoint']) - entry['goal'])
@@ -82,19 +98,52 @@ def test_on_the_model_qdd_is_the_feedforward_and_under_mild_it_is_not(report):
         # the torque of step k is held over [t_k, t_k + 1 ms]: compare at mid-step
         u = _monomial_feedforward(entry['theta'], t[:-1] + 0.5e-3, setup.robot.nq, s.size)
         deviation = np.max(np.abs(qdd[:-1] - u)) / np.max(np.abs(u))
-        if entry['scenario'] == '':
+        if entry['scenario'] in ('', 'sensed'):  # the model's dynamics
             assert deviation < 1e-6
         else:
             assert deviation > 1e-2  # heavier links, a payload and friction
 
 
+def test_history_has_the_measured_and_true_error_and_cost_of_every_trial(report):
+    setup = paper_setup()
+    for entry in report['goals']:
+        history = entry['history']
+        assert [h['trial'] for h in history] == list(range(1, entry['trials'] + 1))
+        assert history[-1]['endpoint_error'] == entry['endpoint_error']
+        assert history[-1]['true_endpoint_error'] == entry['true_endpoint_error']
+        problem = setup.problem(entry['goal'])
+        assert history[-1]['cost'] == pytest.approx(
+            setup.criterion(problem).value(np.array(entry['theta'])), rel=1e-9)
+        true_error = np.linalg.norm(np.array(entry['true_endpoint']) - entry['goal'])
+        assert entry['true_endpoint_error'] == pytest.approx(true_error)
+    for entry in _exactly_sensed(report):  # exact sensors: the truth is what was measured
+        for trial in entry['history']:
+            assert trial['true_endpoint_error'] == pytest.approx(trial['endpoint_error'],
+                                                                 abs=1e-12)
+
+
+def test_a_noisy_endpoint_sensor_is_measured_apart_from_the_truth(report):
+    sensed = next(entry for entry in report['goals'] if entry['scenario'] == 'sensed')
+    gap = np.linalg.norm(np.array(sensed['endpoint']) - sensed['true_endpoint'])
+    assert 1e-7 < gap < 6 * SENSOR_SIGMA
+
+
 def test_summary_counts_and_statistics(report):
     summary = report['summary']
-    assert summary['all']['goals'] == summary['all']['converged'] == 2
-    assert summary['all']['trials']['count'] == 2
+    assert summary['all']['goals'] == summary['all']['converged'] == 3
+    assert summary['all']['trials']['count'] == 3
     assert summary['all']['trials']['max'] == max(g['trials'] for g in report['goals'])
-    assert set(summary['scenarios']) == {'config', 'mild'}
+    assert set(summary['scenarios']) == {'config', 'mild', 'sensed'}
     assert summary['scenarios']['mild']['goals'] == 1
+    assert summary['all']['true_endpoint_error']['count'] == 3
+
+
+def test_overrides_carry_the_scenario_and_the_method():
+    scenario = {'coulomb_friction': [0.5, 0.5, 0.5, 0.5], 'engine': 'mujoco'}
+    overrides = bench_goals.system_overrides(scenario, 'plain')
+    assert overrides['simulator'] == {**scenario, 'record_period': bench_goals.RECORD_PERIOD}
+    assert overrides['learner'] == {'method': 'plain'}
+    assert 'learner' not in bench_goals.system_overrides({})
 
 
 @pytest.mark.parametrize('csv_text, message', [
@@ -112,7 +161,10 @@ def test_goal_files_that_do_not_fit_the_configuration_are_refused(tmp_path, csv_
         bench_goals.read_goals(path, ('x', 'y'))
 
 
-def test_an_unknown_scenario_fails_before_any_node_starts(tmp_path):
-    with pytest.raises(ValueError, match='unknown scenario'):
-        _run(tmp_path, 'x,y,scenario\n1.0,1.0,stormy\n')
+@pytest.mark.parametrize('scenarios, message', [
+    (SCENARIOS_YAML, 'unknown scenario'), ('stormy: {wind: 3.0}\n', 'unknown keys'),
+    ('stormy: {encoder_noise: -1.0}\n', 'encoder_noise must be >= 0')])
+def test_an_unknown_or_bad_scenario_fails_before_any_node_starts(tmp_path, scenarios, message):
+    with pytest.raises(ValueError, match=message):
+        _run(tmp_path, 'x,y,scenario\n1.0,1.0,stormy\n', scenarios=scenarios)
     assert not (tmp_path / 'logs').exists()
