@@ -10,6 +10,7 @@ from scipy.signal import savgol_filter
 
 from core_fixtures import THETA0, paper_setup
 from paramlearn_ros.adaptation import ControllerSettings, SimulatedTrials
+from paramlearn_ros.bench_identification import main, report
 from paramlearn_ros.identification import (
     Identification, filtered_signals, inertial_from_pseudo, is_physical, pseudo_inertia,
     validate)
@@ -233,8 +234,7 @@ def test_noisy_planar4_identification_is_physical_and_predicts_better(planar, sc
     identified_error, nominal_error = endpoint_prediction_errors(planar, true_robot, model)
     assert identified_error < 0.2 * nominal_error
     check = identification.validated_model(planar.settings, trials)
-    assert check.plant is model or check.plant is not None
-    assert check.identified_error < check.nominal_error
+    assert check.plant is not None and check.identified_error < check.nominal_error
     if scenario.get('coulomb_friction'):
         assert np.allclose(estimate.coulomb, 0.5, atol=0.15)
 
@@ -282,3 +282,16 @@ def test_numerical_failure_gives_the_nominal_model_with_a_reason(planar):
                           planar.robot.inertial_parameters())
     check = identification.validated_model(planar.settings, [(planar.problem, trial)])
     assert check.plant is None and check.reason == estimate.reason
+
+
+def test_bench_rows_measure_identified_against_nominal(capsys):
+    main(['--only', 'lag_10ms'])  # a lag the regressor cannot model: not used
+    printed = capsys.readouterr().out.splitlines()
+    rows = {row['scenario']: row for row in report('planar4', {
+        'mild': MILD, 'mujoco': {'engine': 'mujoco', 'damping': 0.05}})}
+    mild, mujoco = rows['mild'], rows['mujoco']
+    assert mild['accepted'] and mild['signals'] == 'raw'
+    assert mild['torque'][0] < 1e-6 < 0.05 < mild['torque'][1]
+    assert mild['endpoint'][0] < 1e-6 < 0.1 < mild['endpoint'][1]
+    assert mujoco['torque'] is None and mujoco['endpoint'][0] < mujoco['endpoint'][1]
+    assert printed[1].split()[:2] == ['planar4', 'lag_10ms'] and printed[1].endswith(' no')
