@@ -224,10 +224,14 @@ class MujocoPlant:
     """The true robot integrated by MuJoCo (RK4 at the controller's step, the torque held
     over the step), from the robot's URDF, for :func:`~paramlearn_ros.simulation.simulate`.
 
-    Joint position limits are not enforced (simulate reports them, as on the Pinocchio
-    engine); viscous friction adds to the joint damping; Coulomb friction
-    ``c tanh(qd / COULOMB_VELOCITY)`` is evaluated at the start of a step and held like the
-    torque. Owns one ``MjData``: one plant per thread.
+    The scenario's ``mass_scale``, ``tip_payload`` and ``link_scale`` are applied to the URDF
+    before MuJoCo compiles it, link by link as :meth:`RobotModel.perturbed` and
+    :meth:`RobotModel.with_link_scale` do (the base's links and the payload are not
+    scaled); locked joints become fixed ones at their positions; meshes are dropped (only
+    inertial data matters, there are no contacts). Joint position limits are not enforced
+    (simulate reports them, as on the Pinocchio engine); viscous friction adds to the joint
+    damping; Coulomb friction ``c tanh(qd / COULOMB_VELOCITY)`` is evaluated at the start
+    of a step and held like the torque. Owns one ``MjData``: one plant per thread.
     """
 
     def __init__(self, robot, scenario):

@@ -6,6 +6,7 @@ import pytest
 
 from core_fixtures import (THETA0, paper_setup, planar4_urdf, planar_fk, planar_rod_inertia,
                            urdf_links_and_joints)
+from paramlearn_ros.adaptation import ControllerSettings, SimulatedTrials
 from paramlearn_ros.setup_config import build_setup, node_parameters, resolve_urdf
 from paramlearn_ros.simulation import reference_from_theta, simulate
 from paramlearn_ros.true_robot import SCENARIO_KEYS, TrueRobot, check_scenario, load_scenarios
@@ -223,3 +224,18 @@ def test_mujoco_runs_the_panda_with_its_fingers_locked():
     gaps = [engine_gap(robot, problem, reference, {'link_scale': 1.02}, dt, kp=100.0,
                        kd=20.0) for dt in (1e-3, 2.5e-4)]
     assert gaps[0] < 1e-4 and gaps[1] < 0.4 * gaps[0]
+
+
+def test_simulated_trials_report_the_measurement_and_keep_the_truth(trial):
+    robot, problem, _ = trial
+    true_robot = TrueRobot.from_scenario(robot, {'link_scale': 1.02, 'endpoint_noise': 1e-3})
+    execute = SimulatedTrials(problem, ControllerSettings(robot), true_robot, record_every=10)
+    first, second = execute(THETA0), execute(THETA0)
+    assert execute.count == 2 and execute.violations == [[], []]
+    np.testing.assert_array_equal(execute.true_endpoints[0], execute.true_endpoints[1])
+    np.testing.assert_allclose(execute.true_endpoints[0],
+                               planar_fk(execute.true_final_joints[0], 1.02), atol=1e-12)
+    assert 1e-5 < np.linalg.norm(first.endpoint - second.endpoint) < 1e-2  # trials 0 and 1
+    assert 1e-5 < np.linalg.norm(first.endpoint - execute.true_endpoints[0]) < 5e-3
+    np.testing.assert_array_equal(first.q_final, execute.true_final_joints[0])
+    assert len(first.record.t) == 101
