@@ -251,7 +251,7 @@ class Identification:
         width = len(parameters) + 2 * nominal.nq
         self._data = {'raw': _Normals(nominal.nq, width),
                       'filtered': _Normals(nominal.nq, width)}
-        self._cached = None
+        self._cached = self._warm = None
 
     @property
     def samples(self):
@@ -344,7 +344,8 @@ class Identification:
             qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
             friction_scale = np.concatenate([tau_rms / qd_rms, tau_rms])
             floor = (1e-6 * tau_rms) ** 2  # sigma is never taken below 1e-6 of the torque
-            z = np.concatenate([np.zeros(_BODY * len(self._factors)), self._friction_nominal])
+            z = self._warm if self._warm is not None else np.concatenate(
+                [np.zeros(_BODY * len(self._factors)), self._friction_nominal])
             variance = data.residual_variance(self._unpack(z)[0])
             independence = data.independent / data.samples
             for _ in range(rounds):
@@ -359,6 +360,7 @@ class Identification:
         if not (np.all(np.isfinite(x)) and is_physical(x[:split])):
             return self._nominal_estimate(signals, 'identification failed: no physical '
                                                    'estimate found')
+        self._warm = z  # the next estimate starts here
         return Estimate(x[:split], x[split:split + n], x[split + n:],
                         np.sqrt(variance + floor), signals)
 
