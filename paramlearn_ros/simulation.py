@@ -6,7 +6,11 @@ feedback on the reference; the plant (``plant``, the "true" robot) may differ. I
 is at a fixed step with the torque held over each step (a digital controller): the
 feedforward over a step is the reference's mean acceleration ``(v(t+h) - v(t)) / h``, so a
 matched model reproduces the reference velocity exactly at the step instants and the
-position to O(h^2) per step (about 2e-7 rad after a 1 s trial at 1 ms).
+position to O(h^2) per step (about 2e-7 rad after a 1 s trial at 1 ms). :class:`Effects`
+adds what a real robot has (actuator lag and delay, sensor noise: the controller then acts
+on what it measures), and the plant may be integrated by another engine
+(:class:`~paramlearn_ros.true_robot.MujocoPlant`); a result keeps the measured values and
+the ground truth apart.
 
 Pure numpy and Pinocchio: no ROS here.
 """
