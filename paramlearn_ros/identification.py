@@ -14,10 +14,13 @@ Coulomb [N m] friction. What is estimated, and how (issue 7, item 2):
   Friction is bounded ``b, c >= 0``. Masses are positive, link inertias PD, and so M(q) is PD
   along every path.
 - **Regularized by what the data supports.** A Gaussian prior: ``theta ~ N(0, s^2)``
-  (``s = prior_scale``, relative change) and friction ``~ N(nominal, (s tau_rms)^2)`` in
-  torque units. The data term weighs each joint by ``1 / sigma_j^2``, its residual variance
-  re-estimated from the fit (a few empirical-Bayes rounds): where the data is informative it
-  rules, where it is silent (or the model cannot explain it) the nominal stays.
+  (``s = prior_scale``, a relative change), viscous friction ``~ N(nominal, (s tau_rms /
+  qd_rms)^2)`` and Coulomb ``~ N(nominal, (s tau_rms)^2)`` per joint. The data term weighs
+  joint j by ``g / sigma_j^2``: ``sigma_j`` its residual torque sigma, re-estimated from
+  the fit (empirical Bayes, up to 4 rounds; floored at 1e-6 of the RMS torque), ``g`` the
+  filter's noise gain (filtered samples are correlated over ~1/g samples; 1 unfiltered).
+  Where the data is informative it rules; where it is silent, or the model cannot explain
+  it (large sigma), the nominal stays. Each estimate starts from the previous one.
 - **Signals as a controller has them.** Every record is regressed twice: as recorded, and
   filtered (:func:`filtered_signals`: q smoothed and differentiated by a zero-phase cubic
   Savitzky-Golay filter over ``smoothing`` [s], tau filtered alike so that both sides of

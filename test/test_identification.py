@@ -8,12 +8,12 @@ import pinocchio as pin
 import pytest
 from scipy.signal import savgol_filter
 
-from core_fixtures import THETA0, paper_setup
+from core_fixtures import THETA0, numeric_jacobian, paper_setup
 from paramlearn_ros.adaptation import ControllerSettings, SimulatedTrials
 from paramlearn_ros.bench_identification import main, report
 from paramlearn_ros.identification import (
-    Identification, filtered_signals, inertial_from_pseudo, is_physical, pseudo_inertia,
-    validate)
+    Identification, _body_parameters, _nominal_factor, filtered_signals, inertial_from_pseudo,
+    is_physical, pseudo_inertia, validate)
 from paramlearn_ros.learning import ModelExecutor, learn_optimal
 from paramlearn_ros.setup_config import build_setup, node_parameters, resolve_urdf
 from paramlearn_ros.simulation import TrialRecord
@@ -132,6 +132,17 @@ def test_physical_means_a_real_mass_distribution():
     assert not is_physical(negative_mass) and not is_physical(triangle)
     with pytest.raises(ValueError):
         is_physical(rod[:7])
+
+
+def test_log_cholesky_coordinates_are_zero_at_the_nominal_and_differentiated_exactly():
+    rod = paper_setup().robot.inertial_parameters()[:10]
+    factor = _nominal_factor(rod)
+    parameters, gradient = _body_parameters(factor, np.zeros(10))
+    assert np.allclose(parameters, rod, atol=1e-12)
+    theta = np.random.default_rng(2).normal(scale=0.3, size=10)
+    reference = numeric_jacobian(lambda z: _body_parameters(factor, z)[0], theta)
+    assert np.allclose(_body_parameters(factor, theta)[1], reference, atol=1e-8)
+    assert is_physical(_body_parameters(factor, 5 * theta)[0])  # any theta is a body
 
 
 # ------------------------------------------------------------ regressor and signals
