@@ -19,6 +19,7 @@ parameters) describes how the true robot differs from the nominal :class:`RobotM
 Unknown keys and bad values are a ``ValueError``. Pure numpy, Pinocchio and MuJoCo: no ROS.
 """
 
+import array
 import xml.etree.ElementTree as ElementTree
 from dataclasses import dataclass, field
 
@@ -96,7 +97,8 @@ def _check_value(name, value, size=None):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
             raise ValueError(f'noise_seed must be an integer >= 0, got {value!r}')
         return int(value)
-    if kind.endswith('vector') and isinstance(value, (list, tuple, np.ndarray)):
+    sequence = isinstance(value, (list, tuple, np.ndarray, array.array))
+    if kind.endswith('vector') and sequence:
         values = [_number(name, v) for v in value]
         if not values or (size is not None and len(values) != size):
             raise ValueError(f'{name} must be a scalar or {size or "one per joint"} values, '
@@ -106,7 +108,7 @@ def _check_value(name, value, size=None):
     if any(v <= 0 if kind.startswith('positive') else v < 0 for v in values):
         raise ValueError(f'{name} must be {"> 0" if kind.startswith("positive") else ">= 0"},'
                          f' got {value!r}')
-    return values if isinstance(value, (list, tuple, np.ndarray)) else values[0]
+    return values if sequence else values[0]
 
 
 def check_scenario(values, size=None, name='scenario'):

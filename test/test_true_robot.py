@@ -1,6 +1,8 @@
 """The simulator's true robot (issue 7): scenario keys, link lengths, actuators, sensor
 noise and the MuJoCo engine, against closed forms and an independent re-integration."""
 
+import array
+
 import numpy as np
 import pytest
 
@@ -59,6 +61,16 @@ def test_bad_values_and_unknown_keys_are_refused(trial, scenario, message):
     robot, _, _ = trial
     with pytest.raises(ValueError, match=message):
         TrueRobot.from_scenario(robot, scenario)
+
+
+def test_ros_arrays_and_integers_are_values_too():
+    # rclpy gives array parameters as array.array, YAML gives 2 for 2.0
+    checked = check_scenario({'coulomb_friction': array.array('d', [0.5, 1.0, 0.5, 1.0]),
+                              'link_scale': 1, 'noise_seed': np.int64(3)}, 4)
+    assert checked == {'coulomb_friction': [0.5, 1.0, 0.5, 1.0], 'link_scale': 1.0,
+                       'noise_seed': 3}
+    with pytest.raises(ValueError, match='number'):
+        check_scenario({'link_scale': [True] * 4}, 4)  # a ROS bool array
 
 
 def test_scenarios_file_has_the_issue_cases(tmp_path):
