@@ -26,8 +26,9 @@ Coulomb [N m] friction. What is estimated, and how (issue 7, item 2):
   Savitzky-Golay filter over ``smoothing`` [s], tau filtered alike so that both sides of
   the dynamics see the same filter, half a window dropped at each end; the record's own
   qd and qdd unused). The estimate uses the treatment whose linear regression fits better
-  relative to its torque: an exact simulation fits as recorded; encoder noise through
-  finite differences (qdd noise ~ sigma / dt^2) only once filtered.
+  relative to its torque, the filtered residual referred to unfiltered samples (divided
+  by the noise gain): an exact simulation, or torque noise alone, fits best as recorded;
+  encoder noise through finite differences (qdd noise ~ sigma / dt^2) only once filtered.
 - **Never raises on bad data** except ``ValueError`` for a malformed record; a numerical
   failure yields the nominal model with a reason (:attr:`Estimate.reason`).
 
@@ -219,12 +220,15 @@ class _Normals:
         return np.maximum(rss, 0.0) / self.samples
 
     def relative_misfit(self):
-        """RMS residual of the (barely regularized) linear least squares, relative to the
-        RMS torque: how well these signals fit the regressor at all."""
+        """RMS residual of the (barely regularized) linear least squares, referred to
+        unfiltered samples (its variance divided by the noise gain, so that filtering white
+        noise alone does not count as a better fit), relative to the RMS torque: how well
+        these signals fit the regressor at all."""
         normal, moment = self.normal.sum(axis=0), self.moment.sum(axis=0)
         ridge = 1e-10 * (np.diag(normal) + np.mean(np.diag(normal)))
         x = np.linalg.solve(normal + np.diag(ridge), moment)
-        return float(np.sqrt(np.sum(self.residual_variance(x))
+        gain = self.independent / self.samples
+        return float(np.sqrt(np.sum(self.residual_variance(x)) / gain
                              / max(np.sum(self.energy) / self.samples, 1e-300)))
 
 

@@ -250,6 +250,16 @@ def test_noisy_planar4_identification_is_physical_and_predicts_better(planar, sc
         assert np.allclose(estimate.coulomb, 0.5, atol=0.15)
 
 
+@pytest.mark.parametrize('noise, signals', [
+    ({'torque_noise': 0.001}, 'raw'), ({'encoder_noise': 1e-8}, 'filtered')])
+def test_the_signals_are_filtered_only_when_the_encoder_is_noisy(planar, noise, signals):
+    """Torque noise alone is no reason to filter (the residual is referred to unfiltered
+    samples); encoder noise, even 1e-8 rad, is (finite-difference qdd)."""
+    identification, _ = identified(planar, TrueRobot.from_scenario(planar.robot,
+                                                                   dict(MILD, **noise)))
+    assert identification.estimate().signals == signals
+
+
 def test_noisy_panda_identification_is_physical_and_predicts_better(panda):
     true_robot = TrueRobot.from_scenario(panda.robot, dict(MILD, **NOISE))
     identification, trials = identified(panda, true_robot)
