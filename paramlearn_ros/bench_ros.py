@@ -13,6 +13,11 @@ Parts (``--parts``, all by default):
 - ``query`` — interpolation queries against a store of ``--store-size`` synthetic tasks
   (bulk-filled with :meth:`KnowledgeStore.add_many`), and the store's memory (RSS of the
   process, and the index size it reports).
+- ``load`` — the system under load, with a cheap goal: the first Table 2 goal, learned once,
+  so every later goal is a revisit of one trial. A burst of ``--burst`` goals on the topic
+  at once, then ``--load-rate`` goals/s for ``--load-seconds`` (each goal must get exactly
+  one final status: converged, or rejected when the queue is full), then as many queries/s
+  on the query service for as long (latency; none may go unanswered).
 
 Times in ms unless named ``_s``.
 """
@@ -37,14 +42,17 @@ from .commands import System, scenario_parameters
 from .paper_example import TABLE2_GOALS
 from .knowledge import KnowledgeStore, LearnedTask
 from .learning import LinearEndpoint, ReducedProblem, random_final_joints
+from .ros_messages import FINAL_STATES
 from .ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_values, stamp_id,
                          trajectory_message)
 from .setup_config import build_setup, node_parameters
 from .simulation import reference_from_theta
 
-PARTS = ('round_trip', 'goals', 'demo', 'query')
+PARTS = ('round_trip', 'goals', 'demo', 'query', 'load')
 TARGETS = {'round_trip_median_ms': 30.0, 'real_time_factor_median': 50.0, 'demo_s': 60.0,
-           'query_median_ms': 10.0}  # issue 3
+           'query_median_ms': 10.0,  # issue 3
+           'burst_goals_without_one_final_status': 0, 'stream_goals_without_one_final_status': 0,
+           'load_query_p99_ms': 5.0, 'load_queries_unanswered': 0}  # issue 8
 REPLY_TIMEOUT = 10.0  # [s]
 
 
@@ -60,6 +68,11 @@ def add_arguments(parser):
                         help='synthetic tasks in the store of the query part')
     parser.add_argument('--queries', type=int, default=200, help='queries measured')
     parser.add_argument('--work-dir', help='database, demo output and logs (default: temp)')
+    parser.add_argument('--burst', type=int, default=1000, help='goals of the load burst')
+    parser.add_argument('--load-rate', type=float, default=100.0,
+                        help='goals/s and queries/s of the load part')
+    parser.add_argument('--load-seconds', type=float, default=60.0,
+                        help='duration of the goal stream and of the query stream [s]')
 
 
 def statistics(values):
@@ -293,7 +306,7 @@ def query_latency(config, store_size, queries, work_dir, log_dir, seed=1):
     latencies = []
     try:
         with LearnerClient(name='bench_query') as client:
-            client.wait_for_system(timeout=120.0, topics=('knowledge_store/query',))
+            client.wait_for_system(timeout=120.0, topics=(), learner=False)
             ready_s = time.perf_counter() - started
             success, message = client.call('knowledge_store/summary', timeout=30.0)
             summary = json.loads(message)
@@ -324,6 +337,68 @@ def _first_answer(client, goal, timeout=30.0):
                 raise
 
 
+# ----------------------------------------------------------------------- load
+def load(config, burst, rate, seconds, log_dir, goal=TABLE2_GOALS[0], seed=2):
+    """Goals and queries under load (the module docstring); times in ms."""
+    with System(config, {'knowledge_store': {'database': ':memory:'}}, log_dir=log_dir), \
+            LearnerClient(name='bench_load') as client:
+        client.wait_for_system(timeout=120.0)
+        first = client.send_goal(goal, timeout=120.0)
+        if first.get('state') != 'converged':
+            raise RuntimeError(f'the load goal {goal} did not converge: {first}')
+        report = {'goal': list(goal), 'first_trials': first['trials']}
+        started = time.perf_counter()
+        ids = [client.send_goal(goal, wait=False) for _ in range(burst)]
+        report['burst'] = _finals(client, ids, started, 60.0 + burst * 0.1)
+        started = time.perf_counter()
+        ids = []
+        for k in range(int(rate * seconds)):
+            client.spin_until(lambda: time.perf_counter() >= started + k / rate, 1.0)
+            ids.append(client.send_goal(goal, wait=False))
+        report['stream'] = _finals(client, ids, started, 60.0 + seconds)
+        report['stream']['rate_per_s'] = rate
+        report['queries'] = _query_stream(client, goal, rate, seconds, seed)
+    return report
+
+
+def _finals(client, ids, started, timeout):
+    """Final statuses of ``ids``: counts by state, goals without exactly one, wall time."""
+    wanted, finals = set(ids), {}
+
+    def arrived():
+        while client.statuses:
+            status = client.statuses.pop(0)
+            if status.get('goal_id') in wanted and status.get('state') in FINAL_STATES:
+                finals.setdefault(status['goal_id'], []).append(status['state'])
+        return len(finals) == len(wanted)
+    client.spin_until(arrived, timeout)
+    client.spin_until(lambda: arrived() and False, 1.0)  # late duplicates would show here
+    states = [s for found in finals.values() for s in found]
+    return {'goals': len(ids), 'states': {s: states.count(s) for s in sorted(set(states))},
+            'without_one_final_status': sum(len(finals.get(i, [])) != 1 for i in wanted),
+            'wall_s': time.perf_counter() - started}
+
+
+def _query_stream(client, goal, rate, seconds, seed):
+    """``rate`` queries/s near ``goal`` for ``seconds``: latency and unanswered calls."""
+    rng = np.random.default_rng(seed)
+    latencies, unanswered = [], 0
+    started = time.perf_counter()
+    for k in range(int(rate * seconds)):
+        client.spin_until(lambda: time.perf_counter() >= started + k / rate, 1.0)
+        asked = np.asarray(goal) + 0.01 * rng.standard_normal(len(goal))
+        sent = time.perf_counter()
+        try:
+            client.query(asked, timeout=REPLY_TIMEOUT)
+        except RuntimeError:
+            unanswered += 1
+            continue
+        latencies.append(1e3 * (time.perf_counter() - sent))
+    return {'queries': int(rate * seconds), 'unanswered': unanswered,
+            'latency_ms': statistics(latencies),
+            'p99_ms': float(np.percentile(latencies, 99)) if latencies else float('nan')}
+
+
 # ----------------------------------------------------------------------- run
 def _targets(report):
     checks = {}
@@ -334,6 +409,14 @@ def _targets(report):
         checks['demo_s'] = report['demo']['wall_s']
     if 'query' in report:
         checks['query_median_ms'] = report['query']['query_ms']['median']
+    if 'load' in report:
+        load_report = report['load']
+        checks['burst_goals_without_one_final_status'] = \
+            load_report['burst']['without_one_final_status']
+        checks['stream_goals_without_one_final_status'] = \
+            load_report['stream']['without_one_final_status']
+        checks['load_query_p99_ms'] = load_report['queries']['p99_ms']
+        checks['load_queries_unanswered'] = load_report['queries']['unanswered']
     return {name: {'measured': value, 'target': TARGETS[name],
                    'met': bool(value >= TARGETS[name] if name.startswith('real_time')
                                else value <= TARGETS[name])}
@@ -345,8 +428,10 @@ def run(args):
     unknown = sorted(set(parts) - set(PARTS))
     if unknown:
         raise ValueError(f'unknown parts {unknown}; choose from {PARTS}')
-    if args.trials < 1 or args.queries < 1 or args.store_size < 1:
-        raise ValueError('--trials, --queries and --store-size must be >= 1')
+    if args.trials < 1 or args.queries < 1 or args.store_size < 1 or args.burst < 1:
+        raise ValueError('--trials, --queries, --store-size and --burst must be >= 1')
+    if not (args.load_rate > 0 and args.load_seconds > 0):
+        raise ValueError('--load-rate and --load-seconds must be positive')
     with tempfile.TemporaryDirectory(prefix='paramlearn-bench-ros-') as temporary:
         work = Path(args.work_dir or temporary)
         work.mkdir(parents=True, exist_ok=True)
@@ -367,6 +452,11 @@ def run(args):
             _progress(f'queries against {args.store_size} tasks')
             report['query'] = query_latency(args.config, args.store_size, args.queries, work,
                                             logs / 'query')
+        if 'load' in parts:
+            _progress(f'load: a burst of {args.burst} goals, {args.load_rate:g} goals/s and '
+                      f'queries/s for {args.load_seconds:g} s each')
+            report['load'] = load(args.config, args.burst, args.load_rate, args.load_seconds,
+                                  logs / 'load')
     report['load_average_after'] = os.getloadavg()
     report['targets'] = _targets(report)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -402,6 +492,16 @@ def _print_summary(report):
               f'p90 {q["query_ms"]["p90"]:.2f} ms; store RSS {q["rss_kB"] / 1024:.0f} MiB, '
               f'index {q["index_bytes"] / 2 ** 20:.1f} MiB, ready in '
               f'{q["start_to_ready_s"]:.1f} s')
+    if 'load' in report:
+        r = report['load']
+        for name in ('burst', 'stream'):
+            print(f'load {name}: {r[name]["goals"]} goals -> final states {r[name]["states"]}, '
+                  f'{r[name]["without_one_final_status"]} without exactly one (target 0), '
+                  f'{r[name]["wall_s"]:.1f} s')
+        q = r['queries']
+        print(f'load queries: {q["queries"]} at {r["stream"]["rate_per_s"]:g}/s, p99 '
+              f'{q["p99_ms"]:.2f} ms (target < 5), median {q["latency_ms"].get("median", 0):.2f}'
+              f' ms, {q["unanswered"]} unanswered (target 0)')
     print(f'load average (1, 5, 15 min) before {report["load_average_before"]}, after '
           f'{report["load_average_after"]} on {report["cpus"]} CPUs')
     for name, check in report['targets'].items():

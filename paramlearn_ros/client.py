@@ -64,14 +64,16 @@ class LearnerClient:
             self.executor.spin_once(timeout_sec=min(SPIN_STEP, remaining))
         return True
 
-    def wait_for_system(self, arrivals=None, timeout=30.0, topics=('goal', 'feedforward')):
+    def wait_for_system(self, arrivals=None, timeout=30.0, topics=('goal', 'feedforward'),
+                        store=True, learner=True):
         """Wait until the learner and simulator subscribe to ``topics``, the store's query
-        service and the learn_goal action are up, and every subscription of ``arrivals``
-        (a bench's own) has matched its publisher."""
+        service (``store``) and the learn_goal action (``learner``) are up, and every
+        subscription of ``arrivals`` (a bench's own) has matched its publisher."""
         def ready():
             return (all(self.node.count_subscribers(self.node.resolve_topic_name(t)) > 0
                         for t in topics)
-                    and self.query_client.service_is_ready() and self.action.server_is_ready()
+                    and (not store or self.query_client.service_is_ready())
+                    and (not learner or self.action.server_is_ready())
                     and (arrivals is None or arrivals.heard()))
         if not self.spin_until(ready, timeout):
             raise RuntimeError(f'the system did not come up within {timeout:g} s')

@@ -80,3 +80,25 @@ def test_targets_name_what_was_measured(report):
         assert check['met'] == (check['measured'] >= check['target']
                                 if check is targets['real_time_factor_median']
                                 else check['measured'] <= check['target'])
+
+
+def test_load_part_reports_one_final_status_per_goal_and_every_query(tmp_path):
+    parser = argparse.ArgumentParser()
+    bench_ros.add_arguments(parser)
+    args = parser.parse_args(['--json', str(tmp_path / 'load.json'), '--parts', 'load',
+                              '--burst', '40', '--load-rate', '20', '--load-seconds', '1',
+                              '--work-dir', str(tmp_path / 'work')])
+    with ros_environment(4):
+        assert bench_ros.run(args) == 0
+    report = json.loads((tmp_path / 'load.json').read_text())
+    load = report['load']
+    for name, goals in (('burst', 40), ('stream', 20)):
+        assert load[name]['goals'] == goals == sum(load[name]['states'].values())
+        assert load[name]['without_one_final_status'] == 0
+        assert set(load[name]['states']) <= {'converged', 'rejected'}
+    assert load['queries']['queries'] == 20 and load['queries']['unanswered'] == 0
+    assert load['queries']['latency_ms']['count'] == 20
+    targets = report['targets']
+    assert targets['burst_goals_without_one_final_status'] == {'measured': 0, 'target': 0,
+                                                               'met': True}
+    assert targets['load_query_p99_ms']['measured'] == load['queries']['p99_ms']

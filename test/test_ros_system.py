@@ -9,6 +9,7 @@ with SIGKILL where a crash is the point.
 
 import hashlib
 import json
+import signal
 import sqlite3
 import time
 
@@ -131,7 +132,9 @@ def probe(system, files):
         _until_linked(probe, [2.0, 1.5], [])
         empty = files / 'snapshot.db'
         KnowledgeStore(empty).close()
-        assert probe.client.call('knowledge_store/load') == (True, f'loaded 0 tasks from {empty}')
+        key = paper_setup().knowledge_key
+        assert probe.client.load() == (True, f'loaded 0 tasks of {key} from {empty} '
+                                             '(0 in the file)')
         empty.unlink()
         yield probe
     finally:
@@ -243,6 +246,26 @@ def test_new_goal_near_learned_ones_needs_fewer_model_iterations_than_cold(syste
     learned.append(warm)
 
 
+def test_a_paused_store_means_stored_false_and_the_task_is_not_committed_later(system,
+                                                                               probe):
+    """SIGSTOP the store: the goal converges cold with ``stored: False``; after SIGCONT
+    the store takes the request past its deadline and refuses it: nothing is committed."""
+    before = probe.summary()['tasks']
+    goal = [1.2, 1.8]
+    store = system.processes['knowledge_store']
+    store.send_signal(signal.SIGSTOP)
+    try:
+        status, _ = probe.goal(goal)
+    finally:
+        store.send_signal(signal.SIGCONT)
+    assert status['state'] == 'converged' and status['stored'] == 'False'
+    assert status['knowledge'] == []  # the query timed out too: a cold start
+    probe.spin_until(lambda: False, 1.0)  # the store works off what queued meanwhile
+    assert probe.summary()['tasks'] == before
+    found = probe.client.query(goal)
+    assert found is None or min(n['distance'] for n in found['neighbours']) > 0.0
+
+
 # --------------------------------------------------------------- bad inputs
 @pytest.mark.parametrize('goal, frame, reason', [
     ([float('nan'), 1.0], '', 'not finite'),
@@ -309,7 +332,8 @@ def test_save_writes_a_snapshot_and_load_replaces_the_contents(probe, learned, f
                           [0.5, 2.5], theta, 1.0, 3))
     other.close()
     success, message = probe.client.call('knowledge_store/load')
-    assert success and message == f'loaded 1 tasks from {snapshot}'
+    assert success and message == (f'loaded 1 tasks of {setup.knowledge_key} from '
+                                   f'{snapshot} (1 in the file)')
     assert probe.summary()['tasks'] == 1
     found = probe.client.query([1.0, 1.0])
     np.testing.assert_allclose([found['theta'][k] for k in _theta_labels(len(theta))], theta)
@@ -427,5 +451,48 @@ def _wait_for_simulator(probe, timeout=20.0):
             probe.spin_until(lambda: False, 1.2)
             return
         except AssertionError:
+            if time.monotonic() > deadline:
+                raise
+
+
+# ------------------------------------------------- two stores, one database
+def test_two_stores_in_namespaces_on_one_database_count_their_own_key(domain, tmp_path):
+    database = tmp_path / 'shared.db'
+    setup = paper_setup()
+    shared = KnowledgeStore(database)
+    rng = np.random.default_rng(5)
+    for robot, count in (('arm1', 3), ('arm2', 2)):
+        for _ in range(count):
+            shared.add(LearnedTask(f'{robot}|tip|x,y', setup.structure, setup.q0, setup.qd0,
+                                   rng.uniform(0.5, 2.0, 2), rng.normal(size=setup.structure.dim),
+                                   1.0, 1))
+    shared.close()
+    systems = [System(CONFIG, {'knowledge_store': {'database': str(database),
+                                                   'robot_name': robot}},
+                      namespace=f'/{robot}', log_dir=tmp_path / robot).start(['knowledge_store'])
+               for robot in ('arm1', 'arm2')]
+    try:
+        for robot, count in (('arm1', 3), ('arm2', 2)):
+            with LearnerClient(f'/{robot}', name='test_counts') as client:
+                summary = _retry(client.summary)
+                key = f'{robot}|tip|x,y'
+                assert (summary['knowledge_key'], summary['tasks']) == (key, count)
+                assert summary['tasks_in_database'] == 5
+                assert [g['robot'] for g in summary['groups']] == [key]
+                assert client.load() == (True, f'loaded {count} tasks of {key} from '
+                                               f'{database} (5 in the file)')
+                assert len(client.query([1.0, 1.0])['neighbours']) == count
+    finally:
+        for system in systems:
+            system.stop()
+
+
+def _retry(call, timeout=20.0):
+    """``call()`` until the freshly started node answers."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return call()
+        except RuntimeError:
             if time.monotonic() > deadline:
                 raise
