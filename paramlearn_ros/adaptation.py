@@ -327,11 +327,14 @@ class _AimLearning:
         self.goal, self.noise, self.noise_step = goal, noise, noise_step
         self.B = np.eye(len(goal))
         self.trials = []  # (theta, measured endpoint [m])
-        self.previous = None  # (aim [m], estimated endpoint [m]) of the last trial
+        self.previous = None  # (theta, estimated endpoint [m]) of the last secant point
 
-    def update(self, memory, problem, theta, endpoint):
-        """Add a trial; returns (aim a_k [m], estimated endpoint [m], trials averaged)."""
-        self.trials.append((theta, endpoint))
+    def add(self, theta, endpoint):
+        self.trials.append((np.asarray(theta, float).copy(), np.asarray(endpoint, float)))
+
+    def estimate(self, memory, problem):
+        """(aim a_k [m], estimated endpoint [m], trials averaged) of the last trial."""
+        theta, endpoint = self.trials[-1]
         aim = memory.predict(problem, theta)
         residuals = [endpoint - aim]
         if self.noise > 0:  # average the residuals of trials aimed here, within the noise
@@ -340,20 +343,56 @@ class _AimLearning:
                 if np.linalg.norm(earlier - aim) >= self.noise_step:
                     break
                 residuals.append(measured - earlier)
-        estimate = aim + np.mean(residuals, axis=0)
+        return aim, aim + np.mean(residuals, axis=0), len(residuals)
+
+    def secant(self, memory, problem, aim, estimate):
+        """Broyden's update of B from the previous secant point to this one."""
         if self.previous is not None:
-            previous_aim = memory.predict(problem, self.previous[0])
-            step = aim - previous_aim
-            if float(step @ step) > max(self.noise_step, 1e-12) ** 2:  # secant (Broyden)
+            step = aim - memory.predict(problem, self.previous[0])
+            if float(step @ step) > max(self.noise_step, 1e-12) ** 2:
                 change = estimate - self.previous[1]
                 B = self.B + np.outer(change - self.B @ step, step) / float(step @ step)
                 self.B = B if np.linalg.cond(B) < 1e3 else np.eye(len(step))
-        self.previous = (theta, estimate)
-        return aim, estimate, len(residuals)
+        self.previous = (self.trials[-1][0], estimate)
 
     def next_aim(self, aim, estimate):
         """The aim [m] that the secant model says reaches the goal."""
         return aim - np.linalg.solve(self.B, estimate - self.goal)
+
+
+def _estimate(aims, memory, problem):
+    """:meth:`_AimLearning.estimate`, on the nominal model when the identified one fails."""
+    try:
+        return aims.estimate(memory, problem)
+    except NUMERICAL_ERRORS as error:
+        memory.reject_plant(f'its prediction failed ({error})')
+        aims.B = np.eye(len(aims.goal))
+        return aims.estimate(memory, problem)
+
+
+def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds, tolerance,
+               session):
+    """The plan of the next trial, (theta or None, reason): the predictor's optimum at the
+    secant model's aim, seeded locally (the last plan's and the measured final joints),
+    then by every seed; an identified plant without a plan is dropped for the nominal."""
+    theta = aims.trials[-1][0]
+    local = [problem.final_joints(theta), measured.q_final]
+    while True:
+        try:
+            target = aims.next_aim(aim, estimate)
+            for starts in (local, local + list(seeds)):
+                planned, iterations, reason = _plan_for_aim(problem, criterion, memory, target,
+                                                            theta, starts, tolerance)
+                session.result.model_iterations += iterations
+                if planned is not None:
+                    return planned, ''
+        except NUMERICAL_ERRORS as error:
+            reason = f'the plan failed ({error})'
+        if memory.plant is None:
+            return None, reason
+        memory.reject_plant(f'no plan on it ({reason})')
+        aims.B = np.eye(len(aims.goal))
+        aim, estimate, _ = aims.estimate(memory, problem)
 
 
 def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance):
@@ -414,11 +453,8 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
         measured = session.trial(theta, 'learning')
         while True:
             memory.observe(problem, measured)
-            try:
-                aim, estimate, count = aims.update(memory, problem, theta, measured.endpoint)
-            except NUMERICAL_ERRORS as error:
-                memory.reject_plant(f'its prediction failed ({error})')
-                aim, estimate, count = aims.update(memory, problem, theta, measured.endpoint)
+            aims.add(theta, measured.endpoint)
+            aim, estimate, count = _estimate(aims, memory, problem)
             error = estimated_error(estimate - goal, endpoint_noise, count)
             errors.append(error)
             if best is None or error < best[0]:
@@ -426,16 +462,17 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             if error < tolerance:
                 memory.remember(goal, estimate, aim - estimate, theta)
                 return session.finish(True, _notes(notes, memory))
-            stalled = _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
-            planned, reason = None, stalled
-            if not stalled:
+            planned = None
+            reason = _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
+            if not reason:
                 try:
-                    planned, iterations, reason = _plan_for_aim(
-                        problem, criterion, memory, aims.next_aim(aim, estimate), theta,
-                        [measured.q_final] + seeds, tolerance)
-                    session.result.model_iterations += iterations
-                except NUMERICAL_ERRORS as error:
-                    planned, reason = None, f'the plan failed ({error})'
+                    aims.secant(memory, problem, aim, estimate)
+                except NUMERICAL_ERRORS as failure:
+                    memory.reject_plant(f'its prediction failed ({failure})')
+                    aims.B = np.eye(len(goal))
+                    aim, estimate, count = aims.estimate(memory, problem)
+                planned, reason = _next_plan(problem, criterion, memory, aims, aim, estimate,
+                                             measured, seeds, tolerance, session)
             if planned is None:
                 notes.append(f'plain endpoint learning from trial {errors.index(best[0]) + 1} '
                              f'after trial {len(errors)}: {reason}')
@@ -520,10 +557,12 @@ def true_optimum(problem, criterion, settings, plant, theta_start=None, starts=4
     SLSQP in theta with the endpoint Jacobian ``J(q_T) d q_T / d theta`` of the simulated
     controller on ``plant`` (:func:`closed_loop_sensitivity`), started from ``theta_start``
     and from the ``starts`` cheapest distinct optima of the model among ``random_starts``
-    seeds. Joint limits are not imposed (check the path with :func:`path_excursion`).
-    Returns (theta, cost) of the best start reaching the goal to 1e-8 m, or (None, inf).
+    seeds. ``plant`` (a RobotModel) is the whole true robot: its kinematics (e.g. scaled
+    links) place the tip. Joint limits are not imposed (check the path with
+    :func:`path_excursion`). Returns (theta, cost) of the best start reaching the goal to
+    1e-8 m, or (None, inf).
     """
-    robot, goal = problem.robot, problem.goal
+    robot, goal = plant, problem.goal
     seeds = list(random_final_joints(problem, random_starts, seed)) if random_starts else []
     candidates = (_distinct_model_optima(problem, criterion, seeds, starts)
                   if seeds and starts else [])
@@ -547,7 +586,7 @@ def true_optimum(problem, criterion, settings, plant, theta_start=None, starts=4
                           jac=True, method='SLSQP',
                           constraints=[{'type': 'eq', 'fun': lambda th: linearised(th)[0],
                                         'jac': lambda th: linearised(th)[1]}],
-                          options={'ftol': 1e-12, 'maxiter': 200})
+                          options={'ftol': 1e-10, 'maxiter': 60})
         error = np.linalg.norm(settings.run(problem, plant, result.x).endpoint - goal)
         cost = criterion.value(result.x)
         if error < 1e-8 and cost < best_cost:

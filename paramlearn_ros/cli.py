@@ -27,6 +27,7 @@ BENCHES = {
     'ros': ('bench_ros', 'Trial round trip and knowledge-store query latency over ROS.'),
     'compare': ('bench_compare', 'Baselines side by side: local pseudoinverse, paper, ours.'),
     'goals': ('bench_goals', 'Goals from a CSV file through the full ROS system.'),
+    'robust': ('bench_robust', 'A robot unlike its model: ours, plain, paper per case.'),
 }
 
 
