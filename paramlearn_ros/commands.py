@@ -20,7 +20,7 @@ import yaml
 from .client import LearnerClient
 from .paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
 from .setup_config import config_path
-from .supervision import PARENT_VARIABLE, Backoff, GoalWatch
+from .supervision import PARENT_VARIABLE, Backoff, GoalWatch, set_death_signal
 from .trial_auth import KEY_VARIABLE, new_key
 
 NODES = ('knowledge_store', 'simulator', 'learner')
@@ -90,11 +90,12 @@ class System:
 
     def _spawn(self, node, environment):
         if self.log_dir is None:
-            return subprocess.Popen(self.command(node), env=environment)
+            return subprocess.Popen(self.command(node), env=environment,
+                                    preexec_fn=set_death_signal)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         with open(self.log_dir / f'{node}.log', 'ab') as output:  # the child keeps its copy
             return subprocess.Popen(self.command(node), env=environment, stdout=output,
-                                    stderr=subprocess.STDOUT)
+                                    stderr=subprocess.STDOUT, preexec_fn=set_death_signal)
 
     def stop(self, nodes=None, timeout=10.0):
         """SIGINT, then SIGTERM and SIGKILL after ``timeout`` [s]."""

@@ -656,14 +656,22 @@ class LearnerNode(Node):
 
     def _simulator_on_graph(self):
         """The graph shows the node ``simulator`` of this namespace subscribed to
-        ``feedforward`` and publishing ``simulator/status`` (not merely some node)."""
+        ``feedforward`` and publishing ``simulator/status`` (not merely some node), and
+        every endpoint the graph shows on the trial topics is matched with ours (a restarted
+        simulator is discovered before it is matched; a trial sent between would be lost)."""
         namespace = self.get_namespace()
 
         def ours(endpoints):
             return any(e.node_name == 'simulator' and e.node_namespace == namespace
                        for e in endpoints)
-        return (ours(self.get_subscriptions_info_by_topic(self.feedforward_pub.topic_name))
-                and ours(self.get_publishers_info_by_topic(self._simulator_sub.topic_name)))
+        readers = self.get_subscriptions_info_by_topic(self.feedforward_pub.topic_name)
+        if not ours(readers) or self.feedforward_pub.get_subscription_count() < len(readers):
+            return False
+        for subscription in [*self._trial_replies, self._simulator_sub]:
+            writers = self.get_publishers_info_by_topic(subscription.topic_name)
+            if subscription.get_publisher_count() < len(writers):
+                return False
+        return ours(self.get_publishers_info_by_topic(self._simulator_sub.topic_name))
 
     def _wait_for_subscriber(self, publisher, timeout, replies=(), ready=lambda: True):
         """Until ``publisher`` reaches a subscriber and each subscription of the ``replies``

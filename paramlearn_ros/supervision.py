@@ -22,12 +22,19 @@ PARENT_VARIABLE = 'PARAMLEARN_SUPERVISOR_PID'  # set by System for its children
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
+def set_death_signal():
+    """Ask Linux to send this process SIGTERM when the thread that started it exits (kept
+    across exec; harmless elsewhere). System runs it in each child between fork and exec."""
+    if sys.platform.startswith('linux'):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
+
+
 def die_with_parent():
-    """Ask Linux to send this process SIGTERM when its parent exits (harmless elsewhere);
-    exit now if the supervisor that started it is already gone."""
+    """:func:`set_death_signal`, and exit now if the supervisor that started this process
+    (``PARAMLEARN_SUPERVISOR_PID``) is already gone."""
     if not sys.platform.startswith('linux'):
         return
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    set_death_signal()
     parent = os.environ.get(PARENT_VARIABLE)
     if parent and os.getppid() != int(parent):
         sys.exit(f'{sys.argv[0]}: the supervisor {parent} is gone')

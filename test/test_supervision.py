@@ -1,0 +1,188 @@
+"""Supervision: ``paramlearn up`` as a user runs it, signalled and with its nodes killed.
+
+``up`` runs a configuration whose simulator replays every trial in real time (T = 1 s), so a
+trial is in flight long enough to kill a node during it, with a trial timeout of 2 s. Node
+process ids are read from the line ``up`` prints at start and after each restart. Every wait
+has a timeout.
+"""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import yaml
+from trajectory_msgs.msg import JointTrajectory
+
+from paramlearn_ros.client import LearnerClient
+from paramlearn_ros.setup_config import config_path
+from ros_fixtures import ByStamp, ros_environment
+
+OFFSET = 3  # shared with test_ros_trust (modules run one after the other)
+TRIAL_TIMEOUT = 2.0  # [s] of the learner here
+STOP_S = 5.0  # nodes stop within this after a signal [s]
+GOAL_TIMEOUT = 60.0
+
+
+@pytest.fixture(scope='module')
+def domain():
+    with ros_environment(OFFSET) as domain_id:
+        yield domain_id
+
+
+@pytest.fixture(scope='module')
+def config(tmp_path_factory):
+    """planar4.yaml with a real-time simulator and a short trial timeout."""
+    document = yaml.safe_load(config_path('planar4.yaml').read_text())
+    document['/**/simulator']['ros__parameters']['real_time'] = True
+    document['/**/learner']['ros__parameters'].update(trial_timeout=TRIAL_TIMEOUT,
+                                                      random_starts=4)
+    path = tmp_path_factory.mktemp('supervision') / 'paced.yaml'
+    path.write_text(yaml.dump(document, Dumper=_Quoting))
+    return path
+
+
+class _Quoting(yaml.SafeDumper):
+    """Quotes every string: rcl's YAML reads a bare y as a boolean."""
+
+
+_Quoting.add_representer(
+    str, lambda dumper, text: dumper.represent_scalar('tag:yaml.org,2002:str', text, style="'"))
+
+
+def alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return not _zombie(pid)
+
+
+def _zombie(pid):
+    try:
+        with open(f'/proc/{pid}/stat') as stream:
+            return stream.read().rsplit(')', 1)[1].split()[0] == 'Z'
+    except OSError:
+        return False
+
+
+def wait_for(predicate, timeout):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+class Up:
+    """``paramlearn up`` in a child process; its output lines and the nodes' pids."""
+
+    def __init__(self, config, work):
+        self.process = subprocess.Popen(
+            [sys.executable, '-m', 'paramlearn_ros.cli', 'up', '--config', str(config),
+             '--database', str(work / 'knowledge.db'), '--log-dir', str(work / 'logs')],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines = []
+        self.pids = {}
+        threading.Thread(target=self._read, daemon=True).start()
+        assert wait_for(lambda: len(self.pids) == 3, 30.0), self.lines
+
+    def _read(self):
+        for line in self.process.stdout:
+            self.lines.append(line)
+            for node, pid in re.findall(r'(\w+) (?:restarted )?\(pid (\d+)\)', line):
+                self.pids[node] = int(pid)
+
+    def stop(self):
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait(10.0)
+        for pid in self.pids.values():  # never leave a node behind, whatever failed
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.fixture
+def up(domain, config, tmp_path):
+    running = Up(config, tmp_path)
+    try:
+        yield running
+    finally:
+        running.stop()
+
+
+@pytest.mark.parametrize('number', [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_a_stop_signal_to_up_stops_every_node_within_5_s(up, number):
+    nodes = list(up.pids.values())
+    assert all(alive(pid) for pid in nodes)
+    up.process.send_signal(number)
+    started = time.monotonic()
+    assert up.process.wait(STOP_S + 1.0) == 0
+    assert wait_for(lambda: not any(alive(pid) for pid in nodes), 0.5)
+    assert time.monotonic() - started < STOP_S + 1.0
+    assert any(signal.Signals(number).name in line for line in up.lines)
+
+
+def test_nodes_die_with_up_when_it_is_killed(up):
+    nodes = list(up.pids.values())
+    up.process.kill()  # SIGKILL: up cannot stop them; PR_SET_PDEATHSIG does
+    up.process.wait(5.0)
+    assert wait_for(lambda: not any(alive(pid) for pid in nodes), STOP_S)
+
+
+def _in_flight(client, feedforwards, goal):
+    """Send ``goal`` on the topic; its id once its first trial is on its way."""
+    before = set(feedforwards.messages)
+    goal_id = client.send_goal(goal, wait=False)
+    assert client.spin_until(lambda: set(feedforwards.messages) - before, 10.0)
+    return goal_id
+
+
+def _final(client, goal_id, timeout):
+    final = {}
+
+    def arrived():
+        while client.statuses:
+            status = client.statuses.pop(0)
+            if status.get('goal_id') == goal_id and status.get('state') in (
+                    'converged', 'failed', 'rejected', 'canceled'):
+                final.update(status)
+        return bool(final)
+    assert client.spin_until(arrived, timeout), f'goal {goal_id}: no final status'
+    return final
+
+
+def _endpoints(client, node):
+    """Endpoint ids of ``node``'s subscription to its input (goal or feedforward)."""
+    topic = {'learner': '/goal', 'simulator': '/feedforward'}[node]
+    return {bytes(e.endpoint_gid) for e in client.node.get_subscriptions_info_by_topic(topic)
+            if e.node_name == node}
+
+
+@pytest.mark.parametrize('node, reason', [('simulator', 'simulator did not answer'),
+                                          ('learner', 'learner exited')])
+def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, node, reason):
+    with LearnerClient(name='test_supervision') as client:
+        feedforwards = ByStamp(client.node, JointTrajectory, 'feedforward')
+        client.wait_for_system(timeout=30.0)
+        warm = client.send_goal([1.8, 1.3], timeout=GOAL_TIMEOUT)
+        assert warm['state'] == 'converged', warm
+        old, before = up.pids[node], _endpoints(client, node)
+        goal_id = _in_flight(client, feedforwards, [1.9, 1.2])
+        os.kill(old, signal.SIGKILL)
+        killed = time.monotonic()
+        status = _final(client, goal_id, TRIAL_TIMEOUT + 2.0)
+        assert status['state'] == 'failed' and reason in status['reason'], status
+        assert time.monotonic() - killed < TRIAL_TIMEOUT + 2.0
+        assert wait_for(lambda: up.pids[node] != old, 5.0), up.lines
+        assert any(f'{node} exited' in line for line in up.lines)
+        # the dead node's endpoints stay on the graph until their lease ends: wait for new ones
+        assert client.spin_until(lambda: _endpoints(client, node) - before, 30.0)
+        status = client.send_goal([1.9, 1.2], timeout=GOAL_TIMEOUT)
+        assert status['state'] == 'converged', status
+        assert all(alive(pid) for pid in up.pids.values())
