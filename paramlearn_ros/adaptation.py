@@ -397,12 +397,20 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
 
 def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance):
     """The J_c optimum whose predicted endpoint is ``aim`` [m]: (theta, iterations, reason);
-    theta None with the reason when the predictor has no plan."""
+    theta None with the reason when the predictor has no plan (an aim out of its reach is
+    not the goal out of reach: the reason says so)."""
     aimed = problem.with_goal(aim)
     if memory.plant is None:
-        return _plan(aimed, criterion, LinearEndpoint.nominal(problem), seeds, 41)
-    return plan_closed_loop(aimed, criterion, memory.settings, memory.plant, theta, seeds,
-                            endpoint_tolerance=0.01 * tolerance)
+        planned, iterations, reason = _plan(aimed, criterion, LinearEndpoint.nominal(problem),
+                                            seeds, 41)
+    else:
+        planned, iterations, reason = plan_closed_loop(
+            aimed, criterion, memory.settings, memory.plant, theta, seeds,
+            endpoint_tolerance=0.01 * tolerance)
+    if 'not reachable' in reason:
+        reason = (f'the aim point {np.round(aim, 6).tolist()} is out of the reach of the '
+                  f'{"model" if memory.plant is None else "identified closed loop"}')
+    return planned, iterations, reason
 
 
 def learn_adaptive(problem, criterion, execute, settings, theta_start=None, knowledge=(),
