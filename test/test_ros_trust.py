@@ -1,10 +1,10 @@
-"""Trust over ROS, in process: forged and inconsistent trial replies.
+"""Trust over ROS, in process: forged and inconsistent trial replies, implausible tasks.
 
 A *forger* node on the same domain reads every ``feedforward`` and answers it at once, before
 the simulator (which first simulates): a goal must still converge on the simulator's replies.
 Two systems: ``/signed`` (learner and simulator share a ``PARAMLEARN_TRIAL_KEY``: replies count
 only when the simulator's signed status names them) and ``/plain`` (no key: replies count when
-they agree with each other).
+they agree with each other). A knowledge store with its default checks in ``/store``.
 """
 
 import threading
@@ -21,10 +21,15 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from core_fixtures import paper_setup
+from core_fixtures import THETA0, paper_setup
+from paramlearn_interfaces.srv import StoreTask
+
+from paramlearn_ros.basis import Structure
+from paramlearn_ros.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.learner_node import LearnerNode
 from paramlearn_ros.ros_common import (diagnostic, diagnostic_values, joint_state_message,
-                                       point_message, stamp_id, trajectory_message)
+                                       point_message, stamp_id, theta_labels,
+                                       trajectory_message)
 from paramlearn_ros.simulator_node import SimulatorNode
 from paramlearn_ros.trial_auth import KEY_VARIABLE, new_key
 from ros_fixtures import domain_id, ros_environment
@@ -114,9 +119,10 @@ def ros():
         signed = _system(context, '/signed')
         patch.delenv(KEY_VARIABLE)
         plain = _system(context, '/plain')
+        store = KnowledgeStoreNode(context=context, namespace='/store')
         forgers = {ns: Forger(context, ns) for ns in ('/signed', '/plain')}
         probe = rclpy.create_node('probe', context=context)
-        nodes = [*signed, *plain, probe, *(f.node for f in forgers.values())]
+        nodes = [*signed, *plain, store, probe, *(f.node for f in forgers.values())]
         executor = MultiThreadedExecutor(num_threads=4, context=context)
         for node in nodes:
             executor.add_node(node)
@@ -168,3 +174,48 @@ def test_a_reply_set_that_disagrees_with_itself_is_ignored(ros):
     assert forger.forged >= 3
     assert status['state'] == 'converged', status
     assert 0.0 < float(status['endpoint_error']) < TOLERANCE
+
+
+# ------------------------------------------------------------------ the store
+def _task(goal=None, theta=THETA0, cost=None, trials=2, structure=None):
+    """A StoreTask request: by default theta0 with its own endpoint and cost (plausible)."""
+    setup = paper_setup()
+    structure = structure or setup.structure
+    problem = setup.problem([0.0, 0.0])
+    request = StoreTask.Request()
+    request.knowledge_key = setup.knowledge_key
+    request.theta_names = theta_labels(setup.robot.joint_names, structure)
+    request.theta = [float(v) for v in theta]
+    request.goal = [float(v) for v in (problem.endpoint(THETA0) if goal is None else goal)]
+    request.q0, request.qd0 = setup.q0.tolist(), setup.qd0.tolist()
+    request.final_time = float(setup.structure.T)
+    request.cost = float(setup.criterion(problem).value(THETA0) if cost is None else cost)
+    request.trials = int(trials)
+    return request
+
+
+def _store(ros, request):
+    probe = ros['probe']
+    if not hasattr(probe, 'store_client'):
+        probe.store_client = probe.create_client(StoreTask, '/store/knowledge_store/store')
+    assert probe.store_client.wait_for_service(timeout_sec=TIMEOUT)
+    future = probe.store_client.call_async(request)
+    assert wait_for(future.done)
+    return future.result()
+
+
+@pytest.mark.parametrize('make, reason', [
+    (lambda: _task(structure=Structure('laguerre', 40, 1.0, 4), theta=np.zeros(160), cost=0.0),
+     'max_structure_size'),
+    (lambda: _task(goal=[0.8, 1.9]), 'from its goal'),  # theta learned for another goal
+    (lambda: _task(cost=0.5), 'disagrees with J_c'),
+    (lambda: _task(cost=-1e9), 'non-negative'),
+    (lambda: _task(theta=np.full(12, 1e300)), 'max_theta'),
+    (lambda: _task(goal=[1e308, 1e308]), 'from its goal'),
+    (lambda: _task(trials=10 ** 9), 'trials'),
+])
+def test_the_store_refuses_an_implausible_task_with_its_reason(ros, make, reason):
+    response = _store(ros, make())
+    assert not response.stored and reason in response.reason, response.reason
+    response = _store(ros, _task())  # and keeps a plausible one
+    assert response.stored, response.reason
