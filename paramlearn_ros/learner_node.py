@@ -636,7 +636,7 @@ class LearnerNode(Node):
         result.cost, result.endpoint_error = fields['cost'], fields['endpoint_error']
         result.knowledge = [int(i) for i in fields.get('knowledge', [])]
         result.stored = bool(fields.get('stored', False))
-        if item.handle is not None:
+        if item.handle is not None and self.executor is not None:  # None: shutting down
             item.handle.execute(self._action_result)  # the executor then answers the client
 
     def _status(self, goal_id, goal, state, **values):
