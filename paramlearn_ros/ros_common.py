@@ -1,12 +1,11 @@
 """What the three nodes share: task parameters and message conversions at the boundary.
 
-Message layouts (README "Interfaces" documents them for users):
+Conventions (README "The ROS graph" documents them for users):
 
-- *Named vector* (sensor_msgs/JointState): ``name[i]`` labels ``position[i]``. Used for the
-  knowledge store's estimate and for learned tasks: theta entries are ``<joint>/<k>`` (the
-  k-th basis coefficient of that joint), goal entries ``goal/<axis>``, neighbours
-  ``neighbour/<task id>`` (value: distance [m]), scalars ``cost``, ``trials``, ``compute_s``.
-- Ids: the ``header.stamp`` of a request is its correlation id; :func:`stamp_id` prints it.
+- theta entries are named ``<joint>/<family>/<k>``, the k-th basis coefficient of that joint
+  (:func:`theta_labels`): QueryKnowledge and StoreTask carry these names with the values.
+- Ids: the ``header.stamp`` of a goal on the topic or of a trial is its id; :func:`stamp_id`
+  prints it. Helpers without Pinocchio live in :mod:`.ros_messages` (re-exported here).
 """
 
 import sys
@@ -22,8 +21,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from .knowledge import KnowledgeError
 from .ros_messages import (  # noqa: F401 (re-exported: the nodes' conversions in one place)
-    AXIS_FIELDS, StampSequence, diagnostic_values, goal_coordinates, point_message, stamp_id,
-    stamp_key)
+    StampSequence, diagnostic_values, goal_coordinates, point_message, stamp_id, stamp_key)
 from .setup_config import TASK_PARAMETERS, build_setup
 from .basis import Structure
 from .simulation import Reference, TrialRecord
@@ -58,7 +56,7 @@ def task_point(message, axes):
     return np.array([getattr(message.point, a) for a in axes], dtype=float)
 
 
-# ----------------------------------------------------------- named vectors
+# ------------------------------------------------------------- theta names
 def theta_labels(joint_names, structure):
     """Names of theta's entries: ``<joint>/<family>/<k>``, the k-th basis coefficient."""
     return [f'{joint}/{structure.family}/{k}' for joint in joint_names
@@ -66,7 +64,7 @@ def theta_labels(joint_names, structure):
 
 
 def theta_from_named(values, joint_names, T):
-    """(Structure, theta) of the ``<joint>/<family>/<k>`` entries of a named vector.
+    """(Structure, theta) of the ``<joint>/<family>/<k>`` entries of {name: value}.
 
     The family and size are read from the names; ValueError unless every joint has the
     same contiguous coefficients 0 .. size-1 of one family.
@@ -85,39 +83,6 @@ def theta_from_named(values, joint_names, T):
         raise ValueError(f'theta entries must give {family} coefficients 0 .. k-1 for every '
                          'joint')
     return structure, pick(values, labels)
-
-
-def class_entries(setup):
-    """Named entries of a task class (initial state and T) that a learned task carries, so
-    that a store configured for another class refuses it: (names, values)."""
-    joints = setup.robot.joint_names
-    names = [f'q0/{j}' for j in joints] + [f'qd0/{j}' for j in joints] + ['final_time']
-    return names, list(setup.q0) + list(setup.qd0) + [setup.structure.T]
-
-
-def named_vector(names, values, stamp, frame_id=''):
-    message = JointState()
-    message.header.stamp = stamp
-    message.header.frame_id = frame_id
-    message.name = list(names)
-    message.position = [float(v) for v in values]
-    return message
-
-
-def read_named(message):
-    """{name: value} of a named vector; ValueError if malformed."""
-    if len(message.name) != len(message.position):
-        raise ValueError('named vector has different numbers of names and values')
-    values = dict(zip(message.name, message.position))
-    if len(values) != len(message.name):
-        raise ValueError('named vector repeats a name')
-    return values
-
-
-def neighbour_distances(values):
-    """{task id: distance [m]} of the ``neighbour/<task id>`` entries of an estimate."""
-    return {int(name.split('/')[1]): value for name, value in values.items()
-            if name.startswith('neighbour/') and name.count('/') == 1}
 
 
 def pick(values, labels):
