@@ -21,6 +21,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
+from paramlearn_ros import cli
 from paramlearn_ros.client import LearnerClient
 from paramlearn_ros.commands import System, scenario_parameters
 from paramlearn_ros.knowledge import KnowledgeStore, LearnedTask
@@ -341,6 +342,26 @@ def test_save_writes_a_snapshot_and_load_replaces_the_contents(probe, learned, f
     success, message = probe.client.call('knowledge_store/load')
     assert not success and 'no knowledge database' in message
     assert probe.summary()['tasks'] == 1
+
+
+def test_cli_learns_queries_and_summarizes_through_the_client(probe, capsys):
+    """``paramlearn goal --wait`` (the action: a JSON line per trial, then the result),
+    ``query`` and ``summary`` against the running system."""
+    assert cli.main(['goal', '1.5', '1.2', '--wait', '--timeout', str(GOAL_TIMEOUT)]) == 0
+    out = capsys.readouterr().out
+    feedback = [json.loads(line) for line in out[:out.rindex('{\n')].splitlines()]
+    result = json.loads(out[out.rindex('{\n'):])
+    assert result['state'] == 'converged' and result['stored'] is True
+    assert [f['trial'] for f in feedback] == list(range(1, result['trials'] + 1))
+    assert result['endpoint_error'] < TOLERANCE
+    assert cli.main(['query', '1.5', '1.2']) == 0
+    found = json.loads(capsys.readouterr().out)
+    assert found['neighbours'][0]['distance'] == 0.0
+    assert cli.main(['summary']) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary['tasks'] == probe.summary()['tasks'] >= 1
+    assert cli.main(['query', '1.5', '1.2', '0.3']) == 2  # refused: off the task axes
+    assert 'off the task axes' in capsys.readouterr().err
 
 
 def _garbage(path):
