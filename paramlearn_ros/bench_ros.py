@@ -18,6 +18,8 @@ Parts (``--parts``, all by default):
   at once, then ``--load-rate`` goals/s for ``--load-seconds`` (each goal must get exactly
   one final status: converged, or rejected when the queue is full), then as many queries/s
   on the query service for as long (latency; none may go unanswered).
+- ``faults`` — :mod:`.bench_faults`: every malformed input kind refused with a reason, a
+  soak of ``--soak`` goals (RSS growth of each node), SIGKILL of each node during a goal.
 
 Times in ms unless named ``_s``.
 """
@@ -38,6 +40,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from .client import LearnerClient
+from . import bench_faults
 from .commands import System, scenario_parameters
 from .paper_example import TABLE2_GOALS
 from .knowledge import KnowledgeStore, LearnedTask
@@ -48,7 +51,7 @@ from .ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_values,
 from .setup_config import build_setup, node_parameters
 from .simulation import reference_from_theta
 
-PARTS = ('round_trip', 'goals', 'demo', 'query', 'load')
+PARTS = ('round_trip', 'goals', 'demo', 'query', 'load', 'faults')
 TARGETS = {'round_trip_median_ms': 30.0, 'real_time_factor_median': 50.0, 'demo_s': 60.0,
            'query_median_ms': 10.0,  # issue 3
            'burst_goals_without_one_final_status': 0, 'stream_goals_without_one_final_status': 0,
@@ -73,6 +76,8 @@ def add_arguments(parser):
                         help='goals/s and queries/s of the load part')
     parser.add_argument('--load-seconds', type=float, default=60.0,
                         help='duration of the goal stream and of the query stream [s]')
+    parser.add_argument('--soak', type=int, default=2000,
+                        help='goals in a row of the faults part (RSS growth of each node)')
 
 
 def statistics(values):
@@ -457,6 +462,11 @@ def run(args):
                       f'queries/s for {args.load_seconds:g} s each')
             report['load'] = load(args.config, args.burst, args.load_rate, args.load_seconds,
                                   logs / 'load')
+        if 'faults' in parts:
+            _progress(f'faults: malformed inputs, a soak of {args.soak} goals, SIGKILL of '
+                      'each node during a goal')
+            report['faults'] = bench_faults.faults(args.config, args.soak, work, logs)
+            report['faults']['targets'] = bench_faults.targets(report['faults'])
     report['load_average_after'] = os.getloadavg()
     report['targets'] = _targets(report)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -502,6 +512,8 @@ def _print_summary(report):
         print(f'load queries: {q["queries"]} at {r["stream"]["rate_per_s"]:g}/s, p99 '
               f'{q["p99_ms"]:.2f} ms (target < 5), median {q["latency_ms"].get("median", 0):.2f}'
               f' ms, {q["unanswered"]} unanswered (target 0)')
+    if 'faults' in report:
+        bench_faults.print_summary(report['faults'])
     print(f'load average (1, 5, 15 min) before {report["load_average_before"]}, after '
           f'{report["load_average_after"]} on {report["cpus"]} CPUs')
     for name, check in report['targets'].items():
