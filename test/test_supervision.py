@@ -15,10 +15,13 @@ import threading
 import time
 
 import pytest
+import rclpy
 import yaml
+from rclpy.context import Context
 from trajectory_msgs.msg import JointTrajectory
 
 from paramlearn_ros.client import LearnerClient
+from paramlearn_ros.learner_node import LearnerNode
 from paramlearn_ros.setup_config import config_path
 from ros_fixtures import ByStamp, ros_environment
 
@@ -186,3 +189,20 @@ def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, no
         status = client.send_goal([1.9, 1.2], timeout=GOAL_TIMEOUT)
         assert status['state'] == 'converged', status
         assert all(alive(pid) for pid in up.pids.values())
+
+
+def test_a_status_after_the_context_went_down_does_not_raise(domain):
+    """The shutdown race: SIGTERM shuts the context down while the worker still reports a
+    goal; publishing then raises RCLError, which must not kill the worker."""
+    context = Context()
+    rclpy.init(context=context, domain_id=domain)
+    learner = LearnerNode(context=context, namespace='/race')
+    try:
+        rclpy.shutdown(context=context)
+        learner._status('1.000000001', [1.0, 1.0], 'failed', reason='shutting down')
+        assert learner._worker.is_alive()
+    finally:
+        started = time.monotonic()
+        learner.destroy_node()
+        assert time.monotonic() - started < STOP_S
+        assert not learner._worker.is_alive()
