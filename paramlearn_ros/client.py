@@ -27,8 +27,8 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
 
-from .ros_messages import (FINAL_STATES, GOAL_QOS, STATUS_QOS, StampSequence, point_message,
-                           stamp_id, status_fields)
+from .ros_messages import (FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS, StampSequence,
+                           point_message, stamp_id, status_fields)
 
 SPIN_STEP = 0.05  # [s]
 
@@ -48,7 +48,8 @@ class LearnerClient:
         self.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status,
                                       STATUS_QOS)
         self.action = ActionClient(self.node, LearnGoal, 'learn_goal')
-        self.query_client = self.node.create_client(QueryKnowledge, 'knowledge_store/query')
+        self.query_client = self.node.create_client(QueryKnowledge, 'knowledge_store/query',
+                                                    qos_profile=SERVICE_QOS)
         self._handle = self._result_future = self._feedback = self._result = None
 
     def _on_status(self, message):

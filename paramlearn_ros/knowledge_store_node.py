@@ -19,6 +19,7 @@ from .knowledge import (WEIGHTINGS, KnowledgeError, KnowledgeStore, LearnedTask,
                         check_task)
 from .ros_common import (declare, declare_task_setup, goal_coordinates, run_node,
                          theta_from_named, theta_labels)
+from .ros_messages import SERVICE_QOS
 
 
 class KnowledgeStoreNode(Node):
@@ -51,8 +52,10 @@ class KnowledgeStoreNode(Node):
         self.store = KnowledgeStore(self.database)  # raises KnowledgeError, never overwrites
         s = self.setup
         self._labels = theta_labels(s.robot.joint_names, s.structure)
-        self.create_service(QueryKnowledge, 'knowledge_store/query', self.on_query)
-        self.create_service(StoreTask, 'knowledge_store/store', self.on_store)
+        self.create_service(QueryKnowledge, 'knowledge_store/query', self.on_query,
+                            qos_profile=SERVICE_QOS)
+        self.create_service(StoreTask, 'knowledge_store/store', self.on_store,
+                            qos_profile=SERVICE_QOS)
         self.create_service(Trigger, 'knowledge_store/save', self.on_save)
         self.create_service(Trigger, 'knowledge_store/load', self.on_load)
         self.create_service(Trigger, 'knowledge_store/summary', self.on_summary)

@@ -37,7 +37,7 @@ from .ros_common import (StampSequence, declare, declare_task_setup, diagnostic,
                          diagnostic_values, joint_state_vectors, point_message,
                          record_from_message, run_node, stamp_id, stamp_key, task_point,
                          theta_labels, trajectory_message)
-from .ros_messages import GOAL_QOS, STATUS_QOS, goal_coordinates
+from .ros_messages import GOAL_QOS, SERVICE_QOS, STATUS_QOS, goal_coordinates
 from .simulation import reference_from_theta
 from .trial_auth import REPLY_KINDS, digest, trial_key, verified
 
@@ -281,8 +281,10 @@ class LearnerNode(Node):
         self.feedforward_pub = self.create_publisher(JointTrajectory, 'feedforward', 10)
         self.status_pub = self.create_publisher(DiagnosticArray, 'learner/status', STATUS_QOS)
         self.create_subscription(PointStamped, 'goal', self.on_goal, GOAL_QOS)
-        self.query_client = self.create_client(QueryKnowledge, 'knowledge_store/query')
-        self.store_client = self.create_client(StoreTask, 'knowledge_store/store')
+        self.query_client = self.create_client(QueryKnowledge, 'knowledge_store/query',
+                                               qos_profile=SERVICE_QOS)
+        self.store_client = self.create_client(StoreTask, 'knowledge_store/store',
+                                               qos_profile=SERVICE_QOS)
         self.action_server = ActionServer(
             self, LearnGoal, 'learn_goal', execute_callback=self._action_result,
             goal_callback=self._on_action_request, cancel_callback=self._on_action_cancel,

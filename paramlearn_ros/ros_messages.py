@@ -16,6 +16,9 @@ AXIS_FIELDS = ('x', 'y', 'z')
 GOAL_QOS = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
                       reliability=ReliabilityPolicy.RELIABLE)
 STATUS_QOS = GOAL_QOS
+# The store's services, on both ends: the default service QoS keeps 10 requests, so a burst
+# of calls would lose all but the first few.
+SERVICE_QOS = GOAL_QOS
 
 FINAL_STATES = ('converged', 'failed', 'canceled', 'rejected')
 TEXT_KEYS = ('goal_id', 'state', 'reason')

@@ -34,7 +34,8 @@ from paramlearn_ros.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.learner_node import LearnerNode
 from paramlearn_ros.ros_common import (StampSequence, diagnostic_values, point_message,
                                        stamp_id, task_point, theta_labels, trajectory_message)
-from paramlearn_ros.ros_messages import FINAL_STATES, GOAL_QOS, STATUS_QOS, parse_value
+from paramlearn_ros.ros_messages import (FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
+                                         parse_value)
 from paramlearn_ros.simulation import reference_from_theta
 from paramlearn_ros.simulator_node import SimulatorNode
 from ros_fixtures import ByStamp, SimulatorStatus, domain_id, ros_environment
@@ -59,7 +60,8 @@ class Probe:
         self.node = rclpy.create_node('probe', context=context)
         node = self.node
         self.ids = StampSequence(node.get_clock())
-        self.query_client = node.create_client(QueryKnowledge, 'knowledge_store/query')
+        self.query_client = node.create_client(QueryKnowledge, 'knowledge_store/query',
+                                               qos_profile=SERVICE_QOS)
         self.store_client = node.create_client(StoreTask, 'knowledge_store/store')
         self.feedforward_pub = node.create_publisher(JointTrajectory, 'feedforward', 10)
         self.goal_pub = node.create_publisher(PointStamped, 'goal', GOAL_QOS)
@@ -228,6 +230,18 @@ def test_malformed_learned_task_is_refused_and_not_stored(ros):
 def test_malformed_query_is_refused_with_a_reason(ros, goal, frame, reason):
     answer = _estimate(ros['probe'], goal, frame)
     assert not answer.success and not answer.known and reason in answer.reason
+
+
+def test_a_burst_of_malformed_queries_gets_a_refusal_each(ros):
+    """300 NaN queries at once: every call is answered, each refused with the reason."""
+    probe = ros['probe']
+    assert probe.query_client.wait_for_service(timeout_sec=TIMEOUT)
+    futures = [probe.query_client.call_async(QueryKnowledge.Request(
+        goal=point_message([float('nan'), 1.0], '', probe.ids.next()))) for _ in range(300)]
+    assert wait_for(lambda: all(f.done() for f in futures), 30.0)
+    answers = [f.result() for f in futures]
+    assert all(not a.success and a.reason == 'goal is not finite' for a in answers)
+    assert _estimate(probe, [1.7, 1.6]).success  # and it goes on serving
 
 
 # ---------------------------------------------------------------- simulator
