@@ -126,7 +126,7 @@ def _reference_samples(problem, settings, theta, t):
 def _friction_slope(robot, qd):
     """d friction / d qd [N m s/rad] per joint: viscous b + Coulomb c/v sech^2(qd/v)."""
     return (robot.viscous_friction + robot.coulomb_friction / COULOMB_VELOCITY
-            / np.cosh(qd / COULOMB_VELOCITY) ** 2)
+            * (1.0 - np.tanh(qd / COULOMB_VELOCITY) ** 2))
 
 
 def closed_loop_sensitivity(problem, settings, plant, theta):
@@ -178,7 +178,8 @@ def path_excursion(problem, record, bias=None):
 
 # ------------------------------------------------------------------- planning
 def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured=None,
-                     endpoint_tolerance=1e-6, cost_tolerance=1e-6, max_iterations=20):
+                     endpoint_tolerance=1e-6, cost_tolerance=1e-6, max_iterations=20,
+                     accept_error=0.0):
     """The optimum of ``criterion`` reaching the goal on the predicted closed loop.
 
     The prediction of q_T(theta) is the controller on ``plant`` simulated, shifted through
@@ -188,12 +189,14 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     the last solution after; its fixed point is a KKT point of the nonlinear problem. Stops
     when the prediction at the current theta meets the goal to ``endpoint_tolerance`` [m]
     and the last step changed the cost by less than ``cost_tolerance`` relative, or after
-    ``max_iterations`` plans. Returns (theta, model iterations, '') or, when there is no
-    plan, or the last one is predicted to miss the goal (no fixed point found) or to leave
-    the joint limits, (None, its, reason).
+    ``max_iterations`` plans. Without a fixed point (non-smooth dynamics such as stiction
+    make the iteration cycle) the iterate predicted closest to the goal is kept if that is
+    within ``accept_error`` [m]. Returns (theta, model iterations, '') or, when there is no
+    plan, or it is predicted to miss the goal or to leave the joint limits, (None, its,
+    reason).
     """
     theta = problem.structure.check_theta(theta).copy()
-    bias, previous_cost, iterations = None, np.inf, 0
+    bias, previous_cost, iterations, closest = None, np.inf, 0, None
     for count in range(max_iterations + 1):
         run, gain = closed_loop_sensitivity(problem, settings, plant, theta)
         if bias is None:
@@ -201,6 +204,8 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
         predicted = run.q_final + bias
         cost = criterion.value(theta)
         error = np.linalg.norm(problem.robot.fk(predicted) - problem.goal)
+        if closest is None or error < closest[0]:
+            closest = (error, theta, run)
         if count == max_iterations or (error < endpoint_tolerance
                                        and abs(previous_cost - cost) <= cost_tolerance * cost):
             break
@@ -211,9 +216,11 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
             return None, iterations, 'the goal is not reachable on the identified model'
         theta, previous_cost, seeds = planned, cost, [endpoint_map(planned)]
     if error >= endpoint_tolerance:
-        return None, iterations, (f'no plan found on the identified closed loop in '
-                                  f'{max_iterations} iterations (predicted endpoint error '
-                                  f'{error:.3g} m)')
+        error, theta, run = closest
+        if error >= max(accept_error, endpoint_tolerance):
+            return None, iterations, (f'no plan found on the identified closed loop in '
+                                      f'{max_iterations} iterations (predicted endpoint '
+                                      f'error {error:.3g} m)')
     excursion = path_excursion(problem, run.record, bias)
     if excursion > 0:
         return None, iterations, (f'the predicted path leaves the joint limits by '
@@ -249,6 +256,7 @@ class RobotMemory:
         self.keep_trials = keep_trials
         self.learned = []  # (goal, reached endpoint, aim offset [m], theta) per learned goal
         self.note = ''  # why the identified plant is not used, if it is not
+        self.pending = False  # trials added since the plant was last identified
 
     def predict(self, problem, theta):
         """The endpoint [m] the predictor expects of ``theta``: eqn (18) on the nominal
@@ -264,14 +272,27 @@ class RobotMemory:
         """Stop using the identified plant (back to the nominal model), saying why."""
         self.plant, self.note = None, f'identified plant not used: {reason}'
 
-    def observe(self, problem, measured):
-        """Add a trial (a TrialResult with its record): identify the plant from every record
-        and keep it only if validated on the recent trials."""
+    def observe(self, problem, measured, adopt=True):
+        """Add a trial (a TrialResult with its record) to the identification; with
+        ``adopt``, identify the plant from every record and keep it only if validated on
+        the recent trials (else the predictor stays as it is until :meth:`refresh`)."""
         if measured.record is None:
             return self.reject_plant('the trial reported no trajectory record')
         self.trials = (self.trials + [(problem, measured)])[-self.keep_trials:]
         try:
             self.identification.add(measured.record)
+        except NUMERICAL_ERRORS as error:
+            return self.reject_plant(f'identification failed ({error})')
+        self.pending = True
+        if adopt:
+            self.refresh()
+
+    def refresh(self):
+        """Identify and validate the plant from every trial added (if any is new)."""
+        if not self.pending:
+            return
+        self.pending = False
+        try:
             check = self.identification.validated_model(self.settings, self.trials)
         except NUMERICAL_ERRORS as error:
             return self.reject_plant(f'identification failed ({error})')
@@ -374,18 +395,21 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
                session):
     """The plan of the next trial, (theta or None, reason): the predictor's optimum at the
     secant model's aim, seeded locally (the last plan's and the measured final joints),
-    then by every seed; an identified plant without a plan is dropped for the nominal."""
+    then on the model by every seed; on the identified closed loop a plan predicted within
+    a tenth of the present error will do. An identified plant without a plan is dropped
+    for the nominal model."""
     theta = aims.trials[-1][0]
     local = [problem.final_joints(theta), measured.q_final]
+    accept = 0.1 * float(np.linalg.norm(estimate - aims.goal))
     while True:
         try:
             target = aims.next_aim(aim, estimate)
-            for starts in (local, local + list(seeds)):
+            for starts in (local, local + list(seeds))[:1 if memory.plant else 2]:
                 planned, iterations, reason = _plan_for_aim(problem, criterion, memory, target,
-                                                            theta, starts, tolerance)
+                                                            theta, starts, tolerance, accept)
                 session.result.model_iterations += iterations
                 if planned is not None:
-                    return planned, ''
+                    return _trusted(problem, theta, measured, planned), ''
         except NUMERICAL_ERRORS as error:
             reason = f'the plan failed ({error})'
         if memory.plant is None:
@@ -395,10 +419,24 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         aim, estimate, _ = aims.estimate(memory, problem)
 
 
-def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance):
+TRUST_RATIO = 10.0  # a plan may move theta this many times the plain step, no more
+
+
+def _trusted(problem, theta, measured, planned):
+    """``planned``, or the plain step from ``theta`` when the plan jumps more than
+    TRUST_RATIO times as far (a predictor trusted outside the region its data covers, e.g.
+    stick-slip friction, sends the tip anywhere)."""
+    plain = plain_step(problem, theta, measured)
+    if np.linalg.norm(planned - theta) > TRUST_RATIO * np.linalg.norm(plain - theta):
+        return plain
+    return planned
+
+
+def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, accept_error=0.0):
     """The J_c optimum whose predicted endpoint is ``aim`` [m]: (theta, iterations, reason);
     theta None with the reason when the predictor has no plan (an aim out of its reach is
-    not the goal out of reach: the reason says so)."""
+    not the goal out of reach: the reason says so). On the identified closed loop a plan
+    predicted to miss the aim by less than ``accept_error`` [m] will do."""
     aimed = problem.with_goal(aim)
     if memory.plant is None:
         planned, iterations, reason = _plan(aimed, criterion, LinearEndpoint.nominal(problem),
@@ -406,7 +444,7 @@ def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance):
     else:
         planned, iterations, reason = plan_closed_loop(
             aimed, criterion, memory.settings, memory.plant, theta, seeds,
-            endpoint_tolerance=0.01 * tolerance)
+            endpoint_tolerance=0.01 * tolerance, max_iterations=10, accept_error=accept_error)
     if 'not reachable' in reason:
         reason = (f'the aim point {np.round(aim, 6).tolist()} is out of the reach of the '
                   f'{"model" if memory.plant is None else "identified closed loop"}')
@@ -441,6 +479,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     session = _Session(problem, criterion, execute, max_trials, on_trial)
     seeds = plan_seeds(problem, theta_start, knowledge, random_starts, seed)
     goal, notes = problem.goal, []
+    memory.refresh()
     learned = memory.learned_theta(goal)
     if start_learned and theta_start is not None:
         theta = problem.structure.check_theta(theta_start)
@@ -456,11 +495,14 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                              notes)
     noise_step = 4.0 * endpoint_noise * np.sqrt(len(goal))
     aims = _AimLearning(goal, endpoint_noise, noise_step)
-    errors, best = [], None
+    errors, best, identify = [], None, True
     try:
         measured = session.trial(theta, 'learning')
-        while True:
-            memory.observe(problem, measured)
+        while True:  # near the goal, a predictor that changes every trial would only
+            # move the plan along its null space: it is kept as it is (ADOPT_ABOVE); an
+            # identified plant without a plan is not taken again for this goal
+            far = np.linalg.norm(measured.endpoint - goal) > ADOPT_ABOVE * tolerance
+            memory.observe(problem, measured, identify and far)
             aims.add(theta, measured.endpoint)
             aim, estimate, count = _estimate(aims, memory, problem)
             error = estimated_error(estimate - goal, endpoint_noise, count)
@@ -479,8 +521,10 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                     memory.reject_plant(f'its prediction failed ({failure})')
                     aims.B = np.eye(len(goal))
                     aim, estimate, count = aims.estimate(memory, problem)
+                identified = memory.plant is not None
                 planned, reason = _next_plan(problem, criterion, memory, aims, aim, estimate,
                                              measured, seeds, tolerance, session)
+                identify = identify and not (identified and memory.plant is None)
             if planned is None:
                 notes.append(f'plain endpoint learning from trial {errors.index(best[0]) + 1} '
                              f'after trial {len(errors)}: {reason}')
@@ -514,6 +558,7 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
     return planned
 
 
+ADOPT_ABOVE = 30.0  # a goal's trials re-identify its predictor while error > this x tolerance
 STALL_RATIO = 0.5  # learning stalls when two trials reduce the error by less than this
 
 
