@@ -6,7 +6,10 @@ feedback on the reference; the plant (``plant``, the "true" robot) may differ. I
 is at a fixed step with the torque held over each step (a digital controller): the
 feedforward over a step is the reference's mean acceleration ``(v(t+h) - v(t)) / h``, so a
 matched model reproduces the reference velocity exactly at the step instants and the
-position to O(h^2) per step (about 2e-7 rad after a 1 s trial at 1 ms). :class:`Effects`
+position to O(h^2) per step (about 2e-7 rad after a 1 s trial at 1 ms). The plant's
+Coulomb friction, too stiff for an explicit step on light joints, is integrated implicitly
+(:class:`CoulombStep`); a controller that knows it compensates it at the velocity it
+measures, so it then lags by O(h) (1.4e-3 rad after a 1 s planar4 trial at 1 ms). :class:`Effects`
 adds what a real robot has (actuator lag and delay, sensor noise: the controller then acts
 on what it measures), and the plant may be integrated by another engine
 (:class:`~paramlearn_ros.true_robot.MujocoPlant`); a result keeps the measured values and
@@ -15,6 +18,7 @@ the ground truth apart.
 Pure numpy and Pinocchio: no ROS here.
 """
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -148,6 +152,79 @@ class Effects:
                      zip(sigmas, streams, ((steps + 1, n), (steps, n), 3)))
 
 
+MAX_NEWTON = 50  # of CoulombStep: about 2 per step in trials, up to 16 from random states
+
+
+class CoulombStep:
+    """The plant's acceleration over a step with its Coulomb friction taken at the velocity
+    the step ends with (backward Euler in the friction; the rest of the dynamics explicit as
+    without it, ``drive`` the held torque less the viscous friction at ``qd``):
+
+        M(q) qdd + n(q, qd) + c tanh((qd + h qdd) / v) = drive   [N m],  v = COULOMB_VELOCITY
+
+    Explicitly, the smoothed friction is a damping ``c / v`` (50 N m s/rad for 0.5 N m),
+    far too stiff for a 1 ms step on a light joint (``h c / (v M) > 2``: its velocity flips
+    sign every step); implicitly a joint held by less than ``c`` stays, creeping at
+    ``v atanh(tau / c)``, and a moving one comes to rest. The equation is the gradient of
+    the strictly convex ``1/2 a'Ma - (drive - n)'a + sum(c v / h log cosh((qd + h a) / v))``
+    in ``a = qdd``, so Newton's method (Hessian ``M + h diag(c / v sech^2)``), started at
+    the linearly implicit step and with a backtracking line search, converges from
+    anywhere; it stops at a residual of 1e-12 of the torques (one iteration when every
+    rubbing joint slides at both ends of the step). Each Newton step is one ABA on a private
+    copy of the model whose armature holds ``h c / v sech^2``: one instance per thread.
+    """
+
+    def __init__(self, model, coulomb):
+        self.model, self.data = model, model.createData()
+        self.stiff = copy.deepcopy(model)
+        self.stiff_data = self.stiff.createData()
+        self.armature = np.array(model.armature, dtype=float)
+        self.coulomb = np.asarray(coulomb, dtype=float)
+
+    def __call__(self, q, qd, drive, h):
+        """qdd [rad/s^2] at q [rad], qd [rad/s] under ``drive`` [N m] over ``h`` [s]."""
+        coulomb, gain = self.coulomb, h / COULOMB_VELOCITY
+        stiffness, weight = gain * coulomb, coulomb / gain
+        holding = pin.nonLinearEffects(self.model, self.data, q, qd)
+        rest = drive - holding
+        tolerance = 1e-12 * (np.abs(drive).max() + np.abs(holding).max() + coulomb.max())
+        y0 = qd / COULOMB_VELOCITY
+        a, t = 0.0, np.tanh(y0)
+        residual, potential = coulomb * t - rest, None
+        for _ in range(MAX_NEWTON):
+            slope = stiffness - stiffness * t * t  # h d(c tanh(qd / v)) / d qd
+            self.stiff.armature = self.armature + slope
+            target = pin.aba(self.stiff, self.stiff_data, q, qd,
+                             drive - coulomb * t + slope * a)  # the Newton step's end
+            trial, length = target, 1.0
+            while True:
+                inertial = pin.rnea(self.model, self.data, q, qd, trial) - holding  # M a
+                y = y0 + gain * trial
+                t = np.tanh(y)
+                new_residual = inertial + coulomb * t - rest
+                if np.abs(new_residual).max() <= tolerance:
+                    return trial
+                if potential is None:  # at a = 0
+                    potential = weight @ _log_cosh(y0)
+                new_potential = trial @ (0.5 * inertial - rest) + weight @ _log_cosh(y)
+                if not np.isfinite(new_potential) or length < 1e-9:
+                    return trial  # not finite in, not finite out (as ABA); rounding floor
+                if new_potential <= potential + 1e-4 * length * (residual @ (target - a)):
+                    break
+                length *= 0.5
+                trial = a + length * (target - a)
+            a, residual, potential = trial, new_residual, new_potential
+        raise FloatingPointError(
+            f'the Coulomb friction step did not converge in {MAX_NEWTON} Newton iterations '
+            f'(residual {np.abs(residual).max():.3g} N m)')
+
+
+def _log_cosh(y):
+    """log cosh(y), without overflow."""
+    y = np.abs(y)
+    return y + np.log1p(np.exp(-2.0 * y)) - np.log(2.0)
+
+
 def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
              record_every=1, check_limits=True, effects=None):
     """Run one trial; returns a :class:`SimulationResult`.
@@ -159,6 +236,12 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     the measured state like the computed torque. Torques beyond the plant's effort limits
     are saturated and reported, like joint positions outside the limits. ``effects``
     (:class:`Effects`) adds actuator dynamics and sensor noise.
+
+    A RobotModel plant steps ``q += h qd + h^2/2 qdd``, ``qd += h qdd`` with the torque held
+    and ``qdd`` from eqn (2) at the step's start (ABA), its viscous friction at ``qd``; with
+    Coulomb friction, that term at the step's end velocity (:class:`CoulombStep`), so the
+    record then satisfies ``tau_k = M(q_k) qdd_k + n(q_k, qd_k) + b qd_k + c tanh(qd_{k+1} /
+    COULOMB_VELOCITY)``. The record's ``qdd`` is the step's acceleration.
     """
     if not (dt > 0 and np.isfinite(dt)):
         raise ValueError('dt must be positive')
@@ -202,6 +285,7 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         p_model, p_data, p_friction = plant.model, plant.data, plant.viscous_friction
         p_coulomb = plant.coulomb_friction
         p_rubs, p_sticks = bool(np.any(p_friction)), bool(np.any(p_coulomb))
+        p_step = CoulombStep(p_model, p_coulomb) if p_sticks else None
     for k in range(steps):
         h, q, qd = h_all[k], q_all[k], qd_all[k]
         if noisy:
@@ -231,8 +315,9 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
             continue
         drive = tau - p_friction * qd if p_rubs else tau
         if p_sticks:
-            drive = drive - p_coulomb * tanh(qd / COULOMB_VELOCITY)
-        qdd = aba(p_model, p_data, q, qd, drive)  # eqn (2)
+            qdd = p_step(q, qd, drive, h)
+        else:
+            qdd = aba(p_model, p_data, q, qd, drive)  # eqn (2)
         qdd_all[k] = qdd
         q_all[k + 1] = q + h * qd + 0.5 * h * h * qdd
         qd_all[k + 1] = qd + h * qdd

@@ -1,12 +1,14 @@
 """Computed-torque simulation of a trial (eqns 2 and 16) and its reference trajectory."""
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from core_fixtures import THETA0, paper_setup
 from paramlearn_ros.basis import Structure
 from paramlearn_ros.problem import PointToPoint
-from paramlearn_ros.robot import RobotModel
+from paramlearn_ros.robot import COULOMB_VELOCITY, RobotModel
+from paramlearn_ros.setup_config import build_setup, node_parameters, resolve_urdf
 from paramlearn_ros.simulation import Reference, reference_from_theta, simulate
 
 GOAL = np.array([2.0, 1.5])
@@ -120,8 +122,13 @@ def test_coulomb_friction_misleads_the_arm_unless_the_controller_knows_it():
     problem, result = paper_trial(rubbing)
     assert np.linalg.norm(result.q_final - problem.final_joints(THETA0)) > 0.1
     reference = reference_from_theta(problem, THETA0, 0.01)
-    known = simulate(rubbing, rubbing, reference, problem.q0, problem.qd0)
-    np.testing.assert_allclose(known.q_final, problem.final_joints(THETA0), atol=1e-5)
+    # The controller compensates the friction at the velocity it measures, the plant's acts
+    # at the step's end: a lag of first order in the step.
+    errors = [np.max(np.abs(simulate(rubbing, rubbing, reference, problem.q0, problem.qd0,
+                                     dt=dt).q_final - problem.final_joints(THETA0)))
+              for dt in (1e-3, 5e-4)]
+    assert errors[0] < 2e-3
+    assert errors[1] / errors[0] == pytest.approx(0.5, abs=0.05)
 
 
 def test_effort_limits_saturate_and_are_reported():
@@ -172,3 +179,139 @@ def test_simulate_rejects_bad_arguments():
         simulate(setup.robot, setup.robot, short, problem.q0, problem.qd0)
     with pytest.raises(ValueError):
         simulate(setup.robot, setup.robot, reference, problem.q0[:3], problem.qd0)
+
+
+# ------------------------------------------------------------ Coulomb friction in the plant
+ROTOR_INERTIA = 0.0067  # [kg m^2], the Panda's last joint
+
+
+def rotor(coulomb=0.0):
+    """One revolute joint about z without gravity: ``h c / (v M)`` = 7.5 at 1 ms, 0.5 N m."""
+    model = pin.Model()
+    joint = model.addJoint(0, pin.JointModelRZ(), pin.SE3.Identity(), 'rotor')
+    model.appendBodyToJoint(joint, pin.Inertia(1.0, np.zeros(3),
+                                               np.diag([0.01, 0.01, ROTOR_INERTIA])),
+                            pin.SE3.Identity())
+    model.addFrame(pin.Frame('tip', joint, pin.SE3(np.eye(3), np.array([0.1, 0.0, 0.0])),
+                             pin.FrameType.OP_FRAME))
+    model.gravity = pin.Motion.Zero()
+    return RobotModel(model, 'tip').with_friction(coulomb_friction=coulomb)
+
+
+def rotor_trial(coulomb, torque, qd0=0.0, duration=0.3):
+    """The rotor driven by a constant ``torque`` [N m] from ``qd0`` [rad/s]: a frictionless
+    controller on a reference of constant acceleration torque / inertia applies it."""
+    t = np.array([0.0, duration])
+    a = torque / ROTOR_INERTIA
+    reference = Reference(t, (qd0 * t + 0.5 * a * t ** 2)[:, None], (qd0 + a * t)[:, None],
+                          np.full((2, 1), a))
+    result = simulate(rotor(), rotor(coulomb), reference, [0.0], [qd0])
+    np.testing.assert_allclose(result.record.tau, torque, rtol=1e-12, atol=1e-12)
+    return result.record.qd[:, 0]
+
+
+def sign_changes(qd, floor=1e-6):
+    """Per joint, how often the velocity [rad/s] changes sign from one step to the next
+    (values within ``floor`` of zero count as no sign)."""
+    sign = np.where(np.abs(qd) > floor, np.sign(qd), 0.0)
+    return np.sum(sign[1:] * sign[:-1] < 0, axis=0)
+
+
+def test_a_joint_held_below_its_friction_stays_creeping():
+    qd = rotor_trial(0.5, 0.3)
+    creep = COULOMB_VELOCITY * np.arctanh(0.3 / 0.5)  # c tanh(qd / v) = tau
+    assert np.all(qd >= 0) and np.all(qd <= creep * (1 + 1e-9))
+    assert qd[-1] == pytest.approx(creep, rel=1e-9)
+
+
+def test_a_joint_pushed_beyond_its_friction_slides():
+    qd = rotor_trial(0.5, 0.7)
+    assert qd[-1] == pytest.approx((0.7 - 0.5) / ROTOR_INERTIA * 0.3, rel=0.01)
+
+
+def test_a_sliding_light_joint_comes_to_rest():
+    # Explicitly (and linearly implicitly: tanh is flat at 15 v) the first step reverses
+    # the velocity to -0.15 rad/s and the next one back: a limit cycle.
+    qd = rotor_trial(2.0, 0.0, qd0=0.15)
+    assert np.all(qd > -1e-15)
+    assert qd[1] < 0.01 and np.all(np.abs(qd[20:]) < 1e-15)
+
+
+@pytest.fixture(scope='module')
+def panda():
+    values = node_parameters('panda.yaml', 'learner')
+    try:
+        resolve_urdf(values['urdf'])
+    except ValueError:
+        pytest.skip("example-robot-data is not installed (pip install '.[robots]')")
+    setup = build_setup(values)
+    simulator = node_parameters('panda.yaml', 'simulator')
+    problem = setup.problem(setup.robot.fk(setup.q0) + np.array([0.1, 0.2, -0.1]))
+    return setup.robot, problem, float(simulator['kp']), float(simulator['kd'])
+
+
+@pytest.mark.parametrize('coulomb', [0.5, 2.0])
+def test_coulomb_friction_does_not_chatter_on_the_panda_wrist(panda, coulomb):
+    robot, problem, kp, kd = panda
+    theta = np.random.default_rng(1).normal(scale=0.3, size=problem.structure.size * 7)
+    moving = simulate(robot, robot.perturbed(coulomb_friction=coulomb),
+                      reference_from_theta(problem, theta, 0.01), problem.q0, problem.qd0,
+                      kp=kp, kd=kd)
+    assert np.max(sign_changes(moving.record.qd)) <= 2  # explicitly 1210 / 1449 steps
+    # held by the model's gravity compensation, an unmodelled 20 g payload (< c on every
+    # joint) does not move the arm: it creeps at v atanh(tau / c)
+    hold = reference_from_theta(problem, np.zeros_like(theta), 0.01)
+    held = simulate(robot, robot.perturbed(tip_payload=0.02, coulomb_friction=coulomb), hold,
+                    problem.q0, problem.qd0)
+    assert np.max(sign_changes(held.record.qd)) == 0
+    assert np.max(np.abs(held.record.qd)) < COULOMB_VELOCITY * np.arctanh(0.15 / coulomb)
+
+
+def fine_step_reference(plant, q0, qd0, torques, h, substeps):
+    """q [rad], qd [rad/s] after each torque held for ``h`` [s]: classical RK4 of eqn (2)
+    with the plant's friction, ``substeps`` steps per torque."""
+    def qdd(q, qd, tau):
+        return pin.aba(plant.model, plant.data, q, qd, tau - plant.friction_torque(qd))
+    small = h / substeps
+    q, qd, path = np.array(q0, float), np.array(qd0, float), [(q0, qd0)]
+    for tau in torques:
+        for _ in range(substeps):
+            k1 = qd, qdd(q, qd, tau)
+            k2 = qd + 0.5 * small * k1[1], qdd(q + 0.5 * small * k1[0],
+                                               qd + 0.5 * small * k1[1], tau)
+            k3 = qd + 0.5 * small * k2[1], qdd(q + 0.5 * small * k2[0],
+                                               qd + 0.5 * small * k2[1], tau)
+            k4 = qd + small * k3[1], qdd(q + small * k3[0], qd + small * k3[1], tau)
+            q = q + small / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+            qd = qd + small / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        path.append((q, qd))
+    return np.array([p[0] for p in path]), np.array([p[1] for p in path])
+
+
+def test_coulomb_plant_agrees_with_a_fine_step_reference():
+    plant = paper_setup().robot.perturbed(1.1, 0.2, 0.05, [0.5, 1.0, 0.2, 2.0])
+    problem, result = paper_trial(plant)
+    record = result.record
+    q, qd = fine_step_reference(plant, problem.q0, problem.qd0, record.tau[:-1], 1e-3, 20)
+    # first order in the step, as without Coulomb friction (7.2e-4 rad, 3.8e-3 rad/s)
+    assert np.max(np.abs(record.q - q)) < 1.5e-3
+    assert np.max(np.abs(record.qd - qd)) < 5e-3
+    # the step's equation: the Coulomb friction at the velocity the step ends with
+    for k in range(0, 1000, 7):
+        tau = (pin.rnea(plant.model, plant.data, record.q[k], record.qd[k], record.qdd[k])
+               + plant.viscous_friction * record.qd[k]
+               + plant.coulomb_friction * np.tanh(record.qd[k + 1] / COULOMB_VELOCITY))
+        np.testing.assert_allclose(tau, record.tau[k], atol=1e-10)
+
+
+def test_without_coulomb_friction_the_plant_step_is_explicit():
+    plant = paper_setup().robot.perturbed(1.2, 0.3, 0.1)
+    problem, result = paper_trial(plant, kp=100.0, kd=20.0)
+    record = result.record
+    for k, h in enumerate(np.diff(record.t)):
+        qdd = record.qdd[k]
+        np.testing.assert_allclose(
+            qdd, plant.forward_dynamics(record.q[k], record.qd[k], record.tau[k]), atol=1e-12)
+        np.testing.assert_array_equal(record.qd[k + 1], record.qd[k] + h * qdd)
+        np.testing.assert_array_equal(record.q[k + 1],
+                                      record.q[k] + h * record.qd[k] + 0.5 * h * h * qdd)
