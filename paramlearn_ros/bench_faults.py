@@ -331,6 +331,8 @@ def query_kinds():
 def malformed(watch, setup, up, database):
     """Every malformed kind on every input; (kind, refused with a reason, reason) rows."""
     rows = []
+    for publisher in (watch.feedforward_pub, watch.client.goal_pub):
+        watch.spin_until(lambda: publisher.get_subscription_count() > 0, REPLY_TIMEOUT)
     for kind, message in feedforward_kinds(setup):
         message.header.stamp = watch.client.ids.next()
         trial = stamp_id(message.header.stamp)
@@ -390,11 +392,10 @@ def forged_replies(watch, setup, goal=(1.7, 1.4)):
     names = list(setup.robot.joint_names)
     zeros = np.zeros((2, len(names)))
     node = watch.client.node
-    publishers = {'endpoint': node.create_publisher(PointStamped, 'endpoint', 10),
-                  'trial_state': node.create_publisher(JointState, 'trial_state', 10),
-                  'trial_record': node.create_publisher(JointTrajectory, 'trial_record', 10),
-                  'simulator/status': node.create_publisher(DiagnosticArray, 'simulator/status',
-                                                            TRIAL_REPLY_QOS)}
+    publishers = {topic: node.create_publisher(kind, topic, TRIAL_REPLY_QOS)  # as the simulator
+                  for topic, kind in (('endpoint', PointStamped), ('trial_state', JointState),
+                                      ('trial_record', JointTrajectory),
+                                      ('simulator/status', DiagnosticArray))}
     forged = []
 
     def forge(message):

@@ -33,7 +33,7 @@ from .knowledge import EXACT_HIT
 from .learning import (FEASIBLE_METHODS, TrialResult, feedback_theta, find_feasible,
                        learn_plain, optimize_projection, predicted_path_violation)
 from .robot import AXES
-from .ros_common import (StampSequence, declare, declare_task_setup, diagnostic,
+from .ros_common import (TRIAL_REPLY_QOS, StampSequence, declare, declare_task_setup, diagnostic,
                          diagnostic_values, joint_state_vectors, point_message,
                          record_from_message, run_node, stamp_id, stamp_key, task_point,
                          theta_labels, trajectory_message)
@@ -101,12 +101,13 @@ class Replies:
                     kept.append(value)
             self._lock.notify_all()
 
-    def wait(self, key, timeout, stop_kinds=()):
+    def wait(self, key, timeout, stop_kinds=(), keep=False):
         """The replies for ``key`` once all kinds arrived (or one of ``stop_kinds``);
-        None on timeout."""
+        None on timeout. With ``keep`` a timeout leaves ``key`` expected (wait again)."""
         deadline = time.monotonic() + timeout
         with self._lock:
             slot = self._waiting[key]
+            done = True
             try:
                 while not self.cancelled:
                     got = slot['got']
@@ -118,11 +119,13 @@ class Replies:
                         return dict(got)
                     remaining = deadline - time.monotonic()
                     if remaining <= 0:
+                        done = not keep
                         return None
                     self._lock.wait(remaining)
                 return None
             finally:
-                del self._waiting[key]
+                if done:
+                    del self._waiting[key]
 
 
 class TrialCheck:
@@ -268,6 +271,7 @@ class LearnerNode(Node):
             "A trial's endpoint may differ from the model FK of its reported final joints "
             'by this fraction of the reach (the true robot differs from the model).')
         self.key = trial_key()  # replies count only when the simulator signed them
+        self._answered_readers = set()  # simulator endpoints on the graph at the last answer
         self._check_parameters(queue_size)
         self._labels = theta_labels(s.robot.joint_names, s.structure)
         self._centre, self._reach = self._workspace()
@@ -289,13 +293,18 @@ class LearnerNode(Node):
             self, LearnGoal, 'learn_goal', execute_callback=self._action_result,
             goal_callback=self._on_action_request, cancel_callback=self._on_action_cancel,
             handle_accepted_callback=self.on_action_goal)
-        self._trial_replies = [  # a trial is sent once all of these hear the simulator
-            self.create_subscription(PointStamped, 'endpoint', self._reply('endpoint'), 10),
-            self.create_subscription(JointState, 'trial_state', self._reply('state'), 10),
+        # A trial is sent once all of these hear the simulator. Transient-local like the
+        # simulator's replies: a reply published before a (re)started simulator's publisher
+        # was matched with us still arrives.
+        self._trial_replies = [
+            self.create_subscription(PointStamped, 'endpoint', self._reply('endpoint'),
+                                     TRIAL_REPLY_QOS),
+            self.create_subscription(JointState, 'trial_state', self._reply('state'),
+                                     TRIAL_REPLY_QOS),
             self.create_subscription(JointTrajectory, 'trial_record', self._reply('record'),
-                                     10)]
+                                     TRIAL_REPLY_QOS)]
         self._simulator_sub = self.create_subscription(DiagnosticArray, 'simulator/status',
-                                                       self.on_simulator, 10)
+                                                       self.on_simulator, TRIAL_REPLY_QOS)
         self._worker = threading.Thread(target=self._work, name='learner', daemon=True)
         self._running = True
         self._worker.start()
@@ -585,15 +594,26 @@ class LearnerNode(Node):
                 self.replies.wait(key, 0.0)
                 raise TrialFailure(f'no simulator node is subscribed to feedforward '
                                    f'after {self.trial_timeout:g} s')
-            self.feedforward_pub.publish(trajectory_message(
-                names, reference.t, reference.q, reference.qd, reference.qdd, stamp))
-            got = self.replies.wait(key, self.trial_timeout)
+            message = trajectory_message(names, reference.t, reference.q, reference.qd,
+                                         reference.qdd, stamp)
+            readers = self._simulator_readers()
+            self.feedforward_pub.publish(message)
+            if readers - self._answered_readers:  # a (re)started simulator: matched late?
+                got = self.replies.wait(key, self.trial_timeout / 2, keep=True)
+                if got is None and not self.replies.cancelled:
+                    self.get_logger().warning(f'trial {stamp_id(stamp)}: no answer yet from '
+                                              'a new simulator; sent again')
+                    self.feedforward_pub.publish(message)
+                    got = self.replies.wait(key, self.trial_timeout / 2)
+            else:
+                got = self.replies.wait(key, self.trial_timeout)
             if self.replies.cancelled:
                 raise TrialFailure('the learner is shutting down')
             if got is None:
                 doubts = f' (ignored: {"; ".join(check.doubts[:3])})' if check.doubts else ''
                 raise TrialFailure(f'the simulator did not answer trial {stamp_id(stamp)} '
                                    f'within {self.trial_timeout:g} s{doubts}')
+            self._answered_readers = readers
             if 'rejected' in got:
                 raise TrialFailure(f'the simulator rejected trial {stamp_id(stamp)}: '
                                    f'{got["rejected"]}')
@@ -655,6 +675,14 @@ class LearnerNode(Node):
             if self._running:
                 self.get_logger().error(f'status of goal {goal_id} not sent: {error}')
         return fields
+
+    def _simulator_readers(self):
+        """Endpoint ids of the ``feedforward`` subscriptions of this namespace's simulator
+        on the graph (a dead one's stay until its lease ends)."""
+        namespace = self.get_namespace()
+        return {bytes(e.endpoint_gid) for e in self.get_subscriptions_info_by_topic(
+            self.feedforward_pub.topic_name)
+            if e.node_name == 'simulator' and e.node_namespace == namespace}
 
     def _simulator_on_graph(self):
         """The graph shows the node ``simulator`` of this namespace subscribed to

@@ -27,9 +27,9 @@ from paramlearn_interfaces.srv import StoreTask
 from paramlearn_ros.basis import Structure
 from paramlearn_ros.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.learner_node import LearnerNode
-from paramlearn_ros.ros_common import (diagnostic, diagnostic_values, joint_state_message,
-                                       point_message, stamp_id, theta_labels,
-                                       trajectory_message)
+from paramlearn_ros.ros_common import (TRIAL_REPLY_QOS, diagnostic, diagnostic_values,
+                                       joint_state_message, point_message, stamp_id,
+                                       theta_labels, trajectory_message)
 from paramlearn_ros.simulator_node import SimulatorNode
 from paramlearn_ros.trial_auth import KEY_VARIABLE, new_key
 from ros_fixtures import domain_id, ros_environment
@@ -59,11 +59,13 @@ class Forger:
         self.goal = np.zeros(2)
         self.forged = 0
         node = self.node
-        self.publishers = {
-            'endpoint': node.create_publisher(PointStamped, 'endpoint', 10),
-            'trial_state': node.create_publisher(JointState, 'trial_state', 10),
-            'trial_record': node.create_publisher(JointTrajectory, 'trial_record', 10),
-            'simulator/status': node.create_publisher(DiagnosticArray, 'simulator/status', 10)}
+        self.publishers = {  # the simulator's QoS, so that the learner hears them
+            'endpoint': node.create_publisher(PointStamped, 'endpoint', TRIAL_REPLY_QOS),
+            'trial_state': node.create_publisher(JointState, 'trial_state', TRIAL_REPLY_QOS),
+            'trial_record': node.create_publisher(JointTrajectory, 'trial_record',
+                                                  TRIAL_REPLY_QOS),
+            'simulator/status': node.create_publisher(DiagnosticArray, 'simulator/status',
+                                                      TRIAL_REPLY_QOS)}
         node.create_subscription(JointTrajectory, 'feedforward', self._on_feedforward, 10)
 
     def _on_feedforward(self, message):
