@@ -51,9 +51,24 @@ class LearnerClient:
         self.query_client = self.node.create_client(QueryKnowledge, 'knowledge_store/query',
                                                     qos_profile=SERVICE_QOS)
         self._handle = self._result_future = self._feedback = self._result = None
+        self._trials, self._final_seen = [], False
 
     def _on_status(self, message):
-        self.statuses.append(status_fields(message))
+        status = status_fields(message)
+        self.statuses.append(status)
+        self._track(status)
+
+    def _track(self, status):
+        """Trials and the final status of the action goal in hand, from learner/status."""
+        if self._handle is None or status.get('goal_id') != self.goal_id:
+            return
+        if status.get('state') in FINAL_STATES:
+            self._final_seen = True
+        else:  # a trial of the action goal: feedback that is never lost (reliable, in order)
+            self._trials.append({'trial': status['trials'], 'phase': status['state'],
+                                 'endpoint_error': status['endpoint_error'],
+                                 'cost': status['cost']})
+            self._feedback = self._trials[-1]
 
     def spin_until(self, predicate, timeout):
         """Spin until ``predicate()``; False after ``timeout`` [s]."""
@@ -87,7 +102,8 @@ class LearnerClient:
             raise RuntimeError('the learn_goal action server is not available')
         request = LearnGoal.Goal()
         request.goal = point_message([float(v) for v in goal], frame_id, self.ids.next())
-        self._feedback = self._result = self._result_future = None
+        self._feedback = self._result = self._result_future = self._handle = None
+        self._trials, self._final_seen = [], False
         sent = self.action.send_goal_async(request, feedback_callback=self._on_feedback)
         if not self.spin_until(sent.done, timeout):
             raise RuntimeError(f'the learner did not answer the goal within {timeout:g} s')
@@ -96,6 +112,8 @@ class LearnerClient:
             self._result = {'state': 'rejected', 'reason': 'the action server refused it'}
             return False
         self._result_future = self._handle.get_result_async()
+        for status in self.statuses:  # any that came in the same spin as the acceptance
+            self._track(status)
         return True
 
     @property
@@ -109,16 +127,25 @@ class LearnerClient:
                           'endpoint_error': f.endpoint_error, 'cost': f.cost}
 
     def is_done(self, spin=0.1):
-        """True once the last goal has its result (spins the client up to ``spin`` [s])."""
+        """True once the last goal has its result (spins the client up to ``spin`` [s]).
+
+        rclpy drops action feedback that arrives after the result, so the trials are also
+        read from ``learner/status``: done waits (up to 1 s) for the goal's final status
+        there, after all its trials."""
         if self._result is None and self._result_future is not None:
             self.spin_until(self._result_future.done, spin)
             if self._result_future.done():
+                self.spin_until(lambda: self._final_seen, 1.0)
                 self._result = _result_dict(self._result_future.result().result)
         return self._result is not None or self._result_future is None
 
     def feedback(self):
         """The last trial's feedback (trial, phase, endpoint_error [m], cost), or None."""
         return self._feedback
+
+    def trials(self):
+        """Feedback of every trial of the last goal so far (list of dicts)."""
+        return list(self._trials)
 
     def result(self):
         """The last goal's result (dict: state, reason, trials, theta, cost, ...), or None."""
@@ -270,11 +297,14 @@ def run_goal(args):
         if not (accepted and args.wait):
             print(json.dumps({'goal_id': client.goal_id, 'accepted': accepted}))
             return 0 if accepted else 1
-        deadline, last = time.monotonic() + args.timeout, None
-        while not client.is_done():
-            if client.feedback() != last:
-                last = client.feedback()
-                print(json.dumps(last))
+        deadline, printed = time.monotonic() + args.timeout, 0
+        while True:
+            done = client.is_done()
+            for trial in client.trials()[printed:]:
+                print(json.dumps(trial))
+                printed += 1
+            if done:
+                break
             if time.monotonic() > deadline:
                 client.cancel()
                 raise RuntimeError(f'no result within {args.timeout:g} s; goal canceled')

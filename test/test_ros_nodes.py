@@ -424,16 +424,23 @@ def _action_result(handle, timeout=60.0):
 
 
 def test_action_goal_gets_feedback_every_trial_and_its_result(ros):
+    """Feedback is read off the action's feedback topic: rclpy's ActionClient drops
+    feedback that arrives after the result (LearnerClient reads learner/status too)."""
     probe = ros['probe']
     client = ActionClient(probe.node, LearnGoal, 'learn_goal')
-    feedback = []
+    messages = []
+    probe.node.create_subscription(LearnGoal.Impl.FeedbackMessage,
+                                   'learn_goal/_action/feedback', messages.append, STATUS_QOS)
     try:
         with _learner(ros, random_starts=8):
-            handle = _send_action_goal(client, [1.4, 1.6], feedback)
+            handle = _send_action_goal(client, [1.4, 1.6])
             assert handle.accepted
             answer = _action_result(handle)
+            assert wait_for(lambda: len(messages) >= answer.result.trials)
     finally:
         client.destroy()
+    feedback = [m.feedback for m in messages if m.goal_id.uuid.tobytes() ==
+                bytes(handle.goal_id.uuid)]
     result = answer.result
     assert answer.status == GoalStatus.STATUS_SUCCEEDED
     assert result.state == 'converged' and result.endpoint_error < 1e-4 and result.stored
