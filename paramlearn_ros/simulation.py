@@ -19,6 +19,7 @@ Pure numpy and Pinocchio: no ROS here.
 """
 
 import copy
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -167,11 +168,13 @@ class CoulombStep:
     sign every step); implicitly a joint held by less than ``c`` stays, creeping at
     ``v atanh(tau / c)``, and a moving one comes to rest. The equation is the gradient of
     the strictly convex ``1/2 a'Ma - (drive - n)'a + sum(c v / h log cosh((qd + h a) / v))``
-    in ``a = qdd``, so Newton's method (Hessian ``M + h diag(c / v sech^2)``), started at
-    the linearly implicit step and with a backtracking line search, converges from
-    anywhere; it stops at a residual of 1e-12 of the torques (one iteration when every
-    rubbing joint slides at both ends of the step). Each Newton step is one ABA on a private
-    copy of the model whose armature holds ``h c / v sech^2``: one instance per thread.
+    in ``a = qdd``, so Newton's method (Hessian ``M + h diag(c / v sech^2)``) with a
+    backtracking line search converges from anywhere (from ``a = 0`` its first iterate is
+    the linearly implicit step, which alone can limit-cycle: a joint sliding at 15 v sees no
+    stiffness). It stops at a residual (2-norm) of 1e-12 of the torques: one iteration when
+    every rubbing joint slides at both ends of the step. Each Newton step is one ABA on a
+    private copy of the model whose armature holds ``h c / v sech^2``: one instance per
+    thread.
     """
 
     def __init__(self, model, coulomb):
@@ -180,34 +183,40 @@ class CoulombStep:
         self.stiff_data = self.stiff.createData()
         self.armature = np.array(model.armature, dtype=float)
         self.coulomb = np.asarray(coulomb, dtype=float)
+        if self.coulomb.shape != (model.nv,) or not np.all(self.coulomb >= 0):
+            raise ValueError(f'Coulomb friction must be {model.nv} values >= 0 [N m], '
+                             f'got {coulomb!r}')
+        self.largest = float(np.max(self.coulomb))
 
-    def __call__(self, q, qd, drive, h):
-        """qdd [rad/s^2] at q [rad], qd [rad/s] under ``drive`` [N m] over ``h`` [s]."""
-        coulomb, gain = self.coulomb, h / COULOMB_VELOCITY
-        stiffness, weight = gain * coulomb, coulomb / gain
+    def __call__(self, q, qd, drive, h, guess=None):
+        """qdd [rad/s^2] at q [rad], qd [rad/s] under ``drive`` [N m] over ``h`` [s]; Newton
+        starts at ``guess`` [rad/s^2] (the last step's, say), by default at 0."""
+        coulomb, gain, armature = self.coulomb, h / COULOMB_VELOCITY, self.armature
+        stiffness = gain * coulomb
         holding = pin.nonLinearEffects(self.model, self.data, q, qd)
-        rest = drive - holding
-        tolerance = 1e-12 * (np.abs(drive).max() + np.abs(holding).max() + coulomb.max())
+        tolerance = (1e-12 * (np.abs(drive).max() + np.abs(holding).max() + self.largest)) ** 2
         y0 = qd / COULOMB_VELOCITY
-        a, t = 0.0, np.tanh(y0)
-        residual, potential = coulomb * t - rest, None
+        a = np.zeros_like(qd) if guess is None else guess
+        t, residual, potential = np.tanh(y0 + gain * a), None, None
         for _ in range(MAX_NEWTON):
             slope = stiffness - stiffness * t * t  # h d(c tanh(qd / v)) / d qd
-            self.stiff.armature = self.armature + slope
+            self.stiff.armature = armature + slope
             target = pin.aba(self.stiff, self.stiff_data, q, qd,
                              drive - coulomb * t + slope * a)  # the Newton step's end
             trial, length = target, 1.0
             while True:
-                inertial = pin.rnea(self.model, self.data, q, qd, trial) - holding  # M a
+                torque = pin.rnea(self.model, self.data, q, qd, trial)  # M a + n
                 y = y0 + gain * trial
                 t = np.tanh(y)
-                new_residual = inertial + coulomb * t - rest
-                if np.abs(new_residual).max() <= tolerance:
+                new_residual = torque + coulomb * t - drive
+                if new_residual @ new_residual <= tolerance:
                     return trial
-                if potential is None:  # at a = 0
-                    potential = weight @ _log_cosh(y0)
-                new_potential = trial @ (0.5 * inertial - rest) + weight @ _log_cosh(y)
-                if not np.isfinite(new_potential) or length < 1e-9:
+                if potential is None:  # at the start
+                    start = pin.rnea(self.model, self.data, q, qd, a)
+                    residual, potential = self._merit(a, start, y0 + gain * a, holding, drive,
+                                                      gain)
+                new_potential = self._merit(trial, torque, y, holding, drive, gain)[1]
+                if not math.isfinite(new_potential) or length < 1e-9:
                     return trial  # not finite in, not finite out (as ABA); rounding floor
                 if new_potential <= potential + 1e-4 * length * (residual @ (target - a)):
                     break
@@ -216,13 +225,14 @@ class CoulombStep:
             a, residual, potential = trial, new_residual, new_potential
         raise FloatingPointError(
             f'the Coulomb friction step did not converge in {MAX_NEWTON} Newton iterations '
-            f'(residual {np.abs(residual).max():.3g} N m)')
+            f'(residual {np.sqrt(residual @ residual):.3g} N m)')
 
-
-def _log_cosh(y):
-    """log cosh(y), without overflow."""
-    y = np.abs(y)
-    return y + np.log1p(np.exp(-2.0 * y)) - np.log(2.0)
+    def _merit(self, a, torque, y, holding, drive, gain):
+        """(residual [N m], potential [N m rad/s^2] + sum(c v / h log 2)) at ``a`` from
+        ``torque = M a + n`` and ``y = (qd + h a) / v``."""
+        return (torque + self.coulomb * np.tanh(y) - drive,
+                a @ (0.5 * (torque + holding) - drive)
+                + self.coulomb @ np.logaddexp(y, -y) / gain)
 
 
 def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
@@ -315,7 +325,7 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
             continue
         drive = tau - p_friction * qd if p_rubs else tau
         if p_sticks:
-            qdd = p_step(q, qd, drive, h)
+            qdd = p_step(q, qd, drive, h, qdd_all[k - 1] if k else None)
         else:
             qdd = aba(p_model, p_data, q, qd, drive)  # eqn (2)
         qdd_all[k] = qdd

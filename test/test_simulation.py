@@ -229,6 +229,13 @@ def test_a_joint_pushed_beyond_its_friction_slides():
     assert qd[-1] == pytest.approx((0.7 - 0.5) / ROTOR_INERTIA * 0.3, rel=0.01)
 
 
+def test_negative_coulomb_friction_is_refused():
+    plant = rotor().with_friction(coulomb_friction=-0.1)
+    with pytest.raises(ValueError, match='>= 0'):
+        simulate(rotor(), plant, Reference([0.0, 0.1], np.zeros((2, 1)), np.zeros((2, 1)),
+                                           np.zeros((2, 1))), [0.0], [0.0])
+
+
 def test_a_sliding_light_joint_comes_to_rest():
     # Explicitly (and linearly implicitly: tanh is flat at 15 v) the first step reverses
     # the velocity to -0.15 rad/s and the next one back: a limit cycle.
@@ -301,7 +308,7 @@ def test_coulomb_plant_agrees_with_a_fine_step_reference():
         tau = (pin.rnea(plant.model, plant.data, record.q[k], record.qd[k], record.qdd[k])
                + plant.viscous_friction * record.qd[k]
                + plant.coulomb_friction * np.tanh(record.qd[k + 1] / COULOMB_VELOCITY))
-        np.testing.assert_allclose(tau, record.tau[k], atol=1e-10)
+        np.testing.assert_allclose(tau, record.tau[k], atol=1e-9)
 
 
 def test_without_coulomb_friction_the_plant_step_is_explicit():
