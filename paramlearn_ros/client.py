@@ -31,6 +31,7 @@ from .ros_messages import (FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS, Stam
                            point_message, stamp_id, status_fields)
 
 SPIN_STEP = 0.05  # [s]
+KEPT_STATUSES = 100_000  # learner/status messages kept for send_goal and watchers
 
 
 class LearnerClient:
@@ -56,6 +57,8 @@ class LearnerClient:
     def _on_status(self, message):
         status = status_fields(message)
         self.statuses.append(status)
+        if len(self.statuses) > KEPT_STATUSES:  # a long-lived client: the oldest go
+            del self.statuses[:len(self.statuses) - KEPT_STATUSES]
         self._track(status)
 
     def _track(self, status):
