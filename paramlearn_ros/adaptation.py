@@ -394,17 +394,20 @@ def _estimate(aims, memory, problem):
 def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds, tolerance,
                session):
     """The plan of the next trial, (theta or None, reason): the predictor's optimum at the
-    secant model's aim, seeded locally (the last plan's and the measured final joints),
-    then on the model by every seed; on the identified closed loop a plan predicted within
-    a tenth of the present error will do. An identified plant without a plan is dropped
-    for the nominal model."""
+    secant model's aim, seeded locally (the last plan's and the measured final joints)
+    near the goal (error < ADOPT_ABOVE x tolerance), by every seed too when far or when the
+    local seeds give no plan on the model; on the identified closed loop a plan predicted
+    within a tenth of the present error will do. An identified plant without a plan is
+    dropped for the nominal model."""
     theta = aims.trials[-1][0]
     local = [problem.final_joints(theta), measured.q_final]
-    accept = 0.1 * float(np.linalg.norm(estimate - aims.goal))
+    error = float(np.linalg.norm(estimate - aims.goal))
+    accept, near = 0.1 * error, error < ADOPT_ABOVE * tolerance
     while True:
         try:
             target = aims.next_aim(aim, estimate)
-            for starts in (local, local + list(seeds))[:1 if memory.plant else 2]:
+            attempts = (local, local + list(seeds)) if near else (local + list(seeds),)
+            for starts in attempts[:1 if memory.plant else 2]:
                 planned, iterations, reason = _plan_for_aim(problem, criterion, memory, target,
                                                             theta, starts, tolerance, accept)
                 session.result.model_iterations += iterations
@@ -444,7 +447,7 @@ def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, acce
     else:
         planned, iterations, reason = plan_closed_loop(
             aimed, criterion, memory.settings, memory.plant, theta, seeds,
-            endpoint_tolerance=0.01 * tolerance, max_iterations=10, accept_error=accept_error)
+            endpoint_tolerance=0.01 * tolerance, accept_error=accept_error)
     if 'not reachable' in reason:
         reason = (f'the aim point {np.round(aim, 6).tolist()} is out of the reach of the '
                   f'{"model" if memory.plant is None else "identified closed loop"}')
