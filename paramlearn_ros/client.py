@@ -27,8 +27,8 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
 
-from .ros_messages import (FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS, StampSequence,
-                           point_message, stamp_id, status_fields)
+from .ros_messages import (DUPLICATE, FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
+                           StampSequence, point_message, stamp_id, status_fields)
 
 SPIN_STEP = 0.05  # [s]
 KEPT_STATUSES = 100_000  # learner/status messages kept for send_goal and watchers
@@ -187,7 +187,8 @@ class LearnerClient:
         def finished():
             while self.statuses:
                 status = self.statuses.pop(0)
-                if status.get('goal_id') != goal_id:
+                if status.get('goal_id') != goal_id or str(status.get('reason')).startswith(
+                        DUPLICATE):  # another sender's goal under our id, not ours
                     continue
                 if on_status is not None:
                     on_status(status)

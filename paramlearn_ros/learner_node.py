@@ -37,7 +37,7 @@ from .ros_common import (TRIAL_REPLY_QOS, StampSequence, declare, declare_task_s
                          diagnostic_values, joint_state_vectors, point_message,
                          record_from_message, run_node, stamp_id, stamp_key, task_point,
                          theta_labels, trajectory_message)
-from .ros_messages import GOAL_QOS, SERVICE_QOS, STATUS_QOS, goal_coordinates
+from .ros_messages import DUPLICATE, GOAL_QOS, SERVICE_QOS, STATUS_QOS, goal_coordinates
 from .simulation import reference_from_theta
 from .trial_auth import REPLY_KINDS, digest, trial_key, verified
 
@@ -362,7 +362,7 @@ class LearnerNode(Node):
         if stamp_key(message.header.stamp) == (0, 0):
             reason = 'a goal needs a non-zero header.stamp: it is the goal id'
         elif not self._remember(item.goal_id):
-            reason = f'duplicate goal id {item.goal_id}'
+            reason = f'{DUPLICATE} {item.goal_id}'
         self._admit(item, message, reason)
 
     def _on_action_request(self, request):

@@ -21,6 +21,7 @@ STATUS_QOS = GOAL_QOS
 SERVICE_QOS = GOAL_QOS
 
 FINAL_STATES = ('converged', 'failed', 'canceled', 'rejected')
+DUPLICATE = 'duplicate goal id'  # the reason a goal under an id already seen is rejected
 TEXT_KEYS = ('goal_id', 'state', 'reason')
 
 
