@@ -1,9 +1,15 @@
 """Physically consistent plant identification from trial records, and its validation.
 
 The joint torques are linear in the dynamic parameters (issue 4),
-``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(tanh(qd / COULOMB_VELOCITY)) c``, with ``pi``
-the 10 inertial parameters per body (Pinocchio's order), ``b`` viscous [N m s/rad] and ``c``
-Coulomb [N m] friction. What is estimated, and how (issue 7, item 2):
+``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(tanh((qd + h qdd) / COULOMB_VELOCITY)) c``,
+with ``pi`` the 10 inertial parameters per body (Pinocchio's order), ``b`` viscous
+[N m s/rad] and ``c`` Coulomb [N m] friction. The Coulomb term is taken at the velocity the
+integration step ``h`` [s] ends with (``Identification(step=h)``), as the simulator's plant
+has it (simulation.CoulombStep: backward Euler in that term); ``h`` is the simulator's
+step, not the record's spacing. On a real robot that velocity is what the encoder
+difference over the step gives; with filtered signals the form is the same (the filtered
+velocity and acceleration extrapolated over ``h``). ``step=0`` takes it at ``qd``.
+What is estimated, and how (issue 7, item 2):
 
 - **Physical by construction.** Each body's pseudo-inertia ``J = [[Sigma, h], [h^T, m]]``
   (``Sigma = tr(I)/2 1 - I``, ``h = m c``; ``J`` positive definite iff the body is a real
@@ -239,18 +245,23 @@ class Identification:
     coordinates and of friction in units of the joint's RMS torque (and RMS velocity);
     ``smoothing`` [s] is the filter window of :func:`filtered_signals`. Every record is
     regressed both as recorded and filtered; the estimate uses the treatment whose
-    regression fits better (an exact simulation: raw; encoder noise: filtered). Data are
-    kept as per-joint normal equations: memory does not grow with the records.
+    regression fits better (an exact simulation: raw; encoder noise: filtered). ``step``
+    [s] is the simulator's integration step: Coulomb friction is regressed at the step's
+    end velocity ``qd + step qdd`` (0: at ``qd``). Data are kept as per-joint normal
+    equations: memory does not grow with the records.
     """
 
-    def __init__(self, nominal, prior_scale=1.0, smoothing=0.15):
+    def __init__(self, nominal, prior_scale=1.0, smoothing=0.15, step=0.0):
         if not isinstance(nominal, RobotModel):
             raise ValueError('nominal must be a RobotModel')
         for name, value in (('prior_scale', prior_scale), ('smoothing', smoothing)):
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f'{name} must be positive, got {value!r}')
+        if not (np.isfinite(step) and step >= 0):
+            raise ValueError(f'step must be finite and >= 0 [s], got {step!r}')
         self.nominal = nominal
         self.prior_scale, self.smoothing = float(prior_scale), float(smoothing)
+        self.step = float(step)
         parameters = nominal.inertial_parameters()
         self._factors = [_nominal_factor(body) for body in parameters.reshape(-1, _BODY)]
         self._friction_nominal = np.concatenate([np.maximum(nominal.viscous_friction, 0.0),
@@ -266,10 +277,10 @@ class Identification:
         return self._data['raw'].samples
 
     def rows(self, q, qd, qdd):
-        """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh(qd / COULOMB_VELOCITY))]
-        of one sample (n x (10 n_b + 2 n))."""
+        """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh((qd + step qdd) /
+        COULOMB_VELOCITY))] of one sample (n x (10 n_b + 2 n))."""
         return np.hstack([self.nominal.regressor(q, qd, qdd), np.diag(qd),
-                          np.diag(np.tanh(qd / COULOMB_VELOCITY))])
+                          np.diag(np.tanh((qd + self.step * qdd) / COULOMB_VELOCITY))])
 
     def add(self, record):
         """Add a simulation.TrialRecord of this robot (module doc)."""

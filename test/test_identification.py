@@ -15,6 +15,7 @@ from paramlearn_ros.identification import (
     Identification, _body_parameters, _nominal_factor, filtered_signals, inertial_from_pseudo,
     is_physical, pseudo_inertia, validate)
 from paramlearn_ros.learning import ModelExecutor, learn_optimal
+from paramlearn_ros.robot import COULOMB_VELOCITY
 from paramlearn_ros.setup_config import build_setup, node_parameters, resolve_urdf
 from paramlearn_ros.simulation import TrialRecord
 from paramlearn_ros.true_robot import TrueRobot
@@ -69,7 +70,7 @@ def panda():
 
 
 def identified(arm, true_robot, **options):
-    identification = Identification(arm.robot, **options)
+    identification = Identification(arm.robot, step=arm.settings.dt, **options)
     trials = arm.trials(true_robot)
     for _, trial in trials:
         identification.add(trial.record)
@@ -146,17 +147,27 @@ def test_log_cholesky_coordinates_are_zero_at_the_nominal_and_differentiated_exa
 
 
 # ------------------------------------------------------------ regressor and signals
-def test_rows_reproduce_the_plant_torques_with_coulomb_friction():
+@pytest.mark.parametrize('step', [0.0, 1e-3])
+def test_rows_reproduce_the_plant_torques_with_coulomb_friction(step):
+    """The rows give M qdd + n + b qd + c tanh((qd + step qdd) / v): the plant's torque with
+    its Coulomb friction at the velocity the simulator's step ends with."""
     robot = paper_setup().robot
-    plant = robot.perturbed(1.2, 0.5, [0.1, 0.2, 0.3, 0.4], [0.5, 1.0, 0.0, 2.0])
-    identification = Identification(robot)
+    coulomb = np.array([0.5, 1.0, 0.0, 2.0])
+    plant = robot.perturbed(1.2, 0.5, [0.1, 0.2, 0.3, 0.4], coulomb)
+    without = robot.perturbed(1.2, 0.5, [0.1, 0.2, 0.3, 0.4])
+    identification = Identification(robot, step=step)
     truth = np.concatenate([plant.inertial_parameters(), plant.viscous_friction,
                             plant.coulomb_friction])
     rng = np.random.default_rng(3)
     for _ in range(5):
-        q, qd, qdd = rng.normal(size=(3, robot.nq)) * [[1], [0.02], [1]]
+        q, qd, qdd = rng.normal(size=(3, robot.nq)) * [[1], [0.02], [10]]
+        end = qd + step * qdd
         assert np.allclose(identification.rows(q, qd, qdd) @ truth,
-                           plant.inverse_dynamics(q, qd, qdd), atol=1e-10)
+                           without.inverse_dynamics(q, qd, qdd)
+                           + coulomb * np.tanh(end / COULOMB_VELOCITY), atol=1e-10)
+        if step == 0.0:
+            assert np.allclose(identification.rows(q, qd, qdd) @ truth,
+                               plant.inverse_dynamics(q, qd, qdd), atol=1e-10)
 
 
 def test_filter_differentiates_a_cubic_exactly_and_reports_its_noise_gain():
@@ -192,7 +203,8 @@ def test_malformed_records_are_a_value_error(record):
 
 def test_settings_are_checked():
     robot = paper_setup().robot
-    for options in ({'prior_scale': 0.0}, {'smoothing': -0.1}, {'prior_scale': np.nan}):
+    for options in ({'prior_scale': 0.0}, {'smoothing': -0.1}, {'prior_scale': np.nan},
+                    {'step': -1e-3}, {'step': np.inf}):
         with pytest.raises(ValueError):
             Identification(robot, **options)
     with pytest.raises(ValueError):
@@ -203,7 +215,7 @@ def test_settings_are_checked():
 @pytest.mark.parametrize('record_every', [1, 10])
 def test_exact_records_of_planar4_recover_the_plant(planar, record_every):
     plant = planar.robot.perturbed(**MILD, coulomb_friction=[0.5, 1.0, 0.2, 2.0])
-    identification = Identification(planar.robot)
+    identification = Identification(planar.robot, step=planar.settings.dt)
     execute = SimulatedTrials(planar.problem, planar.settings, plant, record_every)
     for theta in planar.thetas:
         identification.add(execute(theta).record)
@@ -219,9 +231,10 @@ def test_exact_records_of_planar4_recover_the_plant(planar, record_every):
 
 
 def test_exact_records_of_panda_recover_the_plant(panda):
-    # Coulomb friction on the wrist joints (inertia < 0.1 kg m^2) would make the 1 ms
-    # explicit integration chatter (c / COULOMB_VELOCITY * dt / M > 2): shoulder and elbow.
-    coulomb = [0.5, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0]
+    # Coulomb friction on the wrist too (the plant's implicit step does not chatter), but not
+    # on joint 7: it hardly moves in this task (|qd| < COULOMB_VELOCITY nearly throughout),
+    # where c tanh(qd / v) is a damping c / v that the data cannot tell from viscous b.
+    coulomb = [0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.0]
     plant = panda.robot.perturbed(**MILD, coulomb_friction=coulomb)
     identification, _ = identified(panda, plant)
     estimate = identification.estimate()
