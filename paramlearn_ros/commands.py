@@ -20,6 +20,7 @@ import yaml
 from .client import LearnerClient
 from .paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
 from .setup_config import config_path
+from .true_robot import SCENARIO_KEYS
 from .supervision import PARENT_VARIABLE, Backoff, GoalWatch, set_death_signal
 from .trial_auth import KEY_VARIABLE, new_key
 
@@ -42,14 +43,19 @@ class System:
     """The three nodes as child processes with one params file and an overlay.
 
     ``overrides`` maps node name to {parameter: value}; they are written to an overlay
-    params file passed after the configuration, so they take precedence. The children share
+    params file passed after the configuration, so they take precedence. A simulator given
+    true-robot (scenario) parameters makes a robot unlike the model, whose learned thetas
+    land elsewhere on the model: the store's ``goal_radius`` is then 0 (not checked) unless
+    set. The children share
     the system's trial key (``PARAMLEARN_TRIAL_KEY``: the one in the environment, else a new
     one) and die with the thread that started them (``PR_SET_PDEATHSIG``).
     """
 
     def __init__(self, config, overrides=None, namespace='', log_dir=None):
         self.config = str(config_path(config))
-        self.overrides = overrides or {}
+        self.overrides = {node: dict(values) for node, values in (overrides or {}).items()}
+        if set(self.overrides.get('simulator', {})) & set(SCENARIO_KEYS):
+            self.overrides.setdefault('knowledge_store', {}).setdefault('goal_radius', 0.0)
         self.namespace = namespace
         self.log_dir = Path(log_dir) if log_dir else None
         self.processes = {}

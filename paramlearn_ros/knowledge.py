@@ -31,6 +31,7 @@ WEIGHTINGS = ('idw', 'mean', 'nearest')
 APPLICATION_ID = 0x504C524E  # 'PLRN': marks our database files
 SCHEMA_VERSION = 1
 EXACT_HIT = 1e-12
+MAX_GOAL_DISTANCE = 1e3  # [m] a learned task's goal farther from the base is absurd
 
 
 class KnowledgeError(RuntimeError):
@@ -124,7 +125,8 @@ class TaskChecks:
     """Bounds a learned task must meet before a store keeps it (see :func:`check_task`).
 
     ``max_structure_size`` basis functions per joint; ``goal_radius`` [m]: how far theta's
-    endpoint on the model may lie from the goal (the true robot differs from the model);
+    endpoint on the model may lie from the goal (0: not checked — a true robot unlike its
+    model needs another theta than the model, and its endpoint on the model can be metres off);
     ``cost_tolerance``: relative disagreement allowed between the stated J_c and J_c of
     theta recomputed; ``max_theta``: bound on every |theta_i| [rad/s^2 per basis unit];
     ``max_trials``: trials a task may claim.
@@ -137,10 +139,10 @@ class TaskChecks:
     max_trials: int = 1_000_000
 
     def __post_init__(self):
-        if not (self.max_structure_size >= 1 and self.goal_radius > 0
+        if not (self.max_structure_size >= 1 and self.goal_radius >= 0
                 and self.cost_tolerance > 0 and self.max_theta > 0 and self.max_trials >= 1):
-            raise ValueError('task checks need max_structure_size >= 1, max_trials >= 1 and '
-                             'positive goal_radius, cost_tolerance and max_theta')
+            raise ValueError('task checks need max_structure_size >= 1, max_trials >= 1, '
+                             'goal_radius >= 0 and positive cost_tolerance and max_theta')
 
 
 def check_task(task, robot, weights, checks=TaskChecks()):
@@ -148,8 +150,9 @@ def check_task(task, robot, weights, checks=TaskChecks()):
 
     Checks, cheapest first: the structure is at most ``checks.max_structure_size`` per joint;
     goal and theta finite, |theta_i| <= ``max_theta``, cost >= 0, 0 <= trials <=
-    ``max_trials``; theta's endpoint on the model ``h(q_T(theta))`` (eqn 18) lies within
-    ``goal_radius`` [m] of the goal; the stated cost equals ``J_c(theta)`` (eqn 30, or the
+    ``max_trials``; the goal within MAX_GOAL_DISTANCE of the base; theta's endpoint on the
+    model ``h(q_T(theta))`` (eqn 18) within ``goal_radius`` [m] of the goal (unless 0); the
+    stated cost equals ``J_c(theta)`` (eqn 30, or the
     inertia weighting ``weights``) to ``cost_tolerance`` relative.
     """
     if task.structure.size > checks.max_structure_size:
@@ -167,14 +170,16 @@ def check_task(task, robot, weights, checks=TaskChecks()):
         raise ValueError(f'cost {task.cost!r} is not a finite non-negative J_c')
     if not 0 <= task.trials <= checks.max_trials:
         raise ValueError(f'{task.trials} trials is outside [0, {checks.max_trials}]')
+    if not np.linalg.norm(task.goal) <= MAX_GOAL_DISTANCE:
+        raise ValueError(f'goal {task.goal.tolist()} is more than {MAX_GOAL_DISTANCE:g} m away')
     problem = PointToPoint(robot, task.structure, task.q0, task.qd0, task.goal)
-    with np.errstate(all='ignore'):
+    if checks.goal_radius > 0:
         reached = problem.endpoint(task.theta)
         miss = float(np.linalg.norm(reached - task.goal))
-    if not miss <= checks.goal_radius:  # also catches a non-finite miss
-        raise ValueError(f'theta reaches {np.round(reached, 4).tolist()} on the model, '
-                         f'{miss:.3g} m from its goal {task.goal.tolist()} (goal_radius '
-                         f'{checks.goal_radius:g} m)')
+        if not miss <= checks.goal_radius:  # also catches a non-finite miss
+            raise ValueError(f'theta reaches {np.round(reached, 4).tolist()} on the model, '
+                             f'{miss:.3g} m from its goal {task.goal.tolist()} (goal_radius '
+                             f'{checks.goal_radius:g} m)')
     cost = make_criterion(problem, weights).value(task.theta)
     if abs(cost - task.cost) > checks.cost_tolerance * cost + 1e-9:
         raise ValueError(f'stated cost {task.cost:.6g} disagrees with J_c of theta '

@@ -40,7 +40,8 @@ class KnowledgeStoreNode(Node):
             declare(self, 'max_structure_size', 16,
                     'Tasks on structures with more basis functions per joint are refused.'),
             declare(self, 'goal_radius', 0.25,
-                    "Refused when theta's endpoint on the model is farther from its goal [m]."),
+                    "Refused when theta's endpoint on the model is farther from its goal [m]; "
+                    '0: not checked (a true robot unlike its model).'),
             declare(self, 'cost_tolerance', 1e-3,
                     'Refused when the stated cost differs from J_c(theta) by more (relative).'),
             declare(self, 'max_theta', 1e4, 'Refused when any |theta_i| is larger.'),

@@ -213,7 +213,7 @@ def _store(ros, request):
     (lambda: _task(cost=0.5), 'disagrees with J_c'),
     (lambda: _task(cost=-1e9), 'non-negative'),
     (lambda: _task(theta=np.full(12, 1e300)), 'max_theta'),
-    (lambda: _task(goal=[1e308, 1e308]), 'from its goal'),
+    (lambda: _task(goal=[1e308, 1e308]), 'm away'),
     (lambda: _task(trials=10 ** 9), 'trials'),
 ])
 def test_the_store_refuses_an_implausible_task_with_its_reason(ros, make, reason):

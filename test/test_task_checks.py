@@ -46,7 +46,7 @@ def test_a_task_whose_theta_reaches_its_goal_at_its_cost_is_accepted():
 
 @pytest.mark.parametrize('make, reason', [
     (lambda: task(goal=[0.8, 1.9]), 'from its goal'),  # theta learned elsewhere
-    (lambda: task(goal=[1e308, 1e308]), 'from its goal'),
+    (lambda: task(goal=[1e308, 1e308]), 'm away'),
     (lambda: task(cost=0.5), 'disagrees with J_c'),
     (lambda: task(cost=-1e9), 'not a finite non-negative'),
     (lambda: task(theta=np.full(12, 1e300)), 'max_theta'),
@@ -61,10 +61,13 @@ def test_an_implausible_task_is_refused_with_its_reason(make, reason):
 
 def test_the_bounds_are_parameters():
     check(task(goal=[0.8, 1.9]), goal_radius=10.0)
+    check(task(goal=[0.8, 1.9]), goal_radius=0.0)  # 0: a true robot unlike the model
+    with pytest.raises(ValueError, match='m away'):
+        check(task(goal=[2e3, 0.0]), goal_radius=0.0)
     with pytest.raises(ValueError, match='from its goal'):
         check(task(goal=theta0_endpoint() + [0.2, 0.0]), goal_radius=0.1)
-    with pytest.raises(ValueError, match='positive'):
-        TaskChecks(goal_radius=0.0)
+    with pytest.raises(ValueError, match='goal_radius >= 0'):
+        TaskChecks(goal_radius=-1.0)
 
 
 def test_transforms_are_computed_once_per_structure_pair(monkeypatch):
