@@ -413,7 +413,7 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
                                                             theta, starts, tolerance, accept)
                 session.result.model_iterations += iterations
                 if planned is not None:
-                    return _trusted(problem, theta, measured, planned), ''
+                    return planned, ''
         except NUMERICAL_ERRORS as error:
             reason = f'the plan failed ({error})'
         if memory.plant is None:
@@ -421,19 +421,6 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         memory.reject_plant(f'no plan on it ({reason})')
         aims.B = np.eye(len(aims.goal))
         aim, estimate, _ = aims.estimate(memory, problem)
-
-
-TRUST_RATIO = 10.0  # a plan may move theta this many times the plain step, no more
-
-
-def _trusted(problem, theta, measured, planned):
-    """``planned``, or the plain step from ``theta`` when the plan jumps more than
-    TRUST_RATIO times as far (a predictor trusted outside the region its data covers, e.g.
-    stick-slip friction, sends the tip anywhere)."""
-    plain = plain_step(problem, theta, measured)
-    if np.linalg.norm(planned - theta) > TRUST_RATIO * np.linalg.norm(plain - theta):
-        return plain
-    return planned
 
 
 def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, accept_error=0.0):
