@@ -23,6 +23,7 @@ from trajectory_msgs.msg import JointTrajectory
 from paramlearn_ros.client import LearnerClient
 from paramlearn_ros.learner_node import LearnerNode
 from paramlearn_ros.setup_config import config_path
+from paramlearn_ros.supervision import Backoff
 from ros_fixtures import ByStamp, ros_environment
 
 OFFSET = 3  # shared with test_ros_trust (modules run one after the other)
@@ -206,3 +207,10 @@ def test_a_status_after_the_context_went_down_does_not_raise(domain):
         learner.destroy_node()
         assert time.monotonic() - started < STOP_S
         assert not learner._worker.is_alive()
+
+
+def test_restart_delays_double_to_their_longest_and_reset_after_a_stable_run():
+    backoff = Backoff(first=0.5, longest=4.0, stable=30.0)
+    assert [backoff.after_exit(1.0) for _ in range(5)] == [0.5, 1.0, 2.0, 4.0, 4.0]
+    assert backoff.after_exit(31.0) == 0.5  # it ran long enough: start over
+    assert backoff.after_exit(1.0) == 1.0
