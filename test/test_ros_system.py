@@ -199,7 +199,7 @@ def test_second_visit_of_a_learned_goal_needs_one_trial(probe, learned):
     assert status['state'] == 'converged'
     assert status['trials'] == len(trial_ids) == 1
     assert len(status['knowledge']) == 1  # the exact hit, nothing else
-    assert status['model_iterations'] < first['model_iterations']
+    assert status['model_iterations'] == 0  # the learned theta is replayed: no planning
     assert status['endpoint_error'] < TOLERANCE
     learned.append(status)
 
