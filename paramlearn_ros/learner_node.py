@@ -597,19 +597,16 @@ class LearnerNode(Node):
             message = trajectory_message(names, reference.t, reference.q, reference.qd,
                                          reference.qdd, stamp)
             readers = self._simulator_readers()
+            deadline = time.monotonic() + self.trial_timeout
             self.feedforward_pub.publish(message)
-            if readers - self._answered_readers:  # a (re)started simulator: matched late?
-                got = self.replies.wait(key, self.trial_timeout / 2, keep=True)
-                if got is None and not self.replies.cancelled:
-                    self.get_logger().warning(f'trial {stamp_id(stamp)}: no answer yet from '
-                                              'a new simulator; sent again')
-                    self.feedforward_pub.publish(message)
-                    got = self.replies.wait(key, self.trial_timeout / 2)
+            if readers - self._answered_readers:  # a simulator that has not answered yet
+                got = self._resend_if_replaced(key, message, readers, deadline)
             else:
                 got = self.replies.wait(key, self.trial_timeout)
             if self.replies.cancelled:
                 raise TrialFailure('the learner is shutting down')
             if got is None:
+                self._answered_readers = set()  # suspect: the next trial may resend
                 doubts = f' (ignored: {"; ".join(check.doubts[:3])})' if check.doubts else ''
                 raise TrialFailure(f'the simulator did not answer trial {stamp_id(stamp)} '
                                    f'within {self.trial_timeout:g} s{doubts}')
@@ -675,6 +672,25 @@ class LearnerNode(Node):
             if self._running:
                 self.get_logger().error(f'status of goal {goal_id} not sent: {error}')
         return fields
+
+    def _resend_if_replaced(self, key, message, readers, deadline):
+        """Wait for a trial sent to a simulator that has not answered yet (new, or after a
+        timeout); without an answer by half of ``trial_timeout``, send it again once a
+        simulator other than ``readers`` is on the graph and matched: a restarted simulator
+        is seen by each node at its own time, and one matched after the send never got it.
+        The replies (dict) or None at ``deadline``."""
+        got = self.replies.wait(key, self.trial_timeout / 2, keep=True)
+        if got is not None or self.replies.cancelled:
+            return got
+        replaced = self._wait_for_subscriber(
+            self.feedforward_pub, deadline - time.monotonic() - self.trial_timeout / 4,
+            self._trial_replies,
+            lambda: self._simulator_readers() != readers and self._simulator_on_graph())
+        if replaced:
+            self.get_logger().warning(f'trial {stamp_id(message.header.stamp)}: no answer '
+                                      'yet and the simulator was replaced; sent again')
+            self.feedforward_pub.publish(message)
+        return self.replies.wait(key, max(0.0, deadline - time.monotonic()))
 
     def _simulator_readers(self):
         """Endpoint ids of the ``feedforward`` subscriptions of this namespace's simulator
