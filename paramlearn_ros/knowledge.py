@@ -242,8 +242,13 @@ class KnowledgeStore:
     acknowledged task survives a crash. A file that is not ours is never written.
     """
 
-    def __init__(self, path=':memory:'):
+    def __init__(self, path=':memory:', max_structure_size=None):
+        """``max_structure_size``: stored tasks on larger structures (basis functions per
+        joint) stay in the file but are not indexed, so queries never transform them;
+        ``unindexed`` counts them."""
         self.path = str(path)
+        self.max_structure_size = max_structure_size
+        self.unindexed = 0
         self._connection = self._open(self.path)
         self._groups = {}
         self._transforms = {}  # (stored, asked structure) -> (P_AB, residual), kept
@@ -292,6 +297,7 @@ class KnowledgeStore:
         """Index every stored task, parsing the rows of one class and structure in bulk."""
         self._groups = {}
         self._query_cache = {}
+        self.unindexed = 0
         try:
             rows = self._connection.execute(
                 'SELECT id, robot, structure, q0, qd0, goal, theta FROM tasks ORDER BY id'
@@ -315,6 +321,10 @@ class KnowledgeStore:
             if not valid:
                 self._read_tasks(self._connection)  # names the malformed task
                 raise KnowledgeError(f'stored tasks of {robot} are malformed')
+            if self.max_structure_size is not None and \
+                    structure.size > self.max_structure_size:
+                self.unindexed += len(batch)
+                continue
             key = (task_class(robot, structure, q0, qd0), structure)
             self._groups.setdefault(key, _Group(structure)).extend([r[0] for r in batch],
                                                                    goals, thetas)

@@ -50,7 +50,11 @@ class KnowledgeStoreNode(Node):
             raise ValueError(f'weighting must be one of {WEIGHTINGS}, got {self.weighting!r}')
         if self.neighbours < 0:
             raise ValueError('neighbours must be >= 0')
-        self.store = KnowledgeStore(self.database)  # raises KnowledgeError, never overwrites
+        self.store = KnowledgeStore(  # raises KnowledgeError, never overwrites
+            self.database, max_structure_size=self.checks.max_structure_size)
+        if self.store.unindexed:
+            self.get_logger().warning(f'{self.store.unindexed} stored tasks on structures '
+                                      'beyond max_structure_size are not used')
         s = self.setup
         self._labels = theta_labels(s.robot.joint_names, s.structure)
         self.create_service(QueryKnowledge, 'knowledge_store/query', self.on_query,

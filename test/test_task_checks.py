@@ -87,3 +87,20 @@ def test_transforms_are_computed_once_per_structure_pair(monkeypatch):
         found = store.query('arm', SETUP.structure, SETUP.q0, SETUP.qd0, [1.0, 1.0])
         assert found is not None and found.residual < 1e-9  # degree 1 -> 2 is exact
     assert calls == [(quadratic, SETUP.structure)]
+
+
+def test_stored_tasks_beyond_max_structure_size_are_not_indexed(tmp_path):
+    """A row stored before the checks (or by another tool) survives in the file, unused."""
+    database = tmp_path / 'knowledge.db'
+    huge = Structure('laguerre', 40, 1.0, 4)
+    with_huge = KnowledgeStore(database)
+    with_huge.add(LearnedTask('arm', huge, SETUP.q0, SETUP.qd0, [1.0, 1.0], np.ones(160),
+                              1.0, 1))
+    with_huge.add(LearnedTask('arm', SETUP.structure, SETUP.q0, SETUP.qd0, [1.5, 1.0],
+                              np.ones(12), 1.0, 1))
+    with_huge.close()
+    store = KnowledgeStore(database, max_structure_size=16)
+    assert (store.count(), store.unindexed) == (1, 1)
+    found = store.query('arm', SETUP.structure, SETUP.q0, SETUP.qd0, [1.0, 1.0])
+    assert found.residual == 0.0 and len(found.task_ids) == 1
+    store.close()
