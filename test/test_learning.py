@@ -302,3 +302,27 @@ def test_predicted_path_violation_finds_an_interior_peak():
     assert predicted_path_violation(problem, theta) == pytest.approx(peak, rel=1e-9)
     assert problem.path_violation(theta, samples=20001) == pytest.approx(peak, rel=1e-6)
     assert predicted_path_violation(problem, THETA0) == 0.0
+
+
+class LongerLinks:
+    """The model arm with every link 2 % longer (planar, base at the origin: the tip at
+    1.02 h(q)), its joints moving exactly as the model says: a kinematic error that the
+    measured final joints cannot show."""
+
+    def __init__(self, problem):
+        self.execute = ModelExecutor(problem)
+
+    def __call__(self, theta):
+        measured = self.execute(theta)
+        measured.endpoint = 1.02 * measured.endpoint
+        return measured
+
+
+def test_learn_optimal_corrects_by_the_measured_endpoint():
+    setup = paper_setup()
+    problem = setup.problem(TABLE2_GOALS[0])
+    criterion = setup.criterion(problem)
+    result = learn_optimal(problem, criterion, LongerLinks(problem), max_trials=10)
+    assert result.converged and 1 < result.trials <= 5
+    assert np.linalg.norm(1.02 * problem.robot.fk(problem.final_joints(result.theta))
+                          - problem.goal) < 1e-4
