@@ -644,8 +644,9 @@ def scenario_report(setup, settings, goals, scenarios, tolerance=1e-4, max_trial
                     record_every=1, share_identification=False):
     """Measure learning under plant mismatch; one dict per (scenario, goal).
 
-    ``scenarios`` maps names to RobotModel.perturbed arguments (see
-    :func:`~paramlearn_ros.true_robot.load_scenarios`);
+    ``scenarios`` maps names to scenarios (see
+    :func:`~paramlearn_ros.true_robot.load_scenarios`; the yardstick is computed on the
+    true robot's noise-free plant);
     trials run on :class:`SimulatedTrials` recording every ``record_every`` steps. Each dict
     holds the adaptive learner's ``trials``, ``cost``, ``endpoint_error`` [m] (measured),
     ``compute_s``, ``model_iterations``, ``converged``, ``reason`` and
@@ -661,15 +662,17 @@ def scenario_report(setup, settings, goals, scenarios, tolerance=1e-4, max_trial
     """
     rows = []
     for name, perturbation in scenarios.items():
-        plant = settings.controller.perturbed(**perturbation)
+        true_robot = TrueRobot.from_scenario(settings.controller, perturbation)
+        plant = true_robot.plant  # its noise-free plant: the yardstick's
         shared = RobotMemory(settings) if share_identification else None
         for goal in goals:
             problem = setup.problem(goal)
             criterion = setup.criterion(problem)
-            execute = SimulatedTrials(problem, settings, plant, record_every)
-            result = learn_adaptive(problem, criterion, execute, settings,
-                                    random_starts=random_starts, tolerance=tolerance,
-                                    max_trials=max_trials, memory=shared)
+            execute = SimulatedTrials(problem, settings, true_robot, record_every)
+            result = learn_adaptive(
+                problem, criterion, execute, settings, random_starts=random_starts,
+                tolerance=tolerance, max_trials=max_trials, memory=shared,
+                endpoint_noise=float(true_robot.scenario['endpoint_noise']))
             row = {'scenario': name, 'goal': [float(g) for g in problem.goal],
                    'trials': result.trials, 'cost': result.cost,
                    'endpoint_error': result.endpoint_error, 'compute_s': result.compute_s,
@@ -681,7 +684,8 @@ def scenario_report(setup, settings, goals, scenarios, tolerance=1e-4, max_trial
             row['nominal_cost'] = nominal.cost if nominal.converged else None
             if nominal.converged:
                 plain = find_feasible(problem, criterion,
-                                      SimulatedTrials(problem, settings, plant, record_every),
+                                      SimulatedTrials(problem, settings, true_robot,
+                                                      record_every),
                                       nominal.theta, 'pinv', baseline_tolerance, max_trials)
                 row.update(baseline_trials=plain.trials, baseline_cost=plain.cost,
                            baseline_converged=plain.converged)
