@@ -130,7 +130,8 @@ def run_method(method, problem, criterion, settings, true_robot, memory=None,
     row = {'method': method, 'crash': None, 'converged': bool(result.converged),
            'reason': result.reason, 'trials': result.trials, 'cost': float(result.cost),
            'measured_error': float(result.endpoint_error),
-           'true_error': true_errors[-1] if true_errors else None,
+           'true_error': (true_errors[result.result_entry.trial - 1]  # the kept trial's
+                          if true_errors and result.result_entry else None),
            'true_errors': true_errors, 'wall_s': time.perf_counter() - started,
            'theta': None if result.theta is None else [float(v) for v in result.theta]}
     for threshold in THRESHOLDS:
