@@ -10,7 +10,10 @@
 #                     consistent (times the factor squared): a kinematic calibration error
 #   torque_lag        first-order actuator lag [s]; torque_delay: pure delay [s], whole steps
 #   encoder_noise     sigma of the measured joint positions [rad]; the controller then
-#                     estimates velocities by backward differences of the encoder
+#                     estimates velocities by backward differences of the encoder,
+#                     low-passed at velocity_filter [Hz] (default 50, critically damped
+#                     second order; 0 = raw differences; below 1 / (2 step)); the
+#                     recorded qd and qdd stay the raw differences
 #   endpoint_noise    sigma of the measured tip position per axis [m]
 #   torque_noise      relative sigma of the recorded torques
 #   noise_seed        the noise of trial k is drawn from (noise_seed, k)

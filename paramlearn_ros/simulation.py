@@ -9,9 +9,10 @@ matched model reproduces the reference velocity exactly at the step instants and
 position to O(h^2) per step (about 2e-7 rad after a 1 s trial at 1 ms). The plant's
 Coulomb friction, too stiff for an explicit step on light joints, is integrated implicitly
 (:class:`CoulombStep`); a controller that knows it compensates it at the velocity it
-measures, so it then lags by O(h) (1.4e-3 rad after a 1 s planar4 trial at 1 ms). :class:`Effects`
-adds what a real robot has (actuator lag and delay, sensor noise: the controller then acts
-on what it measures), and the plant may be integrated by another engine
+measures, so it then lags by O(h) (1.4e-3 rad after a 1 s planar4 trial at 1 ms).
+:class:`Effects` adds what a real robot has (actuator lag and delay, sensor noise: the
+controller then acts on what it measures, its velocity low-passed by
+:class:`VelocityFilter`), and the plant may be integrated by another engine
 (:class:`~paramlearn_ros.true_robot.MujocoPlant`); a result keeps the measured values and
 the ground truth apart.
 
@@ -106,6 +107,30 @@ class SimulationResult:
     true_tip: np.ndarray
 
 
+VELOCITY_FILTER = 50.0  # [Hz], the controller's default velocity filter (README measures it)
+
+
+class VelocityFilter:
+    """A real controller's velocity estimate: the critically damped second-order low-pass
+    ``w^2 / (s + w)^2``, ``w = 2 pi cutoff`` (gain 1/2 at ``cutoff`` [Hz], -3 dB at 0.644
+    ``cutoff``, no overshoot, low-frequency lag ``2 / w`` [s]), discretised as two matched
+    first-order stages ``y <- a y + (1 - a) x``, ``a = exp(-w h)``, unit gain at DC;
+    starts at rest at ``initial`` [rad/s]. Calling it with a raw velocity [rad/s] and the
+    step ``h`` [s] since the last sample returns the filtered one."""
+
+    def __init__(self, cutoff, initial):
+        if not (np.isfinite(cutoff) and cutoff > 0):
+            raise ValueError(f'velocity filter cutoff must be finite and > 0, got {cutoff!r}')
+        self.omega = 2.0 * math.pi * float(cutoff)
+        self.first = self.second = np.array(initial, dtype=float)
+
+    def __call__(self, raw, h):
+        a = math.exp(-self.omega * h)
+        self.first = a * self.first + (1.0 - a) * raw
+        self.second = a * self.second + (1.0 - a) * self.first
+        return self.second
+
+
 @dataclass(frozen=True)
 class Effects:
     """What makes a trial like one on a real robot (all off by default).
@@ -115,13 +140,16 @@ class Effects:
     starting from the model's holding torque ``n^(q0, qd0)``; ``torque_delay`` [s]: the
     command reaches the joints that much later (rounded to whole steps; the holding torque
     before). ``encoder_noise`` [rad]: sigma of the measured positions; the controller then
-    estimates the velocity by backward differences of the encoder, ``qd_m[k] = (q_m[k] -
-    q_m[k-1]) / h`` (``qd_m[0] = qd0``), and the record's acceleration is ``(qd_m[k+1] -
-    qd_m[k]) / h`` (the central second difference). Without encoder noise the state is
-    measured exactly. ``torque_noise``: relative sigma of the recorded torque, a noisy
-    reading of the command (the joints get the exact command). ``endpoint_noise`` [m]:
-    sigma per axis of the measured tip. The noise is drawn from ``noise_seed`` and
-    ``trial_index`` (deterministic).
+    acts on them and on a velocity estimate, the backward difference of the encoder
+    ``qd_m[k] = (q_m[k] - q_m[k-1]) / h`` (``qd_m[0] = qd0``) low-passed by
+    :class:`VelocityFilter` at ``velocity_filter`` [Hz] (0: the raw difference; below the
+    Nyquist frequency ``1 / (2 dt)``). The record keeps the raw signals: ``qd_m`` and the
+    acceleration ``(qd_m[k+1] - qd_m[k]) / h`` (the central second difference), unlagged
+    for offline identification. Without encoder noise the state is measured exactly (and
+    ``velocity_filter`` does nothing). ``torque_noise``: relative sigma of the recorded
+    torque, a noisy reading of the command (the joints get the exact command).
+    ``endpoint_noise`` [m]: sigma per axis of the measured tip. The noise is drawn from
+    ``noise_seed`` and ``trial_index`` (deterministic).
     """
 
     torque_lag: float = 0.0
@@ -131,10 +159,11 @@ class Effects:
     endpoint_noise: float = 0.0
     noise_seed: int = 0
     trial_index: int = 0
+    velocity_filter: float = VELOCITY_FILTER
 
     def __post_init__(self):
         for name in ('torque_lag', 'torque_delay', 'encoder_noise', 'torque_noise',
-                     'endpoint_noise'):
+                     'endpoint_noise', 'velocity_filter'):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f'{name} must be finite and >= 0, got {value!r}')
@@ -278,6 +307,11 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     if noisy:
         q_meas, qd_meas = np.empty_like(q_all), np.empty_like(qd_all)
         qd_meas[0] = qd_all[0]
+        if effects.velocity_filter >= 0.5 / dt:
+            raise ValueError(f'velocity_filter {effects.velocity_filter:g} Hz must be below '
+                             f'the Nyquist frequency {0.5 / dt:g} Hz of step {dt:g} s')
+        smooth = VelocityFilter(effects.velocity_filter, qd_all[0]) \
+            if effects.velocity_filter > 0 else None
     delay = int(round(effects.torque_delay / dt))
     lag = np.exp(-h_all / effects.torque_lag) if effects.torque_lag > 0 else None
     actuated = delay > 0 or lag is not None
@@ -301,6 +335,8 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         if noisy:
             q_k = q_meas[k] = q + encoder_noise[k]
             qd_k = qd_meas[k] = (q_k - q_meas[k - 1]) / h_all[k - 1] if k else qd
+            if smooth is not None and k:
+                qd_k = smooth(qd_k, h_all[k - 1])  # what the controller acts on
         else:
             q_k, qd_k = q, qd
         u = feedforward[k]

@@ -57,6 +57,9 @@ class SimulatorNode(Node):
         self.key = trial_key()  # signs every trial's status (trial_auth)
         self.controller = self.setup.robot
         self.true_robot = TrueRobot.from_scenario(self.controller, scenario)
+        if self.true_robot.scenario['velocity_filter'] >= 0.5 / self.step:
+            raise ValueError('velocity_filter must be below the Nyquist frequency '
+                             f'{0.5 / self.step:g} Hz of the step')
         self.names = self.controller.joint_names
         self.record_pub = self.create_publisher(JointTrajectory, 'trial_record',
                                                 TRIAL_REPLY_QOS)

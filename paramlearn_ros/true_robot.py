@@ -11,7 +11,8 @@ parameters) describes how the true robot differs from the nominal :class:`RobotM
 - ``torque_lag`` [s] (first order) and ``torque_delay`` [s] (whole steps) of the actuators;
 - ``encoder_noise`` [rad], ``endpoint_noise`` [m per axis], ``torque_noise`` (relative)
   sigmas and ``noise_seed`` (:class:`~paramlearn_ros.simulation.Effects` says how the
-  controller sees them);
+  controller sees them); ``velocity_filter`` [Hz]: the cutoff of the controller's velocity
+  estimate from a noisy encoder (0: raw backward differences; below 1 / (2 step));
 - ``engine``: ``pinocchio`` (simulation.simulate's integrator) or ``mujoco`` (the same URDF
   integrated by MuJoCo, :class:`MujocoPlant`) with joint ``damping`` [N m s/rad],
   ``armature`` [kg m^2] and ``frictionloss`` [N m] (MuJoCo only; scalars or per joint).
@@ -29,7 +30,7 @@ import yaml
 
 from .robot import AXES, COULOMB_VELOCITY, RobotModel
 from .setup_config import config_path
-from .simulation import Effects, simulate
+from .simulation import VELOCITY_FILTER, Effects, simulate
 
 # name: (default, kind); kinds: 'positive' / 'nonnegative' scalars, 'positive_vector' /
 # 'vector' (non-negative) a scalar or one value per joint, 'seed' an int >= 0, 'engine'.
@@ -42,6 +43,7 @@ SCENARIO_SPEC = {
     'torque_lag': (0.0, 'nonnegative'),
     'torque_delay': (0.0, 'nonnegative'),
     'encoder_noise': (0.0, 'nonnegative'),
+    'velocity_filter': (VELOCITY_FILTER, 'nonnegative'),
     'endpoint_noise': (0.0, 'nonnegative'),
     'torque_noise': (0.0, 'nonnegative'),
     'noise_seed': (0, 'seed'),
@@ -62,7 +64,10 @@ SCENARIO_HELP = {
     'torque_lag': 'True robot: first-order actuator lag [s].',
     'torque_delay': 'True robot: actuator delay [s], rounded to whole steps.',
     'encoder_noise': 'Sensors: sigma of the encoder positions [rad]; velocities are then '
-                     'backward differences of the encoder.',
+                     'backward differences of the encoder, low-passed (velocity_filter).',
+    'velocity_filter': 'Controller: cutoff of the critically damped low-pass on the '
+                       'velocity from a noisy encoder [Hz] (0: raw differences; below '
+                       '1 / (2 step)).',
     'endpoint_noise': 'Sensors: sigma of the measured endpoint per axis [m].',
     'torque_noise': 'Sensors: relative sigma of the recorded torques.',
     'noise_seed': 'Sensors: the noise of trial k is drawn from (noise_seed, k).',
@@ -74,7 +79,7 @@ SCENARIO_HELP = {
 ENGINES = ('pinocchio', 'mujoco')
 MUJOCO_KEYS = ('damping', 'armature', 'frictionloss')
 EFFECT_KEYS = ('torque_lag', 'torque_delay', 'encoder_noise', 'torque_noise',
-               'endpoint_noise', 'noise_seed')
+               'endpoint_noise', 'noise_seed', 'velocity_filter')
 
 
 def _number(name, value):

@@ -10,7 +10,7 @@ from core_fixtures import (THETA0, paper_setup, planar4_urdf, planar_fk, planar_
                            urdf_links_and_joints)
 from paramlearn_ros.adaptation import ControllerSettings, SimulatedTrials
 from paramlearn_ros.setup_config import build_setup, node_parameters, resolve_urdf
-from paramlearn_ros.simulation import reference_from_theta, simulate
+from paramlearn_ros.simulation import VelocityFilter, reference_from_theta, simulate
 from paramlearn_ros.true_robot import SCENARIO_KEYS, TrueRobot, check_scenario, load_scenarios
 
 GOAL = (2.0, 1.5)
@@ -35,7 +35,7 @@ def run(robot, problem, reference, scenario, **options):
     {'mass_scale': 1.2}, {'tip_payload': 0.3}, {'viscous_friction': [0.1, 0.2, 0.0, 0.3]},
     {'coulomb_friction': 2}, {'link_scale': [1.0, 1.02, 0.98, 1.0]}, {'torque_lag': 0.01},
     {'torque_delay': 0.003}, {'encoder_noise': 1e-4}, {'endpoint_noise': 1e-4},
-    {'torque_noise': 0.01}, {'noise_seed': 7},
+    {'torque_noise': 0.01}, {'noise_seed': 7}, {'velocity_filter': 80.0},
     {'engine': 'mujoco', 'damping': 0.05, 'armature': [0.01] * 4, 'frictionloss': 0.1}])
 def test_each_key_takes_good_values(trial, scenario):
     robot, _, _ = trial
@@ -56,7 +56,8 @@ def test_each_key_takes_good_values(trial, scenario):
     ({'torque_lag': float('inf')}, 'finite'), ({'torque_delay': -0.01}, '>= 0'),
     ({'noise_seed': 1.5}, 'integer'), ({'noise_seed': True}, 'integer'),
     ({'engine': 'bullet'}, 'engine'), ({'damping': 0.1}, 'mujoco only'),
-    ({'engine': 'mujoco', 'armature': -0.01}, '>= 0'), ({'mass_scal': 1.1}, 'unknown keys')])
+    ({'engine': 'mujoco', 'armature': -0.01}, '>= 0'), ({'mass_scal': 1.1}, 'unknown keys'),
+    ({'velocity_filter': -1.0}, '>= 0')])
 def test_bad_values_and_unknown_keys_are_refused(trial, scenario, message):
     robot, _, _ = trial
     with pytest.raises(ValueError, match=message):
@@ -158,7 +159,8 @@ def test_noise_has_its_sigma_and_is_deterministic(trial):
     robot, problem, _ = trial
     coarse = reference_from_theta(problem, THETA0, 0.05)
     sigmas = {'encoder_noise': 2e-4, 'endpoint_noise': 1e-3, 'torque_noise': 0.02}
-    true_robot = TrueRobot.from_scenario(robot, {**sigmas, 'noise_seed': 4})
+    true_robot = TrueRobot.from_scenario(robot, {**sigmas, 'noise_seed': 4,
+                                                 'velocity_filter': 20.0})  # < 50 Hz Nyquist
     exact = simulate(robot, robot, coarse, problem.q0, problem.qd0, dt=0.01)
     tip, joints, torque = [], [], []
     for index in range(120):
@@ -185,6 +187,60 @@ def test_encoder_noise_reaches_the_controller_and_the_record(trial):
     np.testing.assert_allclose(result.record.qd[1:],
                                np.diff(result.record.q, axis=0) / 1e-3, atol=1e-9)
     assert 1e-6 < np.linalg.norm(result.true_q_final - ideal.true_q_final) < 1e-2
+
+
+@pytest.mark.parametrize('h', [1e-3, 4e-4])
+def test_velocity_filter_has_the_critically_damped_step_and_frequency_response(h):
+    cutoff = 60.0
+    a = np.exp(-2 * np.pi * cutoff * h)
+    smooth = VelocityFilter(cutoff, [0.0, 2.0])
+    step = np.array([smooth(np.array([1.0, 2.0]), h) for _ in range(400)])
+    m = np.arange(1, 401)
+    np.testing.assert_allclose(step[:, 0], 1 - a ** m - m * (1 - a) * a ** m, atol=1e-12)
+    np.testing.assert_array_equal(step[:, 1], 2.0)  # at rest stays at rest
+    # the continuous w^2 / (s + w)^2 it samples: 1 - exp(-w t) (1 + w t), to O(w h)
+    w_t = 2 * np.pi * cutoff * h * m
+    assert np.max(np.abs(step[:, 0] - (1 - np.exp(-w_t) * (1 + w_t)))) < 0.4 * w_t[0]
+    for frequency in (10.0, cutoff, 150.0):
+        smooth = VelocityFilter(cutoff, 0.0)
+        t = h * np.arange(1, int(round(1.0 / h)) + 1)
+        out = np.array([smooth(np.sin(2 * np.pi * frequency * x), h) for x in t])
+        tail = t > 0.5  # steady state: fit A sin + B cos
+        basis = np.column_stack([np.sin(2 * np.pi * frequency * t[tail]),
+                                 np.cos(2 * np.pi * frequency * t[tail])])
+        sine, cosine = np.linalg.lstsq(basis, out[tail], rcond=None)[0]
+        expected = ((1 - a) / (1 - a * np.exp(-2j * np.pi * frequency * h))) ** 2
+        assert abs(complex(sine, cosine) - expected) < 1e-9
+    assert abs(abs(((1 - a) / (1 - a * np.exp(-2j * np.pi * cutoff * h))) ** 2) - 0.5) < 0.05
+
+
+def test_the_velocity_filter_is_checked_and_only_acts_on_a_noisy_encoder(trial):
+    robot, problem, reference = trial
+    quiet = {'mass_scale': 1.1, 'endpoint_noise': 1e-4, 'torque_noise': 0.01}
+    raw, smooth = (run(robot, problem, reference, {**quiet, 'velocity_filter': cutoff},
+                       kp=10.0, kd=5.0, trial_index=2) for cutoff in (0.0, 150.0))
+    for name in ('q', 'qd', 'qdd', 'tau'):
+        np.testing.assert_array_equal(getattr(raw.record, name), getattr(smooth.record, name))
+    np.testing.assert_array_equal(raw.true_tip, smooth.true_tip)
+    with pytest.raises(ValueError, match='Nyquist'):
+        run(robot, problem, reference, {'encoder_noise': 1e-4, 'velocity_filter': 500.0})
+
+
+def test_the_velocity_filter_makes_a_noisy_trial_repeatable():
+    """planar4 ``mild_noisy``: the same theta lands ~1 mm apart from trial to trial when the
+    controller acts on raw differences of the noisy encoder, a fraction of that filtered."""
+    setup = paper_setup()
+    problem = setup.problem(GOAL)
+    reference = reference_from_theta(problem, THETA0, 0.01)
+    scenario = load_scenarios()['mild_noisy']
+    spread = {}
+    for cutoff in (0.0, TrueRobot(setup.robot).scenario['velocity_filter']):
+        true_robot = TrueRobot.from_scenario(setup.robot, {**scenario, 'velocity_filter': cutoff})
+        ends = [true_robot.run(setup.robot, reference, problem.q0, problem.qd0,
+                               trial_index=index).true_endpoint for index in range(10)]
+        spread[cutoff] = np.linalg.norm(np.std(ends, axis=0))
+    raw, filtered = spread.values()
+    assert filtered < 0.2 * raw and filtered < 1e-4
 
 
 # ------------------------------------------------------------------ MuJoCo engine
