@@ -57,7 +57,8 @@ class SimulatorNode(Node):
         self.key = trial_key()  # signs every trial's status (trial_auth)
         self.controller = self.setup.robot
         self.true_robot = TrueRobot.from_scenario(self.controller, scenario)
-        if self.true_robot.scenario['velocity_filter'] >= 0.5 / self.step:
+        used = self.true_robot.scenario  # the filter acts on a noisy encoder only
+        if used['encoder_noise'] > 0 and used['velocity_filter'] >= 0.5 / self.step:
             raise ValueError('velocity_filter must be below the Nyquist frequency '
                              f'{0.5 / self.step:g} Hz of the step')
         self.names = self.controller.joint_names
