@@ -31,9 +31,9 @@ import numpy as np
 import pinocchio as pin
 from scipy.optimize import minimize
 
-from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, TrialResult,
-                       _plan, _Session, continue_plain, estimated_error, find_feasible,
-                       learn_optimal, plain_step, plan_optimal, plan_seeds,
+from .learning import (LinearEndpoint, ModelExecutor, SecantSensitivity, TrialBudgetExceeded,
+                       TrialResult, _plan, _Session, continue_plain, estimated_error,
+                       find_feasible, learn_optimal, plain_step, plan_optimal, plan_seeds,
                        random_final_joints)
 from .identification import Identification
 from .robot import COULOMB_VELOCITY, RobotModel
@@ -392,35 +392,45 @@ def _estimate(aims, memory, problem):
         return aims.estimate(memory, problem)
 
 
-def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds, tolerance,
-               session):
-    """The plan of the next trial, (theta or None, reason): the predictor's optimum at the
-    secant model's aim, seeded locally (the last plan's and the measured final joints)
-    near the goal (error < ADOPT_ABOVE x tolerance), by every seed too when far or when the
-    local seeds give no plan on the model; on the identified closed loop a plan predicted
-    within a tenth of the present error will do. An identified plant without a plan is
-    dropped for the nominal model."""
-    theta = aims.trials[-1][0]
-    local = [problem.final_joints(theta), measured.q_final]
+def _next_plan(problem, criterion, memory, aims, secant, aim, estimate, measured, seeds,
+               tolerance, session):
+    """The next trial, (theta, phase). With a validated identified plant that predicts the
+    last trial to better than its error: the plant's J_c optimum on the closed loop at the
+    secant model's aim, seeded locally (the last plan's and the measured final joints) near
+    the goal (error < ADOPT_ABOVE x tolerance), by every seed too when far; a plan
+    predicted within a tenth of the present error will do. With a plant whose residual is
+    the error or more: the minimum-norm step on its closed-loop sensitivity (times the aim
+    secant), as a new path would change the residual by more than it corrects. On the
+    nominal model (no validated plant, or one without a plan, then dropped): the
+    minimum-norm step on the secant sensitivity (:class:`SecantSensitivity`), never slower
+    than plain learning in the linear regime; a J_c re-plan there moves the whole path,
+    and with it the unmodelled error."""
     error = float(np.linalg.norm(estimate - aims.goal))
-    accept, near = 0.1 * error, error < ADOPT_ABOVE * tolerance
-    while True:
+    theta = aims.trials[-1][0]
+    if memory.plant is not None and np.linalg.norm(estimate - aim) >= error:
+        try:  # the plant's residual exceeds the error: a local step, not a new path
+            _, gain = closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
+            session.result.model_iterations += 1
+            H = aims.B @ problem.robot.jacobian(measured.q_final) @ gain
+            return theta - np.linalg.pinv(H) @ (estimate - aims.goal), 'learning'
+        except NUMERICAL_ERRORS as failure:
+            memory.reject_plant(f'its sensitivity failed ({failure})')
+    if memory.plant is not None:
+        local = [problem.final_joints(theta), measured.q_final]
+        starts = local if error < ADOPT_ABOVE * tolerance else local + list(seeds)
         try:
-            target = aims.next_aim(aim, estimate)
-            attempts = (local, local + list(seeds)) if near else (local + list(seeds),)
-            for starts in attempts[:1 if memory.plant else 2]:
-                planned, iterations, reason = _plan_for_aim(problem, criterion, memory, target,
-                                                            theta, starts, tolerance, accept)
-                session.result.model_iterations += iterations
-                if planned is not None:
-                    return planned, ''
-        except NUMERICAL_ERRORS as error:
-            reason = f'the plan failed ({error})'
-        if memory.plant is None:
-            return None, reason
+            planned, iterations, reason = _plan_for_aim(
+                problem, criterion, memory, aims.next_aim(aim, estimate), theta, starts,
+                tolerance, 0.1 * error)
+            session.result.model_iterations += iterations
+            if planned is not None:
+                return planned, 'optimizing'
+        except NUMERICAL_ERRORS as failure:
+            reason = f'the plan failed ({failure})'
         memory.reject_plant(f'no plan on it ({reason})')
         aims.B = np.eye(len(aims.goal))
-        aim, estimate, _ = aims.estimate(memory, problem)
+        _, estimate, _ = aims.estimate(memory, problem)
+    return secant.step(estimate - aims.goal), 'learning'
 
 
 def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, accept_error=0.0):
@@ -450,7 +460,9 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     Trial 1 is the J_c optimum on the best predictor (the validated identified plant of
     ``memory``, else the nominal model), aimed off the goal by the offset learned near it;
     a goal learned before runs its theta (so does ``theta_start`` with ``start_learned``).
-    After each trial the measured endpoint drives the correction (:class:`_AimLearning`);
+    After each trial the measured endpoint drives the correction (:func:`_next_plan`: a
+    J_c re-plan at the aim of :class:`_AimLearning` where the plant predicts the trial,
+    else a minimum-norm step on the best sensitivity known);
     convergence is judged on the true error estimated against the endpoint sensor's
     ``endpoint_noise`` [m, sigma per axis] (:func:`~.learning.estimated_error`). When the
     error stops decreasing (over two trials, or a step made it worse beyond the noise) or
@@ -486,6 +498,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                              notes)
     noise_step = 4.0 * endpoint_noise * np.sqrt(len(goal))
     aims = _AimLearning(goal, endpoint_noise, noise_step)
+    secant = SecantSensitivity(problem, noise_step)
     errors, best, identify = [], None, True
     try:
         measured = session.trial(theta, 'learning')
@@ -495,6 +508,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             far = np.linalg.norm(measured.endpoint - goal) > ADOPT_ABOVE * tolerance
             memory.observe(problem, measured, identify and far)
             aims.add(theta, measured.endpoint)
+            secant.add(theta, measured)
             aim, estimate, count = _estimate(aims, memory, problem)
             error = estimated_error(estimate - goal, endpoint_noise, count)
             errors.append(error)
@@ -513,8 +527,11 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                     aims.B = np.eye(len(goal))
                     aim, estimate, count = aims.estimate(memory, problem)
                 identified = memory.plant is not None
-                planned, reason = _next_plan(problem, criterion, memory, aims, aim, estimate,
-                                             measured, seeds, tolerance, session)
+                try:
+                    planned, phase = _next_plan(problem, criterion, memory, aims, secant, aim,
+                                                estimate, measured, seeds, tolerance, session)
+                except NUMERICAL_ERRORS as failure:
+                    reason = f'the step failed ({failure})'
                 identify = identify and not (identified and memory.plant is None)
             if planned is None:
                 notes.append(f'plain endpoint learning from trial {errors.index(best[0]) + 1} '
@@ -526,7 +543,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                     _remember_plain(memory, problem, result)
                 return result
             theta = planned
-            measured = session.trial(theta, 'optimizing')
+            measured = session.trial(theta, phase)
     except TrialBudgetExceeded as error:
         return session.finish(False, _notes(notes, memory, str(error)))
 
