@@ -135,7 +135,8 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
     A tangent-linear pass along the simulated run: the step map of simulation.simulate
     (torque held over a step, ``q += h qd + h^2/2 qdd``, ``qd += h qdd``) differentiated with
     Pinocchio's RNEA derivatives (the controller's ``tau = M^ u + n^``) and ABA derivatives
-    (the plant's ``qdd``); saturated torques do not vary. The reference is affine in theta.
+    (the plant's ``qdd``, its Coulomb friction implicit at the step's end velocity);
+    saturated torques do not vary. The reference is affine in theta.
     """
     theta = problem.structure.check_theta(theta)
     run = settings.run(problem, plant, theta)
@@ -159,10 +160,17 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
         dtau = (tau_q @ dq + (tau_v + np.diag(_friction_slope(controller, qd[k]))) @ dqd
                 + mass @ du)
         dtau[np.abs(tau[k]) >= effort] = 0.0  # held at the effort limit
+        # the plant's Coulomb friction acts at the step's end velocity (backward Euler, as
+        # simulation.CoulombStep): M a + n + b qd + c tanh(qd_end / v) = tau, differentiated
+        y = qd[k + 1] / COULOMB_VELOCITY
+        stiffness = plant.coulomb_friction / COULOMB_VELOCITY * (1.0 - np.tanh(y) ** 2)
         qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(
-            plant.model, plant.data, q[k], qd[k], tau[k] - plant.friction_torque(qd[k]))
-        dqdd = (qdd_q @ dq + (qdd_v - inverse_mass * _friction_slope(plant, qd[k])) @ dqd
-                + inverse_mass @ dtau)
+            plant.model, plant.data, q[k], qd[k],
+            tau[k] - plant.viscous_friction * qd[k] - plant.coulomb_friction * np.tanh(y))
+        dqdd = np.linalg.solve(
+            np.eye(n) + h * inverse_mass * stiffness,
+            qdd_q @ dq + (qdd_v - inverse_mass * (plant.viscous_friction + stiffness)) @ dqd
+            + inverse_mass @ dtau)
         dq = dq + h * dqd + 0.5 * h * h * dqdd
         dqd = dqd + h * dqdd
     return run, dq

@@ -379,7 +379,16 @@ class Identification:
             return self._nominal_estimate(signals, 'identification failed: no physical '
                                                    'estimate found')
         self._warm = z  # the next estimate starts here
-        return Estimate(x[:split], x[split:split + n], x[split + n:],
+        viscous, coulomb = x[split:split + n], x[split + n:]
+        # a joint kept within tanh's linear zone cannot tell b qd from (b v) tanh(qd / v):
+        # where the viscous b is too stiff for the plant's explicit viscous step (h b > M_jj,
+        # a light wrist: the closed loop diverges and overflows), it is kept as Coulomb
+        # friction, which the plant integrates implicitly
+        inertia = self.nominal.inertia_diagonal(np.clip(0.0, self.nominal.lower,
+                                                        self.nominal.upper))
+        slow = (qd_rms < COULOMB_VELOCITY) & (self.step * viscous > inertia)
+        return Estimate(x[:split], np.where(slow, 0.0, viscous),
+                        np.where(slow, coulomb + COULOMB_VELOCITY * viscous, coulomb),
                         np.sqrt(variance + floor), signals)
 
     def model(self):

@@ -63,11 +63,14 @@ def test_settings_are_checked():
         ControllerSettings('planar4')
 
 
-def test_closed_loop_sensitivity_matches_central_differences(scenarios):
+@pytest.mark.parametrize('coulomb', [0.0, 0.5])
+def test_closed_loop_sensitivity_matches_central_differences(scenarios, coulomb):
     setup = paper_setup()
     problem = setup.problem(GOAL)
     settings = ControllerSettings(setup.robot, dt=2e-3, kp=30.0, kd=8.0, period=0.02)
     plant = setup.robot.perturbed(**scenarios['severe'])
+    if coulomb:  # the plant's implicit Coulomb step, differentiated
+        plant = plant.perturbed(coulomb_friction=coulomb)
     theta = 0.5 * THETA0
     run, gain = closed_loop_sensitivity(problem, settings, plant, theta)
     assert np.allclose(run.q_final, settings.run(problem, plant, theta).q_final)
