@@ -400,15 +400,16 @@ def _estimate(aims, memory, problem):
         return aims.estimate(memory, problem)
 
 
-def _next_plan(problem, criterion, memory, aims, secant, aim, estimate, measured, seeds,
-               tolerance, session):
+def _next_plan(problem, criterion, memory, aims, secant, aim, estimate, measured, tolerance,
+               session):
     """The next trial, (theta, phase). With a validated identified plant that predicts the
     last trial to better than its error: the plant's J_c optimum on the closed loop at the
-    secant model's aim, seeded locally (the last plan's and the measured final joints) near
-    the goal (error < ADOPT_ABOVE x tolerance), by every seed too when far; a plan
-    predicted within a tenth of the present error will do. With a plant whose residual is
-    the error or more: the minimum-norm step on its closed-loop sensitivity (times the aim
-    secant), as a new path would change the residual by more than it corrects. On the
+    secant model's aim, seeded only locally (the last plan's and the measured final joints:
+    the plant is validated on the recorded paths, not in another basin, where a cheaper
+    plan on it once missed by 2.3 m on MuJoCo); a plan predicted within a tenth of the
+    present error will do. With a plant whose residual is the error or more: the
+    minimum-norm step on its closed-loop sensitivity (times the aim secant), as a new path
+    would change the residual by more than it corrects. On the
     nominal model (no validated plant, or one without a plan, then dropped): the
     minimum-norm step on the secant sensitivity (:class:`SecantSensitivity`), never slower
     than plain learning in the linear regime; a J_c re-plan there moves the whole path,
@@ -424,8 +425,7 @@ def _next_plan(problem, criterion, memory, aims, secant, aim, estimate, measured
         except NUMERICAL_ERRORS as failure:
             memory.reject_plant(f'its sensitivity failed ({failure})')
     if memory.plant is not None:
-        local = [problem.final_joints(theta), measured.q_final]
-        starts = local if error < ADOPT_ABOVE * tolerance else local + list(seeds)
+        starts = [problem.final_joints(theta), measured.q_final]
         try:
             planned, iterations, reason = _plan_for_aim(
                 problem, criterion, memory, aims.next_aim(aim, estimate), theta, starts,
@@ -537,7 +537,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                 identified = memory.plant is not None
                 try:
                     planned, phase = _next_plan(problem, criterion, memory, aims, secant, aim,
-                                                estimate, measured, seeds, tolerance, session)
+                                                estimate, measured, tolerance, session)
                 except NUMERICAL_ERRORS as failure:
                     reason = f'the step failed ({failure})'
                 identify = identify and not (identified and memory.plant is None)
