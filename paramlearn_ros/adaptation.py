@@ -526,7 +526,9 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                 memory.remember(goal, estimate, aim - estimate, theta)
                 return session.finish(True, _notes(notes, memory))
             planned = None
-            reason = _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
+            # steps on the nominal model are plain learning's (secant H): no fallback to it
+            plain = memory.plant is None
+            reason = '' if plain else _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
             if not reason:
                 try:
                     aims.secant(memory, problem, aim, estimate)

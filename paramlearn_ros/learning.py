@@ -239,8 +239,9 @@ class SecantSensitivity:
             change = np.asarray(measured.endpoint, float) - self.last[1]
             mismatch = change - (H + self.correction) @ step
             curvature = (H - self.last[2]) @ step  # the model's own nonlinearity on it
-            if (np.linalg.norm(H @ step) > max(self.noise_step, 1e-12)
-                    and np.linalg.norm(mismatch) > np.linalg.norm(curvature)):
+            predicted = np.linalg.norm(H @ step)
+            if (predicted > max(self.noise_step, 1e-12)  # linear regime, beyond the noise
+                    and np.linalg.norm(curvature) < np.linalg.norm(mismatch) < 0.5 * predicted):
                 update = np.outer(mismatch, step) / (step @ step)
                 corrected = self.correction + update
                 # a secant that is not a sensitivity (noise, a jump) is dropped
