@@ -31,9 +31,9 @@ import numpy as np
 import pinocchio as pin
 from scipy.optimize import minimize
 
-from .learning import (LinearEndpoint, ModelExecutor, SecantSensitivity, TrialBudgetExceeded,
-                       TrialResult, _plan, _Session, continue_plain, estimated_error,
-                       find_feasible, learn_optimal, plain_step, plan_optimal, plan_seeds,
+from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, TrialResult,
+                       _plan, _Session, continue_plain, estimated_error, find_feasible,
+                       learn_optimal, plain_step, plan_optimal, plan_seeds,
                        random_final_joints)
 from .identification import Identification
 from .robot import COULOMB_VELOCITY, RobotModel
@@ -400,20 +400,20 @@ def _estimate(aims, memory, problem):
         return aims.estimate(memory, problem)
 
 
-def _next_plan(problem, criterion, memory, aims, secant, aim, estimate, measured, tolerance,
+def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds, tolerance,
                session):
-    """The next trial, (theta, phase). With a validated identified plant that predicts the
-    last trial to better than its error: the plant's J_c optimum on the closed loop at the
-    secant model's aim, seeded only locally (the last plan's and the measured final joints:
-    the plant is validated on the recorded paths, not in another basin, where a cheaper
-    plan on it once missed by 2.3 m on MuJoCo); a plan predicted within a tenth of the
-    present error will do. With a plant whose residual is the error or more: the
-    minimum-norm step on its closed-loop sensitivity (times the aim secant), as a new path
-    would change the residual by more than it corrects. On the
-    nominal model (no validated plant, or one without a plan, then dropped): the
-    minimum-norm step on the secant sensitivity (:class:`SecantSensitivity`), never slower
-    than plain learning in the linear regime; a J_c re-plan there moves the whole path,
-    and with it the unmodelled error."""
+    """The next trial, (theta or None, phase, reason when None). With a validated
+    identified plant that predicts the last trial to better than its error: the plant's J_c
+    optimum on the closed loop at the secant model's aim, seeded only locally (the last
+    plan's and the measured final joints: the plant is validated on the recorded paths,
+    not in another basin, where a cheaper plan on it once missed by 2.3 m on MuJoCo); a
+    plan predicted within a tenth of the present error will do. With a plant whose
+    residual is the error or more: the minimum-norm step on its closed-loop sensitivity
+    (times the aim secant), as a new path would change the residual by more than it
+    corrects. On the nominal model (no validated plant, or one without a plan, then
+    dropped): its J_c optimum at the aim, seeded locally near the goal (error <
+    ADOPT_ABOVE x tolerance), by every seed too when far or when the local seeds give no
+    plan."""
     error = float(np.linalg.norm(estimate - aims.goal))
     theta = aims.trials[-1][0]
     if memory.plant is not None and np.linalg.norm(estimate - aim) >= error:
@@ -421,7 +421,7 @@ def _next_plan(problem, criterion, memory, aims, secant, aim, estimate, measured
             _, gain = closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
             session.result.model_iterations += 1
             H = aims.B @ problem.robot.jacobian(measured.q_final) @ gain
-            return theta - np.linalg.pinv(H) @ (estimate - aims.goal), 'learning'
+            return theta - np.linalg.pinv(H) @ (estimate - aims.goal), 'learning', ''
         except NUMERICAL_ERRORS as failure:
             memory.reject_plant(f'its sensitivity failed ({failure})')
     if memory.plant is not None:
@@ -432,13 +432,23 @@ def _next_plan(problem, criterion, memory, aims, secant, aim, estimate, measured
                 tolerance, 0.1 * error)
             session.result.model_iterations += iterations
             if planned is not None:
-                return planned, 'optimizing'
+                return planned, 'optimizing', ''
         except NUMERICAL_ERRORS as failure:
             reason = f'the plan failed ({failure})'
         memory.reject_plant(f'no plan on it ({reason})')
         aims.B = np.eye(len(aims.goal))
-        _, estimate, _ = aims.estimate(memory, problem)
-    return secant.step(estimate - aims.goal), 'learning'
+        aim, estimate, _ = aims.estimate(memory, problem)
+        error = float(np.linalg.norm(estimate - aims.goal))
+    local = [problem.final_joints(theta), measured.q_final]
+    near = error < ADOPT_ABOVE * tolerance
+    for starts in ((local, local + list(seeds)) if near else (local + list(seeds),)):
+        planned, iterations, reason = _plan_for_aim(problem, criterion, memory,
+                                                    aims.next_aim(aim, estimate), theta,
+                                                    starts, tolerance)
+        session.result.model_iterations += iterations
+        if planned is not None:
+            return planned, 'optimizing', ''
+    return None, '', reason
 
 
 def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, accept_error=0.0):
@@ -506,7 +516,6 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                              notes)
     noise_step = 4.0 * endpoint_noise * np.sqrt(len(goal))
     aims = _AimLearning(goal, endpoint_noise, noise_step)
-    secant = SecantSensitivity(problem, noise_step)
     errors, best, identify = [], None, True
     try:
         measured = session.trial(theta, 'learning')
@@ -516,7 +525,6 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             far = np.linalg.norm(measured.endpoint - goal) > ADOPT_ABOVE * tolerance
             memory.observe(problem, measured, identify and far)
             aims.add(theta, measured.endpoint)
-            secant.add(theta, measured)
             aim, estimate, count = _estimate(aims, memory, problem)
             error = estimated_error(estimate - goal, endpoint_noise, count)
             errors.append(error)
@@ -526,9 +534,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                 memory.remember(goal, estimate, aim - estimate, theta)
                 return session.finish(True, _notes(notes, memory))
             planned = None
-            # steps on the nominal model are plain learning's (secant H): no fallback to it
-            plain = memory.plant is None
-            reason = '' if plain else _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
+            reason = _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
             if not reason:
                 try:
                     aims.secant(memory, problem, aim, estimate)
@@ -538,8 +544,9 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                     aim, estimate, count = aims.estimate(memory, problem)
                 identified = memory.plant is not None
                 try:
-                    planned, phase = _next_plan(problem, criterion, memory, aims, secant, aim,
-                                                estimate, measured, tolerance, session)
+                    planned, phase, reason = _next_plan(problem, criterion, memory, aims, aim,
+                                                        estimate, measured, seeds, tolerance,
+                                                        session)
                 except NUMERICAL_ERRORS as failure:
                     reason = f'the step failed ({failure})'
                 identify = identify and not (identified and memory.plant is None)

@@ -211,52 +211,6 @@ def plain_step(problem, theta, measured):
     return theta + _feasible_step('pinv', problem.sensitivity(measured.q_final), deviation, 0.0)
 
 
-class SecantSensitivity:
-    """The endpoint sensitivity d p_T / d theta learned along the trials of one goal.
-
-    ``H(theta) = J(q_T) int int S + D``: the model's H (eqn 20) at the measured final joints
-    plus a correction D (m x d) updated by Broyden's rule so that ``H s = y`` on the last
-    step (``s`` the theta step, ``y`` the measured endpoint change [m]); steps whose
-    predicted endpoint change is below ``noise_step`` [m] are skipped (noise, not slope).
-    D = 0 is plain learning's H; in the linear regime the secant H is the better one.
-    """
-
-    def __init__(self, problem, noise_step=0.0):
-        if not (np.isfinite(noise_step) and noise_step >= 0):
-            raise ValueError(f'noise_step must be >= 0 [m], got {noise_step!r}')
-        self.problem, self.noise_step = problem, float(noise_step)
-        self.correction = None
-        self.last = None  # (theta, measured endpoint [m], model H) of the last trial
-
-    def add(self, theta, measured):
-        """Take a trial (theta and its TrialResult) into the secant."""
-        theta = np.asarray(theta, dtype=float).copy()
-        H = self.problem.sensitivity(measured.q_final)
-        if self.correction is None:
-            self.correction = np.zeros_like(H)
-        if self.last is not None:
-            step = theta - self.last[0]
-            change = np.asarray(measured.endpoint, float) - self.last[1]
-            mismatch = change - (H + self.correction) @ step
-            curvature = (H - self.last[2]) @ step  # the model's own nonlinearity on it
-            predicted = np.linalg.norm(H @ step)
-            if (predicted > max(self.noise_step, 1e-12)  # linear regime, beyond the noise
-                    and np.linalg.norm(curvature) < np.linalg.norm(mismatch) < 0.5 * predicted):
-                update = np.outer(mismatch, step) / (step @ step)
-                corrected = self.correction + update
-                # a secant that is not a sensitivity (noise, a jump) is dropped
-                usable = (np.all(np.isfinite(corrected))
-                          and np.linalg.norm(corrected) < np.linalg.norm(H))
-                self.correction = corrected if usable else np.zeros_like(H)
-        self.last = (theta, np.asarray(measured.endpoint, float).copy(), H)
-
-    def step(self, deviation):
-        """The next theta: the last one less the minimum-norm step removing ``deviation``
-        = p - p* [m] on the secant H (eqn 23 with it)."""
-        theta, _, H = self.last
-        return theta + _feasible_step('pinv', H + self.correction, deviation, 0.0)
-
-
 def learn_plain(problem, criterion, execute, theta_start=None, knowledge=(), random_starts=32,
                 tolerance=1e-4, max_trials=20, on_trial=None, seed=0, endpoint_noise=0.0,
                 session=None):

@@ -6,9 +6,8 @@ import pytest
 from core_fixtures import REFERENCE_COSTS, TABLE2_GOALS, THETA0, paper_setup
 from paramlearn_ros.basis import Structure
 from paramlearn_ros.learning import (
-    LinearEndpoint, ModelExecutor, ReducedProblem, SecantSensitivity, TrialResult, feedback_theta,
-    find_feasible, identify_structure, learn_optimal, optimize_projection,
-    predicted_path_violation)
+    LinearEndpoint, ModelExecutor, ReducedProblem, TrialResult, feedback_theta, find_feasible,
+    identify_structure, learn_optimal, optimize_projection, predicted_path_violation)
 from paramlearn_ros.problem import PointToPoint, make_criterion
 
 GOAL = np.array([2.0, 1.5])
@@ -327,51 +326,3 @@ def test_learn_optimal_corrects_by_the_measured_endpoint():
     assert result.converged and 1 < result.trials <= 5
     assert np.linalg.norm(1.02 * problem.robot.fk(problem.final_joints(result.theta))
                           - problem.goal) < 1e-4
-
-
-class _LinearTask:
-    """A linear true map p = A theta whose model sensitivity is a fixed H0 != A."""
-
-    def __init__(self, seed=3):
-        rng = np.random.default_rng(seed)
-        self.H0 = rng.normal(size=(2, 5))
-        self.A = self.H0 + 0.3 * rng.normal(size=(2, 5))
-
-    def sensitivity(self, q_final):
-        return self.H0
-
-    def trial(self, theta):
-        return TrialResult(theta, self.A @ theta, np.zeros(2), np.zeros(2))
-
-
-def test_secant_sensitivity_meets_the_last_step_and_starts_as_plain():
-    task = _LinearTask()
-    secant = SecantSensitivity(task)
-    goal, theta = np.array([0.3, -0.2]), np.ones(5)
-    secant.add(theta, task.trial(theta))
-    plain = theta - np.linalg.pinv(task.H0) @ (task.A @ theta - goal)  # eqn (23)
-    assert np.allclose(secant.step(task.A @ theta - goal), plain)
-    secant.add(plain, task.trial(plain))
-    step = plain - theta
-    assert np.allclose((task.H0 + secant.correction) @ step, task.A @ step)  # secant
-    errors = {'secant': [], 'plain': []}
-    for name in errors:
-        learner, current = SecantSensitivity(task), theta
-        for _ in range(4):
-            learner.add(current, task.trial(current))
-            deviation = task.A @ current - goal
-            errors[name].append(np.linalg.norm(deviation))
-            current = (learner.step(deviation) if name == 'secant'
-                       else current - np.linalg.pinv(task.H0) @ deviation)
-    assert all(s <= p * (1 + 1e-9) for s, p in zip(errors['secant'], errors['plain']))
-    assert errors['secant'][-1] < 0.2 * errors['plain'][-1]
-
-
-def test_secant_sensitivity_skips_steps_below_the_noise():
-    task = _LinearTask()
-    secant = SecantSensitivity(task, noise_step=1.0)
-    for theta in (np.ones(5), np.ones(5) + 1e-3):
-        secant.add(theta, task.trial(theta))
-    assert np.all(secant.correction == 0.0)
-    with pytest.raises(ValueError):
-        SecantSensitivity(task, noise_step=-1.0)
