@@ -27,10 +27,10 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            f'learner = {PACKAGE}.learner_node:main',
-            f'knowledge_store = {PACKAGE}.knowledge_store_node:main',
-            f'simulator = {PACKAGE}.simulator_node:main',
-            f'paramlearn = {PACKAGE}.cli:main',
+            f'learner = {PACKAGE}.nodes.learner_node:main',
+            f'knowledge_store = {PACKAGE}.nodes.knowledge_store_node:main',
+            f'simulator = {PACKAGE}.nodes.simulator_node:main',
+            f'paramlearn = {PACKAGE}.cli.main:main',
         ],
     },
 )

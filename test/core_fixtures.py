@@ -10,8 +10,8 @@ import xml.etree.ElementTree as ElementTree
 import numpy as np
 from scipy import special
 
-from paramlearn_ros.basis import LAGUERRE_SPAN
-from paramlearn_ros.setup_config import build_setup, config_path, node_parameters
+from paramlearn_ros.core.basis import LAGUERRE_SPAN
+from paramlearn_ros.core.setup_config import build_setup, config_path, node_parameters
 
 # DESIGN.md §2: the paper's example.
 THETA0 = np.array([-1, -1, -1, 1, 1, 1, -1, -1, -1, 1, 1, 1], dtype=float)

@@ -10,7 +10,7 @@ import os
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 
-from paramlearn_ros.ros_common import diagnostic_values, stamp_id
+from paramlearn_ros.nodes.ros_common import diagnostic_values, stamp_id
 
 MODULE_DOMAINS = 7  # ROS test modules: offsets 0 .. 6
 

@@ -1,4 +1,4 @@
-"""Learning a robot that differs from its model (issue 4), on the paper's planar arm."""
+"""Learning a robot that differs from its model, on the paper's planar arm."""
 
 import dataclasses
 
@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 
 from core_fixtures import THETA0, paper_setup
-from paramlearn_ros.adaptation import (
+from paramlearn_ros.core.adaptation import (
     ControllerSettings, RobotMemory, SimulatedTrials, _stalled, closed_loop_sensitivity,
     learn_adaptive, path_excursion, scenario_report, true_optimum)
-from paramlearn_ros.identification import Identification, Validation
-from paramlearn_ros.learning import (ModelExecutor, estimated_error, learn_optimal, learn_plain,
-                                     plain_step)
-from paramlearn_ros.simulation import reference_from_theta, simulate
-from paramlearn_ros.true_robot import load_scenarios
+from paramlearn_ros.core.identification import Identification, Validation
+from paramlearn_ros.core.learning import (ModelExecutor, estimated_error, learn_optimal,
+                                          learn_plain, plain_step)
+from paramlearn_ros.core.simulation import reference_from_theta, simulate
+from paramlearn_ros.core.true_robot import load_scenarios
 
 GOAL = (2.0, 1.5)
 

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 
 from core_fixtures import TABLE2_GOALS, numeric_jacobian, paper_setup, planar_jacobian
-from paramlearn_ros import bench_compare
-from paramlearn_ros.baselines import (
+from paramlearn_ros.cli import bench_compare
+from paramlearn_ros.core.baselines import (
     TIMINGS, generalized_inverse, interval_cost, jacobian_derivatives, manipulability,
     manipulability_gradient, resolved_rate, straight_line)
-from paramlearn_ros.cli import main
-from paramlearn_ros.learning import ModelExecutor, learn_optimal
-from paramlearn_ros.problem import make_criterion
-from paramlearn_ros.setup_config import build_setup, node_parameters, resolve_urdf
+from paramlearn_ros.cli.main import main
+from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
+from paramlearn_ros.core.problem import make_criterion
+from paramlearn_ros.core.setup_config import build_setup, node_parameters, resolve_urdf
 
 RNG = np.random.default_rng(23)
 

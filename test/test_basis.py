@@ -5,7 +5,7 @@ import pytest
 from scipy import integrate
 
 from core_fixtures import numeric_jacobian, reference_basis
-from paramlearn_ros.basis import (
+from paramlearn_ros.core.basis import (
     FAMILIES, LAGUERRE_SPAN, Structure, is_similar, structurally_equal, transform)
 
 T = 1.7

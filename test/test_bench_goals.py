@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from core_fixtures import paper_setup, planar_fk
-from paramlearn_ros import bench_goals
+from paramlearn_ros.cli import bench_goals
 from ros_fixtures import ros_environment
 
 TOLERANCE = 1e-4  # endpoint_tolerance of config/planar4.yaml [m]

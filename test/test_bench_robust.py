@@ -3,10 +3,10 @@
 import numpy as np
 
 from core_fixtures import paper_setup
-from paramlearn_ros.adaptation import ControllerSettings
-from paramlearn_ros.bench_robust import (format_summary, optimum_note, plot_trials,
-                                         run_method, summarize)
-from paramlearn_ros.true_robot import TrueRobot
+from paramlearn_ros.core.adaptation import ControllerSettings
+from paramlearn_ros.cli.bench_robust import (format_summary, optimum_note, plot_trials,
+                                             run_method, summarize)
+from paramlearn_ros.core.true_robot import TrueRobot
 
 
 def test_runs_count_trials_to_the_true_error():

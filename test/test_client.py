@@ -3,13 +3,13 @@
 import subprocess
 import sys
 
-from paramlearn_ros import cli
+from paramlearn_ros.cli import main as cli
 
 
 def test_client_commands_import_neither_pinocchio_nor_matplotlib():
     """``paramlearn goal | query | save | load | summary`` load only client.py's imports."""
     code = ('import sys\n'
-            'from paramlearn_ros import cli\n'
+            'from paramlearn_ros.cli import main as cli\n'
             "for name in ('goal', 'query', 'save', 'load', 'summary'):\n"
             '    cli.build_parser([name])\n'
             "heavy = [m for m in ('pinocchio', 'matplotlib', 'scipy') if m in sys.modules]\n"

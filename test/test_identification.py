@@ -1,4 +1,4 @@
-"""Physically consistent identification (issue 7, item 2): exact and noisy records of
+"""Physically consistent identification: exact and noisy records of
 perturbed planar4 and Panda arms, Coulomb friction, and validation before use."""
 
 import dataclasses
@@ -9,18 +9,18 @@ import pytest
 from scipy.signal import savgol_filter
 
 from core_fixtures import THETA0, numeric_jacobian, paper_setup
-from paramlearn_ros.adaptation import ControllerSettings, SimulatedTrials
-from paramlearn_ros.bench_identification import main, report
-from paramlearn_ros.identification import (
+from paramlearn_ros.core.adaptation import ControllerSettings, SimulatedTrials
+from paramlearn_ros.cli.bench_identification import main, report
+from paramlearn_ros.core.identification import (
     Identification, _body_parameters, _nominal_factor, filtered_signals, inertial_from_pseudo,
     is_physical, pseudo_inertia, validate)
-from paramlearn_ros.learning import ModelExecutor, learn_optimal
-from paramlearn_ros.robot import COULOMB_VELOCITY
-from paramlearn_ros.setup_config import build_setup, node_parameters, resolve_urdf
-from paramlearn_ros.simulation import TrialRecord
-from paramlearn_ros.true_robot import TrueRobot
+from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
+from paramlearn_ros.core.robot import COULOMB_VELOCITY
+from paramlearn_ros.core.setup_config import build_setup, node_parameters, resolve_urdf
+from paramlearn_ros.core.simulation import TrialRecord
+from paramlearn_ros.core.true_robot import TrueRobot
 
-NOISE = {'encoder_noise': 1e-4, 'torque_noise': 0.01}  # the issue's noisy robot
+NOISE = {'encoder_noise': 1e-4, 'torque_noise': 0.01}  # a noisy robot
 MILD = {'mass_scale': 1.1, 'tip_payload': 0.2, 'viscous_friction': 0.05}
 
 

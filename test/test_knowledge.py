@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from core_fixtures import TABLE2_GOALS, paper_setup
-from paramlearn_ros.basis import Structure, transform
-from paramlearn_ros.knowledge import (
+from paramlearn_ros.core.basis import Structure, transform
+from paramlearn_ros.core.knowledge import (
     KnowledgeError, KnowledgeStore, LearnedTask, distance, estimate)
-from paramlearn_ros.learning import ModelExecutor, learn_optimal
+from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
 
 RNG = np.random.default_rng(41)
 GOALS = RNG.uniform(0.5, 2.0, size=(7, 2))

@@ -7,8 +7,8 @@ from scipy import integrate
 from core_fixtures import (
     THETA0, THETA0_ENDPOINT, numeric_jacobian, paper_setup, planar_fk, planar_rod_inertia,
     planar4_urdf, urdf_links_and_joints)
-from paramlearn_ros.basis import Structure
-from paramlearn_ros.problem import (
+from paramlearn_ros.core.basis import Structure
+from paramlearn_ros.core.problem import (
     ConstantWeight, InertiaWeight, PointToPoint, make_criterion, perturbation_gradient)
 
 GOAL = np.array([2.0, 1.5])

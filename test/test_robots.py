@@ -9,12 +9,12 @@ from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from core_fixtures import paper_setup
-from paramlearn_ros.learning import (
+from paramlearn_ros.core.learning import (
     PATH_MARGIN, LinearEndpoint, ModelExecutor, _path_violation, learn_optimal)
-from paramlearn_ros.problem import PointToPoint, make_criterion
-from paramlearn_ros.robot import RobotModel
-from paramlearn_ros.setup_config import build_setup, node_parameters, resolve_urdf
-from paramlearn_ros.simulation import reference_from_theta, simulate
+from paramlearn_ros.core.problem import PointToPoint, make_criterion
+from paramlearn_ros.core.robot import RobotModel
+from paramlearn_ros.core.setup_config import build_setup, node_parameters, resolve_urdf
+from paramlearn_ros.core.simulation import reference_from_theta, simulate
 
 CONFIGS = {'panda': 'panda.yaml', 'ur5': 'ur5.yaml'}
 GOAL_OFFSET = np.array([0.1, 0.2, -0.1])  # [m] from the start posture's tip

@@ -4,10 +4,10 @@ and the paper's own method on planar4."""
 import numpy as np
 import pytest
 
-from paramlearn_ros.client import LearnerClient
-from paramlearn_ros.commands import System
-from paramlearn_ros.learning import ModelExecutor, find_feasible, optimize_projection
-from paramlearn_ros.setup_config import build_setup, node_parameters
+from paramlearn_ros.cli.client import LearnerClient
+from paramlearn_ros.cli.commands import System
+from paramlearn_ros.core.learning import ModelExecutor, find_feasible, optimize_projection
+from paramlearn_ros.core.setup_config import build_setup, node_parameters
 
 from ros_fixtures import SimulatorStatus, ros_environment
 

@@ -29,15 +29,16 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
-from paramlearn_ros.basis import Structure
-from paramlearn_ros.knowledge_store_node import KnowledgeStoreNode
-from paramlearn_ros.learner_node import LearnerNode
-from paramlearn_ros.ros_common import (StampSequence, diagnostic_values, point_message,
-                                       stamp_id, task_point, theta_labels, trajectory_message)
-from paramlearn_ros.ros_messages import (FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
-                                         parse_value)
-from paramlearn_ros.simulation import reference_from_theta
-from paramlearn_ros.simulator_node import SimulatorNode
+from paramlearn_ros.core.basis import Structure
+from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
+from paramlearn_ros.nodes.learner_node import LearnerNode
+from paramlearn_ros.nodes.ros_common import (StampSequence, diagnostic_values, point_message,
+                                             stamp_id, task_point, theta_labels,
+                                             trajectory_message)
+from paramlearn_ros.nodes.ros_messages import (FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
+                                               parse_value)
+from paramlearn_ros.core.simulation import reference_from_theta
+from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from ros_fixtures import ByStamp, SimulatorStatus, domain_id, ros_environment
 
 TIMEOUT = 10.0

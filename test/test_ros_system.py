@@ -21,12 +21,12 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
-from paramlearn_ros import cli
-from paramlearn_ros.client import LearnerClient
-from paramlearn_ros.commands import System, scenario_parameters
-from paramlearn_ros.knowledge import KnowledgeStore, LearnedTask
-from paramlearn_ros.ros_common import stamp_id, task_point, trajectory_message
-from paramlearn_ros.simulation import reference_from_theta
+from paramlearn_ros.cli import main as cli
+from paramlearn_ros.cli.client import LearnerClient
+from paramlearn_ros.cli.commands import System, scenario_parameters
+from paramlearn_ros.core.knowledge import KnowledgeStore, LearnedTask
+from paramlearn_ros.nodes.ros_common import stamp_id, task_point, trajectory_message
+from paramlearn_ros.core.simulation import reference_from_theta
 from ros_fixtures import ByStamp, SimulatorStatus, ros_environment
 
 CONFIG = 'planar4.yaml'

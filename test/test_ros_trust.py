@@ -24,14 +24,14 @@ from trajectory_msgs.msg import JointTrajectory
 from core_fixtures import THETA0, paper_setup
 from paramlearn_interfaces.srv import StoreTask
 
-from paramlearn_ros.basis import Structure
-from paramlearn_ros.knowledge_store_node import KnowledgeStoreNode
-from paramlearn_ros.learner_node import LearnerNode
-from paramlearn_ros.ros_common import (TRIAL_REPLY_QOS, diagnostic, diagnostic_values,
-                                       joint_state_message, point_message, stamp_id,
-                                       theta_labels, trajectory_message)
-from paramlearn_ros.simulator_node import SimulatorNode
-from paramlearn_ros.trial_auth import KEY_VARIABLE, new_key
+from paramlearn_ros.core.basis import Structure
+from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
+from paramlearn_ros.nodes.learner_node import LearnerNode
+from paramlearn_ros.nodes.ros_common import (TRIAL_REPLY_QOS, diagnostic, diagnostic_values,
+                                             joint_state_message, point_message, stamp_id,
+                                             theta_labels, trajectory_message)
+from paramlearn_ros.nodes.simulator_node import SimulatorNode
+from paramlearn_ros.nodes.trial_auth import KEY_VARIABLE, new_key
 from ros_fixtures import domain_id, ros_environment
 
 TIMEOUT = 10.0

@@ -1,4 +1,4 @@
-"""The simulator's true robot over ROS (issue 7): scenario parameters checked at start,
+"""The simulator's true robot over ROS: scenario parameters checked at start,
 measured replies and the ground truth on ``simulator/ground_truth``, which no learner
 reads. Nodes in process on a private context, as in test_ros_nodes."""
 
@@ -15,11 +15,11 @@ from rclpy.parameter import Parameter
 from trajectory_msgs.msg import JointTrajectory
 
 from core_fixtures import THETA0, paper_setup
-from paramlearn_ros.learner_node import LearnerNode
-from paramlearn_ros.ros_common import StampSequence, stamp_id, trajectory_message
-from paramlearn_ros.simulation import reference_from_theta
-from paramlearn_ros.simulator_node import SimulatorNode
-from paramlearn_ros.true_robot import TrueRobot
+from paramlearn_ros.nodes.learner_node import LearnerNode
+from paramlearn_ros.nodes.ros_common import StampSequence, stamp_id, trajectory_message
+from paramlearn_ros.core.simulation import reference_from_theta
+from paramlearn_ros.nodes.simulator_node import SimulatorNode
+from paramlearn_ros.core.true_robot import TrueRobot
 from ros_fixtures import ByStamp, domain_id, ros_environment
 
 OFFSET = 6  # this module's ROS domain offset

@@ -7,8 +7,8 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
-from paramlearn_ros.simulation import VELOCITY_FILTER
-from paramlearn_ros.simulator_node import SimulatorNode
+from paramlearn_ros.core.simulation import VELOCITY_FILTER
+from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from ros_fixtures import domain_id, ros_environment
 
 OFFSET = 6  # shared with test_ros_truth (modules run one after the other)

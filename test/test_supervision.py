@@ -20,10 +20,10 @@ import yaml
 from rclpy.context import Context
 from trajectory_msgs.msg import JointTrajectory
 
-from paramlearn_ros.client import LearnerClient
-from paramlearn_ros.learner_node import LearnerNode
-from paramlearn_ros.setup_config import config_path
-from paramlearn_ros.supervision import Backoff
+from paramlearn_ros.cli.client import LearnerClient
+from paramlearn_ros.nodes.learner_node import LearnerNode
+from paramlearn_ros.core.setup_config import config_path
+from paramlearn_ros.nodes.supervision import Backoff
 from ros_fixtures import ByStamp, ros_environment
 
 OFFSET = 3  # shared with test_ros_trust (modules run one after the other)
@@ -88,7 +88,7 @@ class Up:
 
     def __init__(self, config, work):
         self.process = subprocess.Popen(
-            [sys.executable, '-m', 'paramlearn_ros.cli', 'up', '--config', str(config),
+            [sys.executable, '-m', 'paramlearn_ros.cli.main', 'up', '--config', str(config),
              '--database', str(work / 'knowledge.db'), '--log-dir', str(work / 'logs')],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines = []

@@ -8,10 +8,10 @@ quadrature of u(t)^T Q u(t).
 import numpy as np
 import pytest
 
-import paramlearn_ros.knowledge as knowledge
+import paramlearn_ros.core.knowledge as knowledge
 from core_fixtures import THETA0, paper_setup, planar_fk
-from paramlearn_ros.basis import Structure
-from paramlearn_ros.knowledge import KnowledgeStore, LearnedTask, TaskChecks, check_task
+from paramlearn_ros.core.basis import Structure
+from paramlearn_ros.core.knowledge import KnowledgeStore, LearnedTask, TaskChecks, check_task
 
 SETUP = paper_setup()
 Q = np.array([4.0, 3.0, 2.0, 1.0])

@@ -1,4 +1,4 @@
-"""The simulator's true robot (issue 7): scenario keys, link lengths, actuators, sensor
+"""The simulator's true robot: scenario keys, link lengths, actuators, sensor
 noise and the MuJoCo engine, against closed forms and an independent re-integration."""
 
 import array
@@ -8,10 +8,10 @@ import pytest
 
 from core_fixtures import (THETA0, paper_setup, planar4_urdf, planar_fk, planar_rod_inertia,
                            urdf_links_and_joints)
-from paramlearn_ros.adaptation import ControllerSettings, SimulatedTrials
-from paramlearn_ros.setup_config import build_setup, node_parameters, resolve_urdf
-from paramlearn_ros.simulation import VelocityFilter, reference_from_theta, simulate
-from paramlearn_ros.true_robot import SCENARIO_KEYS, TrueRobot, check_scenario, load_scenarios
+from paramlearn_ros.core.adaptation import ControllerSettings, SimulatedTrials
+from paramlearn_ros.core.setup_config import build_setup, node_parameters, resolve_urdf
+from paramlearn_ros.core.simulation import VelocityFilter, reference_from_theta, simulate
+from paramlearn_ros.core.true_robot import SCENARIO_KEYS, TrueRobot, check_scenario, load_scenarios
 
 GOAL = (2.0, 1.5)
 SCALES = np.array([1.1, 0.9, 1.2, 1.05])

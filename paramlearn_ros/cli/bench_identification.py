@@ -1,6 +1,6 @@
 """How well the identification does, per scenario.
 
-``python -m paramlearn_ros.bench_identification [--arms planar4 panda] [--json F]``.
+``python -m paramlearn_ros.cli.bench_identification [--arms planar4 panda] [--json F]``.
 
 For each scenario of ``config/scenarios.yaml`` (or ``--scenarios FILE``) the plant is
 identified from two trials on the true robot (the model optimum for the goal and a blend
@@ -24,11 +24,11 @@ import time
 
 import numpy as np
 
-from .adaptation import ControllerSettings, SimulatedTrials
-from .identification import Identification
-from .learning import ModelExecutor, learn_optimal
-from .setup_config import build_setup, node_parameters
-from .true_robot import TrueRobot, load_scenarios
+from ..core.adaptation import ControllerSettings, SimulatedTrials
+from ..core.identification import Identification
+from ..core.learning import ModelExecutor, learn_optimal
+from ..core.setup_config import build_setup, node_parameters
+from ..core.true_robot import TrueRobot, load_scenarios
 
 ARMS = {'planar4': ('planar4.yaml', (2.0, 1.5)), 'panda': ('panda.yaml', None)}
 PANDA_OFFSET = np.array([0.1, 0.2, -0.1])  # [m] goal from the start posture's tip

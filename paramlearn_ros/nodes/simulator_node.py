@@ -24,7 +24,7 @@ from trajectory_msgs.msg import JointTrajectory
 from .ros_common import (TRIAL_REPLY_QOS, declare, declare_task_setup, diagnostic,
                          joint_state_message, point_message, reference_from_message, run_node,
                          stamp_id, trajectory_message)
-from .true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot
+from ..core.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot
 from .trial_auth import signed_values, trial_key
 
 

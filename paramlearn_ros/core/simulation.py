@@ -13,7 +13,7 @@ measures, so it then lags by O(h) (1.4e-3 rad after a 1 s planar4 trial at 1 ms)
 :class:`Effects` adds what a real robot has (actuator lag and delay, sensor noise: the
 controller then acts on what it measures, its velocity low-passed by
 :class:`VelocityFilter`), and the plant may be integrated by another engine
-(:class:`~paramlearn_ros.true_robot.MujocoPlant`); a result keeps the measured values and
+(:class:`~paramlearn_ros.core.true_robot.MujocoPlant`); a result keeps the measured values and
 the ground truth apart.
 
 Pure numpy and Pinocchio: no ROS here.
@@ -268,7 +268,7 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
              record_every=1, check_limits=True, effects=None):
     """Run one trial; returns a :class:`SimulationResult`.
 
-    ``controller`` is a :class:`~paramlearn_ros.robot.RobotModel`; ``plant`` is one of the
+    ``controller`` is a :class:`~paramlearn_ros.core.robot.RobotModel`; ``plant`` is one of the
     same joints, or any plant with ``step(q, qd, tau, h) -> (q, qd, qdd)`` and the
     RobotModel's limits, ``joint_names``, ``check_q``, ``fk`` and ``tip_position`` (the
     MuJoCo engine). ``kp`` [1/s^2] and ``kd`` [1/s] are PD gains on the reference, acting on

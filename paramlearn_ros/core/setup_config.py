@@ -30,7 +30,7 @@ def share_directory():
         return Path(get_package_share_directory(PACKAGE))
     except (ImportError, LookupError, OSError, ValueError):
         pass
-    source = Path(__file__).resolve().parent.parent
+    source = Path(__file__).resolve().parents[2]
     if (source / 'config').is_dir():
         return source
     installed = Path(sys.prefix) / 'share' / PACKAGE

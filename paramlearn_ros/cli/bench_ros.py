@@ -1,4 +1,4 @@
-"""``paramlearn bench ros``: latencies of the ROS system, against the issue's targets.
+"""``paramlearn bench ros``: latencies of the ROS system, against its targets (TARGETS).
 
 Parts (``--parts``, all by default):
 
@@ -42,20 +42,20 @@ from trajectory_msgs.msg import JointTrajectory
 from .client import LearnerClient
 from . import bench_faults
 from .commands import System, scenario_parameters
-from .paper_example import TABLE2_GOALS
-from .knowledge import KnowledgeStore, LearnedTask
-from .learning import LinearEndpoint, ReducedProblem, random_final_joints
-from .ros_messages import FINAL_STATES
-from .ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_values, stamp_id,
-                         trajectory_message)
-from .setup_config import build_setup, node_parameters
-from .simulation import reference_from_theta
+from ..core.paper_example import TABLE2_GOALS
+from ..core.knowledge import KnowledgeStore, LearnedTask
+from ..core.learning import LinearEndpoint, ReducedProblem, random_final_joints
+from ..nodes.ros_messages import FINAL_STATES
+from ..nodes.ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_values, stamp_id,
+                                trajectory_message)
+from ..core.setup_config import build_setup, node_parameters
+from ..core.simulation import reference_from_theta
 
 PARTS = ('round_trip', 'goals', 'demo', 'query', 'load', 'faults')
 TARGETS = {'round_trip_median_ms': 30.0, 'real_time_factor_median': 50.0, 'demo_s': 60.0,
-           'query_median_ms': 10.0,  # issue 3
+           'query_median_ms': 10.0,
            'burst_goals_without_one_final_status': 0, 'stream_goals_without_one_final_status': 0,
-           'load_query_p99_ms': 5.0, 'load_queries_unanswered': 0}  # issue 8
+           'load_query_p99_ms': 5.0, 'load_queries_unanswered': 0}
 REPLY_TIMEOUT = 10.0  # [s]
 
 
@@ -242,7 +242,7 @@ def demo_wall_time(work_dir, timeout=300.0):
     """``paramlearn demo`` in a subprocess, start-up included [s]."""
     out = Path(work_dir) / 'demo'
     started = time.perf_counter()
-    result = subprocess.run([sys.executable, '-m', f'{__package__}.cli', 'demo', '--out',
+    result = subprocess.run([sys.executable, '-m', f'{__package__}.main', 'demo', '--out',
                              str(out)], capture_output=True, text=True, timeout=timeout)
     wall = time.perf_counter() - started
     reported = re.search(r'demo finished in ([0-9.]+) s', result.stdout)

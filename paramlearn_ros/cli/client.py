@@ -27,8 +27,8 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
 
-from .ros_messages import (DUPLICATE, FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
-                           StampSequence, point_message, stamp_id, status_fields)
+from ..nodes.ros_messages import (DUPLICATE, FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
+                                  StampSequence, point_message, stamp_id, status_fields)
 
 SPIN_STEP = 0.05  # [s]
 KEPT_STATUSES = 100_000  # learner/status messages kept for send_goal and watchers

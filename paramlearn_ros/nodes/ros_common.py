@@ -19,12 +19,12 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from .knowledge import KnowledgeError
+from ..core.knowledge import KnowledgeError
 from .ros_messages import (  # noqa: F401 (re-exported: the nodes' conversions in one place)
     StampSequence, diagnostic_values, goal_coordinates, point_message, stamp_id, stamp_key)
-from .setup_config import TASK_PARAMETERS, build_setup
-from .basis import Structure
-from .simulation import Reference, TrialRecord
+from ..core.setup_config import TASK_PARAMETERS, build_setup
+from ..core.basis import Structure
+from ..core.simulation import Reference, TrialRecord
 
 # The simulator's per-trial replies (trial_record, trial_state, endpoint, simulator/status,
 # simulator/ground_truth):

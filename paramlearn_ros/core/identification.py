@@ -1,6 +1,6 @@
 """Physically consistent plant identification from trial records, and its validation.
 
-The joint torques are linear in the dynamic parameters (issue 4),
+The joint torques are linear in the dynamic parameters,
 ``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(tanh((qd + h qdd) / COULOMB_VELOCITY)) c``,
 with ``pi`` the 10 inertial parameters per body (Pinocchio's order), ``b`` viscous
 [N m s/rad] and ``c`` Coulomb [N m] friction. The Coulomb term is taken at the velocity the
@@ -9,7 +9,7 @@ has it (simulation.CoulombStep: backward Euler in that term); ``h`` is the simul
 step, not the record's spacing. On a real robot that velocity is what the encoder
 difference over the step gives; with filtered signals the form is the same (the filtered
 velocity and acceleration extrapolated over ``h``). ``step=0`` takes it at ``qd``.
-What is estimated, and how (issue 7, item 2):
+What is estimated, and how:
 
 - **Physical by construction.** Each body's pseudo-inertia ``J = [[Sigma, h], [h^T, m]]``
   (``Sigma = tr(I)/2 1 - I``, ``h = m c``; ``J`` positive definite iff the body is a real

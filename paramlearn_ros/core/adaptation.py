@@ -1,17 +1,17 @@
-"""Learning a robot that differs from its model: identify, predict, plan (issue 4).
+"""Learning a robot that differs from its model: identify, predict, plan.
 
 The controller applies computed torque with its own (nominal) model; the robot it drives
 differs (heavier links, a payload, friction). Every trial records the measured motion and
 the applied torques, and the joint-torque regressor makes the torques linear in the
 inertial parameters, ``tau = Y(q, qd, qdd) pi + diag(qd) b`` (``b`` viscous friction). So:
 
-1. trial 1 is the model optimum (:func:`~paramlearn_ros.learning.plan_optimal` on eqn 18);
+1. trial 1 is the model optimum (:func:`~paramlearn_ros.core.learning.plan_optimal` on eqn 18);
 2. the plant is identified from all trials by least squares regularised towards the nominal
    parameters (:class:`Identification`);
 3. the closed loop — the nominal controller on the identified plant, simulated — predicts
    ``q_T(theta)``; anchored at the *measured* final joints of the last trial it is
    linearised exactly (a tangent-linear pass along the simulation) and the reduced problem
-   (:class:`~paramlearn_ros.learning.ReducedProblem`) solved on it, repeatedly, until the
+   (:class:`~paramlearn_ros.core.learning.ReducedProblem`) solved on it, repeatedly, until the
    plan is a fixed point (model iterations, no trials);
 4. the plan is executed unless its predicted path leaves the joint limits, and 2-4 repeat
    until the measured endpoint meets the goal.
@@ -79,7 +79,7 @@ class ControllerSettings:
     def run(self, problem, plant, theta, record_every=1, trial_index=0):
         """One simulated trial of ``theta`` (a SimulationResult) on ``plant``: a RobotModel
         (exact signals, as the learning code predicts) or a
-        :class:`~paramlearn_ros.true_robot.TrueRobot` (its engine, actuators and sensors;
+        :class:`~paramlearn_ros.core.true_robot.TrueRobot` (its engine, actuators and sensors;
         the noise of trial ``trial_index``)."""
         true_robot = plant if isinstance(plant, TrueRobot) else TrueRobot(plant)
         if true_robot.plant.nq != self.controller.nq or problem.robot.nq != self.controller.nq:
@@ -249,7 +249,7 @@ def _nominal_prediction(problem, theta):
 class RobotMemory:
     """What the trials taught about one true robot, kept across its goals.
 
-    The :class:`~paramlearn_ros.identification.Identification` of its plant from every
+    The :class:`~paramlearn_ros.core.identification.Identification` of its plant from every
     trial record; the identified plant, kept as the predictor only while its validation on
     the ``keep_trials`` most recent trials accepts it (``validated_model``: it predicts them
     better than the nominal model); and per learned goal the aim offset [m] (where the
@@ -679,7 +679,7 @@ def scenario_report(setup, settings, goals, scenarios, tolerance=1e-4, max_trial
     """Measure learning under plant mismatch; one dict per (scenario, goal).
 
     ``scenarios`` maps names to scenarios (see
-    :func:`~paramlearn_ros.true_robot.load_scenarios`; the yardstick is computed on the
+    :func:`~paramlearn_ros.core.true_robot.load_scenarios`; the yardstick is computed on the
     true robot's noise-free plant);
     trials run on :class:`SimulatedTrials` recording every ``record_every`` steps. Each dict
     holds the adaptive learner's ``trials``, ``cost``, ``endpoint_error`` [m] (measured),

@@ -36,13 +36,14 @@ from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from .basis import Structure
+from ..core.basis import Structure
 from .client import LearnerClient
-from .ros_common import (TRIAL_REPLY_QOS, diagnostic, diagnostic_values, joint_state_message,
-                         point_message, stamp_id, theta_labels, trajectory_message)
-from .ros_messages import FINAL_STATES
-from .setup_config import build_setup, config_path, node_parameters
-from .simulation import reference_from_theta
+from ..nodes.ros_common import (TRIAL_REPLY_QOS, diagnostic, diagnostic_values,
+                                joint_state_message, point_message, stamp_id, theta_labels,
+                                trajectory_message)
+from ..nodes.ros_messages import FINAL_STATES
+from ..core.setup_config import build_setup, config_path, node_parameters
+from ..core.simulation import reference_from_theta
 
 NODES = ('knowledge_store', 'simulator', 'learner')
 PACED_TRIAL_TIMEOUT = 2.0  # [s] the learner's trial_timeout on the paced system
@@ -76,7 +77,7 @@ class Up:
 
     def __init__(self, config, database, log_dir, timeout=60.0):
         self.process = subprocess.Popen(
-            [sys.executable, '-m', f'{__package__}.cli', 'up', '--config', str(config),
+            [sys.executable, '-m', f'{__package__}.main', 'up', '--config', str(config),
              '--database', str(database), '--log-dir', str(log_dir)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines, self.pids, self.restarted = [], {}, {}
@@ -545,7 +546,7 @@ def faults(config, soak_count, work, log_dir):
 
 
 def targets(report):
-    """{name: {'measured', 'target', 'met'}} of issue 8's fault targets."""
+    """{name: {'measured', 'target', 'met'}} of the fault targets."""
     checks = {}
     if 'malformed' in report:
         m = report['malformed']

@@ -1,4 +1,4 @@
-"""``paramlearn bench robust``: learning on a robot unlike its model (issue 7).
+"""``paramlearn bench robust``: learning on a robot unlike its model.
 
 Cases x goals x methods, offline (:class:`~.adaptation.SimulatedTrials` runs the true robot
 of each case of ``config/scenarios.yaml``, recording every 10 ms as the simulator node):
@@ -29,12 +29,12 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from .adaptation import (ControllerSettings, RobotMemory, SimulatedTrials, learn_adaptive,
-                         true_optimum)
-from .learning import feedback_theta, find_feasible, learn_plain, optimize_projection
-from .paper_example import NEW_GOAL, TABLE2_GOALS
-from .setup_config import build_setup, node_parameters, resolve_urdf
-from .true_robot import TrueRobot, load_scenarios
+from ..core.adaptation import (ControllerSettings, RobotMemory, SimulatedTrials, learn_adaptive,
+                               true_optimum)
+from ..core.learning import feedback_theta, find_feasible, learn_plain, optimize_projection
+from ..core.paper_example import NEW_GOAL, TABLE2_GOALS
+from ..core.setup_config import build_setup, node_parameters, resolve_urdf
+from ..core.true_robot import TrueRobot, load_scenarios
 
 CASES = ('mild', 'severe', 'coulomb_0.5', 'coulomb_2', 'links_2pct', 'lag_10ms',
          'mild_noisy', 'mild_encoder_1e-6', 'severe_everything', 'mujoco')
@@ -57,7 +57,7 @@ def add_arguments(parser):
     parser.add_argument('--quick', action='store_true',
                         help=f'cases {", ".join(QUICK_CASES)}, two goals, planar4 only')
     parser.add_argument('--cases', nargs='+', metavar='NAME',
-                        help='cases of config/scenarios.yaml (default: every issue 7 case)')
+                        help=f'cases of config/scenarios.yaml (default: {", ".join(CASES)})')
 
 
 def load_robot(config):

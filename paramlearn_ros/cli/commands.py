@@ -18,13 +18,14 @@ import numpy as np
 import yaml
 
 from .client import LearnerClient
-from .paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
-from .setup_config import config_path
-from .true_robot import SCENARIO_KEYS
-from .supervision import PARENT_VARIABLE, Backoff, GoalWatch, set_death_signal
-from .trial_auth import KEY_VARIABLE, new_key
+from ..core.paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
+from ..core.setup_config import config_path
+from ..core.true_robot import SCENARIO_KEYS
+from ..nodes.supervision import PARENT_VARIABLE, Backoff, GoalWatch, set_death_signal
+from ..nodes.trial_auth import KEY_VARIABLE, new_key
 
 NODES = ('knowledge_store', 'simulator', 'learner')
+NODE_PACKAGE = __package__.rpartition('.')[0] + '.nodes'  # the node modules, for -m
 
 
 # ------------------------------------------------------------------ processes
@@ -32,7 +33,7 @@ def scenario_parameters(name):
     """Simulator parameters of a named true-robot scenario (config/scenarios.yaml)."""
     if not name:
         return {}
-    from .true_robot import load_scenarios  # validates the keys and values
+    from ..core.true_robot import load_scenarios  # validates the keys and values
     scenarios = load_scenarios()
     if name not in scenarios:
         raise ValueError(f'unknown scenario {name!r}; known: {sorted(scenarios)}')
@@ -73,7 +74,7 @@ class System:
         return path
 
     def command(self, node):
-        arguments = [sys.executable, '-m', f'{__package__}.{node}_node', '--ros-args',
+        arguments = [sys.executable, '-m', f'{NODE_PACKAGE}.{node}_node', '--ros-args',
                      '--params-file', self.config, '--params-file', self._overlay]
         if self.namespace:
             arguments += ['-r', f'__ns:={self.namespace}']
@@ -270,8 +271,8 @@ def run_demo(args):
 
 def _interpolation(client, config, goal):
     """Where the store's estimate for ``goal`` takes the arm on the model (§3.2.1)."""
-    from .ros_common import theta_labels
-    from .setup_config import build_setup, node_parameters
+    from ..nodes.ros_common import theta_labels
+    from ..core.setup_config import build_setup, node_parameters
     setup = build_setup(node_parameters(config, 'learner'))
     found = client.query(goal)
     if found is None:
@@ -287,7 +288,7 @@ def _interpolation(client, config, goal):
 def _demo_figures(results, config, out):
     """Fig. 3 (final configurations) and u(t) of the learned motions, from the model."""
     from .plots import plot_accelerations, plot_configurations  # matplotlib when needed
-    from .setup_config import build_setup, node_parameters
+    from ..core.setup_config import build_setup, node_parameters
     setup = build_setup(node_parameters(config, 'learner'))
     learned = [r for r in results if r.get('state') == 'converged']
     if not learned:
