@@ -8,10 +8,12 @@ import functools
 import xml.etree.ElementTree as ElementTree
 
 import numpy as np
+import pytest
 from scipy import special
 
 from paramlearn_ros.core.basis import LAGUERRE_SPAN
-from paramlearn_ros.core.setup_config import build_setup, config_path, node_parameters
+from paramlearn_ros.core.setup_config import (build_setup, config_path, node_parameters,
+                                              resolve_urdf)
 
 # DESIGN.md §2: the paper's example.
 THETA0 = np.array([-1, -1, -1, 1, 1, 1, -1, -1, -1, 1, 1, 1], dtype=float)
@@ -24,6 +26,17 @@ REFERENCE_COSTS = (6.942, 4.686, 2.650, 2.742, 5.582)
 def paper_setup():
     """The TaskSetup of config/planar4.yaml (robot, monomial 3, q0, Q = diag(4, 3, 2, 1))."""
     return build_setup(node_parameters('planar4.yaml', 'learner'))
+
+
+def spatial_setup(config):
+    """(TaskSetup, learner parameters) of a spatial arm's params file; the test is skipped
+    when its URDF package (example-robot-data) is not installed."""
+    values = node_parameters(config, 'learner')
+    try:
+        resolve_urdf(values['urdf'])
+    except ValueError:
+        pytest.skip("example-robot-data is not installed (pip install '.[robots]')")
+    return build_setup(values), values
 
 
 def planar4_urdf():

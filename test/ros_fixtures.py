@@ -6,6 +6,7 @@ when several test runs share the machine (the domain also depends on the process
 
 import contextlib
 import os
+import time
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
@@ -39,6 +40,19 @@ def ros_environment(offset):
         patch.setenv('ROS_DOMAIN_ID', str(domain_id(offset)))
         patch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         yield domain_id(offset)
+
+
+WAIT_TIMEOUT = 10.0  # [s] of wait_for unless told
+
+
+def wait_for(predicate, timeout=WAIT_TIMEOUT, poll=0.005):
+    """Poll ``predicate`` every ``poll`` [s] until it holds (True) or ``timeout`` [s] passes."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll)
+    return True
 
 
 class ByStamp:

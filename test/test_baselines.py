@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from core_fixtures import TABLE2_GOALS, numeric_jacobian, paper_setup, planar_jacobian
+from core_fixtures import (TABLE2_GOALS, numeric_jacobian, paper_setup, planar_jacobian,
+                           spatial_setup)
 from paramlearn_ros.cli import bench_compare
 from paramlearn_ros.core.baselines import (
     TIMINGS, generalized_inverse, interval_cost, jacobian_derivatives, manipulability,
@@ -13,18 +14,12 @@ from paramlearn_ros.core.baselines import (
 from paramlearn_ros.cli.main import main
 from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
 from paramlearn_ros.core.problem import make_criterion
-from paramlearn_ros.core.setup_config import build_setup, node_parameters, resolve_urdf
 
 RNG = np.random.default_rng(23)
 
 
 def panda():
-    values = node_parameters('panda.yaml', 'learner')
-    try:
-        resolve_urdf(values['urdf'])
-    except ValueError:
-        pytest.skip("example-robot-data is not installed (pip install '.[robots]')")
-    return build_setup(values)
+    return spatial_setup('panda.yaml')[0]
 
 
 @pytest.fixture(scope='module', params=['planar4', 'panda'])

@@ -8,7 +8,7 @@ import pinocchio as pin
 import pytest
 from scipy.signal import savgol_filter
 
-from core_fixtures import THETA0, numeric_jacobian, paper_setup
+from core_fixtures import THETA0, numeric_jacobian, paper_setup, spatial_setup
 from paramlearn_ros.core.adaptation import ControllerSettings, SimulatedTrials
 from paramlearn_ros.cli.bench_identification import main, report
 from paramlearn_ros.core.identification import (
@@ -16,7 +16,6 @@ from paramlearn_ros.core.identification import (
     is_physical, pseudo_inertia, validate)
 from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
 from paramlearn_ros.core.robot import COULOMB_VELOCITY
-from paramlearn_ros.core.setup_config import build_setup, node_parameters, resolve_urdf
 from paramlearn_ros.core.simulation import TrialRecord
 from paramlearn_ros.core.true_robot import TrueRobot
 
@@ -58,12 +57,7 @@ def planar():
 
 @pytest.fixture(scope='module')
 def panda():
-    values = node_parameters('panda.yaml', 'learner')
-    try:
-        resolve_urdf(values['urdf'])
-    except ValueError:
-        pytest.skip("example-robot-data is not installed (pip install '.[robots]')")
-    setup = build_setup(values)
+    setup, values = spatial_setup('panda.yaml')
     start = setup.problem(np.zeros(3))
     goal = setup.robot.fk(start.q0) + np.array([0.1, 0.2, -0.1])
     return _arm(setup, goal, float(values['kp']), float(values['kd']))

@@ -8,30 +8,25 @@ import pytest
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
-from core_fixtures import paper_setup
+from core_fixtures import paper_setup, spatial_setup
 from paramlearn_ros.core.learning import (
     PATH_MARGIN, LinearEndpoint, ModelExecutor, _path_violation, learn_optimal)
 from paramlearn_ros.core.problem import PointToPoint, make_criterion
 from paramlearn_ros.core.robot import RobotModel
-from paramlearn_ros.core.setup_config import build_setup, node_parameters, resolve_urdf
+from paramlearn_ros.core.setup_config import resolve_urdf
 from paramlearn_ros.core.simulation import reference_from_theta, simulate
 
 CONFIGS = {'panda': 'panda.yaml', 'ur5': 'ur5.yaml'}
 GOAL_OFFSET = np.array([0.1, 0.2, -0.1])  # [m] from the start posture's tip
 
 
-def spatial_setup(name):
-    values = node_parameters(CONFIGS[name], 'learner')
-    try:
-        resolve_urdf(values['urdf'])
-    except ValueError:
-        pytest.skip("example-robot-data is not installed (pip install '.[robots]')")
-    return build_setup(values), values
+def robot_setup(name):
+    return spatial_setup(CONFIGS[name])
 
 
 @pytest.fixture(scope='module', params=sorted(CONFIGS))
 def spatial(request):
-    return (request.param, *spatial_setup(request.param))
+    return (request.param, *robot_setup(request.param))
 
 
 def tightened(robot, joint, lower=None, upper=None):
@@ -177,7 +172,7 @@ def test_limit_inside_the_motion_is_kept_at_the_constrained_optimum():
 
 
 def test_spatial_limit_at_the_goal_side_is_kept():
-    setup, _ = spatial_setup('panda')
+    setup, _ = robot_setup('panda')
     goal = setup.robot.fk(setup.q0) + GOAL_OFFSET
     free = setup.problem(goal)
     unlimited = learn_optimal(free, setup.criterion(free), ModelExecutor(free), random_starts=4)

@@ -39,19 +39,10 @@ from paramlearn_ros.nodes.ros_messages import (FINAL_STATES, GOAL_QOS, SERVICE_Q
                                                parse_value)
 from paramlearn_ros.core.simulation import reference_from_theta
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
-from ros_fixtures import ByStamp, SimulatorStatus, domain_id, ros_environment
+from ros_fixtures import ByStamp, SimulatorStatus, domain_id, ros_environment, wait_for
 
 TIMEOUT = 10.0
 RECORD_PERIOD = 0.002  # [s] trial_record sampling asked of the simulator
-
-
-def wait_for(predicate, timeout=TIMEOUT):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.005)
-    return True
 
 
 class Probe:

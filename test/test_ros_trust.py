@@ -8,7 +8,6 @@ they agree with each other). A knowledge store with its default checks in ``/sto
 """
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -32,21 +31,12 @@ from paramlearn_ros.nodes.ros_common import (TRIAL_REPLY_QOS, diagnostic, diagno
                                              theta_labels, trajectory_message)
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from paramlearn_ros.nodes.trial_auth import KEY_VARIABLE, new_key
-from ros_fixtures import domain_id, ros_environment
+from ros_fixtures import domain_id, ros_environment, wait_for
 
 TIMEOUT = 10.0
 GOAL_TIMEOUT = 60.0
 TOLERANCE = 1e-4  # the learner's endpoint_tolerance [m]
 OFFSET = 3  # this module's ROS domain offset
-
-
-def wait_for(predicate, timeout=TIMEOUT):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.005)
-    return True
 
 
 class Forger:

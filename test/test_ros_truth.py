@@ -3,7 +3,6 @@ measured replies and the ground truth on ``simulator/ground_truth``, which no le
 reads. Nodes in process on a private context, as in test_ros_nodes."""
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -20,21 +19,12 @@ from paramlearn_ros.nodes.ros_common import StampSequence, stamp_id, trajectory_
 from paramlearn_ros.core.simulation import reference_from_theta
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from paramlearn_ros.core.true_robot import TrueRobot
-from ros_fixtures import ByStamp, domain_id, ros_environment
+from ros_fixtures import ByStamp, domain_id, ros_environment, wait_for
 
 OFFSET = 6  # this module's ROS domain offset
 TIMEOUT = 10.0
 SCENARIO = {'coulomb_friction': [0.5, 0.4, 0.3, 0.2], 'link_scale': 1.02,
             'endpoint_noise': 1e-3, 'encoder_noise': 1e-5, 'noise_seed': 3}
-
-
-def wait_for(predicate, timeout=TIMEOUT):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.005)
-    return True
 
 
 @pytest.fixture(scope='module')

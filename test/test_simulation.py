@@ -4,11 +4,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from core_fixtures import THETA0, paper_setup
+from core_fixtures import THETA0, paper_setup, spatial_setup
 from paramlearn_ros.core.basis import Structure
 from paramlearn_ros.core.problem import PointToPoint
 from paramlearn_ros.core.robot import COULOMB_VELOCITY, RobotModel
-from paramlearn_ros.core.setup_config import build_setup, node_parameters, resolve_urdf
+from paramlearn_ros.core.setup_config import node_parameters
 from paramlearn_ros.core.simulation import Reference, reference_from_theta, simulate
 
 GOAL = np.array([2.0, 1.5])
@@ -246,12 +246,7 @@ def test_a_sliding_light_joint_comes_to_rest():
 
 @pytest.fixture(scope='module')
 def panda():
-    values = node_parameters('panda.yaml', 'learner')
-    try:
-        resolve_urdf(values['urdf'])
-    except ValueError:
-        pytest.skip("example-robot-data is not installed (pip install '.[robots]')")
-    setup = build_setup(values)
+    setup, values = spatial_setup('panda.yaml')
     simulator = node_parameters('panda.yaml', 'simulator')
     problem = setup.problem(setup.robot.fk(setup.q0) + np.array([0.1, 0.2, -0.1]))
     return setup.robot, problem, float(simulator['kp']), float(simulator['kd'])

@@ -24,7 +24,7 @@ from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.core.setup_config import config_path
 from paramlearn_ros.nodes.supervision import Backoff
-from ros_fixtures import ByStamp, ros_environment
+from ros_fixtures import ByStamp, ros_environment, wait_for
 
 OFFSET = 3  # shared with test_ros_trust (modules run one after the other)
 TRIAL_TIMEOUT = 2.0  # [s] of the learner here
@@ -72,15 +72,6 @@ def _zombie(pid):
             return stream.read().rsplit(')', 1)[1].split()[0] == 'Z'
     except OSError:
         return False
-
-
-def wait_for(predicate, timeout):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
 
 
 class Up:

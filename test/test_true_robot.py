@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 
 from core_fixtures import (THETA0, paper_setup, planar4_urdf, planar_fk, planar_rod_inertia,
-                           urdf_links_and_joints)
+                           spatial_setup, urdf_links_and_joints)
 from paramlearn_ros.core.adaptation import ControllerSettings, SimulatedTrials
-from paramlearn_ros.core.setup_config import build_setup, node_parameters, resolve_urdf
 from paramlearn_ros.core.simulation import VelocityFilter, reference_from_theta, simulate
 from paramlearn_ros.core.true_robot import SCENARIO_KEYS, TrueRobot, check_scenario, load_scenarios
 
@@ -275,12 +274,7 @@ def test_mujoco_joint_parameters_act(trial):
 
 
 def test_mujoco_runs_the_panda_with_its_fingers_locked():
-    values = node_parameters('panda.yaml', 'learner')
-    try:
-        resolve_urdf(values['urdf'])
-    except ValueError:
-        pytest.skip("example-robot-data is not installed (pip install '.[robots]')")
-    setup = build_setup(values)
+    setup, values = spatial_setup('panda.yaml')
     robot, q0 = setup.robot, setup.q0
     true_robot = TrueRobot.from_scenario(robot, {'engine': 'mujoco', 'link_scale': 1.02})
     np.testing.assert_allclose(true_robot.engine.tip_position(q0),
