@@ -32,9 +32,9 @@ from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
 from paramlearn_ros.core.basis import Structure
 from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.nodes.learner_node import LearnerNode
-from paramlearn_ros.nodes.ros_common import (StampSequence, diagnostic_values, point_message,
-                                             stamp_id, task_point, theta_labels,
-                                             trajectory_message)
+from paramlearn_ros.nodes.ros_common import (TRIAL_REPLY_QOS, StampSequence, diagnostic_values,
+                                             point_message, stamp_id, task_point,
+                                             theta_labels, trajectory_message)
 from paramlearn_ros.nodes.ros_messages import (FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
                                                parse_value)
 from paramlearn_ros.core.simulation import reference_from_theta
@@ -284,6 +284,19 @@ def test_simulator_executes_a_trial_and_reports_what_it_measured(ros):
     assert t[-1] == pytest.approx(1.0)
     q = np.array([p.positions for p in record.points])
     np.testing.assert_allclose(q, np.array(reference.sample(t)[0]), atol=1e-5)
+
+
+def test_a_watcher_subscribed_after_a_trial_still_receives_its_replies(ros):
+    """The bench-goals race: a subscription matched after the simulator published a trial's
+    replies gets them (TRIAL_REPLY_QOS keeps the last ones for late subscribers)."""
+    probe = ros['probe']
+    trial = probe.publish(probe.feedforward_pub, _feedforward()[1])
+    assert wait_for(lambda: trial in probe.endpoints.messages
+                    and probe.simulator.get(trial) is not None)
+    late = [ByStamp(probe.node, message_type, topic, TRIAL_REPLY_QOS) for message_type, topic in
+            ((PointStamped, 'endpoint'), (JointState, 'trial_state'),
+             (JointTrajectory, 'trial_record'), (DiagnosticArray, 'simulator/status'))]
+    assert wait_for(lambda: all(trial in watcher.messages for watcher in late))
 
 
 def test_simulator_rejects_a_trial_not_starting_at_zero_and_keeps_serving(ros):
