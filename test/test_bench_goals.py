@@ -168,3 +168,20 @@ def test_an_unknown_or_bad_scenario_fails_before_any_node_starts(tmp_path, scena
     with pytest.raises(ValueError, match=message):
         _run(tmp_path, 'x,y,scenario\n1.0,1.0,stormy\n', scenarios=scenarios)
     assert not (tmp_path / 'logs').exists()
+
+
+REAL_ROBOT_YAML = """
+real: {coulomb_friction: 0.5, link_scale: 1.02, encoder_noise: 1.0e-5,
+       endpoint_noise: 2.0e-5, torque_noise: 0.01, noise_seed: 7}
+"""
+
+
+def test_ours_learns_a_robot_with_coulomb_friction_a_link_error_and_noisy_sensors(tmp_path):
+    """Through the nodes, judged by the simulator's ground truth (the learner sees only its
+    noisy measurements): effects outside the model's own span."""
+    with ros_environment(2):
+        code, path = _run(tmp_path, 'x,y,scenario\n1.5,1.2,real\n', scenarios=REAL_ROBOT_YAML)
+    entry = json.loads(path.read_text())['goals'][0]
+    assert code == 0 and entry['state'] == 'converged', entry['reason']
+    assert entry['true_endpoint_error'] < 3 * TOLERANCE
+    assert entry['trials'] <= 6
