@@ -699,15 +699,20 @@ def add_arguments(parser):
     parser.add_argument('--seed', type=int, default=0, help='seed of the random goals')
 
 
+def write_report(report, path):
+    """The report as JSON at ``path`` (numpy scalars as floats), said on stderr."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1, default=float))
+    print(f'wrote {path}', file=sys.stderr)
+
+
 def run(args):
     sections = args.sections or list(SECTIONS) + list(EXTRA_SECTIONS)
     report = bench(sections, args.quick, args.seed)
     print(format_summary(report))
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(report, indent=1, default=float))
-        print(f'wrote {path}', file=sys.stderr)
+        write_report(report, args.json)
     if args.plots:
         for path in write_plots(report, args.plots):
             print(f'wrote {path}', file=sys.stderr)

@@ -21,7 +21,6 @@ of each case of ``config/scenarios.yaml``, recording every 10 ms as the simulato
 ``--quick`` runs fewer cases, goals and carry-over goals (for tests). No ROS here.
 """
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -35,6 +34,7 @@ from ..core.learning import feedback_theta, find_feasible, learn_plain, optimize
 from ..core.paper_example import NEW_GOAL, TABLE2_GOALS
 from ..core.setup_config import build_setup, node_parameters, resolve_urdf
 from ..core.true_robot import TrueRobot, load_scenarios
+from .bench_compare import write_report
 
 CASES = ('mild', 'severe', 'coulomb_0.5', 'coulomb_2', 'links_2pct', 'lag_10ms',
          'mild_noisy', 'mild_encoder_1e-6', 'severe_everything', 'mujoco')
@@ -347,10 +347,7 @@ def run(args):
     report = bench(list(cases), args.quick)
     print(format_summary(report))
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(report, indent=1, default=float))
-        print(f'wrote {path}', file=sys.stderr)
+        write_report(report, args.json)
     if args.plots:
         print(f"wrote {plot_trials(report, Path(args.plots) / 'robust_trials.png')}",
               file=sys.stderr)
