@@ -1,5 +1,6 @@
 """Knowledge transfer (§3.2): the IDW estimate against a naive loop, and the SQLite store."""
 
+import json
 import shutil
 import sqlite3
 
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 
 from core_fixtures import TABLE2_GOALS, paper_setup
+import paramlearn_ros.core.knowledge as knowledge
 from paramlearn_ros.core.basis import Structure, transform
 from paramlearn_ros.core.knowledge import (
     KnowledgeError, KnowledgeStore, LearnedTask, distance, estimate)
@@ -265,7 +267,10 @@ def test_damage_anywhere_is_refused_or_harmless(tmp_path):
                 target.load(path)
             assert target.count() == 0
             continue
-        assert contents(opened) == expected  # the damage hit unused space
+        try:  # the index reads only the vectors: a damaged record is refused when read
+            assert contents(opened) == expected  # the damage hit unused space or a vector
+        except KnowledgeError:
+            refused += 1
         opened.close()
     assert refused > 0
 
@@ -308,3 +313,152 @@ def test_save_to_the_live_file_checkpoints_it(tmp_path):
     assert reopened.count() == len(TABLE2_GOALS)
     reopened.close()
     store.close()
+
+
+# ------------------------------------------------- schema 2, migration and the index
+V1_SCHEMA = """
+CREATE TABLE tasks (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    robot TEXT NOT NULL, class_key TEXT NOT NULL, structure TEXT NOT NULL,
+    q0 TEXT NOT NULL, qd0 TEXT NOT NULL, goal TEXT NOT NULL, theta TEXT NOT NULL,
+    cost REAL NOT NULL, trials INTEGER NOT NULL, compute_s REAL NOT NULL, created REAL NOT NULL
+);
+CREATE INDEX tasks_class ON tasks (class_key);
+"""
+
+
+def version1_file(path, tasks, theta_text=None):
+    """A database as schema version 1 wrote it: JSON columns only."""
+    connection = sqlite3.connect(path)
+    connection.execute(f'PRAGMA application_id = {knowledge.APPLICATION_ID}')
+    connection.execute('PRAGMA user_version = 1')
+    connection.executescript(V1_SCHEMA)
+    for task in tasks:
+        connection.execute(
+            'INSERT INTO tasks (robot, class_key, structure, q0, qd0, goal, theta, cost, '
+            'trials, compute_s, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)',
+            (task.robot, task.class_key, json.dumps(task.structure.as_dict()),
+             json.dumps(task.q0.tolist()), json.dumps(task.qd0.tolist()),
+             json.dumps(task.goal.tolist()), theta_text or json.dumps(task.theta.tolist()),
+             task.cost, task.trials, task.compute_s, task.created))
+    connection.commit()
+    connection.close()
+
+
+def test_a_version1_file_is_migrated_in_place_and_answers_as_before(tmp_path):
+    path = tmp_path / 'v1.db'
+    tasks = [make_task(g, t) for g, t in zip(GOALS, THETAS)]
+    quadratic = Structure('monomial', 2, 1.0, 4)
+    tasks.append(make_task(NEW_GOAL + 0.2, np.ones(8), structure=quadratic))
+    version1_file(path, tasks)
+    store = KnowledgeStore(path)
+    assert store.count() == 8
+    assert [{k: v for k, v in t.as_dict().items() if k != 'id'} for t in store.tasks()] == \
+        [{k: v for k, v in t.as_dict().items() if k != 'id'} for t in tasks]
+    answer = store.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL, neighbours=0)
+    P, _ = transform(tasks[-1].structure, MONOMIAL3)
+    np.testing.assert_allclose(
+        answer.theta, naive_idw(NEW_GOAL, np.vstack([GOALS, tasks[-1].goal]),
+                                np.vstack([THETAS, P @ tasks[-1].theta])), rtol=1e-12)
+    store.close()
+    connection = sqlite3.connect(path)
+    assert connection.execute('PRAGMA user_version').fetchone()[0] == 2
+    assert connection.execute('SELECT COUNT(*) FROM tasks WHERE vector IS NULL OR '
+                              'group_id IS NULL OR checksum IS NULL').fetchone()[0] == 0
+    connection.close()
+    assert KnowledgeStore(path).count() == 8  # and it opens again as version 2
+
+
+def test_a_version1_file_that_cannot_be_migrated_is_left_exactly_as_it_was(tmp_path):
+    path = tmp_path / 'v1_bad.db'
+    version1_file(path, [make_task(GOALS[0], THETAS[0]), make_task(GOALS[1], THETAS[1])],
+                  theta_text='[1.0, "not a number"]')
+    before = path.read_bytes()
+    with pytest.raises(KnowledgeError, match='cannot be migrated'):
+        KnowledgeStore(path)
+    assert path.read_bytes() == before
+    version1_file(tmp_path / 'v1_good.db', [make_task(GOALS[0], THETAS[0])])
+    other = KnowledgeStore()
+    assert other.load(tmp_path / 'v1_good.db') == 1  # a snapshot is read, not migrated
+    connection = sqlite3.connect(tmp_path / 'v1_good.db')
+    assert connection.execute('PRAGMA user_version').fetchone()[0] == 1
+    connection.close()
+
+
+def test_a_damaged_vector_is_caught_when_its_record_is_read(tmp_path):
+    path = tmp_path / 'vector.db'
+    filled_store(path).close()
+    connection = sqlite3.connect(path)
+    connection.execute('UPDATE tasks SET vector = ? WHERE id = 3',
+                       (np.zeros(14).tobytes(),))
+    connection.commit()
+    connection.close()
+    opened = KnowledgeStore(path)  # the index trusts the vectors: opening stays fast
+    with pytest.raises(KnowledgeError, match='task 3 fails its checksum'):
+        opened.tasks()
+    with pytest.raises(KnowledgeError, match='task 3'):
+        KnowledgeStore().load(path)
+    opened.close()
+
+
+def random_class(rng, counts):
+    """Tasks of one class, ``counts[structure]`` on each structure, goals in a 2 m square,
+    in random order."""
+    tasks = [make_task(rng.uniform(0, 2, 2), rng.normal(size=s.dim), structure=s)
+             for s, count in counts.items() for _ in range(count)]
+    return [tasks[i] for i in rng.permutation(len(tasks))]
+
+
+def on_structure(tasks, structure):
+    """The tasks' thetas transformed to ``structure`` with P_AB, one by one."""
+    P = {s: transform(s, structure)[0] for s in {t.structure for t in tasks}}
+    return [P[t.structure] @ t.theta for t in tasks]
+
+
+@pytest.mark.parametrize('weighting, neighbours', [('idw', 8), ('mean', 3), ('nearest', 8),
+                                                   ('idw', 0)])
+def test_queries_equal_the_naive_estimate_over_all_tasks(tmp_path, monkeypatch, weighting,
+                                                         neighbours):
+    """Several structures (own k-d trees or none), tasks in and outside the trees after
+    reopening, more added since: the same thetas and ids as estimate() over all tasks."""
+    monkeypatch.setattr(knowledge, 'RECENT_BOUND', 300)
+    rng = np.random.default_rng(7)
+    quadratic, legendre = Structure('monomial', 2, 1.0, 4), Structure('legendre', 4, 1.0, 4)
+    tasks = random_class(rng, {MONOMIAL3: 200, quadratic: 900, legendre: 400})
+    store = KnowledgeStore(tmp_path / 'many.db')
+    store.add_many(tasks)
+    store.close()
+    store = KnowledgeStore(tmp_path / 'many.db')
+    indexed = {key[1]: group.indexed for key, group in store._groups.items()}
+    assert indexed == {MONOMIAL3: 0, quadratic: 900, legendre: 400}  # brute force, trees
+    added = random_class(rng, {MONOMIAL3: 20, quadratic: 30, legendre: 10})
+    for task in added:
+        store.add(task)
+    assert {key[1]: group.indexed for key, group in store._groups.items()} == indexed
+    everything = tasks + added
+    goals, thetas = [t.goal for t in everything], on_structure(everything, MONOMIAL3)
+    for goal in rng.uniform(-0.2, 2.2, size=(25, 2)):
+        answer = store.query('planar4', MONOMIAL3, Q0, QD0, goal, weighting, neighbours)
+        theta, used, _ = estimate(goal, goals, thetas, weighting, neighbours)
+        assert answer.task_ids == [everything[i].task_id for i in used]
+        np.testing.assert_allclose(answer.theta, theta, rtol=1e-12, atol=1e-13)
+    store.close()
+
+
+def test_the_tree_is_rebuilt_only_past_the_recent_bound(monkeypatch):
+    monkeypatch.setattr(knowledge, 'RECENT_BOUND', 50)
+    rng = np.random.default_rng(8)
+    store = KnowledgeStore()
+    store.add_many(random_class(rng, {MONOMIAL3: 51}))
+    group, = store._groups.values()
+    assert group.indexed == 0
+    store.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL)
+    assert group.indexed == 51
+    for task in random_class(rng, {MONOMIAL3: 50}):
+        store.add(task)
+    assert group.indexed == 51
+    near = make_task(NEW_GOAL + 1e-6, np.full(12, 5.0))
+    store.add(near)
+    assert group.indexed == group.count == 102  # rebuilt
+    found = store.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL, weighting='nearest')
+    assert found.task_ids == [near.task_id]

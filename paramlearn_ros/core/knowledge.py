@@ -4,7 +4,8 @@
   weighted mean of eqns (11)-(13) (``alpha_i = 1/d_i^2``), the unweighted mean, or the
   nearest neighbour, optionally over the k nearest only.
 - :class:`KnowledgeStore` — learned tasks in an SQLite file, each committed in its own
-  transaction when added, with an in-memory index per task class for fast queries.
+  transaction when added, with an in-memory index (numpy arrays and a k-d tree) per task
+  class and structure for fast queries.
 - :class:`TaskChecks` / :func:`check_task` — what a store verifies of a task before it
   keeps it: structure size, plausible values, theta reaching its goal on the model, and the
   cost J_c of theta recomputed.
@@ -17,6 +18,7 @@ import os
 import sqlite3
 import tempfile
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,7 +31,9 @@ from .problem import PointToPoint, make_criterion
 
 WEIGHTINGS = ('idw', 'mean', 'nearest')
 APPLICATION_ID = 0x504C524E  # 'PLRN': marks our database files
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+RECENT_BOUND = 4096  # tasks outside a group's k-d tree (brute force) before it is rebuilt
+LOAD_CHUNK = 8192  # rows fetched at a time when the index is loaded
 EXACT_HIT = 1e-12
 MAX_GOAL_DISTANCE = 1e3  # [m] a learned task's goal farther from the base is absurd
 
@@ -199,31 +203,65 @@ class Estimate:
 
 
 class _Group:
-    """Learned tasks of one class and one structure, as arrays for fast queries."""
+    """Learned tasks of one class, structure and goal dimension, for fast queries.
 
-    def __init__(self, structure):
+    Goals [m], thetas and ids live in preallocated arrays (rows ``[0, count)``, one copy);
+    a k-d tree covers the first ``indexed`` rows and the recent rest is searched by brute
+    force, until more than RECENT_BOUND tasks were added and the tree is rebuilt.
+    """
+
+    def __init__(self, structure, goal_dim, capacity=64):
         self.structure = structure
-        self.ids, self._goals, self._thetas = [], [], []
-        self._cache = None
+        self.goals = np.empty((capacity, goal_dim))
+        self.thetas = np.empty((capacity, structure.dim))
+        self.ids = np.empty(capacity, dtype=np.int64)
+        self.count = 0
+        self.indexed = 0
+        self._tree = None
 
-    def add(self, task):
-        self.ids.append(task.task_id)
-        self._goals.append(task.goal)
-        self._thetas.append(task.theta)
-        self._cache = None
+    def append(self, ids, goals, thetas):
+        """Add rows of (ids, goals, thetas), growing the arrays by at least an eighth when
+        full; the tree keeps the goals it was built on until it is rebuilt."""
+        end = self.count + len(ids)
+        if end > len(self.ids):
+            capacity = max(end, len(self.ids) + len(self.ids) // 8 + RECENT_BOUND)
+            for name in ('goals', 'thetas', 'ids'):
+                old = getattr(self, name)
+                grown = np.empty((capacity,) + old.shape[1:], dtype=old.dtype)
+                grown[:self.count] = old[:self.count]
+                setattr(self, name, grown)
+        self.ids[self.count:end] = ids
+        self.goals[self.count:end] = goals
+        self.thetas[self.count:end] = thetas
+        self.count = end
 
-    def extend(self, ids, goals, thetas):
-        self.ids.extend(ids)
-        self._goals.extend(goals)
-        self._thetas.extend(thetas)
-        self._cache = None
+    def refresh(self):
+        """Rebuild the k-d tree once more than RECENT_BOUND tasks are outside it."""
+        if self.count - self.indexed > RECENT_BOUND:
+            self._tree = cKDTree(self.goals[:self.count])
+            self.indexed = self.count
 
-    def arrays(self):
-        if self._cache is None:
-            self._cache = (np.array(self._goals), np.array(self._thetas), np.array(self.ids))
-        return self._cache
+    def nearest(self, goal, k):
+        """Rows of the ``k`` tasks nearest to ``goal`` (all rows when ``k`` is 0 or at least
+        ``count``) and their distances |goal - goal_i| (eqn 13)."""
+        if 0 < k < self.count:
+            self.refresh()
+            rows = np.arange(self.indexed, self.count)
+            if self.indexed:
+                found = np.atleast_1d(self._tree.query(goal, k=min(k, self.indexed))[1])
+                rows = np.concatenate([found, rows])
+        else:
+            rows = np.arange(self.count)
+        return rows, np.linalg.norm(self.goals[rows] - goal, axis=1)
+
+    def nbytes(self):
+        return self.goals.nbytes + self.thetas.nbytes + self.ids.nbytes
 
 
+# Schema 2 adds task_groups (one row per class, structure and goal dimension), each task's
+# group_id, its ``vector``: goal then theta as little-endian float64, what the index loads
+# without parsing text (the JSON columns stay the readable record), and a CRC-32
+# ``checksum`` of record and vector, verified whenever a record is read.
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS tasks (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -233,13 +271,24 @@ CREATE TABLE IF NOT EXISTS tasks (
 );
 CREATE INDEX IF NOT EXISTS tasks_class ON tasks (class_key);
 """
+_SCHEMA_2 = """
+CREATE TABLE IF NOT EXISTS task_groups (
+    id INTEGER PRIMARY KEY, class_key TEXT NOT NULL, structure TEXT NOT NULL,
+    goal_dim INTEGER NOT NULL, UNIQUE (class_key, structure, goal_dim)
+);
+CREATE INDEX IF NOT EXISTS tasks_group ON tasks (group_id);
+"""
+_RECORD = 'robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, created'
+_INSERT = (f'INSERT INTO tasks (class_key, group_id, {_RECORD}, vector, checksum) VALUES '
+           f'({", ".join("?" * 14)})')
 
 
 class KnowledgeStore:
     """Learned tasks in SQLite (``':memory:'`` allowed), indexed in memory per class.
 
     Every :meth:`add` is one committed transaction (WAL journal, synchronous FULL), so an
-    acknowledged task survives a crash. A file that is not ours is never written.
+    acknowledged task survives a crash. A file that is not ours is never written; our files
+    of schema version 1 are migrated to version 2 in one transaction when opened.
     """
 
     def __init__(self, path=':memory:', max_structure_size=None):
@@ -249,7 +298,7 @@ class KnowledgeStore:
         self.path = str(path)
         self.max_structure_size = max_structure_size
         self.unindexed = 0
-        self._connection = self._open(self.path)
+        self._connection = self._open(self.path, migrate=True)
         self._groups = {}
         self._transforms = {}  # (stored, asked structure) -> (P_AB, residual), kept
         try:
@@ -259,11 +308,14 @@ class KnowledgeStore:
             raise
 
     # ------------------------------------------------------------- files
-    @staticmethod
-    def _open(path):
+    @classmethod
+    def _open(cls, path, migrate=False):
+        """Open our database at ``path`` (created when missing). A version-1 file is
+        migrated when ``migrate``, else only read (its JSON columns are the same)."""
         existing = path != ':memory:' and Path(path).exists() and Path(path).stat().st_size > 0
         try:
             connection = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+            version = SCHEMA_VERSION
             if existing:
                 app_id = connection.execute('PRAGMA application_id').fetchone()[0]
                 if app_id != APPLICATION_ID:
@@ -271,122 +323,234 @@ class KnowledgeStore:
                     raise KnowledgeError(f'{path} is not a paramlearn knowledge database '
                                          f'(application_id {app_id:#x}); refusing to use it')
                 version = connection.execute('PRAGMA user_version').fetchone()[0]
-                if version != SCHEMA_VERSION:
+                if version not in (1, SCHEMA_VERSION):
                     connection.close()
                     raise KnowledgeError(f'{path} has schema version {version}, '
-                                         f'expected {SCHEMA_VERSION}')
+                                         f'expected 1 or {SCHEMA_VERSION}')
                 check = connection.execute('PRAGMA quick_check').fetchone()[0]
                 if check != 'ok':
                     connection.close()
                     raise KnowledgeError(f'{path} is corrupt: {check[:200]}')
+                if version == 1 and migrate:
+                    cls._migrate(connection, path)
+                    version = SCHEMA_VERSION
             else:
                 connection.execute(f'PRAGMA application_id = {APPLICATION_ID}')
                 connection.execute(f'PRAGMA user_version = {SCHEMA_VERSION}')
             if path != ':memory:':
                 connection.execute('PRAGMA journal_mode = WAL')
             connection.execute('PRAGMA synchronous = FULL')
-            connection.executescript(_SCHEMA)
+            if version == SCHEMA_VERSION:
+                cls._create_schema(connection)
             return connection
         except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
             raise KnowledgeError(f'{path} is not a usable SQLite database: {error}') from error
+
+    @staticmethod
+    def _create_schema(connection):
+        """The tables and indexes of schema 2, added to what exists (statement by statement:
+        executescript would commit a migration's transaction)."""
+        for statement in _SCHEMA.split(';')[:-1]:
+            connection.execute(statement)
+        columns = {row[1] for row in connection.execute('PRAGMA table_info(tasks)')}
+        for column in ('group_id INTEGER', 'vector BLOB', 'checksum INTEGER'):
+            if column.split()[0] not in columns:
+                connection.execute(f'ALTER TABLE tasks ADD COLUMN {column}')
+        for statement in _SCHEMA_2.split(';')[:-1]:
+            connection.execute(statement)
+
+    @classmethod
+    def _migrate(cls, connection, path):
+        """Schema 1 -> 2 in one transaction (before the WAL journal, so that a refusal
+        rolls the file back to its exact bytes): group ids and vectors from the JSON
+        columns; KnowledgeError when a stored task is malformed."""
+        connection.execute('BEGIN IMMEDIATE')
+        try:
+            cls._create_schema(connection)
+            groups = {}
+            cursor = connection.execute(f'SELECT id, {_RECORD} FROM tasks ORDER BY id')
+            while True:
+                rows = cursor.fetchmany(LOAD_CHUNK)
+                if not rows:
+                    break
+                updates = []
+                for row in rows:
+                    task = cls._row_to_task(row)
+                    vector = cls._vector(task)
+                    updates.append((cls._group_id(connection, task, groups), vector,
+                                    cls._checksum(row[1:], vector), task.task_id))
+                connection.executemany('UPDATE tasks SET group_id = ?, vector = ?, checksum = ? '
+                                       'WHERE id = ?', updates)
+            connection.execute(f'PRAGMA user_version = {SCHEMA_VERSION}')
+        except BaseException as error:
+            connection.execute('ROLLBACK')
+            connection.close()
+            if isinstance(error, KnowledgeError):
+                raise KnowledgeError(f'{path} cannot be migrated to schema version '
+                                     f'{SCHEMA_VERSION}: {error}') from error
+            raise
+        connection.execute('COMMIT')
 
     def close(self):
         self._connection.close()
 
     def _reload_index(self):
-        """Index every stored task, parsing the rows of one class and structure in bulk."""
+        """Index every stored task: per group, its vectors fetched in chunks straight into
+        arrays preallocated to the group's size, then its k-d tree built."""
         self._groups = {}
-        self._query_cache = {}
         self.unindexed = 0
         try:
-            rows = self._connection.execute(
-                'SELECT id, robot, structure, q0, qd0, goal, theta FROM tasks ORDER BY id'
-            ).fetchall()
+            groups = self._connection.execute(
+                'SELECT g.id, g.class_key, g.structure, g.goal_dim, COUNT(t.id) FROM task_groups '
+                'g JOIN tasks t ON t.group_id = g.id GROUP BY g.id ORDER BY g.id').fetchall()
+            for group_id, class_key, structure_text, goal_dim, count in groups:
+                try:
+                    structure = Structure.from_dict(json.loads(structure_text))
+                except (ValueError, KeyError, TypeError) as error:
+                    raise KnowledgeError(f'stored task group {group_id} is malformed: '
+                                         f'{error}') from error
+                if self.max_structure_size is not None and \
+                        structure.size > self.max_structure_size:
+                    self.unindexed += count
+                    continue
+                group = _Group(structure, goal_dim, capacity=count)
+                self._fill(group, group_id)
+                group.refresh()
+                self._groups[(class_key, structure, goal_dim)] = group
+            orphans = self._connection.execute(
+                'SELECT id FROM tasks WHERE group_id IS NULL OR group_id NOT IN '
+                '(SELECT id FROM task_groups) LIMIT 1').fetchone()
         except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
             raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
-        batches = {}
-        for row in rows:
-            batches.setdefault(row[1:5], []).append(row)
-        for (robot, structure_text, q0_text, qd0_text), batch in batches.items():
+        if orphans:
+            raise KnowledgeError(f'stored task {orphans[0]} belongs to no task group')
+
+    def _fill(self, group, group_id):
+        """Read the group's ids and vectors (goal, theta) into ``group``, chunk by chunk."""
+        goal_dim = group.goals.shape[1]
+        width = goal_dim + group.structure.dim
+        cursor = self._connection.execute(
+            'SELECT id, vector FROM tasks WHERE group_id = ? ORDER BY id', (group_id,))
+        while True:
+            rows = cursor.fetchmany(LOAD_CHUNK)
+            if not rows:
+                break
+            ids, vectors = zip(*rows)
             try:
-                structure = Structure.from_dict(json.loads(structure_text))
-                q0, qd0 = np.array(json.loads(q0_text)), np.array(json.loads(qd0_text))
-                goals = np.array(json.loads('[' + ','.join(r[5] for r in batch) + ']'), float)
-                thetas = np.array(json.loads('[' + ','.join(r[6] for r in batch) + ']'), float)
-                valid = (q0.shape == qd0.shape == (structure.n_joints,) and goals.ndim == 2
-                         and thetas.shape == (len(batch), structure.dim)
-                         and np.all(np.isfinite(goals)) and np.all(np.isfinite(thetas)))
-            except (ValueError, KeyError, TypeError):
-                valid = False
-            if not valid:
-                self._read_tasks(self._connection)  # names the malformed task
-                raise KnowledgeError(f'stored tasks of {robot} are malformed')
-            if self.max_structure_size is not None and \
-                    structure.size > self.max_structure_size:
-                self.unindexed += len(batch)
-                continue
-            key = (task_class(robot, structure, q0, qd0), structure)
-            self._groups.setdefault(key, _Group(structure)).extend([r[0] for r in batch],
-                                                                   goals, thetas)
+                if any(len(v) != 8 * width for v in vectors):
+                    raise TypeError
+                values = np.frombuffer(b''.join(vectors), dtype='<f8').reshape(len(rows), width)
+            except TypeError:  # a missing or foreign vector
+                bad = next(i for i, v in zip(ids, vectors)
+                           if not isinstance(v, bytes) or len(v) != 8 * width)
+                raise KnowledgeError(f'stored task {bad} has a malformed vector') from None
+            finite = np.isfinite(values).all(axis=1)
+            if not finite.all():
+                raise KnowledgeError(f'stored task {ids[int(np.argmin(finite))]} is not '
+                                     'finite')
+            group.append(ids, values[:, :goal_dim], values[:, goal_dim:])
+        if group.count != len(group.ids):
+            raise KnowledgeError(f'task group {group_id} changed while it was read')
 
     @classmethod
-    def _read_tasks(cls, connection):
-        """Every stored task, validated; KnowledgeError when the file cannot be read."""
+    def _read_tasks(cls, connection, robot=None, limit=None):
+        """Stored tasks (of ``robot`` only when given), each record validated (in schema 2
+        against its checksum and vector); KnowledgeError when one cannot be read."""
+        query, arguments = f'SELECT id, {_RECORD}', ()
         try:
-            rows = connection.execute(
-                'SELECT id, robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, '
-                'created FROM tasks ORDER BY id').fetchall()
+            if connection.execute('PRAGMA user_version').fetchone()[0] >= 2:
+                query += ', vector, checksum'
+            query += ' FROM tasks'
+            if robot is not None:
+                query += ' WHERE robot = ?'
+                arguments = (robot,)
+            query += ' ORDER BY id'
+            if limit is not None:
+                query += f' LIMIT {int(limit)}'
+            return [cls._row_to_task(row) for row in connection.execute(query, arguments)]
         except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
             raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
-        return [cls._row_to_task(row) for row in rows]
 
-    @staticmethod
-    def _row_to_task(row):
-        task_id, robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, created = row
+    @classmethod
+    def _row_to_task(cls, row):
+        """The task of a row (id, record[, vector, checksum])."""
+        task_id, record = row[0], row[1:11]
+        if len(row) > 11 and row[12] != cls._checksum(record, row[11]):
+            raise KnowledgeError(f'stored task {task_id} fails its checksum: damaged')
+        robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, created = record
         try:
-            return LearnedTask(robot, Structure.from_dict(json.loads(structure)),
+            task = LearnedTask(robot, Structure.from_dict(json.loads(structure)),
                                json.loads(q0), json.loads(qd0), json.loads(goal),
                                json.loads(theta), cost, trials, compute_s, created, task_id)
         except (ValueError, KeyError, TypeError) as error:
             raise KnowledgeError(f'stored task {task_id} is malformed: {error}') from error
+        if len(row) > 11 and row[11] != cls._vector(task):
+            raise KnowledgeError(f'stored task {task_id}: its vector disagrees with its record')
+        return task
 
     def _index(self, task):
-        """Add ``task`` to its group; only the query caches of its own class are dropped."""
-        for stale in [k for k in self._query_cache if k[0] == task.class_key]:
-            del self._query_cache[stale]
-        key = (task.class_key, task.structure)
+        """Add ``task`` to its group of the in-memory index."""
+        key = (task.class_key, task.structure, len(task.goal))
         group = self._groups.get(key)
         if group is None:
-            group = self._groups[key] = _Group(task.structure)
-        group.add(task)
+            group = self._groups[key] = _Group(task.structure, len(task.goal))
+        group.append([task.task_id], task.goal, task.theta)
+        return group
 
     # ------------------------------------------------------------- writes
     def add(self, task):
         """Store ``task`` in its own committed transaction; returns its id."""
-        with self._transaction():
-            cursor = self._connection.execute(
-                'INSERT INTO tasks (robot, class_key, structure, q0, qd0, goal, theta, cost, '
-                'trials, compute_s, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)',
-                self._task_row(task))
-        task.task_id = cursor.lastrowid
-        self._index(task)
+        self._insert([task])
+        self._index(task).refresh()
         return task.task_id
 
     def add_many(self, tasks):
-        """Store many tasks in one transaction (bulk loading)."""
-        tasks = list(tasks)
-        with self._transaction():
-            for task in tasks:
-                task.task_id = self._connection.execute(
-                    'INSERT INTO tasks (robot, class_key, structure, q0, qd0, goal, theta, '
-                    'cost, trials, compute_s, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)',
-                    self._task_row(task)).lastrowid
-        for task in tasks:
+        """Store many tasks (any iterable) in one transaction (bulk loading)."""
+        for task in self._insert(tasks):
             self._index(task)
 
+    def _insert(self, tasks, replace=False):
+        """Insert ``tasks`` in one transaction (after deleting every stored task when
+        ``replace``), setting their ids; returns them."""
+        inserted = []
+        with self._transaction():
+            if replace:
+                self._connection.execute('DELETE FROM tasks')
+                self._connection.execute('DELETE FROM task_groups')
+            groups = {}  # rolled back with the transaction
+            for task in tasks:
+                record, vector = self._record(task), self._vector(task)
+                row = (task.class_key, self._group_id(self._connection, task, groups),
+                       *record, vector, self._checksum(record, vector))
+                task.task_id = self._connection.execute(_INSERT, row).lastrowid
+                inserted.append(task)
+        return inserted
+
     @staticmethod
-    def _task_row(task):
-        return (task.robot, task.class_key, json.dumps(task.structure.as_dict()),
+    def _group_id(connection, task, known):
+        """The task_groups id of ``task``'s group (created when new); ``known`` caches them."""
+        key = (task.class_key, json.dumps(task.structure.as_dict()), len(task.goal))
+        if key not in known:
+            connection.execute('INSERT OR IGNORE INTO task_groups (class_key, structure, '
+                               'goal_dim) VALUES (?, ?, ?)', key)
+            known[key] = connection.execute(
+                'SELECT id FROM task_groups WHERE class_key = ? AND structure = ? AND '
+                'goal_dim = ?', key).fetchone()[0]
+        return known[key]
+
+    @staticmethod
+    def _vector(task):
+        return np.concatenate([task.goal, task.theta]).astype('<f8').tobytes()
+
+    @staticmethod
+    def _checksum(record, vector):
+        """CRC-32 of a task's record (the _RECORD columns' values) and vector."""
+        return zlib.crc32(repr((tuple(record), vector)).encode())
+
+    @staticmethod
+    def _record(task):
+        """The values of the _RECORD columns of ``task``."""
+        return (task.robot, json.dumps(task.structure.as_dict()),
                 json.dumps(task.q0.tolist()), json.dumps(task.qd0.tolist()),
                 json.dumps(task.goal.tolist()), json.dumps(task.theta.tolist()),
                 float(task.cost), int(task.trials), float(task.compute_s), float(task.created))
@@ -432,7 +596,8 @@ class KnowledgeStore:
         return self.count()
 
     def load(self, path):
-        """Replace the contents with the tasks of the database at ``path``."""
+        """Replace the contents with the tasks of the database at ``path`` (schema 1 or 2,
+        left as it is)."""
         if str(Path(path).resolve()) == self._resolved_path():
             self._reload_index()
             return self.count()
@@ -443,12 +608,7 @@ class KnowledgeStore:
             tasks = self._read_tasks(source)  # all validated before anything is replaced
         finally:
             source.close()
-        with self._transaction():
-            self._connection.execute('DELETE FROM tasks')
-            self._connection.executemany(
-                'INSERT INTO tasks (robot, class_key, structure, q0, qd0, goal, theta, cost, '
-                'trials, compute_s, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)',
-                [self._task_row(task) for task in tasks])
+        self._insert(tasks, replace=True)
         self._reload_index()
         return self.count()
 
@@ -458,20 +618,13 @@ class KnowledgeStore:
     # ------------------------------------------------------------- reads
     def count(self, robot=None):
         """Stored tasks, of ``robot`` (a knowledge key) only when given."""
-        return sum(len(g.ids) for (class_key, _), g in self._groups.items()
+        return sum(g.count for (class_key, _, _), g in self._groups.items()
                    if robot is None or class_key.startswith(f'{robot}|T='))
 
     def tasks(self, robot=None, limit=None):
-        query = ('SELECT id, robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, '
-                 'created FROM tasks')
-        arguments = ()
-        if robot is not None:
-            query += ' WHERE robot = ?'
-            arguments = (robot,)
-        query += ' ORDER BY id'
-        if limit is not None:
-            query += f' LIMIT {int(limit)}'
-        return [self._row_to_task(row) for row in self._connection.execute(query, arguments)]
+        """Stored tasks read back from their records (of ``robot`` only when given);
+        KnowledgeError when a record is damaged."""
+        return self._read_tasks(self._connection, robot, limit)
 
     def summary(self, robot=None):
         """Counts per robot and structure (of ``robot`` only when given), for people."""
@@ -484,60 +637,51 @@ class KnowledgeStore:
                  'mean_cost': r[4], 'mean_trials': r[5]} for r in rows]
 
     def index_bytes(self):
-        """Memory held by the in-memory index [bytes]."""
-        return sum(sum(a.nbytes for a in g.arrays()) for g in self._groups.values())
+        """Memory held by the arrays of the in-memory index [bytes] (the k-d trees aside)."""
+        return sum(g.nbytes() for g in self._groups.values())
 
     def query(self, robot, structure, q0, qd0, goal, weighting='idw', neighbours=8):
         """Estimate theta on ``structure`` for ``goal``; None when nothing is transferable.
 
-        Learned tasks of the same class on other structures are transformed with P_AB. The
-        k nearest are found with a k-d tree over the class's goals, built once per change.
+        Learned tasks of the same class on other structures are transformed with P_AB (only
+        the neighbours used). The k nearest are the k nearest of the k found in each
+        structure's group (its k-d tree and its recent tasks).
         """
+        if weighting not in WEIGHTINGS:
+            raise ValueError(f'weighting must be one of {WEIGHTINGS}, got {weighting!r}')
         key = task_class(robot, structure, np.asarray(q0, float), np.asarray(qd0, float))
         goal = np.asarray(goal, dtype=float)
         if goal.ndim != 1 or not np.all(np.isfinite(goal)):
             raise ValueError(f'goal must be a finite vector, got {goal.tolist()}')
-        candidates = self._candidates(key, structure, len(goal))
-        if candidates is None:
+        groups = [group for (class_key, _, goal_dim), group in self._groups.items()
+                  if class_key == key and goal_dim == len(goal) and group.count]
+        if not groups:
             return None
-        goals, thetas, ids, residuals, tree = candidates
-        if 0 < neighbours < len(ids) and weighting != 'nearest':
-            _, subset = tree.query(goal, k=neighbours)
-            subset = np.atleast_1d(subset)
-        elif weighting == 'nearest':
-            subset = np.atleast_1d(tree.query(goal, k=1)[1])
-        else:
-            subset = np.arange(len(ids))
-        theta, used, d = estimate(goal, goals[subset], thetas[subset], weighting)
-        used = subset[used]
+        total = sum(group.count for group in groups)
+        k = 1 if weighting == 'nearest' else neighbours if 0 < neighbours < total else 0
+        found = [(group, *group.nearest(goal, k)) for group in groups]
+        d = np.concatenate([distances for _, _, distances in found])
+        if 0 < k < len(d):
+            keep = np.zeros(len(d), dtype=bool)
+            keep[np.argpartition(d, k - 1)[:k]] = True
+            ends = np.cumsum([len(rows) for _, rows, _ in found])
+            found = [(group, rows[keep[end - len(rows):end]], None)
+                     for (group, rows, _), end in zip(found, ends)]
+        goals, thetas, ids, residuals = [], [], [], []
+        for group, rows, _ in found:
+            group_thetas, residual = group.thetas[rows], 0.0
+            if group.structure != structure:
+                P, residual = self._transform(group.structure, structure)
+                group_thetas = group_thetas @ P.T
+            goals.append(group.goals[rows])
+            thetas.append(group_thetas)
+            ids.append(group.ids[rows])
+            residuals.append(np.full(len(rows), residual))
+        goals, thetas, ids, residuals = (np.concatenate(a) for a in (goals, thetas, ids,
+                                                                     residuals))
+        theta, used, d = estimate(goal, goals, thetas, weighting)
         return Estimate(theta, ids[used].tolist(), goals[used], d, thetas[used],
                         float(residuals[used].max()))
-
-    def _candidates(self, key, structure, task_dim):
-        """Goals, thetas on ``structure``, ids, P_AB residuals and a k-d tree of one class."""
-        cached = self._query_cache.get((key, structure, task_dim))
-        if cached is not None:
-            return cached
-        goals, thetas, ids, residuals = [], [], [], []
-        for (class_key, stored), group in self._groups.items():
-            group_goals, group_thetas, group_ids = group.arrays()
-            if class_key != key or group_goals.shape[1] != task_dim:
-                continue
-            residual = 0.0
-            if stored != structure:
-                P, residual = self._transform(stored, structure)
-                group_thetas = group_thetas @ P.T
-            goals.append(group_goals)
-            thetas.append(group_thetas)
-            ids.append(group_ids)
-            residuals.append(np.full(len(group_ids), residual))
-        if not goals:
-            return None
-        goals = np.concatenate(goals)
-        cached = (goals, np.concatenate(thetas), np.concatenate(ids),
-                  np.concatenate(residuals), cKDTree(goals))
-        self._query_cache[(key, structure, task_dim)] = cached
-        return cached
 
     def _transform(self, stored, structure):
         """P_AB from ``stored`` to ``structure`` and its residual, computed once per pair."""
