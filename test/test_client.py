@@ -1,23 +1,64 @@
 """The client side without a running system: what it imports and how the CLI parses."""
 
+import os
 import subprocess
 import sys
 
 from paramlearn_ros.cli import main as cli
+from paramlearn_ros.nodes.dds_profile import PROFILE, PROFILE_VARIABLES, use_discovery_profile
+from ros_fixtures import domain_id
+
+
+def _modules_loaded(code):
+    result = subprocess.run([sys.executable, '-c', code + 'print(sorted(set(names) & set('
+                             'sys.modules)))\n'], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    return result.stdout.strip()
 
 
 def test_client_commands_import_neither_pinocchio_nor_matplotlib():
-    """``paramlearn goal | query | save | load | summary`` load only client.py's imports."""
-    code = ('import sys\n'
-            'from paramlearn_ros.cli import main as cli\n'
-            "for name in ('goal', 'query', 'save', 'load', 'summary'):\n"
-            '    cli.build_parser([name])\n'
-            "heavy = [m for m in ('pinocchio', 'matplotlib', 'scipy') if m in sys.modules]\n"
-            'print(heavy)\n')
-    result = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                            timeout=60)
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.strip() == '[]'
+    """``paramlearn goal | query | save | load | summary`` load only client.py's imports, and
+    parsing their arguments (``--help``) loads no ROS module at all."""
+    parse = ('import sys\n'
+             'from paramlearn_ros.cli import main as cli\n'
+             "for name in ('goal', 'query', 'save', 'load', 'summary'):\n"
+             '    cli.build_parser([name])\n'
+             "names = ('pinocchio', 'matplotlib', 'scipy', 'numpy', 'rclpy')\n")
+    assert _modules_loaded(parse) == '[]'
+    run = ('import sys\n'
+           'from paramlearn_ros.cli import client\n'
+           "names = ('pinocchio', 'matplotlib', 'scipy', 'yaml', 'paramlearn_ros.core')\n")
+    assert _modules_loaded(run) == "['yaml']"  # yaml: rclpy.parameter's own import
+
+
+def test_discovery_profile_is_used_unless_the_user_names_one(tmp_path):
+    own = tmp_path / 'mine.xml'
+    for variable in PROFILE_VARIABLES:
+        assert use_discovery_profile({variable: str(own)}) == {variable: str(own)}
+    assert use_discovery_profile({}) == {PROFILE_VARIABLES[0]: str(PROFILE)}
+
+
+def test_fast_dds_loads_the_discovery_profile_without_errors(tmp_path):
+    """A node created with the profile: Fast DDS parses it (its XML parser logs errors and
+    falls back to the defaults)."""
+    code = ('import rclpy\n'
+            'rclpy.init()\n'
+            "rclpy.create_node('profile_check').destroy_node()\n"
+            'rclpy.shutdown()\n')
+    environment = use_discovery_profile({k: v for k, v in os.environ.items()
+                                         if k not in PROFILE_VARIABLES})
+    environment['ROS_DOMAIN_ID'] = str(domain_id(3))
+    broken = tmp_path / 'broken.xml'
+    broken.write_text(PROFILE.read_text().replace('</profiles>', ''))
+    logs = []
+    for path in (PROFILE, broken):
+        result = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                                timeout=60, env=dict(environment, **{
+                                    PROFILE_VARIABLES[0]: str(path)}))
+        assert result.returncode == 0, result.stderr
+        logs.append(result.stdout + result.stderr)
+    assert 'Error' not in logs[0], logs[0]
+    assert 'XMLPARSER' in logs[1]  # what the check of the profile would see
 
 
 def test_goal_command_parses_point_frame_and_waiting():

@@ -11,7 +11,12 @@ In the manner of nav2_simple_commander's ``BasicNavigator``::
 
 The client is a node in a private context; every wait has a timeout. Nothing here imports
 Pinocchio, SciPy or matplotlib, so ``paramlearn goal | query | save | load | summary`` start
-fast.
+fast. What a command waits for is discovery: until its own side has matched the servers it
+calls (graph state, polled every :data:`GRAPH_POLL`; messages and answers wake the spin at
+once). A service that has not matched the client's reader yet drops its answer after the
+writer's ``max_blocking_time`` (1 s with the package's Fast DDS profile, 0.1 s by default),
+and a request sent before the server matched the client's writer is lost: a service call
+is sent again every :data:`RESEND_S` until answered (the store's services are idempotent).
 """
 
 import json
@@ -30,7 +35,9 @@ from std_srvs.srv import Trigger
 from ..nodes.ros_messages import (DUPLICATE, FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
                                   StampSequence, point_message, stamp_id, status_fields)
 
-SPIN_STEP = 0.05  # [s]
+SPIN_STEP = 0.05  # [s] the longest spin while waiting for messages or answers
+GRAPH_POLL = 0.005  # [s] the period of checks of what discovery has matched
+RESEND_S = 0.5  # [s] a service request unanswered this long is sent again
 KEPT_STATUSES = 100_000  # learner/status messages kept for send_goal and watchers
 
 
@@ -73,14 +80,15 @@ class LearnerClient:
                                  'cost': status['cost']})
             self._feedback = self._trials[-1]
 
-    def spin_until(self, predicate, timeout):
-        """Spin until ``predicate()``; False after ``timeout`` [s]."""
+    def spin_until(self, predicate, timeout, step=SPIN_STEP):
+        """Spin until ``predicate()``, checking it at least every ``step`` [s]; False after
+        ``timeout`` [s]."""
         deadline = time.monotonic() + timeout
         while not predicate():
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return False
-            self.executor.spin_once(timeout_sec=min(SPIN_STEP, remaining))
+            self.executor.spin_once(timeout_sec=min(step, remaining))
         return True
 
     def wait_for_system(self, arrivals=None, timeout=30.0, topics=('goal', 'feedforward'),
@@ -94,14 +102,14 @@ class LearnerClient:
                     and (not store or self.query_client.service_is_ready())
                     and (not learner or self.action.server_is_ready())
                     and (arrivals is None or arrivals.heard()))
-        if not self.spin_until(ready, timeout):
+        if not self.spin_until(ready, timeout, GRAPH_POLL):
             raise RuntimeError(f'the system did not come up within {timeout:g} s')
 
     # ------------------------------------------------------------ the action
     def learn(self, goal, frame_id='', timeout=10.0):
         """Send ``goal`` [m] (task coordinates) on ``learn_goal``; True once the learner took
         it. Then poll :meth:`is_done`, :meth:`feedback`, :meth:`result`, or :meth:`cancel`."""
-        if not self.action.wait_for_server(timeout_sec=timeout):
+        if not self.spin_until(self.action.server_is_ready, timeout, GRAPH_POLL):
             raise RuntimeError('the learn_goal action server is not available')
         request = LearnGoal.Goal()
         request.goal = point_message([float(v) for v in goal], frame_id, self.ids.next())
@@ -175,7 +183,8 @@ class LearnerClient:
     def send_goal(self, goal, frame_id='', wait=True, timeout=120.0, on_status=None):
         """Publish a goal on ``goal``; with ``wait`` return its final ``learner/status``
         (dict; ``on_status`` sees every status of it), else its id."""
-        if not self.spin_until(lambda: self.goal_pub.get_subscription_count() > 0, timeout):
+        if not self.spin_until(lambda: self.goal_pub.get_subscription_count() > 0, timeout,
+                               GRAPH_POLL):
             raise RuntimeError('no learner is subscribed to goal')
         stamp = self.ids.next()
         goal_id = stamp_id(stamp)
@@ -247,13 +256,25 @@ class LearnerClient:
         return json.loads(message)
 
     def _call(self, client, request, timeout):
-        if not self.spin_until(client.service_is_ready, timeout):
+        """The first answer to ``request``, sent again every :data:`RESEND_S` [s]."""
+        deadline = time.monotonic() + timeout
+        if not self.spin_until(client.service_is_ready, timeout, GRAPH_POLL):
             raise RuntimeError(f'service {client.srv_name} is not available')
-        future = client.call_async(request)
-        if not self.spin_until(future.done, timeout):
-            client.remove_pending_request(future)
-            raise RuntimeError(f'service {client.srv_name} did not answer within {timeout:g} s')
-        return future.result()
+        futures = []
+        try:
+            while True:
+                futures.append(client.call_async(request))
+                remaining = deadline - time.monotonic()
+                if self.spin_until(lambda: any(f.done() for f in futures),
+                                   min(RESEND_S, max(remaining, 0.0))):
+                    return next(f for f in futures if f.done()).result()
+                if remaining <= RESEND_S:
+                    raise RuntimeError(f'service {client.srv_name} did not answer within '
+                                       f'{timeout:g} s')
+        finally:
+            for future in futures:
+                if not future.done():
+                    client.remove_pending_request(future)
 
     def close(self):
         self.executor.shutdown()
@@ -277,24 +298,7 @@ def _result_dict(result):
 
 
 # ------------------------------------------------------------- sub-commands
-def _namespace(parser):
-    parser.add_argument('--namespace', default='', help='ROS namespace of the system.')
-
-
-def _goal_point(parser):
-    parser.add_argument('coordinates', nargs='+', type=float, metavar='X',
-                        help='goal coordinates along the task axes [m]')
-    parser.add_argument('--frame', default='', help='goal frame_id (empty: the base frame)')
-
-
-def add_goal_arguments(parser):
-    _goal_point(parser)
-    parser.add_argument('--wait', action='store_true',
-                        help='print each trial and then the result as JSON')
-    parser.add_argument('--timeout', type=float, default=120.0, help='wait at most [s]')
-    _namespace(parser)
-
-
+# (their arguments: .client_arguments)
 def run_goal(args):
     with LearnerClient(args.namespace) as client:
         accepted = client.learn(args.coordinates, args.frame)
@@ -317,12 +321,6 @@ def run_goal(args):
     return 0 if result['state'] == 'converged' else 1
 
 
-def add_query_arguments(parser):
-    _goal_point(parser)
-    parser.add_argument('--timeout', type=float, default=5.0)
-    _namespace(parser)
-
-
 def run_query(args):
     with LearnerClient(args.namespace) as client:
         found = client.query(args.coordinates, args.frame, args.timeout)
@@ -331,18 +329,14 @@ def run_query(args):
 
 
 def _service_command(service):
-    def add(parser):
-        parser.add_argument('--timeout', type=float, default=10.0)
-        _namespace(parser)
-
     def run(args):
         with LearnerClient(args.namespace) as client:
             success, message = client.call(f'knowledge_store/{service}', args.timeout)
         print(message)
         return 0 if success else 1
-    return add, run
+    return run
 
 
-add_save_arguments, run_save = _service_command('save')
-add_load_arguments, run_load = _service_command('load')
-add_summary_arguments, run_summary = _service_command('summary')
+run_save = _service_command('save')
+run_load = _service_command('load')
+run_summary = _service_command('summary')

@@ -22,6 +22,7 @@ from ..core.paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
 from ..core.setup_config import config_path
 from ..core.true_robot import SCENARIO_KEYS
 from ..nodes.supervision import PARENT_VARIABLE, Backoff, GoalWatch, set_death_signal
+from ..nodes.dds_profile import use_discovery_profile
 from ..nodes.trial_auth import KEY_VARIABLE, new_key
 
 NODES = ('knowledge_store', 'simulator', 'learner')
@@ -83,7 +84,7 @@ class System:
     def start(self, nodes=NODES):
         if self._overlay is None:
             self._overlay = self._write_overlay()
-        environment = dict(os.environ)
+        environment = use_discovery_profile(dict(os.environ))
         environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         environment.update({KEY_VARIABLE: self.key, PARENT_VARIABLE: str(os.getpid())})
         try:

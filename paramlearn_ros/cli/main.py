@@ -3,7 +3,7 @@
 Sub-commands are implemented in their own modules, imported only when used:
 
 - ``up``, ``demo`` — :mod:`.commands`; ``goal``, ``query``, ``save``, ``load``, ``summary`` —
-  :mod:`.client`
+  :mod:`.client` (their arguments: :mod:`.client_arguments`, so that ``--help`` is quick)
 - ``bench paper`` — :mod:`.bench_paper`; ``bench ros`` — :mod:`.bench_ros`;
   ``bench compare`` — :mod:`.bench_compare`; ``bench goals`` — :mod:`.bench_goals`
 """
@@ -13,14 +13,18 @@ import importlib
 import os
 import sys
 
-COMMANDS = {
-    'up': ('commands', 'Start knowledge_store, simulator and learner; Ctrl-C stops them.'),
-    'goal': ('client', 'Send a goal (learn_goal action); --wait prints trials and result.'),
-    'query': ('client', "Ask the knowledge store for a goal's first theta."),
-    'save': ('client', 'Write a snapshot of the knowledge store to its file.'),
-    'load': ('client', 'Reload the knowledge store from its file.'),
-    'summary': ('client', 'Print what the knowledge store holds.'),
-    'demo': ('commands', "Run the whole system on the paper's example."),
+from ..nodes.dds_profile import use_discovery_profile
+
+COMMANDS = {  # name: (module of run_<name>, module of add_<name>_arguments, help)
+    'up': ('commands', 'commands',
+           'Start knowledge_store, simulator and learner; Ctrl-C stops them.'),
+    'goal': ('client', 'client_arguments',
+             'Send a goal (learn_goal action); --wait prints trials and result.'),
+    'query': ('client', 'client_arguments', "Ask the knowledge store for a goal's first theta."),
+    'save': ('client', 'client_arguments', 'Write a snapshot of the knowledge store to its file.'),
+    'load': ('client', 'client_arguments', 'Reload the knowledge store from its file.'),
+    'summary': ('client', 'client_arguments', 'Print what the knowledge store holds.'),
+    'demo': ('commands', 'commands', "Run the whole system on the paper's example."),
 }
 BENCHES = {
     'paper': ('bench_paper', "The paper's example with the paper's methods and ours."),
@@ -40,10 +44,10 @@ def build_parser(argv=()):
     words = [w for w in argv if not w.startswith('-')]
     parser = argparse.ArgumentParser(prog='paramlearn', description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest='command', required=True)
-    for name, (module, help_text) in COMMANDS.items():
+    for name, (module, arguments, help_text) in COMMANDS.items():
         sub = commands.add_parser(name, help=help_text, description=help_text)
         if words[:1] == [name]:
-            getattr(_module(module), f'add_{name}_arguments')(sub)
+            getattr(_module(arguments), f'add_{name}_arguments')(sub)
         sub.set_defaults(handler=(module, f'run_{name}'))
     bench = commands.add_parser('bench', help='Benchmarks that measure and write JSON.')
     benches = bench.add_subparsers(dest='bench', required=True)
@@ -56,17 +60,33 @@ def build_parser(argv=()):
 
 
 def main(argv=None):
+    """Run a command; as the program (``argv`` None) a client command then ends the process
+    at once (:func:`_exit_now`)."""
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    argv = sys.argv[1:] if argv is None else list(argv)
+    program = argv is None
+    argv = sys.argv[1:] if program else list(argv)
     args = build_parser(argv).parse_args(argv)
     module, function = args.handler
+    use_discovery_profile()  # before the first rclpy context of this process
     try:
-        return getattr(_module(module), function)(args) or 0
+        code = getattr(_module(module), function)(args) or 0
     except KeyboardInterrupt:
-        return 130
+        code = 130
     except (ValueError, FileNotFoundError, RuntimeError) as error:
         print(f'paramlearn: error: {error}', file=sys.stderr)
-        return 2
+        code = 2
+    if program and module == 'client':
+        _exit_now(code)
+    return code
+
+
+def _exit_now(code):
+    """End the process without the interpreter's teardown: the client has closed its ROS
+    context (its participant is gone and its peers told), and Fast DDS's static destructors
+    would only sleep 100 ms more."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == '__main__':

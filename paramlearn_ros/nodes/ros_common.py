@@ -20,6 +20,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ..core.knowledge import KnowledgeError
+from .dds_profile import use_discovery_profile
 from .ros_messages import (  # noqa: F401 (re-exported: the nodes' conversions in one place)
     StampSequence, diagnostic_values, goal_coordinates, point_message, stamp_id, stamp_key)
 from ..core.setup_config import TASK_PARAMETERS, build_setup
@@ -211,9 +212,11 @@ def _text(value):
 
 def run_node(node_class, args=None):
     """The Jazzy main(): spin ``node_class()``; a bad configuration exits with status 1.
-    The node dies with its parent and stops on SIGHUP as on SIGINT and SIGTERM."""
+    The node dies with its parent and stops on SIGHUP as on SIGINT and SIGTERM; it uses
+    the package's Fast DDS profile unless the environment names one."""
     from .supervision import die_with_parent, spin  # supervision imports this module
     die_with_parent()
+    use_discovery_profile()
     rclpy.init(args=args)
     node = None
     try:
