@@ -12,7 +12,21 @@ INTERFACE_FILES := $(INTERFACES)/package.xml $(INTERFACES)/CMakeLists.txt \
 	$(wildcard $(INTERFACES)/srv/*.srv $(INTERFACES)/action/*.action)
 PREFIX := $(abspath $(VENV))
 
-.PHONY: demo test lint bench clean interfaces
+.PHONY: demo test lint bench clean interfaces rollout
+.DEFAULT_GOAL := rollout
+
+# The trial loop in C++ (paramlearn_ros/core/_rollout.cpp), built in place against the
+# Pinocchio, Eigen, boost.python and MuJoCo of the venv; rebuilt when its source changes.
+ROLLOUT := paramlearn_ros/core/_rollout.so
+SITE = $(shell $(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+PYINCLUDE = $(shell $(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["include"])')
+CMEEL = $(SITE)/cmeel.prefix
+ROLLOUT_FLAGS = -std=c++17 -O3 -DNDEBUG -fPIC -shared -w -DPINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION \
+	-DBOOST_MPL_LIMIT_LIST_SIZE=30 -DBOOST_MPL_LIMIT_VECTOR_SIZE=30 \
+	-DBOOST_MPL_CFG_NO_PREPROCESSED_HEADERS -DBOOST_FUSION_INVOKE_MAX_ARITY=12 \
+	-I$(CMEEL)/include -I$(CMEEL)/include/eigen3 -I$(SITE)/mujoco/include -I$(PYINCLUDE)
+ROLLOUT_LIBS = -L$(CMEEL)/lib -lpinocchio_default -lboost_python311 \
+	$(SITE)/mujoco/libmujoco.so.4.0.0 -Wl,-rpath,$(CMEEL)/lib -Wl,-rpath,$(SITE)/mujoco
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,17 +52,22 @@ interfaces:
 		-j 2 >> build/$(INTERFACES).log 2>&1 || { cat build/$(INTERFACES).log; false; }
 	cmake --install build/$(INTERFACES) >> build/$(INTERFACES).log
 
-demo: $(VENV)/.installed
+$(ROLLOUT): paramlearn_ros/core/_rollout.cpp | $(VENV)/.installed
+	$(CXX) $(ROLLOUT_FLAGS) $< -o $@.tmp $(ROLLOUT_LIBS) && mv $@.tmp $@
+
+rollout: $(ROLLOUT)
+
+demo: $(VENV)/.installed $(ROLLOUT)
 	$(BIN)/paramlearn demo --out out/demo
 
 lint: $(VENV)/.installed
 	$(BIN)/flake8 paramlearn_ros test setup.py
 
-test: $(VENV)/.installed lint
+test: $(VENV)/.installed $(ROLLOUT) lint
 	$(BIN)/python -m pytest -q test
 
-bench: $(VENV)/.installed
+bench: $(VENV)/.installed $(ROLLOUT)
 	$(BIN)/paramlearn bench paper --json out/bench/paper.json --plots out/bench
 
 clean:
-	rm -rf $(VENV) build install log out *.egg-info
+	rm -rf $(VENV) build install log out *.egg-info $(ROLLOUT)

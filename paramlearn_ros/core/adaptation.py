@@ -161,7 +161,7 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
                 + mass @ du)
         dtau[np.abs(tau[k]) >= effort] = 0.0  # held at the effort limit
         # the plant's Coulomb friction acts at the step's end velocity (backward Euler, as
-        # simulation.CoulombStep): M a + n + b qd + c tanh(qd_end / v) = tau, differentiated
+        # simulation.simulate): M a + n + b qd + c tanh(qd_end / v) = tau, differentiated
         y = qd[k + 1] / COULOMB_VELOCITY
         stiffness = plant.coulomb_friction / COULOMB_VELOCITY * (1.0 - np.tanh(y) ** 2)
         qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(

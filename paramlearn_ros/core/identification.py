@@ -5,7 +5,7 @@ The joint torques are linear in the dynamic parameters,
 with ``pi`` the 10 inertial parameters per body (Pinocchio's order), ``b`` viscous
 [N m s/rad] and ``c`` Coulomb [N m] friction. The Coulomb term is taken at the velocity the
 integration step ``h`` [s] ends with (``Identification(step=h)``), as the simulator's plant
-has it (simulation.CoulombStep: backward Euler in that term); ``h`` is the simulator's
+has it (simulation.simulate: backward Euler in that term); ``h`` is the simulator's
 step, not the record's spacing. On a real robot that velocity is what the encoder
 difference over the step gives; with filtered signals the form is the same (the filtered
 velocity and acceleration extrapolated over ``h``). ``step=0`` takes it at ``qd``.

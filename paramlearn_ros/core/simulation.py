@@ -8,25 +8,32 @@ feedforward over a step is the reference's mean acceleration ``(v(t+h) - v(t)) /
 matched model reproduces the reference velocity exactly at the step instants and the
 position to O(h^2) per step (about 2e-7 rad after a 1 s trial at 1 ms). The plant's
 Coulomb friction, too stiff for an explicit step on light joints, is integrated implicitly
-(:class:`CoulombStep`); a controller that knows it compensates it at the velocity it
-measures, so it then lags by O(h) (1.4e-3 rad after a 1 s planar4 trial at 1 ms).
-:class:`Effects` adds what a real robot has (actuator lag and delay, sensor noise: the
-controller then acts on what it measures, its velocity low-passed by
-:class:`VelocityFilter`), and the plant may be integrated by another engine
+(the Coulomb step, :func:`simulate`); a controller that knows it compensates it at the
+velocity it measures, so it then lags by O(h) (1.4e-3 rad after a 1 s planar4 trial at
+1 ms). :class:`Effects` adds what a real robot has (actuator lag and delay, sensor noise:
+the controller then acts on what it measures, its velocity low-passed by the velocity
+filter), and the plant may be integrated by another engine
 (:class:`~paramlearn_ros.core.true_robot.MujocoPlant`); a result keeps the measured values and
 the ground truth apart.
 
-Pure numpy and Pinocchio: no ROS here.
+The step loop is C++ (``_rollout.cpp``, built by ``make``, calling Pinocchio and MuJoCo
+directly); everything before and after it is numpy here. No ROS here.
 """
 
-import copy
-import math
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
+import pinocchio  # noqa: F401  (registers pinocchio.Model for _rollout)
 
-from .robot import AXES, COULOMB_VELOCITY
+from .robot import AXES, COULOMB_VELOCITY, RobotModel
+
+try:
+    from . import _rollout
+except ImportError as error:
+    raise ImportError(
+        f'paramlearn_ros.core._rollout, the simulator\'s compiled step loop, is missing or '
+        f'does not load ({error}): run `make` in the paramlearn_ros source tree (it builds '
+        f'paramlearn_ros/core/_rollout.so from _rollout.cpp)') from error
 
 
 @dataclass(frozen=True)
@@ -69,11 +76,12 @@ class Reference:
         s = ((times - self.t[index])[:, None]) / h
         q0, q1 = self.q[index], self.q[index + 1]
         v0, v1 = self.qd[index] * h, self.qd[index + 1] * h
-        h00, h10 = 2 * s ** 3 - 3 * s ** 2 + 1, s ** 3 - 2 * s ** 2 + s
-        h01, h11 = -2 * s ** 3 + 3 * s ** 2, s ** 3 - s ** 2
+        s2, s3 = s ** 2, s ** 3
+        h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
+        h01, h11 = -2 * s3 + 3 * s2, s3 - s2
         q = h00 * q0 + h10 * v0 + h01 * q1 + h11 * v1
-        dh00, dh10 = 6 * s ** 2 - 6 * s, 3 * s ** 2 - 4 * s + 1
-        dh01, dh11 = -6 * s ** 2 + 6 * s, 3 * s ** 2 - 2 * s
+        dh00, dh10 = 6 * s2 - 6 * s, 3 * s2 - 4 * s + 1
+        dh01, dh11 = -6 * s2 + 6 * s, 3 * s2 - 2 * s
         qd = (dh00 * q0 + dh10 * v0 + dh01 * q1 + dh11 * v1) / h
         return q, qd
 
@@ -110,27 +118,6 @@ class SimulationResult:
 VELOCITY_FILTER = 50.0  # [Hz], the controller's default velocity filter (README measures it)
 
 
-class VelocityFilter:
-    """A real controller's velocity estimate: the critically damped second-order low-pass
-    ``w^2 / (s + w)^2``, ``w = 2 pi cutoff`` (gain 1/2 at ``cutoff`` [Hz], -3 dB at 0.644
-    ``cutoff``, no overshoot, low-frequency lag ``2 / w`` [s]), discretised as two matched
-    first-order stages ``y <- a y + (1 - a) x``, ``a = exp(-w h)``, unit gain at DC;
-    starts at rest at ``initial`` [rad/s]. Calling it with a raw velocity [rad/s] and the
-    step ``h`` [s] since the last sample returns the filtered one."""
-
-    def __init__(self, cutoff, initial):
-        if not (np.isfinite(cutoff) and cutoff > 0):
-            raise ValueError(f'velocity filter cutoff must be finite and > 0, got {cutoff!r}')
-        self.omega = 2.0 * math.pi * float(cutoff)
-        self.first = self.second = np.array(initial, dtype=float)
-
-    def __call__(self, raw, h):
-        a = math.exp(-self.omega * h)
-        self.first = a * self.first + (1.0 - a) * raw
-        self.second = a * self.second + (1.0 - a) * self.first
-        return self.second
-
-
 @dataclass(frozen=True)
 class Effects:
     """What makes a trial like one on a real robot (all off by default).
@@ -141,13 +128,18 @@ class Effects:
     command reaches the joints that much later (rounded to whole steps; the holding torque
     before). ``encoder_noise`` [rad]: sigma of the measured positions; the controller then
     acts on them and on a velocity estimate, the backward difference of the encoder
-    ``qd_m[k] = (q_m[k] - q_m[k-1]) / h`` (``qd_m[0] = qd0``) low-passed by
-    :class:`VelocityFilter` at ``velocity_filter`` [Hz] (0: the raw difference; below the
-    Nyquist frequency ``1 / (2 dt)``). The record keeps the raw signals: ``qd_m`` and the
-    acceleration ``(qd_m[k+1] - qd_m[k]) / h`` (the central second difference), unlagged
-    for offline identification. Without encoder noise the state is measured exactly (and
-    ``velocity_filter`` does nothing). ``torque_noise``: relative sigma of the recorded
-    torque, a noisy reading of the command (the joints get the exact command).
+    ``qd_m[k] = (q_m[k] - q_m[k-1]) / h`` (``qd_m[0] = qd0``) low-passed by the velocity
+    filter at ``velocity_filter`` [Hz] (0: the raw difference; below the Nyquist frequency
+    ``1 / (2 dt)``): the critically damped second-order low-pass ``w^2 / (s + w)^2``,
+    ``w = 2 pi velocity_filter`` (gain 1/2 at the cutoff, -3 dB at 0.644 of it, no
+    overshoot, low-frequency lag ``2 / w`` [s]), discretised as two matched first-order
+    stages ``y <- a y + (1 - a) x``, ``a = exp(-w h)`` (``h`` the step since the last
+    sample), unit gain at DC, starting at rest at ``qd0``. The record keeps the raw signals:
+    ``qd_m`` and the acceleration ``(qd_m[k+1] - qd_m[k]) / h`` (the central second
+    difference), unlagged for offline identification. Without encoder noise the state is
+    measured exactly (and ``velocity_filter`` does nothing). ``torque_noise``: relative
+    sigma of the recorded torque, a noisy reading of the command (the joints get the exact
+    command).
     ``endpoint_noise`` [m]: sigma per axis of the measured tip. The noise is drawn from
     ``noise_seed`` and ``trial_index`` (deterministic).
     """
@@ -182,105 +174,41 @@ class Effects:
                      zip(sigmas, streams, ((steps + 1, n), (steps, n), 3)))
 
 
-MAX_NEWTON = 50  # of CoulombStep: about 2 per step in trials, up to 16 from random states
-
-
-class CoulombStep:
-    """The plant's acceleration over a step with its Coulomb friction taken at the velocity
-    the step ends with (backward Euler in the friction; the rest of the dynamics explicit as
-    without it, ``drive`` the held torque less the viscous friction at ``qd``):
-
-        M(q) qdd + n(q, qd) + c tanh((qd + h qdd) / v) = drive   [N m],  v = COULOMB_VELOCITY
-
-    Explicitly, the smoothed friction is a damping ``c / v`` (50 N m s/rad for 0.5 N m),
-    far too stiff for a 1 ms step on a light joint (``h c / (v M) > 2``: its velocity flips
-    sign every step); implicitly a joint held by less than ``c`` stays, creeping at
-    ``v atanh(tau / c)``, and a moving one comes to rest. The equation is the gradient of
-    the strictly convex ``1/2 a'Ma - (drive - n)'a + sum(c v / h log cosh((qd + h a) / v))``
-    in ``a = qdd``, so Newton's method (Hessian ``M + h diag(c / v sech^2)``) with a
-    backtracking line search converges from anywhere (from ``a = 0`` its first iterate is
-    the linearly implicit step, which alone can limit-cycle: a joint sliding at 15 v sees no
-    stiffness). It stops at a residual (2-norm) of 1e-12 of the torques: one iteration when
-    every rubbing joint slides at both ends of the step. Each Newton step is one ABA on a
-    private copy of the model whose armature holds ``h c / v sech^2``: one instance per
-    thread.
-    """
-
-    def __init__(self, model, coulomb):
-        self.model, self.data = model, model.createData()
-        self.stiff = copy.deepcopy(model)
-        self.stiff_data = self.stiff.createData()
-        self.armature = np.array(model.armature, dtype=float)
-        self.coulomb = np.asarray(coulomb, dtype=float)
-        if self.coulomb.shape != (model.nv,) or not np.all(self.coulomb >= 0):
-            raise ValueError(f'Coulomb friction must be {model.nv} values >= 0 [N m], '
-                             f'got {coulomb!r}')
-        self.largest = float(np.max(self.coulomb))
-
-    def __call__(self, q, qd, drive, h, guess=None):
-        """qdd [rad/s^2] at q [rad], qd [rad/s] under ``drive`` [N m] over ``h`` [s]; Newton
-        starts at ``guess`` [rad/s^2] (the last step's, say), by default at 0."""
-        coulomb, gain, armature = self.coulomb, h / COULOMB_VELOCITY, self.armature
-        stiffness = gain * coulomb
-        holding = pin.nonLinearEffects(self.model, self.data, q, qd)
-        tolerance = (1e-12 * (np.abs(drive).max() + np.abs(holding).max() + self.largest)) ** 2
-        y0 = qd / COULOMB_VELOCITY
-        a = np.zeros_like(qd) if guess is None else guess
-        t, residual, potential = np.tanh(y0 + gain * a), None, None
-        for _ in range(MAX_NEWTON):
-            slope = stiffness - stiffness * t * t  # h d(c tanh(qd / v)) / d qd
-            self.stiff.armature = armature + slope
-            target = pin.aba(self.stiff, self.stiff_data, q, qd,
-                             drive - coulomb * t + slope * a)  # the Newton step's end
-            trial, length = target, 1.0
-            while True:
-                torque = pin.rnea(self.model, self.data, q, qd, trial)  # M a + n
-                y = y0 + gain * trial
-                t = np.tanh(y)
-                new_residual = torque + coulomb * t - drive
-                if new_residual @ new_residual <= tolerance:
-                    return trial
-                if potential is None:  # at the start
-                    start = pin.rnea(self.model, self.data, q, qd, a)
-                    residual, potential = self._merit(a, start, y0 + gain * a, holding, drive,
-                                                      gain)
-                new_potential = self._merit(trial, torque, y, holding, drive, gain)[1]
-                if not math.isfinite(new_potential) or length < 1e-9:
-                    return trial  # not finite in, not finite out (as ABA); rounding floor
-                if new_potential <= potential + 1e-4 * length * (residual @ (target - a)):
-                    break
-                length *= 0.5
-                trial = a + length * (target - a)
-            a, residual, potential = trial, new_residual, new_potential
-        raise FloatingPointError(
-            f'the Coulomb friction step did not converge in {MAX_NEWTON} Newton iterations '
-            f'(residual {np.sqrt(residual @ residual):.3g} N m)')
-
-    def _merit(self, a, torque, y, holding, drive, gain):
-        """(residual [N m], potential [N m rad/s^2] + sum(c v / h log 2)) at ``a`` from
-        ``torque = M a + n`` and ``y = (qd + h a) / v``."""
-        return (torque + self.coulomb * np.tanh(y) - drive,
-                a @ (0.5 * (torque + holding) - drive)
-                + self.coulomb @ np.logaddexp(y, -y) / gain)
-
-
 def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
              record_every=1, check_limits=True, effects=None):
     """Run one trial; returns a :class:`SimulationResult`.
 
     ``controller`` is a :class:`~paramlearn_ros.core.robot.RobotModel`; ``plant`` is one of the
-    same joints, or any plant with ``step(q, qd, tau, h) -> (q, qd, qdd)`` and the
-    RobotModel's limits, ``joint_names``, ``check_q``, ``fk`` and ``tip_position`` (the
-    MuJoCo engine). ``kp`` [1/s^2] and ``kd`` [1/s] are PD gains on the reference, acting on
-    the measured state like the computed torque. Torques beyond the plant's effort limits
-    are saturated and reported, like joint positions outside the limits. ``effects``
-    (:class:`Effects`) adds actuator dynamics and sensor noise.
+    same joints or a :class:`~paramlearn_ros.core.true_robot.MujocoPlant` (the MuJoCo engine:
+    ``model``, ``data``, the ``dofs`` of the joints and their ``coulomb`` friction [N m],
+    with the RobotModel's limits, ``joint_names``, ``check_q`` and ``tip_position``). ``kp``
+    [1/s^2] and ``kd`` [1/s] are PD gains on the reference, acting on the measured state like
+    the computed torque. Torques beyond the plant's effort limits are saturated and
+    reported, like joint positions outside the limits. ``effects`` (:class:`Effects`) adds
+    actuator dynamics and sensor noise.
 
     A RobotModel plant steps ``q += h qd + h^2/2 qdd``, ``qd += h qdd`` with the torque held
     and ``qdd`` from eqn (2) at the step's start (ABA), its viscous friction at ``qd``; with
-    Coulomb friction, that term at the step's end velocity (:class:`CoulombStep`), so the
-    record then satisfies ``tau_k = M(q_k) qdd_k + n(q_k, qd_k) + b qd_k + c tanh(qd_{k+1} /
-    COULOMB_VELOCITY)``. The record's ``qdd`` is the step's acceleration.
+    Coulomb friction, that term at the step's end velocity, so the record then satisfies
+    ``tau_k = M(q_k) qdd_k + n(q_k, qd_k) + b qd_k + c tanh(qd_{k+1} / COULOMB_VELOCITY)``.
+    The record's ``qdd`` is the step's acceleration. A MuJoCo plant takes one ``mj_step``
+    of the held torque less its Coulomb friction at the step's start; its ``qdd`` is the
+    step's mean acceleration.
+
+    The Coulomb step solves, with ``drive`` the held torque less the viscous friction,
+
+        M(q) qdd + n(q, qd) + c tanh((qd + h qdd) / v) = drive   [N m],  v = COULOMB_VELOCITY
+
+    (backward Euler in the friction). Explicitly, the smoothed friction is a damping ``c / v``
+    (50 N m s/rad for 0.5 N m), far too stiff for a 1 ms step on a light joint (``h c / (v M)
+    > 2``: its velocity flips sign every step); implicitly a joint held by less than ``c``
+    stays, creeping at ``v atanh(tau / c)``, and a moving one comes to rest. The equation is
+    the gradient of the strictly convex ``1/2 a'Ma - (drive - n)'a + sum(c v / h log cosh((qd
+    + h a) / v))`` in ``a = qdd``, so Newton's method (Hessian ``M + h diag(c / v sech^2)``,
+    one ABA on a copy of the model whose armature holds ``h c / v sech^2``) with a
+    backtracking line search converges from anywhere; it starts at the last step's ``qdd``
+    and stops at a residual (2-norm) of 1e-12 of the torques, about 2 iterations per step
+    in trials, up to 16 from random states (FloatingPointError after 50).
     """
     if not (dt > 0 and np.isfinite(dt)):
         raise ValueError('dt must be positive')
@@ -292,81 +220,49 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     times = reference.t[0] + dt * np.arange(steps + 1)
     times[-1] = reference.duration
     q_ref, qd_ref = reference.sample(times)
-    feedforward = np.diff(qd_ref, axis=0) / np.diff(times)[:, None]
     # Every step's state is kept (a few kB) so that the loop does only the dynamics; the
     # limit checks and the decimated record are taken from the arrays afterwards.
     q_all, qd_all = np.empty((steps + 1, n)), np.empty((steps + 1, n))
     qdd_all, tau_all, demand = (np.empty((steps, n)) for _ in range(3))
     q_all[0], qd_all[0] = plant.check_q(q0), np.asarray(qd0, dtype=float)
-    effort = np.where(plant.effort_limit > 0, plant.effort_limit, np.inf)
-    saturate = check_limits and bool(np.any(np.isfinite(effort)))
-    feedback = kp != 0.0 or kd != 0.0
+    effort = np.where(plant.effort_limit > 0, plant.effort_limit, np.inf).astype(float)
     h_all = np.diff(times)
     encoder_noise, torque_noise, endpoint_noise = effects.noise(steps, n)
+    spec = {
+        'steps': steps, 'n': n, 'h': h_all, 'q_ref': q_ref, 'qd_ref': qd_ref,
+        'feedforward': np.diff(qd_ref, axis=0) / h_all[:, None],
+        'kp': float(kp), 'kd': float(kd), 'feedback': kp != 0.0 or kd != 0.0,
+        'effort': effort, 'saturate': check_limits and bool(np.any(np.isfinite(effort))),
+        'controller': controller.model, 'coulomb_velocity': COULOMB_VELOCITY,
+        'c_viscous': _floats(controller.viscous_friction, n),
+        'c_coulomb': _floats(controller.coulomb_friction, n),
+        'q': q_all, 'qd': qd_all, 'qdd': qdd_all, 'tau': tau_all, 'demand': demand,
+        'encoder_noise': None, 'filter_omega': 0.0, 'lag': None,
+        'delay': int(round(effects.torque_delay / dt)), 'held': np.zeros(n)}
     noisy = effects.encoder_noise > 0
     if noisy:
-        q_meas, qd_meas = np.empty_like(q_all), np.empty_like(qd_all)
-        qd_meas[0] = qd_all[0]
         if effects.velocity_filter >= 0.5 / dt:
             raise ValueError(f'velocity_filter {effects.velocity_filter:g} Hz must be below '
                              f'the Nyquist frequency {0.5 / dt:g} Hz of step {dt:g} s')
-        smooth = VelocityFilter(effects.velocity_filter, qd_all[0]) \
-            if effects.velocity_filter > 0 else None
-    delay = int(round(effects.torque_delay / dt))
-    lag = np.exp(-h_all / effects.torque_lag) if effects.torque_lag > 0 else None
-    actuated = delay > 0 or lag is not None
-    if actuated:
-        held = controller.inverse_dynamics(q_all[0], qd_all[0], np.zeros(n))
-        commands, applied = [held] * delay, held
-    stepper = getattr(plant, 'step', None)
-    # The hot loop calls Pinocchio directly: RobotModel.inverse_dynamics/forward_dynamics
-    # inlined, friction included only where a model has any.
-    rnea, aba, tanh = pin.rnea, pin.aba, np.tanh
-    c_model, c_data, c_friction = controller.model, controller.data, controller.viscous_friction
-    c_coulomb = controller.coulomb_friction
-    c_rubs, c_sticks = bool(np.any(c_friction)), bool(np.any(c_coulomb))
-    if stepper is None:
-        p_model, p_data, p_friction = plant.model, plant.data, plant.viscous_friction
-        p_coulomb = plant.coulomb_friction
-        p_rubs, p_sticks = bool(np.any(p_friction)), bool(np.any(p_coulomb))
-        p_step = CoulombStep(p_model, p_coulomb) if p_sticks else None
-    for k in range(steps):
-        h, q, qd = h_all[k], q_all[k], qd_all[k]
-        if noisy:
-            q_k = q_meas[k] = q + encoder_noise[k]
-            qd_k = qd_meas[k] = (q_k - q_meas[k - 1]) / h_all[k - 1] if k else qd
-            if smooth is not None and k:
-                qd_k = smooth(qd_k, h_all[k - 1])  # what the controller acts on
-        else:
-            q_k, qd_k = q, qd
-        u = feedforward[k]
-        if feedback:
-            u = u + kp * (q_ref[k] - q_k) + kd * (qd_ref[k] - qd_k)
-        tau = rnea(c_model, c_data, q_k, qd_k, u)  # tau = M^ u + n^ (eqn 16)
-        if c_rubs:
-            tau = tau + c_friction * qd_k
-        if c_sticks:
-            tau = tau + c_coulomb * tanh(qd_k / COULOMB_VELOCITY)
-        demand[k] = tau
-        if saturate:
-            tau = np.minimum(np.maximum(tau, -effort), effort)
-        tau_all[k] = tau
-        if actuated:
-            commands.append(tau)
-            tau = commands.pop(0)
-            if lag is not None:
-                tau = applied = lag[k] * applied + (1.0 - lag[k]) * tau
-        if stepper is not None:
-            q_all[k + 1], qd_all[k + 1], qdd_all[k] = stepper(q, qd, tau, h)
-            continue
-        drive = tau - p_friction * qd if p_rubs else tau
-        if p_sticks:
-            qdd = p_step(q, qd, drive, h, qdd_all[k - 1] if k else None)
-        else:
-            qdd = aba(p_model, p_data, q, qd, drive)  # eqn (2)
-        qdd_all[k] = qdd
-        q_all[k + 1] = q + h * qd + 0.5 * h * h * qdd
-        qd_all[k + 1] = qd + h * qdd
+        q_meas, qd_meas = np.empty_like(q_all), np.empty_like(qd_all)
+        qd_meas[0] = qd_all[0]
+        spec.update(encoder_noise=encoder_noise, q_meas=q_meas, qd_meas=qd_meas,
+                    filter_omega=2.0 * np.pi * float(effects.velocity_filter))
+    if effects.torque_lag > 0:
+        spec['lag'] = np.exp(-h_all / effects.torque_lag)
+    if spec['delay'] > 0 or spec['lag'] is not None:
+        spec['held'] = np.asarray(
+            controller.inverse_dynamics(q_all[0], qd_all[0], np.zeros(n)), dtype=float)
+    if isinstance(plant, RobotModel):
+        spec.update(plant=plant.model, mujoco=None,
+                    p_viscous=_floats(plant.viscous_friction, n),
+                    p_coulomb=_floats(plant.coulomb_friction, n))
+        if np.any(spec['p_coulomb'] < 0):
+            raise ValueError(f'Coulomb friction must be {n} values >= 0 [N m], '
+                             f'got {plant.coulomb_friction!r}')
+    else:
+        spec['mujoco'] = plant
+    _rollout.run(spec)
     if noisy:
         q_meas[steps] = q_all[steps] + encoder_noise[steps]
         qd_meas[steps] = (q_meas[steps] - q_meas[steps - 1]) / h_all[-1]
@@ -395,6 +291,11 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     rows = [AXES[axis] for axis in controller.task_axes]
     return SimulationResult(q_meas[-1], qd_meas[-1], tip[rows], record, violations, tip, q,
                             qd, true_tip[rows], true_tip)
+
+
+def _floats(values, n):
+    """``values`` (a scalar or one per joint) as a C-contiguous float64 array of ``n``."""
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(values, dtype=float), (n,)))
 
 
 def reference_from_theta(problem, theta, period):

@@ -28,7 +28,7 @@ import numpy as np
 import pinocchio as pin
 import yaml
 
-from .robot import AXES, COULOMB_VELOCITY, RobotModel
+from .robot import AXES, RobotModel
 from .setup_config import config_path
 from .simulation import VELOCITY_FILTER, Effects, simulate
 
@@ -238,7 +238,9 @@ class MujocoPlant:
     inertial data matters, there are no contacts). Joint position limits are not enforced
     (simulate reports them, as on the Pinocchio engine); viscous friction adds to the joint
     damping; Coulomb friction ``c tanh(qd / COULOMB_VELOCITY)`` is evaluated at the start
-    of a step and held like the torque. Owns one ``MjData``: one plant per thread.
+    of a step and held like the torque. ``model``, ``data`` (one: one plant per thread),
+    ``dofs`` (each joint's index in ``qpos``, ``qvel``) and ``coulomb`` [N m] are what the
+    simulator's loop steps (``mj_step``).
     """
 
     def __init__(self, robot, scenario):
@@ -256,8 +258,8 @@ class MujocoPlant:
         model.opt.gravity[:] = robot.model.gravity.linear
         model.jnt_limited[:] = 0
         try:
-            self._dofs = np.array([model.jnt_dofadr[model.joint(name).id]
-                                   for name in robot.joint_names])
+            self.dofs = tuple(int(model.jnt_dofadr[model.joint(name).id])
+                              for name in robot.joint_names)
         except KeyError as error:
             raise ValueError(f'MuJoCo model lacks a joint of the robot: {error}') from error
         if model.nv != size:
@@ -265,33 +267,22 @@ class MujocoPlant:
                              f'{size}')
         vector = {key: np.broadcast_to(scenario[key], (size,)) for key in
                   ('viscous_friction', 'coulomb_friction') + MUJOCO_KEYS}
-        model.dof_damping[self._dofs] = vector['damping'] + vector['viscous_friction']
-        model.dof_armature[self._dofs] = vector['armature']
-        model.dof_frictionloss[self._dofs] = vector['frictionloss']
+        dofs = list(self.dofs)
+        model.dof_damping[dofs] = vector['damping'] + vector['viscous_friction']
+        model.dof_armature[dofs] = vector['armature']
+        model.dof_frictionloss[dofs] = vector['frictionloss']
         self.model, self.data = model, mujoco.MjData(model)
         self._tip = model.body(tip).id
-        self._coulomb = np.array(vector['coulomb_friction'], dtype=float)
-        self._sticks = bool(np.any(self._coulomb))
+        self.coulomb = np.array(vector['coulomb_friction'], dtype=float)
         self.robot = robot
         self.nq, self.joint_names = robot.nq, robot.joint_names
         self.lower, self.upper = robot.lower, robot.upper
         self.effort_limit, self.check_q = robot.effort_limit, robot.check_q
         self._rows = [AXES[axis] for axis in robot.task_axes]
 
-    def step(self, q, qd, tau, h):
-        """(q, qd) after ``h`` [s] of the held torque ``tau`` [N m], and their mean qdd."""
-        data, dofs = self.data, self._dofs
-        data.qpos[dofs], data.qvel[dofs] = q, qd
-        force = tau - self._coulomb * np.tanh(qd / COULOMB_VELOCITY) if self._sticks else tau
-        data.qfrc_applied[dofs] = force
-        self.model.opt.timestep = h
-        self._mujoco.mj_step(self.model, data)
-        q_next, qd_next = data.qpos[dofs].copy(), data.qvel[dofs].copy()
-        return q_next, qd_next, (qd_next - qd) / h
-
     def tip_position(self, q):
         """The tip body's origin [m] in the base frame at joints ``q``."""
-        self.data.qpos[self._dofs] = self.check_q(q)
+        self.data.qpos[list(self.dofs)] = self.check_q(q)
         self._mujoco.mj_kinematics(self.model, self.data)
         return self.data.xpos[self._tip].copy()
 

@@ -1,0 +1,430 @@
+// The step loop of paramlearn_ros.core.simulation.simulate in C++ (boost.python).
+//
+// run(spec) integrates one trial in place in the numpy arrays of the dict ``spec`` (built by
+// simulation.simulate, which documents the equations): the controller's computed torque
+// (eqn 16: rnea + viscous + Coulomb compensation, PD feedback on the measured state), effort
+// saturation, the actuators' delay and first-order lag, the encoder noise (drawn in Python)
+// and the velocity filter, and the plant: the explicit ABA step (eqn 2), the implicit Coulomb
+// step (Newton's method with a backtracking line search) or one mj_step of a MuJoCo model.
+// Every array operation keeps the order of the numpy expressions it replaces, so the trial
+// matches the Python loop to rounding. The GIL is released during the loop.
+
+#include <pinocchio/multibody.hpp>
+#include <pinocchio/algorithm/aba.hpp>
+#include <pinocchio/algorithm/rnea.hpp>
+
+#include <boost/python.hpp>
+#include <mujoco/mujoco.h>
+
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <limits>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace bp = boost::python;
+using Vector = Eigen::VectorXd;
+using Row = Eigen::Map<Vector>;
+
+namespace {
+
+constexpr int MAX_NEWTON = 50;  // simulation.MAX_NEWTON
+
+// A C-contiguous float64 numpy array of a given shape, held for the call.
+class Array {
+ public:
+  Array(const bp::object &array, const std::string &name, Py_ssize_t rows, Py_ssize_t cols,
+        bool writable = false)
+      : cols_(cols) {
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(array.ptr(), &view_, flags) != 0) bp::throw_error_already_set();
+    const bool matrix = cols >= 0;
+    const bool shaped = view_.ndim == (matrix ? 2 : 1) && view_.shape[0] == rows &&
+                        (!matrix || view_.shape[1] == cols);
+    if (std::string(view_.format) != "d" || !shaped) {
+      PyBuffer_Release(&view_);
+      throw std::invalid_argument(name + ": expected a float64 array of shape (" +
+                                  std::to_string(rows) +
+                                  (matrix ? ", " + std::to_string(cols) : "") + ")");
+    }
+  }
+  ~Array() { PyBuffer_Release(&view_); }
+  Array(const Array &) = delete;
+  Array &operator=(const Array &) = delete;
+
+  double *data() const { return static_cast<double *>(view_.buf); }
+  Row row(Py_ssize_t k) const { return Row(data() + k * cols_, cols_); }
+  Row vector() const { return Row(data(), view_.shape[0]); }
+  double operator[](Py_ssize_t k) const { return data()[k]; }
+
+ private:
+  Py_buffer view_;
+  Py_ssize_t cols_;
+};
+
+// The item ``key`` of ``spec``, or None.
+bp::object item(const bp::dict &spec, const char *key) { return spec.get(key); }
+
+// sum(x * y) in index order.
+double dot(const Vector &x, const Vector &y) {
+  double sum = 0.0;
+  for (Eigen::Index j = 0; j < x.size(); ++j) sum += x[j] * y[j];
+  return sum;
+}
+
+Vector tanh_of(const Vector &x) {
+  Vector y(x.size());
+  for (Eigen::Index j = 0; j < x.size(); ++j) y[j] = std::tanh(x[j]);
+  return y;
+}
+
+// numpy's logaddexp(y, -y) = log(exp(y) + exp(-y)), element-wise.
+Vector log_cosh2(const Vector &y) {
+  Vector out(y.size());
+  for (Eigen::Index j = 0; j < y.size(); ++j) {
+    const double x = y[j], z = -y[j];
+    if (x == z) {
+      out[j] = x + M_LN2;
+    } else {
+      const double difference = x - z;
+      if (difference > 0)
+        out[j] = x + std::log1p(std::exp(-difference));
+      else if (difference <= 0)
+        out[j] = z + std::log1p(std::exp(difference));
+      else
+        out[j] = difference;  // NaN
+    }
+  }
+  return out;
+}
+
+bool any_nonzero(const Vector &x) { return (x.array() != 0.0).any(); }
+
+// The plant's acceleration over a step with its Coulomb friction at the step's end velocity
+// (simulation's Coulomb step, backward Euler in the friction).
+class CoulombStep {
+ public:
+  CoulombStep(const pinocchio::Model &model, const Vector &coulomb, double velocity)
+      : model_(model), data_(model), stiff_(model), stiff_data_(stiff_),
+        armature_(model.armature), coulomb_(coulomb), velocity_(velocity),
+        largest_(coulomb.maxCoeff()) {}
+
+  Vector operator()(const Row &q, const Row &qd, const Vector &drive, double h,
+                    const Vector *guess) {
+    const double gain = h / velocity_;
+    const Vector stiffness = gain * coulomb_;
+    const Vector holding = pinocchio::nonLinearEffects(model_, data_, q, qd);
+    double tolerance = 1e-12 * (drive.cwiseAbs().maxCoeff() + holding.cwiseAbs().maxCoeff() +
+                                largest_);
+    tolerance = tolerance * tolerance;
+    const Vector y0 = qd / velocity_;
+    Vector a = guess ? *guess : Vector::Zero(qd.size());
+    Vector t = tanh_of(y0 + gain * a);
+    Vector residual, new_residual;
+    double potential = 0.0, new_potential = 0.0;
+    bool started = false;
+    for (int iteration = 0; iteration < MAX_NEWTON; ++iteration) {
+      const Vector slope = stiffness - stiffness.cwiseProduct(t).cwiseProduct(t);
+      stiff_.armature = armature_ + slope;
+      const Vector target = pinocchio::aba(
+          stiff_, stiff_data_, q, qd, drive - coulomb_.cwiseProduct(t) + slope.cwiseProduct(a));
+      Vector trial = target;
+      double length = 1.0;
+      while (true) {
+        const Vector torque = pinocchio::rnea(model_, data_, q, qd, trial);
+        const Vector y = y0 + gain * trial;
+        t = tanh_of(y);
+        new_residual = torque + coulomb_.cwiseProduct(t) - drive;
+        if (dot(new_residual, new_residual) <= tolerance) return trial;
+        if (!started) {
+          const Vector start = pinocchio::rnea(model_, data_, q, qd, a);
+          const Vector y_start = y0 + gain * a;
+          residual = start + coulomb_.cwiseProduct(tanh_of(y_start)) - drive;
+          potential = merit(a, start, y_start, holding, drive, gain);
+          started = true;
+        }
+        new_potential = merit(trial, torque, y, holding, drive, gain);
+        if (!std::isfinite(new_potential) || length < 1e-9) return trial;
+        if (new_potential <= potential + 1e-4 * length * dot(residual, target - a)) break;
+        length *= 0.5;
+        trial = a + length * (target - a);
+      }
+      a = trial;
+      residual = new_residual;
+      potential = new_potential;
+    }
+    char message[200];
+    std::snprintf(message, sizeof message,
+                  "the Coulomb friction step did not converge in %d Newton iterations "
+                  "(residual %.3g N m)", MAX_NEWTON, std::sqrt(dot(residual, residual)));
+    throw std::range_error(message);
+  }
+
+ private:
+  // The potential whose gradient in a is the step's residual (plus a constant).
+  double merit(const Vector &a, const Vector &torque, const Vector &y, const Vector &holding,
+               const Vector &drive, double gain) const {
+    return dot(a, 0.5 * (torque + holding) - drive) + dot(coulomb_, log_cosh2(y)) / gain;
+  }
+
+  const pinocchio::Model &model_;
+  pinocchio::Data data_;
+  pinocchio::Model stiff_;
+  pinocchio::Data stiff_data_;
+  const Vector armature_, coulomb_;
+  const double velocity_, largest_;
+};
+
+// A MuJoCo model and data (from MjModel._address and MjData._address) and the dof of each
+// joint: the plant's state lives in qpos, qvel at those indices.
+struct Mujoco {
+  mjModel *model;
+  mjData *data;
+  std::vector<int> dofs;
+  Vector coulomb;
+};
+
+// What the loop reads and writes, from the spec dict.
+struct Trial {
+  Trial(const bp::dict &spec, Py_ssize_t steps, Py_ssize_t n)
+      : h(item(spec, "h"), "h", steps, -1),
+        feedforward(item(spec, "feedforward"), "feedforward", steps, n),
+        q_ref(item(spec, "q_ref"), "q_ref", steps + 1, n),
+        qd_ref(item(spec, "qd_ref"), "qd_ref", steps + 1, n),
+        effort(item(spec, "effort"), "effort", n, -1),
+        q(item(spec, "q"), "q", steps + 1, n, true),
+        qd(item(spec, "qd"), "qd", steps + 1, n, true),
+        qdd(item(spec, "qdd"), "qdd", steps, n, true),
+        tau(item(spec, "tau"), "tau", steps, n, true),
+        demand(item(spec, "demand"), "demand", steps, n, true) {}
+  Array h, feedforward, q_ref, qd_ref, effort, q, qd, qdd, tau, demand;
+};
+
+struct Options {
+  double kp, kd, velocity, omega;
+  bool feedback, saturate;
+  long delay;
+};
+
+struct Controller {
+  Controller(const pinocchio::Model &model, const Vector &viscous, const Vector &coulomb)
+      : model(model), data(model), viscous(viscous), coulomb(coulomb),
+        rubs(any_nonzero(viscous)), sticks(any_nonzero(coulomb)) {}
+  const pinocchio::Model &model;
+  pinocchio::Data data;
+  const Vector viscous, coulomb;
+  const bool rubs, sticks;
+};
+
+struct Plant {
+  Plant(const pinocchio::Model &model, const Vector &viscous, const Vector &coulomb,
+        double velocity)
+      : model(model), data(model), viscous(viscous), rubs(any_nonzero(viscous)),
+        sticks(any_nonzero(coulomb)), step(model, coulomb, velocity) {}
+  const pinocchio::Model &model;
+  pinocchio::Data data;
+  const Vector viscous;
+  const bool rubs, sticks;
+  CoulombStep step;
+};
+
+// The trial's loop (the GIL released): noise, filter, lag and the plant as given. The
+// vectors of a step are allocated once; Eigen evaluates each expression element by element
+// in the order of the numpy one.
+void integrate(Trial &trial, const Options &options, Controller &controller, Plant *plant,
+               Mujoco *mujoco, const Array *encoder_noise, const Array *q_meas,
+               const Array *qd_meas, const Array *lag, const Vector &held, Py_ssize_t steps) {
+  using ConstRow = Eigen::Map<const Vector>;
+  const Eigen::Index n = held.size();
+  const double velocity = options.velocity;
+  Vector first = trial.qd.row(0), second = first, applied = held;
+  Vector raw(n), u(n), tau(n), drive(n), qdd(n), force(n), last(n);
+  const Row effort = trial.effort.vector();
+  for (Py_ssize_t k = 0; k < steps; ++k) {
+    const double h = trial.h[k];
+    const Row q = trial.q.row(k), qd = trial.qd.row(k);
+    const double *measured = q.data(), *measured_velocity = qd.data();
+    if (encoder_noise) {
+      Row q_k = q_meas->row(k), qd_k = qd_meas->row(k);
+      q_k = q + encoder_noise->row(k);
+      if (k)
+        qd_k = (q_k - q_meas->row(k - 1)) / trial.h[k - 1];
+      else
+        qd_k = qd;
+      measured = q_k.data();
+      measured_velocity = qd_k.data();
+      if (options.omega > 0 && k) {  // the velocity filter: two first-order stages
+        const double a = std::exp(-options.omega * trial.h[k - 1]);
+        first = a * first + (1.0 - a) * qd_k;
+        second = a * second + (1.0 - a) * first;
+        measured_velocity = second.data();
+      }
+    }
+    const ConstRow q_k(measured, n), qd_k(measured_velocity, n);
+    if (options.feedback)
+      u = trial.feedforward.row(k) + options.kp * (trial.q_ref.row(k) - q_k) +
+          options.kd * (trial.qd_ref.row(k) - qd_k);
+    else
+      u = trial.feedforward.row(k);
+    tau = pinocchio::rnea(controller.model, controller.data, q_k, qd_k, u);  // eqn 16
+    if (controller.rubs) tau = tau + controller.viscous.cwiseProduct(qd_k);
+    if (controller.sticks)
+      for (Eigen::Index j = 0; j < n; ++j)
+        tau[j] = tau[j] + controller.coulomb[j] * std::tanh(qd_k[j] / velocity);
+    trial.demand.row(k) = tau;
+    if (options.saturate) {
+      for (Eigen::Index j = 0; j < n; ++j) {  // NaN stays NaN, as np.minimum
+        if (tau[j] < -effort[j]) tau[j] = -effort[j];
+        if (tau[j] > effort[j]) tau[j] = effort[j];
+      }
+    }
+    trial.tau.row(k) = tau;
+    if (options.delay > 0 || lag) {
+      if (k >= options.delay)
+        raw = trial.tau.row(k - options.delay);
+      else
+        raw = held;
+      if (lag) {
+        const double a = (*lag)[k];
+        applied = a * applied + (1.0 - a) * raw;
+        tau = applied;
+      } else {
+        tau = raw;
+      }
+    }
+    if (mujoco) {
+      if (mujoco->coulomb.size())
+        for (Eigen::Index j = 0; j < n; ++j)
+          force[j] = tau[j] - mujoco->coulomb[j] * std::tanh(qd[j] / velocity);
+      else
+        force = tau;
+      mjData *data = mujoco->data;
+      for (Eigen::Index j = 0; j < n; ++j) {
+        const int dof = mujoco->dofs[j];
+        data->qpos[dof] = q[j];
+        data->qvel[dof] = qd[j];
+        data->qfrc_applied[dof] = force[j];
+      }
+      mujoco->model->opt.timestep = h;
+      mj_step(mujoco->model, data);
+      Row q_next = trial.q.row(k + 1), qd_next = trial.qd.row(k + 1);
+      for (Eigen::Index j = 0; j < n; ++j) {
+        q_next[j] = data->qpos[mujoco->dofs[j]];
+        qd_next[j] = data->qvel[mujoco->dofs[j]];
+      }
+      trial.qdd.row(k) = (qd_next - qd) / h;
+      continue;
+    }
+    if (plant->rubs)
+      drive = tau - plant->viscous.cwiseProduct(qd);
+    else
+      drive = tau;
+    if (plant->sticks) {
+      if (k) last = trial.qdd.row(k - 1);
+      qdd = plant->step(q, qd, drive, h, k ? &last : nullptr);
+    } else {
+      qdd = pinocchio::aba(plant->model, plant->data, q, qd, drive);  // eqn 2
+    }
+    trial.qdd.row(k) = qdd;
+    const double half = 0.5 * h * h;
+    trial.q.row(k + 1) = q + h * qd + half * qdd;
+    trial.qd.row(k + 1) = qd + h * qdd;
+  }
+}
+
+Vector vector_of(const bp::object &array, const char *name, Py_ssize_t n) {
+  return Array(array, name, n, -1).vector();
+}
+
+const pinocchio::Model &model_of(const bp::object &value, const char *name) {
+  bp::extract<const pinocchio::Model &> model(value);
+  if (!model.check())
+    throw std::invalid_argument(std::string(name) + ": expected a pinocchio.Model");
+  return model();
+}
+
+// One trial (see the top of the file); returns None, the arrays filled in.
+void run(const bp::dict &spec) {
+  const Py_ssize_t steps = bp::extract<Py_ssize_t>(spec["steps"]);
+  const Py_ssize_t n = bp::extract<Py_ssize_t>(spec["n"]);
+  if (steps < 1 || n < 1) throw std::invalid_argument("steps and n must be >= 1");
+  Trial trial(spec, steps, n);
+  Options options{bp::extract<double>(spec["kp"]), bp::extract<double>(spec["kd"]),
+                  bp::extract<double>(spec["coulomb_velocity"]),
+                  bp::extract<double>(spec["filter_omega"]), bp::extract<bool>(spec["feedback"]),
+                  bp::extract<bool>(spec["saturate"]), bp::extract<long>(spec["delay"])};
+  const pinocchio::Model &c_model = model_of(spec["controller"], "controller");
+  if (c_model.nq != n || c_model.nv != n)
+    throw std::invalid_argument("the controller must have n joints");
+  Controller controller(c_model, vector_of(spec["c_viscous"], "c_viscous", n),
+                        vector_of(spec["c_coulomb"], "c_coulomb", n));
+  std::unique_ptr<Plant> plant;
+  std::unique_ptr<Mujoco> mujoco;
+  if (!item(spec, "mujoco").is_none()) {  // a true_robot.MujocoPlant
+    const bp::object engine = spec["mujoco"];
+    mujoco.reset(new Mujoco{
+        reinterpret_cast<mjModel *>(
+            bp::extract<std::uintptr_t>(engine.attr("model").attr("_address"))()),
+        reinterpret_cast<mjData *>(
+            bp::extract<std::uintptr_t>(engine.attr("data").attr("_address"))()),
+        {}, Vector()});
+    const bp::object dofs = engine.attr("dofs");
+    if (bp::len(dofs) != n) throw std::invalid_argument("mujoco: expected n dofs");
+    for (Py_ssize_t j = 0; j < n; ++j) {
+      const int dof = bp::extract<int>(dofs[j]);
+      if (dof < 0 || dof >= mujoco->model->nv || dof >= mujoco->model->nq)
+        throw std::invalid_argument("mujoco: a dof index is out of range");
+      mujoco->dofs.push_back(dof);
+    }
+    const Vector coulomb = vector_of(engine.attr("coulomb"), "mujoco coulomb", n);
+    if (any_nonzero(coulomb)) mujoco->coulomb = coulomb;
+  } else {
+    const pinocchio::Model &p_model = model_of(spec["plant"], "plant");
+    if (p_model.nq != n || p_model.nv != n)
+      throw std::invalid_argument("the plant must have n joints");
+    const Vector coulomb = vector_of(spec["p_coulomb"], "p_coulomb", n);
+    if ((coulomb.array() < 0).any())
+      throw std::invalid_argument("Coulomb friction must be >= 0 [N m]");
+    plant.reset(new Plant(p_model, vector_of(spec["p_viscous"], "p_viscous", n), coulomb,
+                          options.velocity));
+  }
+  std::unique_ptr<Array> encoder_noise, q_meas, qd_meas, lag;
+  if (!item(spec, "encoder_noise").is_none()) {
+    encoder_noise.reset(new Array(spec["encoder_noise"], "encoder_noise", steps + 1, n));
+    q_meas.reset(new Array(spec["q_meas"], "q_meas", steps + 1, n, true));
+    qd_meas.reset(new Array(spec["qd_meas"], "qd_meas", steps + 1, n, true));
+  }
+  if (!item(spec, "lag").is_none()) lag.reset(new Array(spec["lag"], "lag", steps, -1));
+  const Vector held = vector_of(spec["held"], "held", n);
+  std::string error;
+  bool diverged = false;
+  Py_BEGIN_ALLOW_THREADS
+  try {
+    integrate(trial, options, controller, plant.get(), mujoco.get(), encoder_noise.get(),
+              q_meas.get(), qd_meas.get(), lag.get(), held, steps);
+  } catch (const std::range_error &exception) {
+    error = exception.what();
+    diverged = true;
+  } catch (const std::exception &exception) {
+    error = exception.what();
+  }
+  Py_END_ALLOW_THREADS
+  if (!error.empty()) {
+    PyErr_SetString(diverged ? PyExc_FloatingPointError : PyExc_RuntimeError, error.c_str());
+    bp::throw_error_already_set();
+  }
+}
+
+void translate(const std::invalid_argument &exception) {
+  PyErr_SetString(PyExc_ValueError, exception.what());
+}
+
+}  // namespace
+
+BOOST_PYTHON_MODULE(_rollout) {
+  bp::register_exception_translator<std::invalid_argument>(&translate);
+  bp::def("run", &run, bp::arg("spec"),
+          "Integrate one trial in place in the arrays of spec (see simulation.simulate).");
+}

@@ -1,0 +1,183 @@
+"""The simulator's step loop in plain Python: the independent reference of ``_rollout.run``.
+
+It is the loop ``simulation.simulate`` ran before the loop moved to C++ (_rollout.cpp), kept
+as it was, on the same spec dict; :func:`reference_loop` swaps it in for a trial, so a test
+can compare the two on everything before and after the loop unchanged.
+"""
+
+import contextlib
+import copy
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pinocchio as pin
+
+from paramlearn_ros.core import simulation
+from paramlearn_ros.core.robot import COULOMB_VELOCITY
+
+MAX_NEWTON = 50
+
+
+class VelocityFilter:
+    """``w^2 / (s + w)^2``, ``w = 2 pi cutoff``, as two matched first-order stages
+    ``y <- a y + (1 - a) x``, ``a = exp(-w h)``; starts at rest at ``initial`` [rad/s].
+    Calling it with a raw velocity [rad/s] and the step ``h`` [s] returns the filtered one."""
+
+    def __init__(self, cutoff, initial):
+        self.omega = 2.0 * math.pi * float(cutoff)
+        self.first = self.second = np.array(initial, dtype=float)
+
+    def __call__(self, raw, h):
+        a = math.exp(-self.omega * h)
+        self.first = a * self.first + (1.0 - a) * raw
+        self.second = a * self.second + (1.0 - a) * self.first
+        return self.second
+
+
+class CoulombStep:
+    """qdd of ``M(q) qdd + n(q, qd) + c tanh((qd + h qdd) / v) = drive`` by Newton's method
+    with a backtracking line search on its convex potential (simulation.simulate)."""
+
+    def __init__(self, model, coulomb):
+        self.model, self.data = model, model.createData()
+        self.stiff = copy.deepcopy(model)
+        self.stiff_data = self.stiff.createData()
+        self.armature = np.array(model.armature, dtype=float)
+        self.coulomb = np.asarray(coulomb, dtype=float)
+        self.largest = float(np.max(self.coulomb))
+
+    def __call__(self, q, qd, drive, h, guess=None):
+        coulomb, gain, armature = self.coulomb, h / COULOMB_VELOCITY, self.armature
+        stiffness = gain * coulomb
+        holding = pin.nonLinearEffects(self.model, self.data, q, qd)
+        tolerance = (1e-12 * (np.abs(drive).max() + np.abs(holding).max() + self.largest)) ** 2
+        y0 = qd / COULOMB_VELOCITY
+        a = np.zeros_like(qd) if guess is None else guess
+        t, residual, potential = np.tanh(y0 + gain * a), None, None
+        for _ in range(MAX_NEWTON):
+            slope = stiffness - stiffness * t * t  # h d(c tanh(qd / v)) / d qd
+            self.stiff.armature = armature + slope
+            target = pin.aba(self.stiff, self.stiff_data, q, qd,
+                             drive - coulomb * t + slope * a)  # the Newton step's end
+            trial, length = target, 1.0
+            while True:
+                torque = pin.rnea(self.model, self.data, q, qd, trial)  # M a + n
+                y = y0 + gain * trial
+                t = np.tanh(y)
+                new_residual = torque + coulomb * t - drive
+                if new_residual @ new_residual <= tolerance:
+                    return trial
+                if potential is None:  # at the start
+                    start = pin.rnea(self.model, self.data, q, qd, a)
+                    residual, potential = self._merit(a, start, y0 + gain * a, holding, drive,
+                                                      gain)
+                new_potential = self._merit(trial, torque, y, holding, drive, gain)[1]
+                if not math.isfinite(new_potential) or length < 1e-9:
+                    return trial
+                if new_potential <= potential + 1e-4 * length * (residual @ (target - a)):
+                    break
+                length *= 0.5
+                trial = a + length * (target - a)
+            a, residual, potential = trial, new_residual, new_potential
+        raise FloatingPointError(
+            f'the Coulomb friction step did not converge in {MAX_NEWTON} Newton iterations '
+            f'(residual {np.sqrt(residual @ residual):.3g} N m)')
+
+    def _merit(self, a, torque, y, holding, drive, gain):
+        return (torque + self.coulomb * np.tanh(y) - drive,
+                a @ (0.5 * (torque + holding) - drive)
+                + self.coulomb @ np.logaddexp(y, -y) / gain)
+
+
+def mujoco_step(engine, q, qd, tau, h):
+    """(q, qd) after ``h`` [s] of the held torque on a MujocoPlant, and their mean qdd."""
+    import mujoco
+    data, dofs = engine.data, list(engine.dofs)
+    data.qpos[dofs], data.qvel[dofs] = q, qd
+    sticks = bool(np.any(engine.coulomb))
+    data.qfrc_applied[dofs] = (tau - engine.coulomb * np.tanh(qd / COULOMB_VELOCITY)
+                               if sticks else tau)
+    engine.model.opt.timestep = h
+    mujoco.mj_step(engine.model, data)
+    q_next, qd_next = data.qpos[dofs].copy(), data.qvel[dofs].copy()
+    return q_next, qd_next, (qd_next - qd) / h
+
+
+def run(spec):
+    """The trial's loop in Python, in place in the arrays of ``spec`` (as _rollout.run)."""
+    steps = spec['steps']
+    h_all, feedforward = spec['h'], spec['feedforward']
+    q_ref, qd_ref, kp, kd = spec['q_ref'], spec['qd_ref'], spec['kp'], spec['kd']
+    q_all, qd_all, qdd_all = spec['q'], spec['qd'], spec['qdd']
+    tau_all, demand, effort = spec['tau'], spec['demand'], spec['effort']
+    feedback, saturate = spec['feedback'], spec['saturate']
+    encoder_noise = spec['encoder_noise']
+    noisy = encoder_noise is not None
+    if noisy:
+        q_meas, qd_meas = spec['q_meas'], spec['qd_meas']
+        smooth = (VelocityFilter(spec['filter_omega'] / (2.0 * math.pi), qd_all[0])
+                  if spec['filter_omega'] > 0 else None)
+    delay, lag, held = spec['delay'], spec['lag'], spec['held']
+    actuated = delay > 0 or lag is not None
+    if actuated:
+        commands, applied = [held] * delay, held
+    rnea, aba, tanh = pin.rnea, pin.aba, np.tanh
+    c_model = spec['controller']
+    c_data = c_model.createData()
+    c_friction, c_coulomb = spec['c_viscous'], spec['c_coulomb']
+    c_rubs, c_sticks = bool(np.any(c_friction)), bool(np.any(c_coulomb))
+    engine = spec['mujoco']
+    if engine is None:
+        p_model, p_friction, p_coulomb = spec['plant'], spec['p_viscous'], spec['p_coulomb']
+        p_data = p_model.createData()
+        p_rubs, p_sticks = bool(np.any(p_friction)), bool(np.any(p_coulomb))
+        p_step = CoulombStep(p_model, p_coulomb) if p_sticks else None
+    for k in range(steps):
+        h, q, qd = h_all[k], q_all[k], qd_all[k]
+        if noisy:
+            q_k = q_meas[k] = q + encoder_noise[k]
+            qd_k = qd_meas[k] = (q_k - q_meas[k - 1]) / h_all[k - 1] if k else qd
+            if smooth is not None and k:
+                qd_k = smooth(qd_k, h_all[k - 1])
+        else:
+            q_k, qd_k = q, qd
+        u = feedforward[k]
+        if feedback:
+            u = u + kp * (q_ref[k] - q_k) + kd * (qd_ref[k] - qd_k)
+        tau = rnea(c_model, c_data, q_k, qd_k, u)
+        if c_rubs:
+            tau = tau + c_friction * qd_k
+        if c_sticks:
+            tau = tau + c_coulomb * tanh(qd_k / COULOMB_VELOCITY)
+        demand[k] = tau
+        if saturate:
+            tau = np.minimum(np.maximum(tau, -effort), effort)
+        tau_all[k] = tau
+        if actuated:
+            commands.append(tau)
+            tau = commands.pop(0)
+            if lag is not None:
+                tau = applied = lag[k] * applied + (1.0 - lag[k]) * tau
+        if engine is not None:
+            q_all[k + 1], qd_all[k + 1], qdd_all[k] = mujoco_step(engine, q, qd, tau, h)
+            continue
+        drive = tau - p_friction * qd if p_rubs else tau
+        if p_sticks:
+            qdd = p_step(q, qd, drive, h, qdd_all[k - 1] if k else None)
+        else:
+            qdd = aba(p_model, p_data, q, qd, drive)
+        qdd_all[k] = qdd
+        q_all[k + 1] = q + h * qd + 0.5 * h * h * qdd
+        qd_all[k + 1] = qd + h * qdd
+
+
+@contextlib.contextmanager
+def reference_loop():
+    """simulation.simulate with the Python loop in place of the compiled one."""
+    compiled = simulation._rollout
+    simulation._rollout = SimpleNamespace(run=run)
+    try:
+        yield
+    finally:
+        simulation._rollout = compiled
