@@ -7,11 +7,12 @@ import pytest
 
 from core_fixtures import THETA0, paper_setup
 from paramlearn_ros.core.adaptation import (
-    ControllerSettings, RobotMemory, SimulatedTrials, _stalled, closed_loop_sensitivity,
-    learn_adaptive, path_excursion, scenario_report, true_optimum)
+    ControllerSettings, RobotMemory, SimulatedTrials, _AimLearning, _stalled,
+    closed_loop_sensitivity, learn_adaptive, path_excursion, plan_closed_loop, scenario_report,
+    true_optimum)
 from paramlearn_ros.core.identification import Identification, Validation
 from paramlearn_ros.core.learning import (ModelExecutor, estimated_error, learn_optimal,
-                                          learn_plain, plain_step)
+                                          learn_plain, plain_step, rms_error)
 from paramlearn_ros.core.simulation import reference_from_theta, simulate
 from paramlearn_ros.core.true_robot import load_scenarios
 
@@ -188,21 +189,28 @@ def test_a_garbage_identification_never_crashes(mild):
     assert measured_error(problem, settings, plant, result.theta) < 1e-4
 
 
-class KinematicError:
-    """A true robot unlike its model: Coulomb friction in the plant, every link 2 % longer
-    (for the planar arm with its base at the origin: the tip at 1.02 h(q)) and an endpoint
-    sensor with noise ``sigma`` [m] per axis. Keeps the true endpoints."""
+class NoisySensor:
+    """Trials of ``execute`` whose tip is at ``scale`` times the reported endpoint (for the
+    planar arm with its base at the origin: every link ``scale`` times longer), measured
+    with noise ``sigma`` [m] per axis. Keeps the true endpoints."""
 
-    def __init__(self, problem, settings, sigma, seed=4):
-        self.execute = SimulatedTrials(problem, settings,
-                                       settings.controller.perturbed(coulomb_friction=0.5))
-        self.sigma, self.rng, self.true_endpoints = sigma, np.random.default_rng(seed), []
+    def __init__(self, execute, sigma, scale=1.0, seed=4):
+        self.execute, self.sigma, self.scale = execute, sigma, scale
+        self.rng, self.true_endpoints = np.random.default_rng(seed), []
 
     def __call__(self, theta):
         measured = self.execute(theta)
-        self.true_endpoints.append(1.02 * measured.endpoint)
+        self.true_endpoints.append(self.scale * measured.endpoint)
         noisy = self.true_endpoints[-1] + self.rng.normal(0.0, self.sigma, 2)
         return dataclasses.replace(measured, endpoint=noisy)
+
+
+def KinematicError(problem, settings, sigma, seed=4):
+    """A true robot unlike its model: Coulomb friction in the plant, every link 2 % longer,
+    and an endpoint sensor with noise ``sigma`` [m] per axis."""
+    return NoisySensor(SimulatedTrials(problem, settings,
+                                       settings.controller.perturbed(coulomb_friction=0.5)),
+                       sigma, 1.02, seed)
 
 
 @pytest.mark.parametrize('sigma, bound', [(0.0, 1e-4), (1e-4, 3e-4)])
@@ -233,6 +241,68 @@ def test_estimated_error_removes_the_noise_floor():
     assert estimated_error([3e-4, 4e-4], 1e-4) == pytest.approx(np.sqrt(25e-8 - 2e-8))
     assert estimated_error([3e-4, 4e-4], 1e-4, 4) == pytest.approx(np.sqrt(25e-8 - 0.5e-8))
     assert estimated_error([1e-4, 0.0], 1e-4) == 0.0
+
+
+def test_rms_error_is_the_mean_square_error_given_the_measurements():
+    assert rms_error([3e-4, 4e-4]) == pytest.approx(5e-4)
+    assert rms_error([3e-4, 4e-4], 1e-4, 4) == pytest.approx(np.sqrt(25e-8 + 0.5e-8))
+    # Monte Carlo: true deviations d drawn around 0, each measured k times; among the
+    # samples whose mean lands near m, the mean |d|^2 is rms_error(m)^2 (flat prior on d)
+    rng = np.random.default_rng(1)
+    sigma, k = 1e-4, 3
+    d = rng.uniform(-1e-3, 1e-3, (400000, 2))
+    mean = d + rng.normal(0.0, sigma / np.sqrt(k), d.shape)
+    near = np.linalg.norm(mean - (5e-5, 0.0), axis=1) < 1e-5
+    assert np.sqrt(np.mean(np.sum(d[near] ** 2, axis=1))) == pytest.approx(
+        rms_error([5e-5, 0.0], sigma, k), rel=0.03)
+
+
+@pytest.mark.parametrize('sigma, least', [(1e-5, 1), (1e-4, 3)])
+def test_ours_stops_only_when_the_measurements_show_the_tolerance(mild, sigma, least):
+    """The robot is its model, so trial 1 lands on the goal; with sensor sigma equal to the
+    tolerance one measurement cannot show that (the mean square error given it is above
+    the tolerance until 3 trials are averaged); a 10x better sensor can."""
+    problem, criterion, settings, _, _ = mild
+    execute = NoisySensor(SimulatedTrials(problem, settings, settings.controller), sigma)
+    result = learn_adaptive(problem, criterion, execute, settings, endpoint_noise=sigma,
+                            max_trials=12)
+    assert result.converged, result.reason
+    assert result.trials >= least and (sigma > 1e-5 or result.trials == 1)
+    assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
+
+
+class LinearMemory:
+    """A predictor that expects theta (a 2-vector) itself as the endpoint [m]."""
+
+    def predict(self, problem, theta):
+        return np.asarray(theta, float)
+
+
+def test_noisy_trials_are_averaged_through_the_secant_model():
+    """Trials of F(a) = c + B a at aims within the noise step: moved to the last aim by B,
+    their mean is F of the last aim (the residual F(a) - a is not constant)."""
+    B, c = np.array([[0.9, 0.05], [0.0, 1.1]]), np.array([0.01, -0.02])
+    aims = _AimLearning(np.zeros(2), 1e-4, 4e-3)
+    aims.B = B
+    for aim in ([1e-3, 0.0], [2e-4, 1e-3], [5e-4, 5e-4]):
+        aims.add(aim, c + B @ aim)
+    aim, estimate, count = aims.estimate(LinearMemory(), None)
+    assert count == 3 and np.allclose(aim, [5e-4, 5e-4])
+    assert np.allclose(estimate, c + B @ aim, rtol=0, atol=1e-15)
+
+
+def test_a_cycling_plan_on_coulomb_friction_is_back_tracked(mild):
+    """On Coulomb friction, full Newton steps of the closed-loop plan cycle 1.2 cm from the
+    goal (1.5, 1.2); back-tracked, the plan is within 1e-4 m of it."""
+    _, _, settings, _, _ = mild
+    problem = paper_setup().problem((1.5, 1.2))
+    criterion = paper_setup().criterion(problem)
+    plant = settings.controller.perturbed(coulomb_friction=0.5)
+    nominal = learn_optimal(problem, criterion, ModelExecutor(problem)).theta
+    theta, _, reason = plan_closed_loop(problem, criterion, settings, plant, nominal,
+                                        [problem.final_joints(nominal)], accept_error=1e-4)
+    assert theta is not None, reason
+    assert measured_error(problem, settings, plant, theta) < 1e-4
 
 
 def test_a_trial_without_record_is_learned_on_the_nominal_model(mild):

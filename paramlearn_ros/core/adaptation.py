@@ -34,7 +34,7 @@ from scipy.optimize import minimize
 from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, TrialResult,
                        _plan, _Session, continue_plain, estimated_error, find_feasible,
                        learn_optimal, plain_step, plan_optimal, plan_seeds,
-                       random_final_joints)
+                       random_final_joints, rms_error)
 from .identification import Identification
 from .robot import COULOMB_VELOCITY, RobotModel
 from .setup_config import node_parameters
@@ -197,14 +197,19 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     the last solution after; its fixed point is a KKT point of the nonlinear problem. Stops
     when the prediction at the current theta meets the goal to ``endpoint_tolerance`` [m]
     and the last step changed the cost by less than ``cost_tolerance`` relative, or after
-    ``max_iterations`` plans. Without a fixed point (non-smooth dynamics such as stiction
-    make the iteration cycle) the iterate predicted closest to the goal is kept if that is
-    within ``accept_error`` [m]. Returns (theta, model iterations, '') or, when there is no
-    plan, or it is predicted to miss the goal or to leave the joint limits, (None, its,
-    reason).
+    ``max_iterations`` linearisations. A plan predicted farther from the goal than the
+    iterate it was planned from (beyond ``endpoint_tolerance``) is back-tracked: halved
+    towards that iterate, down to MIN_STEP_FRACTION of it (Newton's line search on the
+    endpoint error: the linearisation of a steep friction law holds only near the iterate,
+    and full steps cycle). Without a fixed point the iterate predicted closest to the goal
+    is kept if that is within ``accept_error`` [m]. Returns (theta, model iterations, '')
+    or, when there is no plan, or it is predicted to miss the goal or to leave the joint
+    limits, (None, its, reason).
     """
     theta = problem.structure.check_theta(theta).copy()
     bias, previous_cost, iterations, closest = None, np.inf, 0, None
+    base, fraction, planned = None, 1.0, None  # the iterate last planned from (error,
+    # theta), the fraction of the step to ``planned`` taken from it
     for count in range(max_iterations + 1):
         run, gain = closed_loop_sensitivity(problem, settings, plant, theta)
         if bias is None:
@@ -214,14 +219,21 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
         error = np.linalg.norm(problem.robot.fk(predicted) - problem.goal)
         if closest is None or error < closest[0]:
             closest = (error, theta, run)
-        if count == max_iterations or (error < endpoint_tolerance
-                                       and abs(previous_cost - cost) <= cost_tolerance * cost):
+        if count == max_iterations:
+            break
+        if (base is not None and error >= max(base[0], endpoint_tolerance)
+                and fraction > MIN_STEP_FRACTION):
+            fraction *= 0.5  # the plan moved the prediction away: back-track towards base
+            theta = base[1] + fraction * (planned - base[1])
+            continue
+        if error < endpoint_tolerance and abs(previous_cost - cost) <= cost_tolerance * cost:
             break
         endpoint_map = LinearEndpoint(predicted - gain @ theta, gain)
         planned, planning = plan_optimal(problem, criterion, endpoint_map, seeds)
         iterations += planning + 1
         if planned is None:
             return None, iterations, 'the goal is not reachable on the identified model'
+        base, fraction = (error, theta), 1.0
         theta, previous_cost, seeds = planned, cost, [endpoint_map(planned)]
     if error >= endpoint_tolerance:
         error, theta, run = closest
@@ -234,6 +246,9 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
         return None, iterations, (f'the predicted path leaves the joint limits by '
                                   f'{excursion:.3g} rad')
     return theta, iterations, ''
+
+
+MIN_STEP_FRACTION = 1.0 / 16  # plan_closed_loop back-tracks a step at most four times
 
 
 # Failures of model computations (a garbage identified plant, a diverging prediction, an
@@ -363,17 +378,20 @@ class _AimLearning:
         self.trials.append((np.asarray(theta, float).copy(), np.asarray(endpoint, float)))
 
     def estimate(self, memory, problem):
-        """(aim a_k [m], estimated endpoint [m], trials averaged) of the last trial."""
+        """(aim a_k [m], estimated endpoint [m], trials averaged) of the last trial. With
+        sensor noise, the trials aimed within ``noise_step`` of a_k are averaged, each moved
+        to a_k by the secant model: p_j + B (a_k - a_j) (the residual p - a is not constant
+        where B is not I)."""
         theta, endpoint = self.trials[-1]
         aim = memory.predict(problem, theta)
-        residuals = [endpoint - aim]
-        if self.noise > 0:  # average the residuals of trials aimed here, within the noise
+        moved = [endpoint]
+        if self.noise > 0:  # average the trials aimed here, within the noise
             for th, measured in reversed(self.trials[:-1]):
                 earlier = memory.predict(problem, th)
                 if np.linalg.norm(earlier - aim) >= self.noise_step:
                     break
-                residuals.append(measured - earlier)
-        return aim, aim + np.mean(residuals, axis=0), len(residuals)
+                moved.append(measured + self.B @ (aim - earlier))
+        return aim, np.mean(moved, axis=0), len(moved)
 
     def secant(self, memory, problem, aim, estimate):
         """Broyden's update of B from the previous secant point to this one."""
@@ -481,8 +499,11 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     After each trial the measured endpoint drives the correction (:func:`_next_plan`: a
     J_c re-plan at the aim of :class:`_AimLearning` where the plant predicts the trial,
     else a minimum-norm step on the best sensitivity known);
-    convergence is judged on the true error estimated against the endpoint sensor's
-    ``endpoint_noise`` [m, sigma per axis] (:func:`~.learning.estimated_error`). When the
+    the learning is converged when the mean square true error given the trials averaged
+    at the last aim and the endpoint sensor's ``endpoint_noise`` [m, sigma per axis]
+    (:func:`~.learning.rms_error`) is below ``tolerance``: with a sensor sigma s, at least
+    m s^2 / tolerance^2 trials (m task axes) are averaged; stalls are judged on the error
+    with the noise floor removed (:func:`~.learning.estimated_error`). When the
     error stops decreasing (over two trials, or a step made it worse beyond the noise) or
     the predictor has no plan, plain endpoint learning continues from the best trial
     (:func:`~.learning.continue_plain`). Every model failure is a reason, never raised.
@@ -530,7 +551,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             errors.append(error)
             if best is None or error < best[0]:
                 best = (error, theta, measured)
-            if error < tolerance:
+            if rms_error(estimate - goal, endpoint_noise, count) < tolerance:
                 memory.remember(goal, estimate, aim - estimate, theta)
                 return session.finish(True, _notes(notes, memory))
             planned = None
@@ -567,13 +588,14 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
 
 def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, notes):
     """The first trial's theta: the nominal optimum ``theta`` re-planned on the memory's
-    predictor and aim offset when it has either; ``theta`` itself when that fails."""
+    predictor and aim offset when it has either (a plan predicted within ``tolerance`` of
+    the aim will do: the trials correct the rest); ``theta`` itself when that fails."""
     aim = problem.goal + memory.offset(problem.goal)
     if memory.plant is None and not np.any(aim != problem.goal):
         return theta
     try:
         planned, iterations, reason = _plan_for_aim(problem, criterion, memory, aim, theta,
-                                                    seeds, tolerance)
+                                                    seeds, tolerance, tolerance)
         session.result.model_iterations += iterations
     except NUMERICAL_ERRORS as error:
         planned, reason = None, str(error)

@@ -204,6 +204,17 @@ def estimated_error(mean_deviation, noise=0.0, count=1):
     return float(np.sqrt(max(float(mean_deviation @ mean_deviation) - floor, 0.0)))
 
 
+def rms_error(mean_deviation, noise=0.0, count=1):
+    """The root-mean-square true endpoint error [m] given the mean of ``count`` measured
+    deviations p - p* [m] whose sensor has ``noise`` [m, sigma per axis]: the true deviation
+    is then N(mean, sigma^2 / count I) (a flat prior), so E e^2 = |mean|^2 + m sigma^2 /
+    count. Below a tolerance, the error is within it with the measurements' confidence
+    (:func:`estimated_error` only removes the floor, and is as often above it as below)."""
+    mean_deviation = np.asarray(mean_deviation, dtype=float)
+    floor = len(mean_deviation) * noise ** 2 / max(count, 1)
+    return float(np.sqrt(float(mean_deviation @ mean_deviation) + floor))
+
+
 def plain_step(problem, theta, measured):
     """One step of plain endpoint learning: theta - H^+ (p_measured - p*), with the model's
     H at the measured final joints (eqns 21, 23)."""
