@@ -24,17 +24,19 @@ from rclpy.action import ActionClient
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
-from trajectory_msgs.msg import JointTrajectory
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
 from paramlearn_ros.core.basis import Structure
+from paramlearn_ros.nodes import cdr
 from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.nodes.ros_common import (TRIAL_REPLY_QOS, StampSequence, diagnostic_values,
-                                             point_message, stamp_id, task_point,
-                                             theta_labels, trajectory_message)
+                                             point_message, reference_from_bytes, stamp_id,
+                                             task_point, theta_labels, trajectory_message)
 from paramlearn_ros.nodes.ros_messages import (FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
                                                parse_value)
 from paramlearn_ros.core.simulation import reference_from_theta
@@ -533,3 +535,74 @@ def test_a_burst_beyond_the_queue_gets_one_final_status_per_goal(ros):
     assert states.count('converged') >= 2 and states.count('rejected') > 100
     assert all('goal queue is full (2 waiting)' == s['reason'] for s in finals
                if s['state'] == 'rejected')
+
+
+# ------------------------------------------------------------ serialized trials (cdr)
+def _reference_trajectory(names, t, fields, frame, stamp):
+    """A JointTrajectory built point by point with rclpy's own types (the reference)."""
+    message = JointTrajectory(joint_names=list(names))
+    message.header.stamp, message.header.frame_id = stamp, frame
+    for k, seconds in enumerate(t):
+        point = JointTrajectoryPoint(**{f: [float(v) for v in values[k]]
+                                        for f, values in zip(cdr.FIELDS, fields)
+                                        if values is not None})
+        nanoseconds = int(round(seconds * 1e9))
+        point.time_from_start.sec, point.time_from_start.nanosec = divmod(nanoseconds, 10**9)
+        message.points.append(point)
+    return message
+
+
+@pytest.mark.parametrize('names, frame, count, effort', [
+    (['joint1', 'joint2', 'joint3', 'joint4'], 'base_link', 101, True),
+    (['j1'], '', 1, False), (['a', 'bb', 'ccc'], 'abc', 2, True), (['a', 'bb'], 'w', 3, False)])
+def test_serialized_trajectories_match_rclpy_both_ways(names, frame, count, effort):
+    """encode_trajectory writes what rclpy reads as the same message; decode_trajectory reads
+    what rclpy writes (uninitialized padding included)."""
+    rng = np.random.default_rng(count)
+    t = np.sort(rng.uniform(0.0, 2.0, count))
+    fields = [rng.standard_normal((count, len(names))) for _ in cdr.FIELDS]
+    if not effort:
+        fields[3] = None
+    stamp = Time(sec=1_700_000_000, nanosec=123_456_789)
+    reference = _reference_trajectory(names, t, fields, frame, stamp)
+    data = cdr.encode_trajectory(stamp.sec, stamp.nanosec, frame, names, t, fields)
+    assert deserialize_message(data, JointTrajectory) == reference
+    decoded = cdr.decode_trajectory(serialize_message(reference))
+    assert (decoded.sec, decoded.nanosec, decoded.frame_id) == (stamp.sec, stamp.nanosec, frame)
+    assert decoded.joint_names == names
+    assert np.array_equal(decoded.t, [p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec
+                                      for p in reference.points])
+    for field, values in zip(cdr.FIELDS, fields):
+        expected = np.zeros((count, 0)) if values is None else values
+        assert np.array_equal(getattr(decoded, field), expected)
+
+
+def test_serialized_joint_state_and_point_match_rclpy():
+    names, q, qd, tau = ['a', 'bb', 'ccc'], [1.0, -2.0, 3.5], [0.1, 0.2, 0.3], [4.0, 5.0, 6.0]
+    state = JointState(name=names, position=q, velocity=qd, effort=tau)
+    state.header.stamp = Time(sec=3, nanosec=4)
+    assert deserialize_message(cdr.encode_joint_state(3, 4, names, q, qd, tau),
+                               JointState) == state
+    point = point_message([1.5, -0.25], 'base_link', Time(sec=5, nanosec=6))
+    assert deserialize_message(cdr.encode_point(5, 6, 'base_link', [1.5, -0.25, 0.0]),
+                               PointStamped) == point
+    assert cdr.header_stamp(serialize_message(point)) == (5, 6)
+
+
+def test_malformed_serialized_trajectories_are_refused():
+    names, t = ['j1', 'j2'], np.array([0.0, 0.5, 1.0])
+    values = np.ones((3, 2))
+    uneven = _reference_trajectory(names, t, [values] * 3 + [None], '', Time())
+    uneven.points[1].effort = [1.0, 2.0]
+    good = cdr.encode_trajectory(0, 0, '', names, t, [values] * 3 + [None])
+    cases = {'differ': serialize_message(uneven), 'truncated': good[:-9],
+             'too short': cdr.encode_trajectory(0, 0, '', names, [], [None] * 4)[:-4]
+             + b'\xff\xff\xff\x7f',  # 2**31 - 1 points announced
+             'little-endian': b'\x00\x00' + good[2:]}
+    for reason, data in cases.items():
+        with pytest.raises(ValueError, match=reason):
+            cdr.decode_trajectory(data)
+    three = ['j1', 'j2', 'j3']
+    with pytest.raises(ValueError, match='2 positions, expected 3'):
+        reference_from_bytes(cdr.encode_trajectory(0, 0, '', three, t, [values] * 3 + [None]),
+                             three)

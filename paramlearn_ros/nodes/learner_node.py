@@ -33,10 +33,11 @@ from ..core.knowledge import EXACT_HIT
 from ..core.learning import (FEASIBLE_METHODS, TrialResult, feedback_theta, find_feasible,
                              learn_plain, optimize_projection, predicted_path_violation)
 from ..core.robot import AXES
+from . import cdr
 from .ros_common import (TRIAL_REPLY_QOS, StampSequence, declare, declare_task_setup, diagnostic,
-                         diagnostic_values, joint_state_vectors, point_message,
-                         record_from_message, run_node, stamp_id, stamp_key, task_point,
-                         theta_labels, trajectory_message)
+                         diagnostic_values, joint_state_vectors, message_from_bytes,
+                         point_message, record_from_bytes, run_node, stamp_id, stamp_key,
+                         task_point, theta_labels, trajectory_bytes)
 from .ros_messages import DUPLICATE, GOAL_QOS, SERVICE_QOS, STATUS_QOS, goal_coordinates
 from ..core.simulation import reference_from_theta
 from .trial_auth import REPLY_KINDS, digest, trial_key, verified
@@ -186,23 +187,24 @@ class TrialCheck:
             self._ignore(f'{extra} replies the simulator did not sign')
         return self._consistent(chosen)
 
-    def _digest(self, message):
-        if id(message) not in self.digests:
-            self.digests[id(message)] = digest(message)
-        return self.digests[id(message)]
+    def _digest(self, data):
+        if id(data) not in self.digests:
+            self.digests[id(data)] = digest(data)
+        return self.digests[id(data)]
 
     def _consistent(self, replies):
-        """Parsed replies (record, state, endpoint) if they agree with each other."""
-        judged = tuple(id(message) for message in replies)
+        """Parsed replies (serialized record, state, endpoint) if they agree with each
+        other."""
+        judged = tuple(id(data) for data in replies)
         if judged in self.seen:
             return None
         self.seen.add(judged)
         record, state, endpoint = replies
         names = self.robot.joint_names
         try:
-            q_final, qd_final = joint_state_vectors(state, names)
-            parsed = record_from_message(record, names)
-            point = np.array([getattr(endpoint.point, a) for a in self.robot.task_axes])
+            q_final, qd_final = joint_state_vectors(message_from_bytes(state, JointState), names)
+            parsed = record_from_bytes(record, names)
+            point = task_point(message_from_bytes(endpoint, PointStamped), self.robot.task_axes)
         except ValueError as error:
             self._ignore(f'malformed replies ({error})')
             return None
@@ -298,11 +300,11 @@ class LearnerNode(Node):
         # was matched with us still arrives.
         self._trial_replies = [
             self.create_subscription(PointStamped, 'endpoint', self._reply('endpoint'),
-                                     TRIAL_REPLY_QOS),
+                                     TRIAL_REPLY_QOS, raw=True),
             self.create_subscription(JointState, 'trial_state', self._reply('state'),
-                                     TRIAL_REPLY_QOS),
+                                     TRIAL_REPLY_QOS, raw=True),
             self.create_subscription(JointTrajectory, 'trial_record', self._reply('record'),
-                                     TRIAL_REPLY_QOS)]
+                                     TRIAL_REPLY_QOS, raw=True)]  # serialized: digested as is
         self._simulator_sub = self.create_subscription(DiagnosticArray, 'simulator/status',
                                                        self.on_simulator, TRIAL_REPLY_QOS)
         self._worker = threading.Thread(target=self._work, name='learner', daemon=True)
@@ -348,8 +350,13 @@ class LearnerNode(Node):
 
     # ---------------------------------------------------------- callbacks
     def _reply(self, kind):
-        def deliver(message):
-            self.replies.deliver(stamp_key(message.header.stamp), kind, message)
+        def deliver(data):
+            try:
+                key = cdr.header_stamp(data)
+            except ValueError as error:
+                self.get_logger().warning(f'a {kind} reply without a trial id ignored: {error}')
+                return
+            self.replies.deliver(key, kind, data)
         return deliver
 
     def on_simulator(self, message):
@@ -594,13 +601,13 @@ class LearnerNode(Node):
                 self.replies.wait(key, 0.0)
                 raise TrialFailure(f'no simulator node is subscribed to feedforward '
                                    f'after {self.trial_timeout:g} s')
-            message = trajectory_message(names, reference.t, reference.q, reference.qd,
-                                         reference.qdd, stamp)
+            message = trajectory_bytes(names, reference.t, reference.q, reference.qd,
+                                       reference.qdd, stamp)
             readers = self._simulator_readers()
             deadline = time.monotonic() + self.trial_timeout
             self.feedforward_pub.publish(message)
             if readers - self._answered_readers:  # a simulator that has not answered yet
-                got = self._resend_if_replaced(key, message, readers, deadline)
+                got = self._resend_if_replaced(key, message, stamp, readers, deadline)
             else:
                 got = self.replies.wait(key, self.trial_timeout)
             if self.replies.cancelled:
@@ -673,7 +680,7 @@ class LearnerNode(Node):
                 self.get_logger().error(f'status of goal {goal_id} not sent: {error}')
         return fields
 
-    def _resend_if_replaced(self, key, message, readers, deadline):
+    def _resend_if_replaced(self, key, message, stamp, readers, deadline):
         """Wait for a trial sent to a simulator that has not answered yet (new, or after a
         timeout); without an answer by half of ``trial_timeout``, send it again once a
         simulator other than ``readers`` is on the graph and matched: a restarted simulator
@@ -687,7 +694,7 @@ class LearnerNode(Node):
             self._trial_replies,
             lambda: self._simulator_readers() != readers and self._simulator_on_graph())
         if replaced:
-            self.get_logger().warning(f'trial {stamp_id(message.header.stamp)}: no answer '
+            self.get_logger().warning(f'trial {stamp_id(stamp)}: no answer '
                                       'yet and the simulator was replaced; sent again')
             self.feedforward_pub.publish(message)
         return self.replies.wait(key, max(0.0, deadline - time.monotonic()))

@@ -16,9 +16,11 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from trajectory_msgs.msg import JointTrajectory
 
+from . import cdr
 from ..core.knowledge import KnowledgeError
 from .dds_profile import use_discovery_profile
 from .ros_messages import (  # noqa: F401 (re-exported: the nodes' conversions in one place)
@@ -98,53 +100,69 @@ def pick(values, labels):
 
 
 # ---------------------------------------------------------- trajectories
-def _duration(seconds):
-    nanoseconds = int(round(seconds * 1e9))
-    return nanoseconds // 1_000_000_000, nanoseconds % 1_000_000_000
+def trajectory_bytes(joint_names, t, q, qd, qdd, stamp, frame_id='', effort=None):
+    """A serialized JointTrajectory (bytes, :mod:`.cdr`) with positions, velocities,
+    accelerations (and efforts) per knot; what the nodes publish."""
+    return cdr.encode_trajectory(stamp.sec, stamp.nanosec, frame_id, joint_names, t,
+                                 (q, qd, qdd, effort))
 
 
 def trajectory_message(joint_names, t, q, qd, qdd, stamp, frame_id='', effort=None):
-    """JointTrajectory with positions, velocities, accelerations (and efforts) per knot."""
-    message = JointTrajectory()
-    message.header.stamp = stamp
-    message.header.frame_id = frame_id
-    message.joint_names = list(joint_names)
-    points = []
-    for k in range(len(t)):
-        point = JointTrajectoryPoint()
-        point.positions = q[k].tolist()
-        point.velocities = qd[k].tolist()
-        point.accelerations = qdd[k].tolist()
-        if effort is not None:
-            point.effort = effort[k].tolist()
-        point.time_from_start.sec, point.time_from_start.nanosec = _duration(t[k])
-        points.append(point)
-    message.points = points
-    return message
+    """The JointTrajectory message of :func:`trajectory_bytes`."""
+    return deserialize_message(trajectory_bytes(joint_names, t, q, qd, qdd, stamp, frame_id,
+                                                effort), JointTrajectory)
 
 
-def reference_from_message(message, joint_names):
-    """A validated :class:`Reference` in ``joint_names`` order; ValueError if malformed."""
-    names = list(message.joint_names)
+def _joint_order(names, joint_names):
+    """Indices of ``joint_names`` in ``names``; ValueError unless they are the same joints."""
     if len(set(names)) != len(names):
         raise ValueError('joint_names repeats a joint')
     if sorted(names) != sorted(joint_names):
         raise ValueError(f'joint_names {names} do not match the robot joints {list(joint_names)}')
-    if len(message.points) < 2:
+    return [names.index(j) for j in joint_names]
+
+
+def _fields(trajectory, fields, n):
+    for field in fields:
+        values = getattr(trajectory, field)
+        if values.shape[1] != n:
+            raise ValueError(f'the points have {values.shape[1]} {field}, expected {n}')
+
+
+def reference_from_bytes(data, joint_names):
+    """A validated :class:`Reference` in ``joint_names`` order from a serialized
+    JointTrajectory; ValueError if malformed."""
+    trajectory = cdr.decode_trajectory(data)
+    order = _joint_order(trajectory.joint_names, joint_names)
+    if len(trajectory.t) < 2:
         raise ValueError('a feedforward needs at least two points')
-    order = [names.index(j) for j in joint_names]
-    n = len(names)
-    fields = {'positions': [], 'velocities': [], 'accelerations': []}
-    times = []
-    for index, point in enumerate(message.points):
-        for field, rows in fields.items():
-            values = getattr(point, field)
-            if len(values) != n:
-                raise ValueError(f'point {index} has {len(values)} {field}, expected {n}')
-            rows.append(np.asarray(values, dtype=float)[order])
-        times.append(point.time_from_start.sec + 1e-9 * point.time_from_start.nanosec)
-    return Reference(np.array(times), np.array(fields['positions']),
-                     np.array(fields['velocities']), np.array(fields['accelerations']))
+    _fields(trajectory, cdr.FIELDS[:3], len(order))
+    return Reference(trajectory.t, trajectory.positions[:, order],
+                     trajectory.velocities[:, order], trajectory.accelerations[:, order])
+
+
+def record_from_bytes(data, joint_names):
+    """Measured trial record (t, q, qd, qdd, tau) from a serialized JointTrajectory with
+    efforts; ValueError if malformed."""
+    trajectory = cdr.decode_trajectory(data)
+    if sorted(trajectory.joint_names) != sorted(joint_names) or not len(trajectory.t):
+        raise ValueError('trial record has other joints or no points')
+    order = _joint_order(trajectory.joint_names, joint_names)
+    _fields(trajectory, cdr.FIELDS, len(order))
+    return TrialRecord(trajectory.t, *(getattr(trajectory, f)[:, order] for f in cdr.FIELDS))
+
+
+def message_from_bytes(data, message_type):
+    """A message of ``message_type`` from its serialized form; ValueError if it is not one."""
+    try:
+        return deserialize_message(data, message_type)
+    except RuntimeError as error:  # rclpy's RMWError
+        raise ValueError(f'not a serialized {message_type.__name__} ({error})') from None
+
+
+def record_from_message(message, joint_names):
+    """:func:`record_from_bytes` of a JointTrajectory message."""
+    return record_from_bytes(serialize_message(message), joint_names)
 
 
 def joint_state_message(joint_names, q, qd, effort, stamp):
@@ -166,24 +184,6 @@ def joint_state_vectors(message, joint_names):
     q = np.array([message.position[index[j]] for j in joint_names])
     qd = np.array([message.velocity[index[j]] for j in joint_names])
     return q, qd
-
-
-def record_from_message(message, joint_names):
-    """Measured trial record (t, q, qd, qdd, tau) from a JointTrajectory with efforts."""
-    names = list(message.joint_names)
-    if sorted(names) != sorted(joint_names) or not message.points:
-        raise ValueError('trial record has other joints or no points')
-    order = [names.index(j) for j in joint_names]
-    t = np.array([p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec
-                  for p in message.points])
-    fields = ('positions', 'velocities', 'accelerations', 'effort')
-    if any(len(getattr(p, f)) != len(names) for p in message.points for f in fields):
-        raise ValueError('trial record points need positions, velocities, accelerations '
-                         'and efforts for every joint')
-    rows = {f: np.array([np.asarray(getattr(p, f))[order] for p in message.points])
-            for f in fields}
-    return TrialRecord(t, rows['positions'], rows['velocities'], rows['accelerations'],
-                       rows['effort'])
 
 
 # ------------------------------------------------------------ diagnostics

@@ -46,13 +46,17 @@ def stamp_key(stamp):
     return (int(stamp.sec), int(stamp.nanosec))
 
 
+def xyz(position):
+    """x, y, z [m] of a task or 3-D position; missing axes are 0."""
+    return (list(map(float, position)) + [0.0] * (3 - len(position)))[:3]
+
+
 def point_message(position, frame_id, stamp):
-    """PointStamped from a task or 3-D position [m]; missing axes are 0."""
+    """PointStamped from a task or 3-D position [m] (:func:`xyz`)."""
     message = PointStamped()
     message.header.frame_id = frame_id
     message.header.stamp = stamp
-    values = list(map(float, position)) + [0.0] * (3 - len(position))
-    message.point.x, message.point.y, message.point.z = values[:3]
+    message.point.x, message.point.y, message.point.z = xyz(position)
     return message
 
 

@@ -21,10 +21,14 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
+from builtin_interfaces.msg import Time
+
+from . import cdr
 from .ros_common import (TRIAL_REPLY_QOS, declare, declare_task_setup, diagnostic,
-                         joint_state_message, point_message, reference_from_message, run_node,
-                         stamp_id, trajectory_message)
+                         joint_state_message, point_message, reference_from_bytes, run_node,
+                         stamp_id, trajectory_bytes)
 from ..core.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot
+from .ros_messages import xyz
 from .trial_auth import signed_values, trial_key
 
 
@@ -71,15 +75,24 @@ class SimulatorNode(Node):
         self.truth_pub = self.create_publisher(PointStamped, 'simulator/ground_truth',
                                                TRIAL_REPLY_QOS)
         self.joint_states_pub = self.create_publisher(JointState, 'joint_states', 10)
-        self.create_subscription(JointTrajectory, 'feedforward', self.on_feedforward, 10)
+        self.create_subscription(JointTrajectory, 'feedforward', self.on_feedforward, 10,
+                                 raw=True)  # serialized: read in bulk (cdr)
         self.trials = 0
         self.get_logger().info(f'simulating {self.setup.robot_name} at {self.step * 1e3:g} ms;'
                                f' true robot: {self.true_robot.describe()}')
 
-    def on_feedforward(self, message):
-        trial = stamp_id(message.header.stamp)
+    def on_feedforward(self, data):
+        """One trial from a serialized JointTrajectory; its replies are published serialized
+        (bytes built in bulk, :mod:`.cdr`) and signed with the digests of those bytes."""
         try:
-            reference = reference_from_message(message, self.names)
+            sec, nanosec = cdr.header_stamp(data)
+        except ValueError as error:
+            self.get_logger().error(f'a feedforward without a trial id ignored: {error}')
+            return
+        stamp = Time(sec=sec, nanosec=nanosec)
+        trial = stamp_id(stamp)
+        try:
+            reference = reference_from_bytes(data, self.names)
             if reference.t[0] != 0.0:
                 raise ValueError('the first point must be at time_from_start 0')
             if reference.duration > self.max_duration:
@@ -89,7 +102,7 @@ class SimulatorNode(Node):
                 raise ValueError('the initial state is outside the joint limits')
         except ValueError as error:
             self.get_logger().error(f'trial {trial} rejected: {error}')
-            self._status('error', 'rejected', trial, message, reason=str(error))
+            self._status('error', 'rejected', trial, stamp, reason=str(error))
             return
         started = time.perf_counter()
         try:
@@ -100,25 +113,24 @@ class SimulatorNode(Node):
                     self.check_limits, trial_index=self.trials)
         except (ValueError, FloatingPointError, RuntimeError) as error:
             self.get_logger().error(f'trial {trial} rejected: the motion diverged ({error})')
-            self._status('error', 'rejected', trial, message,
+            self._status('error', 'rejected', trial, stamp,
                          reason=f'the motion diverged: {error}')
             return
         elapsed = time.perf_counter() - started
         self.trials += 1
-        stamp, record = message.header.stamp, result.record
-        replies = (trajectory_message(self.names, record.t, record.q, record.qd, record.qdd,
-                                      stamp, self.setup.base_frame, effort=record.tau),
-                   joint_state_message(self.names, result.q_final, result.qd_final,
-                                       record.tau[-1], stamp),
-                   point_message(result.tip,
-                                 self.setup.base_frame, stamp))
+        record, frame = result.record, self.setup.base_frame
+        replies = (trajectory_bytes(self.names, record.t, record.q, record.qd, record.qdd,
+                                    stamp, frame, effort=record.tau),
+                   cdr.encode_joint_state(sec, nanosec, self.names, result.q_final,
+                                          result.qd_final, record.tau[-1]),
+                   cdr.encode_point(sec, nanosec, frame, xyz(result.tip)))
         for publisher, reply in zip((self.record_pub, self.state_pub, self.endpoint_pub),
                                     replies):
             publisher.publish(reply)
-        self.truth_pub.publish(point_message(result.true_tip, self.setup.base_frame, stamp))
+        self.truth_pub.publish(point_message(result.true_tip, frame, stamp))
         level = 'warn' if result.limit_violations else 'ok'
         self._status(level, 'limits exceeded' if result.limit_violations else 'executed',
-                     trial, message, replies, reason='; '.join(result.limit_violations),
+                     trial, stamp, replies, reason='; '.join(result.limit_violations),
                      sim_s=elapsed, real_time_factor=reference.duration / max(elapsed, 1e-9))
         if result.limit_violations:
             self.get_logger().warning(f'trial {trial}: ' + '; '.join(result.limit_violations))
@@ -139,12 +151,12 @@ class SimulatorNode(Node):
                 self.names, record.q[k], record.qd[k], record.tau[k],
                 self.get_clock().now().to_msg()))
 
-    def _status(self, level, text, trial, message, replies=(), **values):
+    def _status(self, level, text, trial, stamp, replies=(), **values):
         """simulator/status of a trial, signed with the replies' digests when keyed."""
         signed = signed_values(self.key, trial, text, values.get('reason', ''), replies)
         self.status_pub.publish(diagnostic('simulator', level, text,
                                            {'trial_id': trial, **values, **signed},
-                                           message.header.stamp, self.setup.robot_name))
+                                           stamp, self.setup.robot_name))
 
 
 def main(args=None):

@@ -4,20 +4,19 @@ Jazzy's rclpy hands a subscription callback no publisher identity (its ``Message
 timestamps and sequence numbers only; ``publisher_gid`` arrived after Jazzy, ros2/rclpy#1466),
 so the learner cannot tell a forged ``endpoint`` from the simulator's by its sender. Instead the
 simulator's ``simulator/status`` of a trial carries ``replies`` (the SHA-256 digests of the
-canonical encoding of the ``trial_record``, ``trial_state`` and ``endpoint`` it published: not
-their CDR serialization, whose alignment padding is not initialized) and ``signature``,
-an HMAC-SHA256 over the trial id, the status text, its reason and those digests, keyed by a
-secret of the system. The learner accepts a trial's replies only when a correctly signed status
-names their digests. The key is the environment variable ``PARAMLEARN_TRIAL_KEY`` (hex, at least
-16 bytes): ``paramlearn up`` makes one per system and gives it to its nodes. It is never a ROS
+serialized ``trial_record``, ``trial_state`` and ``endpoint`` it published: it serializes each
+once (:mod:`.cdr`, padding zeroed), publishes those bytes and digests the same bytes; the
+learner takes the replies raw and digests what it received) and ``signature``, an HMAC-SHA256
+over the trial id, the status text, its reason and those digests, keyed by a secret of the
+system. The learner accepts a trial's replies only when a correctly signed status names their
+digests. The key is the environment variable ``PARAMLEARN_TRIAL_KEY`` (hex, at least 16
+bytes): ``paramlearn up`` makes one per system and gives it to its nodes. It is never a ROS
 parameter, which any node on the domain could read.
 """
 
-import array
 import hashlib
 import hmac
 import os
-import struct
 
 KEY_VARIABLE = 'PARAMLEARN_TRIAL_KEY'
 REPLY_KINDS = ('record', 'state', 'endpoint')  # the order of the digests in ``replies``
@@ -43,35 +42,9 @@ def new_key():
     return os.urandom(32).hex()
 
 
-def digest(message):
-    """SHA-256 (hex) of a message's contents, field by field (equal for equal contents)."""
-    chunks = []
-    _encode(message, chunks)
-    return hashlib.sha256(b''.join(chunks)).hexdigest()
-
-
-def _encode(value, chunks):
-    """A canonical, typed byte encoding of a ROS message value into ``chunks``."""
-    if hasattr(value, 'get_fields_and_field_types'):
-        for name in value.get_fields_and_field_types():
-            _encode(getattr(value, name), chunks)
-    elif isinstance(value, bool):
-        chunks.append(b'b1' if value else b'b0')
-    elif isinstance(value, int):
-        chunks.append(b'i' + struct.pack('<q', value))
-    elif isinstance(value, float):
-        chunks.append(b'f' + struct.pack('<d', value))
-    elif isinstance(value, str):
-        text = value.encode()
-        chunks.append(b's' + struct.pack('<I', len(text)) + text)
-    elif isinstance(value, array.array) and value.typecode in 'fd':
-        chunks.append(b'F' + struct.pack('<I', len(value))
-                      + struct.pack(f'<{len(value)}d', *value))
-    else:  # sequences of messages, strings, integers
-        items = list(value)
-        chunks.append(b'L' + struct.pack('<I', len(items)))
-        for item in items:
-            _encode(item, chunks)
+def digest(data):
+    """SHA-256 (hex) of a serialized message (bytes)."""
+    return hashlib.sha256(data).hexdigest()
 
 
 def signature(key, trial_id, text, reason, digests):
@@ -81,10 +54,11 @@ def signature(key, trial_id, text, reason, digests):
 
 
 def signed_values(key, trial_id, text, reason, replies=()):
-    """Status entries ``replies`` and ``signature`` for a trial (empty without a key)."""
+    """Status entries ``replies`` and ``signature`` for a trial whose replies (serialized
+    messages, in :data:`REPLY_KINDS` order) were ``replies`` (empty without a key)."""
     if key is None:
         return {}
-    digests = [digest(message) for message in replies]
+    digests = [digest(data) for data in replies]
     return {'replies': ','.join(digests),
             'signature': signature(key, trial_id, text, reason, digests)}
 
