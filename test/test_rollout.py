@@ -165,3 +165,11 @@ def test_without_the_compiled_loop_the_import_says_to_run_make(tmp_path):
                             capture_output=True, text=True, timeout=120)
     assert result.returncode != 0
     assert 'run `make`' in result.stderr and 'blocked for the test' in result.stderr
+
+
+def test_numpy_gains_and_flags_are_taken(planar4):
+    robot, problem, reference = planar4
+    plain = simulate(robot, robot, reference, problem.q0, problem.qd0, kp=10.0, kd=5.0)
+    numpy = simulate(robot, robot, reference, problem.q0, problem.qd0, kp=np.float64(10.0),
+                     kd=np.float32(5.0), check_limits=np.True_)
+    np.testing.assert_array_equal(numpy.record.q, plain.record.q)
