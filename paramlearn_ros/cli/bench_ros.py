@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState
@@ -46,8 +47,10 @@ from ..core.paper_example import TABLE2_GOALS
 from ..core.knowledge import KnowledgeStore, LearnedTask
 from ..core.learning import LinearEndpoint, ReducedProblem, random_final_joints
 from ..nodes.ros_messages import FINAL_STATES
-from ..nodes.ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_values, stamp_id,
-                                trajectory_message)
+from ..nodes import cdr
+from ..nodes.ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_values,
+                                message_from_bytes, record_from_bytes, stamp_id,
+                                trajectory_bytes)
 from ..core.setup_config import build_setup, node_parameters
 from ..core.simulation import reference_from_theta
 
@@ -98,21 +101,27 @@ class Arrivals:
     the match completed still arrives.
     """
 
-    def __init__(self, node, topics):
+    def __init__(self, node, topics, raw=()):
         self.messages = {kind: {} for kind in topics}
         self.times = {kind: {} for kind in topics}
         self.subscriptions = [
-            node.create_subscription(message_type, topic, self._receiver(kind),
-                                     TRIAL_REPLY_QOS if topic in TRIAL_REPLY_TOPICS else 50)
+            node.create_subscription(message_type, topic, self._receiver(kind, kind in raw),
+                                     TRIAL_REPLY_QOS if topic in TRIAL_REPLY_TOPICS else 50,
+                                     raw=kind in raw)
             for kind, (message_type, topic) in topics.items()]
 
     def heard(self):
         """Every topic has a matched publisher (discovery is complete for our side)."""
         return all(s.get_publisher_count() > 0 for s in self.subscriptions)
 
-    def _receiver(self, kind):
+    def _receiver(self, kind, raw):
+        """Kinds in ``raw`` arrive serialized (bytes), as the learner takes the replies."""
         def receive(message):
-            key = stamp_id(message.header.stamp)
+            if raw:
+                sec, nanosec = cdr.header_stamp(message)
+                key = stamp_id(Time(sec=sec, nanosec=nanosec))
+            else:
+                key = stamp_id(message.header.stamp)
             self.times[kind][key] = time.perf_counter()
             self.messages[kind][key] = message
         return receive
@@ -136,6 +145,14 @@ def _trial_topics():
             'status': (DiagnosticArray, 'simulator/status')}
 
 
+def _parse_replies(arrivals, key, joint_names):
+    """The trial record of the serialized replies of ``key``, with its state and endpoint
+    read too (the learner's work on a trial's replies)."""
+    message_from_bytes(arrivals.messages['state'][key], JointState)
+    message_from_bytes(arrivals.messages['endpoint'][key], PointStamped)
+    return record_from_bytes(arrivals.messages['record'][key], joint_names)
+
+
 def round_trip(config, trials, log_dir, warm_up=3):
     """Trial round trips against a simulator node, as the learner runs them."""
     learner = node_parameters(config, 'learner')
@@ -148,7 +165,7 @@ def round_trip(config, trials, log_dir, warm_up=3):
     rows = []
     try:
         with LearnerClient(name='bench_round_trip') as client:
-            arrivals = Arrivals(client.node, _trial_topics())
+            arrivals = Arrivals(client.node, _trial_topics(), raw=REPLIES)
             publisher = client.node.create_publisher(JointTrajectory, 'feedforward', 10)
             if not client.spin_until(
                     lambda: publisher.get_subscription_count() > 0 and arrivals.heard(), 60.0):
@@ -158,8 +175,8 @@ def round_trip(config, trials, log_dir, warm_up=3):
                 started = time.perf_counter()
                 reference = reference_from_theta(problem, theta, period)
                 stamp = client.ids.next()
-                message = trajectory_message(setup.robot.joint_names, reference.t,
-                                             reference.q, reference.qd, reference.qdd, stamp)
+                message = trajectory_bytes(setup.robot.joint_names, reference.t,
+                                           reference.q, reference.qd, reference.qdd, stamp)
                 built = time.perf_counter()
                 publisher.publish(message)
                 key = stamp_id(stamp)
@@ -167,13 +184,16 @@ def round_trip(config, trials, log_dir, warm_up=3):
                                          REPLY_TIMEOUT):
                     raise RuntimeError(f'trial {key}: no reply within {REPLY_TIMEOUT:g} s')
                 replied = max(arrivals.times[kind][key] for kind in REPLIES)
+                parsing = time.perf_counter()  # the replies read as the learner reads them
+                record = _parse_replies(arrivals, key, setup.robot.joint_names)
+                parsed_s = time.perf_counter() - parsing
                 status = diagnostic_values(arrivals.messages['status'][key])
                 if index >= warm_up:
-                    rows.append({'round_trip_ms': 1e3 * (replied - started),
+                    rows.append({'round_trip_ms': 1e3 * (replied - started + parsed_s),
                                  'build_ms': 1e3 * (built - started),
                                  'sim_s': float(status['sim_s']),
-                                 'knots': len(message.points),
-                                 'record_points': len(arrivals.messages['record'][key].points)})
+                                 'knots': len(reference.t),
+                                 'record_points': len(record.t)})
                 arrivals.forget(key)
     finally:
         system.stop()

@@ -29,11 +29,11 @@ from paramlearn_interfaces.action import LearnGoal
 from paramlearn_interfaces.srv import QueryKnowledge
 from rclpy.action import ActionClient
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
 
 from ..nodes.ros_messages import (DUPLICATE, FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
-                                  StampSequence, point_message, stamp_id, status_fields)
+                                  StampSequence, fast_executor, point_message, stamp_id,
+                                  status_fields)
 
 SPIN_STEP = 0.05  # [s] the longest spin while waiting for messages or answers
 GRAPH_POLL = 0.005  # [s] the period of checks of what discovery has matched
@@ -48,7 +48,7 @@ class LearnerClient:
         self.context = Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node(name, namespace=namespace or None, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor = fast_executor(self.context)
         self.executor.add_node(self.node)
         self.ids = StampSequence(self.node.get_clock())
         self.statuses = []

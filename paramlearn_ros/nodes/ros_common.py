@@ -210,8 +210,9 @@ def _text(value):
     return str(value)
 
 
-def run_node(node_class, args=None):
-    """The Jazzy main(): spin ``node_class()``; a bad configuration exits with status 1.
+def run_node(node_class, args=None, executor=None):
+    """The Jazzy main(): spin ``node_class()`` (on ``executor()``, a factory called once
+    rclpy is up; default the global executor); a bad configuration exits with status 1.
     The node dies with its parent and stops on SIGHUP as on SIGINT and SIGTERM; it uses
     the package's Fast DDS profile unless the environment names one."""
     from .supervision import die_with_parent, spin  # supervision imports this module
@@ -221,7 +222,7 @@ def run_node(node_class, args=None):
     node = None
     try:
         node = node_class()
-        spin(node)
+        spin(node, executor=executor() if executor else None)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, KnowledgeError, FileNotFoundError) as error:

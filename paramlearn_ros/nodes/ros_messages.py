@@ -1,12 +1,19 @@
 """Message helpers that need neither Pinocchio nor the numerical core: ids, points, status
 values and the QoS of the goal and status topics (the client imports only these)."""
 
+import io
 import json
 import math
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+try:  # rclpy's C++ executor (experimental in Jazzy's rclpy 7.1)
+    from rclpy.experimental import EventsExecutor
+except ImportError:  # an older rclpy
+    EventsExecutor = None
 
 AXIS_FIELDS = ('x', 'y', 'z')
 
@@ -23,6 +30,19 @@ SERVICE_QOS = GOAL_QOS
 FINAL_STATES = ('converged', 'failed', 'canceled', 'rejected')
 DUPLICATE = 'duplicate goal id'  # the reason a goal under an id already seen is rejected
 TEXT_KEYS = ('goal_id', 'state', 'reason')
+
+
+def fast_executor(context=None):
+    """An executor that hands a message to its callback in about 10 us: rclpy's
+    EventsExecutor; a SingleThreadedExecutor (about 0.2 ms a callback, it rebuilds its wait
+    set each time) where rclpy has none, or where stderr is no file (EventsExecutor enables
+    faulthandler on it; pytest's capture is such a stderr)."""
+    if EventsExecutor is not None:
+        try:
+            return EventsExecutor(context=context)
+        except io.UnsupportedOperation:
+            pass
+    return SingleThreadedExecutor(context=context)
 
 
 class StampSequence:

@@ -28,7 +28,7 @@ from .ros_common import (TRIAL_REPLY_QOS, declare, declare_task_setup, diagnosti
                          joint_state_message, point_message, reference_from_bytes, run_node,
                          stamp_id, trajectory_bytes)
 from ..core.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot
-from .ros_messages import xyz
+from .ros_messages import fast_executor, xyz
 from .trial_auth import signed_values, trial_key
 
 
@@ -160,7 +160,7 @@ class SimulatorNode(Node):
 
 
 def main(args=None):
-    run_node(SimulatorNode, args)
+    run_node(SimulatorNode, args, fast_executor)  # a trial starts ~0.2 ms sooner
 
 
 if __name__ == '__main__':

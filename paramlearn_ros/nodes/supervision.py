@@ -44,11 +44,12 @@ def _hang_up(number, frame):
     raise KeyboardInterrupt  # SIGHUP ends the node like SIGINT
 
 
-def spin(node, period=0.25):
-    """Spin ``node`` until shutdown, returning to Python every ``period`` [s] so that the
-    SIGHUP handler runs; rclpy handles SIGINT and SIGTERM itself."""
+def spin(node, period=0.25, executor=None):
+    """Spin ``node`` (on ``executor``, default the global one) until shutdown, returning to
+    Python every ``period`` [s] so that the SIGHUP handler runs; rclpy handles SIGINT and
+    SIGTERM itself."""
     signal.signal(signal.SIGHUP, _hang_up)
-    executor = rclpy.get_global_executor()
+    executor = executor or rclpy.get_global_executor()
     executor.add_node(node)
     try:
         while executor.context.ok():
