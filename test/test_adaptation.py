@@ -338,3 +338,25 @@ def test_scenario_report_rows(scenarios):
     assert row['trials'] < row['baseline_trials']
     assert row['limit_violations'] == 0
     assert row['nominal_cost'] < row['cost']
+
+
+def test_new_goals_on_coulomb_friction_reuse_the_identified_robot(mild):
+    """Goals learned in turn on a robot with Coulomb friction: each new one starts from the
+    identified plant and the theta of its nearest learned goal, and the plant is kept
+    when its closed-loop plan does not converge (before: 5, 5 and 6 trials, the plant
+    dropped for the nominal model)."""
+    _, _, settings, _, _ = mild
+    setup = paper_setup()
+    plant = settings.controller.perturbed(coulomb_friction=0.5)
+    memory, trials = RobotMemory(settings), []
+    for goal in [(2.0, 1.5), (1.5, 1.2), (1.5, 1.8), (1.3, 1.4)]:
+        problem = setup.problem(goal)
+        execute = SimulatedTrials(problem, settings, plant, record_every=10)
+        result = learn_adaptive(problem, setup.criterion(problem), execute, settings,
+                                memory=memory, random_starts=8)
+        assert result.converged, result.reason
+        assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
+        trials.append(result.trials)
+    assert trials[1:3] == [1, 1] and trials[3] <= 3
+    assert memory.plant is not None, memory.note
+    assert np.array_equal(memory.nearest_theta((1.45, 1.25)), memory.learned[1][3])

@@ -336,6 +336,14 @@ class RobotMemory:
                 return theta
         return None
 
+    def nearest_theta(self, goal):
+        """The theta learned for the goal whose reached endpoint is nearest to ``goal`` [m],
+        or None before any."""
+        if not self.learned:
+            return None
+        distance = [np.linalg.norm(reached - goal) for _, reached, _, _ in self.learned]
+        return self.learned[int(np.argmin(distance))][3]
+
     def offset(self, goal, neighbours=8):
         """The aim offset [m] for ``goal``, interpolated from the learned goals nearest to
         it: a weighted affine fit (weights 1/d^2, as eqn 13) once there are enough of them
@@ -425,35 +433,37 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     optimum on the closed loop at the secant model's aim, seeded only locally (the last
     plan's and the measured final joints: the plant is validated on the recorded paths,
     not in another basin, where a cheaper plan on it once missed by 2.3 m on MuJoCo); a
-    plan predicted within a tenth of the present error will do. With a plant whose
-    residual is the error or more: the minimum-norm step on its closed-loop sensitivity
-    (times the aim secant), as a new path would change the residual by more than it
-    corrects. On the nominal model (no validated plant, or one without a plan, then
-    dropped): its J_c optimum at the aim, seeded locally near the goal (error <
-    ADOPT_ABOVE x tolerance), by every seed too when far or when the local seeds give no
-    plan."""
+    plan predicted to reduce the error to STALL_RATIO of it will do (the progress the stall
+    rule asks), else (the closed-loop plan does not converge there) the local step below.
+    With a plant whose residual is the error or more: the minimum-norm step on its
+    closed-loop sensitivity (times the aim secant), as a new path would change the
+    residual by more than it corrects. On the nominal model (no validated plant, or one
+    whose sensitivity failed, then dropped): its J_c optimum at the aim, seeded locally
+    near the goal (error < ADOPT_ABOVE x tolerance), by every seed too when far or when
+    the local seeds give no plan."""
     error = float(np.linalg.norm(estimate - aims.goal))
     theta = aims.trials[-1][0]
-    if memory.plant is not None and np.linalg.norm(estimate - aim) >= error:
-        try:  # the plant's residual exceeds the error: a local step, not a new path
-            _, gain = closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
-            session.result.model_iterations += 1
-            H = aims.B @ problem.robot.jacobian(measured.q_final) @ gain
-            return theta - np.linalg.pinv(H) @ (estimate - aims.goal), 'learning', ''
-        except NUMERICAL_ERRORS as failure:
-            memory.reject_plant(f'its sensitivity failed ({failure})')
-    if memory.plant is not None:
+    reason = ''
+    if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
         starts = [problem.final_joints(theta), measured.q_final]
         try:
             planned, iterations, reason = _plan_for_aim(
                 problem, criterion, memory, aims.next_aim(aim, estimate), theta, starts,
-                tolerance, 0.1 * error)
+                tolerance, STALL_RATIO * error)
             session.result.model_iterations += iterations
             if planned is not None:
                 return planned, 'optimizing', ''
         except NUMERICAL_ERRORS as failure:
             reason = f'the plan failed ({failure})'
-        memory.reject_plant(f'no plan on it ({reason})')
+    if memory.plant is not None:
+        try:  # a local step, not a new path
+            _, gain = closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
+            session.result.model_iterations += 1
+            H = aims.B @ problem.robot.jacobian(measured.q_final) @ gain
+            return theta - np.linalg.pinv(H) @ (estimate - aims.goal), 'learning', ''
+        except NUMERICAL_ERRORS as failure:
+            memory.reject_plant('; '.join(filter(None, [
+                reason, f'its sensitivity failed ({failure})'])))
         aims.B = np.eye(len(aims.goal))
         aim, estimate, _ = aims.estimate(memory, problem)
         error = float(np.linalg.norm(estimate - aims.goal))
@@ -589,20 +599,35 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
 def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, notes):
     """The first trial's theta: the nominal optimum ``theta`` re-planned on the memory's
     predictor and aim offset when it has either (a plan predicted within ``tolerance`` of
-    the aim will do: the trials correct the rest); ``theta`` itself when that fails."""
+    the aim will do; failing that, the one predicted nearest the aim, if nearer than
+    ``theta``: the trials correct the rest); ``theta`` itself when that fails. On
+    the identified plant the plan iterates from the theta learned for the nearest goal
+    first (it reaches that goal on the robot: near the new one, the linearisation holds
+    where the nominal optimum's, far from it on a robot with stiction, may not), then from
+    ``theta``."""
     aim = problem.goal + memory.offset(problem.goal)
     if memory.plant is None and not np.any(aim != problem.goal):
         return theta
-    try:
-        planned, iterations, reason = _plan_for_aim(problem, criterion, memory, aim, theta,
-                                                    seeds, tolerance, tolerance)
-        session.result.model_iterations += iterations
-    except NUMERICAL_ERRORS as error:
-        planned, reason = None, str(error)
-    if planned is None:
-        notes.append(f'trial 1 is the nominal optimum: {reason}')
-        return theta
-    return planned
+    nearest, accept = None, tolerance
+    if memory.plant is not None:
+        nearest = memory.nearest_theta(problem.goal)
+        try:  # a plan predicted nearer the aim than the nominal optimum is a better trial 1
+            accept = max(tolerance, float(np.linalg.norm(memory.predict(problem, theta) - aim)))
+        except NUMERICAL_ERRORS:
+            pass
+    starts = [theta] if nearest is None else [nearest, theta]
+    for accept_error, start in [(tolerance, start) for start in starts] + (
+            [(accept, starts[0])] if accept > tolerance else []):
+        try:
+            planned, iterations, reason = _plan_for_aim(problem, criterion, memory, aim,
+                                                        start, seeds, tolerance, accept_error)
+            session.result.model_iterations += iterations
+        except NUMERICAL_ERRORS as error:
+            planned, reason = None, str(error)
+        if planned is not None:
+            return planned
+    notes.append(f'trial 1 is the nominal optimum: {reason}')
+    return theta
 
 
 ADOPT_ABOVE = 30.0  # a goal's trials re-identify its predictor while error > this x tolerance
