@@ -20,7 +20,7 @@ STORE_SIZE = 300
 def test_synthetic_tasks_reach_their_goals_on_the_model():
     setup = paper_setup()
     T, n = setup.structure.T, setup.robot.nq
-    tasks = bench_ros.synthetic_tasks(setup, 20, seed=4)
+    tasks = list(bench_ros.synthetic_tasks(setup, 20, seed=4))
     for task in tasks:
         theta = task.theta.reshape(n, setup.structure.size)
         # q_T = q0 + int int (th0 + th1 t + th2 t^2) = q0 + th0 T^2/2 + th1 T^3/6 + th2 T^4/12
@@ -34,7 +34,8 @@ def test_statistics_against_numpy():
     values = [3.0, 1.0, 2.0, 10.0]
     stats = bench_ros.statistics(values)
     assert stats == {'median': 2.5, 'p90': pytest.approx(np.percentile(values, 90)),
-                     'mean': 4.0, 'min': 1.0, 'max': 10.0, 'count': 4}
+                     'p99': pytest.approx(np.percentile(values, 99)), 'mean': 4.0, 'min': 1.0,
+                     'max': 10.0, 'count': 4}
     assert bench_ros.statistics([]) == {'count': 0}
 
 
@@ -75,7 +76,8 @@ def test_query_report_counts_the_store_and_its_index(report):
 def test_targets_name_what_was_measured(report):
     targets = report['targets']
     assert set(targets) == {'round_trip_median_ms', 'real_time_factor_median',
-                            'query_median_ms'}
+                            'query_median_ms', 'query_p99_ms', 'store_rss_MiB', 'store_ready_s'}
+    assert targets['store_rss_MiB']['measured'] == report['query']['rss_kB'] / 1024
     for check in targets.values():
         assert check['met'] == (check['measured'] >= check['target']
                                 if check is targets['real_time_factor_median']

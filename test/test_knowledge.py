@@ -419,7 +419,7 @@ def on_structure(tasks, structure):
                                                    ('idw', 0)])
 def test_queries_equal_the_naive_estimate_over_all_tasks(tmp_path, monkeypatch, weighting,
                                                          neighbours):
-    """Several structures (own k-d trees or none), tasks in and outside the trees after
+    """Several structures (own grids or none), tasks in and outside the grids after
     reopening, more added since: the same thetas and ids as estimate() over all tasks."""
     monkeypatch.setattr(knowledge, 'RECENT_BOUND', 300)
     rng = np.random.default_rng(7)
@@ -430,7 +430,7 @@ def test_queries_equal_the_naive_estimate_over_all_tasks(tmp_path, monkeypatch, 
     store.close()
     store = KnowledgeStore(tmp_path / 'many.db')
     indexed = {key[1]: group.indexed for key, group in store._groups.items()}
-    assert indexed == {MONOMIAL3: 0, quadratic: 900, legendre: 400}  # brute force, trees
+    assert indexed == {MONOMIAL3: 0, quadratic: 900, legendre: 400}  # brute force, grids
     added = random_class(rng, {MONOMIAL3: 20, quadratic: 30, legendre: 10})
     for task in added:
         store.add(task)
@@ -445,7 +445,7 @@ def test_queries_equal_the_naive_estimate_over_all_tasks(tmp_path, monkeypatch, 
     store.close()
 
 
-def test_the_tree_is_rebuilt_only_past_the_recent_bound(monkeypatch):
+def test_the_grid_is_rebuilt_only_past_the_recent_bound(monkeypatch):
     monkeypatch.setattr(knowledge, 'RECENT_BOUND', 50)
     rng = np.random.default_rng(8)
     store = KnowledgeStore()
@@ -462,3 +462,26 @@ def test_the_tree_is_rebuilt_only_past_the_recent_bound(monkeypatch):
     assert group.indexed == group.count == 102  # rebuilt
     found = store.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL, weighting='nearest')
     assert found.task_ids == [near.task_id]
+
+
+@pytest.mark.parametrize('points', [
+    RNG.uniform(-1, 3, size=(3000, 2)),
+    RNG.normal(size=(2000, 3)) * [1.0, 0.01, 5.0],  # elongated
+    RNG.uniform(0, 1, size=(500, 1)),
+    np.column_stack([RNG.uniform(0, 2, 800), np.full(800, 0.7)]),  # one axis without spread
+    np.repeat(RNG.uniform(0, 1, size=(100, 2)), 5, axis=0),  # every point five times
+    np.vstack([RNG.normal(0, 1e-3, size=(900, 2)), RNG.uniform(-50, 50, size=(20, 2))]),
+    RNG.uniform(0, 1, size=(2000, 3)) * [1e3, 1e3, 1e-9],  # one axis far thinner than a cell
+])
+def test_the_grid_finds_the_k_nearest_as_a_full_sort_does(points):
+    grid = knowledge._Grid(points)
+    assert len(grid.starts) <= 2 ** points.shape[1] * len(points) / knowledge.CELL_TASKS + 1
+    rng = np.random.default_rng(5)
+    span = np.ptp(points, axis=0) + 1.0
+    for goal in points.min(0) - 0.2 * span + rng.uniform(size=(60, points.shape[1])) * 1.4 * span:
+        for k in (1, 8, 50):
+            d = np.linalg.norm(points - goal, axis=1)
+            found = grid.nearest(goal, k)
+            assert len(found) == len(set(found.tolist())) == k
+            np.testing.assert_array_equal(np.sort(d[found]), np.sort(d)[:k])
+    assert sorted(grid.nearest(points[0], len(points))) == list(range(len(points)))

@@ -12,7 +12,10 @@ Parts (``--parts``, all by default):
 - ``demo`` — ``paramlearn demo`` as a subprocess, start-up included.
 - ``query`` — interpolation queries against a store of ``--store-size`` synthetic tasks
   (bulk-filled with :meth:`KnowledgeStore.add_many`), and the store's memory (RSS of the
-  process, and the index size it reports).
+  process, and the index size it reports), start-to-ready time and memory per task (RSS
+  above an empty store's). ``--store-sizes`` runs it at each size (the targets are judged
+  at the largest) and plots RSS, ready time and query latency against the size
+  (``store_scaling.png`` under ``--plots``, default beside ``--json``).
 - ``load`` — the system under load, with a cheap goal: the first Table 2 goal, learned once,
   so every later goal is a revisit of one trial. A burst of ``--burst`` goals on the topic
   at once, then ``--load-rate`` goals/s for ``--load-seconds`` (each goal must get exactly
@@ -56,7 +59,8 @@ from ..core.simulation import reference_from_theta
 
 PARTS = ('round_trip', 'goals', 'demo', 'query', 'load', 'faults')
 TARGETS = {'round_trip_median_ms': 30.0, 'real_time_factor_median': 50.0, 'demo_s': 60.0,
-           'query_median_ms': 10.0,
+           'query_median_ms': 10.0, 'query_p99_ms': 2.0, 'store_rss_MiB': 300.0,
+           'store_ready_s': 3.0,
            'burst_goals_without_one_final_status': 0, 'stream_goals_without_one_final_status': 0,
            'load_query_p99_ms': 5.0, 'load_queries_unanswered': 0}
 REPLY_TIMEOUT = 10.0  # [s]
@@ -72,6 +76,10 @@ def add_arguments(parser):
                         help="true-robot scenario of the goals part ('' for the model)")
     parser.add_argument('--store-size', type=int, default=100_000,
                         help='synthetic tasks in the store of the query part')
+    parser.add_argument('--store-sizes',
+                        help='comma-separated store sizes: the query part at each, and a plot')
+    parser.add_argument('--plots', metavar='DIR',
+                        help='write store_scaling.png here (default: beside --json)')
     parser.add_argument('--queries', type=int, default=200, help='queries measured')
     parser.add_argument('--work-dir', help='database, demo output and logs (default: temp)')
     parser.add_argument('--burst', type=int, default=1000, help='goals of the load burst')
@@ -84,13 +92,13 @@ def add_arguments(parser):
 
 
 def statistics(values):
-    """median, p90, mean, min, max and count of a list of numbers."""
+    """median, p90, p99, mean, min, max and count of a list of numbers."""
     values = np.asarray(values, dtype=float)
     if values.size == 0:
         return {'count': 0}
     return {'median': float(np.median(values)), 'p90': float(np.percentile(values, 90)),
-            'mean': float(values.mean()), 'min': float(values.min()),
-            'max': float(values.max()), 'count': int(values.size)}
+            'p99': float(np.percentile(values, 99)), 'mean': float(values.mean()),
+            'min': float(values.min()), 'max': float(values.max()), 'count': int(values.size)}
 
 
 class Arrivals:
@@ -278,20 +286,18 @@ def demo_wall_time(work_dir, timeout=300.0):
 
 # --------------------------------------------------------------------- query
 def synthetic_tasks(setup, count, seed=0):
-    """``count`` plausible learned tasks: random final postures within the joint limits,
-    their tip positions as goals, and for each the least-cost theta reaching that posture
-    (the weighted minimum-norm solution of :class:`ReducedProblem`). ``trials`` is 0: they
-    were computed, not learned."""
+    """``count`` plausible learned tasks, generated one at a time: random final postures
+    within the joint limits, their tip positions as goals, and for each the least-cost theta
+    reaching that posture (the weighted minimum-norm solution of :class:`ReducedProblem`).
+    ``trials`` is 0: they were computed, not learned."""
     problem = setup.problem(setup.robot.fk(setup.q0))
     criterion = setup.criterion(problem)
     reduced = ReducedProblem(problem, LinearEndpoint.nominal(problem),
                              criterion.quadratic_weight(np.zeros(setup.structure.dim)))
-    tasks = []
     for q_final in random_final_joints(problem, count, seed):
         theta = reduced.theta(q_final)
-        tasks.append(LearnedTask(setup.knowledge_key, setup.structure, setup.q0, setup.qd0,
-                                 setup.robot.fk(q_final), theta, criterion.value(theta), 0))
-    return tasks
+        yield LearnedTask(setup.knowledge_key, setup.structure, setup.q0, setup.qd0,
+                          setup.robot.fk(q_final), theta, criterion.value(theta), 0)
 
 
 def _memory_kb(pid):
@@ -306,24 +312,28 @@ def _memory_kb(pid):
 
 
 def query_latency(config, store_size, queries, work_dir, log_dir, seed=1):
-    """Query round trips against a knowledge_store node holding ``store_size`` tasks."""
+    """Query round trips against a knowledge_store node holding ``store_size`` tasks (0: an
+    empty store, its memory and start-up only)."""
     setup = build_setup(node_parameters(config, 'knowledge_store'))
     database = Path(work_dir) / f'store_{store_size}.db'
     for stale in database.parent.glob(database.name + '*'):
         stale.unlink()
-    started = time.perf_counter()
-    tasks = synthetic_tasks(setup, store_size, seed)
-    generate_s = time.perf_counter() - started
+    goals = []
+
+    def kept(tasks):
+        for task in tasks:
+            goals.append(task.goal)
+            yield task
     store = KnowledgeStore(database)
     started = time.perf_counter()
-    store.add_many(tasks)
-    fill_s = time.perf_counter() - started
+    if store_size:
+        store.add_many(kept(synthetic_tasks(setup, store_size, seed)))
+    fill_s = time.perf_counter() - started  # generation included
     store.close()
-    goals = np.array([t.goal for t in tasks])
     rng = np.random.default_rng(seed)
-    asked = goals[rng.integers(0, len(goals), queries)] + 0.01 * rng.standard_normal(
-        (queries, goals.shape[1]))
-    del tasks
+    asked = (np.array(goals)[rng.integers(0, len(goals), queries)] + 0.01 * rng.standard_normal(
+        (queries, len(setup.robot.task_axes)))) if goals else []
+    goals.clear()
     system = System(config, {'knowledge_store': {'database': str(database)}},
                     log_dir=log_dir)
     started = time.perf_counter()
@@ -335,7 +345,8 @@ def query_latency(config, store_size, queries, work_dir, log_dir, seed=1):
             ready_s = time.perf_counter() - started
             success, message = client.call('knowledge_store/summary', timeout=30.0)
             summary = json.loads(message)
-            _first_answer(client, asked[0])
+            if len(asked):
+                _first_answer(client, asked[0])
             for goal in asked:
                 started = time.perf_counter()
                 found = client.query(goal, timeout=REPLY_TIMEOUT)
@@ -347,8 +358,55 @@ def query_latency(config, store_size, queries, work_dir, log_dir, seed=1):
         system.stop()
     return {'tasks': summary['tasks'], 'index_bytes': summary['index_bytes'],
             'database_bytes': database.stat().st_size, 'rss_kB': memory.get('VmRSS'),
-            'peak_rss_kB': memory.get('VmHWM'), 'generate_s': generate_s, 'fill_s': fill_s,
+            'peak_rss_kB': memory.get('VmHWM'), 'fill_s': fill_s,
             'start_to_ready_s': ready_s, 'query_ms': statistics(latencies)}
+
+
+def store_scaling(config, sizes, queries, work_dir, log_dir):
+    """The query part at each of ``sizes``, and an empty store: memory per task is the RSS
+    above the empty store's, per task [bytes]."""
+    empty = query_latency(config, 0, 0, work_dir, log_dir / 'empty')
+    runs = []
+    for size in sizes:
+        _progress(f'queries against {size} tasks')
+        run = query_latency(config, size, queries, work_dir, log_dir / str(size))
+        run['memory_per_task_B'] = 1024 * (run['rss_kB'] - empty['rss_kB']) / run['tasks']
+        run['index_bytes_per_task'] = run['index_bytes'] / run['tasks']
+        runs.append(run)
+    return {'empty': empty, 'sizes': runs}
+
+
+def plot_store_scaling(scaling, path):
+    """RSS, start-to-ready time and query latency of the store against its size, with the
+    targets (TARGETS) as dashed lines; a PNG at ``path``."""
+    from matplotlib.figure import Figure  # only the plot needs matplotlib
+    runs = scaling['sizes']
+    tasks = [r['tasks'] for r in runs]
+    figure = Figure(figsize=(12, 3.6))
+    rss, ready, query = figure.subplots(1, 3)
+    rss.plot(tasks, [r['rss_kB'] / 1024 for r in runs], 'o-', label='RSS')
+    rss.plot(tasks, [r['index_bytes'] / 2 ** 20 for r in runs], 's-', label='index arrays')
+    rss.axhline(scaling['empty']['rss_kB'] / 1024, color='grey', lw=0.8, label='empty store')
+    rss.axhline(TARGETS['store_rss_MiB'], color='red', ls='--', label='target')
+    rss.set_ylabel('memory [MiB]')
+    ready.plot(tasks, [r['start_to_ready_s'] for r in runs], 'o-', label='start to ready')
+    ready.axhline(TARGETS['store_ready_s'], color='red', ls='--', label='target')
+    ready.set_ylabel('time [s]')
+    query.plot(tasks, [r['query_ms']['median'] for r in runs], 'o-', label='median')
+    query.plot(tasks, [r['query_ms']['p99'] for r in runs], 's-', label='p99')
+    query.axhline(TARGETS['query_p99_ms'], color='red', ls='--', label='p99 target')
+    query.set_ylabel('query round trip [ms]')
+    for axes in (rss, ready, query):
+        axes.set_xscale('log')
+        axes.set_xlabel('tasks in the store')
+        axes.set_ylim(bottom=0)
+        axes.grid(True, alpha=0.3)
+        axes.legend(fontsize=8)
+    figure.suptitle('knowledge_store against its size (bench ros --store-sizes)')
+    figure.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110)
+    return path
 
 
 def _first_answer(client, goal, timeout=30.0):
@@ -433,7 +491,11 @@ def _targets(report):
     if 'demo' in report:
         checks['demo_s'] = report['demo']['wall_s']
     if 'query' in report:
-        checks['query_median_ms'] = report['query']['query_ms']['median']
+        query = report['query']
+        checks['query_median_ms'] = query['query_ms']['median']
+        checks['query_p99_ms'] = query['query_ms']['p99']
+        checks['store_rss_MiB'] = query['rss_kB'] / 1024
+        checks['store_ready_s'] = query['start_to_ready_s']
     if 'load' in report:
         load_report = report['load']
         checks['burst_goals_without_one_final_status'] = \
@@ -455,6 +517,9 @@ def run(args):
         raise ValueError(f'unknown parts {unknown}; choose from {PARTS}')
     if args.trials < 1 or args.queries < 1 or args.store_size < 1 or args.burst < 1:
         raise ValueError('--trials, --queries, --store-size and --burst must be >= 1')
+    sizes = [int(size) for size in args.store_sizes.split(',')] if args.store_sizes else []
+    if any(size < 1 for size in sizes):
+        raise ValueError('--store-sizes must be positive')
     if not (args.load_rate > 0 and args.load_seconds > 0):
         raise ValueError('--load-rate and --load-seconds must be positive')
     with tempfile.TemporaryDirectory(prefix='paramlearn-bench-ros-') as temporary:
@@ -473,7 +538,14 @@ def run(args):
         if 'demo' in parts:
             _progress('paramlearn demo')
             report['demo'] = demo_wall_time(work)
-        if 'query' in parts:
+        if 'query' in parts and sizes:
+            report['store_scaling'] = store_scaling(args.config, sorted(sizes), args.queries,
+                                                    work, logs / 'query')
+            report['query'] = report['store_scaling']['sizes'][-1]
+            plot = Path(args.plots or Path(args.json).parent) / 'store_scaling.png'
+            report['store_scaling']['plot'] = str(plot_store_scaling(report['store_scaling'],
+                                                                     plot))
+        elif 'query' in parts:
             _progress(f'queries against {args.store_size} tasks')
             report['query'] = query_latency(args.config, args.store_size, args.queries, work,
                                             logs / 'query')
@@ -516,12 +588,17 @@ def _print_summary(report):
     if 'demo' in report:
         print(f'paramlearn demo: {report["demo"]["wall_s"]:.1f} s '
               f'(exit {report["demo"]["returncode"]})')
-    if 'query' in report:
-        q = report['query']
-        print(f'query against {q["tasks"]} tasks: median {q["query_ms"]["median"]:.2f} ms, '
-              f'p90 {q["query_ms"]["p90"]:.2f} ms; store RSS {q["rss_kB"] / 1024:.0f} MiB, '
-              f'index {q["index_bytes"] / 2 ** 20:.1f} MiB, ready in '
-              f'{q["start_to_ready_s"]:.1f} s')
+    if 'store_scaling' in report:
+        empty = report['store_scaling']['empty']
+        print(f'empty store: RSS {empty["rss_kB"] / 1024:.0f} MiB, ready in '
+              f'{empty["start_to_ready_s"]:.2f} s')
+        for q in report['store_scaling']['sizes']:
+            _print_query(q)
+            print(f'  memory per task {q["memory_per_task_B"]:.0f} B above the empty store '
+                  f'(index arrays {q["index_bytes_per_task"]:.0f} B)')
+        print(f'plot: {report["store_scaling"]["plot"]}')
+    elif 'query' in report:
+        _print_query(report['query'])
     if 'load' in report:
         r = report['load']
         for name in ('burst', 'stream'):
@@ -534,6 +611,17 @@ def _print_summary(report):
               f' ms, {q["unanswered"]} unanswered (target 0)')
     if 'faults' in report:
         bench_faults.print_summary(report['faults'])
+    _print_targets(report)
+
+
+def _print_query(q):
+    print(f'query against {q["tasks"]} tasks: median {q["query_ms"]["median"]:.2f} ms, '
+          f'p99 {q["query_ms"]["p99"]:.2f} ms; store RSS {q["rss_kB"] / 1024:.0f} MiB '
+          f'(peak {q["peak_rss_kB"] / 1024:.0f}), index {q["index_bytes"] / 2 ** 20:.1f} MiB, '
+          f'ready in {q["start_to_ready_s"]:.2f} s (filled in {q["fill_s"]:.0f} s)')
+
+
+def _print_targets(report):
     print(f'load average (1, 5, 15 min) before {report["load_average_before"]}, after '
           f'{report["load_average_after"]} on {report["cpus"]} CPUs')
     for name, check in report['targets'].items():

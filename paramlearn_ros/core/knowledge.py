@@ -4,7 +4,7 @@
   weighted mean of eqns (11)-(13) (``alpha_i = 1/d_i^2``), the unweighted mean, or the
   nearest neighbour, optionally over the k nearest only.
 - :class:`KnowledgeStore` — learned tasks in an SQLite file, each committed in its own
-  transaction when added, with an in-memory index (numpy arrays and a k-d tree) per task
+  transaction when added, with an in-memory index (numpy arrays and a grid) per task
   class and structure for fast queries.
 - :class:`TaskChecks` / :func:`check_task` — what a store verifies of a task before it
   keeps it: structure size, plausible values, theta reaching its goal on the model, and the
@@ -24,16 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
-from scipy.spatial import cKDTree
-
 from .basis import Structure, transform
 from .problem import PointToPoint, make_criterion
 
 WEIGHTINGS = ('idw', 'mean', 'nearest')
 APPLICATION_ID = 0x504C524E  # 'PLRN': marks our database files
 SCHEMA_VERSION = 2
-RECENT_BOUND = 4096  # tasks outside a group's k-d tree (brute force) before it is rebuilt
+RECENT_BOUND = 4096  # tasks outside a group's grid (brute force) before it is rebuilt
 LOAD_CHUNK = 8192  # rows fetched at a time when the index is loaded
+CELL_TASKS = 8  # mean tasks per cell of a group's grid
 EXACT_HIT = 1e-12
 MAX_GOAL_DISTANCE = 1e3  # [m] a learned task's goal farther from the base is absurd
 
@@ -202,12 +201,83 @@ class Estimate:
     residual: float  # worst relative P_AB residual of the transforms used (0 = exact)
 
 
+class _Grid:
+    """Exact k nearest neighbours among low-dimensional points (a group's goals [m]).
+
+    The rows are sorted by their cell in a grid of cubes over the points' bounding box
+    (about CELL_TASKS points per cell); a query searches a box of cells around the goal,
+    grown until no point outside it can be nearer than the k-th found. Axes spread less
+    than a cell's side get one cell, so that the grid has at most 2^D times the cells
+    wanted. 4 bytes per point and 8 per cell besides the points, which are not copied.
+    """
+
+    def __init__(self, points):
+        self.points = points
+        self.low = points.min(axis=0)
+        span = points.max(axis=0) - self.low
+        spread, self.side = span > 0, 1.0
+        cells = max(1.0, len(points) / CELL_TASKS)
+        while spread.any():
+            self.side = float(np.prod(span[spread]) / cells) ** (1 / spread.sum())
+            thin = spread & (span < self.side)
+            if not thin.any():
+                break
+            spread &= ~thin
+        self.shape = np.where(spread, np.minimum(np.floor(span / self.side), cells) + 1,
+                              1).astype(np.int64)
+        self._strides = np.append(np.cumprod(self.shape[:0:-1])[::-1], 1)  # C order
+        keys = self._cells(points) @ self._strides
+        self.order = np.argsort(keys, kind='stable').astype(
+            np.int32 if len(points) < 2 ** 31 else np.int64)
+        self.starts = np.searchsorted(keys[self.order], np.arange(np.prod(self.shape) + 1))
+
+    def _cells(self, points):
+        return np.clip(((points - self.low) / self.side).astype(np.int64), 0, self.shape - 1)
+
+    def nearest(self, goal, k):
+        """Rows of the ``k`` points nearest to ``goal`` (all when ``k`` >= their number)."""
+        if k >= len(self.points):
+            return np.arange(len(self.points))
+        centre, radius = self._cells(goal), int(k > 1)
+        while True:
+            low, high = np.maximum(centre - radius, 0), np.minimum(centre + radius,
+                                                                   self.shape - 1)
+            rows = self._rows(low, high)
+            if len(rows) < k:
+                radius += 1
+                continue
+            d = np.linalg.norm(self.points[rows] - goal, axis=1)
+            nearest = np.argpartition(d, k - 1)[:k]
+            reach, margin = d[nearest].max(), self._margin(goal, low, high)
+            if reach <= margin:
+                return rows[nearest]
+            radius += max(1, int(np.ceil((reach - margin) / self.side)))
+
+    def _margin(self, goal, low, high):
+        """A lower bound on the distance from ``goal`` to any point outside the box of
+        cells ``low``..``high`` (inf when the box holds every point); rounding of the cell
+        boundaries is allowed for."""
+        below = np.where(low > 0, goal - (self.low + low * self.side), np.inf)
+        above = np.where(high < self.shape - 1, self.low + (high + 1) * self.side - goal,
+                         np.inf)
+        return min(below.min(), above.min()) - 1e-9 * self.side
+
+    def _rows(self, low, high):
+        """Rows of the points in the cells ``low``..``high`` (inclusive, per axis): one run
+        of the sorted rows per line of cells along the last axis."""
+        first = low[-1:]
+        for a, b, stride in zip(low[:-1], high[:-1], self._strides[:-1]):
+            first = (first[:, None] + np.arange(a, b + 1)[None, :] * stride).ravel()
+        ends = self.starts[first + high[-1] - low[-1] + 1]
+        return np.concatenate([self.order[a:b] for a, b in zip(self.starts[first], ends)])
+
+
 class _Group:
     """Learned tasks of one class, structure and goal dimension, for fast queries.
 
     Goals [m], thetas and ids live in preallocated arrays (rows ``[0, count)``, one copy);
-    a k-d tree covers the first ``indexed`` rows and the recent rest is searched by brute
-    force, until more than RECENT_BOUND tasks were added and the tree is rebuilt.
+    a :class:`_Grid` covers the first ``indexed`` rows and the recent rest is searched by
+    brute force, until more than RECENT_BOUND tasks were added and the grid is rebuilt.
     """
 
     def __init__(self, structure, goal_dim, capacity=64):
@@ -217,11 +287,11 @@ class _Group:
         self.ids = np.empty(capacity, dtype=np.int64)
         self.count = 0
         self.indexed = 0
-        self._tree = None
+        self._grid = None
 
     def append(self, ids, goals, thetas):
         """Add rows of (ids, goals, thetas), growing the arrays by at least an eighth when
-        full; the tree keeps the goals it was built on until it is rebuilt."""
+        full; the grid keeps the goals it was built on until it is rebuilt."""
         end = self.count + len(ids)
         if end > len(self.ids):
             capacity = max(end, len(self.ids) + len(self.ids) // 8 + RECENT_BOUND)
@@ -236,9 +306,9 @@ class _Group:
         self.count = end
 
     def refresh(self):
-        """Rebuild the k-d tree once more than RECENT_BOUND tasks are outside it."""
+        """Rebuild the grid once more than RECENT_BOUND tasks are outside it."""
         if self.count - self.indexed > RECENT_BOUND:
-            self._tree = cKDTree(self.goals[:self.count])
+            self._grid = _Grid(self.goals[:self.count])
             self.indexed = self.count
 
     def nearest(self, goal, k):
@@ -248,7 +318,7 @@ class _Group:
             self.refresh()
             rows = np.arange(self.indexed, self.count)
             if self.indexed:
-                found = np.atleast_1d(self._tree.query(goal, k=min(k, self.indexed))[1])
+                found = self._grid.nearest(goal, k)
                 rows = np.concatenate([found, rows])
         else:
             rows = np.arange(self.count)
@@ -261,7 +331,9 @@ class _Group:
 # Schema 2 adds task_groups (one row per class, structure and goal dimension), each task's
 # group_id, its ``vector``: goal then theta as little-endian float64, what the index loads
 # without parsing text (the JSON columns stay the readable record), and a CRC-32
-# ``checksum`` of record and vector, verified whenever a record is read.
+# ``checksum`` of record and vector, verified whenever a record is read. The index
+# tasks_vectors covers what the in-memory index loads (a compact copy, kept by SQLite);
+# schema 1's index on class_key (unused) is dropped.
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS tasks (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -269,14 +341,15 @@ CREATE TABLE IF NOT EXISTS tasks (
     q0 TEXT NOT NULL, qd0 TEXT NOT NULL, goal TEXT NOT NULL, theta TEXT NOT NULL,
     cost REAL NOT NULL, trials INTEGER NOT NULL, compute_s REAL NOT NULL, created REAL NOT NULL
 );
-CREATE INDEX IF NOT EXISTS tasks_class ON tasks (class_key);
 """
 _SCHEMA_2 = """
 CREATE TABLE IF NOT EXISTS task_groups (
     id INTEGER PRIMARY KEY, class_key TEXT NOT NULL, structure TEXT NOT NULL,
     goal_dim INTEGER NOT NULL, UNIQUE (class_key, structure, goal_dim)
 );
-CREATE INDEX IF NOT EXISTS tasks_group ON tasks (group_id);
+DROP INDEX IF EXISTS tasks_class;
+DROP INDEX IF EXISTS tasks_group;
+CREATE INDEX IF NOT EXISTS tasks_vectors ON tasks (group_id, id, vector);
 """
 _RECORD = 'robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, created'
 _INSERT = (f'INSERT INTO tasks (class_key, group_id, {_RECORD}, vector, checksum) VALUES '
@@ -298,7 +371,7 @@ class KnowledgeStore:
         self.path = str(path)
         self.max_structure_size = max_structure_size
         self.unindexed = 0
-        self._connection = self._open(self.path, migrate=True)
+        self._connection = self._open(self.path, own=True)
         self._groups = {}
         self._transforms = {}  # (stored, asked structure) -> (P_AB, residual), kept
         try:
@@ -309,9 +382,15 @@ class KnowledgeStore:
 
     # ------------------------------------------------------------- files
     @classmethod
-    def _open(cls, path, migrate=False):
-        """Open our database at ``path`` (created when missing). A version-1 file is
-        migrated when ``migrate``, else only read (its JSON columns are the same)."""
+    def _open(cls, path, own=False):
+        """Open our database at ``path`` (created when missing).
+
+        ``own``: the store's live database, whose version-1 file is migrated; its pages are
+        checked as they are read (the index load reads the whole index, records are
+        checked against their checksums when read) instead of a whole-file quick_check,
+        which other files (load's source, save's target; version-1 files) get. A
+        version-1 file that is not ``own`` is only read: its JSON columns are the same.
+        """
         existing = path != ':memory:' and Path(path).exists() and Path(path).stat().st_size > 0
         try:
             connection = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
@@ -327,11 +406,13 @@ class KnowledgeStore:
                     connection.close()
                     raise KnowledgeError(f'{path} has schema version {version}, '
                                          f'expected 1 or {SCHEMA_VERSION}')
-                check = connection.execute('PRAGMA quick_check').fetchone()[0]
+                connection.execute('PRAGMA cell_size_check = ON')
+                check = 'ok' if own and version == SCHEMA_VERSION else \
+                    connection.execute('PRAGMA quick_check').fetchone()[0]
                 if check != 'ok':
                     connection.close()
                     raise KnowledgeError(f'{path} is corrupt: {check[:200]}')
-                if version == 1 and migrate:
+                if version == 1 and own:
                     cls._migrate(connection, path)
                     version = SCHEMA_VERSION
             else:
@@ -395,41 +476,48 @@ class KnowledgeStore:
         self._connection.close()
 
     def _reload_index(self):
-        """Index every stored task: per group, its vectors fetched in chunks straight into
-        arrays preallocated to the group's size, then its k-d tree built."""
-        self._groups = {}
-        self.unindexed = 0
+        self._groups, self.unindexed = self._read_index(self._connection,
+                                                        self.max_structure_size)
+
+    @classmethod
+    def _read_index(cls, connection, max_structure_size=None):
+        """The in-memory index of every stored task and the count of those unindexed (on
+        structures beyond ``max_structure_size``): per group, its vectors fetched in chunks
+        straight into arrays preallocated to the group's size, then its grid built."""
+        indexed, unindexed = {}, 0
         try:
-            groups = self._connection.execute(
-                'SELECT g.id, g.class_key, g.structure, g.goal_dim, COUNT(t.id) FROM task_groups '
-                'g JOIN tasks t ON t.group_id = g.id GROUP BY g.id ORDER BY g.id').fetchall()
-            for group_id, class_key, structure_text, goal_dim, count in groups:
+            groups = connection.execute(
+                'SELECT t.group_id, COUNT(*), g.class_key, g.structure, g.goal_dim FROM tasks t '
+                'LEFT JOIN task_groups g ON g.id = t.group_id GROUP BY t.group_id').fetchall()
+            for group_id, count, class_key, structure_text, goal_dim in groups:
+                if class_key is None:
+                    orphan, = connection.execute(
+                        'SELECT id FROM tasks WHERE group_id IS ? LIMIT 1', (group_id,)).fetchone()
+                    raise KnowledgeError(f'stored task {orphan} belongs to no task group')
                 try:
                     structure = Structure.from_dict(json.loads(structure_text))
+                    if int(goal_dim) != goal_dim or goal_dim < 1:
+                        raise ValueError(f'goal dimension {goal_dim!r}')
                 except (ValueError, KeyError, TypeError) as error:
                     raise KnowledgeError(f'stored task group {group_id} is malformed: '
                                          f'{error}') from error
-                if self.max_structure_size is not None and \
-                        structure.size > self.max_structure_size:
-                    self.unindexed += count
+                if max_structure_size is not None and structure.size > max_structure_size:
+                    unindexed += count
                     continue
                 group = _Group(structure, goal_dim, capacity=count)
-                self._fill(group, group_id)
+                cls._fill(connection, group, group_id)
                 group.refresh()
-                self._groups[(class_key, structure, goal_dim)] = group
-            orphans = self._connection.execute(
-                'SELECT id FROM tasks WHERE group_id IS NULL OR group_id NOT IN '
-                '(SELECT id FROM task_groups) LIMIT 1').fetchone()
+                indexed[(class_key, structure, goal_dim)] = group
         except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
             raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
-        if orphans:
-            raise KnowledgeError(f'stored task {orphans[0]} belongs to no task group')
+        return indexed, unindexed
 
-    def _fill(self, group, group_id):
+    @staticmethod
+    def _fill(connection, group, group_id):
         """Read the group's ids and vectors (goal, theta) into ``group``, chunk by chunk."""
         goal_dim = group.goals.shape[1]
         width = goal_dim + group.structure.dim
-        cursor = self._connection.execute(
+        cursor = connection.execute(
             'SELECT id, vector FROM tasks WHERE group_id = ? ORDER BY id', (group_id,))
         while True:
             rows = cursor.fetchmany(LOAD_CHUNK)
@@ -437,15 +525,15 @@ class KnowledgeStore:
                 break
             ids, vectors = zip(*rows)
             try:
-                if any(len(v) != 8 * width for v in vectors):
+                if set(map(len, vectors)) != {8 * width}:
                     raise TypeError
-                values = np.frombuffer(b''.join(vectors), dtype='<f8').reshape(len(rows), width)
             except TypeError:  # a missing or foreign vector
                 bad = next(i for i, v in zip(ids, vectors)
                            if not isinstance(v, bytes) or len(v) != 8 * width)
                 raise KnowledgeError(f'stored task {bad} has a malformed vector') from None
-            finite = np.isfinite(values).all(axis=1)
-            if not finite.all():
+            values = np.frombuffer(b''.join(vectors), dtype='<f8').reshape(len(rows), width)
+            if not np.isfinite(values).all():
+                finite = np.isfinite(values).all(axis=1)
                 raise KnowledgeError(f'stored task {ids[int(np.argmin(finite))]} is not '
                                      'finite')
             group.append(ids, values[:, :goal_dim], values[:, goal_dim:])
@@ -604,8 +692,10 @@ class KnowledgeStore:
         if not Path(path).is_file():
             raise KnowledgeError(f'no knowledge database at {path}')
         source = KnowledgeStore._open(str(path))
-        try:
-            tasks = self._read_tasks(source)  # all validated before anything is replaced
+        try:  # all validated before anything is replaced
+            if source.execute('PRAGMA user_version').fetchone()[0] >= 2:
+                self._read_index(source)
+            tasks = self._read_tasks(source)
         finally:
             source.close()
         self._insert(tasks, replace=True)
@@ -637,7 +727,7 @@ class KnowledgeStore:
                  'mean_cost': r[4], 'mean_trials': r[5]} for r in rows]
 
     def index_bytes(self):
-        """Memory held by the arrays of the in-memory index [bytes] (the k-d trees aside)."""
+        """Memory held by the arrays of the in-memory index [bytes] (the grids aside)."""
         return sum(g.nbytes() for g in self._groups.values())
 
     def query(self, robot, structure, q0, qd0, goal, weighting='idw', neighbours=8):
@@ -645,7 +735,7 @@ class KnowledgeStore:
 
         Learned tasks of the same class on other structures are transformed with P_AB (only
         the neighbours used). The k nearest are the k nearest of the k found in each
-        structure's group (its k-d tree and its recent tasks).
+        structure's group (its grid and its recent tasks).
         """
         if weighting not in WEIGHTINGS:
             raise ValueError(f'weighting must be one of {WEIGHTINGS}, got {weighting!r}')
