@@ -458,8 +458,9 @@ class KnowledgeStore:
                 for row in rows:
                     task = cls._row_to_task(row)
                     vector = cls._vector(task)
-                    updates.append((cls._group_id(connection, task, groups), vector,
-                                    cls._checksum(row[1:], vector), task.task_id))
+                    group_id = cls._group_id(connection, task, task.class_key, groups)
+                    updates.append((group_id, vector, cls._checksum(row[1:], vector),
+                                    task.task_id))
                 connection.executemany('UPDATE tasks SET group_id = ?, vector = ?, checksum = ? '
                                        'WHERE id = ?', updates)
             connection.execute(f'PRAGMA user_version = {SCHEMA_VERSION}')
@@ -576,48 +577,58 @@ class KnowledgeStore:
             raise KnowledgeError(f'stored task {task_id}: its vector disagrees with its record')
         return task
 
-    def _index(self, task):
-        """Add ``task`` to its group of the in-memory index."""
-        key = (task.class_key, task.structure, len(task.goal))
-        group = self._groups.get(key)
-        if group is None:
-            group = self._groups[key] = _Group(task.structure, len(task.goal))
-        group.append([task.task_id], task.goal, task.theta)
-        return group
+    def _index(self, inserted):
+        """Append inserted tasks ({group key: (ids, vectors)}) to their groups of the
+        in-memory index; returns those groups."""
+        groups = []
+        for key, (ids, vectors) in inserted.items():
+            _, structure, goal_dim = key
+            group = self._groups.get(key)
+            if group is None:
+                group = self._groups[key] = _Group(structure, goal_dim)
+            values = np.frombuffer(b''.join(vectors), dtype='<f8').reshape(len(ids), -1)
+            group.append(ids, values[:, :goal_dim], values[:, goal_dim:])
+            groups.append(group)
+        return groups
 
     # ------------------------------------------------------------- writes
     def add(self, task):
         """Store ``task`` in its own committed transaction; returns its id."""
-        self._insert([task])
-        self._index(task).refresh()
+        group, = self._index(self._insert([task]))
+        group.refresh()
         return task.task_id
 
     def add_many(self, tasks):
-        """Store many tasks (any iterable) in one transaction (bulk loading)."""
-        for task in self._insert(tasks):
-            self._index(task)
+        """Store many tasks (any iterable, consumed one at a time) in one transaction (bulk
+        loading)."""
+        self._index(self._insert(tasks))
 
     def _insert(self, tasks, replace=False):
         """Insert ``tasks`` in one transaction (after deleting every stored task when
-        ``replace``), setting their ids; returns them."""
-        inserted = []
+        ``replace``), setting their ids; returns their ids and vectors per group key."""
+        inserted = {}
         with self._transaction():
             if replace:
                 self._connection.execute('DELETE FROM tasks')
                 self._connection.execute('DELETE FROM task_groups')
             groups = {}  # rolled back with the transaction
             for task in tasks:
+                class_key = task.class_key
                 record, vector = self._record(task), self._vector(task)
-                row = (task.class_key, self._group_id(self._connection, task, groups),
+                row = (class_key, self._group_id(self._connection, task, class_key, groups),
                        *record, vector, self._checksum(record, vector))
                 task.task_id = self._connection.execute(_INSERT, row).lastrowid
-                inserted.append(task)
+                ids, vectors = inserted.setdefault(
+                    (class_key, task.structure, len(task.goal)), ([], []))
+                ids.append(task.task_id)
+                vectors.append(vector)
         return inserted
 
     @staticmethod
-    def _group_id(connection, task, known):
-        """The task_groups id of ``task``'s group (created when new); ``known`` caches them."""
-        key = (task.class_key, json.dumps(task.structure.as_dict()), len(task.goal))
+    def _group_id(connection, task, class_key, known):
+        """The task_groups id of ``task``'s group (``class_key``: its class), created when
+        new; ``known`` caches them."""
+        key = (class_key, json.dumps(task.structure.as_dict()), len(task.goal))
         if key not in known:
             connection.execute('INSERT OR IGNORE INTO task_groups (class_key, structure, '
                                'goal_dim) VALUES (?, ?, ?)', key)
