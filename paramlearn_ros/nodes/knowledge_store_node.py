@@ -50,8 +50,10 @@ class KnowledgeStoreNode(Node):
             raise ValueError(f'weighting must be one of {WEIGHTINGS}, got {self.weighting!r}')
         if self.neighbours < 0:
             raise ValueError('neighbours must be >= 0')
+        started = time.perf_counter()
         self.store = KnowledgeStore(  # raises KnowledgeError, never overwrites
             self.database, max_structure_size=self.checks.max_structure_size)
+        loaded_s = time.perf_counter() - started
         if self.store.unindexed:
             self.get_logger().warning(f'{self.store.unindexed} stored tasks on structures '
                                       'beyond max_structure_size are not used')
@@ -65,8 +67,9 @@ class KnowledgeStoreNode(Node):
         self.create_service(Trigger, 'knowledge_store/load', self.on_load)
         self.create_service(Trigger, 'knowledge_store/summary', self.on_summary)
         self.get_logger().info(
-            f'{self._count()} learned tasks of {s.knowledge_key} in {self.database}; serving '
-            f'{s.knowledge_key} with {s.structure.key}')
+            f'{self._count()} learned tasks of {s.knowledge_key} in {self.database} (index of '
+            f'{self.store.count()} tasks, {self.store.index_bytes() / 2 ** 20:.1f} MiB, loaded '
+            f'in {loaded_s:.2f} s); serving {s.knowledge_key} with {s.structure.key}')
 
     def on_query(self, request, response):
         s = self.setup
