@@ -47,7 +47,9 @@ class LearnerClient:
     def __init__(self, namespace='', name='paramlearn_client'):
         self.context = Context()
         rclpy.init(context=self.context)
-        self.node = rclpy.create_node(name, namespace=namespace or None, context=self.context)
+        # no parameter services: 12 endpoints fewer for every node to discover
+        self.node = rclpy.create_node(name, namespace=namespace or None, context=self.context,
+                                      start_parameter_services=False)
         self.executor = fast_executor(self.context)
         self.executor.add_node(self.node)
         self.ids = StampSequence(self.node.get_clock())

@@ -9,6 +9,8 @@ the base frame); the ground truth ``simulator/ground_truth`` (PointStamped true 
 for benchmarks and tests: no learner reads it); then
 ``simulator/status`` (DiagnosticArray: ok, limit warnings, or the reason a trial was
 rejected). With ``real_time`` the motion is replayed on ``joint_states`` at its own pace.
+The feedforward is taken and the three replies are published serialized, read and written
+in bulk (:mod:`.cdr`); the status signs the digests of those bytes (:mod:`.trial_auth`).
 """
 
 import time
