@@ -104,3 +104,27 @@ def test_load_part_reports_one_final_status_per_goal_and_every_query(tmp_path):
     assert targets['burst_goals_without_one_final_status'] == {'measured': 0, 'target': 0,
                                                                'met': True}
     assert targets['load_query_p99_ms']['measured'] == load['queries']['p99_ms']
+
+
+def test_store_sizes_run_the_query_part_at_each_size_and_plot_them(tmp_path):
+    parser = argparse.ArgumentParser()
+    bench_ros.add_arguments(parser)
+    args = parser.parse_args(['--json', str(tmp_path / 'ros.json'), '--parts', 'query',
+                              '--store-sizes', '200,50', '--queries', '5', '--plots',
+                              str(tmp_path / 'plots'), '--work-dir', str(tmp_path / 'work')])
+    with ros_environment(4):
+        assert bench_ros.run(args) == 0
+    report = json.loads((tmp_path / 'ros.json').read_text())
+    scaling = report['store_scaling']
+    assert scaling['empty']['tasks'] == 0 and scaling['empty']['query_ms'] == {'count': 0}
+    assert [run['tasks'] for run in scaling['sizes']] == [50, 200]
+    for run in scaling['sizes']:
+        assert run['memory_per_task_B'] == pytest.approx(
+            1024 * (run['rss_kB'] - scaling['empty']['rss_kB']) / run['tasks'])
+        assert run['index_bytes_per_task'] == 8 * (2 + paper_setup().structure.dim + 1)
+        assert run['query_ms']['count'] == 5
+    assert report['query'] == scaling['sizes'][-1]  # the targets are judged at the largest
+    assert report['targets']['store_ready_s']['measured'] == \
+        scaling['sizes'][-1]['start_to_ready_s']
+    plot = tmp_path / 'plots' / 'store_scaling.png'
+    assert scaling['plot'] == str(plot) and plot.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
