@@ -37,7 +37,7 @@ from ..nodes.ros_messages import (DUPLICATE, FINAL_STATES, GOAL_QOS, SERVICE_QOS
 
 SPIN_STEP = 0.05  # [s] the longest spin while waiting for messages or answers
 GRAPH_POLL = 0.005  # [s] the period of checks of what discovery has matched
-RESEND_S = 0.5  # [s] a service request unanswered this long is sent again
+RESEND_S = 0.25  # [s] a service request unanswered this long is sent again
 KEPT_STATUSES = 100_000  # learner/status messages kept for send_goal and watchers
 
 
@@ -57,11 +57,25 @@ class LearnerClient:
         self.goal_pub = self.node.create_publisher(PointStamped, 'goal', GOAL_QOS)
         self.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status,
                                       STATUS_QOS)
-        self.action = ActionClient(self.node, LearnGoal, 'learn_goal')
-        self.query_client = self.node.create_client(QueryKnowledge, 'knowledge_store/query',
-                                                    qos_profile=SERVICE_QOS)
+        self._action = self._query_client = None  # made when first used: a command's
+        # client has only the endpoints it needs, and every node discovers fewer
         self._handle = self._result_future = self._feedback = self._result = None
         self._trials, self._final_seen = [], False
+
+    @property
+    def action(self):
+        """The learn_goal action client."""
+        if self._action is None:
+            self._action = ActionClient(self.node, LearnGoal, 'learn_goal')
+        return self._action
+
+    @property
+    def query_client(self):
+        """The client of the store's query service."""
+        if self._query_client is None:
+            self._query_client = self.node.create_client(
+                QueryKnowledge, 'knowledge_store/query', qos_profile=SERVICE_QOS)
+        return self._query_client
 
     def _on_status(self, message):
         status = status_fields(message)
@@ -98,11 +112,14 @@ class LearnerClient:
         """Wait until the learner and simulator subscribe to ``topics``, the store's query
         service (``store``) and the learn_goal action (``learner``) are up, and every
         subscription of ``arrivals`` (a bench's own) has matched its publisher."""
+        query_client = self.query_client if store else None
+        action = self.action if learner else None
+
         def ready():
             return (all(self.node.count_subscribers(self.node.resolve_topic_name(t)) > 0
                         for t in topics)
-                    and (not store or self.query_client.service_is_ready())
-                    and (not learner or self.action.server_is_ready())
+                    and (query_client is None or query_client.service_is_ready())
+                    and (action is None or action.server_is_ready())
                     and (arrivals is None or arrivals.heard()))
         if not self.spin_until(ready, timeout, GRAPH_POLL):
             raise RuntimeError(f'the system did not come up within {timeout:g} s')
@@ -280,7 +297,8 @@ class LearnerClient:
 
     def close(self):
         self.executor.shutdown()
-        self.action.destroy()
+        if self._action is not None:
+            self._action.destroy()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
 

@@ -13,6 +13,10 @@
   - max_blocking_time 1 s (default 0.1 s): a service answers a client whose response reader
     it has not matched yet by waiting up to this long for the match, then drops the answer
     ("client will not receive response"); a client sees the server before the server sees it.
+  - heartbeatPeriod 0.1 s (default 3 s): a reliable writer announces what a reader has not
+    acknowledged this often, so a sample the reader dropped (a request that came before the
+    server matched the client's writer, a reply lost in a full buffer) is sent again within
+    0.1 s, not 3 s. Heartbeats are sent only while samples are unacknowledged.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
@@ -53,5 +57,11 @@
         </max_blocking_time>
       </reliability>
     </qos>
+    <times>
+      <heartbeatPeriod>
+        <sec>0</sec>
+        <nanosec>100000000</nanosec>
+      </heartbeatPeriod>
+    </times>
   </data_writer>
 </profiles>
