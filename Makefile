@@ -15,16 +15,20 @@ PREFIX := $(abspath $(VENV))
 .PHONY: demo test lint bench clean interfaces rollout
 .DEFAULT_GOAL := rollout
 
-# The trial loop in C++ (paramlearn_ros/core/_rollout.cpp), built in place against the
-# Pinocchio, Eigen, boost.python and MuJoCo of the venv; rebuilt when its source changes.
+# The trial loop in C++ (paramlearn_ros/core/_rollout.cpp, ~10 s), built in place against the
+# Pinocchio, Eigen, boost.python (its converter registry) and MuJoCo of the venv; rebuilt when
+# its source changes.
 ROLLOUT := paramlearn_ros/core/_rollout.so
 SITE = $(shell $(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 PYINCLUDE = $(shell $(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["include"])')
 CMEEL = $(SITE)/cmeel.prefix
-ROLLOUT_FLAGS = -std=c++17 -O3 -DNDEBUG -fPIC -shared -w -DPINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION \
-	-DBOOST_MPL_LIMIT_LIST_SIZE=30 -DBOOST_MPL_LIMIT_VECTOR_SIZE=30 \
-	-DBOOST_MPL_CFG_NO_PREPROCESSED_HEADERS -DBOOST_FUSION_INVOKE_MAX_ARITY=12 \
-	-I$(CMEEL)/include -I$(CMEEL)/include/eigen3 -I$(SITE)/mujoco/include -I$(PYINCLUDE)
+# Baseline x86-64 code (no -march): Eigen's alignment must match the pin module's, and the
+# arithmetic pin.rnea / pin.aba's (test_rollout compares the trials to the Python loop).
+ROLLOUT_FLAGS = -std=c++17 -O3 -DNDEBUG -fPIC -shared -Wall -Wextra \
+	-DPINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION -DBOOST_MPL_LIMIT_LIST_SIZE=30 \
+	-DBOOST_MPL_LIMIT_VECTOR_SIZE=30 -DBOOST_MPL_CFG_NO_PREPROCESSED_HEADERS \
+	-DBOOST_FUSION_INVOKE_MAX_ARITY=12 -isystem $(CMEEL)/include -isystem $(CMEEL)/include/eigen3 \
+	-isystem $(SITE)/mujoco/include -isystem $(PYINCLUDE)
 ROLLOUT_LIBS = -L$(CMEEL)/lib -lpinocchio_default -lboost_python311 \
 	$(SITE)/mujoco/libmujoco.so.4.0.0 -Wl,-rpath,$(CMEEL)/lib -Wl,-rpath,$(SITE)/mujoco
 

@@ -1,4 +1,4 @@
-// The step loop of paramlearn_ros.core.simulation.simulate in C++ (boost.python).
+// The step loop of paramlearn_ros.core.simulation.simulate in C++ (a CPython extension).
 //
 // run(spec) integrates one trial in place in the numpy arrays of the dict ``spec`` (built by
 // simulation.simulate, which documents the equations): the controller's computed torque
@@ -7,24 +7,30 @@
 // and the velocity filter, and the plant: the explicit ABA step (eqn 2), the implicit Coulomb
 // step (Newton's method with a backtracking line search) or one mj_step of a MuJoCo model.
 // Every array operation keeps the order of the numpy expressions it replaces, so the trial
-// matches the Python loop to rounding. The GIL is released during the loop.
+// matches the Python loop to rounding. The GIL is released during the loop. The module is
+// plain CPython; boost.python's converter registry (filled by ``import pinocchio``) gives the
+// pinocchio::Model inside a pinocchio.Model, and MjModel/MjData._address the MuJoCo structs.
+
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
 
 #include <pinocchio/multibody.hpp>
 #include <pinocchio/algorithm/aba.hpp>
 #include <pinocchio/algorithm/rnea.hpp>
 
-#include <boost/python.hpp>
+#include <boost/python/converter/from_python.hpp>
+#include <boost/python/converter/registered.hpp>
 #include <mujoco/mujoco.h>
 
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
 #include <limits>
+#include <memory>
 #include <stdexcept>
 #include <string>
 #include <vector>
 
-namespace bp = boost::python;
 using Vector = Eigen::VectorXd;
 using Row = Eigen::Map<Vector>;
 
@@ -32,14 +38,61 @@ namespace {
 
 constexpr int MAX_NEWTON = 50;  // simulation.MAX_NEWTON
 
-// A C-contiguous float64 numpy array of a given shape, held for the call.
+// A Python error is set: return NULL to the interpreter.
+struct PythonError {};
+
+// A new reference, released at the end of the scope.
+class Owned {
+ public:
+  explicit Owned(PyObject *object) : object_(object) {
+    if (!object_) throw PythonError();
+  }
+  ~Owned() { Py_DECREF(object_); }
+  Owned(const Owned &) = delete;
+  Owned &operator=(const Owned &) = delete;
+  PyObject *get() const { return object_; }
+
+ private:
+  PyObject *object_;
+};
+
+// The item ``key`` of the dict ``spec`` (borrowed); KeyError if it is missing.
+PyObject *item(PyObject *spec, const char *key) {
+  PyObject *value = PyDict_GetItemString(spec, key);
+  if (!value) {
+    PyErr_Format(PyExc_KeyError, "spec lacks %s", key);
+    throw PythonError();
+  }
+  return value;
+}
+
+double number(PyObject *spec, const char *key) {
+  const double value = PyFloat_AsDouble(item(spec, key));
+  if (value == -1.0 && PyErr_Occurred()) throw PythonError();
+  return value;
+}
+
+long integer(PyObject *value) {
+  const long result = PyLong_AsLong(value);
+  if (result == -1 && PyErr_Occurred()) throw PythonError();
+  return result;
+}
+
+bool flag(PyObject *spec, const char *key) {
+  const int value = PyObject_IsTrue(item(spec, key));
+  if (value < 0) throw PythonError();
+  return value;
+}
+
+// A C-contiguous float64 array (numpy) of a given shape (cols < 0: a vector), held for the
+// call.
 class Array {
  public:
-  Array(const bp::object &array, const std::string &name, Py_ssize_t rows, Py_ssize_t cols,
+  Array(PyObject *array, const std::string &name, Py_ssize_t rows, Py_ssize_t cols,
         bool writable = false)
       : cols_(cols) {
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(array.ptr(), &view_, flags) != 0) bp::throw_error_already_set();
+    if (PyObject_GetBuffer(array, &view_, flags) != 0) throw PythonError();
     const bool matrix = cols >= 0;
     const bool shaped = view_.ndim == (matrix ? 2 : 1) && view_.shape[0] == rows &&
                         (!matrix || view_.shape[1] == cols);
@@ -63,9 +116,6 @@ class Array {
   Py_buffer view_;
   Py_ssize_t cols_;
 };
-
-// The item ``key`` of ``spec``, or None.
-bp::object item(const bp::dict &spec, const char *key) { return spec.get(key); }
 
 // sum(x * y) in index order.
 double dot(const Vector &x, const Vector &y) {
@@ -102,6 +152,27 @@ Vector log_cosh2(const Vector &y) {
 
 bool any_nonzero(const Vector &x) { return (x.array() != 0.0).any(); }
 
+// Pinocchio's algorithms on Eigen::Ref arguments: the instantiations libpinocchio_default
+// holds (extern templates), the very code pin.rnea and pin.aba run; other argument types
+// would instantiate them over the whole joint variant here (a minute of compile time).
+// Distinct names: argument-dependent lookup would prefer pinocchio's templates.
+using In = Eigen::Ref<const Vector>;
+
+const Vector &inverse_dynamics(const pinocchio::Model &model, pinocchio::Data &data,
+                               const In &q, const In &qd, const In &qdd) {
+  return pinocchio::rnea(model, data, q, qd, qdd);
+}
+
+const Vector &forward_dynamics(const pinocchio::Model &model, pinocchio::Data &data,
+                               const In &q, const In &qd, const In &tau) {
+  return pinocchio::aba(model, data, q, qd, tau);
+}
+
+const Vector &nonlinear_effects(const pinocchio::Model &model, pinocchio::Data &data,
+                                const In &q, const In &qd) {
+  return pinocchio::nonLinearEffects(model, data, q, qd);
+}
+
 // The plant's acceleration over a step with its Coulomb friction at the step's end velocity
 // (simulation's Coulomb step, backward Euler in the friction).
 class CoulombStep {
@@ -115,7 +186,7 @@ class CoulombStep {
                     const Vector *guess) {
     const double gain = h / velocity_;
     const Vector stiffness = gain * coulomb_;
-    const Vector holding = pinocchio::nonLinearEffects(model_, data_, q, qd);
+    const Vector holding = nonlinear_effects(model_, data_, q, qd);
     double tolerance = 1e-12 * (drive.cwiseAbs().maxCoeff() + holding.cwiseAbs().maxCoeff() +
                                 largest_);
     tolerance = tolerance * tolerance;
@@ -128,18 +199,18 @@ class CoulombStep {
     for (int iteration = 0; iteration < MAX_NEWTON; ++iteration) {
       const Vector slope = stiffness - stiffness.cwiseProduct(t).cwiseProduct(t);
       stiff_.armature = armature_ + slope;
-      const Vector target = pinocchio::aba(
+      const Vector target = forward_dynamics(
           stiff_, stiff_data_, q, qd, drive - coulomb_.cwiseProduct(t) + slope.cwiseProduct(a));
       Vector trial = target;
       double length = 1.0;
       while (true) {
-        const Vector torque = pinocchio::rnea(model_, data_, q, qd, trial);
+        const Vector torque = inverse_dynamics(model_, data_, q, qd, trial);
         const Vector y = y0 + gain * trial;
         t = tanh_of(y);
         new_residual = torque + coulomb_.cwiseProduct(t) - drive;
         if (dot(new_residual, new_residual) <= tolerance) return trial;
         if (!started) {
-          const Vector start = pinocchio::rnea(model_, data_, q, qd, a);
+          const Vector start = inverse_dynamics(model_, data_, q, qd, a);
           const Vector y_start = y0 + gain * a;
           residual = start + coulomb_.cwiseProduct(tanh_of(y_start)) - drive;
           potential = merit(a, start, y_start, holding, drive, gain);
@@ -188,7 +259,7 @@ struct Mujoco {
 
 // What the loop reads and writes, from the spec dict.
 struct Trial {
-  Trial(const bp::dict &spec, Py_ssize_t steps, Py_ssize_t n)
+  Trial(PyObject *spec, Py_ssize_t steps, Py_ssize_t n)
       : h(item(spec, "h"), "h", steps, -1),
         feedforward(item(spec, "feedforward"), "feedforward", steps, n),
         q_ref(item(spec, "q_ref"), "q_ref", steps + 1, n),
@@ -268,7 +339,7 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
           options.kd * (trial.qd_ref.row(k) - qd_k);
     else
       u = trial.feedforward.row(k);
-    tau = pinocchio::rnea(controller.model, controller.data, q_k, qd_k, u);  // eqn 16
+    tau = inverse_dynamics(controller.model, controller.data, q_k, qd_k, u);  // eqn 16
     if (controller.rubs) tau = tau + controller.viscous.cwiseProduct(qd_k);
     if (controller.sticks)
       for (Eigen::Index j = 0; j < n; ++j)
@@ -325,7 +396,7 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
       if (k) last = trial.qdd.row(k - 1);
       qdd = plant->step(q, qd, drive, h, k ? &last : nullptr);
     } else {
-      qdd = pinocchio::aba(plant->model, plant->data, q, qd, drive);  // eqn 2
+      qdd = forward_dynamics(plant->model, plant->data, q, qd, drive);  // eqn 2
     }
     trial.qdd.row(k) = qdd;
     const double half = 0.5 * h * h;
@@ -334,70 +405,84 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
   }
 }
 
-Vector vector_of(const bp::object &array, const char *name, Py_ssize_t n) {
+Vector vector_of(PyObject *array, const char *name, Py_ssize_t n) {
   return Array(array, name, n, -1).vector();
 }
 
-const pinocchio::Model &model_of(const bp::object &value, const char *name) {
-  bp::extract<const pinocchio::Model &> model(value);
-  if (!model.check())
-    throw std::invalid_argument(std::string(name) + ": expected a pinocchio.Model");
-  return model();
+const pinocchio::Model &model_of(PyObject *value, const char *name) {
+  void *model = boost::python::converter::get_lvalue_from_python(
+      value, boost::python::converter::registered<pinocchio::Model>::converters);
+  if (!model) throw std::invalid_argument(std::string(name) + ": expected a pinocchio.Model");
+  return *static_cast<const pinocchio::Model *>(model);
 }
 
-// One trial (see the top of the file); returns None, the arrays filled in.
-void run(const bp::dict &spec) {
-  const Py_ssize_t steps = bp::extract<Py_ssize_t>(spec["steps"]);
-  const Py_ssize_t n = bp::extract<Py_ssize_t>(spec["n"]);
+// The raw pointer of a MuJoCo binding object (its ``_address``).
+void *address_of(PyObject *engine, const char *name) {
+  Owned binding(PyObject_GetAttrString(engine, name));
+  Owned address(PyObject_GetAttrString(binding.get(), "_address"));
+  void *pointer = PyLong_AsVoidPtr(address.get());
+  if (!pointer) {
+    if (!PyErr_Occurred())
+      PyErr_Format(PyExc_ValueError, "mujoco: the %s is not allocated", name);
+    throw PythonError();
+  }
+  return pointer;
+}
+
+// One trial (see the top of the file); the arrays of spec are filled in.
+void run(PyObject *spec) {
+  if (!PyDict_Check(spec)) throw std::invalid_argument("spec must be a dict");
+  const Py_ssize_t steps = integer(item(spec, "steps"));
+  const Py_ssize_t n = integer(item(spec, "n"));
   if (steps < 1 || n < 1) throw std::invalid_argument("steps and n must be >= 1");
   Trial trial(spec, steps, n);
-  Options options{bp::extract<double>(spec["kp"]), bp::extract<double>(spec["kd"]),
-                  bp::extract<double>(spec["coulomb_velocity"]),
-                  bp::extract<double>(spec["filter_omega"]), bp::extract<bool>(spec["feedback"]),
-                  bp::extract<bool>(spec["saturate"]), bp::extract<long>(spec["delay"])};
-  const pinocchio::Model &c_model = model_of(spec["controller"], "controller");
+  const Options options{number(spec, "kp"), number(spec, "kd"),
+                        number(spec, "coulomb_velocity"), number(spec, "filter_omega"),
+                        flag(spec, "feedback"), flag(spec, "saturate"),
+                        integer(item(spec, "delay"))};
+  if (options.delay < 0) throw std::invalid_argument("delay must be >= 0");
+  const pinocchio::Model &c_model = model_of(item(spec, "controller"), "controller");
   if (c_model.nq != n || c_model.nv != n)
     throw std::invalid_argument("the controller must have n joints");
-  Controller controller(c_model, vector_of(spec["c_viscous"], "c_viscous", n),
-                        vector_of(spec["c_coulomb"], "c_coulomb", n));
+  Controller controller(c_model, vector_of(item(spec, "c_viscous"), "c_viscous", n),
+                        vector_of(item(spec, "c_coulomb"), "c_coulomb", n));
   std::unique_ptr<Plant> plant;
   std::unique_ptr<Mujoco> mujoco;
-  if (!item(spec, "mujoco").is_none()) {  // a true_robot.MujocoPlant
-    const bp::object engine = spec["mujoco"];
-    mujoco.reset(new Mujoco{
-        reinterpret_cast<mjModel *>(
-            bp::extract<std::uintptr_t>(engine.attr("model").attr("_address"))()),
-        reinterpret_cast<mjData *>(
-            bp::extract<std::uintptr_t>(engine.attr("data").attr("_address"))()),
-        {}, Vector()});
-    const bp::object dofs = engine.attr("dofs");
-    if (bp::len(dofs) != n) throw std::invalid_argument("mujoco: expected n dofs");
+  PyObject *engine = item(spec, "mujoco");
+  if (engine != Py_None) {  // a true_robot.MujocoPlant
+    mujoco.reset(new Mujoco{static_cast<mjModel *>(address_of(engine, "model")),
+                            static_cast<mjData *>(address_of(engine, "data")), {}, Vector()});
+    Owned dofs(PySequence_Fast(Owned(PyObject_GetAttrString(engine, "dofs")).get(),
+                               "mujoco: dofs must be a sequence"));
+    if (PySequence_Fast_GET_SIZE(dofs.get()) != n)
+      throw std::invalid_argument("mujoco: expected n dofs");
     for (Py_ssize_t j = 0; j < n; ++j) {
-      const int dof = bp::extract<int>(dofs[j]);
+      const long dof = integer(PySequence_Fast_GET_ITEM(dofs.get(), j));
       if (dof < 0 || dof >= mujoco->model->nv || dof >= mujoco->model->nq)
         throw std::invalid_argument("mujoco: a dof index is out of range");
-      mujoco->dofs.push_back(dof);
+      mujoco->dofs.push_back(static_cast<int>(dof));
     }
-    const Vector coulomb = vector_of(engine.attr("coulomb"), "mujoco coulomb", n);
-    if (any_nonzero(coulomb)) mujoco->coulomb = coulomb;
+    Owned coulomb(PyObject_GetAttrString(engine, "coulomb"));
+    const Vector friction = vector_of(coulomb.get(), "mujoco coulomb", n);
+    if (any_nonzero(friction)) mujoco->coulomb = friction;
   } else {
-    const pinocchio::Model &p_model = model_of(spec["plant"], "plant");
+    const pinocchio::Model &p_model = model_of(item(spec, "plant"), "plant");
     if (p_model.nq != n || p_model.nv != n)
       throw std::invalid_argument("the plant must have n joints");
-    const Vector coulomb = vector_of(spec["p_coulomb"], "p_coulomb", n);
+    const Vector coulomb = vector_of(item(spec, "p_coulomb"), "p_coulomb", n);
     if ((coulomb.array() < 0).any())
       throw std::invalid_argument("Coulomb friction must be >= 0 [N m]");
-    plant.reset(new Plant(p_model, vector_of(spec["p_viscous"], "p_viscous", n), coulomb,
-                          options.velocity));
+    plant.reset(new Plant(p_model, vector_of(item(spec, "p_viscous"), "p_viscous", n),
+                          coulomb, options.velocity));
   }
   std::unique_ptr<Array> encoder_noise, q_meas, qd_meas, lag;
-  if (!item(spec, "encoder_noise").is_none()) {
-    encoder_noise.reset(new Array(spec["encoder_noise"], "encoder_noise", steps + 1, n));
-    q_meas.reset(new Array(spec["q_meas"], "q_meas", steps + 1, n, true));
-    qd_meas.reset(new Array(spec["qd_meas"], "qd_meas", steps + 1, n, true));
+  if (item(spec, "encoder_noise") != Py_None) {
+    encoder_noise.reset(new Array(item(spec, "encoder_noise"), "encoder_noise", steps + 1, n));
+    q_meas.reset(new Array(item(spec, "q_meas"), "q_meas", steps + 1, n, true));
+    qd_meas.reset(new Array(item(spec, "qd_meas"), "qd_meas", steps + 1, n, true));
   }
-  if (!item(spec, "lag").is_none()) lag.reset(new Array(spec["lag"], "lag", steps, -1));
-  const Vector held = vector_of(spec["held"], "held", n);
+  if (item(spec, "lag") != Py_None) lag.reset(new Array(item(spec, "lag"), "lag", steps, -1));
+  const Vector held = vector_of(item(spec, "held"), "held", n);
   std::string error;
   bool diverged = false;
   Py_BEGIN_ALLOW_THREADS
@@ -413,18 +498,35 @@ void run(const bp::dict &spec) {
   Py_END_ALLOW_THREADS
   if (!error.empty()) {
     PyErr_SetString(diverged ? PyExc_FloatingPointError : PyExc_RuntimeError, error.c_str());
-    bp::throw_error_already_set();
+    throw PythonError();
   }
 }
 
-void translate(const std::invalid_argument &exception) {
-  PyErr_SetString(PyExc_ValueError, exception.what());
+PyObject *run_trial(PyObject *, PyObject *spec) {
+  try {
+    run(spec);
+  } catch (const PythonError &) {
+    return nullptr;
+  } catch (const std::invalid_argument &exception) {
+    PyErr_SetString(PyExc_ValueError, exception.what());
+    return nullptr;
+  } catch (const std::exception &exception) {
+    PyErr_SetString(PyExc_RuntimeError, exception.what());
+    return nullptr;
+  }
+  Py_RETURN_NONE;
 }
+
+PyMethodDef methods[] = {
+    {"run", run_trial, METH_O,
+     "run(spec): integrate one trial in place in the arrays of the dict spec "
+     "(see simulation.simulate)."},
+    {nullptr, nullptr, 0, nullptr}};
+
+PyModuleDef module = {PyModuleDef_HEAD_INIT, "_rollout",
+                      "The simulator's step loop (paramlearn_ros.core.simulation).", -1,
+                      methods, nullptr, nullptr, nullptr, nullptr};
 
 }  // namespace
 
-BOOST_PYTHON_MODULE(_rollout) {
-  bp::register_exception_translator<std::invalid_argument>(&translate);
-  bp::def("run", &run, bp::arg("spec"),
-          "Integrate one trial in place in the arrays of spec (see simulation.simulate).");
-}
+PyMODINIT_FUNC PyInit__rollout() { return PyModule_Create(&module); }
