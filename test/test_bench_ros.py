@@ -53,8 +53,11 @@ def report(tmp_path_factory):
     return json.loads((directory / 'ros.json').read_text())
 
 
-def test_round_trip_report_is_consistent(report):
-    trip = report['round_trip']
+@pytest.mark.parametrize('part, scenario',
+                         [('round_trip', 'model'), ('round_trip_mujoco', 'mujoco')])
+def test_round_trip_report_is_consistent(report, part, scenario):
+    trip = report[part]
+    assert trip['scenario'] == scenario
     assert trip['round_trip_ms']['count'] == 5
     assert trip['knots'] == 101 and trip['record_points'] == 101  # 10 ms knots and record
     assert trip['round_trip_ms']['p90'] >= trip['round_trip_ms']['median'] > 0
@@ -76,12 +79,33 @@ def test_query_report_counts_the_store_and_its_index(report):
 def test_targets_name_what_was_measured(report):
     targets = report['targets']
     assert set(targets) == {'round_trip_median_ms', 'real_time_factor_median',
+                            'round_trip_mujoco_median_ms', 'real_time_factor_mujoco_median',
                             'query_median_ms', 'query_p99_ms', 'store_rss_MiB', 'store_ready_s'}
     assert targets['store_rss_MiB']['measured'] == report['query']['rss_kB'] / 1024
-    for check in targets.values():
+    assert targets['real_time_factor_mujoco_median']['measured'] == \
+        report['round_trip_mujoco']['real_time_factor']['median']
+    for name, check in targets.items():
         assert check['met'] == (check['measured'] >= check['target']
-                                if check is targets['real_time_factor_median']
+                                if name.startswith('real_time_factor')
                                 else check['measured'] <= check['target'])
+
+
+def test_cli_part_times_each_command_against_its_targets(tmp_path):
+    parser = argparse.ArgumentParser()
+    bench_ros.add_arguments(parser)
+    args = parser.parse_args(['--json', str(tmp_path / 'cli.json'), '--parts', 'cli',
+                              '--cli-runs', '2', '--work-dir', str(tmp_path / 'work')])
+    with ros_environment(4):
+        assert bench_ros.run(args) == 0
+    report = json.loads((tmp_path / 'cli.json').read_text())
+    for part in ('goal_wait', 'query', 'help'):
+        timing = report['cli'][part]
+        assert len(timing['runs']) == 2 and timing['min_s'] <= timing['median_s'] \
+            <= timing['max_s']
+    assert set(report['targets']) == {'cli_goal_wait_median_s', 'cli_goal_wait_max_s',
+                                      'cli_query_median_s', 'cli_query_max_s'}
+    check = report['targets']['cli_query_max_s']
+    assert check['measured'] == report['cli']['query']['max_s'] and check['target'] == 1.0
 
 
 def test_load_part_reports_one_final_status_per_goal_and_every_query(tmp_path):

@@ -5,7 +5,9 @@ Parts (``--parts``, all by default):
 - ``round_trip`` — the trial round trip learner -> simulator -> learner: a client builds the
   feedforward of a theta as the learner does (knots every ``feedforward_period``), publishes
   it and waits for ``endpoint``, ``trial_state`` and ``trial_record``; also the simulator's
-  real-time factor from ``simulator/status`` (``sim_s``).
+  real-time factor from ``simulator/status`` (``sim_s``). Once per engine of ``--engines``:
+  ``pinocchio`` (the model as the true robot) and ``mujoco`` (the ``mujoco`` scenario of
+  ``config/scenarios.yaml``), reported as ``round_trip`` and ``round_trip_mujoco``.
 - ``goals`` — goals through the whole system (learner, store, simulator; optionally a
   mismatched ``--scenario`` so that goals need several trials): per trial the time from the
   learner's feedforward to its status for that trial, per goal the wall time.
@@ -21,6 +23,8 @@ Parts (``--parts``, all by default):
   at once, then ``--load-rate`` goals/s for ``--load-seconds`` (each goal must get exactly
   one final status: converged, or rejected when the queue is full), then as many queries/s
   on the query service for as long (latency; none may go unanswered).
+- ``cli`` — :mod:`.bench_cli`: ``paramlearn goal X Y --wait``, ``paramlearn query X Y`` and
+  ``paramlearn goal --help`` as new processes against a running system, ``--cli-runs`` each.
 - ``faults`` — :mod:`.bench_faults`: every malformed input kind refused with a reason, a
   soak of ``--soak`` goals (RSS growth of each node), SIGKILL of each node during a goal.
 
@@ -44,7 +48,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from .client import LearnerClient
-from . import bench_faults
+from . import bench_cli, bench_faults
 from .commands import System, scenario_parameters
 from ..core.paper_example import TABLE2_GOALS
 from ..core.knowledge import KnowledgeStore, LearnedTask
@@ -57,12 +61,18 @@ from ..nodes.ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_
 from ..core.setup_config import build_setup, node_parameters
 from ..core.simulation import reference_from_theta
 
-PARTS = ('round_trip', 'goals', 'demo', 'query', 'load', 'faults')
-TARGETS = {'round_trip_median_ms': 30.0, 'real_time_factor_median': 50.0, 'demo_s': 60.0,
+PARTS = ('round_trip', 'goals', 'demo', 'query', 'load', 'cli', 'faults')
+ENGINES = {'pinocchio': '', 'mujoco': 'mujoco'}  # engine -> scenario of the round trip
+TARGETS = {'round_trip_median_ms': 5.0, 'real_time_factor_median': 500.0,
+           'round_trip_mujoco_median_ms': 5.0, 'real_time_factor_mujoco_median': 500.0,
+           'demo_s': 60.0,
            'query_median_ms': 10.0, 'query_p99_ms': 2.0, 'store_rss_MiB': 300.0,
            'store_ready_s': 3.0,
            'burst_goals_without_one_final_status': 0, 'stream_goals_without_one_final_status': 0,
-           'load_query_p99_ms': 5.0, 'load_queries_unanswered': 0}
+           'load_query_p99_ms': 5.0, 'load_queries_unanswered': 0,
+           **{f'cli_{name}': value for name, value in bench_cli.TARGETS.items()}}
+# the round trip of a spatial arm (Panda, UR5): its own target, its real-time factor not judged
+SPATIAL_ROUND_TRIP_MS = 10.0
 REPLY_TIMEOUT = 10.0  # [s]
 
 
@@ -72,6 +82,10 @@ def add_arguments(parser):
     parser.add_argument('--parts', default=','.join(PARTS),
                         help=f'comma-separated subset of {", ".join(PARTS)}')
     parser.add_argument('--trials', type=int, default=50, help='round trips measured')
+    parser.add_argument('--engines', default=','.join(ENGINES),
+                        help=f'comma-separated engines of the round trip ({", ".join(ENGINES)})')
+    parser.add_argument('--cli-runs', type=int, default=10,
+                        help='runs of each command of the cli part')
     parser.add_argument('--scenario', default='mild',
                         help="true-robot scenario of the goals part ('' for the model)")
     parser.add_argument('--store-size', type=int, default=100_000,
@@ -161,15 +175,17 @@ def _parse_replies(arrivals, key, joint_names):
     return record_from_bytes(arrivals.messages['record'][key], joint_names)
 
 
-def round_trip(config, trials, log_dir, warm_up=3):
-    """Trial round trips against a simulator node, as the learner runs them."""
+def round_trip(config, trials, log_dir, scenario='', warm_up=3):
+    """Trial round trips against a simulator node (true robot: the named ``scenario``), as
+    the learner runs them."""
     learner = node_parameters(config, 'learner')
     setup = build_setup(learner)
     period = float(learner.get('feedforward_period', 0.01))
     theta0 = np.asarray(learner.get('initial_theta', np.zeros(setup.structure.dim)), float)
     problem = setup.problem(setup.robot.fk(setup.q0))  # the goal plays no part in a trial
     rng = np.random.default_rng(0)
-    system = System(config, log_dir=log_dir).start(['simulator'])
+    system = System(config, {'simulator': scenario_parameters(scenario)},
+                    log_dir=log_dir).start(['simulator'])
     rows = []
     try:
         with LearnerClient(name='bench_round_trip') as client:
@@ -207,8 +223,8 @@ def round_trip(config, trials, log_dir, warm_up=3):
         system.stop()
     duration = setup.structure.T
     factors = [duration / r['sim_s'] for r in rows]
-    return {'T_s': duration, 'step_s': float(node_parameters(config, 'simulator')
-                                             .get('step', 0.001)),
+    return {'scenario': scenario or 'model', 'T_s': duration,
+            'step_s': float(node_parameters(config, 'simulator').get('step', 0.001)),
             'feedforward_period_s': period, 'knots': rows[0]['knots'],
             'record_points': rows[0]['record_points'],
             'round_trip_ms': statistics([r['round_trip_ms'] for r in rows]),
@@ -484,10 +500,20 @@ def _query_stream(client, goal, rate, seconds, seed):
 
 # ----------------------------------------------------------------------- run
 def _targets(report):
-    checks = {}
-    if 'round_trip' in report:
-        checks['round_trip_median_ms'] = report['round_trip']['round_trip_ms']['median']
-        checks['real_time_factor_median'] = report['round_trip']['real_time_factor']['median']
+    checks, targets = {}, dict(TARGETS)
+    planar = report.get('robot_name') == 'planar4'
+    for engine in ENGINES:
+        part = _round_trip_part(engine)
+        if part not in report:
+            continue
+        suffix = '' if engine == 'pinocchio' else f'_{engine}'
+        name = f'round_trip{suffix}_median_ms'
+        checks[name] = report[part]['round_trip_ms']['median']
+        if not planar:
+            targets[name] = SPATIAL_ROUND_TRIP_MS
+        else:
+            checks[f'real_time_factor{suffix}_median'] = \
+                report[part]['real_time_factor']['median']
     if 'demo' in report:
         checks['demo_s'] = report['demo']['wall_s']
     if 'query' in report:
@@ -504,10 +530,27 @@ def _targets(report):
             load_report['stream']['without_one_final_status']
         checks['load_query_p99_ms'] = load_report['queries']['p99_ms']
         checks['load_queries_unanswered'] = load_report['queries']['unanswered']
-    return {name: {'measured': value, 'target': TARGETS[name],
-                   'met': bool(value >= TARGETS[name] if name.startswith('real_time')
-                               else value <= TARGETS[name])}
+    if 'cli' in report:
+        for part in ('goal_wait', 'query'):
+            for name in bench_cli.TARGETS:
+                checks[f'cli_{part}_{name}'] = report['cli'][part][name]
+    return {name: {'measured': value, 'target': targets[_target_name(name)],
+                   'met': bool(value >= targets[_target_name(name)]
+                               if name.startswith('real_time')
+                               else value <= targets[_target_name(name)])}
             for name, value in checks.items()}
+
+
+def _target_name(check):
+    """The TARGETS entry of a check: the cli checks of both commands share theirs."""
+    for part in ('goal_wait_', 'query_'):
+        if check.startswith('cli_' + part):
+            return 'cli_' + check[len('cli_' + part):]
+    return check
+
+
+def _round_trip_part(engine):
+    return 'round_trip' if engine == 'pinocchio' else f'round_trip_{engine}'
 
 
 def run(args):
@@ -517,6 +560,11 @@ def run(args):
         raise ValueError(f'unknown parts {unknown}; choose from {PARTS}')
     if args.trials < 1 or args.queries < 1 or args.store_size < 1 or args.burst < 1:
         raise ValueError('--trials, --queries, --store-size and --burst must be >= 1')
+    engines = [e for e in args.engines.split(',') if e]
+    if not engines or set(engines) - set(ENGINES):
+        raise ValueError(f'--engines must name some of {", ".join(ENGINES)}')
+    if args.cli_runs < 1:
+        raise ValueError('--cli-runs must be >= 1')
     sizes = [int(size) for size in args.store_sizes.split(',')] if args.store_sizes else []
     if any(size < 1 for size in sizes):
         raise ValueError('--store-sizes must be positive')
@@ -527,10 +575,12 @@ def run(args):
         work.mkdir(parents=True, exist_ok=True)
         logs = work / 'logs'
         report = {'config': args.config, 'cpus': os.cpu_count(),
+                  'robot_name': node_parameters(args.config, 'simulator').get('robot_name'),
                   'load_average_before': os.getloadavg()}  # shared machines: read with these
-        if 'round_trip' in parts:
-            _progress('trial round trips')
-            report['round_trip'] = round_trip(args.config, args.trials, logs / 'round_trip')
+        for engine in engines if 'round_trip' in parts else ():
+            _progress(f'trial round trips ({engine})')
+            part = _round_trip_part(engine)
+            report[part] = round_trip(args.config, args.trials, logs / part, ENGINES[engine])
         if 'goals' in parts:
             _progress(f'goals end to end ({args.scenario or "model"})')
             report['goals'] = goals_end_to_end(args.config, args.scenario, TABLE2_GOALS,
@@ -554,6 +604,10 @@ def run(args):
                       f'queries/s for {args.load_seconds:g} s each')
             report['load'] = load(args.config, args.burst, args.load_rate, args.load_seconds,
                                   logs / 'load')
+        if 'cli' in parts:
+            _progress(f'command line: {args.cli_runs} runs of goal --wait, query and --help')
+            report['cli'] = bench_cli.measure(args.config, runs=args.cli_runs,
+                                              log_dir=logs / 'cli')
         if 'faults' in parts:
             _progress(f'faults: malformed inputs, a soak of {args.soak} goals, SIGKILL of '
                       'each node during a goal')
@@ -572,9 +626,11 @@ def _progress(text):
 
 
 def _print_summary(report):
-    if 'round_trip' in report:
-        r = report['round_trip']
-        print(f'trial round trip: median {r["round_trip_ms"]["median"]:.1f} ms, '
+    for part in map(_round_trip_part, ENGINES):
+        if part not in report:
+            continue
+        r = report[part]
+        print(f'trial round trip ({r["scenario"]}): median {r["round_trip_ms"]["median"]:.1f} ms, '
               f'p90 {r["round_trip_ms"]["p90"]:.1f} ms (build {r["build_ms"]["median"]:.1f}, '
               f'simulate {r["simulate_ms"]["median"]:.1f}, transport '
               f'{r["transport_ms"]["median"]:.1f}); simulator '
@@ -609,6 +665,11 @@ def _print_summary(report):
         print(f'load queries: {q["queries"]} at {r["stream"]["rate_per_s"]:g}/s, p99 '
               f'{q["p99_ms"]:.2f} ms (target < 5), median {q["latency_ms"].get("median", 0):.2f}'
               f' ms, {q["unanswered"]} unanswered (target 0)')
+    if 'cli' in report:
+        for part in ('goal_wait', 'query', 'help'):
+            r = report['cli'][part]
+            print(f'paramlearn {part}: median {r["median_s"]:.3f} s, min {r["min_s"]:.3f}, '
+                  f'max {r["max_s"]:.3f} over {len(r["runs"])} runs')
     if 'faults' in report:
         bench_faults.print_summary(report['faults'])
     _print_targets(report)
