@@ -170,6 +170,8 @@ def run(spec):
         qdd_all[k] = qdd
         q_all[k + 1] = q + h * qd + 0.5 * h * h * qdd
         qd_all[k + 1] = qd + h * qdd
+    spec['beyond'][:] = (np.sum(np.abs(demand) > effort, axis=0),
+                         np.sum((q_all[1:] < spec['lower']) | (q_all[1:] > spec['upper']), axis=0))
 
 
 @contextlib.contextmanager

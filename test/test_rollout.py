@@ -71,18 +71,24 @@ def test_delays_raw_velocities_and_mujoco_friction_run_as_the_python_loop(planar
     assert_same_trial(compiled, python)
 
 
-def test_a_controller_that_knows_the_friction_and_saturates_runs_as_the_python_loop(planar4):
+@pytest.mark.parametrize('scale, violations', [
+    (8.0, ['joint1: effort', 'joint2: effort']),  # beyond the 500 N m limits
+    (12.0, ['joint1: effort', 'joint2: effort', 'joint3: effort', 'joint4: effort',
+            'joint1: position'])])  # and outside +-2 pi
+def test_a_controller_that_knows_the_friction_and_saturates_runs_as_the_python_loop(
+        planar4, scale, violations):
     robot, problem, _ = planar4
     knowing = robot.with_friction([0.1, 0.2, 0.0, 0.3], [0.5, 0.0, 1.0, 0.2])
     plant = knowing.perturbed(1.1, 0.2, 0.05, 0.3)
-    violent = reference_from_theta(problem, 40 * THETA0, 0.01)  # beyond the 500 N m limits
+    violent = reference_from_theta(problem, scale * THETA0, 0.01)
     compiled, python = both(lambda: simulate(knowing, plant, violent, problem.q0, problem.qd0,
                                              kp=10.0, kd=5.0))
-    assert any('effort limit' in line for line in compiled.limit_violations)
+    assert [' '.join(line.split()[:2]) for line in compiled.limit_violations] == violations
     assert_same_trial(compiled, python)
-    unchecked = simulate(knowing, plant, violent, problem.q0, problem.qd0, check_limits=False)
+    unchecked = simulate(knowing, plant, violent, problem.q0, problem.qd0, kp=10.0, kd=5.0,
+                         check_limits=False)
     assert unchecked.limit_violations == []
-    assert np.max(np.abs(unchecked.record.tau)) > 500.0
+    assert np.max(np.abs(unchecked.record.tau)) > 500.0  # not saturated
 
 
 @pytest.mark.parametrize('scenario', [{}, {'mass_scale': 1.1, 'coulomb_friction': 0.5}])
@@ -124,7 +130,8 @@ def spec_of(planar4, **changes):
     spec = {'steps': steps, 'n': n, 'h': np.full(steps, 1e-3),
             'feedforward': np.zeros((steps, n)), 'q_ref': np.zeros((steps + 1, n)),
             'qd_ref': np.zeros((steps + 1, n)), 'kp': 0.0, 'kd': 0.0, 'feedback': False,
-            'effort': np.full(n, np.inf), 'saturate': False, 'controller': robot.model,
+            'effort': np.full(n, np.inf), 'saturate': False, 'lower': robot.lower,
+            'upper': robot.upper, 'beyond': np.zeros((2, n)), 'controller': robot.model,
             'coulomb_velocity': 0.01, 'c_viscous': np.zeros(n), 'c_coulomb': np.zeros(n),
             'q': q, 'qd': np.zeros_like(q), 'qdd': np.zeros((steps, n)),
             'tau': np.zeros((steps, n)), 'demand': np.zeros((steps, n)),

@@ -23,9 +23,7 @@
 #include <mujoco/mujoco.h>
 
 #include <cmath>
-#include <cstdint>
 #include <cstdio>
-#include <limits>
 #include <memory>
 #include <stdexcept>
 #include <string>
@@ -36,7 +34,7 @@ using Row = Eigen::Map<Vector>;
 
 namespace {
 
-constexpr int MAX_NEWTON = 50;  // simulation.MAX_NEWTON
+constexpr int MAX_NEWTON = 50;  // of the Coulomb step, then a FloatingPointError
 
 // A Python error is set: return NULL to the interpreter.
 struct PythonError {};
@@ -265,12 +263,18 @@ struct Trial {
         q_ref(item(spec, "q_ref"), "q_ref", steps + 1, n),
         qd_ref(item(spec, "qd_ref"), "qd_ref", steps + 1, n),
         effort(item(spec, "effort"), "effort", n, -1),
+        lower(item(spec, "lower"), "lower", n, -1),
+        upper(item(spec, "upper"), "upper", n, -1),
+        beyond(item(spec, "beyond"), "beyond", 2, n, true),
         q(item(spec, "q"), "q", steps + 1, n, true),
         qd(item(spec, "qd"), "qd", steps + 1, n, true),
         qdd(item(spec, "qdd"), "qdd", steps, n, true),
         tau(item(spec, "tau"), "tau", steps, n, true),
         demand(item(spec, "demand"), "demand", steps, n, true) {}
-  Array h, feedforward, q_ref, qd_ref, effort, q, qd, qdd, tau, demand;
+  Array h, feedforward, q_ref, qd_ref, effort, lower, upper;
+  Array beyond;  // per joint, the steps whose demand exceeds the effort limit (row 0) and
+                 // whose next position is outside [lower, upper] (row 1)
+  Array q, qd, qdd, tau, demand;
 };
 
 struct Options {
@@ -312,7 +316,9 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
   const double velocity = options.velocity;
   Vector first = trial.qd.row(0), second = first, applied = held;
   Vector raw(n), u(n), tau(n), drive(n), qdd(n), force(n), last(n);
-  const Row effort = trial.effort.vector();
+  const Row effort = trial.effort.vector(), lower = trial.lower.vector(),
+            upper = trial.upper.vector();
+  Row saturations = trial.beyond.row(0), outside = trial.beyond.row(1);
   for (Py_ssize_t k = 0; k < steps; ++k) {
     const double h = trial.h[k];
     const Row q = trial.q.row(k), qd = trial.qd.row(k);
@@ -345,6 +351,8 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
       for (Eigen::Index j = 0; j < n; ++j)
         tau[j] = tau[j] + controller.coulomb[j] * std::tanh(qd_k[j] / velocity);
     trial.demand.row(k) = tau;
+    for (Eigen::Index j = 0; j < n; ++j)
+      if (std::abs(tau[j]) > effort[j]) saturations[j] += 1.0;
     if (options.saturate) {
       for (Eigen::Index j = 0; j < n; ++j) {  // NaN stays NaN, as np.minimum
         if (tau[j] < -effort[j]) tau[j] = -effort[j];
@@ -386,22 +394,25 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
         qd_next[j] = data->qvel[mujoco->dofs[j]];
       }
       trial.qdd.row(k) = (qd_next - qd) / h;
-      continue;
-    }
-    if (plant->rubs)
-      drive = tau - plant->viscous.cwiseProduct(qd);
-    else
-      drive = tau;
-    if (plant->sticks) {
-      if (k) last = trial.qdd.row(k - 1);
-      qdd = plant->step(q, qd, drive, h, k ? &last : nullptr);
     } else {
-      qdd = forward_dynamics(plant->model, plant->data, q, qd, drive);  // eqn 2
+      if (plant->rubs)
+        drive = tau - plant->viscous.cwiseProduct(qd);
+      else
+        drive = tau;
+      if (plant->sticks) {
+        if (k) last = trial.qdd.row(k - 1);
+        qdd = plant->step(q, qd, drive, h, k ? &last : nullptr);
+      } else {
+        qdd = forward_dynamics(plant->model, plant->data, q, qd, drive);  // eqn 2
+      }
+      trial.qdd.row(k) = qdd;
+      const double half = 0.5 * h * h;
+      trial.q.row(k + 1) = q + h * qd + half * qdd;
+      trial.qd.row(k + 1) = qd + h * qdd;
     }
-    trial.qdd.row(k) = qdd;
-    const double half = 0.5 * h * h;
-    trial.q.row(k + 1) = q + h * qd + half * qdd;
-    trial.qd.row(k + 1) = qd + h * qdd;
+    const Row q_next = trial.q.row(k + 1);
+    for (Eigen::Index j = 0; j < n; ++j)
+      if (q_next[j] < lower[j] || q_next[j] > upper[j]) outside[j] += 1.0;
   }
 }
 

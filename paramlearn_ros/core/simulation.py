@@ -72,10 +72,12 @@ class Reference:
         on each knot interval, held constant before the first and after the last knot."""
         times = np.clip(np.asarray(times, dtype=float), self.t[0], self.t[-1])
         index = np.clip(np.searchsorted(self.t, times, side='right') - 1, 0, len(self.t) - 2)
-        h = (self.t[index + 1] - self.t[index])[:, None]
-        s = ((times - self.t[index])[:, None]) / h
-        q0, q1 = self.q[index], self.q[index + 1]
-        v0, v1 = self.qd[index] * h, self.qd[index + 1] * h
+        after = index + 1  # take: a row gather several times faster than fancy indexing
+        start = self.t.take(index)
+        h = (self.t.take(after) - start)[:, None]
+        s = ((times - start)[:, None]) / h
+        q0, q1 = self.q.take(index, axis=0), self.q.take(after, axis=0)
+        v0, v1 = self.qd.take(index, axis=0) * h, self.qd.take(after, axis=0) * h
         s2, s3 = s ** 2, s ** 3
         h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
         h01, h11 = -2 * s3 + 3 * s2, s3 - s2
@@ -233,6 +235,8 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         'feedforward': np.diff(qd_ref, axis=0) / h_all[:, None],
         'kp': float(kp), 'kd': float(kd), 'feedback': bool(kp != 0.0 or kd != 0.0),
         'effort': effort, 'saturate': bool(check_limits and np.any(np.isfinite(effort))),
+        'lower': _floats(plant.lower, n), 'upper': _floats(plant.upper, n),
+        'beyond': np.zeros((2, n)),  # steps beyond the effort and position limits
         'controller': controller.model, 'coulomb_velocity': COULOMB_VELOCITY,
         'c_viscous': _floats(controller.viscous_friction, n),
         'c_coulomb': _floats(controller.coulomb_friction, n),
@@ -271,20 +275,20 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         q_meas, qd_meas, qdd_meas = q_all, qd_all, qdd_all
     tau_meas = tau_all * (1.0 + torque_noise) if effects.torque_noise > 0 else tau_all
     saturated = outside = np.zeros(n, dtype=bool)
-    if check_limits:
-        saturated = np.any(np.abs(demand) > effort, axis=0)
-        outside = np.any((q_all[1:] < plant.lower) | (q_all[1:] > plant.upper), axis=0)
+    if check_limits:  # |demand| > effort, q_all[1:] outside [lower, upper]: counted in the loop
+        saturated, outside = spec['beyond'] > 0
     kept = np.arange(0, steps, record_every)
-    log_qdd, log_tau = qdd_meas[kept], tau_meas[kept]  # the last row repeats the one before
+    log_qdd, log_tau = qdd_meas.take(kept, axis=0), tau_meas.take(kept, axis=0)
+    # the last row repeats the one before
     log_qdd, log_tau = np.vstack([log_qdd, log_qdd[-1:]]), np.vstack([log_tau, log_tau[-1:]])
     kept = np.append(kept, steps)
-    log_q, log_qd = q_meas[kept], qd_meas[kept]
+    log_q, log_qd = q_meas.take(kept, axis=0), qd_meas.take(kept, axis=0)
     violations = [f'{plant.joint_names[j]}: effort limit {effort[j]:g} N m exceeded'
                   for j in np.flatnonzero(saturated)]
     violations += [f'{plant.joint_names[j]}: position left '
                    f'[{plant.lower[j]:g}, {plant.upper[j]:g}] rad'
                    for j in np.flatnonzero(outside)]
-    record = TrialRecord(times[kept], log_q, log_qd, log_qdd, log_tau)
+    record = TrialRecord(times.take(kept), log_q, log_qd, log_qdd, log_tau)
     q, qd = q_all[-1], qd_all[-1]
     true_tip = plant.tip_position(q)
     tip = true_tip + endpoint_noise if effects.endpoint_noise > 0 else true_tip
