@@ -17,7 +17,7 @@ PREFIX := $(abspath $(VENV))
 
 # The trial loop in C++ (paramlearn_ros/core/_rollout.cpp, ~10 s), built in place against the
 # Pinocchio, Eigen, boost.python (its converter registry) and MuJoCo of the venv; rebuilt when
-# its source changes.
+# its source changes or the venv is reinstalled.
 ROLLOUT := paramlearn_ros/core/_rollout.so
 SITE = $(shell $(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 PYINCLUDE = $(shell $(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["include"])')
@@ -56,7 +56,7 @@ interfaces:
 		-j 2 >> build/$(INTERFACES).log 2>&1 || { cat build/$(INTERFACES).log; false; }
 	cmake --install build/$(INTERFACES) >> build/$(INTERFACES).log
 
-$(ROLLOUT): paramlearn_ros/core/_rollout.cpp | $(VENV)/.installed
+$(ROLLOUT): paramlearn_ros/core/_rollout.cpp $(VENV)/.installed
 	$(CXX) $(ROLLOUT_FLAGS) $< -o $@.tmp $(ROLLOUT_LIBS) && mv $@.tmp $@
 
 rollout: $(ROLLOUT)
