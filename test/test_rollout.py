@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from core_fixtures import THETA0, paper_setup, spatial_setup
-from reference_simulation import reference_loop
+from reference_simulation import libm_tanh, reference_loop
 from paramlearn_ros.core import _rollout
 from paramlearn_ros.core.setup_config import node_parameters
 from paramlearn_ros.core.simulation import reference_from_theta, simulate
@@ -32,10 +32,10 @@ def assert_same_trial(compiled, reference, atol=1e-12):
     assert compiled.limit_violations == reference.limit_violations
 
 
-def both(function):
+def both(function, tanh=np.tanh):
     """(function() with the compiled loop, function() with the Python reference loop)."""
     compiled = function()
-    with reference_loop():
+    with reference_loop(tanh):
         reference = function()
     return compiled, reference
 
@@ -103,6 +103,25 @@ def test_the_panda_runs_as_the_python_loop(scenario):
         setup.robot, reference, problem.q0, problem.qd0, kp=float(simulator['kp']),
         kd=float(simulator['kd'])))
     assert_same_trial(compiled, python)
+
+
+def test_with_the_c_librarys_tanh_the_python_loop_is_the_compiled_one_exactly():
+    """Coulomb friction and a noisy encoder on the Panda: np.tanh's one-ulp differences from
+    the C library's reach the measured velocities and accelerations (backward differences of
+    the encoder over 1 ms: 4e-13 rad/s, 4e-10 rad/s^2), the true state stays within 2e-16 rad;
+    with the C library's tanh in the Python loop the trials are bit-identical."""
+    setup, _ = spatial_setup('panda.yaml')
+    scenario = {**load_scenarios()['severe_everything'], 'encoder_noise': 1e-5}
+    problem = setup.problem(setup.robot.fk(setup.q0) + np.array([0.1, 0.2, -0.1]))
+    theta = np.random.default_rng(1).normal(scale=0.3, size=problem.structure.size * 7)
+    reference = reference_from_theta(problem, theta, 0.01)
+    true_robot = TrueRobot.from_scenario(setup.robot, scenario)
+    compiled, python = both(lambda: true_robot.run(
+        setup.robot, reference, problem.q0, problem.qd0, kp=100.0, kd=20.0), tanh=libm_tanh)
+    assert_same_trial(compiled, python, atol=0.0)
+    np.testing.assert_allclose(compiled.true_q_final, both(lambda: true_robot.run(
+        setup.robot, reference, problem.q0, problem.qd0, kp=100.0, kd=20.0))[1].true_q_final,
+        rtol=0, atol=1e-15)
 
 
 def test_trials_in_threads_are_those_run_alone(planar4):
