@@ -485,3 +485,129 @@ def test_the_grid_finds_the_k_nearest_as_a_full_sort_does(points):
             assert len(found) == len(set(found.tolist())) == k
             np.testing.assert_array_equal(np.sort(d[found]), np.sort(d)[:k])
     assert sorted(grid.nearest(points[0], len(points))) == list(range(len(points)))
+
+
+# ------------------------------------------------- a revisit replaces its task
+class NaiveStore:
+    """The reference: per (class, structure, goal) the latest task, under the id the first
+    one got (float tuples: -0.0 == 0.0)."""
+
+    def __init__(self):
+        self.kept = {}
+
+    def add(self, task):
+        key = (task.class_key, task.structure, tuple(task.goal))
+        first = self.kept[key][0] if key in self.kept else task.task_id
+        self.kept[key] = (first, task)
+
+    def contents(self):
+        return sorted((first, {k: v for k, v in task.as_dict().items() if k != 'id'})
+                      for first, task in self.kept.values())
+
+    def query(self, goal, weighting, neighbours):
+        kept = sorted((first, task) for first, task in self.kept.values()
+                      if task.class_key == make_task(goal, THETAS[0]).class_key)
+        thetas = on_structure([task for _, task in kept], MONOMIAL3)
+        theta, used, _ = estimate(goal, [task.goal for _, task in kept], thetas, weighting,
+                                  neighbours)
+        return theta, [kept[i][0] for i in used]
+
+
+def stored_contents(store):
+    return sorted((t.task_id, {k: v for k, v in t.as_dict().items() if k != 'id'})
+                  for t in store.tasks())
+
+
+def assert_like_the_reference(store, reference, rng):
+    assert stored_contents(store) == reference.contents()
+    assert store.count() == len(reference.kept)
+    for goal in [first_task[1].goal for first_task in reference.kept.values()][::7] + list(
+            rng.uniform(-0.2, 2.2, size=(10, 2))):
+        for weighting, neighbours in (('idw', 8), ('nearest', 8), ('idw', 0)):
+            answer = store.query('planar4', MONOMIAL3, Q0, QD0, goal, weighting, neighbours)
+            theta, ids = reference.query(goal, weighting, neighbours)
+            assert sorted(answer.task_ids) == sorted(ids)
+            np.testing.assert_allclose(answer.theta, theta, rtol=1e-12, atol=1e-13)
+
+
+def test_revisits_replace_their_task_like_the_naive_reference(tmp_path, monkeypatch):
+    """Tasks in and outside the grids, revisited one by one and in batches (a goal twice in
+    one batch, a goal given as -0.0 and 0.0): the store holds the latest task of each goal
+    under its first id, queries answer from those only, before and after reopening."""
+    monkeypatch.setattr(knowledge, 'RECENT_BOUND', 40)
+    rng = np.random.default_rng(11)
+    quadratic = Structure('monomial', 2, 1.0, 4)
+    reference, path = NaiveStore(), tmp_path / 'revisits.db'
+    store = KnowledgeStore(path)
+    first = random_class(rng, {MONOMIAL3: 150, quadratic: 60})
+    first.append(make_task([0.0, 1.2], np.ones(12)))
+    store.add_many(first)
+    for task in first:
+        reference.add(task)
+    store.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL)  # the grids are built
+    assert all(group.indexed for group in store._groups.values())
+
+    def revisit(task, scale):
+        return make_task(task.goal.copy(), scale * rng.normal(size=task.structure.dim),
+                         structure=task.structure, cost=float(rng.uniform(1, 5)))
+    for round_ in range(3):
+        for task in [first[i] for i in rng.choice(len(first), 25, replace=False)]:
+            again = revisit(task, round_ + 2)
+            assert store.add(again) == reference.kept[(again.class_key, again.structure,
+                                                       tuple(again.goal))][0]
+            reference.add(again)
+        batch = [revisit(first[i], 3.0) for i in rng.choice(len(first), 30)]  # repeats
+        batch += random_class(rng, {MONOMIAL3: 20})
+        batch.append(make_task([-0.0, 1.2], np.full(12, float(round_))))
+        batch = [batch[i] for i in rng.permutation(len(batch))]
+        store.add_many(batch)
+        for task in batch:
+            reference.add(task)
+        assert_like_the_reference(store, reference, rng)
+    store.close()
+    reopened = KnowledgeStore(path)
+    assert_like_the_reference(reopened, reference, rng)
+    reopened.close()
+
+
+def test_duplicates_an_older_version_stored_collapse_into_the_newer_task(tmp_path):
+    path = tmp_path / 'duplicates.db'
+    filled_store(path).close()
+    connection = sqlite3.connect(path)
+    columns = ('robot, class_key, group_id, structure, q0, qd0, goal, theta, cost, trials, '
+               'compute_s, created, vector, checksum')
+    for _ in range(2):
+        connection.execute(f'INSERT INTO tasks ({columns}) SELECT {columns} FROM tasks '
+                           'WHERE id = 3')
+    connection.commit()
+    connection.close()
+    store = KnowledgeStore(path)
+    assert store.count() == 9
+    newer = make_task(GOALS[2], np.full(12, 7.0), cost=2.0)
+    assert store.add(newer) == 3
+    assert store.count() == 7 and [t.task_id for t in store.tasks()] == list(range(1, 8))
+    for answered in (store, KnowledgeStore(path)):
+        answer = answered.query('planar4', MONOMIAL3, Q0, QD0, GOALS[2])
+        assert answer.task_ids == [3]
+        np.testing.assert_array_equal(answer.theta, newer.theta)
+        assert answered.tasks()[2].as_dict() == newer.as_dict()
+        answered.close()
+
+
+def test_a_replacement_rolled_back_leaves_file_and_index_as_they_were(tmp_path):
+    path = tmp_path / 'rolled_back.db'
+    store = filled_store(path)
+    before = stored_contents(store)
+
+    def failing():
+        yield make_task(GOALS[0], np.full(12, 9.0))
+        yield make_task(NEW_GOAL, np.full(12, 9.0))
+        raise RuntimeError('the producer fails half-way')
+    with pytest.raises(RuntimeError):
+        store.add_many(failing())
+    for answered in (store, KnowledgeStore(path)):
+        assert stored_contents(answered) == before and answered.count() == 7
+        np.testing.assert_array_equal(
+            answered.query('planar4', MONOMIAL3, Q0, QD0, GOALS[0], neighbours=0).theta,
+            THETAS[0])
+        answered.close()

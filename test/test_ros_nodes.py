@@ -189,6 +189,26 @@ def test_learned_tasks_are_committed_and_estimated_by_inverse_distance(ros):
     assert answer.residual == 0.0
 
 
+def test_a_revisited_goal_replaces_its_task_under_its_id(ros):
+    """Storing a learned goal again: stored, under the id it had, the count unchanged and
+    the newer theta the only knowledge of that goal (then the original one back)."""
+    probe = ros['probe']
+    before, goal = _count(probe), [2.0, 1.5]
+    first = _estimate(probe, goal)
+    (task_id,), original = first.neighbour_ids, np.array(first.theta)
+    for theta in (original + 0.5, original):
+        answer = _stored(probe, _task(goal, theta))
+        assert answer.stored and answer.task_id == task_id, answer.reason
+        assert _count(probe) == before
+        found = _estimate(probe, goal)
+        assert list(found.neighbour_ids) == [task_id]
+        np.testing.assert_array_equal(found.theta, theta)
+        with sqlite3.connect(f'file:{ros["database"]}?mode=ro', uri=True) as connection:
+            rows = connection.execute('SELECT id, theta FROM tasks WHERE goal = ?',
+                                      (json.dumps(goal),)).fetchall()
+        assert [(i, json.loads(t)) for i, t in rows] == [(task_id, theta.tolist())]
+
+
 def test_malformed_learned_task_is_refused_and_not_stored(ros):
     probe = ros['probe']
     before = _count(probe)

@@ -162,6 +162,12 @@ def learned():
     return []
 
 
+def _kept(learned):
+    """What the store keeps of ``learned``: the last acknowledged status of each goal (a
+    revisit replaces the task of its goal)."""
+    return {tuple(s['goal']): s for s in learned}
+
+
 @pytest.fixture(scope='module')
 def paced(domain, files):
     overrides = {'knowledge_store': {'database': ':memory:'},
@@ -212,9 +218,9 @@ def test_store_killed_with_sigkill_keeps_every_acknowledged_task(system, probe, 
     system.kill('knowledge_store')  # right after the last acknowledgement
     system.start(['knowledge_store'])
     summary = probe.summary()
-    assert summary['tasks'] == len(learned)
-    for goal in {tuple(s['goal']) for s in learned}:
-        expected = np.mean([s['theta'] for s in learned if tuple(s['goal']) == goal], axis=0)
+    assert summary['tasks'] == len(_kept(learned))
+    for goal, status in _kept(learned).items():
+        expected = status['theta']
         found = probe.client.query(goal, timeout=5.0)
         assert found is not None
         assert all(n['distance'] == 0.0 for n in found['neighbours'])
@@ -237,7 +243,7 @@ def test_new_goal_near_learned_ones_needs_fewer_model_iterations_than_cold(syste
     assert cold['state'] == 'converged' and cold['knowledge'] == []
     assert cold['stored'] == 'False'  # nobody acknowledged it
     system.start(['knowledge_store'])
-    assert probe.summary()['tasks'] == len(learned)
+    assert probe.summary()['tasks'] == len(_kept(learned))
     _until_linked(probe, learned[0]['goal'], learned)
     warm, trial_ids = probe.goal(near)
     assert warm['state'] == 'converged' and len(warm['knowledge']) >= 3
@@ -321,9 +327,9 @@ def test_malformed_feedforward_is_rejected_and_a_valid_trial_served(system, prob
 def test_save_writes_a_snapshot_and_load_replaces_the_contents(probe, learned, files):
     snapshot = files / 'snapshot.db'
     success, message = probe.client.call('knowledge_store/save')
-    assert success and str(snapshot) in message and f'{len(learned)} tasks' in message
+    assert success and str(snapshot) in message and f'{len(_kept(learned))} tasks' in message
     saved = KnowledgeStore(snapshot)
-    assert sorted(t.goal.tolist() for t in saved.tasks()) == sorted(s['goal'] for s in learned)
+    assert sorted(t.goal.tolist() for t in saved.tasks()) == sorted(map(list, _kept(learned)))
     setup = paper_setup()
     theta = np.linspace(-1.0, 1.0, setup.structure.dim)
     saved.close()

@@ -13,6 +13,7 @@
 Pure Python, numpy and sqlite3: no ROS here.
 """
 
+import itertools
 import json
 import os
 import sqlite3
@@ -324,6 +325,29 @@ class _Group:
             rows = np.arange(self.count)
         return rows, np.linalg.norm(self.goals[rows] - goal, axis=1)
 
+    def update(self, ids, goals, thetas):
+        """Write (``goals``, ``thetas``) over the rows of ``ids``; returns a mask of the ids
+        not held here (rows another store wrote to a shared file). The grid stays valid: a
+        replaced task keeps its goal."""
+        order = np.argsort(ids)
+        rows = np.flatnonzero(np.isin(self.ids[:self.count], ids))
+        found = order[np.searchsorted(ids, self.ids[rows], sorter=order)]
+        self.goals[rows], self.thetas[rows] = goals[found], thetas[found]
+        missing = np.ones(len(ids), dtype=bool)
+        missing[found] = False
+        return missing
+
+    def remove(self, ids):
+        """Drop the rows of ``ids`` (the rest keep their order); the grid is rebuilt when
+        next needed."""
+        keep = ~np.isin(self.ids[:self.count], np.asarray(ids, dtype=np.int64))
+        if keep.all():
+            return
+        count = int(keep.sum())
+        for array in (self.goals, self.thetas, self.ids):
+            array[:count] = array[:self.count][keep]
+        self.count, self.indexed, self._grid = count, 0, None
+
     def nbytes(self):
         return self.goals.nbytes + self.thetas.nbytes + self.ids.nbytes
 
@@ -333,7 +357,8 @@ class _Group:
 # without parsing text (the JSON columns stay the readable record), and a CRC-32
 # ``checksum`` of record and vector, verified whenever a record is read. The index
 # tasks_vectors covers what the in-memory index loads (a compact copy, kept by SQLite);
-# schema 1's index on class_key (unused) is dropped.
+# tasks_goals finds the stored task a new one of its goal replaces; schema 1's index on
+# class_key (unused) is dropped.
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS tasks (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -350,18 +375,35 @@ CREATE TABLE IF NOT EXISTS task_groups (
 DROP INDEX IF EXISTS tasks_class;
 DROP INDEX IF EXISTS tasks_group;
 CREATE INDEX IF NOT EXISTS tasks_vectors ON tasks (group_id, id, vector);
+CREATE INDEX IF NOT EXISTS tasks_goals ON tasks (group_id, goal);
 """
 _RECORD = 'robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, created'
 _INSERT = (f'INSERT INTO tasks (class_key, group_id, {_RECORD}, vector, checksum) VALUES '
            f'({", ".join("?" * 14)})')
+_UPDATE = (f'UPDATE tasks SET {" = ?, ".join(_RECORD.split(", "))} = ?, vector = ?, '
+           'checksum = ? WHERE id = ?')
+
+
+def _goal_texts(goal):
+    """The goal columns' JSON of every vector equal to ``goal``: its text, and with each
+    zero coordinate of either sign (-0.0 == 0.0)."""
+    zeros = np.flatnonzero(goal == 0)
+    texts = []
+    for signs in itertools.product((0.0, -0.0), repeat=len(zeros)):
+        equal = goal.copy()
+        equal[zeros] = signs
+        texts.append(json.dumps(equal.tolist()))
+    return texts
 
 
 class KnowledgeStore:
     """Learned tasks in SQLite (``':memory:'`` allowed), indexed in memory per class.
 
     Every :meth:`add` is one committed transaction (WAL journal, synchronous FULL), so an
-    acknowledged task survives a crash. A file that is not ours is never written; our files
-    of schema version 1 are migrated to version 2 in one transaction when opened.
+    acknowledged task survives a crash. A group (class, structure) holds one task per goal:
+    the newer task of a goal replaces the stored one under its id. A file that is not ours
+    is never written; our files of schema version 1 are migrated to version 2 in one
+    transaction when opened.
     """
 
     def __init__(self, path=':memory:', max_structure_size=None):
@@ -577,36 +619,59 @@ class KnowledgeStore:
             raise KnowledgeError(f'stored task {task_id}: its vector disagrees with its record')
         return task
 
-    def _index(self, inserted):
-        """Append inserted tasks ({group key: (ids, vectors)}) to their groups of the
-        in-memory index; returns those groups."""
+    def _index(self, written):
+        """Bring the in-memory index up to date with the rows ``_insert`` wrote ({group key:
+        (rows inserted, rows replaced, ids deleted)}, rows as {id: vector}); returns the
+        groups written."""
         groups = []
-        for key, (ids, vectors) in inserted.items():
+        for key, (inserted, replaced, deleted) in written.items():
             _, structure, goal_dim = key
             group = self._groups.get(key)
             if group is None:
                 group = self._groups[key] = _Group(structure, goal_dim)
-            values = np.frombuffer(b''.join(vectors), dtype='<f8').reshape(len(ids), -1)
-            group.append(ids, values[:, :goal_dim], values[:, goal_dim:])
+            if deleted:
+                group.remove(list(deleted))
+            ids, goals, thetas = self._arrays(replaced, goal_dim, structure.dim)
+            missing = group.update(ids, goals, thetas) if replaced else np.zeros(0, bool)
+            new_ids, new_goals, new_thetas = self._arrays(inserted, goal_dim, structure.dim)
+            group.append(np.concatenate([ids[missing], new_ids]),
+                         np.concatenate([goals[missing], new_goals]),
+                         np.concatenate([thetas[missing], new_thetas]))
             groups.append(group)
         return groups
 
+    @staticmethod
+    def _arrays(rows, goal_dim, theta_dim):
+        """(ids, goals, thetas) of rows {id: vector}."""
+        ids = np.fromiter(rows, dtype=np.int64, count=len(rows))
+        values = np.frombuffer(b''.join(rows.values()), dtype='<f8').reshape(
+            len(ids), goal_dim + theta_dim)
+        return ids, values[:, :goal_dim], values[:, goal_dim:]
+
     # ------------------------------------------------------------- writes
     def add(self, task):
-        """Store ``task`` in its own committed transaction; returns its id."""
+        """Store ``task`` in its own committed transaction (replacing a stored task of its
+        class, structure and goal, see :meth:`_insert`); returns its id."""
         group, = self._index(self._insert([task]))
         group.refresh()
         return task.task_id
 
     def add_many(self, tasks):
         """Store many tasks (any iterable, consumed one at a time) in one transaction (bulk
-        loading)."""
+        loading; a later task of a goal replaces an earlier one as in :meth:`add`)."""
         self._index(self._insert(tasks))
 
     def _insert(self, tasks, replace=False):
-        """Insert ``tasks`` in one transaction (after deleting every stored task when
-        ``replace``), setting their ids; returns their ids and vectors per group key."""
-        inserted = {}
+        """Write ``tasks`` in one transaction (after deleting every stored task when
+        ``replace``), setting their ids; returns per group key the rows inserted and
+        replaced ({id: vector}) and the ids deleted.
+
+        A task of the same class, structure and goal (an equal goal vector) as a stored one
+        replaces it: the stored row keeps its id and takes the newer task's record (theta,
+        cost, trials, compute_s, created, q0 and qd0 as given), and further rows of that goal
+        (duplicates older versions stored) are deleted.
+        """
+        written = {}
         with self._transaction():
             if replace:
                 self._connection.execute('DELETE FROM tasks')
@@ -614,15 +679,27 @@ class KnowledgeStore:
             groups = {}  # rolled back with the transaction
             for task in tasks:
                 class_key = task.class_key
+                group_id = self._group_id(self._connection, task, class_key, groups)
                 record, vector = self._record(task), self._vector(task)
-                row = (class_key, self._group_id(self._connection, task, class_key, groups),
-                       *record, vector, self._checksum(record, vector))
-                task.task_id = self._connection.execute(_INSERT, row).lastrowid
-                ids, vectors = inserted.setdefault(
-                    (class_key, task.structure, len(task.goal)), ([], []))
-                ids.append(task.task_id)
-                vectors.append(vector)
-        return inserted
+                checksum = self._checksum(record, vector)
+                inserted, replaced, deleted = written.setdefault(
+                    (class_key, task.structure, len(task.goal)), ({}, {}, set()))
+                texts = _goal_texts(task.goal)
+                same = [row[0] for row in self._connection.execute(
+                    f'SELECT id FROM tasks WHERE group_id = ? AND goal IN '
+                    f'({", ".join("?" * len(texts))}) ORDER BY id', (group_id, *texts))]
+                if same:
+                    task.task_id = same[0]
+                    self._connection.execute(_UPDATE, (*record, vector, checksum, task.task_id))
+                    self._connection.executemany('DELETE FROM tasks WHERE id = ?',
+                                                 [(i,) for i in same[1:]])
+                    deleted.update(same[1:])
+                    (inserted if task.task_id in inserted else replaced)[task.task_id] = vector
+                else:
+                    task.task_id = self._connection.execute(
+                        _INSERT, (class_key, group_id, *record, vector, checksum)).lastrowid
+                    inserted[task.task_id] = vector
+        return written
 
     @staticmethod
     def _group_id(connection, task, class_key, known):
