@@ -21,6 +21,7 @@ PREFIX := $(abspath $(VENV))
 ROLLOUT := paramlearn_ros/core/_rollout.so
 SITE = $(shell $(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 PYINCLUDE = $(shell $(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["include"])')
+NUMPYINCLUDE = $(shell $(BIN)/python -c 'import numpy; print(numpy.get_include())')
 CMEEL = $(SITE)/cmeel.prefix
 # Baseline x86-64 code (no -march): Eigen's alignment must match the pin module's, and the
 # arithmetic pin.rnea / pin.aba's (test_rollout compares the trials to the Python loop).
@@ -28,7 +29,7 @@ ROLLOUT_FLAGS = -std=c++17 -O3 -DNDEBUG -fPIC -shared -Wall -Wextra \
 	-DPINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION -DBOOST_MPL_LIMIT_LIST_SIZE=30 \
 	-DBOOST_MPL_LIMIT_VECTOR_SIZE=30 -DBOOST_MPL_CFG_NO_PREPROCESSED_HEADERS \
 	-DBOOST_FUSION_INVOKE_MAX_ARITY=12 -isystem $(CMEEL)/include -isystem $(CMEEL)/include/eigen3 \
-	-isystem $(SITE)/mujoco/include -isystem $(PYINCLUDE)
+	-isystem $(SITE)/mujoco/include -isystem $(PYINCLUDE) -isystem $(NUMPYINCLUDE)
 ROLLOUT_LIBS = -L$(CMEEL)/lib -lpinocchio_default -lboost_python311 \
 	$(SITE)/mujoco/libmujoco.so.4.0.0 -Wl,-rpath,$(CMEEL)/lib -Wl,-rpath,$(SITE)/mujoco
 

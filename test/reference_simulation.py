@@ -2,14 +2,11 @@
 
 It is the loop ``simulation.simulate`` ran before the loop moved to C++ (_rollout.cpp), kept
 as it was, on the same spec dict; :func:`reference_loop` swaps it in for a trial, so a test
-can compare the two on everything before and after the loop unchanged. ``tanh`` is numpy's
-(SIMD: it differs from the C library's, which _rollout.cpp calls, by one ulp for about a
-quarter of the arguments) unless :func:`libm_tanh` is given.
+can compare the two on everything before and after the loop unchanged.
 """
 
 import contextlib
 import copy
-import functools
 import math
 from types import SimpleNamespace
 
@@ -20,11 +17,6 @@ from paramlearn_ros.core import simulation
 from paramlearn_ros.core.robot import COULOMB_VELOCITY
 
 MAX_NEWTON = 50
-
-
-def libm_tanh(x):
-    """tanh of each element of the vector ``x`` by the C library (math.tanh)."""
-    return np.fromiter(map(math.tanh, x), float, len(x))
 
 
 class VelocityFilter:
@@ -47,8 +39,8 @@ class CoulombStep:
     """qdd of ``M(q) qdd + n(q, qd) + c tanh((qd + h qdd) / v) = drive`` by Newton's method
     with a backtracking line search on its convex potential (simulation.simulate)."""
 
-    def __init__(self, model, coulomb, tanh=np.tanh):
-        self.model, self.data, self.tanh = model, model.createData(), tanh
+    def __init__(self, model, coulomb):
+        self.model, self.data = model, model.createData()
         self.stiff = copy.deepcopy(model)
         self.stiff_data = self.stiff.createData()
         self.armature = np.array(model.armature, dtype=float)
@@ -62,8 +54,7 @@ class CoulombStep:
         tolerance = (1e-12 * (np.abs(drive).max() + np.abs(holding).max() + self.largest)) ** 2
         y0 = qd / COULOMB_VELOCITY
         a = np.zeros_like(qd) if guess is None else guess
-        tanh = self.tanh
-        t, residual, potential = tanh(y0 + gain * a), None, None
+        t, residual, potential = np.tanh(y0 + gain * a), None, None
         for _ in range(MAX_NEWTON):
             slope = stiffness - stiffness * t * t  # h d(c tanh(qd / v)) / d qd
             self.stiff.armature = armature + slope
@@ -73,7 +64,7 @@ class CoulombStep:
             while True:
                 torque = pin.rnea(self.model, self.data, q, qd, trial)  # M a + n
                 y = y0 + gain * trial
-                t = tanh(y)
+                t = np.tanh(y)
                 new_residual = torque + coulomb * t - drive
                 if new_residual @ new_residual <= tolerance:
                     return trial
@@ -94,18 +85,18 @@ class CoulombStep:
             f'(residual {np.sqrt(residual @ residual):.3g} N m)')
 
     def _merit(self, a, torque, y, holding, drive, gain):
-        return (torque + self.coulomb * self.tanh(y) - drive,
+        return (torque + self.coulomb * np.tanh(y) - drive,
                 a @ (0.5 * (torque + holding) - drive)
                 + self.coulomb @ np.logaddexp(y, -y) / gain)
 
 
-def mujoco_step(engine, q, qd, tau, h, tanh=np.tanh):
+def mujoco_step(engine, q, qd, tau, h):
     """(q, qd) after ``h`` [s] of the held torque on a MujocoPlant, and their mean qdd."""
     import mujoco
     data, dofs = engine.data, list(engine.dofs)
     data.qpos[dofs], data.qvel[dofs] = q, qd
     sticks = bool(np.any(engine.coulomb))
-    data.qfrc_applied[dofs] = (tau - engine.coulomb * tanh(qd / COULOMB_VELOCITY)
+    data.qfrc_applied[dofs] = (tau - engine.coulomb * np.tanh(qd / COULOMB_VELOCITY)
                                if sticks else tau)
     engine.model.opt.timestep = h
     mujoco.mj_step(engine.model, data)
@@ -113,7 +104,7 @@ def mujoco_step(engine, q, qd, tau, h, tanh=np.tanh):
     return q_next, qd_next, (qd_next - qd) / h
 
 
-def run(spec, tanh=np.tanh):
+def run(spec):
     """The trial's loop in Python, in place in the arrays of ``spec`` (as _rollout.run)."""
     steps = spec['steps']
     h_all, feedforward = spec['h'], spec['feedforward']
@@ -131,7 +122,7 @@ def run(spec, tanh=np.tanh):
     actuated = delay > 0 or lag is not None
     if actuated:
         commands, applied = [held] * delay, held
-    rnea, aba = pin.rnea, pin.aba
+    rnea, aba, tanh = pin.rnea, pin.aba, np.tanh
     c_model = spec['controller']
     c_data = c_model.createData()
     c_friction, c_coulomb = spec['c_viscous'], spec['c_coulomb']
@@ -141,7 +132,7 @@ def run(spec, tanh=np.tanh):
         p_model, p_friction, p_coulomb = spec['plant'], spec['p_viscous'], spec['p_coulomb']
         p_data = p_model.createData()
         p_rubs, p_sticks = bool(np.any(p_friction)), bool(np.any(p_coulomb))
-        p_step = CoulombStep(p_model, p_coulomb, tanh) if p_sticks else None
+        p_step = CoulombStep(p_model, p_coulomb) if p_sticks else None
     for k in range(steps):
         h, q, qd = h_all[k], q_all[k], qd_all[k]
         if noisy:
@@ -169,7 +160,7 @@ def run(spec, tanh=np.tanh):
             if lag is not None:
                 tau = applied = lag[k] * applied + (1.0 - lag[k]) * tau
         if engine is not None:
-            q_all[k + 1], qd_all[k + 1], qdd_all[k] = mujoco_step(engine, q, qd, tau, h, tanh)
+            q_all[k + 1], qd_all[k + 1], qdd_all[k] = mujoco_step(engine, q, qd, tau, h)
             continue
         drive = tau - p_friction * qd if p_rubs else tau
         if p_sticks:
@@ -184,10 +175,10 @@ def run(spec, tanh=np.tanh):
 
 
 @contextlib.contextmanager
-def reference_loop(tanh=np.tanh):
-    """simulation.simulate with the Python loop (and ``tanh``) in place of the compiled one."""
+def reference_loop():
+    """simulation.simulate with the Python loop in place of the compiled one."""
     compiled = simulation._rollout
-    simulation._rollout = SimpleNamespace(run=functools.partial(run, tanh=tanh))
+    simulation._rollout = SimpleNamespace(run=run)
     try:
         yield
     finally:

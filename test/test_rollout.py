@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from core_fixtures import THETA0, paper_setup, spatial_setup
-from reference_simulation import libm_tanh, reference_loop
-from paramlearn_ros.core import _rollout
+from reference_simulation import reference_loop
+from paramlearn_ros.core import _rollout, simulation
 from paramlearn_ros.core.setup_config import node_parameters
 from paramlearn_ros.core.simulation import reference_from_theta, simulate
 from paramlearn_ros.core.true_robot import TrueRobot, load_scenarios
@@ -32,10 +32,10 @@ def assert_same_trial(compiled, reference, atol=1e-12):
     assert compiled.limit_violations == reference.limit_violations
 
 
-def both(function, tanh=np.tanh):
+def both(function):
     """(function() with the compiled loop, function() with the Python reference loop)."""
     compiled = function()
-    with reference_loop(tanh):
+    with reference_loop():
         reference = function()
     return compiled, reference
 
@@ -105,23 +105,19 @@ def test_the_panda_runs_as_the_python_loop(scenario):
     assert_same_trial(compiled, python)
 
 
-def test_with_the_c_librarys_tanh_the_python_loop_is_the_compiled_one_exactly():
-    """Coulomb friction and a noisy encoder on the Panda: np.tanh's one-ulp differences from
-    the C library's reach the measured velocities and accelerations (backward differences of
-    the encoder over 1 ms: 4e-13 rad/s, 4e-10 rad/s^2), the true state stays within 2e-16 rad;
-    with the C library's tanh in the Python loop the trials are bit-identical."""
+def test_coulomb_friction_and_a_noisy_encoder_on_the_panda_run_as_the_python_loop():
+    """The measured velocities and accelerations are backward differences of the noisy
+    encoder over 1 ms: they would amplify a one-ulp difference of the state by 1 / h^2 (with
+    the C library's tanh, not numpy's, 4e-10 rad/s^2 here)."""
     setup, _ = spatial_setup('panda.yaml')
-    scenario = {**load_scenarios()['severe_everything'], 'encoder_noise': 1e-5}
+    scenario = load_scenarios()['severe_everything']
     problem = setup.problem(setup.robot.fk(setup.q0) + np.array([0.1, 0.2, -0.1]))
     theta = np.random.default_rng(1).normal(scale=0.3, size=problem.structure.size * 7)
     reference = reference_from_theta(problem, theta, 0.01)
     true_robot = TrueRobot.from_scenario(setup.robot, scenario)
     compiled, python = both(lambda: true_robot.run(
-        setup.robot, reference, problem.q0, problem.qd0, kp=100.0, kd=20.0), tanh=libm_tanh)
-    assert_same_trial(compiled, python, atol=0.0)
-    np.testing.assert_allclose(compiled.true_q_final, both(lambda: true_robot.run(
-        setup.robot, reference, problem.q0, problem.qd0, kp=100.0, kd=20.0))[1].true_q_final,
-        rtol=0, atol=1e-15)
+        setup.robot, reference, problem.q0, problem.qd0, kp=100.0, kd=20.0))
+    assert_same_trial(compiled, python)
 
 
 def test_trials_in_threads_are_those_run_alone(planar4):
@@ -152,6 +148,7 @@ def spec_of(planar4, **changes):
             'effort': np.full(n, np.inf), 'saturate': False, 'lower': robot.lower,
             'upper': robot.upper, 'beyond': np.zeros((2, n)), 'controller': robot.model,
             'coulomb_velocity': 0.01, 'c_viscous': np.zeros(n), 'c_coulomb': np.zeros(n),
+            'tanh': simulation._TANH,
             'q': q, 'qd': np.zeros_like(q), 'qdd': np.zeros((steps, n)),
             'tau': np.zeros((steps, n)), 'demand': np.zeros((steps, n)),
             'encoder_noise': None, 'filter_omega': 0.0, 'lag': None, 'delay': 0,

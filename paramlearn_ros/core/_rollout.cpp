@@ -18,6 +18,11 @@
 #include <pinocchio/algorithm/aba.hpp>
 #include <pinocchio/algorithm/rnea.hpp>
 
+#define NPY_NO_DEPRECATED_API NPY_2_0_API_VERSION
+#define NPY_TARGET_VERSION NPY_2_0_API_VERSION
+#include <numpy/ndarraytypes.h>
+#include <numpy/dtype_api.h>
+
 #include <boost/python/converter/from_python.hpp>
 #include <boost/python/converter/registered.hpp>
 #include <mujoco/mujoco.h>
@@ -122,11 +127,41 @@ double dot(const Vector &x, const Vector &y) {
   return sum;
 }
 
-Vector tanh_of(const Vector &x) {
-  Vector y(x.size());
-  for (Eigen::Index j = 0; j < x.size(); ++j) y[j] = std::tanh(x[j]);
-  return y;
-}
+// The layout of numpy's "numpy_1.24_ufunc_call_info" capsule (ufunc._get_strided_loop).
+struct UfuncCallInfo {
+  PyArrayMethod_StridedLoop *strided_loop;
+  PyArrayMethod_Context *context;
+  NpyAuxData *auxdata;
+  npy_bool requires_pyapi;
+  npy_bool no_floatingpoint_errors;
+};
+
+// np.tanh itself, element-wise, through its float64 strided loop (simulation._TANH): the C
+// library's tanh differs from numpy's SIMD one by an ulp for about a quarter of the
+// arguments, which the backward differences of a noisy encoder amplify by 1 / h^2.
+class Tanh {
+ public:
+  explicit Tanh(PyObject *capsule)
+      : info_(static_cast<const UfuncCallInfo *>(
+            PyCapsule_GetPointer(capsule, "numpy_1.24_ufunc_call_info"))) {
+    if (!info_) throw PythonError();
+    if (!info_->strided_loop || info_->requires_pyapi)
+      throw std::invalid_argument("tanh: expected np.tanh's float64 loop (simulation._TANH)");
+  }
+
+  Vector operator()(const Vector &x) const {
+    Vector y(x.size());
+    char *const data[2] = {reinterpret_cast<char *>(const_cast<double *>(x.data())),
+                           reinterpret_cast<char *>(y.data())};
+    const npy_intp size[1] = {x.size()}, strides[2] = {sizeof(double), sizeof(double)};
+    if (info_->strided_loop(info_->context, data, size, strides, info_->auxdata) != 0)
+      throw std::runtime_error("np.tanh's loop failed");
+    return y;
+  }
+
+ private:
+  const UfuncCallInfo *info_;
+};
 
 // numpy's logaddexp(y, -y) = log(exp(y) + exp(-y)), element-wise.
 Vector log_cosh2(const Vector &y) {
@@ -175,10 +210,11 @@ const Vector &nonlinear_effects(const pinocchio::Model &model, pinocchio::Data &
 // (simulation's Coulomb step, backward Euler in the friction).
 class CoulombStep {
  public:
-  CoulombStep(const pinocchio::Model &model, const Vector &coulomb, double velocity)
+  CoulombStep(const pinocchio::Model &model, const Vector &coulomb, double velocity,
+              const Tanh &tanh)
       : model_(model), data_(model), stiff_(model), stiff_data_(stiff_),
         armature_(model.armature), coulomb_(coulomb), velocity_(velocity),
-        largest_(coulomb.maxCoeff()) {}
+        largest_(coulomb.maxCoeff()), tanh_(tanh) {}
 
   Vector operator()(const Row &q, const Row &qd, const Vector &drive, double h,
                     const Vector *guess) {
@@ -190,7 +226,7 @@ class CoulombStep {
     tolerance = tolerance * tolerance;
     const Vector y0 = qd / velocity_;
     Vector a = guess ? *guess : Vector::Zero(qd.size());
-    Vector t = tanh_of(y0 + gain * a);
+    Vector t = tanh_(y0 + gain * a);
     Vector residual, new_residual;
     double potential = 0.0, new_potential = 0.0;
     bool started = false;
@@ -204,13 +240,13 @@ class CoulombStep {
       while (true) {
         const Vector torque = inverse_dynamics(model_, data_, q, qd, trial);
         const Vector y = y0 + gain * trial;
-        t = tanh_of(y);
+        t = tanh_(y);
         new_residual = torque + coulomb_.cwiseProduct(t) - drive;
         if (dot(new_residual, new_residual) <= tolerance) return trial;
         if (!started) {
           const Vector start = inverse_dynamics(model_, data_, q, qd, a);
           const Vector y_start = y0 + gain * a;
-          residual = start + coulomb_.cwiseProduct(tanh_of(y_start)) - drive;
+          residual = start + coulomb_.cwiseProduct(tanh_(y_start)) - drive;
           potential = merit(a, start, y_start, holding, drive, gain);
           started = true;
         }
@@ -244,6 +280,7 @@ class CoulombStep {
   pinocchio::Data stiff_data_;
   const Vector armature_, coulomb_;
   const double velocity_, largest_;
+  const Tanh &tanh_;
 };
 
 // A MuJoCo model and data (from MjModel._address and MjData._address) and the dof of each
@@ -295,9 +332,9 @@ struct Controller {
 
 struct Plant {
   Plant(const pinocchio::Model &model, const Vector &viscous, const Vector &coulomb,
-        double velocity)
+        double velocity, const Tanh &tanh)
       : model(model), data(model), viscous(viscous), rubs(any_nonzero(viscous)),
-        sticks(any_nonzero(coulomb)), step(model, coulomb, velocity) {}
+        sticks(any_nonzero(coulomb)), step(model, coulomb, velocity, tanh) {}
   const pinocchio::Model &model;
   pinocchio::Data data;
   const Vector viscous;
@@ -310,7 +347,8 @@ struct Plant {
 // in the order of the numpy one.
 void integrate(Trial &trial, const Options &options, Controller &controller, Plant *plant,
                Mujoco *mujoco, const Array *encoder_noise, const Array *q_meas,
-               const Array *qd_meas, const Array *lag, const Vector &held, Py_ssize_t steps) {
+               const Array *qd_meas, const Array *lag, const Vector &held, const Tanh &tanh,
+               Py_ssize_t steps) {
   using ConstRow = Eigen::Map<const Vector>;
   const Eigen::Index n = held.size();
   const double velocity = options.velocity;
@@ -347,9 +385,7 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
       u = trial.feedforward.row(k);
     tau = inverse_dynamics(controller.model, controller.data, q_k, qd_k, u);  // eqn 16
     if (controller.rubs) tau = tau + controller.viscous.cwiseProduct(qd_k);
-    if (controller.sticks)
-      for (Eigen::Index j = 0; j < n; ++j)
-        tau[j] = tau[j] + controller.coulomb[j] * std::tanh(qd_k[j] / velocity);
+    if (controller.sticks) tau = tau + controller.coulomb.cwiseProduct(tanh(qd_k / velocity));
     trial.demand.row(k) = tau;
     for (Eigen::Index j = 0; j < n; ++j)
       if (std::abs(tau[j]) > effort[j]) saturations[j] += 1.0;
@@ -375,8 +411,7 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
     }
     if (mujoco) {
       if (mujoco->coulomb.size())
-        for (Eigen::Index j = 0; j < n; ++j)
-          force[j] = tau[j] - mujoco->coulomb[j] * std::tanh(qd[j] / velocity);
+        force = tau - mujoco->coulomb.cwiseProduct(tanh(qd / velocity));
       else
         force = tau;
       mjData *data = mujoco->data;
@@ -455,6 +490,7 @@ void run(PyObject *spec) {
   const pinocchio::Model &c_model = model_of(item(spec, "controller"), "controller");
   if (c_model.nq != n || c_model.nv != n)
     throw std::invalid_argument("the controller must have n joints");
+  const Tanh tanh(item(spec, "tanh"));
   Controller controller(c_model, vector_of(item(spec, "c_viscous"), "c_viscous", n),
                         vector_of(item(spec, "c_coulomb"), "c_coulomb", n));
   std::unique_ptr<Plant> plant;
@@ -484,7 +520,7 @@ void run(PyObject *spec) {
     if ((coulomb.array() < 0).any())
       throw std::invalid_argument("Coulomb friction must be >= 0 [N m]");
     plant.reset(new Plant(p_model, vector_of(item(spec, "p_viscous"), "p_viscous", n),
-                          coulomb, options.velocity));
+                          coulomb, options.velocity, tanh));
   }
   std::unique_ptr<Array> encoder_noise, q_meas, qd_meas, lag;
   if (item(spec, "encoder_noise") != Py_None) {
@@ -499,7 +535,7 @@ void run(PyObject *spec) {
   Py_BEGIN_ALLOW_THREADS
   try {
     integrate(trial, options, controller, plant.get(), mujoco.get(), encoder_noise.get(),
-              q_meas.get(), qd_meas.get(), lag.get(), held, steps);
+              q_meas.get(), qd_meas.get(), lag.get(), held, tanh, steps);
   } catch (const std::range_error &exception) {
     error = exception.what();
     diverged = true;

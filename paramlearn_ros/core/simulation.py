@@ -36,6 +36,18 @@ except ImportError as error:
         f'paramlearn_ros/core/_rollout.so from _rollout.cpp)') from error
 
 
+def _numpy_tanh():
+    """np.tanh's float64 strided loop, for _rollout (numpy's SIMD tanh differs from the C
+    library's by an ulp for about a quarter of the arguments)."""
+    double = np.dtype(float)
+    _, call = np.tanh._resolve_dtypes_and_context((double, double))
+    np.tanh._get_strided_loop(call, fixed_strides=(double.itemsize, double.itemsize))
+    return call
+
+
+_TANH = _numpy_tanh()
+
+
 @dataclass(frozen=True)
 class Reference:
     """A feedforward trajectory: knot times [s] and positions, velocities, accelerations
@@ -237,7 +249,7 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         'effort': effort, 'saturate': bool(check_limits and np.any(np.isfinite(effort))),
         'lower': _floats(plant.lower, n), 'upper': _floats(plant.upper, n),
         'beyond': np.zeros((2, n)),  # steps beyond the effort and position limits
-        'controller': controller.model, 'coulomb_velocity': COULOMB_VELOCITY,
+        'controller': controller.model, 'coulomb_velocity': COULOMB_VELOCITY, 'tanh': _TANH,
         'c_viscous': _floats(controller.viscous_friction, n),
         'c_coulomb': _floats(controller.coulomb_friction, n),
         'q': q_all, 'qd': qd_all, 'qdd': qdd_all, 'tau': tau_all, 'demand': demand,
