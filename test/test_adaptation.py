@@ -14,7 +14,7 @@ from paramlearn_ros.core.identification import Identification, Validation
 from paramlearn_ros.core.learning import (ModelExecutor, estimated_error, learn_optimal,
                                           learn_plain, plain_step, rms_error)
 from paramlearn_ros.core.simulation import reference_from_theta, simulate
-from paramlearn_ros.core.true_robot import load_scenarios
+from paramlearn_ros.core.true_robot import TrueRobot, load_scenarios
 
 GOAL = (2.0, 1.5)
 
@@ -64,14 +64,16 @@ def test_settings_are_checked():
         ControllerSettings('planar4')
 
 
-@pytest.mark.parametrize('coulomb', [0.0, 0.5])
-def test_closed_loop_sensitivity_matches_central_differences(scenarios, coulomb):
+@pytest.mark.parametrize('coulomb, lag', [(0.0, 0.0), (0.5, 0.0), (0.0, 0.01)])
+def test_closed_loop_sensitivity_matches_central_differences(scenarios, coulomb, lag):
     setup = paper_setup()
     problem = setup.problem(GOAL)
     settings = ControllerSettings(setup.robot, dt=2e-3, kp=30.0, kd=8.0, period=0.02)
     plant = setup.robot.perturbed(**scenarios['severe'])
     if coulomb:  # the plant's implicit Coulomb step, differentiated
         plant = plant.perturbed(coulomb_friction=coulomb)
+    if lag:  # the actuators' first-order lag, differentiated
+        plant = TrueRobot(plant, {'torque_lag': lag})
     theta = 0.5 * THETA0
     run, gain = closed_loop_sensitivity(problem, settings, plant, theta)
     assert np.allclose(run.q_final, settings.run(problem, plant, theta).q_final)
@@ -81,6 +83,27 @@ def test_closed_loop_sensitivity_matches_central_differences(scenarios, coulomb)
          - settings.run(problem, plant, theta - step * e).q_final) / (2 * step)
         for e in np.eye(len(theta))])
     assert np.max(np.abs(gain - reference)) < 1e-7 * np.max(np.abs(reference))
+
+
+def test_the_sensitivity_refuses_effects_it_does_not_model(mild):
+    problem, _, settings, plant, nominal = mild
+    with pytest.raises(ValueError, match='at most a torque lag'):
+        closed_loop_sensitivity(problem, settings, TrueRobot(plant, {'torque_delay': 0.01}),
+                                nominal)
+
+
+def test_ours_learns_a_lagging_robot_on_its_identified_lag(mild):
+    """With a 10 ms actuator lag the identified plant is used (its lag identified and
+    simulated): no fallback to the nominal model, three trials."""
+    problem, criterion, settings, plant, _ = mild
+    true_robot = TrueRobot(plant, {'torque_lag': 0.01})
+    execute = SimulatedTrials(problem, settings, true_robot)
+    memory = RobotMemory(settings)
+    result = learn_adaptive(problem, criterion, execute, settings, memory=memory)
+    assert result.converged and result.trials <= 3, result.reason
+    assert 'not used' not in result.reason and memory.plant is not None
+    assert memory.identification.estimate().torque_lag == pytest.approx(0.01, rel=0.2)
+    assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
 
 
 def test_learn_adaptive_beats_plain_learning_under_mild(mild):

@@ -27,7 +27,8 @@ def test_runs_count_trials_to_the_true_error():
 
 def test_the_true_optimum_is_said_not_computable_where_it_is_not():
     assert optimum_note({'coulomb_friction': 0.5, 'link_scale': 1.02}) == ''
-    assert 'torque_lag' in optimum_note({'torque_lag': 0.01})
+    assert optimum_note({'torque_lag': 0.01}) == ''  # the sensitivity models a lag
+    assert 'torque_delay' in optimum_note({'torque_delay': 0.01})
     assert 'MuJoCo' in optimum_note({'engine': 'mujoco'})
 
 

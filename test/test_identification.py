@@ -171,12 +171,13 @@ def test_filter_differentiates_a_cubic_exactly_and_reports_its_noise_gain():
     q, qd = powers @ a, powers[:, :3] @ (a[1:] * [[1], [2], [3]])
     qdd = powers[:, :2] @ (a[2:] * [[2], [6]])
     tau = np.sin(3 * t)[:, None] * [1.0, 2.0]
-    q_s, qd_s, qdd_s, tau_s, gain = filtered_signals(
+    q_s, qd_s, qdd_s, tau_s, tau_rate, gain = filtered_signals(
         TrialRecord(t, q, np.zeros_like(q), np.zeros_like(q), tau), smoothing=0.05)
     kept = slice(25, len(t) - 1 - 25)  # half of the 51-sample window off each end
     assert np.allclose(q_s, q[kept], atol=1e-10) and np.allclose(qd_s, qd[kept], atol=1e-8)
     assert np.allclose(qdd_s, qdd[kept], atol=1e-6)
     assert np.allclose(tau_s, savgol_filter(tau[:-1], 51, 3, axis=0)[kept], atol=1e-12)
+    assert np.allclose(tau_rate, 3 * np.cos(3 * t)[kept, None] * [1.0, 2.0], atol=1e-4)
     noise = np.random.default_rng(0).normal(size=20000)
     assert gain == pytest.approx(np.var(savgol_filter(noise, 51, 3)), rel=0.05)
 
@@ -217,6 +218,7 @@ def test_exact_records_of_planar4_recover_the_plant(planar, record_every):
     assert estimate.signals == 'raw' and not estimate.reason
     assert np.allclose(estimate.viscous, 0.05, rtol=1e-3)
     assert np.allclose(estimate.coulomb, [0.5, 1.0, 0.2, 2.0], rtol=1e-4)
+    assert estimate.torque_lag < 0.1 * planar.settings.dt  # none: the torque is applied
     held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
     assert np.max(torque_error(planar.robot, plant, held_out)) > 0.05  # mismatch visible
     assert np.max(torque_error(model, plant, held_out)) < 1e-6
@@ -238,6 +240,28 @@ def test_exact_records_of_panda_recover_the_plant(panda):
     held_out = panda.settings.run(panda.problem, plant, held_out_theta(panda)).record
     assert np.max(torque_error(panda.robot, plant, held_out)) > 0.05
     assert np.max(torque_error(identification.model(), plant, held_out)) < 1e-5
+
+
+@pytest.mark.parametrize('record_every', [1, 10])
+def test_a_torque_lag_is_identified_and_predicted(planar, record_every):
+    """A first-order actuator lag: the command leads the applied torque by its rate times
+    the lag, identified with the plant; the predictor simulates it, and predicts the
+    lagging robot's trials far better than the same plant without the lag."""
+    true_robot = TrueRobot.from_scenario(planar.robot, dict(MILD, torque_lag=0.01))
+    identification = Identification(planar.robot, step=planar.settings.dt)
+    execute = SimulatedTrials(planar.problem, planar.settings, true_robot, record_every)
+    trials = [(planar.problem, execute(theta)) for theta in planar.thetas]
+    for _, trial in trials:
+        identification.add(trial.record)
+    estimate = identification.estimate()
+    assert not estimate.reason and estimate.torque_lag == pytest.approx(0.01, rel=0.2)
+    predictor = identification.predictor()
+    assert isinstance(predictor, TrueRobot)
+    assert predictor.scenario['torque_lag'] == estimate.torque_lag
+    check = identification.validated_model(planar.settings, trials)
+    assert check.plant is not None and check.identified_error < 0.1 * check.nominal_error
+    without = validate(planar.settings, identification.model(), trials)
+    assert check.identified_error < 0.2 * without.identified_error
 
 
 # ------------------------------------------------------------ noisy records
@@ -313,7 +337,7 @@ def test_numerical_failure_gives_the_nominal_model_with_a_reason(planar):
 
 
 def test_bench_rows_measure_identified_against_nominal(capsys):
-    main(['--only', 'lag_10ms'])  # a lag the regressor cannot model: not used
+    main(['--only', 'lag_10ms'])  # a lag: identified with the plant, and used
     printed = capsys.readouterr().out.splitlines()
     rows = {row['scenario']: row for row in report('planar4', {
         'mild': MILD, 'mujoco': {'engine': 'mujoco', 'damping': 0.05}})}
@@ -322,4 +346,4 @@ def test_bench_rows_measure_identified_against_nominal(capsys):
     assert mild['torque'][0] < 1e-6 < 0.05 < mild['torque'][1]
     assert mild['endpoint'][0] < 1e-6 < 0.1 < mild['endpoint'][1]
     assert mujoco['torque'] is None and mujoco['endpoint'][0] < mujoco['endpoint'][1]
-    assert printed[1].split()[:2] == ['planar4', 'lag_10ms'] and printed[1].endswith(' no')
+    assert printed[1].split()[:2] == ['planar4', 'lag_10ms'] and printed[1].endswith(' yes')

@@ -13,8 +13,9 @@ of each case of ``config/scenarios.yaml``, recording every 10 ms as the simulato
   ground truth, never seen by the learner), converged or failed with its reason, J_c, the
   final true error, and any exception (a crash);
 - per case and goal: the true-robot optimum (:func:`~.adaptation.true_optimum` on the
-  noise-free true plant, from ours' result) where the closed-loop sensitivity models the
-  robot; for actuator lag or delay and the MuJoCo engine the row says it is not computable;
+  noise-free true plant and its actuator lag, from ours' result) where the closed-loop
+  sensitivity models the robot; for actuator delay and the MuJoCo engine the row says it
+  is not computable;
 - carry-over: on planar4, the Table 2 goals learned in turn with one
   :class:`~.adaptation.RobotMemory`, then new goals and the learned goals revisited.
 
@@ -48,7 +49,7 @@ MAX_TRIALS = 40
 RECORD_EVERY = 10  # simulation steps between recorded rows (10 ms)
 CARRY_CASES = ('mild', 'links_2pct', 'coulomb_0.5')
 NEW_GOALS = (NEW_GOAL, (1.8, 1.3), (1.3, 1.4), (1.7, 1.1), (1.25, 1.65))
-NOT_COMPUTABLE = ('torque_lag', 'torque_delay')
+NOT_COMPUTABLE = ('torque_delay',)
 
 
 def add_arguments(parser):
@@ -143,6 +144,7 @@ def run_method(method, problem, criterion, settings, true_robot, memory=None,
 def case_rows(config, setup, settings, name, scenario, goals, methods):
     """Rows of one robot and case: every method on every goal, and the true optimum."""
     true_robot = TrueRobot.from_scenario(setup.robot, scenario)
+    noise_free = TrueRobot(true_robot.plant, {'torque_lag': true_robot.scenario['torque_lag']})
     note = optimum_note(scenario)
     rows = []
     for goal in goals:
@@ -156,7 +158,7 @@ def case_rows(config, setup, settings, name, scenario, goals, methods):
         if not note and ours.get('theta') is not None:
             started = time.perf_counter()
             try:
-                theta, cost = true_optimum(problem, criterion, settings, true_robot.plant,
+                theta, cost = true_optimum(problem, criterion, settings, noise_free,
                                            np.array(ours['theta']), starts=0,
                                            random_starts=0)
             except Exception as error:  # reported, never taken for a figure

@@ -8,7 +8,8 @@ inertial parameters, ``tau = Y(q, qd, qdd) pi + diag(qd) b`` (``b`` viscous fric
 1. trial 1 is the model optimum (:func:`~paramlearn_ros.core.learning.plan_optimal` on eqn 18);
 2. the plant is identified from all trials by least squares regularised towards the nominal
    parameters (:class:`Identification`);
-3. the closed loop — the nominal controller on the identified plant, simulated — predicts
+3. the closed loop — the nominal controller on the identified plant (with its identified
+   actuator lag), simulated — predicts
    ``q_T(theta)``; anchored at the *measured* final joints of the last trial it is
    linearised exactly (a tangent-linear pass along the simulation) and the reduced problem
    (:class:`~paramlearn_ros.core.learning.ReducedProblem`) solved on it, repeatedly, until the
@@ -129,6 +130,18 @@ def _friction_slope(robot, qd):
             * (1.0 - np.tanh(qd / COULOMB_VELOCITY) ** 2))
 
 
+def _lagged_plant(plant):
+    """(RobotModel, torque lag [s]) of a plant the sensitivity models: a RobotModel, or a
+    TrueRobot on Pinocchio whose only effect is a first-order torque lag."""
+    if isinstance(plant, RobotModel):
+        return plant, 0.0
+    others = ('torque_delay', 'encoder_noise', 'torque_noise', 'endpoint_noise')
+    if plant.engine is not None or any(np.any(plant.scenario[key]) for key in others):
+        raise ValueError('the closed-loop sensitivity models a Pinocchio plant with at most '
+                         'a torque lag')
+    return plant.plant, float(plant.scenario['torque_lag'])
+
+
 def closed_loop_sensitivity(problem, settings, plant, theta):
     """The simulated closed loop (a SimulationResult) and its exact d q_T / d theta (n x d).
 
@@ -136,10 +149,15 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
     (torque held over a step, ``q += h qd + h^2/2 qdd``, ``qd += h qdd``) differentiated with
     Pinocchio's RNEA derivatives (the controller's ``tau = M^ u + n^``) and ABA derivatives
     (the plant's ``qdd``, its Coulomb friction implicit at the step's end velocity);
-    saturated torques do not vary. The reference is affine in theta.
+    saturated torques do not vary. The reference is affine in theta. ``plant`` is a
+    RobotModel or a TrueRobot with a torque lag (:func:`_lagged_plant`): the applied torque
+    ``a tau_a + (1 - a) tau`` per step (``a = exp(-h / lag)``, from the controller's holding
+    torque, as simulate) and its derivative likewise.
     """
     theta = problem.structure.check_theta(theta)
+    model, lag = _lagged_plant(plant)
     run = settings.run(problem, plant, theta)
+    plant = model
     t, q, qd, tau = run.record.t, run.record.q, run.record.qd, run.record.tau
     q_ref, qd_ref, feedforward = _reference_samples(problem, settings, theta, t)
     zero = _reference_samples(problem, settings, np.zeros_like(theta), t)
@@ -150,6 +168,7 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
     effort = np.where(plant.effort_limit > 0, plant.effort_limit, np.inf)
     n = plant.nq
     dq, dqd = np.zeros((n, len(theta))), np.zeros((n, len(theta)))
+    applied, d_applied = controller.inverse_dynamics(q[0], qd[0], np.zeros(n)), 0.0
     for k in range(len(t) - 1):
         h = t[k + 1] - t[k]
         u = feedforward[k] + settings.kp * (q_ref[k] - q[k]) + settings.kd * (qd_ref[k] - qd[k])
@@ -160,13 +179,19 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
         dtau = (tau_q @ dq + (tau_v + np.diag(_friction_slope(controller, qd[k]))) @ dqd
                 + mass @ du)
         dtau[np.abs(tau[k]) >= effort] = 0.0  # held at the effort limit
+        torque = tau[k]
+        if lag > 0:  # the actuator's first-order lag
+            a = np.exp(-h / lag)
+            applied = a * applied + (1.0 - a) * tau[k]
+            d_applied = a * d_applied + (1.0 - a) * dtau
+            torque, dtau = applied, d_applied
         # the plant's Coulomb friction acts at the step's end velocity (backward Euler, as
         # simulation.simulate): M a + n + b qd + c tanh(qd_end / v) = tau, differentiated
         y = qd[k + 1] / COULOMB_VELOCITY
         stiffness = plant.coulomb_friction / COULOMB_VELOCITY * (1.0 - np.tanh(y) ** 2)
         qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(
             plant.model, plant.data, q[k], qd[k],
-            tau[k] - plant.viscous_friction * qd[k] - plant.coulomb_friction * np.tanh(y))
+            torque - plant.viscous_friction * qd[k] - plant.coulomb_friction * np.tanh(y))
         dqdd = np.linalg.solve(
             np.eye(n) + h * inverse_mass * stiffness,
             qdd_q @ dq + (qdd_v - inverse_mass * (plant.viscous_friction + stiffness)) @ dqd
@@ -682,12 +707,12 @@ def true_optimum(problem, criterion, settings, plant, theta_start=None, starts=4
     SLSQP in theta with the endpoint Jacobian ``J(q_T) d q_T / d theta`` of the simulated
     controller on ``plant`` (:func:`closed_loop_sensitivity`), started from ``theta_start``
     and from the ``starts`` cheapest distinct optima of the model among ``random_starts``
-    seeds. ``plant`` (a RobotModel) is the whole true robot: its kinematics (e.g. scaled
-    links) place the tip. Joint limits are not imposed (check the path with
-    :func:`path_excursion`). Returns (theta, cost) of the best start reaching the goal to
-    1e-8 m, or (None, inf).
+    seeds. ``plant`` (a RobotModel, or a TrueRobot with a torque lag: :func:`_lagged_plant`)
+    is the whole true robot: its kinematics (e.g. scaled links) place the tip. Joint limits
+    are not imposed (check the path with :func:`path_excursion`). Returns (theta, cost) of
+    the best start reaching the goal to 1e-8 m, or (None, inf).
     """
-    robot, goal = plant, problem.goal
+    robot, goal = _lagged_plant(plant)[0], problem.goal
     seeds = list(random_final_joints(problem, random_starts, seed)) if random_starts else []
     candidates = (_distinct_model_optima(problem, criterion, seeds, starts)
                   if seeds and starts else [])

@@ -9,6 +9,13 @@ has it (simulation.simulate: backward Euler in that term); ``h`` is the simulato
 step, not the record's spacing. On a real robot that velocity is what the encoder
 difference over the step gives; with filtered signals the form is the same (the filtered
 velocity and acceleration extrapolated over ``h``). ``step=0`` takes it at ``qd``.
+The recorded torque is the command; an actuator with a first-order lag applies
+``tau_a <- a tau_a + (1 - a) tau`` per step (``a = exp(-h / lag)``), so the command is
+``tau_a + r d tau_a / dt`` with ``r = a h / (1 - a)``: one more column, the recorded
+torque's rate (first order in the lag: ``d tau_a / dt ~ d tau / dt``), and one more
+parameter ``r >= 0`` shared by the joints (:attr:`Estimate.torque_lag` its time constant).
+A lag within one step is not resolved by the data: the estimate is then made without
+it (the lag 0). :meth:`Identification.predictor` simulates the identified lag.
 What is estimated, and how:
 
 - **Physical by construction.** Each body's pseudo-inertia ``J = [[Sigma, h], [h^T, m]]``
@@ -58,9 +65,11 @@ from scipy.optimize import least_squares
 from scipy.signal import savgol_coeffs, savgol_filter
 
 from .robot import COULOMB_VELOCITY, RobotModel
+from .true_robot import TrueRobot
 
 _BODY = 10  # inertial parameters per body
 _LOWER = np.tril_indices(4, -1)  # strictly lower entries of E, after the 4 log-diagonals
+LAG_SCALE = 0.05  # [s] the prior's sigma of the torque lag (times prior_scale)
 
 
 # ------------------------------------------------------------ pseudo-inertia
@@ -158,25 +167,33 @@ def raw_signals(record):
     return (t[:-1], *(a[:-1] for a in arrays))
 
 
+def _rate(t, values):
+    """d values / dt of rows at times ``t`` (central differences, one-sided at the ends)."""
+    return np.gradient(values, t, axis=0) if len(t) > 1 else np.zeros_like(values)
+
+
 def filtered_signals(record, smoothing=0.15):
     """(q, qd, qdd, tau, gain) of a record as a controller would estimate them: q smoothed
     and differentiated by a zero-phase cubic Savitzky-Golay filter over ``smoothing`` [s]
     (after linear resampling on a uniform grid if need be), tau filtered alike (both sides
-    of the dynamics see the same filter), half a window dropped at each end; ``gain`` is
-    the smoother's white-noise variance gain (sum of its squared coefficients). A record
-    too short for the window is returned as recorded, with gain 1."""
+    of the dynamics see the same filter) with its rate ``tau_rate`` [N m/s], half a window
+    dropped at each end; ``gain`` is the smoother's white-noise variance gain (sum of its
+    squared coefficients). Returns (q, qd, qdd, tau, tau_rate, gain). A record too short
+    for the window is returned as recorded (the rate by central differences), gain 1."""
     t, q, qd, qdd, tau = raw_signals(record)
     samples = _window_samples(t, smoothing) if len(t) > 1 else None
     if samples is None:
-        return q, qd, qdd, tau, 1.0
+        return q, qd, qdd, tau, _rate(t, tau), 1.0
     grid, q = _uniform(t, q)
     _, tau = _uniform(t, tau)
     step = grid[1] - grid[0]
     kept = slice(samples // 2, len(grid) - samples // 2)
     q_s, qd_s, qdd_s = (savgol_filter(q, samples, 3, deriv=d, delta=step, axis=0)[kept]
                         for d in range(3))
+    tau_s, tau_rate = (savgol_filter(tau, samples, 3, deriv=d, delta=step, axis=0)[kept]
+                       for d in range(2))
     gain = float(np.sum(savgol_coeffs(samples, 3) ** 2))
-    return q_s, qd_s, qdd_s, savgol_filter(tau, samples, 3, axis=0)[kept], gain
+    return q_s, qd_s, qdd_s, tau_s, tau_rate, gain
 
 
 # ------------------------------------------------------------ estimation
@@ -184,8 +201,9 @@ def filtered_signals(record, smoothing=0.15):
 class Estimate:
     """An identification: inertial parameters (10 per body), viscous [N m s/rad] and Coulomb
     [N m] friction per joint, the residual torque sigma per joint [N m], the signal
-    treatment used (``'raw'`` or ``'filtered'``), and ``reason`` (empty when the estimate
-    is usable; otherwise the values are the nominal ones)."""
+    treatment used (``'raw'`` or ``'filtered'``), ``reason`` (empty when the estimate
+    is usable; otherwise the values are the nominal ones) and the actuators' first-order
+    ``torque_lag`` [s] (one time constant for all joints)."""
 
     inertial: np.ndarray
     viscous: np.ndarray
@@ -193,6 +211,7 @@ class Estimate:
     sigma: np.ndarray
     signals: str
     reason: str = ''
+    torque_lag: float = 0.0
 
 
 class _Normals:
@@ -266,7 +285,9 @@ class Identification:
         self._factors = [_nominal_factor(body) for body in parameters.reshape(-1, _BODY)]
         self._friction_nominal = np.concatenate([np.maximum(nominal.viscous_friction, 0.0),
                                                  np.maximum(nominal.coulomb_friction, 0.0)])
-        width = len(parameters) + 2 * nominal.nq
+        self._tail_nominal = np.append(self._friction_nominal, 0.0)  # friction, lag rate 0
+        self._inertia = nominal.inertia_diagonal(np.clip(0.0, nominal.lower, nominal.upper))
+        width = len(parameters) + 2 * nominal.nq + 1
         self._data = {'raw': _Normals(nominal.nq, width),
                       'filtered': _Normals(nominal.nq, width)}
         self._cached = self._warm = None
@@ -284,14 +305,15 @@ class Identification:
 
     def add(self, record):
         """Add a simulation.TrialRecord of this robot (module doc)."""
-        _, q, qd, qdd, tau = raw_signals(record)
+        t, q, qd, qdd, tau = raw_signals(record)
         if q.shape[1] != self.nominal.nq:
             raise ValueError(f'the record has {q.shape[1]} joints, the robot '
                              f'{self.nominal.nq}')
-        treated = {'raw': (q, qd, qdd, tau, 1.0),
+        treated = {'raw': (q, qd, qdd, tau, _rate(t, tau), 1.0),
                    'filtered': filtered_signals(record, self.smoothing)}
-        for name, (q, qd, qdd, tau, gain) in treated.items():
+        for name, (q, qd, qdd, tau, tau_rate, gain) in treated.items():
             rows = np.stack([self.rows(*sample) for sample in zip(q, qd, qdd)])
+            rows = np.concatenate([rows, tau_rate[:, :, None]], axis=2)  # the lag's column
             self._data[name].add(rows, tau, qd, gain)
         self._cached = None
 
@@ -314,10 +336,13 @@ class Identification:
             parts.append(parameters)
         return np.concatenate(parts + [z[split:]]), jacobian
 
-    def _solve(self, data, weights, z_start, friction_scale):
-        """The MAP coordinates z for fixed joint weights 1 / sigma_j^2."""
-        normal = np.einsum('j,jpr->pr', weights, data.normal)
-        moment = weights @ data.moment
+    def _solve(self, data, weights, z_start, friction_scale, lag):
+        """The MAP coordinates z for fixed joint weights 1 / sigma_j^2; without ``lag`` its
+        rate (the last coordinate) is held at 0."""
+        used = slice(None) if lag else slice(0, -1)
+        normal = np.einsum('j,jpr->pr', weights, data.normal)[used, used]
+        moment = (weights @ data.moment)[used]
+        z_start = z_start[used]
         scale = np.sqrt(np.diag(normal))
         scale[scale == 0] = 1.0
         eigenvalues, vectors = np.linalg.eigh(normal / np.outer(scale, scale))
@@ -327,8 +352,8 @@ class Identification:
         r0 = (vectors[:, keep].T @ (moment / scale)) / root
         split = _BODY * len(self._factors)
         prior_weight = np.concatenate([np.full(split, 1.0 / self.prior_scale),
-                                       1.0 / (self.prior_scale * friction_scale)])
-        prior_centre = np.concatenate([np.zeros(split), self._friction_nominal])
+                                       1.0 / (self.prior_scale * friction_scale)])[used]
+        prior_centre = np.concatenate([np.zeros(split), self._tail_nominal])[used]
 
         def residual(z):
             return np.concatenate([R @ self._unpack(z)[0] - r0,
@@ -338,9 +363,29 @@ class Identification:
             return np.vstack([R @ self._unpack(z)[1], np.diag(prior_weight)])
 
         lower = np.concatenate([np.full(split, -np.inf), np.zeros(len(z_start) - split)])
-        return least_squares(residual, z_start, jac=jacobian, method='trf',
-                             bounds=(lower, np.inf), x_scale=1.0, xtol=1e-10, ftol=1e-10,
-                             gtol=1e-10, max_nfev=100).x
+        z = least_squares(residual, z_start, jac=jacobian, method='trf',
+                          bounds=(lower, np.inf), x_scale=1.0, xtol=1e-10, ftol=1e-10,
+                          gtol=1e-10, max_nfev=100).x
+        return z if lag else np.append(z, 0.0)
+
+    def _map(self, data, z, friction_scale, floor, rounds, lag):
+        """Empirical Bayes from ``z``: (z, x, residual variance per joint [N^2 m^2])."""
+        variance = data.residual_variance(self._unpack(z)[0])
+        independence = data.independent / data.samples
+        for _ in range(rounds):
+            z = self._solve(data, independence / (variance + floor), z, friction_scale, lag)
+            x = self._unpack(z)[0]
+            previous, variance = variance, data.residual_variance(x)
+            if np.allclose(variance + floor, previous + floor, rtol=0.1):
+                break
+        return z, x, variance
+
+    def _lag(self, rate):
+        """The time constant [s] of a lag whose command is ``applied + rate d applied/dt``:
+        per step ``h``, ``applied <- a applied + (1 - a) command``, ``rate = a h / (1 - a)``."""
+        if rate <= 0:
+            return 0.0
+        return self.step / np.log1p(self.step / rate) if self.step > 0 else float(rate)
 
     def _nominal_estimate(self, signals, reason):
         n = self.nominal.nq
@@ -360,36 +405,29 @@ class Identification:
             data = self._data[signals]
             tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
             qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
-            friction_scale = np.concatenate([tau_rms / qd_rms, tau_rms])
+            friction_scale = np.concatenate([tau_rms / qd_rms, tau_rms, [LAG_SCALE]])
             floor = (1e-6 * tau_rms) ** 2  # sigma is never taken below 1e-6 of the torque
-            z = self._warm if self._warm is not None else np.concatenate(
-                [np.zeros(_BODY * len(self._factors)), self._friction_nominal])
-            variance = data.residual_variance(self._unpack(z)[0])
-            independence = data.independent / data.samples
-            for _ in range(rounds):
-                z = self._solve(data, independence / (variance + floor), z, friction_scale)
-                x = self._unpack(z)[0]
-                previous, variance = variance, data.residual_variance(x)
-                if np.allclose(variance + floor, previous + floor, rtol=0.1):
-                    break
+            start = self._warm if self._warm is not None else np.concatenate(
+                [np.zeros(_BODY * len(self._factors)), self._tail_nominal])
+            z, x, variance = self._map(data, start, friction_scale, floor, rounds, True)
+            if self._lag(x[-1]) <= self.step:  # a lag within one step is not resolved: none
+                z, x, variance = self._map(data, start, friction_scale, floor, rounds, False)
         except (np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
             return self._nominal_estimate(signals, f'identification failed: {error}')
-        split = len(x) - 2 * n
+        split = len(x) - 2 * n - 1
         if not (np.all(np.isfinite(x)) and is_physical(x[:split])):
             return self._nominal_estimate(signals, 'identification failed: no physical '
                                                    'estimate found')
         self._warm = z  # the next estimate starts here
-        viscous, coulomb = x[split:split + n], x[split + n:]
+        viscous, coulomb = x[split:split + n], x[split + n:split + 2 * n]
         # a joint kept within tanh's linear zone cannot tell b qd from (b v) tanh(qd / v):
         # where the viscous b is too stiff for the plant's explicit viscous step (h b > M_jj,
         # a light wrist: the closed loop diverges and overflows), it is kept as Coulomb
         # friction, which the plant integrates implicitly
-        inertia = self.nominal.inertia_diagonal(np.clip(0.0, self.nominal.lower,
-                                                        self.nominal.upper))
-        slow = (qd_rms < COULOMB_VELOCITY) & (self.step * viscous > inertia)
+        slow = (qd_rms < COULOMB_VELOCITY) & (self.step * viscous > self._inertia)
         return Estimate(x[:split], np.where(slow, 0.0, viscous),
                         np.where(slow, coulomb + COULOMB_VELOCITY * viscous, coulomb),
-                        np.sqrt(variance + floor), signals)
+                        np.sqrt(variance + floor), signals, torque_lag=self._lag(x[-1]))
 
     def model(self):
         """The identified plant as a RobotModel (the nominal one when identification fails)."""
@@ -397,13 +435,19 @@ class Identification:
         return self.nominal.with_inertial_parameters(estimate.inertial, estimate.viscous,
                                                      estimate.coulomb)
 
+    def predictor(self):
+        """The identified robot as the closed loop is simulated on: :meth:`model`, with the
+        identified torque lag (a true_robot.TrueRobot of that lag alone) when it has one."""
+        lag = self.estimate().torque_lag
+        return TrueRobot(self.model(), {'torque_lag': lag}) if lag > 0 else self.model()
+
     def validated_model(self, settings, trials):
-        """:func:`validate` of the identified plant on ``trials`` ((problem, TrialResult)
-        pairs); a failed estimate gives ``plant=None`` with its reason."""
+        """:func:`validate` of the identified :meth:`predictor` on ``trials`` ((problem,
+        TrialResult) pairs); a failed estimate gives ``plant=None`` with its reason."""
         estimate = self.estimate()
         if estimate.reason:
             return Validation(None, estimate.reason, np.nan, np.nan)
-        return validate(settings, self.model(), trials)
+        return validate(settings, self.predictor(), trials)
 
 
 # ------------------------------------------------------------ validation
@@ -439,8 +483,9 @@ def validate(settings, plant, trials):
     trials = list(trials)
     if not trials:
         raise ValueError('validation needs at least one trial')
+    joints = (plant.plant if isinstance(plant, TrueRobot) else plant).nq
     for problem, trial in trials:
-        if getattr(trial, 'record', None) is None or problem.robot.nq != plant.nq:
+        if getattr(trial, 'record', None) is None or problem.robot.nq != joints:
             raise ValueError('every trial needs a record of the same robot')
     totals = {}
     for name, model in (('nominal', settings.controller), ('identified', plant)):
