@@ -315,7 +315,7 @@ def test_save_to_the_live_file_checkpoints_it(tmp_path):
     store.close()
 
 
-# ------------------------------------------------- schema 2, migration and the index
+# ------------------------------------------ schemas 2 and 3, migration and the index
 V1_SCHEMA = """
 CREATE TABLE tasks (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -362,11 +362,11 @@ def test_a_version1_file_is_migrated_in_place_and_answers_as_before(tmp_path):
                                 np.vstack([THETAS, P @ tasks[-1].theta])), rtol=1e-12)
     store.close()
     connection = sqlite3.connect(path)
-    assert connection.execute('PRAGMA user_version').fetchone()[0] == 2
+    assert connection.execute('PRAGMA user_version').fetchone()[0] == knowledge.SCHEMA_VERSION
     assert connection.execute('SELECT COUNT(*) FROM tasks WHERE vector IS NULL OR '
                               'group_id IS NULL OR checksum IS NULL').fetchone()[0] == 0
     connection.close()
-    assert KnowledgeStore(path).count() == 8  # and it opens again as version 2
+    assert KnowledgeStore(path).count() == 8  # and it opens again as the current version
 
 
 def test_a_version1_file_that_cannot_be_migrated_is_left_exactly_as_it_was(tmp_path):
@@ -611,3 +611,103 @@ def test_a_replacement_rolled_back_leaves_file_and_index_as_they_were(tmp_path):
             answered.query('planar4', MONOMIAL3, Q0, QD0, GOALS[0], neighbours=0).theta,
             THETAS[0])
         answered.close()
+
+
+# ----------------------------------------------- summary from the groups' totals
+def naive_summary(path, robot=None):
+    """The summary by a scan of every task's record."""
+    connection = sqlite3.connect(path)
+    rows = connection.execute(
+        "SELECT robot, json_extract(structure, '$.family'), json_extract(structure, '$.size'), "
+        'COUNT(*), AVG(cost), AVG(trials) FROM tasks WHERE ? IS NULL OR robot = ? '
+        'GROUP BY robot, structure ORDER BY robot, structure', (robot, robot)).fetchall()
+    connection.close()
+    return [{'robot': r[0], 'family': r[1], 'size': r[2], 'tasks': r[3], 'mean_cost': r[4],
+             'mean_trials': r[5]} for r in rows]
+
+
+def assert_summary_is_the_scan(store, path):
+    for robot in (None, 'planar4', 'other|tip|x,y', 'nobody'):
+        expected, summary = naive_summary(path, robot), store.summary(robot)
+        assert len(summary) == len(expected)
+        for entry, scanned in zip(summary, expected):
+            assert entry == {**scanned, 'mean_cost': pytest.approx(scanned['mean_cost'],
+                                                                   rel=1e-12),
+                             'mean_trials': pytest.approx(scanned['mean_trials'], rel=1e-12)}
+
+
+def test_summary_equals_a_scan_of_the_tasks_after_every_kind_of_write(tmp_path):
+    rng = np.random.default_rng(12)
+    path, quadratic = tmp_path / 'summary.db', Structure('monomial', 2, 1.0, 4)
+    store = KnowledgeStore(path)
+    assert store.summary() == []
+
+    def costed(tasks):
+        for task in tasks:
+            task.cost, task.trials = float(rng.uniform(0, 9)), int(rng.integers(0, 30))
+        return tasks
+    tasks = costed(random_class(rng, {MONOMIAL3: 40, quadratic: 25}))
+    store.add_many(tasks)
+    others = [make_task(rng.uniform(0, 2, 2), np.ones(12), robot='other|tip|x,y')
+              for _ in range(5)]
+    others.append(make_task(NEW_GOAL, np.ones(12), q0=Q0 + 0.1))  # another class
+    for task in costed(others):
+        store.add(task)
+    assert_summary_is_the_scan(store, path)
+    for task in [tasks[i] for i in rng.choice(len(tasks), 15)]:  # revisits, some twice
+        store.add(costed([make_task(task.goal.copy(), rng.normal(size=task.structure.dim),
+                                    structure=task.structure)])[0])
+    assert_summary_is_the_scan(store, path)
+    store.close()
+    connection = sqlite3.connect(path)  # duplicates an older version stored
+    connection.execute('INSERT INTO tasks (robot, class_key, group_id, structure, q0, qd0, '
+                       'goal, theta, cost, trials, compute_s, created, vector, checksum) '
+                       'SELECT robot, class_key, group_id, structure, q0, qd0, goal, theta, '
+                       'cost, trials, compute_s, created, vector, checksum FROM tasks '
+                       'WHERE id <= 3')
+    connection.commit()
+    connection.close()
+    store = KnowledgeStore(path, max_structure_size=2)  # MONOMIAL3 tasks left unindexed
+    assert store.unindexed > 0
+    assert_summary_is_the_scan(store, path)
+    store.add(make_task(tasks[0].goal.copy(), np.zeros(tasks[0].structure.dim),
+                        structure=tasks[0].structure))
+    assert_summary_is_the_scan(store, path)
+    snapshot = tmp_path / 'snapshot.db'
+    KnowledgeStore(snapshot).add_many(costed(random_class(rng, {quadratic: 9})))
+    store.load(snapshot)
+    assert_summary_is_the_scan(store, path)
+    store.close()
+
+
+def version2_file(path, tasks):
+    """A database as schema version 2 wrote it: task_groups without totals, no triggers."""
+    KnowledgeStore(path).add_many(tasks)
+    connection = sqlite3.connect(path)
+    for trigger in ('tasks_added', 'tasks_deleted', 'tasks_updated'):
+        connection.execute(f'DROP TRIGGER {trigger}')
+    for column in ('tasks', 'cost_sum', 'trials_sum'):
+        connection.execute(f'ALTER TABLE task_groups DROP COLUMN {column}')
+    connection.execute('PRAGMA user_version = 2')
+    connection.commit()
+    connection.close()
+
+
+def test_older_files_are_migrated_with_their_groups_totals(tmp_path):
+    rng = np.random.default_rng(13)
+    tasks = random_class(rng, {MONOMIAL3: 30, Structure('legendre', 4, 1.0, 4): 12})
+    for task in tasks:
+        task.cost, task.trials = float(rng.uniform(0, 9)), int(rng.integers(0, 30))
+    version1_file(tmp_path / 'v1.db', tasks)
+    version2_file(tmp_path / 'v2.db', tasks)
+    for name in ('v1.db', 'v2.db'):
+        store = KnowledgeStore(tmp_path / name)
+        assert store.count() == len(tasks)
+        assert_summary_is_the_scan(store, tmp_path / name)
+        store.add(make_task(tasks[0].goal.copy(), np.ones(tasks[0].structure.dim),
+                            structure=tasks[0].structure))
+        assert_summary_is_the_scan(store, tmp_path / name)
+        store.close()
+        connection = sqlite3.connect(tmp_path / name)
+        assert connection.execute('PRAGMA user_version').fetchone()[0] == 3
+        connection.close()

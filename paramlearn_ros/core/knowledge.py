@@ -30,11 +30,12 @@ from .problem import PointToPoint, make_criterion
 
 WEIGHTINGS = ('idw', 'mean', 'nearest')
 APPLICATION_ID = 0x504C524E  # 'PLRN': marks our database files
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 RECENT_BOUND = 4096  # tasks outside a group's grid (brute force) before it is rebuilt
 LOAD_CHUNK = 8192  # rows fetched at a time when the index is loaded
 CELL_TASKS = 8  # mean tasks per cell of a group's grid
 EXACT_HIT = 1e-12
+BULK_CACHE_KIB = 65536  # SQLite's page cache during add_many (its goal look-ups) [KiB]
 MAX_GOAL_DISTANCE = 1e3  # [m] a learned task's goal farther from the base is absurd
 
 
@@ -358,7 +359,9 @@ class _Group:
 # ``checksum`` of record and vector, verified whenever a record is read. The index
 # tasks_vectors covers what the in-memory index loads (a compact copy, kept by SQLite);
 # tasks_goals finds the stored task a new one of its goal replaces; schema 1's index on
-# class_key (unused) is dropped.
+# class_key (unused) is dropped. Schema 3 adds to task_groups each group's count of tasks
+# and sums of their costs and trials, kept by triggers in every write's transaction (what
+# summary() answers from).
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS tasks (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -377,6 +380,20 @@ DROP INDEX IF EXISTS tasks_group;
 CREATE INDEX IF NOT EXISTS tasks_vectors ON tasks (group_id, id, vector);
 CREATE INDEX IF NOT EXISTS tasks_goals ON tasks (group_id, goal);
 """
+_GROUP_TOTALS = ('tasks INTEGER NOT NULL DEFAULT 0', 'cost_sum REAL NOT NULL DEFAULT 0',
+                 'trials_sum INTEGER NOT NULL DEFAULT 0')
+_ADD_TO_GROUP = ('UPDATE task_groups SET tasks = tasks + 1, cost_sum = cost_sum + NEW.cost, '
+                 'trials_sum = trials_sum + NEW.trials WHERE id = NEW.group_id;')
+_TAKE_FROM_GROUP = ('UPDATE task_groups SET tasks = tasks - 1, cost_sum = cost_sum - OLD.cost, '
+                    'trials_sum = trials_sum - OLD.trials WHERE id = OLD.group_id;')
+_TRIGGERS = (
+    f'CREATE TRIGGER IF NOT EXISTS tasks_added AFTER INSERT ON tasks BEGIN {_ADD_TO_GROUP} END',
+    'CREATE TRIGGER IF NOT EXISTS tasks_deleted AFTER DELETE ON tasks BEGIN '
+    f'{_TAKE_FROM_GROUP} END',
+    'CREATE TRIGGER IF NOT EXISTS tasks_updated AFTER UPDATE OF group_id, cost, trials ON tasks '
+    f'BEGIN {_TAKE_FROM_GROUP} {_ADD_TO_GROUP} END')
+_RECOUNT = ('UPDATE task_groups SET (tasks, cost_sum, trials_sum) = (SELECT COUNT(*), '
+            'TOTAL(cost), COALESCE(SUM(trials), 0) FROM tasks WHERE group_id = task_groups.id)')
 _RECORD = 'robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, created'
 _INSERT = (f'INSERT INTO tasks (class_key, group_id, {_RECORD}, vector, checksum) VALUES '
            f'({", ".join("?" * 14)})')
@@ -384,10 +401,12 @@ _UPDATE = (f'UPDATE tasks SET {" = ?, ".join(_RECORD.split(", "))} = ?, vector =
            'checksum = ? WHERE id = ?')
 
 
-def _goal_texts(goal):
-    """The goal columns' JSON of every vector equal to ``goal``: its text, and with each
-    zero coordinate of either sign (-0.0 == 0.0)."""
+def _goal_texts(goal, text):
+    """The goal columns' JSON of every vector equal to ``goal``: its ``text``, and with
+    each zero coordinate of either sign (-0.0 == 0.0)."""
     zeros = np.flatnonzero(goal == 0)
+    if not len(zeros):
+        return [text]
     texts = []
     for signs in itertools.product((0.0, -0.0), repeat=len(zeros)):
         equal = goal.copy()
@@ -402,7 +421,7 @@ class KnowledgeStore:
     Every :meth:`add` is one committed transaction (WAL journal, synchronous FULL), so an
     acknowledged task survives a crash. A group (class, structure) holds one task per goal:
     the newer task of a goal replaces the stored one under its id. A file that is not ours
-    is never written; our files of schema version 1 are migrated to version 2 in one
+    is never written; our files of schema versions 1 and 2 are migrated to version 3 in one
     transaction when opened.
     """
 
@@ -427,11 +446,11 @@ class KnowledgeStore:
     def _open(cls, path, own=False):
         """Open our database at ``path`` (created when missing).
 
-        ``own``: the store's live database, whose version-1 file is migrated; its pages are
+        ``own``: the store's live database, whose older file is migrated; its pages are
         checked as they are read (the index load reads the whole index, records are
         checked against their checksums when read) instead of a whole-file quick_check,
-        which other files (load's source, save's target; version-1 files) get. A
-        version-1 file that is not ``own`` is only read: its JSON columns are the same.
+        which other files (load's source, save's target; older files) get. An older file
+        that is not ``own`` is only read: its tasks' columns are the same.
         """
         existing = path != ':memory:' and Path(path).exists() and Path(path).stat().st_size > 0
         try:
@@ -444,18 +463,18 @@ class KnowledgeStore:
                     raise KnowledgeError(f'{path} is not a paramlearn knowledge database '
                                          f'(application_id {app_id:#x}); refusing to use it')
                 version = connection.execute('PRAGMA user_version').fetchone()[0]
-                if version not in (1, SCHEMA_VERSION):
+                if version not in range(1, SCHEMA_VERSION + 1):
                     connection.close()
                     raise KnowledgeError(f'{path} has schema version {version}, '
-                                         f'expected 1 or {SCHEMA_VERSION}')
+                                         f'expected 1 to {SCHEMA_VERSION}')
                 connection.execute('PRAGMA cell_size_check = ON')
                 check = 'ok' if own and version == SCHEMA_VERSION else \
                     connection.execute('PRAGMA quick_check').fetchone()[0]
                 if check != 'ok':
                     connection.close()
                     raise KnowledgeError(f'{path} is corrupt: {check[:200]}')
-                if version == 1 and own:
-                    cls._migrate(connection, path)
+                if version < SCHEMA_VERSION and own:
+                    cls._migrate(connection, path, version)
                     version = SCHEMA_VERSION
             else:
                 connection.execute(f'PRAGMA application_id = {APPLICATION_ID}')
@@ -471,40 +490,38 @@ class KnowledgeStore:
 
     @staticmethod
     def _create_schema(connection):
-        """The tables and indexes of schema 2, added to what exists (statement by statement:
-        executescript would commit a migration's transaction)."""
+        """The tables, indexes and triggers of schema 3, added to what exists (statement by
+        statement: executescript would commit a migration's transaction)."""
         for statement in _SCHEMA.split(';')[:-1]:
             connection.execute(statement)
-        columns = {row[1] for row in connection.execute('PRAGMA table_info(tasks)')}
-        for column in ('group_id INTEGER', 'vector BLOB', 'checksum INTEGER'):
-            if column.split()[0] not in columns:
-                connection.execute(f'ALTER TABLE tasks ADD COLUMN {column}')
+        KnowledgeStore._add_columns(connection, 'tasks',
+                                    ('group_id INTEGER', 'vector BLOB', 'checksum INTEGER'))
         for statement in _SCHEMA_2.split(';')[:-1]:
             connection.execute(statement)
+        KnowledgeStore._add_columns(connection, 'task_groups', _GROUP_TOTALS)
+        for statement in _TRIGGERS:
+            connection.execute(statement)
+
+    @staticmethod
+    def _add_columns(connection, table, columns):
+        """ALTER ``table`` to have ``columns`` (their definitions) where it lacks them."""
+        present = {row[1] for row in connection.execute(f'PRAGMA table_info({table})')}
+        for column in columns:
+            if column.split()[0] not in present:
+                connection.execute(f'ALTER TABLE {table} ADD COLUMN {column}')
 
     @classmethod
-    def _migrate(cls, connection, path):
-        """Schema 1 -> 2 in one transaction (before the WAL journal, so that a refusal
-        rolls the file back to its exact bytes): group ids and vectors from the JSON
-        columns; KnowledgeError when a stored task is malformed."""
+    def _migrate(cls, connection, path, version):
+        """Schema ``version`` -> 3 in one transaction (before the WAL journal, so that a
+        refusal rolls the file back to its exact bytes): from version 1, group ids and
+        vectors from the JSON columns (KnowledgeError when a stored task is malformed); then
+        every group's totals counted."""
         connection.execute('BEGIN IMMEDIATE')
         try:
             cls._create_schema(connection)
-            groups = {}
-            cursor = connection.execute(f'SELECT id, {_RECORD} FROM tasks ORDER BY id')
-            while True:
-                rows = cursor.fetchmany(LOAD_CHUNK)
-                if not rows:
-                    break
-                updates = []
-                for row in rows:
-                    task = cls._row_to_task(row)
-                    vector = cls._vector(task)
-                    group_id = cls._group_id(connection, task, task.class_key, groups)
-                    updates.append((group_id, vector, cls._checksum(row[1:], vector),
-                                    task.task_id))
-                connection.executemany('UPDATE tasks SET group_id = ?, vector = ?, checksum = ? '
-                                       'WHERE id = ?', updates)
+            if version == 1:
+                cls._migrate_records(connection)
+            connection.execute(_RECOUNT)
             connection.execute(f'PRAGMA user_version = {SCHEMA_VERSION}')
         except BaseException as error:
             connection.execute('ROLLBACK')
@@ -514,6 +531,25 @@ class KnowledgeStore:
                                      f'{SCHEMA_VERSION}: {error}') from error
             raise
         connection.execute('COMMIT')
+
+    @classmethod
+    def _migrate_records(cls, connection):
+        """Schema 1 -> 2: each task's group id, vector and checksum from its JSON columns."""
+        groups = {}
+        cursor = connection.execute(f'SELECT id, {_RECORD} FROM tasks ORDER BY id')
+        while True:
+            rows = cursor.fetchmany(LOAD_CHUNK)
+            if not rows:
+                break
+            updates = []
+            for row in rows:
+                task = cls._row_to_task(row)
+                vector = cls._vector(task)
+                group_id = cls._group_id(connection, task, task.class_key, groups)
+                updates.append((group_id, vector, cls._checksum(row[1:], vector),
+                                task.task_id))
+            connection.executemany('UPDATE tasks SET group_id = ?, vector = ?, checksum = ? '
+                                   'WHERE id = ?', updates)
 
     def close(self):
         self._connection.close()
@@ -658,8 +694,14 @@ class KnowledgeStore:
 
     def add_many(self, tasks):
         """Store many tasks (any iterable, consumed one at a time) in one transaction (bulk
-        loading; a later task of a goal replaces an earlier one as in :meth:`add`)."""
-        self._index(self._insert(tasks))
+        loading; a later task of a goal replaces an earlier one as in :meth:`add`), with a
+        page cache of BULK_CACHE_KIB meanwhile."""
+        default, = self._connection.execute('PRAGMA cache_size').fetchone()
+        self._connection.execute(f'PRAGMA cache_size = {-BULK_CACHE_KIB}')
+        try:
+            self._index(self._insert(tasks))
+        finally:
+            self._connection.execute(f'PRAGMA cache_size = {default}')
 
     def _insert(self, tasks, replace=False):
         """Write ``tasks`` in one transaction (after deleting every stored task when
@@ -684,7 +726,7 @@ class KnowledgeStore:
                 checksum = self._checksum(record, vector)
                 inserted, replaced, deleted = written.setdefault(
                     (class_key, task.structure, len(task.goal)), ({}, {}, set()))
-                texts = _goal_texts(task.goal)
+                texts = _goal_texts(task.goal, record[4])
                 same = [row[0] for row in self._connection.execute(
                     f'SELECT id FROM tasks WHERE group_id = ? AND goal IN '
                     f'({", ".join("?" * len(texts))}) ORDER BY id', (group_id, *texts))]
@@ -805,14 +847,24 @@ class KnowledgeStore:
         return self._read_tasks(self._connection, robot, limit)
 
     def summary(self, robot=None):
-        """Counts per robot and structure (of ``robot`` only when given), for people."""
-        where, arguments = ('WHERE robot = ? ', (robot,)) if robot is not None else ('', ())
-        rows = self._connection.execute(
-            "SELECT robot, json_extract(structure, '$.family'), json_extract(structure, "
-            f"'$.size'), COUNT(*), AVG(cost), AVG(trials) FROM tasks {where}"
-            'GROUP BY robot, structure', arguments).fetchall()
-        return [{'robot': r[0], 'family': r[1], 'size': r[2], 'tasks': r[3],
-                 'mean_cost': r[4], 'mean_trials': r[5]} for r in rows]
+        """Counts, mean cost and mean trials per robot and structure (of ``robot`` only when
+        given), for people: from the totals task_groups keeps per group (no scan of the
+        tasks), including tasks the index leaves out."""
+        totals = {}
+        for class_key, structure, tasks, cost_sum, trials_sum in self._connection.execute(
+                'SELECT class_key, structure, tasks, cost_sum, trials_sum FROM task_groups '
+                'WHERE tasks > 0'):
+            owner = class_key.rpartition('|T=')[0]  # class keys start '<robot>|T='
+            if robot is None or owner == robot:
+                total = totals.setdefault((owner, structure), np.zeros(3))
+                total += (tasks, cost_sum, trials_sum)
+        summary = []
+        for (owner, structure), (tasks, cost_sum, trials_sum) in sorted(totals.items()):
+            shape = json.loads(structure)
+            summary.append({'robot': owner, 'family': shape['family'], 'size': shape['size'],
+                            'tasks': int(tasks), 'mean_cost': float(cost_sum / tasks),
+                            'mean_trials': float(trials_sum / tasks)})
+        return summary
 
     def index_bytes(self):
         """Memory held by the arrays of the in-memory index [bytes] (the grids aside)."""
