@@ -383,3 +383,40 @@ def test_new_goals_on_coulomb_friction_reuse_the_identified_robot(mild):
     assert trials[1:3] == [1, 1] and trials[3] <= 3
     assert memory.plant is not None, memory.note
     assert np.array_equal(memory.nearest_theta((1.45, 1.25)), memory.learned[1][3])
+
+
+def test_a_replayed_theta_identifies_the_plant_only_when_its_first_trial_misses(mild):
+    """A revisit converging on its replayed theta runs no identification before or after
+    its trial; one that misses learns exactly as with the plant identified first."""
+    problem, criterion, settings, plant, _ = mild
+    other = problem.with_goal((1.5, 1.2))
+
+    def taught():
+        memory = RobotMemory(settings)
+        first = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings, plant),
+                               settings, memory=memory)
+        learn_adaptive(other, criterion, SimulatedTrials(other, settings, plant), settings,
+                       memory=memory, random_starts=8)
+        return memory, first.theta
+    memory, learned = taught()
+    assert memory.pending  # the last trials are not identified yet
+    identified = []
+    validated_model = memory.identification.validated_model
+    memory.identification.validated_model = lambda *a: identified.append(a) or validated_model(*a)
+
+    def replay(theta, memory):
+        return learn_adaptive(problem, criterion, SimulatedTrials(problem, settings, plant),
+                              settings, theta_start=theta, knowledge=[theta], random_starts=0,
+                              start_learned=True, memory=memory)
+    again = replay(learned, memory)
+    assert again.converged and again.trials == 1 and np.array_equal(again.theta, learned)
+    assert identified == []
+    missed = learned + 0.02
+    reference, _ = taught()
+    reference.refresh()  # what learn_adaptive did first before
+    expected = replay(missed, reference)
+    memory, _ = taught()
+    result = replay(missed, memory)
+    assert expected.trials > 1 and result.trials == expected.trials
+    for entry, reference_entry in zip(result.history, expected.history):
+        np.testing.assert_array_equal(entry.theta, reference_entry.theta)

@@ -530,7 +530,9 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
 
     Trial 1 is the J_c optimum on the best predictor (the validated identified plant of
     ``memory``, else the nominal model), aimed off the goal by the offset learned near it;
-    a goal learned before runs its theta (so does ``theta_start`` with ``start_learned``).
+    a goal learned before runs its theta (so does ``theta_start`` with ``start_learned``);
+    a replayed theta that converges on its first trial identifies nothing (its aim offset
+    is remembered on the predictor as it is; re-identification waits for the next plan).
     After each trial the measured endpoint drives the correction (:func:`_next_plan`: a
     J_c re-plan at the aim of :class:`_AimLearning` where the plant predicts the trial,
     else a minimum-norm step on the best sensitivity known);
@@ -556,13 +558,14 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     session = _Session(problem, criterion, execute, max_trials, on_trial)
     seeds = plan_seeds(problem, theta_start, knowledge, random_starts, seed)
     goal, notes = problem.goal, []
-    memory.refresh()
     learned = memory.learned_theta(goal)
+    replayed = start_learned and theta_start is not None or learned is not None
     if start_learned and theta_start is not None:
         theta = problem.structure.check_theta(theta_start)
     elif learned is not None:
         theta = learned
     else:
+        memory.refresh()
         theta, iterations, reason = _plan(problem, criterion, LinearEndpoint.nominal(problem),
                                           seeds, 41)  # eqn (18)
         session.result.model_iterations += iterations
@@ -575,6 +578,8 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     errors, best, identify = [], None, True
     try:
         measured = session.trial(theta, 'learning')
+        if replayed and not rms_error(measured.endpoint - goal, endpoint_noise, 1) < tolerance:
+            memory.refresh()  # the plans' predictor, as identified before this trial
         while True:  # near the goal, a predictor that changes every trial would only
             # move the plan along its null space: it is kept as it is (ADOPT_ABOVE); an
             # identified plant without a plan is not taken again for this goal
