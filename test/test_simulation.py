@@ -317,3 +317,24 @@ def test_without_coulomb_friction_the_plant_step_is_explicit():
         np.testing.assert_array_equal(record.qd[k + 1], record.qd[k] + h * qdd)
         np.testing.assert_array_equal(record.q[k + 1],
                                       record.q[k] + h * record.qd[k] + 0.5 * h * h * qdd)
+
+
+def test_references_on_the_same_knots_sample_their_own_hermite_cubics():
+    """The basis is shared by references on the same knots and times (cached); each
+    reference's samples are still its own cubics, point by point (a scalar reference)."""
+    rng = np.random.default_rng(3)
+    t = np.array([0.0, 0.2, 0.5, 1.0])
+    times = np.linspace(-0.1, 1.1, 57)
+    for _ in range(3):
+        q, qd = rng.standard_normal((4, 2)), rng.standard_normal((4, 2))
+        sampled_q, sampled_qd = Reference(t, q, qd, np.zeros((4, 2))).sample(times)
+        for row, time in enumerate(times):
+            k = min(max(np.searchsorted(t, time, side='right') - 1, 0), len(t) - 2)
+            h = t[k + 1] - t[k]
+            s = min(max((time - t[k]) / h, 0.0), 1.0)
+            value = ((2 * s ** 3 - 3 * s ** 2 + 1) * q[k] + (s ** 3 - 2 * s ** 2 + s) * h * qd[k]
+                     + (-2 * s ** 3 + 3 * s ** 2) * q[k + 1] + (s ** 3 - s ** 2) * h * qd[k + 1])
+            slope = ((6 * s ** 2 - 6 * s) * q[k] / h + (3 * s ** 2 - 4 * s + 1) * qd[k]
+                     + (-6 * s ** 2 + 6 * s) * q[k + 1] / h + (3 * s ** 2 - 2 * s) * qd[k + 1])
+            np.testing.assert_allclose(sampled_q[row], value, atol=1e-12)
+            np.testing.assert_allclose(sampled_qd[row], slope, atol=1e-11)

@@ -20,6 +20,7 @@ The step loop is C++ (``_rollout.cpp``, built by ``make``, calling Pinocchio and
 directly); everything before and after it is numpy here. No ROS here.
 """
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,22 +83,35 @@ class Reference:
     def sample(self, times):
         """Positions and velocities at ``times`` by cubic Hermite interpolation of (q, qd)
         on each knot interval, held constant before the first and after the last knot."""
-        times = np.clip(np.asarray(times, dtype=float), self.t[0], self.t[-1])
-        index = np.clip(np.searchsorted(self.t, times, side='right') - 1, 0, len(self.t) - 2)
+        times = np.asarray(times, dtype=float)
+        index, h, (h00, h10, h01, h11), (dh00, dh10, dh01, dh11) = _hermite_basis(
+            self.t.tobytes(), times.tobytes())
         after = index + 1  # take: a row gather several times faster than fancy indexing
-        start = self.t.take(index)
-        h = (self.t.take(after) - start)[:, None]
-        s = ((times - start)[:, None]) / h
         q0, q1 = self.q.take(index, axis=0), self.q.take(after, axis=0)
         v0, v1 = self.qd.take(index, axis=0) * h, self.qd.take(after, axis=0) * h
-        s2, s3 = s ** 2, s ** 3
-        h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
-        h01, h11 = -2 * s3 + 3 * s2, s3 - s2
         q = h00 * q0 + h10 * v0 + h01 * q1 + h11 * v1
-        dh00, dh10 = 6 * s2 - 6 * s, 3 * s2 - 4 * s + 1
-        dh01, dh11 = -6 * s2 + 6 * s, 3 * s2 - 2 * s
         qd = (dh00 * q0 + dh10 * v0 + dh01 * q1 + dh11 * v1) / h
         return q, qd
+
+
+@functools.lru_cache(maxsize=16)
+def _hermite_basis(knots, times):
+    """The cubic Hermite basis at ``times`` between ``knots`` (both float64 bytes): interval
+    index, interval length [s], the basis (h00, h10, h01, h11) of (q0, h qd0, q1, h qd1) and
+    its derivative in s, each a read-only column. A simulator's trials share their knots
+    and steps: computed once for them."""
+    knots = np.frombuffer(knots)
+    times = np.clip(np.frombuffer(times), knots[0], knots[-1])
+    index = np.clip(np.searchsorted(knots, times, side='right') - 1, 0, len(knots) - 2)
+    start = knots.take(index)
+    h = (knots.take(index + 1) - start)[:, None]
+    s = ((times - start)[:, None]) / h
+    s2, s3 = s ** 2, s ** 3
+    basis = (2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2)
+    slopes = (6 * s2 - 6 * s, 3 * s2 - 4 * s + 1, -6 * s2 + 6 * s, 3 * s2 - 2 * s)
+    for column in (index, h) + basis + slopes:
+        column.flags.writeable = False
+    return index, h, basis, slopes
 
 
 @dataclass
