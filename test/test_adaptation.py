@@ -1,5 +1,6 @@
 """Learning a robot that differs from its model, on the paper's planar arm."""
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -420,3 +421,31 @@ def test_a_replayed_theta_identifies_the_plant_only_when_its_first_trial_misses(
     assert expected.trials > 1 and result.trials == expected.trials
     for entry, reference_entry in zip(result.history, expected.history):
         np.testing.assert_array_equal(entry.theta, reference_entry.theta)
+
+
+def test_a_warm_start_with_random_seeds_finds_the_cold_optimum_on_a_robot_unlike_its_model(
+        scenarios):
+    """A neighbour's theta learned on ``severe`` seeds, on the model, a worse local optimum
+    of J_c for the next goal (69.2 against 29.5 for (2.0, 1.0) after (2.0, 1.5)); with a few
+    random seeds (the learner's ``warm_random_starts``) the warm goal costs what it costs
+    learned cold."""
+    setup = paper_setup()
+    settings = ControllerSettings(setup.robot)
+    true_robot = TrueRobot.from_scenario(setup.robot, scenarios['severe'])
+
+    def learn(goal, memory, **start):
+        problem = setup.problem(goal)
+        return learn_adaptive(problem, setup.criterion(problem),
+                              SimulatedTrials(problem, settings, true_robot), settings,
+                              memory=memory, **start)
+
+    memory = RobotMemory(settings)
+    first = learn(GOAL, memory, theta_start=THETA0, random_starts=32)
+    cold = learn((2.0, 1.0), RobotMemory(settings), theta_start=THETA0, random_starts=32)
+    only = learn((2.0, 1.0), copy.deepcopy(memory), theta_start=first.theta,
+                 knowledge=[first.theta], random_starts=0)
+    warm = learn((2.0, 1.0), memory, theta_start=first.theta, knowledge=[first.theta],
+                 random_starts=4)
+    assert first.converged and cold.converged and warm.converged
+    assert only.cost > 1.5 * cold.cost  # the neighbour alone: another basin
+    assert warm.cost == pytest.approx(cold.cost, rel=1e-3)

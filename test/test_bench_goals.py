@@ -14,6 +14,7 @@ import pytest
 
 from core_fixtures import paper_setup, planar_fk
 from paramlearn_ros.cli import bench_goals
+from paramlearn_ros.cli.commands import System
 from ros_fixtures import ros_environment
 
 TOLERANCE = 1e-4  # endpoint_tolerance of config/planar4.yaml [m]
@@ -144,6 +145,17 @@ def test_overrides_carry_the_scenario_and_the_method():
     assert overrides['simulator'] == {**scenario, 'record_period': bench_goals.RECORD_PERIOD}
     assert overrides['learner'] == {'method': 'plain'}
     assert 'learner' not in bench_goals.system_overrides({})
+
+
+def test_a_system_tells_the_learner_its_endpoint_sensor_sigma_unless_set():
+    sensed = bench_goals.system_overrides({'endpoint_noise': 1e-4}, 'ours')
+    assert System('planar4.yaml', sensed).overrides['learner'] == {'method': 'ours',
+                                                                   'endpoint_noise': 1e-4}
+    chosen = {**sensed, 'learner': {'endpoint_noise': 3e-4}}
+    assert System('planar4.yaml', chosen).overrides['learner'] == {'endpoint_noise': 3e-4}
+    exact = System('planar4.yaml', bench_goals.system_overrides({'mass_scale': 1.1}))
+    assert 'learner' not in exact.overrides
+    assert exact.overrides['knowledge_store']['goal_radius'] == 0.0
 
 
 @pytest.mark.parametrize('csv_text, message', [

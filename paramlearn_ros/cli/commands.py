@@ -48,7 +48,8 @@ class System:
     params file passed after the configuration, so they take precedence. A simulator given
     true-robot (scenario) parameters makes a robot unlike the model, whose learned thetas
     land elsewhere on the model: the store's ``goal_radius`` is then 0 (not checked) unless
-    set. The children share
+    set, and the learner's ``endpoint_noise`` is the simulator's endpoint sensor sigma (what
+    a user sets from the sensor's data sheet) unless set. The children share
     the system's trial key (``PARAMLEARN_TRIAL_KEY``: the one in the environment, else a new
     one) and die with the thread that started them (``PR_SET_PDEATHSIG``).
     """
@@ -56,8 +57,12 @@ class System:
     def __init__(self, config, overrides=None, namespace='', log_dir=None):
         self.config = str(config_path(config))
         self.overrides = {node: dict(values) for node, values in (overrides or {}).items()}
-        if set(self.overrides.get('simulator', {})) & set(SCENARIO_KEYS):
+        simulator = self.overrides.get('simulator', {})
+        if set(simulator) & set(SCENARIO_KEYS):
             self.overrides.setdefault('knowledge_store', {}).setdefault('goal_radius', 0.0)
+        if simulator.get('endpoint_noise'):
+            self.overrides.setdefault('learner', {}).setdefault(
+                'endpoint_noise', float(simulator['endpoint_noise']))
         self.namespace = namespace
         self.log_dir = Path(log_dir) if log_dir else None
         self.processes = {}

@@ -258,8 +258,10 @@ class LearnerNode(Node):
                                   "controller, §3.2.2) or 'initial_theta'.")
         self.random_starts = declare(self, 'random_starts', 32,
                                      'Random seeds of the global plan on a cold start.')
-        self.warm_random_starts = declare(self, 'warm_random_starts', 0,
-                                          'Random seeds added when knowledge is available.')
+        self.warm_random_starts = declare(
+            self, 'warm_random_starts', 4,
+            'Random seeds added when knowledge is available (the neighbours alone can seed '
+            'a worse local optimum on a robot unlike its model).')
         queue_size = declare(self, 'queue_size', 16, 'Goals waiting beyond this are rejected.')
         self.period = declare(self, 'feedforward_period', 0.01,
                               'Knot spacing of the published feedforward [s].')
