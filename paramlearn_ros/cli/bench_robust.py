@@ -183,7 +183,8 @@ def _print_row(row):
 
 def carry_over(setup, settings, name, scenario, quick):
     """Goals learned in turn on one true robot with one memory: the Table 2 goals, then new
-    goals, then the Table 2 goals again; trials (and trials to 1e-4 m true) of each."""
+    goals, then the Table 2 goals again; trials (and trials to 1e-4 m true) and J_c of
+    each."""
     true_robot = TrueRobot.from_scenario(setup.robot, scenario)
     memory = RobotMemory(settings)
     phases = (('learned', TABLE2_GOALS), ('new', NEW_GOALS[:2] if quick else NEW_GOALS),
@@ -195,8 +196,8 @@ def carry_over(setup, settings, name, scenario, quick):
             run = run_method('ours', problem, setup.criterion(problem), settings, true_robot,
                              memory)
             entries.append({'phase': phase, 'goal': list(goal), **{
-                key: run[key] for key in ('trials', 'trials_to_0.0001', 'converged',
-                                          'true_error', 'reason')}})
+                key: run.get(key) for key in ('trials', 'trials_to_0.0001', 'converged',
+                                              'cost', 'true_error', 'reason')}})
     summary = {phase: _median([e['trials'] for e in entries if e['phase'] == phase])
                for phase, _ in phases}
     return {'case': name, 'entries': entries, 'median_trials': summary}
