@@ -66,7 +66,7 @@ class Reference:
         if not np.all(np.isfinite(t)) or t[0] < 0 or np.any(np.diff(t) <= 0):
             raise ValueError('knot times must be finite, non-negative and strictly increasing')
         for name in ('q', 'qd', 'qdd'):
-            value = np.asarray(getattr(self, name), dtype=float)
+            value = np.ascontiguousarray(getattr(self, name), dtype=float)  # rows gathered
             if value.shape[0] != len(t) or value.ndim != 2:
                 raise ValueError(f'{name} must have one row per knot')
             if not np.all(np.isfinite(value)):
