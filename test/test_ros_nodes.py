@@ -483,22 +483,40 @@ def test_action_goal_gets_feedback_every_trial_and_its_result(ros):
     assert final['state'] == 'converged' and final['trials'] == result.trials
 
 
+def _settled(values, quiet=0.5, timeout=10.0):
+    """len(values) once it has not grown for ``quiet`` [s]."""
+    deadline, count, since = time.monotonic() + timeout, len(values), time.monotonic()
+    while time.monotonic() < deadline:
+        time.sleep(0.01)
+        if len(values) != count:
+            count, since = len(values), time.monotonic()
+        elif time.monotonic() - since >= quiet:
+            return count
+    raise AssertionError(f'still growing after {timeout:g} s')
+
+
 def test_cancel_ends_the_goal_after_the_trial_in_flight(ros):
-    """The paper's method from theta0 needs 19 trials for [2.0, 1.5]; a cancel at the first
-    feedback ends the goal 'canceled' after at most one more trial."""
+    """The paper's method from theta0 needs 19 trials for [2.0, 1.5]. With the simulator
+    paused after the first feedback, the learner waits on its trial in flight; a cancel
+    then ends the goal 'canceled' once that trial is done, and no trial after it."""
     probe = ros['probe']
     client = ActionClient(probe.node, LearnGoal, 'learn_goal')
     feedback = []
     try:
         with _learner(ros, method='paper', cold_start='initial_theta',
                       initial_theta=[float(v) for v in THETA0], query_timeout=0.2):
-            store = ros['store']
+            store, simulator = ros['store'], ros['simulator']
             ros['executor'].remove_node(store)  # no knowledge: the paper's cold start
             try:
                 handle = _send_action_goal(client, [2.0, 1.5], feedback)
                 assert handle.accepted and wait_for(lambda: feedback)
-                cancel = handle.cancel_goal_async()
-                assert wait_for(cancel.done) and cancel.result().goals_canceling
+                ros['executor'].remove_node(simulator)  # the trial in flight waits
+                try:
+                    before = _settled(feedback)
+                    cancel = handle.cancel_goal_async()
+                    assert wait_for(cancel.done) and cancel.result().goals_canceling
+                finally:
+                    ros['executor'].add_node(simulator)
                 answer = _action_result(handle)
             finally:
                 ros['executor'].add_node(store)
@@ -506,7 +524,7 @@ def test_cancel_ends_the_goal_after_the_trial_in_flight(ros):
         client.destroy()
     assert answer.status == GoalStatus.STATUS_CANCELED
     assert answer.result.state == 'canceled' and 'canceled' in answer.result.reason
-    assert 1 <= answer.result.trials <= len(feedback) <= 2
+    assert 1 <= before <= answer.result.trials <= before + 1 < 19
     assert probe.final(answer.result.goal_id)['state'] == 'canceled'
 
 
