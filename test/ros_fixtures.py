@@ -6,11 +6,11 @@ when several test runs share the machine (the domain also depends on the process
 
 import contextlib
 import os
-import time
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 
+from paramlearn_ros.cli.commands import wait_until
 from paramlearn_ros.nodes.ros_common import diagnostic_values, stamp_id
 
 MODULE_DOMAINS = 7  # ROS test modules: offsets 0 .. 6
@@ -47,12 +47,7 @@ WAIT_TIMEOUT = 10.0  # [s] of wait_for unless told
 
 def wait_for(predicate, timeout=WAIT_TIMEOUT, poll=0.005):
     """Poll ``predicate`` every ``poll`` [s] until it holds (True) or ``timeout`` [s] passes."""
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(poll)
-    return True
+    return wait_until(predicate, timeout, poll)
 
 
 class ByStamp:

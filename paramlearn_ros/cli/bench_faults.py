@@ -38,6 +38,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from ..core.basis import Structure
 from .client import LearnerClient
+from .commands import process_memory_kb, wait_until
 from ..nodes.ros_common import (TRIAL_REPLY_QOS, diagnostic, diagnostic_values,
                                 joint_state_message, point_message, stamp_id, theta_labels,
                                 trajectory_message)
@@ -82,7 +83,7 @@ class Up:
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines, self.pids, self.restarted = [], {}, {}
         threading.Thread(target=self._read, daemon=True).start()
-        if not _until(lambda: len(self.pids) == len(NODES), timeout):
+        if not wait_until(lambda: len(self.pids) == len(NODES), timeout):
             self.stop()
             raise RuntimeError(f'paramlearn up did not start its nodes: {self.lines[-5:]}')
         self.first_pids = dict(self.pids)
@@ -109,7 +110,7 @@ class Up:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait()
-        _until(lambda: not any(_running(pid) for pid in self.pids.values()), 10.0)
+        wait_until(lambda: not any(_running(pid) for pid in self.pids.values()), 10.0)
         for pid in self.pids.values():
             if _running(pid):
                 os.kill(pid, signal.SIGKILL)
@@ -125,24 +126,11 @@ def _running(pid):
         return False
 
 
-def _until(predicate, timeout, step=0.02):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(step)
-    return True
-
-
 def _rss_kb(pid):
     try:
-        with open(f'/proc/{pid}/status') as stream:
-            for line in stream:
-                if line.startswith('VmRSS:'):
-                    return int(line.split()[1])
+        return process_memory_kb(pid).get('VmRSS')
     except OSError:
-        pass
-    return None
+        return None
 
 
 def integrity(database):

@@ -49,7 +49,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from .client import LearnerClient
 from . import bench_cli, bench_faults
-from .commands import System, scenario_parameters
+from .commands import System, process_memory_kb, scenario_parameters
 from ..core.paper_example import TABLE2_GOALS
 from ..core.knowledge import KnowledgeStore, LearnedTask
 from ..core.learning import LinearEndpoint, ReducedProblem, random_final_joints
@@ -316,17 +316,6 @@ def synthetic_tasks(setup, count, seed=0):
                           setup.robot.fk(q_final), theta, criterion.value(theta), 0)
 
 
-def _memory_kb(pid):
-    """VmRSS and VmHWM [kB] of a process from /proc/<pid>/status."""
-    fields = {}
-    with open(f'/proc/{pid}/status') as stream:
-        for line in stream:
-            key, _, value = line.partition(':')
-            if key in ('VmRSS', 'VmHWM'):
-                fields[key] = int(value.split()[0])
-    return fields
-
-
 def query_latency(config, store_size, queries, work_dir, log_dir, seed=1):
     """Query round trips against a knowledge_store node holding ``store_size`` tasks (0: an
     empty store, its memory and start-up only)."""
@@ -369,7 +358,7 @@ def query_latency(config, store_size, queries, work_dir, log_dir, seed=1):
                 latencies.append(1e3 * (time.perf_counter() - started))
                 if found is None:
                     raise RuntimeError('the store answered no knowledge')
-            memory = _memory_kb(system.processes['knowledge_store'].pid)
+            memory = process_memory_kb(system.processes['knowledge_store'].pid)
     finally:
         system.stop()
     return {'tasks': summary['tasks'], 'index_bytes': summary['index_bytes'],

@@ -30,6 +30,29 @@ NODE_PACKAGE = __package__.rpartition('.')[0] + '.nodes'  # the node modules, fo
 
 
 # ------------------------------------------------------------------ processes
+def wait_until(predicate, timeout, poll=0.02):
+    """Poll ``predicate`` every ``poll`` [s] until it holds (True) or ``timeout`` [s]
+    passes (False)."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll)
+    return True
+
+
+def process_memory_kb(pid):
+    """VmRSS and VmHWM [kB] of a process from /proc/<pid>/status (OSError once it is
+    gone)."""
+    fields = {}
+    with open(f'/proc/{pid}/status') as stream:
+        for line in stream:
+            key, _, value = line.partition(':')
+            if key in ('VmRSS', 'VmHWM'):
+                fields[key] = int(value.split()[0])
+    return fields
+
+
 def scenario_parameters(name):
     """Simulator parameters of a named true-robot scenario (config/scenarios.yaml)."""
     if not name:
