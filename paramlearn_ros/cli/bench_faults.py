@@ -9,7 +9,8 @@ Runs ``paramlearn up`` as a user would (a child process that supervises the node
 - **kills** — on a system whose simulator replays trials in real time (so that a trial is in
   flight), SIGKILLs each node once during a goal: the goal's final status and how long after
   the kill it came, how long until the node is back (its new endpoints matched, or the store
-  answering), whether the next goal converges; acknowledged tasks against the database rows.
+  answering), whether the next goal converges; the goals whose task the store acknowledged
+  against the database rows (one per goal: a revisit replaces its task).
 - **soak** — ``soak`` goals in a row; the resident memory (VmRSS) of each node after a
   warm-up and at the end.
 
@@ -420,10 +421,13 @@ def forged_replies(watch, setup, goal=(1.7, 1.4)):
 
 # ------------------------------------------------------------------------ kills
 def kills(watch, up, database, goal=(1.9, 1.2), next_goal=(1.8, 1.1)):
-    """SIGKILL each node once during a goal; what became of the goal, the node, the next."""
-    acknowledged, rows = 0, []
+    """SIGKILL each node once during a goal; what became of the goal, the node, the next.
+    The store keeps one task per goal (a revisit replaces it): the goals it acknowledged
+    must each have their row."""
+    acknowledged, rows = set(), []  # goals whose task the store acknowledged
     warm = watch.client.send_goal(list(goal), timeout=GOAL_TIMEOUT)
-    acknowledged += str(warm.get('stored')) == 'True'
+    if str(warm.get('stored')) == 'True':
+        acknowledged.add(goal)
     for node in NODES:
         topic = {'learner': 'goal', 'simulator': 'feedforward'}.get(node)
         before = watch.endpoints(topic, node) if topic else set()
@@ -434,10 +438,12 @@ def kills(watch, up, database, goal=(1.9, 1.2), next_goal=(1.8, 1.1)):
         os.kill(old, signal.SIGKILL)
         killed = time.monotonic()
         status, at = watch.final(goal_id, PACED_TRIAL_TIMEOUT + 10.0)
-        acknowledged += bool(status) and str(status.get('stored')) == 'True'
+        if status and str(status.get('stored')) == 'True':
+            acknowledged.add(goal)
         back = _back(watch, up, node, old, topic, before, killed)
         after = watch.client.send_goal(list(next_goal), timeout=GOAL_TIMEOUT)
-        acknowledged += str(after.get('stored')) == 'True'
+        if str(after.get('stored')) == 'True':
+            acknowledged.add(next_goal)
         rows.append({'node': node, 'goal_state': (status or {}).get('state'),
                      'goal_reason': (status or {}).get('reason', 'no final status'),
                      'final_after_kill_s': (at - killed) if at else None,
@@ -446,8 +452,8 @@ def kills(watch, up, database, goal=(1.9, 1.2), next_goal=(1.8, 1.1)):
         next_goal = (next_goal[0] - 0.1, next_goal[1] + 0.05)
     check, task_rows = integrity(database)
     return {'kills': rows, 'trial_timeout_s': PACED_TRIAL_TIMEOUT,
-            'acknowledged_tasks': int(acknowledged), 'task_rows': task_rows,
-            'acknowledged_lost': max(0, int(acknowledged) - task_rows),
+            'acknowledged_tasks': len(acknowledged), 'task_rows': task_rows,
+            'acknowledged_lost': max(0, len(acknowledged) - task_rows),
             'integrity_check': check, 'nodes_alive': up.alive()}
 
 
