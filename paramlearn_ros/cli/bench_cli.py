@@ -21,7 +21,8 @@ import numpy as np
 from .client import LearnerClient
 from .commands import System
 
-TARGETS = {'median_s': 0.7, 'max_s': 1.0}  # goal --wait and query, each
+TARGETS = {'median_s': 0.7, 'max_s': 1.0}  # of each of COMMANDS
+COMMANDS = ('goal_wait', 'query')  # the timed commands that have targets
 
 
 def _wall_times(arguments, runs, timeout):
@@ -75,7 +76,7 @@ def measure(config='planar4.yaml', goal=(1.7, 1.6), runs=10, start=True, log_dir
         work.cleanup()
     report['targets'] = {f'{part}_{key}': {'value': report[part][key], 'target': target,
                                            'met': report[part][key] <= target}
-                         for part in ('goal_wait', 'query') for key, target in TARGETS.items()}
+                         for part in COMMANDS for key, target in TARGETS.items()}
     return report
 
 

@@ -70,7 +70,8 @@ TARGETS = {'round_trip_median_ms': 5.0, 'real_time_factor_median': 500.0,
            'store_ready_s': 3.0,
            'burst_goals_without_one_final_status': 0, 'stream_goals_without_one_final_status': 0,
            'load_query_p99_ms': 5.0, 'load_queries_unanswered': 0,
-           **{f'cli_{name}': value for name, value in bench_cli.TARGETS.items()}}
+           **{f'cli_{part}_{name}': value for part in bench_cli.COMMANDS
+              for name, value in bench_cli.TARGETS.items()}}
 # the round trip of a spatial arm (Panda, UR5): its own target, its real-time factor not judged
 SPATIAL_ROUND_TRIP_MS = 10.0
 REPLY_TIMEOUT = 10.0  # [s]
@@ -520,22 +521,13 @@ def _targets(report):
         checks['load_query_p99_ms'] = load_report['queries']['p99_ms']
         checks['load_queries_unanswered'] = load_report['queries']['unanswered']
     if 'cli' in report:
-        for part in ('goal_wait', 'query'):
+        for part in bench_cli.COMMANDS:
             for name in bench_cli.TARGETS:
                 checks[f'cli_{part}_{name}'] = report['cli'][part][name]
-    return {name: {'measured': value, 'target': targets[_target_name(name)],
-                   'met': bool(value >= targets[_target_name(name)]
-                               if name.startswith('real_time')
-                               else value <= targets[_target_name(name)])}
+    return {name: {'measured': value, 'target': targets[name],
+                   'met': bool(value >= targets[name] if name.startswith('real_time')
+                               else value <= targets[name])}
             for name, value in checks.items()}
-
-
-def _target_name(check):
-    """The TARGETS entry of a check: the cli checks of both commands share theirs."""
-    for part in ('goal_wait_', 'query_'):
-        if check.startswith('cli_' + part):
-            return 'cli_' + check[len('cli_' + part):]
-    return check
 
 
 def _round_trip_part(engine):
