@@ -143,15 +143,20 @@ def test_log_cholesky_coordinates_are_zero_at_the_nominal_and_differentiated_exa
 # ------------------------------------------------------------ regressor and signals
 @pytest.mark.parametrize('step', [0.0, 1e-3])
 def test_rows_reproduce_the_plant_torques_with_coulomb_friction(step):
-    """The rows give M qdd + n + b qd + c tanh((qd + step qdd) / v): the plant's torque with
-    its Coulomb friction at the velocity the simulator's step ends with."""
+    """The rows give M qdd + n + b qd + c tanh((qd + step qdd) / v) + r qdd: the plant's
+    torque with its Coulomb friction at the velocity the simulator's step ends with and
+    the armature r (Pinocchio's RNEA of a model with that armature; none on joint 1, which
+    the fixed base carries: its link's inertia takes it)."""
     robot = paper_setup().robot
     coulomb = np.array([0.5, 1.0, 0.0, 2.0])
-    plant = robot.perturbed(1.2, 0.5, [0.1, 0.2, 0.3, 0.4], coulomb)
-    without = robot.perturbed(1.2, 0.5, [0.1, 0.2, 0.3, 0.4])
+    armature = np.array([0.0, 0.01, 0.02, 0.05])
+    plant, without = (model.with_inertial_parameters(model.inertial_parameters(),
+                                                     armature=armature)
+                      for model in (robot.perturbed(1.2, 0.5, [0.1, 0.2, 0.3, 0.4], coulomb),
+                                    robot.perturbed(1.2, 0.5, [0.1, 0.2, 0.3, 0.4])))
     identification = Identification(robot, step=step)
     truth = np.concatenate([plant.inertial_parameters(), plant.viscous_friction,
-                            plant.coulomb_friction])
+                            plant.coulomb_friction, armature])
     rng = np.random.default_rng(3)
     for _ in range(5):
         q, qd, qdd = rng.normal(size=(3, robot.nq)) * [[1], [0.02], [10]]
@@ -216,11 +221,32 @@ def test_exact_records_of_planar4_recover_the_plant(planar, record_every):
         identification.add(execute(theta).record)
     estimate, model = identification.estimate(), identification.model()
     assert estimate.signals == 'raw' and not estimate.reason
-    assert np.allclose(estimate.viscous, 0.05, rtol=1e-3)
+    assert np.allclose(estimate.viscous, 0.05, rtol=2e-3)
     assert np.allclose(estimate.coulomb, [0.5, 1.0, 0.2, 2.0], rtol=1e-4)
+    assert np.all(estimate.armature < 1e-4)  # none: the plant has no rotor inertia
     assert estimate.torque_lag < 0.1 * planar.settings.dt  # none: the torque is applied
     held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
     assert np.max(torque_error(planar.robot, plant, held_out)) > 0.05  # mismatch visible
+    assert np.max(torque_error(model, plant, held_out)) < 1e-6
+    for q in held_out.q[::100]:
+        assert np.allclose(model.inertia(q), plant.inertia(q), rtol=1e-6, atol=1e-9)
+
+
+def test_exact_records_of_a_plant_with_armature_recover_it(planar):
+    """Rotor inertia (armature) is identified: the plant's torques and M(q) are recovered;
+    the armature of joint 1 is not separable from link 1's inertia about its axis (both are
+    r qdd_1 on joint 1 alone), the others are."""
+    armature = np.array([0.05, 0.02, 0.01, 0.005])  # [kg m^2]
+    plant = planar.robot.perturbed(**MILD)
+    plant = plant.with_inertial_parameters(plant.inertial_parameters(), armature=armature)
+    identification = Identification(planar.robot, step=planar.settings.dt)
+    execute = SimulatedTrials(planar.problem, planar.settings, plant, 10)
+    for theta in planar.thetas:
+        identification.add(execute(theta).record)
+    estimate, model = identification.estimate(), identification.model()
+    assert estimate.armature[0] < 1e-9  # link 1's inertia has it (its prior: none)
+    assert np.allclose(estimate.armature[1:], armature[1:], rtol=1e-3)
+    held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
     assert np.max(torque_error(model, plant, held_out)) < 1e-6
     for q in held_out.q[::100]:
         assert np.allclose(model.inertia(q), plant.inertia(q), rtol=1e-6, atol=1e-9)

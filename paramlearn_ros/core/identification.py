@@ -1,11 +1,14 @@
 """Physically consistent plant identification from trial records, and its validation.
 
 The joint torques are linear in the dynamic parameters,
-``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(tanh((qd + h qdd) / COULOMB_VELOCITY)) c``,
-with ``pi`` the 10 inertial parameters per body (Pinocchio's order), ``b`` viscous
-[N m s/rad] and ``c`` Coulomb [N m] friction. The Coulomb term is taken at the velocity the
-integration step ``h`` [s] ends with (``Identification(step=h)``), as the simulator's plant
-has it (simulation.simulate: backward Euler in that term); ``h`` is the simulator's
+``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(tanh((qd + h qdd) / COULOMB_VELOCITY)) c
++ diag(qdd) r``, with ``pi`` the 10 inertial parameters per body (Pinocchio's order), ``b``
+viscous [N m s/rad] and ``c`` Coulomb [N m] friction and ``r`` the armature [kg m^2] (the
+reflected rotor inertia of each joint's drive; not of a joint on the fixed base, where it
+is one with the first link's inertia about the joint axis: that link's takes it). The
+Coulomb term is taken at the velocity the integration step ``h`` [s] ends with
+(``Identification(step=h)``), as the simulator's plant has it (simulation.simulate:
+backward Euler in that term); ``h`` is the simulator's
 step, not the record's spacing. On a real robot that velocity is what the encoder
 difference over the step gives; with filtered signals the form is the same (the filtered
 velocity and acceleration extrapolated over ``h``). ``step=0`` takes it at ``qd``.
@@ -24,11 +27,12 @@ What is estimated, and how:
   ``J = L0 E E^T L0^T``, ``L0`` the Cholesky factor of the nominal body's ``J0`` and ``E``
   lower triangular with diagonal ``exp(theta)``: a log-Cholesky parameterization (Rucker &
   Wensing 2022) relative to the nominal, 10 free numbers per body, 0 at the nominal.
-  Friction is bounded ``b, c >= 0``. Masses are positive, link inertias PD, and so M(q) is PD
-  along every path.
+  Friction and armature are bounded ``b, c, r >= 0``. Masses are positive, link inertias
+  PD, and so M(q) is PD along every path.
 - **Regularized by what the data supports.** A Gaussian prior: ``theta ~ N(0, s^2)``
   (``s = prior_scale``, a relative change), viscous friction ``~ N(nominal, (s tau_rms /
-  qd_rms)^2)`` and Coulomb ``~ N(nominal, (s tau_rms)^2)`` per joint. The data term weighs
+  qd_rms)^2)``, Coulomb ``~ N(nominal, (s tau_rms)^2)`` and armature ``~ N(nominal, (s
+  tau_rms / qdd_rms)^2)`` per joint. The data term weighs
   joint j by ``g / sigma_j^2``: ``sigma_j`` its residual torque sigma, re-estimated from
   the fit (empirical Bayes, up to 4 rounds; floored at 1e-6 of the RMS torque), ``g`` the
   filter's noise gain (filtered samples are correlated over ~1/g samples; 1 unfiltered).
@@ -200,7 +204,8 @@ def filtered_signals(record, smoothing=0.15):
 @dataclass(frozen=True)
 class Estimate:
     """An identification: inertial parameters (10 per body), viscous [N m s/rad] and Coulomb
-    [N m] friction per joint, the residual torque sigma per joint [N m], the signal
+    [N m] friction and the armature [kg m^2] per joint, the residual torque sigma per joint
+    [N m], the signal
     treatment used (``'raw'`` or ``'filtered'``), ``reason`` (empty when the estimate
     is usable; otherwise the values are the nominal ones) and the actuators' first-order
     ``torque_lag`` [s] (one time constant for all joints)."""
@@ -208,6 +213,7 @@ class Estimate:
     inertial: np.ndarray
     viscous: np.ndarray
     coulomb: np.ndarray
+    armature: np.ndarray
     sigma: np.ndarray
     signals: str
     reason: str = ''
@@ -216,25 +222,27 @@ class Estimate:
 
 class _Normals:
     """Per-joint normal equations of the torque regression: sums of a a^T, a tau_j, tau_j^2
-    over samples (a the joint's regressor row), and of qd_j^2; ``independent`` counts the
-    samples as independent ones (a filter of noise gain g = sum c^2 correlates its output
-    over about 1 / g samples)."""
+    over samples (a the joint's regressor row), and of qd_j^2 and qdd_j^2; ``independent``
+    counts the samples as independent ones (a filter of noise gain g = sum c^2 correlates
+    its output over about 1 / g samples)."""
 
     def __init__(self, joints, width):
         self.normal = np.zeros((joints, width, width))
         self.moment = np.zeros((joints, width))
         self.energy = np.zeros(joints)
         self.qd_energy = np.zeros(joints)
+        self.qdd_energy = np.zeros(joints)
         self.samples = 0
         self.independent = 0.0
 
-    def add(self, rows, tau, qd, noise_gain=1.0):
-        """Add regressor rows (K, n, p) with their torques (K, n) and velocities (K, n),
-        filtered with the given noise gain (1 unfiltered)."""
+    def add(self, rows, tau, qd, qdd, noise_gain=1.0):
+        """Add regressor rows (K, n, p) with their torques (K, n), velocities and
+        accelerations (K, n), filtered with the given noise gain (1 unfiltered)."""
         self.normal += np.einsum('kjp,kjr->jpr', rows, rows)
         self.moment += np.einsum('kjp,kj->jp', rows, tau)
         self.energy += np.sum(tau ** 2, axis=0)
         self.qd_energy += np.sum(qd ** 2, axis=0)
+        self.qdd_energy += np.sum(qdd ** 2, axis=0)
         self.samples += len(tau)
         self.independent += len(tau) * noise_gain
 
@@ -284,10 +292,16 @@ class Identification:
         parameters = nominal.inertial_parameters()
         self._factors = [_nominal_factor(body) for body in parameters.reshape(-1, _BODY)]
         self._friction_nominal = np.concatenate([np.maximum(nominal.viscous_friction, 0.0),
-                                                 np.maximum(nominal.coulomb_friction, 0.0)])
-        self._tail_nominal = np.append(self._friction_nominal, 0.0)  # friction, lag rate 0
+                                                 np.maximum(nominal.coulomb_friction, 0.0),
+                                                 np.maximum(nominal.model.armature, 0.0)])
+        self._tail_nominal = np.append(self._friction_nominal, 0.0)  # + lag rate 0
         self._inertia = nominal.inertia_diagonal(np.clip(0.0, nominal.lower, nominal.upper))
-        width = len(parameters) + 2 * nominal.nq + 1
+        model = nominal.model
+        self._separable = np.ones(nominal.nq)  # armature columns: 0 on the fixed base's
+        for j in range(1, model.njoints):
+            if model.parents[j] == 0:
+                self._separable[model.joints[j].idx_v:][:model.joints[j].nv] = 0.0
+        width = len(parameters) + 3 * nominal.nq + 1
         self._data = {'raw': _Normals(nominal.nq, width),
                       'filtered': _Normals(nominal.nq, width)}
         self._cached = self._warm = None
@@ -299,9 +313,10 @@ class Identification:
 
     def rows(self, q, qd, qdd):
         """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh((qd + step qdd) /
-        COULOMB_VELOCITY))] of one sample (n x (10 n_b + 2 n))."""
+        COULOMB_VELOCITY)), diag(qdd)] of one sample (n x (10 n_b + 3 n))."""
         return np.hstack([self.nominal.regressor(q, qd, qdd), np.diag(qd),
-                          np.diag(np.tanh((qd + self.step * qdd) / COULOMB_VELOCITY))])
+                          np.diag(np.tanh((qd + self.step * qdd) / COULOMB_VELOCITY)),
+                          np.diag(self._separable * qdd)])
 
     def add(self, record):
         """Add a simulation.TrialRecord of this robot (module doc)."""
@@ -314,7 +329,7 @@ class Identification:
         for name, (q, qd, qdd, tau, tau_rate, gain) in treated.items():
             rows = np.stack([self.rows(*sample) for sample in zip(q, qd, qdd)])
             rows = np.concatenate([rows, tau_rate[:, :, None]], axis=2)  # the lag's column
-            self._data[name].add(rows, tau, qd, gain)
+            self._data[name].add(rows, tau, qd, qdd, gain)
         self._cached = None
 
     def estimate(self):
@@ -389,8 +404,9 @@ class Identification:
 
     def _nominal_estimate(self, signals, reason):
         n = self.nominal.nq
-        return Estimate(self.nominal.inertial_parameters(), self._friction_nominal[:n],
-                        self._friction_nominal[n:], np.full(n, np.nan), signals, reason)
+        friction = self._friction_nominal
+        return Estimate(self.nominal.inertial_parameters(), friction[:n], friction[n:2 * n],
+                        friction[2 * n:], np.full(n, np.nan), signals, reason)
 
     def _estimate(self, rounds=4):
         """Empirical Bayes: MAP for the joint weights, weights from the MAP's residuals."""
@@ -405,7 +421,9 @@ class Identification:
             data = self._data[signals]
             tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
             qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
-            friction_scale = np.concatenate([tau_rms / qd_rms, tau_rms, [LAG_SCALE]])
+            qdd_rms = np.maximum(np.sqrt(data.qdd_energy / data.samples), 1e-6)
+            friction_scale = np.concatenate([tau_rms / qd_rms, tau_rms, tau_rms / qdd_rms,
+                                             [LAG_SCALE]])
             floor = (1e-6 * tau_rms) ** 2  # sigma is never taken below 1e-6 of the torque
             start = self._warm if self._warm is not None else np.concatenate(
                 [np.zeros(_BODY * len(self._factors)), self._tail_nominal])
@@ -414,12 +432,13 @@ class Identification:
                 z, x, variance = self._map(data, start, friction_scale, floor, rounds, False)
         except (np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
             return self._nominal_estimate(signals, f'identification failed: {error}')
-        split = len(x) - 2 * n - 1
+        split = len(x) - 3 * n - 1
         if not (np.all(np.isfinite(x)) and is_physical(x[:split])):
             return self._nominal_estimate(signals, 'identification failed: no physical '
                                                    'estimate found')
         self._warm = z  # the next estimate starts here
-        viscous, coulomb = x[split:split + n], x[split + n:split + 2 * n]
+        viscous, coulomb, armature = x[split:split + n], x[split + n:split + 2 * n], \
+            x[split + 2 * n:split + 3 * n]
         # a joint kept within tanh's linear zone cannot tell b qd from (b v) tanh(qd / v):
         # where the viscous b is too stiff for the plant's explicit viscous step (h b > M_jj,
         # a light wrist: the closed loop diverges and overflows), it is kept as Coulomb
@@ -427,13 +446,14 @@ class Identification:
         slow = (qd_rms < COULOMB_VELOCITY) & (self.step * viscous > self._inertia)
         return Estimate(x[:split], np.where(slow, 0.0, viscous),
                         np.where(slow, coulomb + COULOMB_VELOCITY * viscous, coulomb),
-                        np.sqrt(variance + floor), signals, torque_lag=self._lag(x[-1]))
+                        armature, np.sqrt(variance + floor), signals,
+                        torque_lag=self._lag(x[-1]))
 
     def model(self):
         """The identified plant as a RobotModel (the nominal one when identification fails)."""
         estimate = self.estimate()
         return self.nominal.with_inertial_parameters(estimate.inertial, estimate.viscous,
-                                                     estimate.coulomb)
+                                                     estimate.coulomb, estimate.armature)
 
     def predictor(self):
         """The identified robot as the closed loop is simulated on: :meth:`model`, with the

@@ -229,13 +229,18 @@ class RobotModel:
         return self._copy(model, None, None)
 
     def with_inertial_parameters(self, parameters, viscous_friction=None,
-                                 coulomb_friction=None):
+                                 coulomb_friction=None, armature=None):
         """A copy with the inertial parameters ``pi`` (10 per body) and optional friction
-        (viscous [N m s/rad], Coulomb [N m]; None keeps this model's)."""
+        (viscous [N m s/rad], Coulomb [N m]) and armature [kg m^2] per joint (None keeps
+        this model's)."""
         parameters = np.asarray(parameters, dtype=float)
         if parameters.shape != (10 * (self.model.njoints - 1),):
             raise ValueError('need 10 inertial parameters per body')
         model = copy.deepcopy(self.model)
         for j in range(1, model.njoints):
             model.inertias[j] = pin.Inertia.FromDynamicParameters(parameters[10 * (j - 1):10 * j])
+        if armature is not None:
+            model.armature = self._joint_vector('armature', armature)
+            if np.any(model.armature < 0):
+                raise ValueError(f'armature must be >= 0 [kg m^2], got {armature!r}')
         return self._copy(model, viscous_friction, coulomb_friction)
