@@ -8,9 +8,9 @@ import pytest
 
 from core_fixtures import THETA0, paper_setup
 from paramlearn_ros.core.adaptation import (
-    ControllerSettings, RobotMemory, SimulatedTrials, _AimLearning, _stalled,
-    closed_loop_sensitivity, learn_adaptive, path_excursion, plan_closed_loop, scenario_report,
-    true_optimum)
+    ControllerSettings, RobotMemory, SimulatedTrials, _AimLearning, _local_plan, _plan_for_aim,
+    _stalled, closed_loop_sensitivity, learn_adaptive, path_excursion, plan_closed_loop,
+    scenario_report, true_optimum)
 from paramlearn_ros.core.identification import Identification, Validation
 from paramlearn_ros.core.learning import (ModelExecutor, estimated_error, learn_optimal,
                                           learn_plain, plain_step, rms_error)
@@ -449,3 +449,37 @@ def test_a_warm_start_with_random_seeds_finds_the_cold_optimum_on_a_robot_unlike
     assert first.converged and cold.converged and warm.converged
     assert only.cost > 1.5 * cold.cost  # the neighbour alone: another basin
     assert warm.cost == pytest.approx(cold.cost, rel=1e-3)
+
+
+def test_a_robot_with_rotor_inertia_is_learned_in_two_trials(mild):
+    """The drives' armature is identified with the links: on a plant that has it (beside
+    mild's masses, payload and friction), trial 2 reaches the goal."""
+    problem, criterion, settings, plant, _ = mild
+    plant = plant.with_inertial_parameters(plant.inertial_parameters(),
+                                           armature=[0.0, 0.05, 0.02, 0.01])
+    execute = SimulatedTrials(problem, settings, plant, record_every=10)
+    memory = RobotMemory(settings)
+    result = learn_adaptive(problem, criterion, execute, settings, memory=memory)
+    assert result.converged and result.trials == 2, result.reason
+    assert np.allclose(memory.plant.model.armature[1:], [0.05, 0.02, 0.01], rtol=1e-2)
+    assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
+
+
+def test_the_local_plan_reaches_the_aim_on_the_plant_with_the_least_change(mild):
+    """_local_plan: Gauss-Newton steps on the identified closed loop end where it predicts
+    the aim, nearer the trial's theta than the J_c re-plan for the same aim."""
+    problem, criterion, settings, _, nominal = mild
+    memory = RobotMemory(settings)
+    true_robot = TrueRobot.from_scenario(settings.controller, {'engine': 'mujoco',
+                                                               'armature': 0.01})
+    execute = SimulatedTrials(problem, settings, true_robot, record_every=10)
+    memory.observe(problem, execute(nominal))
+    assert memory.plant is not None, memory.note
+    aim = problem.goal + np.array([2e-3, -1e-3])
+    local, iterations = _local_plan(problem, memory, nominal, aim, 1e-4)
+    assert local is not None and iterations >= 2
+    assert np.linalg.norm(memory.predict(problem, local) - aim) < 1e-6
+    planned, _, reason = _plan_for_aim(problem, criterion, memory, aim, nominal,
+                                       [problem.final_joints(nominal)], 1e-4)
+    assert planned is not None, reason
+    assert np.linalg.norm(local - nominal) < np.linalg.norm(planned - nominal)

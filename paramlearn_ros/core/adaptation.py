@@ -471,15 +471,22 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     reason = ''
     if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
         starts = [problem.final_joints(theta), measured.q_final]
+        target = aims.next_aim(aim, estimate)
+        local, planned = None, None
         try:
-            planned, iterations, reason = _plan_for_aim(
-                problem, criterion, memory, aims.next_aim(aim, estimate), theta, starts,
-                tolerance, STALL_RATIO * error)
+            local, iterations = _local_plan(problem, memory, theta, target, tolerance)
             session.result.model_iterations += iterations
-            if planned is not None:
-                return planned, 'optimizing', ''
+            planned, iterations, reason = _plan_for_aim(problem, criterion, memory, target,
+                                                        theta, starts, tolerance,
+                                                        STALL_RATIO * error)
+            session.result.model_iterations += iterations
         except NUMERICAL_ERRORS as failure:
             reason = f'the plan failed ({failure})'
+        if local is not None and (planned is None or criterion.value(local) <= (
+                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned)):
+            return local, 'learning', ''
+        if planned is not None:
+            return planned, 'optimizing', ''
     if memory.plant is not None:
         try:  # a local step, not a new path
             _, gain = closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
@@ -502,6 +509,23 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         if planned is not None:
             return planned, 'optimizing', ''
     return None, '', reason
+
+
+def _local_plan(problem, memory, theta, aim, tolerance, max_iterations=6):
+    """Minimum-norm Gauss-Newton steps from ``theta`` on the identified closed loop until it
+    predicts the endpoint ``aim`` [m] to 0.01 ``tolerance``: (theta, iterations), theta None
+    when they do not get there. The path changes least, and with it the residual the aim
+    has removed (a J_c re-plan takes another path, whose residual the trials have not
+    measured)."""
+    settings, plant = memory.settings, memory.plant
+    for iteration in range(1, max_iterations + 1):
+        run, gain = closed_loop_sensitivity(problem, settings, plant, theta)
+        miss = problem.robot.fk(run.q_final) - aim
+        if np.linalg.norm(miss) < 0.01 * tolerance:
+            return theta, iteration
+        H = problem.robot.jacobian(run.q_final) @ gain
+        theta = theta - np.linalg.pinv(H) @ miss
+    return None, max_iterations
 
 
 def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, accept_error=0.0):
@@ -661,6 +685,7 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
 
 
 ADOPT_ABOVE = 30.0  # a goal's trials re-identify its predictor while error > this x tolerance
+LOCAL_COST_MARGIN = 0.005  # a local plan is taken over a J_c re-plan within this cost
 STALL_RATIO = 0.5  # learning stalls when two trials reduce the error by less than this
 
 
