@@ -4,7 +4,8 @@ import numpy as np
 
 from core_fixtures import paper_setup
 from paramlearn_ros.core.adaptation import ControllerSettings
-from paramlearn_ros.cli.bench_robust import (format_summary, optimum_note, plot_trials,
+from paramlearn_ros.cli.bench_robust import (NOISY_TOLERANCE, TOLERANCE, case_tolerance,
+                                             format_summary, optimum_note, plot_trials,
                                              run_method, summarize)
 from paramlearn_ros.core.true_robot import TrueRobot
 
@@ -21,6 +22,7 @@ def test_runs_count_trials_to_the_true_error():
         first = [k + 1 for k, e in enumerate(run['true_errors']) if e < 1e-4][0]
         assert run['trials_to_0.0001'] == first and run['true_error'] < 1e-4
         assert run['trials_to_0.001'] <= first
+        assert run['tolerance'] == 1e-4 and run['trials_to_tolerance'] == first
         # the measured endpoint is the true one here (no sensor noise)
         assert np.isclose(run['measured_error'], run['true_error'])
 
@@ -32,9 +34,16 @@ def test_the_true_optimum_is_said_not_computable_where_it_is_not():
     assert 'MuJoCo' in optimum_note({'engine': 'mujoco'})
 
 
+def test_a_noisy_sensor_sets_the_tolerance_in_sigmas():
+    assert case_tolerance({}) == TOLERANCE
+    assert case_tolerance({'endpoint_noise': 1e-6}) == TOLERANCE
+    assert case_tolerance({'endpoint_noise': 1e-4}) == NOISY_TOLERANCE * 1e-4
+
+
 def _run(trials_to, converged=True):
     return {'converged': converged, 'crash': None, 'trials': trials_to or 40,
-            'trials_to_0.0001': trials_to, 'true_error': 5e-5 if trials_to else 2e-3}
+            'tolerance': 1e-4, 'trials_to_tolerance': trials_to,
+            'true_error': 5e-5 if trials_to else 2e-3}
 
 
 def test_summary_and_table(tmp_path):
@@ -45,9 +54,10 @@ def test_summary_and_table(tmp_path):
     summary = summarize(rows)
     assert len(summary) == 1
     entry = summary[0]
-    assert entry['ours']['converged'] == 1 and entry['ours']['reached_1e-4'] == 1
-    assert entry['ours']['median_trials_to_1e-4'] == 2
-    assert entry['plain']['max_trials_to_1e-4'] == 7
+    assert entry['ours']['converged'] == 1 and entry['ours']['reached_tolerance'] == 1
+    assert entry['ours']['median_trials_to_tolerance'] == 2
+    assert entry['plain']['max_trials_to_tolerance'] == 7
+    assert entry['ours']['median_trials'] == 21 and entry['tolerance'] == 1e-4
     assert entry['ours_more_trials_than_plain'] == [[2.0, 1.0]]  # never reached: more
     assert entry['max_cost_gap'] == 0.01
     report = {'summary': summary, 'carry_over': [], 'skipped': [], 'wall_s': 1.0,

@@ -8,10 +8,11 @@ of each case of ``config/scenarios.yaml``, recording every 10 ms as the simulato
 - methods: ``ours`` (:func:`~.adaptation.learn_adaptive`), ``plain``
   (:func:`~.learning.learn_plain`) and ``paper`` (gradient feasibility from the feedback
   curve fit, then gradient projection, as the learner runs it; planar4 only), each with
-  the endpoint tolerance 1e-4 m, the case's endpoint sensor sigma, and 40 trials at most;
-- per run: trials executed, trials to 1e-3 m and to 1e-4 m of *true* endpoint error (the
-  ground truth, never seen by the learner), converged or failed with its reason, J_c, the
-  final true error, and any exception (a crash);
+  the case's endpoint tolerance (:func:`case_tolerance`: 1e-4 m, or three sigmas of a noisy
+  endpoint sensor), the case's endpoint sensor sigma, and 40 trials at most;
+- per run: trials executed, trials to 1e-3 m, to 1e-4 m and to the case's tolerance of
+  *true* endpoint error (the ground truth, never seen by the learner), converged or failed
+  with its reason, J_c, the final true error, and any exception (a crash);
 - per case and goal: the true-robot optimum (:func:`~.adaptation.true_optimum` on the
   noise-free true plant and its actuator lag, from ours' result) where the closed-loop
   sensitivity models the robot; for actuator delay and the MuJoCo engine the row says it
@@ -45,6 +46,7 @@ ROBOTS = ('planar4.yaml', 'panda.yaml')
 SPATIAL_OFFSETS = ((0.1, 0.2, -0.1), (-0.1, -0.25, 0.1), (0.15, -0.1, -0.2))  # [m]
 THRESHOLDS = (1e-3, 1e-4)  # [m] of true endpoint error
 TOLERANCE = 1e-4  # [m] endpoint tolerance of every method
+NOISY_TOLERANCE = 3.0  # a noisy endpoint sensor's tolerance [sigma per axis]
 MAX_TRIALS = 40
 RECORD_EVERY = 10  # simulation steps between recorded rows (10 ms)
 CARRY_CASES = ('mild', 'links_2pct', 'coulomb_0.5')
@@ -80,6 +82,13 @@ def robot_goals(setup):
     return [start + np.array(offset) for offset in SPATIAL_OFFSETS]
 
 
+def case_tolerance(scenario):
+    """The endpoint tolerance [m] of a case: TOLERANCE, or NOISY_TOLERANCE sigmas of its
+    endpoint sensor when that is larger (one measurement of a planar tip has a floor of
+    sigma sqrt(2): a tolerance below the noise is judged only by averaging trials)."""
+    return max(TOLERANCE, NOISY_TOLERANCE * float(scenario.get('endpoint_noise', 0.0)))
+
+
 def optimum_note(scenario):
     """Why the true-robot optimum cannot be computed for ``scenario`` ('' when it can)."""
     if scenario.get('engine', 'pinocchio') == 'mujoco':
@@ -112,20 +121,22 @@ def run_method(method, problem, criterion, settings, true_robot, memory=None,
     """One method on one goal and true robot: a dict of what was measured and the truth."""
     execute = SimulatedTrials(problem, settings, true_robot, RECORD_EVERY)
     noise = float(true_robot.scenario['endpoint_noise'])
+    tolerance = case_tolerance(true_robot.scenario)
     started = time.perf_counter()
     try:
         if method == 'ours':
-            result = learn_adaptive(problem, criterion, execute, settings, tolerance=TOLERANCE,
+            result = learn_adaptive(problem, criterion, execute, settings, tolerance=tolerance,
                                     max_trials=max_trials, memory=memory,
                                     endpoint_noise=noise)
         elif method == 'plain':
-            result = learn_plain(problem, criterion, execute, tolerance=TOLERANCE,
+            result = learn_plain(problem, criterion, execute, tolerance=tolerance,
                                  max_trials=max_trials, endpoint_noise=noise)
         else:
-            result = _paper(problem, criterion, execute, TOLERANCE, max_trials, noise)
+            result = _paper(problem, criterion, execute, tolerance, max_trials, noise)
     except Exception as error:  # a crash is a result here: the bench counts them
         return {'method': method, 'crash': repr(error), 'converged': False, 'trials': None,
                 'reason': f'crash: {error!r}', 'wall_s': time.perf_counter() - started,
+                'tolerance': tolerance, 'trials_to_tolerance': None,
                 **{f'trials_to_{t:g}': None for t in THRESHOLDS}}
     true_errors = [float(np.linalg.norm(p - problem.goal)) for p in execute.true_endpoints]
     row = {'method': method, 'crash': None, 'converged': bool(result.converged),
@@ -134,10 +145,12 @@ def run_method(method, problem, criterion, settings, true_robot, memory=None,
            'true_error': (true_errors[result.result_entry.trial - 1]  # the kept trial's
                           if true_errors and result.result_entry else None),
            'true_errors': true_errors, 'wall_s': time.perf_counter() - started,
-           'theta': None if result.theta is None else [float(v) for v in result.theta]}
-    for threshold in THRESHOLDS:
+           'theta': None if result.theta is None else [float(v) for v in result.theta],
+           'tolerance': tolerance}
+    for key, threshold in [(f'trials_to_{t:g}', t) for t in THRESHOLDS] + [
+            ('trials_to_tolerance', tolerance)]:
         below = [k + 1 for k, e in enumerate(true_errors) if e < threshold]
-        row[f'trials_to_{threshold:g}'] = below[0] if below else None
+        row[key] = below[0] if below else None
     return row
 
 
@@ -174,7 +187,7 @@ def case_rows(config, setup, settings, name, scenario, goals, methods):
 
 
 def _print_row(row):
-    runs = '  '.join(f"{m} {r['trials']}/{r['trials_to_0.0001']} "
+    runs = '  '.join(f"{m} {r['trials']}/{r['trials_to_tolerance']} "
                      f"{'ok' if r['converged'] else 'FAIL'}" for m, r in row['runs'].items())
     gap = '' if row['cost_gap'] is None else f"  J_c gap {100 * row['cost_gap']:+.2f} %"
     print(f"  {row['robot']} {row['case']} {np.round(row['goal'], 3).tolist()}: {runs}{gap}",
@@ -183,8 +196,8 @@ def _print_row(row):
 
 def carry_over(setup, settings, name, scenario, quick):
     """Goals learned in turn on one true robot with one memory: the Table 2 goals, then new
-    goals, then the Table 2 goals again; trials (and trials to 1e-4 m true) and J_c of
-    each."""
+    goals, then the Table 2 goals again; trials (and trials to the case's tolerance of
+    true error) and J_c of each."""
     true_robot = TrueRobot.from_scenario(setup.robot, scenario)
     memory = RobotMemory(settings)
     phases = (('learned', TABLE2_GOALS), ('new', NEW_GOALS[:2] if quick else NEW_GOALS),
@@ -196,7 +209,7 @@ def carry_over(setup, settings, name, scenario, quick):
             run = run_method('ours', problem, setup.criterion(problem), settings, true_robot,
                              memory)
             entries.append({'phase': phase, 'goal': list(goal), **{
-                key: run.get(key) for key in ('trials', 'trials_to_0.0001', 'converged',
+                key: run.get(key) for key in ('trials', 'trials_to_tolerance', 'converged',
                                               'cost', 'true_error', 'reason')}})
     summary = {phase: _median([e['trials'] for e in entries if e['phase'] == phase])
                for phase, _ in phases}
@@ -209,26 +222,27 @@ def _median(values):
 
 
 def summarize(rows):
-    """Per robot, case and method: converged, crashes, median and max trials to 1e-4 m
-    (true), worst final true error; and the goal x case pairs where ours took more trials
-    to 1e-4 m than plain."""
+    """Per robot, case and method: converged, crashes, median and max trials to the case's
+    tolerance (true error), worst final true error; and the goal x case pairs where ours
+    took more trials to it than plain."""
     summary = []
     keys = sorted({(r['robot'], r['case']) for r in rows}, key=lambda k: (
         k[0], CASES.index(k[1]) if k[1] in CASES else len(CASES)))
     for robot, case in keys:
         group = [r for r in rows if (r['robot'], r['case']) == (robot, case)]
-        entry = {'robot': robot, 'case': case, 'goals': len(group)}
+        entry = {'robot': robot, 'case': case, 'goals': len(group), 'tolerance': next(
+            (run['tolerance'] for r in group for run in r['runs'].values()), TOLERANCE)}
         for method in METHODS:
             runs = [r['runs'][method] for r in group if method in r['runs']]
             if not runs:
                 continue
-            to = [r['trials_to_0.0001'] for r in runs]
+            to = [r['trials_to_tolerance'] for r in runs]
             entry[method] = {
                 'converged': sum(r['converged'] for r in runs),
                 'crashes': sum(r['crash'] is not None for r in runs),
-                'reached_1e-4': sum(t is not None for t in to),
-                'median_trials_to_1e-4': _median(to),
-                'max_trials_to_1e-4': max((t for t in to if t is not None), default=None),
+                'reached_tolerance': sum(t is not None for t in to),
+                'median_trials_to_tolerance': _median(to),
+                'max_trials_to_tolerance': max((t for t in to if t is not None), default=None),
                 'median_trials': _median([r['trials'] for r in runs]),
                 'worst_true_error': max((r['true_error'] for r in runs
                                          if r.get('true_error') is not None), default=None)}
@@ -238,8 +252,8 @@ def summarize(rows):
                                  next((r['true_optimum_note'] for r in group), ''))
         entry['ours_more_trials_than_plain'] = [
             r['goal'] for r in group if 'plain' in r['runs']
-            and _more(r['runs']['ours']['trials_to_0.0001'],
-                      r['runs']['plain']['trials_to_0.0001'])]
+            and _more(r['runs']['ours']['trials_to_tolerance'],
+                      r['runs']['plain']['trials_to_tolerance'])]
         summary.append(entry)
     return summary
 
@@ -256,7 +270,8 @@ def bench(cases, quick):
     if unknown:
         raise ValueError(f'unknown cases {unknown}; config/scenarios.yaml has '
                          f'{sorted(scenarios)}')
-    report = {'tolerance': TOLERANCE, 'max_trials': MAX_TRIALS, 'record_every_steps':
+    report = {'tolerance': TOLERANCE, 'noisy_tolerance_sigmas': NOISY_TOLERANCE,
+              'max_trials': MAX_TRIALS, 'record_every_steps':
               RECORD_EVERY, 'cases': list(cases), 'rows': [], 'skipped': [], 'carry_over': []}
     started = time.perf_counter()
     for config in ROBOTS[:1] if quick else ROBOTS:
@@ -284,27 +299,30 @@ def _figure(value, digits=0, scale=1.0):
 
 
 def _method_cells(result, goals):
-    """conv/n, median and max trials to 1e-4 m, worst final true error [um] of a method."""
+    """conv/n, median and max trials to the tolerance, median trials run, worst final
+    true error [um] of a method."""
     if result is None:
         return '-'
     crashes = f" {result['crashes']} crash" if result['crashes'] else ''
     return (f"{result['converged']}/{goals}{crashes} "
-            f"{_figure(result['median_trials_to_1e-4'], 1):>4} "
-            f"{_figure(result['max_trials_to_1e-4']):>3} "
+            f"{_figure(result['median_trials_to_tolerance'], 1):>4} "
+            f"{_figure(result['max_trials_to_tolerance']):>3} "
+            f"{_figure(result['median_trials'], 1):>4} "
             f"{_figure(result['worst_true_error'], 1, 1e6):>6}")
 
 
 def format_summary(report):
     """The printed table: per robot and case, ours / plain / paper."""
-    lines = ['per method: converged/goals, median and max trials to 1e-4 m of true error, '
-             'worst final true error [um]',
-             f"{'robot':<8} {'case':<18} | {'ours':<22} | {'plain':<22} | {'paper':<22} | "
-             f"J_c gap max | ours > plain"]
+    lines = ['per method: converged/goals, median and max trials to the case\'s tolerance of '
+             'true error, median trials run, worst final true error [um]',
+             f"{'robot':<8} {'case':<18} {'tol [um]':>8} | {'ours':<27} | {'plain':<27} | "
+             f"{'paper':<27} | J_c gap max | ours > plain"]
     for entry in report['summary']:
         gap = entry['max_cost_gap']
         cells = [_method_cells(entry.get(m), entry['goals']) for m in METHODS]
-        lines.append(f"{entry['robot']:<8} {entry['case']:<18} | "
-                     + ' | '.join(f'{c:<22}' for c in cells)
+        lines.append(f"{entry['robot']:<8} {entry['case']:<18} "
+                     f"{_figure(entry['tolerance'], 0, 1e6):>8} | "
+                     + ' | '.join(f'{c:<27}' for c in cells)
                      + f" | {'n/a' if gap is None else f'{100 * gap:+.2f} %':<11} | "
                      + f"{len(entry['ours_more_trials_than_plain'])}")
     for carry in report['carry_over']:
@@ -316,8 +334,8 @@ def format_summary(report):
 
 
 def plot_trials(report, path):
-    """Median trials to 1e-4 m (true error) per case, ours against plain, one panel per
-    robot; a case where a method never reached it is drawn at the trial cap, hatched."""
+    """Median trials to the case's tolerance (true error) per case, ours against plain, one
+    panel per robot; a case where a method never reached it is drawn at the trial cap, hatched."""
     robots = sorted({entry['robot'] for entry in report['summary']})
     figure = Figure(figsize=(max(7, 0.8 * len(report['cases']) + 2), 3.6 * len(robots)))
     axes = np.atleast_1d(figure.subplots(len(robots), 1, squeeze=False)[:, 0])
@@ -325,14 +343,15 @@ def plot_trials(report, path):
         entries = [e for e in report['summary'] if e['robot'] == robot]
         x = np.arange(len(entries))
         for k, method in enumerate(('ours', 'plain')):
-            values = [e.get(method, {}).get('median_trials_to_1e-4') for e in entries]
+            values = [e.get(method, {}).get('median_trials_to_tolerance') for e in entries]
             heights = [MAX_TRIALS if v is None else v for v in values]
             bars = axis.bar(x + (k - 0.5) * 0.4, heights, 0.4, label=method)
             for bar, value in zip(bars, values):
                 if value is None:
                     bar.set_hatch('//')
-        axis.set_xticks(x, [e['case'] for e in entries], rotation=25, ha='right', fontsize=8)
-        axis.set_ylabel('median trials to 1e-4 m')
+        axis.set_xticks(x, [f"{e['case']} ({1e6 * e['tolerance']:.0f} um)" for e in entries],
+                        rotation=25, ha='right', fontsize=8)
+        axis.set_ylabel('median trials to tolerance')
         axis.set_title(robot, fontsize=9)
         axis.grid(True, axis='y', alpha=0.3)
         axis.legend(fontsize=8)
