@@ -454,12 +454,15 @@ def _estimate(aims, memory, problem):
 def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds, tolerance,
                session):
     """The next trial, (theta or None, phase, reason when None). With a validated
-    identified plant that predicts the last trial to better than its error: the plant's J_c
-    optimum on the closed loop at the secant model's aim, seeded only locally (the last
+    identified plant that predicts the last trial to better than its error: the local plan
+    to the secant model's aim (:func:`_local_plan`) unless the plant's J_c optimum on the
+    closed loop at that aim is cheaper by more than LOCAL_COST_MARGIN (a new path changes
+    the residual the aim removes; Panda on MuJoCo: 4 trials against plain's 2 before);
+    that optimum seeded only locally (the last
     plan's and the measured final joints: the plant is validated on the recorded paths,
     not in another basin, where a cheaper plan on it once missed by 2.3 m on MuJoCo); a
     plan predicted to reduce the error to STALL_RATIO of it will do (the progress the stall
-    rule asks), else (the closed-loop plan does not converge there) the local step below.
+    rule asks), else (neither plan converges there) the local step below.
     With a plant whose residual is the error or more: the minimum-norm step on its
     closed-loop sensitivity (times the aim secant), as a new path would change the
     residual by more than it corrects. On the nominal model (no validated plant, or one
