@@ -572,21 +572,26 @@ class LearnerNode(Node):
         """The reply of ``client`` to ``request``; None (logged with ``fallback``, what
         happens instead) when no reply came within ``timeout`` [s] or the node stops."""
         deadline = time.monotonic() + timeout
-        while not client.service_is_ready():
-            if time.monotonic() > deadline or self.replies.cancelled:
-                self.get_logger().warning(f'no knowledge store serves {client.srv_name}; '
-                                          f'{fallback}')
-                return None
-            time.sleep(0.01)
+        if not self._poll(client.service_is_ready, deadline, 0.01):
+            self.get_logger().warning(f'no knowledge store serves {client.srv_name}; '
+                                      f'{fallback}')
+            return None
         future = client.call_async(request)
-        while not future.done():
-            if time.monotonic() > deadline or self.replies.cancelled:
-                client.remove_pending_request(future)
-                self.get_logger().warning(f'{client.srv_name} did not answer within '
-                                          f'{timeout:g} s; {fallback}')
-                return None
-            time.sleep(0.001)
+        if not self._poll(future.done, deadline, 0.001):
+            client.remove_pending_request(future)
+            self.get_logger().warning(f'{client.srv_name} did not answer within '
+                                      f'{timeout:g} s; {fallback}')
+            return None
         return future.result()
+
+    def _poll(self, condition, deadline, period):
+        """Until ``condition()`` holds, every ``period`` [s]; False at the monotonic
+        ``deadline`` [s] or when the node stops."""
+        while not condition():
+            if time.monotonic() > deadline or self.replies.cancelled:
+                return False
+            time.sleep(period)
+        return True
 
     def _trial_executor(self, problem):
         names = self.setup.robot.joint_names
@@ -732,13 +737,9 @@ class LearnerNode(Node):
         """Until ``publisher`` reaches a subscriber and each subscription of the ``replies``
         hears a publisher (right after a start, discovery can match one way first); False
         on timeout or shutdown."""
-        deadline = time.monotonic() + timeout
-        while publisher.get_subscription_count() == 0 or not ready() or any(
-                subscription.get_publisher_count() == 0 for subscription in replies):
-            if time.monotonic() > deadline or self.replies.cancelled:
-                return False
-            time.sleep(0.01)
-        return True
+        return self._poll(lambda: publisher.get_subscription_count() > 0 and ready() and all(
+            subscription.get_publisher_count() > 0 for subscription in replies),
+            time.monotonic() + timeout, 0.01)
 
     def destroy_node(self):
         """Stop the worker first: waits end at once, the goal in hand ends ``failed``."""
