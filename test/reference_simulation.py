@@ -14,7 +14,6 @@ import numpy as np
 import pinocchio as pin
 
 from paramlearn_ros.core import simulation
-from paramlearn_ros.core.robot import COULOMB_VELOCITY
 
 MAX_NEWTON = 50
 
@@ -39,8 +38,9 @@ class CoulombStep:
     """qdd of ``M(q) qdd + n(q, qd) + c tanh((qd + h qdd) / v) = drive`` by Newton's method
     with a backtracking line search on its convex potential (simulation.simulate)."""
 
-    def __init__(self, model, coulomb):
+    def __init__(self, model, coulomb, velocity):
         self.model, self.data = model, model.createData()
+        self.velocity = velocity  # [rad/s] the plant's Coulomb smoothing
         self.stiff = copy.deepcopy(model)
         self.stiff_data = self.stiff.createData()
         self.armature = np.array(model.armature, dtype=float)
@@ -48,11 +48,11 @@ class CoulombStep:
         self.largest = float(np.max(self.coulomb))
 
     def __call__(self, q, qd, drive, h, guess=None):
-        coulomb, gain, armature = self.coulomb, h / COULOMB_VELOCITY, self.armature
+        coulomb, gain, armature = self.coulomb, h / self.velocity, self.armature
         stiffness = gain * coulomb
         holding = pin.nonLinearEffects(self.model, self.data, q, qd)
         tolerance = (1e-12 * (np.abs(drive).max() + np.abs(holding).max() + self.largest)) ** 2
-        y0 = qd / COULOMB_VELOCITY
+        y0 = qd / self.velocity
         a = np.zeros_like(qd) if guess is None else guess
         t, residual, potential = np.tanh(y0 + gain * a), None, None
         for _ in range(MAX_NEWTON):
@@ -90,13 +90,14 @@ class CoulombStep:
                 + self.coulomb @ np.logaddexp(y, -y) / gain)
 
 
-def mujoco_step(engine, q, qd, tau, h):
-    """(q, qd) after ``h`` [s] of the held torque on a MujocoPlant, and their mean qdd."""
+def mujoco_step(engine, q, qd, tau, h, velocity):
+    """(q, qd) after ``h`` [s] of the held torque on a MujocoPlant (its Coulomb friction
+    smoothed by ``velocity`` [rad/s]), and their mean qdd."""
     import mujoco
     data, dofs = engine.data, list(engine.dofs)
     data.qpos[dofs], data.qvel[dofs] = q, qd
     sticks = bool(np.any(engine.coulomb))
-    data.qfrc_applied[dofs] = (tau - engine.coulomb * np.tanh(qd / COULOMB_VELOCITY)
+    data.qfrc_applied[dofs] = (tau - engine.coulomb * np.tanh(qd / velocity)
                                if sticks else tau)
     engine.model.opt.timestep = h
     mujoco.mj_step(engine.model, data)
@@ -132,7 +133,8 @@ def run(spec):
         p_model, p_friction, p_coulomb = spec['plant'], spec['p_viscous'], spec['p_coulomb']
         p_data = p_model.createData()
         p_rubs, p_sticks = bool(np.any(p_friction)), bool(np.any(p_coulomb))
-        p_step = CoulombStep(p_model, p_coulomb) if p_sticks else None
+        p_step = (CoulombStep(p_model, p_coulomb, spec['plant_coulomb_velocity'])
+                  if p_sticks else None)
     for k in range(steps):
         h, q, qd = h_all[k], q_all[k], qd_all[k]
         if noisy:
@@ -149,7 +151,7 @@ def run(spec):
         if c_rubs:
             tau = tau + c_friction * qd_k
         if c_sticks:
-            tau = tau + c_coulomb * tanh(qd_k / COULOMB_VELOCITY)
+            tau = tau + c_coulomb * tanh(qd_k / spec['coulomb_velocity'])
         demand[k] = tau
         if saturate:
             tau = np.minimum(np.maximum(tau, -effort), effort)
@@ -160,7 +162,8 @@ def run(spec):
             if lag is not None:
                 tau = applied = lag[k] * applied + (1.0 - lag[k]) * tau
         if engine is not None:
-            q_all[k + 1], qd_all[k + 1], qdd_all[k] = mujoco_step(engine, q, qd, tau, h)
+            q_all[k + 1], qd_all[k + 1], qdd_all[k] = mujoco_step(
+                engine, q, qd, tau, h, spec['plant_coulomb_velocity'])
             continue
         drive = tau - p_friction * qd if p_rubs else tau
         if p_sticks:

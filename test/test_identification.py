@@ -12,8 +12,8 @@ from core_fixtures import THETA0, numeric_jacobian, paper_setup, spatial_setup
 from paramlearn_ros.core.adaptation import ControllerSettings, SimulatedTrials
 from paramlearn_ros.cli.bench_identification import main, report
 from paramlearn_ros.core.identification import (
-    Identification, _body_parameters, _nominal_factor, filtered_signals, inertial_from_pseudo,
-    is_physical, pseudo_inertia, validate)
+    SHARP_COULOMB_VELOCITY, Identification, _body_parameters, _nominal_factor, filtered_signals,
+    inertial_from_pseudo, is_physical, pseudo_inertia, validate)
 from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
 from paramlearn_ros.core.robot import COULOMB_VELOCITY
 from paramlearn_ros.core.simulation import TrialRecord
@@ -224,6 +224,7 @@ def test_exact_records_of_planar4_recover_the_plant(planar, record_every):
     assert np.allclose(estimate.viscous, 0.05, rtol=2e-3)
     assert np.allclose(estimate.coulomb, [0.5, 1.0, 0.2, 2.0], rtol=1e-4)
     assert np.all(estimate.armature < 1e-4)  # none: the plant has no rotor inertia
+    assert estimate.coulomb_velocity == COULOMB_VELOCITY == model.coulomb_velocity
     assert estimate.torque_lag < 0.1 * planar.settings.dt  # none: the torque is applied
     held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
     assert np.max(torque_error(planar.robot, plant, held_out)) > 0.05  # mismatch visible
@@ -250,6 +251,23 @@ def test_exact_records_of_a_plant_with_armature_recover_it(planar):
     assert np.max(torque_error(model, plant, held_out)) < 1e-6
     for q in held_out.q[::100]:
         assert np.allclose(model.inertia(q), plant.inertia(q), rtol=1e-6, atol=1e-9)
+
+
+def test_a_sharper_dry_friction_is_identified_with_its_smoothing(planar):
+    """A plant whose Coulomb friction is smoothed at 1e-3 rad/s (a sharper dry friction than
+    the scenarios', as MuJoCo's friction loss): that velocity's regression fits, and the
+    identified plant has it."""
+    plant = planar.robot.perturbed(**MILD, coulomb_friction=[0.5, 1.0, 0.2, 2.0])
+    plant = plant.with_friction(coulomb_velocity=SHARP_COULOMB_VELOCITY)
+    identification = Identification(planar.robot, step=planar.settings.dt)
+    execute = SimulatedTrials(planar.problem, planar.settings, plant, 10)
+    for theta in planar.thetas:
+        identification.add(execute(theta).record)
+    estimate, model = identification.estimate(), identification.model()
+    assert estimate.coulomb_velocity == SHARP_COULOMB_VELOCITY == model.coulomb_velocity
+    assert np.allclose(estimate.coulomb, [0.5, 1.0, 0.2, 2.0], rtol=1e-3)
+    held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
+    assert np.max(torque_error(model, plant, held_out)) < 1e-6
 
 
 def test_exact_records_of_panda_recover_the_plant(panda):

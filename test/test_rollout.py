@@ -91,6 +91,23 @@ def test_a_controller_that_knows_the_friction_and_saturates_runs_as_the_python_l
     assert np.max(np.abs(unchecked.record.tau)) > 500.0  # not saturated
 
 
+def test_a_plant_with_its_own_coulomb_velocity_and_armature_runs_as_the_python_loop(planar4):
+    """The plant's Coulomb friction is smoothed by its own velocity (an identified plant's),
+    the controller's by its own; both loops take each from its model."""
+    robot, problem, _ = planar4
+    knowing = robot.with_friction(coulomb_friction=0.2)  # smoothed at 0.01 rad/s
+    plant = robot.perturbed(1.1, 0.2, 0.05, 0.5).with_friction(coulomb_velocity=1e-3)
+    plant = plant.with_inertial_parameters(plant.inertial_parameters(),
+                                           armature=[0.0, 0.02, 0.01, 0.005])
+    reference = reference_from_theta(problem, THETA0, 0.01)
+    compiled, python = both(lambda: simulate(knowing, plant, reference, problem.q0,
+                                             problem.qd0))
+    assert_same_trial(compiled, python)
+    smoother = simulate(knowing, plant.with_friction(coulomb_velocity=1e-2), reference,
+                        problem.q0, problem.qd0)
+    assert np.max(np.abs(smoother.q_final - compiled.q_final)) > 1e-4  # the velocity counts
+
+
 @pytest.mark.parametrize('scenario', [{}, {'mass_scale': 1.1, 'coulomb_friction': 0.5}])
 def test_the_panda_runs_as_the_python_loop(scenario):
     setup, _ = spatial_setup('panda.yaml')
@@ -147,7 +164,8 @@ def spec_of(planar4, **changes):
             'qd_ref': np.zeros((steps + 1, n)), 'kp': 0.0, 'kd': 0.0, 'feedback': False,
             'effort': np.full(n, np.inf), 'saturate': False, 'lower': robot.lower,
             'upper': robot.upper, 'beyond': np.zeros((2, n)), 'controller': robot.model,
-            'coulomb_velocity': 0.01, 'c_viscous': np.zeros(n), 'c_coulomb': np.zeros(n),
+            'coulomb_velocity': 0.01, 'plant_coulomb_velocity': 0.01,
+            'c_viscous': np.zeros(n), 'c_coulomb': np.zeros(n),
             'tanh': simulation._TANH,
             'q': q, 'qd': np.zeros_like(q), 'qdd': np.zeros((steps, n)),
             'tau': np.zeros((steps, n)), 'demand': np.zeros((steps, n)),
@@ -166,6 +184,7 @@ def test_the_loop_checks_its_arrays_and_models(planar4):
            ({'tau': np.zeros((4, 10)).T}, 'contiguous'),
            ({'controller': 'planar4'}, 'controller: expected a pinocchio.Model'),
            ({'p_coulomb': np.full(4, -0.1)}, '>= 0'),
+           ({'plant_coulomb_velocity': 0.0}, 'Coulomb velocities must be > 0'),
            ({'steps': 0}, 'steps and n')]
     for changes, message in bad:
         with pytest.raises((ValueError, BufferError), match=message):

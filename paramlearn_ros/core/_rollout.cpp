@@ -315,7 +315,8 @@ struct Trial {
 };
 
 struct Options {
-  double kp, kd, velocity, omega;
+  double kp, kd, velocity, plant_velocity, omega;  // Coulomb smoothing [rad/s]: controller's,
+                                                   // plant's
   bool feedback, saturate;
   long delay;
 };
@@ -411,7 +412,7 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
     }
     if (mujoco) {
       if (mujoco->coulomb.size())
-        force = tau - mujoco->coulomb.cwiseProduct(tanh(qd / velocity));
+        force = tau - mujoco->coulomb.cwiseProduct(tanh(qd / options.plant_velocity));
       else
         force = tau;
       mjData *data = mujoco->data;
@@ -483,10 +484,13 @@ void run(PyObject *spec) {
   if (steps < 1 || n < 1) throw std::invalid_argument("steps and n must be >= 1");
   Trial trial(spec, steps, n);
   const Options options{number(spec, "kp"), number(spec, "kd"),
-                        number(spec, "coulomb_velocity"), number(spec, "filter_omega"),
+                        number(spec, "coulomb_velocity"), number(spec, "plant_coulomb_velocity"),
+                        number(spec, "filter_omega"),
                         flag(spec, "feedback"), flag(spec, "saturate"),
                         integer(item(spec, "delay"))};
   if (options.delay < 0) throw std::invalid_argument("delay must be >= 0");
+  if (!(options.velocity > 0 && options.plant_velocity > 0))
+    throw std::invalid_argument("the Coulomb velocities must be > 0 [rad/s]");
   const pinocchio::Model &c_model = model_of(item(spec, "controller"), "controller");
   if (c_model.nq != n || c_model.nv != n)
     throw std::invalid_argument("the controller must have n joints");
@@ -520,7 +524,7 @@ void run(PyObject *spec) {
     if ((coulomb.array() < 0).any())
       throw std::invalid_argument("Coulomb friction must be >= 0 [N m]");
     plant.reset(new Plant(p_model, vector_of(item(spec, "p_viscous"), "p_viscous", n),
-                          coulomb, options.velocity, tanh));
+                          coulomb, options.plant_velocity, tanh));
   }
   std::unique_ptr<Array> encoder_noise, q_meas, qd_meas, lag;
   if (item(spec, "encoder_noise") != Py_None) {

@@ -37,7 +37,7 @@ from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, Trial
                        learn_optimal, plain_step, plan_optimal, plan_seeds,
                        random_final_joints, rms_error)
 from .identification import Identification
-from .robot import COULOMB_VELOCITY, RobotModel
+from .robot import RobotModel
 from .setup_config import node_parameters
 from .simulation import reference_from_theta
 from .true_robot import TrueRobot
@@ -125,9 +125,10 @@ def _reference_samples(problem, settings, theta, t):
 
 
 def _friction_slope(robot, qd):
-    """d friction / d qd [N m s/rad] per joint: viscous b + Coulomb c/v sech^2(qd/v)."""
-    return (robot.viscous_friction + robot.coulomb_friction / COULOMB_VELOCITY
-            * (1.0 - np.tanh(qd / COULOMB_VELOCITY) ** 2))
+    """d friction / d qd [N m s/rad] per joint: viscous b + Coulomb c/v sech^2(qd/v), v the
+    robot's ``coulomb_velocity``."""
+    v = robot.coulomb_velocity
+    return robot.viscous_friction + robot.coulomb_friction / v * (1.0 - np.tanh(qd / v) ** 2)
 
 
 def _lagged_plant(plant):
@@ -187,8 +188,8 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
             torque, dtau = applied, d_applied
         # the plant's Coulomb friction acts at the step's end velocity (backward Euler, as
         # simulation.simulate): M a + n + b qd + c tanh(qd_end / v) = tau, differentiated
-        y = qd[k + 1] / COULOMB_VELOCITY
-        stiffness = plant.coulomb_friction / COULOMB_VELOCITY * (1.0 - np.tanh(y) ** 2)
+        y = qd[k + 1] / plant.coulomb_velocity
+        stiffness = plant.coulomb_friction / plant.coulomb_velocity * (1.0 - np.tanh(y) ** 2)
         qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(
             plant.model, plant.data, q[k], qd[k],
             torque - plant.viscous_friction * qd[k] - plant.coulomb_friction * np.tanh(y))

@@ -1,8 +1,8 @@
 """Physically consistent plant identification from trial records, and its validation.
 
 The joint torques are linear in the dynamic parameters,
-``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(tanh((qd + h qdd) / COULOMB_VELOCITY)) c
-+ diag(qdd) r``, with ``pi`` the 10 inertial parameters per body (Pinocchio's order), ``b``
+``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(tanh((qd + h qdd) / v)) c + diag(qdd) r``,
+with ``pi`` the 10 inertial parameters per body (Pinocchio's order), ``b``
 viscous [N m s/rad] and ``c`` Coulomb [N m] friction and ``r`` the armature [kg m^2] (the
 reflected rotor inertia of each joint's drive; not of a joint on the fixed base, where it
 is one with the first link's inertia about the joint axis: that link's takes it). The
@@ -74,6 +74,8 @@ from .true_robot import TrueRobot
 _BODY = 10  # inertial parameters per body
 _LOWER = np.tril_indices(4, -1)  # strictly lower entries of E, after the 4 log-diagonals
 LAG_SCALE = 0.05  # [s] the prior's sigma of the torque lag (times prior_scale)
+SHARP_COULOMB_VELOCITY = 1e-3  # [rad/s] the second Coulomb smoothing regressed
+VELOCITY_MARGIN = 0.1  # another Coulomb velocity is taken where it fits this much better
 
 
 # ------------------------------------------------------------ pseudo-inertia
@@ -207,8 +209,9 @@ class Estimate:
     [N m] friction and the armature [kg m^2] per joint, the residual torque sigma per joint
     [N m], the signal
     treatment used (``'raw'`` or ``'filtered'``), ``reason`` (empty when the estimate
-    is usable; otherwise the values are the nominal ones) and the actuators' first-order
-    ``torque_lag`` [s] (one time constant for all joints)."""
+    is usable; otherwise the values are the nominal ones), the actuators' first-order
+    ``torque_lag`` [s] (one time constant for all joints) and the Coulomb friction's
+    smoothing ``coulomb_velocity`` [rad/s]."""
 
     inertial: np.ndarray
     viscous: np.ndarray
@@ -218,6 +221,7 @@ class Estimate:
     signals: str
     reason: str = ''
     torque_lag: float = 0.0
+    coulomb_velocity: float = COULOMB_VELOCITY
 
 
 class _Normals:
@@ -274,11 +278,15 @@ class Identification:
     regressed both as recorded and filtered; the estimate uses the treatment whose
     regression fits better (an exact simulation: raw; encoder noise: filtered). ``step``
     [s] is the simulator's integration step: Coulomb friction is regressed at the step's
-    end velocity ``qd + step qdd`` (0: at ``qd``). Data are kept as per-joint normal
-    equations: memory does not grow with the records.
+    end velocity ``qd + step qdd`` (0: at ``qd``), smoothed as ``c tanh(qd / v)`` at each of
+    ``coulomb_velocities`` [rad/s]: the first (the nominal's) unless another fits the
+    regression better by more than VELOCITY_MARGIN (a dry friction sharper than the
+    scenarios', as MuJoCo's friction loss); the plant gets that ``coulomb_velocity``. Data
+    are kept as per-joint normal equations: memory does not grow with the records.
     """
 
-    def __init__(self, nominal, prior_scale=1.0, smoothing=0.15, step=0.0):
+    def __init__(self, nominal, prior_scale=1.0, smoothing=0.15, step=0.0,
+                 coulomb_velocities=None):
         if not isinstance(nominal, RobotModel):
             raise ValueError('nominal must be a RobotModel')
         for name, value in (('prior_scale', prior_scale), ('smoothing', smoothing)):
@@ -286,6 +294,12 @@ class Identification:
                 raise ValueError(f'{name} must be positive, got {value!r}')
         if not (np.isfinite(step) and step >= 0):
             raise ValueError(f'step must be finite and >= 0 [s], got {step!r}')
+        velocities = tuple(float(v) for v in (coulomb_velocities or (
+            nominal.coulomb_velocity, SHARP_COULOMB_VELOCITY)))
+        if not all(np.isfinite(v) and v > 0 for v in velocities):
+            raise ValueError(f'coulomb_velocities must be > 0 [rad/s], got '
+                             f'{coulomb_velocities!r}')
+        self.coulomb_velocities = tuple(dict.fromkeys(velocities))  # distinct, in order
         self.nominal = nominal
         self.prior_scale, self.smoothing = float(prior_scale), float(smoothing)
         self.step = float(step)
@@ -302,20 +316,25 @@ class Identification:
             if model.parents[j] == 0:
                 self._separable[model.joints[j].idx_v:][:model.joints[j].nv] = 0.0
         width = len(parameters) + 3 * nominal.nq + 1
-        self._data = {'raw': _Normals(nominal.nq, width),
-                      'filtered': _Normals(nominal.nq, width)}
+        self._data = {(signals, v): _Normals(nominal.nq, width)
+                      for signals in ('raw', 'filtered') for v in self.coulomb_velocities}
         self._cached = self._warm = None
 
     @property
     def samples(self):
         """Samples added so far (of the raw records)."""
-        return self._data['raw'].samples
+        return self._data['raw', self.coulomb_velocities[0]].samples
 
-    def rows(self, q, qd, qdd):
-        """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh((qd + step qdd) /
-        COULOMB_VELOCITY)), diag(qdd)] of one sample (n x (10 n_b + 3 n))."""
-        return np.hstack([self.nominal.regressor(q, qd, qdd), np.diag(qd),
-                          np.diag(np.tanh((qd + self.step * qdd) / COULOMB_VELOCITY)),
+    def rows(self, q, qd, qdd, velocity=None):
+        """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh((qd + step qdd) / v)),
+        diag(qdd)] of one sample (n x (10 n_b + 3 n)); ``v`` the Coulomb ``velocity``
+        [rad/s] (None: the first of ``coulomb_velocities``)."""
+        return self._rows(self.nominal.regressor(q, qd, qdd), qd, qdd,
+                          velocity or self.coulomb_velocities[0])
+
+    def _rows(self, inertial_rows, qd, qdd, velocity):
+        return np.hstack([inertial_rows, np.diag(qd),
+                          np.diag(np.tanh((qd + self.step * qdd) / velocity)),
                           np.diag(self._separable * qdd)])
 
     def add(self, record):
@@ -327,9 +346,12 @@ class Identification:
         treated = {'raw': (q, qd, qdd, tau, _rate(t, tau), 1.0),
                    'filtered': filtered_signals(record, self.smoothing)}
         for name, (q, qd, qdd, tau, tau_rate, gain) in treated.items():
-            rows = np.stack([self.rows(*sample) for sample in zip(q, qd, qdd)])
-            rows = np.concatenate([rows, tau_rate[:, :, None]], axis=2)  # the lag's column
-            self._data[name].add(rows, tau, qd, qdd, gain)
+            inertial = [self.nominal.regressor(*sample) for sample in zip(q, qd, qdd)]
+            for v in self.coulomb_velocities:
+                rows = np.stack([self._rows(y, *sample, v)
+                                 for y, sample in zip(inertial, zip(qd, qdd))])
+                rows = np.concatenate([rows, tau_rate[:, :, None]], axis=2)  # the lag's
+                self._data[name, v].add(rows, tau, qd, qdd, gain)
         self._cached = None
 
     def estimate(self):
@@ -406,7 +428,18 @@ class Identification:
         n = self.nominal.nq
         friction = self._friction_nominal
         return Estimate(self.nominal.inertial_parameters(), friction[:n], friction[n:2 * n],
-                        friction[2 * n:], np.full(n, np.nan), signals, reason)
+                        friction[2 * n:], np.full(n, np.nan), signals, reason,
+                        coulomb_velocity=self.nominal.coulomb_velocity)
+
+    def _treatment(self):
+        """(signals, Coulomb velocity) of the normals the estimate uses: those whose
+        regression fits best, but at the first velocity unless another fits better by
+        more than VELOCITY_MARGIN (relative misfit)."""
+        misfit = {key: data.relative_misfit() for key, data in self._data.items()}
+        first = self.coulomb_velocities[0]
+        usual = min([('raw', first), ('filtered', first)], key=misfit.get)
+        best = min(misfit, key=misfit.get)
+        return best if misfit[best] < (1.0 - VELOCITY_MARGIN) * misfit[usual] else usual
 
     def _estimate(self, rounds=4):
         """Empirical Bayes: MAP for the joint weights, weights from the MAP's residuals."""
@@ -416,9 +449,8 @@ class Identification:
             return self._nominal_estimate(signals, 'identification failed: the regression '
                                                    'sums overflow (records out of range)')
         try:
-            misfit = {name: data.relative_misfit() for name, data in self._data.items()}
-            signals = min(misfit, key=misfit.get)
-            data = self._data[signals]
+            signals, velocity = self._treatment()
+            data = self._data[signals, velocity]
             tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
             qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
             qdd_rms = np.maximum(np.sqrt(data.qdd_energy / data.samples), 1e-6)
@@ -443,17 +475,18 @@ class Identification:
         # where the viscous b is too stiff for the plant's explicit viscous step (h b > M_jj,
         # a light wrist: the closed loop diverges and overflows), it is kept as Coulomb
         # friction, which the plant integrates implicitly
-        slow = (qd_rms < COULOMB_VELOCITY) & (self.step * viscous > self._inertia)
+        slow = (qd_rms < velocity) & (self.step * viscous > self._inertia)
         return Estimate(x[:split], np.where(slow, 0.0, viscous),
-                        np.where(slow, coulomb + COULOMB_VELOCITY * viscous, coulomb),
+                        np.where(slow, coulomb + velocity * viscous, coulomb),
                         armature, np.sqrt(variance + floor), signals,
-                        torque_lag=self._lag(x[-1]))
+                        torque_lag=self._lag(x[-1]), coulomb_velocity=velocity)
 
     def model(self):
         """The identified plant as a RobotModel (the nominal one when identification fails)."""
         estimate = self.estimate()
-        return self.nominal.with_inertial_parameters(estimate.inertial, estimate.viscous,
-                                                     estimate.coulomb, estimate.armature)
+        return self.nominal.with_inertial_parameters(
+            estimate.inertial, estimate.viscous, estimate.coulomb, estimate.armature,
+            estimate.coulomb_velocity)
 
     def predictor(self):
         """The identified robot as the closed loop is simulated on: :meth:`model`, with the

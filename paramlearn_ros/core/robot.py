@@ -14,6 +14,7 @@ import pinocchio as pin
 
 AXES = {'x': 0, 'y': 1, 'z': 2}
 COULOMB_VELOCITY = 0.01  # [rad/s] smoothing of Coulomb friction, c tanh(qd / COULOMB_VELOCITY)
+# (a model's own: RobotModel.coulomb_velocity; the scenarios' is this one)
 
 
 def _load_urdf(urdf, mesh_dir=None):
@@ -52,6 +53,7 @@ class RobotModel:
         self.velocity_limit = np.array(model.velocityLimit, dtype=float)
         self.viscous_friction = np.zeros(model.nv)
         self.coulomb_friction = np.zeros(model.nv)
+        self.coulomb_velocity = COULOMB_VELOCITY  # [rad/s] its smoothing
         self.urdf, self.locked_joints = None, {}  # the source of from_urdf, for other engines
 
     @classmethod
@@ -131,10 +133,10 @@ class RobotModel:
 
     def friction_torque(self, qd):
         """Joint friction [N m] at velocities qd [rad/s]: viscous b qd plus Coulomb
-        c tanh(qd / COULOMB_VELOCITY)."""
+        c tanh(qd / v), v = :attr:`coulomb_velocity`."""
         qd = np.asarray(qd, dtype=float)
         return (self.viscous_friction * qd
-                + self.coulomb_friction * np.tanh(qd / COULOMB_VELOCITY))
+                + self.coulomb_friction * np.tanh(qd / self.coulomb_velocity))
 
     def inverse_dynamics(self, q, qd, qdd):
         """tau = M(q) qdd + n(q, qd) + friction [N m] (eqn 2 with the paper's sign of n)."""
@@ -164,15 +166,20 @@ class RobotModel:
                              f'got {value!r}')
         return vector
 
-    def with_friction(self, viscous_friction=None, coulomb_friction=None):
+    def with_friction(self, viscous_friction=None, coulomb_friction=None,
+                      coulomb_velocity=None):
         """A copy with viscous [N m s/rad] and Coulomb [N m] friction (scalars or one per
-        joint); None keeps this model's."""
-        return self._copy(self.model, viscous_friction, coulomb_friction)
+        joint) and the Coulomb smoothing velocity [rad/s]; None keeps this model's."""
+        return self._copy(self.model, viscous_friction, coulomb_friction, coulomb_velocity)
 
-    def _copy(self, model, viscous_friction, coulomb_friction):
+    def _copy(self, model, viscous_friction, coulomb_friction, coulomb_velocity=None):
         """This robot on the Pinocchio ``model`` with the given friction (None keeps)."""
         robot = RobotModel(model, self.tip_frame, self.task_axes, name=self.name)
         robot.urdf, robot.locked_joints = self.urdf, dict(self.locked_joints)
+        velocity = self.coulomb_velocity if coulomb_velocity is None else coulomb_velocity
+        if not (np.isfinite(velocity) and velocity > 0):
+            raise ValueError(f'coulomb_velocity must be > 0 [rad/s], got {coulomb_velocity!r}')
+        robot.coulomb_velocity = float(velocity)
         robot.viscous_friction = (self.viscous_friction.copy() if viscous_friction is None
                                   else self._joint_vector('viscous_friction', viscous_friction))
         robot.coulomb_friction = (self.coulomb_friction.copy() if coulomb_friction is None
@@ -229,10 +236,10 @@ class RobotModel:
         return self._copy(model, None, None)
 
     def with_inertial_parameters(self, parameters, viscous_friction=None,
-                                 coulomb_friction=None, armature=None):
+                                 coulomb_friction=None, armature=None, coulomb_velocity=None):
         """A copy with the inertial parameters ``pi`` (10 per body) and optional friction
-        (viscous [N m s/rad], Coulomb [N m]) and armature [kg m^2] per joint (None keeps
-        this model's)."""
+        (viscous [N m s/rad], Coulomb [N m]) and armature [kg m^2] per joint and Coulomb
+        smoothing velocity [rad/s] (None keeps this model's)."""
         parameters = np.asarray(parameters, dtype=float)
         if parameters.shape != (10 * (self.model.njoints - 1),):
             raise ValueError('need 10 inertial parameters per body')
@@ -243,4 +250,4 @@ class RobotModel:
             model.armature = self._joint_vector('armature', armature)
             if np.any(model.armature < 0):
                 raise ValueError(f'armature must be >= 0 [kg m^2], got {armature!r}')
-        return self._copy(model, viscous_friction, coulomb_friction)
+        return self._copy(model, viscous_friction, coulomb_friction, coulomb_velocity)

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio  # noqa: F401  (registers pinocchio.Model for _rollout)
 
-from .robot import AXES, COULOMB_VELOCITY, RobotModel
+from .robot import AXES, RobotModel
 
 try:
     from . import _rollout
@@ -218,14 +218,15 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     A RobotModel plant steps ``q += h qd + h^2/2 qdd``, ``qd += h qdd`` with the torque held
     and ``qdd`` from eqn (2) at the step's start (ABA), its viscous friction at ``qd``; with
     Coulomb friction, that term at the step's end velocity, so the record then satisfies
-    ``tau_k = M(q_k) qdd_k + n(q_k, qd_k) + b qd_k + c tanh(qd_{k+1} / COULOMB_VELOCITY)``.
+    ``tau_k = M(q_k) qdd_k + n(q_k, qd_k) + b qd_k + c tanh(qd_{k+1} / v)`` (``v`` its
+    ``coulomb_velocity``; a MuJoCo plant's Coulomb friction has COULOMB_VELOCITY).
     The record's ``qdd`` is the step's acceleration. A MuJoCo plant takes one ``mj_step``
     of the held torque less its Coulomb friction at the step's start; its ``qdd`` is the
     step's mean acceleration.
 
     The Coulomb step solves, with ``drive`` the held torque less the viscous friction,
 
-        M(q) qdd + n(q, qd) + c tanh((qd + h qdd) / v) = drive   [N m],  v = COULOMB_VELOCITY
+        M(q) qdd + n(q, qd) + c tanh((qd + h qdd) / v) = drive   [N m],  v = coulomb_velocity
 
     (backward Euler in the friction). Explicitly, the smoothed friction is a damping ``c / v``
     (50 N m s/rad for 0.5 N m), far too stiff for a 1 ms step on a light joint (``h c / (v M)
@@ -263,7 +264,9 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         'effort': effort, 'saturate': bool(check_limits and np.any(np.isfinite(effort))),
         'lower': _floats(plant.lower, n), 'upper': _floats(plant.upper, n),
         'beyond': np.zeros((2, n)),  # steps beyond the effort and position limits
-        'controller': controller.model, 'coulomb_velocity': COULOMB_VELOCITY, 'tanh': _TANH,
+        'controller': controller.model, 'coulomb_velocity': controller.coulomb_velocity,
+        'plant_coulomb_velocity': plant.coulomb_velocity,
+        'tanh': _TANH,
         'c_viscous': _floats(controller.viscous_friction, n),
         'c_coulomb': _floats(controller.coulomb_friction, n),
         'q': q_all, 'qd': qd_all, 'qdd': qdd_all, 'tau': tau_all, 'demand': demand,

@@ -28,7 +28,7 @@ import numpy as np
 import pinocchio as pin
 import yaml
 
-from .robot import AXES, RobotModel
+from .robot import AXES, COULOMB_VELOCITY, RobotModel
 from .setup_config import config_path
 from .simulation import VELOCITY_FILTER, Effects, simulate
 
@@ -274,6 +274,7 @@ class MujocoPlant:
         self.model, self.data = model, mujoco.MjData(model)
         self._tip = model.body(tip).id
         self.coulomb = np.array(vector['coulomb_friction'], dtype=float)
+        self.coulomb_velocity = COULOMB_VELOCITY  # [rad/s] the scenarios' smoothing
         self.robot = robot
         self.nq, self.joint_names = robot.nq, robot.joint_names
         self.lower, self.upper = robot.lower, robot.upper
