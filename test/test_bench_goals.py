@@ -197,3 +197,57 @@ def test_ours_learns_a_robot_with_coulomb_friction_a_link_error_and_noisy_sensor
     assert code == 0 and entry['state'] == 'converged', entry['reason']
     assert entry['true_endpoint_error'] < 3 * TOLERANCE
     assert entry['trials'] <= 6
+
+
+class _Arrivals:
+    """What bench_goals._run_goal reads of bench_ros.Arrivals: messages by kind and key."""
+
+    def __init__(self):
+        self.messages = {kind: {} for kind in ('feedforward', 'record', 'endpoint', 'truth')}
+
+    def have(self, key, kinds):
+        return all(key in self.messages[kind] for kind in kinds)
+
+    def forget(self, key):
+        for messages in self.messages.values():
+            messages.pop(key, None)
+
+
+class _Client:
+    """A learner client whose goal ran two trials, the first one's endpoint reply lost."""
+
+    def __init__(self, arrivals, names):
+        self.arrivals, self.names = arrivals, names
+
+    def send_goal(self, goal, timeout, on_status):
+        from builtin_interfaces.msg import Time
+        from paramlearn_ros.nodes.ros_common import trajectory_message
+        from paramlearn_ros.nodes.ros_messages import point_message
+        zeros = np.zeros((2, len(self.names)))
+        for k, key in enumerate(('1.000000001', '1.000000002')):
+            stamp = Time(sec=1, nanosec=k + 1)
+            self.arrivals.messages['feedforward'][key] = None
+            self.arrivals.messages['truth'][key] = point_message([2.0, 1.5 + k * 1e-5], '',
+                                                                 stamp)
+            if k:  # the first trial's endpoint and record never arrived
+                self.arrivals.messages['endpoint'][key] = point_message([2.0, 1.5], '', stamp)
+                self.arrivals.messages['record'][key] = trajectory_message(
+                    self.names, [0.0, 1.0], zeros, zeros, zeros, stamp, effort=zeros)
+        return {'state': 'converged', 'trials': 2, 'cost': 1.0}
+
+    def spin_until(self, condition, timeout):
+        return condition()
+
+
+def test_a_lost_reply_is_counted_and_its_errors_are_nan_not_a_crash():
+    names = paper_setup().robot.joint_names
+    arrivals = _Arrivals()
+    entry = bench_goals._run_goal(_Client(arrivals, names), arrivals, [2.0, 1.5], names,
+                                  ('x', 'y'), 5.0)
+    assert entry['lost_replies'] == 1 and entry['state'] == 'converged'
+    first, second = entry['history']
+    assert np.isnan(first['endpoint_error']) and first['true_endpoint_error'] == 0.0
+    assert second['endpoint_error'] == 0.0
+    assert entry['true_endpoint_error'] == pytest.approx(1e-5)
+    summary = bench_goals.summarize([entry, dict(entry, true_endpoint_error=float('nan'))])
+    assert summary['lost_replies'] == 2 and summary['true_endpoint_error']['count'] == 1

@@ -13,6 +13,7 @@ trial the measured and true endpoint errors [m] and the cost the learner reporte
 
 import csv
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -127,14 +128,19 @@ def _run_goal(client, arrivals, goal, joint_names, axes, timeout):
     wall = time.perf_counter() - started
     trial_ids = sorted(k for k in arrivals.messages['feedforward'] if k not in before)
     last = trial_ids[-1] if trial_ids else None
-    # the simulator's replies reach us on their own path: wait for every trial's
-    if trial_ids and not client.spin_until(
-            lambda: all(arrivals.have(k, ('endpoint', 'truth')) for k in trial_ids)
-            and arrivals.have(last, ('record',)), 10.0):
-        raise RuntimeError(f'goal {goal}: no record or endpoints of its trials {trial_ids}')
+    # the simulator's replies reach us on their own path: wait for every trial's (a bench
+    # far behind fast trials can lose some: the simulator keeps the last ten per topic)
+    client.spin_until(lambda: all(arrivals.have(k, ('endpoint', 'truth')) for k in trial_ids)
+                      and (last is None or arrivals.have(last, ('record',))), 10.0)
+    lost = [k for k in trial_ids if not arrivals.have(k, ('endpoint', 'truth'))]
+    if lost:
+        print(f'  {goal}: lost the endpoint or ground truth of {len(lost)} of its '
+              f'{len(trial_ids)} trials (their errors are NaN)', file=sys.stderr, flush=True)
     goal_point = np.asarray(goal)
 
     def error(kind, key):
+        if key not in arrivals.messages[kind]:
+            return float('nan')
         return float(np.linalg.norm(task_point(arrivals.messages[kind][key], axes)
                                     - goal_point))
     history = [{'trial': k + 1, 'endpoint_error': error('endpoint', key),
@@ -148,8 +154,8 @@ def _run_goal(client, arrivals, goal, joint_names, axes, timeout):
              'knowledge': status.get('knowledge', []), 'stored': status.get('stored'),
              'endpoint_error': float('nan'), 'true_endpoint_error': float('nan'),
              'endpoint': [], 'true_endpoint': [], 'joint_names': list(joint_names),
-             't': [], 'q': [], 'qdd': [], 'history': history}
-    if last is not None:
+             't': [], 'q': [], 'qdd': [], 'history': history, 'lost_replies': len(lost)}
+    if last is not None and last not in lost and arrivals.have(last, ('record',)):
         record = record_from_message(arrivals.messages['record'][last], joint_names)
         entry.update(endpoint=task_point(arrivals.messages['endpoint'][last], axes).tolist(),
                      true_endpoint=task_point(arrivals.messages['truth'][last], axes).tolist(),
@@ -172,8 +178,15 @@ def summarize(entries):
             'compute_s': statistics([e['compute_s'] for e in entries]),
             'wall_s': statistics([e['wall_s'] for e in entries]),
             'cost': statistics([e['cost'] for e in converged]),
-            'endpoint_error': statistics([e['endpoint_error'] for e in converged]),
-            'true_endpoint_error': statistics([e['true_endpoint_error'] for e in converged])}
+            'endpoint_error': statistics(_finite(e['endpoint_error'] for e in converged)),
+            'true_endpoint_error': statistics(_finite(e['true_endpoint_error']
+                                                      for e in converged)),
+            'lost_replies': sum(e['lost_replies'] for e in entries)}
+
+
+def _finite(values):
+    """The finite ones (a goal whose last replies were lost has NaN errors)."""
+    return [v for v in values if np.isfinite(v)]
 
 
 def run(args):
