@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from core_fixtures import THETA0, paper_setup
+from paramlearn_ros.core import adaptation
 from paramlearn_ros.core.adaptation import (
     ControllerSettings, RobotMemory, SimulatedTrials, _AimLearning, _local_plan, _plan_for_aim,
     _stalled, closed_loop_sensitivity, learn_adaptive, path_excursion, plan_closed_loop,
@@ -486,3 +487,16 @@ def test_the_local_plan_reaches_the_aim_on_the_plant_with_the_least_change(mild)
                                        [problem.final_joints(nominal)], 1e-4)
     assert planned is not None, reason
     assert np.linalg.norm(local - nominal) < np.linalg.norm(planned - nominal)
+
+
+def test_a_failing_local_plan_leaves_the_re_plan(mild, monkeypatch):
+    """A numerical failure of the local plan is a reason, and the J_c re-plan still runs."""
+    problem, criterion, settings, plant, _ = mild
+
+    def failing(*args, **kwargs):
+        raise np.linalg.LinAlgError('SVD did not converge')
+    monkeypatch.setattr(adaptation, '_local_plan', failing)
+    result = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings, plant),
+                            settings)
+    assert result.converged and result.trials == 2, result.reason
+    assert [entry.phase for entry in result.history] == ['learning', 'optimizing']

@@ -476,16 +476,20 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
         starts = [problem.final_joints(theta), measured.q_final]
         target = aims.next_aim(aim, estimate)
-        local, planned = None, None
+        local, planned, failures = None, None, []
         try:
             local, iterations = _local_plan(problem, memory, theta, target, tolerance)
             session.result.model_iterations += iterations
+        except NUMERICAL_ERRORS as failure:
+            failures.append(f'the local plan failed ({failure})')
+        try:
             planned, iterations, reason = _plan_for_aim(problem, criterion, memory, target,
                                                         theta, starts, tolerance,
                                                         STALL_RATIO * error)
             session.result.model_iterations += iterations
         except NUMERICAL_ERRORS as failure:
-            reason = f'the plan failed ({failure})'
+            failures.append(f'the plan failed ({failure})')
+        reason = '; '.join(filter(None, failures + [reason]))
         if local is not None and (planned is None or criterion.value(local) <= (
                 1.0 + LOCAL_COST_MARGIN) * criterion.value(planned)):
             return local, 'learning', ''
