@@ -84,34 +84,35 @@ class Reference:
         """Positions and velocities at ``times`` by cubic Hermite interpolation of (q, qd)
         on each knot interval, held constant before the first and after the last knot."""
         times = np.asarray(times, dtype=float)
-        index, h, (h00, h10, h01, h11), (dh00, dh10, dh01, dh11) = _hermite_basis(
-            self.t.tobytes(), times.tobytes())
-        after = index + 1  # take: a row gather several times faster than fancy indexing
-        q0, q1 = self.q.take(index, axis=0), self.q.take(after, axis=0)
-        v0, v1 = self.qd.take(index, axis=0) * h, self.qd.take(after, axis=0) * h
-        q = h00 * q0 + h10 * v0 + h01 * q1 + h11 * v1
-        qd = (dh00 * q0 + dh10 * v0 + dh01 * q1 + dh11 * v1) / h
-        return q, qd
+        index, position, velocity = _hermite_basis(self.t.tobytes(), times.tobytes())
+        n = self.q.shape[1]
+        ends = np.concatenate([self.q[:-1], self.qd[:-1], self.q[1:], self.qd[1:]], axis=1)
+        ends = ends.reshape(len(self.t) - 1, 4, n).take(index, axis=0)  # (q0, qd0, q1, qd1)
+        return (np.einsum('kb,kbj->kj', position, ends),
+                np.einsum('kb,kbj->kj', velocity, ends))
 
 
 @functools.lru_cache(maxsize=16)
 def _hermite_basis(knots, times):
-    """The cubic Hermite basis at ``times`` between ``knots`` (both float64 bytes): interval
-    index, interval length [s], the basis (h00, h10, h01, h11) of (q0, h qd0, q1, h qd1) and
-    its derivative in s, each a read-only column. A simulator's trials share their knots
-    and steps: computed once for them."""
+    """The cubic Hermite basis at ``times`` between ``knots`` (both float64 bytes): the
+    interval index of each time and the weights (one row per time, read-only) of its
+    interval's (q0, qd0, q1, qd1) in the position, ``h00, h h10, h01, h h11``, and in the
+    velocity, ``h00' / h, h10', h01' / h, h11'`` (``h`` the interval [s], ``'`` d/ds). A
+    simulator's trials share their knots and steps: computed once for them."""
     knots = np.frombuffer(knots)
     times = np.clip(np.frombuffer(times), knots[0], knots[-1])
     index = np.clip(np.searchsorted(knots, times, side='right') - 1, 0, len(knots) - 2)
     start = knots.take(index)
-    h = (knots.take(index + 1) - start)[:, None]
-    s = ((times - start)[:, None]) / h
+    h = knots.take(index + 1) - start
+    s = (times - start) / h
     s2, s3 = s ** 2, s ** 3
-    basis = (2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2)
-    slopes = (6 * s2 - 6 * s, 3 * s2 - 4 * s + 1, -6 * s2 + 6 * s, 3 * s2 - 2 * s)
-    for column in (index, h) + basis + slopes:
-        column.flags.writeable = False
-    return index, h, basis, slopes
+    position = np.column_stack([2 * s3 - 3 * s2 + 1, h * (s3 - 2 * s2 + s), -2 * s3 + 3 * s2,
+                                h * (s3 - s2)])
+    velocity = np.column_stack([(6 * s2 - 6 * s) / h, 3 * s2 - 4 * s + 1, (-6 * s2 + 6 * s) / h,
+                                3 * s2 - 2 * s])
+    for array in (index, position, velocity):
+        array.flags.writeable = False
+    return index, position, velocity
 
 
 @dataclass
@@ -306,11 +307,9 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     saturated = outside = np.zeros(n, dtype=bool)
     if check_limits:  # |demand| > effort, q_all[1:] outside [lower, upper]: counted in the loop
         saturated, outside = spec['beyond'] > 0
-    kept = np.arange(0, steps, record_every)
-    log_qdd, log_tau = qdd_meas.take(kept, axis=0), tau_meas.take(kept, axis=0)
-    # the last row repeats the one before
-    log_qdd, log_tau = np.vstack([log_qdd, log_qdd[-1:]]), np.vstack([log_tau, log_tau[-1:]])
-    kept = np.append(kept, steps)
+    kept = np.append(np.arange(0, steps, record_every), steps)
+    repeated = np.append(kept[:-1], kept[-2])  # the last row repeats the one before
+    log_qdd, log_tau = qdd_meas.take(repeated, axis=0), tau_meas.take(repeated, axis=0)
     log_q, log_qd = q_meas.take(kept, axis=0), qd_meas.take(kept, axis=0)
     violations = [f'{plant.joint_names[j]}: effort limit {effort[j]:g} N m exceeded'
                   for j in np.flatnonzero(saturated)]
@@ -327,8 +326,12 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
 
 
 def _floats(values, n):
-    """``values`` (a scalar or one per joint) as a C-contiguous float64 array of ``n``."""
-    return np.ascontiguousarray(np.broadcast_to(np.asarray(values, dtype=float), (n,)))
+    """``values`` (a scalar or one per joint) as a C-contiguous float64 array of ``n`` (the
+    array itself when it is one: the loop only reads it)."""
+    values = np.asarray(values, dtype=float)
+    if values.shape == (n,) and values.flags.c_contiguous:
+        return values
+    return np.ascontiguousarray(np.broadcast_to(values, (n,)))
 
 
 def reference_from_theta(problem, theta, period):
