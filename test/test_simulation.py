@@ -83,6 +83,26 @@ def test_hermite_sampling_is_exact_for_a_cubic():
     np.testing.assert_allclose(after[0], q[-1])
 
 
+def test_hermite_sampling_is_the_textbook_formula_to_the_bit():
+    """h00 q0 + h10 h qd0 + h01 q1 + h11 h qd1 and its derivative / h, summed left to right
+    on the gathered rows, as the trials were sampled before (the records stay identical)."""
+    rng = np.random.default_rng(7)
+    knots = np.cumsum(rng.uniform(0.005, 0.02, 60))
+    q, qd = rng.normal(size=(2, 60, 3))
+    times = np.concatenate([[knots[0]], rng.uniform(knots[0], knots[-1], 200), [knots[-1]]])
+    sampled_q, sampled_qd = Reference(knots, q, qd, np.zeros_like(q)).sample(times)
+    k = np.clip(np.searchsorted(knots, times, side='right') - 1, 0, len(knots) - 2)
+    h = (knots[k + 1] - knots[k])[:, None]
+    s = ((times - knots[k])[:, None]) / h
+    s2, s3 = s ** 2, s ** 3
+    v0, v1 = qd[k] * h, qd[k + 1] * h
+    expected_q = ((2 * s3 - 3 * s2 + 1) * q[k] + (s3 - 2 * s2 + s) * v0
+                  + (-2 * s3 + 3 * s2) * q[k + 1] + (s3 - s2) * v1)
+    expected_qd = ((6 * s2 - 6 * s) * q[k] + (3 * s2 - 4 * s + 1) * v0
+                   + (-6 * s2 + 6 * s) * q[k + 1] + (3 * s2 - 2 * s) * v1) / h
+    assert np.array_equal(sampled_q, expected_q) and np.array_equal(sampled_qd, expected_qd)
+
+
 @pytest.mark.parametrize('t,q,qd,qdd', [
     ([0.0, 0.5, 0.5], np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((3, 2))),
     ([0.0, 0.6, 0.5], np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((3, 2))),

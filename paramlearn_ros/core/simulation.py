@@ -84,35 +84,33 @@ class Reference:
         """Positions and velocities at ``times`` by cubic Hermite interpolation of (q, qd)
         on each knot interval, held constant before the first and after the last knot."""
         times = np.asarray(times, dtype=float)
-        index, position, velocity = _hermite_basis(self.t.tobytes(), times.tobytes())
-        n = self.q.shape[1]
-        ends = np.concatenate([self.q[:-1], self.qd[:-1], self.q[1:], self.qd[1:]], axis=1)
-        ends = ends.reshape(len(self.t) - 1, 4, n).take(index, axis=0)  # (q0, qd0, q1, qd1)
+        index, h, position, velocity = _hermite_basis(self.t.tobytes(), times.tobytes())
+        span = np.diff(self.t)[:, None]  # [s] per interval: h of the rows that fall in it
+        ends = np.concatenate([self.q[:-1], self.qd[:-1] * span, self.q[1:],
+                               self.qd[1:] * span], axis=1)
+        ends = ends.reshape(len(self.t) - 1, 4, -1).take(index, axis=0)  # q0, h qd0, q1, h qd1
         return (np.einsum('kb,kbj->kj', position, ends),
-                np.einsum('kb,kbj->kj', velocity, ends))
+                np.einsum('kb,kbj->kj', velocity, ends) / h)
 
 
 @functools.lru_cache(maxsize=16)
 def _hermite_basis(knots, times):
-    """The cubic Hermite basis at ``times`` between ``knots`` (both float64 bytes): the
-    interval index of each time and the weights (one row per time, read-only) of its
-    interval's (q0, qd0, q1, qd1) in the position, ``h00, h h10, h01, h h11``, and in the
-    velocity, ``h00' / h, h10', h01' / h, h11'`` (``h`` the interval [s], ``'`` d/ds). A
-    simulator's trials share their knots and steps: computed once for them."""
+    """The cubic Hermite basis at ``times`` between ``knots`` (both float64 bytes): interval
+    index, interval length [s] (a column), and one row per time (read-only) of the basis
+    (h00, h10, h01, h11) of (q0, h qd0, q1, h qd1) and of its derivative in s. A simulator's
+    trials share their knots and steps: computed once for them."""
     knots = np.frombuffer(knots)
     times = np.clip(np.frombuffer(times), knots[0], knots[-1])
     index = np.clip(np.searchsorted(knots, times, side='right') - 1, 0, len(knots) - 2)
     start = knots.take(index)
-    h = knots.take(index + 1) - start
-    s = (times - start) / h
+    h = (knots.take(index + 1) - start)[:, None]
+    s = ((times - start)[:, None]) / h
     s2, s3 = s ** 2, s ** 3
-    position = np.column_stack([2 * s3 - 3 * s2 + 1, h * (s3 - 2 * s2 + s), -2 * s3 + 3 * s2,
-                                h * (s3 - s2)])
-    velocity = np.column_stack([(6 * s2 - 6 * s) / h, 3 * s2 - 4 * s + 1, (-6 * s2 + 6 * s) / h,
-                                3 * s2 - 2 * s])
-    for array in (index, position, velocity):
+    basis = np.hstack([2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2])
+    slopes = np.hstack([6 * s2 - 6 * s, 3 * s2 - 4 * s + 1, -6 * s2 + 6 * s, 3 * s2 - 2 * s])
+    for array in (index, h, basis, slopes):
         array.flags.writeable = False
-    return index, position, velocity
+    return index, h, basis, slopes
 
 
 @dataclass
