@@ -111,7 +111,8 @@ def run(spec):
     h_all, feedforward = spec['h'], spec['feedforward']
     q_ref, qd_ref, kp, kd = spec['q_ref'], spec['qd_ref'], spec['kp'], spec['kd']
     q_all, qd_all, qdd_all = spec['q'], spec['qd'], spec['qdd']
-    tau_all, demand, effort = spec['tau'], spec['demand'], spec['effort']
+    tau_all, effort = spec['tau'], spec['effort']
+    demand = np.empty_like(tau_all)  # the torques before saturation
     feedback, saturate = spec['feedback'], spec['saturate']
     encoder_noise = spec['encoder_noise']
     noisy = encoder_noise is not None

@@ -168,7 +168,7 @@ def spec_of(planar4, **changes):
             'c_viscous': np.zeros(n), 'c_coulomb': np.zeros(n),
             'tanh': simulation._TANH,
             'q': q, 'qd': np.zeros_like(q), 'qdd': np.zeros((steps, n)),
-            'tau': np.zeros((steps, n)), 'demand': np.zeros((steps, n)),
+            'tau': np.zeros((steps, n)),
             'encoder_noise': None, 'filter_omega': 0.0, 'lag': None, 'delay': 0,
             'held': np.zeros(n), 'plant': robot.model, 'mujoco': None,
             'p_viscous': np.zeros(n), 'p_coulomb': np.zeros(n)}

@@ -306,12 +306,11 @@ struct Trial {
         q(item(spec, "q"), "q", steps + 1, n, true),
         qd(item(spec, "qd"), "qd", steps + 1, n, true),
         qdd(item(spec, "qdd"), "qdd", steps, n, true),
-        tau(item(spec, "tau"), "tau", steps, n, true),
-        demand(item(spec, "demand"), "demand", steps, n, true) {}
+        tau(item(spec, "tau"), "tau", steps, n, true) {}
   Array h, feedforward, q_ref, qd_ref, effort, lower, upper;
   Array beyond;  // per joint, the steps whose demand exceeds the effort limit (row 0) and
                  // whose next position is outside [lower, upper] (row 1)
-  Array q, qd, qdd, tau, demand;
+  Array q, qd, qdd, tau;
 };
 
 struct Options {
@@ -387,7 +386,6 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
     tau = inverse_dynamics(controller.model, controller.data, q_k, qd_k, u);  // eqn 16
     if (controller.rubs) tau = tau + controller.viscous.cwiseProduct(qd_k);
     if (controller.sticks) tau = tau + controller.coulomb.cwiseProduct(tanh(qd_k / velocity));
-    trial.demand.row(k) = tau;
     for (Eigen::Index j = 0; j < n; ++j)
       if (std::abs(tau[j]) > effort[j]) saturations[j] += 1.0;
     if (options.saturate) {

@@ -251,7 +251,7 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     # Every step's state is kept (a few kB) so that the loop does only the dynamics; the
     # limit checks and the decimated record are taken from the arrays afterwards.
     q_all, qd_all = np.empty((steps + 1, n)), np.empty((steps + 1, n))
-    qdd_all, tau_all, demand = (np.empty((steps, n)) for _ in range(3))
+    qdd_all, tau_all = np.empty((steps, n)), np.empty((steps, n))
     q_all[0], qd_all[0] = plant.check_q(q0), np.asarray(qd0, dtype=float)
     effort = np.where(plant.effort_limit > 0, plant.effort_limit, np.inf).astype(float)
     h_all = np.diff(times)
@@ -268,7 +268,7 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         'tanh': _TANH,
         'c_viscous': _floats(controller.viscous_friction, n),
         'c_coulomb': _floats(controller.coulomb_friction, n),
-        'q': q_all, 'qd': qd_all, 'qdd': qdd_all, 'tau': tau_all, 'demand': demand,
+        'q': q_all, 'qd': qd_all, 'qdd': qdd_all, 'tau': tau_all,
         'encoder_noise': None, 'filter_omega': 0.0, 'lag': None,
         'delay': int(round(effects.torque_delay / dt)), 'held': np.zeros(n)}
     noisy = effects.encoder_noise > 0
@@ -289,9 +289,6 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         spec.update(plant=plant.model, mujoco=None,
                     p_viscous=_floats(plant.viscous_friction, n),
                     p_coulomb=_floats(plant.coulomb_friction, n))
-        if np.any(spec['p_coulomb'] < 0):
-            raise ValueError(f'Coulomb friction must be {n} values >= 0 [N m], '
-                             f'got {plant.coulomb_friction!r}')
     else:
         spec['mujoco'] = plant
     _rollout.run(spec)
@@ -303,7 +300,7 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         q_meas, qd_meas, qdd_meas = q_all, qd_all, qdd_all
     tau_meas = tau_all * (1.0 + torque_noise) if effects.torque_noise > 0 else tau_all
     saturated = outside = np.zeros(n, dtype=bool)
-    if check_limits:  # |demand| > effort, q_all[1:] outside [lower, upper]: counted in the loop
+    if check_limits:  # |demanded torque| > effort, q_all[1:] outside the limits: loop counts
         saturated, outside = spec['beyond'] > 0
     kept = np.append(np.arange(0, steps, record_every), steps)
     repeated = np.append(kept[:-1], kept[-2])  # the last row repeats the one before
