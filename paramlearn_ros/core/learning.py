@@ -199,9 +199,8 @@ def estimated_error(mean_deviation, noise=0.0, count=1):
     """The true endpoint error [m] estimated from the mean of ``count`` measured deviations
     p - p* [m] whose sensor has ``noise`` [m, sigma per axis]: E|mean|^2 = e^2 + m sigma^2 /
     count, so e ~ sqrt(max(|mean|^2 - m sigma^2 / count, 0))."""
-    mean_deviation = np.asarray(mean_deviation, dtype=float)
-    floor = len(mean_deviation) * noise ** 2 / max(count, 1)
-    return float(np.sqrt(max(float(mean_deviation @ mean_deviation) - floor, 0.0)))
+    square, floor = _square_and_floor(mean_deviation, noise, count)
+    return float(np.sqrt(max(square - floor, 0.0)))
 
 
 def rms_error(mean_deviation, noise=0.0, count=1):
@@ -210,9 +209,16 @@ def rms_error(mean_deviation, noise=0.0, count=1):
     is then N(mean, sigma^2 / count I) (a flat prior), so E e^2 = |mean|^2 + m sigma^2 /
     count. Below a tolerance, the error is within it with the measurements' confidence
     (:func:`estimated_error` only removes the floor, and is as often above it as below)."""
+    square, floor = _square_and_floor(mean_deviation, noise, count)
+    return float(np.sqrt(square + floor))
+
+
+def _square_and_floor(mean_deviation, noise, count):
+    """(|mean|^2, m sigma^2 / count) [m^2] of the mean of ``count`` deviations measured by a
+    sensor of ``noise`` [m, sigma per axis] on m axes."""
     mean_deviation = np.asarray(mean_deviation, dtype=float)
-    floor = len(mean_deviation) * noise ** 2 / max(count, 1)
-    return float(np.sqrt(float(mean_deviation @ mean_deviation) + floor))
+    return (float(mean_deviation @ mean_deviation),
+            len(mean_deviation) * noise ** 2 / max(count, 1))
 
 
 def plain_step(problem, theta, measured):
