@@ -99,15 +99,15 @@ def test_the_sensitivity_refuses_effects_it_does_not_model(mild):
 
 def test_ours_learns_a_lagging_robot_on_its_identified_lag(mild):
     """With a 10 ms actuator lag the identified plant is used (its lag identified and
-    simulated): no fallback to the nominal model, three trials."""
+    simulated): no fallback to the nominal model, two trials."""
     problem, criterion, settings, plant, _ = mild
     true_robot = TrueRobot(plant, {'torque_lag': 0.01})
     execute = SimulatedTrials(problem, settings, true_robot)
     memory = RobotMemory(settings)
     result = learn_adaptive(problem, criterion, execute, settings, memory=memory)
-    assert result.converged and result.trials <= 3, result.reason
+    assert result.converged and result.trials <= 2, result.reason
     assert 'not used' not in result.reason and memory.plant is not None
-    assert memory.identification.estimate().torque_lag == pytest.approx(0.01, rel=0.2)
+    assert memory.identification.estimate().torque_lag == pytest.approx(0.01, rel=1e-3)
     assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
 
 

@@ -12,8 +12,8 @@ from core_fixtures import THETA0, numeric_jacobian, paper_setup, spatial_setup
 from paramlearn_ros.core.adaptation import ControllerSettings, SimulatedTrials
 from paramlearn_ros.cli.bench_identification import main, report
 from paramlearn_ros.core.identification import (
-    SHARP_COULOMB_VELOCITY, Identification, _body_parameters, _nominal_factor, filtered_signals,
-    inertial_from_pseudo, is_physical, pseudo_inertia, validate)
+    LAG_CANDIDATES, SHARP_COULOMB_VELOCITY, Identification, _body_parameters, _nominal_factor,
+    filtered_signals, inertial_from_pseudo, is_physical, lag_rates, pseudo_inertia, validate)
 from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
 from paramlearn_ros.core.robot import COULOMB_VELOCITY
 from paramlearn_ros.core.simulation import TrialRecord
@@ -176,15 +176,50 @@ def test_filter_differentiates_a_cubic_exactly_and_reports_its_noise_gain():
     q, qd = powers @ a, powers[:, :3] @ (a[1:] * [[1], [2], [3]])
     qdd = powers[:, :2] @ (a[2:] * [[2], [6]])
     tau = np.sin(3 * t)[:, None] * [1.0, 2.0]
-    q_s, qd_s, qdd_s, tau_s, tau_rate, gain = filtered_signals(
-        TrialRecord(t, q, np.zeros_like(q), np.zeros_like(q), tau), smoothing=0.05)
+    held = np.array([0.5, -0.2])
+    q_s, qd_s, qdd_s, tau_s, rates, gain = filtered_signals(
+        TrialRecord(t, q, np.zeros_like(q), np.zeros_like(q), tau), held, 0.0, smoothing=0.05)
     kept = slice(25, len(t) - 1 - 25)  # half of the 51-sample window off each end
     assert np.allclose(q_s, q[kept], atol=1e-10) and np.allclose(qd_s, qd[kept], atol=1e-8)
     assert np.allclose(qdd_s, qdd[kept], atol=1e-6)
     assert np.allclose(tau_s, savgol_filter(tau[:-1], 51, 3, axis=0)[kept], atol=1e-12)
-    assert np.allclose(tau_rate, 3 * np.cos(3 * t)[kept, None] * [1.0, 2.0], atol=1e-4)
+    lag = LAG_CANDIDATES[5]
+    exact = savgol_filter(lagged_sine_rate(t, lag, held)[:-1], 51, 3, axis=0)[kept]
+    assert np.allclose(rates[..., 5], exact, atol=1e-6 * np.max(np.abs(exact)))
     noise = np.random.default_rng(0).normal(size=20000)
     assert gain == pytest.approx(np.var(savgol_filter(noise, 51, 3)), rel=0.05)
+
+
+def lagged_sine_rate(t, lag, held, w=3.0, amplitude=(1.0, 2.0)):
+    """(tau - tau_a) / lag of tau = a sin(w t) through the continuous first-order lag from
+    tau_a(0) = held: the closed form."""
+    steady = np.outer((np.sin(w * t) - w * lag * np.cos(w * t)) / (1 + (w * lag) ** 2),
+                      amplitude)
+    applied = steady + np.outer(np.exp(-t / lag), held - steady[0])
+    return (np.outer(np.sin(w * t), amplitude) - applied) / lag
+
+
+def test_lag_rates_follow_the_continuous_lag_and_the_simulators_step():
+    """The lag column against the closed form of a sine through the continuous lag (10 ms
+    samples), and against the simulator's per-step recurrence (a naive loop) on a command
+    known at every step but sampled every 10 steps."""
+    t, held = np.arange(0.0, 1.0005, 1e-2), np.array([0.5, -0.2])
+    tau = np.outer(np.sin(3.0 * t), [1.0, 2.0])
+    rates = lag_rates(t, tau, held, 0.0)
+    for k, lag in enumerate(LAG_CANDIDATES):
+        exact = lagged_sine_rate(t, lag, held)
+        assert np.allclose(rates[..., k], exact, atol=1e-5 * np.max(np.abs(exact)))
+    step, lag = 1e-3, 0.01
+    fine = np.arange(0.0, 1.0005, step)
+    command = np.outer(np.sin(3.0 * fine) + 0.3 * fine ** 2, [1.0, -0.5])
+    applied, a = held.copy(), np.exp(-step / lag)
+    expected = []
+    for k, row in enumerate(command):
+        applied = a * applied + (1 - a) * row
+        if k % 10 == 0:
+            expected.append((row - applied) / lag)
+    rate = lag_rates(fine[::10], command[::10], held, step, [lag])[..., 0]
+    assert np.allclose(rate, expected, atol=1e-6 * np.max(np.abs(expected)))
 
 
 @pytest.mark.parametrize('record', [
@@ -289,8 +324,9 @@ def test_exact_records_of_panda_recover_the_plant(panda):
 @pytest.mark.parametrize('record_every', [1, 10])
 def test_a_torque_lag_is_identified_and_predicted(planar, record_every):
     """A first-order actuator lag: the command leads the applied torque by its rate times
-    the lag, identified with the plant; the predictor simulates it, and predicts the
-    lagging robot's trials far better than the same plant without the lag."""
+    the lag, identified with the plant (to 0.1 %: the lag's column is that lag's own); the
+    predictor simulates it, and predicts the lagging robot's trials far better than the
+    same plant without the lag, and a held-out trial's endpoint to 10 um."""
     true_robot = TrueRobot.from_scenario(planar.robot, dict(MILD, torque_lag=0.01))
     identification = Identification(planar.robot, step=planar.settings.dt)
     execute = SimulatedTrials(planar.problem, planar.settings, true_robot, record_every)
@@ -298,7 +334,7 @@ def test_a_torque_lag_is_identified_and_predicted(planar, record_every):
     for _, trial in trials:
         identification.add(trial.record)
     estimate = identification.estimate()
-    assert not estimate.reason and estimate.torque_lag == pytest.approx(0.01, rel=0.2)
+    assert not estimate.reason and estimate.torque_lag == pytest.approx(0.01, rel=1e-3)
     predictor = identification.predictor()
     assert isinstance(predictor, TrueRobot)
     assert predictor.scenario['torque_lag'] == estimate.torque_lag
@@ -306,6 +342,7 @@ def test_a_torque_lag_is_identified_and_predicted(planar, record_every):
     assert check.plant is not None and check.identified_error < 0.1 * check.nominal_error
     without = validate(planar.settings, identification.model(), trials)
     assert check.identified_error < 0.2 * without.identified_error
+    assert endpoint_prediction_errors(planar, true_robot, predictor)[0] < 1e-5
 
 
 # ------------------------------------------------------------ noisy records

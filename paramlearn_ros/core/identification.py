@@ -12,13 +12,18 @@ backward Euler in that term); ``h`` is the simulator's
 step, not the record's spacing. On a real robot that velocity is what the encoder
 difference over the step gives; with filtered signals the form is the same (the filtered
 velocity and acceleration extrapolated over ``h``). ``step=0`` takes it at ``qd``.
-The recorded torque is the command; an actuator with a first-order lag applies
-``tau_a <- a tau_a + (1 - a) tau`` per step (``a = exp(-h / lag)``), so the command is
-``tau_a + r d tau_a / dt`` with ``r = a h / (1 - a)``: one more column, the recorded
-torque's rate (first order in the lag: ``d tau_a / dt ~ d tau / dt``), and one more
-parameter ``r >= 0`` shared by the joints (:attr:`Estimate.torque_lag` its time constant).
-A lag within one step is not resolved by the data: the estimate is then made without
-it (the lag 0). :meth:`Identification.predictor` simulates the identified lag.
+The recorded torque is the command; an actuator with a first-order lag ``L`` applies
+``tau_a <- a tau_a + (1 - a) tau`` per step ``h`` (``a = exp(-h / L)``), from the torque
+that held the arm before the trial (the nominal model's at the start). So the command is
+``tau_a + L (tau - tau_a) / L``: one more column, ``(tau - tau_a(L)) / L`` with ``tau_a(L)``
+that filter run on the recorded command (:func:`lag_rates`, the command splined between
+samples), and one more parameter, its coefficient ``L >= 0`` shared by the joints
+(:attr:`Estimate.torque_lag`). The column depends on L: it is computed for each of
+LAG_CANDIDATES, interpolated between them, and the estimate takes the lag whose
+regression fits best (the command's own rate, the limit L -> 0 used before, is first
+order in the lag and left 1.4 mm of prediction error on a 10 ms lag; this 0.6 um). A lag
+within one step is not resolved by the data: the estimate is then made without it (the
+lag 0). :meth:`Identification.predictor` simulates the identified lag.
 What is estimated, and how:
 
 - **Physical by construction.** Each body's pseudo-inertia ``J = [[Sigma, h], [h^T, m]]``
@@ -62,11 +67,13 @@ nominal model's, else None; ``check.reason`` says why not; ``check.identified_er
 Pure numpy, scipy and Pinocchio: no ROS here.
 """
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.signal import savgol_coeffs, savgol_filter
+from scipy.optimize import least_squares, minimize_scalar
+from scipy.interpolate import CubicSpline
+from scipy.signal import lfilter, savgol_coeffs, savgol_filter
 
 from .robot import COULOMB_VELOCITY, RobotModel
 from .true_robot import TrueRobot
@@ -74,6 +81,7 @@ from .true_robot import TrueRobot
 _BODY = 10  # inertial parameters per body
 _LOWER = np.tril_indices(4, -1)  # strictly lower entries of E, after the 4 log-diagonals
 LAG_SCALE = 0.05  # [s] the prior's sigma of the torque lag (times prior_scale)
+LAG_CANDIDATES = tuple(0.002 * 1.2 ** k for k in range(21))  # [s] lags regressed, 2-77 ms
 SHARP_COULOMB_VELOCITY = 1e-3  # [rad/s] the second Coulomb smoothing regressed
 VELOCITY_MARGIN = 0.1  # another Coulomb velocity is taken where it fits this much better
 
@@ -173,33 +181,75 @@ def raw_signals(record):
     return (t[:-1], *(a[:-1] for a in arrays))
 
 
-def _rate(t, values):
-    """d values / dt of rows at times ``t`` (central differences, one-sided at the ends)."""
-    return np.gradient(values, t, axis=0) if len(t) > 1 else np.zeros_like(values)
+def lag_rates(t, tau, held, step, lags=LAG_CANDIDATES):
+    """(tau - tau_a) / L [N m/s] (rows at times ``t``, one column per lag ``L`` [s] of
+    ``lags``: shape (K, n, len(lags))) of the torque ``tau_a`` that an actuator with the
+    first-order lag ``L`` applies when commanded ``tau`` [N m], from ``tau_a = held`` [N m]
+    (the torque holding the arm before the trial), the command between its samples the
+    cubic spline through them. Per integration ``step`` [s] as the simulator has it,
+    ``tau_a <- a tau_a + (1 - a) tau``, ``a = exp(-step / L)``; ``step`` 0: the continuous
+    lag ``L tau_a' + tau_a = tau``, exact for the command linear over a tenth of the
+    samples' spacing. The command is ``tau_a + L`` times this column of the right lag."""
+    lags = np.asarray(lags, dtype=float)
+    if len(t) < 2:
+        return np.zeros(tau.shape + (len(lags),))
+    fine_step = step or float(np.min(np.diff(t))) / 10
+    fine = t[0] + fine_step * np.arange(int(np.floor((t[-1] - t[0]) / fine_step + 1e-9)) + 1)
+    command = CubicSpline(t, tau, axis=0)(fine)
+    at = np.clip((t - t[0]) / fine_step, 0, len(fine) - 1)  # the samples on the fine grid
+    below = np.minimum(np.floor(at + 1e-9).astype(int), len(fine) - 2)
+    part = (at - below)[:, None]
+    held = np.asarray(held, dtype=float)
+    rates = np.empty(tau.shape + (len(lags),))
+    for i, lag in enumerate(lags):
+        a = np.exp(-fine_step / lag)
+        if step:  # the simulator's step: a fraction 1 - a of the command at once
+            b, state = [1.0 - a], a * held
+        else:  # exact for a linear command: y+ = a y + (1 - a) u + ramp (u+ - u)
+            ramp = 1.0 - lag * (1.0 - a) / fine_step
+            b, state = [ramp, 1.0 - a - ramp], held - ramp * command[0]
+        applied = lfilter(b, [1.0, -a], command, axis=0, zi=state[None, :])[0]
+        sampled = (1.0 - part) * applied[below] + part * applied[below + 1]
+        rates[..., i] = (tau - sampled) / lag
+    return rates
 
 
-def filtered_signals(record, smoothing=0.15):
-    """(q, qd, qdd, tau, gain) of a record as a controller would estimate them: q smoothed
-    and differentiated by a zero-phase cubic Savitzky-Golay filter over ``smoothing`` [s]
-    (after linear resampling on a uniform grid if need be), tau filtered alike (both sides
-    of the dynamics see the same filter) with its rate ``tau_rate`` [N m/s], half a window
-    dropped at each end; ``gain`` is the smoother's white-noise variance gain (sum of its
-    squared coefficients). Returns (q, qd, qdd, tau, tau_rate, gain). A record too short
-    for the window is returned as recorded (the rate by central differences), gain 1."""
+def filtered_signals(record, held, integration_step, smoothing=0.15):
+    """(q, qd, qdd, tau, lag rates, gain) of a record as a controller would estimate them:
+    q smoothed and differentiated by a zero-phase cubic Savitzky-Golay filter over
+    ``smoothing`` [s] (after linear resampling on a uniform grid if need be), tau and its
+    :func:`lag_rates` (``held`` [N m] the torque applied before the trial,
+    ``integration_step`` [s] the simulator's step) filtered alike (both sides of the
+    dynamics see the same filter), half a window dropped at each end; ``gain`` is the
+    smoother's white-noise variance gain (sum of its squared coefficients). A record too
+    short for the window is returned as recorded, gain 1."""
     t, q, qd, qdd, tau = raw_signals(record)
     samples = _window_samples(t, smoothing) if len(t) > 1 else None
     if samples is None:
-        return q, qd, qdd, tau, _rate(t, tau), 1.0
+        return q, qd, qdd, tau, lag_rates(t, tau, held, integration_step), 1.0
     grid, q = _uniform(t, q)
     _, tau = _uniform(t, tau)
     step = grid[1] - grid[0]
     kept = slice(samples // 2, len(grid) - samples // 2)
     q_s, qd_s, qdd_s = (savgol_filter(q, samples, 3, deriv=d, delta=step, axis=0)[kept]
                         for d in range(3))
-    tau_s, tau_rate = (savgol_filter(tau, samples, 3, deriv=d, delta=step, axis=0)[kept]
-                       for d in range(2))
+    tau_s, rates = (savgol_filter(values, samples, 3, delta=step, axis=0)[kept]
+                    for values in (tau, lag_rates(grid, tau, held, integration_step)))
     gain = float(np.sum(savgol_coeffs(samples, 3) ** 2))
-    return q_s, qd_s, qdd_s, tau_s, tau_rate, gain
+    return q_s, qd_s, qdd_s, tau_s, rates, gain
+
+
+def _lag_weights(lag):
+    """Weights over LAG_CANDIDATES' columns that give the column of ``lag`` [s]: the cubic
+    Lagrange interpolation in log L on the four candidates nearest to it."""
+    logs, at = np.log(LAG_CANDIDATES), np.log(lag)
+    first = int(np.clip(np.searchsorted(logs, at) - 2, 0, len(logs) - 4))
+    nodes = logs[first:first + 4]
+    weights = np.zeros(len(logs))
+    for j, node in enumerate(nodes):
+        others = np.delete(nodes, j)
+        weights[first + j] = np.prod((at - others) / (node - others))
+    return weights
 
 
 # ------------------------------------------------------------ estimation
@@ -268,6 +318,17 @@ class _Normals:
         return float(np.sqrt(np.sum(self.residual_variance(x)) / gain
                              / max(np.sum(self.energy) / self.samples, 1e-300)))
 
+    def combined(self, base, weights):
+        """These normal equations with the columns after the first ``base`` replaced by one,
+        their combination with ``weights`` (the regressor times T^T, T = diag(I, weights))."""
+        combined = copy.copy(self)
+        transform = np.zeros((base + 1, self.normal.shape[1]))
+        transform[:base, :base] = np.eye(base)
+        transform[base, base:] = weights
+        combined.normal = transform @ self.normal @ transform.T
+        combined.moment = self.moment @ transform.T
+        return combined
+
 
 class Identification:
     """Accumulates trial records of one robot and identifies its plant (module doc).
@@ -315,7 +376,8 @@ class Identification:
         for j in range(1, model.njoints):
             if model.parents[j] == 0:
                 self._separable[model.joints[j].idx_v:][:model.joints[j].nv] = 0.0
-        width = len(parameters) + 3 * nominal.nq + 1
+        self._base = len(parameters) + 3 * nominal.nq  # columns before the lag's
+        width = self._base + len(LAG_CANDIDATES)
         self._data = {(signals, v): _Normals(nominal.nq, width)
                       for signals in ('raw', 'filtered') for v in self.coulomb_velocities}
         self._cached = self._warm = None
@@ -343,14 +405,15 @@ class Identification:
         if q.shape[1] != self.nominal.nq:
             raise ValueError(f'the record has {q.shape[1]} joints, the robot '
                              f'{self.nominal.nq}')
-        treated = {'raw': (q, qd, qdd, tau, _rate(t, tau), 1.0),
-                   'filtered': filtered_signals(record, self.smoothing)}
-        for name, (q, qd, qdd, tau, tau_rate, gain) in treated.items():
+        held = self.nominal.inverse_dynamics(q[0], qd[0], np.zeros(len(q[0])))
+        treated = {'raw': (q, qd, qdd, tau, lag_rates(t, tau, held, self.step), 1.0),
+                   'filtered': filtered_signals(record, held, self.step, self.smoothing)}
+        for name, (q, qd, qdd, tau, rates, gain) in treated.items():
             inertial = [self.nominal.regressor(*sample) for sample in zip(q, qd, qdd)]
             for v in self.coulomb_velocities:
                 rows = np.stack([self._rows(y, *sample, v)
                                  for y, sample in zip(inertial, zip(qd, qdd))])
-                rows = np.concatenate([rows, tau_rate[:, :, None]], axis=2)  # the lag's
+                rows = np.concatenate([rows, rates], axis=2)  # the lag candidates'
                 self._data[name, v].add(rows, tau, qd, qdd, gain)
         self._cached = None
 
@@ -417,13 +480,6 @@ class Identification:
                 break
         return z, x, variance
 
-    def _lag(self, rate):
-        """The time constant [s] of a lag whose command is ``applied + rate d applied/dt``:
-        per step ``h``, ``applied <- a applied + (1 - a) command``, ``rate = a h / (1 - a)``."""
-        if rate <= 0:
-            return 0.0
-        return self.step / np.log1p(self.step / rate) if self.step > 0 else float(rate)
-
     def _nominal_estimate(self, signals, reason):
         n = self.nominal.nq
         friction = self._friction_nominal
@@ -431,15 +487,33 @@ class Identification:
                         friction[2 * n:], np.full(n, np.nan), signals, reason,
                         coulomb_velocity=self.nominal.coulomb_velocity)
 
+    def _with_lag(self, data):
+        """(normals, misfit): ``data`` with the lag's rate column of the lag [s] whose
+        regression fits best (relative misfit): the best of LAG_CANDIDATES, refined between
+        its neighbours (:func:`_lag_weights` interpolates the columns)."""
+        def misfit(log_lag):
+            return data.combined(self._base, _lag_weights(np.exp(log_lag))).relative_misfit()
+
+        logs = np.log(LAG_CANDIDATES)
+        grid = [misfit(log_lag) for log_lag in logs]
+        k = int(np.argmin(grid))
+        refined = minimize_scalar(misfit, bounds=(logs[max(k - 1, 0)],
+                                                  logs[min(k + 1, len(logs) - 1)]),
+                                  method='bounded', options={'xatol': 1e-4})
+        log_lag, fit = (refined.x, refined.fun) if refined.fun < grid[k] else (logs[k], grid[k])
+        return data.combined(self._base, _lag_weights(np.exp(log_lag))), fit
+
     def _treatment(self):
-        """(signals, Coulomb velocity) of the normals the estimate uses: those whose
-        regression fits best, but at the first velocity unless another fits better by
-        more than VELOCITY_MARGIN (relative misfit)."""
-        misfit = {key: data.relative_misfit() for key, data in self._data.items()}
+        """(signals, Coulomb velocity, normals with the best lag column) the estimate uses:
+        those whose regression fits best, but at the first velocity unless another fits
+        better by more than VELOCITY_MARGIN (relative misfit)."""
+        fits = {key: self._with_lag(data) for key, data in self._data.items()}
+        misfit = {key: fit for key, (_, fit) in fits.items()}
         first = self.coulomb_velocities[0]
         usual = min([('raw', first), ('filtered', first)], key=misfit.get)
         best = min(misfit, key=misfit.get)
-        return best if misfit[best] < (1.0 - VELOCITY_MARGIN) * misfit[usual] else usual
+        key = best if misfit[best] < (1.0 - VELOCITY_MARGIN) * misfit[usual] else usual
+        return (*key, fits[key][0])
 
     def _estimate(self, rounds=4):
         """Empirical Bayes: MAP for the joint weights, weights from the MAP's residuals."""
@@ -449,8 +523,7 @@ class Identification:
             return self._nominal_estimate(signals, 'identification failed: the regression '
                                                    'sums overflow (records out of range)')
         try:
-            signals, velocity = self._treatment()
-            data = self._data[signals, velocity]
+            signals, velocity, data = self._treatment()
             tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
             qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
             qdd_rms = np.maximum(np.sqrt(data.qdd_energy / data.samples), 1e-6)
@@ -460,7 +533,7 @@ class Identification:
             start = self._warm if self._warm is not None else np.concatenate(
                 [np.zeros(_BODY * len(self._factors)), self._tail_nominal])
             z, x, variance = self._map(data, start, friction_scale, floor, rounds, True)
-            if self._lag(x[-1]) <= self.step:  # a lag within one step is not resolved: none
+            if x[-1] <= self.step:  # a lag within one step is not resolved: none
                 z, x, variance = self._map(data, start, friction_scale, floor, rounds, False)
         except (np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
             return self._nominal_estimate(signals, f'identification failed: {error}')
@@ -479,7 +552,7 @@ class Identification:
         return Estimate(x[:split], np.where(slow, 0.0, viscous),
                         np.where(slow, coulomb + velocity * viscous, coulomb),
                         armature, np.sqrt(variance + floor), signals,
-                        torque_lag=self._lag(x[-1]), coulomb_velocity=velocity)
+                        torque_lag=max(float(x[-1]), 0.0), coulomb_velocity=velocity)
 
     def model(self):
         """The identified plant as a RobotModel (the nominal one when identification fails)."""
