@@ -105,6 +105,19 @@ def mujoco_step(engine, q, qd, tau, h, velocity):
     return q_next, qd_next, (qd_next - qd) / h
 
 
+def runge_kutta_step(acceleration, q, qd, h):
+    """(q, qd) after one classical Runge-Kutta step of ``acceleration(q, qd)``."""
+    a1 = acceleration(q, qd)
+    v2 = qd + (0.5 * h) * a1
+    a2 = acceleration(q + (0.5 * h) * qd, v2)
+    v3 = qd + (0.5 * h) * a2
+    a3 = acceleration(q + (0.5 * h) * v2, v3)
+    v4 = qd + h * a3
+    a4 = acceleration(q + h * v3, v4)
+    return (q + (h / 6.0) * (qd + 2.0 * v2 + 2.0 * v3 + v4),
+            qd + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4))
+
+
 def run(spec):
     """The trial's loop in Python, in place in the arrays of ``spec`` (as _rollout.run)."""
     steps = spec['steps']
@@ -167,6 +180,16 @@ def run(spec):
                 engine, q, qd, tau, h, spec['plant_coulomb_velocity'])
             continue
         drive = tau - p_friction * qd if p_rubs else tau
+        if spec['plant_rk4']:
+            force = tau
+            if p_sticks:
+                qdd = p_step(q, qd, drive, h, qdd_all[k - 1] if k else None)
+                force = tau - p_coulomb * tanh((qd + h * qdd) / spec['plant_coulomb_velocity'])
+            q_all[k + 1], qd_all[k + 1] = runge_kutta_step(
+                lambda q_, qd_: aba(p_model, p_data, q_, qd_,
+                                    force - p_friction * qd_ if p_rubs else force), q, qd, h)
+            qdd_all[k] = (qd_all[k + 1] - qd) / h
+            continue
         if p_sticks:
             qdd = p_step(q, qd, drive, h, qdd_all[k - 1] if k else None)
         else:

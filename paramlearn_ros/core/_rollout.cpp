@@ -5,7 +5,8 @@
 // (eqn 16: rnea + viscous + Coulomb compensation, PD feedback on the measured state), effort
 // saturation, the actuators' delay and first-order lag, the encoder noise (drawn in Python)
 // and the velocity filter, and the plant: the explicit ABA step (eqn 2), the implicit Coulomb
-// step (Newton's method with a backtracking line search) or one mj_step of a MuJoCo model.
+// step (Newton's method with a backtracking line search), a classical Runge-Kutta step (a
+// plant whose integrator is 'rk4') or one mj_step of a MuJoCo model.
 // Every array operation keeps the order of the numpy expressions it replaces, so the trial
 // matches the Python loop to rounding. The GIL is released during the loop. The module is
 // plain CPython; boost.python's converter registry (filled by ``import pinocchio``) gives the
@@ -332,15 +333,41 @@ struct Controller {
 
 struct Plant {
   Plant(const pinocchio::Model &model, const Vector &viscous, const Vector &coulomb,
-        double velocity, const Tanh &tanh)
-      : model(model), data(model), viscous(viscous), rubs(any_nonzero(viscous)),
-        sticks(any_nonzero(coulomb)), step(model, coulomb, velocity, tanh) {}
+        double velocity, const Tanh &tanh, bool runge_kutta)
+      : model(model), data(model), viscous(viscous), coulomb(coulomb), velocity(velocity),
+        rubs(any_nonzero(viscous)), sticks(any_nonzero(coulomb)), runge_kutta(runge_kutta),
+        step(model, coulomb, velocity, tanh) {}
   const pinocchio::Model &model;
   pinocchio::Data data;
-  const Vector viscous;
-  const bool rubs, sticks;
+  const Vector viscous, coulomb;
+  const double velocity;
+  const bool rubs, sticks, runge_kutta;
   CoulombStep step;
 };
+
+// The plant's acceleration [rad/s^2] at (q, qd) under the held torque ``force`` less its
+// viscous friction at qd (eqn 2).
+Vector plant_acceleration(Plant &plant, const Vector &q, const Vector &qd,
+                          const Vector &force) {
+  if (plant.rubs)
+    return forward_dynamics(plant.model, plant.data, q, qd,
+                            force - plant.viscous.cwiseProduct(qd));
+  return forward_dynamics(plant.model, plant.data, q, qd, force);
+}
+
+// One classical Runge-Kutta step of the plant under the torque ``force`` held over it.
+void runge_kutta_step(Plant &plant, const Vector &q, const Vector &qd, const Vector &force,
+                      double h, Row q_next, Row qd_next) {
+  const Vector a1 = plant_acceleration(plant, q, qd, force);
+  const Vector v2 = qd + (0.5 * h) * a1;
+  const Vector a2 = plant_acceleration(plant, q + (0.5 * h) * qd, v2, force);
+  const Vector v3 = qd + (0.5 * h) * a2;
+  const Vector a3 = plant_acceleration(plant, q + (0.5 * h) * v2, v3, force);
+  const Vector v4 = qd + h * a3;
+  const Vector a4 = plant_acceleration(plant, q + h * v3, v4, force);
+  q_next = q + (h / 6.0) * (qd + 2.0 * v2 + 2.0 * v3 + v4);
+  qd_next = qd + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
+}
 
 // The trial's loop (the GIL released): noise, filter, lag and the plant as given. The
 // vectors of a step are allocated once; Eigen evaluates each expression element by element
@@ -428,6 +455,18 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
         qd_next[j] = data->qvel[mujoco->dofs[j]];
       }
       trial.qdd.row(k) = (qd_next - qd) / h;
+    } else if (plant->runge_kutta) {
+      // the continuous plant under the held torque, less its Coulomb friction at the end
+      // velocity of the Coulomb step (held too: too stiff for an explicit stage)
+      force = tau;
+      if (plant->sticks) {
+        drive = plant->rubs ? Vector(tau - plant->viscous.cwiseProduct(qd)) : tau;
+        if (k) last = trial.qdd.row(k - 1);
+        qdd = plant->step(q, qd, drive, h, k ? &last : nullptr);
+        force = tau - plant->coulomb.cwiseProduct(tanh((qd + h * qdd) / plant->velocity));
+      }
+      runge_kutta_step(*plant, q, qd, force, h, trial.q.row(k + 1), trial.qd.row(k + 1));
+      trial.qdd.row(k) = (trial.qd.row(k + 1) - qd) / h;
     } else {
       if (plant->rubs)
         drive = tau - plant->viscous.cwiseProduct(qd);
@@ -522,7 +561,7 @@ void run(PyObject *spec) {
     if ((coulomb.array() < 0).any())
       throw std::invalid_argument("Coulomb friction must be >= 0 [N m]");
     plant.reset(new Plant(p_model, vector_of(item(spec, "p_viscous"), "p_viscous", n),
-                          coulomb, options.plant_velocity, tanh));
+                          coulomb, options.plant_velocity, tanh, flag(spec, "plant_rk4")));
   }
   std::unique_ptr<Array> encoder_noise, q_meas, qd_meas, lag;
   if (item(spec, "encoder_noise") != Py_None) {

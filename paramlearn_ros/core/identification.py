@@ -75,7 +75,7 @@ from scipy.optimize import least_squares, minimize_scalar
 from scipy.interpolate import CubicSpline
 from scipy.signal import lfilter, savgol_coeffs, savgol_filter
 
-from .robot import COULOMB_VELOCITY, RobotModel
+from .robot import COULOMB_VELOCITY, INTEGRATORS, RobotModel
 from .true_robot import TrueRobot
 
 _BODY = 10  # inertial parameters per body
@@ -84,6 +84,7 @@ LAG_SCALE = 0.05  # [s] the prior's sigma of the torque lag (times prior_scale)
 LAG_CANDIDATES = tuple(0.002 * 1.2 ** k for k in range(21))  # [s] lags regressed, 2-77 ms
 SHARP_COULOMB_VELOCITY = 1e-3  # [rad/s] the second Coulomb smoothing regressed
 VELOCITY_MARGIN = 0.1  # another Coulomb velocity is taken where it fits this much better
+SIGNALS = ('raw', 'midpoint', 'filtered')  # the treatments of a record (module doc)
 
 
 # ------------------------------------------------------------ pseudo-inertia
@@ -379,7 +380,8 @@ class Identification:
         self._base = len(parameters) + 3 * nominal.nq  # columns before the lag's
         width = self._base + len(LAG_CANDIDATES)
         self._data = {(signals, v): _Normals(nominal.nq, width)
-                      for signals in ('raw', 'filtered') for v in self.coulomb_velocities}
+                      for signals in (SIGNALS if step > 0 else ('raw', 'filtered'))
+                      for v in self.coulomb_velocities}
         self._cached = self._warm = None
 
     @property
@@ -391,12 +393,11 @@ class Identification:
         """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh((qd + step qdd) / v)),
         diag(qdd)] of one sample (n x (10 n_b + 3 n)); ``v`` the Coulomb ``velocity``
         [rad/s] (None: the first of ``coulomb_velocities``)."""
-        return self._rows(self.nominal.regressor(q, qd, qdd), qd, qdd,
+        return self._rows(self.nominal.regressor(q, qd, qdd), qd, qdd, qd + self.step * qdd,
                           velocity or self.coulomb_velocities[0])
 
-    def _rows(self, inertial_rows, qd, qdd, velocity):
-        return np.hstack([inertial_rows, np.diag(qd),
-                          np.diag(np.tanh((qd + self.step * qdd) / velocity)),
+    def _rows(self, inertial_rows, qd, qdd, end_velocity, velocity):
+        return np.hstack([inertial_rows, np.diag(qd), np.diag(np.tanh(end_velocity / velocity)),
                           np.diag(self._separable * qdd)])
 
     def add(self, record):
@@ -406,13 +407,21 @@ class Identification:
             raise ValueError(f'the record has {q.shape[1]} joints, the robot '
                              f'{self.nominal.nq}')
         held = self.nominal.inverse_dynamics(q[0], qd[0], np.zeros(len(q[0])))
-        treated = {'raw': (q, qd, qdd, tau, lag_rates(t, tau, held, self.step), 1.0),
-                   'filtered': filtered_signals(record, held, self.step, self.smoothing)}
-        for name, (q, qd, qdd, tau, rates, gain) in treated.items():
+        rates, half = lag_rates(t, tau, held, self.step), 0.5 * self.step
+        end = qd + self.step * qdd  # the Coulomb term's velocity
+        treated = {'raw': (q, qd, qdd, end, tau, rates, 1.0)}
+        if self.step > 0:  # the step's mean acceleration at its midpoint state
+            treated['midpoint'] = (q + half * qd + 0.5 * half * half * qdd, qd + half * qdd,
+                                   qdd, end, tau, rates, 1.0)
+        q_s, qd_s, qdd_s, tau_s, rates_s, gain = filtered_signals(record, held, self.step,
+                                                                  self.smoothing)
+        treated['filtered'] = (q_s, qd_s, qdd_s, qd_s + self.step * qdd_s, tau_s, rates_s,
+                               gain)
+        for name, (q, qd, qdd, end, tau, rates, gain) in treated.items():
             inertial = [self.nominal.regressor(*sample) for sample in zip(q, qd, qdd)]
             for v in self.coulomb_velocities:
                 rows = np.stack([self._rows(y, *sample, v)
-                                 for y, sample in zip(inertial, zip(qd, qdd))])
+                                 for y, sample in zip(inertial, zip(qd, qdd, end))])
                 rows = np.concatenate([rows, rates], axis=2)  # the lag candidates'
                 self._data[name, v].add(rows, tau, qd, qdd, gain)
         self._cached = None
@@ -510,7 +519,7 @@ class Identification:
         fits = {key: self._with_lag(data) for key, data in self._data.items()}
         misfit = {key: fit for key, (_, fit) in fits.items()}
         first = self.coulomb_velocities[0]
-        usual = min([('raw', first), ('filtered', first)], key=misfit.get)
+        usual = min([key for key in misfit if key[1] == first], key=misfit.get)
         best = min(misfit, key=misfit.get)
         key = best if misfit[best] < (1.0 - VELOCITY_MARGIN) * misfit[usual] else usual
         return (*key, fits[key][0])
@@ -561,19 +570,27 @@ class Identification:
             estimate.inertial, estimate.viscous, estimate.coulomb, estimate.armature,
             estimate.coulomb_velocity)
 
-    def predictor(self):
-        """The identified robot as the closed loop is simulated on: :meth:`model`, with the
-        identified torque lag (a true_robot.TrueRobot of that lag alone) when it has one."""
+    def predictor(self, integrator=INTEGRATORS[0]):
+        """The identified robot as the closed loop is simulated on: :meth:`model` integrated
+        by ``integrator`` (robot.INTEGRATORS), with the identified torque lag (a
+        true_robot.TrueRobot of that lag alone) when it has one."""
         lag = self.estimate().torque_lag
-        return TrueRobot(self.model(), {'torque_lag': lag}) if lag > 0 else self.model()
+        model = self.model().with_integrator(integrator)
+        return TrueRobot(model, {'torque_lag': lag}) if lag > 0 else model
 
     def validated_model(self, settings, trials):
         """:func:`validate` of the identified :meth:`predictor` on ``trials`` ((problem,
-        TrialResult) pairs); a failed estimate gives ``plant=None`` with its reason."""
+        TrialResult) pairs), integrated as the recorded trials are best predicted (the
+        simulator's step, or a continuous arm's: MuJoCo's RK4 and the step differ by 1.4-2.9
+        mm at the end of a 1 s planar4 trial); a failed estimate gives ``plant=None`` with
+        its reason."""
         estimate = self.estimate()
         if estimate.reason:
             return Validation(None, estimate.reason, np.nan, np.nan)
-        return validate(settings, self.predictor(), trials)
+        checks = [validate(settings, self.predictor(integrator), trials)
+                  for integrator in INTEGRATORS]
+        accepted = [check for check in checks if check.plant is not None]
+        return min(accepted, key=lambda check: check.identified_error) if accepted else checks[0]
 
 
 # ------------------------------------------------------------ validation

@@ -15,6 +15,9 @@ import pinocchio as pin
 AXES = {'x': 0, 'y': 1, 'z': 2}
 COULOMB_VELOCITY = 0.01  # [rad/s] smoothing of Coulomb friction, c tanh(qd / COULOMB_VELOCITY)
 # (a model's own: RobotModel.coulomb_velocity; the scenarios' is this one)
+# How simulation.simulate integrates a model as a plant (RobotModel.integrator): 'euler', the
+# step with the acceleration at its start; 'rk4', classical Runge-Kutta (a continuous arm)
+INTEGRATORS = ('euler', 'rk4')
 
 
 def _load_urdf(urdf, mesh_dir=None):
@@ -54,6 +57,7 @@ class RobotModel:
         self.viscous_friction = np.zeros(model.nv)
         self.coulomb_friction = np.zeros(model.nv)
         self.coulomb_velocity = COULOMB_VELOCITY  # [rad/s] its smoothing
+        self.integrator = INTEGRATORS[0]  # as a plant (INTEGRATORS)
         self.urdf, self.locked_joints = None, {}  # the source of from_urdf, for other engines
 
     @classmethod
@@ -180,10 +184,21 @@ class RobotModel:
         if not (np.isfinite(velocity) and velocity > 0):
             raise ValueError(f'coulomb_velocity must be > 0 [rad/s], got {coulomb_velocity!r}')
         robot.coulomb_velocity = float(velocity)
+        robot.integrator = self.integrator
         robot.viscous_friction = (self.viscous_friction.copy() if viscous_friction is None
                                   else self._joint_vector('viscous_friction', viscous_friction))
         robot.coulomb_friction = (self.coulomb_friction.copy() if coulomb_friction is None
                                   else self._joint_vector('coulomb_friction', coulomb_friction))
+        return robot
+
+    def with_integrator(self, integrator):
+        """A copy that simulation.simulate integrates as a plant by ``integrator`` (one of
+        INTEGRATORS)."""
+        if integrator not in INTEGRATORS:
+            raise ValueError(f'integrator must be one of {list(INTEGRATORS)}, got '
+                             f'{integrator!r}')
+        robot = self._copy(self.model, None, None)
+        robot.integrator = integrator
         return robot
 
     def perturbed(self, mass_scale=1.0, tip_payload=0.0, viscous_friction=0.0,

@@ -219,7 +219,11 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     Coulomb friction, that term at the step's end velocity, so the record then satisfies
     ``tau_k = M(q_k) qdd_k + n(q_k, qd_k) + b qd_k + c tanh(qd_{k+1} / v)`` (``v`` its
     ``coulomb_velocity``; a MuJoCo plant's Coulomb friction has COULOMB_VELOCITY).
-    The record's ``qdd`` is the step's acceleration. A MuJoCo plant takes one ``mj_step``
+    The record's ``qdd`` is the step's acceleration. A RobotModel whose ``integrator`` is
+    ``'rk4'`` (a continuous arm under the digital controller) takes a classical Runge-Kutta
+    step of the held torque, its viscous friction in each stage, its Coulomb friction that
+    of the Coulomb step below at the step's end velocity, held; its ``qdd`` is the step's
+    mean acceleration. A MuJoCo plant takes one ``mj_step``
     of the held torque less its Coulomb friction at the step's start; its ``qdd`` is the
     step's mean acceleration.
 
@@ -286,7 +290,7 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         spec['held'] = np.asarray(
             controller.inverse_dynamics(q_all[0], qd_all[0], np.zeros(n)), dtype=float)
     if isinstance(plant, RobotModel):
-        spec.update(plant=plant.model, mujoco=None,
+        spec.update(plant=plant.model, mujoco=None, plant_rk4=plant.integrator == 'rk4',
                     p_viscous=_floats(plant.viscous_friction, n),
                     p_coulomb=_floats(plant.coulomb_friction, n))
     else:
