@@ -321,6 +321,23 @@ def test_exact_records_of_panda_recover_the_plant(panda):
     assert np.max(torque_error(identification.model(), plant, held_out)) < 1e-5
 
 
+@pytest.mark.parametrize('scenario', [{}, {'damping': 0.05, 'armature': 0.01}])
+def test_a_continuous_arm_is_identified_at_the_steps_midpoint_and_predicted_by_rk4(
+        planar, scenario):
+    """MuJoCo integrates the arm continuously under the held torque (RK4): its records fit
+    the dynamics at each step's midpoint with the step's mean acceleration, and the
+    predictor validated on them is the identified plant integrated by RK4, which predicts a
+    held-out endpoint to 10 um (the 'euler' step and the nominal model to over 1 mm)."""
+    true_robot = TrueRobot.from_scenario(planar.robot, {**scenario, 'engine': 'mujoco'})
+    identification, trials = identified(planar, true_robot)
+    assert identification.estimate().signals == 'midpoint'
+    check = identification.validated_model(planar.settings, trials)
+    assert check.plant is not None and check.plant.integrator == 'rk4'
+    predicted, nominal = endpoint_prediction_errors(planar, true_robot, check.plant)
+    euler, _ = endpoint_prediction_errors(planar, true_robot, identification.predictor())
+    assert predicted < 1e-5 and euler > 1e-3 and nominal > 1e-3
+
+
 @pytest.mark.parametrize('record_every', [1, 10])
 def test_a_torque_lag_is_identified_and_predicted(planar, record_every):
     """A first-order actuator lag: the command leads the applied torque by its rate times

@@ -108,6 +108,22 @@ def test_a_plant_with_its_own_coulomb_velocity_and_armature_runs_as_the_python_l
     assert np.max(np.abs(smoother.q_final - compiled.q_final)) > 1e-4  # the velocity counts
 
 
+@pytest.mark.parametrize('friction', [(0.0, 0.0), (0.05, 0.0), (0.05, 0.5)])
+@pytest.mark.parametrize('lag', [0.0, 0.01])
+def test_a_runge_kutta_plant_runs_as_the_python_loop(planar4, friction, lag):
+    """A plant integrated by RK4 (viscous friction in its stages, Coulomb friction held from
+    the Coulomb step), alone and behind an actuator lag, as the Python loop."""
+    robot, problem, reference = planar4
+    plant = robot.perturbed(1.1, 0.2, *friction).with_integrator('rk4')
+    true_robot = TrueRobot(plant, {'torque_lag': lag})
+    compiled, python = both(lambda: true_robot.run(robot, reference, problem.q0, problem.qd0,
+                                                   kp=100.0, kd=20.0))
+    assert_same_trial(compiled, python)
+    euler = TrueRobot(plant.with_integrator('euler'), {'torque_lag': lag}).run(
+        robot, reference, problem.q0, problem.qd0, kp=100.0, kd=20.0)
+    assert np.linalg.norm(euler.true_endpoint - compiled.true_endpoint) > 1e-4
+
+
 @pytest.mark.parametrize('scenario', [{}, {'mass_scale': 1.1, 'coulomb_friction': 0.5}])
 def test_the_panda_runs_as_the_python_loop(scenario):
     setup, _ = spatial_setup('panda.yaml')
@@ -170,7 +186,7 @@ def spec_of(planar4, **changes):
             'q': q, 'qd': np.zeros_like(q), 'qdd': np.zeros((steps, n)),
             'tau': np.zeros((steps, n)),
             'encoder_noise': None, 'filter_omega': 0.0, 'lag': None, 'delay': 0,
-            'held': np.zeros(n), 'plant': robot.model, 'mujoco': None,
+            'held': np.zeros(n), 'plant': robot.model, 'mujoco': None, 'plant_rk4': False,
             'p_viscous': np.zeros(n), 'p_coulomb': np.zeros(n)}
     spec.update(changes)
     return spec

@@ -263,6 +263,23 @@ def test_mujoco_agrees_with_pinocchio_to_integrator_accuracy(trial, scenario):
     assert 3.0 < gaps[0] / gaps[1] < 5.0
 
 
+@pytest.mark.parametrize('scenario', [
+    {}, {'mass_scale': 1.1, 'tip_payload': 0.2, 'viscous_friction': 0.3,
+         'link_scale': [1.02, 0.98, 1.0, 1.01]}])
+def test_a_runge_kutta_plant_is_mujoco_to_rounding(trial, scenario):
+    """Both integrate the continuous arm under the held torque by classical Runge-Kutta:
+    an independent engine agrees with the 'rk4' plant where the 'euler' one is 1e-3 m off."""
+    robot, problem, reference = trial
+    mujoco = run(robot, problem, reference, {**scenario, 'engine': 'mujoco'})
+    true_robot = TrueRobot.from_scenario(robot, scenario)
+    rk4 = TrueRobot(true_robot.plant.with_integrator('rk4')).run(
+        robot, reference, problem.q0, problem.qd0)
+    assert np.linalg.norm(rk4.true_endpoint - mujoco.true_endpoint) < 1e-9
+    assert np.allclose(rk4.record.qdd, mujoco.record.qdd, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match='integrator must be one of'):
+        robot.with_integrator('verlet')
+
+
 def test_mujoco_joint_parameters_act(trial):
     robot, problem, reference = trial
     plain = run(robot, problem, reference, {'engine': 'mujoco'})

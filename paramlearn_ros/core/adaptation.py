@@ -153,7 +153,9 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
     saturated torques do not vary. The reference is affine in theta. ``plant`` is a
     RobotModel or a TrueRobot with a torque lag (:func:`_lagged_plant`): the applied torque
     ``a tau_a + (1 - a) tau`` per step (``a = exp(-h / lag)``, from the controller's holding
-    torque, as simulate) and its derivative likewise.
+    torque, as simulate) and its derivative likewise. A plant integrated by RK4 (its
+    ``integrator``) is run so, and differentiated along that run as the step above (a
+    derivative to O(h)).
     """
     theta = problem.structure.check_theta(theta)
     model, lag = _lagged_plant(plant)

@@ -43,14 +43,19 @@ What is estimated, and how:
   filter's noise gain (filtered samples are correlated over ~1/g samples; 1 unfiltered).
   Where the data is informative it rules; where it is silent, or the model cannot explain
   it (large sigma), the nominal stays. Each estimate starts from the previous one.
-- **Signals as a controller has them.** Every record is regressed twice: as recorded, and
-  filtered (:func:`filtered_signals`: q smoothed and differentiated by a zero-phase cubic
+- **Signals as a controller has them.** Every record is regressed three times: as
+  recorded (``'raw'``: the simulator's step, its acceleration at the step's start), at the
+  step's midpoint (``'midpoint'``: a continuous arm under the held torque, as MuJoCo's RK4,
+  whose recorded acceleration is the step's mean: the state moved by half a step, ``q + h/2
+  qd + h^2/8 qdd``, ``qd + h/2 qdd``; not with ``step=0``), and filtered (``'filtered'``,
+  :func:`filtered_signals`: q smoothed and differentiated by a zero-phase cubic
   Savitzky-Golay filter over ``smoothing`` [s], tau filtered alike so that both sides of
   the dynamics see the same filter, half a window dropped at each end; the record's own
   qd and qdd unused). The estimate uses the treatment whose linear regression fits better
   relative to its torque, the filtered residual referred to unfiltered samples (divided
-  by the noise gain): an exact simulation, or torque noise alone, fits best as recorded;
-  encoder noise through finite differences (qdd noise ~ sigma / dt^2) only once filtered.
+  by the noise gain): an exact simulation, or torque noise alone, fits best as recorded
+  (MuJoCo's at the midpoint); encoder noise through finite differences (qdd noise ~ sigma
+  / dt^2) only once filtered.
 - **Never raises on bad data** except ``ValueError`` for a malformed record; a numerical
   failure yields the nominal model with a reason (:attr:`Estimate.reason`).
 
@@ -59,7 +64,9 @@ What is estimated, and how:
 ``(problem, trial)`` pairs (a PointToPoint problem and the TrialResult measured for its
 ``trial.theta``, with ``trial.record``). The identified plant and the nominal model are
 each run in the closed loop (``settings.run(problem, plant, trial.theta)``: the nominal
-controller driving the plant), and their joint paths compared with the measured ones.
+controller driving the plant), and their joint paths compared with the measured ones;
+the identified plant is tried integrated by each of robot.INTEGRATORS (the simulator's
+step, RK4: a continuous arm) and the one predicting the trials better is kept.
 ``check.plant`` is the identified RobotModel if its RMS path error [rad] is below the
 nominal model's, else None; ``check.reason`` says why not; ``check.identified_error`` and
 ``check.nominal_error`` [rad] are the figures. :func:`validate` does the same for any plant.
@@ -83,7 +90,7 @@ _LOWER = np.tril_indices(4, -1)  # strictly lower entries of E, after the 4 log-
 LAG_SCALE = 0.05  # [s] the prior's sigma of the torque lag (times prior_scale)
 LAG_CANDIDATES = tuple(0.002 * 1.2 ** k for k in range(21))  # [s] lags regressed, 2-77 ms
 SHARP_COULOMB_VELOCITY = 1e-3  # [rad/s] the second Coulomb smoothing regressed
-VELOCITY_MARGIN = 0.1  # another Coulomb velocity is taken where it fits this much better
+TREATMENT_MARGIN = 0.1  # a midpoint or another Coulomb velocity fits this much better
 SIGNALS = ('raw', 'midpoint', 'filtered')  # the treatments of a record (module doc)
 
 
@@ -259,7 +266,7 @@ class Estimate:
     """An identification: inertial parameters (10 per body), viscous [N m s/rad] and Coulomb
     [N m] friction and the armature [kg m^2] per joint, the residual torque sigma per joint
     [N m], the signal
-    treatment used (``'raw'`` or ``'filtered'``), ``reason`` (empty when the estimate
+    treatment used (one of SIGNALS), ``reason`` (empty when the estimate
     is usable; otherwise the values are the nominal ones), the actuators' first-order
     ``torque_lag`` [s] (one time constant for all joints) and the Coulomb friction's
     smoothing ``coulomb_velocity`` [rad/s]."""
@@ -337,12 +344,13 @@ class Identification:
     ``prior_scale`` is the prior's standard deviation of the relative log-Cholesky
     coordinates and of friction in units of the joint's RMS torque (and RMS velocity);
     ``smoothing`` [s] is the filter window of :func:`filtered_signals`. Every record is
-    regressed both as recorded and filtered; the estimate uses the treatment whose
-    regression fits better (an exact simulation: raw; encoder noise: filtered). ``step``
+    regressed as recorded, at the step's midpoint and filtered (SIGNALS); the estimate uses
+    the treatment whose regression fits best (an exact simulation: raw; MuJoCo: midpoint;
+    encoder noise: filtered). ``step``
     [s] is the simulator's integration step: Coulomb friction is regressed at the step's
     end velocity ``qd + step qdd`` (0: at ``qd``), smoothed as ``c tanh(qd / v)`` at each of
     ``coulomb_velocities`` [rad/s]: the first (the nominal's) unless another fits the
-    regression better by more than VELOCITY_MARGIN (a dry friction sharper than the
+    regression better by more than TREATMENT_MARGIN (a dry friction sharper than the
     scenarios', as MuJoCo's friction loss); the plant gets that ``coulomb_velocity``. Data
     are kept as per-joint normal equations: memory does not grow with the records.
     """
@@ -514,14 +522,16 @@ class Identification:
 
     def _treatment(self):
         """(signals, Coulomb velocity, normals with the best lag column) the estimate uses:
-        those whose regression fits best, but at the first velocity unless another fits
-        better by more than VELOCITY_MARGIN (relative misfit)."""
+        those whose regression fits best, raw or filtered at the first velocity unless
+        another (the midpoint, another velocity) fits better by more than TREATMENT_MARGIN
+        (relative misfit)."""
         fits = {key: self._with_lag(data) for key, data in self._data.items()}
         misfit = {key: fit for key, (_, fit) in fits.items()}
         first = self.coulomb_velocities[0]
-        usual = min([key for key in misfit if key[1] == first], key=misfit.get)
+        usual = min([key for key in misfit if key[1] == first and key[0] != 'midpoint'],
+                    key=misfit.get)
         best = min(misfit, key=misfit.get)
-        key = best if misfit[best] < (1.0 - VELOCITY_MARGIN) * misfit[usual] else usual
+        key = best if misfit[best] < (1.0 - TREATMENT_MARGIN) * misfit[usual] else usual
         return (*key, fits[key][0])
 
     def _estimate(self, rounds=4):
