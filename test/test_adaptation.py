@@ -500,3 +500,74 @@ def test_a_failing_local_plan_leaves_the_re_plan(mild, monkeypatch):
                             settings)
     assert result.converged and result.trials == 2, result.reason
     assert [entry.phase for entry in result.history] == ['learning', 'optimizing']
+
+
+def _lagging_memory(setup, settings, goals):
+    """A memory of a 10 ms lagging planar4 and the true robot, taught ``goals`` in turn."""
+    true_robot = TrueRobot(setup.robot, {'torque_lag': 0.01})
+    memory = RobotMemory(settings)
+    for goal in goals:
+        problem = setup.problem(goal)
+        learn_adaptive(problem, setup.criterion(problem), SimulatedTrials(
+            problem, settings, true_robot, 10), settings, memory=memory)
+    return memory, true_robot
+
+
+def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path):
+    """save then load: the identified plant (lag included), the learned goals and their aim
+    offsets come back, and a new goal is learned exactly as by the memory never saved (one
+    trial); a save that fails half-way leaves the previous file whole and no stray file."""
+    setup = paper_setup()
+    settings = ControllerSettings(setup.robot)
+    memory, true_robot = _lagging_memory(setup, settings, [(2.0, 1.5), (1.5, 1.2), (1.0, 1.5)])
+    path = tmp_path / 'robot' / 'memory.npz'
+    memory.save(path)
+    loaded = RobotMemory.load(path, settings, setup.problem(GOAL))
+    assert loaded.identification.estimate().torque_lag == pytest.approx(
+        memory.identification.estimate().torque_lag, abs=1e-12)
+    assert loaded.plant is not None and len(loaded.learned) == 3
+    np.testing.assert_array_equal(loaded.learned_theta((1.5, 1.2)),
+                                  memory.learned_theta((1.5, 1.2)))
+    goal = (1.3, 1.4)
+    np.testing.assert_allclose(loaded.offset(goal), memory.offset(goal), rtol=0, atol=1e-12)
+    results = []
+    for kept in (memory, loaded):
+        problem = setup.problem(goal)
+        execute = SimulatedTrials(problem, settings, true_robot, 10)
+        result = learn_adaptive(problem, setup.criterion(problem), execute, settings,
+                                memory=kept)
+        results.append((result.trials, execute.true_endpoints[-1]))
+    assert results[0][0] == results[1][0] == 1
+    np.testing.assert_allclose(results[0][1], results[1][1], rtol=0, atol=1e-12)
+
+    def broken(stream, **arrays):
+        stream.write(b'PK half a file')
+        raise OSError('disk full')
+
+    original = adaptation.np.savez
+    adaptation.np.savez = broken
+    try:
+        with pytest.raises(OSError, match='disk full'):
+            loaded.save(path)
+    finally:
+        adaptation.np.savez = original
+    assert len(RobotMemory.load(path, settings, setup.problem(GOAL)).learned) == 3
+    assert [p.name for p in path.parent.iterdir()] == ['memory.npz']
+
+
+def test_a_memory_of_another_controller_or_a_damaged_file_is_refused(tmp_path):
+    setup = paper_setup()
+    settings = ControllerSettings(setup.robot)
+    memory, _ = _lagging_memory(setup, settings, [(2.0, 1.5)])
+    path = tmp_path / 'memory.npz'
+    memory.save(path)
+    with pytest.raises(ValueError, match='another robot or controller'):
+        RobotMemory.load(path, ControllerSettings(setup.robot, kp=100.0, kd=20.0),
+                         setup.problem(GOAL))
+    other = setup.robot.perturbed(1.1)
+    with pytest.raises(ValueError, match='another robot or controller'):
+        RobotMemory.load(path, ControllerSettings(other), setup.problem(GOAL))
+    damaged = tmp_path / 'damaged.npz'
+    damaged.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(ValueError, match='not a robot memory'):
+        RobotMemory.load(damaged, settings, setup.problem(GOAL))

@@ -374,6 +374,37 @@ def test_learner_learns_a_goal_with_the_store_and_simulator_in_process(ros):
         learner.destroy_node()
 
 
+def test_the_learners_robot_memory_is_kept_across_a_restart(ros, tmp_path):
+    """With robot_memory_file, what 'ours' learned is saved after the goal and loaded by the
+    next learner; a learner with other gains refuses that file at start-up."""
+    probe = ros['probe']
+    path = tmp_path / 'robot_memory.npz'
+    overrides = [Parameter('random_starts', value=8),
+                 Parameter('robot_memory_file', value=str(path))]
+    learner = LearnerNode(context=ros['context'], parameter_overrides=overrides)
+    ros['executor'].add_node(learner)
+    try:
+        assert wait_for(lambda: probe.goal_pub.get_subscription_count() > 0)
+        goal = [1.7, 1.3]
+        goal_id = probe.publish(probe.goal_pub, point_message(goal, '', Time()))
+        assert wait_for(lambda: probe.final(goal_id) is not None, 60.0)
+        assert probe.final(goal_id)['state'] == 'converged'
+        assert wait_for(path.exists)
+        samples = learner.memory.identification.samples
+    finally:
+        ros['executor'].remove_node(learner)
+        learner.destroy_node()
+    restarted = LearnerNode(context=ros['context'], parameter_overrides=overrides)
+    try:
+        assert restarted.memory.identification.samples == samples > 0
+        np.testing.assert_allclose(restarted.memory.learned[-1][0], goal)
+    finally:
+        restarted.destroy_node()
+    with pytest.raises(ValueError, match='another robot or controller'):
+        LearnerNode(context=ros['context'], parameter_overrides=overrides + [
+            Parameter('kp', value=50.0)])
+
+
 def test_a_task_learned_on_another_structure_is_stored_on_it_and_transferred(ros):
     """A learned task names its basis (``<joint>/<family>/<k>``): one learned on monomial
     size 2 is kept on that structure and answered on the store's size 3 by P_AB (§3.2):

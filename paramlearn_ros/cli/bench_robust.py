@@ -49,7 +49,7 @@ TOLERANCE = 1e-4  # [m] endpoint tolerance of every method
 NOISY_TOLERANCE = 3.0  # a noisy endpoint sensor's tolerance [sigma per axis]
 MAX_TRIALS = 40
 RECORD_EVERY = 10  # simulation steps between recorded rows (10 ms)
-CARRY_CASES = ('mild', 'links_2pct', 'coulomb_0.5')
+CARRY_CASES = ('mild', 'links_2pct', 'coulomb_0.5', 'lag_10ms', 'mujoco')
 NEW_GOALS = (NEW_GOAL, (1.8, 1.3), (1.3, 1.4), (1.7, 1.1), (1.25, 1.65))
 NOT_COMPUTABLE = ('torque_delay',)
 

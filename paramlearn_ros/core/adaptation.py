@@ -25,8 +25,13 @@ closed loop, computed offline with the true plant. :func:`scenario_report` measu
 Pure numpy, scipy and Pinocchio: no ROS here.
 """
 
+import hashlib
+import os
+import tempfile
 import time
-from dataclasses import dataclass
+import zipfile
+from dataclasses import dataclass, fields
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -39,7 +44,7 @@ from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, Trial
 from .identification import Identification
 from .robot import RobotModel
 from .setup_config import node_parameters
-from .simulation import reference_from_theta
+from .simulation import TrialRecord, reference_from_theta
 from .true_robot import TrueRobot
 
 
@@ -284,6 +289,10 @@ MIN_STEP_FRACTION = 1.0 / 16  # plan_closed_loop back-tracks a step at most four
 NUMERICAL_ERRORS = (ArithmeticError, ValueError, np.linalg.LinAlgError)
 
 
+MEMORY_FORMAT = 1  # RobotMemory.save's file format
+RECORD_FIELDS = tuple(field.name for field in fields(TrialRecord))
+
+
 def _nominal_prediction(problem, theta):
     """The endpoint [m] eqn (18) predicts for ``theta`` on the nominal model."""
     return problem.endpoint(theta)
@@ -309,6 +318,82 @@ class RobotMemory:
         self.learned = []  # (goal, reached endpoint, aim offset [m], theta) per learned goal
         self.note = ''  # why the identified plant is not used, if it is not
         self.pending = False  # trials added since the plant was last identified
+
+    def fingerprint(self):
+        """A digest of whose memory this is: the controller (its model, step, gains, knot
+        period) and the identification's data layout (:meth:`Identification.fingerprint`)."""
+        settings = self.settings
+        digest = hashlib.sha256(self.identification.fingerprint().encode())
+        digest.update(repr((settings.dt, settings.kp, settings.kd, settings.period,
+                            self.keep_trials)).encode())
+        return digest.hexdigest()
+
+    def save(self, path):
+        """Write this memory to ``path`` (numpy .npz) atomically: a crash at any moment
+        leaves the previous file or the new one, whole."""
+        arrays = {'format': np.array(MEMORY_FORMAT), 'fingerprint': np.array(self.fingerprint()),
+                  **{f'identification_{k}': v for k, v in self.identification.state().items()}}
+        for name, values in zip(('goal', 'reached', 'offset', 'theta'), zip(*self.learned)):
+            arrays[f'learned_{name}'] = np.array(values)
+        for i, (problem, trial) in enumerate(self.trials):
+            arrays.update({f'trial{i}_goal': problem.goal, f'trial{i}_theta': trial.theta,
+                           f'trial{i}_endpoint': trial.endpoint,
+                           f'trial{i}_q_final': trial.q_final,
+                           f'trial{i}_qd_final': trial.qd_final,
+                           **{f'trial{i}_record_{name}': getattr(trial.record, name)
+                              for name in RECORD_FIELDS}})
+        target = Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        handle, temporary = tempfile.mkstemp(dir=target.parent, prefix='.' + target.name,
+                                             suffix='.npz')
+        try:
+            with os.fdopen(handle, 'wb') as stream:
+                np.savez(stream, **arrays)
+                stream.flush()
+                os.fsync(stream.fileno())
+            os.replace(temporary, target)
+        finally:
+            if os.path.exists(temporary):
+                os.remove(temporary)
+
+    @classmethod
+    def load(cls, path, settings, problem):
+        """The memory saved at ``path`` by :meth:`save`, for the controller ``settings``;
+        ``problem`` (a PointToPoint of the robot's task class) gives the recent trials'
+        problems (its goal replaced). ValueError when the file is not such a memory or is
+        another robot's or controller's (its fingerprint differs)."""
+        memory = cls(settings)
+        try:
+            with np.load(path, allow_pickle=False) as stored:
+                arrays = {name: stored[name] for name in stored.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+            raise ValueError(f'{path}: not a robot memory ({error})') from error
+        if int(arrays.get('format', -1)) != MEMORY_FORMAT:
+            raise ValueError(f'{path}: not a robot memory of format {MEMORY_FORMAT}')
+        if str(arrays['fingerprint']) != memory.fingerprint():
+            raise ValueError(f'{path}: the memory of another robot or controller (its '
+                             f'model, step, gains or identification settings differ)')
+        prefix = 'identification_'
+        try:
+            memory.identification.restore({name[len(prefix):]: value for name, value
+                                           in arrays.items() if name.startswith(prefix)})
+            if 'learned_goal' in arrays:
+                for values in zip(*(arrays[f'learned_{name}'] for name in
+                                    ('goal', 'reached', 'offset', 'theta'))):
+                    memory.remember(*values)
+            i = 0
+            while f'trial{i}_goal' in arrays:
+                record = TrialRecord(*(arrays[f'trial{i}_record_{name}']
+                                       for name in RECORD_FIELDS))
+                memory.trials.append((problem.with_goal(arrays[f'trial{i}_goal']), TrialResult(
+                    *(arrays[f'trial{i}_{name}'] for name in
+                      ('theta', 'endpoint', 'q_final', 'qd_final')), record)))
+                i += 1
+        except (KeyError, ValueError, TypeError) as error:
+            raise ValueError(f'{path}: a damaged robot memory ({error})') from error
+        memory.pending = bool(memory.trials)
+        memory.refresh()
+        return memory
 
     def predict(self, problem, theta):
         """The endpoint [m] the predictor expects of ``theta``: eqn (18) on the nominal

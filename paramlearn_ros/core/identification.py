@@ -75,6 +75,7 @@ Pure numpy, scipy and Pinocchio: no ROS here.
 """
 
 import copy
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -391,6 +392,51 @@ class Identification:
                       for signals in (SIGNALS if step > 0 else ('raw', 'filtered'))
                       for v in self.coulomb_velocities}
         self._cached = self._warm = None
+
+    _STATE = ('normal', 'moment', 'energy', 'qd_energy', 'qdd_energy')
+
+    def fingerprint(self):
+        """A digest of what the accumulated data mean: the nominal robot (joints, inertial
+        parameters, friction, armature) and this identification's settings."""
+        digest = hashlib.sha256()
+        digest.update(repr((self.nominal.joint_names, self.coulomb_velocities, self.step,
+                            self.prior_scale, self.smoothing, LAG_CANDIDATES,
+                            sorted(self._data))).encode())
+        for values in (self.nominal.inertial_parameters(), self._friction_nominal):
+            digest.update(np.ascontiguousarray(values, dtype=float).tobytes())
+        return digest.hexdigest()
+
+    def state(self):
+        """The accumulated data as named arrays (:meth:`restore` takes them back): each
+        treatment's normal equations and the last estimate's coordinates."""
+        state = {}
+        for index, key in enumerate(sorted(self._data)):
+            data = self._data[key]
+            for name in self._STATE:
+                state[f'normals{index}_{name}'] = getattr(data, name)
+            state[f'normals{index}_counts'] = np.array([data.samples, data.independent])
+        if self._warm is not None:
+            state['warm'] = self._warm
+        return state
+
+    def restore(self, state):
+        """Take back the data of :meth:`state` of an identification with the same
+        :meth:`fingerprint` (the caller checks it); ValueError if the arrays do not fit."""
+        restored = {}
+        for index, key in enumerate(sorted(self._data)):
+            data = copy.copy(self._data[key])
+            for name in self._STATE:
+                value = np.array(state[f'normals{index}_{name}'], dtype=float)
+                if value.shape != getattr(data, name).shape or not np.all(np.isfinite(value)):
+                    raise ValueError(f'identification data {name} of {key} does not fit')
+                setattr(data, name, value)
+            data.samples, data.independent = (float(v) for v in state[f'normals{index}_counts'])
+            data.samples = int(data.samples)
+            restored[key] = data
+        warm = state.get('warm')
+        self._data = restored
+        self._warm = None if warm is None else np.array(warm, dtype=float)
+        self._cached = None
 
     @property
     def samples(self):

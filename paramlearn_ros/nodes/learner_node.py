@@ -12,6 +12,7 @@ every trial and, exactly once per goal, its final state: ``converged``, ``failed
 
 import collections
 import itertools
+import os
 import queue
 import threading
 import time
@@ -269,7 +270,12 @@ class LearnerNode(Node):
             s.robot, declare(self, 'step', 0.001, "The simulator's control step [s]."),
             declare(self, 'kp', 0.0, "The simulator's PD stiffness [1/s^2]."),
             declare(self, 'kd', 0.0, "The simulator's PD damping [1/s]."), self.period)
-        self.memory = RobotMemory(self.controller)  # what the robot taught 'ours', all goals
+        self.memory_file = declare(
+            self, 'robot_memory_file', '',
+            "Where 'ours' keeps what the robot taught it (identified plant, aim offsets) "
+            'across restarts, saved after every goal; one file per robot and controller; '
+            "'' keeps it in memory only.")
+        self.memory = self._robot_memory()  # what the robot taught 'ours', all goals
         self.reply_tolerance = declare(
             self, 'reply_tolerance', 0.05,
             "A trial's endpoint may differ from the model FK of its reported final joints "
@@ -317,6 +323,27 @@ class LearnerNode(Node):
         if self.key is None:
             self.get_logger().warning('PARAMLEARN_TRIAL_KEY is not set: trial replies are '
                                       'checked for consistency only, not for their sender')
+
+    def _robot_memory(self):
+        """The RobotMemory of robot_memory_file when it exists (ValueError when it is not
+        this robot's and controller's), else a new one."""
+        if not self.memory_file or not os.path.exists(self.memory_file):
+            return RobotMemory(self.controller)
+        memory = RobotMemory.load(self.memory_file, self.controller,
+                                  self.setup.problem(self.setup.robot.fk(self.setup.q0)))
+        self.get_logger().info(f'robot memory from {self.memory_file}: {len(memory.learned)} '
+                               f'goals learned, '
+                               f'{"identified plant" if memory.plant else "nominal model"}')
+        return memory
+
+    def _save_memory(self):
+        """Keep the robot memory in robot_memory_file (if set); a failure is logged."""
+        if not self.memory_file:
+            return
+        try:
+            self.memory.save(self.memory_file)
+        except OSError as error:
+            self.get_logger().error(f'robot memory not saved to {self.memory_file}: {error}')
 
     def _check_parameters(self, queue_size):
         if self.method not in METHODS:
@@ -478,6 +505,8 @@ class LearnerNode(Node):
         try:
             result = self._run_method(problem, criterion, execute, estimate, on_trial)
         except TrialFailure as error:
+            if self.method == 'ours':
+                self._save_memory()
             state = 'canceled' if isinstance(error, GoalCanceled) else 'failed'
             self.get_logger().error(f'goal {goal_id} {state}: {error}')
             last = {'endpoint_error': seen[-1].endpoint_error, 'cost': seen[-1].cost,
@@ -485,6 +514,8 @@ class LearnerNode(Node):
             self._final(item, state, trials=len(seen), reason=str(error),
                         wall_s=time.perf_counter() - started, **used, **last)
             return
+        if self.method == 'ours':
+            self._save_memory()
         knowledge = {**used, 'model_iterations': result.model_iterations,
                      'compute_s': result.compute_s, 'wall_s': time.perf_counter() - started}
         if not result.converged:
