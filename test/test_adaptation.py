@@ -10,8 +10,8 @@ from core_fixtures import THETA0, paper_setup
 from paramlearn_ros.core import adaptation
 from paramlearn_ros.core.adaptation import (
     ControllerSettings, RobotMemory, SimulatedTrials, _AimLearning, _local_plan, _plan_for_aim,
-    _stalled, closed_loop_sensitivity, learn_adaptive, path_excursion, plan_closed_loop,
-    scenario_report, true_optimum)
+    _stalled, closed_loop_sensitivity, interpolate_offset, learn_adaptive, path_excursion,
+    plan_closed_loop, scenario_report, true_optimum)
 from paramlearn_ros.core.identification import Identification, Validation
 from paramlearn_ros.core.learning import (ModelExecutor, estimated_error, learn_optimal,
                                           learn_plain, plain_step, rms_error)
@@ -147,20 +147,33 @@ def test_memory_carries_the_robot_to_new_and_revisited_goals(mild):
     assert np.array_equal(again.theta, first.theta)
 
 
-def test_offsets_interpolate_an_affine_field_exactly(mild):
-    settings = mild[2]
-    memory = RobotMemory(settings)
+def test_offsets_interpolate_an_affine_field_exactly():
     field = np.array([[0.02, -0.01], [0.005, 0.03]])
-    points = [(2.0, 1.5), (2.0, 1.0), (1.5, 1.2), (1.0, 1.5), (1.5, 1.8)]
-    for point in points[:2]:
-        memory.remember(point, point, field @ point, np.zeros(12))
-    idw = memory.offset((1.7, 1.6))  # two points: the weighted mean (eqns 11-13)
-    weights = 1 / np.sum((np.array(points[:2]) - (1.7, 1.6)) ** 2, axis=1)
-    assert np.allclose(idw, weights @ (np.array(points[:2]) @ field.T) / weights.sum())
-    for point in points[2:]:
-        memory.remember(point, point, field @ point, np.zeros(12))
-    assert np.allclose(memory.offset((1.7, 1.6)), field @ (1.7, 1.6), atol=1e-12)
-    assert np.allclose(memory.offset((1.5, 1.2)), field @ (1.5, 1.2))
+    points = np.array([(2.0, 1.5), (2.0, 1.0), (1.5, 1.2), (1.0, 1.5), (1.5, 1.8)])
+    goal = np.array([1.7, 1.6])
+    idw = interpolate_offset(points[:2], points[:2] @ field.T, goal)  # the weighted mean
+    weights = 1 / np.sum((points[:2] - goal) ** 2, axis=1)  # eqns (11-13)
+    assert np.allclose(idw, weights @ (points[:2] @ field.T) / weights.sum())
+    offsets = points @ field.T
+    assert np.allclose(interpolate_offset(points, offsets, goal), field @ goal, atol=1e-12)
+    assert np.allclose(interpolate_offset(points, offsets, points[2]), offsets[2])
+
+
+def test_a_learned_goals_offset_is_that_of_the_current_predictor(mild):
+    """The aim offset at a learned goal is where the predictor now expects its theta's tip
+    less where the robot took it: the nominal model's before identification, the
+    identified plant's after."""
+    problem, criterion, settings, plant, _ = mild
+    memory = RobotMemory(settings)
+    result = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings, plant),
+                            settings, memory=memory)
+    learned = memory.learned[-1]
+    assert memory.plant is not None
+    np.testing.assert_allclose(memory.offset(problem.goal), memory.predict(
+        problem, result.theta) - learned.reached, rtol=0, atol=1e-15)
+    memory.reject_plant('a test')
+    np.testing.assert_allclose(memory.offset(problem.goal), problem.endpoint(
+        result.theta) - learned.reached, rtol=0, atol=1e-15)
 
 
 class Glitch:
@@ -387,7 +400,7 @@ def test_new_goals_on_coulomb_friction_reuse_the_identified_robot(mild):
         trials.append(result.trials)
     assert trials[1:3] == [1, 1] and trials[3] <= 3
     assert memory.plant is not None, memory.note
-    assert np.array_equal(memory.nearest_theta((1.45, 1.25)), memory.learned[1][3])
+    assert np.array_equal(memory.nearest_theta((1.45, 1.25)), memory.learned[1].theta)
 
 
 def test_a_replayed_theta_identifies_the_plant_only_when_its_first_trial_misses(mild):
@@ -514,8 +527,8 @@ def _lagging_memory(setup, settings, goals):
 
 
 def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path):
-    """save then load: the identified plant (lag included), the learned goals and their aim
-    offsets come back, and a new goal is learned exactly as by the memory never saved (one
+    """save then load: the identified plant (lag included, identified from all the data),
+    the learned goals and their aim offsets come back, and a new goal is learned exactly as by the memory never saved (one
     trial); a save that fails half-way leaves the previous file whole and no stray file."""
     setup = paper_setup()
     settings = ControllerSettings(setup.robot)
@@ -523,6 +536,7 @@ def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path):
     path = tmp_path / 'robot' / 'memory.npz'
     memory.save(path)
     loaded = RobotMemory.load(path, settings, setup.problem(GOAL))
+    memory.refresh()  # the loaded memory is identified from all the data saved
     assert loaded.identification.estimate().torque_lag == pytest.approx(
         memory.identification.estimate().torque_lag, abs=1e-12)
     assert loaded.plant is not None and len(loaded.learned) == 3

@@ -397,7 +397,7 @@ def test_the_learners_robot_memory_is_kept_across_a_restart(ros, tmp_path):
     restarted = LearnerNode(context=ros['context'], parameter_overrides=overrides)
     try:
         assert restarted.memory.identification.samples == samples > 0
-        np.testing.assert_allclose(restarted.memory.learned[-1][0], goal)
+        np.testing.assert_allclose(restarted.memory.learned[-1].problem.goal, goal)
     finally:
         restarted.destroy_node()
     with pytest.raises(ValueError, match='another robot or controller'):

@@ -315,7 +315,8 @@ class RobotMemory:
         self.plant = None  # the validated identified plant; None: the nominal model
         self.trials = []  # recent (problem, TrialResult) pairs, for validation
         self.keep_trials = keep_trials
-        self.learned = []  # (goal, reached endpoint, aim offset [m], theta) per learned goal
+        self.learned = []  # a LearnedGoal per learned goal
+        self._offsets = {}  # learned goal index -> aim offset [m] on the current predictor
         self.note = ''  # why the identified plant is not used, if it is not
         self.pending = False  # trials added since the plant was last identified
 
@@ -333,8 +334,11 @@ class RobotMemory:
         leaves the previous file or the new one, whole."""
         arrays = {'format': np.array(MEMORY_FORMAT), 'fingerprint': np.array(self.fingerprint()),
                   **{f'identification_{k}': v for k, v in self.identification.state().items()}}
-        for name, values in zip(('goal', 'reached', 'offset', 'theta'), zip(*self.learned)):
-            arrays[f'learned_{name}'] = np.array(values)
+        if self.learned:
+            arrays['learned_goal'] = np.array([learned.problem.goal for learned in self.learned])
+            for name in ('reached', 'offset', 'theta'):
+                arrays[f'learned_{name}'] = np.array([getattr(learned, name)
+                                                      for learned in self.learned])
         for i, (problem, trial) in enumerate(self.trials):
             arrays.update({f'trial{i}_goal': problem.goal, f'trial{i}_theta': trial.theta,
                            f'trial{i}_endpoint': trial.endpoint,
@@ -378,9 +382,9 @@ class RobotMemory:
             memory.identification.restore({name[len(prefix):]: value for name, value
                                            in arrays.items() if name.startswith(prefix)})
             if 'learned_goal' in arrays:
-                for values in zip(*(arrays[f'learned_{name}'] for name in
-                                    ('goal', 'reached', 'offset', 'theta'))):
-                    memory.remember(*values)
+                for goal, *values in zip(*(arrays[f'learned_{name}'] for name in
+                                           ('goal', 'reached', 'offset', 'theta'))):
+                    memory.remember(problem.with_goal(goal), *values)
             i = 0
             while f'trial{i}_goal' in arrays:
                 record = TrialRecord(*(arrays[f'trial{i}_record_{name}']
@@ -408,6 +412,7 @@ class RobotMemory:
     def reject_plant(self, reason):
         """Stop using the identified plant (back to the nominal model), saying why."""
         self.plant, self.note = None, f'identified plant not used: {reason}'
+        self._offsets = {}
 
     def observe(self, problem, measured, adopt=True):
         """Add a trial (a TrialResult with its record) to the identification; with
@@ -435,18 +440,19 @@ class RobotMemory:
             return self.reject_plant(f'identification failed ({error})')
         if check.plant is None:
             return self.reject_plant(check.reason)
-        self.plant, self.note = check.plant, ''
+        self.plant, self.note, self._offsets = check.plant, '', {}
 
-    def remember(self, goal, reached, offset, theta):
-        """Keep a learned goal [m]: the endpoint reached [m], its aim offset [m], theta."""
-        self.learned.append(tuple(np.asarray(value, float).copy()
-                                  for value in (goal, reached, offset, theta)))
+    def remember(self, problem, reached, offset, theta):
+        """Keep a learned goal (``problem.goal``): the endpoint reached [m], its aim offset
+        [m] on the predictor of the time, theta."""
+        self.learned.append(LearnedGoal(problem, *(np.asarray(value, float).copy()
+                                                   for value in (reached, offset, theta))))
 
     def learned_theta(self, goal, tolerance=1e-9):
         """The theta learned for ``goal`` (within ``tolerance`` [m]), or None."""
-        for learned, _, _, theta in reversed(self.learned):
-            if np.linalg.norm(learned - goal) <= tolerance:
-                return theta
+        for learned in reversed(self.learned):
+            if np.linalg.norm(learned.problem.goal - goal) <= tolerance:
+                return learned.theta
         return None
 
     def nearest_theta(self, goal):
@@ -454,29 +460,62 @@ class RobotMemory:
         or None before any."""
         if not self.learned:
             return None
-        distance = [np.linalg.norm(reached - goal) for _, reached, _, _ in self.learned]
-        return self.learned[int(np.argmin(distance))][3]
+        distance = [np.linalg.norm(learned.reached - goal) for learned in self.learned]
+        return self.learned[int(np.argmin(distance))].theta
 
     def offset(self, goal, neighbours=8):
-        """The aim offset [m] for ``goal``, interpolated from the learned goals nearest to
-        it: a weighted affine fit (weights 1/d^2, as eqn 13) once there are enough of them
-        to span the task space, their weighted mean (eqns 11-13) before; zero without any."""
+        """The aim offset [m] for ``goal``: :func:`interpolate_offset` of the ``neighbours``
+        learned goals nearest to it, each goal's offset that of the current predictor
+        (:meth:`current_offset`: an identified plant refined since the goal was learned
+        misses its theta by another amount; planar4 on MuJoCo: trial 1 of new goals 1-5 mm
+        off with the offsets of the time, 0.2-3 mm with the current ones)."""
         goal = np.asarray(goal, dtype=float)
         if not self.learned:
             return np.zeros_like(goal)
-        points = np.array([reached for _, reached, _, _ in self.learned])
-        offsets = np.array([offset for _, _, offset, _ in self.learned])
-        distance = np.linalg.norm(points - goal, axis=1)
-        nearest = np.argsort(distance)[:neighbours]
-        if distance[nearest[0]] < 1e-12:
-            return offsets[nearest[0]]
-        weight = 1.0 / distance[nearest] ** 2  # eqn (13)
-        if len(nearest) <= len(goal):
-            return weight @ offsets[nearest] / np.sum(weight)  # eqn (12)
-        design = np.hstack([np.ones((len(nearest), 1)), points[nearest] - goal])
-        root = np.sqrt(weight)[:, None]
-        fit = np.linalg.lstsq(root * design, root * offsets[nearest], rcond=1e-8)[0]
-        return fit[0]
+        points = np.array([learned.reached for learned in self.learned])
+        nearest = np.argsort(np.linalg.norm(points - goal, axis=1))[:neighbours]
+        offsets = np.array([self.current_offset(i) for i in nearest])
+        return interpolate_offset(points[nearest], offsets, goal)
+
+    def current_offset(self, index):
+        """The aim offset [m] of learned goal ``index`` on the current predictor: where it
+        expects that goal's theta to take the tip, less where the robot took it (the offset
+        remembered with it when the predictor fails there). Cached until the predictor
+        changes."""
+        if index not in self._offsets:
+            learned = self.learned[index]
+            try:
+                offset = self.predict(learned.problem, learned.theta) - learned.reached
+            except NUMERICAL_ERRORS:
+                offset = learned.offset
+            self._offsets[index] = offset
+        return self._offsets[index]
+
+
+def interpolate_offset(points, offsets, goal):
+    """The offset [m] at ``goal`` of ``offsets`` known at ``points`` [m] (rows): a weighted
+    affine fit (weights 1/d^2, as eqn 13) once there are enough of them to span the task
+    space, their weighted mean (eqns 11-13) before; a point's own offset at that point."""
+    distance = np.linalg.norm(points - goal, axis=1)
+    if np.min(distance) < 1e-12:
+        return offsets[int(np.argmin(distance))]
+    weight = 1.0 / distance ** 2  # eqn (13)
+    if len(points) <= len(goal):
+        return weight @ offsets / np.sum(weight)  # eqn (12)
+    design = np.hstack([np.ones((len(points), 1)), points - goal])
+    root = np.sqrt(weight)[:, None]
+    return np.linalg.lstsq(root * design, root * offsets, rcond=1e-8)[0][0]
+
+
+@dataclass(frozen=True, eq=False)
+class LearnedGoal:
+    """A goal learned on the robot: its ``problem`` (``problem.goal`` the goal), the endpoint
+    ``reached`` [m], the aim ``offset`` [m] on the predictor of the time, and ``theta``."""
+
+    problem: object
+    reached: np.ndarray
+    offset: np.ndarray
+    theta: np.ndarray
 
 
 class _AimLearning:
@@ -711,7 +750,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             if best is None or error < best[0]:
                 best = (error, theta, measured)
             if rms_error(estimate - goal, endpoint_noise, count) < tolerance:
-                memory.remember(goal, estimate, aim - estimate, theta)
+                memory.remember(problem, estimate, aim - estimate, theta)
                 return session.finish(True, _notes(notes, memory))
             planned = None
             reason = _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
@@ -803,8 +842,7 @@ def _remember_plain(memory, problem, result):
     except NUMERICAL_ERRORS as error:
         memory.reject_plant(f'its prediction failed ({error})')
         aim = memory.predict(problem, result.theta)
-    memory.remember(problem.goal, result.last.endpoint, aim - result.last.endpoint,
-                    result.theta)
+    memory.remember(problem, result.last.endpoint, aim - result.last.endpoint, result.theta)
 
 
 def _notes(notes, memory, *more):
