@@ -528,8 +528,9 @@ def _lagging_memory(setup, settings, goals):
 
 def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path):
     """save then load: the identified plant (lag included, identified from all the data),
-    the learned goals and their aim offsets come back, and a new goal is learned exactly as by the memory never saved (one
-    trial); a save that fails half-way leaves the previous file whole and no stray file."""
+    the learned goals and their aim offsets come back, and a new goal is learned exactly as
+    by the memory never saved (one trial); a save that fails half-way leaves the previous
+    file whole and no stray file."""
     setup = paper_setup()
     settings = ControllerSettings(setup.robot)
     memory, true_robot = _lagging_memory(setup, settings, [(2.0, 1.5), (1.5, 1.2), (1.0, 1.5)])

@@ -220,7 +220,7 @@ def path_excursion(problem, record, bias=None):
 # ------------------------------------------------------------------- planning
 def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured=None,
                      endpoint_tolerance=1e-6, cost_tolerance=1e-6, max_iterations=20,
-                     accept_error=0.0):
+                     accept_error=0.0, linearised=None):
     """The optimum of ``criterion`` reaching the goal on the predicted closed loop.
 
     The prediction of q_T(theta) is the controller on ``plant`` simulated, shifted through
@@ -235,7 +235,9 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     towards that iterate, down to MIN_STEP_FRACTION of it (Newton's line search on the
     endpoint error: the linearisation of a steep friction law holds only near the iterate,
     and full steps cycle). Without a fixed point the iterate predicted closest to the goal
-    is kept if that is within ``accept_error`` [m]. Returns (theta, model iterations, '')
+    is kept if that is within ``accept_error`` [m]. ``linearised`` is the
+    closed_loop_sensitivity at ``theta`` when the caller has it. Returns (theta, model
+    iterations, '')
     or, when there is no plan, or it is predicted to miss the goal or to leave the joint
     limits, (None, its, reason).
     """
@@ -244,7 +246,8 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     base, fraction, planned = None, 1.0, None  # the iterate last planned from (error,
     # theta), the fraction of the step to ``planned`` taken from it
     for count in range(max_iterations + 1):
-        run, gain = closed_loop_sensitivity(problem, settings, plant, theta)
+        run, gain = (linearised if count == 0 and linearised is not None
+                     else closed_loop_sensitivity(problem, settings, plant, theta))
         if bias is None:
             bias = np.zeros_like(run.q_final) if measured is None else measured - run.q_final
         predicted = run.q_final + bias
@@ -598,20 +601,22 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     the local seeds give no plan."""
     error = float(np.linalg.norm(estimate - aims.goal))
     theta = aims.trials[-1][0]
-    reason = ''
+    reason, linearised = '', None
     if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
         starts = [problem.final_joints(theta), measured.q_final]
         target = aims.next_aim(aim, estimate)
-        local, planned, failures = None, None, []
-        try:
-            local, iterations = _local_plan(problem, memory, theta, target, tolerance)
+        local, planned, failures, linearised = None, None, [], None
+        try:  # both plans start from the closed loop linearised at theta
+            linearised = closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
+            local, iterations = _local_plan(problem, memory, theta, target, tolerance,
+                                            linearised)
             session.result.model_iterations += iterations
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the local plan failed ({failure})')
         try:
             planned, iterations, reason = _plan_for_aim(problem, criterion, memory, target,
                                                         theta, starts, tolerance,
-                                                        STALL_RATIO * error)
+                                                        STALL_RATIO * error, linearised)
             session.result.model_iterations += iterations
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the plan failed ({failure})')
@@ -623,7 +628,8 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
             return planned, 'optimizing', ''
     if memory.plant is not None:
         try:  # a local step, not a new path
-            _, gain = closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
+            _, gain = linearised or closed_loop_sensitivity(problem, memory.settings,
+                                                            memory.plant, theta)
             session.result.model_iterations += 1
             H = aims.B @ problem.robot.jacobian(measured.q_final) @ gain
             return theta - np.linalg.pinv(H) @ (estimate - aims.goal), 'learning', ''
@@ -645,15 +651,17 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     return None, '', reason
 
 
-def _local_plan(problem, memory, theta, aim, tolerance, max_iterations=6):
+def _local_plan(problem, memory, theta, aim, tolerance, linearised=None, max_iterations=6):
     """Minimum-norm Gauss-Newton steps from ``theta`` on the identified closed loop until it
-    predicts the endpoint ``aim`` [m] to 0.01 ``tolerance``: (theta, iterations), theta None
+    predicts the endpoint ``aim`` [m] to 0.01 ``tolerance`` (``linearised``: the
+    closed_loop_sensitivity at ``theta`` if known): (theta, iterations), theta None
     when they do not get there. The path changes least, and with it the residual the aim
     has removed (a J_c re-plan takes another path, whose residual the trials have not
     measured)."""
     settings, plant = memory.settings, memory.plant
     for iteration in range(1, max_iterations + 1):
-        run, gain = closed_loop_sensitivity(problem, settings, plant, theta)
+        run, gain = (linearised if iteration == 1 and linearised is not None
+                     else closed_loop_sensitivity(problem, settings, plant, theta))
         miss = problem.robot.fk(run.q_final) - aim
         if np.linalg.norm(miss) < 0.01 * tolerance:
             return theta, iteration
@@ -662,11 +670,13 @@ def _local_plan(problem, memory, theta, aim, tolerance, max_iterations=6):
     return None, max_iterations
 
 
-def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, accept_error=0.0):
+def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, accept_error=0.0,
+                  linearised=None):
     """The J_c optimum whose predicted endpoint is ``aim`` [m]: (theta, iterations, reason);
     theta None with the reason when the predictor has no plan (an aim out of its reach is
     not the goal out of reach: the reason says so). On the identified closed loop a plan
-    predicted to miss the aim by less than ``accept_error`` [m] will do."""
+    predicted to miss the aim by less than ``accept_error`` [m] will do; ``linearised`` is
+    that loop's closed_loop_sensitivity at ``theta`` if known."""
     aimed = problem.with_goal(aim)
     if memory.plant is None:
         planned, iterations, reason = _plan(aimed, criterion, LinearEndpoint.nominal(problem),
@@ -674,7 +684,8 @@ def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, acce
     else:
         planned, iterations, reason = plan_closed_loop(
             aimed, criterion, memory.settings, memory.plant, theta, seeds,
-            endpoint_tolerance=0.01 * tolerance, accept_error=accept_error)
+            endpoint_tolerance=0.01 * tolerance, accept_error=accept_error,
+            linearised=linearised)
     if 'not reachable' in reason:
         reason = (f'the aim point {np.round(aim, 6).tolist()} is out of the reach of the '
                   f'{"model" if memory.plant is None else "identified closed loop"}')
