@@ -447,12 +447,17 @@ class Identification:
         """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh((qd + step qdd) / v)),
         diag(qdd)] of one sample (n x (10 n_b + 3 n)); ``v`` the Coulomb ``velocity``
         [rad/s] (None: the first of ``coulomb_velocities``)."""
-        return self._rows(self.nominal.regressor(q, qd, qdd), qd, qdd, qd + self.step * qdd,
-                          velocity or self.coulomb_velocities[0])
+        qd, qdd = np.atleast_2d(qd), np.atleast_2d(qdd)
+        return self._rows(self.nominal.regressor(q, qd[0], qdd[0])[None], qd, qdd,
+                          qd + self.step * qdd, velocity or self.coulomb_velocities[0])[0]
 
     def _rows(self, inertial_rows, qd, qdd, end_velocity, velocity):
-        return np.hstack([inertial_rows, np.diag(qd), np.diag(np.tanh(end_velocity / velocity)),
-                          np.diag(self._separable * qdd)])
+        """The rows (K, n, 10 n_b + 3 n) of K samples (rows of qd, qdd, end_velocity) from
+        their inertial rows (K, n, 10 n_b)."""
+        diagonal = np.eye(qd.shape[1])
+        return np.concatenate([inertial_rows, qd[:, :, None] * diagonal,
+                               np.tanh(end_velocity / velocity)[:, :, None] * diagonal,
+                               (self._separable * qdd)[:, :, None] * diagonal], axis=2)
 
     def add(self, record):
         """Add a simulation.TrialRecord of this robot (module doc)."""
@@ -472,11 +477,11 @@ class Identification:
         treated['filtered'] = (q_s, qd_s, qdd_s, qd_s + self.step * qdd_s, tau_s, rates_s,
                                gain)
         for name, (q, qd, qdd, end, tau, rates, gain) in treated.items():
-            inertial = [self.nominal.regressor(*sample) for sample in zip(q, qd, qdd)]
+            inertial = np.stack([self.nominal.regressor(*sample)
+                                 for sample in zip(q, qd, qdd)])
             for v in self.coulomb_velocities:
-                rows = np.stack([self._rows(y, *sample, v)
-                                 for y, sample in zip(inertial, zip(qd, qdd, end))])
-                rows = np.concatenate([rows, rates], axis=2)  # the lag candidates'
+                rows = np.concatenate([self._rows(inertial, qd, qdd, end, v), rates],
+                                      axis=2)  # and the lag candidates'
                 self._data[name, v].add(rows, tau, qd, qdd, gain)
         self._cached = None
 
