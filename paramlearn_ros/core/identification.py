@@ -111,11 +111,14 @@ def pseudo_inertia(parameters):
 
 def inertial_from_pseudo(J):
     """The 10 inertial parameters of a pseudo-inertia (the inverse of :func:`pseudo_inertia`);
-    also maps a pseudo-inertia's derivative to the parameters' (the map is linear)."""
-    sigma = J[:3, :3]
-    inertia = np.trace(sigma) * np.eye(3) - sigma
-    return np.array([J[3, 3], J[0, 3], J[1, 3], J[2, 3], inertia[0, 0], inertia[0, 1],
-                     inertia[1, 1], inertia[0, 2], inertia[1, 2], inertia[2, 2]])
+    also maps a pseudo-inertia's derivative to the parameters' (the map is linear). ``J``
+    may hold several (..., 4, 4): the parameters are then (..., 10)."""
+    J = np.asarray(J, dtype=float)
+    sigma = J[..., :3, :3]
+    trace = sigma[..., 0, 0] + sigma[..., 1, 1] + sigma[..., 2, 2]
+    return np.stack([J[..., 3, 3], J[..., 0, 3], J[..., 1, 3], J[..., 2, 3],
+                     trace - sigma[..., 0, 0], -sigma[..., 0, 1], trace - sigma[..., 1, 1],
+                     -sigma[..., 0, 2], -sigma[..., 1, 2], trace - sigma[..., 2, 2]], axis=-1)
 
 
 def is_physical(parameters, tolerance=0.0):
@@ -139,22 +142,25 @@ def _nominal_factor(parameters):
     return np.linalg.cholesky((vectors * np.maximum(eigenvalues, floor)) @ vectors.T)
 
 
+_ROWS = np.concatenate([np.arange(4), _LOWER[0]])  # the entry of E each coordinate sets
+_COLUMNS = np.concatenate([np.arange(4), _LOWER[1]])
+
+
 def _body_parameters(factor, theta):
-    """Inertial parameters (10) of ``J = L0 E E^T L0^T`` and their 10 x 10 derivative."""
-    E = np.diag(np.exp(theta[:4]))
-    E[_LOWER] = theta[4:]
+    """Inertial parameters (10) of ``J = L0 E E^T L0^T`` and their 10 x 10 derivative: the
+    coordinate setting E's entry (i, j) (its log for a diagonal one) moves ``C = L0 E`` by
+    ``L0[:, i] e_j^T`` times ``dE_ij``, so J by that outer product with ``C[:, j]``,
+    symmetrised. Several bodies at once: ``factor`` (..., 4, 4), ``theta`` (..., 10)."""
+    exponent = np.exp(theta[..., :4])
+    E = np.zeros(theta.shape[:-1] + (4, 4))
+    E[..., range(4), range(4)] = exponent
+    E[(...,) + _LOWER] = theta[..., 4:]
     C = factor @ E
-    parameters = inertial_from_pseudo(C @ C.T)
-    gradient = np.empty((_BODY, _BODY))
-    for k in range(_BODY):
-        dE = np.zeros((4, 4))
-        if k < 4:
-            dE[k, k] = E[k, k]
-        else:
-            dE[_LOWER[0][k - 4], _LOWER[1][k - 4]] = 1.0
-        dC = factor @ dE
-        gradient[:, k] = inertial_from_pseudo(dC @ C.T + C @ dC.T)
-    return parameters, gradient
+    step = np.concatenate([exponent, np.ones(theta.shape[:-1] + (6,))], axis=-1)  # dE_ij
+    moved = (np.swapaxes(factor[..., _ROWS] * step[..., None, :], -1, -2)[..., None]
+             * np.swapaxes(C[..., _COLUMNS], -1, -2)[..., None, :])
+    gradient = np.swapaxes(inertial_from_pseudo(moved + np.swapaxes(moved, -1, -2)), -1, -2)
+    return inertial_from_pseudo(C @ np.swapaxes(C, -1, -2)), gradient
 
 
 # ------------------------------------------------------------ signals
@@ -376,6 +382,7 @@ class Identification:
         self.step = float(step)
         parameters = nominal.inertial_parameters()
         self._factors = [_nominal_factor(body) for body in parameters.reshape(-1, _BODY)]
+        self._factor_stack = np.array(self._factors)
         self._friction_nominal = np.concatenate([np.maximum(nominal.viscous_friction, 0.0),
                                                  np.maximum(nominal.coulomb_friction, 0.0),
                                                  np.maximum(nominal.model.armature, 0.0)])
@@ -495,14 +502,13 @@ class Identification:
 
     def _unpack(self, z):
         """(x = [pi, b, c], dx/dz) of the free coordinates z = [theta per body, b, c]."""
-        split = _BODY * len(self._factors)
+        bodies = len(self._factors)
+        split = _BODY * bodies
         jacobian = np.eye(len(z))
-        parts = []
-        for i, factor in enumerate(self._factors):
-            block = slice(_BODY * i, _BODY * (i + 1))
-            parameters, jacobian[block, block] = _body_parameters(factor, z[block])
-            parts.append(parameters)
-        return np.concatenate(parts + [z[split:]]), jacobian
+        parameters, blocks = _body_parameters(self._factor_stack, z[:split].reshape(bodies, _BODY))
+        for i, block in enumerate(blocks):
+            jacobian[_BODY * i:_BODY * (i + 1), _BODY * i:_BODY * (i + 1)] = block
+        return np.concatenate([parameters.ravel(), z[split:]]), jacobian
 
     def _solve(self, data, weights, z_start, friction_scale, lag):
         """The MAP coordinates z for fixed joint weights 1 / sigma_j^2; without ``lag`` its
