@@ -582,6 +582,9 @@ def test_a_memory_of_another_controller_or_a_damaged_file_is_refused(tmp_path):
     other = setup.robot.perturbed(1.1)
     with pytest.raises(ValueError, match='another robot or controller'):
         RobotMemory.load(path, ControllerSettings(other), setup.problem(GOAL))
+    with pytest.raises(ValueError, match='another task class'):
+        RobotMemory.load(path, settings, dataclasses.replace(
+            setup.problem(GOAL), q0=setup.problem(GOAL).q0 + 0.1))
     damaged = tmp_path / 'damaged.npz'
     damaged.write_bytes(path.read_bytes()[:1000])
     with pytest.raises(ValueError, match='not a robot memory'):

@@ -296,6 +296,12 @@ MEMORY_FORMAT = 1  # RobotMemory.save's file format
 RECORD_FIELDS = tuple(field.name for field in fields(TrialRecord))
 
 
+def _task_class(problem):
+    """What the thetas of a problem mean: its basis structure and start state."""
+    return (f'{problem.structure.key}, q0 {np.round(problem.q0, 12).tolist()}, '
+            f'qd0 {np.round(problem.qd0, 12).tolist()}')
+
+
 def _nominal_prediction(problem, theta):
     """The endpoint [m] eqn (18) predicts for ``theta`` on the nominal model."""
     return problem.endpoint(theta)
@@ -337,6 +343,9 @@ class RobotMemory:
         leaves the previous file or the new one, whole."""
         arrays = {'format': np.array(MEMORY_FORMAT), 'fingerprint': np.array(self.fingerprint()),
                   **{f'identification_{k}': v for k, v in self.identification.state().items()}}
+        problems = [learned.problem for learned in self.learned] + [p for p, _ in self.trials]
+        if problems:
+            arrays['task_class'] = np.array(_task_class(problems[0]))
         if self.learned:
             arrays['learned_goal'] = np.array([learned.problem.goal for learned in self.learned])
             for name in ('reached', 'offset', 'theta'):
@@ -367,8 +376,9 @@ class RobotMemory:
     def load(cls, path, settings, problem):
         """The memory saved at ``path`` by :meth:`save`, for the controller ``settings``;
         ``problem`` (a PointToPoint of the robot's task class) gives the recent trials'
-        problems (its goal replaced). ValueError when the file is not such a memory or is
-        another robot's or controller's (its fingerprint differs)."""
+        problems (its goal replaced). ValueError when the file is not such a memory, is
+        another robot's or controller's (its fingerprint differs), or holds goals of another
+        task class (basis structure, start state: their thetas mean other motions)."""
         memory = cls(settings)
         try:
             with np.load(path, allow_pickle=False) as stored:
@@ -380,6 +390,9 @@ class RobotMemory:
         if str(arrays['fingerprint']) != memory.fingerprint():
             raise ValueError(f'{path}: the memory of another robot or controller (its '
                              f'model, step, gains or identification settings differ)')
+        if 'task_class' in arrays and str(arrays['task_class']) != _task_class(problem):
+            raise ValueError(f'{path}: goals learned on another task class '
+                             f'({arrays["task_class"]}, here {_task_class(problem)})')
         prefix = 'identification_'
         try:
             memory.identification.restore({name[len(prefix):]: value for name, value
