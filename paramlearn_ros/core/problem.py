@@ -132,11 +132,11 @@ class InertiaWeight:
             return w, u, diag, None
         model, data = self._gravity_free
         n = p.robot.nq
-        zero = np.zeros(n)
+        zero, units = np.zeros(n), np.eye(n)
         derivative = np.empty((len(t), n, n))  # d M_ii / d q_j
         for k, qk in enumerate(q):
-            for i in range(n):
-                pin.computeRNEADerivatives(model, data, qk, zero, np.eye(n)[i])
+            for i, unit in enumerate(units):
+                pin.computeRNEADerivatives(model, data, qk, zero, unit)
                 derivative[k, i] = data.dtau_dq[i]
         return w, u, diag, derivative
 
