@@ -528,11 +528,14 @@ def _settled(values, quiet=0.5, timeout=10.0):
 
 def test_cancel_ends_the_goal_after_the_trial_in_flight(ros):
     """The paper's method from theta0 needs 19 trials for [2.0, 1.5]. With the simulator
-    paused after the first feedback, the learner waits on its trial in flight; a cancel
-    then ends the goal 'canceled' once that trial is done, and no trial after it."""
+    paused after the first feedback, the learner waits on its trial in flight (the last
+    feedforward it sent); a cancel then ends the goal 'canceled' once that trial is done,
+    and no trial after it."""
     probe = ros['probe']
     client = ActionClient(probe.node, LearnGoal, 'learn_goal')
-    feedback = []
+    feedback, sent = [], []
+    watcher = probe.node.create_subscription(
+        JointTrajectory, 'feedforward', lambda m: sent.append(stamp_id(m.header.stamp)), 10)
     try:
         with _learner(ros, method='paper', cold_start='initial_theta',
                       initial_theta=[float(v) for v in THETA0], query_timeout=0.2):
@@ -543,9 +546,9 @@ def test_cancel_ends_the_goal_after_the_trial_in_flight(ros):
                 assert handle.accepted and wait_for(lambda: feedback)
                 ros['executor'].remove_node(simulator)  # the trial in flight waits
                 try:
-                    before = _settled(feedback)
                     cancel = handle.cancel_goal_async()
                     assert wait_for(cancel.done) and cancel.result().goals_canceling
+                    before = _settled(sent)  # trials sent: the last one is in flight
                 finally:
                     ros['executor'].add_node(simulator)
                 answer = _action_result(handle)
@@ -553,9 +556,10 @@ def test_cancel_ends_the_goal_after_the_trial_in_flight(ros):
                 ros['executor'].add_node(store)
     finally:
         client.destroy()
+        probe.node.destroy_subscription(watcher)
     assert answer.status == GoalStatus.STATUS_CANCELED
     assert answer.result.state == 'canceled' and 'canceled' in answer.result.reason
-    assert 1 <= before <= answer.result.trials <= before + 1 < 19
+    assert 1 <= before == answer.result.trials == len(set(sent)) < 19
     assert probe.final(answer.result.goal_id)['state'] == 'canceled'
 
 
