@@ -919,7 +919,7 @@ def true_optimum(problem, criterion, settings, plant, theta_start=None, starts=4
 
     best, best_cost = None, np.inf
     for start in candidates:
-        result = minimize(lambda th: (criterion.value(th), criterion.gradient(th)), start,
+        result = minimize(criterion.value_and_gradient, start,
                           jac=True, method='SLSQP',
                           constraints=[{'type': 'eq', 'fun': lambda th: linearised(th)[0],
                                         'jac': lambda th: linearised(th)[1]}],

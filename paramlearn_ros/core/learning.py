@@ -537,7 +537,7 @@ def _polish(problem, criterion, endpoint_map, theta, path_samples):
                                                offset + rows @ th - low]),
              'jac': lambda th: np.vstack([-rows, rows])},
         ]
-        result = minimize(lambda th: (criterion.value(th), criterion.gradient(th)), theta,
+        result = minimize(criterion.value_and_gradient, theta,
                           jac=True, method='SLSQP', constraints=constraints,
                           options={'ftol': 1e-12, 'maxiter': 300})
         theta, iterations = result.x, iterations + int(result.nit)

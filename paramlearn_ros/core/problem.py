@@ -93,6 +93,10 @@ class ConstantWeight:
     def gradient(self, theta):
         return self.S_Q @ theta  # eqn (31)
 
+    def value_and_gradient(self, theta):
+        """(:meth:`value`, :meth:`gradient`) at ``theta``."""
+        return self.value(theta), self.gradient(theta)
+
     def quadratic_weight(self, theta):
         """The S_Q of the local quadratic model (here constant)."""
         return self.S_Q
@@ -145,11 +149,16 @@ class InertiaWeight:
         return 0.5 * float(w @ np.sum(diag * u ** 2, axis=1))
 
     def gradient(self, theta):
+        return self.value_and_gradient(theta)[1]
+
+    def value_and_gradient(self, theta):
+        """(:meth:`value`, :meth:`gradient`) at ``theta`` from one pass along the motion."""
         w, u, diag, derivative = self._diagonals(theta, True)
         _, _, accel_map, pos_map = self._nodes
         grad_u = np.einsum('k,ki,kid->d', w, diag * u, accel_map)
         dq = np.einsum('k,ki,kij->kj', 0.5 * w, u ** 2, derivative)
-        return grad_u + np.einsum('kj,kjd->d', dq, pos_map)
+        return (0.5 * float(w @ np.sum(diag * u ** 2, axis=1)),
+                grad_u + np.einsum('kj,kjd->d', dq, pos_map))
 
     def quadratic_weight(self, theta):
         """S_Q with Q = diag M averaged along the motion of theta: the local quadratic model."""
