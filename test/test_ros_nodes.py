@@ -353,11 +353,7 @@ def test_simulator_rejects_a_diverging_motion_and_keeps_serving(ros):
 # ------------------------------------------------------------------ learner
 def test_learner_learns_a_goal_with_the_store_and_simulator_in_process(ros):
     probe = ros['probe']
-    learner = LearnerNode(context=ros['context'], parameter_overrides=[
-        Parameter('random_starts', value=8)])
-    ros['executor'].add_node(learner)
-    try:
-        assert wait_for(lambda: probe.goal_pub.get_subscription_count() > 0)
+    with _learner(ros, random_starts=8):
         goal = [1.6, 1.4]
         goal_id = probe.publish(probe.goal_pub, point_message(goal, '', Time()))
 
@@ -369,9 +365,6 @@ def test_learner_learns_a_goal_with_the_store_and_simulator_in_process(ros):
         trials = [s for s in probe.statuses if s['goal_id'] == goal_id
                   and s['state'] in ('learning', 'optimizing')]
         assert len(trials) == status['trials']
-    finally:
-        ros['executor'].remove_node(learner)
-        learner.destroy_node()
 
 
 def test_the_learners_robot_memory_is_kept_across_a_restart(ros, tmp_path):
@@ -379,30 +372,20 @@ def test_the_learners_robot_memory_is_kept_across_a_restart(ros, tmp_path):
     next learner; a learner with other gains refuses that file at start-up."""
     probe = ros['probe']
     path = tmp_path / 'robot_memory.npz'
-    overrides = [Parameter('random_starts', value=8),
-                 Parameter('robot_memory_file', value=str(path))]
-    learner = LearnerNode(context=ros['context'], parameter_overrides=overrides)
-    ros['executor'].add_node(learner)
-    try:
-        assert wait_for(lambda: probe.goal_pub.get_subscription_count() > 0)
+    parameters = {'random_starts': 8, 'robot_memory_file': str(path)}
+    with _learner(ros, **parameters) as learner:
         goal = [1.7, 1.3]
         goal_id = probe.publish(probe.goal_pub, point_message(goal, '', Time()))
         assert wait_for(lambda: probe.final(goal_id) is not None, 60.0)
         assert probe.final(goal_id)['state'] == 'converged'
         assert wait_for(path.exists)
         samples = learner.memory.identification.samples
-    finally:
-        ros['executor'].remove_node(learner)
-        learner.destroy_node()
-    restarted = LearnerNode(context=ros['context'], parameter_overrides=overrides)
-    try:
+    with _learner(ros, **parameters) as restarted:
         assert restarted.memory.identification.samples == samples > 0
         np.testing.assert_allclose(restarted.memory.learned[-1].problem.goal, goal)
-    finally:
-        restarted.destroy_node()
     with pytest.raises(ValueError, match='another robot or controller'):
-        LearnerNode(context=ros['context'], parameter_overrides=overrides + [
-            Parameter('kp', value=50.0)])
+        LearnerNode(context=ros['context'], parameter_overrides=[
+            Parameter(name, value=value) for name, value in {**parameters, 'kp': 50.0}.items()])
 
 
 def test_a_task_learned_on_another_structure_is_stored_on_it_and_transferred(ros):
