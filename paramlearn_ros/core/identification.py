@@ -381,8 +381,8 @@ class Identification:
         self.prior_scale, self.smoothing = float(prior_scale), float(smoothing)
         self.step = float(step)
         parameters = nominal.inertial_parameters()
-        self._factors = [_nominal_factor(body) for body in parameters.reshape(-1, _BODY)]
-        self._factor_stack = np.array(self._factors)
+        self._factors = np.array([_nominal_factor(body)  # (bodies, 4, 4)
+                                  for body in parameters.reshape(-1, _BODY)])
         self._friction_nominal = np.concatenate([np.maximum(nominal.viscous_friction, 0.0),
                                                  np.maximum(nominal.coulomb_friction, 0.0),
                                                  np.maximum(nominal.model.armature, 0.0)])
@@ -437,8 +437,8 @@ class Identification:
                 if value.shape != getattr(data, name).shape or not np.all(np.isfinite(value)):
                     raise ValueError(f'identification data {name} of {key} does not fit')
                 setattr(data, name, value)
-            data.samples, data.independent = (float(v) for v in state[f'normals{index}_counts'])
-            data.samples = int(data.samples)
+            samples, independent = state[f'normals{index}_counts']
+            data.samples, data.independent = int(samples), float(independent)
             restored[key] = data
         warm = state.get('warm')
         self._data = restored
@@ -505,7 +505,7 @@ class Identification:
         bodies = len(self._factors)
         split = _BODY * bodies
         jacobian = np.eye(len(z))
-        parameters, blocks = _body_parameters(self._factor_stack, z[:split].reshape(bodies, _BODY))
+        parameters, blocks = _body_parameters(self._factors, z[:split].reshape(bodies, _BODY))
         for i, block in enumerate(blocks):
             jacobian[_BODY * i:_BODY * (i + 1), _BODY * i:_BODY * (i + 1)] = block
         return np.concatenate([parameters.ravel(), z[split:]]), jacobian
@@ -654,10 +654,8 @@ class Identification:
         estimate = self.estimate()
         if estimate.reason:
             return Validation(None, estimate.reason, np.nan, np.nan)
-        checks = [validate(settings, self.predictor(integrator), trials)
-                  for integrator in INTEGRATORS]
-        accepted = [check for check in checks if check.plant is not None]
-        return min(accepted, key=lambda check: check.identified_error) if accepted else checks[0]
+        return validate(settings, [self.predictor(integrator) for integrator in INTEGRATORS],
+                        trials)
 
 
 # ------------------------------------------------------------ validation
@@ -683,34 +681,53 @@ def _path_error(settings, problem, plant, trial):
     return float(np.sum(error ** 2)), error.size
 
 
-def validate(settings, plant, trials):
-    """Accept ``plant`` only if it predicts the measured ``trials`` better than the nominal.
+def validate(settings, plants, trials):
+    """Accept a plant only if it predicts the measured ``trials`` better than the nominal.
 
-    ``trials`` are (problem, TrialResult) pairs, each with its ``record``; both plants are
-    driven by the nominal controller (``settings.run``) with the trial's theta, and the
-    RMS over all recorded joint positions [rad] compared. Returns a :class:`Validation`.
+    ``trials`` are (problem, TrialResult) pairs, each with its ``record``; ``plants`` one
+    plant, or a list or tuple of them (the same robot integrated otherwise: the one that
+    predicts the trials best is the candidate). The plants and the nominal model are
+    driven by the nominal controller (``settings.run``) with the trial's theta, and the RMS
+    over all recorded joint positions [rad] compared. Returns a :class:`Validation`.
     """
     trials = list(trials)
+    plants = list(plants) if isinstance(plants, (list, tuple)) else [plants]
     if not trials:
         raise ValueError('validation needs at least one trial')
-    joints = (plant.plant if isinstance(plant, TrueRobot) else plant).nq
-    for problem, trial in trials:
-        if getattr(trial, 'record', None) is None or problem.robot.nq != joints:
-            raise ValueError('every trial needs a record of the same robot')
-    totals = {}
-    for name, model in (('nominal', settings.controller), ('identified', plant)):
+    for plant in plants:
+        joints = (plant.plant if isinstance(plant, TrueRobot) else plant).nq
+        for problem, trial in trials:
+            if getattr(trial, 'record', None) is None or problem.robot.nq != joints:
+                raise ValueError('every trial needs a record of the same robot')
+    failures = (FloatingPointError, ValueError, np.linalg.LinAlgError)
+    try:
+        nominal = _rms_path_error(settings, settings.controller, trials)
+    except failures as error:
+        return Validation(None, f'the nominal closed loop fails on the recorded trials: '
+                                f'{error}', np.nan, np.nan)
+    best, failure = None, None
+    for plant in plants:
         try:
-            with np.errstate(over='raise', invalid='raise', divide='raise'):
-                parts = [_path_error(settings, problem, model, trial)
-                         for problem, trial in trials]
-            total = np.sqrt(sum(s for s, _ in parts) / sum(c for _, c in parts))
-        except (FloatingPointError, ValueError, np.linalg.LinAlgError) as error:
-            return Validation(None, f'the {name} closed loop fails on the recorded trials: '
-                                    f'{error}', np.nan, totals.get('nominal', np.nan))
-        totals[name] = float(total)
-    identified, nominal = totals['identified'], totals['nominal']
+            error = _rms_path_error(settings, plant, trials)
+        except failures as exception:
+            failure = failure or exception
+            continue
+        if best is None or error < best[0]:
+            best = (error, plant)
+    if best is None:
+        return Validation(None, f'the identified closed loop fails on the recorded trials: '
+                                f'{failure}', np.nan, nominal)
+    identified, plant = best
     if not identified < nominal:
         return Validation(None, f'the identified plant predicts the recorded trials no better '
                                 f'than the nominal model (RMS joint error {identified:.3g} '
                                 f'rad against {nominal:.3g} rad)', identified, nominal)
     return Validation(plant, '', identified, nominal)
+
+
+def _rms_path_error(settings, plant, trials):
+    """RMS joint error [rad] of the closed loop on ``plant`` over all recorded positions of
+    ``trials`` (a floating-point overflow raises)."""
+    with np.errstate(over='raise', invalid='raise', divide='raise'):
+        parts = [_path_error(settings, problem, plant, trial) for problem, trial in trials]
+    return float(np.sqrt(sum(s for s, _ in parts) / sum(c for _, c in parts)))
