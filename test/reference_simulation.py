@@ -180,20 +180,18 @@ def run(spec):
                 engine, q, qd, tau, h, spec['plant_coulomb_velocity'])
             continue
         drive = tau - p_friction * qd if p_rubs else tau
+        if p_sticks:
+            qdd = p_step(q, qd, drive, h, qdd_all[k - 1] if k else None)
+        elif not spec['plant_rk4']:
+            qdd = aba(p_model, p_data, q, qd, drive)
         if spec['plant_rk4']:
-            force = tau
-            if p_sticks:
-                qdd = p_step(q, qd, drive, h, qdd_all[k - 1] if k else None)
-                force = tau - p_coulomb * tanh((qd + h * qdd) / spec['plant_coulomb_velocity'])
+            force = (tau - p_coulomb * tanh((qd + h * qdd) / spec['plant_coulomb_velocity'])
+                     if p_sticks else tau)
             q_all[k + 1], qd_all[k + 1] = runge_kutta_step(
                 lambda q_, qd_: aba(p_model, p_data, q_, qd_,
                                     force - p_friction * qd_ if p_rubs else force), q, qd, h)
             qdd_all[k] = (qd_all[k + 1] - qd) / h
             continue
-        if p_sticks:
-            qdd = p_step(q, qd, drive, h, qdd_all[k - 1] if k else None)
-        else:
-            qdd = aba(p_model, p_data, q, qd, drive)
         qdd_all[k] = qdd
         q_all[k + 1] = q + h * qd + 0.5 * h * h * qdd
         qd_all[k + 1] = qd + h * qdd

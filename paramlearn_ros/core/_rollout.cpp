@@ -455,18 +455,6 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
         qd_next[j] = data->qvel[mujoco->dofs[j]];
       }
       trial.qdd.row(k) = (qd_next - qd) / h;
-    } else if (plant->runge_kutta) {
-      // the continuous plant under the held torque, less its Coulomb friction at the end
-      // velocity of the Coulomb step (held too: too stiff for an explicit stage)
-      force = tau;
-      if (plant->sticks) {
-        drive = plant->rubs ? Vector(tau - plant->viscous.cwiseProduct(qd)) : tau;
-        if (k) last = trial.qdd.row(k - 1);
-        qdd = plant->step(q, qd, drive, h, k ? &last : nullptr);
-        force = tau - plant->coulomb.cwiseProduct(tanh((qd + h * qdd) / plant->velocity));
-      }
-      runge_kutta_step(*plant, q, qd, force, h, trial.q.row(k + 1), trial.qd.row(k + 1));
-      trial.qdd.row(k) = (trial.qd.row(k + 1) - qd) / h;
     } else {
       if (plant->rubs)
         drive = tau - plant->viscous.cwiseProduct(qd);
@@ -475,13 +463,24 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
       if (plant->sticks) {
         if (k) last = trial.qdd.row(k - 1);
         qdd = plant->step(q, qd, drive, h, k ? &last : nullptr);
-      } else {
+      } else if (!plant->runge_kutta) {
         qdd = forward_dynamics(plant->model, plant->data, q, qd, drive);  // eqn 2
       }
-      trial.qdd.row(k) = qdd;
-      const double half = 0.5 * h * h;
-      trial.q.row(k + 1) = q + h * qd + half * qdd;
-      trial.qd.row(k + 1) = qd + h * qdd;
+      if (plant->runge_kutta) {
+        // the continuous plant under the held torque, less its Coulomb friction at the end
+        // velocity of the Coulomb step (held too: too stiff for an explicit stage)
+        if (plant->sticks)
+          force = tau - plant->coulomb.cwiseProduct(tanh((qd + h * qdd) / plant->velocity));
+        else
+          force = tau;
+        runge_kutta_step(*plant, q, qd, force, h, trial.q.row(k + 1), trial.qd.row(k + 1));
+        trial.qdd.row(k) = (trial.qd.row(k + 1) - qd) / h;
+      } else {
+        trial.qdd.row(k) = qdd;
+        const double half = 0.5 * h * h;
+        trial.q.row(k + 1) = q + h * qd + half * qdd;
+        trial.qd.row(k + 1) = qd + h * qdd;
+      }
     }
     const Row q_next = trial.q.row(k + 1);
     for (Eigen::Index j = 0; j < n; ++j)
