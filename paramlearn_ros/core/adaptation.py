@@ -26,12 +26,9 @@ Pure numpy, scipy and Pinocchio: no ROS here.
 """
 
 import hashlib
-import os
-import tempfile
 import time
 import zipfile
 from dataclasses import dataclass, fields
-from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -41,6 +38,7 @@ from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, Trial
                        _plan, _Session, continue_plain, estimated_error, find_feasible,
                        learn_optimal, plain_step, plan_optimal, plan_seeds,
                        random_final_joints, rms_error)
+from .files import replace_atomically
 from .identification import Identification
 from .robot import RobotModel
 from .setup_config import node_parameters
@@ -358,19 +356,12 @@ class RobotMemory:
                            f'trial{i}_qd_final': trial.qd_final,
                            **{f'trial{i}_record_{name}': getattr(trial.record, name)
                               for name in RECORD_FIELDS}})
-        target = Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(dir=target.parent, prefix='.' + target.name,
-                                             suffix='.npz')
-        try:
-            with os.fdopen(handle, 'wb') as stream:
+
+        def write(temporary):
+            with open(temporary, 'wb') as stream:
                 np.savez(stream, **arrays)
-                stream.flush()
-                os.fsync(stream.fileno())
-            os.replace(temporary, target)
-        finally:
-            if os.path.exists(temporary):
-                os.remove(temporary)
+
+        replace_atomically(path, write, '.npz')
 
     @classmethod
     def load(cls, path, settings, problem):

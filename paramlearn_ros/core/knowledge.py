@@ -15,9 +15,7 @@ Pure Python, numpy and sqlite3: no ROS here.
 
 import itertools
 import json
-import os
 import sqlite3
-import tempfile
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -26,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .basis import Structure, transform
+from .files import replace_atomically
 from .problem import PointToPoint, make_criterion
 
 WEIGHTINGS = ('idw', 'mean', 'nearest')
@@ -796,21 +795,15 @@ class KnowledgeStore:
             return self.count()
         if target.exists():
             KnowledgeStore._open(str(target)).close()  # refuse to replace a foreign file
-        target.parent.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(dir=target.parent, prefix='.' + target.name)
-        os.close(handle)
-        try:
+
+        def write(temporary):
             snapshot = sqlite3.connect(temporary)
             with snapshot:
                 self._connection.backup(snapshot)
             snapshot.execute('PRAGMA journal_mode = DELETE')
             snapshot.close()
-            with open(temporary, 'rb') as stream:
-                os.fsync(stream.fileno())
-            os.replace(temporary, target)
-        finally:
-            if os.path.exists(temporary):
-                os.remove(temporary)
+
+        replace_atomically(target, write)
         return self.count()
 
     def load(self, path):
