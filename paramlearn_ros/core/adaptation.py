@@ -609,7 +609,7 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
         starts = [problem.final_joints(theta), measured.q_final]
         target = aims.next_aim(aim, estimate)
-        local, planned, failures, linearised = None, None, [], None
+        local, planned, failures = None, None, []
         try:  # both plans start from the closed loop linearised at theta
             linearised = closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
             local, iterations = _local_plan(problem, memory, theta, target, tolerance,

@@ -505,8 +505,6 @@ class LearnerNode(Node):
         try:
             result = self._run_method(problem, criterion, execute, estimate, on_trial)
         except TrialFailure as error:
-            if self.method == 'ours':
-                self._save_memory()
             state = 'canceled' if isinstance(error, GoalCanceled) else 'failed'
             self.get_logger().error(f'goal {goal_id} {state}: {error}')
             last = {'endpoint_error': seen[-1].endpoint_error, 'cost': seen[-1].cost,
@@ -514,8 +512,6 @@ class LearnerNode(Node):
             self._final(item, state, trials=len(seen), reason=str(error),
                         wall_s=time.perf_counter() - started, **used, **last)
             return
-        if self.method == 'ours':
-            self._save_memory()
         knowledge = {**used, 'model_iterations': result.model_iterations,
                      'compute_s': result.compute_s, 'wall_s': time.perf_counter() - started}
         if not result.converged:
@@ -532,14 +528,17 @@ class LearnerNode(Node):
     def _run_method(self, problem, criterion, execute, estimate, on_trial):
         warm = estimate is not None
         if self.method == 'ours':
-            return learn_adaptive(
-                problem, criterion, execute, self.controller,
-                theta_start=estimate['theta'] if warm else self._cold_theta(problem),
-                knowledge=estimate['neighbours'] if warm else (),
-                random_starts=self.warm_random_starts if warm else self.random_starts,
-                tolerance=self.tolerance, max_trials=self.max_trials, on_trial=on_trial,
-                start_learned=warm and estimate['learned'], memory=self.memory,
-                endpoint_noise=self.endpoint_noise)
+            try:  # what the robot taught is kept, whatever became of the goal
+                return learn_adaptive(
+                    problem, criterion, execute, self.controller,
+                    theta_start=estimate['theta'] if warm else self._cold_theta(problem),
+                    knowledge=estimate['neighbours'] if warm else (),
+                    random_starts=self.warm_random_starts if warm else self.random_starts,
+                    tolerance=self.tolerance, max_trials=self.max_trials, on_trial=on_trial,
+                    start_learned=warm and estimate['learned'], memory=self.memory,
+                    endpoint_noise=self.endpoint_noise)
+            finally:
+                self._save_memory()
         execute = _inside_limits(problem, execute)
         if self.method == 'plain':
             return learn_plain(
