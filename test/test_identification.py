@@ -36,9 +36,10 @@ class Arm:
     def robot(self):
         return self.settings.controller
 
-    def trials(self, true_robot, thetas=None):
-        """(problem, TrialResult) pairs of ``thetas`` (default: both) on ``true_robot``."""
-        execute = SimulatedTrials(self.problem, self.settings, true_robot)
+    def trials(self, true_robot, thetas=None, record_every=1):
+        """(problem, TrialResult) pairs of ``thetas`` (default: both) on ``true_robot``, its
+        record every ``record_every`` steps."""
+        execute = SimulatedTrials(self.problem, self.settings, true_robot, record_every)
         return [(self.problem, execute(theta)) for theta in thetas or self.thetas]
 
 
@@ -63,9 +64,9 @@ def panda():
     return _arm(setup, goal, float(values['kp']), float(values['kd']))
 
 
-def identified(arm, true_robot, **options):
+def identified(arm, true_robot, record_every=1, **options):
     identification = Identification(arm.robot, step=arm.settings.dt, **options)
-    trials = arm.trials(true_robot)
+    trials = arm.trials(true_robot, record_every=record_every)
     for _, trial in trials:
         identification.add(trial.record)
     return identification, trials
@@ -250,10 +251,7 @@ def test_settings_are_checked():
 @pytest.mark.parametrize('record_every', [1, 10])
 def test_exact_records_of_planar4_recover_the_plant(planar, record_every):
     plant = planar.robot.perturbed(**MILD, coulomb_friction=[0.5, 1.0, 0.2, 2.0])
-    identification = Identification(planar.robot, step=planar.settings.dt)
-    execute = SimulatedTrials(planar.problem, planar.settings, plant, record_every)
-    for theta in planar.thetas:
-        identification.add(execute(theta).record)
+    identification, _ = identified(planar, plant, record_every)
     estimate, model = identification.estimate(), identification.model()
     assert estimate.signals == 'raw' and not estimate.reason
     assert np.allclose(estimate.viscous, 0.05, rtol=2e-3)
@@ -275,10 +273,7 @@ def test_exact_records_of_a_plant_with_armature_recover_it(planar):
     armature = np.array([0.05, 0.02, 0.01, 0.005])  # [kg m^2]
     plant = planar.robot.perturbed(**MILD)
     plant = plant.with_inertial_parameters(plant.inertial_parameters(), armature=armature)
-    identification = Identification(planar.robot, step=planar.settings.dt)
-    execute = SimulatedTrials(planar.problem, planar.settings, plant, 10)
-    for theta in planar.thetas:
-        identification.add(execute(theta).record)
+    identification, _ = identified(planar, plant, 10)
     estimate, model = identification.estimate(), identification.model()
     assert estimate.armature[0] < 1e-9  # link 1's inertia has it (its prior: none)
     assert np.allclose(estimate.armature[1:], armature[1:], rtol=1e-3)
@@ -294,10 +289,7 @@ def test_a_sharper_dry_friction_is_identified_with_its_smoothing(planar):
     identified plant has it."""
     plant = planar.robot.perturbed(**MILD, coulomb_friction=[0.5, 1.0, 0.2, 2.0])
     plant = plant.with_friction(coulomb_velocity=SHARP_COULOMB_VELOCITY)
-    identification = Identification(planar.robot, step=planar.settings.dt)
-    execute = SimulatedTrials(planar.problem, planar.settings, plant, 10)
-    for theta in planar.thetas:
-        identification.add(execute(theta).record)
+    identification, _ = identified(planar, plant, 10)
     estimate, model = identification.estimate(), identification.model()
     assert estimate.coulomb_velocity == SHARP_COULOMB_VELOCITY == model.coulomb_velocity
     assert np.allclose(estimate.coulomb, [0.5, 1.0, 0.2, 2.0], rtol=1e-3)
@@ -345,11 +337,7 @@ def test_a_torque_lag_is_identified_and_predicted(planar, record_every):
     predictor simulates it, and predicts the lagging robot's trials far better than the
     same plant without the lag, and a held-out trial's endpoint to 10 um."""
     true_robot = TrueRobot.from_scenario(planar.robot, dict(MILD, torque_lag=0.01))
-    identification = Identification(planar.robot, step=planar.settings.dt)
-    execute = SimulatedTrials(planar.problem, planar.settings, true_robot, record_every)
-    trials = [(planar.problem, execute(theta)) for theta in planar.thetas]
-    for _, trial in trials:
-        identification.add(trial.record)
+    identification, trials = identified(planar, true_robot, record_every)
     estimate = identification.estimate()
     assert not estimate.reason and estimate.torque_lag == pytest.approx(0.01, rel=1e-3)
     predictor = identification.predictor()
