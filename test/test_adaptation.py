@@ -526,7 +526,7 @@ def _lagging_memory(setup, settings, goals):
     return memory, true_robot
 
 
-def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path):
+def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path, monkeypatch):
     """save then load: the identified plant (lag included, identified from all the data),
     the learned goals and their aim offsets come back, and a new goal is learned exactly as
     by the memory never saved (one trial); a save that fails half-way leaves the previous
@@ -559,13 +559,10 @@ def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path):
         stream.write(b'PK half a file')
         raise OSError('disk full')
 
-    original = adaptation.np.savez
-    adaptation.np.savez = broken
-    try:
-        with pytest.raises(OSError, match='disk full'):
-            loaded.save(path)
-    finally:
-        adaptation.np.savez = original
+    monkeypatch.setattr(adaptation.np, 'savez', broken)
+    with pytest.raises(OSError, match='disk full'):
+        loaded.save(path)
+    monkeypatch.undo()
     assert len(RobotMemory.load(path, settings, setup.problem(GOAL)).learned) == 3
     assert [p.name for p in path.parent.iterdir()] == ['memory.npz']
 
