@@ -38,9 +38,10 @@ class CoulombStep:
     """qdd of ``M(q) qdd + n(q, qd) + c tanh((qd + h qdd) / v) = drive`` by Newton's method
     with a backtracking line search on its convex potential (simulation.simulate)."""
 
-    def __init__(self, model, coulomb, velocity):
+    def __init__(self, model, coulomb, velocity, lead=0.0):
         self.model, self.data = model, model.createData()
         self.velocity = velocity  # [rad/s] the plant's Coulomb smoothing
+        self.lead = lead  # [s] and lead
         self.stiff = copy.deepcopy(model)
         self.stiff_data = self.stiff.createData()
         self.armature = np.array(model.armature, dtype=float)
@@ -48,7 +49,7 @@ class CoulombStep:
         self.largest = float(np.max(self.coulomb))
 
     def __call__(self, q, qd, drive, h, guess=None):
-        coulomb, gain, armature = self.coulomb, h / self.velocity, self.armature
+        coulomb, gain, armature = self.coulomb, (h + self.lead) / self.velocity, self.armature
         stiffness = gain * coulomb
         holding = pin.nonLinearEffects(self.model, self.data, q, qd)
         tolerance = (1e-12 * (np.abs(drive).max() + np.abs(holding).max() + self.largest)) ** 2
@@ -147,7 +148,8 @@ def run(spec):
         p_model, p_friction, p_coulomb = spec['plant'], spec['p_viscous'], spec['p_coulomb']
         p_data = p_model.createData()
         p_rubs, p_sticks = bool(np.any(p_friction)), bool(np.any(p_coulomb))
-        p_step = (CoulombStep(p_model, p_coulomb, spec['plant_coulomb_velocity'])
+        lead = spec['plant_coulomb_lead']
+        p_step = (CoulombStep(p_model, p_coulomb, spec['plant_coulomb_velocity'], lead)
                   if p_sticks else None)
     for k in range(steps):
         h, q, qd = h_all[k], q_all[k], qd_all[k]
@@ -185,7 +187,8 @@ def run(spec):
         elif not spec['plant_rk4']:
             qdd = aba(p_model, p_data, q, qd, drive)
         if spec['plant_rk4']:
-            force = (tau - p_coulomb * tanh((qd + h * qdd) / spec['plant_coulomb_velocity'])
+            force = (tau - p_coulomb * tanh((qd + (h + lead) * qdd)
+                                            / spec['plant_coulomb_velocity'])
                      if p_sticks else tau)
             q_all[k + 1], qd_all[k + 1] = runge_kutta_step(
                 lambda q_, qd_: aba(p_model, p_data, q_, qd_,

@@ -207,19 +207,19 @@ const Vector &nonlinear_effects(const pinocchio::Model &model, pinocchio::Data &
   return pinocchio::nonLinearEffects(model, data, q, qd);
 }
 
-// The plant's acceleration over a step with its Coulomb friction at the step's end velocity
-// (simulation's Coulomb step, backward Euler in the friction).
+// The plant's acceleration over a step with its Coulomb friction at the velocity the step
+// ends with, ``lead`` [s] further on (simulation's Coulomb step, backward Euler in the friction).
 class CoulombStep {
  public:
   CoulombStep(const pinocchio::Model &model, const Vector &coulomb, double velocity,
-              const Tanh &tanh)
+              double lead, const Tanh &tanh)
       : model_(model), data_(model), stiff_(model), stiff_data_(stiff_),
-        armature_(model.armature), coulomb_(coulomb), velocity_(velocity),
+        armature_(model.armature), coulomb_(coulomb), velocity_(velocity), lead_(lead),
         largest_(coulomb.maxCoeff()), tanh_(tanh) {}
 
   Vector operator()(const Row &q, const Row &qd, const Vector &drive, double h,
                     const Vector *guess) {
-    const double gain = h / velocity_;
+    const double gain = (h + lead_) / velocity_;
     const Vector stiffness = gain * coulomb_;
     const Vector holding = nonlinear_effects(model_, data_, q, qd);
     double tolerance = 1e-12 * (drive.cwiseAbs().maxCoeff() + holding.cwiseAbs().maxCoeff() +
@@ -280,7 +280,7 @@ class CoulombStep {
   pinocchio::Model stiff_;
   pinocchio::Data stiff_data_;
   const Vector armature_, coulomb_;
-  const double velocity_, largest_;
+  const double velocity_, lead_, largest_;
   const Tanh &tanh_;
 };
 
@@ -315,8 +315,8 @@ struct Trial {
 };
 
 struct Options {
-  double kp, kd, velocity, plant_velocity, omega;  // Coulomb smoothing [rad/s]: controller's,
-                                                   // plant's
+  double kp, kd, velocity, plant_velocity, plant_lead, omega;  // Coulomb smoothing [rad/s]:
+                                                               // controller's, plant's; lead [s]
   bool feedback, saturate;
   long delay;
 };
@@ -333,14 +333,14 @@ struct Controller {
 
 struct Plant {
   Plant(const pinocchio::Model &model, const Vector &viscous, const Vector &coulomb,
-        double velocity, const Tanh &tanh, bool runge_kutta)
+        double velocity, double lead, const Tanh &tanh, bool runge_kutta)
       : model(model), data(model), viscous(viscous), coulomb(coulomb), velocity(velocity),
-        rubs(any_nonzero(viscous)), sticks(any_nonzero(coulomb)), runge_kutta(runge_kutta),
-        step(model, coulomb, velocity, tanh) {}
+        lead(lead), rubs(any_nonzero(viscous)), sticks(any_nonzero(coulomb)),
+        runge_kutta(runge_kutta), step(model, coulomb, velocity, lead, tanh) {}
   const pinocchio::Model &model;
   pinocchio::Data data;
   const Vector viscous, coulomb;
-  const double velocity;
+  const double velocity, lead;
   const bool rubs, sticks, runge_kutta;
   CoulombStep step;
 };
@@ -467,10 +467,11 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
         qdd = forward_dynamics(plant->model, plant->data, q, qd, drive);  // eqn 2
       }
       if (plant->runge_kutta) {
-        // the continuous plant under the held torque, less its Coulomb friction at the end
-        // velocity of the Coulomb step (held too: too stiff for an explicit stage)
+        // the continuous plant under the held torque, less its Coulomb friction of the
+        // Coulomb step (held too: too stiff for an explicit stage)
         if (plant->sticks)
-          force = tau - plant->coulomb.cwiseProduct(tanh((qd + h * qdd) / plant->velocity));
+          force = tau - plant->coulomb.cwiseProduct(
+                            tanh((qd + (h + plant->lead) * qdd) / plant->velocity));
         else
           force = tau;
         runge_kutta_step(*plant, q, qd, force, h, trial.q.row(k + 1), trial.qd.row(k + 1));
@@ -521,12 +522,14 @@ void run(PyObject *spec) {
   Trial trial(spec, steps, n);
   const Options options{number(spec, "kp"), number(spec, "kd"),
                         number(spec, "coulomb_velocity"), number(spec, "plant_coulomb_velocity"),
-                        number(spec, "filter_omega"),
+                        number(spec, "plant_coulomb_lead"), number(spec, "filter_omega"),
                         flag(spec, "feedback"), flag(spec, "saturate"),
                         integer(item(spec, "delay"))};
   if (options.delay < 0) throw std::invalid_argument("delay must be >= 0");
   if (!(options.velocity > 0 && options.plant_velocity > 0))
     throw std::invalid_argument("the Coulomb velocities must be > 0 [rad/s]");
+  if (!(options.plant_lead >= 0 && std::isfinite(options.plant_lead)))
+    throw std::invalid_argument("the plant's Coulomb lead must be finite and >= 0 [s]");
   const pinocchio::Model &c_model = model_of(item(spec, "controller"), "controller");
   if (c_model.nq != n || c_model.nv != n)
     throw std::invalid_argument("the controller must have n joints");
@@ -560,7 +563,8 @@ void run(PyObject *spec) {
     if ((coulomb.array() < 0).any())
       throw std::invalid_argument("Coulomb friction must be >= 0 [N m]");
     plant.reset(new Plant(p_model, vector_of(item(spec, "p_viscous"), "p_viscous", n),
-                          coulomb, options.plant_velocity, tanh, flag(spec, "plant_rk4")));
+                          coulomb, options.plant_velocity, options.plant_lead, tanh,
+                          flag(spec, "plant_rk4")));
   }
   std::unique_ptr<Array> encoder_noise, q_meas, qd_meas, lag;
   if (item(spec, "encoder_noise") != Py_None) {

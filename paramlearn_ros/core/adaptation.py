@@ -165,6 +165,7 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
     run = settings.run(problem, plant, theta)
     plant = model
     t, q, qd, tau = run.record.t, run.record.q, run.record.qd, run.record.tau
+    qdd, lead = run.record.qdd, plant.coulomb_lead
     q_ref, qd_ref, feedforward = _reference_samples(problem, settings, theta, t)
     zero = _reference_samples(problem, settings, np.zeros_like(theta), t)
     units = [_reference_samples(problem, settings, e, t) for e in np.eye(len(theta))]
@@ -191,15 +192,16 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
             applied = a * applied + (1.0 - a) * tau[k]
             d_applied = a * d_applied + (1.0 - a) * dtau
             torque, dtau = applied, d_applied
-        # the plant's Coulomb friction acts at the step's end velocity (backward Euler, as
-        # simulation.simulate): M a + n + b qd + c tanh(qd_end / v) = tau, differentiated
-        y = qd[k + 1] / plant.coulomb_velocity
+        # the plant's Coulomb friction acts at the step's end velocity and its lead l
+        # (backward Euler, as simulation.simulate): M a + n + b qd + c tanh((qd_end + l a) /
+        # v) = tau, differentiated
+        y = (qd[k + 1] + lead * qdd[k]) / plant.coulomb_velocity
         stiffness = plant.coulomb_friction / plant.coulomb_velocity * (1.0 - np.tanh(y) ** 2)
         qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(
             plant.model, plant.data, q[k], qd[k],
             torque - plant.viscous_friction * qd[k] - plant.coulomb_friction * np.tanh(y))
         dqdd = np.linalg.solve(
-            np.eye(n) + h * inverse_mass * stiffness,
+            np.eye(n) + (h + lead) * inverse_mass * stiffness,
             qdd_q @ dq + (qdd_v - inverse_mass * (plant.viscous_friction + stiffness)) @ dqd
             + inverse_mass @ dtau)
         dq = dq + h * dqd + 0.5 * h * h * dqdd

@@ -57,6 +57,7 @@ class RobotModel:
         self.viscous_friction = np.zeros(model.nv)
         self.coulomb_friction = np.zeros(model.nv)
         self.coulomb_velocity = COULOMB_VELOCITY  # [rad/s] its smoothing
+        self.coulomb_lead = 0.0  # [s] as a plant: how far ahead its Coulomb friction acts
         self.integrator = INTEGRATORS[0]  # as a plant (INTEGRATORS)
         self.urdf, self.locked_joints = None, {}  # the source of from_urdf, for other engines
 
@@ -171,19 +172,25 @@ class RobotModel:
         return vector
 
     def with_friction(self, viscous_friction=None, coulomb_friction=None,
-                      coulomb_velocity=None):
+                      coulomb_velocity=None, coulomb_lead=None):
         """A copy with viscous [N m s/rad] and Coulomb [N m] friction (scalars or one per
-        joint) and the Coulomb smoothing velocity [rad/s]; None keeps this model's."""
-        return self._copy(self.model, viscous_friction, coulomb_friction, coulomb_velocity)
+        joint), the Coulomb smoothing velocity [rad/s] and lead [s] (simulation.simulate's
+        Coulomb step); None keeps this model's."""
+        return self._copy(self.model, viscous_friction, coulomb_friction, coulomb_velocity,
+                          coulomb_lead)
 
-    def _copy(self, model, viscous_friction, coulomb_friction, coulomb_velocity=None):
+    def _copy(self, model, viscous_friction, coulomb_friction, coulomb_velocity=None,
+              coulomb_lead=None):
         """This robot on the Pinocchio ``model`` with the given friction (None keeps)."""
         robot = RobotModel(model, self.tip_frame, self.task_axes, name=self.name)
         robot.urdf, robot.locked_joints = self.urdf, dict(self.locked_joints)
         velocity = self.coulomb_velocity if coulomb_velocity is None else coulomb_velocity
         if not (np.isfinite(velocity) and velocity > 0):
             raise ValueError(f'coulomb_velocity must be > 0 [rad/s], got {coulomb_velocity!r}')
-        robot.coulomb_velocity = float(velocity)
+        lead = self.coulomb_lead if coulomb_lead is None else coulomb_lead
+        if not (np.isfinite(lead) and lead >= 0):
+            raise ValueError(f'coulomb_lead must be >= 0 [s], got {coulomb_lead!r}')
+        robot.coulomb_velocity, robot.coulomb_lead = float(velocity), float(lead)
         robot.integrator = self.integrator
         robot.viscous_friction = (self.viscous_friction.copy() if viscous_friction is None
                                   else self._joint_vector('viscous_friction', viscous_friction))
@@ -251,10 +258,11 @@ class RobotModel:
         return self._copy(model, None, None)
 
     def with_inertial_parameters(self, parameters, viscous_friction=None,
-                                 coulomb_friction=None, armature=None, coulomb_velocity=None):
+                                 coulomb_friction=None, armature=None, coulomb_velocity=None,
+                                 coulomb_lead=None):
         """A copy with the inertial parameters ``pi`` (10 per body) and optional friction
         (viscous [N m s/rad], Coulomb [N m]) and armature [kg m^2] per joint and Coulomb
-        smoothing velocity [rad/s] (None keeps this model's)."""
+        smoothing velocity [rad/s] and lead [s] (None keeps this model's)."""
         parameters = np.asarray(parameters, dtype=float)
         if parameters.shape != (10 * (self.model.njoints - 1),):
             raise ValueError('need 10 inertial parameters per body')
@@ -265,4 +273,5 @@ class RobotModel:
             model.armature = self._joint_vector('armature', armature)
             if np.any(model.armature < 0):
                 raise ValueError(f'armature must be >= 0 [kg m^2], got {armature!r}')
-        return self._copy(model, viscous_friction, coulomb_friction, coulomb_velocity)
+        return self._copy(model, viscous_friction, coulomb_friction, coulomb_velocity,
+                          coulomb_lead)
