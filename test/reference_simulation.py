@@ -34,14 +34,20 @@ class VelocityFilter:
         return self.second
 
 
+def shape(y, saturated):
+    """The Coulomb law's s(y): clip(y, -1, 1) where ``saturated``, else tanh(y)."""
+    return np.where(saturated, np.clip(y, -1.0, 1.0), np.tanh(y))
+
+
 class CoulombStep:
-    """qdd of ``M(q) qdd + n(q, qd) + c tanh((qd + h qdd) / v) = drive`` by Newton's method
+    """qdd of ``M(q) qdd + n(q, qd) + c tanh((qd + (h + l) qdd) / v) = drive`` by Newton's method
     with a backtracking line search on its convex potential (simulation.simulate)."""
 
-    def __init__(self, model, coulomb, velocity, lead=0.0):
+    def __init__(self, model, coulomb, velocity, lead, saturated):
         self.model, self.data = model, model.createData()
-        self.velocity = velocity  # [rad/s] the plant's Coulomb smoothing
+        self.velocity = velocity  # [rad/s] the plant's Coulomb smoothing, per joint
         self.lead = lead  # [s] and lead
+        self.saturated = saturated  # and whose law is clip, not tanh
         self.stiff = copy.deepcopy(model)
         self.stiff_data = self.stiff.createData()
         self.armature = np.array(model.armature, dtype=float)
@@ -49,15 +55,17 @@ class CoulombStep:
         self.largest = float(np.max(self.coulomb))
 
     def __call__(self, q, qd, drive, h, guess=None):
-        coulomb, gain, armature = self.coulomb, (h + self.lead) / self.velocity, self.armature
+        coulomb, armature = self.coulomb, self.armature
+        gain = (self.lead + h) / self.velocity
         stiffness = gain * coulomb
         holding = pin.nonLinearEffects(self.model, self.data, q, qd)
         tolerance = (1e-12 * (np.abs(drive).max() + np.abs(holding).max() + self.largest)) ** 2
         y0 = qd / self.velocity
         a = np.zeros_like(qd) if guess is None else guess
-        t, residual, potential = np.tanh(y0 + gain * a), None, None
+        t, residual, potential = shape(y0 + gain * a, self.saturated), None, None
         for _ in range(MAX_NEWTON):
-            slope = stiffness - stiffness * t * t  # h d(c tanh(qd / v)) / d qd
+            slope = np.where(self.saturated, np.where(np.abs(t) < 1.0, stiffness, 0.0),
+                             stiffness - stiffness * t * t)  # g d(c s(qd / v)) / d qd
             self.stiff.armature = armature + slope
             target = pin.aba(self.stiff, self.stiff_data, q, qd,
                              drive - coulomb * t + slope * a)  # the Newton step's end
@@ -65,7 +73,7 @@ class CoulombStep:
             while True:
                 torque = pin.rnea(self.model, self.data, q, qd, trial)  # M a + n
                 y = y0 + gain * trial
-                t = np.tanh(y)
+                t = shape(y, self.saturated)
                 new_residual = torque + coulomb * t - drive
                 if new_residual @ new_residual <= tolerance:
                     return trial
@@ -86,9 +94,10 @@ class CoulombStep:
             f'(residual {np.sqrt(residual @ residual):.3g} N m)')
 
     def _merit(self, a, torque, y, holding, drive, gain):
-        return (torque + self.coulomb * np.tanh(y) - drive,
-                a @ (0.5 * (torque + holding) - drive)
-                + self.coulomb @ np.logaddexp(y, -y) / gain)
+        potential = np.where(self.saturated, np.where(np.abs(y) <= 1.0, 0.5 * y * y,
+                                                      np.abs(y) - 0.5), np.logaddexp(y, -y))
+        return (torque + self.coulomb * shape(y, self.saturated) - drive,
+                a @ (0.5 * (torque + holding) - drive) + (self.coulomb / gain) @ potential)
 
 
 def mujoco_step(engine, q, qd, tau, h, velocity):
@@ -138,7 +147,7 @@ def run(spec):
     actuated = delay > 0 or lag is not None
     if actuated:
         commands, applied = [held] * delay, held
-    rnea, aba, tanh = pin.rnea, pin.aba, np.tanh
+    rnea, aba = pin.rnea, pin.aba
     c_model = spec['controller']
     c_data = c_model.createData()
     c_friction, c_coulomb = spec['c_viscous'], spec['c_coulomb']
@@ -148,9 +157,9 @@ def run(spec):
         p_model, p_friction, p_coulomb = spec['plant'], spec['p_viscous'], spec['p_coulomb']
         p_data = p_model.createData()
         p_rubs, p_sticks = bool(np.any(p_friction)), bool(np.any(p_coulomb))
-        lead = spec['plant_coulomb_lead']
-        p_step = (CoulombStep(p_model, p_coulomb, spec['plant_coulomb_velocity'], lead)
-                  if p_sticks else None)
+        lead, saturated = spec['plant_coulomb_lead'], spec['plant_coulomb_saturated'] != 0
+        p_step = (CoulombStep(p_model, p_coulomb, spec['plant_coulomb_velocity'], lead,
+                              saturated) if p_sticks else None)
     for k in range(steps):
         h, q, qd = h_all[k], q_all[k], qd_all[k]
         if noisy:
@@ -167,7 +176,8 @@ def run(spec):
         if c_rubs:
             tau = tau + c_friction * qd_k
         if c_sticks:
-            tau = tau + c_coulomb * tanh(qd_k / spec['coulomb_velocity'])
+            tau = tau + c_coulomb * shape(qd_k / spec['coulomb_velocity'],
+                                          spec['coulomb_saturated'] != 0)
         demand[k] = tau
         if saturate:
             tau = np.minimum(np.maximum(tau, -effort), effort)
@@ -187,8 +197,8 @@ def run(spec):
         elif not spec['plant_rk4']:
             qdd = aba(p_model, p_data, q, qd, drive)
         if spec['plant_rk4']:
-            force = (tau - p_coulomb * tanh((qd + (h + lead) * qdd)
-                                            / spec['plant_coulomb_velocity'])
+            force = (tau - p_coulomb * shape((qd + (h + lead) * qdd)
+                                             / spec['plant_coulomb_velocity'], saturated)
                      if p_sticks else tau)
             q_all[k + 1], qd_all[k + 1] = runge_kutta_step(
                 lambda q_, qd_: aba(p_model, p_data, q_, qd_,

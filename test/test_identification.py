@@ -12,7 +12,8 @@ from core_fixtures import THETA0, numeric_jacobian, paper_setup, spatial_setup
 from paramlearn_ros.core.adaptation import ControllerSettings, SimulatedTrials
 from paramlearn_ros.cli.bench_identification import main, report
 from paramlearn_ros.core.identification import (
-    LAG_CANDIDATES, SHARP_COULOMB_VELOCITY, Identification, _body_parameters, _nominal_factor,
+    LAG_CANDIDATES, SHARP_COULOMB_VELOCITY, SHARPEST_COULOMB_VELOCITY,
+    Identification, _body_parameters, _nominal_factor,
     filtered_signals, inertial_from_pseudo, is_physical, lag_rates, pseudo_inertia, validate)
 from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
 from paramlearn_ros.core.robot import COULOMB_VELOCITY
@@ -257,7 +258,9 @@ def test_exact_records_of_planar4_recover_the_plant(planar, record_every):
     assert np.allclose(estimate.viscous, 0.05, rtol=2e-3)
     assert np.allclose(estimate.coulomb, [0.5, 1.0, 0.2, 2.0], rtol=1e-4)
     assert np.all(estimate.armature < 1e-4)  # none: the plant has no rotor inertia
-    assert estimate.coulomb_velocity == COULOMB_VELOCITY == model.coulomb_velocity
+    assert np.all(estimate.coulomb_velocity == COULOMB_VELOCITY)
+    assert np.all(model.coulomb_velocity == COULOMB_VELOCITY)
+    assert np.all(estimate.coulomb_lead == 0.0) and np.all(model.coulomb_lead == 0.0)
     assert estimate.torque_lag < 0.1 * planar.settings.dt  # none: the torque is applied
     held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
     assert np.max(torque_error(planar.robot, plant, held_out)) > 0.05  # mismatch visible
@@ -291,7 +294,8 @@ def test_a_sharper_dry_friction_is_identified_with_its_smoothing(planar):
     plant = plant.with_friction(coulomb_velocity=SHARP_COULOMB_VELOCITY)
     identification, _ = identified(planar, plant, 10)
     estimate, model = identification.estimate(), identification.model()
-    assert estimate.coulomb_velocity == SHARP_COULOMB_VELOCITY == model.coulomb_velocity
+    assert np.all(estimate.coulomb_velocity == SHARP_COULOMB_VELOCITY)
+    assert np.all(model.coulomb_velocity == SHARP_COULOMB_VELOCITY)
     assert np.allclose(estimate.coulomb, [0.5, 1.0, 0.2, 2.0], rtol=1e-3)
     held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
     assert np.max(torque_error(model, plant, held_out)) < 1e-6
@@ -311,6 +315,52 @@ def test_exact_records_of_panda_recover_the_plant(panda):
     held_out = panda.settings.run(panda.problem, plant, held_out_theta(panda)).record
     assert np.max(torque_error(panda.robot, plant, held_out)) > 0.05
     assert np.max(torque_error(identification.model(), plant, held_out)) < 1e-5
+
+
+def test_a_soft_stick_is_identified_with_its_lead(planar):
+    """A plant whose Coulomb friction acts 10 ms ahead of the step (a soft stick), sharp
+    (1e-4 rad/s): a law with that lead and velocity fits, the identified plant has them and
+    predicts the torques; without the leads regressed, the best law is a poorer fit."""
+    coulomb = np.array([0.5, 1.0, 0.2, 2.0])
+    plant = planar.robot.perturbed(**MILD, coulomb_friction=coulomb).with_friction(
+        coulomb_velocity=SHARPEST_COULOMB_VELOCITY, coulomb_lead=0.01)
+    identification, _ = identified(planar, plant, 10)
+    estimate, model = identification.estimate(), identification.model()
+    for found in (estimate, model):
+        assert np.all(found.coulomb_velocity == SHARPEST_COULOMB_VELOCITY)
+        assert np.all(found.coulomb_lead == 0.01)
+    assert np.allclose(estimate.coulomb, coulomb, rtol=1e-3)
+    theta = held_out_theta(planar)
+    truth = planar.settings.run(planar.problem, plant, theta).endpoint
+    assert np.linalg.norm(planar.settings.run(planar.problem, model, theta).endpoint
+                          - truth) < 1e-5
+    without = identified(planar, plant, 10, coulomb_leads=())[0].model()
+    assert np.all(without.coulomb_lead == 0.0)
+    assert np.linalg.norm(planar.settings.run(planar.problem, without, theta).endpoint
+                          - truth) > 1e-4
+
+
+@pytest.mark.parametrize('frictionloss', [0.1, 0.3])
+def test_mujocos_friction_loss_is_a_soft_stick(planar, frictionloss):
+    """MuJoCo's friction loss (a soft constraint: a sticking joint's velocity removed with a
+    9.5 ms time constant, its force depending on the acceleration) is fitted by a Coulomb law
+    with a lead or a linear zone, not by one of the velocity alone: the validated predictor
+    then forecasts a held-out endpoint to 10 um, against over 0.3 mm with tanh laws of the
+    velocity alone."""
+    true_robot = TrueRobot.from_scenario(planar.robot, {
+        'engine': 'mujoco', 'damping': 0.05, 'armature': 0.01, 'frictionloss': frictionloss})
+    errors = []
+    for soft in (True, False):
+        options = {} if soft else {'coulomb_leads': (), 'saturated_velocities': ()}
+        identification, trials = identified(planar, true_robot, 10, **options)
+        check = identification.validated_model(planar.settings, trials)
+        errors.append(endpoint_prediction_errors(planar, true_robot, check.plant)[0])
+        if soft:
+            estimate = identification.estimate()
+            assert estimate.signals == 'midpoint'
+            assert np.any(estimate.coulomb_lead > 0) or np.any(estimate.coulomb_saturated)
+            assert np.allclose(estimate.coulomb, frictionloss, rtol=1e-3)
+    assert errors[0] < 1e-5 and errors[1] > 3e-4
 
 
 @pytest.mark.parametrize('scenario', [{}, {'damping': 0.05, 'armature': 0.01}])

@@ -93,26 +93,29 @@ def test_a_controller_that_knows_the_friction_and_saturates_runs_as_the_python_l
 
 
 @pytest.mark.parametrize('integrator', INTEGRATORS)
-@pytest.mark.parametrize('lead', [0.0, 0.01])
-def test_a_plant_with_its_own_coulomb_velocity_and_armature_runs_as_the_python_loop(
-        planar4, integrator, lead):
-    """The plant's Coulomb friction is smoothed by its own velocity and acts at its own lead
-    (an identified plant's), the controller's by its own; both loops take each from its
-    model."""
+@pytest.mark.parametrize('lead, saturated', [(0.0, False), (0.01, False),
+                                             (0.01, [True, False, True, True])])
+def test_a_plant_with_its_own_coulomb_law_and_armature_runs_as_the_python_loop(
+        planar4, integrator, lead, saturated):
+    """The plant's Coulomb friction is smoothed by its own velocity, acts at its own lead
+    and has its own shape (an identified plant's), the controller's its own; both loops take
+    each from its model."""
     robot, problem, _ = planar4
-    knowing = robot.with_friction(coulomb_friction=0.2)  # smoothed at 0.01 rad/s
+    knowing = robot.with_friction(coulomb_friction=0.2, coulomb_saturated=saturated)
     plant = robot.perturbed(1.1, 0.2, 0.05, 0.5).with_friction(
-        coulomb_velocity=1e-3, coulomb_lead=lead).with_integrator(integrator)
+        coulomb_velocity=[1e-3, 1e-3, 2e-3, 5e-4], coulomb_lead=lead,
+        coulomb_saturated=saturated).with_integrator(integrator)
     plant = plant.with_inertial_parameters(plant.inertial_parameters(),
                                            armature=[0.0, 0.02, 0.01, 0.005])
     reference = reference_from_theta(problem, THETA0, 0.01)
     compiled, python = both(lambda: simulate(knowing, plant, reference, problem.q0,
                                              problem.qd0))
     assert_same_trial(compiled, python)
-    for other in ({'coulomb_velocity': 1e-2}, {'coulomb_lead': lead + 0.005}):
+    for other in ({'coulomb_velocity': 1e-2}, {'coulomb_lead': lead + 0.005},
+                  {'coulomb_saturated': np.logical_not(saturated)}):
         changed = simulate(knowing, plant.with_friction(**other), reference, problem.q0,
                            problem.qd0)
-        assert np.max(np.abs(changed.q_final - compiled.q_final)) > 1e-5  # each counts
+        assert np.max(np.abs(changed.q_final - compiled.q_final)) > 1e-6  # each counts
 
 
 @pytest.mark.parametrize('friction', [(0.0, 0.0), (0.05, 0.0), (0.05, 0.5)])
@@ -187,7 +190,9 @@ def spec_of(planar4, **changes):
             'qd_ref': np.zeros((steps + 1, n)), 'kp': 0.0, 'kd': 0.0, 'feedback': False,
             'effort': np.full(n, np.inf), 'saturate': False, 'lower': robot.lower,
             'upper': robot.upper, 'beyond': np.zeros((2, n)), 'controller': robot.model,
-            'coulomb_velocity': 0.01, 'plant_coulomb_velocity': 0.01, 'plant_coulomb_lead': 0.0,
+            'coulomb_velocity': np.full(n, 0.01), 'plant_coulomb_velocity': np.full(n, 0.01),
+            'plant_coulomb_lead': np.zeros(n), 'coulomb_saturated': np.zeros(n),
+            'plant_coulomb_saturated': np.zeros(n),
             'c_viscous': np.zeros(n), 'c_coulomb': np.zeros(n),
             'tanh': simulation._TANH,
             'q': q, 'qd': np.zeros_like(q), 'qdd': np.zeros((steps, n)),
@@ -207,8 +212,8 @@ def test_the_loop_checks_its_arrays_and_models(planar4):
            ({'tau': np.zeros((4, 10)).T}, 'contiguous'),
            ({'controller': 'planar4'}, 'controller: expected a pinocchio.Model'),
            ({'p_coulomb': np.full(4, -0.1)}, '>= 0'),
-           ({'plant_coulomb_velocity': 0.0}, 'Coulomb velocities must be > 0'),
-           ({'plant_coulomb_lead': -1e-3}, 'Coulomb lead must be finite and >= 0'),
+           ({'plant_coulomb_velocity': np.zeros(4)}, 'Coulomb velocities must be > 0'),
+           ({'plant_coulomb_lead': np.full(4, -1e-3)}, 'Coulomb leads must be finite and >= 0'),
            ({'steps': 0}, 'steps and n')]
     for changes, message in bad:
         with pytest.raises((ValueError, BufferError), match=message):

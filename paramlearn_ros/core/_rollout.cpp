@@ -186,6 +186,47 @@ Vector log_cosh2(const Vector &y) {
 
 bool any_nonzero(const Vector &x) { return (x.array() != 0.0).any(); }
 
+// The shape of each joint's Coulomb friction law c s(y): s = tanh, or for the joints flagged
+// ``saturated`` s = clip(y, -1, 1) (a linear zone, then saturated). Also its derivative
+// (``slope``, from s itself) and the potential whose derivative s is (``potential``:
+// log(e^y + e^-y), or y^2 / 2 inside the linear zone and |y| - 1/2 outside).
+class FrictionShape {
+ public:
+  FrictionShape(const Tanh &tanh, const Vector &saturated)
+      : tanh_(tanh), saturated_(saturated), any_(any_nonzero(saturated)) {}
+
+  Vector operator()(const Vector &y) const {
+    Vector s = tanh_(y);
+    if (any_)
+      for (Eigen::Index j = 0; j < y.size(); ++j)
+        if (saturated_[j] != 0.0) s[j] = std::min(1.0, std::max(-1.0, y[j]));
+    return s;
+  }
+
+  // d (gain c s(y)) / dy * ... : ``stiffness`` times s'(y), given s = s(y).
+  Vector slope(const Vector &stiffness, const Vector &s) const {
+    Vector slope = stiffness - stiffness.cwiseProduct(s).cwiseProduct(s);
+    if (any_)
+      for (Eigen::Index j = 0; j < s.size(); ++j)
+        if (saturated_[j] != 0.0) slope[j] = std::abs(s[j]) < 1.0 ? stiffness[j] : 0.0;
+    return slope;
+  }
+
+  Vector potential(const Vector &y) const {
+    Vector out = log_cosh2(y);
+    if (any_)
+      for (Eigen::Index j = 0; j < y.size(); ++j)
+        if (saturated_[j] != 0.0)
+          out[j] = std::abs(y[j]) <= 1.0 ? 0.5 * y[j] * y[j] : std::abs(y[j]) - 0.5;
+    return out;
+  }
+
+ private:
+  const Tanh &tanh_;
+  const Vector saturated_;
+  const bool any_;
+};
+
 // Pinocchio's algorithms on Eigen::Ref arguments: the instantiations libpinocchio_default
 // holds (extern templates), the very code pin.rnea and pin.aba run; other argument types
 // would instantiate them over the whole joint variant here (a minute of compile time).
@@ -208,31 +249,32 @@ const Vector &nonlinear_effects(const pinocchio::Model &model, pinocchio::Data &
 }
 
 // The plant's acceleration over a step with its Coulomb friction at the velocity the step
-// ends with, ``lead`` [s] further on (simulation's Coulomb step, backward Euler in the friction).
+// ends with, each joint's ``lead`` [s] further on (simulation's Coulomb step, backward Euler
+// in the friction), smoothed at each joint's ``velocity`` [rad/s].
 class CoulombStep {
  public:
-  CoulombStep(const pinocchio::Model &model, const Vector &coulomb, double velocity,
-              double lead, const Tanh &tanh)
+  CoulombStep(const pinocchio::Model &model, const Vector &coulomb, const Vector &velocity,
+              const Vector &lead, const FrictionShape &shape)
       : model_(model), data_(model), stiff_(model), stiff_data_(stiff_),
         armature_(model.armature), coulomb_(coulomb), velocity_(velocity), lead_(lead),
-        largest_(coulomb.maxCoeff()), tanh_(tanh) {}
+        largest_(coulomb.maxCoeff()), shape_(shape) {}
 
   Vector operator()(const Row &q, const Row &qd, const Vector &drive, double h,
                     const Vector *guess) {
-    const double gain = (h + lead_) / velocity_;
-    const Vector stiffness = gain * coulomb_;
+    const Vector gain = (lead_.array() + h).matrix().cwiseQuotient(velocity_);
+    const Vector stiffness = gain.cwiseProduct(coulomb_);
     const Vector holding = nonlinear_effects(model_, data_, q, qd);
     double tolerance = 1e-12 * (drive.cwiseAbs().maxCoeff() + holding.cwiseAbs().maxCoeff() +
                                 largest_);
     tolerance = tolerance * tolerance;
-    const Vector y0 = qd / velocity_;
+    const Vector y0 = qd.cwiseQuotient(velocity_);
     Vector a = guess ? *guess : Vector::Zero(qd.size());
-    Vector t = tanh_(y0 + gain * a);
+    Vector t = shape_(y0 + gain.cwiseProduct(a));
     Vector residual, new_residual;
     double potential = 0.0, new_potential = 0.0;
     bool started = false;
     for (int iteration = 0; iteration < MAX_NEWTON; ++iteration) {
-      const Vector slope = stiffness - stiffness.cwiseProduct(t).cwiseProduct(t);
+      const Vector slope = shape_.slope(stiffness, t);
       stiff_.armature = armature_ + slope;
       const Vector target = forward_dynamics(
           stiff_, stiff_data_, q, qd, drive - coulomb_.cwiseProduct(t) + slope.cwiseProduct(a));
@@ -240,14 +282,14 @@ class CoulombStep {
       double length = 1.0;
       while (true) {
         const Vector torque = inverse_dynamics(model_, data_, q, qd, trial);
-        const Vector y = y0 + gain * trial;
-        t = tanh_(y);
+        const Vector y = y0 + gain.cwiseProduct(trial);
+        t = shape_(y);
         new_residual = torque + coulomb_.cwiseProduct(t) - drive;
         if (dot(new_residual, new_residual) <= tolerance) return trial;
         if (!started) {
           const Vector start = inverse_dynamics(model_, data_, q, qd, a);
-          const Vector y_start = y0 + gain * a;
-          residual = start + coulomb_.cwiseProduct(tanh_(y_start)) - drive;
+          const Vector y_start = y0 + gain.cwiseProduct(a);
+          residual = start + coulomb_.cwiseProduct(shape_(y_start)) - drive;
           potential = merit(a, start, y_start, holding, drive, gain);
           started = true;
         }
@@ -271,17 +313,18 @@ class CoulombStep {
  private:
   // The potential whose gradient in a is the step's residual (plus a constant).
   double merit(const Vector &a, const Vector &torque, const Vector &y, const Vector &holding,
-               const Vector &drive, double gain) const {
-    return dot(a, 0.5 * (torque + holding) - drive) + dot(coulomb_, log_cosh2(y)) / gain;
+               const Vector &drive, const Vector &gain) const {
+    return dot(a, 0.5 * (torque + holding) - drive) +
+           dot(coulomb_.cwiseQuotient(gain), shape_.potential(y));
   }
 
   const pinocchio::Model &model_;
   pinocchio::Data data_;
   pinocchio::Model stiff_;
   pinocchio::Data stiff_data_;
-  const Vector armature_, coulomb_;
-  const double velocity_, lead_, largest_;
-  const Tanh &tanh_;
+  const Vector armature_, coulomb_, velocity_, lead_;
+  const double largest_;
+  const FrictionShape &shape_;
 };
 
 // A MuJoCo model and data (from MjModel._address and MjData._address) and the dof of each
@@ -290,7 +333,7 @@ struct Mujoco {
   mjModel *model;
   mjData *data;
   std::vector<int> dofs;
-  Vector coulomb;
+  Vector coulomb, velocity;  // Coulomb friction [N m] and its smoothing [rad/s]
 };
 
 // What the loop reads and writes, from the spec dict.
@@ -315,32 +358,35 @@ struct Trial {
 };
 
 struct Options {
-  double kp, kd, velocity, plant_velocity, plant_lead, omega;  // Coulomb smoothing [rad/s]:
-                                                               // controller's, plant's; lead [s]
+  double kp, kd, omega;
   bool feedback, saturate;
   long delay;
 };
 
 struct Controller {
-  Controller(const pinocchio::Model &model, const Vector &viscous, const Vector &coulomb)
-      : model(model), data(model), viscous(viscous), coulomb(coulomb),
-        rubs(any_nonzero(viscous)), sticks(any_nonzero(coulomb)) {}
+  Controller(const pinocchio::Model &model, const Vector &viscous, const Vector &coulomb,
+             const Vector &velocity, const Tanh &tanh, const Vector &saturated)
+      : model(model), data(model), viscous(viscous), coulomb(coulomb), velocity(velocity),
+        shape(tanh, saturated), rubs(any_nonzero(viscous)), sticks(any_nonzero(coulomb)) {}
   const pinocchio::Model &model;
   pinocchio::Data data;
-  const Vector viscous, coulomb;
+  const Vector viscous, coulomb, velocity;  // Coulomb smoothing [rad/s]
+  const FrictionShape shape;
   const bool rubs, sticks;
 };
 
 struct Plant {
   Plant(const pinocchio::Model &model, const Vector &viscous, const Vector &coulomb,
-        double velocity, double lead, const Tanh &tanh, bool runge_kutta)
+        const Vector &velocity, const Vector &lead, const Tanh &tanh, const Vector &saturated,
+        bool runge_kutta)
       : model(model), data(model), viscous(viscous), coulomb(coulomb), velocity(velocity),
-        lead(lead), rubs(any_nonzero(viscous)), sticks(any_nonzero(coulomb)),
-        runge_kutta(runge_kutta), step(model, coulomb, velocity, lead, tanh) {}
+        lead(lead), shape(tanh, saturated), rubs(any_nonzero(viscous)),
+        sticks(any_nonzero(coulomb)), runge_kutta(runge_kutta),
+        step(model, coulomb, velocity, lead, shape) {}
   const pinocchio::Model &model;
   pinocchio::Data data;
-  const Vector viscous, coulomb;
-  const double velocity, lead;
+  const Vector viscous, coulomb, velocity, lead;  // Coulomb smoothing [rad/s], lead [s]
+  const FrictionShape shape;
   const bool rubs, sticks, runge_kutta;
   CoulombStep step;
 };
@@ -378,7 +424,6 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
                Py_ssize_t steps) {
   using ConstRow = Eigen::Map<const Vector>;
   const Eigen::Index n = held.size();
-  const double velocity = options.velocity;
   Vector first = trial.qd.row(0), second = first, applied = held;
   Vector raw(n), u(n), tau(n), drive(n), qdd(n), force(n), last(n);
   const Row effort = trial.effort.vector(), lower = trial.lower.vector(),
@@ -412,7 +457,9 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
       u = trial.feedforward.row(k);
     tau = inverse_dynamics(controller.model, controller.data, q_k, qd_k, u);  // eqn 16
     if (controller.rubs) tau = tau + controller.viscous.cwiseProduct(qd_k);
-    if (controller.sticks) tau = tau + controller.coulomb.cwiseProduct(tanh(qd_k / velocity));
+    if (controller.sticks)
+      tau = tau + controller.coulomb.cwiseProduct(
+                      controller.shape(qd_k.cwiseQuotient(controller.velocity)));
     for (Eigen::Index j = 0; j < n; ++j)
       if (std::abs(tau[j]) > effort[j]) saturations[j] += 1.0;
     if (options.saturate) {
@@ -437,7 +484,7 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
     }
     if (mujoco) {
       if (mujoco->coulomb.size())
-        force = tau - mujoco->coulomb.cwiseProduct(tanh(qd / options.plant_velocity));
+        force = tau - mujoco->coulomb.cwiseProduct(tanh(qd.cwiseQuotient(mujoco->velocity)));
       else
         force = tau;
       mjData *data = mujoco->data;
@@ -471,7 +518,9 @@ void integrate(Trial &trial, const Options &options, Controller &controller, Pla
         // Coulomb step (held too: too stiff for an explicit stage)
         if (plant->sticks)
           force = tau - plant->coulomb.cwiseProduct(
-                            tanh((qd + (h + plant->lead) * qdd) / plant->velocity));
+                            plant->shape((qd + (plant->lead.array() + h).matrix()
+                                                    .cwiseProduct(qdd))
+                                             .cwiseQuotient(plant->velocity)));
         else
           force = tau;
         runge_kutta_step(*plant, q, qd, force, h, trial.q.row(k + 1), trial.qd.row(k + 1));
@@ -520,28 +569,32 @@ void run(PyObject *spec) {
   const Py_ssize_t n = integer(item(spec, "n"));
   if (steps < 1 || n < 1) throw std::invalid_argument("steps and n must be >= 1");
   Trial trial(spec, steps, n);
-  const Options options{number(spec, "kp"), number(spec, "kd"),
-                        number(spec, "coulomb_velocity"), number(spec, "plant_coulomb_velocity"),
-                        number(spec, "plant_coulomb_lead"), number(spec, "filter_omega"),
+  const Options options{number(spec, "kp"), number(spec, "kd"), number(spec, "filter_omega"),
                         flag(spec, "feedback"), flag(spec, "saturate"),
                         integer(item(spec, "delay"))};
   if (options.delay < 0) throw std::invalid_argument("delay must be >= 0");
-  if (!(options.velocity > 0 && options.plant_velocity > 0))
+  const Vector c_velocity = vector_of(item(spec, "coulomb_velocity"), "coulomb_velocity", n),
+               p_velocity = vector_of(item(spec, "plant_coulomb_velocity"),
+                                      "plant_coulomb_velocity", n),
+               p_lead = vector_of(item(spec, "plant_coulomb_lead"), "plant_coulomb_lead", n);
+  if (!((c_velocity.array() > 0).all() && (p_velocity.array() > 0).all()))
     throw std::invalid_argument("the Coulomb velocities must be > 0 [rad/s]");
-  if (!(options.plant_lead >= 0 && std::isfinite(options.plant_lead)))
-    throw std::invalid_argument("the plant's Coulomb lead must be finite and >= 0 [s]");
+  if (!((p_lead.array() >= 0).all() && p_lead.allFinite()))
+    throw std::invalid_argument("the plant's Coulomb leads must be finite and >= 0 [s]");
   const pinocchio::Model &c_model = model_of(item(spec, "controller"), "controller");
   if (c_model.nq != n || c_model.nv != n)
     throw std::invalid_argument("the controller must have n joints");
   const Tanh tanh(item(spec, "tanh"));
   Controller controller(c_model, vector_of(item(spec, "c_viscous"), "c_viscous", n),
-                        vector_of(item(spec, "c_coulomb"), "c_coulomb", n));
+                        vector_of(item(spec, "c_coulomb"), "c_coulomb", n), c_velocity, tanh,
+                        vector_of(item(spec, "coulomb_saturated"), "coulomb_saturated", n));
   std::unique_ptr<Plant> plant;
   std::unique_ptr<Mujoco> mujoco;
   PyObject *engine = item(spec, "mujoco");
   if (engine != Py_None) {  // a true_robot.MujocoPlant
     mujoco.reset(new Mujoco{static_cast<mjModel *>(address_of(engine, "model")),
-                            static_cast<mjData *>(address_of(engine, "data")), {}, Vector()});
+                            static_cast<mjData *>(address_of(engine, "data")), {}, Vector(),
+                            p_velocity});
     Owned dofs(PySequence_Fast(Owned(PyObject_GetAttrString(engine, "dofs")).get(),
                                "mujoco: dofs must be a sequence"));
     if (PySequence_Fast_GET_SIZE(dofs.get()) != n)
@@ -563,7 +616,9 @@ void run(PyObject *spec) {
     if ((coulomb.array() < 0).any())
       throw std::invalid_argument("Coulomb friction must be >= 0 [N m]");
     plant.reset(new Plant(p_model, vector_of(item(spec, "p_viscous"), "p_viscous", n),
-                          coulomb, options.plant_velocity, options.plant_lead, tanh,
+                          coulomb, p_velocity, p_lead, tanh,
+                          vector_of(item(spec, "plant_coulomb_saturated"),
+                                    "plant_coulomb_saturated", n),
                           flag(spec, "plant_rk4")));
   }
   std::unique_ptr<Array> encoder_noise, q_meas, qd_meas, lag;

@@ -128,10 +128,10 @@ def _reference_samples(problem, settings, theta, t):
 
 
 def _friction_slope(robot, qd):
-    """d friction / d qd [N m s/rad] per joint: viscous b + Coulomb c/v sech^2(qd/v), v the
-    robot's ``coulomb_velocity``."""
+    """d friction / d qd [N m s/rad] per joint: viscous b + Coulomb c/v s'(qd/v), v the
+    robot's ``coulomb_velocity``, s its ``coulomb_shape``."""
     v = robot.coulomb_velocity
-    return robot.viscous_friction + robot.coulomb_friction / v * (1.0 - np.tanh(qd / v) ** 2)
+    return robot.viscous_friction + robot.coulomb_friction / v * robot.coulomb_slope(qd / v)
 
 
 def _lagged_plant(plant):
@@ -193,13 +193,14 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
             d_applied = a * d_applied + (1.0 - a) * dtau
             torque, dtau = applied, d_applied
         # the plant's Coulomb friction acts at the step's end velocity and its lead l
-        # (backward Euler, as simulation.simulate): M a + n + b qd + c tanh((qd_end + l a) /
-        # v) = tau, differentiated
+        # (backward Euler, as simulation.simulate): M a + n + b qd + c s((qd_end + l a) / v)
+        # = tau, differentiated
         y = (qd[k + 1] + lead * qdd[k]) / plant.coulomb_velocity
-        stiffness = plant.coulomb_friction / plant.coulomb_velocity * (1.0 - np.tanh(y) ** 2)
+        stiffness = plant.coulomb_friction / plant.coulomb_velocity * plant.coulomb_slope(y)
         qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(
             plant.model, plant.data, q[k], qd[k],
-            torque - plant.viscous_friction * qd[k] - plant.coulomb_friction * np.tanh(y))
+            torque - plant.viscous_friction * qd[k]
+            - plant.coulomb_friction * plant.coulomb_shape(y))
         dqdd = np.linalg.solve(
             np.eye(n) + (h + lead) * inverse_mass * stiffness,
             qdd_q @ dq + (qdd_v - inverse_mass * (plant.viscous_friction + stiffness)) @ dqd

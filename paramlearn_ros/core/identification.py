@@ -1,12 +1,13 @@
 """Physically consistent plant identification from trial records, and its validation.
 
 The joint torques are linear in the dynamic parameters,
-``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(tanh((qd + h qdd) / v)) c + diag(qdd) r``,
+``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(tanh((qd + (h + l) qdd) / v)) c + diag(qdd) r``,
 with ``pi`` the 10 inertial parameters per body (Pinocchio's order), ``b``
 viscous [N m s/rad] and ``c`` Coulomb [N m] friction and ``r`` the armature [kg m^2] (the
 reflected rotor inertia of each joint's drive; not of a joint on the fixed base, where it
 is one with the first link's inertia about the joint axis: that link's takes it). The
-Coulomb term is taken at the velocity the integration step ``h`` [s] ends with
+Coulomb term is taken at the velocity the integration step ``h`` [s] ends with (and a lead
+``l`` [s] further on, when a law with one fits better: a soft stick)
 (``Identification(step=h)``), as the simulator's plant has it (simulation.simulate:
 backward Euler in that term); ``h`` is the simulator's
 step, not the record's spacing. On a real robot that velocity is what the encoder
@@ -83,15 +84,19 @@ from scipy.optimize import least_squares, minimize_scalar
 from scipy.interpolate import CubicSpline
 from scipy.signal import lfilter, savgol_coeffs, savgol_filter
 
-from .robot import COULOMB_VELOCITY, INTEGRATORS, RobotModel
+from .robot import INTEGRATORS, RobotModel
 from .true_robot import TrueRobot
 
 _BODY = 10  # inertial parameters per body
 _LOWER = np.tril_indices(4, -1)  # strictly lower entries of E, after the 4 log-diagonals
 LAG_SCALE = 0.05  # [s] the prior's sigma of the torque lag (times prior_scale)
 LAG_CANDIDATES = tuple(0.002 * 1.2 ** k for k in range(21))  # [s] lags regressed, 2-77 ms
-SHARP_COULOMB_VELOCITY = 1e-3  # [rad/s] the second Coulomb smoothing regressed
-TREATMENT_MARGIN = 0.1  # a midpoint or another Coulomb velocity fits this much better
+SHARP_COULOMB_VELOCITY = 1e-3  # [rad/s] a sharper Coulomb smoothing regressed
+SHARPEST_COULOMB_VELOCITY = 1e-4  # [rad/s] and the sharpest
+COULOMB_LEADS = (0.0025, 0.005, 0.0075, 0.01, 0.0125, 0.015, 0.02)  # [s] (a soft stick)
+SATURATED_VELOCITIES = tuple(1e-4 * 1.2 ** k for k in range(35))  # [rad/s] clip's, to 0.05
+TREATMENT_MARGIN = 0.1  # a midpoint or another Coulomb law fits this much better
+ROUNDING = 1e-8  # a fit's gain below this of the torques' sum of squares is rounding
 SIGNALS = ('raw', 'midpoint', 'filtered')  # the treatments of a record (module doc)
 
 
@@ -276,7 +281,8 @@ class Estimate:
     treatment used (one of SIGNALS), ``reason`` (empty when the estimate
     is usable; otherwise the values are the nominal ones), the actuators' first-order
     ``torque_lag`` [s] (one time constant for all joints) and the Coulomb friction's
-    smoothing ``coulomb_velocity`` [rad/s]."""
+    smoothing ``coulomb_velocity`` [rad/s], lead ``coulomb_lead`` [s] and shape
+    ``coulomb_saturated`` per joint (robot.RobotModel.coulomb_shape)."""
 
     inertial: np.ndarray
     viscous: np.ndarray
@@ -284,31 +290,43 @@ class Estimate:
     armature: np.ndarray
     sigma: np.ndarray
     signals: str
-    reason: str = ''
-    torque_lag: float = 0.0
-    coulomb_velocity: float = COULOMB_VELOCITY
+    reason: str
+    torque_lag: float
+    coulomb_velocity: np.ndarray
+    coulomb_lead: np.ndarray
+    coulomb_saturated: np.ndarray
 
 
 class _Normals:
     """Per-joint normal equations of the torque regression: sums of a a^T, a tau_j, tau_j^2
     over samples (a the joint's regressor row), and of qd_j^2 and qdd_j^2; ``independent``
     counts the samples as independent ones (a filter of noise gain g = sum c^2 correlates
-    its output over about 1 / g samples)."""
+    its output over about 1 / g samples). Each joint's Coulomb column (zero in the rows
+    added) has ``laws`` alternatives, one per friction law: their sums with the rows,
+    with themselves and with the torque (:meth:`with_coulomb` puts one in place)."""
 
-    def __init__(self, joints, width):
+    def __init__(self, joints, width, laws=0):
         self.normal = np.zeros((joints, width, width))
         self.moment = np.zeros((joints, width))
         self.energy = np.zeros(joints)
         self.qd_energy = np.zeros(joints)
         self.qdd_energy = np.zeros(joints)
+        self.coulomb_cross = np.zeros((joints, laws, width))
+        self.coulomb_square = np.zeros((joints, laws))
+        self.coulomb_moment = np.zeros((joints, laws))
         self.samples = 0
         self.independent = 0.0
 
-    def add(self, rows, tau, qd, qdd, noise_gain=1.0):
+    def add(self, rows, tau, qd, qdd, noise_gain=1.0, coulomb=None):
         """Add regressor rows (K, n, p) with their torques (K, n), velocities and
-        accelerations (K, n), filtered with the given noise gain (1 unfiltered)."""
+        accelerations (K, n), filtered with the given noise gain (1 unfiltered), and each
+        joint's Coulomb column for each candidate law (K, n, C; None: no candidates)."""
         self.normal += np.einsum('kjp,kjr->jpr', rows, rows)
         self.moment += np.einsum('kjp,kj->jp', rows, tau)
+        if coulomb is not None:
+            self.coulomb_cross += np.einsum('kjc,kjp->jcp', coulomb, rows)
+            self.coulomb_square += np.sum(coulomb ** 2, axis=0)
+            self.coulomb_moment += np.einsum('kjc,kj->jc', coulomb, tau)
         self.energy += np.sum(tau ** 2, axis=0)
         self.qd_energy += np.sum(qd ** 2, axis=0)
         self.qdd_energy += np.sum(qdd ** 2, axis=0)
@@ -321,28 +339,102 @@ class _Normals:
                + self.energy)
         return np.maximum(rss, 0.0) / self.samples
 
+    def least_squares(self):
+        """The linear least squares parameters of all joints' rows (minimum norm where they
+        are not determined, in :class:`_Projection`'s scaling)."""
+        return _Projection(self.normal.sum(axis=0)).solve(self.moment.sum(axis=0))
+
     def relative_misfit(self):
-        """RMS residual of the (barely regularized) linear least squares, referred to
-        unfiltered samples (its variance divided by the noise gain, so that filtering white
-        noise alone does not count as a better fit), relative to the RMS torque: how well
-        these signals fit the regressor at all."""
-        normal, moment = self.normal.sum(axis=0), self.moment.sum(axis=0)
-        ridge = 1e-10 * (np.diag(normal) + np.mean(np.diag(normal)))
-        x = np.linalg.solve(normal + np.diag(ridge), moment)
+        """RMS residual of the :meth:`least_squares`, referred to unfiltered samples (its
+        variance divided by the noise gain, so that filtering white noise alone does not
+        count as a better fit), relative to the RMS torque: how well these signals fit the
+        regressor at all."""
+        x = self.least_squares()
         gain = self.independent / self.samples
         return float(np.sqrt(np.sum(self.residual_variance(x)) / gain
                              / max(np.sum(self.energy) / self.samples, 1e-300)))
+
+    def with_coulomb(self, first, laws):
+        """These normal equations with the Coulomb column of each joint j (column ``first +
+        j``, nonzero in its own rows only) that of its law ``laws[j]``."""
+        chosen = copy.copy(self)
+        joints = np.arange(self.normal.shape[0])
+        columns = first + joints
+        chosen.normal, chosen.moment = self.normal.copy(), self.moment.copy()
+        chosen.normal[joints, columns, :] = self.coulomb_cross[joints, laws]
+        chosen.normal[joints, :, columns] = self.coulomb_cross[joints, laws]
+        chosen.normal[joints, columns, columns] = self.coulomb_square[joints, laws]
+        chosen.moment[joints, columns] = self.coulomb_moment[joints, laws]
+        return chosen
 
     def combined(self, base, weights):
         """These normal equations with the columns after the first ``base`` replaced by one,
         their combination with ``weights`` (the regressor times T^T, T = diag(I, weights))."""
         combined = copy.copy(self)
-        transform = np.zeros((base + 1, self.normal.shape[1]))
-        transform[:base, :base] = np.eye(base)
-        transform[base, base:] = weights
+        transform = _lag_transform(base, weights, self.normal.shape[1])
         combined.normal = transform @ self.normal @ transform.T
         combined.moment = self.moment @ transform.T
         return combined
+
+    def law_fits(self, first, base, weights, laws, joints):
+        """(The residual sum of squares [N^2 m^2] of the :meth:`least_squares` of
+        :meth:`with_coulomb` ``laws`` with the Coulomb columns of ``joints`` (indices) each
+        law in turn, the lag's columns :meth:`combined` by ``weights``; each joint's own
+        residual sum of squares with ``laws``.) One projection for all laws: only those
+        columns change, their fit is the Schur complement's."""
+        chosen = self.with_coulomb(first, laws).combined(base, weights)
+        normal, moment = chosen.normal.sum(axis=0), chosen.moment.sum(axis=0)
+        joints = np.asarray(joints)
+        columns = first + joints
+        others = np.setdiff1d(np.arange(len(moment)), columns)
+        transform = _lag_transform(base, weights, self.normal.shape[1])
+        cross = (self.coulomb_cross[joints] @ transform.T)[..., others]  # (m, laws, p)
+        projection = _Projection(normal[np.ix_(others, others)])
+        r0 = projection.coordinates(moment[others])
+        within = projection.coordinates(cross.reshape(-1, len(others)).T).reshape(
+            len(r0), len(joints), -1)  # (k, m, laws)
+        square = self.coulomb_square[joints].T  # (laws, m)
+        schur = (np.eye(len(joints)) * square[:, :, None]
+                 - np.einsum('kil,kjl->lij', within, within))
+        gain = self.coulomb_moment[joints].T - np.einsum('kil,k->li', within, r0)
+        coefficients = np.einsum('lij,lj->li', np.linalg.pinv(schur, rcond=1e-10), gain)
+        fits = (np.sum(chosen.energy) - r0 @ r0
+                - np.einsum('li,li->l', coefficients, gain))
+        return fits, chosen.residual_variance(chosen.least_squares()) * self.samples
+
+
+class _Projection:
+    """A symmetric positive semi-definite normal matrix N, scaled to a unit diagonal (D^-1 N
+    D^-1 = V diag(l) V^T) and restricted to the eigenvectors of l > 1e-14 max(l): the
+    subspace the data determine. ``root`` (R^T R = N there), ``coordinates(b)`` (r with
+    r^T r = b^T N^+ b, R x = r for N x = b) and ``solve(b)`` (the minimum-norm N^+ b)."""
+
+    def __init__(self, normal):
+        scale = np.sqrt(np.diag(normal))
+        scale[scale == 0] = 1.0
+        eigenvalues, vectors = np.linalg.eigh(normal / np.outer(scale, scale))
+        keep = eigenvalues > 1e-14 * max(eigenvalues[-1], 0.0)
+        self._scale, self._vectors = scale, vectors[:, keep]
+        self._root = np.sqrt(eigenvalues[keep])
+        self.root = (self._vectors * self._root).T * scale
+
+    def coordinates(self, b):
+        """Lambda^-1/2 V^T D^-1 b (a vector, or one column per right-hand side)."""
+        scaled = b / (self._scale if np.ndim(b) == 1 else self._scale[:, None])
+        root = self._root if np.ndim(b) == 1 else self._root[:, None]
+        return (self._vectors.T @ scaled) / root
+
+    def solve(self, b):
+        """N^+ b for a vector b."""
+        return (self._vectors @ (self.coordinates(b) / self._root)) / self._scale
+
+
+def _lag_transform(base, weights, width):
+    """T = diag(I_base, weights) ((base + 1) x width): the lag candidates' columns combined."""
+    transform = np.zeros((base + 1, width))
+    transform[:base, :base] = np.eye(base)
+    transform[base, base:] = weights
+    return transform
 
 
 class Identification:
@@ -355,15 +447,25 @@ class Identification:
     the treatment whose regression fits best (an exact simulation: raw; MuJoCo: midpoint;
     encoder noise: filtered). ``step``
     [s] is the simulator's integration step: Coulomb friction is regressed at the step's
-    end velocity ``qd + step qdd`` (0: at ``qd``), smoothed as ``c tanh(qd / v)`` at each of
-    ``coulomb_velocities`` [rad/s]: the first (the nominal's) unless another fits the
-    regression better by more than TREATMENT_MARGIN (a dry friction sharper than the
-    scenarios', as MuJoCo's friction loss); the plant gets that ``coulomb_velocity``. Data
-    are kept as per-joint normal equations: memory does not grow with the records.
+    end velocity ``qd + step qdd`` (0: at ``qd``) and a lead ``l`` [s] further on, as ``c
+    s((qd + step qdd + l qdd) / v)`` per joint, each joint's law (v, l, s) one of
+    :attr:`coulomb_laws`: the nominal's; s = tanh with each ``v`` of the nominal's and
+    ``coulomb_velocities`` [rad/s]; s = clip(., -1, 1) (a linear zone, then saturated) with
+    each ``v`` of ``saturated_velocities`` [rad/s]; each with each lead of 0 and
+    ``coulomb_leads`` [s]. A lead and a linear zone are a dry friction whose stick is soft:
+    MuJoCo's friction loss is a soft constraint, the force ``clip((qdd + b qd) / R, -c, c)``
+    (``1 / b`` = 9.5 ms, R per joint): no law of the velocity alone fits it (1.8 mm of
+    held-out planar4 prediction error), tanh with a lead nearly (0.6 um on one goal's
+    trials, but 7.8e-4 N m residual where a wrist sticks), clip with a lead to 4e-6 N m.
+    Each joint keeps the nominal's law unless another fits better by TREATMENT_MARGIN
+    (:meth:`_laws`). The plant gets each joint's ``coulomb_velocity``, ``coulomb_lead`` and
+    ``coulomb_saturated``. Data are kept as per-joint normal equations (each joint's
+    Coulomb column once per law): memory does not grow with the records.
     """
 
     def __init__(self, nominal, prior_scale=1.0, smoothing=0.15, step=0.0,
-                 coulomb_velocities=None):
+                 coulomb_velocities=(SHARP_COULOMB_VELOCITY, SHARPEST_COULOMB_VELOCITY),
+                 coulomb_leads=COULOMB_LEADS, saturated_velocities=SATURATED_VELOCITIES):
         if not isinstance(nominal, RobotModel):
             raise ValueError('nominal must be a RobotModel')
         for name, value in (('prior_scale', prior_scale), ('smoothing', smoothing)):
@@ -371,12 +473,23 @@ class Identification:
                 raise ValueError(f'{name} must be positive, got {value!r}')
         if not (np.isfinite(step) and step >= 0):
             raise ValueError(f'step must be finite and >= 0 [s], got {step!r}')
-        velocities = tuple(float(v) for v in (coulomb_velocities or (
-            nominal.coulomb_velocity, SHARP_COULOMB_VELOCITY)))
-        if not all(np.isfinite(v) and v > 0 for v in velocities):
-            raise ValueError(f'coulomb_velocities must be > 0 [rad/s], got '
-                             f'{coulomb_velocities!r}')
-        self.coulomb_velocities = tuple(dict.fromkeys(velocities))  # distinct, in order
+        given = {'coulomb_velocities': coulomb_velocities, 'coulomb_leads': coulomb_leads,
+                 'saturated_velocities': saturated_velocities}
+        for name, values in given.items():
+            if not all(np.isfinite(value) and value > 0 for value in values):
+                raise ValueError(f'{name} must be > 0, got {values!r}')
+        n = nominal.nq
+        laws = [(tuple(nominal.coulomb_velocity), tuple(nominal.coulomb_lead),
+                 tuple(nominal.coulomb_saturated.astype(float)))]
+        shapes = [(tuple(nominal.coulomb_velocity), 0.0)] + [
+            ((float(v),) * n, 0.0) for v in coulomb_velocities] + [
+            ((float(v),) * n, 1.0) for v in saturated_velocities]
+        for velocity, saturated in shapes:
+            laws += [(velocity, (lead,) * n, (saturated,) * n)
+                     for lead in (0.0,) + tuple(float(lead) for lead in coulomb_leads)]
+        laws = list(dict.fromkeys(laws))  # distinct, the nominal's first
+        # (laws, 3, n): per joint the velocity [rad/s], the lead [s], saturated (1) or tanh (0)
+        self.coulomb_laws = np.array(laws)
         self.nominal = nominal
         self.prior_scale, self.smoothing = float(prior_scale), float(smoothing)
         self.step = float(step)
@@ -394,22 +507,23 @@ class Identification:
             if model.parents[j] == 0:
                 self._separable[model.joints[j].idx_v:][:model.joints[j].nv] = 0.0
         self._base = len(parameters) + 3 * nominal.nq  # columns before the lag's
+        self._coulomb_first = len(parameters) + nominal.nq  # the Coulomb columns
         width = self._base + len(LAG_CANDIDATES)
-        self._data = {(signals, v): _Normals(nominal.nq, width)
-                      for signals in (SIGNALS if step > 0 else ('raw', 'filtered'))
-                      for v in self.coulomb_velocities}
+        self._data = {signals: _Normals(nominal.nq, width, len(self.coulomb_laws))
+                      for signals in (SIGNALS if step > 0 else ('raw', 'filtered'))}
         self._cached = self._warm = None
 
-    _STATE = ('normal', 'moment', 'energy', 'qd_energy', 'qdd_energy')
+    _STATE = ('normal', 'moment', 'energy', 'qd_energy', 'qdd_energy', 'coulomb_cross',
+              'coulomb_square', 'coulomb_moment')
 
     def fingerprint(self):
         """A digest of what the accumulated data mean: the nominal robot (joints, inertial
         parameters, friction, armature) and this identification's settings."""
         digest = hashlib.sha256()
-        digest.update(repr((self.nominal.joint_names, self.coulomb_velocities, self.step,
-                            self.prior_scale, self.smoothing, LAG_CANDIDATES,
-                            sorted(self._data))).encode())
-        for values in (self.nominal.inertial_parameters(), self._friction_nominal):
+        digest.update(repr((self.nominal.joint_names, self.step, self.prior_scale,
+                            self.smoothing, LAG_CANDIDATES, sorted(self._data))).encode())
+        for values in (self.nominal.inertial_parameters(), self._friction_nominal,
+                       self.coulomb_laws):
             digest.update(np.ascontiguousarray(values, dtype=float).tobytes())
         return digest.hexdigest()
 
@@ -448,22 +562,32 @@ class Identification:
     @property
     def samples(self):
         """Samples added so far (of the raw records)."""
-        return self._data['raw', self.coulomb_velocities[0]].samples
+        return self._data['raw'].samples
 
-    def rows(self, q, qd, qdd, velocity=None):
-        """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh((qd + step qdd) / v)),
-        diag(qdd)] of one sample (n x (10 n_b + 3 n)); ``v`` the Coulomb ``velocity``
-        [rad/s] (None: the first of ``coulomb_velocities``)."""
+    def rows(self, q, qd, qdd, law=0):
+        """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh((qd + (step + l) qdd) /
+        v)), diag(qdd)] of one sample (n x (10 n_b + 3 n)); ``v`` and ``l`` those of
+        :attr:`coulomb_laws` [``law``] (one per joint), and its shape s."""
         qd, qdd = np.atleast_2d(qd), np.atleast_2d(qdd)
+        coulomb = self._coulomb_columns(qd + self.step * qdd, qdd, [law])[..., 0]
         return self._rows(self.nominal.regressor(q, qd[0], qdd[0])[None], qd, qdd,
-                          qd + self.step * qdd, velocity or self.coulomb_velocities[0])[0]
+                          coulomb)[0]
 
-    def _rows(self, inertial_rows, qd, qdd, end_velocity, velocity):
-        """The rows (K, n, 10 n_b + 3 n) of K samples (rows of qd, qdd, end_velocity) from
-        their inertial rows (K, n, 10 n_b)."""
+    def _coulomb_columns(self, end, qdd, laws):
+        """Each joint's Coulomb column (K, n, len(laws)) for ``laws`` (indices into
+        :attr:`coulomb_laws`) of K samples of the step's end velocity and acceleration."""
+        columns = []
+        for velocity, lead, saturated in self.coulomb_laws[list(laws)]:
+            y = (end + lead * qdd) / velocity
+            columns.append(np.where(saturated != 0, np.clip(y, -1.0, 1.0), np.tanh(y)))
+        return np.stack(columns, axis=2)
+
+    def _rows(self, inertial_rows, qd, qdd, coulomb):
+        """The rows (K, n, 10 n_b + 3 n) of K samples (rows of qd, qdd and of the Coulomb
+        columns ``coulomb``) from their inertial rows (K, n, 10 n_b)."""
         diagonal = np.eye(qd.shape[1])
         return np.concatenate([inertial_rows, qd[:, :, None] * diagonal,
-                               np.tanh(end_velocity / velocity)[:, :, None] * diagonal,
+                               coulomb[:, :, None] * diagonal,
                                (self._separable * qdd)[:, :, None] * diagonal], axis=2)
 
     def add(self, record):
@@ -486,10 +610,10 @@ class Identification:
         for name, (q, qd, qdd, end, tau, rates, gain) in treated.items():
             inertial = np.stack([self.nominal.regressor(*sample)
                                  for sample in zip(q, qd, qdd)])
-            for v in self.coulomb_velocities:
-                rows = np.concatenate([self._rows(inertial, qd, qdd, end, v), rates],
-                                      axis=2)  # and the lag candidates'
-                self._data[name, v].add(rows, tau, qd, qdd, gain)
+            rows = np.concatenate([self._rows(inertial, qd, qdd, np.zeros_like(qd)), rates],
+                                  axis=2)  # and the lag candidates'; the Coulomb columns:
+            self._data[name].add(rows, tau, qd, qdd, gain,
+                                 self._coulomb_columns(end, qdd, range(len(self.coulomb_laws))))
         self._cached = None
 
     def estimate(self):
@@ -517,13 +641,9 @@ class Identification:
         normal = np.einsum('j,jpr->pr', weights, data.normal)[used, used]
         moment = (weights @ data.moment)[used]
         z_start = z_start[used]
-        scale = np.sqrt(np.diag(normal))
-        scale[scale == 0] = 1.0
-        eigenvalues, vectors = np.linalg.eigh(normal / np.outer(scale, scale))
-        keep = eigenvalues > 1e-14 * max(eigenvalues[-1], 0.0)
-        root = np.sqrt(eigenvalues[keep])
-        R = (vectors[:, keep] * root).T * scale  # R^T R = normal on the kept subspace
-        r0 = (vectors[:, keep].T @ (moment / scale)) / root
+        projection = _Projection(normal)
+        R = projection.root  # R^T R = normal on the kept subspace
+        r0 = projection.coordinates(moment)
         split = _BODY * len(self._factors)
         prior_weight = np.concatenate([np.full(split, 1.0 / self.prior_scale),
                                        1.0 / (self.prior_scale * friction_scale)])[used]
@@ -558,13 +678,14 @@ class Identification:
         n = self.nominal.nq
         friction = self._friction_nominal
         return Estimate(self.nominal.inertial_parameters(), friction[:n], friction[n:2 * n],
-                        friction[2 * n:], np.full(n, np.nan), signals, reason,
-                        coulomb_velocity=self.nominal.coulomb_velocity)
+                        friction[2 * n:], np.full(n, np.nan), signals, reason, 0.0,
+                        self.nominal.coulomb_velocity, self.nominal.coulomb_lead,
+                        self.nominal.coulomb_saturated)
 
     def _with_lag(self, data):
-        """(normals, misfit): ``data`` with the lag's rate column of the lag [s] whose
-        regression fits best (relative misfit): the best of LAG_CANDIDATES, refined between
-        its neighbours (:func:`_lag_weights` interpolates the columns)."""
+        """(normals, misfit, lag weights): ``data`` with the lag's rate column of the lag
+        [s] whose regression fits best (relative misfit): the best of LAG_CANDIDATES, refined
+        between its neighbours (:func:`_lag_weights` interpolates the columns)."""
         def misfit(log_lag):
             return data.combined(self._base, _lag_weights(np.exp(log_lag))).relative_misfit()
 
@@ -575,31 +696,66 @@ class Identification:
                                                   logs[min(k + 1, len(logs) - 1)]),
                                   method='bounded', options={'xatol': 1e-4})
         log_lag, fit = (refined.x, refined.fun) if refined.fun < grid[k] else (logs[k], grid[k])
-        return data.combined(self._base, _lag_weights(np.exp(log_lag))), fit
+        weights = _lag_weights(np.exp(log_lag))
+        return data.combined(self._base, weights), fit, weights
 
     def _treatment(self):
-        """(signals, Coulomb velocity, normals with the best lag column) the estimate uses:
-        those whose regression fits best, raw or filtered at the first velocity unless
-        another (the midpoint, another velocity) fits better by more than TREATMENT_MARGIN
-        (relative misfit)."""
-        fits = {key: self._with_lag(data) for key, data in self._data.items()}
-        misfit = {key: fit for key, (_, fit) in fits.items()}
-        first = self.coulomb_velocities[0]
-        usual = min([key for key in misfit if key[1] == first and key[0] != 'midpoint'],
-                    key=misfit.get)
+        """(signals, each joint's Coulomb velocity [rad/s], lead [s] and shape (saturated:
+        True), normals with those
+        laws and the best lag column) the estimate uses: per treatment, each joint's law
+        (:meth:`_laws`, with the treatment's lag at the nominal laws); the treatment whose
+        regression then fits best (relative misfit), raw or filtered unless the midpoint fits
+        better by more than TREATMENT_MARGIN; its lag searched anew with those laws."""
+        first, nominal = self._coulomb_first, np.zeros(self.nominal.nq, dtype=int)
+        laws, misfit = {}, {}
+        for signals, data in self._data.items():
+            weights = self._with_lag(data.with_coulomb(first, nominal))[2]
+            laws[signals] = self._laws(data, weights)
+            misfit[signals] = data.with_coulomb(first, laws[signals]).combined(
+                self._base, weights).relative_misfit()
+        usual = min([signals for signals in misfit if signals != 'midpoint'], key=misfit.get)
         best = min(misfit, key=misfit.get)
-        key = best if misfit[best] < (1.0 - TREATMENT_MARGIN) * misfit[usual] else usual
-        return (*key, fits[key][0])
+        signals = best if misfit[best] < (1.0 - TREATMENT_MARGIN) * misfit[usual] else usual
+        chosen = laws[signals]
+        normals = self._with_lag(self._data[signals].with_coulomb(first, chosen))[0]
+        velocity, lead, saturated = self.coulomb_laws[chosen, :, np.arange(len(chosen))].T
+        return signals, (velocity, lead, saturated != 0), normals
+
+    def _laws(self, data, weights):
+        """Each joint's Coulomb law (indices into :attr:`coulomb_laws`): first one law for
+        all joints, the nominal's unless another fits better by TREATMENT_MARGIN (relative
+        misfit); then joint by joint, twice over the joints, another law where it fits better
+        by that margin (the joint's RMS residual that much lower, were the whole gain in the
+        regression its own), each gain more than ROUNDING of the torques' sum of squares. A
+        joint alone first would be misled by the others' wrong laws."""
+        first, base, n = self._coulomb_first, self._base, self.nominal.nq
+        laws = np.zeros(n, dtype=int)
+        enough = 1.0 - (1.0 - TREATMENT_MARGIN) ** 2  # of a residual sum of squares
+        fits, _ = data.law_fits(first, base, weights, laws, np.arange(n))
+        best = int(np.argmin(fits))
+        if fits[0] - fits[best] > max(enough * fits[0], ROUNDING * np.sum(data.energy)):
+            laws[:] = best
+        for _ in range(2):
+            changed = False
+            for joint in range(n):
+                fits, own = data.law_fits(first, base, weights, laws, [joint])
+                law = int(np.argmin(fits))
+                gain = fits[laws[joint]] - fits[law]
+                if gain > max(enough * own[joint], ROUNDING * np.sum(data.energy)):
+                    laws[joint], changed = law, True
+            if not changed:
+                break
+        return laws
 
     def _estimate(self, rounds=4):
         """Empirical Bayes: MAP for the joint weights, weights from the MAP's residuals."""
         n, signals = self.nominal.nq, 'raw'
         if not all(np.all(np.isfinite(array)) for data in self._data.values()
-                   for array in (data.normal, data.moment, data.energy)):
+                   for array in (data.normal, data.moment, data.energy, data.coulomb_cross)):
             return self._nominal_estimate(signals, 'identification failed: the regression '
                                                    'sums overflow (records out of range)')
         try:
-            signals, velocity, data = self._treatment()
+            signals, (velocity, lead, saturated), data = self._treatment()
             tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
             qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
             qdd_rms = np.maximum(np.sqrt(data.qdd_energy / data.samples), 1e-6)
@@ -627,15 +783,15 @@ class Identification:
         slow = (qd_rms < velocity) & (self.step * viscous > self._inertia)
         return Estimate(x[:split], np.where(slow, 0.0, viscous),
                         np.where(slow, coulomb + velocity * viscous, coulomb),
-                        armature, np.sqrt(variance + floor), signals,
-                        torque_lag=max(float(x[-1]), 0.0), coulomb_velocity=velocity)
+                        armature, np.sqrt(variance + floor), signals, '',
+                        max(float(x[-1]), 0.0), velocity, lead, saturated)
 
     def model(self):
         """The identified plant as a RobotModel (the nominal one when identification fails)."""
         estimate = self.estimate()
         return self.nominal.with_inertial_parameters(
             estimate.inertial, estimate.viscous, estimate.coulomb, estimate.armature,
-            estimate.coulomb_velocity)
+            estimate.coulomb_velocity, estimate.coulomb_lead, estimate.coulomb_saturated)
 
     def predictor(self, integrator=INTEGRATORS[0]):
         """The identified robot as the closed loop is simulated on: :meth:`model` integrated

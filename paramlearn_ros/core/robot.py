@@ -56,8 +56,9 @@ class RobotModel:
         self.velocity_limit = np.array(model.velocityLimit, dtype=float)
         self.viscous_friction = np.zeros(model.nv)
         self.coulomb_friction = np.zeros(model.nv)
-        self.coulomb_velocity = COULOMB_VELOCITY  # [rad/s] its smoothing
-        self.coulomb_lead = 0.0  # [s] as a plant: how far ahead its Coulomb friction acts
+        self.coulomb_velocity = np.full(model.nv, COULOMB_VELOCITY)  # [rad/s] its smoothing
+        self.coulomb_lead = np.zeros(model.nv)  # [s] as a plant: how far ahead it acts
+        self.coulomb_saturated = np.zeros(model.nv, dtype=bool)  # clip, not tanh (below)
         self.integrator = INTEGRATORS[0]  # as a plant (INTEGRATORS)
         self.urdf, self.locked_joints = None, {}  # the source of from_urdf, for other engines
 
@@ -138,10 +139,23 @@ class RobotModel:
 
     def friction_torque(self, qd):
         """Joint friction [N m] at velocities qd [rad/s]: viscous b qd plus Coulomb
-        c tanh(qd / v), v = :attr:`coulomb_velocity`."""
+        c s(qd / v), v = :attr:`coulomb_velocity` (:meth:`coulomb_shape` s)."""
         qd = np.asarray(qd, dtype=float)
         return (self.viscous_friction * qd
-                + self.coulomb_friction * np.tanh(qd / self.coulomb_velocity))
+                + self.coulomb_friction * self.coulomb_shape(qd / self.coulomb_velocity))
+
+    def coulomb_shape(self, y):
+        """s(y) of each joint's Coulomb friction c s(y): tanh, or clip(y, -1, 1) where
+        :attr:`coulomb_saturated` (a linear zone, then saturated: a soft stick as MuJoCo's
+        friction loss has it)."""
+        y = np.asarray(y, dtype=float)
+        return np.where(self.coulomb_saturated, np.clip(y, -1.0, 1.0), np.tanh(y))
+
+    def coulomb_slope(self, y):
+        """ds/dy of :meth:`coulomb_shape` at y."""
+        y = np.asarray(y, dtype=float)
+        return np.where(self.coulomb_saturated, (np.abs(y) < 1.0).astype(float),
+                        1.0 - np.tanh(y) ** 2)
 
     def inverse_dynamics(self, q, qd, qdd):
         """tau = M(q) qdd + n(q, qd) + friction [N m] (eqn 2 with the paper's sign of n)."""
@@ -172,25 +186,30 @@ class RobotModel:
         return vector
 
     def with_friction(self, viscous_friction=None, coulomb_friction=None,
-                      coulomb_velocity=None, coulomb_lead=None):
-        """A copy with viscous [N m s/rad] and Coulomb [N m] friction (scalars or one per
-        joint), the Coulomb smoothing velocity [rad/s] and lead [s] (simulation.simulate's
-        Coulomb step); None keeps this model's."""
+                      coulomb_velocity=None, coulomb_lead=None, coulomb_saturated=None):
+        """A copy with viscous [N m s/rad] and Coulomb [N m] friction, the Coulomb smoothing
+        velocity [rad/s], lead [s] (simulation.simulate's Coulomb step) and shape
+        (:meth:`coulomb_shape`), each a scalar or one per joint; None keeps this model's."""
         return self._copy(self.model, viscous_friction, coulomb_friction, coulomb_velocity,
-                          coulomb_lead)
+                          coulomb_lead, coulomb_saturated)
 
     def _copy(self, model, viscous_friction, coulomb_friction, coulomb_velocity=None,
-              coulomb_lead=None):
+              coulomb_lead=None, coulomb_saturated=None):
         """This robot on the Pinocchio ``model`` with the given friction (None keeps)."""
         robot = RobotModel(model, self.tip_frame, self.task_axes, name=self.name)
         robot.urdf, robot.locked_joints = self.urdf, dict(self.locked_joints)
-        velocity = self.coulomb_velocity if coulomb_velocity is None else coulomb_velocity
-        if not (np.isfinite(velocity) and velocity > 0):
+        velocity = self._joint_vector('coulomb_velocity', self.coulomb_velocity
+                                      if coulomb_velocity is None else coulomb_velocity)
+        if np.any(velocity <= 0):
             raise ValueError(f'coulomb_velocity must be > 0 [rad/s], got {coulomb_velocity!r}')
-        lead = self.coulomb_lead if coulomb_lead is None else coulomb_lead
-        if not (np.isfinite(lead) and lead >= 0):
+        lead = self._joint_vector('coulomb_lead', self.coulomb_lead
+                                  if coulomb_lead is None else coulomb_lead)
+        if np.any(lead < 0):
             raise ValueError(f'coulomb_lead must be >= 0 [s], got {coulomb_lead!r}')
-        robot.coulomb_velocity, robot.coulomb_lead = float(velocity), float(lead)
+        robot.coulomb_velocity, robot.coulomb_lead = velocity, lead
+        robot.coulomb_saturated = np.array(np.broadcast_to(
+            self.coulomb_saturated if coulomb_saturated is None else coulomb_saturated,
+            (self.nq,)), dtype=bool)
         robot.integrator = self.integrator
         robot.viscous_friction = (self.viscous_friction.copy() if viscous_friction is None
                                   else self._joint_vector('viscous_friction', viscous_friction))
@@ -259,10 +278,10 @@ class RobotModel:
 
     def with_inertial_parameters(self, parameters, viscous_friction=None,
                                  coulomb_friction=None, armature=None, coulomb_velocity=None,
-                                 coulomb_lead=None):
+                                 coulomb_lead=None, coulomb_saturated=None):
         """A copy with the inertial parameters ``pi`` (10 per body) and optional friction
-        (viscous [N m s/rad], Coulomb [N m]) and armature [kg m^2] per joint and Coulomb
-        smoothing velocity [rad/s] and lead [s] (None keeps this model's)."""
+        (viscous [N m s/rad], Coulomb [N m]), armature [kg m^2] and Coulomb smoothing
+        velocity [rad/s], lead [s] and shape per joint (None keeps this model's)."""
         parameters = np.asarray(parameters, dtype=float)
         if parameters.shape != (10 * (self.model.njoints - 1),):
             raise ValueError('need 10 inertial parameters per body')
@@ -274,4 +293,4 @@ class RobotModel:
             if np.any(model.armature < 0):
                 raise ValueError(f'armature must be >= 0 [kg m^2], got {armature!r}')
         return self._copy(model, viscous_friction, coulomb_friction, coulomb_velocity,
-                          coulomb_lead)
+                          coulomb_lead, coulomb_saturated)
