@@ -804,13 +804,15 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
 
 def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, notes):
     """The first trial's theta: the nominal optimum ``theta`` re-planned on the memory's
-    predictor and aim offset when it has either (a plan predicted within ``tolerance`` of
-    the aim will do; failing that, the one predicted nearest the aim, if nearer than
-    ``theta``: the trials correct the rest); ``theta`` itself when that fails. On
-    the identified plant the plan iterates from the theta learned for the nearest goal
-    first (it reaches that goal on the robot: near the new one, the linearisation holds
-    where the nominal optimum's, far from it on a robot with stiction, may not), then from
-    ``theta``."""
+    predictor and aim offset when it has either; ``theta`` itself when that fails. On the
+    identified plant the plan iterates from the theta learned for the nearest goal first
+    (it reaches that goal on the robot: near the new one, the linearisation holds where the
+    nominal optimum's, far from it on a robot with stiction, may not), then from ``theta``.
+    Where no plan reaches the aim (to 0.01 ``tolerance``: a steep friction law can make the
+    J_c iterates cycle at millimetres), the one predicted nearest to it is moved onto it by
+    minimum-norm steps on the identified closed loop (:func:`_local_plan`: the least change
+    of a near-optimal plan); failing that it is taken if it is predicted nearer the aim
+    than ``theta`` (the trials correct the rest)."""
     aim = problem.goal + memory.offset(problem.goal)
     if memory.plant is None and not np.any(aim != problem.goal):
         return theta
@@ -821,18 +823,33 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
             accept = max(tolerance, float(np.linalg.norm(memory.predict(problem, theta) - aim)))
         except NUMERICAL_ERRORS:
             pass
-    starts = [theta] if nearest is None else [nearest, theta]
-    for accept_error, start in [(tolerance, start) for start in starts] + (
-            [(accept, starts[0])] if accept > tolerance else []):
+    closest, reason = None, ''
+    for start in [theta] if nearest is None else [nearest, theta]:
         try:
             planned, iterations, reason = _plan_for_aim(problem, criterion, memory, aim,
-                                                        start, seeds, tolerance, accept_error)
+                                                        start, seeds, tolerance, np.inf)
             session.result.model_iterations += iterations
-        except NUMERICAL_ERRORS as error:
-            planned, reason = None, str(error)
-        if planned is not None:
+            if planned is None:
+                continue
+            error = float(np.linalg.norm(memory.predict(problem, planned) - aim))
+        except NUMERICAL_ERRORS as failure:
+            reason = str(failure)
+            continue
+        if error < 0.01 * tolerance:
             return planned
-    notes.append(f'trial 1 is the nominal optimum: {reason}')
+        if closest is None or error < closest[0]:
+            closest = (error, planned)
+    if closest is not None and memory.plant is not None:
+        try:
+            polished, iterations = _local_plan(problem, memory, closest[1], aim, tolerance)
+            session.result.model_iterations += iterations
+        except NUMERICAL_ERRORS:
+            polished = None
+        if polished is not None:
+            return polished
+    if closest is not None and closest[0] < accept:
+        return closest[1]
+    notes.append(f'trial 1 is the nominal optimum: {reason or "no plan nearer the aim"}')
     return theta
 
 
