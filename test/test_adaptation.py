@@ -66,18 +66,18 @@ def test_settings_are_checked():
         ControllerSettings('planar4')
 
 
-@pytest.mark.parametrize('coulomb, velocity, lead, lag', [
-    (0.0, 0.01, 0.0, 0.0), (0.5, 0.01, 0.0, 0.0), (0.5, 1e-3, 0.0, 0.0), (0.5, 1e-3, 0.01, 0.0),
-    (0.0, 0.01, 0.0, 0.01)])
+@pytest.mark.parametrize('coulomb, velocity, lead, saturated, lag', [
+    (0.0, 0.01, 0.0, False, 0.0), (0.5, 0.01, 0.0, False, 0.0), (0.5, 1e-3, 0.0, False, 0.0),
+    (0.5, 1e-3, 0.01, False, 0.0), (0.5, 0.1, 0.01, True, 0.0), (0.0, 0.01, 0.0, False, 0.01)])
 def test_closed_loop_sensitivity_matches_central_differences(scenarios, coulomb, velocity,
-                                                             lead, lag):
+                                                             lead, saturated, lag):
     setup = paper_setup()
     problem = setup.problem(GOAL)
     settings = ControllerSettings(setup.robot, dt=2e-3, kp=30.0, kd=8.0, period=0.02)
     plant = setup.robot.perturbed(**scenarios['severe'])
-    if coulomb:  # the plant's implicit Coulomb step (its velocity and lead), differentiated
+    if coulomb:  # the plant's implicit Coulomb step (its law), differentiated
         plant = plant.perturbed(coulomb_friction=coulomb).with_friction(
-            coulomb_velocity=velocity, coulomb_lead=lead)
+            coulomb_velocity=velocity, coulomb_lead=lead, coulomb_saturated=saturated)
     if lag:  # the actuators' first-order lag, differentiated
         plant = TrueRobot(plant, {'torque_lag': lag})
     theta = 0.5 * THETA0
