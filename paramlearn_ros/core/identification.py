@@ -490,6 +490,8 @@ class Identification:
         laws = list(dict.fromkeys(laws))  # distinct, the nominal's first
         # (laws, 3, n): per joint the velocity [rad/s], the lead [s], saturated (1) or tanh (0)
         self.coulomb_laws = np.array(laws)
+        self._velocity_laws = np.array([not np.any(lead) and not np.any(saturated)
+                                        for _, lead, saturated in laws])  # tanh(qd_end / v)
         self.nominal = nominal
         self.prior_scale, self.smoothing = float(prior_scale), float(smoothing)
         self.step = float(step)
@@ -710,7 +712,7 @@ class Identification:
         laws, misfit = {}, {}
         for signals, data in self._data.items():
             weights = self._with_lag(data.with_coulomb(first, nominal))[2]
-            laws[signals] = self._laws(data, weights)
+            laws[signals] = self._laws(data, weights, signals == 'filtered')
             misfit[signals] = data.with_coulomb(first, laws[signals]).combined(
                 self._base, weights).relative_misfit()
         usual = min([signals for signals in misfit if signals != 'midpoint'], key=misfit.get)
@@ -721,21 +723,27 @@ class Identification:
         velocity, lead, saturated = self.coulomb_laws[chosen, :, np.arange(len(chosen))].T
         return signals, (velocity, lead, saturated != 0), normals
 
-    def _laws(self, data, weights):
+    def _laws(self, data, weights, filtered=False):
         """Each joint's Coulomb law (indices into :attr:`coulomb_laws`): first one law for
         all joints, the nominal's unless another fits better by TREATMENT_MARGIN (relative
         misfit); then joint by joint, twice over the joints, another law where it fits better
         by that margin (the joint's RMS residual that much lower, were the whole gain in the
         regression its own), each gain more than ROUNDING of the torques' sum of squares. A
-        joint alone first would be misled by the others' wrong laws."""
+        joint alone first would be misled by the others' wrong laws. ``filtered`` signals
+        smooth the friction's sign change, which a softer law than the robot's then fits
+        (planar4 and Panda with encoder noise: a clip over 0.03 rad/s and a 20 ms lead for
+        the scenarios' tanh(qd / 0.01)): there only the nominal's and ``coulomb_velocities``'
+        tanh laws without a lead are tried, for all joints at once."""
         first, base, n = self._coulomb_first, self._base, self.nominal.nq
         laws = np.zeros(n, dtype=int)
         enough = 1.0 - (1.0 - TREATMENT_MARGIN) ** 2  # of a residual sum of squares
         fits, _ = data.law_fits(first, base, weights, laws, np.arange(n))
+        if filtered:
+            fits = np.where(self._velocity_laws, fits, np.inf)
         best = int(np.argmin(fits))
         if fits[0] - fits[best] > max(enough * fits[0], ROUNDING * np.sum(data.energy)):
             laws[:] = best
-        for _ in range(2):
+        for _ in range(0 if filtered else 2):
             changed = False
             for joint in range(n):
                 fits, own = data.law_fits(first, base, weights, laws, [joint])
