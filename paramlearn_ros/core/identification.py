@@ -1,14 +1,15 @@
 """Physically consistent plant identification from trial records, and its validation.
 
 The joint torques are linear in the dynamic parameters,
-``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(tanh((qd + (h + l) qdd) / v)) c + diag(qdd) r``,
+``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(s((qd + (h + l) qdd) / v)) c + diag(qdd) r``,
 with ``pi`` the 10 inertial parameters per body (Pinocchio's order), ``b``
 viscous [N m s/rad] and ``c`` Coulomb [N m] friction and ``r`` the armature [kg m^2] (the
 reflected rotor inertia of each joint's drive; not of a joint on the fixed base, where it
 is one with the first link's inertia about the joint axis: that link's takes it). The
 Coulomb term is taken at the velocity the integration step ``h`` [s] ends with (and a lead
-``l`` [s] further on, when a law with one fits better: a soft stick)
-(``Identification(step=h)``), as the simulator's plant has it (simulation.simulate:
+``l`` [s] further on, and ``s`` tanh or clip, per joint: the law that fits,
+:class:`Identification`) (``Identification(step=h)``), as the simulator's plant has it
+(simulation.simulate:
 backward Euler in that term); ``h`` is the simulator's
 step, not the record's spacing. On a real robot that velocity is what the encoder
 difference over the step gives; with filtered signals the form is the same (the filtered

@@ -217,10 +217,11 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     A RobotModel plant steps ``q += h qd + h^2/2 qdd``, ``qd += h qdd`` with the torque held
     and ``qdd`` from eqn (2) at the step's start (ABA), its viscous friction at ``qd``; with
     Coulomb friction, that term at the step's end velocity, so the record then satisfies
-    ``tau_k = M(q_k) qdd_k + n(q_k, qd_k) + b qd_k + c tanh((qd_{k+1} + l qdd_k) / v)``
-    (``v`` its ``coulomb_velocity``, ``l`` its ``coulomb_lead``, 0 unless identified: a
-    friction that acts on the velocity a time ``l`` ahead, as a dry friction whose stick is
-    soft, MuJoCo's friction loss; a MuJoCo plant's Coulomb friction has COULOMB_VELOCITY).
+    ``tau_k = M(q_k) qdd_k + n(q_k, qd_k) + b qd_k + c s((qd_{k+1} + l qdd_k) / v)`` per
+    joint (``v`` its ``coulomb_velocity``, ``l`` its ``coulomb_lead``, 0 unless identified: a
+    friction that acts on the velocity a time ``l`` ahead, and ``s`` its ``coulomb_shape``,
+    tanh or clip: a dry friction whose stick is soft, as MuJoCo's friction loss; a MuJoCo
+    plant's Coulomb friction is tanh at COULOMB_VELOCITY).
     The record's ``qdd`` is the step's acceleration. A RobotModel whose ``integrator`` is
     ``'rk4'`` (a continuous arm under the digital controller) takes a classical Runge-Kutta
     step of the held torque, its viscous friction in each stage, its Coulomb friction that
@@ -231,10 +232,11 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
 
     The Coulomb step solves, with ``drive`` the held torque less the viscous friction,
 
-        M(q) qdd + n(q, qd) + c tanh((qd + (h + l) qdd) / v) = drive   [N m]
+        M(q) qdd + n(q, qd) + c s((qd + (h + l) qdd) / v) = drive   [N m]
 
-    (backward Euler in the friction). Explicitly, the smoothed friction is a damping ``c / v``
-    (50 N m s/rad for 0.5 N m), far too stiff for a 1 ms step on a light joint (``h c / (v M)
+    (backward Euler in the friction; below for s = tanh, clip alike with the potential
+    y^2 / 2 inside its linear zone and |y| - 1/2 outside, and slope 1 or 0). Explicitly,
+    the smoothed friction is a damping ``c / v`` (50 N m s/rad for 0.5 N m), far too stiff for a 1 ms step on a light joint (``h c / (v M)
     > 2``: its velocity flips sign every step); implicitly a joint held by less than ``c``
     stays, creeping at ``v atanh(tau / c)``, and a moving one comes to rest. The equation is
     the gradient of the strictly convex ``1/2 a'Ma - (drive - n)'a + sum(c v / g log cosh((qd
