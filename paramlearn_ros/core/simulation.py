@@ -238,12 +238,13 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     y^2 / 2 inside its linear zone and |y| - 1/2 outside, and slope 1 or 0). Explicitly,
     the smoothed friction is a damping ``c / v`` (50 N m s/rad for 0.5 N m), far too stiff
     for a 1 ms step on a light joint (``h c / (v M) > 2``: its velocity flips sign every
-    step); implicitly a joint held by less than ``c`` stays, creeping at ``v atanh(tau / c)``, and a moving one comes to rest. The equation is
-    the gradient of the strictly convex ``1/2 a'Ma - (drive - n)'a + sum(c v / g log cosh((qd
-    + g a) / v))`` in ``a = qdd``, ``g = h + l``, so Newton's method (Hessian ``M + g diag(c /
-    v sech^2)``, one ABA on a copy of the model whose armature holds ``g c / v sech^2``) with a
-    backtracking line search converges from anywhere; it starts at the last step's ``qdd``
-    and stops at a residual (2-norm) of 1e-12 of the torques, about 2 iterations per step
+    step); implicitly a joint held by less than ``c`` stays, creeping at ``v atanh(tau /
+    c)``, and a moving one comes to rest. The equation is the gradient of the strictly
+    convex ``1/2 a'Ma - (drive - n)'a + sum(c v / g log cosh((qd + g a) / v))`` in ``a =
+    qdd``, ``g = h + l``, so Newton's method (Hessian ``M + g diag(c / v sech^2)``, one ABA
+    on a copy of the model whose armature holds ``g c / v sech^2``) with a backtracking line
+    search converges from anywhere; it starts at the last step's ``qdd`` and stops at a
+    residual (2-norm) of 1e-12 of the torques, about 2 iterations per step
     in trials, up to 16 from random states (FloatingPointError after 50).
     """
     if not (dt > 0 and np.isfinite(dt)):
