@@ -568,9 +568,9 @@ class Identification:
         return self._data['raw'].samples
 
     def rows(self, q, qd, qdd, law=0):
-        """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh((qd + (step + l) qdd) /
-        v)), diag(qdd)] of one sample (n x (10 n_b + 3 n)); ``v`` and ``l`` those of
-        :attr:`coulomb_laws` [``law``] (one per joint), and its shape s."""
+        """The regressor rows [Y(q, qd, qdd), diag(qd), diag(s((qd + (step + l) qdd) / v)),
+        diag(qdd)] of one sample (n x (10 n_b + 3 n)); ``v``, ``l`` and the shape ``s`` (tanh
+        or clip) those of :attr:`coulomb_laws` [``law``] (one per joint)."""
         qd, qdd = np.atleast_2d(qd), np.atleast_2d(qdd)
         coulomb = self._coulomb_columns(qd + self.step * qdd, qdd, [law])[..., 0]
         return self._rows(self.nominal.regressor(q, qd[0], qdd[0])[None], qd, qdd,
