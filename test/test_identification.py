@@ -171,6 +171,31 @@ def test_rows_reproduce_the_plant_torques_with_coulomb_friction(step):
                                plant.inverse_dynamics(q, qd, qdd), atol=1e-10)
 
 
+def test_rows_take_each_coulomb_law_with_its_lead_and_shape():
+    """A law's Coulomb column is c s((qd + (step + l) qdd) / v), s = clip or tanh, per
+    joint, as the plant of that law has it (its friction at the velocity the step ends with
+    and l further on)."""
+    robot = paper_setup().robot
+    identification = Identification(robot, step=1e-3)
+    laws = identification.coulomb_laws
+    coulomb = np.array([0.5, 1.0, 0.2, 2.0])
+    truth = np.concatenate([robot.inertial_parameters(), np.zeros(4), coulomb, np.zeros(4)])
+    rng = np.random.default_rng(4)
+    for law in (0, int(np.flatnonzero((laws[:, 2, 0] == 1) & (laws[:, 1, 0] == 0.01))[0]),
+                int(np.flatnonzero((laws[:, 2, 0] == 0) & (laws[:, 1, 0] == 0.005))[-1])):
+        velocity, lead, saturated = laws[law]
+        shape = np.clip if saturated[0] else (lambda y, *_: np.tanh(y))
+        inside = 0
+        for _ in range(5):
+            q, qd, qdd = rng.normal(size=(3, robot.nq)) * [[1], [1e-4], [1e-2]]
+            y = (qd + (1e-3 + lead) * qdd) / velocity
+            inside += np.sum(np.abs(y) < 1)
+            assert np.allclose(identification.rows(q, qd, qdd, law) @ truth,
+                               robot.inverse_dynamics(q, qd, qdd) + coulomb * shape(y, -1, 1),
+                               atol=1e-10)
+        assert not saturated[0] or 0 < inside < 20  # both sides of a clip's knee tried
+
+
 def test_filter_differentiates_a_cubic_exactly_and_reports_its_noise_gain():
     t = np.arange(0.0, 1.0005, 1e-3)
     a = np.array([[0.3, -1.0], [2.0, 0.5], [-1.5, 1.0], [0.7, -0.4]])  # q = sum a_k t^k
