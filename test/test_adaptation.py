@@ -485,7 +485,8 @@ def test_a_robot_with_rotor_inertia_is_learned_in_two_trials(mild):
 
 def test_the_local_plan_reaches_the_aim_on_the_plant_with_the_least_change(mild):
     """_local_plan: Gauss-Newton steps on the identified closed loop end where it predicts
-    the aim, nearer the trial's theta than the J_c re-plan for the same aim."""
+    the aim, nearer the trial's theta than the J_c re-plan for the same aim in the metric of
+    J_c's local quadratic model."""
     problem, criterion, settings, _, nominal = mild
     memory = RobotMemory(settings)
     true_robot = TrueRobot.from_scenario(settings.controller, {'engine': 'mujoco',
@@ -494,13 +495,15 @@ def test_the_local_plan_reaches_the_aim_on_the_plant_with_the_least_change(mild)
     memory.observe(problem, execute(nominal))
     assert memory.plant is not None, memory.note
     aim = problem.goal + np.array([2e-3, -1e-3])
-    local, iterations = _local_plan(problem, memory, nominal, aim, 1e-4)
+    local, iterations = _local_plan(problem, criterion, memory, nominal, aim, 1e-4)
     assert local is not None and iterations >= 2
     assert np.linalg.norm(memory.predict(problem, local) - aim) < 1e-6
     planned, _, reason = _plan_for_aim(problem, criterion, memory, aim, nominal,
                                        [problem.final_joints(nominal)], 1e-4)
     assert planned is not None, reason
-    assert np.linalg.norm(local - nominal) < np.linalg.norm(planned - nominal)
+    weight = criterion.quadratic_weight(nominal)
+    local_change, planned_change = local - nominal, planned - nominal
+    assert local_change @ weight @ local_change < planned_change @ weight @ planned_change
 
 
 def test_a_failing_local_plan_leaves_the_re_plan(mild, monkeypatch):

@@ -615,8 +615,8 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         local, planned, failures = None, None, []
         try:  # both plans start from the closed loop linearised at theta
             linearised = closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
-            local, iterations = _local_plan(problem, memory, theta, target, tolerance,
-                                            linearised)
+            local, iterations = _local_plan(problem, criterion, memory, theta, target,
+                                            tolerance, linearised)
             session.result.model_iterations += iterations
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the local plan failed ({failure})')
@@ -658,14 +658,18 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     return None, '', reason
 
 
-def _local_plan(problem, memory, theta, aim, tolerance, linearised=None, max_iterations=6):
-    """Minimum-norm Gauss-Newton steps from ``theta`` on the identified closed loop until it
+def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=None,
+                max_iterations=6):
+    """Gauss-Newton steps from ``theta`` on the identified closed loop, of least norm in the
+    metric of ``criterion``'s local quadratic model at ``theta`` (the step that changes the
+    feedforward's J_c least, to second order), until it
     predicts the endpoint ``aim`` [m] to 0.01 ``tolerance`` (``linearised``: the
     closed_loop_sensitivity at ``theta`` if known): (theta, iterations), theta None
     when they do not get there. The path changes least, and with it the residual the aim
     has removed (a J_c re-plan takes another path, whose residual the trials have not
     measured)."""
     settings, plant = memory.settings, memory.plant
+    metric = np.linalg.inv(criterion.quadratic_weight(theta))  # W^-1: min dtheta' W dtheta
     for iteration in range(1, max_iterations + 1):
         run, gain = (linearised if iteration == 1 and linearised is not None
                      else closed_loop_sensitivity(problem, settings, plant, theta))
@@ -673,7 +677,7 @@ def _local_plan(problem, memory, theta, aim, tolerance, linearised=None, max_ite
         if np.linalg.norm(miss) < 0.01 * tolerance:
             return theta, iteration
         H = problem.robot.jacobian(run.q_final) @ gain
-        theta = theta - np.linalg.pinv(H) @ miss
+        theta = theta - metric @ H.T @ np.linalg.lstsq(H @ metric @ H.T, miss, rcond=1e-12)[0]
     return None, max_iterations
 
 
@@ -841,7 +845,8 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
             closest = (error, planned)
     if closest is not None and memory.plant is not None:
         try:
-            polished, iterations = _local_plan(problem, memory, closest[1], aim, tolerance)
+            polished, iterations = _local_plan(problem, criterion, memory, closest[1], aim,
+                                               tolerance)
             session.result.model_iterations += iterations
         except NUMERICAL_ERRORS:
             polished = None
