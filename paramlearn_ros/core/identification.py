@@ -85,7 +85,7 @@ from scipy.optimize import least_squares, minimize_scalar
 from scipy.interpolate import CubicSpline
 from scipy.signal import lfilter, savgol_coeffs, savgol_filter
 
-from .robot import INTEGRATORS, RobotModel
+from .robot import INTEGRATORS, RobotModel, coulomb_shape
 from .true_robot import TrueRobot
 
 _BODY = 10  # inertial parameters per body
@@ -581,8 +581,7 @@ class Identification:
         :attr:`coulomb_laws`) of K samples of the step's end velocity and acceleration."""
         columns = []
         for velocity, lead, saturated in self.coulomb_laws[list(laws)]:
-            y = (end + lead * qdd) / velocity
-            columns.append(np.where(saturated != 0, np.clip(y, -1.0, 1.0), np.tanh(y)))
+            columns.append(coulomb_shape((end + lead * qdd) / velocity, saturated != 0))
         return np.stack(columns, axis=2)
 
     def _rows(self, inertial_rows, qd, qdd, coulomb):

@@ -20,6 +20,13 @@ COULOMB_VELOCITY = 0.01  # [rad/s] smoothing of Coulomb friction, c tanh(qd / CO
 INTEGRATORS = ('euler', 'rk4')
 
 
+def coulomb_shape(y, saturated):
+    """s(y) of a Coulomb friction law c s(y): clip(y, -1, 1) (a linear zone, then saturated:
+    a soft stick, as MuJoCo's friction loss has it) where ``saturated``, else tanh(y)."""
+    y = np.asarray(y, dtype=float)
+    return np.where(saturated, np.clip(y, -1.0, 1.0), np.tanh(y))
+
+
 def _load_urdf(urdf, mesh_dir=None):
     path = Path(urdf)
     if not path.is_file():
@@ -145,11 +152,9 @@ class RobotModel:
                 + self.coulomb_friction * self.coulomb_shape(qd / self.coulomb_velocity))
 
     def coulomb_shape(self, y):
-        """s(y) of each joint's Coulomb friction c s(y): tanh, or clip(y, -1, 1) where
-        :attr:`coulomb_saturated` (a linear zone, then saturated: a soft stick as MuJoCo's
-        friction loss has it)."""
-        y = np.asarray(y, dtype=float)
-        return np.where(self.coulomb_saturated, np.clip(y, -1.0, 1.0), np.tanh(y))
+        """s(y) of each joint's Coulomb friction c s(y) (:func:`coulomb_shape` of its
+        :attr:`coulomb_saturated`)."""
+        return coulomb_shape(y, self.coulomb_saturated)
 
     def coulomb_slope(self, y):
         """ds/dy of :meth:`coulomb_shape` at y."""
