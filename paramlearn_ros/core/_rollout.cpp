@@ -575,12 +575,9 @@ void run(PyObject *spec) {
   if (options.delay < 0) throw std::invalid_argument("delay must be >= 0");
   const Vector c_velocity = vector_of(item(spec, "coulomb_velocity"), "coulomb_velocity", n),
                p_velocity = vector_of(item(spec, "plant_coulomb_velocity"),
-                                      "plant_coulomb_velocity", n),
-               p_lead = vector_of(item(spec, "plant_coulomb_lead"), "plant_coulomb_lead", n);
+                                      "plant_coulomb_velocity", n);
   if (!((c_velocity.array() > 0).all() && (p_velocity.array() > 0).all()))
     throw std::invalid_argument("the Coulomb velocities must be > 0 [rad/s]");
-  if (!((p_lead.array() >= 0).all() && p_lead.allFinite()))
-    throw std::invalid_argument("the plant's Coulomb leads must be finite and >= 0 [s]");
   const pinocchio::Model &c_model = model_of(item(spec, "controller"), "controller");
   if (c_model.nq != n || c_model.nv != n)
     throw std::invalid_argument("the controller must have n joints");
@@ -615,6 +612,9 @@ void run(PyObject *spec) {
     const Vector coulomb = vector_of(item(spec, "p_coulomb"), "p_coulomb", n);
     if ((coulomb.array() < 0).any())
       throw std::invalid_argument("Coulomb friction must be >= 0 [N m]");
+    const Vector p_lead = vector_of(item(spec, "plant_coulomb_lead"), "plant_coulomb_lead", n);
+    if (!((p_lead.array() >= 0).all() && p_lead.allFinite()))
+      throw std::invalid_argument("the plant's Coulomb leads must be finite and >= 0 [s]");
     plant.reset(new Plant(p_model, vector_of(item(spec, "p_viscous"), "p_viscous", n),
                           coulomb, p_velocity, p_lead, tanh,
                           vector_of(item(spec, "plant_coulomb_saturated"),

@@ -276,7 +276,6 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
         'coulomb_velocity': _floats(controller.coulomb_velocity, n),
         'coulomb_saturated': _floats(controller.coulomb_saturated, n),
         'plant_coulomb_velocity': _floats(plant.coulomb_velocity, n),
-        'plant_coulomb_lead': _floats(plant.coulomb_lead, n),
         'tanh': _TANH,
         'c_viscous': _floats(controller.viscous_friction, n),
         'c_coulomb': _floats(controller.coulomb_friction, n),
@@ -300,6 +299,7 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
     if isinstance(plant, RobotModel):
         spec.update(plant=plant.model, mujoco=None, plant_rk4=plant.integrator == 'rk4',
                     p_viscous=_floats(plant.viscous_friction, n),
+                    plant_coulomb_lead=_floats(plant.coulomb_lead, n),
                     plant_coulomb_saturated=_floats(plant.coulomb_saturated, n),
                     p_coulomb=_floats(plant.coulomb_friction, n))
     else:

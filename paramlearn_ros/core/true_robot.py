@@ -275,7 +275,6 @@ class MujocoPlant:
         self._tip = model.body(tip).id
         self.coulomb = np.array(vector['coulomb_friction'], dtype=float)
         self.coulomb_velocity = COULOMB_VELOCITY  # [rad/s] the scenarios' smoothing
-        self.coulomb_lead = 0.0  # [s] (simulation.simulate: at the step's start here)
         self.robot = robot
         self.nq, self.joint_names = robot.nq, robot.joint_names
         self.lower, self.upper = robot.lower, robot.upper
