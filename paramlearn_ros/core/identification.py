@@ -379,13 +379,17 @@ class _Normals:
 
     def law_fits(self, first, base, weights, laws, joints):
         """(The residual sum of squares [N^2 m^2] of the :meth:`least_squares` of
-        :meth:`with_coulomb` ``laws`` with the Coulomb columns of ``joints`` (indices) each
-        law in turn, the lag's columns :meth:`combined` by ``weights``; each joint's own
-        residual sum of squares with ``laws``.) One projection for all laws: only those
-        columns change, their fit is the Schur complement's."""
+        :meth:`with_coulomb` ``laws`` with the Coulomb columns of ``joints`` (indices, which
+        share one law in ``laws``) each law in turn, the lag's columns :meth:`combined` by
+        ``weights``; each joint's own residual sum of squares with ``laws``.) One projection
+        for all laws: only those columns change, their fit is the Schur complement's, and
+        the parameters of ``laws`` follow from it."""
+        joints = np.asarray(joints)
+        law = laws[joints[0]]
+        if np.any(laws[joints] != law):
+            raise ValueError('the joints whose laws are tried must share one law')
         chosen = self.with_coulomb(first, laws).combined(base, weights)
         normal, moment = chosen.normal.sum(axis=0), chosen.moment.sum(axis=0)
-        joints = np.asarray(joints)
         columns = first + joints
         others = np.setdiff1d(np.arange(len(moment)), columns)
         transform = _lag_transform(base, weights, self.normal.shape[1])
@@ -401,7 +405,10 @@ class _Normals:
         coefficients = np.einsum('lij,lj->li', np.linalg.pinv(schur, rcond=1e-10), gain)
         fits = (np.sum(chosen.energy) - r0 @ r0
                 - np.einsum('li,li->l', coefficients, gain))
-        return fits, chosen.residual_variance(chosen.least_squares()) * self.samples
+        x = np.zeros(len(moment))
+        x[columns] = coefficients[law]
+        x[others] = projection.solve(moment[others] - coefficients[law] @ cross[:, law])
+        return fits, chosen.residual_variance(x) * self.samples
 
 
 class _Projection:
