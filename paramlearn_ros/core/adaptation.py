@@ -662,12 +662,11 @@ def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=No
                 max_iterations=6):
     """Gauss-Newton steps from ``theta`` on the identified closed loop, of least norm in the
     metric of ``criterion``'s local quadratic model at ``theta`` (the step that changes the
-    feedforward's J_c least, to second order), until it
-    predicts the endpoint ``aim`` [m] to 0.01 ``tolerance`` (``linearised``: the
-    closed_loop_sensitivity at ``theta`` if known): (theta, iterations), theta None
-    when they do not get there. The path changes least, and with it the residual the aim
-    has removed (a J_c re-plan takes another path, whose residual the trials have not
-    measured)."""
+    feedforward's J_c least, to second order), until it predicts the endpoint ``aim`` [m]
+    to 0.01 ``tolerance`` (``linearised``: the closed_loop_sensitivity at ``theta`` if
+    known): (theta, iterations), theta None when they do not get there. The path changes
+    least, and with it the residual the aim has removed (a J_c re-plan takes another path,
+    whose residual the trials have not measured)."""
     settings, plant = memory.settings, memory.plant
     metric = np.linalg.inv(criterion.quadratic_weight(theta))  # W^-1: min dtheta' W dtheta
     for iteration in range(1, max_iterations + 1):
@@ -814,9 +813,9 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
     nominal optimum's, far from it on a robot with stiction, may not), then from ``theta``.
     Where no plan reaches the aim (to 0.01 ``tolerance``: a steep friction law can make the
     J_c iterates cycle at millimetres), the one predicted nearest to it is moved onto it by
-    minimum-norm steps on the identified closed loop (:func:`_local_plan`: the least change
-    of a near-optimal plan); failing that it is taken if it is predicted nearer the aim
-    than ``theta`` (the trials correct the rest)."""
+    the local plan on the identified closed loop (:func:`_local_plan`: the least change of a
+    near-optimal plan); failing that it is taken if it is predicted nearer the aim than
+    ``theta`` (the trials correct the rest)."""
     aim = problem.goal + memory.offset(problem.goal)
     if memory.plant is None and not np.any(aim != problem.goal):
         return theta

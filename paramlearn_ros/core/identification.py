@@ -710,8 +710,8 @@ class Identification:
 
     def _treatment(self):
         """(signals, each joint's Coulomb velocity [rad/s], lead [s] and shape (saturated:
-        True), normals with those
-        laws and the best lag column) the estimate uses: per treatment, each joint's law
+        True), normals with those laws and the best lag column) the estimate uses: per
+        treatment, each joint's law
         (:meth:`_laws`, with the treatment's lag at the nominal laws); the treatment whose
         regression then fits best (relative misfit), raw or filtered unless the midpoint fits
         better by more than TREATMENT_MARGIN; its lag searched anew with those laws."""
