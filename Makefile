@@ -11,14 +11,24 @@ INTERFACES := paramlearn_interfaces
 INTERFACE_FILES := $(INTERFACES)/package.xml $(INTERFACES)/CMakeLists.txt \
 	$(wildcard $(INTERFACES)/srv/*.srv $(INTERFACES)/action/*.action)
 PREFIX := $(abspath $(VENV))
+CONTROL_MSGS := control_msgs
+CONTROL_MSGS_FILES := $(CONTROL_MSGS)/package.xml $(CONTROL_MSGS)/CMakeLists.txt \
+	$(CONTROL_MSGS)/cmake/wheel_include_dirs.cmake \
+	$(wildcard $(CONTROL_MSGS)/msg/*.msg $(CONTROL_MSGS)/srv/*.srv $(CONTROL_MSGS)/action/*.action)
+# The first prefix of AMENT_PREFIX_PATH, other than the venv, that has a control_msgs (a sourced
+# ROS 2): where there is one, ours is not built, so that it never shadows the real one.
+CONTROL_MSGS_SOURCED = $(shell for prefix in $$(printf '%s' "$$AMENT_PREFIX_PATH" | tr : ' '); do \
+	if [ -d "$$prefix/share/control_msgs" ] && \
+		[ "$$(realpath -m "$$prefix")" != "$$(realpath -m $(PREFIX))" ]; then \
+		echo "$$prefix"; break; fi; done)
 
-.PHONY: demo test lint bench clean interfaces rollout
+.PHONY: demo test lint bench clean interfaces rollout $(CONTROL_MSGS)
 .DEFAULT_GOAL := rollout
 
-# The trial loop in C++ (paramlearn_ros/core/_rollout.cpp, ~10 s), built in place against the
-# Pinocchio, Eigen, boost.python (its converter registry) and MuJoCo of the venv; rebuilt when
-# its source changes or the venv is reinstalled.
-ROLLOUT := paramlearn_ros/core/_rollout.so
+# The trial loop in C++ (paramlearn_ros/core/sim/_rollout.cpp, ~10 s), built in place against
+# the Pinocchio, Eigen, boost.python (its converter registry) and MuJoCo of the venv; rebuilt
+# when its source changes or the venv is reinstalled.
+ROLLOUT := paramlearn_ros/core/sim/_rollout.so
 SITE = $(shell $(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 PYINCLUDE = $(shell $(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["include"])')
 NUMPYINCLUDE = $(shell $(BIN)/python -c 'import numpy; print(numpy.get_include())')
@@ -38,10 +48,11 @@ $(BIN)/python:
 	$(BIN)/pip install --quiet --upgrade pip
 
 $(VENV)/.installed: $(BIN)/python requirements.txt requirements-test.txt requirements-build.txt \
-		setup.py setup.cfg $(INTERFACE_FILES)
+		setup.py setup.cfg $(INTERFACE_FILES) $(CONTROL_MSGS_FILES)
 	$(BIN)/pip install --quiet -r requirements.txt -r requirements-test.txt \
 		-r requirements-build.txt
 	$(MAKE) interfaces
+	$(MAKE) $(CONTROL_MSGS)
 	$(BIN)/pip install --quiet -e '.[robots]'
 	touch $@
 
@@ -57,7 +68,25 @@ interfaces:
 		-j 2 >> build/$(INTERFACES).log 2>&1 || { cat build/$(INTERFACES).log; false; }
 	cmake --install build/$(INTERFACES) >> build/$(INTERFACES).log
 
-$(ROLLOUT): paramlearn_ros/core/_rollout.cpp $(VENV)/.installed
+# control_msgs (the joint trajectory controller's interfaces of ros-controls/control_msgs, Jazzy
+# release, control_msgs/README.md) built the same way into the venv, ~1 min on 2 cores; skipped
+# where a sourced ROS 2 already has control_msgs.
+$(CONTROL_MSGS):
+ifneq ($(CONTROL_MSGS_SOURCED),)
+	@echo "control_msgs: $(CONTROL_MSGS_SOURCED) (AMENT_PREFIX_PATH) has control_msgs;" \
+		"ours is not built (control_msgs/README.md)"
+else
+	rm -rf build/$(CONTROL_MSGS) && mkdir -p build
+	PATH=$(PREFIX)/bin:$$PATH AMENT_PREFIX_PATH=$(PREFIX) cmake -S $(CONTROL_MSGS) \
+		-B build/$(CONTROL_MSGS) -DCMAKE_INSTALL_PREFIX=$(PREFIX) -DCMAKE_PREFIX_PATH=$(PREFIX) \
+		-DPython3_EXECUTABLE=$(PREFIX)/bin/python -DBUILD_TESTING=OFF \
+		> build/$(CONTROL_MSGS).log 2>&1 || { cat build/$(CONTROL_MSGS).log; false; }
+	PATH=$(PREFIX)/bin:$$PATH AMENT_PREFIX_PATH=$(PREFIX) cmake --build build/$(CONTROL_MSGS) \
+		-j 2 >> build/$(CONTROL_MSGS).log 2>&1 || { cat build/$(CONTROL_MSGS).log; false; }
+	cmake --install build/$(CONTROL_MSGS) >> build/$(CONTROL_MSGS).log
+endif
+
+$(ROLLOUT): paramlearn_ros/core/sim/_rollout.cpp $(VENV)/.installed
 	$(CXX) $(ROLLOUT_FLAGS) $< -o $@.tmp $(ROLLOUT_LIBS) && mv $@.tmp $@
 
 rollout: $(ROLLOUT)

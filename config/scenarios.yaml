@@ -1,6 +1,6 @@
 # True-robot scenarios (issues 4 and 7), applied to the simulator's true robot only, never
 # to the learner's model; each key is also a simulator parameter of the same name, and an
-# unknown key or a bad value is an error (paramlearn_ros/core/true_robot.py validates them).
+# unknown key or a bad value is an error (paramlearn_ros/core/sim/true_robot.py validates them).
 #   mass_scale        link masses and inertias times this factor (> 0)
 #   tip_payload       point mass at the tip frame [kg]
 #   viscous_friction  b qd on every joint [N m s/rad] (a scalar or one per joint)

@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 from scipy import special
 
-from paramlearn_ros.core.basis import LAGUERRE_SPAN
-from paramlearn_ros.core.setup_config import (build_setup, config_path, node_parameters,
-                                              resolve_urdf)
+from paramlearn_ros.core.structure.basis import LAGUERRE_SPAN
+from paramlearn_ros.core.config import build_setup, config_path, node_parameters, resolve_urdf
 
 # DESIGN.md §2: the paper's example.
 THETA0 = np.array([-1, -1, -1, 1, 1, 1, -1, -1, -1, 1, 1, 1], dtype=float)

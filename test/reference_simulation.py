@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 import pinocchio as pin
 
-from paramlearn_ros.core import simulation
+from paramlearn_ros.core.sim import simulation
 
 MAX_NEWTON = 50
 

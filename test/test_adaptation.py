@@ -15,8 +15,8 @@ from paramlearn_ros.core.adaptation import (
 from paramlearn_ros.core.identification import Identification, Validation
 from paramlearn_ros.core.learning import (ModelExecutor, estimated_error, learn_optimal,
                                           learn_plain, plain_step, rms_error)
-from paramlearn_ros.core.simulation import reference_from_theta, simulate
-from paramlearn_ros.core.true_robot import TrueRobot, load_scenarios
+from paramlearn_ros.core.sim.simulation import reference_from_theta, simulate
+from paramlearn_ros.core.sim.true_robot import TrueRobot, load_scenarios
 
 GOAL = (2.0, 1.5)
 

@@ -8,12 +8,13 @@ import pytest
 from core_fixtures import (TABLE2_GOALS, numeric_jacobian, paper_setup, planar_jacobian,
                            spatial_setup)
 from paramlearn_ros.cli import bench_compare
-from paramlearn_ros.core.baselines import (
-    TIMINGS, generalized_inverse, interval_cost, jacobian_derivatives, manipulability,
-    manipulability_gradient, resolved_rate, straight_line)
+from paramlearn_ros.core.evaluation.baselines import (TIMINGS, generalized_inverse, interval_cost,
+                                                      jacobian_derivatives, manipulability,
+                                                      manipulability_gradient, resolved_rate,
+                                                      straight_line)
 from paramlearn_ros.cli.main import main
 from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
-from paramlearn_ros.core.problem import make_criterion
+from paramlearn_ros.core.model.problem import make_criterion
 
 RNG = np.random.default_rng(23)
 

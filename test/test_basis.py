@@ -5,8 +5,8 @@ import pytest
 from scipy import integrate
 
 from core_fixtures import numeric_jacobian, reference_basis
-from paramlearn_ros.core.basis import (
-    FAMILIES, LAGUERRE_SPAN, Structure, is_similar, structurally_equal, transform)
+from paramlearn_ros.core.structure.basis import (FAMILIES, LAGUERRE_SPAN, Structure, is_similar,
+                                                 structurally_equal, transform)
 
 T = 1.7
 SIZES = {family: 4 for family in FAMILIES}

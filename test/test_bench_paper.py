@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from paramlearn_ros.cli import bench_paper, plots
-from paramlearn_ros.core.setup_config import build_setup, node_parameters
+from paramlearn_ros.core.config import build_setup, node_parameters
 
 REQUIRED_KEYS = ('goal', 'method', 'trials_feasible', 'trials_optimize', 'trials_total',
                  'model_iterations', 'compute_s', 'cost', 'endpoint_error', 'theta', 't',

@@ -7,7 +7,7 @@ from paramlearn_ros.core.adaptation import ControllerSettings
 from paramlearn_ros.cli.bench_robust import (NOISY_TOLERANCE, TOLERANCE, case_tolerance,
                                              format_summary, optimum_note, plot_trials,
                                              run_method, summarize)
-from paramlearn_ros.core.true_robot import TrueRobot
+from paramlearn_ros.core.sim.true_robot import TrueRobot
 
 
 def test_runs_count_trials_to_the_true_error():

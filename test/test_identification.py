@@ -16,9 +16,9 @@ from paramlearn_ros.core.identification import (
     Identification, _body_parameters, _nominal_factor,
     filtered_signals, inertial_from_pseudo, is_physical, lag_rates, pseudo_inertia, validate)
 from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
-from paramlearn_ros.core.robot import COULOMB_VELOCITY
-from paramlearn_ros.core.simulation import TrialRecord
-from paramlearn_ros.core.true_robot import TrueRobot
+from paramlearn_ros.core.model.robot import COULOMB_VELOCITY
+from paramlearn_ros.core.sim.simulation import TrialRecord
+from paramlearn_ros.core.sim.true_robot import TrueRobot
 
 NOISE = {'encoder_noise': 1e-4, 'torque_noise': 0.01}  # a noisy robot
 MILD = {'mass_scale': 1.1, 'tip_payload': 0.2, 'viscous_friction': 0.05}

@@ -9,7 +9,7 @@ import pytest
 
 from core_fixtures import TABLE2_GOALS, paper_setup
 import paramlearn_ros.core.knowledge as knowledge
-from paramlearn_ros.core.basis import Structure, transform
+from paramlearn_ros.core.structure.basis import Structure, transform
 from paramlearn_ros.core.knowledge import (
     KnowledgeError, KnowledgeStore, LearnedTask, distance, estimate)
 from paramlearn_ros.core.learning import ModelExecutor, learn_optimal

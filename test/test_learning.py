@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from core_fixtures import REFERENCE_COSTS, TABLE2_GOALS, THETA0, paper_setup
-from paramlearn_ros.core.basis import Structure
+from paramlearn_ros.core.structure.basis import Structure
 from paramlearn_ros.core.learning import (
     LinearEndpoint, ModelExecutor, ReducedProblem, TrialResult, feedback_theta, find_feasible,
     identify_structure, learn_optimal, optimize_projection, predicted_path_violation)
-from paramlearn_ros.core.problem import PointToPoint, make_criterion
+from paramlearn_ros.core.model.problem import PointToPoint, make_criterion
 
 GOAL = np.array([2.0, 1.5])
 

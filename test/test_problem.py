@@ -7,9 +7,9 @@ from scipy import integrate
 from core_fixtures import (
     THETA0, THETA0_ENDPOINT, numeric_jacobian, paper_setup, planar_fk, planar_rod_inertia,
     planar4_urdf, urdf_links_and_joints)
-from paramlearn_ros.core.basis import Structure
-from paramlearn_ros.core.problem import (
-    ConstantWeight, InertiaWeight, PointToPoint, make_criterion, perturbation_gradient)
+from paramlearn_ros.core.structure.basis import Structure
+from paramlearn_ros.core.model.problem import (ConstantWeight, InertiaWeight, PointToPoint,
+                                               make_criterion, perturbation_gradient)
 
 GOAL = np.array([2.0, 1.5])
 THETA1 = np.random.default_rng(21).normal(scale=1.5, size=12)

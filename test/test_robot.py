@@ -6,7 +6,7 @@ import pytest
 from core_fixtures import (
     numeric_jacobian, planar4_urdf, planar_fk, planar_jacobian, planar_rod_inertia,
     urdf_links_and_joints)
-from paramlearn_ros.core.robot import RobotModel
+from paramlearn_ros.core.model.robot import RobotModel
 
 RNG = np.random.default_rng(11)
 POSTURES = [np.array([0.45, -0.9, 0.9, -0.9]) * np.pi] + list(RNG.uniform(-3, 3, (4, 4)))

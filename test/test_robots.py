@@ -11,10 +11,10 @@ from scipy.spatial.transform import Rotation
 from core_fixtures import paper_setup, spatial_setup
 from paramlearn_ros.core.learning import (
     PATH_MARGIN, LinearEndpoint, ModelExecutor, _path_violation, learn_optimal)
-from paramlearn_ros.core.problem import PointToPoint, make_criterion
-from paramlearn_ros.core.robot import RobotModel
-from paramlearn_ros.core.setup_config import resolve_urdf
-from paramlearn_ros.core.simulation import reference_from_theta, simulate
+from paramlearn_ros.core.model.problem import PointToPoint, make_criterion
+from paramlearn_ros.core.model.robot import RobotModel
+from paramlearn_ros.core.config import resolve_urdf
+from paramlearn_ros.core.sim.simulation import reference_from_theta, simulate
 
 CONFIGS = {'panda': 'panda.yaml', 'ur5': 'ur5.yaml'}
 GOAL_OFFSET = np.array([0.1, 0.2, -0.1])  # [m] from the start posture's tip

@@ -12,11 +12,11 @@ import pytest
 
 from core_fixtures import THETA0, paper_setup, spatial_setup
 from reference_simulation import reference_loop
-from paramlearn_ros.core import _rollout, simulation
-from paramlearn_ros.core.robot import INTEGRATORS
-from paramlearn_ros.core.setup_config import node_parameters
-from paramlearn_ros.core.simulation import reference_from_theta, simulate
-from paramlearn_ros.core.true_robot import TrueRobot, load_scenarios
+from paramlearn_ros.core.sim import _rollout, simulation
+from paramlearn_ros.core.model.robot import INTEGRATORS
+from paramlearn_ros.core.config import node_parameters
+from paramlearn_ros.core.sim.simulation import reference_from_theta, simulate
+from paramlearn_ros.core.sim.true_robot import TrueRobot, load_scenarios
 
 FIELDS = ('t', 'q', 'qd', 'qdd', 'tau')
 
@@ -228,10 +228,10 @@ def test_without_the_compiled_loop_the_import_says_to_run_make(tmp_path):
     block = ('import sys\n'
              'class Block:\n'
              '    def find_spec(self, name, path=None, target=None):\n'
-             "        if name == 'paramlearn_ros.core._rollout':\n"
+             "        if name == 'paramlearn_ros.core.sim._rollout':\n"
              "            raise ImportError('blocked for the test')\n"
              'sys.meta_path.insert(0, Block())\n'
-             'import paramlearn_ros.core.simulation\n')
+             'import paramlearn_ros.core.sim.simulation\n')
     result = subprocess.run([sys.executable, '-c', block], cwd=tmp_path, env=dict(os.environ),
                             capture_output=True, text=True, timeout=120)
     assert result.returncode != 0

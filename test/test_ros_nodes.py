@@ -30,7 +30,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
-from paramlearn_ros.core.basis import Structure
+from paramlearn_ros.core.structure.basis import Structure
 from paramlearn_ros.nodes import cdr
 from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.nodes.learner_node import LearnerNode
@@ -39,7 +39,7 @@ from paramlearn_ros.nodes.ros_common import (TRIAL_REPLY_QOS, StampSequence, dia
                                              task_point, theta_labels, trajectory_message)
 from paramlearn_ros.nodes.ros_messages import (FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
                                                parse_value)
-from paramlearn_ros.core.simulation import reference_from_theta
+from paramlearn_ros.core.sim.simulation import reference_from_theta
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from ros_fixtures import ByStamp, SimulatorStatus, domain_id, ros_environment, wait_for
 
@@ -423,7 +423,7 @@ def test_learner_shutdown_ends_the_goal_in_hand_promptly(ros):
     executor.add_node(learner)
     assert wait_for(lambda: goal_pub.get_subscription_count() > 0)
     goal_pub.publish(point_message([2.0, 1.5], '', probe.ids.next()))
-    assert wait_for(lambda: learner.replies._waiting)  # planned; waiting for a simulator
+    assert wait_for(lambda: learner.channel.replies._waiting)  # planned; waiting for a simulator
     started = time.monotonic()
     executor.remove_node(learner)
     learner.destroy_node()

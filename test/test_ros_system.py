@@ -26,7 +26,7 @@ from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.cli.commands import System, scenario_parameters
 from paramlearn_ros.core.knowledge import KnowledgeStore, LearnedTask
 from paramlearn_ros.nodes.ros_common import stamp_id, task_point, trajectory_message
-from paramlearn_ros.core.simulation import reference_from_theta
+from paramlearn_ros.core.sim.simulation import reference_from_theta
 from ros_fixtures import ByStamp, SimulatorStatus, ros_environment
 
 CONFIG = 'planar4.yaml'

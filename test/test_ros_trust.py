@@ -23,7 +23,7 @@ from trajectory_msgs.msg import JointTrajectory
 from core_fixtures import THETA0, paper_setup
 from paramlearn_interfaces.srv import StoreTask
 
-from paramlearn_ros.core.basis import Structure
+from paramlearn_ros.core.structure.basis import Structure
 from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.nodes.ros_common import (TRIAL_REPLY_QOS, diagnostic, diagnostic_values,

@@ -16,9 +16,9 @@ from trajectory_msgs.msg import JointTrajectory
 from core_fixtures import THETA0, paper_setup
 from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.nodes.ros_common import StampSequence, stamp_id, trajectory_message
-from paramlearn_ros.core.simulation import reference_from_theta
+from paramlearn_ros.core.sim.simulation import reference_from_theta
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
-from paramlearn_ros.core.true_robot import TrueRobot
+from paramlearn_ros.core.sim.true_robot import TrueRobot
 from ros_fixtures import ByStamp, domain_id, ros_environment, wait_for
 
 OFFSET = 6  # this module's ROS domain offset

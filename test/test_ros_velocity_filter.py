@@ -7,7 +7,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
-from paramlearn_ros.core.simulation import VELOCITY_FILTER
+from paramlearn_ros.core.sim.simulation import VELOCITY_FILTER
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from ros_fixtures import domain_id, ros_environment
 

@@ -5,11 +5,11 @@ import pinocchio as pin
 import pytest
 
 from core_fixtures import THETA0, paper_setup, spatial_setup
-from paramlearn_ros.core.basis import Structure
-from paramlearn_ros.core.problem import PointToPoint
-from paramlearn_ros.core.robot import COULOMB_VELOCITY, RobotModel
-from paramlearn_ros.core.setup_config import node_parameters
-from paramlearn_ros.core.simulation import Reference, reference_from_theta, simulate
+from paramlearn_ros.core.structure.basis import Structure
+from paramlearn_ros.core.model.problem import PointToPoint
+from paramlearn_ros.core.model.robot import COULOMB_VELOCITY, RobotModel
+from paramlearn_ros.core.config import node_parameters
+from paramlearn_ros.core.sim.simulation import Reference, reference_from_theta, simulate
 
 GOAL = np.array([2.0, 1.5])
 

@@ -22,7 +22,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.nodes.learner_node import LearnerNode
-from paramlearn_ros.core.setup_config import config_path
+from paramlearn_ros.core.config import config_path
 from paramlearn_ros.nodes.supervision import Backoff
 from ros_fixtures import ByStamp, ros_environment, wait_for
 

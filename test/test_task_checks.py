@@ -10,7 +10,7 @@ import pytest
 
 import paramlearn_ros.core.knowledge as knowledge
 from core_fixtures import THETA0, paper_setup, planar_fk
-from paramlearn_ros.core.basis import Structure
+from paramlearn_ros.core.structure.basis import Structure
 from paramlearn_ros.core.knowledge import KnowledgeStore, LearnedTask, TaskChecks, check_task
 
 SETUP = paper_setup()

@@ -10,8 +10,9 @@ from core_fixtures import (THETA0, paper_setup, planar4_urdf, planar_fk, planar_
                            spatial_setup, urdf_links_and_joints)
 from reference_simulation import VelocityFilter  # the compiled loop's (test_rollout)
 from paramlearn_ros.core.adaptation import ControllerSettings, SimulatedTrials
-from paramlearn_ros.core.simulation import reference_from_theta, simulate
-from paramlearn_ros.core.true_robot import SCENARIO_KEYS, TrueRobot, check_scenario, load_scenarios
+from paramlearn_ros.core.sim.simulation import reference_from_theta, simulate
+from paramlearn_ros.core.sim.true_robot import (SCENARIO_KEYS, TrueRobot, check_scenario,
+                                                load_scenarios)
 
 GOAL = (2.0, 1.5)
 SCALES = np.array([1.1, 0.9, 1.2, 1.05])

@@ -30,13 +30,13 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..core.baselines import INVERSES, TIMINGS, resolved_rate
-from ..core.basis import Structure
-from ..core.paper_example import NEW_GOAL, PAPER_TOLERANCE, TABLE2_GOALS
+from ..core.evaluation.baselines import INVERSES, TIMINGS, resolved_rate
+from ..core.structure.basis import Structure
+from ..core.evaluation.paper_example import NEW_GOAL, PAPER_TOLERANCE, TABLE2_GOALS
 from ..core.knowledge import KnowledgeStore, LearnedTask, estimate
 from ..core.learning import (ModelExecutor, feedback_theta, find_feasible, identify_structure,
                              learn_optimal, optimize_projection)
-from ..core.setup_config import build_setup, node_parameters, resolve_urdf
+from ..core.config import build_setup, node_parameters, resolve_urdf
 
 PLANAR = 'planar4.yaml'
 SPATIAL = ('panda.yaml', 'ur5.yaml')
@@ -435,7 +435,7 @@ def section_mismatch(options):
     planar4's Table 2 goals and a Panda goal, under each scenario, against plain learning
     and the true-robot optimum. Trials record every 10 ms, as the simulator node does."""
     from ..core.adaptation import ControllerSettings, scenario_report
-    from ..core.true_robot import load_scenarios
+    from ..core.sim.true_robot import load_scenarios
     scenarios = load_scenarios()
     chosen = {name: scenarios[name] for name in (('mild',) if options['quick']
                                                  else ('mild', 'severe'))}

@@ -37,15 +37,15 @@ from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from ..core.basis import Structure
+from ..core.structure.basis import Structure
 from .client import LearnerClient
 from .commands import process_memory_kb, wait_until
 from ..nodes.ros_common import (TRIAL_REPLY_QOS, diagnostic, diagnostic_values,
                                 joint_state_message, point_message, stamp_id, theta_labels,
                                 trajectory_message)
 from ..nodes.ros_messages import FINAL_STATES
-from ..core.setup_config import build_setup, config_path, node_parameters
-from ..core.simulation import reference_from_theta
+from ..core.config import build_setup, config_path, node_parameters
+from ..core.sim.simulation import reference_from_theta
 
 NODES = ('knowledge_store', 'simulator', 'learner')
 PACED_TRIAL_TIMEOUT = 2.0  # [s] the learner's trial_timeout on the paced system

@@ -25,8 +25,8 @@ from .bench_ros import Arrivals, statistics
 from .client import LearnerClient
 from .commands import System
 from ..nodes.ros_common import record_from_message, task_point
-from ..core.setup_config import TASK_PARAMETERS, node_parameters
-from ..core.true_robot import load_scenarios
+from ..core.config import TASK_PARAMETERS, node_parameters
+from ..core.sim.true_robot import load_scenarios
 
 RECORD_PERIOD = 1e-3  # [s] of the executed trajectories in the report
 AXES = ('x', 'y', 'z')

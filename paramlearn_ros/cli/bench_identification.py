@@ -27,8 +27,8 @@ import numpy as np
 from ..core.adaptation import ControllerSettings, SimulatedTrials
 from ..core.identification import Identification
 from ..core.learning import ModelExecutor, learn_optimal
-from ..core.setup_config import build_setup, node_parameters
-from ..core.true_robot import TrueRobot, load_scenarios
+from ..core.config import build_setup, node_parameters
+from ..core.sim.true_robot import TrueRobot, load_scenarios
 
 ARMS = {'planar4': ('planar4.yaml', (2.0, 1.5)), 'panda': ('panda.yaml', None)}
 PANDA_OFFSET = np.array([0.1, 0.2, -0.1])  # [m] goal from the start posture's tip

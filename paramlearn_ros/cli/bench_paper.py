@@ -26,8 +26,9 @@ from . import plots
 from ..core.knowledge import KnowledgeStore, LearnedTask, estimate
 from ..core.learning import (FEASIBLE_METHODS, ModelExecutor, find_feasible, learn_optimal,
                              optimize_projection)
-from ..core.paper_example import FIGURE4_GOAL, NEW_GOAL, PAPER_TOLERANCE, PUBLISHED, TABLE2_GOALS
-from ..core.setup_config import build_setup, node_parameters
+from ..core.evaluation.paper_example import (FIGURE4_GOAL, NEW_GOAL, PAPER_TOLERANCE, PUBLISHED,
+                                             TABLE2_GOALS)
+from ..core.config import build_setup, node_parameters
 
 SAMPLE_PERIOD = 1e-3  # [s] of the sampled feedforward in the JSON
 METHODS = ('paper', 'ours_cold', 'ours_warm')

@@ -33,9 +33,9 @@ from matplotlib.figure import Figure
 from ..core.adaptation import (ControllerSettings, RobotMemory, SimulatedTrials, learn_adaptive,
                                true_optimum)
 from ..core.learning import feedback_theta, find_feasible, learn_plain, optimize_projection
-from ..core.paper_example import NEW_GOAL, TABLE2_GOALS
-from ..core.setup_config import build_setup, node_parameters, resolve_urdf
-from ..core.true_robot import TrueRobot, load_scenarios
+from ..core.evaluation.paper_example import NEW_GOAL, TABLE2_GOALS
+from ..core.config import build_setup, node_parameters, resolve_urdf
+from ..core.sim.true_robot import TrueRobot, load_scenarios
 from .bench_compare import write_report
 
 CASES = ('mild', 'severe', 'coulomb_0.5', 'coulomb_2', 'links_2pct', 'lag_10ms',

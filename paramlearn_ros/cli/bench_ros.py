@@ -50,7 +50,7 @@ from trajectory_msgs.msg import JointTrajectory
 from .client import LearnerClient
 from . import bench_cli, bench_faults
 from .commands import System, process_memory_kb, scenario_parameters
-from ..core.paper_example import TABLE2_GOALS
+from ..core.evaluation.paper_example import TABLE2_GOALS
 from ..core.knowledge import KnowledgeStore, LearnedTask
 from ..core.learning import LinearEndpoint, ReducedProblem, random_final_joints
 from ..nodes.ros_messages import FINAL_STATES
@@ -58,8 +58,8 @@ from ..nodes import cdr
 from ..nodes.ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_values,
                                 message_from_bytes, record_from_bytes, stamp_id,
                                 trajectory_bytes)
-from ..core.setup_config import build_setup, node_parameters
-from ..core.simulation import reference_from_theta
+from ..core.config import build_setup, node_parameters
+from ..core.sim.simulation import reference_from_theta
 
 PARTS = ('round_trip', 'goals', 'demo', 'query', 'load', 'cli', 'faults')
 ENGINES = {'pinocchio': '', 'mujoco': 'mujoco'}  # engine -> scenario of the round trip

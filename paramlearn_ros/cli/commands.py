@@ -18,9 +18,9 @@ import numpy as np
 import yaml
 
 from .client import LearnerClient
-from ..core.paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
-from ..core.setup_config import config_path
-from ..core.true_robot import SCENARIO_KEYS
+from ..core.evaluation.paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
+from ..core.config import config_path
+from ..core.sim.true_robot import SCENARIO_KEYS
 from ..nodes.supervision import PARENT_VARIABLE, Backoff, GoalWatch, set_death_signal
 from ..nodes.dds_profile import use_discovery_profile
 from ..nodes.trial_auth import KEY_VARIABLE, new_key
@@ -57,7 +57,7 @@ def scenario_parameters(name):
     """Simulator parameters of a named true-robot scenario (config/scenarios.yaml)."""
     if not name:
         return {}
-    from ..core.true_robot import load_scenarios  # validates the keys and values
+    from ..core.sim.true_robot import load_scenarios  # validates the keys and values
     scenarios = load_scenarios()
     if name not in scenarios:
         raise ValueError(f'unknown scenario {name!r}; known: {sorted(scenarios)}')
@@ -301,7 +301,7 @@ def run_demo(args):
 def _interpolation(client, config, goal):
     """Where the store's estimate for ``goal`` takes the arm on the model (§3.2.1)."""
     from ..nodes.ros_common import theta_labels
-    from ..core.setup_config import build_setup, node_parameters
+    from ..core.config import build_setup, node_parameters
     setup = build_setup(node_parameters(config, 'learner'))
     found = client.query(goal)
     if found is None:
@@ -317,7 +317,7 @@ def _interpolation(client, config, goal):
 def _demo_figures(results, config, out):
     """Fig. 3 (final configurations) and u(t) of the learned motions, from the model."""
     from .plots import plot_accelerations, plot_configurations  # matplotlib when needed
-    from ..core.setup_config import build_setup, node_parameters
+    from ..core.config import build_setup, node_parameters
     setup = build_setup(node_parameters(config, 'learner'))
     learned = [r for r in results if r.get('state') == 'converged']
     if not learned:

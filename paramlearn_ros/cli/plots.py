@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 from matplotlib.figure import Figure
 
-from ..core.robot import AXES
+from ..core.model.robot import AXES
 
 
 def chain_points(robot, q):

@@ -40,10 +40,10 @@ from .learning import (LinearEndpoint, ModelExecutor, TrialBudgetExceeded, Trial
                        random_final_joints, rms_error)
 from .files import replace_atomically
 from .identification import Identification
-from .robot import RobotModel
-from .setup_config import node_parameters
-from .simulation import TrialRecord, reference_from_theta
-from .true_robot import TrueRobot
+from .model.robot import RobotModel
+from .config import node_parameters
+from .sim.simulation import TrialRecord, reference_from_theta
+from .sim.true_robot import TrueRobot
 
 
 # ------------------------------------------------------------ the closed loop
@@ -83,7 +83,7 @@ class ControllerSettings:
     def run(self, problem, plant, theta, record_every=1, trial_index=0):
         """One simulated trial of ``theta`` (a SimulationResult) on ``plant``: a RobotModel
         (exact signals, as the learning code predicts) or a
-        :class:`~paramlearn_ros.core.true_robot.TrueRobot` (its engine, actuators and sensors;
+        :class:`~paramlearn_ros.core.sim.true_robot.TrueRobot` (its engine, actuators and sensors;
         the noise of trial ``trial_index``)."""
         true_robot = plant if isinstance(plant, TrueRobot) else TrueRobot(plant)
         if true_robot.plant.nq != self.controller.nq or problem.robot.nq != self.controller.nq:
@@ -953,7 +953,7 @@ def scenario_report(setup, settings, goals, scenarios, tolerance=1e-4, max_trial
     """Measure learning under plant mismatch; one dict per (scenario, goal).
 
     ``scenarios`` maps names to scenarios (see
-    :func:`~paramlearn_ros.core.true_robot.load_scenarios`; the yardstick is computed on the
+    :func:`~paramlearn_ros.core.sim.true_robot.load_scenarios`; the yardstick is computed on the
     true robot's noise-free plant);
     trials run on :class:`SimulatedTrials` recording every ``record_every`` steps. Each dict
     holds the adaptive learner's ``trials``, ``cost``, ``endpoint_error`` [m] (measured),

@@ -85,8 +85,8 @@ from scipy.optimize import least_squares, minimize_scalar
 from scipy.interpolate import CubicSpline
 from scipy.signal import lfilter, savgol_coeffs, savgol_filter
 
-from .robot import INTEGRATORS, RobotModel, coulomb_shape
-from .true_robot import TrueRobot
+from .model.robot import INTEGRATORS, RobotModel, coulomb_shape
+from .sim.true_robot import TrueRobot
 
 _BODY = 10  # inertial parameters per body
 _LOWER = np.tril_indices(4, -1)  # strictly lower entries of E, after the 4 log-diagonals

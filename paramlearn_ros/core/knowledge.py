@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .basis import Structure, transform
+from .structure.basis import Structure, transform
 from .files import replace_atomically
-from .problem import PointToPoint, make_criterion
+from .model.problem import PointToPoint, make_criterion
 
 WEIGHTINGS = ('idw', 'mean', 'nearest')
 APPLICATION_ID = 0x504C524E  # 'PLRN': marks our database files

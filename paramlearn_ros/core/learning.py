@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import minimize
 
-from .problem import PointToPoint, make_criterion
+from .model.problem import PointToPoint, make_criterion
 
 
 @dataclass

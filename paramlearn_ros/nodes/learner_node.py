@@ -33,14 +33,14 @@ from ..core.adaptation import ControllerSettings, RobotMemory, learn_adaptive
 from ..core.knowledge import EXACT_HIT
 from ..core.learning import (FEASIBLE_METHODS, TrialResult, feedback_theta, find_feasible,
                              learn_plain, optimize_projection, predicted_path_violation)
-from ..core.robot import AXES
+from ..core.model.robot import AXES
 from . import cdr
 from .ros_common import (TRIAL_REPLY_QOS, StampSequence, declare, declare_task_setup, diagnostic,
                          diagnostic_values, joint_state_vectors, message_from_bytes,
                          point_message, record_from_bytes, run_node, stamp_id, stamp_key,
                          task_point, theta_labels, trajectory_bytes)
 from .ros_messages import DUPLICATE, GOAL_QOS, SERVICE_QOS, STATUS_QOS, goal_coordinates
-from ..core.simulation import reference_from_theta
+from ..core.sim.simulation import reference_from_theta
 from .trial_auth import REPLY_KINDS, digest, trial_key, verified
 
 METHODS = ('ours', 'plain', 'paper')

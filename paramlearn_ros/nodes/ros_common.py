@@ -25,9 +25,9 @@ from ..core.knowledge import KnowledgeError
 from .dds_profile import use_discovery_profile
 from .ros_messages import (  # noqa: F401 (re-exported: the nodes' conversions in one place)
     StampSequence, diagnostic_values, goal_coordinates, point_message, stamp_id, stamp_key)
-from ..core.setup_config import TASK_PARAMETERS, build_setup
-from ..core.basis import Structure
-from ..core.simulation import Reference, TrialRecord
+from ..core.config import TASK_PARAMETERS, build_setup
+from ..core.structure.basis import Structure
+from ..core.sim.simulation import Reference, TrialRecord
 
 # The simulator's per-trial replies (trial_record, trial_state, endpoint, simulator/status,
 # simulator/ground_truth):

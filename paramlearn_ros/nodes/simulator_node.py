@@ -29,7 +29,7 @@ from . import cdr
 from .ros_common import (TRIAL_REPLY_QOS, declare, declare_task_setup, diagnostic,
                          joint_state_message, point_message, reference_from_bytes, run_node,
                          stamp_id, trajectory_bytes)
-from ..core.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot
+from ..core.sim.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot
 from .ros_messages import fast_executor, xyz
 from .trial_auth import signed_values, trial_key
 

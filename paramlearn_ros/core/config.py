@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .basis import Structure
-from .problem import PointToPoint, make_criterion
-from .robot import RobotModel
+from .structure.basis import Structure
+from .model.problem import PointToPoint, make_criterion
+from .model.robot import RobotModel
 
 PACKAGE = 'paramlearn_ros'
 ROBOT_DATA_SCHEME = 'example-robot-data://'

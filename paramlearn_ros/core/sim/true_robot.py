@@ -10,7 +10,7 @@ parameters) describes how the true robot differs from the nominal :class:`RobotM
   a kinematic calibration error (:meth:`RobotModel.with_link_scale`);
 - ``torque_lag`` [s] (first order) and ``torque_delay`` [s] (whole steps) of the actuators;
 - ``encoder_noise`` [rad], ``endpoint_noise`` [m per axis], ``torque_noise`` (relative)
-  sigmas and ``noise_seed`` (:class:`~paramlearn_ros.core.simulation.Effects` says how the
+  sigmas and ``noise_seed`` (:class:`~paramlearn_ros.core.sim.simulation.Effects` says how the
   controller sees them); ``velocity_filter`` [Hz]: the cutoff of the controller's velocity
   estimate from a noisy encoder (0: raw backward differences; below 1 / (2 step));
 - ``engine``: ``pinocchio`` (simulation.simulate's integrator) or ``mujoco`` (the same URDF
@@ -28,8 +28,8 @@ import numpy as np
 import pinocchio as pin
 import yaml
 
-from .robot import AXES, COULOMB_VELOCITY, RobotModel
-from .setup_config import config_path
+from ..model.robot import AXES, COULOMB_VELOCITY, RobotModel
+from ..config import config_path
 from .simulation import VELOCITY_FILTER, Effects, simulate
 
 # name: (default, kind); kinds: 'positive' / 'nonnegative' scalars, 'positive_vector' /
@@ -229,7 +229,8 @@ def _fix_joint(joint, position):
 
 class MujocoPlant:
     """The true robot integrated by MuJoCo (RK4 at the controller's step, the torque held
-    over the step), from the robot's URDF, for :func:`~paramlearn_ros.core.simulation.simulate`.
+    over the step), from the robot's URDF, for
+    :func:`~paramlearn_ros.core.sim.simulation.simulate`.
 
     The scenario's ``mass_scale``, ``tip_payload`` and ``link_scale`` are applied to the URDF
     before MuJoCo compiles it, link by link as :meth:`RobotModel.perturbed` and

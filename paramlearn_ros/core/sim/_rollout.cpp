@@ -1,4 +1,4 @@
-// The step loop of paramlearn_ros.core.simulation.simulate in C++ (a CPython extension).
+// The step loop of paramlearn_ros.core.sim.simulation.simulate in C++ (a CPython extension).
 //
 // run(spec) integrates one trial in place in the numpy arrays of the dict ``spec`` (built by
 // simulation.simulate, which documents the equations): the controller's computed torque
@@ -670,7 +670,7 @@ PyMethodDef methods[] = {
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef module = {PyModuleDef_HEAD_INIT, "_rollout",
-                      "The simulator's step loop (paramlearn_ros.core.simulation).", -1,
+                      "The simulator's step loop (paramlearn_ros.core.sim.simulation).", -1,
                       methods, nullptr, nullptr, nullptr, nullptr};
 
 }  // namespace

@@ -13,7 +13,7 @@ velocity it measures, so it then lags by O(h) (1.4e-3 rad after a 1 s planar4 tr
 1 ms). :class:`Effects` adds what a real robot has (actuator lag and delay, sensor noise:
 the controller then acts on what it measures, its velocity low-passed by the velocity
 filter), and the plant may be integrated by another engine
-(:class:`~paramlearn_ros.core.true_robot.MujocoPlant`); a result keeps the measured values and
+(:class:`~paramlearn_ros.core.sim.true_robot.MujocoPlant`); a result keeps the measured values and
 the ground truth apart.
 
 The step loop is C++ (``_rollout.cpp``, built by ``make``, calling Pinocchio and MuJoCo
@@ -26,15 +26,15 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio  # noqa: F401  (registers pinocchio.Model for _rollout)
 
-from .robot import AXES, RobotModel
+from ..model.robot import AXES, RobotModel
 
 try:
     from . import _rollout
 except ImportError as error:
     raise ImportError(
-        f'paramlearn_ros.core._rollout, the simulator\'s compiled step loop, is missing or '
+        f'paramlearn_ros.core.sim._rollout, the simulator\'s compiled step loop, is missing or '
         f'does not load ({error}): run `make` in the paramlearn_ros source tree (it builds '
-        f'paramlearn_ros/core/_rollout.so from _rollout.cpp)') from error
+        f'paramlearn_ros/core/sim/_rollout.so from _rollout.cpp)') from error
 
 
 def _numpy_tanh():
@@ -205,11 +205,12 @@ def simulate(controller, plant, reference, q0, qd0, dt=1e-3, kp=0.0, kd=0.0,
              record_every=1, check_limits=True, effects=None):
     """Run one trial; returns a :class:`SimulationResult`.
 
-    ``controller`` is a :class:`~paramlearn_ros.core.robot.RobotModel`; ``plant`` is one of the
-    same joints or a :class:`~paramlearn_ros.core.true_robot.MujocoPlant` (the MuJoCo engine:
-    ``model``, ``data``, the ``dofs`` of the joints and their ``coulomb`` friction [N m],
-    with the RobotModel's limits, ``joint_names``, ``check_q`` and ``tip_position``). ``kp``
-    [1/s^2] and ``kd`` [1/s] are PD gains on the reference, acting on the measured state like
+    ``controller`` is a :class:`~paramlearn_ros.core.model.robot.RobotModel`; ``plant`` is one
+    of the same joints or a :class:`~paramlearn_ros.core.sim.true_robot.MujocoPlant` (the
+    MuJoCo engine: ``model``, ``data``, the ``dofs`` of the joints and their ``coulomb``
+    friction [N m], with the RobotModel's limits, ``joint_names``, ``check_q`` and
+    ``tip_position``). ``kp`` [1/s^2] and ``kd`` [1/s] are PD gains on the reference, acting
+    on the measured state like
     the computed torque. Torques beyond the plant's effort limits are saturated and
     reported, like joint positions outside the limits. ``effects`` (:class:`Effects`) adds
     actuator dynamics and sensor noise.

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from .robot import AXES
+from ..model.robot import AXES
 
 INVERSES = ('pseudoinverse', 'inertia')
 
@@ -108,7 +108,7 @@ def interval_cost(robot, weights, t, q, qdd):
     """J_c = 1/2 sum_k h_k qdd_k^T Q_k qdd_k for accelerations held over each interval.
 
     ``t`` (K+1) knots [s], ``q`` (K+1, n) positions [rad] at the knots, ``qdd`` (K, n)
-    [rad/s^2]; ``weights`` as for :func:`~paramlearn_ros.core.problem.make_criterion`:
+    [rad/s^2]; ``weights`` as for :func:`~paramlearn_ros.core.model.problem.make_criterion`:
     ``'inertia'`` (Q_k = diag M at the interval's mid position) or the diagonal or matrix Q.
     """
     t, q, qdd = (np.asarray(a, dtype=float) for a in (t, q, qdd))

@@ -12,7 +12,7 @@ from functools import cached_property
 import numpy as np
 import pinocchio as pin
 
-from .basis import Structure
+from ..structure.basis import Structure
 from .robot import RobotModel
 
 
