@@ -1,0 +1,122 @@
+"""The learner's parameters as one typed, validated configuration.
+
+:data:`LEARNER_PARAMETERS` names every parameter of the ``learner`` node with its typed
+default and description (as a ros2_controllers parameter file does); :func:`declare_learner`
+declares them on a node and returns a :class:`LearnerConfig`, whose construction checks every
+value (``ValueError`` with the parameter's name: the node fails fast at start).
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..core.learning import FEASIBLE_METHODS
+from .ros_common import declare
+
+METHODS = ('ours', 'plain', 'paper')
+COLD_STARTS = ('feedback', 'initial_theta')
+
+# name -> (default, description); initial_theta's default is d zeros (see declare_learner).
+LEARNER_PARAMETERS = {
+    'method': ('ours', "'ours' (global plan, measured corrections), 'plain' (endpoint "
+                       "learning from the model optimum) or 'paper' (gradient feasibility, "
+                       'then gradient projection).'),
+    'feasible_method': ('gradient', f'Positional algorithm of the paper method: '
+                                    f'{", ".join(FEASIBLE_METHODS)}.'),
+    'endpoint_tolerance': (1e-4, 'Converged when the measured endpoint error is below [m].'),
+    'endpoint_noise': (0.0, "Sigma per axis of the endpoint sensor [m]: 'ours' and 'plain' "
+                            'judge the endpoint error against it (README: endpoint_tolerance '
+                            'and sensor noise).'),
+    'max_trials': (30, 'Trials allowed per goal.'),
+    'trial_timeout': (5.0, 'Wait for the simulator per trial [s].'),
+    'query_timeout': (1.0, 'Wait for the knowledge store [s].'),
+    'initial_theta': (None, 'theta0 for a cold start without knowledge.'),
+    'cold_start': ('feedback', "Without knowledge: 'feedback' (curve fit of a feedback "
+                               "controller, §3.2.2) or 'initial_theta'."),
+    'random_starts': (32, 'Random seeds of the global plan on a cold start.'),
+    'warm_random_starts': (4, 'Random seeds added when knowledge is available (the neighbours '
+                              'alone can seed a worse local optimum on a robot unlike its '
+                              'model).'),
+    'queue_size': (16, 'Goals waiting beyond this are rejected.'),
+    'feedforward_period': (0.01, 'Knot spacing of the published feedforward [s].'),
+    'step': (0.001, "The simulator's control step [s]."),
+    'kp': (0.0, "The simulator's PD stiffness [1/s^2]."),
+    'kd': (0.0, "The simulator's PD damping [1/s]."),
+    'robot_memory_file': ('', "Where 'ours' keeps what the robot taught it (identified plant, "
+                              'aim offsets) across restarts, saved after every goal; one file '
+                              "per robot and controller; '' keeps it in memory only."),
+    'reply_tolerance': (0.05, "A trial's endpoint may differ from the model FK of its reported "
+                              'final joints by this fraction of the reach (the true robot '
+                              'differs from the model).'),
+}
+
+
+@dataclass(frozen=True)
+class SimulatorBackend:
+    """What the learner knows of the simulator's controller and how it checks its replies.
+
+    ``step`` is the simulator's control step [s], ``kp`` [1/s^2] and ``kd`` [1/s] its PD
+    gains on the reference; ``reply_tolerance`` the fraction of the reach by which a trial's
+    endpoint may differ from the model FK of its reported final joints."""
+
+    step: float = 0.001
+    kp: float = 0.0
+    kd: float = 0.0
+    reply_tolerance: float = 0.05
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """The learner node's parameters, checked on construction (see LEARNER_PARAMETERS for
+    each one's meaning and unit)."""
+
+    method: str = 'ours'
+    feasible_method: str = 'gradient'
+    endpoint_tolerance: float = 1e-4
+    endpoint_noise: float = 0.0
+    max_trials: int = 30
+    trial_timeout: float = 5.0
+    query_timeout: float = 1.0
+    initial_theta: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cold_start: str = 'feedback'
+    random_starts: int = 32
+    warm_random_starts: int = 4
+    queue_size: int = 16
+    feedforward_period: float = 0.01
+    robot_memory_file: str = ''
+    simulator: SimulatorBackend = SimulatorBackend()
+    dim: int = 0  # the structure's parameter count d
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f'method must be one of {METHODS}, got {self.method!r}')
+        if self.feasible_method not in FEASIBLE_METHODS:
+            raise ValueError(f'feasible_method must be one of {FEASIBLE_METHODS}')
+        if self.cold_start not in COLD_STARTS:
+            raise ValueError(f'cold_start must be one of {COLD_STARTS}')
+        if self.cold_start == 'initial_theta' and len(self.initial_theta) != self.dim:
+            raise ValueError(f'initial_theta needs {self.dim} values')
+        positive = {'endpoint_tolerance': self.endpoint_tolerance,
+                    'max_trials': self.max_trials, 'trial_timeout': self.trial_timeout,
+                    'query_timeout': self.query_timeout, 'queue_size': self.queue_size,
+                    'feedforward_period': self.feedforward_period,
+                    'reply_tolerance': self.simulator.reply_tolerance}
+        bad = [name for name, value in positive.items() if not value > 0]
+        if bad or self.random_starts < 0 or self.warm_random_starts < 0:
+            raise ValueError(f'parameters must be positive: {bad or "random starts"}')
+        if not (np.isfinite(self.endpoint_noise) and self.endpoint_noise >= 0):
+            raise ValueError(f'endpoint_noise must be >= 0 [m], got {self.endpoint_noise!r}')
+
+
+def declare_learner(node, dim):
+    """Declare the learner's parameters on ``node`` (``dim``: the structure's d, the size of
+    initial_theta's default) and return them as a checked :class:`LearnerConfig`."""
+    values = {}
+    for name, (default, description) in LEARNER_PARAMETERS.items():
+        if name == 'initial_theta':
+            default = [0.0] * dim
+        values[name] = declare(node, name, default, description)
+    backend = SimulatorBackend(
+        **{name: values.pop(name) for name in ('step', 'kp', 'kd', 'reply_tolerance')})
+    values['initial_theta'] = np.array(values['initial_theta'])
+    return LearnerConfig(**values, simulator=backend, dim=dim)
