@@ -32,6 +32,7 @@ setup(
             f'learner = {PACKAGE}.nodes.learner_node:main',
             f'knowledge_store = {PACKAGE}.nodes.knowledge_store_node:main',
             f'simulator = {PACKAGE}.nodes.simulator_node:main',
+            f'jtc_arm = {PACKAGE}.nodes.jtc_arm_node:main',
             f'paramlearn = {PACKAGE}.cli.main:main',
         ],
     },
