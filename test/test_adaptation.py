@@ -7,14 +7,18 @@ import numpy as np
 import pytest
 
 from core_fixtures import THETA0, paper_setup
-from paramlearn_ros.core import adaptation
-from paramlearn_ros.core.adaptation import (
-    ControllerSettings, RobotMemory, SimulatedTrials, _AimLearning, _local_plan, _plan_for_aim,
-    _stalled, closed_loop_sensitivity, interpolate_offset, learn_adaptive, path_excursion,
-    plan_closed_loop, scenario_report, true_optimum)
+from paramlearn_ros.core.learning import memory as memory_module, ours
+from paramlearn_ros.core.learning.closed_loop import (ControllerSettings, SimulatedTrials,
+                                                      closed_loop_sensitivity, path_excursion,
+                                                      plan_closed_loop)
+from paramlearn_ros.core.learning.memory import RobotMemory, interpolate_offset
+from paramlearn_ros.core.learning.ours import (_AimLearning, _local_plan, _plan_for_aim, _stalled,
+                                               learn_adaptive)
+from paramlearn_ros.core.evaluation.true_optima import scenario_report, true_optimum
 from paramlearn_ros.core.identification import Identification, Validation
-from paramlearn_ros.core.learning import (ModelExecutor, estimated_error, learn_optimal,
-                                          learn_plain, plain_step, rms_error)
+from paramlearn_ros.core.learning.results import ModelExecutor, estimated_error, rms_error
+from paramlearn_ros.core.learning.planning import learn_optimal
+from paramlearn_ros.core.learning.plain import learn_plain, plain_step
 from paramlearn_ros.core.sim.simulation import reference_from_theta, simulate
 from paramlearn_ros.core.sim.true_robot import TrueRobot, load_scenarios
 
@@ -512,7 +516,7 @@ def test_a_failing_local_plan_leaves_the_re_plan(mild, monkeypatch):
 
     def failing(*args, **kwargs):
         raise np.linalg.LinAlgError('SVD did not converge')
-    monkeypatch.setattr(adaptation, '_local_plan', failing)
+    monkeypatch.setattr(ours, '_local_plan', failing)
     result = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings, plant),
                             settings)
     assert result.converged and result.trials == 2, result.reason
@@ -563,7 +567,7 @@ def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path, monke
         stream.write(b'PK half a file')
         raise OSError('disk full')
 
-    monkeypatch.setattr(adaptation.np, 'savez', broken)
+    monkeypatch.setattr(memory_module.np, 'savez', broken)
     with pytest.raises(OSError, match='disk full'):
         loaded.save(path)
     monkeypatch.undo()

@@ -13,7 +13,8 @@ from paramlearn_ros.core.evaluation.baselines import (TIMINGS, generalized_inver
                                                       manipulability_gradient, resolved_rate,
                                                       straight_line)
 from paramlearn_ros.cli.main import main
-from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
+from paramlearn_ros.core.learning.results import ModelExecutor
+from paramlearn_ros.core.learning.planning import learn_optimal
 from paramlearn_ros.core.model.problem import make_criterion
 
 RNG = np.random.default_rng(23)

@@ -12,7 +12,8 @@ import paramlearn_ros.core.knowledge as knowledge
 from paramlearn_ros.core.structure.basis import Structure, transform
 from paramlearn_ros.core.knowledge import (
     KnowledgeError, KnowledgeStore, LearnedTask, distance, estimate)
-from paramlearn_ros.core.learning import ModelExecutor, learn_optimal
+from paramlearn_ros.core.learning.results import ModelExecutor
+from paramlearn_ros.core.learning.planning import learn_optimal
 
 RNG = np.random.default_rng(41)
 GOALS = RNG.uniform(0.5, 2.0, size=(7, 2))

@@ -5,9 +5,12 @@ import pytest
 
 from core_fixtures import REFERENCE_COSTS, TABLE2_GOALS, THETA0, paper_setup
 from paramlearn_ros.core.structure.basis import Structure
-from paramlearn_ros.core.learning import (
-    LinearEndpoint, ModelExecutor, ReducedProblem, TrialResult, feedback_theta, find_feasible,
-    identify_structure, learn_optimal, optimize_projection, predicted_path_violation)
+from paramlearn_ros.core.learning.planning import (LinearEndpoint, ReducedProblem, learn_optimal,
+                                                   predicted_path_violation)
+from paramlearn_ros.core.learning.results import ModelExecutor, TrialResult
+from paramlearn_ros.core.learning.cold_start import feedback_theta
+from paramlearn_ros.core.learning.paper import find_feasible, optimize_projection
+from paramlearn_ros.core.learning.structure_search import identify_structure
 from paramlearn_ros.core.model.problem import PointToPoint, make_criterion
 
 GOAL = np.array([2.0, 1.5])

@@ -9,8 +9,9 @@ from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from core_fixtures import paper_setup, spatial_setup
-from paramlearn_ros.core.learning import (
-    PATH_MARGIN, LinearEndpoint, ModelExecutor, _path_violation, learn_optimal)
+from paramlearn_ros.core.learning.planning import (PATH_MARGIN, LinearEndpoint, _path_violation,
+                                                   learn_optimal)
+from paramlearn_ros.core.learning.results import ModelExecutor
 from paramlearn_ros.core.model.problem import PointToPoint, make_criterion
 from paramlearn_ros.core.model.robot import RobotModel
 from paramlearn_ros.core.config import resolve_urdf

@@ -6,7 +6,8 @@ import pytest
 
 from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.cli.commands import System
-from paramlearn_ros.core.learning import ModelExecutor, find_feasible, optimize_projection
+from paramlearn_ros.core.learning.results import ModelExecutor
+from paramlearn_ros.core.learning.paper import find_feasible, optimize_projection
 from paramlearn_ros.core.config import build_setup, node_parameters
 
 from ros_fixtures import SimulatorStatus, ros_environment

@@ -5,7 +5,7 @@ iterations and compute time. Sections (JSON keys under ``sections``, one PNG eac
 
 - ``local`` — the local method the paper argues against (eqn 1, :mod:`.baselines`:
   pseudoinverse or J_M^+ with a null-space manipulability ascent, straight-line reference,
-  over a sweep of null-space gains) against ours (:func:`~.learning.learn_optimal`), J_c with
+  over a sweep of null-space gains) against ours (:func:`~.planning.learn_optimal`), J_c with
   the same Q, on planar4's Table 2 goals and goals of the Panda and the UR5;
 - ``paper`` — the paper's algorithms (gradient feasibility, eqns 24-25, then gradient
   projection, eqns 26-27) against ours: trials and J_c, at the paper's tolerance
@@ -13,7 +13,7 @@ iterations and compute time. Sections (JSON keys under ``sections``, one PNG eac
 - ``store`` — cold start against a start from the store: IDW (alpha = 1/d^2), unweighted,
   nearest neighbour (eqns 11-13) for new goals;
 - ``structures`` — structure families and sizes: cost against the number of parameters
-  (§3.3, :func:`~.learning.identify_structure`);
+  (§3.3, :func:`~.structure_search.identify_structure`);
 - ``memory`` — stores of N learned tasks spread over the task region (learned offline by
   continuation from their neighbours), then trials and model iterations for new goals
   against N.
@@ -34,8 +34,11 @@ from ..core.evaluation.baselines import INVERSES, TIMINGS, resolved_rate
 from ..core.structure.basis import Structure
 from ..core.evaluation.paper_example import NEW_GOAL, PAPER_TOLERANCE, TABLE2_GOALS
 from ..core.knowledge import KnowledgeStore, LearnedTask, estimate
-from ..core.learning import (ModelExecutor, feedback_theta, find_feasible, identify_structure,
-                             learn_optimal, optimize_projection)
+from ..core.learning.results import ModelExecutor
+from ..core.learning.cold_start import feedback_theta
+from ..core.learning.paper import find_feasible, optimize_projection
+from ..core.learning.structure_search import identify_structure
+from ..core.learning.planning import learn_optimal
 from ..core.config import build_setup, node_parameters, resolve_urdf
 
 PLANAR = 'planar4.yaml'
@@ -434,7 +437,8 @@ def section_mismatch(options):
     """Learning a robot that differs from its model (:func:`.adaptation.scenario_report`):
     planar4's Table 2 goals and a Panda goal, under each scenario, against plain learning
     and the true-robot optimum. Trials record every 10 ms, as the simulator node does."""
-    from ..core.adaptation import ControllerSettings, scenario_report
+    from ..core.learning.closed_loop import ControllerSettings
+    from ..core.evaluation.true_optima import scenario_report
     from ..core.sim.true_robot import load_scenarios
     scenarios = load_scenarios()
     chosen = {name: scenarios[name] for name in (('mild',) if options['quick']

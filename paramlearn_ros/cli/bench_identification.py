@@ -24,9 +24,10 @@ import time
 
 import numpy as np
 
-from ..core.adaptation import ControllerSettings, SimulatedTrials
+from ..core.learning.closed_loop import ControllerSettings, SimulatedTrials
 from ..core.identification import Identification
-from ..core.learning import ModelExecutor, learn_optimal
+from ..core.learning.results import ModelExecutor
+from ..core.learning.planning import learn_optimal
 from ..core.config import build_setup, node_parameters
 from ..core.sim.true_robot import TrueRobot, load_scenarios
 

@@ -5,8 +5,8 @@ For every Table 2 goal, on the model executor (every execution is a trial):
 
 - ``paper`` — the paper's gradient feasibility (eqns 24-25) from theta0, then its gradient
   projection with restoration (eqns 26-27);
-- ``ours_cold`` — :func:`~.learning.learn_optimal` from theta0 with random starts;
-- ``ours_warm`` — :func:`~.learning.learn_optimal` seeded by a knowledge store holding the
+- ``ours_cold`` — :func:`~.planning.learn_optimal` from theta0 with random starts;
+- ``ours_warm`` — :func:`~.planning.learn_optimal` seeded by a knowledge store holding the
   other four goals' learned tasks (the IDW estimate and the neighbours' thetas, no random
   starts).
 
@@ -24,8 +24,9 @@ import numpy as np
 
 from . import plots
 from ..core.knowledge import KnowledgeStore, LearnedTask, estimate
-from ..core.learning import (FEASIBLE_METHODS, ModelExecutor, find_feasible, learn_optimal,
-                             optimize_projection)
+from ..core.learning.paper import FEASIBLE_METHODS, find_feasible, optimize_projection
+from ..core.learning.results import ModelExecutor
+from ..core.learning.planning import learn_optimal
 from ..core.evaluation.paper_example import (FIGURE4_GOAL, NEW_GOAL, PAPER_TOLERANCE, PUBLISHED,
                                              TABLE2_GOALS)
 from ..core.config import build_setup, node_parameters

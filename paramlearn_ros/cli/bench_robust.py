@@ -1,24 +1,24 @@
 """``paramlearn bench robust``: learning on a robot unlike its model.
 
-Cases x goals x methods, offline (:class:`~.adaptation.SimulatedTrials` runs the true robot
+Cases x goals x methods, offline (:class:`~.closed_loop.SimulatedTrials` runs the true robot
 of each case of ``config/scenarios.yaml``, recording every 10 ms as the simulator node):
 
 - robots: planar4 with the five Table 2 goals, Panda with three goals around its start tip
   (``bench_compare.SPATIAL_OFFSETS``; skipped when its description is not installed);
-- methods: ``ours`` (:func:`~.adaptation.learn_adaptive`), ``plain``
-  (:func:`~.learning.learn_plain`) and ``paper`` (gradient feasibility from the feedback
+- methods: ``ours`` (:func:`~.ours.learn_adaptive`), ``plain``
+  (:func:`~.plain.learn_plain`) and ``paper`` (gradient feasibility from the feedback
   curve fit, then gradient projection, as the learner runs it; planar4 only), each with
   the case's endpoint tolerance (:func:`case_tolerance`: 1e-4 m, or three sigmas of a noisy
   endpoint sensor), the case's endpoint sensor sigma, and 40 trials at most;
 - per run: trials executed, trials to 1e-3 m, to 1e-4 m and to the case's tolerance of
   *true* endpoint error (the ground truth, never seen by the learner), converged or failed
   with its reason, J_c, the final true error, and any exception (a crash);
-- per case and goal: the true-robot optimum (:func:`~.adaptation.true_optimum` on the
+- per case and goal: the true-robot optimum (:func:`~.true_optima.true_optimum` on the
   noise-free true plant and its actuator lag, from ours' result) where the closed-loop
   sensitivity models the robot; for actuator delay and the MuJoCo engine the row says it
   is not computable;
 - carry-over: on planar4, the Table 2 goals learned in turn with one
-  :class:`~.adaptation.RobotMemory`, then new goals and the learned goals revisited.
+  :class:`~.memory.RobotMemory`, then new goals and the learned goals revisited.
 
 ``--quick`` runs fewer cases, goals and carry-over goals (for tests). No ROS here.
 """
@@ -30,9 +30,13 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..core.adaptation import (ControllerSettings, RobotMemory, SimulatedTrials, learn_adaptive,
-                               true_optimum)
-from ..core.learning import feedback_theta, find_feasible, learn_plain, optimize_projection
+from ..core.learning.closed_loop import ControllerSettings, SimulatedTrials
+from ..core.learning.memory import RobotMemory
+from ..core.learning.ours import learn_adaptive
+from ..core.evaluation.true_optima import true_optimum
+from ..core.learning.cold_start import feedback_theta
+from ..core.learning.paper import find_feasible, optimize_projection
+from ..core.learning.plain import learn_plain
 from ..core.evaluation.paper_example import NEW_GOAL, TABLE2_GOALS
 from ..core.config import build_setup, node_parameters, resolve_urdf
 from ..core.sim.true_robot import TrueRobot, load_scenarios

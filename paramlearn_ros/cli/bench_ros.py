@@ -52,7 +52,7 @@ from . import bench_cli, bench_faults
 from .commands import System, process_memory_kb, scenario_parameters
 from ..core.evaluation.paper_example import TABLE2_GOALS
 from ..core.knowledge import KnowledgeStore, LearnedTask
-from ..core.learning import LinearEndpoint, ReducedProblem, random_final_joints
+from ..core.learning.planning import LinearEndpoint, ReducedProblem, random_final_joints
 from ..nodes.ros_messages import FINAL_STATES
 from ..nodes import cdr
 from ..nodes.ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_values,

@@ -1,0 +1,270 @@
+"""The closed loop a trial runs: the controller's settings, the simulated trials, and the
+loop's sensitivity and planning.
+
+The controller applies computed torque with its own (nominal) model; the robot it drives
+differs (heavier links, a payload, friction). The closed loop — the nominal controller on a
+plant (the identified one, with its actuator lag), simulated — predicts ``q_T(theta)``;
+:func:`closed_loop_sensitivity` linearises it exactly (a tangent-linear pass along the
+simulation) and :func:`plan_closed_loop` solves the reduced problem
+(:class:`~paramlearn_ros.core.learning.planning.ReducedProblem`) on it, repeatedly, until
+the plan is a fixed point (model iterations, no trials). Pure numpy, scipy and Pinocchio:
+no ROS here."""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .planning import LinearEndpoint, plan_optimal
+from .results import TrialResult
+from ..model.robot import RobotModel
+from ..config import node_parameters
+from ..sim.simulation import reference_from_theta
+from ..sim.true_robot import TrueRobot
+
+
+# ------------------------------------------------------------ the closed loop
+@dataclass(frozen=True, eq=False)
+class ControllerSettings:
+    """What is known of the simulator's controller: its model and how it runs a trial.
+
+    ``dt`` is the integration step [s], ``kp`` [1/s^2] and ``kd`` [1/s] the PD gains on the
+    reference, ``period`` [s] the knot spacing of the feedforward trajectory.
+    """
+
+    controller: RobotModel
+    dt: float = 1e-3
+    kp: float = 0.0
+    kd: float = 0.0
+    period: float = 0.01
+
+    def __post_init__(self):
+        if not isinstance(self.controller, RobotModel):
+            raise ValueError('controller must be a RobotModel')
+        for name in ('dt', 'period'):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f'{name} must be positive, got {value!r}')
+        if not (np.isfinite(self.kp) and np.isfinite(self.kd) and self.kp >= 0 and self.kd >= 0):
+            raise ValueError('kp and kd must be finite and non-negative')
+
+    @classmethod
+    def from_config(cls, controller, params_file):
+        """Settings from a params file: the simulator's step and gains, the learner's period."""
+        simulator = node_parameters(params_file, 'simulator')
+        learner = node_parameters(params_file, 'learner')
+        return cls(controller, float(simulator.get('step', 1e-3)),
+                   float(simulator.get('kp', 0.0)), float(simulator.get('kd', 0.0)),
+                   float(learner.get('feedforward_period', 0.01)))
+
+    def run(self, problem, plant, theta, record_every=1, trial_index=0):
+        """One simulated trial of ``theta`` (a SimulationResult) on ``plant``: a RobotModel
+        (exact signals, as the learning code predicts) or a
+        :class:`~paramlearn_ros.core.sim.true_robot.TrueRobot` (its engine, actuators and sensors;
+        the noise of trial ``trial_index``)."""
+        true_robot = plant if isinstance(plant, TrueRobot) else TrueRobot(plant)
+        if true_robot.plant.nq != self.controller.nq or problem.robot.nq != self.controller.nq:
+            raise ValueError('controller, plant and problem must have the same joints')
+        reference = reference_from_theta(problem, theta, self.period)
+        return true_robot.run(self.controller, reference, problem.q0, problem.qd0, self.dt,
+                              self.kp, self.kd, record_every, trial_index=trial_index)
+
+
+class SimulatedTrials:
+    """A trial executor on a simulated true robot (a TrueRobot, or a RobotModel run
+    exactly), like the simulator node: reports what was measured (the trajectory recorded
+    every ``record_every`` steps) and keeps the ground truth of each trial in
+    :attr:`true_endpoints` [m], :attr:`true_final_joints` [rad] and :attr:`violations`
+    (the limit violations). Trial k draws the noise of ``trial_index`` k."""
+
+    def __init__(self, problem, settings, true_robot, record_every=1):
+        self.problem, self.settings = problem, settings
+        self.true_robot = (true_robot if isinstance(true_robot, TrueRobot)
+                           else TrueRobot(true_robot))
+        self.record_every = record_every
+        self.violations, self.true_endpoints, self.true_final_joints = [], [], []
+
+    @property
+    def count(self):
+        return len(self.violations)
+
+    def __call__(self, theta):
+        run = self.settings.run(self.problem, self.true_robot, theta, self.record_every,
+                                trial_index=self.count)
+        self.violations.append(run.limit_violations)
+        self.true_endpoints.append(run.true_endpoint)
+        self.true_final_joints.append(run.true_q_final)
+        return TrialResult(np.asarray(theta, float).copy(), run.endpoint, run.q_final,
+                           run.qd_final, run.record)
+
+
+def _reference_samples(problem, settings, theta, t):
+    """q_ref, qd_ref and the held feedforward at the step times ``t`` for ``theta``."""
+    q_ref, qd_ref = reference_from_theta(problem, theta, settings.period).sample(t)
+    return q_ref, qd_ref, np.diff(qd_ref, axis=0) / np.diff(t)[:, None]
+
+
+def _friction_slope(robot, qd):
+    """d friction / d qd [N m s/rad] per joint: viscous b + Coulomb c/v s'(qd/v), v the
+    robot's ``coulomb_velocity``, s its ``coulomb_shape``."""
+    v = robot.coulomb_velocity
+    return robot.viscous_friction + robot.coulomb_friction / v * robot.coulomb_slope(qd / v)
+
+
+def _lagged_plant(plant):
+    """(RobotModel, torque lag [s]) of a plant the sensitivity models: a RobotModel, or a
+    TrueRobot on Pinocchio whose only effect is a first-order torque lag."""
+    if isinstance(plant, RobotModel):
+        return plant, 0.0
+    others = ('torque_delay', 'encoder_noise', 'torque_noise', 'endpoint_noise')
+    if plant.engine is not None or any(np.any(plant.scenario[key]) for key in others):
+        raise ValueError('the closed-loop sensitivity models a Pinocchio plant with at most '
+                         'a torque lag')
+    return plant.plant, float(plant.scenario['torque_lag'])
+
+
+def closed_loop_sensitivity(problem, settings, plant, theta):
+    """The simulated closed loop (a SimulationResult) and its exact d q_T / d theta (n x d).
+
+    A tangent-linear pass along the simulated run: the step map of simulation.simulate
+    (torque held over a step, ``q += h qd + h^2/2 qdd``, ``qd += h qdd``) differentiated with
+    Pinocchio's RNEA derivatives (the controller's ``tau = M^ u + n^``) and ABA derivatives
+    (the plant's ``qdd``, its Coulomb friction implicit at the step's end velocity);
+    saturated torques do not vary. The reference is affine in theta. ``plant`` is a
+    RobotModel or a TrueRobot with a torque lag (:func:`_lagged_plant`): the applied torque
+    ``a tau_a + (1 - a) tau`` per step (``a = exp(-h / lag)``, from the controller's holding
+    torque, as simulate) and its derivative likewise. A plant integrated by RK4 (its
+    ``integrator``) is run so, and differentiated along that run as the step above (a
+    derivative to O(h)).
+    """
+    theta = problem.structure.check_theta(theta)
+    model, lag = _lagged_plant(plant)
+    run = settings.run(problem, plant, theta)
+    plant = model
+    t, q, qd, tau = run.record.t, run.record.q, run.record.qd, run.record.tau
+    qdd, lead = run.record.qdd, plant.coulomb_lead
+    q_ref, qd_ref, feedforward = _reference_samples(problem, settings, theta, t)
+    zero = _reference_samples(problem, settings, np.zeros_like(theta), t)
+    units = [_reference_samples(problem, settings, e, t) for e in np.eye(len(theta))]
+    d_q_ref, d_qd_ref, d_feedforward = (
+        np.stack([unit[i] - zero[i] for unit in units], axis=-1) for i in range(3))
+    controller = settings.controller
+    effort = np.where(plant.effort_limit > 0, plant.effort_limit, np.inf)
+    n = plant.nq
+    dq, dqd = np.zeros((n, len(theta))), np.zeros((n, len(theta)))
+    applied, d_applied = controller.inverse_dynamics(q[0], qd[0], np.zeros(n)), 0.0
+    for k in range(len(t) - 1):
+        h = t[k + 1] - t[k]
+        u = feedforward[k] + settings.kp * (q_ref[k] - q[k]) + settings.kd * (qd_ref[k] - qd[k])
+        du = (d_feedforward[k] + settings.kp * (d_q_ref[k] - dq)
+              + settings.kd * (d_qd_ref[k] - dqd))
+        tau_q, tau_v, mass = pin.computeRNEADerivatives(controller.model, controller.data,
+                                                        q[k], qd[k], u)
+        dtau = (tau_q @ dq + (tau_v + np.diag(_friction_slope(controller, qd[k]))) @ dqd
+                + mass @ du)
+        dtau[np.abs(tau[k]) >= effort] = 0.0  # held at the effort limit
+        torque = tau[k]
+        if lag > 0:  # the actuator's first-order lag
+            a = np.exp(-h / lag)
+            applied = a * applied + (1.0 - a) * tau[k]
+            d_applied = a * d_applied + (1.0 - a) * dtau
+            torque, dtau = applied, d_applied
+        # the plant's Coulomb friction acts at the step's end velocity and its lead l
+        # (backward Euler, as simulation.simulate): M a + n + b qd + c s((qd_end + l a) / v)
+        # = tau, differentiated
+        y = (qd[k + 1] + lead * qdd[k]) / plant.coulomb_velocity
+        stiffness = plant.coulomb_friction / plant.coulomb_velocity * plant.coulomb_slope(y)
+        qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(
+            plant.model, plant.data, q[k], qd[k],
+            torque - plant.viscous_friction * qd[k]
+            - plant.coulomb_friction * plant.coulomb_shape(y))
+        dqdd = np.linalg.solve(
+            np.eye(n) + (h + lead) * inverse_mass * stiffness,
+            qdd_q @ dq + (qdd_v - inverse_mass * (plant.viscous_friction + stiffness)) @ dqd
+            + inverse_mass @ dtau)
+        dq = dq + h * dqd + 0.5 * h * h * dqdd
+        dqd = dqd + h * dqdd
+    return run, dq
+
+
+def path_excursion(problem, record, bias=None):
+    """Largest excursion [rad] of a recorded path beyond the joint limits (0 inside); a
+    final-joint ``bias`` [rad] is blended in linearly in time, as the prediction shifts q_T."""
+    q = record.q if bias is None else record.q + np.outer(record.t / problem.structure.T, bias)
+    robot = problem.robot
+    return float(max(np.max(q - robot.upper), np.max(robot.lower - q), 0.0))
+
+
+# ------------------------------------------------------------------- planning
+def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured=None,
+                     endpoint_tolerance=1e-6, cost_tolerance=1e-6, max_iterations=20,
+                     accept_error=0.0, linearised=None):
+    """The optimum of ``criterion`` reaching the goal on the predicted closed loop.
+
+    The prediction of q_T(theta) is the controller on ``plant`` simulated, shifted through
+    ``measured`` (the final joints [rad] measured for the given ``theta``, if any). Each
+    iteration linearises it at the current theta (:func:`closed_loop_sensitivity`) and
+    solves the reduced problem on the linear map, seeded by ``seeds`` the first time and by
+    the last solution after; its fixed point is a KKT point of the nonlinear problem. Stops
+    when the prediction at the current theta meets the goal to ``endpoint_tolerance`` [m]
+    and the last step changed the cost by less than ``cost_tolerance`` relative, or after
+    ``max_iterations`` linearisations. A plan predicted farther from the goal than the
+    iterate it was planned from (beyond ``endpoint_tolerance``) is back-tracked: halved
+    towards that iterate, down to MIN_STEP_FRACTION of it (Newton's line search on the
+    endpoint error: the linearisation of a steep friction law holds only near the iterate,
+    and full steps cycle). Without a fixed point the iterate predicted closest to the goal
+    is kept if that is within ``accept_error`` [m]. ``linearised`` is the
+    closed_loop_sensitivity at ``theta`` when the caller has it. Returns (theta, model
+    iterations, '')
+    or, when there is no plan, or it is predicted to miss the goal or to leave the joint
+    limits, (None, its, reason).
+    """
+    theta = problem.structure.check_theta(theta).copy()
+    bias, previous_cost, iterations, closest = None, np.inf, 0, None
+    base, fraction, planned = None, 1.0, None  # the iterate last planned from (error,
+    # theta), the fraction of the step to ``planned`` taken from it
+    for count in range(max_iterations + 1):
+        run, gain = (linearised if count == 0 and linearised is not None
+                     else closed_loop_sensitivity(problem, settings, plant, theta))
+        if bias is None:
+            bias = np.zeros_like(run.q_final) if measured is None else measured - run.q_final
+        predicted = run.q_final + bias
+        cost = criterion.value(theta)
+        error = np.linalg.norm(problem.robot.fk(predicted) - problem.goal)
+        if closest is None or error < closest[0]:
+            closest = (error, theta, run)
+        if count == max_iterations:
+            break
+        if (base is not None and error >= max(base[0], endpoint_tolerance)
+                and fraction > MIN_STEP_FRACTION):
+            fraction *= 0.5  # the plan moved the prediction away: back-track towards base
+            theta = base[1] + fraction * (planned - base[1])
+            continue
+        if error < endpoint_tolerance and abs(previous_cost - cost) <= cost_tolerance * cost:
+            break
+        endpoint_map = LinearEndpoint(predicted - gain @ theta, gain)
+        planned, planning = plan_optimal(problem, criterion, endpoint_map, seeds)
+        iterations += planning + 1
+        if planned is None:
+            return None, iterations, 'the goal is not reachable on the identified model'
+        base, fraction = (error, theta), 1.0
+        theta, previous_cost, seeds = planned, cost, [endpoint_map(planned)]
+    if error >= endpoint_tolerance:
+        error, theta, run = closest
+        if error >= max(accept_error, endpoint_tolerance):
+            return None, iterations, (f'no plan found on the identified closed loop in '
+                                      f'{max_iterations} iterations (predicted endpoint '
+                                      f'error {error:.3g} m)')
+    excursion = path_excursion(problem, run.record, bias)
+    if excursion > 0:
+        return None, iterations, (f'the predicted path leaves the joint limits by '
+                                  f'{excursion:.3g} rad')
+    return theta, iterations, ''
+
+
+MIN_STEP_FRACTION = 1.0 / 16  # plan_closed_loop back-tracks a step at most four times
+
+
+# Failures of model computations (a garbage identified plant, a diverging prediction, an
+# infeasible plan): caught, reported and replaced by a safer predictor, never raised.
+NUMERICAL_ERRORS = (ArithmeticError, ValueError, np.linalg.LinAlgError)

@@ -1,0 +1,395 @@
+"""Ours: learning a robot that differs from its model: identify, predict, plan.
+
+The controller applies computed torque with its own (nominal) model; the robot it drives
+differs (heavier links, a payload, friction). Every trial records the measured motion and
+the applied torques, and the joint-torque regressor makes the torques linear in the
+inertial parameters, ``tau = Y(q, qd, qdd) pi + diag(qd) b`` (``b`` viscous friction). So
+:func:`learn_adaptive`:
+
+1. trial 1 is the model optimum
+   (:func:`~paramlearn_ros.core.learning.planning.plan_optimal` on eqn 18);
+2. the plant is identified from all trials by least squares regularised towards the nominal
+   parameters (:class:`~paramlearn_ros.core.identification.regression.Identification`);
+3. the closed loop — the nominal controller on the identified plant (with its identified
+   actuator lag), simulated — predicts
+   ``q_T(theta)``; anchored at the *measured* final joints of the last trial it is
+   linearised exactly (a tangent-linear pass along the simulation) and the reduced problem
+   (:class:`~paramlearn_ros.core.learning.planning.ReducedProblem`) solved on it,
+   repeatedly, until the plan is a fixed point (model iterations, no trials;
+   :mod:`.closed_loop`);
+4. the plan is executed unless its predicted path leaves the joint limits, and 2-4 repeat
+   until the measured endpoint meets the goal.
+
+A :class:`~paramlearn_ros.core.learning.memory.RobotMemory` may be kept across the tasks of
+one robot: later tasks are then planned on the identified plant from their first trial.
+Pure numpy, scipy and Pinocchio: no ROS here.
+"""
+
+import numpy as np
+
+from .planning import LinearEndpoint, _plan, plan_seeds
+from .results import TrialBudgetExceeded, _Session, estimated_error, rms_error
+from .plain import continue_plain, plain_step
+from .closed_loop import NUMERICAL_ERRORS, closed_loop_sensitivity, plan_closed_loop
+from .memory import RobotMemory
+
+
+class _AimLearning:
+    """The aim -> measured endpoint map F(a) of one goal, learned from its trials.
+
+    ``a`` is where the predictor expects the tip; the residual ``p_measured - a`` is what it
+    does not know. Near a trial, F(a) ~ F(a_k) + B (a - a_k) with B updated by the secant
+    (Broyden) rule from the initial I ("remove the residual"), skipping steps below the
+    noise level ``noise_step`` [m]; the next aim solves F(a) = p*. With sensor noise, the
+    residuals of trials aimed within ``noise_step`` of each other are averaged.
+    """
+
+    def __init__(self, goal, noise, noise_step):
+        self.goal, self.noise, self.noise_step = goal, noise, noise_step
+        self.B = np.eye(len(goal))
+        self.trials = []  # (theta, measured endpoint [m])
+        self.previous = None  # (theta, estimated endpoint [m]) of the last secant point
+
+    def add(self, theta, endpoint):
+        self.trials.append((np.asarray(theta, float).copy(), np.asarray(endpoint, float)))
+
+    def estimate(self, memory, problem):
+        """(aim a_k [m], estimated endpoint [m], trials averaged) of the last trial. With
+        sensor noise, the trials aimed within ``noise_step`` of a_k are averaged, each moved
+        to a_k by the secant model: p_j + B (a_k - a_j) (the residual p - a is not constant
+        where B is not I)."""
+        theta, endpoint = self.trials[-1]
+        aim = memory.predict(problem, theta)
+        moved = [endpoint]
+        if self.noise > 0:  # average the trials aimed here, within the noise
+            for th, measured in reversed(self.trials[:-1]):
+                earlier = memory.predict(problem, th)
+                if np.linalg.norm(earlier - aim) >= self.noise_step:
+                    break
+                moved.append(measured + self.B @ (aim - earlier))
+        return aim, np.mean(moved, axis=0), len(moved)
+
+    def secant(self, memory, problem, aim, estimate):
+        """Broyden's update of B from the previous secant point to this one."""
+        if self.previous is not None:
+            step = aim - memory.predict(problem, self.previous[0])
+            if float(step @ step) > max(self.noise_step, 1e-12) ** 2:
+                change = estimate - self.previous[1]
+                B = self.B + np.outer(change - self.B @ step, step) / float(step @ step)
+                self.B = B if np.linalg.cond(B) < 1e3 else np.eye(len(step))
+        self.previous = (self.trials[-1][0], estimate)
+
+    def next_aim(self, aim, estimate):
+        """The aim [m] that the secant model says reaches the goal."""
+        return aim - np.linalg.solve(self.B, estimate - self.goal)
+
+
+def _estimate(aims, memory, problem):
+    """:meth:`_AimLearning.estimate`, on the nominal model when the identified one fails."""
+    try:
+        return aims.estimate(memory, problem)
+    except NUMERICAL_ERRORS as error:
+        memory.reject_plant(f'its prediction failed ({error})')
+        aims.B = np.eye(len(aims.goal))
+        return aims.estimate(memory, problem)
+
+
+def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds, tolerance,
+               session):
+    """The next trial, (theta or None, phase, reason when None). With a validated
+    identified plant that predicts the last trial to better than its error: the local plan
+    to the secant model's aim (:func:`_local_plan`) unless the plant's J_c optimum on the
+    closed loop at that aim is cheaper by more than LOCAL_COST_MARGIN (a new path changes
+    the residual the aim removes; Panda on MuJoCo: 4 trials against plain's 2 before);
+    that optimum seeded only locally (the last
+    plan's and the measured final joints: the plant is validated on the recorded paths,
+    not in another basin, where a cheaper plan on it once missed by 2.3 m on MuJoCo); a
+    plan predicted to reduce the error to STALL_RATIO of it will do (the progress the stall
+    rule asks), else (neither plan converges there) the local step below.
+    With a plant whose residual is the error or more: the minimum-norm step on its
+    closed-loop sensitivity (times the aim secant), as a new path would change the
+    residual by more than it corrects. On the nominal model (no validated plant, or one
+    whose sensitivity failed, then dropped): its J_c optimum at the aim, seeded locally
+    near the goal (error < ADOPT_ABOVE x tolerance), by every seed too when far or when
+    the local seeds give no plan."""
+    error = float(np.linalg.norm(estimate - aims.goal))
+    theta = aims.trials[-1][0]
+    reason, linearised = '', None
+    if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
+        starts = [problem.final_joints(theta), measured.q_final]
+        target = aims.next_aim(aim, estimate)
+        local, planned, failures = None, None, []
+        try:  # both plans start from the closed loop linearised at theta
+            linearised = closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
+            local, iterations = _local_plan(problem, criterion, memory, theta, target,
+                                            tolerance, linearised)
+            session.result.model_iterations += iterations
+        except NUMERICAL_ERRORS as failure:
+            failures.append(f'the local plan failed ({failure})')
+        try:
+            planned, iterations, reason = _plan_for_aim(problem, criterion, memory, target,
+                                                        theta, starts, tolerance,
+                                                        STALL_RATIO * error, linearised)
+            session.result.model_iterations += iterations
+        except NUMERICAL_ERRORS as failure:
+            failures.append(f'the plan failed ({failure})')
+        reason = '; '.join(filter(None, failures + [reason]))
+        if local is not None and (planned is None or criterion.value(local) <= (
+                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned)):
+            return local, 'learning', ''
+        if planned is not None:
+            return planned, 'optimizing', ''
+    if memory.plant is not None:
+        try:  # a local step, not a new path
+            _, gain = linearised or closed_loop_sensitivity(problem, memory.settings,
+                                                            memory.plant, theta)
+            session.result.model_iterations += 1
+            H = aims.B @ problem.robot.jacobian(measured.q_final) @ gain
+            return theta - np.linalg.pinv(H) @ (estimate - aims.goal), 'learning', ''
+        except NUMERICAL_ERRORS as failure:
+            memory.reject_plant('; '.join(filter(None, [
+                reason, f'its sensitivity failed ({failure})'])))
+        aims.B = np.eye(len(aims.goal))
+        aim, estimate, _ = aims.estimate(memory, problem)
+        error = float(np.linalg.norm(estimate - aims.goal))
+    local = [problem.final_joints(theta), measured.q_final]
+    near = error < ADOPT_ABOVE * tolerance
+    for starts in ((local, local + list(seeds)) if near else (local + list(seeds),)):
+        planned, iterations, reason = _plan_for_aim(problem, criterion, memory,
+                                                    aims.next_aim(aim, estimate), theta,
+                                                    starts, tolerance)
+        session.result.model_iterations += iterations
+        if planned is not None:
+            return planned, 'optimizing', ''
+    return None, '', reason
+
+
+def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=None,
+                max_iterations=6):
+    """Gauss-Newton steps from ``theta`` on the identified closed loop, of least norm in the
+    metric of ``criterion``'s local quadratic model at ``theta`` (the step that changes the
+    feedforward's J_c least, to second order), until it predicts the endpoint ``aim`` [m]
+    to 0.01 ``tolerance`` (``linearised``: the closed_loop_sensitivity at ``theta`` if
+    known): (theta, iterations), theta None when they do not get there. The path changes
+    least, and with it the residual the aim has removed (a J_c re-plan takes another path,
+    whose residual the trials have not measured)."""
+    settings, plant = memory.settings, memory.plant
+    metric = np.linalg.inv(criterion.quadratic_weight(theta))  # W^-1: min dtheta' W dtheta
+    for iteration in range(1, max_iterations + 1):
+        run, gain = (linearised if iteration == 1 and linearised is not None
+                     else closed_loop_sensitivity(problem, settings, plant, theta))
+        miss = problem.robot.fk(run.q_final) - aim
+        if np.linalg.norm(miss) < 0.01 * tolerance:
+            return theta, iteration
+        H = problem.robot.jacobian(run.q_final) @ gain
+        theta = theta - metric @ H.T @ np.linalg.lstsq(H @ metric @ H.T, miss, rcond=1e-12)[0]
+    return None, max_iterations
+
+
+def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, accept_error=0.0,
+                  linearised=None):
+    """The J_c optimum whose predicted endpoint is ``aim`` [m]: (theta, iterations, reason);
+    theta None with the reason when the predictor has no plan (an aim out of its reach is
+    not the goal out of reach: the reason says so). On the identified closed loop a plan
+    predicted to miss the aim by less than ``accept_error`` [m] will do; ``linearised`` is
+    that loop's closed_loop_sensitivity at ``theta`` if known."""
+    aimed = problem.with_goal(aim)
+    if memory.plant is None:
+        planned, iterations, reason = _plan(aimed, criterion, LinearEndpoint.nominal(problem),
+                                            seeds, 41)
+    else:
+        planned, iterations, reason = plan_closed_loop(
+            aimed, criterion, memory.settings, memory.plant, theta, seeds,
+            endpoint_tolerance=0.01 * tolerance, accept_error=accept_error,
+            linearised=linearised)
+    if 'not reachable' in reason:
+        reason = (f'the aim point {np.round(aim, 6).tolist()} is out of the reach of the '
+                  f'{"model" if memory.plant is None else "identified closed loop"}')
+    return planned, iterations, reason
+
+
+def learn_adaptive(problem, criterion, execute, settings, theta_start=None, knowledge=(),
+                   random_starts=32, tolerance=1e-4, max_trials=20, on_trial=None, seed=0,
+                   start_learned=False, memory=None, endpoint_noise=0.0):
+    """Learn the task on a robot that differs from the controller's model (module doc).
+
+    Trial 1 is the J_c optimum on the best predictor (the validated identified plant of
+    ``memory``, else the nominal model), aimed off the goal by the offset learned near it;
+    a goal learned before runs its theta (so does ``theta_start`` with ``start_learned``);
+    a replayed theta that converges on its first trial identifies nothing (its aim offset
+    is remembered on the predictor as it is; re-identification waits for the next plan).
+    After each trial the measured endpoint drives the correction (:func:`_next_plan`: a
+    J_c re-plan at the aim of :class:`_AimLearning` where the plant predicts the trial,
+    else a minimum-norm step on the best sensitivity known);
+    the learning is converged when the mean square true error given the trials averaged
+    at the last aim and the endpoint sensor's ``endpoint_noise`` [m, sigma per axis]
+    (:func:`~.results.rms_error`) is below ``tolerance``: with a sensor sigma s, at least
+    m s^2 / tolerance^2 trials (m task axes) are averaged; stalls are judged on the error
+    with the noise floor removed (:func:`~.results.estimated_error`). When the
+    error stops decreasing (over two trials, or a step made it worse beyond the noise) or
+    the predictor has no plan, plain endpoint learning continues from the best trial
+    (:func:`~.plain.continue_plain`). Every model failure is a reason, never raised.
+    ``memory`` (a :class:`RobotMemory` of this robot) carries what earlier goals taught and
+    is extended with this one.
+    """
+    if settings.controller.nq != problem.robot.nq:
+        raise ValueError('the controller model does not match the problem robot')
+    if not (np.isfinite(endpoint_noise) and endpoint_noise >= 0):
+        raise ValueError(f'endpoint_noise must be >= 0 [m], got {endpoint_noise!r}')
+    if memory is None:
+        memory = RobotMemory(settings)
+    elif memory.settings.controller.nq != problem.robot.nq:
+        raise ValueError('the memory is of another robot')
+    session = _Session(problem, criterion, execute, max_trials, on_trial)
+    seeds = plan_seeds(problem, theta_start, knowledge, random_starts, seed)
+    goal, notes = problem.goal, []
+    learned = memory.learned_theta(goal)
+    replayed = start_learned and theta_start is not None or learned is not None
+    if start_learned and theta_start is not None:
+        theta = problem.structure.check_theta(theta_start)
+    elif learned is not None:
+        theta = learned
+    else:
+        memory.refresh()
+        theta, iterations, reason = _plan(problem, criterion, LinearEndpoint.nominal(problem),
+                                          seeds, 41)  # eqn (18)
+        session.result.model_iterations += iterations
+        if theta is None:
+            return session.finish(False, reason)
+        theta = _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session,
+                             notes)
+    noise_step = 4.0 * endpoint_noise * np.sqrt(len(goal))
+    aims = _AimLearning(goal, endpoint_noise, noise_step)
+    errors, best, identify = [], None, True
+    try:
+        measured = session.trial(theta, 'learning')
+        if replayed and not rms_error(measured.endpoint - goal, endpoint_noise, 1) < tolerance:
+            memory.refresh()  # the plans' predictor, as identified before this trial
+        while True:  # near the goal, a predictor that changes every trial would only
+            # move the plan along its null space: it is kept as it is (ADOPT_ABOVE); an
+            # identified plant without a plan is not taken again for this goal
+            far = np.linalg.norm(measured.endpoint - goal) > ADOPT_ABOVE * tolerance
+            memory.observe(problem, measured, identify and far)
+            aims.add(theta, measured.endpoint)
+            aim, estimate, count = _estimate(aims, memory, problem)
+            error = estimated_error(estimate - goal, endpoint_noise, count)
+            errors.append(error)
+            if best is None or error < best[0]:
+                best = (error, theta, measured)
+            if rms_error(estimate - goal, endpoint_noise, count) < tolerance:
+                memory.remember(problem, estimate, aim - estimate, theta)
+                return session.finish(True, _notes(notes, memory))
+            planned = None
+            reason = _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
+            if not reason:
+                try:
+                    aims.secant(memory, problem, aim, estimate)
+                except NUMERICAL_ERRORS as failure:
+                    memory.reject_plant(f'its prediction failed ({failure})')
+                    aims.B = np.eye(len(goal))
+                    aim, estimate, count = aims.estimate(memory, problem)
+                identified = memory.plant is not None
+                try:
+                    planned, phase, reason = _next_plan(problem, criterion, memory, aims, aim,
+                                                        estimate, measured, seeds, tolerance,
+                                                        session)
+                except NUMERICAL_ERRORS as failure:
+                    reason = f'the step failed ({failure})'
+                identify = identify and not (identified and memory.plant is None)
+            if planned is None:
+                notes.append(f'plain endpoint learning from trial {errors.index(best[0]) + 1} '
+                             f'after trial {len(errors)}: {reason}')
+                theta = plain_step(problem, best[1], best[2])
+                result = continue_plain(session, theta, session.trial(theta, 'learning'),
+                                        tolerance, endpoint_noise, _notes(notes, memory))
+                if result.converged:
+                    _remember_plain(memory, problem, result)
+                return result
+            theta = planned
+            measured = session.trial(theta, phase)
+    except TrialBudgetExceeded as error:
+        return session.finish(False, _notes(notes, memory, str(error)))
+
+
+def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, notes):
+    """The first trial's theta: the nominal optimum ``theta`` re-planned on the memory's
+    predictor and aim offset when it has either; ``theta`` itself when that fails. On the
+    identified plant the plan iterates from the theta learned for the nearest goal first
+    (it reaches that goal on the robot: near the new one, the linearisation holds where the
+    nominal optimum's, far from it on a robot with stiction, may not), then from ``theta``.
+    Where no plan reaches the aim (to 0.01 ``tolerance``: a steep friction law can make the
+    J_c iterates cycle at millimetres), the one predicted nearest to it is moved onto it by
+    the local plan on the identified closed loop (:func:`_local_plan`: the least change of a
+    near-optimal plan); failing that it is taken if it is predicted nearer the aim than
+    ``theta`` (the trials correct the rest)."""
+    aim = problem.goal + memory.offset(problem.goal)
+    if memory.plant is None and not np.any(aim != problem.goal):
+        return theta
+    nearest, accept = None, tolerance
+    if memory.plant is not None:
+        nearest = memory.nearest_theta(problem.goal)
+        try:  # a plan predicted nearer the aim than the nominal optimum is a better trial 1
+            accept = max(tolerance, float(np.linalg.norm(memory.predict(problem, theta) - aim)))
+        except NUMERICAL_ERRORS:
+            pass
+    closest, reason = None, ''
+    for start in [theta] if nearest is None else [nearest, theta]:
+        try:
+            planned, iterations, reason = _plan_for_aim(problem, criterion, memory, aim,
+                                                        start, seeds, tolerance, np.inf)
+            session.result.model_iterations += iterations
+            if planned is None:
+                continue
+            error = float(np.linalg.norm(memory.predict(problem, planned) - aim))
+        except NUMERICAL_ERRORS as failure:
+            reason = str(failure)
+            continue
+        if error < 0.01 * tolerance:
+            return planned
+        if closest is None or error < closest[0]:
+            closest = (error, planned)
+    if closest is not None and memory.plant is not None:
+        try:
+            polished, iterations = _local_plan(problem, criterion, memory, closest[1], aim,
+                                               tolerance)
+            session.result.model_iterations += iterations
+        except NUMERICAL_ERRORS:
+            polished = None
+        if polished is not None:
+            return polished
+    if closest is not None and closest[0] < accept:
+        return closest[1]
+    notes.append(f'trial 1 is the nominal optimum: {reason or "no plan nearer the aim"}')
+    return theta
+
+
+ADOPT_ABOVE = 30.0  # a goal's trials re-identify its predictor while error > this x tolerance
+LOCAL_COST_MARGIN = 0.005  # a local plan is taken over a J_c re-plan within this cost
+STALL_RATIO = 0.5  # learning stalls when two trials reduce the error by less than this
+
+
+def _stalled(errors, margin):
+    """Why the estimated errors [m] show a stall ('' when they do not): the last step made
+    it worse by more than ``margin`` [m], or the last two did not reduce it to
+    STALL_RATIO of what it was (beyond ``margin``)."""
+    if len(errors) >= 2 and errors[-1] > errors[-2] + margin:
+        return f'the step made the error worse ({errors[-2]:.3g} -> {errors[-1]:.3g} m)'
+    if len(errors) >= 3 and errors[-1] > STALL_RATIO * errors[-3] + margin:
+        return (f'the error did not decrease over two trials ({errors[-3]:.3g} -> '
+                f'{errors[-1]:.3g} m)')
+    return ''
+
+
+def _remember_plain(memory, problem, result):
+    """Keep a goal that plain learning converged on, if the predictor can say its aim."""
+    try:
+        aim = memory.predict(problem, result.theta)
+    except NUMERICAL_ERRORS as error:
+        memory.reject_plant(f'its prediction failed ({error})')
+        aim = memory.predict(problem, result.theta)
+    memory.remember(problem, result.last.endpoint, aim - result.last.endpoint, result.theta)
+
+
+def _notes(notes, memory, *more):
+    """The reason of a result: what happened, and why the identified plant is not used."""
+    return '; '.join(filter(None, notes + [memory.note, *more]))

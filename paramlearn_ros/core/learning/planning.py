@@ -1,0 +1,366 @@
+"""Planning on a model: the min-acceleration problem reduced to the final joint vector.
+
+:func:`learn_optimal` — ours on the double-integrator model: the problem reduced to the
+final joint vector (DESIGN.md §1) solved globally by multi-start SQP (:func:`plan_optimal`
+on a :class:`ReducedProblem` with the trial map :class:`LinearEndpoint`, the path kept
+inside the joint limits), executed, and corrected from the measured final joint state
+until the measured endpoint meets the goal."""
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .results import TrialBudgetExceeded, _Session
+
+
+# ----------------------------------------------------------------- ours
+@dataclass(frozen=True)
+class LinearEndpoint:
+    """The joint-space trial map q_T = offset + gain theta; nominally eqn (18)."""
+
+    offset: np.ndarray
+    gain: np.ndarray
+
+    @classmethod
+    def nominal(cls, problem):
+        return cls(problem.drift, problem.structure.endpoint_matrix)
+
+    def __call__(self, theta):
+        return self.offset + self.gain @ theta
+
+    def corrected(self, theta, q_measured, previous=None):
+        """The map updated by a measured trial: a secant (Broyden) update of the gain from
+        the previous (theta, q) pair, then the offset through the measurement."""
+        gain = self.gain
+        if previous is not None:
+            step = theta - previous[0]
+            if float(step @ step) > 1e-18:
+                change = q_measured - previous[1]
+                gain = gain + np.outer(change - gain @ step, step) / float(step @ step)
+        return LinearEndpoint(q_measured - gain @ theta, gain)
+
+
+class ReducedProblem:
+    """min 1/2 (q - c)^T W (q - c) s.t. h(q) = p*: the task reduced to q_T (DESIGN.md §1).
+
+    For the quadratic criterion ``1/2 theta^T S theta`` and ``q_T = c + B theta``, the best
+    theta reaching a given q_T is ``S^-1 B^T W (q_T - c)`` with ``W = (B S^-1 B^T)^-1``.
+    """
+
+    def __init__(self, problem, endpoint_map, weight):
+        self.problem = problem
+        self.map = endpoint_map
+        s_inv_bt = np.linalg.solve(weight, endpoint_map.gain.T)
+        self.W = np.linalg.inv(endpoint_map.gain @ s_inv_bt)
+        self.W = 0.5 * (self.W + self.W.T)
+        self._to_theta = s_inv_bt @ self.W
+        self.iterations = 0
+
+    def theta(self, q_final):
+        return self._to_theta @ (q_final - self.map.offset)
+
+    def cost(self, q_final):
+        dq = q_final - self.map.offset
+        return 0.5 * float(dq @ self.W @ dq)
+
+    def solve_from(self, q_start):
+        """Local SQP from ``q_start``; returns (q_T, cost) or None when infeasible."""
+        robot, goal = self.problem.robot, self.problem.goal
+        c, W = self.map.offset, self.W
+
+        def objective(q):
+            dq = q - c
+            return 0.5 * float(dq @ W @ dq), W @ dq
+
+        result = minimize(
+            objective, np.clip(q_start, robot.lower, robot.upper), jac=True, method='SLSQP',
+            bounds=list(zip(robot.lower, robot.upper)),
+            constraints=[{'type': 'eq', 'fun': lambda q: robot.fk(q) - goal,
+                          'jac': robot.jacobian}],
+            options={'ftol': 1e-14, 'maxiter': 200})
+        self.iterations += int(result.nit)
+        if np.linalg.norm(robot.fk(result.x) - goal) > 1e-9:
+            return None
+        return result.x, self.cost(result.x)
+
+    def solve(self, q_starts):
+        """Best local solution over the starts: (q_T, cost) or None."""
+        best = None
+        for q_start in q_starts:
+            found = self.solve_from(q_start)
+            if found is not None and (best is None or found[1] < best[1] - 1e-12):
+                best = found
+        return best
+
+
+def random_final_joints(problem, count, seed=0, spread=np.pi):
+    """``count`` final joint vectors [rad] within the joint limits: the zero-effort q_T
+    (clipped), then uniform draws within ``spread`` of it (none piled up on a bound)."""
+    rng = np.random.default_rng(seed)
+    robot = problem.robot
+    centre = np.clip(problem.drift, robot.lower, robot.upper)
+    low = np.maximum(centre - spread, robot.lower)
+    high = np.minimum(centre + spread, robot.upper)
+    return np.vstack([centre, rng.uniform(low, high, size=(count - 1, robot.nq))])[:count]
+
+
+# Planned paths keep this far from every joint limit [rad] (where q0 allows), so that the
+# executed, discretised trial stays inside; a plan must meet the goal on the model to
+# PLAN_ENDPOINT_TOLERANCE [m].
+PATH_MARGIN = 1e-4
+PLAN_ENDPOINT_TOLERANCE = 1e-8
+_BISECTIONS = 48
+_EXCHANGE_ROUNDS = 10
+
+
+def _path_shift(problem, endpoint_map, theta):
+    """The map's correction of q_T [rad]: endpoint_map(theta) - q_T(theta) of eqn (18)."""
+    return endpoint_map(theta) - problem.final_joints(theta)
+
+
+def _roots(function, a, b, joints):
+    """Roots of ``function(t, joints)`` bracketed by sign changes on [a, b], by bisection."""
+    fa = function(a, joints)
+    for _ in range(_BISECTIONS):
+        middle = 0.5 * (a + b)
+        fm = function(middle, joints)
+        left = np.sign(fm) == np.sign(fa)
+        a, fa = np.where(left, middle, a), np.where(left, fm, fa)
+        b = np.where(left, b, middle)
+    return 0.5 * (a + b)
+
+
+def _crossings(function, grid, n):
+    """Every sign change of ``function(t, joint)`` for each joint on the sorted times
+    ``grid[j]`` (a list of arrays): the refined roots and their joints."""
+    a, b, joints = [], [], []
+    for j in range(n):
+        values = function(grid[j], np.full(len(grid[j]), j))
+        cells = np.flatnonzero(np.sign(values[:-1]) * np.sign(values[1:]) < 0)
+        a.append(grid[j][cells])
+        b.append(grid[j][cells + 1])
+        joints.append(np.full(len(cells), j))
+    a, b, joints = np.concatenate(a), np.concatenate(b), np.concatenate(joints)
+    return (_roots(function, a, b, joints) if len(a) else a), joints
+
+
+def _path_extrema(problem, endpoint_map, theta, samples):
+    """Exact extrema of each joint's predicted path on [0, T]: (t_min, q_min, t_max, q_max).
+
+    The predicted path is eqn (18)'s q(t) with the map's correction of q_T blended in
+    linearly in time. Its extrema lie at 0, T or a zero of qd_j; between consecutive zeros of
+    qdd_j = u_j, qd_j is monotone, so a grid refined by the zeros of u_j brackets every zero
+    of qd_j, each then found by bisection.
+    """
+    s = problem.structure
+    n = s.n_joints
+    coefficients = s.coefficients(theta)
+    rate_shift = problem.qd0 + _path_shift(problem, endpoint_map, theta) / s.T
+
+    def acceleration(t, joints):
+        return np.sum(s.basis(t) * coefficients[joints], axis=1)
+
+    def rate(t, joints):
+        return rate_shift[joints] + np.sum(s.integral(t) * coefficients[joints], axis=1)
+
+    grid = np.linspace(0.0, s.T, max(samples, 8 * s.size + 1))
+    turns, turn_joints = _crossings(acceleration, [grid] * n, n)
+    refined = [np.union1d(grid, turns[turn_joints == j]) for j in range(n)]
+    stops, stop_joints = _crossings(rate, refined, n)
+    times = np.concatenate([grid, stops])
+    q = _predicted_path(problem, endpoint_map, theta, times)
+    candidate = np.zeros((len(times), n), dtype=bool)
+    candidate[:len(grid)] = True
+    candidate[len(grid) + np.arange(len(stops)), stop_joints] = True
+    low = np.argmin(np.where(candidate, q, np.inf), axis=0)
+    high = np.argmax(np.where(candidate, q, -np.inf), axis=0)
+    columns = np.arange(n)
+    return times[low], q[low, columns], times[high], q[high, columns]
+
+
+def _predicted_path(problem, endpoint_map, theta, t):
+    """q(t) [rad] the model predicts under ``endpoint_map``, shape (len(t), n)."""
+    s = problem.structure
+    shift = _path_shift(problem, endpoint_map, theta)
+    return s.position(theta, t, problem.q0, problem.qd0) + np.outer(t / s.T, shift)
+
+
+def _path_rows(problem, endpoint_map, joints, times):
+    """(c, A) with q_j(t) = c + A theta for each (joint, time) pair of the predicted path."""
+    s = problem.structure
+    ramp = times / s.T
+    drift_change = endpoint_map.offset - problem.drift
+    gain_change = endpoint_map.gain - s.endpoint_matrix
+    rows = ramp[:, None] * gain_change[joints]
+    columns = joints[:, None] * s.size + np.arange(s.size)
+    np.put_along_axis(rows, columns, np.take_along_axis(rows, columns, 1)
+                      + s.double_integral(times), axis=1)
+    offset = problem.q0[joints] + times * problem.qd0[joints] + ramp * drift_change[joints]
+    return offset, rows
+
+
+def _path_bounds(problem):
+    """Limits the planned path must keep: PATH_MARGIN inside, but never excluding q0."""
+    robot = problem.robot
+    return (np.minimum(robot.lower + PATH_MARGIN, problem.q0),
+            np.maximum(robot.upper - PATH_MARGIN, problem.q0))
+
+
+def _polish(problem, criterion, endpoint_map, theta, path_samples):
+    """Solve in theta-space with the exact criterion and the joint limits on the whole path.
+
+    The path is linear in theta and constrained at finitely many (joint, time) pairs, the
+    times of each joint's exact extrema; after each solve the extrema of the new path that
+    leave the limits join the set (an exchange method for the semi-infinite constraint).
+    """
+    robot = problem.robot
+    lower, upper = _path_bounds(problem)
+    t_min, _, t_max, _ = _path_extrema(problem, endpoint_map, theta, path_samples)
+    joints = np.concatenate([np.arange(robot.nq)] * 2)
+    times = np.concatenate([t_min, t_max])
+    iterations = 0
+    for _ in range(_EXCHANGE_ROUNDS):
+        keep = times > 0.0  # q(0) = q0 whatever theta
+        offset, rows = _path_rows(problem, endpoint_map, joints[keep], times[keep])
+        low, high = lower[joints[keep]], upper[joints[keep]]
+        constraints = [
+            {'type': 'eq', 'fun': lambda th: robot.fk(endpoint_map(th)) - problem.goal,
+             'jac': lambda th: robot.jacobian(endpoint_map(th)) @ endpoint_map.gain},
+            {'type': 'ineq',
+             'fun': lambda th: np.concatenate([high - offset - rows @ th,
+                                               offset + rows @ th - low]),
+             'jac': lambda th: np.vstack([-rows, rows])},
+        ]
+        result = minimize(criterion.value_and_gradient, theta,
+                          jac=True, method='SLSQP', constraints=constraints,
+                          options={'ftol': 1e-12, 'maxiter': 300})
+        theta, iterations = result.x, iterations + int(result.nit)
+        t_min, q_min, t_max, q_max = _path_extrema(problem, endpoint_map, theta, path_samples)
+        below, above = q_min < lower - 1e-12, q_max > upper + 1e-12
+        if not (below.any() or above.any()):
+            break
+        joints = np.concatenate([joints, np.flatnonzero(below), np.flatnonzero(above)])
+        times = np.concatenate([times, t_min[below], t_max[above]])
+    return theta, iterations
+
+
+def _path_violation(problem, endpoint_map, theta, samples=101):
+    """Largest excursion [rad] of the predicted path beyond the joint limits (0 inside)."""
+    _, q_min, _, q_max = _path_extrema(problem, endpoint_map, theta, samples)
+    robot = problem.robot
+    return float(max(np.max(q_max - robot.upper), np.max(robot.lower - q_min), 0.0))
+
+
+def predicted_path_violation(problem, theta, endpoint_map=None):
+    """Largest excursion [rad] beyond the joint limits of theta's path on the model
+    (eqn 18, exact extrema over [0, T]); 0 when the whole path is inside."""
+    return _path_violation(problem, endpoint_map or LinearEndpoint.nominal(problem), theta)
+
+
+def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4):
+    """:func:`plan_optimal` with the reason when there is no plan: (theta, its, reason)."""
+    robot = problem.robot
+    reduced = ReducedProblem(problem, endpoint_map,
+                             criterion.quadratic_weight(np.zeros(problem.structure.dim)))
+    optima = []  # distinct local optima of the reduced problem
+    for q_start in seeds:
+        found = reduced.solve_from(q_start)
+        if found is not None and all(np.max(np.abs(found[0] - q)) > 1e-6 for q, _ in optima):
+            optima.append(found)
+    iterations = reduced.iterations
+    if not optima:
+        return None, iterations, 'the goal is not reachable on the model'
+    best, best_cost, miss = None, np.inf, (np.inf, np.inf)
+    for q_final, _ in sorted(optima, key=lambda found: found[1])[:candidates]:
+        theta = reduced.theta(q_final)
+        for _ in range(0 if criterion.quadratic else 2):  # fixed point on Q = mean diag M
+            refined = ReducedProblem(problem, endpoint_map, criterion.quadratic_weight(theta))
+            found = refined.solve_from(q_final)
+            iterations += refined.iterations
+            if found is None:
+                break
+            q_final, theta = found[0], refined.theta(found[0])
+        limited = _path_violation(problem, endpoint_map, theta, path_samples) > 0
+        if limited or not criterion.quadratic:
+            theta, extra = _polish(problem, criterion, endpoint_map, theta, path_samples)
+            iterations += extra
+        error = (float(np.linalg.norm(robot.fk(endpoint_map(theta)) - problem.goal)),
+                 _path_violation(problem, endpoint_map, theta, path_samples))
+        if error[0] <= PLAN_ENDPOINT_TOLERANCE and error[1] == 0.0:
+            if criterion.value(theta) < best_cost:
+                best, best_cost = theta, criterion.value(theta)
+            if not limited:
+                break  # the cheapest basin's optimum, no limit in the way
+        elif error[::-1] < miss[::-1]:
+            miss = error
+    if best is None:
+        return None, iterations, (
+            f'no plan keeps the joints inside their limits over [0, T] and meets the goal '
+            f'on the model (closest: path {miss[1]:.3g} rad outside, endpoint {miss[0]:.3g} '
+            f'm off)')
+    return best, iterations, ''
+
+
+def plan_optimal(problem, criterion, endpoint_map, seeds, path_samples=41):
+    """The model optimum for ``endpoint_map``: (theta, model iterations) or (None, its).
+
+    Multi-start SQP on the reduced problem from the final joints of every seed; its
+    cheapest distinct optima are refined (for the inertia criterion, a fixed point on
+    Q = mean diag M(q)) and, when the criterion is not quadratic or the predicted path
+    leaves a joint limit, polished in theta-space with the exact criterion and the limits
+    over the whole of [0, T]. Only a theta whose predicted path stays inside the limits
+    (checked at its exact extrema) and meets the goal on the model is returned.
+    """
+    theta, iterations, _ = _plan(problem, criterion, endpoint_map, seeds, path_samples)
+    return theta, iterations
+
+
+def plan_seeds(problem, theta_start=None, knowledge=(), random_starts=0, seed=0):
+    """Final joint vectors [rad] that seed the plan: those of ``theta_start`` and of the
+    ``knowledge`` thetas on the model (eqn 18), then ``random_starts`` random ones."""
+    endpoint_map = LinearEndpoint.nominal(problem)
+    thetas = ([] if theta_start is None else [theta_start]) + list(knowledge)
+    seeds = [endpoint_map(problem.structure.check_theta(th)) for th in thetas]
+    if random_starts:
+        seeds += list(random_final_joints(problem, random_starts, seed))
+    if not seeds:
+        raise ValueError('no seed: give theta_start, knowledge or random_starts > 0')
+    return seeds
+
+
+def learn_optimal(problem, criterion, execute, theta_start=None, knowledge=(),
+                  random_starts=32, tolerance=1e-4, max_trials=20, on_trial=None, seed=0,
+                  path_samples=41):
+    """Ours: plan the global optimum on the model, execute, correct from measurements.
+
+    ``theta_start`` and ``knowledge`` (thetas of learned neighbours) seed the search; with
+    ``random_starts`` more seeds around the zero-effort posture (use 0 when warm). After
+    each trial the joint-space map is corrected through the measured final joints (offset,
+    and a secant update of the gain), and the goal of the next plan shifted by the
+    kinematic residual ``p_measured - h(q_measured)`` (what the joints cannot explain, e.g.
+    a link-length error), and the plan repeated locally from the last solution.
+    No trial is executed whose predicted path leaves the joint limits anywhere on [0, T]
+    (:func:`plan_optimal`): learning stops unconverged with the reason instead.
+    """
+    session = _Session(problem, criterion, execute, max_trials, on_trial)
+    endpoint_map = LinearEndpoint.nominal(problem)
+    seeds = plan_seeds(problem, theta_start, knowledge, random_starts, seed)
+    previous, aimed = None, problem
+    try:
+        while True:
+            theta, iterations, reason = _plan(aimed, criterion, endpoint_map, seeds,
+                                              path_samples)
+            session.result.model_iterations += iterations
+            if theta is None:  # never execute what the model says misses or leaves limits
+                return session.finish(False, reason)
+            measured = session.trial(theta, 'learning' if previous is None else 'optimizing')
+            if session.result.history[-1].endpoint_error < tolerance:
+                return session.finish(True)
+            endpoint_map = endpoint_map.corrected(theta, measured.q_final, previous)
+            residual = measured.endpoint - problem.robot.fk(measured.q_final)
+            aimed = problem.with_goal(problem.goal - residual)
+            previous = (theta, measured.q_final)
+            seeds = [measured.q_final]
+    except TrialBudgetExceeded as error:
+        return session.finish(False, str(error))
