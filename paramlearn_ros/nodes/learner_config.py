@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.learning import FEASIBLE_METHODS
+from ..core.learning.paper import FEASIBLE_METHODS
 from .ros_common import declare
 
 METHODS = ('ours', 'plain', 'paper')

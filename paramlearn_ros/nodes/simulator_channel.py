@@ -17,8 +17,8 @@ from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from ..core.adaptation import ControllerSettings
-from ..core.learning import TrialResult
+from ..core.learning.closed_loop import ControllerSettings
+from ..core.learning.results import TrialResult
 from ..core.sim.simulation import reference_from_theta
 from . import cdr
 from .ros_common import (TRIAL_REPLY_QOS, diagnostic_values, joint_state_vectors,
