@@ -139,4 +139,6 @@ def reference_basis(family, j, t, T, size):
         return ((t >= j * h) & ((t < (j + 1) * h) | ((j == size - 1) & (t <= T)))).astype(float)
     if family == 'minjerk':
         return (j + 2) * (j + 1) * s ** j / T ** 2
+    if family == 'resttorest':  # d/ds [s^(j+1) (1-s)^2] / T^2, by the product rule
+        return ((j + 1) * s ** j * (1 - s) ** 2 - 2 * s ** (j + 1) * (1 - s)) / T ** 2
     raise ValueError(family)

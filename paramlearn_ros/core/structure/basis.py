@@ -16,7 +16,11 @@ from numpy.polynomial import chebyshev, laguerre, legendre
 
 FAMILIES = (
     'monomial', 'legendre', 'chebyshev', 'laguerre', 'fourier', 'blockpulse', 'minjerk',
+    'resttorest',
 )
+# Families whose every motion from rest ends at rest: qd(T) = 0 and qdd(T) = 0 for any theta
+# (what a joint_trajectory_controller needs of its last point), given qd0 = 0.
+REST_TO_REST_FAMILIES = ('resttorest',)
 # Laguerre functions l_j(x) = exp(-x/2) L_j(x) are mapped onto [0, T] by x = LAGUERRE_SPAN t/T.
 LAGUERRE_SPAN = 4.0
 _QUADRATURE_EXTRA_NODES = 24
@@ -43,6 +47,11 @@ class Structure:
     ``T`` is the final time [s]; accelerations are in [rad/s^2] per unit ``theta``.
     The ``minjerk`` family is the acceleration of the quintic of §3.1.1,
     ``x(s) = sum_j theta_j s^(j+2)`` with ``s = t/T``, so ``u = d^2x/dt^2``.
+    The ``resttorest`` family is the acceleration of the velocity profiles
+    ``v_j(s) = s^(j+1) (1 - s)^2 / T``: each starts at rest and ends with zero velocity and
+    zero acceleration (a double root at s = 1), so from ``qd0 = 0`` every theta moves rest to
+    rest, and the endpoint ``q_T = q0 + B theta`` stays free (``B`` has the entries
+    ``T int_0^1 v_j = B(j + 2, 3)``, the beta function).
     """
 
     family: str
@@ -70,6 +79,11 @@ class Structure:
         return self.n_joints * self.size
 
     @property
+    def rest_to_rest(self):
+        """True when every theta ends at rest (qd(T) = qdd(T) = 0 from qd0 = 0)."""
+        return self.family in REST_TO_REST_FAMILIES
+
+    @property
     def key(self):
         """A short text identity, e.g. ``monomial:3:T=1``."""
         return f'{self.family}:{self.size}:T={self.T:g}:n={self.n_joints}'
@@ -86,13 +100,21 @@ class Structure:
     # --------------------------------------------------------- basis functions
     @cached_property
     def _power_coefficients(self):
-        """Monomial and min-jerk: coefficients in s = t/T, shape (size, degree + 1)."""
+        """Monomial, min-jerk and rest-to-rest: coefficients in s = t/T, shape
+        (size, degree + 1)."""
         k = self.size
         if self.family == 'monomial':  # f_j = t^j = T^j s^j
             return np.diag(self.T ** np.arange(k))
         if self.family == 'minjerk':  # f_j = d^2/dt^2 s^(j+2) = (j+2)(j+1) s^j / T^2
             j = np.arange(k)
             return np.diag((j + 2) * (j + 1) / self.T ** 2)
+        if self.family == 'resttorest':
+            # f_j = d/ds [s^(j+1) (1-s)^2] / T^2 = ((j+1) s^j - 2 (j+2) s^(j+1)
+            #        + (j+3) s^(j+2)) / T^2
+            coefficients = np.zeros((k, k + 2))
+            for j in range(k):
+                coefficients[j, j:j + 3] = (j + 1, -2 * (j + 2), j + 3)
+            return coefficients / self.T ** 2
         return None
 
     @cached_property
@@ -121,7 +143,7 @@ class Structure:
         k = self.size
         coefficients = self._power_coefficients
         if coefficients is not None:
-            return np.vander(s, k, increasing=True) @ coefficients.T
+            return np.vander(s, coefficients.shape[1], increasing=True) @ coefficients.T
         if self.family in _SERIES:
             return self._orthogonal_series(t, order=0)
         if self.family == 'laguerre':
