@@ -15,7 +15,8 @@ from paramlearn_ros.core.learning.memory import RobotMemory, interpolate_offset
 from paramlearn_ros.core.learning.ours import (_AimLearning, _local_plan, _plan_for_aim, _stalled,
                                                learn_adaptive)
 from paramlearn_ros.core.evaluation.true_optima import scenario_report, true_optimum
-from paramlearn_ros.core.identification import Identification, Validation
+from paramlearn_ros.core.identification.regression import Identification
+from paramlearn_ros.core.identification.validation import Validation
 from paramlearn_ros.core.learning.results import ModelExecutor, estimated_error, rms_error
 from paramlearn_ros.core.learning.planning import learn_optimal
 from paramlearn_ros.core.learning.plain import learn_plain, plain_step

@@ -11,10 +11,14 @@ from scipy.signal import savgol_filter
 from core_fixtures import THETA0, numeric_jacobian, paper_setup, spatial_setup
 from paramlearn_ros.core.learning.closed_loop import ControllerSettings, SimulatedTrials
 from paramlearn_ros.cli.bench_identification import main, report
-from paramlearn_ros.core.identification import (
-    LAG_CANDIDATES, SHARP_COULOMB_VELOCITY, SHARPEST_COULOMB_VELOCITY,
-    Identification, _body_parameters, _nominal_factor,
-    filtered_signals, inertial_from_pseudo, is_physical, lag_rates, pseudo_inertia, validate)
+from paramlearn_ros.core.identification.signals import LAG_CANDIDATES, filtered_signals, lag_rates
+from paramlearn_ros.core.identification.regression import (SHARP_COULOMB_VELOCITY,
+                                                           SHARPEST_COULOMB_VELOCITY,
+                                                           Identification)
+from paramlearn_ros.core.identification.inertial import (_body_parameters, _nominal_factor,
+                                                         inertial_from_pseudo, is_physical,
+                                                         pseudo_inertia)
+from paramlearn_ros.core.identification.validation import validate
 from paramlearn_ros.core.learning.results import ModelExecutor
 from paramlearn_ros.core.learning.planning import learn_optimal
 from paramlearn_ros.core.model.robot import COULOMB_VELOCITY

@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 from ..core.learning.closed_loop import ControllerSettings, SimulatedTrials
-from ..core.identification import Identification
+from ..core.identification.regression import Identification
 from ..core.learning.results import ModelExecutor
 from ..core.learning.planning import learn_optimal
 from ..core.config import build_setup, node_parameters

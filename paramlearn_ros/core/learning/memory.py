@@ -12,7 +12,7 @@ import numpy as np
 
 from .results import TrialResult
 from ..files import replace_atomically
-from ..identification import Identification
+from ..identification.regression import Identification
 from ..sim.simulation import TrialRecord
 from .closed_loop import NUMERICAL_ERRORS
 
@@ -35,11 +35,11 @@ def _nominal_prediction(problem, theta):
 class RobotMemory:
     """What the trials taught about one true robot, kept across its goals.
 
-    The :class:`~paramlearn_ros.core.identification.Identification` of its plant from every
-    trial record; the identified plant, kept as the predictor only while its validation on
-    the ``keep_trials`` most recent trials accepts it (``validated_model``: it predicts them
-    better than the nominal model); and per learned goal the aim offset [m] (where the
-    predictor had to aim so that the robot reached it) and the learned theta.
+    The :class:`~paramlearn_ros.core.identification.regression.Identification` of its plant
+    from every trial record; the identified plant, kept as the predictor only while its
+    validation on the ``keep_trials`` most recent trials accepts it (``validated_model``: it
+    predicts them better than the nominal model); and per learned goal the aim offset [m]
+    (where the predictor had to aim so that the robot reached it) and the learned theta.
     """
 
     def __init__(self, settings, identification=None, keep_trials=4):
