@@ -9,12 +9,15 @@ value (``ValueError`` with the parameter's name: the node fails fast at start).
 from dataclasses import dataclass, field
 
 import numpy as np
+from rclpy.parameter import Parameter
 
 from ..core.learning.paper import FEASIBLE_METHODS
+from .joint_trajectory_channel import JointTrajectoryBackend
 from .ros_common import declare
 
 METHODS = ('ours', 'plain', 'paper')
 COLD_STARTS = ('feedback', 'initial_theta')
+TRIAL_BACKENDS = ('simulator', 'joint_trajectory')
 
 # name -> (default, description); initial_theta's default is d zeros (see declare_learner).
 LEARNER_PARAMETERS = {
@@ -48,7 +51,41 @@ LEARNER_PARAMETERS = {
     'reply_tolerance': (0.05, "A trial's endpoint may differ from the model FK of its reported "
                               'final joints by this fraction of the reach (the true robot '
                               'differs from the model).'),
+    'trial_backend': ('simulator', "Where trials run: 'simulator' (our simulator node's "
+                                   "feedforward protocol) or 'joint_trajectory' (a ros2_control "
+                                   'joint_trajectory_controller: FollowJointTrajectory goals).'),
+    # joint_trajectory backend (JointTrajectoryBackend documents each)
+    'controller': ('/arm_controller', 'The joint_trajectory_controller: its '
+                                      'follow_joint_trajectory action is under this name.'),
+    'joint_states_topic': ('/joint_states', 'sensor_msgs/JointState of the arm (joints '
+                                            'matched by name).'),
+    'trajectory_period': (0.01, 'Spacing of the trajectory points sent to the controller [s].'),
+    'goal_time_tolerance': (0.5, 'The goal_time_tolerance of every goal [s], > 0 (0 would be '
+                                 "the controller's default: never checked)."),
+    'goal_position_tolerance': (0.05, 'Goal position tolerance per joint [rad] sent with every '
+                                      "goal (a Jazzy JTC's default 0 checks nothing)."),
+    'path_position_tolerance': (0.5, 'Path position tolerance per joint [rad] sent with every '
+                                     'goal (0: not checked).'),
+    'server_timeout': (5.0, 'Wait for the action server and for its goal response [s].'),
+    'endpoint_source': ('joint_states', "'joint_states' (FK of the measured joints) or "
+                                        "'endpoint_topic' (an external tracker's "
+                                        'PointStamped in the base frame).'),
+    'endpoint_topic': ('', "The tracker's topic with endpoint_source 'endpoint_topic'."),
+    'endpoint_time': ('settled', "'settled' (the arm has stopped) or 'at_final_time' (the "
+                                 "paper's: the joint states at T)."),
+    'settle_velocity': (2e-3, 'Settled: every |qd| below this over settle_window [rad/s].'),
+    'settle_window': (0.1, 'Settled: the window [s] (the endpoint averages over it).'),
+    'settle_timeout': (3.0, 'Settling ends at the latest this long after T [s].'),
+    'reset_duration': (2.0, 'Duration of the rest-to-rest move back to q0 between trials [s].'),
+    'reset_tolerance': (1e-4, 'No reset move when every joint is this close to q0 [rad].'),
+    'acceleration_limit': (0.0, 'Largest |qdd| sent to the arm [rad/s^2] (0: none; position '
+                                'and velocity limits come from the URDF).'),
+    'workspace_bounds': (None, "The tip's box in the base frame [m]: [x_min, x_max, y_min, "
+                               'y_max, z_min, z_max]; unset or empty: none.'),
+    'dry_run': (False, 'Plan and check every trajectory, send nothing (each trial reports the '
+                       "model's prediction)."),
 }
+JOINT_TRAJECTORY_PARAMETERS = tuple(JointTrajectoryBackend.__dataclass_fields__)
 
 
 @dataclass(frozen=True)
@@ -84,10 +121,15 @@ class LearnerConfig:
     queue_size: int = 16
     feedforward_period: float = 0.01
     robot_memory_file: str = ''
+    trial_backend: str = 'simulator'
     simulator: SimulatorBackend = SimulatorBackend()
+    joint_trajectory: JointTrajectoryBackend = JointTrajectoryBackend()
     dim: int = 0  # the structure's parameter count d
 
     def __post_init__(self):
+        if self.trial_backend not in TRIAL_BACKENDS:
+            raise ValueError(f'trial_backend must be one of {TRIAL_BACKENDS}, got '
+                             f'{self.trial_backend!r}')
         if self.method not in METHODS:
             raise ValueError(f'method must be one of {METHODS}, got {self.method!r}')
         if self.feasible_method not in FEASIBLE_METHODS:
@@ -115,8 +157,13 @@ def declare_learner(node, dim):
     for name, (default, description) in LEARNER_PARAMETERS.items():
         if name == 'initial_theta':
             default = [0.0] * dim
+        elif name == 'workspace_bounds':  # typed, no default: an empty list has no type
+            default = Parameter.Type.DOUBLE_ARRAY
         values[name] = declare(node, name, default, description)
-    backend = SimulatorBackend(
+    simulator = SimulatorBackend(
         **{name: values.pop(name) for name in ('step', 'kp', 'kd', 'reply_tolerance')})
+    joint_trajectory = {name: values.pop(name) for name in JOINT_TRAJECTORY_PARAMETERS}
+    joint_trajectory['workspace_bounds'] = tuple(joint_trajectory['workspace_bounds'] or ())
     values['initial_theta'] = np.array(values['initial_theta'])
-    return LearnerConfig(**values, simulator=backend, dim=dim)
+    return LearnerConfig(**values, simulator=simulator,
+                         joint_trajectory=JointTrajectoryBackend(**joint_trajectory), dim=dim)

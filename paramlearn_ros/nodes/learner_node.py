@@ -29,7 +29,7 @@ from rclpy.node import Node
 
 from ..core.learning.memory import RobotMemory
 from ..core.learning.ours import learn_adaptive
-from ..core.knowledge import EXACT_HIT
+from ..core.knowledge.idw import EXACT_HIT
 from ..core.learning.cold_start import feedback_theta
 from ..core.learning.paper import find_feasible, optimize_projection
 from ..core.learning.plain import learn_plain
@@ -39,6 +39,7 @@ from .learner_config import declare_learner
 from .ros_common import (StampSequence, declare_task_setup, diagnostic, point_message,
                          run_node, stamp_id, stamp_key, task_point, theta_labels)
 from .ros_messages import DUPLICATE, GOAL_QOS, SERVICE_QOS, STATUS_QOS, goal_coordinates
+from .joint_trajectory_channel import JointTrajectoryChannel
 from .simulator_channel import SimulatorChannel
 from .trial_channel import GoalCanceled, TrialFailure
 
@@ -69,9 +70,8 @@ class LearnerNode(Node):
         self._centre, self._reach = self._workspace()
         self.ids = StampSequence(self.get_clock())
         self._stopping = threading.Event()
-        self.channel = SimulatorChannel(self, s, self.config.simulator,
-                                        self.config.feedforward_period,
-                                        self.config.trial_timeout, self.ids, self._reach)
+        self.channel = self._trial_channel()
+        self._current = None  # the goal being learned
         self.memory = self._robot_memory()  # what the robot taught 'ours', all goals
         self.goals = queue.Queue(maxsize=self.config.queue_size)
         self._goal_lock = threading.Lock()
@@ -93,6 +93,15 @@ class LearnerNode(Node):
         self._worker.start()
         self.get_logger().info(f'learning {s.robot_name} goals with {self.config.method}; '
                                f'{s.structure.key}, reach {self._reach:.3f} m')
+
+    def _trial_channel(self):
+        """The trial channel of ``trial_backend`` (ValueError when the task cannot run on
+        it)."""
+        c, s = self.config, self.setup
+        if c.trial_backend == 'joint_trajectory':
+            return JointTrajectoryChannel(self, s, c.joint_trajectory, c.trial_timeout)
+        return SimulatorChannel(self, s, c.simulator, c.feedforward_period, c.trial_timeout,
+                                self.ids, self._reach)
 
     def _robot_memory(self):
         """The RobotMemory of robot_memory_file when it exists (ValueError when it is not
@@ -156,6 +165,8 @@ class LearnerNode(Node):
         if item is None or item.result is not None:
             return CancelResponse.REJECT
         item.cancel_requested = True
+        if item is self._current:
+            self.channel.stop_motion()
         return CancelResponse.ACCEPT
 
     def _action_result(self, handle):
@@ -213,6 +224,7 @@ class LearnerNode(Node):
             if item.cancel_requested:
                 self._final(item, 'canceled', reason='canceled before its first trial')
                 continue
+            self._current = item
             try:
                 self._learn(item)
             except Exception as error:  # a goal must never take the learner down

@@ -4,7 +4,9 @@ The learning methods (``paramlearn_ros.core.learning``) see a trial as a functio
 TrialResult``; a :class:`TrialChannel` is that function for one kind of arm, with the ROS
 traffic it needs kept behind it. One implementation per backend:
 :class:`~paramlearn_ros.nodes.simulator_channel.SimulatorChannel` (our simulator node's
-``feedforward`` protocol).
+``feedforward`` protocol) and
+:class:`~paramlearn_ros.nodes.joint_trajectory_channel.JointTrajectoryChannel` (any
+ros2_control joint_trajectory_controller).
 """
 
 import abc
@@ -36,6 +38,10 @@ class TrialChannel(abc.ABC):
     @abc.abstractmethod
     def close(self):
         """End every wait at once (the node stops): a trial in flight fails."""
+
+    def stop_motion(self):
+        """Stop the arm now if a trial is moving it (a cancel); by default nothing: the
+        trial in flight completes."""
 
     def executor(self, problem):
         """``theta -> TrialResult`` for ``problem`` (what the methods call)."""

@@ -1,0 +1,443 @@
+"""The joint-trajectory backend of the learner's trial channel: any ros2_control JTC.
+
+A trial is one ``control_msgs/action/FollowJointTrajectory`` goal to
+``<controller>/follow_joint_trajectory``: the planned reference q(t), qd(t), qdd(t) of a
+rest-to-rest structure sampled every ``trajectory_period``, ``header.stamp`` 0 (start now),
+``goal_time_tolerance`` > 0 and explicit goal tolerances (a Jazzy JTC's defaults check
+nothing). Before anything moves the trajectory is checked against the URDF's position and
+velocity limits, the configured acceleration limit, the workspace box and the JTC's own goal
+validation (:mod:`paramlearn_ros.jtc`): a violation fails the trial with its reason and
+nothing is sent. Between trials a slow rest-to-rest reset returns the arm to q0. The motion is
+read from ``joint_states`` (joints matched by name: the arm may have more), the endpoint from
+forward kinematics of the measured joints or from an external tracker's PointStamped, once the
+arm has settled or at T. The learner knows nothing of the controller: its closed loop is the
+nominal double integrator, and what the arm does differently is learned from the trials.
+"""
+
+import collections
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from action_msgs.msg import GoalStatus
+from builtin_interfaces.msg import Duration
+from control_msgs.action import FollowJointTrajectory
+from control_msgs.msg import JointTolerance
+from geometry_msgs.msg import PointStamped
+from rclpy.action import ActionClient
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from ..core.learning.closed_loop import ControllerSettings
+from ..core.learning.results import TrialResult
+from ..core.sim.simulation import reference_from_theta
+from ..jtc.limits import check_joint_limits, check_workspace
+from ..jtc.tolerances import ERROR_NAMES, GOAL_TOLERANCE_VIOLATED, PATH_TOLERANCE_VIOLATED
+from ..jtc.validation import validate_trajectory
+from .trial_channel import GoalCanceled, TrialChannel, TrialFailure
+
+ENDPOINT_SOURCES = ('joint_states', 'endpoint_topic')
+ENDPOINT_TIMES = ('settled', 'at_final_time')
+# Joint states kept [samples]: 60 s at the joint_state_broadcaster's usual 500 Hz, more than
+# a trial, its settling and its reset.
+STATE_BUFFER = 30_000
+POLL_S = 0.002  # the worker's polling period while it waits for the arm [s]
+RESULT_MARGIN_S = 2.0  # a trial's result is awaited T + goal_time_tolerance + this [s]
+# The nominal closed loop's integration step [s]: the predictor of 'ours' before the arm
+# taught it anything is the double integrator of eqn 16, integrated this finely.
+NOMINAL_STEP_S = 1e-3
+SENSOR_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+@dataclass(frozen=True)
+class JointTrajectoryBackend:
+    """How the learner drives a joint_trajectory_controller (units in brackets).
+
+    ``controller`` the controller's name (its action and topics are under it);
+    ``joint_states_topic``; ``trajectory_period`` [s] the spacing of the points sent;
+    ``goal_time_tolerance`` [s] (> 0: 0 would be the controller's default, never checked);
+    ``goal_position_tolerance`` and ``path_position_tolerance`` [rad] per joint (0: not
+    checked by the controller); ``server_timeout`` [s] the wait for the action server and
+    for its goal response; ``endpoint_source`` 'joint_states' (FK of the measured joints) or
+    'endpoint_topic' (``endpoint_topic``, a PointStamped in the base frame);
+    ``endpoint_time`` 'settled' (|qd| below ``settle_velocity`` [rad/s] over
+    ``settle_window`` [s], or ``settle_timeout`` [s] passed) or 'at_final_time';
+    ``reset_duration`` [s] the move back to q0 between trials, skipped when the arm is
+    within ``reset_tolerance`` [rad] of q0; ``acceleration_limit`` [rad/s^2] (0: none);
+    ``workspace_bounds`` [m] the tip's box ``[x_min, x_max, y_min, y_max, z_min, z_max]``
+    (empty: none); ``dry_run``: plan and check, send nothing."""
+
+    controller: str = '/arm_controller'
+    joint_states_topic: str = '/joint_states'
+    trajectory_period: float = 0.01
+    goal_time_tolerance: float = 0.5
+    goal_position_tolerance: float = 0.05
+    path_position_tolerance: float = 0.5
+    server_timeout: float = 5.0
+    endpoint_source: str = 'joint_states'
+    endpoint_topic: str = ''
+    endpoint_time: str = 'settled'
+    settle_velocity: float = 2e-3
+    settle_window: float = 0.1
+    settle_timeout: float = 3.0
+    reset_duration: float = 2.0
+    reset_tolerance: float = 1e-4
+    acceleration_limit: float = 0.0
+    workspace_bounds: tuple = ()
+    dry_run: bool = False
+
+    def __post_init__(self):
+        if not self.controller.strip('/'):
+            raise ValueError('controller must name the joint_trajectory_controller')
+        if self.endpoint_source not in ENDPOINT_SOURCES:
+            raise ValueError(f'endpoint_source must be one of {ENDPOINT_SOURCES}')
+        if self.endpoint_source == 'endpoint_topic' and not self.endpoint_topic:
+            raise ValueError("endpoint_source 'endpoint_topic' needs endpoint_topic")
+        if self.endpoint_time not in ENDPOINT_TIMES:
+            raise ValueError(f'endpoint_time must be one of {ENDPOINT_TIMES}')
+        positive = ('trajectory_period', 'goal_time_tolerance', 'server_timeout',
+                    'settle_velocity', 'settle_window', 'settle_timeout', 'reset_duration',
+                    'reset_tolerance')
+        bad = [name for name in positive
+               if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0)]
+        if bad:
+            raise ValueError(f'parameters must be positive: {bad}')
+        for name in ('goal_position_tolerance', 'path_position_tolerance',
+                     'acceleration_limit'):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f'{name} must be >= 0')
+        bounds = np.asarray(self.workspace_bounds, dtype=float)
+        if len(bounds) not in (0, 6) or not np.all(np.isfinite(bounds)) or (
+                len(bounds) and np.any(bounds[0::2] >= bounds[1::2])):
+            raise ValueError('workspace_bounds must be empty or [x_min, x_max, y_min, y_max, '
+                             'z_min, z_max] with each min below its max')
+        object.__setattr__(self, 'workspace_bounds', tuple(float(b) for b in bounds))
+
+    def check_task(self, setup):
+        """ValueError unless the task can run on a JTC: a rest-to-rest structure from rest
+        (the JTC stops at the last point with zero velocity)."""
+        if not setup.structure.rest_to_rest:
+            raise ValueError(f"trial_backend 'joint_trajectory' needs a rest-to-rest "
+                             f"structure (structure_family 'resttorest'), got "
+                             f'{setup.structure.family!r}: a JTC rejects a trajectory that '
+                             f'does not end at rest')
+        if np.any(np.asarray(setup.qd0) != 0):
+            raise ValueError("trial_backend 'joint_trajectory' starts every trial at rest: "
+                             'qd0 must be 0')
+
+
+def rest_to_rest(q_from, q_to, duration, period):
+    """A quintic move from ``q_from`` to ``q_to`` [rad] at rest to rest in ``duration`` [s],
+    sampled every ``period`` [s] after t = 0: (t, q, qd, qdd)."""
+    count = max(1, int(np.ceil(duration / period)))
+    t = np.linspace(0.0, duration, count + 1)[1:]
+    s = t / duration
+    shape = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+    rate = (30 * s ** 2 - 60 * s ** 3 + 30 * s ** 4) / duration
+    curvature = (60 * s - 180 * s ** 2 + 120 * s ** 3) / duration ** 2
+    step = np.asarray(q_to, float) - np.asarray(q_from, float)
+    q = np.asarray(q_from, float) + shape[:, None] * step
+    qd, qdd = rate[:, None] * step, curvature[:, None] * step
+    qd[-1], qdd[-1] = 0.0, 0.0  # exactly at rest (the JTC's test is |v| <= 1.2e-7)
+    return t, q, qd, qdd
+
+
+def _duration(seconds):
+    nanoseconds = int(round(seconds * 1e9))
+    return Duration(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def _stamp_s(stamp):
+    return stamp.sec + 1e-9 * stamp.nanosec
+
+
+class JointStates:
+    """The task joints' measured states from ``sensor_msgs/JointState``, matched by name:
+    a ring of (stamp [s], q [rad], qd [rad/s])."""
+
+    def __init__(self, joint_names, logger):
+        self.joint_names, self.logger = list(joint_names), logger
+        self._lock = threading.Lock()
+        self._states = collections.deque(maxlen=STATE_BUFFER)
+        self._warned = False
+
+    def __call__(self, message):
+        index = {name: i for i, name in enumerate(message.name)}
+        try:
+            rows = [index[name] for name in self.joint_names]
+            q = np.array([message.position[i] for i in rows], dtype=float)
+            qd = (np.array([message.velocity[i] for i in rows], dtype=float)
+                  if len(message.velocity) == len(message.name) else np.full(len(rows), np.nan))
+        except (KeyError, IndexError):
+            if not self._warned:
+                self._warned = True
+                self.logger.warning(f'joint_states without the task joints {self.joint_names} '
+                                    f'(got {list(message.name)}) ignored')
+            return
+        if not np.all(np.isfinite(q)):
+            return
+        with self._lock:
+            self._states.append((_stamp_s(message.header.stamp), q, qd))
+
+    def latest(self):
+        with self._lock:
+            return self._states[-1] if self._states else None
+
+    def since(self, start):
+        """The states stamped at or after ``start`` [s]: (t, q, qd) arrays."""
+        with self._lock:
+            rows = [s for s in self._states if s[0] >= start]
+        if not rows:
+            return np.zeros(0), np.zeros((0, len(self.joint_names))), np.zeros(
+                (0, len(self.joint_names)))
+        return (np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                np.array([r[2] for r in rows]))
+
+
+class JointTrajectoryChannel(TrialChannel):
+    """Trials on a ros2_control joint_trajectory_controller, for ``node`` (the learner).
+
+    ``setup`` is the TaskSetup, ``backend`` the :class:`JointTrajectoryBackend`,
+    ``trial_timeout`` [s] the wall-clock bound on one trial's wait for the controller."""
+
+    def __init__(self, node, setup, backend, trial_timeout):
+        backend.check_task(setup)
+        self.node, self.setup, self.backend = node, setup, backend
+        self.trial_timeout = trial_timeout
+        robot = setup.robot
+        self.joint_names = list(robot.joint_names)
+        self._closed_loop = ControllerSettings(robot, NOMINAL_STEP_S, 0.0, 0.0,
+                                               backend.trajectory_period)
+        self._closed = threading.Event()
+        self.action_name = f"{backend.controller.rstrip('/')}/follow_joint_trajectory"
+        self.action = ActionClient(node, FollowJointTrajectory, self.action_name)
+        self.states = JointStates(self.joint_names, node.get_logger())
+        node.create_subscription(JointState, backend.joint_states_topic, self.states,
+                                 SENSOR_QOS)
+        self._points = collections.deque(maxlen=STATE_BUFFER)  # (stamp [s], point [m])
+        if backend.endpoint_source == 'endpoint_topic':
+            node.create_subscription(PointStamped, backend.endpoint_topic, self._on_point,
+                                     SENSOR_QOS)
+        self._goal = None  # the goal handle of the JTC goal in flight
+        self._stop = threading.Event()  # stop_motion was called during this trial
+        self.sent = []  # every trajectory sent: (kind, t, q, qd, qdd), for inspection
+
+    @property
+    def closed_loop(self):
+        return self._closed_loop
+
+    def close(self):
+        self._closed.set()
+        self.stop_motion()
+
+    def stop_motion(self):
+        """Cancel the controller's goal in flight (the arm holds where it is); the trial in
+        flight then fails as canceled."""
+        self._stop.set()
+        goal = self._goal
+        if goal is not None:
+            goal.cancel_goal_async()
+
+    # ------------------------------------------------------------- a trial
+    def run(self, problem, theta):
+        b = self.backend
+        self._stop.clear()
+        reference = reference_from_theta(problem, theta, b.trajectory_period)
+        t, q, qd, qdd = reference.t[1:], reference.q[1:], reference.qd[1:], reference.qdd[1:]
+        self._check(problem.robot, t, q, qd, qdd, 'trial')
+        if b.dry_run:
+            self.node.get_logger().info('dry run: the trial is planned and checked, not sent')
+            return TrialResult(np.asarray(theta, float), problem.robot.fk(q[-1]), q[-1],
+                               qd[-1])
+        self._wait_for_server()
+        self._reset(problem)
+        started = self._follow(t, q, qd, qdd, 'trial')
+        T = problem.structure.T
+        if b.endpoint_time == 'settled':
+            end = self._settle(started + T)
+            times, qs, qds = self.states.since(end - b.settle_window)
+            q_final, qd_final = qs.mean(axis=0), qds[-1]
+        else:
+            end = started + T
+            self._wait_for_state(end)
+            times, qs, qds = self.states.since(started)
+            q_final = np.array([np.interp(end, times, qs[:, j]) for j in range(qs.shape[1])])
+            qd_final = np.array([np.interp(end, times, qds[:, j]) for j in range(qs.shape[1])])
+        endpoint = self._endpoint(problem.robot, q_final, end)
+        return TrialResult(np.asarray(theta, float), endpoint, q_final, qd_final)
+
+    def _check(self, robot, t, q, qd, qdd, what):
+        """TrialFailure (nothing sent) when the trajectory breaks a limit, leaves the
+        workspace or would be rejected by the JTC."""
+        b = self.backend
+        reason = check_joint_limits(q, qd, qdd, joint_names=self.joint_names,
+                                    lower=robot.lower, upper=robot.upper,
+                                    velocity_limit=robot.velocity_limit,
+                                    acceleration_limit=b.acceleration_limit or None)
+        if reason is None and b.workspace_bounds:
+            reason = check_workspace(np.array([robot.tip_position(row) for row in q]),
+                                     list(b.workspace_bounds))
+        if reason is None:
+            reason = validate_trajectory(self.joint_names, t, q, qd, qdd,
+                                         controller_joints=self.joint_names)
+            if reason is not None:
+                reason = f'a joint_trajectory_controller would reject it: {reason}'
+        if reason is not None:
+            raise TrialFailure(f'the {what} trajectory is refused before sending: {reason}; '
+                               f'nothing was sent')
+
+    def _wait_for_server(self):
+        if not self._poll(self.action.server_is_ready, self.backend.server_timeout):
+            raise TrialFailure(f'no joint_trajectory_controller serves '
+                               f'{self.action_name} after '
+                               f'{self.backend.server_timeout:g} s')
+
+    def _reset(self, problem):
+        """Back to q0 at rest unless already there (a real arm does not teleport)."""
+        b = self.backend
+        latest = self._wait_for_state(None)
+        if np.max(np.abs(latest[1] - problem.q0)) <= b.reset_tolerance:
+            return
+        t, q, qd, qdd = rest_to_rest(latest[1], problem.q0, b.reset_duration,
+                                     b.trajectory_period)
+        self._check(problem.robot, t, q, qd, qdd, 'reset')
+        started = self._follow(t, q, qd, qdd, 'reset')
+        self._settle(started + b.reset_duration)
+
+    def _goal_message(self, t, q, qd, qdd):
+        b = self.backend
+        goal = FollowJointTrajectory.Goal()
+        trajectory = JointTrajectory(joint_names=self.joint_names)  # header.stamp 0: now
+        trajectory.points = [JointTrajectoryPoint(
+            positions=q[k].tolist(), velocities=qd[k].tolist(), accelerations=qdd[k].tolist(),
+            time_from_start=_duration(t[k])) for k in range(len(t))]
+        goal.trajectory = trajectory
+        goal.goal_time_tolerance = _duration(b.goal_time_tolerance)
+        goal.goal_tolerance = [JointTolerance(name=name, position=b.goal_position_tolerance)
+                               for name in self.joint_names]
+        goal.path_tolerance = [JointTolerance(name=name, position=b.path_position_tolerance)
+                               for name in self.joint_names]
+        return goal
+
+    def _follow(self, t, q, qd, qdd, what):
+        """Send one trajectory and wait for its result; the node-clock time [s] at which
+        the controller accepted it (the trajectory's start)."""
+        b = self.backend
+        self.sent.append((what, t, q, qd, qdd))
+        future = self.action.send_goal_async(self._goal_message(t, q, qd, qdd))
+        if not self._poll(future.done, b.server_timeout):
+            raise TrialFailure(self._stop_reason() or
+                               f'the controller did not answer the {what} goal within '
+                               f'{b.server_timeout:g} s')
+        handle = future.result()
+        if handle is None or not handle.accepted:
+            raise TrialFailure(f'the controller rejected the {what} trajectory at the goal '
+                               f'response (a Jazzy JTC logs the reason only in its own log; '
+                               f'the trajectory passed our check of its rules)')
+        started = self.node.get_clock().now().nanoseconds * 1e-9
+        self._goal = handle
+        if self._stop.is_set():
+            handle.cancel_goal_async()
+        try:
+            result = handle.get_result_async()
+            wait = min(self.trial_timeout, t[-1] + b.goal_time_tolerance + RESULT_MARGIN_S)
+            if not self._poll(result.done, max(wait, t[-1] + RESULT_MARGIN_S)):
+                handle.cancel_goal_async()
+                raise TrialFailure(self._stop_reason() or
+                                   f'the controller gave no result for the {what} '
+                                   f'trajectory within {wait:g} s; its goal was canceled')
+        finally:
+            self._goal = None
+        answer = result.result()
+        status, code = answer.status, answer.result.error_code
+        if status == GoalStatus.STATUS_SUCCEEDED and code == 0:
+            return started
+        text = answer.result.error_string
+        name = ERROR_NAMES.get(code, str(code))
+        if status == GoalStatus.STATUS_CANCELED and self._stop.is_set():
+            raise GoalCanceled(f'canceled during the {what}: the controller\'s goal was '
+                               f'canceled, the arm holds')
+        if status == GoalStatus.STATUS_CANCELED:
+            raise TrialFailure(f'the {what} goal was canceled or preempted by another goal '
+                               f'({name}{": " + text if text else ""})')
+        if code == PATH_TOLERANCE_VIOLATED:
+            raise TrialFailure(f'the arm left the path tolerance '
+                               f'({b.path_position_tolerance:g} rad) during the {what}'
+                               f'{": " + text if text else ""}')
+        if code == GOAL_TOLERANCE_VIOLATED:
+            raise TrialFailure(f'the arm missed the goal tolerance '
+                               f'({b.goal_position_tolerance:g} rad within '
+                               f'{b.goal_time_tolerance:g} s) at the end of the {what}'
+                               f'{": " + text if text else ""}')
+        raise TrialFailure(f'the {what} goal ended with status {status} and error {name}'
+                           f'{": " + text if text else ""}')
+
+    def _settle(self, earliest):
+        """The first time [s] from ``earliest`` on at which the arm has been still over
+        settle_window, or ``settle_timeout`` after ``earliest``."""
+        b = self.backend
+        deadline = time.monotonic() + b.settle_timeout + self.trial_timeout
+        while True:
+            times, _, qds = self.states.since(earliest)
+            if len(times) and times[-1] - earliest >= b.settle_timeout:
+                return times[-1]
+            if len(times) and times[-1] - times[0] >= b.settle_window:
+                window = times >= times[-1] - b.settle_window
+                speed = np.abs(qds[window])
+                if np.all(np.isfinite(speed)) and np.all(speed <= b.settle_velocity):
+                    return times[-1]
+            if self._closed.is_set() or time.monotonic() > deadline:
+                raise TrialFailure(self._stop_reason() or 'no joint_states while the arm '
+                                   'settles')
+            time.sleep(POLL_S)
+
+    def _wait_for_state(self, at):
+        """The latest state once one is stamped at or after ``at`` [s] (None: any)."""
+        deadline = time.monotonic() + self.backend.server_timeout
+        while True:
+            latest = self.states.latest()
+            if latest is not None and (at is None or latest[0] >= at):
+                return latest
+            if self._closed.is_set() or time.monotonic() > deadline:
+                raise TrialFailure(self._stop_reason() or
+                                   f'no joint_states with the joints {self.joint_names} on '
+                                   f'{self.backend.joint_states_topic}')
+            time.sleep(POLL_S)
+
+    def _on_point(self, message):
+        point = np.array([message.point.x, message.point.y, message.point.z])
+        if np.all(np.isfinite(point)):
+            self._points.append((_stamp_s(message.header.stamp), point))
+
+    def _endpoint(self, robot, q_final, end):
+        """The task endpoint [m]: FK of ``q_final``, or the tracker's points stamped in the
+        window before ``end`` averaged (they must arrive within server_timeout)."""
+        if self.backend.endpoint_source == 'joint_states':
+            return robot.fk(q_final)
+        start = end - self.backend.settle_window
+        axes = [('x', 'y', 'z').index(a) for a in robot.task_axes]
+
+        def window():
+            return [p for s, p in list(self._points) if start <= s <= end + POLL_S]
+        deadline = time.monotonic() + self.backend.server_timeout
+        while not any(s >= end for s, _ in list(self._points)):
+            if self._closed.is_set() or time.monotonic() > deadline:
+                raise TrialFailure(self._stop_reason() or
+                                   f'no endpoint on {self.backend.endpoint_topic} after the '
+                                   f'trial')
+            time.sleep(POLL_S)
+        points = window() or [self._points[-1][1]]
+        return np.mean(points, axis=0)[axes]
+
+    def _poll(self, condition, timeout):
+        deadline = time.monotonic() + timeout
+        while not condition():
+            if self._closed.is_set() or time.monotonic() > deadline:
+                return False
+            time.sleep(POLL_S)
+        return True
+
+    def _stop_reason(self):
+        return 'the learner is shutting down' if self._closed.is_set() else None
