@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from core_fixtures import TABLE2_GOALS, paper_setup
-import paramlearn_ros.core.knowledge as knowledge
+from paramlearn_ros.core.knowledge import persistence, store as store_module
 from paramlearn_ros.core.structure.basis import Structure, transform
-from paramlearn_ros.core.knowledge import (
-    KnowledgeError, KnowledgeStore, LearnedTask, distance, estimate)
+from paramlearn_ros.core.knowledge.tasks import KnowledgeError, LearnedTask
+from paramlearn_ros.core.knowledge.store import KnowledgeStore
+from paramlearn_ros.core.knowledge.idw import distance, estimate
 from paramlearn_ros.core.learning.results import ModelExecutor
 from paramlearn_ros.core.learning.planning import learn_optimal
 
@@ -331,7 +332,7 @@ CREATE INDEX tasks_class ON tasks (class_key);
 def version1_file(path, tasks, theta_text=None):
     """A database as schema version 1 wrote it: JSON columns only."""
     connection = sqlite3.connect(path)
-    connection.execute(f'PRAGMA application_id = {knowledge.APPLICATION_ID}')
+    connection.execute(f'PRAGMA application_id = {persistence.APPLICATION_ID}')
     connection.execute('PRAGMA user_version = 1')
     connection.executescript(V1_SCHEMA)
     for task in tasks:
@@ -363,7 +364,7 @@ def test_a_version1_file_is_migrated_in_place_and_answers_as_before(tmp_path):
                                 np.vstack([THETAS, P @ tasks[-1].theta])), rtol=1e-12)
     store.close()
     connection = sqlite3.connect(path)
-    assert connection.execute('PRAGMA user_version').fetchone()[0] == knowledge.SCHEMA_VERSION
+    assert connection.execute('PRAGMA user_version').fetchone()[0] == persistence.SCHEMA_VERSION
     assert connection.execute('SELECT COUNT(*) FROM tasks WHERE vector IS NULL OR '
                               'group_id IS NULL OR checksum IS NULL').fetchone()[0] == 0
     connection.close()
@@ -422,7 +423,7 @@ def test_queries_equal_the_naive_estimate_over_all_tasks(tmp_path, monkeypatch, 
                                                          neighbours):
     """Several structures (own grids or none), tasks in and outside the grids after
     reopening, more added since: the same thetas and ids as estimate() over all tasks."""
-    monkeypatch.setattr(knowledge, 'RECENT_BOUND', 300)
+    monkeypatch.setattr(store_module, 'RECENT_BOUND', 300)
     rng = np.random.default_rng(7)
     quadratic, legendre = Structure('monomial', 2, 1.0, 4), Structure('legendre', 4, 1.0, 4)
     tasks = random_class(rng, {MONOMIAL3: 200, quadratic: 900, legendre: 400})
@@ -447,7 +448,7 @@ def test_queries_equal_the_naive_estimate_over_all_tasks(tmp_path, monkeypatch, 
 
 
 def test_the_grid_is_rebuilt_only_past_the_recent_bound(monkeypatch):
-    monkeypatch.setattr(knowledge, 'RECENT_BOUND', 50)
+    monkeypatch.setattr(store_module, 'RECENT_BOUND', 50)
     rng = np.random.default_rng(8)
     store = KnowledgeStore()
     store.add_many(random_class(rng, {MONOMIAL3: 51}))
@@ -475,8 +476,8 @@ def test_the_grid_is_rebuilt_only_past_the_recent_bound(monkeypatch):
     RNG.uniform(0, 1, size=(2000, 3)) * [1e3, 1e3, 1e-9],  # one axis far thinner than a cell
 ])
 def test_the_grid_finds_the_k_nearest_as_a_full_sort_does(points):
-    grid = knowledge._Grid(points)
-    assert len(grid.starts) <= 2 ** points.shape[1] * len(points) / knowledge.CELL_TASKS + 1
+    grid = store_module._Grid(points)
+    assert len(grid.starts) <= 2 ** points.shape[1] * len(points) / store_module.CELL_TASKS + 1
     rng = np.random.default_rng(5)
     span = np.ptp(points, axis=0) + 1.0
     for goal in points.min(0) - 0.2 * span + rng.uniform(size=(60, points.shape[1])) * 1.4 * span:
@@ -535,7 +536,7 @@ def test_revisits_replace_their_task_like_the_naive_reference(tmp_path, monkeypa
     """Tasks in and outside the grids, revisited one by one and in batches (a goal twice in
     one batch, a goal given as -0.0 and 0.0): the store holds the latest task of each goal
     under its first id, queries answer from those only, before and after reopening."""
-    monkeypatch.setattr(knowledge, 'RECENT_BOUND', 40)
+    monkeypatch.setattr(store_module, 'RECENT_BOUND', 40)
     rng = np.random.default_rng(11)
     quadratic = Structure('monomial', 2, 1.0, 4)
     reference, path = NaiveStore(), tmp_path / 'revisits.db'

@@ -24,7 +24,8 @@ from core_fixtures import THETA0, THETA0_ENDPOINT, paper_setup, planar_fk
 from paramlearn_ros.cli import main as cli
 from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.cli.commands import System, scenario_parameters
-from paramlearn_ros.core.knowledge import KnowledgeStore, LearnedTask
+from paramlearn_ros.core.knowledge.store import KnowledgeStore
+from paramlearn_ros.core.knowledge.tasks import LearnedTask
 from paramlearn_ros.nodes.ros_common import stamp_id, task_point, trajectory_message
 from paramlearn_ros.core.sim.simulation import reference_from_theta
 from ros_fixtures import ByStamp, SimulatorStatus, ros_environment

@@ -1,4 +1,4 @@
-"""Store-side trust checks of learned tasks (knowledge.check_task) and the P_AB cache.
+"""Store-side trust checks of learned tasks (check_task) and the P_AB cache.
 
 References are independent: the planar arm's closed-form forward kinematics and the
 double integral of the monomial basis written out, and J_c = 1/2 theta^T S_Q theta by
@@ -8,10 +8,11 @@ quadrature of u(t)^T Q u(t).
 import numpy as np
 import pytest
 
-import paramlearn_ros.core.knowledge as knowledge
+from paramlearn_ros.core.knowledge import store as store_module
 from core_fixtures import THETA0, paper_setup, planar_fk
 from paramlearn_ros.core.structure.basis import Structure
-from paramlearn_ros.core.knowledge import KnowledgeStore, LearnedTask, TaskChecks, check_task
+from paramlearn_ros.core.knowledge.store import KnowledgeStore
+from paramlearn_ros.core.knowledge.tasks import LearnedTask, TaskChecks, check_task
 
 SETUP = paper_setup()
 Q = np.array([4.0, 3.0, 2.0, 1.0])
@@ -76,8 +77,8 @@ def test_transforms_are_computed_once_per_structure_pair(monkeypatch):
     def counted(source, target):
         calls.append((source, target))
         return original(source, target)
-    original = knowledge.transform
-    monkeypatch.setattr(knowledge, 'transform', counted)
+    original = store_module.transform
+    monkeypatch.setattr(store_module, 'transform', counted)
     store = KnowledgeStore()
     quadratic = Structure('monomial', 2, 1.0, 4)
     rng = np.random.default_rng(3)

@@ -33,7 +33,9 @@ from matplotlib.figure import Figure
 from ..core.evaluation.baselines import INVERSES, TIMINGS, resolved_rate
 from ..core.structure.basis import Structure
 from ..core.evaluation.paper_example import NEW_GOAL, PAPER_TOLERANCE, TABLE2_GOALS
-from ..core.knowledge import KnowledgeStore, LearnedTask, estimate
+from ..core.knowledge.store import KnowledgeStore
+from ..core.knowledge.tasks import LearnedTask
+from ..core.knowledge.idw import estimate
 from ..core.learning.results import ModelExecutor
 from ..core.learning.cold_start import feedback_theta
 from ..core.learning.paper import find_feasible, optimize_projection

@@ -23,7 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from . import plots
-from ..core.knowledge import KnowledgeStore, LearnedTask, estimate
+from ..core.knowledge.store import KnowledgeStore
+from ..core.knowledge.tasks import LearnedTask
+from ..core.knowledge.idw import estimate
 from ..core.learning.paper import FEASIBLE_METHODS, find_feasible, optimize_projection
 from ..core.learning.results import ModelExecutor
 from ..core.learning.planning import learn_optimal

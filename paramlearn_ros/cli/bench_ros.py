@@ -51,7 +51,8 @@ from .client import LearnerClient
 from . import bench_cli, bench_faults
 from .commands import System, process_memory_kb, scenario_parameters
 from ..core.evaluation.paper_example import TABLE2_GOALS
-from ..core.knowledge import KnowledgeStore, LearnedTask
+from ..core.knowledge.store import KnowledgeStore
+from ..core.knowledge.tasks import LearnedTask
 from ..core.learning.planning import LinearEndpoint, ReducedProblem, random_final_joints
 from ..nodes.ros_messages import FINAL_STATES
 from ..nodes import cdr

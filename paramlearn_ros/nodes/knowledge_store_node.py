@@ -15,8 +15,9 @@ from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
 from rclpy.node import Node
 from std_srvs.srv import Trigger
 
-from ..core.knowledge import (WEIGHTINGS, KnowledgeError, KnowledgeStore, LearnedTask, TaskChecks,
-                              check_task)
+from ..core.knowledge.idw import WEIGHTINGS
+from ..core.knowledge.tasks import KnowledgeError, LearnedTask, TaskChecks, check_task
+from ..core.knowledge.store import KnowledgeStore
 from .ros_common import (declare, declare_task_setup, goal_coordinates, run_node,
                          theta_from_named, theta_labels)
 from .ros_messages import SERVICE_QOS

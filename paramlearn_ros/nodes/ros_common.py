@@ -21,7 +21,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from . import cdr
-from ..core.knowledge import KnowledgeError
+from ..core.knowledge.tasks import KnowledgeError
 from .dds_profile import use_discovery_profile
 from .ros_messages import (  # noqa: F401 (re-exported: the nodes' conversions in one place)
     StampSequence, diagnostic_values, goal_coordinates, point_message, stamp_id, stamp_key)

@@ -1,193 +1,27 @@
-"""Stored motion knowledge and its transfer to new tasks (Lunde & Balchen 1989, §3.2).
+"""The knowledge store: learned tasks kept per task class and structure, with an in-memory
+index (numpy arrays and a grid) per group for fast queries (Lunde & Balchen 1989, §3.2).
 
-- :func:`estimate` — the first theta of a new task from learned ones: the inverse-distance
-  weighted mean of eqns (11)-(13) (``alpha_i = 1/d_i^2``), the unweighted mean, or the
-  nearest neighbour, optionally over the k nearest only.
-- :class:`KnowledgeStore` — learned tasks in an SQLite file, each committed in its own
-  transaction when added, with an in-memory index (numpy arrays and a grid) per task
-  class and structure for fast queries.
-- :class:`TaskChecks` / :func:`check_task` — what a store verifies of a task before it
-  keeps it: structure size, plausible values, theta reaching its goal on the model, and the
-  cost J_c of theta recomputed.
+:class:`KnowledgeStore` keeps them in an SQLite file (:mod:`.persistence`), each committed in
+its own transaction when added; a query transforms the neighbours' thetas to the asked
+structure (P_AB) and estimates the first theta (:mod:`.idw`). Pure Python, numpy and
+sqlite3: no ROS here."""
 
-Pure Python, numpy and sqlite3: no ROS here.
-"""
-
-import itertools
 import json
 import sqlite3
-import time
-import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .structure.basis import Structure, transform
-from .files import replace_atomically
-from .model.problem import PointToPoint, make_criterion
+from ..structure.basis import Structure, transform
+from ..files import replace_atomically
+from .idw import WEIGHTINGS, estimate
+from .tasks import KnowledgeError, task_class
+from .persistence import BULK_CACHE_KIB, LOAD_CHUNK, _INSERT, _UPDATE, _Database, _goal_texts
 
-WEIGHTINGS = ('idw', 'mean', 'nearest')
-APPLICATION_ID = 0x504C524E  # 'PLRN': marks our database files
-SCHEMA_VERSION = 3
+
 RECENT_BOUND = 4096  # tasks outside a group's grid (brute force) before it is rebuilt
-LOAD_CHUNK = 8192  # rows fetched at a time when the index is loaded
 CELL_TASKS = 8  # mean tasks per cell of a group's grid
-EXACT_HIT = 1e-12
-BULK_CACHE_KIB = 65536  # SQLite's page cache during add_many (its goal look-ups) [KiB]
-MAX_GOAL_DISTANCE = 1e3  # [m] a learned task's goal farther from the base is absurd
-
-
-class KnowledgeError(RuntimeError):
-    """A database that cannot be used: corrupt, foreign or of another schema."""
-
-
-def distance(theta_a, theta_b):
-    """Definition 3: distance between two tasks of one structure, |theta_A - theta_B|."""
-    return float(np.linalg.norm(np.asarray(theta_a) - np.asarray(theta_b)))
-
-
-def estimate(goal, goals, thetas, weighting='idw', neighbours=0):
-    """Estimate theta for ``goal`` from learned (goals, thetas) (eqns 11-13).
-
-    ``neighbours`` > 0 keeps only that many nearest tasks. Returns (theta, indices used,
-    distances d_i = |y*_N - y*_i| of those). A learned goal at distance 0 is returned as is.
-    """
-    if weighting not in WEIGHTINGS:
-        raise ValueError(f'weighting must be one of {WEIGHTINGS}, got {weighting!r}')
-    goals = np.atleast_2d(np.asarray(goals, dtype=float))
-    thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
-    goal = np.asarray(goal, dtype=float)
-    if len(goals) == 0 or len(goals) != len(thetas):
-        raise ValueError('need at least one learned task, with one theta per goal')
-    if goal.shape != goals.shape[1:]:
-        raise ValueError(f'goal has shape {goal.shape}, learned goals {goals.shape[1:]}')
-    d = np.linalg.norm(goals - goal, axis=1)  # eqn (13)
-    if weighting == 'nearest':
-        neighbours = 1
-    if 0 < neighbours < len(d):
-        index = np.argpartition(d, neighbours - 1)[:neighbours]
-        index = index[np.argsort(d[index])]
-    else:
-        index = np.argsort(d)
-    d = d[index]
-    hits = d <= EXACT_HIT
-    if np.any(hits):
-        return thetas[index[hits]].mean(axis=0), index[hits], d[hits]
-    alpha = 1.0 / d ** 2 if weighting == 'idw' else np.ones_like(d)  # eqn (11)
-    return alpha @ thetas[index] / alpha.sum(), index, d  # eqn (12)
-
-
-@dataclass
-class LearnedTask:
-    """A learned task: its class (robot, structure, q0, qd0), goal and solution."""
-
-    robot: str
-    structure: Structure
-    q0: np.ndarray
-    qd0: np.ndarray
-    goal: np.ndarray
-    theta: np.ndarray
-    cost: float
-    trials: int
-    compute_s: float = 0.0
-    created: float = field(default_factory=time.time)
-    task_id: int = None
-
-    def __post_init__(self):
-        for name in ('q0', 'qd0', 'goal', 'theta'):
-            value = np.asarray(getattr(self, name), dtype=float)
-            if value.ndim != 1 or not np.all(np.isfinite(value)):
-                raise ValueError(f'{name} must be a finite vector')
-            setattr(self, name, value)
-        if len(self.q0) != self.structure.n_joints or len(self.qd0) != len(self.q0):
-            raise ValueError('q0 and qd0 must have one value per joint of the structure')
-        if len(self.theta) != self.structure.dim:
-            raise ValueError(f'theta must have {self.structure.dim} values')
-        if not (np.isfinite(self.cost) and self.trials >= 0):
-            raise ValueError('cost must be finite and trials >= 0')
-
-    @property
-    def class_key(self):
-        return task_class(self.robot, self.structure, self.q0, self.qd0)
-
-    def as_dict(self):
-        return {'id': self.task_id, 'robot': self.robot, 'structure': self.structure.as_dict(),
-                'q0': self.q0.tolist(), 'qd0': self.qd0.tolist(), 'goal': self.goal.tolist(),
-                'theta': self.theta.tolist(), 'cost': self.cost, 'trials': self.trials,
-                'compute_s': self.compute_s, 'created': self.created}
-
-
-def task_class(robot, structure, q0, qd0):
-    """Tasks that can share knowledge: same robot, T, joints and initial state."""
-    state = ','.join(f'{v:.9g}' for v in np.concatenate([q0, qd0]))
-    return f'{robot}|T={structure.T:.9g}|n={structure.n_joints}|{state}'
-
-
-@dataclass(frozen=True)
-class TaskChecks:
-    """Bounds a learned task must meet before a store keeps it (see :func:`check_task`).
-
-    ``max_structure_size`` basis functions per joint; ``goal_radius`` [m]: how far theta's
-    endpoint on the model may lie from the goal (0: not checked — a true robot unlike its
-    model needs another theta than the model, and its endpoint on the model can be metres off);
-    ``cost_tolerance``: relative disagreement allowed between the stated J_c and J_c of
-    theta recomputed; ``max_theta``: bound on every |theta_i| [rad/s^2 per basis unit];
-    ``max_trials``: trials a task may claim.
-    """
-
-    max_structure_size: int = 16
-    goal_radius: float = 0.25
-    cost_tolerance: float = 1e-3
-    max_theta: float = 1e4
-    max_trials: int = 1_000_000
-
-    def __post_init__(self):
-        if not (self.max_structure_size >= 1 and self.goal_radius >= 0
-                and self.cost_tolerance > 0 and self.max_theta > 0 and self.max_trials >= 1):
-            raise ValueError('task checks need max_structure_size >= 1, max_trials >= 1, '
-                             'goal_radius >= 0 and positive cost_tolerance and max_theta')
-
-
-def check_task(task, robot, weights, checks=TaskChecks()):
-    """Refuse ``task`` (ValueError with the reason) unless it is plausible on ``robot``.
-
-    Checks, cheapest first: the structure is at most ``checks.max_structure_size`` per joint;
-    goal and theta finite, |theta_i| <= ``max_theta``, cost >= 0, 0 <= trials <=
-    ``max_trials``; the goal within MAX_GOAL_DISTANCE of the base; theta's endpoint on the
-    model ``h(q_T(theta))`` (eqn 18) within ``goal_radius`` [m] of the goal (unless 0); the
-    stated cost equals ``J_c(theta)`` (eqn 30, or the
-    inertia weighting ``weights``) to ``cost_tolerance`` relative.
-    """
-    if task.structure.size > checks.max_structure_size:
-        raise ValueError(f'structure {task.structure.key} has {task.structure.size} basis '
-                         f'functions per joint, more than max_structure_size '
-                         f'{checks.max_structure_size}')
-    if task.structure.n_joints != robot.nq or len(task.goal) != len(robot.task_axes):
-        raise ValueError(f'task has {task.structure.n_joints} joints and a {len(task.goal)}-D '
-                         f'goal; the robot has {robot.nq} joints and {len(robot.task_axes)} '
-                         'task axes')
-    biggest = float(np.max(np.abs(task.theta)))
-    if biggest > checks.max_theta:
-        raise ValueError(f'|theta| reaches {biggest:.3g}, beyond max_theta {checks.max_theta:g}')
-    if not (np.isfinite(task.cost) and task.cost >= 0):
-        raise ValueError(f'cost {task.cost!r} is not a finite non-negative J_c')
-    if not 0 <= task.trials <= checks.max_trials:
-        raise ValueError(f'{task.trials} trials is outside [0, {checks.max_trials}]')
-    if not np.linalg.norm(task.goal) <= MAX_GOAL_DISTANCE:
-        raise ValueError(f'goal {task.goal.tolist()} is more than {MAX_GOAL_DISTANCE:g} m away')
-    problem = PointToPoint(robot, task.structure, task.q0, task.qd0, task.goal)
-    if checks.goal_radius > 0:
-        reached = problem.endpoint(task.theta)
-        miss = float(np.linalg.norm(reached - task.goal))
-        if not miss <= checks.goal_radius:  # also catches a non-finite miss
-            raise ValueError(f'theta reaches {np.round(reached, 4).tolist()} on the model, '
-                             f'{miss:.3g} m from its goal {task.goal.tolist()} (goal_radius '
-                             f'{checks.goal_radius:g} m)')
-    cost = make_criterion(problem, weights).value(task.theta)
-    if abs(cost - task.cost) > checks.cost_tolerance * cost + 1e-9:
-        raise ValueError(f'stated cost {task.cost:.6g} disagrees with J_c of theta '
-                         f'{cost:.6g} (cost_tolerance {checks.cost_tolerance:g})')
 
 
 @dataclass
@@ -352,69 +186,7 @@ class _Group:
         return self.goals.nbytes + self.thetas.nbytes + self.ids.nbytes
 
 
-# Schema 2 adds task_groups (one row per class, structure and goal dimension), each task's
-# group_id, its ``vector``: goal then theta as little-endian float64, what the index loads
-# without parsing text (the JSON columns stay the readable record), and a CRC-32
-# ``checksum`` of record and vector, verified whenever a record is read. The index
-# tasks_vectors covers what the in-memory index loads (a compact copy, kept by SQLite);
-# tasks_goals finds the stored task a new one of its goal replaces; schema 1's index on
-# class_key (unused) is dropped. Schema 3 adds to task_groups each group's count of tasks
-# and sums of their costs and trials, kept by triggers in every write's transaction (what
-# summary() answers from).
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS tasks (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    robot TEXT NOT NULL, class_key TEXT NOT NULL, structure TEXT NOT NULL,
-    q0 TEXT NOT NULL, qd0 TEXT NOT NULL, goal TEXT NOT NULL, theta TEXT NOT NULL,
-    cost REAL NOT NULL, trials INTEGER NOT NULL, compute_s REAL NOT NULL, created REAL NOT NULL
-);
-"""
-_SCHEMA_2 = """
-CREATE TABLE IF NOT EXISTS task_groups (
-    id INTEGER PRIMARY KEY, class_key TEXT NOT NULL, structure TEXT NOT NULL,
-    goal_dim INTEGER NOT NULL, UNIQUE (class_key, structure, goal_dim)
-);
-DROP INDEX IF EXISTS tasks_class;
-DROP INDEX IF EXISTS tasks_group;
-CREATE INDEX IF NOT EXISTS tasks_vectors ON tasks (group_id, id, vector);
-CREATE INDEX IF NOT EXISTS tasks_goals ON tasks (group_id, goal);
-"""
-_GROUP_TOTALS = ('tasks INTEGER NOT NULL DEFAULT 0', 'cost_sum REAL NOT NULL DEFAULT 0',
-                 'trials_sum INTEGER NOT NULL DEFAULT 0')
-_ADD_TO_GROUP = ('UPDATE task_groups SET tasks = tasks + 1, cost_sum = cost_sum + NEW.cost, '
-                 'trials_sum = trials_sum + NEW.trials WHERE id = NEW.group_id;')
-_TAKE_FROM_GROUP = ('UPDATE task_groups SET tasks = tasks - 1, cost_sum = cost_sum - OLD.cost, '
-                    'trials_sum = trials_sum - OLD.trials WHERE id = OLD.group_id;')
-_TRIGGERS = (
-    f'CREATE TRIGGER IF NOT EXISTS tasks_added AFTER INSERT ON tasks BEGIN {_ADD_TO_GROUP} END',
-    'CREATE TRIGGER IF NOT EXISTS tasks_deleted AFTER DELETE ON tasks BEGIN '
-    f'{_TAKE_FROM_GROUP} END',
-    'CREATE TRIGGER IF NOT EXISTS tasks_updated AFTER UPDATE OF group_id, cost, trials ON tasks '
-    f'BEGIN {_TAKE_FROM_GROUP} {_ADD_TO_GROUP} END')
-_RECOUNT = ('UPDATE task_groups SET (tasks, cost_sum, trials_sum) = (SELECT COUNT(*), '
-            'TOTAL(cost), COALESCE(SUM(trials), 0) FROM tasks WHERE group_id = task_groups.id)')
-_RECORD = 'robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, created'
-_INSERT = (f'INSERT INTO tasks (class_key, group_id, {_RECORD}, vector, checksum) VALUES '
-           f'({", ".join("?" * 14)})')
-_UPDATE = (f'UPDATE tasks SET {" = ?, ".join(_RECORD.split(", "))} = ?, vector = ?, '
-           'checksum = ? WHERE id = ?')
-
-
-def _goal_texts(goal, text):
-    """The goal columns' JSON of every vector equal to ``goal``: its ``text``, and with
-    each zero coordinate of either sign (-0.0 == 0.0)."""
-    zeros = np.flatnonzero(goal == 0)
-    if not len(zeros):
-        return [text]
-    texts = []
-    for signs in itertools.product((0.0, -0.0), repeat=len(zeros)):
-        equal = goal.copy()
-        equal[zeros] = signs
-        texts.append(json.dumps(equal.tolist()))
-    return texts
-
-
-class KnowledgeStore:
+class KnowledgeStore(_Database):
     """Learned tasks in SQLite (``':memory:'`` allowed), indexed in memory per class.
 
     Every :meth:`add` is one committed transaction (WAL journal, synchronous FULL), so an
@@ -439,116 +211,6 @@ class KnowledgeStore:
         except KnowledgeError:
             self._connection.close()
             raise
-
-    # ------------------------------------------------------------- files
-    @classmethod
-    def _open(cls, path, own=False):
-        """Open our database at ``path`` (created when missing).
-
-        ``own``: the store's live database, whose older file is migrated; its pages are
-        checked as they are read (the index load reads the whole index, records are
-        checked against their checksums when read) instead of a whole-file quick_check,
-        which other files (load's source, save's target; older files) get. An older file
-        that is not ``own`` is only read: its tasks' columns are the same.
-        """
-        existing = path != ':memory:' and Path(path).exists() and Path(path).stat().st_size > 0
-        try:
-            connection = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
-            version = SCHEMA_VERSION
-            if existing:
-                app_id = connection.execute('PRAGMA application_id').fetchone()[0]
-                if app_id != APPLICATION_ID:
-                    connection.close()
-                    raise KnowledgeError(f'{path} is not a paramlearn knowledge database '
-                                         f'(application_id {app_id:#x}); refusing to use it')
-                version = connection.execute('PRAGMA user_version').fetchone()[0]
-                if version not in range(1, SCHEMA_VERSION + 1):
-                    connection.close()
-                    raise KnowledgeError(f'{path} has schema version {version}, '
-                                         f'expected 1 to {SCHEMA_VERSION}')
-                connection.execute('PRAGMA cell_size_check = ON')
-                check = 'ok' if own and version == SCHEMA_VERSION else \
-                    connection.execute('PRAGMA quick_check').fetchone()[0]
-                if check != 'ok':
-                    connection.close()
-                    raise KnowledgeError(f'{path} is corrupt: {check[:200]}')
-                if version < SCHEMA_VERSION and own:
-                    cls._migrate(connection, path, version)
-                    version = SCHEMA_VERSION
-            else:
-                connection.execute(f'PRAGMA application_id = {APPLICATION_ID}')
-                connection.execute(f'PRAGMA user_version = {SCHEMA_VERSION}')
-            if path != ':memory:':
-                connection.execute('PRAGMA journal_mode = WAL')
-            connection.execute('PRAGMA synchronous = FULL')
-            if version == SCHEMA_VERSION:
-                cls._create_schema(connection)
-            return connection
-        except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
-            raise KnowledgeError(f'{path} is not a usable SQLite database: {error}') from error
-
-    @staticmethod
-    def _create_schema(connection):
-        """The tables, indexes and triggers of schema 3, added to what exists (statement by
-        statement: executescript would commit a migration's transaction)."""
-        for statement in _SCHEMA.split(';')[:-1]:
-            connection.execute(statement)
-        KnowledgeStore._add_columns(connection, 'tasks',
-                                    ('group_id INTEGER', 'vector BLOB', 'checksum INTEGER'))
-        for statement in _SCHEMA_2.split(';')[:-1]:
-            connection.execute(statement)
-        KnowledgeStore._add_columns(connection, 'task_groups', _GROUP_TOTALS)
-        for statement in _TRIGGERS:
-            connection.execute(statement)
-
-    @staticmethod
-    def _add_columns(connection, table, columns):
-        """ALTER ``table`` to have ``columns`` (their definitions) where it lacks them."""
-        present = {row[1] for row in connection.execute(f'PRAGMA table_info({table})')}
-        for column in columns:
-            if column.split()[0] not in present:
-                connection.execute(f'ALTER TABLE {table} ADD COLUMN {column}')
-
-    @classmethod
-    def _migrate(cls, connection, path, version):
-        """Schema ``version`` -> 3 in one transaction (before the WAL journal, so that a
-        refusal rolls the file back to its exact bytes): from version 1, group ids and
-        vectors from the JSON columns (KnowledgeError when a stored task is malformed); then
-        every group's totals counted."""
-        connection.execute('BEGIN IMMEDIATE')
-        try:
-            cls._create_schema(connection)
-            if version == 1:
-                cls._migrate_records(connection)
-            connection.execute(_RECOUNT)
-            connection.execute(f'PRAGMA user_version = {SCHEMA_VERSION}')
-        except BaseException as error:
-            connection.execute('ROLLBACK')
-            connection.close()
-            if isinstance(error, KnowledgeError):
-                raise KnowledgeError(f'{path} cannot be migrated to schema version '
-                                     f'{SCHEMA_VERSION}: {error}') from error
-            raise
-        connection.execute('COMMIT')
-
-    @classmethod
-    def _migrate_records(cls, connection):
-        """Schema 1 -> 2: each task's group id, vector and checksum from its JSON columns."""
-        groups = {}
-        cursor = connection.execute(f'SELECT id, {_RECORD} FROM tasks ORDER BY id')
-        while True:
-            rows = cursor.fetchmany(LOAD_CHUNK)
-            if not rows:
-                break
-            updates = []
-            for row in rows:
-                task = cls._row_to_task(row)
-                vector = cls._vector(task)
-                group_id = cls._group_id(connection, task, task.class_key, groups)
-                updates.append((group_id, vector, cls._checksum(row[1:], vector),
-                                task.task_id))
-            connection.executemany('UPDATE tasks SET group_id = ?, vector = ?, checksum = ? '
-                                   'WHERE id = ?', updates)
 
     def close(self):
         self._connection.close()
@@ -617,42 +279,6 @@ class KnowledgeStore:
             group.append(ids, values[:, :goal_dim], values[:, goal_dim:])
         if group.count != len(group.ids):
             raise KnowledgeError(f'task group {group_id} changed while it was read')
-
-    @classmethod
-    def _read_tasks(cls, connection, robot=None, limit=None):
-        """Stored tasks (of ``robot`` only when given), each record validated (in schema 2
-        against its checksum and vector); KnowledgeError when one cannot be read."""
-        query, arguments = f'SELECT id, {_RECORD}', ()
-        try:
-            if connection.execute('PRAGMA user_version').fetchone()[0] >= 2:
-                query += ', vector, checksum'
-            query += ' FROM tasks'
-            if robot is not None:
-                query += ' WHERE robot = ?'
-                arguments = (robot,)
-            query += ' ORDER BY id'
-            if limit is not None:
-                query += f' LIMIT {int(limit)}'
-            return [cls._row_to_task(row) for row in connection.execute(query, arguments)]
-        except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
-            raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
-
-    @classmethod
-    def _row_to_task(cls, row):
-        """The task of a row (id, record[, vector, checksum])."""
-        task_id, record = row[0], row[1:11]
-        if len(row) > 11 and row[12] != cls._checksum(record, row[11]):
-            raise KnowledgeError(f'stored task {task_id} fails its checksum: damaged')
-        robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, created = record
-        try:
-            task = LearnedTask(robot, Structure.from_dict(json.loads(structure)),
-                               json.loads(q0), json.loads(qd0), json.loads(goal),
-                               json.loads(theta), cost, trials, compute_s, created, task_id)
-        except (ValueError, KeyError, TypeError) as error:
-            raise KnowledgeError(f'stored task {task_id} is malformed: {error}') from error
-        if len(row) > 11 and row[11] != cls._vector(task):
-            raise KnowledgeError(f'stored task {task_id}: its vector disagrees with its record')
-        return task
 
     def _index(self, written):
         """Bring the in-memory index up to date with the rows ``_insert`` wrote ({group key:
@@ -741,36 +367,6 @@ class KnowledgeStore:
                         _INSERT, (class_key, group_id, *record, vector, checksum)).lastrowid
                     inserted[task.task_id] = vector
         return written
-
-    @staticmethod
-    def _group_id(connection, task, class_key, known):
-        """The task_groups id of ``task``'s group (``class_key``: its class), created when
-        new; ``known`` caches them."""
-        key = (class_key, json.dumps(task.structure.as_dict()), len(task.goal))
-        if key not in known:
-            connection.execute('INSERT OR IGNORE INTO task_groups (class_key, structure, '
-                               'goal_dim) VALUES (?, ?, ?)', key)
-            known[key] = connection.execute(
-                'SELECT id FROM task_groups WHERE class_key = ? AND structure = ? AND '
-                'goal_dim = ?', key).fetchone()[0]
-        return known[key]
-
-    @staticmethod
-    def _vector(task):
-        return np.concatenate([task.goal, task.theta]).astype('<f8').tobytes()
-
-    @staticmethod
-    def _checksum(record, vector):
-        """CRC-32 of a task's record (the _RECORD columns' values) and vector."""
-        return zlib.crc32(repr((tuple(record), vector)).encode())
-
-    @staticmethod
-    def _record(task):
-        """The values of the _RECORD columns of ``task``."""
-        return (task.robot, json.dumps(task.structure.as_dict()),
-                json.dumps(task.q0.tolist()), json.dumps(task.qd0.tolist()),
-                json.dumps(task.goal.tolist()), json.dumps(task.theta.tolist()),
-                float(task.cost), int(task.trials), float(task.compute_s), float(task.created))
 
     def _transaction(self):
         connection = self._connection
