@@ -9,7 +9,7 @@ stays as it is), then writes every type hash of the generated type descriptions
 (``share/control_msgs/<kind>/<Type>.json``, key ``type_hashes``) to ``--out`` as JSON, with the
 repository, branch, commit, release version and the generator's version they came from.
 
-Usage (from the repository root, ~2 min on 2 cores)::
+Usage (from the repository root, 2-4 min on 2 cores)::
 
     .venv/bin/python control_msgs/reference_hashes.py \\
         --out test/data/control_msgs_jazzy_hashes.json
