@@ -642,8 +642,10 @@ class JtcArmNode(Node):
 
     def _finish(self, run, status, code, text):
         """End goal ``run`` (call with _lock held); its execute callback delivers it."""
-        log = self.get_logger().info if status == 'succeeded' else self.get_logger().warning
-        log(f'goal {status}: {text}')
+        if status == 'succeeded':  # (rclpy: one severity per call site)
+            self.get_logger().info(f'goal {status}: {text}')
+        else:
+            self.get_logger().warning(f'goal {status}: {text}')
         run.outcome = (status, code, text)
         run.done.set()
         if self._active is run:
@@ -709,7 +711,7 @@ class JtcArmNode(Node):
     def _on_cancel(self, handle):
         with self._lock:
             run = self._active
-            if run is not None and run.handle.goal_id.uuid == handle.goal_id.uuid:
+            if run is not None and bytes(run.handle.goal_id.uuid) == bytes(handle.goal_id.uuid):
                 self.get_logger().info('Canceling active action goal because cancel '
                                        'callback received.')
                 self._finish(run, 'canceled', tol.SUCCESSFUL, '')
