@@ -43,7 +43,7 @@
     path_position_tolerance: 0.5
     endpoint_source: joint_states
     endpoint_time: settled
-    settle_velocity: 2.0e-3
+    settle_velocity: 1.0e-4
     settle_window: 0.1
     settle_timeout: 3.0
     reset_duration: 2.0

@@ -44,7 +44,9 @@ ENDPOINT_TIMES = ('settled', 'at_final_time')
 # a trial, its settling and its reset.
 STATE_BUFFER = 30_000
 POLL_S = 0.002  # the worker's polling period while it waits for the arm [s]
-RESULT_MARGIN_S = 2.0  # a trial's result is awaited T + goal_time_tolerance + this [s]
+# A trial's result is awaited T + goal_time_tolerance + this [s] of the arm's clock (a JTC
+# reports at its action monitor rate, 20 Hz by default), trial_timeout of wall time at most.
+RESULT_MARGIN_S = 1.0
 # The nominal closed loop's integration step [s]: the predictor of 'ours' before the arm
 # taught it anything is the double integrator of eqn 16, integrated this finely.
 NOMINAL_STEP_S = 1e-3
@@ -79,7 +81,7 @@ class JointTrajectoryBackend:
     endpoint_source: str = 'joint_states'
     endpoint_topic: str = ''
     endpoint_time: str = 'settled'
-    settle_velocity: float = 2e-3
+    settle_velocity: float = 1e-4
     settle_window: float = 0.1
     settle_timeout: float = 3.0
     reset_duration: float = 2.0
@@ -342,12 +344,14 @@ class JointTrajectoryChannel(TrialChannel):
             handle.cancel_goal_async()
         try:
             result = handle.get_result_async()
-            wait = min(self.trial_timeout, t[-1] + b.goal_time_tolerance + RESULT_MARGIN_S)
-            if not self._poll(result.done, max(wait, t[-1] + RESULT_MARGIN_S)):
+            wait = t[-1] + b.goal_time_tolerance + RESULT_MARGIN_S  # [s] of the arm's clock
+            if not self._poll(result.done, self.trial_timeout, started + wait):
                 handle.cancel_goal_async()
                 raise TrialFailure(self._stop_reason() or
                                    f'the controller gave no result for the {what} '
-                                   f'trajectory within {wait:g} s; its goal was canceled')
+                                   f'trajectory within {wait:g} s of its start (or '
+                                   f'trial_timeout {self.trial_timeout:g} s); its goal was '
+                                   f'canceled')
         finally:
             self._goal = None
         answer = result.result()
@@ -431,10 +435,16 @@ class JointTrajectoryChannel(TrialChannel):
         points = window() or [self._points[-1][1]]
         return np.mean(points, axis=0)[axes]
 
-    def _poll(self, condition, timeout):
+    def _poll(self, condition, timeout, clock_deadline=None):
+        """Until ``condition()`` holds; False after ``timeout`` [s] of wall time, or once
+        the node's clock (the arm's, with use_sim_time) passes ``clock_deadline`` [s], or
+        when the channel closes."""
         deadline = time.monotonic() + timeout
+        clock = self.node.get_clock()
         while not condition():
-            if self._closed.is_set() or time.monotonic() > deadline:
+            if self._closed.is_set() or time.monotonic() > deadline or (
+                    clock_deadline is not None
+                    and clock.now().nanoseconds * 1e-9 > clock_deadline):
                 return False
             time.sleep(POLL_S)
         return True

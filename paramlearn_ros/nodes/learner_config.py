@@ -73,7 +73,9 @@ LEARNER_PARAMETERS = {
     'endpoint_topic': ('', "The tracker's topic with endpoint_source 'endpoint_topic'."),
     'endpoint_time': ('settled', "'settled' (the arm has stopped) or 'at_final_time' (the "
                                  "paper's: the joint states at T)."),
-    'settle_velocity': (2e-3, 'Settled: every |qd| below this over settle_window [rad/s].'),
+    'settle_velocity': (1e-4, 'Settled: every |qd| below this over settle_window [rad/s] (an '
+                              'arm creeping faster moves its tip by more than the 1e-4 m '
+                              'tolerance within a second).'),
     'settle_window': (0.1, 'Settled: the window [s] (the endpoint averages over it).'),
     'settle_timeout': (3.0, 'Settling ends at the latest this long after T [s].'),
     'reset_duration': (2.0, 'Duration of the rest-to-rest move back to q0 between trials [s].'),

@@ -1,0 +1,229 @@
+"""The learner's joint-trajectory channel against jtc_arm (a Jazzy JTC's semantics): trials,
+resets, every JTC outcome as a reason, limits refused before sending, cancel, a silent server,
+and the learner node learning through it. In-process, one private context, the arm faster
+than real time with the host node on its /clock."""
+
+import threading
+
+import numpy as np
+import pytest
+import rclpy
+from control_msgs.action import FollowJointTrajectory
+from geometry_msgs.msg import PointStamped
+from rclpy.action import ActionClient
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.parameter import Parameter
+
+from paramlearn_ros.core.config import node_parameters
+from paramlearn_ros.nodes.joint_trajectory_channel import (JointTrajectoryBackend,
+                                                           JointTrajectoryChannel)
+from paramlearn_ros.nodes.jtc_arm_node import JtcArmNode
+from paramlearn_ros.nodes.learner_node import LearnerNode
+from paramlearn_ros.nodes.ros_common import declare_task_setup
+from paramlearn_ros.nodes.trial_channel import GoalCanceled, TrialFailure
+from ros_fixtures import domain_id, ros_environment, wait_for
+from test_jtc_arm import flat, rest_to_rest
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+OFFSET = 6  # this module's ROS domain offset
+TIMEOUT = 30.0  # [s] of every wait
+RATE = 4.0  # the arm's real_time_factor
+THETA = np.array([0.4, -0.2, 0.1, -0.3, 0.2, 0.1, 0.3, -0.1, 0.2, 0.2, 0.1, -0.2])  # [rad]
+
+
+def task_values():
+    values = node_parameters('planar4_jtc.yaml', 'learner')
+    return {k: v for k, v in values.items() if k in (
+        'robot_name', 'urdf', 'tip_frame', 'base_frame', 'task_axes', 'joint_names', 'q0',
+        'qd0', 'structure_family', 'structure_size', 'final_time', 'cost_weighting',
+        'cost_weights')}
+
+
+class Rig:
+    """jtc_arm (planar4) and a host node for the channel, spun in a thread."""
+
+    def __init__(self, context, arm_overrides):
+        values = task_values()
+        values.update(flat(node_parameters('planar4_jtc_arm.yaml', 'jtc_arm')))
+        values.update(controller_name='arm_controller', real_time_factor=RATE,
+                      update_rate=250.0, joint_states_rate=250.0, state_publish_rate=50.0)
+        values.update(arm_overrides)
+        self.arm = JtcArmNode(context=context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in values.items()])
+        self.host = rclpy.create_node('learner_host', context=context, parameter_overrides=[
+            Parameter('use_sim_time', value=True)] + [
+            Parameter(k, value=v) for k, v in task_values().items()])
+        self.setup = declare_task_setup(self.host)
+        self.truth = []
+        self.host.create_subscription(PointStamped, 'jtc_arm/ground_truth', self.truth.append,
+                                      50)
+        self.context = context
+        self.executor = MultiThreadedExecutor(num_threads=4, context=context)
+        self.executor.add_node(self.arm)
+        self.executor.add_node(self.host)
+        self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self.spinner.start()
+
+    def channel(self, **backend):
+        values = dict(controller='/arm_controller', reset_duration=1.0, settle_timeout=2.0,
+                      server_timeout=5.0)
+        values.update(backend)
+        return JointTrajectoryChannel(self.host, self.setup, JointTrajectoryBackend(**values),
+                                      trial_timeout=TIMEOUT)
+
+    def problem(self):
+        return self.setup.problem(np.array([2.0, 1.5]))
+
+    def close(self):
+        self.executor.shutdown()
+        self.spinner.join(timeout=5.0)
+        self.arm.destroy_node()
+        self.host.destroy_node()
+
+
+def rig(arm_overrides):
+    with ros_environment(OFFSET):
+        context = Context()
+        rclpy.init(context=context, domain_id=domain_id(OFFSET))
+        built = Rig(context, arm_overrides)
+        try:
+            yield built
+        finally:
+            built.close()
+            rclpy.try_shutdown(context=context)
+
+
+@pytest.fixture(scope='module')
+def position_rig():
+    yield from rig(dict(command_interface='position'))
+
+
+@pytest.fixture(scope='module')
+def effort_rig():
+    yield from rig(dict(command_interface='effort', update_rate=500.0))
+
+
+def test_a_trial_ends_where_the_reference_ends_and_the_next_one_starts_from_q0(position_rig):
+    channel = position_rig.channel()
+    problem = position_rig.problem()
+    planned = problem.robot.fk(problem.final_joints(THETA))
+    first = channel.run(problem, THETA)
+    assert np.linalg.norm(first.endpoint - planned) < 1e-6  # an ideal position interface
+    kinds = [entry[0] for entry in channel.sent]
+    second = channel.run(problem, 0.5 * THETA)
+    assert [entry[0] for entry in channel.sent][len(kinds):] == ['reset', 'trial']
+    expected = problem.robot.fk(problem.final_joints(0.5 * THETA))
+    assert np.linalg.norm(second.endpoint - expected) < 1e-6
+    for what, t, q, qd, qdd in channel.sent:  # at rest at the end, times strictly increasing
+        assert np.all(np.diff(t) > 0) and t[0] > 0
+        assert np.all(qd[-1] == 0.0) and np.all(qdd[-1] == 0.0)
+
+
+def test_limits_and_the_workspace_are_refused_before_anything_is_sent(position_rig):
+    channel = position_rig.channel(acceleration_limit=5.0)
+    problem = position_rig.problem()
+    with pytest.raises(TrialFailure, match='refused before sending.*acceleration'):
+        channel.run(problem, 20 * THETA)
+    boxed = position_rig.channel(workspace_bounds=(-0.5, 0.5, -0.5, 0.5, -1.0, 1.0))
+    with pytest.raises(TrialFailure, match='refused before sending'):
+        boxed.run(problem, THETA)
+    assert channel.sent == [] and boxed.sent == []
+
+
+def test_a_controller_that_is_not_there_is_a_reason_not_a_hang(position_rig):
+    channel = position_rig.channel(controller='/nobody_controller', server_timeout=1.0)
+    with pytest.raises(TrialFailure, match='no joint_trajectory_controller serves '
+                                           '/nobody_controller/follow_joint_trajectory'):
+        channel.run(position_rig.problem(), THETA)
+
+
+def test_a_cancel_stops_the_arm_and_ends_the_trial_canceled(position_rig):
+    channel = position_rig.channel(reset_tolerance=10.0)  # no reset: the trial starts at once
+    outcome = {}
+
+    def trial():
+        try:
+            channel.run(position_rig.problem(), THETA)
+        except TrialFailure as error:
+            outcome['error'] = error
+    worker = threading.Thread(target=trial)
+    worker.start()
+    assert wait_for(lambda: channel._goal is not None, TIMEOUT)
+    channel.stop_motion()
+    worker.join(TIMEOUT)
+    assert isinstance(outcome.get('error'), GoalCanceled)
+
+
+def test_a_preempting_goal_from_another_client_is_a_reason(position_rig):
+    channel = position_rig.channel(reset_tolerance=10.0)
+    other = ActionClient(position_rig.host, FollowJointTrajectory,
+                         'arm_controller/follow_joint_trajectory')
+    outcome = {}
+
+    def trial():
+        try:
+            channel.run(position_rig.problem(), THETA)
+        except TrialFailure as error:
+            outcome['error'] = error
+    worker = threading.Thread(target=trial)
+    worker.start()
+    assert wait_for(lambda: channel._goal is not None, TIMEOUT)
+    q0 = np.array(position_rig.setup.q0)
+    future = other.send_goal_async(rest_to_rest(position_rig.setup.robot.joint_names, q0, q0,
+                                                0.5))
+    assert wait_for(future.done, TIMEOUT)
+    worker.join(TIMEOUT)
+    assert 'preempted' in str(outcome.get('error')) or 'ABORTED' in str(outcome.get('error'))
+    assert not isinstance(outcome.get('error'), GoalCanceled)
+
+
+def test_path_and_goal_tolerance_violations_are_named(effort_rig):
+    problem = effort_rig.problem()
+    path = effort_rig.channel(path_position_tolerance=1e-7)
+    with pytest.raises(TrialFailure, match='left the path tolerance'):
+        path.run(problem, THETA)
+    goal = effort_rig.channel(goal_position_tolerance=1e-9, goal_time_tolerance=0.002)
+    with pytest.raises(TrialFailure, match='missed the goal tolerance'):
+        goal.run(problem, THETA)
+
+
+def test_a_dry_run_sends_nothing_and_reports_the_model(position_rig):
+    channel = position_rig.channel(dry_run=True)
+    problem = position_rig.problem()
+    result = channel.run(problem, THETA)
+    assert channel.sent == []
+    assert np.allclose(result.endpoint, problem.robot.fk(problem.final_joints(THETA)))
+
+
+def test_the_learner_learns_through_the_channel_on_the_effort_interface(effort_rig):
+    """'ours' on an arm whose controller it does not know (PID, its own lag) converges to
+    the tolerance on the measured endpoint, and the true tip agrees."""
+    overrides = {**task_values(), **{k: v for k, v in node_parameters(
+        'planar4_jtc.yaml', 'learner').items() if k in (
+        'trial_backend', 'controller', 'endpoint_time', 'goal_position_tolerance')},
+        'use_sim_time': True, 'reset_duration': 2.0, 'random_starts': 4,
+        'query_timeout': 0.2, 'max_trials': 10, 'settle_timeout': 4.0}
+    learner = LearnerNode(context=effort_rig.context, namespace='jtc', parameter_overrides=[
+        Parameter(k, value=v) for k, v in overrides.items()])
+    statuses = []
+    from diagnostic_msgs.msg import DiagnosticArray
+    from paramlearn_ros.nodes.ros_common import diagnostic_values, point_message
+    effort_rig.host.create_subscription(DiagnosticArray, '/jtc/learner/status',
+                                        lambda m: statuses.append(diagnostic_values(m)), 50)
+    goal_pub = effort_rig.host.create_publisher(PointStamped, '/jtc/goal', 10)
+    effort_rig.executor.add_node(learner)
+    try:
+        assert wait_for(lambda: goal_pub.get_subscription_count() > 0, TIMEOUT)
+        goal_pub.publish(point_message([2.0, 1.5], '', effort_rig.host.get_clock().now().to_msg()))
+        assert wait_for(lambda: any(s['state'] in ('converged', 'failed', 'rejected')
+                                    for s in statuses), 6 * TIMEOUT)
+        final = next(s for s in statuses if s['state'] in ('converged', 'failed', 'rejected'))
+        assert final['state'] == 'converged', final['reason']
+        assert float(final['endpoint_error']) < 1e-4
+        truth = effort_rig.truth[-1].point
+        assert np.hypot(truth.x - 2.0, truth.y - 1.5) < 2e-4
+    finally:
+        effort_rig.executor.remove_node(learner)
+        learner.destroy_node()
