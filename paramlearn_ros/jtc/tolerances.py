@@ -37,7 +37,7 @@ Public API:
 - :func:`update_outcome(...)` -> :class:`Outcome`, the JTC's per-cycle verdict.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -74,6 +74,20 @@ class SegmentTolerances:
     state: tuple
     goal: tuple
     goal_time: float = 0.0
+    state_bounds: np.ndarray = field(init=False, repr=False, compare=False)
+    goal_bounds: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        for name, entries in (('state_bounds', self.state), ('goal_bounds', self.goal)):
+            bounds = _bounds(entries)
+            bounds.flags.writeable = False
+            object.__setattr__(self, name, bounds)
+
+
+def _bounds(tolerances):
+    """(n, 3) [position, velocity, acceleration] bounds of StateTolerances."""
+    return np.array([[t.position, t.velocity, t.acceleration] for t in tolerances],
+                    dtype=float).reshape(-1, 3)
 
 
 def default_tolerances(joints, trajectory=None, goal=None, goal_time=0.0,
@@ -141,15 +155,14 @@ def goal_tolerances(defaults, joints, goal_time_tolerance=0.0, path_tolerance=()
 
 def within(error_positions, error_velocities, error_accelerations, tolerances):
     """(n,) bool: each joint's |error| within its StateTolerance of ``tolerances`` (a
-    sequence, one per joint); errors [rad, rad/s, rad/s^2], None: 0."""
-    ep = np.abs(np.asarray(error_positions, dtype=float))
-    ev = np.zeros_like(ep) if error_velocities is None else np.abs(
-        np.asarray(error_velocities, dtype=float))
-    ea = np.zeros_like(ep) if error_accelerations is None else np.abs(
-        np.asarray(error_accelerations, dtype=float))
-    bounds = np.array([[t.position, t.velocity, t.acceleration] for t in tolerances])
-    errors = np.stack([ep, ev, ea], axis=1)
-    return ~np.any((bounds > 0.0) & (errors > bounds), axis=1)
+    sequence, one per joint, or their (n, 3) bounds); errors [rad, rad/s, rad/s^2],
+    None: 0."""
+    bounds = tolerances if isinstance(tolerances, np.ndarray) else _bounds(tolerances)
+    ok = ~((bounds[:, 0] > 0.0) & (np.abs(error_positions) > bounds[:, 0]))
+    for column, errors in ((1, error_velocities), (2, error_accelerations)):
+        if errors is not None:
+            ok &= ~((bounds[:, column] > 0.0) & (np.abs(errors) > bounds[:, column]))
+    return ok
 
 
 @dataclass(frozen=True)
@@ -188,12 +201,13 @@ def update_outcome(error_positions, error_velocities, tolerances, *, before_last
     goal tolerance past the last point, neither while holding; ``time_difference`` [s] is
     the time since the current segment's start point (past the end: since the last
     point's time), compared with ``tolerances.goal_time`` when that is nonzero."""
-    path_ok = within(error_positions, error_velocities, error_accelerations,
-                     tolerances.state)
-    goal_ok = within(error_positions, error_velocities, error_accelerations, tolerances.goal)
-    path_violated = bool((before_last_point or first_sample) and not holding
-                         and not np.all(path_ok))
-    outside_goal = bool(not before_last_point and not holding and not np.all(goal_ok))
+    checked = not holding
+    path_violated = bool(checked and (before_last_point or first_sample) and not np.all(
+        within(error_positions, error_velocities, error_accelerations,
+               tolerances.state_bounds)))
+    outside_goal = bool(checked and not before_last_point and not np.all(
+        within(error_positions, error_velocities, error_accelerations,
+               tolerances.goal_bounds)))
     within_goal_time = not (outside_goal and tolerances.goal_time != 0.0
                             and time_difference > tolerances.goal_time)
     return Outcome(path_violated, outside_goal, within_goal_time, not before_last_point)

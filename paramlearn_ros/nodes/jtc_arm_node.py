@@ -286,6 +286,11 @@ class ArmPlant:
         self.delayed = collections.deque([self.applied.copy()] * delay)
         self.tau = self.applied.copy()  # what the joints get [N m]
         self.engine = true_robot.engine
+        if self.engine is not None:
+            dofs = list(self.engine.dofs)  # a slice where contiguous: faster to index
+            contiguous = dofs == list(range(dofs[0], dofs[0] + len(dofs)))
+            self.dofs = slice(dofs[0], dofs[0] + len(dofs)) if contiguous else dofs
+            self.rubs = bool(np.any(self.engine.coulomb))
         if config.effort and self.engine is None and np.any(self.plant.coulomb_friction):
             raise ValueError('coulomb_friction on the effort interface needs engine mujoco '
                              '(an explicit step of the smoothed friction is unstable)')
@@ -319,8 +324,9 @@ class ArmPlant:
         if self.delayed:
             self.delayed.append(wanted)
             wanted = self.delayed.popleft()
-        self.applied = self.lag_a * self.applied + (1.0 - self.lag_a) * wanted
-        self.tau = np.clip(self.applied, -self.effort_limit, self.effort_limit)
+        self.applied = (self.lag_a * self.applied + (1.0 - self.lag_a) * wanted
+                        if self.lag_a else wanted)
+        self.tau = np.minimum(np.maximum(self.applied, -self.effort_limit), self.effort_limit)
         qd_before = self.qd
         if self.engine is None:
             self.qdd = self.plant.forward_dynamics(self.q, self.qd, self.tau)
@@ -328,8 +334,9 @@ class ArmPlant:
             self.qd = self.qd + self.h * self.qdd
         else:
             engine, mujoco = self.engine, self.engine._mujoco
-            dofs = list(engine.dofs)
-            force = self.tau - engine.coulomb * np.tanh(self.qd / engine.coulomb_velocity)
+            dofs = self.dofs
+            force = (self.tau - engine.coulomb * np.tanh(self.qd / engine.coulomb_velocity)
+                     if self.rubs else self.tau)
             data = engine.data
             data.qpos[dofs], data.qvel[dofs] = self.q, self.qd
             data.qfrc_applied[dofs] = force
@@ -389,6 +396,15 @@ def _point(positions=None, velocities=None, accelerations=None, effort=None,
     if time_from_start_ns is not None:
         point.time_from_start = _duration(time_from_start_ns)
     return point
+
+
+def _fill(point, positions, velocities=None, accelerations=None):
+    """Set a JointTrajectoryPoint's positions (and velocities, accelerations) in place."""
+    point.positions = positions.tolist()
+    if velocities is not None:
+        point.velocities = velocities.tolist()
+    if accelerations is not None:
+        point.accelerations = accelerations.tolist()
 
 
 def _duration(ns):
@@ -476,6 +492,8 @@ class JtcArmNode(Node):
                                  self._on_topic, 10, callback_group=group)
         self.create_service(QueryTrajectoryState, f'{controller}/query_state',
                             self._on_query, callback_group=group)
+        self._state_msg = JointTrajectoryControllerState(joint_names=list(self.joints),
+                                                         speed_scaling_factor=1.0)
         self.state_pub = self.create_publisher(JointTrajectoryControllerState,
                                                f'{controller}/controller_state', 10)
         self.joint_states_pub = self.create_publisher(JointState, config.joint_states_topic,
@@ -807,20 +825,22 @@ class JtcArmNode(Node):
         return message
 
     def _state_message(self, now, desired, error, error_dot):
-        message = JointTrajectoryControllerState()
+        """The controller_state (``publish_state``, l. 1351-1383), filled into one message
+        kept for the purpose (the loop thread's alone: publishing copies it)."""
+        message = self._state_msg
         message.header.stamp = _stamp(now)
-        message.joint_names = list(self.joints)
         current = self._current
         if desired is not None:
-            message.reference = _point(desired.positions, desired.velocities,
-                                       desired.accelerations,
-                                       time_from_start_ns=self._traj_time
-                                       - self._trajectory.start_ns)
-        message.feedback = _point(current.positions, current.velocities)
-        message.error = _point(error, error_dot)
-        message.output = (_point(effort=self._command) if self.config.effort
-                          else _point(self._command))
-        message.speed_scaling_factor = 1.0
+            _fill(message.reference, desired.positions, desired.velocities,
+                  desired.accelerations)
+            elapsed = self._traj_time - self._trajectory.start_ns
+            message.reference.time_from_start = _duration(elapsed)
+        _fill(message.feedback, current.positions, current.velocities)
+        _fill(message.error, error, error_dot)
+        if self.config.effort:
+            message.output.effort = self._command.tolist()
+        else:
+            message.output.positions = self._command.tolist()
         return message
 
     def _feedback_message(self, now, q, qd, desired, error, error_dot):
