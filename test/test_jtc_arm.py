@@ -384,3 +384,33 @@ class TestEffortInterface:
         cancel = handle.cancel_goal_async()
         assert wait_for(cancel.done, TIMEOUT)
         assert arm.result(handle)[0] == GoalStatus.STATUS_CANCELED
+
+
+@pytest.fixture(scope='class')
+def legacy_arm():
+    """planar4 on the position interface, preempting as a JTC before Jazzy 4.41.0."""
+    with ros_environment(OFFSET):
+        context = Context()
+        rclpy.init(context=context, domain_id=domain_id(OFFSET))
+        client = Client(context, 'planar4', dict(command_interface='position',
+                                                 preempted_goal_status='canceled'))
+        try:
+            yield client
+        finally:
+            client.close()
+            rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.usefixtures('legacy_arm')
+class TestLegacyPreemption:
+
+    def test_a_preempted_goal_ends_canceled_with_an_empty_result(self, legacy_arm):
+        arm = legacy_arm
+        start = arm.position()
+        first = arm.send(rest_to_rest(arm.joints, start, start + 0.4, 2.0))
+        assert first.accepted
+        arm.settle(0.3)
+        second = arm.send(rest_to_rest(arm.joints, arm.position(), start, 0.5))
+        assert second.accepted
+        assert arm.result(first) == (GoalStatus.STATUS_CANCELED, tol.SUCCESSFUL, '')
+        assert arm.result(second)[0] == GoalStatus.STATUS_SUCCEEDED
