@@ -7,7 +7,7 @@ import pytest
 
 from core_fixtures import (TABLE2_GOALS, numeric_jacobian, paper_setup, planar_jacobian,
                            spatial_setup)
-from paramlearn_ros.cli import bench_compare
+from paramlearn_ros.bench import compare as bench_compare
 from paramlearn_ros.core.evaluation.baselines import (TIMINGS, generalized_inverse, interval_cost,
                                                       jacobian_derivatives, manipulability,
                                                       manipulability_gradient, resolved_rate,

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from core_fixtures import paper_setup, planar_fk
-from paramlearn_ros.cli import bench_goals
+from paramlearn_ros.bench import goals as bench_goals
 from paramlearn_ros.cli.commands import System
 from ros_fixtures import ros_environment
 

@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from paramlearn_ros.cli import bench_paper, plots
+from paramlearn_ros.bench import paper as bench_paper, plots
 from paramlearn_ros.core.config import build_setup, node_parameters
 
 REQUIRED_KEYS = ('goal', 'method', 'trials_feasible', 'trials_optimize', 'trials_total',

@@ -4,9 +4,9 @@ import numpy as np
 
 from core_fixtures import paper_setup
 from paramlearn_ros.core.learning.closed_loop import ControllerSettings
-from paramlearn_ros.cli.bench_robust import (NOISY_TOLERANCE, TOLERANCE, case_tolerance,
-                                             format_summary, optimum_note, plot_trials,
-                                             run_method, summarize)
+from paramlearn_ros.bench.robust import (NOISY_TOLERANCE, TOLERANCE, case_tolerance,
+                                         format_summary, optimum_note, plot_trials, run_method,
+                                         summarize)
 from paramlearn_ros.core.sim.true_robot import TrueRobot
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from core_fixtures import paper_setup, planar_fk
-from paramlearn_ros.cli import bench_ros
+from paramlearn_ros.bench import ros as bench_ros
 from ros_fixtures import ros_environment
 
 STORE_SIZE = 300

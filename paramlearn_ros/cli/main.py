@@ -4,8 +4,8 @@ Sub-commands are implemented in their own modules, imported only when used:
 
 - ``up``, ``demo`` — :mod:`.commands`; ``goal``, ``query``, ``save``, ``load``, ``summary`` —
   :mod:`.client` (their arguments: :mod:`.client_arguments`, so that ``--help`` is quick)
-- ``bench paper`` — :mod:`.bench_paper`; ``bench ros`` — :mod:`.bench_ros`;
-  ``bench compare`` — :mod:`.bench_compare`; ``bench goals`` — :mod:`.bench_goals`
+- ``bench paper``, ``bench ros``, ``bench compare``, ``bench goals``, ``bench robust`` —
+  :mod:`paramlearn_ros.bench.paper`, ``.ros``, ``.compare``, ``.goals``, ``.robust``
 """
 
 import argparse
@@ -26,17 +26,18 @@ COMMANDS = {  # name: (module of run_<name>, module of add_<name>_arguments, hel
     'summary': ('client', 'client_arguments', 'Print what the knowledge store holds.'),
     'demo': ('commands', 'commands', "Run the whole system on the paper's example."),
 }
-BENCHES = {
-    'paper': ('bench_paper', "The paper's example with the paper's methods and ours."),
-    'ros': ('bench_ros', 'Trial round trip and knowledge-store query latency over ROS.'),
-    'compare': ('bench_compare', 'Baselines side by side: local pseudoinverse, paper, ours.'),
-    'goals': ('bench_goals', 'Goals from a CSV file through the full ROS system.'),
-    'robust': ('bench_robust', 'A robot unlike its model: ours, plain, paper per case.'),
+BENCHES = {  # name: (module of run and add_arguments, help)
+    'paper': ('..bench.paper', "The paper's example with the paper's methods and ours."),
+    'ros': ('..bench.ros', 'Trial round trip and knowledge-store query latency over ROS.'),
+    'compare': ('..bench.compare', 'Baselines side by side: local pseudoinverse, paper, ours.'),
+    'goals': ('..bench.goals', 'Goals from a CSV file through the full ROS system.'),
+    'robust': ('..bench.robust', 'A robot unlike its model: ours, plain, paper per case.'),
 }
 
 
 def _module(name):
-    return importlib.import_module(f'{__package__}.{name}')
+    """A module of this package by name, or by a relative name (``..bench.paper``)."""
+    return importlib.import_module(name if name.startswith('.') else f'.{name}', __package__)
 
 
 def build_parser(argv=()):

@@ -38,14 +38,16 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from ..core.structure.basis import Structure
-from .client import LearnerClient
-from .commands import process_memory_kb, wait_until
+from ..cli.client import LearnerClient
+from ..cli.commands import process_memory_kb, wait_until
 from ..nodes.ros_common import (TRIAL_REPLY_QOS, diagnostic, diagnostic_values,
                                 joint_state_message, point_message, stamp_id, theta_labels,
                                 trajectory_message)
 from ..nodes.ros_messages import FINAL_STATES
 from ..core.config import build_setup, config_path, node_parameters
 from ..core.sim.simulation import reference_from_theta
+
+CLI_PACKAGE = __package__.rpartition('.')[0] + '.cli'  # the command line, for -m
 
 NODES = ('knowledge_store', 'simulator', 'learner')
 PACED_TRIAL_TIMEOUT = 2.0  # [s] the learner's trial_timeout on the paced system
@@ -79,7 +81,7 @@ class Up:
 
     def __init__(self, config, database, log_dir, timeout=60.0):
         self.process = subprocess.Popen(
-            [sys.executable, '-m', f'{__package__}.main', 'up', '--config', str(config),
+            [sys.executable, '-m', f'{CLI_PACKAGE}.main', 'up', '--config', str(config),
              '--database', str(database), '--log-dir', str(log_dir)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines, self.pids, self.restarted = [], {}, {}

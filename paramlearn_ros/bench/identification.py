@@ -1,6 +1,6 @@
 """How well the identification does, per scenario.
 
-``python -m paramlearn_ros.cli.bench_identification [--arms planar4 panda] [--json F]``.
+``python -m paramlearn_ros.bench.identification [--arms planar4 panda] [--json F]``.
 
 For each scenario of ``config/scenarios.yaml`` (or ``--scenarios FILE``) the plant is
 identified from two trials on the true robot (the model optimum for the goal and a blend

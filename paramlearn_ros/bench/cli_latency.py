@@ -4,7 +4,7 @@ system.
 
 :func:`measure` starts the system (or uses the one on the caller's ROS_DOMAIN_ID), waits until
 it is up and has learned the goal once, then times ``runs`` of each command. Run it as
-``python -m paramlearn_ros.cli.bench_cli --json out.json`` or call :func:`measure` (a part of
+``python -m paramlearn_ros.bench.cli_latency --json out.json`` or call :func:`measure` (a part of
 ``bench ros``).
 """
 
@@ -18,8 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .client import LearnerClient
-from .commands import System
+from ..cli.client import LearnerClient
+from ..cli.commands import System
+
+CLI_PACKAGE = __package__.rpartition('.')[0] + '.cli'  # the command line, for -m
 
 TARGETS = {'median_s': 0.7, 'max_s': 1.0}  # of each of COMMANDS
 COMMANDS = ('goal_wait', 'query')  # the timed commands that have targets
@@ -28,7 +30,7 @@ COMMANDS = ('goal_wait', 'query')  # the timed commands that have targets
 def _wall_times(arguments, runs, timeout):
     """Wall times [s] of ``runs`` runs of ``paramlearn <arguments>``; RuntimeError on a
     failure (its output in the message)."""
-    command = [sys.executable, '-m', f'{__package__}', *arguments]
+    command = [sys.executable, '-m', CLI_PACKAGE, *arguments]
     times = []
     for _ in range(runs):
         started = time.perf_counter()

@@ -23,9 +23,9 @@ Parts (``--parts``, all by default):
   at once, then ``--load-rate`` goals/s for ``--load-seconds`` (each goal must get exactly
   one final status: converged, or rejected when the queue is full), then as many queries/s
   on the query service for as long (latency; none may go unanswered).
-- ``cli`` — :mod:`.bench_cli`: ``paramlearn goal X Y --wait``, ``paramlearn query X Y`` and
+- ``cli`` — :mod:`.cli_latency`: ``paramlearn goal X Y --wait``, ``paramlearn query X Y`` and
   ``paramlearn goal --help`` as new processes against a running system, ``--cli-runs`` each.
-- ``faults`` — :mod:`.bench_faults`: every malformed input kind refused with a reason, a
+- ``faults`` — :mod:`.faults`: every malformed input kind refused with a reason, a
   soak of ``--soak`` goals (RSS growth of each node), SIGKILL of each node during a goal.
 
 Times in ms unless named ``_s``.
@@ -47,9 +47,9 @@ from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from .client import LearnerClient
-from . import bench_cli, bench_faults
-from .commands import System, process_memory_kb, scenario_parameters
+from ..cli.client import LearnerClient
+from . import cli_latency as bench_cli, faults as bench_faults
+from ..cli.commands import System, process_memory_kb, scenario_parameters
 from ..core.evaluation.paper_example import TABLE2_GOALS
 from ..core.knowledge.store import KnowledgeStore
 from ..core.knowledge.tasks import LearnedTask
@@ -57,10 +57,11 @@ from ..core.learning.planning import LinearEndpoint, ReducedProblem, random_fina
 from ..nodes.ros_messages import FINAL_STATES
 from ..nodes import cdr
 from ..nodes.ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_values,
-                                message_from_bytes, record_from_bytes, stamp_id,
-                                trajectory_bytes)
+                                message_from_bytes, record_from_bytes, stamp_id, trajectory_bytes)
 from ..core.config import build_setup, node_parameters
 from ..core.sim.simulation import reference_from_theta
+
+CLI_PACKAGE = __package__.rpartition('.')[0] + '.cli'  # the command line, for -m
 
 PARTS = ('round_trip', 'goals', 'demo', 'query', 'load', 'cli', 'faults')
 ENGINES = {'pinocchio': '', 'mujoco': 'mujoco'}  # engine -> scenario of the round trip
@@ -288,7 +289,7 @@ def demo_wall_time(work_dir, timeout=300.0):
     """``paramlearn demo`` in a subprocess, start-up included [s]."""
     out = Path(work_dir) / 'demo'
     started = time.perf_counter()
-    result = subprocess.run([sys.executable, '-m', f'{__package__}.main', 'demo', '--out',
+    result = subprocess.run([sys.executable, '-m', f'{CLI_PACKAGE}.main', 'demo', '--out',
                              str(out)], capture_output=True, text=True, timeout=timeout)
     wall = time.perf_counter() - started
     reported = re.search(r'demo finished in ([0-9.]+) s', result.stdout)

@@ -4,7 +4,7 @@ Cases x goals x methods, offline (:class:`~.closed_loop.SimulatedTrials` runs th
 of each case of ``config/scenarios.yaml``, recording every 10 ms as the simulator node):
 
 - robots: planar4 with the five Table 2 goals, Panda with three goals around its start tip
-  (``bench_compare.SPATIAL_OFFSETS``; skipped when its description is not installed);
+  (``compare.SPATIAL_OFFSETS``; skipped when its description is not installed);
 - methods: ``ours`` (:func:`~.ours.learn_adaptive`), ``plain``
   (:func:`~.plain.learn_plain`) and ``paper`` (gradient feasibility from the feedback
   curve fit, then gradient projection, as the learner runs it; planar4 only), each with
@@ -40,7 +40,7 @@ from ..core.learning.plain import learn_plain
 from ..core.evaluation.paper_example import NEW_GOAL, TABLE2_GOALS
 from ..core.config import build_setup, node_parameters, resolve_urdf
 from ..core.sim.true_robot import TrueRobot, load_scenarios
-from .bench_compare import write_report
+from .compare import write_report
 
 CASES = ('mild', 'severe', 'coulomb_0.5', 'coulomb_2', 'links_2pct', 'lag_10ms',
          'mild_noisy', 'mild_encoder_1e-6', 'severe_everything', 'mujoco')

@@ -21,9 +21,9 @@ import numpy as np
 from geometry_msgs.msg import PointStamped
 from trajectory_msgs.msg import JointTrajectory
 
-from .bench_ros import Arrivals, statistics
-from .client import LearnerClient
-from .commands import System
+from .ros import Arrivals, statistics
+from ..cli.client import LearnerClient
+from ..cli.commands import System
 from ..nodes.ros_common import record_from_message, task_point
 from ..core.config import TASK_PARAMETERS, node_parameters
 from ..core.sim.true_robot import load_scenarios
