@@ -1,6 +1,9 @@
 """``paramlearn up`` and ``paramlearn demo``: the ROS system as child processes.
 
-:class:`System` starts the three nodes as child processes; the demo drives them with
+:class:`System` starts the nodes as child processes: the knowledge store, the learner and our
+simulator, or, when the learner's ``trial_backend`` is ``joint_trajectory``, the store and the
+learner only (the arm is a running joint_trajectory_controller), plus our ``jtc_arm`` when
+asked (``up --arm jtc``: a self-contained demo). The demo drives them with
 :class:`~.client.LearnerClient` (which also serves goal, query, save, load and summary).
 """
 
@@ -19,13 +22,16 @@ import yaml
 
 from .client import LearnerClient
 from ..core.evaluation.paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
-from ..core.config import config_path
+from ..core.config import config_path, node_parameters
 from ..core.sim.true_robot import SCENARIO_KEYS
 from ..nodes.supervision import PARENT_VARIABLE, Backoff, GoalWatch, set_death_signal
 from ..nodes.dds_profile import use_discovery_profile
 from ..nodes.trial_auth import KEY_VARIABLE, new_key
 
 NODES = ('knowledge_store', 'simulator', 'learner')
+JTC_NODES = ('knowledge_store', 'learner')  # trial_backend joint_trajectory: a running arm
+ARM_NODE = 'jtc_arm'  # our simulated ros2_control arm, started first with --arm jtc
+ARMS = ('jtc',)
 NODE_PACKAGE = __package__.rpartition('.')[0] + '.nodes'  # the node modules, for -m
 
 
@@ -64,34 +70,85 @@ def scenario_parameters(name):
     return dict(scenarios[name])
 
 
-class System:
-    """The three nodes as child processes with one params file and an overlay.
+def learner_backend(config, overrides=None):
+    """The learner's ``trial_backend`` in params file ``config`` (and ``overrides``)."""
+    values = node_parameters(config, 'learner')
+    values.update((overrides or {}).get('learner', {}))
+    return str(values.get('trial_backend', 'simulator'))
 
-    ``overrides`` maps node name to {parameter: value}; they are written to an overlay
-    params file passed after the configuration, so they take precedence. A simulator given
+
+def default_arm_config(config):
+    """The jtc_arm params file that goes with ``config``: ``<robot_name>_jtc_arm.yaml``."""
+    return f"{node_parameters(config, 'learner').get('robot_name', 'planar4')}_jtc_arm.yaml"
+
+
+class System:
+    """The nodes as child processes with one params file and an overlay.
+
+    The nodes: ``knowledge_store``, ``simulator`` and ``learner``; when the learner's
+    ``trial_backend`` is ``joint_trajectory``, ``knowledge_store`` and ``learner`` only (the
+    arm is a running joint_trajectory_controller), and with ``arm_config`` (a params file
+    of ``jtc_arm``, read after ``config``) also ``jtc_arm``, started first. ``overrides``
+    maps node name to {parameter: value}; they are written to an overlay params file passed
+    after the configuration, so they take precedence. A simulator or jtc_arm given
     true-robot (scenario) parameters makes a robot unlike the model, whose learned thetas
     land elsewhere on the model: the store's ``goal_radius`` is then 0 (not checked) unless
-    set, and the learner's ``endpoint_noise`` is the simulator's endpoint sensor sigma (what
-    a user sets from the sensor's data sheet) unless set. The children share
-    the system's trial key (``PARAMLEARN_TRIAL_KEY``: the one in the environment, else a new
-    one) and die with the thread that started them (``PR_SET_PDEATHSIG``).
+    set, and the learner's ``endpoint_noise`` is the simulator's endpoint sensor sigma (or
+    the jtc_arm tracker's, when the learner reads it: ``endpoint_source: endpoint_topic``;
+    what a user sets from the sensor's data sheet) unless set. A jtc_arm whose
+    ``real_time_factor`` is not 1 publishes ``/clock``: the store and the learner then get
+    ``use_sim_time: true`` unless set. The children share the system's trial key
+    (``PARAMLEARN_TRIAL_KEY``: the one in the environment, else a new one) and die with the
+    thread that started them (``PR_SET_PDEATHSIG``).
     """
 
-    def __init__(self, config, overrides=None, namespace='', log_dir=None):
+    def __init__(self, config, overrides=None, namespace='', log_dir=None, arm_config=None):
         self.config = str(config_path(config))
         self.overrides = {node: dict(values) for node, values in (overrides or {}).items()}
-        simulator = self.overrides.get('simulator', {})
-        if set(simulator) & set(SCENARIO_KEYS):
+        self.arm_config = str(config_path(arm_config)) if arm_config else None
+        joint_trajectory = learner_backend(self.config, self.overrides) == 'joint_trajectory'
+        if self.arm_config and not joint_trajectory:
+            raise ValueError(f"a jtc_arm needs the learner's trial_backend "
+                             f"'joint_trajectory'; {self.config} has "
+                             f"{learner_backend(self.config, self.overrides)!r}")
+        if joint_trajectory:
+            self.nodes = ((ARM_NODE,) if self.arm_config else ()) + JTC_NODES
+            if self.overrides.pop('simulator', None):
+                raise ValueError('a true-robot scenario needs our arm: with trial_backend '
+                                 "'joint_trajectory' it applies to jtc_arm (up --arm jtc)")
+        else:
+            self.nodes = NODES
+        arm = self.overrides.get('simulator', {})
+        if self.arm_config:
+            arm = self.overrides.setdefault(ARM_NODE, {})
+            self._arm_defaults(arm)
+        if set(arm) & set(SCENARIO_KEYS):
             self.overrides.setdefault('knowledge_store', {}).setdefault('goal_radius', 0.0)
-        if simulator.get('endpoint_noise'):
+        reads_sensor = not joint_trajectory or self._learner_value(
+            'endpoint_source', 'joint_states') == 'endpoint_topic'
+        if arm.get('endpoint_noise') and reads_sensor:
             self.overrides.setdefault('learner', {}).setdefault(
-                'endpoint_noise', float(simulator['endpoint_noise']))
+                'endpoint_noise', float(arm['endpoint_noise']))
         self.namespace = namespace
         self.log_dir = Path(log_dir) if log_dir else None
         self.processes = {}
         self.started = {}  # node -> time.monotonic() of its last start
         self.key = os.environ.get(KEY_VARIABLE) or new_key()
         self._overlay = None
+
+    def _learner_value(self, name, default):
+        values = node_parameters(self.config, 'learner')
+        values.update(self.overrides.get('learner', {}))
+        return values.get(name, default)
+
+    def _arm_defaults(self, arm):
+        """use_sim_time for the store and the learner when the arm publishes /clock."""
+        values = node_parameters(self.config, ARM_NODE)
+        values.update(node_parameters(self.arm_config, ARM_NODE))
+        values.update(arm)
+        if float(values.get('real_time_factor', 1.0)) != 1.0:
+            for node in JTC_NODES:
+                self.overrides.setdefault(node, {}).setdefault('use_sim_time', True)
 
     def _write_overlay(self):
         # '/**/<node>': a bare node name would not match the node inside a namespace
@@ -103,13 +160,18 @@ class System:
         return path
 
     def command(self, node):
-        arguments = [sys.executable, '-m', f'{NODE_PACKAGE}.{node}_node', '--ros-args',
-                     '--params-file', self.config, '--params-file', self._overlay]
+        files = [self.config] + ([self.arm_config] if node == ARM_NODE else []) + [
+            self._overlay]
+        arguments = [sys.executable, '-m', f'{NODE_PACKAGE}.{node}_node', '--ros-args']
+        for path in files:
+            arguments += ['--params-file', path]
         if self.namespace:
             arguments += ['-r', f'__ns:={self.namespace}']
         return arguments
 
-    def start(self, nodes=NODES):
+    def start(self, nodes=None):
+        """Start ``nodes`` (default: the system's, :attr:`nodes`)."""
+        nodes = self.nodes if nodes is None else nodes
         if self._overlay is None:
             self._overlay = self._write_overlay()
         environment = use_discovery_profile(dict(os.environ))
@@ -208,16 +270,34 @@ def _namespace(parser):
 def add_up_arguments(parser):
     parser.add_argument('--config', default='planar4.yaml', help='params file (config/*.yaml)')
     parser.add_argument('--database', help='SQLite file of the knowledge store')
-    parser.add_argument('--scenario', help='true-robot scenario of config/scenarios.yaml')
+    parser.add_argument('--scenario', help='true-robot scenario of config/scenarios.yaml (of '
+                                           'the simulator, or of jtc_arm with --arm jtc)')
+    parser.add_argument('--arm', choices=ARMS,
+                        help="with a config whose learner has trial_backend joint_trajectory: "
+                             "also start our jtc_arm (a simulated ros2_control arm behind a "
+                             "joint_trajectory_controller); without it the store and the "
+                             "learner drive the arm that runs")
+    parser.add_argument('--arm-config',
+                        help="jtc_arm's params file (default: <robot_name>_jtc_arm.yaml)")
     parser.add_argument('--log-dir', help='write node output to files here')
     _namespace(parser)
 
 
 def _overrides(args):
-    overrides = {'simulator': scenario_parameters(getattr(args, 'scenario', None))}
+    scenario = scenario_parameters(getattr(args, 'scenario', None))
+    overrides = {ARM_NODE if getattr(args, 'arm', None) else 'simulator': scenario}
     if getattr(args, 'database', None):
         overrides['knowledge_store'] = {'database': str(Path(args.database).resolve())}
     return overrides
+
+
+def _arm_config(args):
+    """The jtc_arm params file of ``up`` (None without ``--arm``)."""
+    if getattr(args, 'arm_config', None) and not getattr(args, 'arm', None):
+        raise ValueError('--arm-config needs --arm jtc')
+    if not getattr(args, 'arm', None):
+        return None
+    return args.arm_config or default_arm_config(args.config)
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -229,7 +309,8 @@ def run_up(args):
     stopping = []
     previous = {number: signal.signal(number, lambda n, f: stopping.append(n))
                 for number in STOP_SIGNALS}
-    system = System(args.config, _overrides(args), args.namespace, args.log_dir)
+    system = System(args.config, _overrides(args), args.namespace, args.log_dir,
+                    arm_config=_arm_config(args))
     watch = None
     try:
         system.start()
