@@ -16,6 +16,7 @@ from action_msgs.msg import GoalStatus
 from builtin_interfaces.msg import Duration, Time
 from control_msgs.action import FollowJointTrajectory
 from control_msgs.msg import JointTolerance, JointTrajectoryControllerState
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from rclpy.action import ActionClient
 from rclpy.context import Context
@@ -27,7 +28,8 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from paramlearn_ros.core.config import node_parameters
 from paramlearn_ros.jtc import tolerances as tol
-from paramlearn_ros.nodes.jtc_arm_node import JtcArmNode
+from paramlearn_ros.nodes.jtc_arm_node import VIOLATION_QOS, JtcArmNode
+from paramlearn_ros.nodes.ros_common import diagnostic_values
 from core_fixtures import spatial_setup
 from ros_fixtures import domain_id, ros_environment, wait_for
 
@@ -414,3 +416,19 @@ class TestLegacyPreemption:
         assert second.accepted
         assert arm.result(first) == (GoalStatus.STATUS_CANCELED, tol.SUCCESSFUL, '')
         assert arm.result(second)[0] == GoalStatus.STATUS_SUCCEEDED
+
+    def test_a_goal_beyond_a_velocity_limit_is_run_and_reported(self, legacy_arm):
+        arm = legacy_arm
+        reports = []
+        arm.node.create_subscription(DiagnosticArray, 'jtc_arm/limit_violations',
+                                     reports.append, VIOLATION_QOS)
+        start = arm.position()
+        fast = rest_to_rest(arm.joints, start, start + 0.5, 0.02, points=4)  # ~47 rad/s
+        handle = arm.send(fast)
+        assert handle.accepted  # a JTC checks no limits
+        assert arm.result(handle)[0] == GoalStatus.STATUS_SUCCEEDED
+        assert wait_for(lambda: reports, TIMEOUT)
+        values = diagnostic_values(reports[-1])
+        assert values['source'] == 'action goal' and 'velocity' in values['reason']
+        assert values['reason'].startswith('joint1: velocity')
+        assert arm.arm.limit_violations == 1

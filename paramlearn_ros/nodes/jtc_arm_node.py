@@ -11,7 +11,10 @@ It serves what a real ROS 2 arm offers, under the controller name ``controller_n
 - ``joint_states_topic`` (default ``/joint_states``, sensor_msgs/JointState at
   ``joint_states_rate``; the locked joints, e.g. fingers, too, at their fixed positions),
 
-and, for benchmarks only (no learner reads them), ``jtc_arm/ground_truth``
+and, for benchmarks only (no learner reads them), ``jtc_arm/limit_violations``
+(diagnostic_msgs/DiagnosticArray, transient local: one report per accepted goal or topic
+trajectory whose points break the URDF's position or velocity limits; the JTC executes it
+all the same, as a real one does), ``jtc_arm/ground_truth``
 (geometry_msgs/PointStamped, the true tip in the base frame) and, with ``tracker_rate`` >
 0, ``jtc_arm/tracker`` (the true tip plus Gaussian noise of sigma ``endpoint_noise`` per
 axis: a simulated motion-capture tracker). With ``real_time_factor`` other than 1 it
@@ -60,21 +63,24 @@ from builtin_interfaces.msg import Duration, Time
 from control_msgs.action import FollowJointTrajectory
 from control_msgs.msg import JointTrajectoryControllerState
 from control_msgs.srv import QueryTrajectoryState
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from .ros_common import declare, declare_task_setup, run_node
+from .ros_common import declare, declare_task_setup, diagnostic, run_node
 from ..core.sim.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot
 from ..jtc import tolerances as tol
 from ..jtc.control import PidGains, effort_command
 from ..jtc.interpolation import NS, Trajectory, TrajectoryPoints, Waypoint, hold_points
+from ..jtc.limits import check_joint_limits
 from ..jtc.validation import validate_trajectory
 
 COMMAND_INTERFACES = ('position', 'effort')
@@ -88,6 +94,10 @@ CANCEL_WAIT = 2.0  # [s] an execute callback waits this long for a cancel reques
 CATCH_UP_LIMIT = 1.0  # [s] a loop further behind the wall clock than this stops catching up
 LAG_WARNING = 0.05  # [s] a loop further behind than this is reported (once per 10 s)
 DEFAULT_ENGINE = 'mujoco'  # the true robot's physics unless the scenario says otherwise
+# jtc_arm/limit_violations: every report kept for subscribers that match late (a bench
+# asks after its run)
+VIOLATION_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 @dataclass(frozen=True)
@@ -499,6 +509,9 @@ class JtcArmNode(Node):
         self.joint_states_pub = self.create_publisher(JointState, config.joint_states_topic,
                                                       10)
         self.truth_pub = self.create_publisher(PointStamped, 'jtc_arm/ground_truth', 10)
+        self.violations_pub = self.create_publisher(DiagnosticArray, 'jtc_arm/limit_violations',
+                                                    VIOLATION_QOS)
+        self.limit_violations = 0
         self.tracker_pub = (self.create_publisher(PointStamped, 'jtc_arm/tracker', 10)
                             if config.tracker_rate > 0 else None)
         self.clock_pub = (self.create_publisher(Clock, '/clock', 10)
@@ -713,7 +726,8 @@ class JtcArmNode(Node):
                                  'Current goal preempted by new incoming action.')
                 else:
                     self._finish(self._active, 'preempted', tol.SUCCESSFUL, '')
-            self._new = (self._points_of(goal.trajectory), _ns(goal.trajectory.header.stamp))
+            points = self._points_of(goal.trajectory)
+            self._new = (points, _ns(goal.trajectory.header.stamp))
             self._holding = False
             self._active = run
             self._runs[bytes(handle.goal_id.uuid)] = run
@@ -724,6 +738,7 @@ class JtcArmNode(Node):
             self._tolerances = tolerances
         if problem:
             self.get_logger().error(problem)
+        self._check_limits(points, 'action goal')
         handle.execute()
 
     def _on_cancel(self, handle):
@@ -742,8 +757,25 @@ class JtcArmNode(Node):
             self.get_logger().error(f'trajectory on the topic dropped: {reason}')
             return
         with self._lock:
-            self._new = (self._points_of(trajectory), _ns(trajectory.header.stamp))
+            points = self._points_of(trajectory)
+            self._new = (points, _ns(trajectory.header.stamp))
             self._holding = False
+        self._check_limits(points, 'topic trajectory')
+
+    def _check_limits(self, points, source):
+        """Report a trajectory whose points break the URDF's position or velocity limits."""
+        robot = self.setup.robot
+        reason = check_joint_limits(
+            points.positions, points.velocities[points.has_velocities], joint_names=self.joints,
+            lower=robot.lower, upper=robot.upper, velocity_limit=robot.velocity_limit)
+        if reason is None:
+            return
+        self.limit_violations += 1
+        self.get_logger().error(f'the {source} breaks a limit (executed all the same): {reason}')
+        self.violations_pub.publish(diagnostic(
+            'jtc_arm', 'error', 'limit violation',
+            {'count': self.limit_violations, 'source': source, 'reason': reason},
+            _stamp(self.now_ns()), self.setup.robot_name))
 
     def _execute(self, handle):
         """Deliver the goal's feedback at action_monitor_rate and its end (the JTC's goal
