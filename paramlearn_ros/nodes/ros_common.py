@@ -12,7 +12,6 @@ import sys
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -22,12 +21,14 @@ from trajectory_msgs.msg import JointTrajectory
 
 from . import cdr
 from ..core.knowledge.tasks import KnowledgeError
+from .diagnostics import diagnostic  # noqa: F401 (re-exported with the conversions)
 from .dds_profile import use_discovery_profile
 from .ros_messages import (  # noqa: F401 (re-exported: the nodes' conversions in one place)
     StampSequence, diagnostic_values, goal_coordinates, point_message, stamp_id, stamp_key)
 from ..core.config import TASK_PARAMETERS, build_setup
 from ..core.structure.basis import Structure
 from ..core.sim.simulation import Reference, TrialRecord
+from .supervision import die_with_parent, spin
 
 # The simulator's per-trial replies (trial_record, trial_state, endpoint, simulator/status,
 # simulator/ground_truth):
@@ -187,35 +188,11 @@ def joint_state_vectors(message, joint_names):
 
 
 # ------------------------------------------------------------ diagnostics
-LEVELS = {'ok': DiagnosticStatus.OK, 'warn': DiagnosticStatus.WARN,
-          'error': DiagnosticStatus.ERROR}
-
-
-def diagnostic(name, level, message, values, stamp, hardware_id=''):
-    """A DiagnosticArray holding one status with ``values`` as key/value strings."""
-    status = DiagnosticStatus(level=LEVELS[level], name=name, message=message,
-                              hardware_id=hardware_id)
-    status.values = [KeyValue(key=str(k), value=_text(v)) for k, v in values.items()]
-    array = DiagnosticArray()
-    array.header.stamp = stamp
-    array.status = [status]
-    return array
-
-
-def _text(value):
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return '[' + ', '.join(_text(v) for v in value) + ']'
-    if isinstance(value, (float, np.floating)):
-        return f'{float(value):.10g}'
-    return str(value)
-
-
 def run_node(node_class, args=None, executor=None):
     """The Jazzy main(): spin ``node_class()`` (on ``executor()``, a factory called once
     rclpy is up; default the global executor); a bad configuration exits with status 1.
     The node dies with its parent and stops on SIGHUP as on SIGINT and SIGTERM; it uses
     the package's Fast DDS profile unless the environment names one."""
-    from .supervision import die_with_parent, spin  # supervision imports this module
     die_with_parent()
     use_discovery_profile()
     rclpy.init(args=args)

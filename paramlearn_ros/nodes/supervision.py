@@ -15,8 +15,8 @@ from geometry_msgs.msg import PointStamped
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 
-from .ros_common import diagnostic, diagnostic_values, stamp_id
-from .ros_messages import FINAL_STATES, GOAL_QOS, STATUS_QOS
+from .diagnostics import diagnostic
+from .ros_messages import FINAL_STATES, GOAL_QOS, STATUS_QOS, diagnostic_values, stamp_id
 
 PARENT_VARIABLE = 'PARAMLEARN_SUPERVISOR_PID'  # set by System for its children
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
