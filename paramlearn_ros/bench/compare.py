@@ -38,7 +38,8 @@ from ..core.knowledge.tasks import LearnedTask
 from ..core.knowledge.idw import estimate
 from ..core.learning.results import ModelExecutor
 from ..core.learning.cold_start import feedback_theta
-from ..core.learning.paper import find_feasible, optimize_projection
+from ..core.learning.methods import run_method
+from ..core.learning.paper import find_feasible
 from ..core.learning.structure_search import identify_structure
 from ..core.learning.planning import learn_optimal
 from ..core.config import build_setup, node_parameters, resolve_urdf
@@ -150,19 +151,15 @@ def paper_method(setup, goal, theta0, tolerance):
     problem = setup.problem(goal)
     criterion = setup.criterion(problem)
     executor = ModelExecutor(problem)
-    feasible = find_feasible(problem, criterion, executor, theta0, 'gradient', tolerance,
-                             max_trials=500)
-    trials_feasible = executor.count
-    results = [feasible]
-    if feasible.converged:
-        results.append(optimize_projection(problem, criterion, executor, feasible.theta,
-                                           tolerance, max_trials=1000, measured=feasible.last))
-    row = _learning(results[-1], problem)
+    result = run_method('paper', problem, criterion, executor, theta_start=theta0,
+                        feasible_tolerance=tolerance, max_trials=500, projection_trials=1000,
+                        keep_cheapest=False)
+    trials_feasible = result.trials_in('learning')
+    row = _learning(result, problem)
     del row['trials']
     row.update(tolerance_J_f=tolerance, trials_feasible=trials_feasible,
                trials_optimize=executor.count - trials_feasible, trials_total=executor.count,
-               model_iterations=sum(r.model_iterations for r in results),
-               compute_s=sum(r.compute_s for r in results))
+               model_iterations=result.model_iterations, compute_s=result.compute_s)
     return row
 
 

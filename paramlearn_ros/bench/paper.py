@@ -26,7 +26,8 @@ from . import plots
 from ..core.knowledge.store import KnowledgeStore
 from ..core.knowledge.tasks import LearnedTask
 from ..core.knowledge.idw import estimate
-from ..core.learning.paper import FEASIBLE_METHODS, find_feasible, optimize_projection
+from ..core.learning.methods import run_method
+from ..core.learning.paper import FEASIBLE_METHODS, find_feasible
 from ..core.learning.results import ModelExecutor
 from ..core.learning.planning import learn_optimal
 from ..core.evaluation.paper_example import (FIGURE4_GOAL, NEW_GOAL, PAPER_TOLERANCE, PUBLISHED,
@@ -80,18 +81,12 @@ def run_paper_method(setup, goal, theta0, max_deviation):
     problem = setup.problem(goal)
     criterion = setup.criterion(problem)
     executor = ModelExecutor(problem)
-    feasible = find_feasible(problem, criterion, executor, theta0, method='gradient',
-                             tolerance=PAPER_TOLERANCE)
-    trials_feasible = executor.count
-    results = [feasible]
-    if feasible.converged:
-        results.append(optimize_projection(problem, criterion, executor, feasible.theta,
-                                           tolerance=PAPER_TOLERANCE,
-                                           max_deviation=max_deviation,
-                                           measured=feasible.last))
-    return _task_entry(setup, problem, criterion, 'paper', results, executor, trials_feasible,
-                       sum(r.model_iterations for r in results),
-                       sum(r.compute_s for r in results))
+    result = run_method('paper', problem, criterion, executor, theta_start=theta0,
+                        feasible_tolerance=PAPER_TOLERANCE, max_deviation=max_deviation,
+                        keep_cheapest=False)
+    return _task_entry(setup, problem, criterion, 'paper', [result], executor,
+                       result.trials_in('learning'), result.model_iterations,
+                       result.compute_s)
 
 
 def run_ours(setup, goal, method, theta_start=None, knowledge=(), random_starts=0, seed=0,

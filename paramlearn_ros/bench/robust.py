@@ -32,11 +32,8 @@ from matplotlib.figure import Figure
 
 from ..core.learning.closed_loop import ControllerSettings, SimulatedTrials
 from ..core.learning.memory import RobotMemory
-from ..core.learning.ours import learn_adaptive
 from ..core.evaluation.true_optima import true_optimum
-from ..core.learning.cold_start import feedback_theta
-from ..core.learning.paper import find_feasible, optimize_projection
-from ..core.learning.plain import learn_plain
+from ..core.learning import methods
 from ..core.evaluation.paper_example import NEW_GOAL, TABLE2_GOALS
 from ..core.config import build_setup, node_parameters, resolve_urdf
 from ..core.sim.true_robot import TrueRobot, load_scenarios
@@ -104,22 +101,6 @@ def optimum_note(scenario):
     return ''
 
 
-def _paper(problem, criterion, execute, tolerance, max_trials, endpoint_noise):
-    """The paper's method as the learner runs it (feasibility, then gradient projection)."""
-    feasible = find_feasible(problem, criterion, execute, feedback_theta(problem), 'gradient',
-                             tolerance ** 2, max_trials)
-    if not feasible.converged:
-        return feasible
-    optimized = optimize_projection(problem, criterion, execute, feasible.theta,
-                                    tolerance ** 2, max_trials=max_trials - feasible.trials,
-                                    measured=feasible.last)
-    optimized.history = feasible.history + optimized.history
-    if not optimized.converged:
-        optimized.keep_cheapest_within(tolerance, f'gradient projection stopped '
-                                                  f'({optimized.reason}); cheapest kept')
-    return optimized
-
-
 def run_method(method, problem, criterion, settings, true_robot, memory=None,
                max_trials=MAX_TRIALS):
     """One method on one goal and true robot: a dict of what was measured and the truth."""
@@ -128,15 +109,9 @@ def run_method(method, problem, criterion, settings, true_robot, memory=None,
     tolerance = case_tolerance(true_robot.scenario)
     started = time.perf_counter()
     try:
-        if method == 'ours':
-            result = learn_adaptive(problem, criterion, execute, settings, tolerance=tolerance,
-                                    max_trials=max_trials, memory=memory,
-                                    endpoint_noise=noise)
-        elif method == 'plain':
-            result = learn_plain(problem, criterion, execute, tolerance=tolerance,
-                                 max_trials=max_trials, endpoint_noise=noise)
-        else:
-            result = _paper(problem, criterion, execute, tolerance, max_trials, noise)
+        result = methods.run_method(method, problem, criterion, execute, tolerance=tolerance,
+                                    max_trials=max_trials, endpoint_noise=noise,
+                                    settings=settings, memory=memory)
     except Exception as error:  # a crash is a result here: the bench counts them
         return {'method': method, 'crash': repr(error), 'converged': False, 'trials': None,
                 'reason': f'crash: {error!r}', 'wall_s': time.perf_counter() - started,
