@@ -16,6 +16,7 @@ from action_msgs.msg import GoalStatus
 from builtin_interfaces.msg import Duration, Time
 from control_msgs.action import FollowJointTrajectory
 from control_msgs.msg import JointTolerance, JointTrajectoryControllerState
+from control_msgs.srv import QueryTrajectoryState
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from rclpy.action import ActionClient
@@ -277,6 +278,31 @@ class TestPositionInterface:
         arm.settle(2.0)  # past the canceled trajectory's end
         assert np.allclose(arm.position(), held, atol=1e-12)
         assert np.all(np.abs(held - end) > 0.05) and np.all(np.abs(held - start) > 0.05)
+
+    def test_query_state_samples_the_running_trajectory(self, position_arm):
+        arm = position_arm
+        arm.settle(0.1)
+        start = arm.position()
+        end = start + 0.1
+        client = arm.node.create_client(QueryTrajectoryState, 'arm_controller/query_state')
+        assert client.wait_for_service(timeout_sec=TIMEOUT)
+        handle = arm.send(rest_to_rest(arm.joints, start, end, 2.0))
+        assert handle.accepted
+        arm.settle(0.1)
+        middle = arm.arm.now_ns() + 10 ** 9 // 2  # about 0.6 s into the 2 s
+        request = QueryTrajectoryState.Request(time=Time(sec=middle // 10 ** 9,
+                                                         nanosec=middle % 10 ** 9))
+        future = client.call_async(request)
+        assert wait_for(future.done, TIMEOUT)
+        answer = future.result()
+        assert answer.success and list(answer.name) == arm.joints
+        fraction = (np.array(answer.position) - start) / 0.1
+        assert np.all((0.05 < fraction) & (fraction < 0.6)) and np.ptp(fraction) < 1e-9
+        assert arm.result(handle)[0] == GoalStatus.STATUS_SUCCEEDED
+        late = QueryTrajectoryState.Request(time=Time(sec=middle // 10 ** 9 + 100))
+        future = client.call_async(late)
+        assert wait_for(future.done, TIMEOUT)
+        assert not future.result().success  # after the end of the held point's trajectory
 
     def test_the_topic_interface_moves_the_arm(self, position_arm):
         arm = position_arm

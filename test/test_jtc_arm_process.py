@@ -42,14 +42,15 @@ def spin_until(executor, predicate, timeout=TIMEOUT):
     return predicate()
 
 
-def test_the_executable_serves_a_goal_and_stops_on_sigint():
-    with ros_environment(OFFSET):
+def test_the_executable_serves_a_goal_and_stops_on_sigint(tmp_path):
+    log = open(tmp_path / 'jtc_arm.log', 'w')
+    with ros_environment(OFFSET), log:
         arm = subprocess.Popen(
             COMMAND + ['--params-file', str(config_path('planar4_jtc_arm.yaml')),
                        '-p', 'command_interface:=effort', '-p', 'real_time_factor:=4.0',
                        '-p', 'update_rate:=250.0', '-p', 'joint_states_rate:=100.0',
                        '-p', 'state_publish_rate:=50.0'],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            stdout=log, stderr=subprocess.STDOUT, text=True)
         context = Context()
         rclpy.init(context=context, domain_id=domain_id(OFFSET))
         node = rclpy.create_node('jtc_process_client', context=context)
