@@ -709,6 +709,10 @@ class JtcArmNode(Node):
         return raw.reordered(trajectory.joint_names, self.joints, hold=hold)
 
     def _on_goal(self, goal):
+        if not self._thread.is_alive():  # as a JTC that is not active
+            self.get_logger().error("Can't accept new action goals. Controller is not "
+                                    'running.')
+            return GoalResponse.REJECT
         reason = self._validate(goal.trajectory)
         if reason is not None:
             self.get_logger().error(f'goal rejected: {reason}')
