@@ -49,7 +49,21 @@ every ``physics_step``. ``command_interface``:
   u_clamp_min, u_clamp_max, ff_velocity_scale``) on the tracking error into torque, plus
   the hardware's gravity compensation from the nominal model scaled by ``1 +
   gravity_model_error`` (``gravity_compensation``), through the scenario's actuator lag
-  and delay, saturated at the URDF's effort limits, on the true robot's dynamics.
+  and delay, saturated at the URDF's effort limits, on the true robot's dynamics
+  (MuJoCo: one ``mj_step`` of the held torque less the Coulomb friction at the step's
+  start, as the simulator's MuJoCo plant; Pinocchio: an explicit ABA step, without
+  Coulomb friction).
+
+The joints read by the controller and published are the measured ones: exact, or with
+``encoder_noise`` the true positions plus noise and the velocities their backward
+differences low-passed at ``velocity_filter`` (two first-order stages per physics step).
+Joint position limits are not enforced by the physics (a leaving joint is logged).
+
+Not modelled (their JTC defaults hold): ``cmd_timeout`` (0), ``decelerate_on_cancel``
+(false), ``interpolation_method`` (splines), ``allow_integration_in_goal_trajectories``
+(false), ``interpolate_from_desired_state`` (false), speed scaling (1), velocity and
+acceleration command interfaces, continuous (wrapping) joints, the controller's lifecycle
+(it is active from the start, holding its initial position).
 """
 
 import collections
