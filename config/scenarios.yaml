@@ -18,8 +18,8 @@
 #   torque_noise      relative sigma of the recorded torques
 #   noise_seed        the noise of trial k is drawn from (noise_seed, k)
 #   engine            pinocchio (default) or mujoco: the same URDF integrated by MuJoCo,
-#                     with joint damping [N m s/rad], armature [kg m^2] and frictionloss
-#                     [N m] (mujoco only)
+#                     with joint damping [N m s/rad], armature [kg m^2], frictionloss
+#                     [N m] and stiffness [N m/rad], a joint spring about q = 0 (mujoco only)
 # Omitted keys keep the nominal value (1 for the scales, 0 otherwise).
 nominal:
   mass_scale: 1.0
@@ -70,3 +70,14 @@ mujoco:
   damping: 0.05
   armature: 0.01
   frictionloss: 0.1
+# Effects no identification model of ours represents, on the independent engine: a joint
+# spring (stiffness, N m/rad about the zero position) and heavier sensor noise; left to the
+# measured-endpoint correction, which must never end worse than plain endpoint learning.
+spring_10:
+  engine: mujoco
+  stiffness: 10.0
+noisy_heavy:
+  engine: mujoco
+  encoder_noise: 2.0e-4
+  endpoint_noise: 1.0e-4
+  torque_noise: 0.05

@@ -37,7 +37,8 @@ def run(robot, problem, reference, scenario, **options):
     {'coulomb_friction': 2}, {'link_scale': [1.0, 1.02, 0.98, 1.0]}, {'torque_lag': 0.01},
     {'torque_delay': 0.003}, {'encoder_noise': 1e-4}, {'endpoint_noise': 1e-4},
     {'torque_noise': 0.01}, {'noise_seed': 7}, {'velocity_filter': 80.0},
-    {'engine': 'mujoco', 'damping': 0.05, 'armature': [0.01] * 4, 'frictionloss': 0.1}])
+    {'engine': 'mujoco', 'damping': 0.05, 'armature': [0.01] * 4, 'frictionloss': 0.1},
+    {'engine': 'mujoco', 'stiffness': [10.0, 5.0, 0.0, 2.0]}])
 def test_each_key_takes_good_values(trial, scenario):
     robot, _, _ = trial
     assert check_scenario(scenario, robot.nq) == {
@@ -57,6 +58,7 @@ def test_each_key_takes_good_values(trial, scenario):
     ({'torque_lag': float('inf')}, 'finite'), ({'torque_delay': -0.01}, '>= 0'),
     ({'noise_seed': 1.5}, 'integer'), ({'noise_seed': True}, 'integer'),
     ({'engine': 'bullet'}, 'engine'), ({'damping': 0.1}, 'mujoco only'),
+    ({'stiffness': 10.0}, 'mujoco only'), ({'engine': 'mujoco', 'stiffness': -1.0}, '>= 0'),
     ({'engine': 'mujoco', 'armature': -0.01}, '>= 0'), ({'mass_scal': 1.1}, 'unknown keys'),
     ({'velocity_filter': -1.0}, '>= 0')])
 def test_bad_values_and_unknown_keys_are_refused(trial, scenario, message):
@@ -290,6 +292,26 @@ def test_mujoco_joint_parameters_act(trial):
     damped = run(robot, problem, reference, {'engine': 'mujoco', 'damping': 0.3}, dt=2.5e-4)
     viscous = run(robot, problem, reference, {'viscous_friction': 0.3}, dt=2.5e-4)
     assert np.linalg.norm(damped.true_endpoint - viscous.true_endpoint) < 1e-3
+
+
+def test_a_mujoco_joint_spring_pulls_each_joint_to_zero_with_its_stiffness(trial):
+    """At rest at q with no torque, MuJoCo's acceleration is Pinocchio's for the torque
+    -k q: the spring acts on each joint with its own stiffness, about the zero position."""
+    import mujoco
+    robot, problem, _ = trial
+    stiffness = np.array([10.0, 5.0, 0.0, 2.0])
+    plant = TrueRobot.from_scenario(robot, {'engine': 'mujoco', 'stiffness': stiffness}).engine
+    q = np.array([0.3, -0.5, 0.7, 0.2])
+    dofs = list(plant.dofs)
+    plant.data.qpos[dofs], plant.data.qvel[dofs] = q, 0.0
+    plant.data.qfrc_applied[:] = 0.0
+    mujoco.mj_forward(plant.model, plant.data)
+    expected = robot.forward_dynamics(q, np.zeros(4), -stiffness * q)
+    np.testing.assert_allclose(plant.data.qacc[dofs], expected, rtol=1e-9, atol=1e-9)
+    sprung = run(robot, problem, reference_from_theta(problem, THETA0, 0.01),
+                 {'engine': 'mujoco', 'stiffness': 10.0})
+    free = run(robot, problem, reference_from_theta(problem, THETA0, 0.01), {'engine': 'mujoco'})
+    assert np.linalg.norm(sprung.true_endpoint - free.true_endpoint) > 1e-2
 
 
 def test_mujoco_runs_the_panda_with_its_fingers_locked():

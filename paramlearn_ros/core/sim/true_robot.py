@@ -51,6 +51,7 @@ SCENARIO_SPEC = {
     'damping': (0.0, 'vector'),
     'armature': (0.0, 'vector'),
     'frictionloss': (0.0, 'vector'),
+    'stiffness': (0.0, 'vector'),
 }
 SCENARIO_KEYS = tuple(SCENARIO_SPEC)
 SCENARIO_HELP = {
@@ -75,9 +76,11 @@ SCENARIO_HELP = {
     'damping': 'MuJoCo joint damping [N m s/rad], a scalar or per joint (engine mujoco).',
     'armature': 'MuJoCo joint armature [kg m^2], a scalar or per joint (engine mujoco).',
     'frictionloss': 'MuJoCo joint friction loss [N m], a scalar or per joint (engine mujoco).',
+    'stiffness': 'MuJoCo joint spring -k q about the zero position [N m/rad], a scalar or '
+                 'per joint (engine mujoco).',
 }
 ENGINES = ('pinocchio', 'mujoco')
-MUJOCO_KEYS = ('damping', 'armature', 'frictionloss')
+MUJOCO_KEYS = ('damping', 'armature', 'frictionloss', 'stiffness')
 EFFECT_KEYS = ('torque_lag', 'torque_delay', 'encoder_noise', 'torque_noise',
                'endpoint_noise', 'noise_seed', 'velocity_filter')
 
@@ -238,8 +241,9 @@ class MujocoPlant:
     scaled); locked joints become fixed ones at their positions; meshes are dropped (only
     inertial data matters, there are no contacts). Joint position limits are not enforced
     (simulate reports them, as on the Pinocchio engine); viscous friction adds to the joint
-    damping; Coulomb friction ``c tanh(qd / COULOMB_VELOCITY)`` is evaluated at the start
-    of a step and held like the torque. ``model``, ``data`` (one: one plant per thread),
+    damping; ``stiffness`` is MuJoCo's joint spring (a passive torque ``-k q``); Coulomb
+    friction ``c tanh(qd / COULOMB_VELOCITY)`` is evaluated at the start of a step and held
+    like the torque. ``model``, ``data`` (one: one plant per thread),
     ``dofs`` (each joint's index in ``qpos``, ``qvel``) and ``coulomb`` [N m] are what the
     simulator's loop steps (``mj_step``).
     """
@@ -272,6 +276,9 @@ class MujocoPlant:
         model.dof_damping[dofs] = vector['damping'] + vector['viscous_friction']
         model.dof_armature[dofs] = vector['armature']
         model.dof_frictionloss[dofs] = vector['frictionloss']
+        joints = [model.joint(name).id for name in robot.joint_names]
+        model.jnt_stiffness[joints] = vector['stiffness']
+        model.qpos_spring[model.jnt_qposadr[joints]] = 0.0  # its rest position: the URDF's 0
         self.model, self.data = model, mujoco.MjData(model)
         self._tip = model.body(tip).id
         self.coulomb = np.array(vector['coulomb_friction'], dtype=float)
