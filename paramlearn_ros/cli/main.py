@@ -4,8 +4,9 @@ Sub-commands are implemented in their own modules, imported only when used:
 
 - ``up``, ``demo`` — :mod:`.commands`; ``goal``, ``query``, ``save``, ``load``, ``summary`` —
   :mod:`.client` (their arguments: :mod:`.client_arguments`, so that ``--help`` is quick)
-- ``bench paper``, ``bench ros``, ``bench compare``, ``bench goals``, ``bench robust`` —
-  :mod:`paramlearn_ros.bench.paper`, ``.ros``, ``.compare``, ``.goals``, ``.robust``
+- ``bench paper``, ``bench ros``, ``bench compare``, ``bench goals``, ``bench robust``,
+  ``bench arm`` — :mod:`paramlearn_ros.bench.paper`, ``.ros``, ``.compare``, ``.goals``,
+  ``.robust``, ``.arm``
 """
 
 import argparse
@@ -32,6 +33,7 @@ BENCHES = {  # name: (module of run and add_arguments, help)
     'compare': ('..bench.compare', 'Baselines side by side: local pseudoinverse, paper, ours.'),
     'goals': ('..bench.goals', 'Goals from a CSV file through the full ROS system.'),
     'robust': ('..bench.robust', 'A robot unlike its model: ours, plain, paper per case.'),
+    'arm': ('..bench.arm', 'Ours against plain on jtc_arm (a joint_trajectory_controller).'),
 }
 
 
