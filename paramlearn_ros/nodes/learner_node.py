@@ -35,7 +35,9 @@ from ..core.learning.paper import find_feasible, optimize_projection
 from ..core.learning.plain import learn_plain
 from ..core.learning.planning import predicted_path_violation
 from ..core.model.robot import AXES
+from ..core.config import resolve_urdf
 from .learner_config import declare_learner
+from .markers import LearnerMarkers
 from .ros_common import (StampSequence, declare_task_setup, diagnostic, point_message,
                          run_node, stamp_id, stamp_key, task_point, theta_labels)
 from .ros_messages import DUPLICATE, GOAL_QOS, SERVICE_QOS, STATUS_QOS, goal_coordinates
@@ -79,6 +81,9 @@ class LearnerNode(Node):
         self._goal_order = collections.deque()  # the REMEMBERED_IDS most recent ids
         self._actions = {}  # uuid bytes -> Goal of the learn_goal action, until its result
         self.status_pub = self.create_publisher(DiagnosticArray, 'learner/status', STATUS_QOS)
+        self.markers = LearnerMarkers(  # learner/markers per trial; robot_description, latched
+            self, s, resolve_urdf(self.get_parameter('urdf').value),
+            self.config.endpoint_tolerance)
         self.create_subscription(PointStamped, 'goal', self.on_goal, GOAL_QOS)
         self.query_client = self.create_client(QueryKnowledge, 'knowledge_store/query',
                                                qos_profile=SERVICE_QOS)
@@ -243,6 +248,7 @@ class LearnerNode(Node):
 
         def on_trial(entry):
             seen.append(entry)
+            self.markers.trial(problem, goal, len(seen), entry)
             self._status(goal_id, goal, entry.phase, trials=len(seen),
                          endpoint_error=entry.endpoint_error, cost=entry.cost,
                          theta=entry.theta)
@@ -251,7 +257,8 @@ class LearnerNode(Node):
                     trial=len(seen), phase=entry.phase,
                     endpoint_error=float(entry.endpoint_error), cost=float(entry.cost)))
 
-        execute = _unless_canceled(item, self.channel.executor(problem))
+        execute = self.markers.recording(
+            _unless_canceled(item, self.channel.executor(problem)))
         used = {'knowledge': [] if estimate is None else estimate['ids']}
         try:
             result = self._run_method(problem, criterion, execute, estimate, on_trial)
