@@ -311,6 +311,7 @@ class ArmPlant:
         self.tau = self.applied.copy()  # what the joints get [N m]
         self.engine = true_robot.engine
         if self.engine is not None:
+            self.engine.model.opt.timestep = self.h  # one mj_step: one physics step
             dofs = list(self.engine.dofs)  # a slice where contiguous: faster to index
             contiguous = dofs == list(range(dofs[0], dofs[0] + len(dofs)))
             self.dofs = slice(dofs[0], dofs[0] + len(dofs)) if contiguous else dofs
