@@ -70,3 +70,15 @@ def test_a_noisy_encoder_velocity_follows_the_true_velocity():
     lagged = arm.qd - np.linalg.solve(setup.robot.inertia(arm.q), TAU) * 2 / (2 * np.pi * 50)
     assert np.allclose(arm.qd_meas, lagged, rtol=0.02, atol=1.5e-3)
     assert not np.allclose(arm.qd_meas, arm.qd, rtol=0.02, atol=1.5e-3)  # it does lag
+
+
+def test_stiff_coulomb_friction_holds_the_arm_stably():
+    # c / v = 500 N m s/rad: an explicit step (h c / (v M) ~ 2.3 on joint4) flips the
+    # velocity's sign every step, chattering at about v = 0.01 rad/s; held by |tau| < c,
+    # the joints creep at about v atanh(tau / c) (0.1 mrad/s for joint1's 0.5 N m)
+    _, arm = plant('mujoco', coulomb_friction=5.0)
+    speeds = []
+    for _ in range(200):
+        arm.step_effort(TAU)
+        speeds.append(np.max(np.abs(arm.qd)))
+    assert np.all(np.isfinite(speeds)) and max(speeds[50:]) < 2e-3

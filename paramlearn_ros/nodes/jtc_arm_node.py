@@ -50,9 +50,10 @@ every ``physics_step``. ``command_interface``:
   the hardware's gravity compensation from the nominal model scaled by ``1 +
   gravity_model_error`` (``gravity_compensation``), through the scenario's actuator lag
   and delay, saturated at the URDF's effort limits, on the true robot's dynamics
-  (MuJoCo: one ``mj_step`` of the held torque less the Coulomb friction at the step's
-  start, as the simulator's MuJoCo plant; Pinocchio: an explicit ABA step, without
-  Coulomb friction).
+  (MuJoCo: one RK4 ``mj_step`` of the held torque; with Coulomb friction one
+  ``implicitfast`` step whose joint damping holds the friction's slope at the step's
+  start, so that the friction acts at the step's end velocity to first order, stable on
+  light joints; Pinocchio: an explicit ABA step, without Coulomb friction).
 
 The joints read by the controller and published are the measured ones: exact, or with
 ``encoder_noise`` the true positions plus noise and the velocities their backward
@@ -316,6 +317,10 @@ class ArmPlant:
             contiguous = dofs == list(range(dofs[0], dofs[0] + len(dofs)))
             self.dofs = slice(dofs[0], dofs[0] + len(dofs)) if contiguous else dofs
             self.rubs = bool(np.any(self.engine.coulomb))
+            if self.rubs:  # the Coulomb friction's slope as damping, implicit in MuJoCo
+                model = self.engine.model
+                model.opt.integrator = self.engine._mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+                self.damping = model.dof_damping[self.dofs].copy()
         if config.effort and self.engine is None and np.any(self.plant.coulomb_friction):
             raise ValueError('coulomb_friction on the effort interface needs engine mujoco '
                              '(an explicit step of the smoothed friction is unstable)')
@@ -360,8 +365,16 @@ class ArmPlant:
         else:
             engine, mujoco = self.engine, self.engine._mujoco
             dofs = self.dofs
-            force = (self.tau - engine.coulomb * np.tanh(self.qd / engine.coulomb_velocity)
-                     if self.rubs else self.tau)
+            force = self.tau
+            if self.rubs:
+                # c tanh(qd' / v) ~ c tanh(qd / v) + k (qd' - qd), k = c / v sech^2(qd / v):
+                # k as joint damping, which MuJoCo's implicit integrator takes at the step's
+                # end velocity (explicitly, k h / M > 2 on light joints: it chatters)
+                velocity = engine.coulomb_velocity
+                slope = engine.coulomb / velocity / np.cosh(self.qd / velocity) ** 2
+                engine.model.dof_damping[dofs] = self.damping + slope
+                force = (self.tau - engine.coulomb * np.tanh(self.qd / velocity)
+                         + slope * self.qd)
             data = engine.data
             data.qpos[dofs], data.qvel[dofs] = self.q, self.qd
             data.qfrc_applied[dofs] = force
