@@ -106,7 +106,9 @@ GAIN_DEFAULTS = {'i_clamp_min': -np.inf, 'i_clamp_max': np.inf, 'u_clamp_min': -
                  'u_clamp_max': np.inf}  # the JTC's parameter defaults (others 0)
 EXECUTOR_THREADS = 4  # goal, cancel and two execute callbacks (a preemption) at once
 CANCEL_WAIT = 2.0  # [s] an execute callback waits this long for a cancel request's state
-CATCH_UP_LIMIT = 1.0  # [s] a loop further behind the wall clock than this stops catching up
+# [s] a loop further behind the wall clock than this stops catching up (at real_time_factor
+# 1 its clock then jumps to the wall time, as a stalled controller's would)
+CATCH_UP_LIMIT = 1.0
 LAG_WARNING = 0.05  # [s] a loop further behind than this is reported (once per 10 s)
 DEFAULT_ENGINE = 'mujoco'  # the true robot's physics unless the scenario says otherwise
 # jtc_arm/limit_violations: every report kept for subscribers that match late (a bench
@@ -597,6 +599,8 @@ class JtcArmNode(Node):
                     time.sleep(-behind)
                 elif behind > CATCH_UP_LIMIT:
                     wall_start, sim_start = time.monotonic(), self._sim_ns
+                    if self.clock_pub is None:  # on the wall clock: its stamps stay so
+                        self._origin_ns += int(behind * NS)
                 if behind > LAG_WARNING and time.monotonic() - warned > 10.0:
                     warned = time.monotonic()
                     self.get_logger().warning(
