@@ -491,14 +491,16 @@ def test_the_grid_finds_the_k_nearest_as_a_full_sort_does(points):
 
 # ------------------------------------------------- a revisit replaces its task
 class NaiveStore:
-    """The reference: per (class, structure, goal) the latest task, under the id the first
-    one got (float tuples: -0.0 == 0.0)."""
+    """The reference: per (class, structure, goal) the newest task (by ``created``; a tie
+    goes to the later write), under the id the first one got (float tuples: -0.0 == 0.0)."""
 
     def __init__(self):
         self.kept = {}
 
     def add(self, task):
         key = (task.class_key, task.structure, tuple(task.goal))
+        if key in self.kept and self.kept[key][1].created > task.created:
+            return
         first = self.kept[key][0] if key in self.kept else task.task_id
         self.kept[key] = (first, task)
 
@@ -682,10 +684,30 @@ def test_summary_equals_a_scan_of_the_tasks_after_every_kind_of_write(tmp_path):
     store.close()
 
 
+def drop_schema4(connection):
+    """Undo what schema 4 added (the change counter, removed_tasks, revisions)."""
+    connection.execute('DROP TRIGGER tasks_removed')
+    connection.execute('DROP TABLE store_revision')
+    connection.execute('DROP TABLE removed_tasks')
+    connection.execute('DROP INDEX tasks_revision')
+    connection.execute('ALTER TABLE tasks DROP COLUMN revision')
+
+
+def version3_file(path, tasks):
+    """A database as schema version 3 wrote it: no change counter nor revisions."""
+    KnowledgeStore(path).add_many(tasks)
+    connection = sqlite3.connect(path)
+    drop_schema4(connection)
+    connection.execute('PRAGMA user_version = 3')
+    connection.commit()
+    connection.close()
+
+
 def version2_file(path, tasks):
     """A database as schema version 2 wrote it: task_groups without totals, no triggers."""
     KnowledgeStore(path).add_many(tasks)
     connection = sqlite3.connect(path)
+    drop_schema4(connection)
     for trigger in ('tasks_added', 'tasks_deleted', 'tasks_updated'):
         connection.execute(f'DROP TRIGGER {trigger}')
     for column in ('tasks', 'cost_sum', 'trials_sum'):
@@ -702,14 +724,24 @@ def test_older_files_are_migrated_with_their_groups_totals(tmp_path):
         task.cost, task.trials = float(rng.uniform(0, 9)), int(rng.integers(0, 30))
     version1_file(tmp_path / 'v1.db', tasks)
     version2_file(tmp_path / 'v2.db', tasks)
-    for name in ('v1.db', 'v2.db'):
+    version3_file(tmp_path / 'v3.db', tasks)
+    for name in ('v1.db', 'v2.db', 'v3.db'):
         store = KnowledgeStore(tmp_path / name)
         assert store.count() == len(tasks)
         assert_summary_is_the_scan(store, tmp_path / name)
         store.add(make_task(tasks[0].goal.copy(), np.ones(tasks[0].structure.dim),
                             structure=tasks[0].structure))
         assert_summary_is_the_scan(store, tmp_path / name)
+        other = KnowledgeStore(tmp_path / name)  # a second store sees the first's writes
+        store.add(make_task(tasks[1].goal.copy(), np.ones(tasks[1].structure.dim),
+                            structure=tasks[1].structure))
+        assert other.count() == len(tasks)
+        np.testing.assert_array_equal(
+            other.query('planar4', tasks[1].structure, Q0, QD0, tasks[1].goal,
+                        weighting='nearest').theta, np.ones(tasks[1].structure.dim))
+        other.close()
         store.close()
         connection = sqlite3.connect(tmp_path / name)
-        assert connection.execute('PRAGMA user_version').fetchone()[0] == 3
+        assert connection.execute('PRAGMA user_version').fetchone()[0] == \
+            persistence.SCHEMA_VERSION
         connection.close()

@@ -1,10 +1,12 @@
-"""The knowledge store's SQLite file: its schema (version 3; versions 1 and 2 migrated),
-the records of tasks with their checksums, and opening a file that is ours. Pure Python,
-numpy and sqlite3."""
+"""The knowledge store's SQLite file: its schema (version 4; versions 1 to 3 migrated),
+the records of tasks with their checksums, and opening a file that is ours (created or
+migrated in one IMMEDIATE transaction, so that stores starting at once on one file are
+safe). Pure Python, numpy and sqlite3."""
 
 import itertools
 import json
 import sqlite3
+import time
 import zlib
 from pathlib import Path
 
@@ -15,7 +17,12 @@ from .tasks import KnowledgeError, LearnedTask
 
 
 APPLICATION_ID = 0x504C524E  # 'PLRN': marks our database files
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
+BUSY_TIMEOUT_S = 30.0  # [s] a connection waits this long for another's write transaction
+# (a bulk load of 1M tasks holds the write lock for about 10 s on this machine)
+# What SQLite raises on a damaged file: a damaged record header can claim a size that it
+# reports as out of memory (SQLITE_NOMEM, Python's MemoryError).
+_UNREADABLE = (sqlite3.DatabaseError, UnicodeDecodeError, MemoryError)
 LOAD_CHUNK = 8192  # rows fetched at a time when the index is loaded
 BULK_CACHE_KIB = 65536  # SQLite's page cache during add_many (its goal look-ups) [KiB]
 
@@ -28,7 +35,11 @@ BULK_CACHE_KIB = 65536  # SQLite's page cache during add_many (its goal look-ups
 # tasks_goals finds the stored task a new one of its goal replaces; schema 1's index on
 # class_key (unused) is dropped. Schema 3 adds to task_groups each group's count of tasks
 # and sums of their costs and trials, kept by triggers in every write's transaction (what
-# summary() answers from).
+# summary() answers from). Schema 4 adds what lets stores sharing the file see each
+# other's writes: a change counter (store_revision, one row, incremented once by every write
+# transaction, under the write lock: revisions are in commit order), each task's
+# ``revision`` (of the transaction that last wrote it) and removed_tasks (ids deleted, with
+# their revision), filled by a trigger.
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS tasks (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -47,6 +58,18 @@ DROP INDEX IF EXISTS tasks_group;
 CREATE INDEX IF NOT EXISTS tasks_vectors ON tasks (group_id, id, vector);
 CREATE INDEX IF NOT EXISTS tasks_goals ON tasks (group_id, goal);
 """
+_SCHEMA_4 = (
+    'CREATE TABLE IF NOT EXISTS store_revision (value INTEGER NOT NULL)',
+    'INSERT INTO store_revision (value) SELECT 0 WHERE NOT EXISTS '
+    '(SELECT 1 FROM store_revision)',
+    'CREATE TABLE IF NOT EXISTS removed_tasks (task_id INTEGER NOT NULL, '
+    'revision INTEGER NOT NULL)',
+    'CREATE INDEX IF NOT EXISTS removed_tasks_revision ON removed_tasks (revision)',
+    'UPDATE tasks SET revision = 0 WHERE revision IS NULL',
+    'CREATE INDEX IF NOT EXISTS tasks_revision ON tasks (revision)',
+    'CREATE TRIGGER IF NOT EXISTS tasks_removed AFTER DELETE ON tasks BEGIN '
+    'INSERT INTO removed_tasks (task_id, revision) SELECT OLD.id, value FROM store_revision; '
+    'END')
 _GROUP_TOTALS = ('tasks INTEGER NOT NULL DEFAULT 0', 'cost_sum REAL NOT NULL DEFAULT 0',
                  'trials_sum INTEGER NOT NULL DEFAULT 0')
 _ADD_TO_GROUP = ('UPDATE task_groups SET tasks = tasks + 1, cost_sum = cost_sum + NEW.cost, '
@@ -62,10 +85,15 @@ _TRIGGERS = (
 _RECOUNT = ('UPDATE task_groups SET (tasks, cost_sum, trials_sum) = (SELECT COUNT(*), '
             'TOTAL(cost), COALESCE(SUM(trials), 0) FROM tasks WHERE group_id = task_groups.id)')
 _RECORD = 'robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, created'
-_INSERT = (f'INSERT INTO tasks (class_key, group_id, {_RECORD}, vector, checksum) VALUES '
-           f'({", ".join("?" * 14)})')
+_INSERT = (f'INSERT INTO tasks (class_key, group_id, {_RECORD}, vector, checksum, revision) '
+           f'VALUES ({", ".join("?" * 15)})')
 _UPDATE = (f'UPDATE tasks SET {" = ?, ".join(_RECORD.split(", "))} = ?, vector = ?, '
-           'checksum = ? WHERE id = ?')
+           'checksum = ?, revision = ? WHERE id = ?')
+_NEXT_REVISION = 'UPDATE store_revision SET value = value + 1 RETURNING value'
+_REVISION = 'SELECT value FROM store_revision'
+_CHANGED = 'SELECT id, group_id, vector FROM tasks WHERE revision > ? AND revision <= ?'
+_REMOVED = 'SELECT task_id FROM removed_tasks WHERE revision > ? AND revision <= ?'
+_GROUP = 'SELECT class_key, structure, goal_dim FROM task_groups WHERE id = ?'
 
 
 def _goal_texts(goal, text):
@@ -96,55 +124,100 @@ class _Database:
         checked against their checksums when read) instead of a whole-file quick_check,
         which other files (load's source, save's target; older files) get. An older file
         that is not ``own`` is only read: its tasks' columns are the same.
+
+        The live database is checked, created or migrated in one IMMEDIATE transaction
+        (other connections wait up to BUSY_TIMEOUT_S for it), so that stores opening one
+        new or older file at once find it created or migrated exactly once; its WAL journal
+        is switched on after that transaction (a refused migration leaves the file's exact
+        bytes).
         """
         existing = path != ':memory:' and Path(path).exists() and Path(path).stat().st_size > 0
         try:
-            connection = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
-            version = SCHEMA_VERSION
-            if existing:
-                app_id = connection.execute('PRAGMA application_id').fetchone()[0]
-                if app_id != APPLICATION_ID:
-                    connection.close()
-                    raise KnowledgeError(f'{path} is not a paramlearn knowledge database '
-                                         f'(application_id {app_id:#x}); refusing to use it')
-                version = connection.execute('PRAGMA user_version').fetchone()[0]
-                if version not in range(1, SCHEMA_VERSION + 1):
-                    connection.close()
-                    raise KnowledgeError(f'{path} has schema version {version}, '
-                                         f'expected 1 to {SCHEMA_VERSION}')
-                connection.execute('PRAGMA cell_size_check = ON')
-                check = 'ok' if own and version == SCHEMA_VERSION else \
-                    connection.execute('PRAGMA quick_check').fetchone()[0]
-                if check != 'ok':
-                    connection.close()
-                    raise KnowledgeError(f'{path} is corrupt: {check[:200]}')
-                if version < SCHEMA_VERSION and own:
-                    cls._migrate(connection, path, version)
-                    version = SCHEMA_VERSION
-            else:
-                connection.execute(f'PRAGMA application_id = {APPLICATION_ID}')
-                connection.execute(f'PRAGMA user_version = {SCHEMA_VERSION}')
-            if path != ':memory:':
-                connection.execute('PRAGMA journal_mode = WAL')
-            connection.execute('PRAGMA synchronous = FULL')
-            if version == SCHEMA_VERSION:
-                cls._create_schema(connection)
-            return connection
-        except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
+            connection = sqlite3.connect(path, isolation_level=None, check_same_thread=False,
+                                         timeout=BUSY_TIMEOUT_S)
+        except sqlite3.DatabaseError as error:
             raise KnowledgeError(f'{path} is not a usable SQLite database: {error}') from error
+        try:
+            writable = own or not existing
+            if writable:
+                connection.execute('BEGIN IMMEDIATE')
+            try:
+                cls._check_or_create(connection, path, own)
+            except BaseException:
+                if connection.in_transaction:
+                    connection.execute('ROLLBACK')
+                raise
+            if connection.in_transaction:
+                connection.execute('COMMIT')
+            if path != ':memory:' and writable:
+                cls._use_wal(connection, path)
+            connection.execute('PRAGMA synchronous = FULL')
+            return connection
+        except _UNREADABLE as error:
+            connection.close()
+            raise KnowledgeError(f'{path} is not a usable SQLite database: {error}') from error
+        except BaseException:
+            connection.close()
+            raise
+
+    @classmethod
+    def _check_or_create(cls, connection, path, own):
+        """In the open transaction: a new (empty) database gets our schema; ours is checked
+        and, when ``own`` and older, migrated; anything else is refused (KnowledgeError)."""
+        app_id = connection.execute('PRAGMA application_id').fetchone()[0]
+        version = connection.execute('PRAGMA user_version').fetchone()[0]
+        empty = not connection.execute('SELECT COUNT(*) FROM sqlite_master').fetchone()[0]
+        if app_id == 0 and version == 0 and empty:
+            connection.execute(f'PRAGMA application_id = {APPLICATION_ID}')
+            connection.execute(f'PRAGMA user_version = {SCHEMA_VERSION}')
+            cls._create_schema(connection)
+            return
+        if app_id != APPLICATION_ID:
+            raise KnowledgeError(f'{path} is not a paramlearn knowledge database '
+                                 f'(application_id {app_id:#x}); refusing to use it')
+        if version not in range(1, SCHEMA_VERSION + 1):
+            raise KnowledgeError(f'{path} has schema version {version}, '
+                                 f'expected 1 to {SCHEMA_VERSION}')
+        connection.execute('PRAGMA cell_size_check = ON')
+        check = 'ok' if own and version == SCHEMA_VERSION else \
+            connection.execute('PRAGMA quick_check').fetchone()[0]
+        if check != 'ok':
+            raise KnowledgeError(f'{path} is corrupt: {check[:200]}')
+        if version < SCHEMA_VERSION and own:
+            cls._migrate(connection, path, version)
+
+    @staticmethod
+    def _use_wal(connection, path):
+        """Switch to the WAL journal (a no-op when it is on); another connection's
+        transaction can keep the switch busy, so it is retried for BUSY_TIMEOUT_S."""
+        deadline = time.monotonic() + BUSY_TIMEOUT_S
+        while True:
+            try:
+                mode = connection.execute('PRAGMA journal_mode = WAL').fetchone()[0]
+            except sqlite3.OperationalError as error:
+                if 'locked' not in str(error) or time.monotonic() > deadline:
+                    raise
+                mode = None
+            if mode == 'wal':
+                return
+            if time.monotonic() > deadline:
+                raise KnowledgeError(f'{path}: the WAL journal cannot be switched on '
+                                     f'(journal mode {mode})')
+            time.sleep(0.01)
 
     @staticmethod
     def _create_schema(connection):
-        """The tables, indexes and triggers of schema 3, added to what exists (statement by
+        """The tables, indexes and triggers of schema 4, added to what exists (statement by
         statement: executescript would commit a migration's transaction)."""
         for statement in _SCHEMA.split(';')[:-1]:
             connection.execute(statement)
         _Database._add_columns(connection, 'tasks',
-                               ('group_id INTEGER', 'vector BLOB', 'checksum INTEGER'))
+                               ('group_id INTEGER', 'vector BLOB', 'checksum INTEGER',
+                                'revision INTEGER'))
         for statement in _SCHEMA_2.split(';')[:-1]:
             connection.execute(statement)
         _Database._add_columns(connection, 'task_groups', _GROUP_TOTALS)
-        for statement in _TRIGGERS:
+        for statement in _TRIGGERS + _SCHEMA_4:
             connection.execute(statement)
 
     @staticmethod
@@ -157,25 +230,21 @@ class _Database:
 
     @classmethod
     def _migrate(cls, connection, path, version):
-        """Schema ``version`` -> 3 in one transaction (before the WAL journal, so that a
-        refusal rolls the file back to its exact bytes): from version 1, group ids and
-        vectors from the JSON columns (KnowledgeError when a stored task is malformed); then
-        every group's totals counted."""
-        connection.execute('BEGIN IMMEDIATE')
+        """Schema ``version`` -> 4 in the open transaction (rolled back by the caller on a
+        refusal): every step's tables, columns, indexes and triggers added; from version 1,
+        group ids and vectors from the JSON columns (KnowledgeError when a stored task is
+        malformed); from versions 1 and 2 every group's totals counted; from versions 1 to 3
+        the revision 0 for every stored task."""
         try:
             cls._create_schema(connection)
             if version == 1:
                 cls._migrate_records(connection)
-            connection.execute(_RECOUNT)
+            if version <= 2:
+                connection.execute(_RECOUNT)
             connection.execute(f'PRAGMA user_version = {SCHEMA_VERSION}')
-        except BaseException as error:
-            connection.execute('ROLLBACK')
-            connection.close()
-            if isinstance(error, KnowledgeError):
-                raise KnowledgeError(f'{path} cannot be migrated to schema version '
-                                     f'{SCHEMA_VERSION}: {error}') from error
-            raise
-        connection.execute('COMMIT')
+        except KnowledgeError as error:
+            raise KnowledgeError(f'{path} cannot be migrated to schema version '
+                                 f'{SCHEMA_VERSION}: {error}') from error
 
     @classmethod
     def _migrate_records(cls, connection):
@@ -212,7 +281,7 @@ class _Database:
             if limit is not None:
                 query += f' LIMIT {int(limit)}'
             return [cls._row_to_task(row) for row in connection.execute(query, arguments)]
-        except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
+        except _UNREADABLE as error:
             raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
 
     @classmethod

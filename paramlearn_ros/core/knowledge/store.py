@@ -17,7 +17,8 @@ from ..structure.basis import Structure, transform
 from ..files import replace_atomically
 from .idw import WEIGHTINGS, estimate
 from .tasks import KnowledgeError, task_class
-from .persistence import BULK_CACHE_KIB, LOAD_CHUNK, _INSERT, _UPDATE, _Database, _goal_texts
+from .persistence import (BULK_CACHE_KIB, LOAD_CHUNK, _CHANGED, _GROUP, _INSERT, _NEXT_REVISION,
+                          _REMOVED, _REVISION, _UNREADABLE, _UPDATE, _Database, _goal_texts)
 
 
 RECENT_BOUND = 4096  # tasks outside a group's grid (brute force) before it is rebuilt
@@ -191,9 +192,16 @@ class KnowledgeStore(_Database):
 
     Every :meth:`add` is one committed transaction (WAL journal, synchronous FULL), so an
     acknowledged task survives a crash. A group (class, structure) holds one task per goal:
-    the newer task of a goal replaces the stored one under its id. A file that is not ours
-    is never written; our files of schema versions 1 and 2 are migrated to version 3 in one
+    the newer task of a goal (by ``created``; a tie goes to the later write) replaces the
+    stored one under its id, an older one leaves it. A file that is not ours is never
+    written; our files of schema versions 1 to 3 are migrated to version 4 in one
     transaction when opened.
+
+    Stores sharing a file see each other's writes: before an answer from the index (query,
+    count) the store checks SQLite's ``data_version`` (changed when another connection
+    committed) and, when it changed, reads the tasks written and removed since the
+    revision its index holds (:meth:`_catch_up`); a write catches up under the write lock
+    first, so the index never misses a revision.
     """
 
     def __init__(self, path=':memory:', max_structure_size=None):
@@ -205,7 +213,10 @@ class KnowledgeStore(_Database):
         self.unindexed = 0
         self._connection = self._open(self.path, own=True)
         self._groups = {}
+        self._group_keys = {}  # task_groups id -> group key (None: not indexed), kept
         self._transforms = {}  # (stored, asked structure) -> (P_AB, residual), kept
+        self._revision = 0  # the store_revision the index holds
+        self._data_version = None
         try:
             self._reload_index()
         except KnowledgeError:
@@ -216,8 +227,94 @@ class KnowledgeStore(_Database):
         self._connection.close()
 
     def _reload_index(self):
-        self._groups, self.unindexed = self._read_index(self._connection,
-                                                        self.max_structure_size)
+        """The index read anew, in one read transaction (a snapshot: other stores may write
+        meanwhile), with the revision it holds."""
+        self._data_version = self._connection.execute('PRAGMA data_version').fetchone()[0]
+        self._connection.execute('BEGIN')
+        try:
+            revision, = self._connection.execute(_REVISION).fetchone()
+            self._groups, self.unindexed = self._read_index(self._connection,
+                                                            self.max_structure_size)
+        finally:
+            self._connection.execute('COMMIT')
+        self._revision = revision
+
+    # ------------------------------------------------- others' writes
+    def _sync(self):
+        """Catch up with other connections' commits when SQLite's data_version says there
+        were any (a cheap check: no read of the tables)."""
+        data_version, = self._connection.execute('PRAGMA data_version').fetchone()
+        if data_version != self._data_version:
+            self._data_version = data_version
+            self._catch_up()
+
+    def _catch_up(self):
+        """Apply to the index the tasks written and removed after the revision it holds.
+
+        The counter is read first: every revision up to it is committed (a revision is taken
+        under the write lock), so the rows of revisions up to it that the next statements
+        read are complete; a row rewritten meanwhile has a later revision and is read by the
+        next catch-up. Idempotent: rows are applied as replacements or additions by id.
+        """
+        revision, = self._connection.execute(_REVISION).fetchone()
+        if revision == self._revision:
+            return
+        window = (self._revision, revision)
+        try:
+            removed = [row[0] for row in self._connection.execute(_REMOVED, window)]
+            changed = self._connection.execute(_CHANGED, window).fetchall()
+        except _UNREADABLE as error:
+            raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
+        self._apply_changes(removed, changed)
+        self._revision = revision
+
+    def _apply_changes(self, removed, changed):
+        """Index ``removed`` (ids deleted) and ``changed`` (rows of id, group id, vector)."""
+        written = {}
+        for task_id, group_id, vector in changed:
+            key = self._group_key(group_id)
+            if key is None:
+                continue
+            width = 8 * (key[2] + key[1].dim)
+            if not isinstance(vector, bytes) or len(vector) != width:
+                raise KnowledgeError(f'stored task {task_id} has a malformed vector')
+            written.setdefault(key, ({}, {}, set()))[1][task_id] = vector
+        if removed:
+            for key in self._groups:
+                written.setdefault(key, ({}, {}, set()))[2].update(removed)
+        for group in self._index(written):
+            group.refresh()
+        self.unindexed = self._count_unindexed()
+
+    def _group_key(self, group_id):
+        """The group key (class key, structure, goal dimension) of a task_groups id; None
+        for a group on a structure beyond max_structure_size (not indexed)."""
+        if group_id not in self._group_keys:
+            row = self._connection.execute(_GROUP, (group_id,)).fetchone()
+            if row is None:
+                raise KnowledgeError(f'stored tasks of group {group_id}, which does not exist')
+            class_key, structure_text, goal_dim = row
+            try:
+                structure = Structure.from_dict(json.loads(structure_text))
+            except (ValueError, KeyError, TypeError) as error:
+                raise KnowledgeError(f'stored task group {group_id} is malformed: '
+                                     f'{error}') from error
+            too_big = self.max_structure_size is not None and \
+                structure.size > self.max_structure_size
+            key = (class_key, structure, int(goal_dim))
+            self._group_keys[group_id] = None if too_big else key
+        return self._group_keys[group_id]
+
+    def _count_unindexed(self):
+        """Stored tasks on structures beyond max_structure_size, from the groups' totals."""
+        if self.max_structure_size is None:
+            return 0
+        total = 0
+        for structure_text, tasks in self._connection.execute(
+                'SELECT structure, tasks FROM task_groups WHERE tasks > 0'):
+            if json.loads(structure_text)['size'] > self.max_structure_size:
+                total += tasks
+        return total
 
     @classmethod
     def _read_index(cls, connection, max_structure_size=None):
@@ -248,7 +345,7 @@ class KnowledgeStore(_Database):
                 cls._fill(connection, group, group_id)
                 group.refresh()
                 indexed[(class_key, structure, goal_dim)] = group
-        except (sqlite3.DatabaseError, UnicodeDecodeError) as error:
+        except _UNREADABLE as error:
             raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
         return indexed, unindexed
 
@@ -289,6 +386,8 @@ class KnowledgeStore(_Database):
             _, structure, goal_dim = key
             group = self._groups.get(key)
             if group is None:
+                if not (inserted or replaced):
+                    continue
                 group = self._groups[key] = _Group(structure, goal_dim)
             if deleted:
                 group.remove(list(deleted))
@@ -334,15 +433,18 @@ class KnowledgeStore(_Database):
         replaced ({id: vector}) and the ids deleted.
 
         A task of the same class, structure and goal (an equal goal vector) as a stored one
-        replaces it: the stored row keeps its id and takes the newer task's record (theta,
-        cost, trials, compute_s, created, q0 and qd0 as given), and further rows of that goal
-        (duplicates older versions stored) are deleted.
+        replaces it unless a stored one is newer (a later ``created``; the stored one then
+        stays and the task takes its id): the stored row keeps its id and takes the newer
+        task's record (theta, cost, trials, compute_s, created, q0 and qd0 as given), and
+        further rows of that goal (duplicates older versions stored) are deleted. The
+        transaction takes the next revision of the change counter for every row it writes.
         """
         written = {}
         with self._transaction():
+            self._catch_up()  # under the write lock: the index misses no revision
+            revision, = self._connection.execute(_NEXT_REVISION).fetchone()
             if replace:
                 self._connection.execute('DELETE FROM tasks')
-                self._connection.execute('DELETE FROM task_groups')
             groups = {}  # rolled back with the transaction
             for task in tasks:
                 class_key = task.class_key
@@ -352,20 +454,26 @@ class KnowledgeStore(_Database):
                 inserted, replaced, deleted = written.setdefault(
                     (class_key, task.structure, len(task.goal)), ({}, {}, set()))
                 texts = _goal_texts(task.goal, record[4])
-                same = [row[0] for row in self._connection.execute(
-                    f'SELECT id FROM tasks WHERE group_id = ? AND goal IN '
-                    f'({", ".join("?" * len(texts))}) ORDER BY id', (group_id, *texts))]
-                if same:
+                stored = self._connection.execute(
+                    f'SELECT id, created FROM tasks WHERE group_id = ? AND goal IN '
+                    f'({", ".join("?" * len(texts))}) ORDER BY id', (group_id, *texts)).fetchall()
+                same = [row[0] for row in stored]
+                if same and max(row[1] for row in stored) > task.created:
+                    task.task_id = same[0]  # a newer task of this goal is stored: it stays
+                elif same:
                     task.task_id = same[0]
-                    self._connection.execute(_UPDATE, (*record, vector, checksum, task.task_id))
+                    self._connection.execute(_UPDATE, (*record, vector, checksum, revision,
+                                                       task.task_id))
                     self._connection.executemany('DELETE FROM tasks WHERE id = ?',
                                                  [(i,) for i in same[1:]])
                     deleted.update(same[1:])
                     (inserted if task.task_id in inserted else replaced)[task.task_id] = vector
                 else:
                     task.task_id = self._connection.execute(
-                        _INSERT, (class_key, group_id, *record, vector, checksum)).lastrowid
+                        _INSERT, (class_key, group_id, *record, vector, checksum,
+                                  revision)).lastrowid
                     inserted[task.task_id] = vector
+        self._revision = revision
         return written
 
     def _transaction(self):
@@ -403,7 +511,7 @@ class KnowledgeStore(_Database):
         return self.count()
 
     def load(self, path):
-        """Replace the contents with the tasks of the database at ``path`` (schema 1 or 2,
+        """Replace the contents with the tasks of the database at ``path`` (schema 1 to 4,
         left as it is)."""
         if str(Path(path).resolve()) == self._resolved_path():
             self._reload_index()
@@ -427,6 +535,7 @@ class KnowledgeStore(_Database):
     # ------------------------------------------------------------- reads
     def count(self, robot=None):
         """Stored tasks, of ``robot`` (a knowledge key) only when given."""
+        self._sync()
         return sum(g.count for (class_key, _, _), g in self._groups.items()
                    if robot is None or class_key.startswith(f'{robot}|T='))
 
@@ -457,6 +566,7 @@ class KnowledgeStore(_Database):
 
     def index_bytes(self):
         """Memory held by the arrays of the in-memory index [bytes] (the grids aside)."""
+        self._sync()
         return sum(g.nbytes() for g in self._groups.values())
 
     def query(self, robot, structure, q0, qd0, goal, weighting='idw', neighbours=8):
@@ -468,6 +578,7 @@ class KnowledgeStore(_Database):
         """
         if weighting not in WEIGHTINGS:
             raise ValueError(f'weighting must be one of {WEIGHTINGS}, got {weighting!r}')
+        self._sync()
         key = task_class(robot, structure, np.asarray(q0, float), np.asarray(qd0, float))
         goal = np.asarray(goal, dtype=float)
         if goal.ndim != 1 or not np.all(np.isfinite(goal)):
