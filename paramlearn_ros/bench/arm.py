@@ -314,7 +314,9 @@ def model_optimum_costs(runs):
     return costs
 
 
-def bench(robots, cases, methods, goal_count=None, factor=None, log_dir=None):
+def bench(robots, cases, methods, goal_count=None, factor=None, log_dir=None, partial=None):
+    """The report of every run; ``partial(report)`` (if given) gets the report so far after
+    each run (a long bench that is stopped keeps what it measured)."""
     runs, skipped = [], []
     with tempfile.TemporaryDirectory(prefix='paramlearn-bench-arm-') as work:
         for robot in robots:
@@ -333,6 +335,13 @@ def bench(robots, cases, methods, goal_count=None, factor=None, log_dir=None):
                     runs.append(run_one(robot, case, method, goals,
                                         factor or ROBOTS[robot][2], work, log_dir))
                     print(format_run(runs[-1]), file=sys.stderr, flush=True)
+                    if partial is not None:
+                        partial(finish_report(runs, skipped))
+    return finish_report(runs, skipped)
+
+
+def finish_report(runs, skipped):
+    """The report of ``runs``: the model optimum's J_c per goal, the summary, settings."""
     optimum = model_optimum_costs(runs)
     for run in runs:
         for goal in run['goals']:
@@ -478,7 +487,8 @@ def plot_report(report, directory):
 
 def run(args):
     report = bench(args.robots, args.cases, args.methods, args.goals, args.real_time_factor,
-                   args.log_dir)
+                   args.log_dir, partial=(lambda r: write_report(r, args.json)) if args.json
+                   else None)
     print(format_summary(report))
     if args.json:
         write_report(report, args.json)
