@@ -60,11 +60,16 @@ class Rig:
         self.host.create_subscription(PointStamped, 'jtc_arm/ground_truth', self.truth.append,
                                       50)
         self.context = context
+        # The arm spins apart, as the process of a real controller would: its goals' execute
+        # callbacks wait for their motion and must not take the learner's threads.
+        self.arm_executor = MultiThreadedExecutor(num_threads=4, context=context)
+        self.arm_executor.add_node(self.arm)
         self.executor = MultiThreadedExecutor(num_threads=4, context=context)
-        self.executor.add_node(self.arm)
         self.executor.add_node(self.host)
-        self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
-        self.spinner.start()
+        self.spinners = [threading.Thread(target=e.spin, daemon=True)
+                         for e in (self.arm_executor, self.executor)]
+        for spinner in self.spinners:
+            spinner.start()
 
     def channel(self, **backend):
         values = dict(controller='/arm_controller', reset_duration=1.0, settle_timeout=2.0,
@@ -77,8 +82,9 @@ class Rig:
         return self.setup.problem(np.array([2.0, 1.5]))
 
     def close(self):
-        self.executor.shutdown()
-        self.spinner.join(timeout=5.0)
+        for executor, spinner in zip((self.arm_executor, self.executor), self.spinners):
+            executor.shutdown()
+            spinner.join(timeout=5.0)
         self.arm.destroy_node()
         self.host.destroy_node()
 
@@ -95,135 +101,176 @@ def rig(arm_overrides):
             rclpy.try_shutdown(context=context)
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture(scope='class')
 def position_rig():
     yield from rig(dict(command_interface='position'))
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture(scope='class')
 def effort_rig():
     yield from rig(dict(command_interface='effort', update_rate=500.0))
 
 
-def test_a_trial_ends_where_the_reference_ends_and_the_next_one_starts_from_q0(position_rig):
-    channel = position_rig.channel()
-    problem = position_rig.problem()
-    planned = problem.robot.fk(problem.final_joints(THETA))
-    first = channel.run(problem, THETA)
-    assert np.linalg.norm(first.endpoint - planned) < 1e-6  # an ideal position interface
-    kinds = [entry[0] for entry in channel.sent]
-    second = channel.run(problem, 0.5 * THETA)
-    assert [entry[0] for entry in channel.sent][len(kinds):] == ['reset', 'trial']
-    expected = problem.robot.fk(problem.final_joints(0.5 * THETA))
-    assert np.linalg.norm(second.endpoint - expected) < 1e-6
-    for what, t, q, qd, qdd in channel.sent:  # at rest at the end, times strictly increasing
-        assert np.all(np.diff(t) > 0) and t[0] > 0
-        assert np.all(qd[-1] == 0.0) and np.all(qdd[-1] == 0.0)
+class TestPositionInterface:
+    """jtc_arm on an ideal position interface (one arm at a time: each publishes /clock)."""
 
+    def test_a_trial_ends_where_the_reference_ends_and_the_next_one_starts_from_q0(
+            self, position_rig):
+        channel = position_rig.channel()
+        problem = position_rig.problem()
+        planned = problem.robot.fk(problem.final_joints(THETA))
+        first = channel.run(problem, THETA)
+        assert np.linalg.norm(first.endpoint - planned) < 1e-6  # an ideal position interface
+        kinds = [entry[0] for entry in channel.sent]
+        second = channel.run(problem, 0.5 * THETA)
+        assert [entry[0] for entry in channel.sent][len(kinds):] == ['reset', 'trial']
+        expected = problem.robot.fk(problem.final_joints(0.5 * THETA))
+        assert np.linalg.norm(second.endpoint - expected) < 1e-6
+        for what, t, q, qd, qdd in channel.sent:  # at rest at the end, times strictly increasing
+            assert np.all(np.diff(t) > 0) and t[0] > 0
+            assert np.all(qd[-1] == 0.0) and np.all(qdd[-1] == 0.0)
 
-def test_limits_and_the_workspace_are_refused_before_anything_is_sent(position_rig):
-    channel = position_rig.channel(acceleration_limit=5.0)
-    problem = position_rig.problem()
-    with pytest.raises(TrialFailure, match='refused before sending.*acceleration'):
-        channel.run(problem, 20 * THETA)
-    boxed = position_rig.channel(workspace_bounds=(-0.5, 0.5, -0.5, 0.5, -1.0, 1.0))
-    with pytest.raises(TrialFailure, match='refused before sending'):
-        boxed.run(problem, THETA)
-    assert channel.sent == [] and boxed.sent == []
+    def test_limits_and_the_workspace_are_refused_before_anything_is_sent(self, position_rig):
+        channel = position_rig.channel(acceleration_limit=5.0)
+        problem = position_rig.problem()
+        with pytest.raises(TrialFailure, match='refused before sending.*acceleration'):
+            channel.run(problem, 20 * THETA)
+        boxed = position_rig.channel(workspace_bounds=(-0.5, 0.5, -0.5, 0.5, -1.0, 1.0))
+        with pytest.raises(TrialFailure, match='refused before sending'):
+            boxed.run(problem, THETA)
+        assert channel.sent == [] and boxed.sent == []
 
-
-def test_a_controller_that_is_not_there_is_a_reason_not_a_hang(position_rig):
-    channel = position_rig.channel(controller='/nobody_controller', server_timeout=1.0)
-    with pytest.raises(TrialFailure, match='no joint_trajectory_controller serves '
-                                           '/nobody_controller/follow_joint_trajectory'):
-        channel.run(position_rig.problem(), THETA)
-
-
-def test_a_cancel_stops_the_arm_and_ends_the_trial_canceled(position_rig):
-    channel = position_rig.channel(reset_tolerance=10.0)  # no reset: the trial starts at once
-    outcome = {}
-
-    def trial():
-        try:
+    def test_a_controller_that_is_not_there_is_a_reason_not_a_hang(self, position_rig):
+        channel = position_rig.channel(controller='/nobody_controller', server_timeout=1.0)
+        with pytest.raises(TrialFailure, match='no joint_trajectory_controller serves '
+                                               '/nobody_controller/follow_joint_trajectory'):
             channel.run(position_rig.problem(), THETA)
-        except TrialFailure as error:
-            outcome['error'] = error
-    worker = threading.Thread(target=trial)
-    worker.start()
-    assert wait_for(lambda: channel._goal is not None, TIMEOUT)
-    channel.stop_motion()
-    worker.join(TIMEOUT)
-    assert isinstance(outcome.get('error'), GoalCanceled)
+
+    def test_a_cancel_stops_the_arm_and_ends_the_trial_canceled(self, position_rig):
+        channel = position_rig.channel(reset_tolerance=10.0)  # no reset: the trial starts at once
+        outcome = {}
+
+        def trial():
+            try:
+                channel.run(position_rig.problem(), THETA)
+            except TrialFailure as error:
+                outcome['error'] = error
+        worker = threading.Thread(target=trial)
+        worker.start()
+        assert wait_for(lambda: channel.sent, TIMEOUT)  # sent: canceled once accepted
+        channel.stop_motion()
+        worker.join(TIMEOUT)
+        assert isinstance(outcome.get('error'), GoalCanceled)
+
+    def test_a_preempting_goal_from_another_client_is_a_reason(self, position_rig):
+        channel = position_rig.channel(reset_tolerance=10.0)
+        other = ActionClient(position_rig.host, FollowJointTrajectory,
+                             'arm_controller/follow_joint_trajectory')
+        outcome = {}
+
+        def trial():
+            try:
+                channel.run(position_rig.problem(), THETA)
+            except TrialFailure as error:
+                outcome['error'] = error
+        worker = threading.Thread(target=trial)
+        worker.start()
+        assert wait_for(lambda: channel._goal is not None, TIMEOUT)
+        q0 = np.array(position_rig.setup.q0)
+        future = other.send_goal_async(rest_to_rest(position_rig.setup.robot.joint_names, q0, q0,
+                                                    0.5))
+        assert wait_for(future.done, TIMEOUT)
+        worker.join(TIMEOUT)
+        assert 'preempted by another goal' in str(outcome.get('error'))
+        assert not isinstance(outcome.get('error'), GoalCanceled)
+
+    def test_a_dry_run_sends_nothing_and_reports_the_model(self, position_rig):
+        channel = position_rig.channel(dry_run=True)
+        problem = position_rig.problem()
+        result = channel.run(problem, THETA)
+        assert channel.sent == []
+        assert np.allclose(result.endpoint, problem.robot.fk(problem.final_joints(THETA)))
+
+    def test_a_controller_with_more_joints_gets_them_held_at_their_measured_positions(
+            self,             position_rig):
+        """A JTC that drives joints beyond the task's (fingers, a rail) rejects goals naming only
+        some of its joints: the channel names them all, the others held where they are."""
+        channel = position_rig.channel()
+        problem = position_rig.problem()
+        assert wait_for(lambda: channel.controller_joints is not None, TIMEOUT)
+        assert channel.controller_joints == channel.joint_names  # jtc_arm's own controller_state
+        channel.controller_joints = ['rail'] + channel.joint_names + ['finger']
+        channel.states.named = {**channel.states.named, 'rail': 0.25, 'finger': -0.01}
+        reference = problem.trajectory(THETA, np.array([0.5, 1.0]))
+        goal = channel._goal_message(channel._controller_joints(), np.array([0.5, 1.0]),
+                                     *reference)
+        assert list(goal.trajectory.joint_names) == channel.controller_joints
+        last = goal.trajectory.points[-1]
+        assert last.positions[0] == 0.25 and last.positions[-1] == -0.01
+        assert np.allclose(last.positions[1:-1], reference[0][-1])
+        assert last.velocities[0] == 0.0 and last.accelerations[-1] == 0.0
+        assert {t.name for t in goal.goal_tolerance} == set(channel.controller_joints)
+        channel.controller_joints = ['rail', 'joint1']  # the task's joints are not all driven
+        with pytest.raises(TrialFailure, match='not the task joints'):
+            channel.run(problem, THETA)
+        assert channel.sent == []
 
 
-def test_a_preempting_goal_from_another_client_is_a_reason(position_rig):
-    channel = position_rig.channel(reset_tolerance=10.0)
-    other = ActionClient(position_rig.host, FollowJointTrajectory,
-                         'arm_controller/follow_joint_trajectory')
-    outcome = {}
+class TestEffortInterface:
+    """jtc_arm on the effort interface: the JTC's PID, its lag and slow settling."""
 
-    def trial():
+    def test_path_and_goal_tolerance_violations_are_named(self, effort_rig):
+        """Each from where the arm is (no reset): an effort arm lags its reference and settles
+        slowly, so a tight path or goal tolerance is violated."""
+        problem = effort_rig.problem()
+        goal = effort_rig.channel(goal_position_tolerance=1e-9, goal_time_tolerance=0.002,
+                                  reset_tolerance=10.0)
+        with pytest.raises(TrialFailure, match='missed the goal tolerance'):
+            goal.run(problem, THETA)
+        path = effort_rig.channel(path_position_tolerance=1e-7, reset_tolerance=10.0)
+        with pytest.raises(TrialFailure, match='left the path tolerance'):
+            path.run(problem, THETA)
+
+    def test_a_reset_is_judged_by_the_measured_position(self, effort_rig):
+        """A reset the controller reports as failed (a goal tolerance it cannot meet) is taken
+        when the measured arm is back at q0 within goal_position_tolerance, refused when not."""
+        problem = effort_rig.problem()
+        effort_rig.channel(reset_tolerance=10.0).run(problem, 0.5 * THETA)  # away from q0
+        strict = effort_rig.channel(goal_position_tolerance=1e-12, goal_time_tolerance=0.002)
+        with pytest.raises(TrialFailure, match='the reset left the arm .* from q0'):
+            strict.run(problem, THETA)
+        assert [entry[0] for entry in strict.sent] == ['reset']
+
+    def test_the_learner_learns_through_the_channel_on_the_effort_interface(
+            self, effort_rig):
+        """'ours' on an arm whose controller it does not know (PID, its own lag) converges to
+        the tolerance on the measured endpoint, and the true tip agrees."""
+        overrides = {**task_values(), **{k: v for k, v in node_parameters(
+            'planar4_jtc.yaml', 'learner').items() if k in (
+            'trial_backend', 'controller', 'endpoint_time', 'goal_position_tolerance')},
+            'use_sim_time': True, 'reset_duration': 2.0, 'random_starts': 4,
+            'query_timeout': 0.2, 'max_trials': 10, 'settle_timeout': 4.0,
+            'trial_timeout': TIMEOUT}
+        learner = LearnerNode(context=effort_rig.context, namespace='jtc', parameter_overrides=[
+            Parameter(k, value=v) for k, v in overrides.items()])
+        statuses = []
+        from diagnostic_msgs.msg import DiagnosticArray
+        from paramlearn_ros.nodes.ros_common import diagnostic_values, point_message
+        effort_rig.host.create_subscription(DiagnosticArray, '/jtc/learner/status',
+                                            lambda m: statuses.append(diagnostic_values(m)), 50)
+        goal_pub = effort_rig.host.create_publisher(PointStamped, '/jtc/goal', 10)
+        effort_rig.executor.add_node(learner)
         try:
-            channel.run(position_rig.problem(), THETA)
-        except TrialFailure as error:
-            outcome['error'] = error
-    worker = threading.Thread(target=trial)
-    worker.start()
-    assert wait_for(lambda: channel._goal is not None, TIMEOUT)
-    q0 = np.array(position_rig.setup.q0)
-    future = other.send_goal_async(rest_to_rest(position_rig.setup.robot.joint_names, q0, q0,
-                                                0.5))
-    assert wait_for(future.done, TIMEOUT)
-    worker.join(TIMEOUT)
-    assert 'preempted' in str(outcome.get('error')) or 'ABORTED' in str(outcome.get('error'))
-    assert not isinstance(outcome.get('error'), GoalCanceled)
-
-
-def test_path_and_goal_tolerance_violations_are_named(effort_rig):
-    problem = effort_rig.problem()
-    path = effort_rig.channel(path_position_tolerance=1e-7)
-    with pytest.raises(TrialFailure, match='left the path tolerance'):
-        path.run(problem, THETA)
-    goal = effort_rig.channel(goal_position_tolerance=1e-9, goal_time_tolerance=0.002)
-    with pytest.raises(TrialFailure, match='missed the goal tolerance'):
-        goal.run(problem, THETA)
-
-
-def test_a_dry_run_sends_nothing_and_reports_the_model(position_rig):
-    channel = position_rig.channel(dry_run=True)
-    problem = position_rig.problem()
-    result = channel.run(problem, THETA)
-    assert channel.sent == []
-    assert np.allclose(result.endpoint, problem.robot.fk(problem.final_joints(THETA)))
-
-
-def test_the_learner_learns_through_the_channel_on_the_effort_interface(effort_rig):
-    """'ours' on an arm whose controller it does not know (PID, its own lag) converges to
-    the tolerance on the measured endpoint, and the true tip agrees."""
-    overrides = {**task_values(), **{k: v for k, v in node_parameters(
-        'planar4_jtc.yaml', 'learner').items() if k in (
-        'trial_backend', 'controller', 'endpoint_time', 'goal_position_tolerance')},
-        'use_sim_time': True, 'reset_duration': 2.0, 'random_starts': 4,
-        'query_timeout': 0.2, 'max_trials': 10, 'settle_timeout': 4.0}
-    learner = LearnerNode(context=effort_rig.context, namespace='jtc', parameter_overrides=[
-        Parameter(k, value=v) for k, v in overrides.items()])
-    statuses = []
-    from diagnostic_msgs.msg import DiagnosticArray
-    from paramlearn_ros.nodes.ros_common import diagnostic_values, point_message
-    effort_rig.host.create_subscription(DiagnosticArray, '/jtc/learner/status',
-                                        lambda m: statuses.append(diagnostic_values(m)), 50)
-    goal_pub = effort_rig.host.create_publisher(PointStamped, '/jtc/goal', 10)
-    effort_rig.executor.add_node(learner)
-    try:
-        assert wait_for(lambda: goal_pub.get_subscription_count() > 0, TIMEOUT)
-        goal_pub.publish(point_message([2.0, 1.5], '', effort_rig.host.get_clock().now().to_msg()))
-        assert wait_for(lambda: any(s['state'] in ('converged', 'failed', 'rejected')
-                                    for s in statuses), 6 * TIMEOUT)
-        final = next(s for s in statuses if s['state'] in ('converged', 'failed', 'rejected'))
-        assert final['state'] == 'converged', final['reason']
-        assert float(final['endpoint_error']) < 1e-4
-        truth = effort_rig.truth[-1].point
-        assert np.hypot(truth.x - 2.0, truth.y - 1.5) < 2e-4
-    finally:
-        effort_rig.executor.remove_node(learner)
-        learner.destroy_node()
+            assert wait_for(lambda: goal_pub.get_subscription_count() > 0, TIMEOUT)
+            stamp = effort_rig.host.get_clock().now().to_msg()
+            goal_pub.publish(point_message([2.0, 1.5], '', stamp))
+            assert wait_for(lambda: any(s['state'] in ('converged', 'failed', 'rejected')
+                                        for s in statuses), 6 * TIMEOUT)
+            final = next(s for s in statuses if s['state'] in ('converged', 'failed', 'rejected'))
+            assert final['state'] == 'converged', final['reason']
+            assert float(final['endpoint_error']) < 1e-4
+            truth = effort_rig.truth[-1].point
+            assert np.hypot(truth.x - 2.0, truth.y - 1.5) < 2e-4
+        finally:
+            effort_rig.executor.remove_node(learner)
+            learner.destroy_node()

@@ -23,7 +23,7 @@ import numpy as np
 from action_msgs.msg import GoalStatus
 from builtin_interfaces.msg import Duration
 from control_msgs.action import FollowJointTrajectory
-from control_msgs.msg import JointTolerance
+from control_msgs.msg import JointTolerance, JointTrajectoryControllerState
 from geometry_msgs.msg import PointStamped
 from rclpy.action import ActionClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -34,7 +34,8 @@ from ..core.learning.closed_loop import ControllerSettings
 from ..core.learning.results import TrialResult
 from ..core.sim.simulation import reference_from_theta
 from ..jtc.limits import check_joint_limits, check_workspace
-from ..jtc.tolerances import ERROR_NAMES, GOAL_TOLERANCE_VIOLATED, PATH_TOLERANCE_VIOLATED
+from ..jtc.tolerances import (ERROR_NAMES, GOAL_TOLERANCE_VIOLATED, INVALID_GOAL,
+                              PATH_TOLERANCE_VIOLATED)
 from ..jtc.validation import validate_trajectory
 from .trial_channel import GoalCanceled, TrialChannel, TrialFailure
 
@@ -47,9 +48,14 @@ POLL_S = 0.002  # the worker's polling period while it waits for the arm [s]
 # A trial's result is awaited T + goal_time_tolerance + this [s] of the arm's clock (a JTC
 # reports at its action monitor rate, 20 Hz by default), trial_timeout of wall time at most.
 RESULT_MARGIN_S = 1.0
+# ... and, once the arm's clock is past that, this long of wall time more [s]: an arm's clock
+# faster than real time (a simulation) may run ahead of the delivery of its result.
+RESULT_GRACE_S = 2.0
 # The nominal closed loop's integration step [s]: the predictor of 'ours' before the arm
 # taught it anything is the double integrator of eqn 16, integrated this finely.
 NOMINAL_STEP_S = 1e-3
+STATUS_NAMES = {GoalStatus.STATUS_SUCCEEDED: 'SUCCEEDED', GoalStatus.STATUS_CANCELED: 'CANCELED',
+                GoalStatus.STATUS_ABORTED: 'ABORTED'}
 SENSOR_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
@@ -164,9 +170,12 @@ class JointStates:
         self._lock = threading.Lock()
         self._states = collections.deque(maxlen=STATE_BUFFER)
         self._warned = False
+        self.named = {}  # every joint of the latest message: name -> position [rad]
 
     def __call__(self, message):
         index = {name: i for i, name in enumerate(message.name)}
+        if len(message.position) == len(message.name):
+            self.named = dict(zip(message.name, message.position))
         try:
             rows = [index[name] for name in self.joint_names]
             q = np.array([message.position[i] for i in rows], dtype=float)
@@ -215,6 +224,10 @@ class JointTrajectoryChannel(TrialChannel):
         self._closed = threading.Event()
         self.action_name = f"{backend.controller.rstrip('/')}/follow_joint_trajectory"
         self.action = ActionClient(node, FollowJointTrajectory, self.action_name)
+        self.controller_joints = None  # from controller_state, once heard
+        node.create_subscription(JointTrajectoryControllerState,
+                                 f"{backend.controller.rstrip('/')}/controller_state",
+                                 self._on_controller_state, SENSOR_QOS)
         self.states = JointStates(self.joint_names, node.get_logger())
         node.create_subscription(JointState, backend.joint_states_topic, self.states,
                                  SENSOR_QOS)
@@ -282,8 +295,9 @@ class JointTrajectoryChannel(TrialChannel):
             reason = check_workspace(np.array([robot.tip_position(row) for row in q]),
                                      list(b.workspace_bounds))
         if reason is None:
-            reason = validate_trajectory(self.joint_names, t, q, qd, qdd,
-                                         controller_joints=self.joint_names)
+            joints = self._controller_joints()
+            reason = validate_trajectory(joints, t, *self._over(joints, q, qd, qdd),
+                                         controller_joints=joints)
             if reason is not None:
                 reason = f'a joint_trajectory_controller would reject it: {reason}'
         if reason is not None:
@@ -305,30 +319,65 @@ class JointTrajectoryChannel(TrialChannel):
         t, q, qd, qdd = rest_to_rest(latest[1], problem.q0, b.reset_duration,
                                      b.trajectory_period)
         self._check(problem.robot, t, q, qd, qdd, 'reset')
-        started = self._follow(t, q, qd, qdd, 'reset')
-        self._settle(started + b.reset_duration)
+        try:
+            earliest = self._follow(t, q, qd, qdd, 'reset') + b.reset_duration
+        except GoalCanceled:
+            raise
+        except TrialFailure as error:  # the arm's position decides, not the controller's word
+            self.node.get_logger().warning(f'reset: {error}; judged by the measured position')
+            earliest = self.node.get_clock().now().nanoseconds * 1e-9
+        end = self._settle(earliest)
+        _, qs, _ = self.states.since(end - b.settle_window)
+        miss = float(np.max(np.abs(qs.mean(axis=0) - problem.q0)))
+        if miss > b.goal_position_tolerance:
+            raise TrialFailure(f'the reset left the arm {miss:.3g} rad from q0 (more than '
+                               f'goal_position_tolerance {b.goal_position_tolerance:g} rad); '
+                               f'the trial was not sent')
 
-    def _goal_message(self, t, q, qd, qdd):
+    def _goal_message(self, joints, t, q, qd, qdd):
+        """The goal over the controller's ``joints``: the task joints' q, qd, qdd, every other
+        joint held at its measured position (a JTC rejects goals that name only some of its
+        joints unless it allows partial goals)."""
         b = self.backend
+        q, qd, qdd = self._over(joints, q, qd, qdd)
         goal = FollowJointTrajectory.Goal()
-        trajectory = JointTrajectory(joint_names=self.joint_names)  # header.stamp 0: now
+        trajectory = JointTrajectory(joint_names=list(joints))  # header.stamp 0: now
         trajectory.points = [JointTrajectoryPoint(
             positions=q[k].tolist(), velocities=qd[k].tolist(), accelerations=qdd[k].tolist(),
             time_from_start=_duration(t[k])) for k in range(len(t))]
         goal.trajectory = trajectory
         goal.goal_time_tolerance = _duration(b.goal_time_tolerance)
         goal.goal_tolerance = [JointTolerance(name=name, position=b.goal_position_tolerance)
-                               for name in self.joint_names]
+                               for name in joints]
         goal.path_tolerance = [JointTolerance(name=name, position=b.path_position_tolerance)
-                               for name in self.joint_names]
+                               for name in joints]
         return goal
+
+    def _over(self, joints, q, qd, qdd):
+        """q, qd, qdd (samples x task joints) as samples x ``joints``: the others held."""
+        if list(joints) == self.joint_names:
+            return q, qd, qdd
+        named = dict(self.states.named)
+        held = [name for name in joints if name not in self.joint_names]
+        absent = [name for name in held if name not in named]
+        if absent:
+            raise TrialFailure(f'no joint_states of the controller joints {absent}: they '
+                               f'cannot be held; nothing was sent')
+        rows = {name: k for k, name in enumerate(self.joint_names)}
+        out = []
+        for values, rest in ((q, None), (qd, 0.0), (qdd, 0.0)):
+            columns = [values[:, rows[name]] if name in rows else np.full(
+                len(values), named[name] if rest is None else rest) for name in joints]
+            out.append(np.stack(columns, axis=1))
+        return tuple(out)
 
     def _follow(self, t, q, qd, qdd, what):
         """Send one trajectory and wait for its result; the node-clock time [s] at which
         the controller accepted it (the trajectory's start)."""
         b = self.backend
         self.sent.append((what, t, q, qd, qdd))
-        future = self.action.send_goal_async(self._goal_message(t, q, qd, qdd))
+        future = self.action.send_goal_async(
+            self._goal_message(self._controller_joints(), t, q, qd, qdd))
         if not self._poll(future.done, b.server_timeout):
             raise TrialFailure(self._stop_reason() or
                                f'the controller did not answer the {what} goal within '
@@ -360,12 +409,18 @@ class JointTrajectoryChannel(TrialChannel):
             return started
         text = answer.result.error_string
         name = ERROR_NAMES.get(code, str(code))
+        if status not in (GoalStatus.STATUS_SUCCEEDED, GoalStatus.STATUS_CANCELED,
+                          GoalStatus.STATUS_ABORTED):  # the result was lost on the way
+            self.node.get_logger().warning(
+                f'the controller answered the {what} goal with status {status} (its result '
+                f'was lost); the arm is judged by what it measures')
+            return started
         if status == GoalStatus.STATUS_CANCELED and self._stop.is_set():
             raise GoalCanceled(f'canceled during the {what}: the controller\'s goal was '
                                f'canceled, the arm holds')
         if status == GoalStatus.STATUS_CANCELED:
             raise TrialFailure(f'the {what} goal was canceled or preempted by another goal '
-                               f'({name}{": " + text if text else ""})')
+                               f'(CANCELED, {name}{": " + text if text else ""})')
         if code == PATH_TOLERANCE_VIOLATED:
             raise TrialFailure(f'the arm left the path tolerance '
                                f'({b.path_position_tolerance:g} rad) during the {what}'
@@ -375,8 +430,12 @@ class JointTrajectoryChannel(TrialChannel):
                                f'({b.goal_position_tolerance:g} rad within '
                                f'{b.goal_time_tolerance:g} s) at the end of the {what}'
                                f'{": " + text if text else ""}')
-        raise TrialFailure(f'the {what} goal ended with status {status} and error {name}'
-                           f'{": " + text if text else ""}')
+        if status == GoalStatus.STATUS_ABORTED and code == INVALID_GOAL:
+            raise TrialFailure(f'the {what} goal was aborted: preempted by another goal (a '
+                               f'Jazzy JTC since 4.41) or the controller is not active'
+                               f'{": " + text if text else ""}')
+        raise TrialFailure(f'the {what} goal ended {STATUS_NAMES.get(status, status)} with '
+                           f'error {name}{": " + text if text else ""}')
 
     def _settle(self, earliest):
         """The first time [s] from ``earliest`` on at which the arm has been still over
@@ -410,6 +469,19 @@ class JointTrajectoryChannel(TrialChannel):
                                    f'{self.backend.joint_states_topic}')
             time.sleep(POLL_S)
 
+    def _on_controller_state(self, message):
+        self.controller_joints = list(message.joint_names)
+
+    def _controller_joints(self):
+        """The controller's joints (controller_state's, else the task's) and the rows of
+        the extra ones: TrialFailure when the controller lacks a task joint."""
+        joints = self.controller_joints or self.joint_names
+        missing = [name for name in self.joint_names if name not in joints]
+        if missing:
+            raise TrialFailure(f'the controller {self.backend.controller} drives {joints}, '
+                               f'not the task joints {missing}; nothing was sent')
+        return joints
+
     def _on_point(self, message):
         point = np.array([message.point.x, message.point.y, message.point.z])
         if np.all(np.isfinite(point)):
@@ -436,16 +508,18 @@ class JointTrajectoryChannel(TrialChannel):
         return np.mean(points, axis=0)[axes]
 
     def _poll(self, condition, timeout, clock_deadline=None):
-        """Until ``condition()`` holds; False after ``timeout`` [s] of wall time, or once
-        the node's clock (the arm's, with use_sim_time) passes ``clock_deadline`` [s], or
-        when the channel closes."""
+        """Until ``condition()`` holds; False after ``timeout`` [s] of wall time, or
+        RESULT_GRACE_S of wall time after the node's clock (the arm's, with use_sim_time)
+        passed ``clock_deadline`` [s], or when the channel closes."""
         deadline = time.monotonic() + timeout
         clock = self.node.get_clock()
         while not condition():
-            if self._closed.is_set() or time.monotonic() > deadline or (
-                    clock_deadline is not None
-                    and clock.now().nanoseconds * 1e-9 > clock_deadline):
+            now = time.monotonic()
+            if self._closed.is_set() or now > deadline:
                 return False
+            if (clock_deadline is not None and deadline > now + RESULT_GRACE_S
+                    and clock.now().nanoseconds * 1e-9 > clock_deadline):
+                deadline = now + RESULT_GRACE_S
             time.sleep(POLL_S)
         return True
 
