@@ -27,13 +27,10 @@ from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.node import Node
 
-from ..core.learning.memory import RobotMemory
-from ..core.learning.ours import learn_adaptive
 from ..core.knowledge.idw import EXACT_HIT
 from ..core.learning.cold_start import feedback_theta
-from ..core.learning.paper import find_feasible, optimize_projection
-from ..core.learning.plain import learn_plain
-from ..core.learning.planning import predicted_path_violation
+from ..core.learning.memory import RobotMemory
+from ..core.learning.methods import inside_limits, run_method
 from ..core.model.robot import AXES
 from ..core.config import resolve_urdf
 from .learner_config import declare_learner
@@ -286,44 +283,20 @@ class LearnerNode(Node):
     def _run_method(self, problem, criterion, execute, estimate, on_trial):
         c = self.config
         warm = estimate is not None
-        random_starts = c.warm_random_starts if warm else c.random_starts
-        if c.method == 'ours':
-            try:  # what the robot taught is kept, whatever became of the goal
-                return learn_adaptive(
-                    problem, criterion, execute, self.channel.closed_loop,
-                    theta_start=estimate['theta'] if warm else self._cold_theta(problem),
-                    knowledge=estimate['neighbours'] if warm else (),
-                    random_starts=random_starts, tolerance=c.endpoint_tolerance,
-                    max_trials=c.max_trials, on_trial=on_trial,
-                    start_learned=warm and estimate['learned'], memory=self.memory,
-                    endpoint_noise=c.endpoint_noise)
-            finally:
+        cold = None if c.method == 'plain' else self._cold_theta(problem)
+        try:  # what the robot taught 'ours' is kept, whatever became of the goal
+            return run_method(
+                c.method, problem, criterion, execute, tolerance=c.endpoint_tolerance,
+                max_trials=c.max_trials, on_trial=on_trial,
+                theta_start=estimate['theta'] if warm else cold,
+                knowledge=estimate['neighbours'] if warm else (),
+                random_starts=c.warm_random_starts if warm else c.random_starts,
+                endpoint_noise=c.endpoint_noise, settings=self.channel.closed_loop,
+                memory=self.memory, start_learned=warm and estimate['learned'],
+                feasible_method=c.feasible_method, guard=_inside_limits)
+        finally:
+            if c.method == 'ours':
                 self._save_memory()
-        execute = _inside_limits(problem, execute)
-        if c.method == 'plain':
-            return learn_plain(
-                problem, criterion, execute, theta_start=estimate['theta'] if warm else None,
-                knowledge=estimate['neighbours'] if warm else (), random_starts=random_starts,
-                tolerance=c.endpoint_tolerance, max_trials=c.max_trials, on_trial=on_trial,
-                endpoint_noise=c.endpoint_noise)
-        theta = estimate['theta'] if warm else self._cold_theta(problem)
-        feasible = find_feasible(problem, criterion, execute, theta, c.feasible_method,
-                                 c.endpoint_tolerance ** 2, c.max_trials, on_trial)
-        if not feasible.converged:
-            return feasible
-        optimized = optimize_projection(problem, criterion, execute, feasible.theta,
-                                        c.endpoint_tolerance ** 2,
-                                        max_trials=c.max_trials - feasible.trials,
-                                        measured=feasible.last,
-                                        on_trial=on_trial)
-        optimized.history = feasible.history + optimized.history
-        optimized.compute_s += feasible.compute_s
-        optimized.model_iterations += feasible.model_iterations
-        if not optimized.converged:  # keep what was learned rather than fail the goal
-            optimized.keep_cheapest_within(c.endpoint_tolerance, f'gradient projection stopped '
-                                           f'({optimized.reason}); the cheapest trial within '
-                                           f'tolerance is kept')
-        return optimized
 
     def _cold_theta(self, problem):
         if self.config.cold_start == 'feedback':
@@ -465,13 +438,7 @@ def _unless_canceled(item, execute):
 
 def _inside_limits(problem, execute):
     """``execute`` that refuses a theta whose model path leaves the joint limits."""
-    def guarded(theta):
-        violation = predicted_path_violation(problem, theta)
-        if violation > 0:
-            raise TrialFailure(f'the next trial would leave the joint limits by '
-                               f'{violation:.3g} rad on the model; not sent')
-        return execute(theta)
-    return guarded
+    return inside_limits(problem, execute, TrialFailure)
 
 
 def main(args=None):
