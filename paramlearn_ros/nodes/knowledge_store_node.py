@@ -3,8 +3,9 @@
 Services (relative names): ``knowledge_store/query`` (paramlearn_interfaces/QueryKnowledge:
 goal point -> first theta by the weighting of eqns 11-13, the neighbours used and the P_AB
 residual; not ``known`` without knowledge), ``knowledge_store/store`` (StoreTask: a learned
-task -> stored with its id, or refused with the reason), ``knowledge_store/save``, ``load``
-and ``summary`` (std_srvs/Trigger). Counts and summaries are of this store's knowledge key.
+task -> stored with its id, or refused with the reason), ``knowledge_store/save``, ``load``,
+``summary`` and ``goals`` (std_srvs/Trigger; goals: the learned goals, costs and trials as
+JSON). Counts, summaries and goals are of this store's knowledge key.
 """
 
 import json
@@ -21,6 +22,8 @@ from ..core.knowledge.store import KnowledgeStore
 from .ros_common import (declare, declare_task_setup, goal_coordinates, run_node,
                          theta_from_named, theta_labels)
 from .ros_messages import SERVICE_QOS
+
+GOALS_LISTED = 10_000  # knowledge_store/goals lists this many tasks at most (~0.5 MB JSON)
 
 
 class KnowledgeStoreNode(Node):
@@ -67,6 +70,7 @@ class KnowledgeStoreNode(Node):
         self.create_service(Trigger, 'knowledge_store/save', self.on_save)
         self.create_service(Trigger, 'knowledge_store/load', self.on_load)
         self.create_service(Trigger, 'knowledge_store/summary', self.on_summary)
+        self.create_service(Trigger, 'knowledge_store/goals', self.on_goals)
         self.get_logger().info(
             f'{self._count()} learned tasks of {s.knowledge_key} in {self.database} (index of '
             f'{self.store.count()} tasks, {self.store.index_bytes() / 2 ** 20:.1f} MiB, loaded '
@@ -183,6 +187,21 @@ class KnowledgeStoreNode(Node):
                                        'tasks_in_database': self.store.count(),
                                        'index_bytes': self.store.index_bytes(),
                                        'groups': self.store.summary(self.setup.knowledge_key)})
+        return response
+
+    def on_goals(self, request, response):
+        """The learned goals of this store's knowledge key (at most GOALS_LISTED), their
+        costs and trials, as JSON: what ``paramlearn view`` draws."""
+        try:
+            tasks = self.store.tasks(self.setup.knowledge_key, GOALS_LISTED)
+        except KnowledgeError as error:
+            response.message = f'goals not listed: {error}'
+            return response
+        response.success = True
+        response.message = json.dumps({'axes': list(self.setup.robot.task_axes),
+                                       'goals': [[float(v) for v in t.goal] for t in tasks],
+                                       'costs': [float(t.cost) for t in tasks],
+                                       'trials': [int(t.trials) for t in tasks]})
         return response
 
     def _count(self):
