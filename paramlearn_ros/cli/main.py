@@ -3,7 +3,8 @@
 Sub-commands are implemented in their own modules, imported only when used:
 
 - ``up``, ``demo`` — :mod:`.commands`; ``goal``, ``query``, ``save``, ``load``, ``summary`` —
-  :mod:`.client` (their arguments: :mod:`.client_arguments`, so that ``--help`` is quick)
+  :mod:`.client` (their arguments: :mod:`.client_arguments`, so that ``--help`` is quick);
+  ``view`` — :mod:`.view`
 - ``bench paper``, ``bench ros``, ``bench compare``, ``bench goals``, ``bench robust``,
   ``bench arm`` — :mod:`paramlearn_ros.bench.paper`, ``.ros``, ``.compare``, ``.goals``,
   ``.robust``, ``.arm``
@@ -26,6 +27,7 @@ COMMANDS = {  # name: (module of run_<name>, module of add_<name>_arguments, hel
     'load': ('client', 'client_arguments', 'Reload the knowledge store from its file.'),
     'summary': ('client', 'client_arguments', 'Print what the knowledge store holds.'),
     'demo': ('commands', 'commands', "Run the whole system on the paper's example."),
+    'view': ('view', 'view', 'A live 3-D view of the running system in the browser.'),
 }
 BENCHES = {  # name: (module of run and add_arguments, help)
     'paper': ('..bench.paper', "The paper's example with the paper's methods and ours."),

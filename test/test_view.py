@@ -1,0 +1,254 @@
+"""``paramlearn view`` and ``learner/markers`` against the system started as a user does.
+
+``paramlearn up`` (the ``severe`` true robot: a goal takes more than one trial) and
+``paramlearn view`` run as child processes; a client sends a goal on the action and
+records what the system published. Then headless Chromium (Debian's ``chromium``; every
+host but 127.0.0.1 resolves to nothing) takes a screenshot of the page, and the test looks
+for the robot's and the goal's colours where the arm and the goal must be drawn, and counts
+the learning curve's points. The screenshot is kept as ``docs/view.png`` when
+``PARAMLEARN_VIEW_SCREENSHOT`` names a file.
+"""
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import pytest
+from matplotlib.colors import rgb_to_hsv
+from geometry_msgs.msg import PointStamped
+from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import Marker, MarkerArray
+
+from core_fixtures import paper_setup, planar_fk
+from paramlearn_ros.cli.client import LearnerClient
+from paramlearn_ros.nodes.markers import COLORS, MARKERS_QOS
+from paramlearn_ros.nodes.ros_common import TRIAL_REPLY_QOS
+from paramlearn_ros.view.scene import (CURVE_COLORS, FOV, ROBOT_RGB, initial_camera,
+                                       project)
+from ros_fixtures import ros_environment
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+OFFSET = 1  # this module's ROS domain offset
+GOAL = [2.0, 1.5]
+GOAL_TIMEOUT = 90.0
+WIDTH, HEIGHT = 1280, 800  # [px] the browser window
+REACH = 4.0  # [m] planar4: four links of 1 m (config/urdf/planar4.urdf)
+CHROMIUM_TIMEOUT = 180.0  # [s] swiftshader renders slowly on a shared 2-core machine
+NEAR = 12  # [px] colours are looked for this close to where a thing must be
+HUE_TOLERANCE = 20.0  # [deg] robot (orange), goal (green) and paths (blue, magenta) differ more
+SCREENSHOTS = 3  # shots taken at most until the scene has faded in
+FADED_PIXELS = 2000  # fewer saturated pixels left of the panel: the scene is still fading in
+PANEL_LEFT = 860  # [px] the floating panel (and its learning curve) is right of this
+
+
+def _free_port():
+    with socket.socket() as sock:
+        sock.bind(('127.0.0.1', 0))
+        return sock.getsockname()[1]
+
+
+def _start(arguments, log):
+    return subprocess.Popen([sys.executable, '-m', 'paramlearn_ros.cli.main'] + arguments,
+                            stdout=log, stderr=subprocess.STDOUT)
+
+
+def _stop(process):
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(15.0)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+class Recorder:
+    """A client that keeps learner/markers, trial_record and endpoint, in order."""
+
+    def __init__(self):
+        self.client = LearnerClient(name='test_view_probe')
+        node = self.client.node
+        self.markers, self.records, self.endpoints = [], [], []
+        node.create_subscription(MarkerArray, 'learner/markers', self.markers.append,
+                                 MARKERS_QOS)
+        node.create_subscription(JointTrajectory, 'trial_record', self.records.append,
+                                 TRIAL_REPLY_QOS)
+        node.create_subscription(PointStamped, 'endpoint', self.endpoints.append,
+                                 TRIAL_REPLY_QOS)
+
+
+@pytest.fixture(scope='module')
+def learned(tmp_path_factory):
+    """The system and the view up, one goal learned: (recorder, result, statuses, port,
+    logs)."""
+    files = tmp_path_factory.mktemp('view')
+    port = _free_port()
+    with ros_environment(OFFSET), open(files / 'up.log', 'wb') as up_log, \
+            open(files / 'view.log', 'wb') as view_log:
+        up = _start(['up', '--scenario', 'severe', '--database', str(files / 'k.db')], up_log)
+        view = _start(['view', '--port', str(port)], view_log)
+        recorder = Recorder()
+        try:
+            recorder.client.wait_for_system(timeout=60.0)
+            assert recorder.client.learn(GOAL)
+            result = recorder.client.wait(GOAL_TIMEOUT)
+            statuses = [s for s in recorder.client.statuses
+                        if s.get('goal_id') == recorder.client.goal_id]
+            assert recorder.client.spin_until(
+                lambda: len(recorder.markers) >= result['trials'], 10.0)
+            yield recorder, result, statuses, port, files
+        finally:
+            recorder.client.close()
+            _stop(view)
+            _stop(up)
+
+
+def test_markers_per_trial(learned):
+    """One MarkerArray per trial: the goal, the tolerance sphere, the planned tip path of
+    the trial's theta on the model, the measured path of its trial_record, the endpoint."""
+    recorder, result, statuses, _, _ = learned
+    setup = paper_setup()
+    trials = [s for s in statuses if s['state'] in ('learning', 'optimizing')]
+    assert result['state'] == 'converged' and result['trials'] >= 2
+    assert len(recorder.markers) == len(trials) == result['trials']
+    problem = setup.problem(np.array(GOAL))
+    start = planar_fk(setup.q0)
+    for number, (array, status) in enumerate(zip(recorder.markers, trials), start=1):
+        by_kind = {(m.ns, m.id): m for m in array.markers if m.action == Marker.ADD}
+        assert (array.markers[0].action == Marker.DELETEALL) == (number == 1)
+        assert set(by_kind) == {('goal', 0), ('tolerance', 0), ('planned', number),
+                                ('measured', number), ('endpoint', number)}
+        assert all(m.header.frame_id == 'base_link' for m in array.markers)
+        goal = by_kind[('goal', 0)].pose.position
+        np.testing.assert_allclose([goal.x, goal.y, goal.z], GOAL + [0.0])
+        assert by_kind[('tolerance', 0)].scale.x == pytest.approx(2e-4)  # 2 x tolerance
+        planned = np.array([[p.x, p.y] for p in by_kind[('planned', number)].points])
+        np.testing.assert_allclose(planned[0], start, atol=1e-9)
+        np.testing.assert_allclose(planned[-1], problem.endpoint(np.array(status['theta'])),
+                                   atol=1e-6)
+        record = recorder.records[-len(trials) + number - 1]
+        measured = np.array([[p.x, p.y] for p in by_kind[('measured', number)].points])
+        assert len(measured) == len(record.points)
+        for k in (0, len(measured) // 2, -1):
+            np.testing.assert_allclose(measured[k], planar_fk(record.points[k].positions),
+                                       atol=1e-9)
+        endpoint = by_kind[('endpoint', number)].pose.position
+        reported = recorder.endpoints[-len(trials) + number - 1].point
+        np.testing.assert_allclose([endpoint.x, endpoint.y], [reported.x, reported.y],
+                                   atol=1e-12)
+        assert np.linalg.norm([endpoint.x - GOAL[0], endpoint.y - GOAL[1]]) == \
+            pytest.approx(status['endpoint_error'], rel=1e-6)
+        for (kind, _), marker in by_kind.items():
+            colour = marker.color
+            np.testing.assert_allclose([colour.r, colour.g, colour.b, colour.a], COLORS[kind],
+                                       atol=1e-6)
+
+
+def _chromium():
+    for name in ('chromium', 'chromium-browser'):
+        if shutil.which(name):
+            return shutil.which(name)
+    pytest.fail("headless Chromium is needed: apt-get install chromium (.ci/run does)")
+
+
+def screenshot(url, path):
+    """A 1280 x 800 screenshot of ``url`` by headless Chromium on swiftshader; no request
+    leaves 127.0.0.1."""
+    with tempfile.TemporaryDirectory() as profile:
+        subprocess.run([_chromium(), '--headless', '--no-sandbox', '--use-gl=angle',
+                        '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
+                        '--disable-background-networking', '--disable-component-update',
+                        '--disable-sync', '--no-first-run', f'--user-data-dir={profile}',
+                        '--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1',
+                        '--virtual-time-budget=8000', f'--screenshot={path}',
+                        f'--window-size={WIDTH},{HEIGHT}', url],
+                       capture_output=True, timeout=CHROMIUM_TIMEOUT, check=True)
+    from PIL import Image
+    return np.asarray(Image.open(path).convert('RGB')).astype(int)
+
+
+def _hue(rgb):
+    """Hue [deg] of 0..255 RGB."""
+    return 360.0 * float(rgb_to_hsv(np.array(rgb, float) / 255.0)[0])
+
+
+def _near(image, pixel, rgb, radius=NEAR):
+    """Pixels within ``radius`` of ``pixel`` of the hue of ``rgb`` (within HUE_TOLERANCE;
+    saturated, not dark), as a count: the scene's lights change a colour's brightness and
+    saturation, not its hue."""
+    u, v = (int(round(c)) for c in pixel)
+    patch = image[max(v - radius, 0):v + radius + 1, max(u - radius, 0):u + radius + 1]
+    hsv = rgb_to_hsv(patch / 255.0)
+    difference = np.abs((360.0 * hsv[..., 0] - _hue(rgb) + 180.0) % 360.0 - 180.0)
+    return int(np.sum((difference <= HUE_TOLERANCE) & (hsv[..., 1] >= 0.25) &
+                      (hsv[..., 2] >= 0.3)))
+
+
+def _saturated(image):
+    """Pixels of saturated colour, as a count."""
+    return int(np.sum(rgb_to_hsv(image / 255.0)[..., 1] >= 0.25))
+
+
+def _blobs(mask):
+    """Connected regions (4-neighbour) of a boolean image, as a count."""
+    seen = np.zeros_like(mask)
+    count = 0
+    for v, u in zip(*np.nonzero(mask)):
+        if seen[v, u]:
+            continue
+        count += 1
+        stack = [(v, u)]
+        seen[v, u] = True
+        while stack:
+            y, x = stack.pop()
+            for dy, dx in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                ny, nx = y + dy, x + dx
+                if 0 <= ny < mask.shape[0] and 0 <= nx < mask.shape[1] and \
+                        mask[ny, nx] and not seen[ny, nx]:
+                    seen[ny, nx] = True
+                    stack.append((ny, nx))
+    return count
+
+
+def _css_rgb(text):
+    return [int(v) for v in text[text.index('(') + 1:text.index(')')].split(',')[:3]]
+
+
+def test_view_draws_robot_goal_and_learning_curve(learned):
+    """The page shows the arm in its last measured pose, the goal, and one point per trial
+    on the learning curve (error and J_c)."""
+    recorder, result, _, port, files = learned
+    time.sleep(1.5)  # the last trial's motion (T = 1 s) plays to its end
+    path = files / 'view.png'
+    for _ in range(SCREENSHOTS):  # the page fades the scene in once connected: a shot
+        image = screenshot(f'http://127.0.0.1:{port}/', path)  # can come before its end
+        if _saturated(image[:, :PANEL_LEFT]) > FADED_PIXELS:
+            break
+    keep = os.environ.get('PARAMLEARN_VIEW_SCREENSHOT')
+    if keep:
+        shutil.copy(path, keep)
+    camera = initial_camera(REACH, planar=True)
+    goal_px = project(GOAL + [0.0], camera, WIDTH, HEIGHT, FOV)
+    goal_rgb = [int(round(255 * c)) for c in COLORS['goal'][:3]]
+    assert _near(image, goal_px, goal_rgb, radius=6) >= 20, 'no goal drawn at the goal'
+    q = np.asarray(recorder.records[-1].points[-1].positions)
+    joints = [np.zeros(2)] + [planar_fk(q[:k + 1]) for k in range(len(q))]
+    for k in range(len(q)):  # the middle of every link is drawn in the robot's colour
+        middle = np.append((joints[k] + joints[k + 1]) / 2.0, 0.0)
+        assert _near(image, project(middle, camera, WIDTH, HEIGHT, FOV), ROBOT_RGB) >= 10, \
+            f'link {k + 1} is not drawn where the last pose puts it'
+    elsewhere = project([-3.0, -3.5, 0.0], camera, WIDTH, HEIGHT, FOV)  # nothing there
+    assert _near(image, elsewhere, ROBOT_RGB) == 0
+    assert _near(image, elsewhere, goal_rgb) == 0
+    panel = image[:, PANEL_LEFT:]
+    for series in ('error', 'cost'):
+        colour = np.array(_css_rgb(CURVE_COLORS[series]))
+        mask = np.all(np.abs(panel - colour) <= 40, axis=-1)
+        assert _blobs(mask) == result['trials'], f'{series}: one point per trial'
