@@ -352,9 +352,10 @@ def test_save_writes_a_snapshot_and_load_replaces_the_contents(probe, learned, f
 
 
 def test_cli_learns_queries_and_summarizes_through_the_client(probe, capsys):
-    """``paramlearn goal --wait`` (the action: a JSON line per trial, then the result),
+    """``paramlearn goal --wait --json`` (the action: a JSON line per trial, then the result),
     ``query`` and ``summary`` against the running system."""
-    assert cli.main(['goal', '1.5', '1.2', '--wait', '--timeout', str(GOAL_TIMEOUT)]) == 0
+    assert cli.main(['goal', '1.5', '1.2', '--wait', '--json',
+                     '--timeout', str(GOAL_TIMEOUT)]) == 0
     out = capsys.readouterr().out
     feedback = [json.loads(line) for line in out[:out.rindex('{\n')].splitlines()]
     result = json.loads(out[out.rindex('{\n'):])

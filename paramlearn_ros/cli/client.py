@@ -20,6 +20,7 @@ is sent again every :data:`RESEND_S` until answered (the store's services are id
 """
 
 import json
+import math
 import time
 
 import rclpy
@@ -319,17 +320,37 @@ def _result_dict(result):
 
 # ------------------------------------------------------------- sub-commands
 # (their arguments: .client_arguments)
+def trial_line(trial):
+    """One trial of ``goal --wait`` for people: number, phase, error [m], cost."""
+    return (f"trial {trial['trial']:>3}  {trial['phase']:<10}  error "
+            f"{trial['endpoint_error']:.3e} m  J_c {trial['cost']:.4f}")
+
+
+def result_lines(result):
+    """The result of ``goal --wait`` for people."""
+    lines = [f"{result['state']} after {result.get('trials', 0)} trials: endpoint error "
+             f"{result.get('endpoint_error', math.nan):.3e} m, J_c "
+             f"{result.get('cost', math.nan):.4f}, stored {result.get('stored', False)}"]
+    if result.get('reason'):
+        lines.append(f"reason: {result['reason']}")
+    lines.append(f"goal {result.get('goal_id')}")
+    return lines
+
+
 def run_goal(args):
+    as_json = getattr(args, 'json', False)
     with LearnerClient(args.namespace) as client:
         accepted = client.learn(args.coordinates, args.frame)
         if not (accepted and args.wait):
-            print(json.dumps({'goal_id': client.goal_id, 'accepted': accepted}))
+            answer = {'goal_id': client.goal_id, 'accepted': accepted}
+            print(json.dumps(answer) if as_json else
+                  f"goal {answer['goal_id']} {'accepted' if accepted else 'rejected'}")
             return 0 if accepted else 1
         deadline, printed = time.monotonic() + args.timeout, 0
         while True:
             done = client.is_done()
             for trial in client.trials()[printed:]:
-                print(json.dumps(trial))
+                print(json.dumps(trial) if as_json else trial_line(trial), flush=True)
                 printed += 1
             if done:
                 break
@@ -337,7 +358,7 @@ def run_goal(args):
                 client.cancel()
                 raise RuntimeError(f'no result within {args.timeout:g} s; goal canceled')
         result = client.result()
-    print(json.dumps(result, indent=2))
+    print(json.dumps(result, indent=2) if as_json else '\n'.join(result_lines(result)))
     return 0 if result['state'] == 'converged' else 1
 
 

@@ -15,7 +15,10 @@ def _goal_point(parser):
 def add_goal_arguments(parser):
     _goal_point(parser)
     parser.add_argument('--wait', action='store_true',
-                        help='print each trial and then the result as JSON')
+                        help='print each trial as it ends (trial, phase, error, cost), then '
+                             'the result')
+    parser.add_argument('--json', action='store_true',
+                        help='print JSON: a line per trial, then the result')
     parser.add_argument('--timeout', type=float, default=120.0, help='wait at most [s]')
     _namespace(parser)
 
