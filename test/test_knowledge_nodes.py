@@ -10,11 +10,14 @@ from geometry_msgs.msg import PointStamped
 from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
 
 from core_fixtures import paper_setup
+import knowledge_fixtures
 from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.cli.commands import System
-from paramlearn_ros.core.knowledge.store import KnowledgeStore
+from paramlearn_ros.core.knowledge.postgres import open_store
 from paramlearn_ros.nodes.ros_common import theta_labels
 from ros_fixtures import ros_environment
+
+cluster, database = knowledge_fixtures.cluster, knowledge_fixtures.database  # fixtures
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -50,8 +53,7 @@ def call(client, service_client, request, timeout=CALL_TIMEOUT):
     return future.result()
 
 
-def test_two_store_nodes_started_at_once_share_one_new_database(tmp_path):
-    database = tmp_path / 'fleet.db'
+def test_two_store_nodes_started_at_once_share_one_new_database(database, tmp_path):
     setup = paper_setup()
     with ros_environment(OFFSET):
         systems = [System(CONFIG, {'knowledge_store': {'database': str(database)}},
@@ -94,7 +96,7 @@ def test_two_store_nodes_started_at_once_share_one_new_database(tmp_path):
         codes = [process.wait(10.0) for process in processes]
         assert codes == [0, 0], [(tmp_path / r.strip('/') / 'knowledge_store.log').read_text()
                                  for r in ROBOTS]
-    store = KnowledgeStore(database)
+    store = open_store(database)
     assert store.count() == 8 and len({tuple(t.goal) for t in store.tasks()}) == 8
     store.close()
 

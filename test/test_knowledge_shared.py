@@ -1,15 +1,34 @@
-"""Several knowledge stores on one database: they see each other's writes, start at once
-safely, and concurrent writers of one goal leave one task, the newest."""
+"""The knowledge store's suite shared by both backends (SQLite file, PostgreSQL): the same
+semantics (queries as the estimate, one task per goal, the newest, the summary's totals),
+several stores on one database that see each other's writes and start at once safely, and
+concurrent writers of one goal that leave one task, the newest.
 
+PostgreSQL runs in a throwaway cluster (initdb into a temporary directory, a unix socket
+only) that this module starts and stops; without the server binaries these tests fail,
+they never skip."""
+
+import json
 import multiprocessing
 import sqlite3
 import time
 
 import numpy as np
+import psycopg
 import pytest
 
-from test_knowledge import MONOMIAL3, Q0, QD0, make_task, naive_summary, version1_file
+from test_knowledge import (GOALS, MONOMIAL3, NEW_GOAL, Q0, QD0, THETAS, NaiveStore,
+                            assert_like_the_reference, make_task, naive_idw, random_class,
+                            version1_file)
+import knowledge_fixtures
+from paramlearn_ros.bench.pgcluster import ThrowawayCluster
+from paramlearn_ros.core.knowledge import postgres
+from paramlearn_ros.core.knowledge import store as store_module
+from paramlearn_ros.core.knowledge.postgres import PostgresKnowledgeStore, open_store
 from paramlearn_ros.core.knowledge.store import KnowledgeStore
+from paramlearn_ros.core.knowledge.tasks import KnowledgeError
+from paramlearn_ros.core.structure.basis import Structure, transform
+
+cluster, database = knowledge_fixtures.cluster, knowledge_fixtures.database  # fixtures
 
 GOAL_POOL = np.random.default_rng(21).uniform(0.5, 2.0, size=(24, 2))  # goals writers share
 WRITERS = 3
@@ -41,13 +60,27 @@ def newest_per_goal(tasks):
     return newest
 
 
+def goal_rows(database):
+    """(rows, distinct goals) of the tasks table, read directly."""
+    if postgres.is_postgres_url(database):
+        with psycopg.connect(database) as connection:
+            return connection.execute('SELECT COUNT(*), COUNT(DISTINCT (group_id, goal_key)) '
+                                      'FROM tasks').fetchone()
+    connection = sqlite3.connect(database)
+    try:
+        return connection.execute('SELECT COUNT(*), COUNT(DISTINCT (group_id || goal)) '
+                                  'FROM tasks').fetchone()
+    finally:
+        connection.close()
+
+
 def _write(database, seed, ready, go, errors):
     """A worker process: open the store (all at once), then add its tasks one by one and
     in batches, querying in between."""
     try:
         ready.wait(START_TIMEOUT)
         go.wait(START_TIMEOUT)
-        store = KnowledgeStore(database)
+        store = open_store(database)
         tasks = writer_tasks(seed)
         for start in range(0, len(tasks), 10):
             chunk = tasks[start:start + 10]
@@ -102,19 +135,120 @@ def assert_holds_the_newest(store, newest):
         np.testing.assert_array_equal(answer.theta, task.theta)
 
 
-def assert_summary_is_the_scan(store, path):
-    expected, summary = naive_summary(path), store.summary()
-    assert [(e['robot'], e['tasks']) for e in summary] == \
-        [(e['robot'], e['tasks']) for e in expected]
+def naive_summary(store):
+    """The summary by a scan of every stored task's record."""
+    groups = {}
+    for task in store.tasks():
+        groups.setdefault((task.robot, json.dumps(task.structure.as_dict())), []).append(task)
+    return [{'robot': robot, 'family': json.loads(structure)['family'],
+             'size': json.loads(structure)['size'], 'tasks': len(tasks),
+             'mean_cost': float(np.mean([t.cost for t in tasks])),
+             'mean_trials': float(np.mean([t.trials for t in tasks]))}
+            for (robot, structure), tasks in sorted(groups.items())]
+
+
+def assert_summary_is_the_scan(store):
+    expected, summary = naive_summary(store), store.summary()
+    assert [(e['robot'], e['family'], e['size'], e['tasks']) for e in summary] == \
+        [(e['robot'], e['family'], e['size'], e['tasks']) for e in expected]
     for entry, scanned in zip(summary, expected):
         assert entry['mean_cost'] == pytest.approx(scanned['mean_cost'], rel=1e-12)
         assert entry['mean_trials'] == pytest.approx(scanned['mean_trials'], rel=1e-12)
 
 
-# ---------------------------------------------------------------- two stores, one file
-def test_two_stores_on_one_file_see_each_others_writes(tmp_path):
-    path = tmp_path / 'shared.db'
-    first, second = KnowledgeStore(path), KnowledgeStore(path)
+# ---------------------------------------------------------------- one store's semantics
+def test_queries_are_the_estimate_and_classes_stay_apart(database):
+    store = open_store(database)
+    for goal, theta in zip(GOALS, THETAS):
+        store.add(make_task(goal, theta))
+    store.add(make_task(NEW_GOAL, np.full(12, 100.0), robot='other'))
+    store.add(make_task(NEW_GOAL, np.full(12, 200.0), q0=Q0 + 0.1))
+    answer = store.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL, neighbours=0)
+    np.testing.assert_allclose(answer.theta, naive_idw(NEW_GOAL, GOALS, THETAS), rtol=1e-12)
+    assert len(answer.task_ids) == 7 and answer.residual == 0.0
+    target = Structure('legendre', 3, 1.0, 4)
+    nested = store.query('planar4', target, Q0, QD0, NEW_GOAL, neighbours=0)
+    np.testing.assert_allclose(nested.theta, transform(MONOMIAL3, target)[0]
+                               @ naive_idw(NEW_GOAL, GOALS, THETAS), atol=1e-10)
+    np.testing.assert_array_equal(store.query('other', MONOMIAL3, Q0, QD0, NEW_GOAL).theta,
+                                  np.full(12, 100.0))
+    assert store.query('nobody', MONOMIAL3, Q0, QD0, NEW_GOAL) is None
+    assert store.count() == 9 and store.count('other') == 1
+    assert_summary_is_the_scan(store)
+    store.close()
+    reopened = open_store(database)  # every add was committed
+    assert reopened.count() == 9
+    np.testing.assert_allclose(reopened.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL,
+                                              neighbours=0).theta,
+                               naive_idw(NEW_GOAL, GOALS, THETAS), rtol=1e-12)
+    reopened.close()
+
+
+def test_revisits_keep_the_newest_task_of_each_goal_like_the_reference(database, monkeypatch):
+    """Tasks in and outside the grids revisited one by one and in batches (a goal twice in
+    a batch, -0.0 and 0.0), some older than the stored task: the newest of each goal under
+    its first id, in records, answers and the summary, before and after reopening."""
+    monkeypatch.setattr(store_module, 'RECENT_BOUND', 40)
+    rng = np.random.default_rng(11)
+    quadratic = Structure('monomial', 2, 1.0, 4)
+    reference, store = NaiveStore(), open_store(database)
+    first = random_class(rng, {MONOMIAL3: 120, quadratic: 40})
+    first.append(make_task([0.0, 1.2], np.ones(12)))
+    store.add_many(first)
+    for task in first:
+        reference.add(task)
+    for round_ in range(2):
+        for task in [first[i] for i in rng.choice(len(first), 20, replace=False)]:
+            again = make_task(task.goal.copy(), rng.normal(size=task.structure.dim),
+                              structure=task.structure, cost=float(rng.uniform(1, 5)))
+            if round_:
+                again.created = task.created - 1.0  # older than what is stored: it stays
+            store.add(again)
+            reference.add(again)
+        batch = [make_task(first[i].goal.copy(), rng.normal(size=first[i].structure.dim),
+                           structure=first[i].structure) for i in rng.choice(len(first), 25)]
+        batch += random_class(rng, {MONOMIAL3: 15})
+        batch.append(make_task([-0.0, 1.2], np.full(12, float(round_))))
+        store.add_many(batch)
+        for task in batch:
+            reference.add(task)
+        assert_like_the_reference(store, reference, rng)
+        assert_summary_is_the_scan(store)
+    store.close()
+    reopened = open_store(database)
+    assert_like_the_reference(reopened, reference, rng)
+    reopened.close()
+    assert goal_rows(database) == (len(reference.kept), len(reference.kept))
+
+
+def test_save_to_and_load_from_an_sqlite_snapshot(database, tmp_path):
+    store = open_store(database)
+    for goal, theta in zip(GOALS, THETAS):
+        store.add(make_task(goal, theta))
+    snapshot = tmp_path / 'snapshot.db'
+    assert store.save(snapshot) == 7
+    from_file = KnowledgeStore(snapshot)
+    contents = sorted((tuple(t.goal), t.theta.tolist()) for t in from_file.tasks())
+    assert contents == sorted((tuple(t.goal), t.theta.tolist()) for t in store.tasks())
+    from_file.add(make_task(NEW_GOAL, np.full(12, 5.0)))
+    from_file.close()
+    other = open_store(database)
+    assert store.load(snapshot) == 8
+    assert other.count() == 8  # the other store follows the replacement
+    np.testing.assert_array_equal(
+        other.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL, weighting='nearest').theta,
+        np.full(12, 5.0))
+    assert_summary_is_the_scan(other)
+    assert store.save(database) == 8 and store.load(database) == 8  # the database itself
+    with pytest.raises(KnowledgeError):
+        store.load(tmp_path / 'missing.db')
+    store.close()
+    other.close()
+
+
+# ------------------------------------------------------------ two stores, one database
+def test_two_stores_on_one_database_see_each_others_writes(database, tmp_path):
+    first, second = open_store(database), open_store(database)
     a = make_task(GOAL_POOL[0], np.full(12, 1.0))
     first.add(a)
     assert second.count() == 1
@@ -136,45 +270,102 @@ def test_two_stores_on_one_file_see_each_others_writes(tmp_path):
         assert store.count() == 6
         answer = store.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[3], weighting='nearest')
         np.testing.assert_array_equal(answer.theta, np.full(12, 13.0))
-    second.load(path)  # its own file: reloaded, the same
-    assert second.count() == 6
+    assert second.load(database) == 6  # its own database: the index read anew, the same
     snapshot = tmp_path / 'snapshot.db'
     KnowledgeStore(snapshot).add(make_task(GOAL_POOL[9], np.full(12, 9.0)))
     first.load(snapshot)  # replaces everything: the other store follows
     assert second.count() == 1 and [t.theta[0] for t in second.tasks()] == [9.0]
     np.testing.assert_array_equal(
         second.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[0]).theta, np.full(12, 9.0))
-    assert_summary_is_the_scan(second, path)
+    assert_summary_is_the_scan(second)
     first.close()
     second.close()
 
 
 @pytest.mark.slow
-def test_concurrent_writers_leave_the_newest_task_of_each_goal(tmp_path):
-    path = tmp_path / 'concurrent.db'
-    watcher = KnowledgeStore(path)  # opened before: follows the writers
-    assert run_writers(str(path)) == []
+def test_concurrent_writers_leave_the_newest_task_of_each_goal(database):
+    open_store(database).close()
+    watcher = open_store(database)  # opened before: follows the writers
+    assert run_writers(database) == []
     newest = newest_per_goal([t for seed in range(WRITERS) for t in writer_tasks(seed)])
-    for store in (watcher, KnowledgeStore(path)):
+    for store in (watcher, open_store(database)):
         assert_holds_the_newest(store, newest)
-        assert_summary_is_the_scan(store, path)
+        assert_summary_is_the_scan(store)
         store.close()
-    connection = sqlite3.connect(path)
-    assert connection.execute('SELECT COUNT(*), COUNT(DISTINCT goal) FROM tasks').fetchone() \
-        == (len(newest), len(newest))
-    connection.close()
+    assert goal_rows(database) == (len(newest), len(newest))
 
 
 @pytest.mark.slow
-def test_stores_opening_a_new_or_older_file_at_once_create_or_migrate_it_once(tmp_path):
-    new = tmp_path / 'new.db'
-    assert run_writers(str(new)) == []  # all open the missing file at the same moment
+def test_stores_opening_a_new_database_at_once_create_it_once(database):
+    assert run_writers(database) == []  # all open the new database at the same moment
+    store = open_store(database)
+    assert_holds_the_newest(store, newest_per_goal(
+        [t for seed in range(WRITERS) for t in writer_tasks(seed)]))
+    assert_summary_is_the_scan(store)
+    store.close()
+
+
+@pytest.mark.slow
+def test_stores_opening_an_older_sqlite_file_at_once_migrate_it_once(tmp_path):
     older, first = tmp_path / 'v1.db', [make_task(g, np.full(12, -1.0)) for g in GOAL_POOL]
     version1_file(older, first)
     assert run_writers(str(older)) == []
-    every = [t for seed in range(WRITERS) for t in writer_tasks(seed)]
-    for path, tasks in ((new, every), (older, first + every)):
-        store = KnowledgeStore(path)
-        assert_holds_the_newest(store, newest_per_goal(tasks))
-        assert_summary_is_the_scan(store, path)
+    every = first + [t for seed in range(WRITERS) for t in writer_tasks(seed)]
+    store = KnowledgeStore(older)
+    assert_holds_the_newest(store, newest_per_goal(every))
+    assert_summary_is_the_scan(store)
+    store.close()
+
+
+# ------------------------------------------------------------ PostgreSQL's own
+def test_postgresql_migrations_are_versioned_and_a_foreign_database_is_refused(cluster):
+    url = cluster.url.rpartition('/')[0] + '/'
+    with psycopg.connect(cluster.url, autocommit=True) as connection:
+        for name in ('pg_versioned', 'pg_foreign', 'pg_newer'):
+            connection.execute(f'CREATE DATABASE {name}')
+    store = PostgresKnowledgeStore(url + 'pg_versioned')
+    assert store.schema_version() == postgres.PG_SCHEMA_VERSION
+    store.close()
+    with psycopg.connect(url + 'pg_versioned') as connection:
+        assert connection.execute('SELECT version FROM schema_migrations').fetchall() == \
+            [(v,) for v, _ in postgres.MIGRATIONS]  # applied once, though opened twice below
+        indexes = dict(connection.execute(
+            "SELECT indexname, indexdef FROM pg_indexes WHERE tablename = 'tasks'").fetchall())
+        # the upsert's arbiter and a goal's look-up: the unique index on (group, goal)
+        assert 'UNIQUE INDEX tasks_goals ON public.tasks USING btree (group_id, goal_key)' in \
+            indexes['tasks_goals']
+    PostgresKnowledgeStore(url + 'pg_versioned').close()
+    with psycopg.connect(url + 'pg_foreign', autocommit=True) as connection:
+        connection.execute('CREATE TABLE accounts (name TEXT, balance REAL)')
+    with pytest.raises(KnowledgeError, match='not a paramlearn knowledge store'):
+        PostgresKnowledgeStore(url + 'pg_foreign')
+    PostgresKnowledgeStore(url + 'pg_newer').close()
+    with psycopg.connect(url + 'pg_newer', autocommit=True) as connection:
+        connection.execute('INSERT INTO schema_migrations VALUES (99, 0, 4)')
+    with pytest.raises(KnowledgeError, match='schema version 99'):
+        PostgresKnowledgeStore(url + 'pg_newer')
+    with pytest.raises(KnowledgeError):
+        PostgresKnowledgeStore(url + 'no_such_database')
+
+
+def test_a_store_whose_server_stops_answers_from_its_index_and_refuses_writes(tmp_path):
+    with ThrowawayCluster() as cluster:
+        store = PostgresKnowledgeStore(cluster.url)
+        store.add(make_task(GOAL_POOL[0], np.full(12, 1.0)))
+        cluster.stop(remove=False)
+        answer = store.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[1])
+        np.testing.assert_array_equal(answer.theta, np.full(12, 1.0))
+        assert not store.reachable
+        with pytest.raises(KnowledgeError):
+            store.add(make_task(GOAL_POOL[1], np.full(12, 2.0)))
+        cluster.start()
+        deadline = time.monotonic() + 30.0
+        while True:  # the pool replaces its broken connections
+            try:
+                store.add(make_task(GOAL_POOL[1], np.full(12, 2.0)))
+                break
+            except KnowledgeError:
+                assert time.monotonic() < deadline
+                time.sleep(0.2)
+        assert store.count() == 2 and store.reachable
         store.close()

@@ -18,7 +18,7 @@ from std_srvs.srv import Trigger
 
 from ..core.knowledge.idw import WEIGHTINGS
 from ..core.knowledge.tasks import KnowledgeError, LearnedTask, TaskChecks, check_task
-from ..core.knowledge.store import KnowledgeStore
+from ..core.knowledge.postgres import open_store, shown_url
 from .ros_common import (declare, declare_task_setup, goal_coordinates, run_node,
                          theta_from_named, theta_labels)
 from .ros_messages import SERVICE_QOS
@@ -33,7 +33,9 @@ class KnowledgeStoreNode(Node):
         super().__init__('knowledge_store', **kwargs)
         self.setup = declare_task_setup(self)
         self.database = declare(self, 'database', ':memory:',
-                                "SQLite file of learned tasks (':memory:' keeps none).")
+                                "SQLite file of learned tasks (':memory:' keeps none), or a "
+                                'PostgreSQL database postgresql://user@host:port/db (the '
+                                'store robots on several machines share).')
         self.snapshot = declare(self, 'snapshot', '',
                                 'File that save/load use; empty: the database file itself.')
         self.weighting = declare(self, 'weighting', 'idw',
@@ -55,7 +57,7 @@ class KnowledgeStoreNode(Node):
         if self.neighbours < 0:
             raise ValueError('neighbours must be >= 0')
         started = time.perf_counter()
-        self.store = KnowledgeStore(  # raises KnowledgeError, never overwrites
+        self.store = open_store(  # raises KnowledgeError, never overwrites
             self.database, max_structure_size=self.checks.max_structure_size)
         loaded_s = time.perf_counter() - started
         if self.store.unindexed:
@@ -72,7 +74,8 @@ class KnowledgeStoreNode(Node):
         self.create_service(Trigger, 'knowledge_store/summary', self.on_summary)
         self.create_service(Trigger, 'knowledge_store/goals', self.on_goals)
         self.get_logger().info(
-            f'{self._count()} learned tasks of {s.knowledge_key} in {self.database} (index of '
+            f'{self._count()} learned tasks of {s.knowledge_key} in {shown_url(self.database)} '
+            f'(index of '
             f'{self.store.count()} tasks, {self.store.index_bytes() / 2 ** 20:.1f} MiB, loaded '
             f'in {loaded_s:.2f} s); serving {s.knowledge_key} with {s.structure.key}')
 
@@ -82,7 +85,7 @@ class KnowledgeStoreNode(Node):
             goal = np.array(goal_coordinates(request.goal, s.robot.task_axes, s.base_frame))
             found = self.store.query(s.knowledge_key, s.structure, s.q0, s.qd0, goal,
                                      self.weighting, self.neighbours)
-        except ValueError as error:
+        except (ValueError, KnowledgeError) as error:
             self.get_logger().error(f'query refused: {error}')
             response.reason = str(error)
             return response
@@ -180,13 +183,19 @@ class KnowledgeStoreNode(Node):
         return response
 
     def on_summary(self, request, response):
+        try:
+            groups = self.store.summary(self.setup.knowledge_key)
+        except KnowledgeError as error:
+            response.message = f'summary failed: {error}'
+            self.get_logger().error(response.message)
+            return response
         response.success = True
-        response.message = json.dumps({'database': self.database,
+        response.message = json.dumps({'database': shown_url(self.database),
                                        'knowledge_key': self.setup.knowledge_key,
                                        'tasks': self._count(),
                                        'tasks_in_database': self.store.count(),
                                        'index_bytes': self.store.index_bytes(),
-                                       'groups': self.store.summary(self.setup.knowledge_key)})
+                                       'groups': groups})
         return response
 
     def on_goals(self, request, response):

@@ -412,8 +412,8 @@ class KnowledgeStore(_Database):
     def add(self, task):
         """Store ``task`` in its own committed transaction (replacing a stored task of its
         class, structure and goal, see :meth:`_insert`); returns its id."""
-        group, = self._index(self._insert([task]))
-        group.refresh()
+        for group in self._index(self._insert([task])):
+            group.refresh()
         return task.task_id
 
     def add_many(self, tasks):

@@ -1,0 +1,410 @@
+"""The knowledge store on PostgreSQL: the shared store of robots on several machines.
+
+:class:`PostgresKnowledgeStore` keeps the schema and semantics of the SQLite store
+(:mod:`.persistence`): one task per class, structure and goal, the newest (by ``created``)
+wins, each write one transaction with the groups' totals kept by a trigger in it, a change
+counter taken under a row lock (revisions in commit order) so that every store on the
+database catches up with the others' writes before it answers. Concurrent writers of one
+goal leave one row: an upsert on the unique index (group, goal) with a "newer wins"
+condition. Migrations are versioned (schema_migrations) and applied under an advisory lock.
+Connections come from a pool (psycopg 3, psycopg_pool), which replaces broken ones: a
+server restarted is used again. Pure Python, numpy and psycopg: no ROS here."""
+
+import contextlib
+import json
+import time
+from pathlib import Path
+from urllib.parse import urlsplit, urlunsplit
+
+import numpy as np
+import psycopg
+from psycopg_pool import ConnectionPool, PoolTimeout
+
+from .persistence import (_CHANGED, _NEXT_REVISION, _REMOVED, _REVISION, SCHEMA_VERSION,
+                          _Database)
+from .store import KnowledgeStore, _Group
+from .tasks import KnowledgeError
+from ..files import replace_atomically
+
+POOL_SIZE = 4  # connections a store keeps at most (one is used at a time; spares for reconnects)
+CONNECT_TIMEOUT_S = 10.0  # [s] to connect when the store opens
+WRITE_TIMEOUT_S = 2.0  # [s] a write waits this long for a connection (server down: refused)
+SYNC_TIMEOUT_S = 0.2  # [s] a query waits this long for one to catch up (else: the index as is)
+RETRY_S = 1.0  # [s] while the server is away, a query tries to catch up at most this often
+RECONNECT_TIMEOUT_S = 365 * 86400.0  # [s] the pool keeps trying to reconnect (no give-up)
+INDEX_CHUNK = 100_000  # tasks fetched per round trip when the index is loaded
+LOCK_KEY = 0x504C524E  # 'PLRN': the advisory lock migrations are applied under
+_BAD = (psycopg.Error, PoolTimeout)
+
+# Version 1: the SQLite schema 4 with PostgreSQL's types. ``goal_key``: the goal as
+# little-endian float64 with -0.0 made 0.0 (equal goals, equal keys), unique per group.
+MIGRATIONS = (
+    (1, (
+        'CREATE TABLE task_groups (id BIGSERIAL PRIMARY KEY, class_key TEXT NOT NULL, '
+        'structure TEXT NOT NULL, goal_dim INTEGER NOT NULL, tasks BIGINT NOT NULL DEFAULT 0, '
+        'cost_sum DOUBLE PRECISION NOT NULL DEFAULT 0, trials_sum BIGINT NOT NULL DEFAULT 0, '
+        'UNIQUE (class_key, structure, goal_dim))',
+        'CREATE TABLE tasks (id BIGSERIAL PRIMARY KEY, robot TEXT NOT NULL, '
+        'class_key TEXT NOT NULL, group_id BIGINT NOT NULL REFERENCES task_groups (id), '
+        'structure TEXT NOT NULL, q0 TEXT NOT NULL, qd0 TEXT NOT NULL, goal TEXT NOT NULL, '
+        'theta TEXT NOT NULL, cost DOUBLE PRECISION NOT NULL, trials BIGINT NOT NULL, '
+        'compute_s DOUBLE PRECISION NOT NULL, created DOUBLE PRECISION NOT NULL, '
+        'vector BYTEA NOT NULL, checksum BIGINT NOT NULL, revision BIGINT NOT NULL, '
+        'goal_key BYTEA NOT NULL)',
+        'CREATE UNIQUE INDEX tasks_goals ON tasks (group_id, goal_key)',
+        'CREATE INDEX tasks_group ON tasks (group_id, id)',
+        'CREATE INDEX tasks_revision ON tasks (revision)',
+        'CREATE TABLE store_revision (value BIGINT NOT NULL)',
+        'INSERT INTO store_revision (value) VALUES (0)',
+        'CREATE TABLE removed_tasks (task_id BIGINT NOT NULL, revision BIGINT NOT NULL)',
+        'CREATE INDEX removed_tasks_revision ON removed_tasks (revision)',
+        """CREATE FUNCTION paramlearn_tasks_changed() RETURNS trigger LANGUAGE plpgsql AS $$
+        BEGIN
+            IF TG_OP IN ('DELETE', 'UPDATE') THEN
+                UPDATE task_groups SET tasks = tasks - 1, cost_sum = cost_sum - OLD.cost,
+                    trials_sum = trials_sum - OLD.trials WHERE id = OLD.group_id;
+            END IF;
+            IF TG_OP IN ('INSERT', 'UPDATE') THEN
+                UPDATE task_groups SET tasks = tasks + 1, cost_sum = cost_sum + NEW.cost,
+                    trials_sum = trials_sum + NEW.trials WHERE id = NEW.group_id;
+            END IF;
+            IF TG_OP = 'DELETE' THEN
+                INSERT INTO removed_tasks (task_id, revision)
+                    SELECT OLD.id, value FROM store_revision;
+            END IF;
+            RETURN NULL;
+        END $$""",
+        'CREATE TRIGGER tasks_changed AFTER INSERT OR UPDATE OR DELETE ON tasks '
+        'FOR EACH ROW EXECUTE FUNCTION paramlearn_tasks_changed()',
+    )),
+)
+PG_SCHEMA_VERSION = MIGRATIONS[-1][0]
+
+_COLUMNS = ('class_key, group_id, robot, structure, q0, qd0, goal, theta, cost, trials, '
+            'compute_s, created, vector, checksum, revision, goal_key')
+_UPSERT = (f'INSERT INTO tasks ({_COLUMNS}) VALUES ({", ".join(["%s"] * 16)}) '
+           'ON CONFLICT (group_id, goal_key) DO UPDATE SET robot = EXCLUDED.robot, '
+           'structure = EXCLUDED.structure, q0 = EXCLUDED.q0, qd0 = EXCLUDED.qd0, '
+           'goal = EXCLUDED.goal, theta = EXCLUDED.theta, cost = EXCLUDED.cost, '
+           'trials = EXCLUDED.trials, compute_s = EXCLUDED.compute_s, '
+           'created = EXCLUDED.created, vector = EXCLUDED.vector, '
+           'checksum = EXCLUDED.checksum, revision = EXCLUDED.revision '
+           'WHERE tasks.created <= EXCLUDED.created RETURNING id')
+
+
+def is_postgres_url(database):
+    return str(database).startswith(('postgresql://', 'postgres://'))
+
+
+def shown_url(url):
+    """``url`` without its password (for logs)."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    host = parts.hostname + (f':{parts.port}' if parts.port else '')
+    netloc = f'{parts.username}:***@{host}' if parts.username else host
+    return urlunsplit(parts._replace(netloc=netloc))
+
+
+def goal_key(goal):
+    """The goal's bytes with -0.0 as 0.0 (equal goals, equal keys)."""
+    return (np.asarray(goal, dtype=float) + 0.0).astype('<f8').tobytes()
+
+
+class _Connection:
+    """A psycopg connection that takes the SQLite store's statements (``?`` placeholders)."""
+
+    def __init__(self, raw):
+        self.raw = raw
+
+    def execute(self, statement, arguments=()):
+        return self.raw.execute(statement.replace('?', '%s'), arguments)
+
+
+class PostgresKnowledgeStore(KnowledgeStore):
+    """Learned tasks in a PostgreSQL database (``postgresql://user@host:port/db``), indexed
+    in memory per class as :class:`KnowledgeStore`.
+
+    Before an answer from the index the store reads the change counter (one round trip)
+    and catches up with what other stores wrote; when the server cannot be reached the
+    index answers as it is (queries go on), and writes raise KnowledgeError.
+    """
+
+    def __init__(self, url, max_structure_size=None, pool_size=POOL_SIZE):
+        self.path = str(url)
+        self.max_structure_size = max_structure_size
+        self.unindexed = 0
+        self.reachable = True  # the last attempt to read the change counter succeeded
+        self._connection = None  # the session's connection while one is open
+        self._groups, self._group_keys, self._transforms = {}, {}, {}
+        self._revision = 0
+        self._pool = ConnectionPool(self.path, min_size=1, max_size=pool_size, open=False,
+                                    kwargs={'autocommit': True},
+                                    check=ConnectionPool.check_connection,
+                                    timeout=WRITE_TIMEOUT_S,
+                                    reconnect_timeout=RECONNECT_TIMEOUT_S,
+                                    name='paramlearn_knowledge')
+        self._away_since = None  # time.monotonic() of the last failed catch-up
+        try:
+            self._pool.open(wait=True, timeout=CONNECT_TIMEOUT_S)
+            with self._session(CONNECT_TIMEOUT_S):
+                self._migrate_database()
+                self._reload_index()
+        except _BAD as error:
+            self._pool.close()
+            raise KnowledgeError(f'{shown_url(self.path)}: {error}') from error
+        except BaseException:
+            self._pool.close()
+            raise
+
+    def close(self):
+        self._pool.close()
+
+    @contextlib.contextmanager
+    def _session(self, timeout=None):
+        """A pooled connection (waited for ``timeout`` [s], default WRITE_TIMEOUT_S) bound to
+        ``self._connection`` (re-entrant); psycopg and pool errors become KnowledgeError."""
+        if self._connection is not None:
+            yield self._connection
+            return
+        try:
+            with self._pool.connection(timeout=timeout) as raw:
+                self._connection = _Connection(raw)
+                try:
+                    yield self._connection
+                finally:
+                    self._connection = None
+        except _BAD as error:
+            raise KnowledgeError(f'{shown_url(self.path)}: {error}') from error
+
+    # ------------------------------------------------------------- schema
+    def _migrate_database(self):
+        """Apply the migrations not yet applied, in one transaction under an advisory lock
+        (stores starting at once apply each exactly once); KnowledgeError when the
+        database holds something else or a newer schema."""
+        raw = self._connection.raw
+        with raw.transaction():
+            raw.execute('SELECT pg_advisory_xact_lock(%s)', (LOCK_KEY,))
+            tables = {row[0] for row in raw.execute(
+                "SELECT tablename FROM pg_tables WHERE schemaname = current_schema()")}
+            if tables and 'schema_migrations' not in tables:
+                raise KnowledgeError(f'{shown_url(self.path)} holds tables that are not a '
+                                     'paramlearn knowledge store; refusing to use it')
+            raw.execute('CREATE TABLE IF NOT EXISTS schema_migrations (version INTEGER '
+                        'PRIMARY KEY, applied DOUBLE PRECISION NOT NULL, sqlite_schema '
+                        'INTEGER NOT NULL)')
+            applied = {row[0] for row in raw.execute('SELECT version FROM schema_migrations')}
+            if applied and max(applied) > PG_SCHEMA_VERSION:
+                raise KnowledgeError(f'{shown_url(self.path)} has schema version '
+                                     f'{max(applied)}, expected 1 to {PG_SCHEMA_VERSION}')
+            for version, statements in MIGRATIONS:
+                if version in applied:
+                    continue
+                for statement in statements:
+                    raw.execute(statement)
+                raw.execute('INSERT INTO schema_migrations VALUES (%s, %s, %s)',
+                            (version, time.time(), SCHEMA_VERSION))
+
+    def schema_version(self):
+        with self._session() as connection:
+            return connection.execute('SELECT MAX(version) FROM schema_migrations').fetchone()[0]
+
+    # ------------------------------------------------------------- the index
+    def _reload_index(self):
+        """The index read anew in one REPEATABLE READ transaction (a snapshot)."""
+        with self._session() as connection:
+            raw = connection.raw
+            with raw.transaction():
+                raw.execute('SET TRANSACTION ISOLATION LEVEL REPEATABLE READ READ ONLY')
+                revision, = connection.execute(_REVISION).fetchone()
+                groups, unindexed = {}, 0
+                for group_id, count in raw.execute(
+                        'SELECT group_id, COUNT(*) FROM tasks GROUP BY group_id').fetchall():
+                    key = self._group_key(group_id)
+                    if key is None:
+                        unindexed += count
+                        continue
+                    group = groups[key] = self._new_group(key, count)
+                    self._fill_group(raw, group, group_id, key)
+                    group.refresh()
+            self._groups, self.unindexed, self._revision = groups, unindexed, revision
+
+    @staticmethod
+    def _new_group(key, count):
+        return _Group(key[1], key[2], capacity=max(count, 1))
+
+    @staticmethod
+    def _fill_group(raw, group, group_id, key):
+        """The group's ids and vectors, INDEX_CHUNK tasks per round trip, as two byte
+        strings each (ids big-endian int8, vectors concatenated)."""
+        width = 8 * (key[2] + key[1].dim)
+        last = 0
+        while True:
+            ids, vectors, count, lengths_ok = raw.execute(
+                "SELECT string_agg(int8send(id), ''::bytea ORDER BY id), "
+                "string_agg(vector, ''::bytea ORDER BY id), COUNT(*), "
+                'bool_and(length(vector) = %s) FROM (SELECT id, vector FROM tasks '
+                'WHERE group_id = %s AND id > %s ORDER BY id LIMIT %s) chunk',
+                (width, group_id, last, INDEX_CHUNK)).fetchone()
+            if not count:
+                break
+            if not lengths_ok:
+                bad, = raw.execute('SELECT id FROM tasks WHERE group_id = %s AND id > %s AND '
+                                   'length(vector) != %s ORDER BY id LIMIT 1',
+                                   (group_id, last, width)).fetchone()
+                raise KnowledgeError(f'stored task {bad} has a malformed vector')
+            ids = np.frombuffer(ids, dtype='>i8').astype(np.int64)
+            values = np.frombuffer(vectors, dtype='<f8').reshape(count, width // 8)
+            if not np.isfinite(values).all():
+                bad = ids[int(np.argmin(np.isfinite(values).all(axis=1)))]
+                raise KnowledgeError(f'stored task {bad} is not finite')
+            group.append(ids, values[:, :key[2]], values[:, key[2]:])
+            last = int(ids[-1])
+
+    def _sync(self):
+        """Catch up with the others' writes (one round trip when there are none); an
+        unreachable server leaves the index as it is (``reachable`` False, tried again
+        after RETRY_S)."""
+        if self._away_since is not None and time.monotonic() - self._away_since < RETRY_S:
+            return
+        try:
+            with self._session(SYNC_TIMEOUT_S):
+                self._catch_up()
+            self.reachable, self._away_since = True, None
+        except KnowledgeError:
+            self.reachable, self._away_since = False, time.monotonic()
+
+    def _catch_up(self):
+        with self._session():
+            super()._catch_up()
+
+    # ------------------------------------------------------------- writes
+    def add(self, task):
+        with self._session():
+            return super().add(task)
+
+    def add_many(self, tasks):
+        with self._session():
+            self._index(self._insert(tasks))
+
+    def _insert(self, tasks, replace=False):
+        """Write ``tasks`` in one transaction: each an upsert on (group, goal_key) that
+        replaces the stored task unless that is newer; returns the rows written per group
+        key (all as replacements: ids the index lacks are appended)."""
+        written = {}
+        with self._session() as connection:
+            raw = connection.raw
+            with raw.transaction():
+                revision, = connection.execute(_NEXT_REVISION).fetchone()  # the write lock
+                self._catch_up_to(revision - 1)
+                if replace:
+                    raw.execute('DELETE FROM tasks')
+                groups = {}
+                for task in tasks:
+                    class_key = task.class_key
+                    group_id = self._pg_group_id(raw, task, class_key, groups)
+                    record, vector = self._record(task), self._vector(task)
+                    key = goal_key(task.goal)
+                    row = raw.execute(_UPSERT, (class_key, group_id, *record, vector,
+                                                self._checksum(record, vector), revision,
+                                                key)).fetchone()
+                    if row is None:  # a newer task of the goal is stored: it stays
+                        row = raw.execute('SELECT id FROM tasks WHERE group_id = %s AND '
+                                          'goal_key = %s', (group_id, key)).fetchone()
+                        task.task_id = row[0]
+                        continue
+                    task.task_id = row[0]
+                    written.setdefault((class_key, task.structure, len(task.goal)),
+                                       ({}, {}, set()))[1][task.task_id] = vector
+                if replace:
+                    removed = [r[0] for r in connection.execute(
+                        _REMOVED, (revision - 1, revision))]
+                    for group_key_ in self._groups:
+                        written.setdefault(group_key_, ({}, {}, set()))[2].update(removed)
+        self._revision = revision
+        return written
+
+    def _catch_up_to(self, revision):
+        """In a write transaction holding the counter's lock: catch up to ``revision``
+        (the one before ours)."""
+        if revision == self._revision:
+            return
+        window = (self._revision, revision)
+        removed = [row[0] for row in self._connection.execute(_REMOVED, window)]
+        changed = [(i, g, bytes(v)) for i, g, v in self._connection.execute(_CHANGED, window)]
+        self._apply_changes(removed, changed)
+        self._revision = revision
+
+    @staticmethod
+    def _pg_group_id(raw, task, class_key, known):
+        """The task_groups id of ``task``'s group, created when new (``known`` caches)."""
+        key = (class_key, json.dumps(task.structure.as_dict()), len(task.goal))
+        if key not in known:
+            raw.execute('INSERT INTO task_groups (class_key, structure, goal_dim) VALUES '
+                        '(%s, %s, %s) ON CONFLICT DO NOTHING', key)
+            known[key] = raw.execute('SELECT id FROM task_groups WHERE class_key = %s AND '
+                                     'structure = %s AND goal_dim = %s', key).fetchone()[0]
+        return known[key]
+
+    # ------------------------------------------------------------- reads
+    def tasks(self, robot=None, limit=None):
+        with self._session() as connection:
+            rows = connection.raw.execute(
+                'SELECT id, robot, structure, q0, qd0, goal, theta, cost, trials, compute_s, '
+                'created, vector, checksum FROM tasks WHERE %s::text IS NULL OR robot = %s '
+                'ORDER BY id LIMIT %s', (robot, robot, limit)).fetchall()
+        return [self._row_to_task((r[0], *r[1:11], bytes(r[11]), r[12])) for r in rows]
+
+    def summary(self, robot=None):
+        with self._session():
+            return super().summary(robot)
+
+    # ------------------------------------------------------------- snapshots
+    def save(self, path):
+        """Write every task to the SQLite file ``path`` (atomically); the database itself
+        (``path`` our URL) is durable as it is: nothing to do."""
+        if str(path) == self.path:
+            return self.count()
+        tasks = self.tasks()
+        if _exists(path):
+            _Database._open(str(path)).close()  # refuse to replace a foreign file
+
+        def write(temporary):
+            snapshot = KnowledgeStore(temporary)
+            snapshot.add_many(tasks)
+            snapshot.close()
+        replace_atomically(path, write)
+        return len(tasks)
+
+    def load(self, path):
+        """Replace the contents with the tasks of the SQLite file ``path`` (all validated
+        first); our own URL: the index read anew."""
+        if str(path) == self.path:
+            with self._session():
+                self._reload_index()
+            return self.count()
+        if not _exists(path):
+            raise KnowledgeError(f'no knowledge database at {path}')
+        source = KnowledgeStore._open(str(path))
+        try:
+            if source.execute('PRAGMA user_version').fetchone()[0] >= 2:
+                KnowledgeStore._read_index(source)
+            tasks = KnowledgeStore._read_tasks(source)
+        finally:
+            source.close()
+        with self._session():
+            self._insert(tasks, replace=True)
+            self._reload_index()
+        return self.count()
+
+
+def _exists(path):
+    return Path(path).is_file()
+
+
+def open_store(database, max_structure_size=None):
+    """The knowledge store of ``database``: a PostgreSQL URL (postgresql://...) or an SQLite
+    file (``':memory:'`` keeps nothing)."""
+    if is_postgres_url(database):
+        return PostgresKnowledgeStore(database, max_structure_size=max_structure_size)
+    return KnowledgeStore(database, max_structure_size=max_structure_size)

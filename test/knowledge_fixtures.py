@@ -1,0 +1,35 @@
+"""Fixtures of the knowledge store's backends: a throwaway PostgreSQL cluster per module
+(initdb into a temporary directory, a unix socket only; without the server binaries the
+fixture fails, it never skips) and a new empty database of each backend per test."""
+
+import itertools
+
+import psycopg
+import pytest
+
+from paramlearn_ros.bench.pgcluster import ThrowawayCluster
+
+BACKENDS = ('sqlite', 'postgresql')
+_databases = itertools.count()
+
+
+@pytest.fixture(scope='module')
+def cluster():
+    with ThrowawayCluster() as running:
+        yield running
+
+
+def new_database(cluster, prefix='test'):
+    """A new empty database in ``cluster``: its URL."""
+    name = f'{prefix}_{next(_databases)}'
+    with psycopg.connect(cluster.url, autocommit=True) as connection:
+        connection.execute(f'CREATE DATABASE {name}')
+    return cluster.url.rpartition('/')[0] + '/' + name
+
+
+@pytest.fixture(params=BACKENDS)
+def database(request, tmp_path):
+    """A new empty database of each backend: an SQLite file path or a PostgreSQL URL."""
+    if request.param == 'sqlite':
+        return str(tmp_path / 'knowledge.db')
+    return new_database(request.getfixturevalue('cluster'))
