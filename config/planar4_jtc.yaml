@@ -49,3 +49,4 @@
     reset_duration: 2.0
     acceleration_limit: 0.0
     dry_run: false
+    reset_early: true

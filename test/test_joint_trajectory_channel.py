@@ -121,9 +121,8 @@ class TestPositionInterface:
         planned = problem.robot.fk(problem.final_joints(THETA))
         first = channel.run(problem, THETA)
         assert np.linalg.norm(first.endpoint - planned) < 1e-6  # an ideal position interface
-        kinds = [entry[0] for entry in channel.sent]
         second = channel.run(problem, 0.5 * THETA)
-        assert [entry[0] for entry in channel.sent][len(kinds):] == ['reset', 'trial']
+        assert [entry[0] for entry in channel.sent][:3] == ['trial', 'reset', 'trial']
         expected = problem.robot.fk(problem.final_joints(0.5 * THETA))
         assert np.linalg.norm(second.endpoint - expected) < 1e-6
         for what, t, q, qd, qdd in channel.sent:  # at rest at the end, times strictly increasing
@@ -269,8 +268,13 @@ class TestEffortInterface:
             final = next(s for s in statuses if s['state'] in ('converged', 'failed', 'rejected'))
             assert final['state'] == 'converged', final['reason']
             assert float(final['endpoint_error']) < 1e-4
-            truth = effort_rig.truth[-1].point
-            assert np.hypot(truth.x - 2.0, truth.y - 1.5) < 2e-4
+            (kind, started), = [a for a in learner.channel.accepted if a[0] == 'trial'][-1:]
+            ended = started + learner.setup.structure.T  # the true tip once the arm settled,
+            returned = [s for k, s in learner.channel.accepted if k == 'reset' and s > started]
+            truth = [m.point for m in effort_rig.truth  # before it went back to q0
+                     if ended < m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec
+                     < (returned[0] if returned else np.inf)]
+            assert truth and np.hypot(truth[-1].x - 2.0, truth[-1].y - 1.5) < 2e-4
         finally:
             effort_rig.executor.remove_node(learner)
             learner.destroy_node()

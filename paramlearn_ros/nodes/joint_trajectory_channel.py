@@ -75,7 +75,9 @@ class JointTrajectoryBackend:
     ``reset_duration`` [s] the move back to q0 between trials, skipped when the arm is
     within ``reset_tolerance`` [rad] of q0; ``acceleration_limit`` [rad/s^2] (0: none);
     ``workspace_bounds`` [m] the tip's box ``[x_min, x_max, y_min, y_max, z_min, z_max]``
-    (empty: none); ``dry_run``: plan and check, send nothing."""
+    (empty: none); ``dry_run``: plan and check, send nothing; ``reset_early``: the reset
+    starts as soon as a trial is measured, while the learner plans the next one (so the arm
+    also returns to q0 after a goal's last trial)."""
 
     controller: str = '/arm_controller'
     joint_states_topic: str = '/joint_states'
@@ -95,6 +97,7 @@ class JointTrajectoryBackend:
     acceleration_limit: float = 0.0
     workspace_bounds: tuple = ()
     dry_run: bool = False
+    reset_early: bool = True
 
     def __post_init__(self):
         if not self.controller.strip('/'):
@@ -236,8 +239,11 @@ class JointTrajectoryChannel(TrialChannel):
             node.create_subscription(PointStamped, backend.endpoint_topic, self._on_point,
                                      SENSOR_QOS)
         self._goal = None  # the goal handle of the JTC goal in flight
+        self._early_reset = None  # the thread of a reset started after a trial
+        self._early_reset_error = None
         self._stop = threading.Event()  # stop_motion was called during this trial
         self.sent = []  # every trajectory sent: (kind, t, q, qd, qdd), for inspection
+        self.accepted = []  # (kind, the node-clock time [s] the controller accepted it)
 
     @property
     def closed_loop(self):
@@ -267,6 +273,7 @@ class JointTrajectoryChannel(TrialChannel):
             return TrialResult(np.asarray(theta, float), problem.robot.fk(q[-1]), q[-1],
                                qd[-1])
         self._wait_for_server()
+        self._join_early_reset()
         self._reset(problem)
         started = self._follow(t, q, qd, qdd, 'trial')
         T = problem.structure.T
@@ -281,7 +288,32 @@ class JointTrajectoryChannel(TrialChannel):
             q_final = np.array([np.interp(end, times, qs[:, j]) for j in range(qs.shape[1])])
             qd_final = np.array([np.interp(end, times, qds[:, j]) for j in range(qs.shape[1])])
         endpoint = self._endpoint(problem.robot, q_final, end)
+        if b.reset_early:
+            self._start_early_reset(problem)
         return TrialResult(np.asarray(theta, float), endpoint, q_final, qd_final)
+
+    def _start_early_reset(self, problem):
+        """The move back to q0 started now, while the learner plans the next trial."""
+        def reset():
+            try:
+                self._reset(problem)
+            except TrialFailure as error:  # the next trial's own reset tries again
+                self._early_reset_error = error
+        self._early_reset_error = None
+        self._early_reset = threading.Thread(target=reset, name='reset', daemon=True)
+        self._early_reset.start()
+
+    def _join_early_reset(self):
+        """Wait for a reset started after the last trial; its failure is logged (the trial's
+        own reset then runs, and fails with the reason if the arm is still not at q0)."""
+        worker, self._early_reset = self._early_reset, None
+        if worker is None:
+            return
+        worker.join()
+        if self._early_reset_error is not None and not isinstance(self._early_reset_error,
+                                                                  GoalCanceled):
+            self.node.get_logger().warning(f'the reset after the last trial failed: '
+                                           f'{self._early_reset_error}')
 
     def _check(self, robot, t, q, qd, qdd, what):
         """TrialFailure (nothing sent) when the trajectory breaks a limit, leaves the
@@ -388,6 +420,7 @@ class JointTrajectoryChannel(TrialChannel):
                                f'response (a Jazzy JTC logs the reason only in its own log; '
                                f'the trajectory passed our check of its rules)')
         started = self.node.get_clock().now().nanoseconds * 1e-9
+        self.accepted.append((what, started))
         self._goal = handle
         if self._stop.is_set():
             handle.cancel_goal_async()

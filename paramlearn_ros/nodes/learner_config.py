@@ -86,6 +86,9 @@ LEARNER_PARAMETERS = {
                                'y_max, z_min, z_max]; unset or empty: none.'),
     'dry_run': (False, 'Plan and check every trajectory, send nothing (each trial reports the '
                        "model's prediction)."),
+    'reset_early': (True, 'Start the reset to q0 as soon as a trial is measured, while the '
+                          'learner plans the next trial (the arm also returns to q0 after a '
+                          "goal's last trial); false: reset just before each trial."),
 }
 JOINT_TRAJECTORY_PARAMETERS = tuple(JointTrajectoryBackend.__dataclass_fields__)
 
