@@ -49,6 +49,7 @@ from ..core.config import build_setup, node_parameters, resolve_urdf
 from ..core.evaluation.paper_example import NEW_GOAL, TABLE2_GOALS
 from .compare import write_report
 from .robust import SPATIAL_OFFSETS, THRESHOLDS, case_tolerance
+from .progress import Steps
 
 ROBOTS = {  # name: (learner config, jtc_arm config, real-time factor)
     # the factors are about what this 2-core machine keeps up with (planar4 at 500 Hz,
@@ -318,7 +319,8 @@ def bench(robots, cases, methods, goal_count=None, factor=None, log_dir=None, pa
     """The report of every run; ``partial(report)`` (if given) gets the report so far after
     each run (a long bench that is stopped keeps what it measured)."""
     runs, skipped = [], []
-    with tempfile.TemporaryDirectory(prefix='paramlearn-bench-arm-') as work:
+    steps = Steps(len(robots) * len(cases) * len(methods), 'bench arm')
+    with tempfile.TemporaryDirectory(prefix='paramlearn-bench-arm-') as work, steps:
         for robot in robots:
             config = ROBOTS[robot][0]
             values = node_parameters(config, 'learner')
@@ -326,15 +328,16 @@ def bench(robots, cases, methods, goal_count=None, factor=None, log_dir=None, pa
                 resolve_urdf(str(values['urdf']))
             except (FileNotFoundError, ModuleNotFoundError, ImportError) as error:
                 skipped.append({'robot': robot, 'reason': str(error)})
+                steps.bar.update(len(cases) * len(methods))
                 continue
             goals = robot_goals(robot, build_setup(values))[:goal_count]
             for case in cases:
                 for method in methods:
-                    print(f'bench arm: {robot} {case} {method} ...', file=sys.stderr,
-                          flush=True)
+                    steps.write(f'bench arm: {robot} {case} {method} ...')
+                    steps.begin(f'{robot} {case} {method}')
                     runs.append(run_one(robot, case, method, goals,
                                         factor or ROBOTS[robot][2], work, log_dir))
-                    print(format_run(runs[-1]), file=sys.stderr, flush=True)
+                    steps.write(format_run(runs[-1]))
                     if partial is not None:
                         partial(finish_report(runs, skipped))
     return finish_report(runs, skipped)

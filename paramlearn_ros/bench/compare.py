@@ -43,6 +43,7 @@ from ..core.learning.paper import find_feasible
 from ..core.learning.structure_search import identify_structure
 from ..core.learning.planning import learn_optimal
 from ..core.config import build_setup, node_parameters, resolve_urdf
+from .progress import progress
 
 PLANAR = 'planar4.yaml'
 SPATIAL = ('panda.yaml', 'ur5.yaml')
@@ -611,7 +612,7 @@ def bench(sections, quick=False, seed=0):
         raise ValueError(f'unknown sections {sorted(unknown)}; choose from {sorted(measures)}')
     report = {'quick': quick, 'seed': seed, 'sections': {}, 'section_s': {}}
     started = time.perf_counter()
-    for name in sections:
+    for name in progress(sections, 'bench compare'):
         section_started = time.perf_counter()
         report['sections'][name] = measures[name][0](options)
         report['section_s'][name] = time.perf_counter() - section_started

@@ -27,6 +27,7 @@ from ..cli.commands import System
 from ..nodes.ros_common import record_from_message, task_point
 from ..core.config import TASK_PARAMETERS, node_parameters
 from ..core.sim.true_robot import load_scenarios
+from .progress import progress
 
 RECORD_PERIOD = 1e-3  # [s] of the executed trajectories in the report
 AXES = ('x', 'y', 'z')
@@ -92,9 +93,9 @@ def system_overrides(scenario, method=None):
 
 
 def run_scenario(config, name, scenario, goals, joint_names, axes, timeout, settle, log_dir,
-                 method=None):
+                 method=None, bar=None):
     """Goals [(index, goal)] on one system with the simulator of ``scenario`` (its values,
-    named ``name``); entries per goal."""
+    named ``name``); entries per goal (``bar``, a progress bar, advances one per goal)."""
     entries = []
     system = System(config, system_overrides(scenario, method),
                     log_dir=Path(log_dir) / (name or 'config') if log_dir else None)
@@ -107,6 +108,8 @@ def run_scenario(config, name, scenario, goals, joint_names, axes, timeout, sett
             for index, goal in goals:
                 entry = _run_goal(client, arrivals, goal, joint_names, axes, timeout)
                 entries.append({'index': index, 'scenario': name, **entry})
+                if bar is not None:
+                    bar.update(1)
                 print(f'  {name or "config"} {goal}: {entry["state"]}, '
                       f'{entry["trials"]} trials, error {entry["endpoint_error"]:.2e} m '
                       f'(true {entry["true_endpoint_error"]:.2e} m), '
@@ -201,12 +204,14 @@ def run(args):
         raise ValueError(f'unknown scenario {unknown} in {args.goals}; {args.scenarios} has '
                          f'{sorted(known)}')
     entries = []
+    bar = progress(None, 'bench goals', total=len(rows))
     for scenario in scenarios:
         print(f'bench goals: scenario {scenario or "(config)"}', flush=True)
         chosen = [(index, goal) for index, goal, s in rows if s == scenario]
         entries += run_scenario(args.config, scenario, known.get(scenario, {}), chosen,
                                 joint_names, axes, args.timeout, args.settle, args.log_dir,
-                                args.method)
+                                args.method, bar)
+    bar.close()
     entries.sort(key=lambda e: e['index'])
     report = {'config': args.config, 'goals_file': str(args.goals),
               'scenarios_file': str(args.scenarios),

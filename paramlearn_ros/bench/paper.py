@@ -33,6 +33,7 @@ from ..core.learning.planning import learn_optimal
 from ..core.evaluation.paper_example import (FIGURE4_GOAL, NEW_GOAL, PAPER_TOLERANCE, PUBLISHED,
                                              TABLE2_GOALS)
 from ..core.config import build_setup, node_parameters
+from .progress import progress
 
 SAMPLE_PERIOD = 1e-3  # [s] of the sampled feedforward in the JSON
 METHODS = ('paper', 'ours_cold', 'ours_warm')
@@ -224,12 +225,14 @@ def bench(config='planar4.yaml', random_starts=None, max_deviation=0.05, seed=0)
     if random_starts < 1:
         raise ValueError('random_starts must be >= 1 for the cold start')
     started = time.perf_counter()
-    paper = [run_paper_method(setup, goal, theta0, max_deviation) for goal in TABLE2_GOALS]
+    paper = [run_paper_method(setup, goal, theta0, max_deviation)
+             for goal in progress(TABLE2_GOALS, 'bench paper: paper method')]
     cold = [run_ours(setup, goal, 'ours_cold', theta_start=theta0,
-                     random_starts=random_starts, seed=seed) for goal in TABLE2_GOALS]
+                     random_starts=random_starts, seed=seed)
+            for goal in progress(TABLE2_GOALS, 'bench paper: ours cold')]
     warm = [run_ours_warm(setup, entry['goal'],
                           [learned_task(setup, other) for other in cold if other is not entry])
-            for entry in cold]
+            for entry in progress(cold, 'bench paper: ours warm')]
     tasks = paper + cold + warm
     feasible = feasible_comparison(setup, theta0)
     interp = interpolation(setup, cold, theta0, random_starts, seed)

@@ -38,6 +38,7 @@ from ..core.evaluation.paper_example import NEW_GOAL, TABLE2_GOALS
 from ..core.config import build_setup, node_parameters, resolve_urdf
 from ..core.sim.true_robot import TrueRobot, load_scenarios
 from .compare import write_report
+from .progress import progress
 
 CASES = ('mild', 'severe', 'coulomb_0.5', 'coulomb_2', 'links_2pct', 'lag_10ms',
          'mild_noisy', 'mild_encoder_1e-6', 'severe_everything', 'mujoco')
@@ -261,7 +262,7 @@ def bench(cases, quick):
         setup, settings = loaded
         goals = robot_goals(setup)[:2] if quick else robot_goals(setup)
         methods = METHODS if setup.robot.task_dim == 2 else METHODS[:2]
-        for name in cases:
+        for name in progress(cases, f'bench robust: {config}'):
             report['rows'] += case_rows(config, setup, settings, name, scenarios[name], goals,
                                         methods)
         if setup.robot.task_dim == 2:

@@ -60,6 +60,7 @@ from ..nodes.ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_
                                 message_from_bytes, record_from_bytes, stamp_id, trajectory_bytes)
 from ..core.config import build_setup, node_parameters
 from ..core.sim.simulation import reference_from_theta
+from .progress import Steps
 
 CLI_PACKAGE = __package__.rpartition('.')[0] + '.cli'  # the command line, for -m
 
@@ -553,6 +554,9 @@ def run(args):
         raise ValueError('--store-sizes must be positive')
     if not (args.load_rate > 0 and args.load_seconds > 0):
         raise ValueError('--load-rate and --load-seconds must be positive')
+    steps = Steps(len(engines) * ('round_trip' in parts) + sum(
+        part in parts for part in ('goals', 'demo', 'query', 'load', 'cli', 'faults')),
+        'bench ros')
     with tempfile.TemporaryDirectory(prefix='paramlearn-bench-ros-') as temporary:
         work = Path(args.work_dir or temporary)
         work.mkdir(parents=True, exist_ok=True)
@@ -561,17 +565,18 @@ def run(args):
                   'robot_name': node_parameters(args.config, 'simulator').get('robot_name'),
                   'load_average_before': os.getloadavg()}  # shared machines: read with these
         for engine in engines if 'round_trip' in parts else ():
-            _progress(f'trial round trips ({engine})')
+            _progress(f'trial round trips ({engine})', steps)
             part = _round_trip_part(engine)
             report[part] = round_trip(args.config, args.trials, logs / part, ENGINES[engine])
         if 'goals' in parts:
-            _progress(f'goals end to end ({args.scenario or "model"})')
+            _progress(f'goals end to end ({args.scenario or "model"})', steps)
             report['goals'] = goals_end_to_end(args.config, args.scenario, TABLE2_GOALS,
                                                logs / 'goals')
         if 'demo' in parts:
-            _progress('paramlearn demo')
+            _progress('paramlearn demo', steps)
             report['demo'] = demo_wall_time(work)
         if 'query' in parts and sizes:
+            steps.begin(f'store scaling: queries against {sizes} tasks')
             report['store_scaling'] = store_scaling(args.config, sorted(sizes), args.queries,
                                                     work, logs / 'query')
             report['query'] = report['store_scaling']['sizes'][-1]
@@ -579,23 +584,25 @@ def run(args):
             report['store_scaling']['plot'] = str(plot_store_scaling(report['store_scaling'],
                                                                      plot))
         elif 'query' in parts:
-            _progress(f'queries against {args.store_size} tasks')
+            _progress(f'queries against {args.store_size} tasks', steps)
             report['query'] = query_latency(args.config, args.store_size, args.queries, work,
                                             logs / 'query')
         if 'load' in parts:
             _progress(f'load: a burst of {args.burst} goals, {args.load_rate:g} goals/s and '
-                      f'queries/s for {args.load_seconds:g} s each')
+                      f'queries/s for {args.load_seconds:g} s each', steps)
             report['load'] = load(args.config, args.burst, args.load_rate, args.load_seconds,
                                   logs / 'load')
         if 'cli' in parts:
-            _progress(f'command line: {args.cli_runs} runs of goal --wait, query and --help')
+            _progress(f'command line: {args.cli_runs} runs of goal --wait, query and --help',
+                      steps)
             report['cli'] = bench_cli.measure(args.config, runs=args.cli_runs,
                                               log_dir=logs / 'cli')
         if 'faults' in parts:
             _progress(f'faults: malformed inputs, a soak of {args.soak} goals, SIGKILL of '
-                      'each node during a goal')
+                      'each node during a goal', steps)
             report['faults'] = bench_faults.faults(args.config, args.soak, work, logs)
             report['faults']['targets'] = bench_faults.targets(report['faults'])
+    steps.close()
     report['load_average_after'] = os.getloadavg()
     report['targets'] = _targets(report)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -604,8 +611,10 @@ def run(args):
     return 0
 
 
-def _progress(text):
+def _progress(text, steps=None):
     print(f'bench ros: {text}', flush=True)
+    if steps is not None:
+        steps.begin(text)
 
 
 def _print_summary(report):
