@@ -48,6 +48,9 @@ LEARNER_PARAMETERS = {
     'robot_memory_file': ('', "Where 'ours' keeps what the robot taught it (identified plant, "
                               'aim offsets) across restarts, saved after every goal; one file '
                               "per robot and controller; '' keeps it in memory only."),
+    'outbox_file': ('', 'Local SQLite file of learned tasks the knowledge store has not '
+                        'acknowledged, sent again with backoff until it does (stored: pending '
+                        "meanwhile); '' sends each once."),
     'reply_tolerance': (0.05, "A trial's endpoint may differ from the model FK of its reported "
                               'final joints by this fraction of the reach (the true robot '
                               'differs from the model).'),
@@ -126,6 +129,7 @@ class LearnerConfig:
     queue_size: int = 16
     feedforward_period: float = 0.01
     robot_memory_file: str = ''
+    outbox_file: str = ''
     trial_backend: str = 'simulator'
     simulator: SimulatorBackend = SimulatorBackend()
     joint_trajectory: JointTrajectoryBackend = JointTrajectoryBackend()
