@@ -10,6 +10,7 @@ the learning curve's points. The screenshot is kept as ``docs/view.png`` when
 """
 
 import os
+import re
 import shutil
 import signal
 import socket
@@ -45,6 +46,8 @@ NEAR = 12  # [px] colours are looked for this close to where a thing must be
 HUE_TOLERANCE = 20.0  # [deg] robot (orange), goal (green) and paths (blue, magenta) differ more
 SCREENSHOTS = 3  # shots taken at most until the scene has faded in
 FADED_PIXELS = 2000  # fewer saturated pixels left of the panel: the scene is still fading in
+LATENCY_BOUND_S = 0.5  # [s] a trial drawn this soon after its report (target 0.2 s; the
+# bound leaves room for a loaded shared machine)
 PANEL_LEFT = 860  # [px] the floating panel (and its learning curve) is right of this
 
 
@@ -247,6 +250,9 @@ def test_view_draws_robot_goal_and_learning_curve(learned):
     elsewhere = project([-3.0, -3.5, 0.0], camera, WIDTH, HEIGHT, FOV)  # nothing there
     assert _near(image, elsewhere, ROBOT_RGB) == 0
     assert _near(image, elsewhere, goal_rgb) == 0
+    drawn = re.findall(r'trial (\d+) drawn ([0-9.]+) ms after', (files / 'view.log').read_text())
+    assert [int(n) for n, _ in drawn] == list(range(1, result['trials'] + 1))
+    assert max(float(ms) for _, ms in drawn) < 1e3 * LATENCY_BOUND_S
     panel = image[:, PANEL_LEFT:]
     for series in ('error', 'cost'):
         colour = np.array(_css_rgb(CURVE_COLORS[series]))

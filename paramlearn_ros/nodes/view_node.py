@@ -93,7 +93,7 @@ class ViewNode(Node):
         self._markers, self._statuses = {}, {}  # trial number -> of the current goal
         self._record, self._joint_states = None, []
         self._handle = None
-        self.latencies = []  # [s] a trial's status to its drawing
+        self.latencies = []  # [s] from the learner's report of a trial to its drawing
         self.ids = StampSequence(self.get_clock())
         self.create_subscription(String, 'robot_description', self.on_description,
                                  DESCRIPTION_QOS)
@@ -159,7 +159,8 @@ class ViewNode(Node):
                 self._goal_id = status.get('goal_id')
                 self._statuses = {}
                 self._markers = {k: v for k, v in self._markers.items() if k <= trials}
-            self._statuses[trials] = (status, time.monotonic())
+            stamp = message.header.stamp  # the learner's clock when it reported the trial
+            self._statuses[trials] = (status, stamp.sec + 1e-9 * stamp.nanosec)
         self._show(trials)
 
     def on_markers(self, message):
@@ -196,7 +197,9 @@ class ViewNode(Node):
                               'cost': _float(status.get('cost')),
                               'planned': found['planned'][0][1], 'measured': measured,
                               'endpoint': endpoint, 'motion': motion})
-        self.latencies.append(time.monotonic() - arrived)
+        self.latencies.append(self.get_clock().now().nanoseconds * 1e-9 - arrived)
+        self.get_logger().info(f'trial {trial} drawn {1e3 * self.latencies[-1]:.1f} ms after '
+                               'the learner reported it')
 
     def _joint_motion(self):
         """The motion of the joint_states since the last trial was drawn (None: too few)."""
@@ -283,7 +286,7 @@ class ViewNode(Node):
         self.scene.close()
         if self.latencies:
             self.get_logger().info(
-                f'{len(self.latencies)} trials drawn, status to drawing median '
+                f'{len(self.latencies)} trials drawn, report to drawing median '
                 f'{1e3 * float(np.median(self.latencies)):.1f} ms, max '
                 f'{1e3 * max(self.latencies):.1f} ms')
         self.action.destroy()
