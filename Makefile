@@ -22,7 +22,7 @@ CONTROL_MSGS_SOURCED = $(shell for prefix in $$(printf '%s' "$$AMENT_PREFIX_PATH
 		[ "$$(realpath -m "$$prefix")" != "$$(realpath -m $(PREFIX))" ]; then \
 		echo "$$prefix"; break; fi; done)
 
-.PHONY: demo test lint bench clean interfaces rollout $(CONTROL_MSGS)
+.PHONY: demo test test-fast lint bench clean interfaces rollout $(CONTROL_MSGS)
 .DEFAULT_GOAL := rollout
 
 # The trial loop in C++ (paramlearn_ros/core/sim/_rollout.cpp, ~10 s), built in place against
@@ -99,6 +99,11 @@ lint: $(VENV)/.installed
 
 test: $(VENV)/.installed $(ROLLOUT) lint
 	$(BIN)/python -m pytest -q test
+
+# While working: the pure core's tests (test/core) without those marked ros, slow or bench
+# (setup.cfg), about 30 s of CPU.
+test-fast: $(VENV)/.installed $(ROLLOUT)
+	$(BIN)/python -m pytest -q test/core -m "not ros and not slow and not bench"
 
 bench: $(VENV)/.installed $(ROLLOUT)
 	$(BIN)/paramlearn bench paper --json out/bench/paper.json --plots out/bench

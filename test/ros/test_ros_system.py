@@ -30,6 +30,8 @@ from paramlearn_ros.nodes.ros_common import stamp_id, task_point, trajectory_mes
 from paramlearn_ros.core.sim.simulation import reference_from_theta
 from ros_fixtures import ByStamp, SimulatorStatus, ros_environment
 
+pytestmark = pytest.mark.ros
+
 CONFIG = 'planar4.yaml'
 TOLERANCE = 1e-4  # endpoint_tolerance of the learner in config/planar4.yaml [m]
 GOAL_TIMEOUT = 60.0
@@ -186,6 +188,7 @@ def paced(domain, files):
 
 
 # ------------------------------------------------------------ learning goals
+@pytest.mark.slow
 def test_goal_converges_with_the_measured_endpoint_within_tolerance(probe, learned):
     goal = [2.0, 1.5]
     status, trial_ids = probe.goal(goal)
@@ -211,6 +214,7 @@ def test_second_visit_of_a_learned_goal_needs_one_trial(probe, learned):
     learned.append(status)
 
 
+@pytest.mark.slow
 def test_store_killed_with_sigkill_keeps_every_acknowledged_task(system, probe, learned):
     for goal in ([2.0, 1.0], [1.5, 1.2]):
         status, _ = probe.goal(goal)
@@ -236,6 +240,7 @@ def _theta_labels(dim):
             for k in range(size)]
 
 
+@pytest.mark.slow
 def test_new_goal_near_learned_ones_needs_fewer_model_iterations_than_cold(system, probe,
                                                                            learned):
     near = [1.8, 1.3]
@@ -254,6 +259,7 @@ def test_new_goal_near_learned_ones_needs_fewer_model_iterations_than_cold(syste
     learned.append(warm)
 
 
+@pytest.mark.slow
 def test_a_paused_store_means_stored_false_and_the_task_is_not_committed_later(system,
                                                                                probe):
     """SIGSTOP the store: the goal converges cold with ``stored: False``; after SIGCONT
@@ -351,6 +357,7 @@ def test_save_writes_a_snapshot_and_load_replaces_the_contents(probe, learned, f
     assert probe.summary()['tasks'] == 1
 
 
+@pytest.mark.slow
 def test_cli_learns_queries_and_summarizes_through_the_client(probe, capsys):
     """``paramlearn goal --wait --json`` (the action: a JSON line per trial, then the result),
     ``query`` and ``summary`` against the running system."""
@@ -384,6 +391,7 @@ def _foreign(path):
     connection.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('make, reason', [(_garbage, 'not a usable SQLite database'),
                                           (_foreign, 'not a paramlearn knowledge database')])
 def test_corrupt_or_foreign_database_stops_the_store_and_is_left_unchanged(domain, tmp_path,
@@ -485,6 +493,7 @@ def _wait_for_simulator(probe, timeout=20.0):
 
 
 # ------------------------------------------------- two stores, one database
+@pytest.mark.slow
 def test_two_stores_in_namespaces_on_one_database_count_their_own_key(domain, tmp_path):
     database = tmp_path / 'shared.db'
     setup = paper_setup()

@@ -17,6 +17,8 @@ from paramlearn_ros.bench import goals as bench_goals
 from paramlearn_ros.cli.commands import System
 from ros_fixtures import ros_environment
 
+pytestmark = [pytest.mark.bench, pytest.mark.ros]
+
 TOLERANCE = 1e-4  # endpoint_tolerance of config/planar4.yaml [m]
 GOALS_CSV = 'x,y,scenario\n2.0,1.5,\n1.7,1.6,mild\n1.5,1.2,sensed\n'
 SENSOR_SIGMA = 2e-5  # [m] endpoint noise per axis of the scenario 'sensed'
@@ -59,6 +61,7 @@ def _monomial_feedforward(theta, t, joints, size):
     return np.stack([np.polynomial.polynomial.polyval(t, c) for c in coefficients], axis=1)
 
 
+@pytest.mark.slow
 def test_every_goal_in_file_order_with_the_required_fields(report):
     assert [g['goal'] for g in report['goals']] == [[2.0, 1.5], [1.7, 1.6], [1.5, 1.2]]
     assert [g['scenario'] for g in report['goals']] == ['', 'mild', 'sensed']
@@ -188,6 +191,7 @@ real: {coulomb_friction: 0.5, link_scale: 1.02, encoder_noise: 1.0e-5,
 """
 
 
+@pytest.mark.slow
 def test_ours_learns_a_robot_with_coulomb_friction_a_link_error_and_noisy_sensors(tmp_path):
     """Through the nodes, judged by the simulator's ground truth (the learner sees only its
     noisy measurements): effects outside the model's own span."""

@@ -4,9 +4,13 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from paramlearn_ros.cli import main as cli
 from paramlearn_ros.nodes.dds_profile import PROFILE, PROFILE_VARIABLES, use_discovery_profile
 from ros_fixtures import domain_id
+
+pytestmark = pytest.mark.ros
 
 
 def _modules_loaded(code):

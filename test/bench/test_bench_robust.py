@@ -1,6 +1,7 @@
 """bench robust: its runs measure the true error, its summary and table follow the runs."""
 
 import numpy as np
+import pytest
 
 from core_fixtures import paper_setup
 from paramlearn_ros.core.learning.closed_loop import ControllerSettings
@@ -9,7 +10,10 @@ from paramlearn_ros.bench.robust import (NOISY_TOLERANCE, TOLERANCE, case_tolera
                                          summarize)
 from paramlearn_ros.core.sim.true_robot import TrueRobot
 
+pytestmark = pytest.mark.bench
 
+
+@pytest.mark.slow
 def test_runs_count_trials_to_the_true_error():
     setup = paper_setup()
     settings = ControllerSettings(setup.robot)

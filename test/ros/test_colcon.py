@@ -11,7 +11,9 @@ import pytest
 
 from ros_fixtures import domain_id
 
-SOURCE = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.ros
+
+SOURCE = Path(__file__).resolve().parents[2]  # the repository (this file: test/ros/)
 COLCON = Path(sys.executable).parent / 'colcon'
 PACKAGE_FILES = ('setup.py', 'setup.cfg', 'package.xml', 'README.md', 'resource',
                  'paramlearn_ros', 'config')
@@ -43,6 +45,7 @@ def workspace(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_build_generates_and_installs_the_interfaces(workspace, tmp_path):
     """The install tree's paramlearn_interfaces is importable and its types load into rcl."""
     install = workspace / 'install' / INTERFACES
@@ -85,6 +88,7 @@ def test_build_installs_the_configuration_and_the_ament_index(workspace):
     assert (share / 'paramlearn_ros' / 'config' / 'urdf' / 'planar4.urdf').is_file()
 
 
+@pytest.mark.slow
 def test_installed_executable_runs_the_installed_package(workspace, tmp_path):
     """``knowledge_store`` from the install tree starts, and refuses a foreign file."""
     install = workspace / 'install' / 'paramlearn_ros'

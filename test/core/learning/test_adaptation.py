@@ -103,6 +103,7 @@ def test_the_sensitivity_refuses_effects_it_does_not_model(mild):
                                 nominal)
 
 
+@pytest.mark.slow
 def test_ours_learns_a_lagging_robot_on_its_identified_lag(mild):
     """With a 10 ms actuator lag the identified plant is used (its lag identified and
     simulated): no fallback to the nominal model, two trials."""
@@ -117,6 +118,7 @@ def test_ours_learns_a_lagging_robot_on_its_identified_lag(mild):
     assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
 
 
+@pytest.mark.slow
 def test_learn_adaptive_beats_plain_learning_under_mild(mild):
     problem, criterion, settings, plant, nominal = mild
     result = learn_adaptive(problem, criterion, SimulatedTrials(problem, settings, plant),
@@ -136,6 +138,7 @@ def test_learn_adaptive_beats_plain_learning_under_mild(mild):
     assert plain.cost > 1.02 * cost  # plain learning does not find the optimum
 
 
+@pytest.mark.slow
 def test_memory_carries_the_robot_to_new_and_revisited_goals(mild):
     problem, criterion, settings, plant, _ = mild
     memory = RobotMemory(settings)
@@ -165,6 +168,7 @@ def test_offsets_interpolate_an_affine_field_exactly():
     assert np.allclose(interpolate_offset(points, offsets, points[2]), offsets[2])
 
 
+@pytest.mark.slow
 def test_a_learned_goals_offset_is_that_of_the_current_predictor(mild):
     """The aim offset at a learned goal is where the predictor now expects its theta's tip
     less where the robot took it: the nominal model's before identification, the
@@ -197,6 +201,7 @@ class Glitch:
         return measured
 
 
+@pytest.mark.slow
 def test_a_step_that_made_it_worse_falls_back_to_plain_learning(mild):
     problem, criterion, settings, _, _ = mild
     robot = settings.controller  # the true robot is the model: trial 2 would converge
@@ -260,6 +265,7 @@ def KinematicError(problem, settings, sigma, seed=4):
                        sigma, 1.02, seed)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('sigma, bound', [(0.0, 1e-4), (1e-4, 3e-4)])
 def test_ours_converges_with_coulomb_link_scale_and_noise(mild, sigma, bound):
     problem, criterion, settings, _, _ = mild
@@ -304,6 +310,7 @@ def test_rms_error_is_the_mean_square_error_given_the_measurements():
         rms_error([5e-5, 0.0], sigma, k), rel=0.03)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('sigma, least', [(1e-5, 1), (1e-4, 3)])
 def test_ours_stops_only_when_the_measurements_show_the_tolerance(mild, sigma, least):
     """The robot is its model, so trial 1 lands on the goal; with sensor sigma equal to the
@@ -338,6 +345,7 @@ def test_noisy_trials_are_averaged_through_the_secant_model():
     assert np.allclose(estimate, c + B @ aim, rtol=0, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_a_cycling_plan_on_coulomb_friction_is_back_tracked(mild):
     """On Coulomb friction, full Newton steps of the closed-loop plan cycle 1.2 cm from the
     goal (1.5, 1.2); back-tracked, the plan is within 1e-4 m of it."""
@@ -373,6 +381,7 @@ def test_path_excursion_against_direct_maximum(mild):
                       np.max(shifted) - problem.robot.upper[3])
 
 
+@pytest.mark.slow
 def test_scenario_report_rows(scenarios):
     setup = paper_setup()
     settings = ControllerSettings(setup.robot)
@@ -387,6 +396,7 @@ def test_scenario_report_rows(scenarios):
     assert row['nominal_cost'] < row['cost']
 
 
+@pytest.mark.slow
 def test_new_goals_on_coulomb_friction_reuse_the_identified_robot(mild):
     """Goals learned in turn on a robot with Coulomb friction: each new one starts from the
     identified plant and the theta of its nearest learned goal, and the plant is kept
@@ -409,6 +419,7 @@ def test_new_goals_on_coulomb_friction_reuse_the_identified_robot(mild):
     assert np.array_equal(memory.nearest_theta((1.45, 1.25)), memory.learned[1].theta)
 
 
+@pytest.mark.slow
 def test_a_replayed_theta_identifies_the_plant_only_when_its_first_trial_misses(mild):
     """A revisit converging on its replayed theta runs no identification before or after
     its trial; one that misses learns exactly as with the plant identified first."""
@@ -446,6 +457,7 @@ def test_a_replayed_theta_identifies_the_plant_only_when_its_first_trial_misses(
         np.testing.assert_array_equal(entry.theta, reference_entry.theta)
 
 
+@pytest.mark.slow
 def test_a_warm_start_with_random_seeds_finds_the_cold_optimum_on_a_robot_unlike_its_model(
         scenarios):
     """A neighbour's theta learned on ``severe`` seeds, on the model, a worse local optimum
@@ -474,6 +486,7 @@ def test_a_warm_start_with_random_seeds_finds_the_cold_optimum_on_a_robot_unlike
     assert warm.cost == pytest.approx(cold.cost, rel=1e-3)
 
 
+@pytest.mark.slow
 def test_a_robot_with_rotor_inertia_is_learned_in_two_trials(mild):
     """The drives' armature is identified with the links: on a plant that has it (beside
     mild's masses, payload and friction), trial 2 reaches the goal."""
@@ -488,6 +501,7 @@ def test_a_robot_with_rotor_inertia_is_learned_in_two_trials(mild):
     assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
 
 
+@pytest.mark.slow
 def test_the_local_plan_reaches_the_aim_on_the_plant_with_the_least_change(mild):
     """_local_plan: Gauss-Newton steps on the identified closed loop end where it predicts
     the aim, nearer the trial's theta than the J_c re-plan for the same aim in the metric of
@@ -511,6 +525,7 @@ def test_the_local_plan_reaches_the_aim_on_the_plant_with_the_least_change(mild)
     assert local_change @ weight @ local_change < planned_change @ weight @ planned_change
 
 
+@pytest.mark.slow
 def test_a_failing_local_plan_leaves_the_re_plan(mild, monkeypatch):
     """A numerical failure of the local plan is a reason, and the J_c re-plan still runs."""
     problem, criterion, settings, plant, _ = mild
@@ -535,6 +550,7 @@ def _lagging_memory(setup, settings, goals):
     return memory, true_robot
 
 
+@pytest.mark.slow
 def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path, monkeypatch):
     """save then load: the identified plant (lag included, identified from all the data),
     the learned goals and their aim offsets come back, and a new goal is learned exactly as
@@ -576,6 +592,7 @@ def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path, monke
     assert [p.name for p in path.parent.iterdir()] == ['memory.npz']
 
 
+@pytest.mark.slow
 def test_a_memory_of_another_controller_or_a_damaged_file_is_refused(tmp_path):
     setup = paper_setup()
     settings = ControllerSettings(setup.robot)

@@ -310,6 +310,7 @@ def fine_step_reference(plant, q0, qd0, torques, h, substeps):
     return np.array([p[0] for p in path]), np.array([p[1] for p in path])
 
 
+@pytest.mark.slow
 def test_coulomb_plant_agrees_with_a_fine_step_reference():
     plant = paper_setup().robot.perturbed(1.1, 0.2, 0.05, [0.5, 1.0, 0.2, 2.0])
     problem, result = paper_trial(plant)

@@ -116,6 +116,7 @@ def test_secant_correction_passes_through_the_measurements():
     np.testing.assert_allclose(second(theta_a), q_a, atol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('index', range(len(TABLE2_GOALS)))
 def test_ours_reaches_the_reference_optimum_in_one_trial(cold_results, index):
     result, executions = cold_results[index]

@@ -11,6 +11,8 @@ from paramlearn_ros.core.sim.simulation import VELOCITY_FILTER
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from ros_fixtures import domain_id, ros_environment
 
+pytestmark = pytest.mark.ros
+
 OFFSET = 6  # shared with test_ros_truth (modules run one after the other)
 
 

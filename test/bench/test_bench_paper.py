@@ -13,6 +13,8 @@ import pytest
 from paramlearn_ros.bench import paper as bench_paper, plots
 from paramlearn_ros.core.config import build_setup, node_parameters
 
+pytestmark = pytest.mark.bench
+
 REQUIRED_KEYS = ('goal', 'method', 'trials_feasible', 'trials_optimize', 'trials_total',
                  'model_iterations', 'compute_s', 'cost', 'endpoint_error', 'theta', 't',
                  'qdd', 'structure', 'T', 'q0', 'joint_names', 'paper_cost', 'reference_cost')
@@ -50,6 +52,7 @@ def _trapezoid_cumulative(t, y):
     return np.vstack([np.zeros((1, y.shape[1])), np.cumsum(steps, axis=0)])
 
 
+@pytest.mark.slow
 def test_every_goal_and_method_with_the_required_keys(report):
     pairs = {(tuple(t['goal']), t['method']) for t in report['tasks']}
     assert pairs == set(itertools.product(bench_paper.TABLE2_GOALS, bench_paper.METHODS))

@@ -142,6 +142,8 @@ def test_local_method_checks_its_arguments():
 
 
 # ------------------------------------------------------------ the bench
+@pytest.mark.slow
+@pytest.mark.bench
 def test_bench_compare_quick_writes_every_section(tmp_path):
     report_path, plots = tmp_path / 'compare.json', tmp_path / 'plots'
     assert main(['bench', 'compare', '--quick', '--json', str(report_path),

@@ -534,6 +534,7 @@ def assert_like_the_reference(store, reference, rng):
             np.testing.assert_allclose(answer.theta, theta, rtol=1e-12, atol=1e-13)
 
 
+@pytest.mark.slow
 def test_revisits_replace_their_task_like_the_naive_reference(tmp_path, monkeypatch):
     """Tasks in and outside the grids, revisited one by one and in batches (a goal twice in
     one batch, a goal given as -0.0 and 0.0): the store holds the latest task of each goal

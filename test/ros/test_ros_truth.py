@@ -21,6 +21,8 @@ from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from paramlearn_ros.core.sim.true_robot import TrueRobot
 from ros_fixtures import ByStamp, domain_id, ros_environment, wait_for
 
+pytestmark = pytest.mark.ros
+
 OFFSET = 6  # this module's ROS domain offset
 TIMEOUT = 10.0
 SCENARIO = {'coulomb_friction': [0.5, 0.4, 0.3, 0.2], 'link_scale': 1.02,

@@ -14,6 +14,8 @@ from core_fixtures import paper_setup, planar_fk
 from paramlearn_ros.bench import ros as bench_ros
 from ros_fixtures import ros_environment
 
+pytestmark = [pytest.mark.bench, pytest.mark.ros]
+
 STORE_SIZE = 300
 
 
@@ -53,6 +55,7 @@ def report(tmp_path_factory):
     return json.loads((directory / 'ros.json').read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('part, scenario',
                          [('round_trip', 'model'), ('round_trip_mujoco', 'mujoco')])
 def test_round_trip_report_is_consistent(report, part, scenario):
@@ -90,6 +93,7 @@ def test_targets_name_what_was_measured(report):
                                 else check['measured'] <= check['target'])
 
 
+@pytest.mark.slow
 def test_cli_part_times_each_command_against_its_targets(tmp_path):
     parser = argparse.ArgumentParser()
     bench_ros.add_arguments(parser)
@@ -108,6 +112,7 @@ def test_cli_part_times_each_command_against_its_targets(tmp_path):
     assert check['measured'] == report['cli']['query']['max_s'] and check['target'] == 1.0
 
 
+@pytest.mark.slow
 def test_load_part_reports_one_final_status_per_goal_and_every_query(tmp_path):
     parser = argparse.ArgumentParser()
     bench_ros.add_arguments(parser)
@@ -130,6 +135,7 @@ def test_load_part_reports_one_final_status_per_goal_and_every_query(tmp_path):
     assert targets['load_query_p99_ms']['measured'] == load['queries']['p99_ms']
 
 
+@pytest.mark.slow
 def test_store_sizes_run_the_query_part_at_each_size_and_plot_them(tmp_path):
     parser = argparse.ArgumentParser()
     bench_ros.add_arguments(parser)

@@ -279,6 +279,7 @@ def test_settings_are_checked():
 
 
 # ------------------------------------------------------------ exact records
+@pytest.mark.slow
 @pytest.mark.parametrize('record_every', [1, 10])
 def test_exact_records_of_planar4_recover_the_plant(planar, record_every):
     plant = planar.robot.perturbed(**MILD, coulomb_friction=[0.5, 1.0, 0.2, 2.0])
@@ -331,6 +332,7 @@ def test_a_sharper_dry_friction_is_identified_with_its_smoothing(planar):
     assert np.max(torque_error(model, plant, held_out)) < 1e-6
 
 
+@pytest.mark.slow
 def test_exact_records_of_panda_recover_the_plant(panda):
     # Coulomb friction on the wrist too (the plant's implicit step does not chatter), but not
     # on joint 7: it hardly moves in this task (|qd| < COULOMB_VELOCITY nearly throughout),
@@ -347,6 +349,7 @@ def test_exact_records_of_panda_recover_the_plant(panda):
     assert np.max(torque_error(identification.model(), plant, held_out)) < 1e-5
 
 
+@pytest.mark.slow
 def test_a_soft_stick_is_identified_with_its_lead(planar):
     """A plant whose Coulomb friction acts 10 ms ahead of the step (a soft stick), sharp
     (1e-4 rad/s): a law with that lead and velocity fits, the identified plant has them and
@@ -370,6 +373,7 @@ def test_a_soft_stick_is_identified_with_its_lead(planar):
                           - truth) > 1e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('frictionloss', [0.1, 0.3])
 def test_mujocos_friction_loss_is_a_soft_stick(planar, frictionloss):
     """MuJoCo's friction loss (a soft constraint: a sticking joint's velocity removed with a
@@ -393,6 +397,7 @@ def test_mujocos_friction_loss_is_a_soft_stick(planar, frictionloss):
     assert errors[0] < 1e-5 and errors[1] > 3e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('scenario', [{}, {'damping': 0.05, 'armature': 0.01}])
 def test_a_continuous_arm_is_identified_at_the_steps_midpoint_and_predicted_by_rk4(
         planar, scenario):
@@ -410,6 +415,7 @@ def test_a_continuous_arm_is_identified_at_the_steps_midpoint_and_predicted_by_r
     assert predicted < 1e-5 and euler > 1e-3 and nominal > 1e-3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('record_every', [1, 10])
 def test_a_torque_lag_is_identified_and_predicted(planar, record_every):
     """A first-order actuator lag: the command leads the applied torque by its rate times
@@ -431,6 +437,7 @@ def test_a_torque_lag_is_identified_and_predicted(planar, record_every):
 
 
 # ------------------------------------------------------------ noisy records
+@pytest.mark.slow
 @pytest.mark.parametrize('scenario', [
     dict(MILD, **NOISE), dict(MILD, coulomb_friction=0.5, **NOISE)])
 def test_noisy_planar4_identification_is_physical_and_predicts_better(planar, scenario):
@@ -447,6 +454,7 @@ def test_noisy_planar4_identification_is_physical_and_predicts_better(planar, sc
         assert np.allclose(estimate.coulomb, 0.5, atol=0.15)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('noise, signals', [
     ({'torque_noise': 0.001}, 'raw'), ({'encoder_noise': 1e-8}, 'filtered')])
 def test_the_signals_are_filtered_only_when_the_encoder_is_noisy(planar, noise, signals):
@@ -457,6 +465,7 @@ def test_the_signals_are_filtered_only_when_the_encoder_is_noisy(planar, noise, 
     assert identification.estimate().signals == signals
 
 
+@pytest.mark.slow
 def test_noisy_panda_identification_is_physical_and_predicts_better(panda):
     true_robot = TrueRobot.from_scenario(panda.robot, dict(MILD, **NOISE))
     identification, trials = identified(panda, true_robot)
@@ -469,6 +478,7 @@ def test_noisy_panda_identification_is_physical_and_predicts_better(panda):
 
 
 # ------------------------------------------------------------ validation
+@pytest.mark.slow
 def test_validation_rejects_what_the_data_does_not_support(planar):
     """Records of a heavy robot identify a heavy plant: the trials of a robot that is the
     nominal one refute it, and the plant is not used; the heavy robot's trials accept it."""
@@ -502,6 +512,7 @@ def test_numerical_failure_gives_the_nominal_model_with_a_reason(planar):
     assert check.plant is None and check.reason == estimate.reason
 
 
+@pytest.mark.bench
 def test_bench_rows_measure_identified_against_nominal(capsys):
     main(['--only', 'lag_10ms'])  # a lag: identified with the plant, and used
     printed = capsys.readouterr().out.splitlines()

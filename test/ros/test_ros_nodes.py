@@ -43,6 +43,8 @@ from paramlearn_ros.core.sim.simulation import reference_from_theta
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from ros_fixtures import ByStamp, SimulatorStatus, domain_id, ros_environment, wait_for
 
+pytestmark = pytest.mark.ros
+
 TIMEOUT = 10.0
 RECORD_PERIOD = 0.002  # [s] trial_record sampling asked of the simulator
 
@@ -246,6 +248,7 @@ def test_malformed_query_is_refused_with_a_reason(ros, goal, frame, reason):
     assert not answer.success and not answer.known and reason in answer.reason
 
 
+@pytest.mark.slow
 def test_a_burst_of_malformed_queries_gets_a_refusal_each(ros):
     """300 NaN queries at once: every call is answered, each refused with the reason."""
     probe = ros['probe']
@@ -367,6 +370,7 @@ def test_learner_learns_a_goal_with_the_store_and_simulator_in_process(ros):
         assert len(trials) == status['trials']
 
 
+@pytest.mark.slow
 def test_the_learners_robot_memory_is_kept_across_a_restart(ros, tmp_path):
     """With robot_memory_file, what 'ours' learned is saved after the goal and loaded by the
     next learner; a learner with other gains refuses that file at start-up."""
@@ -546,6 +550,7 @@ def test_cancel_ends_the_goal_after_the_trial_in_flight(ros):
     assert probe.final(answer.result.goal_id)['state'] == 'canceled'
 
 
+@pytest.mark.slow
 def test_rejected_goals_get_a_reason(ros):
     """Off-axis coordinates (action and topic), a zero stamp and a duplicate id."""
     probe = ros['probe']
@@ -576,6 +581,7 @@ def test_rejected_goals_get_a_reason(ros):
     assert duplicate['reason'] == f'duplicate goal id {stamp_id(stamp)}'
 
 
+@pytest.mark.slow
 def test_a_burst_beyond_the_queue_gets_one_final_status_per_goal(ros):
     """200 goals at once on the topic, a queue of 2: each gets exactly one final status,
     the surplus 'rejected' because the queue is full, the rest learned (stored goals)."""

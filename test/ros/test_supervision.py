@@ -26,6 +26,8 @@ from paramlearn_ros.core.config import config_path
 from paramlearn_ros.nodes.supervision import Backoff
 from ros_fixtures import ByStamp, ros_environment, wait_for
 
+pytestmark = pytest.mark.ros
+
 OFFSET = 3  # shared with test_ros_trust (modules run one after the other)
 TRIAL_TIMEOUT = 2.0  # [s] of the learner here
 STOP_S = 5.0  # nodes stop within this after a signal [s]
@@ -111,6 +113,7 @@ def up(domain, config, tmp_path):
         running.stop()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('number', [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
 def test_a_stop_signal_to_up_stops_every_node_within_5_s(up, number):
     nodes = list(up.pids.values())
@@ -159,6 +162,7 @@ def _endpoints(client, node):
             if e.node_name == node}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('node, reason', [('simulator', 'simulator did not answer'),
                                           ('learner', 'learner exited')])
 def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, node, reason):

@@ -192,6 +192,7 @@ def test_spatial_limit_at_the_goal_side_is_kept():
     assert result.cost > unlimited.cost
 
 
+@pytest.mark.slow
 def test_no_trial_is_sent_when_every_plan_leaves_the_limits():
     setup = paper_setup()
     robot = tightened(setup.robot, 0, upper=setup.q0[0])  # on the limit, moving outwards

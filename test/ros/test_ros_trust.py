@@ -33,6 +33,8 @@ from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from paramlearn_ros.nodes.trial_auth import KEY_VARIABLE, new_key
 from ros_fixtures import domain_id, ros_environment, wait_for
 
+pytestmark = pytest.mark.ros
+
 TIMEOUT = 10.0
 GOAL_TIMEOUT = 60.0
 TOLERANCE = 1e-4  # the learner's endpoint_tolerance [m]
@@ -135,6 +137,7 @@ def _learn(ros, namespace, goal):
     return watcher.goal(goal, ros['clock'].now().to_msg())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('kinds', [
     ('endpoint', 'trial_state', 'trial_record', 'simulator/status'),
     ('endpoint', 'trial_state', 'trial_record'),

@@ -12,9 +12,12 @@ from paramlearn_ros.core.config import build_setup, node_parameters
 
 from ros_fixtures import SimulatorStatus, ros_environment
 
+pytestmark = pytest.mark.ros
+
 GOAL_OFFSETS = {'panda.yaml': (0.1, 0.2, -0.1), 'ur5.yaml': (-0.1, -0.25, 0.1)}  # [m]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('config', sorted(GOAL_OFFSETS))
 def test_spatial_goal_converges_inside_the_limits(config, tmp_path):
     setup = build_setup(node_parameters(config, 'learner'))
@@ -37,6 +40,7 @@ def test_spatial_goal_converges_inside_the_limits(config, tmp_path):
     assert np.linalg.norm(problem.endpoint(np.array(status['theta'])) - goal) < 1e-3
 
 
+@pytest.mark.slow
 def test_paper_method_over_ros_reproduces_the_offline_learning_curve(tmp_path):
     """method: paper (gradient feasibility, gradient projection) from theta0 at the paper's
     tolerance: the trials, cost and steps of the same algorithm run offline."""
