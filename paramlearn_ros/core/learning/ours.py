@@ -27,7 +27,7 @@ Pure numpy, scipy and Pinocchio: no ROS here.
 
 import numpy as np
 
-from .planning import LinearEndpoint, _plan, plan_seeds
+from .planning import PATH_SAMPLES, LinearEndpoint, _plan, plan_seeds
 from .results import TrialBudgetExceeded, _Session, estimated_error, rms_error
 from .plain import continue_plain, plain_step
 from .closed_loop import NUMERICAL_ERRORS, closed_loop_sensitivity, plan_closed_loop
@@ -169,7 +169,7 @@ def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=No
     """Gauss-Newton steps from ``theta`` on the identified closed loop, of least norm in the
     metric of ``criterion``'s local quadratic model at ``theta`` (the step that changes the
     feedforward's J_c least, to second order), until it predicts the endpoint ``aim`` [m]
-    to 0.01 ``tolerance`` (``linearised``: the closed_loop_sensitivity at ``theta`` if
+    to AIM_FRACTION ``tolerance`` (``linearised``: the closed_loop_sensitivity at ``theta`` if
     known): (theta, iterations), theta None when they do not get there. The path changes
     least, and with it the residual the aim has removed (a J_c re-plan takes another path,
     whose residual the trials have not measured)."""
@@ -179,7 +179,7 @@ def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=No
         run, gain = (linearised if iteration == 1 and linearised is not None
                      else closed_loop_sensitivity(problem, settings, plant, theta))
         miss = problem.robot.fk(run.q_final) - aim
-        if np.linalg.norm(miss) < 0.01 * tolerance:
+        if np.linalg.norm(miss) < AIM_FRACTION * tolerance:
             return theta, iteration
         H = problem.robot.jacobian(run.q_final) @ gain
         theta = theta - metric @ H.T @ np.linalg.lstsq(H @ metric @ H.T, miss, rcond=1e-12)[0]
@@ -196,11 +196,11 @@ def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, acce
     aimed = problem.with_goal(aim)
     if memory.plant is None:
         planned, iterations, reason = _plan(aimed, criterion, LinearEndpoint.nominal(problem),
-                                            seeds, 41)
+                                            seeds, PATH_SAMPLES)
     else:
         planned, iterations, reason = plan_closed_loop(
             aimed, criterion, memory.settings, memory.plant, theta, seeds,
-            endpoint_tolerance=0.01 * tolerance, accept_error=accept_error,
+            endpoint_tolerance=AIM_FRACTION * tolerance, accept_error=accept_error,
             linearised=linearised)
     if 'not reachable' in reason:
         reason = (f'the aim point {np.round(aim, 6).tolist()} is out of the reach of the '
@@ -252,7 +252,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     else:
         memory.refresh()
         theta, iterations, reason = _plan(problem, criterion, LinearEndpoint.nominal(problem),
-                                          seeds, 41)  # eqn (18)
+                                          seeds, PATH_SAMPLES)  # eqn (18)
         session.result.model_iterations += iterations
         if theta is None:
             return session.finish(False, reason)
@@ -317,7 +317,7 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
     identified plant the plan iterates from the theta learned for the nearest goal first
     (it reaches that goal on the robot: near the new one, the linearisation holds where the
     nominal optimum's, far from it on a robot with stiction, may not), then from ``theta``.
-    Where no plan reaches the aim (to 0.01 ``tolerance``: a steep friction law can make the
+    Where no plan reaches the aim (to AIM_FRACTION ``tolerance``: a steep friction law can make the
     J_c iterates cycle at millimetres), the one predicted nearest to it is moved onto it by
     the local plan on the identified closed loop (:func:`_local_plan`: the least change of a
     near-optimal plan); failing that it is taken if it is predicted nearer the aim than
@@ -344,7 +344,7 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
         except NUMERICAL_ERRORS as failure:
             reason = str(failure)
             continue
-        if error < 0.01 * tolerance:
+        if error < AIM_FRACTION * tolerance:
             return planned
         if closest is None or error < closest[0]:
             closest = (error, planned)
@@ -364,7 +364,16 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
 
 
 ADOPT_ABOVE = 30.0  # a goal's trials re-identify its predictor while error > this x tolerance
-LOCAL_COST_MARGIN = 0.005  # a local plan is taken over a J_c re-plan within this cost
+# The local plan (the least change of the path, so of the residual the aim has removed) is
+# taken over a J_c re-plan at the same aim unless that re-plan is cheaper by more than this
+# fraction: 0.5 %, below the J_c gaps to the true optimum that bench robust reports for the
+# goals ours learns (up to about 1 %), so a re-plan is not worth the trial that its new
+# path's unmeasured residual costs for less.
+LOCAL_COST_MARGIN = 0.005
+# A plan meets its aim on the predictor to this fraction of the endpoint tolerance: the
+# planner's own miss then adds at most 1 % to what the trials have to correct (the
+# measured residual is judged against the whole tolerance).
+AIM_FRACTION = 0.01
 STALL_RATIO = 0.5  # learning stalls when two trials reduce the error by less than this
 
 

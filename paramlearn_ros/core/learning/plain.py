@@ -3,7 +3,7 @@
 
 from .results import TrialBudgetExceeded, _Session, estimated_error
 from .paper import _feasible_step
-from .planning import LinearEndpoint, _plan, plan_seeds
+from .planning import PATH_SAMPLES, LinearEndpoint, _plan, plan_seeds
 
 
 def plain_step(problem, theta, measured):
@@ -26,7 +26,7 @@ def learn_plain(problem, criterion, execute, theta_start=None, knowledge=(), ran
     session = session or _Session(problem, criterion, execute, max_trials, on_trial)
     seeds = plan_seeds(problem, theta_start, knowledge, random_starts, seed)
     theta, iterations, reason = _plan(problem, criterion, LinearEndpoint.nominal(problem),
-                                      seeds, 41)
+                                      seeds, PATH_SAMPLES)
     session.result.model_iterations += iterations
     if theta is None:
         return session.finish(False, reason)

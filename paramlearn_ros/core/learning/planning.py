@@ -110,6 +110,12 @@ def random_final_joints(problem, count, seed=0, spread=np.pi):
 # PLAN_ENDPOINT_TOLERANCE [m].
 PATH_MARGIN = 1e-4
 PLAN_ENDPOINT_TOLERANCE = 1e-8
+# The grid over [0, T] (and at least 8 points per basis function) on which the sign changes
+# of each joint's acceleration are bracketed before the path's extrema are found exactly
+# (:func:`_path_extrema`): 40 intervals, 25 ms of a 1 s trial, more than the zeros an
+# acceleration of the structures here has (a degree-2 polynomial 2; a size-k Fourier or
+# block-pulse basis about 2k, which the 8-per-function floor covers).
+PATH_SAMPLES = 41
 _BISECTIONS = 48
 _EXCHANGE_ROUNDS = 10
 
@@ -302,7 +308,7 @@ def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4):
     return best, iterations, ''
 
 
-def plan_optimal(problem, criterion, endpoint_map, seeds, path_samples=41):
+def plan_optimal(problem, criterion, endpoint_map, seeds, path_samples=PATH_SAMPLES):
     """The model optimum for ``endpoint_map``: (theta, model iterations) or (None, its).
 
     Multi-start SQP on the reduced problem from the final joints of every seed; its
@@ -331,7 +337,7 @@ def plan_seeds(problem, theta_start=None, knowledge=(), random_starts=0, seed=0)
 
 def learn_optimal(problem, criterion, execute, theta_start=None, knowledge=(),
                   random_starts=32, tolerance=1e-4, max_trials=20, on_trial=None, seed=0,
-                  path_samples=41):
+                  path_samples=PATH_SAMPLES):
     """Ours: plan the global optimum on the model, execute, correct from measurements.
 
     ``theta_start`` and ``knowledge`` (thetas of learned neighbours) seed the search; with
