@@ -28,6 +28,8 @@ from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.node import Node
 
 from ..core.knowledge.idw import EXACT_HIT
+from ..core.knowledge.outbox import (ACKNOWLEDGED, LATE, REFUSED, STORAGE_UNAVAILABLE,
+                                     UNANSWERED, Outbox, OutboxSender)
 from ..core.learning.cold_start import feedback_theta
 from ..core.learning.memory import RobotMemory
 from ..core.learning.methods import inside_limits, run_method
@@ -90,6 +92,8 @@ class LearnerNode(Node):
             self, LearnGoal, 'learn_goal', execute_callback=self._action_result,
             goal_callback=self._on_action_request, cancel_callback=self._on_action_cancel,
             handle_accepted_callback=self.on_action_goal)
+        self.outbox = None if not self.config.outbox_file else OutboxSender(
+            Outbox(self.config.outbox_file), self._send_task, self._on_sent).start()
         self._worker = threading.Thread(target=self._work, name='learner', daemon=True)
         self._running = True
         self._worker.start()
@@ -359,23 +363,55 @@ class LearnerNode(Node):
         """Store the learned task by the StoreTask service; True once it is committed.
 
         The request's deadline is ``query_timeout`` from now: a store that takes it later
-        (paused, overloaded) refuses it, so False here means the task is not stored."""
+        (paused, overloaded) refuses it, so False here means the task is not stored. With
+        an outbox the task is queued durably first; unanswered (or refused as late or for
+        want of storage) it stays queued and this says 'pending': the outbox's sender
+        sends it again and publishes the goal's status with the final ``stored``."""
         s = self.setup
-        request = StoreTask.Request(
+        fields = dict(
             knowledge_key=s.knowledge_key, theta_names=self._labels,
             theta=[float(v) for v in result.theta], goal=[float(v) for v in goal],
             q0=[float(v) for v in s.q0], qd0=[float(v) for v in s.qd0],
             final_time=float(s.structure.T), cost=float(result.cost),
             trials=int(result.trials), compute_s=float(result.compute_s))
+        if self.outbox is None:
+            return self._send_task({'request': fields})[0] == ACKNOWLEDGED
+        item = self._current
+        entry = {'request': fields, 'goal_id': item.goal_id, 'status': {
+            'trials': int(result.trials), 'endpoint_error': float(result.endpoint_error),
+            'cost': float(result.cost), 'theta': [float(v) for v in result.theta]}}
+        entry_id = self.outbox.outbox.put(entry, delay=self.config.query_timeout + 1.0)
+        outcome, detail = self._send_task(entry)
+        if outcome == UNANSWERED:
+            self.outbox.outbox.failed(entry_id, detail)
+            return 'pending'
+        self.outbox.outbox.done(entry_id)
+        return outcome == ACKNOWLEDGED
+
+    def _send_task(self, entry):
+        """One StoreTask call of ``entry['request']`` (fields): (ACKNOWLEDGED, task id),
+        (REFUSED, reason) or (UNANSWERED, why)."""
+        request = StoreTask.Request(**entry['request'])
         deadline = time.time_ns() + int(self.config.query_timeout * 1e9)
         request.deadline = Time(sec=deadline // 1_000_000_000, nanosec=deadline % 1_000_000_000)
         answer = self._call(self.store_client, request, self.config.query_timeout + STORE_GRACE_S,
                             'the learned task is not stored')
         if answer is None:
-            return False
-        if not answer.stored:
-            self.get_logger().warning(f'the store refused the learned task: {answer.reason}')
-        return bool(answer.stored)
+            return UNANSWERED, 'the store did not answer'
+        if answer.stored:
+            return ACKNOWLEDGED, int(answer.task_id)
+        self.get_logger().warning(f'the store refused the learned task: {answer.reason}')
+        if answer.reason.startswith((STORAGE_UNAVAILABLE, LATE)):
+            return UNANSWERED, answer.reason
+        return REFUSED, answer.reason
+
+    def _on_sent(self, entry, outcome, detail):
+        """The outbox's sender delivered a queued task: the goal's status again, with the
+        final ``stored``."""
+        self.get_logger().info(f'queued learned task of goal {entry["goal_id"]}: {outcome} '
+                               f'({detail}); {self.outbox.outbox.pending()} still queued')
+        self._status(entry['goal_id'], entry['request']['goal'], 'converged',
+                     stored=outcome == ACKNOWLEDGED, **entry['status'])
 
     def _final(self, item, state, **values):
         """The one final status of a goal; an action goal also gets its result."""
@@ -391,7 +427,7 @@ class LearnerNode(Node):
         result.theta_names = self._labels if len(result.theta) == len(self._labels) else []
         result.cost, result.endpoint_error = fields['cost'], fields['endpoint_error']
         result.knowledge = [int(i) for i in fields.get('knowledge', [])]
-        result.stored = bool(fields.get('stored', False))
+        result.stored = fields.get('stored', False) is True
         if item.handle is not None and self.executor is not None:  # None: shutting down
             item.handle.execute(self._action_result)  # the executor then answers the client
 
@@ -414,6 +450,8 @@ class LearnerNode(Node):
         """Stop the worker first: waits end at once, the goal in hand ends ``failed``."""
         self._running = False
         self._stopping.set()
+        if self.outbox is not None:
+            self.outbox.stop()
         self.channel.close()
         if self._worker.is_alive():  # a plan in progress is not interrupted: bounded wait
             self._worker.join(timeout=SHUTDOWN_JOIN_S)
