@@ -18,6 +18,7 @@ from std_srvs.srv import Trigger
 
 from ..core.knowledge.idw import WEIGHTINGS
 from ..core.knowledge.tasks import KnowledgeError, LearnedTask, TaskChecks, check_task
+from ..core.knowledge.outbox import LATE, STORAGE_UNAVAILABLE
 from ..core.knowledge.postgres import open_store, shown_url
 from .ros_common import (declare, declare_task_setup, goal_coordinates, run_node,
                          theta_from_named, theta_labels)
@@ -108,11 +109,13 @@ class KnowledgeStoreNode(Node):
         try:
             deadline = request.deadline.sec + 1e-9 * request.deadline.nanosec
             if deadline and time.time() > deadline:
-                raise ValueError('the request arrived after its deadline; not stored')
+                raise ValueError(f'{LATE}; not stored')
             response.task_id = self._keep(self._learned_task(request))
         except (ValueError, OverflowError, KnowledgeError) as error:
             self.get_logger().error(f'learned task refused: {error}')
-            response.reason = str(error)
+            # the database failing is not the task's fault: a learner's outbox sends it again
+            unavailable = STORAGE_UNAVAILABLE if isinstance(error, KnowledgeError) else ''
+            response.reason = f'{unavailable}{error}'
             return response
         response.stored = True
         self.get_logger().info(f'stored task {response.task_id} ({self._count()} tasks of '
