@@ -21,13 +21,18 @@ import time
 
 import numpy as np
 import pytest
+import rclpy
 from matplotlib.colors import rgb_to_hsv
 from geometry_msgs.msg import PointStamped
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
 from core_fixtures import paper_setup, planar_fk
 from paramlearn_ros.cli.client import LearnerClient
+from paramlearn_ros.nodes.view_node import ViewNode
 from paramlearn_ros.nodes.markers import COLORS, MARKERS_QOS
 from paramlearn_ros.nodes.ros_common import TRIAL_REPLY_QOS
 from paramlearn_ros.view.scene import (CURVE_COLORS, FOV, ROBOT_RGB, initial_camera,
@@ -258,3 +263,38 @@ def test_view_draws_robot_goal_and_learning_curve(learned):
         colour = np.array(_css_rgb(CURVE_COLORS[series]))
         mask = np.all(np.abs(panel - colour) <= 40, axis=-1)
         assert _blobs(mask) == result['trials'], f'{series}: one point per trial'
+
+
+def test_the_page_sends_a_goal_and_cancels_it(learned):
+    """The panel's Learn sends its goal on learn_goal; Cancel ends it ``canceled``; the
+    store's learned goals reach the page (knowledge_store/goals)."""
+    with ros_environment(OFFSET):
+        context = Context()
+        rclpy.init(context=context)
+        node = ViewNode(context=context,
+                        parameter_overrides=[Parameter('port', value=_free_port())])
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+
+        def spin_until(predicate, timeout):
+            deadline = time.monotonic() + timeout
+            while not predicate() and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+            return predicate()
+        try:
+            assert spin_until(node.action.server_is_ready, 20.0)
+            assert spin_until(lambda: len(node.scene.learned) >= 1, 20.0)  # the first goal
+            assert list(node.scene.learned)[0][:2] == pytest.approx(GOAL)
+            node.scene.goal_input.value = (1.5, 1.2, 0.0)
+            node.scene._send(node.scene.goal_input.value)  # what Learn does
+            assert spin_until(lambda: node._handle is not None, 20.0)
+            handle = node._handle
+            node._cancel()  # what Cancel does
+            result = handle.get_result_async()
+            assert spin_until(result.done, GOAL_TIMEOUT)
+            assert result.result().result.state == 'canceled'
+            assert result.result().result.trials <= 1  # at most the trial in flight ran
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
