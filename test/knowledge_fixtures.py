@@ -3,6 +3,8 @@
 fixture fails, it never skips) and a new empty database of each backend per test."""
 
 import itertools
+import sys
+from pathlib import Path
 
 import psycopg
 import pytest
@@ -10,6 +12,12 @@ import pytest
 from paramlearn_ros.bench.pgcluster import ThrowawayCluster
 
 BACKENDS = ('sqlite', 'postgresql')
+
+# The shared suite reuses the helpers of the SQLite store's own tests (test_knowledge.py),
+# wherever the test tree keeps that module.
+_HELPERS = next(Path(__file__).parent.rglob('test_knowledge.py')).parent
+if str(_HELPERS) not in sys.path:
+    sys.path.insert(0, str(_HELPERS))
 _databases = itertools.count()
 
 

@@ -16,10 +16,10 @@ import numpy as np
 import psycopg
 import pytest
 
+import knowledge_fixtures  # first: it puts test_knowledge on the path
 from test_knowledge import (GOALS, MONOMIAL3, NEW_GOAL, Q0, QD0, THETAS, NaiveStore,
                             assert_like_the_reference, make_task, naive_idw, random_class,
                             version1_file)
-import knowledge_fixtures
 from paramlearn_ros.bench.pgcluster import ThrowawayCluster
 from paramlearn_ros.core.knowledge import postgres
 from paramlearn_ros.core.knowledge import store as store_module
