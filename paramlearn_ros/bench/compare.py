@@ -437,7 +437,7 @@ def section_mismatch(options):
     """Learning a robot that differs from its model (:func:`.adaptation.scenario_report`):
     planar4's Table 2 goals and a Panda goal, under each scenario, against plain learning
     and the true-robot optimum. Trials record every 10 ms, as the simulator node does."""
-    from ..core.learning.closed_loop import ControllerSettings
+    from ..core.sim.closed_loop import ControllerSettings
     from ..core.evaluation.true_optima import scenario_report
     from ..core.sim.true_robot import load_scenarios
     scenarios = load_scenarios()

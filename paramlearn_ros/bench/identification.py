@@ -24,7 +24,8 @@ import time
 
 import numpy as np
 
-from ..core.learning.closed_loop import ControllerSettings, SimulatedTrials
+from ..core.sim.closed_loop import ControllerSettings
+from ..core.learning.closed_loop_planning import SimulatedTrials
 from ..core.identification.regression import Identification
 from ..core.learning.results import ModelExecutor
 from ..core.learning.planning import learn_optimal

@@ -1,7 +1,8 @@
 """``paramlearn bench robust``: learning on a robot unlike its model.
 
-Cases x goals x methods, offline (:class:`~.closed_loop.SimulatedTrials` runs the true robot
-of each case of ``config/scenarios.yaml``, recording every 10 ms as the simulator node):
+Cases x goals x methods, offline (:class:`~.closed_loop_planning.SimulatedTrials` runs the
+true robot of each case of ``config/scenarios.yaml``, recording every 10 ms as the simulator
+node):
 
 - robots: planar4 with the five Table 2 goals, Panda with three goals around its start tip
   (``compare.SPATIAL_OFFSETS``; skipped when its description is not installed);
@@ -30,7 +31,8 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..core.learning.closed_loop import ControllerSettings, SimulatedTrials
+from ..core.sim.closed_loop import ControllerSettings
+from ..core.learning.closed_loop_planning import SimulatedTrials
 from ..core.learning.memory import RobotMemory
 from ..core.evaluation.true_optima import true_optimum
 from ..core.learning import methods

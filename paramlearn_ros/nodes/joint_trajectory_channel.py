@@ -30,7 +30,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from ..core.learning.closed_loop import ControllerSettings
+from ..core.sim.closed_loop import ControllerSettings
 from ..core.learning.results import TrialResult
 from ..core.sim.simulation import reference_from_theta
 from ..jtc.limits import check_joint_limits, check_workspace

@@ -17,7 +17,7 @@ from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from ..core.learning.closed_loop import ControllerSettings
+from ..core.sim.closed_loop import ControllerSettings
 from ..core.learning.results import TrialResult
 from ..core.sim.simulation import reference_from_theta
 from . import cdr

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from core_fixtures import paper_setup
-from paramlearn_ros.core.learning.closed_loop import ControllerSettings
+from paramlearn_ros.core.sim.closed_loop import ControllerSettings
 from paramlearn_ros.bench.robust import (NOISY_TOLERANCE, TOLERANCE, case_tolerance,
                                          format_summary, optimum_note, plot_trials, run_method,
                                          summarize)

@@ -13,8 +13,8 @@ from ..learning.planning import LinearEndpoint, learn_optimal, plan_optimal, ran
 from ..learning.results import ModelExecutor
 from ..learning.paper import find_feasible
 from ..sim.true_robot import TrueRobot
-from ..learning.closed_loop import (SimulatedTrials, _lagged_plant, closed_loop_sensitivity,
-                                    path_excursion)
+from ..learning.closed_loop_planning import SimulatedTrials
+from ..sim.closed_loop import _lagged_plant, closed_loop_sensitivity, path_excursion
 from ..learning.memory import RobotMemory
 from ..learning.ours import learn_adaptive
 

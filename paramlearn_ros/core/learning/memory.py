@@ -14,7 +14,7 @@ from .results import TrialResult
 from ..files import replace_atomically
 from ..identification.regression import Identification
 from ..sim.simulation import TrialRecord
-from .closed_loop import NUMERICAL_ERRORS
+from .closed_loop_planning import NUMERICAL_ERRORS
 
 
 MEMORY_FORMAT = 1  # RobotMemory.save's file format

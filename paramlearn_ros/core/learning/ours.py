@@ -16,7 +16,7 @@ inertial parameters, ``tau = Y(q, qd, qdd) pi + diag(qd) b`` (``b`` viscous fric
    linearised exactly (a tangent-linear pass along the simulation) and the reduced problem
    (:class:`~paramlearn_ros.core.learning.planning.ReducedProblem`) solved on it,
    repeatedly, until the plan is a fixed point (model iterations, no trials;
-   :mod:`.closed_loop`);
+   :mod:`~paramlearn_ros.core.sim.closed_loop`);
 4. the plan is executed unless its predicted path leaves the joint limits, and 2-4 repeat
    until the measured endpoint meets the goal.
 
@@ -30,7 +30,8 @@ import numpy as np
 from .planning import PATH_SAMPLES, LinearEndpoint, _plan, plan_seeds
 from .results import TrialBudgetExceeded, _Session, estimated_error, rms_error
 from .plain import continue_plain, plain_step
-from .closed_loop import NUMERICAL_ERRORS, closed_loop_sensitivity, plan_closed_loop
+from .closed_loop_planning import NUMERICAL_ERRORS, plan_closed_loop
+from ..sim.closed_loop import closed_loop_sensitivity
 from .memory import RobotMemory
 
 

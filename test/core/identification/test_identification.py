@@ -9,7 +9,8 @@ import pytest
 from scipy.signal import savgol_filter
 
 from core_fixtures import THETA0, numeric_jacobian, paper_setup, spatial_setup
-from paramlearn_ros.core.learning.closed_loop import ControllerSettings, SimulatedTrials
+from paramlearn_ros.core.sim.closed_loop import ControllerSettings
+from paramlearn_ros.core.learning.closed_loop_planning import SimulatedTrials
 from paramlearn_ros.bench.identification import main, report
 from paramlearn_ros.core.identification.signals import LAG_CANDIDATES, filtered_signals, lag_rates
 from paramlearn_ros.core.identification.regression import (SHARP_COULOMB_VELOCITY,

@@ -8,9 +8,9 @@ import pytest
 
 from core_fixtures import THETA0, paper_setup
 from paramlearn_ros.core.learning import memory as memory_module, ours
-from paramlearn_ros.core.learning.closed_loop import (ControllerSettings, SimulatedTrials,
-                                                      closed_loop_sensitivity, path_excursion,
-                                                      plan_closed_loop)
+from paramlearn_ros.core.sim.closed_loop import (ControllerSettings, closed_loop_sensitivity,
+                                                 path_excursion)
+from paramlearn_ros.core.learning.closed_loop_planning import SimulatedTrials, plan_closed_loop
 from paramlearn_ros.core.learning.memory import RobotMemory, interpolate_offset
 from paramlearn_ros.core.learning.ours import (_AimLearning, _local_plan, _plan_for_aim, _stalled,
                                                learn_adaptive)

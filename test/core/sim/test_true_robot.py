@@ -9,7 +9,8 @@ import pytest
 from core_fixtures import (THETA0, paper_setup, planar4_urdf, planar_fk, planar_rod_inertia,
                            spatial_setup, urdf_links_and_joints)
 from reference_simulation import VelocityFilter  # the compiled loop's (test_rollout)
-from paramlearn_ros.core.learning.closed_loop import ControllerSettings, SimulatedTrials
+from paramlearn_ros.core.sim.closed_loop import ControllerSettings
+from paramlearn_ros.core.learning.closed_loop_planning import SimulatedTrials
 from paramlearn_ros.core.sim.simulation import reference_from_theta, simulate
 from paramlearn_ros.core.sim.true_robot import (SCENARIO_KEYS, TrueRobot, check_scenario,
                                                 load_scenarios)
