@@ -90,13 +90,22 @@ from .signals import LAG_CANDIDATES, SIGNALS, filtered_signals, lag_rates, raw_s
 from .validation import Validation, validate
 
 
-LAG_SCALE = 0.05  # [s] the prior's sigma of the torque lag (times prior_scale)
+LAG_SCALE = 0.05  # [s] the prior's sigma of the torque lag (times prior_scale): the drives'
+# lags are a few to tens of ms (LAG_CANDIDATES), so 50 ms is a loose prior
 SHARP_COULOMB_VELOCITY = 1e-3  # [rad/s] a sharper Coulomb smoothing regressed
 SHARPEST_COULOMB_VELOCITY = 1e-4  # [rad/s] and the sharpest
 COULOMB_LEADS = (0.0025, 0.005, 0.0075, 0.01, 0.0125, 0.015, 0.02)  # [s] (a soft stick)
 SATURATED_VELOCITIES = tuple(1e-4 * 1.2 ** k for k in range(35))  # [rad/s] clip's, to 0.05
-TREATMENT_MARGIN = 0.1  # a midpoint or another Coulomb law fits this much better
-ROUNDING = 1e-8  # a fit's gain below this of the torques' sum of squares is rounding
+# A midpoint treatment or another Coulomb law than the nominal's replaces it only where its
+# RMS residual is at least 10 % lower (its residual sum of squares 19 % lower): the fits of
+# noisy, filtered records differ between candidates by chance by a few per cent, which must
+# not switch the law; on exact records the law that matches the robot fits by a far larger
+# factor than 10 %, so the margin costs nothing there.
+TREATMENT_MARGIN = 0.1
+# A fit's gain below this fraction of the torques' sum of squares is rounding, not data:
+# double precision's residuals of these regressions are about 1e-12 of the torque, so 1e-8
+# of the sum of squares (1e-4 in RMS) is far above them and far below any effect modelled.
+ROUNDING = 1e-8
 
 
 def _lag_weights(lag):
