@@ -7,8 +7,9 @@ counter taken under a row lock (revisions in commit order) so that every store o
 database catches up with the others' writes before it answers. Concurrent writers of one
 goal leave one row: an upsert on the unique index (group, goal) with a "newer wins"
 condition. Migrations are versioned (schema_migrations) and applied under an advisory lock.
-Connections come from a pool (psycopg 3, psycopg_pool), which replaces broken ones: a
-server restarted is used again. Pure Python, numpy and psycopg: no ROS here."""
+Connections come from a pool (psycopg 3, psycopg_pool), which replaces broken ones:
+after a server restart the first use of an old connection fails, later ones succeed.
+Pure Python, numpy and psycopg: no ROS here."""
 
 import contextlib
 import json
@@ -32,12 +33,17 @@ WRITE_TIMEOUT_S = 2.0  # [s] a write waits this long for a connection (server do
 SYNC_TIMEOUT_S = 0.2  # [s] a query waits this long for one to catch up (else: the index as is)
 RETRY_S = 1.0  # [s] while the server is away, a query tries to catch up at most this often
 RECONNECT_TIMEOUT_S = 365 * 86400.0  # [s] the pool keeps trying to reconnect (no give-up)
+UPSERT_BATCH = 2000  # tasks per pipelined executemany of a bulk write
 INDEX_CHUNK = 100_000  # tasks fetched per round trip when the index is loaded
 LOCK_KEY = 0x504C524E  # 'PLRN': the advisory lock migrations are applied under
 _BAD = (psycopg.Error, PoolTimeout)
 
 # Version 1: the SQLite schema 4 with PostgreSQL's types. ``goal_key``: the goal as
 # little-endian float64 with -0.0 made 0.0 (equal goals, equal keys), unique per group.
+# The trigger keeps the groups' totals row by row, except in a bulk write (the setting
+# paramlearn.bulk_write on for its transaction), which recounts the groups it wrote before
+# it commits: thousands of updates of one group's row in one transaction would each have
+# to walk that row's versions.
 MIGRATIONS = (
     (1, (
         'CREATE TABLE task_groups (id BIGSERIAL PRIMARY KEY, class_key TEXT NOT NULL, '
@@ -60,13 +66,15 @@ MIGRATIONS = (
         'CREATE INDEX removed_tasks_revision ON removed_tasks (revision)',
         """CREATE FUNCTION paramlearn_tasks_changed() RETURNS trigger LANGUAGE plpgsql AS $$
         BEGIN
-            IF TG_OP IN ('DELETE', 'UPDATE') THEN
-                UPDATE task_groups SET tasks = tasks - 1, cost_sum = cost_sum - OLD.cost,
-                    trials_sum = trials_sum - OLD.trials WHERE id = OLD.group_id;
-            END IF;
-            IF TG_OP IN ('INSERT', 'UPDATE') THEN
-                UPDATE task_groups SET tasks = tasks + 1, cost_sum = cost_sum + NEW.cost,
-                    trials_sum = trials_sum + NEW.trials WHERE id = NEW.group_id;
+            IF COALESCE(current_setting('paramlearn.bulk_write', true), '') <> 'on' THEN
+                IF TG_OP IN ('DELETE', 'UPDATE') THEN
+                    UPDATE task_groups SET tasks = tasks - 1, cost_sum = cost_sum - OLD.cost,
+                        trials_sum = trials_sum - OLD.trials WHERE id = OLD.group_id;
+                END IF;
+                IF TG_OP IN ('INSERT', 'UPDATE') THEN
+                    UPDATE task_groups SET tasks = tasks + 1, cost_sum = cost_sum + NEW.cost,
+                        trials_sum = trials_sum + NEW.trials WHERE id = NEW.group_id;
+                END IF;
             END IF;
             IF TG_OP = 'DELETE' THEN
                 INSERT INTO removed_tasks (task_id, revision)
@@ -140,7 +148,6 @@ class PostgresKnowledgeStore(KnowledgeStore):
         self._revision = 0
         self._pool = ConnectionPool(self.path, min_size=1, max_size=pool_size, open=False,
                                     kwargs={'autocommit': True},
-                                    check=ConnectionPool.check_connection,
                                     timeout=WRITE_TIMEOUT_S,
                                     reconnect_timeout=RECONNECT_TIMEOUT_S,
                                     name='paramlearn_knowledge')
@@ -285,37 +292,41 @@ class PostgresKnowledgeStore(KnowledgeStore):
 
     def add_many(self, tasks):
         with self._session():
-            self._index(self._insert(tasks))
+            self._index(self._insert(tasks, bulk=True))
 
-    def _insert(self, tasks, replace=False):
+    def _insert(self, tasks, replace=False, bulk=False):
         """Write ``tasks`` in one transaction: each an upsert on (group, goal_key) that
         replaces the stored task unless that is newer; returns the rows written per group
-        key (all as replacements: ids the index lacks are appended)."""
-        written = {}
+        key (all as replacements: ids the index lacks are appended). ``bulk`` (and
+        ``replace``): the groups' totals recounted once at the end."""
+        written, bulk = {}, bulk or replace
         with self._session() as connection:
             raw = connection.raw
             with raw.transaction():
                 revision, = connection.execute(_NEXT_REVISION).fetchone()  # the write lock
                 self._catch_up_to(revision - 1)
+                if bulk:
+                    raw.execute("SET LOCAL paramlearn.bulk_write = 'on'")
                 if replace:
                     raw.execute('DELETE FROM tasks')
-                groups = {}
+                groups, batch = {}, []
                 for task in tasks:
                     class_key = task.class_key
                     group_id = self._pg_group_id(raw, task, class_key, groups)
                     record, vector = self._record(task), self._vector(task)
-                    key = goal_key(task.goal)
-                    row = raw.execute(_UPSERT, (class_key, group_id, *record, vector,
-                                                self._checksum(record, vector), revision,
-                                                key)).fetchone()
-                    if row is None:  # a newer task of the goal is stored: it stays
-                        row = raw.execute('SELECT id FROM tasks WHERE group_id = %s AND '
-                                          'goal_key = %s', (group_id, key)).fetchone()
-                        task.task_id = row[0]
-                        continue
-                    task.task_id = row[0]
-                    written.setdefault((class_key, task.structure, len(task.goal)),
-                                       ({}, {}, set()))[1][task.task_id] = vector
+                    batch.append((task, vector, (class_key, group_id, *record, vector,
+                                                 self._checksum(record, vector), revision,
+                                                 goal_key(task.goal))))
+                    if len(batch) == UPSERT_BATCH:
+                        self._upsert(raw, batch, written)
+                        batch = []
+                self._upsert(raw, batch, written)
+                if bulk:
+                    raw.execute(
+                        'UPDATE task_groups g SET (tasks, cost_sum, trials_sum) = (SELECT '
+                        'COUNT(*), COALESCE(SUM(cost), 0), COALESCE(SUM(trials), 0) FROM tasks '
+                        'WHERE group_id = g.id) WHERE %s OR g.id = ANY(%s)',
+                        (replace, list(groups.values())))
                 if replace:
                     removed = [r[0] for r in connection.execute(
                         _REMOVED, (revision - 1, revision))]
@@ -323,6 +334,28 @@ class PostgresKnowledgeStore(KnowledgeStore):
                         written.setdefault(group_key_, ({}, {}, set()))[2].update(removed)
         self._revision = revision
         return written
+
+    @staticmethod
+    def _upsert(raw, batch, written):
+        """Upsert the (task, vector, values) of ``batch`` in one pipeline (executemany),
+        setting the tasks' ids and noting the rows written in ``written``."""
+        if not batch:
+            return
+        cursor = raw.cursor()
+        cursor.executemany(_UPSERT, [values for _, _, values in batch], returning=True)
+        kept = []
+        for task, vector, values in batch:
+            row = cursor.fetchone()
+            cursor.nextset()
+            if row is None:  # a newer task of the goal is stored: it stays
+                kept.append((task, values))
+                continue
+            task.task_id = row[0]
+            written.setdefault((task.class_key, task.structure, len(task.goal)),
+                               ({}, {}, set()))[1][task.task_id] = vector
+        for task, values in kept:
+            task.task_id, = raw.execute('SELECT id FROM tasks WHERE group_id = %s AND '
+                                        'goal_key = %s', (values[1], values[-1])).fetchone()
 
     def _catch_up_to(self, revision):
         """In a write transaction holding the counter's lock: catch up to ``revision``
