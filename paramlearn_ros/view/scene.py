@@ -15,6 +15,9 @@ messages to numpy and calls :class:`ViewScene`, which draws
 
 import io
 import math
+import os
+import site
+import sys
 import threading
 import time
 
@@ -109,6 +112,57 @@ def cost_colors(costs):
     return ((1.0 - s) * np.array([68, 1, 84]) + s * np.array([253, 231, 37])).astype(np.uint8)
 
 
+def package_roots():
+    """Directories that hold ROS packages here: ``share`` of every AMENT_PREFIX_PATH
+    prefix, of the interpreter's prefix and of its cmeel prefix (example-robot-data)."""
+    prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    prefixes += [sys.prefix] + [os.path.join(p, 'cmeel.prefix') for p in site.getsitepackages()]
+    return [os.path.join(p, 'share') for p in prefixes]
+
+
+def package_file(fname):
+    """A mesh file name of a URDF: ``package://<package>/<path>`` as the first existing
+    ``<root>/<package>/<path>`` of :func:`package_roots`; other names as they are."""
+    if not fname.startswith('package://'):
+        return fname
+    relative = fname[len('package://'):]
+    for root in package_roots():
+        candidate = os.path.join(root, relative)
+        if os.path.exists(candidate):
+            return candidate
+    return fname
+
+
+def joint_transform(joint, value):
+    """The 4 x 4 transform of a URDF joint's child in its parent at ``value`` [rad or m]."""
+    origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, float)
+    motion = np.eye(4)
+    axis = np.asarray(joint.axis if joint.axis is not None else (1.0, 0.0, 0.0), float)
+    axis = axis / np.linalg.norm(axis)
+    if joint.type in ('revolute', 'continuous'):
+        x, y, z = axis
+        c, s, t = math.cos(value), math.sin(value), 1.0 - math.cos(value)
+        motion[:3, :3] = [[t * x * x + c, t * x * y - s * z, t * x * z + s * y],
+                          [t * x * y + s * z, t * y * y + c, t * y * z - s * x],
+                          [t * x * z - s * y, t * y * z + s * x, t * z * z + c]]
+    elif joint.type == 'prismatic':
+        motion[:3, 3] = axis * value
+    return origin @ motion
+
+
+def rotation_wxyz(matrix):
+    """The unit quaternion (w, x, y, z) of a rotation matrix."""
+    m = np.asarray(matrix, float)
+    w = math.sqrt(max(0.0, 1.0 + m[0, 0] + m[1, 1] + m[2, 2])) / 2.0
+    x = math.copysign(math.sqrt(max(0.0, 1.0 + m[0, 0] - m[1, 1] - m[2, 2])) / 2.0,
+                      m[2, 1] - m[1, 2])
+    y = math.copysign(math.sqrt(max(0.0, 1.0 - m[0, 0] + m[1, 1] - m[2, 2])) / 2.0,
+                      m[0, 2] - m[2, 0])
+    z = math.copysign(math.sqrt(max(0.0, 1.0 - m[0, 0] - m[1, 1] + m[2, 2])) / 2.0,
+                      m[1, 0] - m[0, 1])
+    return (w, x, y, z)
+
+
 class Motion:
     """One trial's joint motion: times [s] (k,) and positions [rad] (k, n) by joint name."""
 
@@ -135,7 +189,7 @@ class ViewScene:
                                         verbose=False)
         self._lock = threading.RLock()
         self._on_goal, self._on_cancel = on_goal, on_cancel
-        self.urdf = self.robot = self.skeleton = self._urdf_text = None
+        self.urdf = self.robot = self._urdf_text = None
         self.camera, self.reach = None, 1.0
         self.goal, self.trials, self.goal_trials = None, [], []  # the current goal's trials
         self.learned = {}  # tuple(goal) -> cost
@@ -220,6 +274,7 @@ class ViewScene:
         """Draw the robot of a URDF document (str); ValueError when it does not parse."""
         try:
             urdf = yourdfpy.URDF.load(io.BytesIO(urdf_text.encode('utf-8')),
+                                      filename_handler=package_file,
                                       build_scene_graph=True, load_meshes=True,
                                       build_collision_scene_graph=False,
                                       load_collision_meshes=False)
@@ -235,6 +290,12 @@ class ViewScene:
             self.robot = ViserUrdf(self.server, urdf, root_node_name='/robot',
                                    mesh_color_override=ROBOT_RGB)
             self.joint_names = list(self.robot.get_actuated_joint_names())
+            # ViserUrdf's frame per joint (its own update_cfg recomputes yourdfpy's whole
+            # scene graph, ~10 ms a pose: too slow for FRAME_HZ)
+            self._frame_joints = list(self.robot._joint_map_values)
+            self._frames = list(self.robot._joint_frames)
+            self._add_skeleton(urdf)
+            self.set_status(f'**{urdf.robot.name}**: waiting for a trial')
             self.reach = reach = robot_reach(urdf)
             self.camera = initial_camera(reach, is_planar(urdf))
             camera = self.server.initial_camera
@@ -244,22 +305,40 @@ class ViewScene:
                 client.camera.position, client.camera.look_at = self.camera[:2]
             self._show_pose({})
 
+    def _add_skeleton(self, urdf):
+        """A line from every link's origin to each child joint's, fixed in the link's frame
+        (it moves with the link): the arm shows even where the URDF's meshes are missing."""
+        frames = {joint.child: frame.name for joint, frame in
+                  zip(self._frame_joints, self._frames)}
+        frames[urdf.base_link] = '/robot/visual'  # ViserUrdf's root frame
+        for link, name in frames.items():
+            children = [j for j in urdf.robot.joints if j.parent == link]
+            ends = [np.zeros(3) if j.origin is None else np.asarray(j.origin)[:3, 3]
+                    for j in children]
+            if ends:
+                lines = np.array([[np.zeros(3), end] for end in ends])
+                self.server.scene.add_line_segments(f'{name}/skeleton', lines, SKELETON_RGB,
+                                                    thickness=2.0, thickness_units='screen')
+
     def _show_pose(self, pose):
-        """Joint positions by name (missing joints: their last, else 0)."""
+        """Joint positions by name (missing joints: their last, else 0): every joint frame
+        of the URDF and the skeleton, in one batch of scene updates."""
         if self.robot is None:
             return
         self._pose.update(pose)
-        q = np.array([self._pose.get(name, 0.0) for name in self.joint_names])
-        self.robot.update_cfg(q)
-        origins = [self.urdf.get_transform(joint.child, self.urdf.base_link)[:3, 3]
-                   for joint in self.urdf.robot.joints]
-        lines = np.array([[self.urdf.get_transform(joint.parent,
-                                                   self.urdf.base_link)[:3, 3], origin]
-                          for joint, origin in zip(self.urdf.robot.joints, origins)])
-        if len(lines):
-            self.skeleton = self.server.scene.add_line_segments(
-                '/skeleton', lines, SKELETON_RGB, thickness=2.0, thickness_units='screen')
+        with self.server.atomic():
+            for joint, frame in zip(self._frame_joints, self._frames):
+                local = joint_transform(joint, self._joint_value(joint))
+                frame.wxyz = rotation_wxyz(local[:3, :3])
+                frame.position = local[:3, 3]
         self.frames += 1
+
+    def _joint_value(self, joint):
+        """A joint's position [rad or m]: its own, or its mimicked joint's."""
+        if joint.mimic is not None:
+            return (joint.mimic.multiplier or 1.0) * self._pose.get(joint.mimic.joint, 0.0) + (
+                joint.mimic.offset or 0.0)
+        return self._pose.get(joint.name, 0.0)
 
     def show_joints(self, names, positions):
         """A live joint state (no motion playing): the robot there."""
