@@ -15,7 +15,11 @@ The first trial of a goal starts with a DELETEALL marker, so the paths of earlie
 messages out.
 """
 
+import queue
+import threading
+
 import numpy as np
+import pinocchio as pin
 from geometry_msgs.msg import Point
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA, String
@@ -26,7 +30,7 @@ from ..core.model.robot import AXES
 GOAL_DIAMETER = 0.05  # [m] the goal's sphere: visible next to 1 m links, smaller than a link
 ENDPOINT_DIAMETER = 0.03  # [m] the measured endpoint's sphere, smaller than the goal's
 LINE_WIDTH = 0.01  # [m] tip paths
-PLANNED_SAMPLES = 101  # points of a planned tip path: 10 ms apart for T = 1 s
+PLANNED_SAMPLES = 51  # points of a planned tip path: 20 ms apart for T = 1 s, a smooth line
 COLORS = {  # RGBA in [0, 1]; the view (paramlearn view) uses the same
     'goal': (0.16, 0.78, 0.24, 1.0),
     'tolerance': (0.16, 0.78, 0.24, 0.25),
@@ -38,6 +42,7 @@ COLORS = {  # RGBA in [0, 1]; the view (paramlearn view) uses the same
 DESCRIPTION_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
 MARKERS_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+MARKER_BACKLOG = 100  # trials whose markers may wait to be built (a goal's max_trials or so)
 
 
 def task_to_base(point, axes):
@@ -51,19 +56,28 @@ def task_to_base(point, axes):
     return full
 
 
-def tip_path(robot, q_rows):
-    """Tip positions [m] (k, 3) in the base frame along joint rows ``q_rows`` (k, nq)."""
+def tip_path(robot, q_rows, data=None):
+    """Tip positions [m] (k, 3) in the base frame along joint rows ``q_rows`` (k, nq), by
+    Pinocchio's forward kinematics in ``data`` (default the robot's; a thread of its own needs
+    its own, ``robot.model.createData()``); the rows are checked once, not per row."""
     q_rows = np.asarray(q_rows, dtype=float)
-    if q_rows.ndim != 2 or q_rows.shape[1] != robot.nq:
-        raise ValueError(f'joint rows must be (k, {robot.nq}), got {q_rows.shape}')
-    return np.array([robot.tip_position(q) for q in q_rows]).reshape(-1, 3)
+    if q_rows.ndim != 2 or q_rows.shape[1] != robot.nq or not np.all(np.isfinite(q_rows)):
+        raise ValueError(f'joint rows must be finite, (k, {robot.nq}), got {q_rows.shape}')
+    data = robot.data if data is None else data
+    frame = robot.model.getFrameId(robot.tip_frame)
+    path = np.empty((len(q_rows), 3))
+    for k, q in enumerate(q_rows):
+        pin.framesForwardKinematics(robot.model, data, q)
+        path[k] = data.oMf[frame].translation
+    return path
 
 
-def planned_tip_path(problem, theta, samples=PLANNED_SAMPLES):
-    """The tip [m] (samples, 3) on the model over [0, T] for ``theta``."""
+def planned_tip_path(problem, theta, samples=PLANNED_SAMPLES, data=None):
+    """The tip [m] (samples, 3) on the model over [0, T] for ``theta`` (``data``: as for
+    :func:`tip_path`)."""
     t = np.linspace(0.0, problem.structure.T, samples)
     q, _, _ = problem.trajectory(np.asarray(theta, dtype=float), t)
-    return tip_path(problem.robot, q)
+    return tip_path(problem.robot, q, data)
 
 
 def _color(name):
@@ -91,7 +105,7 @@ def _sphere(frame, stamp, namespace, marker_id, position, diameter):
 def _strip(frame, stamp, namespace, marker_id, points):
     marker = _marker(frame, stamp, namespace, marker_id, Marker.LINE_STRIP)
     marker.scale.x = LINE_WIDTH
-    marker.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in points]
+    marker.points = [Point(x=x, y=y, z=z) for x, y, z in np.asarray(points, float).tolist()]
     return marker
 
 
@@ -131,8 +145,11 @@ class LearnerMarkers:
     """The learner's ``robot_description`` (latched URDF text) and ``learner/markers``.
 
     :meth:`recording` wraps a trial executor to keep the last TrialResult (its measured
-    record); :meth:`trial` publishes the markers of a learning curve's entry. A failure
-    here is logged and never reaches the learning."""
+    record); :meth:`trial` queues the markers of a learning curve's entry, which a thread of
+    their own builds (with its own Pinocchio data) and publishes: the learner's worker does
+    not wait for them (about 5 ms a trial of planar4). A failure here is logged and never
+    reaches the learning; beyond MARKER_BACKLOG trials waiting, a trial's markers are
+    dropped."""
 
     def __init__(self, node, setup, urdf_path, tolerance):
         self.node, self.setup, self.tolerance = node, setup, float(tolerance)
@@ -141,6 +158,11 @@ class LearnerMarkers:
         with open(urdf_path, encoding='utf-8') as stream:
             self.description.publish(String(data=stream.read()))
         self._last = None
+        self._data = setup.robot.model.createData()  # the worker uses the robot's own
+        self._queue = queue.Queue(maxsize=MARKER_BACKLOG)
+        self._thread = threading.Thread(target=self._publish_queued, name='learner-markers',
+                                        daemon=True)
+        self._thread.start()
 
     def recording(self, execute):
         """``execute`` that keeps its last TrialResult for :meth:`trial`."""
@@ -150,18 +172,36 @@ class LearnerMarkers:
         return kept
 
     def trial(self, problem, goal, trial, entry):
-        """Publish the markers of ``entry`` (a TrialEntry), trial number ``trial``."""
+        """Queue the markers of ``entry`` (a TrialEntry), trial number ``trial``."""
+        last, rows = self._last, None
+        if last is not None and np.array_equal(last.theta, entry.theta):
+            rows = measured_rows(last)
         try:
-            s, last = self.setup, self._last
-            axes = s.robot.task_axes
-            rows = None
-            if last is not None and np.array_equal(last.theta, entry.theta):
-                rows = measured_rows(last)
-            measured = None if rows is None else tip_path(s.robot, rows)
-            self.publisher.publish(trial_markers(
-                s.base_frame, self.node.get_clock().now().to_msg(), trial,
-                task_to_base(goal, axes), self.tolerance,
-                planned_tip_path(problem, entry.theta), measured,
-                task_to_base(entry.endpoint, axes)))
-        except Exception as error:  # drawing must never fail a goal
-            self.node.get_logger().error(f'markers of trial {trial} not sent: {error!r}')
+            self._queue.put_nowait((problem, np.array(goal, float), int(trial),
+                                    np.array(entry.theta, float),
+                                    np.array(entry.endpoint, float), rows))
+        except queue.Full:
+            self.node.get_logger().warning(f'markers of trial {trial} dropped: '
+                                           f'{MARKER_BACKLOG} trials wait for theirs')
+
+    def _publish_queued(self):
+        while self.node.context.ok():
+            try:
+                item = self._queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                self.publisher.publish(self._markers(*item))
+            except Exception as error:  # drawing must never fail a goal
+                if self.node.context.ok():
+                    self.node.get_logger().error(f'markers of trial {item[2]} not sent: '
+                                                 f'{error!r}')
+
+    def _markers(self, problem, goal, trial, theta, endpoint, rows):
+        s = self.setup
+        axes = s.robot.task_axes
+        measured = None if rows is None else tip_path(s.robot, rows, self._data)
+        return trial_markers(s.base_frame, self.node.get_clock().now().to_msg(), trial,
+                             task_to_base(goal, axes), self.tolerance,
+                             planned_tip_path(problem, theta, data=self._data), measured,
+                             task_to_base(endpoint, axes))
