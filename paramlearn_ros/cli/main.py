@@ -36,6 +36,7 @@ BENCHES = {  # name: (module of run and add_arguments, help)
     'goals': ('..bench.goals', 'Goals from a CSV file through the full ROS system.'),
     'robust': ('..bench.robust', 'A robot unlike its model: ours, plain, paper per case.'),
     'arm': ('..bench.arm', 'Ours against plain on jtc_arm (a joint_trajectory_controller).'),
+    'fleet': ('..bench.fleet', 'Robots sharing a PostgreSQL store: carry-over, outage.'),
 }
 
 

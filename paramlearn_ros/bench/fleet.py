@@ -1,0 +1,296 @@
+"""``paramlearn bench fleet --robots N --goals M``: robots of one kind sharing one PostgreSQL
+knowledge store, each with its own simulator, learner (with an outbox) and store node.
+
+A throwaway PostgreSQL cluster (:mod:`.pgcluster`) is the shared database; robot k runs
+under the namespace ``/robot<k>``. Phases:
+
+1. ``cold``: robot 0 learns M goals (random in a band of the workspace), one at a time.
+2. ``carry_over``: every other robot (robot 0 itself when N is 1) learns M new goals, each
+   within ``--near`` of one robot 0 learned, all robots at once: trials per goal (the
+   carry-over across robots of one kind: the target is a median <= 1.5 on ``mild``) and
+   the fleet's goals per second.
+3. ``queries``: query latency of the shared store, in process (PostgresKnowledgeStore) and
+   through robot 1's store node over ROS.
+4. ``outage`` (``--outage-s`` > 0): all robots learn M more goals while the database is
+   stopped after ``--outage-after`` s and started again ``--outage-s`` later; the outboxes
+   keep what the stores could not take. At the end every task acknowledged (a status
+   with ``stored: True``) must be a row of the database, once: lost and duplicated count.
+
+Planar configurations (two task axes) only. Writes a JSON report.
+"""
+
+import json
+import math
+import sqlite3
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import psycopg
+from diagnostic_msgs.msg import DiagnosticArray
+
+from .pgcluster import ThrowawayCluster
+from .ros import statistics
+from ..cli.client import LearnerClient
+from ..cli.commands import System, scenario_parameters
+from ..core.config import build_setup, config_path, node_parameters
+from ..core.knowledge.postgres import PostgresKnowledgeStore
+from ..nodes.ros_messages import FINAL_STATES, STATUS_QOS, status_fields
+
+RADII = (1.5, 3.0)  # [m] goals lie this far from the base (planar4 reaches 4.07 m) ...
+BEARING = 0.8  # [rad] ... within this of the x axis: a band the arm reaches comfortably
+SPIN_S = 0.02  # [s] each client is spun this long per round of the scheduler
+DELIVERY_TIMEOUT_S = 120.0  # [s] after the last goal, outboxes must be empty within this
+
+
+def add_arguments(parser):
+    parser.add_argument('--robots', type=int, default=2, help='robots in the fleet (>= 1)')
+    parser.add_argument('--goals', type=int, default=5, help='goals per robot and phase')
+    parser.add_argument('--config', default='planar4.yaml', help='params file (config/*.yaml)')
+    parser.add_argument('--scenario', default='mild', help='true robot (config/scenarios.yaml)')
+    parser.add_argument('--near', type=float, default=0.02,
+                        help="carry-over goals lie this far from robot 0's [m]")
+    parser.add_argument('--outage-s', type=float, default=10.0,
+                        help='the database is stopped this long in the outage phase (0: none)')
+    parser.add_argument('--outage-after', type=float, default=3.0,
+                        help='the outage starts this long into its phase [s]')
+    parser.add_argument('--queries', type=int, default=500, help='queries per latency series')
+    parser.add_argument('--timeout', type=float, default=180.0, help='per goal [s]')
+    parser.add_argument('--seed', type=int, default=1)
+    parser.add_argument('--json', required=True, help='write the report here')
+    parser.add_argument('--log-dir', help='node output goes here (default: a temporary one)')
+
+
+def band_goals(rng, count):
+    """``count`` goals in the workspace band [m]."""
+    r = rng.uniform(*RADII, count)
+    phi = rng.uniform(-BEARING, BEARING, count)
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi)])
+
+
+def near_goals(rng, goals, distance):
+    """One goal ``distance`` [m] from each of ``goals``, in a random direction."""
+    phi = rng.uniform(0, 2 * math.pi, len(goals))
+    return np.asarray(goals) + distance * np.column_stack([np.cos(phi), np.sin(phi)])
+
+
+class Robot:
+    """One robot's system (simulator, learner with an outbox, store node on the shared
+    database) and a client that records every learner/status by goal id."""
+
+    def __init__(self, k, config, scenario, url, work):
+        self.name = f'/robot{k}'
+        self.outbox = work / f'robot{k}_outbox.db'
+        overrides = {'simulator': dict(scenario),
+                     'knowledge_store': {'database': url, 'goal_radius': 0.0},
+                     'learner': {'outbox_file': str(self.outbox)}}
+        self.system = System(config, overrides, namespace=self.name,
+                             log_dir=work / f'robot{k}')
+        self.client = None
+        self.statuses = {}  # goal id -> [status, ...] in arrival order
+        self.lock = threading.Lock()
+
+    def start(self):
+        self.system.start()
+        return self
+
+    def connect(self, timeout):
+        self.client = LearnerClient(self.name, name='bench_fleet')
+        self.client.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status,
+                                             STATUS_QOS)
+        self.client.wait_for_system(timeout=timeout)
+
+    def _on_status(self, message):
+        status = status_fields(message)
+        with self.lock:
+            self.statuses.setdefault(status.get('goal_id'), []).append(status)
+
+    def final(self, goal_id):
+        for status in self.statuses.get(goal_id, []):
+            if status.get('state') in FINAL_STATES:
+                return status
+        return None
+
+    def stored(self, goal_id):
+        """The last word on ``goal_id``'s task: 'True', 'False', 'pending' or None."""
+        finals = [s for s in self.statuses.get(goal_id, []) if s.get('state') == 'converged']
+        return str(finals[-1].get('stored')) if finals else None
+
+    def close(self):
+        if self.client is not None:
+            self.client.close()
+        self.system.stop()
+
+
+def learn_all(robots, plans, timeout, during=None):
+    """Each robot learns its plan's goals one at a time, all robots at once; ``during``
+    (callable(elapsed s)) runs between rounds. Returns per robot [(goal, goal id, final)]
+    and the wall time [s]."""
+    queues = {id(r): list(plan) for r, plan in zip(robots, plans)}
+    done = {id(r): [] for r in robots}
+    flight = {}  # id(robot) -> (goal, goal id, sent at)
+    started = time.monotonic()
+    while any(queues.values()) or flight:
+        for robot in robots:
+            key = id(robot)
+            if key not in flight and queues[key]:
+                goal = queues[key].pop(0)
+                goal_id = robot.client.send_goal([float(v) for v in goal], wait=False)
+                flight[key] = (goal, goal_id, time.monotonic())
+            robot.client.spin_until(lambda: False, SPIN_S)
+            if key in flight:
+                goal, goal_id, sent = flight[key]
+                final = robot.final(goal_id)
+                if final is None and time.monotonic() - sent > timeout:
+                    final = {'state': 'timeout', 'trials': 0}
+                if final is not None:
+                    done[key].append((goal, goal_id, final))
+                    del flight[key]
+        if during is not None:
+            during(time.monotonic() - started)
+    return [done[id(r)] for r in robots], time.monotonic() - started
+
+
+def trials_of(results):
+    return [int(f.get('trials', 0)) for _, _, f in results if f.get('state') == 'converged']
+
+
+def query_latencies(robot, url, setup, goals, count):
+    """Latency [ms] of ``count`` queries: in process on the shared database, and through
+    ``robot``'s store node over ROS."""
+    store = PostgresKnowledgeStore(url)
+    key, s = setup.knowledge_key, setup
+    direct = []
+    for k in range(count):
+        goal = goals[k % len(goals)]
+        began = time.perf_counter()
+        store.query(key, s.structure, s.q0, s.qd0, goal)
+        direct.append(1e3 * (time.perf_counter() - began))
+    tasks = store.count()
+    store.close()
+    ros = []
+    for k in range(count):
+        began = time.perf_counter()
+        robot.client.query([float(v) for v in goals[k % len(goals)]])
+        ros.append(1e3 * (time.perf_counter() - began))
+    return {'tasks': tasks, 'in_process_ms': statistics(direct[10:]),
+            'ros_service_ms': statistics(ros[10:])}
+
+
+def database_goals(url):
+    """Rows of the tasks table: count, distinct (group, goal), and the goals."""
+    with psycopg.connect(url) as connection:
+        rows, distinct = connection.execute(
+            'SELECT COUNT(*), COUNT(DISTINCT (group_id, goal_key)) FROM tasks').fetchone()
+        goals = [json.loads(g) for g, in connection.execute('SELECT goal FROM tasks')]
+    return rows, distinct, goals
+
+
+def run(args):
+    if args.robots < 1 or args.goals < 1:
+        raise ValueError('--robots and --goals must be >= 1')
+    setup = build_setup(node_parameters(config_path(args.config), 'learner'))
+    if len(setup.robot.task_axes) != 2:
+        raise ValueError('bench fleet needs a planar configuration (two task axes)')
+    scenario = scenario_parameters(args.scenario)
+    rng = np.random.default_rng(args.seed)
+    work = Path(args.log_dir or tempfile.mkdtemp(prefix='paramlearn-fleet-'))
+    work.mkdir(parents=True, exist_ok=True)
+    report = {'robots': args.robots, 'goals': args.goals, 'config': args.config,
+              'scenario': args.scenario, 'near_m': args.near, 'log_dir': str(work)}
+    with ThrowawayCluster() as cluster:
+        url = cluster.url
+        PostgresKnowledgeStore(url).close()  # schema before the nodes start
+        robots = [Robot(k, args.config, scenario, url, work) for k in range(args.robots)]
+        try:
+            started = time.monotonic()
+            for robot in robots:  # all at once
+                robot.start()
+            for robot in robots:
+                robot.connect(timeout=60.0)
+            report['ready_s'] = time.monotonic() - started
+            _phases(args, robots, cluster, url, setup, rng, report)
+        finally:
+            for robot in robots:
+                robot.close()
+    text = json.dumps(report, indent=1)
+    Path(args.json).write_text(text + '\n')
+    print(json.dumps({k: report[k] for k in ('cold', 'carry_over', 'queries', 'outage')
+                      if k in report}, indent=1), file=sys.stderr)
+    return 0
+
+
+def _phases(args, robots, cluster, url, setup, rng, report):
+    every = []  # (robot, goal, goal id, final) of all phases
+    seeds = band_goals(rng, args.goals)
+    (cold,), wall = learn_all(robots[:1], [seeds], args.timeout)
+    every += [(robots[0], *r) for r in cold]
+    report['cold'] = {'trials': statistics(trials_of(cold)), 'wall_s': wall,
+                      'converged': len(trials_of(cold))}
+    others = robots[1:] or robots[:1]
+    learned = [g for g, _, f in cold if f.get('state') == 'converged'] or list(seeds)
+    plans = [near_goals(rng, learned, args.near) for _ in others]
+    results, wall = learn_all(others, plans, args.timeout)
+    carried = [t for r in results for t in trials_of(r)]
+    every += [(robot, *r) for robot, rs in zip(others, results) for r in rs]
+    report['carry_over'] = {'trials': statistics(carried), 'wall_s': wall,
+                            'goals_per_s': sum(len(r) for r in results) / wall,
+                            'target_median_trials': 1.5}
+    probe = robots[1] if len(robots) > 1 else robots[0]
+    report['queries'] = query_latencies(probe, url, setup, band_goals(rng, 50), args.queries)
+    if args.outage_s > 0:
+        report['outage'] = _outage(args, robots, cluster, rng, every)
+    rows, distinct, stored_goals = database_goals(url)
+    acknowledged = {(r.name, gid): g for r, g, gid, f in every if r.stored(gid) == 'True'}
+    in_db = {tuple(np.round(g, 12)) for g in stored_goals}
+    lost = [g for g in acknowledged.values() if tuple(np.round(g, 12)) not in in_db]
+    report['integrity'] = {'acknowledged': len(acknowledged), 'rows': rows,
+                           'duplicated': rows - distinct, 'lost': len(lost),
+                           'pending_in_outboxes': sum(_pending(r.outbox) for r in robots)}
+
+
+def _outage(args, robots, cluster, rng, every):
+    state = {'stopped': None, 'restarted': None}
+
+    def during(elapsed):
+        if state['stopped'] is None and elapsed >= args.outage_after:
+            cluster.stop(remove=False)
+            state['stopped'] = elapsed
+        elif state['restarted'] is None and state['stopped'] is not None and \
+                elapsed >= state['stopped'] + args.outage_s:
+            cluster.start()
+            state['restarted'] = elapsed
+    plans = [band_goals(rng, args.goals) for _ in robots]
+    began = time.monotonic()
+    results, wall = learn_all(robots, plans, args.timeout, during)
+    while state['restarted'] is None:  # the goals ended before the outage did
+        time.sleep(0.05)
+        during(time.monotonic() - began)
+    every += [(robot, *r) for robot, rs in zip(robots, results) for r in rs]
+    deadline = time.monotonic() + DELIVERY_TIMEOUT_S
+    while time.monotonic() < deadline and any(_pending(r.outbox) for r in robots):
+        for robot in robots:
+            robot.client.spin_until(lambda: False, SPIN_S)
+    for robot in robots:  # the last republished statuses
+        robot.client.spin_until(lambda: False, 0.5)
+    pending = sum(1 for r, _, gid, _ in every if r.stored(gid) == 'pending')
+    return {'goals': sum(len(r) for r in results), 'outage_s': args.outage_s,
+            'stopped_at_s': state['stopped'], 'restarted_at_s': state['restarted'],
+            'wall_s': wall, 'converged': sum(len(trials_of(r)) for r in results),
+            'still_pending': pending}
+
+
+def _pending(path):
+    """Entries in an outbox file."""
+    if not Path(path).exists():
+        return 0
+    connection = sqlite3.connect(path)
+    try:
+        return connection.execute('SELECT COUNT(*) FROM outbox').fetchone()[0]
+    except sqlite3.Error:
+        return 0
+    finally:
+        connection.close()
