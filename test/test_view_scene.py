@@ -3,6 +3,7 @@ quaternions, a pinhole by hand; and the page's state after a goal (no browser, n
 
 import math
 import socket
+import time
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ import yourdfpy
 from scipy.spatial.transform import Rotation
 
 from paramlearn_ros.core.config import resolve_urdf
-from paramlearn_ros.view.scene import (Motion, ViewScene, cost_colors, initial_camera,
+from paramlearn_ros.view.scene import (FRAME_HZ, Motion, ViewScene, cost_colors, initial_camera,
                                        joint_transform, package_file, project, robot_reach,
                                        rotation_wxyz, segments)
 
@@ -84,6 +85,12 @@ def test_the_page_state_after_a_goal():
     try:
         scene.set_robot(PLANAR.read_text())
         assert scene.reach == pytest.approx(4.0) and len(scene.joint_names) == 4
+        frames = scene.frames
+        for k in range(100):  # a fast arm's joint_states: the page gets FRAME_HZ of them
+            scene.show_joints(scene.joint_names, [0.001 * k] * 4)
+        time.sleep(0.2)
+        assert scene._pose['joint1'] == pytest.approx(0.099)
+        assert 1 <= scene.frames - frames <= 0.2 * FRAME_HZ + 1
         scene.new_goal([2.0, 1.5, 0.0], 1e-4)
         path = np.array([[4.0, 0.0, 0.0], [3.0, 1.0, 0.0], [2.0, 1.5, 0.0]])
         for k, error in enumerate((0.3, 1e-3, 1e-6), start=1):

@@ -194,6 +194,7 @@ class ViewScene:
         self.goal, self.trials, self.goal_trials = None, [], []  # the current goal's trials
         self.learned = {}  # tuple(goal) -> cost
         self._motion, self._motion_start, self._pose = None, 0.0, {}
+        self._live = None  # the last live joint state not drawn yet
         self.frames = 0  # robot poses drawn (frame rate: frames / time)
         self._build_panel()
         self.server.scene.set_up_direction('+z')
@@ -341,10 +342,10 @@ class ViewScene:
         return self._pose.get(joint.name, 0.0)
 
     def show_joints(self, names, positions):
-        """A live joint state (no motion playing): the robot there."""
+        """A live joint state: drawn by the next frame unless a motion plays (an arm's
+        joint_states may come at hundreds of Hz; the page gets FRAME_HZ poses)."""
         with self._lock:
-            if self._motion is None:
-                self._show_pose(dict(zip(names, map(float, positions))))
+            self._live = dict(zip(names, map(float, positions)))
 
     def _animate(self):
         period = 1.0 / FRAME_HZ
@@ -356,6 +357,10 @@ class ViewScene:
                     self._show_pose(self._motion.at(elapsed))
                     if elapsed > self._motion.duration:
                         self._motion = None
+                    self._live = None
+                elif self._live is not None:
+                    self._show_pose(self._live)
+                    self._live = None
             time.sleep(max(0.0, period - (time.monotonic() - started)))
 
     def play(self, motion):
