@@ -4,6 +4,7 @@ quaternions, a pinhole by hand; and the page's state after a goal (no browser, n
 import math
 import socket
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -106,5 +107,24 @@ def test_the_page_state_after_a_goal():
         scene.finish_goal([9.0, 9.0, 0.0], 'rejected', 0, float('nan'))
         assert scene.learned == {(2.0, 1.5, 0.0): 8.0}
         np.testing.assert_array_equal(scene.per_goal.data[1], [3, 0])
+    finally:
+        scene.close()
+
+
+def test_a_click_on_the_plane_sends_the_goal_there():
+    with socket.socket() as sock:
+        sock.bind(('127.0.0.1', 0))
+        port = sock.getsockname()[1]
+    sent, clicks = [], []
+    scene = ViewScene(port, on_goal=sent.append)
+    try:
+        scene.server.scene.on_pointer_event = lambda event_type: clicks.append
+        scene.server.scene.remove_pointer_callback = lambda: None
+        scene.goal_input.value = (0.0, 0.0, 0.5)  # the plane z = 0.5
+        scene._pick()  # what "Pick the goal by a click" does
+        clicks[0](SimpleNamespace(ray_origin=(0.0, 0.0, 8.5),
+                                  ray_direction=(0.6, 0.0, -0.8)))
+        assert sent == [pytest.approx([6.0, 0.0, 0.5])]
+        assert scene.goal_input.value == pytest.approx((6.0, 0.0, 0.5))
     finally:
         scene.close()

@@ -262,6 +262,8 @@ class ViewScene:
         @self.server.scene.on_pointer_event('click')
         def clicked(event):
             self.server.scene.remove_pointer_callback()
+            if event.ray_origin is None or event.ray_direction is None:
+                return
             origin = np.asarray(event.ray_origin, float)
             direction = np.asarray(event.ray_direction, float)
             if abs(direction[2]) < 1e-9:
