@@ -32,6 +32,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from core_fixtures import paper_setup, planar_fk
 from paramlearn_ros.cli.client import LearnerClient
+from paramlearn_ros.core.config import resolve_urdf
 from paramlearn_ros.nodes.view_node import ViewNode
 from paramlearn_ros.nodes.markers import COLORS, MARKERS_QOS
 from paramlearn_ros.nodes.ros_common import TRIAL_REPLY_QOS
@@ -296,5 +297,49 @@ def test_the_page_sends_a_goal_and_cancels_it(learned):
             assert result.result().result.trials <= 1  # at most the trial in flight ran
         finally:
             executor.shutdown()
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
+
+
+def _status(**values):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    return DiagnosticArray(status=[DiagnosticStatus(name='learner', hardware_id='planar4', values=[
+        KeyValue(key=k, value=str(v)) for k, v in values.items()])])
+
+
+def test_malformed_messages_leave_the_view_working():
+    """Bad URDF, markers, statuses and records are logged and ignored; a good trial after
+    them is drawn."""
+    from std_msgs.msg import String
+    from geometry_msgs.msg import Point
+    from trajectory_msgs.msg import JointTrajectoryPoint
+    with ros_environment(OFFSET):
+        context = Context()
+        rclpy.init(context=context)
+        node = ViewNode(context=context,
+                        parameter_overrides=[Parameter('port', value=_free_port())])
+        try:
+            node.on_description(String(data='<robot name="x"><link name='))
+            node.on_description(String(data=resolve_urdf('planar4.urdf').read_text()))
+            strip = Marker(ns='planned', id=1, type=Marker.LINE_STRIP, action=Marker.ADD)
+            node.on_markers(MarkerArray(markers=[strip]))  # no points, no goal
+            node.on_status(_status(goal_id='a', goal='[2.0', state='learning', trials='x'))
+            node.on_status(_status(goal_id='a', goal='nan', state='converged', trials='[1',
+                                   endpoint_error='oops', cost='nan'))
+            node.on_record(JointTrajectory(joint_names=['joint1'], points=[
+                JointTrajectoryPoint(positions=[0.0, 1.0])]))
+            assert node.scene.trials == []
+            good = [Marker(ns='goal', id=0, type=Marker.SPHERE, action=Marker.ADD),
+                    Marker(ns='tolerance', id=0, type=Marker.SPHERE, action=Marker.ADD),
+                    Marker(ns='planned', id=1, type=Marker.LINE_STRIP, action=Marker.ADD,
+                           points=[Point(x=4.0), Point(x=3.0, y=1.0)]),
+                    Marker(ns='endpoint', id=1, type=Marker.SPHERE, action=Marker.ADD)]
+            good[1].scale.x = 2e-4
+            node.on_markers(MarkerArray(markers=[Marker(action=Marker.DELETEALL)] + good))
+            node.on_status(_status(goal_id='b', goal=[2.0, 1.5], state='learning', trials=1,
+                                   endpoint_error=0.1, cost=5.0))
+            assert len(node.scene.trials) == 1 and node.scene.trials[0]['error'] == 0.1
+            assert node.scene.curve.data[0].tolist() == [1.0]
+        finally:
             node.destroy_node()
             rclpy.try_shutdown(context=context)

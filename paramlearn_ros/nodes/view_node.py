@@ -12,6 +12,7 @@ reader more on topics the learner publishes anyway, and the page is served from 
 own threads. Parameters: ``port``, ``host``.
 """
 
+import functools
 import json
 import math
 import threading
@@ -36,6 +37,18 @@ from .ros_messages import FINAL_STATES, STATUS_QOS, StampSequence, point_message
 
 GOALS_PERIOD_S = 2.0  # [s] the learned goals are asked for this often while none is pending
 KEPT_JOINT_STATES = 20_000  # joint_states kept for a trial's motion (~3 min at 100 Hz)
+
+
+def guarded(callback):
+    """A subscription callback whose failure on a malformed message is logged: the view
+    carries on."""
+    @functools.wraps(callback)
+    def run(self, message):
+        try:
+            callback(self, message)
+        except Exception as error:  # any malformed input: never take the view down
+            self.get_logger().error(f'{callback.__name__}: message ignored: {error!r}')
+    return run
 
 
 def marker_paths(array):
@@ -112,6 +125,7 @@ class ViewNode(Node):
         self.get_logger().info(f'the view is on http://{self.host}:{self.port}')
 
     # ---------------------------------------------------------------- inputs
+    @guarded
     def on_description(self, message):
         try:
             self.scene.set_robot(message.data)
@@ -119,6 +133,7 @@ class ViewNode(Node):
             self.get_logger().error(str(error))
             self.scene.set_status(f'**no robot**: {error}')
 
+    @guarded
     def on_record(self, message):
         try:
             record = motion_of_record(message)
@@ -128,6 +143,7 @@ class ViewNode(Node):
         with self._lock:
             self._record = record
 
+    @guarded
     def on_joint_states(self, message):
         if len(message.name) != len(message.position):
             return
@@ -137,6 +153,7 @@ class ViewNode(Node):
             del self._joint_states[:-KEPT_JOINT_STATES]
         self.scene.show_joints(message.name, message.position)
 
+    @guarded
     def on_status(self, message):
         status = status_fields(message)
         if message.status and message.status[0].hardware_id:
@@ -163,6 +180,7 @@ class ViewNode(Node):
             self._statuses[trials] = (status, stamp.sec + 1e-9 * stamp.nanosec)
         self._show(trials)
 
+    @guarded
     def on_markers(self, message):
         found = marker_paths(message)
         planned = found.get('planned', [])
