@@ -1,4 +1,5 @@
-"""knowledge_store: learned tasks in SQLite, and first thetas for new goals (§3.2).
+"""knowledge_store: learned tasks in SQLite or PostgreSQL, and first thetas for new goals
+(§3.2).
 
 Services (relative names): ``knowledge_store/query`` (paramlearn_interfaces/QueryKnowledge:
 goal point -> first theta by the weighting of eqns 11-13, the neighbours used and the P_AB
