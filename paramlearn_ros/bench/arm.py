@@ -83,6 +83,12 @@ METHODS = ('ours', 'plain')
 ARM_RATES = {'joint_states_rate': 100.0, 'state_publish_rate': 50.0,
              'ground_truth_rate': 100.0}
 TRACKER_RATE = 100.0
+# The learner's wall-clock bound on one trial [s]: the configs' 20 s suit an arm at real
+# time; a simulated arm on a loaded machine runs at a tenth of it (3 s of reset: 30 s).
+TRIAL_TIMEOUT = 300.0
+# The Panda's controller update in the bench [Hz] (its config: 1 kHz): 500 Hz halves the
+# arm's cost (test_jtc_arm runs the same gains at 500 Hz).
+UPDATE_RATE = {'panda': 500.0}
 TRUTH_WINDOW = 0.05  # [s of the arm's clock] the settled true tip is averaged over this
 GOAL_TIMEOUT = 300.0  # [s] wall time for one goal (30 trials of a slow arm)
 START_TIMEOUT = 60.0  # [s] for the system to come up and the arm to publish
@@ -117,7 +123,9 @@ def case_overrides(robot, case, method, factor, database):
     spec = CASES[case]
     arm = {'real_time_factor': float(factor), 'command_interface': spec['interface'],
            'engine': 'mujoco', **ARM_RATES}
-    learner = {'method': method}
+    if robot in UPDATE_RATE:
+        arm['update_rate'] = UPDATE_RATE[robot]
+    learner = {'method': method, 'trial_timeout': TRIAL_TIMEOUT}
     if spec.get('tracker'):
         arm.update(link_scale=LINK_SCALE, tracker_rate=TRACKER_RATE)
         learner.update(endpoint_source='endpoint_topic', endpoint_topic='/jtc_arm/tracker')
@@ -167,6 +175,17 @@ class Observer:
 
     def close(self):
         self.client.close()
+
+    def intruders(self):
+        """What else runs on this ROS domain ('' when nothing): a second arm or learner (a
+        test or another bench that picked the same ROS_DOMAIN_ID) mixes its messages into
+        the run's."""
+        node = self.client.node
+        counts = {'jtc_arm/ground_truth publishers': node.count_publishers(
+                      node.resolve_topic_name('jtc_arm/ground_truth')),
+                  'learner/status publishers': node.count_publishers(
+                      node.resolve_topic_name('learner/status'))}
+        return ', '.join(f'{count} {what}' for what, count in counts.items() if count > 1)
 
     # -------------------------------------------------------------- a goal
     def learn(self, goal, timeout):
@@ -284,6 +303,11 @@ def run_one(robot, case, method, goals, factor, work, log_dir=None):
                 break
             rows = observer.trial_rows(goal, trials, sent, at_final_time,
                                        setup.structure.T)
+            shared = observer.intruders()
+            if shared:
+                print(f'bench arm: {robot} {case} {method} {goal}: the ROS domain is shared '
+                      f'({shared}); the goal\'s figures are not this run\'s alone',
+                      file=sys.stderr, flush=True)
             report['goals'].append({
                 'goal': [round(float(v), 4) for v in goal], 'new_after_learned': new,
                 'state': final.get('state'), 'reason': final.get('reason', ''),
@@ -292,7 +316,8 @@ def run_one(robot, case, method, goals, factor, work, log_dir=None):
                 'measured_error': float(final.get('endpoint_error', math.nan)),
                 'true_error': rows[-1]['true_error'] if rows else math.nan,
                 **{f'trials_to_{t:g}': first_below(rows, t) for t in THRESHOLDS},
-                'wall_s': time.monotonic() - begun, 'per_trial': rows})
+                'wall_s': time.monotonic() - begun, 'shared_domain': shared,
+                'per_trial': rows})
         report['sim_rate'] = _sim_rate(observer)
     finally:
         if observer is not None:
@@ -357,6 +382,7 @@ def finish_report(runs, skipped):
                          'coulomb_friction': COULOMB, 'frictionloss': DRY_FRICTION,
                          'encoder_noise': ENCODER_NOISE,
                          'tracker_noise': TRACKER_NOISE, 'arm_rates': ARM_RATES,
+                         'update_rate': UPDATE_RATE, 'trial_timeout': TRIAL_TIMEOUT,
                          'thresholds': THRESHOLDS}}
 
 
