@@ -97,12 +97,15 @@ def test_the_page_state_after_a_goal():
         for k, error in enumerate((0.3, 1e-3, 1e-6), start=1):
             scene.add_trial({'trial': k, 'phase': 'learning', 'error': error, 'cost': 5.0 + k,
                              'planned': path, 'measured': path, 'endpoint': path[-1],
-                             'motion': Motion(scene.joint_names[:1], [0.0, 1.0], [[0], [1]])})
+                             'motion': Motion(scene.joint_names[:1], [0.0, 10.0], [[0], [1]])})
         numbers, errors, costs = scene.curve.data
         np.testing.assert_array_equal(numbers, [1, 2, 3])
         np.testing.assert_allclose(errors, np.log10([0.3, 1e-3, 1e-6]))
         np.testing.assert_array_equal(costs, [6, 7, 8])
         assert scene.trial_slider.max == 3 and scene.trial_slider.value == 3
+        assert scene._motion is scene.trials[2]['motion']  # the last trial plays
+        scene._select(1)  # what the Replay slider and button do
+        assert scene._motion is scene.trials[0]['motion']
         scene.finish_goal([2.0, 1.5, 0.0], 'converged', 3, 8.0)
         scene.finish_goal([9.0, 9.0, 0.0], 'rejected', 0, float('nan'))
         assert scene.learned == {(2.0, 1.5, 0.0): 8.0}
