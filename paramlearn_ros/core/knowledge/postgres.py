@@ -243,14 +243,14 @@ class PostgresKnowledgeStore(KnowledgeStore):
     @staticmethod
     def _fill_group(raw, group, group_id, key):
         """The group's ids and vectors, INDEX_CHUNK tasks per round trip, as two byte
-        strings each (ids big-endian int8, vectors concatenated)."""
+        strings each (ids big-endian int8, vectors concatenated; one aggregation feeds
+        both in the same row order, sorted by id here: ordered aggregates cost half again)."""
         width = 8 * (key[2] + key[1].dim)
-        last = 0
+        last, cursor = 0, raw.cursor(binary=True)  # bytea as bytes, not hex text
         while True:
-            ids, vectors, count, lengths_ok = raw.execute(
-                "SELECT string_agg(int8send(id), ''::bytea ORDER BY id), "
-                "string_agg(vector, ''::bytea ORDER BY id), COUNT(*), "
-                'bool_and(length(vector) = %s) FROM (SELECT id, vector FROM tasks '
+            ids, vectors, count, lengths_ok = cursor.execute(
+                "SELECT string_agg(int8send(id), ''::bytea), string_agg(vector, ''::bytea), "
+                'COUNT(*), bool_and(length(vector) = %s) FROM (SELECT id, vector FROM tasks '
                 'WHERE group_id = %s AND id > %s ORDER BY id LIMIT %s) chunk',
                 (width, group_id, last, INDEX_CHUNK)).fetchone()
             if not count:
@@ -262,6 +262,8 @@ class PostgresKnowledgeStore(KnowledgeStore):
                 raise KnowledgeError(f'stored task {bad} has a malformed vector')
             ids = np.frombuffer(ids, dtype='>i8').astype(np.int64)
             values = np.frombuffer(vectors, dtype='<f8').reshape(count, width // 8)
+            order = np.argsort(ids, kind='stable')
+            ids, values = ids[order], values[order]
             if not np.isfinite(values).all():
                 bad = ids[int(np.argmin(np.isfinite(values).all(axis=1)))]
                 raise KnowledgeError(f'stored task {bad} is not finite')
