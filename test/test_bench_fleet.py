@@ -1,0 +1,33 @@
+"""``paramlearn bench fleet`` end to end, small: two robots on a throwaway PostgreSQL, one goal
+each per phase, the database stopped for 3 s mid-phase: every acknowledged task is a row,
+none twice, none left pending."""
+
+import json
+
+import pytest
+
+from paramlearn_ros.cli import main as cli
+from ros_fixtures import ros_environment
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.bench]
+
+OFFSET = 4  # this module's ROS domain offset (modules run one after the other)
+
+
+def test_bench_fleet_loses_and_duplicates_nothing_over_an_outage(tmp_path):
+    report_path = tmp_path / 'fleet.json'
+    with ros_environment(OFFSET):
+        code = cli.main(['bench', 'fleet', '--robots', '2', '--goals', '1', '--outage-s', '3',
+                         '--outage-after', '1', '--queries', '50', '--json', str(report_path),
+                         '--log-dir', str(tmp_path / 'logs')])
+    assert code == 0
+    report = json.loads(report_path.read_text())
+    assert report['cold']['converged'] == 1
+    assert report['carry_over']['trials']['count'] == 1
+    assert report['queries']['tasks'] == 2
+    assert report['queries']['in_process_ms']['count'] == 40
+    outage = report['outage']
+    assert outage['restarted_at_s'] - outage['stopped_at_s'] >= 3.0
+    integrity = report['integrity']
+    assert integrity['lost'] == integrity['duplicated'] == integrity['pending_in_outboxes'] == 0
+    assert integrity['acknowledged'] == integrity['rows'] == 4
