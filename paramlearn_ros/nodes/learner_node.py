@@ -14,6 +14,7 @@ state: ``converged``, ``failed``, ``canceled`` or ``rejected`` (with the reason)
 import collections
 import os
 import queue
+import sqlite3
 import threading
 import time
 
@@ -380,7 +381,12 @@ class LearnerNode(Node):
         entry = {'request': fields, 'goal_id': item.goal_id, 'status': {
             'trials': int(result.trials), 'endpoint_error': float(result.endpoint_error),
             'cost': float(result.cost), 'theta': [float(v) for v in result.theta]}}
-        entry_id = self.outbox.outbox.put(entry, delay=self.config.query_timeout + 1.0)
+        try:
+            entry_id = self.outbox.outbox.put(entry, delay=self.config.query_timeout + 1.0)
+        except sqlite3.Error as error:  # a full disk: the task is sent once, as without one
+            self.get_logger().error(f'outbox {self.config.outbox_file}: {error}; the learned '
+                                    'task is sent once')
+            return self._send_task(entry)[0] == ACKNOWLEDGED
         outcome, detail = self._send_task(entry)
         if outcome == UNANSWERED:
             self.outbox.outbox.failed(entry_id, detail)
