@@ -198,7 +198,9 @@ class TestPositionInterface:
         problem = position_rig.problem()
         assert wait_for(lambda: channel.controller_joints is not None, TIMEOUT)
         assert channel.controller_joints == channel.joint_names  # jtc_arm's own controller_state
-        channel.controller_joints = ['rail'] + channel.joint_names + ['finger']
+        for subscription in (channel.controller_state_sub, channel.joint_states_sub):
+            position_rig.host.destroy_subscription(subscription)  # from here on: an arm of
+        channel.controller_joints = ['rail'] + channel.joint_names + ['finger']  # 6 joints
         channel.states.named = {**channel.states.named, 'rail': 0.25, 'finger': -0.01}
         reference = problem.trajectory(THETA, np.array([0.5, 1.0]))
         goal = channel._goal_message(channel._controller_joints(), np.array([0.5, 1.0]),

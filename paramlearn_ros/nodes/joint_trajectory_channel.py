@@ -228,12 +228,12 @@ class JointTrajectoryChannel(TrialChannel):
         self.action_name = f"{backend.controller.rstrip('/')}/follow_joint_trajectory"
         self.action = ActionClient(node, FollowJointTrajectory, self.action_name)
         self.controller_joints = None  # from controller_state, once heard
-        node.create_subscription(JointTrajectoryControllerState,
-                                 f"{backend.controller.rstrip('/')}/controller_state",
-                                 self._on_controller_state, SENSOR_QOS)
+        self.controller_state_sub = node.create_subscription(
+            JointTrajectoryControllerState, f"{backend.controller.rstrip('/')}/controller_state",
+            self._on_controller_state, SENSOR_QOS)
         self.states = JointStates(self.joint_names, node.get_logger())
-        node.create_subscription(JointState, backend.joint_states_topic, self.states,
-                                 SENSOR_QOS)
+        self.joint_states_sub = node.create_subscription(
+            JointState, backend.joint_states_topic, self.states, SENSOR_QOS)
         self._points = collections.deque(maxlen=STATE_BUFFER)  # (stamp [s], point [m])
         if backend.endpoint_source == 'endpoint_topic':
             node.create_subscription(PointStamped, backend.endpoint_topic, self._on_point,
