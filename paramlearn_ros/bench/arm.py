@@ -16,7 +16,8 @@ in turn:
   tracker noise (``*_noisy``);
 - per run and goal: the learner's state and reason, trials, J_c of the final reference, and
   the *true* endpoint error of every trial from ``jtc_arm/ground_truth`` (never read by the
-  learner): at the settled pose, or at T for ``endpoint_time: at_final_time``; trials to
+  learner): at the settled pose, or at T for ``endpoint_time: at_final_time`` (T after the
+  trajectory's start on the arm's clock, from ``controller_state``); trials to
   1e-3 m and to 1e-4 m of it; the wall time of every trial split into ``compute`` (the
   learner's planning, from the previous trial's status to the next goal sent), ``reset``
   (the move back to q0 and its settling), ``trial`` (the FollowJointTrajectory goal, start
@@ -40,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 from action_msgs.msg import GoalStatus, GoalStatusArray
+from control_msgs.msg import JointTrajectoryControllerState
 from geometry_msgs.msg import PointStamped
 from rclpy.qos import qos_profile_action_status_default
 
@@ -90,6 +92,10 @@ TRIAL_TIMEOUT = 300.0
 # arm's cost (test_jtc_arm runs the same gains at 500 Hz).
 UPDATE_RATE = {'panda': 500.0}
 TRUTH_WINDOW = 0.05  # [s of the arm's clock] the settled true tip is averaged over this
+# A trajectory start read from controller_state counts once this many states share it (a
+# trial of T = 1 s gives 50 at 50 Hz; a hold or a stale reference gives fewer).
+START_STATES = 3
+START_SEARCH = 0.5  # [s of the arm's clock] the start is looked for this far from the estimate
 GOAL_TIMEOUT = 300.0  # [s] wall time for one goal (30 trials of a slow arm)
 START_TIMEOUT = 60.0  # [s] for the system to come up and the arm to publish
 TERMINAL = (GoalStatus.STATUS_SUCCEEDED, GoalStatus.STATUS_CANCELED,
@@ -155,17 +161,36 @@ class Observer:
         self.axes = [('x', 'y', 'z').index(a) for a in task_axes]
         self.truth = []  # (wall [s], arm stamp [s], point [m])
         self.goals = {}  # uuid -> {status: first wall arrival [s]}
+        self.starts = {}  # trajectory start on the arm's clock [us] -> controller states
         node.create_subscription(PointStamped, 'jtc_arm/ground_truth', self._on_truth, 100)
         node.create_subscription(GoalStatusArray,
                                  f"{controller.rstrip('/')}/follow_joint_trajectory/"
                                  '_action/status', self._on_goals,
                                  qos_profile_action_status_default)
+        node.create_subscription(JointTrajectoryControllerState,
+                                 f"{controller.rstrip('/')}/controller_state", self._on_state,
+                                 100)
 
     def _on_truth(self, message):
         p = message.point
         self.truth.append((time.monotonic(),
                            message.header.stamp.sec + 1e-9 * message.header.stamp.nanosec,
                            np.array([p.x, p.y, p.z])))
+
+    def _on_state(self, message):
+        """The current trajectory's start on the arm's clock: the state's stamp less its
+        reference's time_from_start."""
+        stamp, elapsed = message.header.stamp, message.reference.time_from_start
+        start = (stamp.sec - elapsed.sec) * 1_000_000 + (stamp.nanosec - elapsed.nanosec) // 1000
+        self.starts[start] = self.starts.get(start, 0) + 1
+
+    def trajectory_start(self, estimate):
+        """The start [s, arm's clock] of the controller's trajectory nearest ``estimate``
+        (the wall arrival of its goal mapped to the arm's clock, which lags by the
+        messages' latency); the estimate when no controller state gives one."""
+        found = [us * 1e-6 for us, count in list(self.starts.items())
+                 if count >= START_STATES and abs(us * 1e-6 - estimate) <= START_SEARCH]
+        return min(found, key=lambda s: abs(s - estimate)) if found else estimate
 
     def _on_goals(self, message):
         now = time.monotonic()
@@ -247,7 +272,10 @@ class Observer:
                            reset_s=start - reset[0] if reset else 0.0,
                            trial_s=end - start, settle_s=wall - end)
                 if at_final_time:
-                    tip = self._truth_at(self._arm_time(start) + T)
+                    estimate = self._arm_time(start)
+                    begun = self.trajectory_start(estimate)
+                    row['start_latency_s'] = estimate - begun
+                    tip = self._truth_at(begun + T)
                 else:
                     tip = self._settled_truth(wall)
             else:  # refused before sending, or a dry run: nothing moved
