@@ -232,6 +232,20 @@ class TestEffortInterface:
         with pytest.raises(TrialFailure, match='left the path tolerance'):
             path.run(problem, THETA)
 
+    def test_at_final_time_reads_the_joints_at_t_after_the_controllers_start(self, effort_rig):
+        """The trajectory's start comes from controller_state (stamp less the reference's
+        time_from_start), not from when its acceptance reached the learner."""
+        channel = effort_rig.channel(endpoint_time='at_final_time', reset_tolerance=10.0)
+        problem = effort_rig.problem()
+        result = channel.run(problem, 0.3 * THETA)
+        (kind, accepted), = channel.accepted[-1:]
+        start = channel._trajectory_start(accepted)
+        assert kind == 'trial' and start != accepted and abs(start - accepted) < 0.1
+        times, qs, _ = channel.states.since(start)
+        T = problem.structure.T
+        q_at_T = np.array([np.interp(start + T, times, qs[:, j]) for j in range(qs.shape[1])])
+        assert np.allclose(result.q_final, q_at_T, atol=1e-9)
+
     def test_a_reset_is_judged_by_the_measured_position(self, effort_rig):
         """A reset the controller reports as failed (a goal tolerance it cannot meet) is taken
         when the measured arm is back at q0 within goal_position_tolerance, refused when not."""

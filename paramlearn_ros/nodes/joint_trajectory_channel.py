@@ -54,6 +54,11 @@ RESULT_GRACE_S = 2.0
 # The nominal closed loop's integration step [s]: the predictor of 'ours' before the arm
 # taught it anything is the double integrator of eqn 16, integrated this finely.
 NOMINAL_STEP_S = 1e-3
+# A trajectory's start read from controller_state counts once this many states agree on it
+# (a JTC publishes its state at 50 Hz or more: a trial of 1 s gives 50; a stale one fewer),
+# and is looked for this far [s] from the acceptance's arrival.
+START_STATES = 3
+START_SEARCH_S = 0.5
 STATUS_NAMES = {GoalStatus.STATUS_SUCCEEDED: 'SUCCEEDED', GoalStatus.STATUS_CANCELED: 'CANCELED',
                 GoalStatus.STATUS_ABORTED: 'ABORTED'}
 SENSOR_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -228,6 +233,8 @@ class JointTrajectoryChannel(TrialChannel):
         self.action_name = f"{backend.controller.rstrip('/')}/follow_joint_trajectory"
         self.action = ActionClient(node, FollowJointTrajectory, self.action_name)
         self.controller_joints = None  # from controller_state, once heard
+        self._starts = {}  # trajectory starts [us] seen in controller_state: their count
+        self._starts_lock = threading.Lock()
         self.controller_state_sub = node.create_subscription(
             JointTrajectoryControllerState, f"{backend.controller.rstrip('/')}/controller_state",
             self._on_controller_state, SENSOR_QOS)
@@ -282,7 +289,7 @@ class JointTrajectoryChannel(TrialChannel):
             times, qs, qds = self.states.since(end - b.settle_window)
             q_final, qd_final = qs.mean(axis=0), qds[-1]
         else:
-            end = started + T
+            end = self._trajectory_start(started) + T
             self._wait_for_state(end)
             times, qs, qds = self.states.since(started)
             q_final = np.array([np.interp(end, times, qs[:, j]) for j in range(qs.shape[1])])
@@ -438,6 +445,9 @@ class JointTrajectoryChannel(TrialChannel):
             self._goal = None
         answer = result.result()
         status, code = answer.status, answer.result.error_code
+        if self._stop.is_set():  # canceled, or done before the controller took the cancel
+            raise GoalCanceled(f'canceled during the {what}: the controller\'s goal was '
+                               f'canceled, the arm holds')
         if status == GoalStatus.STATUS_SUCCEEDED and code == 0:
             return started
         text = answer.result.error_string
@@ -448,9 +458,6 @@ class JointTrajectoryChannel(TrialChannel):
                 f'the controller answered the {what} goal with status {status} (its result '
                 f'was lost); the arm is judged by what it measures')
             return started
-        if status == GoalStatus.STATUS_CANCELED and self._stop.is_set():
-            raise GoalCanceled(f'canceled during the {what}: the controller\'s goal was '
-                               f'canceled, the arm holds')
         if status == GoalStatus.STATUS_CANCELED:
             raise TrialFailure(f'the {what} goal was canceled or preempted by another goal '
                                f'(CANCELED, {name}{": " + text if text else ""})')
@@ -504,6 +511,24 @@ class JointTrajectoryChannel(TrialChannel):
 
     def _on_controller_state(self, message):
         self.controller_joints = list(message.joint_names)
+        stamp, elapsed = message.header.stamp, message.reference.time_from_start
+        if elapsed.sec or elapsed.nanosec:  # on a trajectory: its start on the arm's clock
+            start = ((stamp.sec - elapsed.sec) * 1_000_000
+                     + (stamp.nanosec - elapsed.nanosec) // 1000)  # [us]
+            with self._starts_lock:
+                self._starts[start] = self._starts.get(start, 0) + 1
+                while len(self._starts) > STATE_BUFFER:
+                    self._starts.pop(next(iter(self._starts)))
+
+    def _trajectory_start(self, estimate):
+        """The start [s, the arm's clock] of the controller's trajectory nearest
+        ``estimate`` (when its acceptance reached us: later by the messages' latency), as
+        its controller_state says (stamp less the reference's time_from_start, seen in
+        START_STATES states); ``estimate`` where no controller_state says."""
+        with self._starts_lock:
+            found = [us * 1e-6 for us, count in self._starts.items()
+                     if count >= START_STATES and abs(us * 1e-6 - estimate) <= START_SEARCH_S]
+        return min(found, key=lambda start: abs(start - estimate)) if found else estimate
 
     def _controller_joints(self):
         """The controller's joints (controller_state's, else the task's) and the rows of
