@@ -324,7 +324,9 @@ class TestPositionInterface:
         time.sleep(0.5)
         elapsed = ((arm.clock[-1].clock.sec - first.sec)
                    + (arm.clock[-1].clock.nanosec - first.nanosec) * 1e-9)
-        assert 0.3 * RATE < elapsed / (time.monotonic() - wall) < 1.2 * RATE
+        # never faster than real_time_factor (no bursts after a stall), slower where the
+        # machine cannot keep up with it
+        assert 0.0 < elapsed / (time.monotonic() - wall) < 1.2 * RATE
         stamps = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for m in arm.states]
         spacing = np.diff(stamps[-20:])  # 100 Hz of the arm's clock (a slow client drops some)
         assert np.all(spacing > 0) and np.all(spacing % 10 ** 7 == 0)

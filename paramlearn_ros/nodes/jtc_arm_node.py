@@ -109,6 +109,10 @@ CANCEL_WAIT = 2.0  # [s] an execute callback waits this long for a cancel reques
 # [s] a loop further behind the wall clock than this stops catching up (at real_time_factor
 # 1 its clock then jumps to the wall time, as a stalled controller's would)
 CATCH_UP_LIMIT = 1.0
+# [s] on its own /clock (real_time_factor other than 1) a loop this far behind drops the
+# backlog instead: catching up would run the arm (and everything on its clock) faster than
+# real_time_factor, in bursts of several times it after a stall of the machine
+SIM_CLOCK_CATCH_UP_LIMIT = 0.02
 LAG_WARNING = 0.05  # [s] a loop further behind than this is reported (once per 10 s)
 DEFAULT_ENGINE = 'mujoco'  # the true robot's physics unless the scenario says otherwise
 # jtc_arm/limit_violations: every report kept for subscribers that match late (a bench
@@ -597,7 +601,8 @@ class JtcArmNode(Node):
                 behind = time.monotonic() - target
                 if behind < 0:
                     time.sleep(-behind)
-                elif behind > CATCH_UP_LIMIT:
+                elif behind > (CATCH_UP_LIMIT if self.clock_pub is None
+                               else SIM_CLOCK_CATCH_UP_LIMIT):
                     wall_start, sim_start = time.monotonic(), self._sim_ns
                     if self.clock_pub is None:  # on the wall clock: its stamps stay so
                         self._origin_ns += int(behind * NS)
