@@ -16,7 +16,8 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 
 from paramlearn_ros.core.config import node_parameters
-from paramlearn_ros.nodes.joint_trajectory_channel import (JointTrajectoryBackend,
+from paramlearn_ros.nodes.joint_trajectory_channel import (START_SEARCH_S,
+                                                           JointTrajectoryBackend,
                                                            JointTrajectoryChannel)
 from paramlearn_ros.nodes.jtc_arm_node import JtcArmNode
 from paramlearn_ros.nodes.learner_node import LearnerNode
@@ -30,6 +31,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 OFFSET = 6  # this module's ROS domain offset
 TIMEOUT = 30.0  # [s] of every wait
 RATE = 4.0  # the arm's real_time_factor
+ATTEMPTS = 3  # a race with the arm (a preemption) is run this often at most
 THETA = np.array([0.4, -0.2, 0.1, -0.3, 0.2, 0.1, 0.3, -0.1, 0.2, 0.2, 0.1, -0.2])  # [rad]
 
 
@@ -162,24 +164,32 @@ class TestPositionInterface:
         assert isinstance(outcome.get('error'), GoalCanceled)
 
     def test_a_preempting_goal_from_another_client_is_a_reason(self, position_rig):
-        channel = position_rig.channel(reset_tolerance=10.0)
+        """Another client's goal preempts the trial's: a named reason, not a cancel. The
+        trial lasts T / RATE of wall time: where it ended before the other goal arrived, it
+        is tried again (at most ATTEMPTS times)."""
         other = ActionClient(position_rig.host, FollowJointTrajectory,
                              'arm_controller/follow_joint_trajectory')
-        outcome = {}
-
-        def trial():
-            try:
-                channel.run(position_rig.problem(), THETA)
-            except TrialFailure as error:
-                outcome['error'] = error
-        worker = threading.Thread(target=trial)
-        worker.start()
-        assert wait_for(lambda: channel._goal is not None, TIMEOUT)
+        assert other.wait_for_server(timeout_sec=TIMEOUT)  # matched before the trial starts
         q0 = np.array(position_rig.setup.q0)
-        future = other.send_goal_async(rest_to_rest(position_rig.setup.robot.joint_names, q0, q0,
-                                                    0.5))
-        assert wait_for(future.done, TIMEOUT)
-        worker.join(TIMEOUT)
+        for attempt in range(ATTEMPTS):
+            channel = position_rig.channel(reset_tolerance=10.0, reset_early=False)
+            outcome = {}
+
+            def trial():
+                try:
+                    outcome['result'] = channel.run(position_rig.problem(), THETA)
+                except TrialFailure as error:
+                    outcome['error'] = error
+            worker = threading.Thread(target=trial)
+            worker.start()
+            assert wait_for(lambda: channel._goal is not None, TIMEOUT)
+            future = other.send_goal_async(rest_to_rest(position_rig.setup.robot.joint_names,
+                                                        q0, q0, 0.5))
+            assert wait_for(future.done, TIMEOUT) and future.result().accepted
+            worker.join(TIMEOUT)
+            assert wait_for(future.result().get_result_async().done, TIMEOUT)  # at q0 again
+            if 'result' not in outcome:
+                break
         assert 'preempted by another goal' in str(outcome.get('error'))
         assert not isinstance(outcome.get('error'), GoalCanceled)
 
@@ -240,7 +250,7 @@ class TestEffortInterface:
         result = channel.run(problem, 0.3 * THETA)
         (kind, accepted), = channel.accepted[-1:]
         start = channel._trajectory_start(accepted)
-        assert kind == 'trial' and start != accepted and abs(start - accepted) < 0.1
+        assert kind == 'trial' and start != accepted and abs(start - accepted) < START_SEARCH_S
         times, qs, _ = channel.states.since(start)
         T = problem.structure.T
         q_at_T = np.array([np.interp(start + T, times, qs[:, j]) for j in range(qs.shape[1])])
