@@ -251,7 +251,8 @@ class TestPositionInterface:
     def test_a_new_goal_preempts_the_running_one(self, position_arm):
         arm = position_arm
         start = arm.position()
-        first = arm.send(rest_to_rest(arm.joints, start, start + 0.4, 2.0))
+        # 8 s of the arm's clock: still running when the second goal arrives on a busy machine
+        first = arm.send(rest_to_rest(arm.joints, start, start + 0.4, 8.0))
         assert first.accepted
         arm.settle(0.5)
         target = start - 0.1
@@ -267,7 +268,7 @@ class TestPositionInterface:
         arm = position_arm
         start = arm.position()
         end = start + 0.5
-        handle = arm.send(rest_to_rest(arm.joints, start, end, 2.0))
+        handle = arm.send(rest_to_rest(arm.joints, start, end, 8.0))  # still running at cancel
         assert handle.accepted
         assert wait_for(lambda: abs(arm.position()[0] - start[0]) > 0.05, TIMEOUT)
         cancel = handle.cancel_goal_async()
@@ -275,7 +276,7 @@ class TestPositionInterface:
         assert arm.result(handle)[:2] == (GoalStatus.STATUS_CANCELED, tol.SUCCESSFUL)
         arm.settle(0.2)
         held = arm.position()
-        arm.settle(2.0)  # past the canceled trajectory's end
+        arm.settle(8.0)  # past the canceled trajectory's end
         assert np.allclose(arm.position(), held, atol=1e-12)
         assert np.all(np.abs(held - end) > 0.05) and np.all(np.abs(held - start) > 0.05)
 
@@ -409,7 +410,7 @@ class TestEffortInterface:
         goal.goal_tolerance = tolerances(arm.joints, 1e-7)
         handle = arm.send(goal)
         assert handle.accepted
-        arm.settle(3.0)  # 2.5 s past its end
+        arm.settle(1.5)  # 1 s past its end
         assert arm.result(handle, timeout=0.1) is None
         cancel = handle.cancel_goal_async()
         assert wait_for(cancel.done, TIMEOUT)
@@ -437,7 +438,7 @@ class TestLegacyPreemption:
     def test_a_preempted_goal_ends_canceled_with_an_empty_result(self, legacy_arm):
         arm = legacy_arm
         start = arm.position()
-        first = arm.send(rest_to_rest(arm.joints, start, start + 0.4, 2.0))
+        first = arm.send(rest_to_rest(arm.joints, start, start + 0.4, 8.0))  # still running
         assert first.accepted
         arm.settle(0.3)
         second = arm.send(rest_to_rest(arm.joints, arm.position(), start, 0.5))

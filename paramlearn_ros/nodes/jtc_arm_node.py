@@ -110,9 +110,10 @@ CANCEL_WAIT = 2.0  # [s] an execute callback waits this long for a cancel reques
 # 1 its clock then jumps to the wall time, as a stalled controller's would)
 CATCH_UP_LIMIT = 1.0
 # [s] on its own /clock (real_time_factor other than 1) a loop this far behind drops the
-# backlog instead: catching up would run the arm (and everything on its clock) faster than
-# real_time_factor, in bursts of several times it after a stall of the machine
-SIM_CLOCK_CATCH_UP_LIMIT = 0.02
+# backlog instead: catching up a longer stall would run the arm (and everything on its clock)
+# several times faster than real_time_factor; shorter ones (a collection, a busy core) are
+# made up
+SIM_CLOCK_CATCH_UP_LIMIT = 0.1
 LAG_WARNING = 0.05  # [s] a loop further behind than this is reported (once per 10 s)
 DEFAULT_ENGINE = 'mujoco'  # the true robot's physics unless the scenario says otherwise
 # jtc_arm/limit_violations: every report kept for subscribers that match late (a bench
