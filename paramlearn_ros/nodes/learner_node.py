@@ -280,10 +280,11 @@ class LearnerNode(Node):
                         endpoint_error=result.endpoint_error, cost=result.cost,
                         theta=result.theta, **knowledge)
             return
-        stored = self._store(goal, result)
+        stored, not_stored = self._store(goal, result)
         self._final(item, 'converged', trials=result.trials,
                     endpoint_error=result.endpoint_error, cost=result.cost, theta=result.theta,
-                    stored=stored, reason=result.reason, **knowledge)
+                    stored=stored, reason='; '.join(r for r in (result.reason, not_stored) if r),
+                    **knowledge)
 
     def _run_method(self, problem, criterion, execute, estimate, on_trial):
         c = self.config
@@ -361,7 +362,9 @@ class LearnerNode(Node):
         return True
 
     def _store(self, goal, result):
-        """Store the learned task by the StoreTask service; True once it is committed.
+        """Store the learned task by the StoreTask service: (True once it is committed, or
+        False, or 'pending'; why not, '' when stored), e.g. (False, 'not stored: storage
+        unavailable: ... database or disk is full').
 
         The request's deadline is ``query_timeout`` from now: a store that takes it later
         (paused, overloaded) refuses it, so False here means the task is not stored. With
@@ -376,7 +379,7 @@ class LearnerNode(Node):
             final_time=float(s.structure.T), cost=float(result.cost),
             trials=int(result.trials), compute_s=float(result.compute_s))
         if self.outbox is None:
-            return self._send_task({'request': fields})[0] == ACKNOWLEDGED
+            return _stored(*self._send_task({'request': fields}))
         item = self._current
         entry = {'request': fields, 'goal_id': item.goal_id, 'status': {
             'trials': int(result.trials), 'endpoint_error': float(result.endpoint_error),
@@ -386,13 +389,13 @@ class LearnerNode(Node):
         except sqlite3.Error as error:  # a full disk: the task is sent once, as without one
             self.get_logger().error(f'outbox {self.config.outbox_file}: {error}; the learned '
                                     'task is sent once')
-            return self._send_task(entry)[0] == ACKNOWLEDGED
+            return _stored(*self._send_task(entry))
         outcome, detail = self._send_task(entry)
         if outcome == UNANSWERED:
             self.outbox.outbox.failed(entry_id, detail)
-            return 'pending'
+            return 'pending', f'not stored yet, queued in the outbox: {detail}'
         self.outbox.outbox.done(entry_id)
-        return outcome == ACKNOWLEDGED
+        return _stored(outcome, detail)
 
     def _send_task(self, entry):
         """One StoreTask call of ``entry['request']`` (fields): (ACKNOWLEDGED, task id),
@@ -469,6 +472,13 @@ class LearnerNode(Node):
             self._final(item, 'failed', reason='the learner shut down before this goal')
         self.action_server.destroy()
         return super().destroy_node()
+
+
+def _stored(outcome, detail):
+    """(stored, why not) of a StoreTask attempt's (outcome, detail)."""
+    if outcome == ACKNOWLEDGED:
+        return True, ''
+    return False, f'not stored: {detail}'
 
 
 def _unless_canceled(item, execute):
