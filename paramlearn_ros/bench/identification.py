@@ -53,7 +53,7 @@ def dynamics_errors(model, plant, record):
 
 def scenario_row(problem, settings, thetas, held_out, true_robot):
     """One scenario's figures (module doc)."""
-    identification = Identification(settings.controller, step=settings.dt)
+    identification = Identification(settings.controller, period=settings.dt)
     execute = SimulatedTrials(problem, settings, true_robot)
     trials = [(problem, execute(theta)) for theta in thetas]
     started = time.perf_counter()

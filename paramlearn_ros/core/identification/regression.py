@@ -1,31 +1,50 @@
-"""Physically consistent plant identification from trial records, and its validation.
+"""Physically consistent identification of an arm's dynamics from its trial records, the
+signal treatment chosen by held-out prediction, and its validation.
 
-The joint torques are linear in the dynamic parameters,
-``tau = Y(q, qd, qdd) pi + diag(qd) b + diag(s((qd + (h + l) qdd) / v)) c + diag(qdd) r``,
-with ``pi`` the 10 inertial parameters per body (Pinocchio's order), ``b``
-viscous [N m s/rad] and ``c`` Coulomb [N m] friction and ``r`` the armature [kg m^2] (the
-reflected rotor inertia of each joint's drive; not of a joint on the fixed base, where it
-is one with the first link's inertia about the joint axis: that link's takes it). The
-Coulomb term is taken at the velocity the integration step ``h`` [s] ends with (and a lead
-``l`` [s] further on, and ``s`` tanh or clip, per joint: the law that fits,
-:class:`Identification`) (``Identification(step=h)``), as the simulator's plant has it
-(simulation.simulate:
-backward Euler in that term); ``h`` is the simulator's
-step, not the record's spacing. On a real robot that velocity is what the encoder
-difference over the step gives; with filtered signals the form is the same (the filtered
-velocity and acceleration extrapolated over ``h``). ``step=0`` takes it at ``qd``.
-The recorded torque is the command; an actuator with a first-order lag ``L`` applies
-``tau_a <- a tau_a + (1 - a) tau`` per step ``h`` (``a = exp(-h / L)``), from the torque
-that held the arm before the trial (the nominal model's at the start). So the command is
-``tau_a + L (tau - tau_a) / L``: one more column, ``(tau - tau_a(L)) / L`` with ``tau_a(L)``
-that filter run on the recorded command (:func:`lag_rates`, the command splined between
-samples), and one more parameter, its coefficient ``L >= 0`` shared by the joints
+The model is the rigid-body model of the literature with joint friction and drives
+(Siciliano et al., *Robotics*, 2009, sec. 7.2 and 7.3; Swevers et al., IEEE T-RA 1997), per
+joint j
+
+    tau = Y(q, qd, qdd) pi + b qd + c tanh(qd / v) + r qdd + L (tau - tau_a(L)) / L   [N m]
+
+with ``pi`` the 10 inertial parameters per body (Pinocchio's order), ``b`` viscous
+[N m s/rad] and ``c`` Coulomb [N m] friction, ``r`` the armature [kg m^2] (the reflected
+rotor inertia of each joint's drive; not of a joint on the fixed base, where it is one with
+the first link's inertia about the joint axis: that link's takes it), ``v`` [rad/s] the
+width of the Coulomb friction's smooth sign change (fitted per joint among the nominal's
+and COULOMB_WIDTHS, :meth:`Identification._laws`), and a first-order **actuator lag**
+``L`` [s] shared by the joints: the recorded torque is the command, the joints get
+``tau_a`` with ``L tau_a' + tau_a = tau`` from the torque that held the arm before the
+trial (the nominal model's at the start); so the command is ``tau_a + L (tau - tau_a) /
+L``: one more column, ``(tau - tau_a(L)) / L`` (:func:`~.signals.lag_rates` on the recorded
+command), and one more parameter, its coefficient ``L >= 0``
 (:attr:`Estimate.torque_lag`). The column depends on L: it is computed for each of
-LAG_CANDIDATES, interpolated between them, and the estimate takes the lag whose
-regression fits best (the command's own rate, the limit L -> 0 used before, is first
-order in the lag and left 1.4 mm of prediction error on a 10 ms lag; this 0.6 um). A lag
-within one step is not resolved by the data: the estimate is then made without it (the
-lag 0). :meth:`Identification.predictor` simulates the identified lag.
+LAG_CANDIDATES, interpolated between them, and the estimate takes the lag whose regression
+fits best. A lag within one control ``period`` is not resolved by the data: the estimate is
+then made without it (the lag 0). :meth:`Identification.predictor` simulates the lag.
+
+**Signals** (:data:`~.signals.SIGNALS`), the treatment chosen per robot by held-out
+prediction (:meth:`Identification._treatment`): every record is regressed
+
+- as recorded (``'raw'``): the record's q, qd, qdd and tau at each sample;
+- at the control period's midpoint (``'midpoint'``, with a ``period`` h): a record's qdd is
+  the mean acceleration over the period that follows its sample (the forward difference of
+  the velocity, ``(qd(t + h) - qd(t)) / h``), which a continuous arm has at the period's
+  midpoint, so the state is taken there, ``q + h/2 qd + h^2/8 qdd``, ``qd + h/2 qdd``;
+- filtered (``'filtered'``, :func:`~.signals.filtered_signals`): q smoothed and
+  differentiated by a zero-phase cubic Savitzky-Golay filter over ``smoothing`` [s], tau
+  and the lag columns filtered alike so that both sides of the dynamics see the same
+  filter, half a window dropped at each end; the record's own qd and qdd unused.
+
+Each treatment is fitted on half the samples and judged by how well it predicts the
+other half's torques (blocked cross-validation: each record cut into HOLD_OUT_BLOCK blocks,
+alternately fitted and held out): the sum over joints of the held-out residual torque's
+mean square relative to that joint's mean square torque, a filtered residual referred to
+unfiltered samples (divided by the filter's noise gain, so that smoothing white noise does
+not count as prediction). The treatment predicting best is fitted on every sample. Exact
+records predict best as recorded, a continuous arm's at the midpoint, encoder noise through
+finite differences only once filtered.
+
 What is estimated, and how:
 
 - **Physical by construction.** Each body's pseudo-inertia ``J = [[Sigma, h], [h^T, m]]``
@@ -38,28 +57,19 @@ What is estimated, and how:
   PD, and so M(q) is PD along every path.
 - **Regularized by what the data supports.** A Gaussian prior: ``theta ~ N(0, s^2)``
   (``s = prior_scale``, a relative change), viscous friction ``~ N(nominal, (s tau_rms /
-  qd_rms)^2)``, Coulomb ``~ N(nominal, (s tau_rms)^2)`` and armature ``~ N(nominal, (s
-  tau_rms / qdd_rms)^2)`` per joint. The data term weighs
-  joint j by ``g / sigma_j^2``: ``sigma_j`` its residual torque sigma, re-estimated from
-  the fit (empirical Bayes, up to 4 rounds; floored at 1e-6 of the RMS torque), ``g`` the
-  filter's noise gain (filtered samples are correlated over ~1/g samples; 1 unfiltered).
-  Where the data is informative it rules; where it is silent, or the model cannot explain
-  it (large sigma), the nominal stays. Each estimate starts from the previous one.
-- **Signals as a controller has them.** Every record is regressed three times: as
-  recorded (``'raw'``: the simulator's step, its acceleration at the step's start), at the
-  step's midpoint (``'midpoint'``: a continuous arm under the held torque, as MuJoCo's RK4,
-  whose recorded acceleration is the step's mean: the state moved by half a step, ``q + h/2
-  qd + h^2/8 qdd``, ``qd + h/2 qdd``; not with ``step=0``), and filtered (``'filtered'``,
-  :func:`filtered_signals`: q smoothed and differentiated by a zero-phase cubic
-  Savitzky-Golay filter over ``smoothing`` [s], tau filtered alike so that both sides of
-  the dynamics see the same filter, half a window dropped at each end; the record's own
-  qd and qdd unused). The estimate uses the treatment whose linear regression fits better
-  relative to its torque, the filtered residual referred to unfiltered samples (divided
-  by the noise gain): an exact simulation, or torque noise alone, fits best as recorded
-  (MuJoCo's at the midpoint); encoder noise through finite differences (qdd noise ~ sigma
-  / dt^2) only once filtered.
+  qd_rms)^2)``, Coulomb ``~ N(nominal, (s tau_rms)^2)``, armature ``~ N(nominal, (s
+  tau_rms / qdd_rms)^2)`` per joint and the lag ``~ N(0, (s LAG_SCALE)^2)``. The data term
+  weighs joint j by ``g / sigma_j^2``: ``sigma_j`` its residual torque sigma, re-estimated
+  from the fit (empirical Bayes, up to EB_ROUNDS rounds; floored at SIGMA_FLOOR of the RMS
+  torque), ``g`` the filter's noise gain (filtered samples are correlated over ~1/g
+  samples; 1 unfiltered). Where the data is informative it rules; where it is silent, or
+  the model cannot explain it (large sigma), the nominal stays. Each estimate starts from
+  the previous one.
 - **Never raises on bad data** except ``ValueError`` for a malformed record; a numerical
   failure yields the nominal model with a reason (:attr:`Estimate.reason`).
+
+What the model cannot represent (a joint spring, a dry friction whose stick is soft, the
+integration of the true arm) is left to the measured-endpoint correction of the learner.
 
 **Validation before use** (for the learner):
 ``check = identification.validated_model(settings, trials)`` with ``trials`` a sequence of
@@ -67,11 +77,12 @@ What is estimated, and how:
 ``trial.theta``, with ``trial.record``). The identified plant and the nominal model are
 each run in the closed loop (``settings.run(problem, plant, trial.theta)``: the nominal
 controller driving the plant), and their joint paths compared with the measured ones;
-the identified plant is tried integrated by each of robot.INTEGRATORS (the simulator's
-step, RK4: a continuous arm) and the one predicting the trials better is kept.
-``check.plant`` is the identified RobotModel if its RMS path error [rad] is below the
-nominal model's, else None; ``check.reason`` says why not; ``check.identified_error`` and
-``check.nominal_error`` [rad] are the figures. :func:`validate` does the same for any plant.
+the identified plant is simulated as the digital controller's arm is (the torque held over
+each control period) either by the step or by RK4 (robot.INTEGRATORS), and the one
+predicting the trials better is kept. ``check.plant`` is the identified RobotModel if its
+RMS path error [rad] is below the nominal model's, else None; ``check.reason`` says why not;
+``check.identified_error`` and ``check.nominal_error`` [rad] are the figures.
+:func:`validate` does the same for any plant.
 
 Pure numpy, scipy and Pinocchio: no ROS here.
 """
@@ -83,7 +94,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares, minimize_scalar
 
-from ..model.robot import INTEGRATORS, RobotModel, coulomb_shape
+from ..model.robot import INTEGRATORS, RobotModel
 from ..sim.true_robot import TrueRobot
 from .inertial import _BODY, _body_parameters, _nominal_factor, is_physical
 from .signals import LAG_CANDIDATES, SIGNALS, filtered_signals, lag_rates, raw_signals
@@ -92,16 +103,28 @@ from .validation import Validation, validate
 
 LAG_SCALE = 0.05  # [s] the prior's sigma of the torque lag (times prior_scale): the drives'
 # lags are a few to tens of ms (LAG_CANDIDATES), so 50 ms is a loose prior
-SHARP_COULOMB_VELOCITY = 1e-3  # [rad/s] a sharper Coulomb smoothing regressed
-SHARPEST_COULOMB_VELOCITY = 1e-4  # [rad/s] and the sharpest
-COULOMB_LEADS = (0.0025, 0.005, 0.0075, 0.01, 0.0125, 0.015, 0.02)  # [s] (a soft stick)
-SATURATED_VELOCITIES = tuple(1e-4 * 1.2 ** k for k in range(35))  # [rad/s] clip's, to 0.05
-# A midpoint treatment or another Coulomb law than the nominal's replaces it only where its
-# RMS residual is at least 10 % lower (its residual sum of squares 19 % lower): the fits of
-# noisy, filtered records differ between candidates by chance by a few per cent, which must
-# not switch the law; on exact records the law that matches the robot fits by a far larger
-# factor than 10 %, so the margin costs nothing there.
-TREATMENT_MARGIN = 0.1
+# [rad/s] the widths v of tanh(qd / v) a joint's Coulomb friction is fitted with, besides
+# the nominal's (robot.COULOMB_VELOCITY, 0.01 rad/s): a dry friction reverses over a velocity
+# range between a sharp stick (1e-4 rad/s, below any joint's speed in a trial but near its
+# reversals) and a soft one (0.03 rad/s), in steps of about 3x: finer steps change the
+# fitted torque by less than the records' noise
+COULOMB_WIDTHS = (1e-4, 3e-4, 1e-3, 3e-3, 3e-2)
+# Another Coulomb width than the nominal's replaces it only where its RMS residual is at
+# least 10 % lower (its residual sum of squares 19 % lower): the fits of noisy, filtered
+# records differ between widths by chance by a few per cent, which must not switch the law;
+# on exact records the width that matches the robot fits by a far larger factor than 10 %,
+# so the margin costs nothing there.
+LAW_MARGIN = 0.1
+SIGMA_FLOOR = 1e-6  # a joint's residual sigma is never taken below this of its RMS torque:
+# the weights 1 / sigma^2 stay finite on an exact fit (double precision's residuals of a
+# regression are ~1e-12 of the torque; 1e-6 is well above and far below any real noise)
+EB_ROUNDS = 4  # empirical Bayes rounds (sigma re-estimated): the weights settle within
+# EB_SETTLED in 2-3 rounds on the scenarios' records
+EB_SETTLED = 0.1  # relative change of the residual variances that ends the rounds
+HOLD_OUT_BLOCK = 0.25  # [s] the records are cut into blocks this long, alternately fitted
+# and held out: longer than the filter's window (0.15 s) so that a held-out block's
+# filtered noise is nearly independent of its fitted neighbours', short enough that both
+# halves cover every phase of a 1 s trial (its start, its motion and its stop)
 # A fit's gain below this fraction of the torques' sum of squares is rounding, not data:
 # double precision's residuals of these regressions are about 1e-12 of the torque, so 1e-8
 # of the sum of squares (1e-4 in RMS) is far above them and far below any effect modelled.
@@ -126,12 +149,11 @@ def _lag_weights(lag):
 class Estimate:
     """An identification: inertial parameters (10 per body), viscous [N m s/rad] and Coulomb
     [N m] friction and the armature [kg m^2] per joint, the residual torque sigma per joint
-    [N m], the signal
-    treatment used (one of SIGNALS), ``reason`` (empty when the estimate
+    [N m], the signal treatment used (one of SIGNALS), ``reason`` (empty when the estimate
     is usable; otherwise the values are the nominal ones), the actuators' first-order
-    ``torque_lag`` [s] (one time constant for all joints) and the Coulomb friction's
-    smoothing ``coulomb_velocity`` [rad/s], lead ``coulomb_lead`` [s] and shape
-    ``coulomb_saturated`` per joint (robot.RobotModel.coulomb_shape)."""
+    ``torque_lag`` [s] (one time constant for all joints), the Coulomb friction's width
+    ``coulomb_velocity`` [rad/s] per joint, and ``held_out``: each treatment's held-out
+    misfit (:meth:`Identification._treatment`)."""
 
     inertial: np.ndarray
     viscous: np.ndarray
@@ -142,8 +164,7 @@ class Estimate:
     reason: str
     torque_lag: float
     coulomb_velocity: np.ndarray
-    coulomb_lead: np.ndarray
-    coulomb_saturated: np.ndarray
+    held_out: dict
 
 
 class _Normals:
@@ -151,8 +172,12 @@ class _Normals:
     over samples (a the joint's regressor row), and of qd_j^2 and qdd_j^2; ``independent``
     counts the samples as independent ones (a filter of noise gain g = sum c^2 correlates
     its output over about 1 / g samples). Each joint's Coulomb column (zero in the rows
-    added) has ``laws`` alternatives, one per friction law: their sums with the rows,
-    with themselves and with the torque (:meth:`with_coulomb` puts one in place)."""
+    added) has ``laws`` alternatives, one per width: their sums with the rows, with
+    themselves and with the torque (:meth:`with_coulomb` puts one in place). Sums of
+    disjoint samples add (:meth:`plus`, :meth:`minus`)."""
+
+    ARRAYS = ('normal', 'moment', 'energy', 'qd_energy', 'qdd_energy', 'coulomb_cross',
+              'coulomb_square', 'coulomb_moment')
 
     def __init__(self, joints, width, laws=0):
         self.normal = np.zeros((joints, width, width))
@@ -182,11 +207,27 @@ class _Normals:
         self.samples += len(tau)
         self.independent += len(tau) * noise_gain
 
+    def _merged(self, other, sign):
+        merged = copy.copy(self)
+        for name in self.ARRAYS:
+            setattr(merged, name, getattr(self, name) + sign * getattr(other, name))
+        merged.samples = self.samples + int(sign) * other.samples
+        merged.independent = self.independent + sign * other.independent
+        return merged
+
+    def plus(self, other):
+        """The normal equations of these samples and ``other``'s."""
+        return self._merged(other, 1.0)
+
+    def minus(self, other):
+        """The normal equations of these samples less ``other``'s (a subset of them)."""
+        return self._merged(other, -1.0)
+
     def residual_variance(self, x):
         """Per-joint mean squared residual torque [N^2 m^2] of the parameters x."""
         rss = (np.einsum('p,jpr,r->j', x, self.normal, x) - 2 * self.moment @ x
                + self.energy)
-        return np.maximum(rss, 0.0) / self.samples
+        return np.maximum(rss, 0.0) / max(self.samples, 1)
 
     def least_squares(self):
         """The linear least squares parameters of all joints' rows (minimum norm where they
@@ -298,59 +339,35 @@ class Identification:
 
     ``prior_scale`` is the prior's standard deviation of the relative log-Cholesky
     coordinates and of friction in units of the joint's RMS torque (and RMS velocity);
-    ``smoothing`` [s] is the filter window of :func:`filtered_signals`. Every record is
-    regressed as recorded, at the step's midpoint and filtered (SIGNALS); the estimate uses
-    the treatment whose regression fits best (an exact simulation: raw; MuJoCo: midpoint;
-    encoder noise: filtered). ``step``
-    [s] is the simulator's integration step: Coulomb friction is regressed at the step's
-    end velocity ``qd + step qdd`` (0: at ``qd``) and a lead ``l`` [s] further on, as ``c
-    s((qd + step qdd + l qdd) / v)`` per joint, each joint's law (v, l, s) one of
-    :attr:`coulomb_laws`: the nominal's; s = tanh with each ``v`` of the nominal's and
-    ``coulomb_velocities`` [rad/s]; s = clip(., -1, 1) (a linear zone, then saturated) with
-    each ``v`` of ``saturated_velocities`` [rad/s]; each with each lead of 0 and
-    ``coulomb_leads`` [s]. A lead and a linear zone are a dry friction whose stick is soft:
-    MuJoCo's friction loss is a soft constraint, the force ``clip((qdd + b qd) / R, -c, c)``
-    (``1 / b`` = 9.5 ms, R per joint): no law of the velocity alone fits it (1.8 mm of
-    held-out planar4 prediction error), tanh with a lead nearly (0.6 um on one goal's
-    trials, but 7.8e-4 N m residual where a wrist sticks), clip with a lead to 4e-6 N m.
-    Each joint keeps the nominal's law unless another fits better by TREATMENT_MARGIN
-    (:meth:`_laws`). The plant gets each joint's ``coulomb_velocity``, ``coulomb_lead`` and
-    ``coulomb_saturated``. Data are kept as per-joint normal equations (each joint's
-    Coulomb column once per law): memory does not grow with the records.
+    ``smoothing`` [s] is the filter window of :func:`~.signals.filtered_signals`;
+    ``period`` [s] is the control period: a record's accelerations are the mean over one
+    period (the ``'midpoint'`` treatment; 0: unknown, the treatment is not tried), a lag
+    within it is not resolved, and a viscous friction too stiff for one explicit step of it
+    on a slow joint is kept as the Coulomb friction it cannot be told from. Each joint's
+    Coulomb width is the nominal's or one of ``coulomb_widths`` [rad/s]
+    (:meth:`_laws`). Data are kept as per-joint normal equations per treatment, of the
+    fitted and of the held-out blocks (each joint's Coulomb column once per width): memory
+    does not grow with the records.
     """
 
-    def __init__(self, nominal, prior_scale=1.0, smoothing=0.15, step=0.0,
-                 coulomb_velocities=(SHARP_COULOMB_VELOCITY, SHARPEST_COULOMB_VELOCITY),
-                 coulomb_leads=COULOMB_LEADS, saturated_velocities=SATURATED_VELOCITIES):
+    def __init__(self, nominal, prior_scale=1.0, smoothing=0.15, period=0.0,
+                 coulomb_widths=COULOMB_WIDTHS):
         if not isinstance(nominal, RobotModel):
             raise ValueError('nominal must be a RobotModel')
         for name, value in (('prior_scale', prior_scale), ('smoothing', smoothing)):
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f'{name} must be positive, got {value!r}')
-        if not (np.isfinite(step) and step >= 0):
-            raise ValueError(f'step must be finite and >= 0 [s], got {step!r}')
-        given = {'coulomb_velocities': coulomb_velocities, 'coulomb_leads': coulomb_leads,
-                 'saturated_velocities': saturated_velocities}
-        for name, values in given.items():
-            if not all(np.isfinite(value) and value > 0 for value in values):
-                raise ValueError(f'{name} must be > 0, got {values!r}')
+        if not (np.isfinite(period) and period >= 0):
+            raise ValueError(f'period must be finite and >= 0 [s], got {period!r}')
+        if not all(np.isfinite(value) and value > 0 for value in coulomb_widths):
+            raise ValueError(f'coulomb_widths must be > 0 [rad/s], got {coulomb_widths!r}')
         n = nominal.nq
-        laws = [(tuple(nominal.coulomb_velocity), tuple(nominal.coulomb_lead),
-                 tuple(nominal.coulomb_saturated.astype(float)))]
-        shapes = [(tuple(nominal.coulomb_velocity), 0.0)] + [
-            ((float(v),) * n, 0.0) for v in coulomb_velocities] + [
-            ((float(v),) * n, 1.0) for v in saturated_velocities]
-        for velocity, saturated in shapes:
-            laws += [(velocity, (lead,) * n, (saturated,) * n)
-                     for lead in (0.0,) + tuple(float(lead) for lead in coulomb_leads)]
-        laws = list(dict.fromkeys(laws))  # distinct, the nominal's first
-        # (laws, 3, n): per joint the velocity [rad/s], the lead [s], saturated (1) or tanh (0)
-        self.coulomb_laws = np.array(laws)
-        self._velocity_laws = np.array([not np.any(lead) and not np.any(saturated)
-                                        for _, lead, saturated in laws])  # tanh(qd_end / v)
+        laws = [tuple(nominal.coulomb_velocity)] + [(float(v),) * n for v in coulomb_widths]
+        # (laws, n): per joint the Coulomb width [rad/s]; distinct, the nominal's first
+        self.coulomb_laws = np.array(list(dict.fromkeys(laws)))
         self.nominal = nominal
         self.prior_scale, self.smoothing = float(prior_scale), float(smoothing)
-        self.step = float(step)
+        self.period = float(period)
         parameters = nominal.inertial_parameters()
         self._factors = np.array([_nominal_factor(body)  # (bodies, 4, 4)
                                   for body in parameters.reshape(-1, _BODY)])
@@ -366,19 +383,25 @@ class Identification:
                 self._separable[model.joints[j].idx_v:][:model.joints[j].nv] = 0.0
         self._base = len(parameters) + 3 * nominal.nq  # columns before the lag's
         self._coulomb_first = len(parameters) + nominal.nq  # the Coulomb columns
-        width = self._base + len(LAG_CANDIDATES)
-        self._data = {signals: _Normals(nominal.nq, width, len(self.coulomb_laws))
-                      for signals in (SIGNALS if step > 0 else ('raw', 'filtered'))}
+        self._width = self._base + len(LAG_CANDIDATES)
+        self._signals = SIGNALS if period > 0 else tuple(s for s in SIGNALS
+                                                         if s != 'midpoint')
+        # per treatment: the fitted and the held-out blocks
+        self._data = {(signals, part): self._normals() for signals in self._signals
+                      for part in self._PARTS}
+        self.records = 0
         self._cached = self._warm = None
 
-    _STATE = ('normal', 'moment', 'energy', 'qd_energy', 'qdd_energy', 'coulomb_cross',
-              'coulomb_square', 'coulomb_moment')
+    _PARTS = ('fitted', 'held')
+
+    def _normals(self):
+        return _Normals(self.nominal.nq, self._width, len(self.coulomb_laws))
 
     def fingerprint(self):
         """A digest of what the accumulated data mean: the nominal robot (joints, inertial
         parameters, friction, armature) and this identification's settings."""
         digest = hashlib.sha256()
-        digest.update(repr((self.nominal.joint_names, self.step, self.prior_scale,
+        digest.update(repr((self.nominal.joint_names, self.period, self.prior_scale,
                             self.smoothing, LAG_CANDIDATES, sorted(self._data))).encode())
         for values in (self.nominal.inertial_parameters(), self._friction_nominal,
                        self.coulomb_laws):
@@ -388,12 +411,12 @@ class Identification:
     def state(self):
         """The accumulated data as named arrays (:meth:`restore` takes them back): each
         treatment's normal equations and the last estimate's coordinates."""
-        state = {}
-        for index, key in enumerate(sorted(self._data)):
-            data = self._data[key]
-            for name in self._STATE:
-                state[f'normals{index}_{name}'] = getattr(data, name)
-            state[f'normals{index}_counts'] = np.array([data.samples, data.independent])
+        state = {'records': np.array(self.records)}
+        for (signals, part), data in self._data.items():
+            for name in _Normals.ARRAYS:
+                state[f'normals_{signals}_{part}_{name}'] = getattr(data, name)
+            state[f'normals_{signals}_{part}_counts'] = np.array([data.samples,
+                                                                  data.independent])
         if self._warm is not None:
             state['warm'] = self._warm
         return state
@@ -402,42 +425,46 @@ class Identification:
         """Take back the data of :meth:`state` of an identification with the same
         :meth:`fingerprint` (the caller checks it); ValueError if the arrays do not fit."""
         restored = {}
-        for index, key in enumerate(sorted(self._data)):
-            data = copy.copy(self._data[key])
-            for name in self._STATE:
-                value = np.array(state[f'normals{index}_{name}'], dtype=float)
-                if value.shape != getattr(data, name).shape or not np.all(np.isfinite(value)):
-                    raise ValueError(f'identification data {name} of {key} does not fit')
-                setattr(data, name, value)
-            samples, independent = state[f'normals{index}_counts']
-            data.samples, data.independent = int(samples), float(independent)
-            restored[key] = data
+        try:
+            for (signals, part), data in self._data.items():
+                data = copy.copy(data)
+                key = f'normals_{signals}_{part}'
+                for name in _Normals.ARRAYS:
+                    value = np.array(state[f'{key}_{name}'], dtype=float)
+                    if (value.shape != getattr(data, name).shape
+                            or not np.all(np.isfinite(value))):
+                        raise ValueError(f'identification data {name} of {signals} '
+                                         f'does not fit')
+                    setattr(data, name, value)
+                samples, independent = state[f'{key}_counts']
+                data.samples, data.independent = int(samples), float(independent)
+                restored[signals, part] = data
+            records = int(state['records'])
+        except KeyError as error:
+            raise ValueError(f'identification data lack {error}') from None
         warm = state.get('warm')
-        self._data = restored
+        self._data, self.records = restored, records
         self._warm = None if warm is None else np.array(warm, dtype=float)
         self._cached = None
 
     @property
     def samples(self):
         """Samples added so far (of the raw records)."""
-        return self._data['raw'].samples
+        return self._data['raw', 'fitted'].samples + self._data['raw', 'held'].samples
 
     def rows(self, q, qd, qdd, law=0):
-        """The regressor rows [Y(q, qd, qdd), diag(qd), diag(s((qd + (step + l) qdd) / v)),
-        diag(qdd)] of one sample (n x (10 n_b + 3 n)); ``v``, ``l`` and the shape ``s`` (tanh
-        or clip) those of :attr:`coulomb_laws` [``law``] (one per joint)."""
+        """The regressor rows [Y(q, qd, qdd), diag(qd), diag(tanh(qd / v)), diag(qdd)] of one
+        sample (n x (10 n_b + 3 n)); ``v`` the widths of :attr:`coulomb_laws` [``law``]."""
         qd, qdd = np.atleast_2d(qd), np.atleast_2d(qdd)
-        coulomb = self._coulomb_columns(qd + self.step * qdd, qdd, [law])[..., 0]
+        coulomb = self._coulomb_columns(qd, [law])[..., 0]
         return self._rows(self.nominal.regressor(q, qd[0], qdd[0])[None], qd, qdd,
                           coulomb)[0]
 
-    def _coulomb_columns(self, end, qdd, laws):
+    def _coulomb_columns(self, qd, laws):
         """Each joint's Coulomb column (K, n, len(laws)) for ``laws`` (indices into
-        :attr:`coulomb_laws`) of K samples of the step's end velocity and acceleration."""
-        columns = []
-        for velocity, lead, saturated in self.coulomb_laws[list(laws)]:
-            columns.append(coulomb_shape((end + lead * qdd) / velocity, saturated != 0))
-        return np.stack(columns, axis=2)
+        :attr:`coulomb_laws`) of K samples of the velocity [rad/s]."""
+        return np.stack([np.tanh(qd / velocity) for velocity in self.coulomb_laws[list(laws)]],
+                        axis=2)
 
     def _rows(self, inertial_rows, qd, qdd, coulomb):
         """The rows (K, n, 10 n_b + 3 n) of K samples (rows of qd, qdd and of the Coulomb
@@ -454,23 +481,25 @@ class Identification:
             raise ValueError(f'the record has {q.shape[1]} joints, the robot '
                              f'{self.nominal.nq}')
         held = self.nominal.inverse_dynamics(q[0], qd[0], np.zeros(len(q[0])))
-        rates, half = lag_rates(t, tau, held, self.step), 0.5 * self.step
-        end = qd + self.step * qdd  # the Coulomb term's velocity
-        treated = {'raw': (q, qd, qdd, end, tau, rates, 1.0)}
-        if self.step > 0:  # the step's mean acceleration at its midpoint state
+        rates, half = lag_rates(t, tau, held), 0.5 * self.period
+        treated = {'raw': (q, qd, qdd, tau, rates, 1.0)}
+        if 'midpoint' in self._signals:  # the period's mean acceleration at its midpoint
             treated['midpoint'] = (q + half * qd + 0.5 * half * half * qdd, qd + half * qdd,
-                                   qdd, end, tau, rates, 1.0)
-        q_s, qd_s, qdd_s, tau_s, rates_s, gain = filtered_signals(record, held, self.step,
-                                                                  self.smoothing)
-        treated['filtered'] = (q_s, qd_s, qdd_s, qd_s + self.step * qdd_s, tau_s, rates_s,
-                               gain)
-        for name, (q, qd, qdd, end, tau, rates, gain) in treated.items():
+                                   qdd, tau, rates, 1.0)
+        treated['filtered'] = filtered_signals(record, held, self.smoothing)
+        laws = range(len(self.coulomb_laws))
+        for signals, (q, qd, qdd, tau, rates, gain) in treated.items():
             inertial = np.stack([self.nominal.regressor(*sample)
                                  for sample in zip(q, qd, qdd)])
             rows = np.concatenate([self._rows(inertial, qd, qdd, np.zeros_like(qd)), rates],
                                   axis=2)  # and the lag candidates'; the Coulomb columns:
-            self._data[name].add(rows, tau, qd, qdd, gain,
-                                 self._coulomb_columns(end, qdd, range(len(self.coulomb_laws))))
+            coulomb = self._coulomb_columns(qd, laws)
+            block = max(1, int(round(HOLD_OUT_BLOCK / float(np.median(np.diff(t))))))
+            held_out = (np.arange(len(tau)) // block) % 2 == 1
+            for part, kept in (('fitted', ~held_out), ('held', held_out)):
+                self._data[signals, part].add(rows[kept], tau[kept], qd[kept], qdd[kept],
+                                              gain, coulomb[kept])
+        self.records += 1
         self._cached = None
 
     def estimate(self):
@@ -482,7 +511,8 @@ class Identification:
         return self._cached
 
     def _unpack(self, z):
-        """(x = [pi, b, c], dx/dz) of the free coordinates z = [theta per body, b, c]."""
+        """(x = [pi, b, c, r, L], dx/dz) of the free coordinates z = [theta per body, b, c,
+        r, L]."""
         bodies = len(self._factors)
         split = _BODY * bodies
         jacobian = np.eye(len(z))
@@ -519,25 +549,31 @@ class Identification:
                           gtol=1e-10, max_nfev=100).x
         return z if lag else np.append(z, 0.0)
 
-    def _map(self, data, z, friction_scale, floor, rounds, lag):
-        """Empirical Bayes from ``z``: (z, x, residual variance per joint [N^2 m^2])."""
+    def _map(self, data, z, lag):
+        """Empirical Bayes from ``z`` on ``data`` (normals with one lag column): (z, x,
+        residual variance per joint [N^2 m^2], its floor)."""
+        tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
+        qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
+        qdd_rms = np.maximum(np.sqrt(data.qdd_energy / data.samples), 1e-6)
+        friction_scale = np.concatenate([tau_rms / qd_rms, tau_rms, tau_rms / qdd_rms,
+                                         [LAG_SCALE]])
+        floor = (SIGMA_FLOOR * tau_rms) ** 2
         variance = data.residual_variance(self._unpack(z)[0])
         independence = data.independent / data.samples
-        for _ in range(rounds):
+        for _ in range(EB_ROUNDS):
             z = self._solve(data, independence / (variance + floor), z, friction_scale, lag)
             x = self._unpack(z)[0]
             previous, variance = variance, data.residual_variance(x)
-            if np.allclose(variance + floor, previous + floor, rtol=0.1):
+            if np.allclose(variance + floor, previous + floor, rtol=EB_SETTLED):
                 break
-        return z, x, variance
+        return z, x, variance, floor
 
-    def _nominal_estimate(self, signals, reason):
+    def _nominal_estimate(self, signals, reason, held_out=None):
         n = self.nominal.nq
         friction = self._friction_nominal
         return Estimate(self.nominal.inertial_parameters(), friction[:n], friction[n:2 * n],
                         friction[2 * n:], np.full(n, np.nan), signals, reason, 0.0,
-                        self.nominal.coulomb_velocity, self.nominal.coulomb_lead,
-                        self.nominal.coulomb_saturated)
+                        self.nominal.coulomb_velocity.copy(), held_out or {})
 
     def _with_lag(self, data):
         """(normals, misfit, lag weights): ``data`` with the lag's rate column of the lag
@@ -556,45 +592,64 @@ class Identification:
         weights = _lag_weights(np.exp(log_lag))
         return data.combined(self._base, weights), fit, weights
 
-    def _treatment(self):
-        """(signals, each joint's Coulomb velocity [rad/s], lead [s] and shape (saturated:
-        True), normals with those laws and the best lag column) the estimate uses: per
-        treatment, each joint's law
-        (:meth:`_laws`, with the treatment's lag at the nominal laws); the treatment whose
-        regression then fits best (relative misfit), raw or filtered unless the midpoint fits
-        better by more than TREATMENT_MARGIN; its lag searched anew with those laws."""
+    def _form(self, data, filtered):
+        """(each joint's Coulomb law, normals with those laws and the best lag column, that
+        column's lag weights) of ``data``: the laws (:meth:`_laws`) with the lag that fits
+        best at the nominal laws, then the lag searched anew with those laws."""
         first, nominal = self._coulomb_first, np.zeros(self.nominal.nq, dtype=int)
-        laws, misfit = {}, {}
-        for signals, data in self._data.items():
-            weights = self._with_lag(data.with_coulomb(first, nominal))[2]
-            laws[signals] = self._laws(data, weights, signals == 'filtered')
-            misfit[signals] = data.with_coulomb(first, laws[signals]).combined(
-                self._base, weights).relative_misfit()
-        usual = min([signals for signals in misfit if signals != 'midpoint'], key=misfit.get)
-        best = min(misfit, key=misfit.get)
-        signals = best if misfit[best] < (1.0 - TREATMENT_MARGIN) * misfit[usual] else usual
-        chosen = laws[signals]
-        normals = self._with_lag(self._data[signals].with_coulomb(first, chosen))[0]
-        velocity, lead, saturated = self.coulomb_laws[chosen, :, np.arange(len(chosen))].T
-        return signals, (velocity, lead, saturated != 0), normals
+        weights = self._with_lag(data.with_coulomb(first, nominal))[2]
+        laws = self._laws(data, weights, filtered)
+        normals, _, weights = self._with_lag(data.with_coulomb(first, laws))
+        return laws, normals, weights
+
+    def _all(self, signals):
+        """The normal equations of every sample of one treatment."""
+        return self._data[signals, 'fitted'].plus(self._data[signals, 'held'])
+
+    def _start(self):
+        """The coordinates an estimate starts from: the last estimate's, else the nominal."""
+        return self._warm if self._warm is not None else np.concatenate(
+            [np.zeros(_BODY * len(self._factors)), self._tail_nominal])
+
+    def _held_out(self, signals):
+        """The held-out misfit of one treatment (module doc): the MAP estimate of its form
+        on the fitted blocks, the held-out blocks' mean square residual
+        per joint relative to its mean square torque, summed, referred to unfiltered samples
+        (divided by the noise gain); None where a part has no samples."""
+        fitted, held = self._data[signals, 'fitted'], self._data[signals, 'held']
+        if fitted.samples == 0 or held.samples == 0:
+            return None
+        laws, normals, weights = self._form(fitted, signals == 'filtered')
+        x = self._map(normals, self._start(), True)[1]
+        heard = held.with_coulomb(self._coulomb_first, laws).combined(self._base, weights)
+        mean_square = np.maximum(heard.energy / heard.samples, 1e-300)
+        relative = heard.residual_variance(x) / mean_square
+        return float(np.sum(relative) / (held.independent / held.samples))
+
+    def _treatment(self):
+        """(signals, held-out misfit per treatment): the treatment that predicts the
+        held-out torques best (module doc); raw with records too short to split."""
+        scores = {signals: self._held_out(signals) for signals in self._signals}
+        known = {signals: score for signals, score in scores.items() if score is not None}
+        return (min(known, key=known.get) if known else 'raw'), scores
 
     def _laws(self, data, weights, filtered=False):
-        """Each joint's Coulomb law (indices into :attr:`coulomb_laws`): first one law for
-        all joints, the nominal's unless another fits better by TREATMENT_MARGIN (relative
-        misfit); then joint by joint, twice over the joints, another law where it fits better
-        by that margin (the joint's RMS residual that much lower, were the whole gain in the
-        regression its own), each gain more than ROUNDING of the torques' sum of squares. A
-        joint alone first would be misled by the others' wrong laws. ``filtered`` signals
-        smooth the friction's sign change, which a softer law than the robot's then fits
-        (planar4 and Panda with encoder noise: a clip over 0.03 rad/s and a 20 ms lead for
-        the scenarios' tanh(qd / 0.01)): there only the nominal's and ``coulomb_velocities``'
-        tanh laws without a lead are tried, for all joints at once."""
+        """Each joint's Coulomb law (indices into :attr:`coulomb_laws`): first one width for
+        all joints, the nominal's unless another fits better by LAW_MARGIN (relative
+        misfit); then joint by joint, twice over the joints, another width where it fits
+        better by that margin (the joint's RMS residual that much lower, were the whole gain
+        in the regression its own), each gain more than ROUNDING of the torques' sum of
+        squares. A joint alone first would be misled by the others' wrong widths.
+        ``filtered`` signals smooth the friction's sign change, which a softer width than
+        the robot's then fits: there one width is chosen for all joints at once, among the
+        nominal's and the sharper ones."""
         first, base, n = self._coulomb_first, self._base, self.nominal.nq
         laws = np.zeros(n, dtype=int)
-        enough = 1.0 - (1.0 - TREATMENT_MARGIN) ** 2  # of a residual sum of squares
+        enough = 1.0 - (1.0 - LAW_MARGIN) ** 2  # of a residual sum of squares
         fits, _ = data.law_fits(first, base, weights, laws, np.arange(n))
         if filtered:
-            fits = np.where(self._velocity_laws, fits, np.inf)
+            fits = np.where(np.all(self.coulomb_laws <= self.coulomb_laws[0], axis=1),
+                            fits, np.inf)
         best = int(np.argmin(fits))
         if fits[0] - fits[best] > max(enough * fits[0], ROUNDING * np.sum(data.energy)):
             laws[:] = best
@@ -610,51 +665,49 @@ class Identification:
                 break
         return laws
 
-    def _estimate(self, rounds=4):
-        """Empirical Bayes: MAP for the joint weights, weights from the MAP's residuals."""
+    def _estimate(self):
+        """Empirical Bayes MAP of the treatment that predicts the held-out torques best."""
         n, signals = self.nominal.nq, 'raw'
-        if not all(np.all(np.isfinite(array)) for data in self._data.values()
-                   for array in (data.normal, data.moment, data.energy, data.coulomb_cross)):
+        if not all(np.all(np.isfinite(getattr(data, name))) for data in self._data.values()
+                   for name in _Normals.ARRAYS):
             return self._nominal_estimate(signals, 'identification failed: the regression '
                                                    'sums overflow (records out of range)')
+        scores = {}
         try:
-            signals, (velocity, lead, saturated), data = self._treatment()
-            tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
-            qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
-            qdd_rms = np.maximum(np.sqrt(data.qdd_energy / data.samples), 1e-6)
-            friction_scale = np.concatenate([tau_rms / qd_rms, tau_rms, tau_rms / qdd_rms,
-                                             [LAG_SCALE]])
-            floor = (1e-6 * tau_rms) ** 2  # sigma is never taken below 1e-6 of the torque
-            start = self._warm if self._warm is not None else np.concatenate(
-                [np.zeros(_BODY * len(self._factors)), self._tail_nominal])
-            z, x, variance = self._map(data, start, friction_scale, floor, rounds, True)
-            if x[-1] <= self.step:  # a lag within one step is not resolved: none
-                z, x, variance = self._map(data, start, friction_scale, floor, rounds, False)
+            signals, scores = self._treatment()
+            laws, data, _ = self._form(self._all(signals), signals == 'filtered')
+            start = self._start()
+            z, x, variance, floor = self._map(data, start, True)
+            if x[-1] <= self.period:  # a lag within one period is not resolved: none
+                z, x, variance, floor = self._map(data, start, False)
         except (np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
-            return self._nominal_estimate(signals, f'identification failed: {error}')
+            return self._nominal_estimate(signals, f'identification failed: {error}', scores)
         split = len(x) - 3 * n - 1
         if not (np.all(np.isfinite(x)) and is_physical(x[:split])):
             return self._nominal_estimate(signals, 'identification failed: no physical '
-                                                   'estimate found')
+                                                   'estimate found', scores)
         self._warm = z  # the next estimate starts here
+        velocity = self.coulomb_laws[laws, np.arange(n)]
         viscous, coulomb, armature = x[split:split + n], x[split + n:split + 2 * n], \
             x[split + 2 * n:split + 3 * n]
         # a joint kept within tanh's linear zone cannot tell b qd from (b v) tanh(qd / v):
-        # where the viscous b is too stiff for the plant's explicit viscous step (h b > M_jj,
-        # a light wrist: the closed loop diverges and overflows), it is kept as Coulomb
-        # friction, which the plant integrates implicitly
-        slow = (qd_rms < velocity) & (self.step * viscous > self._inertia)
+        # where the viscous b is too stiff for one explicit step of the control period
+        # (h b > M_jj, a light wrist: the simulated closed loop would diverge), it is kept
+        # as the Coulomb friction it cannot be told from, which the plant integrates
+        # implicitly
+        qd_rms = np.sqrt(data.qd_energy / data.samples)
+        slow = (qd_rms < velocity) & (self.period * viscous > self._inertia)
         return Estimate(x[:split], np.where(slow, 0.0, viscous),
                         np.where(slow, coulomb + velocity * viscous, coulomb),
                         armature, np.sqrt(variance + floor), signals, '',
-                        max(float(x[-1]), 0.0), velocity, lead, saturated)
+                        max(float(x[-1]), 0.0), velocity, scores)
 
     def model(self):
         """The identified plant as a RobotModel (the nominal one when identification fails)."""
         estimate = self.estimate()
         return self.nominal.with_inertial_parameters(
             estimate.inertial, estimate.viscous, estimate.coulomb, estimate.armature,
-            estimate.coulomb_velocity, estimate.coulomb_lead, estimate.coulomb_saturated)
+            estimate.coulomb_velocity)
 
     def predictor(self, integrator=INTEGRATORS[0]):
         """The identified robot as the closed loop is simulated on: :meth:`model` integrated
@@ -662,14 +715,18 @@ class Identification:
         true_robot.TrueRobot of that lag alone) when it has one."""
         lag = self.estimate().torque_lag
         model = self.model().with_integrator(integrator)
-        return TrueRobot(model, {'torque_lag': lag}) if lag > 0 else model
+        # the closed loop's step applies a fraction of each command at once (true_robot's
+        # lag: tau_a <- a tau_a + (1 - a) tau per step h): the continuous lag L advanced by
+        # one step, which is a continuous lag of L - h to first order; so the continuous
+        # lag identified is simulated as the step's lag of L + h
+        simulated = lag + self.period
+        return TrueRobot(model, {'torque_lag': simulated}) if lag > 0 else model
 
     def validated_model(self, settings, trials):
         """:func:`validate` of the identified :meth:`predictor` on ``trials`` ((problem,
-        TrialResult) pairs), integrated as the recorded trials are best predicted (the
-        simulator's step, or a continuous arm's: MuJoCo's RK4 and the step differ by 1.4-2.9
-        mm at the end of a 1 s planar4 trial); a failed estimate gives ``plant=None`` with
-        its reason."""
+        TrialResult) pairs), simulated as the recorded trials are best predicted (by the
+        step or by RK4, the torque held over each control period); a failed estimate gives
+        ``plant=None`` with its reason."""
         estimate = self.estimate()
         if estimate.reason:
             return Validation(None, estimate.reason, np.nan, np.nan)

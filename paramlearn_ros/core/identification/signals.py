@@ -8,7 +8,9 @@ from scipy.signal import lfilter, savgol_coeffs, savgol_filter
 
 
 LAG_CANDIDATES = tuple(0.002 * 1.2 ** k for k in range(21))  # [s] lags regressed, 2-77 ms
-SIGNALS = ('raw', 'midpoint', 'filtered')  # the treatments of a record (module doc)
+SIGNALS = ('raw', 'midpoint', 'filtered')  # the treatments of a record (regression's doc)
+LAG_SUBSTEPS = 10  # the lag integrated over a tenth of the samples' spacing: the cubic
+# spline of the command is within 1e-3 of linear there at the records' 10 ms
 
 
 # ------------------------------------------------------------ signals
@@ -44,19 +46,18 @@ def raw_signals(record):
     return (t[:-1], *(a[:-1] for a in arrays))
 
 
-def lag_rates(t, tau, held, step, lags=LAG_CANDIDATES):
+def lag_rates(t, tau, held, lags=LAG_CANDIDATES):
     """(tau - tau_a) / L [N m/s] (rows at times ``t``, one column per lag ``L`` [s] of
     ``lags``: shape (K, n, len(lags))) of the torque ``tau_a`` that an actuator with the
-    first-order lag ``L`` applies when commanded ``tau`` [N m], from ``tau_a = held`` [N m]
-    (the torque holding the arm before the trial), the command between its samples the
-    cubic spline through them. Per integration ``step`` [s] as the simulator has it,
-    ``tau_a <- a tau_a + (1 - a) tau``, ``a = exp(-step / L)``; ``step`` 0: the continuous
-    lag ``L tau_a' + tau_a = tau``, exact for the command linear over a tenth of the
-    samples' spacing. The command is ``tau_a + L`` times this column of the right lag."""
+    first-order lag ``L tau_a' + tau_a = tau`` applies when commanded ``tau`` [N m], from
+    ``tau_a = held`` [N m] (the torque holding the arm before the trial), the command between
+    its samples the cubic spline through them: integrated exactly for the command linear
+    over each tenth of the samples' spacing. The command is ``tau_a + L`` times this column
+    of the right lag."""
     lags = np.asarray(lags, dtype=float)
     if len(t) < 2:
         return np.zeros(tau.shape + (len(lags),))
-    fine_step = step or float(np.min(np.diff(t))) / 10
+    fine_step = float(np.min(np.diff(t))) / LAG_SUBSTEPS
     fine = t[0] + fine_step * np.arange(int(np.floor((t[-1] - t[0]) / fine_step + 1e-9)) + 1)
     command = CubicSpline(t, tau, axis=0)(fine)
     at = np.clip((t - t[0]) / fine_step, 0, len(fine) - 1)  # the samples on the fine grid
@@ -66,30 +67,27 @@ def lag_rates(t, tau, held, step, lags=LAG_CANDIDATES):
     rates = np.empty(tau.shape + (len(lags),))
     for i, lag in enumerate(lags):
         a = np.exp(-fine_step / lag)
-        if step:  # the simulator's step: a fraction 1 - a of the command at once
-            b, state = [1.0 - a], a * held
-        else:  # exact for a linear command: y+ = a y + (1 - a) u + ramp (u+ - u)
-            ramp = 1.0 - lag * (1.0 - a) / fine_step
-            b, state = [ramp, 1.0 - a - ramp], held - ramp * command[0]
+        # exact for a linear command: y+ = a y + (1 - a) u + ramp (u+ - u)
+        ramp = 1.0 - lag * (1.0 - a) / fine_step
+        b, state = [ramp, 1.0 - a - ramp], held - ramp * command[0]
         applied = lfilter(b, [1.0, -a], command, axis=0, zi=state[None, :])[0]
         sampled = (1.0 - part) * applied[below] + part * applied[below + 1]
         rates[..., i] = (tau - sampled) / lag
     return rates
 
 
-def filtered_signals(record, held, integration_step, smoothing=0.15):
+def filtered_signals(record, held, smoothing=0.15):
     """(q, qd, qdd, tau, lag rates, gain) of a record as a controller would estimate them:
     q smoothed and differentiated by a zero-phase cubic Savitzky-Golay filter over
     ``smoothing`` [s] (after linear resampling on a uniform grid if need be), tau and its
-    :func:`lag_rates` (``held`` [N m] the torque applied before the trial,
-    ``integration_step`` [s] the simulator's step) filtered alike (both sides of the
-    dynamics see the same filter), half a window dropped at each end; ``gain`` is the
-    smoother's white-noise variance gain (sum of its squared coefficients). A record too
-    short for the window is returned as recorded, gain 1."""
+    :func:`lag_rates` (``held`` [N m] the torque applied before the trial) filtered alike
+    (both sides of the dynamics see the same filter), half a window dropped at each end;
+    ``gain`` is the smoother's white-noise variance gain (sum of its squared coefficients).
+    A record too short for the window is returned as recorded, gain 1."""
     t, q, qd, qdd, tau = raw_signals(record)
     samples = _window_samples(t, smoothing) if len(t) > 1 else None
     if samples is None:
-        return q, qd, qdd, tau, lag_rates(t, tau, held, integration_step), 1.0
+        return q, qd, qdd, tau, lag_rates(t, tau, held), 1.0
     grid, q = _uniform(t, q)
     _, tau = _uniform(t, tau)
     step = grid[1] - grid[0]
@@ -97,6 +95,6 @@ def filtered_signals(record, held, integration_step, smoothing=0.15):
     q_s, qd_s, qdd_s = (savgol_filter(q, samples, 3, deriv=d, delta=step, axis=0)[kept]
                         for d in range(3))
     tau_s, rates = (savgol_filter(values, samples, 3, delta=step, axis=0)[kept]
-                    for values in (tau, lag_rates(grid, tau, held, integration_step)))
+                    for values in (tau, lag_rates(grid, tau, held)))
     gain = float(np.sum(savgol_coeffs(samples, 3) ** 2))
     return q_s, qd_s, qdd_s, tau_s, rates, gain

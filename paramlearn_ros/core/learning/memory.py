@@ -45,7 +45,7 @@ class RobotMemory:
     def __init__(self, settings, identification=None, keep_trials=4):
         self.settings = settings
         self.identification = identification or Identification(settings.controller,
-                                                               step=settings.dt)
+                                                               period=settings.dt)
         self.plant = None  # the validated identified plant; None: the nominal model
         self.trials = []  # recent (problem, TrialResult) pairs, for validation
         self.keep_trials = keep_trials

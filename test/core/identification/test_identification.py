@@ -13,9 +13,7 @@ from paramlearn_ros.core.sim.closed_loop import ControllerSettings
 from paramlearn_ros.core.learning.closed_loop_planning import SimulatedTrials
 from paramlearn_ros.bench.identification import main, report
 from paramlearn_ros.core.identification.signals import LAG_CANDIDATES, filtered_signals, lag_rates
-from paramlearn_ros.core.identification.regression import (SHARP_COULOMB_VELOCITY,
-                                                           SHARPEST_COULOMB_VELOCITY,
-                                                           Identification)
+from paramlearn_ros.core.identification.regression import COULOMB_WIDTHS, Identification
 from paramlearn_ros.core.identification.inertial import (_body_parameters, _nominal_factor,
                                                          inertial_from_pseudo, is_physical,
                                                          pseudo_inertia)
@@ -72,7 +70,7 @@ def panda():
 
 
 def identified(arm, true_robot, record_every=1, **options):
-    identification = Identification(arm.robot, step=arm.settings.dt, **options)
+    identification = Identification(arm.robot, period=arm.settings.dt, **options)
     trials = arm.trials(true_robot, record_every=record_every)
     for _, trial in trials:
         identification.add(trial.record)
@@ -149,12 +147,10 @@ def test_log_cholesky_coordinates_are_zero_at_the_nominal_and_differentiated_exa
 
 
 # ------------------------------------------------------------ regressor and signals
-@pytest.mark.parametrize('step', [0.0, 1e-3])
-def test_rows_reproduce_the_plant_torques_with_coulomb_friction(step):
-    """The rows give M qdd + n + b qd + c tanh((qd + step qdd) / v) + r qdd: the plant's
-    torque with its Coulomb friction at the velocity the simulator's step ends with and
-    the armature r (Pinocchio's RNEA of a model with that armature; none on joint 1, which
-    the fixed base carries: its link's inertia takes it)."""
+def test_rows_reproduce_the_plant_torques_with_coulomb_friction():
+    """The rows give M qdd + n + b qd + c tanh(qd / v) + r qdd: the plant's torque with its
+    Coulomb friction and the armature r (Pinocchio's RNEA of a model with that armature;
+    none on joint 1, which the fixed base carries: its link's inertia takes it)."""
     robot = paper_setup().robot
     coulomb = np.array([0.5, 1.0, 0.0, 2.0])
     armature = np.array([0.0, 0.01, 0.02, 0.05])
@@ -162,44 +158,35 @@ def test_rows_reproduce_the_plant_torques_with_coulomb_friction(step):
                                                      armature=armature)
                       for model in (robot.perturbed(1.2, 0.5, [0.1, 0.2, 0.3, 0.4], coulomb),
                                     robot.perturbed(1.2, 0.5, [0.1, 0.2, 0.3, 0.4])))
-    identification = Identification(robot, step=step)
+    identification = Identification(robot, period=1e-3)
     truth = np.concatenate([plant.inertial_parameters(), plant.viscous_friction,
                             plant.coulomb_friction, armature])
     rng = np.random.default_rng(3)
     for _ in range(5):
         q, qd, qdd = rng.normal(size=(3, robot.nq)) * [[1], [0.02], [10]]
-        end = qd + step * qdd
-        assert np.allclose(identification.rows(q, qd, qdd) @ truth,
-                           without.inverse_dynamics(q, qd, qdd)
-                           + coulomb * np.tanh(end / COULOMB_VELOCITY), atol=1e-10)
-        if step == 0.0:
-            assert np.allclose(identification.rows(q, qd, qdd) @ truth,
-                               plant.inverse_dynamics(q, qd, qdd), atol=1e-10)
+        rows = identification.rows(q, qd, qdd)
+        assert np.allclose(rows @ truth, without.inverse_dynamics(q, qd, qdd)
+                           + coulomb * np.tanh(qd / COULOMB_VELOCITY), atol=1e-10)
+        assert np.allclose(rows @ truth, plant.inverse_dynamics(q, qd, qdd), atol=1e-10)
 
 
-def test_rows_take_each_coulomb_law_with_its_lead_and_shape():
-    """A law's Coulomb column is c s((qd + (step + l) qdd) / v), s = clip or tanh, per
-    joint, as the plant of that law has it (its friction at the velocity the step ends with
-    and l further on)."""
+def test_rows_take_each_coulomb_width():
+    """A law's Coulomb column is c tanh(qd / v) with its width v: the nominal's first, then
+    each of COULOMB_WIDTHS, for every joint."""
     robot = paper_setup().robot
-    identification = Identification(robot, step=1e-3)
+    identification = Identification(robot)
     laws = identification.coulomb_laws
+    assert np.array_equal(laws[0], robot.coulomb_velocity)
+    assert sorted(laws[1:, 0]) == sorted(COULOMB_WIDTHS) and np.all(laws == laws[:, :1])
     coulomb = np.array([0.5, 1.0, 0.2, 2.0])
     truth = np.concatenate([robot.inertial_parameters(), np.zeros(4), coulomb, np.zeros(4)])
     rng = np.random.default_rng(4)
-    for law in (0, int(np.flatnonzero((laws[:, 2, 0] == 1) & (laws[:, 1, 0] == 0.01))[0]),
-                int(np.flatnonzero((laws[:, 2, 0] == 0) & (laws[:, 1, 0] == 0.005))[-1])):
-        velocity, lead, saturated = laws[law]
-        shape = np.clip if saturated[0] else (lambda y, *_: np.tanh(y))
-        inside = 0
-        for _ in range(5):
-            q, qd, qdd = rng.normal(size=(3, robot.nq)) * [[1], [1e-4], [1e-2]]
-            y = (qd + (1e-3 + lead) * qdd) / velocity
-            inside += np.sum(np.abs(y) < 1)
+    for law, velocity in enumerate(laws):
+        for _ in range(3):
+            q, qd, qdd = rng.normal(size=(3, robot.nq)) * [[1], [1e-3], [1e-2]]
             assert np.allclose(identification.rows(q, qd, qdd, law) @ truth,
-                               robot.inverse_dynamics(q, qd, qdd) + coulomb * shape(y, -1, 1),
-                               atol=1e-10)
-        assert not saturated[0] or 0 < inside < 20  # both sides of a clip's knee tried
+                               robot.inverse_dynamics(q, qd, qdd)
+                               + coulomb * np.tanh(qd / velocity), atol=1e-10)
 
 
 def test_filter_differentiates_a_cubic_exactly_and_reports_its_noise_gain():
@@ -211,7 +198,7 @@ def test_filter_differentiates_a_cubic_exactly_and_reports_its_noise_gain():
     tau = np.sin(3 * t)[:, None] * [1.0, 2.0]
     held = np.array([0.5, -0.2])
     q_s, qd_s, qdd_s, tau_s, rates, gain = filtered_signals(
-        TrialRecord(t, q, np.zeros_like(q), np.zeros_like(q), tau), held, 0.0, smoothing=0.05)
+        TrialRecord(t, q, np.zeros_like(q), np.zeros_like(q), tau), held, smoothing=0.05)
     kept = slice(25, len(t) - 1 - 25)  # half of the 51-sample window off each end
     assert np.allclose(q_s, q[kept], atol=1e-10) and np.allclose(qd_s, qd[kept], atol=1e-8)
     assert np.allclose(qdd_s, qdd[kept], atol=1e-6)
@@ -232,27 +219,26 @@ def lagged_sine_rate(t, lag, held, w=3.0, amplitude=(1.0, 2.0)):
     return (np.outer(np.sin(w * t), amplitude) - applied) / lag
 
 
-def test_lag_rates_follow_the_continuous_lag_and_the_simulators_step():
+def test_lag_rates_follow_the_continuous_lag():
     """The lag column against the closed form of a sine through the continuous lag (10 ms
-    samples), and against the simulator's per-step recurrence (a naive loop) on a command
-    known at every step but sampled every 10 steps."""
+    samples), and against a naive loop integrating L tau_a' + tau_a = tau by explicit Euler
+    at 10 us on a command known at every instant but sampled every 10 ms."""
     t, held = np.arange(0.0, 1.0005, 1e-2), np.array([0.5, -0.2])
     tau = np.outer(np.sin(3.0 * t), [1.0, 2.0])
-    rates = lag_rates(t, tau, held, 0.0)
+    rates = lag_rates(t, tau, held)
     for k, lag in enumerate(LAG_CANDIDATES):
         exact = lagged_sine_rate(t, lag, held)
         assert np.allclose(rates[..., k], exact, atol=1e-5 * np.max(np.abs(exact)))
-    step, lag = 1e-3, 0.01
-    fine = np.arange(0.0, 1.0005, step)
-    command = np.outer(np.sin(3.0 * fine) + 0.3 * fine ** 2, [1.0, -0.5])
-    applied, a = held.copy(), np.exp(-step / lag)
-    expected = []
+    lag, fine_step = 0.01, 1e-5
+    fine = np.arange(0.0, 1.0 + fine_step / 2, fine_step)
+    command = np.outer(np.cos(2.0 * fine) + 0.3 * fine ** 2, [1.0, -0.5])
+    applied, expected = held.copy(), []
     for k, row in enumerate(command):
-        applied = a * applied + (1 - a) * row
-        if k % 10 == 0:
+        if k % 1000 == 0:
             expected.append((row - applied) / lag)
-    rate = lag_rates(fine[::10], command[::10], held, step, [lag])[..., 0]
-    assert np.allclose(rate, expected, atol=1e-6 * np.max(np.abs(expected)))
+        applied = applied + fine_step / lag * (row - applied)
+    rate = lag_rates(fine[::1000], command[::1000], held, [lag])[..., 0]
+    assert np.allclose(rate, expected, atol=1e-3 * np.max(np.abs(expected)))
 
 
 @pytest.mark.parametrize('record', [
@@ -272,7 +258,7 @@ def test_malformed_records_are_a_value_error(record):
 def test_settings_are_checked():
     robot = paper_setup().robot
     for options in ({'prior_scale': 0.0}, {'smoothing': -0.1}, {'prior_scale': np.nan},
-                    {'step': -1e-3}, {'step': np.inf}):
+                    {'period': -1e-3}, {'period': np.inf}, {'coulomb_widths': (0.0,)}):
         with pytest.raises(ValueError):
             Identification(robot, **options)
     with pytest.raises(ValueError):
@@ -283,22 +269,43 @@ def test_settings_are_checked():
 @pytest.mark.slow
 @pytest.mark.parametrize('record_every', [1, 10])
 def test_exact_records_of_planar4_recover_the_plant(planar, record_every):
-    plant = planar.robot.perturbed(**MILD, coulomb_friction=[0.5, 1.0, 0.2, 2.0])
+    plant = planar.robot.perturbed(**MILD)
     identification, _ = identified(planar, plant, record_every)
     estimate, model = identification.estimate(), identification.model()
     assert estimate.signals == 'raw' and not estimate.reason
     assert np.allclose(estimate.viscous, 0.05, rtol=2e-3)
-    assert np.allclose(estimate.coulomb, [0.5, 1.0, 0.2, 2.0], rtol=1e-4)
-    assert np.all(estimate.armature < 1e-4)  # none: the plant has no rotor inertia
+    assert np.all(estimate.coulomb < 1e-4) and np.all(estimate.armature < 1e-4)  # none
     assert np.all(estimate.coulomb_velocity == COULOMB_VELOCITY)
     assert np.all(model.coulomb_velocity == COULOMB_VELOCITY)
-    assert np.all(estimate.coulomb_lead == 0.0) and np.all(model.coulomb_lead == 0.0)
     assert estimate.torque_lag < 0.1 * planar.settings.dt  # none: the torque is applied
     held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
     assert np.max(torque_error(planar.robot, plant, held_out)) > 0.05  # mismatch visible
     assert np.max(torque_error(model, plant, held_out)) < 1e-6
     for q in held_out.q[::100]:
         assert np.allclose(model.inertia(q), plant.inertia(q), rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('record_every', [1, 10])
+def test_coulomb_friction_of_the_simulators_step_is_identified_closely(planar, record_every):
+    """The simulator's plant takes its Coulomb friction implicitly, at the velocity its 1 ms
+    step ends with: where a joint reverses, that is no law of a continuous arm (an added
+    inertia c h / v in tanh's linear zone, 0.2 kg m^2 on the light wrist with 2 N m).
+    The identification is then close, not exact: the friction of the joints that move
+    through their reversals to 5 %, the held-out torques 50 times and the held-out endpoint
+    300 times closer than the nominal model's."""
+    coulomb = np.array([0.5, 1.0, 0.2, 2.0])
+    plant = planar.robot.perturbed(**MILD, coulomb_friction=coulomb)
+    identification, trials = identified(planar, plant, record_every)
+    estimate = identification.estimate()
+    assert not estimate.reason
+    assert np.allclose(estimate.coulomb[:3], coulomb[:3], rtol=0.05)
+    held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
+    nominal_torque = np.max(torque_error(planar.robot, plant, held_out))
+    assert np.max(torque_error(identification.model(), plant, held_out)) < nominal_torque / 50
+    check = identification.validated_model(planar.settings, trials)
+    predicted, nominal = endpoint_prediction_errors(planar, plant, check.plant)
+    assert predicted < nominal / 300
 
 
 def test_exact_records_of_a_plant_with_armature_recover_it(planar):
@@ -318,84 +325,57 @@ def test_exact_records_of_a_plant_with_armature_recover_it(planar):
         assert np.allclose(model.inertia(q), plant.inertia(q), rtol=1e-6, atol=1e-9)
 
 
-def test_a_sharper_dry_friction_is_identified_with_its_smoothing(planar):
+def test_a_sharper_dry_friction_is_identified_with_its_width(planar):
     """A plant whose Coulomb friction is smoothed at 1e-3 rad/s (a sharper dry friction than
-    the scenarios', as MuJoCo's friction loss): that velocity's regression fits, and the
-    identified plant has it."""
+    the scenarios'): that width's regression fits, and the identified plant has it."""
+    sharp = 1e-3
+    assert sharp in COULOMB_WIDTHS
     plant = planar.robot.perturbed(**MILD, coulomb_friction=[0.5, 1.0, 0.2, 2.0])
-    plant = plant.with_friction(coulomb_velocity=SHARP_COULOMB_VELOCITY)
+    plant = plant.with_friction(coulomb_velocity=sharp)
     identification, _ = identified(planar, plant, 10)
     estimate, model = identification.estimate(), identification.model()
-    assert np.all(estimate.coulomb_velocity == SHARP_COULOMB_VELOCITY)
-    assert np.all(model.coulomb_velocity == SHARP_COULOMB_VELOCITY)
-    assert np.allclose(estimate.coulomb, [0.5, 1.0, 0.2, 2.0], rtol=1e-3)
+    assert np.all(estimate.coulomb_velocity == sharp)
+    assert np.all(model.coulomb_velocity == sharp)
+    assert np.allclose(estimate.coulomb, [0.5, 1.0, 0.2, 2.0], rtol=0.03)
     held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
-    assert np.max(torque_error(model, plant, held_out)) < 1e-6
+    nominal = np.max(torque_error(planar.robot, plant, held_out))
+    assert np.max(torque_error(model, plant, held_out)) < nominal / 300
 
 
 @pytest.mark.slow
-def test_exact_records_of_panda_recover_the_plant(panda):
+def test_records_of_panda_with_coulomb_friction_identify_it_closely(panda):
     # Coulomb friction on the wrist too (the plant's implicit step does not chatter), but not
     # on joint 7: it hardly moves in this task (|qd| < COULOMB_VELOCITY nearly throughout),
-    # where c tanh(qd / v) is a damping c / v that the data cannot tell from viscous b.
+    # where c tanh(qd / v) is a damping c / v that the data cannot tell from viscous b. The
+    # friction taken at the step's end velocity makes the fit close, not exact (as planar4's).
     coulomb = [0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.0]
     plant = panda.robot.perturbed(**MILD, coulomb_friction=coulomb)
     identification, _ = identified(panda, plant)
     estimate = identification.estimate()
-    assert estimate.signals == 'raw' and not estimate.reason
-    assert np.allclose(estimate.viscous, 0.05, atol=1e-5)
-    assert np.allclose(estimate.coulomb, coulomb, atol=1e-5)
+    assert not estimate.reason
+    assert np.allclose(estimate.coulomb, coulomb, atol=0.015)
     held_out = panda.settings.run(panda.problem, plant, held_out_theta(panda)).record
-    assert np.max(torque_error(panda.robot, plant, held_out)) > 0.05
-    assert np.max(torque_error(identification.model(), plant, held_out)) < 1e-5
-
-
-@pytest.mark.slow
-def test_a_soft_stick_is_identified_with_its_lead(planar):
-    """A plant whose Coulomb friction acts 10 ms ahead of the step (a soft stick), sharp
-    (1e-4 rad/s): a law with that lead and velocity fits, the identified plant has them and
-    predicts the torques; without the leads regressed, the best law is a poorer fit."""
-    coulomb = np.array([0.5, 1.0, 0.2, 2.0])
-    plant = planar.robot.perturbed(**MILD, coulomb_friction=coulomb).with_friction(
-        coulomb_velocity=SHARPEST_COULOMB_VELOCITY, coulomb_lead=0.01)
-    identification, _ = identified(planar, plant, 10)
-    estimate, model = identification.estimate(), identification.model()
-    for found in (estimate, model):
-        assert np.all(found.coulomb_velocity == SHARPEST_COULOMB_VELOCITY)
-        assert np.all(found.coulomb_lead == 0.01)
-    assert np.allclose(estimate.coulomb, coulomb, rtol=1e-3)
-    theta = held_out_theta(planar)
-    truth = planar.settings.run(planar.problem, plant, theta).endpoint
-    assert np.linalg.norm(planar.settings.run(planar.problem, model, theta).endpoint
-                          - truth) < 1e-5
-    without = identified(planar, plant, 10, coulomb_leads=())[0].model()
-    assert np.all(without.coulomb_lead == 0.0)
-    assert np.linalg.norm(planar.settings.run(planar.problem, without, theta).endpoint
-                          - truth) > 1e-4
+    nominal = np.max(torque_error(panda.robot, plant, held_out))
+    assert nominal > 0.05
+    assert np.max(torque_error(identification.model(), plant, held_out)) < nominal / 300
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize('frictionloss', [0.1, 0.3])
-def test_mujocos_friction_loss_is_a_soft_stick(planar, frictionloss):
+def test_mujocos_friction_loss_is_identified_as_coulomb_friction(planar, frictionloss):
     """MuJoCo's friction loss (a soft constraint: a sticking joint's velocity removed with a
-    9.5 ms time constant, its force depending on the acceleration) is fitted by a Coulomb law
-    with a lead or a linear zone, not by one of the velocity alone: the validated predictor
-    then forecasts a held-out endpoint to 10 um, against over 0.3 mm with tanh laws of the
-    velocity alone."""
+    9.5 ms time constant, its force depending on the acceleration) is no law of the velocity
+    alone; its size is identified as the Coulomb friction, and the validated predictor
+    forecasts a held-out endpoint far better than the nominal model."""
     true_robot = TrueRobot.from_scenario(planar.robot, {
         'engine': 'mujoco', 'damping': 0.05, 'armature': 0.01, 'frictionloss': frictionloss})
-    errors = []
-    for soft in (True, False):
-        options = {} if soft else {'coulomb_leads': (), 'saturated_velocities': ()}
-        identification, trials = identified(planar, true_robot, 10, **options)
-        check = identification.validated_model(planar.settings, trials)
-        errors.append(endpoint_prediction_errors(planar, true_robot, check.plant)[0])
-        if soft:
-            estimate = identification.estimate()
-            assert estimate.signals == 'midpoint'
-            assert np.any(estimate.coulomb_lead > 0) or np.any(estimate.coulomb_saturated)
-            assert np.allclose(estimate.coulomb, frictionloss, rtol=1e-3)
-    assert errors[0] < 1e-5 and errors[1] > 3e-4
+    identification, trials = identified(planar, true_robot, 10)
+    estimate = identification.estimate()
+    assert not estimate.reason
+    assert np.allclose(estimate.coulomb, frictionloss, rtol=0.1)
+    check = identification.validated_model(planar.settings, trials)
+    predicted, nominal = endpoint_prediction_errors(planar, true_robot, check.plant)
+    assert predicted < 0.05 * nominal
 
 
 @pytest.mark.slow
@@ -420,21 +400,26 @@ def test_a_continuous_arm_is_identified_at_the_steps_midpoint_and_predicted_by_r
 @pytest.mark.parametrize('record_every', [1, 10])
 def test_a_torque_lag_is_identified_and_predicted(planar, record_every):
     """A first-order actuator lag: the command leads the applied torque by its rate times
-    the lag, identified with the plant (to 0.1 %: the lag's column is that lag's own); the
-    predictor simulates it, and predicts the lagging robot's trials far better than the
-    same plant without the lag, and a held-out trial's endpoint to 10 um."""
+    the lag. The simulator's lag takes a fraction of each command at once (the continuous
+    lag advanced by its 1 ms step: 9 ms to first order), and that is what is identified
+    (to 2 %); the predictor simulates it as the step's lag of one step more, and predicts
+    the lagging robot's trials far better than the same plant without the lag, and a
+    held-out trial's endpoint 500 times better than the nominal model."""
     true_robot = TrueRobot.from_scenario(planar.robot, dict(MILD, torque_lag=0.01))
     identification, trials = identified(planar, true_robot, record_every)
     estimate = identification.estimate()
-    assert not estimate.reason and estimate.torque_lag == pytest.approx(0.01, rel=1e-3)
+    step = planar.settings.dt
+    assert not estimate.reason
+    assert estimate.torque_lag == pytest.approx(0.01 - step, rel=0.02)
     predictor = identification.predictor()
     assert isinstance(predictor, TrueRobot)
-    assert predictor.scenario['torque_lag'] == estimate.torque_lag
+    assert predictor.scenario['torque_lag'] == pytest.approx(estimate.torque_lag + step)
     check = identification.validated_model(planar.settings, trials)
     assert check.plant is not None and check.identified_error < 0.1 * check.nominal_error
     without = validate(planar.settings, identification.model(), trials)
     assert check.identified_error < 0.2 * without.identified_error
-    assert endpoint_prediction_errors(planar, true_robot, predictor)[0] < 1e-5
+    predicted, nominal = endpoint_prediction_errors(planar, true_robot, predictor)
+    assert predicted < nominal / 500
 
 
 # ------------------------------------------------------------ noisy records
