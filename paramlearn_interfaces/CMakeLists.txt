@@ -10,6 +10,7 @@ find_package(builtin_interfaces REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
   srv/QueryKnowledge.srv
   srv/StoreTask.srv
+  srv/CancelGoal.srv
   action/LearnGoal.action
   DEPENDENCIES builtin_interfaces geometry_msgs action_msgs
 )
