@@ -7,8 +7,10 @@ import math
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped
+from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
+                       ReliabilityPolicy, qos_profile_action_status_default)
 
 try:  # rclpy's C++ executor (experimental in Jazzy's rclpy 7.1)
     from rclpy.experimental import EventsExecutor
@@ -26,6 +28,32 @@ STATUS_QOS = GOAL_QOS
 # The store's services, on both ends: the default service QoS keeps 10 requests, so a burst
 # of calls would lose all but the first few.
 SERVICE_QOS = GOAL_QOS
+# The learn_goal action, on both ends (ActionServer and ActionClient keyword arguments):
+# rclpy's defaults keep 10 goal, cancel and result requests (and responses) and 10 feedback
+# messages, so a burst of goals from several clients lost all but the first few. The status
+# topic keeps rclpy's (transient local, the latest only): each message is the whole list of
+# the server's goals, superseding the one before; 1000 kept would be 1000 lists.
+ACTION_SERVER_QOS = {'goal_service_qos_profile': GOAL_QOS,
+                     'result_service_qos_profile': GOAL_QOS,
+                     'cancel_service_qos_profile': GOAL_QOS,
+                     'feedback_pub_qos_profile': GOAL_QOS,
+                     'status_pub_qos_profile': qos_profile_action_status_default}
+ACTION_CLIENT_QOS = {'goal_service_qos_profile': GOAL_QOS,
+                     'result_service_qos_profile': GOAL_QOS,
+                     'cancel_service_qos_profile': GOAL_QOS,
+                     'feedback_sub_qos_profile': GOAL_QOS,
+                     'status_sub_qos_profile': qos_profile_action_status_default}
+# ``learner/instance``: the learner's one announcement per process (its instance id), kept for
+# late subscribers, with DDS liveliness (AUTOMATIC: asserted by the process's DDS
+# participant, a thread of its own, not Python's): a subscriber hears that a learner process
+# died (SIGKILL) once the lease runs out, 1.65 s after the kill measured with 1 s. 1 s: short
+# against the 10 s within which a client must end a stranded goal; LearnerClient waits
+# SERVER_LOST_S more before it gives a goal up, against a loaded machine's delays.
+LEARNER_LEASE_S = 1.0
+INSTANCE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                          liveliness=LivelinessPolicy.AUTOMATIC,
+                          liveliness_lease_duration=Duration(seconds=LEARNER_LEASE_S))
 
 FINAL_STATES = ('converged', 'failed', 'canceled', 'rejected')
 DUPLICATE = 'duplicate goal id'  # the reason a goal under an id already seen is rejected
