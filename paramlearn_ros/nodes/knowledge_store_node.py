@@ -113,13 +113,14 @@ class KnowledgeStoreNode(Node):
                 raise ValueError(f'{LATE}; not stored')
             response.task_id = self._keep(self._learned_task(request))
         except (ValueError, OverflowError, KnowledgeError) as error:
-            self.get_logger().error(f'learned task refused: {error}')
-            # the database failing is not the task's fault: a learner's outbox sends it again
+            # the database failing (a full disk, a read-only file, an I/O error: nothing was
+            # written) is not the task's fault: a learner's outbox sends it again
             unavailable = STORAGE_UNAVAILABLE if isinstance(error, KnowledgeError) else ''
             response.reason = f'{unavailable}{error}'
+            self.get_logger().error(f'learned task refused: {response.reason}')
             return response
         response.stored = True
-        self.get_logger().info(f'stored task {response.task_id} ({self._count()} tasks of '
+        self.get_logger().info(f'stored task {response.task_id} ({self._counted()} tasks of '
                                f'{self.setup.knowledge_key})')
         return response
 
@@ -180,26 +181,27 @@ class KnowledgeStoreNode(Node):
             response.success = True
             response.message = done.format(count=self._count(), key=self.setup.knowledge_key,
                                            path=path, total=total)
-        except (KnowledgeError, OSError) as error:
+        except (KnowledgeError, OSError) as error:  # a full disk, a read-only file: answered
             response.success = False
             response.message = f'{operation.__name__} failed: {error}'
+            self.get_logger().error(response.message)
+            return response
         self.get_logger().info(response.message)
         return response
 
     def on_summary(self, request, response):
         try:
-            groups = self.store.summary(self.setup.knowledge_key)
+            summary = {'database': shown_url(self.database),
+                       'knowledge_key': self.setup.knowledge_key,
+                       'tasks': self._count(), 'tasks_in_database': self.store.count(),
+                       'index_bytes': self.store.index_bytes(),
+                       'groups': self.store.summary(self.setup.knowledge_key)}
         except KnowledgeError as error:
             response.message = f'summary failed: {error}'
             self.get_logger().error(response.message)
             return response
         response.success = True
-        response.message = json.dumps({'database': shown_url(self.database),
-                                       'knowledge_key': self.setup.knowledge_key,
-                                       'tasks': self._count(),
-                                       'tasks_in_database': self.store.count(),
-                                       'index_bytes': self.store.index_bytes(),
-                                       'groups': groups})
+        response.message = json.dumps(summary)
         return response
 
     def on_goals(self, request, response):
@@ -220,6 +222,13 @@ class KnowledgeStoreNode(Node):
     def _count(self):
         """Tasks of this store's knowledge key (the database may hold other robots')."""
         return self.store.count(self.setup.knowledge_key)
+
+    def _counted(self):
+        """:meth:`_count` for a log line: the error's text when the database fails."""
+        try:
+            return self._count()
+        except KnowledgeError as error:
+            return f'? ({error})'
 
 
 def main(args=None):

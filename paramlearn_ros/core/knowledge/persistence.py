@@ -3,6 +3,7 @@ the records of tasks with their checksums, and opening a file that is ours (crea
 migrated in one IMMEDIATE transaction, so that stores starting at once on one file are
 safe). Pure Python, numpy and sqlite3."""
 
+import functools
 import itertools
 import json
 import sqlite3
@@ -25,6 +26,34 @@ BUSY_TIMEOUT_S = 30.0  # [s] a connection waits this long for another's write tr
 _UNREADABLE = (sqlite3.DatabaseError, UnicodeDecodeError, MemoryError)
 LOAD_CHUNK = 8192  # rows fetched at a time when the index is loaded
 BULK_CACHE_KIB = 65536  # SQLite's page cache during add_many (its goal look-ups) [KiB]
+
+
+class StorageError(KnowledgeError):
+    """The database could not do what was asked though nothing is wrong with the request
+    or the file's contents: a full disk, a read-only file or file system, an I/O error, a
+    lock held longer than BUSY_TIMEOUT_S. Nothing was written; the same request may succeed
+    once the fault is gone."""
+
+
+def storage_fault(path, error, what='cannot read the stored tasks'):
+    """The KnowledgeError of an SQLite ``error`` on ``path``: a StorageError for an
+    operational one (SQLITE_FULL, SQLITE_IOERR, SQLITE_READONLY, SQLITE_BUSY, SQLITE_CANTOPEN:
+    the environment's fault), else a KnowledgeError saying ``what`` (a damaged file)."""
+    if isinstance(error, sqlite3.OperationalError):
+        return StorageError(f'{path}: {error}')
+    return KnowledgeError(f'{what}: {error}')
+
+
+def storage_errors(method):
+    """``method`` of a store with every sqlite3.Error it lets through raised as the
+    :func:`storage_fault` of the store's path (callers handle KnowledgeError only)."""
+    @functools.wraps(method)
+    def guarded(self, *arguments, **keywords):
+        try:
+            return method(self, *arguments, **keywords)
+        except sqlite3.Error as error:
+            raise storage_fault(self.path, error, f'{self.path}') from error
+    return guarded
 
 
 # Schema 2 adds task_groups (one row per class, structure and goal dimension), each task's
@@ -132,9 +161,13 @@ class _Database:
         bytes).
         """
         existing = path != ':memory:' and Path(path).exists() and Path(path).stat().st_size > 0
+        if path != ':memory:' and not Path(path).parent.is_dir():  # a wrong path, not a fault
+            raise KnowledgeError(f'{path}: no directory {Path(path).parent}')
         try:
             connection = sqlite3.connect(path, isolation_level=None, check_same_thread=False,
                                          timeout=BUSY_TIMEOUT_S)
+        except sqlite3.OperationalError as error:
+            raise StorageError(f'{path} cannot be opened: {error}') from error
         except sqlite3.DatabaseError as error:
             raise KnowledgeError(f'{path} is not a usable SQLite database: {error}') from error
         try:
@@ -155,7 +188,8 @@ class _Database:
             return connection
         except _UNREADABLE as error:
             connection.close()
-            raise KnowledgeError(f'{path} is not a usable SQLite database: {error}') from error
+            raise storage_fault(path, error, f'{path} is not a usable SQLite database') \
+                from error
         except BaseException:
             connection.close()
             raise
@@ -282,7 +316,7 @@ class _Database:
                 query += f' LIMIT {int(limit)}'
             return [cls._row_to_task(row) for row in connection.execute(query, arguments)]
         except _UNREADABLE as error:
-            raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
+            raise storage_fault('the database', error) from error
 
     @classmethod
     def _row_to_task(cls, row):

@@ -22,7 +22,7 @@ import psycopg
 from psycopg_pool import ConnectionPool, PoolTimeout
 
 from .persistence import (_CHANGED, _NEXT_REVISION, _REMOVED, _REVISION, SCHEMA_VERSION,
-                          _Database)
+                          StorageError, _Database, storage_errors)
 from .store import KnowledgeStore, _Group
 from .tasks import KnowledgeError
 from ..files import replace_atomically
@@ -158,9 +158,9 @@ class PostgresKnowledgeStore(KnowledgeStore):
             with self._session(CONNECT_TIMEOUT_S):
                 self._migrate_database()
                 self._reload_index()
-        except _BAD as error:
+        except _BAD as error:  # the server away or refusing: it may be back later
             self._pool.close()
-            raise KnowledgeError(f'{shown_url(self.path)}: {error}') from error
+            raise StorageError(f'{shown_url(self.path)}: {error}') from error
         except BaseException:
             self._pool.close()
             raise
@@ -171,7 +171,9 @@ class PostgresKnowledgeStore(KnowledgeStore):
     @contextlib.contextmanager
     def _session(self, timeout=None):
         """A pooled connection (waited for ``timeout`` [s], default WRITE_TIMEOUT_S) bound to
-        ``self._connection`` (re-entrant); psycopg and pool errors become KnowledgeError."""
+        ``self._connection`` (re-entrant); psycopg and pool errors (the server away, a full
+        disk, a read-only server, a timeout) become StorageError: the transaction they
+        interrupted is rolled back by the server, nothing of it was written."""
         if self._connection is not None:
             yield self._connection
             return
@@ -183,7 +185,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
                 finally:
                     self._connection = None
         except _BAD as error:
-            raise KnowledgeError(f'{shown_url(self.path)}: {error}') from error
+            raise StorageError(f'{shown_url(self.path)}: {error}') from error
 
     # ------------------------------------------------------------- schema
     def _migrate_database(self):
@@ -396,6 +398,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
             return super().summary(robot)
 
     # ------------------------------------------------------------- snapshots
+    @storage_errors
     def save(self, path):
         """Write every task to the SQLite file ``path`` (atomically); the database itself
         (``path`` our URL) is durable as it is: nothing to do."""
@@ -412,6 +415,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
         replace_atomically(path, write)
         return len(tasks)
 
+    @storage_errors
     def load(self, path):
         """Replace the contents with the tasks of the SQLite file ``path`` (all validated
         first); our own URL: the index read anew."""

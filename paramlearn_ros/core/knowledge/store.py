@@ -18,7 +18,8 @@ from ..files import replace_atomically
 from .idw import WEIGHTINGS, estimate
 from .tasks import KnowledgeError, task_class
 from .persistence import (BULK_CACHE_KIB, LOAD_CHUNK, _CHANGED, _GROUP, _INSERT, _NEXT_REVISION,
-                          _REMOVED, _REVISION, _UNREADABLE, _UPDATE, _Database, _goal_texts)
+                          _REMOVED, _REVISION, _UNREADABLE, _UPDATE, StorageError, _Database,
+                          _goal_texts, storage_errors, storage_fault)
 
 
 RECENT_BOUND = 4096  # tasks outside a group's grid (brute force) before it is rebuilt
@@ -219,6 +220,9 @@ class KnowledgeStore(_Database):
         self._data_version = None
         try:
             self._reload_index()
+        except sqlite3.Error as error:
+            self._connection.close()
+            raise storage_fault(self.path, error) from error
         except KnowledgeError:
             self._connection.close()
             raise
@@ -264,7 +268,7 @@ class KnowledgeStore(_Database):
             removed = [row[0] for row in self._connection.execute(_REMOVED, window)]
             changed = self._connection.execute(_CHANGED, window).fetchall()
         except _UNREADABLE as error:
-            raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
+            raise storage_fault(self.path, error) from error
         self._apply_changes(removed, changed)
         self._revision = revision
 
@@ -346,7 +350,7 @@ class KnowledgeStore(_Database):
                 group.refresh()
                 indexed[(class_key, structure, goal_dim)] = group
         except _UNREADABLE as error:
-            raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
+            raise storage_fault('the database', error) from error
         return indexed, unindexed
 
     @staticmethod
@@ -409,6 +413,7 @@ class KnowledgeStore(_Database):
         return ids, values[:, :goal_dim], values[:, goal_dim:]
 
     # ------------------------------------------------------------- writes
+    @storage_errors
     def add(self, task):
         """Store ``task`` in its own committed transaction (replacing a stored task of its
         class, structure and goal, see :meth:`_insert`); returns its id."""
@@ -416,6 +421,7 @@ class KnowledgeStore(_Database):
             group.refresh()
         return task.task_id
 
+    @storage_errors
     def add_many(self, tasks):
         """Store many tasks (any iterable, consumed one at a time) in one transaction (bulk
         loading; a later task of a goal replaces an earlier one as in :meth:`add`), with a
@@ -477,17 +483,37 @@ class KnowledgeStore(_Database):
         return written
 
     def _transaction(self):
-        connection = self._connection
+        """A write transaction (BEGIN IMMEDIATE .. COMMIT) that is rolled back whenever its
+        body or its COMMIT fails; an SQLite error (a full disk, a read-only file, an I/O
+        error: SQLite may have rolled back already) is raised as a StorageError, anything
+        else as it was. The index is only updated by the caller after the commit."""
+        connection, path = self._connection, self.path
 
         class _Transaction:
             def __enter__(self):
-                connection.execute('BEGIN IMMEDIATE')
+                try:
+                    connection.execute('BEGIN IMMEDIATE')
+                except sqlite3.Error as error:
+                    raise storage_fault(path, error, f'{path}: cannot write') from error
 
             def __exit__(self, kind, value, traceback):
-                connection.execute('COMMIT' if kind is None else 'ROLLBACK')
+                if kind is None:
+                    try:
+                        connection.execute('COMMIT')
+                        return False
+                    except sqlite3.Error as error:
+                        value = error
+                if connection.in_transaction:
+                    try:
+                        connection.execute('ROLLBACK')
+                    except sqlite3.Error:
+                        pass  # SQLite ended it itself
+                if isinstance(value, sqlite3.Error):
+                    raise storage_fault(path, value, f'{path}: not written') from value
                 return False
         return _Transaction()
 
+    @storage_errors
     def save(self, path):
         """Write a consistent snapshot to ``path`` atomically (temp file + rename); the live
         database file itself is checkpointed (its WAL folded in) instead."""
@@ -495,7 +521,7 @@ class KnowledgeStore(_Database):
         if target.exists() and str(target.resolve()) == self._resolved_path():
             busy, _, _ = self._connection.execute('PRAGMA wal_checkpoint(TRUNCATE)').fetchone()
             if busy:
-                raise KnowledgeError(f'{path}: checkpoint blocked by another connection')
+                raise StorageError(f'{path}: checkpoint blocked by another connection')
             return self.count()
         if target.exists():
             KnowledgeStore._open(str(target)).close()  # refuse to replace a foreign file
@@ -510,6 +536,7 @@ class KnowledgeStore(_Database):
         replace_atomically(target, write)
         return self.count()
 
+    @storage_errors
     def load(self, path):
         """Replace the contents with the tasks of the database at ``path`` (schema 1 to 4,
         left as it is)."""
@@ -533,17 +560,20 @@ class KnowledgeStore(_Database):
         return None if self.path == ':memory:' else str(Path(self.path).resolve())
 
     # ------------------------------------------------------------- reads
+    @storage_errors
     def count(self, robot=None):
         """Stored tasks, of ``robot`` (a knowledge key) only when given."""
         self._sync()
         return sum(g.count for (class_key, _, _), g in self._groups.items()
                    if robot is None or class_key.startswith(f'{robot}|T='))
 
+    @storage_errors
     def tasks(self, robot=None, limit=None):
         """Stored tasks read back from their records (of ``robot`` only when given);
         KnowledgeError when a record is damaged."""
         return self._read_tasks(self._connection, robot, limit)
 
+    @storage_errors
     def summary(self, robot=None):
         """Counts, mean cost and mean trials per robot and structure (of ``robot`` only when
         given), for people: from the totals task_groups keeps per group (no scan of the
@@ -564,11 +594,13 @@ class KnowledgeStore(_Database):
                             'mean_trials': float(trials_sum / tasks)})
         return summary
 
+    @storage_errors
     def index_bytes(self):
         """Memory held by the arrays of the in-memory index [bytes] (the grids aside)."""
         self._sync()
         return sum(g.nbytes() for g in self._groups.values())
 
+    @storage_errors
     def query(self, robot, structure, q0, qd0, goal, weighting='idw', neighbours=8):
         """Estimate theta on ``structure`` for ``goal``; None when nothing is transferable.
 
