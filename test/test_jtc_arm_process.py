@@ -22,6 +22,7 @@ from sensor_msgs.msg import JointState
 
 from control_msgs.action import FollowJointTrajectory
 from paramlearn_ros.core.config import config_path
+from paramlearn_ros.nodes.supervision import CONFIGURATION_EXIT
 from ros_fixtures import domain_id, ros_environment
 from test_jtc_arm import rest_to_rest
 
@@ -87,9 +88,9 @@ def test_the_executable_serves_a_goal_and_stops_on_sigint(tmp_path):
             rclpy.try_shutdown(context=context)
 
 
-def test_an_effort_arm_without_gains_exits_with_status_1():
+def test_an_effort_arm_without_gains_exits_with_the_configuration_status():
     with ros_environment(OFFSET):
         run = subprocess.run(COMMAND + ['-p', 'command_interface:=effort'],
                              capture_output=True, text=True, timeout=TIMEOUT)
-    assert run.returncode == 1
+    assert run.returncode == CONFIGURATION_EXIT  # paramlearn up does not restart it
     assert 'gains.<joint>.p > 0' in run.stderr

@@ -10,6 +10,7 @@ asked (``up --arm jtc``: a self-contained demo). The demo drives them with
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -24,7 +25,8 @@ from .client import LearnerClient
 from ..core.evaluation.paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
 from ..core.config import config_path, node_parameters
 from ..core.sim.true_robot import SCENARIO_KEYS
-from ..nodes.supervision import PARENT_VARIABLE, Backoff, GoalWatch, set_death_signal
+from ..nodes.supervision import (CONFIGURATION_EXIT, PARENT_VARIABLE, REASON_VARIABLE, Backoff,
+                                 GoalWatch, set_death_signal)
 from ..nodes.dds_profile import use_discovery_profile
 from ..nodes.trial_auth import KEY_VARIABLE, new_key
 
@@ -135,6 +137,7 @@ class System:
         self.started = {}  # node -> time.monotonic() of its last start
         self.key = os.environ.get(KEY_VARIABLE) or new_key()
         self._overlay = None
+        self._reasons = None  # directory of the children's configuration-error reasons
 
     def _learner_value(self, name, default):
         values = node_parameters(self.config, 'learner')
@@ -174,6 +177,8 @@ class System:
         nodes = self.nodes if nodes is None else nodes
         if self._overlay is None:
             self._overlay = self._write_overlay()
+        if self._reasons is None:
+            self._reasons = tempfile.mkdtemp(prefix='paramlearn-reasons-')
         environment = use_discovery_profile(dict(os.environ))
         environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         environment.update({KEY_VARIABLE: self.key, PARENT_VARIABLE: str(os.getpid())})
@@ -187,6 +192,10 @@ class System:
         return self
 
     def _spawn(self, node, environment):
+        reason = self._reason_file(node)
+        if reason.exists():
+            reason.unlink()
+        environment = dict(environment, **{REASON_VARIABLE: str(reason)})
         if self.log_dir is None:
             return subprocess.Popen(self.command(node), env=environment,
                                     preexec_fn=set_death_signal)
@@ -215,6 +224,24 @@ class System:
         if not self.processes and self._overlay:
             os.remove(self._overlay)
             self._overlay = None
+        if not self.processes and self._reasons:
+            shutil.rmtree(self._reasons, ignore_errors=True)
+            self._reasons = None
+
+    def _reason_file(self, node):
+        return Path(self._reasons) / f'{node}.reason'
+
+    def configuration_error(self, node, code):
+        """The reason ``node`` gave for refusing its configuration when it exited with
+        ``code`` CONFIGURATION_EXIT (its own text; a fallback when it wrote none); None
+        for any other exit."""
+        if code != CONFIGURATION_EXIT:
+            return None
+        try:
+            text = self._reason_file(node).read_text().strip()
+        except OSError:
+            text = ''
+        return text or f'{node} refused its configuration (exit {code}); see its log'
 
     def kill(self, node):
         """SIGKILL one node (crash tests)."""
@@ -228,7 +255,9 @@ class System:
     def supervise(self, stop_requested, log, watch=None, backoff=None):
         """Until ``stop_requested()``: restart every node that exits, after a delay of its
         :class:`Backoff` (logged with ``log``). When the learner died, ``watch`` (a
-        :class:`GoalWatch`) ends the goals it held ``failed``."""
+        :class:`GoalWatch`) ends the goals it held ``failed``. A node that exits with
+        CONFIGURATION_EXIT (it refused its configuration before spinning) is not restarted:
+        supervision ends and returns {node: its reason} (empty when stopped as asked)."""
         backoffs = {node: Backoff(**(backoff or {})) for node in self.processes}
         restarts = {}  # node -> monotonic time of its restart
         while not stop_requested():
@@ -237,7 +266,15 @@ class System:
             else:
                 time.sleep(0.1)
             now = time.monotonic()
-            for node, code in self.exited().items():
+            exited = self.exited()
+            refused = {node: self.configuration_error(node, code)
+                       for node, code in exited.items() if node not in restarts}
+            refused = {node: reason for node, reason in refused.items() if reason}
+            if refused:
+                for node, reason in refused.items():
+                    log(f'{node} refused its configuration: {reason}; not restarted')
+                return refused
+            for node, code in exited.items():
                 if node in restarts:
                     continue
                 ran = now - self.started[node]
@@ -254,6 +291,7 @@ class System:
                     self.processes.pop(node)
                     self.start([node])
                     log(f'{node} restarted (pid {self.processes[node].pid})')
+        return {}
 
     def __enter__(self):
         return self.start()
@@ -305,7 +343,9 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 def run_up(args):
     """Start the nodes and supervise them until SIGINT, SIGTERM or SIGHUP, which stop them
-    (within 5 s: SIGINT, then SIGTERM, then SIGKILL)."""
+    (within 5 s: SIGINT, then SIGTERM, then SIGKILL), or until a node refuses its
+    configuration: then the others are stopped, the node's reason printed and the exit
+    status is CONFIGURATION_EXIT."""
     stopping = []
     previous = {number: signal.signal(number, lambda n, f: stopping.append(n))
                 for number in STOP_SIGNALS}
@@ -318,8 +358,12 @@ def run_up(args):
         print(f'paramlearn: started {pids} with {system.config}; Ctrl-C stops them',
               flush=True)
         watch = GoalWatch(args.namespace)
-        system.supervise(lambda: bool(stopping),
-                         lambda text: print(f'paramlearn: {text}', flush=True), watch)
+        refused = system.supervise(lambda: bool(stopping),
+                                   lambda text: print(f'paramlearn: {text}', flush=True), watch)
+        if refused:
+            print(f'paramlearn: stopping: the configuration {system.config} was refused by '
+                  f'{", ".join(refused)}', file=sys.stderr, flush=True)
+            return CONFIGURATION_EXIT
         print(f'paramlearn: {signal.Signals(stopping[0]).name}: stopping', flush=True)
         return 0
     finally:

@@ -13,6 +13,8 @@ import sys
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
@@ -20,6 +22,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from . import cdr
+from ..core.knowledge.persistence import StorageError
 from ..core.knowledge.tasks import KnowledgeError
 from .diagnostics import diagnostic  # noqa: F401 (re-exported with the conversions)
 from .dds_profile import use_discovery_profile
@@ -28,7 +31,12 @@ from .ros_messages import (  # noqa: F401 (re-exported: the nodes' conversions i
 from ..core.config import TASK_PARAMETERS, build_setup
 from ..core.structure.basis import Structure
 from ..core.sim.simulation import Reference, TrialRecord
-from .supervision import die_with_parent, spin
+from .supervision import configuration_error, die_with_parent, spin
+
+# What a node's constructor raises for a configuration it refuses (parameters validated,
+# their types, files named by them, a database that is not ours).
+CONFIGURATION_ERRORS = (ValueError, FileNotFoundError, KnowledgeError,
+                        InvalidParameterTypeException, InvalidParameterValueException)
 
 # The simulator's per-trial replies (trial_record, trial_state, endpoint, simulator/status,
 # simulator/ground_truth):
@@ -190,15 +198,27 @@ def joint_state_vectors(message, joint_names):
 # ------------------------------------------------------------ diagnostics
 def run_node(node_class, args=None, executor=None):
     """The Jazzy main(): spin ``node_class()`` (on ``executor()``, a factory called once
-    rclpy is up; default the global executor); a bad configuration exits with status 1.
+    rclpy is up; default the global executor). A configuration the node refuses while it is
+    constructed (CONFIGURATION_ERRORS, a StorageError aside) exits with
+    supervision.CONFIGURATION_EXIT and its reason (:func:`.supervision.configuration_error`),
+    as does an rclpy.init that refuses the arguments (a params file rcl cannot parse); such
+    an error raised later, or a storage fault at start-up, exits with status 1.
     The node dies with its parent and stops on SIGHUP as on SIGINT and SIGTERM; it uses
     the package's Fast DDS profile unless the environment names one."""
     die_with_parent()
     use_discovery_profile()
-    rclpy.init(args=args)
+    try:
+        rclpy.init(args=args)
+    except RCLError as error:  # its arguments, params files or ROS environment
+        configuration_error(f'{node_class.__name__}: {error}')
     node = None
     try:
-        node = node_class()
+        try:
+            node = node_class()
+        except CONFIGURATION_ERRORS as error:  # the same on every start: not restarted
+            if isinstance(error, StorageError):  # the environment's fault: may pass
+                raise
+            configuration_error(f'{node_class.__name__}: {error}')
         spin(node, executor=executor() if executor else None)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -1,6 +1,13 @@
 """Supervision of the node processes: they die with their parent, stop on SIGHUP as on
 SIGINT/SIGTERM, and ``paramlearn up`` restarts a node that died (with backoff) and fails the
 goals a dead learner held.
+
+A node whose configuration is refused while it is constructed (before it spins: a parameter
+out of range or of the wrong type, a missing file, a database that is not ours) exits with
+:data:`CONFIGURATION_EXIT` after writing its reason to stderr and to the file named by
+``PARAMLEARN_EXIT_REASON`` (:func:`configuration_error`): starting it again would fail the
+same way, so ``paramlearn up`` does not restart it but stops with that reason. Any other
+exit, at start-up or later (a crash, a kill, a storage fault at start-up), is restarted.
 """
 
 import ctypes
@@ -19,7 +26,23 @@ from .diagnostics import diagnostic
 from .ros_messages import FINAL_STATES, GOAL_QOS, STATUS_QOS, diagnostic_values, stamp_id
 
 PARENT_VARIABLE = 'PARAMLEARN_SUPERVISOR_PID'  # set by System for its children
+REASON_VARIABLE = 'PARAMLEARN_EXIT_REASON'  # a file for a configuration error's reason
+CONFIGURATION_EXIT = 78  # exit status of a refused configuration (EX_CONFIG, sysexits.h)
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def configuration_error(text):
+    """Exit with CONFIGURATION_EXIT after writing ``text`` (the reason) to stderr and, when
+    ``PARAMLEARN_EXIT_REASON`` names a file, to that file."""
+    print(text, file=sys.stderr, flush=True)
+    path = os.environ.get(REASON_VARIABLE)
+    if path:
+        try:
+            with open(path, 'w') as stream:
+                stream.write(text)
+        except OSError as error:
+            print(f'the reason was not written to {path}: {error}', file=sys.stderr)
+    sys.exit(CONFIGURATION_EXIT)
 
 
 def set_death_signal():

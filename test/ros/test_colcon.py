@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from paramlearn_ros.nodes.supervision import CONFIGURATION_EXIT
 from ros_fixtures import domain_id
 
 pytestmark = pytest.mark.ros
@@ -106,6 +107,6 @@ def test_installed_executable_runs_the_installed_package(workspace, tmp_path):
     assert probe.stdout.startswith(str(site))
     result = subprocess.run([str(install / 'lib' / 'paramlearn_ros' / 'knowledge_store'),
                              '--ros-args', '-p', f'database:={foreign}'], **options)
-    assert result.returncode == 1
+    assert result.returncode == CONFIGURATION_EXIT  # paramlearn up does not restart it
     assert 'not a usable SQLite database' in result.stderr
     assert foreign.read_bytes() == b'not a database\n' * 64

@@ -1,0 +1,141 @@
+"""``paramlearn up`` on a configuration error: the node that refused its configuration at
+start-up is not restarted, ``up`` prints its reason and exits with CONFIGURATION_EXIT;
+a node that exits otherwise is restarted as before.
+
+The supervision tests run small Python programs in place of the nodes (no ROS: fast); one
+test runs ``paramlearn up`` on planar4 with ``final_time: -1``."""
+
+import os
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+import yaml
+
+from paramlearn_ros.cli.commands import System
+from paramlearn_ros.core.config import config_path
+from paramlearn_ros.nodes.supervision import CONFIGURATION_EXIT, REASON_VARIABLE
+from ros_fixtures import ros_environment
+
+OFFSET = 6  # ROS domain offset of this module (only the up test uses ROS)
+UP_WITHIN_S = 20.0  # [s] bound here on a loaded 2-core machine (target 5 s, see bench faults)
+
+# Stand-ins for the node programs: run_node's handling of the constructor's errors.
+REFUSING = textwrap.dedent('''
+    from paramlearn_ros.nodes.supervision import configuration_error
+    configuration_error('LearnerNode: final time T must be positive and finite, got -1.0')
+''')
+CRASHING = 'import sys, time; time.sleep(0.3); sys.exit(1)'
+RUNNING = 'import time; time.sleep(60)'
+
+
+def _system(tmp_path, programs, monkeypatch):
+    system = System('planar4.yaml', log_dir=tmp_path / 'logs')
+    monkeypatch.setattr(system, 'command',
+                        lambda node: [sys.executable, '-c', programs[node]])
+    return system
+
+
+def test_a_node_that_refuses_its_configuration_is_not_restarted(tmp_path, monkeypatch):
+    programs = {'knowledge_store': RUNNING, 'simulator': RUNNING, 'learner': REFUSING}
+    lines, started = [], time.monotonic()
+    with _system(tmp_path, programs, monkeypatch) as system:
+        refused = system.supervise(lambda: time.monotonic() - started > 30.0, lines.append)
+        assert time.monotonic() - started < 15.0
+    assert refused == {'learner': 'LearnerNode: final time T must be positive and finite, '
+                                  'got -1.0'}
+    assert not any('restart' in line and 'not restarted' not in line for line in lines), lines
+    assert any('final time T must be positive' in line for line in lines)
+
+
+def test_a_node_that_exits_otherwise_is_restarted(tmp_path, monkeypatch):
+    programs = {'knowledge_store': RUNNING, 'simulator': CRASHING, 'learner': RUNNING}
+    lines, started = [], time.monotonic()
+    with _system(tmp_path, programs, monkeypatch) as system:
+        refused = system.supervise(
+            lambda: sum('simulator restarted' in line for line in lines) >= 2
+            or time.monotonic() - started > 20.0, lines.append,
+            backoff={'first': 0.1, 'longest': 0.2})
+    assert refused == {}
+    assert sum('simulator restarted' in line for line in lines) >= 2, lines
+    assert any('simulator exited with 1' in line for line in lines)
+
+
+@pytest.mark.parametrize('error, code', [
+    ('ValueError("final time T must be positive")', CONFIGURATION_EXIT),
+    ('FileNotFoundError("no file robots/x.urdf")', CONFIGURATION_EXIT),
+    ('KnowledgeError("k.db is not a paramlearn knowledge database")', CONFIGURATION_EXIT),
+    ('StorageError("k.db cannot be opened: disk I/O error")', 1)])
+def test_run_node_exits_with_the_configuration_status_only_for_a_refused_configuration(
+        tmp_path, error, code):
+    """A constructor's configuration error: CONFIGURATION_EXIT and the reason in the file;
+    a storage fault at start-up: status 1 (restarted: it may pass)."""
+    program = textwrap.dedent(f'''
+        from paramlearn_ros.core.knowledge.persistence import StorageError
+        from paramlearn_ros.core.knowledge.tasks import KnowledgeError
+        from paramlearn_ros.nodes.ros_common import run_node
+
+        class Node:
+            def __init__(self):
+                raise {error}
+
+        run_node(Node)
+    ''')
+    reason = tmp_path / 'node.reason'
+    with ros_environment(OFFSET):
+        result = subprocess.run([sys.executable, '-c', program], capture_output=True,
+                                text=True, timeout=60,
+                                env={**_environment(), REASON_VARIABLE: str(reason)})
+    assert result.returncode == code, result.stderr
+    message = error.split('"')[1]
+    assert message in result.stderr
+    assert (reason.read_text() == f'Node: {message}') if code == CONFIGURATION_EXIT \
+        else not reason.exists()
+
+
+def _environment():
+    return dict(os.environ)
+
+
+class _Quoting(yaml.SafeDumper):
+    """Quotes every string: rcl's YAML reads a bare y as a boolean."""
+
+
+_Quoting.add_representer(
+    str, lambda dumper, text: dumper.represent_scalar('tag:yaml.org,2002:str', text, style="'"))
+
+
+def _up(config, tmp_path):
+    """``paramlearn up --config config`` to its end: (the result, its wall time [s])."""
+    started = time.monotonic()
+    with ros_environment(OFFSET):
+        result = subprocess.run([sys.executable, '-m', 'paramlearn_ros.cli.main', 'up',
+                                 '--config', str(config), '--log-dir', str(tmp_path / 'logs')],
+                                capture_output=True, text=True, timeout=60)
+    return result, time.monotonic() - started
+
+
+@pytest.mark.ros
+def test_up_stops_on_a_params_file_rcl_cannot_parse(tmp_path):
+    document = yaml.safe_load(config_path('planar4.yaml').read_text())
+    config = tmp_path / 'unparsable.yaml'
+    config.write_text(yaml.safe_dump(document))  # bare y: a boolean in a list of strings
+    result, took = _up(config, tmp_path)
+    assert result.returncode == CONFIGURATION_EXIT, result.stdout + result.stderr
+    assert took < UP_WITHIN_S
+    assert "Couldn't parse params file" in result.stdout
+
+
+@pytest.mark.ros
+def test_up_stops_on_a_configuration_error_with_the_nodes_reason(tmp_path):
+    document = yaml.safe_load(config_path('planar4.yaml').read_text())
+    document['/**']['ros__parameters']['final_time'] = -1.0
+    config = tmp_path / 'bad.yaml'
+    config.write_text(yaml.dump(document, Dumper=_Quoting))
+    result, took = _up(config, tmp_path)
+    assert result.returncode == CONFIGURATION_EXIT, result.stdout + result.stderr
+    assert took < UP_WITHIN_S
+    assert 'final time T must be positive and finite, got -1.0' in result.stdout
+    assert 'not restarted' in result.stdout and 'restarting' not in result.stdout
