@@ -26,6 +26,8 @@ from .ros_common import (declare, declare_task_setup, goal_coordinates, run_node
 from .ros_messages import SERVICE_QOS
 
 GOALS_LISTED = 10_000  # knowledge_store/goals lists this many tasks at most (~0.5 MB JSON)
+MAX_TEXT = 1000  # [characters] a knowledge key or theta name longer than this is refused
+# before anything else is read (ours are tens of characters)
 
 
 class KnowledgeStoreNode(Node):
@@ -134,6 +136,7 @@ class KnowledgeStoreNode(Node):
         """The LearnedTask of a StoreTask request, on the structure its theta names;
         ValueError when it is malformed or of another robot or task class."""
         s = self.setup
+        self._check_sizes(request)
         if request.knowledge_key != s.knowledge_key:
             raise ValueError(f'learned for {request.knowledge_key!r}, this store serves '
                              f'{s.knowledge_key!r}')
@@ -158,6 +161,32 @@ class KnowledgeStoreNode(Node):
             raise ValueError('compute_s must be finite and >= 0')
         return LearnedTask(s.knowledge_key, structure, s.q0, s.qd0, np.array(request.goal),
                            theta, request.cost, int(request.trials), request.compute_s)
+
+    def _check_sizes(self, request):
+        """ValueError unless the request's sequences have sizes a task of this store can
+        have, checked before any of their contents is read (a request of a million names
+        is refused in microseconds, not after seconds of parsing): at most
+        max_structure_size coefficients per joint, one value per name, goal, q0 and qd0 of
+        the robot's sizes, the knowledge key and each name at most MAX_TEXT characters."""
+        s = self.setup
+        nq = len(s.robot.joint_names)
+        most = self.checks.max_structure_size * nq
+        if len(request.theta) > most or len(request.theta_names) > most:
+            raise ValueError(f'{len(request.theta_names)} theta names and '
+                             f'{len(request.theta)} values: at most {most} '
+                             f'(max_structure_size {self.checks.max_structure_size} x {nq} '
+                             'joints)')
+        if len(request.goal) != len(s.robot.task_axes):
+            raise ValueError(f'goal has {len(request.goal)} coordinates, the task axes are '
+                             f'{"".join(s.robot.task_axes)}')
+        if not len(request.q0) == len(request.qd0) == nq:
+            raise ValueError(f'learned for another initial state: q0 and qd0 have '
+                             f'{len(request.q0)} and {len(request.qd0)} values, the robot '
+                             f'{nq} joints')
+        if len(request.knowledge_key) > MAX_TEXT or any(
+                len(name) > MAX_TEXT for name in request.theta_names):
+            raise ValueError(f'a knowledge key or theta name longer than {MAX_TEXT} '
+                             'characters')
 
     def _snapshot_path(self):
         path = self.snapshot or self.database

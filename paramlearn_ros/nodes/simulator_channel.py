@@ -14,6 +14,7 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
+from rclpy.qos import QoSCompatibility, qos_check_compatible
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
@@ -28,6 +29,10 @@ from .trial_auth import REPLY_KINDS, digest, trial_key, verified
 from .trial_channel import TrialChannel, TrialFailure
 
 MAX_CANDIDATES = 64  # replies kept per kind and trial; more are dropped
+MATCH_GRACE_S = 1.0  # [s] a trial waits at most this long, once the simulator is on the graph,
+# for every other compatible endpoint on the trial topics to be matched (discovery completes
+# in milliseconds on one host; an endpoint never matched only delays, never stops, a trial:
+# the replies are transient-local and an unanswered trial is sent again)
 
 
 class Replies:
@@ -98,11 +103,18 @@ class TrialCheck:
     itself: the record ends in the reported final state, and the endpoint lies within
     ``tolerance`` [m] of the model's FK of the reported final joints (the true robot may
     differ from the model by a few % of its reach). Whatever is not taken is ignored with a
-    warning. Returns None (keep waiting), {'rejected': reason} or the parsed replies."""
+    warning, except a status without a valid signature while ``sole_source()`` says that
+    every publisher of ``simulator/status`` that reaches us is the simulator: it then came
+    from the simulator, which has no key or another one, and no reply of it will ever
+    count: the trial is refused at once ({'refused': reason}) instead of timing out (with
+    another publisher on the graph it may be a forgery: ignored, the wait goes on).
+    Returns None (keep waiting), {'rejected': reason}, {'refused': reason} or the parsed
+    replies."""
 
-    def __init__(self, trial_id, key, robot, tolerance, logger):
+    def __init__(self, trial_id, key, robot, tolerance, logger, sole_source=lambda: False):
         self.trial_id, self.key, self.robot = trial_id, key, robot
         self.tolerance, self.logger = tolerance, logger
+        self.sole_source = sole_source
         self.seen = set()  # ids of statuses and reply sets already judged
         self.digests = {}  # id of a reply -> its digest
         self.doubts = []  # why candidates were ignored, for a timeout's reason
@@ -130,7 +142,12 @@ class TrialCheck:
             return {'rejected': values.get('reason', 'rejected')} if text == 'rejected' else None
         digests = verified(self.key, self.trial_id, text, values)
         if digests is None:
-            self._ignore(f'a simulator/status {text!r} without a valid signature')
+            what = 'an unsigned' if 'signature' not in values else 'a wrongly signed'
+            if self.sole_source():
+                return {'refused': f'{what} simulator/status {text!r} from the simulator '
+                                   f'(this learner has PARAMLEARN_TRIAL_KEY; the simulator '
+                                   'has none or another key): its replies cannot be trusted'}
+            self._ignore(f'{what} simulator/status {text!r}')
             return None
         if text == 'rejected':
             return {'rejected': values.get('reason', 'rejected by the simulator')}
@@ -202,6 +219,7 @@ class SimulatorChannel(TrialChannel):
                                                backend.kd, period)
         self.key = trial_key()  # replies count only when the simulator signed them
         self._answered_readers = set()  # simulator endpoints on the graph at the last answer
+        self._seen_since = None  # time.monotonic() since the simulator is on the graph
         self.replies = Replies()
         self.feedforward_pub = node.create_publisher(JointTrajectory, 'feedforward', 10)
         # A trial is sent once all of these hear the simulator. Transient-local like the
@@ -256,7 +274,8 @@ class SimulatorChannel(TrialChannel):
         stamp = self.ids.next()
         key = stamp_key(stamp)
         check = TrialCheck(stamp_id(stamp), self.key, self.setup.robot,
-                           self.reply_tolerance, self.node.get_logger())
+                           self.reply_tolerance, self.node.get_logger(),
+                           self._status_only_from_simulator)
         self.replies.expect(key, REPLY_KINDS + ('status',), check)
         if not self._wait_for_subscriber(self.feedforward_pub, self.trial_timeout,
                                          self._trial_replies, self._simulator_on_graph):
@@ -283,6 +302,8 @@ class SimulatorChannel(TrialChannel):
         if 'rejected' in got:
             raise TrialFailure(f'the simulator rejected trial {stamp_id(stamp)}: '
                                f'{got["rejected"]}')
+        if 'refused' in got:
+            raise TrialFailure(f'trial {stamp_id(stamp)}: {got["refused"]}')
         return TrialResult(np.asarray(theta, float), got['endpoint'], got['q'], got['qd'],
                            got['record'])
 
@@ -305,6 +326,16 @@ class SimulatorChannel(TrialChannel):
             self.feedforward_pub.publish(message)
         return self.replies.wait(key, max(0.0, deadline - time.monotonic()))
 
+    def _status_only_from_simulator(self):
+        """Every publisher of ``simulator/status`` that can reach us (:func:`_matchable`) is
+        the node ``simulator`` of this namespace (and there is one)."""
+        namespace = self.node.get_namespace()
+        subscription = self._simulator_sub
+        writers = [e for e in self.node.get_publishers_info_by_topic(subscription.topic_name)
+                   if _matchable(e, subscription.msg_type, None, subscription.qos_profile)]
+        return bool(writers) and all(e.node_name == 'simulator' and e.node_namespace == namespace
+                                     for e in writers)
+
     def _simulator_readers(self):
         """Endpoint ids of the ``feedforward`` subscriptions of this namespace's simulator
         on the graph (a dead one's stay until its lease ends)."""
@@ -316,21 +347,49 @@ class SimulatorChannel(TrialChannel):
     def _simulator_on_graph(self):
         """The graph shows the node ``simulator`` of this namespace subscribed to
         ``feedforward`` and publishing ``simulator/status`` (not merely some node), and
-        every endpoint the graph shows on the trial topics is matched with ours (a restarted
-        simulator is discovered before it is matched; a trial sent between would be lost)."""
+        every endpoint on the trial topics that could match ours is matched (a restarted
+        simulator is discovered before it is matched; a trial sent between would be lost),
+        or that has not happened within MATCH_GRACE_S of the simulator's appearance.
+
+        Endpoints that can never match ours are not waited for: another message type, or a
+        QoS incompatible with ours (a default-QoS, volatile, publisher on a reply topic: our
+        subscriptions are transient-local). Other publishers on the reply topics, silent or
+        not, never stop a trial: what counts is a subscriber on ``feedforward`` and a valid
+        answer (:class:`TrialCheck`)."""
         namespace = self.node.get_namespace()
 
         def ours(endpoints):
             return any(e.node_name == 'simulator' and e.node_namespace == namespace
                        for e in endpoints)
         readers = self.node.get_subscriptions_info_by_topic(self.feedforward_pub.topic_name)
-        if not ours(readers) or self.feedforward_pub.get_subscription_count() < len(readers):
+        seen = ours(readers) and ours(
+            self.node.get_publishers_info_by_topic(self._simulator_sub.topic_name))
+        if not seen:
+            self._seen_since = None
+            return False
+        now = time.monotonic()
+        if self._seen_since is None:
+            self._seen_since = now
+        if self.feedforward_pub.get_subscription_count() == 0:
+            return False
+        return self._all_matched(readers) or now - self._seen_since >= MATCH_GRACE_S
+
+    def _all_matched(self, readers):
+        """Every endpoint on the trial topics that can match ours (its type, a compatible
+        QoS: :func:`_matchable`) is matched: our counts of matched endpoints are at least
+        their number."""
+        feedforward = self.feedforward_pub
+        if feedforward.get_subscription_count() < sum(
+                _matchable(e, feedforward.msg_type, feedforward.qos_profile, None)
+                for e in readers):
             return False
         for subscription in [*self._trial_replies, self._simulator_sub]:
             writers = self.node.get_publishers_info_by_topic(subscription.topic_name)
-            if subscription.get_publisher_count() < len(writers):
+            if subscription.get_publisher_count() < sum(
+                    _matchable(e, subscription.msg_type, None, subscription.qos_profile)
+                    for e in writers):
                 return False
-        return ours(self.node.get_publishers_info_by_topic(self._simulator_sub.topic_name))
+        return True
 
     def _wait_for_subscriber(self, publisher, timeout, replies=(), ready=lambda: True):
         """Until ``publisher`` reaches a subscriber and each subscription of the ``replies``
@@ -339,3 +398,21 @@ class SimulatorChannel(TrialChannel):
         return self._poll(lambda: publisher.get_subscription_count() > 0 and ready() and all(
             subscription.get_publisher_count() > 0 for subscription in replies),
             time.monotonic() + timeout, 0.01)
+
+
+def _type_name(message_type):
+    """``package/msg/Name`` of a message class (what the graph's endpoints report)."""
+    return f'{message_type.__module__.split(".")[0]}/msg/{message_type.__name__}'
+
+
+def _matchable(endpoint, message_type, writer_qos, reader_qos):
+    """Whether the graph's ``endpoint`` can ever match ours: the same type, and its QoS
+    compatible with ours (``writer_qos`` given: ours writes and it reads; ``reader_qos``
+    given: ours reads and it writes)."""
+    if endpoint.topic_type != _type_name(message_type):
+        return False
+    if writer_qos is not None:
+        compatibility, _ = qos_check_compatible(writer_qos, endpoint.qos_profile)
+    else:
+        compatibility, _ = qos_check_compatible(endpoint.qos_profile, reader_qos)
+    return compatibility != QoSCompatibility.ERROR
