@@ -23,7 +23,7 @@ import yaml
 
 from .client import LearnerClient
 from ..core.evaluation.paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
-from ..core.config import config_path, node_parameters
+from ..core.config import TASK_PARAMETERS, build_setup, config_path, node_parameters
 from ..core.sim.true_robot import SCENARIO_KEYS
 from ..nodes.supervision import (CONFIGURATION_EXIT, PARENT_VARIABLE, REASON_VARIABLE, Backoff,
                                  GoalWatch, set_death_signal)
@@ -228,6 +228,23 @@ class System:
             shutil.rmtree(self._reasons, ignore_errors=True)
             self._reasons = None
 
+    def refused_task_setup(self):
+        """{node: reason} for the nodes whose shared task parameters (TASK_PARAMETERS: the
+        params file's and the overrides') :func:`build_setup` refuses, as the node would at
+        start-up with the same reason (checked here in milliseconds, before any node is
+        started); jtc_arm aside. Empty when every node's task setup is accepted."""
+        refused = {}
+        for node in self.nodes:
+            if node == ARM_NODE:
+                continue
+            values = node_parameters(self.config, node)
+            values.update(self.overrides.get(node, {}))
+            try:
+                build_setup({k: v for k, v in values.items() if k in TASK_PARAMETERS})
+            except (ValueError, FileNotFoundError) as error:
+                refused[node] = str(error)
+        return refused
+
     def _reason_file(self, node):
         return Path(self._reasons) / f'{node}.reason'
 
@@ -345,13 +362,22 @@ def run_up(args):
     """Start the nodes and supervise them until SIGINT, SIGTERM or SIGHUP, which stop them
     (within 5 s: SIGINT, then SIGTERM, then SIGKILL), or until a node refuses its
     configuration: then the others are stopped, the node's reason printed and the exit
-    status is CONFIGURATION_EXIT."""
+    status is CONFIGURATION_EXIT. Shared task parameters a node would refuse are found
+    before any node starts (:meth:`System.refused_task_setup`): the same reason, at once."""
     stopping = []
     previous = {number: signal.signal(number, lambda n, f: stopping.append(n))
                 for number in STOP_SIGNALS}
     system = System(args.config, _overrides(args), args.namespace, args.log_dir,
                     arm_config=_arm_config(args))
     watch = None
+    refused = system.refused_task_setup()
+    if refused:
+        for node, reason in refused.items():
+            print(f'paramlearn: {node} refused its configuration: {reason}; not started',
+                  flush=True)
+        print(f'paramlearn: the configuration {system.config} was refused by '
+              f'{", ".join(refused)}', file=sys.stderr, flush=True)
+        return CONFIGURATION_EXIT
     try:
         system.start()
         pids = ', '.join(f'{n} (pid {p.pid})' for n, p in system.processes.items())

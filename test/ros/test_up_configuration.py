@@ -119,13 +119,16 @@ def _up(config, tmp_path):
 
 @pytest.mark.ros
 def test_up_stops_on_a_params_file_rcl_cannot_parse(tmp_path):
+    """The nodes refuse it (rclpy.init): their reason, none restarted."""
     document = yaml.safe_load(config_path('planar4.yaml').read_text())
+    document['/**/learner']['ros__parameters']['initial_theta'] = [1.0, 'one']  # mixed types
     config = tmp_path / 'unparsable.yaml'
-    config.write_text(yaml.safe_dump(document))  # bare y: a boolean in a list of strings
+    config.write_text(yaml.dump(document, Dumper=_Quoting))
     result, took = _up(config, tmp_path)
     assert result.returncode == CONFIGURATION_EXIT, result.stdout + result.stderr
     assert took < UP_WITHIN_S
     assert "Couldn't parse params file" in result.stdout
+    assert 'not restarted' in result.stdout and 'restarting' not in result.stdout
 
 
 @pytest.mark.ros
@@ -138,4 +141,5 @@ def test_up_stops_on_a_configuration_error_with_the_nodes_reason(tmp_path):
     assert result.returncode == CONFIGURATION_EXIT, result.stdout + result.stderr
     assert took < UP_WITHIN_S
     assert 'final time T must be positive and finite, got -1.0' in result.stdout
-    assert 'not restarted' in result.stdout and 'restarting' not in result.stdout
+    assert 'not started' in result.stdout and 'restarting' not in result.stdout
+    assert not (tmp_path / 'logs').exists()  # found before any node started
