@@ -37,6 +37,7 @@ from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
+from . import faults_storage
 from ..core.structure.basis import Structure
 from ..cli.client import LearnerClient
 from ..cli.commands import process_memory_kb, wait_until
@@ -609,3 +610,6 @@ def print_summary(report):
         shown = f'{measured:.3g}' if isinstance(measured, float) else str(measured)
         print(f'  {name}: {shown} (target {check["target"]}) '
               f'{"met" if check["met"] else "MISSED"}')
+
+
+faults, targets, print_summary = faults_storage.extend(faults, targets, print_summary)
