@@ -9,8 +9,10 @@ reply topics, a huge store request and a simulator that does not sign its status
   crashes, 0 restarts); the filler removed: the next goal stored. Then the database and its
   WAL made read-only (``chattr +i``, which binds root too) and writable again the same way.
   Unmounted (the loop device detached) at the end.
-- **bad_config** — ``paramlearn up`` on a configuration with ``final_time: -1``: how long
-  until it exits, its status, whether it printed the node's reason and restarted nothing.
+- **bad_config** — ``paramlearn up`` on a configuration with ``final_time: -1`` and one with
+  the learner's ``trial_timeout: -1`` (both refused by up before any node starts), and one
+  that rcl cannot parse (a list of mixed types: refused by the nodes at start-up): how long
+  until up exits, its status, whether it printed the reason and restarted nothing.
 - **silent** — on the default system, for each reply topic in turn a silent default-QoS
   (volatile) publisher from the bench's node, then one on all four at once: each goal's
   state and wall time against a goal without.
@@ -37,7 +39,6 @@ from paramlearn_interfaces.srv import StoreTask
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from . import faults as base
 from ..cli.client import LearnerClient
 from ..cli.commands import System
 from ..core.config import build_setup, config_path, node_parameters
@@ -56,6 +57,12 @@ UNSIGNED_WITHIN = 2.0  # [s] target: a goal fails once the first unsigned status
 GOALS = ([1.9, 1.2], [1.8, 1.1], [1.7, 1.0], [1.6, 1.1], [1.5, 1.2], [1.4, 1.3])
 REPLY_TOPICS = {'endpoint': PointStamped, 'trial_state': JointState,
                 'trial_record': JointTrajectory, 'simulator/status': DiagnosticArray}
+
+
+def _base():
+    """:mod:`.faults` (imported when used: it imports this module to register it)."""
+    from . import faults
+    return faults
 
 
 # ------------------------------------------------------------------ storage
@@ -92,7 +99,7 @@ def _fill(point):
 
 def _goal(watch, goal):
     """A goal's state, stored and why not (the reason from 'not stored' on)."""
-    status = watch.client.send_goal(goal, timeout=base.GOAL_TIMEOUT)
+    status = watch.client.send_goal(goal, timeout=_base().GOAL_TIMEOUT)
     reason = str(status.get('reason', ''))
     return {'goal': goal, 'state': status.get('state'), 'stored': str(status.get('stored')),
             'reason': reason[reason.find('not stored'):] if 'not stored' in reason else ''}
@@ -122,9 +129,9 @@ def storage(config, work, log_dir):
     files = [database, Path(f'{database}-wal')]
     report = {'file_system_bytes': IMAGE_BYTES}
     try:
-        up = base.Up(config_path(config), database, Path(log_dir) / 'storage')
+        up = _base().Up(config_path(config), database, Path(log_dir) / 'storage')
         try:
-            watch = base.Watch('bench_faults_storage')
+            watch = _base().Watch('bench_faults_storage')
             try:
                 watch.client.wait_for_system(timeout=60.0)
                 report['goal_before'] = _goal(watch, GOALS[0])
@@ -161,16 +168,28 @@ _Quoting.add_representer(
     str, lambda dumper, text: dumper.represent_scalar('tag:yaml.org,2002:str', text, style="'"))
 
 
-def bad_config(config, work, log_dir):
-    """``paramlearn up`` on ``config`` with ``final_time: -1``."""
+BAD_CONFIGS = {  # case: (section, parameter, value)
+    'final_time': ('/**', 'final_time', -1.0),  # a task parameter: refused by up itself
+    'learner_trial_timeout': ('/**/learner', 'trial_timeout', -1.0),  # likewise
+    'unparsable': ('/**/learner', 'initial_theta', [1.0, 'one'])}  # by the nodes' rcl
+
+
+def bad_configs(config, work, log_dir):
+    """:func:`bad_config` of each of BAD_CONFIGS."""
+    return {case: bad_config(config, work, log_dir, case, *change)
+            for case, change in BAD_CONFIGS.items()}
+
+
+def bad_config(config, work, log_dir, case, section, name, value):
+    """``paramlearn up`` on ``config`` with ``name: value`` in ``section``."""
     document = yaml.safe_load(config_path(config).read_text())
-    document.setdefault('/**', {}).setdefault('ros__parameters', {})['final_time'] = -1.0
-    path = Path(work) / 'bad_final_time.yaml'
+    document.setdefault(section, {}).setdefault('ros__parameters', {})[name] = value
+    path = Path(work) / f'bad_{case}.yaml'
     path.write_text(yaml.dump(document, Dumper=_Quoting))
     started = time.monotonic()
     result = subprocess.run(
-        [sys.executable, '-m', f'{base.CLI_PACKAGE}.main', 'up', '--config', str(path),
-         '--log-dir', str(Path(log_dir) / 'bad_config')],
+        [sys.executable, '-m', f'{_base().CLI_PACKAGE}.main', 'up', '--config', str(path),
+         '--log-dir', str(Path(log_dir) / f'bad_{case}')],
         capture_output=True, text=True, timeout=120)
     took = time.monotonic() - started
     output = result.stdout + result.stderr
@@ -185,9 +204,9 @@ def silent_and_big(config, work, log_dir):
     """Silent default-QoS publishers on each reply topic (then all), a huge store request."""
     database = Path(work) / 'faults_silent.db'
     report = {}
-    up = base.Up(config_path(config), database, Path(log_dir) / 'silent')
+    up = _base().Up(config_path(config), database, Path(log_dir) / 'silent')
     try:
-        watch = base.Watch('bench_faults_silent')
+        watch = _base().Watch('bench_faults_silent')
         try:
             watch.client.wait_for_system(timeout=60.0)
             report['silent'] = _silent(watch)
@@ -210,7 +229,7 @@ def _silent(watch):
             names = [node.resolve_topic_name(t) for t in topics]
             watch.spin_until(lambda: all(any(e.node_name == node.get_name() for e in
                                              node.get_publishers_info_by_topic(n))
-                                         for n in names), base.REPLY_TIMEOUT)
+                                         for n in names), _base().REPLY_TIMEOUT)
             rows.append(dict(_timed_goal(watch.client, GOALS[1 + k % (len(GOALS) - 1)]),
                              topic=','.join(topics)))
         finally:
@@ -221,7 +240,7 @@ def _silent(watch):
 
 def _timed_goal(client, goal):
     started = time.monotonic()
-    status = client.send_goal(goal, timeout=base.GOAL_TIMEOUT)
+    status = client.send_goal(goal, timeout=_base().GOAL_TIMEOUT)
     return {'state': status.get('state'), 'trials': status.get('trials'),
             'wall_s': time.monotonic() - started, 'reason': str(status.get('reason', ''))}
 
@@ -233,7 +252,7 @@ def _big_request(watch, setup):
                      f'{setup.structure.family}/{k}' for k in range(BIG_REQUEST)],
         theta=[0.0] * BIG_REQUEST, q0=list(setup.q0), qd0=list(setup.qd0),
         final_time=float(setup.structure.T))
-    watch.spin_until(watch.store_client.service_is_ready, base.REPLY_TIMEOUT)
+    watch.spin_until(watch.store_client.service_is_ready, _base().REPLY_TIMEOUT)
     started = time.monotonic()
     response = watch.call(watch.store_client, request, timeout=60.0)
     took = time.monotonic() - started
@@ -273,7 +292,7 @@ def run(config, work, log_dir):
     """The five stages; the report (dict)."""
     work = Path(work)
     return {'storage': storage(config, work, log_dir),
-            'bad_config': bad_config(config, work, log_dir),
+            'bad_config': bad_configs(config, work, log_dir),
             **silent_and_big(config, work, log_dir),
             'unsigned': unsigned(config, work, log_dir)}
 
@@ -296,12 +315,12 @@ def targets(report):
                 bool(f['save']['message']) and bool(f['load']['message']))
             checks[f'storage_{fault}_next_goal_stored'] = (after['stored'], 'True',
                                                            after['stored'] == 'True')
-    b = report.get('bad_config')
-    if b:
-        checks['bad_config_up_exit_s'] = (b['exit_s'], CONFIG_EXIT_WITHIN,
-                                          b['exit_s'] <= CONFIG_EXIT_WITHIN
-                                          and b['returncode'] == CONFIGURATION_EXIT
-                                          and bool(b['reason']) and not b['restarted'])
+    for case, b in report.get('bad_config', {}).items():
+        checks[f'bad_config_{case}_up_exit_s'] = (b['exit_s'], CONFIG_EXIT_WITHIN,
+                                                  b['exit_s'] <= CONFIG_EXIT_WITHIN
+                                                  and b['returncode'] == CONFIGURATION_EXIT
+                                                  and bool(b['reason'])
+                                                  and not b['restarted'])
     for row in report.get('silent', []):
         checks[f'silent_{row["topic"]}_goal'] = (row['state'], 'converged',
                                                  row['state'] == 'converged')
@@ -332,11 +351,10 @@ def print_summary(report):
                   f'after: stored {f["goal_after"]["stored"]}')
         print(f'faults, storage: restarts {s["restarts"]}, same processes '
               f'{s["same_processes"]}')
-    b = report.get('bad_config')
-    if b:
-        print(f'faults, bad config: up exited {b["returncode"]} after {b["exit_s"]:.2f} s '
-              f'(target {CONFIG_EXIT_WITHIN:g}); reason "{b["reason"]}"; restarted '
-              f'{b["restarted"]}')
+    for case, b in report.get('bad_config', {}).items():
+        print(f'faults, bad config {case}: up exited {b["returncode"]} after '
+              f'{b["exit_s"]:.2f} s (target {CONFIG_EXIT_WITHIN:g}); reason "{b["reason"]}"; '
+              f'restarted {b["restarted"]}')
     for row in report.get('silent', []):
         print(f'faults, silent publisher on {row["topic"]}: goal {row["state"]} in '
               f'{row["trials"]} trials, {row["wall_s"]:.2f} s')

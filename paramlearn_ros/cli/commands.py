@@ -16,10 +16,15 @@ import subprocess
 import sys
 import tempfile
 import time
+import types
 from pathlib import Path
 
 import numpy as np
 import yaml
+import rclpy
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.context import Context
+from rclpy.parameter import Parameter
 
 from .client import LearnerClient
 from ..core.evaluation.paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
@@ -228,19 +233,30 @@ class System:
             shutil.rmtree(self._reasons, ignore_errors=True)
             self._reasons = None
 
-    def refused_task_setup(self):
-        """{node: reason} for the nodes whose shared task parameters (TASK_PARAMETERS: the
-        params file's and the overrides') :func:`build_setup` refuses, as the node would at
-        start-up with the same reason (checked here in milliseconds, before any node is
-        started); jtc_arm aside. Empty when every node's task setup is accepted."""
+    def refused_configuration(self):
+        """{node: reason} for the nodes whose parameters (the params file's and the
+        overrides') the nodes' own checks refuse, with the node's reason, found here in
+        milliseconds before any node is started (a node takes seconds to import and refuse
+        them on a loaded machine): every node's shared task parameters
+        (:func:`build_setup`), and the learner's (:func:`declare_learner`). Empty when all
+        are accepted. First the params files, as rcl parses them in each node's rclpy.init
+        (:func:`_unparsable`). What is not checked here (the simulator's and jtc_arm's own
+        parameters, a parameter's type) the nodes refuse at start-up."""
+        from ..nodes.learner_config import declare_learner  # its imports only for up
         refused = {}
+        files = [self.config] + ([self.arm_config] if self.arm_config else [])
+        unparsable = _unparsable(files)
+        if unparsable:
+            return {'every node': unparsable}
         for node in self.nodes:
             if node == ARM_NODE:
                 continue
             values = node_parameters(self.config, node)
             values.update(self.overrides.get(node, {}))
             try:
-                build_setup({k: v for k, v in values.items() if k in TASK_PARAMETERS})
+                setup = build_setup({k: v for k, v in values.items() if k in TASK_PARAMETERS})
+                if node == 'learner':
+                    declare_learner(_Declared(values), setup.structure.dim)
             except (ValueError, FileNotFoundError) as error:
                 refused[node] = str(error)
         return refused
@@ -317,6 +333,35 @@ class System:
         self.stop()
 
 
+def _unparsable(files):
+    """rcl's reason for refusing the params ``files`` (what a node's rclpy.init says, with
+    the same arguments), None when it parses them: a throwaway context, no DDS."""
+    arguments = ['--ros-args']
+    for path in files:
+        arguments += ['--params-file', str(path)]
+    context = Context()
+    try:
+        rclpy.init(args=arguments, context=context)
+    except RCLError as error:
+        return str(error)
+    finally:
+        rclpy.try_shutdown(context=context)
+    return None
+
+
+class _Declared:
+    """What :func:`declare_learner` needs of a node: ``declare_parameter`` answering the
+    params file's value (``values``) or the default, as rclpy does (types not checked)."""
+
+    def __init__(self, values):
+        self.values = values
+
+    def declare_parameter(self, name, default, descriptor=None):
+        if isinstance(default, Parameter.Type):  # typed, no default: an empty list
+            default = []
+        return types.SimpleNamespace(value=self.values.get(name, default))
+
+
 # ------------------------------------------------------------- sub-commands
 def _namespace(parser):
     parser.add_argument('--namespace', default='', help='ROS namespace of the system.')
@@ -362,15 +407,16 @@ def run_up(args):
     """Start the nodes and supervise them until SIGINT, SIGTERM or SIGHUP, which stop them
     (within 5 s: SIGINT, then SIGTERM, then SIGKILL), or until a node refuses its
     configuration: then the others are stopped, the node's reason printed and the exit
-    status is CONFIGURATION_EXIT. Shared task parameters a node would refuse are found
-    before any node starts (:meth:`System.refused_task_setup`): the same reason, at once."""
+    status is CONFIGURATION_EXIT. Parameters a node would refuse are found before any node
+    starts where they can be (:meth:`System.refused_configuration`): the same reason, at
+    once."""
     stopping = []
     previous = {number: signal.signal(number, lambda n, f: stopping.append(n))
                 for number in STOP_SIGNALS}
     system = System(args.config, _overrides(args), args.namespace, args.log_dir,
                     arm_config=_arm_config(args))
     watch = None
-    refused = system.refused_task_setup()
+    refused = system.refused_configuration()
     if refused:
         for node, reason in refused.items():
             print(f'paramlearn: {node} refused its configuration: {reason}; not started',

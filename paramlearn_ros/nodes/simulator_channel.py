@@ -29,9 +29,10 @@ from .trial_auth import REPLY_KINDS, digest, trial_key, verified
 from .trial_channel import TrialChannel, TrialFailure
 
 MAX_CANDIDATES = 64  # replies kept per kind and trial; more are dropped
-MATCH_GRACE_S = 1.0  # [s] a trial waits at most this long, once the simulator is on the graph,
-# for every other compatible endpoint on the trial topics to be matched (discovery completes
-# in milliseconds on one host; an endpoint never matched only delays, never stops, a trial:
+MATCH_GRACE_S = 2.0  # [s] a trial waits at most this long, from when its wait sees the
+# simulator on the graph, for every other endpoint on the trial topics that can match ours
+# to be matched (a restarted simulator is matched milliseconds after it is discovered, up to
+# about a second on a loaded machine; one never matched only delays, never stops, a trial:
 # the replies are transient-local and an unanswered trial is sent again)
 
 
@@ -219,7 +220,6 @@ class SimulatorChannel(TrialChannel):
                                                backend.kd, period)
         self.key = trial_key()  # replies count only when the simulator signed them
         self._answered_readers = set()  # simulator endpoints on the graph at the last answer
-        self._seen_since = None  # time.monotonic() since the simulator is on the graph
         self.replies = Replies()
         self.feedforward_pub = node.create_publisher(JointTrajectory, 'feedforward', 10)
         # A trial is sent once all of these hear the simulator. Transient-local like the
@@ -278,7 +278,7 @@ class SimulatorChannel(TrialChannel):
                            self._status_only_from_simulator)
         self.replies.expect(key, REPLY_KINDS + ('status',), check)
         if not self._wait_for_subscriber(self.feedforward_pub, self.trial_timeout,
-                                         self._trial_replies, self._simulator_on_graph):
+                                         self._trial_replies, self._simulator_ready()):
             self.replies.wait(key, 0.0)
             raise TrialFailure(f'no simulator node is subscribed to feedforward '
                                f'after {self.trial_timeout:g} s')
@@ -316,10 +316,11 @@ class SimulatorChannel(TrialChannel):
         got = self.replies.wait(key, self.trial_timeout / 2, keep=True)
         if got is not None or self.replies.cancelled:
             return got
+        on_graph = self._simulator_ready()
         replaced = self._wait_for_subscriber(
             self.feedforward_pub, deadline - time.monotonic() - self.trial_timeout / 4,
             self._trial_replies,
-            lambda: self._simulator_readers() != readers and self._simulator_on_graph())
+            lambda: self._simulator_readers() != readers and on_graph())
         if replaced:
             self.node.get_logger().warning(f'trial {stamp_id(stamp)}: no answer '
                                            'yet and the simulator was replaced; sent again')
@@ -344,12 +345,13 @@ class SimulatorChannel(TrialChannel):
             self.feedforward_pub.topic_name)
             if e.node_name == 'simulator' and e.node_namespace == namespace}
 
-    def _simulator_on_graph(self):
-        """The graph shows the node ``simulator`` of this namespace subscribed to
-        ``feedforward`` and publishing ``simulator/status`` (not merely some node), and
-        every endpoint on the trial topics that could match ours is matched (a restarted
-        simulator is discovered before it is matched; a trial sent between would be lost),
-        or that has not happened within MATCH_GRACE_S of the simulator's appearance.
+    def _simulator_ready(self):
+        """A predicate for one wait: the graph shows the node ``simulator`` of this
+        namespace subscribed to ``feedforward`` and publishing ``simulator/status`` (not
+        merely some node), ``feedforward`` is matched, and every endpoint on the trial
+        topics that could match ours is matched (a restarted simulator is discovered before
+        it is matched; a trial sent between would be lost), or MATCH_GRACE_S passed since
+        this wait first saw the simulator on the graph.
 
         Endpoints that can never match ours are not waited for: another message type, or a
         QoS incompatible with ours (a default-QoS, volatile, publisher on a reply topic: our
@@ -357,22 +359,26 @@ class SimulatorChannel(TrialChannel):
         not, never stop a trial: what counts is a subscriber on ``feedforward`` and a valid
         answer (:class:`TrialCheck`)."""
         namespace = self.node.get_namespace()
+        seen_since = []  # time.monotonic() since this wait sees the simulator
 
         def ours(endpoints):
             return any(e.node_name == 'simulator' and e.node_namespace == namespace
                        for e in endpoints)
-        readers = self.node.get_subscriptions_info_by_topic(self.feedforward_pub.topic_name)
-        seen = ours(readers) and ours(
-            self.node.get_publishers_info_by_topic(self._simulator_sub.topic_name))
-        if not seen:
-            self._seen_since = None
-            return False
-        now = time.monotonic()
-        if self._seen_since is None:
-            self._seen_since = now
-        if self.feedforward_pub.get_subscription_count() == 0:
-            return False
-        return self._all_matched(readers) or now - self._seen_since >= MATCH_GRACE_S
+
+        def ready():
+            readers = self.node.get_subscriptions_info_by_topic(
+                self.feedforward_pub.topic_name)
+            if not (ours(readers) and ours(self.node.get_publishers_info_by_topic(
+                    self._simulator_sub.topic_name))):
+                seen_since.clear()
+                return False
+            now = time.monotonic()
+            if not seen_since:
+                seen_since.append(now)
+            if self.feedforward_pub.get_subscription_count() == 0:
+                return False
+            return self._all_matched(readers) or now - seen_since[0] >= MATCH_GRACE_S
+        return ready
 
     def _all_matched(self, readers):
         """Every endpoint on the trial topics that can match ours (its type, a compatible

@@ -117,18 +117,36 @@ def _up(config, tmp_path):
     return result, time.monotonic() - started
 
 
-@pytest.mark.ros
-def test_up_stops_on_a_params_file_rcl_cannot_parse(tmp_path):
-    """The nodes refuse it (rclpy.init): their reason, none restarted."""
+def _unparsable(tmp_path):
     document = yaml.safe_load(config_path('planar4.yaml').read_text())
     document['/**/learner']['ros__parameters']['initial_theta'] = [1.0, 'one']  # mixed types
     config = tmp_path / 'unparsable.yaml'
     config.write_text(yaml.dump(document, Dumper=_Quoting))
-    result, took = _up(config, tmp_path)
+    return config
+
+
+def test_run_node_exits_with_the_configuration_status_when_rcl_refuses_its_arguments(
+        tmp_path):
+    program = textwrap.dedent(f'''
+        from paramlearn_ros.nodes.ros_common import run_node
+        run_node(object, ['--ros-args', '--params-file', {str(_unparsable(tmp_path))!r}])
+    ''')
+    reason = tmp_path / 'node.reason'
+    with ros_environment(OFFSET):
+        result = subprocess.run([sys.executable, '-c', program], capture_output=True,
+                                text=True, timeout=60,
+                                env={**_environment(), REASON_VARIABLE: str(reason)})
+    assert result.returncode == CONFIGURATION_EXIT, result.stderr
+    assert "Couldn't parse params file" in reason.read_text()
+
+
+@pytest.mark.ros
+def test_up_stops_on_a_params_file_rcl_cannot_parse(tmp_path):
+    result, took = _up(_unparsable(tmp_path), tmp_path)
     assert result.returncode == CONFIGURATION_EXIT, result.stdout + result.stderr
     assert took < UP_WITHIN_S
     assert "Couldn't parse params file" in result.stdout
-    assert 'not restarted' in result.stdout and 'restarting' not in result.stdout
+    assert 'not started' in result.stdout and 'restarting' not in result.stdout
 
 
 @pytest.mark.ros
@@ -143,3 +161,15 @@ def test_up_stops_on_a_configuration_error_with_the_nodes_reason(tmp_path):
     assert 'final time T must be positive and finite, got -1.0' in result.stdout
     assert 'not started' in result.stdout and 'restarting' not in result.stdout
     assert not (tmp_path / 'logs').exists()  # found before any node started
+
+
+@pytest.mark.ros
+def test_up_stops_on_a_learner_parameter_the_learner_refuses(tmp_path):
+    document = yaml.safe_load(config_path('planar4.yaml').read_text())
+    document['/**/learner']['ros__parameters']['trial_timeout'] = -1.0
+    config = tmp_path / 'bad_learner.yaml'
+    config.write_text(yaml.dump(document, Dumper=_Quoting))
+    result, _ = _up(config, tmp_path)
+    assert result.returncode == CONFIGURATION_EXIT, result.stdout + result.stderr
+    assert "learner refused its configuration: parameters must be positive: " \
+        "['trial_timeout']; not started" in result.stdout
