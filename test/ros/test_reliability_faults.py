@@ -66,7 +66,7 @@ class Watcher:
         stamp = self.node.get_clock().now().to_msg()
         started = time.monotonic()
         self.goal_pub.publish(point_message(goal, '', stamp))
-        goal_id = stamp_id(stamp)
+        goal_id = self.last_id = stamp_id(stamp)
 
         def final():
             return next(({k: parse_value(v) for k, v in s.items()} for s in list(self.statuses)
@@ -88,6 +88,13 @@ def ros(tmp_path_factory):
         quiet = [store, SimulatorNode(context=context, namespace='/quiet'),
                  LearnerNode(context=context, namespace='/quiet', parameter_overrides=[
                      *quick, Parameter('trial_timeout', value=5.0)])]
+        outbox_store = KnowledgeStoreNode(
+            context=context, namespace='/outbox', parameter_overrides=[
+                Parameter('database', value=str(database.with_name('outbox_store.db')))])
+        queued = [outbox_store, SimulatorNode(context=context, namespace='/outbox'),
+                  LearnerNode(context=context, namespace='/outbox', parameter_overrides=[
+                      *quick, Parameter('trial_timeout', value=5.0), Parameter(
+                          'outbox_file', value=str(database.with_name('outbox.db')))])]
         keyed = [SimulatorNode(context=context, namespace='/keyed')]
         patch.setenv(KEY_VARIABLE, new_key())  # the learner's only
         keyed.append(LearnerNode(context=context, namespace='/keyed', parameter_overrides=[
@@ -103,7 +110,7 @@ def ros(tmp_path_factory):
         stranger = rclpy.create_node('stranger', namespace='/quiet', context=other)
         silent.append(stranger.create_publisher(String, 'trial_state', 10))  # another type
         probe = rclpy.create_node('probe', context=context)
-        nodes = [*quiet, *keyed, bystander, probe]
+        nodes = [*quiet, *queued, *keyed, bystander, probe]
         executor = MultiThreadedExecutor(num_threads=4, context=context)
         for node in nodes:
             executor.add_node(node)
@@ -111,7 +118,8 @@ def ros(tmp_path_factory):
         spinner.start()
         try:
             yield {'probe': probe, 'store': store, 'learner': quiet[2], 'silent': silent,
-                   'quiet': Watcher(probe, '/quiet'), 'keyed': Watcher(probe, '/keyed')}
+                   'quiet': Watcher(probe, '/quiet'), 'keyed': Watcher(probe, '/keyed'),
+                   'outbox_store': outbox_store, 'outbox': Watcher(probe, '/outbox')}
         finally:
             executor.shutdown()
             spinner.join(timeout=5.0)
@@ -170,6 +178,22 @@ def test_a_full_database_refuses_the_task_with_the_reason_and_the_next_is_stored
     store.store._connection.execute('PRAGMA max_page_count = 1073741823')  # space freed
     status, _ = watcher.goal([1.6, 1.4])
     assert status['state'] == 'converged' and str(status['stored']) == 'True', status
+
+
+def test_a_task_refused_for_want_of_storage_stays_in_the_outbox_and_is_stored_later(ros):
+    store, watcher = ros['outbox_store'], ros['outbox']
+    _fill(store.store)
+    status, _ = watcher.goal([1.7, 1.5])
+    assert status['state'] == 'converged' and status['stored'] == 'pending', status
+    assert 'queued in the outbox: storage unavailable' in status['reason'], status
+    store.store._connection.execute('PRAGMA max_page_count = 1073741823')  # space freed
+    goal_id = watcher.last_id
+
+    def stored():
+        return any(s['goal_id'] == goal_id and s['state'] == 'converged'
+                   and s.get('stored') == 'True' for s in list(watcher.statuses))
+    assert wait_for(stored, 20.0), [s for s in watcher.statuses if s['goal_id'] == goal_id]
+    assert store.store.count(store.setup.knowledge_key) == 1
 
 
 def test_save_and_load_on_a_failing_database_answer_with_the_error(ros, tmp_path):
