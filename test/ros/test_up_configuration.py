@@ -63,6 +63,7 @@ def test_a_node_that_exits_otherwise_is_restarted(tmp_path, monkeypatch):
     assert any('simulator exited with 1' in line for line in lines)
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize('error, code', [
     ('ValueError("final time T must be positive")', CONFIGURATION_EXIT),
     ('FileNotFoundError("no file robots/x.urdf")', CONFIGURATION_EXIT),
@@ -125,6 +126,7 @@ def _unparsable(tmp_path):
     return config
 
 
+@pytest.mark.ros
 def test_run_node_exits_with_the_configuration_status_when_rcl_refuses_its_arguments(
         tmp_path):
     program = textwrap.dedent(f'''
