@@ -17,6 +17,11 @@ once). A service that has not matched the client's reader yet drops its answer a
 writer's ``max_blocking_time`` (1 s with the package's Fast DDS profile, 0.1 s by default),
 and a request sent before the server matched the client's writer is lost: a service call
 is sent again every :data:`RESEND_S` until answered (the store's services are idempotent).
+
+A goal is never left waiting on a learner that died: the client watches ``learner/instance``
+(the learner process's id, with DDS liveliness) and ends a goal ``failed`` (action status
+``aborted``) with the reason when the learner that had it is replaced by another process (a
+restart) or has not been alive for :data:`SERVER_LOST_S` past its liveliness lease.
 """
 
 import json
@@ -24,22 +29,56 @@ import math
 import time
 
 import rclpy
+from action_msgs.msg import GoalStatus
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from paramlearn_interfaces.action import LearnGoal
-from paramlearn_interfaces.srv import QueryKnowledge
+from paramlearn_interfaces.srv import CancelGoal, QueryKnowledge
 from rclpy.action import ActionClient
 from rclpy.context import Context
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
 
-from ..nodes.ros_messages import (DUPLICATE, FINAL_STATES, GOAL_QOS, SERVICE_QOS, STATUS_QOS,
-                                  StampSequence, fast_executor, point_message, stamp_id,
+from ..nodes.ros_messages import (ACTION_CLIENT_QOS, DUPLICATE, FINAL_STATES, GOAL_QOS,
+                                  INSTANCE_QOS, SERVICE_QOS, STATUS_QOS, StampSequence,
+                                  diagnostic_values, fast_executor, point_message, stamp_id,
                                   status_fields)
 
 SPIN_STEP = 0.05  # [s] the longest spin while waiting for messages or answers
 GRAPH_POLL = 0.005  # [s] the period of checks of what discovery has matched
 RESEND_S = 0.25  # [s] a service request unanswered this long is sent again
 KEPT_STATUSES = 100_000  # learner/status messages kept for send_goal and watchers
+# [s] a learner whose liveliness lease ran out is given this much more to come back (a loaded
+# machine's scheduling delays) before its goals are given up: with the 1 s lease a goal of a
+# killed learner ends about 3.7 s after the kill, well within the 10 s asked.
+SERVER_LOST_S = 2.0
+# [s] the action's status is taken at most this often (on an event-driven executor): each
+# status message lists every goal the server keeps, one message per goal transition, and
+# converting one of a burst's 1000 goals costs ~20 ms, so a client taking them all during a
+# burst does little else. Nothing here reads the status (results and learner/status say
+# what became of a goal); rclpy uses it only to forget the handles of finished goals.
+STATUS_PERIOD_S = 0.5
+ACTION_STATES = {GoalStatus.STATUS_SUCCEEDED: 'succeeded', GoalStatus.STATUS_CANCELED: 'canceled',
+                 GoalStatus.STATUS_ABORTED: 'aborted'}
+
+
+class _ActionClient(ActionClient):
+    """rclpy's ActionClient that takes the status at most every :data:`STATUS_PERIOD_S`
+    when ``throttled`` (the samples in between wait in the reader, which keeps the last)."""
+
+    def __init__(self, *args, throttled=False, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._throttled, self._next_status = throttled, 0.0
+
+    def take_data(self):
+        if self._throttled and self._is_status_ready:
+            now = time.monotonic()
+            if now < self._next_status:
+                self._is_status_ready = False
+            else:
+                self._next_status = now + STATUS_PERIOD_S
+        return super().take_data()
 
 
 class LearnerClient:
@@ -58,17 +97,48 @@ class LearnerClient:
         self.goal_pub = self.node.create_publisher(PointStamped, 'goal', GOAL_QOS)
         self.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status,
                                       STATUS_QOS)
-        self._action = self._query_client = None  # made when first used: a command's
-        # client has only the endpoints it needs, and every node discovers fewer
+        self.instance = None  # the id of the learner process last announced
+        self._lost_since = None  # when the learner's DDS liveliness was lost (monotonic)
+        self.node.create_subscription(
+            DiagnosticArray, 'learner/instance', self._on_instance, INSTANCE_QOS,
+            event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_liveliness))
+        self._action = self._query_client = self._cancel_client = None  # made when first
+        # used: a command's client has only the endpoints it needs, every node discovers fewer
         self._handle = self._result_future = self._feedback = self._result = None
-        self._trials, self._final_seen = [], False
+        self._trials, self._final_seen, self._final_status = [], False, None
+        self._accepted_by = None  # the learner instance that accepted the action goal
 
     @property
     def action(self):
         """The learn_goal action client."""
         if self._action is None:
-            self._action = ActionClient(self.node, LearnGoal, 'learn_goal')
+            self._action = _ActionClient(  # a wait set taking no status would wake at once
+                self.node, LearnGoal, 'learn_goal', **ACTION_CLIENT_QOS,
+                throttled=not isinstance(self.executor, SingleThreadedExecutor))
         return self._action
+
+    def _on_instance(self, message):
+        self.instance = diagnostic_values(message).get('instance')
+
+    def _on_liveliness(self, info):
+        """The learner's liveliness changed: alive once any of its writers is."""
+        self._lost_since = None if info.alive_count > 0 else time.monotonic()
+
+    def lost(self, accepted_by):
+        """Why a goal that the learner instance ``accepted_by`` took will get no result, or
+        None: that learner was replaced by another process, or it has not been alive for
+        :data:`SERVER_LOST_S` past its liveliness lease."""
+        if accepted_by is None:
+            return None
+        if self.instance not in (None, accepted_by):
+            return (f'the learner that accepted the goal (instance {accepted_by[:8]}) was '
+                    f'replaced by another process (instance {self.instance[:8]}): it died '
+                    'and was restarted; the goal is lost')
+        if self._lost_since is not None and time.monotonic() - self._lost_since > SERVER_LOST_S:
+            return (f'the learner that accepted the goal (instance {accepted_by[:8]}) has '
+                    f'not been alive for {time.monotonic() - self._lost_since:.1f} s: it died '
+                    'or hangs; the goal is lost')
+        return None
 
     @property
     def query_client(self):
@@ -90,7 +160,7 @@ class LearnerClient:
         if self._handle is None or status.get('goal_id') != self.goal_id:
             return
         if status.get('state') in FINAL_STATES:
-            self._final_seen = True
+            self._final_seen, self._final_status = True, status
         else:  # a trial of the action goal: feedback that is never lost (reliable, in order)
             self._trials.append({'trial': status['trials'], 'phase': status['state'],
                                  'endpoint_error': status['endpoint_error'],
@@ -120,7 +190,8 @@ class LearnerClient:
             return (all(self.node.count_subscribers(self.node.resolve_topic_name(t)) > 0
                         for t in topics)
                     and (query_client is None or query_client.service_is_ready())
-                    and (action is None or action.server_is_ready())
+                    and (action is None or (action.server_is_ready()
+                                            and self.instance is not None))
                     and (arrivals is None or arrivals.heard()))
         if not self.spin_until(ready, timeout, GRAPH_POLL):
             raise RuntimeError(f'the system did not come up within {timeout:g} s')
@@ -129,15 +200,20 @@ class LearnerClient:
     def learn(self, goal, frame_id='', timeout=10.0):
         """Send ``goal`` [m] (task coordinates) on ``learn_goal``; True once the learner took
         it. Then poll :meth:`is_done`, :meth:`feedback`, :meth:`result`, or :meth:`cancel`."""
-        if not self.spin_until(self.action.server_is_ready, timeout, GRAPH_POLL):
+        if not self.spin_until(lambda: self.action.server_is_ready() and self.instance,
+                               timeout, GRAPH_POLL):
             raise RuntimeError('the learn_goal action server is not available')
         request = LearnGoal.Goal()
         request.goal = point_message([float(v) for v in goal], frame_id, self.ids.next())
         self._feedback = self._result = self._result_future = self._handle = None
-        self._trials, self._final_seen = [], False
+        self._trials, self._final_seen, self._final_status = [], False, None
+        self._accepted_by = self.instance
         sent = self.action.send_goal_async(request, feedback_callback=self._on_feedback)
-        if not self.spin_until(sent.done, timeout):
+        if not self.spin_until(lambda: sent.done() or self.lost(self._accepted_by), timeout):
             raise RuntimeError(f'the learner did not answer the goal within {timeout:g} s')
+        if not sent.done():
+            raise RuntimeError(f'the learner did not answer the goal: '
+                               f'{self.lost(self._accepted_by)}')
         self._handle = sent.result()
         if not self._handle.accepted:
             self._result = {'state': 'rejected', 'reason': 'the action server refused it'}
@@ -164,11 +240,32 @@ class LearnerClient:
         read from ``learner/status``: done waits (up to 1 s) for the goal's final status
         there, after all its trials."""
         if self._result is None and self._result_future is not None:
-            self.spin_until(self._result_future.done, spin)
+            lost = self.spin_until(lambda: self._result_future.done()
+                                   or self.lost(self._accepted_by), spin) and not (
+                                       self._result_future.done())
             if self._result_future.done():
                 self.spin_until(lambda: self._final_seen, 1.0)
-                self._result = _result_dict(self._result_future.result().result)
+                answer = self._result_future.result()
+                self._result = _result_dict(answer.result, answer.status) if (
+                    answer.status != GoalStatus.STATUS_UNKNOWN) else self._lost_result(
+                    'the learn_goal server that answered does not know the goal (a learner '
+                    'started since); the goal is lost')
+            elif lost:
+                self._result = self._lost_result(self.lost(self._accepted_by))
         return self._result is not None or self._result_future is None
+
+    def _lost_result(self, reason):
+        """The result of the action goal in hand, given up for ``reason``: ``failed``,
+        action status ``aborted``; a final status of it seen on learner/status (the
+        supervisor's, when the learner died during the goal) says why first."""
+        final = self._final_status or {}
+        reason = '; '.join(r for r in (final.get('reason'), reason) if r)
+        trials = self._trials[-1] if self._trials else {}
+        return {'goal_id': self.goal_id, 'state': 'failed', 'status': 'aborted',
+                'reason': reason, 'trials': len(self._trials), 'theta': [], 'theta_names': [],
+                'cost': trials.get('cost', math.nan),
+                'endpoint_error': trials.get('endpoint_error', math.nan), 'knowledge': [],
+                'stored': False}
 
     def feedback(self):
         """The last trial's feedback (trial, phase, endpoint_error [m], cost), or None."""
@@ -199,6 +296,17 @@ class LearnerClient:
             raise RuntimeError(f'the learner did not answer the cancel within {timeout:g} s')
         return bool(future.result().goals_canceling)
 
+    def cancel_goal(self, goal_id, timeout=5.0):
+        """Cancel any goal by its id in learner/status (a topic goal's, an action goal's)
+        through ``learner/cancel``: (accepted, reason). A queued goal ends ``canceled`` at
+        once, the goal being learned after the trial in flight."""
+        if self._cancel_client is None:
+            self._cancel_client = self.node.create_client(CancelGoal, 'learner/cancel',
+                                                          qos_profile=SERVICE_QOS)
+        answer = self._call(self._cancel_client, CancelGoal.Request(goal_id=str(goal_id)),
+                            timeout)
+        return answer.accepted, answer.reason
+
     # ------------------------------------------------------------ the topic
     def send_goal(self, goal, frame_id='', wait=True, timeout=120.0, on_status=None):
         """Publish a goal on ``goal``; with ``wait`` return its final ``learner/status``
@@ -206,6 +314,8 @@ class LearnerClient:
         if not self.spin_until(lambda: self.goal_pub.get_subscription_count() > 0, timeout,
                                GRAPH_POLL):
             raise RuntimeError('no learner is subscribed to goal')
+        self.spin_until(lambda: self.instance is not None, timeout, GRAPH_POLL)
+        accepted_by = self.instance
         stamp = self.ids.next()
         goal_id = stamp_id(stamp)
         self.goal_pub.publish(point_message([float(v) for v in goal], frame_id, stamp))
@@ -223,6 +333,11 @@ class LearnerClient:
                     on_status(status)
                 if status.get('state') in FINAL_STATES:
                     final.update(status)
+            lost = not final and self.lost(accepted_by)
+            if lost:
+                final.update({'goal_id': goal_id, 'goal': [float(v) for v in goal],
+                              'state': 'failed', 'reason': lost, 'trials': 0,
+                              'endpoint_error': math.nan, 'cost': math.nan, 'theta': []})
             return bool(final)
         if not self.spin_until(finished, timeout):
             raise RuntimeError(f'goal {goal_id}: no final status within {timeout:g} s')
@@ -310,8 +425,9 @@ class LearnerClient:
         self.close()
 
 
-def _result_dict(result):
-    return {'goal_id': result.goal_id, 'state': result.state, 'reason': result.reason,
+def _result_dict(result, status):
+    return {'goal_id': result.goal_id, 'state': result.state,
+            'status': ACTION_STATES.get(status, 'unknown'), 'reason': result.reason,
             'trials': result.trials, 'theta': list(result.theta),
             'theta_names': list(result.theta_names), 'cost': result.cost,
             'endpoint_error': result.endpoint_error, 'knowledge': list(result.knowledge),

@@ -1,22 +1,25 @@
 """learner: learns the feedforward for every goal by trials on the arm (§4).
 
 Goals come on the ``goal`` topic (PointStamped in the base frame, its stamp the goal id) and
-on the ``learn_goal`` action (paramlearn_interfaces/LearnGoal: feedback every trial, cancel
-after the trial in flight); both feed one queue. Per goal: asks the knowledge store for a
-first theta (``knowledge_store/query`` service), runs trials through its trial channel
-(:mod:`.trial_channel`; the simulator's: ``feedforward`` -> ``endpoint``, ``trial_state``,
-``trial_record``, ``simulator/status``), optimizes, and stores the learned task by the
-``knowledge_store/store`` service. Its parameters are one :class:`LearnerConfig`.
+on the ``learn_goal`` action (paramlearn_interfaces/LearnGoal: feedback every trial); both
+feed one queue. A cancel (the action's, or ``learner/cancel`` by goal id for either kind) ends
+a queued goal at once and the goal being learned after the trial in flight. Each process
+announces itself on ``learner/instance`` (transient local, with DDS liveliness), so that
+clients see the learner that accepted their goal die or be replaced. Per goal: asks the
+knowledge store for a first theta (``knowledge_store/query`` service), runs trials through
+its trial channel (:mod:`.trial_channel`; the simulator's: ``feedforward`` -> ``endpoint``,
+``trial_state``, ``trial_record``, ``simulator/status``), optimizes, and stores the learned
+task by the ``knowledge_store/store`` service. Its parameters are one :class:`LearnerConfig`.
 ``learner/status`` (DiagnosticArray) reports every trial and, exactly once per goal, its final
 state: ``converged``, ``failed``, ``canceled`` or ``rejected`` (with the reason).
 """
 
 import collections
 import os
-import queue
 import sqlite3
 import threading
 import time
+import uuid
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -24,7 +27,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from rclpy._rclpy_pybind11 import InvalidHandle, RCLError
 from paramlearn_interfaces.action import LearnGoal
-from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
+from paramlearn_interfaces.srv import CancelGoal, QueryKnowledge, StoreTask
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.node import Node
 
@@ -40,7 +43,8 @@ from .learner_config import declare_learner
 from .markers import LearnerMarkers
 from .ros_common import (StampSequence, declare_task_setup, diagnostic, point_message,
                          run_node, stamp_id, stamp_key, task_point, theta_labels)
-from .ros_messages import DUPLICATE, GOAL_QOS, SERVICE_QOS, STATUS_QOS, goal_coordinates
+from .ros_messages import (ACTION_SERVER_QOS, DUPLICATE, GOAL_QOS, INSTANCE_QOS, SERVICE_QOS,
+                           STATUS_QOS, goal_coordinates)
 from .joint_trajectory_channel import JointTrajectoryChannel
 from .simulator_channel import SimulatorChannel
 from .trial_channel import GoalCanceled, TrialFailure
@@ -48,6 +52,11 @@ from .trial_channel import GoalCanceled, TrialFailure
 SHUTDOWN_JOIN_S = 3.0  # a stopping node waits this long for its worker [s]
 REMEMBERED_IDS = 100_000  # goal ids kept to refuse duplicates
 STORE_GRACE_S = 0.5  # a store reply is awaited this long past the request's deadline [s]
+# An action goal's result stays with the action server this long after the goal ended [s]:
+# clients ask for it as soon as the goal is accepted (rclpy's ActionClient, LearnerClient), so
+# this is for one whose request came late (a burst of 1000 goals queues the requests for
+# seconds). rclpy's 900 s kept every goal of a burst in each status message for 15 min.
+RESULT_KEEP_S = 120.0
 
 
 class Goal:
@@ -58,6 +67,42 @@ class Goal:
         self.point = None
         self.cancel_requested = False
         self.result = None  # LearnGoal.Result, once final
+
+
+class GoalQueue:
+    """The goals waiting, first in first out, at most ``maxsize``; a waiting goal can be
+    taken out (its cancel). Thread-safe."""
+
+    def __init__(self, maxsize):
+        self.maxsize = maxsize
+        self._items = collections.deque()
+        self._ready = threading.Condition()
+
+    def put(self, item):
+        """Queue ``item``; False when the queue is full."""
+        with self._ready:
+            if len(self._items) >= self.maxsize:
+                return False
+            self._items.append(item)
+            self._ready.notify()
+            return True
+
+    def get(self, timeout):
+        """The first goal, waiting up to ``timeout`` [s] for one; None if none came."""
+        with self._ready:
+            if not self._items:
+                self._ready.wait(timeout)
+            return self._items.popleft() if self._items else None
+
+    def remove(self, item):
+        """Take ``item`` out; False if it is not waiting (taken to be learned, or never
+        queued)."""
+        with self._ready:
+            try:
+                self._items.remove(item)
+            except ValueError:
+                return False
+            return True
 
 
 class LearnerNode(Node):
@@ -75,12 +120,16 @@ class LearnerNode(Node):
         self.channel = self._trial_channel()
         self._current = None  # the goal being learned
         self.memory = self._robot_memory()  # what the robot taught 'ours', all goals
-        self.goals = queue.Queue(maxsize=self.config.queue_size)
+        self.goals = GoalQueue(self.config.queue_size)
         self._goal_lock = threading.Lock()
         self._goal_ids = set()
         self._goal_order = collections.deque()  # the REMEMBERED_IDS most recent ids
         self._actions = {}  # uuid bytes -> Goal of the learn_goal action, until its result
+        self._open = {}  # goal id -> Goal queued or being learned (the ids cancel takes)
         self.status_pub = self.create_publisher(DiagnosticArray, 'learner/status', STATUS_QOS)
+        self.instance = uuid.uuid4().hex  # this process's id in learner/instance
+        self.instance_pub = self.create_publisher(DiagnosticArray, 'learner/instance',
+                                                  INSTANCE_QOS)
         self.markers = LearnerMarkers(  # learner/markers per trial; robot_description, latched
             self, s, resolve_urdf(self.get_parameter('urdf').value),
             self.config.endpoint_tolerance)
@@ -92,12 +141,18 @@ class LearnerNode(Node):
         self.action_server = ActionServer(
             self, LearnGoal, 'learn_goal', execute_callback=self._action_result,
             goal_callback=self._on_action_request, cancel_callback=self._on_action_cancel,
-            handle_accepted_callback=self.on_action_goal)
+            handle_accepted_callback=self.on_action_goal, result_timeout=int(RESULT_KEEP_S),
+            **ACTION_SERVER_QOS)
+        self.create_service(CancelGoal, 'learner/cancel', self.on_cancel,
+                            qos_profile=SERVICE_QOS)
         self.outbox = None if not self.config.outbox_file else OutboxSender(
             Outbox(self.config.outbox_file), self._send_task, self._on_sent).start()
         self._worker = threading.Thread(target=self._work, name='learner', daemon=True)
         self._running = True
         self._worker.start()
+        self.instance_pub.publish(diagnostic(
+            'learner', 'ok', 'started', {'instance': self.instance, 'pid': os.getpid()},
+            self.get_clock().now().to_msg(), s.robot_name))
         self.get_logger().info(f'learning {s.robot_name} goals with {self.config.method}; '
                                f'{s.structure.key}, reach {self._reach:.3f} m')
 
@@ -169,12 +224,30 @@ class LearnerNode(Node):
 
     def _on_action_cancel(self, handle):
         item = self._actions.get(bytes(handle.goal_id.uuid))
-        if item is None or item.result is not None:
-            return CancelResponse.REJECT
+        accepted = item is not None and self._cancel(item) is None
+        return CancelResponse.ACCEPT if accepted else CancelResponse.REJECT
+
+    def on_cancel(self, request, response):
+        """learner/cancel: the goal of ``request.goal_id`` (topic or action) canceled."""
+        with self._goal_lock:
+            item = self._open.get(request.goal_id)
+        refused = (f'no goal {request.goal_id!r} is queued or being learned' if item is None
+                   else self._cancel(item))
+        response.accepted, response.reason = refused is None, refused or (
+            'canceled' if item.result is not None else 'ends after the trial in flight')
+        return response
+
+    def _cancel(self, item):
+        """Cancel ``item``: at once while it waits in the queue, after the trial in flight
+        when it is being learned; None, or why not."""
+        if item.result is not None:
+            return f'goal {item.goal_id} is already {item.result.state}'
         item.cancel_requested = True
-        if item is self._current:
+        if self.goals.remove(item):
+            self._final(item, 'canceled', reason='canceled while queued, before its first trial')
+        elif item is self._current:
             self.channel.stop_motion()
-        return CancelResponse.ACCEPT
+        return None
 
     def _action_result(self, handle):
         """The result of a finished action goal (run by the executor after :meth:`_final`)."""
@@ -214,19 +287,18 @@ class LearnerNode(Node):
             except ValueError as error:
                 reason = str(error)
         if reason is None:
-            try:
-                self.goals.put_nowait(item)
+            with self._goal_lock:
+                self._open[item.goal_id] = item
+            if self.goals.put(item):
                 return
-            except queue.Full:
-                reason = f'goal queue is full ({self.goals.maxsize} waiting)'
+            reason = f'goal queue is full ({self.goals.maxsize} waiting)'
         self.get_logger().warning(f'goal {item.goal_id} rejected: {reason}')
         self._final(item, 'rejected', reason=reason)
 
     def _work(self):
         while self._running:
-            try:
-                item = self.goals.get(timeout=0.2)
-            except queue.Empty:
+            item = self.goals.get(timeout=0.2)
+            if item is None:
                 continue
             if item.cancel_requested:
                 self._final(item, 'canceled', reason='canceled before its first trial')
@@ -289,7 +361,7 @@ class LearnerNode(Node):
     def _run_method(self, problem, criterion, execute, estimate, on_trial):
         c = self.config
         warm = estimate is not None
-        cold = None if c.method == 'plain' else self._cold_theta(problem)
+        cold = None if c.method == 'plain' or warm else self._cold_theta(problem)
         try:  # what the robot taught 'ours' is kept, whatever became of the goal
             return run_method(
                 c.method, problem, criterion, execute, tolerance=c.endpoint_tolerance,
@@ -428,6 +500,8 @@ class LearnerNode(Node):
             if item.result is not None:
                 return
             item.result = LearnGoal.Result()
+            if self._open.get(item.goal_id) is item:  # not a duplicate's: the original's
+                del self._open[item.goal_id]
         fields = self._status(item.goal_id, item.point, state, **values)
         result = item.result
         result.goal_id, result.state, result.reason = item.goal_id, state, fields['reason']
@@ -465,9 +539,8 @@ class LearnerNode(Node):
         if self._worker.is_alive():  # a plan in progress is not interrupted: bounded wait
             self._worker.join(timeout=SHUTDOWN_JOIN_S)
         while True:  # goals still queued get their final status too
-            try:
-                item = self.goals.get_nowait()
-            except queue.Empty:
+            item = self.goals.get(timeout=0.0)
+            if item is None:
                 break
             self._final(item, 'failed', reason='the learner shut down before this goal')
         self.action_server.destroy()
