@@ -64,6 +64,10 @@ class KnowledgeStoreNode(Node):
         self.store = open_store(  # raises KnowledgeError, never overwrites
             self.database, max_structure_size=self.checks.max_structure_size)
         loaded_s = time.perf_counter() - started
+        if getattr(self.store, 'read_only', ''):
+            self.get_logger().warning(f'{self.database} is open read only '
+                                      f'({self.store.read_only}): queries are answered, tasks '
+                                      'refused until it is writable')
         if self.store.unindexed:
             self.get_logger().warning(f'{self.store.unindexed} stored tasks on structures '
                                       'beyond max_structure_size are not used')

@@ -145,8 +145,9 @@ class _Database:
 
     # ------------------------------------------------------------- files
     @classmethod
-    def _open(cls, path, own=False):
-        """Open our database at ``path`` (created when missing).
+    def _open(cls, path, own=False, query=None):
+        """Open our database at ``path`` (created when missing); ``query``: SQLite URI
+        parameters to open it with (e.g. ``mode=ro``: read only).
 
         ``own``: the store's live database, whose older file is migrated; its pages are
         checked as they are read (the index load reads the whole index, records are
@@ -163,9 +164,11 @@ class _Database:
         existing = path != ':memory:' and Path(path).exists() and Path(path).stat().st_size > 0
         if path != ':memory:' and not Path(path).parent.is_dir():  # a wrong path, not a fault
             raise KnowledgeError(f'{path}: no directory {Path(path).parent}')
+        uri = query is not None and path != ':memory:'
         try:
-            connection = sqlite3.connect(path, isolation_level=None, check_same_thread=False,
-                                         timeout=BUSY_TIMEOUT_S)
+            connection = sqlite3.connect(
+                f'{Path(path).resolve().as_uri()}?{query}' if uri else path, uri=uri,
+                isolation_level=None, check_same_thread=False, timeout=BUSY_TIMEOUT_S)
         except sqlite3.OperationalError as error:
             raise StorageError(f'{path} cannot be opened: {error}') from error
         except sqlite3.DatabaseError as error:

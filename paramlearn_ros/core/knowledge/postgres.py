@@ -144,6 +144,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
         self.max_structure_size = max_structure_size
         self.unindexed = 0
         self.reachable = True  # the last attempt to read the change counter succeeded
+        self.read_only = ''  # as KnowledgeStore's: never, the server refuses writes instead
         self._connection = None  # the session's connection while one is open
         self._groups, self._group_keys, self._transforms = {}, {}, {}
         self._revision = 0

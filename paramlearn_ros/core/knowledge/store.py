@@ -17,9 +17,9 @@ from ..structure.basis import Structure, transform
 from ..files import replace_atomically
 from .idw import WEIGHTINGS, estimate
 from .tasks import KnowledgeError, task_class
-from .persistence import (BULK_CACHE_KIB, LOAD_CHUNK, _CHANGED, _GROUP, _INSERT, _NEXT_REVISION,
-                          _REMOVED, _REVISION, _UNREADABLE, _UPDATE, StorageError, _Database,
-                          _goal_texts, storage_errors, storage_fault)
+from .persistence import (BULK_CACHE_KIB, LOAD_CHUNK, SCHEMA_VERSION, _CHANGED, _GROUP, _INSERT,
+                          _NEXT_REVISION, _REMOVED, _REVISION, _UNREADABLE, _UPDATE,
+                          StorageError, _Database, _goal_texts, storage_errors, storage_fault)
 
 
 RECENT_BOUND = 4096  # tasks outside a group's grid (brute force) before it is rebuilt
@@ -212,7 +212,12 @@ class KnowledgeStore(_Database):
         self.path = str(path)
         self.max_structure_size = max_structure_size
         self.unindexed = 0
-        self._connection = self._open(self.path, own=True)
+        self.read_only = ''  # why the database is open read only ('' when writable)
+        try:
+            self._connection = self._open_writable()
+        except StorageError as error:  # a read-only file or file system: queries go on
+            self._connection = self._open_read_only(error)
+            self.read_only = str(error)
         self._groups = {}
         self._group_keys = {}  # task_groups id -> group key (None: not indexed), kept
         self._transforms = {}  # (stored, asked structure) -> (P_AB, residual), kept
@@ -229,6 +234,57 @@ class KnowledgeStore(_Database):
 
     def close(self):
         self._connection.close()
+
+    def _open_writable(self):
+        """Our database opened to write; StorageError when it cannot be written (SQLite
+        opens a file it cannot write read only: a write that changes nothing, rolled back,
+        tells)."""
+        connection = self._open(self.path, own=True)
+        if self.path == ':memory:':
+            return connection
+        try:
+            connection.execute('BEGIN IMMEDIATE')
+            try:
+                connection.execute('UPDATE store_revision SET value = value')
+            finally:
+                connection.execute('ROLLBACK')
+        except sqlite3.Error as error:
+            connection.close()
+            raise storage_fault(self.path, error, f'{self.path}: cannot write') from error
+        return connection
+
+    def _open_read_only(self, error):
+        """Our database at ``path`` opened read only after ``error`` (a StorageError) when
+        it could not be opened to write: ``mode=ro``, or on a read-only file system where
+        SQLite cannot keep its WAL index, ``immutable=1`` provided no WAL holds commits the
+        file lacks. Raises ``error`` when that is not possible (no file, an older schema:
+        not migrated read only)."""
+        path = Path(self.path)
+        if self.path == ':memory:' or not path.is_file() or not path.stat().st_size:
+            raise error
+        wal = Path(f'{self.path}-wal')
+        try:
+            connection = self._open(self.path, query='mode=ro')
+        except StorageError:
+            if wal.exists() and wal.stat().st_size:
+                raise error from None
+            connection = self._open(self.path, query='mode=ro&immutable=1')
+        if connection.execute('PRAGMA user_version').fetchone()[0] != SCHEMA_VERSION:
+            connection.close()
+            raise error
+        return connection
+
+    def _writable(self):
+        """Make a store opened read only writable when its file is now (a fresh read-write
+        connection takes over); StorageError, nothing written, while it is not."""
+        if not self.read_only:
+            return
+        try:
+            connection = self._open_writable()
+        except StorageError as error:
+            raise StorageError(f'{self.path} is read only: {error}') from error
+        self._connection.close()
+        self._connection, self.read_only, self._data_version = connection, '', None
 
     def _reload_index(self):
         """The index read anew, in one read transaction (a snapshot: other stores may write
@@ -446,6 +502,7 @@ class KnowledgeStore(_Database):
         transaction takes the next revision of the change counter for every row it writes.
         """
         written = {}
+        self._writable()
         with self._transaction():
             self._catch_up()  # under the write lock: the index misses no revision
             revision, = self._connection.execute(_NEXT_REVISION).fetchone()

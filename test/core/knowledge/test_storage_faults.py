@@ -4,6 +4,7 @@ write succeeds once the fault is gone. SQLite's ``max_page_count`` makes the fil
 (what a full disk does: SQLITE_FULL), ``query_only`` makes it read-only (SQLITE_READONLY)."""
 
 import sqlite3
+import subprocess
 
 import numpy as np
 import pytest
@@ -98,3 +99,37 @@ def test_a_wrong_path_or_a_foreign_file_is_no_storage_error(tmp_path):
     with pytest.raises(KnowledgeError, match='not a usable SQLite database') as raised:
         KnowledgeStore(garbage)
     assert not isinstance(raised.value, StorageError)
+
+
+def _chattr(flag, *paths):
+    subprocess.run(['chattr', flag, *map(str, paths)], check=True, capture_output=True)
+
+
+@pytest.fixture
+def immutable(store):
+    """``chattr +i`` of the store's closed database (root only: it binds root too)."""
+    store.close()
+    path = store.path
+    try:
+        _chattr('+i', path)
+    except (OSError, subprocess.CalledProcessError) as error:
+        pytest.skip(f'chattr +i: {error}')
+    try:
+        yield path
+    finally:
+        _chattr('-i', path)
+
+
+def test_a_read_only_database_file_opens_read_only_and_becomes_writable_again(immutable):
+    """Opened while it cannot be written: queries answered, writes refused (the store is
+    never a crash loop); once writable, the next write reopens it read-write."""
+    store = KnowledgeStore(immutable)
+    assert 'cannot be opened' in store.read_only or 'readonly' in store.read_only
+    assert store.count() == 3
+    assert store.query('planar4', MONOMIAL3, Q0, QD0, [1.0, 1.0]) is not None
+    with pytest.raises(StorageError, match='read only'):
+        store.add(make_task(20))
+    _chattr('-i', immutable)
+    store.add(make_task(21))
+    assert store.read_only == '' and store.count() == rows(immutable) == 4
+    store.close()
