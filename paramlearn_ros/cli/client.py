@@ -118,7 +118,10 @@ class LearnerClient:
         return self._action
 
     def _on_instance(self, message):
+        """A learner process announced itself: it is alive (its liveliness event may come
+        after this)."""
         self.instance = diagnostic_values(message).get('instance')
+        self._lost_since = None
 
     def _on_liveliness(self, info):
         """The learner's liveliness changed: alive once any of its writers is."""

@@ -1,0 +1,146 @@
+"""A learner that dies never strands a goal: the learner a process of its own (SIGKILLed),
+the store and the simulator in process, LearnerClient as a user's.
+
+The simulator is kept off its executor while a goal must stay in flight (its trial waits)."""
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.parameter import Parameter
+from trajectory_msgs.msg import JointTrajectory
+
+from paramlearn_ros.cli.client import LearnerClient
+from paramlearn_ros.core.config import config_path
+from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
+from paramlearn_ros.nodes.learner_node import LearnerNode
+from paramlearn_ros.nodes.ros_common import diagnostic
+from paramlearn_ros.nodes.ros_messages import INSTANCE_QOS
+from paramlearn_ros.nodes.simulator_node import SimulatorNode
+from ros_fixtures import ByStamp, domain_id, ros_environment
+
+pytestmark = pytest.mark.ros
+
+OFFSET = 4
+RESULT_WITHIN_S = 10.0  # target: a killed learner's goal has its result this soon [s]
+START_TIMEOUT = 60.0  # [s] a learner process is up (imports, model) on a loaded machine
+
+
+@pytest.fixture(scope='module')
+def system(tmp_path_factory):
+    """Store and simulator on one context spun in a thread; ``learner()`` starts a learner
+    process (killed at the end if still running)."""
+    database = tmp_path_factory.mktemp('learner_death') / 'knowledge.db'
+    processes = []
+    with ros_environment(OFFSET):
+        context = Context()
+        rclpy.init(context=context, domain_id=domain_id(OFFSET))
+        executor = MultiThreadedExecutor(num_threads=2, context=context)
+        nodes = {'store': KnowledgeStoreNode(context=context, parameter_overrides=[
+                     Parameter('database', value=str(database))]),
+                 'simulator': SimulatorNode(context=context)}
+        for node in nodes.values():
+            executor.add_node(node)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+
+        def learner():
+            process = subprocess.Popen(
+                [sys.executable, '-m', 'paramlearn_ros.nodes.learner_node', '--ros-args',
+                 '--params-file', str(config_path('planar4.yaml')),
+                 '-p', 'trial_timeout:=30.0'], stdout=subprocess.DEVNULL)
+            processes.append(process)
+            return process
+        try:
+            yield {'context': context, 'executor': executor, 'learner': learner, **nodes}
+        finally:
+            for process in processes:
+                if process.poll() is None:
+                    process.kill()
+                process.wait(10.0)
+            executor.shutdown()
+            spinner.join(timeout=5.0)
+            for node in nodes.values():
+                node.destroy_node()
+            rclpy.try_shutdown(context=context)
+
+
+@contextlib.contextmanager
+def _simulator_paused(system):
+    system['executor'].remove_node(system['simulator'])
+    try:
+        yield
+    finally:
+        system['executor'].add_node(system['simulator'])
+
+
+def _in_flight(client, feedforwards, goal):
+    """An action goal accepted and its first trial sent (and held: the simulator is off)."""
+    sent = set(feedforwards.messages)
+    assert client.learn(goal)
+    assert client.spin_until(lambda: set(feedforwards.messages) - sent, 30.0)
+
+
+@pytest.mark.slow
+def test_a_killed_learner_ends_its_goal_aborted_within_10_s(system):
+    """SIGKILL of the learner during an action goal's trial: the client ends the goal
+    ``failed`` (action status ``aborted``) with the reason within 10 s (its liveliness
+    lease and SERVER_LOST_S; the next goal after a restart: bench faults, action part)."""
+    first = system['learner']()
+    with LearnerClient(name='test_learner_death') as client:
+        feedforwards = ByStamp(client.node, JointTrajectory, 'feedforward')
+        client.wait_for_system(timeout=START_TIMEOUT)
+        with _simulator_paused(system):
+            _in_flight(client, feedforwards, [1.7, 1.4])
+            first.send_signal(signal.SIGKILL)
+            killed = time.monotonic()
+            result = client.wait(RESULT_WITHIN_S + 5.0)
+            ended = time.monotonic() - killed
+        assert result['state'] == 'failed' and result['status'] == 'aborted', result
+        assert 'has not been alive' in result['reason'], result
+        assert ended <= RESULT_WITHIN_S, ended
+
+
+def test_a_goal_of_a_replaced_learner_ends_at_once(system):
+    """Another learner process announcing itself (as a restarted one does) while a goal of
+    the learner (here in process) waits: the client ends the goal at once, ``failed`` with
+    the reason; the learner it had is told to cancel it."""
+    learner = LearnerNode(context=system['context'], parameter_overrides=[
+        Parameter('trial_timeout', value=30.0)])
+    system['executor'].add_node(learner)
+    try:
+        _replaced(system)
+    finally:
+        system['executor'].remove_node(learner)
+        learner.destroy_node()
+
+
+def _replaced(system):
+    with LearnerClient(name='test_learner_replaced') as client:
+        feedforwards = ByStamp(client.node, JointTrajectory, 'feedforward')
+        client.wait_for_system(timeout=START_TIMEOUT)
+        accepted_by = client.instance
+        with _simulator_paused(system):
+            _in_flight(client, feedforwards, [1.6, 1.5])
+            announcer = client.node.create_publisher(DiagnosticArray, 'learner/instance',
+                                                     INSTANCE_QOS)
+            announcer.publish(diagnostic('learner', 'ok', 'started',
+                                         {'instance': 'f' * 32, 'pid': os.getpid()},
+                                         client.node.get_clock().now().to_msg()))
+            started = time.monotonic()
+            result = client.wait(5.0)
+            ended = time.monotonic() - started
+            client.node.destroy_publisher(announcer)
+            assert client.cancel_goal(result['goal_id'])[0]  # the real learner still has it
+        assert result['state'] == 'failed' and result['status'] == 'aborted', result
+        assert f'instance {accepted_by[:8]}) was replaced' in result['reason'], result
+        assert ended < 1.0, ended
