@@ -8,7 +8,9 @@ reply topics, a huge store request and a simulator that does not sign its status
   the store's reason, ``save`` and ``load`` answered, the store the process it was (0
   crashes, 0 restarts); the filler removed: the next goal stored. Then the database and its
   WAL made read-only (``chattr +i``, which binds root too) and writable again the same way.
-  Unmounted (the loop device detached) at the end.
+  Then ``up`` again with the file system mounted read only: the store starts, the goal's
+  task is refused, and after a remount read-write the next is stored. Unmounted (the loop
+  device detached) at the end.
 - **bad_config** — ``paramlearn up`` on a configuration with ``final_time: -1`` and one with
   the learner's ``trial_timeout: -1`` (both refused by up before any node starts), and one
   that rcl cannot parse (a list of mixed types: refused by the nodes at start-up): how long
@@ -151,12 +153,42 @@ def storage(config, work, log_dir):
                 watch.close()
         finally:
             report['stop_s'] = up.stop()
+        report['read_only_at_start'] = _read_only_at_start(config, point, database, log_dir)
     finally:
         subprocess.run(['chattr', '-i', *map(str, files)], capture_output=True, timeout=30)
         subprocess.run(['umount', str(point)], capture_output=True, timeout=60)
         point.rmdir()
         image.unlink()
     return report
+
+
+def _read_only_at_start(config, point, database, log_dir):
+    """``paramlearn up`` on the database while its file system is mounted read only, then
+    remounted read-write: the store starts (queries answered), refuses the goal's task,
+    stores the next once writable; never restarted."""
+    _run('mount', '-o', 'remount,ro', str(point))
+    remounted = False
+    try:
+        up = _base().Up(config_path(config), database, Path(log_dir) / 'storage_read_only')
+        try:
+            watch = _base().Watch('bench_faults_read_only')
+            try:
+                watch.client.wait_for_system(timeout=60.0)
+                during = _goal(watch, GOALS[0])
+                _run('mount', '-o', 'remount,rw', str(point))
+                remounted = True
+                after = _goal(watch, GOALS[5])
+                return {'goal_during': during, 'goal_after': after,
+                        'restarts': sorted(up.restarted),
+                        'same_processes': up.pids == up.first_pids}
+            finally:
+                watch.close()
+        finally:
+            up.stop()
+    finally:
+        if not remounted:
+            subprocess.run(['mount', '-o', 'remount,rw', str(point)], capture_output=True,
+                           timeout=60)
 
 
 # --------------------------------------------------------------- bad config
@@ -304,6 +336,14 @@ def targets(report):
     if 'full' in s:
         checks['storage_store_restarts'] = (len(s['restarts']), 0, not s['restarts']
                                             and s['same_processes'])
+        r = s.get('read_only_at_start')
+        if r:
+            checks['storage_read_only_at_start'] = (
+                f'{r["goal_during"]["stored"]}, then {r["goal_after"]["stored"]}; '
+                f'{len(r["restarts"])} restarts', 'False, then True; 0 restarts',
+                r['goal_during']['stored'] == 'False' and 'read only' in
+                r['goal_during']['reason'] and r['goal_after']['stored'] == 'True'
+                and not r['restarts'] and r['same_processes'])
         for fault in ('full', 'read_only'):
             f = s[fault]
             during, after = f['goal_during'], f['goal_after']
@@ -351,6 +391,12 @@ def print_summary(report):
                   f'after: stored {f["goal_after"]["stored"]}')
         print(f'faults, storage: restarts {s["restarts"]}, same processes '
               f'{s["same_processes"]}')
+        r = s.get('read_only_at_start')
+        if r:
+            print(f'faults, storage read only at start: goal {r["goal_during"]["state"]} '
+                  f'stored {r["goal_during"]["stored"]} "{r["goal_during"]["reason"][-90:]}"; '
+                  f'remounted rw: stored {r["goal_after"]["stored"]}; restarts '
+                  f'{r["restarts"]}')
     for case, b in report.get('bad_config', {}).items():
         print(f'faults, bad config {case}: up exited {b["returncode"]} after '
               f'{b["exit_s"]:.2f} s (target {CONFIG_EXIT_WITHIN:g}); reason "{b["reason"]}"; '
