@@ -37,7 +37,7 @@ from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from . import faults_storage
+from . import faults_action, faults_storage
 from ..core.structure.basis import Structure
 from ..cli.client import LearnerClient
 from ..cli.commands import process_memory_kb, wait_until
@@ -613,3 +613,4 @@ def print_summary(report):
 
 
 faults, targets, print_summary = faults_storage.extend(faults, targets, print_summary)
+faults, targets, print_summary = faults_action.extend(faults, targets, print_summary)
