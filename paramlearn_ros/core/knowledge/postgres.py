@@ -201,9 +201,12 @@ class PostgresKnowledgeStore(KnowledgeStore):
             if tables and 'schema_migrations' not in tables:
                 raise KnowledgeError(f'{shown_url(self.path)} holds tables that are not a '
                                      'paramlearn knowledge store; refusing to use it')
-            raw.execute('CREATE TABLE IF NOT EXISTS schema_migrations (version INTEGER '
-                        'PRIMARY KEY, applied DOUBLE PRECISION NOT NULL, sqlite_schema '
-                        'INTEGER NOT NULL)')
+            # nothing is written when the schema is up to date: a read-only database (a
+            # standby) is served, its writes refused with StorageError
+            if 'schema_migrations' not in tables:
+                raw.execute('CREATE TABLE schema_migrations (version INTEGER PRIMARY KEY, '
+                            'applied DOUBLE PRECISION NOT NULL, sqlite_schema INTEGER NOT '
+                            'NULL)')
             applied = {row[0] for row in raw.execute('SELECT version FROM schema_migrations')}
             if applied and max(applied) > PG_SCHEMA_VERSION:
                 raise KnowledgeError(f'{shown_url(self.path)} has schema version '

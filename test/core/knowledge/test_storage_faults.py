@@ -1,19 +1,25 @@
-"""Storage faults of the SQLite store: a full database and a read-only one refuse the write
-with a StorageError (nothing written, the index as it was, queries answered) and the next
-write succeeds once the fault is gone. SQLite's ``max_page_count`` makes the file "full"
-(what a full disk does: SQLITE_FULL), ``query_only`` makes it read-only (SQLITE_READONLY)."""
+"""Storage faults of the store: a full database and a read-only one refuse the write with a
+StorageError (nothing written, the index as it was, queries answered) and the next write
+succeeds once the fault is gone. SQLite's ``max_page_count`` makes the file "full" (what a
+full disk does: SQLITE_FULL), ``query_only`` makes it read-only (SQLITE_READONLY), ``chattr
++i`` an immutable file (root only); PostgreSQL's ``default_transaction_read_only`` a
+database that refuses writes."""
 
 import sqlite3
 import subprocess
 
 import numpy as np
+import psycopg
 import pytest
 
+import knowledge_fixtures
 from paramlearn_ros.core.knowledge.persistence import StorageError
+from paramlearn_ros.core.knowledge.postgres import PostgresKnowledgeStore
 from paramlearn_ros.core.knowledge.store import KnowledgeStore
 from paramlearn_ros.core.knowledge.tasks import KnowledgeError, LearnedTask
 from paramlearn_ros.core.structure.basis import Structure
 
+cluster = knowledge_fixtures.cluster  # a fixture: a throwaway PostgreSQL cluster
 MONOMIAL3 = Structure('monomial', 3, 1.0, 4)
 Q0 = np.array([0.45, -0.9, 0.9, -0.9]) * np.pi
 QD0 = np.zeros(4)
@@ -133,3 +139,35 @@ def test_a_read_only_database_file_opens_read_only_and_becomes_writable_again(im
     store.add(make_task(21))
     assert store.read_only == '' and store.count() == rows(immutable) == 4
     store.close()
+
+
+@pytest.mark.slow  # initdb and a server start: about 3 s
+def test_a_read_only_postgresql_database_is_served_and_refuses_writes(cluster):
+    """PostgreSQL refusing writes (default_transaction_read_only, as a standby does): the
+    store opens on it (nothing is written when its schema is up to date), answers queries,
+    and refuses a write with a StorageError; a store on it once writable stores again (the
+    setting applies to new sessions)."""
+    url = knowledge_fixtures.new_database(cluster, 'read_only')
+    name = url.rpartition('/')[2]
+    store = PostgresKnowledgeStore(url)
+    store.add(make_task(0))
+    store.close()
+    with psycopg.connect(cluster.url, autocommit=True) as connection:
+        connection.execute(f'ALTER DATABASE {name} SET default_transaction_read_only = on')
+    store = PostgresKnowledgeStore(url)
+    try:
+        assert store.count() == 1
+        assert store.query('planar4', MONOMIAL3, Q0, QD0, [1.0, 1.0]) is not None
+        with pytest.raises(StorageError, match='read-only transaction'):
+            store.add(make_task(1))
+        assert store.count() == 1
+    finally:
+        store.close()
+    with psycopg.connect(cluster.url, autocommit=True) as connection:
+        connection.execute(f'ALTER DATABASE {name} RESET default_transaction_read_only')
+    store = PostgresKnowledgeStore(url)
+    try:
+        store.add(make_task(2))
+        assert store.count() == 2
+    finally:
+        store.close()
