@@ -2,8 +2,9 @@
 
 Sub-commands are implemented in their own modules, imported only when used:
 
-- ``up``, ``demo`` — :mod:`.commands`; ``goal``, ``query``, ``save``, ``load``, ``summary`` —
-  :mod:`.client` (their arguments: :mod:`.client_arguments`, so that ``--help`` is quick);
+- ``up``, ``demo`` — :mod:`.commands`; ``goal``, ``cancel``, ``query``, ``save``, ``load``,
+  ``summary`` — :mod:`.client` (their arguments: :mod:`.client_arguments`, so that ``--help``
+  is quick);
   ``view`` — :mod:`.view`
 - ``bench paper``, ``bench ros``, ``bench compare``, ``bench goals``, ``bench robust``,
   ``bench arm`` — :mod:`paramlearn_ros.bench.paper`, ``.ros``, ``.compare``, ``.goals``,
@@ -22,6 +23,7 @@ COMMANDS = {  # name: (module of run_<name>, module of add_<name>_arguments, hel
            'Start knowledge_store, simulator and learner; Ctrl-C stops them.'),
     'goal': ('client', 'client_arguments',
              'Send a goal (learn_goal action); --wait prints trials and result.'),
+    'cancel': ('client', 'client_arguments', 'Cancel a goal by its id (learner/cancel).'),
     'query': ('client', 'client_arguments', "Ask the knowledge store for a goal's first theta."),
     'save': ('client', 'client_arguments', 'Write a snapshot of the knowledge store to its file.'),
     'load': ('client', 'client_arguments', 'Reload the knowledge store from its file.'),
