@@ -31,9 +31,9 @@ from .trial_channel import TrialChannel, TrialFailure
 MAX_CANDIDATES = 64  # replies kept per kind and trial; more are dropped
 MATCH_GRACE_S = 2.0  # [s] a trial waits at most this long, from when its wait sees the
 # simulator on the graph, for every other endpoint on the trial topics that can match ours
-# to be matched (a restarted simulator is matched milliseconds after it is discovered, up to
-# about a second on a loaded machine; one never matched only delays, never stops, a trial:
-# the replies are transient-local and an unanswered trial is sent again)
+# to be matched (a restarted simulator is matched milliseconds after it is discovered, on a
+# loaded machine later; one never matched only delays, never stops, a trial: the replies are
+# transient-local and an unanswered trial is sent again)
 
 
 class Replies:
