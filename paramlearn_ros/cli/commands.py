@@ -416,15 +416,15 @@ def run_up(args):
     system = System(args.config, _overrides(args), args.namespace, args.log_dir,
                     arm_config=_arm_config(args))
     watch = None
-    refused = system.refused_configuration()
-    if refused:
-        for node, reason in refused.items():
-            print(f'paramlearn: {node} refused its configuration: {reason}; not started',
-                  flush=True)
-        print(f'paramlearn: the configuration {system.config} was refused by '
-              f'{", ".join(refused)}', file=sys.stderr, flush=True)
-        return CONFIGURATION_EXIT
     try:
+        refused = system.refused_configuration()
+        if refused:
+            for node, reason in refused.items():
+                print(f'paramlearn: {node} refused its configuration: {reason}; not started',
+                      flush=True)
+            print(f'paramlearn: the configuration {system.config} was refused by '
+                  f'{", ".join(refused)}', file=sys.stderr, flush=True)
+            return CONFIGURATION_EXIT
         system.start()
         pids = ', '.join(f'{n} (pid {p.pid})' for n, p in system.processes.items())
         print(f'paramlearn: started {pids} with {system.config}; Ctrl-C stops them',
