@@ -9,6 +9,7 @@ export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import os, random; random.seed(os.
 
 INTERFACES := paramlearn_interfaces
 INTERFACE_FILES := $(INTERFACES)/package.xml $(INTERFACES)/CMakeLists.txt \
+	$(INTERFACES)/cmake/wheel_include_dirs.cmake \
 	$(wildcard $(INTERFACES)/srv/*.srv $(INTERFACES)/action/*.action)
 PREFIX := $(abspath $(VENV))
 CONTROL_MSGS := control_msgs

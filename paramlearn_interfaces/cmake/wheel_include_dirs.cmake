@@ -1,0 +1,1 @@
+../../control_msgs/cmake/wheel_include_dirs.cmake
