@@ -19,7 +19,11 @@ METHODS = ('ours', 'plain', 'paper')
 COLD_STARTS = ('feedback', 'initial_theta')
 TRIAL_BACKENDS = ('simulator', 'joint_trajectory')
 
-# name -> (default, description); initial_theta's default is d zeros (see declare_learner).
+# The joint_trajectory backend's defaults are JointTrajectoryBackend's (it documents each).
+_JT = {name: spec.default for name, spec in JointTrajectoryBackend.__dataclass_fields__.items()}
+# name -> (default, description): each default once, here (LearnerConfig and SimulatorBackend
+# take theirs from it, the joint_trajectory backend's from JointTrajectoryBackend);
+# initial_theta's default is d zeros (see declare_learner).
 LEARNER_PARAMETERS = {
     'method': ('ours', "'ours' (global plan, measured corrections), 'plain' (endpoint "
                        "learning from the model optimum) or 'paper' (gradient feasibility, "
@@ -28,8 +32,8 @@ LEARNER_PARAMETERS = {
                                     f'{", ".join(FEASIBLE_METHODS)}.'),
     'endpoint_tolerance': (1e-4, 'Converged when the measured endpoint error is below [m].'),
     'endpoint_noise': (0.0, "Sigma per axis of the endpoint sensor [m]: 'ours' and 'plain' "
-                            'judge the endpoint error against it (README: endpoint_tolerance '
-                            'and sensor noise).'),
+                            'judge the endpoint error against it (docs/method.md: the '
+                            'tolerance and sensor noise).'),
     'max_trials': (30, 'Trials allowed per goal.'),
     'trial_timeout': (5.0, 'Wait for the simulator per trial [s].'),
     'query_timeout': (1.0, 'Wait for the knowledge store [s].'),
@@ -58,42 +62,63 @@ LEARNER_PARAMETERS = {
                                    "feedforward protocol) or 'joint_trajectory' (a ros2_control "
                                    'joint_trajectory_controller: FollowJointTrajectory goals).'),
     # joint_trajectory backend (JointTrajectoryBackend documents each)
-    'controller': ('/arm_controller', 'The joint_trajectory_controller: its '
-                                      'follow_joint_trajectory action is under this name.'),
-    'joint_states_topic': ('/joint_states', 'sensor_msgs/JointState of the arm (joints '
-                                            'matched by name).'),
-    'trajectory_period': (0.01, 'Spacing of the trajectory points sent to the controller [s].'),
-    'goal_time_tolerance': (0.5, 'The goal_time_tolerance of every goal [s], > 0 (0 would be '
-                                 "the controller's default: never checked)."),
-    'goal_position_tolerance': (0.05, 'Goal position tolerance per joint [rad] sent with every '
-                                      "goal (a Jazzy JTC's default 0 checks nothing)."),
-    'path_position_tolerance': (0.5, 'Path position tolerance per joint [rad] sent with every '
-                                     'goal (0: not checked).'),
-    'server_timeout': (5.0, 'Wait for the action server and for its goal response [s].'),
-    'endpoint_source': ('joint_states', "'joint_states' (FK of the measured joints) or "
-                                        "'endpoint_topic' (an external tracker's "
-                                        'PointStamped in the base frame).'),
-    'endpoint_topic': ('', "The tracker's topic with endpoint_source 'endpoint_topic'."),
-    'endpoint_time': ('settled', "'settled' (the arm has stopped) or 'at_final_time' (the "
-                                 "paper's: the joint states at T)."),
-    'settle_velocity': (1e-4, 'Settled: every |qd| below this over settle_window [rad/s] (an '
-                              'arm creeping faster moves its tip by more than the 1e-4 m '
-                              'tolerance within a second).'),
-    'settle_window': (0.1, 'Settled: the window [s] (the endpoint averages over it).'),
-    'settle_timeout': (3.0, 'Settling ends at the latest this long after T [s].'),
-    'reset_duration': (2.0, 'Duration of the rest-to-rest move back to q0 between trials [s].'),
-    'reset_tolerance': (1e-4, 'No reset move when every joint is this close to q0 [rad].'),
-    'acceleration_limit': (0.0, 'Largest |qdd| sent to the arm [rad/s^2] (0: none; position '
-                                'and velocity limits come from the URDF).'),
+    'controller': (_JT['controller'],
+                   'The joint_trajectory_controller: its follow_joint_trajectory action is under '
+                   'this name.'),
+    'joint_states_topic': (_JT['joint_states_topic'],
+                           'sensor_msgs/JointState of the arm (joints matched by name).'),
+    'trajectory_period': (_JT['trajectory_period'],
+                          'Spacing of the trajectory points sent to the controller [s].'),
+    'goal_time_tolerance': (_JT['goal_time_tolerance'],
+                            'The goal_time_tolerance of every goal [s], > 0 (0 would be the '
+                            "controller's default: never checked)."),
+    'goal_position_tolerance': (_JT['goal_position_tolerance'],
+                                'Goal position tolerance per joint [rad] sent with every goal (a '
+                                "Jazzy JTC's default 0 checks nothing)."),
+    'path_position_tolerance': (_JT['path_position_tolerance'],
+                                'Path position tolerance per joint [rad] sent with every goal (0: '
+                                'not checked).'),
+    'server_timeout': (_JT['server_timeout'],
+                       'Wait for the action server and for its goal response [s].'),
+    'endpoint_source': (_JT['endpoint_source'],
+                        "'joint_states' (FK of the measured joints) or 'endpoint_topic' (an "
+                        "external tracker's PointStamped in the base frame)."),
+    'endpoint_topic': (_JT['endpoint_topic'],
+                       "The tracker's topic with endpoint_source 'endpoint_topic'."),
+    'endpoint_time': (_JT['endpoint_time'],
+                      "'settled' (the arm has stopped) or 'at_final_time' (the paper's: the joint "
+                      'states at T).'),
+    'settle_velocity': (_JT['settle_velocity'],
+                        'Settled: every |qd| below this over settle_window [rad/s] (an arm '
+                        'creeping faster moves its tip by more than the 1e-4 m tolerance within a '
+                        'second).'),
+    'settle_window': (_JT['settle_window'],
+                      'Settled: the window [s] (the endpoint averages over it).'),
+    'settle_timeout': (_JT['settle_timeout'],
+                       'Settling ends at the latest this long after T [s].'),
+    'reset_duration': (_JT['reset_duration'],
+                       'Duration of the rest-to-rest move back to q0 between trials [s].'),
+    'reset_tolerance': (_JT['reset_tolerance'],
+                        'No reset move when every joint is this close to q0 [rad].'),
+    'acceleration_limit': (_JT['acceleration_limit'],
+                           'Largest |qdd| sent to the arm [rad/s^2] (0: none; position and '
+                           'velocity limits come from the URDF).'),
     'workspace_bounds': (None, "The tip's box in the base frame [m]: [x_min, x_max, y_min, "
                                'y_max, z_min, z_max]; unset or empty: none.'),
-    'dry_run': (False, 'Plan and check every trajectory, send nothing (each trial reports the '
-                       "model's prediction)."),
-    'reset_early': (True, 'Start the reset to q0 as soon as a trial is measured, while the '
-                          'learner plans the next trial (the arm also returns to q0 after a '
-                          "goal's last trial); false: reset just before each trial."),
+    'dry_run': (_JT['dry_run'],
+                "Plan and check every trajectory, send nothing (each trial reports the model's "
+                'prediction).'),
+    'reset_early': (_JT['reset_early'],
+                    'Start the reset to q0 as soon as a trial is measured, while the learner plans'
+                    " the next trial (the arm also returns to q0 after a goal's last trial); "
+                    'false: reset just before each trial.'),
 }
 JOINT_TRAJECTORY_PARAMETERS = tuple(JointTrajectoryBackend.__dataclass_fields__)
+
+
+def _default(name):
+    """The default of the learner parameter ``name`` (LEARNER_PARAMETERS)."""
+    return LEARNER_PARAMETERS[name][0]
 
 
 @dataclass(frozen=True)
@@ -104,10 +129,10 @@ class SimulatorBackend:
     gains on the reference; ``reply_tolerance`` the fraction of the reach by which a trial's
     endpoint may differ from the model FK of its reported final joints."""
 
-    step: float = 0.001
-    kp: float = 0.0
-    kd: float = 0.0
-    reply_tolerance: float = 0.05
+    step: float = _default('step')
+    kp: float = _default('kp')
+    kd: float = _default('kd')
+    reply_tolerance: float = _default('reply_tolerance')
 
 
 @dataclass(frozen=True)
@@ -115,22 +140,22 @@ class LearnerConfig:
     """The learner node's parameters, checked on construction (see LEARNER_PARAMETERS for
     each one's meaning and unit)."""
 
-    method: str = 'ours'
-    feasible_method: str = 'gradient'
-    endpoint_tolerance: float = 1e-4
-    endpoint_noise: float = 0.0
-    max_trials: int = 30
-    trial_timeout: float = 5.0
-    query_timeout: float = 1.0
+    method: str = _default('method')
+    feasible_method: str = _default('feasible_method')
+    endpoint_tolerance: float = _default('endpoint_tolerance')
+    endpoint_noise: float = _default('endpoint_noise')
+    max_trials: int = _default('max_trials')
+    trial_timeout: float = _default('trial_timeout')
+    query_timeout: float = _default('query_timeout')
     initial_theta: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    cold_start: str = 'feedback'
-    random_starts: int = 32
-    warm_random_starts: int = 4
-    queue_size: int = 16
-    feedforward_period: float = 0.01
-    robot_memory_file: str = ''
-    outbox_file: str = ''
-    trial_backend: str = 'simulator'
+    cold_start: str = _default('cold_start')
+    random_starts: int = _default('random_starts')
+    warm_random_starts: int = _default('warm_random_starts')
+    queue_size: int = _default('queue_size')
+    feedforward_period: float = _default('feedforward_period')
+    robot_memory_file: str = _default('robot_memory_file')
+    outbox_file: str = _default('outbox_file')
+    trial_backend: str = _default('trial_backend')
     simulator: SimulatorBackend = SimulatorBackend()
     joint_trajectory: JointTrajectoryBackend = JointTrajectoryBackend()
     dim: int = 0  # the structure's parameter count d
