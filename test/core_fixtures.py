@@ -14,7 +14,7 @@ from scipy import special
 from paramlearn_ros.core.structure.basis import LAGUERRE_SPAN
 from paramlearn_ros.core.config import build_setup, config_path, node_parameters, resolve_urdf
 
-# DESIGN.md §2: the paper's example.
+# The paper's example (Lunde & Balchen 1989, §5).
 THETA0 = np.array([-1, -1, -1, 1, 1, 1, -1, -1, -1, 1, 1, 1], dtype=float)
 THETA0_ENDPOINT = np.array([1.89, -0.74])
 TABLE2_GOALS = ((2.0, 1.5), (2.0, 1.0), (1.5, 1.2), (1.0, 1.5), (1.5, 1.8))

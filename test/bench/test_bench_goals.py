@@ -56,7 +56,7 @@ def _exactly_sensed(report):
 
 
 def _monomial_feedforward(theta, t, joints, size):
-    """u(t) per joint from theta ordered joint by joint (DESIGN.md §1, eqn 6)."""
+    """u(t) per joint from theta ordered joint by joint (the paper's eqn 6)."""
     coefficients = np.asarray(theta).reshape(joints, size)
     return np.stack([np.polynomial.polynomial.polyval(t, c) for c in coefficients], axis=1)
 

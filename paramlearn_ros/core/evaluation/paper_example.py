@@ -1,7 +1,7 @@
 """The paper's example (Lunde & Balchen 1989, §5): its goals and its published figures.
 
-The figures are documentation of the paper and of a reference optimum (DESIGN.md §2), to
-print beside measured results; no computation uses them.
+The figures are documentation of the paper and of a reference optimum (docs/method.md,
+"Ours: the global plan"), to print beside measured results; no computation uses them.
 """
 
 TABLE2_GOALS = ((2.0, 1.5), (2.0, 1.0), (1.5, 1.2), (1.0, 1.5), (1.5, 1.8))
@@ -12,9 +12,9 @@ PAPER_TOLERANCE = 1e-4  # the paper's feasibility criterion J_f < 1e-4 [m^2] (§
 
 # Published and reference figures, only to compare against: never used to compute results.
 # 'paper' is Lunde & Balchen (1989) §5 and Table 2; 'reference' is the best J_c found by a
-# many-start SQP (DESIGN.md §2).
+# many-start SQP (docs/method.md, "Ours: the global plan").
 PUBLISHED = {
-    'source': 'Lunde & Balchen (1989) §5, Table 2; reference optimum: DESIGN.md §2',
+    'source': 'Lunde & Balchen (1989) §5, Table 2; reference optimum: a many-start SQP',
     'paper_cost': {TABLE2_GOALS[0]: 7.43, TABLE2_GOALS[1]: 5.39, TABLE2_GOALS[2]: 2.78,
                    TABLE2_GOALS[3]: 3.23, TABLE2_GOALS[4]: 6.49},
     'reference_cost': {TABLE2_GOALS[0]: 6.942, TABLE2_GOALS[1]: 4.686,

@@ -1,10 +1,10 @@
 """Planning on a model: the min-acceleration problem reduced to the final joint vector.
 
 :func:`learn_optimal` — ours on the double-integrator model: the problem reduced to the
-final joint vector (DESIGN.md §1) solved globally by multi-start SQP (:func:`plan_optimal`
-on a :class:`ReducedProblem` with the trial map :class:`LinearEndpoint`, the path kept
-inside the joint limits), executed, and corrected from the measured final joint state
-until the measured endpoint meets the goal."""
+final joint vector (docs/method.md, "Ours: the global plan") solved globally by
+multi-start SQP (:func:`plan_optimal` on a :class:`ReducedProblem` with the trial map
+:class:`LinearEndpoint`, the path kept inside the joint limits), executed, and corrected
+from the measured final joint state until the measured endpoint meets the goal."""
 
 from dataclasses import dataclass
 
@@ -42,7 +42,7 @@ class LinearEndpoint:
 
 
 class ReducedProblem:
-    """min 1/2 (q - c)^T W (q - c) s.t. h(q) = p*: the task reduced to q_T (DESIGN.md §1).
+    """min 1/2 (q - c)^T W (q - c) s.t. h(q) = p*: the task reduced to q_T (docs/method.md).
 
     For the quadratic criterion ``1/2 theta^T S theta`` and ``q_T = c + B theta``, the best
     theta reaching a given q_T is ``S^-1 B^T W (q_T - c)`` with ``W = (B S^-1 B^T)^-1``.
