@@ -481,6 +481,13 @@ def run_goal(args):
     return 0 if result['state'] == 'converged' else 1
 
 
+def run_cancel(args):
+    with LearnerClient(args.namespace) as client:
+        accepted, reason = client.cancel_goal(args.goal_id, args.timeout)
+    print(f'goal {args.goal_id}: {"canceling" if accepted else "not canceled"}: {reason}')
+    return 0 if accepted else 1
+
+
 def run_query(args):
     with LearnerClient(args.namespace) as client:
         found = client.query(args.coordinates, args.frame, args.timeout)

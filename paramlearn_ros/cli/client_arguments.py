@@ -1,4 +1,4 @@
-"""Arguments of the client commands (goal, query, save, load, summary), apart from
+"""Arguments of the client commands (goal, cancel, query, save, load, summary), apart from
 :mod:`.client` so that ``paramlearn goal --help`` imports no ROS module."""
 
 
@@ -20,6 +20,13 @@ def add_goal_arguments(parser):
     parser.add_argument('--json', action='store_true',
                         help='print JSON: a line per trial, then the result')
     parser.add_argument('--timeout', type=float, default=120.0, help='wait at most [s]')
+    _namespace(parser)
+
+
+def add_cancel_arguments(parser):
+    parser.add_argument('goal_id', help="the goal's id in learner/status (a topic goal's "
+                                        "stamp, an action goal's UUID in hex)")
+    parser.add_argument('--timeout', type=float, default=5.0)
     _namespace(parser)
 
 

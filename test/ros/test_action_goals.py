@@ -18,7 +18,8 @@ from rclpy.parameter import Parameter
 from trajectory_msgs.msg import JointTrajectory
 
 from core_fixtures import THETA0
-from paramlearn_ros.cli.client import LearnerClient
+from paramlearn_ros.cli import main as cli
+from paramlearn_ros.cli.client import LearnerClient, run_cancel
 from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.nodes.ros_messages import FINAL_STATES, point_message
@@ -96,7 +97,7 @@ def _final(client, goal_id, timeout=10.0):
 
 
 def test_queued_goals_are_canceled_at_once_and_the_one_in_flight_after_its_trial(
-        system, client):
+        system, client, capsys):
     """With the first goal's trial held in flight: a queued action goal's cancel and a
     queued topic goal's ``learner/cancel`` end them ``canceled`` within 0.2 s; an unknown id
     is refused with the reason; the goal in flight ends ``canceled`` once its trial is
@@ -118,6 +119,10 @@ def test_queued_goals_are_canceled_at_once_and_the_one_in_flight_after_its_trial
         status, at = _final(client, topic_goal)
         topic_canceled = at - started
         refused = client.cancel_goal('1.000000001')
+        command = cli.build_parser(['cancel']).parse_args(['cancel', '1.000000002'])
+        assert command.handler == ('client', 'run_cancel')
+        assert run_cancel(command) == 1  # paramlearn cancel: refused, the reason printed
+        assert "no goal '1.000000002' is queued" in capsys.readouterr().out
         in_flight = client.cancel_goal(head)
         assert client.cancel_goal(topic_goal)[0] is False  # already final
     head_status, _ = _final(client, head, 40.0)
