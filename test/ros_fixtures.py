@@ -8,9 +8,13 @@ import contextlib
 import os
 
 import pytest
+import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.context import Context
+from rclpy.parameter import Parameter
 
 from paramlearn_ros.cli.commands import wait_until
+from paramlearn_ros.core.config import node_parameters
 from paramlearn_ros.nodes.ros_common import diagnostic_values, stamp_id
 
 MODULE_DOMAINS = 7  # ROS test modules: offsets 0 .. 6
@@ -40,6 +44,45 @@ def ros_environment(offset):
         patch.setenv('ROS_DOMAIN_ID', str(domain_id(offset)))
         patch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         yield domain_id(offset)
+
+
+@contextlib.contextmanager
+def private_context(offset):
+    """A private rclpy Context on module ``offset``'s domain, loopback only, shut down after
+    the block."""
+    with ros_environment(offset):
+        context = Context()
+        rclpy.init(context=context, domain_id=domain_id(offset))
+        try:
+            yield context
+        finally:
+            rclpy.try_shutdown(context=context)
+
+
+def flat(values, prefix=''):
+    """A params-file section's nested dicts as the dotted names rcl gives them."""
+    out = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            out.update(flat(value, f'{prefix}{key}.'))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+JTC_ARM_RATES = dict(update_rate=250.0, state_publish_rate=50.0)  # [Hz] in-process arms
+
+
+def jtc_arm_parameters(task, arm_config, real_time_factor, **overrides):
+    """Parameter overrides of an in-process jtc_arm: the ``task`` values, the arm of
+    ``arm_config`` (a config file's jtc_arm section), controller ``arm_controller`` at
+    ``real_time_factor`` and JTC_ARM_RATES, then ``overrides``."""
+    values = dict(task)
+    values.update(flat(node_parameters(arm_config, 'jtc_arm')))
+    values.update(controller_name='arm_controller', real_time_factor=real_time_factor,
+                  **JTC_ARM_RATES)
+    values.update(overrides)
+    return [Parameter(k, value=v) for k, v in values.items()]
 
 
 WAIT_TIMEOUT = 10.0  # [s] of wait_for unless told

@@ -11,7 +11,6 @@ import rclpy
 from control_msgs.action import FollowJointTrajectory
 from geometry_msgs.msg import PointStamped
 from rclpy.action import ActionClient
-from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 
@@ -23,8 +22,8 @@ from paramlearn_ros.nodes.jtc_arm_node import JtcArmNode
 from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.nodes.ros_common import declare_task_setup
 from paramlearn_ros.nodes.trial_channel import GoalCanceled, TrialFailure
-from ros_fixtures import domain_id, ros_environment, wait_for
-from test_jtc_arm import flat, rest_to_rest
+from ros_fixtures import jtc_arm_parameters, private_context, wait_for
+from test_jtc_arm import rest_to_rest
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -47,13 +46,9 @@ class Rig:
     """jtc_arm (planar4) and a host node for the channel, spun in a thread."""
 
     def __init__(self, context, arm_overrides):
-        values = task_values()
-        values.update(flat(node_parameters('planar4_jtc_arm.yaml', 'jtc_arm')))
-        values.update(controller_name='arm_controller', real_time_factor=RATE,
-                      update_rate=250.0, joint_states_rate=250.0, state_publish_rate=50.0)
-        values.update(arm_overrides)
-        self.arm = JtcArmNode(context=context, parameter_overrides=[
-            Parameter(k, value=v) for k, v in values.items()])
+        self.arm = JtcArmNode(context=context, parameter_overrides=jtc_arm_parameters(
+            task_values(), 'planar4_jtc_arm.yaml', RATE,
+            **dict(dict(joint_states_rate=250.0), **arm_overrides)))
         self.host = rclpy.create_node('learner_host', context=context, parameter_overrides=[
             Parameter('use_sim_time', value=True)] + [
             Parameter(k, value=v) for k, v in task_values().items()])
@@ -92,15 +87,12 @@ class Rig:
 
 
 def rig(arm_overrides):
-    with ros_environment(OFFSET):
-        context = Context()
-        rclpy.init(context=context, domain_id=domain_id(OFFSET))
+    with private_context(OFFSET) as context:
         built = Rig(context, arm_overrides)
         try:
             yield built
         finally:
             built.close()
-            rclpy.try_shutdown(context=context)
 
 
 @pytest.fixture(scope='class')

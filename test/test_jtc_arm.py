@@ -20,9 +20,7 @@ from control_msgs.srv import QueryTrajectoryState
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from rclpy.action import ActionClient
-from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
-from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -32,7 +30,7 @@ from paramlearn_ros.jtc import tolerances as tol
 from paramlearn_ros.nodes.jtc_arm_node import VIOLATION_QOS, JtcArmNode
 from paramlearn_ros.nodes.ros_common import diagnostic_values
 from core_fixtures import spatial_setup
-from ros_fixtures import domain_id, ros_environment, wait_for
+from ros_fixtures import jtc_arm_parameters, private_context, wait_for
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -45,28 +43,13 @@ GRAVITY_ERROR = 0.05  # the effort arm's gravity compensation: a static error of
 PANDA_STEP = np.array([0.2, -0.1, 0.1, 0.2, 0.1, -0.1, 0.2])  # [rad] a move within limits
 
 
-def flat(values, prefix=''):
-    """A params-file section's nested dicts as the dotted names rcl gives them."""
-    out = {}
-    for key, value in values.items():
-        if isinstance(value, dict):
-            out.update(flat(value, f'{prefix}{key}.'))
-        else:
-            out[prefix + key] = value
-    return out
-
-
 class Client:
     """The arm under test and a client node on one private context, spun in a thread."""
 
     def __init__(self, context, robot, overrides):
-        values = node_parameters(f'{robot}.yaml', 'jtc_arm')
-        values.update(flat(node_parameters(f'{robot}_jtc_arm.yaml', 'jtc_arm')))
-        values.update(controller_name='arm_controller', real_time_factor=RATE,
-                      update_rate=250.0, joint_states_rate=100.0, state_publish_rate=50.0)
-        values.update(overrides)
-        self.arm = JtcArmNode(context=context, parameter_overrides=[
-            Parameter(k, value=v) for k, v in values.items()])
+        self.arm = JtcArmNode(context=context, parameter_overrides=jtc_arm_parameters(
+            node_parameters(f'{robot}.yaml', 'jtc_arm'), f'{robot}_jtc_arm.yaml', RATE,
+            **dict(dict(joint_states_rate=100.0), **overrides)))
         self.joints = list(self.arm.joints)
         self.q0 = np.array(self.arm.setup.q0)
         node = self.node = rclpy.create_node('jtc_client', context=context)
@@ -158,20 +141,22 @@ def tolerances(joints, position):
     return [JointTolerance(name=j, position=position) for j in joints]
 
 
-@pytest.fixture(scope='class')
-def position_arm():
-    """planar4 on the position interface, links 2 % long, a tracker of 0.1 mm sigma."""
-    with ros_environment(OFFSET):
-        context = Context()
-        rclpy.init(context=context, domain_id=domain_id(OFFSET))
-        client = Client(context, 'planar4', dict(
-            command_interface='position', link_scale=LINK_SCALE,
-            endpoint_noise=TRACKER_SIGMA, tracker_rate=50.0, ground_truth_rate=50.0))
+def arm(robot, overrides):
+    """A :class:`Client` of ``robot``'s arm with ``overrides`` on a private context."""
+    with private_context(OFFSET) as context:
+        client = Client(context, robot, overrides)
         try:
             yield client
         finally:
             client.close()
-            rclpy.try_shutdown(context=context)
+
+
+@pytest.fixture(scope='class')
+def position_arm():
+    """planar4 on the position interface, links 2 % long, a tracker of 0.1 mm sigma."""
+    yield from arm('planar4', dict(command_interface='position', link_scale=LINK_SCALE,
+                                   endpoint_noise=TRACKER_SIGMA, tracker_rate=50.0,
+                                   ground_truth_rate=50.0))
 
 
 @pytest.fixture(scope='class')
@@ -179,16 +164,8 @@ def effort_arm():
     """Panda on the effort interface (the config's PD gains), its gravity compensated
     GRAVITY_ERROR too much."""
     spatial_setup('panda.yaml')  # skips without example-robot-data
-    with ros_environment(OFFSET):
-        context = Context()
-        rclpy.init(context=context, domain_id=domain_id(OFFSET))
-        client = Client(context, 'panda', dict(command_interface='effort', update_rate=500.0,
-                                               gravity_model_error=GRAVITY_ERROR))
-        try:
-            yield client
-        finally:
-            client.close()
-            rclpy.try_shutdown(context=context)
+    yield from arm('panda', dict(command_interface='effort', update_rate=500.0,
+                                 gravity_model_error=GRAVITY_ERROR))
 
 
 @pytest.mark.usefixtures('position_arm')
@@ -420,16 +397,8 @@ class TestEffortInterface:
 @pytest.fixture(scope='class')
 def legacy_arm():
     """planar4 on the position interface, preempting as a JTC before Jazzy 4.41.0."""
-    with ros_environment(OFFSET):
-        context = Context()
-        rclpy.init(context=context, domain_id=domain_id(OFFSET))
-        client = Client(context, 'planar4', dict(command_interface='position',
-                                                 preempted_goal_status='canceled'))
-        try:
-            yield client
-        finally:
-            client.close()
-            rclpy.try_shutdown(context=context)
+    yield from arm('planar4', dict(command_interface='position',
+                                   preempted_goal_status='canceled'))
 
 
 @pytest.mark.usefixtures('legacy_arm')
