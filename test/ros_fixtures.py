@@ -6,6 +6,11 @@ when several test runs share the machine (the domain also depends on the process
 
 import contextlib
 import os
+import re
+import signal
+import subprocess
+import sys
+import threading
 
 import pytest
 import rclpy
@@ -83,6 +88,52 @@ def jtc_arm_parameters(task, arm_config, real_time_factor, **overrides):
                   **JTC_ARM_RATES)
     values.update(overrides)
     return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def alive(pid):
+    """Whether process ``pid`` runs (not gone, not a zombie)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f'/proc/{pid}/stat') as stream:
+            return stream.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except OSError:
+        return True
+
+
+class UpProcess:
+    """``paramlearn up`` with ``arguments`` in a child process: its output lines and the pids
+    of the nodes it started (from its "name (pid N)" lines)."""
+
+    def __init__(self, arguments):
+        self.process = subprocess.Popen(
+            [sys.executable, '-m', 'paramlearn_ros.cli.main', 'up', *arguments],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines, self.pids = [], {}
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.process.stdout:
+            self.lines.append(line)
+            for node, pid in re.findall(r'(\w+) (?:restarted )?\(pid (\d+)\)', line):
+                self.pids[node] = int(pid)
+
+    def stop(self, interrupt=True):
+        """Stop ``up`` (SIGINT first with ``interrupt``, SIGKILL after 10 s or at once
+        without), then SIGKILL any node left behind, whatever failed."""
+        if self.process.poll() is None:
+            if interrupt:
+                self.process.send_signal(signal.SIGINT)
+            try:
+                self.process.wait(10.0 if interrupt else 0.0)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(10.0)
+        for pid in self.pids.values():
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
 
 
 WAIT_TIMEOUT = 10.0  # [s] of wait_for unless told

@@ -7,12 +7,6 @@ and the learner follow its ``/clock``), and a goal is learned through it. Every 
 timeout; ``up`` and every node it started are killed whatever happens.
 """
 
-import os
-import re
-import signal
-import subprocess
-import sys
-import threading
 import time
 
 import pytest
@@ -21,7 +15,7 @@ import yaml
 from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.cli.commands import System, default_arm_config
 from paramlearn_ros.core.config import config_path
-from ros_fixtures import ros_environment, wait_for
+from ros_fixtures import UpProcess, alive, ros_environment, wait_for
 
 OFFSET = 6  # shared with test_joint_trajectory_channel (modules run one after the other)
 REAL_TIME_FACTOR = 4.0  # of the test's jtc_arm: a trial of T = 1 s takes about 0.25 s
@@ -29,43 +23,6 @@ START_TIMEOUT = 30.0  # [s] for up to print its nodes and for the system to be d
 GOAL_TIMEOUT = 90.0  # [s] for the goal to end (cold start with the global plan)
 GOAL = (2.0, 1.5)
 TOLERANCE = 1e-4  # the learner's endpoint_tolerance in config/planar4_jtc.yaml [m]
-
-
-def _alive(pid):
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
-class Up:
-    """``paramlearn up`` in a child process; its output and its nodes' pids."""
-
-    def __init__(self, arguments):
-        self.process = subprocess.Popen(
-            [sys.executable, '-m', 'paramlearn_ros.cli.main', 'up', *arguments],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self.lines, self.pids = [], {}
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self):
-        for line in self.process.stdout:
-            self.lines.append(line)
-            for node, pid in re.findall(r'(\w+) (?:restarted )?\(pid (\d+)\)', line):
-                self.pids[node] = int(pid)
-
-    def stop(self):
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGINT)
-            try:
-                self.process.wait(10.0)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(5.0)
-        for pid in self.pids.values():  # never leave a node behind
-            if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
 
 
 @pytest.fixture
@@ -116,12 +73,12 @@ def test_a_scenario_goes_to_jtc_arm_and_the_tracker_noise_to_the_learner():
 @pytest.mark.ros
 @pytest.mark.slow
 def test_up_without_arm_starts_two_nodes(domain, tmp_path):
-    up = Up(['--config', 'planar4_jtc.yaml', '--database', str(tmp_path / 'knowledge.db')])
+    up = UpProcess(['--config', 'planar4_jtc.yaml', '--database', str(tmp_path / 'knowledge.db')])
     try:
         assert wait_for(lambda: len(up.pids) == 2, START_TIMEOUT), up.lines
         assert sorted(up.pids) == ['knowledge_store', 'learner']
         time.sleep(1.0)  # they stay up without an arm
-        assert all(_alive(pid) for pid in up.pids.values()), up.lines
+        assert all(alive(pid) for pid in up.pids.values()), up.lines
     finally:
         up.stop()
 
@@ -133,8 +90,9 @@ def test_up_with_arm_jtc_learns_a_goal_on_jtc_arm(domain, tmp_path):
     document['/**/jtc_arm']['ros__parameters']['real_time_factor'] = REAL_TIME_FACTOR
     arm_config = tmp_path / 'fast_arm.yaml'
     arm_config.write_text(yaml.safe_dump(document))
-    up = Up(['--arm', 'jtc', '--config', 'planar4_jtc.yaml', '--arm-config', str(arm_config),
-             '--database', str(tmp_path / 'knowledge.db'), '--log-dir', str(tmp_path / 'logs')])
+    up = UpProcess(['--arm', 'jtc', '--config', 'planar4_jtc.yaml', '--arm-config',
+                    str(arm_config), '--database', str(tmp_path / 'knowledge.db'),
+                    '--log-dir', str(tmp_path / 'logs')])
     try:
         assert wait_for(lambda: len(up.pids) == 3, START_TIMEOUT), up.lines
         assert sorted(up.pids) == ['jtc_arm', 'knowledge_store', 'learner']

@@ -7,11 +7,7 @@ has a timeout.
 """
 
 import os
-import re
 import signal
-import subprocess
-import sys
-import threading
 import time
 
 import pytest
@@ -24,7 +20,7 @@ from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.core.config import config_path
 from paramlearn_ros.nodes.supervision import Backoff
-from ros_fixtures import ByStamp, ros_environment, wait_for
+from ros_fixtures import ByStamp, UpProcess, alive, ros_environment, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -60,48 +56,17 @@ _Quoting.add_representer(
     str, lambda dumper, text: dumper.represent_scalar('tag:yaml.org,2002:str', text, style="'"))
 
 
-def alive(pid):
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return not _zombie(pid)
-
-
-def _zombie(pid):
-    try:
-        with open(f'/proc/{pid}/stat') as stream:
-            return stream.read().rsplit(')', 1)[1].split()[0] == 'Z'
-    except OSError:
-        return False
-
-
-class Up:
-    """``paramlearn up`` in a child process; its output lines and the nodes' pids."""
+class Up(UpProcess):
+    """``paramlearn up`` of ``config`` with its database and logs in ``work``, its three
+    nodes started."""
 
     def __init__(self, config, work):
-        self.process = subprocess.Popen(
-            [sys.executable, '-m', 'paramlearn_ros.cli.main', 'up', '--config', str(config),
-             '--database', str(work / 'knowledge.db'), '--log-dir', str(work / 'logs')],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self.lines = []
-        self.pids = {}
-        threading.Thread(target=self._read, daemon=True).start()
+        super().__init__(['--config', str(config), '--database', str(work / 'knowledge.db'),
+                          '--log-dir', str(work / 'logs')])
         assert wait_for(lambda: len(self.pids) == 3, 30.0), self.lines
 
-    def _read(self):
-        for line in self.process.stdout:
-            self.lines.append(line)
-            for node, pid in re.findall(r'(\w+) (?:restarted )?\(pid (\d+)\)', line):
-                self.pids[node] = int(pid)
-
     def stop(self):
-        if self.process.poll() is None:
-            self.process.kill()
-            self.process.wait(10.0)
-        for pid in self.pids.values():  # never leave a node behind, whatever failed
-            if alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        super().stop(interrupt=False)
 
 
 @pytest.fixture
