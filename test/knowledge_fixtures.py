@@ -23,7 +23,8 @@ _databases = itertools.count()
 
 @pytest.fixture(scope='module')
 def cluster():
-    with ThrowawayCluster() as running:
+    """The module's cluster; not durable (ThrowawayCluster): no test crashes the machine."""
+    with ThrowawayCluster(durable=False) as running:
         yield running
 
 

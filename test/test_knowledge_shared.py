@@ -35,6 +35,8 @@ WRITERS = 3
 TASKS_PER_WRITER = 80
 START_TIMEOUT = 60.0  # [s] a worker process waits this long for the others to be ready
 JOIN_TIMEOUT = 120.0  # [s] for every worker to finish
+MISSING_DATABASE_TIMEOUT_S = 1.0  # [s] the store's connect timeout where the server, up,
+# refuses a database that does not exist (any wait fails the same way)
 
 
 def writer_tasks(seed):
@@ -318,7 +320,8 @@ def test_stores_opening_an_older_sqlite_file_at_once_migrate_it_once(tmp_path):
 
 
 # ------------------------------------------------------------ PostgreSQL's own
-def test_postgresql_migrations_are_versioned_and_a_foreign_database_is_refused(cluster):
+def test_postgresql_migrations_are_versioned_and_a_foreign_database_is_refused(
+        cluster, monkeypatch):
     url = cluster.url.rpartition('/')[0] + '/'
     with psycopg.connect(cluster.url, autocommit=True) as connection:
         for name in ('pg_versioned', 'pg_foreign', 'pg_newer'):
@@ -344,12 +347,15 @@ def test_postgresql_migrations_are_versioned_and_a_foreign_database_is_refused(c
         connection.execute('INSERT INTO schema_migrations VALUES (99, 0, 4)')
     with pytest.raises(KnowledgeError, match='schema version 99'):
         PostgresKnowledgeStore(url + 'pg_newer')
+    # the server refuses the connection at once; the pool tries again until
+    # CONNECT_TIMEOUT_S (10 s), which a server that is up does not need
+    monkeypatch.setattr(postgres, 'CONNECT_TIMEOUT_S', MISSING_DATABASE_TIMEOUT_S)
     with pytest.raises(KnowledgeError):
         PostgresKnowledgeStore(url + 'no_such_database')
 
 
 def test_a_store_whose_server_stops_answers_from_its_index_and_refuses_writes(tmp_path):
-    with ThrowawayCluster() as cluster:
+    with ThrowawayCluster(durable=False) as cluster:
         store = PostgresKnowledgeStore(cluster.url)
         store.add(make_task(GOAL_POOL[0], np.full(12, 1.0)))
         cluster.stop(remove=False)

@@ -51,12 +51,19 @@ class ThrowawayCluster:
     ``listen``: TCP addresses to listen on besides the unix socket ('' for none: no
     network at all); ``port``: its port (a free one by default); ``netns``: a network
     namespace to run the server in (``ip netns exec``); ``trust``: the CIDR whose TCP
-    clients are let in without a password (the cluster is private to its test).
+    clients are let in without a password (the cluster is private to its test);
+    ``durable``: the server fsyncs its writes (``fsync = on``, as a real server; the
+    benchmarks' figures). A cluster with ``durable=False`` keeps every committed write
+    through a kill of the server or of any client (the WAL is written at each commit,
+    only not forced to the disk), and loses them only to a crash of the machine, which
+    a test's throwaway cluster never outlives; its shutdown checkpoint does not wait on
+    the disk (seconds on a busy disk).
     """
 
-    def __init__(self, listen='', port=None, netns=None, trust='127.0.0.1/32'):
+    def __init__(self, listen='', port=None, netns=None, trust='127.0.0.1/32', durable=True):
         self.bin = server_binaries()
         self.listen, self.netns, self.trust = listen, netns, trust
+        self.durable = durable
         self.port = port or _free_port()
         self.root = self.data = self.user = None
         self._owner = None
@@ -132,7 +139,8 @@ class ThrowawayCluster:
                                   self.user, '--auth=trust', '--no-sync', '-E', 'UTF8',
                                   '--no-instructions']), 'initdb')
         settings = {'listen_addresses': f"'{self.listen}'", 'port': str(self.port),
-                    'unix_socket_directories': f"'{root}'", 'fsync': 'on',
+                    'unix_socket_directories': f"'{root}'",
+                    'fsync': 'on' if self.durable else 'off',
                     'max_connections': '100', 'shared_buffers': "'128MB'",
                     'log_min_messages': 'warning'}
         with open(self.data / 'postgresql.conf', 'a') as conf:
