@@ -445,11 +445,19 @@ def test_simulator_killed_mid_goal_fails_then_the_next_goal_converges(paced):
     system, probe = paced
     first, _ = probe.goal([1.2, 1.6])
     assert first['state'] == 'converged'
-    # The simulator now replays that trial in real time (1 s): the next trial waits.
+    # The simulator is stopped (SIGSTOP) before the next goal: it cannot answer that goal's
+    # first trial, which is surely in flight when the SIGKILL lands (on a loaded machine
+    # the real-time replay of the last trial, 1 s, could end before the trial came).
     before = set(probe.feedforwards.messages)
-    goal_id = probe.client.send_goal([1.3, 1.7], wait=False)
-    assert probe.spin_until(lambda: set(probe.feedforwards.messages) - before, 5.0)
-    system.kill('simulator')
+    simulator = system.processes['simulator']
+    simulator.send_signal(signal.SIGSTOP)
+    try:
+        goal_id = probe.client.send_goal([1.3, 1.7], wait=False)
+        assert probe.spin_until(lambda: set(probe.feedforwards.messages) - before, 5.0)
+        assert simulator.poll() is None and all(  # in flight: not answered
+            probe.simulator.get(i) is None for i in set(probe.feedforwards.messages) - before)
+    finally:
+        system.kill('simulator')  # SIGKILL: a stopped process dies too
     killed = time.monotonic()
     status = _final(probe, goal_id, GOAL_TIMEOUT)
     assert status['state'] == 'failed' and 'simulator' in status['reason']
