@@ -111,26 +111,33 @@ def test_a_killed_learner_ends_its_goal_aborted_within_10_s(system):
 
 
 def test_a_goal_of_a_replaced_learner_ends_at_once(system):
-    """Another learner process announcing itself (as a restarted one does) while a goal of
-    the learner (here in process) waits: the client ends the goal at once, ``failed`` with
-    the reason; the learner it had is told to cancel it."""
+    """Another learner process announcing itself (as a restarted one does) while an action
+    goal of the learner (here in process) is in flight and a topic goal waits behind it:
+    both clients end their goal at once, ``failed`` with the reason; the learner that has
+    them is then told to cancel them."""
     learner = LearnerNode(context=system['context'], parameter_overrides=[
         Parameter('trial_timeout', value=30.0)])
     system['executor'].add_node(learner)
     try:
-        _replaced(system)
+        _replaced(dict(system, learner_node=learner))
     finally:
         system['executor'].remove_node(learner)
         learner.destroy_node()
 
 
 def _replaced(system):
-    with LearnerClient(name='test_learner_replaced') as client:
+    with LearnerClient(name='test_learner_replaced') as client, \
+            LearnerClient(name='test_learner_replaced_topic') as topic_client:
         feedforwards = ByStamp(client.node, JointTrajectory, 'feedforward')
         client.wait_for_system(timeout=START_TIMEOUT)
-        accepted_by = client.instance
+        topic_client.wait_for_system(timeout=START_TIMEOUT)
+        accepted_by, topic = client.instance, {}
+        waiter = threading.Thread(target=lambda: topic.update(
+            topic_client.send_goal([1.5, 1.6], timeout=10.0)), daemon=True)
         with _simulator_paused(system):
             _in_flight(client, feedforwards, [1.6, 1.5])
+            waiter.start()  # a topic goal queued behind it
+            assert client.spin_until(lambda: len(system['learner_node']._open) == 2, 5.0)
             announcer = client.node.create_publisher(DiagnosticArray, 'learner/instance',
                                                      INSTANCE_QOS)
             announcer.publish(diagnostic('learner', 'ok', 'started',
@@ -139,8 +146,13 @@ def _replaced(system):
             started = time.monotonic()
             result = client.wait(5.0)
             ended = time.monotonic() - started
+            waiter.join(5.0)
+            topic_ended = time.monotonic() - started
             client.node.destroy_publisher(announcer)
-            assert client.cancel_goal(result['goal_id'])[0]  # the real learner still has it
+            for goal_id in (result['goal_id'], topic.get('goal_id')):  # the learner has them
+                assert client.cancel_goal(goal_id)[0]
         assert result['state'] == 'failed' and result['status'] == 'aborted', result
         assert f'instance {accepted_by[:8]}) was replaced' in result['reason'], result
         assert ended < 1.0, ended
+        assert topic['state'] == 'failed' and 'was replaced' in topic['reason'], topic
+        assert topic_ended < 1.0, topic_ended
