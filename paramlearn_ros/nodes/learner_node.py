@@ -57,6 +57,9 @@ STORE_GRACE_S = 0.5  # a store reply is awaited this long past the request's dea
 # this is for one whose request came late (a burst of 1000 goals queues the requests for
 # seconds). rclpy's 900 s kept every goal of a burst in each status message for 15 min.
 RESULT_KEEP_S = 120.0
+# [s] the longest a canceled action goal's result waits for rclpy to mark it canceling (a
+# step of microseconds, on another executor thread); never waited on a single thread
+CANCELING_WAIT_S = 0.05
 
 
 class Goal:
@@ -66,6 +69,7 @@ class Goal:
         self.goal_id, self.handle = goal_id, handle
         self.point = None
         self.cancel_requested = False
+        self.action_cancel = False  # canceled by the action's own cancel
         self.result = None  # LearnGoal.Result, once final
 
 
@@ -224,6 +228,8 @@ class LearnerNode(Node):
 
     def _on_action_cancel(self, handle):
         item = self._actions.get(bytes(handle.goal_id.uuid))
+        if item is not None:
+            item.action_cancel = True  # rclpy marks the handle canceling after this returns
         accepted = item is not None and self._cancel(item) is None
         return CancelResponse.ACCEPT if accepted else CancelResponse.REJECT
 
@@ -255,11 +261,21 @@ class LearnerNode(Node):
             item = self._actions.pop(bytes(handle.goal_id.uuid))
         if item.result.state == 'converged':
             handle.succeed()
-        elif item.result.state == 'canceled' and handle.is_cancel_requested:
+        elif item.result.state == 'canceled' and self._canceling(item, handle):
             handle.canceled()
         else:
             handle.abort()
         return item.result
+
+    @staticmethod
+    def _canceling(item, handle):
+        """True once rclpy marked ``handle`` canceling. A queued goal ends within its
+        action cancel's callback, before rclpy marks it: on a multi-threaded executor its
+        result may run in the microseconds between, so it waits up to CANCELING_WAIT_S."""
+        deadline = time.monotonic() + (CANCELING_WAIT_S if item.action_cancel else 0.0)
+        while not handle.is_cancel_requested and time.monotonic() < deadline:
+            time.sleep(0.0005)
+        return handle.is_cancel_requested
 
     def _remember(self, goal_id):
         """False if ``goal_id`` was seen among the last REMEMBERED_IDS goal ids."""
