@@ -12,6 +12,7 @@ import numpy as np
 
 from .planning import LinearEndpoint, plan_optimal
 from .results import TrialResult
+from .timing import NO_TIMES
 from ..sim.true_robot import TrueRobot
 from ..sim.closed_loop import closed_loop_sensitivity, path_excursion
 
@@ -47,7 +48,7 @@ class SimulatedTrials:
 # ------------------------------------------------------------------- planning
 def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured=None,
                      endpoint_tolerance=1e-6, cost_tolerance=1e-6, max_iterations=20,
-                     accept_error=0.0, linearised=None):
+                     accept_error=0.0, linearised=None, timings=NO_TIMES):
     """The optimum of ``criterion`` reaching the goal on the predicted closed loop.
 
     The prediction of q_T(theta) is the controller on ``plant`` simulated, shifted through
@@ -63,8 +64,9 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     endpoint error: the linearisation of a steep friction law holds only near the iterate,
     and full steps cycle). Without a fixed point the iterate predicted closest to the goal
     is kept if that is within ``accept_error`` [m]. ``linearised`` is the
-    closed_loop_sensitivity at ``theta`` when the caller has it. Returns (theta, model
-    iterations, '')
+    closed_loop_sensitivity at ``theta`` when the caller has it; ``timings`` (a
+    :class:`~.timing.PhaseTimes`) records its ``'sensitivity'`` and ``'polish'``. Returns
+    (theta, model iterations, '')
     or, when there is no plan, or it is predicted to miss the goal or to leave the joint
     limits, (None, its, reason).
     """
@@ -73,8 +75,11 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     base, fraction, planned = None, 1.0, None  # the iterate last planned from (error,
     # theta), the fraction of the step to ``planned`` taken from it
     for count in range(max_iterations + 1):
-        run, gain = (linearised if count == 0 and linearised is not None
-                     else closed_loop_sensitivity(problem, settings, plant, theta))
+        if count == 0 and linearised is not None:
+            run, gain = linearised
+        else:
+            with timings.phase('sensitivity'):
+                run, gain = closed_loop_sensitivity(problem, settings, plant, theta)
         if bias is None:
             bias = np.zeros_like(run.q_final) if measured is None else measured - run.q_final
         predicted = run.q_final + bias
@@ -92,7 +97,8 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
         if error < endpoint_tolerance and abs(previous_cost - cost) <= cost_tolerance * cost:
             break
         endpoint_map = LinearEndpoint(predicted - gain @ theta, gain)
-        planned, planning = plan_optimal(problem, criterion, endpoint_map, seeds)
+        planned, planning = plan_optimal(problem, criterion, endpoint_map, seeds,
+                                         timings=timings)
         iterations += planning + 1
         if planned is None:
             return None, iterations, 'the goal is not reachable on the identified model'

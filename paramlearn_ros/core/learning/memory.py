@@ -15,6 +15,7 @@ from ..files import replace_atomically
 from ..identification.regression import Identification
 from ..sim.simulation import TrialRecord
 from .closed_loop_planning import NUMERICAL_ERRORS
+from .timing import NO_TIMES
 
 
 MEMORY_FORMAT = 1  # RobotMemory.save's file format
@@ -148,28 +149,36 @@ class RobotMemory:
         self.plant, self.note = None, f'identified plant not used: {reason}'
         self._offsets = {}
 
-    def observe(self, problem, measured, adopt=True):
+    def observe(self, problem, measured, adopt=True, timings=NO_TIMES):
         """Add a trial (a TrialResult with its record) to the identification; with
         ``adopt``, identify the plant from every record and keep it only if validated on
-        the recent trials (else the predictor stays as it is until :meth:`refresh`)."""
+        the recent trials (else the predictor stays as it is until :meth:`refresh`).
+        ``timings`` (a :class:`~.timing.PhaseTimes`) records ``'identification'`` and
+        ``'validation'``."""
         if measured.record is None:
             return self.reject_plant('the trial reported no trajectory record')
         self.trials = (self.trials + [(problem, measured)])[-self.keep_trials:]
         try:
-            self.identification.add(measured.record)
+            with timings.phase('identification'):
+                self.identification.add(measured.record)
         except NUMERICAL_ERRORS as error:
             return self.reject_plant(f'identification failed ({error})')
         self.pending = True
         if adopt:
-            self.refresh()
+            self.refresh(timings)
 
-    def refresh(self):
-        """Identify and validate the plant from every trial added (if any is new)."""
+    def refresh(self, timings=NO_TIMES):
+        """Identify and validate the plant from every trial added (if any is new);
+        ``timings`` records ``'identification'`` (the estimate, cached for the validation)
+        and ``'validation'``."""
         if not self.pending:
             return
         self.pending = False
         try:
-            check = self.identification.validated_model(self.settings, self.trials)
+            with timings.phase('identification'):
+                self.identification.estimate()
+            with timings.phase('validation'):
+                check = self.identification.validated_model(self.settings, self.trials)
         except NUMERICAL_ERRORS as error:
             return self.reject_plant(f'identification failed ({error})')
         if check.plant is None:

@@ -43,7 +43,7 @@ def run_method(method, problem, criterion, execute, *, tolerance=1e-4, max_trial
                on_trial=None, theta_start=None, knowledge=(), random_starts=None,
                endpoint_noise=0.0, settings=None, memory=None, start_learned=False,
                feasible_method='gradient', feasible_tolerance=None, projection_trials=None,
-               max_deviation=None, keep_cheapest=True, guard=None):
+               max_deviation=None, keep_cheapest=True, guard=None, timings=None):
     """Learn ``problem``'s goal by ``method`` (one of METHODS); the LearningResult.
 
     ``execute`` runs one trial (``theta -> TrialResult``); ``on_trial`` is called with
@@ -65,6 +65,10 @@ def run_method(method, problem, criterion, execute, *, tolerance=1e-4, max_trial
 
     ``guard`` (``(problem, execute) -> execute``, e.g. :func:`inside_limits`) wraps the
     trials of ``plain`` and ``paper``; ``ours`` checks its own plans' paths.
+
+    ``timings`` (a :class:`~.timing.PhaseTimes`, or None: nothing recorded) receives the
+    compute of ``ours`` and ``plain`` per phase (:data:`~.timing.PHASES`); ``paper``'s is
+    not split.
     """
     if method == 'ours':
         if settings is None:
@@ -74,7 +78,7 @@ def run_method(method, problem, criterion, execute, *, tolerance=1e-4, max_trial
                                        max_trials=max_trials),
                               knowledge=knowledge, tolerance=tolerance, on_trial=on_trial,
                               start_learned=start_learned, memory=memory,
-                              endpoint_noise=endpoint_noise)
+                              endpoint_noise=endpoint_noise, timings=timings)
     if method not in METHODS:
         raise ValueError(f'method must be one of {METHODS}, not {method!r}')
     if guard is not None:
@@ -84,7 +88,7 @@ def run_method(method, problem, criterion, execute, *, tolerance=1e-4, max_trial
                            **_given(theta_start=theta_start, random_starts=random_starts,
                                     max_trials=max_trials),
                            knowledge=knowledge, tolerance=tolerance, on_trial=on_trial,
-                           endpoint_noise=endpoint_noise)
+                           endpoint_noise=endpoint_noise, timings=timings)
     return _paper(problem, criterion, execute, tolerance, max_trials, on_trial,
                   feedback_theta(problem) if theta_start is None else theta_start,
                   feasible_method, tolerance ** 2 if feasible_tolerance is None

@@ -33,6 +33,7 @@ from .plain import continue_plain, plain_step
 from .closed_loop_planning import NUMERICAL_ERRORS, plan_closed_loop
 from ..sim.closed_loop import closed_loop_sensitivity
 from .memory import RobotMemory
+from .timing import NO_TIMES
 
 
 class _AimLearning:
@@ -85,14 +86,22 @@ class _AimLearning:
         return aim - np.linalg.solve(self.B, estimate - self.goal)
 
 
-def _estimate(aims, memory, problem):
-    """:meth:`_AimLearning.estimate`, on the nominal model when the identified one fails."""
-    try:
-        return aims.estimate(memory, problem)
-    except NUMERICAL_ERRORS as error:
-        memory.reject_plant(f'its prediction failed ({error})')
-        aims.B = np.eye(len(aims.goal))
-        return aims.estimate(memory, problem)
+def _estimate(aims, memory, problem, timings=NO_TIMES):
+    """:meth:`_AimLearning.estimate`, on the nominal model when the identified one fails
+    (``timings`` records its ``'prediction'``)."""
+    with timings.phase('prediction'):
+        try:
+            return aims.estimate(memory, problem)
+        except NUMERICAL_ERRORS as error:
+            memory.reject_plant(f'its prediction failed ({error})')
+            aims.B = np.eye(len(aims.goal))
+            return aims.estimate(memory, problem)
+
+
+def _sensitivity(problem, memory, theta, timings):
+    """:func:`closed_loop_sensitivity` of the memory's plant at ``theta``, timed."""
+    with timings.phase('sensitivity'):
+        return closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
 
 
 def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds, tolerance,
@@ -115,22 +124,23 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     the local seeds give no plan."""
     error = float(np.linalg.norm(estimate - aims.goal))
     theta = aims.trials[-1][0]
-    reason, linearised = '', None
+    reason, linearised, timings = '', None, session.timings
     if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
         starts = [problem.final_joints(theta), measured.q_final]
         target = aims.next_aim(aim, estimate)
         local, planned, failures = None, None, []
         try:  # both plans start from the closed loop linearised at theta
-            linearised = closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
+            linearised = _sensitivity(problem, memory, theta, timings)
             local, iterations = _local_plan(problem, criterion, memory, theta, target,
-                                            tolerance, linearised)
+                                            tolerance, linearised, timings=timings)
             session.result.model_iterations += iterations
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the local plan failed ({failure})')
         try:
             planned, iterations, reason = _plan_for_aim(problem, criterion, memory, target,
                                                         theta, starts, tolerance,
-                                                        STALL_RATIO * error, linearised)
+                                                        STALL_RATIO * error, linearised,
+                                                        timings)
             session.result.model_iterations += iterations
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the plan failed ({failure})')
@@ -142,23 +152,24 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
             return planned, 'optimizing', ''
     if memory.plant is not None:
         try:  # a local step, not a new path
-            _, gain = linearised or closed_loop_sensitivity(problem, memory.settings,
-                                                            memory.plant, theta)
+            _, gain = linearised or _sensitivity(problem, memory, theta, timings)
             session.result.model_iterations += 1
-            H = aims.B @ problem.robot.jacobian(measured.q_final) @ gain
-            return theta - np.linalg.pinv(H) @ (estimate - aims.goal), 'learning', ''
+            with timings.phase('local_plan'):
+                H = aims.B @ problem.robot.jacobian(measured.q_final) @ gain
+                return theta - np.linalg.pinv(H) @ (estimate - aims.goal), 'learning', ''
         except NUMERICAL_ERRORS as failure:
             memory.reject_plant('; '.join(filter(None, [
                 reason, f'its sensitivity failed ({failure})'])))
         aims.B = np.eye(len(aims.goal))
-        aim, estimate, _ = aims.estimate(memory, problem)
+        with timings.phase('prediction'):
+            aim, estimate, _ = aims.estimate(memory, problem)
         error = float(np.linalg.norm(estimate - aims.goal))
     local = [problem.final_joints(theta), measured.q_final]
     near = error < ADOPT_ABOVE * tolerance
     for starts in ((local, local + list(seeds)) if near else (local + list(seeds),)):
         planned, iterations, reason = _plan_for_aim(problem, criterion, memory,
                                                     aims.next_aim(aim, estimate), theta,
-                                                    starts, tolerance)
+                                                    starts, tolerance, timings=timings)
         session.result.model_iterations += iterations
         if planned is not None:
             return planned, 'optimizing', ''
@@ -166,43 +177,48 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
 
 
 def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=None,
-                max_iterations=6):
+                max_iterations=6, timings=NO_TIMES):
     """Gauss-Newton steps from ``theta`` on the identified closed loop, of least norm in the
     metric of ``criterion``'s local quadratic model at ``theta`` (the step that changes the
     feedforward's J_c least, to second order), until it predicts the endpoint ``aim`` [m]
     to AIM_FRACTION ``tolerance`` (``linearised``: the closed_loop_sensitivity at ``theta`` if
     known): (theta, iterations), theta None when they do not get there. The path changes
     least, and with it the residual the aim has removed (a J_c re-plan takes another path,
-    whose residual the trials have not measured)."""
-    settings, plant = memory.settings, memory.plant
-    metric = np.linalg.inv(criterion.quadratic_weight(theta))  # W^-1: min dtheta' W dtheta
-    for iteration in range(1, max_iterations + 1):
-        run, gain = (linearised if iteration == 1 and linearised is not None
-                     else closed_loop_sensitivity(problem, settings, plant, theta))
-        miss = problem.robot.fk(run.q_final) - aim
-        if np.linalg.norm(miss) < AIM_FRACTION * tolerance:
-            return theta, iteration
-        H = problem.robot.jacobian(run.q_final) @ gain
-        theta = theta - metric @ H.T @ np.linalg.lstsq(H @ metric @ H.T, miss, rcond=1e-12)[0]
-    return None, max_iterations
+    whose residual the trials have not measured). ``timings`` records its
+    ``'local_plan'`` and ``'sensitivity'``."""
+    with timings.phase('local_plan'):
+        metric = np.linalg.inv(criterion.quadratic_weight(theta))  # W^-1: min dtheta' W dtheta
+        for iteration in range(1, max_iterations + 1):
+            run, gain = (linearised if iteration == 1 and linearised is not None
+                         else _sensitivity(problem, memory, theta, timings))
+            miss = problem.robot.fk(run.q_final) - aim
+            if np.linalg.norm(miss) < AIM_FRACTION * tolerance:
+                return theta, iteration
+            H = problem.robot.jacobian(run.q_final) @ gain
+            theta = theta - metric @ H.T @ np.linalg.lstsq(H @ metric @ H.T, miss,
+                                                           rcond=1e-12)[0]
+        return None, max_iterations
 
 
 def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, accept_error=0.0,
-                  linearised=None):
+                  linearised=None, timings=NO_TIMES):
     """The J_c optimum whose predicted endpoint is ``aim`` [m]: (theta, iterations, reason);
     theta None with the reason when the predictor has no plan (an aim out of its reach is
     not the goal out of reach: the reason says so). On the identified closed loop a plan
     predicted to miss the aim by less than ``accept_error`` [m] will do; ``linearised`` is
-    that loop's closed_loop_sensitivity at ``theta`` if known."""
+    that loop's closed_loop_sensitivity at ``theta`` if known. ``timings`` records its
+    ``'global_plan'`` and what that contains."""
     aimed = problem.with_goal(aim)
-    if memory.plant is None:
-        planned, iterations, reason = _plan(aimed, criterion, LinearEndpoint.nominal(problem),
-                                            seeds, PATH_SAMPLES)
-    else:
-        planned, iterations, reason = plan_closed_loop(
-            aimed, criterion, memory.settings, memory.plant, theta, seeds,
-            endpoint_tolerance=AIM_FRACTION * tolerance, accept_error=accept_error,
-            linearised=linearised)
+    with timings.phase('global_plan'):
+        if memory.plant is None:
+            planned, iterations, reason = _plan(aimed, criterion,
+                                                LinearEndpoint.nominal(problem), seeds,
+                                                PATH_SAMPLES, timings=timings)
+        else:
+            planned, iterations, reason = plan_closed_loop(
+                aimed, criterion, memory.settings, memory.plant, theta, seeds,
+                endpoint_tolerance=AIM_FRACTION * tolerance, accept_error=accept_error,
+                linearised=linearised, timings=timings)
     if 'not reachable' in reason:
         reason = (f'the aim point {np.round(aim, 6).tolist()} is out of the reach of the '
                   f'{"model" if memory.plant is None else "identified closed loop"}')
@@ -211,7 +227,7 @@ def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, acce
 
 def learn_adaptive(problem, criterion, execute, settings, theta_start=None, knowledge=(),
                    random_starts=32, tolerance=1e-4, max_trials=20, on_trial=None, seed=0,
-                   start_learned=False, memory=None, endpoint_noise=0.0):
+                   start_learned=False, memory=None, endpoint_noise=0.0, timings=None):
     """Learn the task on a robot that differs from the controller's model (module doc).
 
     Trial 1 is the J_c optimum on the best predictor (the validated identified plant of
@@ -231,7 +247,8 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     the predictor has no plan, plain endpoint learning continues from the best trial
     (:func:`~.plain.continue_plain`). Every model failure is a reason, never raised.
     ``memory`` (a :class:`RobotMemory` of this robot) carries what earlier goals taught and
-    is extended with this one.
+    is extended with this one. ``timings`` (a :class:`~.timing.PhaseTimes`) records the
+    phases of the work.
     """
     if settings.controller.nq != problem.robot.nq:
         raise ValueError('the controller model does not match the problem robot')
@@ -241,7 +258,8 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
         memory = RobotMemory(settings)
     elif memory.settings.controller.nq != problem.robot.nq:
         raise ValueError('the memory is of another robot')
-    session = _Session(problem, criterion, execute, max_trials, on_trial)
+    session = _Session(problem, criterion, execute, max_trials, on_trial, timings=timings)
+    timings = session.timings
     seeds = plan_seeds(problem, theta_start, knowledge, random_starts, seed)
     goal, notes = problem.goal, []
     learned = memory.learned_theta(goal)
@@ -251,9 +269,11 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     elif learned is not None:
         theta = learned
     else:
-        memory.refresh()
-        theta, iterations, reason = _plan(problem, criterion, LinearEndpoint.nominal(problem),
-                                          seeds, PATH_SAMPLES)  # eqn (18)
+        memory.refresh(timings)
+        with timings.phase('global_plan'):  # eqn (18)
+            theta, iterations, reason = _plan(problem, criterion,
+                                              LinearEndpoint.nominal(problem), seeds,
+                                              PATH_SAMPLES, timings=timings)
         session.result.model_iterations += iterations
         if theta is None:
             return session.finish(False, reason)
@@ -265,14 +285,14 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     try:
         measured = session.trial(theta, 'learning')
         if replayed and not rms_error(measured.endpoint - goal, endpoint_noise, 1) < tolerance:
-            memory.refresh()  # the plans' predictor, as identified before this trial
+            memory.refresh(timings)  # the plans' predictor, as identified before this trial
         while True:  # near the goal, a predictor that changes every trial would only
             # move the plan along its null space: it is kept as it is (ADOPT_ABOVE); an
             # identified plant without a plan is not taken again for this goal
             far = np.linalg.norm(measured.endpoint - goal) > ADOPT_ABOVE * tolerance
-            memory.observe(problem, measured, identify and far)
+            memory.observe(problem, measured, identify and far, timings)
             aims.add(theta, measured.endpoint)
-            aim, estimate, count = _estimate(aims, memory, problem)
+            aim, estimate, count = _estimate(aims, memory, problem, timings)
             error = estimated_error(estimate - goal, endpoint_noise, count)
             errors.append(error)
             if best is None or error < best[0]:
@@ -283,12 +303,13 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             planned = None
             reason = _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
             if not reason:
-                try:
-                    aims.secant(memory, problem, aim, estimate)
-                except NUMERICAL_ERRORS as failure:
-                    memory.reject_plant(f'its prediction failed ({failure})')
-                    aims.B = np.eye(len(goal))
-                    aim, estimate, count = aims.estimate(memory, problem)
+                with timings.phase('prediction'):
+                    try:
+                        aims.secant(memory, problem, aim, estimate)
+                    except NUMERICAL_ERRORS as failure:
+                        memory.reject_plant(f'its prediction failed ({failure})')
+                        aims.B = np.eye(len(goal))
+                        aim, estimate, count = aims.estimate(memory, problem)
                 identified = memory.plant is not None
                 try:
                     planned, phase, reason = _next_plan(problem, criterion, memory, aims, aim,
@@ -300,11 +321,12 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             if planned is None:
                 notes.append(f'plain endpoint learning from trial {errors.index(best[0]) + 1} '
                              f'after trial {len(errors)}: {reason}')
-                theta = plain_step(problem, best[1], best[2])
+                theta = plain_step(problem, best[1], best[2], timings)
                 result = continue_plain(session, theta, session.trial(theta, 'learning'),
                                         tolerance, endpoint_noise, _notes(notes, memory))
                 if result.converged:
-                    _remember_plain(memory, problem, result)
+                    with timings.phase('prediction'):
+                        _remember_plain(memory, problem, result)
                 return result
             theta = planned
             measured = session.trial(theta, phase)
@@ -323,25 +345,31 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
     the local plan on the identified closed loop (:func:`_local_plan`: the least change of a
     near-optimal plan); failing that it is taken if it is predicted nearer the aim than
     ``theta`` (the trials correct the rest)."""
-    aim = problem.goal + memory.offset(problem.goal)
+    timings = session.timings
+    with timings.phase('prediction'):
+        aim = problem.goal + memory.offset(problem.goal)
     if memory.plant is None and not np.any(aim != problem.goal):
         return theta
     nearest, accept = None, tolerance
     if memory.plant is not None:
         nearest = memory.nearest_theta(problem.goal)
         try:  # a plan predicted nearer the aim than the nominal optimum is a better trial 1
-            accept = max(tolerance, float(np.linalg.norm(memory.predict(problem, theta) - aim)))
+            with timings.phase('prediction'):
+                accept = max(tolerance, float(np.linalg.norm(memory.predict(problem, theta)
+                                                             - aim)))
         except NUMERICAL_ERRORS:
             pass
     closest, reason = None, ''
     for start in [theta] if nearest is None else [nearest, theta]:
         try:
             planned, iterations, reason = _plan_for_aim(problem, criterion, memory, aim,
-                                                        start, seeds, tolerance, np.inf)
+                                                        start, seeds, tolerance, np.inf,
+                                                        timings=timings)
             session.result.model_iterations += iterations
             if planned is None:
                 continue
-            error = float(np.linalg.norm(memory.predict(problem, planned) - aim))
+            with timings.phase('prediction'):
+                error = float(np.linalg.norm(memory.predict(problem, planned) - aim))
         except NUMERICAL_ERRORS as failure:
             reason = str(failure)
             continue
@@ -352,7 +380,7 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
     if closest is not None and memory.plant is not None:
         try:
             polished, iterations = _local_plan(problem, criterion, memory, closest[1], aim,
-                                               tolerance)
+                                               tolerance, timings=timings)
             session.result.model_iterations += iterations
         except NUMERICAL_ERRORS:
             polished = None

@@ -12,6 +12,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .results import TrialBudgetExceeded, _Session
+from .timing import NO_TIMES
 
 
 # ----------------------------------------------------------------- ours
@@ -264,8 +265,10 @@ def predicted_path_violation(problem, theta, endpoint_map=None):
     return _path_violation(problem, endpoint_map or LinearEndpoint.nominal(problem), theta)
 
 
-def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4):
-    """:func:`plan_optimal` with the reason when there is no plan: (theta, its, reason)."""
+def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4,
+          timings=NO_TIMES):
+    """:func:`plan_optimal` with the reason when there is no plan: (theta, its, reason);
+    ``timings`` (a :class:`~.timing.PhaseTimes`) records its ``'polish'``."""
     robot = problem.robot
     reduced = ReducedProblem(problem, endpoint_map,
                              criterion.quadratic_weight(np.zeros(problem.structure.dim)))
@@ -289,7 +292,8 @@ def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4):
             q_final, theta = found[0], refined.theta(found[0])
         limited = _path_violation(problem, endpoint_map, theta, path_samples) > 0
         if limited or not criterion.quadratic:
-            theta, extra = _polish(problem, criterion, endpoint_map, theta, path_samples)
+            with timings.phase('polish'):
+                theta, extra = _polish(problem, criterion, endpoint_map, theta, path_samples)
             iterations += extra
         error = (float(np.linalg.norm(robot.fk(endpoint_map(theta)) - problem.goal)),
                  _path_violation(problem, endpoint_map, theta, path_samples))
@@ -308,7 +312,8 @@ def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4):
     return best, iterations, ''
 
 
-def plan_optimal(problem, criterion, endpoint_map, seeds, path_samples=PATH_SAMPLES):
+def plan_optimal(problem, criterion, endpoint_map, seeds, path_samples=PATH_SAMPLES,
+                 timings=NO_TIMES):
     """The model optimum for ``endpoint_map``: (theta, model iterations) or (None, its).
 
     Multi-start SQP on the reduced problem from the final joints of every seed; its
@@ -318,7 +323,8 @@ def plan_optimal(problem, criterion, endpoint_map, seeds, path_samples=PATH_SAMP
     over the whole of [0, T]. Only a theta whose predicted path stays inside the limits
     (checked at its exact extrema) and meets the goal on the model is returned.
     """
-    theta, iterations, _ = _plan(problem, criterion, endpoint_map, seeds, path_samples)
+    theta, iterations, _ = _plan(problem, criterion, endpoint_map, seeds, path_samples,
+                                 timings=timings)
     return theta, iterations
 
 

@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .timing import timed
+
 
 @dataclass
 class TrialResult:
@@ -106,14 +108,18 @@ class TrialBudgetExceeded(RuntimeError):
 
 
 class _Session:
-    """Bookkeeping shared by the algorithms: executes, logs, times the model work."""
+    """Bookkeeping shared by the algorithms: executes, logs, times the model work
+    (``timings``, a :class:`~.timing.PhaseTimes` or None: where the algorithms record
+    their phases)."""
 
-    def __init__(self, problem, criterion, execute, max_trials, on_trial, result=None):
+    def __init__(self, problem, criterion, execute, max_trials, on_trial, result=None,
+                 timings=None):
         self.problem = problem
         self.criterion = criterion
         self.execute = execute
         self.max_trials = max_trials
         self.on_trial = on_trial
+        self.timings = timed(timings)
         self.result = result or LearningResult(theta=None, converged=False)
         self._model_since = time.perf_counter()
 
