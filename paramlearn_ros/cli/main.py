@@ -7,8 +7,8 @@ Sub-commands are implemented in their own modules, imported only when used:
   is quick);
   ``view`` — :mod:`.view`
 - ``bench paper``, ``bench ros``, ``bench compare``, ``bench goals``, ``bench robust``,
-  ``bench arm`` — :mod:`paramlearn_ros.bench.paper`, ``.ros``, ``.compare``, ``.goals``,
-  ``.robust``, ``.arm``
+  ``bench arm``, ``bench compute`` — :mod:`paramlearn_ros.bench.paper`, ``.ros``,
+  ``.compare``, ``.goals``, ``.robust``, ``.arm``, ``.compute``
 """
 
 import argparse
@@ -39,6 +39,7 @@ BENCHES = {  # name: (module of run and add_arguments, help)
     'robust': ('..bench.robust', 'A robot unlike its model: ours, plain, paper per case.'),
     'arm': ('..bench.arm', 'Ours against plain on jtc_arm (a joint_trajectory_controller).'),
     'fleet': ('..bench.fleet', 'Robots sharing a PostgreSQL store: carry-over, outage.'),
+    'compute': ('..bench.compute', "The learner's own compute per goal and trial, by phase."),
 }
 
 
