@@ -9,8 +9,9 @@ context. Recording changes nothing the methods compute. Pure Python: no ROS here
 
 The phases (:data:`PHASES`):
 
-- ``'knowledge_query'``, ``'store'`` — the knowledge store's estimate for the goal and the
-  learned task kept (entered by the caller of the method: the learner, a bench);
+- ``'knowledge_query'``, ``'cold_start'``, ``'store'`` — the knowledge store's estimate for
+  the goal, the first theta without one (the feedback controller's curve fit, §3.2.2) and
+  the learned task kept (entered by the caller of the method: the learner, a bench);
 - ``'global_plan'`` — the J_c optimum on a predictor (the reduced problem's multi-start SQP,
   :func:`~.planning._plan`; on the identified closed loop its iterations,
   :func:`~.closed_loop_planning.plan_closed_loop`), less its polish and sensitivities;
@@ -27,8 +28,8 @@ The phases (:data:`PHASES`):
 
 import time
 
-PHASES = ('knowledge_query', 'global_plan', 'polish', 'local_plan', 'identification',
-          'validation', 'sensitivity', 'prediction', 'store')
+PHASES = ('knowledge_query', 'cold_start', 'global_plan', 'polish', 'local_plan',
+          'identification', 'validation', 'sensitivity', 'prediction', 'store')
 
 
 class PhaseTimes:

@@ -1,0 +1,361 @@
+"""``paramlearn bench compute``: the learner's own compute per goal and per trial, by phase.
+
+Each goal is learned as the learner node learns it (:func:`learn_goal`): the knowledge
+store's estimate for the goal (a :class:`~.knowledge.store.KnowledgeStore` in memory), the
+method through :func:`~.learning.methods.run_method` with the learner's parameters of the
+robot's params file (cold start, random starts, trial cap, the path guard), and, when it
+converged, the learned task checked and kept by the store. Trials run offline on the
+scenario's true robot (:class:`~.closed_loop_planning.SimulatedTrials`, recording every
+10 ms as the simulator node); no ROS. A :class:`~.learning.timing.PhaseTimes` records the
+compute per phase (:data:`~.learning.timing.PHASES`; ``other``: the rest of the compute:
+seeds, convergence checks, bookkeeping).
+
+- robots: planar4 with the five Table 2 goals, Panda with three goals around its start tip
+  (``robust.SPATIAL_OFFSETS``; skipped when its description is not installed);
+- scenarios: ``mild``, ``severe`` and ``mujoco`` of ``config/scenarios.yaml``;
+- methods: ``ours`` and ``plain``;
+- modes: ``cold`` (each goal on a fresh learner: an empty store, a new RobotMemory) and
+  ``warm`` (the goals in turn on one learner: the store holds the goals learned before,
+  ``ours`` keeps one RobotMemory).
+
+Per goal: wall time [s] from the query to the store, the trials' own time in this process
+(the simulated robot: not the learner's), the learner's compute (wall less the trials),
+its split by phase, and the robot's time (trials x T). Per trial: the compute the robot
+waits for before each trial and after the last (the first includes the query and the first
+plan, the last the final identification and the store), each split by phase. The summary
+gives medians and 90th percentiles (linear interpolation) per robot x scenario x method x
+mode, of the goals and of the trial waits.
+
+``--quick``: planar4, ``mild``, the first two goals, warm only (for tests).
+"""
+
+import sys
+import time
+
+import numpy as np
+
+from ..core.config import node_parameters
+from ..core.knowledge.idw import EXACT_HIT
+from ..core.knowledge.store import KnowledgeStore
+from ..core.knowledge.tasks import LearnedTask, TaskChecks, check_task
+from ..core.learning.closed_loop_planning import SimulatedTrials
+from ..core.learning.cold_start import feedback_theta
+from ..core.learning.memory import RobotMemory
+from ..core.learning.methods import inside_limits, run_method
+from ..core.learning.results import LearningResult
+from ..core.learning.timing import PHASES, PhaseTimes
+from ..core.sim.true_robot import SCENARIO_KEYS, TrueRobot, load_scenarios
+from ..nodes.learner_config import LEARNER_PARAMETERS
+from .compare import write_report
+from .progress import progress
+from .robust import RECORD_EVERY, case_tolerance, load_robot, robot_goals
+
+ROBOTS = ('planar4.yaml', 'panda.yaml')
+SCENARIOS = ('mild', 'severe', 'mujoco')
+METHODS = ('ours', 'plain')
+MODES = ('cold', 'warm')
+QUICK = {'robots': ROBOTS[:1], 'scenarios': SCENARIOS[:1], 'modes': ('warm',), 'goals': 2}
+OTHER = 'other'  # the compute outside every named phase
+PERCENTILE = 90  # the summary's upper figure: the 90th percentile
+
+
+def add_arguments(parser):
+    parser.add_argument('--json', metavar='FILE', help='write the report as JSON here')
+    parser.add_argument('--quick', action='store_true',
+                        help='planar4, mild, two goals, warm only (for tests)')
+    parser.add_argument('--robots', nargs='+', metavar='PARAMS', choices=ROBOTS,
+                        help=f'params files (default: {" ".join(ROBOTS)})')
+    parser.add_argument('--scenarios', nargs='+', metavar='NAME',
+                        help=f'scenarios of config/scenarios.yaml (default: '
+                             f'{" ".join(SCENARIOS)})')
+    parser.add_argument('--methods', nargs='+', choices=METHODS,
+                        help=f'methods (default: {" ".join(METHODS)})')
+    parser.add_argument('--modes', nargs='+', choices=MODES,
+                        help=f'cold, warm or both (default: {" ".join(MODES)})')
+    parser.add_argument('--goals', type=int, metavar='N',
+                        help='the first N goals of each robot (default: all)')
+
+
+class Learner:
+    """What the learner node keeps across goals (the knowledge store it queries, with the
+    store's own settings; ``ours``' RobotMemory) and its parameters, for ``method``. With a
+    true-robot ``scenario`` the store's ``goal_radius`` is 0 unless set, as ``paramlearn
+    up`` starts it (a theta learned on a robot unlike its model lands elsewhere on it)."""
+
+    def __init__(self, config, setup, settings, method, noise, tolerance, scenario):
+        learner = {name: default for name, (default, _) in LEARNER_PARAMETERS.items()}
+        learner.update(node_parameters(config, 'learner'))
+        store = node_parameters(config, 'knowledge_store')
+        if set(scenario) & set(SCENARIO_KEYS):
+            store.setdefault('goal_radius', 0.0)
+        self.setup, self.settings, self.method = setup, settings, method
+        self.noise, self.tolerance = noise, tolerance
+        self.parameters = learner
+        self.store = KnowledgeStore(':memory:')
+        self.weighting = str(store.get('weighting', 'idw'))
+        self.neighbours = int(store.get('neighbours', 8))
+        self.checks = TaskChecks(**{name: float(store[name]) for name in
+                                    ('goal_radius', 'cost_tolerance', 'max_theta')
+                                    if name in store})
+        self.memory = RobotMemory(settings)
+
+    def close(self):
+        self.store.close()
+
+
+def _query(learner, goal):
+    """The store's estimate as the learner takes it: {'theta', 'neighbours', 'learned'},
+    or None without knowledge."""
+    s = learner.setup
+    found = learner.store.query(s.knowledge_key, s.structure, s.q0, s.qd0, goal,
+                                learner.weighting, learner.neighbours)
+    if found is None:
+        return None
+    distances = np.asarray(found.distances, float)
+    return {'theta': np.asarray(found.theta, float), 'neighbours': list(found.thetas),
+            'learned': len(distances) > 0 and float(distances.min()) <= EXACT_HIT}
+
+
+def _store(learner, goal, result):
+    """The learned task checked and kept as the knowledge store node does; '' or why not."""
+    s = learner.setup
+    try:
+        task = LearnedTask(s.knowledge_key, s.structure, s.q0, s.qd0, np.asarray(goal, float),
+                           np.asarray(result.theta, float), float(result.cost),
+                           int(result.trials), float(result.compute_s))
+        check_task(task, s.robot, s.weights, learner.checks)
+        learner.store.add(task)
+    except ValueError as error:
+        return f'not stored: {error}'
+    return ''
+
+
+class _TimedTrials:
+    """The trial executor, noting when each trial starts and ends (perf_counter [s]) and the
+    phase times at its start."""
+
+    def __init__(self, execute, timings):
+        self.execute, self.timings = execute, timings
+        self.spans, self.phases = [], []
+
+    def __call__(self, theta):
+        self.phases.append(self.timings.snapshot())
+        started = time.perf_counter()
+        try:
+            return self.execute(theta)
+        finally:
+            self.spans.append((started, time.perf_counter()))
+
+
+def learn_goal(learner, goal, true_robot):
+    """One goal as the learner node learns it (module doc): a dict of its compute."""
+    s, p = learner.setup, learner.parameters
+    problem = s.problem(goal)
+    criterion = s.criterion(problem)
+    timings = PhaseTimes()
+    trials = _TimedTrials(SimulatedTrials(problem, learner.settings, true_robot, RECORD_EVERY),
+                          timings)
+    started = time.perf_counter()
+    with timings.phase('knowledge_query'):
+        estimate = _query(learner, goal)
+    warm = estimate is not None
+    cold = None
+    if learner.method != 'plain' and not warm:
+        with timings.phase('cold_start'):
+            cold = (feedback_theta(problem) if p['cold_start'] == 'feedback'
+                    else np.asarray(p['initial_theta'], float))
+    try:
+        result = run_method(
+            learner.method, problem, criterion, trials, tolerance=learner.tolerance,
+            max_trials=int(p['max_trials']), theta_start=estimate['theta'] if warm else cold,
+            knowledge=estimate['neighbours'] if warm else (),
+            random_starts=int(p['warm_random_starts'] if warm else p['random_starts']),
+            endpoint_noise=learner.noise, settings=learner.settings, memory=learner.memory,
+            start_learned=warm and estimate['learned'], guard=inside_limits, timings=timings)
+    except Exception as error:  # the learner fails the goal and carries on; so does this
+        result = LearningResult(None, False, reason=f'crash: {error!r}')
+    stored = None
+    if result.converged:
+        with timings.phase('store'):
+            stored = _store(learner, goal, result)
+    ended = time.perf_counter()
+    return _goal_row(goal, result, timings, trials, started, ended, warm, stored,
+                     float(s.structure.T))
+
+
+def _goal_row(goal, result, timings, trials, started, ended, knowledge, stored, T):
+    """The row of a goal: totals, phases, and the compute before each trial and after."""
+    trial_s = sum(end - start for start, end in trials.spans)
+    compute = ended - started - trial_s
+    phases = _with_other(timings.snapshot(), compute)
+    edges = [started] + [t for span in trials.spans for t in span] + [ended]
+    marks = trials.phases + [timings.snapshot()]
+    waits, before = [], {}
+    for k, mark in enumerate(marks):
+        wall = edges[2 * k + 1] - edges[2 * k]
+        split = {name: mark.get(name, 0.0) - before.get(name, 0.0) for name in mark}
+        waits.append({'before_trial': k + 1 if k < len(trials.spans) else None,
+                      'compute_s': wall, 'phases': _with_other(split, wall)})
+        before = mark
+    return {'goal': [float(g) for g in goal], 'knowledge': knowledge,
+            'converged': bool(result.converged), 'reason': result.reason,
+            'stored': stored, 'trials': result.trials, 'model_iterations':
+            result.model_iterations, 'wall_s': ended - started, 'trial_s': trial_s,
+            'compute_s': compute, 'method_compute_s': result.compute_s, 'T': T,
+            'robot_s': result.trials * T, 'phases': phases, 'calls': dict(timings.calls),
+            'waits': waits}
+
+
+def _with_other(phases, wall):
+    """Every phase's seconds (0 when not entered) and OTHER: ``wall`` less their sum."""
+    split = {name: float(phases.get(name, 0.0)) for name in PHASES}
+    split[OTHER] = wall - sum(split.values())
+    return split
+
+
+def run_sequence(config, setup, settings, scenario_name, scenario, method, mode, goals):
+    """The goals of one robot, scenario, method and mode (module doc): their rows."""
+    true_robot = TrueRobot.from_scenario(setup.robot, scenario)
+    noise = float(true_robot.scenario['endpoint_noise'])
+    tolerance = case_tolerance(true_robot.scenario)
+    rows, learner = [], None
+    for goal in goals:
+        if learner is None or mode == 'cold':
+            if learner is not None:
+                learner.close()
+            learner = Learner(config, setup, settings, method, noise, tolerance, scenario)
+        rows.append(learn_goal(learner, goal, true_robot))
+        _print_row(setup.robot_name, scenario_name, method, mode, rows[-1])
+    learner.close()
+    return rows
+
+
+def _print_row(robot, scenario, method, mode, row):
+    top = sorted(row['phases'].items(), key=lambda item: -item[1])[:3]
+    print(f"  {robot} {scenario} {method} {mode} {np.round(row['goal'], 3).tolist()}: "
+          f"{row['trials']} trials {'ok' if row['converged'] else 'FAIL'}, compute "
+          f"{row['compute_s']:.2f} s (" + ', '.join(f'{n} {v:.2f}' for n, v in top) + ')',
+          flush=True)
+
+
+def _stats(values):
+    """{'median', 'p90', 'n'} of ``values`` (None for an empty list)."""
+    values = [float(v) for v in values if v is not None]
+    if not values:
+        return {'median': None, 'p90': None, 'n': 0}
+    return {'median': float(np.median(values)),
+            'p90': float(np.percentile(values, PERCENTILE)), 'n': len(values)}
+
+
+def summarize(groups):
+    """Per group (robot, scenario, method, mode): medians and p90 of the goals' compute,
+    wall time, trials and compute per trial of T, and of every phase; the same of the trial
+    waits."""
+    summary = []
+    for group in groups:
+        rows = group['rows']
+        waits = [wait for row in rows for wait in row['waits']]
+        names = list(PHASES) + [OTHER]
+        summary.append({
+            **{key: group[key] for key in ('robot', 'scenario', 'method', 'mode')},
+            'goals': len(rows), 'converged': sum(row['converged'] for row in rows),
+            'per_goal': {
+                'compute_s': _stats([row['compute_s'] for row in rows]),
+                'wall_s': _stats([row['wall_s'] for row in rows]),
+                'trials': _stats([row['trials'] for row in rows]),
+                'compute_per_trial_of_T': _stats([row['compute_s'] / row['robot_s']
+                                                  for row in rows if row['robot_s']]),
+                'phases': {name: _stats([row['phases'][name] for row in rows])
+                           for name in names}},
+            'per_trial': {
+                'compute_s': _stats([wait['compute_s'] for wait in waits]),
+                'phases': {name: _stats([wait['phases'][name] for wait in waits])
+                           for name in names}}})
+    return summary
+
+
+def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goals=None):
+    """The report: per robot x scenario x method x mode the goals' rows; its summary."""
+    known = load_scenarios()
+    unknown = [name for name in scenarios if name not in known]
+    if unknown:
+        raise ValueError(f'unknown scenarios {unknown}; config/scenarios.yaml has '
+                         f'{sorted(known)}')
+    if goals is not None and goals < 1:
+        raise ValueError(f'--goals must be at least 1, got {goals}')
+    report = {'phases': list(PHASES) + [OTHER], 'scenarios': list(scenarios),
+              'methods': list(methods), 'modes': list(modes), 'record_every_steps':
+              RECORD_EVERY, 'percentile': PERCENTILE, 'groups': [], 'skipped': []}
+    started = time.perf_counter()
+    for config in robots:
+        loaded = load_robot(config)
+        if loaded is None:
+            report['skipped'].append(f'{config}: robot description not installed')
+            continue
+        setup, settings = loaded
+        targets = robot_goals(setup)[:goals]
+        for name in progress(scenarios, f'bench compute: {config}'):
+            for method in methods:
+                for mode in modes:
+                    rows = run_sequence(config, setup, settings, name, known[name], method,
+                                        mode, targets)
+                    report['groups'].append({'robot': setup.robot_name, 'scenario': name,
+                                             'method': method, 'mode': mode, 'rows': rows})
+    report['summary'] = summarize(report['groups'])
+    report['wall_s'] = time.perf_counter() - started
+    return report
+
+
+def _cell(stats, scale=1.0, digits=2):
+    if stats['median'] is None:
+        return '-'
+    return f"{scale * stats['median']:.{digits}f} ({scale * stats['p90']:.{digits}f})"
+
+
+SHOWN = PHASES + (OTHER,)
+SHORT = {'knowledge_query': 'query', 'cold_start': 'cold', 'global_plan': 'global',
+         'local_plan': 'local',
+         'identification': 'ident', 'validation': 'valid', 'sensitivity': 'sens',
+         'prediction': 'pred'}
+
+
+def format_summary(report):
+    """The printed tables: per goal, then per trial wait; median (p90) [s], phases [ms]."""
+    lines = []
+    titles = (('per_goal', 'per goal'),
+              ('per_trial', 'per trial (the wait before each trial and after the last)'))
+    for part, title in titles:
+        lines.append(f'{title}: compute median (p{PERCENTILE}) [s]; phases median (p'
+                     f'{PERCENTILE}) [ms]')
+        head = (f"{'robot':<8} {'scenario':<7} {'method':<6} {'mode':<5} "
+                f"{'compute [s]':>13}" + (f" {'trials':>9} {'of T':>11}" if part == 'per_goal'
+                                          else '')
+                + ''.join(f' {SHORT.get(name, name):>11}' for name in SHOWN))
+        lines.append(head)
+        for entry in report['summary']:
+            figures = entry[part]
+            line = (f"{entry['robot']:<8} {entry['scenario']:<7} {entry['method']:<6} "
+                    f"{entry['mode']:<5} {_cell(figures['compute_s']):>13}")
+            if part == 'per_goal':
+                line += (f" {_cell(figures['trials'], digits=0):>9}"
+                         f" {_cell(figures['compute_per_trial_of_T']):>11}")
+            line += ''.join(f" {_cell(figures['phases'][name], 1e3, 0):>11}" for name in SHOWN)
+            lines.append(line)
+        lines.append('')
+    lines += [f'skipped: {s}' for s in report['skipped']]
+    lines.append(f"wall {report['wall_s']:.0f} s")
+    return '\n'.join(lines)
+
+
+def run(args):
+    quick = QUICK if args.quick else {}
+    report = bench(args.robots or quick.get('robots', ROBOTS),
+                   args.scenarios or quick.get('scenarios', SCENARIOS),
+                   args.methods or METHODS, args.modes or quick.get('modes', MODES),
+                   args.goals or quick.get('goals'))
+    print(format_summary(report))
+    if args.json:
+        write_report(report, args.json)
+    else:
+        print('(no --json: the report is not kept)', file=sys.stderr)
+    return 0

@@ -1,0 +1,94 @@
+"""bench compute: the learner's compute per goal and per trial wait, split by phase; the phase
+timer it reads (exclusive time, nothing recorded by default)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from paramlearn_ros.bench.compute import OTHER, format_summary
+from paramlearn_ros.cli.main import main
+from paramlearn_ros.core.learning.timing import NO_TIMES, PHASES, PhaseTimes
+
+pytestmark = pytest.mark.bench
+
+
+class _Clock:
+    """A clock that advances only when told [s]."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_phases_are_exclusive_and_nothing_is_recorded_by_default():
+    clock = _Clock()
+    times = PhaseTimes(clock)
+    with times.phase('global_plan'):
+        clock.now += 1.0
+        with times.phase('sensitivity'):
+            clock.now += 2.0
+        clock.now += 0.5
+        with pytest.raises(ZeroDivisionError):  # an exception leaves the phase and passes
+            with times.phase('polish'):
+                clock.now += 0.25
+                1 / 0
+    clock.now += 10.0  # outside every phase
+    assert times.seconds == {'global_plan': 1.5, 'sensitivity': 2.0, 'polish': 0.25}
+    assert times.calls == {'global_plan': 1, 'sensitivity': 1, 'polish': 1}
+    assert times.total() == 3.75 and not times._open
+    with NO_TIMES.phase('global_plan') as untimed:
+        assert not hasattr(untimed, 'times')
+
+
+def test_quick_bench_splits_each_goals_compute_by_phase(tmp_path, capsys):
+    path = tmp_path / 'compute.json'
+    assert main(['bench', 'compute', '--quick', '--json', str(path)]) == 0
+    report = json.loads(path.read_text())
+    assert report['phases'] == list(PHASES) + [OTHER]
+    assert [(g['robot'], g['scenario'], g['method'], g['mode']) for g in report['groups']] == [
+        ('planar4', 'mild', 'ours', 'warm'), ('planar4', 'mild', 'plain', 'warm')]
+    for group in report['groups']:
+        rows = group['rows']
+        assert len(rows) == 2
+        assert [row['knowledge'] for row in rows] == [False, True]  # the first goal is stored
+        for row in rows:
+            assert row['converged'] and row['stored'] == ''
+            named = sum(row['phases'][name] for name in PHASES)
+            assert 0 < named <= row['compute_s'] + 1e-9 and row['phases'][OTHER] >= -1e-9
+            assert 0 < row['compute_s'] < row['wall_s'] and row['trial_s'] > 0
+            assert row['compute_s'] + row['trial_s'] == pytest.approx(row['wall_s'], abs=1e-9)
+            assert row['robot_s'] == row['trials'] * row['T'] and row['T'] == 1.0
+            assert row['method_compute_s'] <= row['compute_s']
+            assert len(row['waits']) == row['trials'] + 1  # before each trial, after the last
+            assert [w['before_trial'] for w in row['waits']] == list(
+                range(1, row['trials'] + 1)) + [None]
+            assert sum(w['compute_s'] for w in row['waits']) == pytest.approx(
+                row['compute_s'], abs=1e-9)
+            for name in report['phases']:
+                assert sum(w['phases'][name] for w in row['waits']) == pytest.approx(
+                    row['phases'][name], abs=1e-9)
+                assert all(w['phases'][name] >= -1e-9 for w in row['waits'])
+            assert row['phases']['knowledge_query'] > 0 and row['phases']['store'] > 0
+            assert row['phases']['global_plan'] > 0
+        ours = group['method'] == 'ours'
+        for name in ('identification', 'validation', 'sensitivity'):  # plain identifies nothing
+            assert (rows[0]['phases'][name] > 0) == ours
+    assert len(report['summary']) == len(report['groups'])
+    for entry, group in zip(report['summary'], report['groups']):
+        goal = entry['per_goal']
+        assert entry['goals'] == entry['converged'] == 2
+        compute = [row['compute_s'] for row in group['rows']]
+        assert goal['compute_s']['median'] == pytest.approx(np.median(compute))
+        assert goal['compute_s']['median'] <= goal['compute_s']['p90'] <= max(compute)
+        waits = sum(row['trials'] + 1 for row in group['rows'])
+        assert entry['per_trial']['compute_s']['n'] == waits
+        for part in ('per_goal', 'per_trial'):
+            for name in report['phases']:
+                stats = entry[part]['phases'][name]
+                assert stats['median'] <= stats['p90'] + 1e-12
+    table = format_summary(report)
+    assert capsys.readouterr().out.count('planar4  mild') == 4  # two tables of two groups
+    assert 'per trial' in table and 'ident' in table
