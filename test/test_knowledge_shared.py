@@ -17,6 +17,7 @@ import psycopg
 import pytest
 
 import knowledge_fixtures  # first: it puts test_knowledge on the path
+import knowledge_writers
 from test_knowledge import (GOALS, MONOMIAL3, NEW_GOAL, Q0, QD0, THETAS, NaiveStore,
                             assert_like_the_reference, make_task, naive_idw, random_class,
                             version1_file)
@@ -76,34 +77,16 @@ def goal_rows(database):
         connection.close()
 
 
-def _write(database, seed, ready, go, errors):
-    """A worker process: open the store (all at once), then add its tasks one by one and
-    in batches, querying in between."""
-    try:
-        ready.wait(START_TIMEOUT)
-        go.wait(START_TIMEOUT)
-        store = open_store(database)
-        tasks = writer_tasks(seed)
-        for start in range(0, len(tasks), 10):
-            chunk = tasks[start:start + 10]
-            if start % 20:
-                store.add_many(chunk)
-            else:
-                for task in chunk:
-                    store.add(task)
-            store.query('planar4', MONOMIAL3, Q0, QD0, chunk[0].goal)
-        store.close()
-    except BaseException as error:  # reported to the test, which fails
-        errors.put(f'writer {seed}: {type(error).__name__}: {error}')
-
-
 def run_writers(database, count=WRITERS, delay=0.0):
     """Run ``count`` writer processes that open ``database`` at the same moment; returns
-    their error messages (empty when all succeeded)."""
+    their error messages (empty when all succeeded). Each adds its ``writer_tasks``
+    (knowledge_writers.write)."""
     context = multiprocessing.get_context('spawn')
     ready, go, errors = context.Barrier(count + 1), context.Event(), context.Queue()
-    workers = [context.Process(target=_write, args=(database, seed, ready, go, errors))
-               for seed in range(count)]
+    query = ('planar4', MONOMIAL3, Q0, QD0)
+    workers = [context.Process(target=knowledge_writers.write, args=(
+        f'writer {seed}', database, writer_tasks(seed), query, ready, go, errors,
+        START_TIMEOUT)) for seed in range(count)]
     for worker in workers:
         worker.start()
     ready.wait(START_TIMEOUT)
