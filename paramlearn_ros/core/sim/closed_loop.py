@@ -115,36 +115,50 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
     controller = settings.controller
     effort = np.where(plant.effort_limit > 0, plant.effort_limit, np.inf)
     n = plant.nq
+    # what does not depend on the tangent, for every step at once (the same operations on
+    # the same values as step by step: the result is the same to the bit)
+    steps = len(t) - 1
+    step = np.diff(t)
+    u_all = (feedforward[:steps] + settings.kp * (q_ref[:steps] - q[:steps])
+             + settings.kd * (qd_ref[:steps] - qd[:steps]))
+    damping = np.zeros((steps, n, n))  # diag of the controller's friction slope
+    damping[:, np.arange(n), np.arange(n)] = _friction_slope(controller, qd[:steps])
+    held = np.abs(tau[:steps]) >= effort  # torques at the effort limit do not vary
+    holding = held.any(axis=1)
+    y_all = (qd[1:steps + 1] + lead * qdd[:steps]) / plant.coulomb_velocity
+    stiffness_all = (plant.coulomb_friction / plant.coulomb_velocity
+                     * plant.coulomb_slope(y_all))
+    viscous_all = plant.viscous_friction * qd[:steps]
+    coulomb_all = plant.coulomb_friction * plant.coulomb_shape(y_all)
+    resisting_all = plant.viscous_friction + stiffness_all
+    decay = np.exp(-step / lag) if lag > 0 else None
+    identity = np.eye(n)
     dq, dqd = np.zeros((n, len(theta))), np.zeros((n, len(theta)))
     applied, d_applied = controller.inverse_dynamics(q[0], qd[0], np.zeros(n)), 0.0
-    for k in range(len(t) - 1):
-        h = t[k + 1] - t[k]
-        u = feedforward[k] + settings.kp * (q_ref[k] - q[k]) + settings.kd * (qd_ref[k] - qd[k])
+    for k in range(steps):
+        h = step[k]
         du = (d_feedforward[k] + settings.kp * (d_q_ref[k] - dq)
               + settings.kd * (d_qd_ref[k] - dqd))
         tau_q, tau_v, mass = pin.computeRNEADerivatives(controller.model, controller.data,
-                                                        q[k], qd[k], u)
-        dtau = (tau_q @ dq + (tau_v + np.diag(_friction_slope(controller, qd[k]))) @ dqd
-                + mass @ du)
-        dtau[np.abs(tau[k]) >= effort] = 0.0  # held at the effort limit
+                                                        q[k], qd[k], u_all[k])
+        dtau = tau_q @ dq + (tau_v + damping[k]) @ dqd + mass @ du
+        if holding[k]:
+            dtau[held[k]] = 0.0  # held at the effort limit
         torque = tau[k]
         if lag > 0:  # the actuator's first-order lag
-            a = np.exp(-h / lag)
+            a = decay[k]
             applied = a * applied + (1.0 - a) * tau[k]
             d_applied = a * d_applied + (1.0 - a) * dtau
             torque, dtau = applied, d_applied
         # the plant's Coulomb friction acts at the step's end velocity and its lead l
         # (backward Euler, as simulation.simulate): M a + n + b qd + c s((qd_end + l a) / v)
         # = tau, differentiated
-        y = (qd[k + 1] + lead * qdd[k]) / plant.coulomb_velocity
-        stiffness = plant.coulomb_friction / plant.coulomb_velocity * plant.coulomb_slope(y)
+        stiffness = stiffness_all[k]
         qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(
-            plant.model, plant.data, q[k], qd[k],
-            torque - plant.viscous_friction * qd[k]
-            - plant.coulomb_friction * plant.coulomb_shape(y))
+            plant.model, plant.data, q[k], qd[k], torque - viscous_all[k] - coulomb_all[k])
         dqdd = np.linalg.solve(
-            np.eye(n) + (h + lead) * inverse_mass * stiffness,
-            qdd_q @ dq + (qdd_v - inverse_mass * (plant.viscous_friction + stiffness)) @ dqd
+            identity + (h + lead) * inverse_mass * stiffness,
+            qdd_q @ dq + (qdd_v - inverse_mass * resisting_all[k]) @ dqd
             + inverse_mass @ dtau)
         dq = dq + h * dqd + 0.5 * h * h * dqdd
         dqd = dqd + h * dqdd
