@@ -4,6 +4,8 @@ simulated trial), and :func:`closed_loop_sensitivity`, the exact d q_T / d theta
 run by a tangent-linear pass along the step map of
 :func:`~paramlearn_ros.core.sim.simulation.simulate`. Pure numpy and Pinocchio: no ROS here."""
 
+import collections
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,6 +70,40 @@ def _reference_samples(problem, settings, theta, t):
     return q_ref, qd_ref, np.diff(qd_ref, axis=0) / np.diff(t)[:, None]
 
 
+def _reference_tangent(problem, settings, t):
+    """d (q_ref, qd_ref, feedforward) / d theta at the step times ``t``, each (len(t) or
+    len(t) - 1, n, d): the reference is affine in theta, and these differences of the unit
+    thetas' samples from theta = 0's depend only on the structure, the start state, the
+    knot period and ``t``. The last TANGENTS_KEPT of them are kept (read-only): every
+    sensitivity of one goal, and of one robot's goals, has the same."""
+    key = (problem.structure, np.asarray(problem.q0, float).tobytes(),
+           np.asarray(problem.qd0, float).tobytes(), float(settings.period),
+           np.asarray(t, float).tobytes())
+    with _TANGENTS_LOCK:
+        if key in _TANGENTS:
+            _TANGENTS.move_to_end(key)
+            return _TANGENTS[key]
+    theta = np.zeros(problem.structure.dim)
+    zero = _reference_samples(problem, settings, theta, t)
+    units = [_reference_samples(problem, settings, e, t) for e in np.eye(len(theta))]
+    tangent = tuple(np.stack([unit[i] - zero[i] for unit in units], axis=-1)
+                    for i in range(3))
+    for array in tangent:
+        array.setflags(write=False)
+    with _TANGENTS_LOCK:
+        _TANGENTS[key] = tangent
+        while len(_TANGENTS) > TANGENTS_KEPT:
+            _TANGENTS.popitem(last=False)
+    return tangent
+
+
+# Reference tangents kept by _reference_tangent: one robot's task class needs one (Panda:
+# 3 arrays of 1501 x 7 x 21 floats, 1.8 MB); a few more for callers that alternate.
+TANGENTS_KEPT = 4
+_TANGENTS = collections.OrderedDict()
+_TANGENTS_LOCK = threading.Lock()
+
+
 def _friction_slope(robot, qd):
     """d friction / d qd [N m s/rad] per joint: viscous b + Coulomb c/v s'(qd/v), v the
     robot's ``coulomb_velocity``, s its ``coulomb_shape``."""
@@ -108,10 +144,7 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
     t, q, qd, tau = run.record.t, run.record.q, run.record.qd, run.record.tau
     qdd, lead = run.record.qdd, plant.coulomb_lead
     q_ref, qd_ref, feedforward = _reference_samples(problem, settings, theta, t)
-    zero = _reference_samples(problem, settings, np.zeros_like(theta), t)
-    units = [_reference_samples(problem, settings, e, t) for e in np.eye(len(theta))]
-    d_q_ref, d_qd_ref, d_feedforward = (
-        np.stack([unit[i] - zero[i] for unit in units], axis=-1) for i in range(3))
+    d_q_ref, d_qd_ref, d_feedforward = _reference_tangent(problem, settings, t)
     controller = settings.controller
     effort = np.where(plant.effort_limit > 0, plant.effort_limit, np.inf)
     n = plant.nq
