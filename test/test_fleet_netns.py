@@ -104,7 +104,7 @@ def test_two_robots_in_their_own_namespaces_share_knowledge_through_postgresql(t
         pytest.fail('network namespaces need root (ip netns add)')
     with ros_environment(OFFSET), Namespaces(2) as spaces, ThrowawayCluster(
             listen=f'{SUBNET}.1.1,{SUBNET}.2.1', netns=spaces.db,
-            trust=f'{SUBNET}.0.0/16') as cluster:
+            trust=f'{SUBNET}.0.0/16', durable=False) as cluster:
         systems = []
         try:
             for k, netns in enumerate(spaces.robots, start=1):
