@@ -31,8 +31,11 @@ mode, of the goals and of the trial waits.
 
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.figure import Figure
 
 from ..core.config import node_parameters
 from ..core.knowledge.idw import EXACT_HIT
@@ -61,6 +64,7 @@ PERCENTILE = 90  # the summary's upper figure: the 90th percentile
 
 def add_arguments(parser):
     parser.add_argument('--json', metavar='FILE', help='write the report as JSON here')
+    parser.add_argument('--plots', metavar='DIR', help='write compute_phases.png here')
     parser.add_argument('--quick', action='store_true',
                         help='planar4, mild, two goals, warm only (for tests)')
     parser.add_argument('--robots', nargs='+', metavar='PARAMS', choices=ROBOTS,
@@ -347,6 +351,48 @@ def format_summary(report):
     return '\n'.join(lines)
 
 
+def plot_phases(report, path):
+    """Per robot x scenario x method x mode: the mean compute of a goal by phase (stacked
+    bars), its median (solid tick) and the median robot time of a goal (trials x T, dotted
+    tick) [s]; one panel per robot."""
+    robots = list(dict.fromkeys(entry['robot'] for entry in report['summary']))
+    names = list(PHASES) + [OTHER]
+    palette = colormaps['tab20']  # the dark shades first, then the light ones
+    colours = {name: palette((2 * i) % 20 + (2 * i) // 20) for i, name in enumerate(names)}
+    figure = Figure(figsize=(9, 0.45 * len(report['summary']) + 1.6 * len(robots) + 0.6))
+    axes = np.atleast_1d(figure.subplots(len(robots), 1, squeeze=False)[:, 0])
+    groups = {(g['robot'], g['scenario'], g['method'], g['mode']): g['rows']
+              for g in report['groups']}
+    for axis, robot in zip(axes, robots):
+        entries = [e for e in report['summary'] if e['robot'] == robot]
+        labels = []
+        for y, entry in enumerate(entries):
+            rows = groups[(robot, entry['scenario'], entry['method'], entry['mode'])]
+            left = 0.0
+            for name in names:
+                mean = float(np.mean([max(row['phases'][name], 0.0) for row in rows]))
+                axis.barh(y, mean, left=left, color=colours[name],
+                          label=name if y == 0 else None)
+                left += mean
+            for key, style in (('compute_s', '-'), ('robot_s', ':')):
+                value = float(np.median([row[key] for row in rows]))
+                axis.plot([value, value], [y - 0.45, y + 0.45], style, color='k', lw=2)
+            labels.append(f"{entry['scenario']} {entry['method']} {entry['mode']}")
+        axis.set_yticks(range(len(entries)), labels, fontsize=8)
+        axis.invert_yaxis()
+        axis.set_xlabel('per goal [s]: compute by phase (mean); median compute (solid); '
+                        'median robot time, trials x T (dotted)', fontsize=8)
+        axis.set_title(robot, fontsize=9)
+        axis.grid(True, axis='x', alpha=0.3)
+    handles, legend = axes[0].get_legend_handles_labels()
+    figure.legend(handles, legend, loc='upper center', ncol=6, fontsize=7)
+    figure.tight_layout(rect=(0, 0, 1, 0.9))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110)
+    return path
+
+
 def run(args):
     quick = QUICK if args.quick else {}
     report = bench(args.robots or quick.get('robots', ROBOTS),
@@ -356,6 +402,7 @@ def run(args):
     print(format_summary(report))
     if args.json:
         write_report(report, args.json)
-    else:
-        print('(no --json: the report is not kept)', file=sys.stderr)
+    if args.plots:
+        print(f"wrote {plot_phases(report, Path(args.plots) / 'compute_phases.png')}",
+              file=sys.stderr)
     return 0

@@ -45,7 +45,9 @@ def test_phases_are_exclusive_and_nothing_is_recorded_by_default():
 
 def test_quick_bench_splits_each_goals_compute_by_phase(tmp_path, capsys):
     path = tmp_path / 'compute.json'
-    assert main(['bench', 'compute', '--quick', '--json', str(path)]) == 0
+    assert main(['bench', 'compute', '--quick', '--json', str(path), '--plots',
+                 str(tmp_path)]) == 0
+    assert (tmp_path / 'compute_phases.png').stat().st_size > 0
     report = json.loads(path.read_text())
     assert report['phases'] == list(PHASES) + [OTHER]
     assert [(g['robot'], g['scenario'], g['method'], g['mode']) for g in report['groups']] == [
