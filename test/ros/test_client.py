@@ -61,7 +61,9 @@ def test_fast_dds_loads_the_discovery_profile_without_errors(tmp_path):
                                     PROFILE_VARIABLES[0]: str(path)}))
         assert result.returncode == 0, result.stderr
         logs.append(result.stdout + result.stderr)
-    assert 'Error' not in logs[0], logs[0]
+    # the XML parser's errors, not others (a shared-memory port still locked by another
+    # process on the machine logs RTPS_TRANSPORT_SHM errors and changes nothing here)
+    assert 'XMLPARSER' not in logs[0] and 'XML' not in logs[0], logs[0]
     assert 'XMLPARSER' in logs[1]  # what the check of the profile would see
 
 
