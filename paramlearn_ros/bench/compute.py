@@ -18,9 +18,11 @@ seeds, convergence checks, bookkeeping).
   ``warm`` (the goals in turn on one learner: the store holds the goals learned before,
   ``ours`` keeps one RobotMemory).
 
-Per goal: wall time [s] from the query to the store, the trials' own time in this process
-(the simulated robot: not the learner's), the learner's compute (wall less the trials),
-its split by phase, and the robot's time (trials x T). Per trial: the compute the robot
+Per goal, on the report's clock (``--clock``: wall time, or this process's CPU time, what
+the learner would take alone on a machine others share): the time [s] from the query to the
+store, the trials' own time in this process (the simulated robot: not the learner's), the
+learner's compute (the rest), its split by phase, and the robot's time (trials x T); the
+goal's wall and CPU time both, trials included. Per trial: the compute the robot
 waits for before each trial and after the last (the first includes the query and the first
 plan, the last the final identification and the store), each split by phase. The summary
 gives medians and 90th percentiles (linear interpolation) per robot x scenario x method x
@@ -59,6 +61,7 @@ METHODS = ('ours', 'plain')
 MODES = ('cold', 'warm')
 QUICK = {'robots': ROBOTS[:1], 'scenarios': SCENARIOS[:1], 'modes': ('warm',), 'goals': 2}
 OTHER = 'other'  # the compute outside every named phase
+CLOCKS = {'wall': time.perf_counter, 'cpu': time.process_time}  # [s]
 PERCENTILE = 90  # the summary's upper figure: the 90th percentile
 
 
@@ -78,6 +81,10 @@ def add_arguments(parser):
                         help=f'cold, warm or both (default: {" ".join(MODES)})')
     parser.add_argument('--goals', type=int, metavar='N',
                         help='the first N goals of each robot (default: all)')
+    parser.add_argument('--clock', choices=sorted(CLOCKS), default='wall',
+                        help="what the compute is timed on: 'wall' (perf_counter) or 'cpu' "
+                             "(this process's CPU time: what the learner would take alone on "
+                             "a machine others share)")
 
 
 class Learner:
@@ -135,31 +142,33 @@ def _store(learner, goal, result):
 
 
 class _TimedTrials:
-    """The trial executor, noting when each trial starts and ends (perf_counter [s]) and the
+    """The trial executor, noting when each trial starts and ends (on ``clock`` [s]) and the
     phase times at its start."""
 
-    def __init__(self, execute, timings):
-        self.execute, self.timings = execute, timings
+    def __init__(self, execute, timings, clock):
+        self.execute, self.timings, self.clock = execute, timings, clock
         self.spans, self.phases = [], []
 
     def __call__(self, theta):
         self.phases.append(self.timings.snapshot())
-        started = time.perf_counter()
+        started = self.clock()
         try:
             return self.execute(theta)
         finally:
-            self.spans.append((started, time.perf_counter()))
+            self.spans.append((started, self.clock()))
 
 
-def learn_goal(learner, goal, true_robot):
-    """One goal as the learner node learns it (module doc): a dict of its compute."""
+def learn_goal(learner, goal, true_robot, clock='wall'):
+    """One goal as the learner node learns it (module doc): a dict of its compute, timed on
+    ``clock`` (CLOCKS)."""
     s, p = learner.setup, learner.parameters
     problem = s.problem(goal)
     criterion = s.criterion(problem)
-    timings = PhaseTimes()
+    timings = PhaseTimes(CLOCKS[clock])
     trials = _TimedTrials(SimulatedTrials(problem, learner.settings, true_robot, RECORD_EVERY),
-                          timings)
-    started = time.perf_counter()
+                          timings, CLOCKS[clock])
+    both = (time.perf_counter(), time.process_time())
+    started = timings.clock()
     with timings.phase('knowledge_query'):
         estimate = _query(learner, goal)
     warm = estimate is not None
@@ -182,9 +191,11 @@ def learn_goal(learner, goal, true_robot):
     if result.converged:
         with timings.phase('store'):
             stored = _store(learner, goal, result)
-    ended = time.perf_counter()
-    return _goal_row(goal, result, timings, trials, started, ended, warm, stored,
-                     float(s.structure.T))
+    ended = timings.clock()
+    row = _goal_row(goal, result, timings, trials, started, ended, warm, stored,
+                    float(s.structure.T))
+    row['wall_s'], row['cpu_s'] = time.perf_counter() - both[0], time.process_time() - both[1]
+    return row
 
 
 def _goal_row(goal, result, timings, trials, started, ended, knowledge, stored, T):
@@ -196,28 +207,29 @@ def _goal_row(goal, result, timings, trials, started, ended, knowledge, stored, 
     marks = trials.phases + [timings.snapshot()]
     waits, before = [], {}
     for k, mark in enumerate(marks):
-        wall = edges[2 * k + 1] - edges[2 * k]
+        wait = edges[2 * k + 1] - edges[2 * k]
         split = {name: mark.get(name, 0.0) - before.get(name, 0.0) for name in mark}
         waits.append({'before_trial': k + 1 if k < len(trials.spans) else None,
-                      'compute_s': wall, 'phases': _with_other(split, wall)})
+                      'compute_s': wait, 'phases': _with_other(split, wait)})
         before = mark
     return {'goal': [float(g) for g in goal], 'knowledge': knowledge,
             'converged': bool(result.converged), 'reason': result.reason,
             'stored': stored, 'trials': result.trials, 'model_iterations':
-            result.model_iterations, 'wall_s': ended - started, 'trial_s': trial_s,
+            result.model_iterations, 'total_s': ended - started, 'trial_s': trial_s,
             'compute_s': compute, 'method_compute_s': result.compute_s, 'T': T,
             'robot_s': result.trials * T, 'phases': phases, 'calls': dict(timings.calls),
             'waits': waits}
 
 
-def _with_other(phases, wall):
-    """Every phase's seconds (0 when not entered) and OTHER: ``wall`` less their sum."""
+def _with_other(phases, total):
+    """Every phase's seconds (0 when not entered) and OTHER: ``total`` less their sum."""
     split = {name: float(phases.get(name, 0.0)) for name in PHASES}
-    split[OTHER] = wall - sum(split.values())
+    split[OTHER] = total - sum(split.values())
     return split
 
 
-def run_sequence(config, setup, settings, scenario_name, scenario, method, mode, goals):
+def run_sequence(config, setup, settings, scenario_name, scenario, method, mode, goals,
+                 clock='wall'):
     """The goals of one robot, scenario, method and mode (module doc): their rows."""
     true_robot = TrueRobot.from_scenario(setup.robot, scenario)
     noise = float(true_robot.scenario['endpoint_noise'])
@@ -228,7 +240,7 @@ def run_sequence(config, setup, settings, scenario_name, scenario, method, mode,
             if learner is not None:
                 learner.close()
             learner = Learner(config, setup, settings, method, noise, tolerance, scenario)
-        rows.append(learn_goal(learner, goal, true_robot))
+        rows.append(learn_goal(learner, goal, true_robot, clock))
         _print_row(setup.robot_name, scenario_name, method, mode, rows[-1])
     learner.close()
     return rows
@@ -265,7 +277,9 @@ def summarize(groups):
             'goals': len(rows), 'converged': sum(row['converged'] for row in rows),
             'per_goal': {
                 'compute_s': _stats([row['compute_s'] for row in rows]),
+                'total_s': _stats([row['total_s'] for row in rows]),
                 'wall_s': _stats([row['wall_s'] for row in rows]),
+                'cpu_s': _stats([row['cpu_s'] for row in rows]),
                 'trials': _stats([row['trials'] for row in rows]),
                 'compute_per_trial_of_T': _stats([row['compute_s'] / row['robot_s']
                                                   for row in rows if row['robot_s']]),
@@ -278,8 +292,11 @@ def summarize(groups):
     return summary
 
 
-def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goals=None):
+def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goals=None,
+          clock='wall'):
     """The report: per robot x scenario x method x mode the goals' rows; its summary."""
+    if clock not in CLOCKS:
+        raise ValueError(f'clock must be one of {sorted(CLOCKS)}, not {clock!r}')
     known = load_scenarios()
     unknown = [name for name in scenarios if name not in known]
     if unknown:
@@ -287,7 +304,7 @@ def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goal
                          f'{sorted(known)}')
     if goals is not None and goals < 1:
         raise ValueError(f'--goals must be at least 1, got {goals}')
-    report = {'phases': list(PHASES) + [OTHER], 'scenarios': list(scenarios),
+    report = {'clock': clock, 'phases': list(PHASES) + [OTHER], 'scenarios': list(scenarios),
               'methods': list(methods), 'modes': list(modes), 'record_every_steps':
               RECORD_EVERY, 'percentile': PERCENTILE, 'groups': [], 'skipped': []}
     started = time.perf_counter()
@@ -302,7 +319,7 @@ def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goal
             for method in methods:
                 for mode in modes:
                     rows = run_sequence(config, setup, settings, name, known[name], method,
-                                        mode, targets)
+                                        mode, targets, clock)
                     report['groups'].append({'robot': setup.robot_name, 'scenario': name,
                                              'method': method, 'mode': mode, 'rows': rows})
     report['summary'] = summarize(report['groups'])
@@ -325,7 +342,7 @@ SHORT = {'knowledge_query': 'query', 'cold_start': 'cold', 'global_plan': 'globa
 
 def format_summary(report):
     """The printed tables: per goal, then per trial wait; median (p90) [s], phases [ms]."""
-    lines = []
+    lines = [f"clock: {report['clock']}"]
     titles = (('per_goal', 'per goal'),
               ('per_trial', 'per trial (the wait before each trial and after the last)'))
     for part, title in titles:
@@ -398,7 +415,7 @@ def run(args):
     report = bench(args.robots or quick.get('robots', ROBOTS),
                    args.scenarios or quick.get('scenarios', SCENARIOS),
                    args.methods or METHODS, args.modes or quick.get('modes', MODES),
-                   args.goals or quick.get('goals'))
+                   args.goals or quick.get('goals'), args.clock)
     print(format_summary(report))
     if args.json:
         write_report(report, args.json)

@@ -49,7 +49,7 @@ def test_quick_bench_splits_each_goals_compute_by_phase(tmp_path, capsys):
                  str(tmp_path)]) == 0
     assert (tmp_path / 'compute_phases.png').stat().st_size > 0
     report = json.loads(path.read_text())
-    assert report['phases'] == list(PHASES) + [OTHER]
+    assert report['phases'] == list(PHASES) + [OTHER] and report['clock'] == 'wall'
     assert [(g['robot'], g['scenario'], g['method'], g['mode']) for g in report['groups']] == [
         ('planar4', 'mild', 'ours', 'warm'), ('planar4', 'mild', 'plain', 'warm')]
     for group in report['groups']:
@@ -60,8 +60,9 @@ def test_quick_bench_splits_each_goals_compute_by_phase(tmp_path, capsys):
             assert row['converged'] and row['stored'] == ''
             named = sum(row['phases'][name] for name in PHASES)
             assert 0 < named <= row['compute_s'] + 1e-9 and row['phases'][OTHER] >= -1e-9
-            assert 0 < row['compute_s'] < row['wall_s'] and row['trial_s'] > 0
-            assert row['compute_s'] + row['trial_s'] == pytest.approx(row['wall_s'], abs=1e-9)
+            assert 0 < row['compute_s'] < row['total_s'] <= row['wall_s'] and row['trial_s'] > 0
+            assert row['compute_s'] + row['trial_s'] == pytest.approx(row['total_s'],
+                                                                      abs=1e-9)
             assert row['robot_s'] == row['trials'] * row['T'] and row['T'] == 1.0
             assert row['method_compute_s'] <= row['compute_s']
             assert len(row['waits']) == row['trials'] + 1  # before each trial, after the last
