@@ -1,16 +1,20 @@
 """closed_loop_sensitivity computes what does not depend on the tangent for every step at
 once: its gain is the same to the bit as the step-by-step tangent pass below (the pass as it
-was written before), on every plant law it differentiates."""
+was written before), on every plant law it differentiates. plan_closed_loop linearises only
+the iterates it plans from."""
 
 import numpy as np
 import pinocchio as pin
 import pytest
 
 from core_fixtures import paper_setup
+from paramlearn_ros.core.learning import closed_loop_planning
 from paramlearn_ros.core.learning.cold_start import feedback_theta
+from paramlearn_ros.core.learning.closed_loop_planning import plan_closed_loop
+from paramlearn_ros.core.learning.timing import PhaseTimes
 from paramlearn_ros.core.sim.closed_loop import (ControllerSettings, _friction_slope,
                                                  _lagged_plant, _reference_samples,
-                                                 closed_loop_sensitivity)
+                                                 closed_loop_run, closed_loop_sensitivity)
 from paramlearn_ros.core.sim.true_robot import TrueRobot
 
 
@@ -89,3 +93,46 @@ def test_the_gain_is_the_step_by_step_one_to_the_bit(coulomb, velocity, lead, sa
     assert np.all(np.isfinite(gain)) and (held > 0) == (scale > 1.0)
     assert np.array_equal(gain, reference_gain)
     assert np.array_equal(run.q_final, reference.q_final)
+
+
+def test_a_run_given_is_linearised_as_one_simulated_there():
+    setup = paper_setup()
+    problem = setup.problem((1.5, 1.2))
+    settings = ControllerSettings(setup.robot)
+    plant = TrueRobot(setup.robot.perturbed(coulomb_friction=0.5), {'torque_lag': 0.01})
+    theta = feedback_theta(problem)
+    run = closed_loop_run(problem, settings, plant, theta)
+    again, gain = closed_loop_sensitivity(problem, settings, plant, theta, run)
+    assert again is run
+    _, reference = closed_loop_sensitivity(problem, settings, plant, theta)
+    assert np.array_equal(gain, reference)
+    with pytest.raises(ValueError, match='at most a torque lag'):
+        closed_loop_run(problem, settings, TrueRobot(setup.robot, {'torque_delay': 0.01}),
+                        theta)
+
+
+def test_the_plan_linearises_only_the_iterates_it_plans_from(monkeypatch):
+    """Coulomb friction: full steps of the closed-loop plan overshoot and are back-tracked
+    (its test in test_adaptation); each iterate is simulated, and linearised only when a
+    plan is made from it: as many tangent passes as plans."""
+    setup = paper_setup()
+    problem = setup.problem((1.5, 1.2))
+    criterion = setup.criterion(problem)
+    settings = ControllerSettings(setup.robot)
+    plant = setup.robot.perturbed(coulomb_friction=0.5)
+    planned = []
+    plan = closed_loop_planning.plan_optimal
+
+    def counted(*args, **kwargs):
+        planned.append(1)
+        return plan(*args, **kwargs)
+
+    monkeypatch.setattr(closed_loop_planning, 'plan_optimal', counted)
+    timings = PhaseTimes()
+    start = feedback_theta(problem)
+    theta, _, reason = plan_closed_loop(problem, criterion, settings, plant, start,
+                                        [problem.final_joints(start)], accept_error=1e-4,
+                                        timings=timings)
+    assert theta is not None, reason
+    simulated = timings.calls['sensitivity'] + timings.calls['prediction']
+    assert timings.calls['sensitivity'] == len(planned) < simulated

@@ -14,7 +14,7 @@ from .planning import LinearEndpoint, plan_optimal
 from .results import TrialResult
 from .timing import NO_TIMES
 from ..sim.true_robot import TrueRobot
-from ..sim.closed_loop import closed_loop_sensitivity, path_excursion
+from ..sim.closed_loop import closed_loop_run, closed_loop_sensitivity, path_excursion
 
 
 class SimulatedTrials:
@@ -58,8 +58,10 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     the last solution after; its fixed point is a KKT point of the nonlinear problem. Stops
     when the prediction at the current theta meets the goal to ``endpoint_tolerance`` [m]
     and the last step changed the cost by less than ``cost_tolerance`` relative, or after
-    ``max_iterations`` linearisations. A plan predicted farther from the goal than the
-    iterate it was planned from (beyond ``endpoint_tolerance``) is back-tracked: halved
+    ``max_iterations`` linearisations; an iterate that is not planned from (the last, one
+    back-tracked from) is only simulated, not linearised (:func:`closed_loop_run`). A plan
+    predicted farther from the goal than the iterate it was planned from (beyond
+    ``endpoint_tolerance``) is back-tracked: halved
     towards that iterate, down to MIN_STEP_FRACTION of it (Newton's line search on the
     endpoint error: the linearisation of a steep friction law holds only near the iterate,
     and full steps cycle). Without a fixed point the iterate predicted closest to the goal
@@ -77,9 +79,12 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     for count in range(max_iterations + 1):
         if count == 0 and linearised is not None:
             run, gain = linearised
-        else:
+        elif count == 0:
             with timings.phase('sensitivity'):
                 run, gain = closed_loop_sensitivity(problem, settings, plant, theta)
+        else:  # linearised below if planned from
+            with timings.phase('prediction'):
+                run, gain = closed_loop_run(problem, settings, plant, theta), None
         if bias is None:
             bias = np.zeros_like(run.q_final) if measured is None else measured - run.q_final
         predicted = run.q_final + bias
@@ -96,6 +101,9 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
             continue
         if error < endpoint_tolerance and abs(previous_cost - cost) <= cost_tolerance * cost:
             break
+        if gain is None:
+            with timings.phase('sensitivity'):
+                _, gain = closed_loop_sensitivity(problem, settings, plant, theta, run)
         endpoint_map = LinearEndpoint(predicted - gain @ theta, gain)
         planned, planning = plan_optimal(problem, criterion, endpoint_map, seeds,
                                          timings=timings)

@@ -123,8 +123,18 @@ def _lagged_plant(plant):
     return plant.plant, float(plant.scenario['torque_lag'])
 
 
-def closed_loop_sensitivity(problem, settings, plant, theta):
-    """The simulated closed loop (a SimulationResult) and its exact d q_T / d theta (n x d).
+def closed_loop_run(problem, settings, plant, theta):
+    """The simulated closed loop (a SimulationResult) that :func:`closed_loop_sensitivity`
+    linearises, without the tangent pass (ValueError, as it, for a plant it does not model);
+    pass it to that function as ``run`` for the gain of this theta."""
+    theta = problem.structure.check_theta(theta)
+    _lagged_plant(plant)
+    return settings.run(problem, plant, theta)
+
+
+def closed_loop_sensitivity(problem, settings, plant, theta, run=None):
+    """The simulated closed loop (a SimulationResult) and its exact d q_T / d theta (n x d);
+    ``run``: that loop already simulated (:func:`closed_loop_run` of the same arguments).
 
     A tangent-linear pass along the simulated run: the step map of simulation.simulate
     (torque held over a step, ``q += h qd + h^2/2 qdd``, ``qd += h qdd``) differentiated with
@@ -139,7 +149,8 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
     """
     theta = problem.structure.check_theta(theta)
     model, lag = _lagged_plant(plant)
-    run = settings.run(problem, plant, theta)
+    if run is None:
+        run = settings.run(problem, plant, theta)
     plant = model
     t, q, qd, tau = run.record.t, run.record.q, run.record.qd, run.record.tau
     qdd, lead = run.record.qdd, plant.coulomb_lead
