@@ -128,9 +128,12 @@ def _endpoints(client, node):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('node, reason', [('simulator', 'simulator did not answer'),
-                                          ('learner', 'learner exited')])
-def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, node, reason):
+@pytest.mark.parametrize('node, reasons', [
+    ('simulator', ('simulator did not answer',)),
+    # the supervisor's status for the dead learner's goal, or the client's own verdict when
+    # the learner's liveliness lease ends first (a loaded machine restarts it later)
+    ('learner', ('learner exited', 'has not been alive'))])
+def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, node, reasons):
     with LearnerClient(name='test_supervision') as client:
         feedforwards = ByStamp(client.node, JointTrajectory, 'feedforward')
         client.wait_for_system(timeout=30.0)
@@ -141,7 +144,8 @@ def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, no
         os.kill(old, signal.SIGKILL)
         killed = time.monotonic()
         status = _final(client, goal_id, TRIAL_TIMEOUT + 2.0)
-        assert status['state'] == 'failed' and reason in status['reason'], status
+        assert status['state'] == 'failed', status
+        assert any(reason in status['reason'] for reason in reasons), status
         assert time.monotonic() - killed < TRIAL_TIMEOUT + 2.0
         assert wait_for(lambda: up.pids[node] != old, 5.0), up.lines
         assert any(f'{node} exited' in line for line in up.lines)
