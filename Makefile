@@ -98,8 +98,11 @@ demo: $(VENV)/.installed $(ROLLOUT)
 lint: $(VENV)/.installed
 	$(BIN)/flake8 paramlearn_ros test setup.py
 
+# The suite on TEST_WORKERS processes (pytest-xdist), each test file whole on one of them (its
+# module fixtures set up once); test/ros_fixtures.py gives each worker ROS domains of its own.
+TEST_WORKERS ?= 2
 test: $(VENV)/.installed $(ROLLOUT) lint
-	$(BIN)/python -m pytest -q test
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile test
 
 # While working: the pure core's tests (test/core) without those marked ros, slow or bench
 # (setup.cfg), about 30 s of CPU.

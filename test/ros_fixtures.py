@@ -28,18 +28,31 @@ MODULE_DOMAINS = 7  # ROS test modules: offsets 0 .. 6
 SLOTS = 33  # test runs side by side: slot 0 .. 32, from PARAMLEARN_TEST_SLOT or the pid
 
 
+def _slot():
+    """This test process's slot: PARAMLEARN_TEST_SLOT, else the process id (or, under
+    pytest-xdist, the run's id) modulo SLOTS; pytest-xdist's workers of one run take the
+    slots after it, one each, so that they never share a domain."""
+    given = os.environ.get('PARAMLEARN_TEST_SLOT')
+    if given is not None and not 0 <= int(given) < SLOTS:
+        raise ValueError(f'PARAMLEARN_TEST_SLOT must be in [0, {SLOTS})')
+    worker = os.environ.get('PYTEST_XDIST_WORKER', '')  # 'gw0', 'gw1', ...
+    if not worker.startswith('gw'):
+        return int(given) if given is not None else os.getpid() % SLOTS
+    run = os.environ.get('PYTEST_XDIST_TESTRUNUID', '0')
+    base = int(given) if given is not None else int(run, 16) % SLOTS
+    return (base + int(worker[2:])) % SLOTS
+
+
 def domain_id(offset):
     """ROS_DOMAIN_ID of this test process for module ``offset`` (1 .. 231).
 
     Runs that must not meet (several clones tested at once) set ``PARAMLEARN_TEST_SLOT``
-    to distinct values in 0 .. 32; otherwise the slot is the process id modulo 37.
+    to distinct values in 0 .. 32 (a run with pytest-xdist's N workers takes N slots from
+    it); otherwise the slot comes from the process id (:func:`_slot`).
     """
     if not 0 <= offset < MODULE_DOMAINS:
         raise ValueError(f'offset must be in [0, {MODULE_DOMAINS})')
-    slot = int(os.environ.get('PARAMLEARN_TEST_SLOT', os.getpid() % SLOTS))
-    if not 0 <= slot < SLOTS:
-        raise ValueError(f'PARAMLEARN_TEST_SLOT must be in [0, {SLOTS})')
-    return 1 + slot * MODULE_DOMAINS + offset
+    return 1 + _slot() * MODULE_DOMAINS + offset
 
 
 @contextlib.contextmanager
