@@ -104,10 +104,10 @@ TEST_WORKERS ?= 2
 test: $(VENV)/.installed $(ROLLOUT) lint
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile test
 
-# While working: the pure core's tests (test/core) without those marked ros, slow or bench
-# (setup.cfg), about 30 s of CPU.
+# While working: the pure tests (test/core, and the JTC rules of test/jtc) without those
+# marked ros, slow or bench (setup.cfg), about 30 s of CPU.
 test-fast: $(VENV)/.installed $(ROLLOUT)
-	$(BIN)/python -m pytest -q test/core -m "not ros and not slow and not bench"
+	$(BIN)/python -m pytest -q test/core test/jtc -m "not ros and not slow and not bench"
 
 bench: $(VENV)/.installed $(ROLLOUT)
 	$(BIN)/paramlearn bench paper --json out/bench/paper.json --plots out/bench

@@ -35,7 +35,7 @@ from type_description_interfaces.srv import GetTypeDescription
 
 from ros_fixtures import domain_id, ros_environment, wait_for
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 REFERENCE = json.loads((REPO / 'test' / 'data' / 'control_msgs_jazzy_hashes.json').read_text())
 # The hashes a real Jazzy joint_trajectory_controller (control_msgs 5.8.0) shows for its
 # follow_joint_trajectory action and its controller_state (issue 17): an independent check
