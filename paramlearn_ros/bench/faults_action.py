@@ -38,6 +38,7 @@ import numpy as np
 from ..cli.client import LearnerClient
 from ..core.config import config_path
 from ..nodes.dds_profile import use_discovery_profile
+from .standalone import finish, judged
 
 BURST_GOALS = 1000  # target: every one of these answered and given its result
 BURST_CLIENTS = 4
@@ -414,17 +415,8 @@ def main(argv=None):
     use_discovery_profile()
     with tempfile.TemporaryDirectory(prefix='paramlearn-faults-action-') as work:
         report = run(config, work, Path(work) / 'logs', goals)
-        report['targets'] = {name: {'measured': m, 'target': t, 'met': bool(ok)}
-                             for name, (m, t, ok) in targets(report).items()}
-    if len(argv) > 1:
-        Path(argv[1]).write_text(json.dumps(report, indent=2, default=str))
-    print_summary(report)
-    for name, check in report['targets'].items():
-        measured = check['measured']
-        shown = f'{measured:.3g}' if isinstance(measured, float) else str(measured)
-        print(f'  {name}: {shown} (target {check["target"]}) '
-              f'{"met" if check["met"] else "MISSED"}')
-    return 0 if all(c['met'] for c in report['targets'].values()) else 1
+        report = judged(report, targets)
+    return finish(report, argv[1] if len(argv) > 1 else None, print_summary)
 
 
 if __name__ == '__main__':

@@ -45,6 +45,7 @@ from ..cli.client import LearnerClient
 from ..cli.commands import System
 from ..core.config import build_setup, config_path, node_parameters
 from ..nodes.dds_profile import use_discovery_profile
+from .standalone import finish, judged
 from ..nodes.supervision import CONFIGURATION_EXIT, PARENT_VARIABLE, set_death_signal
 from ..nodes.trial_auth import KEY_VARIABLE
 
@@ -440,22 +441,12 @@ def extend(faults, targets_of, print_summary_of):
 def main(argv=None):
     """Run these stages alone: ``python -m paramlearn_ros.bench.faults_storage [config]
     [report.json]``."""
-    import json
     argv = sys.argv[1:] if argv is None else argv
     config = argv[0] if argv else 'planar4.yaml'
     with tempfile.TemporaryDirectory(prefix='paramlearn-faults-storage-') as work:
         report = run(config, work, Path(work) / 'logs')
-        report['targets'] = {name: {'measured': m, 'target': t, 'met': bool(ok)}
-                             for name, (m, t, ok) in targets(report).items()}
-    if len(argv) > 1:
-        Path(argv[1]).write_text(json.dumps(report, indent=2, default=str))
-    print_summary(report)
-    for name, check in report['targets'].items():
-        measured = check['measured']
-        shown = f'{measured:.3g}' if isinstance(measured, float) else str(measured)
-        print(f'  {name}: {shown} (target {check["target"]}) '
-              f'{"met" if check["met"] else "MISSED"}')
-    return 0 if all(c['met'] for c in report['targets'].values()) else 1
+        report = judged(report, targets)
+    return finish(report, argv[1] if len(argv) > 1 else None, print_summary)
 
 
 if __name__ == '__main__':
