@@ -77,6 +77,26 @@ def private_context(offset):
             rclpy.try_shutdown(context=context)
 
 
+@contextlib.contextmanager
+def spinning(context, nodes, threads=4):
+    """``nodes`` (a dict of nodes on ``context``) on a MultiThreadedExecutor of ``threads``
+    spun in a thread; the executor. After the block: the executor shut down, the nodes
+    destroyed."""
+    from rclpy.executors import MultiThreadedExecutor
+    executor = MultiThreadedExecutor(num_threads=threads, context=context)
+    for node in nodes.values():
+        executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        yield executor
+    finally:
+        executor.shutdown()
+        spinner.join(timeout=5.0)
+        for node in nodes.values():
+            node.destroy_node()
+
+
 def flat(values, prefix=''):
     """A params-file section's nested dicts as the dotted names rcl gives them."""
     out = {}

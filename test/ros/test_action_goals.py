@@ -6,14 +6,10 @@ as long as a test needs it to."""
 
 import contextlib
 import sys
-import threading
 import time
 
 import pytest
-import rclpy
 from paramlearn_interfaces.action import LearnGoal
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from trajectory_msgs.msg import JointTrajectory
 
@@ -24,7 +20,7 @@ from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.nodes.ros_messages import FINAL_STATES, point_message
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
-from ros_fixtures import ByStamp, domain_id, ros_environment, wait_for
+from ros_fixtures import ByStamp, private_context, spinning, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -39,10 +35,7 @@ def system(tmp_path_factory):
     """Store, simulator and learner (the paper's method from THETA0, trial_timeout 30 s, a
     queue of 2) on one context, and its executor."""
     database = tmp_path_factory.mktemp('action_goals') / 'knowledge.db'
-    with ros_environment(OFFSET):
-        context = Context()
-        rclpy.init(context=context, domain_id=domain_id(OFFSET))
-        executor = MultiThreadedExecutor(num_threads=4, context=context)
+    with private_context(OFFSET) as context:
         nodes = {'store': KnowledgeStoreNode(context=context, parameter_overrides=[
                      Parameter('database', value=str(database))]),
                  'simulator': SimulatorNode(context=context),
@@ -51,18 +44,8 @@ def system(tmp_path_factory):
                      Parameter('method', value='paper'),  # 19 trials from THETA0 to HEAD
                      Parameter('cold_start', value='initial_theta'),
                      Parameter('initial_theta', value=[float(v) for v in THETA0])])}
-        for node in nodes.values():
-            executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
-        try:
+        with spinning(context, nodes) as executor:
             yield {'executor': executor, **nodes}
-        finally:
-            executor.shutdown()
-            spinner.join(timeout=5.0)
-            for node in nodes.values():
-                node.destroy_node()
-            rclpy.try_shutdown(context=context)
 
 
 @pytest.fixture

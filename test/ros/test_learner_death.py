@@ -12,10 +12,7 @@ import threading
 import time
 
 import pytest
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from trajectory_msgs.msg import JointTrajectory
 
@@ -26,7 +23,7 @@ from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.nodes.ros_common import diagnostic
 from paramlearn_ros.nodes.ros_messages import INSTANCE_QOS
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
-from ros_fixtures import ByStamp, domain_id, ros_environment
+from ros_fixtures import ByStamp, private_context, spinning
 
 pytestmark = pytest.mark.ros
 
@@ -41,17 +38,10 @@ def system(tmp_path_factory):
     process (killed at the end if still running)."""
     database = tmp_path_factory.mktemp('learner_death') / 'knowledge.db'
     processes = []
-    with ros_environment(OFFSET):
-        context = Context()
-        rclpy.init(context=context, domain_id=domain_id(OFFSET))
-        executor = MultiThreadedExecutor(num_threads=2, context=context)
+    with private_context(OFFSET) as context:
         nodes = {'store': KnowledgeStoreNode(context=context, parameter_overrides=[
                      Parameter('database', value=str(database))]),
                  'simulator': SimulatorNode(context=context)}
-        for node in nodes.values():
-            executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
 
         def learner():
             process = subprocess.Popen(
@@ -60,18 +50,14 @@ def system(tmp_path_factory):
                  '-p', 'trial_timeout:=30.0'], stdout=subprocess.DEVNULL)
             processes.append(process)
             return process
-        try:
-            yield {'context': context, 'executor': executor, 'learner': learner, **nodes}
-        finally:
-            for process in processes:
-                if process.poll() is None:
-                    process.kill()
-                process.wait(10.0)
-            executor.shutdown()
-            spinner.join(timeout=5.0)
-            for node in nodes.values():
-                node.destroy_node()
-            rclpy.try_shutdown(context=context)
+        with spinning(context, nodes, threads=2) as executor:
+            try:
+                yield {'context': context, 'executor': executor, 'learner': learner, **nodes}
+            finally:
+                for process in processes:
+                    if process.poll() is None:
+                        process.kill()
+                    process.wait(10.0)
 
 
 @contextlib.contextmanager
