@@ -466,12 +466,15 @@ class LearnerNode(Node):
             q0=[float(v) for v in s.q0], qd0=[float(v) for v in s.qd0],
             final_time=float(s.structure.T), cost=float(result.cost),
             trials=int(result.trials), compute_s=float(result.compute_s))
+        learned_at_ns = time.time_ns()  # kept with the queued task: the store keeps the later
         if self.outbox is None:
-            return _stored(*self._send_task({'request': fields}))
+            return _stored(*self._send_task({'request': fields, 'learned_at_ns': learned_at_ns}))
         item = self._current
-        entry = {'request': fields, 'goal_id': item.goal_id, 'status': {
-            'trials': int(result.trials), 'endpoint_error': float(result.endpoint_error),
-            'cost': float(result.cost), 'theta': [float(v) for v in result.theta]}}
+        entry = {'request': fields, 'learned_at_ns': learned_at_ns, 'goal_id': item.goal_id,
+                 'status': {'trials': int(result.trials),
+                            'endpoint_error': float(result.endpoint_error),
+                            'cost': float(result.cost),
+                            'theta': [float(v) for v in result.theta]}}
         try:
             entry_id = self.outbox.outbox.put(entry, delay=self.config.query_timeout + 1.0)
         except sqlite3.Error as error:  # a full disk: the task is sent once, as without one
@@ -491,6 +494,8 @@ class LearnerNode(Node):
         request = StoreTask.Request(**entry['request'])
         deadline = time.time_ns() + int(self.config.query_timeout * 1e9)
         request.deadline = Time(sec=deadline // 1_000_000_000, nanosec=deadline % 1_000_000_000)
+        learned = entry.get('learned_at_ns', 0)  # 0 (queued without it): the store's time
+        request.learned_at = Time(sec=learned // 1_000_000_000, nanosec=learned % 1_000_000_000)
         answer = self._call(self.store_client, request, self.config.query_timeout + STORE_GRACE_S,
                             'the learned task is not stored')
         if answer is None:
