@@ -4,7 +4,8 @@
 Services (relative names): ``knowledge_store/query`` (paramlearn_interfaces/QueryKnowledge:
 goal point -> first theta by the weighting of eqns 11-13, the neighbours used and the P_AB
 residual; not ``known`` without knowledge), ``knowledge_store/store`` (StoreTask: a learned
-task -> stored with its id, or refused with the reason), ``knowledge_store/save``, ``load``,
+task -> stored with its id, or refused with the reason; of two tasks of one goal the one
+learned later, by ``learned_at``, is kept), ``knowledge_store/save``, ``load``,
 ``summary`` and ``goals`` (std_srvs/Trigger; goals: the learned goals, costs and trials as
 JSON). Counts, summaries and goals are of this store's knowledge key.
 """
@@ -26,6 +27,9 @@ from .ros_common import (declare, declare_task_setup, goal_coordinates, run_node
 from .ros_messages import SERVICE_QOS
 
 GOALS_LISTED = 10_000  # knowledge_store/goals lists this many tasks at most (~0.5 MB JSON)
+LEARNED_AHEAD_S = 60.0  # [s] a task learned later than this past the store's clock is
+# refused: robots' clocks (NTP) differ by milliseconds, and a stamp far ahead would keep
+# its task over every task of its goal learned before that stamp
 MAX_TEXT = 1000  # [characters] a knowledge key or theta name longer than this is refused
 # before anything else is read (ours are tens of characters)
 
@@ -117,7 +121,8 @@ class KnowledgeStoreNode(Node):
             deadline = request.deadline.sec + 1e-9 * request.deadline.nanosec
             if deadline and time.time() > deadline:
                 raise ValueError(f'{LATE}; not stored')
-            response.task_id = self._keep(self._learned_task(request))
+            task = self._learned_task(request)
+            response.task_id = self._keep(task)
         except (ValueError, OverflowError, KnowledgeError) as error:
             # the database failing (a full disk, a read-only file, an I/O error: nothing was
             # written) is not the task's fault: a learner's outbox sends it again
@@ -126,6 +131,12 @@ class KnowledgeStoreNode(Node):
             self.get_logger().error(f'learned task refused: {response.reason}')
             return response
         response.stored = True
+        if task.newer_stored is not None:
+            response.reason = (f'acknowledged, not kept: task {response.task_id} of this goal, '
+                               f'learned at {task.newer_stored:.6f}, is newer than this one '
+                               f'(learned at {task.created:.6f}) and stays')
+            self.get_logger().info(response.reason)
+            return response
         self.get_logger().info(f'stored task {response.task_id} ({self._counted()} tasks of '
                                f'{self.setup.knowledge_key})')
         return response
@@ -164,7 +175,22 @@ class KnowledgeStoreNode(Node):
         if not (np.isfinite(request.compute_s) and request.compute_s >= 0):
             raise ValueError('compute_s must be finite and >= 0')
         return LearnedTask(s.knowledge_key, structure, s.q0, s.qd0, np.array(request.goal),
-                           theta, request.cost, int(request.trials), request.compute_s)
+                           theta, request.cost, int(request.trials), request.compute_s,
+                           self._learned_at(request))
+
+    @staticmethod
+    def _learned_at(request):
+        """The request's ``learned_at`` [s, system clock] (now when zero); ValueError when
+        it is more than LEARNED_AHEAD_S ahead of this store's clock."""
+        now = time.time()
+        learned_at = request.learned_at.sec + 1e-9 * request.learned_at.nanosec
+        if not learned_at:
+            return now
+        if learned_at > now + LEARNED_AHEAD_S:
+            raise ValueError(f'learned_at {learned_at:.3f} is {learned_at - now:.1f} s ahead of '
+                             f"this store's clock (at most {LEARNED_AHEAD_S:g} s): the clocks "
+                             'disagree')
+        return learned_at
 
     def _check_sizes(self, request):
         """ValueError unless the request's sequences have sizes a task of this store can

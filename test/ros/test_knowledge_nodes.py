@@ -1,6 +1,7 @@
 """Two knowledge_store nodes (robots /arm1 and /arm2 of one kind) started at once on one new
-database: both serve, each answers from what the other stored, and both storing one goal at
-the same moment leave one task."""
+database: both serve, each answers from what the other stored, both storing one goal at
+the same moment leave one task, and a task learned before the stored one of its goal does
+not replace it."""
 
 import time
 
@@ -85,6 +86,7 @@ def test_two_store_nodes_started_at_once_share_one_new_database(database, tmp_pa
                 assert client.spin_until(future.done, max(0.0, deadline - time.monotonic()))
                 assert future.result().stored, future.result().reason
             assert futures[0].result().task_id == futures[1].result().task_id
+            _older_then_ahead(setup, clients, stores, queries, first[0])
             for client in clients:
                 summary = client.summary()
                 assert summary['tasks'] == summary['tasks_in_database'] == 8
@@ -99,6 +101,28 @@ def test_two_store_nodes_started_at_once_share_one_new_database(database, tmp_pa
     store = open_store(database)
     assert store.count() == 8 and len({tuple(t.goal) for t in store.tasks()}) == 8
     store.close()
+
+
+def _older_then_ahead(setup, clients, stores, queries, stored):
+    """A task of ``stored``'s goal learned before it (an outbox's late retry) is acknowledged
+    by /arm2's store with the stored task's id and a reason saying it is not kept, and both
+    stores still answer the stored theta; one learned an hour ahead of the clock is refused."""
+    late = learned_requests(setup, 1, 1)[0]
+    late.theta = (np.array(stored.theta) + 1e-3).tolist()
+    late.cost = float(setup.criterion(setup.problem(np.array(late.goal))).value(
+        np.array(late.theta)))
+    late.learned_at.sec = int(time.time()) - 3600  # learned an hour ago, stored at arrival
+    stored_id = call(clients[0], queries[0], QueryKnowledge.Request(
+        goal=_point(stored.goal))).neighbour_ids[0]
+    answer = call(clients[1], stores[1], late)
+    assert answer.stored and answer.task_id == stored_id, answer.reason
+    assert 'not kept' in answer.reason and 'newer' in answer.reason
+    for client, query in zip(clients, queries):
+        found = call(client, query, QueryKnowledge.Request(goal=_point(stored.goal)))
+        np.testing.assert_array_equal(found.theta, stored.theta)
+    late.learned_at.sec = int(time.time()) + 3600
+    answer = call(clients[0], stores[0], late)
+    assert not answer.stored and 'ahead' in answer.reason
 
 
 def _point(goal):

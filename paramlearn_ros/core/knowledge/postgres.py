@@ -359,12 +359,13 @@ class PostgresKnowledgeStore(KnowledgeStore):
             if row is None:  # a newer task of the goal is stored: it stays
                 kept.append((task, values))
                 continue
-            task.task_id = row[0]
+            task.task_id, task.newer_stored = row[0], None
             written.setdefault((task.class_key, task.structure, len(task.goal)),
                                ({}, {}, set()))[1][task.task_id] = vector
         for task, values in kept:
-            task.task_id, = raw.execute('SELECT id FROM tasks WHERE group_id = %s AND '
-                                        'goal_key = %s', (values[1], values[-1])).fetchone()
+            task.task_id, task.newer_stored = raw.execute(
+                'SELECT id, created FROM tasks WHERE group_id = %s AND goal_key = %s',
+                (values[1], values[-1])).fetchone()
 
     def _catch_up_to(self, revision):
         """In a write transaction holding the counter's lock: catch up to ``revision``

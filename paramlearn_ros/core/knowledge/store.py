@@ -193,10 +193,10 @@ class KnowledgeStore(_Database):
 
     Every :meth:`add` is one committed transaction (WAL journal, synchronous FULL), so an
     acknowledged task survives a crash. A group (class, structure) holds one task per goal:
-    the newer task of a goal (by ``created``; a tie goes to the later write) replaces the
-    stored one under its id, an older one leaves it. A file that is not ours is never
-    written; our files of schema versions 1 to 3 are migrated to version 4 in one
-    transaction when opened.
+    the newer task of a goal (by ``created``, when it was learned; a tie goes to the later
+    write) replaces the stored one under its id, an older one leaves it. A file that is not
+    ours is never written; our files of schema versions 1 to 3 are migrated to version 4 in
+    one transaction when opened.
 
     Stores sharing a file see each other's writes: before an answer from the index (query,
     count) the store checks SQLite's ``data_version`` (changed when another connection
@@ -472,7 +472,8 @@ class KnowledgeStore(_Database):
     @storage_errors
     def add(self, task):
         """Store ``task`` in its own committed transaction (replacing a stored task of its
-        class, structure and goal, see :meth:`_insert`); returns its id."""
+        class, structure and goal unless that one was created later, see :meth:`_insert`;
+        then ``task.newer_stored`` is that one's ``created``); returns its id."""
         for group in self._index(self._insert([task])):
             group.refresh()
         return task.task_id
@@ -521,8 +522,11 @@ class KnowledgeStore(_Database):
                     f'SELECT id, created FROM tasks WHERE group_id = ? AND goal IN '
                     f'({", ".join("?" * len(texts))}) ORDER BY id', (group_id, *texts)).fetchall()
                 same = [row[0] for row in stored]
-                if same and max(row[1] for row in stored) > task.created:
+                newest = max((row[1] for row in stored), default=None)
+                task.newer_stored = None
+                if same and newest > task.created:
                     task.task_id = same[0]  # a newer task of this goal is stored: it stays
+                    task.newer_stored = newest
                 elif same:
                     task.task_id = same[0]
                     self._connection.execute(_UPDATE, (*record, vector, checksum, revision,

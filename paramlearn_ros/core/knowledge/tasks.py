@@ -21,7 +21,13 @@ class KnowledgeError(RuntimeError):
 
 @dataclass
 class LearnedTask:
-    """A learned task: its class (robot, structure, q0, qd0), goal and solution."""
+    """A learned task: its class (robot, structure, q0, qd0), goal and solution.
+
+    ``created``: when it was learned [s, system clock]; of two tasks of one goal, class and
+    structure a store keeps the one created later, whatever order they are added in.
+    ``newer_stored``: set by a store's add when a task of this goal created later was
+    stored and stays (its ``created``; this task then takes that one's id), else None.
+    """
 
     robot: str
     structure: Structure
@@ -34,6 +40,7 @@ class LearnedTask:
     compute_s: float = 0.0
     created: float = field(default_factory=time.time)
     task_id: int = None
+    newer_stored: float = field(default=None, compare=False)
 
     def __post_init__(self):
         for name in ('q0', 'qd0', 'goal', 'theta'):

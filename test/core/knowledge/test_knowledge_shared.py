@@ -206,6 +206,42 @@ def test_revisits_keep_the_newest_task_of_each_goal_like_the_reference(database,
     assert goal_rows(database) == (len(reference.kept), len(reference.kept))
 
 
+def test_an_older_task_arriving_after_a_newer_one_leaves_the_newer(database):
+    """A task learned earlier but added later (an outbox's late retry) is given the stored
+    newer task's id and ``newer_stored`` and changes nothing, alone or in a bulk write; one
+    learned later still replaces, and a store opened afterwards holds the newest."""
+    store = open_store(database)
+    newer = make_task(GOAL_POOL[0].copy(), np.full(12, 2.0))
+    newer.created, newer.trials = 1.9e9, 4
+    store.add(newer)
+    assert newer.newer_stored is None
+    late = make_task(GOAL_POOL[0].copy(), np.full(12, 3.0))
+    late.created = newer.created - 30.0  # learned 30 s before, sent after an outage
+    assert store.add(late) == newer.task_id and late.newer_stored == newer.created
+    bulk = make_task(GOAL_POOL[0].copy(), np.full(12, 4.0))
+    bulk.created = newer.created - 1.0
+    store.add_many([bulk, make_task(GOAL_POOL[1].copy(), np.full(12, 5.0))])
+    assert bulk.task_id == newer.task_id and bulk.newer_stored == newer.created
+    reopened = open_store(database)
+    for each in (store, reopened):
+        (kept,) = [t for t in each.tasks() if tuple(t.goal) == tuple(GOAL_POOL[0])]
+        assert (kept.task_id, kept.created, kept.trials) == (newer.task_id, newer.created, 4)
+        np.testing.assert_array_equal(kept.theta, newer.theta)
+        np.testing.assert_array_equal(
+            each.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[0], weighting='nearest').theta,
+            newer.theta)
+    latest = make_task(GOAL_POOL[0].copy(), np.full(12, 6.0))
+    latest.created = newer.created + 1.0
+    assert reopened.add(latest) == newer.task_id and latest.newer_stored is None
+    np.testing.assert_array_equal(
+        store.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[0], weighting='nearest').theta,
+        latest.theta)
+    assert goal_rows(database) == (2, 2)
+    assert_summary_is_the_scan(store)
+    store.close()
+    reopened.close()
+
+
 def test_save_to_and_load_from_an_sqlite_snapshot(database, tmp_path):
     store = open_store(database)
     for goal, theta in zip(GOALS, THETAS):
