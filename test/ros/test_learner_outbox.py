@@ -1,16 +1,21 @@
 """The learner's outbox end to end (simulator, learner and store as child processes): a task
 learned while no store runs is reported ``stored: pending`` and kept in the outbox file;
-the learner restarted (still no store: its outbox retries) and then a store started, the
-task is stored once and learner/status says ``stored: True`` for that goal."""
+the learner restarted (still no store: its outbox retries) and then a store started on a
+database where another robot stored a task of the same goal learned after it: the retry is
+acknowledged (learner/status says ``stored: True`` for that goal) and the newer task stays."""
 
+import json
 import sqlite3
 import time
 
+import numpy as np
 import pytest
 
+from core_fixtures import paper_setup
 from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.cli.commands import System
 from paramlearn_ros.core.knowledge.store import KnowledgeStore
+from paramlearn_ros.core.knowledge.tasks import LearnedTask
 from ros_fixtures import ros_environment
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -39,16 +44,17 @@ def test_a_task_learned_without_a_store_is_stored_after_a_learner_restart(tmp_pa
         try:
             system.start(['simulator', 'learner'])  # no store
             with LearnerClient(name='test_outbox') as client:
-                _learn_then_deliver(system, client, outbox, tmp_path / 'logs')
+                _learn_then_deliver(system, client, outbox, database, tmp_path / 'logs')
         finally:
             system.stop()
     store = KnowledgeStore(database)
     (task,) = store.tasks()
     assert task.goal.tolist() == GOAL
+    np.testing.assert_array_equal(task.theta, np.full(len(task.theta), 0.01))  # the newer
     store.close()
 
 
-def _learn_then_deliver(system, client, outbox, logs):
+def _learn_then_deliver(system, client, outbox, database, logs):
     client.wait_for_system(store=False)
     status = client.send_goal(GOAL, timeout=GOAL_TIMEOUT)
     assert status['state'] == 'converged' and status['knowledge'] == []  # cold
@@ -63,6 +69,7 @@ def _learn_then_deliver(system, client, outbox, logs):
                              DELIVERY_TIMEOUT)
     client.spin_until(lambda: False, 2.0)  # the restarted learner's first retries go unanswered
     assert queued(outbox) == 1
+    _newer_task_of_the_goal(outbox, database)
     system.start(['knowledge_store'])  # the store is back
 
     def delivered():
@@ -75,3 +82,18 @@ def _learn_then_deliver(system, client, outbox, logs):
     assert final['state'] == 'converged' and final['trials'] == status['trials']
     assert client.spin_until(lambda: queued(outbox) == 0, max(1.0, deadline - time.monotonic()))
     assert client.summary()['tasks'] == 1
+
+
+def _newer_task_of_the_goal(outbox, database):
+    """Another robot's task of the queued goal, learned after the queued one, stored."""
+    connection = sqlite3.connect(outbox)
+    try:
+        entry = json.loads(connection.execute('SELECT entry FROM outbox').fetchone()[0])
+    finally:
+        connection.close()
+    assert entry['learned_at_ns'] < time.time_ns()
+    setup = paper_setup()
+    store = KnowledgeStore(database)
+    store.add(LearnedTask(setup.knowledge_key, setup.structure, setup.q0, setup.qd0, GOAL,
+                          np.full(setup.structure.dim, 0.01), 1.0, 2))  # created: now
+    store.close()
