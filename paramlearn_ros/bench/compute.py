@@ -403,7 +403,7 @@ def plot_phases(report, path):
         axis.grid(True, axis='x', alpha=0.3)
     handles, legend = axes[0].get_legend_handles_labels()
     figure.legend(handles, legend, loc='upper center', ncol=6, fontsize=7)
-    figure.tight_layout(rect=(0, 0, 1, 0.9))
+    figure.tight_layout(rect=(0, 0, 1, 1.0 - 0.6 / figure.get_figheight()))  # the legend
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=110)

@@ -141,8 +141,9 @@ class RobotModel:
         return np.triu(mass) + np.triu(mass, 1).T
 
     def inertia_diagonal(self, q):
-        """diag M(q) [kg m^2] — the 'energy' weights of §4.2.1."""
-        return np.diag(self.inertia(q)).copy()
+        """diag M(q) [kg m^2] — the 'energy' weights of §4.2.1 (the diagonal of CRBA's upper
+        triangle: :meth:`inertia`'s, without filling in the lower one)."""
+        return np.diag(pin.crba(self.model, self.data, self.check_q(q))).copy()
 
     def friction_torque(self, qd):
         """Joint friction [N m] at velocities qd [rad/s]: viscous b qd plus Coulomb

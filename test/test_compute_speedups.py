@@ -1,13 +1,14 @@
-"""closed_loop_sensitivity computes what does not depend on the tangent for every step at
-once: its gain is the same to the bit as the step-by-step tangent pass below (the pass as it
-was written before), on every plant law it differentiates. plan_closed_loop linearises only
-the iterates it plans from."""
+"""The learner's compute made faster, its results the same to the bit: closed_loop_sensitivity
+computes what does not depend on the tangent for every step at once (its gain is the
+step-by-step tangent pass's below, the pass as it was written before, on every plant law it
+differentiates); plan_closed_loop linearises only the iterates it plans from;
+inertia_diagonal reads CRBA's diagonal without filling in the matrix."""
 
 import numpy as np
 import pinocchio as pin
 import pytest
 
-from core_fixtures import paper_setup
+from core_fixtures import paper_setup, spatial_setup
 from paramlearn_ros.core.learning import closed_loop_planning
 from paramlearn_ros.core.learning.cold_start import feedback_theta
 from paramlearn_ros.core.learning.closed_loop_planning import plan_closed_loop
@@ -136,3 +137,11 @@ def test_the_plan_linearises_only_the_iterates_it_plans_from(monkeypatch):
     assert theta is not None, reason
     simulated = timings.calls['sensitivity'] + timings.calls['prediction']
     assert timings.calls['sensitivity'] == len(planned) < simulated
+
+
+@pytest.mark.parametrize('config', ['planar4.yaml', 'panda.yaml'])
+def test_the_inertia_diagonal_is_the_inertias(config):
+    robot = paper_setup().robot if config == 'planar4.yaml' else spatial_setup(config)[0].robot
+    rng = np.random.default_rng(3)
+    for q in rng.uniform(robot.lower, robot.upper, size=(20, robot.nq)):
+        assert np.array_equal(robot.inertia_diagonal(q), np.diag(robot.inertia(q)))
