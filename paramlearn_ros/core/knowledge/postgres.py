@@ -34,7 +34,8 @@ SYNC_TIMEOUT_S = 0.2  # [s] a query waits this long for one to catch up (else: t
 RETRY_S = 1.0  # [s] while the server is away, a query tries to catch up at most this often
 RECONNECT_TIMEOUT_S = 365 * 86400.0  # [s] the pool keeps trying to reconnect (no give-up)
 UPSERT_BATCH = 2000  # tasks per pipelined executemany of a bulk write
-INDEX_CHUNK = 100_000  # tasks fetched per round trip when the index is loaded
+INDEX_CHUNK = 100_000  # ids (so tasks at most) fetched per round trip when the index is
+# loaded: 11 MB of planar4 vectors, far below PostgreSQL's 1 GB limit on one value
 LOCK_KEY = 0x504C524E  # 'PLRN': the advisory lock migrations are applied under
 _BAD = (psycopg.Error, PoolTimeout)
 
@@ -225,7 +226,10 @@ class PostgresKnowledgeStore(KnowledgeStore):
 
     # ------------------------------------------------------------- the index
     def _reload_index(self):
-        """The index read anew in one REPEATABLE READ transaction (a snapshot)."""
+        """The index read anew in one REPEATABLE READ transaction (a snapshot): the groups
+        and their sizes from task_groups' totals (kept in every write's transaction, so
+        consistent with the tasks in the snapshot; no scan of the tasks), then each group's
+        ids and vectors (:meth:`_fill_group`)."""
         with self._session() as connection:
             raw = connection.raw
             with raw.transaction():
@@ -233,7 +237,8 @@ class PostgresKnowledgeStore(KnowledgeStore):
                 revision, = connection.execute(_REVISION).fetchone()
                 groups, unindexed = {}, 0
                 for group_id, count in raw.execute(
-                        'SELECT group_id, COUNT(*) FROM tasks GROUP BY group_id').fetchall():
+                        'SELECT id, tasks FROM task_groups WHERE tasks > 0 ORDER BY id'
+                ).fetchall():
                     key = self._group_key(group_id)
                     if key is None:
                         unindexed += count
@@ -249,23 +254,28 @@ class PostgresKnowledgeStore(KnowledgeStore):
 
     @staticmethod
     def _fill_group(raw, group, group_id, key):
-        """The group's ids and vectors, INDEX_CHUNK tasks per round trip, as two byte
-        strings each (ids big-endian int8, vectors concatenated; one aggregation feeds
-        both in the same row order, sorted by id here: ordered aggregates cost half again)."""
+        """The group's ids and vectors, by ranges of INDEX_CHUNK ids (at most that many
+        tasks per round trip, whatever plan the server picks: no ORDER BY, so no sort even
+        on a table it has no statistics of yet), each as two byte strings (ids big-endian
+        int8, vectors concatenated; one aggregation feeds both in the same row order),
+        sorted by id here."""
         width = 8 * (key[2] + key[1].dim)
-        last, cursor = 0, raw.cursor(binary=True)  # bytea as bytes, not hex text
-        while True:
+        low, high = raw.execute('SELECT MIN(id), MAX(id) FROM tasks WHERE group_id = %s',
+                                (group_id,)).fetchone()
+        if low is None:
+            return
+        cursor = raw.cursor(binary=True)  # bytea as bytes, not hex text
+        for first in range(low - 1, high, INDEX_CHUNK):
             ids, vectors, count, lengths_ok = cursor.execute(
                 "SELECT string_agg(int8send(id), ''::bytea), string_agg(vector, ''::bytea), "
-                'COUNT(*), bool_and(length(vector) = %s) FROM (SELECT id, vector FROM tasks '
-                'WHERE group_id = %s AND id > %s ORDER BY id LIMIT %s) chunk',
-                (width, group_id, last, INDEX_CHUNK)).fetchone()
+                'COUNT(*), bool_and(length(vector) = %s) FROM tasks WHERE group_id = %s AND '
+                'id > %s AND id <= %s', (width, group_id, first, first + INDEX_CHUNK)).fetchone()
             if not count:
-                break
+                continue
             if not lengths_ok:
-                bad, = raw.execute('SELECT id FROM tasks WHERE group_id = %s AND id > %s AND '
-                                   'length(vector) != %s ORDER BY id LIMIT 1',
-                                   (group_id, last, width)).fetchone()
+                bad, = raw.execute('SELECT MIN(id) FROM tasks WHERE group_id = %s AND id > %s '
+                                   'AND id <= %s AND length(vector) != %s',
+                                   (group_id, first, first + INDEX_CHUNK, width)).fetchone()
                 raise KnowledgeError(f'stored task {bad} has a malformed vector')
             ids = np.frombuffer(ids, dtype='>i8').astype(np.int64)
             values = np.frombuffer(vectors, dtype='<f8').reshape(count, width // 8)
@@ -275,7 +285,6 @@ class PostgresKnowledgeStore(KnowledgeStore):
                 bad = ids[int(np.argmin(np.isfinite(values).all(axis=1)))]
                 raise KnowledgeError(f'stored task {bad} is not finite')
             group.append(ids, values[:, :key[2]], values[:, key[2]:])
-            last = int(ids[-1])
 
     def _sync(self):
         """Catch up with the others' writes (one round trip when there are none); an
@@ -302,6 +311,18 @@ class PostgresKnowledgeStore(KnowledgeStore):
     def add_many(self, tasks):
         with self._session():
             self._index(self._insert(tasks, bulk=True))
+            self._vacuum()
+
+    def _vacuum(self):
+        """VACUUM (ANALYZE) the tasks after a bulk write (committed): its pages marked
+        all-visible, so the next index load is an index-only scan of tasks_group (1M tasks
+        written in one transaction are otherwise read from the heap until autovacuum comes
+        by), and the planner's statistics fresh. A failure changes nothing written (the
+        server's autovacuum does it later)."""
+        try:
+            self._connection.raw.execute('VACUUM (ANALYZE) tasks')
+        except psycopg.Error:
+            pass
 
     def _insert(self, tasks, replace=False, bulk=False):
         """Write ``tasks`` in one transaction: each an upsert on (group, goal_key) that
@@ -439,6 +460,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
             source.close()
         with self._session():
             self._insert(tasks, replace=True)
+            self._vacuum()
             self._reload_index()
         return self.count()
 

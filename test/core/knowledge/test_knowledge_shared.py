@@ -242,6 +242,37 @@ def test_an_older_task_arriving_after_a_newer_one_leaves_the_newer(database):
     reopened.close()
 
 
+def execute(database, statement, arguments=()):
+    """Run one statement on ``database`` directly (committed)."""
+    if postgres.is_postgres_url(database):
+        with psycopg.connect(database, autocommit=True) as connection:
+            connection.execute(statement.replace('?', '%s'), arguments)
+        return
+    connection = sqlite3.connect(database)
+    try:
+        with connection:
+            connection.execute(statement, arguments)
+    finally:
+        connection.close()
+
+
+@pytest.mark.parametrize('damage', ['short', 'nan'])
+def test_a_damaged_vector_is_refused_when_the_index_loads(database, monkeypatch, damage):
+    """A stored vector of the wrong length or not finite, in the second of several load
+    chunks, is named by its task id when a store opens."""
+    monkeypatch.setattr(postgres, 'INDEX_CHUNK', 3)
+    monkeypatch.setattr(store_module, 'LOAD_CHUNK', 3)
+    store = open_store(database)
+    tasks = [make_task(goal, np.full(12, float(k))) for k, goal in enumerate(GOAL_POOL[:8])]
+    store.add_many(tasks)
+    store.close()
+    bad = tasks[4].task_id
+    vector = np.full(14, np.nan).tobytes() if damage == 'nan' else b'\0' * 8
+    execute(database, 'UPDATE tasks SET vector = ? WHERE id = ?', (vector, bad))
+    with pytest.raises(KnowledgeError, match=f'stored task {bad} '):
+        open_store(database)
+
+
 def test_save_to_and_load_from_an_sqlite_snapshot(database, tmp_path):
     store = open_store(database)
     for goal, theta in zip(GOALS, THETAS):
