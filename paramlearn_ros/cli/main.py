@@ -7,8 +7,8 @@ Sub-commands are implemented in their own modules, imported only when used:
   is quick);
   ``view`` — :mod:`.view`
 - ``bench paper``, ``bench ros``, ``bench compare``, ``bench goals``, ``bench robust``,
-  ``bench arm``, ``bench compute`` — :mod:`paramlearn_ros.bench.paper`, ``.ros``,
-  ``.compare``, ``.goals``, ``.robust``, ``.arm``, ``.compute``
+  ``bench arm``, ``bench compute``, ``bench view`` — :mod:`paramlearn_ros.bench.paper`,
+  ``.ros``, ``.compare``, ``.goals``, ``.robust``, ``.arm``, ``.compute``, ``.view``
 """
 
 import argparse
@@ -40,6 +40,7 @@ BENCHES = {  # name: (module of run and add_arguments, help)
     'arm': ('..bench.arm', 'Ours against plain on jtc_arm (a joint_trajectory_controller).'),
     'fleet': ('..bench.fleet', 'Robots sharing a PostgreSQL store: carry-over, outage.'),
     'compute': ('..bench.compute', "The learner's own compute per goal and trial, by phase."),
+    'view': ('..bench.view', 'The view: page frame rate, draw latency, learner unchanged.'),
 }
 
 
