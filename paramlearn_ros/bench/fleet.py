@@ -15,6 +15,13 @@ under the namespace ``/robot<k>``. Phases:
    stopped after ``--outage-after`` s and started again ``--outage-s`` later; the outboxes
    keep what the stores could not take. At the end every task acknowledged (a status
    with ``stored: True``) must be a row of the database, once: lost and duplicated count.
+   ``--outage-goals`` sets this phase's goals per robot (default ``--goals``).
+
+With ``--store-size`` N > 0, first (in a database of its own in the cluster, so the fleet's
+knowledge is not touched) the PostgreSQL backend at N synthetic tasks (bench ros's): the
+fill, the index load of a store opened in process and its queries, and a store node's start
+to ready and query round trips over ROS, against the targets (ready <= 3 s, p99 <= 2 ms).
+``--robots 0`` runs that phase only.
 
 Planar configurations (two task axes) only. Writes a JSON report.
 """
@@ -33,9 +40,9 @@ import psycopg
 from diagnostic_msgs.msg import DiagnosticArray
 
 from .pgcluster import ThrowawayCluster
-from .ros import statistics
+from .ros import REPLY_TIMEOUT, _first_answer, statistics, synthetic_tasks
 from ..cli.client import LearnerClient
-from ..cli.commands import System, scenario_parameters
+from ..cli.commands import System, process_memory_kb, scenario_parameters
 from ..core.config import build_setup, config_path, node_parameters
 from ..core.knowledge.postgres import PostgresKnowledgeStore
 from ..nodes.ros_messages import FINAL_STATES, STATUS_QOS, status_fields
@@ -44,11 +51,19 @@ RADII = (1.5, 3.0)  # [m] goals lie this far from the base (planar4 reaches 4.07
 BEARING = 0.8  # [rad] ... within this of the x axis: a band the arm reaches comfortably
 SPIN_S = 0.02  # [s] each client is spun this long per round of the scheduler
 DELIVERY_TIMEOUT_S = 120.0  # [s] after the last goal, outboxes must be empty within this
+STORE_TARGETS = {'ready_s': 3.0, 'query_p99_ms': 2.0}  # the PostgreSQL backend at 1M tasks
+STORE_DATABASE = 'store_scale'  # the store phase's database in the cluster
+QUERY_NOISE_M = 0.01  # [m] queried goals lie about this far from stored ones (as bench ros)
 
 
 def add_arguments(parser):
-    parser.add_argument('--robots', type=int, default=2, help='robots in the fleet (>= 1)')
+    parser.add_argument('--robots', type=int, default=2,
+                        help='robots in the fleet (0: the store phase only)')
     parser.add_argument('--goals', type=int, default=5, help='goals per robot and phase')
+    parser.add_argument('--outage-goals', type=int,
+                        help='goals per robot in the outage phase (default: --goals)')
+    parser.add_argument('--store-size', type=int, default=0,
+                        help='synthetic tasks of the store phase (0: no store phase)')
     parser.add_argument('--config', default='planar4.yaml', help='params file (config/*.yaml)')
     parser.add_argument('--scenario', default='mild', help='true robot (config/scenarios.yaml)')
     parser.add_argument('--near', type=float, default=0.02,
@@ -189,9 +204,79 @@ def database_goals(url):
     return rows, distinct, goals
 
 
+def store_phase(cluster, config, setup, size, queries, log_dir, seed):
+    """The PostgreSQL backend at ``size`` synthetic tasks, in the cluster's database
+    STORE_DATABASE: fill (generation included), the index load of a store opened in process
+    (``open_s``) and its query latency, then a store node on it: start to ready (its
+    services up, the index loaded) and query round trips over ROS; the targets judged."""
+    with psycopg.connect(cluster.url, autocommit=True) as connection:
+        connection.execute(f'CREATE DATABASE {STORE_DATABASE}')
+    url = cluster.url.rpartition('/')[0] + '/' + STORE_DATABASE
+    goals = []
+
+    def kept(tasks):
+        for task in tasks:
+            goals.append(task.goal)
+            yield task
+    store = PostgresKnowledgeStore(url)
+    started = time.perf_counter()
+    store.add_many(kept(synthetic_tasks(setup, size, seed)))
+    fill_s = time.perf_counter() - started
+    store.close()
+    rng = np.random.default_rng(seed)
+    asked = np.array(goals)[rng.integers(0, len(goals), queries)] + \
+        QUERY_NOISE_M * rng.standard_normal((queries, len(setup.robot.task_axes)))
+    goals.clear()
+    started = time.perf_counter()
+    store = PostgresKnowledgeStore(url)
+    open_s = time.perf_counter() - started
+    direct = []
+    try:
+        for goal in asked:
+            began = time.perf_counter()
+            if store.query(setup.knowledge_key, setup.structure, setup.q0, setup.qd0,
+                           goal) is None:
+                raise RuntimeError('the store answered no knowledge')
+            direct.append(1e3 * (time.perf_counter() - began))
+        tasks = store.count()
+    finally:
+        store.close()
+    namespace = '/store_scale'
+    system = System(config, {'knowledge_store': {'database': url}}, namespace=namespace,
+                    log_dir=log_dir / 'store_scale')
+    latencies = []
+    started = time.perf_counter()
+    system.start(['knowledge_store'])
+    try:
+        with LearnerClient(namespace, name='bench_fleet_store') as client:
+            client.wait_for_system(timeout=120.0, topics=(), learner=False)
+            ready_s = time.perf_counter() - started
+            _first_answer(client, asked[0])
+            for goal in asked:
+                began = time.perf_counter()
+                if client.query(goal, timeout=REPLY_TIMEOUT) is None:
+                    raise RuntimeError('the store node answered no knowledge')
+                latencies.append(1e3 * (time.perf_counter() - began))
+            memory = process_memory_kb(system.processes['knowledge_store'].pid)
+    finally:
+        system.stop()
+    report = {'tasks': tasks, 'fill_s': fill_s, 'open_s': open_s,
+              'in_process_ms': statistics(direct), 'node_start_to_ready_s': ready_s,
+              'ros_service_ms': statistics(latencies), 'rss_kB': memory.get('VmRSS'),
+              'targets': STORE_TARGETS}
+    report['met'] = {'ready_s': ready_s <= STORE_TARGETS['ready_s'],
+                     'query_p99_ms': report['ros_service_ms']['p99']
+                     <= STORE_TARGETS['query_p99_ms']}
+    return report
+
+
 def run(args):
-    if args.robots < 1 or args.goals < 1:
-        raise ValueError('--robots and --goals must be >= 1')
+    if args.robots < 0 or args.goals < 1 or args.store_size < 0:
+        raise ValueError('--robots and --store-size must be >= 0, --goals >= 1')
+    if not (args.robots or args.store_size):
+        raise ValueError('--robots 0 runs the store phase only: give --store-size')
+    if args.outage_goals is not None and args.outage_goals < 1:
+        raise ValueError('--outage-goals must be >= 1')
     setup = build_setup(node_parameters(config_path(args.config), 'learner'))
     if len(setup.robot.task_axes) != 2:
         raise ValueError('bench fleet needs a planar configuration (two task axes)')
@@ -203,6 +288,13 @@ def run(args):
               'scenario': args.scenario, 'near_m': args.near, 'log_dir': str(work)}
     with ThrowawayCluster() as cluster:
         url = cluster.url
+        if args.store_size:
+            report['store'] = store_phase(cluster, args.config, setup, args.store_size,
+                                          args.queries, work, args.seed)
+            print(json.dumps(report['store'], indent=1), file=sys.stderr)
+        if not args.robots:
+            Path(args.json).write_text(json.dumps(report, indent=1) + '\n')
+            return 0 if all(report['store']['met'].values()) else 1
         PostgresKnowledgeStore(url).close()  # schema before the nodes start
         robots = [Robot(k, args.config, scenario, url, work) for k in range(args.robots)]
         try:
@@ -218,8 +310,8 @@ def run(args):
                 robot.close()
     text = json.dumps(report, indent=1)
     Path(args.json).write_text(text + '\n')
-    print(json.dumps({k: report[k] for k in ('cold', 'carry_over', 'queries', 'outage')
-                      if k in report}, indent=1), file=sys.stderr)
+    shown = ('cold', 'carry_over', 'queries', 'outage', 'integrity')
+    print(json.dumps({k: report[k] for k in shown if k in report}, indent=1), file=sys.stderr)
     return 0
 
 
@@ -263,7 +355,7 @@ def _outage(args, robots, cluster, rng, every):
                 elapsed >= state['stopped'] + args.outage_s:
             cluster.start()
             state['restarted'] = elapsed
-    plans = [band_goals(rng, args.goals) for _ in robots]
+    plans = [band_goals(rng, args.outage_goals or args.goals) for _ in robots]
     began = time.monotonic()
     results, wall = learn_all(robots, plans, args.timeout, during)
     while state['restarted'] is None:  # the goals ended before the outage did

@@ -1,6 +1,7 @@
 """``paramlearn bench fleet`` end to end, small: two robots on a throwaway PostgreSQL, one goal
-each per phase, the database stopped for 3 s mid-phase: every acknowledged task is a row,
-none twice, none left pending."""
+each per phase, the database stopped for 3 s mid-phase: every
+acknowledged task is a row, none twice, none left pending; and the store phase on 200
+synthetic tasks of a database of its own."""
 
 import json
 
@@ -18,7 +19,8 @@ def test_bench_fleet_loses_and_duplicates_nothing_over_an_outage(tmp_path):
     report_path = tmp_path / 'fleet.json'
     with ros_environment(OFFSET):
         code = cli.main(['bench', 'fleet', '--robots', '2', '--goals', '1', '--outage-s', '3',
-                         '--outage-after', '1', '--queries', '50', '--json', str(report_path),
+                         '--outage-after', '1', '--outage-goals', '1', '--store-size', '200',
+                         '--queries', '50', '--json', str(report_path),
                          '--log-dir', str(tmp_path / 'logs')])
     assert code == 0
     report = json.loads(report_path.read_text())
@@ -30,4 +32,9 @@ def test_bench_fleet_loses_and_duplicates_nothing_over_an_outage(tmp_path):
     assert outage['restarted_at_s'] - outage['stopped_at_s'] >= 3.0
     integrity = report['integrity']
     assert integrity['lost'] == integrity['duplicated'] == integrity['pending_in_outboxes'] == 0
+    assert outage['goals'] == 2
     assert integrity['acknowledged'] == integrity['rows'] == 4
+    store = report['store']
+    assert store['tasks'] == 200 and store['ros_service_ms']['count'] == 50
+    assert store['in_process_ms']['count'] == 50
+    assert set(store['met']) == {'ready_s', 'query_p99_ms'}
