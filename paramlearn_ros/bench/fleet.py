@@ -17,11 +17,12 @@ under the namespace ``/robot<k>``. Phases:
    with ``stored: True``) must be a row of the database, once: lost and duplicated count.
    ``--outage-goals`` sets this phase's goals per robot (default ``--goals``).
 
-With ``--store-size`` N > 0, first (in a database of its own in the cluster, so the fleet's
-knowledge is not touched) the PostgreSQL backend at N synthetic tasks (bench ros's): the
-fill, the index load of a store opened in process and its queries, and a store node's start
-to ready and query round trips over ROS, against the targets (ready <= 3 s, p99 <= 2 ms).
-``--robots 0`` runs that phase only.
+With ``--store-size`` N > 0, first the PostgreSQL backend at N synthetic tasks (bench
+ros's), in a database of its own in the cluster (the fleet's knowledge is not touched) or
+on ``--store-url`` (a database of yours: its tasks and N more): the fill, the index load of
+a store opened in process and its queries, and a store node's start to ready and query
+round trips over ROS, against the targets (ready <= 3 s, p99 <= 2 ms). ``--robots 0`` runs
+that phase only.
 
 Planar configurations (two task axes) only. Writes a JSON report.
 """
@@ -44,7 +45,7 @@ from .ros import REPLY_TIMEOUT, _first_answer, statistics, synthetic_tasks
 from ..cli.client import LearnerClient
 from ..cli.commands import System, process_memory_kb, scenario_parameters
 from ..core.config import build_setup, config_path, node_parameters
-from ..core.knowledge.postgres import PostgresKnowledgeStore
+from ..core.knowledge.postgres import PostgresKnowledgeStore, shown_url
 from ..nodes.ros_messages import FINAL_STATES, STATUS_QOS, status_fields
 
 RADII = (1.5, 3.0)  # [m] goals lie this far from the base (planar4 reaches 4.07 m) ...
@@ -64,6 +65,9 @@ def add_arguments(parser):
                         help='goals per robot in the outage phase (default: --goals)')
     parser.add_argument('--store-size', type=int, default=0,
                         help='synthetic tasks of the store phase (0: no store phase)')
+    parser.add_argument('--store-url',
+                        help='the store phase on this PostgreSQL database instead of one in '
+                             'the throwaway cluster (its tasks, plus --store-size more)')
     parser.add_argument('--config', default='planar4.yaml', help='params file (config/*.yaml)')
     parser.add_argument('--scenario', default='mild', help='true robot (config/scenarios.yaml)')
     parser.add_argument('--near', type=float, default=0.02,
@@ -204,29 +208,24 @@ def database_goals(url):
     return rows, distinct, goals
 
 
-def store_phase(cluster, config, setup, size, queries, log_dir, seed):
-    """The PostgreSQL backend at ``size`` synthetic tasks, in the cluster's database
-    STORE_DATABASE: fill (generation included), the index load of a store opened in process
-    (``open_s``) and its query latency, then a store node on it: start to ready (its
-    services up, the index loaded) and query round trips over ROS; the targets judged."""
-    with psycopg.connect(cluster.url, autocommit=True) as connection:
-        connection.execute(f'CREATE DATABASE {STORE_DATABASE}')
-    url = cluster.url.rpartition('/')[0] + '/' + STORE_DATABASE
-    goals = []
-
-    def kept(tasks):
-        for task in tasks:
-            goals.append(task.goal)
-            yield task
+def store_phase(url, config, setup, size, queries, log_dir, seed):
+    """The PostgreSQL backend on database ``url`` after adding ``size`` synthetic tasks
+    (none: the tasks it holds, of ``setup``'s class): the fill (generation included), the
+    index load of a store opened in process (``open_s``) and its query latency, then a store
+    node on it: start to ready (its services up, the index loaded) and query round trips
+    over ROS; the targets judged. Queries ask near stored goals."""
     store = PostgresKnowledgeStore(url)
     started = time.perf_counter()
-    store.add_many(kept(synthetic_tasks(setup, size, seed)))
+    if size:
+        store.add_many(synthetic_tasks(setup, size, seed))
     fill_s = time.perf_counter() - started
+    goals = [t.goal for t in store.tasks(setup.knowledge_key, queries)]
     store.close()
+    if not goals:
+        raise ValueError(f'{shown_url(url)} holds no tasks of {setup.knowledge_key}')
     rng = np.random.default_rng(seed)
     asked = np.array(goals)[rng.integers(0, len(goals), queries)] + \
         QUERY_NOISE_M * rng.standard_normal((queries, len(setup.robot.task_axes)))
-    goals.clear()
     started = time.perf_counter()
     store = PostgresKnowledgeStore(url)
     open_s = time.perf_counter() - started
@@ -273,8 +272,9 @@ def store_phase(cluster, config, setup, size, queries, log_dir, seed):
 def run(args):
     if args.robots < 0 or args.goals < 1 or args.store_size < 0:
         raise ValueError('--robots and --store-size must be >= 0, --goals >= 1')
-    if not (args.robots or args.store_size):
-        raise ValueError('--robots 0 runs the store phase only: give --store-size')
+    if not (args.robots or args.store_size or args.store_url):
+        raise ValueError('--robots 0 runs the store phase only: give --store-size or '
+                         '--store-url')
     if args.outage_goals is not None and args.outage_goals < 1:
         raise ValueError('--outage-goals must be >= 1')
     setup = build_setup(node_parameters(config_path(args.config), 'learner'))
@@ -286,15 +286,17 @@ def run(args):
     work.mkdir(parents=True, exist_ok=True)
     report = {'robots': args.robots, 'goals': args.goals, 'config': args.config,
               'scenario': args.scenario, 'near_m': args.near, 'log_dir': str(work)}
+    if args.store_url and not args.robots:  # no cluster needed
+        return _store_only(args, args.store_url, setup, work, report)
     with ThrowawayCluster() as cluster:
         url = cluster.url
-        if args.store_size:
-            report['store'] = store_phase(cluster, args.config, setup, args.store_size,
+        if args.store_size or args.store_url:
+            store_url = args.store_url or _new_database(cluster, STORE_DATABASE)
+            if not args.robots:
+                return _store_only(args, store_url, setup, work, report)
+            report['store'] = store_phase(store_url, args.config, setup, args.store_size,
                                           args.queries, work, args.seed)
             print(json.dumps(report['store'], indent=1), file=sys.stderr)
-        if not args.robots:
-            Path(args.json).write_text(json.dumps(report, indent=1) + '\n')
-            return 0 if all(report['store']['met'].values()) else 1
         PostgresKnowledgeStore(url).close()  # schema before the nodes start
         robots = [Robot(k, args.config, scenario, url, work) for k in range(args.robots)]
         try:
@@ -313,6 +315,22 @@ def run(args):
     shown = ('cold', 'carry_over', 'queries', 'outage', 'integrity')
     print(json.dumps({k: report[k] for k in shown if k in report}, indent=1), file=sys.stderr)
     return 0
+
+
+def _new_database(cluster, name):
+    """A new database ``name`` in ``cluster``: its URL."""
+    with psycopg.connect(cluster.url, autocommit=True) as connection:
+        connection.execute(f'CREATE DATABASE {name}')
+    return cluster.url.rpartition('/')[0] + '/' + name
+
+
+def _store_only(args, url, setup, work, report):
+    """The store phase alone: its report written and printed; 1 when a target is missed."""
+    report['store'] = store_phase(url, args.config, setup, args.store_size, args.queries,
+                                  work, args.seed)
+    print(json.dumps(report['store'], indent=1), file=sys.stderr)
+    Path(args.json).write_text(json.dumps(report, indent=1) + '\n')
+    return 0 if all(report['store']['met'].values()) else 1
 
 
 def _phases(args, robots, cluster, url, setup, rng, report):

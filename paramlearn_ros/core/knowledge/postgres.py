@@ -258,7 +258,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
         tasks per round trip, whatever plan the server picks: no ORDER BY, so no sort even
         on a table it has no statistics of yet), each as two byte strings (ids big-endian
         int8, vectors concatenated; one aggregation feeds both in the same row order),
-        sorted by id here."""
+        sorted by id here when the server's plan did not give them in order."""
         width = 8 * (key[2] + key[1].dim)
         low, high = raw.execute('SELECT MIN(id), MAX(id) FROM tasks WHERE group_id = %s',
                                 (group_id,)).fetchone()
@@ -279,8 +279,9 @@ class PostgresKnowledgeStore(KnowledgeStore):
                 raise KnowledgeError(f'stored task {bad} has a malformed vector')
             ids = np.frombuffer(ids, dtype='>i8').astype(np.int64)
             values = np.frombuffer(vectors, dtype='<f8').reshape(count, width // 8)
-            order = np.argsort(ids, kind='stable')
-            ids, values = ids[order], values[order]
+            if not (ids[1:] > ids[:-1]).all():  # an index-only scan gives them in order
+                order = np.argsort(ids, kind='stable')
+                ids, values = ids[order], values[order]
             if not np.isfinite(values).all():
                 bad = ids[int(np.argmin(np.isfinite(values).all(axis=1)))]
                 raise KnowledgeError(f'stored task {bad} is not finite')
