@@ -14,11 +14,13 @@ Pure Python, numpy and psycopg: no ROS here."""
 import contextlib
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
 import psycopg
+import psycopg.sql
 from psycopg_pool import ConnectionPool, PoolTimeout
 
 from .persistence import (_CHANGED, _NEXT_REVISION, _REMOVED, _REVISION, SCHEMA_VERSION,
@@ -36,6 +38,8 @@ RECONNECT_TIMEOUT_S = 365 * 86400.0  # [s] the pool keeps trying to reconnect (n
 UPSERT_BATCH = 2000  # tasks per pipelined executemany of a bulk write
 INDEX_CHUNK = 100_000  # ids (so tasks at most) fetched per round trip when the index is
 # loaded: 11 MB of planar4 vectors, far below PostgreSQL's 1 GB limit on one value
+LOAD_CONNECTIONS = 2  # connections loading the index at once (this machine's 2 cores; at
+# most POOL_SIZE - 1: the session's connection holds the snapshot they share)
 LOCK_KEY = 0x504C524E  # 'PLRN': the advisory lock migrations are applied under
 _BAD = (psycopg.Error, PoolTimeout)
 
@@ -226,16 +230,19 @@ class PostgresKnowledgeStore(KnowledgeStore):
 
     # ------------------------------------------------------------- the index
     def _reload_index(self):
-        """The index read anew in one REPEATABLE READ transaction (a snapshot): the groups
-        and their sizes from task_groups' totals (kept in every write's transaction, so
-        consistent with the tasks in the snapshot; no scan of the tasks), then each group's
-        ids and vectors (:meth:`_fill_group`)."""
+        """The index read anew in one REPEATABLE READ snapshot: the groups and their sizes
+        from task_groups' totals (kept in every write's transaction, so consistent with the
+        tasks in the snapshot; no scan of the tasks), then every group's ids and vectors by
+        chunks (:meth:`_chunks`), fetched by LOAD_CONNECTIONS connections at once that
+        share the snapshot (pg_export_snapshot): the server's share of the load runs on as
+        many backends."""
         with self._session() as connection:
             raw = connection.raw
             with raw.transaction():
                 raw.execute('SET TRANSACTION ISOLATION LEVEL REPEATABLE READ READ ONLY')
                 revision, = connection.execute(_REVISION).fetchone()
-                groups, unindexed = {}, 0
+                snapshot, = raw.execute('SELECT pg_export_snapshot()').fetchone()
+                groups, unindexed, chunks = {}, 0, []
                 for group_id, count in raw.execute(
                         'SELECT id, tasks FROM task_groups WHERE tasks > 0 ORDER BY id'
                 ).fetchall():
@@ -243,8 +250,16 @@ class PostgresKnowledgeStore(KnowledgeStore):
                     if key is None:
                         unindexed += count
                         continue
-                    group = groups[key] = self._new_group(key, count)
-                    self._fill_group(raw, group, group_id, key)
+                    groups[key] = self._new_group(key, count)
+                    chunks += self._chunks(raw, group_id, key)
+                parts = [chunks[k::LOAD_CONNECTIONS] for k in range(LOAD_CONNECTIONS)]
+                with ThreadPoolExecutor(LOAD_CONNECTIONS) as pool:
+                    fetched = list(pool.map(self._fetch_chunks, [snapshot] * len(parts), parts))
+                for k in range(len(chunks)):  # in order: ascending ids per group
+                    key, ids, values = fetched[k % LOAD_CONNECTIONS][k // LOAD_CONNECTIONS]
+                    groups[key].append(ids, values[:, :key[2]], values[:, key[2]:])
+                    fetched[k % LOAD_CONNECTIONS][k // LOAD_CONNECTIONS] = None  # freed
+                for group in groups.values():
                     group.refresh()
             self._groups, self.unindexed, self._revision = groups, unindexed, revision
 
@@ -253,39 +268,58 @@ class PostgresKnowledgeStore(KnowledgeStore):
         return _Group(key[1], key[2], capacity=max(count, 1))
 
     @staticmethod
-    def _fill_group(raw, group, group_id, key):
-        """The group's ids and vectors, by ranges of INDEX_CHUNK ids (at most that many
-        tasks per round trip, whatever plan the server picks: no ORDER BY, so no sort even
-        on a table it has no statistics of yet), each as two byte strings (ids big-endian
-        int8, vectors concatenated; one aggregation feeds both in the same row order),
-        sorted by id here when the server's plan did not give them in order."""
-        width = 8 * (key[2] + key[1].dim)
+    def _chunks(raw, group_id, key):
+        """The group's chunks to load: (group id, key, first id exclusive, last inclusive),
+        ranges of INDEX_CHUNK ids (so at most that many tasks each)."""
         low, high = raw.execute('SELECT MIN(id), MAX(id) FROM tasks WHERE group_id = %s',
                                 (group_id,)).fetchone()
         if low is None:
-            return
-        cursor = raw.cursor(binary=True)  # bytea as bytes, not hex text
-        for first in range(low - 1, high, INDEX_CHUNK):
-            ids, vectors, count, lengths_ok = cursor.execute(
-                "SELECT string_agg(int8send(id), ''::bytea), string_agg(vector, ''::bytea), "
-                'COUNT(*), bool_and(length(vector) = %s) FROM tasks WHERE group_id = %s AND '
-                'id > %s AND id <= %s', (width, group_id, first, first + INDEX_CHUNK)).fetchone()
-            if not count:
-                continue
-            if not lengths_ok:
-                bad, = raw.execute('SELECT MIN(id) FROM tasks WHERE group_id = %s AND id > %s '
-                                   'AND id <= %s AND length(vector) != %s',
-                                   (group_id, first, first + INDEX_CHUNK, width)).fetchone()
-                raise KnowledgeError(f'stored task {bad} has a malformed vector')
-            ids = np.frombuffer(ids, dtype='>i8').astype(np.int64)
-            values = np.frombuffer(vectors, dtype='<f8').reshape(count, width // 8)
-            if not (ids[1:] > ids[:-1]).all():  # an index-only scan gives them in order
-                order = np.argsort(ids, kind='stable')
-                ids, values = ids[order], values[order]
-            if not np.isfinite(values).all():
-                bad = ids[int(np.argmin(np.isfinite(values).all(axis=1)))]
-                raise KnowledgeError(f'stored task {bad} is not finite')
-            group.append(ids, values[:, :key[2]], values[:, key[2]:])
+            return []
+        return [(group_id, key, first, first + INDEX_CHUNK)
+                for first in range(low - 1, high, INDEX_CHUNK)]
+
+    def _fetch_chunks(self, snapshot, chunks):
+        """[(key, ids, vectors)] of ``chunks`` (see :meth:`_fetch_chunk`), read on a pooled
+        connection of its own in the exported ``snapshot``."""
+        if not chunks:
+            return []
+        with self._pool.connection(timeout=CONNECT_TIMEOUT_S) as raw:
+            with raw.transaction():
+                raw.execute('SET TRANSACTION ISOLATION LEVEL REPEATABLE READ READ ONLY')
+                raw.execute(psycopg.sql.SQL('SET TRANSACTION SNAPSHOT {}').format(
+                    psycopg.sql.Literal(snapshot)))
+                cursor = raw.cursor(binary=True)  # bytea as bytes, not hex text
+                return [self._fetch_chunk(raw, cursor, *chunk) for chunk in chunks]
+
+    @staticmethod
+    def _fetch_chunk(raw, cursor, group_id, key, first, last):
+        """(key, ids, vectors as rows of goal then theta) of the group's tasks with ids in
+        (``first``, ``last``]: two byte strings from one aggregation (ids big-endian int8,
+        vectors concatenated, in the same row order; no ORDER BY, so no sort whatever plan
+        the server picks, even on a table it has no statistics of yet), sorted by id here
+        when the plan did not give them in order (an index-only scan of tasks_group does);
+        KnowledgeError naming a task whose vector is malformed or not finite."""
+        width = 8 * (key[2] + key[1].dim)
+        ids, vectors, count, lengths_ok = cursor.execute(
+            "SELECT string_agg(int8send(id), ''::bytea), string_agg(vector, ''::bytea), "
+            'COUNT(*), bool_and(length(vector) = %s) FROM tasks WHERE group_id = %s AND '
+            'id > %s AND id <= %s', (width, group_id, first, last)).fetchone()
+        if not count:
+            return key, np.zeros(0, np.int64), np.zeros((0, width // 8))
+        if not lengths_ok:
+            bad, = raw.execute('SELECT MIN(id) FROM tasks WHERE group_id = %s AND id > %s '
+                               'AND id <= %s AND length(vector) != %s',
+                               (group_id, first, last, width)).fetchone()
+            raise KnowledgeError(f'stored task {bad} has a malformed vector')
+        ids = np.frombuffer(ids, dtype='>i8').astype(np.int64)
+        values = np.frombuffer(vectors, dtype='<f8').reshape(count, width // 8)
+        if not (ids[1:] > ids[:-1]).all():
+            order = np.argsort(ids, kind='stable')
+            ids, values = ids[order], values[order]
+        if not np.isfinite(values).all():
+            bad = ids[int(np.argmin(np.isfinite(values).all(axis=1)))]
+            raise KnowledgeError(f'stored task {bad} is not finite')
+        return key, ids, values
 
     def _sync(self):
         """Catch up with the others' writes (one round trip when there are none); an
