@@ -1,34 +1,41 @@
 """``paramlearn bench view``: the view's targets on the system as a user runs it.
 
 ``paramlearn up`` (``--config``, the ``--scenario`` true robot) runs as a child process; a
-client (:class:`~paramlearn_ros.cli.client.LearnerClient`) learns ``WARM_UP_GOALS`` fresh
-goals first, then runs ``--blocks`` blocks of ``--block-seconds`` each, alternately without
-the view and with it open: ``paramlearn view`` as a child process and headless Chromium
-(Debian's ``chromium``, as ``test/ros/test_view.py`` runs it: swiftshader, every host but
-127.0.0.1 resolving to nothing) on its page, driven over the DevTools protocol
-(``--remote-debugging-port``, a websocket on 127.0.0.1). In every block a goal is sent on
-each tick of ``--trial-rate`` per second while none is in flight: every ``FRESH_EVERY``-th a
-fresh goal (a few trials of learning), the others a revisit of a goal learned before (one
-trial), so that about one trial per tick reaches the learner and the view.
+client (:class:`~paramlearn_ros.cli.client.LearnerClient`) learns ``--warm-up`` fresh goals
+first, then runs ``--rounds`` rounds of one block of ``--block-seconds`` per condition
+(``--conditions``, of :data:`CONDITIONS`):
+
+- ``without`` — no view;
+- ``node`` — ``paramlearn view`` as a child process, no browser on its page;
+- ``page`` — ``paramlearn view`` and headless Chromium on its page (Debian's ``chromium``,
+  as ``test/ros/test_view.py`` runs it: swiftshader, every host but 127.0.0.1 resolving to
+  nothing), driven over the DevTools protocol (``--remote-debugging-port``, a websocket on
+  127.0.0.1).
+
+In every block a goal is sent on each tick of ``--trial-rate`` per second while none is in
+flight: every ``FRESH_EVERY``-th a fresh goal (learning: one trial or a few), the others a
+revisit of a goal learned before (one trial), so that about one trial per tick reaches the
+learner and the view.
 
 Measured:
 
 - **frame rate** of the page: a ``requestAnimationFrame`` loop evaluated in the page counts
   its callbacks for the whole block while the trials arrive; the frames per second of each
-  whole 1 s window (median and worst window over the blocks with the view, and the mean);
+  whole 1 s window (median and worst window over the ``page`` blocks, and the mean);
 - **draw latency**: the view node's own log, ``trial N drawn X ms after the learner reported
   it`` (the learner's status stamp to the node's drawing call), median and max;
-- **the learner's round trip** with and without the view: per trial the time from the
-  learner's ``feedforward`` to its ``learner/status`` of that trial (as ``bench ros``'s goals
-  part: :func:`.ros._timed_goal`), and per revisit (one trial each, the same work in every
-  block) the goal's wall time; median and p90 per condition and the differences (with less
-  without);
-- the CPU time of the view node and of the browser (all its processes) per block with the
-  view, as a share of the block (the machine's other work competes with the learner).
+- **the learner's round trip** per condition: per trial the time from the learner's
+  ``feedforward`` to its ``learner/status`` of that trial (as ``bench ros``'s goals part:
+  :func:`.ros._timed_goal`), and per revisit (one trial each, the same work in every block)
+  the goal's wall time; median and p90 per condition and the differences with the view
+  less without;
+- the CPU time of the view node and of the browser (all its processes) per block, as a
+  share of the block's wall time (the machine's cores are the learner's too).
 
 Targets (:data:`TARGETS`): fps median >= 30 (issue 20: "the page stays fluid at 1 trial/s"),
-every trial drawn within 0.2 s of its report, and the round trip unchanged: the median per
-trial with the view within ``ROUND_TRIP_TOLERANCE`` of the median without.
+every trial drawn within 0.2 s of its report, and the round trip unchanged: per condition
+with the view, the median per trial within ``ROUND_TRIP_TOLERANCE`` of the median without.
+Exit status 1 when a target is missed.
 
 Times in ms unless named ``_s``.
 """

@@ -44,6 +44,8 @@ CURVE_COLORS = {'error': 'rgb(220, 40, 40)', 'cost': 'rgb(40, 90, 220)',
                 'trials': 'rgb(30, 150, 60)'}
 ERROR_FLOOR = 1e-12  # [m] errors are drawn on log10 at least this (a zero error has no log)
 POINT_SIZE = 9.0  # [px] a learning-curve point: points ~15 px apart stay apart at 20 trials
+AMBIENT_INTENSITY = 1.0  # the ambient light in place of the environment map's: the links'
+# sides away from the default lights stay their colour, not dark
 
 
 def rgb(name, blend=0.0):
@@ -198,12 +200,24 @@ class ViewScene:
         self.frames = 0  # robot poses drawn (frame rate: frames / time)
         self._build_panel()
         self.server.scene.set_up_direction('+z')
+        self._configure_lighting()
         self.server.scene.add_grid('/grid', width=10.0, height=10.0, cell_size=0.5,
                                    position=(0.0, 0.0, -0.001))
         self._running = True
         self._thread = threading.Thread(target=self._animate, name='view-animation',
                                         daemon=True)
         self._thread.start()
+
+    def _configure_lighting(self):
+        """viser's default lights without their shadows and without the environment map,
+        an ambient light instead: a browser that renders in software (headless Chromium on
+        swiftshader, a machine without a GPU) spends seconds per frame on the map's
+        prefiltering and the three shadow cascades (bench view: ~0.5 fps with them,
+        ~50 without, at load 10 on 2 cores); a top view of the arm needs neither."""
+        scene = self.server.scene
+        scene.configure_environment_map(None)
+        scene.configure_default_lights(True, cast_shadow=False)
+        scene.add_light_ambient('/ambient', intensity=AMBIENT_INTENSITY)
 
     # ------------------------------------------------------------------ panel
     def _build_panel(self):

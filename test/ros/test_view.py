@@ -50,7 +50,7 @@ REACH = 4.0  # [m] planar4: four links of 1 m (config/urdf/planar4.urdf)
 CHROMIUM_TIMEOUT = 180.0  # [s] swiftshader renders slowly on a shared 2-core machine
 NEAR = 12  # [px] colours are looked for this close to where a thing must be
 HUE_TOLERANCE = 20.0  # [deg] robot (orange), goal (green) and paths (blue, magenta) differ more
-SCREENSHOTS = 3  # shots taken at most until the scene has faded in
+SCREENSHOTS = 3  # shots taken at most until the scene has faded in and the panel is filled
 FADED_PIXELS = 2000  # fewer saturated pixels left of the panel: the scene is still fading in
 LATENCY_BOUND_S = 0.5  # [s] a trial drawn this soon after its report (target 0.2 s; the
 # bound leaves room for a loaded shared machine)
@@ -230,15 +230,22 @@ def _css_rgb(text):
     return [int(v) for v in text[text.index('(') + 1:text.index(')')].split(',')[:3]]
 
 
+def _complete(image):
+    """The scene has faded in and the panel's learning curve has a point."""
+    error = np.all(np.abs(image[:, PANEL_LEFT:] - _css_rgb(CURVE_COLORS['error'])) <= 40,
+                   axis=-1)
+    return _saturated(image[:, :PANEL_LEFT]) > FADED_PIXELS and bool(np.any(error))
+
+
 def test_view_draws_robot_goal_and_learning_curve(learned):
     """The page shows the arm in its last measured pose, the goal, and one point per trial
     on the learning curve (error and J_c)."""
     recorder, result, _, port, files = learned
     time.sleep(1.5)  # the last trial's motion (T = 1 s) plays to its end
     path = files / 'view.png'
-    for _ in range(SCREENSHOTS):  # the page fades the scene in once connected: a shot
-        image = screenshot(f'http://127.0.0.1:{port}/', path)  # can come before its end
-        if _saturated(image[:, :PANEL_LEFT]) > FADED_PIXELS:
+    for _ in range(SCREENSHOTS):  # the page fades the scene in once connected and fills
+        image = screenshot(f'http://127.0.0.1:{port}/', path)  # its panel: a shot can come
+        if _complete(image):  # before either
             break
     keep = os.environ.get('PARAMLEARN_VIEW_SCREENSHOT')
     if keep:
