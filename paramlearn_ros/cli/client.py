@@ -49,10 +49,13 @@ SPIN_STEP = 0.05  # [s] the longest spin while waiting for messages or answers
 GRAPH_POLL = 0.005  # [s] the period of checks of what discovery has matched
 RESEND_S = 0.25  # [s] a service request unanswered this long is sent again
 KEPT_STATUSES = 100_000  # learner/status messages kept for send_goal and watchers
-# [s] a learner whose liveliness lease ran out is given this much more to come back (a loaded
-# machine's scheduling delays) before its goals are given up: with the 1 s lease a goal of a
-# killed learner ends about 3.7 s after the kill, well within the 10 s asked.
-SERVER_LOST_S = 2.0
+# [s] a learner whose liveliness lease ran out, and that has said nothing since (no status
+# but a final one, no feedback), is given this much more before its goals are given up: a
+# live learner on a loaded machine was seen reported lost (the liveliness event of another,
+# stopped learner process of the same name on the domain, or a missed lease) and silent for
+# 3 s while it planned and ran a trial; a killed one's goals end about 6-7 s after the kill
+# with the 1 s lease, within the 10 s asked (at once when it is restarted: a new instance).
+SERVER_LOST_S = 5.0
 # [s] the action's status is taken at most this often (on an event-driven executor): each
 # status message lists every goal the server keeps, one message per goal transition, and
 # converting one of a burst's 1000 goals costs ~20 ms, so a client taking them all during a
@@ -99,6 +102,7 @@ class LearnerClient:
                                       STATUS_QOS)
         self.instance = None  # the id of the learner process last announced
         self._lost_since = None  # when the learner's DDS liveliness was lost (monotonic)
+        self._heard = None  # when a live learner last spoke: a status not final, a feedback
         self.node.create_subscription(
             DiagnosticArray, 'learner/instance', self._on_instance, INSTANCE_QOS,
             event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_liveliness))
@@ -137,10 +141,14 @@ class LearnerClient:
             return (f'the learner that accepted the goal (instance {accepted_by[:8]}) was '
                     f'replaced by another process (instance {self.instance[:8]}): it died '
                     'and was restarted; the goal is lost')
-        if self._lost_since is not None and time.monotonic() - self._lost_since > SERVER_LOST_S:
+        if self._lost_since is None:
+            return None
+        # silent since its liveliness was lost: a learner that still reports (a loaded machine
+        # can miss a 1 s lease, and a writer's liveliness event may come late) is alive
+        silent = time.monotonic() - max(self._lost_since, self._heard or self._lost_since)
+        if silent > SERVER_LOST_S:
             return (f'the learner that accepted the goal (instance {accepted_by[:8]}) has '
-                    f'not been alive for {time.monotonic() - self._lost_since:.1f} s: it died '
-                    'or hangs; the goal is lost')
+                    f'not been alive for {silent:.1f} s: it died or hangs; the goal is lost')
         return None
 
     @property
@@ -154,6 +162,8 @@ class LearnerClient:
     def _on_status(self, message):
         status = status_fields(message)
         self.statuses.append(status)
+        if status.get('state') not in FINAL_STATES:  # only a live learner says these
+            self._heard = time.monotonic()
         if len(self.statuses) > KEPT_STATUSES:  # a long-lived client: the oldest go
             del self.statuses[:len(self.statuses) - KEPT_STATUSES]
         self._track(status)
@@ -232,6 +242,7 @@ class LearnerClient:
         return None if self._handle is None else bytes(self._handle.goal_id.uuid).hex()
 
     def _on_feedback(self, message):
+        self._heard = time.monotonic()
         f = message.feedback
         self._feedback = {'trial': f.trial, 'phase': f.phase,
                           'endpoint_error': f.endpoint_error, 'cost': f.cost}
