@@ -378,10 +378,10 @@ class ArmPlant:
                 # k as joint damping, which MuJoCo's implicit integrator takes at the step's
                 # end velocity (explicitly, k h / M > 2 on light joints: it chatters)
                 velocity = engine.coulomb_velocity
-                slope = engine.coulomb / velocity / np.cosh(self.qd / velocity) ** 2
+                shape = np.tanh(self.qd / velocity)
+                slope = engine.coulomb / velocity * (1.0 - shape ** 2)  # sech^2: no overflow
                 engine.model.dof_damping[dofs] = self.damping + slope
-                force = (self.tau - engine.coulomb * np.tanh(self.qd / velocity)
-                         + slope * self.qd)
+                force = self.tau - engine.coulomb * shape + slope * self.qd
             data = engine.data
             data.qpos[dofs], data.qvel[dofs] = self.q, self.qd
             data.qfrc_applied[dofs] = force
