@@ -407,15 +407,15 @@ def run_with_view(run, files, index, page):
     time."""
     port = free_port()
     log_path = files / f'view_{index + 1}.log'
-    with open(log_path, 'wb') as view_log, \
-            open(files / f'chromium_{index + 1}.log', 'wb') as browser_log:
+    with open(log_path, 'wb') as view_log:
         view = subprocess.Popen(CLI + ['view', '--port', str(port)], stdout=view_log,
                                 stderr=subprocess.STDOUT)
         browser = None
         try:
             wait_page(port, view)
             if page:
-                browser = Browser(f'http://127.0.0.1:{port}/', browser_log)
+                with open(files / f'chromium_{index + 1}.log', 'wb') as browser_log:
+                    browser = Browser(f'http://127.0.0.1:{port}/', browser_log)
                 browser.wait_drawn()
                 browser.evaluate(COUNT_FRAMES)
             cpu = (cpu_seconds(pid=view.pid), browser.cpu_s() if page else 0.0)
