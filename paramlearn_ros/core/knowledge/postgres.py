@@ -39,7 +39,8 @@ UPSERT_BATCH = 2000  # tasks per pipelined executemany of a bulk write
 INDEX_CHUNK = 100_000  # ids (so tasks at most) fetched per round trip when the index is
 # loaded: 11 MB of planar4 vectors, far below PostgreSQL's 1 GB limit on one value
 LOAD_CONNECTIONS = 2  # connections loading the index at once (this machine's 2 cores; at
-# most POOL_SIZE - 1: the session's connection holds the snapshot they share)
+# most the pool's size - 1: the session's connection holds the snapshot they share; a pool
+# of one: that connection alone)
 LOCK_KEY = 0x504C524E  # 'PLRN': the advisory lock migrations are applied under
 _BAD = (psycopg.Error, PoolTimeout)
 
@@ -252,13 +253,19 @@ class PostgresKnowledgeStore(KnowledgeStore):
                         continue
                     groups[key] = self._new_group(key, count)
                     chunks += self._chunks(raw, group_id, key)
-                parts = [chunks[k::LOAD_CONNECTIONS] for k in range(LOAD_CONNECTIONS)]
-                with ThreadPoolExecutor(LOAD_CONNECTIONS) as pool:
-                    fetched = list(pool.map(self._fetch_chunks, [snapshot] * len(parts), parts))
+                workers = min(LOAD_CONNECTIONS, self._pool.max_size - 1)
+                if workers < 1:  # a pool of one connection: this one reads it all
+                    cursor, workers = raw.cursor(binary=True), 1
+                    fetched = [[self._fetch_chunk(raw, cursor, *chunk) for chunk in chunks]]
+                else:
+                    parts = [chunks[k::workers] for k in range(workers)]
+                    with ThreadPoolExecutor(workers) as pool:
+                        fetched = list(pool.map(self._fetch_chunks, [snapshot] * workers,
+                                                parts))
                 for k in range(len(chunks)):  # in order: ascending ids per group
-                    key, ids, values = fetched[k % LOAD_CONNECTIONS][k // LOAD_CONNECTIONS]
+                    key, ids, values = fetched[k % workers][k // workers]
                     groups[key].append(ids, values[:, :key[2]], values[:, key[2]:])
-                    fetched[k % LOAD_CONNECTIONS][k // LOAD_CONNECTIONS] = None  # freed
+                    fetched[k % workers][k // workers] = None  # freed
                 for group in groups.values():
                     group.refresh()
             self._groups, self.unindexed, self._revision = groups, unindexed, revision

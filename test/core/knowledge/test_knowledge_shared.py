@@ -370,6 +370,29 @@ def test_stores_opening_an_older_sqlite_file_at_once_migrate_it_once(tmp_path):
 
 
 # ------------------------------------------------------------ PostgreSQL's own
+def test_postgresql_index_loads_alike_on_every_pool_size(cluster, monkeypatch):
+    """The index loaded by chunks over one connection (a pool of one) or two sharing one
+    snapshot: the same ids in order and the same thetas, every group whole."""
+    monkeypatch.setattr(postgres, 'INDEX_CHUNK', 7)
+    url = knowledge_fixtures.new_database(cluster, 'pool')
+    store = PostgresKnowledgeStore(url)
+    rng = np.random.default_rng(5)
+    store.add_many(random_class(rng, {MONOMIAL3: 60, Structure('monomial', 2, 1.0, 4): 25}))
+    loaded = []
+    for size in (1, 2, 4):
+        opened = PostgresKnowledgeStore(url, pool_size=size)
+        loaded.append({key: (g.ids[:g.count].tolist(), g.thetas[:g.count].copy())
+                       for key, g in opened._groups.items()})
+        opened.close()
+    for key, group in store._groups.items():
+        assert group.ids[:group.count].tolist() == sorted(group.ids[:group.count].tolist())
+        for each in loaded:
+            assert each[key][0] == group.ids[:group.count].tolist()
+            np.testing.assert_array_equal(each[key][1], group.thetas[:group.count])
+    assert sum(len(ids) for ids, _ in loaded[0].values()) == 85
+    store.close()
+
+
 def test_postgresql_migrations_are_versioned_and_a_foreign_database_is_refused(
         cluster, monkeypatch):
     url = cluster.url.rpartition('/')[0] + '/'
