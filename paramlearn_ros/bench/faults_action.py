@@ -38,7 +38,7 @@ import numpy as np
 from ..cli.client import LearnerClient
 from ..core.config import config_path
 from ..nodes.dds_profile import use_discovery_profile
-from .standalone import finish, judged
+from .standalone import extended, finish, judged
 
 BURST_GOALS = 1000  # target: every one of these answered and given its result
 BURST_CLIENTS = 4
@@ -378,23 +378,8 @@ def print_summary(report):
 def extend(faults, targets_of, print_summary_of):
     """The three entry points of :mod:`.faults` (``faults``, ``targets``,
     ``print_summary``) with these stages added: the report's ``action`` part."""
-    def faults_with(config, soak_count, work, log_dir):
-        report = faults(config, soak_count, work, log_dir)
-        report['action'] = run(config, work, log_dir)
-        return report
-
-    def targets_with(report):
-        checks = targets_of(report)
-        if 'action' in report:
-            checks.update({name: {'measured': m, 'target': t, 'met': bool(ok)}
-                           for name, (m, t, ok) in targets(report['action']).items()})
-        return checks
-
-    def print_summary_with(report):
-        if 'action' in report:
-            print_summary(report['action'])
-        print_summary_of(report)
-    return faults_with, targets_with, print_summary_with
+    return extended((faults, targets_of, print_summary_of), 'action',
+                    (run, targets, print_summary))
 
 
 def main(argv=None):

@@ -45,7 +45,7 @@ from ..cli.client import LearnerClient
 from ..cli.commands import System
 from ..core.config import build_setup, config_path, node_parameters
 from ..nodes.dds_profile import use_discovery_profile
-from .standalone import finish, judged
+from .standalone import extended, finish, judged
 from ..nodes.supervision import CONFIGURATION_EXIT, PARENT_VARIABLE, set_death_signal
 from ..nodes.trial_auth import KEY_VARIABLE
 
@@ -419,23 +419,8 @@ def print_summary(report):
 def extend(faults, targets_of, print_summary_of):
     """The three entry points of :mod:`.faults` (``faults``, ``targets``,
     ``print_summary``) with these stages added: the report's ``storage_config`` part."""
-    def faults_with(config, soak_count, work, log_dir):
-        report = faults(config, soak_count, work, log_dir)
-        report['storage_config'] = run(config, work, log_dir)
-        return report
-
-    def targets_with(report):
-        checks = targets_of(report)
-        if 'storage_config' in report:
-            checks.update({name: {'measured': m, 'target': t, 'met': bool(ok)} for name, (m, t, ok)
-                           in targets(report['storage_config']).items()})
-        return checks
-
-    def print_summary_with(report):
-        if 'storage_config' in report:
-            print_summary(report['storage_config'])
-        print_summary_of(report)
-    return faults_with, targets_with, print_summary_with
+    return extended((faults, targets_of, print_summary_of), 'storage_config',
+                    (run, targets, print_summary))
 
 
 def main(argv=None):

@@ -1,8 +1,35 @@
-"""A stage module of ``bench faults`` run alone (``python -m paramlearn_ros.bench.faults_*``):
-its targets judged, its report written and printed, its exit status."""
+"""A stage module of ``bench faults`` (``faults_action``, ``faults_storage``): its stages added
+to :mod:`.faults`' entry points (:func:`extended`), or run alone (``python -m
+paramlearn_ros.bench.faults_*``: its targets judged, its report written and printed, its exit
+status)."""
 
 import json
 from pathlib import Path
+
+
+def extended(entries, part, stages):
+    """:mod:`.faults`' three entry points ``entries`` (``faults``, ``targets``,
+    ``print_summary``) with a stage module's added as the report's ``part``: ``stages`` is its
+    (``run``, ``targets``, ``print_summary``)."""
+    faults, targets_of, print_summary_of = entries
+    run, targets, print_summary = stages
+
+    def faults_with(config, soak_count, work, log_dir):
+        report = faults(config, soak_count, work, log_dir)
+        report[part] = run(config, work, log_dir)
+        return report
+
+    def targets_with(report):
+        checks = targets_of(report)
+        if part in report:
+            checks.update(judged({}, lambda _: targets(report[part]))['targets'])
+        return checks
+
+    def print_summary_with(report):
+        if part in report:
+            print_summary(report[part])
+        print_summary_of(report)
+    return faults_with, targets_with, print_summary_with
 
 
 def judged(report, targets):
