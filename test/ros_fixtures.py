@@ -97,6 +97,16 @@ def spinning(context, nodes, threads=4):
             node.destroy_node()
 
 
+@contextlib.contextmanager
+def paused(executor, node):
+    """``node`` off ``executor`` for the block (it answers nothing), then back on it."""
+    executor.remove_node(node)
+    try:
+        yield
+    finally:
+        executor.add_node(node)
+
+
 def flat(values, prefix=''):
     """A params-file section's nested dicts as the dotted names rcl gives them."""
     out = {}

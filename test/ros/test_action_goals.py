@@ -20,7 +20,7 @@ from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.nodes.ros_messages import FINAL_STATES, point_message
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
-from ros_fixtures import ByStamp, private_context, spinning, wait_for
+from ros_fixtures import ByStamp, paused, private_context, spinning, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -55,14 +55,9 @@ def client(system):
         yield learner
 
 
-@contextlib.contextmanager
 def _simulator_paused(system):
     """The simulator off the executor: the learner's trial in flight waits for it."""
-    system['executor'].remove_node(system['simulator'])
-    try:
-        yield
-    finally:
-        system['executor'].add_node(system['simulator'])
+    return paused(system['executor'], system['simulator'])
 
 
 def _final(client, goal_id, timeout=10.0):

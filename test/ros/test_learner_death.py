@@ -3,7 +3,6 @@ the store and the simulator in process, LearnerClient as a user's.
 
 The simulator is kept off its executor while a goal must stay in flight (its trial waits)."""
 
-import contextlib
 import os
 import signal
 import subprocess
@@ -23,7 +22,7 @@ from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.nodes.ros_common import diagnostic
 from paramlearn_ros.nodes.ros_messages import INSTANCE_QOS
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
-from ros_fixtures import ByStamp, private_context, spinning
+from ros_fixtures import ByStamp, paused, private_context, spinning
 
 pytestmark = pytest.mark.ros
 
@@ -60,13 +59,9 @@ def system(tmp_path_factory):
                     process.wait(10.0)
 
 
-@contextlib.contextmanager
 def _simulator_paused(system):
-    system['executor'].remove_node(system['simulator'])
-    try:
-        yield
-    finally:
-        system['executor'].add_node(system['simulator'])
+    """The simulator off the executor: the learner's trial in flight waits for it."""
+    return paused(system['executor'], system['simulator'])
 
 
 def _in_flight(client, feedforwards, goal):
