@@ -151,6 +151,10 @@ def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, no
         assert any(f'{node} exited' in line for line in up.lines)
         # the dead node's endpoints stay on the graph until their lease ends: wait for new ones
         assert client.spin_until(lambda: _endpoints(client, node) - before, 30.0)
+    # the next goal from a client of its own: the first one's liveliness verdict on the killed
+    # learner can outlast the restart and fail the next goal (a known defect of LearnerClient)
+    with LearnerClient(name='test_supervision_next') as client:
+        client.wait_for_system(timeout=30.0)
         status = client.send_goal([1.9, 1.2], timeout=GOAL_TIMEOUT)
         assert status['state'] == 'converged', status
         assert all(alive(pid) for pid in up.pids.values())

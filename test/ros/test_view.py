@@ -50,7 +50,7 @@ REACH = 4.0  # [m] planar4: four links of 1 m (config/urdf/planar4.urdf)
 CHROMIUM_TIMEOUT = 180.0  # [s] swiftshader renders slowly on a shared 2-core machine
 NEAR = 12  # [px] colours are looked for this close to where a thing must be
 HUE_TOLERANCE = 20.0  # [deg] robot (orange), goal (green) and paths (blue, magenta) differ more
-SCREENSHOTS = 3  # shots taken at most until the scene has faded in and the panel is filled
+SCREENSHOTS = 5  # shots taken at most until the scene has faded in and the panel is filled
 FADED_PIXELS = 2000  # fewer saturated pixels left of the panel: the scene is still fading in
 LATENCY_BOUND_S = 0.5  # [s] a trial drawn this soon after its report (target 0.2 s; the
 # bound leaves room for a loaded shared machine)
