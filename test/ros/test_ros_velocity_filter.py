@@ -3,13 +3,11 @@ default, refused below 0 or, with a noisy encoder, at the Nyquist frequency of t
 (fail fast at start)."""
 
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.parameter import Parameter
 
 from paramlearn_ros.core.sim.simulation import VELOCITY_FILTER
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
-from ros_fixtures import domain_id, ros_environment
+from ros_fixtures import private_context
 
 pytestmark = pytest.mark.ros
 
@@ -18,13 +16,8 @@ OFFSET = 6  # shared with test_ros_truth (modules run one after the other)
 
 @pytest.fixture(scope='module')
 def context():
-    with ros_environment(OFFSET):
-        context = Context()
-        rclpy.init(context=context, domain_id=domain_id(OFFSET))
-        try:
-            yield context
-        finally:
-            rclpy.shutdown(context=context)
+    with private_context(OFFSET) as context:
+        yield context
 
 
 def test_the_simulator_declares_the_velocity_filter(context):
