@@ -9,6 +9,7 @@ export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import os, random; random.seed(os.
 
 INTERFACES := paramlearn_interfaces
 INTERFACE_FILES := $(INTERFACES)/package.xml $(INTERFACES)/CMakeLists.txt \
+	$(INTERFACES)/cmake/wheel_include_dirs.cmake \
 	$(wildcard $(INTERFACES)/srv/*.srv $(INTERFACES)/action/*.action)
 PREFIX := $(abspath $(VENV))
 CONTROL_MSGS := control_msgs
@@ -97,13 +98,16 @@ demo: $(VENV)/.installed $(ROLLOUT)
 lint: $(VENV)/.installed
 	$(BIN)/flake8 paramlearn_ros test setup.py
 
+# The suite on TEST_WORKERS processes (pytest-xdist), each test file whole on one of them (its
+# module fixtures set up once); test/ros_fixtures.py gives each worker ROS domains of its own.
+TEST_WORKERS ?= 2
 test: $(VENV)/.installed $(ROLLOUT) lint
-	$(BIN)/python -m pytest -q test
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile test
 
-# While working: the pure core's tests (test/core) without those marked ros, slow or bench
-# (setup.cfg), about 30 s of CPU.
+# While working: the pure tests (test/core, and the JTC rules of test/jtc) without those
+# marked ros, slow or bench (setup.cfg), about 30 s of CPU.
 test-fast: $(VENV)/.installed $(ROLLOUT)
-	$(BIN)/python -m pytest -q test/core -m "not ros and not slow and not bench"
+	$(BIN)/python -m pytest -q test/core test/jtc -m "not ros and not slow and not bench"
 
 bench: $(VENV)/.installed $(ROLLOUT)
 	$(BIN)/paramlearn bench paper --json out/bench/paper.json --plots out/bench

@@ -6,11 +6,20 @@ when several test runs share the machine (the domain also depends on the process
 
 import contextlib
 import os
+import re
+import signal
+import subprocess
+import sys
+import threading
 
 import pytest
+import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.context import Context
+from rclpy.parameter import Parameter
 
 from paramlearn_ros.cli.commands import wait_until
+from paramlearn_ros.core.config import node_parameters
 from paramlearn_ros.nodes.ros_common import diagnostic_values, stamp_id
 
 MODULE_DOMAINS = 7  # ROS test modules: offsets 0 .. 6
@@ -19,18 +28,31 @@ MODULE_DOMAINS = 7  # ROS test modules: offsets 0 .. 6
 SLOTS = 33  # test runs side by side: slot 0 .. 32, from PARAMLEARN_TEST_SLOT or the pid
 
 
+def _slot():
+    """This test process's slot: PARAMLEARN_TEST_SLOT, else the process id (or, under
+    pytest-xdist, the run's id) modulo SLOTS; pytest-xdist's workers of one run take the
+    slots after it, one each, so that they never share a domain."""
+    given = os.environ.get('PARAMLEARN_TEST_SLOT')
+    if given is not None and not 0 <= int(given) < SLOTS:
+        raise ValueError(f'PARAMLEARN_TEST_SLOT must be in [0, {SLOTS})')
+    worker = os.environ.get('PYTEST_XDIST_WORKER', '')  # 'gw0', 'gw1', ...
+    if not worker.startswith('gw'):
+        return int(given) if given is not None else os.getpid() % SLOTS
+    run = os.environ.get('PYTEST_XDIST_TESTRUNUID', '0')
+    base = int(given) if given is not None else int(run, 16) % SLOTS
+    return (base + int(worker[2:])) % SLOTS
+
+
 def domain_id(offset):
     """ROS_DOMAIN_ID of this test process for module ``offset`` (1 .. 231).
 
     Runs that must not meet (several clones tested at once) set ``PARAMLEARN_TEST_SLOT``
-    to distinct values in 0 .. 32; otherwise the slot is the process id modulo 37.
+    to distinct values in 0 .. 32 (a run with pytest-xdist's N workers takes N slots from
+    it); otherwise the slot comes from the process id (:func:`_slot`).
     """
     if not 0 <= offset < MODULE_DOMAINS:
         raise ValueError(f'offset must be in [0, {MODULE_DOMAINS})')
-    slot = int(os.environ.get('PARAMLEARN_TEST_SLOT', os.getpid() % SLOTS))
-    if not 0 <= slot < SLOTS:
-        raise ValueError(f'PARAMLEARN_TEST_SLOT must be in [0, {SLOTS})')
-    return 1 + slot * MODULE_DOMAINS + offset
+    return 1 + _slot() * MODULE_DOMAINS + offset
 
 
 @contextlib.contextmanager
@@ -40,6 +62,121 @@ def ros_environment(offset):
         patch.setenv('ROS_DOMAIN_ID', str(domain_id(offset)))
         patch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         yield domain_id(offset)
+
+
+@contextlib.contextmanager
+def private_context(offset):
+    """A private rclpy Context on module ``offset``'s domain, loopback only, shut down after
+    the block."""
+    with ros_environment(offset):
+        context = Context()
+        rclpy.init(context=context, domain_id=domain_id(offset))
+        try:
+            yield context
+        finally:
+            rclpy.try_shutdown(context=context)
+
+
+@contextlib.contextmanager
+def spinning(context, nodes, threads=4):
+    """``nodes`` (a dict of nodes on ``context``) on a MultiThreadedExecutor of ``threads``
+    spun in a thread; the executor. After the block: the executor shut down, the nodes
+    destroyed."""
+    from rclpy.executors import MultiThreadedExecutor
+    executor = MultiThreadedExecutor(num_threads=threads, context=context)
+    for node in nodes.values():
+        executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        yield executor
+    finally:
+        executor.shutdown()
+        spinner.join(timeout=5.0)
+        for node in nodes.values():
+            node.destroy_node()
+
+
+@contextlib.contextmanager
+def paused(executor, node):
+    """``node`` off ``executor`` for the block (it answers nothing), then back on it."""
+    executor.remove_node(node)
+    try:
+        yield
+    finally:
+        executor.add_node(node)
+
+
+def flat(values, prefix=''):
+    """A params-file section's nested dicts as the dotted names rcl gives them."""
+    out = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            out.update(flat(value, f'{prefix}{key}.'))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+JTC_ARM_RATES = dict(update_rate=250.0, state_publish_rate=50.0)  # [Hz] in-process arms
+
+
+def jtc_arm_parameters(task, arm_config, real_time_factor, **overrides):
+    """Parameter overrides of an in-process jtc_arm: the ``task`` values, the arm of
+    ``arm_config`` (a config file's jtc_arm section), controller ``arm_controller`` at
+    ``real_time_factor`` and JTC_ARM_RATES, then ``overrides``."""
+    values = dict(task)
+    values.update(flat(node_parameters(arm_config, 'jtc_arm')))
+    values.update(controller_name='arm_controller', real_time_factor=real_time_factor,
+                  **JTC_ARM_RATES)
+    values.update(overrides)
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def alive(pid):
+    """Whether process ``pid`` runs (not gone, not a zombie)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f'/proc/{pid}/stat') as stream:
+            return stream.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except OSError:
+        return True
+
+
+class UpProcess:
+    """``paramlearn up`` with ``arguments`` in a child process: its output lines and the pids
+    of the nodes it started (from its "name (pid N)" lines)."""
+
+    def __init__(self, arguments):
+        self.process = subprocess.Popen(
+            [sys.executable, '-m', 'paramlearn_ros.cli.main', 'up', *arguments],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines, self.pids = [], {}
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.process.stdout:
+            self.lines.append(line)
+            for node, pid in re.findall(r'(\w+) (?:restarted )?\(pid (\d+)\)', line):
+                self.pids[node] = int(pid)
+
+    def stop(self, interrupt=True):
+        """Stop ``up`` (SIGINT first with ``interrupt``, SIGKILL after 10 s or at once
+        without), then SIGKILL any node left behind, whatever failed."""
+        if self.process.poll() is None:
+            if interrupt:
+                self.process.send_signal(signal.SIGINT)
+            try:
+                self.process.wait(10.0 if interrupt else 0.0)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(10.0)
+        for pid in self.pids.values():
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
 
 
 WAIT_TIMEOUT = 10.0  # [s] of wait_for unless told

@@ -10,21 +10,28 @@ asked (``up --arm jtc``: a self-contained demo). The demo drives them with
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import tempfile
 import time
+import types
 from pathlib import Path
 
 import numpy as np
 import yaml
+import rclpy
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.context import Context
+from rclpy.parameter import Parameter
 
 from .client import LearnerClient
 from ..core.evaluation.paper_example import NEW_GOAL, PUBLISHED, TABLE2_GOALS
-from ..core.config import config_path, node_parameters
+from ..core.config import TASK_PARAMETERS, build_setup, config_path, node_parameters
 from ..core.sim.true_robot import SCENARIO_KEYS
-from ..nodes.supervision import PARENT_VARIABLE, Backoff, GoalWatch, set_death_signal
+from ..nodes.supervision import (CONFIGURATION_EXIT, PARENT_VARIABLE, REASON_VARIABLE, Backoff,
+                                 GoalWatch, set_death_signal)
 from ..nodes.dds_profile import use_discovery_profile
 from ..nodes.trial_auth import KEY_VARIABLE, new_key
 
@@ -135,6 +142,7 @@ class System:
         self.started = {}  # node -> time.monotonic() of its last start
         self.key = os.environ.get(KEY_VARIABLE) or new_key()
         self._overlay = None
+        self._reasons = None  # directory of the children's configuration-error reasons
 
     def _learner_value(self, name, default):
         values = node_parameters(self.config, 'learner')
@@ -174,6 +182,8 @@ class System:
         nodes = self.nodes if nodes is None else nodes
         if self._overlay is None:
             self._overlay = self._write_overlay()
+        if self._reasons is None:
+            self._reasons = tempfile.mkdtemp(prefix='paramlearn-reasons-')
         environment = use_discovery_profile(dict(os.environ))
         environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
         environment.update({KEY_VARIABLE: self.key, PARENT_VARIABLE: str(os.getpid())})
@@ -187,6 +197,10 @@ class System:
         return self
 
     def _spawn(self, node, environment):
+        reason = self._reason_file(node)
+        if reason.exists():
+            reason.unlink()
+        environment = dict(environment, **{REASON_VARIABLE: str(reason)})
         if self.log_dir is None:
             return subprocess.Popen(self.command(node), env=environment,
                                     preexec_fn=set_death_signal)
@@ -215,6 +229,52 @@ class System:
         if not self.processes and self._overlay:
             os.remove(self._overlay)
             self._overlay = None
+        if not self.processes and self._reasons:
+            shutil.rmtree(self._reasons, ignore_errors=True)
+            self._reasons = None
+
+    def refused_configuration(self):
+        """{node: reason} for the nodes whose parameters (the params file's and the
+        overrides') the nodes' own checks refuse, with the node's reason, found here in
+        milliseconds before any node is started (a node takes seconds to import and refuse
+        them on a loaded machine): every node's shared task parameters
+        (:func:`build_setup`), and the learner's (:func:`declare_learner`). Empty when all
+        are accepted. First the params files, as rcl parses them in each node's rclpy.init
+        (:func:`_unparsable`). What is not checked here (the simulator's and jtc_arm's own
+        parameters, a parameter's type) the nodes refuse at start-up."""
+        from ..nodes.learner_config import declare_learner  # its imports only for up
+        refused = {}
+        files = [self.config] + ([self.arm_config] if self.arm_config else [])
+        unparsable = _unparsable(files)
+        if unparsable:
+            return {'every node': unparsable}
+        for node in self.nodes:
+            if node == ARM_NODE:
+                continue
+            values = node_parameters(self.config, node)
+            values.update(self.overrides.get(node, {}))
+            try:
+                setup = build_setup({k: v for k, v in values.items() if k in TASK_PARAMETERS})
+                if node == 'learner':
+                    declare_learner(_Declared(values), setup.structure.dim)
+            except (ValueError, FileNotFoundError) as error:
+                refused[node] = str(error)
+        return refused
+
+    def _reason_file(self, node):
+        return Path(self._reasons) / f'{node}.reason'
+
+    def configuration_error(self, node, code):
+        """The reason ``node`` gave for refusing its configuration when it exited with
+        ``code`` CONFIGURATION_EXIT (its own text; a fallback when it wrote none); None
+        for any other exit."""
+        if code != CONFIGURATION_EXIT:
+            return None
+        try:
+            text = self._reason_file(node).read_text().strip()
+        except OSError:
+            text = ''
+        return text or f'{node} refused its configuration (exit {code}); see its log'
 
     def kill(self, node):
         """SIGKILL one node (crash tests)."""
@@ -228,7 +288,9 @@ class System:
     def supervise(self, stop_requested, log, watch=None, backoff=None):
         """Until ``stop_requested()``: restart every node that exits, after a delay of its
         :class:`Backoff` (logged with ``log``). When the learner died, ``watch`` (a
-        :class:`GoalWatch`) ends the goals it held ``failed``."""
+        :class:`GoalWatch`) ends the goals it held ``failed``. A node that exits with
+        CONFIGURATION_EXIT (it refused its configuration before spinning) is not restarted:
+        supervision ends and returns {node: its reason} (empty when stopped as asked)."""
         backoffs = {node: Backoff(**(backoff or {})) for node in self.processes}
         restarts = {}  # node -> monotonic time of its restart
         while not stop_requested():
@@ -237,7 +299,15 @@ class System:
             else:
                 time.sleep(0.1)
             now = time.monotonic()
-            for node, code in self.exited().items():
+            exited = self.exited()
+            refused = {node: self.configuration_error(node, code)
+                       for node, code in exited.items() if node not in restarts}
+            refused = {node: reason for node, reason in refused.items() if reason}
+            if refused:
+                for node, reason in refused.items():
+                    log(f'{node} refused its configuration: {reason}; not restarted')
+                return refused
+            for node, code in exited.items():
                 if node in restarts:
                     continue
                 ran = now - self.started[node]
@@ -254,12 +324,42 @@ class System:
                     self.processes.pop(node)
                     self.start([node])
                     log(f'{node} restarted (pid {self.processes[node].pid})')
+        return {}
 
     def __enter__(self):
         return self.start()
 
     def __exit__(self, *exc):
         self.stop()
+
+
+def _unparsable(files):
+    """rcl's reason for refusing the params ``files`` (what a node's rclpy.init says, with
+    the same arguments), None when it parses them: a throwaway context, no DDS."""
+    arguments = ['--ros-args']
+    for path in files:
+        arguments += ['--params-file', str(path)]
+    context = Context()
+    try:
+        rclpy.init(args=arguments, context=context)
+    except RCLError as error:
+        return str(error)
+    finally:
+        rclpy.try_shutdown(context=context)
+    return None
+
+
+class _Declared:
+    """What :func:`declare_learner` needs of a node: ``declare_parameter`` answering the
+    params file's value (``values``) or the default, as rclpy does (types not checked)."""
+
+    def __init__(self, values):
+        self.values = values
+
+    def declare_parameter(self, name, default, descriptor=None):
+        if isinstance(default, Parameter.Type):  # typed, no default: an empty list
+            default = []
+        return types.SimpleNamespace(value=self.values.get(name, default))
 
 
 # ------------------------------------------------------------- sub-commands
@@ -305,7 +405,11 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 def run_up(args):
     """Start the nodes and supervise them until SIGINT, SIGTERM or SIGHUP, which stop them
-    (within 5 s: SIGINT, then SIGTERM, then SIGKILL)."""
+    (within 5 s: SIGINT, then SIGTERM, then SIGKILL), or until a node refuses its
+    configuration: then the others are stopped, the node's reason printed and the exit
+    status is CONFIGURATION_EXIT. Parameters a node would refuse are found before any node
+    starts where they can be (:meth:`System.refused_configuration`): the same reason, at
+    once."""
     stopping = []
     previous = {number: signal.signal(number, lambda n, f: stopping.append(n))
                 for number in STOP_SIGNALS}
@@ -313,13 +417,25 @@ def run_up(args):
                     arm_config=_arm_config(args))
     watch = None
     try:
+        refused = system.refused_configuration()
+        if refused:
+            for node, reason in refused.items():
+                print(f'paramlearn: {node} refused its configuration: {reason}; not started',
+                      flush=True)
+            print(f'paramlearn: the configuration {system.config} was refused by '
+                  f'{", ".join(refused)}', file=sys.stderr, flush=True)
+            return CONFIGURATION_EXIT
         system.start()
         pids = ', '.join(f'{n} (pid {p.pid})' for n, p in system.processes.items())
         print(f'paramlearn: started {pids} with {system.config}; Ctrl-C stops them',
               flush=True)
         watch = GoalWatch(args.namespace)
-        system.supervise(lambda: bool(stopping),
-                         lambda text: print(f'paramlearn: {text}', flush=True), watch)
+        refused = system.supervise(lambda: bool(stopping),
+                                   lambda text: print(f'paramlearn: {text}', flush=True), watch)
+        if refused:
+            print(f'paramlearn: stopping: the configuration {system.config} was refused by '
+                  f'{", ".join(refused)}', file=sys.stderr, flush=True)
+            return CONFIGURATION_EXIT
         print(f'paramlearn: {signal.Signals(stopping[0]).name}: stopping', flush=True)
         return 0
     finally:

@@ -2,12 +2,13 @@
 
 Sub-commands are implemented in their own modules, imported only when used:
 
-- ``up``, ``demo`` — :mod:`.commands`; ``goal``, ``query``, ``save``, ``load``, ``summary`` —
-  :mod:`.client` (their arguments: :mod:`.client_arguments`, so that ``--help`` is quick);
+- ``up``, ``demo`` — :mod:`.commands`; ``goal``, ``cancel``, ``query``, ``save``, ``load``,
+  ``summary`` — :mod:`.client` (their arguments: :mod:`.client_arguments`, so that ``--help``
+  is quick);
   ``view`` — :mod:`.view`
 - ``bench paper``, ``bench ros``, ``bench compare``, ``bench goals``, ``bench robust``,
-  ``bench arm`` — :mod:`paramlearn_ros.bench.paper`, ``.ros``, ``.compare``, ``.goals``,
-  ``.robust``, ``.arm``
+  ``bench arm``, ``bench compute``, ``bench view`` — :mod:`paramlearn_ros.bench.paper`,
+  ``.ros``, ``.compare``, ``.goals``, ``.robust``, ``.arm``, ``.compute``, ``.view``
 """
 
 import argparse
@@ -22,6 +23,7 @@ COMMANDS = {  # name: (module of run_<name>, module of add_<name>_arguments, hel
            'Start knowledge_store, simulator and learner; Ctrl-C stops them.'),
     'goal': ('client', 'client_arguments',
              'Send a goal (learn_goal action); --wait prints trials and result.'),
+    'cancel': ('client', 'client_arguments', 'Cancel a goal by its id (learner/cancel).'),
     'query': ('client', 'client_arguments', "Ask the knowledge store for a goal's first theta."),
     'save': ('client', 'client_arguments', 'Write a snapshot of the knowledge store to its file.'),
     'load': ('client', 'client_arguments', 'Reload the knowledge store from its file.'),
@@ -37,6 +39,8 @@ BENCHES = {  # name: (module of run and add_arguments, help)
     'robust': ('..bench.robust', 'A robot unlike its model: ours, plain, paper per case.'),
     'arm': ('..bench.arm', 'Ours against plain on jtc_arm (a joint_trajectory_controller).'),
     'fleet': ('..bench.fleet', 'Robots sharing a PostgreSQL store: carry-over, outage.'),
+    'compute': ('..bench.compute', "The learner's own compute per goal and trial, by phase."),
+    'view': ('..bench.view', 'The view: page frame rate, draw latency, learner unchanged.'),
 }
 
 

@@ -4,7 +4,8 @@
 Services (relative names): ``knowledge_store/query`` (paramlearn_interfaces/QueryKnowledge:
 goal point -> first theta by the weighting of eqns 11-13, the neighbours used and the P_AB
 residual; not ``known`` without knowledge), ``knowledge_store/store`` (StoreTask: a learned
-task -> stored with its id, or refused with the reason), ``knowledge_store/save``, ``load``,
+task -> stored with its id, or refused with the reason; of two tasks of one goal the one
+learned later, by ``learned_at``, is kept), ``knowledge_store/save``, ``load``,
 ``summary`` and ``goals`` (std_srvs/Trigger; goals: the learned goals, costs and trials as
 JSON). Counts, summaries and goals are of this store's knowledge key.
 """
@@ -26,6 +27,11 @@ from .ros_common import (declare, declare_task_setup, goal_coordinates, run_node
 from .ros_messages import SERVICE_QOS
 
 GOALS_LISTED = 10_000  # knowledge_store/goals lists this many tasks at most (~0.5 MB JSON)
+LEARNED_AHEAD_S = 60.0  # [s] a task learned later than this past the store's clock is
+# refused: robots' clocks (NTP) differ by milliseconds, and a stamp far ahead would keep
+# its task over every task of its goal learned before that stamp
+MAX_TEXT = 1000  # [characters] a knowledge key or theta name longer than this is refused
+# before anything else is read (ours are tens of characters)
 
 
 class KnowledgeStoreNode(Node):
@@ -62,6 +68,10 @@ class KnowledgeStoreNode(Node):
         self.store = open_store(  # raises KnowledgeError, never overwrites
             self.database, max_structure_size=self.checks.max_structure_size)
         loaded_s = time.perf_counter() - started
+        if getattr(self.store, 'read_only', ''):
+            self.get_logger().warning(f'{self.database} is open read only '
+                                      f'({self.store.read_only}): queries are answered, tasks '
+                                      'refused until it is writable')
         if self.store.unindexed:
             self.get_logger().warning(f'{self.store.unindexed} stored tasks on structures '
                                       'beyond max_structure_size are not used')
@@ -111,15 +121,23 @@ class KnowledgeStoreNode(Node):
             deadline = request.deadline.sec + 1e-9 * request.deadline.nanosec
             if deadline and time.time() > deadline:
                 raise ValueError(f'{LATE}; not stored')
-            response.task_id = self._keep(self._learned_task(request))
+            task = self._learned_task(request)
+            response.task_id = self._keep(task)
         except (ValueError, OverflowError, KnowledgeError) as error:
-            self.get_logger().error(f'learned task refused: {error}')
-            # the database failing is not the task's fault: a learner's outbox sends it again
+            # the database failing (a full disk, a read-only file, an I/O error: nothing was
+            # written) is not the task's fault: a learner's outbox sends it again
             unavailable = STORAGE_UNAVAILABLE if isinstance(error, KnowledgeError) else ''
             response.reason = f'{unavailable}{error}'
+            self.get_logger().error(f'learned task refused: {response.reason}')
             return response
         response.stored = True
-        self.get_logger().info(f'stored task {response.task_id} ({self._count()} tasks of '
+        if task.newer_stored is not None:
+            response.reason = (f'acknowledged, not kept: task {response.task_id} of this goal, '
+                               f'learned at {task.newer_stored:.6f}, is newer than this one '
+                               f'(learned at {task.created:.6f}) and stays')
+            self.get_logger().info(response.reason)
+            return response
+        self.get_logger().info(f'stored task {response.task_id} ({self._counted()} tasks of '
                                f'{self.setup.knowledge_key})')
         return response
 
@@ -133,6 +151,7 @@ class KnowledgeStoreNode(Node):
         """The LearnedTask of a StoreTask request, on the structure its theta names;
         ValueError when it is malformed or of another robot or task class."""
         s = self.setup
+        self._check_sizes(request)
         if request.knowledge_key != s.knowledge_key:
             raise ValueError(f'learned for {request.knowledge_key!r}, this store serves '
                              f'{s.knowledge_key!r}')
@@ -156,7 +175,48 @@ class KnowledgeStoreNode(Node):
         if not (np.isfinite(request.compute_s) and request.compute_s >= 0):
             raise ValueError('compute_s must be finite and >= 0')
         return LearnedTask(s.knowledge_key, structure, s.q0, s.qd0, np.array(request.goal),
-                           theta, request.cost, int(request.trials), request.compute_s)
+                           theta, request.cost, int(request.trials), request.compute_s,
+                           self._learned_at(request))
+
+    @staticmethod
+    def _learned_at(request):
+        """The request's ``learned_at`` [s, system clock] (now when zero); ValueError when
+        it is more than LEARNED_AHEAD_S ahead of this store's clock."""
+        now = time.time()
+        learned_at = request.learned_at.sec + 1e-9 * request.learned_at.nanosec
+        if not learned_at:
+            return now
+        if learned_at > now + LEARNED_AHEAD_S:
+            raise ValueError(f'learned_at {learned_at:.3f} is {learned_at - now:.1f} s ahead of '
+                             f"this store's clock (at most {LEARNED_AHEAD_S:g} s): the clocks "
+                             'disagree')
+        return learned_at
+
+    def _check_sizes(self, request):
+        """ValueError unless the request's sequences have sizes a task of this store can
+        have, checked before any of their contents is read (a request of a million names
+        is refused in microseconds, not after seconds of parsing): at most
+        max_structure_size coefficients per joint, one value per name, goal, q0 and qd0 of
+        the robot's sizes, the knowledge key and each name at most MAX_TEXT characters."""
+        s = self.setup
+        nq = len(s.robot.joint_names)
+        most = self.checks.max_structure_size * nq
+        if len(request.theta) > most or len(request.theta_names) > most:
+            raise ValueError(f'{len(request.theta_names)} theta names and '
+                             f'{len(request.theta)} values: at most {most} '
+                             f'(max_structure_size {self.checks.max_structure_size} x {nq} '
+                             'joints)')
+        if len(request.goal) != len(s.robot.task_axes):
+            raise ValueError(f'goal has {len(request.goal)} coordinates, the task axes are '
+                             f'{"".join(s.robot.task_axes)}')
+        if not len(request.q0) == len(request.qd0) == nq:
+            raise ValueError(f'learned for another initial state: q0 and qd0 have '
+                             f'{len(request.q0)} and {len(request.qd0)} values, the robot '
+                             f'{nq} joints')
+        if len(request.knowledge_key) > MAX_TEXT or any(
+                len(name) > MAX_TEXT for name in request.theta_names):
+            raise ValueError(f'a knowledge key or theta name longer than {MAX_TEXT} '
+                             'characters')
 
     def _snapshot_path(self):
         path = self.snapshot or self.database
@@ -180,26 +240,27 @@ class KnowledgeStoreNode(Node):
             response.success = True
             response.message = done.format(count=self._count(), key=self.setup.knowledge_key,
                                            path=path, total=total)
-        except (KnowledgeError, OSError) as error:
+        except (KnowledgeError, OSError) as error:  # a full disk, a read-only file: answered
             response.success = False
             response.message = f'{operation.__name__} failed: {error}'
+            self.get_logger().error(response.message)
+            return response
         self.get_logger().info(response.message)
         return response
 
     def on_summary(self, request, response):
         try:
-            groups = self.store.summary(self.setup.knowledge_key)
+            summary = {'database': shown_url(self.database),
+                       'knowledge_key': self.setup.knowledge_key,
+                       'tasks': self._count(), 'tasks_in_database': self.store.count(),
+                       'index_bytes': self.store.index_bytes(),
+                       'groups': self.store.summary(self.setup.knowledge_key)}
         except KnowledgeError as error:
             response.message = f'summary failed: {error}'
             self.get_logger().error(response.message)
             return response
         response.success = True
-        response.message = json.dumps({'database': shown_url(self.database),
-                                       'knowledge_key': self.setup.knowledge_key,
-                                       'tasks': self._count(),
-                                       'tasks_in_database': self.store.count(),
-                                       'index_bytes': self.store.index_bytes(),
-                                       'groups': groups})
+        response.message = json.dumps(summary)
         return response
 
     def on_goals(self, request, response):
@@ -220,6 +281,13 @@ class KnowledgeStoreNode(Node):
     def _count(self):
         """Tasks of this store's knowledge key (the database may hold other robots')."""
         return self.store.count(self.setup.knowledge_key)
+
+    def _counted(self):
+        """:meth:`_count` for a log line: the error's text when the database fails."""
+        try:
+            return self._count()
+        except KnowledgeError as error:
+            return f'? ({error})'
 
 
 def main(args=None):

@@ -14,15 +14,17 @@ Pure Python, numpy and psycopg: no ROS here."""
 import contextlib
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
 import psycopg
+import psycopg.sql
 from psycopg_pool import ConnectionPool, PoolTimeout
 
 from .persistence import (_CHANGED, _NEXT_REVISION, _REMOVED, _REVISION, SCHEMA_VERSION,
-                          _Database)
+                          StorageError, _Database, storage_errors)
 from .store import KnowledgeStore, _Group
 from .tasks import KnowledgeError
 from ..files import replace_atomically
@@ -34,7 +36,11 @@ SYNC_TIMEOUT_S = 0.2  # [s] a query waits this long for one to catch up (else: t
 RETRY_S = 1.0  # [s] while the server is away, a query tries to catch up at most this often
 RECONNECT_TIMEOUT_S = 365 * 86400.0  # [s] the pool keeps trying to reconnect (no give-up)
 UPSERT_BATCH = 2000  # tasks per pipelined executemany of a bulk write
-INDEX_CHUNK = 100_000  # tasks fetched per round trip when the index is loaded
+INDEX_CHUNK = 100_000  # ids (so tasks at most) fetched per round trip when the index is
+# loaded: 11 MB of planar4 vectors, far below PostgreSQL's 1 GB limit on one value
+LOAD_CONNECTIONS = 2  # connections loading the index at once (this machine's 2 cores; at
+# most the pool's size - 1: the session's connection holds the snapshot they share; a pool
+# of one: that connection alone)
 LOCK_KEY = 0x504C524E  # 'PLRN': the advisory lock migrations are applied under
 _BAD = (psycopg.Error, PoolTimeout)
 
@@ -144,6 +150,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
         self.max_structure_size = max_structure_size
         self.unindexed = 0
         self.reachable = True  # the last attempt to read the change counter succeeded
+        self.read_only = ''  # as KnowledgeStore's: never, the server refuses writes instead
         self._connection = None  # the session's connection while one is open
         self._groups, self._group_keys, self._transforms = {}, {}, {}
         self._revision = 0
@@ -158,9 +165,9 @@ class PostgresKnowledgeStore(KnowledgeStore):
             with self._session(CONNECT_TIMEOUT_S):
                 self._migrate_database()
                 self._reload_index()
-        except _BAD as error:
+        except _BAD as error:  # the server away or refusing: it may be back later
             self._pool.close()
-            raise KnowledgeError(f'{shown_url(self.path)}: {error}') from error
+            raise StorageError(f'{shown_url(self.path)}: {error}') from error
         except BaseException:
             self._pool.close()
             raise
@@ -171,7 +178,9 @@ class PostgresKnowledgeStore(KnowledgeStore):
     @contextlib.contextmanager
     def _session(self, timeout=None):
         """A pooled connection (waited for ``timeout`` [s], default WRITE_TIMEOUT_S) bound to
-        ``self._connection`` (re-entrant); psycopg and pool errors become KnowledgeError."""
+        ``self._connection`` (re-entrant); psycopg and pool errors (the server away, a full
+        disk, a read-only server, a timeout) become StorageError: the transaction they
+        interrupted is rolled back by the server, nothing of it was written."""
         if self._connection is not None:
             yield self._connection
             return
@@ -183,7 +192,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
                 finally:
                     self._connection = None
         except _BAD as error:
-            raise KnowledgeError(f'{shown_url(self.path)}: {error}') from error
+            raise StorageError(f'{shown_url(self.path)}: {error}') from error
 
     # ------------------------------------------------------------- schema
     def _migrate_database(self):
@@ -198,9 +207,12 @@ class PostgresKnowledgeStore(KnowledgeStore):
             if tables and 'schema_migrations' not in tables:
                 raise KnowledgeError(f'{shown_url(self.path)} holds tables that are not a '
                                      'paramlearn knowledge store; refusing to use it')
-            raw.execute('CREATE TABLE IF NOT EXISTS schema_migrations (version INTEGER '
-                        'PRIMARY KEY, applied DOUBLE PRECISION NOT NULL, sqlite_schema '
-                        'INTEGER NOT NULL)')
+            # nothing is written when the schema is up to date: a read-only database (a
+            # standby) is served, its writes refused with StorageError
+            if 'schema_migrations' not in tables:
+                raw.execute('CREATE TABLE schema_migrations (version INTEGER PRIMARY KEY, '
+                            'applied DOUBLE PRECISION NOT NULL, sqlite_schema INTEGER NOT '
+                            'NULL)')
             applied = {row[0] for row in raw.execute('SELECT version FROM schema_migrations')}
             if applied and max(applied) > PG_SCHEMA_VERSION:
                 raise KnowledgeError(f'{shown_url(self.path)} has schema version '
@@ -219,21 +231,42 @@ class PostgresKnowledgeStore(KnowledgeStore):
 
     # ------------------------------------------------------------- the index
     def _reload_index(self):
-        """The index read anew in one REPEATABLE READ transaction (a snapshot)."""
+        """The index read anew in one REPEATABLE READ snapshot: the groups and their sizes
+        from task_groups' totals (kept in every write's transaction, so consistent with the
+        tasks in the snapshot; no scan of the tasks), then every group's ids and vectors by
+        chunks (:meth:`_chunks`), fetched by LOAD_CONNECTIONS connections at once that
+        share the snapshot (pg_export_snapshot): the server's share of the load runs on as
+        many backends."""
         with self._session() as connection:
             raw = connection.raw
             with raw.transaction():
                 raw.execute('SET TRANSACTION ISOLATION LEVEL REPEATABLE READ READ ONLY')
                 revision, = connection.execute(_REVISION).fetchone()
-                groups, unindexed = {}, 0
+                snapshot, = raw.execute('SELECT pg_export_snapshot()').fetchone()
+                groups, unindexed, chunks = {}, 0, []
                 for group_id, count in raw.execute(
-                        'SELECT group_id, COUNT(*) FROM tasks GROUP BY group_id').fetchall():
+                        'SELECT id, tasks FROM task_groups WHERE tasks > 0 ORDER BY id'
+                ).fetchall():
                     key = self._group_key(group_id)
                     if key is None:
                         unindexed += count
                         continue
-                    group = groups[key] = self._new_group(key, count)
-                    self._fill_group(raw, group, group_id, key)
+                    groups[key] = self._new_group(key, count)
+                    chunks += self._chunks(raw, group_id, key)
+                workers = min(LOAD_CONNECTIONS, self._pool.max_size - 1)
+                if workers < 1:  # a pool of one connection: this one reads it all
+                    cursor, workers = raw.cursor(binary=True), 1
+                    fetched = [[self._fetch_chunk(raw, cursor, *chunk) for chunk in chunks]]
+                else:
+                    parts = [chunks[k::workers] for k in range(workers)]
+                    with ThreadPoolExecutor(workers) as pool:
+                        fetched = list(pool.map(self._fetch_chunks, [snapshot] * workers,
+                                                parts))
+                for k in range(len(chunks)):  # in order: ascending ids per group
+                    key, ids, values = fetched[k % workers][k // workers]
+                    groups[key].append(ids, values[:, :key[2]], values[:, key[2]:])
+                    fetched[k % workers][k // workers] = None  # freed
+                for group in groups.values():
                     group.refresh()
             self._groups, self.unindexed, self._revision = groups, unindexed, revision
 
@@ -242,34 +275,58 @@ class PostgresKnowledgeStore(KnowledgeStore):
         return _Group(key[1], key[2], capacity=max(count, 1))
 
     @staticmethod
-    def _fill_group(raw, group, group_id, key):
-        """The group's ids and vectors, INDEX_CHUNK tasks per round trip, as two byte
-        strings each (ids big-endian int8, vectors concatenated; one aggregation feeds
-        both in the same row order, sorted by id here: ordered aggregates cost half again)."""
+    def _chunks(raw, group_id, key):
+        """The group's chunks to load: (group id, key, first id exclusive, last inclusive),
+        ranges of INDEX_CHUNK ids (so at most that many tasks each)."""
+        low, high = raw.execute('SELECT MIN(id), MAX(id) FROM tasks WHERE group_id = %s',
+                                (group_id,)).fetchone()
+        if low is None:
+            return []
+        return [(group_id, key, first, first + INDEX_CHUNK)
+                for first in range(low - 1, high, INDEX_CHUNK)]
+
+    def _fetch_chunks(self, snapshot, chunks):
+        """[(key, ids, vectors)] of ``chunks`` (see :meth:`_fetch_chunk`), read on a pooled
+        connection of its own in the exported ``snapshot``."""
+        if not chunks:
+            return []
+        with self._pool.connection(timeout=CONNECT_TIMEOUT_S) as raw:
+            with raw.transaction():
+                raw.execute('SET TRANSACTION ISOLATION LEVEL REPEATABLE READ READ ONLY')
+                raw.execute(psycopg.sql.SQL('SET TRANSACTION SNAPSHOT {}').format(
+                    psycopg.sql.Literal(snapshot)))
+                cursor = raw.cursor(binary=True)  # bytea as bytes, not hex text
+                return [self._fetch_chunk(raw, cursor, *chunk) for chunk in chunks]
+
+    @staticmethod
+    def _fetch_chunk(raw, cursor, group_id, key, first, last):
+        """(key, ids, vectors as rows of goal then theta) of the group's tasks with ids in
+        (``first``, ``last``]: two byte strings from one aggregation (ids big-endian int8,
+        vectors concatenated, in the same row order; no ORDER BY, so no sort whatever plan
+        the server picks, even on a table it has no statistics of yet), sorted by id here
+        when the plan did not give them in order (an index-only scan of tasks_group does);
+        KnowledgeError naming a task whose vector is malformed or not finite."""
         width = 8 * (key[2] + key[1].dim)
-        last, cursor = 0, raw.cursor(binary=True)  # bytea as bytes, not hex text
-        while True:
-            ids, vectors, count, lengths_ok = cursor.execute(
-                "SELECT string_agg(int8send(id), ''::bytea), string_agg(vector, ''::bytea), "
-                'COUNT(*), bool_and(length(vector) = %s) FROM (SELECT id, vector FROM tasks '
-                'WHERE group_id = %s AND id > %s ORDER BY id LIMIT %s) chunk',
-                (width, group_id, last, INDEX_CHUNK)).fetchone()
-            if not count:
-                break
-            if not lengths_ok:
-                bad, = raw.execute('SELECT id FROM tasks WHERE group_id = %s AND id > %s AND '
-                                   'length(vector) != %s ORDER BY id LIMIT 1',
-                                   (group_id, last, width)).fetchone()
-                raise KnowledgeError(f'stored task {bad} has a malformed vector')
-            ids = np.frombuffer(ids, dtype='>i8').astype(np.int64)
-            values = np.frombuffer(vectors, dtype='<f8').reshape(count, width // 8)
+        ids, vectors, count, lengths_ok = cursor.execute(
+            "SELECT string_agg(int8send(id), ''::bytea), string_agg(vector, ''::bytea), "
+            'COUNT(*), bool_and(length(vector) = %s) FROM tasks WHERE group_id = %s AND '
+            'id > %s AND id <= %s', (width, group_id, first, last)).fetchone()
+        if not count:
+            return key, np.zeros(0, np.int64), np.zeros((0, width // 8))
+        if not lengths_ok:
+            bad, = raw.execute('SELECT MIN(id) FROM tasks WHERE group_id = %s AND id > %s '
+                               'AND id <= %s AND length(vector) != %s',
+                               (group_id, first, last, width)).fetchone()
+            raise KnowledgeError(f'stored task {bad} has a malformed vector')
+        ids = np.frombuffer(ids, dtype='>i8').astype(np.int64)
+        values = np.frombuffer(vectors, dtype='<f8').reshape(count, width // 8)
+        if not (ids[1:] > ids[:-1]).all():
             order = np.argsort(ids, kind='stable')
             ids, values = ids[order], values[order]
-            if not np.isfinite(values).all():
-                bad = ids[int(np.argmin(np.isfinite(values).all(axis=1)))]
-                raise KnowledgeError(f'stored task {bad} is not finite')
-            group.append(ids, values[:, :key[2]], values[:, key[2]:])
-            last = int(ids[-1])
+        if not np.isfinite(values).all():
+            bad = ids[int(np.argmin(np.isfinite(values).all(axis=1)))]
+            raise KnowledgeError(f'stored task {bad} is not finite')
+        return key, ids, values
 
     def _sync(self):
         """Catch up with the others' writes (one round trip when there are none); an
@@ -296,6 +353,18 @@ class PostgresKnowledgeStore(KnowledgeStore):
     def add_many(self, tasks):
         with self._session():
             self._index(self._insert(tasks, bulk=True))
+            self._vacuum()
+
+    def _vacuum(self):
+        """VACUUM (ANALYZE) the tasks after a bulk write (committed): its pages marked
+        all-visible, so the next index load is an index-only scan of tasks_group (1M tasks
+        written in one transaction are otherwise read from the heap until autovacuum comes
+        by), and the planner's statistics fresh. A failure changes nothing written (the
+        server's autovacuum does it later)."""
+        try:
+            self._connection.raw.execute('VACUUM (ANALYZE) tasks')
+        except psycopg.Error:
+            pass
 
     def _insert(self, tasks, replace=False, bulk=False):
         """Write ``tasks`` in one transaction: each an upsert on (group, goal_key) that
@@ -353,12 +422,13 @@ class PostgresKnowledgeStore(KnowledgeStore):
             if row is None:  # a newer task of the goal is stored: it stays
                 kept.append((task, values))
                 continue
-            task.task_id = row[0]
+            task.task_id, task.newer_stored = row[0], None
             written.setdefault((task.class_key, task.structure, len(task.goal)),
                                ({}, {}, set()))[1][task.task_id] = vector
         for task, values in kept:
-            task.task_id, = raw.execute('SELECT id FROM tasks WHERE group_id = %s AND '
-                                        'goal_key = %s', (values[1], values[-1])).fetchone()
+            task.task_id, task.newer_stored = raw.execute(
+                'SELECT id, created FROM tasks WHERE group_id = %s AND goal_key = %s',
+                (values[1], values[-1])).fetchone()
 
     def _catch_up_to(self, revision):
         """In a write transaction holding the counter's lock: catch up to ``revision``
@@ -396,6 +466,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
             return super().summary(robot)
 
     # ------------------------------------------------------------- snapshots
+    @storage_errors
     def save(self, path):
         """Write every task to the SQLite file ``path`` (atomically); the database itself
         (``path`` our URL) is durable as it is: nothing to do."""
@@ -412,6 +483,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
         replace_atomically(path, write)
         return len(tasks)
 
+    @storage_errors
     def load(self, path):
         """Replace the contents with the tasks of the SQLite file ``path`` (all validated
         first); our own URL: the index read anew."""
@@ -430,6 +502,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
             source.close()
         with self._session():
             self._insert(tasks, replace=True)
+            self._vacuum()
             self._reload_index()
         return self.count()
 

@@ -17,8 +17,9 @@ from ..structure.basis import Structure, transform
 from ..files import replace_atomically
 from .idw import WEIGHTINGS, estimate
 from .tasks import KnowledgeError, task_class
-from .persistence import (BULK_CACHE_KIB, LOAD_CHUNK, _CHANGED, _GROUP, _INSERT, _NEXT_REVISION,
-                          _REMOVED, _REVISION, _UNREADABLE, _UPDATE, _Database, _goal_texts)
+from .persistence import (BULK_CACHE_KIB, LOAD_CHUNK, SCHEMA_VERSION, _CHANGED, _GROUP, _INSERT,
+                          _NEXT_REVISION, _REMOVED, _REVISION, _UNREADABLE, _UPDATE,
+                          StorageError, _Database, _goal_texts, storage_errors, storage_fault)
 
 
 RECENT_BOUND = 4096  # tasks outside a group's grid (brute force) before it is rebuilt
@@ -192,10 +193,10 @@ class KnowledgeStore(_Database):
 
     Every :meth:`add` is one committed transaction (WAL journal, synchronous FULL), so an
     acknowledged task survives a crash. A group (class, structure) holds one task per goal:
-    the newer task of a goal (by ``created``; a tie goes to the later write) replaces the
-    stored one under its id, an older one leaves it. A file that is not ours is never
-    written; our files of schema versions 1 to 3 are migrated to version 4 in one
-    transaction when opened.
+    the newer task of a goal (by ``created``, when it was learned; a tie goes to the later
+    write) replaces the stored one under its id, an older one leaves it. A file that is not
+    ours is never written; our files of schema versions 1 to 3 are migrated to version 4 in
+    one transaction when opened.
 
     Stores sharing a file see each other's writes: before an answer from the index (query,
     count) the store checks SQLite's ``data_version`` (changed when another connection
@@ -211,7 +212,12 @@ class KnowledgeStore(_Database):
         self.path = str(path)
         self.max_structure_size = max_structure_size
         self.unindexed = 0
-        self._connection = self._open(self.path, own=True)
+        self.read_only = ''  # why the database is open read only ('' when writable)
+        try:
+            self._connection = self._open_writable()
+        except StorageError as error:  # a read-only file or file system: queries go on
+            self._connection = self._open_read_only(error)
+            self.read_only = str(error)
         self._groups = {}
         self._group_keys = {}  # task_groups id -> group key (None: not indexed), kept
         self._transforms = {}  # (stored, asked structure) -> (P_AB, residual), kept
@@ -219,12 +225,66 @@ class KnowledgeStore(_Database):
         self._data_version = None
         try:
             self._reload_index()
+        except sqlite3.Error as error:
+            self._connection.close()
+            raise storage_fault(self.path, error) from error
         except KnowledgeError:
             self._connection.close()
             raise
 
     def close(self):
         self._connection.close()
+
+    def _open_writable(self):
+        """Our database opened to write; StorageError when it cannot be written (SQLite
+        opens a file it cannot write read only: a write that changes nothing, rolled back,
+        tells)."""
+        connection = self._open(self.path, own=True)
+        if self.path == ':memory:':
+            return connection
+        try:
+            connection.execute('BEGIN IMMEDIATE')
+            try:
+                connection.execute('UPDATE store_revision SET value = value')
+            finally:
+                connection.execute('ROLLBACK')
+        except sqlite3.Error as error:
+            connection.close()
+            raise storage_fault(self.path, error, f'{self.path}: cannot write') from error
+        return connection
+
+    def _open_read_only(self, error):
+        """Our database at ``path`` opened read only after ``error`` (a StorageError) when
+        it could not be opened to write: ``mode=ro``, or on a read-only file system where
+        SQLite cannot keep its WAL index, ``immutable=1`` provided no WAL holds commits the
+        file lacks. Raises ``error`` when that is not possible (no file, an older schema:
+        not migrated read only)."""
+        path = Path(self.path)
+        if self.path == ':memory:' or not path.is_file() or not path.stat().st_size:
+            raise error
+        wal = Path(f'{self.path}-wal')
+        try:
+            connection = self._open(self.path, query='mode=ro')
+        except StorageError:
+            if wal.exists() and wal.stat().st_size:
+                raise error from None
+            connection = self._open(self.path, query='mode=ro&immutable=1')
+        if connection.execute('PRAGMA user_version').fetchone()[0] != SCHEMA_VERSION:
+            connection.close()
+            raise error
+        return connection
+
+    def _writable(self):
+        """Make a store opened read only writable when its file is now (a fresh read-write
+        connection takes over); StorageError, nothing written, while it is not."""
+        if not self.read_only:
+            return
+        try:
+            connection = self._open_writable()
+        except StorageError as error:
+            raise StorageError(f'{self.path} is read only: {error}') from error
+        self._connection.close()
+        self._connection, self.read_only, self._data_version = connection, '', None
 
     def _reload_index(self):
         """The index read anew, in one read transaction (a snapshot: other stores may write
@@ -264,7 +324,7 @@ class KnowledgeStore(_Database):
             removed = [row[0] for row in self._connection.execute(_REMOVED, window)]
             changed = self._connection.execute(_CHANGED, window).fetchall()
         except _UNREADABLE as error:
-            raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
+            raise storage_fault(self.path, error) from error
         self._apply_changes(removed, changed)
         self._revision = revision
 
@@ -346,7 +406,7 @@ class KnowledgeStore(_Database):
                 group.refresh()
                 indexed[(class_key, structure, goal_dim)] = group
         except _UNREADABLE as error:
-            raise KnowledgeError(f'cannot read the stored tasks: {error}') from error
+            raise storage_fault('the database', error) from error
         return indexed, unindexed
 
     @staticmethod
@@ -409,13 +469,16 @@ class KnowledgeStore(_Database):
         return ids, values[:, :goal_dim], values[:, goal_dim:]
 
     # ------------------------------------------------------------- writes
+    @storage_errors
     def add(self, task):
         """Store ``task`` in its own committed transaction (replacing a stored task of its
-        class, structure and goal, see :meth:`_insert`); returns its id."""
+        class, structure and goal unless that one was created later, see :meth:`_insert`;
+        then ``task.newer_stored`` is that one's ``created``); returns its id."""
         for group in self._index(self._insert([task])):
             group.refresh()
         return task.task_id
 
+    @storage_errors
     def add_many(self, tasks):
         """Store many tasks (any iterable, consumed one at a time) in one transaction (bulk
         loading; a later task of a goal replaces an earlier one as in :meth:`add`), with a
@@ -440,6 +503,7 @@ class KnowledgeStore(_Database):
         transaction takes the next revision of the change counter for every row it writes.
         """
         written = {}
+        self._writable()
         with self._transaction():
             self._catch_up()  # under the write lock: the index misses no revision
             revision, = self._connection.execute(_NEXT_REVISION).fetchone()
@@ -458,8 +522,11 @@ class KnowledgeStore(_Database):
                     f'SELECT id, created FROM tasks WHERE group_id = ? AND goal IN '
                     f'({", ".join("?" * len(texts))}) ORDER BY id', (group_id, *texts)).fetchall()
                 same = [row[0] for row in stored]
-                if same and max(row[1] for row in stored) > task.created:
+                newest = max((row[1] for row in stored), default=None)
+                task.newer_stored = None
+                if same and newest > task.created:
                     task.task_id = same[0]  # a newer task of this goal is stored: it stays
+                    task.newer_stored = newest
                 elif same:
                     task.task_id = same[0]
                     self._connection.execute(_UPDATE, (*record, vector, checksum, revision,
@@ -477,17 +544,37 @@ class KnowledgeStore(_Database):
         return written
 
     def _transaction(self):
-        connection = self._connection
+        """A write transaction (BEGIN IMMEDIATE .. COMMIT) that is rolled back whenever its
+        body or its COMMIT fails; an SQLite error (a full disk, a read-only file, an I/O
+        error: SQLite may have rolled back already) is raised as a StorageError, anything
+        else as it was. The index is only updated by the caller after the commit."""
+        connection, path = self._connection, self.path
 
         class _Transaction:
             def __enter__(self):
-                connection.execute('BEGIN IMMEDIATE')
+                try:
+                    connection.execute('BEGIN IMMEDIATE')
+                except sqlite3.Error as error:
+                    raise storage_fault(path, error, f'{path}: cannot write') from error
 
             def __exit__(self, kind, value, traceback):
-                connection.execute('COMMIT' if kind is None else 'ROLLBACK')
+                if kind is None:
+                    try:
+                        connection.execute('COMMIT')
+                        return False
+                    except sqlite3.Error as error:
+                        value = error
+                if connection.in_transaction:
+                    try:
+                        connection.execute('ROLLBACK')
+                    except sqlite3.Error:
+                        pass  # SQLite ended it itself
+                if isinstance(value, sqlite3.Error):
+                    raise storage_fault(path, value, f'{path}: not written') from value
                 return False
         return _Transaction()
 
+    @storage_errors
     def save(self, path):
         """Write a consistent snapshot to ``path`` atomically (temp file + rename); the live
         database file itself is checkpointed (its WAL folded in) instead."""
@@ -495,7 +582,7 @@ class KnowledgeStore(_Database):
         if target.exists() and str(target.resolve()) == self._resolved_path():
             busy, _, _ = self._connection.execute('PRAGMA wal_checkpoint(TRUNCATE)').fetchone()
             if busy:
-                raise KnowledgeError(f'{path}: checkpoint blocked by another connection')
+                raise StorageError(f'{path}: checkpoint blocked by another connection')
             return self.count()
         if target.exists():
             KnowledgeStore._open(str(target)).close()  # refuse to replace a foreign file
@@ -510,6 +597,7 @@ class KnowledgeStore(_Database):
         replace_atomically(target, write)
         return self.count()
 
+    @storage_errors
     def load(self, path):
         """Replace the contents with the tasks of the database at ``path`` (schema 1 to 4,
         left as it is)."""
@@ -533,17 +621,20 @@ class KnowledgeStore(_Database):
         return None if self.path == ':memory:' else str(Path(self.path).resolve())
 
     # ------------------------------------------------------------- reads
+    @storage_errors
     def count(self, robot=None):
         """Stored tasks, of ``robot`` (a knowledge key) only when given."""
         self._sync()
         return sum(g.count for (class_key, _, _), g in self._groups.items()
                    if robot is None or class_key.startswith(f'{robot}|T='))
 
+    @storage_errors
     def tasks(self, robot=None, limit=None):
         """Stored tasks read back from their records (of ``robot`` only when given);
         KnowledgeError when a record is damaged."""
         return self._read_tasks(self._connection, robot, limit)
 
+    @storage_errors
     def summary(self, robot=None):
         """Counts, mean cost and mean trials per robot and structure (of ``robot`` only when
         given), for people: from the totals task_groups keeps per group (no scan of the
@@ -564,11 +655,13 @@ class KnowledgeStore(_Database):
                             'mean_trials': float(trials_sum / tasks)})
         return summary
 
+    @storage_errors
     def index_bytes(self):
         """Memory held by the arrays of the in-memory index [bytes] (the grids aside)."""
         self._sync()
         return sum(g.nbytes() for g in self._groups.values())
 
+    @storage_errors
     def query(self, robot, structure, q0, qd0, goal, weighting='idw', neighbours=8):
         """Estimate theta on ``structure`` for ``goal``; None when nothing is transferable.
 

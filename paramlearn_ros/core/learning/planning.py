@@ -1,10 +1,10 @@
 """Planning on a model: the min-acceleration problem reduced to the final joint vector.
 
 :func:`learn_optimal` — ours on the double-integrator model: the problem reduced to the
-final joint vector (DESIGN.md §1) solved globally by multi-start SQP (:func:`plan_optimal`
-on a :class:`ReducedProblem` with the trial map :class:`LinearEndpoint`, the path kept
-inside the joint limits), executed, and corrected from the measured final joint state
-until the measured endpoint meets the goal."""
+final joint vector (docs/method.md, "Ours: the global plan") solved globally by
+multi-start SQP (:func:`plan_optimal` on a :class:`ReducedProblem` with the trial map
+:class:`LinearEndpoint`, the path kept inside the joint limits), executed, and corrected
+from the measured final joint state until the measured endpoint meets the goal."""
 
 from dataclasses import dataclass
 
@@ -12,6 +12,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .results import TrialBudgetExceeded, _Session
+from .timing import NO_TIMES
 
 
 # ----------------------------------------------------------------- ours
@@ -42,7 +43,7 @@ class LinearEndpoint:
 
 
 class ReducedProblem:
-    """min 1/2 (q - c)^T W (q - c) s.t. h(q) = p*: the task reduced to q_T (DESIGN.md §1).
+    """min 1/2 (q - c)^T W (q - c) s.t. h(q) = p*: the task reduced to q_T (docs/method.md).
 
     For the quadratic criterion ``1/2 theta^T S theta`` and ``q_T = c + B theta``, the best
     theta reaching a given q_T is ``S^-1 B^T W (q_T - c)`` with ``W = (B S^-1 B^T)^-1``.
@@ -264,8 +265,10 @@ def predicted_path_violation(problem, theta, endpoint_map=None):
     return _path_violation(problem, endpoint_map or LinearEndpoint.nominal(problem), theta)
 
 
-def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4):
-    """:func:`plan_optimal` with the reason when there is no plan: (theta, its, reason)."""
+def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4,
+          timings=NO_TIMES):
+    """:func:`plan_optimal` with the reason when there is no plan: (theta, its, reason);
+    ``timings`` (a :class:`~.timing.PhaseTimes`) records its ``'polish'``."""
     robot = problem.robot
     reduced = ReducedProblem(problem, endpoint_map,
                              criterion.quadratic_weight(np.zeros(problem.structure.dim)))
@@ -289,7 +292,8 @@ def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4):
             q_final, theta = found[0], refined.theta(found[0])
         limited = _path_violation(problem, endpoint_map, theta, path_samples) > 0
         if limited or not criterion.quadratic:
-            theta, extra = _polish(problem, criterion, endpoint_map, theta, path_samples)
+            with timings.phase('polish'):
+                theta, extra = _polish(problem, criterion, endpoint_map, theta, path_samples)
             iterations += extra
         error = (float(np.linalg.norm(robot.fk(endpoint_map(theta)) - problem.goal)),
                  _path_violation(problem, endpoint_map, theta, path_samples))
@@ -308,7 +312,8 @@ def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4):
     return best, iterations, ''
 
 
-def plan_optimal(problem, criterion, endpoint_map, seeds, path_samples=PATH_SAMPLES):
+def plan_optimal(problem, criterion, endpoint_map, seeds, path_samples=PATH_SAMPLES,
+                 timings=NO_TIMES):
     """The model optimum for ``endpoint_map``: (theta, model iterations) or (None, its).
 
     Multi-start SQP on the reduced problem from the final joints of every seed; its
@@ -318,7 +323,8 @@ def plan_optimal(problem, criterion, endpoint_map, seeds, path_samples=PATH_SAMP
     over the whole of [0, T]. Only a theta whose predicted path stays inside the limits
     (checked at its exact extrema) and meets the goal on the model is returned.
     """
-    theta, iterations, _ = _plan(problem, criterion, endpoint_map, seeds, path_samples)
+    theta, iterations, _ = _plan(problem, criterion, endpoint_map, seeds, path_samples,
+                                 timings=timings)
     return theta, iterations
 
 

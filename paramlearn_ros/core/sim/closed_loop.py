@@ -4,6 +4,8 @@ simulated trial), and :func:`closed_loop_sensitivity`, the exact d q_T / d theta
 run by a tangent-linear pass along the step map of
 :func:`~paramlearn_ros.core.sim.simulation.simulate`. Pure numpy and Pinocchio: no ROS here."""
 
+import collections
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,6 +70,40 @@ def _reference_samples(problem, settings, theta, t):
     return q_ref, qd_ref, np.diff(qd_ref, axis=0) / np.diff(t)[:, None]
 
 
+def _reference_tangent(problem, settings, t):
+    """d (q_ref, qd_ref, feedforward) / d theta at the step times ``t``, each (len(t) or
+    len(t) - 1, n, d): the reference is affine in theta, and these differences of the unit
+    thetas' samples from theta = 0's depend only on the structure, the start state, the
+    knot period and ``t``. The last TANGENTS_KEPT of them are kept (read-only): every
+    sensitivity of one goal, and of one robot's goals, has the same."""
+    key = (problem.structure, np.asarray(problem.q0, float).tobytes(),
+           np.asarray(problem.qd0, float).tobytes(), float(settings.period),
+           np.asarray(t, float).tobytes())
+    with _TANGENTS_LOCK:
+        if key in _TANGENTS:
+            _TANGENTS.move_to_end(key)
+            return _TANGENTS[key]
+    theta = np.zeros(problem.structure.dim)
+    zero = _reference_samples(problem, settings, theta, t)
+    units = [_reference_samples(problem, settings, e, t) for e in np.eye(len(theta))]
+    tangent = tuple(np.stack([unit[i] - zero[i] for unit in units], axis=-1)
+                    for i in range(3))
+    for array in tangent:
+        array.setflags(write=False)
+    with _TANGENTS_LOCK:
+        _TANGENTS[key] = tangent
+        while len(_TANGENTS) > TANGENTS_KEPT:
+            _TANGENTS.popitem(last=False)
+    return tangent
+
+
+# Reference tangents kept by _reference_tangent: one robot's task class needs one (Panda:
+# 3 arrays of 1501 x 7 x 21 floats, 1.8 MB); a few more for callers that alternate.
+TANGENTS_KEPT = 4
+_TANGENTS = collections.OrderedDict()
+_TANGENTS_LOCK = threading.Lock()
+
+
 def _friction_slope(robot, qd):
     """d friction / d qd [N m s/rad] per joint: viscous b + Coulomb c/v s'(qd/v), v the
     robot's ``coulomb_velocity``, s its ``coulomb_shape``."""
@@ -87,8 +123,18 @@ def _lagged_plant(plant):
     return plant.plant, float(plant.scenario['torque_lag'])
 
 
-def closed_loop_sensitivity(problem, settings, plant, theta):
-    """The simulated closed loop (a SimulationResult) and its exact d q_T / d theta (n x d).
+def closed_loop_run(problem, settings, plant, theta):
+    """The simulated closed loop (a SimulationResult) that :func:`closed_loop_sensitivity`
+    linearises, without the tangent pass (ValueError, as it, for a plant it does not model);
+    pass it to that function as ``run`` for the gain of this theta."""
+    theta = problem.structure.check_theta(theta)
+    _lagged_plant(plant)
+    return settings.run(problem, plant, theta)
+
+
+def closed_loop_sensitivity(problem, settings, plant, theta, run=None):
+    """The simulated closed loop (a SimulationResult) and its exact d q_T / d theta (n x d);
+    ``run``: that loop already simulated (:func:`closed_loop_run` of the same arguments).
 
     A tangent-linear pass along the simulated run: the step map of simulation.simulate
     (torque held over a step, ``q += h qd + h^2/2 qdd``, ``qd += h qdd``) differentiated with
@@ -103,48 +149,60 @@ def closed_loop_sensitivity(problem, settings, plant, theta):
     """
     theta = problem.structure.check_theta(theta)
     model, lag = _lagged_plant(plant)
-    run = settings.run(problem, plant, theta)
+    if run is None:
+        run = settings.run(problem, plant, theta)
     plant = model
     t, q, qd, tau = run.record.t, run.record.q, run.record.qd, run.record.tau
     qdd, lead = run.record.qdd, plant.coulomb_lead
     q_ref, qd_ref, feedforward = _reference_samples(problem, settings, theta, t)
-    zero = _reference_samples(problem, settings, np.zeros_like(theta), t)
-    units = [_reference_samples(problem, settings, e, t) for e in np.eye(len(theta))]
-    d_q_ref, d_qd_ref, d_feedforward = (
-        np.stack([unit[i] - zero[i] for unit in units], axis=-1) for i in range(3))
+    d_q_ref, d_qd_ref, d_feedforward = _reference_tangent(problem, settings, t)
     controller = settings.controller
     effort = np.where(plant.effort_limit > 0, plant.effort_limit, np.inf)
     n = plant.nq
+    # what does not depend on the tangent, for every step at once (the same operations on
+    # the same values as step by step: the result is the same to the bit)
+    steps = len(t) - 1
+    step = np.diff(t)
+    u_all = (feedforward[:steps] + settings.kp * (q_ref[:steps] - q[:steps])
+             + settings.kd * (qd_ref[:steps] - qd[:steps]))
+    damping = np.zeros((steps, n, n))  # diag of the controller's friction slope
+    damping[:, np.arange(n), np.arange(n)] = _friction_slope(controller, qd[:steps])
+    held = np.abs(tau[:steps]) >= effort  # torques at the effort limit do not vary
+    holding = held.any(axis=1)
+    y_all = (qd[1:steps + 1] + lead * qdd[:steps]) / plant.coulomb_velocity
+    stiffness_all = (plant.coulomb_friction / plant.coulomb_velocity
+                     * plant.coulomb_slope(y_all))
+    viscous_all = plant.viscous_friction * qd[:steps]
+    coulomb_all = plant.coulomb_friction * plant.coulomb_shape(y_all)
+    resisting_all = plant.viscous_friction + stiffness_all
+    decay = np.exp(-step / lag) if lag > 0 else None
+    identity = np.eye(n)
     dq, dqd = np.zeros((n, len(theta))), np.zeros((n, len(theta)))
     applied, d_applied = controller.inverse_dynamics(q[0], qd[0], np.zeros(n)), 0.0
-    for k in range(len(t) - 1):
-        h = t[k + 1] - t[k]
-        u = feedforward[k] + settings.kp * (q_ref[k] - q[k]) + settings.kd * (qd_ref[k] - qd[k])
+    for k in range(steps):
+        h = step[k]
         du = (d_feedforward[k] + settings.kp * (d_q_ref[k] - dq)
               + settings.kd * (d_qd_ref[k] - dqd))
         tau_q, tau_v, mass = pin.computeRNEADerivatives(controller.model, controller.data,
-                                                        q[k], qd[k], u)
-        dtau = (tau_q @ dq + (tau_v + np.diag(_friction_slope(controller, qd[k]))) @ dqd
-                + mass @ du)
-        dtau[np.abs(tau[k]) >= effort] = 0.0  # held at the effort limit
+                                                        q[k], qd[k], u_all[k])
+        dtau = tau_q @ dq + (tau_v + damping[k]) @ dqd + mass @ du
+        if holding[k]:
+            dtau[held[k]] = 0.0  # held at the effort limit
         torque = tau[k]
         if lag > 0:  # the actuator's first-order lag
-            a = np.exp(-h / lag)
+            a = decay[k]
             applied = a * applied + (1.0 - a) * tau[k]
             d_applied = a * d_applied + (1.0 - a) * dtau
             torque, dtau = applied, d_applied
         # the plant's Coulomb friction acts at the step's end velocity and its lead l
         # (backward Euler, as simulation.simulate): M a + n + b qd + c s((qd_end + l a) / v)
         # = tau, differentiated
-        y = (qd[k + 1] + lead * qdd[k]) / plant.coulomb_velocity
-        stiffness = plant.coulomb_friction / plant.coulomb_velocity * plant.coulomb_slope(y)
+        stiffness = stiffness_all[k]
         qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(
-            plant.model, plant.data, q[k], qd[k],
-            torque - plant.viscous_friction * qd[k]
-            - plant.coulomb_friction * plant.coulomb_shape(y))
+            plant.model, plant.data, q[k], qd[k], torque - viscous_all[k] - coulomb_all[k])
         dqdd = np.linalg.solve(
-            np.eye(n) + (h + lead) * inverse_mass * stiffness,
-            qdd_q @ dq + (qdd_v - inverse_mass * (plant.viscous_friction + stiffness)) @ dqd
+            identity + (h + lead) * inverse_mass * stiffness,
+            qdd_q @ dq + (qdd_v - inverse_mass * resisting_all[k]) @ dqd
             + inverse_mass @ dtau)
         dq = dq + h * dqd + 0.5 * h * h * dqdd
         dqd = dqd + h * dqdd

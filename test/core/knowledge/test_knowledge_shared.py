@@ -17,6 +17,7 @@ import psycopg
 import pytest
 
 import knowledge_fixtures  # first: it puts test_knowledge on the path
+import knowledge_writers
 from test_knowledge import (GOALS, MONOMIAL3, NEW_GOAL, Q0, QD0, THETAS, NaiveStore,
                             assert_like_the_reference, make_task, naive_idw, random_class,
                             version1_file)
@@ -35,6 +36,8 @@ WRITERS = 3
 TASKS_PER_WRITER = 80
 START_TIMEOUT = 60.0  # [s] a worker process waits this long for the others to be ready
 JOIN_TIMEOUT = 120.0  # [s] for every worker to finish
+MISSING_DATABASE_TIMEOUT_S = 1.0  # [s] the store's connect timeout where the server, up,
+# refuses a database that does not exist (any wait fails the same way)
 
 
 def writer_tasks(seed):
@@ -74,34 +77,16 @@ def goal_rows(database):
         connection.close()
 
 
-def _write(database, seed, ready, go, errors):
-    """A worker process: open the store (all at once), then add its tasks one by one and
-    in batches, querying in between."""
-    try:
-        ready.wait(START_TIMEOUT)
-        go.wait(START_TIMEOUT)
-        store = open_store(database)
-        tasks = writer_tasks(seed)
-        for start in range(0, len(tasks), 10):
-            chunk = tasks[start:start + 10]
-            if start % 20:
-                store.add_many(chunk)
-            else:
-                for task in chunk:
-                    store.add(task)
-            store.query('planar4', MONOMIAL3, Q0, QD0, chunk[0].goal)
-        store.close()
-    except BaseException as error:  # reported to the test, which fails
-        errors.put(f'writer {seed}: {type(error).__name__}: {error}')
-
-
 def run_writers(database, count=WRITERS, delay=0.0):
     """Run ``count`` writer processes that open ``database`` at the same moment; returns
-    their error messages (empty when all succeeded)."""
+    their error messages (empty when all succeeded). Each adds its ``writer_tasks``
+    (knowledge_writers.write)."""
     context = multiprocessing.get_context('spawn')
     ready, go, errors = context.Barrier(count + 1), context.Event(), context.Queue()
-    workers = [context.Process(target=_write, args=(database, seed, ready, go, errors))
-               for seed in range(count)]
+    query = ('planar4', MONOMIAL3, Q0, QD0)
+    workers = [context.Process(target=knowledge_writers.write, args=(
+        f'writer {seed}', database, writer_tasks(seed), query, ready, go, errors,
+        START_TIMEOUT)) for seed in range(count)]
     for worker in workers:
         worker.start()
     ready.wait(START_TIMEOUT)
@@ -221,6 +206,73 @@ def test_revisits_keep_the_newest_task_of_each_goal_like_the_reference(database,
     assert goal_rows(database) == (len(reference.kept), len(reference.kept))
 
 
+def test_an_older_task_arriving_after_a_newer_one_leaves_the_newer(database):
+    """A task learned earlier but added later (an outbox's late retry) is given the stored
+    newer task's id and ``newer_stored`` and changes nothing, alone or in a bulk write; one
+    learned later still replaces, and a store opened afterwards holds the newest."""
+    store = open_store(database)
+    newer = make_task(GOAL_POOL[0].copy(), np.full(12, 2.0))
+    newer.created, newer.trials = 1.9e9, 4
+    store.add(newer)
+    assert newer.newer_stored is None
+    late = make_task(GOAL_POOL[0].copy(), np.full(12, 3.0))
+    late.created = newer.created - 30.0  # learned 30 s before, sent after an outage
+    assert store.add(late) == newer.task_id and late.newer_stored == newer.created
+    bulk = make_task(GOAL_POOL[0].copy(), np.full(12, 4.0))
+    bulk.created = newer.created - 1.0
+    store.add_many([bulk, make_task(GOAL_POOL[1].copy(), np.full(12, 5.0))])
+    assert bulk.task_id == newer.task_id and bulk.newer_stored == newer.created
+    reopened = open_store(database)
+    for each in (store, reopened):
+        (kept,) = [t for t in each.tasks() if tuple(t.goal) == tuple(GOAL_POOL[0])]
+        assert (kept.task_id, kept.created, kept.trials) == (newer.task_id, newer.created, 4)
+        np.testing.assert_array_equal(kept.theta, newer.theta)
+        np.testing.assert_array_equal(
+            each.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[0], weighting='nearest').theta,
+            newer.theta)
+    latest = make_task(GOAL_POOL[0].copy(), np.full(12, 6.0))
+    latest.created = newer.created + 1.0
+    assert reopened.add(latest) == newer.task_id and latest.newer_stored is None
+    np.testing.assert_array_equal(
+        store.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[0], weighting='nearest').theta,
+        latest.theta)
+    assert goal_rows(database) == (2, 2)
+    assert_summary_is_the_scan(store)
+    store.close()
+    reopened.close()
+
+
+def execute(database, statement, arguments=()):
+    """Run one statement on ``database`` directly (committed)."""
+    if postgres.is_postgres_url(database):
+        with psycopg.connect(database, autocommit=True) as connection:
+            connection.execute(statement.replace('?', '%s'), arguments)
+        return
+    connection = sqlite3.connect(database)
+    try:
+        with connection:
+            connection.execute(statement, arguments)
+    finally:
+        connection.close()
+
+
+@pytest.mark.parametrize('damage', ['short', 'nan'])
+def test_a_damaged_vector_is_refused_when_the_index_loads(database, monkeypatch, damage):
+    """A stored vector of the wrong length or not finite, in the second of several load
+    chunks, is named by its task id when a store opens."""
+    monkeypatch.setattr(postgres, 'INDEX_CHUNK', 3)
+    monkeypatch.setattr(store_module, 'LOAD_CHUNK', 3)
+    store = open_store(database)
+    tasks = [make_task(goal, np.full(12, float(k))) for k, goal in enumerate(GOAL_POOL[:8])]
+    store.add_many(tasks)
+    store.close()
+    bad = tasks[4].task_id
+    vector = np.full(14, np.nan).tobytes() if damage == 'nan' else b'\0' * 8
+    execute(database, 'UPDATE tasks SET vector = ? WHERE id = ?', (vector, bad))
+    with pytest.raises(KnowledgeError, match=f'stored task {bad} '):
+        open_store(database)
+
+
 def test_save_to_and_load_from_an_sqlite_snapshot(database, tmp_path):
     store = open_store(database)
     for goal, theta in zip(GOALS, THETAS):
@@ -318,7 +370,31 @@ def test_stores_opening_an_older_sqlite_file_at_once_migrate_it_once(tmp_path):
 
 
 # ------------------------------------------------------------ PostgreSQL's own
-def test_postgresql_migrations_are_versioned_and_a_foreign_database_is_refused(cluster):
+def test_postgresql_index_loads_alike_on_every_pool_size(cluster, monkeypatch):
+    """The index loaded by chunks over one connection (a pool of one) or two sharing one
+    snapshot: the same ids in order and the same thetas, every group whole."""
+    monkeypatch.setattr(postgres, 'INDEX_CHUNK', 7)
+    url = knowledge_fixtures.new_database(cluster, 'pool')
+    store = PostgresKnowledgeStore(url)
+    rng = np.random.default_rng(5)
+    store.add_many(random_class(rng, {MONOMIAL3: 60, Structure('monomial', 2, 1.0, 4): 25}))
+    loaded = []
+    for size in (1, 2, 4):
+        opened = PostgresKnowledgeStore(url, pool_size=size)
+        loaded.append({key: (g.ids[:g.count].tolist(), g.thetas[:g.count].copy())
+                       for key, g in opened._groups.items()})
+        opened.close()
+    for key, group in store._groups.items():
+        assert group.ids[:group.count].tolist() == sorted(group.ids[:group.count].tolist())
+        for each in loaded:
+            assert each[key][0] == group.ids[:group.count].tolist()
+            np.testing.assert_array_equal(each[key][1], group.thetas[:group.count])
+    assert sum(len(ids) for ids, _ in loaded[0].values()) == 85
+    store.close()
+
+
+def test_postgresql_migrations_are_versioned_and_a_foreign_database_is_refused(
+        cluster, monkeypatch):
     url = cluster.url.rpartition('/')[0] + '/'
     with psycopg.connect(cluster.url, autocommit=True) as connection:
         for name in ('pg_versioned', 'pg_foreign', 'pg_newer'):
@@ -344,12 +420,15 @@ def test_postgresql_migrations_are_versioned_and_a_foreign_database_is_refused(c
         connection.execute('INSERT INTO schema_migrations VALUES (99, 0, 4)')
     with pytest.raises(KnowledgeError, match='schema version 99'):
         PostgresKnowledgeStore(url + 'pg_newer')
+    # the server refuses the connection at once; the pool tries again until
+    # CONNECT_TIMEOUT_S (10 s), which a server that is up does not need
+    monkeypatch.setattr(postgres, 'CONNECT_TIMEOUT_S', MISSING_DATABASE_TIMEOUT_S)
     with pytest.raises(KnowledgeError):
         PostgresKnowledgeStore(url + 'no_such_database')
 
 
 def test_a_store_whose_server_stops_answers_from_its_index_and_refuses_writes(tmp_path):
-    with ThrowawayCluster() as cluster:
+    with ThrowawayCluster(durable=False) as cluster:
         store = PostgresKnowledgeStore(cluster.url)
         store.add(make_task(GOAL_POOL[0], np.full(12, 1.0)))
         cluster.stop(remove=False)

@@ -1,0 +1,139 @@
+"""A learner that dies never strands a goal: the learner a process of its own (SIGKILLed),
+the store and the simulator in process, LearnerClient as a user's.
+
+The simulator is kept off its executor while a goal must stay in flight (its trial waits)."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.parameter import Parameter
+from trajectory_msgs.msg import JointTrajectory
+
+from paramlearn_ros.cli.client import LearnerClient
+from paramlearn_ros.core.config import config_path
+from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
+from paramlearn_ros.nodes.learner_node import LearnerNode
+from paramlearn_ros.nodes.ros_common import diagnostic
+from paramlearn_ros.nodes.ros_messages import INSTANCE_QOS
+from paramlearn_ros.nodes.simulator_node import SimulatorNode
+from ros_fixtures import ByStamp, paused, private_context, spinning
+
+pytestmark = pytest.mark.ros
+
+OFFSET = 4
+RESULT_WITHIN_S = 10.0  # target: a killed learner's goal has its result this soon [s]
+START_TIMEOUT = 60.0  # [s] a learner process is up (imports, model) on a loaded machine
+
+
+@pytest.fixture(scope='module')
+def system(tmp_path_factory):
+    """Store and simulator on one context spun in a thread; ``learner()`` starts a learner
+    process (killed at the end if still running)."""
+    database = tmp_path_factory.mktemp('learner_death') / 'knowledge.db'
+    processes = []
+    with private_context(OFFSET) as context:
+        nodes = {'store': KnowledgeStoreNode(context=context, parameter_overrides=[
+                     Parameter('database', value=str(database))]),
+                 'simulator': SimulatorNode(context=context)}
+
+        def learner():
+            process = subprocess.Popen(
+                [sys.executable, '-m', 'paramlearn_ros.nodes.learner_node', '--ros-args',
+                 '--params-file', str(config_path('planar4.yaml')),
+                 '-p', 'trial_timeout:=30.0'], stdout=subprocess.DEVNULL)
+            processes.append(process)
+            return process
+        with spinning(context, nodes, threads=2) as executor:
+            try:
+                yield {'context': context, 'executor': executor, 'learner': learner, **nodes}
+            finally:
+                for process in processes:
+                    if process.poll() is None:
+                        process.kill()
+                    process.wait(10.0)
+
+
+def _simulator_paused(system):
+    """The simulator off the executor: the learner's trial in flight waits for it."""
+    return paused(system['executor'], system['simulator'])
+
+
+def _in_flight(client, feedforwards, goal):
+    """An action goal accepted and its first trial sent (and held: the simulator is off)."""
+    sent = set(feedforwards.messages)
+    assert client.learn(goal)
+    assert client.spin_until(lambda: set(feedforwards.messages) - sent, 30.0)
+
+
+@pytest.mark.slow
+def test_a_killed_learner_ends_its_goal_aborted_within_10_s(system):
+    """SIGKILL of the learner during an action goal's trial: the client ends the goal
+    ``failed`` (action status ``aborted``) with the reason within 10 s (its liveliness
+    lease and SERVER_LOST_S; the next goal after a restart: bench faults, action part)."""
+    first = system['learner']()
+    with LearnerClient(name='test_learner_death') as client:
+        feedforwards = ByStamp(client.node, JointTrajectory, 'feedforward')
+        client.wait_for_system(timeout=START_TIMEOUT)
+        with _simulator_paused(system):
+            _in_flight(client, feedforwards, [1.7, 1.4])
+            first.send_signal(signal.SIGKILL)
+            killed = time.monotonic()
+            result = client.wait(RESULT_WITHIN_S + 5.0)
+            ended = time.monotonic() - killed
+        assert result['state'] == 'failed' and result['status'] == 'aborted', result
+        assert 'has not been alive' in result['reason'], result
+        assert ended <= RESULT_WITHIN_S, ended
+
+
+def test_a_goal_of_a_replaced_learner_ends_at_once(system):
+    """Another learner process announcing itself (as a restarted one does) while an action
+    goal of the learner (here in process) is in flight and a topic goal waits behind it:
+    both clients end their goal at once, ``failed`` with the reason; the learner that has
+    them is then told to cancel them."""
+    learner = LearnerNode(context=system['context'], parameter_overrides=[
+        Parameter('trial_timeout', value=30.0)])
+    system['executor'].add_node(learner)
+    try:
+        _replaced(dict(system, learner_node=learner))
+    finally:
+        system['executor'].remove_node(learner)
+        learner.destroy_node()
+
+
+def _replaced(system):
+    with LearnerClient(name='test_learner_replaced') as client, \
+            LearnerClient(name='test_learner_replaced_topic') as topic_client:
+        feedforwards = ByStamp(client.node, JointTrajectory, 'feedforward')
+        client.wait_for_system(timeout=START_TIMEOUT)
+        topic_client.wait_for_system(timeout=START_TIMEOUT)
+        accepted_by, topic = client.instance, {}
+        waiter = threading.Thread(target=lambda: topic.update(
+            topic_client.send_goal([1.5, 1.6], timeout=10.0)), daemon=True)
+        with _simulator_paused(system):
+            _in_flight(client, feedforwards, [1.6, 1.5])
+            waiter.start()  # a topic goal queued behind it
+            assert client.spin_until(lambda: len(system['learner_node']._open) == 2, 5.0)
+            announcer = client.node.create_publisher(DiagnosticArray, 'learner/instance',
+                                                     INSTANCE_QOS)
+            announcer.publish(diagnostic('learner', 'ok', 'started',
+                                         {'instance': 'f' * 32, 'pid': os.getpid()},
+                                         client.node.get_clock().now().to_msg()))
+            started = time.monotonic()
+            result = client.wait(5.0)
+            ended = time.monotonic() - started
+            waiter.join(5.0)
+            topic_ended = time.monotonic() - started
+            client.node.destroy_publisher(announcer)
+            for goal_id in (result['goal_id'], topic.get('goal_id')):  # the learner has them
+                assert client.cancel_goal(goal_id)[0]
+        assert result['state'] == 'failed' and result['status'] == 'aborted', result
+        assert f'instance {accepted_by[:8]}) was replaced' in result['reason'], result
+        assert ended < 1.0, ended
+        assert topic['state'] == 'failed' and 'was replaced' in topic['reason'], topic
+        assert topic_ended < 1.0, topic_ended
