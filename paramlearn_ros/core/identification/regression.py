@@ -36,12 +36,15 @@ prediction (:meth:`Identification._treatment`): every record is regressed
   and the lag columns filtered alike so that both sides of the dynamics see the same
   filter, half a window dropped at each end; the record's own qd and qdd unused.
 
-Each treatment is fitted on half the samples and judged by how well it predicts the
-other half's torques (blocked cross-validation: each record cut into HOLD_OUT_BLOCK blocks,
-alternately fitted and held out): the sum over joints of the held-out residual torque's
-mean square relative to that joint's mean square torque, a filtered residual referred to
-unfiltered samples (divided by the filter's noise gain, so that smoothing white noise does
-not count as prediction). The treatment predicting best is fitted on every sample. Exact
+Each treatment is regressed with every sample and away from rest (its name with the suffix
+AWAY_FROM_REST: a moving joint's samples near rest weigh 0 in its row, MOVING_VELOCITY).
+Each is fitted on half the samples and judged by how well it predicts the other half's
+torques away from rest (blocked cross-validation: each record cut into HOLD_OUT_BLOCK
+blocks, alternately fitted and held out): the sum over joints of the held-out residual
+torque's mean square relative to that joint's mean square torque, a filtered residual
+referred to unfiltered samples (divided by the filter's noise gain, so that smoothing white
+noise does not count as prediction). The treatment predicting best (one away from rest only
+where it predicts better by REST_MARGIN) is then fitted on both halves. Exact
 records predict best as recorded, a continuous arm's at the midpoint, encoder noise through
 finite differences only once filtered.
 
@@ -65,6 +68,12 @@ What is estimated, and how:
   samples; 1 unfiltered). Where the data is informative it rules; where it is silent, or
   the model cannot explain it (large sigma), the nominal stays. Each estimate starts from
   the previous one.
+- **Friction away from rest.** Where a joint moves (faster than MOVING_VELOCITY) in a
+  record, its samples slower than that weigh 0 in its torque row: near rest a dry friction
+  is not a smooth law of the velocity. A joint that stays near rest keeps its samples;
+  where its RMS velocity stays within its Coulomb width, ``b qd`` and ``(b v) tanh(qd /
+  v)`` are one column and the slope at rest is kept as the Coulomb friction (a joint held
+  at rest against a torque is held by dry friction).
 - **Never raises on bad data** except ``ValueError`` for a malformed record; a numerical
   failure yields the nominal model with a reason (:attr:`Estimate.reason`).
 
@@ -129,6 +138,23 @@ HOLD_OUT_BLOCK = 0.25  # [s] the records are cut into blocks this long, alternat
 # double precision's residuals of these regressions are about 1e-12 of the torque, so 1e-8
 # of the sum of squares (1e-4 in RMS) is far above them and far below any effect modelled.
 ROUNDING = 1e-8
+# [rad/s] a joint that moves faster than this in a record has its slower samples left out
+# of its torque row: near rest a dry friction is not a smooth law of the velocity (stiction,
+# presliding and the Stribeck effect: Armstrong-Helouvry, Dupont & Canudas de Wit,
+# Automatica 30(7), 1994) and it changes within less than the records' 10 ms, so the
+# model's law holds for the samples away from rest only.
+# 0.05 rad/s is five times the nominal Coulomb width (tanh(5) = 1 - 9e-5: the friction is
+# saturated there) and below 3 % of the joints' speeds in a 1 s trial (2 rad/s). A joint
+# that never reaches it in a record keeps all its samples: at rest against a torque it
+# tells its friction's slope at rest.
+MOVING_VELOCITY = 0.05
+AWAY_FROM_REST = '_moving'  # the suffix of a treatment without the samples near rest
+# Samples near rest are left out only where that predicts the held-out torques away from
+# rest with an RMS at least 10 % lower (a sum of squares 19 % lower) than every treatment
+# keeping them: leaving data out must earn its keep beyond the few per cent by which fits
+# of the same records differ by chance; an arm whose friction the model represents keeps
+# every sample (they carry the accelerations from rest, which inform the inertias most).
+REST_MARGIN = 0.1
 
 
 def _lag_weights(lag):
@@ -152,8 +178,9 @@ class Estimate:
     [N m], the signal treatment used (one of SIGNALS), ``reason`` (empty when the estimate
     is usable; otherwise the values are the nominal ones), the actuators' first-order
     ``torque_lag`` [s] (one time constant for all joints), the Coulomb friction's width
-    ``coulomb_velocity`` [rad/s] per joint, and ``held_out``: each treatment's held-out
-    misfit (:meth:`Identification._treatment`)."""
+    ``coulomb_velocity`` [rad/s] per joint, ``held_out``: each treatment's held-out
+    misfit (:meth:`Identification._treatment`), and ``away_from_rest``: whether the moving
+    joints' samples near rest were left out (MOVING_VELOCITY)."""
 
     inertial: np.ndarray
     viscous: np.ndarray
@@ -165,6 +192,7 @@ class Estimate:
     torque_lag: float
     coulomb_velocity: np.ndarray
     held_out: dict
+    away_from_rest: bool = False
 
 
 class _Normals:
@@ -341,12 +369,11 @@ class Identification:
     coordinates and of friction in units of the joint's RMS torque (and RMS velocity);
     ``smoothing`` [s] is the filter window of :func:`~.signals.filtered_signals`;
     ``period`` [s] is the control period: a record's accelerations are the mean over one
-    period (the ``'midpoint'`` treatment; 0: unknown, the treatment is not tried), a lag
-    within it is not resolved, and a viscous friction too stiff for one explicit step of it
-    on a slow joint is kept as the Coulomb friction it cannot be told from. Each joint's
-    Coulomb width is the nominal's or one of ``coulomb_widths`` [rad/s]
-    (:meth:`_laws`). Data are kept as per-joint normal equations per treatment, of the
-    fitted and of the held-out blocks (each joint's Coulomb column once per width): memory
+    period (the ``'midpoint'`` treatment; 0: unknown, the treatment is not tried) and a lag
+    within it is not resolved. Each joint's Coulomb width is the nominal's or one of
+    ``coulomb_widths`` [rad/s] (:meth:`_laws`). Data are kept as per-joint normal equations
+    per treatment, of the fitted and of the held-out blocks (each joint's Coulomb column once
+    per width): memory
     does not grow with the records.
     """
 
@@ -375,7 +402,6 @@ class Identification:
                                                  np.maximum(nominal.coulomb_friction, 0.0),
                                                  np.maximum(nominal.model.armature, 0.0)])
         self._tail_nominal = np.append(self._friction_nominal, 0.0)  # + lag rate 0
-        self._inertia = nominal.inertia_diagonal(np.clip(0.0, nominal.lower, nominal.upper))
         model = nominal.model
         self._separable = np.ones(nominal.nq)  # armature columns: 0 on the fixed base's
         for j in range(1, model.njoints):
@@ -386,8 +412,12 @@ class Identification:
         self._width = self._base + len(LAG_CANDIDATES)
         self._signals = SIGNALS if period > 0 else tuple(s for s in SIGNALS
                                                          if s != 'midpoint')
+        # the treatments: each signal treatment with every sample, and without the samples
+        # near rest of the joints that move (MOVING_VELOCITY)
+        self._treatments = tuple(signals + part for signals in self._signals
+                                 for part in ('', AWAY_FROM_REST))
         # per treatment: the fitted and the held-out blocks
-        self._data = {(signals, part): self._normals() for signals in self._signals
+        self._data = {(treatment, part): self._normals() for treatment in self._treatments
                       for part in self._PARTS}
         self.records = 0
         self._cached = self._warm = None
@@ -496,9 +526,16 @@ class Identification:
             coulomb = self._coulomb_columns(qd, laws)
             block = max(1, int(round(HOLD_OUT_BLOCK / float(np.median(np.diff(t))))))
             held_out = (np.arange(len(tau)) // block) % 2 == 1
-            for part, kept in (('fitted', ~held_out), ('held', held_out)):
-                self._data[signals, part].add(rows[kept], tau[kept], qd[kept], qdd[kept],
-                                              gain, coulomb[kept])
+            # without the samples near rest: each joint's slower than MOVING_VELOCITY, where
+            # it moves in this record, weigh 0 in its row
+            moving = np.abs(qd) >= MOVING_VELOCITY
+            weight = (moving | ~np.any(moving, axis=0)).astype(float)
+            for treatment, w in ((signals, np.ones_like(weight)),
+                                 (signals + AWAY_FROM_REST, weight)):
+                for part, kept in (('fitted', ~held_out), ('held', held_out)):
+                    self._data[treatment, part].add(
+                        (rows * w[:, :, None])[kept], (tau * w)[kept], (qd * w)[kept],
+                        (qdd * w)[kept], gain, (coulomb * w[:, :, None])[kept])
         self.records += 1
         self._cached = None
 
@@ -611,12 +648,15 @@ class Identification:
         return self._warm if self._warm is not None else np.concatenate(
             [np.zeros(_BODY * len(self._factors)), self._tail_nominal])
 
-    def _held_out(self, signals):
+    def _held_out(self, treatment):
         """The held-out misfit of one treatment (module doc): the MAP estimate of its form
-        on the fitted blocks, the held-out blocks' mean square residual
+        on the fitted blocks, the held-out blocks' mean square residual away from rest (the
+        samples that every treatment of these signals predicts)
         per joint relative to its mean square torque, summed, referred to unfiltered samples
         (divided by the noise gain); None where a part has no samples."""
-        fitted, held = self._data[signals, 'fitted'], self._data[signals, 'held']
+        signals = treatment.removesuffix(AWAY_FROM_REST)
+        fitted = self._data[treatment, 'fitted']
+        held = self._data[signals + AWAY_FROM_REST, 'held']
         if fitted.samples == 0 or held.samples == 0:
             return None
         laws, normals, weights = self._form(fitted, signals == 'filtered')
@@ -627,11 +667,21 @@ class Identification:
         return float(np.sum(relative) / (held.independent / held.samples))
 
     def _treatment(self):
-        """(signals, held-out misfit per treatment): the treatment that predicts the
-        held-out torques best (module doc); raw with records too short to split."""
-        scores = {signals: self._held_out(signals) for signals in self._signals}
-        known = {signals: score for signals, score in scores.items() if score is not None}
-        return (min(known, key=known.get) if known else 'raw'), scores
+        """(treatment, held-out misfit per treatment): the treatment that predicts the
+        held-out torques best (module doc), a treatment without the samples near rest only
+        where it predicts better than every treatment with them by REST_MARGIN and those do
+        not fit to ROUNDING; raw with records too short to split."""
+        scores = {treatment: self._held_out(treatment) for treatment in self._treatments}
+        known = {name: score for name, score in scores.items() if score is not None}
+        if not known:
+            return 'raw', scores
+        every = {name: score for name, score in known.items()
+                 if not name.endswith(AWAY_FROM_REST)}
+        best = min(known, key=known.get)
+        if every and (known[best] > (1.0 - REST_MARGIN) ** 2 * min(every.values())
+                      or min(every.values()) < ROUNDING):  # an exact fit keeps every sample
+            best = min(every, key=every.get)
+        return best, scores
 
     def _laws(self, data, weights, filtered=False):
         """Each joint's Coulomb law (indices into :attr:`coulomb_laws`): first one width for
@@ -672,10 +722,11 @@ class Identification:
                    for name in _Normals.ARRAYS):
             return self._nominal_estimate(signals, 'identification failed: the regression '
                                                    'sums overflow (records out of range)')
-        scores = {}
+        scores, treatment = {}, signals
         try:
-            signals, scores = self._treatment()
-            laws, data, _ = self._form(self._all(signals), signals == 'filtered')
+            treatment, scores = self._treatment()
+            signals = treatment.removesuffix(AWAY_FROM_REST)
+            laws, data, _ = self._form(self._all(treatment), signals == 'filtered')
             start = self._start()
             z, x, variance, floor = self._map(data, start, True)
             if x[-1] <= self.period:  # a lag within one period is not resolved: none
@@ -690,17 +741,16 @@ class Identification:
         velocity = self.coulomb_laws[laws, np.arange(n)]
         viscous, coulomb, armature = x[split:split + n], x[split + n:split + 2 * n], \
             x[split + 2 * n:split + 3 * n]
-        # a joint kept within tanh's linear zone cannot tell b qd from (b v) tanh(qd / v):
-        # where the viscous b is too stiff for one explicit step of the control period
-        # (h b > M_jj, a light wrist: the simulated closed loop would diverge), it is kept
-        # as the Coulomb friction it cannot be told from, which the plant integrates
-        # implicitly
-        qd_rms = np.sqrt(data.qd_energy / data.samples)
-        slow = (qd_rms < velocity) & (self.period * viscous > self._inertia)
+        # a joint kept within tanh's linear zone (its RMS velocity below the width) cannot
+        # tell b qd from (b v) tanh(qd / v): the data fix the sum of their slopes at rest,
+        # not the share of each; a joint held at rest against a torque is held by dry
+        # friction (a viscous one holds nothing at rest), so there the slope is kept as the
+        # Coulomb friction
+        slow = np.sqrt(data.qd_energy / data.samples) < velocity
         return Estimate(x[:split], np.where(slow, 0.0, viscous),
                         np.where(slow, coulomb + velocity * viscous, coulomb),
                         armature, np.sqrt(variance + floor), signals, '',
-                        max(float(x[-1]), 0.0), velocity, scores)
+                        max(float(x[-1]), 0.0), velocity, scores, treatment != signals)
 
     def model(self):
         """The identified plant as a RobotModel (the nominal one when identification fails)."""
