@@ -3,16 +3,22 @@
 :class:`PostgresKnowledgeStore` keeps the schema and semantics of the SQLite store
 (:mod:`.persistence`): one task per class, structure and goal, the newest (by ``created``)
 wins, each write one transaction with the groups' totals kept by a trigger in it, a change
-counter taken under a row lock (revisions in commit order) so that every store on the
-database catches up with the others' writes before it answers. Concurrent writers of one
-goal leave one row: an upsert on the unique index (group, goal) with a "newer wins"
-condition. Migrations are versioned (schema_migrations) and applied under an advisory lock.
-Connections come from a pool (psycopg 3, psycopg_pool), which replaces broken ones:
-after a server restart the first use of an old connection fails, later ones succeed.
-Pure Python, numpy and psycopg: no ROS here."""
+counter taken under a row lock (revisions in commit order). Every store on the database
+follows the others' writes through the server's notifications: a trigger on the counter
+NOTIFYs each new revision when its transaction commits, a connection of the store's own
+LISTENs (:class:`_Listener`), and a query catches up only when a revision it lacks was
+notified; without that connection (lost, or refused) a query reads the counter first, as
+before it. Concurrent writers of one goal leave one row: an upsert on the unique index
+(group, goal) with a "newer wins" condition. Migrations are versioned (schema_migrations)
+and applied under an advisory lock. Connections come from a pool (psycopg 3,
+psycopg_pool), which replaces broken ones: after a server restart the first use of an old
+connection fails, later ones succeed. Pure Python, numpy and psycopg: no ROS here."""
 
 import contextlib
 import json
+import os
+import select
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -21,6 +27,7 @@ from urllib.parse import urlsplit, urlunsplit
 import numpy as np
 import psycopg
 import psycopg.sql
+from psycopg import pq
 from psycopg_pool import ConnectionPool, PoolTimeout
 
 from .persistence import (_CHANGED, _NEXT_REVISION, _REMOVED, _REVISION, SCHEMA_VERSION,
@@ -42,6 +49,16 @@ LOAD_CONNECTIONS = 2  # connections loading the index at once (this machine's 2 
 # most the pool's size - 1: the session's connection holds the snapshot they share; a pool
 # of one: that connection alone)
 LOCK_KEY = 0x504C524E  # 'PLRN': the advisory lock migrations are applied under
+CHANNEL = 'paramlearn_revision'  # the notifications of new revisions (payload: the revision)
+LISTEN_CONNECT_TIMEOUT_S = 5.0  # [s] a lost listening connection's reconnect waits this long
+LISTEN_RETRY_MAX_S = 5.0  # [s] at most this between its attempts (1, 2, 4, 5, 5 .. s): a
+# server back after an outage is listened to again within this (queries poll meanwhile)
+CLOSE_JOIN_S = LISTEN_CONNECT_TIMEOUT_S + 1.0  # [s] close() waits this long for the thread
+# A server that vanishes without closing the connection (a cut cable, a host powered off)
+# is noticed by TCP keepalives after about 5 + 3 x 2 = 11 s of silence, or when 10 s of
+# unacknowledged data time out; Unix sockets ignore these (a closed one reads as EOF at once)
+LISTEN_KEEPALIVE = {'keepalives': 1, 'keepalives_idle': 5, 'keepalives_interval': 2,
+                    'keepalives_count': 3, 'tcp_user_timeout': 10_000}
 _BAD = (psycopg.Error, PoolTimeout)
 
 # Version 1: the SQLite schema 4 with PostgreSQL's types. ``goal_key``: the goal as
@@ -92,6 +109,17 @@ MIGRATIONS = (
         'CREATE TRIGGER tasks_changed AFTER INSERT OR UPDATE OR DELETE ON tasks '
         'FOR EACH ROW EXECUTE FUNCTION paramlearn_tasks_changed()',
     )),
+    # Version 2: each new revision NOTIFYs CHANNEL (delivered when its transaction commits,
+    # never when it rolls back), whichever code wrote it
+    (2, (
+        f"""CREATE FUNCTION paramlearn_revision_notify() RETURNS trigger LANGUAGE plpgsql AS $$
+        BEGIN
+            PERFORM pg_notify('{CHANNEL}', NEW.value::text);
+            RETURN NULL;
+        END $$""",
+        'CREATE TRIGGER revision_notify AFTER UPDATE ON store_revision FOR EACH ROW '
+        'EXECUTE FUNCTION paramlearn_revision_notify()',
+    )),
 )
 PG_SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -136,24 +164,158 @@ class _Connection:
         return self.raw.execute(statement.replace('?', '%s'), arguments)
 
 
+class _Listener:
+    """A connection of its own that LISTENs to CHANNEL: the highest revision notified
+    (``notified``), and ``epoch``, one more for each new listening connection (the writes
+    committed before its LISTEN were not notified to it: the store reads the counter once
+    when the epoch changed), or for a notification that names no revision.
+
+    A thread keeps the connection's socket drained (the server never holds notifications
+    back for a store that is not queried), notices its loss at once (a closed socket reads
+    as EOF; a silent one by LISTEN_KEEPALIVE) and connects again, retried after 1, 2, 4 s ..
+    at most LISTEN_RETRY_MAX_S apart; :meth:`check` drains it too, under the same lock, so a
+    query never waits for that thread. Only the thread closes the connection."""
+
+    def __init__(self, url):
+        self.url = url
+        self.notified = 0
+        self.epoch = 0
+        self.error = ''  # why there is no listening connection ('' while there is one)
+        self._connection = None
+        self._broken = False  # the connection failed; the thread closes it
+        self._lock = threading.Lock()
+        self._closing = threading.Event()
+        self._wake_read, self._wake_write = os.pipe()
+        os.set_blocking(self._wake_write, False)
+        try:
+            self._connect(CONNECT_TIMEOUT_S)
+        except psycopg.Error as error:  # the store polls until the thread gets one
+            self.error = f'{shown_url(url)}: {error}'
+        self._thread = threading.Thread(target=self._run, name='paramlearn_listener',
+                                        daemon=True)
+        self._thread.start()
+
+    @property
+    def listening(self):
+        return self._connection is not None and not self._broken
+
+    @property
+    def backend_pid(self):
+        """The server process of the listening connection (None without one)."""
+        connection = self._connection
+        return None if connection is None else connection.pgconn.backend_pid
+
+    def check(self):
+        """(listening, highest revision notified, epoch), with what the socket holds read."""
+        with self._lock:
+            if self.listening:
+                self._drain()
+            return self.listening, self.notified, self.epoch
+
+    def close(self):
+        self._closing.set()
+        self._wake()
+        self._thread.join(CLOSE_JOIN_S)
+        with self._lock:
+            if self._connection is not None:
+                self._connection.close()
+                self._connection = None
+        if not self._thread.is_alive():
+            os.close(self._wake_read)
+            os.close(self._wake_write)
+
+    def _connect(self, timeout):
+        connection = psycopg.connect(self.url, autocommit=True,
+                                     connect_timeout=max(2, round(timeout)), **LISTEN_KEEPALIVE)
+        try:
+            connection.execute(f'LISTEN {CHANNEL}')
+        except BaseException:
+            connection.close()
+            raise
+        with self._lock:
+            if self._closing.is_set():  # closed meanwhile: the store is gone
+                connection.close()
+                return
+            self._connection, self._broken, self.error = connection, False, ''
+            self.epoch += 1
+
+    def _drain(self):
+        """Read what the socket holds (never blocks; under the lock): the notifications'
+        revisions; a failed connection marked broken and the thread woken to close it."""
+        try:
+            pgconn = self._connection.pgconn
+            pgconn.consume_input()
+            while (notify := pgconn.notifies()) is not None:
+                try:
+                    self.notified = max(self.notified, int(notify.extra))
+                except ValueError:  # not one of ours: read the counter to be sure
+                    self.epoch += 1
+            if pgconn.status != pq.ConnStatus.OK:
+                raise psycopg.OperationalError('the listening connection is closed')
+        except (psycopg.Error, OSError) as error:
+            self._broken, self.error = True, f'{shown_url(self.url)}: {error}'
+            self._wake()
+
+    def _wake(self):
+        try:
+            os.write(self._wake_write, b'\0')
+        except (BlockingIOError, OSError):  # a wake-up is pending already, or closed
+            pass
+
+    def _run(self):
+        delay = 0.0  # [s] before the next attempt to connect
+        while not self._closing.is_set():
+            if self._connection is None:
+                if select.select([self._wake_read], [], [], delay)[0]:
+                    os.read(self._wake_read, 4096)
+                    continue
+                try:
+                    self._connect(LISTEN_CONNECT_TIMEOUT_S)
+                    delay = 0.0
+                except psycopg.Error as error:
+                    self.error = f'{shown_url(self.url)}: {error}'
+                    delay = min(max(2 * delay, RETRY_S), LISTEN_RETRY_MAX_S)
+                continue
+            try:
+                ready = select.select([self._connection.fileno(), self._wake_read], [], [])[0]
+            except (psycopg.Error, OSError, ValueError) as error:  # no socket any more
+                ready, self._broken, self.error = [], True, f'{shown_url(self.url)}: {error}'
+            if self._wake_read in ready:
+                os.read(self._wake_read, 4096)
+            with self._lock:
+                if not self._broken:
+                    self._drain()
+                if self._broken:
+                    connection, self._connection = self._connection, None
+                    connection.close()
+
+
 class PostgresKnowledgeStore(KnowledgeStore):
     """Learned tasks in a PostgreSQL database (``postgresql://user@host:port/db``), indexed
     in memory per class as :class:`KnowledgeStore`.
 
-    Before an answer from the index the store reads the change counter (one round trip)
-    and catches up with what other stores wrote; when the server cannot be reached the
-    index answers as it is (queries go on), and writes raise KnowledgeError.
+    Queries answer from the index without a round trip to the server while the store
+    listens (``listening``) and no revision beyond the index's was notified; when one was,
+    the query first catches up with what other stores wrote. So a query may miss another
+    store's write for as long as its notification takes to arrive (bench fleet's
+    ``notify_lag_ms``, a fraction of a millisecond here); a write of this store is in its
+    own answers at once. Without the listening connection every query reads the change
+    counter first (one round trip), and once the connection is back the counter is read
+    again: no write is missed. When the server cannot be reached the index answers as it
+    is (queries go on), and writes raise KnowledgeError.
     """
 
     def __init__(self, url, max_structure_size=None, pool_size=POOL_SIZE):
         self.path = str(url)
         self.max_structure_size = max_structure_size
         self.unindexed = 0
-        self.reachable = True  # the last attempt to read the change counter succeeded
+        self.reachable = True  # the last round trip to the server succeeded
         self.read_only = ''  # as KnowledgeStore's: never, the server refuses writes instead
         self._connection = None  # the session's connection while one is open
         self._groups, self._group_keys, self._transforms = {}, {}, {}
         self._revision = 0
+        self._listener = None
+        self._epoch = 0  # the listener's epoch the index is caught up with
         self._pool = ConnectionPool(self.path, min_size=1, max_size=pool_size, open=False,
                                     kwargs={'autocommit': True},
                                     timeout=WRITE_TIMEOUT_S,
@@ -162,18 +324,32 @@ class PostgresKnowledgeStore(KnowledgeStore):
         self._away_since = None  # time.monotonic() of the last failed catch-up
         try:
             self._pool.open(wait=True, timeout=CONNECT_TIMEOUT_S)
+            self._listener = _Listener(self.path)  # first: every later commit is notified
             with self._session(CONNECT_TIMEOUT_S):
                 self._migrate_database()
                 self._reload_index()
         except _BAD as error:  # the server away or refusing: it may be back later
-            self._pool.close()
+            self.close()
             raise StorageError(f'{shown_url(self.path)}: {error}') from error
         except BaseException:
-            self._pool.close()
+            self.close()
             raise
 
     def close(self):
+        if self._listener is not None:
+            self._listener.close()
         self._pool.close()
+
+    @property
+    def listening(self):
+        """Other stores' writes reach this store as notifications (no round trip per
+        query); False: its queries read the change counter (see :class:`_Listener`)."""
+        return self._listener is not None and self._listener.listening
+
+    @property
+    def listen_error(self):
+        """Why the store does not listen ('' when it does)."""
+        return '' if self._listener is None else self._listener.error
 
     @contextlib.contextmanager
     def _session(self, timeout=None):
@@ -237,6 +413,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
         chunks (:meth:`_chunks`), fetched by LOAD_CONNECTIONS connections at once that
         share the snapshot (pg_export_snapshot): the server's share of the load runs on as
         many backends."""
+        epoch = self._listener.epoch  # before the snapshot: later writes are notified
         with self._session() as connection:
             raw = connection.raw
             with raw.transaction():
@@ -269,6 +446,7 @@ class PostgresKnowledgeStore(KnowledgeStore):
                 for group in groups.values():
                     group.refresh()
             self._groups, self.unindexed, self._revision = groups, unindexed, revision
+            self._epoch = epoch
 
     @staticmethod
     def _new_group(key, count):
@@ -329,15 +507,21 @@ class PostgresKnowledgeStore(KnowledgeStore):
         return key, ids, values
 
     def _sync(self):
-        """Catch up with the others' writes (one round trip when there are none); an
-        unreachable server leaves the index as it is (``reachable`` False, tried again
-        after RETRY_S)."""
+        """Catch up with the others' writes when a revision the index lacks was notified,
+        or the listening connection is new (the counter read once) or missing (the counter
+        read at every query); an unreachable server leaves the index as it is
+        (``reachable`` False, tried again after RETRY_S)."""
+        listening, notified, epoch = self._listener.check()
+        if listening and epoch == self._epoch and notified <= self._revision:
+            return  # nothing written by others since the index's revision
         if self._away_since is not None and time.monotonic() - self._away_since < RETRY_S:
             return
         try:
             with self._session(SYNC_TIMEOUT_S):
                 self._catch_up()
             self.reachable, self._away_since = True, None
+            if listening:
+                self._epoch = epoch
         except KnowledgeError:
             self.reachable, self._away_since = False, time.monotonic()
 

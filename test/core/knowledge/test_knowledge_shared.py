@@ -1,7 +1,8 @@
 """The knowledge store's suite shared by both backends (SQLite file, PostgreSQL): the same
 semantics (queries as the estimate, one task per goal, the newest, the summary's totals),
-several stores on one database that see each other's writes and start at once safely, and
-concurrent writers of one goal that leave one task, the newest.
+several stores on one database that see each other's writes (SQLite's at once, PostgreSQL's
+once the server's notification arrived: within VISIBLE_WITHIN_S) and start at once safely,
+and concurrent writers of one goal that leave one task, the newest.
 
 PostgreSQL runs in a throwaway cluster (initdb into a temporary directory, a unix socket
 only) that this module starts and stops; without the server binaries these tests fail,
@@ -36,8 +37,26 @@ WRITERS = 3
 TASKS_PER_WRITER = 80
 START_TIMEOUT = 60.0  # [s] a worker process waits this long for the others to be ready
 JOIN_TIMEOUT = 120.0  # [s] for every worker to finish
+VISIBLE_WITHIN_S = 2.0  # [s] a store answers another's write within this (PostgreSQL: its
+# notification's lag, a fraction of a millisecond measured; the margin for a loaded machine)
 MISSING_DATABASE_TIMEOUT_S = 1.0  # [s] the store's connect timeout where the server, up,
 # refuses a database that does not exist (any wait fails the same way)
+
+
+def eventually(check, *arguments):
+    """``check(*arguments)`` until it passes (no AssertionError), for VISIBLE_WITHIN_S."""
+    deadline = time.monotonic() + VISIBLE_WITHIN_S
+    while True:
+        try:
+            return check(*arguments)
+        except AssertionError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.002)
+
+
+def counts(store, expected):
+    assert store.count() == expected
 
 
 def writer_tasks(seed):
@@ -286,7 +305,7 @@ def test_save_to_and_load_from_an_sqlite_snapshot(database, tmp_path):
     from_file.close()
     other = open_store(database)
     assert store.load(snapshot) == 8
-    assert other.count() == 8  # the other store follows the replacement
+    eventually(counts, other, 8)  # the other store follows the replacement
     np.testing.assert_array_equal(
         other.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL, weighting='nearest').theta,
         np.full(12, 5.0))
@@ -303,13 +322,13 @@ def test_two_stores_on_one_database_see_each_others_writes(database, tmp_path):
     first, second = open_store(database), open_store(database)
     a = make_task(GOAL_POOL[0], np.full(12, 1.0))
     first.add(a)
-    assert second.count() == 1
+    eventually(counts, second, 1)
     np.testing.assert_array_equal(
         second.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[0]).theta, a.theta)
     newer = make_task(GOAL_POOL[0].copy(), np.full(12, 2.0))  # created later: replaces a
     assert second.add(newer) == a.task_id
-    np.testing.assert_array_equal(
-        first.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[0]).theta, newer.theta)
+    eventually(lambda: np.testing.assert_array_equal(
+        first.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[0]).theta, newer.theta))
     older = make_task(GOAL_POOL[0].copy(), np.full(12, 3.0))
     older.created = a.created - 10  # an older task of the goal leaves the newer stored
     assert first.add(older) == a.task_id
@@ -319,14 +338,15 @@ def test_two_stores_on_one_database_see_each_others_writes(database, tmp_path):
     for k in range(1, 6):  # interleaved writes of new goals, both stores answer all
         (first if k % 2 else second).add(make_task(GOAL_POOL[k], np.full(12, 10.0 + k)))
     for store in (first, second):
-        assert store.count() == 6
+        eventually(counts, store, 6)
         answer = store.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[3], weighting='nearest')
         np.testing.assert_array_equal(answer.theta, np.full(12, 13.0))
     assert second.load(database) == 6  # its own database: the index read anew, the same
     snapshot = tmp_path / 'snapshot.db'
     KnowledgeStore(snapshot).add(make_task(GOAL_POOL[9], np.full(12, 9.0)))
     first.load(snapshot)  # replaces everything: the other store follows
-    assert second.count() == 1 and [t.theta[0] for t in second.tasks()] == [9.0]
+    eventually(counts, second, 1)
+    assert [t.theta[0] for t in second.tasks()] == [9.0]
     np.testing.assert_array_equal(
         second.query('planar4', MONOMIAL3, Q0, QD0, GOAL_POOL[0]).theta, np.full(12, 9.0))
     assert_summary_is_the_scan(second)
@@ -341,7 +361,7 @@ def test_concurrent_writers_leave_the_newest_task_of_each_goal(database):
     assert run_writers(database) == []
     newest = newest_per_goal([t for seed in range(WRITERS) for t in writer_tasks(seed)])
     for store in (watcher, open_store(database)):
-        assert_holds_the_newest(store, newest)
+        eventually(assert_holds_the_newest, store, newest)
         assert_summary_is_the_scan(store)
         store.close()
     assert goal_rows(database) == (len(newest), len(newest))
