@@ -7,9 +7,8 @@ import math
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped
-from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
                        ReliabilityPolicy, qos_profile_action_status_default)
 
 try:  # rclpy's C++ executor (experimental in Jazzy's rclpy 7.1)
@@ -43,17 +42,17 @@ ACTION_CLIENT_QOS = {'goal_service_qos_profile': GOAL_QOS,
                      'cancel_service_qos_profile': GOAL_QOS,
                      'feedback_sub_qos_profile': GOAL_QOS,
                      'status_sub_qos_profile': qos_profile_action_status_default}
-# ``learner/instance``: the learner's one announcement per process (its instance id), kept for
-# late subscribers, with DDS liveliness (AUTOMATIC: asserted by the process's DDS
-# participant, a thread of its own, not Python's): a subscriber hears that a learner process
-# died (SIGKILL) once the lease runs out, 1.65 s after the kill measured with 1 s. 1 s: short
-# against the 10 s within which a client must end a stranded goal; LearnerClient waits
-# SERVER_LOST_S more before it gives a goal up, against a loaded machine's delays.
-LEARNER_LEASE_S = 1.0
+# ``learner/instance``: the learner process's heartbeat, a message every HEARTBEAT_S from a
+# thread of its own with its instance id (new with every process), its start time and a
+# beat count; transient local (a late subscriber gets the latest beat at once). A client
+# takes the learner started last as the one serving (the start times order them, whatever
+# order beats arrive in) and gives a goal up when its learner is replaced by a later one or
+# has sent no beat for LearnerClient's SILENT_S. 0.5 s: a client's verdict on a killed
+# learner comes a few beats after the kill, well within the 10 s asked, at a cost of 2
+# small messages a second.
+HEARTBEAT_S = 0.5
 INSTANCE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                          liveliness=LivelinessPolicy.AUTOMATIC,
-                          liveliness_lease_duration=Duration(seconds=LEARNER_LEASE_S))
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 FINAL_STATES = ('converged', 'failed', 'canceled', 'rejected')
 DUPLICATE = 'duplicate goal id'  # the reason a goal under an id already seen is rejected
