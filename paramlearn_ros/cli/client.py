@@ -18,10 +18,14 @@ writer's ``max_blocking_time`` (1 s with the package's Fast DDS profile, 0.1 s b
 and a request sent before the server matched the client's writer is lost: a service call
 is sent again every :data:`RESEND_S` until answered (the store's services are idempotent).
 
-A goal is never left waiting on a learner that died: the client watches ``learner/instance``
-(the learner process's id, with DDS liveliness) and ends a goal ``failed`` (action status
-``aborted``) with the reason when the learner that had it is replaced by another process (a
-restart) or has not been alive for :data:`SERVER_LOST_S` past its liveliness lease.
+A goal is never left waiting on a learner that died: the client follows the learners'
+heartbeats on ``learner/instance`` (each process's instance id and start time, every
+HEARTBEAT_S) and ends a goal ``failed`` (action status ``aborted``) with the reason when the
+learner that had it is replaced by one started later (a restart) or has sent no beat for
+:data:`SILENT_S`. The learner that has a goal is the one started last before the goal was
+sent (start times on the learner's wall clock, the send on the client's: one machine, or
+clocks in step to well under a restart's seconds), whatever order the beats arrive in; so
+one client lives through any number of learner restarts.
 """
 
 import json
@@ -36,52 +40,30 @@ from paramlearn_interfaces.action import LearnGoal
 from paramlearn_interfaces.srv import CancelGoal, QueryKnowledge
 from rclpy.action import ActionClient
 from rclpy.context import Context
-from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
 
 from ..nodes.ros_messages import (ACTION_CLIENT_QOS, DUPLICATE, FINAL_STATES, GOAL_QOS,
-                                  INSTANCE_QOS, SERVICE_QOS, STATUS_QOS, StampSequence,
-                                  diagnostic_values, fast_executor, point_message, stamp_id,
-                                  status_fields)
+                                  HEARTBEAT_S, INSTANCE_QOS, SERVICE_QOS, STATUS_QOS,
+                                  StampSequence, diagnostic_values, fast_executor,
+                                  point_message, stamp_id, status_fields)
 
 SPIN_STEP = 0.05  # [s] the longest spin while waiting for messages or answers
 GRAPH_POLL = 0.005  # [s] the period of checks of what discovery has matched
 RESEND_S = 0.25  # [s] a service request unanswered this long is sent again
 KEPT_STATUSES = 100_000  # learner/status messages kept for send_goal and watchers
-# [s] a learner whose liveliness lease ran out, and that has said nothing since (no status
-# but a final one, no feedback), is given this much more before its goals are given up: a
-# live learner on a loaded machine was seen reported lost (the liveliness event of another,
-# stopped learner process of the same name on the domain, or a missed lease) and silent for
-# 3 s while it planned and ran a trial; a killed one's goals end about 6-7 s after the kill
-# with the 1 s lease, within the 10 s asked (at once when it is restarted: a new instance).
-SERVER_LOST_S = 5.0
-# [s] the action's status is taken at most this often (on an event-driven executor): each
-# status message lists every goal the server keeps, one message per goal transition, and
-# converting one of a burst's 1000 goals costs ~20 ms, so a client taking them all during a
-# burst does little else. Nothing here reads the status (results and learner/status say
-# what became of a goal); rclpy uses it only to forget the handles of finished goals.
-STATUS_PERIOD_S = 0.5
+# [s] a goal's learner that sent no heartbeat for this long is given up: 6 beats of
+# HEARTBEAT_S. A false verdict fails a live learner's goal, so the margin is wide: a loaded
+# machine (load 10 on 2 cores) was seen to miss a 1 s DDS liveliness lease of a live
+# learner; a killed learner's goals still end about 3-4 s after the kill, well within the
+# 10 s asked (at once when it is restarted sooner: a later instance).
+SILENT_S = 6 * HEARTBEAT_S
+# [s] a goal is sent only once the learner started last has beaten this recently (2 beats):
+# one killed just now looks alive for SILENT_S, and a goal sent to it is lost; a live learner
+# whose beat is late only delays the send.
+FRESH_S = 2 * HEARTBEAT_S
+KEPT_INSTANCES = 16  # learner instances remembered (the latest by start time)
 ACTION_STATES = {GoalStatus.STATUS_SUCCEEDED: 'succeeded', GoalStatus.STATUS_CANCELED: 'canceled',
                  GoalStatus.STATUS_ABORTED: 'aborted'}
-
-
-class _ActionClient(ActionClient):
-    """rclpy's ActionClient that takes the status at most every :data:`STATUS_PERIOD_S`
-    when ``throttled`` (the samples in between wait in the reader, which keeps the last)."""
-
-    def __init__(self, *args, throttled=False, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._throttled, self._next_status = throttled, 0.0
-
-    def take_data(self):
-        if self._throttled and self._is_status_ready:
-            now = time.monotonic()
-            if now < self._next_status:
-                self._is_status_ready = False
-            else:
-                self._next_status = now + STATUS_PERIOD_S
-        return super().take_data()
 
 
 class LearnerClient:
@@ -100,55 +82,70 @@ class LearnerClient:
         self.goal_pub = self.node.create_publisher(PointStamped, 'goal', GOAL_QOS)
         self.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status,
                                       STATUS_QOS)
-        self.instance = None  # the id of the learner process last announced
-        self._lost_since = None  # when the learner's DDS liveliness was lost (monotonic)
-        self._heard = None  # when a live learner last spoke: a status not final, a feedback
-        self.node.create_subscription(
-            DiagnosticArray, 'learner/instance', self._on_instance, INSTANCE_QOS,
-            event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_liveliness))
+        self.instance = None  # the id of the learner started last, of those heard
+        self._instances = {}  # instance id -> [start time (wall, ns), last beat (monotonic)]
+        self.node.create_subscription(DiagnosticArray, 'learner/instance', self._on_instance,
+                                      INSTANCE_QOS)
         self._action = self._query_client = self._cancel_client = None  # made when first
         # used: a command's client has only the endpoints it needs, every node discovers fewer
         self._handle = self._result_future = self._feedback = self._result = None
         self._trials, self._final_seen, self._final_status = [], False, None
-        self._accepted_by = None  # the learner instance that accepted the action goal
+        self._sent_ns = None  # when the action goal in hand was sent (wall clock, ns)
 
     @property
     def action(self):
         """The learn_goal action client."""
         if self._action is None:
-            self._action = _ActionClient(  # a wait set taking no status would wake at once
-                self.node, LearnGoal, 'learn_goal', **ACTION_CLIENT_QOS,
-                throttled=not isinstance(self.executor, SingleThreadedExecutor))
+            self._action = ActionClient(self.node, LearnGoal, 'learn_goal', **ACTION_CLIENT_QOS)
         return self._action
 
     def _on_instance(self, message):
-        """A learner process announced itself: it is alive (its liveliness event may come
-        after this)."""
-        self.instance = diagnostic_values(message).get('instance')
-        self._lost_since = None
+        """A learner's heartbeat: its instance is alive now; the latest is the one started
+        last (a beat of an older one arriving late changes nothing)."""
+        values = diagnostic_values(message)
+        try:
+            instance, started = str(values['instance']), int(values['started_ns'])
+        except (KeyError, ValueError):  # not a learner's heartbeat
+            return
+        self._instances[instance] = [started, time.monotonic()]
+        if len(self._instances) > KEPT_INSTANCES:  # a long-lived client: the earliest go
+            del self._instances[min(self._instances, key=self._order)]
+        self.instance = max(self._instances, key=self._order)
 
-    def _on_liveliness(self, info):
-        """The learner's liveliness changed: alive once any of its writers is."""
-        self._lost_since = None if info.alive_count > 0 else time.monotonic()
+    def _order(self, instance):
+        return self._instances[instance][0], instance
 
-    def lost(self, accepted_by):
-        """Why a goal that the learner instance ``accepted_by`` took will get no result, or
-        None: that learner was replaced by another process, or it has not been alive for
-        :data:`SERVER_LOST_S` past its liveliness lease."""
-        if accepted_by is None:
+    def serving(self, within=FRESH_S):
+        """True when the learner started last has beaten within ``within`` [s]."""
+        return (self.instance is not None
+                and time.monotonic() - self._instances[self.instance][1] <= within)
+
+    def holder(self, sent_ns):
+        """The learner instance that has a goal sent at ``sent_ns`` (wall clock, ns): the
+        one started last before it (the earliest known when none was: clocks out of
+        step); None when no learner was heard."""
+        if not self._instances:
             return None
-        if self.instance not in (None, accepted_by):
-            return (f'the learner that accepted the goal (instance {accepted_by[:8]}) was '
-                    f'replaced by another process (instance {self.instance[:8]}): it died '
-                    'and was restarted; the goal is lost')
-        if self._lost_since is None:
+        known = sorted(self._instances, key=self._order)
+        before = [i for i in known if self._instances[i][0] <= sent_ns]
+        return before[-1] if before else known[0]
+
+    def lost(self, sent_ns):
+        """Why a goal sent at ``sent_ns`` (wall clock, ns; None: no goal) will get no result,
+        or None: the learner that has it was replaced by one started later, or has sent no
+        heartbeat for :data:`SILENT_S`."""
+        holder = None if sent_ns is None else self.holder(sent_ns)
+        if holder is None:
             return None
-        # silent since its liveliness was lost: a learner that still reports (a loaded machine
-        # can miss a 1 s lease, and a writer's liveliness event may come late) is alive
-        silent = time.monotonic() - max(self._lost_since, self._heard or self._lost_since)
-        if silent > SERVER_LOST_S:
-            return (f'the learner that accepted the goal (instance {accepted_by[:8]}) has '
-                    f'not been alive for {silent:.1f} s: it died or hangs; the goal is lost')
+        if self.instance != holder:
+            return (f'the learner that accepted the goal (instance {holder[:8]}) was '
+                    f'replaced by another process (instance {self.instance[:8]}, started '
+                    'later): it died and was restarted; the goal is lost')
+        silent = time.monotonic() - self._instances[holder][1]
+        if silent > SILENT_S:
+            return (f'the learner that accepted the goal (instance {holder[:8]}) has '
+                    f'not been alive for {silent:.1f} s (no heartbeat): it died or hangs; '
+                    'the goal is lost')
         return None
 
     @property
@@ -162,8 +159,6 @@ class LearnerClient:
     def _on_status(self, message):
         status = status_fields(message)
         self.statuses.append(status)
-        if status.get('state') not in FINAL_STATES:  # only a live learner says these
-            self._heard = time.monotonic()
         if len(self.statuses) > KEPT_STATUSES:  # a long-lived client: the oldest go
             del self.statuses[:len(self.statuses) - KEPT_STATUSES]
         self._track(status)
@@ -203,8 +198,7 @@ class LearnerClient:
             return (all(self.node.count_subscribers(self.node.resolve_topic_name(t)) > 0
                         for t in topics)
                     and (query_client is None or query_client.service_is_ready())
-                    and (action is None or (action.server_is_ready()
-                                            and self.instance is not None))
+                    and (action is None or (action.server_is_ready() and self.serving()))
                     and (arrivals is None or arrivals.heard()))
         if not self.spin_until(ready, timeout, GRAPH_POLL):
             raise RuntimeError(f'the system did not come up within {timeout:g} s')
@@ -213,20 +207,21 @@ class LearnerClient:
     def learn(self, goal, frame_id='', timeout=10.0):
         """Send ``goal`` [m] (task coordinates) on ``learn_goal``; True once the learner took
         it. Then poll :meth:`is_done`, :meth:`feedback`, :meth:`result`, or :meth:`cancel`."""
-        if not self.spin_until(lambda: self.action.server_is_ready() and self.instance,
+        if not self.spin_until(lambda: self.action.server_is_ready() and self.serving(),
                                timeout, GRAPH_POLL):
-            raise RuntimeError('the learn_goal action server is not available')
+            raise RuntimeError('the learn_goal action server is not available (or no learner '
+                               f'sent a heartbeat within {FRESH_S:g} s)')
         request = LearnGoal.Goal()
         request.goal = point_message([float(v) for v in goal], frame_id, self.ids.next())
         self._feedback = self._result = self._result_future = self._handle = None
         self._trials, self._final_seen, self._final_status = [], False, None
-        self._accepted_by = self.instance
+        self._sent_ns = time.time_ns()
         sent = self.action.send_goal_async(request, feedback_callback=self._on_feedback)
-        if not self.spin_until(lambda: sent.done() or self.lost(self._accepted_by), timeout):
+        if not self.spin_until(lambda: sent.done() or self.lost(self._sent_ns), timeout):
             raise RuntimeError(f'the learner did not answer the goal within {timeout:g} s')
         if not sent.done():
             raise RuntimeError(f'the learner did not answer the goal: '
-                               f'{self.lost(self._accepted_by)}')
+                               f'{self.lost(self._sent_ns)}')
         self._handle = sent.result()
         if not self._handle.accepted:
             self._result = {'state': 'rejected', 'reason': 'the action server refused it'}
@@ -242,7 +237,6 @@ class LearnerClient:
         return None if self._handle is None else bytes(self._handle.goal_id.uuid).hex()
 
     def _on_feedback(self, message):
-        self._heard = time.monotonic()
         f = message.feedback
         self._feedback = {'trial': f.trial, 'phase': f.phase,
                           'endpoint_error': f.endpoint_error, 'cost': f.cost}
@@ -255,7 +249,7 @@ class LearnerClient:
         there, after all its trials."""
         if self._result is None and self._result_future is not None:
             lost = self.spin_until(lambda: self._result_future.done()
-                                   or self.lost(self._accepted_by), spin) and not (
+                                   or self.lost(self._sent_ns), spin) and not (
                                        self._result_future.done())
             if self._result_future.done():
                 self.spin_until(lambda: self._final_seen, 1.0)
@@ -265,7 +259,7 @@ class LearnerClient:
                     'the learn_goal server that answered does not know the goal (a learner '
                     'started since); the goal is lost')
             elif lost:
-                self._result = self._lost_result(self.lost(self._accepted_by))
+                self._result = self._lost_result(self.lost(self._sent_ns))
         return self._result is not None or self._result_future is None
 
     def _lost_result(self, reason):
@@ -328,8 +322,9 @@ class LearnerClient:
         if not self.spin_until(lambda: self.goal_pub.get_subscription_count() > 0, timeout,
                                GRAPH_POLL):
             raise RuntimeError('no learner is subscribed to goal')
-        self.spin_until(lambda: self.instance is not None, timeout, GRAPH_POLL)
-        accepted_by = self.instance
+        if not self.spin_until(self.serving, timeout, GRAPH_POLL):
+            raise RuntimeError(f'no learner sent a heartbeat within {timeout:g} s')
+        sent_ns = time.time_ns()
         stamp = self.ids.next()
         goal_id = stamp_id(stamp)
         self.goal_pub.publish(point_message([float(v) for v in goal], frame_id, stamp))
@@ -347,7 +342,7 @@ class LearnerClient:
                     on_status(status)
                 if status.get('state') in FINAL_STATES:
                     final.update(status)
-            lost = not final and self.lost(accepted_by)
+            lost = not final and self.lost(sent_ns)
             if lost:
                 final.update({'goal_id': goal_id, 'goal': [float(v) for v in goal],
                               'state': 'failed', 'reason': lost, 'trials': 0,

@@ -4,7 +4,7 @@ Goals come on the ``goal`` topic (PointStamped in the base frame, its stamp the 
 on the ``learn_goal`` action (paramlearn_interfaces/LearnGoal: feedback every trial); both
 feed one queue. A cancel (the action's, or ``learner/cancel`` by goal id for either kind) ends
 a queued goal at once and the goal being learned after the trial in flight. Each process
-announces itself on ``learner/instance`` (transient local, with DDS liveliness), so that
+beats on ``learner/instance`` every HEARTBEAT_S (its instance id and start time), so that
 clients see the learner that accepted their goal die or be replaced. Per goal: asks the
 knowledge store for a first theta (``knowledge_store/query`` service), runs trials through
 its trial channel (:mod:`.trial_channel`; the simulator's: ``feedforward`` -> ``endpoint``,
@@ -25,7 +25,6 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
-from rclpy._rclpy_pybind11 import InvalidHandle, RCLError
 from paramlearn_interfaces.action import LearnGoal
 from paramlearn_interfaces.srv import CancelGoal, QueryKnowledge, StoreTask
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
@@ -43,8 +42,8 @@ from .learner_config import declare_learner
 from .markers import LearnerMarkers
 from .ros_common import (StampSequence, declare_task_setup, diagnostic, point_message,
                          run_node, stamp_id, stamp_key, task_point, theta_labels)
-from .ros_messages import (ACTION_SERVER_QOS, DUPLICATE, GOAL_QOS, INSTANCE_QOS, SERVICE_QOS,
-                           STATUS_QOS, goal_coordinates)
+from .ros_messages import (ACTION_SERVER_QOS, DUPLICATE, GOAL_QOS, HEARTBEAT_S, INSTANCE_QOS,
+                           SERVICE_QOS, STATUS_QOS, goal_coordinates)
 from .joint_trajectory_channel import JointTrajectoryChannel
 from .simulator_channel import SimulatorChannel
 from .trial_channel import GoalCanceled, TrialFailure
@@ -114,6 +113,8 @@ class LearnerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('learner', **kwargs)
+        # before anything can take a goal: every goal this process accepts comes after it
+        self.started_ns = time.time_ns()
         self.setup = declare_task_setup(self)
         s = self.setup
         self.config = declare_learner(self, s.structure.dim)
@@ -154,11 +155,30 @@ class LearnerNode(Node):
         self._worker = threading.Thread(target=self._work, name='learner', daemon=True)
         self._running = True
         self._worker.start()
-        self.instance_pub.publish(diagnostic(
-            'learner', 'ok', 'started', {'instance': self.instance, 'pid': os.getpid()},
-            self.get_clock().now().to_msg(), s.robot_name))
+        self._heart = threading.Thread(target=self._beat, name='heartbeat', daemon=True)
+        self._heart.start()
         self.get_logger().info(f'learning {s.robot_name} goals with {self.config.method}; '
                                f'{s.structure.key}, reach {self._reach:.3f} m')
+
+    def _beat(self):
+        """The heartbeat on learner/instance, every HEARTBEAT_S until the node stops: a
+        thread of its own, so that neither a burst on the executor nor a long plan on the
+        worker delays it (a stopped process, SIGSTOP, beats no more)."""
+        beat = 0
+        while True:
+            try:
+                self.instance_pub.publish(diagnostic(
+                    'learner', 'ok', 'alive',
+                    {'instance': self.instance, 'started_ns': self.started_ns, 'beat': beat,
+                     'period_s': HEARTBEAT_S, 'pid': os.getpid()},
+                    self.get_clock().now().to_msg(), self.setup.robot_name))
+            except RuntimeError as error:  # rclpy's RCLError, InvalidHandle
+                if self.context.ok() and not self._stopping.is_set():  # not a shutdown
+                    self.get_logger().error(f'heartbeat stopped: {error!r}')
+                return
+            beat += 1
+            if self._stopping.wait(HEARTBEAT_S):
+                return
 
     def _trial_channel(self):
         """The trial channel of ``trial_backend`` (ValueError when the task cannot run on
@@ -545,7 +565,7 @@ class LearnerNode(Node):
             self.status_pub.publish(diagnostic('learner', level, state, fields,
                                                self.get_clock().now().to_msg(),
                                                self.setup.robot_name))
-        except (RCLError, InvalidHandle) as error:  # the context went down under the worker
+        except RuntimeError as error:  # rclpy's RCLError, InvalidHandle: the context went down
             if self._running:
                 self.get_logger().error(f'status of goal {goal_id} not sent: {error}')
         return fields
@@ -559,6 +579,7 @@ class LearnerNode(Node):
         self.channel.close()
         if self._worker.is_alive():  # a plan in progress is not interrupted: bounded wait
             self._worker.join(timeout=SHUTDOWN_JOIN_S)
+        self._heart.join(timeout=SHUTDOWN_JOIN_S)
         while True:  # goals still queued get their final status too
             item = self.goals.get(timeout=0.0)
             if item is None:

@@ -72,23 +72,40 @@ def _in_flight(client, feedforwards, goal):
 
 
 @pytest.mark.slow
-def test_a_killed_learner_ends_its_goal_aborted_within_10_s(system):
-    """SIGKILL of the learner during an action goal's trial: the client ends the goal
-    ``failed`` (action status ``aborted``) with the reason within 10 s (its liveliness
-    lease and SERVER_LOST_S; the next goal after a restart: bench faults, action part)."""
-    first = system['learner']()
+def test_one_client_lives_through_two_learner_restarts(system):
+    """SIGKILL of the learner during an action goal's trial, twice, one client throughout:
+    each goal ends ``failed`` (action status ``aborted``) with the reason within 10 s (the
+    first by the dead learner's silence, no learner running; the second with a new learner
+    started at once: by its replacement or the silence, whichever comes first), and a goal
+    the same client sends to each new learner converges."""
+    process = system['learner']()
     with LearnerClient(name='test_learner_death') as client:
         feedforwards = ByStamp(client.node, JointTrajectory, 'feedforward')
         client.wait_for_system(timeout=START_TIMEOUT)
-        with _simulator_paused(system):
-            _in_flight(client, feedforwards, [1.7, 1.4])
-            first.send_signal(signal.SIGKILL)
-            killed = time.monotonic()
-            result = client.wait(RESULT_WITHIN_S + 5.0)
-            ended = time.monotonic() - killed
-        assert result['state'] == 'failed' and result['status'] == 'aborted', result
-        assert 'has not been alive' in result['reason'], result
-        assert ended <= RESULT_WITHIN_S, ended
+        for goal, after, at_once in (([1.7, 1.4], [1.8, 1.3], False),
+                                     ([1.6, 1.5], [1.5, 1.6], True)):
+            old = client.instance
+            with _simulator_paused(system):
+                _in_flight(client, feedforwards, goal)
+                process.send_signal(signal.SIGKILL)
+                killed = time.monotonic()
+                if at_once:
+                    process = system['learner']()
+                result = client.wait(RESULT_WITHIN_S + 5.0)
+                ended = time.monotonic() - killed
+            assert result['state'] == 'failed' and result['status'] == 'aborted', result
+            assert f'instance {old[:8]})' in result['reason'], result
+            assert any(reason in result['reason'] for reason in (
+                ('has not been alive', 'was replaced') if at_once
+                else ('has not been alive',))), result
+            assert ended <= RESULT_WITHIN_S, ended
+            if not at_once:
+                process = system['learner']()
+            assert client.spin_until(lambda: client.instance != old and client.serving(),
+                                     START_TIMEOUT)
+            assert client.learn(after)
+            result = client.wait(START_TIMEOUT)
+            assert result['state'] == 'converged', result
 
 
 def test_a_goal_of_a_replaced_learner_ends_at_once(system):
@@ -121,8 +138,9 @@ def _replaced(system):
             assert client.spin_until(lambda: len(system['learner_node']._open) == 2, 5.0)
             announcer = client.node.create_publisher(DiagnosticArray, 'learner/instance',
                                                      INSTANCE_QOS)
-            announcer.publish(diagnostic('learner', 'ok', 'started',
-                                         {'instance': 'f' * 32, 'pid': os.getpid()},
+            announcer.publish(diagnostic('learner', 'ok', 'alive',
+                                         {'instance': 'f' * 32, 'started_ns': time.time_ns(),
+                                          'beat': 0, 'pid': os.getpid()},
                                          client.node.get_clock().now().to_msg()))
             started = time.monotonic()
             result = client.wait(5.0)

@@ -130,9 +130,8 @@ def _endpoints(client, node):
 @pytest.mark.slow
 @pytest.mark.parametrize('node, reasons', [
     ('simulator', ('simulator did not answer',)),
-    # the supervisor's status for the dead learner's goal, or the client's own verdict when
-    # the learner's liveliness lease ends first (a loaded machine restarts it later)
-    ('learner', ('learner exited', 'has not been alive'))])
+    # the supervisor's status for the dead learner's goal
+    ('learner', ('learner exited',))])
 def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, node, reasons):
     with LearnerClient(name='test_supervision') as client:
         feedforwards = ByStamp(client.node, JointTrajectory, 'feedforward')
@@ -151,10 +150,7 @@ def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, no
         assert any(f'{node} exited' in line for line in up.lines)
         # the dead node's endpoints stay on the graph until their lease ends: wait for new ones
         assert client.spin_until(lambda: _endpoints(client, node) - before, 30.0)
-    # the next goal from a client of its own: the first one's liveliness verdict on the killed
-    # learner can outlast the restart and fail the next goal (a known defect of LearnerClient)
-    with LearnerClient(name='test_supervision_next') as client:
-        client.wait_for_system(timeout=30.0)
+        # the same client: it follows the restarted learner (its heartbeat) on its own
         status = client.send_goal([1.9, 1.2], timeout=GOAL_TIMEOUT)
         assert status['state'] == 'converged', status
         assert all(alive(pid) for pid in up.pids.values())
