@@ -21,8 +21,11 @@ With ``--store-size`` N > 0, first the PostgreSQL backend at N synthetic tasks (
 ros's), in a database of its own in the cluster (the fleet's knowledge is not touched) or
 on ``--store-url`` (a database of yours: its tasks and N more): the fill, the index load of
 a store opened in process and its queries, and a store node's start to ready and query
-round trips over ROS, against the targets (ready <= 3 s, p99 <= 2 ms). ``--robots 0`` runs
-that phase only.
+round trips over ROS, against the targets (ready <= 3 s, p99 <= 2 ms), and the lag of
+another store's write: ``--lag-writes`` tasks at new goals, each added by a second store in
+process, then queried until the answer holds it, in process and through the node
+(``notify_lag_ms``: from the write's acknowledgement to the answer holding it; the phase
+adds these tasks to the database). ``--robots 0`` runs that phase only.
 
 Planar configurations (two task axes) only. Writes a JSON report.
 """
@@ -55,6 +58,7 @@ DELIVERY_TIMEOUT_S = 120.0  # [s] after the last goal, outboxes must be empty wi
 STORE_TARGETS = {'ready_s': 3.0, 'query_p99_ms': 2.0}  # the PostgreSQL backend at 1M tasks
 STORE_DATABASE = 'store_scale'  # the store phase's database in the cluster
 QUERY_NOISE_M = 0.01  # [m] queried goals lie about this far from stored ones (as bench ros)
+LAG_TIMEOUT_S = 10.0  # [s] a write not answered within this fails the store phase
 
 
 def add_arguments(parser):
@@ -77,6 +81,8 @@ def add_arguments(parser):
     parser.add_argument('--outage-after', type=float, default=3.0,
                         help='the outage starts this long into its phase [s]')
     parser.add_argument('--queries', type=int, default=500, help='queries per latency series')
+    parser.add_argument('--lag-writes', type=int, default=50,
+                        help="store phase: another store's writes whose lag is measured")
     parser.add_argument('--timeout', type=float, default=180.0, help='per goal [s]')
     parser.add_argument('--seed', type=int, default=1)
     parser.add_argument('--json', required=True, help='write the report here')
@@ -208,7 +214,33 @@ def database_goals(url):
     return rows, distinct, goals
 
 
-def store_phase(url, config, setup, size, queries, log_dir, seed):
+def write_lags(url, setup, answered, count):
+    """Lag [ms] of ``count`` writes of another store, each at a new goal: from its
+    acknowledgement until ``answered(task)`` holds (queried over and over), and the share
+    answered by the first query after the acknowledgement. The writer indexes nothing
+    (max_structure_size 0: it opens at once on any database). New goals each run: seeded
+    from the clock."""
+    writer = PostgresKnowledgeStore(url, max_structure_size=0)
+    lags, first = [], 0
+    try:
+        for task in synthetic_tasks(setup, count, time.time_ns() % 2 ** 32):
+            writer.add(task)
+            acknowledged, queries = time.perf_counter(), 0
+            while True:
+                queries += 1
+                if answered(task):
+                    break
+                if time.perf_counter() - acknowledged > LAG_TIMEOUT_S:
+                    raise RuntimeError(f'task {task.task_id} not answered after '
+                                       f'{LAG_TIMEOUT_S} s')
+            lags.append(1e3 * (time.perf_counter() - acknowledged))
+            first += queries == 1
+    finally:
+        writer.close()
+    return {**statistics(lags), 'answered_by_the_first_query': first / max(count, 1)}
+
+
+def store_phase(url, config, setup, size, queries, log_dir, seed, lag_writes=0):
     """The PostgreSQL backend on database ``url`` after adding ``size`` synthetic tasks
     (none: the tasks it holds, of ``setup``'s class): the fill (generation included), the
     index load of a store opened in process (``open_s``) and its query latency, then a store
@@ -238,6 +270,13 @@ def store_phase(url, config, setup, size, queries, log_dir, seed):
                 raise RuntimeError('the store answered no knowledge')
             direct.append(1e3 * (time.perf_counter() - began))
         tasks = store.count()
+        listening = store.listening
+
+        def in_process(task):
+            found = store.query(setup.knowledge_key, setup.structure, setup.q0, setup.qd0,
+                                task.goal, weighting='nearest')
+            return found is not None and found.task_ids == [task.task_id]
+        lag = write_lags(url, setup, in_process, lag_writes) if lag_writes else None
     finally:
         store.close()
     namespace = '/store_scale'
@@ -257,11 +296,18 @@ def store_phase(url, config, setup, size, queries, log_dir, seed):
                     raise RuntimeError('the store node answered no knowledge')
                 latencies.append(1e3 * (time.perf_counter() - began))
             memory = process_memory_kb(system.processes['knowledge_store'].pid)
+
+            def over_ros(task):
+                found = client.query(task.goal, timeout=REPLY_TIMEOUT)
+                return found is not None and task.task_id in [
+                    n['task_id'] for n in found['neighbours']]
+            ros_lag = write_lags(url, setup, over_ros, lag_writes) if lag_writes else None
     finally:
         system.stop()
-    report = {'tasks': tasks, 'fill_s': fill_s, 'open_s': open_s,
+    report = {'tasks': tasks, 'fill_s': fill_s, 'open_s': open_s, 'listening': listening,
               'in_process_ms': statistics(direct), 'node_start_to_ready_s': ready_s,
               'ros_service_ms': statistics(latencies), 'rss_kB': memory.get('VmRSS'),
+              'notify_lag_ms': {'in_process': lag, 'ros_service': ros_lag},
               'targets': STORE_TARGETS}
     report['met'] = {'ready_s': ready_s <= STORE_TARGETS['ready_s'],
                      'query_p99_ms': report['ros_service_ms']['p99']
@@ -275,6 +321,8 @@ def run(args):
     if not (args.robots or args.store_size or args.store_url):
         raise ValueError('--robots 0 runs the store phase only: give --store-size or '
                          '--store-url')
+    if args.lag_writes < 0:
+        raise ValueError('--lag-writes must be >= 0')
     if args.outage_goals is not None and args.outage_goals < 1:
         raise ValueError('--outage-goals must be >= 1')
     setup = build_setup(node_parameters(config_path(args.config), 'learner'))
@@ -295,7 +343,7 @@ def run(args):
             if not args.robots:
                 return _store_only(args, store_url, setup, work, report)
             report['store'] = store_phase(store_url, args.config, setup, args.store_size,
-                                          args.queries, work, args.seed)
+                                          args.queries, work, args.seed, args.lag_writes)
             print(json.dumps(report['store'], indent=1), file=sys.stderr)
         PostgresKnowledgeStore(url).close()  # schema before the nodes start
         robots = [Robot(k, args.config, scenario, url, work) for k in range(args.robots)]
@@ -327,7 +375,7 @@ def _new_database(cluster, name):
 def _store_only(args, url, setup, work, report):
     """The store phase alone: its report written and printed; 1 when a target is missed."""
     report['store'] = store_phase(url, args.config, setup, args.store_size, args.queries,
-                                  work, args.seed)
+                                  work, args.seed, args.lag_writes)
     print(json.dumps(report['store'], indent=1), file=sys.stderr)
     Path(args.json).write_text(json.dumps(report, indent=1) + '\n')
     return 0 if all(report['store']['met'].values()) else 1

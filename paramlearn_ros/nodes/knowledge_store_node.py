@@ -72,6 +72,10 @@ class KnowledgeStoreNode(Node):
             self.get_logger().warning(f'{self.database} is open read only '
                                       f'({self.store.read_only}): queries are answered, tasks '
                                       'refused until it is writable')
+        if getattr(self.store, 'listen_error', ''):
+            self.get_logger().warning("other stores' writes are not notified "
+                                      f'({self.store.listen_error}): every query reads the '
+                                      'change counter first until they are')
         if self.store.unindexed:
             self.get_logger().warning(f'{self.store.unindexed} stored tasks on structures '
                                       'beyond max_structure_size are not used')

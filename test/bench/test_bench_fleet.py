@@ -1,7 +1,7 @@
 """``paramlearn bench fleet`` end to end, small: two robots on a throwaway PostgreSQL, one goal
 each per phase, the database stopped for 3 s mid-phase: every
 acknowledged task is a row, none twice, none left pending; and the store phase on 200
-synthetic tasks of a database of its own."""
+synthetic tasks of a database of its own, with the lag of another store's writes."""
 
 import json
 
@@ -20,7 +20,7 @@ def test_bench_fleet_loses_and_duplicates_nothing_over_an_outage(tmp_path):
     with ros_environment(OFFSET):
         code = cli.main(['bench', 'fleet', '--robots', '2', '--goals', '1', '--outage-s', '3',
                          '--outage-after', '1', '--outage-goals', '1', '--store-size', '200',
-                         '--queries', '50', '--json', str(report_path),
+                         '--queries', '50', '--lag-writes', '5', '--json', str(report_path),
                          '--log-dir', str(tmp_path / 'logs')])
     assert code == 0
     report = json.loads(report_path.read_text())
@@ -38,3 +38,6 @@ def test_bench_fleet_loses_and_duplicates_nothing_over_an_outage(tmp_path):
     assert store['tasks'] == 200 and store['ros_service_ms']['count'] == 50
     assert store['in_process_ms']['count'] == 50
     assert set(store['met']) == {'ready_s', 'query_p99_ms'}
+    assert store['listening']  # its queries made no round trip to the server
+    for lag in store['notify_lag_ms'].values():  # another store's writes all answered
+        assert lag['count'] == 5
