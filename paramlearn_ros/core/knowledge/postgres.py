@@ -336,8 +336,9 @@ class PostgresKnowledgeStore(KnowledgeStore):
             raise
 
     def close(self):
-        if self._listener is not None:
-            self._listener.close()
+        listener, self._listener = self._listener, None
+        if listener is not None:
+            listener.close()
         self._pool.close()
 
     @property
@@ -511,7 +512,8 @@ class PostgresKnowledgeStore(KnowledgeStore):
         or the listening connection is new (the counter read once) or missing (the counter
         read at every query); an unreachable server leaves the index as it is
         (``reachable`` False, tried again after RETRY_S)."""
-        listening, notified, epoch = self._listener.check()
+        listener = self._listener
+        listening, notified, epoch = listener.check() if listener else (False, 0, 0)
         if listening and epoch == self._epoch and notified <= self._revision:
             return  # nothing written by others since the index's revision
         if self._away_since is not None and time.monotonic() - self._away_since < RETRY_S:
