@@ -8,7 +8,8 @@ messages to numpy and calls :class:`ViewScene`, which draws
   animated with each trial's joint motion and replayable;
 - the goal, the tolerance sphere, each trial's planned and measured tip path and endpoint
   (colours of :data:`paramlearn_ros.nodes.markers.COLORS`);
-- the learning curve of the current goal (log10 of the endpoint error and J_c per trial),
+- the learning curve of the current goal (log10 of the endpoint error, and J_c, per trial,
+  on two charts),
   the trials per goal since the view started, and the learned goals coloured by cost;
 - a panel: status text, the goal's coordinates, Learn and Cancel, pick a goal by a click.
 """
@@ -46,6 +47,23 @@ ERROR_FLOOR = 1e-12  # [m] errors are drawn on log10 at least this (a zero error
 POINT_SIZE = 9.0  # [px] a learning-curve point: points ~15 px apart stay apart at 20 trials
 AMBIENT_INTENSITY = 1.0  # the ambient light in place of the environment map's: the links'
 # sides away from the default lights stay their colour, not dark
+CURVE_ASPECT = 2.2  # width / height of the error and the J_c chart: both fit the panel of a
+# 800 px high page. Each has a chart of its own: on one chart with two auto-scaled axes,
+# points of equal rank on both coincide and one hides the other
+TRIAL_AXIS = {'label': 'trial', 'incrs': (1, 2, 5, 10, 20, 50, 100, 200, 500)}  # whole trials
+CURVE_PAD = 0.15  # the charts' value ranges reach this fraction of the data's span (or of
+# 1 when all values are equal) beyond it: no point is cut by a chart's edge
+
+
+def curve_scales(values):
+    """A chart's scales for ``values`` (one per trial): trials 1 .. n half a trial inside the
+    chart's left and right edges, the values' range padded by CURVE_PAD."""
+    values = np.asarray(values, float)
+    finite = values[np.isfinite(values)]
+    low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    pad = CURVE_PAD * ((high - low) or 1.0)
+    return {'x': {'time': False, 'range': (0.5, max(values.size, 1) + 0.5)},
+            'y': {'range': (low - pad, high + pad)}}
 
 
 def rgb(name, blend=0.0):
@@ -234,24 +252,25 @@ class ViewScene:
         self.cancel_button.on_click(lambda _: self._on_cancel and self._on_cancel())
         self.pick_button.on_click(lambda _: self._pick())
         with gui.add_folder('Learning curve'):
-            self.curve = gui.add_uplot(
-                data=(np.zeros(0), np.zeros(0), np.zeros(0)),
+            self.error_curve = gui.add_uplot(
+                data=(np.zeros(0), np.zeros(0)),
                 series=({'label': 'trial'},
-                        {'label': 'log10 endpoint error [m]', 'scale': 'error',
+                        {'label': 'log10 endpoint error [m]',
                          'stroke': 'rgba(220, 40, 40, 0.35)', 'width': 1,
                          'points': {'show': True, 'size': POINT_SIZE,
                                     'fill': CURVE_COLORS['error'],
-                                    'stroke': CURVE_COLORS['error']}},
-                        {'label': 'J_c', 'scale': 'cost',
-                         'stroke': 'rgba(40, 90, 220, 0.35)', 'width': 1,
+                                    'stroke': CURVE_COLORS['error']}}),
+                scales=curve_scales([]), axes=(TRIAL_AXIS, {'label': 'log10 err [m]'}),
+                legend={'show': False}, cursor={'show': False}, aspect=CURVE_ASPECT)
+            self.cost_curve = gui.add_uplot(
+                data=(np.zeros(0), np.zeros(0)),
+                series=({'label': 'trial'},
+                        {'label': 'J_c', 'stroke': 'rgba(40, 90, 220, 0.35)', 'width': 1,
                          'points': {'show': True, 'size': POINT_SIZE,
                                     'fill': CURVE_COLORS['cost'],
                                     'stroke': CURVE_COLORS['cost']}}),
-                scales={'x': {'time': False}, 'error': {'auto': True},
-                        'cost': {'auto': True}},
-                axes=({'label': 'trial'}, {'scale': 'error', 'label': 'log10 error [m]'},
-                      {'scale': 'cost', 'side': 1, 'label': 'J_c', 'grid': {'show': False}}),
-                cursor={'show': False}, aspect=1.5)
+                scales=curve_scales([]), axes=(TRIAL_AXIS, {'label': 'J_c'}),
+                legend={'show': False}, cursor={'show': False}, aspect=CURVE_ASPECT)
             self.per_goal = gui.add_uplot(
                 data=(np.zeros(0), np.zeros(0)),
                 series=({'label': 'goal'},
@@ -442,7 +461,9 @@ class ViewScene:
         numbers = np.arange(1, len(self.trials) + 1, dtype=float)
         errors = np.log10([max(t['error'], ERROR_FLOOR) for t in self.trials])
         costs = np.array([t['cost'] for t in self.trials])
-        self.curve.data = (numbers, errors, costs)
+        for curve, values in ((self.error_curve, errors), (self.cost_curve, costs)):
+            curve.scales = curve_scales(values)
+            curve.data = (numbers, values)
 
     def finish_goal(self, goal, state, trials, cost):
         """A goal's final state: trials per goal, and a converged goal among the learned."""

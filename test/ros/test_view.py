@@ -230,11 +230,16 @@ def _css_rgb(text):
     return [int(v) for v in text[text.index('(') + 1:text.index(')')].split(',')[:3]]
 
 
-def _complete(image):
-    """The scene has faded in and the panel's learning curve has a point."""
-    error = np.all(np.abs(image[:, PANEL_LEFT:] - _css_rgb(CURVE_COLORS['error'])) <= 40,
-                   axis=-1)
-    return _saturated(image[:, :PANEL_LEFT]) > FADED_PIXELS and bool(np.any(error))
+def _points(image, series):
+    """The points of ``series`` (a key of CURVE_COLORS) drawn on the panel, as a count."""
+    colour = np.array(_css_rgb(CURVE_COLORS[series]))
+    return _blobs(np.all(np.abs(image[:, PANEL_LEFT:] - colour) <= 40, axis=-1))
+
+
+def _complete(image, trials):
+    """The scene has faded in and both charts of the learning curve have ``trials`` points."""
+    return _saturated(image[:, :PANEL_LEFT]) > FADED_PIXELS and \
+        all(_points(image, series) == trials for series in ('error', 'cost'))
 
 
 def test_view_draws_robot_goal_and_learning_curve(learned):
@@ -245,7 +250,7 @@ def test_view_draws_robot_goal_and_learning_curve(learned):
     path = files / 'view.png'
     for _ in range(SCREENSHOTS):  # the page fades the scene in once connected and fills
         image = screenshot(f'http://127.0.0.1:{port}/', path)  # its panel: a shot can come
-        if _complete(image):  # before either
+        if _complete(image, result['trials']):  # before either
             break
     keep = os.environ.get('PARAMLEARN_VIEW_SCREENSHOT')
     if keep:
@@ -266,11 +271,8 @@ def test_view_draws_robot_goal_and_learning_curve(learned):
     drawn = re.findall(r'trial (\d+) drawn ([0-9.]+) ms after', (files / 'view.log').read_text())
     assert [int(n) for n, _ in drawn] == list(range(1, result['trials'] + 1))
     assert max(float(ms) for _, ms in drawn) < 1e3 * LATENCY_BOUND_S
-    panel = image[:, PANEL_LEFT:]
     for series in ('error', 'cost'):
-        colour = np.array(_css_rgb(CURVE_COLORS[series]))
-        mask = np.all(np.abs(panel - colour) <= 40, axis=-1)
-        assert _blobs(mask) == result['trials'], f'{series}: one point per trial'
+        assert _points(image, series) == result['trials'], f'{series}: one point per trial'
 
 
 def test_the_page_sends_a_goal_and_cancels_it(learned):
@@ -346,7 +348,8 @@ def test_malformed_messages_leave_the_view_working():
             node.on_status(_status(goal_id='b', goal=[2.0, 1.5], state='learning', trials=1,
                                    endpoint_error=0.1, cost=5.0))
             assert len(node.scene.trials) == 1 and node.scene.trials[0]['error'] == 0.1
-            assert node.scene.curve.data[0].tolist() == [1.0]
+            assert node.scene.error_curve.data[0].tolist() == [1.0]
+            assert node.scene.cost_curve.data[0].tolist() == [1.0]
         finally:
             node.destroy_node()
             rclpy.try_shutdown(context=context)

@@ -98,8 +98,10 @@ def test_the_page_state_after_a_goal():
             scene.add_trial({'trial': k, 'phase': 'learning', 'error': error, 'cost': 5.0 + k,
                              'planned': path, 'measured': path, 'endpoint': path[-1],
                              'motion': Motion(scene.joint_names[:1], [0.0, 10.0], [[0], [1]])})
-        numbers, errors, costs = scene.curve.data
+        numbers, errors = scene.error_curve.data
         np.testing.assert_array_equal(numbers, [1, 2, 3])
+        np.testing.assert_array_equal(scene.cost_curve.data[0], [1, 2, 3])
+        costs = scene.cost_curve.data[1]
         np.testing.assert_allclose(errors, np.log10([0.3, 1e-3, 1e-6]))
         np.testing.assert_array_equal(costs, [6, 7, 8])
         assert scene.trial_slider.max == 3 and scene.trial_slider.value == 3
