@@ -29,9 +29,45 @@ from . import cdr
 from .ros_common import (TRIAL_REPLY_QOS, declare, declare_task_setup, diagnostic,
                          joint_state_message, point_message, reference_from_bytes, run_node,
                          stamp_id, trajectory_bytes)
-from ..core.sim.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot
+from ..core.sim.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot, check_scenario
 from .ros_messages import fast_executor, xyz
 from .trial_auth import signed_values, trial_key
+
+
+def declare_simulator(node, nq):
+    """The simulator's own parameters declared on ``node`` and checked for a robot of
+    ``nq`` joints: {name: value}, 'scenario' the true robot's (validated); ValueError with
+    the reason. The node's start-up uses it, and ``paramlearn up`` before it starts any node
+    (a stand-in ``node`` answering the params file's values)."""
+    values = {name: declare(node, name, default, description)
+              for name, (default, description) in SIMULATOR_PARAMETERS.items()}
+    scenario = {name: node.declare_parameter(name, default, ParameterDescriptor(
+        description=SCENARIO_HELP[name], dynamic_typing=kind.endswith('vector'))).value
+        for name, (default, kind) in SCENARIO_SPEC.items()}
+    step = values['step']
+    if not (0 < step <= 0.1 and values['record_period'] >= step):
+        raise ValueError('need 0 < step <= 0.1 s and record_period >= step')
+    if (values['kp'] < 0 or values['kd'] < 0 or values['joint_states_rate'] <= 0
+            or values['max_duration'] <= 0):
+        raise ValueError('kp, kd must be >= 0; joint_states_rate and max_duration > 0')
+    used = check_scenario(scenario, nq)  # the filter acts on a noisy encoder only
+    if used['encoder_noise'] > 0 and used['velocity_filter'] >= 0.5 / step:
+        raise ValueError('velocity_filter must be below the Nyquist frequency '
+                         f'{0.5 / step:g} Hz of the step')
+    return dict(values, scenario=scenario)
+
+
+# name: (default, description); the true robot's (scenario) parameters are declared apart
+SIMULATOR_PARAMETERS = {
+    'step': (0.001, 'Integration and control step [s].'),
+    'kp': (0.0, 'PD feedback stiffness on the reference [1/s^2].'),
+    'kd': (0.0, 'PD feedback damping on the reference [1/s].'),
+    'record_period': (0.01, 'Sampling period of trial_record [s].'),
+    'check_limits': (True, 'Saturate torques at the effort limits and report limits.'),
+    'real_time': (False, 'Replay each trial on joint_states at real-time pace.'),
+    'joint_states_rate': (50.0, 'Rate of joint_states in real-time replay [Hz].'),
+    'max_duration': (60.0, 'Longer feedforwards are rejected [s].'),
+}
 
 
 class SimulatorNode(Node):
@@ -40,33 +76,15 @@ class SimulatorNode(Node):
     def __init__(self, **kwargs):
         super().__init__('simulator', **kwargs)
         self.setup = declare_task_setup(self)
-        self.step = declare(self, 'step', 0.001, 'Integration and control step [s].')
-        self.kp = declare(self, 'kp', 0.0, 'PD feedback stiffness on the reference [1/s^2].')
-        self.kd = declare(self, 'kd', 0.0, 'PD feedback damping on the reference [1/s].')
-        scenario = {name: self.declare_parameter(name, default, ParameterDescriptor(
-            description=SCENARIO_HELP[name], dynamic_typing=kind.endswith('vector'))).value
-            for name, (default, kind) in SCENARIO_SPEC.items()}
-        self.record_period = declare(self, 'record_period', 0.01,
-                                     'Sampling period of trial_record [s].')
-        self.check_limits = declare(self, 'check_limits', True,
-                                    'Saturate torques at the effort limits and report limits.')
-        self.real_time = declare(self, 'real_time', False,
-                                 'Replay each trial on joint_states at real-time pace.')
-        self.joint_states_rate = declare(self, 'joint_states_rate', 50.0,
-                                         'Rate of joint_states in real-time replay [Hz].')
-        self.max_duration = declare(self, 'max_duration', 60.0,
-                                    'Longer feedforwards are rejected [s].')
-        if not (0 < self.step <= 0.1 and self.record_period >= self.step):
-            raise ValueError('need 0 < step <= 0.1 s and record_period >= step')
-        if self.kp < 0 or self.kd < 0 or self.joint_states_rate <= 0 or self.max_duration <= 0:
-            raise ValueError('kp, kd must be >= 0; joint_states_rate and max_duration > 0')
+        settings = declare_simulator(self, self.setup.robot.nq)
+        self.step, self.kp, self.kd = settings['step'], settings['kp'], settings['kd']
+        self.record_period = settings['record_period']
+        self.check_limits, self.real_time = settings['check_limits'], settings['real_time']
+        self.joint_states_rate = settings['joint_states_rate']
+        self.max_duration = settings['max_duration']
         self.key = trial_key()  # signs every trial's status (trial_auth)
         self.controller = self.setup.robot
-        self.true_robot = TrueRobot.from_scenario(self.controller, scenario)
-        used = self.true_robot.scenario  # the filter acts on a noisy encoder only
-        if used['encoder_noise'] > 0 and used['velocity_filter'] >= 0.5 / self.step:
-            raise ValueError('velocity_filter must be below the Nyquist frequency '
-                             f'{0.5 / self.step:g} Hz of the step')
+        self.true_robot = TrueRobot.from_scenario(self.controller, settings['scenario'])
         self.names = self.controller.joint_names
         self.record_pub = self.create_publisher(JointTrajectory, 'trial_record',
                                                 TRIAL_REPLY_QOS)
