@@ -91,7 +91,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from .ros_common import declare, declare_task_setup, diagnostic, run_node
-from ..core.sim.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot
+from ..core.sim.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot, check_scenario
 from ..jtc import tolerances as tol
 from ..jtc.control import PidGains, effort_command
 from ..jtc.interpolation import NS, Trajectory, TrajectoryPoints, Waypoint, hold_points
@@ -270,6 +270,46 @@ ARM_PARAMETERS = {
     'initial_positions': ([0.0], 'Initial joint positions [rad] in joint_names order; the '
                                  'default [0.0]: the task\'s q0.'),
 }
+
+
+def declare_arm(node, setup):
+    """The jtc_arm's own parameters declared on ``node`` and checked for ``setup`` (the
+    task's): its :class:`ArmConfig` and the true robot's scenario (validated); ValueError
+    with the reason. The node's start-up uses it, and ``paramlearn up`` before it starts any
+    node (a stand-in ``node`` answering the params file's values)."""
+    robot = setup.robot
+    joints = list(robot.joint_names)
+    values = {}
+    for name, (default, description) in ARM_PARAMETERS.items():
+        values[name] = declare(node, name, default, description)
+    initial = [float(v) for v in values['initial_positions']]
+    if initial == [0.0]:  # the default: q0
+        initial = []
+    names = list(node.get_parameter('joint_names').value)
+    if initial and len(initial) != len(names):
+        raise ValueError(f'initial_positions must give {len(names)} values')
+    values['initial_positions'] = (robot.vector(dict(zip(names, initial))) if initial
+                                   else [])
+    for joint in joints:
+        for kind, text in (('trajectory', 'path'), ('goal', 'goal')):
+            key = f'constraints.{joint}.{kind}'
+            values[key] = declare(node, key, 0.0, f'Default {text} position tolerance '
+                                  f'of {joint} [rad]; 0: not checked.')
+        for gain in GAIN_NAMES:
+            key = f'gains.{joint}.{gain}'
+            values[key] = declare(node, key, float(GAIN_DEFAULTS.get(gain, 0.0)),
+                                  f'Effort interface: PID {gain} of {joint}.')
+    scenario = {}
+    for name, (default, kind) in SCENARIO_SPEC.items():
+        default = DEFAULT_ENGINE if name == 'engine' else default
+        scenario[name] = node.declare_parameter(name, default, ParameterDescriptor(
+            description=SCENARIO_HELP[name], dynamic_typing=kind.endswith('vector'))
+        ).value
+    config = arm_config(values, joints, setup.q0)
+    if not robot.within_limits(config.initial_positions):
+        raise ValueError('initial_positions are outside the joint limits')
+    check_scenario(scenario, robot.nq)  # its reason now (TrueRobot.from_scenario checks too)
+    return config, scenario
 
 
 class _GoalRun:
@@ -474,35 +514,8 @@ class JtcArmNode(Node):
         self.setup = declare_task_setup(self)
         robot = self.setup.robot
         self.joints = list(robot.joint_names)
-        values = {}
-        for name, (default, description) in ARM_PARAMETERS.items():
-            values[name] = declare(self, name, default, description)
-        initial = [float(v) for v in values['initial_positions']]
-        if initial == [0.0]:  # the default: q0
-            initial = []
-        names = list(self.get_parameter('joint_names').value)
-        if initial and len(initial) != len(names):
-            raise ValueError(f'initial_positions must give {len(names)} values')
-        values['initial_positions'] = (robot.vector(dict(zip(names, initial))) if initial
-                                       else [])
-        for joint in self.joints:
-            for kind, text in (('trajectory', 'path'), ('goal', 'goal')):
-                key = f'constraints.{joint}.{kind}'
-                values[key] = declare(self, key, 0.0, f'Default {text} position tolerance '
-                                      f'of {joint} [rad]; 0: not checked.')
-            for gain in GAIN_NAMES:
-                key = f'gains.{joint}.{gain}'
-                values[key] = declare(self, key, float(GAIN_DEFAULTS.get(gain, 0.0)),
-                                      f'Effort interface: PID {gain} of {joint}.')
-        scenario = {}
-        for name, (default, kind) in SCENARIO_SPEC.items():
-            default = DEFAULT_ENGINE if name == 'engine' else default
-            scenario[name] = self.declare_parameter(name, default, ParameterDescriptor(
-                description=SCENARIO_HELP[name], dynamic_typing=kind.endswith('vector'))
-            ).value
-        self.config = config = arm_config(values, self.joints, self.setup.q0)
-        if not robot.within_limits(config.initial_positions):
-            raise ValueError('initial_positions are outside the joint limits')
+        self.config, scenario = declare_arm(self, self.setup)
+        config = self.config
         self.true_robot = TrueRobot.from_scenario(robot, scenario)
         self.locked = dict(robot.locked_joints)
         self.arm = ArmPlant(self.true_robot, robot, config, self.locked)
