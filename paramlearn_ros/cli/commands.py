@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 import yaml
 import rclpy
-from rclpy._rclpy_pybind11 import RCLError
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
@@ -234,29 +233,39 @@ class System:
             self._reasons = None
 
     def refused_configuration(self):
-        """{node: reason} for the nodes whose parameters (the params file's and the
+        """{node: reason} for the nodes whose parameters (the params files' and the
         overrides') the nodes' own checks refuse, with the node's reason, found here in
-        milliseconds before any node is started (a node takes seconds to import and refuse
-        them on a loaded machine): every node's shared task parameters
-        (:func:`build_setup`), and the learner's (:func:`declare_learner`). Empty when all
-        are accepted. First the params files, as rcl parses them in each node's rclpy.init
-        (:func:`_unparsable`). What is not checked here (the simulator's and jtc_arm's own
-        parameters, a parameter's type) the nodes refuse at start-up."""
-        from ..nodes.learner_config import declare_learner  # its imports only for up
+        about a second before any node is started (a node takes seconds to import and
+        refuse them on a loaded machine): every node's shared task parameters
+        (:func:`build_setup`), the learner's (:func:`declare_learner`), the simulator's
+        (:func:`declare_simulator`) and jtc_arm's (:func:`declare_arm`), each on a stand-in
+        node answering the files' values. Empty when all are accepted. First the params
+        files, as rcl parses them in each node's rclpy.init (:func:`_unparsable`). What is
+        not checked here (a parameter's type, what needs the built true robot: a MuJoCo
+        model, the arm's physics-step filter and friction checks) the nodes refuse at
+        start-up."""
+        from ..nodes.jtc_arm_node import declare_arm  # their imports only for up
+        from ..nodes.learner_config import declare_learner
+        from ..nodes.simulator_node import declare_simulator
         refused = {}
         files = [self.config] + ([self.arm_config] if self.arm_config else [])
         unparsable = _unparsable(files)
         if unparsable:
             return {'every node': unparsable}
         for node in self.nodes:
-            if node == ARM_NODE:
-                continue
             values = node_parameters(self.config, node)
+            if node == ARM_NODE:
+                values.update(node_parameters(self.arm_config, node))
+            values = _flat(values)
             values.update(self.overrides.get(node, {}))
             try:
                 setup = build_setup({k: v for k, v in values.items() if k in TASK_PARAMETERS})
                 if node == 'learner':
                     declare_learner(_Declared(values), setup.structure.dim)
+                elif node == 'simulator':
+                    declare_simulator(_Declared(values), setup.robot.nq)
+                elif node == ARM_NODE:
+                    declare_arm(_Declared(values), setup)
             except (ValueError, FileNotFoundError) as error:
                 refused[node] = str(error)
         return refused
@@ -342,24 +351,42 @@ def _unparsable(files):
     context = Context()
     try:
         rclpy.init(args=arguments, context=context)
-    except RCLError as error:
+    except RuntimeError as error:  # rclpy's RCLError: the files refused
         return str(error)
     finally:
         rclpy.try_shutdown(context=context)
     return None
 
 
+def _flat(values, prefix=''):
+    """Nested parameter mappings of a params file flattened to dotted names, as rcl reads
+    them (``gains: {joint1: {p: 1}}`` -> ``gains.joint1.p``)."""
+    flat = {}
+    for name, value in values.items():
+        if isinstance(value, dict):
+            flat.update(_flat(value, f'{prefix}{name}.'))
+        else:
+            flat[f'{prefix}{name}'] = value
+    return flat
+
+
 class _Declared:
-    """What :func:`declare_learner` needs of a node: ``declare_parameter`` answering the
-    params file's value (``values``) or the default, as rclpy does (types not checked)."""
+    """What the nodes' ``declare_*`` functions need of a node: ``declare_parameter``
+    answering the params file's value (``values``) or the default, as rclpy does (types
+    not checked), and ``get_parameter`` of one declared or a task parameter."""
 
     def __init__(self, values):
         self.values = values
+        self.declared = {name: default for name, (default, _) in TASK_PARAMETERS.items()}
 
     def declare_parameter(self, name, default, descriptor=None):
         if isinstance(default, Parameter.Type):  # typed, no default: an empty list
             default = []
-        return types.SimpleNamespace(value=self.values.get(name, default))
+        self.declared[name] = default
+        return self.get_parameter(name)
+
+    def get_parameter(self, name):
+        return types.SimpleNamespace(value=self.values.get(name, self.declared[name]))
 
 
 # ------------------------------------------------------------- sub-commands

@@ -175,3 +175,74 @@ def test_up_stops_on_a_learner_parameter_the_learner_refuses(tmp_path):
     assert result.returncode == CONFIGURATION_EXIT, result.stdout + result.stderr
     assert "learner refused its configuration: parameters must be positive: " \
         "['trial_timeout']; not started" in result.stdout
+
+
+def _bad(tmp_path, source, section, name, value):
+    """The params file ``source`` with ``name: value`` in ``section``, written in
+    ``tmp_path``."""
+    document = yaml.safe_load(config_path(source).read_text())
+    document[section]['ros__parameters'][name] = value
+    path = tmp_path / f'bad_{name}.yaml'
+    path.write_text(yaml.dump(document, Dumper=_Quoting))
+    return path
+
+
+@pytest.mark.parametrize('config, arm, section, name, value, node, reason', [
+    ('planar4.yaml', None, '/**/simulator', 'step', -1.0, 'simulator',
+     'need 0 < step <= 0.1 s'),
+    ('planar4.yaml', None, '/**/simulator', 'velocity_filter', 1e4, 'simulator',
+     None),  # below Nyquist only matters with a noisy encoder: accepted
+    ('planar4.yaml', None, '/**/simulator', 'mass_scale', [1.0], 'simulator',
+     'mass_scale'),
+    ('planar4_jtc.yaml', 'planar4_jtc_arm.yaml', '/**/jtc_arm', 'physics_step', -1.0,
+     'jtc_arm', 'physics_step must be in (0, 0.01] s, got -1.0'),
+    ('planar4_jtc.yaml', 'planar4_jtc_arm.yaml', '/**/jtc_arm', 'command_interface',
+     'velocity', 'jtc_arm', "command_interface must be one of ['position', 'effort']"),
+    ('planar4_jtc.yaml', 'planar4_jtc_arm.yaml', '/**/jtc_arm', 'initial_positions',
+     [9.0, 0.0, 0.0, 0.0], 'jtc_arm', 'initial_positions are outside the joint limits')])
+def test_up_finds_the_simulators_and_jtc_arms_own_errors_before_starting_them(
+        tmp_path, config, arm, section, name, value, node, reason):
+    """The nodes' own checks (declare_simulator, declare_arm) on the params files' values,
+    in up's process: the node's reason, no node started."""
+    if arm:
+        arm = _bad(tmp_path, arm, section, name, value)
+    else:
+        config = _bad(tmp_path, config, section, name, value)
+    refused = System(config, arm_config=arm).refused_configuration()
+    if reason is None:
+        assert refused == {}
+    else:
+        assert list(refused) == [node] and reason in refused[node], refused
+
+
+def test_up_accepts_every_shipped_configuration_and_scenario():
+    """No false refusal: each config/*.yaml (with its jtc_arm file), and every scenario of
+    config/scenarios.yaml on the simulator and on jtc_arm."""
+    from paramlearn_ros.cli.commands import scenario_parameters
+    from paramlearn_ros.core.sim.true_robot import load_scenarios
+    for config, arm in (('planar4.yaml', None), ('panda.yaml', None), ('ur5.yaml', None),
+                        ('planar4_jtc.yaml', 'planar4_jtc_arm.yaml'),
+                        ('panda_jtc.yaml', 'panda_jtc_arm.yaml')):
+        assert System(config, arm_config=arm).refused_configuration() == {}, config
+    for scenario in load_scenarios():
+        values = scenario_parameters(scenario)
+        assert System('planar4.yaml', {'simulator': values}).refused_configuration() == {}
+        assert System('planar4_jtc.yaml', {'jtc_arm': values},
+                      arm_config='planar4_jtc_arm.yaml').refused_configuration() == {}
+
+
+@pytest.mark.ros
+def test_up_stops_on_a_jtc_arm_parameter_before_starting_a_node(tmp_path):
+    arm = _bad(tmp_path, 'planar4_jtc_arm.yaml', '/**/jtc_arm', 'physics_step', -1.0)
+    started = time.monotonic()
+    with ros_environment(OFFSET):
+        result = subprocess.run([sys.executable, '-m', 'paramlearn_ros.cli.main', 'up',
+                                 '--config', 'planar4_jtc.yaml', '--arm', 'jtc',
+                                 '--arm-config', str(arm), '--log-dir', str(tmp_path / 'logs')],
+                                capture_output=True, text=True, timeout=60)
+    took = time.monotonic() - started
+    assert result.returncode == CONFIGURATION_EXIT, result.stdout + result.stderr
+    assert took < UP_WITHIN_S
+    assert ('jtc_arm refused its configuration: physics_step must be in (0, 0.01] s, got '
+            '-1.0; not started') in result.stdout
+    assert not (tmp_path / 'logs').exists()  # found before any node started
