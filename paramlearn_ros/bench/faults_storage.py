@@ -11,10 +11,11 @@ reply topics, a huge store request and a simulator that does not sign its status
   Then ``up`` again with the file system mounted read only: the store starts, the goal's
   task is refused, and after a remount read-write the next is stored. Unmounted (the loop
   device detached) at the end.
-- **bad_config** — ``paramlearn up`` on a configuration with ``final_time: -1`` and one with
-  the learner's ``trial_timeout: -1`` (both refused by up before any node starts), and one
-  that rcl cannot parse (a list of mixed types: refused by the nodes at start-up): how long
-  until up exits, its status, whether it printed the reason and restarted nothing.
+- **bad_config** — ``paramlearn up`` on a configuration with ``final_time: -1``, one with
+  the learner's ``trial_timeout: -1``, one with the simulator's ``step: -1``, ``up --arm
+  jtc`` with jtc_arm's ``physics_step: -1`` (each refused by up before any node starts), and
+  one that rcl cannot parse (a list of mixed types): how long until up exits, its status,
+  whether it printed the reason and restarted nothing.
 - **silent** — on the default system, for each reply topic in turn a silent default-QoS
   (volatile) publisher from the bench's node, then one on all four at once: each goal's
   state and wall time against a goal without.
@@ -204,6 +205,9 @@ _Quoting.add_representer(
 BAD_CONFIGS = {  # case: (section, parameter, value)
     'final_time': ('/**', 'final_time', -1.0),  # a task parameter: refused by up itself
     'learner_trial_timeout': ('/**/learner', 'trial_timeout', -1.0),  # likewise
+    'simulator_step': ('/**/simulator', 'step', -1.0),  # the simulator's own: likewise
+    # jtc_arm's own, in <robot>_jtc_arm.yaml with up --arm jtc on <robot>_jtc.yaml: likewise
+    'jtc_arm_physics_step': ('/**/jtc_arm', 'physics_step', -1.0),
     'unparsable': ('/**/learner', 'initial_theta', [1.0, 'one'])}  # by the nodes' rcl
 
 
@@ -214,14 +218,22 @@ def bad_configs(config, work, log_dir):
 
 
 def bad_config(config, work, log_dir, case, section, name, value):
-    """``paramlearn up`` on ``config`` with ``name: value`` in ``section``."""
-    document = yaml.safe_load(config_path(config).read_text())
+    """``paramlearn up`` on ``config`` with ``name: value`` in ``section`` (a jtc_arm
+    section: ``up --arm jtc`` on the robot's ``_jtc`` configuration, the value in its
+    jtc_arm file)."""
+    arm = section.endswith('/jtc_arm')
+    if arm:
+        robot = node_parameters(config, 'learner').get('robot_name', 'planar4')
+        config, arm_file = f'{robot}_jtc.yaml', f'{robot}_jtc_arm.yaml'
+    document = yaml.safe_load(config_path(arm_file if arm else config).read_text())
     document.setdefault(section, {}).setdefault('ros__parameters', {})[name] = value
     path = Path(work) / f'bad_{case}.yaml'
     path.write_text(yaml.dump(document, Dumper=_Quoting))
+    files = (['--config', config, '--arm', 'jtc', '--arm-config', str(path)] if arm
+             else ['--config', str(path)])
     started = time.monotonic()
     result = subprocess.run(
-        [sys.executable, '-m', f'{_base().CLI_PACKAGE}.main', 'up', '--config', str(path),
+        [sys.executable, '-m', f'{_base().CLI_PACKAGE}.main', 'up', *files,
          '--log-dir', str(Path(log_dir) / f'bad_{case}')],
         capture_output=True, text=True, timeout=120)
     took = time.monotonic() - started
