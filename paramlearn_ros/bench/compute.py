@@ -28,7 +28,10 @@ plan, the last the final identification and the store), each split by phase. The
 gives medians and 90th percentiles (linear interpolation) per robot x scenario x method x
 mode, of the goals and of the trial waits.
 
-``--quick``: planar4, ``mild``, the first two goals, warm only (for tests).
+Beside them, the MuJoCo engine of the simulator against ``mujoco.rollout`` for each robot
+(:mod:`.engine`; ``--engine-trials``, 0 to leave it out).
+
+``--quick``: planar4, ``mild``, the first two goals, warm only, 3 engine trials (for tests).
 """
 
 import sys
@@ -52,6 +55,8 @@ from ..core.learning.timing import PHASES, PhaseTimes
 from ..core.sim.true_robot import SCENARIO_KEYS, TrueRobot, load_scenarios
 from ..nodes.learner_config import LEARNER_PARAMETERS
 from .compare import write_report
+from .engine import TRIALS as ENGINE_TRIALS
+from .engine import engine_ratio, format_engine
 from .progress import progress
 from .robust import RECORD_EVERY, case_tolerance, load_robot, robot_goals
 
@@ -59,7 +64,8 @@ ROBOTS = ('planar4.yaml', 'panda.yaml')
 SCENARIOS = ('mild', 'severe', 'mujoco')
 METHODS = ('ours', 'plain')
 MODES = ('cold', 'warm')
-QUICK = {'robots': ROBOTS[:1], 'scenarios': SCENARIOS[:1], 'modes': ('warm',), 'goals': 2}
+QUICK = {'robots': ROBOTS[:1], 'scenarios': SCENARIOS[:1], 'modes': ('warm',), 'goals': 2,
+         'engine_trials': 3}
 OTHER = 'other'  # the compute outside every named phase
 CLOCKS = {'wall': time.perf_counter, 'cpu': time.process_time}  # [s]
 PERCENTILE = 90  # the summary's upper figure: the 90th percentile
@@ -69,7 +75,11 @@ def add_arguments(parser):
     parser.add_argument('--json', metavar='FILE', help='write the report as JSON here')
     parser.add_argument('--plots', metavar='DIR', help='write compute_phases.png here')
     parser.add_argument('--quick', action='store_true',
-                        help='planar4, mild, two goals, warm only (for tests)')
+                        help='planar4, mild, two goals, warm only, 3 engine trials (for '
+                             'tests)')
+    parser.add_argument('--engine-trials', type=int, metavar='N',
+                        help=f'trials of the MuJoCo engine against mujoco.rollout per robot '
+                             f'(default: {ENGINE_TRIALS}; 0: none)')
     parser.add_argument('--robots', nargs='+', metavar='PARAMS', choices=ROBOTS,
                         help=f'params files (default: {" ".join(ROBOTS)})')
     parser.add_argument('--scenarios', nargs='+', metavar='NAME',
@@ -293,8 +303,9 @@ def summarize(groups):
 
 
 def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goals=None,
-          clock='wall'):
-    """The report: per robot x scenario x method x mode the goals' rows; its summary."""
+          clock='wall', engine_trials=ENGINE_TRIALS):
+    """The report: per robot x scenario x method x mode the goals' rows; its summary; per
+    robot the MuJoCo engine against mujoco.rollout (``engine_trials`` trials each)."""
     if clock not in CLOCKS:
         raise ValueError(f'clock must be one of {sorted(CLOCKS)}, not {clock!r}')
     known = load_scenarios()
@@ -304,9 +315,12 @@ def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goal
                          f'{sorted(known)}')
     if goals is not None and goals < 1:
         raise ValueError(f'--goals must be at least 1, got {goals}')
+    if engine_trials < 0:
+        raise ValueError(f'--engine-trials must be at least 0, got {engine_trials}')
     report = {'clock': clock, 'phases': list(PHASES) + [OTHER], 'scenarios': list(scenarios),
               'methods': list(methods), 'modes': list(modes), 'record_every_steps':
-              RECORD_EVERY, 'percentile': PERCENTILE, 'groups': [], 'skipped': []}
+              RECORD_EVERY, 'percentile': PERCENTILE, 'groups': [], 'skipped': [],
+              'engine': []}
     started = time.perf_counter()
     for config in robots:
         loaded = load_robot(config)
@@ -322,6 +336,8 @@ def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goal
                                         mode, targets, clock)
                     report['groups'].append({'robot': setup.robot_name, 'scenario': name,
                                              'method': method, 'mode': mode, 'rows': rows})
+        if engine_trials:
+            report['engine'].append(engine_ratio(config, trials=engine_trials))
     report['summary'] = summarize(report['groups'])
     report['wall_s'] = time.perf_counter() - started
     return report
@@ -363,6 +379,8 @@ def format_summary(report):
             line += ''.join(f" {_cell(figures['phases'][name], 1e3, 0):>11}" for name in SHOWN)
             lines.append(line)
         lines.append('')
+    if report['engine']:
+        lines += [format_engine(report['engine']), '']
     lines += [f'skipped: {s}' for s in report['skipped']]
     lines.append(f"wall {report['wall_s']:.0f} s")
     return '\n'.join(lines)
@@ -412,10 +430,13 @@ def plot_phases(report, path):
 
 def run(args):
     quick = QUICK if args.quick else {}
+    engine_trials = args.engine_trials
+    if engine_trials is None:
+        engine_trials = quick.get('engine_trials', ENGINE_TRIALS)
     report = bench(args.robots or quick.get('robots', ROBOTS),
                    args.scenarios or quick.get('scenarios', SCENARIOS),
                    args.methods or METHODS, args.modes or quick.get('modes', MODES),
-                   args.goals or quick.get('goals'), args.clock)
+                   args.goals or quick.get('goals'), args.clock, engine_trials)
     print(format_summary(report))
     if args.json:
         write_report(report, args.json)

@@ -60,6 +60,10 @@ from ..nodes.ros_common import (TRIAL_REPLY_QOS, TRIAL_REPLY_TOPICS, diagnostic_
                                 message_from_bytes, record_from_bytes, stamp_id, trajectory_bytes)
 from ..core.config import build_setup, node_parameters
 from ..core.sim.simulation import reference_from_theta
+from ..core.sim.true_robot import load_scenarios
+from .engine import TARGET_RATIO as ENGINE_RATIO
+from .engine import TRIALS as ENGINE_TRIALS
+from .engine import engine_ratio
 from .progress import Steps
 
 CLI_PACKAGE = __package__.rpartition('.')[0] + '.cli'  # the command line, for -m
@@ -68,6 +72,7 @@ PARTS = ('round_trip', 'goals', 'demo', 'query', 'load', 'cli', 'faults')
 ENGINES = {'pinocchio': '', 'mujoco': 'mujoco'}  # engine -> scenario of the round trip
 TARGETS = {'round_trip_median_ms': 5.0, 'real_time_factor_median': 500.0,
            'round_trip_mujoco_median_ms': 5.0, 'real_time_factor_mujoco_median': 500.0,
+           'trial_mujoco_over_rollout': ENGINE_RATIO, 'round_trip_mujoco_beyond_rollout_ms': 2.0,
            'demo_s': 60.0,
            'query_median_ms': 10.0, 'query_p99_ms': 2.0, 'store_rss_MiB': 300.0,
            'store_ready_s': 3.0,
@@ -227,7 +232,10 @@ def round_trip(config, trials, log_dir, scenario='', warm_up=3):
         system.stop()
     duration = setup.structure.T
     factors = [duration / r['sim_s'] for r in rows]
-    return {'scenario': scenario or 'model', 'T_s': duration,
+    side = {}
+    if scenario and load_scenarios()[scenario].get('engine') == 'mujoco':
+        side = {'beside_rollout': engine_ratio(config, scenario, min(trials, ENGINE_TRIALS))}
+    return {**side, 'scenario': scenario or 'model', 'T_s': duration,
             'step_s': float(node_parameters(config, 'simulator').get('step', 0.001)),
             'feedforward_period_s': period, 'knots': rows[0]['knots'],
             'record_points': rows[0]['record_points'],
@@ -502,6 +510,11 @@ def _targets(report):
         suffix = '' if engine == 'pinocchio' else f'_{engine}'
         name = f'round_trip{suffix}_median_ms'
         checks[name] = report[part]['round_trip_ms']['median']
+        side = report[part].get('beside_rollout')
+        if side:  # the engine in-process, and the node's round trip, beside mujoco.rollout
+            checks[f'trial{suffix}_over_rollout'] = side['ratio']
+            checks[f'round_trip{suffix}_beyond_rollout_ms'] = \
+                checks[name] - side['rollout_ms']
         if not planar:
             targets[name] = SPATIAL_ROUND_TRIP_MS
         else:

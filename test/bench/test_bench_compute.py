@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from paramlearn_ros.bench.compute import OTHER, format_summary
+from paramlearn_ros.bench.engine import engine_ratio
 from paramlearn_ros.cli.main import main
 from paramlearn_ros.core.learning.timing import NO_TIMES, PHASES, PhaseTimes
 
@@ -95,3 +96,16 @@ def test_quick_bench_splits_each_goals_compute_by_phase(tmp_path, capsys):
     table = format_summary(report)
     assert capsys.readouterr().out.count('planar4  mild') == 4  # two tables of two groups
     assert 'per trial' in table and 'ident' in table
+    [engine] = report['engine']  # the MuJoCo engine beside mujoco.rollout, 3 trials
+    assert engine['robot'] == 'planar4' and engine['trials'] == 3 and engine['steps'] == 1000
+    assert engine['trial_ms'] > 0 and engine['rollout_ms'] > 0
+    assert engine['ratio'] == pytest.approx(engine['trial_ms'] / engine['rollout_ms'])
+    assert engine['final_q_difference_rad'] < 1e-9  # the same forces on the same model
+    assert 'mujoco.rollout' in table
+
+
+def test_the_engine_comparison_refuses_a_scenario_whose_forces_it_cannot_replay():
+    with pytest.raises(ValueError, match='torque_noise'):
+        engine_ratio('planar4.yaml', 'noisy_heavy', trials=1)
+    with pytest.raises(ValueError, match='does not run on MuJoCo'):
+        engine_ratio('planar4.yaml', 'mild', trials=1)

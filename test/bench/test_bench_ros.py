@@ -68,6 +68,11 @@ def test_round_trip_report_is_consistent(report, part, scenario):
     assert trip['round_trip_ms']['min'] >= trip['simulate_ms']['min'] > 0
     assert trip['real_time_factor']['max'] == pytest.approx(
         1e3 * trip['T_s'] / trip['simulate_ms']['min'])
+    side = trip.get('beside_rollout')  # MuJoCo's own loop on the same model, same run
+    assert (side is not None) == (scenario == 'mujoco')
+    if side:
+        assert side['trials'] == 5 and side['scenario'] == 'mujoco'
+        assert side['final_q_difference_rad'] < 1e-9
 
 
 def test_query_report_counts_the_store_and_its_index(report):
@@ -83,10 +88,14 @@ def test_targets_name_what_was_measured(report):
     targets = report['targets']
     assert set(targets) == {'round_trip_median_ms', 'real_time_factor_median',
                             'round_trip_mujoco_median_ms', 'real_time_factor_mujoco_median',
+                            'trial_mujoco_over_rollout', 'round_trip_mujoco_beyond_rollout_ms',
                             'query_median_ms', 'query_p99_ms', 'store_rss_MiB', 'store_ready_s'}
     assert targets['store_rss_MiB']['measured'] == report['query']['rss_kB'] / 1024
     assert targets['real_time_factor_mujoco_median']['measured'] == \
         report['round_trip_mujoco']['real_time_factor']['median']
+    mujoco = report['round_trip_mujoco']
+    assert targets['round_trip_mujoco_beyond_rollout_ms']['measured'] == pytest.approx(
+        mujoco['round_trip_ms']['median'] - mujoco['beside_rollout']['rollout_ms'])
     for name, check in targets.items():
         assert check['met'] == (check['measured'] >= check['target']
                                 if name.startswith('real_time_factor')
