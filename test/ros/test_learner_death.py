@@ -15,7 +15,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
 from trajectory_msgs.msg import JointTrajectory
 
-from paramlearn_ros.cli.client import LearnerClient
+from paramlearn_ros.cli.client import SILENT_S, SPIN_STEP, LearnerClient
 from paramlearn_ros.core.config import config_path
 from paramlearn_ros.nodes.knowledge_store_node import KnowledgeStoreNode
 from paramlearn_ros.nodes.learner_node import LearnerNode
@@ -155,3 +155,34 @@ def _replaced(system):
         assert ended < 1.0, ended
         assert topic['state'] == 'failed' and 'was replaced' in topic['reason'], topic
         assert topic_ended < 1.0, topic_ended
+
+
+def test_the_learner_started_last_serves_whatever_order_its_beats_come_in(system):
+    """Beats of two learner instances (a publisher of the test's, no learner): the one
+    started later first, then the earlier one's. The later stays the one serving; a goal
+    sent between their starts was the earlier's and is lost (replaced), one sent after is
+    the later's and is not, until the later sends no beat for SILENT_S."""
+    with LearnerClient(name='test_learner_beats') as client:
+        beats = client.node.create_publisher(DiagnosticArray, 'learner/instance',
+                                             INSTANCE_QOS)
+        now = time.time_ns()
+        early, late = ('e' * 32, now - 20 * 10**9), ('f' * 32, now - 10 * 10**9)
+
+        def beat(instance, started_ns):
+            beats.publish(diagnostic('learner', 'ok', 'alive',
+                                     {'instance': instance, 'started_ns': started_ns,
+                                      'beat': 0, 'pid': os.getpid()},
+                                     client.node.get_clock().now().to_msg()))
+        assert client.spin_until(lambda: beats.get_subscription_count() > 0, 10.0)
+        beat(*late)
+        assert client.spin_until(lambda: client.instance == late[0], 5.0)
+        heard = time.monotonic()  # just after the later's one beat came
+        beat(*early)  # delivered after the later one's: an old beat arriving late
+        assert client.spin_until(lambda: client.holder(early[1] + 1) == early[0], 5.0)
+        assert client.instance == late[0] and client.serving()
+        assert 'was replaced' in client.lost(early[1] + 1)
+        assert client.lost(late[1] + 1) is None and client.lost(now) is None
+        assert client.spin_until(lambda: client.lost(now) is not None, SILENT_S + 2.0)
+        assert time.monotonic() - heard >= SILENT_S - SPIN_STEP
+        assert 'has not been alive' in client.lost(now) and not client.serving()
+        client.node.destroy_publisher(beats)
