@@ -115,6 +115,9 @@ class _Group:
     Goals [m], thetas and ids live in preallocated arrays (rows ``[0, count)``, one copy);
     a :class:`_Grid` covers the first ``indexed`` rows and the recent rest is searched by
     brute force, until more than RECENT_BOUND tasks were added and the grid is rebuilt.
+    Rows are kept in ascending id order where appends allow (``ascending``; restored when
+    the grid is rebuilt), so that the rows of given ids are found by bisection: a catch-up
+    with another store's few writes costs O(k log n), not a pass over every row.
     """
 
     def __init__(self, structure, goal_dim, capacity=64):
@@ -124,11 +127,19 @@ class _Group:
         self.ids = np.empty(capacity, dtype=np.int64)
         self.count = 0
         self.indexed = 0
+        self.ascending = True  # ids[:count] ascend
         self._grid = None
 
     def append(self, ids, goals, thetas):
-        """Add rows of (ids, goals, thetas), growing the arrays by at least an eighth when
-        full; the grid keeps the goals it was built on until it is rebuilt."""
+        """Add rows of (ids, goals, thetas) (sorted by id first), growing the arrays by at
+        least an eighth when full; the grid keeps the goals it was built on until it is
+        rebuilt."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(ids) > 1 and not (ids[1:] > ids[:-1]).all():
+            order = np.argsort(ids, kind='stable')
+            ids, goals, thetas = ids[order], np.asarray(goals)[order], np.asarray(thetas)[order]
+        if len(ids) and self.count and ids[0] <= self.ids[self.count - 1]:
+            self.ascending = False  # an id below the last one (writers committed out of order)
         end = self.count + len(ids)
         if end > len(self.ids):
             capacity = max(end, len(self.ids) + len(self.ids) // 8 + RECENT_BOUND)
@@ -143,8 +154,14 @@ class _Group:
         self.count = end
 
     def refresh(self):
-        """Rebuild the grid once more than RECENT_BOUND tasks are outside it."""
+        """Rebuild the grid once more than RECENT_BOUND tasks are outside it (the rows put
+        in ascending id order first, when they are not)."""
         if self.count - self.indexed > RECENT_BOUND:
+            if not self.ascending:
+                order = np.argsort(self.ids[:self.count], kind='stable')
+                for array in (self.goals, self.thetas, self.ids):
+                    array[:self.count] = array[:self.count][order]
+                self.ascending = True
             self._grid = _Grid(self.goals[:self.count])
             self.indexed = self.count
 
@@ -165,9 +182,17 @@ class _Group:
         """Write (``goals``, ``thetas``) over the rows of ``ids``; returns a mask of the ids
         not held here (rows another store wrote to a shared file). The grid stays valid: a
         replaced task keeps its goal."""
-        order = np.argsort(ids)
-        rows = np.flatnonzero(np.isin(self.ids[:self.count], ids))
-        found = order[np.searchsorted(ids, self.ids[rows], sorter=order)]
+        ids = np.asarray(ids, dtype=np.int64)
+        held = self.ids[:self.count]
+        if self.ascending:  # bisection
+            positions = np.searchsorted(held, ids)
+            hit = positions < self.count
+            hit[hit] = held[positions[hit]] == ids[hit]
+            rows, found = positions[hit], np.flatnonzero(hit)
+        else:
+            order = np.argsort(ids)
+            rows = np.flatnonzero(np.isin(held, ids))
+            found = order[np.searchsorted(ids, held[rows], sorter=order)]
         self.goals[rows], self.thetas[rows] = goals[found], thetas[found]
         missing = np.ones(len(ids), dtype=bool)
         missing[found] = False

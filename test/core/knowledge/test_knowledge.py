@@ -466,6 +466,44 @@ def test_the_grid_is_rebuilt_only_past_the_recent_bound(monkeypatch):
     assert found.task_ids == [near.task_id]
 
 
+def test_a_group_finds_the_rows_of_ids_in_and_out_of_id_order(monkeypatch):
+    """Rows found by bisection while ids ascend, by a pass once an append broke the order
+    (writers that committed out of order), and by bisection again after the rebuild that
+    puts them back in order."""
+    monkeypatch.setattr(store_module, 'RECENT_BOUND', 4)
+    group = store_module._Group(MONOMIAL3, 2)
+    rows = {}  # id -> (goal, theta) expected
+
+    def append(ids):
+        values = [(np.full(2, float(i)), np.full(12, float(i))) for i in ids]
+        rows.update(zip(ids, values))
+        group.append(ids, [g for g, _ in values], [t for _, t in values])
+
+    def update(ids):
+        thetas = np.array([np.full(12, -float(i)) for i in ids])
+        missing = group.update(np.array(ids), np.array([rows[i][0] if i in rows else
+                                                        np.zeros(2) for i in ids]), thetas)
+        for i, theta in zip(ids, thetas):
+            if i in rows:
+                rows[i] = (rows[i][0], theta)
+        assert missing.tolist() == [i not in rows for i in ids]
+        for row, i in enumerate(group.ids[:group.count]):
+            np.testing.assert_array_equal(group.thetas[row], rows[i][1])
+            np.testing.assert_array_equal(group.goals[row], rows[i][0])
+
+    append([1, 2, 3, 10])
+    update([10, 2, 99])
+    assert group.ascending
+    append([7, 5])  # sorted within the batch, but 5 < 10
+    assert not group.ascending and group.ids[:group.count].tolist() == [1, 2, 3, 10, 5, 7]
+    update([5, 3, 4])
+    group.refresh()  # 6 rows outside the grid > 4: rebuilt, in id order again
+    assert group.ascending and group.ids[:group.count].tolist() == [1, 2, 3, 5, 7, 10]
+    update([7, 1, 11])
+    rows_found, _ = group.nearest(np.full(2, 7.0), 1)
+    assert group.ids[rows_found].tolist() == [7]
+
+
 @pytest.mark.parametrize('points', [
     RNG.uniform(-1, 3, size=(3000, 2)),
     RNG.normal(size=(2000, 3)) * [1.0, 0.01, 5.0],  # elongated
