@@ -43,6 +43,10 @@ ROLLOUT_FLAGS = -std=c++17 -O3 -DNDEBUG -fPIC -shared -Wall -Wextra \
 	-isystem $(SITE)/mujoco/include -isystem $(PYINCLUDE) -isystem $(NUMPYINCLUDE)
 ROLLOUT_LIBS = -L$(CMEEL)/lib -lpinocchio_default -lboost_python311 \
 	$(SITE)/mujoco/libmujoco.so.4.0.0 -Wl,-rpath,$(CMEEL)/lib -Wl,-rpath,$(SITE)/mujoco
+# The closed loop's tangent pass in C++ (paramlearn_ros/core/sim/_tangent.cpp, ~10 s), built as
+# the trial loop (its flags: the derivatives are pin.computeRNEADerivatives / ABADerivatives').
+TANGENT := paramlearn_ros/core/sim/_tangent.so
+TANGENT_LIBS = -L$(CMEEL)/lib -lpinocchio_default -lboost_python311 -Wl,-rpath,$(CMEEL)/lib
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -90,9 +94,12 @@ endif
 $(ROLLOUT): paramlearn_ros/core/sim/_rollout.cpp $(VENV)/.installed
 	$(CXX) $(ROLLOUT_FLAGS) $< -o $@.tmp $(ROLLOUT_LIBS) && mv $@.tmp $@
 
-rollout: $(ROLLOUT)
+$(TANGENT): paramlearn_ros/core/sim/_tangent.cpp $(VENV)/.installed
+	$(CXX) $(ROLLOUT_FLAGS) $< -o $@.tmp $(TANGENT_LIBS) && mv $@.tmp $@
 
-demo: $(VENV)/.installed $(ROLLOUT)
+rollout: $(ROLLOUT) $(TANGENT)
+
+demo: $(VENV)/.installed $(ROLLOUT) $(TANGENT)
 	$(BIN)/paramlearn demo --out out/demo
 
 lint: $(VENV)/.installed
@@ -101,16 +108,16 @@ lint: $(VENV)/.installed
 # The suite on TEST_WORKERS processes (pytest-xdist), each test file whole on one of them (its
 # module fixtures set up once); test/ros_fixtures.py gives each worker ROS domains of its own.
 TEST_WORKERS ?= 2
-test: $(VENV)/.installed $(ROLLOUT) lint
+test: $(VENV)/.installed $(ROLLOUT) $(TANGENT) lint
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile test
 
 # While working: the pure tests (test/core, and the JTC rules of test/jtc) without those
 # marked ros, slow or bench (setup.cfg), about 30 s of CPU.
-test-fast: $(VENV)/.installed $(ROLLOUT)
+test-fast: $(VENV)/.installed $(ROLLOUT) $(TANGENT)
 	$(BIN)/python -m pytest -q test/core test/jtc -m "not ros and not slow and not bench"
 
-bench: $(VENV)/.installed $(ROLLOUT)
+bench: $(VENV)/.installed $(ROLLOUT) $(TANGENT)
 	$(BIN)/paramlearn bench paper --json out/bench/paper.json --plots out/bench
 
 clean:
-	rm -rf $(VENV) build install log out *.egg-info $(ROLLOUT)
+	rm -rf $(VENV) build install log out *.egg-info $(ROLLOUT) $(TANGENT)

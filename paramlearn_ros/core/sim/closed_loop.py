@@ -2,19 +2,28 @@
 (:class:`ControllerSettings`: its model, step, gains and feedforward period; ``run`` one
 simulated trial), and :func:`closed_loop_sensitivity`, the exact d q_T / d theta of that
 run by a tangent-linear pass along the step map of
-:func:`~paramlearn_ros.core.sim.simulation.simulate`. Pure numpy and Pinocchio: no ROS here."""
+:func:`~paramlearn_ros.core.sim.simulation.simulate` (the pass in C++, ``_tangent.cpp``). Numpy
+and Pinocchio: no ROS here."""
 
 import collections
 import threading
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
+import pinocchio  # noqa: F401  (registers pinocchio.Model for _tangent)
 
 from ..model.robot import RobotModel
 from ..config import node_parameters
 from .simulation import reference_from_theta
 from .true_robot import TrueRobot
+
+try:
+    from . import _tangent
+except ImportError as error:
+    raise ImportError(
+        f'paramlearn_ros.core.sim._tangent, the closed loop\'s compiled tangent pass, is missing '
+        f'or does not load ({error}): run `make` in the paramlearn_ros source tree (it builds '
+        f'paramlearn_ros/core/sim/_tangent.so from _tangent.cpp)') from error
 
 
 # ------------------------------------------------------------ the closed loop
@@ -145,7 +154,8 @@ def closed_loop_sensitivity(problem, settings, plant, theta, run=None):
     ``a tau_a + (1 - a) tau`` per step (``a = exp(-h / lag)``, from the controller's holding
     torque, as simulate) and its derivative likewise. A plant integrated by RK4 (its
     ``integrator``) is run so, and differentiated along that run as the step above (a
-    derivative to O(h)).
+    derivative to O(h)). The pass itself is C++ (``_tangent.cpp``, built by ``make``): what
+    does not depend on the tangent is computed here for every step at once and handed to it.
     """
     theta = problem.structure.check_theta(theta)
     model, lag = _lagged_plant(plant)
@@ -158,54 +168,33 @@ def closed_loop_sensitivity(problem, settings, plant, theta, run=None):
     d_q_ref, d_qd_ref, d_feedforward = _reference_tangent(problem, settings, t)
     controller = settings.controller
     effort = np.where(plant.effort_limit > 0, plant.effort_limit, np.inf)
-    n = plant.nq
-    # what does not depend on the tangent, for every step at once (the same operations on
-    # the same values as step by step: the result is the same to the bit)
-    steps = len(t) - 1
+    n, steps = plant.nq, len(t) - 1
+    # what does not depend on the tangent, for every step at once; the pass is _tangent's
     step = np.diff(t)
     u_all = (feedforward[:steps] + settings.kp * (q_ref[:steps] - q[:steps])
              + settings.kd * (qd_ref[:steps] - qd[:steps]))
-    damping = np.zeros((steps, n, n))  # diag of the controller's friction slope
-    damping[:, np.arange(n), np.arange(n)] = _friction_slope(controller, qd[:steps])
-    held = np.abs(tau[:steps]) >= effort  # torques at the effort limit do not vary
-    holding = held.any(axis=1)
     y_all = (qd[1:steps + 1] + lead * qdd[:steps]) / plant.coulomb_velocity
     stiffness_all = (plant.coulomb_friction / plant.coulomb_velocity
                      * plant.coulomb_slope(y_all))
-    viscous_all = plant.viscous_friction * qd[:steps]
-    coulomb_all = plant.coulomb_friction * plant.coulomb_shape(y_all)
-    resisting_all = plant.viscous_friction + stiffness_all
-    decay = np.exp(-step / lag) if lag > 0 else None
-    identity = np.eye(n)
-    dq, dqd = np.zeros((n, len(theta))), np.zeros((n, len(theta)))
-    applied, d_applied = controller.inverse_dynamics(q[0], qd[0], np.zeros(n)), 0.0
-    for k in range(steps):
-        h = step[k]
-        du = (d_feedforward[k] + settings.kp * (d_q_ref[k] - dq)
-              + settings.kd * (d_qd_ref[k] - dqd))
-        tau_q, tau_v, mass = pin.computeRNEADerivatives(controller.model, controller.data,
-                                                        q[k], qd[k], u_all[k])
-        dtau = tau_q @ dq + (tau_v + damping[k]) @ dqd + mass @ du
-        if holding[k]:
-            dtau[held[k]] = 0.0  # held at the effort limit
-        torque = tau[k]
-        if lag > 0:  # the actuator's first-order lag
-            a = decay[k]
-            applied = a * applied + (1.0 - a) * tau[k]
-            d_applied = a * d_applied + (1.0 - a) * dtau
-            torque, dtau = applied, d_applied
-        # the plant's Coulomb friction acts at the step's end velocity and its lead l
-        # (backward Euler, as simulation.simulate): M a + n + b qd + c s((qd_end + l a) / v)
-        # = tau, differentiated
-        stiffness = stiffness_all[k]
-        qdd_q, qdd_v, inverse_mass = pin.computeABADerivatives(
-            plant.model, plant.data, q[k], qd[k], torque - viscous_all[k] - coulomb_all[k])
-        dqdd = np.linalg.solve(
-            identity + (h + lead) * inverse_mass * stiffness,
-            qdd_q @ dq + (qdd_v - inverse_mass * resisting_all[k]) @ dqd
-            + inverse_mass @ dtau)
-        dq = dq + h * dqd + 0.5 * h * h * dqdd
-        dqd = dqd + h * dqdd
+    spec = {
+        'steps': steps, 'n': n, 'd': len(theta), 'kp': float(settings.kp),
+        'kd': float(settings.kd), 'controller': controller.model, 'plant': plant.model,
+        'h': step, 'q': q[:steps], 'qd': qd[:steps], 'tau': tau[:steps], 'u': u_all,
+        'slope': _friction_slope(controller, qd[:steps]),  # the controller's, diagonal
+        'held': (np.abs(tau[:steps]) >= effort).astype(float),  # these torques do not vary
+        'stiffness': stiffness_all,
+        'viscous': plant.viscous_friction * qd[:steps],
+        'coulomb': plant.coulomb_friction * plant.coulomb_shape(y_all),
+        'resisting': plant.viscous_friction + stiffness_all,
+        'lead': np.broadcast_to(np.asarray(lead, float), n),
+        'applied': controller.inverse_dynamics(q[0], qd[0], np.zeros(n)),
+        'decay': np.exp(-step / lag) if lag > 0 else None,
+        'd_q_ref': d_q_ref[:steps], 'd_qd_ref': d_qd_ref[:steps],
+        'd_feedforward': d_feedforward[:steps]}
+    spec = {key: np.ascontiguousarray(value, dtype=float) if isinstance(value, np.ndarray)
+            else value for key, value in spec.items()}
+    spec['dq'] = dq = np.zeros((n, len(theta)))
+    _tangent.run(spec)
     return run, dq
 
 
