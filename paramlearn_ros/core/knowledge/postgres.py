@@ -32,6 +32,7 @@ from psycopg_pool import ConnectionPool, PoolTimeout
 
 from .persistence import (_CHANGED, _NEXT_REVISION, _REMOVED, _REVISION, SCHEMA_VERSION,
                           StorageError, _Database, storage_errors)
+from . import store as store_module
 from .store import KnowledgeStore, _Group
 from .tasks import KnowledgeError
 from ..files import replace_atomically
@@ -133,6 +134,11 @@ _UPSERT = (f'INSERT INTO tasks ({_COLUMNS}) VALUES ({", ".join(["%s"] * 16)}) '
            'created = EXCLUDED.created, vector = EXCLUDED.vector, '
            'checksum = EXCLUDED.checksum, revision = EXCLUDED.revision '
            'WHERE tasks.created <= EXCLUDED.created RETURNING id')
+
+
+# The tasks removed (no group) and written in a window of revisions, in one statement
+_CHANGES = (f'{_REMOVED.replace("task_id", "task_id, NULL::BIGINT, NULL::BYTEA", 1)} '
+            f'UNION ALL {_CHANGED}').replace('?', '%s')
 
 
 def is_postgres_url(database):
@@ -451,7 +457,9 @@ class PostgresKnowledgeStore(KnowledgeStore):
 
     @staticmethod
     def _new_group(key, count):
-        return _Group(key[1], key[2], capacity=max(count, 1))
+        """A group for ``count`` tasks and RECENT_BOUND more (the first writes of other
+        stores after the load copy no arrays: 0.1-0.3 s at 1M tasks)."""
+        return _Group(key[1], key[2], capacity=count + store_module.RECENT_BOUND)
 
     @staticmethod
     def _chunks(raw, group_id, key):
@@ -520,7 +528,10 @@ class PostgresKnowledgeStore(KnowledgeStore):
             return
         try:
             with self._session(SYNC_TIMEOUT_S):
-                self._catch_up()
+                if listening and epoch == self._epoch:  # it and every revision before it
+                    self._catch_up_to(notified)        # are committed: one round trip
+                else:
+                    self._catch_up()
             self.reachable, self._away_since = True, None
             if listening:
                 self._epoch = epoch
@@ -617,13 +628,19 @@ class PostgresKnowledgeStore(KnowledgeStore):
                 (values[1], values[-1])).fetchone()
 
     def _catch_up_to(self, revision):
-        """In a write transaction holding the counter's lock: catch up to ``revision``
-        (the one before ours)."""
-        if revision == self._revision:
+        """Catch up to ``revision``, committed with every revision before it (in a write
+        transaction holding the counter's lock: the one before ours; or one notified):
+        the tasks removed and written after the index's revision, read in one statement
+        (one round trip)."""
+        if revision <= self._revision:
             return
-        window = (self._revision, revision)
-        removed = [row[0] for row in self._connection.execute(_REMOVED, window)]
-        changed = [(i, g, bytes(v)) for i, g, v in self._connection.execute(_CHANGED, window)]
+        removed, changed = [], []
+        for task_id, group_id, vector in self._connection.raw.execute(
+                _CHANGES, (self._revision, revision) * 2):
+            if group_id is None:
+                removed.append(task_id)
+            else:
+                changed.append((task_id, group_id, bytes(vector)))
         self._apply_changes(removed, changed)
         self._revision = revision
 
