@@ -303,8 +303,9 @@ class PostgresKnowledgeStore(KnowledgeStore):
     Queries answer from the index without a round trip to the server while the store
     listens (``listening``) and no revision beyond the index's was notified; when one was,
     the query first catches up with what other stores wrote. So a query may miss another
-    store's write for as long as its notification takes to arrive (bench fleet's
-    ``notify_lag_ms``, a fraction of a millisecond here); a write of this store is in its
+    store's write for as long as its notification takes to arrive (usually before the
+    writer's acknowledgement; bench fleet's ``notify_lag_ms``, the catch-up included, is
+    about a millisecond here, tens on a loaded machine); a write of this store is in its
     own answers at once. Without the listening connection every query reads the change
     counter first (one round trip), and once the connection is back the counter is read
     again: no write is missed. When the server cannot be reached the index answers as it

@@ -38,7 +38,7 @@ TASKS_PER_WRITER = 80
 START_TIMEOUT = 60.0  # [s] a worker process waits this long for the others to be ready
 JOIN_TIMEOUT = 120.0  # [s] for every worker to finish
 VISIBLE_WITHIN_S = 2.0  # [s] a store answers another's write within this (PostgreSQL: its
-# notification's lag, a fraction of a millisecond measured; the margin for a loaded machine)
+# notification's lag, about a millisecond measured; the margin for a loaded machine)
 MISSING_DATABASE_TIMEOUT_S = 1.0  # [s] the store's connect timeout where the server, up,
 # refuses a database that does not exist (any wait fails the same way)
 

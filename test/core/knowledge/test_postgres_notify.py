@@ -18,7 +18,7 @@ from paramlearn_ros.core.knowledge.postgres import PostgresKnowledgeStore
 cluster = knowledge_fixtures.cluster  # fixture
 
 VISIBLE_WITHIN_S = 2.0  # [s] a write of another store is answered within this (measured:
-# a fraction of a millisecond; the margin is for a loaded machine)
+# about a millisecond; the margin is for a loaded machine)
 RELISTEN_WITHIN_S = 10.0  # [s] a dropped listening connection is back within this (its
 # first attempt is at once, the next after 1 and 2 s)
 QUERIES = 50  # queries that must make no round trip
