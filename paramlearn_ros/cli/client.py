@@ -40,6 +40,7 @@ from paramlearn_interfaces.action import LearnGoal
 from paramlearn_interfaces.srv import CancelGoal, QueryKnowledge
 from rclpy.action import ActionClient
 from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
 
 from ..nodes.ros_messages import (ACTION_CLIENT_QOS, DUPLICATE, FINAL_STATES, GOAL_QOS,
@@ -51,19 +52,52 @@ SPIN_STEP = 0.05  # [s] the longest spin while waiting for messages or answers
 GRAPH_POLL = 0.005  # [s] the period of checks of what discovery has matched
 RESEND_S = 0.25  # [s] a service request unanswered this long is sent again
 KEPT_STATUSES = 100_000  # learner/status messages kept for send_goal and watchers
-# [s] a goal's learner that sent no heartbeat for this long is given up: 6 beats of
-# HEARTBEAT_S. A false verdict fails a live learner's goal, so the margin is wide: a loaded
-# machine (load 10 on 2 cores) was seen to miss a 1 s DDS liveliness lease of a live
-# learner; a killed learner's goals still end about 3-4 s after the kill, well within the
-# 10 s asked (at once when it is restarted sooner: a later instance).
-SILENT_S = 6 * HEARTBEAT_S
+# [s] a goal's learner whose heartbeat the client, spinning, has not heard for this long is
+# given up: 8 beats of HEARTBEAT_S. A false verdict fails a live learner's goal, so the
+# margin is wide: a loaded machine (load 10-17 on 2 cores) delays a process by seconds (a
+# live learner was seen to miss a 1 s DDS liveliness lease); a killed learner's goals still
+# end about 4-5 s after the kill, half the 10 s asked (at once when it is restarted sooner:
+# a later instance). Time the client does not spin (a caller busy elsewhere: beats wait
+# unread) does not count: silence is measured from when it listens again.
+SILENT_S = 8 * HEARTBEAT_S
 # [s] a goal is sent only once the learner started last has beaten this recently (2 beats):
 # one killed just now looks alive for SILENT_S, and a goal sent to it is lost; a live learner
 # whose beat is late only delays the send.
 FRESH_S = 2 * HEARTBEAT_S
 KEPT_INSTANCES = 16  # learner instances remembered (the latest by start time)
+# [s] the action's status is taken at most this often (on an event-driven executor): each
+# status message lists every goal the server keeps, one message per goal transition, and
+# converting one of a burst's 1000 goals costs ~27 ms, so a client taking them all during a
+# burst does little else: without this, 1000 goals from 4 clients had their goal responses
+# after a median of 69 s at load 6 (16 s with it) and, at load 15, after 189 s, when 181 of
+# their goals had expired on the server (RESULT_KEEP_S) before their result was asked for.
+# Nothing here reads the status (results and learner/status say what became of a goal);
+# rclpy uses it only to forget the handles of finished goals.
+STATUS_PERIOD_S = 0.5
 ACTION_STATES = {GoalStatus.STATUS_SUCCEEDED: 'succeeded', GoalStatus.STATUS_CANCELED: 'canceled',
                  GoalStatus.STATUS_ABORTED: 'aborted'}
+
+
+class _ActionClient(ActionClient):
+    """rclpy's ActionClient that takes the status at most every :data:`STATUS_PERIOD_S`
+    when ``throttled`` (the samples in between wait in the reader, which keeps the last).
+
+    The one use of a private rclpy attribute in the package: rclpy offers no public way to
+    leave an action client's status untaken, and the flag is what its own ``take_data``
+    reads. Where an rclpy has no such flag, the status is taken in full (no error)."""
+
+    def __init__(self, *args, throttled=False, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._throttled, self._next_status = throttled, 0.0
+
+    def take_data(self):
+        if self._throttled and getattr(self, '_is_status_ready', False):
+            now = time.monotonic()
+            if now < self._next_status:
+                self._is_status_ready = False
+            else:
+                self._next_status = now + STATUS_PERIOD_S
+        return super().take_data()
 
 
 class LearnerClient:
@@ -84,6 +118,7 @@ class LearnerClient:
                                       STATUS_QOS)
         self.instance = None  # the id of the learner started last, of those heard
         self._instances = {}  # instance id -> [start time (wall, ns), last beat (monotonic)]
+        self._spun = self._listening = time.monotonic()  # last spin; when it listened again
         self.node.create_subscription(DiagnosticArray, 'learner/instance', self._on_instance,
                                       INSTANCE_QOS)
         self._action = self._query_client = self._cancel_client = None  # made when first
@@ -96,7 +131,9 @@ class LearnerClient:
     def action(self):
         """The learn_goal action client."""
         if self._action is None:
-            self._action = ActionClient(self.node, LearnGoal, 'learn_goal', **ACTION_CLIENT_QOS)
+            self._action = _ActionClient(  # a wait set taking no status would wake at once
+                self.node, LearnGoal, 'learn_goal', **ACTION_CLIENT_QOS,
+                throttled=not isinstance(self.executor, SingleThreadedExecutor))
         return self._action
 
     def _on_instance(self, message):
@@ -141,7 +178,9 @@ class LearnerClient:
             return (f'the learner that accepted the goal (instance {holder[:8]}) was '
                     f'replaced by another process (instance {self.instance[:8]}, started '
                     'later): it died and was restarted; the goal is lost')
-        silent = time.monotonic() - self._instances[holder][1]
+        now = time.monotonic()
+        listening = now if now - self._spun > HEARTBEAT_S else self._listening
+        silent = now - max(self._instances[holder][1], listening)
         if silent > SILENT_S:
             return (f'the learner that accepted the goal (instance {holder[:8]}) has '
                     f'not been alive for {silent:.1f} s (no heartbeat): it died or hangs; '
@@ -179,12 +218,18 @@ class LearnerClient:
         """Spin until ``predicate()``, checking it at least every ``step`` [s]; False after
         ``timeout`` [s]."""
         deadline = time.monotonic() + timeout
-        while not predicate():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return False
-            self.executor.spin_once(timeout_sec=min(step, remaining))
-        return True
+        if time.monotonic() - self._spun > HEARTBEAT_S:  # deaf since: beats may wait unread
+            self._listening = time.monotonic()
+        try:
+            while not predicate():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self.executor.spin_once(timeout_sec=min(step, remaining))
+                self._spun = time.monotonic()
+            return True
+        finally:
+            self._spun = time.monotonic()
 
     def wait_for_system(self, arrivals=None, timeout=30.0, topics=('goal', 'feedforward'),
                         store=True, learner=True):

@@ -106,6 +106,8 @@ def test_one_client_lives_through_two_learner_restarts(system):
             assert client.learn(after)
             result = client.wait(START_TIMEOUT)
             assert result['state'] == 'converged', result
+    process.kill()  # no learner left beating for the tests after
+    process.wait(10.0)
 
 
 def test_a_goal_of_a_replaced_learner_ends_at_once(system):
@@ -129,7 +131,9 @@ def _replaced(system):
         feedforwards = ByStamp(client.node, JointTrajectory, 'feedforward')
         client.wait_for_system(timeout=START_TIMEOUT)
         topic_client.wait_for_system(timeout=START_TIMEOUT)
-        accepted_by, topic = client.instance, {}
+        accepted_by, topic = system['learner_node'].instance, {}
+        for one in (client, topic_client):  # its beat heard: the learner started last
+            assert one.spin_until(lambda: one.instance == accepted_by, 10.0)
         waiter = threading.Thread(target=lambda: topic.update(
             topic_client.send_goal([1.5, 1.6], timeout=10.0)), daemon=True)
         with _simulator_paused(system):
@@ -165,8 +169,9 @@ def test_the_learner_started_last_serves_whatever_order_its_beats_come_in(system
     with LearnerClient(name='test_learner_beats') as client:
         beats = client.node.create_publisher(DiagnosticArray, 'learner/instance',
                                              INSTANCE_QOS)
-        now = time.time_ns()
-        early, late = ('e' * 32, now - 20 * 10**9), ('f' * 32, now - 10 * 10**9)
+        # started after any real learner of this module (those of the tests before beat on)
+        early, late = ('e' * 32, time.time_ns() + 10**11), ('f' * 32, time.time_ns() + 2 * 10**11)
+        now = late[1] + 1  # a goal sent after both started
 
         def beat(instance, started_ns):
             beats.publish(diagnostic('learner', 'ok', 'alive',
@@ -181,7 +186,7 @@ def test_the_learner_started_last_serves_whatever_order_its_beats_come_in(system
         assert client.spin_until(lambda: client.holder(early[1] + 1) == early[0], 5.0)
         assert client.instance == late[0] and client.serving()
         assert 'was replaced' in client.lost(early[1] + 1)
-        assert client.lost(late[1] + 1) is None and client.lost(now) is None
+        assert client.lost(now) is None
         assert client.spin_until(lambda: client.lost(now) is not None, SILENT_S + 2.0)
         assert time.monotonic() - heard >= SILENT_S - SPIN_STEP
         assert 'has not been alive' in client.lost(now) and not client.serving()
