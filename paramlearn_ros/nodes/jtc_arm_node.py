@@ -705,6 +705,7 @@ class JtcArmNode(Node):
                 self._finish(active, 'succeeded', tol.SUCCESSFUL, 'Goal successfully reached!')
                 self._new, self._holding = (self._points.last_point(), 0), True
             elif outcome.at_end and not outcome.within_goal_time:
+                self._log_goal_errors(error, error_dot)
                 self._finish(active, 'aborted', tol.GOAL_TOLERANCE_VIOLATED,
                              'Aborted due to goal_time_tolerance exceeding by '
                              f'{time_difference:f} seconds')
@@ -716,6 +717,17 @@ class JtcArmNode(Node):
             self.get_logger().error('Exceeded goal_time_tolerance: holding position...')
             self._hold()
         return desired, error, error_dot
+
+    def _log_goal_errors(self, error, error_dot):
+        """Each joint outside its goal tolerance, with its errors and bounds (the Jazzy
+        JTC's "State tolerances failed for joint ..." lines)."""
+        bounds = self._tolerances.goal_bounds
+        outside = ~tol.within(error, error_dot if self.config.effort else None, None, bounds)
+        for j in np.flatnonzero(outside):
+            self.get_logger().error(
+                f'State tolerances failed for joint {self.joints[j]}: position error '
+                f'{error[j]:.6g} rad (tolerance {bounds[j, 0]:g}), velocity error '
+                f'{error_dot[j]:.6g} rad/s (tolerance {bounds[j, 1]:g})')
 
     def _hold(self):
         """Hold the measured position (``set_hold_position``); call with _lock held."""
