@@ -12,6 +12,7 @@ from functools import cached_property
 import numpy as np
 import pinocchio as pin
 
+from ..sim import _tangent
 from ..structure.basis import Structure
 from .robot import RobotModel
 
@@ -107,7 +108,9 @@ class InertiaWeight:
     """J_c = 1/2 int sum_i M_ii(q(t)) u_i(t)^2 dt: the 'energy' weights of §4.2.1.
 
     Evaluated by Gauss-Legendre quadrature along the model trajectory; the gradient is
-    analytic, with d M_ii / d q from Pinocchio's RNEA derivatives.
+    analytic, with d M_ii / d q from Pinocchio's RNEA derivatives. The diagonals and their
+    derivatives at the nodes come from ``_tangent.inertia_diagonals`` (C++: pin.crba's
+    diagonal and row i of pin.computeRNEADerivatives at (q, 0, e_i), the same numbers).
     """
 
     problem: PointToPoint
@@ -125,24 +128,21 @@ class InertiaWeight:
     def _gravity_free(self):
         model = self.problem.robot.model.copy()
         model.gravity = pin.Motion.Zero()
-        return model, model.createData()
+        return model
 
     def _diagonals(self, theta, with_derivative):
         p = self.problem
         t, w, _, _ = self._nodes
         q, _, u = p.trajectory(theta, t)
-        diag = np.array([p.robot.inertia_diagonal(qk) for qk in q])
-        if not with_derivative:
-            return w, u, diag, None
-        model, data = self._gravity_free
+        if not np.all(np.isfinite(q)):
+            raise ValueError(f'joint vector must be {p.robot.nq} finite values, got {q!r}')
         n = p.robot.nq
-        zero, units = np.zeros(n), np.eye(n)
-        derivative = np.empty((len(t), n, n))  # d M_ii / d q_j
-        for k, qk in enumerate(q):
-            for i, unit in enumerate(units):
-                pin.computeRNEADerivatives(model, data, qk, zero, unit)
-                derivative[k, i] = data.dtau_dq[i]
-        return w, u, diag, derivative
+        spec = {'nodes': len(t), 'n': n, 'model': p.robot.model,
+                'gravity_free': self._gravity_free, 'q': np.ascontiguousarray(q, dtype=float),
+                'diagonal': np.empty((len(t), n)),  # M_ii
+                'derivative': np.empty((len(t), n, n)) if with_derivative else None}  # d/dq_j
+        _tangent.inertia_diagonals(spec)
+        return w, u, spec['diagonal'], spec['derivative']
 
     def value(self, theta):
         w, u, diag, _ = self._diagonals(theta, False)

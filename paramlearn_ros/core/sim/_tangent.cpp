@@ -19,7 +19,14 @@
 // libpinocchio_default (the code pin.computeRNEADerivatives and pin.computeABADerivatives
 // run), so the derivatives are the bindings' to the bit; the products and the LU solve are
 // Eigen's, equal to numpy's to rounding (test/core/sim/test_tangent.py: 1e-10 relative).
-// The GIL is released during the loop. The module is plain CPython; boost.python's
+//
+// inertia_diagonals(spec) gives InertiaWeight (paramlearn_ros.core.model.problem) diag M(q)
+// at each quadrature node (CRBA's diagonal, as pin.crba) and, if spec["derivative"] is not
+// None, d M_ii / d q_j: row i of d tau / d q of RNEA at (q, 0, e_i) on the gravity-free
+// model (as pin.computeRNEADerivatives), the same library code on the same arguments, so
+// the same numbers to the bit.
+//
+// The GIL is released during the loops. The module is plain CPython; boost.python's
 // converter registry (filled by ``import pinocchio``) gives the pinocchio::Model inside a
 // pinocchio.Model.
 
@@ -28,6 +35,7 @@
 
 #include <pinocchio/multibody.hpp>
 #include <pinocchio/algorithm/aba-derivatives.hpp>
+#include <pinocchio/algorithm/crba.hpp>
 #include <pinocchio/algorithm/rnea-derivatives.hpp>
 
 #include <boost/python/converter/from_python.hpp>
@@ -126,6 +134,10 @@ const pinocchio::Model &model_of(PyObject *spec, const char *key, Py_ssize_t n) 
 void rnea_derivatives(const pinocchio::Model &model, pinocchio::Data &data, const In &q,
                       const In &qd, const In &qdd) {
   pinocchio::computeRNEADerivatives(model, data, q, qd, qdd);
+}
+
+const Matrix &joint_inertia(const pinocchio::Model &model, pinocchio::Data &data, const In &q) {
+  return pinocchio::crba(model, data, q, pinocchio::Convention::LOCAL);
 }
 
 void aba_derivatives(const pinocchio::Model &model, pinocchio::Data &data, const In &q,
@@ -256,9 +268,50 @@ void run(PyObject *spec) {
   }
 }
 
-PyObject *run_pass(PyObject *, PyObject *spec) {
+// The inertia diagonals and their derivatives at the nodes (see the top of the file).
+void diagonals(PyObject *spec) {
+  if (!PyDict_Check(spec)) throw std::invalid_argument("spec must be a dict");
+  const Py_ssize_t nodes = integer(spec, "nodes"), n = integer(spec, "n");
+  if (nodes < 1 || n < 1) throw std::invalid_argument("nodes and n must be >= 1");
+  const pinocchio::Model &model = model_of(spec, "model", n);
+  const pinocchio::Model &gravity_free = model_of(spec, "gravity_free", n);
+  const Array q(spec, "q", {nodes, n}), diagonal(spec, "diagonal", {nodes, n}, true);
+  std::unique_ptr<Array> derivative;
+  if (item(spec, "derivative") != Py_None)
+    derivative.reset(new Array(spec, "derivative", {nodes, n, n}, true));
+  std::string error;
+  Py_BEGIN_ALLOW_THREADS
   try {
-    run(spec);
+    pinocchio::Data data(model), free_data(gravity_free);
+    const Vector zero = Vector::Zero(n);
+    Vector unit = Vector::Zero(n);
+    for (Py_ssize_t k = 0; k < nodes; ++k) {
+      Eigen::Map<Vector>(diagonal.data() + k * n, n) =
+          joint_inertia(model, data, q.row(k)).diagonal();
+      if (!derivative) continue;
+      Eigen::Map<RowMajor> rows(derivative->data() + k * n * n, n, n);
+      for (Eigen::Index i = 0; i < n; ++i) {
+        unit.setZero();
+        unit[i] = 1.0;
+        rnea_derivatives(gravity_free, free_data, q.row(k), zero, unit);
+        rows.row(i) = free_data.dtau_dq.row(i);
+      }
+    }
+  } catch (const std::exception &exception) {
+    error = exception.what();
+  }
+  Py_END_ALLOW_THREADS
+  if (!error.empty()) {
+    PyErr_SetString(PyExc_RuntimeError, error.c_str());
+    throw PythonError();
+  }
+}
+
+// A call of ``body`` with its C++ exceptions as Python ones.
+template <typename Body>
+PyObject *guarded(Body body, PyObject *spec) {
+  try {
+    body(spec);
   } catch (const PythonError &) {
     return nullptr;
   } catch (const std::invalid_argument &exception) {
@@ -271,10 +324,17 @@ PyObject *run_pass(PyObject *, PyObject *spec) {
   Py_RETURN_NONE;
 }
 
+PyObject *run_pass(PyObject *, PyObject *spec) { return guarded(run, spec); }
+
+PyObject *inertia_pass(PyObject *, PyObject *spec) { return guarded(diagonals, spec); }
+
 PyMethodDef methods[] = {
     {"run", run_pass, METH_O,
      "run(spec): the tangent pass along one closed loop; d q_T / d theta into spec['dq'] "
      "(see closed_loop.closed_loop_sensitivity)."},
+    {"inertia_diagonals", inertia_pass, METH_O,
+     "inertia_diagonals(spec): diag M(q) at each node into spec['diagonal'] and, unless "
+     "spec['derivative'] is None, d M_ii / d q_j into it (see problem.InertiaWeight)."},
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef module = {PyModuleDef_HEAD_INIT, "_tangent",

@@ -3,7 +3,9 @@ numpy (below, written from the step map of simulation.simulate: Pinocchio's Pyth
 for the derivatives, numpy for the rest), on planar4 and the Panda: Coulomb friction with a
 lead and the saturated shape, torques held at the effort limit, a lagging actuator, PD
 feedback and a plant integrated by RK4. The derivatives are the bindings' own code; the
-products and the solve are Eigen's against numpy's BLAS and LAPACK: equal to rounding."""
+products and the solve are Eigen's against numpy's BLAS and LAPACK: equal to rounding.
+The inertia diagonals (InertiaWeight's, _tangent.inertia_diagonals) are the bindings' to the
+bit."""
 
 import threading
 
@@ -14,6 +16,7 @@ import pytest
 from core_fixtures import paper_setup, spatial_setup
 from paramlearn_ros.core.config import node_parameters
 from paramlearn_ros.core.learning.cold_start import feedback_theta
+from paramlearn_ros.core.model.problem import InertiaWeight
 from paramlearn_ros.core.sim import _tangent
 from paramlearn_ros.core.sim.closed_loop import (ControllerSettings, _friction_slope,
                                                  _lagged_plant, _reference_samples,
@@ -173,3 +176,40 @@ def test_a_malformed_spec_is_refused():
     spec['controller'] = setup.robot.model
     _tangent.run(spec)  # at rest, a zero tangent stays zero
     assert np.array_equal(spec['dq'], np.zeros((4, 3)))
+
+
+def numpy_diagonals(robot, q_nodes):
+    """diag M and d M_ii / d q_j at each node by Pinocchio's Python bindings: CRBA's diagonal,
+    and row i of the RNEA derivatives at (q, 0, e_i) without gravity."""
+    model = robot.model.copy()
+    model.gravity = pin.Motion.Zero()
+    data, n = model.createData(), robot.nq
+    diagonal = np.array([np.diag(pin.crba(robot.model, robot.data, q)) for q in q_nodes])
+    derivative = np.empty((len(q_nodes), n, n))
+    for k, q in enumerate(q_nodes):
+        for i, unit in enumerate(np.eye(n)):
+            derivative[k, i] = pin.computeRNEADerivatives(model, data, q, np.zeros(n), unit)[0][i]
+    return diagonal, derivative
+
+
+@pytest.mark.parametrize('config', ['planar4.yaml', 'panda.yaml'])
+def test_the_inertia_diagonals_are_the_bindings_to_the_bit(config):
+    setup = paper_setup() if config == 'planar4.yaml' else spatial_setup(config)[0]
+    robot = setup.robot
+    goal = (2.0, 1.5) if config == 'planar4.yaml' else robot.fk(setup.q0) + [0.1, 0.2, -0.1]
+    problem = setup.problem(goal)
+    criterion = InertiaWeight(problem)  # planar4's own criterion is a constant Q
+    theta = np.random.default_rng(2).normal(scale=0.5, size=problem.structure.dim)
+    t, w, accel_map, pos_map = criterion._nodes
+    q, _, u = problem.trajectory(theta, t)
+    diagonal, derivative = numpy_diagonals(robot, q)
+    _, _, diag, slope = criterion._diagonals(theta, True)
+    assert np.array_equal(diag, diagonal) and np.array_equal(slope, derivative)
+    assert np.array_equal(criterion._diagonals(theta, False)[2], diagonal)
+    value, gradient = criterion.value_and_gradient(theta)  # InertiaWeight's sums on them
+    assert value == 0.5 * float(w @ np.sum(diagonal * u ** 2, axis=1))
+    grad_u = np.einsum('k,ki,kid->d', w, diagonal * u, accel_map)
+    dq = np.einsum('k,ki,kij->kj', 0.5 * w, u ** 2, derivative)
+    assert np.array_equal(gradient, grad_u + np.einsum('kj,kjd->d', dq, pos_map))
+    with pytest.raises(ValueError, match='finite'):
+        criterion.value(np.full(problem.structure.dim, np.nan))
