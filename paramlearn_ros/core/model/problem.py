@@ -12,9 +12,16 @@ from functools import cached_property
 import numpy as np
 import pinocchio as pin
 
-from ..sim import _tangent
 from ..structure.basis import Structure
 from .robot import RobotModel
+
+try:
+    from ..sim import _tangent
+except ImportError as error:
+    raise ImportError(
+        f'paramlearn_ros.core.sim._tangent, the compiled tangent pass and inertia diagonals, is '
+        f'missing or does not load ({error}): run `make` in the paramlearn_ros source tree (it '
+        f'builds paramlearn_ros/core/sim/_tangent.so from _tangent.cpp)') from error
 
 
 @dataclass(frozen=True, eq=False)

@@ -7,6 +7,8 @@ products and the solve are Eigen's against numpy's BLAS and LAPACK: equal to rou
 The inertia diagonals (InertiaWeight's, _tangent.inertia_diagonals) are the bindings' to the
 bit."""
 
+import subprocess
+import sys
 import threading
 
 import numpy as np
@@ -213,3 +215,13 @@ def test_the_inertia_diagonals_are_the_bindings_to_the_bit(config):
     assert np.array_equal(gradient, grad_u + np.einsum('kj,kjd->d', dq, pos_map))
     with pytest.raises(ValueError, match='finite'):
         criterion.value(np.full(problem.structure.dim, np.nan))
+
+
+@pytest.mark.parametrize('module', ['paramlearn_ros.core.model.problem',
+                                    'paramlearn_ros.core.sim.closed_loop'])
+def test_without_the_built_extension_the_import_says_to_run_make(module):
+    code = ("import sys; sys.modules['paramlearn_ros.core.sim._tangent'] = None; "
+            f"import {module}")
+    done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode != 0 and 'run `make`' in done.stderr and '_tangent.so' in done.stderr
