@@ -28,6 +28,12 @@ def nearest(store, goal):
     return store.query('planar4', MONOMIAL3, Q0, QD0, goal, weighting='nearest')
 
 
+def answer_ids(store, goal):
+    """The ids of the answer at ``goal`` ([] when the store knows nothing)."""
+    found = nearest(store, goal)
+    return [] if found is None else found.task_ids
+
+
 def requests(store):
     """Connections the store has taken from its pool so far (each round trip takes one)."""
     return store._pool.get_stats().get('requests_num', 0)
@@ -37,7 +43,7 @@ def answered_within(store, task, timeout=VISIBLE_WITHIN_S):
     """Seconds until ``store``'s queries answer ``task`` at its goal (AssertionError after
     ``timeout``)."""
     began = time.monotonic()
-    while nearest(store, task.goal).task_ids != [task.task_id]:
+    while answer_ids(store, task.goal) != [task.task_id]:
         assert time.monotonic() - began < timeout, f'task {task.task_id} not answered'
         time.sleep(0.001)
     return time.monotonic() - began
@@ -74,10 +80,10 @@ def test_queries_make_no_round_trip_and_answer_another_stores_write_once_notifie
             task = make_task([1.5 + 0.1 * k, 0.5], np.full(12, 2.0 + k))
             writer.add(task)
             lags.append(answered_within(reader, task))
-        newer = make_task([1.0, 1.0], np.full(12, 9.0))
+        newer = make_task([1.0, 1.0], np.full(12, 9.0))  # replaces the first, same id
         writer.add(newer)
-        answered_within(reader, newer)
-        np.testing.assert_array_equal(nearest(reader, [1.0, 1.0]).theta, newer.theta)
+        wait_until(lambda: (nearest(reader, [1.0, 1.0]).theta == newer.theta).all(),
+                   VISIBLE_WITHIN_S, 'the newer task of a goal not answered')
         assert reader.count() == 6
         own = make_task([0.5, 1.5], np.full(12, 3.0))  # its own write: in its answers at once
         reader.add(own)
