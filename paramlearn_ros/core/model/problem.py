@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-import pinocchio as pin
+import pinocchio  # noqa: F401  (registers pinocchio.Model for _tangent)
 
 from ..structure.basis import Structure
 from .robot import RobotModel
@@ -115,9 +115,10 @@ class InertiaWeight:
     """J_c = 1/2 int sum_i M_ii(q(t)) u_i(t)^2 dt: the 'energy' weights of §4.2.1.
 
     Evaluated by Gauss-Legendre quadrature along the model trajectory; the gradient is
-    analytic, with d M_ii / d q from Pinocchio's RNEA derivatives. The diagonals and their
-    derivatives at the nodes come from ``_tangent.inertia_diagonals`` (C++: pin.crba's
-    diagonal and row i of pin.computeRNEADerivatives at (q, 0, e_i), the same numbers).
+    analytic. The diagonals and their derivatives at the nodes come from
+    ``_tangent.inertia_diagonals`` (C++: pin.crba's diagonal, the same numbers, and
+    d M_ii / d q_j = -2 (S_j x S_i) . (Ic_j S_i) from CRBA's world-frame joint axes S and
+    subtree inertias Ic, for j carried by joint i).
     """
 
     problem: PointToPoint
@@ -131,12 +132,6 @@ class InertiaWeight:
         _, pos_map = s.state_map(t)
         return t, w, accel_map, pos_map.reshape(len(t), s.n_joints, s.dim)
 
-    @cached_property
-    def _gravity_free(self):
-        model = self.problem.robot.model.copy()
-        model.gravity = pin.Motion.Zero()
-        return model
-
     def _diagonals(self, theta, with_derivative):
         p = self.problem
         t, w, _, _ = self._nodes
@@ -145,7 +140,7 @@ class InertiaWeight:
             raise ValueError(f'joint vector must be {p.robot.nq} finite values, got {q!r}')
         n = p.robot.nq
         spec = {'nodes': len(t), 'n': n, 'model': p.robot.model,
-                'gravity_free': self._gravity_free, 'q': np.ascontiguousarray(q, dtype=float),
+                'q': np.ascontiguousarray(q, dtype=float),
                 'diagonal': np.empty((len(t), n)),  # M_ii
                 'derivative': np.empty((len(t), n, n)) if with_derivative else None}  # d/dq_j
         _tangent.inertia_diagonals(spec)

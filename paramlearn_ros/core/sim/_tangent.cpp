@@ -21,10 +21,15 @@
 // Eigen's, equal to numpy's to rounding (test/core/sim/test_tangent.py: 1e-10 relative).
 //
 // inertia_diagonals(spec) gives InertiaWeight (paramlearn_ros.core.model.problem) diag M(q)
-// at each quadrature node (CRBA's diagonal, as pin.crba) and, if spec["derivative"] is not
-// None, d M_ii / d q_j: row i of d tau / d q of RNEA at (q, 0, e_i) on the gravity-free
-// model (as pin.computeRNEADerivatives), the same library code on the same arguments, so
-// the same numbers to the bit.
+// at each quadrature node (CRBA's diagonal, as pin.crba: the same library code on the same
+// arguments, the same numbers to the bit) and, if spec["derivative"] is not None,
+// d M_ii / d q_j. M_ii = S_i . (Ic_i S_i), S_i joint i's motion axis and Ic_i the inertia of
+// the bodies it carries (its subtree), both in the world frame (CRBA's world convention:
+// data.J, data.oYcrb). A joint j outside the subtree of i does not move S_i relative to Ic_i
+// (j = i turns Ic_i about S_i); one inside it moves its own subtree at the spatial velocity
+// S_j, d Ic_j / dq_j = S_j x* Ic_j - Ic_j S_j x, so that
+//   d M_ii / d q_j = -2 (S_j x S_i) . (Ic_j S_i)   (j in the subtree of i, j != i), else 0.
+// Every joint has one degree of freedom (revolute or prismatic).
 //
 // The GIL is released during the loops. The module is plain CPython; boost.python's
 // converter registry (filled by ``import pinocchio``) gives the pinocchio::Model inside a
@@ -136,8 +141,9 @@ void rnea_derivatives(const pinocchio::Model &model, pinocchio::Data &data, cons
   pinocchio::computeRNEADerivatives(model, data, q, qd, qdd);
 }
 
-const Matrix &joint_inertia(const pinocchio::Model &model, pinocchio::Data &data, const In &q) {
-  return pinocchio::crba(model, data, q, pinocchio::Convention::LOCAL);
+const Matrix &joint_inertia(const pinocchio::Model &model, pinocchio::Data &data, const In &q,
+                            pinocchio::Convention convention) {
+  return pinocchio::crba(model, data, q, convention);
 }
 
 void aba_derivatives(const pinocchio::Model &model, pinocchio::Data &data, const In &q,
@@ -274,7 +280,9 @@ void diagonals(PyObject *spec) {
   const Py_ssize_t nodes = integer(spec, "nodes"), n = integer(spec, "n");
   if (nodes < 1 || n < 1) throw std::invalid_argument("nodes and n must be >= 1");
   const pinocchio::Model &model = model_of(spec, "model", n);
-  const pinocchio::Model &gravity_free = model_of(spec, "gravity_free", n);
+  for (pinocchio::JointIndex i = 1; i < static_cast<pinocchio::JointIndex>(model.njoints); ++i)
+    if (model.nvs[i] != 1 || model.nqs[i] != 1)
+      throw std::invalid_argument("model: expected joints of one degree of freedom");
   const Array q(spec, "q", {nodes, n}), diagonal(spec, "diagonal", {nodes, n}, true);
   std::unique_ptr<Array> derivative;
   if (item(spec, "derivative") != Py_None)
@@ -282,19 +290,24 @@ void diagonals(PyObject *spec) {
   std::string error;
   Py_BEGIN_ALLOW_THREADS
   try {
-    pinocchio::Data data(model), free_data(gravity_free);
-    const Vector zero = Vector::Zero(n);
-    Vector unit = Vector::Zero(n);
+    pinocchio::Data data(model), world(model);
     for (Py_ssize_t k = 0; k < nodes; ++k) {
       Eigen::Map<Vector>(diagonal.data() + k * n, n) =
-          joint_inertia(model, data, q.row(k)).diagonal();
+          joint_inertia(model, data, q.row(k), pinocchio::Convention::LOCAL).diagonal();
       if (!derivative) continue;
       Eigen::Map<RowMajor> rows(derivative->data() + k * n * n, n, n);
-      for (Eigen::Index i = 0; i < n; ++i) {
-        unit.setZero();
-        unit[i] = 1.0;
-        rnea_derivatives(gravity_free, free_data, q.row(k), zero, unit);
-        rows.row(i) = free_data.dtau_dq.row(i);
+      rows.setZero();
+      joint_inertia(model, world, q.row(k), pinocchio::Convention::WORLD);
+      for (pinocchio::JointIndex i = 1; i < static_cast<pinocchio::JointIndex>(model.njoints);
+           ++i) {
+        const int vi = model.idx_vs[i];
+        const pinocchio::Motion axis(world.J.col(vi));
+        for (const pinocchio::JointIndex j : model.subtrees[i]) {
+          if (j == i) continue;
+          const int vj = model.idx_vs[j];
+          const pinocchio::Motion other(world.J.col(vj));
+          rows(vi, vj) = -2.0 * other.cross(axis).dot(world.oYcrb[j] * axis);
+        }
       }
     }
   } catch (const std::exception &exception) {

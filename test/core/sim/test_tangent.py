@@ -4,8 +4,8 @@ for the derivatives, numpy for the rest), on planar4 and the Panda: Coulomb fric
 lead and the saturated shape, torques held at the effort limit, a lagging actuator, PD
 feedback and a plant integrated by RK4. The derivatives are the bindings' own code; the
 products and the solve are Eigen's against numpy's BLAS and LAPACK: equal to rounding.
-The inertia diagonals (InertiaWeight's, _tangent.inertia_diagonals) are the bindings' to the
-bit."""
+The inertia diagonals (InertiaWeight's, _tangent.inertia_diagonals) are pin.crba's to the bit,
+their derivatives the RNEA derivatives' (below) to rounding."""
 
 import subprocess
 import sys
@@ -195,7 +195,9 @@ def numpy_diagonals(robot, q_nodes):
 
 
 @pytest.mark.parametrize('config', ['planar4.yaml', 'panda.yaml'])
-def test_the_inertia_diagonals_are_the_bindings_to_the_bit(config):
+def test_the_inertia_diagonals_are_the_bindings(config):
+    """The diagonals are CRBA's to the bit (the criterion's value too); their derivatives,
+    from the world-frame composite inertias, the RNEA derivatives' to rounding."""
     setup = paper_setup() if config == 'planar4.yaml' else spatial_setup(config)[0]
     robot = setup.robot
     goal = (2.0, 1.5) if config == 'planar4.yaml' else robot.fk(setup.q0) + [0.1, 0.2, -0.1]
@@ -206,13 +208,15 @@ def test_the_inertia_diagonals_are_the_bindings_to_the_bit(config):
     q, _, u = problem.trajectory(theta, t)
     diagonal, derivative = numpy_diagonals(robot, q)
     _, _, diag, slope = criterion._diagonals(theta, True)
-    assert np.array_equal(diag, diagonal) and np.array_equal(slope, derivative)
+    assert np.array_equal(diag, diagonal)
+    assert np.max(np.abs(slope - derivative)) <= AGREEMENT * np.max(np.abs(derivative))
     assert np.array_equal(criterion._diagonals(theta, False)[2], diagonal)
     value, gradient = criterion.value_and_gradient(theta)  # InertiaWeight's sums on them
-    assert value == 0.5 * float(w @ np.sum(diagonal * u ** 2, axis=1))
+    assert value == criterion.value(theta) == 0.5 * float(w @ np.sum(diagonal * u ** 2, axis=1))
     grad_u = np.einsum('k,ki,kid->d', w, diagonal * u, accel_map)
     dq = np.einsum('k,ki,kij->kj', 0.5 * w, u ** 2, derivative)
-    assert np.array_equal(gradient, grad_u + np.einsum('kj,kjd->d', dq, pos_map))
+    reference = grad_u + np.einsum('kj,kjd->d', dq, pos_map)
+    assert np.max(np.abs(gradient - reference)) <= AGREEMENT * np.max(np.abs(reference))
     with pytest.raises(ValueError, match='finite'):
         criterion.value(np.full(problem.structure.dim, np.nan))
 
