@@ -248,6 +248,23 @@ void propagate(const Pass &pass, const pinocchio::Model &controller,
   Eigen::Map<RowMajor>(pass.dq.data(), n, d) = dq;
 }
 
+// ``body()`` with the GIL released; its C++ exception becomes a RuntimeError.
+template <typename Body>
+void without_gil(Body body) {
+  std::string error;
+  Py_BEGIN_ALLOW_THREADS
+  try {
+    body();
+  } catch (const std::exception &exception) {
+    error = exception.what();
+  }
+  Py_END_ALLOW_THREADS
+  if (!error.empty()) {
+    PyErr_SetString(PyExc_RuntimeError, error.c_str());
+    throw PythonError();
+  }
+}
+
 // One tangent pass (see the top of the file); spec["dq"] is filled in.
 void run(PyObject *spec) {
   if (!PyDict_Check(spec)) throw std::invalid_argument("spec must be a dict");
@@ -260,18 +277,7 @@ void run(PyObject *spec) {
   const double kp = number(spec, "kp"), kd = number(spec, "kd");
   std::unique_ptr<Array> decay;
   if (item(spec, "decay") != Py_None) decay.reset(new Array(spec, "decay", {steps}));
-  std::string error;
-  Py_BEGIN_ALLOW_THREADS
-  try {
-    propagate(pass, controller, plant, decay.get(), kp, kd, steps, n, d);
-  } catch (const std::exception &exception) {
-    error = exception.what();
-  }
-  Py_END_ALLOW_THREADS
-  if (!error.empty()) {
-    PyErr_SetString(PyExc_RuntimeError, error.c_str());
-    throw PythonError();
-  }
+  without_gil([&] { propagate(pass, controller, plant, decay.get(), kp, kd, steps, n, d); });
 }
 
 // The inertia diagonals and their derivatives at the nodes (see the top of the file).
@@ -287,9 +293,7 @@ void diagonals(PyObject *spec) {
   std::unique_ptr<Array> derivative;
   if (item(spec, "derivative") != Py_None)
     derivative.reset(new Array(spec, "derivative", {nodes, n, n}, true));
-  std::string error;
-  Py_BEGIN_ALLOW_THREADS
-  try {
+  without_gil([&] {
     pinocchio::Data data(model), world(model);
     for (Py_ssize_t k = 0; k < nodes; ++k) {
       Eigen::Map<Vector>(diagonal.data() + k * n, n) =
@@ -310,14 +314,7 @@ void diagonals(PyObject *spec) {
         }
       }
     }
-  } catch (const std::exception &exception) {
-    error = exception.what();
-  }
-  Py_END_ALLOW_THREADS
-  if (!error.empty()) {
-    PyErr_SetString(PyExc_RuntimeError, error.c_str());
-    throw PythonError();
-  }
+  });
 }
 
 // A call of ``body`` with its C++ exceptions as Python ones.
