@@ -91,10 +91,10 @@ else
 	cmake --install build/$(CONTROL_MSGS) >> build/$(CONTROL_MSGS).log
 endif
 
-$(ROLLOUT): paramlearn_ros/core/sim/_rollout.cpp $(VENV)/.installed
+$(ROLLOUT): paramlearn_ros/core/sim/_rollout.cpp paramlearn_ros/core/sim/_spec.hpp $(VENV)/.installed
 	$(CXX) $(ROLLOUT_FLAGS) $< -o $@.tmp $(ROLLOUT_LIBS) && mv $@.tmp $@
 
-$(TANGENT): paramlearn_ros/core/sim/_tangent.cpp $(VENV)/.installed
+$(TANGENT): paramlearn_ros/core/sim/_tangent.cpp paramlearn_ros/core/sim/_spec.hpp $(VENV)/.installed
 	$(CXX) $(ROLLOUT_FLAGS) $< -o $@.tmp $(TANGENT_LIBS) && mv $@.tmp $@
 
 rollout: $(ROLLOUT) $(TANGENT)

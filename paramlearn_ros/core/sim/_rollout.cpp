@@ -15,6 +15,8 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include "_spec.hpp"
+
 #include <pinocchio/multibody.hpp>
 #include <pinocchio/algorithm/aba.hpp>
 #include <pinocchio/algorithm/rnea.hpp>
@@ -42,9 +44,6 @@ namespace {
 
 constexpr int MAX_NEWTON = 50;  // of the Coulomb step, then a FloatingPointError
 
-// A Python error is set: return NULL to the interpreter.
-struct PythonError {};
-
 // A new reference, released at the end of the scope.
 class Owned {
  public:
@@ -59,22 +58,6 @@ class Owned {
  private:
   PyObject *object_;
 };
-
-// The item ``key`` of the dict ``spec`` (borrowed); KeyError if it is missing.
-PyObject *item(PyObject *spec, const char *key) {
-  PyObject *value = PyDict_GetItemString(spec, key);
-  if (!value) {
-    PyErr_Format(PyExc_KeyError, "spec lacks %s", key);
-    throw PythonError();
-  }
-  return value;
-}
-
-double number(PyObject *spec, const char *key) {
-  const double value = PyFloat_AsDouble(item(spec, key));
-  if (value == -1.0 && PyErr_Occurred()) throw PythonError();
-  return value;
-}
 
 long integer(PyObject *value) {
   const long result = PyLong_AsLong(value);

@@ -38,6 +38,8 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include "_spec.hpp"
+
 #include <pinocchio/multibody.hpp>
 #include <pinocchio/algorithm/aba-derivatives.hpp>
 #include <pinocchio/algorithm/crba.hpp>
@@ -61,25 +63,6 @@ using SliceMap = Eigen::Map<const RowMajor>;
 using In = Eigen::Ref<const Vector>;
 
 namespace {
-
-// A Python error is set: return NULL to the interpreter.
-struct PythonError {};
-
-// The item ``key`` of the dict ``spec`` (borrowed); KeyError if it is missing.
-PyObject *item(PyObject *spec, const char *key) {
-  PyObject *value = PyDict_GetItemString(spec, key);
-  if (!value) {
-    PyErr_Format(PyExc_KeyError, "spec lacks %s", key);
-    throw PythonError();
-  }
-  return value;
-}
-
-double number(PyObject *spec, const char *key) {
-  const double value = PyFloat_AsDouble(item(spec, key));
-  if (value == -1.0 && PyErr_Occurred()) throw PythonError();
-  return value;
-}
 
 long integer(PyObject *spec, const char *key) {
   const long result = PyLong_AsLong(item(spec, key));
