@@ -66,6 +66,19 @@ def curve_scales(values):
             'y': {'range': (low - pad, high + pad)}}
 
 
+def _curve(gui, series, label, axis_label, line):
+    """A chart of one value per trial: points of CURVE_COLORS[series] joined by ``line``."""
+    colour = CURVE_COLORS[series]
+    return gui.add_uplot(
+        data=(np.zeros(0), np.zeros(0)),
+        series=({'label': 'trial'},
+                {'label': label, 'stroke': line, 'width': 1,
+                 'points': {'show': True, 'size': POINT_SIZE, 'fill': colour,
+                            'stroke': colour}}),
+        scales=curve_scales([]), axes=(TRIAL_AXIS, {'label': axis_label}),
+        legend={'show': False}, cursor={'show': False}, aspect=CURVE_ASPECT)
+
+
 def rgb(name, blend=0.0):
     """0..255 RGB of a markers colour, blended ``blend`` towards white."""
     r, g, b, _ = COLORS[name]
@@ -252,25 +265,9 @@ class ViewScene:
         self.cancel_button.on_click(lambda _: self._on_cancel and self._on_cancel())
         self.pick_button.on_click(lambda _: self._pick())
         with gui.add_folder('Learning curve'):
-            self.error_curve = gui.add_uplot(
-                data=(np.zeros(0), np.zeros(0)),
-                series=({'label': 'trial'},
-                        {'label': 'log10 endpoint error [m]',
-                         'stroke': 'rgba(220, 40, 40, 0.35)', 'width': 1,
-                         'points': {'show': True, 'size': POINT_SIZE,
-                                    'fill': CURVE_COLORS['error'],
-                                    'stroke': CURVE_COLORS['error']}}),
-                scales=curve_scales([]), axes=(TRIAL_AXIS, {'label': 'log10 err [m]'}),
-                legend={'show': False}, cursor={'show': False}, aspect=CURVE_ASPECT)
-            self.cost_curve = gui.add_uplot(
-                data=(np.zeros(0), np.zeros(0)),
-                series=({'label': 'trial'},
-                        {'label': 'J_c', 'stroke': 'rgba(40, 90, 220, 0.35)', 'width': 1,
-                         'points': {'show': True, 'size': POINT_SIZE,
-                                    'fill': CURVE_COLORS['cost'],
-                                    'stroke': CURVE_COLORS['cost']}}),
-                scales=curve_scales([]), axes=(TRIAL_AXIS, {'label': 'J_c'}),
-                legend={'show': False}, cursor={'show': False}, aspect=CURVE_ASPECT)
+            self.error_curve = _curve(gui, 'error', 'log10 endpoint error [m]',
+                                      'log10 err [m]', 'rgba(220, 40, 40, 0.35)')
+            self.cost_curve = _curve(gui, 'cost', 'J_c', 'J_c', 'rgba(40, 90, 220, 0.35)')
             self.per_goal = gui.add_uplot(
                 data=(np.zeros(0), np.zeros(0)),
                 series=({'label': 'goal'},
