@@ -631,20 +631,7 @@ void run(PyObject *spec) {
   }
 }
 
-PyObject *run_trial(PyObject *, PyObject *spec) {
-  try {
-    run(spec);
-  } catch (const PythonError &) {
-    return nullptr;
-  } catch (const std::invalid_argument &exception) {
-    PyErr_SetString(PyExc_ValueError, exception.what());
-    return nullptr;
-  } catch (const std::exception &exception) {
-    PyErr_SetString(PyExc_RuntimeError, exception.what());
-    return nullptr;
-  }
-  Py_RETURN_NONE;
-}
+PyObject *run_trial(PyObject *, PyObject *spec) { return guarded(run, spec); }
 
 PyMethodDef methods[] = {
     {"run", run_trial, METH_O,

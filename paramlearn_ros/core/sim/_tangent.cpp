@@ -300,23 +300,6 @@ void diagonals(PyObject *spec) {
   });
 }
 
-// A call of ``body`` with its C++ exceptions as Python ones.
-template <typename Body>
-PyObject *guarded(Body body, PyObject *spec) {
-  try {
-    body(spec);
-  } catch (const PythonError &) {
-    return nullptr;
-  } catch (const std::invalid_argument &exception) {
-    PyErr_SetString(PyExc_ValueError, exception.what());
-    return nullptr;
-  } catch (const std::exception &exception) {
-    PyErr_SetString(PyExc_RuntimeError, exception.what());
-    return nullptr;
-  }
-  Py_RETURN_NONE;
-}
-
 PyObject *run_pass(PyObject *, PyObject *spec) { return guarded(run, spec); }
 
 PyObject *inertia_pass(PyObject *, PyObject *spec) { return guarded(diagonals, spec); }
