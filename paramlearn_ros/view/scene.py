@@ -49,21 +49,10 @@ AMBIENT_INTENSITY = 1.0  # the ambient light in place of the environment map's: 
 # sides away from the default lights stay their colour, not dark
 CURVE_ASPECT = 2.2  # width / height of the error and the J_c chart: both fit the panel of a
 # 800 px high page. Each has a chart of its own: on one chart with two auto-scaled axes,
-# points of equal rank on both coincide and one hides the other
+# points of equal rank on both coincide and one hides the other. Their scales are uPlot's
+# own, set once (with the scales replaced at each trial, one fresh-clone run of three showed
+# the whole panel empty, a failed render; the cause was not found)
 TRIAL_AXIS = {'label': 'trial', 'incrs': (1, 2, 5, 10, 20, 50, 100, 200, 500)}  # whole trials
-CURVE_PAD = 0.15  # the charts' value ranges reach this fraction of the data's span (or of
-# 1 when all values are equal) beyond it: no point is cut by a chart's edge
-
-
-def curve_scales(values):
-    """A chart's scales for ``values`` (one per trial): trials 1 .. n half a trial inside the
-    chart's left and right edges, the values' range padded by CURVE_PAD."""
-    values = np.asarray(values, float)
-    finite = values[np.isfinite(values)]
-    low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
-    pad = CURVE_PAD * ((high - low) or 1.0)
-    return {'x': {'time': False, 'range': (0.5, max(values.size, 1) + 0.5)},
-            'y': {'range': (low - pad, high + pad)}}
 
 
 def _curve(gui, series, label, axis_label, line):
@@ -75,7 +64,7 @@ def _curve(gui, series, label, axis_label, line):
                 {'label': label, 'stroke': line, 'width': 1,
                  'points': {'show': True, 'size': POINT_SIZE, 'fill': colour,
                             'stroke': colour}}),
-        scales=curve_scales([]), axes=(TRIAL_AXIS, {'label': axis_label}),
+        scales={'x': {'time': False}}, axes=(TRIAL_AXIS, {'label': axis_label}),
         legend={'show': False}, cursor={'show': False}, aspect=CURVE_ASPECT)
 
 
@@ -458,9 +447,8 @@ class ViewScene:
         numbers = np.arange(1, len(self.trials) + 1, dtype=float)
         errors = np.log10([max(t['error'], ERROR_FLOOR) for t in self.trials])
         costs = np.array([t['cost'] for t in self.trials])
-        for curve, values in ((self.error_curve, errors), (self.cost_curve, costs)):
-            curve.scales = curve_scales(values)
-            curve.data = (numbers, values)
+        self.error_curve.data = (numbers, errors)
+        self.cost_curve.data = (numbers, costs)
 
     def finish_goal(self, goal, state, trials, cost):
         """A goal's final state: trials per goal, and a converged goal among the learned."""
