@@ -49,10 +49,10 @@ AMBIENT_INTENSITY = 1.0  # the ambient light in place of the environment map's: 
 # sides away from the default lights stay their colour, not dark
 CURVE_ASPECT = 2.2  # width / height of the error and the J_c chart: both fit the panel of a
 # 800 px high page. Each has a chart of its own: on one chart with two auto-scaled axes,
-# points of equal rank on both coincide and one hides the other. Their scales are uPlot's
-# own, set once (with the scales replaced at each trial, one fresh-clone run of three showed
-# the whole panel empty, a failed render; the cause was not found)
-TRIAL_AXIS = {'label': 'trial', 'incrs': (1, 2, 5, 10, 20, 50, 100, 200, 500)}  # whole trials
+# points of equal rank on both coincide and one hides the other. Options as the
+# trials-per-goal chart's (uPlot's own scales, ticks and legend): with the scales replaced
+# at each trial, whole-trial ticks and no legend, two fresh-clone runs of four showed the
+# page's panel empty (a failed render; the cause was not found)
 
 
 def _curve(gui, series, label, axis_label, line):
@@ -64,8 +64,8 @@ def _curve(gui, series, label, axis_label, line):
                 {'label': label, 'stroke': line, 'width': 1,
                  'points': {'show': True, 'size': POINT_SIZE, 'fill': colour,
                             'stroke': colour}}),
-        scales={'x': {'time': False}}, axes=(TRIAL_AXIS, {'label': axis_label}),
-        legend={'show': False}, cursor={'show': False}, aspect=CURVE_ASPECT)
+        scales={'x': {'time': False}}, axes=({'label': 'trial'}, {'label': axis_label}),
+        cursor={'show': False}, aspect=CURVE_ASPECT)
 
 
 def rgb(name, blend=0.0):
