@@ -74,6 +74,8 @@ def engine_ratio(params, scenario_name=SCENARIO, trials=TRIALS, seed=0):
     learner = node_parameters(params, 'learner')
     theta0 = np.asarray(learner.get('initial_theta', np.zeros(setup.structure.dim)), float)
     rng = np.random.default_rng(seed)
+    model = engine.model
+    qpos = [model.jnt_qposadr[model.joint(name).id] for name in engine.joint_names]
     ours, theirs, deviation = [], [], 0.0
     for index in range(WARM_UP + trials):
         theta = theta0 + THETA_SPREAD * rng.standard_normal(theta0.shape)
@@ -97,10 +99,8 @@ def engine_ratio(params, scenario_name=SCENARIO, trials=TRIALS, seed=0):
             continue
         ours.append(ours_s)
         theirs.append(theirs_s)
-        qpos = states[0, -1, 1:1 + engine.model.nq]  # FULLPHYSICS: time, qpos, qvel, ...
-        deviation = max(deviation, float(np.max(np.abs(
-            qpos[[engine.model.jnt_qposadr[engine.model.joint(name).id]
-                  for name in engine.joint_names]] - result.true_q_final))))
+        final = states[0, -1, 1:1 + model.nq]  # FULLPHYSICS: time, qpos, qvel, ...
+        deviation = max(deviation, float(np.max(np.abs(final[qpos] - result.true_q_final))))
     ours_ms, theirs_ms = 1e3 * float(np.median(ours)), 1e3 * float(np.median(theirs))
     return {'robot': setup.robot.name, 'scenario': scenario_name, 'trials': trials,
             'steps': steps, 'step_s': settings.dt,

@@ -722,7 +722,7 @@ class JtcArmNode(Node):
         """Each joint outside its goal tolerance, with its errors and bounds (the Jazzy
         JTC's "State tolerances failed for joint ..." lines)."""
         bounds = self._tolerances.goal_bounds
-        outside = ~tol.within(error, error_dot if self.config.effort else None, None, bounds)
+        outside = ~tol.within(error, error_dot, None, bounds)  # as update_outcome
         for j in np.flatnonzero(outside):
             self.get_logger().error(
                 f'State tolerances failed for joint {self.joints[j]}: position error '

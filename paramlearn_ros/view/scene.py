@@ -49,15 +49,15 @@ AMBIENT_INTENSITY = 1.0  # the ambient light in place of the environment map's: 
 # sides away from the default lights stay their colour, not dark
 CURVE_ASPECT = 2.2  # width / height of the error and the J_c chart: both fit the panel of a
 # 800 px high page. Each has a chart of its own: on one chart with two auto-scaled axes,
-# points of equal rank on both coincide and one hides the other. Options as the
-# trials-per-goal chart's (uPlot's own scales, ticks and legend): with the scales replaced
-# at each trial, whole-trial ticks and no legend, two fresh-clone runs of four showed the
-# page's panel empty (a failed render; the cause was not found)
+# points of equal rank on both coincide and one hides the other
+LINE_ALPHA = 0.35  # the opacity of the line joining a chart's points (the points opaque)
 
 
-def _curve(gui, series, label, axis_label, line):
-    """A chart of one value per trial: points of CURVE_COLORS[series] joined by ``line``."""
+def _curve(gui, series, label, axis_label):
+    """A chart of one value per trial: points of CURVE_COLORS[series], joined by a line of
+    that colour at LINE_ALPHA."""
     colour = CURVE_COLORS[series]
+    line = f'rgba({colour[colour.index("(") + 1:-1]}, {LINE_ALPHA})'
     return gui.add_uplot(
         data=(np.zeros(0), np.zeros(0)),
         series=({'label': 'trial'},
@@ -255,8 +255,8 @@ class ViewScene:
         self.pick_button.on_click(lambda _: self._pick())
         with gui.add_folder('Learning curve'):
             self.error_curve = _curve(gui, 'error', 'log10 endpoint error [m]',
-                                      'log10 err [m]', 'rgba(220, 40, 40, 0.35)')
-            self.cost_curve = _curve(gui, 'cost', 'J_c', 'J_c', 'rgba(40, 90, 220, 0.35)')
+                                      'log10 err [m]')
+            self.cost_curve = _curve(gui, 'cost', 'J_c', 'J_c')
             self.per_goal = gui.add_uplot(
                 data=(np.zeros(0), np.zeros(0)),
                 series=({'label': 'goal'},
