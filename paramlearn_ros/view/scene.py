@@ -8,7 +8,8 @@ messages to numpy and calls :class:`ViewScene`, which draws
   animated with each trial's joint motion and replayable;
 - the goal, the tolerance sphere, each trial's planned and measured tip path and endpoint
   (colours of :data:`paramlearn_ros.nodes.markers.COLORS`);
-- the learning curve of the current goal (log10 of the endpoint error and J_c per trial),
+- the learning curve of the current goal (log10 of the endpoint error, and J_c, per trial,
+  on two charts),
   the trials per goal since the view started, and the learned goals coloured by cost;
 - a panel: status text, the goal's coordinates, Learn and Cancel, pick a goal by a click.
 """
@@ -46,6 +47,25 @@ ERROR_FLOOR = 1e-12  # [m] errors are drawn on log10 at least this (a zero error
 POINT_SIZE = 9.0  # [px] a learning-curve point: points ~15 px apart stay apart at 20 trials
 AMBIENT_INTENSITY = 1.0  # the ambient light in place of the environment map's: the links'
 # sides away from the default lights stay their colour, not dark
+CURVE_ASPECT = 2.2  # width / height of the error and the J_c chart: both fit the panel of a
+# 800 px high page. Each has a chart of its own: on one chart with two auto-scaled axes,
+# points of equal rank on both coincide and one hides the other
+LINE_ALPHA = 0.35  # the opacity of the line joining a chart's points (the points opaque)
+
+
+def _curve(gui, series, label, axis_label):
+    """A chart of one value per trial: points of CURVE_COLORS[series], joined by a line of
+    that colour at LINE_ALPHA."""
+    colour = CURVE_COLORS[series]
+    line = f'rgba({colour[colour.index("(") + 1:-1]}, {LINE_ALPHA})'
+    return gui.add_uplot(
+        data=(np.zeros(0), np.zeros(0)),
+        series=({'label': 'trial'},
+                {'label': label, 'stroke': line, 'width': 1,
+                 'points': {'show': True, 'size': POINT_SIZE, 'fill': colour,
+                            'stroke': colour}}),
+        scales={'x': {'time': False}}, axes=({'label': 'trial'}, {'label': axis_label}),
+        cursor={'show': False}, aspect=CURVE_ASPECT)
 
 
 def rgb(name, blend=0.0):
@@ -234,24 +254,9 @@ class ViewScene:
         self.cancel_button.on_click(lambda _: self._on_cancel and self._on_cancel())
         self.pick_button.on_click(lambda _: self._pick())
         with gui.add_folder('Learning curve'):
-            self.curve = gui.add_uplot(
-                data=(np.zeros(0), np.zeros(0), np.zeros(0)),
-                series=({'label': 'trial'},
-                        {'label': 'log10 endpoint error [m]', 'scale': 'error',
-                         'stroke': 'rgba(220, 40, 40, 0.35)', 'width': 1,
-                         'points': {'show': True, 'size': POINT_SIZE,
-                                    'fill': CURVE_COLORS['error'],
-                                    'stroke': CURVE_COLORS['error']}},
-                        {'label': 'J_c', 'scale': 'cost',
-                         'stroke': 'rgba(40, 90, 220, 0.35)', 'width': 1,
-                         'points': {'show': True, 'size': POINT_SIZE,
-                                    'fill': CURVE_COLORS['cost'],
-                                    'stroke': CURVE_COLORS['cost']}}),
-                scales={'x': {'time': False}, 'error': {'auto': True},
-                        'cost': {'auto': True}},
-                axes=({'label': 'trial'}, {'scale': 'error', 'label': 'log10 error [m]'},
-                      {'scale': 'cost', 'side': 1, 'label': 'J_c', 'grid': {'show': False}}),
-                cursor={'show': False}, aspect=1.5)
+            self.error_curve = _curve(gui, 'error', 'log10 endpoint error [m]',
+                                      'log10 err [m]')
+            self.cost_curve = _curve(gui, 'cost', 'J_c', 'J_c')
             self.per_goal = gui.add_uplot(
                 data=(np.zeros(0), np.zeros(0)),
                 series=({'label': 'goal'},
@@ -442,7 +447,8 @@ class ViewScene:
         numbers = np.arange(1, len(self.trials) + 1, dtype=float)
         errors = np.log10([max(t['error'], ERROR_FLOOR) for t in self.trials])
         costs = np.array([t['cost'] for t in self.trials])
-        self.curve.data = (numbers, errors, costs)
+        self.error_curve.data = (numbers, errors)
+        self.cost_curve.data = (numbers, costs)
 
     def finish_goal(self, goal, state, trials, cost):
         """A goal's final state: trials per goal, and a converged goal among the learned."""

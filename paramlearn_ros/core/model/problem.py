@@ -10,10 +10,18 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-import pinocchio as pin
+import pinocchio  # noqa: F401  (registers pinocchio.Model for _tangent)
 
 from ..structure.basis import Structure
 from .robot import RobotModel
+
+try:
+    from ..sim import _tangent
+except ImportError as error:
+    raise ImportError(
+        f'paramlearn_ros.core.sim._tangent, the compiled tangent pass and inertia diagonals, is '
+        f'missing or does not load ({error}): run `make` in the paramlearn_ros source tree (it '
+        f'builds paramlearn_ros/core/sim/_tangent.so from _tangent.cpp)') from error
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,7 +115,10 @@ class InertiaWeight:
     """J_c = 1/2 int sum_i M_ii(q(t)) u_i(t)^2 dt: the 'energy' weights of §4.2.1.
 
     Evaluated by Gauss-Legendre quadrature along the model trajectory; the gradient is
-    analytic, with d M_ii / d q from Pinocchio's RNEA derivatives.
+    analytic. The diagonals and their derivatives at the nodes come from
+    ``_tangent.inertia_diagonals`` (C++: pin.crba's diagonal, the same numbers, and
+    d M_ii / d q_j = -2 (S_j x S_i) . (Ic_j S_i) from CRBA's world-frame joint axes S and
+    subtree inertias Ic, for j carried by joint i).
     """
 
     problem: PointToPoint
@@ -121,28 +132,19 @@ class InertiaWeight:
         _, pos_map = s.state_map(t)
         return t, w, accel_map, pos_map.reshape(len(t), s.n_joints, s.dim)
 
-    @cached_property
-    def _gravity_free(self):
-        model = self.problem.robot.model.copy()
-        model.gravity = pin.Motion.Zero()
-        return model, model.createData()
-
     def _diagonals(self, theta, with_derivative):
         p = self.problem
         t, w, _, _ = self._nodes
         q, _, u = p.trajectory(theta, t)
-        diag = np.array([p.robot.inertia_diagonal(qk) for qk in q])
-        if not with_derivative:
-            return w, u, diag, None
-        model, data = self._gravity_free
+        if not np.all(np.isfinite(q)):
+            raise ValueError(f'joint vector must be {p.robot.nq} finite values, got {q!r}')
         n = p.robot.nq
-        zero, units = np.zeros(n), np.eye(n)
-        derivative = np.empty((len(t), n, n))  # d M_ii / d q_j
-        for k, qk in enumerate(q):
-            for i, unit in enumerate(units):
-                pin.computeRNEADerivatives(model, data, qk, zero, unit)
-                derivative[k, i] = data.dtau_dq[i]
-        return w, u, diag, derivative
+        spec = {'nodes': len(t), 'n': n, 'model': p.robot.model,
+                'q': np.ascontiguousarray(q, dtype=float),
+                'diagonal': np.empty((len(t), n)),  # M_ii
+                'derivative': np.empty((len(t), n, n)) if with_derivative else None}  # d/dq_j
+        _tangent.inertia_diagonals(spec)
+        return w, u, spec['diagonal'], spec['derivative']
 
     def value(self, theta):
         w, u, diag, _ = self._diagonals(theta, False)
