@@ -37,7 +37,8 @@ prediction (:meth:`Identification._treatment`): every record is regressed
   filter, half a window dropped at each end; the record's own qd and qdd unused.
 
 Each treatment is regressed with every sample and away from rest (its name with the suffix
-AWAY_FROM_REST: a moving joint's samples near rest weigh 0 in its row, MOVING_VELOCITY).
+AWAY_FROM_REST: a moving joint's samples near rest weigh 0 in its row, MOVING_VELOCITY,
+for the joints of a clear dry friction, DRY_FRACTION; tried only where there is one).
 Each is fitted on half the samples and judged by how well it predicts the other half's
 torques away from rest (blocked cross-validation: each record cut into HOLD_OUT_BLOCK
 blocks, alternately fitted and held out): the sum over joints of the held-out residual
@@ -68,12 +69,14 @@ What is estimated, and how:
   samples; 1 unfiltered). Where the data is informative it rules; where it is silent, or
   the model cannot explain it (large sigma), the nominal stays. Each estimate starts from
   the previous one.
-- **Friction away from rest.** Where a joint moves (faster than MOVING_VELOCITY) in a
+- **Friction away from rest.** Where a joint with a clear dry friction (its Coulomb
+  friction above DRY_FRACTION of its RMS torque) moves faster than MOVING_VELOCITY in a
   record, its samples slower than that weigh 0 in its torque row: near rest a dry friction
   is not a smooth law of the velocity. A joint that stays near rest keeps its samples;
   where its RMS velocity stays within its Coulomb width, ``b qd`` and ``(b v) tanh(qd /
   v)`` are one column and the slope at rest is kept as the Coulomb friction (a joint held
-  at rest against a torque is held by dry friction).
+  at rest against a torque is held by dry friction), and its armature is held at the
+  nominal (its accelerations are its friction's dynamics at rest, not its drive's).
 - **Never raises on bad data** except ``ValueError`` for a malformed record; a numerical
   failure yields the nominal model with a reason (:attr:`Estimate.reason`).
 
@@ -155,6 +158,14 @@ AWAY_FROM_REST = '_moving'  # the suffix of a treatment without the samples near
 # of the same records differ by chance; an arm whose friction the model represents keeps
 # every sample (they carry the accelerations from rest, which inform the inertias most).
 REST_MARGIN = 0.1
+# Samples near rest are left out only for the joints whose Coulomb friction (the least
+# squares of every sample) exceeds this fraction of the joint's RMS torque: a joint without
+# dry friction has a smooth law at rest, and leaving out its samples there only loses the
+# accelerations from rest (a 10 ms lag was then identified as 9.47 ms for 9.0). 1 % is far
+# above the Coulomb friction fitted to a frictionless arm's exact records (3e-4 of the
+# torque: planar4 mild and lag_10ms, as recorded and at the midpoint) and below the dry
+# friction of the Coulomb scenarios (0.06 and more on planar4 coulomb_0.5).
+DRY_FRACTION = 0.01
 
 
 def _lag_weights(lag):
@@ -250,6 +261,15 @@ class _Normals:
     def minus(self, other):
         """The normal equations of these samples less ``other``'s (a subset of them)."""
         return self._merged(other, -1.0)
+
+    def joints_of(self, other, joints):
+        """These normal equations with the rows of ``joints`` (a mask) ``other``'s (normal
+        equations of the same samples, weighted otherwise)."""
+        mixed = copy.copy(self)
+        for name in self.ARRAYS:
+            mask = np.reshape(joints, (-1,) + (1,) * (getattr(self, name).ndim - 1))
+            setattr(mixed, name, np.where(mask, getattr(other, name), getattr(self, name)))
+        return mixed
 
     def residual_variance(self, x):
         """Per-joint mean squared residual torque [N^2 m^2] of the parameters x."""
@@ -421,6 +441,7 @@ class Identification:
                       for part in self._PARTS}
         self.records = 0
         self._cached = self._warm = None
+        self._dry_joints = {}  # per signal treatment: the joints of a clear dry friction
 
     _PARTS = ('fitted', 'held')
 
@@ -475,7 +496,7 @@ class Identification:
         warm = state.get('warm')
         self._data, self.records = restored, records
         self._warm = None if warm is None else np.array(warm, dtype=float)
-        self._cached = None
+        self._cached, self._dry_joints = None, {}
 
     @property
     def samples(self):
@@ -537,7 +558,7 @@ class Identification:
                         (rows * w[:, :, None])[kept], (tau * w)[kept], (qd * w)[kept],
                         (qdd * w)[kept], gain, (coulomb * w[:, :, None])[kept])
         self.records += 1
-        self._cached = None
+        self._cached, self._dry_joints = None, {}
 
     def estimate(self):
         """The :class:`Estimate` from all records added so far (cached until the next add)."""
@@ -558,37 +579,50 @@ class Identification:
             jacobian[_BODY * i:_BODY * (i + 1), _BODY * i:_BODY * (i + 1)] = block
         return np.concatenate([parameters.ravel(), z[split:]]), jacobian
 
-    def _solve(self, data, weights, z_start, friction_scale, lag):
+    def _solve(self, data, weights, z_start, friction_scale, lag, held=None):
         """The MAP coordinates z for fixed joint weights 1 / sigma_j^2; without ``lag`` its
-        rate (the last coordinate) is held at 0."""
+        rate (the last coordinate) is held at 0; the coordinates where ``held`` (a mask over
+        z, or None) is true are held at the prior's centre (the nominal)."""
         used = slice(None) if lag else slice(0, -1)
         normal = np.einsum('j,jpr->pr', weights, data.normal)[used, used]
         moment = (weights @ data.moment)[used]
-        z_start = z_start[used]
-        projection = _Projection(normal)
-        R = projection.root  # R^T R = normal on the kept subspace
-        r0 = projection.coordinates(moment)
         split = _BODY * len(self._factors)
         prior_weight = np.concatenate([np.full(split, 1.0 / self.prior_scale),
                                        1.0 / (self.prior_scale * friction_scale)])[used]
         prior_centre = np.concatenate([np.zeros(split), self._tail_nominal])[used]
+        free = np.ones(len(prior_centre), dtype=bool)
+        if held is not None:
+            free &= ~np.asarray(held, dtype=bool)[used]
+        template = np.where(free, z_start[used], prior_centre)
+        projection = _Projection(normal)
+        R = projection.root  # R^T R = normal on the kept subspace
+        r0 = projection.coordinates(moment)
 
-        def residual(z):
+        def full(w):
+            z = template.copy()
+            z[free] = w
+            return z
+
+        def residual(w):
+            z = full(w)
             return np.concatenate([R @ self._unpack(z)[0] - r0,
-                                   prior_weight * (z - prior_centre)])
+                                   prior_weight[free] * (w - prior_centre[free])])
 
-        def jacobian(z):
-            return np.vstack([R @ self._unpack(z)[1], np.diag(prior_weight)])
+        def jacobian(w):
+            return np.vstack([(R @ self._unpack(full(w))[1])[:, free],
+                              np.diag(prior_weight[free])])
 
-        lower = np.concatenate([np.full(split, -np.inf), np.zeros(len(z_start) - split)])
-        z = least_squares(residual, z_start, jac=jacobian, method='trf',
+        lower = np.concatenate([np.full(split, -np.inf),
+                                np.zeros(len(template) - split)])[free]
+        w = least_squares(residual, template[free], jac=jacobian, method='trf',
                           bounds=(lower, np.inf), x_scale=1.0, xtol=1e-10, ftol=1e-10,
                           gtol=1e-10, max_nfev=100).x
+        z = full(w)
         return z if lag else np.append(z, 0.0)
 
-    def _map(self, data, z, lag):
+    def _map(self, data, z, lag, held=None):
         """Empirical Bayes from ``z`` on ``data`` (normals with one lag column): (z, x,
-        residual variance per joint [N^2 m^2], its floor)."""
+        residual variance per joint [N^2 m^2], its floor); ``held`` as :meth:`_solve`'s."""
         tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
         qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
         qdd_rms = np.maximum(np.sqrt(data.qdd_energy / data.samples), 1e-6)
@@ -598,7 +632,8 @@ class Identification:
         variance = data.residual_variance(self._unpack(z)[0])
         independence = data.independent / data.samples
         for _ in range(EB_ROUNDS):
-            z = self._solve(data, independence / (variance + floor), z, friction_scale, lag)
+            z = self._solve(data, independence / (variance + floor), z, friction_scale, lag,
+                            held)
             x = self._unpack(z)[0]
             previous, variance = variance, data.residual_variance(x)
             if np.allclose(variance + floor, previous + floor, rtol=EB_SETTLED):
@@ -639,9 +674,33 @@ class Identification:
         normals, _, weights = self._with_lag(data.with_coulomb(first, laws))
         return laws, normals, weights
 
-    def _all(self, signals):
-        """The normal equations of every sample of one treatment."""
-        return self._data[signals, 'fitted'].plus(self._data[signals, 'held'])
+    def _all(self, treatment):
+        """The normal equations of every sample of one treatment (:meth:`_part`)."""
+        return self._part(treatment, 'fitted').plus(self._part(treatment, 'held'))
+
+    def _part(self, treatment, part):
+        """The normal equations of one treatment's ``part`` ('fitted' or 'held'): a
+        treatment away from rest takes its rows away from rest for the joints with a clear
+        dry friction (:meth:`_dry`) and every sample for the others."""
+        signals = treatment.removesuffix(AWAY_FROM_REST)
+        every = self._data[signals, part]
+        if treatment == signals:
+            return every
+        return every.joints_of(self._data[treatment, part], self._dry(signals))
+
+    def _dry(self, signals):
+        """Which joints have a clear dry friction in the records of ``signals``: a Coulomb
+        friction above DRY_FRACTION of the joint's RMS torque in the least squares of every
+        sample (the nominal widths, the lag that fits best). Cached until the next add."""
+        if signals not in self._dry_joints:
+            data = self._all(signals)
+            nominal = np.zeros(self.nominal.nq, dtype=int)
+            normals = self._with_lag(data.with_coulomb(self._coulomb_first, nominal))[0]
+            first = self._coulomb_first
+            coulomb = normals.least_squares()[first:first + self.nominal.nq]
+            rms = np.sqrt(data.energy / max(data.samples, 1))
+            self._dry_joints[signals] = coulomb > DRY_FRACTION * rms
+        return self._dry_joints[signals]
 
     def _start(self):
         """The coordinates an estimate starts from: the last estimate's, else the nominal."""
@@ -659,6 +718,10 @@ class Identification:
         held = self._data[signals + AWAY_FROM_REST, 'held']
         if fitted.samples == 0 or held.samples == 0:
             return None
+        if treatment != signals:
+            if not np.any(self._dry(signals)):  # no joint's rows differ: not a treatment
+                return None
+            fitted = self._part(treatment, 'fitted')
         laws, normals, weights = self._form(fitted, signals == 'filtered')
         x = self._map(normals, self._start(), True)[1]
         heard = held.with_coulomb(self._coulomb_first, laws).combined(self._base, weights)
@@ -715,6 +778,17 @@ class Identification:
                 break
         return laws
 
+    def _held_at_rest(self, resting):
+        """The mask over the coordinates z of the armatures held at the nominal: those of
+        the ``resting`` joints (their RMS velocity within their Coulomb width). A joint that
+        dry friction keeps near rest accelerates by its friction's dynamics at rest, not by
+        its drive's inertia: its data do not tell its armature (planar4 with 2 N m of
+        Coulomb friction: 0.1 kg m^2 fitted on joints that never left 0.01 rad/s)."""
+        n, split = self.nominal.nq, _BODY * len(self._factors)
+        held = np.zeros(split + 3 * n + 1, dtype=bool)
+        held[split + 2 * n:split + 3 * n] = resting
+        return held
+
     def _estimate(self):
         """Empirical Bayes MAP of the treatment that predicts the held-out torques best."""
         n, signals = self.nominal.nq, 'raw'
@@ -727,10 +801,14 @@ class Identification:
             treatment, scores = self._treatment()
             signals = treatment.removesuffix(AWAY_FROM_REST)
             laws, data, _ = self._form(self._all(treatment), signals == 'filtered')
+            velocity = self.coulomb_laws[laws, np.arange(n)]
+            rms = np.sqrt(data.qd_energy / data.samples)
+            slow = rms < velocity
+            held = self._held_at_rest(slow)
             start = self._start()
-            z, x, variance, floor = self._map(data, start, True)
+            z, x, variance, floor = self._map(data, start, True, held)
             if x[-1] <= self.period:  # a lag within one period is not resolved: none
-                z, x, variance, floor = self._map(data, start, False)
+                z, x, variance, floor = self._map(data, start, False, held)
         except (np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
             return self._nominal_estimate(signals, f'identification failed: {error}', scores)
         split = len(x) - 3 * n - 1
@@ -738,7 +816,6 @@ class Identification:
             return self._nominal_estimate(signals, 'identification failed: no physical '
                                                    'estimate found', scores)
         self._warm = z  # the next estimate starts here
-        velocity = self.coulomb_laws[laws, np.arange(n)]
         viscous, coulomb, armature = x[split:split + n], x[split + n:split + 2 * n], \
             x[split + 2 * n:split + 3 * n]
         # a joint kept within tanh's linear zone (its RMS velocity below the width) cannot
@@ -746,7 +823,6 @@ class Identification:
         # not the share of each; a joint held at rest against a torque is held by dry
         # friction (a viscous one holds nothing at rest), so there the slope is kept as the
         # Coulomb friction
-        slow = np.sqrt(data.qd_energy / data.samples) < velocity
         return Estimate(x[:split], np.where(slow, 0.0, viscous),
                         np.where(slow, coulomb + velocity * viscous, coulomb),
                         armature, np.sqrt(variance + floor), signals, '',

@@ -33,6 +33,7 @@ from .plain import continue_plain, plain_step
 from .closed_loop_planning import NUMERICAL_ERRORS, plan_closed_loop
 from ..sim.closed_loop import closed_loop_sensitivity
 from .memory import RobotMemory
+from .plausibility import implausible
 from .timing import NO_TIMES
 
 
@@ -318,6 +319,10 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                 except NUMERICAL_ERRORS as failure:
                     reason = f'the step failed ({failure})'
                 identify = identify and not (identified and memory.plant is None)
+                with timings.phase('prediction'):  # a plan beyond the limits: plain's step
+                    refusal = planned is not None and implausible(problem, memory, planned)
+                if refusal:
+                    planned, reason = None, refusal
             if planned is None:
                 notes.append(f'plain endpoint learning from trial {errors.index(best[0]) + 1} '
                              f'after trial {len(errors)}: {reason}')
