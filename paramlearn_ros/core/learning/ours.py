@@ -165,16 +165,9 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         with timings.phase('prediction'):
             aim, estimate, _ = aims.estimate(memory, problem)
         error = float(np.linalg.norm(estimate - aims.goal))
-    local = [problem.final_joints(theta), measured.q_final]
-    near = error < ADOPT_ABOVE * tolerance
-    for starts in ((local, local + list(seeds)) if near else (local + list(seeds),)):
-        planned, iterations, reason = _plan_for_aim(problem, criterion, memory,
-                                                    aims.next_aim(aim, estimate), theta,
-                                                    starts, tolerance, timings=timings)
-        session.result.model_iterations += iterations
-        if planned is not None:
-            return planned, 'optimizing', ''
-    return None, '', reason
+    # the nominal model knows no more than plain endpoint learning: its step (a J_c re-plan
+    # at the aim takes a new path, whose residual the trial has not measured)
+    return plain_step(problem, theta, measured, timings), 'learning', ''
 
 
 def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=None,
