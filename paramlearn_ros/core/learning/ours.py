@@ -120,9 +120,8 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     With a plant whose residual is the error or more: the minimum-norm step on its
     closed-loop sensitivity (times the aim secant), as a new path would change the
     residual by more than it corrects. On the nominal model (no validated plant, or one
-    whose sensitivity failed, then dropped): its J_c optimum at the aim, seeded locally
-    near the goal (error < ADOPT_ABOVE x tolerance), by every seed too when far or when
-    the local seeds give no plan."""
+    whose sensitivity failed, then dropped): plain endpoint learning's step
+    (:func:`~.plain.plain_step`) from the last trial."""
     error = float(np.linalg.norm(estimate - aims.goal))
     theta = aims.trials[-1][0]
     reason, linearised, timings = '', None, session.timings
@@ -162,9 +161,6 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
             memory.reject_plant('; '.join(filter(None, [
                 reason, f'its sensitivity failed ({failure})'])))
         aims.B = np.eye(len(aims.goal))
-        with timings.phase('prediction'):
-            aim, estimate, _ = aims.estimate(memory, problem)
-        error = float(np.linalg.norm(estimate - aims.goal))
     # the nominal model knows no more than plain endpoint learning: its step (a J_c re-plan
     # at the aim takes a new path, whose residual the trial has not measured)
     return plain_step(problem, theta, measured, timings), 'learning', ''
