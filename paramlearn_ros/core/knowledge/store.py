@@ -405,7 +405,9 @@ class KnowledgeStore(_Database):
     def _read_index(cls, connection, max_structure_size=None):
         """The in-memory index of every stored task and the count of those unindexed (on
         structures beyond ``max_structure_size``): per group, its vectors fetched in chunks
-        straight into arrays preallocated to the group's size, then its grid built."""
+        straight into arrays preallocated to the group's size and RECENT_BOUND rows more (the
+        first writes of other stores sharing the file copy no arrays: 0.1-0.3 s at 1M tasks),
+        then its grid built."""
         indexed, unindexed = {}, 0
         try:
             groups = connection.execute(
@@ -426,8 +428,8 @@ class KnowledgeStore(_Database):
                 if max_structure_size is not None and structure.size > max_structure_size:
                     unindexed += count
                     continue
-                group = _Group(structure, goal_dim, capacity=count)
-                cls._fill(connection, group, group_id)
+                group = _Group(structure, goal_dim, capacity=count + RECENT_BOUND)
+                cls._fill(connection, group, group_id, count)
                 group.refresh()
                 indexed[(class_key, structure, goal_dim)] = group
         except _UNREADABLE as error:
@@ -435,8 +437,9 @@ class KnowledgeStore(_Database):
         return indexed, unindexed
 
     @staticmethod
-    def _fill(connection, group, group_id):
-        """Read the group's ids and vectors (goal, theta) into ``group``, chunk by chunk."""
+    def _fill(connection, group, group_id, count):
+        """Read the group's ``count`` ids and vectors (goal, theta) into ``group``, chunk by
+        chunk."""
         goal_dim = group.goals.shape[1]
         width = goal_dim + group.structure.dim
         cursor = connection.execute(
@@ -459,7 +462,7 @@ class KnowledgeStore(_Database):
                 raise KnowledgeError(f'stored task {ids[int(np.argmin(finite))]} is not '
                                      'finite')
             group.append(ids, values[:, :goal_dim], values[:, goal_dim:])
-        if group.count != len(group.ids):
+        if group.count != count:
             raise KnowledgeError(f'task group {group_id} changed while it was read')
 
     def _index(self, written):

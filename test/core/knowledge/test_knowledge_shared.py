@@ -354,6 +354,32 @@ def test_two_stores_on_one_database_see_each_others_writes(database, tmp_path):
     second.close()
 
 
+def test_another_stores_first_writes_after_the_load_grow_no_arrays(database, monkeypatch):
+    """A loaded group has room for RECENT_BOUND more tasks: another store's writes up to that
+    many are taken into the same arrays (no copy of the whole index at 1M tasks)."""
+    monkeypatch.setattr(store_module, 'RECENT_BOUND', 30)
+    rng = np.random.default_rng(5)
+    writer = open_store(database)
+    writer.add_many(random_class(rng, {MONOMIAL3: 200}))
+    reader = open_store(database)
+    group, = reader._groups.values()
+    arrays = (group.goals, group.thetas, group.ids)
+    writer.add_many(random_class(rng, {MONOMIAL3: 30}))
+    eventually(counts, reader, 230)
+    reader.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL)
+    assert group.count == 230
+    assert all(now is before for now, before in zip((group.goals, group.thetas, group.ids),
+                                                    arrays))
+    writer.add(make_task(NEW_GOAL, np.full(12, 4.0)))  # one more than the room: they grow
+    eventually(counts, reader, 231)
+    np.testing.assert_array_equal(
+        reader.query('planar4', MONOMIAL3, Q0, QD0, NEW_GOAL, weighting='nearest').theta,
+        np.full(12, 4.0))
+    assert group.goals is not arrays[0]
+    writer.close()
+    reader.close()
+
+
 @pytest.mark.slow
 def test_concurrent_writers_leave_the_newest_task_of_each_goal(database):
     open_store(database).close()
