@@ -168,19 +168,23 @@ def _chromium():
 
 
 def screenshot(url, path):
-    """A 1280 x 800 screenshot of ``url`` by headless Chromium on swiftshader; no request
-    leaves 127.0.0.1."""
+    """A 1280 x 800 screenshot of ``url`` by headless Chromium on swiftshader (no request
+    leaves 127.0.0.1), and the page's console messages (its errors, for a failure's
+    message)."""
     with tempfile.TemporaryDirectory() as profile:
-        subprocess.run([_chromium(), '--headless', '--no-sandbox', '--use-gl=angle',
-                        '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
-                        '--disable-background-networking', '--disable-component-update',
-                        '--disable-sync', '--no-first-run', f'--user-data-dir={profile}',
-                        '--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1',
-                        '--virtual-time-budget=8000', f'--screenshot={path}',
-                        f'--window-size={WIDTH},{HEIGHT}', url],
-                       capture_output=True, timeout=CHROMIUM_TIMEOUT, check=True)
+        done = subprocess.run([_chromium(), '--headless', '--no-sandbox', '--use-gl=angle',
+                               '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
+                               '--disable-background-networking', '--disable-component-update',
+                               '--disable-sync', '--no-first-run', f'--user-data-dir={profile}',
+                               '--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1',
+                               '--enable-logging=stderr', '--v=0',
+                               '--virtual-time-budget=8000', f'--screenshot={path}',
+                               f'--window-size={WIDTH},{HEIGHT}', url],
+                              capture_output=True, text=True, timeout=CHROMIUM_TIMEOUT,
+                              check=True)
     from PIL import Image
-    return np.asarray(Image.open(path).convert('RGB')).astype(int)
+    console = [line for line in done.stderr.splitlines() if 'CONSOLE' in line]
+    return np.asarray(Image.open(path).convert('RGB')).astype(int), console
 
 
 def _hue(rgb):
@@ -249,8 +253,8 @@ def test_view_draws_robot_goal_and_learning_curve(learned):
     time.sleep(1.5)  # the last trial's motion (T = 1 s) plays to its end
     path = files / 'view.png'
     for _ in range(SCREENSHOTS):  # the page fades the scene in once connected and fills
-        image = screenshot(f'http://127.0.0.1:{port}/', path)  # its panel: a shot can come
-        if _complete(image, result['trials']):  # before either
+        image, console = screenshot(f'http://127.0.0.1:{port}/', path)  # its panel: a shot
+        if _complete(image, result['trials']):  # can come before either
             break
     keep = os.environ.get('PARAMLEARN_VIEW_SCREENSHOT')
     if keep:
@@ -272,7 +276,8 @@ def test_view_draws_robot_goal_and_learning_curve(learned):
     assert [int(n) for n, _ in drawn] == list(range(1, result['trials'] + 1))
     assert max(float(ms) for _, ms in drawn) < 1e3 * LATENCY_BOUND_S
     for series in ('error', 'cost'):
-        assert _points(image, series) == result['trials'], f'{series}: one point per trial'
+        assert _points(image, series) == result['trials'], \
+            f'{series}: one point per trial; the page\'s console: {console}'
 
 
 def test_the_page_sends_a_goal_and_cancels_it(learned):
