@@ -79,12 +79,13 @@ def private_context(offset):
 
 @contextlib.contextmanager
 def spinning(context, nodes, threads=4):
-    """``nodes`` (a dict of nodes on ``context``) on a MultiThreadedExecutor of ``threads``
-    spun in a thread; the executor. After the block: the executor shut down, the nodes
-    destroyed."""
+    """``nodes`` (nodes on ``context``: a dict or a list) on a MultiThreadedExecutor of
+    ``threads`` spun in a thread; the executor. After the block: the executor shut down,
+    the nodes destroyed."""
     from rclpy.executors import MultiThreadedExecutor
+    nodes = list(nodes.values() if isinstance(nodes, dict) else nodes)
     executor = MultiThreadedExecutor(num_threads=threads, context=context)
-    for node in nodes.values():
+    for node in nodes:
         executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
@@ -93,7 +94,7 @@ def spinning(context, nodes, threads=4):
     finally:
         executor.shutdown()
         spinner.join(timeout=5.0)
-        for node in nodes.values():
+        for node in nodes:
             node.destroy_node()
 
 

@@ -12,7 +12,6 @@ file system.
 """
 
 import json
-import threading
 import time
 
 import numpy as np
@@ -21,8 +20,6 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from paramlearn_interfaces.srv import StoreTask
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -39,7 +36,7 @@ from paramlearn_ros.nodes.ros_common import (TRIAL_REPLY_QOS, diagnostic_values,
 from paramlearn_ros.nodes.ros_messages import FINAL_STATES, STATUS_QOS, parse_value
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from paramlearn_ros.nodes.trial_auth import KEY_VARIABLE, new_key
-from ros_fixtures import domain_id, ros_environment, wait_for
+from ros_fixtures import private_context, spinning, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -78,10 +75,9 @@ class Watcher:
 @pytest.fixture(scope='module')
 def ros(tmp_path_factory):
     database = tmp_path_factory.mktemp('reliability') / 'knowledge.db'
-    with ros_environment(OFFSET), pytest.MonkeyPatch.context() as patch:
-        context = Context()
-        rclpy.init(context=context, domain_id=domain_id(OFFSET))
-        patch.delenv(KEY_VARIABLE, raising=False)
+    with private_context(OFFSET) as context, pytest.MonkeyPatch.context() as patch, \
+            private_context(OFFSET) as other:  # another participant: one may not hold two
+        patch.delenv(KEY_VARIABLE, raising=False)  # types of a topic
         quick = [Parameter('random_starts', value=4), Parameter('query_timeout', value=1.0)]
         store = KnowledgeStoreNode(context=context, namespace='/quiet', parameter_overrides=[
             Parameter('database', value=str(database))])
@@ -105,28 +101,17 @@ def ros(tmp_path_factory):
                   for topic, kind in REPLY_TOPICS.items()]
         silent += [bystander.create_publisher(kind, topic, TRIAL_REPLY_QOS)  # matched
                    for topic, kind in REPLY_TOPICS.items()]
-        other = Context()  # another participant: one may not hold two types of a topic
-        rclpy.init(context=other, domain_id=domain_id(OFFSET))
         stranger = rclpy.create_node('stranger', namespace='/quiet', context=other)
         silent.append(stranger.create_publisher(String, 'trial_state', 10))  # another type
         probe = rclpy.create_node('probe', context=context)
         nodes = [*quiet, *queued, *keyed, bystander, probe]
-        executor = MultiThreadedExecutor(num_threads=4, context=context)
-        for node in nodes:
-            executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
-        try:
-            yield {'probe': probe, 'store': store, 'learner': quiet[2], 'silent': silent,
-                   'quiet': Watcher(probe, '/quiet'), 'keyed': Watcher(probe, '/keyed'),
-                   'outbox_store': outbox_store, 'outbox': Watcher(probe, '/outbox')}
-        finally:
-            executor.shutdown()
-            spinner.join(timeout=5.0)
-            for node in [*nodes, stranger]:
-                node.destroy_node()
-            rclpy.try_shutdown(context=context)
-            rclpy.try_shutdown(context=other)
+        with spinning(context, nodes):
+            try:
+                yield {'probe': probe, 'store': store, 'learner': quiet[2], 'silent': silent,
+                       'quiet': Watcher(probe, '/quiet'), 'keyed': Watcher(probe, '/keyed'),
+                       'outbox_store': outbox_store, 'outbox': Watcher(probe, '/outbox')}
+            finally:
+                stranger.destroy_node()
 
 
 def _trigger(probe, service):

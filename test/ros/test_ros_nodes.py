@@ -8,7 +8,6 @@ the SQLite file read directly.
 import contextlib
 import json
 import sqlite3
-import threading
 import time
 
 import numpy as np
@@ -21,8 +20,6 @@ from geometry_msgs.msg import PointStamped
 from paramlearn_interfaces.action import LearnGoal
 from paramlearn_interfaces.srv import QueryKnowledge, StoreTask
 from rclpy.action import ActionClient
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
@@ -41,7 +38,7 @@ from paramlearn_ros.nodes.ros_messages import (FINAL_STATES, GOAL_QOS, SERVICE_Q
                                                parse_value)
 from paramlearn_ros.core.sim.simulation import reference_from_theta
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
-from ros_fixtures import ByStamp, SimulatorStatus, domain_id, ros_environment, wait_for
+from ros_fixtures import ByStamp, SimulatorStatus, private_context, spinning, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -99,10 +96,7 @@ class Probe:
 def ros(tmp_path_factory):
     """Context, executor thread, probe, and the nodes under test on one private context."""
     database = tmp_path_factory.mktemp('ros_nodes') / 'knowledge.db'
-    with ros_environment(1):
-        context = Context()
-        rclpy.init(context=context, domain_id=domain_id(1))
-        executor = MultiThreadedExecutor(num_threads=4, context=context)
+    with private_context(1) as context:
         nodes = {
             'store': KnowledgeStoreNode(context=context, parameter_overrides=[
                 Parameter('database', value=str(database)),
@@ -114,19 +108,9 @@ def ros(tmp_path_factory):
                 Parameter('record_period', value=RECORD_PERIOD)]),
         }
         probe = Probe(context)
-        for node in [*nodes.values(), probe.node]:
-            executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
-        try:
+        with spinning(context, {**nodes, 'probe': probe.node}) as executor:
             yield {'context': context, 'executor': executor, 'probe': probe,
                    'database': database, **nodes}
-        finally:
-            executor.shutdown()
-            spinner.join(timeout=5.0)
-            for node in [*nodes.values(), probe.node]:
-                node.destroy_node()
-            rclpy.try_shutdown(context=context)
 
 
 def _task(goal, theta, cost=1.0, trials=2, structure=None):

@@ -7,15 +7,11 @@ only when the simulator's signed status names them) and ``/plain`` (no key: repl
 they agree with each other). A knowledge store with its default checks in ``/store``.
 """
 
-import threading
-
 import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
@@ -31,7 +27,7 @@ from paramlearn_ros.nodes.ros_common import (TRIAL_REPLY_QOS, diagnostic, diagno
                                              theta_labels, trajectory_message)
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from paramlearn_ros.nodes.trial_auth import KEY_VARIABLE, new_key
-from ros_fixtures import domain_id, ros_environment, wait_for
+from ros_fixtures import private_context, spinning, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -106,9 +102,7 @@ def _system(context, namespace):
 
 @pytest.fixture(scope='module')
 def ros():
-    with ros_environment(OFFSET), pytest.MonkeyPatch.context() as patch:
-        context = Context()
-        rclpy.init(context=context, domain_id=domain_id(OFFSET))
+    with private_context(OFFSET) as context, pytest.MonkeyPatch.context() as patch:
         patch.setenv(KEY_VARIABLE, new_key())
         signed = _system(context, '/signed')
         patch.delenv(KEY_VARIABLE)
@@ -117,19 +111,8 @@ def ros():
         forgers = {ns: Forger(context, ns) for ns in ('/signed', '/plain')}
         probe = rclpy.create_node('probe', context=context)
         nodes = [*signed, *plain, store, probe, *(f.node for f in forgers.values())]
-        executor = MultiThreadedExecutor(num_threads=4, context=context)
-        for node in nodes:
-            executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
-        try:
+        with spinning(context, nodes):
             yield {'probe': probe, 'forgers': forgers, 'clock': probe.get_clock()}
-        finally:
-            executor.shutdown()
-            spinner.join(timeout=5.0)
-            for node in nodes:
-                node.destroy_node()
-            rclpy.try_shutdown(context=context)
 
 
 def _learn(ros, namespace, goal):

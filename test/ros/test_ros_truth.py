@@ -2,14 +2,10 @@
 measured replies and the ground truth on ``simulator/ground_truth``, which no learner
 reads. Nodes in process on a private context, as in test_ros_nodes."""
 
-import threading
-
 import numpy as np
 import pytest
 import rclpy
 from geometry_msgs.msg import PointStamped
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from trajectory_msgs.msg import JointTrajectory
 
@@ -19,7 +15,7 @@ from paramlearn_ros.nodes.ros_common import StampSequence, stamp_id, trajectory_
 from paramlearn_ros.core.sim.simulation import reference_from_theta
 from paramlearn_ros.nodes.simulator_node import SimulatorNode
 from paramlearn_ros.core.sim.true_robot import TrueRobot
-from ros_fixtures import ByStamp, domain_id, ros_environment, wait_for
+from ros_fixtures import ByStamp, private_context, spinning, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -32,28 +28,15 @@ SCENARIO = {'coulomb_friction': [0.5, 0.4, 0.3, 0.2], 'link_scale': 1.02,
 @pytest.fixture(scope='module')
 def ros():
     """A context with a simulator on the SCENARIO true robot, a learner and a probe."""
-    with ros_environment(OFFSET):
-        context = Context()
-        rclpy.init(context=context, domain_id=domain_id(OFFSET))
-        executor = MultiThreadedExecutor(num_threads=3, context=context)
+    with private_context(OFFSET) as context:
         simulator = SimulatorNode(context=context, parameter_overrides=[
             Parameter(name, value=value) for name, value in SCENARIO.items()])
         learner = LearnerNode(context=context, parameter_overrides=[
             Parameter('random_starts', value=2)])
         probe = rclpy.create_node('probe', context=context)
-        nodes = (simulator, learner, probe)
-        for node in nodes:
-            executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
-        try:
+        nodes = {'simulator': simulator, 'learner': learner, 'probe': probe}
+        with spinning(context, nodes, threads=3):
             yield {'context': context, 'probe': probe, 'simulator': simulator}
-        finally:
-            executor.shutdown()
-            spinner.join(timeout=5.0)
-            for node in nodes:
-                node.destroy_node()
-            rclpy.try_shutdown(context=context)
 
 
 def test_the_simulator_publishes_the_measured_endpoint_and_the_ground_truth(ros):
