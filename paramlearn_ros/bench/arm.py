@@ -310,6 +310,9 @@ def run_one(robot, case, method, goals, factor, work, log_dir=None):
                                Path(work) / f'{robot}-{case}-{method}.db')
     at_final_time = overrides['learner'].get('endpoint_time') == 'at_final_time'
     logs = Path(log_dir) / f'{robot}-{case}-{method}' if log_dir else None
+    # the robot memory ours keeps (a fresh one per run), beside the logs when they are kept
+    overrides['learner']['robot_memory_file'] = str(
+        (logs if logs else Path(work)) / f'{robot}-{case}-{method}-memory.npz')
     started = time.monotonic()
     report = {'robot': robot, 'case': case, 'method': method, 'real_time_factor': factor,
               'tolerance': overrides['learner']['endpoint_tolerance'], 'goals': []}

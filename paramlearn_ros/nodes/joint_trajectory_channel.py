@@ -11,7 +11,11 @@ nothing is sent. Between trials a slow rest-to-rest reset returns the arm to q0.
 read from ``joint_states`` (joints matched by name: the arm may have more), the endpoint from
 forward kinematics of the measured joints or from an external tracker's PointStamped, once the
 arm has settled or at T. The learner knows nothing of the controller: its closed loop is the
-nominal double integrator, and what the arm does differently is learned from the trials.
+nominal double integrator, and what the arm does differently is learned from the trials:
+each trial's result carries a :class:`~paramlearn_ros.core.learning.tracking.TrackingRecord`
+(the task joints' states on the reference's time axis, t = 0 the trajectory's start as the
+controller's ``controller_state`` gives it, with the joints at rest before the trial) from
+which ``ours`` fits the closed loop (:mod:`paramlearn_ros.core.learning.tracking`).
 """
 
 import collections
@@ -32,6 +36,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ..core.sim.closed_loop import ControllerSettings
 from ..core.learning.results import TrialResult
+from ..core.learning.tracking import TrackingRecord
 from ..core.sim.simulation import reference_from_theta
 from ..jtc.limits import check_joint_limits, check_workspace
 from ..jtc.tolerances import (ERROR_NAMES, GOAL_TOLERANCE_VIOLATED, INVALID_GOAL,
@@ -59,6 +64,9 @@ NOMINAL_STEP_S = 1e-3
 # and is looked for this far [s] from the acceptance's arrival.
 START_STATES = 3
 START_SEARCH_S = 0.5
+# The trial's record of joint states starts this long [s] before the trajectory's start (the
+# arm at rest), and ends with the first state at or after the endpoint's time.
+TRACE_BEFORE_S = 0.05
 STATUS_NAMES = {GoalStatus.STATUS_SUCCEEDED: 'SUCCEEDED', GoalStatus.STATUS_CANCELED: 'CANCELED',
                 GoalStatus.STATUS_ABORTED: 'ABORTED'}
 SENSOR_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -249,6 +257,8 @@ class JointTrajectoryChannel(TrialChannel):
         self._early_reset = None  # the thread of a reset started after a trial
         self._early_reset_error = None
         self._stop = threading.Event()  # stop_motion was called during this trial
+        # the sign of each joint's last reset move into q0 (0: none yet), for the record
+        self._approach = np.zeros(len(self.joint_names))
         self.sent = []  # every trajectory sent: (kind, t, q, qd, qdd), for inspection
         self.accepted = []  # (kind, the node-clock time [s] the controller accepted it)
 
@@ -282,22 +292,35 @@ class JointTrajectoryChannel(TrialChannel):
         self._wait_for_server()
         self._join_early_reset()
         self._reset(problem)
+        q_start, approach = self._at_rest(), self._approach.copy()
         started = self._follow(t, q, qd, qdd, 'trial')
         T = problem.structure.T
+        start = self._trajectory_start(started)
         if b.endpoint_time == 'settled':
             end = self._settle(started + T)
             times, qs, qds = self.states.since(end - b.settle_window)
             q_final, qd_final = qs.mean(axis=0), qds[-1]
         else:
-            end = self._trajectory_start(started) + T
+            end = start + T
             self._wait_for_state(end)
             times, qs, qds = self.states.since(started)
             q_final = np.array([np.interp(end, times, qs[:, j]) for j in range(qs.shape[1])])
             qd_final = np.array([np.interp(end, times, qds[:, j]) for j in range(qs.shape[1])])
         endpoint = self._endpoint(problem.robot, q_final, end)
+        times, qs, qds = self.states.since(start - TRACE_BEFORE_S)
+        keep = np.arange(len(times)) <= np.searchsorted(times, end)  # to the first at end
+        record = TrackingRecord(times[keep] - start, qs[keep], qds[keep], q_start, approach,
+                                q_final, b.endpoint_time == 'at_final_time')
         if b.reset_early:
             self._start_early_reset(problem)
-        return TrialResult(np.asarray(theta, float), endpoint, q_final, qd_final)
+        return TrialResult(np.asarray(theta, float), endpoint, q_final, qd_final, record)
+
+    def _at_rest(self):
+        """The joints [rad] averaged over the last settle_window of states (the arm at rest
+        before a trial)."""
+        latest = self._wait_for_state(None)
+        _, qs, _ = self.states.since(latest[0] - self.backend.settle_window)
+        return qs.mean(axis=0)
 
     def _start_early_reset(self, problem):
         """The move back to q0 started now, while the learner plans the next trial."""
@@ -358,6 +381,7 @@ class JointTrajectoryChannel(TrialChannel):
         t, q, qd, qdd = rest_to_rest(latest[1], problem.q0, b.reset_duration,
                                      b.trajectory_period)
         self._check(problem.robot, t, q, qd, qdd, 'reset')
+        self._approach = np.sign(problem.q0 - latest[1])
         try:
             earliest = self._follow(t, q, qd, qdd, 'reset') + b.reset_duration
         except GoalCanceled:

@@ -15,6 +15,8 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 
 from paramlearn_ros.core.config import node_parameters
+from paramlearn_ros.core.learning.memory import RobotMemory
+from paramlearn_ros.core.learning.tracking import TrackingRecord
 from paramlearn_ros.nodes.joint_trajectory_channel import (START_SEARCH_S,
                                                            JointTrajectoryBackend,
                                                            JointTrajectoryChannel)
@@ -247,6 +249,36 @@ class TestEffortInterface:
         T = problem.structure.T
         q_at_T = np.array([np.interp(start + T, times, qs[:, j]) for j in range(qs.shape[1])])
         assert np.allclose(result.q_final, q_at_T, atol=1e-9)
+
+    def test_a_trial_reports_its_joint_states_on_the_references_time_axis(self, effort_rig):
+        """The record of a trial: the task joints' states from before the trajectory's start
+        (t = 0, from controller_state) to the endpoint's time, the rest state before it and
+        the joints the endpoint was measured at; 'ours' fits the closed loop on such records
+        (the memory refuses none that beats the nominal model on held-out trials)."""
+        channel = effort_rig.channel(endpoint_time='at_final_time')
+        problem = effort_rig.problem()
+        T = problem.structure.T
+        result = channel.run(problem, 0.3 * THETA)
+        record = result.record
+        assert isinstance(record, TrackingRecord) and record.at_final_time
+        assert record.t[0] < 0 < T - 0.05 < record.t[-2] < T <= record.t[-1] < T + 0.05
+        np.testing.assert_array_equal(record.q_end, result.q_final)
+        q_at_T = [np.interp(T, record.t, record.q[:, j]) for j in range(problem.robot.nq)]
+        np.testing.assert_allclose(q_at_T, result.q_final, atol=1e-9)
+        before = record.t < 0  # at rest at q0 (after the reset) until the start
+        assert np.max(np.abs(record.q[before] - record.q_start)) < 1e-4
+        assert np.max(np.abs(record.q_start - problem.q0)) < 0.05
+        # the arm lags its reference: the record sees a tracking error, the reference
+        # itself (at the record's times) the nominal path
+        reference = problem.trajectory(0.3 * THETA, np.clip(record.t, 0.0, T))[0]
+        lag = np.max(np.abs(record.q - reference))
+        assert 1e-4 < lag < 0.05
+        memory = RobotMemory(channel.closed_loop)
+        second = channel.run(problem, 0.25 * THETA)
+        memory.observe(problem, result)
+        memory.observe(problem, second)
+        assert len(memory.tracked) == 2 and memory.plant is None
+        assert 'closed loop' in memory.note
 
     def test_a_reset_is_judged_by_the_measured_position(self, effort_rig):
         """A reset the controller reports as failed (a goal tolerance it cannot meet) is taken

@@ -1,8 +1,11 @@
 """What a robot taught: its trials, the plant identified from them (:class:`Identification`)
-and the predictors planned on, kept across the goals of one robot and saved to a file.
+or, where the trials report joint states but no torques (a joint_trajectory_controller),
+the closed loop learned from them (:mod:`.tracking`), and the predictors planned on, kept
+across the goals of one robot and saved to a file.
 
 An :class:`RobotMemory` kept across the tasks of one robot lets later tasks be planned on
-the identified plant from their first trial. Pure numpy, scipy and Pinocchio: no ROS here."""
+the identified plant, or the learned closed loop, from their first trial. Pure numpy,
+scipy and Pinocchio: no ROS here."""
 
 import hashlib
 import zipfile
@@ -15,7 +18,10 @@ from ..files import replace_atomically
 from ..identification.regression import Identification
 from ..sim.simulation import TrialRecord
 from .closed_loop_planning import NUMERICAL_ERRORS
+from .planning import LinearEndpoint
 from .timing import NO_TIMES
+from . import tracking
+from .tracking import TrackingRecord, fit_tracking
 
 
 MEMORY_FORMAT = 1  # RobotMemory.save's file format
@@ -39,8 +45,12 @@ class RobotMemory:
     The :class:`~paramlearn_ros.core.identification.regression.Identification` of its plant
     from every trial record; the identified plant, kept as the predictor only while its
     validation on the ``keep_trials`` most recent trials accepts it (``validated_model``: it
-    predicts them better than the nominal model); and per learned goal the aim offset [m]
-    (where the predictor had to aim so that the robot reached it) and the learned theta.
+    predicts them better than the nominal model); for trials that report a
+    :class:`~.tracking.TrackingRecord` instead (joint states, no torques), the
+    :class:`~.tracking.TrackingModel` of the closed loop fitted on the most recent
+    ``tracking.KEEP_RECORDS`` of them, the predictor only while it beats the nominal model
+    on held-out trials (:func:`~.tracking.fit_tracking`); and per learned goal the aim offset
+    [m] (where the predictor had to aim so that the robot reached it) and the learned theta.
     """
 
     def __init__(self, settings, identification=None, keep_trials=4):
@@ -54,6 +64,8 @@ class RobotMemory:
         self._offsets = {}  # learned goal index -> aim offset [m] on the current predictor
         self.note = ''  # why the identified plant is not used, if it is not
         self.pending = False  # trials added since the plant was last identified
+        self.tracked = []  # recent (problem, theta, TrackingRecord) of a JTC's trials
+        self.closed_loop = None  # the validated TrackingModel; None: not learned
 
     def fingerprint(self):
         """A digest of whose memory this is: the controller (its model, step, gains, knot
@@ -69,7 +81,8 @@ class RobotMemory:
         leaves the previous file or the new one, whole."""
         arrays = {'format': np.array(MEMORY_FORMAT), 'fingerprint': np.array(self.fingerprint()),
                   **{f'identification_{k}': v for k, v in self.identification.state().items()}}
-        problems = [learned.problem for learned in self.learned] + [p for p, _ in self.trials]
+        problems = ([learned.problem for learned in self.learned] + [p for p, _ in self.trials]
+                    + [p for p, _, _ in self.tracked])
         if problems:
             arrays['task_class'] = np.array(_task_class(problems[0]))
         if self.learned:
@@ -84,6 +97,11 @@ class RobotMemory:
                            f'trial{i}_qd_final': trial.qd_final,
                            **{f'trial{i}_record_{name}': getattr(trial.record, name)
                               for name in RECORD_FIELDS}})
+
+        for i, (problem, theta, record) in enumerate(self.tracked):
+            arrays.update({f'tracked{i}_goal': problem.goal, f'tracked{i}_theta': theta,
+                           **{f'tracked{i}_{name}': np.asarray(getattr(record, name))
+                              for name in tracking.RECORD_FIELDS}})
 
         def write(temporary):
             with open(temporary, 'wb') as stream:
@@ -128,26 +146,55 @@ class RobotMemory:
                     *(arrays[f'trial{i}_{name}'] for name in
                       ('theta', 'endpoint', 'q_final', 'qd_final')), record)))
                 i += 1
+            i = 0
+            while f'tracked{i}_goal' in arrays:
+                record = TrackingRecord(*(arrays[f'tracked{i}_{name}']
+                                          for name in tracking.RECORD_FIELDS))
+                memory.tracked.append((problem.with_goal(arrays[f'tracked{i}_goal']),
+                                       np.asarray(arrays[f'tracked{i}_theta'], float), record))
+                i += 1
         except (KeyError, ValueError, TypeError) as error:
             raise ValueError(f'{path}: a damaged robot memory ({error})') from error
-        memory.pending = bool(memory.trials)
+        memory.pending = bool(memory.trials or memory.tracked)
         memory.refresh()
         return memory
 
+    def endpoint_map(self, problem, theta):
+        """The joint-space trial map q_T = offset + gain theta of the predictor without an
+        identified plant, near ``theta``: the learned closed loop's
+        (:meth:`~.tracking.TrackingModel.endpoint_map`), else eqn (18)'s."""
+        if self.closed_loop is None:
+            return LinearEndpoint.nominal(problem)
+        return self.closed_loop.endpoint_map(problem, theta)
+
+    @property
+    def nominal(self):
+        """The predictor is the nominal model: no identified plant, no learned closed loop."""
+        return self.plant is None and self.closed_loop is None
+
     def predict(self, problem, theta):
         """The endpoint [m] the predictor expects of ``theta``: eqn (18) on the nominal
-        model, or the nominal controller driving the identified plant, simulated."""
+        model or on the learned closed loop (:meth:`endpoint_map`), or the nominal
+        controller driving the identified plant, simulated."""
         if self.plant is None:
-            return _nominal_prediction(problem, theta)
+            if self.closed_loop is None:
+                return _nominal_prediction(problem, theta)
+            q_final = self.endpoint_map(problem, theta)(theta)
+            endpoint = problem.robot.fk(q_final)
+            if not np.all(np.isfinite(endpoint)):
+                raise ValueError('the learned closed loop predicts no finite endpoint')
+            return endpoint
         endpoint = problem.robot.fk(self.settings.run(problem, self.plant, theta).q_final)
         if not np.all(np.isfinite(endpoint)):
             raise ValueError('the identified closed loop diverges')
         return endpoint
 
     def reject_plant(self, reason):
-        """Stop using the identified plant (back to the nominal model), saying why."""
-        self.plant, self.note = None, f'identified plant not used: {reason}'
-        self._offsets = {}
+        """Stop using the identified plant or the learned closed loop (back to the nominal
+        model), saying why."""
+        what = 'closed loop' if self.closed_loop is not None else 'identified plant'
+        self.plant, self.closed_loop = None, None
+        self.note, self._offsets = f'{what} not used: {reason}', {}
 
     def observe(self, problem, measured, adopt=True, timings=NO_TIMES):
         """Add a trial (a TrialResult with its record) to the identification; with
@@ -155,6 +202,13 @@ class RobotMemory:
         the recent trials (else the predictor stays as it is until :meth:`refresh`).
         ``timings`` (a :class:`~.timing.PhaseTimes`) records ``'identification'`` and
         ``'validation'``."""
+        if isinstance(measured.record, TrackingRecord):
+            self.tracked = (self.tracked + [(problem, np.asarray(measured.theta, float).copy(),
+                                             measured.record)])[-tracking.KEEP_RECORDS:]
+            self.pending = True
+            if adopt:
+                self.refresh(timings)
+            return None
         if measured.record is None:
             return self.reject_plant('the trial reported no trajectory record')
         self.trials = (self.trials + [(problem, measured)])[-self.keep_trials:]
@@ -174,6 +228,8 @@ class RobotMemory:
         if not self.pending:
             return
         self.pending = False
+        if self.tracked:
+            return self._refresh_closed_loop(timings)
         try:
             with timings.phase('identification'):
                 self.identification.estimate()
@@ -184,6 +240,18 @@ class RobotMemory:
         if check.plant is None:
             return self.reject_plant(check.reason)
         self.plant, self.note, self._offsets = check.plant, '', {}
+
+    def _refresh_closed_loop(self, timings):
+        """Fit and validate the closed loop on the tracked trials (:func:`fit_tracking`)."""
+        try:
+            with timings.phase('identification'):
+                model, reason = fit_tracking(self.tracked)
+        except NUMERICAL_ERRORS as error:
+            model, reason = None, f'its fit failed ({error})'
+        self.plant, self._offsets = None, {}
+        self.closed_loop = model
+        self.note = (model.describe() if model is not None
+                     else f'closed loop not learned: {reason}')
 
     def remember(self, problem, reached, offset, theta):
         """Keep a learned goal (``problem.goal``): the endpoint reached [m], its aim offset

@@ -211,9 +211,8 @@ def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, acce
     aimed = problem.with_goal(aim)
     with timings.phase('global_plan'):
         if memory.plant is None:
-            planned, iterations, reason = _plan(aimed, criterion,
-                                                LinearEndpoint.nominal(problem), seeds,
-                                                PATH_SAMPLES, timings=timings)
+            planned, iterations, reason = _plan_on_map(aimed, criterion, memory, theta, seeds,
+                                                       tolerance, timings)
         else:
             planned, iterations, reason = plan_closed_loop(
                 aimed, criterion, memory.settings, memory.plant, theta, seeds,
@@ -221,8 +220,37 @@ def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, acce
                 linearised=linearised, timings=timings)
     if 'not reachable' in reason:
         reason = (f'the aim point {np.round(aim, 6).tolist()} is out of the reach of the '
-                  f'{"model" if memory.plant is None else "identified closed loop"}')
+                  f'{_predictor_name(memory)}')
     return planned, iterations, reason
+
+
+def _predictor_name(memory):
+    if memory.plant is not None:
+        return 'identified closed loop'
+    return 'model' if memory.closed_loop is None else 'learned closed loop'
+
+
+def _plan_on_map(problem, criterion, memory, theta, seeds, tolerance, timings=NO_TIMES):
+    """The J_c optimum on the memory's linear trial map (:meth:`RobotMemory.endpoint_map`:
+    the nominal eqn 18, or the learned closed loop linearised at ``theta``): (theta,
+    iterations, reason). A learned map is re-linearised at its plan until the two maps
+    predict the plan's endpoint within AIM_FRACTION ``tolerance`` [m] (its gravity and
+    approach terms are taken at the theta it is linearised at), MAP_ITERATIONS times at
+    most."""
+    endpoint_map, total = memory.endpoint_map(problem, theta), 0
+    for _ in range(MAP_ITERATIONS):
+        planned, iterations, reason = _plan(problem, criterion, endpoint_map, seeds,
+                                            PATH_SAMPLES, timings=timings)
+        total += iterations
+        if planned is None or memory.closed_loop is None:
+            break
+        relinearised = memory.endpoint_map(problem, planned)
+        moved = problem.robot.fk(relinearised(planned)) - problem.robot.fk(
+            endpoint_map(planned))
+        endpoint_map = relinearised
+        if np.linalg.norm(moved) < AIM_FRACTION * tolerance:
+            break
+    return planned, total, reason
 
 
 def learn_adaptive(problem, criterion, execute, settings, theta_start=None, knowledge=(),
@@ -348,11 +376,12 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
     timings = session.timings
     with timings.phase('prediction'):
         aim = problem.goal + memory.offset(problem.goal)
-    if memory.plant is None and not np.any(aim != problem.goal):
+    if memory.nominal and not np.any(aim != problem.goal):
         return theta
     nearest, accept = None, tolerance
-    if memory.plant is not None:
-        nearest = memory.nearest_theta(problem.goal)
+    if not memory.nominal:
+        if memory.plant is not None:
+            nearest = memory.nearest_theta(problem.goal)
         try:  # a plan predicted nearer the aim than the nominal optimum is a better trial 1
             with timings.phase('prediction'):
                 accept = max(tolerance, float(np.linalg.norm(memory.predict(problem, theta)
@@ -404,6 +433,10 @@ LOCAL_COST_MARGIN = 0.005
 # measured residual is judged against the whole tolerance).
 AIM_FRACTION = 0.01
 STALL_RATIO = 0.5  # learning stalls when two trials reduce the error by less than this
+# The learned closed loop's map is re-linearised at its plan at most this often: its gravity
+# and approach terms move with the plan's final joints by far less than the plan's step, so
+# the maps agree after one or two (a joint whose approach sign flips may alternate).
+MAP_ITERATIONS = 4
 
 
 def _stalled(errors, margin):
