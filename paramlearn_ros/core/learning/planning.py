@@ -56,7 +56,8 @@ class ReducedProblem:
         self.W = np.linalg.inv(endpoint_map.gain @ s_inv_bt)
         self.W = 0.5 * (self.W + self.W.T)
         self._to_theta = s_inv_bt @ self.W
-        self.iterations = 0
+        self.iterations = 0  # Newton and SLSQP iterations
+        self.fallbacks = 0  # solves left to SLSQP
 
     def theta(self, q_final):
         return self._to_theta @ (q_final - self.map.offset)
@@ -66,7 +67,18 @@ class ReducedProblem:
         return 0.5 * float(dq @ self.W @ dq)
 
     def solve_from(self, q_start):
-        """Local SQP from ``q_start``; returns (q_T, cost) or None when infeasible."""
+        """Local solution from ``q_start``: (q_T, cost), or None when infeasible. Newton's
+        method on the KKT conditions (:meth:`_newton`); SLSQP (:meth:`_slsqp`) where it
+        does not converge to a local minimum."""
+        try:
+            iterations, found = self._newton(q_start)
+        except np.linalg.LinAlgError:  # a singular KKT system: the Jacobian loses rank
+            iterations, found = 0, None
+        self.iterations += iterations
+        return found if found is not None else self._slsqp(q_start)
+
+    def _slsqp(self, q_start):
+        """scipy's SLSQP from ``q_start``: (q_T, cost), or None when infeasible."""
         robot, goal = self.problem.robot, self.problem.goal
         c, W = self.map.offset, self.W
 
@@ -81,9 +93,127 @@ class ReducedProblem:
                           'jac': robot.jacobian}],
             options={'ftol': 1e-14, 'maxiter': 200})
         self.iterations += int(result.nit)
+        self.fallbacks += 1
         if np.linalg.norm(robot.fk(result.x) - goal) > 1e-9:
             return None
         return result.x, self.cost(result.x)
+
+    def _newton(self, q_start):
+        """Newton's method on the constraint manifold from ``q_start`` (clipped into the
+        joint limits): (its steps, (q_T, cost) at a strict local minimum, or None where it
+        does not get there in NEWTON_ITERATIONS).
+
+        Every iterate meets the goal (to NEWTON_FEASIBILITY): the start is moved onto
+        h(q) = p* by Newton-Raphson steps of least norm (:meth:`_restore`), and so is every
+        trial point. At an iterate the multipliers are the least-squares ones, the step
+        the Newton step on the null space of the Jacobian of the joints off their limits,
+        with the exact Hessian of the Lagrangian, W + sum_i lambda_i d2h_i/dq2
+        (:meth:`~..model.robot.RobotModel.task_derivatives`), shifted up to NEWTON_CURVATURE
+        x the largest weight where it is not positive definite there; the step is
+        back-tracked until the restored point lowers the cost (Armijo) and cut where a joint
+        meets a limit, which then holds it; a held joint whose multiplier pulls it off its
+        limit is released. Converged: a step below NEWTON_STEP from an unshifted Hessian,
+        no held joint pulled off.
+        """
+        robot = self.problem.robot
+        c, W = self.map.offset, self.W
+        lower, upper = robot.lower, robot.upper
+        n, m = robot.nq, len(self.problem.goal)
+        floor = NEWTON_CURVATURE * float(np.max(np.abs(np.diag(W))))
+        held = np.zeros(n, dtype=bool)
+        restored = self._restore(np.clip(np.asarray(q_start, dtype=float), lower, upper),
+                                 held, start=True)
+        if restored is None:
+            return 0, None
+        q, J, hessians = restored
+        for iteration in range(1, NEWTON_ITERATIONS + 1):
+            gradient = W @ (q - c)
+            free = np.flatnonzero(~held)
+            if len(free) <= m:
+                return iteration, None
+            Jf = J[:, free]
+            lam = -np.linalg.solve(Jf @ Jf.T, Jf @ gradient[free])
+            lagrangian = (W + np.tensordot(lam, hessians, 1))[np.ix_(free, free)]
+            basis = np.linalg.qr(Jf.T, mode='complete')[0][:, m:]  # null space of Jf
+            reduced = basis.T @ lagrangian @ basis
+            curvature = np.linalg.eigvalsh(reduced)[0]
+            shift = max(0.0, floor - curvature) if curvature <= 0.0 else 0.0
+            tangent = -basis @ np.linalg.solve(reduced + shift * np.eye(len(reduced)),
+                                               basis.T @ gradient[free])
+            step = np.zeros(n)
+            step[free] = tangent
+            if shift == 0.0 and np.max(np.abs(step)) < NEWTON_STEP:
+                pull = gradient + J.T @ lam  # >= 0 holds a joint at its lower limit
+                off = held & np.where(q <= lower, pull < 0.0, pull > 0.0)
+                if not off.any():
+                    return iteration, (q, self.cost(q))
+                held[np.argmax(np.where(off, np.abs(pull), -1.0))] = False
+                continue
+            room = np.where(step < 0, lower - q, upper - q)
+            moving = step != 0.0
+            ratios = np.where(moving, room / np.where(moving, step, 1.0), np.inf)
+            blocking = int(np.argmin(ratios))
+            longest = min(1.0, float(ratios[blocking]))
+            if longest <= 0.0:
+                held[blocking] = True  # at its limit and pushed out: held there
+                continue
+            cost, slope = self.cost(q), float(gradient @ step)
+            alpha, accepted = longest, None
+            while alpha > NEWTON_SMALLEST_STEP:
+                trial = q + alpha * step
+                hold = held.copy()
+                if alpha == longest < 1.0:
+                    trial[blocking] = lower[blocking] if step[blocking] < 0 else upper[blocking]
+                    hold[blocking] = True
+                found = self._restore(trial, hold)
+                if found is not None and self.cost(found[0]) <= cost + 1e-4 * alpha * slope:
+                    accepted = found
+                    break
+                alpha *= 0.5
+            if accepted is None:
+                return iteration, None
+            (q, J, hessians), held = accepted, hold
+        return NEWTON_ITERATIONS, None
+
+    def _restore(self, q, held, start=False):
+        """``q`` moved onto h(q) = p* by Newton-Raphson steps of least norm in the joints not
+        ``held``: (q, J, d2h/dq2) there, or None when that leaves the joint limits or does
+        not converge in RESTORE_ITERATIONS. From a ``start`` (anywhere within the limits)
+        the steps are at most START_STEP long and clipped into the limits, for at most
+        START_ITERATIONS."""
+        robot, goal = self.problem.robot, self.problem.goal
+        free = np.flatnonzero(~held)
+        for _ in range(START_ITERATIONS if start else RESTORE_ITERATIONS):
+            p, J, hessians = robot.task_derivatives(q)
+            miss = p - goal
+            if np.max(np.abs(miss)) < NEWTON_FEASIBILITY:
+                return q, J, hessians
+            q = q.copy()
+            if start:
+                q = self._start_step(q, J, miss)
+                continue
+            Jf = J[:, free]
+            q[free] -= Jf.T @ np.linalg.solve(Jf @ Jf.T, miss)
+            if np.any(q < robot.lower) or np.any(q > robot.upper):
+                return None
+        return None
+
+    def _start_step(self, q, J, miss):
+        """A Newton-Raphson step of least norm towards h(q) = p* from a start: in the joints
+        not at a limit it would push them beyond, at most START_STEP [rad] long, clipped
+        into the limits."""
+        robot = self.problem.robot
+        free = np.ones(len(q), dtype=bool)
+        while free.sum() >= len(miss):
+            Jf = J[:, free]
+            step = np.zeros(len(q))
+            step[free] = -Jf.T @ np.linalg.solve(Jf @ Jf.T, miss)
+            out = free & (((q <= robot.lower) & (step < 0)) | ((q >= robot.upper) & (step > 0)))
+            if not out.any():
+                step *= START_STEP / max(START_STEP, float(np.max(np.abs(step))))
+                return np.clip(q + step, robot.lower, robot.upper)
+            free &= ~out
+        raise np.linalg.LinAlgError('the joints off their limits cannot reach the goal')
 
     def solve(self, q_starts):
         """Best local solution over the starts: (q_T, cost) or None."""
@@ -93,6 +223,40 @@ class ReducedProblem:
             if found is not None and (best is None or found[1] < best[1] - 1e-12):
                 best = found
         return best
+
+
+# ReducedProblem._newton: at most NEWTON_ITERATIONS steps; converged when the goal is met to
+# NEWTON_FEASIBILITY [m] (SLSQP's acceptance is 1e-9 m) and the step is below NEWTON_STEP
+# [rad] (Newton's last step is the error of the iterate it starts from, so the solution is
+# within it); the reduced Hessian is kept at least NEWTON_CURVATURE x the largest weight
+# positive (a smaller curvature is no strict minimum); mu is NEWTON_PENALTY x the largest
+# multiplier (above it, the KKT step descends the l1 merit); a line search shorter than
+# NEWTON_SMALLEST_STEP gives up (to SLSQP).
+NEWTON_ITERATIONS = 60
+NEWTON_FEASIBILITY = 1e-12
+NEWTON_STEP = 1e-10
+START_ITERATIONS = 40
+START_STEP = 1.0
+NEWTON_CURVATURE = 1e-8
+NEWTON_PENALTY = 2.0
+NEWTON_SMALLEST_STEP = 1e-8
+
+
+# ReducedProblem._newton: at most NEWTON_ITERATIONS steps; every iterate meets the goal to
+# NEWTON_FEASIBILITY [m] (SLSQP's plans are accepted at 1e-9 m), restored in at most
+# RESTORE_ITERATIONS Newton-Raphson steps (quadratic: from a millimetre, 3); converged at
+# a step below NEWTON_STEP [rad] (Newton's step is the error of the iterate it starts
+# from); where the reduced Hessian is not positive definite it is shifted to NEWTON_CURVATURE
+# x the largest weight (a gradient step of that scale); a line search shorter than
+# NEWTON_SMALLEST_STEP gives up (to SLSQP).
+NEWTON_ITERATIONS = 60
+NEWTON_FEASIBILITY = 1e-12
+RESTORE_ITERATIONS = 12
+NEWTON_STEP = 1e-10
+START_ITERATIONS = 40
+START_STEP = 1.0
+NEWTON_CURVATURE = 0.1
+NEWTON_SMALLEST_STEP = 1e-8
 
 
 def random_final_joints(problem, count, seed=0, spread=np.pi):
@@ -290,13 +454,15 @@ def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4,
             if found is None:
                 break
             q_final, theta = found[0], refined.theta(found[0])
-        limited = _path_violation(problem, endpoint_map, theta, path_samples) > 0
+        violation = _path_violation(problem, endpoint_map, theta, path_samples)
+        limited = violation > 0
         if limited or not criterion.quadratic:
             with timings.phase('polish'):
                 theta, extra = _polish(problem, criterion, endpoint_map, theta, path_samples)
             iterations += extra
+            violation = _path_violation(problem, endpoint_map, theta, path_samples)
         error = (float(np.linalg.norm(robot.fk(endpoint_map(theta)) - problem.goal)),
-                 _path_violation(problem, endpoint_map, theta, path_samples))
+                 violation)
         if error[0] <= PLAN_ENDPOINT_TOLERANCE and error[1] == 0.0:
             if criterion.value(theta) < best_cost:
                 best, best_cost = theta, criterion.value(theta)

@@ -20,6 +20,11 @@ COULOMB_VELOCITY = 0.01  # [rad/s] smoothing of Coulomb friction, c tanh(qd / CO
 INTEGRATORS = ('euler', 'rk4')
 
 
+_LEVI_CIVITA = np.zeros((3, 3, 3))  # [i, a, b]: (x cross y)_i = sum eps_iab x_a y_b
+_LEVI_CIVITA[[0, 1, 2], [1, 2, 0], [2, 0, 1]] = 1.0
+_LEVI_CIVITA[[0, 1, 2], [2, 0, 1], [1, 2, 0]] = -1.0
+
+
 def coulomb_shape(y, saturated):
     """s(y) of a Coulomb friction law c s(y): clip(y, -1, 1) (a linear zone, then saturated:
     a soft stick, as MuJoCo's friction loss has it) where ``saturated``, else tanh(y)."""
@@ -56,6 +61,11 @@ class RobotModel:
         self.task_axes = axes
         self._frame_id = model.getFrameId(tip_frame)
         self._rows = [AXES[a] for a in axes]
+        self._support = np.zeros(model.nv)  # 1 for the columns of the joints carrying the tip
+        for joint in model.supports[model.frames[self._frame_id].parentJoint]:
+            if joint > 0:
+                self._support[model.idx_vs[joint]] = 1.0
+        self._nearer = np.triu(np.ones((model.nv, model.nv), dtype=bool))  # j <= k: j carries k
         self.joint_names = tuple(model.names[1:])
         self.lower = np.array(model.lowerPositionLimit, dtype=float)
         self.upper = np.array(model.upperPositionLimit, dtype=float)
@@ -129,6 +139,27 @@ class RobotModel:
         jac = pin.computeFrameJacobian(self.model, self.data, q, self._frame_id,
                                        pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
         return jac[:3][self._rows].copy()
+
+    def task_derivatives(self, q):
+        """(h(q) [m], J(q) [m/rad], d2h/dq2 (m x n x n) [m/rad^2]) from one kinematics pass.
+
+        With the world-frame motion axis (v_j, w_j) of each joint j carrying the tip (zero
+        for the others) and p the tip, J_k = v_k + w_k x p; a joint j moves what joint k
+        carries (the axis of k too) when j carries k, so d J_k / d q_j = w_j x J_k for j
+        carrying k (j = k included) and w_k x J_j otherwise: the Hessian is
+        w_a x J_b with a the joint nearer the base. ``q`` is not checked (the planners'
+        inner loops pass their own iterates).
+        """
+        pin.computeJointJacobians(self.model, self.data, q)
+        pin.updateFramePlacement(self.model, self.data, self._frame_id)
+        p = self.data.oMf[self._frame_id].translation
+        axes = self.data.J * self._support  # (6, n): world frame, tip-carrying joints
+        skew = _LEVI_CIVITA @ axes[3:]  # (3, 3, n): [i, a, j] = -(w_j x)_ia
+        jacobian = axes[:3] - p @ skew  # v + w x p
+        crossed = -(skew.transpose(0, 2, 1) @ jacobian)  # [i, j, k] = (w_j x J_k)_i
+        hessian = np.where(self._nearer, crossed, crossed.transpose(0, 2, 1))
+        rows = self._rows
+        return p[rows], jacobian[rows], hessian[rows]
 
     def within_limits(self, q, margin=0.0):
         q = np.asarray(q, dtype=float)

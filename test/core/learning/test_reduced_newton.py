@@ -1,0 +1,169 @@
+"""The reduced problem's Newton solver against independent references: the Hessian of the
+task map against finite differences of its Jacobian, the multi-start optimum against
+scipy's SLSQP from the same starts, each solution against SLSQP started there."""
+
+import copy
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from core_fixtures import TABLE2_GOALS, paper_setup, spatial_setup
+from paramlearn_ros.bench.robust import robot_goals
+from paramlearn_ros.core.config import node_parameters
+from paramlearn_ros.core.learning import planning
+from paramlearn_ros.core.learning.planning import (LinearEndpoint, ReducedProblem,
+                                                   random_final_joints)
+
+RNG = np.random.default_rng(19)
+
+
+def setup_of(which):
+    """(TaskSetup, the learner's random starts) of planar4 or the Panda."""
+    if which == 'planar4':
+        return paper_setup(), int(node_parameters('planar4.yaml', 'learner')['random_starts'])
+    setup, values = spatial_setup('panda.yaml')
+    return setup, int(values['random_starts'])
+
+
+def reachable_goals(setup, count):
+    robot = setup.robot
+    return [robot.fk(RNG.uniform(robot.lower, robot.upper)) for _ in range(count)]
+
+
+def reduced_problem(setup, goal, robot=None):
+    problem = setup.problem(np.asarray(goal, float))
+    if robot is not None:
+        problem = type(problem)(robot, problem.structure, problem.q0, problem.qd0,
+                                problem.goal)
+    criterion = setup.criterion(problem)
+    weight = criterion.quadratic_weight(np.zeros(problem.structure.dim))
+    return problem, ReducedProblem(problem, LinearEndpoint.nominal(problem), weight)
+
+
+def slsqp(reduced, q_start):
+    """SLSQP on the reduced problem written out here: (q, cost) or None."""
+    problem = reduced.problem
+    robot, c, W = problem.robot, reduced.map.offset, reduced.W
+    start = np.clip(q_start, robot.lower, robot.upper)
+    result = minimize(lambda q: 0.5 * (q - c) @ W @ (q - c), start,
+                      jac=lambda q: W @ (q - c), method='SLSQP',
+                      bounds=list(zip(robot.lower, robot.upper)),
+                      constraints=[{'type': 'eq', 'fun': lambda q: robot.fk(q) - problem.goal,
+                                    'jac': robot.jacobian}],
+                      options={'ftol': 1e-14, 'maxiter': 500})
+    if np.linalg.norm(robot.fk(result.x) - problem.goal) > 1e-9:
+        return None
+    return result.x, 0.5 * float((result.x - c) @ W @ (result.x - c))
+
+
+@pytest.mark.parametrize('which', ['planar4', 'panda'])
+def test_task_derivatives_are_fk_its_jacobian_and_their_finite_differences(which):
+    robot = setup_of(which)[0].robot
+    step = 1e-6
+    for _ in range(5):
+        q = RNG.uniform(robot.lower, robot.upper)
+        p, J, H = robot.task_derivatives(q)
+        np.testing.assert_array_equal(p, robot.fk(q))
+        np.testing.assert_allclose(J, robot.jacobian(q), atol=1e-14)
+        numeric = np.stack([(robot.jacobian(q + step * e) - robot.jacobian(q - step * e))
+                            / (2 * step) for e in np.eye(robot.nq)], axis=2)
+        np.testing.assert_allclose(H, numeric, atol=1e-8)
+        np.testing.assert_allclose(H, H.transpose(0, 2, 1), atol=1e-14)
+
+
+def distinct(solutions):
+    """The solutions (q, cost), not None, more than 1e-6 rad apart."""
+    kept = []
+    for found in solutions:
+        if found is not None and all(np.max(np.abs(found[0] - q)) > 1e-6 for q, _ in kept):
+            kept.append(found)
+    return kept
+
+
+def assert_local_minimum(reduced, found):
+    """Feasible to 1e-12 m, and SLSQP started at it finds nothing cheaper nearby."""
+    problem = reduced.problem
+    q, cost = found
+    assert np.max(np.abs(problem.robot.fk(q) - problem.goal)) < 1e-12
+    assert np.all(q >= problem.robot.lower) and np.all(q <= problem.robot.upper)
+    assert cost == pytest.approx(reduced.cost(q), rel=1e-14)
+    polished = slsqp(reduced, q)
+    assert polished is not None
+    assert polished[1] >= cost * (1 - 1e-9)
+    np.testing.assert_allclose(polished[0], q, atol=1e-5)
+
+
+def multi_start(setup, goal, count):
+    """(the solver's best cost over ``count`` random starts, SLSQP's; the reduced problem)
+    after checking every solution the solver found is a local minimum."""
+    _, reduced = reduced_problem(setup, goal)
+    starts = random_final_joints(reduced.problem, count, seed=3)
+    ours = [reduced.solve_from(q) for q in starts]
+    for found in distinct(ours):
+        assert_local_minimum(reduced, found)
+    assert reduced.fallbacks < len(starts) / 2  # most starts solved by Newton
+    return (min(found[1] for found in ours if found is not None),
+            min(found[1] for found in (slsqp(reduced, q) for q in starts) if found is not None),
+            reduced)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('which', ['planar4', 'panda'])
+def test_the_benches_goals_have_slsqps_optimum(which):
+    """The goals of the benches (Table 2; the Panda's three around its start tip) from the
+    learner's number of random starts."""
+    setup, count = setup_of(which)
+    for goal in robot_goals(setup):
+        ours, reference, _ = multi_start(setup, goal, count)
+        assert ours == pytest.approx(reference, rel=1e-9)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('which', ['planar4', 'panda'])
+def test_random_goals_mostly_have_slsqps_optimum_or_better(which):
+    """Newton's basins are not SLSQP's: from the same starts either may miss the other's
+    best (40 random goals of each arm: Newton cheaper on 0 and 4, dearer on none; one
+    Panda goal of the 12 draws here is dearer by 1.6 %)."""
+    setup, count = setup_of(which)
+    outcomes = [multi_start(setup, goal, count)[:2] for goal in reachable_goals(setup, 6)]
+    assert sum(ours <= reference * (1 + 1e-9) for ours, reference in outcomes) >= 5
+    assert all(ours <= reference * 1.05 for ours, reference in outcomes)
+
+
+def test_a_joint_held_at_its_limit_as_slsqp_finds_it():
+    setup = paper_setup()
+    robot = copy.copy(setup.robot)
+    robot.lower, robot.upper = setup.robot.lower.copy(), setup.robot.upper.copy()
+    robot.upper[1] = -0.5  # the elbow cannot straighten: goals far out need it at the limit
+    robot.lower[2], robot.upper[2] = -2.5, 0.3
+    held = 0
+    for goal in ((2.0, 1.5), (1.5, 1.8), (2.5, 0.5)):
+        problem, reduced = reduced_problem(setup, goal, robot)
+        starts = random_final_joints(problem, 16, seed=5)
+        ours = [reduced._newton(q)[1] for q in starts]
+        reference = [slsqp(reduced, q) for q in starts]
+        solved = [found for found in ours if found is not None]
+        assert solved
+        best = min(solved, key=lambda found: found[1])
+        assert best[1] == pytest.approx(min(found[1] for found in reference
+                                            if found is not None), rel=1e-9)
+        for found in distinct(solved):
+            assert_local_minimum(reduced, found)
+        held += int(np.any(np.isclose(best[0], robot.upper) | np.isclose(best[0], robot.lower)))
+    assert held >= 2  # the limits are in the way of most of these optima
+
+
+def test_an_unreachable_goal_has_no_solution_and_falls_back_to_slsqp():
+    _, reduced = reduced_problem(paper_setup(), (4.5, 0.5))  # beyond the 4 m reach
+    assert reduced.solve(random_final_joints(reduced.problem, 4, seed=1)) is None
+    assert reduced.fallbacks == 4
+
+
+def test_newton_converges_in_few_steps_near_a_solution():
+    setup = paper_setup()
+    _, reduced = reduced_problem(setup, TABLE2_GOALS[0])
+    q, _ = reduced.solve(random_final_joints(reduced.problem, 8, seed=2))
+    steps, found = reduced._newton(q + 1e-3 * RNG.normal(size=q.shape))
+    assert found is not None and np.allclose(found[0], q, atol=1e-9)
+    assert steps <= planning.NEWTON_ITERATIONS // 10
