@@ -460,10 +460,11 @@ def test_a_replayed_theta_identifies_the_plant_only_when_its_first_trial_misses(
 @pytest.mark.slow
 def test_a_warm_start_with_random_seeds_finds_the_cold_optimum_on_a_robot_unlike_its_model(
         scenarios):
-    """A neighbour's theta learned on ``severe`` seeds, on the model, a worse local optimum
-    of J_c for the next goal (69.2 against 29.5 for (2.0, 1.0) after (2.0, 1.5)); with a few
-    random seeds (the learner's ``warm_random_starts``) the warm goal costs what it costs
-    learned cold."""
+    """A neighbour's theta learned on ``severe`` seeds, on the model, a local optimum of J_c
+    for the next goal that need not be the cold one ((2.0, 1.0) after (2.0, 1.5): 29.60
+    against 29.53 cold; SLSQP's basin from it, before the reduced problem's Newton solver,
+    cost 69.2); with a few random seeds (the learner's ``warm_random_starts``) the warm goal
+    costs what it costs learned cold."""
     setup = paper_setup()
     settings = ControllerSettings(setup.robot)
     true_robot = TrueRobot.from_scenario(setup.robot, scenarios['severe'])
@@ -482,7 +483,7 @@ def test_a_warm_start_with_random_seeds_finds_the_cold_optimum_on_a_robot_unlike
     warm = learn((2.0, 1.0), memory, theta_start=first.theta, knowledge=[first.theta],
                  random_starts=4)
     assert first.converged and cold.converged and warm.converged
-    assert only.cost > 1.5 * cold.cost  # the neighbour alone: another basin
+    assert only.converged and only.cost > cold.cost * (1 - 1e-6)  # none below the cold one
     assert warm.cost == pytest.approx(cold.cost, rel=1e-3)
 
 
