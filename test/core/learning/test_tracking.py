@@ -59,11 +59,15 @@ def test_the_error_dynamics_at_T_match_an_independent_integration(planar4):
     b = 2 * np.sqrt(a) * np.array([1.0, 0.8, 1.1, 0.9])  # [1/s]
     c = np.array([1.0, 0.9, 1.0, 0.7])
     beta = np.array([2e-3, -1e-3, 0.0, 5e-4]) * a * 0.1
-    trials = []
-    for theta in thetas(problem, 3):
-        record = at_T_record(problem, theta, true_motion(problem, theta, a, b, c, beta), beta,
-                             a)
-        trials.append((problem, theta, record))
+    trials = []  # two goals' trials (the trace model is judged on held-out goals)
+    for k, theta in enumerate(thetas(problem, 4)):
+        goal_problem = planar4.problem(GOALS[k % 2])
+        record = at_T_record(goal_problem, theta, true_motion(goal_problem, theta, a, b, c,
+                                                              beta), beta, a)
+        trials.append((goal_problem, theta, record))
+    one_goal = fit_tracking(trials[0::2])[0]  # one goal's trials: no trace model yet
+    assert one_goal is None or one_goal.kind == 'static'
+
     model, reason = fit_tracking(trials)
     assert model is not None, reason
     assert model.kind == 'dynamic' and model.score < 0.05 * model.nominal_score
