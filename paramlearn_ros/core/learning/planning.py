@@ -66,16 +66,21 @@ class ReducedProblem:
         dq = q_final - self.map.offset
         return 0.5 * float(dq @ self.W @ dq)
 
-    def solve_from(self, q_start):
+    def solve_from(self, q_start, fallback=True):
         """Local solution from ``q_start``: (q_T, cost), or None when infeasible. Newton's
         method on the KKT conditions (:meth:`_newton`); SLSQP (:meth:`_slsqp`) where it
-        does not converge to a local minimum."""
+        does not converge to a local minimum, unless ``fallback`` is False (another start
+        has given a solution: on 43 Panda goals of 16 random starts, SLSQP solved 24 of the
+        107 starts left to it, and never one cheaper than the best of the others, while it
+        took more time than Newton's method on all 688)."""
         try:
             iterations, found = self._newton(q_start)
         except np.linalg.LinAlgError:  # a singular KKT system: the Jacobian loses rank
             iterations, found = 0, None
         self.iterations += iterations
-        return found if found is not None else self._slsqp(q_start)
+        if found is not None or not fallback:
+            return found
+        return self._slsqp(q_start)
 
     def _slsqp(self, q_start):
         """scipy's SLSQP from ``q_start``: (q_T, cost), or None when infeasible."""
@@ -219,7 +224,7 @@ class ReducedProblem:
         """Best local solution over the starts: (q_T, cost) or None."""
         best = None
         for q_start in q_starts:
-            found = self.solve_from(q_start)
+            found = self.solve_from(q_start, fallback=best is None)
             if found is not None and (best is None or found[1] < best[1] - 1e-12):
                 best = found
         return best
@@ -391,22 +396,34 @@ def _polish(problem, criterion, endpoint_map, theta, path_samples):
     joints = np.concatenate([np.arange(robot.nq)] * 2)
     times = np.concatenate([t_min, t_max])
     iterations = 0
+    # theta = start + scale z with scale^T S scale = I, S the criterion's local quadratic
+    # weight: SLSQP's first Hessian (the identity) is then the criterion's, near enough
+    scale = np.linalg.inv(np.linalg.cholesky(criterion.quadratic_weight(theta))).T
     for _ in range(_EXCHANGE_ROUNDS):
         keep = times > 0.0  # q(0) = q0 whatever theta
         offset, rows = _path_rows(problem, endpoint_map, joints[keep], times[keep])
+        offset, rows = offset + rows @ theta, rows @ scale
         low, high = lower[joints[keep]], upper[joints[keep]]
+        start, gain = theta, endpoint_map.gain @ scale
+
+        def objective(z, start=start):
+            value, gradient = criterion.value_and_gradient(start + scale @ z)
+            return value, scale.T @ gradient
+
         constraints = [
-            {'type': 'eq', 'fun': lambda th: robot.fk(endpoint_map(th)) - problem.goal,
-             'jac': lambda th: robot.jacobian(endpoint_map(th)) @ endpoint_map.gain},
+            {'type': 'eq',
+             'fun': lambda z, start=start: robot.fk(endpoint_map(start + scale @ z))
+             - problem.goal,
+             'jac': lambda z, start=start, gain=gain: robot.jacobian(
+                 endpoint_map(start + scale @ z)) @ gain},
             {'type': 'ineq',
-             'fun': lambda th: np.concatenate([high - offset - rows @ th,
-                                               offset + rows @ th - low]),
-             'jac': lambda th: np.vstack([-rows, rows])},
+             'fun': lambda z, offset=offset, rows=rows, low=low, high=high: np.concatenate(
+                 [high - offset - rows @ z, offset + rows @ z - low]),
+             'jac': lambda z, rows=rows: np.vstack([-rows, rows])},
         ]
-        result = minimize(criterion.value_and_gradient, theta,
-                          jac=True, method='SLSQP', constraints=constraints,
-                          options={'ftol': 1e-12, 'maxiter': 300})
-        theta, iterations = result.x, iterations + int(result.nit)
+        result = minimize(objective, np.zeros(len(theta)), jac=True, method='SLSQP',
+                          constraints=constraints, options={'ftol': 1e-12, 'maxiter': 300})
+        theta, iterations = start + scale @ result.x, iterations + int(result.nit)
         t_min, q_min, t_max, q_max = _path_extrema(problem, endpoint_map, theta, path_samples)
         below, above = q_min < lower - 1e-12, q_max > upper + 1e-12
         if not (below.any() or above.any()):
@@ -438,7 +455,7 @@ def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4,
                              criterion.quadratic_weight(np.zeros(problem.structure.dim)))
     optima = []  # distinct local optima of the reduced problem
     for q_start in seeds:
-        found = reduced.solve_from(q_start)
+        found = reduced.solve_from(q_start, fallback=not optima)
         if found is not None and all(np.max(np.abs(found[0] - q)) > 1e-6 for q, _ in optima):
             optima.append(found)
     iterations = reduced.iterations

@@ -167,3 +167,31 @@ def test_newton_converges_in_few_steps_near_a_solution():
     steps, found = reduced._newton(q + 1e-3 * RNG.normal(size=q.shape))
     assert found is not None and np.allclose(found[0], q, atol=1e-9)
     assert steps <= planning.NEWTON_ITERATIONS // 10
+
+
+def test_the_polish_reaches_the_optimum_of_slsqp_on_theta():
+    """The polish (SLSQP in theta scaled by the criterion's local quadratic weight) against
+    SLSQP on theta unscaled, the Panda's inertia criterion, from the same start (the
+    reduced problem's optimum), on goals whose optimal path keeps inside the limits."""
+    setup, _ = setup_of('panda')
+    for goal in robot_goals(setup)[:2]:
+        problem = setup.problem(goal)
+        criterion = setup.criterion(problem)
+        endpoint_map = LinearEndpoint.nominal(problem)
+        _, reduced = reduced_problem(setup, goal)
+        q_final, _ = reduced.solve(random_final_joints(problem, 8, seed=4))
+        start = reduced.theta(q_final)
+        polished, _ = planning._polish(problem, criterion, endpoint_map, start,
+                                       planning.PATH_SAMPLES)
+        assert planning.predicted_path_violation(problem, polished) == 0.0
+        robot = problem.robot
+        reference = minimize(criterion.value_and_gradient, start, jac=True, method='SLSQP',
+                             constraints=[{'type': 'eq',
+                                           'fun': lambda th: problem.endpoint(th) - goal,
+                                           'jac': lambda th: robot.jacobian(
+                                               problem.final_joints(th))
+                                           @ problem.structure.endpoint_matrix}],
+                             options={'ftol': 1e-15, 'maxiter': 1000}).x
+        assert np.linalg.norm(problem.endpoint(polished) - goal) < 1e-9
+        assert criterion.value(polished) == pytest.approx(criterion.value(reference), rel=1e-7)
+        assert criterion.value(polished) < criterion.value(start)
