@@ -9,10 +9,12 @@ from the measured final joint state until the measured endpoint meets the goal."
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio  # noqa: F401  (registers pinocchio.Model for _tangent)
 from scipy.optimize import minimize
 
 from .results import TrialBudgetExceeded, _Session
 from .timing import NO_TIMES
+from ..model.problem import _tangent  # the compiled module, imported where it says to build it
 
 
 # ----------------------------------------------------------------- ours
@@ -58,6 +60,7 @@ class ReducedProblem:
         self._to_theta = s_inv_bt @ self.W
         self.iterations = 0  # Newton and SLSQP iterations
         self.fallbacks = 0  # solves left to SLSQP
+        self._spec = None  # _newton's arguments to _tangent.reduced_newton
 
     def theta(self, q_final):
         return self._to_theta @ (q_final - self.map.offset)
@@ -109,116 +112,38 @@ class ReducedProblem:
         does not get there in NEWTON_ITERATIONS).
 
         Every iterate meets the goal (to NEWTON_FEASIBILITY): the start is moved onto
-        h(q) = p* by Newton-Raphson steps of least norm (:meth:`_restore`), and so is every
-        trial point. At an iterate the multipliers are the least-squares ones, the step
-        the Newton step on the null space of the Jacobian of the joints off their limits,
-        with the exact Hessian of the Lagrangian, W + sum_i lambda_i d2h_i/dq2
-        (:meth:`~..model.robot.RobotModel.task_derivatives`), shifted up to NEWTON_CURVATURE
-        x the largest weight where it is not positive definite there; the step is
-        back-tracked until the restored point lowers the cost (Armijo) and cut where a joint
-        meets a limit, which then holds it; a held joint whose multiplier pulls it off its
-        limit is released. Converged: a step below NEWTON_STEP from an unshifted Hessian,
-        no held joint pulled off.
+        h(q) = p* by Newton-Raphson steps of least norm (at most START_STEP long, in the
+        joints not at a limit they would push beyond, clipped into the limits), and so is
+        every trial point (plain steps, none leaving the limits). At an iterate the
+        multipliers are the least-squares ones, the step the Newton step on the null space
+        of the Jacobian of the joints off their limits, with the exact Hessian of the
+        Lagrangian, W + sum_i lambda_i d2h_i/dq2, shifted up to NEWTON_CURVATURE x the
+        largest weight where it is not positive definite there; the step is back-tracked
+        until the restored point lowers the cost (Armijo) and cut where a joint meets a
+        limit, which then holds it; a held joint whose multiplier pulls it off its limit is
+        released. Converged: a step below NEWTON_STEP from an unshifted Hessian, no held
+        joint pulled off. In C++ (``_tangent.reduced_newton``: h, J and the Hessian
+        as :meth:`~..model.robot.RobotModel.task_derivatives` computes them).
         """
-        robot = self.problem.robot
-        c, W = self.map.offset, self.W
-        lower, upper = robot.lower, robot.upper
-        n, m = robot.nq, len(self.problem.goal)
-        floor = NEWTON_CURVATURE * float(np.max(np.abs(np.diag(W))))
-        held = np.zeros(n, dtype=bool)
-        restored = self._restore(np.clip(np.asarray(q_start, dtype=float), lower, upper),
-                                 held, start=True)
-        if restored is None:
-            return 0, None
-        q, J, hessians = restored
-        for iteration in range(1, NEWTON_ITERATIONS + 1):
-            gradient = W @ (q - c)
-            free = np.flatnonzero(~held)
-            if len(free) <= m:
-                return iteration, None
-            Jf = J[:, free]
-            lam = -np.linalg.solve(Jf @ Jf.T, Jf @ gradient[free])
-            lagrangian = (W + np.tensordot(lam, hessians, 1))[np.ix_(free, free)]
-            basis = np.linalg.qr(Jf.T, mode='complete')[0][:, m:]  # null space of Jf
-            reduced = basis.T @ lagrangian @ basis
-            curvature = np.linalg.eigvalsh(reduced)[0]
-            shift = max(0.0, floor - curvature) if curvature <= 0.0 else 0.0
-            tangent = -basis @ np.linalg.solve(reduced + shift * np.eye(len(reduced)),
-                                               basis.T @ gradient[free])
-            step = np.zeros(n)
-            step[free] = tangent
-            if shift == 0.0 and np.max(np.abs(step)) < NEWTON_STEP:
-                pull = gradient + J.T @ lam  # >= 0 holds a joint at its lower limit
-                off = held & np.where(q <= lower, pull < 0.0, pull > 0.0)
-                if not off.any():
-                    return iteration, (q, self.cost(q))
-                held[np.argmax(np.where(off, np.abs(pull), -1.0))] = False
-                continue
-            room = np.where(step < 0, lower - q, upper - q)
-            moving = step != 0.0
-            ratios = np.where(moving, room / np.where(moving, step, 1.0), np.inf)
-            blocking = int(np.argmin(ratios))
-            longest = min(1.0, float(ratios[blocking]))
-            if longest <= 0.0:
-                held[blocking] = True  # at its limit and pushed out: held there
-                continue
-            cost, slope = self.cost(q), float(gradient @ step)
-            alpha, accepted = longest, None
-            while alpha > NEWTON_SMALLEST_STEP:
-                trial = q + alpha * step
-                hold = held.copy()
-                if alpha == longest < 1.0:
-                    trial[blocking] = lower[blocking] if step[blocking] < 0 else upper[blocking]
-                    hold[blocking] = True
-                found = self._restore(trial, hold)
-                if found is not None and self.cost(found[0]) <= cost + 1e-4 * alpha * slope:
-                    accepted = found
-                    break
-                alpha *= 0.5
-            if accepted is None:
-                return iteration, None
-            (q, J, hessians), held = accepted, hold
-        return NEWTON_ITERATIONS, None
-
-    def _restore(self, q, held, start=False):
-        """``q`` moved onto h(q) = p* by Newton-Raphson steps of least norm in the joints not
-        ``held``: (q, J, d2h/dq2) there, or None when that leaves the joint limits or does
-        not converge in RESTORE_ITERATIONS. From a ``start`` (anywhere within the limits)
-        the steps are at most START_STEP long and clipped into the limits, for at most
-        START_ITERATIONS."""
-        robot, goal = self.problem.robot, self.problem.goal
-        free = np.flatnonzero(~held)
-        for _ in range(START_ITERATIONS if start else RESTORE_ITERATIONS):
-            p, J, hessians = robot.task_derivatives(q)
-            miss = p - goal
-            if np.max(np.abs(miss)) < NEWTON_FEASIBILITY:
-                return q, J, hessians
-            q = q.copy()
-            if start:
-                q = self._start_step(q, J, miss)
-                continue
-            Jf = J[:, free]
-            q[free] -= Jf.T @ np.linalg.solve(Jf @ Jf.T, miss)
-            if np.any(q < robot.lower) or np.any(q > robot.upper):
-                return None
-        return None
-
-    def _start_step(self, q, J, miss):
-        """A Newton-Raphson step of least norm towards h(q) = p* from a start: in the joints
-        not at a limit it would push them beyond, at most START_STEP [rad] long, clipped
-        into the limits."""
-        robot = self.problem.robot
-        free = np.ones(len(q), dtype=bool)
-        while free.sum() >= len(miss):
-            Jf = J[:, free]
-            step = np.zeros(len(q))
-            step[free] = -Jf.T @ np.linalg.solve(Jf @ Jf.T, miss)
-            out = free & (((q <= robot.lower) & (step < 0)) | ((q >= robot.upper) & (step > 0)))
-            if not out.any():
-                step *= START_STEP / max(START_STEP, float(np.max(np.abs(step))))
-                return np.clip(q + step, robot.lower, robot.upper)
-            free &= ~out
-        raise np.linalg.LinAlgError('the joints off their limits cannot reach the goal')
+        if self._spec is None:
+            robot = self.problem.robot
+            self._spec = {
+                'model': robot.model, 'n': robot.nq, 'm': len(self.problem.goal),
+                'frame': robot._frame_id, 'rows': np.array(robot._rows, dtype=float),
+                'W': np.ascontiguousarray(self.W), 'c': np.array(self.map.offset, float),
+                'goal': np.array(self.problem.goal, float),
+                'lower': np.array(robot.lower, float), 'upper': np.array(robot.upper, float),
+                'iterations': NEWTON_ITERATIONS, 'restore_iterations': RESTORE_ITERATIONS,
+                'start_iterations': START_ITERATIONS, 'feasibility': NEWTON_FEASIBILITY,
+                'step': NEWTON_STEP, 'start_step': START_STEP, 'curvature': NEWTON_CURVATURE,
+                'smallest_step': NEWTON_SMALLEST_STEP}
+        q = np.array(q_start, dtype=float)
+        if q.shape != (len(self.W),) or not np.all(np.isfinite(q)):
+            raise ValueError(f'a start must be {len(self.W)} finite joint values, got {q_start!r}')
+        result = np.zeros(2)
+        self._spec.update(q=q, result=result)
+        _tangent.reduced_newton(self._spec)
+        return int(result[0]), ((q, self.cost(q)) if result[1] else None)
 
     def solve(self, q_starts):
         """Best local solution over the starts: (q_T, cost) or None."""

@@ -43,13 +43,20 @@
 #include <pinocchio/multibody.hpp>
 #include <pinocchio/algorithm/aba-derivatives.hpp>
 #include <pinocchio/algorithm/crba.hpp>
+#include <pinocchio/algorithm/frames.hpp>
+#include <pinocchio/algorithm/jacobian.hpp>
 #include <pinocchio/algorithm/rnea-derivatives.hpp>
 
 #include <boost/python/converter/from_python.hpp>
 #include <boost/python/converter/registered.hpp>
 
+#include <Eigen/Eigenvalues>
 #include <Eigen/LU>
+#include <Eigen/QR>
 
+#include <algorithm>
+#include <cmath>
+#include <limits>
 #include <memory>
 #include <stdexcept>
 #include <string>
@@ -300,6 +307,257 @@ void diagonals(PyObject *spec) {
   });
 }
 
+// ---------------------------------------------------------------- the reduced problem
+// reduced_newton(spec): ReducedProblem._newton (paramlearn_ros.core.learning.planning) from
+// one start: min 1/2 (q - c)^T W (q - c) s.t. h(q) = goal, lower <= q <= upper, by Newton's
+// method on the constraint manifold (the docstring there says how); h is the tip frame's
+// position along the task rows, its Jacobian J_k = v_k + w_k x p and Hessian w_a x J_b (a
+// the joint nearer the base) from the world-frame joint axes (v, w) of the joints carrying
+// the tip (RobotModel.task_derivatives). Writes spec["q"] (the solution, or the last
+// iterate) and returns through spec["result"] (a float64 array of 2): [steps, converged].
+struct Reduced {
+  const pinocchio::Model &model;
+  mutable pinocchio::Data data;
+  pinocchio::FrameIndex frame;
+  std::vector<int> rows;
+  Vector support;  // 1 for the columns of the joints carrying the tip
+  Matrix W;
+  Vector c, goal, lower, upper;
+  int n, m;
+  // the constants of planning.py (NEWTON_* and the rest)
+  int iterations, restore_iterations, start_iterations;
+  double feasibility, step_tolerance, start_step, curvature, smallest_step;
+
+  Reduced(const pinocchio::Model &model_, PyObject *spec, int n_, int m_)
+      : model(model_), data(model_), n(n_), m(m_) {
+    frame = static_cast<pinocchio::FrameIndex>(integer(spec, "frame"));
+    if (frame >= model.frames.size()) throw std::invalid_argument("frame: not in the model");
+    const Array task_rows(spec, "rows", {m});
+    for (int i = 0; i < m; ++i) rows.push_back(static_cast<int>(task_rows[i]));
+    for (const int row : rows)
+      if (row < 0 || row > 2) throw std::invalid_argument("rows: expected 0, 1 or 2");
+    support = Vector::Zero(n);
+    for (const pinocchio::JointIndex joint : model.supports[model.frames[frame].parentJoint])
+      if (joint > 0) support[model.idx_vs[joint]] = 1.0;
+    const Array weight(spec, "W", {n, n}), offset(spec, "c", {n}), target(spec, "goal", {m}),
+        low(spec, "lower", {n}), high(spec, "upper", {n});
+    W = Eigen::Map<const RowMajor>(weight.data(), n, n);
+    c = Eigen::Map<const Vector>(offset.data(), n);
+    goal = Eigen::Map<const Vector>(target.data(), m);
+    lower = Eigen::Map<const Vector>(low.data(), n);
+    upper = Eigen::Map<const Vector>(high.data(), n);
+    iterations = integer(spec, "iterations");
+    restore_iterations = integer(spec, "restore_iterations");
+    start_iterations = integer(spec, "start_iterations");
+    feasibility = number(spec, "feasibility");
+    step_tolerance = number(spec, "step");
+    start_step = number(spec, "start_step");
+    curvature = number(spec, "curvature");
+    smallest_step = number(spec, "smallest_step");
+  }
+
+  double cost(const Vector &q) const { return 0.5 * (q - c).dot(W * (q - c)); }
+
+  // h(q) - goal, J, and the Hessians d2h_i/dq2 (m of n x n).
+  void kinematics(const Vector &q, Vector &miss, Matrix &J, std::vector<Matrix> &H) const {
+    pinocchio::computeJointJacobians(model, data, q);
+    pinocchio::updateFramePlacement(model, data, frame);
+    const Eigen::Vector3d p = data.oMf[frame].translation();
+    Eigen::Matrix<double, 3, Eigen::Dynamic> w(3, n), full(3, n);
+    for (int j = 0; j < n; ++j) {
+      const Eigen::Vector3d v = data.J.col(j).head<3>() * support[j];
+      w.col(j) = data.J.col(j).tail<3>() * support[j];
+      full.col(j) = v + w.col(j).cross(p);
+    }
+    miss.resize(m);
+    J.resize(m, n);
+    H.assign(m, Matrix(n, n));
+    for (int i = 0; i < m; ++i) {
+      miss[i] = p[rows[i]] - goal[i];
+      J.row(i) = full.row(rows[i]);
+    }
+    for (int j = 0; j < n; ++j)
+      for (int k = j; k < n; ++k) {
+        const Eigen::Vector3d crossed = w.col(j).cross(full.col(k));
+        for (int i = 0; i < m; ++i) H[i](j, k) = H[i](k, j) = crossed[rows[i]];
+      }
+  }
+
+  static std::vector<int> indices(const std::vector<bool> &held, bool value) {
+    std::vector<int> result;
+    for (std::size_t j = 0; j < held.size(); ++j)
+      if (held[j] == value) result.push_back(static_cast<int>(j));
+    return result;
+  }
+
+  static Matrix columns(const Matrix &A, const std::vector<int> &cols) {
+    Matrix result(A.rows(), cols.size());
+    for (std::size_t j = 0; j < cols.size(); ++j) result.col(j) = A.col(cols[j]);
+    return result;
+  }
+
+  // One step of least norm towards h(q) = goal from a start (ReducedProblem._start_step);
+  // false where the joints off their limits cannot take it.
+  bool start_step_(Vector &q, const Matrix &J, const Vector &miss) const {
+    std::vector<bool> free(n, true);
+    while (static_cast<int>(std::count(free.begin(), free.end(), true)) >= m) {
+      const std::vector<int> cols = indices(free, true);
+      const Matrix Jf = columns(J, cols);
+      const Vector solved = Jf.transpose() * (Jf * Jf.transpose()).partialPivLu().solve(miss);
+      Vector step = Vector::Zero(n);
+      for (std::size_t j = 0; j < cols.size(); ++j) step[cols[j]] = -solved[j];
+      if (!step.allFinite()) return false;
+      bool out = false;
+      for (int j = 0; j < n; ++j)
+        if (free[j] && ((q[j] <= lower[j] && step[j] < 0) || (q[j] >= upper[j] && step[j] > 0))) {
+          free[j] = false;
+          out = true;
+        }
+      if (!out) {
+        step *= start_step / std::max(start_step, step.cwiseAbs().maxCoeff());
+        q = (q + step).cwiseMax(lower).cwiseMin(upper);
+        return true;
+      }
+    }
+    return false;
+  }
+
+  // ReducedProblem._restore: q onto h(q) = goal in the joints not held; false where that
+  // leaves the limits or does not converge.
+  bool restore(Vector &q, const std::vector<bool> &held, bool start, Matrix &J,
+               std::vector<Matrix> &H) const {
+    const std::vector<int> cols = indices(held, false);
+    Vector miss;
+    for (int count = 0; count < (start ? start_iterations : restore_iterations); ++count) {
+      kinematics(q, miss, J, H);
+      if (miss.cwiseAbs().maxCoeff() < feasibility) return true;
+      if (start) {
+        if (!start_step_(q, J, miss)) return false;
+        continue;
+      }
+      if (static_cast<int>(cols.size()) < m) return false;
+      const Matrix Jf = columns(J, cols);
+      const Vector step = Jf.transpose() * (Jf * Jf.transpose()).partialPivLu().solve(miss);
+      if (!step.allFinite()) return false;
+      for (std::size_t j = 0; j < cols.size(); ++j) q[cols[j]] -= step[j];
+      for (int j = 0; j < n; ++j)
+        if (q[j] < lower[j] || q[j] > upper[j]) return false;
+    }
+    return false;
+  }
+
+  // The solve from q (ReducedProblem._newton): (steps, converged); q the solution.
+  std::pair<int, bool> solve(Vector &q) const {
+    std::vector<bool> held(n, false);
+    Matrix J;
+    std::vector<Matrix> H;
+    q = q.cwiseMax(lower).cwiseMin(upper);
+    if (!restore(q, held, true, J, H)) return {0, false};
+    const double floor = curvature * W.diagonal().cwiseAbs().maxCoeff();
+    for (int iteration = 1; iteration <= iterations; ++iteration) {
+      const Vector gradient = W * (q - c);
+      const std::vector<int> cols = indices(held, false);
+      const int k = static_cast<int>(cols.size());
+      if (k <= m) return {iteration, false};
+      const Matrix Jf = columns(J, cols);
+      Vector gf(k);
+      for (int j = 0; j < k; ++j) gf[j] = gradient[cols[j]];
+      const Vector lam = -(Jf * Jf.transpose()).partialPivLu().solve(Jf * gf);
+      Matrix lagrangian = W;
+      for (int i = 0; i < m; ++i) lagrangian += lam[i] * H[i];
+      Matrix Hf(k, k);
+      for (int a = 0; a < k; ++a)
+        for (int b = 0; b < k; ++b) Hf(a, b) = lagrangian(cols[a], cols[b]);
+      const Eigen::HouseholderQR<Matrix> qr(Jf.transpose());
+      const Matrix Q = qr.householderQ();
+      const Matrix basis = Q.rightCols(k - m);
+      const Matrix reduced = basis.transpose() * Hf * basis;
+      const double lowest = Eigen::SelfAdjointEigenSolver<Matrix>(
+          reduced, Eigen::EigenvaluesOnly).eigenvalues()[0];
+      const double shift = lowest <= 0.0 ? std::max(0.0, floor - lowest) : 0.0;
+      const Matrix shifted = reduced + shift * Matrix::Identity(k - m, k - m);
+      const Vector tangent = -basis * shifted.partialPivLu().solve(basis.transpose() * gf);
+      if (!tangent.allFinite() || !lam.allFinite()) return {iteration, false};
+      Vector step = Vector::Zero(n);
+      for (int j = 0; j < k; ++j) step[cols[j]] = tangent[j];
+      if (shift == 0.0 && step.cwiseAbs().maxCoeff() < step_tolerance) {
+        const Vector pull = gradient + J.transpose() * lam;
+        int off = -1;
+        for (int j = 0; j < n; ++j)
+          if (held[j] && (q[j] <= lower[j] ? pull[j] < 0.0 : pull[j] > 0.0) &&
+              (off < 0 || std::abs(pull[j]) > std::abs(pull[off])))
+            off = j;
+        if (off < 0) return {iteration, true};
+        held[off] = false;
+        continue;
+      }
+      int blocking = 0;
+      double longest = std::numeric_limits<double>::infinity();
+      for (int j = 0; j < n; ++j) {
+        if (step[j] == 0.0) continue;
+        const double ratio = ((step[j] < 0 ? lower[j] : upper[j]) - q[j]) / step[j];
+        if (ratio < longest) {
+          longest = ratio;
+          blocking = j;
+        }
+      }
+      longest = std::min(1.0, longest);
+      if (longest <= 0.0) {
+        held[blocking] = true;
+        continue;
+      }
+      const double here = cost(q), slope = gradient.dot(step);
+      double alpha = longest;
+      bool accepted = false;
+      std::vector<bool> hold;
+      Vector trial;
+      Matrix trial_J;
+      std::vector<Matrix> trial_H;
+      while (alpha > smallest_step) {
+        trial = q + alpha * step;
+        hold = held;
+        if (alpha == longest && longest < 1.0) {
+          trial[blocking] = step[blocking] < 0 ? lower[blocking] : upper[blocking];
+          hold[blocking] = true;
+        }
+        if (restore(trial, hold, false, trial_J, trial_H) &&
+            cost(trial) <= here + 1e-4 * alpha * slope) {
+          accepted = true;
+          break;
+        }
+        alpha *= 0.5;
+      }
+      if (!accepted) return {iteration, false};
+      q = trial;
+      J = trial_J;
+      H = trial_H;
+      held = hold;
+    }
+    return {iterations, false};
+  }
+};
+
+void reduced_newton(PyObject *spec) {
+  if (!PyDict_Check(spec)) throw std::invalid_argument("spec must be a dict");
+  const Py_ssize_t n = integer(spec, "n"), m = integer(spec, "m");
+  if (n < 1 || m < 1 || m > 3) throw std::invalid_argument("n >= 1 and 1 <= m <= 3");
+  const pinocchio::Model &model = model_of(spec, "model", n);
+  for (pinocchio::JointIndex i = 1; i < static_cast<pinocchio::JointIndex>(model.njoints); ++i)
+    if (model.nvs[i] != 1 || model.nqs[i] != 1)
+      throw std::invalid_argument("model: expected joints of one degree of freedom");
+  const Reduced problem(model, spec, static_cast<int>(n), static_cast<int>(m));
+  const Array q_array(spec, "q", {n}, true), result(spec, "result", {2}, true);
+  Eigen::Map<Vector> q_out(q_array.data(), n);
+  Vector q = q_out;
+  std::pair<int, bool> outcome;
+  without_gil([&] { outcome = problem.solve(q); });
+  q_out = q;
+  result.data()[0] = outcome.first;
+  result.data()[1] = outcome.second ? 1.0 : 0.0;
+}
+
+PyObject *reduced_pass(PyObject *, PyObject *spec) { return guarded(reduced_newton, spec); }
+
 PyObject *run_pass(PyObject *, PyObject *spec) { return guarded(run, spec); }
 
 PyObject *inertia_pass(PyObject *, PyObject *spec) { return guarded(diagonals, spec); }
@@ -311,6 +569,9 @@ PyMethodDef methods[] = {
     {"inertia_diagonals", inertia_pass, METH_O,
      "inertia_diagonals(spec): diag M(q) at each node into spec['diagonal'] and, unless "
      "spec['derivative'] is None, d M_ii / d q_j into it (see problem.InertiaWeight)."},
+    {"reduced_newton", reduced_pass, METH_O,
+     "reduced_newton(spec): the reduced problem's Newton solve from spec['q'] into it; "
+     "spec['result'] = [steps, converged] (see planning.ReducedProblem._newton)."},
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef module = {PyModuleDef_HEAD_INIT, "_tangent",

@@ -57,6 +57,136 @@ def slsqp(reduced, q_start):
     return result.x, 0.5 * float((result.x - c) @ W @ (result.x - c))
 
 
+def python_newton(self, q_start):
+    """ReducedProblem._newton (C++) in numpy, as its docstring says: (steps, (q, cost) or
+    None); ``self`` the ReducedProblem."""
+    robot = self.problem.robot
+    c, W = self.map.offset, self.W
+    lower, upper = robot.lower, robot.upper
+    n, m = robot.nq, len(self.problem.goal)
+    floor = planning.NEWTON_CURVATURE * float(np.max(np.abs(np.diag(W))))
+    held = np.zeros(n, dtype=bool)
+    restored = _restore(self, np.clip(np.asarray(q_start, dtype=float), lower, upper),
+                        held, start=True)
+    if restored is None:
+        return 0, None
+    q, J, hessians = restored
+    for iteration in range(1, planning.NEWTON_ITERATIONS + 1):
+        gradient = W @ (q - c)
+        free = np.flatnonzero(~held)
+        if len(free) <= m:
+            return iteration, None
+        Jf = J[:, free]
+        lam = -np.linalg.solve(Jf @ Jf.T, Jf @ gradient[free])
+        lagrangian = (W + np.tensordot(lam, hessians, 1))[np.ix_(free, free)]
+        basis = np.linalg.qr(Jf.T, mode='complete')[0][:, m:]  # null space of Jf
+        reduced = basis.T @ lagrangian @ basis
+        curvature = np.linalg.eigvalsh(reduced)[0]
+        shift = max(0.0, floor - curvature) if curvature <= 0.0 else 0.0
+        tangent = -basis @ np.linalg.solve(reduced + shift * np.eye(len(reduced)),
+                                           basis.T @ gradient[free])
+        step = np.zeros(n)
+        step[free] = tangent
+        if shift == 0.0 and np.max(np.abs(step)) < planning.NEWTON_STEP:
+            pull = gradient + J.T @ lam  # >= 0 holds a joint at its lower limit
+            off = held & np.where(q <= lower, pull < 0.0, pull > 0.0)
+            if not off.any():
+                return iteration, (q, self.cost(q))
+            held[np.argmax(np.where(off, np.abs(pull), -1.0))] = False
+            continue
+        room = np.where(step < 0, lower - q, upper - q)
+        moving = step != 0.0
+        ratios = np.where(moving, room / np.where(moving, step, 1.0), np.inf)
+        blocking = int(np.argmin(ratios))
+        longest = min(1.0, float(ratios[blocking]))
+        if longest <= 0.0:
+            held[blocking] = True  # at its limit and pushed out: held there
+            continue
+        cost, slope = self.cost(q), float(gradient @ step)
+        alpha, accepted = longest, None
+        while alpha > planning.NEWTON_SMALLEST_STEP:
+            trial = q + alpha * step
+            hold = held.copy()
+            if alpha == longest < 1.0:
+                trial[blocking] = lower[blocking] if step[blocking] < 0 else upper[blocking]
+                hold[blocking] = True
+            found = _restore(self, trial, hold)
+            if found is not None and self.cost(found[0]) <= cost + 1e-4 * alpha * slope:
+                accepted = found
+                break
+            alpha *= 0.5
+        if accepted is None:
+            return iteration, None
+        (q, J, hessians), held = accepted, hold
+    return planning.NEWTON_ITERATIONS, None
+
+
+def _restore(self, q, held, start=False):
+    """``q`` moved onto h(q) = p* by Newton-Raphson steps of least norm in the joints not
+    ``held``: (q, J, d2h/dq2) there, or None when that leaves the joint limits or does
+    not converge in planning.RESTORE_ITERATIONS. From a ``start`` (anywhere within the limits)
+    the steps are at most planning.START_STEP long and clipped into the limits, for at most
+    planning.START_ITERATIONS."""
+    robot, goal = self.problem.robot, self.problem.goal
+    free = np.flatnonzero(~held)
+    for _ in range(planning.START_ITERATIONS if start else planning.RESTORE_ITERATIONS):
+        p, J, hessians = robot.task_derivatives(q)
+        miss = p - goal
+        if np.max(np.abs(miss)) < planning.NEWTON_FEASIBILITY:
+            return q, J, hessians
+        q = q.copy()
+        if start:
+            q = _start_step(self, q, J, miss)
+            continue
+        Jf = J[:, free]
+        q[free] -= Jf.T @ np.linalg.solve(Jf @ Jf.T, miss)
+        if np.any(q < robot.lower) or np.any(q > robot.upper):
+            return None
+    return None
+
+
+def _start_step(self, q, J, miss):
+    """A Newton-Raphson step of least norm towards h(q) = p* from a start: in the joints
+    not at a limit it would push them beyond, at most planning.START_STEP [rad] long, clipped
+    into the limits."""
+    robot = self.problem.robot
+    free = np.ones(len(q), dtype=bool)
+    while free.sum() >= len(miss):
+        Jf = J[:, free]
+        step = np.zeros(len(q))
+        step[free] = -Jf.T @ np.linalg.solve(Jf @ Jf.T, miss)
+        out = free & (((q <= robot.lower) & (step < 0)) | ((q >= robot.upper) & (step > 0)))
+        if not out.any():
+            step *= planning.START_STEP / max(planning.START_STEP, float(np.max(np.abs(step))))
+            return np.clip(q + step, robot.lower, robot.upper)
+        free &= ~out
+    raise np.linalg.LinAlgError('the joints off their limits cannot reach the goal')
+
+
+@pytest.mark.parametrize('which', ['planar4', 'panda'])
+def test_the_compiled_solve_is_the_python_one(which):
+    """_tangent.reduced_newton against the solver written out in numpy above: the same
+    solutions to 1e-9 rad where both converge (the rounding of Eigen's and LAPACK's
+    factorisations can decide a line search differently: a few starts of a hundred)."""
+    setup, _ = setup_of(which)
+    same = 0
+    goals = (list(TABLE2_GOALS[:2]) if which == 'planar4' else []) + reachable_goals(setup, 3)
+    for goal in goals:
+        _, reduced = reduced_problem(setup, goal)
+        for q_start in random_final_joints(reduced.problem, 16, seed=3):
+            ours = reduced._newton(q_start)[1]
+            try:
+                reference = python_newton(reduced, q_start)[1]
+            except np.linalg.LinAlgError:
+                reference = None
+            if (ours is None) == (reference is None):
+                same += 1
+            if ours is not None and reference is not None:
+                np.testing.assert_allclose(ours[0], reference[0], atol=1e-9)
+                assert ours[1] == pytest.approx(reference[1], rel=1e-12)
+    assert same >= 0.9 * 16 * len(goals)
+
+
 @pytest.mark.parametrize('which', ['planar4', 'panda'])
 def test_task_derivatives_are_fk_its_jacobian_and_their_finite_differences(which):
     robot = setup_of(which)[0].robot
