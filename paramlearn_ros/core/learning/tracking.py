@@ -15,11 +15,8 @@ joints measured at rest before it and where the endpoint was measured. From the 
   the sign s_j of the move that brought the joint to rest (a Coulomb band stops a PD short
   on its approach side); the samples are the rest states before each trial (at q0, after
   the reset) and after it (at the reference's last point);
-- **the final error as an affine function of the reference** (at rest or at T): per joint
-  ``e_j = c_j + L_j theta_j``, theta_j the joint's own reference parameters
-  (:data:`AFFINE_FORM`: a linear, decoupled closed loop's error at T is exactly that, its
-  reference's acceleration being linear in them), or its constant alone
-  (:data:`END_OFFSET_FORM`);
+- **the final error as a constant** per joint (:data:`END_OFFSET_FORM`), the mean of the
+  trials' final errors measured as this endpoint is (at rest or at T);
 - **at T** (the endpoint measured at the final time): a linear second-order error dynamics
   ``e'' = -A e - B e' - C r'' + phi(q) p`` (a PD driving an inertia from the reference's
   acceleration; A, B, C full n x n: the arm's inertia couples the joints; per joint the
@@ -28,9 +25,10 @@ joints measured at rest before it and where the endpoint was measured. From the 
   on DYNAMIC_STEP_S for a new reference.
 
 Each form is judged by **held-out validation**: fitted on the trials of the other goals
-(while there is one goal: on its other trials, and the static forms only: the others
-regress on the reference itself, which one goal's near-copies do not vary), it predicts a
-trial's measured final joints; the score is the RMS over the held-out trials of the task-space size
+(while there is one goal: on its other trials, and the static forms only: one goal's
+near-copies fit a constant final error or a regression on the reference whatever the
+loop), it predicts a trial's measured final joints; the score is the RMS over the held-out
+trials of the task-space size
 ``|J(q) (q_measured - q_predicted)|`` [m]. The nominal model (q = r) is scored the same
 way; the best form is used only if it beats the nominal model by ACCEPT_RATIO, and is then
 refitted on every trial. Each model's q_T is affine in theta near a given theta (the
@@ -63,11 +61,11 @@ DYNAMIC_FORMS = {
     'lag_gravity': ('gravity',),
     'lag_offset': ('one',),
 }
-# The affine form of the final error: per joint a constant and a linear function of the
-# joint's own reference parameters (a linear, decoupled closed loop's error at T or at rest
-# is exactly that: the reference's acceleration is linear in them).
-AFFINE_FORM = 'affine_in_theta'
-END_OFFSET_FORM = 'end_offset'  # ... and its constant alone (the mean final error)
+# The final error as a constant per joint, fitted on the trials' ends (the lag at T of
+# similar motions; a regression of it on the reference parameters extrapolates to a new
+# goal without bound: planar4, effort_at_T, judged 9.7 mm on 4 held-out goals, it sent the
+# new goal's first trial 0.47 m off).
+END_OFFSET_FORM = 'end_offset'
 # A model is used only when its held-out score is below this fraction of the nominal model's:
 # one that removes less than a fifth of the nominal miss is within what the choice among
 # forms on a handful of held-out trials can make look better by chance.
@@ -119,9 +117,9 @@ RECORD_FIELDS = tuple(item.name for item in fields(TrackingRecord))
 
 @dataclass(frozen=True, eq=False)
 class TrackingModel:
-    """A validated model of the closed loop (module doc): ``kind`` 'static', 'affine' or
-    'dynamic', ``form`` its name in STATIC_FORMS, AFFINE_FORM or DYNAMIC_FORMS,
-    ``coefficients`` per joint (arrays: p_j; (c_j, L_j); or the rows A_j, B_j, C_j, p_j),
+    """A validated model of the closed loop (module doc): ``kind`` 'static', 'end' or
+    'dynamic', ``form`` its name in STATIC_FORMS, END_OFFSET_FORM or DYNAMIC_FORMS,
+    ``coefficients`` per joint (arrays: p_j; (c_j,); or the rows A_j, B_j, C_j, p_j),
     ``e_start`` [rad] the error at rest at q0 (the dynamics' initial state), ``score`` and
     ``nominal_score`` [m] the held-out RMS of it and of the nominal model, ``trials`` the
     records it was judged on."""
@@ -151,14 +149,9 @@ class TrackingModel:
             phi = _static_regressors(problem.robot, self.form, q_ref, _approach(problem, q_ref))
             error = np.array([row @ p for row, p in zip(phi, self.coefficients)])
             return LinearEndpoint(nominal.offset + error, nominal.gain)
-        if self.kind == 'affine':
-            m = problem.structure.size
-            gain = np.zeros_like(nominal.gain)
-            for j, c in enumerate(self.coefficients):
-                if len(c) > 1:
-                    gain[j, j * m:(j + 1) * m] = c[1:]
+        if self.kind == 'end':
             offset = np.array([c[0] for c in self.coefficients])
-            return LinearEndpoint(nominal.offset + offset, nominal.gain + gain)
+            return LinearEndpoint(nominal.offset + offset, nominal.gain)
         gain, offset = _dynamic_response(problem, theta, self)
         return LinearEndpoint(nominal.offset + offset, nominal.gain + gain)
 
@@ -218,27 +211,14 @@ def _fit_static(trials, form):
     return tuple(_least_squares(rows[:, j], targets[:, j]) for j in range(rows.shape[1]))
 
 
-def _fit_affine(trials, at_T, form=AFFINE_FORM):
-    """Per joint (c_j, L_j) of the final error e_j = c_j + L_j theta_j, theta_j the joint's
-    own reference parameters (form END_OFFSET_FORM: (c_j,), a constant), by least squares on
-    the ends of ``trials`` measured ``at_T`` (or at rest), or None without them or with fewer
-    goals among them than coefficients per joint."""
-    ends = [(theta, record.q_end - problem.final_joints(theta), problem.structure)
-            for problem, theta, record in trials if record.at_final_time == at_T]
-    if not ends:
+def _fit_end_offset(trials, at_T):
+    """Per joint (c_j,) the mean final error of the ends of ``trials`` measured ``at_T`` (or
+    at rest), or None without them."""
+    errors = [record.q_end - problem.final_joints(theta) for problem, theta, record in trials
+              if record.at_final_time == at_T]
+    if not errors:
         return None
-    structure = ends[0][2]
-    m, n = structure.size, structure.n_joints
-    width = 0 if form == END_OFFSET_FORM else m  # the theta_j columns
-    goals = {tuple(np.round(problem.goal, 9)) for problem, _, record in trials
-             if record.at_final_time == at_T}
-    if len(goals) < width + 1:  # theta_j varies between goals: one per coefficient at least
-        return None
-
-    def row(theta, j):
-        return np.concatenate([[1.0], theta[j * m:j * m + width]])
-    return tuple(_least_squares(np.array([row(theta, j) for theta, _, _ in ends]),
-                                np.array([e[j] for _, e, _ in ends])) for j in range(n))
+    return tuple(np.array([value]) for value in np.mean(errors, axis=0))
 
 
 def _trace(problem, theta, record):
@@ -403,23 +383,23 @@ def fit_tracking(trials):
             return model.endpoint_map(problem, theta)(theta)
         candidates.append(('static', form, predict))
 
-    def predict_affine(others, held, form):
+    def predict_end(others, held):
         problem, theta, _ = held
-        found = _fit_affine(others, at_T, form)
+        found = _fit_end_offset(others, at_T)
         if found is None:
             return None
-        model = TrackingModel('affine', form, found, np.zeros(problem.robot.nq), 0.0, 0.0, 0)
+        model = TrackingModel('end', END_OFFSET_FORM, found, np.zeros(problem.robot.nq), 0.0,
+                              0.0, 0)
         return model.endpoint_map(problem, theta)(theta)
 
-    # the affine and dynamic forms regress on the reference itself: on one goal's near
-    # copies they interpolate, so they are judged (and used) only once there are two goals
-    # (Panda, effort interface: fitted on one goal, the affine form won its held-out trial by
-    # 3 um and missed the next goal by 8.4 mm)
+    # the end offset and the dynamic forms are judged (and used) only once the trials span
+    # two goals: one goal's trials are near copies, which a constant final error or a
+    # regression on the reference fits whatever the closed loop (Panda, effort interface:
+    # a model of the final error on the reference parameters, fitted on one goal, won its
+    # held-out trial by 3 um and missed the next goal by 8.4 mm)
     several = len({tuple(np.round(problem.goal, 9)) for problem, _, _ in trials}) > 1
     if several:
-        for form in (END_OFFSET_FORM, AFFINE_FORM):
-            candidates.append(('affine', form, lambda others, held, form=form: predict_affine(
-                others, held, form)))
+        candidates.append(('end', END_OFFSET_FORM, predict_end))
     if at_T and several:
         for form in DYNAMIC_FORMS:
             def predict(others, held, form=form):
@@ -446,8 +426,8 @@ def fit_tracking(trials):
         return None, (f'no closed-loop model predicts held-out trials better than the nominal '
                       f'model (best {form!r}: {1e6 * score:.3g} um against '
                       f'{1e6 * nominal_score:.3g} um)')
-    found = (_fit_static(trials, form) if kind == 'static' else _fit_affine(trials, at_T, form)
-             if kind == 'affine' else _fit_dynamic(trials, form))
+    found = (_fit_static(trials, form) if kind == 'static' else _fit_end_offset(trials, at_T)
+             if kind == 'end' else _fit_dynamic(trials, form))
     if found is None:
         return None, f'the closed-loop model {form!r} could not be refitted on every trial'
     return TrackingModel(kind, form, found, _start_error(trials), score, nominal_score,
