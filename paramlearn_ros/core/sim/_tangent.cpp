@@ -558,6 +558,68 @@ void reduced_newton(PyObject *spec) {
 
 PyObject *reduced_pass(PyObject *, PyObject *spec) { return guarded(reduced_newton, spec); }
 
+// ------------------------------------------------------------------ the cold start
+// feedback_run(spec): the loop of cold_start.feedback_theta (paramlearn_ros.core.learning):
+// a resolved-acceleration controller on qdd = u tracking spec["reference"] (steps x 3 x m:
+// the task position, velocity and acceleration of each step), from spec["q0"], spec["qd0"];
+// per step, with J the tip frame's Jacobian (LOCAL_WORLD_ALIGNED, the task rows) and J+
+// its pseudoinverse (Eigen's complete orthogonal decomposition: numpy's pinv to rounding),
+//   command = a_ref + damping (v_ref - J qd) + gain (p_ref - h(q)) - (J(q + eps qd) - J) qd / eps
+//   u = J+ command - null_damping (I - J+ J) qd,  q += dt qd + dt^2/2 u,  qd += dt u
+// into spec["u"] (steps x n).
+void feedback_run(PyObject *spec) {
+  if (!PyDict_Check(spec)) throw std::invalid_argument("spec must be a dict");
+  const Py_ssize_t steps = integer(spec, "steps"), n = integer(spec, "n"),
+                   m = integer(spec, "m");
+  if (steps < 1 || n < 1 || m < 1 || m > 3)
+    throw std::invalid_argument("steps, n >= 1 and 1 <= m <= 3");
+  const pinocchio::Model &model = model_of(spec, "model", n);
+  const auto frame = static_cast<pinocchio::FrameIndex>(integer(spec, "frame"));
+  if (frame >= model.frames.size()) throw std::invalid_argument("frame: not in the model");
+  const Array task_rows(spec, "rows", {m}), q0(spec, "q0", {n}), qd0(spec, "qd0", {n}),
+      reference(spec, "reference", {steps, 3, m}), u_log(spec, "u", {steps, n}, true);
+  std::vector<int> rows;
+  for (Py_ssize_t i = 0; i < m; ++i) {
+    rows.push_back(static_cast<int>(task_rows[i]));
+    if (rows.back() < 0 || rows.back() > 2) throw std::invalid_argument("rows: 0, 1 or 2");
+  }
+  const double gain = number(spec, "gain"), damping = number(spec, "damping"),
+               null_damping = number(spec, "null_damping"), dt = number(spec, "dt"),
+               eps = number(spec, "eps");
+  without_gil([&] {
+    pinocchio::Data data(model);
+    Matrix frame_jacobian = Matrix::Zero(6, n);
+    auto jacobian = [&](const Vector &q) {
+      frame_jacobian.setZero();
+      pinocchio::computeFrameJacobian(model, data, q, frame, pinocchio::LOCAL_WORLD_ALIGNED,
+                                      frame_jacobian);
+      Matrix J(m, n);
+      for (Py_ssize_t i = 0; i < m; ++i) J.row(i) = frame_jacobian.row(rows[i]);
+      return J;
+    };
+    Vector q = Eigen::Map<const Vector>(q0.data(), n),
+           qd = Eigen::Map<const Vector>(qd0.data(), n), tip(m);
+    const Matrix identity = Matrix::Identity(n, n);
+    for (Py_ssize_t k = 0; k < steps; ++k) {
+      const SliceMap ref = reference.slice(k);  // rows p, v, a
+      const Matrix J = jacobian(q);
+      const Vector jdot_qd = (jacobian(q + eps * qd) - J) * qd / eps;
+      pinocchio::framesForwardKinematics(model, data, q);
+      for (Py_ssize_t i = 0; i < m; ++i) tip[i] = data.oMf[frame].translation()[rows[i]];
+      const Vector command = ref.row(2).transpose() +
+                             damping * (ref.row(1).transpose() - J * qd) +
+                             gain * (ref.row(0).transpose() - tip) - jdot_qd;
+      const Matrix pinv = J.completeOrthogonalDecomposition().pseudoInverse();
+      const Vector u = pinv * command - null_damping * (identity - pinv * J) * qd;
+      Eigen::Map<Vector>(u_log.data() + k * n, n) = u;
+      q = q + dt * qd + 0.5 * dt * dt * u;
+      qd = qd + dt * u;
+    }
+  });
+}
+
+PyObject *feedback_pass(PyObject *, PyObject *spec) { return guarded(feedback_run, spec); }
+
 PyObject *run_pass(PyObject *, PyObject *spec) { return guarded(run, spec); }
 
 PyObject *inertia_pass(PyObject *, PyObject *spec) { return guarded(diagonals, spec); }
@@ -572,6 +634,9 @@ PyMethodDef methods[] = {
     {"reduced_newton", reduced_pass, METH_O,
      "reduced_newton(spec): the reduced problem's Newton solve from spec['q'] into it; "
      "spec['result'] = [steps, converged] (see planning.ReducedProblem._newton)."},
+    {"feedback_run", feedback_pass, METH_O,
+     "feedback_run(spec): the feedback controller's u(t) of the cold start into spec['u'] "
+     "(see cold_start.feedback_theta)."},
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef module = {PyModuleDef_HEAD_INIT, "_tangent",
