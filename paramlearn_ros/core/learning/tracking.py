@@ -79,6 +79,11 @@ KEEP_RECORDS = 16  # the most recent trials kept for fitting (every goal's, olde
 # A least-squares column whose RMS is below this fraction of the largest is dropped (its
 # coefficient 0): a regressor that does not vary in the data (gravity of a horizontal arm).
 COLUMN_FLOOR = 1e-9
+# [N m] a gravity torque below this is 0: the rounding of a vertical axis's zero torque is
+# about 1e-15 N m (the Panda's joint 1: fitted on it, the gravity form's coefficient came
+# out at ~1e13 rad/(N m) and the planner's predicted paths left the limits by 2e7 rad),
+# a torque that moves a stiff PD measurably is above 1e-3 N m.
+GRAVITY_FLOOR = 1e-6
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,9 +166,12 @@ def _approach(problem, q_ref):
 
 
 def _gravity(robot, q):
-    """The nominal model's gravity torque g(q) [N m] (joint velocities and accelerations 0)."""
+    """The nominal model's gravity torque g(q) [N m] (joint velocities and accelerations 0),
+    0 where below GRAVITY_FLOOR (a joint whose axis is vertical has rounding there, which a
+    regression would scale up to anything)."""
     zero = np.zeros(robot.nq)
-    return robot.inverse_dynamics(np.asarray(q, float), zero, zero)
+    g = robot.inverse_dynamics(np.asarray(q, float), zero, zero)
+    return np.where(np.abs(g) < GRAVITY_FLOOR, 0.0, g)
 
 
 def _static_regressors(robot, form, q_ref, approach):

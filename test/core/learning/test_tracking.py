@@ -8,7 +8,8 @@ from scipy.signal import lsim
 
 from core_fixtures import spatial_setup
 from paramlearn_ros.core.config import build_setup, node_parameters
-from paramlearn_ros.core.learning.tracking import TrackingRecord, fit_tracking
+from paramlearn_ros.core.learning.tracking import (TrackingModel, TrackingRecord,
+                                                   _fit_static, fit_tracking)
 
 GOALS = ((2.0, 1.5), (2.0, 1.0), (1.5, 1.2))
 
@@ -113,6 +114,18 @@ def test_a_gravity_error_at_rest_is_learned_on_the_panda():
     model, reason = fit_tracking(trials)
     assert model is not None, reason
     assert model.kind == 'static' and 'gravity' in model.form
+    # joint 1's axis is vertical: no gravity torque, only its rounding, which is no regressor
+    assert np.all(model.coefficients[0] == 0.0)
+    # fitted on the rest at q0 alone (trials measured at T), where the wrist's gravity
+    # torque is rounding (-8e-18 N m) and its error friction's (1e-4 rad), the form
+    # predicts a bounded error elsewhere
+    stuck = np.array([0, 0, 0, 0, 0, 0, 1e-4])
+    at_q0 = _fit_static([(p, th, TrackingRecord(
+        r.t, r.q, r.qd, r.q_start + stuck, r.start_approach, r.q_start + stuck, True))
+        for p, th, r in trials], 'gravity')
+    model_at_q0 = TrackingModel('static', 'gravity', at_q0, np.zeros(n), 0.0, 0.0, 0)
+    for theta in thetas(problem, 3, seed=6):
+        assert np.max(np.abs(model_at_q0.error(problem, 0.1 * theta))) < 1e-2
     new = 0.1 * thetas(problem, 1, seed=8)[0]
     q_ref = problem.final_joints(new)
     np.testing.assert_allclose(model.error(problem, new), rest_error(q_ref), atol=1e-9)
