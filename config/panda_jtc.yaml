@@ -42,6 +42,10 @@
     random_starts: 16
     queue_size: 16
     trial_backend: joint_trajectory
+    # What 'ours' learns of the arm's closed loop (the joint error against the reference,
+    # validated on held-out goals) is kept across restarts in this file; '' keeps it in
+    # memory only. It is refused when the robot, structure or q0 differ.
+    robot_memory_file: ''
     controller: /panda_arm_controller
     joint_states_topic: /joint_states
     trajectory_period: 0.01

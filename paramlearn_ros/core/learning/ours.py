@@ -22,7 +22,14 @@ inertial parameters, ``tau = Y(q, qd, qdd) pi + diag(qd) b`` (``b`` viscous fric
 
 A :class:`~paramlearn_ros.core.learning.memory.RobotMemory` may be kept across the tasks of
 one robot: later tasks are then planned on the identified plant from their first trial.
-Pure numpy, scipy and Pinocchio: no ROS here.
+
+Where the trials report joint states but no torques (a joint_trajectory_controller: a
+:class:`~paramlearn_ros.core.learning.tracking.TrackingRecord`), nothing is identified;
+the memory fits the closed loop's map from the reference to the measured final joints
+instead (:mod:`~paramlearn_ros.core.learning.tracking`), validated on held-out goals, and
+the plans of steps 1 and 3 run on its linear trial map in place of eqn (18)'s
+(:func:`_plan_on_map`), the aim learning unchanged. Pure numpy, scipy and Pinocchio: no
+ROS here.
 """
 
 import numpy as np
