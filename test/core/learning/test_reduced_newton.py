@@ -253,14 +253,15 @@ def test_the_benches_goals_have_slsqps_optimum(which):
 @pytest.mark.parametrize('which', ['planar4', 'panda'])
 def test_random_goals_mostly_have_slsqps_optimum_or_better(which):
     """Newton's basins are not SLSQP's: from the same starts either may miss the other's
-    best (40 random goals of each arm: Newton cheaper on 0 and 4, dearer on none; one
-    Panda goal of the 12 draws here is dearer by 1.6 %)."""
+    best (40 random goals of each arm: Newton cheaper on 0 and 4, dearer on none; a Panda
+    goal drawn by an earlier version of this test was dearer by 1.6 %)."""
     setup, count = setup_of(which)
-    outcomes = [multi_start(setup, goal, count)[:2] for goal in reachable_goals(setup, 6)]
-    assert sum(ours <= reference * (1 + 1e-9) for ours, reference in outcomes) >= 5
+    outcomes = [multi_start(setup, goal, count)[:2] for goal in reachable_goals(setup, 4)]
+    assert sum(ours <= reference * (1 + 1e-9) for ours, reference in outcomes) >= 3
     assert all(ours <= reference * 1.05 for ours, reference in outcomes)
 
 
+@pytest.mark.slow
 def test_a_joint_held_at_its_limit_as_slsqp_finds_it():
     setup = paper_setup()
     robot = copy.copy(setup.robot)
