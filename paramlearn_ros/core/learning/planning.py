@@ -9,10 +9,12 @@ from the measured final joint state until the measured endpoint meets the goal."
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio  # noqa: F401  (registers pinocchio.Model for _tangent)
 from scipy.optimize import minimize
 
 from .results import TrialBudgetExceeded, _Session
 from .timing import NO_TIMES
+from ..model.problem import _tangent  # the compiled module, imported where it says to build it
 
 
 # ----------------------------------------------------------------- ours
@@ -56,7 +58,9 @@ class ReducedProblem:
         self.W = np.linalg.inv(endpoint_map.gain @ s_inv_bt)
         self.W = 0.5 * (self.W + self.W.T)
         self._to_theta = s_inv_bt @ self.W
-        self.iterations = 0
+        self.iterations = 0  # Newton and SLSQP iterations
+        self.fallbacks = 0  # solves left to SLSQP
+        self._spec = None  # _newton's arguments to _tangent.reduced_newton
 
     def theta(self, q_final):
         return self._to_theta @ (q_final - self.map.offset)
@@ -65,8 +69,24 @@ class ReducedProblem:
         dq = q_final - self.map.offset
         return 0.5 * float(dq @ self.W @ dq)
 
-    def solve_from(self, q_start):
-        """Local SQP from ``q_start``; returns (q_T, cost) or None when infeasible."""
+    def solve_from(self, q_start, fallback=True):
+        """Local solution from ``q_start``: (q_T, cost), or None when infeasible. Newton's
+        method on the KKT conditions (:meth:`_newton`); SLSQP (:meth:`_slsqp`) where it
+        does not converge to a local minimum, unless ``fallback`` is False (another start
+        has given a solution: on 43 Panda goals of 16 random starts, SLSQP solved 24 of the
+        107 starts left to it, and never one cheaper than the best of the others, while it
+        took more time than Newton's method on all 688)."""
+        try:
+            iterations, found = self._newton(q_start)
+        except np.linalg.LinAlgError:  # a singular KKT system: the Jacobian loses rank
+            iterations, found = 0, None
+        self.iterations += iterations
+        if found is not None or not fallback:
+            return found
+        return self._slsqp(q_start)
+
+    def _slsqp(self, q_start):
+        """scipy's SLSQP from ``q_start``: (q_T, cost), or None when infeasible."""
         robot, goal = self.problem.robot, self.problem.goal
         c, W = self.map.offset, self.W
 
@@ -81,18 +101,92 @@ class ReducedProblem:
                           'jac': robot.jacobian}],
             options={'ftol': 1e-14, 'maxiter': 200})
         self.iterations += int(result.nit)
+        self.fallbacks += 1
         if np.linalg.norm(robot.fk(result.x) - goal) > 1e-9:
             return None
         return result.x, self.cost(result.x)
+
+    def _newton(self, q_start):
+        """Newton's method on the constraint manifold from ``q_start`` (clipped into the
+        joint limits): (its steps, (q_T, cost) at a strict local minimum, or None where it
+        does not get there in NEWTON_ITERATIONS).
+
+        Every iterate meets the goal (to NEWTON_FEASIBILITY): the start is moved onto
+        h(q) = p* by Newton-Raphson steps of least norm (at most START_STEP long, in the
+        joints not at a limit they would push beyond, clipped into the limits), and so is
+        every trial point (plain steps, none leaving the limits). At an iterate the
+        multipliers are the least-squares ones, the step the Newton step on the null space
+        of the Jacobian of the joints off their limits, with the exact Hessian of the
+        Lagrangian, W + sum_i lambda_i d2h_i/dq2, shifted up to NEWTON_CURVATURE x the
+        largest weight where it is not positive definite there; the step is back-tracked
+        until the restored point lowers the cost (Armijo) and cut where a joint meets a
+        limit, which then holds it; a held joint whose multiplier pulls it off its limit is
+        released. Converged: a step below NEWTON_STEP from an unshifted Hessian, no held
+        joint pulled off. In C++ (``_tangent.reduced_newton``: h, J and the Hessian
+        as :meth:`~..model.robot.RobotModel.task_derivatives` computes them).
+        """
+        if self._spec is None:
+            robot = self.problem.robot
+            self._spec = {
+                'model': robot.model, 'n': robot.nq, 'm': len(self.problem.goal),
+                'frame': robot._frame_id, 'rows': np.array(robot._rows, dtype=float),
+                'W': np.ascontiguousarray(self.W), 'c': np.array(self.map.offset, float),
+                'goal': np.array(self.problem.goal, float),
+                'lower': np.array(robot.lower, float), 'upper': np.array(robot.upper, float),
+                'iterations': NEWTON_ITERATIONS, 'restore_iterations': RESTORE_ITERATIONS,
+                'start_iterations': START_ITERATIONS, 'feasibility': NEWTON_FEASIBILITY,
+                'step': NEWTON_STEP, 'start_step': START_STEP, 'curvature': NEWTON_CURVATURE,
+                'smallest_step': NEWTON_SMALLEST_STEP}
+        q = np.array(q_start, dtype=float)
+        if q.shape != (len(self.W),) or not np.all(np.isfinite(q)):
+            raise ValueError(f'a start must be {len(self.W)} finite joint values, got {q_start!r}')
+        result = np.zeros(2)
+        self._spec.update(q=q, result=result)
+        _tangent.reduced_newton(self._spec)
+        return int(result[0]), ((q, self.cost(q)) if result[1] else None)
 
     def solve(self, q_starts):
         """Best local solution over the starts: (q_T, cost) or None."""
         best = None
         for q_start in q_starts:
-            found = self.solve_from(q_start)
+            found = self.solve_from(q_start, fallback=best is None)
             if found is not None and (best is None or found[1] < best[1] - 1e-12):
                 best = found
         return best
+
+
+# ReducedProblem._newton: at most NEWTON_ITERATIONS steps; converged when the goal is met to
+# NEWTON_FEASIBILITY [m] (SLSQP's acceptance is 1e-9 m) and the step is below NEWTON_STEP
+# [rad] (Newton's last step is the error of the iterate it starts from, so the solution is
+# within it); the reduced Hessian is kept at least NEWTON_CURVATURE x the largest weight
+# positive (a smaller curvature is no strict minimum); mu is NEWTON_PENALTY x the largest
+# multiplier (above it, the KKT step descends the l1 merit); a line search shorter than
+# NEWTON_SMALLEST_STEP gives up (to SLSQP).
+NEWTON_ITERATIONS = 60
+NEWTON_FEASIBILITY = 1e-12
+NEWTON_STEP = 1e-10
+START_ITERATIONS = 40
+START_STEP = 1.0
+NEWTON_CURVATURE = 1e-8
+NEWTON_PENALTY = 2.0
+NEWTON_SMALLEST_STEP = 1e-8
+
+
+# ReducedProblem._newton: at most NEWTON_ITERATIONS steps; every iterate meets the goal to
+# NEWTON_FEASIBILITY [m] (SLSQP's plans are accepted at 1e-9 m), restored in at most
+# RESTORE_ITERATIONS Newton-Raphson steps (quadratic: from a millimetre, 3); converged at
+# a step below NEWTON_STEP [rad] (Newton's step is the error of the iterate it starts
+# from); where the reduced Hessian is not positive definite it is shifted to NEWTON_CURVATURE
+# x the largest weight (a gradient step of that scale); a line search shorter than
+# NEWTON_SMALLEST_STEP gives up (to SLSQP).
+NEWTON_ITERATIONS = 60
+NEWTON_FEASIBILITY = 1e-12
+RESTORE_ITERATIONS = 12
+NEWTON_STEP = 1e-10
+START_ITERATIONS = 40
+START_STEP = 1.0
+NEWTON_CURVATURE = 0.1
+NEWTON_SMALLEST_STEP = 1e-8
 
 
 def random_final_joints(problem, count, seed=0, spread=np.pi):
@@ -227,22 +321,34 @@ def _polish(problem, criterion, endpoint_map, theta, path_samples):
     joints = np.concatenate([np.arange(robot.nq)] * 2)
     times = np.concatenate([t_min, t_max])
     iterations = 0
+    # theta = start + scale z with scale^T S scale = I, S the criterion's local quadratic
+    # weight: SLSQP's first Hessian (the identity) is then the criterion's, near enough
+    scale = np.linalg.inv(np.linalg.cholesky(criterion.quadratic_weight(theta))).T
     for _ in range(_EXCHANGE_ROUNDS):
         keep = times > 0.0  # q(0) = q0 whatever theta
         offset, rows = _path_rows(problem, endpoint_map, joints[keep], times[keep])
+        offset, rows = offset + rows @ theta, rows @ scale
         low, high = lower[joints[keep]], upper[joints[keep]]
+        start, gain = theta, endpoint_map.gain @ scale
+
+        def objective(z, start=start):
+            value, gradient = criterion.value_and_gradient(start + scale @ z)
+            return value, scale.T @ gradient
+
         constraints = [
-            {'type': 'eq', 'fun': lambda th: robot.fk(endpoint_map(th)) - problem.goal,
-             'jac': lambda th: robot.jacobian(endpoint_map(th)) @ endpoint_map.gain},
+            {'type': 'eq',
+             'fun': lambda z, start=start: robot.fk(endpoint_map(start + scale @ z))
+             - problem.goal,
+             'jac': lambda z, start=start, gain=gain: robot.jacobian(
+                 endpoint_map(start + scale @ z)) @ gain},
             {'type': 'ineq',
-             'fun': lambda th: np.concatenate([high - offset - rows @ th,
-                                               offset + rows @ th - low]),
-             'jac': lambda th: np.vstack([-rows, rows])},
+             'fun': lambda z, offset=offset, rows=rows, low=low, high=high: np.concatenate(
+                 [high - offset - rows @ z, offset + rows @ z - low]),
+             'jac': lambda z, rows=rows: np.vstack([-rows, rows])},
         ]
-        result = minimize(criterion.value_and_gradient, theta,
-                          jac=True, method='SLSQP', constraints=constraints,
-                          options={'ftol': 1e-12, 'maxiter': 300})
-        theta, iterations = result.x, iterations + int(result.nit)
+        result = minimize(objective, np.zeros(len(theta)), jac=True, method='SLSQP',
+                          constraints=constraints, options={'ftol': 1e-12, 'maxiter': 300})
+        theta, iterations = start + scale @ result.x, iterations + int(result.nit)
         t_min, q_min, t_max, q_max = _path_extrema(problem, endpoint_map, theta, path_samples)
         below, above = q_min < lower - 1e-12, q_max > upper + 1e-12
         if not (below.any() or above.any()):
@@ -274,7 +380,7 @@ def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4,
                              criterion.quadratic_weight(np.zeros(problem.structure.dim)))
     optima = []  # distinct local optima of the reduced problem
     for q_start in seeds:
-        found = reduced.solve_from(q_start)
+        found = reduced.solve_from(q_start, fallback=not optima)
         if found is not None and all(np.max(np.abs(found[0] - q)) > 1e-6 for q, _ in optima):
             optima.append(found)
     iterations = reduced.iterations
@@ -290,13 +396,15 @@ def _plan(problem, criterion, endpoint_map, seeds, path_samples, candidates=4,
             if found is None:
                 break
             q_final, theta = found[0], refined.theta(found[0])
-        limited = _path_violation(problem, endpoint_map, theta, path_samples) > 0
+        violation = _path_violation(problem, endpoint_map, theta, path_samples)
+        limited = violation > 0
         if limited or not criterion.quadratic:
             with timings.phase('polish'):
                 theta, extra = _polish(problem, criterion, endpoint_map, theta, path_samples)
             iterations += extra
+            violation = _path_violation(problem, endpoint_map, theta, path_samples)
         error = (float(np.linalg.norm(robot.fk(endpoint_map(theta)) - problem.goal)),
-                 _path_violation(problem, endpoint_map, theta, path_samples))
+                 violation)
         if error[0] <= PLAN_ENDPOINT_TOLERANCE and error[1] == 0.0:
             if criterion.value(theta) < best_cost:
                 best, best_cost = theta, criterion.value(theta)
