@@ -126,9 +126,12 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     rule asks), else (neither plan converges there) the local step below.
     With a plant whose residual is the error or more: the minimum-norm step on its
     closed-loop sensitivity (times the aim secant), as a new path would change the
-    residual by more than it corrects. On the nominal model (no validated plant, or one
-    whose sensitivity failed, then dropped): plain endpoint learning's step
-    (:func:`~.plain.plain_step`) from the last trial."""
+    residual by more than it corrects. On the nominal model (no validated plant nor learned
+    closed loop, or a plant whose sensitivity failed, then dropped): plain endpoint
+    learning's step (:func:`~.plain.plain_step`) from the last trial. On a learned closed
+    loop (:attr:`RobotMemory.closed_loop`): its J_c optimum at the aim, seeded locally near
+    the goal (error < ADOPT_ABOVE x tolerance), by every seed too when far or when the
+    local seeds give no plan."""
     error = float(np.linalg.norm(estimate - aims.goal))
     theta = aims.trials[-1][0]
     reason, linearised, timings = '', None, session.timings
@@ -168,9 +171,22 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
             memory.reject_plant('; '.join(filter(None, [
                 reason, f'its sensitivity failed ({failure})'])))
         aims.B = np.eye(len(aims.goal))
-    # the nominal model knows no more than plain endpoint learning: its step (a J_c re-plan
-    # at the aim takes a new path, whose residual the trial has not measured)
-    return plain_step(problem, theta, measured, timings), 'learning', ''
+        with timings.phase('prediction'):
+            aim, estimate, _ = aims.estimate(memory, problem)
+        error = float(np.linalg.norm(estimate - aims.goal))
+    if memory.nominal:  # it knows no more than plain endpoint learning: its step (a J_c
+        # re-plan at the aim takes a new path, whose residual the trial has not measured)
+        return plain_step(problem, theta, measured, timings), 'learning', ''
+    local = [problem.final_joints(theta), measured.q_final]
+    near = error < ADOPT_ABOVE * tolerance
+    for starts in ((local, local + list(seeds)) if near else (local + list(seeds),)):
+        planned, iterations, reason = _plan_for_aim(problem, criterion, memory,
+                                                    aims.next_aim(aim, estimate), theta,
+                                                    starts, tolerance, timings=timings)
+        session.result.model_iterations += iterations
+        if planned is not None:
+            return planned, 'optimizing', ''
+    return None, '', reason
 
 
 def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=None,
