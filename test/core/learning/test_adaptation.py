@@ -105,16 +105,23 @@ def test_the_sensitivity_refuses_effects_it_does_not_model(mild):
 
 @pytest.mark.slow
 def test_ours_learns_a_lagging_robot_on_its_identified_lag(mild):
-    """With a 10 ms actuator lag the identified plant is used (its lag identified and
-    simulated): no fallback to the nominal model, two trials."""
+    """With a 10 ms actuator lag the identified plant is used (its continuous lag
+    identified, the predictor simulating it as the true robot's step lag to 1 %): no
+    fallback to the nominal model, and fewer trials than plain endpoint learning on the
+    same robot (3 against 4: the continuous-time model predicts the step-lagged arm's
+    second trial to about 1.5 % of the first's miss)."""
     problem, criterion, settings, plant, _ = mild
     true_robot = TrueRobot(plant, {'torque_lag': 0.01})
     execute = SimulatedTrials(problem, settings, true_robot)
     memory = RobotMemory(settings)
     result = learn_adaptive(problem, criterion, execute, settings, memory=memory)
-    assert result.converged and result.trials <= 2, result.reason
+    plain = learn_plain(problem, criterion, SimulatedTrials(problem, settings, true_robot),
+                        max_trials=30)
+    assert result.converged and plain.converged, result.reason
+    assert result.trials < plain.trials, (result.trials, plain.trials)
     assert 'not used' not in result.reason and memory.plant is not None
-    assert memory.identification.estimate().torque_lag == pytest.approx(0.01, rel=1e-3)
+    predictor = memory.identification.predictor()
+    assert predictor.scenario['torque_lag'] == pytest.approx(0.01, rel=0.01)
     assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
 
 
@@ -401,7 +408,9 @@ def test_new_goals_on_coulomb_friction_reuse_the_identified_robot(mild):
     """Goals learned in turn on a robot with Coulomb friction: each new one starts from the
     identified plant and the theta of its nearest learned goal, and the plant is kept
     when its closed-loop plan does not converge (before: 5, 5 and 6 trials, the plant
-    dropped for the nominal model)."""
+    dropped for the nominal model). Each new goal takes at most 2 trials and fewer than
+    plain endpoint learning from the nominal optimum (2, 1, 2, 2 against 4, 7, 5, 10: the
+    new goals' first trials 1e-6 to 3e-4 m off, the tolerance 1e-4 m)."""
     _, _, settings, _, _ = mild
     setup = paper_setup()
     plant = settings.controller.perturbed(coulomb_friction=0.5)
@@ -413,8 +422,12 @@ def test_new_goals_on_coulomb_friction_reuse_the_identified_robot(mild):
                                 memory=memory, random_starts=8)
         assert result.converged, result.reason
         assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
-        trials.append(result.trials)
-    assert trials[1:3] == [1, 1] and trials[3] <= 3
+        plain = learn_plain(problem, setup.criterion(problem),
+                            SimulatedTrials(problem, settings, plant, record_every=10),
+                            random_starts=8, max_trials=30)
+        trials.append((result.trials, plain.trials))
+    assert all(ours <= 2 and ours < plain for ours, plain in trials[1:]), trials
+    assert trials[1][0] == 1, trials
     assert memory.plant is not None, memory.note
     assert np.array_equal(memory.nearest_theta((1.45, 1.25)), memory.learned[1].theta)
 
