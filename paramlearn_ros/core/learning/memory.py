@@ -25,6 +25,9 @@ from .tracking import TrackingRecord, fit_tracking
 
 
 MEMORY_FORMAT = 1  # RobotMemory.save's file format
+# An aim gain carried to the next goal is at most this ill-conditioned: ours' secant keeps
+# B below 1e3; a gain that far from the identity is a local fit, not the arm's residual.
+AIM_GAIN_COND = 10.0
 RECORD_FIELDS = tuple(field.name for field in fields(TrialRecord))
 
 
@@ -66,6 +69,11 @@ class RobotMemory:
         self.pending = False  # trials added since the plant was last identified
         self.tracked = []  # recent (problem, theta, TrackingRecord) of a JTC's trials
         self.closed_loop = None  # the validated TrackingModel; None: not learned
+        # the aim -> measured endpoint gain (ours' secant B, isotropic: the ratio the last
+        # goal's last secant step measured, times I), on an arm of joint states (tracked
+        # trials) only: a new goal starts its aim learning from it (a tracker's scale error,
+        # or links uniformly longer than the model's, scale every aim correction alike)
+        self.aim_gain = None
 
     def fingerprint(self):
         """A digest of whose memory this is: the controller (its model, step, gains, knot
@@ -98,6 +106,8 @@ class RobotMemory:
                            **{f'trial{i}_record_{name}': getattr(trial.record, name)
                               for name in RECORD_FIELDS}})
 
+        if self.aim_gain is not None:
+            arrays['aim_gain'] = self.aim_gain
         for i, (problem, theta, record) in enumerate(self.tracked):
             arrays.update({f'tracked{i}_goal': problem.goal, f'tracked{i}_theta': theta,
                            **{f'tracked{i}_{name}': np.asarray(getattr(record, name))
@@ -153,7 +163,9 @@ class RobotMemory:
                 memory.tracked.append((problem.with_goal(arrays[f'tracked{i}_goal']),
                                        np.asarray(arrays[f'tracked{i}_theta'], float), record))
                 i += 1
-        except (KeyError, ValueError, TypeError) as error:
+            if 'aim_gain' in arrays:
+                memory.keep_aim_gain(arrays['aim_gain'])
+        except (KeyError, ValueError, TypeError, np.linalg.LinAlgError) as error:
             raise ValueError(f'{path}: a damaged robot memory ({error})') from error
         memory.pending = bool(memory.trials or memory.tracked)
         memory.refresh()
@@ -252,6 +264,14 @@ class RobotMemory:
         self.closed_loop = model
         self.note = (model.describe() if model is not None
                      else f'closed loop not learned: {reason}')
+
+    def keep_aim_gain(self, gain):
+        """Keep ``gain`` (m x m) as the next goal's starting aim gain, on an arm of joint
+        states only (with an identified plant the predictor, and with it the gain, is
+        re-identified between goals) and only if well conditioned (cond < AIM_GAIN_COND)."""
+        gain = np.asarray(gain, float)
+        if self.tracked and np.all(np.isfinite(gain)) and np.linalg.cond(gain) < AIM_GAIN_COND:
+            self.aim_gain = gain.copy()
 
     def remember(self, problem, reached, offset, theta):
         """Keep a learned goal (``problem.goal``): the endpoint reached [m], its aim offset

@@ -56,6 +56,9 @@ class _AimLearning:
     def __init__(self, goal, noise, noise_step):
         self.goal, self.noise, self.noise_step = goal, noise, noise_step
         self.B = np.eye(len(goal))
+        # the measured endpoint's change per unit aim change along this goal's last secant
+        # step (None before one): the gain a new goal's B starts from, isotropic
+        self.ratio = None
         self.trials = []  # (theta, measured endpoint [m])
         self.previous = None  # (theta, estimated endpoint [m]) of the last secant point
 
@@ -86,6 +89,7 @@ class _AimLearning:
                 change = estimate - self.previous[1]
                 B = self.B + np.outer(change - self.B @ step, step) / float(step @ step)
                 self.B = B if np.linalg.cond(B) < 1e3 else np.eye(len(step))
+                self.ratio = float(step @ change) / float(step @ step)
         self.previous = (self.trials[-1][0], estimate)
 
     def next_aim(self, aim, estimate):
@@ -316,6 +320,8 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                              notes)
     noise_step = 4.0 * endpoint_noise * np.sqrt(len(goal))
     aims = _AimLearning(goal, endpoint_noise, noise_step)
+    if memory.aim_gain is not None and memory.aim_gain.shape == aims.B.shape:
+        aims.B = memory.aim_gain.copy()  # the residual's gain the last goal measured
     errors, best, identify = [], None, True
     try:
         measured = session.trial(theta, 'learning')
@@ -334,6 +340,8 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                 best = (error, theta, measured)
             if rms_error(estimate - goal, endpoint_noise, count) < tolerance:
                 memory.remember(problem, estimate, aim - estimate, theta)
+                if aims.ratio is not None:
+                    memory.keep_aim_gain(aims.ratio * np.eye(len(goal)))
                 return session.finish(True, _notes(notes, memory))
             planned = None
             reason = _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))

@@ -37,6 +37,7 @@ def test_the_learned_closed_loop_survives_a_restart(tmp_path):
     expected = problem.robot.fk(problem.final_joints(new) + OFFSET)
     np.testing.assert_allclose(memory.predict(problem, new), expected, atol=1e-12)
     memory.remember(problem, expected, np.zeros(2), new)
+    memory.keep_aim_gain(np.diag([1.02, 1.03]))  # the residual's gain where the goal ended
     path = tmp_path / 'memory.npz'
     memory.save(path)
     loaded = RobotMemory.load(path, settings, setup.problem(np.array([1.0, 1.0])))
@@ -44,6 +45,9 @@ def test_the_learned_closed_loop_survives_a_restart(tmp_path):
     np.testing.assert_allclose(loaded.predict(problem, new), memory.predict(problem, new),
                                atol=1e-15)
     assert len(loaded.tracked) == 3 and len(loaded.learned) == 1
+    np.testing.assert_array_equal(loaded.aim_gain, np.diag([1.02, 1.03]))
+    loaded.keep_aim_gain(np.diag([1.0, 100.0]))  # too ill-conditioned to carry: not kept
+    np.testing.assert_array_equal(loaded.aim_gain, np.diag([1.02, 1.03]))
     for (_, theta, record), (_, theta2, record2) in zip(memory.tracked, loaded.tracked):
         np.testing.assert_array_equal(theta, theta2)
         np.testing.assert_array_equal(record.q, record2.q)

@@ -55,3 +55,33 @@ def test_ours_plans_later_goals_on_the_learned_error_at_rest():
             assert 'closed loop learned' in result.reason
     assert trials['ours'][0] == trials['plain'][0] == 2  # nothing known on the first goal
     assert trials['ours'][1] == 1 < trials['plain'][1]
+
+
+class ScaledTracker(GravityErrorArm):
+    """An ideal position interface (the joints follow the reference) seen by a tracker whose
+    scale is 2 % off: the endpoint's residual grows with every aim correction."""
+
+    def rest_error(self, q):
+        return np.zeros(self.n)
+
+    def __call__(self, theta):
+        result = super().__call__(theta)
+        result.endpoint = 1.02 * result.endpoint
+        return result
+
+
+def test_ours_carries_the_residuals_gain_to_the_next_goal():
+    setup, _ = spatial_setup('panda_jtc.yaml')
+    settings = ControllerSettings(setup.robot, 1e-3, 0.0, 0.0, 0.01)
+    memory, trials, first = RobotMemory(settings), [], None
+    for offset in SPATIAL_OFFSETS[:2]:
+        problem = setup.problem(setup.robot.fk(setup.q0) + np.array(offset))
+        result = run_method('ours', problem, setup.criterion(problem), ScaledTracker(problem),
+                            settings=settings, memory=memory, tolerance=1e-4, max_trials=10,
+                            random_starts=4)
+        assert result.converged, result.reason
+        trials.append(result.trials)
+        first = memory.aim_gain if first is None else first
+    assert memory.closed_loop is None  # the joints tell nothing: e = 0
+    np.testing.assert_allclose(first, 1.02 * np.eye(3), atol=1e-3)  # the scale, learned
+    assert trials == [3, 2]  # the second goal's second trial lands on the scaled tracker
