@@ -302,7 +302,7 @@ def format_table(report):
         "paper-meth trials = feasibility + projection trials (projection steps); "
         "'st' = optimization steps",
         f"model work, cold vs warm: {summary['ours_cold']['model_iterations']} vs "
-        f"{summary['ours_warm']['model_iterations']} SQP iterations, "
+        f"{summary['ours_warm']['model_iterations']} model iterations (Newton and SQP), "
         f"{summary['ours_cold']['compute_s']:.3f} s vs {summary['ours_warm']['compute_s']:.3f} s",
         '',
         f"Feasibility from theta0, trials ({' / '.join(FEASIBLE_METHODS)}): " + ', '.join(
