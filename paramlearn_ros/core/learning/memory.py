@@ -70,7 +70,7 @@ class RobotMemory:
         self.tracked = []  # recent (problem, theta, TrackingRecord) of a JTC's trials
         self.closed_loop = None  # the validated TrackingModel; None: not learned
         # the aim -> measured endpoint gain (ours' secant B, isotropic: the ratio the last
-        # goal's last secant step measured, times I), on an arm of joint states (tracked
+        # goal's longest aim step measured, times I), on an arm of joint states (tracked
         # trials) only: a new goal starts its aim learning from it (a tracker's scale error,
         # or links uniformly longer than the model's, scale every aim correction alike)
         self.aim_gain = None

@@ -56,9 +56,9 @@ class _AimLearning:
     def __init__(self, goal, noise, noise_step):
         self.goal, self.noise, self.noise_step = goal, noise, noise_step
         self.B = np.eye(len(goal))
-        # the measured endpoint's change per unit aim change along this goal's last secant
-        # step (None before one): the gain a new goal's B starts from, isotropic
-        self.ratio = None
+        # the measured endpoint's change per unit aim change along this goal's longest
+        # secant step (None before one): the gain a new goal's B starts from, isotropic
+        self.ratio, self._longest = None, 0.0
         self.trials = []  # (theta, measured endpoint [m])
         self.previous = None  # (theta, estimated endpoint [m]) of the last secant point
 
@@ -89,8 +89,24 @@ class _AimLearning:
                 change = estimate - self.previous[1]
                 B = self.B + np.outer(change - self.B @ step, step) / float(step @ step)
                 self.B = B if np.linalg.cond(B) < 1e3 else np.eye(len(step))
-                self.ratio = float(step @ change) / float(step @ step)
+                self._measure(step, change)
         self.previous = (self.trials[-1][0], estimate)
+
+    def measure_ratio(self, memory, problem, aim, estimate):
+        """:meth:`_measure` from the last secant point to this one (the trial that
+        converged: no secant step follows it), when the aim moved beyond the noise."""
+        if self.previous is not None:
+            step = aim - memory.predict(problem, self.previous[0])
+            if float(step @ step) > max(self.noise_step, 1e-12) ** 2:
+                self._measure(step, estimate - self.previous[1])
+
+    def _measure(self, step, change):
+        """:attr:`ratio` from the goal's longest aim step [m] so far (the sensor's noise is
+        the smallest fraction of it) and the measured endpoint's ``change`` [m]."""
+        length = float(np.linalg.norm(step))
+        if length > self._longest:
+            self._longest = length
+            self.ratio = float(step @ change) / length ** 2
 
     def next_aim(self, aim, estimate):
         """The aim [m] that the secant model says reaches the goal."""
@@ -340,6 +356,11 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                 best = (error, theta, measured)
             if rms_error(estimate - goal, endpoint_noise, count) < tolerance:
                 memory.remember(problem, estimate, aim - estimate, theta)
+                with timings.phase('prediction'):
+                    try:
+                        aims.measure_ratio(memory, problem, aim, estimate)
+                    except NUMERICAL_ERRORS:
+                        pass  # the ratio of the last secant step, if any, stays
                 if aims.ratio is not None:
                     memory.keep_aim_gain(aims.ratio * np.eye(len(goal)))
                 return session.finish(True, _notes(notes, memory))
