@@ -197,9 +197,10 @@ class LearnerNode(Node):
             return RobotMemory(closed_loop)
         memory = RobotMemory.load(path, closed_loop,
                                   self.setup.problem(self.setup.robot.fk(self.setup.q0)))
-        self.get_logger().info(f'robot memory from {path}: {len(memory.learned)} '
-                               f'goals learned, '
-                               f'{"identified plant" if memory.plant else "nominal model"}')
+        model = ('identified plant' if memory.plant else
+                 'learned closed loop' if memory.closed_loop is not None else 'nominal model')
+        self.get_logger().info(f'robot memory from {path}: {len(memory.learned)} goals '
+                               f'learned, {model}' + (f' ({memory.note})' if memory.note else ''))
         return memory
 
     def _save_memory(self):
