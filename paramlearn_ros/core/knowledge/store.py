@@ -210,7 +210,10 @@ class _Group:
         self.count, self.indexed, self._grid = count, 0, None
 
     def nbytes(self):
-        return self.goals.nbytes + self.thetas.nbytes + self.ids.nbytes
+        """Bytes of the rows in use (the arrays' room beyond them is never written, so
+        the system gives it no memory)."""
+        rows = slice(0, self.count)
+        return self.goals[rows].nbytes + self.thetas[rows].nbytes + self.ids[rows].nbytes
 
 
 class KnowledgeStore(_Database):
@@ -685,7 +688,7 @@ class KnowledgeStore(_Database):
 
     @storage_errors
     def index_bytes(self):
-        """Memory held by the arrays of the in-memory index [bytes] (the grids aside)."""
+        """Memory held by the in-memory index's rows [bytes] (the grids aside)."""
         self._sync()
         return sum(g.nbytes() for g in self._groups.values())
 
