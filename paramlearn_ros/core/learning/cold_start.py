@@ -32,8 +32,7 @@ def feedback_theta(problem, gain=25.0, damping=10.0, null_damping=2.0, dt=1e-3):
     reference[:, 0] += start
     u_log = np.empty((steps + 1, robot.nq))
     _tangent.feedback_run({
-        'model': robot.model, 'frame': robot._frame_id, 'n': robot.nq,
-        'm': robot.task_dim, 'steps': steps + 1, 'rows': np.array(robot._rows, dtype=float),
+        **robot.kinematics_spec(), 'steps': steps + 1,
         'q0': np.array(problem.q0, float), 'qd0': np.array(problem.qd0, float),
         'reference': np.ascontiguousarray(reference), 'u': u_log, 'gain': float(gain),
         'damping': float(damping), 'null_damping': float(null_damping), 'dt': float(dt),

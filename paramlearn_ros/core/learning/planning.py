@@ -128,8 +128,7 @@ class ReducedProblem:
         if self._spec is None:
             robot = self.problem.robot
             self._spec = {
-                'model': robot.model, 'n': robot.nq, 'm': len(self.problem.goal),
-                'frame': robot._frame_id, 'rows': np.array(robot._rows, dtype=float),
+                **robot.kinematics_spec(),
                 'W': np.ascontiguousarray(self.W), 'c': np.array(self.map.offset, float),
                 'goal': np.array(self.problem.goal, float),
                 'lower': np.array(robot.lower, float), 'upper': np.array(robot.upper, float),
@@ -153,23 +152,6 @@ class ReducedProblem:
             if found is not None and (best is None or found[1] < best[1] - 1e-12):
                 best = found
         return best
-
-
-# ReducedProblem._newton: at most NEWTON_ITERATIONS steps; converged when the goal is met to
-# NEWTON_FEASIBILITY [m] (SLSQP's acceptance is 1e-9 m) and the step is below NEWTON_STEP
-# [rad] (Newton's last step is the error of the iterate it starts from, so the solution is
-# within it); the reduced Hessian is kept at least NEWTON_CURVATURE x the largest weight
-# positive (a smaller curvature is no strict minimum); mu is NEWTON_PENALTY x the largest
-# multiplier (above it, the KKT step descends the l1 merit); a line search shorter than
-# NEWTON_SMALLEST_STEP gives up (to SLSQP).
-NEWTON_ITERATIONS = 60
-NEWTON_FEASIBILITY = 1e-12
-NEWTON_STEP = 1e-10
-START_ITERATIONS = 40
-START_STEP = 1.0
-NEWTON_CURVATURE = 1e-8
-NEWTON_PENALTY = 2.0
-NEWTON_SMALLEST_STEP = 1e-8
 
 
 # ReducedProblem._newton: at most NEWTON_ITERATIONS steps; every iterate meets the goal to

@@ -109,6 +109,13 @@ class RobotModel:
     def task_dim(self):
         return len(self.task_axes)
 
+    def kinematics_spec(self):
+        """What the compiled kernels (``core/sim/_tangent``) need of the tip's kinematics:
+        the Pinocchio model, the tip frame's id, nq, the task dimension m and the task
+        rows (the base-frame axes kept, as indices)."""
+        return {'model': self.model, 'frame': self._frame_id, 'n': self.nq,
+                'm': self.task_dim, 'rows': np.array(self._rows, dtype=float)}
+
     def vector(self, named):
         """Joint vector in model order from a {joint_name: value} mapping (all joints)."""
         missing = [j for j in self.joint_names if j not in named]
