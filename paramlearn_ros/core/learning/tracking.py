@@ -330,18 +330,23 @@ def _dynamic_response(problem, theta, model):
     return gain, offset
 
 
+def _goal_key(problem):
+    """A trial's goal, rounded so that the trials of one goal share it."""
+    return tuple(np.round(problem.goal, 9))
+
+
 def _held_out_of(judged, trials, predict):
     """Per trial of ``judged``, the task-space size [m] of ``predict``'s miss of its final
     joints when fitted on the trials of the other goals (on every other trial while all are
     of one goal): predict(others, held) -> q_T or None. A goal's trials are near copies of
     each other: fitted on its own others, a model is judged on what it has seen."""
-    goals = {tuple(np.round(problem.goal, 9)) for problem, _, _ in trials}
+    goals = {_goal_key(problem) for problem, _, _ in trials}
     misses = []
     for held in judged:
         problem, theta, record = held
-        goal = tuple(np.round(problem.goal, 9))
+        goal = _goal_key(problem)
         others = [trial for trial in trials if trial is not held and (
-            len(goals) == 1 or tuple(np.round(trial[0].goal, 9)) != goal)]
+            len(goals) == 1 or _goal_key(trial[0]) != goal)]
         predicted = predict(others, held)
         if predicted is None:
             continue
@@ -364,6 +369,15 @@ def _start_error(trials):
     return record.q_start - problem.q0
 
 
+def _predicted(kind, form, found, e_start, problem, theta):
+    """The final joints [rad] a model of ``kind`` and ``form`` with the fitted coefficients
+    ``found`` predicts for ``theta`` (None when nothing could be fitted)."""
+    if found is None:
+        return None
+    model = TrackingModel(kind, form, found, e_start, 0.0, 0.0, 0)
+    return model.endpoint_map(problem, theta)(theta)
+
+
 def fit_tracking(trials):
     """The validated :class:`TrackingModel` of ``trials`` [(problem, theta,
     TrackingRecord)]: (model, '') or (None, reason) when none beats the nominal model on
@@ -384,40 +398,29 @@ def fit_tracking(trials):
         def predict(others, held, form=form):
             problem, theta, record = held
             found = _fit_static(others + [(problem, theta, _start_record(record))], form)
-            if found is None:
-                return None
-            model = TrackingModel('static', form, found, np.zeros(problem.robot.nq), 0.0,
-                                  0.0, 0)
-            return model.endpoint_map(problem, theta)(theta)
+            return _predicted('static', form, found, np.zeros(problem.robot.nq), problem,
+                              theta)
         candidates.append(('static', form, predict))
 
     def predict_end(others, held):
         problem, theta, _ = held
-        found = _fit_end_offset(others, at_T)
-        if found is None:
-            return None
-        model = TrackingModel('end', END_OFFSET_FORM, found, np.zeros(problem.robot.nq), 0.0,
-                              0.0, 0)
-        return model.endpoint_map(problem, theta)(theta)
+        return _predicted('end', END_OFFSET_FORM, _fit_end_offset(others, at_T),
+                          np.zeros(problem.robot.nq), problem, theta)
 
     # the end offset and the dynamic forms are judged (and used) only once the trials span
     # two goals: one goal's trials are near copies, which a constant final error or a
     # regression on the reference fits whatever the closed loop (Panda, effort interface:
     # a model of the final error on the reference parameters, fitted on one goal, won its
     # held-out trial by 3 um and missed the next goal by 8.4 mm)
-    several = len({tuple(np.round(problem.goal, 9)) for problem, _, _ in trials}) > 1
+    several = len({_goal_key(problem) for problem, _, _ in trials}) > 1
     if several:
         candidates.append(('end', END_OFFSET_FORM, predict_end))
     if at_T and several:
         for form in DYNAMIC_FORMS:
             def predict(others, held, form=form):
                 problem, theta, _ = held
-                found = _fit_dynamic(others, form)
-                if found is None:
-                    return None
-                model = TrackingModel('dynamic', form, found, _start_error(others), 0.0,
-                                      0.0, 0)
-                return model.endpoint_map(problem, theta)(theta)
+                return _predicted('dynamic', form, _fit_dynamic(others, form),
+                                  _start_error(others), problem, theta)
             candidates.append(('dynamic', form, predict))
     best = None
     for kind, form, predict in candidates:
