@@ -528,9 +528,11 @@ class JointTrajectoryChannel(TrialChannel):
             if latest is not None and (at is None or latest[0] >= at):
                 return latest
             if self._closed.is_set() or time.monotonic() > deadline:
+                heard = ('none heard' if latest is None else
+                         f'the latest stamped {latest[0]:.3f} s, none at {at:.3f} s or later')
                 raise TrialFailure(self._stop_reason() or
                                    f'no joint_states with the joints {self.joint_names} on '
-                                   f'{self.backend.joint_states_topic}')
+                                   f'{self.backend.joint_states_topic} ({heard})')
             time.sleep(POLL_S)
 
     def _on_controller_state(self, message):
