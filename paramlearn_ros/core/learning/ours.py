@@ -62,6 +62,15 @@ class _AimLearning:
         self.ratio, self._longest = None, 0.0
         self.trials = []  # (theta, measured endpoint [m])
         self.previous = None  # (theta, estimated endpoint [m]) of the last secant point
+        # the trust region of the predictor in this goal: the length [theta's norm] of a
+        # step away from the last trial that its held-out predictions support (0 before
+        # one of its steps has been measured: a new path only after the model has
+        # predicted a trial it was not fitted on; :meth:`judge`)
+        self.trusted = 0.0
+        # a predictor step whose measured endpoint change the nominal model predicted
+        # better (beyond the noise) hands this goal to plain's step (:meth:`judge`)
+        self.handed_to_plain = ''
+        self.step = None  # (kind, theta, estimated error [m], final joints) of the last plan
 
     def add(self, theta, endpoint):
         self.trials.append((np.asarray(theta, float).copy(), np.asarray(endpoint, float)))
@@ -92,6 +101,43 @@ class _AimLearning:
                 self.B = B if np.linalg.cond(B) < 1e3 else np.eye(len(step))
                 self._measure(step, change)
         self.previous = (self.trials[-1][0], estimate)
+
+    def planned(self, kind, theta, error, q_final):
+        """Note the next trial's plan: ``kind`` 'model' (planned on the identified plant)
+        or 'plain', from the last trial's ``theta``, estimated ``error`` [m] and measured
+        final joints ``q_final`` [rad]."""
+        self.step = (kind, np.asarray(theta, float).copy(), float(error), q_final)
+
+    def judge(self, problem, estimate, error, previous_estimate):
+        """Judge the last plan by what its trial measured: a model step that removed at
+        least TRUST_AGREEMENT of the error it set out to remove (to the goal) widens the
+        trust region to TRUST_GROWTH times its length; one that removed less than
+        TRUST_DISAGREEMENT of it narrows it to that step's length over TRUST_GROWTH. A
+        model step whose measured endpoint change (``estimate - previous_estimate`` [m])
+        the nominal model's linear prediction H dtheta (eqn 20, plain's sensitivity at the
+        measured final joints) matches better, by more than the noise step, hands the rest
+        of the goal to plain's step: there the identified model is worse than no model."""
+        if self.step is None or self.step[0] != 'model' or previous_estimate is None:
+            return
+        _, start, before, q_final = self.step
+        theta = self.trials[-1][0]
+        length = float(np.linalg.norm(theta - start))
+        if before > 0 and length > 0:
+            removed = (before - error) / before
+            if removed >= TRUST_AGREEMENT:
+                self.trusted = max(self.trusted, TRUST_GROWTH * length)
+            elif removed < TRUST_DISAGREEMENT:
+                self.trusted = min(self.trusted, length / TRUST_GROWTH)
+        # the model's plan predicted the goal (its aim is where the secant model says the
+        # robot reaches it), so its miss is the error; the nominal's is its linear
+        # prediction of the same measured change
+        model_miss = float(np.linalg.norm(estimate - self.goal))
+        nominal_miss = float(np.linalg.norm(estimate - previous_estimate - problem.sensitivity(
+            q_final) @ (theta - start)))
+        if model_miss > nominal_miss + self.noise_step:
+            self.handed_to_plain = (
+                f'the plant\'s step missed by {model_miss:.3g} m where the nominal model '
+                f'predicted its measured change to {nominal_miss:.3g} m')
 
     def measure_ratio(self, memory, problem, aim, estimate):
         """:meth:`_measure` from the last secant point to this one (the trial that
@@ -155,6 +201,10 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     error = float(np.linalg.norm(estimate - aims.goal))
     theta = aims.trials[-1][0]
     reason, linearised, timings = '', None, session.timings
+    aims.planned('model', theta, error, measured.q_final)
+    if aims.handed_to_plain and memory.closed_loop is None:  # judged worse than no model
+        aims.planned('plain', theta, error, measured.q_final)
+        return plain_step(problem, theta, measured, timings), 'learning', ''
     if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
         starts = [problem.final_joints(theta), measured.q_final]
         target = aims.next_aim(aim, estimate)
@@ -162,7 +212,8 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         try:  # both plans start from the closed loop linearised at theta
             linearised = _sensitivity(problem, memory, theta, timings)
             local, iterations = _local_plan(problem, criterion, memory, theta, target,
-                                            tolerance, linearised, timings=timings)
+                                            tolerance, linearised, timings=timings,
+                                            least_cost=False)
             session.result.model_iterations += iterations
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the local plan failed ({failure})')
@@ -176,7 +227,8 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
             failures.append(f'the plan failed ({failure})')
         reason = '; '.join(filter(None, failures + [reason]))
         if local is not None and (planned is None or criterion.value(local) <= (
-                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned)):
+                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned)
+                or np.linalg.norm(planned - theta) > aims.trusted):
             return local, 'learning', ''
         if planned is not None:
             return planned, 'optimizing', ''
@@ -196,7 +248,9 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         error = float(np.linalg.norm(estimate - aims.goal))
     if memory.nominal:  # it knows no more than plain endpoint learning: its step (a J_c
         # re-plan at the aim takes a new path, whose residual the trial has not measured)
+        aims.planned('plain', theta, error, measured.q_final)
         return plain_step(problem, theta, measured, timings), 'learning', ''
+    aims.planned('map', theta, error, measured.q_final)
     local = [problem.final_joints(theta), measured.q_final]
     near = error < ADOPT_ABOVE * tolerance
     for starts in ((local, local + list(seeds)) if near else (local + list(seeds),)):
@@ -210,7 +264,7 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
 
 
 def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=None,
-                max_iterations=6, timings=NO_TIMES):
+                max_iterations=6, timings=NO_TIMES, least_cost=True):
     """Gauss-Newton steps from ``theta`` on the identified closed loop, of least norm in the
     metric of ``criterion``'s local quadratic model at ``theta`` (the step that changes the
     feedforward's J_c least, to second order), until it predicts the endpoint ``aim`` [m]
@@ -220,7 +274,9 @@ def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=No
     whose residual the trials have not measured). ``timings`` records its
     ``'local_plan'`` and ``'sensitivity'``."""
     with timings.phase('local_plan'):
-        metric = np.linalg.inv(criterion.quadratic_weight(theta))  # W^-1: min dtheta' W dtheta
+        # W^-1: min dtheta' W dtheta (least change of J_c), or I: min |dtheta| (plain's)
+        metric = (np.linalg.inv(criterion.quadratic_weight(theta)) if least_cost
+                  else np.eye(len(theta)))
         for iteration in range(1, max_iterations + 1):
             run, gain = (linearised if iteration == 1 and linearised is not None
                          else _sensitivity(problem, memory, theta, timings))
@@ -344,7 +400,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     aims = _AimLearning(goal, endpoint_noise, noise_step)
     if memory.aim_gain is not None and memory.aim_gain.shape == aims.B.shape:
         aims.B = memory.aim_gain.copy()  # the residual's gain the last goal measured
-    errors, best, identify = [], None, True
+    errors, best, identify, previous_estimate = [], None, True, None
     try:
         measured = session.trial(theta, 'learning')
         if replayed and not rms_error(measured.endpoint - goal, endpoint_noise, 1) < tolerance:
@@ -357,6 +413,8 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             aims.add(theta, measured.endpoint)
             aim, estimate, count = _estimate(aims, memory, problem, timings)
             error = estimated_error(estimate - goal, endpoint_noise, count)
+            aims.judge(problem, estimate, error, previous_estimate)
+            previous_estimate = estimate
             errors.append(error)
             if best is None or error < best[0]:
                 best = (error, theta, measured)
@@ -479,6 +537,15 @@ LOCAL_COST_MARGIN = 0.005
 # measured residual is judged against the whole tolerance).
 AIM_FRACTION = 0.01
 STALL_RATIO = 0.5  # learning stalls when two trials reduce the error by less than this
+# The trust region of a goal's predictor (a trust-region method's ratio test, Nocedal &
+# Wright, Numerical Optimization, 2006, Alg. 4.1, with its customary 1/4 and 3/4 and
+# doubling): a model step whose trial removed at least TRUST_AGREEMENT of the error it
+# aimed to remove widens the region to TRUST_GROWTH times its length, one that removed
+# less than TRUST_DISAGREEMENT narrows it to its length over TRUST_GROWTH; a J_c re-plan
+# (a new path) is taken only within it.
+TRUST_AGREEMENT = 0.75
+TRUST_DISAGREEMENT = 0.25
+TRUST_GROWTH = 2.0
 # The learned closed loop's map is re-linearised at its plan at most this often: its gravity
 # and approach terms move with the plan's final joints by far less than the plan's step, so
 # the maps agree after one or two (a joint whose approach sign flips may alternate).
