@@ -36,7 +36,7 @@ import numpy as np
 
 from .planning import PATH_SAMPLES, LinearEndpoint, _plan, plan_seeds
 from .results import TrialBudgetExceeded, _Session, estimated_error, rms_error
-from .plain import continue_plain, plain_step
+from .plain import plain_step
 from .closed_loop_planning import NUMERICAL_ERRORS, plan_closed_loop
 from ..sim.closed_loop import closed_loop_sensitivity
 from .memory import RobotMemory
@@ -226,9 +226,14 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the plan failed ({failure})')
         reason = '; '.join(filter(None, failures + [reason]))
+        # a re-plan's new path has a residual no trial has measured: taken where the one
+        # the predictor leaves on the last trial is within the tolerance (so one of that
+        # size still meets it) or the re-plan is within the goal's trust region
+        unmeasured = (np.linalg.norm(estimate - aim) >= tolerance
+                      and planned is not None
+                      and np.linalg.norm(planned - theta) > aims.trusted)
         if local is not None and (planned is None or criterion.value(local) <= (
-                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned)
-                or np.linalg.norm(planned - theta) > aims.trusted):
+                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned) or unmeasured):
             return local, 'learning', ''
         if planned is not None:
             return planned, 'optimizing', ''
@@ -453,9 +458,8 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             if planned is None:
                 notes.append(f'plain endpoint learning from trial {errors.index(best[0]) + 1} '
                              f'after trial {len(errors)}: {reason}')
-                theta = plain_step(problem, best[1], best[2], timings)
-                result = continue_plain(session, theta, session.trial(theta, 'learning'),
-                                        tolerance, endpoint_noise, _notes(notes, memory))
+                result = _continue_secant(session, best[1], best[2], tolerance,
+                                          endpoint_noise, noise_step, _notes(notes, memory))
                 if result.converged:
                     with timings.phase('prediction'):
                         _remember_plain(memory, problem, result)
@@ -562,6 +566,45 @@ def _stalled(errors, margin):
         return (f'the error did not decrease over two trials ({errors[-3]:.3g} -> '
                 f'{errors[-1]:.3g} m)')
     return ''
+
+
+def _continue_secant(session, theta, measured, tolerance, endpoint_noise, noise_step,
+                     reason):
+    """Plain endpoint learning from the executed ``theta`` and its ``measured`` trial, its
+    step corrected by what the trials measured: theta <- theta - (B H)^+ (p - p*), H the
+    nominal's sensitivity at the measured final joints (eqn 20, plain's) and B the secant
+    (Broyden) estimate of the measured endpoint change per change that H predicts, from I
+    (plain's step), updated after every trial whose predicted change exceeds
+    ``noise_step`` [m] and reset to I when its condition number exceeds SECANT_COND. A
+    robot whose gain differs from the model's (a joint spring) makes plain converge
+    linearly at the rate of that difference; the secant removes it (Broyden's method:
+    superlinear near the goal). Stops as plain does (the estimated true error of one
+    measurement of ``endpoint_noise`` [m] below ``tolerance`` [m]); the session's result,
+    with ``reason``."""
+    problem = session.problem
+    B = np.eye(len(problem.goal))
+    try:
+        while estimated_error(measured.endpoint - problem.goal, endpoint_noise) >= tolerance:
+            with session.timings.phase('local_plan'):
+                H = problem.sensitivity(measured.q_final)
+                step = -np.linalg.pinv(B @ H) @ (measured.endpoint - problem.goal)
+            following = session.trial(theta + step, 'learning')
+            predicted = H @ step
+            if float(predicted @ predicted) > max(noise_step, 1e-12) ** 2:
+                change = following.endpoint - measured.endpoint
+                updated = B + np.outer(change - B @ predicted, predicted) / float(
+                    predicted @ predicted)
+                B = updated if np.linalg.cond(updated) < SECANT_COND else np.eye(len(B))
+            theta, measured = theta + step, following
+        return session.finish(True, reason)
+    except TrialBudgetExceeded as error:
+        return session.finish(False, '; '.join(filter(None, [reason, str(error)])))
+
+
+# The secant B of plain's corrected step is reset to I beyond this condition number (as the
+# aim secant's): B is a gain near I, one that ill-conditioned is a fit to noise or to a
+# nonlinearity, and its inverse would amplify the measurement's noise by as much.
+SECANT_COND = 1e3
 
 
 def _remember_plain(memory, problem, result):
