@@ -36,7 +36,7 @@ import numpy as np
 
 from .planning import PATH_SAMPLES, LinearEndpoint, _plan, plan_seeds
 from .results import TrialBudgetExceeded, _Session, estimated_error, rms_error
-from .plain import plain_step
+from .plain import continue_plain, plain_step
 from .closed_loop_planning import NUMERICAL_ERRORS, plan_closed_loop
 from ..sim.closed_loop import closed_loop_sensitivity
 from .memory import RobotMemory
@@ -62,11 +62,6 @@ class _AimLearning:
         self.ratio, self._longest = None, 0.0
         self.trials = []  # (theta, measured endpoint [m])
         self.previous = None  # (theta, estimated endpoint [m]) of the last secant point
-        # the trust region of the predictor in this goal: the length [theta's norm] of a
-        # step away from the last trial that its held-out predictions support (0 before
-        # one of its steps has been measured: a new path only after the model has
-        # predicted a trial it was not fitted on; :meth:`judge`)
-        self.trusted = 0.0
         # a predictor step whose measured endpoint change the nominal model predicted
         # better (beyond the noise) hands this goal to plain's step (:meth:`judge`)
         self.handed_to_plain = ''
@@ -108,26 +103,17 @@ class _AimLearning:
         final joints ``q_final`` [rad]."""
         self.step = (kind, np.asarray(theta, float).copy(), float(error), q_final)
 
-    def judge(self, problem, estimate, error, previous_estimate):
-        """Judge the last plan by what its trial measured: a model step that removed at
-        least TRUST_AGREEMENT of the error it set out to remove (to the goal) widens the
-        trust region to TRUST_GROWTH times its length; one that removed less than
-        TRUST_DISAGREEMENT of it narrows it to that step's length over TRUST_GROWTH. A
-        model step whose measured endpoint change (``estimate - previous_estimate`` [m])
-        the nominal model's linear prediction H dtheta (eqn 20, plain's sensitivity at the
-        measured final joints) matches better, by more than the noise step, hands the rest
-        of the goal to plain's step: there the identified model is worse than no model."""
+    def judge(self, problem, estimate, previous_estimate):
+        """Judge the last plan by what its trial measured: a model step (planned on the
+        identified plant) whose measured endpoint change (``estimate - previous_estimate``
+        [m]) the nominal model's linear prediction H dtheta (eqn 20, plain's sensitivity at
+        the measured final joints) matches better, by more than the noise step, hands the
+        rest of the goal to plain's step: there the identified model is worse than no
+        model."""
         if self.step is None or self.step[0] != 'model' or previous_estimate is None:
             return
-        _, start, before, q_final = self.step
+        _, start, _, q_final = self.step
         theta = self.trials[-1][0]
-        length = float(np.linalg.norm(theta - start))
-        if before > 0 and length > 0:
-            removed = (before - error) / before
-            if removed >= TRUST_AGREEMENT:
-                self.trusted = max(self.trusted, TRUST_GROWTH * length)
-            elif removed < TRUST_DISAGREEMENT:
-                self.trusted = min(self.trusted, length / TRUST_GROWTH)
         # the model's plan predicted the goal (its aim is where the secant model says the
         # robot reaches it), so its miss is the error; the nominal's is its linear
         # prediction of the same measured change
@@ -209,12 +195,17 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         starts = [problem.final_joints(theta), measured.q_final]
         target = aims.next_aim(aim, estimate)
         local, planned, failures = None, None, []
-        try:  # both plans start from the closed loop linearised at theta
+        try:  # every plan starts from the closed loop linearised at theta
             linearised = _sensitivity(problem, memory, theta, timings)
-            local, iterations = _local_plan(problem, criterion, memory, theta, target,
-                                            tolerance, linearised, timings=timings,
-                                            least_cost=False)
-            session.result.model_iterations += iterations
+            local = None
+            for least_cost in (False, True):
+                plan, iterations = _local_plan(problem, criterion, memory, theta, target,
+                                               tolerance, linearised, timings=timings,
+                                               least_cost=least_cost)
+                session.result.model_iterations += iterations
+                if plan is not None and (local is None or criterion.value(local) > (
+                        1.0 + LOCAL_COST_MARGIN) * criterion.value(plan)):
+                    local = plan  # the least change of theta costs J_c beyond the margin
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the local plan failed ({failure})')
         try:
@@ -226,14 +217,8 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the plan failed ({failure})')
         reason = '; '.join(filter(None, failures + [reason]))
-        # a re-plan's new path has a residual no trial has measured: taken where the one
-        # the predictor leaves on the last trial is within the tolerance (so one of that
-        # size still meets it) or the re-plan is within the goal's trust region
-        unmeasured = (np.linalg.norm(estimate - aim) >= tolerance
-                      and planned is not None
-                      and np.linalg.norm(planned - theta) > aims.trusted)
         if local is not None and (planned is None or criterion.value(local) <= (
-                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned) or unmeasured):
+                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned)):
             return local, 'learning', ''
         if planned is not None:
             return planned, 'optimizing', ''
@@ -418,7 +403,11 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             aims.add(theta, measured.endpoint)
             aim, estimate, count = _estimate(aims, memory, problem, timings)
             error = estimated_error(estimate - goal, endpoint_noise, count)
-            aims.judge(problem, estimate, error, previous_estimate)
+            if not aims.handed_to_plain:
+                aims.judge(problem, estimate, previous_estimate)
+                if aims.handed_to_plain:
+                    notes.append(f'plain\'s step from trial {len(errors) + 1}: '
+                                 f'{aims.handed_to_plain}')
             previous_estimate = estimate
             errors.append(error)
             if best is None or error < best[0]:
@@ -458,8 +447,9 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             if planned is None:
                 notes.append(f'plain endpoint learning from trial {errors.index(best[0]) + 1} '
                              f'after trial {len(errors)}: {reason}')
-                result = _continue_secant(session, best[1], best[2], tolerance,
-                                          endpoint_noise, noise_step, _notes(notes, memory))
+                theta = plain_step(problem, best[1], best[2], timings)
+                result = continue_plain(session, theta, session.trial(theta, 'learning'),
+                                        tolerance, endpoint_noise, _notes(notes, memory))
                 if result.converged:
                     with timings.phase('prediction'):
                         _remember_plain(memory, problem, result)
@@ -541,15 +531,7 @@ LOCAL_COST_MARGIN = 0.005
 # measured residual is judged against the whole tolerance).
 AIM_FRACTION = 0.01
 STALL_RATIO = 0.5  # learning stalls when two trials reduce the error by less than this
-# The trust region of a goal's predictor (a trust-region method's ratio test, Nocedal &
-# Wright, Numerical Optimization, 2006, Alg. 4.1, with its customary 1/4 and 3/4 and
-# doubling): a model step whose trial removed at least TRUST_AGREEMENT of the error it
-# aimed to remove widens the region to TRUST_GROWTH times its length, one that removed
-# less than TRUST_DISAGREEMENT narrows it to its length over TRUST_GROWTH; a J_c re-plan
-# (a new path) is taken only within it.
-TRUST_AGREEMENT = 0.75
-TRUST_DISAGREEMENT = 0.25
-TRUST_GROWTH = 2.0
+
 # The learned closed loop's map is re-linearised at its plan at most this often: its gravity
 # and approach terms move with the plan's final joints by far less than the plan's step, so
 # the maps agree after one or two (a joint whose approach sign flips may alternate).
@@ -566,45 +548,6 @@ def _stalled(errors, margin):
         return (f'the error did not decrease over two trials ({errors[-3]:.3g} -> '
                 f'{errors[-1]:.3g} m)')
     return ''
-
-
-def _continue_secant(session, theta, measured, tolerance, endpoint_noise, noise_step,
-                     reason):
-    """Plain endpoint learning from the executed ``theta`` and its ``measured`` trial, its
-    step corrected by what the trials measured: theta <- theta - (B H)^+ (p - p*), H the
-    nominal's sensitivity at the measured final joints (eqn 20, plain's) and B the secant
-    (Broyden) estimate of the measured endpoint change per change that H predicts, from I
-    (plain's step), updated after every trial whose predicted change exceeds
-    ``noise_step`` [m] and reset to I when its condition number exceeds SECANT_COND. A
-    robot whose gain differs from the model's (a joint spring) makes plain converge
-    linearly at the rate of that difference; the secant removes it (Broyden's method:
-    superlinear near the goal). Stops as plain does (the estimated true error of one
-    measurement of ``endpoint_noise`` [m] below ``tolerance`` [m]); the session's result,
-    with ``reason``."""
-    problem = session.problem
-    B = np.eye(len(problem.goal))
-    try:
-        while estimated_error(measured.endpoint - problem.goal, endpoint_noise) >= tolerance:
-            with session.timings.phase('local_plan'):
-                H = problem.sensitivity(measured.q_final)
-                step = -np.linalg.pinv(B @ H) @ (measured.endpoint - problem.goal)
-            following = session.trial(theta + step, 'learning')
-            predicted = H @ step
-            if float(predicted @ predicted) > max(noise_step, 1e-12) ** 2:
-                change = following.endpoint - measured.endpoint
-                updated = B + np.outer(change - B @ predicted, predicted) / float(
-                    predicted @ predicted)
-                B = updated if np.linalg.cond(updated) < SECANT_COND else np.eye(len(B))
-            theta, measured = theta + step, following
-        return session.finish(True, reason)
-    except TrialBudgetExceeded as error:
-        return session.finish(False, '; '.join(filter(None, [reason, str(error)])))
-
-
-# The secant B of plain's corrected step is reset to I beyond this condition number (as the
-# aim secant's): B is a gain near I, one that ill-conditioned is a fit to noise or to a
-# nonlinearity, and its inverse would amplify the measurement's noise by as much.
-SECANT_COND = 1e3
 
 
 def _remember_plain(memory, problem, result):
