@@ -65,7 +65,7 @@ class _AimLearning:
         # a predictor step whose measured endpoint change the nominal model predicted
         # better (beyond the noise) hands this goal to plain's step (:meth:`judge`)
         self.handed_to_plain = ''
-        self.step = None  # (kind, theta, estimated error [m], final joints) of the last plan
+        self.step = None  # (kind, theta, final joints [rad]) of the last trial's plan
 
     def add(self, theta, endpoint):
         self.trials.append((np.asarray(theta, float).copy(), np.asarray(endpoint, float)))
@@ -97,11 +97,11 @@ class _AimLearning:
                 self._measure(step, change)
         self.previous = (self.trials[-1][0], estimate)
 
-    def planned(self, kind, theta, error, q_final):
-        """Note the next trial's plan: ``kind`` 'model' (planned on the identified plant)
-        or 'plain', from the last trial's ``theta``, estimated ``error`` [m] and measured
-        final joints ``q_final`` [rad]."""
-        self.step = (kind, np.asarray(theta, float).copy(), float(error), q_final)
+    def planned(self, kind, theta, q_final):
+        """Note the next trial's plan: ``kind`` 'model' (planned on the identified plant),
+        'plain' or 'map' (on a learned closed loop), from the last trial's ``theta`` and
+        its measured final joints ``q_final`` [rad]."""
+        self.step = (kind, np.asarray(theta, float).copy(), q_final)
 
     def judge(self, problem, estimate, previous_estimate):
         """Judge the last plan by what its trial measured: a model step (planned on the
@@ -112,7 +112,7 @@ class _AimLearning:
         model."""
         if self.step is None or self.step[0] != 'model' or previous_estimate is None:
             return
-        _, start, _, q_final = self.step
+        _, start, q_final = self.step
         theta = self.trials[-1][0]
         # the model's plan predicted the goal (its aim is where the secant model says the
         # robot reaches it), so its miss is the error; the nominal's is its linear
@@ -166,9 +166,12 @@ def _sensitivity(problem, memory, theta, timings):
 
 def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds, tolerance,
                session):
-    """The next trial, (theta or None, phase, reason when None). With a validated
+    """The next trial, (theta or None, phase, reason when None). A goal whose plant a
+    trial judged worse than the nominal model (:meth:`_AimLearning.judge`): plain's step.
+    With a validated
     identified plant that predicts the last trial to better than its error: the local plan
-    to the secant model's aim (:func:`_local_plan`) unless the plant's J_c optimum on the
+    to the secant model's aim (:func:`_local_plan`, of least change of theta unless the
+    least change of J_c is cheaper by LOCAL_COST_MARGIN) unless the plant's J_c optimum on the
     closed loop at that aim is cheaper by more than LOCAL_COST_MARGIN (a new path changes
     the residual the aim removes; Panda on MuJoCo: 4 trials against plain's 2 before);
     that optimum seeded only locally (the last
@@ -187,25 +190,28 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     error = float(np.linalg.norm(estimate - aims.goal))
     theta = aims.trials[-1][0]
     reason, linearised, timings = '', None, session.timings
-    aims.planned('model', theta, error, measured.q_final)
+    aims.planned('model', theta, measured.q_final)
     if aims.handed_to_plain and memory.closed_loop is None:  # judged worse than no model
-        aims.planned('plain', theta, error, measured.q_final)
+        aims.planned('plain', theta, measured.q_final)
         return plain_step(problem, theta, measured, timings), 'learning', ''
     if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
         starts = [problem.final_joints(theta), measured.q_final]
         target = aims.next_aim(aim, estimate)
         local, planned, failures = None, None, []
+        cheapest = np.inf  # the J_c of the cheapest local plan
         try:  # every plan starts from the closed loop linearised at theta
             linearised = _sensitivity(problem, memory, theta, timings)
-            local = None
             for least_cost in (False, True):
                 plan, iterations = _local_plan(problem, criterion, memory, theta, target,
                                                tolerance, linearised, timings=timings,
                                                least_cost=least_cost)
                 session.result.model_iterations += iterations
-                if plan is not None and (local is None or criterion.value(local) > (
-                        1.0 + LOCAL_COST_MARGIN) * criterion.value(plan)):
+                if plan is None:
+                    continue
+                cost = criterion.value(plan)
+                if local is None or criterion.value(local) > (1.0 + LOCAL_COST_MARGIN) * cost:
                     local = plan  # the least change of theta costs J_c beyond the margin
+                cheapest = min(cheapest, cost)
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the local plan failed ({failure})')
         try:
@@ -217,7 +223,7 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the plan failed ({failure})')
         reason = '; '.join(filter(None, failures + [reason]))
-        if local is not None and (planned is None or criterion.value(local) <= (
+        if local is not None and (planned is None or cheapest <= (
                 1.0 + LOCAL_COST_MARGIN) * criterion.value(planned)):
             return local, 'learning', ''
         if planned is not None:
@@ -238,9 +244,9 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         error = float(np.linalg.norm(estimate - aims.goal))
     if memory.nominal:  # it knows no more than plain endpoint learning: its step (a J_c
         # re-plan at the aim takes a new path, whose residual the trial has not measured)
-        aims.planned('plain', theta, error, measured.q_final)
+        aims.planned('plain', theta, measured.q_final)
         return plain_step(problem, theta, measured, timings), 'learning', ''
-    aims.planned('map', theta, error, measured.q_final)
+    aims.planned('map', theta, measured.q_final)
     local = [problem.final_joints(theta), measured.q_final]
     near = error < ADOPT_ABOVE * tolerance
     for starts in ((local, local + list(seeds)) if near else (local + list(seeds),)):
@@ -256,12 +262,13 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
 def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=None,
                 max_iterations=6, timings=NO_TIMES, least_cost=True):
     """Gauss-Newton steps from ``theta`` on the identified closed loop, of least norm in the
-    metric of ``criterion``'s local quadratic model at ``theta`` (the step that changes the
-    feedforward's J_c least, to second order), until it predicts the endpoint ``aim`` [m]
-    to AIM_FRACTION ``tolerance`` (``linearised``: the closed_loop_sensitivity at ``theta`` if
-    known): (theta, iterations), theta None when they do not get there. The path changes
-    least, and with it the residual the aim has removed (a J_c re-plan takes another path,
-    whose residual the trials have not measured). ``timings`` records its
+    metric of ``criterion``'s local quadratic model at ``theta`` with ``least_cost`` (the
+    step that changes the feedforward's J_c least, to second order), else of least norm
+    in theta (plain's H^+ step), until it predicts the endpoint ``aim`` [m] to
+    AIM_FRACTION ``tolerance`` (``linearised``: the closed_loop_sensitivity at ``theta``
+    if known): (theta, iterations), theta None when they do not get there. The path
+    changes little, and with it the residual the aim has removed (a J_c re-plan takes
+    another path, whose residual the trials have not measured). ``timings`` records its
     ``'local_plan'`` and ``'sensitivity'``."""
     with timings.phase('local_plan'):
         # W^-1: min dtheta' W dtheta (least change of J_c), or I: min |dtheta| (plain's)
@@ -520,7 +527,9 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
 
 
 ADOPT_ABOVE = 30.0  # a goal's trials re-identify its predictor while error > this x tolerance
-# The local plan (the least change of the path, so of the residual the aim has removed) is
+# The local plan of least change of theta (plain's metric: the path, so the residual the
+# aim has removed, changes least) is taken over the one of least change of J_c unless
+# that is cheaper by more than this fraction, and the local plan (either)
 # taken over a J_c re-plan at the same aim unless that re-plan is cheaper by more than this
 # fraction: 0.5 %, below the J_c gaps to the true optimum that bench robust reports for the
 # goals ours learns (up to about 1 %), so a re-plan is not worth the trial that its new

@@ -352,6 +352,31 @@ def test_noisy_trials_are_averaged_through_the_secant_model():
     assert np.allclose(estimate, c + B @ aim, rtol=0, atol=1e-15)
 
 
+def test_a_plant_step_the_nominal_predicted_better_hands_the_goal_to_plain(mild):
+    """_AimLearning.judge: a model step whose measured endpoint change the nominal's
+    H dtheta predicts to 0.1 mm where the step missed the goal by 5 mm hands the goal to
+    plain's step; one that missed by less than the nominal's miss (plus the noise step)
+    keeps the plant. An ordinary step of plain is never judged."""
+    problem, _, _, _, nominal = mild
+    q_final = problem.final_joints(nominal)
+    step = 1e-3 * np.arange(1.0, 1.0 + problem.structure.dim)
+    change = problem.sensitivity(q_final) @ step  # the nominal's linear prediction
+    start = problem.goal + np.array([0.02, -0.01])
+
+    def judged(miss, kind='model', noise_step=1e-3):
+        aims = _AimLearning(problem.goal, 0.0, noise_step)
+        aims.add(nominal, start)
+        aims.planned(kind, nominal, q_final)
+        aims.add(nominal + step, start + change + np.array([1e-4, 0.0]))
+        estimate = problem.goal + np.array([miss, 0.0])
+        aims.judge(problem, estimate, estimate - change - np.array([1e-4, 0.0]))
+        return aims.handed_to_plain
+
+    assert 'missed by 0.005 m' in judged(5e-3)
+    assert judged(5e-4) == ''  # within the nominal's 0.1 mm and the 1 mm noise step
+    assert judged(5e-3, kind='plain') == ''
+
+
 @pytest.mark.slow
 def test_a_cycling_plan_on_coulomb_friction_is_back_tracked(mild):
     """On Coulomb friction, full Newton steps of the closed-loop plan cycle 1.2 cm from the
