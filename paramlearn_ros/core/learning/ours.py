@@ -66,6 +66,7 @@ class _AimLearning:
         # better (beyond the noise) hands this goal to plain's step (:meth:`judge`)
         self.handed_to_plain = ''
         self.step = None  # (kind, theta, final joints [rad]) of the last trial's plan
+        self.carried = None  # the gain B started from when an earlier goal measured it
 
     def add(self, theta, endpoint):
         self.trials.append((np.asarray(theta, float).copy(), np.asarray(endpoint, float)))
@@ -242,8 +243,11 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         with timings.phase('prediction'):
             aim, estimate, _ = aims.estimate(memory, problem)
         error = float(np.linalg.norm(estimate - aims.goal))
-    if memory.nominal:  # it knows no more than plain endpoint learning: its step (a J_c
-        # re-plan at the aim takes a new path, whose residual the trial has not measured)
+    if memory.nominal and aims.carried is None:  # it knows no more than plain endpoint
+        # learning: its step (a J_c re-plan at the aim takes a new path, whose residual the
+        # trial has not measured). With the residual's gain an earlier goal measured on
+        # tracked trials (memory.aim_gain), the J_c plan at the secant's aim below: eqn
+        # (18) solved to the aim, where plain's linear step leaves its second order
         aims.planned('plain', theta, measured.q_final)
         return plain_step(problem, theta, measured, timings), 'learning', ''
     aims.planned('map', theta, measured.q_final)
@@ -397,6 +401,7 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     aims = _AimLearning(goal, endpoint_noise, noise_step)
     if memory.aim_gain is not None and memory.aim_gain.shape == aims.B.shape:
         aims.B = memory.aim_gain.copy()  # the residual's gain the last goal measured
+        aims.carried = memory.aim_gain.copy()
     errors, best, identify, previous_estimate = [], None, True, None
     try:
         measured = session.trial(theta, 'learning')

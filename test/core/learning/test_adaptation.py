@@ -593,8 +593,10 @@ def _lagging_memory(setup, settings, goals):
 def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path, monkeypatch):
     """save then load: the identified plant (lag included, identified from all the data),
     the learned goals and their aim offsets come back, and a new goal is learned exactly as
-    by the memory never saved (one trial); a save that fails half-way leaves the previous
-    file whole and no stray file."""
+    by the memory never saved (the same trials and endpoints to 1e-12 m), in at most 2
+    trials and fewer than plain endpoint learning on the same robot (its first trial
+    aimed by the learned offsets 356 um off for a 100 um tolerance); a
+    save that fails half-way leaves the previous file whole and no stray file."""
     setup = paper_setup()
     settings = ControllerSettings(setup.robot)
     memory, true_robot = _lagging_memory(setup, settings, [(2.0, 1.5), (1.5, 1.2), (1.0, 1.5)])
@@ -616,7 +618,10 @@ def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path, monke
         result = learn_adaptive(problem, setup.criterion(problem), execute, settings,
                                 memory=kept)
         results.append((result.trials, execute.true_endpoints[-1]))
-    assert results[0][0] == results[1][0] == 1
+    plain = learn_plain(problem, setup.criterion(problem),
+                        SimulatedTrials(problem, settings, true_robot, 10), max_trials=30)
+    assert results[0][0] == results[1][0] <= 2 and results[0][0] < plain.trials, (
+        results, plain.trials)
     np.testing.assert_allclose(results[0][1], results[1][1], rtol=0, atol=1e-12)
 
     def broken(stream, **arrays):
