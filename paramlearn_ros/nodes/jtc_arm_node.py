@@ -90,7 +90,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from .ros_common import declare, declare_task_setup, diagnostic, run_node
+from .ros_common import RCLError, declare, declare_task_setup, diagnostic, run_node
 from ..core.sim.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot, check_scenario
 from ..jtc import tolerances as tol
 from ..jtc.control import PidGains, effort_command
@@ -856,7 +856,10 @@ class JtcArmNode(Node):
         sent = None
         while not run.done.wait(period):
             if self._stop.is_set() or not rclpy.ok(context=self.context):
-                handle.abort()
+                try:
+                    handle.abort()
+                except RCLError:  # the action server went with the context: no one to tell
+                    pass
                 return result
             snapshot = run.feedback
             if snapshot is not None and snapshot is not sent:
