@@ -6,8 +6,9 @@ fresh store and a fresh robot memory, one robot, one case, one method, the robot
 in turn:
 
 - robots: planar4 (``planar4_jtc.yaml``: the five Table 2 goals, then the new goal of §3.2.1
-  after them) and the Panda (``panda_jtc.yaml``: three goals around its start tip,
-  ``robust.SPATIAL_OFFSETS``; skipped when its description is not installed);
+  and two more) and the Panda (``panda_jtc.yaml``: five goals around its start tip, then
+  three new ones among them; skipped when its description is not installed): the new
+  goals measure the carry-over to a new goal on an arm that learned five;
 - cases (:data:`CASES`): ``position_links`` (position interface, links 2 % longer than the
   model, the endpoint from the tracker ``jtc_arm/tracker``: only it sees the calibration
   error), ``effort_friction`` (effort interface: the arm's gravity compensation 5 % off,
@@ -23,6 +24,9 @@ in turn:
   (the move back to q0 and its settling), ``trial`` (the FollowJointTrajectory goal, start
   to result) and ``settle`` (result to the trial's status: settling and the endpoint);
   they come from the controller's action status and ``learner/status`` as they arrive;
+  and the learner's own compute per trial (``compute_s`` of its final status) with its
+  ratio to the rest of the goals' wall time (the learner overhead: at
+  ``--real-time-factor 1`` against T + settle + reset of a real arm);
 - J_c of the model optimum: plain's first trial of a goal (plain starts at the optimum on
   the model, seeded by the store), so ours' J_c is compared with it.
 
@@ -91,6 +95,12 @@ TRIAL_TIMEOUT = 300.0
 # The Panda's controller update in the bench [Hz] (its config: 1 kHz): 500 Hz halves the
 # arm's cost (test_jtc_arm runs the same gains at 500 Hz).
 UPDATE_RATE = {'panda': 500.0}
+# The goals of the carry-over: planar4's new goal of §3.2.1 and two more among Table 2's;
+# the Panda's five learned offsets from its start tip [m] (bench robust's three and two
+# more) and three new ones among them.
+PLANAR_NEW_GOALS = (NEW_GOAL, (1.8, 1.3), (1.3, 1.4))
+SPATIAL_LEARNED_OFFSETS = SPATIAL_OFFSETS + ((0.05, 0.25, 0.1), (-0.15, 0.1, -0.1))
+SPATIAL_NEW_OFFSETS = ((0.05, 0.0, -0.05), (-0.05, -0.1, 0.05), (0.1, 0.1, -0.15))
 TRUTH_WINDOW = 0.05  # [s of the arm's clock] the settled true tip is averaged over this
 # A trajectory start read from controller_state counts once this many states share it (a
 # trial of T = 1 s gives 50 at 50 Hz; a hold or a stale reference gives fewer).
@@ -117,11 +127,17 @@ def add_arguments(parser):
 
 
 def robot_goals(name, setup):
-    """The goals [m] of a robot, each with whether it is new after the others."""
+    """The goals [m] of a robot in order, each with whether it is new after the others:
+    five learned (planar4: Table 2's; the Panda: offsets from its start tip), then three new
+    among them (the carry-over to a new goal on the same arm)."""
     if name == 'planar4':
-        return [(np.array(g), False) for g in TABLE2_GOALS] + [(np.array(NEW_GOAL), True)]
-    start = setup.robot.fk(setup.q0)
-    return [(start + np.array(offset), False) for offset in SPATIAL_OFFSETS]
+        learned, new = TABLE2_GOALS, PLANAR_NEW_GOALS
+    else:
+        start = setup.robot.fk(setup.q0)
+        learned, new = ([start + np.array(o) for o in offsets]
+                        for offsets in (SPATIAL_LEARNED_OFFSETS, SPATIAL_NEW_OFFSETS))
+    return [(np.array(g, dtype=float), False) for g in learned] + [
+        (np.array(g, dtype=float), True) for g in new]
 
 
 def case_overrides(robot, case, method, factor, database):
@@ -347,8 +363,9 @@ def run_one(robot, case, method, goals, factor, work, log_dir=None):
                 'measured_error': float(final.get('endpoint_error', math.nan)),
                 'true_error': rows[-1]['true_error'] if rows else math.nan,
                 **{f'trials_to_{t:g}': first_below(rows, t) for t in THRESHOLDS},
-                'wall_s': time.monotonic() - begun, 'shared_domain': shared,
-                'per_trial': rows})
+                'wall_s': time.monotonic() - begun,
+                'learner_compute_s': float(final.get('compute_s', math.nan)),
+                'shared_domain': shared, 'per_trial': rows})
         report['sim_rate'] = _sim_rate(observer)
     finally:
         if observer is not None:
@@ -434,14 +451,21 @@ def summarize(runs):
                    if any(g.get('per_trial') for g in goals) else math.nan
                    for key in ('compute_s', 'reset_s', 'trial_s', 'settle_s')}
         errors = [g['true_error'] for g in goals if g.get('state') == 'converged']
+        timed = [g for g in goals if np.isfinite(g.get('learner_compute_s', math.nan))
+                 and g.get('trials')]
+        compute = sum(g['learner_compute_s'] for g in timed)
+        moving = sum(g['wall_s'] for g in timed) - compute
         rows.append({'robot': run['robot'], 'case': run['case'], 'method': run['method'],
                      'converged': sum(g.get('state') == 'converged' for g in goals),
                      'goals': len(goals),
                      'median_trials': float(np.median(trials)) if trials else math.nan,
                      'max_trials': max(trials) if trials else math.nan,
-                     'new_goal_trials': new[0] if new else None,
+                     'new_goal_trials': float(np.median(new)) if new else None,
+                     'new_goals': new,
                      'worst_true_error': max(errors) if errors else math.nan,
-                     'sim_rate': run.get('sim_rate', math.nan), **timings})
+                     'sim_rate': run.get('sim_rate', math.nan), **timings,
+                     'think_s': compute / sum(g['trials'] for g in timed) if timed else math.nan,
+                     'overhead': compute / moving if timed and moving > 0 else math.nan})
     return rows
 
 
@@ -463,7 +487,7 @@ def format_summary(report):
              'jtc_arm/ground_truth)',
              f'{"robot":<8}{"case":<23}{"method":<7}{"conv":>6}{"med":>5}{"max":>5}'
              f'{"new":>5}{"worst true":>12}{"J_c/opt":>9}{"compute":>9}{"reset":>7}'
-             f'{"trial":>7}{"settle":>7}{"sim x":>7}']
+             f'{"trial":>7}{"settle":>7}{"sim x":>7}{"think":>7}{"overh.":>7}']
     ratios = {}
     for run in report['runs']:
         values = [g['cost_ratio'] for g in run['goals'] if g.get('cost_ratio')]
@@ -471,18 +495,24 @@ def format_summary(report):
             float(np.median(values)) if values else math.nan)
     for row in report['summary']:
         ratio = ratios[(row['robot'], row['case'], row['method'])]
+        new = '-' if row['new_goal_trials'] is None else f'{row["new_goal_trials"]:g}'
         lines.append(
             f'{row["robot"]:<8}{row["case"]:<23}{row["method"]:<7}'
             f'{row["converged"]:>3}/{row["goals"]:<2}{row["median_trials"]:>5g}'
-            f'{row["max_trials"]:>5g}{str(row["new_goal_trials"] or "-"):>5}'
+            f'{row["max_trials"]:>5g}{new:>5}'
             f'{row["worst_true_error"]:>12.2e}{ratio:>9.3f}{row["compute_s"]:>9.2f}'
             f'{row["reset_s"]:>7.2f}{row["trial_s"]:>7.2f}{row["settle_s"]:>7.2f}'
-            f'{row["sim_rate"]:>7.2f}')
+            f'{row["sim_rate"]:>7.2f}{row.get("think_s", math.nan):>7.2f}'
+            f'{row.get("overhead", math.nan):>7.1%}')
     for skip in report['skipped']:
         lines.append(f'{skip["robot"]}: skipped ({skip["reason"]})')
-    lines.append('med/max: trials of the converged goals (new goal apart); J_c/opt: median '
+    lines.append('med/max: trials of the converged goals (new goals apart); new: median '
+                 'trials of the new goals after the learned ones; J_c/opt: median '
                  "of J_c over the model optimum (plain's first trial); compute, reset, trial, "
-                 'settle: mean wall seconds per trial; sim x: simulated s per wall s')
+                 'settle: mean wall seconds per trial; sim x: simulated s per wall s; '
+                 "think: the learner's compute per trial (its final status' compute_s) [s]; "
+                 'overh.: that compute over the rest of the goals\' wall time (the arm\'s: '
+                 'trials, settling, resets; compute that overlaps a reset counts too)')
     return '\n'.join(lines)
 
 

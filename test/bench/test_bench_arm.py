@@ -76,6 +76,12 @@ def test_wall_time_is_split_per_trial_and_plots_are_written(report):
                     for k in ('compute_s', 'reset_s', 'trial_s', 'settle_s'))
         assert total <= goal['wall_s'] + 1e-6
         assert all(row['reset_s'] > 0 for row in goal['per_trial'][1:])  # back to q0
+        assert 0 < goal['learner_compute_s'] < goal['wall_s']  # the learner's own compute
+    for row in data['summary']:  # its overhead: that compute over the arm's time
+        goal = _goal(data, row['method'])
+        assert row['think_s'] == pytest.approx(goal['learner_compute_s'] / goal['trials'])
+        assert row['overhead'] == pytest.approx(
+            goal['learner_compute_s'] / (goal['wall_s'] - goal['learner_compute_s']))
     assert {p.name for p in (work / 'plots').iterdir()} == {'arm_true_error.png',
                                                             'arm_trials.png'}
     assert _goal(data, 'plain')['model_optimum_cost'] == pytest.approx(
