@@ -69,6 +69,17 @@ START_SEARCH_S = 0.5
 TRACE_BEFORE_S = 0.05
 STATUS_NAMES = {GoalStatus.STATUS_SUCCEEDED: 'SUCCEEDED', GoalStatus.STATUS_CANCELED: 'CANCELED',
                 GoalStatus.STATUS_ABORTED: 'ABORTED'}
+# The tracker's readings that make a trial's endpoint are checked against the learner's
+# endpoint_noise once there are this many (the sample variance of fewer is too rough), and
+# a disagreement beyond this factor either way is logged (from 5 readings on 2 or 3 axes,
+# 8 or 12 degrees of freedom, the estimate is within a factor 2 of the true standard error
+# with over 98 % probability, for white noise: correlated readings scatter less than their
+# mean errs, so the check cannot see a slow drift); scatter below
+# NOISE_FLOOR_M [m] (a noise-free tracker's rounding) is none.
+NOISE_CHECK_READINGS = 5
+NOISE_RATIO = 2.0
+NOISE_FLOOR_M = 1e-9
+RATE_READINGS = 50  # the tracker's rate is the median interval of its last readings
 SENSOR_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
@@ -227,12 +238,18 @@ class JointTrajectoryChannel(TrialChannel):
     """Trials on a ros2_control joint_trajectory_controller, for ``node`` (the learner).
 
     ``setup`` is the TaskSetup, ``backend`` the :class:`JointTrajectoryBackend`,
-    ``trial_timeout`` [s] the wall-clock bound on one trial's wait for the controller."""
+    ``trial_timeout`` [s] the wall-clock bound on one trial's wait for the controller,
+    ``endpoint_noise`` [m] the sigma per axis of the endpoint sensor's readings that the
+    learner assumes (checked against the scatter of the readings a trial's endpoint
+    averages)."""
 
-    def __init__(self, node, setup, backend, trial_timeout):
+    def __init__(self, node, setup, backend, trial_timeout, endpoint_noise=0.0):
         backend.check_task(setup)
         self.node, self.setup, self.backend = node, setup, backend
         self.trial_timeout = trial_timeout
+        self.endpoint_noise = float(endpoint_noise)
+        self.endpoint_scatter = None  # [m] per axis: the last window's readings' deviation
+        self._noise_noted = set()
         robot = setup.robot
         self.joint_names = list(robot.joint_names)
         self._closed_loop = ControllerSettings(robot, NOMINAL_STEP_S, 0.0, 0.0,
@@ -588,8 +605,54 @@ class JointTrajectoryChannel(TrialChannel):
                                    f'no endpoint on {self.backend.endpoint_topic} after the '
                                    f'trial')
             time.sleep(POLL_S)
-        points = window() or [self._points[-1][1]]
-        return np.mean(points, axis=0)[axes]
+        points = np.array(window() or [self._points[-1][1]])[:, axes]
+        self._check_noise(points)
+        return points.mean(axis=0)
+
+    def _check_noise(self, points):
+        """Compare the scatter of the tracker's ``points`` [m] over the window (their standard
+        deviation, the RMS over the axes) with the learner's endpoint_noise, and say once where
+        the two disagree by more than NOISE_RATIO: below the scatter the learner would take
+        noise for convergence; above it, it asks for trials the measurement does not need."""
+        if len(points) < NOISE_CHECK_READINGS:
+            return
+        scatter = float(np.sqrt(np.mean(np.var(points, axis=0, ddof=1))))
+        self.endpoint_scatter = scatter
+        assumed = self.endpoint_noise
+        topic = self.backend.endpoint_topic
+        if scatter > max(NOISE_RATIO * assumed, NOISE_FLOOR_M) and 'low' not in self._noise_noted:
+            self._noise_noted.add('low')
+            self.node.get_logger().warning(
+                f'the readings of {topic} scatter by {scatter:.2e} m per axis over the '
+                f'settle window, above endpoint_noise {assumed:g} m: the learner would judge '
+                f'noise as convergence; set endpoint_noise to at least {scatter:.2e}')
+        elif NOISE_RATIO * scatter < assumed and 'high' not in self._noise_noted:
+            self._noise_noted.add('high')
+            self.node.get_logger().info(
+                f'endpoint_noise {assumed:g} m is above the {scatter:.2e} m per axis that the '
+                f'readings of {topic} scatter by: the learner asks for more trials than its '
+                f'measurement needs')
+
+    def endpoint_sigma(self, reading_noise):
+        """The sigma per axis [m] of a trial's endpoint: from the tracker, the mean of the
+        readings in settle_window, so ``reading_noise`` over the square root of their count
+        at the tracker's rate (as heard: one reading until it is; white noise assumed, as in
+        :meth:`_check_noise`); from the joint states, ``reading_noise``."""
+        if self.backend.endpoint_source != 'endpoint_topic':
+            return float(reading_noise)
+        stamps = [s for s, _ in list(self._points)[-RATE_READINGS:]]
+        if len(stamps) < NOISE_CHECK_READINGS:
+            return float(reading_noise)
+        interval = float(np.median(np.diff(stamps)))
+        count = max(1, int(self.backend.settle_window / interval)) if interval > 0 else 1
+        if reading_noise > 0 and ('sigma', count) not in self._noise_noted:
+            self._noise_noted.add(('sigma', count))
+            self.node.get_logger().info(
+                f"a trial's endpoint is the mean of {count} readings of "
+                f'{self.backend.endpoint_topic} (settle_window {self.backend.settle_window:g} '
+                f's at {1.0 / interval:.4g} Hz): sigma {reading_noise / np.sqrt(count):.3g} m '
+                f'per axis from endpoint_noise {reading_noise:g} m')
+        return float(reading_noise) / np.sqrt(count)
 
     def _poll(self, condition, timeout, clock_deadline=None):
         """Until ``condition()`` holds; False after ``timeout`` [s] of wall time, or

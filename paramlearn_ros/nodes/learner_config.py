@@ -31,9 +31,10 @@ LEARNER_PARAMETERS = {
     'feasible_method': ('gradient', f'Positional algorithm of the paper method: '
                                     f'{", ".join(FEASIBLE_METHODS)}.'),
     'endpoint_tolerance': (1e-4, 'Converged when the measured endpoint error is below [m].'),
-    'endpoint_noise': (0.0, "Sigma per axis of the endpoint sensor [m]: 'ours' and 'plain' "
-                            'judge the endpoint error against it (docs/method.md: the '
-                            'tolerance and sensor noise).'),
+    'endpoint_noise': (0.0, "Sigma per axis of the endpoint sensor's readings [m]: 'ours' "
+                            "and 'plain' judge the endpoint error against it (a tracker's "
+                            'endpoint averages the readings in settle_window: sigma / '
+                            'sqrt(n); docs/method.md: the tolerance and sensor noise).'),
     'max_trials': (30, 'Trials allowed per goal.'),
     'trial_timeout': (5.0, 'Wait for the simulator per trial [s].'),
     'query_timeout': (1.0, 'Wait for the knowledge store [s].'),

@@ -185,7 +185,8 @@ class LearnerNode(Node):
         it)."""
         c, s = self.config, self.setup
         if c.trial_backend == 'joint_trajectory':
-            return JointTrajectoryChannel(self, s, c.joint_trajectory, c.trial_timeout)
+            return JointTrajectoryChannel(self, s, c.joint_trajectory, c.trial_timeout,
+                                          c.endpoint_noise)
         return SimulatorChannel(self, s, c.simulator, c.feedforward_period, c.trial_timeout,
                                 self.ids, self._reach)
 
@@ -406,7 +407,8 @@ class LearnerNode(Node):
                 theta_start=estimate['theta'] if warm else cold,
                 knowledge=estimate['neighbours'] if warm else (),
                 random_starts=c.warm_random_starts if warm else c.random_starts,
-                endpoint_noise=c.endpoint_noise, settings=self.channel.closed_loop,
+                endpoint_noise=self.channel.endpoint_sigma(c.endpoint_noise),
+                settings=self.channel.closed_loop,
                 memory=self.memory, start_learned=warm and estimate['learned'],
                 feasible_method=c.feasible_method, guard=_inside_limits)
         finally:

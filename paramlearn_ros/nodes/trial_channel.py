@@ -43,6 +43,11 @@ class TrialChannel(abc.ABC):
         """Stop the arm now if a trial is moving it (a cancel); by default nothing: the
         trial in flight completes."""
 
+    def endpoint_sigma(self, reading_noise):
+        """The sigma per axis [m] of a trial's endpoint measured by a sensor whose readings
+        have ``reading_noise`` [m, sigma per axis]; by default one reading per trial."""
+        return float(reading_noise)
+
     def executor(self, problem):
         """``theta -> TrialResult`` for ``problem`` (what the methods call)."""
         return lambda theta: self.run(problem, theta)

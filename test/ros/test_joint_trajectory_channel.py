@@ -187,6 +187,32 @@ class TestPositionInterface:
         assert 'preempted by another goal' in str(outcome.get('error'))
         assert not isinstance(outcome.get('error'), GoalCanceled)
 
+    def test_a_tracked_endpoints_sigma_is_its_readings_over_the_root_of_their_count(
+            self, position_rig, monkeypatch):
+        """The endpoint from a tracker is the mean of the readings in settle_window: its
+        sigma is the readings' endpoint_noise over the root of their count at the tracker's
+        rate (one reading until the rate is heard); readings scattering beyond endpoint_noise
+        are named once, with the value to set."""
+        channel = position_rig.channel(endpoint_source='endpoint_topic',
+                                       endpoint_topic='/nobody/tracker', settle_window=0.1)
+        assert channel.endpoint_sigma(1e-4) == 1e-4  # nothing heard
+        rng = np.random.default_rng(3)
+        readings = [(10.0 + 0.01 * k, np.array([2.0, 1.5, 0.0]) + 1e-4 * rng.standard_normal(3))
+                    for k in range(60)]  # 100 Hz, sigma 1e-4 m per axis
+        channel._points.extend(readings)
+        assert channel.endpoint_sigma(1e-4) == pytest.approx(1e-4 / np.sqrt(10))
+        assert position_rig.channel().endpoint_sigma(1e-4) == 1e-4  # FK of the joints
+        warnings = []
+        monkeypatch.setattr(channel.node.get_logger(), 'warning', warnings.append)
+        channel.endpoint_noise = 1e-5  # too small for these readings
+        endpoint = channel._endpoint(position_rig.problem().robot, None, 10.5)
+        window = np.array([p for t, p in readings if 10.4 <= t <= 10.5 + 0.002])[:, :2]
+        np.testing.assert_allclose(endpoint, window.mean(axis=0))
+        assert 0.5e-4 < channel.endpoint_scatter < 2e-4
+        assert len(warnings) == 1 and 'set endpoint_noise to at least' in warnings[0]
+        channel._endpoint(position_rig.problem().robot, None, 10.5)
+        assert len(warnings) == 1  # once
+
     def test_a_dry_run_sends_nothing_and_reports_the_model(self, position_rig):
         channel = position_rig.channel(dry_run=True)
         problem = position_rig.problem()
