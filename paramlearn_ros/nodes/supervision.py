@@ -76,7 +76,13 @@ def spin(node, period=0.25, executor=None):
     executor.add_node(node)
     try:
         while executor.context.ok():
-            executor.spin_once(timeout_sec=period)
+            try:
+                executor.spin_once(timeout_sec=period)
+            except RuntimeError:  # rclpy's RCLError among them
+                if executor.context.ok():
+                    raise
+                # SIGINT or SIGTERM shut the context down under a take (rclpy raises
+                # 'Unable to convert call argument' or an RCLError): the node ends
     finally:
         executor.remove_node(node)
 

@@ -19,7 +19,7 @@ from trajectory_msgs.msg import JointTrajectory
 from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.nodes.learner_node import LearnerNode
 from paramlearn_ros.core.config import config_path
-from paramlearn_ros.nodes.supervision import Backoff
+from paramlearn_ros.nodes.supervision import Backoff, spin
 from ros_fixtures import ByStamp, UpProcess, alive, ros_environment, wait_for
 
 pytestmark = pytest.mark.ros
@@ -178,3 +178,37 @@ def test_restart_delays_double_to_their_longest_and_reset_after_a_stable_run():
     assert [backoff.after_exit(1.0) for _ in range(5)] == [0.5, 1.0, 2.0, 4.0, 4.0]
     assert backoff.after_exit(31.0) == 0.5  # it ran long enough: start over
     assert backoff.after_exit(1.0) == 1.0
+
+
+class _Executor:
+    """An executor whose spin_once raises what rclpy raises when SIGTERM shuts its context
+    down under a take: after ``shut`` calls the context is down, then the take fails."""
+
+    def __init__(self, shut):
+        self.context, self.calls, self.shut = self, 0, shut
+        self.nodes = []
+
+    def ok(self):
+        return self.calls < self.shut
+
+    def add_node(self, node):
+        self.nodes.append(node)
+
+    def remove_node(self, node):
+        self.nodes.remove(node)
+
+    def spin_once(self, timeout_sec):
+        self.calls += 1
+        if self.calls >= self.shut:
+            raise RuntimeError('Unable to convert call argument \'0\' to Python object')
+
+
+def test_a_take_that_fails_once_the_context_is_down_ends_the_spin_not_the_node():
+    executor = _Executor(shut=3)
+    spin('node', period=0.0, executor=executor)  # returns: the node is destroyed by main()
+    assert executor.calls == 3 and executor.nodes == []
+    alive = _Executor(shut=3)
+    alive.ok = lambda: True  # the same error while the context is up is a fault
+    with pytest.raises(RuntimeError, match='Unable to convert'):
+        spin('node', period=0.0, executor=alive)
+    assert alive.nodes == []
