@@ -116,6 +116,27 @@ class RobotModel:
         return {'model': self.model, 'frame': self._frame_id, 'n': self.nq,
                 'm': self.task_dim, 'rows': np.array(self._rows, dtype=float)}
 
+    def simulation_key(self):
+        """Bytes that differ between two models a simulation tells apart: the joints' types
+        and tree, placements, inertias, armature and gravity, the tip frame's placement and
+        the task axes, the limits, the friction laws and the integrator (everything
+        ``simulation.simulate`` reads of a plant or a controller). A copy made by
+        :meth:`perturbed` or :meth:`with_inertial_parameters` has its own; one model
+        changed in place changes its key."""
+        model = self.model
+        numbers = [np.array([inertia.toDynamicParameters() for inertia in model.inertias]),
+                   np.array([placement.homogeneous for placement in model.jointPlacements]),
+                   model.frames[self._frame_id].placement.homogeneous,
+                   np.asarray(model.armature, float), np.asarray(model.gravity.linear, float),
+                   self.lower, self.upper, self.effort_limit, self.viscous_friction,
+                   self.coulomb_friction, self.coulomb_velocity, self.coulomb_lead,
+                   self.coulomb_saturated.astype(float)]
+        names = ' '.join([joint.shortname() for joint in model.joints]
+                         + [str(parent) for parent in model.parents]
+                         + list(self.task_axes) + [self.integrator])
+        return names.encode() + b''.join(np.ascontiguousarray(value, float).tobytes()
+                                         for value in numbers)
+
     def vector(self, named):
         """Joint vector in model order from a {joint_name: value} mapping (all joints)."""
         missing = [j for j in self.joint_names if j not in named]

@@ -6,6 +6,7 @@ run by a tangent-linear pass along the step map of
 and Pinocchio: no ROS here."""
 
 import collections
+import dataclasses
 import threading
 from dataclasses import dataclass
 
@@ -68,9 +69,60 @@ class ControllerSettings:
         true_robot = plant if isinstance(plant, TrueRobot) else TrueRobot(plant)
         if true_robot.plant.nq != self.controller.nq or problem.robot.nq != self.controller.nq:
             raise ValueError('controller, plant and problem must have the same joints')
+        key = self._run_key(problem, true_robot, theta, record_every)
+        if key is not None:
+            with _RUNS_LOCK:
+                if key in _RUNS:
+                    _RUNS.move_to_end(key)
+                    return _copied(_RUNS[key])
         reference = reference_from_theta(problem, theta, self.period)
-        return true_robot.run(self.controller, reference, problem.q0, problem.qd0, self.dt,
-                              self.kp, self.kd, record_every, trial_index=trial_index)
+        result = true_robot.run(self.controller, reference, problem.q0, problem.qd0, self.dt,
+                                self.kp, self.kd, record_every, trial_index=trial_index)
+        if key is not None:
+            with _RUNS_LOCK:
+                _RUNS[key] = _copied(result)
+                while len(_RUNS) > RUNS_KEPT:
+                    _RUNS.popitem(last=False)
+        return result
+
+    def _run_key(self, problem, true_robot, theta, record_every):
+        """What a noiseless Pinocchio run depends on, as a key of _RUNS (None for a run
+        that is not kept: on MuJoCo, or with noise, which depends on the trial index)."""
+        effects = true_robot.effects
+        if true_robot.engine is not None or any(
+                np.any(effects[key]) for key in ('encoder_noise', 'torque_noise',
+                                                 'endpoint_noise')):
+            return None
+        theta = np.asarray(theta, dtype=float)
+        return (true_robot.plant.simulation_key(), self.controller.simulation_key(),
+                repr(sorted((key, np.asarray(value, float).tolist())
+                            for key, value in effects.items())),
+                self.dt, self.kp, self.kd, self.period, int(record_every), problem.structure,
+                np.asarray(problem.q0, float).tobytes(), np.asarray(problem.qd0, float).tobytes(),
+                theta.shape, theta.tobytes())
+
+
+def _copied(result):
+    """A SimulationResult whose arrays are copies (the kept runs are never handed out)."""
+    record = result.record
+    return dataclasses.replace(
+        result, record=dataclasses.replace(record, **{
+            name: getattr(record, name).copy() for name in ('t', 'q', 'qd', 'qdd', 'tau')}),
+        limit_violations=list(result.limit_violations),
+        **{name: np.array(getattr(result, name), copy=True) for name in (
+            'q_final', 'qd_final', 'endpoint', 'tip', 'true_q_final', 'true_qd_final',
+            'true_endpoint', 'true_tip')})
+
+
+# ControllerSettings.run keeps the last RUNS_KEPT noiseless Pinocchio runs (a closed loop
+# deterministic in its plant, controller, start and theta): one goal's learning simulates
+# the same theta on the same plant again (the validation's trials, then their prediction;
+# a prediction, then its linearisation), Panda 4 of 15 runs a goal. A Panda run is about
+# 0.3 MB (record every step), so 16 runs are 5 MB; one goal's repeats are within a few
+# runs of each other.
+RUNS_KEPT = 16
+_RUNS = collections.OrderedDict()
+_RUNS_LOCK = threading.Lock()
 
 
 def _reference_samples(problem, settings, theta, t):

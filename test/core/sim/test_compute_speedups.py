@@ -1,7 +1,7 @@
 """The learner's compute made faster, its results the same to the bit: closed_loop_sensitivity
 linearises the run it is given as one it simulates itself (its compiled pass against the pass
-in numpy: test_tangent.py); plan_closed_loop linearises only the iterates it plans from;
-inertia_diagonal reads CRBA's diagonal without filling in the matrix."""
+in numpy: test_tangent.py); plan_closed_loop linearises only the iterates it plans from; a
+noiseless run repeated is the one kept; inertia_diagonal reads CRBA's diagonal without filling in the matrix."""
 
 import numpy as np
 import pytest
@@ -11,6 +11,7 @@ from paramlearn_ros.core.learning import closed_loop_planning
 from paramlearn_ros.core.learning.cold_start import feedback_theta
 from paramlearn_ros.core.learning.closed_loop_planning import plan_closed_loop
 from paramlearn_ros.core.learning.timing import PhaseTimes
+from paramlearn_ros.core.sim import closed_loop
 from paramlearn_ros.core.sim.closed_loop import (ControllerSettings, closed_loop_run,
                                                  closed_loop_sensitivity)
 from paramlearn_ros.core.sim.true_robot import TrueRobot
@@ -30,6 +31,36 @@ def test_a_run_given_is_linearised_as_one_simulated_there():
     with pytest.raises(ValueError, match='at most a torque lag'):
         closed_loop_run(problem, settings, TrueRobot(setup.robot, {'torque_delay': 0.01}),
                         theta)
+
+
+def test_a_noiseless_run_repeated_is_the_one_kept(monkeypatch):
+    """The same theta on the same plant is simulated once: the repeat is a copy of the kept
+    run, equal to the bit to a fresh simulation; what a caller does to it does not reach the
+    kept one; a plant changed in place, or a noisy one, is simulated again."""
+    setup = paper_setup()
+    problem = setup.problem((1.5, 1.2))
+    settings = ControllerSettings(setup.robot)
+    plant = setup.robot.perturbed(coulomb_friction=0.5)
+    theta = feedback_theta(problem)
+    simulated, run = [], TrueRobot.run
+    monkeypatch.setattr(TrueRobot, 'run', lambda self, *args, **kwargs: (
+        simulated.append(1), run(self, *args, **kwargs))[1])
+    first = settings.run(problem, plant, theta)
+    first.record.q[:] = 0.0
+    first.q_final[:] = 0.0
+    again = settings.run(problem.with_goal((1.0, 1.0)), plant, theta)
+    assert len(simulated) == 1
+    closed_loop._RUNS.clear()
+    fresh = settings.run(problem, plant, theta)
+    assert len(simulated) == 2
+    assert np.array_equal(again.record.q, fresh.record.q)
+    assert np.array_equal(again.q_final, fresh.q_final) and again.q_final is not fresh.q_final
+    plant.coulomb_friction[0] = 0.4
+    changed = settings.run(problem, plant, theta)
+    assert len(simulated) == 3 and not np.array_equal(changed.q_final, fresh.q_final)
+    noisy = TrueRobot(plant, {'encoder_noise': 1e-4})
+    runs = [settings.run(problem, noisy, theta, trial_index=k) for k in (0, 1)]
+    assert len(simulated) == 5 and not np.array_equal(runs[0].q_final, runs[1].q_final)
 
 
 def test_the_plan_linearises_only_the_iterates_it_plans_from(monkeypatch):
