@@ -1,7 +1,8 @@
 """The learner's compute made faster, its results the same to the bit: closed_loop_sensitivity
 linearises the run it is given as one it simulates itself (its compiled pass against the pass
 in numpy: test_tangent.py); plan_closed_loop linearises only the iterates it plans from; a
-noiseless run repeated is the one kept; inertia_diagonal reads CRBA's diagonal without filling in the matrix."""
+noiseless run repeated is the one kept; inertia_diagonal reads CRBA's diagonal without
+filling in the matrix."""
 
 import numpy as np
 import pytest
