@@ -6,6 +6,7 @@ multi-start SQP (:func:`plan_optimal` on a :class:`ReducedProblem` with the tria
 :class:`LinearEndpoint`, the path kept inside the joint limits), executed, and corrected
 from the measured final joint state until the measured endpoint meets the goal."""
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -234,8 +235,32 @@ def _path_extrema(problem, endpoint_map, theta, samples):
     The predicted path is eqn (18)'s q(t) with the map's correction of q_T blended in
     linearly in time. Its extrema lie at 0, T or a zero of qd_j; between consecutive zeros of
     qdd_j = u_j, qd_j is monotone, so a grid refined by the zeros of u_j brackets every zero
-    of qd_j, each then found by bisection.
+    of qd_j, each then found by bisection. The last EXTREMA_KEPT are kept: a plan's path is
+    checked, then polished from the same theta, and the polish's last extrema are the
+    polished plan's check.
     """
+    theta = np.asarray(theta, dtype=float)
+    key = (theta.tobytes(), int(samples))
+    with _EXTREMA_LOCK:
+        for kept_problem, kept_map, kept_key, extrema in _EXTREMA:
+            if kept_problem is problem and kept_map is endpoint_map and kept_key == key:
+                return tuple(array.copy() for array in extrema)
+    extrema = _exact_extrema(problem, endpoint_map, theta, samples)
+    with _EXTREMA_LOCK:  # the entry holds problem and map, so their ids are not reused
+        _EXTREMA.append((problem, endpoint_map, key, tuple(a.copy() for a in extrema)))
+        del _EXTREMA[:-EXTREMA_KEPT]
+    return extrema
+
+
+# _path_extrema keeps its last EXTREMA_KEPT results (a plan's check and its polish's start
+# are two apart at most; a few more for the candidates of one plan).
+EXTREMA_KEPT = 4
+_EXTREMA = []
+_EXTREMA_LOCK = threading.Lock()
+
+
+def _exact_extrema(problem, endpoint_map, theta, samples):
+    """:func:`_path_extrema`, computed."""
     s = problem.structure
     n = s.n_joints
     coefficients = s.coefficients(theta)

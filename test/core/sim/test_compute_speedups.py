@@ -1,14 +1,14 @@
 """The learner's compute made faster, its results the same to the bit: closed_loop_sensitivity
 linearises the run it is given as one it simulates itself (its compiled pass against the pass
 in numpy: test_tangent.py); plan_closed_loop linearises only the iterates it plans from; a
-noiseless run repeated is the one kept; inertia_diagonal reads CRBA's diagonal without
-filling in the matrix."""
+noiseless run repeated is the one kept, and so are a plan's path extrema; inertia_diagonal
+reads CRBA's diagonal without filling in the matrix."""
 
 import numpy as np
 import pytest
 
 from core_fixtures import paper_setup, spatial_setup
-from paramlearn_ros.core.learning import closed_loop_planning
+from paramlearn_ros.core.learning import closed_loop_planning, planning
 from paramlearn_ros.core.learning.cold_start import feedback_theta
 from paramlearn_ros.core.learning.closed_loop_planning import plan_closed_loop
 from paramlearn_ros.core.learning.timing import PhaseTimes
@@ -97,3 +97,23 @@ def test_the_inertia_diagonal_is_the_inertias(config):
     rng = np.random.default_rng(3)
     for q in rng.uniform(robot.lower, robot.upper, size=(20, robot.nq)):
         assert np.array_equal(robot.inertia_diagonal(q), np.diag(robot.inertia(q)))
+
+
+def test_a_path_checked_again_is_not_computed_again(monkeypatch):
+    """A plan's path extrema, asked for again (its polish starts from the theta just
+    checked), are the ones kept: copies, equal to the bit; another theta is computed."""
+    setup = paper_setup()
+    problem = setup.problem((1.5, 1.2))
+    endpoint_map = planning.LinearEndpoint.nominal(problem)
+    computed, exact = [], planning._exact_extrema
+    monkeypatch.setattr(planning, '_exact_extrema', lambda *args: (
+        computed.append(1), exact(*args))[1])
+    theta = feedback_theta(problem)
+    first = planning._path_extrema(problem, endpoint_map, theta, planning.PATH_SAMPLES)
+    first[1][:] = 0.0
+    again = planning._path_extrema(problem, endpoint_map, theta.copy(), planning.PATH_SAMPLES)
+    assert len(computed) == 1
+    for kept, fresh in zip(again, exact(problem, endpoint_map, theta, planning.PATH_SAMPLES)):
+        assert np.array_equal(kept, fresh)
+    planning._path_extrema(problem, endpoint_map, 1.01 * theta, planning.PATH_SAMPLES)
+    assert len(computed) == 2
