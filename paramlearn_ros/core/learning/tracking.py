@@ -74,6 +74,11 @@ DYNAMIC_STEP_S = 1e-3  # [s] the error dynamics' zero-order-hold step for a pred
 # Trace samples used by the dynamic fit: up to this long [s] after T (the arm still moving
 # after the reference stopped is what the lag model describes).
 DYNAMIC_TAIL_S = 0.5
+# The dynamic fit solves its normal equations (summed per trial, so that the held-out fits
+# on every subset of the trials share them): eigenvalues of the scaled Gram matrix below
+# this fraction of the largest are dropped (singular values of the rows below 3e-7 of the
+# largest: beyond what the Gram matrix resolves in double precision, about 1e-8).
+GRAM_RCOND = 1e-13
 GRAVITY_SAMPLES = 41  # the gravity regressor along a predicted path, interpolated between
 KEEP_RECORDS = 16  # the most recent trials kept for fitting (every goal's, oldest dropped)
 # A least-squares column whose RMS is below this fraction of the largest is dropped (its
@@ -247,34 +252,62 @@ def _trace(problem, theta, record):
             q[inner])
 
 
-def _fit_dynamic(trials, form):
+def _dynamic_normal(problem, theta, record, form):
+    """One trial's share of the dynamic fit of ``form`` (:func:`_fit_dynamic`): per joint j
+    the normal equations (G_j = R_j^T R_j, b_j = R_j^T e_j'') of its trace's rows R_j (the
+    lag terms -e, -e', -r'' over every joint, then the form's regressors phi_j) and the row
+    count; None without a usable trace."""
+    trace = _trace(problem, theta, record)
+    if trace is None:
+        return None
+    _, e, ed, edd, rdd, q = trace
+    n = e.shape[1]
+    names = DYNAMIC_FORMS[form]
+    extra = []
+    if 'gravity' in names:
+        extra.append(np.array([_gravity(problem.robot, row) for row in q]))
+    if 'one' in names:
+        extra.append(np.ones_like(e))
+    shared = np.concatenate([-e, -ed, -rdd], axis=1)  # (k, 3n)
+    rows = np.stack([np.concatenate([shared] + [x[:, [j]] for x in extra], axis=1)
+                     for j in range(n)], axis=1)  # (k, n, 3n + extras)
+    return (np.einsum('kjp,kjq->jpq', rows, rows), np.einsum('kjp,kj->jp', rows, edd),
+            len(rows))
+
+
+def _normal_least_squares(gram, moment, count):
+    """:func:`_least_squares` from the normal equations ``gram`` = R^T R, ``moment`` = R^T y
+    of ``count`` rows: the columns scaled to unit RMS, those below COLUMN_FLOOR of the
+    largest dropped, the min-norm solution over the scaled Gram matrix's eigenvalues above
+    GRAM_RCOND of the largest."""
+    scale = np.sqrt(np.maximum(np.diag(gram), 0.0) / max(count, 1))
+    used = scale > COLUMN_FLOOR * max(float(np.max(scale)), 1e-300)
+    out = np.zeros(len(scale))
+    if np.any(used):
+        s = scale[used]
+        values, vectors = np.linalg.eigh(gram[np.ix_(used, used)] / np.outer(s, s))
+        keep = values > GRAM_RCOND * max(float(np.max(values)), 1e-300)
+        v = vectors[:, keep]
+        out[used] = v @ ((v.T @ (moment[used] / s)) / values[keep]) / s
+    return out
+
+
+def _fit_dynamic(trials, form, normal=None):
     """The error dynamics of ``form`` by least squares on the traces of ``trials``, per
     joint j the row (A_j, B_j, C_j, p_j) of e_j'' = -A_j e - B_j e' - C_j r'' + phi_j^T p_j
     (A_j, B_j, C_j rows over every joint: the arm's inertia couples them), or None without
     usable traces or when the fitted loop is not stable (an eigenvalue of its state matrix
-    with a real part >= 0)."""
-    names = DYNAMIC_FORMS[form]
-    rows, targets = [], []
-    for problem, theta, record in trials:
-        trace = _trace(problem, theta, record)
-        if trace is None:
-            continue
-        _, e, ed, edd, rdd, q = trace
-        n = e.shape[1]
-        extra = []
-        if 'gravity' in names:
-            extra.append(np.array([_gravity(problem.robot, row) for row in q]))
-        if 'one' in names:
-            extra.append(np.ones_like(e))
-        shared = np.concatenate([-e, -ed, -rdd], axis=1)  # (k, 3n)
-        rows.append(np.stack([np.concatenate([shared] + [x[:, [j]] for x in extra], axis=1)
-                              for j in range(n)], axis=1))  # (k, n, 3n + extras)
-        targets.append(edd)
-    if not rows:
+    with a real part >= 0). ``normal(trial)`` gives a trial's :func:`_dynamic_normal`
+    (default: computed here; a caller fitting many subsets of the same trials caches it)."""
+    normal = normal or (lambda trial: _dynamic_normal(*trial, form))
+    shares = [share for share in map(normal, trials) if share is not None]
+    if not shares:
         return None
-    rows, targets = np.concatenate(rows), np.concatenate(targets)
-    coefficients = tuple(_least_squares(rows[:, j], targets[:, j])
-                         for j in range(rows.shape[1]))
+    gram = sum(share[0] for share in shares)
+    moment = sum(share[1] for share in shares)
+    count = sum(share[2] for share in shares)
+    coefficients = tuple(_normal_least_squares(gram[j], moment[j], count)
+                         for j in range(len(gram)))
     A, B, _, _ = _dynamic_matrices(coefficients)
     n = len(A)
     state = np.block([[np.zeros((n, n)), np.eye(n)], [-A, -B]])
@@ -319,11 +352,14 @@ def _dynamic_response(problem, theta, model):
     augmented[n:2 * n, 2 * n:] = np.eye(n)
     step = expm(augmented * h)
     Ad, Bd = step[:2 * n, :2 * n], step[:2 * n, 2 * n:]
-    weights = np.empty((steps, n, n))  # the error at T per unit input at step k
-    row = np.hstack([np.eye(n), np.zeros((n, n))])  # C_out Ad^(N-1-k)
-    for k in range(steps - 1, -1, -1):
-        weights[k] = row @ Bd
-        row = row @ Ad
+    powers = np.hstack([np.eye(n), np.zeros((n, n))])[None]  # C_out Ad^j, j = 0, 1, ...
+    square = Ad
+    while len(powers) < steps:  # doubling: j < 2^i from j < 2^(i-1)
+        powers = np.concatenate([powers, powers @ square])
+        square = square @ square
+    powers = powers[:steps]
+    weights = powers[::-1] @ Bd  # (steps, n, n): the error at T per unit input at step k
+    row = powers[-1] @ Ad  # C_out Ad^N: the initial error's share
     through = weights @ C  # (steps, n, n): per unit r'' of each joint
     gain = -np.einsum('kij,km->ijm', through, basis).reshape(n, n * m)
     offset = np.einsum('kij,kj->i', weights, drive) + row[:, :n] @ model.e_start
@@ -415,11 +451,22 @@ def fit_tracking(trials):
     several = len({_goal_key(problem) for problem, _, _ in trials}) > 1
     if several:
         candidates.append(('end', END_OFFSET_FORM, predict_end))
+    shares = {}  # (form, trial index) -> the trial's normal equations, for every subset
+
+    def normal_of(form):
+        index = {id(trial): k for k, trial in enumerate(trials)}
+
+        def normal(trial):
+            key = (form, index[id(trial)])
+            if key not in shares:
+                shares[key] = _dynamic_normal(*trial, form)
+            return shares[key]
+        return normal
     if at_T and several:
         for form in DYNAMIC_FORMS:
             def predict(others, held, form=form):
                 problem, theta, _ = held
-                return _predicted('dynamic', form, _fit_dynamic(others, form),
+                return _predicted('dynamic', form, _fit_dynamic(others, form, normal_of(form)),
                                   _start_error(others), problem, theta)
             candidates.append(('dynamic', form, predict))
     best = None
@@ -438,7 +485,7 @@ def fit_tracking(trials):
                       f'model (best {form!r}: {1e6 * score:.3g} um against '
                       f'{1e6 * nominal_score:.3g} um)')
     found = (_fit_static(trials, form) if kind == 'static' else _fit_end_offset(trials, at_T)
-             if kind == 'end' else _fit_dynamic(trials, form))
+             if kind == 'end' else _fit_dynamic(trials, form, normal_of(form)))
     if found is None:
         return None, f'the closed-loop model {form!r} could not be refitted on every trial'
     return TrackingModel(kind, form, found, _start_error(trials), score, nominal_score,
