@@ -194,7 +194,14 @@ PLAN_ENDPOINT_TOLERANCE = 1e-8
 # acceleration of the structures here has (a degree-2 polynomial 2; a size-k Fourier or
 # block-pulse basis about 2k, which the 8-per-function floor covers).
 PATH_SAMPLES = 41
-_BISECTIONS = 48
+_BISECTIONS = 48  # halvings of a grid cell (25 ms) to a spacing of t near T (2.2e-16 s)
+# A root of the path's acceleration or rate is found to this many floating-point spacings
+# of its time: the bracket bisection would end with (its ends differ in the last bits).
+ROOT_SPACINGS = 4
+# _roots bisects a bracket that this many Illinois steps have not halved (a secant that
+# creeps along one end, as at a step of a block-pulse acceleration): at worst one bisection
+# every ILLINOIS_STEPS + 1 steps, superlinear on the smooth paths here.
+ILLINOIS_STEPS = 3
 _EXCHANGE_ROUNDS = 10
 
 
@@ -203,15 +210,35 @@ def _path_shift(problem, endpoint_map, theta):
     return endpoint_map(theta) - problem.final_joints(theta)
 
 
-def _roots(function, a, b, joints):
-    """Roots of ``function(t, joints)`` bracketed by sign changes on [a, b], by bisection."""
-    fa = function(a, joints)
-    for _ in range(_BISECTIONS):
-        middle = 0.5 * (a + b)
+def _roots(function, a, b, joints, scale):
+    """Roots of ``function(t, joints)`` bracketed by sign changes on [a, b]: the Illinois
+    method (a secant step inside the bracket; the value at an end kept twice in a row
+    halved), a bisection where ILLINOIS_STEPS steps have not halved the bracket, until each
+    bracket is ROOT_SPACINGS floating-point spacings of its ends (or of ``scale`` [s], the
+    grid's last time) wide or a root is hit: about ten steps, where bisection alone takes
+    _BISECTIONS."""
+    fa, fb = function(a, joints), function(b, joints)
+    scale = np.maximum(np.maximum(np.abs(a), np.abs(b)), scale)  # [s]: the spacing's floor
+    kept = np.zeros(len(a))  # the end kept by the last step: -1 a, +1 b, 0 neither
+    widths = [b - a] * ILLINOIS_STEPS  # the bracket's widths before the last steps
+    for _ in range(2 * _BISECTIONS):
+        width = b - a
+        if not np.any(width > ROOT_SPACINGS * np.spacing(scale)):
+            break
+        with np.errstate(divide='ignore', invalid='ignore'):
+            secant = b - fb * width / (fb - fa)
+        bisect = ~((secant > a) & (secant < b)) | (width > 0.5 * widths[0])
+        middle = np.where(bisect, 0.5 * (a + b), secant)
+        widths = widths[1:] + [width]
         fm = function(middle, joints)
-        left = np.sign(fm) == np.sign(fa)
-        a, fa = np.where(left, middle, a), np.where(left, fm, fa)
-        b = np.where(left, b, middle)
+        hit = fm == 0.0
+        left = (np.sign(fm) == np.sign(fa)) & ~hit  # the root is in [middle, b]
+        right = ~left & ~hit  # in [a, middle]
+        a_halved = np.where(kept == -1, 0.5 * fa, fa)  # a kept twice in a row
+        b_halved = np.where(kept == 1, 0.5 * fb, fb)
+        a, fa = np.where(right, a, middle), np.where(right, a_halved, fm)
+        b, fb = np.where(left, b, middle), np.where(left, b_halved, fm)
+        kept = np.where(left, 1.0, np.where(right, -1.0, 0.0))
     return 0.5 * (a + b)
 
 
@@ -226,7 +253,7 @@ def _crossings(function, grid, n):
         b.append(grid[j][cells + 1])
         joints.append(np.full(len(cells), j))
     a, b, joints = np.concatenate(a), np.concatenate(b), np.concatenate(joints)
-    return (_roots(function, a, b, joints) if len(a) else a), joints
+    return (_roots(function, a, b, joints, grid[0][-1]) if len(a) else a), joints
 
 
 def _path_extrema(problem, endpoint_map, theta, samples):
@@ -266,11 +293,22 @@ def _exact_extrema(problem, endpoint_map, theta, samples):
     coefficients = s.coefficients(theta)
     rate_shift = problem.qd0 + _path_shift(problem, endpoint_map, theta) / s.T
 
-    def acceleration(t, joints):
-        return np.sum(s.basis(t) * coefficients[joints], axis=1)
+    accelerations, rates = s.power_series(0), s.power_series(1)
+    if accelerations is None:
+        def acceleration(t, joints):
+            return np.sum(s.basis(t) * coefficients[joints], axis=1)
 
-    def rate(t, joints):
-        return rate_shift[joints] + np.sum(s.integral(t) * coefficients[joints], axis=1)
+        def rate(t, joints):
+            return rate_shift[joints] + np.sum(s.integral(t) * coefficients[joints], axis=1)
+    else:  # each joint's u_j and qd_j as polynomials in t / T, evaluated by Horner's rule
+        accelerations, rates = coefficients @ accelerations, coefficients @ rates
+        rates[:, 0] += rate_shift
+
+        def acceleration(t, joints):
+            return _horner(accelerations[joints], t / s.T)
+
+        def rate(t, joints):
+            return _horner(rates[joints], t / s.T)
 
     grid = np.linspace(0.0, s.T, max(samples, 8 * s.size + 1))
     turns, turn_joints = _crossings(acceleration, [grid] * n, n)
@@ -285,6 +323,14 @@ def _exact_extrema(problem, endpoint_map, theta, samples):
     high = np.argmax(np.where(candidate, q, -np.inf), axis=0)
     columns = np.arange(n)
     return times[low], q[low, columns], times[high], q[high, columns]
+
+
+def _horner(series, x):
+    """sum_p series[:, p] x^p for each row and its x (arrays of one length)."""
+    value = series[:, -1].copy()
+    for p in range(series.shape[1] - 2, -1, -1):
+        value = value * x + series[:, p]
+    return value
 
 
 def _predicted_path(problem, endpoint_map, theta, t):

@@ -117,6 +117,23 @@ class Structure:
             return coefficients / self.T ** 2
         return None
 
+    def power_series(self, order=0):
+        """The basis (``order`` 0) or its ``order``-th integral from t = 0 (1 or 2) as
+        polynomials in s = t/T: coefficients (size, terms), lowest power first, such that
+        :meth:`basis` (:meth:`integral`, :meth:`double_integral`) is ``sum_p c[:, p] s^p``
+        at every t; None for a family that is not polynomial (monomial, min-jerk and
+        rest-to-rest are)."""
+        coefficients = self._power_coefficients
+        if coefficients is None:
+            return None
+        if order == 0:
+            return coefficients.copy()
+        p = np.arange(coefficients.shape[1])
+        divisor = (p + 1.0) if order == 1 else (p + 1.0) * (p + 2.0)
+        series = np.zeros((self.size, coefficients.shape[1] + order))
+        series[:, order:] = self.T ** order * (coefficients / divisor)
+        return series
+
     @cached_property
     def _series_coefficients(self):
         """Legendre / Chebyshev P_j(2t/T - 1) and its integrals from t = 0 in the family's own

@@ -15,7 +15,9 @@ from paramlearn_ros.core.learning.timing import PhaseTimes
 from paramlearn_ros.core.sim import closed_loop
 from paramlearn_ros.core.sim.closed_loop import (ControllerSettings, closed_loop_run,
                                                  closed_loop_sensitivity)
+from paramlearn_ros.core.model.problem import PointToPoint
 from paramlearn_ros.core.sim.true_robot import TrueRobot
+from paramlearn_ros.core.structure.basis import Structure
 
 
 def test_a_run_given_is_linearised_as_one_simulated_there():
@@ -117,3 +119,24 @@ def test_a_path_checked_again_is_not_computed_again(monkeypatch):
         assert np.array_equal(kept, fresh)
     planning._path_extrema(problem, endpoint_map, 1.01 * theta, planning.PATH_SAMPLES)
     assert len(computed) == 2
+
+
+@pytest.mark.parametrize('family', ('monomial', 'minjerk', 'resttorest'))
+def test_polynomial_path_extrema_are_the_basis_ones(monkeypatch, family):
+    """The extrema of a polynomial structure's path, from its power series by Horner's rule
+    and Illinois steps, are those from its basis values by bisection (the times where the
+    path is not flat, the values to rounding)."""
+    setup, _ = spatial_setup('panda.yaml')
+    rng = np.random.default_rng(3)
+    structure = Structure(family, 4, 1.0, setup.robot.nq)
+    problem = PointToPoint(setup.robot, structure, setup.q0, setup.qd0,
+                           setup.robot.fk(setup.q0))
+    endpoint_map = planning.LinearEndpoint.nominal(problem)
+    thetas = [3.0 * rng.standard_normal(structure.dim) for _ in range(5)]
+    fast = [planning._exact_extrema(problem, endpoint_map, th, 41) for th in thetas]
+    monkeypatch.setattr(Structure, 'power_series', lambda self, order=0: None)
+    slow = [planning._exact_extrema(problem, endpoint_map, th, 41) for th in thetas]
+    for a, b in zip(fast, slow):
+        assert np.allclose(a[1], b[1], rtol=0, atol=1e-14)
+        assert np.allclose(a[3], b[3], rtol=0, atol=1e-14)
+        assert np.mean(np.isclose(a[0], b[0], rtol=0, atol=1e-12)) > 0.8

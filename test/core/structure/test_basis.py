@@ -313,3 +313,19 @@ def test_bad_theta_and_times_raise():
 def test_dict_round_trip():
     s = Structure('chebyshev', 5, 1.25, 3)
     assert Structure.from_dict(s.as_dict()) == s
+
+
+@pytest.mark.parametrize('family', FAMILIES)
+def test_power_series_are_the_basis_and_its_integrals(family):
+    """A polynomial family's power series in s = t/T give basis(t), integral(t) and
+    double_integral(t); the others have none."""
+    structure = single(family)
+    t = np.array(TIMES)
+    values = (structure.basis(t), structure.integral(t), structure.double_integral(t))
+    for order, expected in enumerate(values):
+        series = structure.power_series(order)
+        if family not in ('monomial', 'minjerk', 'resttorest'):
+            assert series is None
+            continue
+        powers = np.vander(t / T, series.shape[1], increasing=True)
+        assert np.allclose(powers @ series.T, expected, rtol=1e-13, atol=1e-13)
