@@ -49,6 +49,12 @@ ENDPOINT_TIMES = ('settled', 'at_final_time')
 # Joint states kept [samples]: 60 s at the joint_state_broadcaster's usual 500 Hz, more than
 # a trial, its settling and its reset.
 STATE_BUFFER = 30_000
+# The arm's clock against the learner's is the least arrival-less-stamp of this many recent
+# joint states (0.2 s at 100 Hz, 20 ms at 1 kHz: a clock that drifts or steps, as a
+# simulated arm's that falls behind or a host's under NTP, is followed within it; the
+# quickest of 20 deliveries is within a millisecond of the pure offset on loopback or a LAN,
+# and the offset is needed to well within START_SEARCH_S only).
+CLOCK_SAMPLES = 20
 POLL_S = 0.002  # the worker's polling period while it waits for the arm [s]
 # A trial's result is awaited T + goal_time_tolerance + this [s] of the arm's clock (a JTC
 # reports at its action monitor rate, 20 Hz by default), trial_timeout of wall time at most.
@@ -190,14 +196,22 @@ def _stamp_s(stamp):
 
 class JointStates:
     """The task joints' measured states from ``sensor_msgs/JointState``, matched by name:
-    a ring of (stamp [s], q [rad], qd [rad/s])."""
+    a ring of (stamp [s], q [rad], qd [rad/s]); with ``now`` (the learner's clock [s]) also
+    the offset of the arm's clock, whose stamps these are, from the learner's."""
 
-    def __init__(self, joint_names, logger):
-        self.joint_names, self.logger = list(joint_names), logger
+    def __init__(self, joint_names, logger, now=None):
+        self.joint_names, self.logger, self.now = list(joint_names), logger, now
         self._lock = threading.Lock()
         self._states = collections.deque(maxlen=STATE_BUFFER)
+        self._lags = collections.deque(maxlen=CLOCK_SAMPLES)  # arrival - stamp [s]
         self._warned = False
         self.named = {}  # every joint of the latest message: name -> position [rad]
+
+    def clock_offset(self):
+        """The learner's clock less the arm's [s]: the least of the recent messages'
+        arrival less stamp (the offset plus the quickest delivery); 0 before any."""
+        with self._lock:
+            return min(self._lags) if self._lags else 0.0
 
     def __call__(self, message):
         index = {name: i for i, name in enumerate(message.name)}
@@ -216,8 +230,12 @@ class JointStates:
             return
         if not np.all(np.isfinite(q)):
             return
+        stamp = _stamp_s(message.header.stamp)
+        arrival = self.now() if self.now is not None else None
         with self._lock:
-            self._states.append((_stamp_s(message.header.stamp), q, qd))
+            self._states.append((stamp, q, qd))
+            if arrival is not None:
+                self._lags.append(arrival - stamp)
 
     def latest(self):
         with self._lock:
@@ -263,7 +281,8 @@ class JointTrajectoryChannel(TrialChannel):
         self.controller_state_sub = node.create_subscription(
             JointTrajectoryControllerState, f"{backend.controller.rstrip('/')}/controller_state",
             self._on_controller_state, SENSOR_QOS)
-        self.states = JointStates(self.joint_names, node.get_logger())
+        self.states = JointStates(self.joint_names, node.get_logger(),
+                                  lambda: node.get_clock().now().nanoseconds * 1e-9)
         self.joint_states_sub = node.create_subscription(
             JointState, backend.joint_states_topic, self.states, SENSOR_QOS)
         self._points = collections.deque(maxlen=STATE_BUFFER)  # (stamp [s], point [m])
@@ -277,7 +296,7 @@ class JointTrajectoryChannel(TrialChannel):
         # the sign of each joint's last reset move into q0 (0: none yet), for the record
         self._approach = np.zeros(len(self.joint_names))
         self.sent = []  # every trajectory sent: (kind, t, q, qd, qdd), for inspection
-        self.accepted = []  # (kind, the node-clock time [s] the controller accepted it)
+        self.accepted = []  # (kind, the arm's time [s] its acceptance reached the learner)
 
     @property
     def closed_loop(self):
@@ -405,7 +424,8 @@ class JointTrajectoryChannel(TrialChannel):
             raise
         except TrialFailure as error:  # the arm's position decides, not the controller's word
             self.node.get_logger().warning(f'reset: {error}; judged by the measured position')
-            earliest = self.node.get_clock().now().nanoseconds * 1e-9
+            earliest = (self.node.get_clock().now().nanoseconds * 1e-9
+                        - self.states.clock_offset())  # now, on the arm's clock
         end = self._settle(earliest)
         _, qs, _ = self.states.since(end - b.settle_window)
         miss = float(np.max(np.abs(qs.mean(axis=0) - problem.q0)))
@@ -452,8 +472,11 @@ class JointTrajectoryChannel(TrialChannel):
         return tuple(out)
 
     def _follow(self, t, q, qd, qdd, what):
-        """Send one trajectory and wait for its result; the node-clock time [s] at which
-        the controller accepted it (the trajectory's start)."""
+        """Send one trajectory and wait for its result; the time [s] at which the
+        controller's acceptance reached the learner (the trajectory's start, late by the
+        answer's delivery), on the arm's clock: the learner's less the clock offset that the
+        joint states show (the arm's stamps come from its own clock: another computer's, or
+        a simulated arm's that falls behind)."""
         b = self.backend
         self.sent.append((what, t, q, qd, qdd))
         future = self.action.send_goal_async(
@@ -468,7 +491,8 @@ class JointTrajectoryChannel(TrialChannel):
                                f'response (a Jazzy JTC logs the reason only in its own log; '
                                f'the trajectory passed our check of its rules)')
         started = self.node.get_clock().now().nanoseconds * 1e-9
-        self.accepted.append((what, started))
+        on_arm = started - self.states.clock_offset()
+        self.accepted.append((what, on_arm))
         self._goal = handle
         if self._stop.is_set():
             handle.cancel_goal_async()
@@ -490,7 +514,7 @@ class JointTrajectoryChannel(TrialChannel):
             raise GoalCanceled(f'canceled during the {what}: the controller\'s goal was '
                                f'canceled, the arm holds')
         if status == GoalStatus.STATUS_SUCCEEDED and code == 0:
-            return started
+            return on_arm
         text = answer.result.error_string
         name = ERROR_NAMES.get(code, str(code))
         if status not in (GoalStatus.STATUS_SUCCEEDED, GoalStatus.STATUS_CANCELED,
@@ -498,7 +522,7 @@ class JointTrajectoryChannel(TrialChannel):
             self.node.get_logger().warning(
                 f'the controller answered the {what} goal with status {status} (its result '
                 f'was lost); the arm is judged by what it measures')
-            return started
+            return on_arm
         if status == GoalStatus.STATUS_CANCELED:
             raise TrialFailure(f'the {what} goal was canceled or preempted by another goal '
                                f'(CANCELED, {name}{": " + text if text else ""})')

@@ -18,6 +18,7 @@ from paramlearn_ros.core.config import node_parameters
 from paramlearn_ros.core.learning.memory import RobotMemory
 from paramlearn_ros.core.learning.tracking import TrackingRecord
 from paramlearn_ros.nodes.joint_trajectory_channel import (START_SEARCH_S,
+                                                           JointStates,
                                                            JointTrajectoryBackend,
                                                            JointTrajectoryChannel)
 from paramlearn_ros.nodes.jtc_arm_node import JtcArmNode
@@ -42,6 +43,35 @@ def task_values():
         'robot_name', 'urdf', 'tip_frame', 'base_frame', 'task_axes', 'joint_names', 'q0',
         'qd0', 'structure_family', 'structure_size', 'final_time', 'cost_weighting',
         'cost_weights')}
+
+
+def _joint_state(stamp, names, q):
+    from sensor_msgs.msg import JointState
+    message = JointState(name=list(names), position=list(q), velocity=[0.0] * len(q))
+    message.header.stamp.sec, message.header.stamp.nanosec = int(stamp), int(
+        round((stamp % 1.0) * 1e9))
+    return message
+
+
+def test_the_arms_clock_is_told_from_the_learners_by_the_joint_states_arrivals():
+    """An arm on another computer (or a simulated one that fell behind) stamps its joint
+    states on its own clock: the offset is the least arrival less stamp of the recent ones
+    (the quickest delivery), and follows a clock that steps."""
+    now = [0.0]
+    states = JointStates(['a', 'b'], None, lambda: now[0])
+    assert states.clock_offset() == 0.0  # nothing heard
+    rng = np.random.default_rng(1)
+    for k in range(50):  # the arm's clock 2.5 s behind; deliveries of 0.1-5 ms
+        stamp = 100.0 + 0.01 * k
+        now[0] = stamp + 2.5 + 1e-4 + 5e-3 * rng.random()
+        states(_joint_state(stamp, ['b', 'a'], [0.2, 0.1]))
+    assert states.clock_offset() == pytest.approx(2.5, abs=1.5e-3)
+    np.testing.assert_allclose(states.latest()[1], [0.1, 0.2])  # by name
+    for k in range(50):  # the arm's clock jumps 0.7 s ahead (a stalled loop catching up)
+        stamp = 101.2 + 0.01 * k
+        now[0] = stamp + 1.8 + 1e-4 + 5e-3 * rng.random()
+        states(_joint_state(stamp, ['a', 'b'], [0.1, 0.2]))
+    assert states.clock_offset() == pytest.approx(1.8, abs=1.5e-3)
 
 
 class Rig:
