@@ -868,6 +868,17 @@ class JtcArmNode(Node):
         self._runs.pop(bytes(handle.goal_id.uuid), None)
         status, code, text = run.outcome
         result.error_code, result.error_string = int(code), text
+        try:
+            self._conclude(handle, status)
+        except RCLError:
+            if rclpy.ok(context=self.context):
+                raise
+            # the node shut down as the goal ended: the action server went with its context
+        return result
+
+    def _conclude(self, handle, status):
+        """The goal's terminal state for ``status`` ('succeeded', 'aborted', 'canceled' or
+        'preempted')."""
         if status == 'succeeded':
             handle.succeed()
         elif status == 'aborted':
@@ -882,7 +893,6 @@ class JtcArmNode(Node):
                 # needs CANCEL_GOAL first, as rclcpp_action's goal handle destructor does
                 handle._update_state(rclpy.action.server.GoalEvent.CANCEL_GOAL)
             handle.canceled()
-        return result
 
     def _on_query(self, request, response):
         response.name = list(self.joints)
