@@ -408,7 +408,9 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
     J_c iterates cycle at millimetres), the one predicted nearest to it is moved onto it by
     the local plan on the identified closed loop (:func:`_local_plan`: the least change of a
     near-optimal plan); failing that it is taken if it is predicted nearer the aim than
-    ``theta`` (the trials correct the rest)."""
+    ``theta`` (the trials correct the rest). A plan on a learned closed loop that corrects
+    the nominal prediction by more than TRUST_EFFECT times the effect the model was
+    validated on is not taken (:func:`_within_learned_effect`)."""
     timings = session.timings
     with timings.phase('prediction'):
         aim = problem.goal + memory.offset(problem.goal)
@@ -435,8 +437,13 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
                 continue
             with timings.phase('prediction'):
                 error = float(np.linalg.norm(memory.predict(problem, planned) - aim))
+                trusted = _within_learned_effect(problem, memory, planned)
         except NUMERICAL_ERRORS as failure:
             reason = str(failure)
+            continue
+        if not trusted:
+            reason = (f'its plan needs more of the learned closed loop than {TRUST_EFFECT:g} '
+                      f'times the effect it was validated on')
             continue
         if error < AIM_FRACTION * tolerance:
             return planned
@@ -457,6 +464,24 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
     return theta
 
 
+def _within_learned_effect(problem, memory, theta):
+    """Whether a plan on the learned closed loop of ``memory`` stays within what that model
+    was validated on: its correction of the nominal prediction of ``theta`` [m] at most
+    TRUST_EFFECT times the nominal model's held-out miss (the size of the closed-loop effect
+    in the trials it was fitted on). True without a learned closed loop."""
+    model = memory.closed_loop
+    if memory.plant is not None or model is None:
+        return True
+    correction = memory.predict(problem, theta) - problem.endpoint(theta)
+    return bool(np.linalg.norm(correction) <= TRUST_EFFECT * model.nominal_score)
+
+
+# A first trial planned on the learned closed loop is taken only where the model's correction
+# of the nominal prediction is at most this multiple of the effect it was validated on: the
+# closed loop's error is a lag or an offset of the size seen in its trials, and a plan that
+# needs far more extrapolates the fitted form (planar4, effort_at_T, at real time: a plan for
+# a new goal ended 1.3 m from it where the effect seen was 23 mm, then 8 trials).
+TRUST_EFFECT = 3.0
 ADOPT_ABOVE = 30.0  # a goal's trials re-identify its predictor while error > this x tolerance
 # The local plan (the least change of the path, so of the residual the aim has removed) is
 # taken over a J_c re-plan at the same aim unless that re-plan is cheaper by more than this

@@ -85,3 +85,35 @@ def test_ours_carries_the_residuals_gain_to_the_next_goal():
     assert memory.closed_loop is None  # the joints tell nothing: e = 0
     np.testing.assert_allclose(first, 1.02 * np.eye(3), atol=1e-3)  # the scale, learned
     assert trials == [3, 2]  # the second goal's second trial lands on the scaled tracker
+
+
+def test_a_first_plan_that_needs_more_than_the_learned_effect_is_not_taken(monkeypatch):
+    """The second goal's first trial is planned on the error learned at rest, whose
+    correction is of the size of the effect the model was validated on; where the plan
+    needs more than TRUST_EFFECT times that effect, trial 1 is the nominal optimum and the
+    reason says why."""
+    from paramlearn_ros.core.learning import ours
+    setup, _ = spatial_setup('panda_jtc.yaml')
+    settings = ControllerSettings(setup.robot, 1e-3, 0.0, 0.0, 0.01)
+    problems = [setup.problem(setup.robot.fk(setup.q0) + np.array(offset))
+                for offset in SPATIAL_OFFSETS[:2]]
+
+    def learn(memory, problem):
+        return run_method('ours', problem, setup.criterion(problem), GravityErrorArm(problem),
+                          settings=settings, memory=memory, tolerance=1e-4, max_trials=10,
+                          random_starts=4)
+    memory = RobotMemory(settings)
+    assert learn(memory, problems[0]).converged
+    memory.refresh()
+    model = memory.closed_loop
+    assert model is not None
+    theta = problems[1].structure.check_theta(np.zeros(problems[1].structure.dim))
+    correction = np.linalg.norm(memory.predict(problems[1], theta) - problems[1].endpoint(theta))
+    assert 0 < correction <= ours.TRUST_EFFECT * model.nominal_score  # the effect's size
+    assert ours._within_learned_effect(problems[1], memory, theta)
+    monkeypatch.setattr(ours, 'TRUST_EFFECT', 1e-3 * correction / model.nominal_score)
+    assert not ours._within_learned_effect(problems[1], memory, theta)
+    result = learn(memory, problems[1])
+    assert result.converged and result.trials == 2  # as on the nominal model (plain's 2)
+    assert 'trial 1 is the nominal optimum' in result.reason
+    assert 'validated on' in result.reason
