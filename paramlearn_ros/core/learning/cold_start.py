@@ -1,9 +1,8 @@
 """A first theta without knowledge: a feedback controller's motion fitted by the structure."""
 
 import numpy as np
-import pinocchio  # noqa: F401  (registers pinocchio.Model for _tangent)
 
-from ..model.problem import _tangent  # the compiled module, imported where it says to build it
+from ..sim.compiled import tangent as _tangent
 
 # The controller's forward difference of J along qd (J-dot qd) takes this step [s].
 JDOT_STEP = 1e-6

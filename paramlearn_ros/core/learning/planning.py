@@ -10,12 +10,11 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio  # noqa: F401  (registers pinocchio.Model for _tangent)
 from scipy.optimize import minimize
 
 from .results import TrialBudgetExceeded, _Session
 from .timing import NO_TIMES
-from ..model.problem import _tangent  # the compiled module, imported where it says to build it
+from ..sim.compiled import tangent as _tangent
 
 
 # ----------------------------------------------------------------- ours

@@ -10,18 +10,11 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-import pinocchio  # noqa: F401  (registers pinocchio.Model for _tangent)
 
 from ..structure.basis import Structure
 from .robot import RobotModel
 
-try:
-    from ..sim import _tangent
-except ImportError as error:
-    raise ImportError(
-        f'paramlearn_ros.core.sim._tangent, the compiled tangent pass and inertia diagonals, is '
-        f'missing or does not load ({error}): run `make` in the paramlearn_ros source tree (it '
-        f'builds paramlearn_ros/core/sim/_tangent.so from _tangent.cpp)') from error
+from ..sim.compiled import tangent as _tangent
 
 
 @dataclass(frozen=True, eq=False)

@@ -11,20 +11,13 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio  # noqa: F401  (registers pinocchio.Model for _tangent)
 
 from ..model.robot import RobotModel
 from ..config import node_parameters
 from .simulation import reference_from_theta
 from .true_robot import TrueRobot
 
-try:
-    from . import _tangent
-except ImportError as error:
-    raise ImportError(
-        f'paramlearn_ros.core.sim._tangent, the closed loop\'s compiled tangent pass, is missing '
-        f'or does not load ({error}): run `make` in the paramlearn_ros source tree (it builds '
-        f'paramlearn_ros/core/sim/_tangent.so from _tangent.cpp)') from error
+from .compiled import tangent as _tangent
 
 
 # ------------------------------------------------------------ the closed loop

@@ -24,17 +24,10 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio  # noqa: F401  (registers pinocchio.Model for _rollout)
 
 from ..model.robot import AXES, RobotModel
 
-try:
-    from . import _rollout
-except ImportError as error:
-    raise ImportError(
-        f'paramlearn_ros.core.sim._rollout, the simulator\'s compiled step loop, is missing or '
-        f'does not load ({error}): run `make` in the paramlearn_ros source tree (it builds '
-        f'paramlearn_ros/core/sim/_rollout.so from _rollout.cpp)') from error
+from .compiled import rollout as _rollout
 
 
 def _numpy_tanh():
