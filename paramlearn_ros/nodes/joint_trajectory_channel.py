@@ -196,10 +196,10 @@ def _stamp_s(stamp):
 
 class JointStates:
     """The task joints' measured states from ``sensor_msgs/JointState``, matched by name:
-    a ring of (stamp [s], q [rad], qd [rad/s]); with ``now`` (the learner's clock [s]) also
-    the offset of the arm's clock, whose stamps these are, from the learner's."""
+    a ring of (stamp [s], q [rad], qd [rad/s]), and from their arrivals by ``now()`` (the
+    learner's clock [s]) the offset of the arm's clock, whose stamps these are."""
 
-    def __init__(self, joint_names, logger, now=None):
+    def __init__(self, joint_names, logger, now):
         self.joint_names, self.logger, self.now = list(joint_names), logger, now
         self._lock = threading.Lock()
         self._states = collections.deque(maxlen=STATE_BUFFER)
@@ -231,11 +231,10 @@ class JointStates:
         if not np.all(np.isfinite(q)):
             return
         stamp = _stamp_s(message.header.stamp)
-        arrival = self.now() if self.now is not None else None
+        arrival = self.now()
         with self._lock:
             self._states.append((stamp, q, qd))
-            if arrival is not None:
-                self._lags.append(arrival - stamp)
+            self._lags.append(arrival - stamp)
 
     def latest(self):
         with self._lock:
@@ -281,8 +280,7 @@ class JointTrajectoryChannel(TrialChannel):
         self.controller_state_sub = node.create_subscription(
             JointTrajectoryControllerState, f"{backend.controller.rstrip('/')}/controller_state",
             self._on_controller_state, SENSOR_QOS)
-        self.states = JointStates(self.joint_names, node.get_logger(),
-                                  lambda: node.get_clock().now().nanoseconds * 1e-9)
+        self.states = JointStates(self.joint_names, node.get_logger(), self._now)
         self.joint_states_sub = node.create_subscription(
             JointState, backend.joint_states_topic, self.states, SENSOR_QOS)
         self._points = collections.deque(maxlen=STATE_BUFFER)  # (stamp [s], point [m])
@@ -301,6 +299,10 @@ class JointTrajectoryChannel(TrialChannel):
     @property
     def closed_loop(self):
         return self._closed_loop
+
+    def _now(self):
+        """The learner's clock [s] (the arm's with use_sim_time)."""
+        return self.node.get_clock().now().nanoseconds * 1e-9
 
     def close(self):
         self._closed.set()
@@ -424,8 +426,7 @@ class JointTrajectoryChannel(TrialChannel):
             raise
         except TrialFailure as error:  # the arm's position decides, not the controller's word
             self.node.get_logger().warning(f'reset: {error}; judged by the measured position')
-            earliest = (self.node.get_clock().now().nanoseconds * 1e-9
-                        - self.states.clock_offset())  # now, on the arm's clock
+            earliest = self._now() - self.states.clock_offset()  # on the arm's clock
         end = self._settle(earliest)
         _, qs, _ = self.states.since(end - b.settle_window)
         miss = float(np.max(np.abs(qs.mean(axis=0) - problem.q0)))
@@ -490,7 +491,7 @@ class JointTrajectoryChannel(TrialChannel):
             raise TrialFailure(f'the controller rejected the {what} trajectory at the goal '
                                f'response (a Jazzy JTC logs the reason only in its own log; '
                                f'the trajectory passed our check of its rules)')
-        started = self.node.get_clock().now().nanoseconds * 1e-9
+        started = self._now()
         on_arm = started - self.states.clock_offset()
         self.accepted.append((what, on_arm))
         self._goal = handle
