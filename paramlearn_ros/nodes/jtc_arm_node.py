@@ -856,10 +856,7 @@ class JtcArmNode(Node):
         sent = None
         while not run.done.wait(period):
             if self._stop.is_set() or not rclpy.ok(context=self.context):
-                try:
-                    handle.abort()
-                except RCLError:  # the action server went with the context: no one to tell
-                    pass
+                self._conclude(handle, 'aborted')
                 return result
             snapshot = run.feedback
             if snapshot is not None and snapshot is not sent:
@@ -868,17 +865,21 @@ class JtcArmNode(Node):
         self._runs.pop(bytes(handle.goal_id.uuid), None)
         status, code, text = run.outcome
         result.error_code, result.error_string = int(code), text
-        try:
-            self._conclude(handle, status)
-        except RCLError:
-            if rclpy.ok(context=self.context):
-                raise
-            # the node shut down as the goal ended: the action server went with its context
+        self._conclude(handle, status)
         return result
 
     def _conclude(self, handle, status):
-        """The goal's terminal state for ``status`` ('succeeded', 'aborted', 'canceled' or
-        'preempted')."""
+        """Give the goal its terminal state for ``status`` ('succeeded', 'aborted',
+        'canceled' or 'preempted'); nothing where the node shut down meanwhile (the action
+        server went with its context: there is no one to tell)."""
+        try:
+            self._terminal_state(handle, status)
+        except RCLError:
+            if rclpy.ok(context=self.context):
+                raise
+
+    def _terminal_state(self, handle, status):
+        """The goal handle's transition for ``status`` (rclpy's, as the JTC's)."""
         if status == 'succeeded':
             handle.succeed()
         elif status == 'aborted':
