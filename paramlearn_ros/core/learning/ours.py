@@ -436,8 +436,9 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
             if planned is None:
                 continue
             with timings.phase('prediction'):
-                error = float(np.linalg.norm(memory.predict(problem, planned) - aim))
-                trusted = _within_learned_effect(problem, memory, planned)
+                predicted = memory.predict(problem, planned)
+                error = float(np.linalg.norm(predicted - aim))
+                trusted = _within_learned_effect(problem, memory, planned, predicted)
         except NUMERICAL_ERRORS as failure:
             reason = str(failure)
             continue
@@ -464,15 +465,18 @@ def _aimed_first(problem, criterion, memory, theta, seeds, tolerance, session, n
     return theta
 
 
-def _within_learned_effect(problem, memory, theta):
+def _within_learned_effect(problem, memory, theta, predicted=None):
     """Whether a plan on the learned closed loop of ``memory`` stays within what that model
     was validated on: its correction of the nominal prediction of ``theta`` [m] at most
     TRUST_EFFECT times the nominal model's held-out miss (the size of the closed-loop effect
-    in the trials it was fitted on). True without a learned closed loop."""
+    in the trials it was fitted on). True without a learned closed loop. ``predicted``: the
+    memory's prediction of ``theta`` [m] where the caller has it."""
     model = memory.closed_loop
     if memory.plant is not None or model is None:
         return True
-    correction = memory.predict(problem, theta) - problem.endpoint(theta)
+    if predicted is None:
+        predicted = memory.predict(problem, theta)
+    correction = predicted - problem.endpoint(theta)
     return bool(np.linalg.norm(correction) <= TRUST_EFFECT * model.nominal_score)
 
 

@@ -451,13 +451,11 @@ def fit_tracking(trials):
     several = len({_goal_key(problem) for problem, _, _ in trials}) > 1
     if several:
         candidates.append(('end', END_OFFSET_FORM, predict_end))
-    shares = {}  # (form, trial index) -> the trial's normal equations, for every subset
+    shares = {}  # (form, id of a trial of trials) -> its normal equations, for every subset
 
     def normal_of(form):
-        index = {id(trial): k for k, trial in enumerate(trials)}
-
         def normal(trial):
-            key = (form, index[id(trial)])
+            key = (form, id(trial))
             if key not in shares:
                 shares[key] = _dynamic_normal(*trial, form)
             return shares[key]
