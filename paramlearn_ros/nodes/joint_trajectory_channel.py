@@ -49,6 +49,12 @@ ENDPOINT_TIMES = ('settled', 'at_final_time')
 # Joint states kept [samples]: 60 s at the joint_state_broadcaster's usual 500 Hz, more than
 # a trial, its settling and its reset.
 STATE_BUFFER = 30_000
+# The arm's clock against the learner's is the least arrival-less-stamp of this many recent
+# joint states (0.2 s at 100 Hz, 20 ms at 1 kHz: a clock that drifts or steps, as a
+# simulated arm's that falls behind or a host's under NTP, is followed within it; the
+# quickest of 20 deliveries is within a millisecond of the pure offset on loopback or a LAN,
+# and the offset is needed to well within START_SEARCH_S only).
+CLOCK_SAMPLES = 20
 POLL_S = 0.002  # the worker's polling period while it waits for the arm [s]
 # A trial's result is awaited T + goal_time_tolerance + this [s] of the arm's clock (a JTC
 # reports at its action monitor rate, 20 Hz by default), trial_timeout of wall time at most.
@@ -69,6 +75,17 @@ START_SEARCH_S = 0.5
 TRACE_BEFORE_S = 0.05
 STATUS_NAMES = {GoalStatus.STATUS_SUCCEEDED: 'SUCCEEDED', GoalStatus.STATUS_CANCELED: 'CANCELED',
                 GoalStatus.STATUS_ABORTED: 'ABORTED'}
+# The tracker's readings that make a trial's endpoint are checked against the learner's
+# endpoint_noise once there are this many (the sample variance of fewer is too rough), and
+# a disagreement beyond this factor either way is logged (from 5 readings on 2 or 3 axes,
+# 8 or 12 degrees of freedom, the estimate is within a factor 2 of the true standard error
+# with over 98 % probability, for white noise: correlated readings scatter less than their
+# mean errs, so the check cannot see a slow drift); scatter below
+# NOISE_FLOOR_M [m] (a noise-free tracker's rounding) is none.
+NOISE_CHECK_READINGS = 5
+NOISE_RATIO = 2.0
+NOISE_FLOOR_M = 1e-9
+RATE_READINGS = 50  # the tracker's rate is the median interval of its last readings
 SENSOR_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
@@ -179,14 +196,22 @@ def _stamp_s(stamp):
 
 class JointStates:
     """The task joints' measured states from ``sensor_msgs/JointState``, matched by name:
-    a ring of (stamp [s], q [rad], qd [rad/s])."""
+    a ring of (stamp [s], q [rad], qd [rad/s]), and from their arrivals by ``now()`` (the
+    learner's clock [s]) the offset of the arm's clock, whose stamps these are."""
 
-    def __init__(self, joint_names, logger):
-        self.joint_names, self.logger = list(joint_names), logger
+    def __init__(self, joint_names, logger, now):
+        self.joint_names, self.logger, self.now = list(joint_names), logger, now
         self._lock = threading.Lock()
         self._states = collections.deque(maxlen=STATE_BUFFER)
+        self._lags = collections.deque(maxlen=CLOCK_SAMPLES)  # arrival - stamp [s]
         self._warned = False
         self.named = {}  # every joint of the latest message: name -> position [rad]
+
+    def clock_offset(self):
+        """The learner's clock less the arm's [s]: the least of the recent messages'
+        arrival less stamp (the offset plus the quickest delivery); 0 before any."""
+        with self._lock:
+            return min(self._lags) if self._lags else 0.0
 
     def __call__(self, message):
         index = {name: i for i, name in enumerate(message.name)}
@@ -205,8 +230,11 @@ class JointStates:
             return
         if not np.all(np.isfinite(q)):
             return
+        stamp = _stamp_s(message.header.stamp)
+        arrival = self.now()
         with self._lock:
-            self._states.append((_stamp_s(message.header.stamp), q, qd))
+            self._states.append((stamp, q, qd))
+            self._lags.append(arrival - stamp)
 
     def latest(self):
         with self._lock:
@@ -227,12 +255,18 @@ class JointTrajectoryChannel(TrialChannel):
     """Trials on a ros2_control joint_trajectory_controller, for ``node`` (the learner).
 
     ``setup`` is the TaskSetup, ``backend`` the :class:`JointTrajectoryBackend`,
-    ``trial_timeout`` [s] the wall-clock bound on one trial's wait for the controller."""
+    ``trial_timeout`` [s] the wall-clock bound on one trial's wait for the controller,
+    ``endpoint_noise`` [m] the sigma per axis of the endpoint sensor's readings that the
+    learner assumes (checked against the scatter of the readings a trial's endpoint
+    averages)."""
 
-    def __init__(self, node, setup, backend, trial_timeout):
+    def __init__(self, node, setup, backend, trial_timeout, endpoint_noise=0.0):
         backend.check_task(setup)
         self.node, self.setup, self.backend = node, setup, backend
         self.trial_timeout = trial_timeout
+        self.endpoint_noise = float(endpoint_noise)
+        self.endpoint_scatter = None  # [m] per axis: the last window's readings' deviation
+        self._noise_noted = set()
         robot = setup.robot
         self.joint_names = list(robot.joint_names)
         self._closed_loop = ControllerSettings(robot, NOMINAL_STEP_S, 0.0, 0.0,
@@ -246,7 +280,7 @@ class JointTrajectoryChannel(TrialChannel):
         self.controller_state_sub = node.create_subscription(
             JointTrajectoryControllerState, f"{backend.controller.rstrip('/')}/controller_state",
             self._on_controller_state, SENSOR_QOS)
-        self.states = JointStates(self.joint_names, node.get_logger())
+        self.states = JointStates(self.joint_names, node.get_logger(), self._now)
         self.joint_states_sub = node.create_subscription(
             JointState, backend.joint_states_topic, self.states, SENSOR_QOS)
         self._points = collections.deque(maxlen=STATE_BUFFER)  # (stamp [s], point [m])
@@ -260,11 +294,15 @@ class JointTrajectoryChannel(TrialChannel):
         # the sign of each joint's last reset move into q0 (0: none yet), for the record
         self._approach = np.zeros(len(self.joint_names))
         self.sent = []  # every trajectory sent: (kind, t, q, qd, qdd), for inspection
-        self.accepted = []  # (kind, the node-clock time [s] the controller accepted it)
+        self.accepted = []  # (kind, the arm's time [s] its acceptance reached the learner)
 
     @property
     def closed_loop(self):
         return self._closed_loop
+
+    def _now(self):
+        """The learner's clock [s] (the arm's with use_sim_time)."""
+        return self.node.get_clock().now().nanoseconds * 1e-9
 
     def close(self):
         self._closed.set()
@@ -388,7 +426,7 @@ class JointTrajectoryChannel(TrialChannel):
             raise
         except TrialFailure as error:  # the arm's position decides, not the controller's word
             self.node.get_logger().warning(f'reset: {error}; judged by the measured position')
-            earliest = self.node.get_clock().now().nanoseconds * 1e-9
+            earliest = self._now() - self.states.clock_offset()  # on the arm's clock
         end = self._settle(earliest)
         _, qs, _ = self.states.since(end - b.settle_window)
         miss = float(np.max(np.abs(qs.mean(axis=0) - problem.q0)))
@@ -435,8 +473,11 @@ class JointTrajectoryChannel(TrialChannel):
         return tuple(out)
 
     def _follow(self, t, q, qd, qdd, what):
-        """Send one trajectory and wait for its result; the node-clock time [s] at which
-        the controller accepted it (the trajectory's start)."""
+        """Send one trajectory and wait for its result; the time [s] at which the
+        controller's acceptance reached the learner (the trajectory's start, late by the
+        answer's delivery), on the arm's clock: the learner's less the clock offset that the
+        joint states show (the arm's stamps come from its own clock: another computer's, or
+        a simulated arm's that falls behind)."""
         b = self.backend
         self.sent.append((what, t, q, qd, qdd))
         future = self.action.send_goal_async(
@@ -450,8 +491,9 @@ class JointTrajectoryChannel(TrialChannel):
             raise TrialFailure(f'the controller rejected the {what} trajectory at the goal '
                                f'response (a Jazzy JTC logs the reason only in its own log; '
                                f'the trajectory passed our check of its rules)')
-        started = self.node.get_clock().now().nanoseconds * 1e-9
-        self.accepted.append((what, started))
+        started = self._now()
+        on_arm = started - self.states.clock_offset()
+        self.accepted.append((what, on_arm))
         self._goal = handle
         if self._stop.is_set():
             handle.cancel_goal_async()
@@ -473,7 +515,7 @@ class JointTrajectoryChannel(TrialChannel):
             raise GoalCanceled(f'canceled during the {what}: the controller\'s goal was '
                                f'canceled, the arm holds')
         if status == GoalStatus.STATUS_SUCCEEDED and code == 0:
-            return started
+            return on_arm
         text = answer.result.error_string
         name = ERROR_NAMES.get(code, str(code))
         if status not in (GoalStatus.STATUS_SUCCEEDED, GoalStatus.STATUS_CANCELED,
@@ -481,7 +523,7 @@ class JointTrajectoryChannel(TrialChannel):
             self.node.get_logger().warning(
                 f'the controller answered the {what} goal with status {status} (its result '
                 f'was lost); the arm is judged by what it measures')
-            return started
+            return on_arm
         if status == GoalStatus.STATUS_CANCELED:
             raise TrialFailure(f'the {what} goal was canceled or preempted by another goal '
                                f'(CANCELED, {name}{": " + text if text else ""})')
@@ -588,8 +630,54 @@ class JointTrajectoryChannel(TrialChannel):
                                    f'no endpoint on {self.backend.endpoint_topic} after the '
                                    f'trial')
             time.sleep(POLL_S)
-        points = window() or [self._points[-1][1]]
-        return np.mean(points, axis=0)[axes]
+        points = np.array(window() or [self._points[-1][1]])[:, axes]
+        self._check_noise(points)
+        return points.mean(axis=0)
+
+    def _check_noise(self, points):
+        """Compare the scatter of the tracker's ``points`` [m] over the window (their standard
+        deviation, the RMS over the axes) with the learner's endpoint_noise, and say once where
+        the two disagree by more than NOISE_RATIO: below the scatter the learner would take
+        noise for convergence; above it, it asks for trials the measurement does not need."""
+        if len(points) < NOISE_CHECK_READINGS:
+            return
+        scatter = float(np.sqrt(np.mean(np.var(points, axis=0, ddof=1))))
+        self.endpoint_scatter = scatter
+        assumed = self.endpoint_noise
+        topic = self.backend.endpoint_topic
+        if scatter > max(NOISE_RATIO * assumed, NOISE_FLOOR_M) and 'low' not in self._noise_noted:
+            self._noise_noted.add('low')
+            self.node.get_logger().warning(
+                f'the readings of {topic} scatter by {scatter:.2e} m per axis over the '
+                f'settle window, above endpoint_noise {assumed:g} m: the learner would judge '
+                f'noise as convergence; set endpoint_noise to at least {scatter:.2e}')
+        elif NOISE_RATIO * scatter < assumed and 'high' not in self._noise_noted:
+            self._noise_noted.add('high')
+            self.node.get_logger().info(
+                f'endpoint_noise {assumed:g} m is above the {scatter:.2e} m per axis that the '
+                f'readings of {topic} scatter by: the learner asks for more trials than its '
+                f'measurement needs')
+
+    def endpoint_sigma(self, reading_noise):
+        """The sigma per axis [m] of a trial's endpoint: from the tracker, the mean of the
+        readings in settle_window, so ``reading_noise`` over the square root of their count
+        at the tracker's rate (as heard: one reading until it is; white noise assumed, as in
+        :meth:`_check_noise`); from the joint states, ``reading_noise``."""
+        if self.backend.endpoint_source != 'endpoint_topic':
+            return float(reading_noise)
+        stamps = [s for s, _ in list(self._points)[-RATE_READINGS:]]
+        if len(stamps) < NOISE_CHECK_READINGS:
+            return float(reading_noise)
+        interval = float(np.median(np.diff(stamps)))
+        count = max(1, int(self.backend.settle_window / interval)) if interval > 0 else 1
+        if reading_noise > 0 and ('sigma', count) not in self._noise_noted:
+            self._noise_noted.add(('sigma', count))
+            self.node.get_logger().info(
+                f"a trial's endpoint is the mean of {count} readings of "
+                f'{self.backend.endpoint_topic} (settle_window {self.backend.settle_window:g} '
+                f's at {1.0 / interval:.4g} Hz): sigma {reading_noise / np.sqrt(count):.3g} m '
+                f'per axis from endpoint_noise {reading_noise:g} m')
+        return float(reading_noise) / np.sqrt(count)
 
     def _poll(self, condition, timeout, clock_deadline=None):
         """Until ``condition()`` holds; False after ``timeout`` [s] of wall time, or

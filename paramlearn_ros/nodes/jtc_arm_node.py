@@ -90,7 +90,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from .ros_common import declare, declare_task_setup, diagnostic, run_node
+from .ros_common import RCLError, declare, declare_task_setup, diagnostic, run_node
 from ..core.sim.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot, check_scenario
 from ..jtc import tolerances as tol
 from ..jtc.control import PidGains, effort_command
@@ -856,7 +856,7 @@ class JtcArmNode(Node):
         sent = None
         while not run.done.wait(period):
             if self._stop.is_set() or not rclpy.ok(context=self.context):
-                handle.abort()
+                self._conclude(handle, 'aborted')
                 return result
             snapshot = run.feedback
             if snapshot is not None and snapshot is not sent:
@@ -865,6 +865,21 @@ class JtcArmNode(Node):
         self._runs.pop(bytes(handle.goal_id.uuid), None)
         status, code, text = run.outcome
         result.error_code, result.error_string = int(code), text
+        self._conclude(handle, status)
+        return result
+
+    def _conclude(self, handle, status):
+        """Give the goal its terminal state for ``status`` ('succeeded', 'aborted',
+        'canceled' or 'preempted'); nothing where the node shut down meanwhile (the action
+        server went with its context: there is no one to tell)."""
+        try:
+            self._terminal_state(handle, status)
+        except RCLError:
+            if rclpy.ok(context=self.context):
+                raise
+
+    def _terminal_state(self, handle, status):
+        """The goal handle's transition for ``status`` (rclpy's, as the JTC's)."""
         if status == 'succeeded':
             handle.succeed()
         elif status == 'aborted':
@@ -879,7 +894,6 @@ class JtcArmNode(Node):
                 # needs CANCEL_GOAL first, as rclcpp_action's goal handle destructor does
                 handle._update_state(rclpy.action.server.GoalEvent.CANCEL_GOAL)
             handle.canceled()
-        return result
 
     def _on_query(self, request, response):
         response.name = list(self.joints)

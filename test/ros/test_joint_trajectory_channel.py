@@ -18,6 +18,7 @@ from paramlearn_ros.core.config import node_parameters
 from paramlearn_ros.core.learning.memory import RobotMemory
 from paramlearn_ros.core.learning.tracking import TrackingRecord
 from paramlearn_ros.nodes.joint_trajectory_channel import (START_SEARCH_S,
+                                                           JointStates,
                                                            JointTrajectoryBackend,
                                                            JointTrajectoryChannel)
 from paramlearn_ros.nodes.jtc_arm_node import JtcArmNode
@@ -42,6 +43,35 @@ def task_values():
         'robot_name', 'urdf', 'tip_frame', 'base_frame', 'task_axes', 'joint_names', 'q0',
         'qd0', 'structure_family', 'structure_size', 'final_time', 'cost_weighting',
         'cost_weights')}
+
+
+def _joint_state(stamp, names, q):
+    from sensor_msgs.msg import JointState
+    message = JointState(name=list(names), position=list(q), velocity=[0.0] * len(q))
+    message.header.stamp.sec, message.header.stamp.nanosec = int(stamp), int(
+        round((stamp % 1.0) * 1e9))
+    return message
+
+
+def test_the_arms_clock_is_told_from_the_learners_by_the_joint_states_arrivals():
+    """An arm on another computer (or a simulated one that fell behind) stamps its joint
+    states on its own clock: the offset is the least arrival less stamp of the recent ones
+    (the quickest delivery), and follows a clock that steps."""
+    now = [0.0]
+    states = JointStates(['a', 'b'], None, lambda: now[0])
+    assert states.clock_offset() == 0.0  # nothing heard
+    rng = np.random.default_rng(1)
+    for k in range(50):  # the arm's clock 2.5 s behind; deliveries of 0.1-5 ms
+        stamp = 100.0 + 0.01 * k
+        now[0] = stamp + 2.5 + 1e-4 + 5e-3 * rng.random()
+        states(_joint_state(stamp, ['b', 'a'], [0.2, 0.1]))
+    assert states.clock_offset() == pytest.approx(2.5, abs=1.5e-3)
+    np.testing.assert_allclose(states.latest()[1], [0.1, 0.2])  # by name
+    for k in range(50):  # the arm's clock jumps 0.7 s ahead (a stalled loop catching up)
+        stamp = 101.2 + 0.01 * k
+        now[0] = stamp + 1.8 + 1e-4 + 5e-3 * rng.random()
+        states(_joint_state(stamp, ['a', 'b'], [0.1, 0.2]))
+    assert states.clock_offset() == pytest.approx(1.8, abs=1.5e-3)
 
 
 class Rig:
@@ -186,6 +216,32 @@ class TestPositionInterface:
                 break
         assert 'preempted by another goal' in str(outcome.get('error'))
         assert not isinstance(outcome.get('error'), GoalCanceled)
+
+    def test_a_tracked_endpoints_sigma_is_its_readings_over_the_root_of_their_count(
+            self, position_rig, monkeypatch):
+        """The endpoint from a tracker is the mean of the readings in settle_window: its
+        sigma is the readings' endpoint_noise over the root of their count at the tracker's
+        rate (one reading until the rate is heard); readings scattering beyond endpoint_noise
+        are named once, with the value to set."""
+        channel = position_rig.channel(endpoint_source='endpoint_topic',
+                                       endpoint_topic='/nobody/tracker', settle_window=0.1)
+        assert channel.endpoint_sigma(1e-4) == 1e-4  # nothing heard
+        rng = np.random.default_rng(3)
+        readings = [(10.0 + 0.01 * k, np.array([2.0, 1.5, 0.0]) + 1e-4 * rng.standard_normal(3))
+                    for k in range(60)]  # 100 Hz, sigma 1e-4 m per axis
+        channel._points.extend(readings)
+        assert channel.endpoint_sigma(1e-4) == pytest.approx(1e-4 / np.sqrt(10))
+        assert position_rig.channel().endpoint_sigma(1e-4) == 1e-4  # FK of the joints
+        warnings = []
+        monkeypatch.setattr(channel.node.get_logger(), 'warning', warnings.append)
+        channel.endpoint_noise = 1e-5  # too small for these readings
+        endpoint = channel._endpoint(position_rig.problem().robot, None, 10.5)
+        window = np.array([p for t, p in readings if 10.4 <= t <= 10.5 + 0.002])[:, :2]
+        np.testing.assert_allclose(endpoint, window.mean(axis=0))
+        assert 0.5e-4 < channel.endpoint_scatter < 2e-4
+        assert len(warnings) == 1 and 'set endpoint_noise to at least' in warnings[0]
+        channel._endpoint(position_rig.problem().robot, None, 10.5)
+        assert len(warnings) == 1  # once
 
     def test_a_dry_run_sends_nothing_and_reports_the_model(self, position_rig):
         channel = position_rig.channel(dry_run=True)

@@ -6,15 +6,15 @@ multi-start SQP (:func:`plan_optimal` on a :class:`ReducedProblem` with the tria
 :class:`LinearEndpoint`, the path kept inside the joint limits), executed, and corrected
 from the measured final joint state until the measured endpoint meets the goal."""
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio  # noqa: F401  (registers pinocchio.Model for _tangent)
 from scipy.optimize import minimize
 
 from .results import TrialBudgetExceeded, _Session
 from .timing import NO_TIMES
-from ..model.problem import _tangent  # the compiled module, imported where it says to build it
+from ..sim.compiled import tangent as _tangent
 
 
 # ----------------------------------------------------------------- ours
@@ -193,7 +193,14 @@ PLAN_ENDPOINT_TOLERANCE = 1e-8
 # acceleration of the structures here has (a degree-2 polynomial 2; a size-k Fourier or
 # block-pulse basis about 2k, which the 8-per-function floor covers).
 PATH_SAMPLES = 41
-_BISECTIONS = 48
+_BISECTIONS = 48  # halvings of a grid cell (25 ms) to a spacing of t near T (2.2e-16 s)
+# A root of the path's acceleration or rate is found to this many floating-point spacings
+# of its time: the bracket bisection would end with (its ends differ in the last bits).
+ROOT_SPACINGS = 4
+# _roots bisects a bracket that this many Illinois steps have not halved (a secant that
+# creeps along one end, as at a step of a block-pulse acceleration): at worst one bisection
+# every ILLINOIS_STEPS + 1 steps, superlinear on the smooth paths here.
+ILLINOIS_STEPS = 3
 _EXCHANGE_ROUNDS = 10
 
 
@@ -202,15 +209,35 @@ def _path_shift(problem, endpoint_map, theta):
     return endpoint_map(theta) - problem.final_joints(theta)
 
 
-def _roots(function, a, b, joints):
-    """Roots of ``function(t, joints)`` bracketed by sign changes on [a, b], by bisection."""
-    fa = function(a, joints)
-    for _ in range(_BISECTIONS):
-        middle = 0.5 * (a + b)
+def _roots(function, a, b, joints, scale):
+    """Roots of ``function(t, joints)`` bracketed by sign changes on [a, b]: the Illinois
+    method (a secant step inside the bracket; the value at an end kept twice in a row
+    halved), a bisection where ILLINOIS_STEPS steps have not halved the bracket, until each
+    bracket is ROOT_SPACINGS floating-point spacings of its ends (or of ``scale`` [s], the
+    grid's last time) wide or a root is hit: about ten steps, where bisection alone takes
+    _BISECTIONS."""
+    fa, fb = function(a, joints), function(b, joints)
+    scale = np.maximum(np.maximum(np.abs(a), np.abs(b)), scale)  # [s]: the spacing's floor
+    kept = np.zeros(len(a))  # the end kept by the last step: -1 a, +1 b, 0 neither
+    widths = [b - a] * ILLINOIS_STEPS  # the bracket's widths before the last steps
+    for _ in range(2 * _BISECTIONS):
+        width = b - a
+        if not np.any(width > ROOT_SPACINGS * np.spacing(scale)):
+            break
+        with np.errstate(divide='ignore', invalid='ignore'):
+            secant = b - fb * width / (fb - fa)
+        bisect = ~((secant > a) & (secant < b)) | (width > 0.5 * widths[0])
+        middle = np.where(bisect, 0.5 * (a + b), secant)
+        widths = widths[1:] + [width]
         fm = function(middle, joints)
-        left = np.sign(fm) == np.sign(fa)
-        a, fa = np.where(left, middle, a), np.where(left, fm, fa)
-        b = np.where(left, b, middle)
+        hit = fm == 0.0
+        left = (np.sign(fm) == np.sign(fa)) & ~hit  # the root is in [middle, b]
+        right = ~left & ~hit  # in [a, middle]
+        a_halved = np.where(kept == -1, 0.5 * fa, fa)  # a kept twice in a row
+        b_halved = np.where(kept == 1, 0.5 * fb, fb)
+        a, fa = np.where(right, a, middle), np.where(right, a_halved, fm)
+        b, fb = np.where(left, b, middle), np.where(left, b_halved, fm)
+        kept = np.where(left, 1.0, np.where(right, -1.0, 0.0))
     return 0.5 * (a + b)
 
 
@@ -225,7 +252,7 @@ def _crossings(function, grid, n):
         b.append(grid[j][cells + 1])
         joints.append(np.full(len(cells), j))
     a, b, joints = np.concatenate(a), np.concatenate(b), np.concatenate(joints)
-    return (_roots(function, a, b, joints) if len(a) else a), joints
+    return (_roots(function, a, b, joints, grid[0][-1]) if len(a) else a), joints
 
 
 def _path_extrema(problem, endpoint_map, theta, samples):
@@ -234,18 +261,53 @@ def _path_extrema(problem, endpoint_map, theta, samples):
     The predicted path is eqn (18)'s q(t) with the map's correction of q_T blended in
     linearly in time. Its extrema lie at 0, T or a zero of qd_j; between consecutive zeros of
     qdd_j = u_j, qd_j is monotone, so a grid refined by the zeros of u_j brackets every zero
-    of qd_j, each then found by bisection.
+    of qd_j, each then found by bisection. The last EXTREMA_KEPT are kept: a plan's path is
+    checked, then polished from the same theta, and the polish's last extrema are the
+    polished plan's check.
     """
+    theta = np.asarray(theta, dtype=float)
+    key = (theta.tobytes(), int(samples))
+    with _EXTREMA_LOCK:
+        for kept_problem, kept_map, kept_key, extrema in _EXTREMA:
+            if kept_problem is problem and kept_map is endpoint_map and kept_key == key:
+                return tuple(array.copy() for array in extrema)
+    extrema = _exact_extrema(problem, endpoint_map, theta, samples)
+    with _EXTREMA_LOCK:  # the entry holds problem and map, so their ids are not reused
+        _EXTREMA.append((problem, endpoint_map, key, tuple(a.copy() for a in extrema)))
+        del _EXTREMA[:-EXTREMA_KEPT]
+    return extrema
+
+
+# _path_extrema keeps its last EXTREMA_KEPT results (a plan's check and its polish's start
+# are two apart at most; a few more for the candidates of one plan).
+EXTREMA_KEPT = 4
+_EXTREMA = []
+_EXTREMA_LOCK = threading.Lock()
+
+
+def _exact_extrema(problem, endpoint_map, theta, samples):
+    """:func:`_path_extrema`, computed."""
     s = problem.structure
     n = s.n_joints
     coefficients = s.coefficients(theta)
     rate_shift = problem.qd0 + _path_shift(problem, endpoint_map, theta) / s.T
 
-    def acceleration(t, joints):
-        return np.sum(s.basis(t) * coefficients[joints], axis=1)
+    accelerations, rates = s.power_series(0), s.power_series(1)
+    if accelerations is None:
+        def acceleration(t, joints):
+            return np.sum(s.basis(t) * coefficients[joints], axis=1)
 
-    def rate(t, joints):
-        return rate_shift[joints] + np.sum(s.integral(t) * coefficients[joints], axis=1)
+        def rate(t, joints):
+            return rate_shift[joints] + np.sum(s.integral(t) * coefficients[joints], axis=1)
+    else:  # each joint's u_j and qd_j as polynomials in t / T, evaluated by Horner's rule
+        accelerations, rates = coefficients @ accelerations, coefficients @ rates
+        rates[:, 0] += rate_shift
+
+        def acceleration(t, joints):
+            return _horner(accelerations[joints], t / s.T)
+
+        def rate(t, joints):
+            return _horner(rates[joints], t / s.T)
 
     grid = np.linspace(0.0, s.T, max(samples, 8 * s.size + 1))
     turns, turn_joints = _crossings(acceleration, [grid] * n, n)
@@ -260,6 +322,14 @@ def _path_extrema(problem, endpoint_map, theta, samples):
     high = np.argmax(np.where(candidate, q, -np.inf), axis=0)
     columns = np.arange(n)
     return times[low], q[low, columns], times[high], q[high, columns]
+
+
+def _horner(series, x):
+    """sum_p series[:, p] x^p for each row and its x (arrays of one length)."""
+    value = series[:, -1].copy()
+    for p in range(series.shape[1] - 2, -1, -1):
+        value = value * x + series[:, p]
+    return value
 
 
 def _predicted_path(problem, endpoint_map, theta, t):
