@@ -67,6 +67,22 @@ class _AimLearning:
         self.handed_to_plain = ''
         self.step = None  # (kind, theta, final joints [rad]) of the last trial's plan
         self.carried = None  # the gain B started from when an earlier goal measured it
+        # the error after the last model step over the error before it (None before one)
+        self.reduction = None
+        self.count = 1  # the trials the last estimate averaged
+
+    def stepped(self, error, previous_error):
+        """Note the error [m] the last trial left after ``previous_error`` [m]: the
+        reduction a model step (planned on the identified plant) achieved."""
+        if self.step is not None and self.step[0] == 'model' and previous_error > 0:
+            self.reduction = error / previous_error
+
+    def expected_miss(self, error, residual):
+        """The miss [m] the next model step is expected to leave of ``error`` [m]: the
+        last model step's measured reduction times it; before one was measured, the
+        plant's ``residual`` [m] on the trial it was fitted to (no new trial is predicted
+        better than that)."""
+        return residual if self.reduction is None else self.reduction * error
 
     def add(self, theta, endpoint):
         self.trials.append((np.asarray(theta, float).copy(), np.asarray(endpoint, float)))
@@ -85,6 +101,7 @@ class _AimLearning:
                 if np.linalg.norm(earlier - aim) >= self.noise_step:
                     break
                 moved.append(measured + self.B @ (aim - earlier))
+        self.count = len(moved)
         return aim, np.mean(moved, axis=0), len(moved)
 
     def secant(self, memory, problem, aim, estimate):
@@ -174,7 +191,9 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     to the secant model's aim (:func:`_local_plan`, of least change of theta unless the
     least change of J_c is cheaper by LOCAL_COST_MARGIN) unless the plant's J_c optimum on the
     closed loop at that aim is cheaper by more than LOCAL_COST_MARGIN (a new path changes
-    the residual the aim removes; Panda on MuJoCo: 4 trials against plain's 2 before);
+    the residual the aim removes; Panda on MuJoCo: 4 trials against plain's 2 before)
+    and its posture risk (:func:`_posture_risk`) is within the tolerance or the miss a
+    model step is expected to leave (:meth:`_AimLearning.expected_miss`);
     that optimum seeded only locally (the last
     plan's and the measured final joints: the plant is validated on the recorded paths,
     not in another basin, where a cheaper plan on it once missed by 2.3 m on MuJoCo); a
@@ -198,6 +217,8 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
         starts = [problem.final_joints(theta), measured.q_final]
         target = aims.next_aim(aim, estimate)
+        # what the plant does not explain at this trial, the sensor's noise floor removed
+        residual = estimated_error(estimate - aim, aims.noise, aims.count)
         local, planned, failures = None, None, []
         cheapest = np.inf  # the J_c of the cheapest local plan
         try:  # every plan starts from the closed loop linearised at theta
@@ -225,7 +246,9 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
             failures.append(f'the plan failed ({failure})')
         reason = '; '.join(filter(None, failures + [reason]))
         if local is not None and (planned is None or cheapest <= (
-                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned)):
+                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned) or _posture_risk(
+                    problem, theta, planned, residual) > max(tolerance, aims.expected_miss(
+                        error, residual))):
             return local, 'learning', ''
         if planned is not None:
             return planned, 'optimizing', ''
@@ -261,6 +284,20 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         if planned is not None:
             return planned, 'optimizing', ''
     return None, '', reason
+
+
+def _posture_risk(problem, theta, planned, residual):
+    """The change [m] of the measured residual that a J_c re-plan ``planned`` risks: the
+    plant's ``residual`` [m] at the last trial's ``theta`` (what the identified model does
+    not explain there, the sensor's noise floor removed: a link length, a joint spring, a
+    joint's stick; the noise does not move with the posture) is a function of the
+    arm's posture, and one that varies by its own size per radian of the final joints (the
+    trigonometric functions of the joint angles that kinematic and static errors are) may
+    change by ``residual`` times the plan's change of the final joints [rad] (a redundant
+    arm's re-plan can reach the same endpoint in another posture); the local plan keeps the
+    posture, and with it the residual that the aim has removed."""
+    moved = np.linalg.norm(problem.final_joints(planned) - problem.final_joints(theta))
+    return residual * float(moved)
 
 
 def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=None,
@@ -421,6 +458,8 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                     notes.append(f'plain\'s step from trial {len(errors) + 1}: '
                                  f'{aims.handed_to_plain}')
             previous_estimate = estimate
+            if errors:
+                aims.stepped(error, errors[-1])
             errors.append(error)
             if best is None or error < best[0]:
                 best = (error, theta, measured)

@@ -107,9 +107,9 @@ def test_the_sensitivity_refuses_effects_it_does_not_model(mild):
 def test_ours_learns_a_lagging_robot_on_its_identified_lag(mild):
     """With a 10 ms actuator lag the identified plant is used (its continuous lag
     identified, the predictor simulating it as the true robot's step lag to 1 %): no
-    fallback to the nominal model, and fewer trials than plain endpoint learning on the
-    same robot (3 against 4: the continuous-time model predicts the step-lagged arm's
-    second trial to about 1.5 % of the first's miss)."""
+    fallback to the nominal model, 3 trials at most and fewer than plain endpoint learning
+    on the same robot (3 against 14: the continuous-time model predicts the step-lagged
+    arm's second trial to about 1.3 % of the first's 1.1 m miss)."""
     problem, criterion, settings, plant, _ = mild
     true_robot = TrueRobot(plant, {'torque_lag': 0.01})
     execute = SimulatedTrials(problem, settings, true_robot)
@@ -118,7 +118,7 @@ def test_ours_learns_a_lagging_robot_on_its_identified_lag(mild):
     plain = learn_plain(problem, criterion, SimulatedTrials(problem, settings, true_robot),
                         max_trials=30)
     assert result.converged and plain.converged, result.reason
-    assert result.trials < plain.trials, (result.trials, plain.trials)
+    assert result.trials <= 3 and result.trials < plain.trials, (result.trials, plain.trials)
     assert 'not used' not in result.reason and memory.plant is not None
     predictor = memory.identification.predictor()
     assert predictor.scenario['torque_lag'] == pytest.approx(0.01, rel=0.01)
@@ -377,6 +377,28 @@ def test_a_plant_step_the_nominal_predicted_better_hands_the_goal_to_plain(mild)
     assert judged(5e-3, kind='plain') == ''
 
 
+def test_a_re_plans_posture_risk_and_the_miss_a_model_step_is_expected_to_leave(mild):
+    """_posture_risk: the plant's residual times the plan's change of the final joints
+    [rad] (0 for the same theta); _AimLearning.expected_miss: the plant's residual before a
+    model step was measured, then that step's measured reduction times the error (a step
+    of plain's measures nothing)."""
+    problem, _, _, _, nominal = mild
+    moved = nominal + 0.05 * np.arange(1.0, 1.0 + problem.structure.dim)
+    posture = np.linalg.norm(problem.final_joints(moved) - problem.final_joints(nominal))
+    assert posture > 0.01
+    assert ours._posture_risk(problem, nominal, moved, 2e-3) == pytest.approx(2e-3 * posture)
+    assert ours._posture_risk(problem, nominal, nominal, 2e-3) == 0.0
+    q_final = problem.final_joints(nominal)
+    aims = _AimLearning(problem.goal, 0.0, 0.0)
+    assert aims.expected_miss(0.05, 3e-3) == 3e-3
+    aims.planned('plain', nominal, q_final)
+    aims.stepped(0.01, 0.05)
+    assert aims.expected_miss(0.05, 3e-3) == 3e-3
+    aims.planned('model', nominal, q_final)
+    aims.stepped(0.01, 0.05)
+    assert aims.expected_miss(0.02, 3e-3) == pytest.approx(0.2 * 0.02)
+
+
 @pytest.mark.slow
 def test_a_cycling_plan_on_coulomb_friction_is_back_tracked(mild):
     """On Coulomb friction, full Newton steps of the closed-loop plan cycle 1.2 cm from the
@@ -593,10 +615,9 @@ def _lagging_memory(setup, settings, goals):
 def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path, monkeypatch):
     """save then load: the identified plant (lag included, identified from all the data),
     the learned goals and their aim offsets come back, and a new goal is learned exactly as
-    by the memory never saved (the same trials and endpoints to 1e-12 m), in at most 2
-    trials and fewer than plain endpoint learning on the same robot (its first trial
-    aimed by the learned offsets 356 um off for a 100 um tolerance); a
-    save that fails half-way leaves the previous file whole and no stray file."""
+    by the memory never saved (the same trials and endpoints to 1e-12 m), in one trial
+    where plain endpoint learning on the same robot takes more; a save that fails half-way
+    leaves the previous file whole and no stray file."""
     setup = paper_setup()
     settings = ControllerSettings(setup.robot)
     memory, true_robot = _lagging_memory(setup, settings, [(2.0, 1.5), (1.5, 1.2), (1.0, 1.5)])
@@ -620,8 +641,7 @@ def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path, monke
         results.append((result.trials, execute.true_endpoints[-1]))
     plain = learn_plain(problem, setup.criterion(problem),
                         SimulatedTrials(problem, settings, true_robot, 10), max_trials=30)
-    assert results[0][0] == results[1][0] <= 2 and results[0][0] < plain.trials, (
-        results, plain.trials)
+    assert results[0][0] == results[1][0] == 1 < plain.trials, (results, plain.trials)
     np.testing.assert_allclose(results[0][1], results[1][1], rtol=0, atol=1e-12)
 
     def broken(stream, **arrays):
