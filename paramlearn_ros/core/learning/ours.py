@@ -185,8 +185,9 @@ def _sensitivity(problem, memory, theta, timings):
 def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds, tolerance,
                session):
     """The next trial, (theta or None, phase, reason when None). A goal whose plant a
-    trial judged worse than the nominal model (:meth:`_AimLearning.judge`): plain's step.
-    With a validated
+    trial judged worse than the nominal model (:meth:`_AimLearning.judge`), or whose plant
+    explains less than STALL_RATIO of what the nominal model does not at the last trial:
+    plain's step. With a validated
     identified plant that predicts the last trial to better than its error: the local plan
     to the secant model's aim (:func:`_local_plan`, of least change of theta unless the
     least change of J_c is cheaper by LOCAL_COST_MARGIN) unless the plant's J_c optimum on the
@@ -212,6 +213,13 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     reason, linearised, timings = '', None, session.timings
     aims.planned('model', theta, measured.q_final)
     if aims.handed_to_plain and memory.closed_loop is None:  # judged worse than no model
+        aims.planned('plain', theta, measured.q_final)
+        return plain_step(problem, theta, measured, timings), 'learning', ''
+    if memory.plant is not None and np.linalg.norm(estimate - aim) > STALL_RATIO * float(
+            np.linalg.norm(estimate - problem.endpoint(theta))):
+        # the plant explains less than half of what the nominal model does not at this
+        # trial: a step planned on it is not expected to make the progress the stall rule
+        # asks, and plain's step is plain's sequence
         aims.planned('plain', theta, measured.q_final)
         return plain_step(problem, theta, measured, timings), 'learning', ''
     if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
@@ -474,7 +482,10 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                     memory.keep_aim_gain(aims.ratio * np.eye(len(goal)))
                 return session.finish(True, _notes(notes, memory))
             planned = None
-            reason = _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
+            # plain's own steps are not judged (plain does not go back: its fallback from
+            # the best trial would only repeat them)
+            reason = '' if aims.step is not None and aims.step[0] == 'plain' else _stalled(
+                errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
             if not reason:
                 with timings.phase('prediction'):
                     try:
