@@ -40,13 +40,8 @@ Exit status 1 when a target is missed.
 Times in ms unless named ``_s``.
 """
 
-import json
 import math
-import os
 import re
-import shutil
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -60,6 +55,8 @@ from trajectory_msgs.msg import JointTrajectory
 
 from ..cli.client import LearnerClient
 from ..core.config import build_setup, node_parameters
+from .browser import Browser
+from .processes import cpu_seconds, free_port, stop
 from .progress import Steps
 from .ros import Arrivals, _timed_goal, statistics
 from .standalone import finish, judged
@@ -74,14 +71,9 @@ FRESH_EVERY = 3  # every third goal of a block is fresh (learning), the others r
 GOAL_RADII = (1.2, 3.0)  # [m] fresh goals: uniform in this ring about the base (planar4
 # reaches 4 m), first quadrant (Table 2's goals are there), a seeded draw
 GOAL_TIMEOUT = 120.0  # [s] a goal's final status
-START_TIMEOUT = 90.0  # [s] the system, the page, the browser come up (a loaded machine)
-PAGE_SETTLE_S = 3.0  # [s] after the canvas appears: the scene fades in, the first
-# compile of its shaders is done (not the page's steady frame rate)
+START_TIMEOUT = 90.0  # [s] the system and the page come up (a loaded machine)
 WINDOW_S = 1.0  # [s] frame-rate windows
-STOP_TIMEOUT = 15.0  # [s] a child stops on SIGINT (SIGTERM for the browser), else killed
-WIDTH, HEIGHT = 1280, 800  # [px] the browser window (as test_view's screenshot)
 DRAWN = re.compile(r'trial (\d+) drawn ([0-9.]+) ms after')
-CLOCK_TICKS = os.sysconf('SC_CLK_TCK')
 
 # counts requestAnimationFrame callbacks (their times, performance.now() [ms]) until read
 COUNT_FRAMES = """(() => {
@@ -95,7 +87,6 @@ READ_FRAMES = """(() => {
   const f = window.__paramlearnFrames; f.on = false;
   return {start: f.start, end: performance.now(), times: f.times};
 })()"""
-PAGE_DRAWN = "document.querySelector('canvas') !== null"
 
 TARGETS = {'fps_median': ('>=', FPS_TARGET), 'draw_latency_max_ms': ('<=', DRAW_TARGET_MS),
            'round_trip_median_change': ('<=', ROUND_TRIP_TOLERANCE)}
@@ -124,143 +115,6 @@ def add_arguments(parser):
 
 
 # ------------------------------------------------------------------ processes
-def free_port():
-    """A TCP port free on 127.0.0.1 now."""
-    with socket.socket() as sock:
-        sock.bind(('127.0.0.1', 0))
-        return sock.getsockname()[1]
-
-
-def stop(process, sig=signal.SIGINT, group=False):
-    """Stop a child: ``sig`` (to its process group with ``group``), then SIGKILL after
-    STOP_TIMEOUT."""
-    if process.poll() is not None:
-        return
-    try:
-        os.killpg(process.pid, sig) if group else process.send_signal(sig)
-        process.wait(STOP_TIMEOUT)
-    except subprocess.TimeoutExpired:
-        os.killpg(process.pid, signal.SIGKILL) if group else process.kill()
-        process.wait()
-    except ProcessLookupError:
-        process.wait()
-
-
-def cpu_seconds(session=None, pid=None):
-    """User + system CPU time [s] of a process (``pid``) or of every process of a session
-    (``session``: a child started with ``start_new_session``) that is alive now."""
-    total = 0.0
-    for entry in [str(pid)] if pid is not None else os.listdir('/proc'):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f'/proc/{entry}/stat') as stream:
-                fields = stream.read().rpartition(')')[2].split()
-        except OSError:
-            continue
-        # after the command: state ppid pgrp session ... utime (12) stime (13)
-        if session is None or int(fields[3]) == session:
-            total += (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
-    return total
-
-
-def chromium():
-    for name in ('chromium', 'chromium-browser'):
-        if shutil.which(name):
-            return shutil.which(name)
-    raise RuntimeError('headless Chromium is needed: apt-get install chromium (.ci/run does)')
-
-
-class Browser:
-    """Headless Chromium on ``url`` (swiftshader, no request leaves 127.0.0.1), its page
-    driven over the DevTools protocol."""
-
-    def __init__(self, url, log):
-        from websockets.sync.client import connect  # viser's dependency
-        self._profile = tempfile.TemporaryDirectory(prefix='paramlearn-chromium-')
-        self.process = subprocess.Popen(
-            [chromium(), '--headless', '--no-sandbox', '--use-gl=angle',
-             '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
-             '--disable-background-networking', '--disable-component-update',
-             '--disable-sync', '--no-first-run', f'--user-data-dir={self._profile.name}',
-             '--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1',
-             '--remote-debugging-address=127.0.0.1', '--remote-debugging-port=0',
-             f'--window-size={WIDTH},{HEIGHT}', url],
-            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-        self._socket, self._id = None, 0
-        try:
-            port = self._devtools_port()
-            self._socket = connect(self._page_socket(port), max_size=None,
-                                   open_timeout=START_TIMEOUT)
-        except BaseException:
-            self.close()
-            raise
-
-    def _devtools_port(self):
-        """The DevTools port Chromium chose (``DevToolsActivePort`` in its profile)."""
-        active = Path(self._profile.name) / 'DevToolsActivePort'
-        deadline = time.monotonic() + START_TIMEOUT
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise RuntimeError(f'chromium exited ({self.process.returncode})')
-            lines = active.read_text().split() if active.is_file() else []
-            if lines:
-                return int(lines[0])
-            time.sleep(0.1)
-        raise RuntimeError(f'chromium opened no DevTools port within {START_TIMEOUT:g} s')
-
-    @staticmethod
-    def _page_socket(port):
-        deadline = time.monotonic() + START_TIMEOUT
-        while time.monotonic() < deadline:
-            with urllib.request.urlopen(f'http://127.0.0.1:{port}/json/list', timeout=5.0) \
-                    as answer:
-                pages = [t for t in json.load(answer) if t.get('type') == 'page']
-            if pages:
-                return pages[0]['webSocketDebuggerUrl']
-            time.sleep(0.1)
-        raise RuntimeError('chromium shows no page')
-
-    def evaluate(self, expression, timeout=30.0):
-        """The value of a JavaScript expression in the page (JSON-serialisable)."""
-        self._id += 1
-        self._socket.send(json.dumps({'id': self._id, 'method': 'Runtime.evaluate', 'params': {
-            'expression': expression, 'returnByValue': True, 'awaitPromise': True}}))
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise RuntimeError(f'the page did not evaluate within {timeout:g} s')
-            message = json.loads(self._socket.recv(timeout=left))
-            if message.get('id') != self._id:
-                continue  # an event
-            if 'error' in message:
-                raise RuntimeError(f"DevTools: {message['error']}")
-            result = message['result']
-            if 'exceptionDetails' in result:
-                raise RuntimeError(f"the page: {result['exceptionDetails'].get('text')}")
-            return result['result'].get('value')
-
-    def wait_drawn(self, timeout=START_TIMEOUT):
-        """Until the page has its canvas (then PAGE_SETTLE_S more); RuntimeError after
-        ``timeout``."""
-        deadline = time.monotonic() + timeout
-        while not self.evaluate(PAGE_DRAWN):
-            if time.monotonic() > deadline:
-                raise RuntimeError(f'the page drew no canvas within {timeout:g} s')
-            time.sleep(0.2)
-        time.sleep(PAGE_SETTLE_S)
-
-    def cpu_s(self):
-        return cpu_seconds(session=self.process.pid)
-
-    def close(self):
-        if self._socket is not None:
-            self._socket.close()
-        stop(self.process, signal.SIGTERM, group=True)
-        self._profile.cleanup()
-
-
 def wait_page(port, process, timeout=START_TIMEOUT):
     """Until http://127.0.0.1:port/ answers; RuntimeError when ``process`` (the view) exits
     or ``timeout`` passes."""
