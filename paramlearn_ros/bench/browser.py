@@ -106,6 +106,18 @@ class Browser:
             raise RuntimeError(f"the page: {result['exceptionDetails'].get('text')}")
         return result['result'].get('value')
 
+    def resize(self, width=WIDTH, height=HEIGHT, timeout=30.0):
+        """The page's viewport set to ``width`` x ``height`` [px] (the window's is smaller by
+        its frame)."""
+        self._call('Emulation.setDeviceMetricsOverride', {
+            'width': width, 'height': height, 'deviceScaleFactor': 1, 'mobile': False}, timeout)
+
+    def screenshot(self, timeout=60.0):
+        """The page as it is drawn now: PNG bytes of the viewport (WIDTH x HEIGHT)."""
+        import base64
+        result = self._call('Page.captureScreenshot', {'format': 'png'}, timeout)
+        return base64.b64decode(result['data'])
+
     def wait_drawn(self, timeout=START_TIMEOUT):
         """Until the page has its canvas (then PAGE_SETTLE_S more); RuntimeError after
         ``timeout``."""

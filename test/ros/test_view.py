@@ -3,9 +3,10 @@
 ``paramlearn up`` (the ``severe`` true robot: a goal takes more than one trial) and
 ``paramlearn view`` run as child processes; a client sends a goal on the action and
 records what the system published. Then headless Chromium (Debian's ``chromium``; every
-host but 127.0.0.1 resolves to nothing) takes a screenshot of the page, and the test looks
-for the robot's and the goal's colours where the arm and the goal must be drawn, and counts
-the learning curve's points. The screenshot is kept as ``docs/view.png`` when
+host but 127.0.0.1 resolves to nothing) opens the page and takes screenshots of it in real
+time, until the scene and the panel are drawn, and the test looks for the robot's and the
+goal's colours where the arm and the goal must be drawn, and counts the learning curve's
+points. The screenshot is kept as ``docs/view.png`` when
 ``PARAMLEARN_VIEW_SCREENSHOT`` names a file.
 """
 
@@ -13,10 +14,8 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -31,6 +30,8 @@ from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
 from core_fixtures import paper_setup, planar_fk
+from paramlearn_ros.bench.browser import HEIGHT, WIDTH, Browser
+from paramlearn_ros.bench.processes import free_port
 from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.core.config import resolve_urdf
 from paramlearn_ros.nodes.view_node import ViewNode
@@ -45,22 +46,16 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 OFFSET = 1  # this module's ROS domain offset
 GOAL = [2.0, 1.5]
 GOAL_TIMEOUT = 90.0
-WIDTH, HEIGHT = 1280, 800  # [px] the browser window
 REACH = 4.0  # [m] planar4: four links of 1 m (config/urdf/planar4.urdf)
-CHROMIUM_TIMEOUT = 180.0  # [s] swiftshader renders slowly on a shared 2-core machine
+PAGE_TIMEOUT = 120.0  # [s] the page has drawn its scene and filled its panel (swiftshader
+# renders slowly on a shared 2-core machine)
+SHOT_INTERVAL_S = 1.0  # [s] between screenshots while the page is not yet complete
 NEAR = 12  # [px] colours are looked for this close to where a thing must be
 HUE_TOLERANCE = 20.0  # [deg] robot (orange), goal (green) and paths (blue, magenta) differ more
-SCREENSHOTS = 5  # shots taken at most until the scene has faded in and the panel is filled
 FADED_PIXELS = 2000  # fewer saturated pixels left of the panel: the scene is still fading in
 LATENCY_BOUND_S = 0.5  # [s] a trial drawn this soon after its report (target 0.2 s; the
 # bound leaves room for a loaded shared machine)
 PANEL_LEFT = 860  # [px] the floating panel (and its learning curve) is right of this
-
-
-def _free_port():
-    with socket.socket() as sock:
-        sock.bind(('127.0.0.1', 0))
-        return sock.getsockname()[1]
 
 
 def _start(arguments, log):
@@ -98,7 +93,7 @@ def learned(tmp_path_factory):
     """The system and the view up, one goal learned: (recorder, result, statuses, port,
     logs)."""
     files = tmp_path_factory.mktemp('view')
-    port = _free_port()
+    port = free_port()
     with ros_environment(OFFSET), open(files / 'up.log', 'wb') as up_log, \
             open(files / 'view.log', 'wb') as view_log:
         up = _start(['up', '--scenario', 'severe', '--database', str(files / 'k.db')], up_log)
@@ -160,33 +155,6 @@ def test_markers_per_trial(learned):
                                        atol=1e-6)
 
 
-def _chromium():
-    for name in ('chromium', 'chromium-browser'):
-        if shutil.which(name):
-            return shutil.which(name)
-    pytest.fail("headless Chromium is needed: apt-get install chromium (.ci/run does)")
-
-
-def screenshot(url, path):
-    """A 1280 x 800 screenshot of ``url`` by headless Chromium on swiftshader (no request
-    leaves 127.0.0.1), and the page's console messages (its errors, for a failure's
-    message)."""
-    with tempfile.TemporaryDirectory() as profile:
-        done = subprocess.run([_chromium(), '--headless', '--no-sandbox', '--use-gl=angle',
-                               '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
-                               '--disable-background-networking', '--disable-component-update',
-                               '--disable-sync', '--no-first-run', f'--user-data-dir={profile}',
-                               '--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1',
-                               '--enable-logging=stderr', '--v=0',
-                               '--virtual-time-budget=8000', f'--screenshot={path}',
-                               f'--window-size={WIDTH},{HEIGHT}', url],
-                              capture_output=True, text=True, timeout=CHROMIUM_TIMEOUT,
-                              check=True)
-    from PIL import Image
-    console = [line for line in done.stderr.splitlines() if 'CONSOLE' in line]
-    return np.asarray(Image.open(path).convert('RGB')).astype(int), console
-
-
 def _hue(rgb):
     """Hue [deg] of 0..255 RGB."""
     return 360.0 * float(rgb_to_hsv(np.array(rgb, float) / 255.0)[0])
@@ -246,16 +214,39 @@ def _complete(image, trials):
         all(_points(image, series) == trials for series in ('error', 'cost'))
 
 
+def _complete_page(url, path, trials, log_path):
+    """A screenshot of ``url`` once the page is complete (see :func:`_complete`) or, at
+    PAGE_TIMEOUT, the last one, kept at ``path``; and the page's console messages (its
+    errors, for a failure's message). The page is shot in real time: it fades its scene in
+    once connected and fills its panel as the view's messages arrive."""
+    from PIL import Image
+    with open(log_path, 'wb') as log:
+        browser = Browser(url, log, flags=('--enable-logging=stderr', '--v=0'))
+        try:
+            browser.resize(WIDTH, HEIGHT)
+            deadline = time.monotonic() + PAGE_TIMEOUT
+            while True:
+                path.write_bytes(browser.screenshot())
+                image = np.asarray(Image.open(path).convert('RGB')).astype(int)
+                assert image.shape == (HEIGHT, WIDTH, 3)
+                if _complete(image, trials) or time.monotonic() > deadline:
+                    break
+                time.sleep(SHOT_INTERVAL_S)
+        finally:
+            browser.close()
+    console = [line for line in log_path.read_text(errors='replace').splitlines()
+               if 'CONSOLE' in line]
+    return image, console
+
+
 def test_view_draws_robot_goal_and_learning_curve(learned):
     """The page shows the arm in its last measured pose, the goal, and one point per trial
     on the learning curve (error and J_c)."""
     recorder, result, _, port, files = learned
     time.sleep(1.5)  # the last trial's motion (T = 1 s) plays to its end
     path = files / 'view.png'
-    for _ in range(SCREENSHOTS):  # the page fades the scene in once connected and fills
-        image, console = screenshot(f'http://127.0.0.1:{port}/', path)  # its panel: a shot
-        if _complete(image, result['trials']):  # can come before either
-            break
+    image, console = _complete_page(f'http://127.0.0.1:{port}/', path, result['trials'],
+                                    files / 'chromium.log')
     keep = os.environ.get('PARAMLEARN_VIEW_SCREENSHOT')
     if keep:
         shutil.copy(path, keep)
@@ -287,7 +278,7 @@ def test_the_page_sends_a_goal_and_cancels_it(learned):
         context = Context()
         rclpy.init(context=context)
         node = ViewNode(context=context,
-                        parameter_overrides=[Parameter('port', value=_free_port())])
+                        parameter_overrides=[Parameter('port', value=free_port())])
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
 
@@ -331,7 +322,7 @@ def test_malformed_messages_leave_the_view_working():
         context = Context()
         rclpy.init(context=context)
         node = ViewNode(context=context,
-                        parameter_overrides=[Parameter('port', value=_free_port())])
+                        parameter_overrides=[Parameter('port', value=free_port())])
         try:
             node.on_description(String(data='<robot name="x"><link name='))
             node.on_description(String(data=resolve_urdf('planar4.urdf').read_text()))
