@@ -13,6 +13,7 @@ import os
 import pathlib
 import subprocess
 import threading
+import time
 
 import pytest
 import rclpy
@@ -76,6 +77,24 @@ ACTION_PARTS = ('', '_Goal', '_Result', '_Feedback', '_FeedbackMessage',
                   for part in SERVICE_PARTS))
 OFFSET = 5  # this module's ROS domain offset, shared with test_ros_configurations
 TIMEOUT = 10.0  # [s] for every wait on the graph, a future or a message
+RESEND_S = 2.0  # [s] a request unanswered this long is sent again (below)
+ANSWER_TIMEOUT = 30.0  # [s] for an answer to a request sent again and again
+
+
+def answered(send):
+    """The first done of the futures of ``send()``, called again every RESEND_S until one
+    is done; None after ANSWER_TIMEOUT. A service's discovery can be asymmetric on a loaded
+    machine: the client's wait_for_service holds while the server's side has not yet
+    matched the client's request writer or its response reader, and DDS drops the request
+    or the answer (ros2/rmw_fastrtps#418); these tests are of the types on the wire, so a
+    request lost so is sent again."""
+    futures = []
+    deadline = time.monotonic() + ANSWER_TIMEOUT
+    while time.monotonic() < deadline:
+        futures.append(send())
+        if wait_for(lambda: any(f.done() for f in futures), RESEND_S):
+            return next(f for f in futures if f.done())
+    return None
 
 
 def reference_hash(type_name):
@@ -225,9 +244,9 @@ def test_the_type_description_service_knows_the_reference_hashes(ros):
         assert service.wait_for_service(timeout_sec=TIMEOUT)
 
         def ask(type_name, type_hash):
-            future = service.call_async(GetTypeDescription.Request(
-                type_name=type_name, type_hash=type_hash, include_type_sources=False))
-            assert wait_for(future.done, TIMEOUT)
+            future = answered(lambda: service.call_async(GetTypeDescription.Request(
+                type_name=type_name, type_hash=type_hash, include_type_sources=False)))
+            assert future is not None
             return future.result()
 
         for type_name in INTERFACES:
@@ -341,8 +360,8 @@ def test_a_query_round_trips_through_the_service(ros):
     try:
         assert service.wait_for_service(timeout_sec=TIMEOUT)
         request = QueryTrajectoryState.Request(time=Time(sec=3, nanosec=7))
-        future = service.call_async(request)
-        assert wait_for(future.done, TIMEOUT)
+        future = answered(lambda: service.call_async(request))
+        assert future is not None
         assert ros['received']['queries'][-1] == request
         response = future.result()
         assert (response.success, response.message, list(response.name)) == \
@@ -360,12 +379,13 @@ def test_a_goal_with_tolerances_round_trips_through_the_action(ros):
     try:
         assert client.wait_for_server(timeout_sec=TIMEOUT)
         sent = goal()
-        future = client.send_goal_async(sent, feedback_callback=feedbacks.append)
-        assert wait_for(future.done, TIMEOUT)
+        future = answered(lambda: client.send_goal_async(sent,
+                                                         feedback_callback=feedbacks.append))
+        assert future is not None
         handle = future.result()
         assert handle.accepted
-        result_future = handle.get_result_async()
-        assert wait_for(result_future.done, TIMEOUT)
+        result_future = answered(handle.get_result_async)
+        assert result_future is not None
         assert ros['received']['goals'][-1] == sent
         assert ros['received']['goals'][-1].component_goal_tolerance[0].component == \
             JointComponentTolerance.ROTATION
