@@ -305,6 +305,11 @@ class RobotMemory:
             return np.zeros_like(goal)
         points = np.array([learned.reached for learned in self.learned])
         nearest = np.argsort(np.linalg.norm(points - goal, axis=1))[:neighbours]
+        if self.plant is None and self.closed_loop is not None:  # their runs side by side
+            missing = [self.learned[i] for i in nearest if i not in self._offsets]
+            if missing:
+                self.closed_loop.prepare(missing[0].problem,
+                                         [learned.theta for learned in missing])
         offsets = np.array([self.current_offset(i) for i in nearest])
         return interpolate_offset(points[nearest], offsets, goal)
 

@@ -22,7 +22,15 @@ joints measured at rest before it and where the endpoint was measured. From the 
   acceleration; A, B, C full n x n: the arm's inertia couples the joints; per joint the
   regressors phi of a form of :data:`DYNAMIC_FORMS`), fitted by least squares to the
   traces (e'' the measured velocity differentiated), and integrated with a zero-order hold
-  on DYNAMIC_STEP_S for a new reference.
+  on DYNAMIC_STEP_S for a new reference;
+- **at T, the rigid-body loop** (:data:`RIGID_FORM`): the nominal model's inverse dynamics
+  along a measured trace, ``M(q) q'' + n(q, q') = tau``, regressed per joint on what a
+  joint_trajectory_controller's PID on the tracking error and the arm around it apply:
+  ``tau_j = p_j (r_j - q_j) + d_j (r_j' - q_j') + a_j g_j(q) + c_j s(q_j' / v_j)
+  - m_j q_j''`` (a gravity compensation off by a fraction a_j, Coulomb friction of the
+  smooth sign s, a rotor inertia m_j >= 0 that a URDF does not give; the gains are per
+  joint, as a JTC's are); a new reference's q_T is the nominal model with those rotor
+  inertias driven by that torque, simulated from rest (:data:`RIGID_STEP_S`).
 
 Each form is judged by **held-out validation**: fitted on the trials of the other goals
 (while there is one goal: on its other trials, and the static forms only: one goal's
@@ -38,9 +46,12 @@ nominal one (:meth:`TrackingModel.endpoint_map`). Pure numpy and scipy (Pinocchi
 the robot model): no ROS here.
 """
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
+
+import weakref
 
 import numpy as np
+import pinocchio as pin
 from scipy.linalg import expm
 
 from .planning import LinearEndpoint
@@ -79,7 +90,29 @@ DYNAMIC_TAIL_S = 0.5
 # this fraction of the largest are dropped (singular values of the rows below 3e-7 of the
 # largest: beyond what the Gram matrix resolves in double precision, about 1e-8).
 GRAM_RCOND = 1e-13
+# The rigid-body loop (module doc): per joint the torque's regressors beside the model's
+# inverse dynamics: the position and velocity errors, the nominal gravity torque, the
+# Coulomb friction's smooth sign and the joint's acceleration (its rotor inertia).
+RIGID_FORM = 'pd_gravity_coulomb_armature'
+# [s] the rigid-body loop's simulation step (Heun's trapezoidal rule, second order): on
+# planar4's effort arm with a PD of about 6 Hz and Coulomb friction the tip at T = 1 s comes
+# out 6 um from a 0.1 ms RK4 integration (1.5 um at 1 ms; semi-implicit Euler at 1 ms: 186
+# um), within a twentieth of the 1e-4 m tolerance, at 13 ms a prediction.
+RIGID_STEP_S = 2e-3
+# The rigid-body loop's held-out trials are simulated this many side by side (the per-step
+# numpy work shared; a form that cannot beat the best so far stops after one such chunk).
+RIGID_BATCH = 4
+# The rigid-body loop's simulations kept per model (TrackingModel.runs): the offsets of the
+# learned goals (8 neighbours) and a plan's few re-linearisations.
+RIGID_RUNS = 16
+# [rad] a rigid-body simulation whose joints leave this far is diverging (an unstable fit):
+# ten turns, beyond any joint's range.
+RIGID_DIVERGED = 20 * np.pi
 GRAVITY_SAMPLES = 41  # the gravity regressor along a predicted path, interpolated between
+# Per record, its share of a trace fit (the normal equations of _dynamic_normal and
+# _rigid_normal) by form, structure, start and theta: computed once for every subset of the
+# trials and every refit while the record is kept (the memory refits after each trial).
+_SHARES = weakref.WeakKeyDictionary()
 KEEP_RECORDS = 16  # the most recent trials kept for fitting (every goal's, oldest dropped)
 # A least-squares column whose RMS is below this fraction of the largest is dropped (its
 # coefficient 0): a regressor that does not vary in the data (gravity of a horizontal arm).
@@ -127,9 +160,10 @@ RECORD_FIELDS = tuple(item.name for item in fields(TrackingRecord))
 
 @dataclass(frozen=True, eq=False)
 class TrackingModel:
-    """A validated model of the closed loop (module doc): ``kind`` 'static', 'end' or
-    'dynamic', ``form`` its name in STATIC_FORMS, END_OFFSET_FORM or DYNAMIC_FORMS,
-    ``coefficients`` per joint (arrays: p_j; (c_j,); or the rows A_j, B_j, C_j, p_j),
+    """A validated model of the closed loop (module doc): ``kind`` 'static', 'end',
+    'dynamic' or 'rigid', ``form`` its name in STATIC_FORMS, END_OFFSET_FORM, DYNAMIC_FORMS
+    or RIGID_FORM, ``coefficients`` per joint (arrays: p_j; (c_j,); the rows A_j, B_j, C_j,
+    p_j; or (p_j, d_j, a_j, c_j, m_j) of the rigid-body loop),
     ``e_start`` [rad] the error at rest at q0 (the dynamics' initial state), ``score`` and
     ``nominal_score`` [m] the held-out RMS of it and of the nominal model, ``trials`` the
     records it was judged on."""
@@ -141,9 +175,12 @@ class TrackingModel:
     score: float
     nominal_score: float
     trials: int
+    # the rigid-body loop's recent simulations: (structure, q0, theta) bytes -> q_T [rad]
+    runs: dict = field(default_factory=dict, repr=False)
 
     def describe(self):
-        return (f'the closed loop learned from the joint states ({self.kind} error, form '
+        kind = 'rigid-body loop' if self.kind == 'rigid' else f'{self.kind} error'
+        return (f'the closed loop learned from the joint states ({kind}, form '
                 f'{self.form!r}): {1e6 * self.score:.3g} um held out on {self.trials} trials '
                 f'against the nominal model\'s {1e6 * self.nominal_score:.3g} um')
 
@@ -162,8 +199,42 @@ class TrackingModel:
         if self.kind == 'end':
             offset = np.array([c[0] for c in self.coefficients])
             return LinearEndpoint(nominal.offset + offset, nominal.gain)
+        if self.kind == 'rigid':  # exact at theta, the nominal gain (module doc)
+            theta = np.asarray(theta, float)
+            return LinearEndpoint(self._rigid_final(problem, theta) - nominal.gain @ theta,
+                                  nominal.gain)
         gain, offset = _dynamic_response(problem, theta, self)
         return LinearEndpoint(nominal.offset + offset, nominal.gain + gain)
+
+    def _rigid_final(self, problem, theta):
+        """q_T [rad] of ``theta`` on this model (:func:`_rigid_finals`), the last RIGID_RUNS
+        kept (a plan's prediction is asked again by its check, its aim estimate and the
+        offsets)."""
+        self.prepare(problem, [theta])
+        return self.runs[_run_key(problem, theta)].copy()
+
+    def prepare(self, problem, thetas):
+        """Simulate those of ``thetas`` (on ``problem``'s structure and start) whose q_T
+        this rigid-body loop does not keep, side by side (the offsets of the learned goals
+        ask for several at once); nothing for the other kinds."""
+        if self.kind != 'rigid':
+            return
+        thetas = [np.asarray(theta, float) for theta in thetas]
+        missing = list({_run_key(problem, theta): theta for theta in thetas
+                        if _run_key(problem, theta) not in self.runs}.items())
+        if not missing:
+            return
+        finals = _rigid_finals(problem, [(theta, self.coefficients, problem.q0 + self.e_start)
+                                         for _, theta in missing])
+        for (key, _), final in zip(missing, finals):
+            self.runs[key] = final
+        while len(self.runs) > max(RIGID_RUNS, len(missing)):
+            del self.runs[next(iter(self.runs))]
+
+
+def _run_key(problem, theta):
+    """What a rigid-body run depends on beside the model: structure, start, theta."""
+    return (problem.structure.key, problem.q0.tobytes(), np.asarray(theta, float).tobytes())
 
 
 def _approach(problem, q_ref):
@@ -366,28 +437,149 @@ def _dynamic_response(problem, theta, model):
     return gain, offset
 
 
+def _rigid_trace(problem, theta, record):
+    """The samples of a trace for the rigid-body fit: (q, q', q'', r, r') on [0, T +
+    DYNAMIC_TAIL_S] (q'' the measured velocity differentiated; the reference held after T),
+    finite velocities only, or None."""
+    T = problem.structure.T
+    t = record.t
+    keep = (t >= 0.0) & (t <= T + DYNAMIC_TAIL_S) & np.all(np.isfinite(record.qd), axis=1)
+    t, q, qd = t[keep], record.q[keep], record.qd[keep]
+    if len(t) < 5 or np.any(np.diff(t) <= 0):
+        return None
+    r, rd, _ = problem.trajectory(theta, np.clip(t, 0.0, T))
+    rd[t > T] = 0.0
+    qdd = np.gradient(qd, t, axis=0)
+    inner = slice(1, -1)  # the ends' one-sided differences are dropped
+    return q[inner], qd[inner], qdd[inner], r[inner], rd[inner]
+
+
+def _rigid_regressors(robot, q, qd, qdd, r, rd):
+    """Per joint the rigid-body loop's regressor row at one state (n, 5): the position error
+    r - q [rad], the velocity error r' - q' [rad/s], the nominal gravity torque g(q) [N m],
+    the Coulomb friction's smooth sign tanh(q' / v) (v the model's Coulomb velocity
+    [rad/s], as its identification takes it) and -q'' [rad/s^2], whose coefficient is the
+    joint's rotor inertia (armature) that the nominal model lacks."""
+    return np.stack([r - q, rd - qd, _gravity(robot, q),
+                     np.tanh(qd / robot.coulomb_velocity), -qdd], axis=1)
+
+
+def _rigid_normal(problem, theta, record):
+    """One trial's share of the rigid-body fit: per joint the normal equations (G_j, b_j) of
+    its trace's rows (:func:`_rigid_regressors`) against the nominal inverse dynamics
+    tau_j(q, q', q'') [N m], and the row count; None without a usable trace."""
+    trace = _rigid_trace(problem, theta, record)
+    if trace is None:
+        return None
+    robot = problem.robot
+    rows = np.array([_rigid_regressors(robot, *state) for state in zip(*trace)])  # (k, n, 5)
+    torque = np.array([robot.inverse_dynamics(q, qd, qdd) for q, qd, qdd, _, _ in zip(*trace)])
+    return (np.einsum('kjp,kjq->jpq', rows, rows), np.einsum('kjp,kj->jp', rows, torque),
+            len(rows))
+
+
+def _fit_rigid(trials, normal=None):
+    """Per joint (p_j, d_j, a_j, c_j, m_j) of the rigid-body loop by least squares on the
+    traces of ``trials`` (:func:`_rigid_normal`; ``normal(trial)`` gives it, default
+    computed here) with the rotor inertia m_j [kg m^2] >= 0 (where the free fit gives it
+    negative, the joint is refitted without it: the least squares optimum on that bound),
+    or None without usable traces or where a joint's fitted stiffness p_j [N m/rad] or
+    damping d_j [N m s/rad] is not positive (not a PD that holds the joint)."""
+    normal = normal or (lambda trial: _rigid_normal(*trial))
+    shares = [share for share in map(normal, trials) if share is not None]
+    if not shares:
+        return None
+    gram = sum(share[0] for share in shares)
+    moment = sum(share[1] for share in shares)
+    count = sum(share[2] for share in shares)
+    coefficients = []
+    for j in range(len(gram)):
+        row = _normal_least_squares(gram[j], moment[j], count)
+        if row[4] < 0.0:  # a negative inertia: the optimum with none
+            row = np.append(_normal_least_squares(gram[j][:4, :4], moment[j][:4], count), 0.0)
+        coefficients.append(row)
+    if not all(row[0] > 0 and row[1] > 0 for row in coefficients):
+        return None
+    return tuple(coefficients)
+
+
+def _rigid_finals(problem, runs):
+    """q_T [rad] of each run (theta, coefficients (p, d, a, c, m per joint:
+    :func:`_rigid_regressors`), q_start [rad]) of the nominal model with the rotor inertias
+    m driven by the rigid-body loop's torque along theta's reference of ``problem``'s
+    structure, from rest at q_start, by Heun's rule on RIGID_STEP_S, the runs side by side
+    (n, per run; NaN where a run diverges)."""
+    robot, T = problem.robot, problem.structure.T
+    steps = max(1, int(round(T / RIGID_STEP_S)))
+    h = T / steps
+    times = np.linspace(0.0, T, steps + 1)
+    p, d, a, c, m = np.moveaxis(np.array([coefficients for _, coefficients, _ in runs]), 2, 0)
+    # (runs, steps + 1, n) [N m]: the torque's share of the reference
+    drive = np.array([p[i] * r + d[i] * rd for i, (r, rd, _) in enumerate(
+        problem.trajectory(theta, times) for theta, _, _ in runs)])
+    slope = 1.0 / robot.coulomb_velocity
+    models = {}  # the nominal model with each run's rotor inertias, one per distinct set
+    for inertia in m:
+        if inertia.tobytes() not in models:
+            model = robot.model.copy()
+            model.armature = model.armature + inertia
+            models[inertia.tobytes()] = (model, model.createData())
+    plants = [models[inertia.tobytes()] for inertia in m]
+    gravity = bool(np.any(a != 0.0))
+    friction = bool(np.any(robot.viscous_friction) or np.any(robot.coulomb_friction))
+
+    def acceleration(q, qd, k):
+        tau = drive[:, k] - p * q - d * qd + c * np.tanh(slope * qd)
+        if gravity:
+            g = np.array([pin.computeGeneralizedGravity(*plant, row)
+                          for plant, row in zip(plants, q)])
+            tau = tau + a * np.where(np.abs(g) < GRAVITY_FLOOR, 0.0, g)
+        if friction:  # the model's own friction law, as its inverse dynamics has it
+            tau = tau - robot.friction_torque(qd)
+        return np.array([pin.aba(*plant, *state) for plant, state in zip(plants, zip(q, qd, tau))])
+
+    q = np.array([q_start for _, _, q_start in runs], float)
+    qd = np.zeros_like(q)
+    with np.errstate(all='ignore'):
+        for k in range(steps):
+            qdd = acceleration(q, qd, k)
+            q_next, qd_next = q + h * qd, qd + h * qdd
+            qdd_next = acceleration(q_next, qd_next, k + 1)
+            q, qd = q + 0.5 * h * (qd + qd_next), qd + 0.5 * h * (qdd + qdd_next)
+    diverged = ~(np.all(np.isfinite(q), axis=1) & (np.max(np.abs(q), axis=1) < RIGID_DIVERGED))
+    q[diverged] = np.nan
+    return q
+
+
 def _goal_key(problem):
     """A trial's goal, rounded so that the trials of one goal share it."""
     return tuple(np.round(problem.goal, 9))
 
 
-def _held_out_of(judged, trials, predict):
+def _held_out_of(judged, trials, predict, bound=np.inf, batch=1):
     """Per trial of ``judged``, the task-space size [m] of ``predict``'s miss of its final
     joints when fitted on the trials of the other goals (on every other trial while all are
-    of one goal): predict(others, held) -> q_T or None. A goal's trials are near copies of
-    each other: fitted on its own others, a model is judged on what it has seen."""
+    of one goal): predict([(others, held), ...]) -> [q_T or None, ...], ``batch`` trials at
+    a time. A goal's trials are near copies of each other: fitted on its own others, a model
+    is judged on what it has seen. The misses stop (fewer than judged) once their RMS over
+    every judged trial is bound to reach ``bound`` [m] whatever the rest (a form that cannot
+    beat the best so far)."""
     goals = {_goal_key(problem) for problem, _, _ in trials}
-    misses = []
+    pairs = []
     for held in judged:
-        problem, theta, record = held
-        goal = _goal_key(problem)
-        others = [trial for trial in trials if trial is not held and (
-            len(goals) == 1 or _goal_key(trial[0]) != goal)]
-        predicted = predict(others, held)
-        if predicted is None:
-            continue
-        J = problem.robot.jacobian(record.q_end)
-        misses.append(float(np.linalg.norm(J @ (record.q_end - predicted))))
+        goal = _goal_key(held[0])
+        pairs.append(([trial for trial in trials if trial is not held and (
+            len(goals) == 1 or _goal_key(trial[0]) != goal)], held))
+    misses = []
+    for start in range(0, len(pairs), batch):
+        if np.sum(np.square(misses)) >= len(judged) * bound ** 2:
+            break
+        chunk = pairs[start:start + batch]
+        for (_, (problem, _, record)), predicted in zip(chunk, predict(chunk)):
+            if predicted is None:
+                continue
+            J = problem.robot.jacobian(record.q_end)
+            misses.append(float(np.linalg.norm(J @ (record.q_end - predicted))))
     return misses
 
 
@@ -418,7 +610,7 @@ def fit_tracking(trials):
     """The validated :class:`TrackingModel` of ``trials`` [(problem, theta,
     TrackingRecord)]: (model, '') or (None, reason) when none beats the nominal model on
     held-out trials (module doc). The kind follows the latest trial's endpoint time: at
-    rest the static forms compete, at T the static and the dynamic ones."""
+    rest the static forms compete, at T the static, the dynamic and the rigid-body ones."""
     trials = [trial for trial in trials if isinstance(trial[2], TrackingRecord)]
     if not trials:
         return None, 'no trial reported a joint-state record'
@@ -451,14 +643,17 @@ def fit_tracking(trials):
     several = len({_goal_key(problem) for problem, _, _ in trials}) > 1
     if several:
         candidates.append(('end', END_OFFSET_FORM, predict_end))
-    shares = {}  # (form, id of a trial of trials) -> its normal equations, for every subset
 
     def normal_of(form):
         def normal(trial):
-            key = (form, id(trial))
-            if key not in shares:
-                shares[key] = _dynamic_normal(*trial, form)
-            return shares[key]
+            problem, theta, record = trial
+            kept = _SHARES.setdefault(record, {})
+            key = (form, problem.structure.key, problem.q0.tobytes(),
+                   np.asarray(theta, float).tobytes())
+            if key not in kept:
+                kept[key] = (_rigid_normal(*trial) if form == RIGID_FORM
+                             else _dynamic_normal(*trial, form))
+            return kept[key]
         return normal
     if at_T and several:
         for form in DYNAMIC_FORMS:
@@ -467,9 +662,20 @@ def fit_tracking(trials):
                 return _predicted('dynamic', form, _fit_dynamic(others, form, normal_of(form)),
                                   _start_error(others), problem, theta)
             candidates.append(('dynamic', form, predict))
+
+        def predict_rigid(pairs):  # the chunk's simulations side by side
+            runs = [(held[1], _fit_rigid(others, normal_of(RIGID_FORM)),
+                     held[0].q0 + _start_error(others)) for others, held in pairs]
+            fitted = [run for run in runs if run[1] is not None]
+            finals = iter(_rigid_finals(pairs[0][1][0], fitted) if fitted else ())
+            return [None if run[1] is None else next(finals) for run in runs]
+        candidates.append(('rigid', RIGID_FORM, predict_rigid, RIGID_BATCH))  # the costliest
     best = None
-    for kind, form, predict in candidates:
-        misses = _held_out_of(judged, trials, predict)
+    for kind, form, predict, *batch in candidates:
+        if not batch:  # one trial at a time
+            predict = (lambda one: lambda pairs: [one(*pair) for pair in pairs])(predict)
+        misses = _held_out_of(judged, trials, predict, np.inf if best is None else best[0],
+                              *batch)
         if len(misses) < len(judged):
             continue  # a form that cannot predict every judged trial is not judged
         score = float(np.sqrt(np.mean(np.square(misses))))
@@ -483,7 +689,8 @@ def fit_tracking(trials):
                       f'model (best {form!r}: {1e6 * score:.3g} um against '
                       f'{1e6 * nominal_score:.3g} um)')
     found = (_fit_static(trials, form) if kind == 'static' else _fit_end_offset(trials, at_T)
-             if kind == 'end' else _fit_dynamic(trials, form, normal_of(form)))
+             if kind == 'end' else _fit_rigid(trials, normal_of(form)) if kind == 'rigid'
+             else _fit_dynamic(trials, form, normal_of(form)))
     if found is None:
         return None, f'the closed-loop model {form!r} could not be refitted on every trial'
     return TrackingModel(kind, form, found, _start_error(trials), score, nominal_score,

@@ -1,6 +1,8 @@
 """The closed-loop model of ours on a JTC (core.learning.tracking) against independent
-references: a known linear error dynamics simulated by scipy.signal.lsim, a known static
-gravity error, finite differences of the map; and its validation refusing a bad model."""
+references: a known linear error dynamics simulated by scipy.signal.lsim, a known PD on a
+rigid body with rotor inertia and Coulomb friction integrated by RK4 on a fine step, a known
+static gravity error, finite differences of the map; and its validation refusing a bad
+model."""
 
 import numpy as np
 import pytest
@@ -8,8 +10,10 @@ from scipy.signal import lsim
 
 from core_fixtures import spatial_setup
 from paramlearn_ros.core.config import build_setup, node_parameters
+import pinocchio as pin
+
 from paramlearn_ros.core.learning.tracking import (TrackingModel, TrackingRecord,
-                                                   _fit_static, fit_tracking)
+                                                   _fit_static, _rigid_finals, fit_tracking)
 
 GOALS = ((2.0, 1.5), (2.0, 1.0), (1.5, 1.2))
 
@@ -90,6 +94,89 @@ def test_the_error_dynamics_at_T_match_an_independent_integration(planar4):
         numeric = (model.endpoint_map(problem, new + delta)(new + delta)
                    - model.endpoint_map(problem, new - delta)(new - delta)) / (2 * step)
         np.testing.assert_allclose(endpoint_map.gain[:, k], numeric, atol=1e-9)
+
+
+def pd_motion(problem, theta, kp, kd, coulomb, armature, step=2.5e-4, rate=100.0):
+    """The joints of a PD on the tracking error driving ``problem``'s rigid body with the
+    rotor inertias ``armature`` [kg m^2] and Coulomb friction coulomb tanh(qd / v) [N m]
+    (v the model's Coulomb velocity), from rest at q0, by classical RK4 on ``step`` [s]
+    (pinocchio's ABA), sampled at ``rate`` [Hz] on [0, T] (T the last sample): (t, q, qd)."""
+    robot, T = problem.robot, problem.structure.T
+    model = robot.model.copy()
+    model.armature = np.asarray(armature, float)
+    data = model.createData()
+
+    def reference(t):
+        r, rd, _ = problem.trajectory(theta, np.array([min(t, T)]))
+        return r[0], rd[0]
+
+    def derivative(t, q, qd):
+        r, rd = reference(t)
+        tau = kp * (r - q) + kd * (rd - qd) - coulomb * np.tanh(qd / robot.coulomb_velocity)
+        return qd, pin.aba(model, data, q, qd, tau)
+
+    steps, every = int(round(T / step)), int(round(1.0 / (rate * step)))
+    q, qd = problem.q0.copy(), np.zeros(robot.nq)
+    t_out, q_out, qd_out = [0.0], [q], [qd]
+    for k in range(steps):
+        t = k * step
+        k1 = derivative(t, q, qd)
+        k2 = derivative(t + step / 2, q + step / 2 * k1[0], qd + step / 2 * k1[1])
+        k3 = derivative(t + step / 2, q + step / 2 * k2[0], qd + step / 2 * k2[1])
+        k4 = derivative(t + step, q + step * k3[0], qd + step * k3[1])
+        q = q + step / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        qd = qd + step / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        if (k + 1) % every == 0:
+            t_out.append((k + 1) * step)
+            q_out.append(q)
+            qd_out.append(qd)
+    return np.array(t_out), np.array(q_out), np.array(qd_out)
+
+
+def test_a_pd_on_a_rigid_body_at_T_is_learned_and_predicts_a_new_reference(planar4):
+    kp = np.array([2600.0, 1700.0, 1000.0, 470.0])  # [N m/rad], about 6 Hz on each joint
+    kd = np.array([137.0, 90.0, 54.0, 25.0])  # [N m s/rad]
+    coulomb = np.array([0.5, 0.4, 0.3, 0.2])  # [N m]
+    armature = np.array([0.05, 0.0, 0.02, 0.01])  # [kg m^2], joint 2 none
+    trials = []
+    for k, theta in enumerate(thetas(planar4.problem(GOALS[0]), 3, seed=4)):
+        problem = planar4.problem(GOALS[k % 2])  # two goals: judged on held-out goals
+        theta = 3.0 * theta  # about 1 rad per joint, as the bench's goals
+        t, q, qd = pd_motion(problem, theta, kp, kd, coulomb, armature)
+        trials.append((problem, theta, TrackingRecord(t, q, qd, problem.q0, np.zeros(4), q[-1],
+                                                      True)))
+    model, reason = fit_tracking(trials)
+    assert model is not None, reason
+    assert model.kind == 'rigid' and model.score < 0.01 * model.nominal_score
+    p, d, a, c, m = np.array(model.coefficients).T
+    np.testing.assert_allclose(p, kp, rtol=0.03)
+    np.testing.assert_allclose(d, kd, rtol=0.1)
+    np.testing.assert_allclose(-c, coulomb, rtol=0.1)
+    # the rotor inertias to 1 % of joint 1's inertia at q0 (1.8 kg m^2): q'' is differentiated
+    # from 100 Hz velocities
+    np.testing.assert_allclose(m, armature, atol=0.015)
+    assert np.all(m >= 0) and np.all(a == 0)  # a horizontal arm: no gravity regressor
+    problem = planar4.problem(GOALS[2])
+    new = 3.0 * thetas(problem, 1, seed=12)[0]
+    t, q, _ = pd_motion(problem, new, kp, kd, coulomb, armature)
+    true_error = q[-1] - problem.final_joints(new)
+    predicted = model.error(problem, new)
+    J = problem.robot.jacobian(q[-1])
+    miss = np.linalg.norm(J @ (predicted - true_error))
+    assert np.linalg.norm(true_error) > 1e-3  # a lag at T worth predicting
+    assert miss < 0.01 * np.linalg.norm(J @ true_error)  # 9.1 mm of lag at the tip: 78 um
+    # the map is exact at the theta it is taken at, with the nominal gain
+    endpoint_map = model.endpoint_map(problem, new)
+    np.testing.assert_allclose(endpoint_map(new), problem.final_joints(new) + predicted,
+                               atol=1e-12)
+    np.testing.assert_array_equal(endpoint_map.gain, problem.structure.endpoint_matrix)
+    # runs side by side are the runs one at a time
+    other = 3.0 * thetas(problem, 1, seed=13)[0]
+    start = problem.q0 + model.e_start
+    both = _rigid_finals(problem, [(new, model.coefficients, start),
+                                   (other, model.coefficients, start)])
+    np.testing.assert_allclose(both[1], _rigid_finals(
+        problem, [(other, model.coefficients, start)])[0], atol=1e-12)
 
 
 def test_a_gravity_error_at_rest_is_learned_on_the_panda():
