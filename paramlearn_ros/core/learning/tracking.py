@@ -97,7 +97,7 @@ RIGID_FORM = 'pd_gravity_coulomb_armature'
 # [s] the rigid-body loop's simulation step (Heun's trapezoidal rule, second order): on
 # planar4's effort arm with a PD of about 6 Hz and Coulomb friction the tip at T = 1 s comes
 # out 6 um from a 0.1 ms RK4 integration (1.5 um at 1 ms; semi-implicit Euler at 1 ms: 186
-# um), within a twentieth of the 1e-4 m tolerance, at 13 ms a prediction.
+# um), within a twentieth of the 1e-4 m tolerance, at about 7 ms of CPU a prediction.
 RIGID_STEP_S = 2e-3
 # The rigid-body loop's held-out trials are simulated this many side by side (the per-step
 # numpy work shared; a form that cannot beat the best so far stops after one such chunk).

@@ -6,7 +6,7 @@ import numpy as np
 from paramlearn_ros.core.config import build_setup, node_parameters
 from paramlearn_ros.core.learning.memory import RobotMemory
 from paramlearn_ros.core.learning.results import TrialResult
-from paramlearn_ros.core.learning.tracking import TrackingRecord
+from paramlearn_ros.core.learning.tracking import RIGID_FORM, TrackingModel, TrackingRecord
 from paramlearn_ros.core.sim.closed_loop import ControllerSettings
 
 OFFSET = np.array([3e-4, -2e-4, 1e-4, -1e-4])  # [rad] a constant error at rest
@@ -55,3 +55,29 @@ def test_the_learned_closed_loop_survives_a_restart(tmp_path):
     # a trial without a record (a dry run) leaves the nominal model
     loaded.observe(problem, TrialResult(new, expected, np.zeros(4), np.zeros(4)))
     assert loaded.closed_loop is None and 'closed loop not used' in loaded.note
+
+
+def test_the_offsets_on_a_rigid_body_loop_are_its_predictions_one_at_a_time():
+    setup = build_setup(node_parameters('planar4_jtc.yaml', 'learner'))
+    settings = ControllerSettings(setup.robot, 1e-3, 0.0, 0.0, 0.01)
+    memory = RobotMemory(settings)
+    # a PD of about 6 Hz per joint with Coulomb friction and rotor inertia (p, d, a, c, m)
+    coefficients = tuple(np.array(row) for row in (
+        (2600.0, 137.0, 0.0, -0.5, 0.05), (1700.0, 90.0, 0.0, -0.4, 0.0),
+        (1000.0, 54.0, 0.0, -0.3, 0.02), (470.0, 25.0, 0.0, -0.2, 0.01)))
+    model = TrackingModel('rigid', RIGID_FORM, coefficients, np.full(4, 1e-4), 1e-5, 1e-2, 6)
+    memory.closed_loop = model
+    rng = np.random.default_rng(4)
+    goals = [np.array(goal) for goal in ((2.0, 1.5), (2.0, 1.0), (1.5, 1.2), (1.0, 1.5))]
+    for goal in goals:
+        problem = setup.problem(goal)
+        theta = rng.normal(0.0, 2.0, problem.structure.dim)
+        memory.remember(problem, goal + rng.normal(0.0, 1e-3, 2), np.zeros(2), theta)
+    offset = memory.offset(np.array([1.6, 1.4]))  # every learned goal's run side by side
+    assert len(model.runs) == len(goals)
+    alone = TrackingModel('rigid', RIGID_FORM, coefficients, np.full(4, 1e-4), 1e-5, 1e-2, 6)
+    for index, learned in enumerate(memory.learned):
+        expected = alone.endpoint_map(learned.problem, learned.theta)(learned.theta)
+        np.testing.assert_allclose(memory.current_offset(index),
+                                   setup.robot.fk(expected) - learned.reached, atol=1e-12)
+    assert np.all(np.isfinite(offset)) and np.linalg.norm(offset) > 1e-4  # the lag at T
