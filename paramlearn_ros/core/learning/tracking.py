@@ -46,9 +46,8 @@ nominal one (:meth:`TrackingModel.endpoint_map`). Pure numpy and scipy (Pinocchi
 the robot model): no ROS here.
 """
 
-from dataclasses import dataclass, field, fields
-
 import weakref
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import pinocchio as pin
