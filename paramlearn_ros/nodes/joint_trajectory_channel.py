@@ -67,7 +67,9 @@ RESULT_GRACE_S = 2.0
 NOMINAL_STEP_S = 1e-3
 # A trajectory's start read from controller_state counts once this many states agree on it
 # (a JTC publishes its state at 50 Hz or more: a trial of 1 s gives 50; a stale one fewer),
-# and is looked for this far [s] from the acceptance's arrival.
+# and is looked for this far [s] from the acceptance's arrival, and no earlier than this far
+# before the goal was sent (an acceptance delivered late, on a loaded machine or with an
+# arm's clock faster than real time, still finds the trajectory started since the send).
 START_STATES = 3
 START_SEARCH_S = 0.5
 # The trial's record of joint states starts this long [s] before the trajectory's start (the
@@ -295,6 +297,7 @@ class JointTrajectoryChannel(TrialChannel):
         self._approach = np.zeros(len(self.joint_names))
         self.sent = []  # every trajectory sent: (kind, t, q, qd, qdd), for inspection
         self.accepted = []  # (kind, the arm's time [s] its acceptance reached the learner)
+        self._sent = None  # the arm's time [s] the last goal was sent
 
     @property
     def closed_loop(self):
@@ -333,7 +336,7 @@ class JointTrajectoryChannel(TrialChannel):
         q_start, approach = self._at_rest(), self._approach.copy()
         started = self._follow(t, q, qd, qdd, 'trial')
         T = problem.structure.T
-        start = self._trajectory_start(started)
+        start = self._trajectory_start(started, earliest=self._sent)
         if b.endpoint_time == 'settled':
             end = self._settle(started + T)
             times, qs, qds = self.states.since(end - b.settle_window)
@@ -480,6 +483,7 @@ class JointTrajectoryChannel(TrialChannel):
         a simulated arm's that falls behind)."""
         b = self.backend
         self.sent.append((what, t, q, qd, qdd))
+        self._sent = self._now() - self.states.clock_offset()
         future = self.action.send_goal_async(
             self._goal_message(self._controller_joints(), t, q, qd, qdd))
         if not self._poll(future.done, b.server_timeout):
@@ -588,14 +592,17 @@ class JointTrajectoryChannel(TrialChannel):
                 while len(self._starts) > STATE_BUFFER:
                     self._starts.pop(next(iter(self._starts)))
 
-    def _trajectory_start(self, estimate):
+    def _trajectory_start(self, estimate, earliest=None):
         """The start [s, the arm's clock] of the controller's trajectory nearest
         ``estimate`` (when its acceptance reached us: later by the messages' latency), as
         its controller_state says (stamp less the reference's time_from_start, seen in
-        START_STATES states); ``estimate`` where no controller_state says."""
+        START_STATES states), within START_SEARCH_S of ``estimate`` or, where ``earliest``
+        (when the goal was sent) is given, from START_SEARCH_S before it; ``estimate``
+        where no controller_state says."""
+        low = (estimate if earliest is None else min(earliest, estimate)) - START_SEARCH_S
         with self._starts_lock:
             found = [us * 1e-6 for us, count in self._starts.items()
-                     if count >= START_STATES and abs(us * 1e-6 - estimate) <= START_SEARCH_S]
+                     if count >= START_STATES and low <= us * 1e-6 <= estimate + START_SEARCH_S]
         return min(found, key=lambda start: abs(start - estimate)) if found else estimate
 
     def _controller_joints(self):

@@ -306,6 +306,23 @@ class TestEffortInterface:
         q_at_T = np.array([np.interp(start + T, times, qs[:, j]) for j in range(qs.shape[1])])
         assert np.allclose(result.q_final, q_at_T, atol=1e-9)
 
+    def test_an_acceptance_delivered_late_still_finds_the_trajectorys_start(self, effort_rig):
+        """An acceptance that reached the learner more than START_SEARCH_S after the
+        trajectory started (a loaded machine, an arm's clock faster than real time): the
+        start is the one controller_state saw since the goal was sent, not the late
+        arrival (read at T from the arrival, the arm would have caught up); with nothing
+        seen since the send, the arrival."""
+        channel = effort_rig.channel(endpoint_time='at_final_time')
+        sent, started, reset = 100.0, 100.004, 96.0  # [s] of the arm's clock
+        channel._starts = {int(round(reset * 1e6)): 50, int(round(started * 1e6)): 50}
+        late = started + 3.0 * START_SEARCH_S
+        assert channel._trajectory_start(late, earliest=sent) == pytest.approx(started)
+        assert channel._trajectory_start(started + 0.01, earliest=sent) == \
+            pytest.approx(started)
+        assert channel._trajectory_start(late) == late  # without the send: the arrival
+        channel._starts = {int(round(reset * 1e6)): 50}  # nothing since the send
+        assert channel._trajectory_start(late, earliest=sent) == late
+
     def test_a_trial_reports_its_joint_states_on_the_references_time_axis(self, effort_rig):
         """The record of a trial: the task joints' states from before the trajectory's start
         (t = 0, from controller_state) to the endpoint's time, the rest state before it and
