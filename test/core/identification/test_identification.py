@@ -325,6 +325,73 @@ def test_exact_records_of_a_plant_with_armature_recover_it(planar):
         assert np.allclose(model.inertia(q), plant.inertia(q), rtol=1e-6, atol=1e-9)
 
 
+def _map_in_coordinates(identification, data, weights, z_start, friction_scale, lag, held):
+    """(residual, Jacobian, free, used, bounds, free start) of the MAP problem of
+    Identification._solve written in the log-Cholesky coordinates z, as the module doc
+    states it (the data term by the root of its normal equations)."""
+    split = 10 * len(identification._factors)
+    used = slice(None) if lag else slice(0, -1)
+    normal = np.einsum('j,jpr->pr', weights, data.normal)[used, used]
+    moment = (weights @ data.moment)[used]
+    prior_weight = np.concatenate([np.full(split, 1.0 / identification.prior_scale),
+                                   1.0 / (identification.prior_scale * friction_scale)])[used]
+    centre = np.concatenate([np.zeros(split), identification._tail_nominal])[used]
+    free = np.ones(len(centre), dtype=bool)
+    if held is not None:
+        free &= ~np.asarray(held, dtype=bool)[used]
+    template = np.where(free, z_start[used], centre)
+    eigenvalues, vectors = np.linalg.eigh(normal)
+    keep = eigenvalues > 1e-14 * eigenvalues[-1]
+    root = (vectors[:, keep] * np.sqrt(eigenvalues[keep])).T  # root^T root = normal
+    target = (vectors[:, keep].T @ moment) / np.sqrt(eigenvalues[keep])
+
+    def full(w):
+        z = template.copy()
+        z[free] = w
+        return z
+
+    def residual(w):
+        x = identification._unpack(full(w))[0]
+        return np.concatenate([root @ x - target, prior_weight[free] * (w - centre[free])])
+
+    def jacobian(w):
+        return np.vstack([(root @ identification._unpack(full(w))[1])[:, free],
+                          np.diag(prior_weight[free])])
+
+    lower = np.concatenate([np.full(split, -np.inf), np.zeros(len(template) - split)])[free]
+    return residual, jacobian, free, used, lower, template[free]
+
+
+@pytest.mark.parametrize('perturbation', [{'mass_scale': 1.3, 'viscous_friction': 0.3},
+                                          MILD])
+def test_the_map_solves_end_near_the_minimum_a_long_search_finds(planar, perturbation):
+    """Every MAP solve of the empirical Bayes rounds (exact records: the last rounds' joint
+    weights at 1 / SIGMA_FLOOR^2) ends within 1 % of the lowest cost scipy's trust-region
+    least squares finds on the same cost, written in the log-Cholesky coordinates, with 3000
+    evaluations from the solve's result and from its start (0.3 % seen; a budget of 3
+    evaluations ends 5-35 % above)."""
+    from scipy.optimize import least_squares
+    identification, _ = identified(planar, planar.robot.perturbed(**perturbation))
+    calls, solve = [], identification._solve
+
+    def recorded(*args):
+        z = solve(*args)
+        calls.append((args, z))
+        return z
+
+    identification._solve = recorded
+    assert not identification.estimate().reason
+    assert len(calls) >= 2
+    for args, z in calls:
+        residual, jacobian, free, used, lower, start = _map_in_coordinates(identification,
+                                                                           *args)
+        cost = 0.5 * np.sum(residual(z[used][free]) ** 2)
+        budget = {'bounds': (lower, np.inf), 'xtol': 1e-15, 'ftol': 1e-15, 'gtol': 1e-15}
+        best = min(least_squares(residual, origin, jac=jacobian, max_nfev=3000, **budget).cost
+                   for origin in (z[used][free], start))
+        assert cost <= best * 1.01
+
+
 def test_a_sharper_dry_friction_is_identified_with_its_width(planar):
     """A plant whose Coulomb friction is smoothed at 1e-3 rad/s (a sharper dry friction than
     the scenarios'): that width's regression fits, and the identified plant has it."""
