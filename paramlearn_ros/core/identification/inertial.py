@@ -76,37 +76,3 @@ def _body_parameters(factor, theta):
              * np.swapaxes(C[..., _COLUMNS], -1, -2)[..., None, :])
     gradient = np.swapaxes(inertial_from_pseudo(moved + np.swapaxes(moved, -1, -2)), -1, -2)
     return inertial_from_pseudo(C @ np.swapaxes(C, -1, -2)), gradient
-
-
-def _body_coordinates(factor, parameters):
-    """The inverse of :func:`_body_parameters`: the log-Cholesky coordinates theta (...,
-    10) of inertial parameters (..., 10) relative to ``factor`` (..., 4, 4), and their
-    derivative d theta / d parameters (..., 10, 10); None where a body's pseudo-inertia is
-    not positive definite (no coordinates: not a physical body)."""
-    J = _pseudo_inertias(parameters)
-    relative = np.linalg.solve(factor, np.swapaxes(np.linalg.solve(factor, J), -1, -2))
-    try:
-        E = np.linalg.cholesky(0.5 * (relative + np.swapaxes(relative, -1, -2)))
-    except np.linalg.LinAlgError:
-        return None
-    diagonal = E[..., range(4), range(4)]
-    theta = np.concatenate([np.log(diagonal), E[(...,) + _LOWER]], axis=-1)
-    try:
-        inverse = np.linalg.inv(_body_parameters(factor, theta)[1])
-    except np.linalg.LinAlgError:
-        return None
-    return theta, inverse
-
-
-def _pseudo_inertias(parameters):
-    """:func:`pseudo_inertia` of several bodies' parameters (..., 10) at once."""
-    p = np.asarray(parameters, dtype=float)
-    inertia = np.stack([np.stack([p[..., 4], p[..., 5], p[..., 7]], axis=-1),
-                        np.stack([p[..., 5], p[..., 6], p[..., 8]], axis=-1),
-                        np.stack([p[..., 7], p[..., 8], p[..., 9]], axis=-1)], axis=-2)
-    J = np.zeros(p.shape[:-1] + (4, 4))
-    trace = p[..., 4] + p[..., 6] + p[..., 9]
-    J[..., :3, :3] = 0.5 * trace[..., None, None] * np.eye(3) - inertia
-    J[..., :3, 3] = J[..., 3, :3] = p[..., 1:4]
-    J[..., 3, 3] = p[..., 0]
-    return J

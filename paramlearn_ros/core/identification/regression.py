@@ -69,16 +69,6 @@ What is estimated, and how:
   samples; 1 unfiltered). Where the data is informative it rules; where it is silent, or
   the model cannot explain it (large sigma), the nominal stays. Each estimate starts from
   the previous one.
-- **The MAP.** For given weights the cost is ``|R x(z) - r0|^2 + |P (z - z0)|^2`` (``R``
-  the root of the weighted normal equations, P the prior's weights): the data term is
-  linear in the parameters x, the prior in the coordinates z, and neither is in the other.
-  So it is minimized by Levenberg-Marquardt (:func:`_levenberg_marquardt`) in turns in z
-  and in x (where x(z) is inverted by the Cholesky factor of each body's pseudo-inertia
-  relative to the nominal's, and a step out of the physical bodies is refused), until a
-  turn lowers the cost by less than LM_TOLERANCE or LM_ROUNDS turns are spent: in z
-  alone a data term weighed 1e7 and more is a curved valley whose bottom Gauss-Newton
-  follows by tiny steps; in x alone the prior is, near a body's physical limit; each turn
-  follows what the other cannot (the hardest solves still end at the budget).
 - **Friction away from rest.** Where a joint with a clear dry friction (its Coulomb
   friction above DRY_FRACTION of its RMS torque) moves faster than MOVING_VELOCITY in a
   record, its samples slower than that weigh 0 in its torque row: near rest a dry friction
@@ -114,12 +104,11 @@ import hashlib
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize_scalar
+from scipy.optimize import least_squares, minimize_scalar
 
 from ..model.robot import INTEGRATORS, RobotModel
 from ..sim.true_robot import TrueRobot
-from .inertial import (_BODY, _body_coordinates, _body_parameters, _nominal_factor,
-                       is_physical)
+from .inertial import _BODY, _body_parameters, _nominal_factor, is_physical
 from .signals import LAG_CANDIDATES, SIGNALS, filtered_signals, lag_rates, raw_signals
 from .validation import Validation, validate
 
@@ -190,80 +179,6 @@ def _lag_weights(lag):
         others = np.delete(nodes, j)
         weights[first + j] = np.prod((at - others) / (node - others))
     return weights
-
-
-# The MAP's solver (:func:`_levenberg_marquardt`): Marquardt's damping starts at
-# LM_DAMPING times the Gauss-Newton matrix's diagonal (a small multiple: the problem is near
-# its Gauss-Newton model, the data term being linear in the parameters) and follows
-# Nielsen's rule (after an accepted step it is scaled by max(1/3, 1 - (2 rho - 1)^3), rho
-# the actual over the predicted gain; after refused ones by 2, 4, 8, ...). The solve ends
-# when a step of damping at most LM_DAMPING lowers the cost by less than LM_TOLERANCE of
-# it, or a refused step changes it by less (rounding: the cost is a sum of O(samples)
-# squares, 1e-12 relative is far below any figure that matters and above double
-# precision's 1e-16), when the damping exceeds LM_STUCK (no step along the gradient lowers
-# the cost), or after LM_ITERATIONS evaluations (a turn of the solve, LM_ROUNDS). The
-# budget, LM_ROUNDS turns in z and in x of LM_ITERATIONS each (100 evaluations, scipy's
-# former max_nfev), is what the learner can spend per solve. The hard solves (the later
-# empirical Bayes rounds, joint weights up to 1e7 apart) end at it unconverged: three Panda
-# mujoco solves at 80.5, 97.8, 98.6 where scipy's trust region (the former solve) reached
-# 113.4, 101.3, 98.3 in as many evaluations (the minimum 78.0, <= 95.6, -); planar4's
-# exact records within 0.3 % of the minimum (test_identification).
-LM_DAMPING = 1e-3
-LM_TOLERANCE = 1e-12
-LM_STUCK = 1e10
-LM_ITERATIONS = 25
-LM_ROUNDS = 2  # turns of the solve in z and in x (module doc, "The MAP")
-LM_LEAST = 1e-12  # the least damping: on the scaled system's unit diagonal it moves a step
-# by far less than the data determine it (the kept eigenvalues are above 1e-14, _Projection)
-
-
-def _levenberg_marquardt(fun, w, lower):
-    """Minimize ``|r(w)|^2`` for ``w >= lower`` from ``w`` (within the bounds):
-    ``fun(w)`` gives ``(r, dr/dw, z)`` (z: what is returned at the minimum), or None where
-    ``w`` is outside the function's domain (such a step is refused as one that does not
-    lower the cost); returns (z, cost), (None, inf) where the start is outside it.
-    Levenberg-Marquardt with Marquardt's scaling, projected onto the bounds: the
-    coordinates at their bound whose gradient pushes them beyond it are held for the step
-    (an active set; Bertsekas, Nonlinear Programming, 1999, sec. 2.3). Each step is the
-    least squares of the stacked, damped Gauss-Newton system (its conditioning
-    is the Jacobian's, not that of the normal equations)."""
-    state = fun(w)
-    if state is None:
-        return None, np.inf
-    r, J, z = state
-    cost, damping, growth = r @ r, LM_DAMPING, 2.0
-    for _ in range(LM_ITERATIONS):
-        gradient = J.T @ r
-        moving = ~((w <= lower) & (gradient > 0))
-        scale = np.sqrt(np.sum(J[:, moving] ** 2, axis=0))
-        scale[scale == 0] = 1.0
-        system = np.vstack([J[:, moving], np.diag(np.sqrt(damping) * scale)])
-        target = -np.concatenate([r, np.zeros(int(np.sum(moving)))])
-        step = np.zeros_like(w)
-        step[moving] = np.linalg.lstsq(system, target, rcond=None)[0]
-        trial = np.maximum(w + step, lower)
-        state = fun(trial)
-        new_cost = np.inf if state is None else state[0] @ state[0]
-        if not new_cost < cost:
-            if abs(new_cost - cost) < LM_TOLERANCE * cost:  # a step within rounding
-                break
-            damping, growth = damping * growth, 2.0 * growth
-            if damping > LM_STUCK:
-                break
-            continue
-        change = trial - w
-        predicted = cost - np.sum((r + J @ change) ** 2)
-        settled = cost - new_cost < LM_TOLERANCE * cost and damping <= LM_DAMPING
-        w, (r, J, z) = trial, state
-        # Nielsen's update (Madsen, Nielsen & Tingleff, Methods for non-linear least
-        # squares problems, 2004, sec. 3.2): the damping follows the gain ratio
-        # smoothly, so a curved valley is not crossed by alternate large and refused steps
-        ratio = min((cost - new_cost) / max(predicted, 1e-300), 1.0)
-        damping = max(damping * max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3), LM_LEAST)
-        cost, growth = new_cost, 2.0
-        if settled:
-            break
-    return z, cost
 
 
 # ------------------------------------------------------------ estimation
@@ -682,56 +597,27 @@ class Identification:
         projection = _Projection(normal)
         R = projection.root  # R^T R = normal on the kept subspace
         r0 = projection.coordinates(moment)
-        bodies = len(self._factors)
-        # solved in turns in z and in the parameters x (x(z) is one-to-one onto the physical
-        # ones): the data term is linear in x, the prior in z (module doc, "The MAP")
-        x_template = self._unpack(template)[0]  # (the held coordinates: x is z there)
 
         def full(w):
-            x = x_template.copy()
-            x[free] = w
-            return x
-
-        def coordinates(x):
-            """(z, dz/dx) of the parameters x; None where x is not physical."""
-            inverse = _body_coordinates(self._factors, x[:split].reshape(bodies, _BODY))
-            if inverse is None:
-                return None
-            theta, derivative = inverse
-            jacobian = np.eye(len(x))
-            for i, block in enumerate(derivative):
-                jacobian[_BODY * i:_BODY * (i + 1), _BODY * i:_BODY * (i + 1)] = block
-            return np.concatenate([theta.ravel(), x[split:]]), jacobian
-
-        def in_parameters(w):  # the residual and its Jacobian in the free parameters x
-            x = full(w)
-            inverse = coordinates(x)
-            if inverse is None:
-                return None
-            z, dz = inverse
-            return (np.concatenate([R @ x - r0, prior_weight[free] * (z - prior_centre)[free]]),
-                    np.vstack([R[:, free], prior_weight[free, None] * dz[np.ix_(free, free)]]),
-                    z)
-
-        def in_coordinates(w):  # the same in the free coordinates z
             z = template.copy()
             z[free] = w
-            x, dx = self._unpack(z)
-            return (np.concatenate([R @ x - r0, prior_weight[free] * (w - prior_centre[free])]),
-                    np.vstack([(R @ dx)[:, free], np.diag(prior_weight[free])]), z)
+            return z
+
+        def residual(w):
+            z = full(w)
+            return np.concatenate([R @ self._unpack(z)[0] - r0,
+                                   prior_weight[free] * (w - prior_centre[free])])
+
+        def jacobian(w):
+            return np.vstack([(R @ self._unpack(full(w))[1])[:, free],
+                              np.diag(prior_weight[free])])
 
         lower = np.concatenate([np.full(split, -np.inf),
                                 np.zeros(len(template) - split)])[free]
-        z, cost = template, np.inf
-        for _ in range(LM_ROUNDS):
-            z = _levenberg_marquardt(in_coordinates, z[free], lower)[0]
-            turn, in_x = _levenberg_marquardt(in_parameters, self._unpack(z)[0][free], lower)
-            if turn is None:  # x(z) at the limit of a physical body in rounding: z stays
-                break
-            z = turn
-            if not cost - in_x > LM_TOLERANCE * in_x:
-                break
-            cost = in_x
+        w = least_squares(residual, template[free], jac=jacobian, method='trf',
+                          bounds=(lower, np.inf), x_scale=1.0, xtol=1e-10, ftol=1e-10,
+                          gtol=1e-10, max_nfev=100).x
+        z = full(w)
         return z if lag else np.append(z, 0.0)
 
     def _map(self, data, z, lag, held=None):
