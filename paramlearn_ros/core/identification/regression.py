@@ -49,6 +49,13 @@ where it predicts better by REST_MARGIN) is then fitted on both halves. Exact
 records predict best as recorded, a continuous arm's at the midpoint, encoder noise through
 finite differences only once filtered.
 
+**The model's form**, chosen the same way for the treatment chosen: the whole model, or
+the nominal inertias (rigid body and armatures) with the friction and the lag estimated
+alone. The inertias are estimated only where that predicts the held-out torques clearly
+better (BODY_MARGIN, :meth:`Identification._rigid_body`): a record in which a dry friction holds
+the arm, its joints creeping, tells the friction and hardly the inertias, and what the
+friction law misses there the inertias would otherwise absorb.
+
 What is estimated, and how:
 
 - **Physical by construction.** Each body's pseudo-inertia ``J = [[Sigma, h], [h^T, m]]``
@@ -166,6 +173,22 @@ REST_MARGIN = 0.1
 # torque: planar4 mild and lag_10ms, as recorded and at the midpoint) and below the dry
 # friction of the Coulomb scenarios (0.06 and more on planar4 coulomb_0.5).
 DRY_FRACTION = 0.01
+# The inertias (rigid body and armatures) are estimated only where that predicts the
+# held-out torques with an RMS at least 30 % lower (a sum of squares halved) than the
+# nominal inertias with the friction and the lag estimated alone: the principle of
+# parsimony in the choice of a model structure by cross-validation (Ljung, System
+# Identification, 1999, sec. 16.4-16.5), forty-odd parameters against a handful. The held-out
+# blocks are of the same trials as the fitted ones, so they share those trials' systematic
+# misfit, and a new trial's motion is predicted by the inertias less well than they are.
+# A record in which the arm barely moves (a dry friction holding it, the joints creeping)
+# tells the friction and hardly the inertias, and what the friction law misses there the
+# inertias absorb: planar4 with 2 N m of Coulomb friction, the first trial of the Table 2
+# goals: the estimated inertias predict the held-out torques with an RMS 0-30 % lower than
+# the nominal ones, or higher. An arm whose inertias differ from the nominal's predicts far
+# better with them estimated (MuJoCo's planar4: an RMS 3-5 times lower; planar4 with 10 %
+# more mass: 100 times and more), so the margin costs nothing there.
+BODY_MARGIN = 0.3
+NOMINAL_BODY = '_nominal_body'  # the suffix of a held-out score of the nominal rigid body
 
 
 def _lag_weights(lag):
@@ -190,8 +213,9 @@ class Estimate:
     is usable; otherwise the values are the nominal ones), the actuators' first-order
     ``torque_lag`` [s] (one time constant for all joints), the Coulomb friction's width
     ``coulomb_velocity`` [rad/s] per joint, ``held_out``: each treatment's held-out
-    misfit (:meth:`Identification._treatment`), and ``away_from_rest``: whether the moving
-    joints' samples near rest were left out (MOVING_VELOCITY)."""
+    misfit (:meth:`Identification._treatment`), ``away_from_rest``: whether the moving
+    joints' samples near rest were left out (MOVING_VELOCITY), and ``rigid_body``: whether
+    the rigid body's parameters were estimated (else they are the nominal's, BODY_MARGIN)."""
 
     inertial: np.ndarray
     viscous: np.ndarray
@@ -204,6 +228,7 @@ class Estimate:
     coulomb_velocity: np.ndarray
     held_out: dict
     away_from_rest: bool = False
+    rigid_body: bool = True
 
 
 class _Normals:
@@ -707,12 +732,13 @@ class Identification:
         return self._warm if self._warm is not None else np.concatenate(
             [np.zeros(_BODY * len(self._factors)), self._tail_nominal])
 
-    def _held_out(self, treatment):
+    def _held_out(self, treatment, body=True):
         """The held-out misfit of one treatment (module doc): the MAP estimate of its form
-        on the fitted blocks, the held-out blocks' mean square residual away from rest (the
-        samples that every treatment of these signals predicts)
-        per joint relative to its mean square torque, summed, referred to unfiltered samples
-        (divided by the noise gain); None where a part has no samples."""
+        (without ``body``, the inertias held at the nominal's, :meth:`_body_held`) on the
+        fitted blocks, the held-out blocks' mean square residual away from rest (the
+        samples that every treatment of these signals predicts) per joint relative to its
+        mean square torque, summed, referred to unfiltered samples (divided by the noise
+        gain); None where a part has no samples."""
         signals = treatment.removesuffix(AWAY_FROM_REST)
         fitted = self._data[treatment, 'fitted']
         held = self._data[signals + AWAY_FROM_REST, 'held']
@@ -723,7 +749,7 @@ class Identification:
                 return None
             fitted = self._part(treatment, 'fitted')
         laws, normals, weights = self._form(fitted, signals == 'filtered')
-        x = self._map(normals, self._start(), True)[1]
+        x = self._map(normals, self._start(), True, None if body else self._body_held())[1]
         heard = held.with_coulomb(self._coulomb_first, laws).combined(self._base, weights)
         mean_square = np.maximum(heard.energy / heard.samples, 1e-300)
         relative = heard.residual_variance(x) / mean_square
@@ -778,6 +804,26 @@ class Identification:
                 break
         return laws
 
+    def _body_held(self):
+        """The mask over the coordinates z of the inertias (held at the nominal): the rigid
+        body's and the drives' (armatures)."""
+        n, split = self.nominal.nq, _BODY * len(self._factors)
+        held = np.zeros(split + 3 * n + 1, dtype=bool)
+        held[:split] = True
+        held[split + 2 * n:split + 3 * n] = True
+        return held
+
+    def _rigid_body(self, treatment, scores):
+        """Whether the rigid body is estimated for ``treatment`` (BODY_MARGIN): its held-out
+        misfit (``scores``) against that of the nominal rigid body, which is added to
+        ``scores`` under the treatment's name with NOMINAL_BODY."""
+        estimated = scores.get(treatment)
+        if estimated is None:
+            return True
+        nominal = self._held_out(treatment, body=False)
+        scores[treatment + NOMINAL_BODY] = nominal
+        return not (nominal is not None and estimated > (1.0 - BODY_MARGIN) ** 2 * nominal)
+
     def _held_at_rest(self, resting):
         """The mask over the coordinates z of the armatures held at the nominal: those of
         the ``resting`` joints (their RMS velocity within their Coulomb width). A joint that
@@ -805,6 +851,9 @@ class Identification:
             rms = np.sqrt(data.qd_energy / data.samples)
             slow = rms < velocity
             held = self._held_at_rest(slow)
+            body = self._rigid_body(treatment, scores)
+            if not body:
+                held |= self._body_held()
             start = self._start()
             z, x, variance, floor = self._map(data, start, True, held)
             if x[-1] <= self.period:  # a lag within one period is not resolved: none
@@ -826,7 +875,8 @@ class Identification:
         return Estimate(x[:split], np.where(slow, 0.0, viscous),
                         np.where(slow, coulomb + velocity * viscous, coulomb),
                         armature, np.sqrt(variance + floor), signals, '',
-                        max(float(x[-1]), 0.0), velocity, scores, treatment != signals)
+                        max(float(x[-1]), 0.0), velocity, scores, treatment != signals,
+                        body)
 
     def model(self):
         """The identified plant as a RobotModel (the nominal one when identification fails)."""

@@ -13,7 +13,8 @@ from paramlearn_ros.core.sim.closed_loop import ControllerSettings
 from paramlearn_ros.core.learning.closed_loop_planning import SimulatedTrials
 from paramlearn_ros.bench.identification import main, report
 from paramlearn_ros.core.identification.signals import LAG_CANDIDATES, filtered_signals, lag_rates
-from paramlearn_ros.core.identification.regression import COULOMB_WIDTHS, Identification
+from paramlearn_ros.core.identification.regression import (
+    BODY_MARGIN, COULOMB_WIDTHS, NOMINAL_BODY, Identification)
 from paramlearn_ros.core.identification.inertial import (_body_parameters, _nominal_factor,
                                                          inertial_from_pseudo, is_physical,
                                                          pseudo_inertia)
@@ -340,6 +341,31 @@ def test_a_sharper_dry_friction_is_identified_with_its_width(planar):
     held_out = planar.settings.run(planar.problem, plant, held_out_theta(planar)).record
     nominal = np.max(torque_error(planar.robot, plant, held_out))
     assert np.max(torque_error(model, plant, held_out)) < nominal / 300
+
+
+def test_a_record_of_an_arm_held_by_dry_friction_keeps_the_nominal_inertias(planar):
+    """2 N m of Coulomb friction on every joint of the nominal planar4 (bench robust's
+    coulomb_2): the nominal plan's trial barely moves the arm, three of its joints creeping
+    below 0.05 rad/s. Such a record tells the friction, not the inertias: the nominal
+    rigid body predicts its held-out torques better (BODY_MARGIN), so the inertias stay the
+    nominal's and the friction is identified to 1 %. An arm whose inertias differ (MILD)
+    has them estimated."""
+    plant = planar.robot.perturbed(coulomb_friction=2.0)
+    identification = Identification(planar.robot, period=planar.settings.dt)
+    (_, trial), = planar.trials(plant, thetas=[planar.thetas[0]], record_every=10)
+    speeds = np.max(np.abs(trial.record.qd), axis=0)  # [rad/s]
+    assert np.sum(speeds < 0.05) == 3  # all joints but one creep
+    identification.add(trial.record)
+    estimate = identification.estimate()
+    assert not estimate.reason and not estimate.rigid_body
+    treatment = estimate.signals + ('_moving' if estimate.away_from_rest else '')
+    scores = estimate.held_out
+    assert scores[treatment] > (1.0 - BODY_MARGIN) ** 2 * scores[treatment + NOMINAL_BODY]
+    assert np.allclose(estimate.inertial, planar.robot.inertial_parameters(), rtol=0, atol=1e-12)
+    assert np.allclose(estimate.armature, planar.robot.model.armature, rtol=0, atol=1e-12)
+    assert np.allclose(estimate.coulomb, 2.0, rtol=0.01)
+    moving, _ = identified(planar, planar.robot.perturbed(**MILD), 10)
+    assert moving.estimate().rigid_body
 
 
 @pytest.mark.slow
