@@ -62,6 +62,12 @@ RESULT_MARGIN_S = 1.0
 # ... and, once the arm's clock is past that, this long of wall time more [s]: an arm's clock
 # faster than real time (a simulation) may run ahead of the delivery of its result.
 RESULT_GRACE_S = 2.0
+# Once the arm's clock is past a trajectory's end and its goal_time_tolerance, its result is
+# asked for again every this long [s] of wall time until one arrives: a GetResult request or
+# its answer is dropped where the controller's side has not yet matched the learner's
+# endpoints (asymmetric DDS discovery, ros2/rmw_fastrtps#418); a controller answers a goal's
+# GetResult as often as asked (at once for a goal that has ended).
+RESULT_RESEND_S = 1.0
 # The nominal closed loop's integration step [s]: the predictor of 'ours' before the arm
 # taught it anything is the double integrator of eqn 16, integrated this finely.
 NOMINAL_STEP_S = 1e-3
@@ -251,6 +257,30 @@ class JointStates:
                 (0, len(self.joint_names)))
         return (np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
                 np.array([r[2] for r in rows]))
+
+
+class _Results:
+    """A goal's result, asked for once and again every RESULT_RESEND_S of wall time once the
+    node's clock is past ``due`` [s] (the end of the goal's trajectory) without an answer."""
+
+    def __init__(self, handle, clock, due):
+        self.handle, self.clock, self.due = handle, clock, due
+        self.futures = [handle.get_result_async()]
+        self.asked = time.monotonic()
+
+    def done(self):
+        if any(future.done() for future in self.futures):
+            return True
+        now = time.monotonic()
+        if now - self.asked >= RESULT_RESEND_S and \
+                self.clock.now().nanoseconds * 1e-9 > self.due:
+            self.futures.append(self.handle.get_result_async())
+            self.asked = now
+        return False
+
+    def result(self):
+        """The first answer (after done())."""
+        return next(future for future in self.futures if future.done()).result()
 
 
 class JointTrajectoryChannel(TrialChannel):
@@ -502,9 +532,10 @@ class JointTrajectoryChannel(TrialChannel):
         if self._stop.is_set():
             handle.cancel_goal_async()
         try:
-            result = handle.get_result_async()
+            due = started + t[-1] + b.goal_time_tolerance  # [s] of the learner's clock
+            results = _Results(handle, self.node.get_clock(), due)
             wait = t[-1] + b.goal_time_tolerance + RESULT_MARGIN_S  # [s] of the arm's clock
-            if not self._poll(result.done, self.trial_timeout, started + wait):
+            if not self._poll(results.done, self.trial_timeout, started + wait):
                 handle.cancel_goal_async()
                 raise TrialFailure(self._stop_reason() or
                                    f'the controller gave no result for the {what} '
@@ -513,7 +544,7 @@ class JointTrajectoryChannel(TrialChannel):
                                    f'canceled')
         finally:
             self._goal = None
-        answer = result.result()
+        answer = results.result()
         status, code = answer.status, answer.result.error_code
         if self._stop.is_set():  # canceled, or done before the controller took the cancel
             raise GoalCanceled(f'canceled during the {what}: the controller\'s goal was '

@@ -171,6 +171,25 @@ class TestPositionInterface:
                                                '/nobody_controller/follow_joint_trajectory'):
             channel.run(position_rig.problem(), THETA)
 
+    def test_a_result_lost_on_the_way_is_asked_for_again(self, position_rig, monkeypatch):
+        """The first GetResult goes unanswered (its request or its answer dropped): once the
+        trajectory's end has passed, the result is asked for again and the trial ends as
+        the controller says, not as 'no result'."""
+        from rclpy.action.client import ClientGoalHandle
+        from rclpy.task import Future
+        real, asked = ClientGoalHandle.get_result_async, []
+
+        def first_lost(handle):
+            asked.append(handle)
+            return Future() if len(asked) == 1 else real(handle)
+        monkeypatch.setattr(ClientGoalHandle, 'get_result_async', first_lost)
+        channel = position_rig.channel(reset_tolerance=10.0)  # no reset: the trial alone
+        problem = position_rig.problem()
+        result = channel.run(problem, THETA)
+        planned = problem.robot.fk(problem.final_joints(THETA))
+        assert np.linalg.norm(result.endpoint - planned) < 1e-6
+        assert len(asked) >= 2 and [entry[0] for entry in channel.sent] == ['trial']
+
     def test_a_cancel_stops_the_arm_and_ends_the_trial_canceled(self, position_rig):
         channel = position_rig.channel(reset_tolerance=10.0)  # no reset: the trial starts at once
         outcome = {}
