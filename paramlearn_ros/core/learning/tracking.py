@@ -304,9 +304,10 @@ def _fit_end_offset(trials, at_T):
     return tuple(np.array([value]) for value in np.mean(errors, axis=0))
 
 
-def _trace(problem, theta, record):
-    """The samples of a trace for the dynamic fit: (t, e, e', e'', r'', q) on [0, T +
-    DYNAMIC_TAIL_S], finite velocities only."""
+def _samples(problem, theta, record):
+    """A trace's samples on [0, T + DYNAMIC_TAIL_S] with finite velocities: (t, q, q', q'',
+    r, r', r'') (q'' the measured velocity differentiated, the ends' one-sided differences
+    dropped; the reference held at rest after T), or None."""
     T = problem.structure.T
     t = record.t
     keep = (t >= 0.0) & (t <= T + DYNAMIC_TAIL_S) & np.all(np.isfinite(record.qd), axis=1)
@@ -318,8 +319,17 @@ def _trace(problem, theta, record):
     rd[after], rdd[after] = 0.0, 0.0
     qdd = np.gradient(qd, t, axis=0)
     inner = slice(1, -1)  # the ends' one-sided differences are dropped
-    return (t[inner], (q - r)[inner], (qd - rd)[inner], (qdd - rdd)[inner], rdd[inner],
-            q[inner])
+    return t[inner], q[inner], qd[inner], qdd[inner], r[inner], rd[inner], rdd[inner]
+
+
+def _trace(problem, theta, record):
+    """The samples of a trace for the dynamic fit: (t, e, e', e'', r'', q) (:func:`_samples`),
+    or None."""
+    samples = _samples(problem, theta, record)
+    if samples is None:
+        return None
+    t, q, qd, qdd, r, rd, rdd = samples
+    return t, q - r, qd - rd, qdd - rdd, rdd, q
 
 
 def _dynamic_normal(problem, theta, record, form):
@@ -362,6 +372,16 @@ def _normal_least_squares(gram, moment, count):
     return out
 
 
+def _summed(trials, normal):
+    """The normal equations of ``trials`` summed: (gram, moment, rows) of the shares
+    ``normal(trial)`` gives (None for a trial without a usable trace), or None without one."""
+    shares = [share for share in map(normal, trials) if share is not None]
+    if not shares:
+        return None
+    return (sum(share[0] for share in shares), sum(share[1] for share in shares),
+            sum(share[2] for share in shares))
+
+
 def _fit_dynamic(trials, form, normal=None):
     """The error dynamics of ``form`` by least squares on the traces of ``trials``, per
     joint j the row (A_j, B_j, C_j, p_j) of e_j'' = -A_j e - B_j e' - C_j r'' + phi_j^T p_j
@@ -369,13 +389,10 @@ def _fit_dynamic(trials, form, normal=None):
     usable traces or when the fitted loop is not stable (an eigenvalue of its state matrix
     with a real part >= 0). ``normal(trial)`` gives a trial's :func:`_dynamic_normal`
     (default: computed here; a caller fitting many subsets of the same trials caches it)."""
-    normal = normal or (lambda trial: _dynamic_normal(*trial, form))
-    shares = [share for share in map(normal, trials) if share is not None]
-    if not shares:
+    summed = _summed(trials, normal or (lambda trial: _dynamic_normal(*trial, form)))
+    if summed is None:
         return None
-    gram = sum(share[0] for share in shares)
-    moment = sum(share[1] for share in shares)
-    count = sum(share[2] for share in shares)
+    gram, moment, count = summed
     coefficients = tuple(_normal_least_squares(gram[j], moment[j], count)
                          for j in range(len(gram)))
     A, B, _, _ = _dynamic_matrices(coefficients)
@@ -437,20 +454,10 @@ def _dynamic_response(problem, theta, model):
 
 
 def _rigid_trace(problem, theta, record):
-    """The samples of a trace for the rigid-body fit: (q, q', q'', r, r') on [0, T +
-    DYNAMIC_TAIL_S] (q'' the measured velocity differentiated; the reference held after T),
-    finite velocities only, or None."""
-    T = problem.structure.T
-    t = record.t
-    keep = (t >= 0.0) & (t <= T + DYNAMIC_TAIL_S) & np.all(np.isfinite(record.qd), axis=1)
-    t, q, qd = t[keep], record.q[keep], record.qd[keep]
-    if len(t) < 5 or np.any(np.diff(t) <= 0):
-        return None
-    r, rd, _ = problem.trajectory(theta, np.clip(t, 0.0, T))
-    rd[t > T] = 0.0
-    qdd = np.gradient(qd, t, axis=0)
-    inner = slice(1, -1)  # the ends' one-sided differences are dropped
-    return q[inner], qd[inner], qdd[inner], r[inner], rd[inner]
+    """The samples of a trace for the rigid-body fit: (q, q', q'', r, r') (:func:`_samples`),
+    or None."""
+    samples = _samples(problem, theta, record)
+    return None if samples is None else samples[1:6]
 
 
 def _rigid_regressors(robot, q, qd, qdd, r, rd):
@@ -484,13 +491,10 @@ def _fit_rigid(trials, normal=None):
     negative, the joint is refitted without it: the least squares optimum on that bound),
     or None without usable traces or where a joint's fitted stiffness p_j [N m/rad] or
     damping d_j [N m s/rad] is not positive (not a PD that holds the joint)."""
-    normal = normal or (lambda trial: _rigid_normal(*trial))
-    shares = [share for share in map(normal, trials) if share is not None]
-    if not shares:
+    summed = _summed(trials, normal or (lambda trial: _rigid_normal(*trial)))
+    if summed is None:
         return None
-    gram = sum(share[0] for share in shares)
-    moment = sum(share[1] for share in shares)
-    count = sum(share[2] for share in shares)
+    gram, moment, count = summed
     coefficients = []
     for j in range(len(gram)):
         row = _normal_least_squares(gram[j], moment[j], count)
