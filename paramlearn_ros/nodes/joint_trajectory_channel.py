@@ -21,6 +21,7 @@ which ``ours`` fits the closed loop (:mod:`paramlearn_ros.core.learning.tracking
 import collections
 import threading
 import time
+import uuid
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,9 +31,11 @@ from control_msgs.action import FollowJointTrajectory
 from control_msgs.msg import JointTolerance, JointTrajectoryControllerState
 from geometry_msgs.msg import PointStamped
 from rclpy.action import ActionClient
+from rclpy.action.client import ClientGoalHandle
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from unique_identifier_msgs.msg import UUID
 
 from ..core.sim.closed_loop import ControllerSettings
 from ..core.learning.results import TrialResult
@@ -328,6 +331,7 @@ class JointTrajectoryChannel(TrialChannel):
         self.sent = []  # every trajectory sent: (kind, t, q, qd, qdd), for inspection
         self.accepted = []  # (kind, the arm's time [s] its acceptance reached the learner)
         self._sent = None  # the arm's time [s] the last goal was sent
+        self.cancels = []  # (goal id, cancel future) of goals whose acceptance never came
 
     @property
     def closed_loop(self):
@@ -514,12 +518,15 @@ class JointTrajectoryChannel(TrialChannel):
         b = self.backend
         self.sent.append((what, t, q, qd, qdd))
         self._sent = self._now() - self.states.clock_offset()
+        goal_id = UUID(uuid=list(uuid.uuid4().bytes))
         future = self.action.send_goal_async(
-            self._goal_message(self._controller_joints(), t, q, qd, qdd))
+            self._goal_message(self._controller_joints(), t, q, qd, qdd), goal_uuid=goal_id)
         if not self._poll(future.done, b.server_timeout):
+            self._cancel_unanswered(goal_id)
             raise TrialFailure(self._stop_reason() or
                                f'the controller did not answer the {what} goal within '
-                               f'{b.server_timeout:g} s')
+                               f'{b.server_timeout:g} s; its cancel was sent in case the '
+                               f'controller took the goal and its answer was lost')
         handle = future.result()
         if handle is None or not handle.accepted:
             raise TrialFailure(f'the controller rejected the {what} trajectory at the goal '
@@ -577,6 +584,16 @@ class JointTrajectoryChannel(TrialChannel):
                                f'{": " + text if text else ""}')
         raise TrialFailure(f'the {what} goal ended {STATUS_NAMES.get(status, status)} with '
                            f'error {name}{": " + text if text else ""}')
+
+    def _cancel_unanswered(self, goal_id):
+        """Cancel the goal ``goal_id`` whose acceptance never arrived: a goal response can
+        be dropped (asymmetric DDS discovery) while the controller runs the goal, and the
+        arm must not go on with a trajectory the learner has given up on. The cancel's
+        future is kept in ``self.cancels`` (for inspection); an unknown goal is refused
+        by the controller, harmlessly."""
+        accepted = FollowJointTrajectory.Impl.SendGoalService.Response(accepted=True)
+        self.cancels.append((goal_id, ClientGoalHandle(self.action, goal_id,
+                                                       accepted).cancel_goal_async()))
 
     def _settle(self, earliest):
         """The first time [s] from ``earliest`` on at which the arm has been still over

@@ -190,6 +190,31 @@ class TestPositionInterface:
         assert np.linalg.norm(result.endpoint - planned) < 1e-6
         assert len(asked) >= 2 and [entry[0] for entry in channel.sent] == ['trial']
 
+    def test_a_goal_whose_acceptance_is_lost_is_canceled(self, position_rig, monkeypatch):
+        """The controller takes the goal but its answer never arrives: after server_timeout
+        the trial fails with its reason and the goal the controller took is canceled by
+        its id (the arm must not go on with a trajectory the learner gave up on)."""
+        from action_msgs.srv import CancelGoal
+        from rclpy.task import Future
+        channel = position_rig.channel(reset_tolerance=10.0, server_timeout=0.1)
+        sent = []
+
+        def answer_lost(goal, **kwargs):
+            sent.append(kwargs['goal_uuid'])
+            ActionClient.send_goal_async(channel.action, goal, **kwargs)  # the arm takes it
+            return Future()  # its answer never comes
+        monkeypatch.setattr(channel.action, 'send_goal_async', answer_lost)
+        with pytest.raises(TrialFailure, match='did not answer the trial goal'):
+            channel.run(position_rig.problem(), THETA)
+        (goal_id, cancel), = channel.cancels
+        assert goal_id == sent[0]
+        assert wait_for(cancel.done, TIMEOUT)
+        response = cancel.result()
+        # canceled while it ran, or it had ended already (T / RATE of wall time)
+        canceling = [bytes(g.goal_id.uuid) for g in response.goals_canceling]
+        assert canceling == [bytes(goal_id.uuid)] or \
+            response.return_code == CancelGoal.Response.ERROR_GOAL_TERMINATED, response
+
     def test_a_cancel_stops_the_arm_and_ends_the_trial_canceled(self, position_rig):
         channel = position_rig.channel(reset_tolerance=10.0)  # no reset: the trial starts at once
         outcome = {}
