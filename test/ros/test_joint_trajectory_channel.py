@@ -201,8 +201,9 @@ class TestPositionInterface:
 
         def answer_lost(goal, **kwargs):
             sent.append(kwargs['goal_uuid'])
-            ActionClient.send_goal_async(channel.action, goal, **kwargs)  # the arm takes it
-            return Future()  # its answer never comes
+            taken = ActionClient.send_goal_async(channel.action, goal, **kwargs)
+            assert wait_for(taken.done, TIMEOUT) and taken.result().accepted  # the arm has it
+            return Future()  # its answer never reaches the channel
         monkeypatch.setattr(channel.action, 'send_goal_async', answer_lost)
         with pytest.raises(TrialFailure, match='did not answer the trial goal'):
             channel.run(position_rig.problem(), THETA)
