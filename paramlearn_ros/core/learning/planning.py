@@ -10,6 +10,7 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.polynomial.polynomial import polyval
 from scipy.optimize import minimize
 
 from .results import TrialBudgetExceeded, _Session
@@ -304,10 +305,10 @@ def _exact_extrema(problem, endpoint_map, theta, samples):
         rates[:, 0] += rate_shift
 
         def acceleration(t, joints):
-            return _horner(accelerations[joints], t / s.T)
+            return polyval(t / s.T, accelerations[joints].T, tensor=False)
 
         def rate(t, joints):
-            return _horner(rates[joints], t / s.T)
+            return polyval(t / s.T, rates[joints].T, tensor=False)
 
     grid = np.linspace(0.0, s.T, max(samples, 8 * s.size + 1))
     turns, turn_joints = _crossings(acceleration, [grid] * n, n)
@@ -322,14 +323,6 @@ def _exact_extrema(problem, endpoint_map, theta, samples):
     high = np.argmax(np.where(candidate, q, -np.inf), axis=0)
     columns = np.arange(n)
     return times[low], q[low, columns], times[high], q[high, columns]
-
-
-def _horner(series, x):
-    """sum_p series[:, p] x^p for each row and its x (arrays of one length)."""
-    value = series[:, -1].copy()
-    for p in range(series.shape[1] - 2, -1, -1):
-        value = value * x + series[:, p]
-    return value
 
 
 def _predicted_path(problem, endpoint_map, theta, t):
