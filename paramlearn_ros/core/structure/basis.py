@@ -128,11 +128,18 @@ class Structure:
             return None
         if order == 0:
             return coefficients.copy()
+        series = np.zeros((self.size, coefficients.shape[1] + order))
+        series[:, order:] = self.T ** order * self._integrated_powers(order)
+        return series
+
+    def _integrated_powers(self, order):
+        """The power coefficients of the ``order``-th integral (1 or 2) from t = 0, less its
+        factor T^order: the coefficient of s^p moved to s^(p + order), over (p + 1) or
+        (p + 1)(p + 2)."""
+        coefficients = self._power_coefficients
         p = np.arange(coefficients.shape[1])
         divisor = (p + 1.0) if order == 1 else (p + 1.0) * (p + 2.0)
-        series = np.zeros((self.size, coefficients.shape[1] + order))
-        series[:, order:] = self.T ** order * (coefficients / divisor)
-        return series
+        return coefficients / divisor
 
     @cached_property
     def _series_coefficients(self):
@@ -184,10 +191,8 @@ class Structure:
         s = t / self.T
         coefficients = self._power_coefficients
         if coefficients is not None:
-            p = np.arange(coefficients.shape[1])
-            divisor = (p + 1.0) if order == 1 else (p + 1.0) * (p + 2.0)
             powers = np.vander(s, coefficients.shape[1] + order, increasing=True)[:, order:]
-            return self.T ** order * powers @ (coefficients / divisor).T
+            return self.T ** order * powers @ self._integrated_powers(order).T
         if self.family in _SERIES:
             return self._orthogonal_series(t, order)
         if self.family == 'fourier':
