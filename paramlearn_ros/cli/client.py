@@ -19,15 +19,20 @@ and a request sent before the server matched the client's writer is lost: a serv
 is sent again every :data:`RESEND_S` until answered (the store's services are idempotent).
 
 A goal is never left waiting on a learner that died: the client follows the learners'
-heartbeats on ``learner/instance`` (each process's instance id and start time, every
-HEARTBEAT_S) and ends a goal ``failed`` (action status ``aborted``) with the reason when the
-learner that had it is replaced by one started later (a restart) or has sent no beat for
-:data:`SILENT_S`. The learner that has a goal is the one started last before the goal was
-sent (start times on the learner's wall clock, the send on the client's: one machine, or
-clocks in step to well under a restart's seconds), whatever order the beats arrive in; so
-one client lives through any number of learner restarts.
+heartbeats on ``learner/instance`` (each process's instance id, start time and the beat's send
+time, every HEARTBEAT_S) and ends a goal ``failed`` (action status ``aborted``) with the
+reason when the learner that has it is replaced by one started later (a restart) or has sent
+no beat for :data:`SILENT_S` (:class:`LearnerWatch` judges; no ROS in it). Which learner has
+a goal: the one its own statuses on ``learner/status`` name (their ``instance``), else the one
+started last before the goal was sent, counting as started before it every learner heard
+before it, whatever its clock says (start times on the learner's wall clock, the send on the
+client's: one machine, or clocks in step to well under a restart's seconds), whatever order
+the beats arrive in; so one client lives through any number of learner restarts. A learner
+that is known to have the goal and beat after the later one started is alive: its goal is
+not given up for the later one (two learners on one namespace, or a clock behind).
 """
 
+import collections
 import json
 import math
 import time
@@ -62,7 +67,9 @@ KEPT_STATUSES = 100_000  # learner/status messages kept for send_goal and watche
 SILENT_S = 8 * HEARTBEAT_S
 # [s] a goal is sent only once the learner started last has beaten this recently (2 beats):
 # one killed just now looks alive for SILENT_S, and a goal sent to it is lost; a live learner
-# whose beat is late only delays the send.
+# whose beat is late only delays the send. A beat counts from the earliest it can have come:
+# the client's previous spin (a dead learner's last beat that waited unread while the client
+# did not spin is no sign of life when it is taken later); 50 ms late while spinning.
 FRESH_S = 2 * HEARTBEAT_S
 KEPT_INSTANCES = 16  # learner instances remembered (the latest by start time)
 # [s] the action's status is taken at most this often (on an event-driven executor): each
@@ -76,6 +83,117 @@ KEPT_INSTANCES = 16  # learner instances remembered (the latest by start time)
 STATUS_PERIOD_S = 0.5
 ACTION_STATES = {GoalStatus.STATUS_SUCCEEDED: 'succeeded', GoalStatus.STATUS_CANCELED: 'canceled',
                  GoalStatus.STATUS_ABORTED: 'aborted'}
+
+
+class _Instance:
+    """What one learner process's beats said: its start (wall clock, ns), when the client
+    took its last beat (monotonic: ``heard``; ``since``: the earliest that beat can have
+    come, the client's spin before), when it took the first, and when the last was sent
+    (``beat_ns``, the learner's wall clock; None from a learner that does not say)."""
+
+    __slots__ = ('started_ns', 'heard', 'since', 'first_heard', 'beat_ns')
+
+    def __init__(self, started_ns, heard):
+        self.started_ns, self.heard, self.since, self.first_heard = started_ns, heard, 0.0, heard
+        self.beat_ns = None
+
+
+class LearnerWatch:
+    """The learner processes a client has heard (their heartbeats), which of them has a goal
+    and whether the goal is lost: the client's verdicts, without ROS (the times are given).
+
+    A goal's learner (:meth:`holder`) is the one the goal's own statuses name, else the one
+    started last before the goal was sent, a learner heard before the send counting as started
+    before it (it was running, whatever its clock says). The goal is lost (:meth:`lost`) when
+    that learner was replaced by one started later (a restart: at once) or was not heard for
+    :data:`SILENT_S`. A learner known to have the goal (its statuses) is not replaced while it
+    is alive after the later one started: a beat sent after the later one's start, or, when
+    its last beat came within :data:`FRESH_S` before that start, until the later one has been
+    heard for :data:`FRESH_S` without such a beat (a restart takes longer: the supervisor's
+    delay and a process's start)."""
+
+    def __init__(self, kept=KEPT_INSTANCES, goals=KEPT_STATUSES):
+        self.instances = {}  # instance id -> _Instance
+        self.latest = None  # the id of the learner started last, of those heard
+        self._kept, self._goals = kept, goals
+        self._holders = collections.OrderedDict()  # goal id -> the instance its statuses name
+
+    def beat(self, instance, started_ns, beat_ns, heard, since):
+        """A beat of ``instance`` taken at ``heard`` (monotonic [s]) that may have waited since
+        ``since`` (the client's spin before); ``beat_ns``: when it was sent (None: unknown)."""
+        known = self.instances.get(instance)
+        if known is None:
+            known = self.instances[instance] = _Instance(started_ns, heard)
+        known.heard, known.since = max(known.heard, heard), max(known.since, since)
+        if beat_ns is not None and (known.beat_ns is None or beat_ns > known.beat_ns):
+            known.beat_ns = beat_ns
+        if len(self.instances) > self._kept:  # a long-lived client: the earliest go
+            del self.instances[min(self.instances, key=self.order)]
+        self.latest = max(self.instances, key=self.order)
+
+    def status(self, goal_id, instance):
+        """A status of ``goal_id`` from learner ``instance``: that learner has the goal."""
+        if goal_id is None or not instance:
+            return
+        self._holders[goal_id] = instance
+        self._holders.move_to_end(goal_id)
+        if len(self._holders) > self._goals:
+            self._holders.popitem(last=False)
+
+    def order(self, instance):
+        return self.instances[instance].started_ns, instance
+
+    def serving(self, now, within=FRESH_S):
+        """True when the learner started last has beaten within ``within`` [s] of ``now``."""
+        return (self.latest is not None
+                and now - self.instances[self.latest].since <= within)
+
+    def holder(self, sent_ns, goal_id=None, sent_at=None):
+        """The learner instance that has a goal sent at ``sent_ns`` (wall clock, ns) and, if
+        given, ``sent_at`` (monotonic [s]): the one its statuses name, else the one started
+        last before it (the earliest known when none was: clocks out of step); None when no
+        learner was heard."""
+        named = self._holders.get(goal_id) if goal_id is not None else None
+        if named in self.instances:
+            return named
+        if not self.instances:
+            return None
+        known = sorted(self.instances, key=self.order)
+        before = [i for i in known if self.instances[i].started_ns <= sent_ns
+                  or (sent_at is not None and self.instances[i].first_heard < sent_at)]
+        return before[-1] if before else known[0]
+
+    def lost(self, sent_ns, now, listening, goal_id=None, sent_at=None):
+        """Why a goal sent at ``sent_ns`` (None: no goal) will get no result, or None; ``now``
+        and ``listening`` (since when the client has been listening) monotonic [s]."""
+        holder = None if sent_ns is None else self.holder(sent_ns, goal_id, sent_at)
+        if holder is None:
+            return None
+        if self.latest != holder and self._replaced(holder, goal_id, now):
+            return (f'the learner that accepted the goal (instance {holder[:8]}) was '
+                    f'replaced by another process (instance {self.latest[:8]}, started '
+                    'later): it died and was restarted; the goal is lost')
+        silent = now - max(self.instances[holder].heard, listening)
+        if silent > SILENT_S:
+            return (f'the learner that accepted the goal (instance {holder[:8]}) has '
+                    f'not been alive for {silent:.1f} s (no heartbeat): it died or hangs; '
+                    'the goal is lost')
+        return None
+
+    def _replaced(self, holder, goal_id, now):
+        """Whether ``holder``, with learners started after it, is gone (see the class)."""
+        if goal_id is None or self._holders.get(goal_id) != holder:
+            return True  # not known to have the goal: the one started later serves
+        mine = self.instances[holder]
+        later = self.instances[min((i for i in self.instances
+                                    if self.order(i) > self.order(holder)), key=self.order)]
+        if mine.beat_ns is None:  # a learner that does not say when it beat
+            return True
+        if mine.beat_ns >= later.started_ns:  # alive after the later one started
+            return False
+        if later.started_ns - mine.beat_ns > FRESH_S * 1e9:  # silent well before: restarted
+            return True
+        return now - later.first_heard > FRESH_S
 
 
 class _ActionClient(ActionClient):
@@ -116,8 +234,7 @@ class LearnerClient:
         self.goal_pub = self.node.create_publisher(PointStamped, 'goal', GOAL_QOS)
         self.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status,
                                       STATUS_QOS)
-        self.instance = None  # the id of the learner started last, of those heard
-        self._instances = {}  # instance id -> [start time (wall, ns), last beat (monotonic)]
+        self.watch = LearnerWatch()  # the learners heard, and the verdicts on goals
         self._spun = self._listening = time.monotonic()  # last spin; when it listened again
         self.node.create_subscription(DiagnosticArray, 'learner/instance', self._on_instance,
                                       INSTANCE_QOS)
@@ -125,7 +242,8 @@ class LearnerClient:
         # used: a command's client has only the endpoints it needs, every node discovers fewer
         self._handle = self._result_future = self._feedback = self._result = None
         self._trials, self._final_seen, self._final_status = [], False, None
-        self._sent_ns = None  # when the action goal in hand was sent (wall clock, ns)
+        self._sent_ns = self._sent_at = None  # when the action goal in hand was sent (wall
+        # clock, ns; monotonic, s)
 
     @property
     def action(self):
@@ -136,56 +254,40 @@ class LearnerClient:
                 throttled=not isinstance(self.executor, SingleThreadedExecutor))
         return self._action
 
+    @property
+    def instance(self):
+        """The id of the learner started last, of those heard (None: none)."""
+        return self.watch.latest
+
     def _on_instance(self, message):
         """A learner's heartbeat: its instance is alive now; the latest is the one started
-        last (a beat of an older one arriving late changes nothing)."""
+        last (a beat of an older one arriving late changes nothing). It was taken in this
+        spin and may have waited since the spin before (:data:`FRESH_S`)."""
         values = diagnostic_values(message)
         try:
             instance, started = str(values['instance']), int(values['started_ns'])
+            beat_ns = int(values['beat_ns']) if 'beat_ns' in values else None
         except (KeyError, ValueError):  # not a learner's heartbeat
             return
-        self._instances[instance] = [started, time.monotonic()]
-        if len(self._instances) > KEPT_INSTANCES:  # a long-lived client: the earliest go
-            del self._instances[min(self._instances, key=self._order)]
-        self.instance = max(self._instances, key=self._order)
-
-    def _order(self, instance):
-        return self._instances[instance][0], instance
+        self.watch.beat(instance, started, beat_ns, time.monotonic(), self._spun)
 
     def serving(self, within=FRESH_S):
         """True when the learner started last has beaten within ``within`` [s]."""
-        return (self.instance is not None
-                and time.monotonic() - self._instances[self.instance][1] <= within)
+        return self.watch.serving(time.monotonic(), within)
 
-    def holder(self, sent_ns):
-        """The learner instance that has a goal sent at ``sent_ns`` (wall clock, ns): the
-        one started last before it (the earliest known when none was: clocks out of
-        step); None when no learner was heard."""
-        if not self._instances:
-            return None
-        known = sorted(self._instances, key=self._order)
-        before = [i for i in known if self._instances[i][0] <= sent_ns]
-        return before[-1] if before else known[0]
+    def holder(self, sent_ns, goal_id=None, sent_at=None):
+        """The learner instance that has a goal sent at ``sent_ns`` (wall clock, ns; and
+        ``sent_at``, monotonic [s]): :meth:`LearnerWatch.holder`."""
+        return self.watch.holder(sent_ns, goal_id, sent_at)
 
-    def lost(self, sent_ns):
+    def lost(self, sent_ns, goal_id=None, sent_at=None):
         """Why a goal sent at ``sent_ns`` (wall clock, ns; None: no goal) will get no result,
-        or None: the learner that has it was replaced by one started later, or has sent no
-        heartbeat for :data:`SILENT_S`."""
-        holder = None if sent_ns is None else self.holder(sent_ns)
-        if holder is None:
-            return None
-        if self.instance != holder:
-            return (f'the learner that accepted the goal (instance {holder[:8]}) was '
-                    f'replaced by another process (instance {self.instance[:8]}, started '
-                    'later): it died and was restarted; the goal is lost')
+        or None (:meth:`LearnerWatch.lost`): the learner that has it was replaced by one
+        started later, or has sent no heartbeat for :data:`SILENT_S` while the client
+        listened."""
         now = time.monotonic()
         listening = now if now - self._spun > HEARTBEAT_S else self._listening
-        silent = now - max(self._instances[holder][1], listening)
-        if silent > SILENT_S:
-            return (f'the learner that accepted the goal (instance {holder[:8]}) has '
-                    f'not been alive for {silent:.1f} s (no heartbeat): it died or hangs; '
-                    'the goal is lost')
-        return None
+        return self.watch.lost(sent_ns, now, listening, goal_id, sent_at)
 
     @property
     def query_client(self):
@@ -197,6 +299,10 @@ class LearnerClient:
 
     def _on_status(self, message):
         status = status_fields(message)
+        instance = diagnostic_values(message).get('instance')  # the text, never parsed
+        if instance:
+            status['instance'] = instance
+            self.watch.status(status.get('goal_id'), instance)
         self.statuses.append(status)
         if len(self.statuses) > KEPT_STATUSES:  # a long-lived client: the oldest go
             del self.statuses[:len(self.statuses) - KEPT_STATUSES]
@@ -260,13 +366,12 @@ class LearnerClient:
         request.goal = point_message([float(v) for v in goal], frame_id, self.ids.next())
         self._feedback = self._result = self._result_future = self._handle = None
         self._trials, self._final_seen, self._final_status = [], False, None
-        self._sent_ns = time.time_ns()
+        self._sent_ns, self._sent_at = time.time_ns(), time.monotonic()
         sent = self.action.send_goal_async(request, feedback_callback=self._on_feedback)
-        if not self.spin_until(lambda: sent.done() or self.lost(self._sent_ns), timeout):
+        if not self.spin_until(lambda: sent.done() or self._lost(), timeout):
             raise RuntimeError(f'the learner did not answer the goal within {timeout:g} s')
         if not sent.done():
-            raise RuntimeError(f'the learner did not answer the goal: '
-                               f'{self.lost(self._sent_ns)}')
+            raise RuntimeError(f'the learner did not answer the goal: {self._lost()}')
         self._handle = sent.result()
         if not self._handle.accepted:
             self._result = {'state': 'rejected', 'reason': 'the action server refused it'}
@@ -275,6 +380,10 @@ class LearnerClient:
         for status in self.statuses:  # any that came in the same spin as the acceptance
             self._track(status)
         return True
+
+    def _lost(self):
+        """Why the action goal in hand will get no result, or None (:meth:`lost`)."""
+        return self.lost(self._sent_ns, self.goal_id, self._sent_at)
 
     @property
     def goal_id(self):
@@ -293,9 +402,8 @@ class LearnerClient:
         read from ``learner/status``: done waits (up to 1 s) for the goal's final status
         there, after all its trials."""
         if self._result is None and self._result_future is not None:
-            lost = self.spin_until(lambda: self._result_future.done()
-                                   or self.lost(self._sent_ns), spin) and not (
-                                       self._result_future.done())
+            lost = self.spin_until(lambda: self._result_future.done() or self._lost(),
+                                   spin) and not self._result_future.done()
             if self._result_future.done():
                 self.spin_until(lambda: self._final_seen, 1.0)
                 answer = self._result_future.result()
@@ -304,7 +412,7 @@ class LearnerClient:
                     'the learn_goal server that answered does not know the goal (a learner '
                     'started since); the goal is lost')
             elif lost:
-                self._result = self._lost_result(self.lost(self._sent_ns))
+                self._result = self._lost_result(self._lost())
         return self._result is not None or self._result_future is None
 
     def _lost_result(self, reason):
@@ -369,7 +477,7 @@ class LearnerClient:
             raise RuntimeError('no learner is subscribed to goal')
         if not self.spin_until(self.serving, timeout, GRAPH_POLL):
             raise RuntimeError(f'no learner sent a heartbeat within {timeout:g} s')
-        sent_ns = time.time_ns()
+        sent_ns, sent_at = time.time_ns(), time.monotonic()
         stamp = self.ids.next()
         goal_id = stamp_id(stamp)
         self.goal_pub.publish(point_message([float(v) for v in goal], frame_id, stamp))
@@ -387,7 +495,7 @@ class LearnerClient:
                     on_status(status)
                 if status.get('state') in FINAL_STATES:
                     final.update(status)
-            lost = not final and self.lost(sent_ns)
+            lost = not final and self.lost(sent_ns, goal_id, sent_at)
             if lost:
                 final.update({'goal_id': goal_id, 'goal': [float(v) for v in goal],
                               'state': 'failed', 'reason': lost, 'trials': 0,

@@ -4,8 +4,9 @@ Goals come on the ``goal`` topic (PointStamped in the base frame, its stamp the 
 on the ``learn_goal`` action (paramlearn_interfaces/LearnGoal: feedback every trial); both
 feed one queue. A cancel (the action's, or ``learner/cancel`` by goal id for either kind) ends
 a queued goal at once and the goal being learned after the trial in flight. Each process
-beats on ``learner/instance`` every HEARTBEAT_S (its instance id and start time), so that
-clients see the learner that accepted their goal die or be replaced. Per goal: asks the
+beats on ``learner/instance`` every HEARTBEAT_S (its instance id, start time and the beat's
+send time), so that clients see the learner that accepted their goal die or be replaced;
+every ``learner/status`` names the instance too (which process has the goal). Per goal: asks the
 knowledge store for a first theta (``knowledge_store/query`` service), runs trials through
 its trial channel (:mod:`.trial_channel`; the simulator's: ``feedforward`` -> ``endpoint``,
 ``trial_state``, ``trial_record``, ``simulator/status``), optimizes, and stores the learned
@@ -163,14 +164,16 @@ class LearnerNode(Node):
     def _beat(self):
         """The heartbeat on learner/instance, every HEARTBEAT_S until the node stops: a
         thread of its own, so that neither a burst on the executor nor a long plan on the
-        worker delays it (a stopped process, SIGSTOP, beats no more)."""
+        worker delays it (a stopped process, SIGSTOP, beats no more). Each beat carries when
+        it was sent (``beat_ns``, the wall clock of ``started_ns``): a client tells a beat
+        that waited unread from a fresh one, and a learner alive after another started."""
         beat = 0
         while True:
             try:
                 self.instance_pub.publish(diagnostic(
                     'learner', 'ok', 'alive',
                     {'instance': self.instance, 'started_ns': self.started_ns, 'beat': beat,
-                     'period_s': HEARTBEAT_S, 'pid': os.getpid()},
+                     'beat_ns': time.time_ns(), 'period_s': HEARTBEAT_S, 'pid': os.getpid()},
                     self.get_clock().now().to_msg(), self.setup.robot_name))
             except RuntimeError as error:  # rclpy's RCLError, InvalidHandle
                 if self.context.ok() and not self._stopping.is_set():  # not a shutdown
@@ -564,6 +567,7 @@ class LearnerNode(Node):
                   'endpoint_error': float('nan'), 'cost': float('nan'), 'theta': [],
                   'reason': ''}
         fields.update(values)
+        fields['instance'] = self.instance  # who has the goal: clients judge it by this
         try:
             self.status_pub.publish(diagnostic('learner', level, state, fields,
                                                self.get_clock().now().to_msg(),

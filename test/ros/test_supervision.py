@@ -139,6 +139,7 @@ def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, no
         warm = client.send_goal([1.8, 1.3], timeout=GOAL_TIMEOUT)
         assert warm['state'] == 'converged', warm
         old, before = up.pids[node], _endpoints(client, node)
+        killed_instance = client.instance
         goal_id = _in_flight(client, feedforwards, [1.9, 1.2])
         os.kill(old, signal.SIGKILL)
         killed = time.monotonic()
@@ -152,8 +153,15 @@ def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, no
         assert client.spin_until(lambda: _endpoints(client, node) - before, 30.0)
         # the same client: it follows the restarted learner (its heartbeat) on its own
         status = client.send_goal([1.9, 1.2], timeout=GOAL_TIMEOUT)
-        assert status['state'] == 'converged', status
+        assert status['state'] == 'converged', (status, _heard(client), up.lines)
+        if node == 'learner':  # the restarted learner has it, and says so
+            assert status['instance'] == client.instance != killed_instance, status
         assert all(alive(pid) for pid in up.pids.values())
+
+
+def _heard(client):
+    """The learner instances ``client`` heard: id, start [ns], last beat sent [ns]."""
+    return [(i[:8], k.started_ns, k.beat_ns) for i, k in client.watch.instances.items()]
 
 
 def test_a_status_after_the_context_went_down_does_not_raise(domain):
