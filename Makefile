@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export OPENBLAS_NUM_THREADS ?= 1
-# demo and bench: a domain above the tests' blocks (1 .. 222, test/ros_fixtures.py)
+# demo and bench: a domain above the tests' blocks (1 .. 217, test/ros_fixtures.py)
 export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import os, random; random.seed(os.getpid()); print(random.randint(223, 232))')
 
 INTERFACES := paramlearn_interfaces

@@ -25,7 +25,11 @@ from paramlearn_ros.nodes.ros_common import diagnostic_values, stamp_id
 MODULE_DOMAINS = 7  # ROS test modules: offsets 0 .. 6
 
 
-SLOTS = 33  # test runs side by side: slot 0 .. 32, from PARAMLEARN_TEST_SLOT or the pid
+# test runs side by side: slot 0 .. 30, from PARAMLEARN_TEST_SLOT or the pid; their domains
+# 1 .. 217 stay below the Makefile's for demos, benches and the tests that take its
+# ROS_DOMAIN_ID (223 .. 232): a slot whose block reached them shared a domain with another
+# test's learner, whose heartbeat a client takes for a restart
+SLOTS = 31
 
 
 def _slot():
@@ -44,10 +48,10 @@ def _slot():
 
 
 def domain_id(offset):
-    """ROS_DOMAIN_ID of this test process for module ``offset`` (1 .. 231).
+    """ROS_DOMAIN_ID of this test process for module ``offset`` (1 .. 217).
 
     Runs that must not meet (several clones tested at once) set ``PARAMLEARN_TEST_SLOT``
-    to distinct values in 0 .. 32 (a run with pytest-xdist's N workers takes N slots from
+    to distinct values in 0 .. 30 (a run with pytest-xdist's N workers takes N slots from
     it); otherwise the slot comes from the process id (:func:`_slot`).
     """
     if not 0 <= offset < MODULE_DOMAINS:
