@@ -21,6 +21,7 @@ which ``ours`` fits the closed loop (:mod:`paramlearn_ros.core.learning.tracking
 import collections
 import threading
 import time
+import uuid
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,9 +31,11 @@ from control_msgs.action import FollowJointTrajectory
 from control_msgs.msg import JointTolerance, JointTrajectoryControllerState
 from geometry_msgs.msg import PointStamped
 from rclpy.action import ActionClient
+from rclpy.action.client import ClientGoalHandle
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from unique_identifier_msgs.msg import UUID
 
 from ..core.sim.closed_loop import ControllerSettings
 from ..core.learning.results import TrialResult
@@ -62,6 +65,12 @@ RESULT_MARGIN_S = 1.0
 # ... and, once the arm's clock is past that, this long of wall time more [s]: an arm's clock
 # faster than real time (a simulation) may run ahead of the delivery of its result.
 RESULT_GRACE_S = 2.0
+# Once the arm's clock is past a trajectory's end and its goal_time_tolerance, its result is
+# asked for again every this long [s] of wall time until one arrives: a GetResult request or
+# its answer is dropped where the controller's side has not yet matched the learner's
+# endpoints (asymmetric DDS discovery, ros2/rmw_fastrtps#418); a controller answers a goal's
+# GetResult as often as asked (at once for a goal that has ended).
+RESULT_RESEND_S = 1.0
 # The nominal closed loop's integration step [s]: the predictor of 'ours' before the arm
 # taught it anything is the double integrator of eqn 16, integrated this finely.
 NOMINAL_STEP_S = 1e-3
@@ -253,6 +262,30 @@ class JointStates:
                 np.array([r[2] for r in rows]))
 
 
+class _Results:
+    """A goal's result, asked for once and again every RESULT_RESEND_S of wall time once the
+    node's clock is past ``due`` [s] (the end of the goal's trajectory) without an answer."""
+
+    def __init__(self, handle, clock, due):
+        self.handle, self.clock, self.due = handle, clock, due
+        self.futures = [handle.get_result_async()]
+        self.asked = time.monotonic()
+
+    def done(self):
+        if any(future.done() for future in self.futures):
+            return True
+        now = time.monotonic()
+        if now - self.asked >= RESULT_RESEND_S and \
+                self.clock.now().nanoseconds * 1e-9 > self.due:
+            self.futures.append(self.handle.get_result_async())
+            self.asked = now
+        return False
+
+    def result(self):
+        """The first answer (after done())."""
+        return next(future for future in self.futures if future.done()).result()
+
+
 class JointTrajectoryChannel(TrialChannel):
     """Trials on a ros2_control joint_trajectory_controller, for ``node`` (the learner).
 
@@ -298,6 +331,7 @@ class JointTrajectoryChannel(TrialChannel):
         self.sent = []  # every trajectory sent: (kind, t, q, qd, qdd), for inspection
         self.accepted = []  # (kind, the arm's time [s] its acceptance reached the learner)
         self._sent = None  # the arm's time [s] the last goal was sent
+        self.cancels = []  # (goal id, cancel future) of goals whose acceptance never came
 
     @property
     def closed_loop(self):
@@ -484,12 +518,15 @@ class JointTrajectoryChannel(TrialChannel):
         b = self.backend
         self.sent.append((what, t, q, qd, qdd))
         self._sent = self._now() - self.states.clock_offset()
+        goal_id = UUID(uuid=list(uuid.uuid4().bytes))
         future = self.action.send_goal_async(
-            self._goal_message(self._controller_joints(), t, q, qd, qdd))
+            self._goal_message(self._controller_joints(), t, q, qd, qdd), goal_uuid=goal_id)
         if not self._poll(future.done, b.server_timeout):
+            self._cancel_unanswered(goal_id)
             raise TrialFailure(self._stop_reason() or
                                f'the controller did not answer the {what} goal within '
-                               f'{b.server_timeout:g} s')
+                               f'{b.server_timeout:g} s; its cancel was sent in case the '
+                               f'controller took the goal and its answer was lost')
         handle = future.result()
         if handle is None or not handle.accepted:
             raise TrialFailure(f'the controller rejected the {what} trajectory at the goal '
@@ -502,9 +539,10 @@ class JointTrajectoryChannel(TrialChannel):
         if self._stop.is_set():
             handle.cancel_goal_async()
         try:
-            result = handle.get_result_async()
+            due = started + t[-1] + b.goal_time_tolerance  # [s] of the learner's clock
+            results = _Results(handle, self.node.get_clock(), due)
             wait = t[-1] + b.goal_time_tolerance + RESULT_MARGIN_S  # [s] of the arm's clock
-            if not self._poll(result.done, self.trial_timeout, started + wait):
+            if not self._poll(results.done, self.trial_timeout, started + wait):
                 handle.cancel_goal_async()
                 raise TrialFailure(self._stop_reason() or
                                    f'the controller gave no result for the {what} '
@@ -513,7 +551,7 @@ class JointTrajectoryChannel(TrialChannel):
                                    f'canceled')
         finally:
             self._goal = None
-        answer = result.result()
+        answer = results.result()
         status, code = answer.status, answer.result.error_code
         if self._stop.is_set():  # canceled, or done before the controller took the cancel
             raise GoalCanceled(f'canceled during the {what}: the controller\'s goal was '
@@ -546,6 +584,16 @@ class JointTrajectoryChannel(TrialChannel):
                                f'{": " + text if text else ""}')
         raise TrialFailure(f'the {what} goal ended {STATUS_NAMES.get(status, status)} with '
                            f'error {name}{": " + text if text else ""}')
+
+    def _cancel_unanswered(self, goal_id):
+        """Cancel the goal ``goal_id`` whose acceptance never arrived: a goal response can
+        be dropped (asymmetric DDS discovery) while the controller runs the goal, and the
+        arm must not go on with a trajectory the learner has given up on. The cancel's
+        future is kept in ``self.cancels`` (for inspection); an unknown goal is refused
+        by the controller, harmlessly."""
+        accepted = FollowJointTrajectory.Impl.SendGoalService.Response(accepted=True)
+        self.cancels.append((goal_id, ClientGoalHandle(self.action, goal_id,
+                                                       accepted).cancel_goal_async()))
 
     def _settle(self, earliest):
         """The first time [s] from ``earliest`` on at which the arm has been still over
