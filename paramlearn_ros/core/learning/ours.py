@@ -40,6 +40,7 @@ from .plain import continue_plain, plain_step
 from .closed_loop_planning import NUMERICAL_ERRORS, plan_closed_loop
 from ..sim.closed_loop import closed_loop_sensitivity
 from .memory import RobotMemory
+from .plausibility import implausible
 from .timing import NO_TIMES
 
 
@@ -61,6 +62,27 @@ class _AimLearning:
         self.ratio, self._longest = None, 0.0
         self.trials = []  # (theta, measured endpoint [m])
         self.previous = None  # (theta, estimated endpoint [m]) of the last secant point
+        # a predictor step whose measured endpoint change the nominal model predicted
+        # better (beyond the noise) hands this goal to plain's step (:meth:`judge`)
+        self.handed_to_plain = ''
+        self.step = None  # (kind, theta, final joints [rad]) of the last trial's plan
+        self.carried = None  # the gain B started from when an earlier goal measured it
+        # the error after the last model step over the error before it (None before one)
+        self.reduction = None
+        self.count = 1  # the trials the last estimate averaged
+
+    def stepped(self, error, previous_error):
+        """Note the error [m] the last trial left after ``previous_error`` [m]: the
+        reduction a model step (planned on the identified plant) achieved."""
+        if self.step is not None and self.step[0] == 'model' and previous_error > 0:
+            self.reduction = error / previous_error
+
+    def expected_miss(self, error, residual):
+        """The miss [m] the next model step is expected to leave of ``error`` [m]: the
+        last model step's measured reduction times it; before one was measured, the
+        plant's ``residual`` [m] on the trial it was fitted to (no new trial is predicted
+        better than that)."""
+        return residual if self.reduction is None else self.reduction * error
 
     def add(self, theta, endpoint):
         self.trials.append((np.asarray(theta, float).copy(), np.asarray(endpoint, float)))
@@ -79,6 +101,7 @@ class _AimLearning:
                 if np.linalg.norm(earlier - aim) >= self.noise_step:
                     break
                 moved.append(measured + self.B @ (aim - earlier))
+        self.count = len(moved)
         return aim, np.mean(moved, axis=0), len(moved)
 
     def secant(self, memory, problem, aim, estimate):
@@ -91,6 +114,34 @@ class _AimLearning:
                 self.B = B if np.linalg.cond(B) < 1e3 else np.eye(len(step))
                 self._measure(step, change)
         self.previous = (self.trials[-1][0], estimate)
+
+    def planned(self, kind, theta, q_final):
+        """Note the next trial's plan: ``kind`` 'model' (planned on the identified plant),
+        'plain' or 'map' (on a learned closed loop), from the last trial's ``theta`` and
+        its measured final joints ``q_final`` [rad]."""
+        self.step = (kind, np.asarray(theta, float).copy(), q_final)
+
+    def judge(self, problem, estimate, previous_estimate):
+        """Judge the last plan by what its trial measured: a model step (planned on the
+        identified plant) whose measured endpoint change (``estimate - previous_estimate``
+        [m]) the nominal model's linear prediction H dtheta (eqn 20, plain's sensitivity at
+        the measured final joints) matches better, by more than the noise step, hands the
+        rest of the goal to plain's step: there the identified model is worse than no
+        model."""
+        if self.step is None or self.step[0] != 'model' or previous_estimate is None:
+            return
+        _, start, q_final = self.step
+        theta = self.trials[-1][0]
+        # the model's plan predicted the goal (its aim is where the secant model says the
+        # robot reaches it), so its miss is the error; the nominal's is its linear
+        # prediction of the same measured change
+        model_miss = float(np.linalg.norm(estimate - self.goal))
+        nominal_miss = float(np.linalg.norm(estimate - previous_estimate - problem.sensitivity(
+            q_final) @ (theta - start)))
+        if model_miss > nominal_miss + self.noise_step:
+            self.handed_to_plain = (
+                f'the plant\'s step missed by {model_miss:.3g} m where the nominal model '
+                f'predicted its measured change to {nominal_miss:.3g} m')
 
     def measure_ratio(self, memory, problem, aim, estimate):
         """:meth:`_measure` from the last secant point to this one (the trial that
@@ -133,11 +184,17 @@ def _sensitivity(problem, memory, theta, timings):
 
 def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds, tolerance,
                session):
-    """The next trial, (theta or None, phase, reason when None). With a validated
+    """The next trial, (theta or None, phase, reason when None). A goal whose plant a
+    trial judged worse than the nominal model (:meth:`_AimLearning.judge`), or whose plant
+    explains less than STALL_RATIO of what the nominal model does not at the last trial:
+    plain's step. With a validated
     identified plant that predicts the last trial to better than its error: the local plan
-    to the secant model's aim (:func:`_local_plan`) unless the plant's J_c optimum on the
+    to the secant model's aim (:func:`_local_plan`, of least change of theta unless the
+    least change of J_c is cheaper by LOCAL_COST_MARGIN) unless the plant's J_c optimum on the
     closed loop at that aim is cheaper by more than LOCAL_COST_MARGIN (a new path changes
-    the residual the aim removes; Panda on MuJoCo: 4 trials against plain's 2 before);
+    the residual the aim removes; Panda on MuJoCo: 4 trials against plain's 2 before)
+    and its posture risk (:func:`_posture_risk`) is within the tolerance or the miss a
+    model step is expected to leave (:meth:`_AimLearning.expected_miss`);
     that optimum seeded only locally (the last
     plan's and the measured final joints: the plant is validated on the recorded paths,
     not in another basin, where a cheaper plan on it once missed by 2.3 m on MuJoCo); a
@@ -145,22 +202,46 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     rule asks), else (neither plan converges there) the local step below.
     With a plant whose residual is the error or more: the minimum-norm step on its
     closed-loop sensitivity (times the aim secant), as a new path would change the
-    residual by more than it corrects. On the nominal model (no validated plant, or one
-    whose sensitivity failed, then dropped): its J_c optimum at the aim, seeded locally
-    near the goal (error < ADOPT_ABOVE x tolerance), by every seed too when far or when
-    the local seeds give no plan."""
+    residual by more than it corrects. On the nominal model (no validated plant nor learned
+    closed loop, or a plant whose sensitivity failed, then dropped): plain endpoint
+    learning's step (:func:`~.plain.plain_step`) from the last trial. On a learned closed
+    loop (:attr:`RobotMemory.closed_loop`): its J_c optimum at the aim, seeded locally near
+    the goal (error < ADOPT_ABOVE x tolerance), by every seed too when far or when the
+    local seeds give no plan."""
     error = float(np.linalg.norm(estimate - aims.goal))
     theta = aims.trials[-1][0]
     reason, linearised, timings = '', None, session.timings
+    aims.planned('model', theta, measured.q_final)
+    if aims.handed_to_plain and memory.closed_loop is None:  # judged worse than no model
+        aims.planned('plain', theta, measured.q_final)
+        return plain_step(problem, theta, measured, timings), 'learning', ''
+    if memory.plant is not None and np.linalg.norm(estimate - aim) > STALL_RATIO * float(
+            np.linalg.norm(estimate - problem.endpoint(theta))):
+        # the plant explains less than half of what the nominal model does not at this
+        # trial: a step planned on it is not expected to make the progress the stall rule
+        # asks, and plain's step is plain's sequence
+        aims.planned('plain', theta, measured.q_final)
+        return plain_step(problem, theta, measured, timings), 'learning', ''
     if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
         starts = [problem.final_joints(theta), measured.q_final]
         target = aims.next_aim(aim, estimate)
+        # what the plant does not explain at this trial, the sensor's noise floor removed
+        residual = estimated_error(estimate - aim, aims.noise, aims.count)
         local, planned, failures = None, None, []
-        try:  # both plans start from the closed loop linearised at theta
+        cheapest = np.inf  # the J_c of the cheapest local plan
+        try:  # every plan starts from the closed loop linearised at theta
             linearised = _sensitivity(problem, memory, theta, timings)
-            local, iterations = _local_plan(problem, criterion, memory, theta, target,
-                                            tolerance, linearised, timings=timings)
-            session.result.model_iterations += iterations
+            for least_cost in (False, True):
+                plan, iterations = _local_plan(problem, criterion, memory, theta, target,
+                                               tolerance, linearised, timings=timings,
+                                               least_cost=least_cost)
+                session.result.model_iterations += iterations
+                if plan is None:
+                    continue
+                cost = criterion.value(plan)
+                if local is None or criterion.value(local) > (1.0 + LOCAL_COST_MARGIN) * cost:
+                    local = plan  # the least change of theta costs J_c beyond the margin
+                cheapest = min(cheapest, cost)
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the local plan failed ({failure})')
         try:
@@ -172,8 +253,10 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the plan failed ({failure})')
         reason = '; '.join(filter(None, failures + [reason]))
-        if local is not None and (planned is None or criterion.value(local) <= (
-                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned)):
+        if local is not None and (planned is None or cheapest <= (
+                1.0 + LOCAL_COST_MARGIN) * criterion.value(planned) or _posture_risk(
+                    problem, theta, planned, residual) > max(tolerance, aims.expected_miss(
+                        error, residual))):
             return local, 'learning', ''
         if planned is not None:
             return planned, 'optimizing', ''
@@ -191,6 +274,14 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         with timings.phase('prediction'):
             aim, estimate, _ = aims.estimate(memory, problem)
         error = float(np.linalg.norm(estimate - aims.goal))
+    if memory.nominal and aims.carried is None:  # it knows no more than plain endpoint
+        # learning: its step (a J_c re-plan at the aim takes a new path, whose residual the
+        # trial has not measured). With the residual's gain an earlier goal measured on
+        # tracked trials (memory.aim_gain), the J_c plan at the secant's aim below: eqn
+        # (18) solved to the aim, where plain's linear step leaves its second order
+        aims.planned('plain', theta, measured.q_final)
+        return plain_step(problem, theta, measured, timings), 'learning', ''
+    aims.planned('map', theta, measured.q_final)
     local = [problem.final_joints(theta), measured.q_final]
     near = error < ADOPT_ABOVE * tolerance
     for starts in ((local, local + list(seeds)) if near else (local + list(seeds),)):
@@ -203,18 +294,35 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     return None, '', reason
 
 
+def _posture_risk(problem, theta, planned, residual):
+    """The change [m] of the measured residual that a J_c re-plan ``planned`` risks: the
+    plant's ``residual`` [m] at the last trial's ``theta`` (what the identified model does
+    not explain there, the sensor's noise floor removed: a link length, a joint spring, a
+    joint's stick; the noise does not move with the posture) is a function of the
+    arm's posture, and one that varies by its own size per radian of the final joints (the
+    trigonometric functions of the joint angles that kinematic and static errors are) may
+    change by ``residual`` times the plan's change of the final joints [rad] (a redundant
+    arm's re-plan can reach the same endpoint in another posture); the local plan keeps the
+    posture, and with it the residual that the aim has removed."""
+    moved = np.linalg.norm(problem.final_joints(planned) - problem.final_joints(theta))
+    return residual * float(moved)
+
+
 def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=None,
-                max_iterations=6, timings=NO_TIMES):
+                max_iterations=6, timings=NO_TIMES, least_cost=True):
     """Gauss-Newton steps from ``theta`` on the identified closed loop, of least norm in the
-    metric of ``criterion``'s local quadratic model at ``theta`` (the step that changes the
-    feedforward's J_c least, to second order), until it predicts the endpoint ``aim`` [m]
-    to AIM_FRACTION ``tolerance`` (``linearised``: the closed_loop_sensitivity at ``theta`` if
-    known): (theta, iterations), theta None when they do not get there. The path changes
-    least, and with it the residual the aim has removed (a J_c re-plan takes another path,
-    whose residual the trials have not measured). ``timings`` records its
+    metric of ``criterion``'s local quadratic model at ``theta`` with ``least_cost`` (the
+    step that changes the feedforward's J_c least, to second order), else of least norm
+    in theta (plain's H^+ step), until it predicts the endpoint ``aim`` [m] to
+    AIM_FRACTION ``tolerance`` (``linearised``: the closed_loop_sensitivity at ``theta``
+    if known): (theta, iterations), theta None when they do not get there. The path
+    changes little, and with it the residual the aim has removed (a J_c re-plan takes
+    another path, whose residual the trials have not measured). ``timings`` records its
     ``'local_plan'`` and ``'sensitivity'``."""
     with timings.phase('local_plan'):
-        metric = np.linalg.inv(criterion.quadratic_weight(theta))  # W^-1: min dtheta' W dtheta
+        # W^-1: min dtheta' W dtheta (least change of J_c), or I: min |dtheta| (plain's)
+        metric = (np.linalg.inv(criterion.quadratic_weight(theta)) if least_cost
+                  else np.eye(len(theta)))
         for iteration in range(1, max_iterations + 1):
             run, gain = (linearised if iteration == 1 and linearised is not None
                          else _sensitivity(problem, memory, theta, timings))
@@ -338,7 +446,8 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
     aims = _AimLearning(goal, endpoint_noise, noise_step)
     if memory.aim_gain is not None and memory.aim_gain.shape == aims.B.shape:
         aims.B = memory.aim_gain.copy()  # the residual's gain the last goal measured
-    errors, best, identify = [], None, True
+        aims.carried = memory.aim_gain.copy()
+    errors, best, identify, previous_estimate = [], None, True, None
     try:
         measured = session.trial(theta, 'learning')
         if replayed and not rms_error(measured.endpoint - goal, endpoint_noise, 1) < tolerance:
@@ -351,6 +460,14 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
             aims.add(theta, measured.endpoint)
             aim, estimate, count = _estimate(aims, memory, problem, timings)
             error = estimated_error(estimate - goal, endpoint_noise, count)
+            if not aims.handed_to_plain:
+                aims.judge(problem, estimate, previous_estimate)
+                if aims.handed_to_plain:
+                    notes.append(f'plain\'s step from trial {len(errors) + 1}: '
+                                 f'{aims.handed_to_plain}')
+            previous_estimate = estimate
+            if errors:
+                aims.stepped(error, errors[-1])
             errors.append(error)
             if best is None or error < best[0]:
                 best = (error, theta, measured)
@@ -365,7 +482,10 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                     memory.keep_aim_gain(aims.ratio * np.eye(len(goal)))
                 return session.finish(True, _notes(notes, memory))
             planned = None
-            reason = _stalled(errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
+            # plain's own steps are not judged (plain does not go back: its fallback from
+            # the best trial would only repeat them)
+            reason = '' if aims.step is not None and aims.step[0] == 'plain' else _stalled(
+                errors, 2.0 * endpoint_noise * np.sqrt(len(goal)))
             if not reason:
                 with timings.phase('prediction'):
                     try:
@@ -382,6 +502,10 @@ def learn_adaptive(problem, criterion, execute, settings, theta_start=None, know
                 except NUMERICAL_ERRORS as failure:
                     reason = f'the step failed ({failure})'
                 identify = identify and not (identified and memory.plant is None)
+                with timings.phase('prediction'):  # a plan beyond the limits: plain's step
+                    refusal = planned is not None and implausible(problem, memory, planned)
+                if refusal:
+                    planned, reason = None, refusal
             if planned is None:
                 notes.append(f'plain endpoint learning from trial {errors.index(best[0]) + 1} '
                              f'after trial {len(errors)}: {reason}')
@@ -487,7 +611,9 @@ def _within_learned_effect(problem, memory, theta, predicted=None):
 # a new goal ended 1.3 m from it where the effect seen was 23 mm, then 8 trials).
 TRUST_EFFECT = 3.0
 ADOPT_ABOVE = 30.0  # a goal's trials re-identify its predictor while error > this x tolerance
-# The local plan (the least change of the path, so of the residual the aim has removed) is
+# The local plan of least change of theta (plain's metric: the path, so the residual the
+# aim has removed, changes least) is taken over the one of least change of J_c unless
+# that is cheaper by more than this fraction, and the local plan (either)
 # taken over a J_c re-plan at the same aim unless that re-plan is cheaper by more than this
 # fraction: 0.5 %, below the J_c gaps to the true optimum that bench robust reports for the
 # goals ours learns (up to about 1 %), so a re-plan is not worth the trial that its new
@@ -498,6 +624,7 @@ LOCAL_COST_MARGIN = 0.005
 # measured residual is judged against the whole tolerance).
 AIM_FRACTION = 0.01
 STALL_RATIO = 0.5  # learning stalls when two trials reduce the error by less than this
+
 # The learned closed loop's map is re-linearised at its plan at most this often: its gravity
 # and approach terms move with the plan's final joints by far less than the plan's step, so
 # the maps agree after one or two (a joint whose approach sign flips may alternate).

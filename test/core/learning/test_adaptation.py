@@ -105,16 +105,23 @@ def test_the_sensitivity_refuses_effects_it_does_not_model(mild):
 
 @pytest.mark.slow
 def test_ours_learns_a_lagging_robot_on_its_identified_lag(mild):
-    """With a 10 ms actuator lag the identified plant is used (its lag identified and
-    simulated): no fallback to the nominal model, two trials."""
+    """With a 10 ms actuator lag the identified plant is used (its continuous lag
+    identified, the predictor simulating it as the true robot's step lag to 1 %): no
+    fallback to the nominal model, 3 trials at most and fewer than plain endpoint learning
+    on the same robot (3 against 14: the continuous-time model predicts the step-lagged
+    arm's second trial to about 1.3 % of the first's 1.1 m miss)."""
     problem, criterion, settings, plant, _ = mild
     true_robot = TrueRobot(plant, {'torque_lag': 0.01})
     execute = SimulatedTrials(problem, settings, true_robot)
     memory = RobotMemory(settings)
     result = learn_adaptive(problem, criterion, execute, settings, memory=memory)
-    assert result.converged and result.trials <= 2, result.reason
+    plain = learn_plain(problem, criterion, SimulatedTrials(problem, settings, true_robot),
+                        max_trials=30)
+    assert result.converged and plain.converged, result.reason
+    assert result.trials <= 3 and result.trials < plain.trials, (result.trials, plain.trials)
     assert 'not used' not in result.reason and memory.plant is not None
-    assert memory.identification.estimate().torque_lag == pytest.approx(0.01, rel=1e-3)
+    predictor = memory.identification.predictor()
+    assert predictor.scenario['torque_lag'] == pytest.approx(0.01, rel=0.01)
     assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
 
 
@@ -345,6 +352,53 @@ def test_noisy_trials_are_averaged_through_the_secant_model():
     assert np.allclose(estimate, c + B @ aim, rtol=0, atol=1e-15)
 
 
+def test_a_plant_step_the_nominal_predicted_better_hands_the_goal_to_plain(mild):
+    """_AimLearning.judge: a model step whose measured endpoint change the nominal's
+    H dtheta predicts to 0.1 mm where the step missed the goal by 5 mm hands the goal to
+    plain's step; one that missed by less than the nominal's miss (plus the noise step)
+    keeps the plant. An ordinary step of plain is never judged."""
+    problem, _, _, _, nominal = mild
+    q_final = problem.final_joints(nominal)
+    step = 1e-3 * np.arange(1.0, 1.0 + problem.structure.dim)
+    change = problem.sensitivity(q_final) @ step  # the nominal's linear prediction
+    start = problem.goal + np.array([0.02, -0.01])
+
+    def judged(miss, kind='model', noise_step=1e-3):
+        aims = _AimLearning(problem.goal, 0.0, noise_step)
+        aims.add(nominal, start)
+        aims.planned(kind, nominal, q_final)
+        aims.add(nominal + step, start + change + np.array([1e-4, 0.0]))
+        estimate = problem.goal + np.array([miss, 0.0])
+        aims.judge(problem, estimate, estimate - change - np.array([1e-4, 0.0]))
+        return aims.handed_to_plain
+
+    assert 'missed by 0.005 m' in judged(5e-3)
+    assert judged(5e-4) == ''  # within the nominal's 0.1 mm and the 1 mm noise step
+    assert judged(5e-3, kind='plain') == ''
+
+
+def test_a_re_plans_posture_risk_and_the_miss_a_model_step_is_expected_to_leave(mild):
+    """_posture_risk: the plant's residual times the plan's change of the final joints
+    [rad] (0 for the same theta); _AimLearning.expected_miss: the plant's residual before a
+    model step was measured, then that step's measured reduction times the error (a step
+    of plain's measures nothing)."""
+    problem, _, _, _, nominal = mild
+    moved = nominal + 0.05 * np.arange(1.0, 1.0 + problem.structure.dim)
+    posture = np.linalg.norm(problem.final_joints(moved) - problem.final_joints(nominal))
+    assert posture > 0.01
+    assert ours._posture_risk(problem, nominal, moved, 2e-3) == pytest.approx(2e-3 * posture)
+    assert ours._posture_risk(problem, nominal, nominal, 2e-3) == 0.0
+    q_final = problem.final_joints(nominal)
+    aims = _AimLearning(problem.goal, 0.0, 0.0)
+    assert aims.expected_miss(0.05, 3e-3) == 3e-3
+    aims.planned('plain', nominal, q_final)
+    aims.stepped(0.01, 0.05)
+    assert aims.expected_miss(0.05, 3e-3) == 3e-3
+    aims.planned('model', nominal, q_final)
+    aims.stepped(0.01, 0.05)
+    assert aims.expected_miss(0.02, 3e-3) == pytest.approx(0.2 * 0.02)
+
+
 @pytest.mark.slow
 def test_a_cycling_plan_on_coulomb_friction_is_back_tracked(mild):
     """On Coulomb friction, full Newton steps of the closed-loop plan cycle 1.2 cm from the
@@ -401,7 +455,9 @@ def test_new_goals_on_coulomb_friction_reuse_the_identified_robot(mild):
     """Goals learned in turn on a robot with Coulomb friction: each new one starts from the
     identified plant and the theta of its nearest learned goal, and the plant is kept
     when its closed-loop plan does not converge (before: 5, 5 and 6 trials, the plant
-    dropped for the nominal model)."""
+    dropped for the nominal model). Each new goal takes at most 2 trials and fewer than
+    plain endpoint learning from the nominal optimum (2, 1, 2, 2 against 4, 7, 5, 10: the
+    new goals' first trials 1e-6 to 3e-4 m off, the tolerance 1e-4 m)."""
     _, _, settings, _, _ = mild
     setup = paper_setup()
     plant = settings.controller.perturbed(coulomb_friction=0.5)
@@ -413,8 +469,12 @@ def test_new_goals_on_coulomb_friction_reuse_the_identified_robot(mild):
                                 memory=memory, random_starts=8)
         assert result.converged, result.reason
         assert np.linalg.norm(execute.true_endpoints[-1] - problem.goal) < 1e-4
-        trials.append(result.trials)
-    assert trials[1:3] == [1, 1] and trials[3] <= 3
+        plain = learn_plain(problem, setup.criterion(problem),
+                            SimulatedTrials(problem, settings, plant, record_every=10),
+                            random_starts=8, max_trials=30)
+        trials.append((result.trials, plain.trials))
+    assert all(ours <= 2 and ours < plain for ours, plain in trials[1:]), trials
+    assert trials[1][0] == 1, trials
     assert memory.plant is not None, memory.note
     assert np.array_equal(memory.nearest_theta((1.45, 1.25)), memory.learned[1].theta)
 
@@ -555,8 +615,9 @@ def _lagging_memory(setup, settings, goals):
 def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path, monkeypatch):
     """save then load: the identified plant (lag included, identified from all the data),
     the learned goals and their aim offsets come back, and a new goal is learned exactly as
-    by the memory never saved (one trial); a save that fails half-way leaves the previous
-    file whole and no stray file."""
+    by the memory never saved (the same trials and endpoints to 1e-12 m), in one trial
+    where plain endpoint learning on the same robot takes more; a save that fails half-way
+    leaves the previous file whole and no stray file."""
     setup = paper_setup()
     settings = ControllerSettings(setup.robot)
     memory, true_robot = _lagging_memory(setup, settings, [(2.0, 1.5), (1.5, 1.2), (1.0, 1.5)])
@@ -578,7 +639,9 @@ def test_a_saved_robot_memory_is_the_same_memory_after_a_restart(tmp_path, monke
         result = learn_adaptive(problem, setup.criterion(problem), execute, settings,
                                 memory=kept)
         results.append((result.trials, execute.true_endpoints[-1]))
-    assert results[0][0] == results[1][0] == 1
+    plain = learn_plain(problem, setup.criterion(problem),
+                        SimulatedTrials(problem, settings, true_robot, 10), max_trials=30)
+    assert results[0][0] == results[1][0] == 1 < plain.trials, (results, plain.trials)
     np.testing.assert_allclose(results[0][1], results[1][1], rtol=0, atol=1e-12)
 
     def broken(stream, **arrays):
