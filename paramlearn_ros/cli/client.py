@@ -17,6 +17,9 @@ once). A service that has not matched the client's reader yet drops its answer a
 writer's ``max_blocking_time`` (1 s with the package's Fast DDS profile, 0.1 s by default),
 and a request sent before the server matched the client's writer is lost: a service call
 is sent again every :data:`RESEND_S` until answered (the store's services are idempotent).
+A topic goal is published once the client's goal writer has matched the goal reader the
+serving learner's heartbeat names (:meth:`LearnerClient.takes_goals`): ``goal`` is volatile,
+and a goal published before that reader matched reaches no learner.
 
 A goal is never left waiting on a learner that died: the client follows the learners'
 heartbeats on ``learner/instance`` (each process's instance id, start time and the beat's send
@@ -45,7 +48,10 @@ from paramlearn_interfaces.action import LearnGoal
 from paramlearn_interfaces.srv import CancelGoal, QueryKnowledge
 from rclpy.action import ActionClient
 from rclpy.context import Context
+from rclpy.duration import Infinite
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import (DurabilityPolicy, LivelinessPolicy, QoSCompatibility, QoSProfile,
+                       qos_check_compatible)
 from std_srvs.srv import Trigger
 
 from ..nodes.ros_messages import (ACTION_CLIENT_QOS, DUPLICATE, FINAL_STATES, GOAL_QOS,
@@ -72,6 +78,24 @@ SILENT_S = 8 * HEARTBEAT_S
 # did not spin is no sign of life when it is taken later); 50 ms late while spinning.
 FRESH_S = 2 * HEARTBEAT_S
 KEPT_INSTANCES = 16  # learner instances remembered (the latest by start time)
+# [s] a topic goal is published once the client's goal writer has matched the goal reader the
+# serving learner names in its beats (``goal_reader``): a volatile writer delivers only to
+# the readers it has matched when it publishes, and a supervisor's reader or a dead learner's
+# (listed until its lease ends, ~20 s) made any-subscriber checks true while a restarted
+# learner's reader had not matched yet (the goal lost, the client waiting its whole timeout).
+# rclpy tells a writer's matched count, not which readers: the named reader counts as matched
+# once the graph lists it and the count covers every compatible reader listed, or once it has
+# been listed this long (a reader listed, never matched: the rmw's affair, not a wait forever)
+MATCH_SETTLE_S = 1.0
+GOAL_TYPE = 'geometry_msgs/msg/PointStamped'
+# the client's goal writer as the graph lists one (GOAL_QOS, its unset policies as they are
+# then: volatile, automatic liveliness, no deadline): listed readers incompatible with it
+# (a transient local one) never match and are not waited for
+GOAL_WRITER_QOS = QoSProfile(history=GOAL_QOS.history, depth=GOAL_QOS.depth,
+                             reliability=GOAL_QOS.reliability,
+                             durability=DurabilityPolicy.VOLATILE,
+                             liveliness=LivelinessPolicy.AUTOMATIC, deadline=Infinite,
+                             lifespan=Infinite, liveliness_lease_duration=Infinite)
 # [s] the action's status is taken at most this often (on an event-driven executor): each
 # status message lists every goal the server keeps, one message per goal transition, and
 # converting one of a burst's 1000 goals costs ~27 ms, so a client taking them all during a
@@ -89,13 +113,15 @@ class _Instance:
     """What one learner process's beats said: its start (wall clock, ns), when the client
     took its last beat (monotonic: ``heard``; ``since``: the earliest that beat can have
     come, the client's spin before), when it took the first, and when the last was sent
-    (``beat_ns``, the learner's wall clock; None from a learner that does not say)."""
+    (``beat_ns``, the learner's wall clock; None from a learner that does not say), and the
+    GID (hex) of its goal subscription (``goal_reader``; None from a learner that does not
+    say, '' while it has none)."""
 
-    __slots__ = ('started_ns', 'heard', 'since', 'first_heard', 'beat_ns')
+    __slots__ = ('started_ns', 'heard', 'since', 'first_heard', 'beat_ns', 'goal_reader')
 
     def __init__(self, started_ns, heard):
         self.started_ns, self.heard, self.since, self.first_heard = started_ns, heard, 0.0, heard
-        self.beat_ns = None
+        self.beat_ns = self.goal_reader = None
 
 
 class LearnerWatch:
@@ -118,13 +144,17 @@ class LearnerWatch:
         self._kept, self._goals = kept, goals
         self._holders = collections.OrderedDict()  # goal id -> the instance its statuses name
 
-    def beat(self, instance, started_ns, beat_ns, heard, since):
+    def beat(self, instance, started_ns, beat_ns, heard, since, goal_reader=None):
         """A beat of ``instance`` taken at ``heard`` (monotonic [s]) that may have waited since
-        ``since`` (the client's spin before); ``beat_ns``: when it was sent (None: unknown)."""
+        ``since`` (the client's spin before); ``beat_ns``: when it was sent (None: unknown);
+        ``goal_reader``: the GID of its goal subscription it names (None: it does not say)."""
         known = self.instances.get(instance)
         if known is None:
             known = self.instances[instance] = _Instance(started_ns, heard)
         known.heard, known.since = max(known.heard, heard), max(known.since, since)
+        if goal_reader is not None and (beat_ns is None or known.beat_ns is None
+                                        or beat_ns >= known.beat_ns):  # not an older beat's
+            known.goal_reader = goal_reader
         if beat_ns is not None and (known.beat_ns is None or beat_ns > known.beat_ns):
             known.beat_ns = beat_ns
         if len(self.instances) > self._kept:  # a long-lived client: the earliest go
@@ -235,6 +265,7 @@ class LearnerClient:
         self.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status,
                                       STATUS_QOS)
         self.watch = LearnerWatch()  # the learners heard, and the verdicts on goals
+        self._listed = {}  # goal reader GID (hex) -> when the graph first listed it
         self._spun = self._listening = time.monotonic()  # last spin; when it listened again
         self.node.create_subscription(DiagnosticArray, 'learner/instance', self._on_instance,
                                       INSTANCE_QOS)
@@ -269,11 +300,33 @@ class LearnerClient:
             beat_ns = int(values['beat_ns']) if 'beat_ns' in values else None
         except (KeyError, ValueError):  # not a learner's heartbeat
             return
-        self.watch.beat(instance, started, beat_ns, time.monotonic(), self._spun)
+        self.watch.beat(instance, started, beat_ns, time.monotonic(), self._spun,
+                        values.get('goal_reader'))
 
     def serving(self, within=FRESH_S):
         """True when the learner started last has beaten within ``within`` [s]."""
         return self.watch.serving(time.monotonic(), within)
+
+    def takes_goals(self):
+        """True when a goal published on ``goal`` now reaches the serving learner (the one
+        started last, beating): the client's goal writer has matched the goal reader its
+        beats name (see :data:`MATCH_SETTLE_S`). A learner that does not name one: any
+        subscriber of ``goal`` will do (the check of old)."""
+        if not self.serving():
+            return False
+        reader = self.watch.instances[self.watch.latest].goal_reader
+        if reader is None:
+            return self.goal_pub.get_subscription_count() > 0
+        listed = [e for e in self.node.get_subscriptions_info_by_topic(self.goal_pub.topic_name)
+                  if e.topic_type == GOAL_TYPE and qos_check_compatible(
+                      GOAL_WRITER_QOS, e.qos_profile)[0] != QoSCompatibility.ERROR]
+        gids = {bytes(e.endpoint_gid).hex() for e in listed}
+        now = time.monotonic()
+        self._listed = {gid: self._listed.get(gid, now) for gid in gids}
+        if reader not in gids:
+            return False
+        return (self.goal_pub.get_subscription_count() >= len(listed)
+                or now - self._listed[reader] >= MATCH_SETTLE_S)
 
     def holder(self, sent_ns, goal_id=None, sent_at=None):
         """The learner instance that has a goal sent at ``sent_ns`` (wall clock, ns; and
@@ -470,13 +523,20 @@ class LearnerClient:
 
     # ------------------------------------------------------------ the topic
     def send_goal(self, goal, frame_id='', wait=True, timeout=120.0, on_status=None):
-        """Publish a goal on ``goal``; with ``wait`` return its final ``learner/status``
-        (dict; ``on_status`` sees every status of it), else its id."""
-        if not self.spin_until(lambda: self.goal_pub.get_subscription_count() > 0, timeout,
-                               GRAPH_POLL):
-            raise RuntimeError('no learner is subscribed to goal')
+        """Publish a goal on ``goal`` once it can reach the serving learner
+        (:meth:`takes_goals`); with ``wait`` return its final ``learner/status`` (dict;
+        ``on_status`` sees every status of it), else its id."""
+        deadline = time.monotonic() + timeout
         if not self.spin_until(self.serving, timeout, GRAPH_POLL):
             raise RuntimeError(f'no learner sent a heartbeat within {timeout:g} s')
+        if not self.spin_until(self.takes_goals, max(deadline - time.monotonic(), 0.0),
+                               GRAPH_POLL):
+            reader = self.instance and self.watch.instances[self.instance].goal_reader
+            raise RuntimeError(
+                'no learner is subscribed to goal' if reader is None else
+                f'the goal writer did not match the goal reader of the learner serving '
+                f'(instance {self.instance[:8]}, reader {reader or "none yet"}) within '
+                f'{timeout:g} s')
         sent_ns, sent_at = time.time_ns(), time.monotonic()
         stamp = self.ids.next()
         goal_id = stamp_id(stamp)

@@ -4,8 +4,9 @@ Goals come on the ``goal`` topic (PointStamped in the base frame, its stamp the 
 on the ``learn_goal`` action (paramlearn_interfaces/LearnGoal: feedback every trial); both
 feed one queue. A cancel (the action's, or ``learner/cancel`` by goal id for either kind) ends
 a queued goal at once and the goal being learned after the trial in flight. Each process
-beats on ``learner/instance`` every HEARTBEAT_S (its instance id, start time and the beat's
-send time), so that clients see the learner that accepted their goal die or be replaced;
+beats on ``learner/instance`` every HEARTBEAT_S (its instance id, start time, the beat's send
+time and its goal subscription's GID), so that clients see the learner that accepted their
+goal die or be replaced, and send a topic goal only once it can reach the learner;
 every ``learner/status`` names the instance too (which process has the goal). Per goal: asks the
 knowledge store for a first theta (``knowledge_store/query`` service), runs trials through
 its trial channel (:mod:`.trial_channel`; the simulator's: ``feedforward`` -> ``endpoint``,
@@ -139,7 +140,8 @@ class LearnerNode(Node):
         self.markers = LearnerMarkers(  # learner/markers per trial; robot_description, latched
             self, s, resolve_urdf(self.get_parameter('urdf').value),
             self.config.endpoint_tolerance)
-        self.create_subscription(PointStamped, 'goal', self.on_goal, GOAL_QOS)
+        self.goal_reader = None  # the GID (hex) of the goal subscription, in every beat
+        self._subscribe_goals()
         self.query_client = self.create_client(QueryKnowledge, 'knowledge_store/query',
                                                qos_profile=SERVICE_QOS)
         self.store_client = self.create_client(StoreTask, 'knowledge_store/store',
@@ -161,20 +163,39 @@ class LearnerNode(Node):
         self.get_logger().info(f'learning {s.robot_name} goals with {self.config.method}; '
                                f'{s.structure.key}, reach {self._reach:.3f} m')
 
+    def _subscribe_goals(self):
+        """The subscription to ``goal``, and its endpoint GID as the graph lists it
+        (:attr:`goal_reader`; None when it cannot be told from another's): a volatile writer
+        delivers only to the readers it has matched when it publishes, so a client sends a
+        goal once its writer has matched this reader, not any reader of the topic (a
+        supervisor's, a dead learner's still listed until its lease ends)."""
+        topic = self.resolve_topic_name('goal')
+        before = {bytes(e.endpoint_gid) for e in self.get_subscriptions_info_by_topic(topic)}
+        self.create_subscription(PointStamped, 'goal', self.on_goal, GOAL_QOS)
+        mine = [bytes(e.endpoint_gid) for e in self.get_subscriptions_info_by_topic(topic)
+                if bytes(e.endpoint_gid) not in before and e.node_name == self.get_name()
+                and e.node_namespace == self.get_namespace()]
+        self.goal_reader = mine[0].hex() if len(mine) == 1 else None
+
     def _beat(self):
         """The heartbeat on learner/instance, every HEARTBEAT_S until the node stops: a
         thread of its own, so that neither a burst on the executor nor a long plan on the
         worker delays it (a stopped process, SIGSTOP, beats no more). Each beat carries when
         it was sent (``beat_ns``, the wall clock of ``started_ns``): a client tells a beat
-        that waited unread from a fresh one, and a learner alive after another started."""
+        that waited unread from a fresh one, and a learner alive after another started. It
+        names the goal subscription (``goal_reader``: its GID; left out when the learner
+        cannot tell its own), which a client's goal writer must have matched before a goal it
+        publishes can reach it."""
         beat = 0
         while True:
+            values = {'instance': self.instance, 'started_ns': self.started_ns, 'beat': beat,
+                      'beat_ns': time.time_ns(), 'period_s': HEARTBEAT_S, 'pid': os.getpid()}
+            if self.goal_reader is not None:
+                values['goal_reader'] = self.goal_reader
             try:
                 self.instance_pub.publish(diagnostic(
-                    'learner', 'ok', 'alive',
-                    {'instance': self.instance, 'started_ns': self.started_ns, 'beat': beat,
-                     'beat_ns': time.time_ns(), 'period_s': HEARTBEAT_S, 'pid': os.getpid()},
-                    self.get_clock().now().to_msg(), self.setup.robot_name))
+                    'learner', 'ok', 'alive', values, self.get_clock().now().to_msg(),
+                    self.setup.robot_name))
             except RuntimeError as error:  # rclpy's RCLError, InvalidHandle
                 if self.context.ok() and not self._stopping.is_set():  # not a shutdown
                     self.get_logger().error(f'heartbeat stopped: {error!r}')

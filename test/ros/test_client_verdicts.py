@@ -167,3 +167,18 @@ def test_statuses_and_instances_kept_are_bounded():
     assert set(watch.instances) == {B, C} and watch.latest == C
     assert watch.holder(wall(10.0), 'g0', 10.0) == C  # g0's holder A forgotten: inferred
     assert watch.holder(wall(0.0), 'g1', 0.0) == B  # named by its status
+
+
+def test_the_goal_reader_a_learner_names_is_its_latest_beats():
+    """The reader a learner's beats name (its goal subscription's GID) is kept per instance:
+    a beat that does not name one (a learner of before) changes nothing, nor does an older
+    beat taken late."""
+    watch = LearnerWatch()
+    watch.beat(A, wall(0.0), wall(0.5), 0.5, 0.49)
+    assert watch.instances[A].goal_reader is None  # it does not say: any reader will do
+    watch.beat(A, wall(0.0), wall(1.0), 1.0, 0.99, '')
+    assert watch.instances[A].goal_reader == ''  # none yet: a goal would reach nobody
+    watch.beat(A, wall(0.0), wall(1.5), 1.5, 1.49, '01ab')
+    watch.beat(A, wall(0.0), wall(1.2), 1.6, 1.55, '')  # sent before the last, taken late
+    watch.beat(A, wall(0.0), wall(2.0), 2.0, 1.99)
+    assert watch.instances[A].goal_reader == '01ab'
