@@ -90,7 +90,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from .ros_common import RCLError, declare, declare_task_setup, diagnostic, run_node
+from .ros_common import declare, declare_task_setup, diagnostic, run_node
 from ..core.sim.true_robot import SCENARIO_HELP, SCENARIO_SPEC, TrueRobot, check_scenario
 from ..jtc import tolerances as tol
 from ..jtc.control import PidGains, effort_command
@@ -870,12 +870,13 @@ class JtcArmNode(Node):
 
     def _conclude(self, handle, status):
         """Give the goal its terminal state for ``status`` ('succeeded', 'aborted',
-        'canceled' or 'preempted'); nothing where the node shut down meanwhile (the action
-        server went with its context: there is no one to tell)."""
+        'canceled' or 'preempted'); nothing where the node is stopping or shut down
+        meanwhile (its action server destroyed, or gone with its context: there is no one
+        to tell; rclpy raises RCLError or InvalidHandle, both RuntimeErrors)."""
         try:
             self._terminal_state(handle, status)
-        except RCLError:
-            if rclpy.ok(context=self.context):
+        except RuntimeError:
+            if rclpy.ok(context=self.context) and not self._stop.is_set():
                 raise
 
     def _terminal_state(self, handle, status):

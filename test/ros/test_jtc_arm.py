@@ -28,7 +28,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from paramlearn_ros.core.config import node_parameters
 from paramlearn_ros.jtc import tolerances as tol
 from paramlearn_ros.nodes.jtc_arm_node import VIOLATION_QOS, JtcArmNode
-from paramlearn_ros.nodes.ros_common import diagnostic_values
+from paramlearn_ros.nodes.ros_common import RCLError, diagnostic_values
 from core_fixtures import spatial_setup
 from ros_fixtures import jtc_arm_parameters, private_context, wait_for
 
@@ -430,3 +430,30 @@ class TestLegacyPreemption:
         assert values['source'] == 'action goal' and 'velocity' in values['reason']
         assert values['reason'].startswith('joint1: velocity')
         assert arm.arm.limit_violations == 1
+
+
+class _ServerGone:
+    """A goal handle whose action server was destroyed: every transition raises."""
+
+    def abort(self):
+        raise RCLError('action server is invalid')
+
+    def succeed(self):
+        self.abort()
+
+
+def test_a_goal_concluded_while_the_arm_stops_raises_nothing():
+    """Ending a goal after the node began to stop (its action server destroyed under the
+    goal's thread) is no error: there is no one to tell. While it runs, the same failure is
+    raised."""
+    with private_context(OFFSET) as context:
+        arm = JtcArmNode(context=context, parameter_overrides=jtc_arm_parameters(
+            node_parameters('planar4.yaml', 'jtc_arm'), 'planar4_jtc_arm.yaml', RATE))
+        try:
+            with pytest.raises(RuntimeError, match='action server is invalid'):
+                arm._conclude(_ServerGone(), 'aborted')
+            arm._stop.set()
+            arm._conclude(_ServerGone(), 'aborted')
+            arm._conclude(_ServerGone(), 'succeeded')
+        finally:
+            arm.destroy_node()
