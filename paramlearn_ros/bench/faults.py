@@ -324,8 +324,8 @@ def query_kinds():
 def malformed(watch, setup, up, database):
     """Every malformed kind on every input; (kind, refused with a reason, reason) rows."""
     rows = []
-    for publisher in (watch.feedforward_pub, watch.client.goal_pub):
-        watch.spin_until(lambda: publisher.get_subscription_count() > 0, REPLY_TIMEOUT)
+    watch.spin_until(lambda: watch.feedforward_pub.get_subscription_count() > 0, REPLY_TIMEOUT)
+    watch.spin_until(watch.client.takes_goals, REPLY_TIMEOUT)  # the learner's reader matched
     for kind, message in feedforward_kinds(setup):
         message.header.stamp = watch.client.ids.next()
         trial = stamp_id(message.header.stamp)
