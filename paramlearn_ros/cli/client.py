@@ -19,7 +19,10 @@ and a request sent before the server matched the client's writer is lost: a serv
 is sent again every :data:`RESEND_S` until answered (the store's services are idempotent).
 A topic goal is published once the client's goal writer has matched the goal reader the
 serving learner's heartbeat names (:meth:`LearnerClient.takes_goals`): ``goal`` is volatile,
-and a goal published before that reader matched reaches no learner.
+and a goal published before that reader matched reaches no learner. An action goal likewise
+waits for the goal request reader of the learner's action server that the heartbeat names
+(:meth:`LearnerClient.takes_action_goals`): ``server_is_ready`` alone is also true through a
+dead learner's server, listed and matched until its lease ends.
 
 A goal is never left waiting on a learner that died: the client follows the learners'
 heartbeats on ``learner/instance`` (each process's instance id, start time and the beat's send
@@ -89,8 +92,9 @@ KEPT_INSTANCES = 16  # learner instances remembered (the latest by start time)
 MATCH_SETTLE_S = 1.0
 GOAL_TYPE = 'geometry_msgs/msg/PointStamped'
 # the client's goal writer as the graph lists one (GOAL_QOS, its unset policies as they are
-# then: volatile, automatic liveliness, no deadline): listed readers incompatible with it
-# (a transient local one) never match and are not waited for
+# then: volatile, automatic liveliness, no deadline), and its learn_goal goal request writer
+# (ACTION_CLIENT_QOS: GOAL_QOS too): listed readers incompatible with it (a transient local
+# one) never match and are not waited for
 GOAL_WRITER_QOS = QoSProfile(history=GOAL_QOS.history, depth=GOAL_QOS.depth,
                              reliability=GOAL_QOS.reliability,
                              durability=DurabilityPolicy.VOLATILE,
@@ -114,14 +118,16 @@ class _Instance:
     took its last beat (monotonic: ``heard``; ``since``: the earliest that beat can have
     come, the client's spin before), when it took the first, and when the last was sent
     (``beat_ns``, the learner's wall clock; None from a learner that does not say), and the
-    GID (hex) of its goal subscription (``goal_reader``; None from a learner that does not
-    say, '' while it has none)."""
+    GIDs (hex) of its goal subscription (``goal_reader``) and of its learn_goal action's goal
+    request reader (``action_reader``): None from a learner that does not say, '' while it
+    has none."""
 
-    __slots__ = ('started_ns', 'heard', 'since', 'first_heard', 'beat_ns', 'goal_reader')
+    __slots__ = ('started_ns', 'heard', 'since', 'first_heard', 'beat_ns', 'goal_reader',
+                 'action_reader')
 
     def __init__(self, started_ns, heard):
         self.started_ns, self.heard, self.since, self.first_heard = started_ns, heard, 0.0, heard
-        self.beat_ns = self.goal_reader = None
+        self.beat_ns = self.goal_reader = self.action_reader = None
 
 
 class LearnerWatch:
@@ -144,17 +150,21 @@ class LearnerWatch:
         self._kept, self._goals = kept, goals
         self._holders = collections.OrderedDict()  # goal id -> the instance its statuses name
 
-    def beat(self, instance, started_ns, beat_ns, heard, since, goal_reader=None):
+    def beat(self, instance, started_ns, beat_ns, heard, since, goal_reader=None,
+             action_reader=None):
         """A beat of ``instance`` taken at ``heard`` (monotonic [s]) that may have waited since
         ``since`` (the client's spin before); ``beat_ns``: when it was sent (None: unknown);
-        ``goal_reader``: the GID of its goal subscription it names (None: it does not say)."""
+        ``goal_reader``, ``action_reader``: the GIDs of its goal subscription and of its
+        action's goal request reader it names (None: it does not say)."""
         known = self.instances.get(instance)
         if known is None:
             known = self.instances[instance] = _Instance(started_ns, heard)
         known.heard, known.since = max(known.heard, heard), max(known.since, since)
-        if goal_reader is not None and (beat_ns is None or known.beat_ns is None
-                                        or beat_ns >= known.beat_ns):  # not an older beat's
-            known.goal_reader = goal_reader
+        if beat_ns is None or known.beat_ns is None or beat_ns >= known.beat_ns:  # not an
+            if goal_reader is not None:  # older beat's
+                known.goal_reader = goal_reader
+            if action_reader is not None:
+                known.action_reader = action_reader
         if beat_ns is not None and (known.beat_ns is None or beat_ns > known.beat_ns):
             known.beat_ns = beat_ns
         if len(self.instances) > self._kept:  # a long-lived client: the earliest go
@@ -266,6 +276,7 @@ class LearnerClient:
                                       STATUS_QOS)
         self.watch = LearnerWatch()  # the learners heard, and the verdicts on goals
         self._listed = {}  # goal reader GID (hex) -> when the graph first listed it
+        self._requests_listed = {}  # likewise, the action's goal request readers
         self._spun = self._listening = time.monotonic()  # last spin; when it listened again
         self.node.create_subscription(DiagnosticArray, 'learner/instance', self._on_instance,
                                       INSTANCE_QOS)
@@ -301,7 +312,7 @@ class LearnerClient:
         except (KeyError, ValueError):  # not a learner's heartbeat
             return
         self.watch.beat(instance, started, beat_ns, time.monotonic(), self._spun,
-                        values.get('goal_reader'))
+                        values.get('goal_reader'), values.get('action_reader'))
 
     def serving(self, within=FRESH_S):
         """True when the learner started last has beaten within ``within`` [s]."""
@@ -327,6 +338,38 @@ class LearnerClient:
             return False
         return (self.goal_pub.get_subscription_count() >= len(listed)
                 or now - self._listed[reader] >= MATCH_SETTLE_S)
+
+    def takes_action_goals(self):
+        """True when a goal sent on the learn_goal action now reaches the serving learner
+        (started last, beating): the action server is ready (``server_is_ready``: the
+        client's request writer has matched some server's goal request reader, its response
+        reader some server's writer) and the reader the learner's beats name
+        (``action_reader``) is listed in the graph, the only compatible reader listed on the
+        request topic, or listed for :data:`MATCH_SETTLE_S`. rclpy gives no client's matched
+        count, nor which readers it matched, so with another reader listed (a dead
+        learner's, until its lease ends; a second server) the match cannot be seen. A learner
+        that does not name its reader: ``server_is_ready`` (the check of old)."""
+        if not (self.serving() and self.action.server_is_ready()):
+            return False
+        reader = self.watch.instances[self.watch.latest].action_reader
+        if reader is None:
+            return True
+        listed = [e for e in self.node.get_subscriptions_info_by_topic(
+                      self._request_topic, no_mangle=True)
+                  if qos_check_compatible(GOAL_WRITER_QOS, e.qos_profile)[0]
+                  != QoSCompatibility.ERROR]
+        gids = {bytes(e.endpoint_gid).hex() for e in listed}
+        now = time.monotonic()
+        self._requests_listed = {gid: self._requests_listed.get(gid, now) for gid in gids}
+        if reader not in gids:
+            return False
+        return len(gids) == 1 or now - self._requests_listed[reader] >= MATCH_SETTLE_S
+
+    @property
+    def _request_topic(self):
+        """The DDS topic of the learn_goal action's goal requests (its send_goal service's
+        request topic, as rmw_fastrtps names it)."""
+        return f"rq{self.node.resolve_topic_name('learn_goal')}/_action/send_goalRequest"
 
     def holder(self, sent_ns, goal_id=None, sent_at=None):
         """The learner instance that has a goal sent at ``sent_ns`` (wall clock, ns; and
@@ -402,7 +445,7 @@ class LearnerClient:
             return (all(self.node.count_subscribers(self.node.resolve_topic_name(t)) > 0
                         for t in topics)
                     and (query_client is None or query_client.service_is_ready())
-                    and (action is None or (action.server_is_ready() and self.serving()))
+                    and (action is None or self.takes_action_goals())
                     and (arrivals is None or arrivals.heard()))
         if not self.spin_until(ready, timeout, GRAPH_POLL):
             raise RuntimeError(f'the system did not come up within {timeout:g} s')
@@ -410,11 +453,18 @@ class LearnerClient:
     # ------------------------------------------------------------ the action
     def learn(self, goal, frame_id='', timeout=10.0):
         """Send ``goal`` [m] (task coordinates) on ``learn_goal``; True once the learner took
-        it. Then poll :meth:`is_done`, :meth:`feedback`, :meth:`result`, or :meth:`cancel`."""
-        if not self.spin_until(lambda: self.action.server_is_ready() and self.serving(),
-                               timeout, GRAPH_POLL):
-            raise RuntimeError('the learn_goal action server is not available (or no learner '
-                               f'sent a heartbeat within {FRESH_S:g} s)')
+        it. Then poll :meth:`is_done`, :meth:`feedback`, :meth:`result`, or :meth:`cancel`.
+        The goal is sent once it can reach the serving learner (:meth:`takes_action_goals`),
+        within ``timeout`` [s]; its answer is waited for ``timeout`` more."""
+        if not self.spin_until(self.takes_action_goals, timeout, GRAPH_POLL):
+            if not (self.serving() and self.action.server_is_ready()):
+                raise RuntimeError('the learn_goal action server is not available (or no '
+                                   f'learner sent a heartbeat within {FRESH_S:g} s)')
+            reader = self.watch.instances[self.instance].action_reader
+            raise RuntimeError(
+                'the learn_goal goal request writer did not match the goal request reader of '
+                f'the learner serving (instance {self.instance[:8]}, reader '
+                f'{reader or "none yet"}) within {timeout:g} s')
         request = LearnGoal.Goal()
         request.goal = point_message([float(v) for v in goal], frame_id, self.ids.next())
         self._feedback = self._result = self._result_future = self._handle = None

@@ -146,11 +146,9 @@ class LearnerNode(Node):
                                                qos_profile=SERVICE_QOS)
         self.store_client = self.create_client(StoreTask, 'knowledge_store/store',
                                                qos_profile=SERVICE_QOS)
-        self.action_server = ActionServer(
-            self, LearnGoal, 'learn_goal', execute_callback=self._action_result,
-            goal_callback=self._on_action_request, cancel_callback=self._on_action_cancel,
-            handle_accepted_callback=self.on_action_goal, result_timeout=int(RESULT_KEEP_S),
-            **ACTION_SERVER_QOS)
+        # the GID (hex) of the learn_goal action's goal request reader, in every beat
+        self.action_reader = None
+        self._serve_actions()
         self.create_service(CancelGoal, 'learner/cancel', self.on_cancel,
                             qos_profile=SERVICE_QOS)
         self.outbox = None if not self.config.outbox_file else OutboxSender(
@@ -169,13 +167,38 @@ class LearnerNode(Node):
         delivers only to the readers it has matched when it publishes, so a client sends a
         goal once its writer has matched this reader, not any reader of the topic (a
         supervisor's, a dead learner's still listed until its lease ends)."""
-        topic = self.resolve_topic_name('goal')
-        before = {bytes(e.endpoint_gid) for e in self.get_subscriptions_info_by_topic(topic)}
-        self.create_subscription(PointStamped, 'goal', self.on_goal, GOAL_QOS)
-        mine = [bytes(e.endpoint_gid) for e in self.get_subscriptions_info_by_topic(topic)
+        self.goal_reader = self._own_reader(
+            self.resolve_topic_name('goal'), False,
+            lambda: self.create_subscription(PointStamped, 'goal', self.on_goal, GOAL_QOS))
+
+    def _serve_actions(self):
+        """The learn_goal action server, and the GID of its goal requests' reader as the
+        graph lists it (:attr:`action_reader`; None when it cannot be told from another's):
+        the DDS topic ``rq<action>/_action/send_goalRequest`` of the ``send_goal`` service.
+        Requests are volatile too (GOAL_QOS): one sent before the client's request writer
+        matched this reader never reaches it, and a dead learner's server, listed and
+        matched until its lease ends, makes ``server_is_ready`` true meanwhile."""
+        def serve():
+            self.action_server = ActionServer(
+                self, LearnGoal, 'learn_goal', execute_callback=self._action_result,
+                goal_callback=self._on_action_request, cancel_callback=self._on_action_cancel,
+                handle_accepted_callback=self.on_action_goal,
+                result_timeout=int(RESULT_KEEP_S), **ACTION_SERVER_QOS)
+        self.action_reader = self._own_reader(
+            f"rq{self.resolve_topic_name('learn_goal')}/_action/send_goalRequest", True, serve)
+
+    def _own_reader(self, topic, no_mangle, create):
+        """The GID (hex) of the one reader on ``topic`` (a DDS name with ``no_mangle``) of
+        this node that ``create()`` made, as the node's own graph lists it right after;
+        None when not exactly one new reader of this node is listed."""
+        def listed():
+            return self.get_subscriptions_info_by_topic(topic, no_mangle=no_mangle)
+        before = {bytes(e.endpoint_gid) for e in listed()}
+        create()
+        mine = [bytes(e.endpoint_gid) for e in listed()
                 if bytes(e.endpoint_gid) not in before and e.node_name == self.get_name()
                 and e.node_namespace == self.get_namespace()]
-        self.goal_reader = mine[0].hex() if len(mine) == 1 else None
+        return mine[0].hex() if len(mine) == 1 else None
 
     def _beat(self):
         """The heartbeat on learner/instance, every HEARTBEAT_S until the node stops: a
@@ -185,13 +208,17 @@ class LearnerNode(Node):
         that waited unread from a fresh one, and a learner alive after another started. It
         names the goal subscription (``goal_reader``: its GID; left out when the learner
         cannot tell its own), which a client's goal writer must have matched before a goal it
-        publishes can reach it."""
+        publishes can reach it, and the learn_goal action's goal request reader
+        (``action_reader``, likewise) that a client's request writer must have matched
+        before a goal it sends on the action can."""
         beat = 0
         while True:
             values = {'instance': self.instance, 'started_ns': self.started_ns, 'beat': beat,
                       'beat_ns': time.time_ns(), 'period_s': HEARTBEAT_S, 'pid': os.getpid()}
             if self.goal_reader is not None:
                 values['goal_reader'] = self.goal_reader
+            if self.action_reader is not None:
+                values['action_reader'] = self.action_reader
             try:
                 self.instance_pub.publish(diagnostic(
                     'learner', 'ok', 'alive', values, self.get_clock().now().to_msg(),
