@@ -37,6 +37,11 @@ from .ros_messages import FINAL_STATES, STATUS_QOS, StampSequence, point_message
 
 GOALS_PERIOD_S = 2.0  # [s] the learned goals are asked for this often while none is pending
 KEPT_JOINT_STATES = 20_000  # joint_states kept for a trial's motion (~3 min at 100 Hz)
+# [s] a goal from the page that no learner has answered this long is reported on the page:
+# its request went to a learn_goal server that is gone (a killed learner's is listed until
+# its lease ends, ~20 s, and a request sent to it is lost) or none took it. 10 s: what
+# LearnerClient.learn waits for an answer by default; checked every GOALS_PERIOD_S.
+GOAL_ANSWER_S = 10.0
 
 
 def guarded(callback):
@@ -106,6 +111,7 @@ class ViewNode(Node):
         self._markers, self._statuses = {}, {}  # trial number -> of the current goal
         self._record, self._joint_states = None, []
         self._handle = None
+        self._unanswered = None  # (future, monotonic time) of the goal sent from the page
         self.latencies = []  # [s] from the learner's report of a trial to its drawing
         self.ids = StampSequence(self.get_clock())
         self.create_subscription(String, 'robot_description', self.on_description,
@@ -242,7 +248,9 @@ class ViewNode(Node):
 
     # ---------------------------------------------------------------- services
     def _ask(self):
-        """The store's learned goals and the learner's method, without waiting."""
+        """The store's learned goals and the learner's method, without waiting; a goal
+        from the page unanswered for GOAL_ANSWER_S reported."""
+        self._check_answer()
         if self._goals_future is None and self.goals_client.service_is_ready():
             self._goals_future = self.goals_client.call_async(Trigger.Request())
             self._goals_future.add_done_callback(self._on_goals)
@@ -282,10 +290,28 @@ class ViewNode(Node):
         request = LearnGoal.Goal()
         request.goal = point_message([float(v) for v in point], '', self.ids.next())
         sent = self.action.send_goal_async(request)
+        with self._lock:
+            self._unanswered = (sent, time.monotonic())
         sent.add_done_callback(self._on_goal_response)
         return True
 
+    def _check_answer(self):
+        """Say on the page when the goal sent from it has had no answer for GOAL_ANSWER_S
+        (the user can send it again)."""
+        with self._lock:
+            pending = self._unanswered
+            late = (pending is not None and not pending[0].done()
+                    and time.monotonic() - pending[1] > GOAL_ANSWER_S)
+            if late:
+                self._unanswered = None
+        if late:
+            self.scene.set_status(f'**no answer**: no learner took the goal within '
+                                  f'{GOAL_ANSWER_S:g} s (one restarting?): send it again')
+
     def _on_goal_response(self, future):
+        with self._lock:
+            if self._unanswered is not None and self._unanswered[0] is future:
+                self._unanswered = None
         handle = future.result()
         if handle is None or not handle.accepted:
             self.scene.set_status('**rejected**: the learner refused the goal')

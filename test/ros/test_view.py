@@ -26,6 +26,7 @@ from geometry_msgs.msg import PointStamped
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from rclpy.task import Future
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -34,6 +35,7 @@ from paramlearn_ros.bench.browser import HEIGHT, WIDTH, Browser
 from paramlearn_ros.bench.processes import free_port
 from paramlearn_ros.cli.client import LearnerClient
 from paramlearn_ros.core.config import resolve_urdf
+from paramlearn_ros.nodes import view_node
 from paramlearn_ros.nodes.view_node import ViewNode
 from paramlearn_ros.nodes.markers import COLORS, MARKERS_QOS
 from paramlearn_ros.nodes.ros_common import TRIAL_REPLY_QOS
@@ -302,6 +304,49 @@ def test_the_page_sends_a_goal_and_cancels_it(learned):
             assert result.result().result.trials <= 1  # at most the trial in flight ran
         finally:
             executor.shutdown()
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
+
+
+class _GoneServer:
+    """A learn_goal server that is listed but answers nothing: a killed learner's, within
+    its lease."""
+
+    def server_is_ready(self):
+        return True
+
+    def send_goal_async(self, request):
+        return Future()
+
+    def destroy(self):
+        pass
+
+
+def test_a_goal_no_learner_answers_is_reported_on_the_page(monkeypatch):
+    """A goal from the page whose request no learner answers: after GOAL_ANSWER_S the page
+    says so (the user can send it again); an answered one is not reported."""
+    with ros_environment(OFFSET):
+        context = Context()
+        rclpy.init(context=context)
+        node = ViewNode(context=context,
+                        parameter_overrides=[Parameter('port', value=free_port())])
+        try:
+            node.action.destroy()
+            node.action = _GoneServer()
+            assert node._send_goal((1.5, 1.2, 0.0))
+            node._ask()  # within GOAL_ANSWER_S: nothing said
+            assert 'no answer' not in node.scene.status.content
+            monkeypatch.setattr(view_node, 'GOAL_ANSWER_S', 0.0)
+            node._ask()
+            assert node.scene.status.content.startswith('**no answer**')
+            node.scene.set_status('')
+            answered = Future()
+            node.action.send_goal_async = lambda request: answered
+            assert node._send_goal((1.5, 1.2, 0.0))
+            answered.set_result(None)  # answered (here: refused)
+            node._ask()
+            assert 'no answer' not in node.scene.status.content
+        finally:
             node.destroy_node()
             rclpy.try_shutdown(context=context)
 
