@@ -10,6 +10,7 @@ points. The screenshot is kept as ``docs/view.png`` when
 ``PARAMLEARN_VIEW_SCREENSHOT`` names a file.
 """
 
+import contextlib
 import os
 import re
 import shutil
@@ -273,15 +274,27 @@ def test_view_draws_robot_goal_and_learning_curve(learned):
             f'{series}: one point per trial; the page\'s console: {console}'
 
 
-def test_the_page_sends_a_goal_and_cancels_it(learned):
-    """The panel's Learn sends its goal on learn_goal; Cancel ends it ``canceled``; the
-    store's learned goals reach the page (knowledge_store/goals)."""
+@contextlib.contextmanager
+def _view_node():
+    """A ViewNode on a private Context on this module's domain, its page on a free port;
+    destroyed and the context shut down after."""
     with ros_environment(OFFSET):
         context = Context()
         rclpy.init(context=context)
         node = ViewNode(context=context,
                         parameter_overrides=[Parameter('port', value=free_port())])
-        executor = SingleThreadedExecutor(context=context)
+        try:
+            yield node
+        finally:
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
+
+
+def test_the_page_sends_a_goal_and_cancels_it(learned):
+    """The panel's Learn sends its goal on learn_goal; Cancel ends it ``canceled``; the
+    store's learned goals reach the page (knowledge_store/goals)."""
+    with _view_node() as node:
+        executor = SingleThreadedExecutor(context=node.context)
         executor.add_node(node)
 
         def spin_until(predicate, timeout):
@@ -304,8 +317,6 @@ def test_the_page_sends_a_goal_and_cancels_it(learned):
             assert result.result().result.trials <= 1  # at most the trial in flight ran
         finally:
             executor.shutdown()
-            node.destroy_node()
-            rclpy.try_shutdown(context=context)
 
 
 class _GoneServer:
@@ -325,30 +336,22 @@ class _GoneServer:
 def test_a_goal_no_learner_answers_is_reported_on_the_page(monkeypatch):
     """A goal from the page whose request no learner answers: after GOAL_ANSWER_S the page
     says so (the user can send it again); an answered one is not reported."""
-    with ros_environment(OFFSET):
-        context = Context()
-        rclpy.init(context=context)
-        node = ViewNode(context=context,
-                        parameter_overrides=[Parameter('port', value=free_port())])
-        try:
-            node.action.destroy()
-            node.action = _GoneServer()
-            assert node._send_goal((1.5, 1.2, 0.0))
-            node._ask()  # within GOAL_ANSWER_S: nothing said
-            assert 'no answer' not in node.scene.status.content
-            monkeypatch.setattr(view_node, 'GOAL_ANSWER_S', 0.0)
-            node._ask()
-            assert node.scene.status.content.startswith('**no answer**')
-            node.scene.set_status('')
-            answered = Future()
-            node.action.send_goal_async = lambda request: answered
-            assert node._send_goal((1.5, 1.2, 0.0))
-            answered.set_result(None)  # answered (here: refused)
-            node._ask()
-            assert 'no answer' not in node.scene.status.content
-        finally:
-            node.destroy_node()
-            rclpy.try_shutdown(context=context)
+    with _view_node() as node:
+        node.action.destroy()
+        node.action = _GoneServer()
+        assert node._send_goal((1.5, 1.2, 0.0))
+        node._ask()  # within GOAL_ANSWER_S: nothing said
+        assert 'no answer' not in node.scene.status.content
+        monkeypatch.setattr(view_node, 'GOAL_ANSWER_S', 0.0)
+        node._ask()
+        assert node.scene.status.content.startswith('**no answer**')
+        node.scene.set_status('')
+        answered = Future()
+        node.action.send_goal_async = lambda request: answered
+        assert node._send_goal((1.5, 1.2, 0.0))
+        answered.set_result(None)  # answered (here: refused)
+        node._ask()
+        assert 'no answer' not in node.scene.status.content
 
 
 def _status(**values):
@@ -363,34 +366,26 @@ def test_malformed_messages_leave_the_view_working():
     from std_msgs.msg import String
     from geometry_msgs.msg import Point
     from trajectory_msgs.msg import JointTrajectoryPoint
-    with ros_environment(OFFSET):
-        context = Context()
-        rclpy.init(context=context)
-        node = ViewNode(context=context,
-                        parameter_overrides=[Parameter('port', value=free_port())])
-        try:
-            node.on_description(String(data='<robot name="x"><link name='))
-            node.on_description(String(data=resolve_urdf('planar4.urdf').read_text()))
-            strip = Marker(ns='planned', id=1, type=Marker.LINE_STRIP, action=Marker.ADD)
-            node.on_markers(MarkerArray(markers=[strip]))  # no points, no goal
-            node.on_status(_status(goal_id='a', goal='[2.0', state='learning', trials='x'))
-            node.on_status(_status(goal_id='a', goal='nan', state='converged', trials='[1',
-                                   endpoint_error='oops', cost='nan'))
-            node.on_record(JointTrajectory(joint_names=['joint1'], points=[
-                JointTrajectoryPoint(positions=[0.0, 1.0])]))
-            assert node.scene.trials == []
-            good = [Marker(ns='goal', id=0, type=Marker.SPHERE, action=Marker.ADD),
-                    Marker(ns='tolerance', id=0, type=Marker.SPHERE, action=Marker.ADD),
-                    Marker(ns='planned', id=1, type=Marker.LINE_STRIP, action=Marker.ADD,
-                           points=[Point(x=4.0), Point(x=3.0, y=1.0)]),
-                    Marker(ns='endpoint', id=1, type=Marker.SPHERE, action=Marker.ADD)]
-            good[1].scale.x = 2e-4
-            node.on_markers(MarkerArray(markers=[Marker(action=Marker.DELETEALL)] + good))
-            node.on_status(_status(goal_id='b', goal=[2.0, 1.5], state='learning', trials=1,
-                                   endpoint_error=0.1, cost=5.0))
-            assert len(node.scene.trials) == 1 and node.scene.trials[0]['error'] == 0.1
-            assert node.scene.error_curve.data[0].tolist() == [1.0]
-            assert node.scene.cost_curve.data[0].tolist() == [1.0]
-        finally:
-            node.destroy_node()
-            rclpy.try_shutdown(context=context)
+    with _view_node() as node:
+        node.on_description(String(data='<robot name="x"><link name='))
+        node.on_description(String(data=resolve_urdf('planar4.urdf').read_text()))
+        strip = Marker(ns='planned', id=1, type=Marker.LINE_STRIP, action=Marker.ADD)
+        node.on_markers(MarkerArray(markers=[strip]))  # no points, no goal
+        node.on_status(_status(goal_id='a', goal='[2.0', state='learning', trials='x'))
+        node.on_status(_status(goal_id='a', goal='nan', state='converged', trials='[1',
+                               endpoint_error='oops', cost='nan'))
+        node.on_record(JointTrajectory(joint_names=['joint1'], points=[
+            JointTrajectoryPoint(positions=[0.0, 1.0])]))
+        assert node.scene.trials == []
+        good = [Marker(ns='goal', id=0, type=Marker.SPHERE, action=Marker.ADD),
+                Marker(ns='tolerance', id=0, type=Marker.SPHERE, action=Marker.ADD),
+                Marker(ns='planned', id=1, type=Marker.LINE_STRIP, action=Marker.ADD,
+                       points=[Point(x=4.0), Point(x=3.0, y=1.0)]),
+                Marker(ns='endpoint', id=1, type=Marker.SPHERE, action=Marker.ADD)]
+        good[1].scale.x = 2e-4
+        node.on_markers(MarkerArray(markers=[Marker(action=Marker.DELETEALL)] + good))
+        node.on_status(_status(goal_id='b', goal=[2.0, 1.5], state='learning', trials=1,
+                               endpoint_error=0.1, cost=5.0))
+        assert len(node.scene.trials) == 1 and node.scene.trials[0]['error'] == 0.1
+        assert node.scene.error_curve.data[0].tolist() == [1.0]
+        assert node.scene.cost_curve.data[0].tolist() == [1.0]
