@@ -275,8 +275,9 @@ class LearnerClient:
         self.node.create_subscription(DiagnosticArray, 'learner/status', self._on_status,
                                       STATUS_QOS)
         self.watch = LearnerWatch()  # the learners heard, and the verdicts on goals
-        self._listed = {}  # goal reader GID (hex) -> when the graph first listed it
-        self._requests_listed = {}  # likewise, the action's goal request readers
+        # per topic (goal, the action's goal requests): reader GID (hex) -> when the graph
+        # first listed it
+        self._first_listed = {}
         self._spun = self._listening = time.monotonic()  # last spin; when it listened again
         self.node.create_subscription(DiagnosticArray, 'learner/instance', self._on_instance,
                                       INSTANCE_QOS)
@@ -328,16 +329,11 @@ class LearnerClient:
         reader = self.watch.instances[self.watch.latest].goal_reader
         if reader is None:
             return self.goal_pub.get_subscription_count() > 0
-        listed = [e for e in self.node.get_subscriptions_info_by_topic(self.goal_pub.topic_name)
-                  if e.topic_type == GOAL_TYPE and qos_check_compatible(
-                      GOAL_WRITER_QOS, e.qos_profile)[0] != QoSCompatibility.ERROR]
-        gids = {bytes(e.endpoint_gid).hex() for e in listed}
-        now = time.monotonic()
-        self._listed = {gid: self._listed.get(gid, now) for gid in gids}
-        if reader not in gids:
+        listed, count = self._readers(self.goal_pub.topic_name, topic_type=GOAL_TYPE)
+        if reader not in listed:
             return False
-        return (self.goal_pub.get_subscription_count() >= len(listed)
-                or now - self._listed[reader] >= MATCH_SETTLE_S)
+        return (self.goal_pub.get_subscription_count() >= count
+                or listed[reader] >= MATCH_SETTLE_S)
 
     def takes_action_goals(self):
         """True when a goal sent on the learn_goal action now reaches the serving learner
@@ -354,16 +350,24 @@ class LearnerClient:
         reader = self.watch.instances[self.watch.latest].action_reader
         if reader is None:
             return True
-        listed = [e for e in self.node.get_subscriptions_info_by_topic(
-                      self._request_topic, no_mangle=True)
-                  if qos_check_compatible(GOAL_WRITER_QOS, e.qos_profile)[0]
-                  != QoSCompatibility.ERROR]
-        gids = {bytes(e.endpoint_gid).hex() for e in listed}
-        now = time.monotonic()
-        self._requests_listed = {gid: self._requests_listed.get(gid, now) for gid in gids}
-        if reader not in gids:
+        listed, _ = self._readers(self._request_topic, no_mangle=True)
+        if reader not in listed:
             return False
-        return len(gids) == 1 or now - self._requests_listed[reader] >= MATCH_SETTLE_S
+        return len(listed) == 1 or listed[reader] >= MATCH_SETTLE_S
+
+    def _readers(self, topic, no_mangle=False, topic_type=None):
+        """({GID (hex): seconds listed} of the readers the graph lists on ``topic`` (a DDS
+        name with ``no_mangle``; of ``topic_type`` when given) that can match the client's
+        volatile writers (GOAL_WRITER_QOS), the number of such endpoints listed)."""
+        listed = [e for e in self.node.get_subscriptions_info_by_topic(topic,
+                                                                       no_mangle=no_mangle)
+                  if (topic_type is None or e.topic_type == topic_type)
+                  and qos_check_compatible(GOAL_WRITER_QOS, e.qos_profile)[0]
+                  != QoSCompatibility.ERROR]
+        now, first = time.monotonic(), self._first_listed.get(topic, {})
+        first = self._first_listed[topic] = {
+            gid: first.get(gid, now) for gid in (bytes(e.endpoint_gid).hex() for e in listed)}
+        return {gid: now - since for gid, since in first.items()}, len(listed)
 
     @property
     def _request_topic(self):
