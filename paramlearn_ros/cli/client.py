@@ -60,7 +60,7 @@ from std_srvs.srv import Trigger
 from ..nodes.ros_messages import (ACTION_CLIENT_QOS, DUPLICATE, FINAL_STATES, GOAL_QOS,
                                   HEARTBEAT_S, INSTANCE_QOS, SERVICE_QOS, STATUS_QOS,
                                   StampSequence, diagnostic_values, fast_executor,
-                                  point_message, stamp_id, status_fields)
+                                  goal_request_topic, point_message, stamp_id, status_fields)
 
 SPIN_STEP = 0.05  # [s] the longest spin while waiting for messages or answers
 GRAPH_POLL = 0.005  # [s] the period of checks of what discovery has matched
@@ -373,7 +373,7 @@ class LearnerClient:
     def _request_topic(self):
         """The DDS topic of the learn_goal action's goal requests (its send_goal service's
         request topic, as rmw_fastrtps names it)."""
-        return f"rq{self.node.resolve_topic_name('learn_goal')}/_action/send_goalRequest"
+        return goal_request_topic(self.node.resolve_topic_name('learn_goal'))
 
     def holder(self, sent_ns, goal_id=None, sent_at=None):
         """The learner instance that has a goal sent at ``sent_ns`` (wall clock, ns; and

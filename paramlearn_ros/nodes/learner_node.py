@@ -45,7 +45,7 @@ from .markers import LearnerMarkers
 from .ros_common import (StampSequence, declare_task_setup, diagnostic, point_message,
                          run_node, stamp_id, stamp_key, task_point, theta_labels)
 from .ros_messages import (ACTION_SERVER_QOS, DUPLICATE, GOAL_QOS, HEARTBEAT_S, INSTANCE_QOS,
-                           SERVICE_QOS, STATUS_QOS, goal_coordinates)
+                           SERVICE_QOS, STATUS_QOS, goal_coordinates, goal_request_topic)
 from .joint_trajectory_channel import JointTrajectoryChannel
 from .simulator_channel import SimulatorChannel
 from .trial_channel import GoalCanceled, TrialFailure
@@ -185,7 +185,7 @@ class LearnerNode(Node):
                 handle_accepted_callback=self.on_action_goal,
                 result_timeout=int(RESULT_KEEP_S), **ACTION_SERVER_QOS)
         self.action_reader = self._own_reader(
-            f"rq{self.resolve_topic_name('learn_goal')}/_action/send_goalRequest", True, serve)
+            goal_request_topic(self.resolve_topic_name('learn_goal')), True, serve)
 
     def _own_reader(self, topic, no_mangle, create):
         """The GID (hex) of the one reader on ``topic`` (a DDS name with ``no_mangle``) of

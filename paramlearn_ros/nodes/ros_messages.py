@@ -85,6 +85,13 @@ class StampSequence:
         return Time(sec=now // 1_000_000_000, nanosec=now % 1_000_000_000)
 
 
+def goal_request_topic(action):
+    """The DDS topic of an action's goal requests (its ``send_goal`` service's request
+    topic as rmw_fastrtps names it) for the fully resolved action name ``action``: a name
+    for ``get_subscriptions_info_by_topic(..., no_mangle=True)``."""
+    return f'rq{action}/_action/send_goalRequest'
+
+
 def stamp_id(stamp):
     return f'{stamp.sec}.{stamp.nanosec:09d}'
 
