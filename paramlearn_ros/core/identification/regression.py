@@ -734,7 +734,7 @@ class Identification:
 
     def _held_out(self, treatment, body=True):
         """The held-out misfit of one treatment (module doc): the MAP estimate of its form
-        (without ``body``, the inertias held at the nominal's, :meth:`_body_held`) on the
+        (without ``body``, the inertias held at the nominal's, :meth:`_held`) on the
         fitted blocks, the held-out blocks' mean square residual away from rest (the
         samples that every treatment of these signals predicts) per joint relative to its
         mean square torque, summed, referred to unfiltered samples (divided by the noise
@@ -749,7 +749,8 @@ class Identification:
                 return None
             fitted = self._part(treatment, 'fitted')
         laws, normals, weights = self._form(fitted, signals == 'filtered')
-        x = self._map(normals, self._start(), True, None if body else self._body_held())[1]
+        nominal = None if body else self._held(np.zeros(self.nominal.nq, dtype=bool), True)
+        x = self._map(normals, self._start(), True, nominal)[1]
         heard = held.with_coulomb(self._coulomb_first, laws).combined(self._base, weights)
         mean_square = np.maximum(heard.energy / heard.samples, 1e-300)
         relative = heard.residual_variance(x) / mean_square
@@ -804,15 +805,6 @@ class Identification:
                 break
         return laws
 
-    def _body_held(self):
-        """The mask over the coordinates z of the inertias (held at the nominal): the rigid
-        body's and the drives' (armatures)."""
-        n, split = self.nominal.nq, _BODY * len(self._factors)
-        held = np.zeros(split + 3 * n + 1, dtype=bool)
-        held[:split] = True
-        held[split + 2 * n:split + 3 * n] = True
-        return held
-
     def _rigid_body(self, treatment, scores):
         """Whether the rigid body is estimated for ``treatment`` (BODY_MARGIN): its held-out
         misfit (``scores``) against that of the nominal rigid body, which is added to
@@ -824,15 +816,18 @@ class Identification:
         scores[treatment + NOMINAL_BODY] = nominal
         return not (nominal is not None and estimated > (1.0 - BODY_MARGIN) ** 2 * nominal)
 
-    def _held_at_rest(self, resting):
-        """The mask over the coordinates z of the armatures held at the nominal: those of
-        the ``resting`` joints (their RMS velocity within their Coulomb width). A joint that
-        dry friction keeps near rest accelerates by its friction's dynamics at rest, not by
-        its drive's inertia: its data do not tell its armature (planar4 with 2 N m of
-        Coulomb friction: 0.1 kg m^2 fitted on joints that never left 0.01 rad/s)."""
+    def _held(self, resting, body=False):
+        """The mask over the coordinates z held at the nominal: the armatures of the
+        ``resting`` joints (their RMS velocity within their Coulomb width) and, with
+        ``body``, the inertias (the rigid body's coordinates and every armature: the
+        nominal-inertia form, BODY_MARGIN). A joint that dry friction keeps near rest
+        accelerates by its friction's dynamics at rest, not by its drive's inertia: its
+        data do not tell its armature (planar4 with 2 N m of Coulomb friction: 0.1 kg m^2
+        fitted on joints that never left 0.01 rad/s)."""
         n, split = self.nominal.nq, _BODY * len(self._factors)
         held = np.zeros(split + 3 * n + 1, dtype=bool)
-        held[split + 2 * n:split + 3 * n] = resting
+        held[:split] = body
+        held[split + 2 * n:split + 3 * n] = np.asarray(resting, dtype=bool) | body
         return held
 
     def _estimate(self):
@@ -850,10 +845,8 @@ class Identification:
             velocity = self.coulomb_laws[laws, np.arange(n)]
             rms = np.sqrt(data.qd_energy / data.samples)
             slow = rms < velocity
-            held = self._held_at_rest(slow)
             body = self._rigid_body(treatment, scores)
-            if not body:
-                held |= self._body_held()
+            held = self._held(slow, body=not body)
             start = self._start()
             z, x, variance, floor = self._map(data, start, True, held)
             if x[-1] <= self.period:  # a lag within one period is not resolved: none
