@@ -14,13 +14,17 @@ _LOWER = np.tril_indices(4, -1)  # strictly lower entries of E, after the 4 log-
 def pseudo_inertia(parameters):
     """The 4 x 4 pseudo-inertia J [kg, kg m, kg m^2] of one body's 10 inertial parameters
     ``[m, mc_x, mc_y, mc_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]`` (I about the body frame's
-    origin, Pinocchio's order)."""
-    m, hx, hy, hz, ixx, ixy, iyy, ixz, iyz, izz = np.asarray(parameters, dtype=float)
-    inertia = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
-    J = np.empty((4, 4))
-    J[:3, :3] = 0.5 * np.trace(inertia) * np.eye(3) - inertia
-    J[:3, 3] = J[3, :3] = hx, hy, hz
-    J[3, 3] = m
+    origin, Pinocchio's order); several bodies (..., 10) give (..., 4, 4)."""
+    parameters = np.asarray(parameters, dtype=float)
+    m, hx, hy, hz, ixx, ixy, iyy, ixz, iyz, izz = np.moveaxis(parameters, -1, 0)
+    half = 0.5 * (ixx + iyy + izz)
+    J = np.empty(parameters.shape[:-1] + (4, 4))
+    J[..., 0, 0], J[..., 1, 1], J[..., 2, 2] = half - ixx, half - iyy, half - izz
+    J[..., 0, 1] = J[..., 1, 0] = -ixy
+    J[..., 0, 2] = J[..., 2, 0] = -ixz
+    J[..., 1, 2] = J[..., 2, 1] = -iyz
+    J[..., :3, 3] = J[..., 3, :3] = np.stack([hx, hy, hz], axis=-1)
+    J[..., 3, 3] = m
     return J
 
 
@@ -76,3 +80,72 @@ def _body_parameters(factor, theta):
              * np.swapaxes(C[..., _COLUMNS], -1, -2)[..., None, :])
     gradient = np.swapaxes(inertial_from_pseudo(moved + np.swapaxes(moved, -1, -2)), -1, -2)
     return inertial_from_pseudo(C @ np.swapaxes(C, -1, -2)), gradient
+
+
+def _body_coordinates(factor, parameters):
+    """The log-Cholesky coordinates (..., 10) of inertial parameters (..., 10) relative to
+    the nominal factors ``factor`` (..., 4, 4): the inverse of :func:`_body_parameters`;
+    NaN where a body's pseudo-inertia is not positive definite."""
+    parameters = np.asarray(parameters, dtype=float)
+    relative = np.linalg.solve(factor, np.swapaxes(np.linalg.solve(
+        factor, pseudo_inertia(parameters)), -1, -2))  # L0^-1 J L0^-T
+    relative = 0.5 * (relative + np.swapaxes(relative, -1, -2))
+    try:
+        E = np.linalg.cholesky(relative)
+    except np.linalg.LinAlgError:  # some body is not PD: those get NaN
+        E = np.full(relative.shape, np.nan)
+        flat, out = relative.reshape(-1, 4, 4), E.reshape(-1, 4, 4)
+        for i, body in enumerate(flat):
+            try:
+                out[i] = np.linalg.cholesky(body)
+            except np.linalg.LinAlgError:
+                pass
+    diagonal = np.diagonal(E, axis1=-2, axis2=-1)
+    with np.errstate(invalid='ignore'):
+        return np.concatenate([np.log(diagonal), E[(...,) + _LOWER]], axis=-1)
+
+
+_SAME_COLUMN = _COLUMNS[:, None] == _COLUMNS[None, :]  # coordinates setting one column of E
+
+
+def _body_curvature(factor, theta):
+    """(B = dx / d theta (..., 10, 10), d^2 x_k / d theta_a d theta_b as (..., a, k, b)) of
+    :func:`_body_parameters`: with ``dC_a = L0[:, i_a] s_a e_(j_a)^T`` (``s_a`` the
+    exponential for a diagonal entry, else 1) the second derivative of ``C C^T`` is
+    ``s_a s_b [j_a = j_b] (L0[:, i_a] L0[:, i_b]^T + its transpose)``, and for a = b on the
+    diagonal also dJ_a (the exponential's own derivative)."""
+    _, B = _body_parameters(factor, theta)
+    exponent = np.exp(theta[..., :4])
+    step = np.concatenate([exponent, np.ones(theta.shape[:-1] + (6,))], axis=-1)
+    columns = np.swapaxes(factor[..., _ROWS], -1, -2)  # (..., a, 4): L0[:, i_a]
+    outer = columns[..., :, None, :, None] * columns[..., None, :, None, :]  # (..., a, b, 4, 4)
+    weight = step[..., :, None] * step[..., None, :] * _SAME_COLUMN
+    second = weight[..., None, None] * (outer + np.swapaxes(outer, -1, -2))
+    curvature = inertial_from_pseudo(second)  # (..., a, b, k)
+    curvature[..., range(4), range(4), :] += np.swapaxes(B[..., :, :4], -1, -2)
+    return B, np.swapaxes(curvature, -1, -2)
+
+
+def _body_prior(factor, theta):
+    """(gradient (..., 10), Hessian (..., 10, 10)) of ``1/2 |theta|^2`` with respect to
+    the bodies' inertial parameters x (theta their log-Cholesky coordinates, relative to
+    the nominal factors): ``B^-T theta`` and ``B^-T (1 - sum_k g_k d^2 x_k / d theta^2)
+    B^-1``, with B = dx / d theta and its derivative (:func:`_body_curvature`)."""
+    theta = np.asarray(theta, dtype=float)
+    B, curvature = _body_curvature(factor, theta)
+    inverse = np.linalg.inv(B)  # d theta / d x
+    gradient = np.einsum('...ak,...a->...k', inverse, theta)
+    second = np.eye(_BODY) - np.einsum('...k,...akb->...ab', gradient, curvature)
+    hessian = np.swapaxes(inverse, -1, -2) @ second @ inverse
+    return gradient, 0.5 * (hessian + np.swapaxes(hessian, -1, -2))
+
+
+def _reach(parameters, step):
+    """The largest t >= 0 for which every body of ``parameters + t step`` (10 per body) has a
+    positive definite pseudo-inertia (inf when all stay so), the bodies' being so at t = 0:
+    1 / the largest eigenvalue of -L^-1 J(step) L^-T, J(parameters) = L L^T."""
+    L = np.linalg.cholesky(pseudo_inertia(np.reshape(parameters, (-1, _BODY))))
+    moved = np.linalg.solve(L, np.swapaxes(np.linalg.solve(
+        L, pseudo_inertia(np.reshape(step, (-1, _BODY)))), -1, -2))
+    largest = np.max(np.linalg.eigvalsh(-0.5 * (moved + np.swapaxes(moved, -1, -2))))
+    return 1.0 / largest if largest > 0 else np.inf

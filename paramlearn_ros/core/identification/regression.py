@@ -70,12 +70,14 @@ What is estimated, and how:
   (``s = prior_scale``, a relative change), viscous friction ``~ N(nominal, (s tau_rms /
   qd_rms)^2)``, Coulomb ``~ N(nominal, (s tau_rms)^2)``, armature ``~ N(nominal, (s
   tau_rms / qdd_rms)^2)`` per joint and the lag ``~ N(0, (s LAG_SCALE)^2)``. The data term
-  weighs joint j by ``g / sigma_j^2``: ``sigma_j`` its residual torque sigma, re-estimated
-  from the fit (empirical Bayes, up to EB_ROUNDS rounds; floored at SIGMA_FLOOR of the RMS
-  torque), ``g`` the filter's noise gain (filtered samples are correlated over ~1/g
-  samples; 1 unfiltered). Where the data is informative it rules; where it is silent, or
-  the model cannot explain it (large sigma), the nominal stays. Each estimate starts from
-  the previous one.
+  weighs joint j by ``g / sigma_j^2``: ``sigma_j`` its residual torque sigma, profiled out
+  (the empirical Bayes fixed point ``sigma_j^2 = RSS_j / N``, floored at SIGMA_FLOOR of the
+  RMS torque: :mod:`.posterior`), ``g`` the filter's noise gain (filtered samples are
+  correlated over ~1/g samples; 1 unfiltered). Where the data is informative it rules;
+  where it is silent, or the model cannot explain it (large sigma), the nominal stays. The
+  MAP is found by a bounded Newton method in the inertial parameters (:mod:`.posterior`);
+  each fit starts from its own last estimate (each held-out fit from its previous one,
+  the estimate from the last estimate).
 - **Friction away from rest.** Where a joint with a clear dry friction (its Coulomb
   friction above DRY_FRACTION of its RMS torque) moves faster than MOVING_VELOCITY in a
   record, its samples slower than that weigh 0 in its torque row: near rest a dry friction
@@ -111,15 +113,27 @@ import hashlib
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares, minimize_scalar
+from scipy.optimize import minimize_scalar
 
 from ..model.robot import INTEGRATORS, RobotModel
 from ..sim.true_robot import TrueRobot
-from .inertial import _BODY, _body_parameters, _nominal_factor, is_physical
+from . import posterior
+from .inertial import _BODY, _nominal_factor, is_physical
 from .signals import LAG_CANDIDATES, SIGNALS, filtered_signals, lag_rates, raw_signals
 from .validation import Validation, validate
 
 
+# The prior's sigma of the bodies' log-Cholesky coordinates (and, in units of the RMS torque
+# and motion, of friction and armature): a body's pseudo-inertia changed by a factor
+# e^(2 x 0.3) = 1.8 at one sigma, which covers CAD inertias tens of per cent off and a
+# payload of a fraction of the link. Where the records do not determine a parameter (a planar
+# arm's out-of-plane inertias, a link's mass apart from its first moment) the prior sets it
+# and the plans are made on the whole model: 1 (a factor 7.4 at one sigma) let such
+# parameters wander for a negligible gain in fit. bench robust (2 x 40 goals and cases,
+# the MAP converged): 258 trials to the tolerance in all with 1, 245 with 0.3 (the
+# unconverged solver before it: 245), the next trial's torques predicted alike (median
+# relative misfit 3.22e-6 both, planar4).
+PRIOR_SCALE = 0.3
 LAG_SCALE = 0.05  # [s] the prior's sigma of the torque lag (times prior_scale): the drives'
 # lags are a few to tens of ms (LAG_CANDIDATES), so 50 ms is a loose prior
 # [rad/s] the widths v of tanh(qd / v) a joint's Coulomb friction is fitted with, besides
@@ -137,9 +151,6 @@ LAW_MARGIN = 0.1
 SIGMA_FLOOR = 1e-6  # a joint's residual sigma is never taken below this of its RMS torque:
 # the weights 1 / sigma^2 stay finite on an exact fit (double precision's residuals of a
 # regression are ~1e-12 of the torque; 1e-6 is well above and far below any real noise)
-EB_ROUNDS = 4  # empirical Bayes rounds (sigma re-estimated): the weights settle within
-# EB_SETTLED in 2-3 rounds on the scenarios' records
-EB_SETTLED = 0.1  # relative change of the residual variances that ends the rounds
 HOLD_OUT_BLOCK = 0.25  # [s] the records are cut into blocks this long, alternately fitted
 # and held out: longer than the filter's window (0.15 s) so that a held-out block's
 # filtered noise is nearly independent of its fitted neighbours', short enough that both
@@ -188,19 +199,29 @@ DRY_FRACTION = 0.01
 # better with them estimated (MuJoCo's planar4: an RMS 3-5 times lower; planar4 with 10 %
 # more mass: 100 times and more), so the margin costs nothing there.
 BODY_MARGIN = 0.3
+# A lag column adds to a fit only where its part independent of the other columns (its
+# Schur complement) exceeds this fraction of its square: below it the column lies in the
+# others' span to rounding (the projections keep eigenvalues above 1e-14 of the largest)
+SCHUR_RESOLVED = 1e-12
 NOMINAL_BODY = '_nominal_body'  # the suffix of a held-out score of the nominal rigid body
+WARM_HELD = 'warm_held_'  # the state's key prefix of a held-out fit's last coordinates
+
+
+_LOG_LAGS = np.log(LAG_CANDIDATES)
 
 
 def _lag_weights(lag):
     """Weights over LAG_CANDIDATES' columns that give the column of ``lag`` [s]: the cubic
     Lagrange interpolation in log L on the four candidates nearest to it."""
-    logs, at = np.log(LAG_CANDIDATES), np.log(lag)
-    first = int(np.clip(np.searchsorted(logs, at) - 2, 0, len(logs) - 4))
-    nodes = logs[first:first + 4]
-    weights = np.zeros(len(logs))
-    for j, node in enumerate(nodes):
-        others = np.delete(nodes, j)
-        weights[first + j] = np.prod((at - others) / (node - others))
+    at = np.log(lag)
+    first = int(np.clip(np.searchsorted(_LOG_LAGS, at) - 2, 0, len(_LOG_LAGS) - 4))
+    nodes = _LOG_LAGS[first:first + 4]
+    differences = nodes[:, None] - nodes[None, :]
+    np.fill_diagonal(differences, 1.0)
+    factors = (at - nodes)[None, :] * np.ones((4, 1))
+    np.fill_diagonal(factors, 1.0)
+    weights = np.zeros(len(_LOG_LAGS))
+    weights[first:first + 4] = np.prod(factors / differences, axis=1)
     return weights
 
 
@@ -334,10 +355,38 @@ class _Normals:
         """These normal equations with the columns after the first ``base`` replaced by one,
         their combination with ``weights`` (the regressor times T^T, T = diag(I, weights))."""
         combined = copy.copy(self)
-        transform = _lag_transform(base, weights, self.normal.shape[1])
-        combined.normal = transform @ self.normal @ transform.T
-        combined.moment = self.moment @ transform.T
+        width = base + 1
+        combined.normal = np.empty(self.normal.shape[:1] + (width, width))
+        combined.normal[:, :base, :base] = self.normal[:, :base, :base]
+        cross = self.normal[:, :base, base:] @ weights
+        combined.normal[:, :base, base] = combined.normal[:, base, :base] = cross
+        combined.normal[:, base, base] = np.einsum('k,jkl,l->j', weights,
+                                                   self.normal[:, base:, base:], weights)
+        combined.moment = np.concatenate([self.moment[:, :base],
+                                          (self.moment[:, base:] @ weights)[:, None]], axis=1)
         return combined
+
+    def lag_fits(self, base):
+        """A function of lag weights (over the columns after the first ``base``) giving the
+        relative misfit (:meth:`relative_misfit`) of :meth:`combined` with them: the
+        columns' least squares gain over the first ``base`` ones' by their Schur complement,
+        the first columns' projection made once."""
+        normal, moment = self.normal.sum(axis=0), self.moment.sum(axis=0)
+        projection = _Projection(normal[:base, :base])
+        r0 = projection.coordinates(moment[:base])
+        within = projection.coordinates(normal[:base, base:])  # (k, lags)
+        inner, own = within.T @ within, normal[base:, base:]
+        gain = moment[base:] - within.T @ r0
+        energy, fit = np.sum(self.energy), r0 @ r0
+        noise = self.independent / self.samples
+
+        def misfit(weights):
+            square = weights @ own @ weights
+            schur = square - weights @ inner @ weights
+            extra = (weights @ gain) ** 2 / schur if schur > SCHUR_RESOLVED * square else 0.0
+            return float(np.sqrt(max(energy - fit - extra, 0.0) / noise
+                                 / max(energy, 1e-300)))
+        return misfit
 
     def law_fits(self, first, base, weights, laws, joints):
         """(The residual sum of squares [N^2 m^2] of the :meth:`least_squares` of
@@ -422,7 +471,7 @@ class Identification:
     does not grow with the records.
     """
 
-    def __init__(self, nominal, prior_scale=1.0, smoothing=0.15, period=0.0,
+    def __init__(self, nominal, prior_scale=PRIOR_SCALE, smoothing=0.15, period=0.0,
                  coulomb_widths=COULOMB_WIDTHS):
         if not isinstance(nominal, RobotModel):
             raise ValueError('nominal must be a RobotModel')
@@ -466,6 +515,7 @@ class Identification:
                       for part in self._PARTS}
         self.records = 0
         self._cached = self._warm = None
+        self._warm_held = {}  # per held-out fit (treatment and form): its last coordinates
         self._dry_joints = {}  # per signal treatment: the joints of a clear dry friction
 
     _PARTS = ('fitted', 'held')
@@ -495,6 +545,8 @@ class Identification:
                                                                   data.independent])
         if self._warm is not None:
             state['warm'] = self._warm
+        for key, z in self._warm_held.items():
+            state[f'{WARM_HELD}{key}'] = z
         return state
 
     def restore(self, state):
@@ -521,6 +573,9 @@ class Identification:
         warm = state.get('warm')
         self._data, self.records = restored, records
         self._warm = None if warm is None else np.array(warm, dtype=float)
+        self._warm_held = {key[len(WARM_HELD):]: np.array(value, dtype=float)
+                           for key, value in state.items() if key.startswith(WARM_HELD)
+                           and np.shape(value) == np.shape(self._start())}
         self._cached, self._dry_joints = None, {}
 
     @property
@@ -593,77 +648,42 @@ class Identification:
             self._cached = self._estimate()
         return self._cached
 
-    def _unpack(self, z):
-        """(x = [pi, b, c, r, L], dx/dz) of the free coordinates z = [theta per body, b, c,
-        r, L]."""
-        bodies = len(self._factors)
-        split = _BODY * bodies
-        jacobian = np.eye(len(z))
-        parameters, blocks = _body_parameters(self._factors, z[:split].reshape(bodies, _BODY))
-        for i, block in enumerate(blocks):
-            jacobian[_BODY * i:_BODY * (i + 1), _BODY * i:_BODY * (i + 1)] = block
-        return np.concatenate([parameters.ravel(), z[split:]]), jacobian
-
-    def _solve(self, data, weights, z_start, friction_scale, lag, held=None):
-        """The MAP coordinates z for fixed joint weights 1 / sigma_j^2; without ``lag`` its
-        rate (the last coordinate) is held at 0; the coordinates where ``held`` (a mask over
-        z, or None) is true are held at the prior's centre (the nominal)."""
-        used = slice(None) if lag else slice(0, -1)
-        normal = np.einsum('j,jpr->pr', weights, data.normal)[used, used]
-        moment = (weights @ data.moment)[used]
-        split = _BODY * len(self._factors)
-        prior_weight = np.concatenate([np.full(split, 1.0 / self.prior_scale),
-                                       1.0 / (self.prior_scale * friction_scale)])[used]
-        prior_centre = np.concatenate([np.zeros(split), self._tail_nominal])[used]
-        free = np.ones(len(prior_centre), dtype=bool)
-        if held is not None:
-            free &= ~np.asarray(held, dtype=bool)[used]
-        template = np.where(free, z_start[used], prior_centre)
-        projection = _Projection(normal)
-        R = projection.root  # R^T R = normal on the kept subspace
-        r0 = projection.coordinates(moment)
-
-        def full(w):
-            z = template.copy()
-            z[free] = w
-            return z
-
-        def residual(w):
-            z = full(w)
-            return np.concatenate([R @ self._unpack(z)[0] - r0,
-                                   prior_weight[free] * (w - prior_centre[free])])
-
-        def jacobian(w):
-            return np.vstack([(R @ self._unpack(full(w))[1])[:, free],
-                              np.diag(prior_weight[free])])
-
-        lower = np.concatenate([np.full(split, -np.inf),
-                                np.zeros(len(template) - split)])[free]
-        w = least_squares(residual, template[free], jac=jacobian, method='trf',
-                          bounds=(lower, np.inf), x_scale=1.0, xtol=1e-10, ftol=1e-10,
-                          gtol=1e-10, max_nfev=100).x
-        z = full(w)
-        return z if lag else np.append(z, 0.0)
-
     def _map(self, data, z, lag, held=None):
-        """Empirical Bayes from ``z`` on ``data`` (normals with one lag column): (z, x,
-        residual variance per joint [N^2 m^2], its floor); ``held`` as :meth:`_solve`'s."""
+        """The MAP estimate (:func:`~.posterior.maximum`) from ``z`` on ``data`` (normals
+        with one lag column): (z, x, residual variance per joint [N^2 m^2], its floor);
+        without ``lag`` its rate (the last coordinate) is held at 0; the coordinates where
+        ``held`` (a mask over z, or None) is true are held at the prior's centre (the
+        nominal)."""
         tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
         qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
         qdd_rms = np.maximum(np.sqrt(data.qdd_energy / data.samples), 1e-6)
         friction_scale = np.concatenate([tau_rms / qd_rms, tau_rms, tau_rms / qdd_rms,
                                          [LAG_SCALE]])
         floor = (SIGMA_FLOOR * tau_rms) ** 2
-        variance = data.residual_variance(self._unpack(z)[0])
-        independence = data.independent / data.samples
-        for _ in range(EB_ROUNDS):
-            z = self._solve(data, independence / (variance + floor), z, friction_scale, lag,
-                            held)
-            x = self._unpack(z)[0]
-            previous, variance = variance, data.residual_variance(x)
-            if np.allclose(variance + floor, previous + floor, rtol=EB_SETTLED):
-                break
-        return z, x, variance, floor
+        used = slice(None) if lag else slice(0, -1)
+        split = _BODY * len(self._factors)
+        centre = np.concatenate([np.zeros(split), self._tail_nominal])[used]
+        free = np.ones(len(centre), dtype=bool)
+        if held is not None:
+            free &= ~np.asarray(held, dtype=bool)[used]
+        start = np.where(free, z[used], centre)
+        normals = (data.normal[:, used, used], data.moment[:, used], data.energy,
+                   data.samples, data.independent)
+        sigma = (self.prior_scale * friction_scale)[:len(centre) - split]
+        # first the MAP with the weights of the start's residuals (its data term a
+        # quadratic), then the profiled posterior's from there: from a start far from an
+        # exact fit the profiled term's Gauss-Newton steps take the residual variances
+        # toward their floor by a few per cent each (exact records of planar4: 100 steps
+        # not enough), the weighted fit takes them near it at once
+        variance = data.residual_variance(posterior.parameters_of(self._factors, z))
+        weights = data.independent / data.samples / (variance + floor)
+        start = posterior.maximum(normals, self._factors, start, self.prior_scale,
+                                  centre[split:], sigma, floor, free, weights=weights)
+        z = posterior.maximum(normals, self._factors, start, self.prior_scale,
+                              centre[split:], sigma, floor, free)
+        z = z if lag else np.append(z, 0.0)
+        x = posterior.parameters_of(self._factors, z)
+        return z, x, data.residual_variance(x), floor
 
     def _nominal_estimate(self, signals, reason, held_out=None):
         n = self.nominal.nq
@@ -676,8 +696,10 @@ class Identification:
         """(normals, misfit, lag weights): ``data`` with the lag's rate column of the lag
         [s] whose regression fits best (relative misfit): the best of LAG_CANDIDATES, refined
         between its neighbours (:func:`_lag_weights` interpolates the columns)."""
+        fits = data.lag_fits(self._base)
+
         def misfit(log_lag):
-            return data.combined(self._base, _lag_weights(np.exp(log_lag))).relative_misfit()
+            return fits(_lag_weights(np.exp(log_lag)))
 
         logs = np.log(LAG_CANDIDATES)
         grid = [misfit(log_lag) for log_lag in logs]
@@ -750,7 +772,9 @@ class Identification:
             fitted = self._part(treatment, 'fitted')
         laws, normals, weights = self._form(fitted, signals == 'filtered')
         nominal = None if body else self._held(np.zeros(self.nominal.nq, dtype=bool), True)
-        x = self._map(normals, self._start(), True, nominal)[1]
+        key = treatment + ('' if body else NOMINAL_BODY)
+        z, x = self._map(normals, self._warm_held.get(key, self._start()), True, nominal)[:2]
+        self._warm_held[key] = z
         heard = held.with_coulomb(self._coulomb_first, laws).combined(self._base, weights)
         mean_square = np.maximum(heard.energy / heard.samples, 1e-300)
         relative = heard.residual_variance(x) / mean_square

@@ -1,0 +1,138 @@
+"""The maximum a posteriori estimate of one torque regression: the inertial parameters of
+the bodies, friction, armature and the torque lag's coefficient, given per-joint normal
+equations, with each joint's residual variance profiled out.
+
+The negative log posterior, in the parameters x = [pi (10 per body), b, c, r, L]
+(:mod:`.regression`'s order), is
+
+    F(x) = sum_j (n_j / 2) log(RSS_j(x) / N + floor_j)                    (data)
+         + |theta(pi)|^2 / (2 s^2) + sum_i (x_i - x0_i)^2 / (2 s_i^2)    (prior)
+
+with RSS_j the residual sum of squares of joint j's N torque rows (a quadratic in x from
+its normal equations), n_j their count as independent samples (a filter correlates its
+output), ``floor_j`` the least residual variance believed (SIGMA_FLOOR), theta the bodies'
+log-Cholesky coordinates relative to the nominal (:mod:`.inertial`; the prior theta ~
+N(0, s^2)), and a Gaussian prior on friction, armature and lag about the nominal.
+Minimising the data term over a joint's noise variance sigma_j^2 gives sigma_j^2 =
+RSS_j / N + floor_j and this term: the empirical Bayes fixed point of the weights
+1 / sigma_j^2 (the Gaussian likelihood with sigma_j re-estimated from the fit until it
+settles) found in one minimisation.
+
+It is minimised by :func:`.bounded_newton.minimize` in x itself, where the data term is
+a function of quadratics and the prior's log-Cholesky coordinates follow from a Cholesky
+factorisation (:func:`.inertial._body_coordinates`): its Hessian is the Gauss-Newton
+one of the data term (``sum_j n_j / (N sigma_j^2) N_j``, the weighted normal matrix)
+plus the prior's exact one (:func:`.inertial._body_prior`); friction, armature and lag
+are bounded below by 0, and a step is kept inside the physical bodies (positive definite
+pseudo-inertias, :func:`.inertial._reach`).
+
+Pure numpy.
+"""
+
+import numpy as np
+
+from . import bounded_newton
+from .inertial import _BODY, _body_coordinates, _body_parameters, _body_prior, _reach
+
+# The iterations end when a Newton step predicts a decrease of the negative log posterior
+# below this: the remaining distance to the optimum is then sqrt(2 x 1e-3) = 0.045 of a
+# posterior standard deviation along the step (the quadratic model's decrease is half the
+# squared Mahalanobis length of its step), well within what the data determine.
+DECREASE = 1e-3
+MAX_ITERATIONS = 100  # Newton iterations: the fits of the scenarios' records take 2-50
+
+
+def parameters_of(factors, z):
+    """The parameters x = [pi, b, c, r, L] of the coordinates z = [theta per body, b, c, r,
+    L] (theta relative to the bodies' nominal Cholesky ``factors``, (bodies, 4, 4))."""
+    split = _BODY * len(factors)
+    inertial, _ = _body_parameters(factors, np.reshape(z[:split], (len(factors), _BODY)))
+    return np.concatenate([inertial.ravel(), z[split:]])
+
+
+def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor,
+            free, lower_tail=0.0, weights=None):
+    """The MAP coordinates z (module doc) from ``start`` (coordinates z, the held ones kept):
+
+    - ``normals``: (normal (n, p, p), moment (n, p), energy (n,), samples N, independent
+      n_j) of each joint j's rows over the p parameters;
+    - ``factors``: the bodies' nominal Cholesky factors (bodies, 4, 4);
+    - ``prior_scale`` s of the log-Cholesky coordinates, ``tail_centre`` and
+      ``tail_sigma`` the prior of the p - 10 bodies coordinates after them;
+    - ``floor`` (n,) [N^2 m^2] the residual variances' floor;
+    - ``free`` (p,) the coordinates estimated (the bodies' all or none), the others held
+      at ``start``'s; the free ones after the bodies' are bounded below by ``lower_tail``.
+    """
+    normal, moment, energy, samples, independent = normals
+    split = _BODY * len(factors)
+    free = np.asarray(free, dtype=bool)
+    body = bool(np.all(free[:split]))
+    if not body and np.any(free[:split]):
+        raise ValueError('the bodies are estimated whole or held whole')
+    tail = np.flatnonzero(free[split:]) + split
+    columns = np.flatnonzero(free)
+    ends = len(columns) - len(tail)  # u = x[columns]: the bodies' first, then the tail's
+    x_start = parameters_of(factors, start)
+    centre, weight = tail_centre[tail - split], 1.0 / tail_sigma[tail - split] ** 2
+    local = normal[:, columns][:, :, columns]
+    count = independent
+    bodies = len(factors)
+
+    def parameters(u):
+        x = x_start.copy()
+        x[columns] = u
+        return x
+
+    def variance(x):
+        rss = np.einsum('p,jpr,r->j', x, normal, x) - 2.0 * moment @ x + energy
+        return np.maximum(rss, 0.0) / samples + floor
+
+    last = [None, None]  # the last u whose coordinates were found, and those
+
+    def coordinates(u):
+        if last[0] is None or not np.array_equal(last[0], u[:split]):
+            body_parameters = u[:split].reshape(bodies, _BODY)
+            last[:] = u[:split].copy(), _body_coordinates(factors, body_parameters)
+        return last[1]
+
+    def data_cost(x):
+        if weights is None:
+            return 0.5 * count * np.sum(np.log(variance(x)))
+        return 0.5 * samples * np.sum(weights * (variance(x) - floor))
+
+    def cost(u):
+        offset = u[ends:] - centre
+        total = data_cost(parameters(u))
+        total += 0.5 * np.sum(weight * offset ** 2)
+        if body:
+            total += 0.5 * np.sum(coordinates(u) ** 2) / prior_scale ** 2
+        return total if np.isfinite(total) else np.inf
+
+    def derivatives(u):
+        x = parameters(u)
+        slope = (np.einsum('jpr,r->jp', normal, x) - moment)[:, columns]  # dRSS_j / 2
+        gain = (count / (samples * variance(x)) if weights is None
+                else np.asarray(weights, dtype=float))  # 1 / sigma_j^2 per sample
+        gradient = gain @ slope
+        hessian = np.einsum('j,jpr->pr', gain, local)
+        gradient[ends:] += weight * (u[ends:] - centre)
+        hessian[range(ends, len(u)), range(ends, len(u))] += weight
+        if body:
+            g, h = _body_prior(factors, coordinates(u))
+            gradient[:split] += g.ravel() / prior_scale ** 2
+            for i in range(bodies):
+                at = slice(_BODY * i, _BODY * (i + 1))
+                hessian[at, at] += h[i] / prior_scale ** 2
+        return gradient, hessian
+
+    def reach(u, d):
+        return _reach(u[:split], d[:split]) if body else np.inf
+
+    lower = np.concatenate([np.full(ends, -np.inf), np.full(len(tail), float(lower_tail))])
+    u = bounded_newton.minimize(cost, derivatives, x_start[columns], lower, DECREASE,
+                                MAX_ITERATIONS, reach)[0]
+    z = np.array(start, dtype=float)
+    if body:
+        z[:split] = coordinates(u).ravel()
+    z[tail] = u[ends:]
+    return z
