@@ -119,6 +119,7 @@ from ..model.robot import INTEGRATORS, RobotModel
 from ..sim.true_robot import TrueRobot
 from . import posterior
 from .inertial import _BODY, _nominal_factor, is_physical
+from .normals import Normals, lag_weights
 from .signals import LAG_CANDIDATES, SIGNALS, filtered_signals, lag_rates, raw_signals
 from .validation import Validation, validate
 
@@ -199,30 +200,8 @@ DRY_FRACTION = 0.01
 # better with them estimated (MuJoCo's planar4: an RMS 3-5 times lower; planar4 with 10 %
 # more mass: 100 times and more), so the margin costs nothing there.
 BODY_MARGIN = 0.3
-# A lag column adds to a fit only where its part independent of the other columns (its
-# Schur complement) exceeds this fraction of its square: below it the column lies in the
-# others' span to rounding (the projections keep eigenvalues above 1e-14 of the largest)
-SCHUR_RESOLVED = 1e-12
 NOMINAL_BODY = '_nominal_body'  # the suffix of a held-out score of the nominal rigid body
 WARM_HELD = 'warm_held_'  # the state's key prefix of a held-out fit's last coordinates
-
-
-_LOG_LAGS = np.log(LAG_CANDIDATES)
-
-
-def _lag_weights(lag):
-    """Weights over LAG_CANDIDATES' columns that give the column of ``lag`` [s]: the cubic
-    Lagrange interpolation in log L on the four candidates nearest to it."""
-    at = np.log(lag)
-    first = int(np.clip(np.searchsorted(_LOG_LAGS, at) - 2, 0, len(_LOG_LAGS) - 4))
-    nodes = _LOG_LAGS[first:first + 4]
-    differences = nodes[:, None] - nodes[None, :]
-    np.fill_diagonal(differences, 1.0)
-    factors = (at - nodes)[None, :] * np.ones((4, 1))
-    np.fill_diagonal(factors, 1.0)
-    weights = np.zeros(len(_LOG_LAGS))
-    weights[first:first + 4] = np.prod(factors / differences, axis=1)
-    return weights
 
 
 # ------------------------------------------------------------ estimation
@@ -250,210 +229,6 @@ class Estimate:
     held_out: dict
     away_from_rest: bool = False
     rigid_body: bool = True
-
-
-class _Normals:
-    """Per-joint normal equations of the torque regression: sums of a a^T, a tau_j, tau_j^2
-    over samples (a the joint's regressor row), and of qd_j^2 and qdd_j^2; ``independent``
-    counts the samples as independent ones (a filter of noise gain g = sum c^2 correlates
-    its output over about 1 / g samples). Each joint's Coulomb column (zero in the rows
-    added) has ``laws`` alternatives, one per width: their sums with the rows, with
-    themselves and with the torque (:meth:`with_coulomb` puts one in place). Sums of
-    disjoint samples add (:meth:`plus`, :meth:`minus`)."""
-
-    ARRAYS = ('normal', 'moment', 'energy', 'qd_energy', 'qdd_energy', 'coulomb_cross',
-              'coulomb_square', 'coulomb_moment')
-
-    def __init__(self, joints, width, laws=0):
-        self.normal = np.zeros((joints, width, width))
-        self.moment = np.zeros((joints, width))
-        self.energy = np.zeros(joints)
-        self.qd_energy = np.zeros(joints)
-        self.qdd_energy = np.zeros(joints)
-        self.coulomb_cross = np.zeros((joints, laws, width))
-        self.coulomb_square = np.zeros((joints, laws))
-        self.coulomb_moment = np.zeros((joints, laws))
-        self.samples = 0
-        self.independent = 0.0
-
-    def add(self, rows, tau, qd, qdd, noise_gain=1.0, coulomb=None):
-        """Add regressor rows (K, n, p) with their torques (K, n), velocities and
-        accelerations (K, n), filtered with the given noise gain (1 unfiltered), and each
-        joint's Coulomb column for each candidate law (K, n, C; None: no candidates)."""
-        self.normal += np.einsum('kjp,kjr->jpr', rows, rows)
-        self.moment += np.einsum('kjp,kj->jp', rows, tau)
-        if coulomb is not None:
-            self.coulomb_cross += np.einsum('kjc,kjp->jcp', coulomb, rows)
-            self.coulomb_square += np.sum(coulomb ** 2, axis=0)
-            self.coulomb_moment += np.einsum('kjc,kj->jc', coulomb, tau)
-        self.energy += np.sum(tau ** 2, axis=0)
-        self.qd_energy += np.sum(qd ** 2, axis=0)
-        self.qdd_energy += np.sum(qdd ** 2, axis=0)
-        self.samples += len(tau)
-        self.independent += len(tau) * noise_gain
-
-    def _merged(self, other, sign):
-        merged = copy.copy(self)
-        for name in self.ARRAYS:
-            setattr(merged, name, getattr(self, name) + sign * getattr(other, name))
-        merged.samples = self.samples + int(sign) * other.samples
-        merged.independent = self.independent + sign * other.independent
-        return merged
-
-    def plus(self, other):
-        """The normal equations of these samples and ``other``'s."""
-        return self._merged(other, 1.0)
-
-    def minus(self, other):
-        """The normal equations of these samples less ``other``'s (a subset of them)."""
-        return self._merged(other, -1.0)
-
-    def joints_of(self, other, joints):
-        """These normal equations with the rows of ``joints`` (a mask) ``other``'s (normal
-        equations of the same samples, weighted otherwise)."""
-        mixed = copy.copy(self)
-        for name in self.ARRAYS:
-            mask = np.reshape(joints, (-1,) + (1,) * (getattr(self, name).ndim - 1))
-            setattr(mixed, name, np.where(mask, getattr(other, name), getattr(self, name)))
-        return mixed
-
-    def residual_variance(self, x):
-        """Per-joint mean squared residual torque [N^2 m^2] of the parameters x."""
-        rss = (np.einsum('p,jpr,r->j', x, self.normal, x) - 2 * self.moment @ x
-               + self.energy)
-        return np.maximum(rss, 0.0) / max(self.samples, 1)
-
-    def least_squares(self):
-        """The linear least squares parameters of all joints' rows (minimum norm where they
-        are not determined, in :class:`_Projection`'s scaling)."""
-        return _Projection(self.normal.sum(axis=0)).solve(self.moment.sum(axis=0))
-
-    def relative_misfit(self):
-        """RMS residual of the :meth:`least_squares`, referred to unfiltered samples (its
-        variance divided by the noise gain, so that filtering white noise alone does not
-        count as a better fit), relative to the RMS torque: how well these signals fit the
-        regressor at all."""
-        x = self.least_squares()
-        gain = self.independent / self.samples
-        return float(np.sqrt(np.sum(self.residual_variance(x)) / gain
-                             / max(np.sum(self.energy) / self.samples, 1e-300)))
-
-    def with_coulomb(self, first, laws):
-        """These normal equations with the Coulomb column of each joint j (column ``first +
-        j``, nonzero in its own rows only) that of its law ``laws[j]``."""
-        chosen = copy.copy(self)
-        joints = np.arange(self.normal.shape[0])
-        columns = first + joints
-        chosen.normal, chosen.moment = self.normal.copy(), self.moment.copy()
-        chosen.normal[joints, columns, :] = self.coulomb_cross[joints, laws]
-        chosen.normal[joints, :, columns] = self.coulomb_cross[joints, laws]
-        chosen.normal[joints, columns, columns] = self.coulomb_square[joints, laws]
-        chosen.moment[joints, columns] = self.coulomb_moment[joints, laws]
-        return chosen
-
-    def combined(self, base, weights):
-        """These normal equations with the columns after the first ``base`` replaced by one,
-        their combination with ``weights`` (the regressor times T^T, T = diag(I, weights))."""
-        combined = copy.copy(self)
-        width = base + 1
-        combined.normal = np.empty(self.normal.shape[:1] + (width, width))
-        combined.normal[:, :base, :base] = self.normal[:, :base, :base]
-        cross = self.normal[:, :base, base:] @ weights
-        combined.normal[:, :base, base] = combined.normal[:, base, :base] = cross
-        combined.normal[:, base, base] = np.einsum('k,jkl,l->j', weights,
-                                                   self.normal[:, base:, base:], weights)
-        combined.moment = np.concatenate([self.moment[:, :base],
-                                          (self.moment[:, base:] @ weights)[:, None]], axis=1)
-        return combined
-
-    def lag_fits(self, base):
-        """A function of lag weights (over the columns after the first ``base``) giving the
-        relative misfit (:meth:`relative_misfit`) of :meth:`combined` with them: the
-        columns' least squares gain over the first ``base`` ones' by their Schur complement,
-        the first columns' projection made once."""
-        normal, moment = self.normal.sum(axis=0), self.moment.sum(axis=0)
-        projection = _Projection(normal[:base, :base])
-        r0 = projection.coordinates(moment[:base])
-        within = projection.coordinates(normal[:base, base:])  # (k, lags)
-        inner, own = within.T @ within, normal[base:, base:]
-        gain = moment[base:] - within.T @ r0
-        energy, fit = np.sum(self.energy), r0 @ r0
-        noise = self.independent / self.samples
-
-        def misfit(weights):
-            square = weights @ own @ weights
-            schur = square - weights @ inner @ weights
-            extra = (weights @ gain) ** 2 / schur if schur > SCHUR_RESOLVED * square else 0.0
-            return float(np.sqrt(max(energy - fit - extra, 0.0) / noise
-                                 / max(energy, 1e-300)))
-        return misfit
-
-    def law_fits(self, first, base, weights, laws, joints):
-        """(The residual sum of squares [N^2 m^2] of the :meth:`least_squares` of
-        :meth:`with_coulomb` ``laws`` with the Coulomb columns of ``joints`` (indices, which
-        share one law in ``laws``) each law in turn, the lag's columns :meth:`combined` by
-        ``weights``; each joint's own residual sum of squares with ``laws``.) One projection
-        for all laws: only those columns change, their fit is the Schur complement's, and
-        the parameters of ``laws`` follow from it."""
-        joints = np.asarray(joints)
-        law = laws[joints[0]]
-        if np.any(laws[joints] != law):
-            raise ValueError('the joints whose laws are tried must share one law')
-        chosen = self.with_coulomb(first, laws).combined(base, weights)
-        normal, moment = chosen.normal.sum(axis=0), chosen.moment.sum(axis=0)
-        columns = first + joints
-        others = np.setdiff1d(np.arange(len(moment)), columns)
-        transform = _lag_transform(base, weights, self.normal.shape[1])
-        cross = (self.coulomb_cross[joints] @ transform.T)[..., others]  # (m, laws, p)
-        projection = _Projection(normal[np.ix_(others, others)])
-        r0 = projection.coordinates(moment[others])
-        within = projection.coordinates(cross.reshape(-1, len(others)).T).reshape(
-            len(r0), len(joints), -1)  # (k, m, laws)
-        square = self.coulomb_square[joints].T  # (laws, m)
-        schur = (np.eye(len(joints)) * square[:, :, None]
-                 - np.einsum('kil,kjl->lij', within, within))
-        gain = self.coulomb_moment[joints].T - np.einsum('kil,k->li', within, r0)
-        coefficients = np.einsum('lij,lj->li', np.linalg.pinv(schur, rcond=1e-10), gain)
-        fits = (np.sum(chosen.energy) - r0 @ r0
-                - np.einsum('li,li->l', coefficients, gain))
-        x = np.zeros(len(moment))
-        x[columns] = coefficients[law]
-        x[others] = projection.solve(moment[others] - coefficients[law] @ cross[:, law])
-        return fits, chosen.residual_variance(x) * self.samples
-
-
-class _Projection:
-    """A symmetric positive semi-definite normal matrix N, scaled to a unit diagonal (D^-1 N
-    D^-1 = V diag(l) V^T) and restricted to the eigenvectors of l > 1e-14 max(l): the
-    subspace the data determine. ``root`` (R^T R = N there), ``coordinates(b)`` (r with
-    r^T r = b^T N^+ b, R x = r for N x = b) and ``solve(b)`` (the minimum-norm N^+ b)."""
-
-    def __init__(self, normal):
-        scale = np.sqrt(np.diag(normal))
-        scale[scale == 0] = 1.0
-        eigenvalues, vectors = np.linalg.eigh(normal / np.outer(scale, scale))
-        keep = eigenvalues > 1e-14 * max(eigenvalues[-1], 0.0)
-        self._scale, self._vectors = scale, vectors[:, keep]
-        self._root = np.sqrt(eigenvalues[keep])
-        self.root = (self._vectors * self._root).T * scale
-
-    def coordinates(self, b):
-        """Lambda^-1/2 V^T D^-1 b (a vector, or one column per right-hand side)."""
-        scaled = b / (self._scale if np.ndim(b) == 1 else self._scale[:, None])
-        root = self._root if np.ndim(b) == 1 else self._root[:, None]
-        return (self._vectors.T @ scaled) / root
-
-    def solve(self, b):
-        """N^+ b for a vector b."""
-        return (self._vectors @ (self.coordinates(b) / self._root)) / self._scale
-
-
-def _lag_transform(base, weights, width):
-    """T = diag(I_base, weights) ((base + 1) x width): the lag candidates' columns combined."""
-    transform = np.zeros((base + 1, width))
-    transform[:base, :base] = np.eye(base)
-    transform[base, base:] = weights
-    return transform
 
 
 class Identification:
@@ -521,7 +296,7 @@ class Identification:
     _PARTS = ('fitted', 'held')
 
     def _normals(self):
-        return _Normals(self.nominal.nq, self._width, len(self.coulomb_laws))
+        return Normals(self.nominal.nq, self._width, len(self.coulomb_laws))
 
     def fingerprint(self):
         """A digest of what the accumulated data mean: the nominal robot (joints, inertial
@@ -539,7 +314,7 @@ class Identification:
         treatment's normal equations and the last estimate's coordinates."""
         state = {'records': np.array(self.records)}
         for (signals, part), data in self._data.items():
-            for name in _Normals.ARRAYS:
+            for name in Normals.ARRAYS:
                 state[f'normals_{signals}_{part}_{name}'] = getattr(data, name)
             state[f'normals_{signals}_{part}_counts'] = np.array([data.samples,
                                                                   data.independent])
@@ -557,7 +332,7 @@ class Identification:
             for (signals, part), data in self._data.items():
                 data = copy.copy(data)
                 key = f'normals_{signals}_{part}'
-                for name in _Normals.ARRAYS:
+                for name in Normals.ARRAYS:
                     value = np.array(state[f'{key}_{name}'], dtype=float)
                     if (value.shape != getattr(data, name).shape
                             or not np.all(np.isfinite(value))):
@@ -695,11 +470,11 @@ class Identification:
     def _with_lag(self, data):
         """(normals, misfit, lag weights): ``data`` with the lag's rate column of the lag
         [s] whose regression fits best (relative misfit): the best of LAG_CANDIDATES, refined
-        between its neighbours (:func:`_lag_weights` interpolates the columns)."""
+        between its neighbours (:func:`lag_weights` interpolates the columns)."""
         fits = data.lag_fits(self._base)
 
         def misfit(log_lag):
-            return fits(_lag_weights(np.exp(log_lag)))
+            return fits(lag_weights(np.exp(log_lag)))
 
         logs = np.log(LAG_CANDIDATES)
         grid = [misfit(log_lag) for log_lag in logs]
@@ -708,7 +483,7 @@ class Identification:
                                                   logs[min(k + 1, len(logs) - 1)]),
                                   method='bounded', options={'xatol': 1e-4})
         log_lag, fit = (refined.x, refined.fun) if refined.fun < grid[k] else (logs[k], grid[k])
-        weights = _lag_weights(np.exp(log_lag))
+        weights = lag_weights(np.exp(log_lag))
         return data.combined(self._base, weights), fit, weights
 
     def _form(self, data, filtered):
@@ -858,7 +633,7 @@ class Identification:
         """Empirical Bayes MAP of the treatment that predicts the held-out torques best."""
         n, signals = self.nominal.nq, 'raw'
         if not all(np.all(np.isfinite(getattr(data, name))) for data in self._data.values()
-                   for name in _Normals.ARRAYS):
+                   for name in Normals.ARRAYS):
             return self._nominal_estimate(signals, 'identification failed: the regression '
                                                    'sums overflow (records out of range)')
         scores, treatment = {}, signals
