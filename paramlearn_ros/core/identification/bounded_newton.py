@@ -14,10 +14,11 @@ interior-point methods: Nocedal & Wright, *Numerical optimization*, 2006, sec. 1
 iterations end when a step taken predicts a decrease below ``decrease`` (in f's units),
 at a stationary point, or after ``max_iterations``.
 
-Pure numpy.
+Numpy and scipy's Cholesky.
 """
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 
 INITIAL_DAMPING = 1e-3  # mu of the first step: Madsen, Nielsen & Tingleff's tau for a
@@ -81,11 +82,11 @@ def _step(H, D, g, u, lower, held, mu):
         free = ~fixed
         scaled = H[np.ix_(free, free)] / np.outer(D[free], D[free]) + mu * np.eye(np.sum(free))
         try:
-            factor = np.linalg.cholesky(scaled)
+            factor = cho_factor(scaled, check_finite=False)
         except np.linalg.LinAlgError:
             return None
         right = (g[free] + H[np.ix_(free, fixed)] @ step[fixed]) / D[free]
-        step[free] = -np.linalg.solve(factor.T, np.linalg.solve(factor, right)) / D[free]
+        step[free] = -cho_solve(factor, right, check_finite=False) / D[free]
         crossing = free & (u + step < lower)
         if not np.any(crossing):
             return step

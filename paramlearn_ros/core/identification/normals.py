@@ -65,10 +65,11 @@ class Normals:
         """Add regressor rows (K, n, p) with their torques (K, n), velocities and
         accelerations (K, n), filtered with the given noise gain (1 unfiltered), and each
         joint's Coulomb column for each candidate law (K, n, C; None: no candidates)."""
-        self.normal += np.einsum('kjp,kjr->jpr', rows, rows)
+        by_joint = np.swapaxes(rows, 0, 1)  # (n, K, p): one product per joint
+        self.normal += np.swapaxes(by_joint, 1, 2) @ by_joint
         self.moment += np.einsum('kjp,kj->jp', rows, tau)
         if coulomb is not None:
-            self.coulomb_cross += np.einsum('kjc,kjp->jcp', coulomb, rows)
+            self.coulomb_cross += np.swapaxes(np.swapaxes(coulomb, 0, 1), 1, 2) @ by_joint
             self.coulomb_square += np.sum(coulomb ** 2, axis=0)
             self.coulomb_moment += np.einsum('kjc,kj->jc', coulomb, tau)
         self.energy += np.sum(tau ** 2, axis=0)
@@ -152,10 +153,11 @@ class Normals:
         return combined
 
     def lag_fits(self, base):
-        """A function of lag weights (over the columns after the first ``base``) giving the
-        relative misfit (:meth:`relative_misfit`) of :meth:`combined` with them: the
-        columns' least squares gain over the first ``base`` ones' by their Schur complement,
-        the first columns' projection made once."""
+        """(a function of lag weights (over the columns after the first ``base``) giving the
+        relative misfit (:meth:`relative_misfit`) of :meth:`combined` with them, the
+        misfits of each of those columns alone): the columns' least squares gain over the
+        first ``base`` ones' by their Schur complement, the first columns' projection made
+        once."""
         normal, moment = self.normal.sum(axis=0), self.moment.sum(axis=0)
         projection = Projection(normal[:base, :base])
         r0 = projection.coordinates(moment[:base])
@@ -165,13 +167,20 @@ class Normals:
         energy, fit = np.sum(self.energy), r0 @ r0
         noise = self.independent / self.samples
 
+        def relative(extra):
+            return np.sqrt(np.maximum(energy - fit - extra, 0.0) / noise / max(energy, 1e-300))
+
         def misfit(weights):
             square = weights @ own @ weights
             schur = square - weights @ inner @ weights
             extra = (weights @ gain) ** 2 / schur if schur > SCHUR_RESOLVED * square else 0.0
-            return float(np.sqrt(max(energy - fit - extra, 0.0) / noise
-                                 / max(energy, 1e-300)))
-        return misfit
+            return float(relative(extra))
+
+        squares = np.diag(own)
+        schurs = squares - np.diag(inner)
+        resolved = schurs > SCHUR_RESOLVED * squares
+        alone = np.where(resolved, gain ** 2 / np.where(resolved, schurs, 1.0), 0.0)
+        return misfit, relative(alone)
 
     def law_fits(self, first, base, weights, laws, joints):
         """(The residual sum of squares [N^2 m^2] of the :meth:`least_squares` of

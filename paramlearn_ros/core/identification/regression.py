@@ -423,12 +423,12 @@ class Identification:
             self._cached = self._estimate()
         return self._cached
 
-    def _map(self, data, z, lag, held=None):
+    def _map(self, data, z, lag, held=None, warm=False):
         """The MAP estimate (:func:`~.posterior.maximum`) from ``z`` on ``data`` (normals
         with one lag column): (z, x, residual variance per joint [N^2 m^2], its floor);
         without ``lag`` its rate (the last coordinate) is held at 0; the coordinates where
         ``held`` (a mask over z, or None) is true are held at the prior's centre (the
-        nominal)."""
+        nominal); ``warm``: z is this fit's estimate from fewer records."""
         tau_rms = np.maximum(np.sqrt(data.energy / data.samples), 1e-6)
         qd_rms = np.maximum(np.sqrt(data.qd_energy / data.samples), 1e-6)
         qdd_rms = np.maximum(np.sqrt(data.qdd_energy / data.samples), 1e-6)
@@ -445,15 +445,17 @@ class Identification:
         normals = (data.normal[:, used, used], data.moment[:, used], data.energy,
                    data.samples, data.independent)
         sigma = (self.prior_scale * friction_scale)[:len(centre) - split]
-        # first the MAP with the weights of the start's residuals (its data term a
-        # quadratic), then the profiled posterior's from there: from a start far from an
-        # exact fit the profiled term's Gauss-Newton steps take the residual variances
-        # toward their floor by a few per cent each (exact records of planar4: 100 steps
-        # not enough), the weighted fit takes them near it at once
-        variance = data.residual_variance(posterior.parameters_of(self._factors, z))
-        weights = data.independent / data.samples / (variance + floor)
-        start = posterior.maximum(normals, self._factors, start, self.prior_scale,
-                                  centre[split:], sigma, floor, free, weights=weights)
+        # from a cold start, first the MAP with the weights of the start's residuals (its
+        # data term a quadratic), then the profiled posterior's from there: from a start
+        # far from an exact fit the profiled term's Gauss-Newton steps take the residual
+        # variances toward their floor by a few per cent each (exact records of planar4:
+        # 100 steps not enough), the weighted fit takes them near it at once; a warm start
+        # (this fit from fewer records) is near it already
+        if not warm:
+            variance = data.residual_variance(posterior.parameters_of(self._factors, z))
+            weights = data.independent / data.samples / (variance + floor)
+            start = posterior.maximum(normals, self._factors, start, self.prior_scale,
+                                      centre[split:], sigma, floor, free, weights=weights)
         z = posterior.maximum(normals, self._factors, start, self.prior_scale,
                               centre[split:], sigma, floor, free)
         z = z if lag else np.append(z, 0.0)
@@ -471,13 +473,12 @@ class Identification:
         """(normals, misfit, lag weights): ``data`` with the lag's rate column of the lag
         [s] whose regression fits best (relative misfit): the best of LAG_CANDIDATES, refined
         between its neighbours (:func:`lag_weights` interpolates the columns)."""
-        fits = data.lag_fits(self._base)
+        fits, grid = data.lag_fits(self._base)
 
         def misfit(log_lag):
             return fits(lag_weights(np.exp(log_lag)))
 
         logs = np.log(LAG_CANDIDATES)
-        grid = [misfit(log_lag) for log_lag in logs]
         k = int(np.argmin(grid))
         refined = minimize_scalar(misfit, bounds=(logs[max(k - 1, 0)],
                                                   logs[min(k + 1, len(logs) - 1)]),
@@ -548,7 +549,8 @@ class Identification:
         laws, normals, weights = self._form(fitted, signals == 'filtered')
         nominal = None if body else self._held(np.zeros(self.nominal.nq, dtype=bool), True)
         key = treatment + ('' if body else NOMINAL_BODY)
-        z, x = self._map(normals, self._warm_held.get(key, self._start()), True, nominal)[:2]
+        z, x = self._map(normals, self._warm_held.get(key, self._start()), True, nominal,
+                         key in self._warm_held)[:2]
         self._warm_held[key] = z
         heard = held.with_coulomb(self._coulomb_first, laws).combined(self._base, weights)
         mean_square = np.maximum(heard.energy / heard.samples, 1e-300)
@@ -647,7 +649,7 @@ class Identification:
             body = self._rigid_body(treatment, scores)
             held = self._held(slow, body=not body)
             start = self._start()
-            z, x, variance, floor = self._map(data, start, True, held)
+            z, x, variance, floor = self._map(data, start, True, held, self._warm is not None)
             if x[-1] <= self.period:  # a lag within one period is not resolved: none
                 z, x, variance, floor = self._map(data, start, False, held)
         except (np.linalg.LinAlgError, ValueError, FloatingPointError) as error:
