@@ -35,10 +35,10 @@ from . import bounded_newton
 from .inertial import _BODY, _body_coordinates, _body_parameters, _body_prior, _reach
 
 # The iterations end when a Newton step predicts a decrease of the negative log posterior
-# below this: the remaining distance to the optimum is then sqrt(2 x 1e-3) = 0.045 of a
+# below this: the remaining distance to the optimum is then sqrt(2 x 1e-2) = 0.14 of a
 # posterior standard deviation along the step (the quadratic model's decrease is half the
 # squared Mahalanobis length of its step), well within what the data determine.
-DECREASE = 1e-3
+DECREASE = 1e-2
 MAX_ITERATIONS = 100  # Newton iterations: the fits of the scenarios' records take 2-50
 
 

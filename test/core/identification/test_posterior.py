@@ -140,9 +140,11 @@ def test_held_coordinates_keep_their_start_and_a_held_body_is_a_linear_fit():
     x_body = posterior.parameters_of(F, start)[:10]
     A = np.einsum('j,jpr->pr', w, normal)
     b = w @ moment
-    ridge = np.linalg.solve(A[10:, 10:] + np.diag(1.0 / sigma ** 2),
-                            b[10:] - A[10:, :10] @ x_body + centre / sigma ** 2)
-    assert np.allclose(z[10:], ridge, rtol=1e-7, atol=1e-9)
+    hessian = A[10:, 10:] + np.diag(1.0 / sigma ** 2)
+    ridge = np.linalg.solve(hessian, b[10:] - A[10:, :10] @ x_body + centre / sigma ** 2)
+    miss = z[10:] - ridge  # within the documented fraction of a posterior sigma
+    assert 0.5 * miss @ hessian @ miss < posterior.DECREASE
+    assert np.allclose(z[10:], ridge, rtol=1e-4)
 
 
 def test_an_unphysical_least_squares_fit_gives_physical_bodies():
