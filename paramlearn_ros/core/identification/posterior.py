@@ -58,10 +58,12 @@ def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor
       n_j) of each joint j's rows over the p parameters;
     - ``factors``: the bodies' nominal Cholesky factors (bodies, 4, 4);
     - ``prior_scale`` s of the log-Cholesky coordinates, ``tail_centre`` and
-      ``tail_sigma`` the prior of the p - 10 bodies coordinates after them;
+      ``tail_sigma`` the prior of the coordinates after the bodies' (p - 10 per body);
     - ``floor`` (n,) [N^2 m^2] the residual variances' floor;
     - ``free`` (p,) the coordinates estimated (the bodies' all or none), the others held
-      at ``start``'s; the free ones after the bodies' are bounded below by ``lower_tail``.
+      at ``start``'s; the free ones after the bodies' are bounded below by ``lower_tail``;
+    - ``weights`` (n,) [1 / (N m)^2]: None for the profiled data term, else fixed weights
+      of each joint's rows (the data term ``sum_j w_j RSS_j / 2``).
     """
     normal, moment, energy, samples, independent = normals
     split = _BODY * len(factors)
@@ -75,7 +77,6 @@ def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor
     x_start = parameters_of(factors, start)
     centre, weight = tail_centre[tail - split], 1.0 / tail_sigma[tail - split] ** 2
     local = normal[:, columns][:, :, columns]
-    count = independent
     bodies = len(factors)
 
     def parameters(u):
@@ -97,7 +98,7 @@ def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor
 
     def data_cost(x):
         if weights is None:
-            return 0.5 * count * np.sum(np.log(variance(x)))
+            return 0.5 * independent * np.sum(np.log(variance(x)))
         return 0.5 * samples * np.sum(weights * (variance(x) - floor))
 
     def cost(u):
@@ -111,7 +112,7 @@ def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor
     def derivatives(u):
         x = parameters(u)
         slope = (np.einsum('jpr,r->jp', normal, x) - moment)[:, columns]  # dRSS_j / 2
-        gain = (count / (samples * variance(x)) if weights is None
+        gain = (independent / (samples * variance(x)) if weights is None
                 else np.asarray(weights, dtype=float))  # 1 / sigma_j^2 per sample
         gradient = gain @ slope
         hessian = np.einsum('j,jpr->pr', gain, local)
