@@ -300,10 +300,12 @@ class Identification:
 
     def fingerprint(self):
         """A digest of what the accumulated data mean: the nominal robot (joints, inertial
-        parameters, friction, armature) and this identification's settings."""
+        parameters, friction, armature) and the settings the normal equations depend on
+        (the period, the filter, the lags and Coulomb widths regressed, the treatments);
+        not the prior, which weighs the data only when they are estimated from."""
         digest = hashlib.sha256()
-        digest.update(repr((self.nominal.joint_names, self.period, self.prior_scale,
-                            self.smoothing, LAG_CANDIDATES, sorted(self._data))).encode())
+        digest.update(repr((self.nominal.joint_names, self.period, self.smoothing,
+                            LAG_CANDIDATES, sorted(self._data))).encode())
         for values in (self.nominal.inertial_parameters(), self._friction_nominal,
                        self.coulomb_laws):
             digest.update(np.ascontiguousarray(values, dtype=float).tobytes())

@@ -256,6 +256,18 @@ def test_malformed_records_are_a_value_error(record):
         identification.estimate()
 
 
+def test_the_data_of_another_prior_are_taken_back_and_of_another_filter_refused(planar):
+    """The normal equations do not depend on the prior: an identification with another
+    prior scale takes them back (same fingerprint) and estimates from them with its own."""
+    identification, _ = identified(planar, planar.robot.perturbed(**MILD), 10)
+    other = Identification(planar.robot, prior_scale=1.0, period=planar.settings.dt)
+    assert other.fingerprint() == identification.fingerprint()
+    other.restore(identification.state())
+    assert other.samples == identification.samples and not other.estimate().reason
+    smoother = Identification(planar.robot, smoothing=0.3, period=planar.settings.dt)
+    assert smoother.fingerprint() != identification.fingerprint()
+
+
 def test_settings_are_checked():
     robot = paper_setup().robot
     for options in ({'prior_scale': 0.0}, {'smoothing': -0.1}, {'prior_scale': np.nan},
