@@ -37,6 +37,12 @@ def lag_weights(lag):
     return weights
 
 
+def residual_sums(normal, moment, energy, x):
+    """Per-joint residual sum of squares [N^2 m^2] of the parameters x from the normal
+    equations (n, p, p), (n, p), (n,) of the rows (floored at 0: rounding)."""
+    return np.maximum(np.einsum('p,jpr,r->j', x, normal, x) - 2 * moment @ x + energy, 0.0)
+
+
 class Normals:
     """Per-joint normal equations of the torque regression: sums of a a^T, a tau_j, tau_j^2
     over samples (a the joint's regressor row), and of qd_j^2 and qdd_j^2; ``independent``
@@ -44,7 +50,7 @@ class Normals:
     its output over about 1 / g samples). Each joint's Coulomb column (zero in the rows
     added) has ``laws`` alternatives, one per width: their sums with the rows, with
     themselves and with the torque (:meth:`with_coulomb` puts one in place). Sums of
-    disjoint samples add (:meth:`plus`, :meth:`minus`)."""
+    disjoint samples add (:meth:`plus`)."""
 
     ARRAYS = ('normal', 'moment', 'energy', 'qd_energy', 'qdd_energy', 'coulomb_cross',
               'coulomb_square', 'coulomb_moment')
@@ -78,21 +84,14 @@ class Normals:
         self.samples += len(tau)
         self.independent += len(tau) * noise_gain
 
-    def _merged(self, other, sign):
-        merged = copy.copy(self)
-        for name in self.ARRAYS:
-            setattr(merged, name, getattr(self, name) + sign * getattr(other, name))
-        merged.samples = self.samples + int(sign) * other.samples
-        merged.independent = self.independent + sign * other.independent
-        return merged
-
     def plus(self, other):
         """The normal equations of these samples and ``other``'s."""
-        return self._merged(other, 1.0)
-
-    def minus(self, other):
-        """The normal equations of these samples less ``other``'s (a subset of them)."""
-        return self._merged(other, -1.0)
+        merged = copy.copy(self)
+        for name in self.ARRAYS:
+            setattr(merged, name, getattr(self, name) + getattr(other, name))
+        merged.samples = self.samples + other.samples
+        merged.independent = self.independent + other.independent
+        return merged
 
     def joints_of(self, other, joints):
         """These normal equations with the rows of ``joints`` (a mask) ``other``'s (normal
@@ -105,24 +104,12 @@ class Normals:
 
     def residual_variance(self, x):
         """Per-joint mean squared residual torque [N^2 m^2] of the parameters x."""
-        rss = (np.einsum('p,jpr,r->j', x, self.normal, x) - 2 * self.moment @ x
-               + self.energy)
-        return np.maximum(rss, 0.0) / max(self.samples, 1)
+        return residual_sums(self.normal, self.moment, self.energy, x) / max(self.samples, 1)
 
     def least_squares(self):
         """The linear least squares parameters of all joints' rows (minimum norm where they
         are not determined, in :class:`Projection`'s scaling)."""
         return Projection(self.normal.sum(axis=0)).solve(self.moment.sum(axis=0))
-
-    def relative_misfit(self):
-        """RMS residual of the :meth:`least_squares`, referred to unfiltered samples (its
-        variance divided by the noise gain, so that filtering white noise alone does not
-        count as a better fit), relative to the RMS torque: how well these signals fit the
-        regressor at all."""
-        x = self.least_squares()
-        gain = self.independent / self.samples
-        return float(np.sqrt(np.sum(self.residual_variance(x)) / gain
-                             / max(np.sum(self.energy) / self.samples, 1e-300)))
 
     def with_coulomb(self, first, laws):
         """These normal equations with the Coulomb column of each joint j (column ``first +
@@ -154,10 +141,12 @@ class Normals:
 
     def lag_fits(self, base):
         """(a function of lag weights (over the columns after the first ``base``) giving the
-        relative misfit (:meth:`relative_misfit`) of :meth:`combined` with them, the
-        misfits of each of those columns alone): the columns' least squares gain over the
-        first ``base`` ones' by their Schur complement, the first columns' projection made
-        once."""
+        relative misfit of :meth:`combined` with them, the misfits of each of those columns
+        alone): the RMS residual of the :meth:`least_squares`, referred to unfiltered
+        samples (its variance divided by the noise gain, so that filtering white noise alone
+        does not count as a better fit), relative to the RMS torque: how well these signals
+        fit the regressor at all. The columns' least squares gain over the first ``base``
+        ones' is their Schur complement's, the first columns' projection made once."""
         normal, moment = self.normal.sum(axis=0), self.moment.sum(axis=0)
         projection = Projection(normal[:base, :base])
         r0 = projection.coordinates(moment[:base])

@@ -33,6 +33,7 @@ import numpy as np
 
 from . import bounded_newton
 from .inertial import _BODY, _body_coordinates, _body_parameters, _body_prior, _reach
+from .normals import residual_sums
 
 # The iterations end when a Newton step predicts a decrease of the negative log posterior
 # below this: the remaining distance to the optimum is then sqrt(2 x 1e-2) = 0.14 of a
@@ -85,8 +86,7 @@ def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor
         return x
 
     def variance(x):
-        rss = np.einsum('p,jpr,r->j', x, normal, x) - 2.0 * moment @ x + energy
-        return np.maximum(rss, 0.0) / samples + floor
+        return residual_sums(normal, moment, energy, x) / samples + floor
 
     last = [None, None]  # the last u whose coordinates were found, and those
 

@@ -313,7 +313,8 @@ class Identification:
 
     def state(self):
         """The accumulated data as named arrays (:meth:`restore` takes them back): each
-        treatment's normal equations and the last estimate's coordinates."""
+        treatment's normal equations, the last estimate's coordinates and each held-out
+        fit's (the starts of the next estimate)."""
         state = {'records': np.array(self.records)}
         for (signals, part), data in self._data.items():
             for name in Normals.ARRAYS:
