@@ -182,6 +182,13 @@ def _sensitivity(problem, memory, theta, timings):
         return closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
 
 
+def _plain_trial(problem, aims, theta, measured, timings):
+    """The next trial by plain's step from the last (``theta`` and what it ``measured``),
+    noted in ``aims``: :func:`_next_plan`'s (theta, phase, reason)."""
+    aims.planned('plain', theta, measured.q_final)
+    return plain_step(problem, theta, measured, timings), 'learning', ''
+
+
 def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds, tolerance,
                session):
     """The next trial, (theta or None, phase, reason when None). A goal whose plant a
@@ -213,15 +220,13 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
     reason, linearised, timings = '', None, session.timings
     aims.planned('model', theta, measured.q_final)
     if aims.handed_to_plain and memory.closed_loop is None:  # judged worse than no model
-        aims.planned('plain', theta, measured.q_final)
-        return plain_step(problem, theta, measured, timings), 'learning', ''
+        return _plain_trial(problem, aims, theta, measured, timings)
     if memory.plant is not None and np.linalg.norm(estimate - aim) > STALL_RATIO * float(
             np.linalg.norm(estimate - problem.endpoint(theta))):
         # the plant explains less than half of what the nominal model does not at this
         # trial: a step planned on it is not expected to make the progress the stall rule
         # asks, and plain's step is plain's sequence
-        aims.planned('plain', theta, measured.q_final)
-        return plain_step(problem, theta, measured, timings), 'learning', ''
+        return _plain_trial(problem, aims, theta, measured, timings)
     if memory.plant is not None and np.linalg.norm(estimate - aim) < error:
         starts = [problem.final_joints(theta), measured.q_final]
         target = aims.next_aim(aim, estimate)
@@ -279,8 +284,7 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         # trial has not measured). With the residual's gain an earlier goal measured on
         # tracked trials (memory.aim_gain), the J_c plan at the secant's aim below: eqn
         # (18) solved to the aim, where plain's linear step leaves its second order
-        aims.planned('plain', theta, measured.q_final)
-        return plain_step(problem, theta, measured, timings), 'learning', ''
+        return _plain_trial(problem, aims, theta, measured, timings)
     aims.planned('map', theta, measured.q_final)
     local = [problem.final_joints(theta), measured.q_final]
     near = error < ADOPT_ABOVE * tolerance
