@@ -197,6 +197,10 @@ class TestPositionInterface:
         from action_msgs.srv import CancelGoal
         from rclpy.task import Future
         channel = position_rig.channel(reset_tolerance=10.0, server_timeout=0.1)
+        # server_timeout also bounds the waits for the server and the first joint state: the
+        # fresh channel has discovered both before the trial, so only the answer is lost
+        assert wait_for(channel.action.server_is_ready, TIMEOUT)
+        assert wait_for(lambda: channel.states.latest() is not None, TIMEOUT)
         sent = []
 
         def answer_lost(goal, **kwargs):
