@@ -47,7 +47,7 @@ class SimulatedTrials:
 
 # ------------------------------------------------------------------- planning
 def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured=None,
-                     endpoint_tolerance=1e-6, cost_tolerance=1e-6, max_iterations=20,
+                     endpoint_tolerance=1e-6, cost_tolerance=None, max_iterations=20,
                      accept_error=0.0, linearised=None, timings=NO_TIMES):
     """The optimum of ``criterion`` reaching the goal on the predicted closed loop.
 
@@ -55,12 +55,21 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     ``measured`` (the final joints [rad] measured for the given ``theta``, if any). Each
     iteration linearises it at the current theta (:func:`closed_loop_sensitivity`) and
     solves the reduced problem on the linear map, seeded by ``seeds`` the first time and by
-    the last solution after; its fixed point is a KKT point of the nonlinear problem. Stops
-    when the prediction at the current theta meets the goal to ``endpoint_tolerance`` [m]
-    and the last step changed the cost by less than ``cost_tolerance`` relative, or after
-    ``max_iterations`` linearisations; an iterate that is not planned from (the last, one
-    back-tracked from) is only simulated, not linearised (:func:`closed_loop_run`). A plan
-    predicted farther from the goal than the iterate it was planned from (beyond
+    the last solution after; its fixed point is a KKT point of the nonlinear problem. J_c is
+    settled when the changes of J_c by whole re-plan steps (not back-tracked) contract so
+    that the changes still to come, summed as a geometric series of the last two's ratio,
+    are within ``cost_tolerance`` (relative; default COST_SETTLED); from then on the steps
+    only correct the miss: a Gauss-Newton step of least change of J_c (in the metric of
+    ``criterion``'s local quadratic model) onto the goal on the iterate's linearisation,
+    the second-order correction of SQP (Nocedal & Wright, Numerical Optimization, 2nd ed.,
+    §18.3). A re-plan on a friction law's linearisation moves the plan along the goal's
+    manifold and misses by that law's curvature step after step, where a correction of
+    the miss alone converges quadratically. Stops when J_c is
+    settled and the prediction at the current theta meets the goal to
+    ``endpoint_tolerance`` [m], or after ``max_iterations`` linearisations; an iterate
+    that is not planned from (the last, one back-tracked from) is only simulated, not
+    linearised (:func:`closed_loop_run`). A plan predicted farther from the goal than the
+    iterate it was planned from (beyond
     ``endpoint_tolerance``) is back-tracked: halved
     towards that iterate, down to MIN_STEP_FRACTION of it (Newton's line search on the
     endpoint error: the linearisation of a steep friction law holds only near the iterate,
@@ -73,7 +82,10 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     limits, (None, its, reason).
     """
     theta = problem.structure.check_theta(theta).copy()
-    bias, previous_cost, iterations, closest = None, np.inf, 0, None
+    cost_tolerance = COST_SETTLED if cost_tolerance is None else float(cost_tolerance)
+    bias, iterations, closest = None, 0, None
+    previous_cost, change = np.inf, np.inf  # J_c where the last re-plan started; its change
+    settled = False  # J_c settled: the steps correct the endpoint only
     base, fraction, planned = None, 1.0, None  # the iterate last planned from (error,
     # theta), the fraction of the step to ``planned`` taken from it
     for count in range(max_iterations + 1):
@@ -99,19 +111,36 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
             fraction *= 0.5  # the plan moved the prediction away: back-track towards base
             theta = base[1] + fraction * (planned - base[1])
             continue
-        if error < endpoint_tolerance and abs(previous_cost - cost) <= cost_tolerance * cost:
+        if not settled and fraction == 1.0 and np.isfinite(previous_cost):
+            # a whole re-plan's step: J_c changed by ``latest``, after ``change`` the step
+            # before; contracting by their ratio, the changes to come sum to ``left``
+            latest = abs(previous_cost - cost) / cost
+            ratio = latest / change if np.isfinite(change) else np.inf
+            left = latest * ratio / (1.0 - ratio) if ratio < 1.0 else np.inf
+            settled, change = left <= cost_tolerance, latest
+        if error < endpoint_tolerance and settled:
             break
         if gain is None:
             with timings.phase('sensitivity'):
                 _, gain = closed_loop_sensitivity(problem, settings, plant, theta, run)
-        endpoint_map = LinearEndpoint(predicted - gain @ theta, gain)
-        planned, planning = plan_optimal(problem, criterion, endpoint_map, seeds,
-                                         timings=timings)
-        iterations += planning + 1
-        if planned is None:
-            return None, iterations, 'the goal is not reachable on the identified model'
+        if settled:  # the miss corrected with the least change of J_c
+            H = problem.robot.jacobian(predicted) @ gain
+            metric = np.linalg.inv(criterion.quadratic_weight(theta))
+            miss = problem.robot.fk(predicted) - problem.goal
+            planned = theta - metric @ H.T @ np.linalg.lstsq(H @ metric @ H.T, miss,
+                                                             rcond=1e-12)[0]
+            iterations += 1
+        else:
+            endpoint_map = LinearEndpoint(predicted - gain @ theta, gain)
+            planned, planning = plan_optimal(problem, criterion, endpoint_map, seeds,
+                                             timings=timings)
+            iterations += planning + 1
+            if planned is None:
+                return None, iterations, 'the goal is not reachable on the identified model'
+            seeds = [endpoint_map(planned)]
+            previous_cost = cost
         base, fraction = (error, theta), 1.0
-        theta, previous_cost, seeds = planned, cost, [endpoint_map(planned)]
+        theta = planned
     if error >= endpoint_tolerance:
         error, theta, run = closest
         if error >= max(accept_error, endpoint_tolerance):
@@ -126,6 +155,12 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
 
 
 MIN_STEP_FRACTION = 1.0 / 16  # plan_closed_loop back-tracks a step at most four times
+# plan_closed_loop's J_c is settled when the re-plans' changes of it still to come sum to
+# less than this, relative: a tenth of the 0.1 % that the learned tasks' J_c is held to
+# against the global optimum (bench goals' hidden goals); re-plans on a friction law's
+# linearisation wander along the goal's manifold by 1e-4 to 3e-3 of J_c from one step to
+# the next (planar4 and Panda on MuJoCo) after a first one that changes it by 5 to 20 %
+COST_SETTLED = 1e-4
 
 
 # Failures of model computations (a garbage identified plant, a diverging prediction, an

@@ -10,7 +10,8 @@ from core_fixtures import THETA0, paper_setup
 from paramlearn_ros.core.learning import memory as memory_module, ours
 from paramlearn_ros.core.sim.closed_loop import (ControllerSettings, closed_loop_sensitivity,
                                                  path_excursion)
-from paramlearn_ros.core.learning.closed_loop_planning import SimulatedTrials, plan_closed_loop
+from paramlearn_ros.core.learning.closed_loop_planning import (COST_SETTLED, SimulatedTrials,
+                                                               plan_closed_loop)
 from paramlearn_ros.core.learning.memory import RobotMemory, interpolate_offset
 from paramlearn_ros.core.learning.ours import (_AimLearning, _local_plan, _plan_for_aim, _stalled,
                                                learn_adaptive)
@@ -18,6 +19,7 @@ from paramlearn_ros.core.evaluation.true_optima import scenario_report, true_opt
 from paramlearn_ros.core.identification.regression import Identification
 from paramlearn_ros.core.identification.validation import Validation
 from paramlearn_ros.core.learning.results import ModelExecutor, estimated_error, rms_error
+from paramlearn_ros.core.learning.timing import PhaseTimes
 from paramlearn_ros.core.learning.planning import learn_optimal
 from paramlearn_ros.core.learning.plain import learn_plain, plain_step
 from paramlearn_ros.core.sim.simulation import reference_from_theta, simulate
@@ -414,6 +416,35 @@ def test_a_cycling_plan_on_coulomb_friction_is_back_tracked(mild):
     assert measured_error(problem, settings, plant, theta) < 1e-4
 
 
+@pytest.mark.slow
+def test_a_plan_whose_re_plans_wander_corrects_its_miss_once_its_cost_is_settled():
+    """On Coulomb friction at (1.5, 1.8) the re-plans on each linearisation move along the
+    goal's manifold and still miss by 2e-5 m after 20 of them; once the re-plans' changes
+    of J_c contract to within COST_SETTLED, the miss alone is corrected: the prediction
+    meets the goal to the endpoint tolerance, in fewer simulations, at a J_c within 0.1 %
+    (the learned tasks' bar against the global optimum) of the re-plans' own fixed point
+    (a strict cost tolerance, 60 iterations)."""
+    setup = paper_setup()
+    problem = setup.problem((1.5, 1.8))
+    criterion = setup.criterion(problem)
+    settings = ControllerSettings(setup.robot)
+    plant = setup.robot.perturbed(coulomb_friction=0.5)
+    nominal = learn_optimal(problem, criterion, ModelExecutor(problem)).theta
+    plans = {}
+    for name, cost_tolerance, iterations in (('settled', None, 20), ('strict', 1e-6, 60)):
+        timings = PhaseTimes()
+        theta, _, reason = plan_closed_loop(problem, criterion, settings, plant, nominal,
+                                            [problem.final_joints(nominal)],
+                                            cost_tolerance=cost_tolerance,
+                                            max_iterations=iterations, timings=timings)
+        assert theta is not None, reason  # no accept_error: within the endpoint tolerance
+        assert measured_error(problem, settings, plant, theta) < 1e-6
+        plans[name] = (criterion.value(theta),
+                       timings.calls['sensitivity'] + timings.calls['prediction'])
+    (settled, runs), (strict, strict_runs) = plans['settled'], plans['strict']
+    assert abs(settled - strict) <= 1e-3 * strict and runs < strict_runs
+
+
 def test_a_trial_without_record_is_learned_on_the_nominal_model(mild):
     problem, criterion, settings, plant, _ = mild
     execute = SimulatedTrials(problem, settings, plant)
@@ -521,10 +552,11 @@ def test_a_replayed_theta_identifies_the_plant_only_when_its_first_trial_misses(
 def test_a_warm_start_with_random_seeds_finds_the_cold_optimum_on_a_robot_unlike_its_model(
         scenarios):
     """A neighbour's theta learned on ``severe`` seeds, on the model, a local optimum of J_c
-    for the next goal that need not be the cold one ((2.0, 1.0) after (2.0, 1.5): 29.60
-    against 29.53 cold; SLSQP's basin from it, before the reduced problem's Newton solver,
-    cost 69.2); with a few random seeds (the learner's ``warm_random_starts``) the warm goal
-    costs what it costs learned cold."""
+    for the next goal that need not be the cold one ((2.0, 1.0) after (2.0, 1.5): SLSQP's
+    basin from it, before the reduced problem's Newton solver, cost 69.2 against 29.53
+    cold), and none cheaper than the cold one beyond the closed-loop plan's COST_SETTLED;
+    with a few random seeds (the learner's ``warm_random_starts``) the warm goal costs
+    what it costs learned cold."""
     setup = paper_setup()
     settings = ControllerSettings(setup.robot)
     true_robot = TrueRobot.from_scenario(setup.robot, scenarios['severe'])
@@ -543,7 +575,7 @@ def test_a_warm_start_with_random_seeds_finds_the_cold_optimum_on_a_robot_unlike
     warm = learn((2.0, 1.0), memory, theta_start=first.theta, knowledge=[first.theta],
                  random_starts=4)
     assert first.converged and cold.converged and warm.converged
-    assert only.converged and only.cost > cold.cost * (1 - 1e-6)  # none below the cold one
+    assert only.converged and only.cost > cold.cost * (1 - COST_SETTLED)
     assert warm.cost == pytest.approx(cold.cost, rel=1e-3)
 
 

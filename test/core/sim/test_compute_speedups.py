@@ -11,7 +11,6 @@ from core_fixtures import paper_setup, spatial_setup
 from paramlearn_ros.core.learning import closed_loop_planning, planning
 from paramlearn_ros.core.learning.cold_start import feedback_theta
 from paramlearn_ros.core.learning.closed_loop_planning import plan_closed_loop
-from paramlearn_ros.core.learning.timing import PhaseTimes
 from paramlearn_ros.core.sim import closed_loop
 from paramlearn_ros.core.sim.closed_loop import (ControllerSettings, closed_loop_run,
                                                  closed_loop_sensitivity)
@@ -66,31 +65,45 @@ def test_a_noiseless_run_repeated_is_the_one_kept(monkeypatch):
     assert len(simulated) == 5 and not np.array_equal(runs[0].q_final, runs[1].q_final)
 
 
-def test_the_plan_linearises_only_the_iterates_it_plans_from(monkeypatch):
+def test_the_plan_linearises_only_the_iterates_it_steps_from(monkeypatch):
     """Coulomb friction: full steps of the closed-loop plan overshoot and are back-tracked
-    (its test in test_adaptation); each iterate is simulated, and linearised only when a
-    plan is made from it: as many tangent passes as plans."""
+    (its test in test_adaptation); each iterate is simulated once, and linearised (once)
+    only when a step is taken from it: a J_c re-plan, or a correction of the miss once
+    J_c is settled."""
     setup = paper_setup()
     problem = setup.problem((1.5, 1.2))
     criterion = setup.criterion(problem)
     settings = ControllerSettings(setup.robot)
     plant = setup.robot.perturbed(coulomb_friction=0.5)
-    planned = []
+    planned, linearised, simulated = [], [], []
     plan = closed_loop_planning.plan_optimal
+    sensitivity = closed_loop_planning.closed_loop_sensitivity
+    run = closed_loop_planning.closed_loop_run
 
     def counted(*args, **kwargs):
         planned.append(1)
         return plan(*args, **kwargs)
 
+    def linearise(problem, settings, plant, theta, run=None):
+        linearised.append(np.array(theta).tobytes())
+        if run is None:
+            simulated.append(np.array(theta).tobytes())
+        return sensitivity(problem, settings, plant, theta, run)
+
+    def simulate(problem, settings, plant, theta):
+        simulated.append(np.array(theta).tobytes())
+        return run(problem, settings, plant, theta)
+
     monkeypatch.setattr(closed_loop_planning, 'plan_optimal', counted)
-    timings = PhaseTimes()
+    monkeypatch.setattr(closed_loop_planning, 'closed_loop_sensitivity', linearise)
+    monkeypatch.setattr(closed_loop_planning, 'closed_loop_run', simulate)
     start = feedback_theta(problem)
     theta, _, reason = plan_closed_loop(problem, criterion, settings, plant, start,
-                                        [problem.final_joints(start)], accept_error=1e-4,
-                                        timings=timings)
+                                        [problem.final_joints(start)], accept_error=1e-4)
     assert theta is not None, reason
-    simulated = timings.calls['sensitivity'] + timings.calls['prediction']
-    assert timings.calls['sensitivity'] == len(planned) < simulated
+    assert len(set(simulated)) == len(simulated) and len(set(linearised)) == len(linearised)
+    assert set(linearised) <= set(simulated) and len(linearised) < len(simulated)
+    assert 0 < len(planned) <= len(linearised)
 
 
 @pytest.mark.parametrize('config', ['planar4.yaml', 'panda.yaml'])
