@@ -108,36 +108,36 @@ def _body_coordinates(factor, parameters):
 _SAME_COLUMN = _COLUMNS[:, None] == _COLUMNS[None, :]  # coordinates setting one column of E
 
 
-def _body_curvature(factor, theta):
-    """(B = dx / d theta (..., 10, 10), d^2 x_k / d theta_a d theta_b as (..., a, k, b)) of
-    :func:`_body_parameters`: with ``dC_a = L0[:, i_a] s_a e_(j_a)^T`` (``s_a`` the
-    exponential for a diagonal entry, else 1) the second derivative of ``C C^T`` is
-    ``s_a s_b [j_a = j_b] (L0[:, i_a] L0[:, i_b]^T + its transpose)``, and for a = b on the
-    diagonal also dJ_a (the exponential's own derivative)."""
-    _, B = _body_parameters(factor, theta)
-    exponent = np.exp(theta[..., :4])
-    step = np.concatenate([exponent, np.ones(theta.shape[:-1] + (6,))], axis=-1)
-    columns = np.swapaxes(factor[..., _ROWS], -1, -2)  # (..., a, 4): L0[:, i_a]
-    outer = columns[..., :, None, :, None] * columns[..., None, :, None, :]  # (..., a, b, 4, 4)
-    weight = step[..., :, None] * step[..., None, :] * _SAME_COLUMN
-    second = weight[..., None, None] * (outer + np.swapaxes(outer, -1, -2))
-    curvature = inertial_from_pseudo(second)  # (..., a, b, k)
-    curvature[..., range(4), range(4), :] += np.swapaxes(B[..., :, :4], -1, -2)
-    return B, np.swapaxes(curvature, -1, -2)
-
-
 def _body_prior(factor, theta):
     """(gradient (..., 10), Hessian (..., 10, 10)) of ``1/2 |theta|^2`` with respect to
     the bodies' inertial parameters x (theta their log-Cholesky coordinates, relative to
     the nominal factors): ``B^-T theta`` and ``B^-T (1 - sum_k g_k d^2 x_k / d theta^2)
-    B^-1``, with B = dx / d theta and its derivative (:func:`_body_curvature`)."""
+    B^-1``, with B = dx / d theta. With ``dC_a = L0[:, i_a] s_a e_(j_a)^T`` (``s_a`` the
+    exponential for a diagonal entry of E, else 1) the second derivative of ``C C^T`` is
+    ``s_a s_b [j_a = j_b] (L0[:, i_a] L0[:, i_b]^T + its transpose)``, and for a = b on the
+    diagonal also dJ_a (the exponential's own derivative); the map from a pseudo-inertia to
+    x is linear (``x_k = sum P_k * J``, :data:`_PSEUDO_TO_INERTIAL`), so the sum over k
+    is ``s_a s_b [j_a = j_b] L0[:, i_a]^T (G + G^T) L0[:, i_b]`` with ``G = sum_k g_k
+    P_k``, plus ``(g^T B)_a`` on the diagonal of the exponentials."""
     theta = np.asarray(theta, dtype=float)
-    B, curvature = _body_curvature(factor, theta)
+    _, B = _body_parameters(factor, theta)
     inverse = np.linalg.inv(B)  # d theta / d x
     gradient = np.einsum('...ak,...a->...k', inverse, theta)
-    second = np.eye(_BODY) - np.einsum('...k,...akb->...ab', gradient, curvature)
+    exponent = np.exp(theta[..., :4])
+    step = np.concatenate([exponent, np.ones(theta.shape[:-1] + (6,))], axis=-1)
+    columns = np.swapaxes(factor[..., _ROWS], -1, -2)  # (..., a, 4): L0[:, i_a]
+    G = np.einsum('...k,krs->...rs', gradient, _PSEUDO_TO_INERTIAL)
+    contracted = (step[..., :, None] * step[..., None, :] * _SAME_COLUMN
+                  * (columns @ (G + np.swapaxes(G, -1, -2)) @ np.swapaxes(columns, -1, -2)))
+    contracted[..., range(4), range(4)] += np.einsum('...k,...ka->...a', gradient, B[..., :, :4])
+    second = np.eye(_BODY) - contracted
     hessian = np.swapaxes(inverse, -1, -2) @ second @ inverse
     return gradient, 0.5 * (hessian + np.swapaxes(hessian, -1, -2))
+
+
+# P_k[r, s]: the inertial parameter k of a pseudo-inertia J is sum_rs P_k[r, s] J[r, s]
+_PSEUDO_TO_INERTIAL = np.moveaxis(inertial_from_pseudo(np.eye(16).reshape(16, 4, 4)), -1,
+                                  0).reshape(_BODY, 4, 4)
 
 
 def _reach(parameters, step):

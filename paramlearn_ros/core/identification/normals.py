@@ -37,10 +37,12 @@ def lag_weights(lag):
     return weights
 
 
-def residual_sums(normal, moment, energy, x):
+def residual_sums(normal, moment, energy, x, product=None):
     """Per-joint residual sum of squares [N^2 m^2] of the parameters x from the normal
-    equations (n, p, p), (n, p), (n,) of the rows (floored at 0: rounding)."""
-    return np.maximum(np.einsum('p,jpr,r->j', x, normal, x) - 2 * moment @ x + energy, 0.0)
+    equations (n, p, p), (n, p), (n,) of the rows (floored at 0: rounding); ``product``:
+    ``normal @ x`` when the caller has it."""
+    product = normal @ x if product is None else product
+    return np.maximum((product - 2 * moment) @ x + energy, 0.0)
 
 
 class Normals:

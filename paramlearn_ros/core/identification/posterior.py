@@ -85,8 +85,8 @@ def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor
         x[columns] = u
         return x
 
-    def variance(x):
-        return residual_sums(normal, moment, energy, x) / samples + floor
+    def variance(x, product=None):
+        return residual_sums(normal, moment, energy, x, product) / samples + floor
 
     last = [None, None]  # the last u whose coordinates were found, and those
 
@@ -111,11 +111,12 @@ def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor
 
     def derivatives(u):
         x = parameters(u)
-        slope = (np.einsum('jpr,r->jp', normal, x) - moment)[:, columns]  # dRSS_j / 2
-        gain = (independent / (samples * variance(x)) if weights is None
+        product = normal @ x
+        slope = (product - moment)[:, columns]  # dRSS_j / 2
+        gain = (independent / (samples * variance(x, product)) if weights is None
                 else np.asarray(weights, dtype=float))  # 1 / sigma_j^2 per sample
         gradient = gain @ slope
-        hessian = np.einsum('j,jpr->pr', gain, local)
+        hessian = np.tensordot(gain, local, axes=1)
         gradient[ends:] += weight * (u[ends:] - centre)
         hessian[range(ends, len(u)), range(ends, len(u))] += weight
         if body:
