@@ -53,6 +53,7 @@ from ..cli.client import LearnerClient
 from ..cli.commands import System
 from ..core.config import build_setup, node_parameters, resolve_urdf
 from ..core.evaluation.paper_example import NEW_GOAL, TABLE2_GOALS
+from ..core.learning.timing import PHASES
 from .compare import write_report
 from .robust import SPATIAL_OFFSETS, THRESHOLDS, case_tolerance
 from .progress import Steps
@@ -279,7 +280,8 @@ class Observer:
             motions = self._starts(previous, wall)
             row = {'trial': int(status['trials']), 'phase': status['state'],
                    'measured_error': float(status['endpoint_error']),
-                   'cost': float(status['cost'])}
+                   'cost': float(status['cost']), 'learner_phases_s': phase_seconds(status),
+                   'learner_s': float(status.get('learner_s', math.nan))}
             if motions:
                 reset = motions[-2] if len(motions) >= 2 else None
                 start, end = motions[-1]
@@ -302,6 +304,12 @@ class Observer:
             rows.append(row)
             previous = wall
         return rows
+
+
+def phase_seconds(status):
+    """{phase: the goal's compute so far [s, wall]} of a learner status (its
+    ``phase_<name>_s`` fields; 0 for those it does not carry)."""
+    return {name: float(status.get(f'phase_{name}_s', 0.0)) for name in PHASES}
 
 
 def first_below(rows, threshold):
@@ -365,6 +373,8 @@ def run_one(robot, case, method, goals, factor, work, log_dir=None):
                 **{f'trials_to_{t:g}': first_below(rows, t) for t in THRESHOLDS},
                 'wall_s': time.monotonic() - begun,
                 'learner_compute_s': float(final.get('compute_s', math.nan)),
+                'learner_phases_s': phase_seconds(final),
+                'learner_s': float(final.get('learner_s', math.nan)),
                 'shared_domain': shared, 'per_trial': rows})
         report['sim_rate'] = _sim_rate(observer)
     finally:

@@ -12,7 +12,14 @@ seeds, convergence checks, bookkeeping).
 
 - robots: planar4 with the five Table 2 goals, Panda with three goals around its start tip
   (``robust.SPATIAL_OFFSETS``; skipped when its description is not installed);
-- scenarios: ``mild``, ``severe`` and ``mujoco`` of ``config/scenarios.yaml``;
+- scenarios: ``mild``, ``severe`` and ``mujoco`` of ``config/scenarios.yaml``, and
+  ``jtc_arm``: the learner over ROS on our jtc_arm behind its joint_trajectory_controller
+  (:func:`~.arm.run_one`, ``bench arm``'s case ``effort_friction``: the effort interface,
+  Coulomb and dry friction, the gravity compensation 5 % off; the robot's ``*_jtc.yaml``,
+  at ``bench arm``'s real-time factor), warm only (the goals in turn on one system, as
+  a user sends them): the learner's compute from its statuses' ``learner_s`` (its time
+  less its trials') and ``phase_<name>_s``, wall time of the learner process whatever
+  ``--clock``;
 - methods: ``ours`` and ``plain``;
 - modes: ``cold`` (each goal on a fresh learner: an empty store, a new RobotMemory) and
   ``warm`` (the goals in turn on one learner: the store holds the goals learned before,
@@ -35,6 +42,7 @@ Beside them, the MuJoCo engine of the simulator against ``mujoco.rollout`` for e
 """
 
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -42,7 +50,7 @@ import numpy as np
 from matplotlib import colormaps
 from matplotlib.figure import Figure
 
-from ..core.config import node_parameters
+from ..core.config import build_setup, node_parameters
 from ..core.knowledge.idw import EXACT_HIT
 from ..core.knowledge.store import KnowledgeStore
 from ..core.knowledge.tasks import LearnedTask, TaskChecks, check_task
@@ -54,6 +62,7 @@ from ..core.learning.results import LearningResult
 from ..core.learning.timing import PHASES, PhaseTimes
 from ..core.sim.true_robot import SCENARIO_KEYS, TrueRobot, load_scenarios
 from ..nodes.learner_config import LEARNER_PARAMETERS
+from . import arm
 from .compare import write_report
 from .engine import TRIALS as ENGINE_TRIALS
 from .engine import engine_ratio, format_engine
@@ -61,7 +70,10 @@ from .progress import progress
 from .robust import RECORD_EVERY, case_tolerance, load_robot, robot_goals
 
 ROBOTS = ('planar4.yaml', 'panda.yaml')
-SCENARIOS = ('mild', 'severe', 'mujoco')
+ARM_SCENARIO = 'jtc_arm'  # the learner over ROS on jtc_arm (module doc)
+ARM_CASE = 'effort_friction'  # bench arm's case it runs
+ARM_ROBOTS = {'planar4.yaml': 'planar4', 'panda.yaml': 'panda'}  # bench arm's robot names
+SCENARIOS = ('mild', 'severe', 'mujoco', ARM_SCENARIO)
 METHODS = ('ours', 'plain')
 MODES = ('cold', 'warm')
 QUICK = {'robots': ROBOTS[:1], 'scenarios': SCENARIOS[:1], 'modes': ('warm',), 'goals': 2,
@@ -83,8 +95,8 @@ def add_arguments(parser):
     parser.add_argument('--robots', nargs='+', metavar='PARAMS', choices=ROBOTS,
                         help=f'params files (default: {" ".join(ROBOTS)})')
     parser.add_argument('--scenarios', nargs='+', metavar='NAME',
-                        help=f'scenarios of config/scenarios.yaml (default: '
-                             f'{" ".join(SCENARIOS)})')
+                        help=f'scenarios of config/scenarios.yaml and {ARM_SCENARIO} '
+                             f'(default: {" ".join(SCENARIOS)})')
     parser.add_argument('--methods', nargs='+', choices=METHODS,
                         help=f'methods (default: {" ".join(METHODS)})')
     parser.add_argument('--modes', nargs='+', choices=MODES,
@@ -256,6 +268,59 @@ def run_sequence(config, setup, settings, scenario_name, scenario, method, mode,
     return rows
 
 
+def run_arm_sequence(config, method, mode, count=None):
+    """The first ``count`` goals (None: all) of one robot (its :func:`.robust.robot_goals`
+    for the robot's ``*_jtc.yaml``) and method on jtc_arm over ROS (module doc): their
+    rows; in ``cold`` mode the system (store, learner, arm) starts anew for each goal
+    (:func:`bench` runs the warm mode only)."""
+    robot = ARM_ROBOTS[config]
+    learner_config, _, factor = arm.ROBOTS[robot]
+    setup = build_setup(node_parameters(learner_config, 'learner'))
+    goals = robot_goals(setup)[:count]
+    T = float(setup.structure.T)
+    parts = [[goal] for goal in goals] if mode == 'cold' else [list(goals)]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix='paramlearn-bench-compute-') as work:
+        for k, part in enumerate(parts):
+            directory = Path(work) / str(k)
+            directory.mkdir()
+            report = arm.run_one(robot, ARM_CASE, method,
+                                 [(np.asarray(goal, float), False) for goal in part], factor,
+                                 directory)
+            for goal in report['goals']:
+                rows.append(_arm_row(goal, T))
+                _print_row(setup.robot_name, ARM_SCENARIO, method, mode, rows[-1])
+    return rows
+
+
+def _arm_row(goal, T):
+    """A goal of bench arm's report as a row of this bench: its compute the learner's own
+    (the ``learner_s`` of its final status: its time less its trials'), split by phase;
+    the compute before each trial and after the last the difference of ``learner_s`` and of
+    the phases between the statuses around it (the first from the goal's start)."""
+    trials = goal.get('per_trial', [])
+    final = goal.get('learner_phases_s') or {}
+    marks = [(row.get('learner_s', np.nan), row.get('learner_phases_s') or {})
+             for row in trials] + [(goal.get('learner_s', np.nan), final)]
+    waits, before = [], (0.0, {})
+    for k, (spent, phases) in enumerate(marks):
+        wait = spent - before[0]
+        split = {name: phases.get(name, 0.0) - before[1].get(name, 0.0) for name in PHASES}
+        waits.append({'before_trial': k + 1 if k < len(trials) else None,
+                      'compute_s': wait, 'phases': _with_other(split, wait)})
+        before = (spent, phases)
+    compute = marks[-1][0]
+    wall = float(goal.get('wall_s', np.nan))  # NaN: the goal timed out (bench arm)
+    count = goal['trials'] if np.isfinite(goal.get('trials', np.nan)) else len(trials)
+    return {'goal': [float(g) for g in goal['goal']], 'knowledge': None,
+            'converged': goal.get('state') == 'converged', 'reason': goal.get('reason', ''),
+            'stored': None, 'trials': int(count), 'model_iterations': None,
+            'total_s': wall, 'trial_s': wall - compute, 'compute_s': compute,
+            'method_compute_s': goal.get('learner_compute_s'), 'T': T,
+            'robot_s': int(count) * T, 'phases': _with_other(final, compute),
+            'calls': {}, 'waits': waits, 'wall_s': wall, 'cpu_s': None}
+
+
 def _print_row(robot, scenario, method, mode, row):
     top = sorted(row['phases'].items(), key=lambda item: -item[1])[:3]
     print(f"  {robot} {scenario} {method} {mode} {np.round(row['goal'], 3).tolist()}: "
@@ -309,7 +374,7 @@ def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goal
     if clock not in CLOCKS:
         raise ValueError(f'clock must be one of {sorted(CLOCKS)}, not {clock!r}')
     known = load_scenarios()
-    unknown = [name for name in scenarios if name not in known]
+    unknown = [name for name in scenarios if name not in known and name != ARM_SCENARIO]
     if unknown:
         raise ValueError(f'unknown scenarios {unknown}; config/scenarios.yaml has '
                          f'{sorted(known)}')
@@ -332,8 +397,12 @@ def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goal
         for name in progress(scenarios, f'bench compute: {config}'):
             for method in methods:
                 for mode in modes:
-                    rows = run_sequence(config, setup, settings, name, known[name], method,
-                                        mode, targets, clock)
+                    if name == ARM_SCENARIO and mode != 'warm':
+                        continue  # cold would start the whole system for each goal
+                    rows = (run_arm_sequence(config, method, mode, goals)
+                            if name == ARM_SCENARIO else
+                            run_sequence(config, setup, settings, name, known[name], method,
+                                         mode, targets, clock))
                     report['groups'].append({'robot': setup.robot_name, 'scenario': name,
                                              'method': method, 'mode': mode, 'rows': rows})
         if engine_trials:

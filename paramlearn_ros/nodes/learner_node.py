@@ -38,6 +38,7 @@ from ..core.knowledge.outbox import (ACKNOWLEDGED, LATE, REFUSED, STORAGE_UNAVAI
 from ..core.learning.cold_start import feedback_theta
 from ..core.learning.memory import RobotMemory
 from ..core.learning.methods import inside_limits, run_method
+from ..core.learning.timing import PHASES, PhaseTimes
 from ..core.model.robot import AXES
 from ..core.config import resolve_urdf
 from .learner_config import declare_learner
@@ -405,7 +406,9 @@ class LearnerNode(Node):
         started = time.perf_counter()
         problem = s.problem(goal)
         criterion = s.criterion(problem)
-        estimate = self._query(goal)
+        timings = _GoalCompute(started)  # the goal's compute, in every status of it
+        with timings.phase('knowledge_query'):
+            estimate = self._query(goal)
 
         seen = []
 
@@ -414,24 +417,26 @@ class LearnerNode(Node):
             self.markers.trial(problem, goal, len(seen), entry)
             self._status(goal_id, goal, entry.phase, trials=len(seen),
                          endpoint_error=entry.endpoint_error, cost=entry.cost,
-                         theta=entry.theta)
+                         theta=entry.theta, **_phase_fields(timings))
             if item.handle is not None:
                 item.handle.publish_feedback(LearnGoal.Feedback(
                     trial=len(seen), phase=entry.phase,
                     endpoint_error=float(entry.endpoint_error), cost=float(entry.cost)))
 
-        execute = self.markers.recording(
-            _unless_canceled(item, self.channel.executor(problem)))
+        execute = timings.trials(self.markers.recording(
+            _unless_canceled(item, self.channel.executor(problem))))
         used = {'knowledge': [] if estimate is None else estimate['ids']}
         try:
-            result = self._run_method(problem, criterion, execute, estimate, on_trial)
+            result = self._run_method(problem, criterion, execute, estimate, on_trial,
+                                      timings)
         except TrialFailure as error:
             state = 'canceled' if isinstance(error, GoalCanceled) else 'failed'
             self.get_logger().error(f'goal {goal_id} {state}: {error}')
             last = {'endpoint_error': seen[-1].endpoint_error, 'cost': seen[-1].cost,
                     'theta': seen[-1].theta} if seen else {}
             self._final(item, state, trials=len(seen), reason=str(error),
-                        wall_s=time.perf_counter() - started, **used, **last)
+                        wall_s=time.perf_counter() - started, **used, **last,
+                        **_phase_fields(timings))
             return
         knowledge = {**used, 'model_iterations': result.model_iterations,
                      'compute_s': result.compute_s, 'wall_s': time.perf_counter() - started}
@@ -439,15 +444,16 @@ class LearnerNode(Node):
             state = 'rejected' if 'not reachable' in result.reason else 'failed'
             self._final(item, state, trials=result.trials, reason=result.reason,
                         endpoint_error=result.endpoint_error, cost=result.cost,
-                        theta=result.theta, **knowledge)
+                        theta=result.theta, **knowledge, **_phase_fields(timings))
             return
-        stored, not_stored = self._store(goal, result)
+        with timings.phase('store'):
+            stored, not_stored = self._store(goal, result)
         self._final(item, 'converged', trials=result.trials,
                     endpoint_error=result.endpoint_error, cost=result.cost, theta=result.theta,
                     stored=stored, reason='; '.join(r for r in (result.reason, not_stored) if r),
-                    **knowledge)
+                    **knowledge, **_phase_fields(timings))
 
-    def _run_method(self, problem, criterion, execute, estimate, on_trial):
+    def _run_method(self, problem, criterion, execute, estimate, on_trial, timings=None):
         c = self.config
         warm = estimate is not None
         cold = None if c.method == 'plain' or warm else self._cold_theta(problem)
@@ -461,7 +467,7 @@ class LearnerNode(Node):
                 endpoint_noise=self.channel.endpoint_sigma(c.endpoint_noise),
                 settings=self.channel.closed_loop,
                 memory=self.memory, start_learned=warm and estimate['learned'],
-                feasible_method=c.feasible_method, guard=_inside_limits)
+                feasible_method=c.feasible_method, guard=_inside_limits, timings=timings)
         finally:
             if c.method == 'ours':
                 self._save_memory()
@@ -642,6 +648,36 @@ class LearnerNode(Node):
             self._final(item, 'failed', reason='the learner shut down before this goal')
         self.action_server.destroy()
         return super().destroy_node()
+
+
+class _GoalCompute(PhaseTimes):
+    """A goal's compute [s, wall] since ``started`` (perf_counter): per phase, and in all
+    (:meth:`learner_s`: its time less that inside the trials that :meth:`trials` wraps)."""
+
+    def __init__(self, started):
+        super().__init__()
+        self.started, self.in_trials = started, 0.0
+
+    def trials(self, execute):
+        def timed(theta):
+            begun = time.perf_counter()
+            try:
+                return execute(theta)
+            finally:
+                self.in_trials += time.perf_counter() - begun
+        return timed
+
+    def learner_s(self):
+        return time.perf_counter() - self.started - self.in_trials
+
+
+def _phase_fields(timings):
+    """A goal's status fields of its compute so far [s, wall]: ``learner_s`` in all (the
+    goal's time less its trials'), ``phase_<name>_s`` for each of
+    :data:`~..core.learning.timing.PHASES`."""
+    seconds = timings.snapshot()
+    return {'learner_s': timings.learner_s(),
+            **{f'phase_{name}_s': float(seconds.get(name, 0.0)) for name in PHASES}}
 
 
 def _stored(outcome, detail):

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from paramlearn_ros.bench.arm import LINK_SCALE
+from paramlearn_ros.core.learning.timing import PHASES
 from paramlearn_ros.cli import main as cli
 from ros_fixtures import ros_environment
 
@@ -77,6 +78,17 @@ def test_wall_time_is_split_per_trial_and_plots_are_written(report):
         assert total <= goal['wall_s'] + 1e-6
         assert all(row['reset_s'] > 0 for row in goal['per_trial'][1:])  # back to q0
         assert 0 < goal['learner_compute_s'] < goal['wall_s']  # the learner's own compute
+        # its phases so far in every status: cumulative, the final one the whole goal's
+        marks = [row['learner_phases_s'] for row in goal['per_trial']]
+        marks.append(goal['learner_phases_s'])
+        assert set(marks[-1]) == set(PHASES)
+        for before, after in zip(marks, marks[1:]):
+            assert all(after[name] >= before[name] >= 0 for name in PHASES)
+        assert marks[-1]['knowledge_query'] > 0 and marks[-1]['store'] > 0
+        assert marks[-1]['global_plan'] > 0
+        spent = [row['learner_s'] for row in goal['per_trial']] + [goal['learner_s']]
+        assert 0 < spent[0] and all(a <= b for a, b in zip(spent, spent[1:]))
+        assert goal['learner_s'] >= sum(marks[-1].values())  # its phases, and the rest
     for row in data['summary']:  # its overhead: that compute over the arm's time
         goal = _goal(data, row['method'])
         assert row['think_s'] == pytest.approx(goal['learner_compute_s'] / goal['trials'])

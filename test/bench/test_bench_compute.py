@@ -10,6 +10,7 @@ from paramlearn_ros.bench.compute import OTHER, format_summary
 from paramlearn_ros.bench.engine import engine_ratio
 from paramlearn_ros.cli.main import main
 from paramlearn_ros.core.learning.timing import NO_TIMES, PHASES, PhaseTimes
+from ros_fixtures import ros_environment
 
 pytestmark = pytest.mark.bench
 
@@ -109,3 +110,40 @@ def test_the_engine_comparison_refuses_a_scenario_whose_forces_it_cannot_replay(
         engine_ratio('planar4.yaml', 'noisy_heavy', trials=1)
     with pytest.raises(ValueError, match='does not run on MuJoCo'):
         engine_ratio('planar4.yaml', 'mild', trials=1)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_the_jtc_arm_rows_are_the_learners_compute_over_ros_from_its_statuses(tmp_path):
+    """planar4 on jtc_arm through the ROS system (bench arm's effort_friction), two goals in
+    turn: each goal's compute is the learner's own (its time less its trials', from its
+    statuses), split by the phases its statuses carry; the waits before each trial and
+    after the last split that again."""
+    path = tmp_path / 'compute.json'
+    with ros_environment(2):
+        assert main(['bench', 'compute', '--scenarios', 'jtc_arm', '--robots', 'planar4.yaml',
+                     '--goals', '2', '--methods', 'ours', '--modes', 'warm',
+                     '--engine-trials', '0', '--clock', 'cpu', '--json', str(path)]) == 0
+    report = json.loads(path.read_text())
+    group, = report['groups']
+    assert (group['robot'], group['scenario'], group['method'], group['mode']) == (
+        'planar4', 'jtc_arm', 'ours', 'warm')
+    assert len(group['rows']) == 2
+    for row in group['rows']:
+        phases = row['phases']
+        assert row['converged'] and row['trials'] >= 1 and row['robot_s'] == row['trials']
+        # the method's compute, the query and the store, and the learner's bookkeeping
+        assert row['compute_s'] >= (row['method_compute_s'] + phases['knowledge_query']
+                                    + phases['store'])
+        assert sum(w['compute_s'] for w in row['waits']) == pytest.approx(row['compute_s'])
+        named = sum(phases[name] for name in PHASES)
+        assert 0 < named <= row['compute_s'] + 1e-9
+        assert phases['knowledge_query'] > 0 and phases['store'] > 0
+        assert phases['global_plan'] > 0
+        assert len(row['waits']) == row['trials'] + 1
+        for name in PHASES:
+            assert sum(w['phases'][name] for w in row['waits']) == pytest.approx(
+                phases[name], abs=1e-9)
+            assert all(w['phases'][name] >= -1e-9 for w in row['waits'])
+        assert all(w['compute_s'] >= 0 for w in row['waits'])
+        assert 0 < row['trial_s'] < row['total_s']
