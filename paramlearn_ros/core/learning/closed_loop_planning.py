@@ -64,22 +64,20 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     the second-order correction of SQP (Nocedal & Wright, Numerical Optimization, 2nd ed.,
     §18.3). A re-plan on a friction law's linearisation moves the plan along the goal's
     manifold and misses by that law's curvature step after step, where a correction of
-    the miss alone converges quadratically. Stops when J_c is
-    settled and the prediction at the current theta meets the goal to
-    ``endpoint_tolerance`` [m], or after ``max_iterations`` linearisations; an iterate
-    that is not planned from (the last, one back-tracked from) is only simulated, not
-    linearised (:func:`closed_loop_run`). A plan predicted farther from the goal than the
-    iterate it was planned from (beyond
-    ``endpoint_tolerance``) is back-tracked: halved
-    towards that iterate, down to MIN_STEP_FRACTION of it (Newton's line search on the
-    endpoint error: the linearisation of a steep friction law holds only near the iterate,
-    and full steps cycle). Without a fixed point the iterate predicted closest to the goal
-    is kept if that is within ``accept_error`` [m]. ``linearised`` is the
-    closed_loop_sensitivity at ``theta`` when the caller has it; ``timings`` (a
-    :class:`~.timing.PhaseTimes`) records its ``'sensitivity'`` and ``'polish'``. Returns
-    (theta, model iterations, '')
-    or, when there is no plan, or it is predicted to miss the goal or to leave the joint
-    limits, (None, its, reason).
+    the miss alone converges quadratically. Stops when J_c is settled and the prediction at
+    the current theta meets the goal to ``endpoint_tolerance`` [m], or after
+    ``max_iterations`` linearisations; an iterate that is not planned from (the last, one
+    back-tracked from) is only simulated, not linearised (:func:`closed_loop_run`). A plan
+    predicted farther from the goal than the iterate it was planned from (beyond
+    ``endpoint_tolerance``) is back-tracked: halved towards that iterate, down to
+    MIN_STEP_FRACTION of it (Newton's line search on the endpoint error: the linearisation
+    of a steep friction law holds only near the iterate, and full steps cycle). Without a
+    fixed point the iterate predicted closest to the goal is kept if that is within
+    ``accept_error`` [m]. ``linearised`` is the closed_loop_sensitivity at ``theta`` when
+    the caller has it; ``timings`` (a :class:`~.timing.PhaseTimes`) records its
+    ``'sensitivity'`` and ``'polish'``. Returns (theta, model iterations, '') or, when
+    there is no plan, or it is predicted to miss the goal or to leave the joint limits,
+    (None, its, reason).
     """
     theta = problem.structure.check_theta(theta).copy()
     cost_tolerance = COST_SETTLED if cost_tolerance is None else float(cost_tolerance)
