@@ -54,6 +54,7 @@ from ..cli.commands import System
 from ..core.config import build_setup, node_parameters, resolve_urdf
 from ..core.evaluation.paper_example import NEW_GOAL, TABLE2_GOALS
 from ..core.learning.timing import PHASES
+from ..nodes.ros_messages import phase_field
 from .compare import write_report
 from .robust import SPATIAL_OFFSETS, THRESHOLDS, case_tolerance
 from .progress import Steps
@@ -309,7 +310,7 @@ class Observer:
 def phase_seconds(status):
     """{phase: the goal's compute so far [s, wall]} of a learner status (its
     ``phase_<name>_s`` fields; 0 for those it does not carry)."""
-    return {name: float(status.get(f'phase_{name}_s', 0.0)) for name in PHASES}
+    return {name: float(status.get(phase_field(name), 0.0)) for name in PHASES}
 
 
 def first_below(rows, threshold):

@@ -46,7 +46,8 @@ from .markers import LearnerMarkers
 from .ros_common import (StampSequence, declare_task_setup, diagnostic, point_message,
                          run_node, stamp_id, stamp_key, task_point, theta_labels)
 from .ros_messages import (ACTION_SERVER_QOS, DUPLICATE, GOAL_QOS, HEARTBEAT_S, INSTANCE_QOS,
-                           SERVICE_QOS, STATUS_QOS, goal_coordinates, goal_request_topic)
+                           SERVICE_QOS, STATUS_QOS, goal_coordinates, goal_request_topic,
+                           phase_field)
 from .joint_trajectory_channel import JointTrajectoryChannel
 from .simulator_channel import SimulatorChannel
 from .trial_channel import GoalCanceled, TrialFailure
@@ -677,7 +678,7 @@ def _phase_fields(timings):
     :data:`~..core.learning.timing.PHASES`."""
     seconds = timings.snapshot()
     return {'learner_s': timings.learner_s(),
-            **{f'phase_{name}_s': float(seconds.get(name, 0.0)) for name in PHASES}}
+            **{phase_field(name): float(seconds.get(name, 0.0)) for name in PHASES}}
 
 
 def _stored(outcome, detail):

@@ -85,6 +85,11 @@ class StampSequence:
         return Time(sec=now // 1_000_000_000, nanosec=now % 1_000_000_000)
 
 
+def phase_field(phase):
+    """The ``learner/status`` key of a goal's compute so far in ``phase`` [s, wall]."""
+    return f'phase_{phase}_s'
+
+
 def goal_request_topic(action):
     """The DDS topic of an action's goal requests (its ``send_goal`` service's request
     topic as rmw_fastrtps names it) for the fully resolved action name ``action``: a name

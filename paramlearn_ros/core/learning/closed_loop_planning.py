@@ -122,11 +122,9 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
             with timings.phase('sensitivity'):
                 _, gain = closed_loop_sensitivity(problem, settings, plant, theta, run)
         if settled:  # the miss corrected with the least change of J_c
-            H = problem.robot.jacobian(predicted) @ gain
-            metric = np.linalg.inv(criterion.quadratic_weight(theta))
-            miss = problem.robot.fk(predicted) - problem.goal
-            planned = theta - metric @ H.T @ np.linalg.lstsq(H @ metric @ H.T, miss,
-                                                             rcond=1e-12)[0]
+            planned = least_change_step(theta, problem.robot.jacobian(predicted) @ gain,
+                                        np.linalg.inv(criterion.quadratic_weight(theta)),
+                                        problem.robot.fk(predicted) - problem.goal)
             iterations += 1
         else:
             endpoint_map = LinearEndpoint(predicted - gain @ theta, gain)
@@ -150,6 +148,13 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
         return None, iterations, (f'the predicted path leaves the joint limits by '
                                   f'{excursion:.3g} rad')
     return theta, iterations, ''
+
+
+def least_change_step(theta, H, metric, miss):
+    """``theta`` moved by the step of least norm in ``metric`` (W^-1: min dtheta' W dtheta)
+    that the linear map ``H`` [m per unit of theta] says removes ``miss`` [m]:
+    ``theta - W^-1 H^T (H W^-1 H^T)^-1 miss`` (least squares where H is rank deficient)."""
+    return theta - metric @ H.T @ np.linalg.lstsq(H @ metric @ H.T, miss, rcond=1e-12)[0]
 
 
 MIN_STEP_FRACTION = 1.0 / 16  # plan_closed_loop back-tracks a step at most four times

@@ -37,7 +37,7 @@ import numpy as np
 from .planning import PATH_SAMPLES, LinearEndpoint, _plan, plan_seeds
 from .results import TrialBudgetExceeded, _Session, estimated_error, rms_error
 from .plain import continue_plain, plain_step
-from .closed_loop_planning import NUMERICAL_ERRORS, plan_closed_loop
+from .closed_loop_planning import NUMERICAL_ERRORS, least_change_step, plan_closed_loop
 from ..sim.closed_loop import closed_loop_sensitivity
 from .memory import RobotMemory
 from .plausibility import implausible
@@ -333,9 +333,8 @@ def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=No
             miss = problem.robot.fk(run.q_final) - aim
             if np.linalg.norm(miss) < AIM_FRACTION * tolerance:
                 return theta, iteration
-            H = problem.robot.jacobian(run.q_final) @ gain
-            theta = theta - metric @ H.T @ np.linalg.lstsq(H @ metric @ H.T, miss,
-                                                           rcond=1e-12)[0]
+            theta = least_change_step(theta, problem.robot.jacobian(run.q_final) @ gain,
+                                      metric, miss)
         return None, max_iterations
 
 
