@@ -47,6 +47,9 @@ ROLLOUT_LIBS = -L$(CMEEL)/lib -lpinocchio_default -lboost_python311 \
 # the trial loop (its flags: the derivatives are pin.computeRNEADerivatives / ABADerivatives').
 TANGENT := paramlearn_ros/core/sim/_tangent.so
 TANGENT_LIBS = -L$(CMEEL)/lib -lpinocchio_default -lboost_python311 -Wl,-rpath,$(CMEEL)/lib
+# The identification's MAP minimisation in C++ (paramlearn_ros/core/sim/_posterior.cpp, ~10 s):
+# Eigen only, built with the same flags.
+POSTERIOR := paramlearn_ros/core/sim/_posterior.so
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -97,9 +100,12 @@ $(ROLLOUT): paramlearn_ros/core/sim/_rollout.cpp paramlearn_ros/core/sim/_spec.h
 $(TANGENT): paramlearn_ros/core/sim/_tangent.cpp paramlearn_ros/core/sim/_spec.hpp $(VENV)/.installed
 	$(CXX) $(ROLLOUT_FLAGS) $< -o $@.tmp $(TANGENT_LIBS) && mv $@.tmp $@
 
-rollout: $(ROLLOUT) $(TANGENT)
+$(POSTERIOR): paramlearn_ros/core/sim/_posterior.cpp paramlearn_ros/core/sim/_spec.hpp $(VENV)/.installed
+	$(CXX) $(ROLLOUT_FLAGS) $< -o $@.tmp && mv $@.tmp $@
 
-demo: $(VENV)/.installed $(ROLLOUT) $(TANGENT)
+rollout: $(ROLLOUT) $(TANGENT) $(POSTERIOR)
+
+demo: $(VENV)/.installed $(ROLLOUT) $(TANGENT) $(POSTERIOR)
 	$(BIN)/paramlearn demo --out out/demo
 
 lint: $(VENV)/.installed
@@ -108,16 +114,16 @@ lint: $(VENV)/.installed
 # The suite on TEST_WORKERS processes (pytest-xdist), each test file whole on one of them (its
 # module fixtures set up once); test/ros_fixtures.py gives each worker ROS domains of its own.
 TEST_WORKERS ?= 2
-test: $(VENV)/.installed $(ROLLOUT) $(TANGENT) lint
+test: $(VENV)/.installed $(ROLLOUT) $(TANGENT) $(POSTERIOR) lint
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile test
 
 # While working: the pure tests (test/core, and the JTC rules of test/jtc) without those
 # marked ros, slow or bench (setup.cfg), about 30 s of CPU.
-test-fast: $(VENV)/.installed $(ROLLOUT) $(TANGENT)
+test-fast: $(VENV)/.installed $(ROLLOUT) $(TANGENT) $(POSTERIOR)
 	$(BIN)/python -m pytest -q test/core test/jtc -m "not ros and not slow and not bench"
 
-bench: $(VENV)/.installed $(ROLLOUT) $(TANGENT)
+bench: $(VENV)/.installed $(ROLLOUT) $(TANGENT) $(POSTERIOR)
 	$(BIN)/paramlearn bench paper --json out/bench/paper.json --plots out/bench
 
 clean:
-	rm -rf $(VENV) build install log out *.egg-info $(ROLLOUT) $(TANGENT)
+	rm -rf $(VENV) build install log out *.egg-info $(ROLLOUT) $(TANGENT) $(POSTERIOR)

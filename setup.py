@@ -9,7 +9,8 @@ setup(
     version='0.1.0',
     packages=find_packages(exclude=['test']),
     package_data={f'{PACKAGE}.nodes': ['fastdds_profile.xml'],
-                  f'{PACKAGE}.core.sim': ['_rollout.so', '_tangent.so']},  # built by make
+                  # built by make
+                  f'{PACKAGE}.core.sim': ['_rollout.so', '_tangent.so', '_posterior.so']},
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),

@@ -18,22 +18,26 @@ RSS_j / N + floor_j and this term: the empirical Bayes fixed point of the weight
 1 / sigma_j^2 (the Gaussian likelihood with sigma_j re-estimated from the fit until it
 settles) found in one minimisation.
 
-It is minimised by :func:`.bounded_newton.minimize` in x itself, where the data term is
-a function of quadratics and the prior's log-Cholesky coordinates follow from a Cholesky
-factorisation (:func:`.inertial._body_coordinates`): its Hessian is the Gauss-Newton
-one of the data term (``sum_j n_j / (N sigma_j^2) N_j``, the weighted normal matrix)
+It is minimised by a damped Newton method with lower bounds in x itself (Marquardt-scaled
+Levenberg-Marquardt steps, an active set on the bounds, Nielsen's damping update, a step
+that would leave the physical bodies cut to 0.99 of the way to their boundary), where the
+data term is a function of quadratics and the prior's log-Cholesky coordinates follow
+from a Cholesky factorisation (:func:`.inertial._body_coordinates`): its Hessian is the
+Gauss-Newton one of the data term (``sum_j n_j / (N sigma_j^2) N_j``, the weighted normal matrix)
 plus the prior's exact one (:func:`.inertial._body_prior`); friction, armature and lag
 are bounded below by 0, and a step is kept inside the physical bodies (positive definite
 pseudo-inertias, :func:`.inertial._reach`).
 
-Pure numpy.
+The minimisation is compiled (``paramlearn_ros/core/sim/_posterior.cpp``, built by
+``make``; test/core/identification/reference_posterior.py writes it out in numpy): each
+fit takes tens of Newton steps on matrices of 50-100 parameters, which numpy spent ~0.4 ms
+of interpreter overhead each on.
 """
 
 import numpy as np
 
-from . import bounded_newton
-from .inertial import _BODY, _body_coordinates, _body_parameters, _body_prior, _reach
-from .normals import residual_sums
+from ..sim.compiled import posterior as _posterior
+from .inertial import _BODY, _body_coordinates, _body_parameters
 
 # The iterations end when a Newton step predicts a decrease of the negative log posterior
 # below this: the remaining distance to the optimum is then sqrt(2 x 1e-2) = 0.14 of a
@@ -76,65 +80,27 @@ def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor
     columns = np.flatnonzero(free)
     ends = len(columns) - len(tail)  # u = x[columns]: the bodies' first, then the tail's
     x_start = parameters_of(factors, start)
-    centre, weight = tail_centre[tail - split], 1.0 / tail_sigma[tail - split] ** 2
-    local = normal[:, columns][:, :, columns]
-    bodies = len(factors)
-
-    def parameters(u):
-        x = x_start.copy()
-        x[columns] = u
-        return x
-
-    def variance(x, product=None):
-        return residual_sums(normal, moment, energy, x, product) / samples + floor
-
-    last = [None, None]  # the last u whose coordinates were found, and those
-
-    def coordinates(u):
-        if last[0] is None or not np.array_equal(last[0], u[:split]):
-            body_parameters = u[:split].reshape(bodies, _BODY)
-            last[:] = u[:split].copy(), _body_coordinates(factors, body_parameters)
-        return last[1]
-
-    def data_cost(x):
-        if weights is None:
-            return 0.5 * independent * np.sum(np.log(variance(x)))
-        return 0.5 * samples * np.sum(weights * (variance(x) - floor))
-
-    def cost(u):
-        offset = u[ends:] - centre
-        total = data_cost(parameters(u))
-        total += 0.5 * np.sum(weight * offset ** 2)
-        if body:
-            total += 0.5 * np.sum(coordinates(u) ** 2) / prior_scale ** 2
-        return total if np.isfinite(total) else np.inf
-
-    def derivatives(u):
-        x = parameters(u)
-        product = normal @ x
-        slope = (product - moment)[:, columns]  # dRSS_j / 2
-        gain = (independent / (samples * variance(x, product)) if weights is None
-                else np.asarray(weights, dtype=float))  # 1 / sigma_j^2 per sample
-        gradient = gain @ slope
-        hessian = np.tensordot(gain, local, axes=1)
-        gradient[ends:] += weight * (u[ends:] - centre)
-        hessian[range(ends, len(u)), range(ends, len(u))] += weight
-        if body:
-            g, h = _body_prior(factors, coordinates(u))
-            gradient[:split] += g.ravel() / prior_scale ** 2
-            for i in range(bodies):
-                at = slice(_BODY * i, _BODY * (i + 1))
-                hessian[at, at] += h[i] / prior_scale ** 2
-        return gradient, hessian
-
-    def reach(u, d):
-        return _reach(u[:split], d[:split]) if body else np.inf
-
     lower = np.concatenate([np.full(ends, -np.inf), np.full(len(tail), float(lower_tail))])
-    u = bounded_newton.minimize(cost, derivatives, x_start[columns], lower, DECREASE,
-                                MAX_ITERATIONS, reach)[0]
+    spec = {'joints': normal.shape[0], 'p': normal.shape[1],
+            'bodies': len(factors) if body else 0,
+            'ends': ends, 'columns': columns.astype(float),
+            'normal': np.ascontiguousarray(normal, dtype=float),
+            'moment': np.ascontiguousarray(moment, dtype=float),
+            'energy': np.ascontiguousarray(energy, dtype=float),
+            'floor': np.ascontiguousarray(np.broadcast_to(floor, energy.shape), dtype=float),
+            'samples': float(samples), 'independent': float(independent),
+            'weights': (None if weights is None
+                        else np.ascontiguousarray(np.broadcast_to(weights, energy.shape),
+                                                  dtype=float)),
+            'x_start': x_start, 'centre': np.ascontiguousarray(tail_centre[tail - split], float),
+            'weight': np.ascontiguousarray(1.0 / tail_sigma[tail - split] ** 2, dtype=float),
+            'factors': np.ascontiguousarray(factors if body else np.zeros((0, 4, 4)), float),
+            'prior_scale': float(prior_scale), 'lower': lower, 'decrease': DECREASE,
+            'max_iterations': MAX_ITERATIONS, 'u': np.zeros(len(columns))}
+    _posterior.maximum(spec)
+    u = spec['u']
     z = np.array(start, dtype=float)
     if body:
-        z[:split] = coordinates(u).ravel()
+        z[:split] = _body_coordinates(factors, u[:split].reshape(len(factors), _BODY)).ravel()
     z[tail] = u[ends:]
     return z

@@ -2,7 +2,8 @@
 here once, with a message that says how to build them when they are missing:
 ``rollout`` (``_rollout.so``: the simulator's step loop) and ``tangent`` (``_tangent.so``: the
 closed loop's tangent pass, the inertia diagonals, the reduced problem's Newton solver and the
-cold start's feedback loop)."""
+cold start's feedback loop) and ``posterior`` (``_posterior.so``: the identification's MAP
+minimisation, :func:`paramlearn_ros.core.identification.posterior.maximum`)."""
 
 import importlib
 
@@ -23,3 +24,4 @@ def _load(name, what):
 rollout = _load('_rollout', "the simulator's compiled step loop")
 tangent = _load('_tangent', 'the compiled tangent pass, inertia diagonals, Newton solver and '
                             'cold start loop')
+posterior = _load('_posterior', "the identification's compiled MAP minimisation")

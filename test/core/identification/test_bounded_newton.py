@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize as scipy_minimize
 
-from paramlearn_ros.core.identification.bounded_newton import minimize
+from reference_bounded_newton import minimize  # _posterior.cpp's, in numpy
 
 
 def quadratic(A, b):

@@ -6,6 +6,8 @@ import pytest
 from scipy.optimize import minimize as scipy_minimize
 
 from paramlearn_ros.core.identification import posterior
+
+import reference_posterior
 from paramlearn_ros.core.identification.inertial import (_body_coordinates, _body_parameters,
                                                          _body_prior, _nominal_factor, _reach,
                                                          pseudo_inertia)
@@ -159,3 +161,53 @@ def test_an_unphysical_least_squares_fit_gives_physical_bodies():
     x = posterior.parameters_of(F, z)
     assert np.all(np.isfinite(z))
     assert np.linalg.eigvalsh(pseudo_inertia(x[:10]))[0] > 0
+
+
+@pytest.mark.parametrize('weights', [None, 'fixed'])
+@pytest.mark.parametrize('body', [True, False])
+def test_the_compiled_map_takes_the_numpy_references_steps(weights, body):
+    """posterior.maximum (_posterior.cpp) against reference_posterior's numpy: the same
+    iterates to rounding over the first Newton steps (the damping's accept or reject
+    decisions later amplify rounding), and the same minimum of the objective when both
+    converge."""
+    F = factors(3)
+    truth = posterior.parameters_of(F, np.concatenate(
+        [0.3 * np.random.default_rng(11).normal(size=30),
+         [0.2, 0.0, 0.4, 0.1, 0.0, 0.3, 0.01, 0.02, 0.05, 0.0]]))
+    normals, rows, tau = regression(3, 3, 80, 12, truth)
+    centre, sigma = np.full(10, 0.1), np.full(10, 0.5)
+    floor, w = np.full(3, 1e-8), None if weights is None else np.array([30.0, 10.0, 3.0])
+    start = np.concatenate([0.05 * np.ones(30), centre])
+    free = np.ones(40, dtype=bool)
+    free[:30] = body
+    free[32] = False  # a held tail coordinate
+    arguments = (normals, F, start, 0.3, centre, sigma, floor, free)
+    for steps in (1, 2, 3):
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(posterior, 'MAX_ITERATIONS', steps)
+            z = posterior.maximum(*arguments, weights=w)
+        expected = reference_posterior.maximum(*arguments, weights=w, max_iterations=steps)
+        assert z[32] == start[32]
+        assert np.allclose(z, expected, rtol=1e-8, atol=1e-10), steps
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(posterior, 'DECREASE', 1e-12)
+        z = posterior.maximum(*arguments, weights=w)
+    expected = reference_posterior.maximum(*arguments, weights=w, decrease=1e-12)
+
+    def objective(v):
+        return negative_log_posterior(rows, tau, F, v, 0.3, centre, sigma, floor, w)
+    assert abs(objective(z) - objective(expected)) <= 1e-8 * (1.0 + abs(objective(expected)))
+    assert np.allclose(z, expected, rtol=1e-5, atol=1e-7)
+
+
+def test_the_compiled_map_rejects_a_start_outside_the_bodies_and_malformed_arrays():
+    F = factors(1)
+    normals, _, _ = regression(1, 1, 20, 5, posterior.parameters_of(F, np.zeros(14)))
+    centre, sigma, floor = np.full(4, 0.1), np.full(4, 0.5), np.full(1, 1e-8)
+    start = np.concatenate([np.full(10, np.nan), centre])  # no physical body
+    with pytest.raises(ValueError, match='outside'):
+        posterior.maximum(normals, F, start, 0.3, centre, sigma, floor, np.ones(14, bool))
+    normal, moment, energy, samples, independent = normals
+    with pytest.raises(ValueError, match='moment'):
+        posterior.maximum((normal, moment[:, :-1], energy, samples, independent), F,
+                          np.zeros(14), 0.3, centre, sigma, floor, np.ones(14, bool))

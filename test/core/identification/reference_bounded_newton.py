@@ -14,7 +14,8 @@ interior-point methods: Nocedal & Wright, *Numerical optimization*, 2006, sec. 1
 iterations end when a step taken predicts a decrease below ``decrease`` (in f's units),
 at a stationary point, or after ``max_iterations``.
 
-Numpy and scipy's Cholesky.
+Numpy and scipy's Cholesky: the minimisation of the compiled posterior.maximum
+(paramlearn_ros/core/sim/_posterior.cpp) written out, its reference in the tests.
 """
 
 import numpy as np
