@@ -38,7 +38,7 @@ from .planning import PATH_SAMPLES, LinearEndpoint, _plan, plan_seeds
 from .results import TrialBudgetExceeded, _Session, estimated_error, rms_error
 from .plain import continue_plain, plain_step
 from .closed_loop_planning import NUMERICAL_ERRORS, least_change_step, plan_closed_loop
-from ..sim.closed_loop import closed_loop_sensitivity
+from ..sim.closed_loop import closed_loop_run, closed_loop_sensitivity
 from .memory import RobotMemory
 from .plausibility import implausible
 from .timing import NO_TIMES
@@ -176,10 +176,11 @@ def _estimate(aims, memory, problem, timings=NO_TIMES):
             return aims.estimate(memory, problem)
 
 
-def _sensitivity(problem, memory, theta, timings):
-    """:func:`closed_loop_sensitivity` of the memory's plant at ``theta``, timed."""
+def _sensitivity(problem, memory, theta, timings, run=None):
+    """:func:`closed_loop_sensitivity` of the memory's plant at ``theta`` (``run``: its
+    closed loop there, if simulated), timed."""
     with timings.phase('sensitivity'):
-        return closed_loop_sensitivity(problem, memory.settings, memory.plant, theta)
+        return closed_loop_sensitivity(problem, memory.settings, memory.plant, theta, run)
 
 
 def _plain_trial(problem, aims, theta, measured, timings):
@@ -322,17 +323,24 @@ def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=No
     if known): (theta, iterations), theta None when they do not get there. The path
     changes little, and with it the residual the aim has removed (a J_c re-plan takes
     another path, whose residual the trials have not measured). ``timings`` records its
-    ``'local_plan'`` and ``'sensitivity'``."""
+    ``'local_plan'``, ``'prediction'`` and ``'sensitivity'``; an iterate that meets the
+    aim is only simulated, not linearised."""
     with timings.phase('local_plan'):
         # W^-1: min dtheta' W dtheta (least change of J_c), or I: min |dtheta| (plain's)
         metric = (np.linalg.inv(criterion.quadratic_weight(theta)) if least_cost
                   else np.eye(len(theta)))
         for iteration in range(1, max_iterations + 1):
-            run, gain = (linearised if iteration == 1 and linearised is not None
-                         else _sensitivity(problem, memory, theta, timings))
+            if iteration == 1 and linearised is not None:
+                run, gain = linearised
+            else:
+                with timings.phase('prediction'):
+                    run, gain = closed_loop_run(problem, memory.settings, memory.plant,
+                                                theta), None
             miss = problem.robot.fk(run.q_final) - aim
             if np.linalg.norm(miss) < AIM_FRACTION * tolerance:
                 return theta, iteration
+            if gain is None:
+                _, gain = _sensitivity(problem, memory, theta, timings, run)
             theta = least_change_step(theta, problem.robot.jacobian(run.q_final) @ gain,
                                       metric, miss)
         return None, max_iterations
