@@ -395,7 +395,7 @@ class Identification:
         if 'midpoint' in self._signals:  # the period's mean acceleration at its midpoint
             treated['midpoint'] = (q + half * qd + 0.5 * half * half * qdd, qd + half * qdd,
                                    qdd, tau, rates, 1.0)
-        treated['filtered'] = filtered_signals(record, held, self.smoothing)
+        treated['filtered'] = filtered_signals(record, held, self.smoothing, rates)
         laws = range(len(self.coulomb_laws))
         for signals, (q, qd, qdd, tau, rates, gain) in treated.items():
             inertial = np.stack([self.nominal.regressor(*sample)

@@ -76,25 +76,30 @@ def lag_rates(t, tau, held, lags=LAG_CANDIDATES):
     return rates
 
 
-def filtered_signals(record, held, smoothing=0.15):
+def filtered_signals(record, held, smoothing=0.15, rates=None):
     """(q, qd, qdd, tau, lag rates, gain) of a record as a controller would estimate them:
     q smoothed and differentiated by a zero-phase cubic Savitzky-Golay filter over
     ``smoothing`` [s] (after linear resampling on a uniform grid if need be), tau and its
     :func:`lag_rates` (``held`` [N m] the torque applied before the trial) filtered alike
     (both sides of the dynamics see the same filter), half a window dropped at each end;
     ``gain`` is the smoother's white-noise variance gain (sum of its squared coefficients).
-    A record too short for the window is returned as recorded, gain 1."""
+    ``rates``: the record's :func:`lag_rates` at its own samples when the caller has them
+    (used where the samples are uniform already). A record too short for the window is
+    returned as recorded, gain 1."""
     t, q, qd, qdd, tau = raw_signals(record)
     samples = _window_samples(t, smoothing) if len(t) > 1 else None
     if samples is None:
-        return q, qd, qdd, tau, lag_rates(t, tau, held), 1.0
-    grid, q = _uniform(t, q)
-    _, tau = _uniform(t, tau)
+        return q, qd, qdd, tau, lag_rates(t, tau, held) if rates is None else rates, 1.0
+    grid, resampled = _uniform(t, q)
+    if resampled is not q:
+        rates = None  # the rates of other samples
+    q, (_, tau) = resampled, _uniform(t, tau)
     step = grid[1] - grid[0]
     kept = slice(samples // 2, len(grid) - samples // 2)
     q_s, qd_s, qdd_s = (savgol_filter(q, samples, 3, deriv=d, delta=step, axis=0)[kept]
                         for d in range(3))
+    rates = lag_rates(grid, tau, held) if rates is None else rates
     tau_s, rates = (savgol_filter(values, samples, 3, delta=step, axis=0)[kept]
-                    for values in (tau, lag_rates(grid, tau, held)))
+                    for values in (tau, rates))
     gain = float(np.sum(savgol_coeffs(samples, 3) ** 2))
     return q_s, qd_s, qdd_s, tau_s, rates, gain
