@@ -7,6 +7,7 @@ samples add, so the data of any number of records take fixed memory.
 Pure numpy.
 """
 
+import bisect
 import copy
 
 import numpy as np
@@ -20,20 +21,22 @@ SCHUR_RESOLVED = 1e-12
 
 
 _LOG_LAGS = np.log(LAG_CANDIDATES)
+_NODES = _LOG_LAGS.tolist()
 
 
 def lag_weights(lag):
     """Weights over LAG_CANDIDATES' columns that give the column of ``lag`` [s]: the cubic
-    Lagrange interpolation in log L on the four candidates nearest to it."""
-    at = np.log(lag)
-    first = int(np.clip(np.searchsorted(_LOG_LAGS, at) - 2, 0, len(_LOG_LAGS) - 4))
-    nodes = _LOG_LAGS[first:first + 4]
-    differences = nodes[:, None] - nodes[None, :]
-    np.fill_diagonal(differences, 1.0)
-    factors = (at - nodes)[None, :] * np.ones((4, 1))
-    np.fill_diagonal(factors, 1.0)
-    weights = np.zeros(len(_LOG_LAGS))
-    weights[first:first + 4] = np.prod(factors / differences, axis=1)
+    Lagrange interpolation in log L on the four candidates nearest to it (in Python floats:
+    the lag search evaluates it a dozen times per regression form)."""
+    at = float(np.log(lag))
+    first = min(max(bisect.bisect_left(_NODES, at) - 2, 0), len(_NODES) - 4)
+    nodes = _NODES[first:first + 4]
+    weights = np.zeros(len(_NODES))
+    for i, node in enumerate(nodes):
+        product = 1.0
+        for j, other in enumerate(nodes):
+            product *= (at - other) / (node - other) if j != i else 1.0
+        weights[first + i] = product
     return weights
 
 

@@ -292,6 +292,7 @@ class Identification:
         self._cached = self._warm = None
         self._warm_held = {}  # per held-out fit (treatment and form): its last coordinates
         self._dry_joints = {}  # per signal treatment: the joints of a clear dry friction
+        self._fitted_forms = {}  # per treatment: the _form of its fitted blocks
 
     _PARTS = ('fitted', 'held')
 
@@ -354,7 +355,7 @@ class Identification:
         self._warm_held = {key[len(WARM_HELD):]: np.array(value, dtype=float)
                            for key, value in state.items() if key.startswith(WARM_HELD)
                            and np.shape(value) == np.shape(self._start())}
-        self._cached, self._dry_joints = None, {}
+        self._cached, self._dry_joints, self._fitted_forms = None, {}, {}
 
     @property
     def samples(self):
@@ -416,7 +417,7 @@ class Identification:
                         (rows * w[:, :, None])[kept], (tau * w)[kept], (qd * w)[kept],
                         (qdd * w)[kept], gain, (coulomb * w[:, :, None])[kept])
         self.records += 1
-        self._cached, self._dry_joints = None, {}
+        self._cached, self._dry_joints, self._fitted_forms = None, {}, {}
 
     def estimate(self):
         """The :class:`Estimate` from all records added so far (cached until the next add)."""
@@ -495,10 +496,11 @@ class Identification:
         column's lag weights) of ``data``: the laws (:meth:`_laws`) with the lag that fits
         best at the nominal laws, then the lag searched anew with those laws."""
         first, nominal = self._coulomb_first, np.zeros(self.nominal.nq, dtype=int)
-        weights = self._with_lag(data.with_coulomb(first, nominal))[2]
-        laws = self._laws(data, weights, filtered)
-        normals, _, weights = self._with_lag(data.with_coulomb(first, laws))
-        return laws, normals, weights
+        searched = self._with_lag(data.with_coulomb(first, nominal))
+        laws = self._laws(data, searched[2], filtered)
+        if np.any(laws != nominal):  # else the search with those laws is the one made
+            searched = self._with_lag(data.with_coulomb(first, laws))
+        return laws, searched[0], searched[2]
 
     def _all(self, treatment):
         """The normal equations of every sample of one treatment (:meth:`_part`)."""
@@ -549,7 +551,9 @@ class Identification:
             if not np.any(self._dry(signals)):  # no joint's rows differ: not a treatment
                 return None
             fitted = self._part(treatment, 'fitted')
-        laws, normals, weights = self._form(fitted, signals == 'filtered')
+        if treatment not in self._fitted_forms:  # the same for both forms of the model
+            self._fitted_forms[treatment] = self._form(fitted, signals == 'filtered')
+        laws, normals, weights = self._fitted_forms[treatment]
         nominal = None if body else self._held(np.zeros(self.nominal.nq, dtype=bool), True)
         key = treatment + ('' if body else NOMINAL_BODY)
         z, x = self._map(normals, self._warm_held.get(key, self._start()), True, nominal,
