@@ -58,9 +58,7 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     the last solution after; its fixed point is a KKT point of the nonlinear problem. J_c is
     settled when the changes of J_c by whole re-plan steps (not back-tracked) contract so
     that the changes still to come, summed as a geometric series of the last two's ratio,
-    are within ``cost_tolerance`` (relative; default COST_SETTLED), or when CUTS_SETTLE
-re-plans were back-tracked to MIN_STEP_FRACTION (their linearisation holds for a
-sixteenth of their step, and further re-plans crawl); from then on the steps
+    are within ``cost_tolerance`` (relative; default COST_SETTLED); from then on the steps
     only correct the miss: a Gauss-Newton step of least change of J_c (in the metric of
     ``criterion``'s local quadratic model) onto the goal on the iterate's linearisation,
     the second-order correction of SQP (Nocedal & Wright, Numerical Optimization, 2nd ed.,
@@ -86,7 +84,6 @@ sixteenth of their step, and further re-plans crawl); from then on the steps
     bias, iterations, closest = None, 0, None
     previous_cost, change = np.inf, np.inf  # J_c where the last re-plan started; its change
     settled = False  # J_c settled: the steps correct the endpoint only
-    cut = 0  # re-plans cut to MIN_STEP_FRACTION by the back-tracking
     base, fraction, planned = None, 1.0, None  # the iterate last planned from (error,
     # theta), the fraction of the step to ``planned`` taken from it
     for count in range(max_iterations + 1):
@@ -119,12 +116,6 @@ sixteenth of their step, and further re-plans crawl); from then on the steps
             ratio = latest / change if np.isfinite(change) else np.inf
             left = latest * ratio / (1.0 - ratio) if ratio < 1.0 else np.inf
             settled, change = left <= cost_tolerance, latest
-        elif not settled and fraction <= MIN_STEP_FRACTION:
-            # a re-plan held on its linearisation for MIN_STEP_FRACTION of its step only:
-            # after two in a row, re-plans crawl along the goal's manifold 1/16 of a step at
-            # a time, J_c settles and the steps correct the miss
-            cut += 1
-            settled = cut >= CUTS_SETTLE
         if error < endpoint_tolerance and settled:
             break
         if gain is None:
@@ -167,12 +158,6 @@ def least_change_step(theta, H, metric, miss):
 
 
 MIN_STEP_FRACTION = 1.0 / 16  # plan_closed_loop back-tracks a step at most four times
-# plan_closed_loop's J_c is settled after this many re-plans back-tracked to
-# MIN_STEP_FRACTION: planar4 on MuJoCo re-planned 20 times, each cut to 1/16, J_c falling by
-# 1.7e-4 a step while the miss stayed at 2.5e-4 m; one such re-plan alone is no sign (with
-# one, planar4 with 2 N m of Coulomb friction took 4 trials, not 3, on two goals of bench
-# robust, and on one settled at a J_c eight times the optimum)
-CUTS_SETTLE = 2
 # plan_closed_loop's J_c is settled when the re-plans' changes of it still to come sum to
 # less than this, relative: a tenth of the 0.1 % that the learned tasks' J_c is held to
 # against the global optimum (bench goals' hidden goals); re-plans on a friction law's

@@ -2,13 +2,12 @@
 
 import copy
 import dataclasses
-import types
 
 import numpy as np
 import pytest
 
 from core_fixtures import THETA0, paper_setup
-from paramlearn_ros.core.learning import closed_loop_planning, memory as memory_module, ours
+from paramlearn_ros.core.learning import memory as memory_module, ours
 from paramlearn_ros.core.sim.closed_loop import (ControllerSettings, closed_loop_sensitivity,
                                                  path_excursion)
 from paramlearn_ros.core.learning.closed_loop_planning import (COST_SETTLED, SimulatedTrials,
@@ -444,49 +443,6 @@ def test_a_plan_whose_re_plans_wander_corrects_its_miss_once_its_cost_is_settled
                        timings.calls['sensitivity'] + timings.calls['prediction'])
     (settled, runs), (strict, strict_runs) = plans['settled'], plans['strict']
     assert abs(settled - strict) <= 1e-3 * strict and runs < strict_runs
-
-
-def test_re_plans_cut_to_the_least_step_twice_settle_the_cost(monkeypatch):
-    """A closed loop curved across its linearisation (q_T = eqn 18 + kappa |theta -
-    theta_s|^2 w, its tangent exact): from theta_s, on the goal's manifold to first order,
-    each re-plan towards the J_c optimum leaves the manifold by the curvature and is cut to
-    MIN_STEP_FRACTION; after CUTS_SETTLE of them the miss is corrected: the plan meets the
-    goal to the endpoint tolerance, in fewer simulations and at a lower J_c than the
-    re-plans' crawl, which ends at its iterations' limit 0.9 mm off."""
-    setup = paper_setup()
-    problem = setup.problem((1.5, 1.2))
-    criterion = setup.criterion(problem)
-    optimum = learn_optimal(problem, criterion, ModelExecutor(problem)).theta
-    gain = problem.structure.endpoint_matrix
-    along = np.linalg.svd(problem.robot.jacobian(problem.final_joints(optimum)) @ gain)[2][-1]
-    start, kappa, bend = optimum + along, 0.03, np.array([0.0, 0.0, 1.0, -1.0])
-    still = types.SimpleNamespace(t=np.array([0.0, 1.0]), q=np.tile(problem.q0, (2, 1)))
-
-    def run(problem, settings, plant, theta):
-        offset = theta - start
-        return types.SimpleNamespace(q_final=problem.final_joints(theta)
-                                     + kappa * (offset @ offset) * bend, record=still)
-
-    def sensitivity(problem, settings, plant, theta, simulated=None):
-        return (simulated or run(problem, settings, plant, theta),
-                gain + 2.0 * kappa * np.outer(bend, theta - start))
-    monkeypatch.setattr(closed_loop_planning, 'closed_loop_run', run)
-    monkeypatch.setattr(closed_loop_planning, 'closed_loop_sensitivity', sensitivity)
-    plans = {}
-    for name, cuts in (('settled', closed_loop_planning.CUTS_SETTLE), ('crawl', 10 ** 6)):
-        monkeypatch.setattr(closed_loop_planning, 'CUTS_SETTLE', cuts)
-        timings = PhaseTimes()
-        theta, _, reason = plan_closed_loop(problem, criterion, None, None, start,
-                                            [problem.final_joints(start)], accept_error=1e-2,
-                                            timings=timings)
-        assert theta is not None, reason
-        miss = np.linalg.norm(problem.robot.fk(run(problem, None, None, theta).q_final)
-                              - problem.goal)
-        plans[name] = (miss, criterion.value(theta),
-                       timings.calls['sensitivity'] + timings.calls['prediction'])
-    (miss, cost, runs), (crawl_miss, crawl_cost, crawl_runs) = plans['settled'], plans['crawl']
-    assert miss < 1e-6 < 1e-4 < crawl_miss
-    assert cost < crawl_cost and runs < crawl_runs
 
 
 def test_a_trial_without_record_is_learned_on_the_nominal_model(mild):
