@@ -110,10 +110,11 @@ def _copied(result):
 # ControllerSettings.run keeps the last RUNS_KEPT noiseless Pinocchio runs (a closed loop
 # deterministic in its plant, controller, start and theta): one goal's learning simulates
 # the same theta on the same plant again (the validation's trials, then their prediction;
-# a prediction, then its linearisation), Panda 4 of 15 runs a goal. A Panda run is about
-# 0.3 MB (record every step), so 16 runs are 5 MB; one goal's repeats are within a few
-# runs of each other.
-RUNS_KEPT = 16
+# a prediction, then its linearisation; the nominal model on the recent trials at each
+# validation). A Panda run is about 0.3 MB (record every step), so 64 runs are 19 MB: on
+# bench compute's mild and mujoco goals of both robots 16 kept runs re-simulated 80 evicted
+# ones (of 558 simulated), 64 re-simulate 42, 128 21.
+RUNS_KEPT = 64
 _RUNS = collections.OrderedDict()
 _RUNS_LOCK = threading.Lock()
 
