@@ -96,10 +96,12 @@ def filtered_signals(record, held, smoothing=0.15, rates=None):
     q, (_, tau) = resampled, _uniform(t, tau)
     step = grid[1] - grid[0]
     kept = slice(samples // 2, len(grid) - samples // 2)
-    q_s, qd_s, qdd_s = (savgol_filter(q, samples, 3, deriv=d, delta=step, axis=0)[kept]
-                        for d in range(3))
+    # the samples kept are those whose window lies inside the record: the filter's values
+    # there do not depend on how it extends the record at its ends ('constant': none)
+    q_s, qd_s, qdd_s = (savgol_filter(q, samples, 3, deriv=d, delta=step, axis=0,
+                                      mode='constant')[kept] for d in range(3))
     rates = lag_rates(grid, tau, held) if rates is None else rates
-    tau_s, rates = (savgol_filter(values, samples, 3, delta=step, axis=0)[kept]
+    tau_s, rates = (savgol_filter(values, samples, 3, delta=step, axis=0, mode='constant')[kept]
                     for values in (tau, rates))
     gain = float(np.sum(savgol_coeffs(samples, 3) ** 2))
     return q_s, qd_s, qdd_s, tau_s, rates, gain
