@@ -36,7 +36,11 @@ gives medians and 90th percentiles (linear interpolation) per robot x scenario x
 mode, of the goals and of the trial waits.
 
 Beside them, the MuJoCo engine of the simulator against ``mujoco.rollout`` for each robot
-(:mod:`.engine`; ``--engine-trials``, 0 to leave it out).
+(:mod:`.engine`; ``--engine-trials``, 0 to leave it out), and per group the machine's speed
+as the group met it (``calibration_ms``, :func:`calibration_ms`: a fixed work, timed on the
+report's clock before and after the group): a shared machine's speed varies by a factor 1.5
+and more within minutes, and a group's figures compare with another run's at the same
+calibration only.
 
 ``--quick``: planar4, ``mild``, the first two goals, warm only, 3 engine trials (for tests).
 """
@@ -60,6 +64,7 @@ from ..core.learning.memory import RobotMemory
 from ..core.learning.methods import inside_limits, run_method
 from ..core.learning.results import LearningResult
 from ..core.learning.timing import PHASES, PhaseTimes
+from ..core.sim.simulation import reference_from_theta
 from ..core.sim.true_robot import SCENARIO_KEYS, TrueRobot, load_scenarios
 from ..nodes.learner_config import LEARNER_PARAMETERS
 from . import arm
@@ -81,6 +86,10 @@ QUICK = {'robots': ROBOTS[:1], 'scenarios': SCENARIOS[:1], 'modes': ('warm',), '
 OTHER = 'other'  # the compute outside every named phase
 CLOCKS = {'wall': time.perf_counter, 'cpu': time.process_time}  # [s]
 PERCENTILE = 90  # the summary's upper figure: the 90th percentile
+# calibration_ms times this many rollouts of the nominal closed loop (planar4's 2-3 ms each,
+# Panda's 5-8): a work of the kind the learner does (Pinocchio in the C++ step loop), long
+# enough that the clock's resolution does not count, short beside a group (seconds)
+CALIBRATION_RUNS = 5
 
 
 def add_arguments(parser):
@@ -350,6 +359,7 @@ def summarize(groups):
         summary.append({
             **{key: group[key] for key in ('robot', 'scenario', 'method', 'mode')},
             'goals': len(rows), 'converged': sum(row['converged'] for row in rows),
+            'calibration_ms': _stats(group.get('calibration_ms', [])),
             'per_goal': {
                 'compute_s': _stats([row['compute_s'] for row in rows]),
                 'total_s': _stats([row['total_s'] for row in rows]),
@@ -399,17 +409,36 @@ def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goal
                 for mode in modes:
                     if name == ARM_SCENARIO and mode != 'warm':
                         continue  # cold would start the whole system for each goal
+                    before = calibration_ms(setup, settings, clock)
                     rows = (run_arm_sequence(config, method, mode, goals)
                             if name == ARM_SCENARIO else
                             run_sequence(config, setup, settings, name, known[name], method,
                                          mode, targets, clock))
-                    report['groups'].append({'robot': setup.robot_name, 'scenario': name,
-                                             'method': method, 'mode': mode, 'rows': rows})
+                    report['groups'].append({
+                        'robot': setup.robot_name, 'scenario': name, 'method': method,
+                        'mode': mode, 'rows': rows, 'calibration_ms': [
+                            before, calibration_ms(setup, settings, clock)]})
         if engine_trials:
             report['engine'].append(engine_ratio(config, trials=engine_trials))
     report['summary'] = summarize(report['groups'])
     report['wall_s'] = time.perf_counter() - started
     return report
+
+
+def calibration_ms(setup, settings, clock='wall'):
+    """[ms] on ``clock`` (CLOCKS) the median time of one rollout of the nominal closed loop
+    (the controller's own model as the plant, theta 0, recorded as the trials are) over
+    CALIBRATION_RUNS of them: the machine's speed at this moment, in a unit of the
+    learner's own work."""
+    problem = setup.problem(setup.robot.fk(setup.q0))
+    reference = reference_from_theta(problem, np.zeros(problem.structure.dim), settings.period)
+    plant, times = TrueRobot(settings.controller), []
+    for _ in range(CALIBRATION_RUNS):
+        started = CLOCKS[clock]()
+        plant.run(settings.controller, reference, problem.q0, problem.qd0, settings.dt,
+                  settings.kp, settings.kd, RECORD_EVERY)
+        times.append(CLOCKS[clock]() - started)
+    return 1e3 * float(np.median(times))
 
 
 def _cell(stats, scale=1.0, digits=2):
@@ -427,15 +456,16 @@ SHORT = {'knowledge_query': 'query', 'cold_start': 'cold', 'global_plan': 'globa
 
 def format_summary(report):
     """The printed tables: per goal, then per trial wait; median (p90) [s], phases [ms]."""
-    lines = [f"clock: {report['clock']}"]
+    lines = [f"clock: {report['clock']}; calib: a nominal rollout [ms] on it, median before "
+             f"and after the group (the machine's speed, calibration_ms)"]
     titles = (('per_goal', 'per goal'),
               ('per_trial', 'per trial (the wait before each trial and after the last)'))
     for part, title in titles:
         lines.append(f'{title}: compute median (p{PERCENTILE}) [s]; phases median (p'
                      f'{PERCENTILE}) [ms]')
         head = (f"{'robot':<8} {'scenario':<7} {'method':<6} {'mode':<5} "
-                f"{'compute [s]':>13}" + (f" {'trials':>9} {'of T':>11}" if part == 'per_goal'
-                                          else '')
+                f"{'compute [s]':>13}" + (f" {'trials':>9} {'of T':>11} {'calib [ms]':>10}"
+                                          if part == 'per_goal' else '')
                 + ''.join(f' {SHORT.get(name, name):>11}' for name in SHOWN))
         lines.append(head)
         for entry in report['summary']:
@@ -443,8 +473,10 @@ def format_summary(report):
             line = (f"{entry['robot']:<8} {entry['scenario']:<7} {entry['method']:<6} "
                     f"{entry['mode']:<5} {_cell(figures['compute_s']):>13}")
             if part == 'per_goal':
+                calibration = entry.get('calibration_ms', {}).get('median')
                 line += (f" {_cell(figures['trials'], digits=0):>9}"
-                         f" {_cell(figures['compute_per_trial_of_T']):>11}")
+                         f" {_cell(figures['compute_per_trial_of_T']):>11}"
+                         f" {'-' if calibration is None else f'{calibration:.2f}':>10}")
             line += ''.join(f" {_cell(figures['phases'][name], 1e3, 0):>11}" for name in SHOWN)
             lines.append(line)
         lines.append('')

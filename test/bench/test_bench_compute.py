@@ -90,13 +90,18 @@ def test_quick_bench_splits_each_goals_compute_by_phase(tmp_path, capsys):
         assert goal['compute_s']['median'] <= goal['compute_s']['p90'] <= max(compute)
         waits = sum(row['trials'] + 1 for row in group['rows'])
         assert entry['per_trial']['compute_s']['n'] == waits
+        # the machine's speed before and after the group: a rollout takes milliseconds
+        assert len(group['calibration_ms']) == 2 and entry['calibration_ms']['n'] == 2
+        assert all(0.1 < ms < 100.0 for ms in group['calibration_ms'])
+        assert entry['calibration_ms']['median'] == pytest.approx(
+            np.median(group['calibration_ms']))
         for part in ('per_goal', 'per_trial'):
             for name in report['phases']:
                 stats = entry[part]['phases'][name]
                 assert stats['median'] <= stats['p90'] + 1e-12
     table = format_summary(report)
     assert capsys.readouterr().out.count('planar4  mild') == 4  # two tables of two groups
-    assert 'per trial' in table and 'ident' in table
+    assert 'per trial' in table and 'ident' in table and 'calib [ms]' in table
     [engine] = report['engine']  # the MuJoCo engine beside mujoco.rollout, 3 trials
     assert engine['robot'] == 'planar4' and engine['trials'] == 3 and engine['steps'] == 1000
     assert engine['trial_ms'] > 0 and engine['rollout_ms'] > 0
