@@ -246,10 +246,25 @@ class CoulombStep {
                     const Vector *guess) {
     const Vector gain = (lead_.array() + h).matrix().cwiseQuotient(velocity_);
     const Vector stiffness = gain.cwiseProduct(coulomb_);
-    const Vector holding = nonlinear_effects(model_, data_, q, qd);
-    double tolerance = 1e-12 * (drive.cwiseAbs().maxCoeff() + holding.cwiseAbs().maxCoeff() +
-                                largest_);
-    tolerance = tolerance * tolerance;
+    // the holding torque n(q, qd) (an RNEA pass) is computed when first needed: for the
+    // merit, or for the tolerance 1e-12 (|drive| + |holding| + largest Coulomb) where the
+    // residual does not meet it without the holding term (never larger, rounding being
+    // monotonic): most steps converge at the first check (planar4 identified on MuJoCo:
+    // 79 %) and need none
+    Vector holding;
+    bool held = false;
+    auto holding_torque = [&]() -> const Vector & {
+      if (!held) holding = nonlinear_effects(model_, data_, q, qd);
+      held = true;
+      return holding;
+    };
+    const double scale = drive.cwiseAbs().maxCoeff();
+    auto converged = [&](double squared) {
+      double tolerance = 1e-12 * (scale + largest_);
+      if (squared <= tolerance * tolerance) return true;
+      tolerance = 1e-12 * (scale + holding_torque().cwiseAbs().maxCoeff() + largest_);
+      return squared <= tolerance * tolerance;
+    };
     const Vector y0 = qd.cwiseQuotient(velocity_);
     Vector a = guess ? *guess : Vector::Zero(qd.size());
     Vector t = shape_(y0 + gain.cwiseProduct(a));
@@ -268,15 +283,15 @@ class CoulombStep {
         const Vector y = y0 + gain.cwiseProduct(trial);
         t = shape_(y);
         new_residual = torque + coulomb_.cwiseProduct(t) - drive;
-        if (dot(new_residual, new_residual) <= tolerance) return trial;
+        if (converged(dot(new_residual, new_residual))) return trial;
         if (!started) {
           const Vector start = inverse_dynamics(model_, data_, q, qd, a);
           const Vector y_start = y0 + gain.cwiseProduct(a);
           residual = start + coulomb_.cwiseProduct(shape_(y_start)) - drive;
-          potential = merit(a, start, y_start, holding, drive, gain);
+          potential = merit(a, start, y_start, holding_torque(), drive, gain);
           started = true;
         }
-        new_potential = merit(trial, torque, y, holding, drive, gain);
+        new_potential = merit(trial, torque, y, holding_torque(), drive, gain);
         if (!std::isfinite(new_potential) || length < 1e-9) return trial;
         if (new_potential <= potential + 1e-4 * length * dot(residual, target - a)) break;
         length *= 0.5;
