@@ -380,35 +380,47 @@ struct Plant {
       : model(model), data(model), viscous(viscous), coulomb(coulomb), velocity(velocity),
         lead(lead), shape(tanh, saturated), rubs(any_nonzero(viscous)),
         sticks(any_nonzero(coulomb)), runge_kutta(runge_kutta),
-        step(model, coulomb, velocity, lead, shape) {}
+        step(model, coulomb, velocity, lead, shape), a1(model.nv), a2(model.nv), a3(model.nv),
+        a4(model.nv), v2(model.nv), v3(model.nv), v4(model.nv), stage_q(model.nq),
+        stage_drive(model.nv) {}
   const pinocchio::Model &model;
   pinocchio::Data data;
   const Vector viscous, coulomb, velocity, lead;  // Coulomb smoothing [rad/s], lead [s]
   const FrictionShape shape;
   const bool rubs, sticks, runge_kutta;
   CoulombStep step;
+  // a Runge-Kutta step's stages (runge_kutta_step)
+  Vector a1, a2, a3, a4, v2, v3, v4, stage_q, stage_drive;
 };
 
 // The plant's acceleration [rad/s^2] at (q, qd) under the held torque ``force`` less its
-// viscous friction at qd (eqn 2).
-Vector plant_acceleration(Plant &plant, const Vector &q, const Vector &qd,
-                          const Vector &force) {
-  if (plant.rubs)
-    return forward_dynamics(plant.model, plant.data, q, qd,
-                            force - plant.viscous.cwiseProduct(qd));
-  return forward_dynamics(plant.model, plant.data, q, qd, force);
+// viscous friction at qd (eqn 2), into ``out``.
+void plant_acceleration(Plant &plant, const In &q, const In &qd, const Vector &force,
+                        Vector &out) {
+  if (plant.rubs) {
+    plant.stage_drive = force - plant.viscous.cwiseProduct(qd);
+    out = forward_dynamics(plant.model, plant.data, q, qd, plant.stage_drive);
+  } else {
+    out = forward_dynamics(plant.model, plant.data, q, qd, force);
+  }
 }
 
-// One classical Runge-Kutta step of the plant under the torque ``force`` held over it.
-void runge_kutta_step(Plant &plant, const Vector &q, const Vector &qd, const Vector &force,
-                      double h, Row q_next, Row qd_next) {
-  const Vector a1 = plant_acceleration(plant, q, qd, force);
-  const Vector v2 = qd + (0.5 * h) * a1;
-  const Vector a2 = plant_acceleration(plant, q + (0.5 * h) * qd, v2, force);
-  const Vector v3 = qd + (0.5 * h) * a2;
-  const Vector a3 = plant_acceleration(plant, q + (0.5 * h) * v2, v3, force);
-  const Vector v4 = qd + h * a3;
-  const Vector a4 = plant_acceleration(plant, q + h * v3, v4, force);
+// One classical Runge-Kutta step of the plant under the torque ``force`` held over it (the
+// stages in the plant's vectors, allocated once).
+void runge_kutta_step(Plant &plant, const In &q, const In &qd, const Vector &force, double h,
+                      Row q_next, Row qd_next) {
+  Vector &a1 = plant.a1, &a2 = plant.a2, &a3 = plant.a3, &a4 = plant.a4, &v2 = plant.v2,
+         &v3 = plant.v3, &v4 = plant.v4, &stage = plant.stage_q;
+  plant_acceleration(plant, q, qd, force, a1);
+  v2 = qd + (0.5 * h) * a1;
+  stage = q + (0.5 * h) * qd;
+  plant_acceleration(plant, stage, v2, force, a2);
+  v3 = qd + (0.5 * h) * a2;
+  stage = q + (0.5 * h) * v2;
+  plant_acceleration(plant, stage, v3, force, a3);
+  v4 = qd + h * a3;
+  stage = q + h * v3;
+  plant_acceleration(plant, stage, v4, force, a4);
   q_next = q + (h / 6.0) * (qd + 2.0 * v2 + 2.0 * v3 + v4);
   qd_next = qd + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
 }
