@@ -17,7 +17,8 @@
 // sum_j g_j (normal_j x - moment_j)[columns] with g_j = independent / (samples var_j) (or
 // w_j), Hessian sum_j g_j normal_j[columns, columns], plus the tail prior's and the bodies'
 // exact prior terms (inertial._body_prior: B^-T theta and B^-T (1 - sum_k g_k d^2 x_k /
-// d theta^2) B^-1, B = dx / d theta). The minimisation is bounded_newton.minimize's:
+// d theta^2) B^-1, B = dx / d theta). The minimisation is that of
+// test/core/identification/reference_bounded_newton.py (the numpy reference):
 // Marquardt-scaled Levenberg-Marquardt steps with an active set on the lower bounds
 // spec["lower"], Nielsen's damping update, a step that would leave the physical bodies cut
 // to 0.99 of the way to their boundary, until a step predicts a decrease below
@@ -53,11 +54,17 @@ using Matrix10 = Eigen::Matrix<double, 10, 10>;
 namespace {
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
-// bounded_newton's constants (its module names and explains each)
+// mu of the first step: Madsen, Nielsen & Tingleff's tau for a start believed close to the
+// minimum (the previous estimate, or the nominal)
 constexpr double INITIAL_DAMPING = 1e-3;
+// a step is taken when its actual decrease is this fraction of the predicted one
 constexpr double ACCEPT = 1e-4;
+// a coordinate within this of its bound (relative to 1 + |bound|) is on it
 constexpr double AT_BOUND = 1e-12;
+// the fraction of the way to the domain's boundary a step may go: the usual interior-point
+// fraction (IPOPT's tau_min, Wachter & Biegler 2006)
 constexpr double TO_BOUNDARY = 0.99;
+// mu beyond which no step is found (the start is a minimum to rounding)
 constexpr double MAX_DAMPING = 1e16;
 constexpr int BODY = 10;  // inertial parameters per body
 // the entry (ROWS[a], COLUMNS[a]) of E that coordinate a sets: the diagonal, then the
@@ -317,7 +324,7 @@ struct Objective {
 
 // ------------------------------------------------------------------ bounded Newton
 // The damped Newton step with the coordinates ``held`` kept and those that would cross
-// their bound put on it (bounded_newton._step); false where the damped Hessian is not PD.
+// their bound put on it (the reference's _step); false where the damped Hessian is not PD.
 bool newton_step(const Matrix &H, const Vector &D, const Vector &g, const Vector &u,
                  const Vector &lower, const std::vector<bool> &held, double mu, Vector &step) {
   const Eigen::Index n = u.size();
@@ -357,7 +364,7 @@ bool newton_step(const Matrix &H, const Vector &D, const Vector &g, const Vector
   return true;
 }
 
-// bounded_newton.minimize on the objective from ``u`` (projected onto the bounds).
+// The reference's minimize on the objective from ``u`` (projected onto the bounds).
 Vector minimize(Objective &objective, Vector u, const Vector &lower, double decrease,
                 long max_iterations) {
   const Eigen::Index n = u.size();
