@@ -266,13 +266,23 @@ class Observer:
         return np.array([np.interp(stamp, stamps, points[:, k]) for k in range(3)])
 
     def _settled_truth(self, wall):
-        """The true tip averaged over TRUTH_WINDOW before the last ground truth that had
-        arrived at ``wall`` (the arm holds its final pose until the next reset starts)."""
-        rows = [row for row in self.truth if row[0] <= wall]
-        if not rows:
+        """The true tip the arm held after the motion before ``wall`` (a trial's status; the
+        arm holds its final pose until the next controller goal, the next trial's reset):
+        averaged over TRUTH_WINDOW of the arm's clock before that goal started (its arrival
+        on the arm's clock) or, with none, before the last ground truth; by the ground
+        truth's stamps, whenever it arrived. By arrival instead, a loaded machine's late
+        ground truth put the window inside the motion (1.2 cm off a pose the tracker, and
+        the same theta of plain's, had within 27 um: at 5x real time a 0.1 s delay is 0.5 s
+        of the arm's clock)."""
+        if not self.truth:
             return None
-        last = rows[-1][1]
-        return np.mean([row[2] for row in rows if row[1] >= last - TRUTH_WINDOW], axis=0)
+        following = [start for start, _ in self._starts(wall, math.inf)]
+        stamps = np.array([row[1] for row in self.truth])
+        last = min(self._arm_time(following[0]), stamps.max()) if following else stamps.max()
+        held = (stamps <= last) & (stamps >= last - TRUTH_WINDOW)
+        if not np.any(held):
+            return None
+        return np.mean(np.array([row[2] for row in self.truth])[held], axis=0)
 
     def trial_rows(self, goal, trials, sent, at_final_time, T):
         """Per trial: true error [m], the learner's error and J_c, the wall time split."""
