@@ -135,12 +135,18 @@ class Tanh {
 
   Vector operator()(const Vector &x) const {
     Vector y(x.size());
+    into(x, y);
+    return y;
+  }
+
+  // tanh(x) into y (of x's size: no allocation).
+  void into(const Vector &x, Vector &y) const {
+    y.resize(x.size());
     char *const data[2] = {reinterpret_cast<char *>(const_cast<double *>(x.data())),
                            reinterpret_cast<char *>(y.data())};
     const npy_intp size[1] = {x.size()}, strides[2] = {sizeof(double), sizeof(double)};
     if (info_->strided_loop(info_->context, data, size, strides, info_->auxdata) != 0)
       throw std::runtime_error("np.tanh's loop failed");
-    return y;
   }
 
  private:
@@ -179,20 +185,25 @@ class FrictionShape {
       : tanh_(tanh), saturated_(saturated), any_(any_nonzero(saturated)) {}
 
   Vector operator()(const Vector &y) const {
-    Vector s = tanh_(y);
-    if (any_)
-      for (Eigen::Index j = 0; j < y.size(); ++j)
-        if (saturated_[j] != 0.0) s[j] = std::min(1.0, std::max(-1.0, y[j]));
+    Vector s(y.size());
+    into(y, s);
     return s;
   }
 
-  // d (gain c s(y)) / dy * ... : ``stiffness`` times s'(y), given s = s(y).
-  Vector slope(const Vector &stiffness, const Vector &s) const {
-    Vector slope = stiffness - stiffness.cwiseProduct(s).cwiseProduct(s);
+  // s(y) into ``s`` (no allocation at y's size).
+  void into(const Vector &y, Vector &s) const {
+    tanh_.into(y, s);
+    if (any_)
+      for (Eigen::Index j = 0; j < y.size(); ++j)
+        if (saturated_[j] != 0.0) s[j] = std::min(1.0, std::max(-1.0, y[j]));
+  }
+
+  // d (gain c s(y)) / dy * ... : ``stiffness`` times s'(y), given s = s(y), into ``slope``.
+  void slope_into(const Vector &stiffness, const Vector &s, Vector &slope) const {
+    slope = stiffness - stiffness.cwiseProduct(s).cwiseProduct(s);
     if (any_)
       for (Eigen::Index j = 0; j < s.size(); ++j)
         if (saturated_[j] != 0.0) slope[j] = std::abs(s[j]) < 1.0 ? stiffness[j] : 0.0;
-    return slope;
   }
 
   Vector potential(const Vector &y) const {
@@ -242,21 +253,22 @@ class CoulombStep {
         armature_(model.armature), coulomb_(coulomb), velocity_(velocity), lead_(lead),
         largest_(coulomb.maxCoeff()), shape_(shape) {}
 
-  Vector operator()(const Row &q, const Row &qd, const Vector &drive, double h,
-                    const Vector *guess) {
-    const Vector gain = (lead_.array() + h).matrix().cwiseQuotient(velocity_);
-    const Vector stiffness = gain.cwiseProduct(coulomb_);
+  // The step's acceleration (the class's vectors hold each quantity of the Newton
+  // iterations, allocated once: a step allocates nothing while it converges at once).
+  const Vector &operator()(const Row &q, const Row &qd, const Vector &drive, double h,
+                           const Vector *guess) {
+    gain_ = (lead_.array() + h).matrix().cwiseQuotient(velocity_);
+    stiffness_ = gain_.cwiseProduct(coulomb_);
     // the holding torque n(q, qd) (an RNEA pass) is computed when first needed: for the
     // merit, or for the tolerance 1e-12 (|drive| + |holding| + largest Coulomb) where the
     // residual does not meet it without the holding term (never larger, rounding being
     // monotonic): most steps converge at the first check (planar4 identified on MuJoCo:
     // 79 %) and need none
-    Vector holding;
     bool held = false;
     auto holding_torque = [&]() -> const Vector & {
-      if (!held) holding = nonlinear_effects(model_, data_, q, qd);
+      if (!held) holding_ = nonlinear_effects(model_, data_, q, qd);
       held = true;
-      return holding;
+      return holding_;
     };
     const double scale = drive.cwiseAbs().maxCoeff();
     auto converged = [&](double squared) {
@@ -265,46 +277,50 @@ class CoulombStep {
       tolerance = 1e-12 * (scale + holding_torque().cwiseAbs().maxCoeff() + largest_);
       return squared <= tolerance * tolerance;
     };
-    const Vector y0 = qd.cwiseQuotient(velocity_);
-    Vector a = guess ? *guess : Vector::Zero(qd.size());
-    Vector t = shape_(y0 + gain.cwiseProduct(a));
-    Vector residual, new_residual;
+    y0_ = qd.cwiseQuotient(velocity_);
+    if (guess)
+      a_ = *guess;
+    else
+      a_.setZero(qd.size());
+    y_ = y0_ + gain_.cwiseProduct(a_);
+    shape_.into(y_, t_);
     double potential = 0.0, new_potential = 0.0;
     bool started = false;
     for (int iteration = 0; iteration < MAX_NEWTON; ++iteration) {
-      const Vector slope = shape_.slope(stiffness, t);
-      stiff_.armature = armature_ + slope;
-      const Vector target = forward_dynamics(
-          stiff_, stiff_data_, q, qd, drive - coulomb_.cwiseProduct(t) + slope.cwiseProduct(a));
-      Vector trial = target;
+      shape_.slope_into(stiffness_, t_, slope_);
+      stiff_.armature = armature_ + slope_;
+      argument_ = drive - coulomb_.cwiseProduct(t_) + slope_.cwiseProduct(a_);
+      target_ = forward_dynamics(stiff_, stiff_data_, q, qd, argument_);
+      trial_ = target_;
       double length = 1.0;
       while (true) {
-        const Vector torque = inverse_dynamics(model_, data_, q, qd, trial);
-        const Vector y = y0 + gain.cwiseProduct(trial);
-        t = shape_(y);
-        new_residual = torque + coulomb_.cwiseProduct(t) - drive;
-        if (converged(dot(new_residual, new_residual))) return trial;
+        torque_ = inverse_dynamics(model_, data_, q, qd, trial_);
+        y_ = y0_ + gain_.cwiseProduct(trial_);
+        shape_.into(y_, t_);
+        new_residual_ = torque_ + coulomb_.cwiseProduct(t_) - drive;
+        if (converged(dot(new_residual_, new_residual_))) return trial_;
         if (!started) {
-          const Vector start = inverse_dynamics(model_, data_, q, qd, a);
-          const Vector y_start = y0 + gain.cwiseProduct(a);
-          residual = start + coulomb_.cwiseProduct(shape_(y_start)) - drive;
-          potential = merit(a, start, y_start, holding_torque(), drive, gain);
+          start_ = inverse_dynamics(model_, data_, q, qd, a_);
+          y_start_ = y0_ + gain_.cwiseProduct(a_);
+          shape_.into(y_start_, s_start_);
+          residual_ = start_ + coulomb_.cwiseProduct(s_start_) - drive;
+          potential = merit(a_, start_, y_start_, holding_torque(), drive, gain_);
           started = true;
         }
-        new_potential = merit(trial, torque, y, holding_torque(), drive, gain);
-        if (!std::isfinite(new_potential) || length < 1e-9) return trial;
-        if (new_potential <= potential + 1e-4 * length * dot(residual, target - a)) break;
+        new_potential = merit(trial_, torque_, y_, holding_torque(), drive, gain_);
+        if (!std::isfinite(new_potential) || length < 1e-9) return trial_;
+        if (new_potential <= potential + 1e-4 * length * dot(residual_, target_ - a_)) break;
         length *= 0.5;
-        trial = a + length * (target - a);
+        trial_ = a_ + length * (target_ - a_);
       }
-      a = trial;
-      residual = new_residual;
+      a_ = trial_;
+      residual_ = new_residual_;
       potential = new_potential;
     }
     char message[200];
     std::snprintf(message, sizeof message,
                   "the Coulomb friction step did not converge in %d Newton iterations "
-                  "(residual %.3g N m)", MAX_NEWTON, std::sqrt(dot(residual, residual)));
+                  "(residual %.3g N m)", MAX_NEWTON, std::sqrt(dot(residual_, residual_)));
     throw std::range_error(message);
   }
 
@@ -323,6 +339,8 @@ class CoulombStep {
   const Vector armature_, coulomb_, velocity_, lead_;
   const double largest_;
   const FrictionShape &shape_;
+  Vector gain_, stiffness_, holding_, y0_, a_, y_, t_, slope_, argument_, target_, trial_,
+      torque_, new_residual_, start_, y_start_, s_start_, residual_;
 };
 
 // A MuJoCo model and data (from MjModel._address and MjData._address) and the dof of each
