@@ -72,35 +72,6 @@ constexpr int BODY = 10;  // inertial parameters per body
 constexpr int ROWS[BODY] = {0, 1, 2, 3, 1, 2, 2, 3, 3, 3};
 constexpr int COLUMNS[BODY] = {0, 1, 2, 3, 0, 0, 1, 0, 1, 2};
 
-// A C-contiguous float64 array (numpy) of a given shape, held for the call.
-class Array {
- public:
-  Array(PyObject *value, const char *key, std::vector<Py_ssize_t> shape, bool writable = false) {
-    const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(value, &view_, flags) != 0) throw PythonError();
-    bool shaped = view_.ndim == static_cast<int>(shape.size());
-    for (std::size_t axis = 0; shaped && axis < shape.size(); ++axis)
-      shaped = view_.shape[axis] == shape[axis];
-    if (std::string(view_.format) != "d" || !shaped) {
-      PyBuffer_Release(&view_);
-      throw std::invalid_argument(std::string(key) + ": a float64 array of another shape");
-    }
-  }
-  ~Array() { PyBuffer_Release(&view_); }
-  Array(const Array &) = delete;
-  Array &operator=(const Array &) = delete;
-  double *data() const { return static_cast<double *>(view_.buf); }
-
- private:
-  Py_buffer view_;
-};
-
-long integer(PyObject *spec, const char *key) {
-  const long result = PyLong_AsLong(item(spec, key));
-  if (result == -1 && PyErr_Occurred()) throw PythonError();
-  return result;
-}
-
 // Raised where the Python code's numpy raises LinAlgError; a ValueError in Python.
 struct NotPositiveDefinite : std::invalid_argument {
   NotPositiveDefinite() : std::invalid_argument("a pseudo-inertia is not positive definite") {}
@@ -370,7 +341,8 @@ Vector minimize(Objective &objective, Vector u, const Vector &lower, double decr
   const Eigen::Index n = u.size();
   u = u.cwiseMax(lower);
   double f = objective.cost(u);
-  if (!std::isfinite(f)) throw std::invalid_argument("the start is outside the objective's domain");
+  if (!std::isfinite(f))
+    throw std::invalid_argument("the start is outside the objective's domain");
   Vector bound(n);
   for (Eigen::Index i = 0; i < n; ++i)
     bound[i] = lower[i] + AT_BOUND * (1.0 + (std::isfinite(lower[i]) ? std::abs(lower[i]) : 0.0));
@@ -421,24 +393,20 @@ void maximum(PyObject *spec) {
                    bodies = integer(spec, "bodies"), ends = integer(spec, "ends"),
                    k = PyObject_Length(item(spec, "columns"));
   if (k < 0) throw PythonError();
-  const Array columns_in(item(spec, "columns"), "columns", {k});
+  const Float64Buffer columns_in(spec, "columns", {k});
   if (joints < 1 || p < 1 || bodies < 0 || k < 1 || ends < 0 || ends > k ||
       (ends != 0 && ends != BODY * bodies))
     throw std::invalid_argument("joints, p, columns >= 1; ends 0 or 10 per body");
   const Py_ssize_t tail = k - ends;
-  const Array normal(item(spec, "normal"), "normal", {joints, p, p}),
-      moment(item(spec, "moment"), "moment", {joints, p}),
-      energy(item(spec, "energy"), "energy", {joints}),
-      floor(item(spec, "floor"), "floor", {joints}),
-      x_start(item(spec, "x_start"), "x_start", {p}),
-      centre(item(spec, "centre"), "centre", {tail}),
-      weight(item(spec, "weight"), "weight", {tail}),
-      factors(item(spec, "factors"), "factors", {bodies, 4, 4}),
-      lower(item(spec, "lower"), "lower", {k}), out(item(spec, "u"), "u", {k}, true);
-  PyObject *weights_item = item(spec, "weights");
-  std::unique_ptr<Array> weights;
-  if (weights_item != Py_None) weights = std::make_unique<Array>(weights_item, "weights",
-                                                                 std::vector<Py_ssize_t>{joints});
+  const Float64Buffer normal(spec, "normal", {joints, p, p}),
+      moment(spec, "moment", {joints, p}), energy(spec, "energy", {joints}),
+      floor(spec, "floor", {joints}),
+      x_start(spec, "x_start", {p}), centre(spec, "centre", {tail}),
+      weight(spec, "weight", {tail}), factors(spec, "factors", {bodies, 4, 4}),
+      lower(spec, "lower", {k}), out(spec, "u", {k}, true);
+  std::unique_ptr<Float64Buffer> weights;
+  if (item(spec, "weights") != Py_None)
+    weights = std::make_unique<Float64Buffer>(spec, "weights", std::vector<Py_ssize_t>{joints});
   objective.joints = joints;
   objective.p = p;
   objective.k = k;

@@ -1,9 +1,12 @@
-// What the simulator's two CPython extensions (_rollout.cpp, _tangent.cpp) share: the
-// signal of a Python error in flight, and the items of the ``spec`` dict each is called
-// with, and the call of a function of them from Python. Included after <Python.h>.
+// What the core's CPython extensions (_rollout.cpp, _tangent.cpp, _posterior.cpp) share:
+// the signal of a Python error in flight, the items of the ``spec`` dict each is called
+// with (a float, an integer, a float64 array), and the call of a function of them from
+// Python. Included after <Python.h>.
 #pragma once
 
 #include <stdexcept>
+#include <string>
+#include <vector>
 
 namespace {
 
@@ -26,6 +29,45 @@ double number(PyObject *spec, const char *key) {
   if (value == -1.0 && PyErr_Occurred()) throw PythonError();
   return value;
 }
+
+// The integer ``spec[key]``.
+inline long integer(PyObject *spec, const char *key) {
+  const long result = PyLong_AsLong(item(spec, key));
+  if (result == -1 && PyErr_Occurred()) throw PythonError();
+  return result;
+}
+
+// The C-contiguous float64 array (numpy) ``spec[key]`` of a given shape, held for the call.
+class Float64Buffer {
+ public:
+  Float64Buffer(PyObject *spec, const char *key, std::vector<Py_ssize_t> shape,
+                bool writable = false)
+      : shape_(shape) {
+    const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(item(spec, key), &view_, flags) != 0) throw PythonError();
+    bool shaped = view_.ndim == static_cast<int>(shape.size());
+    for (std::size_t axis = 0; shaped && axis < shape.size(); ++axis)
+      shaped = view_.shape[axis] == shape[axis];
+    if (std::string(view_.format) != "d" || !shaped) {
+      PyBuffer_Release(&view_);
+      std::string expected;
+      for (const Py_ssize_t size : shape)
+        expected += (expected.empty() ? "" : ", ") + std::to_string(size);
+      throw std::invalid_argument(std::string(key) + ": expected a float64 array of shape (" +
+                                  expected + ")");
+    }
+  }
+  ~Float64Buffer() { PyBuffer_Release(&view_); }
+  Float64Buffer(const Float64Buffer &) = delete;
+  Float64Buffer &operator=(const Float64Buffer &) = delete;
+
+  double *data() const { return static_cast<double *>(view_.buf); }
+  double operator[](Py_ssize_t k) const { return data()[k]; }
+
+ protected:
+  Py_buffer view_;
+  std::vector<Py_ssize_t> shape_;
+};
 
 // A call of ``body(spec)`` with its C++ exceptions as Python ones.
 template <typename Body>

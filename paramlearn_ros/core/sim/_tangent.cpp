@@ -71,47 +71,16 @@ using In = Eigen::Ref<const Vector>;
 
 namespace {
 
-long integer(PyObject *spec, const char *key) {
-  const long result = PyLong_AsLong(item(spec, key));
-  if (result == -1 && PyErr_Occurred()) throw PythonError();
-  return result;
-}
-
-// A C-contiguous float64 array (numpy) of a given shape, held for the call.
-class Array {
+// A float64 array of the spec (Float64Buffer) with its rows and slices as Eigen maps.
+class Array : public Float64Buffer {
  public:
-  Array(PyObject *spec, const char *key, std::vector<Py_ssize_t> shape, bool writable = false)
-      : shape_(shape) {
-    const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(item(spec, key), &view_, flags) != 0) throw PythonError();
-    bool shaped = view_.ndim == static_cast<int>(shape.size());
-    for (std::size_t axis = 0; shaped && axis < shape.size(); ++axis)
-      shaped = view_.shape[axis] == shape[axis];
-    if (std::string(view_.format) != "d" || !shaped) {
-      PyBuffer_Release(&view_);
-      std::string expected;
-      for (const Py_ssize_t size : shape)
-        expected += (expected.empty() ? "" : ", ") + std::to_string(size);
-      throw std::invalid_argument(std::string(key) + ": expected a float64 array of shape (" +
-                                  expected + ")");
-    }
-  }
-  ~Array() { PyBuffer_Release(&view_); }
-  Array(const Array &) = delete;
-  Array &operator=(const Array &) = delete;
-
-  double *data() const { return static_cast<double *>(view_.buf); }
-  double operator[](Py_ssize_t k) const { return data()[k]; }
+  using Float64Buffer::Float64Buffer;
   // Row k of a matrix (steps, n) as a vector.
   RowMap row(Py_ssize_t k) const { return RowMap(data() + k * shape_[1], shape_[1]); }
   // Slice k of an array (steps, n, d) as an n x d matrix.
   SliceMap slice(Py_ssize_t k) const {
     return SliceMap(data() + k * shape_[1] * shape_[2], shape_[1], shape_[2]);
   }
-
- private:
-  Py_buffer view_;
-  std::vector<Py_ssize_t> shape_;
 };
 
 const pinocchio::Model &model_of(PyObject *spec, const char *key, Py_ssize_t n) {
