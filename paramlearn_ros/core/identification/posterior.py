@@ -55,6 +55,22 @@ def parameters_of(factors, z):
     return np.concatenate([inertial.ravel(), z[split:]])
 
 
+def free_layout(factors, free):
+    """(split, body, tail, columns, ends) of the coordinates ``free`` (a mask over z)
+    estimates: the bodies' coordinates end at ``split``, ``body`` whether they are estimated
+    (all or none: ValueError otherwise), ``tail`` the indices of the free ones after them,
+    ``columns`` those of every free one; the estimated u = x[columns] holds the bodies'
+    (``ends`` of them) first, then the tail's."""
+    split = _BODY * len(factors)
+    free = np.asarray(free, dtype=bool)
+    body = bool(np.all(free[:split]))
+    if not body and np.any(free[:split]):
+        raise ValueError('the bodies are estimated whole or held whole')
+    tail = np.flatnonzero(free[split:]) + split
+    columns = np.flatnonzero(free)
+    return split, body, tail, columns, len(columns) - len(tail)
+
+
 def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor,
             free, lower_tail=0.0, weights=None):
     """The MAP coordinates z (module doc) from ``start`` (coordinates z, the held ones kept):
@@ -71,14 +87,7 @@ def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor
       of each joint's rows (the data term ``sum_j w_j RSS_j / 2``).
     """
     normal, moment, energy, samples, independent = normals
-    split = _BODY * len(factors)
-    free = np.asarray(free, dtype=bool)
-    body = bool(np.all(free[:split]))
-    if not body and np.any(free[:split]):
-        raise ValueError('the bodies are estimated whole or held whole')
-    tail = np.flatnonzero(free[split:]) + split
-    columns = np.flatnonzero(free)
-    ends = len(columns) - len(tail)  # u = x[columns]: the bodies' first, then the tail's
+    split, body, tail, columns, ends = free_layout(factors, free)
     x_start = parameters_of(factors, start)
     lower = np.concatenate([np.full(ends, -np.inf), np.full(len(tail), float(lower_tail))])
     spec = {'joints': normal.shape[0], 'p': normal.shape[1],

@@ -292,7 +292,9 @@ class Identification:
         self._cached = self._warm = None
         self._warm_held = {}  # per held-out fit (treatment and form): its last coordinates
         self._dry_joints = {}  # per signal treatment: the joints of a clear dry friction
-        self._fitted_forms = {}  # per treatment: the _form of its fitted blocks
+        # per treatment: its fitted blocks' normals in the form found on them (_form) and
+        # the held-out blocks' in that form (cached until the next add)
+        self._held_forms = {}
 
     _PARTS = ('fitted', 'held')
 
@@ -355,7 +357,7 @@ class Identification:
         self._warm_held = {key[len(WARM_HELD):]: np.array(value, dtype=float)
                            for key, value in state.items() if key.startswith(WARM_HELD)
                            and np.shape(value) == np.shape(self._start())}
-        self._cached, self._dry_joints, self._fitted_forms = None, {}, {}
+        self._cached, self._dry_joints, self._held_forms = None, {}, {}
 
     @property
     def samples(self):
@@ -417,7 +419,7 @@ class Identification:
                         (rows * w[:, :, None])[kept], (tau * w)[kept], (qd * w)[kept],
                         (qdd * w)[kept], gain, (coulomb * w[:, :, None])[kept])
         self.records += 1
-        self._cached, self._dry_joints, self._fitted_forms = None, {}, {}
+        self._cached, self._dry_joints, self._held_forms = None, {}, {}
 
     def estimate(self):
         """The :class:`Estimate` from all records added so far (cached until the next add)."""
@@ -547,19 +549,20 @@ class Identification:
         held = self._data[signals + AWAY_FROM_REST, 'held']
         if fitted.samples == 0 or held.samples == 0:
             return None
-        if treatment != signals:
-            if not np.any(self._dry(signals)):  # no joint's rows differ: not a treatment
-                return None
-            fitted = self._part(treatment, 'fitted')
-        if treatment not in self._fitted_forms:  # the same for both forms of the model
-            self._fitted_forms[treatment] = self._form(fitted, signals == 'filtered')
-        laws, normals, weights = self._fitted_forms[treatment]
+        if treatment != signals and not np.any(self._dry(signals)):
+            return None  # no joint's rows differ: not a treatment
+        if treatment not in self._held_forms:  # the same for both forms of the model
+            if treatment != signals:
+                fitted = self._part(treatment, 'fitted')
+            laws, normals, weights = self._form(fitted, signals == 'filtered')
+            heard = held.with_coulomb(self._coulomb_first, laws).combined(self._base, weights)
+            self._held_forms[treatment] = normals, heard
+        normals, heard = self._held_forms[treatment]
         nominal = None if body else self._held(np.zeros(self.nominal.nq, dtype=bool), True)
         key = treatment + ('' if body else NOMINAL_BODY)
         z, x = self._map(normals, self._warm_held.get(key, self._start()), True, nominal,
                          key in self._warm_held)[:2]
         self._warm_held[key] = z
-        heard = held.with_coulomb(self._coulomb_first, laws).combined(self._base, weights)
         mean_square = np.maximum(heard.energy / heard.samples, 1e-300)
         relative = heard.residual_variance(x) / mean_square
         return float(np.sum(relative) / (held.independent / held.samples))

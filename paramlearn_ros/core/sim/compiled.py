@@ -1,6 +1,6 @@
 """The core's compiled kernels, built by ``make`` from the C++ beside this module and loaded
 here once, with a message that says how to build them when they are missing:
-``rollout`` (``_rollout.so``: the simulator's step loop) and ``tangent`` (``_tangent.so``: the
+``rollout`` (``_rollout.so``: the simulator's step loop), ``tangent`` (``_tangent.so``: the
 closed loop's tangent pass, the inertia diagonals, the reduced problem's Newton solver and the
 cold start's feedback loop) and ``posterior`` (``_posterior.so``: the identification's MAP
 minimisation, :func:`paramlearn_ros.core.identification.posterior.maximum`)."""

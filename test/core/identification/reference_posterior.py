@@ -9,7 +9,7 @@ from paramlearn_ros.core.identification.inertial import (_BODY, _body_coordinate
                                                          _body_prior, _reach)
 from paramlearn_ros.core.identification.normals import residual_sums
 from paramlearn_ros.core.identification.posterior import (DECREASE, MAX_ITERATIONS,
-                                                          parameters_of)
+                                                          free_layout, parameters_of)
 
 import reference_bounded_newton as bounded_newton
 
@@ -19,14 +19,7 @@ def maximum(normals, factors, start, prior_scale, tail_centre, tail_sigma, floor
     """posterior.maximum's MAP coordinates z in numpy (its arguments; ``decrease`` and
     ``max_iterations`` the minimisation's)."""
     normal, moment, energy, samples, independent = normals
-    split = _BODY * len(factors)
-    free = np.asarray(free, dtype=bool)
-    body = bool(np.all(free[:split]))
-    if not body and np.any(free[:split]):
-        raise ValueError('the bodies are estimated whole or held whole')
-    tail = np.flatnonzero(free[split:]) + split
-    columns = np.flatnonzero(free)
-    ends = len(columns) - len(tail)  # u = x[columns]: the bodies' first, then the tail's
+    split, body, tail, columns, ends = free_layout(factors, free)
     x_start = parameters_of(factors, start)
     centre, weight = tail_centre[tail - split], 1.0 / tail_sigma[tail - split] ** 2
     local = normal[:, columns][:, :, columns]
