@@ -277,28 +277,23 @@ def run_sequence(config, setup, settings, scenario_name, scenario, method, mode,
     return rows
 
 
-def run_arm_sequence(config, method, mode, count=None):
+def run_arm_sequence(config, method, count=None):
     """The first ``count`` goals (None: all) of one robot (its :func:`.robust.robot_goals`
-    for the robot's ``*_jtc.yaml``) and method on jtc_arm over ROS (module doc): their
-    rows; in ``cold`` mode the system (store, learner, arm) starts anew for each goal
-    (:func:`bench` runs the warm mode only)."""
+    for the robot's ``*_jtc.yaml``) and method on jtc_arm over ROS (module doc), in turn on
+    one system (warm: a cold goal would start the system anew): their rows."""
     robot = ARM_ROBOTS[config]
     learner_config, _, factor = arm.ROBOTS[robot]
     setup = build_setup(node_parameters(learner_config, 'learner'))
     goals = robot_goals(setup)[:count]
     T = float(setup.structure.T)
-    parts = [[goal] for goal in goals] if mode == 'cold' else [list(goals)]
     rows = []
     with tempfile.TemporaryDirectory(prefix='paramlearn-bench-compute-') as work:
-        for k, part in enumerate(parts):
-            directory = Path(work) / str(k)
-            directory.mkdir()
-            report = arm.run_one(robot, ARM_CASE, method,
-                                 [(np.asarray(goal, float), False) for goal in part], factor,
-                                 directory)
-            for goal in report['goals']:
-                rows.append(_arm_row(goal, T))
-                _print_row(setup.robot_name, ARM_SCENARIO, method, mode, rows[-1])
+        report = arm.run_one(robot, ARM_CASE, method,
+                             [(np.asarray(goal, float), False) for goal in goals], factor,
+                             Path(work))
+        for goal in report['goals']:
+            rows.append(_arm_row(goal, T))
+            _print_row(setup.robot_name, ARM_SCENARIO, method, 'warm', rows[-1])
     return rows
 
 
@@ -410,7 +405,7 @@ def bench(robots=ROBOTS, scenarios=SCENARIOS, methods=METHODS, modes=MODES, goal
                     if name == ARM_SCENARIO and mode != 'warm':
                         continue  # cold would start the whole system for each goal
                     before = calibration_ms(setup, settings, clock)
-                    rows = (run_arm_sequence(config, method, mode, goals)
+                    rows = (run_arm_sequence(config, method, goals)
                             if name == ARM_SCENARIO else
                             run_sequence(config, setup, settings, name, known[name], method,
                                          mode, targets, clock))
