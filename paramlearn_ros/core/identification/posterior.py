@@ -24,9 +24,10 @@ that would leave the physical bodies cut to 0.99 of the way to their boundary), 
 data term is a function of quadratics and the prior's log-Cholesky coordinates follow
 from a Cholesky factorisation (:func:`.inertial._body_coordinates`): its Hessian is the
 Gauss-Newton one of the data term (``sum_j n_j / (N sigma_j^2) N_j``, the weighted normal matrix)
-plus the prior's exact one (:func:`.inertial._body_prior`); friction, armature and lag
-are bounded below by 0, and a step is kept inside the physical bodies (positive definite
-pseudo-inertias, :func:`.inertial._reach`).
+plus the prior's exact one (its derivatives through the log-Cholesky map, B = dx / d theta:
+``B^-T theta`` and ``B^-T (1 - sum_k g_k d^2 x_k / d theta^2) B^-1``); friction, armature and
+lag are bounded below by 0, and a step is kept inside the physical bodies (positive definite
+pseudo-inertias).
 
 The minimisation is compiled (``paramlearn_ros/core/sim/_posterior.cpp``, built by
 ``make``; test/core/identification/reference_posterior.py writes it out in numpy): each

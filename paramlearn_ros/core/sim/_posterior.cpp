@@ -16,8 +16,8 @@
 // in numpy's tril_indices(4, -1) order; infinite F where a body is not physical). Gradient
 // sum_j g_j (normal_j x - moment_j)[columns] with g_j = independent / (samples var_j) (or
 // w_j), Hessian sum_j g_j normal_j[columns, columns], plus the tail prior's and the bodies'
-// exact prior terms (inertial._body_prior: B^-T theta and B^-T (1 - sum_k g_k d^2 x_k /
-// d theta^2) B^-1, B = dx / d theta). The minimisation is that of
+// exact prior terms (the reference's _body_prior: B^-T theta and B^-T (1 - sum_k g_k d^2
+// x_k / d theta^2) B^-1, B = dx / d theta). The minimisation is that of
 // test/core/identification/reference_bounded_newton.py (the numpy reference):
 // Marquardt-scaled Levenberg-Marquardt steps with an active set on the lower bounds
 // spec["lower"], Nielsen's damping update, a step that would leave the physical bodies cut
@@ -157,7 +157,7 @@ bool coordinates_of(const Matrix4 &L0, const double *x, double *theta) {
   return true;
 }
 
-// (gradient, Hessian) of |theta|^2 / 2 in one body's parameters (inertial._body_prior).
+// (gradient, Hessian) of |theta|^2 / 2 in one body's parameters (the reference's _body_prior).
 void body_prior(const Matrix4 &L0, const double *theta, Vector10 &gradient, Matrix10 &hessian) {
   double step[BODY];
   const Matrix10 B = parameter_derivative(L0, theta, step);
@@ -276,7 +276,7 @@ struct Objective {
     }
   }
 
-  // The largest t >= 0 with every body of u + t d physical (inertial._reach).
+  // The largest t >= 0 with every body of u + t d physical (the reference's _reach).
   double reach(const Vector &u, const Vector &d) const {
     if (split == 0) return kInf;
     double largest = -kInf;

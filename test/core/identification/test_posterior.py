@@ -9,8 +9,8 @@ from paramlearn_ros.core.identification import posterior
 
 import reference_posterior
 from paramlearn_ros.core.identification.inertial import (_body_coordinates, _body_parameters,
-                                                         _body_prior, _nominal_factor, _reach,
-                                                         pseudo_inertia)
+                                                         _nominal_factor, pseudo_inertia)
+from reference_posterior import _body_prior, _reach
 
 BODY = np.array([2.0, 0.1, 0.2, -0.1, 0.3, 0.01, 0.25, 0.02, 0.03, 0.2])  # physical
 
