@@ -213,8 +213,8 @@ class Normals:
 class Projection:
     """A symmetric positive semi-definite normal matrix N, scaled to a unit diagonal (D^-1 N
     D^-1 = V diag(l) V^T) and restricted to the eigenvectors of l > 1e-14 max(l): the
-    subspace the data determine. ``root`` (R^T R = N there), ``coordinates(b)`` (r with
-    r^T r = b^T N^+ b, R x = r for N x = b) and ``solve(b)`` (the minimum-norm N^+ b)."""
+    subspace the data determine. ``coordinates(b)`` (r with r^T r = b^T N^+ b: R x = r for
+    N x = b, R^T R = N there) and ``solve(b)`` (the minimum-norm N^+ b)."""
 
     def __init__(self, normal):
         scale = np.sqrt(np.diag(normal))
@@ -223,7 +223,6 @@ class Projection:
         keep = eigenvalues > 1e-14 * max(eigenvalues[-1], 0.0)
         self._scale, self._vectors = scale, vectors[:, keep]
         self._root = np.sqrt(eigenvalues[keep])
-        self.root = (self._vectors * self._root).T * scale
 
     def coordinates(self, b):
         """Lambda^-1/2 V^T D^-1 b (a vector, or one column per right-hand side)."""
