@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from core_fixtures import paper_setup, spatial_setup
-from paramlearn_ros.core.learning import closed_loop_planning, planning
+from paramlearn_ros.core.learning import closed_loop_planning, ours, planning
 from paramlearn_ros.core.learning.cold_start import feedback_theta
 from paramlearn_ros.core.learning.closed_loop_planning import plan_closed_loop
+from paramlearn_ros.core.learning.memory import RobotMemory
 from paramlearn_ros.core.sim import closed_loop
 from paramlearn_ros.core.sim.closed_loop import (ControllerSettings, closed_loop_run,
                                                  closed_loop_sensitivity)
@@ -104,6 +105,39 @@ def test_the_plan_linearises_only_the_iterates_it_steps_from(monkeypatch):
     assert len(set(simulated)) == len(simulated) and len(set(linearised)) == len(linearised)
     assert set(linearised) <= set(simulated) and len(linearised) < len(simulated)
     assert 0 < len(planned) <= len(linearised)
+
+
+def test_the_local_plan_linearises_only_the_iterates_it_steps_from(monkeypatch):
+    """ours._local_plan on a plant with Coulomb friction: each iterate is simulated once,
+    and linearised (from that simulation) only when a Gauss-Newton step is taken from it;
+    the iterate that meets the aim is not linearised."""
+    setup = paper_setup()
+    problem = setup.problem((1.5, 1.2))
+    criterion = setup.criterion(problem)
+    settings = ControllerSettings(setup.robot)
+    memory = RobotMemory(settings)
+    memory.plant = setup.robot.perturbed(coulomb_friction=0.5)
+    linearised, simulated = [], []
+    sensitivity, run = ours.closed_loop_sensitivity, ours.closed_loop_run
+
+    def linearise(problem, settings, plant, theta, run=None):
+        assert run is not None  # the iterate's simulation, not another
+        linearised.append(np.array(theta).tobytes())
+        return sensitivity(problem, settings, plant, theta, run)
+
+    def simulate(problem, settings, plant, theta):
+        simulated.append(np.array(theta).tobytes())
+        return run(problem, settings, plant, theta)
+
+    monkeypatch.setattr(ours, 'closed_loop_sensitivity', linearise)
+    monkeypatch.setattr(ours, 'closed_loop_run', simulate)
+    start = feedback_theta(problem)
+    aim = problem.robot.fk(settings.run(problem, memory.plant, start).q_final) + np.array(
+        [2e-3, -1e-3])
+    theta, iterations = ours._local_plan(problem, criterion, memory, start, aim, 1e-4)
+    assert theta is not None and iterations >= 3
+    assert len(simulated) == iterations and len(set(simulated)) == len(simulated)
+    assert linearised == simulated[:-1]
 
 
 @pytest.mark.parametrize('config', ['planar4.yaml', 'panda.yaml'])
