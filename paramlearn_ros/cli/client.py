@@ -451,8 +451,41 @@ class LearnerClient:
                     and (query_client is None or query_client.service_is_ready())
                     and (action is None or self.takes_action_goals())
                     and (arrivals is None or arrivals.heard()))
+
+        def missing():
+            """What is not up yet, in words."""
+            lacking = [f'no subscriber of {name}' for name in
+                       (self.node.resolve_topic_name(t) for t in topics)
+                       if self.node.count_subscribers(name) == 0]
+            if query_client is not None and not query_client.service_is_ready():
+                service = self.node.resolve_service_name(query_client.srv_name)
+                lacking.append(f'the store\'s service {service} is not ready')
+            if action is not None and not self.takes_action_goals():
+                lacking.append(self._action_not_taking())
+            if arrivals is not None and not arrivals.heard():
+                lacking.append('a subscription of the caller has not matched its publisher')
+            return lacking
         if not self.spin_until(ready, timeout, GRAPH_POLL):
-            raise RuntimeError(f'the system did not come up within {timeout:g} s')
+            lacking = missing()
+            if lacking:  # else it came up just as the wait ended
+                raise RuntimeError(f'the system did not come up within {timeout:g} s: '
+                                   + '; '.join(lacking))
+
+    def _action_not_taking(self):
+        """Why a learn_goal goal would not reach the serving learner now, in words."""
+        if self.watch.latest is None:
+            return 'no learner heartbeat heard'
+        if not self.serving():
+            return f'no learner heartbeat within {FRESH_S:g} s'
+        if not self.action.server_is_ready():
+            return 'the learn_goal action server is not ready'
+        reader = self.watch.instances[self.watch.latest].action_reader
+        listed, _ = self._readers(self._request_topic, no_mangle=True)
+        if reader not in listed:
+            return (f'the serving learner\'s goal request reader ({reader or "not named yet"})'
+                    f' is not listed ({len(listed)} other readers are)')
+        return (f'{len(listed)} goal request readers listed, the serving learner\'s for '
+                f'{listed[reader]:.2f} s (< {MATCH_SETTLE_S:g} s)')
 
     # ------------------------------------------------------------ the action
     def learn(self, goal, frame_id='', timeout=10.0):

@@ -28,6 +28,7 @@ OFFSET = 3  # shared with test_ros_trust (modules run one after the other)
 TRIAL_TIMEOUT = 2.0  # [s] of the learner here
 STOP_S = 5.0  # nodes stop within this after a signal [s]
 GOAL_TIMEOUT = 60.0
+SYSTEM_TIMEOUT = 60.0  # [s] for three nodes to come up while another test file loads both cores
 
 
 @pytest.fixture(scope='module')
@@ -63,7 +64,16 @@ class Up(UpProcess):
     def __init__(self, config, work):
         super().__init__(['--config', str(config), '--database', str(work / 'knowledge.db'),
                           '--log-dir', str(work / 'logs')])
+        self.logs = work / 'logs'
         assert wait_for(lambda: len(self.pids) == 3, 30.0), self.lines
+
+    def report(self, lines=40):
+        """What ``up`` printed and the last ``lines`` lines of each node's log."""
+        parts = [''.join(self.lines)]
+        for log in sorted(self.logs.glob('*.log')):
+            tail = log.read_text(errors='replace').splitlines()[-lines:]
+            parts.append(f'--- {log.name}\n' + '\n'.join(tail))
+        return '\n'.join(parts)
 
     def stop(self):
         super().stop(interrupt=False)
@@ -76,6 +86,20 @@ def up(domain, config, tmp_path):
         yield running
     finally:
         running.stop()
+
+
+def test_a_system_not_up_is_reported_part_by_part(domain):
+    """Before any ``up`` of this module: nothing on the domain, and the error of
+    wait_for_system names every part that is missing."""
+    with LearnerClient(name='test_not_up') as client:
+        with pytest.raises(RuntimeError) as raised:
+            client.wait_for_system(timeout=0.3)
+    message = str(raised.value)
+    assert 'did not come up within 0.3 s' in message
+    for part in ('no subscriber of /goal', 'no subscriber of /feedforward',
+                 "the store's service /knowledge_store/query is not ready",
+                 'no learner heartbeat heard'):
+        assert part in message, message
 
 
 @pytest.mark.slow
@@ -135,7 +159,10 @@ def _endpoints(client, node):
 def test_a_killed_node_is_restarted_its_goal_fails_and_the_next_converges(up, node, reasons):
     with LearnerClient(name='test_supervision') as client:
         feedforwards = ByStamp(client.node, JointTrajectory, 'feedforward')
-        client.wait_for_system(timeout=30.0)
+        try:
+            client.wait_for_system(timeout=SYSTEM_TIMEOUT)
+        except RuntimeError as error:
+            pytest.fail(f'{error}\n{up.report()}')
         warm = client.send_goal([1.8, 1.3], timeout=GOAL_TIMEOUT)
         assert warm['state'] == 'converged', warm
         old, before = up.pids[node], _endpoints(client, node)
