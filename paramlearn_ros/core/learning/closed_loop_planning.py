@@ -48,7 +48,7 @@ class SimulatedTrials:
 # ------------------------------------------------------------------- planning
 def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured=None,
                      endpoint_tolerance=1e-6, cost_tolerance=None, max_iterations=20,
-                     accept_error=0.0, linearised=None, timings=NO_TIMES):
+                     accept_error=0.0, linearised=None, worth_below=None, timings=NO_TIMES):
     """The optimum of ``criterion`` reaching the goal on the predicted closed loop.
 
     The prediction of q_T(theta) is the controller on ``plant`` simulated, shifted through
@@ -74,7 +74,12 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     of a steep friction law holds only near the iterate, and full steps cycle). Without a
     fixed point the iterate predicted closest to the goal is kept if that is within
     ``accept_error`` [m]. ``linearised`` is the closed_loop_sensitivity at ``theta`` when
-    the caller has it; ``timings`` (a :class:`~.timing.PhaseTimes`) records its
+    the caller has it. ``worth_below``: the J_c a plan must cost less than to be of use to
+    the caller (None: any plan is); a plan that crawls (CRAWL_REPLANS re-plans in a row cut
+    to MIN_STEP_FRACTION of their step: the linearisation holds only that near) towards
+    re-plans whose J_c, extrapolated by their last change over the re-plans the iterations
+    left allow, stays at or above it is abandoned, as the caller would not take it.
+    ``timings`` (a :class:`~.timing.PhaseTimes`) records its
     ``'sensitivity'`` and ``'polish'``. Returns (theta, model iterations, '') or, when
     there is no plan, or it is predicted to miss the goal or to leave the joint limits,
     (None, its, reason).
@@ -86,6 +91,7 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
     settled = False  # J_c settled: the steps correct the endpoint only
     base, fraction, planned = None, 1.0, None  # the iterate last planned from (error,
     # theta), the fraction of the step to ``planned`` taken from it
+    target, crawl = None, []  # J_c of the last re-plan; of the re-plans cut in a row since
     for count in range(max_iterations + 1):
         if count == 0 and linearised is not None:
             run, gain = linearised
@@ -118,6 +124,15 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
             settled, change = left <= cost_tolerance, latest
         if error < endpoint_tolerance and settled:
             break
+        crawl = crawl + [target] if base is not None and fraction == MIN_STEP_FRACTION else []
+        if worth_below is not None and not settled and len(crawl) >= CRAWL_REPLANS:
+            replans = -(-(max_iterations - count) // CRAWL_COST)  # still possible
+            heading = crawl[-1] - replans * max(crawl[-2] - crawl[-1], 0.0)
+            if heading >= worth_below:
+                return None, iterations, (
+                    f'the plan on the identified closed loop crawls (its re-plans cut to '
+                    f'{MIN_STEP_FRACTION:g} of their step) towards a J_c of {crawl[-1]:.6g}, '
+                    f'not below {worth_below:.6g}')
         if gain is None:
             with timings.phase('sensitivity'):
                 _, gain = closed_loop_sensitivity(problem, settings, plant, theta, run)
@@ -134,7 +149,7 @@ def plan_closed_loop(problem, criterion, settings, plant, theta, seeds, measured
             if planned is None:
                 return None, iterations, 'the goal is not reachable on the identified model'
             seeds = [endpoint_map(planned)]
-            previous_cost = cost
+            previous_cost, target = cost, criterion.value(planned)
         base, fraction = (error, theta), 1.0
         theta = planned
     if error >= endpoint_tolerance:
@@ -158,6 +173,13 @@ def least_change_step(theta, H, metric, miss):
 
 
 MIN_STEP_FRACTION = 1.0 / 16  # plan_closed_loop back-tracks a step at most four times
+# a re-plan cut to MIN_STEP_FRACTION takes this many iterations: the step and its four cuts
+CRAWL_COST = 5
+# plan_closed_loop judges a crawl (towards a caller's ``worth_below``) after this many
+# re-plans in a row cut to MIN_STEP_FRACTION: two give the change of their J_c, whose drift
+# it extrapolates; one cut re-plan alone is often followed by a whole step (planar4 and the
+# Panda on MuJoCo, bench compute and bench goals)
+CRAWL_REPLANS = 2
 # plan_closed_loop's J_c is settled when the re-plans' changes of it still to come sum to
 # less than this, relative: a tenth of the 0.1 % that the learned tasks' J_c is held to
 # against the global optimum (bench goals' hidden goals); re-plans on a friction law's

@@ -251,10 +251,12 @@ def _next_plan(problem, criterion, memory, aims, aim, estimate, measured, seeds,
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the local plan failed ({failure})')
         try:
+            # a J_c re-plan is taken over the local plan only if cheaper by the margin
+            worth = None if local is None else cheapest / (1.0 + LOCAL_COST_MARGIN)
             planned, iterations, reason = _plan_for_aim(problem, criterion, memory, target,
                                                         theta, starts, tolerance,
                                                         STALL_RATIO * error, linearised,
-                                                        timings)
+                                                        timings, worth)
             session.result.model_iterations += iterations
         except NUMERICAL_ERRORS as failure:
             failures.append(f'the plan failed ({failure})')
@@ -347,12 +349,13 @@ def _local_plan(problem, criterion, memory, theta, aim, tolerance, linearised=No
 
 
 def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, accept_error=0.0,
-                  linearised=None, timings=NO_TIMES):
+                  linearised=None, timings=NO_TIMES, worth_below=None):
     """The J_c optimum whose predicted endpoint is ``aim`` [m]: (theta, iterations, reason);
     theta None with the reason when the predictor has no plan (an aim out of its reach is
     not the goal out of reach: the reason says so). On the identified closed loop a plan
     predicted to miss the aim by less than ``accept_error`` [m] will do; ``linearised`` is
-    that loop's closed_loop_sensitivity at ``theta`` if known. ``timings`` records its
+    that loop's closed_loop_sensitivity at ``theta`` if known, ``worth_below`` the J_c a
+    plan on it is of use below (:func:`plan_closed_loop`). ``timings`` records its
     ``'global_plan'`` and what that contains."""
     aimed = problem.with_goal(aim)
     with timings.phase('global_plan'):
@@ -363,7 +366,7 @@ def _plan_for_aim(problem, criterion, memory, aim, theta, seeds, tolerance, acce
             planned, iterations, reason = plan_closed_loop(
                 aimed, criterion, memory.settings, memory.plant, theta, seeds,
                 endpoint_tolerance=AIM_FRACTION * tolerance, accept_error=accept_error,
-                linearised=linearised, timings=timings)
+                linearised=linearised, worth_below=worth_below, timings=timings)
     if 'not reachable' in reason:
         reason = (f'the aim point {np.round(aim, 6).tolist()} is out of the reach of the '
                   f'{_predictor_name(memory)}')

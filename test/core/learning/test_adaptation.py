@@ -10,8 +10,9 @@ from core_fixtures import THETA0, paper_setup
 from paramlearn_ros.core.learning import memory as memory_module, ours
 from paramlearn_ros.core.sim.closed_loop import (ControllerSettings, closed_loop_sensitivity,
                                                  path_excursion)
-from paramlearn_ros.core.learning.closed_loop_planning import (COST_SETTLED, SimulatedTrials,
-                                                               plan_closed_loop)
+from paramlearn_ros.core.learning import closed_loop_planning
+from paramlearn_ros.core.learning.closed_loop_planning import (COST_SETTLED, CRAWL_COST,
+                                                               SimulatedTrials, plan_closed_loop)
 from paramlearn_ros.core.learning.memory import RobotMemory, interpolate_offset
 from paramlearn_ros.core.learning.ours import (_AimLearning, _local_plan, _plan_for_aim, _stalled,
                                                learn_adaptive)
@@ -20,7 +21,7 @@ from paramlearn_ros.core.identification.regression import Identification
 from paramlearn_ros.core.identification.validation import Validation
 from paramlearn_ros.core.learning.results import ModelExecutor, estimated_error, rms_error
 from paramlearn_ros.core.learning.timing import PhaseTimes
-from paramlearn_ros.core.learning.planning import learn_optimal
+from paramlearn_ros.core.learning.planning import learn_optimal, plan_optimal
 from paramlearn_ros.core.learning.plain import learn_plain, plain_step
 from paramlearn_ros.core.sim.simulation import reference_from_theta, simulate
 from paramlearn_ros.core.sim.true_robot import TrueRobot, load_scenarios
@@ -443,6 +444,73 @@ def test_a_plan_whose_re_plans_wander_corrects_its_miss_once_its_cost_is_settled
                        timings.calls['sensitivity'] + timings.calls['prediction'])
     (settled, runs), (strict, strict_runs) = plans['settled'], plans['strict']
     assert abs(settled - strict) <= 1e-3 * strict and runs < strict_runs
+
+
+class _CurvedLoop:
+    """A closed loop q_T(theta) = eqn 18 + ``curvature`` |theta - start|^2 w [rad] and its
+    exact linearisation: from ``start``, a point on the goal's manifold away from the J_c
+    optimum, each re-plan heads for the optimum and misses by the curvature of its step,
+    and is cut to a sixteenth of it (a crawl along the manifold)."""
+
+    def __init__(self, problem, start, curvature):
+        self.start, self.curvature, self.runs = start, curvature, 0
+        self.w = np.zeros(problem.robot.nq)
+        self.w[-2:] = 1.0, -1.0
+        self.record = dataclasses.make_dataclass('Record', ['t', 'q'])(
+            np.array([0.0, problem.structure.T]), np.tile(problem.q0, (2, 1)))
+
+    def run(self, problem, settings, plant, theta):
+        self.runs += 1
+        away = theta - self.start
+        return dataclasses.make_dataclass('Run', ['q_final', 'record'])(
+            problem.final_joints(theta) + self.curvature * (away @ away) * self.w,
+            self.record)
+
+    def sensitivity(self, problem, settings, plant, theta, run=None):
+        gain = problem.structure.endpoint_matrix + 2.0 * self.curvature * np.outer(
+            self.w, theta - self.start)
+        return run or self.run(problem, settings, plant, theta), gain
+
+
+def test_a_crawling_plan_is_abandoned_once_it_cannot_get_below_the_cost_asked(monkeypatch):
+    """plan_closed_loop with ``worth_below``: after two re-plans in a row cut to a sixteenth
+    of their step, a crawl heading (the last re-plan's J_c, less its change from the one
+    before for each re-plan the iterations left allow) at or above that J_c ends with no
+    plan and says why, in 10 simulations after the start where it took 20; a bound below
+    which the crawl may still get changes nothing."""
+    setup = paper_setup()
+    problem = setup.problem((1.5, 1.2))
+    criterion = setup.criterion(problem)
+    optimum = learn_optimal(problem, criterion, ModelExecutor(problem)).theta
+    gain = problem.robot.jacobian(problem.final_joints(optimum)) @ \
+        problem.structure.endpoint_matrix
+    start = optimum + np.linalg.svd(gain)[2][-1]  # along the goal's manifold, to first order
+    loop = _CurvedLoop(problem, start, 0.05)
+    monkeypatch.setattr(closed_loop_planning, 'closed_loop_run', loop.run)
+    monkeypatch.setattr(closed_loop_planning, 'closed_loop_sensitivity', loop.sensitivity)
+    monkeypatch.setattr(closed_loop_planning, 'path_excursion', lambda *arguments: 0.0)
+    replans = []
+    monkeypatch.setattr(closed_loop_planning, 'plan_optimal', lambda *arguments, **options: (
+        replans.append(plan_optimal(*arguments, **options)) or replans[-1]))
+
+    def plan(worth_below):
+        loop.runs, replans[:] = 0, []
+        theta, _, reason = plan_closed_loop(problem, criterion, None, None, start,
+                                            [problem.final_joints(start)], accept_error=1e-2,
+                                            worth_below=worth_below)
+        return theta, reason, loop.runs, [criterion.value(r[0]) for r in replans]
+
+    crawled, _, runs, _ = plan(None)
+    assert crawled is not None and runs == 21  # the start and 20 iterations
+    abandoned, reason, fewer, targets = plan(0.0)
+    assert abandoned is None and 'crawls' in reason, reason
+    assert fewer == 1 + 2 * CRAWL_COST  # the start, two re-plans and their cuts
+    heading = targets[1] - 2 * (targets[0] - targets[1])  # two re-plans left
+    assert 0.0 < targets[0] - targets[1] < 0.1 * targets[1]
+    for worth_below in (np.inf, heading + 1e-6 * abs(heading)):  # it may get below those
+        kept, _, same, _ = plan(worth_below)
+        assert np.array_equal(kept, crawled) and same == runs
+    assert plan(heading - 1e-6 * abs(heading))[0] is None
 
 
 def test_a_trial_without_record_is_learned_on_the_nominal_model(mild):
