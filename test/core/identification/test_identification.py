@@ -18,6 +18,7 @@ from paramlearn_ros.core.identification.regression import (
 from paramlearn_ros.core.identification.inertial import (_body_parameters, _nominal_factor,
                                                          inertial_from_pseudo, is_physical,
                                                          pseudo_inertia)
+from paramlearn_ros.core.identification import validation as validation_module
 from paramlearn_ros.core.identification.validation import validate
 from paramlearn_ros.core.learning.results import ModelExecutor
 from paramlearn_ros.core.learning.planning import learn_optimal
@@ -520,6 +521,41 @@ def test_validation_rejects_what_the_data_does_not_support(planar):
     with pytest.raises(ValueError, match='record'):
         validate(planar.settings, planar.robot,
                  [(planar.problem, dataclasses.replace(heavy_trials[0][1], record=None))])
+
+
+def test_a_plant_that_cannot_predict_best_is_not_run_on_every_trial(planar, monkeypatch):
+    """validate runs a plant only until its squared path errors exceed the best plant's
+    sum: a far heavier plant stops after one trial of three; the plant chosen and its RMS
+    error [rad] are those of every plant run on every trial (a naive loop), in either
+    order of the plants."""
+    heavy = planar.robot.perturbed(mass_scale=1.3, viscous_friction=0.3)
+    heavier = planar.robot.perturbed(mass_scale=3.0, viscous_friction=0.3)
+    trials = planar.trials(heavy, planar.thetas + (held_out_theta(planar),))
+
+    def rms(plant):
+        squares = []
+        for problem, trial in trials:
+            run = planar.settings.run(problem, plant, trial.theta)
+            predicted = np.column_stack([np.interp(trial.record.t, run.record.t, column)
+                                         for column in run.record.q.T])
+            squares.append(((predicted - trial.record.q) ** 2).ravel())
+        return float(np.sqrt(np.mean(np.concatenate(squares))))
+
+    runs = {}
+    original = validation_module._path_error
+
+    def counted(settings, problem, plant, trial):
+        runs[id(plant)] = runs.get(id(plant), 0) + 1
+        return original(settings, problem, plant, trial)
+    monkeypatch.setattr(validation_module, '_path_error', counted)
+    for plants in ([heavy, heavier], [heavier, heavy]):
+        runs.clear()
+        check = validate(planar.settings, plants, trials)
+        assert check.plant is heavy
+        assert check.identified_error == pytest.approx(rms(heavy), rel=1e-12)
+        assert check.identified_error < 0.01 * rms(heavier)
+        assert runs[id(heavy)] == 3
+        assert runs[id(heavier)] == (1 if plants[0] is heavy else 3)
 
 
 def test_numerical_failure_gives_the_nominal_model_with_a_reason(planar):
