@@ -344,19 +344,24 @@ def _stats(values):
 
 def summarize(groups):
     """Per group (robot, scenario, method, mode): medians and p90 of the goals' compute,
-    wall time, trials and compute per trial of T, and of every phase; the same of the trial
-    waits."""
+    of that compute in nominal rollouts of the group's calibration (``compute_rollouts``:
+    the figure that does not move with the machine's speed), wall time, trials and compute
+    per trial of T, and of every phase; the same of the trial waits."""
     summary = []
     for group in groups:
         rows = group['rows']
         waits = [wait for row in rows for wait in row['waits']]
         names = list(PHASES) + [OTHER]
+        calibration = _stats(group.get('calibration_ms', []))
+        rollout_s = None if calibration['median'] is None else 1e-3 * calibration['median']
         summary.append({
             **{key: group[key] for key in ('robot', 'scenario', 'method', 'mode')},
             'goals': len(rows), 'converged': sum(row['converged'] for row in rows),
-            'calibration_ms': _stats(group.get('calibration_ms', [])),
+            'calibration_ms': calibration,
             'per_goal': {
                 'compute_s': _stats([row['compute_s'] for row in rows]),
+                'compute_rollouts': _stats([row['compute_s'] / rollout_s for row in rows]
+                                           if rollout_s else []),
                 'total_s': _stats([row['total_s'] for row in rows]),
                 'wall_s': _stats([row['wall_s'] for row in rows]),
                 'cpu_s': _stats([row['cpu_s'] for row in rows]),
@@ -452,7 +457,8 @@ SHORT = {'knowledge_query': 'query', 'cold_start': 'cold', 'global_plan': 'globa
 def format_summary(report):
     """The printed tables: per goal, then per trial wait; median (p90) [s], phases [ms]."""
     lines = [f"clock: {report['clock']}; calib: a nominal rollout [ms] on it, median before "
-             f"and after the group (the machine's speed, calibration_ms)"]
+             f"and after the group (the machine's speed, calibration_ms); rollouts: the "
+             f"compute in those rollouts (compute_rollouts)"]
     titles = (('per_goal', 'per goal'),
               ('per_trial', 'per trial (the wait before each trial and after the last)'))
     for part, title in titles:
@@ -460,7 +466,7 @@ def format_summary(report):
                      f'{PERCENTILE}) [ms]')
         head = (f"{'robot':<8} {'scenario':<7} {'method':<6} {'mode':<5} "
                 f"{'compute [s]':>13}" + (f" {'trials':>9} {'of T':>11} {'calib [ms]':>10}"
-                                          if part == 'per_goal' else '')
+                                          f" {'rollouts':>11}" if part == 'per_goal' else '')
                 + ''.join(f' {SHORT.get(name, name):>11}' for name in SHOWN))
         lines.append(head)
         for entry in report['summary']:
@@ -471,7 +477,8 @@ def format_summary(report):
                 calibration = entry.get('calibration_ms', {}).get('median')
                 line += (f" {_cell(figures['trials'], digits=0):>9}"
                          f" {_cell(figures['compute_per_trial_of_T']):>11}"
-                         f" {'-' if calibration is None else f'{calibration:.2f}':>10}")
+                         f" {'-' if calibration is None else f'{calibration:.2f}':>10}"
+                         f" {_cell(figures['compute_rollouts'], digits=0):>11}")
             line += ''.join(f" {_cell(figures['phases'][name], 1e3, 0):>11}" for name in SHOWN)
             lines.append(line)
         lines.append('')

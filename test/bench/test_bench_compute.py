@@ -95,6 +95,8 @@ def test_quick_bench_splits_each_goals_compute_by_phase(tmp_path, capsys):
         assert all(0.1 < ms < 100.0 for ms in group['calibration_ms'])
         assert entry['calibration_ms']['median'] == pytest.approx(
             np.median(group['calibration_ms']))
+        rollouts = [c / (1e-3 * entry['calibration_ms']['median']) for c in compute]
+        assert goal['compute_rollouts']['median'] == pytest.approx(np.median(rollouts))
         for part in ('per_goal', 'per_trial'):
             for name in report['phases']:
                 stats = entry[part]['phases'][name]
