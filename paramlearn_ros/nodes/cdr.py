@@ -18,6 +18,7 @@ Trajectories whose points differ in the length of a field from the first point's
 (ValueError): every producer of ours writes uniform points.
 """
 
+import functools
 import struct
 from typing import NamedTuple
 
@@ -84,6 +85,42 @@ class _Layout:
     def offsets(self, table, index, starts, phase):
         """Offsets of entry ``index`` of ``table`` (lengths or data) of every point."""
         return starts + np.where(phase == 0, table[0][index], table[4][index])
+
+
+class _Indices(NamedTuple):
+    """Where every point of a trajectory's layout keeps its values: the byte offset after
+    the last point (``end``), per field the word index of each point's length
+    (``lengths``) and the double index of each of its values (``data``: points x values),
+    and the word index of each point's seconds (``time``; its nanoseconds follow)."""
+    end: int
+    lengths: tuple
+    data: tuple
+    time: np.ndarray
+
+
+def _frozen(array):
+    array.flags.writeable = False
+    return array
+
+
+# Layouts whose indices are kept (:func:`_indices`): a node sends and receives trajectories
+# of one or two layouts (its joints, its frame, its number of points), a few kB each
+KEPT_LAYOUTS = 16
+
+
+@functools.lru_cache(maxsize=KEPT_LAYOUTS)
+def _indices(sizes, first, count):
+    """The :class:`_Indices` of ``count`` points of fields of ``sizes`` values from payload
+    offset ``first`` (read-only arrays, computed once per layout)."""
+    layout = _Layout(sizes)
+    starts, phase = layout.starts(first, count)
+    end = int(starts[-1] + layout.size[int(phase[-1])]) if count else first
+    lengths = tuple(_frozen(layout.offsets(layout.lengths, k, starts, phase) // 4)
+                    for k in range(len(sizes)))
+    data = tuple(_frozen((layout.offsets(layout.data, k, starts, phase) // 8)[:, None]
+                         + np.arange(size)) for k, size in enumerate(sizes))
+    time = _frozen((starts + np.where(phase == 0, layout.time[0], layout.time[4])) // 4)
+    return _Indices(end, lengths, data, time)
 
 
 class _Writer:
@@ -163,21 +200,18 @@ def encode_trajectory(sec, nanosec, frame_id, joint_names, t, fields):
     writer.strings(list(joint_names))
     writer.uint32(count)
     head = writer.payload
-    layout = _Layout(a.shape[1] for a in arrays)
-    starts, phase = layout.starts(len(head), count)
-    end = int(starts[-1] + layout.size[int(phase[-1])]) if count else len(head)
+    indices = _indices(tuple(a.shape[1] for a in arrays), len(head), count)
+    end = indices.end
     body = np.zeros(_align(end, 8), dtype=np.uint8)
     body[:len(head)] = np.frombuffer(bytes(head), dtype=np.uint8)
     words, doubles = body.view('<u4'), body.view('<f8')
     for k, values in enumerate(arrays):
-        words[layout.offsets(layout.lengths, k, starts, phase) // 4] = values.shape[1]
+        words[indices.lengths[k]] = values.shape[1]
         if values.shape[1]:
-            at = layout.offsets(layout.data, k, starts, phase) // 8
-            doubles[at[:, None] + np.arange(values.shape[1])] = values
+            doubles[indices.data[k]] = values
     nanoseconds = np.rint(t * 1e9).astype(np.int64)
-    at = (starts + np.where(phase == 0, layout.time[0], layout.time[4])) // 4
-    words[at] = (nanoseconds // 1_000_000_000).astype(np.int32).view(np.uint32)
-    words[at + 1] = nanoseconds % 1_000_000_000
+    words[indices.time] = (nanoseconds // 1_000_000_000).astype(np.int32).view(np.uint32)
+    words[indices.time + 1] = nanoseconds % 1_000_000_000
     return ENCAPSULATION + body[:end].tobytes()
 
 
@@ -226,21 +260,18 @@ def decode_trajectory(data):
         sizes.append(size)
         if size:
             reader.take(8 * size, 8)
-    layout = _Layout(sizes)
-    starts, phase = layout.starts(first, count)
-    end = int(starts[-1] + layout.size[int(phase[-1])]) if count else first
-    if end > len(payload):
+    indices = _indices(tuple(sizes), first, count)
+    if indices.end > len(payload):
         raise ValueError('the serialized trajectory is truncated or its points differ in '
                          'their number of values')
     words = np.frombuffer(payload[:len(payload) // 4 * 4], dtype='<u4')
     doubles = np.frombuffer(payload[:len(payload) // 8 * 8], dtype='<f8')
     arrays = []
     for k, size in enumerate(sizes):
-        if np.any(words[layout.offsets(layout.lengths, k, starts, phase) // 4] != size):
+        if np.any(words[indices.lengths[k]] != size):
             raise ValueError(f'the points differ in their number of {FIELDS[k]}')
-        at = layout.offsets(layout.data, k, starts, phase) // 8
-        arrays.append(doubles[at[:, None] + np.arange(size)] if size else np.zeros((count, 0)))
-    at = (starts + np.where(phase == 0, layout.time[0], layout.time[4])) // 4
+        arrays.append(doubles[indices.data[k]] if size else np.zeros((count, 0)))
+    at = indices.time
     seconds = words[at].view(np.int32).astype(float) if count else np.zeros(0)
     t = seconds + 1e-9 * words[at + 1] if count else seconds
     return Trajectory(sec, nanosec, frame_id, joint_names, t, *arrays)

@@ -623,6 +623,27 @@ def test_serialized_trajectories_match_rclpy_both_ways(names, frame, count, effo
         assert np.array_equal(getattr(decoded, field), expected)
 
 
+def test_serialized_trajectories_of_many_layouts_in_turn_match_rclpy():
+    """The indices of a layout are kept (cdr.KEPT_LAYOUTS): trajectories of more layouts
+    than are kept, written and read in turn and again, still match rclpy's; the indices
+    kept are read-only."""
+    rng = np.random.default_rng(7)
+    stamp = Time(sec=2, nanosec=3)
+    layouts = [(['j1', 'j2', 'j3'][:1 + k % 3], 'f' * (k % 5), 1 + k) for k in
+               range(cdr.KEPT_LAYOUTS + 4)]
+    for names, frame, count in layouts + layouts[::-1]:
+        t = np.sort(rng.uniform(0.0, 2.0, count))
+        fields = [rng.standard_normal((count, len(names))) for _ in cdr.FIELDS[:3]] + [None]
+        reference = _reference_trajectory(names, t, fields, frame, stamp)
+        data = cdr.encode_trajectory(stamp.sec, stamp.nanosec, frame, names, t, fields)
+        assert deserialize_message(data, JointTrajectory) == reference
+        decoded = cdr.decode_trajectory(serialize_message(reference))
+        assert np.array_equal(decoded.positions, fields[0])
+        assert np.array_equal(decoded.accelerations, fields[2])
+    with pytest.raises(ValueError, match='read-only'):
+        cdr._indices((2, 2, 2, 0), 40, 3).time[0] = 0
+
+
 def test_serialized_joint_state_and_point_match_rclpy():
     names, q, qd, tau = ['a', 'bb', 'ccc'], [1.0, -2.0, 3.5], [0.1, 0.2, 0.3], [4.0, 5.0, 6.0]
     state = JointState(name=names, position=q, velocity=qd, effort=tau)
