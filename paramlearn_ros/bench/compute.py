@@ -6,7 +6,7 @@ method through :func:`~.learning.methods.run_method` with the learner's paramete
 robot's params file (cold start, random starts, trial cap, the path guard), and, when it
 converged, the learned task checked and kept by the store. Trials run offline on the
 scenario's true robot (:class:`~.closed_loop_planning.SimulatedTrials`, recording every
-10 ms as the simulator node); no ROS. A :class:`~.learning.timing.PhaseTimes` records the
+10 ms as the simulator node); no ROS. A :class:`~.learning.timing.GoalTimes` records the
 compute per phase (:data:`~.learning.timing.PHASES`; ``other``: the rest of the compute:
 seeds, convergence checks, bookkeeping).
 
@@ -63,7 +63,7 @@ from ..core.learning.cold_start import feedback_theta
 from ..core.learning.memory import RobotMemory
 from ..core.learning.methods import inside_limits, run_method
 from ..core.learning.results import LearningResult
-from ..core.learning.timing import PHASES, PhaseTimes
+from ..core.learning.timing import PHASES, GoalTimes
 from ..core.sim.simulation import reference_from_theta
 from ..core.sim.true_robot import SCENARIO_KEYS, TrueRobot, load_scenarios
 from ..nodes.learner_config import LEARNER_PARAMETERS
@@ -172,32 +172,15 @@ def _store(learner, goal, result):
     return ''
 
 
-class _TimedTrials:
-    """The trial executor, noting when each trial starts and ends (on ``clock`` [s]) and the
-    phase times at its start."""
-
-    def __init__(self, execute, timings, clock):
-        self.execute, self.timings, self.clock = execute, timings, clock
-        self.spans, self.phases = [], []
-
-    def __call__(self, theta):
-        self.phases.append(self.timings.snapshot())
-        started = self.clock()
-        try:
-            return self.execute(theta)
-        finally:
-            self.spans.append((started, self.clock()))
-
-
 def learn_goal(learner, goal, true_robot, clock='wall'):
     """One goal as the learner node learns it (module doc): a dict of its compute, timed on
     ``clock`` (CLOCKS)."""
     s, p = learner.setup, learner.parameters
     problem = s.problem(goal)
     criterion = s.criterion(problem)
-    timings = PhaseTimes(CLOCKS[clock])
-    trials = _TimedTrials(SimulatedTrials(problem, learner.settings, true_robot, RECORD_EVERY),
-                          timings, CLOCKS[clock])
+    timings = GoalTimes(CLOCKS[clock])
+    trials = timings.trials(SimulatedTrials(problem, learner.settings, true_robot,
+                                            RECORD_EVERY))
     both = (time.perf_counter(), time.process_time())
     started = timings.clock()
     with timings.phase('knowledge_query'):
@@ -223,24 +206,24 @@ def learn_goal(learner, goal, true_robot, clock='wall'):
         with timings.phase('store'):
             stored = _store(learner, goal, result)
     ended = timings.clock()
-    row = _goal_row(goal, result, timings, trials, started, ended, warm, stored,
-                    float(s.structure.T))
+    row = _goal_row(goal, result, timings, started, ended, warm, stored, float(s.structure.T))
     row['wall_s'], row['cpu_s'] = time.perf_counter() - both[0], time.process_time() - both[1]
     return row
 
 
-def _goal_row(goal, result, timings, trials, started, ended, knowledge, stored, T):
-    """The row of a goal: totals, phases, and the compute before each trial and after."""
-    trial_s = sum(end - start for start, end in trials.spans)
+def _goal_row(goal, result, timings, started, ended, knowledge, stored, T):
+    """The row of a goal: totals, phases, and the compute before each trial and after
+    (``timings``: its GoalTimes)."""
+    trial_s = timings.in_trials()
     compute = ended - started - trial_s
     phases = _with_other(timings.snapshot(), compute)
-    edges = [started] + [t for span in trials.spans for t in span] + [ended]
-    marks = trials.phases + [timings.snapshot()]
+    edges = [started] + [t for span in timings.spans for t in span] + [ended]
+    marks = timings.phases + [timings.snapshot()]
     waits, before = [], {}
     for k, mark in enumerate(marks):
         wait = edges[2 * k + 1] - edges[2 * k]
         split = {name: mark.get(name, 0.0) - before.get(name, 0.0) for name in mark}
-        waits.append({'before_trial': k + 1 if k < len(trials.spans) else None,
+        waits.append({'before_trial': k + 1 if k < len(timings.spans) else None,
                       'compute_s': wait, 'phases': _with_other(split, wait)})
         before = mark
     return {'goal': [float(g) for g in goal], 'knowledge': knowledge,

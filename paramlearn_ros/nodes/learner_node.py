@@ -38,7 +38,7 @@ from ..core.knowledge.outbox import (ACKNOWLEDGED, LATE, REFUSED, STORAGE_UNAVAI
 from ..core.learning.cold_start import feedback_theta
 from ..core.learning.memory import RobotMemory
 from ..core.learning.methods import inside_limits, run_method
-from ..core.learning.timing import PHASES, PhaseTimes
+from ..core.learning.timing import PHASES, GoalTimes
 from ..core.model.robot import AXES
 from ..core.config import resolve_urdf
 from .learner_config import declare_learner
@@ -407,7 +407,7 @@ class LearnerNode(Node):
         started = time.perf_counter()
         problem = s.problem(goal)
         criterion = s.criterion(problem)
-        timings = _GoalCompute(started)  # the goal's compute, in every status of it
+        timings = GoalTimes(started=started)  # the goal's compute, in every status of it
         with timings.phase('knowledge_query'):
             estimate = self._query(goal)
 
@@ -651,33 +651,12 @@ class LearnerNode(Node):
         return super().destroy_node()
 
 
-class _GoalCompute(PhaseTimes):
-    """A goal's compute [s, wall] since ``started`` (perf_counter): per phase, and in all
-    (:meth:`learner_s`: its time less that inside the trials that :meth:`trials` wraps)."""
-
-    def __init__(self, started):
-        super().__init__()
-        self.started, self.in_trials = started, 0.0
-
-    def trials(self, execute):
-        def timed(theta):
-            begun = time.perf_counter()
-            try:
-                return execute(theta)
-            finally:
-                self.in_trials += time.perf_counter() - begun
-        return timed
-
-    def learner_s(self):
-        return time.perf_counter() - self.started - self.in_trials
-
-
 def _phase_fields(timings):
     """A goal's status fields of its compute so far [s, wall]: ``learner_s`` in all (the
     goal's time less its trials'), ``phase_<name>_s`` for each of
     :data:`~..core.learning.timing.PHASES`."""
     seconds = timings.snapshot()
-    return {'learner_s': timings.learner_s(),
+    return {'learner_s': timings.compute_s(),
             **{phase_field(name): float(seconds.get(name, 0.0)) for name in PHASES}}
 
 

@@ -9,7 +9,7 @@ import pytest
 from paramlearn_ros.bench.compute import OTHER, format_summary
 from paramlearn_ros.bench.engine import engine_ratio
 from paramlearn_ros.cli.main import main
-from paramlearn_ros.core.learning.timing import NO_TIMES, PHASES, PhaseTimes
+from paramlearn_ros.core.learning.timing import NO_TIMES, PHASES, GoalTimes, PhaseTimes
 from ros_fixtures import ros_environment
 
 pytestmark = pytest.mark.bench
@@ -43,6 +43,30 @@ def test_phases_are_exclusive_and_nothing_is_recorded_by_default():
     assert times.total() == 3.75 and not times._open
     with NO_TIMES.phase('global_plan') as untimed:
         assert not hasattr(untimed, 'times')
+
+
+def test_a_goals_compute_is_its_time_less_its_trials():
+    """GoalTimes: the trials of the executor it wraps are timed (a trial that raises too)
+    with the phase times at their start; compute_s is the goal's time less theirs."""
+    clock = _Clock()
+    times = GoalTimes(clock, started=-1.0)
+
+    def trial(theta):
+        clock.now += 3.0
+        if theta is None:
+            raise RuntimeError('the arm refused')
+        return theta
+    execute = times.trials(trial)
+    with times.phase('global_plan'):
+        clock.now += 0.5
+    assert execute(1.0) == 1.0
+    with pytest.raises(RuntimeError):
+        execute(None)
+    clock.now += 0.25
+    assert times.spans == [(0.5, 3.5), (3.5, 6.5)]
+    assert times.phases == [{'global_plan': 0.5}] * 2
+    assert times.in_trials() == 6.0 and times.compute_s() == 1.0 + 0.5 + 0.25
+    assert GoalTimes(clock).started == clock.now
 
 
 def test_quick_bench_splits_each_goals_compute_by_phase(tmp_path, capsys):

@@ -71,6 +71,37 @@ class PhaseTimes:
         self.seconds[name] = self.seconds.get(name, 0.0) + (now - self._since)
 
 
+class GoalTimes(PhaseTimes):
+    """A goal's compute: :class:`PhaseTimes` from ``started`` (on ``clock`` [s]; default
+    now), and the trials of the executors that :meth:`trials` wraps: when each started and
+    ended (``spans``) and the phase times at its start (``phases``). The time inside the
+    trials is the robot's, not the learner's (:meth:`compute_s`)."""
+
+    def __init__(self, clock=time.perf_counter, started=None):
+        super().__init__(clock)
+        self.started = clock() if started is None else started
+        self.spans, self.phases = [], []
+
+    def trials(self, execute):
+        """``execute`` (a trial executor: theta -> its result) with its trials noted."""
+        def timed(theta):
+            self.phases.append(self.snapshot())
+            begun = self.clock()
+            try:
+                return execute(theta)
+            finally:
+                self.spans.append((begun, self.clock()))
+        return timed
+
+    def in_trials(self):
+        """The time [s] inside the trials so far."""
+        return sum(end - start for start, end in self.spans)
+
+    def compute_s(self):
+        """The goal's time [s] so far less that inside its trials."""
+        return self.clock() - self.started - self.in_trials()
+
+
 class _Phase:
     __slots__ = ('times', 'name')
 
