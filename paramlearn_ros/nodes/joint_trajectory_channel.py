@@ -19,6 +19,7 @@ which ``ours`` fits the closed loop (:mod:`paramlearn_ros.core.learning.tracking
 """
 
 import collections
+import itertools
 import threading
 import time
 import uuid
@@ -210,10 +211,12 @@ class JointStates:
     a ring of (stamp [s], q [rad], qd [rad/s]), and from their arrivals by ``now()`` (the
     learner's clock [s]) the offset of the arm's clock, whose stamps these are."""
 
-    def __init__(self, joint_names, logger, now):
+    def __init__(self, joint_names, logger, now, capacity=STATE_BUFFER):
         self.joint_names, self.logger, self.now = list(joint_names), logger, now
         self._lock = threading.Lock()
-        self._states = collections.deque(maxlen=STATE_BUFFER)
+        self._states = collections.deque(maxlen=capacity)
+        self._run = 0  # the newest states whose stamps never decrease (a clock that steps
+        # back starts a new run): :meth:`since` reads those from the newest, not all
         self._lags = collections.deque(maxlen=CLOCK_SAMPLES)  # arrival - stamp [s]
         self._warned = False
         self.named = {}  # every joint of the latest message: name -> position [rad]
@@ -244,6 +247,10 @@ class JointStates:
         stamp = _stamp_s(message.header.stamp)
         arrival = self.now()
         with self._lock:
+            if self._states and stamp < self._states[-1][0]:
+                self._run = 1
+            else:
+                self._run = min(self._run + 1, self._states.maxlen)
             self._states.append((stamp, q, qd))
             self._lags.append(arrival - stamp)
 
@@ -252,9 +259,19 @@ class JointStates:
             return self._states[-1] if self._states else None
 
     def since(self, start):
-        """The states stamped at or after ``start`` [s]: (t, q, qd) arrays."""
+        """The states stamped at or after ``start`` [s], in their order of arrival: (t, q,
+        qd) arrays. The newest run of non-decreasing stamps is read from its end back to
+        the first before ``start`` (a settling arm's wait asks every POLL_S, with a minute
+        of states kept); the states before that run, if any, all."""
         with self._lock:
-            rows = [s for s in self._states if s[0] >= start]
+            states, run = self._states, self._run
+            newest = []
+            for state in itertools.islice(reversed(states), run):
+                if state[0] < start:
+                    break
+                newest.append(state)
+            rows = [s for s in itertools.islice(states, len(states) - run) if s[0] >= start]
+            rows += newest[::-1]
         if not rows:
             return np.zeros(0), np.zeros((0, len(self.joint_names))), np.zeros(
                 (0, len(self.joint_names)))

@@ -74,6 +74,29 @@ def test_the_arms_clock_is_told_from_the_learners_by_the_joint_states_arrivals()
     assert states.clock_offset() == pytest.approx(1.8, abs=1.5e-3)
 
 
+def test_the_states_since_a_time_are_those_a_full_scan_finds():
+    """JointStates.since reads the newest run of non-decreasing stamps from its end and the
+    states before it in full: the same states in the same order as a scan of all, with the
+    ring full, and with clocks that step back (a restarted simulation, a stalled loop)."""
+    rng = np.random.default_rng(3)
+    states = JointStates(['a'], None, lambda: 0.0, capacity=60)
+    kept, stamp = [], 10.0
+    for k in range(400):
+        stamp += 0.01 if rng.random() > 0.03 else -rng.uniform(0.0, 0.5)  # steps back
+        if k % 97 == 0:
+            stamp -= 0.01  # the stamp before, again
+        message = _joint_state(stamp, ['a'], [float(k)])
+        states(message)
+        kept = (kept + [(message.header.stamp.sec + 1e-9 * message.header.stamp.nanosec,
+                         float(k))])[-60:]
+        for start in (stamp - 0.05, stamp - 0.3, stamp + 1.0, stamp - 100.0,
+                      rng.uniform(stamp - 1.0, stamp)):
+            times, qs, _ = states.since(start)
+            expected = [(t, q) for t, q in kept if t >= start]
+            assert times.tolist() == [t for t, _ in expected]
+            assert qs[:, 0].tolist() == [q for _, q in expected]
+
+
 class Rig:
     """jtc_arm (planar4) and a host node for the channel, spun in a thread."""
 
