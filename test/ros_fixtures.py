@@ -170,7 +170,9 @@ class UpProcess:
 
     def stop(self, interrupt=True):
         """Stop ``up`` (SIGINT first with ``interrupt``, SIGKILL after 10 s or at once
-        without), then SIGKILL any node left behind, whatever failed."""
+        without), then SIGKILL any node not gone NODES_STOP_S after it, whatever failed
+        (its death sends them SIGTERM: a node killed while Fast DDS sets up its transports
+        may leave them half made for the next process)."""
         if self.process.poll() is None:
             if interrupt:
                 self.process.send_signal(signal.SIGINT)
@@ -179,12 +181,15 @@ class UpProcess:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait(10.0)
-        for pid in self.pids.values():
+        nodes = list(self.pids.values())
+        wait_for(lambda: not any(alive(pid) for pid in nodes), NODES_STOP_S)
+        for pid in nodes:
             if alive(pid):
                 os.kill(pid, signal.SIGKILL)
 
 
 WAIT_TIMEOUT = 10.0  # [s] of wait_for unless told
+NODES_STOP_S = 10.0  # [s] UpProcess.stop waits for the nodes before it kills them
 
 
 def wait_for(predicate, timeout=WAIT_TIMEOUT, poll=0.005):

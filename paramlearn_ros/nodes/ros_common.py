@@ -8,6 +8,7 @@ Conventions (README "The ROS graph" documents them for users):
   prints it. Helpers without Pinocchio live in :mod:`.ros_messages` (re-exported here).
 """
 
+import signal
 import sys
 
 import numpy as np
@@ -31,7 +32,7 @@ from .ros_messages import (  # noqa: F401 (re-exported: the nodes' conversions i
 from ..core.config import TASK_PARAMETERS, build_setup
 from ..core.structure.basis import Structure
 from ..core.sim.simulation import Reference, TrialRecord
-from .supervision import configuration_error, die_with_parent, spin
+from .supervision import configuration_error, die_with_parent, hang_up, spin
 
 # What a node's constructor raises for a configuration it refuses (parameters validated,
 # their types, files named by them, a database that is not ours).
@@ -196,6 +197,9 @@ def joint_state_vectors(message, joint_names):
 
 
 # ------------------------------------------------------------ diagnostics
+STARTUP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # held while a node starts
+
+
 def run_node(node_class, args=None, executor=None):
     """The Jazzy main(): spin ``node_class()`` (on ``executor()``, a factory called once
     rclpy is up; default the global executor). A configuration the node refuses while it is
@@ -203,10 +207,15 @@ def run_node(node_class, args=None, executor=None):
     supervision.CONFIGURATION_EXIT and its reason (:func:`.supervision.configuration_error`),
     as does an rclpy.init that refuses the arguments (a params file rcl cannot parse); such
     an error raised later, or a storage fault at start-up, exits with status 1.
-    The node dies with its parent and stops on SIGHUP as on SIGINT and SIGTERM; it uses
-    the package's Fast DDS profile unless the environment names one."""
+    The node dies with its parent and stops on SIGHUP as on SIGINT and SIGTERM, which wait
+    (STARTUP_SIGNALS blocked) until it is made: rclpy's handler shuts the context down from
+    a thread of its own, and one that does so while the node's DDS participant is being
+    created can leave a half-made shared-memory port in /dev/shm, on which every later
+    participant that picks it hangs (Fast DDS 2.14). It uses the package's Fast DDS profile
+    unless the environment names one."""
     die_with_parent()
     use_discovery_profile()
+    signal.pthread_sigmask(signal.SIG_BLOCK, STARTUP_SIGNALS)
     try:
         rclpy.init(args=args)
     except RCLError as error:  # its arguments, params files or ROS environment
@@ -219,7 +228,14 @@ def run_node(node_class, args=None, executor=None):
             if isinstance(error, StorageError):  # the environment's fault: may pass
                 raise
             configuration_error(f'{node_class.__name__}: {error}')
-        spin(node, executor=executor() if executor else None)
+        finally:
+            signal.signal(signal.SIGHUP, hang_up)  # a SIGHUP held meanwhile ends it so
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, STARTUP_SIGNALS)
+        try:
+            spin(node, executor=executor() if executor else None)
+        except RCLError:
+            if rclpy.ok():
+                raise  # else a stop signal shut the context down as the spin began
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, KnowledgeError, FileNotFoundError) as error:

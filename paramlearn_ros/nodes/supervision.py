@@ -63,7 +63,7 @@ def die_with_parent():
         sys.exit(f'{sys.argv[0]}: the supervisor {parent} is gone')
 
 
-def _hang_up(number, frame):
+def hang_up(number, frame):
     raise KeyboardInterrupt  # SIGHUP ends the node like SIGINT
 
 
@@ -71,7 +71,7 @@ def spin(node, period=0.25, executor=None):
     """Spin ``node`` (on ``executor``, default the global one) until shutdown, returning to
     Python every ``period`` [s] so that the SIGHUP handler runs; rclpy handles SIGINT and
     SIGTERM itself."""
-    signal.signal(signal.SIGHUP, _hang_up)
+    signal.signal(signal.SIGHUP, hang_up)
     executor = executor or rclpy.get_global_executor()
     executor.add_node(node)
     try:

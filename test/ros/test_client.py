@@ -76,3 +76,21 @@ def test_goal_command_parses_point_frame_and_waiting():
         [1.7, 1.6], 'base_link', True, 30.0, '/arm1')
     query = cli.build_parser(['query']).parse_args(['query', '1.0', '2.0'])
     assert query.handler == ('client', 'run_query') and query.frame == ''
+
+
+def test_the_empty_ports_a_killed_participant_left_are_removed_before_a_run(tmp_path):
+    """conftest.remove_stale_ports: an empty Fast DDS port older than STALE_PORT_S and
+    open nowhere goes; one being made (fresh), one in use (open here), a sized one and a
+    port's lock file stay."""
+    from conftest import STALE_PORT_S, remove_stale_ports
+    now, old = 1e9, 1e9 - 2 * STALE_PORT_S
+    files = {name: tmp_path / name for name in (
+        'fastrtps_port7001', 'fastrtps_port7003', 'fastrtps_port7005', 'fastrtps_port7007',
+        'fastrtps_port7001_el')}
+    for name, path in files.items():
+        path.write_bytes(b'x' * 8 if name == 'fastrtps_port7005' else b'')
+        os.utime(path, (now if name == 'fastrtps_port7003' else old,) * 2)
+    with open(files['fastrtps_port7007'], 'rb'):
+        remove_stale_ports(now, str(tmp_path))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        'fastrtps_port7001_el', 'fastrtps_port7003', 'fastrtps_port7005', 'fastrtps_port7007']

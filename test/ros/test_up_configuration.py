@@ -6,6 +6,7 @@ The supervision tests run small Python programs in place of the nodes (no ROS: f
 test runs ``paramlearn up`` on planar4 with ``final_time: -1``."""
 
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -94,6 +95,46 @@ def test_run_node_exits_with_the_configuration_status_only_for_a_refused_configu
     assert message in result.stderr
     assert (reason.read_text() == f'Node: {message}') if code == CONFIGURATION_EXIT \
         else not reason.exists()
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize('number', [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_a_stop_signal_while_a_node_starts_waits_until_it_is_made(tmp_path, number):
+    """run_node holds SIGINT, SIGTERM and SIGHUP while the node is made (its DDS
+    participant: one shut down while it is being created can leave a half-made
+    shared-memory port that hangs the next participant): a signal sent then stops the node
+    once it is made, cleanly (status 0)."""
+    program = textwrap.dedent('''
+        import signal, time
+        from rclpy.node import Node as RosNode
+        from paramlearn_ros.nodes.ros_common import run_node
+
+        class Node(RosNode):
+            def __init__(self):
+                super().__init__('starting')
+                held = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+                print('held', sorted(int(s) for s in held), flush=True)
+                time.sleep(1.0)  # the signal comes now
+                print('made', flush=True)
+
+        run_node(Node)
+        print('stopped', flush=True)
+    ''')
+    with ros_environment(OFFSET):
+        process = subprocess.Popen([sys.executable, '-c', program], stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True, env=_environment())
+        try:
+            first = process.stdout.readline()
+            if first.startswith('held'):
+                process.send_signal(number)
+            out, err = process.communicate(timeout=30)
+        finally:
+            process.kill()
+    assert first.startswith('held'), (first, err)
+    held = [int(s) for s in first.split(' ', 1)[1].strip(' []\n').split(',')]
+    assert {int(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)} <= set(held)
+    assert process.returncode == 0, err
+    assert 'made' in out and out.index('made') < out.index('stopped'), (out, err)
 
 
 def _environment():
