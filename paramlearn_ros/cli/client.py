@@ -345,15 +345,7 @@ class LearnerClient:
         count, nor which readers it matched, so with another reader listed (a dead
         learner's, until its lease ends; a second server) the match cannot be seen. A learner
         that does not name its reader: ``server_is_ready`` (the check of old)."""
-        if not (self.serving() and self.action.server_is_ready()):
-            return False
-        reader = self.watch.instances[self.watch.latest].action_reader
-        if reader is None:
-            return True
-        listed, _ = self._readers(self._request_topic, no_mangle=True)
-        if reader not in listed:
-            return False
-        return len(listed) == 1 or listed[reader] >= MATCH_SETTLE_S
+        return self._action_not_taking() is None
 
     def _readers(self, topic, no_mangle=False, topic_type=None):
         """({GID (hex): seconds listed} of the readers the graph lists on ``topic`` (a DDS
@@ -460,8 +452,9 @@ class LearnerClient:
             if query_client is not None and not query_client.service_is_ready():
                 service = self.node.resolve_service_name(query_client.srv_name)
                 lacking.append(f'the store\'s service {service} is not ready')
-            if action is not None and not self.takes_action_goals():
-                lacking.append(self._action_not_taking())
+            blocked = None if action is None else self._action_not_taking()
+            if blocked:
+                lacking.append(blocked)
             if arrivals is not None and not arrivals.heard():
                 lacking.append('a subscription of the caller has not matched its publisher')
             return lacking
@@ -472,7 +465,8 @@ class LearnerClient:
                                    + '; '.join(lacking))
 
     def _action_not_taking(self):
-        """Why a learn_goal goal would not reach the serving learner now, in words."""
+        """Why a learn_goal goal would not reach the serving learner now, in words; None
+        when it would (:meth:`takes_action_goals`)."""
         if self.watch.latest is None:
             return 'no learner heartbeat heard'
         if not self.serving():
@@ -480,10 +474,14 @@ class LearnerClient:
         if not self.action.server_is_ready():
             return 'the learn_goal action server is not ready'
         reader = self.watch.instances[self.watch.latest].action_reader
+        if reader is None:
+            return None
         listed, _ = self._readers(self._request_topic, no_mangle=True)
         if reader not in listed:
             return (f'the serving learner\'s goal request reader ({reader or "not named yet"})'
                     f' is not listed ({len(listed)} other readers are)')
+        if len(listed) == 1 or listed[reader] >= MATCH_SETTLE_S:
+            return None
         return (f'{len(listed)} goal request readers listed, the serving learner\'s for '
                 f'{listed[reader]:.2f} s (< {MATCH_SETTLE_S:g} s)')
 
