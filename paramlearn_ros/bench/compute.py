@@ -178,11 +178,10 @@ def learn_goal(learner, goal, true_robot, clock='wall'):
     s, p = learner.setup, learner.parameters
     problem = s.problem(goal)
     criterion = s.criterion(problem)
-    timings = GoalTimes(CLOCKS[clock])
-    trials = timings.trials(SimulatedTrials(problem, learner.settings, true_robot,
-                                            RECORD_EVERY))
+    execute = SimulatedTrials(problem, learner.settings, true_robot, RECORD_EVERY)
     both = (time.perf_counter(), time.process_time())
-    started = timings.clock()
+    timings = GoalTimes(CLOCKS[clock])  # started now
+    trials = timings.trials(execute)
     with timings.phase('knowledge_query'):
         estimate = _query(learner, goal)
     warm = estimate is not None
@@ -206,15 +205,15 @@ def learn_goal(learner, goal, true_robot, clock='wall'):
         with timings.phase('store'):
             stored = _store(learner, goal, result)
     ended = timings.clock()
-    row = _goal_row(goal, result, timings, started, ended, warm, stored, float(s.structure.T))
+    row = _goal_row(goal, result, timings, ended, warm, stored, float(s.structure.T))
     row['wall_s'], row['cpu_s'] = time.perf_counter() - both[0], time.process_time() - both[1]
     return row
 
 
-def _goal_row(goal, result, timings, started, ended, knowledge, stored, T):
+def _goal_row(goal, result, timings, ended, knowledge, stored, T):
     """The row of a goal: totals, phases, and the compute before each trial and after
-    (``timings``: its GoalTimes)."""
-    trial_s = timings.in_trials()
+    (``timings``: its GoalTimes, started with the goal)."""
+    started, trial_s = timings.started, timings.in_trials()
     compute = ended - started - trial_s
     phases = _with_other(timings.snapshot(), compute)
     edges = [started] + [t for span in timings.spans for t in span] + [ended]
